@@ -1,0 +1,229 @@
+"""`roadtwin ...`: offline batch commands, `service NAME`, and `up`.
+
+Argument parsing lives here only; every command body is a function taking plain values, so the
+same code runs from tests without argv. Bad input is one line on stderr and exit code 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+from roadtwin import __version__
+from roadtwin.errors import RoadtwinError
+
+EXIT_OK = 0
+EXIT_BAD_INPUT = 2
+EXIT_INTERRUPTED = 130
+
+SOLVERS = ("chan", "taylor", "chan-taylor")
+FILTERS = ("none", "kf", "mckf")
+
+
+def _cmd_simulate(args: argparse.Namespace) -> int:
+    from roadtwin.sim.files import simulate_to_dir
+
+    written = simulate_to_dir(
+        out_dir=Path(args.out),
+        scenario=args.scenario,
+        duration_s=args.duration,
+        seed=args.seed,
+        mode=args.mode,
+        los=args.los,
+        n_tags=args.tags,
+        sigma_toa_m=args.sigma_toa,
+    )
+    for p in written:
+        print(p)
+    return EXIT_OK
+
+
+def _cmd_locate(args: argparse.Namespace) -> int:
+    from roadtwin.locator.batch import LocateOptions, locate_files
+
+    opts = LocateOptions(
+        solver=args.solver,
+        filter=args.filter,
+        sigma_toa_m=args.sigma_toa,
+        mckf_sigma=args.mckf_sigma,
+        accel_psd=args.accel_psd,
+        mode=args.mode,
+    )
+    n = locate_files(Path(args.anchors), Path(args.input), Path(args.output), opts)
+    print(f"{n} fixes -> {args.output}", file=sys.stderr)
+    return EXIT_OK
+
+
+def _cmd_pose(args: argparse.Namespace) -> int:
+    from roadtwin.pose_fusion.batch import pose_files
+
+    n = pose_files(
+        Path(args.body),
+        Path(args.input),
+        Path(args.output),
+        method=args.method,
+        max_gap_s=args.max_gap,
+    )
+    print(f"{n} poses -> {args.output}", file=sys.stderr)
+    return EXIT_OK
+
+
+def _cmd_evaluate(args: argparse.Namespace) -> int:
+    from roadtwin.evaluate import run_report
+
+    print(run_report(scenario=args.scenario, duration_s=args.duration, seed=args.seed))
+    return EXIT_OK
+
+
+def _cmd_service(args: argparse.Namespace) -> int:
+    from roadtwin.services import run_service
+
+    return run_service(args.name, Path(args.config) if args.config else None)
+
+
+def _cmd_up(args: argparse.Namespace) -> int:
+    from roadtwin.up import run_up
+
+    return run_up(
+        config=Path(args.config) if args.config else None,
+        mysql_url=args.mysql,
+        duration_s=args.duration,
+    )
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="roadtwin",
+        description="Roadheader pose from UWB TDOA: offline tools, services and the simulated site.",
+    )
+    p.add_argument("--version", action="version", version=f"roadtwin {__version__}")
+    sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    s = sub.add_parser(
+        "simulate",
+        help="write a simulated site: anchors.json, body.json, tdoa.csv and ground truth",
+        description="Seeded, deterministic site simulation. Writes anchors.json, body.json, "
+        "tdoa.csv (t,tag,anchor_a,anchor_b,tdoa_m), truth_fixes.csv and truth_pose.csv.",
+    )
+    s.add_argument(
+        "--scenario", default="paper-lab", help="paper-lab | roadway (default paper-lab)"
+    )
+    s.add_argument("--out", required=True, help="output folder (created)")
+    s.add_argument("--duration", type=float, default=60.0, help="seconds of data (default 60)")
+    s.add_argument("--seed", type=int, default=1, help="random seed (default 1)")
+    s.add_argument(
+        "--mode",
+        choices=("sync", "async"),
+        default="sync",
+        help="sync: one frame per blink with a reference anchor; async: one pair at a time",
+    )
+    g = s.add_mutually_exclusive_group()
+    g.add_argument("--los", dest="los", action="store_true", help="line of sight only")
+    g.add_argument("--nlos", dest="los", action="store_false", help="with NLOS channel (default)")
+    s.set_defaults(los=False)
+    s.add_argument("--tags", type=int, default=None, help="extra tags for load tests")
+    s.add_argument("--sigma-toa", type=float, default=None, help="TOA noise std, metres")
+    s.set_defaults(func=_cmd_simulate)
+
+    s = sub.add_parser(
+        "locate",
+        help="TDOA.csv -> FIXES.csv (Chan / Taylor / C-T, then KF or MCKF)",
+        description="Solve tag positions from TDOA rows. Synchronous frames (rows of one blink share "
+        "t and reference anchor_a) are solved per blink; asynchronous pairs (any pairs, rows at "
+        "different t) are tracked by a tightly coupled filter.",
+    )
+    s.add_argument("--anchors", required=True, help='ANCHORS.json {"frame":..,"anchors":[..]}')
+    s.add_argument("--input", required=True, help="TDOA.csv: t,tag,anchor_a,anchor_b,tdoa_m")
+    s.add_argument("--output", required=True, help="FIXES.csv: t,tag,x,y,z,...")
+    s.add_argument("--solver", choices=SOLVERS, default="chan-taylor", help="default chan-taylor")
+    s.add_argument("--filter", choices=FILTERS, default="mckf", help="default mckf")
+    s.add_argument(
+        "--mode",
+        choices=("auto", "sync", "async"),
+        default="auto",
+        help="input kind; auto detects it (default)",
+    )
+    s.add_argument(
+        "--sigma-toa",
+        type=float,
+        default=None,
+        help="TOA noise std in metres used for weighting (default 0.05)",
+    )
+    s.add_argument(
+        "--mckf-sigma",
+        type=float,
+        default=None,
+        help="MCKF kernel bandwidth on whitened residuals (default in locator)",
+    )
+    s.add_argument(
+        "--accel-psd",
+        type=float,
+        default=None,
+        help="process noise: white-acceleration PSD, m^2/s^3 (default in locator)",
+    )
+    s.set_defaults(func=_cmd_locate)
+
+    s = sub.add_parser(
+        "pose",
+        help="FIXES.csv of the body tags -> POSE.csv",
+        description="Machine pose from the fixes of its tags: a rigid-body fit of the body-frame "
+        "tag layout (default) or the paper's small-angle eq. 22-23.",
+    )
+    s.add_argument("--body", required=True, help='BODY.json {"tags": {"E": [bx,by,bz], ...}}')
+    s.add_argument("--input", required=True, help="FIXES.csv")
+    s.add_argument("--output", required=True, help="POSE.csv")
+    s.add_argument("--method", choices=("rigid", "small-angle"), default="rigid")
+    s.add_argument(
+        "--max-gap",
+        type=float,
+        default=0.5,
+        help="longest gap (s) over which a tag's fix is interpolated (default 0.5)",
+    )
+    s.set_defaults(func=_cmd_pose)
+
+    s = sub.add_parser(
+        "evaluate",
+        help="accuracy report: solvers x filters, LOS and NLOS, against the CRLB",
+    )
+    s.add_argument("--scenario", default="paper-lab")
+    s.add_argument("--duration", type=float, default=60.0)
+    s.add_argument("--seed", type=int, default=7)
+    s.set_defaults(func=_cmd_evaluate)
+
+    s = sub.add_parser("service", help="run one service: router, uwb-ingest, locator, ...")
+    s.add_argument("name")
+    s.add_argument("--config", default=None, help="site file (TOML); default: embedded site")
+    s.set_defaults(func=_cmd_service)
+
+    s = sub.add_parser("up", help="run the whole simulated site: router, services, anchors")
+    s.add_argument("--config", default=None, help="site file (TOML); default: embedded site")
+    s.add_argument("--mysql", default=None, help="mysql://user:pass@host:port/db (default SQLite)")
+    s.add_argument("--duration", type=float, default=None, help="stop after N seconds")
+    s.set_defaults(func=_cmd_up)
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.command in ("service", "up"):
+        logging.basicConfig(
+            level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s %(message)s"
+        )
+    try:
+        return int(args.func(args) or 0)
+    except RoadtwinError as exc:
+        print(f"roadtwin {args.command}: error: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except OSError as exc:
+        print(f"roadtwin {args.command}: error: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except KeyboardInterrupt:
+        return EXIT_INTERRUPTED
+
+
+if __name__ == "__main__":
+    sys.exit(main())

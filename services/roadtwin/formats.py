@@ -1,0 +1,268 @@
+"""The offline file formats of DESIGN.md: anchors/body JSON, TDOA/fix/pose CSV.
+
+Readers validate everything and raise InputError naming the file, line and column, so the CLI
+can print one clear line and exit 2. Writers emit exactly the contract headers.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from numpy.typing import NDArray
+
+from roadtwin.errors import InputError
+
+TDOA_COLUMNS = ("t", "tag", "anchor_a", "anchor_b", "tdoa_m")
+FIX_COLUMNS = ("t", "tag", "x", "y", "z")
+POSE_COLUMNS = ("t", "x", "y", "z", "heading_deg", "pitch_deg", "roll_deg")
+
+
+@dataclass(frozen=True)
+class AnchorSet:
+    """Anchor ids and positions (metres) in one frame."""
+
+    frame: str
+    ids: tuple[str, ...]
+    positions_m: NDArray[np.float64]  # (N, 3)
+
+    def index(self) -> dict[str, int]:
+        return {a: i for i, a in enumerate(self.ids)}
+
+
+@dataclass(frozen=True)
+class TdoaTable:
+    """TDOA rows as column arrays; anchors as indices into an AnchorSet."""
+
+    t_s: NDArray[np.float64]
+    tag: NDArray[np.str_]
+    anchor_a: NDArray[np.int64]
+    anchor_b: NDArray[np.int64]
+    tdoa_m: NDArray[np.float64]
+
+    def __len__(self) -> int:
+        return int(self.t_s.shape[0])
+
+
+@dataclass(frozen=True)
+class FixTable:
+    """Tag position estimates as column arrays; extra columns kept by name."""
+
+    t_s: NDArray[np.float64]
+    tag: NDArray[np.str_]
+    pos_m: NDArray[np.float64]  # (K, 3)
+    extra: dict[str, NDArray[np.float64]]
+
+    def __len__(self) -> int:
+        return int(self.t_s.shape[0])
+
+
+def _load_json(path: Path) -> object:
+    try:
+        text = Path(path).read_text(encoding="utf-8")
+    except OSError as exc:
+        raise InputError(str(path), f"cannot read: {exc.strerror or exc}") from None
+    if not text.strip():
+        raise InputError(str(path), "file is empty")
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise InputError(str(path), f"not valid JSON (line {exc.lineno}: {exc.msg})") from None
+
+
+def _vector3(value: object, where: str) -> list[float]:
+    if not isinstance(value, list | tuple) or len(value) != 3:
+        raise InputError(where, f"expected [x, y, z] in metres, got {value!r}")
+    out = []
+    for v in value:
+        if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
+            raise InputError(where, f"expected finite numbers, got {value!r}")
+        out.append(float(v))
+    return out
+
+
+def read_anchors(path: str | Path) -> AnchorSet:
+    """ANCHORS.json: {"frame": "roadway", "anchors": [{"id": "A1", "position": [x, y, z]}, ...]}."""
+    path = Path(path)
+    doc = _load_json(path)
+    if not isinstance(doc, dict) or not isinstance(doc.get("anchors"), list):
+        raise InputError(str(path), 'expected an object with an "anchors" list')
+    frame = doc.get("frame", "roadway")
+    if not isinstance(frame, str):
+        raise InputError(str(path), '"frame" must be a string')
+    ids: list[str] = []
+    pos: list[list[float]] = []
+    for k, item in enumerate(doc["anchors"]):
+        where = f"{path}: anchors[{k}]"
+        if not isinstance(item, dict) or "id" not in item or "position" not in item:
+            raise InputError(where, 'expected {"id": ..., "position": [x, y, z]}')
+        aid = item["id"]
+        if not isinstance(aid, str | int) or str(aid) == "":
+            raise InputError(where, f"bad anchor id {aid!r}")
+        if str(aid) in ids:
+            raise InputError(where, f"duplicate anchor id {aid!r}")
+        ids.append(str(aid))
+        pos.append(_vector3(item["position"], where))
+    if len(ids) < 2:
+        raise InputError(str(path), f"need at least 2 anchors, found {len(ids)}")
+    return AnchorSet(frame=frame, ids=tuple(ids), positions_m=np.array(pos, dtype=float))
+
+
+def read_body(path: str | Path) -> dict[str, NDArray[np.float64]]:
+    """BODY.json: {"tags": {"E": [bx, by, bz], ...}} in the body frame (metres)."""
+    path = Path(path)
+    doc = _load_json(path)
+    if not isinstance(doc, dict) or not isinstance(doc.get("tags"), dict):
+        raise InputError(str(path), 'expected an object with a "tags" object')
+    tags = {str(k): np.array(_vector3(v, f"{path}: tags.{k}")) for k, v in doc["tags"].items()}
+    if len(tags) < 3:
+        raise InputError(str(path), f"need at least 3 tags for a pose, found {len(tags)}")
+    return tags
+
+
+def _open_csv(path: Path, required: Sequence[str]) -> tuple[list[str], Iterable[list[str]], object]:
+    try:
+        fh = open(path, newline="", encoding="utf-8")  # closed by the caller
+    except OSError as exc:
+        raise InputError(str(path), f"cannot read: {exc.strerror or exc}") from None
+    reader = csv.reader(fh)
+    header = next(reader, None)
+    if header is None:
+        fh.close()
+        raise InputError(str(path), "file is empty (no header line)")
+    header = [h.strip() for h in header]
+    missing = [c for c in required if c not in header]
+    if missing:
+        fh.close()
+        raise InputError(
+            str(path), f"missing column(s) {', '.join(missing)}; header is {','.join(header)}"
+        )
+    return header, reader, fh
+
+
+def _float(text: str, where: str, column: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise InputError(where, f"column {column}: {text!r} is not a number") from None
+    if not math.isfinite(v):
+        raise InputError(where, f"column {column}: non-finite value {text!r}")
+    return v
+
+
+def read_tdoa_csv(path: str | Path, anchors: AnchorSet) -> TdoaTable:
+    """TDOA.csv: t,tag,anchor_a,anchor_b,tdoa_m; tdoa_m = dist(tag, b) - dist(tag, a)."""
+    path = Path(path)
+    header, rows, fh = _open_csv(path, TDOA_COLUMNS)
+    col = {c: header.index(c) for c in TDOA_COLUMNS}
+    index = anchors.index()
+    t, tag, ia, ib, d = [], [], [], [], []
+    try:
+        for line_no, row in enumerate(rows, start=2):
+            if not row or all(not c.strip() for c in row):
+                continue
+            where = f"{path}:{line_no}"
+            if len(row) < len(header):
+                raise InputError(where, f"expected {len(header)} fields, found {len(row)}")
+            a, b = row[col["anchor_a"]].strip(), row[col["anchor_b"]].strip()
+            for name, aid in (("anchor_a", a), ("anchor_b", b)):
+                if aid not in index:
+                    raise InputError(where, f"column {name}: unknown anchor id {aid!r}")
+            if a == b:
+                raise InputError(where, f"anchor_a and anchor_b are the same anchor {a!r}")
+            tag_id = row[col["tag"]].strip()
+            if not tag_id:
+                raise InputError(where, "column tag: empty tag id")
+            t.append(_float(row[col["t"]], where, "t"))
+            d.append(_float(row[col["tdoa_m"]], where, "tdoa_m"))
+            tag.append(tag_id)
+            ia.append(index[a])
+            ib.append(index[b])
+    finally:
+        fh.close()  # type: ignore[attr-defined]
+    if not t:
+        raise InputError(str(path), "no data rows after the header")
+    return TdoaTable(
+        t_s=np.array(t),
+        tag=np.array(tag),
+        anchor_a=np.array(ia, dtype=np.int64),
+        anchor_b=np.array(ib, dtype=np.int64),
+        tdoa_m=np.array(d),
+    )
+
+
+def read_fixes_csv(path: str | Path) -> FixTable:
+    """FIXES.csv: header starts t,tag,x,y,z; extra numeric columns are kept."""
+    path = Path(path)
+    header, rows, fh = _open_csv(path, FIX_COLUMNS)
+    col = {c: header.index(c) for c in header}
+    extra_names = [c for c in header if c not in FIX_COLUMNS]
+    t, tag, pos = [], [], []
+    extra: dict[str, list[float]] = {c: [] for c in extra_names}
+    try:
+        for line_no, row in enumerate(rows, start=2):
+            if not row or all(not c.strip() for c in row):
+                continue
+            where = f"{path}:{line_no}"
+            if len(row) < len(header):
+                raise InputError(where, f"expected {len(header)} fields, found {len(row)}")
+            tag_id = row[col["tag"]].strip()
+            if not tag_id:
+                raise InputError(where, "column tag: empty tag id")
+            t.append(_float(row[col["t"]], where, "t"))
+            tag.append(tag_id)
+            pos.append([_float(row[col[c]], where, c) for c in ("x", "y", "z")])
+            for c in extra_names:
+                try:
+                    extra[c].append(float(row[col[c]]))
+                except ValueError:
+                    extra[c].append(math.nan)  # a text column (solver name, flags) is not numeric
+    finally:
+        fh.close()  # type: ignore[attr-defined]
+    if not t:
+        raise InputError(str(path), "no data rows after the header")
+    return FixTable(
+        t_s=np.array(t),
+        tag=np.array(tag),
+        pos_m=np.array(pos, dtype=float).reshape(-1, 3),
+        extra={c: np.array(v) for c, v in extra.items()},
+    )
+
+
+def _fmt(v: float) -> str:
+    return f"{v:.6f}"
+
+
+def write_csv(path: str | Path, header: Sequence[str], columns: Sequence[Sequence[object]]) -> int:
+    """Write equal-length columns under a header; floats with 6 decimals (micrometres/µs)."""
+    n = len(columns[0]) if columns else 0
+    with open(path, "w", newline="", encoding="utf-8") as fh:
+        w = csv.writer(fh, lineterminator="\n")
+        w.writerow(header)
+        for k in range(n):
+            w.writerow(
+                [_fmt(c[k]) if isinstance(c[k], float | np.floating) else c[k] for c in columns]
+            )
+    return n
+
+
+def read_pose_csv(path: str | Path) -> dict[str, NDArray[np.float64]]:
+    """POSE.csv (t,x,y,z,heading_deg,pitch_deg,roll_deg) as float columns."""
+    path = Path(path)
+    header, rows, fh = _open_csv(path, POSE_COLUMNS)
+    col = {c: header.index(c) for c in POSE_COLUMNS}
+    out: dict[str, list[float]] = {c: [] for c in POSE_COLUMNS}
+    try:
+        for line_no, row in enumerate(rows, start=2):
+            if not row:
+                continue
+            for c in POSE_COLUMNS:
+                out[c].append(_float(row[col[c]], f"{path}:{line_no}", c))
+    finally:
+        fh.close()  # type: ignore[attr-defined]
+    return {c: np.array(v) for c, v in out.items()}

@@ -1,0 +1,1 @@
+"""locator: TDOA frames of a tag -> TagFix (Chan -> Taylor -> KF/MCKF; offline batch and service)."""
