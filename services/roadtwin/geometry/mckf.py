@@ -1,0 +1,222 @@
+"""Maximum correntropy Kalman filter (paper eq. 12-21), batched over tags.
+
+Reference: B. Chen, X. Liu, H. Zhao, J. C. Principe, "Maximum correntropy Kalman filter",
+Automatica 76 (2017) 70-77, Algorithm MCKF. The paper's eq. 18 has typos; we follow Chen et al.:
+
+    B_p B_p^T = P_prior,  B_r B_r^T = R                     (Cholesky; the paper's D_k, eq. 12)
+    d = B^-1 [x_prior; z],  W = B^-1 [I; H],  B = diag(B_p, B_r)        (eq. 13)
+    e = d - W x_t  (whitened residuals, first n of the prior, last m of the measurement)
+    G_sigma(e) = exp(-e^2 / (2 sigma^2))                    (Gaussian kernel, eq. 14-15)
+    C_x = diag(G(e_1..e_n)),  C_y = diag(G(e_n+1..e_n+m))   (the paper's E_x, E_y, eq. 17)
+    P~ = B_p C_x^-1 B_p^T,  R~ = B_r C_y^-1 B_r^T
+    K~ = P~ H^T (H P~ H^T + R~)^-1                          (eq. 18, corrected)
+    x_{t+1} = x_prior + K~ (z - H x_prior)                  (eq. 18-19)
+    stop when |x_{t+1} - x_t| / |x_t| <= eps                (eq. 20)
+    P = (I - K~ H) P_prior (I - K~ H)^T + K~ R K~^T         (eq. 21 with the ORIGINAL R, as Chen)
+
+The fixed point is the maximiser of the correntropy cost (eq. 15-17): a Kalman update in which
+samples with large whitened residuals get their variance inflated by 1/G. As sigma -> inf all
+weights -> 1 and the update is exactly the Kalman filter.
+
+Shapes as in `roadtwin.geometry.kalman`: x (T, n), P (T, n, n), z (T, m), H (T, m, n) or (m, n),
+R (T, m, m) or (m, m); sigma scalar or (T,).
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from roadtwin.errors import GeometryError
+from roadtwin.geometry.kalman import (
+    _LOG_2PI,
+    FloatArray,
+    KalmanFilter,
+    _as_state,
+    innovation,
+    joseph_update,
+    measurement_arrays,
+)
+
+#: Relative-change threshold of the fixed-point iteration (eq. 20); Chen et al. use 1e-6.
+DEFAULT_EPS = 1e-6
+#: Iteration cap. The fixed point converges in 2-5 iterations for reasonable sigma; the cap
+#: only bounds the cost when sigma is so small that the iteration oscillates.
+DEFAULT_MAX_ITER = 50
+#: Lowest kernel weight G_sigma(e). A gross outlier gives G = exp(-huge) = 0, and C^-1 would be
+#: inf; flooring at 1e-12 inflates that sample's variance by at most 1e12 (its gain becomes
+#: ~1e-12 of normal), which is "ignored" in practice and keeps every product finite.
+DEFAULT_WEIGHT_FLOOR = 1e-12
+#: Absolute change (state units) under which eq. 20 counts as converged: guards the division
+#: by |x_t| when the state is (near) zero.
+DEFAULT_ATOL = 1e-12
+#: Kernel bandwidth in whitened (unit-variance) residual units. Residuals of a few sigma keep
+#: weight ~ 1; 3-4 sigma NLOS excursions are strongly down-weighted.
+DEFAULT_SIGMA = 2.0
+
+IntArray = NDArray[np.int_]
+
+
+class MCKFUpdate(NamedTuple):
+    """Result of one MCKF update, batched over T tags.
+
+    x, P: posterior; K (T, n, m): final gain K~; n_iter (T,): fixed-point iterations used;
+    weights (T, n + m): kernel weights [diag C_x, diag C_y] that produced the final gain.
+    y, S, nis, mahalanobis, log_likelihood: the Kalman innovation statistics at the prior
+    (y = z - H x_prior, S = H P_prior H^T + R), the same as `KFUpdate`, for gating/telemetry.
+    """
+
+    x: FloatArray
+    P: FloatArray
+    y: FloatArray
+    S: FloatArray
+    K: FloatArray
+    nis: FloatArray
+    mahalanobis: FloatArray
+    log_likelihood: FloatArray
+    n_iter: IntArray
+    weights: FloatArray
+
+
+def _cholesky(A: FloatArray, name: str) -> FloatArray:
+    try:
+        return np.linalg.cholesky(A)
+    except np.linalg.LinAlgError as exc:
+        raise GeometryError(f"{name} is not positive definite: {exc}") from exc
+
+
+def mckf_update(
+    x_prior: ArrayLike,
+    P_prior: ArrayLike,
+    z: ArrayLike,
+    H: ArrayLike,
+    R: ArrayLike,
+    sigma: float | ArrayLike = DEFAULT_SIGMA,
+    eps: float = DEFAULT_EPS,
+    max_iter: int = DEFAULT_MAX_ITER,
+    weight_floor: float = DEFAULT_WEIGHT_FLOOR,
+    atol: float = DEFAULT_ATOL,
+) -> MCKFUpdate:
+    """MCKF measurement update by fixed-point iteration (Chen et al. 2017; paper eq. 12-21).
+
+    Vectorised over tags: each iteration works on the tags not yet converged (a mask), so
+    batched results equal tag-by-tag results.
+    """
+    x_prior, P_prior = _as_state(x_prior, P_prior)
+    z, H, R = measurement_arrays(x_prior, z, H, R)
+    T, n = x_prior.shape
+    m = z.shape[1]
+    if max_iter < 1:
+        raise GeometryError("max_iter must be >= 1")
+    sig = np.broadcast_to(np.asarray(sigma, dtype=float), (T,))
+    if not np.all(sig > 0):
+        raise GeometryError("sigma must be > 0")
+    inv_2sig2 = 1.0 / (2.0 * sig**2)  # 1 / (2 sigma^2) of G_sigma
+
+    Bp = _cholesky(P_prior, "P_prior")  # B_p B_p^T = P_prior      (eq. 12, D_k)
+    Br = _cholesky(R, "R")  # B_r B_r^T = R
+    Bp_inv = np.linalg.inv(Bp)  # B_p^-1 (whitening of the prior part, eq. 13)
+    Br_inv = np.linalg.inv(Br)  # B_r^-1 (whitening of the measurement part)
+    Ht = np.swapaxes(H, -1, -2)
+    y, S, nis = innovation(x_prior, P_prior, z, H, R)  # y = z - H x_prior (fixed in eq. 18)
+
+    x = x_prior.copy()  # x^0 = x_prior
+    K = np.zeros((T, n, m))
+    weights = np.ones((T, n + m))
+    n_iter = np.zeros(T, dtype=np.int_)
+    active = np.ones(T, dtype=bool)
+    for _ in range(max_iter):
+        idx = np.flatnonzero(active)
+        if idx.size == 0:
+            break
+        xt = x[idx]
+        # e = d - W x_t, split into prior and measurement parts               (eq. 13-14)
+        e_x = np.einsum("tij,tj->ti", Bp_inv[idx], x_prior[idx] - xt)  # B_p^-1 (x_prior - x_t)
+        e_y = np.einsum(
+            "tij,tj->ti", Br_inv[idx], z[idx] - np.einsum("tij,tj->ti", H[idx], xt)
+        )  # B_r^-1 (z - H x_t)
+        e = np.concatenate([e_x, e_y], axis=1)
+        w = np.exp(-(e**2) * inv_2sig2[idx, None])  # G_sigma(e)            (eq. 14, 17)
+        w = np.maximum(w, weight_floor)  # floored so C^-1 stays finite
+        bp = Bp[idx]
+        br = Br[idx]
+        P_t = (bp / w[:, None, :n]) @ np.swapaxes(bp, -1, -2)  # P~ = B_p C_x^-1 B_p^T
+        R_t = (br / w[:, None, n:]) @ np.swapaxes(br, -1, -2)  # R~ = B_r C_y^-1 B_r^T
+        h = H[idx]
+        S_t = h @ P_t @ Ht[idx] + R_t  # H P~ H^T + R~
+        K_t = np.swapaxes(np.linalg.solve(S_t, h @ P_t), -1, -2)  # K~ = P~ H^T S~^-1 (eq. 18)
+        x_new = x_prior[idx] + np.einsum("tij,tj->ti", K_t, y[idx])  # eq. 18-19
+        change = np.linalg.norm(x_new - xt, axis=1)  # |x_t+1 - x_t|
+        done = (change <= eps * np.linalg.norm(xt, axis=1)) | (change <= atol)  # eq. 20
+        x[idx] = x_new
+        K[idx] = K_t
+        weights[idx] = w
+        n_iter[idx] += 1
+        active[idx[done]] = False
+
+    P = joseph_update(P_prior, K, H, R)  # eq. 21 with the original R (Chen et al.)
+    _, logdet = np.linalg.slogdet(S)
+    loglik = -0.5 * (nis + logdet + m * _LOG_2PI)  # log N(y; 0, S) of the KF innovation
+    return MCKFUpdate(x, P, y, S, K, nis, np.sqrt(nis), loglik, n_iter, weights)
+
+
+class MaximumCorrentropyKalmanFilter(KalmanFilter):
+    """Batched MCKF with the interface of `KalmanFilter` plus the kernel bandwidth `sigma`.
+
+    After `update`, besides the KalmanFilter attributes: n_iter (T,), weights (T, n + m)
+    (NaN rows for tags not updated).
+    """
+
+    def __init__(
+        self,
+        x0: ArrayLike,
+        P0: ArrayLike,
+        F: ArrayLike | None = None,
+        Q: ArrayLike | None = None,
+        H: ArrayLike | None = None,
+        R: ArrayLike | None = None,
+        sigma: float | ArrayLike = DEFAULT_SIGMA,
+        eps: float = DEFAULT_EPS,
+        max_iter: int = DEFAULT_MAX_ITER,
+        weight_floor: float = DEFAULT_WEIGHT_FLOOR,
+    ) -> None:
+        super().__init__(x0, P0, F, Q, H, R)
+        self.sigma = sigma
+        self.eps = eps
+        self.max_iter = max_iter
+        self.weight_floor = weight_floor
+        self.n_iter = np.zeros(self.n_tags, dtype=np.int_)
+        self.weights: FloatArray | None = None
+        self._last_idx = np.arange(0)
+
+    def _core(
+        self, x: FloatArray, P: FloatArray, z: FloatArray, H: FloatArray, R: FloatArray
+    ) -> MCKFUpdate:
+        sig = np.asarray(self.sigma, dtype=float)
+        if sig.ndim == 1:  # per-tag sigma: keep only the rows being updated
+            sig = sig[self._last_idx]
+        return mckf_update(x, P, z, H, R, sig, self.eps, self.max_iter, self.weight_floor)
+
+    def update(
+        self,
+        z: ArrayLike,
+        R: ArrayLike | None = None,
+        H: ArrayLike | None = None,
+        active: ArrayLike | None = None,
+    ) -> None:
+        """MCKF measurement update; arguments as `KalmanFilter.update`."""
+        T = self.n_tags
+        act = np.ones(T, bool) if active is None else np.asarray(active, bool)
+        self._last_idx = np.flatnonzero(act)
+        zz, HH, RR = self._resolve(z, R, H)
+        m, n = zz.shape[1], self.x.shape[1]
+        self.n_iter = np.zeros(T, dtype=np.int_)
+        self.weights = np.full((T, n + m), np.nan)
+        # the shared bookkeeping of KalmanFilter.update, with _core = mckf_update
+        super().update(zz, RR, HH, act)
+        if self._last_idx.size:
+            res: MCKFUpdate = self.last_result  # type: ignore[assignment]  (set by _core)
+            self.n_iter[self._last_idx] = res.n_iter
+            self.weights[self._last_idx] = res.weights
