@@ -1,0 +1,230 @@
+"""Taylor-series (weighted Gauss-Newton) TDOA refinement and the paper's C-T fusion.
+
+The paper's eq. 5-7 linearise the TDOA equations at the current estimate and solve
+P_t Delta = K_t by least squares; we use the weighted form (Foy, "Position-location solutions
+by Taylor-series estimation", IEEE Trans. AES 12(2), 1976):
+
+    Delta = (H^T W H)^-1 H^T W (d - h(x)),    W = Q^-1                         (eq. 7, weighted)
+
+with H = dh/dx (the rows of eq. 6, up to sign convention) and stop when
+eta = |dx| + |dy| + |dz| < eta0 (the paper's rule). At the solution, (H^T W H)^-1 is the
+linearised covariance, which equals the Cramér-Rao bound (``crlb``) for W = Q^-1.
+
+Vectorised over any leading batch axes: every iteration updates only the still-active epochs
+(a boolean mask), no Python loop per fix.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+from numpy.typing import NDArray
+
+from roadtwin.errors import GeometryError
+from roadtwin.geometry.chan import chan
+from roadtwin.geometry.crlb import inv3
+from roadtwin.geometry.tdoa import frame_covariance, pair_model
+
+FloatArray = NDArray[np.float64]
+BoolArray = NDArray[np.bool_]
+IntArray = NDArray[np.int_]
+
+#: Paper's stopping threshold eta0 on |dx| + |dy| + |dz| (0.1 mm, far below UWB noise).
+DEFAULT_ETA0_M = 1e-4
+
+#: Gauss-Newton iteration cap. From a Chan seed 2-4 iterations are typical; 20 bounds the
+#: work spent on a hopeless epoch.
+DEFAULT_MAX_ITER = 20
+
+#: A step that increases the weighted cost is halved at most this many times (step 1/16);
+#: if none of them decreases the cost, the iterate is kept and the epoch stops.
+MAX_STEP_HALVINGS = 4
+
+#: Relative slack on "the cost did not increase": rounding at the minimum must not count as
+#: divergence.
+COST_RTOL = 1e-9
+
+#: A solution farther than this many anchor-box diagonals from the anchors' bounding box has
+#: run away (Gauss-Newton wandered off along a flat hyperbola sheet): fall back to the seed.
+RUNAWAY_BOX_DIAGONALS = 3.0
+
+
+class TaylorResult(NamedTuple):
+    """Result of a Taylor refinement; leading axes (...) are the batch axes of the input.
+
+    pos: (..., 3) metres. cov: (..., 3, 3) m^2, (H^T Q^-1 H)^-1 at ``pos`` (in the units of Q;
+    +inf where unobservable). n_iter: (...) Gauss-Newton steps taken. converged: (...) the
+    paper's eta < eta0 rule was met (False: iteration cap, stalled, or run-away -> seed).
+    rms_residual_m: (...) sqrt(mean((d - h(pos))^2)).
+    """
+
+    pos: FloatArray
+    cov: FloatArray
+    n_iter: IntArray
+    converged: BoolArray
+    rms_residual_m: FloatArray
+
+
+def _cost(r: FloatArray, W: FloatArray) -> FloatArray:
+    """Weighted cost J = r^T W r."""
+    return np.einsum("np,np->n", r, np.einsum("...pq,...q->...p", W, r))
+
+
+def taylor_pairs(
+    anchor_a: FloatArray,
+    anchor_b: FloatArray,
+    d: FloatArray,
+    x0: FloatArray,
+    Q: FloatArray | None = None,
+    eta0_m: float = DEFAULT_ETA0_M,
+    max_iter: int = DEFAULT_MAX_ITER,
+) -> TaylorResult:
+    """Weighted Gauss-Newton on arbitrary pairs d_k = |x - b_k| - |x - a_k|.
+
+    anchor_a, anchor_b (..., P, 3); d (..., P); x0 (..., 3) seed; Q (..., P, P) TDOA covariance
+    or None (independent, equal-variance pairs: W = I, the paper's unweighted eq. 7).
+    Divergence guard: a cost-increasing step is halved up to ``MAX_STEP_HALVINGS`` times, else
+    the iterate is kept; a result that runs away (``RUNAWAY_BOX_DIAGONALS``) returns the seed.
+    """
+    anchor_a = np.asarray(anchor_a, dtype=float)
+    anchor_b = np.asarray(anchor_b, dtype=float)
+    d = np.asarray(d, dtype=float)
+    x0 = np.asarray(x0, dtype=float)
+    if anchor_a.shape[-1] != 3 or anchor_b.shape[-1] != 3 or x0.shape[-1] != 3:
+        raise GeometryError("anchors and seeds must have 3 coordinates on the last axis")
+    n_pairs = d.shape[-1]
+    if n_pairs < 3:
+        raise GeometryError(f"a 3D fix needs at least 3 TDOA pairs, got {n_pairs}")
+    W = np.eye(n_pairs) if Q is None else np.linalg.inv(np.asarray(Q, dtype=float))
+    batch = np.broadcast_shapes(
+        anchor_a.shape[:-2], anchor_b.shape[:-2], d.shape[:-1], x0.shape[:-1], W.shape[:-2]
+    )
+    n = int(np.prod(batch))
+
+    def flat(arr: FloatArray, tail: tuple[int, ...]) -> FloatArray:
+        """(n, *tail) view; arrays without batch axes stay shared (no copy, broadcast later)."""
+        if arr.ndim == len(tail):
+            return arr
+        return np.broadcast_to(arr, batch + tail).reshape((n, *tail))
+
+    A = flat(anchor_a, (n_pairs, 3))
+    B = flat(anchor_b, (n_pairs, 3))
+    Wf = flat(W, (n_pairs, n_pairs))
+    df = np.broadcast_to(d, (*batch, n_pairs)).reshape(n, n_pairs)
+    seed = np.broadcast_to(x0, (*batch, 3)).reshape(n, 3)
+
+    def sub(arr: FloatArray, idx: IntArray, tail_ndim: int) -> FloatArray:
+        return arr if arr.ndim == tail_ndim else arr[idx]
+
+    def model(x: FloatArray, idx: IntArray) -> tuple[FloatArray, FloatArray]:
+        h, H = pair_model(x, sub(A, idx, 2), sub(B, idx, 2))
+        return df[idx] - h, H  # residual K_t = d - h(x) (paper eq. 6 right side)
+
+    x = seed.copy()
+    all_idx = np.arange(n)
+    r, H = model(x, all_idx)
+    J = _cost(r, Wf)
+    active = np.isfinite(J) & np.all(np.isfinite(x), axis=-1)
+    converged = np.zeros(n, dtype=bool)
+    n_iter = np.zeros(n, dtype=np.int_)
+
+    for _ in range(max_iter):
+        idx = np.flatnonzero(active)
+        if idx.size == 0:
+            break
+        Hi, ri, Wi = H[idx], r[idx], sub(Wf, idx, 2)
+        WH = Wi @ Hi  # W H
+        N = np.einsum("npi,npj->nij", Hi, WH)  # H^T W H
+        g = np.einsum("npi,np->ni", WH, ri)  # H^T W (d - h)
+        Ninv, ok = inv3(N)
+        step = np.einsum("nij,nj->ni", Ninv, g)  # Delta = (H^T W H)^-1 H^T W (d - h)  (eq. 7)
+        eta = np.abs(step).sum(axis=-1)  # eta = |dx| + |dy| + |dz|  (paper's stop rule)
+        # trial step with halving on cost increase (divergence guard)
+        x_new = x[idx].copy()
+        r_new, H_new, J_new = ri.copy(), Hi.copy(), J[idx].copy()
+        accepted = np.zeros(idx.size, dtype=bool)
+        scale = 1.0
+        pending = np.flatnonzero(ok)
+        for _h in range(MAX_STEP_HALVINGS + 1):
+            if pending.size == 0:
+                break
+            pid = idx[pending]
+            xt = x[pid] + scale * step[pending]
+            rt, Ht = model(xt, pid)
+            Jt = _cost(rt, sub(Wf, pid, 2))
+            good = np.isfinite(Jt) & (Jt <= J[pid] * (1.0 + COST_RTOL) + 1e-300)
+            gi = pending[good]
+            x_new[gi], r_new[gi], H_new[gi], J_new[gi] = xt[good], rt[good], Ht[good], Jt[good]
+            accepted[gi] = True
+            pending = pending[~good]
+            scale *= 0.5
+        x[idx], r[idx], H[idx], J[idx] = x_new, r_new, H_new, J_new
+        n_iter[idx] += accepted
+        done = accepted & (eta < eta0_m)  # paper: stop when eta < eta0
+        converged[idx[done]] = True
+        # stop: converged, singular normal matrix, or no step decreased the cost (kept iterate)
+        active[idx[done | ~accepted]] = False
+
+    # run-away guard: far outside the anchors' box -> back to the seed
+    lo = np.minimum(A.min(axis=-2), B.min(axis=-2))  # anchors' bounding box
+    hi = np.maximum(A.max(axis=-2), B.max(axis=-2))
+    diag = np.linalg.norm(hi - lo, axis=-1)
+    out = np.linalg.norm(np.maximum(lo - x, 0.0) + np.maximum(x - hi, 0.0), axis=-1)
+    ran_away = ~(out <= RUNAWAY_BOX_DIAGONALS * diag) | ~np.all(np.isfinite(x), axis=-1)
+    if np.any(ran_away):
+        x = np.where(ran_away[:, None], np.nan_to_num(seed), x)
+        converged &= ~ran_away
+        r, H = model(x, all_idx)
+
+    WH = Wf @ H
+    cov, ok = inv3(np.einsum("npi,npj->nij", H, WH))  # (H^T Q^-1 H)^-1 at the solution
+    cov = np.where(ok[:, None, None], cov, np.inf)
+    rms = np.sqrt(np.mean(r * r, axis=-1))
+    return TaylorResult(
+        pos=x.reshape((*batch, 3)),
+        cov=cov.reshape((*batch, 3, 3)),
+        n_iter=n_iter.reshape(batch),
+        converged=converged.reshape(batch),
+        rms_residual_m=rms.reshape(batch),
+    )
+
+
+def taylor(
+    anchors: FloatArray,
+    d: FloatArray,
+    x0: FloatArray,
+    Q: FloatArray | None = None,
+    eta0_m: float = DEFAULT_ETA0_M,
+    max_iter: int = DEFAULT_MAX_ITER,
+) -> TaylorResult:
+    """Frame form of ``taylor_pairs``: pairs (0, i), anchor 0 the reference (paper eq. 5-7).
+
+    anchors (..., M, 3), d (..., M-1), x0 (..., 3); Q (..., M-1, M-1) or None (default
+    ``frame_covariance(1, M)``: equal TOA noise, correlated through the reference anchor).
+    """
+    anchors = np.asarray(anchors, dtype=float)
+    m = anchors.shape[-2]
+    if m < 4:
+        raise GeometryError(f"need at least 4 anchors for a 3D fix, got {m}")
+    if Q is None:
+        Q = frame_covariance(1.0, m)
+    ref = np.broadcast_to(anchors[..., :1, :], anchors[..., 1:, :].shape)
+    return taylor_pairs(ref, anchors[..., 1:, :], d, x0, Q, eta0_m, max_iter)
+
+
+def chan_taylor(
+    anchors: FloatArray,
+    d: FloatArray,
+    Q: FloatArray | None = None,
+    prior: FloatArray | None = None,
+    eta0_m: float = DEFAULT_ETA0_M,
+    max_iter: int = DEFAULT_MAX_ITER,
+) -> TaylorResult:
+    """The paper's C-T fusion: a Chan closed-form seed refined by Taylor iterations.
+
+    Seed: ``chan.chan`` (4 anchors: the paper's eq. 2-4, root chosen with ``prior``;
+    >= 5 anchors: Chan & Ho). Refinement: ``taylor`` with the same Q.
+    """
+    seed = chan(anchors, d, Q=Q, prior=prior)
+    return taylor(anchors, d, seed, Q, eta0_m, max_iter)
