@@ -28,7 +28,7 @@ from numpy.typing import NDArray
 
 from roadtwin.errors import GeometryError
 from roadtwin.geometry.crlb import inv3
-from roadtwin.geometry.tdoa import frame_covariance
+from roadtwin.geometry.tdoa import frame_covariance, frame_model
 
 FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
@@ -45,9 +45,11 @@ QUAD_LEADING_ATOL = 1e-9
 #: slack (metres) accepts roots that violate it only by noise-sized amounts.
 BRANCH_SLACK_M = 1e-6
 
-#: Floor of the ranges R_i used as Chan-Ho stage-1 weights B = diag(R_i): a tag on an anchor
-#: would otherwise give an infinite weight (1 mm is far below UWB resolution).
-MIN_WEIGHT_RANGE_M = 1e-3
+#: Floor of the ranges R_i used as Chan-Ho stage-1 weights B = diag(R_i). The equation error is
+#: -R_i n_i - n_i^2 / 2: near an anchor the neglected n_i^2 term dominates, so the weight must
+#: not grow without bound (a tag on an anchor gave a 1e12 condition number with a 1 mm floor).
+#: 10 cm is the scale of UWB ranging noise.
+MIN_WEIGHT_RANGE_M = 0.1
 
 #: Floor of |x'|, |y'|, |z'|, |R_0| in the stage-2 matrix B' = diag(x', y', z', R_0). A coordinate
 #: near 0 relative to the reference anchor makes its squared-offset equation nearly error-free,
@@ -251,8 +253,9 @@ def chan_ho(
     Stage 1 (``_stage1``): z_a = [x', R_0] by WLS with Psi = B Q B (first pass B = I).
     Stage 2 (``_stage2``): squared offsets [x'^2, y'^2, z'^2] with weight Psi'^-1,
     Psi' = 4 B' cov(z_a) B', B' = diag(x', y', z', R_0) (weight = the INVERSE of Psi').
-    Fallback: stage 1 where stage 2 has a negative square or is ill-conditioned; the paper's
-    4-anchor form (least-squares) where stage 1 itself is singular. Never NaN.
+    Fallback: stage 2 is kept unless it has a negative square, is ill-conditioned, or has a
+    higher weighted TDOA cost than stage 1 or the least-squares 4-anchor form (``chan4``);
+    then the lower-cost of those is returned. Never NaN.
 
     anchors (..., M, 3), d (..., M-1), Q (..., M-1, M-1) TDOA covariance (default: equal TOA
     noise, ``frame_covariance(1, M)``; only its shape matters for the weights).
@@ -269,13 +272,22 @@ def chan_ho(
     d = np.broadcast_to(d, (*batch, m - 1))
     z_a, F_a = _stage1(rel, d, W)
     x2, ok2 = _stage2(np.nan_to_num(z_a), _stage2_inverse_weight(np.nan_to_num(z_a), F_a))
-    stage1_ok = np.all(np.isfinite(z_a), axis=-1)
-    ok2 &= stage1_ok
-    rel_pos = np.where(ok2[..., None], x2, z_a[..., :3])
-    pos = a0 + rel_pos  # back to site coordinates
-    if not np.all(stage1_ok):
-        pos = np.where(stage1_ok[..., None], pos, chan4(anchors, d))
-    return pos, ok2
+    # Candidates: stage 2, stage 1, and the 4-anchor form in least squares (exact R_0 constraint,
+    # immune to the stage-1 rank loss where D is a combination of the anchor columns, e.g. a
+    # tag on a symmetry axis of a box of anchors). Keep the one with the lowest weighted TDOA
+    # cost J = r^T W r: near the truth stage 2 wins (it is the efficient one), and a broken
+    # candidate can never be chosen over a consistent one.
+    cands = np.stack(
+        [a0 + x2, a0 + np.nan_to_num(z_a[..., :3]), chan4(anchors, d)], axis=-2
+    )  # (..., 3 candidates, 3)
+    h, _ = frame_model(cands, anchors[..., None, :, :])
+    r = d[..., None, :] - h  # residual per candidate (..., 3, M-1)
+    J = np.einsum("...cp,...cp->...c", r, np.einsum("...pq,...cq->...cp", W, r))  # r^T W r
+    valid = np.stack([ok2, np.all(np.isfinite(z_a), axis=-1), np.ones_like(ok2)], axis=-1)
+    J = np.where(valid & np.isfinite(J), J, np.inf)
+    best = np.argmin(J, axis=-1)
+    pos = np.take_along_axis(cands, best[..., None, None], axis=-2)[..., 0, :]
+    return pos, best == 0
 
 
 def chan(
