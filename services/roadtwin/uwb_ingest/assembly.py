@@ -1,0 +1,348 @@
+"""Blink assembly: anchor reports -> validated TdoaFrame, with a counter for every reject.
+
+A *blink* is one transmission of a tag, identified by (tag, seq). Each anchor that heard it
+reports its receive time on the synchronised anchor clock; the assembler groups the reports and
+closes the blink when every configured anchor has reported or ``blink_timeout_ms`` has passed
+since its first report. A closed blink becomes one TdoaFrame (DESIGN.md contract):
+
+    tdoa_m[i] = c * (t_rx[b_i] - t_rx[ref])                        (paper eq. 1, D_i = R_i - R_ref)
+
+which equals dist(tag, b_i) - dist(tag, ref) because the emission instant is common to all
+anchors and cancels. Times are integer picoseconds, so the difference is exact before scaling.
+
+Decisions (see schemas/uwb-udp-wire.md):
+- Reference anchor: the first anchor *in configured order* that heard the blink and did not
+  flag it NLOS; if every one flagged NLOS, the first that heard it. Configured order (not best
+  RSSI) keeps the reference stable from blink to blink, which the locator's filter prefers,
+  and the NLOS hint keeps an obstructed anchor from biasing every range difference.
+- t_ns = clock_epoch_unix_ns + rx_ps(ref) // 1000: the reference receive time mapped to wall
+  time. It is deterministic (independent of network arrival order) and differs from the
+  emission instant only by the time of flight (tens of ns).
+- Blinks heard by 2 or 3 anchors are emitted (a tightly coupled filter can use them); a blink
+  that cannot form a single TDOA (fewer than 2 anchors) is counted ``too_few_anchors``.
+- Physical gate: |c (t_i - t_j)| <= |a_i - a_j| + tdoa_margin_m must hold for every pair (a
+  range difference cannot exceed the anchor separation). Offending reports are removed one at a
+  time, the one violating most pairs first (ties: the one farthest from the median time), each
+  counted ``nonphysical_tdoa``.
+- Sequence numbers are u32 and wrap; ordering uses serial-number arithmetic (RFC 1982): seq s
+  is ahead of latest L when (s - L) mod 2^32 < 2^31. A seq more than ``seq_window`` behind the
+  tag's latest is ``stale_seq``; more than ``seq_restart_gap`` behind is taken as the tag
+  having restarted its counter (``seq_restart``) and accepted.
+- Memory is bounded: at most ``max_open_blinks_per_tag`` open blinks per tag (the oldest is
+  dropped, ``evicted_blink``), and the ids of recently closed blinks are remembered (bounded)
+  so their stragglers are counted ``late_report``.
+
+Time is passed in (``now_ns``, a monotonic clock); this module never reads a clock.
+"""
+
+from __future__ import annotations
+
+from collections import OrderedDict
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+from roadtwin.errors import ConfigError, InputError
+from roadtwin.messages import TdoaFrame
+from roadtwin.uwb_ingest.wire import SEQ_MODULUS, AnchorReport, WireError, decode
+
+#: Speed of light in vacuum (m/s); UWB in mine air differs by < 3e-4, far below the noise.
+SPEED_OF_LIGHT_MPS = 299_792_458.0
+#: Picoseconds per second (the wire's time unit).
+PS_PER_S = 10**12
+#: Picoseconds per nanosecond (wire time -> message t_ns).
+PS_PER_NS = 1000
+#: Serial-number arithmetic half range (RFC 1982): differences below it count as "ahead".
+SEQ_HALF = SEQ_MODULUS // 2
+
+#: Defaults (one place, as the Crazyflie firmware keeps its parameters).
+#: A blink's reports all arrive within a few ms on a mine LAN; 50 ms also stays below the
+#: 100 ms blink period of the paper's 10 Hz tags, so consecutive blinks never overlap.
+DEFAULT_BLINK_TIMEOUT_MS = 50.0
+#: Slack on the physical gate: absorbs clock-sync error and TOA noise (sigma ~5 cm) yet still
+#: catches corrupt timestamps, which are usually off by metres or kilometres.
+DEFAULT_TDOA_MARGIN_M = 0.5
+#: Open blinks kept per tag: at 10 Hz and a 50 ms timeout one or two are open; 8 leaves room
+#: for reordering while bounding memory under a flood of valid-looking sequence numbers.
+DEFAULT_MAX_OPEN_BLINKS = 8
+#: A seq this far behind the tag's latest can no longer be assembled (25 s at 10 Hz).
+DEFAULT_SEQ_WINDOW = 256
+#: Further behind than this, the tag must have restarted its counter (~1.8 h at 10 Hz).
+DEFAULT_SEQ_RESTART_GAP = 65_536
+
+#: Every counter the assembler keeps, so a Health heartbeat always lists all of them.
+COUNTER_NAMES = (
+    "datagrams_ok",
+    "reports_ok",
+    "frames_emitted",
+    "blinks_complete",
+    "blinks_timed_out",
+    "blinks_flushed",
+    "unknown_tag",
+    "unknown_anchor",
+    "duplicate_report",
+    "late_report",
+    "stale_seq",
+    "seq_restart",
+    "nonphysical_tdoa",
+    "too_few_anchors",
+    "evicted_blink",
+)
+#: Prefix of the per-reason counters of rejected datagrams (``datagram_bad_crc`` ...).
+DATAGRAM_COUNTER_PREFIX = "datagram_"
+
+
+@dataclass(frozen=True)
+class AssemblerConfig:
+    """What the assembler needs from the site file.
+
+    anchors: anchor ids in configured order; anchor_positions_m: (M, 3) metres, same order;
+    tags: the known tag ids; clock_epoch_unix_ns: Unix time (ns) of anchor-clock zero.
+    """
+
+    site: str
+    anchors: tuple[str, ...]
+    anchor_positions_m: tuple[tuple[float, float, float], ...]
+    tags: frozenset[str]
+    blink_timeout_ms: float = DEFAULT_BLINK_TIMEOUT_MS
+    clock_epoch_unix_ns: int = 0
+    tdoa_margin_m: float = DEFAULT_TDOA_MARGIN_M
+    max_open_blinks_per_tag: int = DEFAULT_MAX_OPEN_BLINKS
+    seq_window: int = DEFAULT_SEQ_WINDOW
+    seq_restart_gap: int = DEFAULT_SEQ_RESTART_GAP
+    source: str = "uwb-ingest"
+
+    def __post_init__(self) -> None:
+        if len(self.anchors) < 2 or len(set(self.anchors)) != len(self.anchors):
+            raise ConfigError("ingest: need at least 2 distinct anchors")
+        if np.shape(self.anchor_positions_m) != (len(self.anchors), 3):
+            raise ConfigError("ingest: one (x, y, z) position per anchor is required")
+        if not np.all(np.isfinite(np.asarray(self.anchor_positions_m, dtype=float))):
+            raise ConfigError("ingest: anchor positions must be finite")
+        if not self.tags:
+            raise ConfigError("ingest: no tags configured")
+        if not self.blink_timeout_ms > 0 or not self.tdoa_margin_m >= 0:
+            raise ConfigError("ingest: blink_timeout_ms must be > 0 and tdoa_margin_m >= 0")
+        if self.max_open_blinks_per_tag < 1:
+            raise ConfigError("ingest: max_open_blinks_per_tag must be >= 1")
+        if not 0 < self.seq_window < self.seq_restart_gap < SEQ_HALF:
+            raise ConfigError("ingest: need 0 < seq_window < seq_restart_gap < 2**31")
+
+
+@dataclass
+class _Blink:
+    seq: int
+    first_ns: int
+    reports: dict[str, AnchorReport] = field(default_factory=dict)
+
+
+@dataclass
+class _TagState:
+    latest: int | None = None
+    open: OrderedDict[int, _Blink] = field(default_factory=OrderedDict)  # oldest first
+    closed: OrderedDict[int, None] = field(default_factory=OrderedDict)  # bounded memory
+
+
+def seq_ahead(seq: int, latest: int) -> int:
+    """Signed serial-number distance (RFC 1982): > 0 if seq is ahead of latest, < 0 behind.
+
+    d = (seq - latest) mod 2^32, read as a signed 32-bit number.
+    """
+    d = (seq - latest) % SEQ_MODULUS  # modular difference, 0 .. 2^32-1
+    return d if d < SEQ_HALF else d - SEQ_MODULUS  # two's-complement reading
+
+
+def physical_inliers(
+    rx_ps: Sequence[int], separation_m: NDArray[np.float64], margin_m: float
+) -> NDArray[np.bool_]:
+    """Mask of receptions kept by the physical gate |c (t_i - t_j)| <= |a_i - a_j| + margin.
+
+    rx_ps: (M,) integer picoseconds; separation_m: (M, M) anchor distances. Greedy: remove the
+    reception violating most pairs (ties: farthest from the median time) until none violate.
+    """
+    t0 = min(rx_ps)
+    # Subtract in exact integers first so float64 keeps full ps resolution.
+    t_s = np.array([t - t0 for t in rx_ps], dtype=np.float64) / PS_PER_S
+    d_m = SPEED_OF_LIGHT_MPS * np.abs(t_s[:, None] - t_s[None, :])  # |c (t_i - t_j)|, (M, M)
+    bad = d_m > separation_m + margin_m  # violations, symmetric
+    keep = np.ones(len(rx_ps), dtype=bool)
+    while True:
+        live = bad & keep[:, None] & keep[None, :]
+        count = live.sum(axis=1)
+        if not count.any():
+            return keep
+        spread = np.abs(t_s - np.median(t_s[keep]))
+        # Lexicographic (violations, distance from the median) among kept receptions.
+        score = np.where(keep, count + spread / (1.0 + spread.max()), -1.0)
+        keep[int(np.argmax(score))] = False
+
+
+class BlinkAssembler:
+    """Stateful assembler; feed it datagrams or reports with the current monotonic time.
+
+    Every push / poll returns the frames that closed, in closing order. ``counters`` holds a
+    count for every name in COUNTER_NAMES plus ``datagram_<reason>`` for rejected datagrams.
+    """
+
+    def __init__(self, config: AssemblerConfig) -> None:
+        self.config = config
+        self._index = {a: i for i, a in enumerate(config.anchors)}
+        pos = np.asarray(config.anchor_positions_m, dtype=float)
+        # |a_i - a_j| for every anchor pair, (M, M).
+        self._separation_m = np.linalg.norm(pos[:, None, :] - pos[None, :, :], axis=-1)
+        self._timeout_ns = round(config.blink_timeout_ms * 1e6)
+        self._closed_memory = 2 * config.seq_window
+        self._tags: dict[str, _TagState] = {t: _TagState() for t in config.tags}
+        self.counters: dict[str, int] = dict.fromkeys(COUNTER_NAMES, 0)
+
+    def _count(self, name: str, n: int = 1) -> None:
+        self.counters[name] = self.counters.get(name, 0) + n
+
+    # -- input ------------------------------------------------------------------------------
+
+    def push_datagram(self, data: bytes, now_ns: int) -> list[TdoaFrame]:
+        """Decode one datagram and assemble its reports; a malformed one is counted, not raised."""
+        try:
+            reports = decode(data)
+        except WireError as exc:
+            self._count(DATAGRAM_COUNTER_PREFIX + exc.reason.value)
+            return self.poll(now_ns)
+        self._count("datagrams_ok")
+        return self.push_reports(reports, now_ns)
+
+    def push_reports(self, reports: Iterable[AnchorReport], now_ns: int) -> list[TdoaFrame]:
+        """Add decoded reports; returns frames completed by them or timed out by ``now_ns``."""
+        out = self.poll(now_ns)
+        for r in reports:
+            frame = self._add(r, now_ns)
+            if frame is not None:
+                out.append(frame)
+        return out
+
+    def _add(self, r: AnchorReport, now_ns: int) -> TdoaFrame | None:
+        st = self._tags.get(r.tag)
+        if st is None:
+            self._count("unknown_tag")
+            return None
+        if r.anchor not in self._index:
+            self._count("unknown_anchor")
+            return None
+        blink = st.open.get(r.seq)
+        if blink is None:
+            if r.seq in st.closed:
+                self._count("late_report")
+                return None
+            if st.latest is not None:
+                ahead = seq_ahead(r.seq, st.latest)
+                if -ahead > self.config.seq_restart_gap:
+                    self._count("seq_restart")
+                    st.closed.clear()
+                    st.latest = r.seq
+                elif -ahead > self.config.seq_window:
+                    self._count("stale_seq")
+                    return None
+                elif ahead > 0:
+                    st.latest = r.seq
+            else:
+                st.latest = r.seq
+            if len(st.open) >= self.config.max_open_blinks_per_tag:
+                old_seq, _ = st.open.popitem(last=False)
+                self._remember_closed(st, old_seq)
+                self._count("evicted_blink")
+            blink = st.open[r.seq] = _Blink(r.seq, now_ns)
+        elif r.anchor in blink.reports:
+            self._count("duplicate_report")
+            return None
+        blink.reports[r.anchor] = r
+        self._count("reports_ok")
+        if len(blink.reports) == len(self._index):
+            del st.open[r.seq]
+            self._remember_closed(st, r.seq)
+            self._count("blinks_complete")
+            return self._frame(r.tag, blink)
+        return None
+
+    def _remember_closed(self, st: _TagState, seq: int) -> None:
+        st.closed[seq] = None
+        while len(st.closed) > self._closed_memory:
+            st.closed.popitem(last=False)
+
+    # -- time -------------------------------------------------------------------------------
+
+    def poll(self, now_ns: int) -> list[TdoaFrame]:
+        """Close every blink whose first report is at least blink_timeout_ms before now_ns."""
+        out: list[TdoaFrame] = []
+        deadline = now_ns - self._timeout_ns
+        for tag, st in self._tags.items():
+            # Blinks open in arrival order, so the timed-out ones are a prefix.
+            while st.open:
+                seq, blink = next(iter(st.open.items()))
+                if blink.first_ns > deadline:
+                    break
+                del st.open[seq]
+                self._remember_closed(st, seq)
+                self._count("blinks_timed_out")
+                frame = self._frame(tag, blink)
+                if frame is not None:
+                    out.append(frame)
+        return out
+
+    def next_deadline_ns(self) -> int | None:
+        """Monotonic time at which the oldest open blink times out (None when none is open)."""
+        firsts = [next(iter(st.open.values())).first_ns for st in self._tags.values() if st.open]
+        return min(firsts) + self._timeout_ns if firsts else None
+
+    def open_blinks(self) -> int:
+        return sum(len(st.open) for st in self._tags.values())
+
+    def flush(self) -> list[TdoaFrame]:
+        """Close every open blink now (shutdown), counted ``blinks_flushed``."""
+        out: list[TdoaFrame] = []
+        for tag, st in self._tags.items():
+            while st.open:
+                seq, blink = st.open.popitem(last=False)
+                self._remember_closed(st, seq)
+                self._count("blinks_flushed")
+                frame = self._frame(tag, blink)
+                if frame is not None:
+                    out.append(frame)
+        return out
+
+    # -- output -----------------------------------------------------------------------------
+
+    def _frame(self, tag: str, blink: _Blink) -> TdoaFrame | None:
+        cfg = self.config
+        # Receptions in configured anchor order.
+        heard = sorted(blink.reports.values(), key=lambda r: self._index[r.anchor])
+        idx = np.array([self._index[r.anchor] for r in heard])
+        rx_ps = [r.rx_ps for r in heard]
+        keep = physical_inliers(rx_ps, self._separation_m[np.ix_(idx, idx)], cfg.tdoa_margin_m)
+        self._count("nonphysical_tdoa", int((~keep).sum()))
+        used = [r for r, k in zip(heard, keep, strict=True) if k]
+        if len(used) < 2:
+            self._count("too_few_anchors")
+            return None
+        ref = next((r for r in used if r.nlos_hint is not True), used[0])
+        others = [r for r in used if r is not ref]
+        try:
+            frame = TdoaFrame(
+                site=cfg.site,
+                tag=tag,
+                seq=blink.seq,
+                # Reference receive time on the wall clock: epoch + ps // 1000.
+                t_ns=cfg.clock_epoch_unix_ns + ref.rx_ps // PS_PER_NS,
+                anchor_a=ref.anchor,
+                anchor_b=[r.anchor for r in others],
+                # tdoa_i = c (t_b - t_ref), exact integer ps difference scaled to metres (eq. 1).
+                tdoa_m=[SPEED_OF_LIGHT_MPS * (r.rx_ps - ref.rx_ps) / PS_PER_S for r in others],
+                rx_count=len(heard),
+                source=cfg.source,
+            )
+        except InputError:
+            # Cannot happen with validated ids; counted rather than crashing the service.
+            self._count("invalid_frame")
+            return None
+        self._count("frames_emitted")
+        return frame
