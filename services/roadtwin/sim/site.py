@@ -1,0 +1,234 @@
+"""Site model (anchors, machines with a body-frame tag layout, trajectories) and scenarios."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+from roadtwin.errors import ConfigError
+from roadtwin.sim.trajectory import DEFAULT_WOBBLE, Trajectory, continuous, stop_and_go
+
+FloatArray = NDArray[np.float64]
+
+#: Blink rate of the paper's experiment: one sample every 100 ms.
+PAPER_BLINK_RATE_HZ = 10.0
+
+#: Table 1 of the paper: the true attitude (heading, pitch, roll in degrees) measured by the IMU
+#: at each sampling station x = 1.0, 1.5, ... 4.5 m (groups 1 and 2 interleaved).
+PAPER_STATION_X_M = (1.0, 1.5, 2.0, 2.5, 3.0, 3.5, 4.0, 4.5)
+PAPER_STATION_ANGLES_DEG = (
+    (-3.12, 2.13, -0.88),
+    (2.98, -1.21, 0.00),
+    (-1.23, 1.84, 1.58),
+    (2.99, 3.72, 0.00),
+    (1.78, 1.31, 0.00),
+    (0.55, 1.08, -0.19),
+    (-3.87, -0.48, -0.79),
+    (-3.12, 1.21, -0.48),
+)
+
+#: Stop-and-go timing of paper_lab: 5 s at each station (50 blinks at 10 Hz), 0.1 m/s between.
+PAPER_DWELL_S = 5.0
+PAPER_SPEED_MPS = 0.1
+
+
+@dataclass(frozen=True)
+class Anchor:
+    id: str
+    position: tuple[float, float, float]
+
+
+@dataclass(frozen=True, eq=False)
+class Machine:
+    """A machine: tag layout in its body frame (origin = centre, x forward, y left, z up)."""
+
+    id: str
+    tags: dict[str, tuple[float, float, float]]
+    trajectory: Trajectory
+    blink_rate_hz: float = PAPER_BLINK_RATE_HZ
+
+    def __post_init__(self) -> None:
+        if not self.tags:
+            raise ConfigError(f"machine {self.id} has no tags")
+        if self.blink_rate_hz <= 0:
+            raise ConfigError(f"machine {self.id}: blink_rate_hz must be > 0")
+
+    @property
+    def tag_ids(self) -> tuple[str, ...]:
+        return tuple(self.tags)
+
+    @property
+    def body(self) -> FloatArray:
+        """(K, 3) body-frame tag positions in tag_ids order."""
+        return np.array([self.tags[k] for k in self.tags], dtype=float)
+
+
+@dataclass(frozen=True, eq=False)
+class Scenario:
+    """Anchors and machines of one site. tdma_slot_s: tag number k (over the whole scenario)
+    blinks k * tdma_slot_s after its machine's cycle instant; 0 = the tags of a cycle blink at
+    the same instant (collisions are not modelled)."""
+
+    name: str
+    anchors: tuple[Anchor, ...]
+    machines: tuple[Machine, ...]
+    frame: str = "roadway"
+    tdma_slot_s: float = 0.0
+    default_duration_s: float = 60.0
+    extra: dict[str, float] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        ids = [a.id for a in self.anchors]
+        if len(ids) < 2 or len(set(ids)) != len(ids):
+            raise ConfigError("a scenario needs >= 2 anchors with unique ids")
+        tags = self.tag_ids
+        if len(set(tags)) != len(tags):
+            raise ConfigError("tag ids must be unique over all machines")
+        mids = [m.id for m in self.machines]
+        if not mids or len(set(mids)) != len(mids):
+            raise ConfigError("a scenario needs >= 1 machine with unique ids")
+
+    @property
+    def anchor_ids(self) -> tuple[str, ...]:
+        return tuple(a.id for a in self.anchors)
+
+    @property
+    def anchor_positions(self) -> FloatArray:
+        return np.array([a.position for a in self.anchors], dtype=float)
+
+    @property
+    def tag_ids(self) -> tuple[str, ...]:
+        return tuple(t for m in self.machines for t in m.tag_ids)
+
+    def machine(self, machine_id: str) -> Machine:
+        for m in self.machines:
+            if m.id == machine_id:
+                return m
+        raise ConfigError(f"scenario {self.name} has no machine {machine_id!r}")
+
+
+#: The paper's tag triangle (isosceles right triangle, 1.5 m legs), tags 0.35 m above the centre.
+PAPER_BODY = {"E": (-0.75, 0.75, 0.35), "F": (0.75, 0.75, 0.35), "G": (-0.75, -0.75, 0.35)}
+
+#: The paper's lab anchors (5 m x 3 m x 3 m), alternating high and low for vertical geometry.
+PAPER_ANCHORS = (
+    Anchor("A", (0.0, 0.0, 2.8)),
+    Anchor("B", (5.0, 0.0, 0.3)),
+    Anchor("C", (5.0, 3.0, 2.8)),
+    Anchor("D", (0.0, 3.0, 0.3)),
+)
+
+#: The machine centre of the paper's experiment is at y = 1 m, z = 0.7 m.
+PAPER_CENTRE_YZ_M = (1.0, 0.7)
+
+
+def paper_lab(
+    motion: str = "stop_and_go", dwell_s: float = PAPER_DWELL_S, speed_mps: float = PAPER_SPEED_MPS
+) -> Scenario:
+    """The paper's lab (sec. 4.2): anchors A-D, machine RH1 with tags E, F, G moving along +x from
+    (1, 1, 0.7) to (4.5, 1, 0.7) at 10 Hz blinks, holding the Table 1 attitudes at the stations.
+
+    motion: "stop_and_go" (dwell at x = 1, 1.5, ... 4.5 m, as in the paper) or "continuous".
+    """
+    y, z = PAPER_CENTRE_YZ_M
+    stations = np.array([[x, y, z] for x in PAPER_STATION_X_M])
+    angles = np.array(PAPER_STATION_ANGLES_DEG)
+    if motion == "stop_and_go":
+        traj = stop_and_go(stations, angles, dwell_s, speed_mps)
+    elif motion == "continuous":
+        traj = continuous(stations, angles, speed_mps)
+    else:
+        raise ConfigError(f"motion must be 'stop_and_go' or 'continuous', got {motion!r}")
+    rh1 = Machine("RH1", dict(PAPER_BODY), traj, PAPER_BLINK_RATE_HZ)
+    return Scenario("paper_lab", PAPER_ANCHORS, (rh1,), default_duration_s=traj.end_s)
+
+
+#: Roadway cross-section and anchor layout (metres).
+ROADWAY_WIDTH_M = 5.0
+ROADWAY_HEIGHT_M = 3.5
+ROADWAY_LENGTH_M = 80.0
+ROADWAY_WALL_SPACING_M = 16.0  # anchors on each wall every 16 m, the two walls staggered by 8 m
+ROADWAY_ROOF_SPACING_M = 8.0  # roof anchors every 8 m, offset 4 m from the wall anchors
+ROADWAY_WALL_INSET_M = 0.1  # anchors are bolted 10 cm off the rib
+ROADWAY_LEFT_Z_M = 2.6
+ROADWAY_RIGHT_Z_M = 1.4
+ROADWAY_ROOF_INSET_M = 0.05
+
+#: A roadheader: ~8 m long body; tags E, F on the left (y = +1) 6 m apart, G 2 m to the right of E.
+ROADHEADER_BODY = {"E": (-3.0, 1.0, 1.3), "F": (3.0, 1.0, 1.3), "G": (-3.0, -1.0, 1.3)}
+ROADHEADER_CENTRE_Z_M = 1.0
+ROADHEADER_START_X_M = 10.0
+ROADHEADER_SPEED_MPS = 0.05  # advance while cutting
+
+
+def roadway_anchors() -> tuple[Anchor, ...]:
+    """Left wall high, right wall low, roof centre; staggered along x."""
+    out: list[Anchor] = []
+    w, h, length = ROADWAY_WIDTH_M, ROADWAY_HEIGHT_M, ROADWAY_LENGTH_M
+    for i, x in enumerate(np.arange(0.0, length + 1e-9, ROADWAY_WALL_SPACING_M)):
+        out.append(Anchor(f"L{i + 1:02d}", (float(x), w - ROADWAY_WALL_INSET_M, ROADWAY_LEFT_Z_M)))
+    half = ROADWAY_WALL_SPACING_M / 2
+    for i, x in enumerate(np.arange(half, length, ROADWAY_WALL_SPACING_M)):
+        out.append(Anchor(f"R{i + 1:02d}", (float(x), ROADWAY_WALL_INSET_M, ROADWAY_RIGHT_Z_M)))
+    quarter = ROADWAY_ROOF_SPACING_M / 2
+    for i, x in enumerate(np.arange(quarter, length, ROADWAY_ROOF_SPACING_M)):
+        out.append(Anchor(f"T{i + 1:02d}", (float(x), w / 2, h - ROADWAY_ROOF_INSET_M)))
+    return tuple(out)
+
+
+def _advance(start_x: float, y: float, length_m: float, speed_mps: float) -> Trajectory:
+    """Advance along +x by length_m with a slow heading/pitch drift of a few tenths of a degree."""
+    stations = np.array(
+        [
+            [start_x, y, ROADHEADER_CENTRE_Z_M],
+            [start_x + length_m / 2, y, ROADHEADER_CENTRE_Z_M],
+            [start_x + length_m, y, ROADHEADER_CENTRE_Z_M],
+        ]
+    )
+    angles = np.array([[0.0, 0.5, 0.0], [0.6, -0.3, 0.4], [-0.4, 0.2, -0.2]])
+    return continuous(stations, angles, speed_mps, DEFAULT_WOBBLE)
+
+
+def roadway(length_advance_m: float = 50.0, speed_mps: float = ROADHEADER_SPEED_MPS) -> Scenario:
+    """An 80 m x 5 m x 3.5 m roadway with 21 staggered anchors; roadheader RH1 advances along x."""
+    traj = _advance(ROADHEADER_START_X_M, ROADWAY_WIDTH_M / 2, length_advance_m, speed_mps)
+    rh1 = Machine("RH1", dict(ROADHEADER_BODY), traj, PAPER_BLINK_RATE_HZ)
+    return Scenario("roadway", roadway_anchors(), (rh1,), default_duration_s=traj.end_s)
+
+
+#: many_tags: machines of 3 tags each, 1.5 m apart along x starting at x = 2 m, in the roadway.
+MANY_TAGS_SPACING_M = 1.5
+MANY_TAGS_START_X_M = 2.0
+
+
+def many_tags(n_tags: int, site: str = "roadway", speed_mps: float = 0.1) -> Scenario:
+    """Load-test scenario with n_tags tags: ceil(n/3) machines M0001.. carrying tags M0001E/F/G
+    (the last machine may carry fewer), staggered along x, all advancing along +x.
+
+    site: "roadway" (21 anchors) or "paper_lab" (4 anchors, machines stacked in the lab).
+    """
+    if n_tags < 1:
+        raise ConfigError("n_tags must be >= 1")
+    if site == "roadway":
+        anchors, y = roadway_anchors(), ROADWAY_WIDTH_M / 2
+        body_src = PAPER_BODY
+        x_span = ROADWAY_LENGTH_M - 2 * MANY_TAGS_START_X_M
+    elif site == "paper_lab":
+        anchors, y = PAPER_ANCHORS, PAPER_CENTRE_YZ_M[0]
+        body_src = PAPER_BODY
+        x_span = 3.5
+    else:
+        raise ConfigError(f"site must be 'roadway' or 'paper_lab', got {site!r}")
+    names = list(body_src)
+    n_machines = -(-n_tags // 3)
+    machines = []
+    for j in range(n_machines):
+        k = min(3, n_tags - 3 * j)
+        mid = f"M{j + 1:04d}"
+        tags = {f"{mid}{names[i]}": body_src[names[i]] for i in range(k)}
+        x0 = MANY_TAGS_START_X_M + (j * MANY_TAGS_SPACING_M) % x_span
+        traj = _advance(x0, y, 5.0, speed_mps)
+        machines.append(Machine(mid, tags, traj, PAPER_BLINK_RATE_HZ))
+    return Scenario(f"many_tags_{n_tags}", anchors, tuple(machines), default_duration_s=60.0)
