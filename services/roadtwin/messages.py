@@ -597,3 +597,86 @@ class Health(Message):
 
 #: Every message class, in pipeline order.
 ALL_TYPES: tuple[type[Message], ...] = tuple(REGISTRY.values())
+
+#: Timestamp of the examples: 2025-12-13 10:00:00.123456789 UTC (beyond 2**53 on purpose).
+EXAMPLE_T_NS = 1_765_620_000_123_456_789
+
+
+def examples() -> dict[type[Message], Message]:
+    """One valid, non-trivial instance of every message type (for docs, tests and tools)."""
+    return {
+        TdoaFrame: TdoaFrame(
+            site="lab",
+            tag="E",
+            seq=41,
+            t_ns=EXAMPLE_T_NS,
+            anchor_a="A",
+            anchor_b=["B", "C", "D"],
+            tdoa_m=[0.25, -1.5, 2.0625],
+            rx_count=4,
+            source="uwb-ingest",
+        ),
+        TagFix: TagFix(
+            site="lab",
+            tag="E",
+            seq=41,
+            t_ns=EXAMPLE_T_NS,
+            x_m=1.25,
+            y_m=2.5,
+            z_m=0.35,
+            cov_m2=[1e-4, 1e-6, 0.0, 2e-4, -1e-6, 9e-4],
+            solver="chan-taylor",
+            filter="mckf",
+            n_anchors=4,
+            residual_m=0.012,
+            flags=["nlos_suspected"],
+        ),
+        MachinePose: MachinePose(
+            site="lab",
+            machine="RH1",
+            t_ns=EXAMPLE_T_NS,
+            x_m=2.0,
+            y_m=1.5,
+            z_m=0.0,
+            heading_deg=12.5,
+            pitch_deg=-1.25,
+            roll_deg=0.5,
+            fit_rms_m=0.02,
+            tags=["E", "F", "G"],
+            quality="ok",
+        ),
+        PlcSample: PlcSample(
+            site="lab",
+            machine="RH1",
+            t_ns=EXAMPLE_T_NS,
+            values={"cutter_current_a": 101.5, "mode": 2, "running": True, "state": "cutting"},
+            quality="good",
+        ),
+        MachineCommand: MachineCommand(
+            site="lab",
+            machine="RH1",
+            command_id="0f8e2c4a-1b7d-4c55-9d2e-6a1b2c3d4e5f",
+            t_ns=EXAMPLE_T_NS,
+            operator="zhang.wei",
+            target="cutter_speed_setpoint_rpm",
+            value=42.0,
+            reason="test cut",
+        ),
+        CommandResult: CommandResult(
+            site="lab",
+            machine="RH1",
+            command_id="0f8e2c4a-1b7d-4c55-9d2e-6a1b2c3d4e5f",
+            t_ns=EXAMPLE_T_NS,
+            status="rejected",
+            message="value above limit 40",
+        ),
+        Health: Health(
+            site="lab",
+            service="locator",
+            instance="E",
+            t_ns=EXAMPLE_T_NS,
+            status="ok",
+            uptime_s=12.5,
+            counters={"frames_in": 120, "fixes_out": 118},
+        ),
+    }

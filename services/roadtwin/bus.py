@@ -1,0 +1,454 @@
+"""Typed publish/subscribe over zenoh 1.x.
+
+Every payload is the JSON of a :mod:`roadtwin.messages` class, and its zenoh encoding is
+``application/json;<SCHEMA_NAME>`` (``zenoh.Encoding.APPLICATION_JSON.with_schema(...)``), so a
+subscriber in any language can tell what it received. A subscriber decodes by that schema name;
+anything it cannot decode is counted and logged (once per ``reject_log_every``), never raised
+into zenoh's threads.
+
+Usage::
+
+    with Bus(BusConfig(mode="client", connect=("tcp/127.0.0.1:7447",))) as bus:
+        pub = bus.publisher(keys.fix_key("lab", "E"), TagFix)
+        bus.subscribe(keys.site_wildcard("lab"), on_message)   # on_message(key, msg)
+        pub.put(fix)
+
+Lifetimes follow zenoh's examples: the session is scoped by ``with``, ``close()`` undeclares
+every publisher and subscriber and closes the session, and is idempotent.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import threading
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass, field
+from typing import Any, Generic, Literal, Self, TypeVar
+
+import zenoh
+
+from roadtwin import keys
+from roadtwin.errors import ConfigError, InputError, RoadtwinError
+from roadtwin.messages import REGISTRY, Message
+
+_log = logging.getLogger(__name__)
+
+M = TypeVar("M", bound=Message)
+
+#: zenoh session modes.
+MODES = ("router", "peer", "client")
+#: Link protocols zenoh accepts in an endpoint "<proto>/<address>".
+PROTOCOLS = frozenset({"tcp", "udp", "tls", "quic", "ws", "unixsock-stream", "unixpipe"})
+#: Protocols that need TLS files.
+TLS_PROTOCOLS = frozenset({"tls", "quic"})
+#: MIME type of every roadtwin payload; the encoding's schema part is the message SCHEMA_NAME.
+MIME_JSON = "application/json"
+#: Log one warning per this many rejected payloads (the first is always logged).
+DEFAULT_REJECT_LOG_EVERY = 1000
+
+#: Counter names (see :attr:`Bus.counters`).
+C_PUBLISHED = "published"
+C_RECEIVED = "received"
+C_REJECTED = "rejected"
+C_CALLBACK_ERRORS = "callback_errors"
+#: Reasons of a rejection, each also counted as ``rejected.<reason>``.
+R_ENCODING = "encoding"  # not application/json
+R_SCHEMA = "schema"  # no or unknown schema name
+R_TYPE = "type"  # a roadtwin message, but not one this subscriber accepts
+R_PAYLOAD = "payload"  # the JSON does not decode into the named message
+
+
+class BusError(RoadtwinError):
+    """The zenoh session could not be opened, or was used after close."""
+
+
+def _endpoints(value: Iterable[str], what: str) -> tuple[str, ...]:
+    if isinstance(value, str):
+        raise ConfigError(f"bus.{what}: expected a list of endpoints, got the string {value!r}")
+    out = tuple(value)
+    for ep in out:
+        if not isinstance(ep, str) or "/" not in ep:
+            raise ConfigError(f"bus.{what}: endpoint {ep!r} is not <proto>/<address>")
+        proto, address = ep.split("/", 1)
+        if proto not in PROTOCOLS or not address:
+            raise ConfigError(
+                f"bus.{what}: endpoint {ep!r}: unknown protocol {proto!r} "
+                f"(known: {', '.join(sorted(PROTOCOLS))})"
+            )
+    return out
+
+
+@dataclass(frozen=True)
+class TlsConfig:
+    """Paths of the TLS files (zenoh ``transport/link/tls``); empty string = not set.
+
+    A node listening on ``tls/...`` needs listen_certificate and listen_private_key; a node
+    connecting to ``tls/...`` needs root_ca_certificate (and, with mTLS, its own
+    connect_certificate / connect_private_key).
+    """
+
+    root_ca_certificate: str = ""
+    listen_certificate: str = ""
+    listen_private_key: str = ""
+    connect_certificate: str = ""
+    connect_private_key: str = ""
+    enable_mtls: bool = False
+    verify_name_on_connect: bool = True
+
+    def json5_items(self) -> list[tuple[str, str]]:
+        """(zenoh config key, JSON5 value) pairs for the fields that are set."""
+        items = [
+            (f"transport/link/tls/{name}", json.dumps(getattr(self, name)))
+            for name in (
+                "root_ca_certificate",
+                "listen_certificate",
+                "listen_private_key",
+                "connect_certificate",
+                "connect_private_key",
+            )
+            if getattr(self, name)
+        ]
+        items.append(("transport/link/tls/enable_mtls", json.dumps(self.enable_mtls)))
+        items.append(
+            ("transport/link/tls/verify_name_on_connect", json.dumps(self.verify_name_on_connect))
+        )
+        return items
+
+
+@dataclass(frozen=True)
+class BusConfig:
+    """How one process joins the bus. Validated on construction (ConfigError).
+
+    mode: "client" (services: connect to a router), "router" (the router), or "peer".
+    connect / listen: zenoh endpoints "<proto>/<address>", e.g. "tcp/127.0.0.1:7447".
+    multicast_scouting: off by default, so nothing is discovered that is not configured.
+    tls: TLS file paths, required when an endpoint is tls/ or quic/.
+    extra_json5: (key, JSON5 value) inserted last into the zenoh config, for any other zenoh
+      setting (e.g. ("connect/timeout_ms", "-1") to wait for the router forever).
+    """
+
+    mode: Literal["router", "peer", "client"] = "client"
+    connect: tuple[str, ...] = ()
+    listen: tuple[str, ...] = ()
+    multicast_scouting: bool = False
+    tls: TlsConfig | None = None
+    extra_json5: tuple[tuple[str, str], ...] = field(default=())
+
+    def __post_init__(self) -> None:
+        if self.mode not in MODES:
+            raise ConfigError(f"bus.mode: expected one of {', '.join(MODES)}, got {self.mode!r}")
+        object.__setattr__(self, "connect", _endpoints(self.connect, "connect"))
+        object.__setattr__(self, "listen", _endpoints(self.listen, "listen"))
+        if not isinstance(self.multicast_scouting, bool):
+            raise ConfigError("bus.multicast_scouting: expected true or false")
+        if self.mode == "client" and not self.connect and not self.multicast_scouting:
+            raise ConfigError("bus.connect: a client needs a router endpoint to connect to")
+        if self.mode == "router" and not self.listen:
+            raise ConfigError("bus.listen: a router needs at least one endpoint to listen on")
+        tls = self.tls or TlsConfig()
+        for ep in self.listen:
+            if ep.split("/", 1)[0] in TLS_PROTOCOLS and not (
+                tls.listen_certificate and tls.listen_private_key
+            ):
+                raise ConfigError(
+                    f"bus.tls: listening on {ep} needs listen_certificate and listen_private_key"
+                )
+        for ep in self.connect:
+            if ep.split("/", 1)[0] in TLS_PROTOCOLS and not tls.root_ca_certificate:
+                raise ConfigError(f"bus.tls: connecting to {ep} needs root_ca_certificate")
+        extra = tuple((str(k), str(v)) for k, v in self.extra_json5)
+        object.__setattr__(self, "extra_json5", extra)
+
+    def json5_items(self) -> list[tuple[str, str]]:
+        """Every (zenoh config key, JSON5 value) this config sets, in insertion order."""
+        items = [
+            ("mode", json.dumps(self.mode)),
+            ("connect/endpoints", json.dumps(list(self.connect))),
+            ("scouting/multicast/enabled", json.dumps(self.multicast_scouting)),
+        ]
+        if self.listen:
+            items.append(("listen/endpoints", json.dumps(list(self.listen))))
+        if self.tls is not None:
+            items.extend(self.tls.json5_items())
+        items.extend(self.extra_json5)
+        return items
+
+    def to_zenoh(self) -> zenoh.Config:
+        """The zenoh.Config of this bus configuration."""
+        conf = zenoh.Config()
+        for key, value in self.json5_items():
+            try:
+                conf.insert_json5(key, value)
+            except zenoh.ZError as exc:
+                raise ConfigError(f"bus: zenoh refused {key} = {value}: {exc}") from None
+        return conf
+
+
+def encoding_for(msg_type: type[Message]) -> zenoh.Encoding:
+    """``application/json;<SCHEMA_NAME>``."""
+    return zenoh.Encoding.APPLICATION_JSON.with_schema(msg_type.SCHEMA_NAME)
+
+
+def _classify(
+    encoding: str, payload: bytes, accept: frozenset[type[Message]] | None
+) -> tuple[Message | None, str, str]:
+    """Decode one sample: (message, "", "") or (None, reason, detail)."""
+    mime, _, schema = encoding.partition(";")
+    if mime != MIME_JSON:
+        return None, R_ENCODING, f"encoding {encoding!r} is not {MIME_JSON}"
+    if not schema and accept is not None and len(accept) == 1:
+        # JSON without a schema (e.g. from a tool that cannot set one): the only accepted type.
+        (msg_type,) = accept
+    else:
+        msg_type = REGISTRY.get(schema)  # type: ignore[assignment]
+        if msg_type is None:
+            return None, R_SCHEMA, f"unknown schema {schema!r}"
+    if accept is not None and msg_type not in accept:
+        return None, R_TYPE, f"{msg_type.SCHEMA_NAME} is not accepted here"
+    try:
+        return msg_type.from_json(payload), "", ""
+    except InputError as exc:
+        return None, R_PAYLOAD, str(exc)
+
+
+def decode_payload(
+    encoding: str, payload: bytes, msg_types: Iterable[type[Message]] | None = None
+) -> Message:
+    """Decode what a subscriber receives (encoding string, payload bytes); InputError if not."""
+    accept = None if msg_types is None else frozenset(msg_types)
+    msg, reason, detail = _classify(encoding, payload, accept)
+    if msg is None:
+        raise InputError(f"payload ({reason})", detail)
+    return msg
+
+
+class TypedPublisher(Generic[M]):
+    """Publisher of one message type on one key; made by :meth:`Bus.publisher`."""
+
+    def __init__(self, bus: Bus, key: str, msg_type: type[M], publisher: zenoh.Publisher):
+        self._bus = bus
+        self.key = key
+        self.msg_type = msg_type
+        self._pub = publisher
+        self._closed = False
+
+    def put(self, msg: M) -> None:
+        """Publish ``msg`` (its type and key must match this publisher: InputError if not)."""
+        if type(msg) is not self.msg_type:
+            raise InputError(
+                f"publisher {self.key}", f"expected {self.msg_type.__name__}, got {type(msg)}"
+            )
+        if msg.key() != self.key:
+            raise InputError(f"publisher {self.key}", f"message belongs on {msg.key()}")
+        if self._closed or not self._bus.is_open:
+            raise BusError(f"publisher {self.key} is closed")
+        try:
+            self._pub.put(msg.to_json())
+        except zenoh.ZError as exc:
+            raise BusError(f"publish on {self.key} failed: {exc}") from None
+        self._bus._count(C_PUBLISHED)
+
+    def has_subscribers(self) -> bool:
+        """True when zenoh knows of a subscriber matching this key."""
+        return bool(self._pub.matching_status.matching)
+
+    def close(self) -> None:
+        """Undeclare (idempotent; the bus does it on close)."""
+        if not self._closed:
+            self._closed = True
+            _undeclare(self._pub, self.key)
+
+
+class Subscription:
+    """A live subscription; made by :meth:`Bus.subscribe`."""
+
+    def __init__(self, key_expr: str, subscriber: zenoh.Subscriber[Any]):
+        self.key_expr = key_expr
+        self._sub = subscriber
+        self._closed = False
+
+    def close(self) -> None:
+        """Undeclare (idempotent; the bus does it on close)."""
+        if not self._closed:
+            self._closed = True
+            _undeclare(self._sub, self.key_expr)
+
+
+def _undeclare(entity: Any, what: str) -> None:
+    try:
+        entity.undeclare()
+    except zenoh.ZError as exc:  # already gone with its session: nothing left to release
+        _log.debug("undeclare %s: %s", what, exc)
+
+
+class Bus:
+    """One zenoh session with typed publishers and subscribers, and counters.
+
+    ``with Bus(cfg) as bus:`` opens the session; leaving the block closes it.
+    """
+
+    def __init__(
+        self, config: BusConfig, *, reject_log_every: int = DEFAULT_REJECT_LOG_EVERY
+    ) -> None:
+        if reject_log_every < 1:
+            raise ConfigError("reject_log_every must be >= 1")
+        self.config = config
+        self.reject_log_every = reject_log_every
+        self._session: zenoh.Session | None = None
+        self._closed = False
+        self._lock = threading.Lock()
+        self._counters: dict[str, int] = {
+            C_PUBLISHED: 0,
+            C_RECEIVED: 0,
+            C_REJECTED: 0,
+            C_CALLBACK_ERRORS: 0,
+            **{f"{C_REJECTED}.{r}": 0 for r in (R_ENCODING, R_SCHEMA, R_TYPE, R_PAYLOAD)},
+        }
+        self._publishers: list[TypedPublisher[Any]] = []
+        self._subscriptions: list[Subscription] = []
+
+    # ---------------------------------------------------------------- lifetime
+
+    def open(self) -> Self:
+        """Open the session (BusError if zenoh cannot, e.g. no router reachable)."""
+        if self._closed:
+            raise BusError("bus was closed; make a new Bus")
+        if self._session is None:
+            try:
+                self._session = zenoh.open(self.config.to_zenoh())
+            except zenoh.ZError as exc:
+                raise BusError(f"cannot open zenoh session ({self.config.mode}): {exc}") from None
+            _log.info(
+                "zenoh session open: mode=%s connect=%s listen=%s",
+                self.config.mode,
+                list(self.config.connect),
+                list(self.config.listen),
+            )
+        return self
+
+    def __enter__(self) -> Self:
+        return self.open()
+
+    def __exit__(self, *exc_info: object) -> None:
+        self.close()
+
+    @property
+    def is_open(self) -> bool:
+        return self._session is not None and not self._closed
+
+    @property
+    def session(self) -> zenoh.Session:
+        """The underlying zenoh session (for what this wrapper does not cover)."""
+        if not self.is_open:
+            raise BusError("bus is not open")
+        assert self._session is not None
+        return self._session
+
+    def close(self) -> None:
+        """Undeclare everything and close the session. Idempotent; never leaves it open."""
+        if self._closed:
+            return
+        self._closed = True
+        session, self._session = self._session, None
+        try:
+            for sub in self._subscriptions:
+                sub.close()
+            for pub in self._publishers:
+                pub.close()
+        finally:
+            self._subscriptions.clear()
+            self._publishers.clear()
+            if session is not None:
+                session.close()
+                _log.info("zenoh session closed; counters %s", self.counters)
+
+    # ---------------------------------------------------------------- counters
+
+    @property
+    def counters(self) -> dict[str, int]:
+        """A snapshot: published, received, rejected (+ rejected.<reason>), callback_errors."""
+        with self._lock:
+            return dict(self._counters)
+
+    def _count(self, name: str, n: int = 1) -> int:
+        with self._lock:
+            value = self._counters.get(name, 0) + n
+            self._counters[name] = value
+            return value
+
+    # ---------------------------------------------------------------- publish
+
+    def publisher(self, key: str, msg_type: type[M]) -> TypedPublisher[M]:
+        """A publisher of ``msg_type`` on the concrete roadtwin key ``key``.
+
+        The key must be of the kind that carries ``msg_type`` (InputError otherwise).
+        """
+        kind = keys.parse_key(key).kind
+        if kind != keys.kind_for_type(msg_type):
+            raise InputError(
+                f"publisher {key}", f"a {kind} key does not carry {msg_type.SCHEMA_NAME}"
+            )
+        try:
+            zpub = self.session.declare_publisher(key, encoding=encoding_for(msg_type))
+        except zenoh.ZError as exc:
+            raise BusError(f"declare publisher {key}: {exc}") from None
+        pub = TypedPublisher(self, key, msg_type, zpub)
+        self._publishers.append(pub)
+        return pub
+
+    def put(self, msg: Message) -> None:
+        """One-off publish of ``msg`` on ``msg.key()`` (use a publisher for streams)."""
+        try:
+            self.session.put(msg.key(), msg.to_json(), encoding=encoding_for(type(msg)))
+        except zenoh.ZError as exc:
+            raise BusError(f"publish on {msg.key()} failed: {exc}") from None
+        self._count(C_PUBLISHED)
+
+    # ---------------------------------------------------------------- subscribe
+
+    def subscribe(
+        self,
+        key_expr: str,
+        callback: Callable[[str, Message], None],
+        msg_types: Iterable[type[Message]] | None = None,
+    ) -> Subscription:
+        """Call ``callback(key, msg)`` for every decodable message on ``key_expr``.
+
+        msg_types: the accepted classes (None = any roadtwin message); others are rejected.
+        The callback runs on a zenoh worker thread; keep it short (hand work to a queue).
+        Undecodable payloads and exceptions raised by the callback are counted and logged.
+        """
+        accept = None if msg_types is None else frozenset(msg_types)
+        if accept is not None and not accept <= set(REGISTRY.values()):
+            raise InputError("subscribe msg_types", f"not all roadtwin messages: {accept}")
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            key = str(sample.key_expr)
+            msg, reason, detail = _classify(str(sample.encoding), sample.payload.to_bytes(), accept)
+            if msg is None:
+                self._reject(key, reason, detail)
+                return
+            self._count(C_RECEIVED)
+            try:
+                callback(key, msg)
+            except Exception:  # zenoh's thread would only print it: count and log instead
+                n = self._count(C_CALLBACK_ERRORS)
+                if n % self.reject_log_every == 1 or self.reject_log_every == 1:
+                    _log.exception("subscriber callback failed on %s (%d failures)", key, n)
+
+        try:
+            zsub = self.session.declare_subscriber(key_expr, on_sample)
+        except zenoh.ZError as exc:
+            raise InputError(f"subscribe {key_expr!r}", str(exc)) from None
+        sub = Subscription(key_expr, zsub)
+        self._subscriptions.append(sub)
+        return sub
+
+    def _reject(self, key: str, reason: str, detail: str) -> None:
+        self._count(f"{C_REJECTED}.{reason}")
+        n = self._count(C_REJECTED)
+        if n % self.reject_log_every == 1 or self.reject_log_every == 1:
+            _log.warning(
+                "rejected payload on %s (%s): %s [%d rejected so far]", key, reason, detail, n
+            )
