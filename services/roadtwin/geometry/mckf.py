@@ -19,7 +19,8 @@ samples with large whitened residuals get their variance inflated by 1/G. As sig
 weights -> 1 and the update is exactly the Kalman filter.
 
 Shapes as in `roadtwin.geometry.kalman`: x (T, n), P (T, n, n), z (T, m), H (T, m, n) or (m, n),
-R (T, m, m) or (m, m); sigma scalar or (T,).
+R (T, m, m) or (m, m); sigma scalar, (T,) per tag, or (T, n + m) per whitened sample (a
+generalisation used by the tracker's adaptive kernel; Chen et al. use one scalar).
 """
 
 from __future__ import annotations
@@ -110,7 +111,13 @@ def mckf_update(
     m = z.shape[1]
     if max_iter < 1:
         raise GeometryError("max_iter must be >= 1")
-    sig = np.broadcast_to(np.asarray(sigma, dtype=float), (T,))
+    sig = np.asarray(sigma, dtype=float)
+    if sig.ndim == 1:  # one bandwidth per tag
+        sig = sig[:, None]
+    try:
+        sig = np.broadcast_to(sig, (T, n + m))
+    except ValueError as exc:
+        raise GeometryError(f"sigma of shape {np.shape(sigma)} for T={T}, n+m={n + m}") from exc
     if not np.all(sig > 0):
         raise GeometryError("sigma must be > 0")
     inv_2sig2 = 1.0 / (2.0 * sig**2)  # 1 / (2 sigma^2) of G_sigma
@@ -138,7 +145,7 @@ def mckf_update(
             "tij,tj->ti", Br_inv[idx], z[idx] - np.einsum("tij,tj->ti", H[idx], xt)
         )  # B_r^-1 (z - H x_t)
         e = np.concatenate([e_x, e_y], axis=1)
-        w = np.exp(-(e**2) * inv_2sig2[idx, None])  # G_sigma(e)            (eq. 14, 17)
+        w = np.exp(-(e**2) * inv_2sig2[idx])  # G_sigma(e)               (eq. 14, 17)
         w = np.maximum(w, weight_floor)  # floored so C^-1 stays finite
         bp = Bp[idx]
         br = Br[idx]
@@ -195,7 +202,7 @@ class MaximumCorrentropyKalmanFilter(KalmanFilter):
         self, x: FloatArray, P: FloatArray, z: FloatArray, H: FloatArray, R: FloatArray
     ) -> MCKFUpdate:
         sig = np.asarray(self.sigma, dtype=float)
-        if sig.ndim == 1:  # per-tag sigma: keep only the rows being updated
+        if sig.ndim >= 1:  # per-tag sigma: keep only the rows being updated
             sig = sig[self._last_idx]
         return mckf_update(x, P, z, H, R, sig, self.eps, self.max_iter, self.weight_floor)
 
