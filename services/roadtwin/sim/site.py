@@ -213,14 +213,13 @@ def many_tags(n_tags: int, site: str = "roadway", speed_mps: float = 0.1) -> Sce
         raise ConfigError("n_tags must be >= 1")
     if site == "roadway":
         anchors, y = roadway_anchors(), ROADWAY_WIDTH_M / 2
-        body_src = PAPER_BODY
-        x_span = ROADWAY_LENGTH_M - 2 * MANY_TAGS_START_X_M
+        x0_m, x_span, advance_m = MANY_TAGS_START_X_M, ROADWAY_LENGTH_M - 10.0, 5.0
     elif site == "paper_lab":
         anchors, y = PAPER_ANCHORS, PAPER_CENTRE_YZ_M[0]
-        body_src = PAPER_BODY
-        x_span = 3.5
+        x0_m, x_span, advance_m = 1.0, 1.5, 1.5  # start in [1, 2.5) m, end before x = 4 m
     else:
         raise ConfigError(f"site must be 'roadway' or 'paper_lab', got {site!r}")
+    body_src = PAPER_BODY
     names = list(body_src)
     n_machines = -(-n_tags // 3)
     machines = []
@@ -228,7 +227,7 @@ def many_tags(n_tags: int, site: str = "roadway", speed_mps: float = 0.1) -> Sce
         k = min(3, n_tags - 3 * j)
         mid = f"M{j + 1:04d}"
         tags = {f"{mid}{names[i]}": body_src[names[i]] for i in range(k)}
-        x0 = MANY_TAGS_START_X_M + (j * MANY_TAGS_SPACING_M) % x_span
-        traj = _advance(x0, y, 5.0, speed_mps)
+        x0 = x0_m + (j * MANY_TAGS_SPACING_M) % x_span
+        traj = _advance(x0, y, advance_m, speed_mps)
         machines.append(Machine(mid, tags, traj, PAPER_BLINK_RATE_HZ))
     return Scenario(f"many_tags_{n_tags}", anchors, tuple(machines), default_duration_s=60.0)
