@@ -1,0 +1,72 @@
+"""Cost of one KF and one MCKF update (T=1, and per tag at T=1000 batched), one core.
+
+Run:  python tests/bench/bench_filter.py
+Prints median wall time over several runs; no assertions (speed is reported, not tested).
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ["OPENBLAS_NUM_THREADS"] = "1"  # one core, set before numpy is imported
+os.environ["OMP_NUM_THREADS"] = "1"
+os.environ["MKL_NUM_THREADS"] = "1"
+
+import time
+
+import numpy as np
+
+from roadtwin.geometry.kalman import cv_process_noise, cv_transition, kf_predict, kf_update
+from roadtwin.geometry.mckf import mckf_update
+
+RUNS = 7  # medians over this many runs
+INNER = {1: 300, 1000: 5}  # updates per run, by batch size
+SIGMA = 2.0
+DT = 0.025
+
+
+def problem(T: int, seed: int = 0) -> tuple[np.ndarray, ...]:
+    rng = np.random.default_rng(seed)
+    x = rng.standard_normal((T, 6))
+    P = np.broadcast_to(np.eye(6) * 0.05, (T, 6, 6))
+    x, P = kf_predict(x, P, cv_transition(DT), cv_process_noise(DT, 0.05))
+    H = np.hstack([np.eye(3), np.zeros((3, 3))])
+    R = np.eye(3) * 0.01
+    z = x[:, :3] + 0.1 * rng.standard_normal((T, 3))
+    z[::20] += 3.0  # 5 % outliers so the fixed point iterates as in use
+    return x, P, z, H, R
+
+
+def median_per_update_s(fn, T: int) -> float:  # type: ignore[no-untyped-def]
+    x, P, z, H, R = problem(T)
+    fn(x, P, z, H, R)  # warm-up
+    runs = []
+    for _ in range(RUNS):
+        t0 = time.perf_counter()
+        for _ in range(INNER[T]):
+            fn(x, P, z, H, R)
+        runs.append((time.perf_counter() - t0) / INNER[T])
+    return float(np.median(runs))
+
+
+def main() -> None:
+    kf = lambda x, P, z, H, R: kf_update(x, P, z, H, R)  # noqa: E731
+    mc = lambda x, P, z, H, R: mckf_update(x, P, z, H, R, SIGMA)  # noqa: E731
+    x, P, z, H, R = problem(1000)
+    iters = mckf_update(x, P, z, H, R, SIGMA).n_iter
+    print("one update, n=6 state, m=3 measurement, median of", RUNS, "runs, 1 core")
+    for name, fn in (("KF", kf), ("MCKF", mc)):
+        t1 = median_per_update_s(fn, 1)
+        tb = median_per_update_s(fn, 1000)
+        print(
+            f"{name:5s} T=1: {t1 * 1e6:8.1f} us/update   "
+            f"T=1000 batched: {tb * 1e3:7.2f} ms/batch = {tb / 1000 * 1e6:6.2f} us/tag"
+        )
+    print(
+        f"MCKF fixed-point iterations at T=1000: median {np.median(iters):.0f}, max {iters.max()}"
+    )
+    print("rerun: python tests/bench/bench_filter.py")
+
+
+if __name__ == "__main__":
+    main()
