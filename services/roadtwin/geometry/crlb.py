@@ -63,12 +63,17 @@ def inv3(m: FloatArray) -> tuple[FloatArray, NDArray[np.bool_]]:
     return out, ok
 
 
-def _weight(Q: FloatArray) -> FloatArray:
-    """W = Q^-1 of a (stack of) TDOA covariance(s); Q is SPD by construction."""
+def weight_matrix(Q: FloatArray) -> FloatArray:
+    """W = Q^+ (the pseudo-inverse; Q^-1 when Q is SPD) of a (stack of) TDOA covariance(s).
+
+    Redundant pairs of one blink (more pairs than anchors - 1, e.g. all pairs of a frame) have
+    a singular Q = C diag(s^2) C^T; Q^+ is then the right weight: it gives the same estimate
+    and bound as the independent reference pairs.
+    """
     Q = np.asarray(Q, dtype=float)
     if Q.shape[-1] != Q.shape[-2]:
         raise GeometryError(f"covariance must be square, got shape {Q.shape}")
-    return np.linalg.inv(Q)
+    return np.linalg.pinv(Q, hermitian=True)
 
 
 def _information(H: FloatArray, Q: FloatArray) -> FloatArray:
@@ -77,7 +82,7 @@ def _information(H: FloatArray, Q: FloatArray) -> FloatArray:
         raise GeometryError(
             f"covariance is {np.asarray(Q).shape[-1]}-square for {H.shape[-2]} rows"
         )
-    WH = _weight(Q) @ H  # Q^-1 H
+    WH = weight_matrix(Q) @ H  # Q^-1 H
     return np.einsum("...pi,...pj->...ij", H, WH)  # H^T Q^-1 H
 
 

@@ -23,7 +23,7 @@ from numpy.typing import NDArray
 
 from roadtwin.errors import GeometryError
 from roadtwin.geometry.chan import chan
-from roadtwin.geometry.crlb import inv3
+from roadtwin.geometry.crlb import inv3, weight_matrix
 from roadtwin.geometry.tdoa import frame_covariance, pair_model
 
 FloatArray = NDArray[np.float64]
@@ -83,7 +83,8 @@ def taylor_pairs(
     """Weighted Gauss-Newton on arbitrary pairs d_k = |x - b_k| - |x - a_k|.
 
     anchor_a, anchor_b (..., P, 3); d (..., P); x0 (..., 3) seed; Q (..., P, P) TDOA covariance
-    or None (independent, equal-variance pairs: W = I, the paper's unweighted eq. 7).
+    or None (independent, equal-variance pairs: W = I, the paper's unweighted eq. 7). A singular
+    Q (redundant pairs of one blink) is weighted by its pseudo-inverse.
     Divergence guard: a cost-increasing step is halved up to ``MAX_STEP_HALVINGS`` times, else
     the iterate is kept; a result that runs away (``RUNAWAY_BOX_DIAGONALS``) returns the seed.
     """
@@ -96,7 +97,7 @@ def taylor_pairs(
     n_pairs = d.shape[-1]
     if n_pairs < 3:
         raise GeometryError(f"a 3D fix needs at least 3 TDOA pairs, got {n_pairs}")
-    W = np.eye(n_pairs) if Q is None else np.linalg.inv(np.asarray(Q, dtype=float))
+    W = np.eye(n_pairs) if Q is None else weight_matrix(Q)  # Q^+ (redundant pairs allowed)
     batch = np.broadcast_shapes(
         anchor_a.shape[:-2], anchor_b.shape[:-2], d.shape[:-1], x0.shape[:-1], W.shape[:-2]
     )
@@ -153,7 +154,10 @@ def taylor_pairs(
             xt = x[pid] + scale * step[pending]
             rt, Ht = model(xt, pid)
             Jt = _cost(rt, sub(Wf, pid, 2))
-            good = np.isfinite(Jt) & (Jt <= J[pid] * (1.0 + COST_RTOL) + 1e-300)
+            # accept a non-increasing cost, or a step already below eta0 (at the exact solution
+            # rounding alone can raise a ~1e-30 cost; such a step cannot be a divergence)
+            small = scale * eta[pending] < eta0_m
+            good = np.isfinite(Jt) & ((Jt <= J[pid] * (1.0 + COST_RTOL)) | small)
             gi = pending[good]
             x_new[gi], r_new[gi], H_new[gi], J_new[gi] = xt[good], rt[good], Ht[good], Jt[good]
             accepted[gi] = True
