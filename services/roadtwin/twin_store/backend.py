@@ -1,0 +1,562 @@
+"""Where rows go: an abstract :class:`Backend` and its MySQL, SQLite and in-memory forms.
+
+Guarantees every backend gives (and tests check):
+
+- ``write_batch(table, rows)`` is idempotent: writing the same rows again changes nothing
+  (time series and the command audit keep the first row of a key; ``health`` keeps the row with
+  the newest ``t_ns``). One batch is one transaction: all of it is committed or none.
+- It raises :class:`BackendUnavailableError` when the database cannot be reached (the store then
+  spools and retries) and :class:`BackendDataError` when the database refuses the rows
+  themselves (retrying would fail again; the store isolates and rejects the bad row).
+- ``apply_migrations()`` applies the versions of ``schemas/sql/<dialect>/`` missing from
+  ``schema_migrations`` and returns them; a second call returns ``[]``.
+
+Backends are not thread-safe: one thread (the store's) uses a backend.
+"""
+
+from __future__ import annotations
+
+import abc
+import datetime as _dt
+import logging
+import sqlite3
+from collections.abc import Sequence
+from pathlib import Path
+from types import TracebackType
+from urllib.parse import unquote, urlsplit
+
+from roadtwin.errors import ConfigError, RoadtwinError
+from roadtwin.twin_store.migrations import load_migrations
+from roadtwin.twin_store.rows import TABLES, TIME_SERIES_TABLES, Row, TableSpec
+
+_logger = logging.getLogger(__name__)
+
+#: Seconds to wait for a TCP connect to MySQL before calling it unavailable.
+MYSQL_CONNECT_TIMEOUT_S = 3
+#: Seconds a MySQL read/write may block (a dead peer without RST must not hang the store).
+MYSQL_IO_TIMEOUT_S = 10
+#: Seconds to wait for the migration lock (another store migrating the same database).
+MIGRATION_LOCK_TIMEOUT_S = 30
+#: Name of the MySQL advisory lock held while migrating.
+MIGRATION_LOCK_NAME = "roadtwin.schema_migrations"
+#: ns per day (partition width).
+NS_PER_DAY = 86_400 * 1_000_000_000
+
+_EPOCH_DATE = _dt.date(1970, 1, 1)
+
+
+class BackendError(RoadtwinError):
+    """Root of the backend errors."""
+
+
+class BackendUnavailableError(BackendError):
+    """The database cannot be reached or the connection broke: retry later, rows are safe."""
+
+
+class BackendDataError(BackendError):
+    """The database refused the rows (constraint, type, size): retrying the same rows fails."""
+
+
+class Backend(abc.ABC):
+    """A database the twin store writes to (see the module docstring for the guarantees)."""
+
+    #: "mysql" | "sqlite" | "memory": the migrations directory used.
+    dialect: str = ""
+
+    @abc.abstractmethod
+    def open(self) -> None:
+        """Connect (raises BackendUnavailableError if the database cannot be reached)."""
+
+    @abc.abstractmethod
+    def apply_migrations(self) -> list[int]:
+        """Apply missing migrations; return the versions applied now (``[]`` if none)."""
+
+    @abc.abstractmethod
+    def write_batch(self, table: str, rows: Sequence[Row]) -> int:
+        """Write rows of one table in one transaction; return rows newly inserted (if known)."""
+
+    @abc.abstractmethod
+    def close(self) -> None:
+        """Release the connection; safe to call twice."""
+
+    def __enter__(self) -> Backend:
+        self.open()
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        self.close()
+
+
+def _spec(table: str) -> TableSpec:
+    if table not in TABLES:
+        raise BackendDataError(f"unknown table {table!r}")
+    return TABLES[table]
+
+
+def _values(spec: TableSpec, rows: Sequence[Row]) -> list[tuple[object, ...]]:
+    try:
+        return [tuple(r[c] for c in spec.columns) for r in rows]
+    except KeyError as exc:
+        raise BackendDataError(f"{spec.name}: row without column {exc}") from None
+
+
+def day_start_ns(t_ns: int) -> int:
+    """ns of 00:00 UTC of the day containing t_ns."""
+    return (t_ns // NS_PER_DAY) * NS_PER_DAY
+
+
+def day_partition_name(upper_ns: int) -> str:
+    """``pYYYYMMDD`` of the day partition whose exclusive upper bound is ``upper_ns``."""
+    day = _EPOCH_DATE + _dt.timedelta(days=upper_ns // NS_PER_DAY - 1)
+    return "p" + day.strftime("%Y%m%d")
+
+
+# ---------------------------------------------------------------------------------------------
+# MySQL / MariaDB
+# ---------------------------------------------------------------------------------------------
+
+
+def parse_mysql_url(url: str) -> dict[str, object]:
+    """``mysql://user:pass@host:port/db`` -> pymysql.connect keyword arguments.
+
+    User and password are percent-decoded (a password with ``@`` is written ``%40``).
+    """
+    parts = urlsplit(url)
+    if parts.scheme not in ("mysql", "mysql+pymysql", "mariadb"):
+        raise ConfigError(f"store URL {url!r}: scheme must be mysql://")
+    db = parts.path.lstrip("/")
+    if not parts.hostname or not db or "/" in db:
+        raise ConfigError("store URL: expected mysql://user:pass@host:port/database")
+    return {
+        "host": parts.hostname,
+        "port": parts.port or 3306,
+        "user": unquote(parts.username or ""),
+        "password": unquote(parts.password or ""),
+        "database": db,
+    }
+
+
+def _mysql_ignore_sql(spec: TableSpec) -> str:
+    cols = ", ".join(spec.columns)
+    marks = ", ".join(["%s"] * len(spec.columns))
+    k = spec.key[0]
+    # A duplicate key is a no-op update: affected rows 0, so rowcount counts new rows only.
+    return f"INSERT INTO {spec.name} ({cols}) VALUES ({marks}) ON DUPLICATE KEY UPDATE {k} = {k}"
+
+
+def _mysql_latest_sql(spec: TableSpec) -> str:
+    cols = ", ".join(spec.columns)
+    marks = ", ".join(["%s"] * len(spec.columns))
+    newer = "VALUES(t_ns) >= t_ns"
+    # MySQL evaluates assignments left to right: t_ns must be assigned last, after the others
+    # compared against the old t_ns.
+    rest = [c for c in spec.columns if c not in spec.key and c != "t_ns"]
+    sets = [f"{c} = IF({newer}, VALUES({c}), {c})" for c in rest]
+    sets.append(f"t_ns = IF({newer}, VALUES(t_ns), t_ns)")
+    return (
+        f"INSERT INTO {spec.name} ({cols}) VALUES ({marks}) ON DUPLICATE KEY UPDATE "
+        + ", ".join(sets)
+    )
+
+
+class MySQLBackend(Backend):
+    """MariaDB/MySQL through pymysql: executemany batches, autocommit off, commit per batch.
+
+    ``url`` is the writer's account (INSERT, SELECT, UPDATE). ``admin_url``, if given, is used
+    for migrations and partition maintenance (CREATE, ALTER, DROP, INDEX); without it those use
+    ``url`` too (development). The connection is re-opened on the next call after a failure.
+    """
+
+    dialect = "mysql"
+
+    def __init__(
+        self,
+        url: str,
+        *,
+        admin_url: str | None = None,
+        migrations_root: Path | None = None,
+        connect_timeout_s: float = MYSQL_CONNECT_TIMEOUT_S,
+        io_timeout_s: float = MYSQL_IO_TIMEOUT_S,
+    ) -> None:
+        self._args = parse_mysql_url(url)
+        self._admin_args = parse_mysql_url(admin_url) if admin_url else self._args
+        self._migrations_root = migrations_root
+        self._timeouts = (connect_timeout_s, io_timeout_s)
+        self._conn = None  # pymysql.Connection | None
+        self.reconnects = 0
+
+    @property
+    def database(self) -> str:
+        return str(self._args["database"])
+
+    def _connect(self, args: dict[str, object]):  # -> pymysql.Connection
+        import pymysql
+
+        connect_s, io_s = self._timeouts
+        try:
+            return pymysql.connect(
+                **args,
+                autocommit=False,
+                charset="utf8mb4",
+                connect_timeout=connect_s,
+                read_timeout=io_s,
+                write_timeout=io_s,
+                init_command="SET time_zone = '+00:00'",
+            )
+        except pymysql.err.OperationalError as exc:
+            raise BackendUnavailableError(f"MySQL {args['host']}:{args['port']}: {exc}") from exc
+
+    def open(self) -> None:
+        if self._conn is None:
+            self._conn = self._connect(self._args)
+
+    def close(self) -> None:
+        conn, self._conn = self._conn, None
+        if conn is not None:
+            try:
+                conn.close()
+            except Exception:
+                _logger.debug("MySQL close failed", exc_info=True)
+
+    def _drop_broken(self) -> None:
+        conn, self._conn = self._conn, None
+        if conn is not None:
+            try:
+                conn.close()
+            except Exception:
+                pass
+
+    def write_batch(self, table: str, rows: Sequence[Row]) -> int:
+        import pymysql
+
+        spec = _spec(table)
+        if not rows:
+            return 0
+        sql = _mysql_latest_sql(spec) if spec.policy == "latest" else _mysql_ignore_sql(spec)
+        values = _values(spec, rows)
+        if self._conn is None:
+            self._conn = self._connect(self._args)
+            self.reconnects += 1
+        conn = self._conn
+        try:
+            with conn.cursor() as cur:
+                cur.executemany(sql, values)
+                n = cur.rowcount
+            conn.commit()
+        except (pymysql.err.OperationalError, pymysql.err.InterfaceError, OSError) as exc:
+            self._drop_broken()
+            raise BackendUnavailableError(f"MySQL write to {table}: {exc}") from exc
+        except (pymysql.err.DataError, pymysql.err.IntegrityError, pymysql.err.ProgrammingError,
+                pymysql.err.NotSupportedError, ValueError, TypeError) as exc:  # fmt: skip
+            try:
+                conn.rollback()
+            except pymysql.err.Error:
+                self._drop_broken()
+            raise BackendDataError(f"MySQL refused rows for {table}: {exc}") from exc
+        return n if spec.policy == "ignore" else len(rows)
+
+    # -- migrations and partitions (admin account) --------------------------------------------
+
+    def _admin(self):  # -> pymysql.Connection
+        return self._connect(self._admin_args)
+
+    def apply_migrations(self) -> list[int]:
+        import pymysql
+
+        conn = self._admin()
+        applied: list[int] = []
+        try:
+            with conn.cursor() as cur:
+                cur.execute(
+                    "SELECT GET_LOCK(%s, %s)", (MIGRATION_LOCK_NAME, MIGRATION_LOCK_TIMEOUT_S)
+                )
+                (got,) = cur.fetchone()
+                if got != 1:
+                    raise BackendUnavailableError("timed out waiting for the migration lock")
+                cur.execute(
+                    "CREATE TABLE IF NOT EXISTS schema_migrations ("
+                    " version INT NOT NULL PRIMARY KEY,"
+                    " name VARCHAR(255) NOT NULL,"
+                    " applied_at DATETIME(6) NOT NULL"
+                    ") ENGINE=InnoDB DEFAULT CHARSET=utf8mb4"
+                )
+                cur.execute("SELECT version FROM schema_migrations")
+                done = {int(v) for (v,) in cur.fetchall()}
+                for mig in load_migrations("mysql", self._migrations_root):
+                    if mig.version in done:
+                        continue
+                    # MySQL DDL commits implicitly, so a migration is not atomic: each
+                    # statement is written to be re-runnable (IF NOT EXISTS) instead.
+                    for stmt in mig.statements:
+                        cur.execute(stmt)
+                    cur.execute(
+                        "INSERT INTO schema_migrations (version, name, applied_at)"
+                        " VALUES (%s, %s, UTC_TIMESTAMP(6))",
+                        (mig.version, mig.name),
+                    )
+                    conn.commit()
+                    applied.append(mig.version)
+                    _logger.info("applied migration %04d_%s", mig.version, mig.name)
+                cur.execute("SELECT RELEASE_LOCK(%s)", (MIGRATION_LOCK_NAME,))
+        except pymysql.err.OperationalError as exc:
+            raise BackendUnavailableError(f"MySQL migrations: {exc}") from exc
+        finally:
+            conn.close()
+        return applied
+
+    def applied_versions(self) -> list[int]:
+        """Versions recorded in schema_migrations, ascending."""
+        conn = self._admin()
+        try:
+            with conn.cursor() as cur:
+                cur.execute("SELECT version FROM schema_migrations ORDER BY version")
+                return [int(v) for (v,) in cur.fetchall()]
+        finally:
+            conn.close()
+
+    def partitions(self, table: str) -> list[tuple[str, str]]:
+        """(name, upper bound text) of the partitions of a table, in order."""
+        conn = self._admin()
+        try:
+            with conn.cursor() as cur:
+                cur.execute(
+                    "SELECT partition_name, partition_description FROM information_schema.partitions"
+                    " WHERE table_schema = %s AND table_name = %s ORDER BY partition_ordinal_position",
+                    (self._admin_args["database"], table),
+                )
+                return [(str(n), str(d)) for n, d in cur.fetchall()]
+        finally:
+            conn.close()
+
+    def ensure_day_partitions(self, now_ns: int, days_ahead: int = 3) -> list[str]:
+        """Split ``pmax`` so that every UTC day up to ``days_ahead`` after now has a partition.
+
+        Returns the partitions created. The first partition created also holds everything older
+        (its lower bound is the previous partition, or nothing).
+        """
+        created: list[str] = []
+        today = day_start_ns(now_ns)
+        wanted = [today + (k + 1) * NS_PER_DAY for k in range(days_ahead + 1)]
+        for table in TIME_SERIES_TABLES:
+            bounds = [int(d) for _, d in self.partitions(table) if d.isdigit()]
+            top = max(bounds, default=-1)
+            new = [u for u in wanted if u > top]
+            if not new:
+                continue
+            defs = ", ".join(
+                f"PARTITION {day_partition_name(u)} VALUES LESS THAN ({u})" for u in new
+            )
+            self._admin_exec(
+                f"ALTER TABLE {table} REORGANIZE PARTITION pmax INTO"
+                f" ({defs}, PARTITION pmax VALUES LESS THAN MAXVALUE)"
+            )
+            created += [f"{table}.{day_partition_name(u)}" for u in new]
+        return created
+
+    def drop_partitions_before(self, cutoff_ns: int) -> list[str]:
+        """Retention: drop day partitions whose rows are all older than ``cutoff_ns``."""
+        dropped: list[str] = []
+        for table in TIME_SERIES_TABLES:
+            old = [n for n, d in self.partitions(table) if d.isdigit() and int(d) <= cutoff_ns]
+            if old:
+                self._admin_exec(f"ALTER TABLE {table} DROP PARTITION {', '.join(old)}")
+                dropped += [f"{table}.{n}" for n in old]
+        return dropped
+
+    def _admin_exec(self, sql: str) -> None:
+        import pymysql
+
+        conn = self._admin()
+        try:
+            with conn.cursor() as cur:
+                cur.execute(sql)
+            conn.commit()
+        except pymysql.err.OperationalError as exc:
+            raise BackendUnavailableError(f"MySQL admin statement failed: {exc}") from exc
+        finally:
+            conn.close()
+
+
+# ---------------------------------------------------------------------------------------------
+# SQLite (embedded default)
+# ---------------------------------------------------------------------------------------------
+
+
+def _sqlite_sql(spec: TableSpec) -> str:
+    cols = ", ".join(spec.columns)
+    marks = ", ".join(["?"] * len(spec.columns))
+    head = f"INSERT INTO {spec.name} ({cols}) VALUES ({marks}) "
+    if spec.policy == "ignore":
+        return head + "ON CONFLICT DO NOTHING"
+    sets = ", ".join(f"{c} = excluded.{c}" for c in spec.columns if c not in spec.key)
+    return (
+        head + f"ON CONFLICT ({', '.join(spec.key)}) DO UPDATE SET {sets}"
+        f" WHERE excluded.t_ns >= {spec.name}.t_ns"
+    )
+
+
+class SQLiteBackend(Backend):
+    """A SQLite file (stdlib sqlite3) in WAL mode with ``synchronous=FULL``.
+
+    FULL: a committed batch survives a power loss, which the "nothing lost" promise needs.
+    Migrations are atomic here (SQLite DDL is transactional).
+    """
+
+    dialect = "sqlite"
+
+    def __init__(self, path: str | Path, *, migrations_root: Path | None = None) -> None:
+        self.path = Path(path)
+        self._migrations_root = migrations_root
+        self._conn: sqlite3.Connection | None = None
+
+    def open(self) -> None:
+        if self._conn is not None:
+            return
+        try:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            conn = sqlite3.connect(self.path, isolation_level=None, check_same_thread=False)
+            conn.execute("PRAGMA journal_mode=WAL")
+            conn.execute("PRAGMA synchronous=FULL")
+            conn.execute("PRAGMA busy_timeout=5000")
+        except (sqlite3.Error, OSError) as exc:
+            raise BackendUnavailableError(f"SQLite {self.path}: {exc}") from exc
+        self._conn = conn
+
+    def close(self) -> None:
+        conn, self._conn = self._conn, None
+        if conn is not None:
+            conn.close()
+
+    def _c(self) -> sqlite3.Connection:
+        if self._conn is None:
+            self.open()
+        assert self._conn is not None
+        return self._conn
+
+    def apply_migrations(self) -> list[int]:
+        conn = self._c()
+        conn.execute(
+            "CREATE TABLE IF NOT EXISTS schema_migrations ("
+            " version INTEGER NOT NULL PRIMARY KEY, name TEXT NOT NULL, applied_at TEXT NOT NULL)"
+        )
+        applied: list[int] = []
+        for mig in load_migrations("sqlite", self._migrations_root):
+            conn.execute("BEGIN IMMEDIATE")
+            try:
+                row = conn.execute(
+                    "SELECT 1 FROM schema_migrations WHERE version = ?", (mig.version,)
+                ).fetchone()
+                if row is None:
+                    for stmt in mig.statements:
+                        conn.execute(stmt)
+                    conn.execute(
+                        "INSERT INTO schema_migrations (version, name, applied_at)"
+                        " VALUES (?, ?, strftime('%Y-%m-%d %H:%M:%f', 'now'))",
+                        (mig.version, mig.name),
+                    )
+                    applied.append(mig.version)
+                conn.execute("COMMIT")
+            except BaseException:
+                conn.execute("ROLLBACK")
+                raise
+        return applied
+
+    def applied_versions(self) -> list[int]:
+        rows = self._c().execute("SELECT version FROM schema_migrations ORDER BY version")
+        return [int(v) for (v,) in rows]
+
+    def write_batch(self, table: str, rows: Sequence[Row]) -> int:
+        spec = _spec(table)
+        if not rows:
+            return 0
+        values = _values(spec, rows)
+        try:
+            conn = self._c()
+        except BackendUnavailableError:
+            raise
+        before = conn.total_changes
+        try:
+            conn.execute("BEGIN IMMEDIATE")
+            conn.executemany(_sqlite_sql(spec), values)
+            conn.execute("COMMIT")
+        except (sqlite3.IntegrityError, sqlite3.InterfaceError, sqlite3.ProgrammingError) as exc:
+            conn.execute("ROLLBACK")
+            raise BackendDataError(f"SQLite refused rows for {table}: {exc}") from exc
+        except sqlite3.Error as exc:  # disk full, locked, I/O error: transient
+            if conn.in_transaction:
+                conn.execute("ROLLBACK")
+            raise BackendUnavailableError(f"SQLite write to {table}: {exc}") from exc
+        return conn.total_changes - before if spec.policy == "ignore" else len(rows)
+
+    def delete_before(self, cutoff_ns: int) -> int:
+        """Retention for SQLite: delete time-series rows older than ``cutoff_ns``."""
+        conn = self._c()
+        before = conn.total_changes
+        conn.execute("BEGIN IMMEDIATE")
+        for table in TIME_SERIES_TABLES:
+            conn.execute(f"DELETE FROM {table} WHERE t_ns < ?", (cutoff_ns,))
+        conn.execute("COMMIT")
+        return conn.total_changes - before
+
+
+# ---------------------------------------------------------------------------------------------
+# In-memory double (unit tests)
+# ---------------------------------------------------------------------------------------------
+
+
+class MemoryBackend(Backend):
+    """Dict tables with the same conflict policies; ``available = False`` simulates an outage.
+
+    ``refuse`` is a predicate ``(table, row) -> bool``: a batch holding such a row raises
+    BackendDataError (a row the database would refuse).
+    """
+
+    dialect = "memory"
+
+    def __init__(self) -> None:
+        self.tables: dict[str, dict[tuple[object, ...], Row]] = {t: {} for t in TABLES}
+        self.available = True
+        self.refuse = lambda table, row: False
+        self.batches = 0
+        self.migrated = False
+
+    def open(self) -> None:
+        if not self.available:
+            raise BackendUnavailableError("memory backend is down")
+
+    def apply_migrations(self) -> list[int]:
+        self.open()
+        if self.migrated:
+            return []
+        self.migrated = True
+        return [1]
+
+    def write_batch(self, table: str, rows: Sequence[Row]) -> int:
+        spec = _spec(table)
+        if not self.available:
+            raise BackendUnavailableError("memory backend is down")
+        if any(self.refuse(table, r) for r in rows):
+            raise BackendDataError(f"{table}: refused row")
+        _values(spec, rows)  # same missing-column check as the real backends
+        store = self.tables[table]
+        new = 0
+        for r in rows:
+            k = tuple(r[c] for c in spec.key)
+            if k not in store:
+                store[k] = dict(r)
+                new += 1
+            elif spec.policy == "latest" and int(r["t_ns"]) >= int(store[k]["t_ns"]):  # type: ignore[call-overload]
+                store[k] = dict(r)
+        self.batches += 1
+        return new if spec.policy == "ignore" else len(rows)
+
+    def close(self) -> None:
+        pass
+
+    def count(self, table: str) -> int:
+        return len(self.tables[table])
