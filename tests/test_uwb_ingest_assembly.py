@@ -235,3 +235,17 @@ def test_config_is_validated() -> None:
         _cfg(tags=frozenset())
     with pytest.raises(ConfigError):
         _cfg(seq_window=10**6)
+
+
+def test_timeouts_across_tags_close_in_arrival_order() -> None:
+    asm = BlinkAssembler(_cfg())
+    asm.push_reports(_reports("F", 4, (1, 1, 1), 0, anchors=("A1", "A2")), 0)
+    asm.push_reports(_reports("E", 9, (1, 1, 1), 0, anchors=("A3", "A4")), 10 * MS)
+    asm.push_reports(_reports("F", 5, (1, 1, 1), 0, anchors=("A2", "A3")), 20 * MS)
+    assert asm.next_deadline_ns() == 50 * MS
+    assert [(f.tag, f.seq) for f in asm.poll(60 * MS)] == [("F", 4), ("E", 9)]
+    assert asm.next_deadline_ns() == 70 * MS and asm.open_blinks() == 1
+    # Completing the remaining blink removes its deadline.
+    (f,) = asm.push_reports(_reports("F", 5, (1, 1, 1), 0, anchors=("A1", "A4")), 61 * MS)
+    assert (f.tag, f.seq, f.anchor_a) == ("F", 5, "A1")
+    assert asm.next_deadline_ns() is None and asm.poll(10**12) == []

@@ -195,6 +195,9 @@ class BlinkAssembler:
         self._timeout_ns = round(config.blink_timeout_ms * 1e6)
         self._closed_memory = 2 * config.seq_window
         self._tags: dict[str, _TagState] = {t: _TagState() for t in config.tags}
+        # Every open blink of every tag in arrival order, so a poll costs O(1) when nothing is
+        # due, however many tags the site has (now_ns never decreases between calls).
+        self._arrivals: OrderedDict[tuple[str, int], int] = OrderedDict()
         self.counters: dict[str, int] = dict.fromkeys(COUNTER_NAMES, 0)
 
     def _count(self, name: str, n: int = 1) -> None:
@@ -249,9 +252,11 @@ class BlinkAssembler:
                 st.latest = r.seq
             if len(st.open) >= self.config.max_open_blinks_per_tag:
                 old_seq, _ = st.open.popitem(last=False)
+                del self._arrivals[(r.tag, old_seq)]
                 self._remember_closed(st, old_seq)
                 self._count("evicted_blink")
             blink = st.open[r.seq] = _Blink(r.seq, now_ns)
+            self._arrivals[(r.tag, r.seq)] = now_ns
         elif r.anchor in blink.reports:
             self._count("duplicate_report")
             return None
@@ -259,6 +264,7 @@ class BlinkAssembler:
         self._count("reports_ok")
         if len(blink.reports) == len(self._index):
             del st.open[r.seq]
+            del self._arrivals[(r.tag, r.seq)]
             self._remember_closed(st, r.seq)
             self._count("blinks_complete")
             return self._frame(r.tag, blink)
@@ -275,27 +281,29 @@ class BlinkAssembler:
         """Close every blink whose first report is at least blink_timeout_ms before now_ns."""
         out: list[TdoaFrame] = []
         deadline = now_ns - self._timeout_ns
-        for tag, st in self._tags.items():
-            # Blinks open in arrival order, so the timed-out ones are a prefix.
-            while st.open:
-                seq, blink = next(iter(st.open.items()))
-                if blink.first_ns > deadline:
-                    break
-                del st.open[seq]
-                self._remember_closed(st, seq)
-                self._count("blinks_timed_out")
-                frame = self._frame(tag, blink)
-                if frame is not None:
-                    out.append(frame)
+        # Open blinks are kept in arrival order, so the timed-out ones are a prefix.
+        while self._arrivals:
+            (tag, seq), first_ns = next(iter(self._arrivals.items()))
+            if first_ns > deadline:
+                break
+            del self._arrivals[(tag, seq)]
+            st = self._tags[tag]
+            blink = st.open.pop(seq)
+            self._remember_closed(st, seq)
+            self._count("blinks_timed_out")
+            frame = self._frame(tag, blink)
+            if frame is not None:
+                out.append(frame)
         return out
 
     def next_deadline_ns(self) -> int | None:
         """Monotonic time at which the oldest open blink times out (None when none is open)."""
-        firsts = [next(iter(st.open.values())).first_ns for st in self._tags.values() if st.open]
-        return min(firsts) + self._timeout_ns if firsts else None
+        if not self._arrivals:
+            return None
+        return next(iter(self._arrivals.values())) + self._timeout_ns
 
     def open_blinks(self) -> int:
-        return sum(len(st.open) for st in self._tags.values())
+        return len(self._arrivals)
 
     def flush(self) -> list[TdoaFrame]:
         """Close every open blink now (shutdown), counted ``blinks_flushed``."""
@@ -303,6 +311,7 @@ class BlinkAssembler:
         for tag, st in self._tags.items():
             while st.open:
                 seq, blink = st.open.popitem(last=False)
+                del self._arrivals[(tag, seq)]
                 self._remember_closed(st, seq)
                 self._count("blinks_flushed")
                 frame = self._frame(tag, blink)
