@@ -1,0 +1,23 @@
+-- roadtwin production database and per-service accounts (run once as a MariaDB admin):
+--   mysql -uroot < deploy/mysql/init.sql
+-- Accounts are created LOCKED with a placeholder password; set real secrets and unlock them
+-- (see README.md). Re-running is harmless (IF NOT EXISTS everywhere, GRANTs are idempotent).
+-- Replace '%' by the subnet of the service hosts where you can (e.g. '10.1.2.%').
+
+CREATE DATABASE IF NOT EXISTS roadtwin CHARACTER SET utf8mb4 COLLATE utf8mb4_unicode_ci;
+
+-- Migrator: applies schemas/sql/mysql/*.sql and maintains day partitions (twin-store admin_url).
+CREATE USER IF NOT EXISTS 'roadtwin_migrator'@'%' IDENTIFIED BY '__SET_ME__' ACCOUNT LOCK;
+GRANT SELECT, INSERT, UPDATE, CREATE, ALTER, DROP, INDEX, REFERENCES
+  ON roadtwin.* TO 'roadtwin_migrator'@'%';
+
+-- twin-store writer: rows only (no DDL, no DELETE: a writer bug cannot drop history).
+CREATE USER IF NOT EXISTS 'roadtwin_store'@'%' IDENTIFIED BY '__SET_ME__' ACCOUNT LOCK;
+GRANT SELECT, INSERT, UPDATE ON roadtwin.* TO 'roadtwin_store'@'%';
+
+-- Dashboard, Grafana, stats: read only.
+CREATE USER IF NOT EXISTS 'roadtwin_reader'@'%' IDENTIFIED BY '__SET_ME__' ACCOUNT LOCK;
+GRANT SELECT ON roadtwin.* TO 'roadtwin_reader'@'%';
+
+-- plc-collector has no database account: its command audit (MachineCommand, CommandResult)
+-- reaches MySQL through the bus and twin-store.
