@@ -1,0 +1,580 @@
+"""The site file (TOML): anchors, machines and their tags, bus endpoints, service settings.
+
+``load_site(path)`` reads and validates a site file into frozen dataclasses; ``load_site(None)``
+loads the embedded default, the paper's lab (``roadtwin/data/site_default.toml``). Every problem
+is a :class:`roadtwin.errors.ConfigError` whose message names the file and the key, e.g.
+``site.toml: machines[0].tags.E: expected 3 numbers, got 2``. Unknown keys are errors (a typo
+must not silently fall back to a default). ``deploy/site.example.toml`` documents every key.
+
+Relative paths (var_dir, spool_dir, archive dir, TLS and credential files) are kept as given and
+are relative to the working directory of the process that uses them.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import tomllib
+import typing
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+from numpy.typing import NDArray
+
+from roadtwin import keys
+from roadtwin.bus import BusConfig, TlsConfig
+from roadtwin.errors import ConfigError
+
+#: Package resource of the embedded default site.
+DEFAULT_SITE_RESOURCE = "data/site_default.toml"
+#: Name shown in errors about the embedded default site.
+DEFAULT_SITE_SOURCE = "<default site>"
+
+#: A 3-D TDOA fix needs at least 3 independent range differences, i.e. 4 anchors.
+MIN_ANCHORS = 4
+#: A rigid-body pose (position + 3 angles) needs at least 3 non-collinear tags.
+MIN_TAGS_PER_MACHINE = 3
+#: Two anchors closer than this are the same point: the geometry would be degenerate.
+MIN_ANCHOR_SEPARATION_M = 1e-3
+#: Largest UDP port number.
+MAX_PORT = 65_535
+
+Position = tuple[float, float, float]
+
+
+class _Missing:
+    """Marker of a required key."""
+
+
+# --------------------------------------------------------------------------------------------
+# Sections.
+
+
+@dataclass(frozen=True)
+class SiteSection:
+    """[site]: name (a key chunk, used in every bus key), frame of the coordinates."""
+
+    name: str
+    frame: str = "roadway"
+    description: str = ""
+
+
+@dataclass(frozen=True)
+class Anchor:
+    """[[anchors]]: id and position in the site frame (metres)."""
+
+    id: str
+    position_m: Position
+
+
+@dataclass(frozen=True)
+class Machine:
+    """[[machines]]: id and its tags' positions in the body frame (metres).
+
+    Body frame: origin at the machine centre, x forward, y left, z up.
+    """
+
+    id: str
+    tags: Mapping[str, Position]
+
+    @property
+    def tag_ids(self) -> tuple[str, ...]:
+        return tuple(self.tags)
+
+    def body_positions_m(self) -> NDArray[np.float64]:
+        """(K, 3) body-frame tag positions, in the order of ``tag_ids``."""
+        return np.array([self.tags[t] for t in self.tags], dtype=float)
+
+
+@dataclass(frozen=True)
+class IngestConfig:
+    """[ingest]: uwb-ingest. UDP socket, blink assembly limits, health period."""
+
+    udp_host: str = "127.0.0.1"
+    udp_port: int = 47600
+    #: Largest plausible spread of one blink's receive times over the anchors (ns); larger
+    #: spreads mean reports of different blinks (1 us = 300 m of light travel).
+    max_skew_ns: int = 1_000
+    #: A blink is closed this long after its first report, heard by all anchors or not (ms).
+    blink_timeout_ms: float = 50.0
+    #: Reference anchor of the frames ("" = the first configured anchor that heard the blink).
+    reference_anchor: str = ""
+    #: Unix time (ns) of the anchors' clock zero.
+    clock_epoch_unix_ns: int = 0
+    #: Slack on the physical gate |tdoa| <= anchor separation (m).
+    tdoa_margin_m: float = 0.5
+    max_open_blinks_per_tag: int = 8
+    seq_window: int = 256
+    seq_restart_gap: int = 65_536
+    health_interval_s: float = 5.0
+    instance: str = "main"
+
+
+@dataclass(frozen=True)
+class LocatorConfig:
+    """[locator]: snapshot solver, filter and their tuning."""
+
+    solver: Literal["chan", "taylor", "chan-taylor"] = "chan-taylor"
+    filter: Literal["none", "kf", "mckf"] = "mckf"
+    #: Standard deviation of one TOA measurement (m); TDOA covariance follows from it.
+    sigma_toa_m: float = 0.03
+    #: MCKF Gaussian kernel bandwidth (in units of the normalised innovation).
+    mckf_sigma: float = 2.0
+    mckf_max_iter: int = 10
+    mckf_eps: float = 1e-6
+    taylor_max_iter: int = 10
+    taylor_tol_m: float = 1e-4
+    #: Process noise of the constant-velocity model: white acceleration (m/s^2).
+    accel_sigma_mps2: float = 0.5
+    health_interval_s: float = 5.0
+
+
+@dataclass(frozen=True)
+class PoseConfig:
+    """[pose]: pose-fusion. Method, grouping window of tag fixes, quality thresholds."""
+
+    method: Literal["rigid", "paper"] = "rigid"
+    #: Fixes of one machine's tags closer in time than this form one pose epoch (ms).
+    max_tag_skew_ms: float = 100.0
+    #: A tag fix older than this is not used (ms).
+    stale_ms: float = 500.0
+    #: fit_rms_m above this -> quality "degraded"; above fit_rms_bad_m -> "bad" (m).
+    fit_rms_degraded_m: float = 0.05
+    fit_rms_bad_m: float = 0.15
+    health_interval_s: float = 5.0
+
+
+@dataclass(frozen=True)
+class StoreConfig:
+    """[store]: twin-store. url "" = embedded SQLite at sqlite_path (default var_dir)."""
+
+    url: str = ""
+    #: File holding the database password (never the password itself in the site file).
+    password_file: str = ""
+    sqlite_path: str = ""
+    spool_dir: str = ""
+    batch_size: int = 500
+    flush_interval_ms: float = 1000.0
+    health_interval_s: float = 5.0
+
+
+@dataclass(frozen=True)
+class ArchiveConfig:
+    """[archive]: MCAP archiver; a file is rotated at rotate_mb or rotate_s, whichever first."""
+
+    dir: str = ""
+    rotate_mb: float = 256.0
+    rotate_s: float = 3600.0
+
+
+@dataclass(frozen=True)
+class PlcConfig:
+    """[plc]: plc-collector (OPC UA). Empty endpoint = no PLC at this site.
+
+    nodes: PLC variable name (as in PlcSample.values / MachineCommand.target) -> OPC UA node id.
+    """
+
+    endpoint: str = ""
+    machine: str = ""
+    security_policy: str = ""
+    username: str = ""
+    password_file: str = ""
+    certificate: str = ""
+    private_key: str = ""
+    server_certificate: str = ""
+    sample_interval_ms: float = 500.0
+    nodes: Mapping[str, str] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class SiteConfig:
+    """A loaded, validated site file."""
+
+    site: SiteSection
+    anchors: tuple[Anchor, ...]
+    machines: tuple[Machine, ...]
+    #: How services join the bus.
+    bus: BusConfig
+    #: The router ``roadtwin up`` starts ([bus.router]); None when no router is configured.
+    router: BusConfig | None
+    ingest: IngestConfig
+    locator: LocatorConfig
+    pose: PoseConfig
+    store: StoreConfig
+    archive: ArchiveConfig
+    plc: PlcConfig
+    var_dir: Path
+    #: Where this config was loaded from (a path, or "<default site>").
+    source: str
+
+    @property
+    def name(self) -> str:
+        return self.site.name
+
+    @property
+    def anchor_ids(self) -> tuple[str, ...]:
+        return tuple(a.id for a in self.anchors)
+
+    def anchor_positions_m(self) -> NDArray[np.float64]:
+        """(M, 3) anchor positions in the site frame, in the order of ``anchor_ids``."""
+        return np.array([a.position_m for a in self.anchors], dtype=float)
+
+    def anchor(self, anchor_id: str) -> Anchor:
+        for a in self.anchors:
+            if a.id == anchor_id:
+                return a
+        raise ConfigError(f"{self.source}: no anchor {anchor_id!r}")
+
+    @property
+    def tags(self) -> tuple[str, ...]:
+        """Every tag id of every machine."""
+        return tuple(t for mach in self.machines for t in mach.tags)
+
+    def machine(self, machine_id: str) -> Machine:
+        for mach in self.machines:
+            if mach.id == machine_id:
+                return mach
+        raise ConfigError(f"{self.source}: no machine {machine_id!r}")
+
+    def machine_of_tag(self, tag: str) -> Machine:
+        for mach in self.machines:
+            if tag in mach.tags:
+                return mach
+        raise ConfigError(f"{self.source}: tag {tag!r} is on no machine")
+
+
+# --------------------------------------------------------------------------------------------
+# Parsing.
+
+
+class _Reader:
+    """Converts TOML values to the types of the dataclass fields, naming the key on error."""
+
+    def __init__(self, source: str) -> None:
+        self.source = source
+
+    def error(self, key: str, problem: str) -> ConfigError:
+        return ConfigError(f"{self.source}: {key}: {problem}")
+
+    def table(self, value: Any, key: str) -> dict[str, Any]:
+        if value is None:
+            return {}
+        if not isinstance(value, dict):
+            raise self.error(key, f"expected a table, got {type(value).__name__}")
+        return value
+
+    def number(self, value: Any, key: str) -> float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise self.error(key, f"expected a number, got {value!r}")
+        if not math.isfinite(value):
+            raise self.error(key, f"expected a finite number, got {value!r}")
+        return float(value)
+
+    def position(self, value: Any, key: str) -> Position:
+        if not isinstance(value, list) or len(value) != 3:
+            got = f"{len(value)}" if isinstance(value, list) else repr(value)
+            raise self.error(key, f"expected 3 numbers [x, y, z] in metres, got {got}")
+        x, y, z = (self.number(v, f"{key}[{i}]") for i, v in enumerate(value))
+        return (x, y, z)
+
+    def ident(self, value: Any, key: str) -> str:
+        if not keys.is_valid_id(value):
+            raise self.error(
+                key, f"{value!r} is not a valid id (non-empty, no '/', '*', '$', '?', '#', space)"
+            )
+        return value
+
+    def convert(self, hint: Any, value: Any, key: str) -> Any:
+        origin, args = typing.get_origin(hint), typing.get_args(hint)
+        if hint is str:
+            if not isinstance(value, str):
+                raise self.error(key, f"expected a string, got {value!r}")
+            return value
+        if hint is bool:
+            if not isinstance(value, bool):
+                raise self.error(key, f"expected true or false, got {value!r}")
+            return value
+        if hint is int:
+            if isinstance(value, bool) or not isinstance(value, int):
+                raise self.error(key, f"expected an integer, got {value!r}")
+            return value
+        if hint is float:
+            return self.number(value, key)
+        if origin is Literal:
+            if value not in args:
+                raise self.error(key, f"expected one of {', '.join(args)}, got {value!r}")
+            return value
+        if hint == Position:
+            return self.position(value, key)
+        if origin is tuple and args[1:] == (Ellipsis,):
+            if not isinstance(value, list):
+                raise self.error(key, f"expected a list, got {value!r}")
+            return tuple(self.convert(args[0], v, f"{key}[{i}]") for i, v in enumerate(value))
+        if origin is Mapping and args == (str, str):
+            table = self.table(value, key)
+            return {k: self.convert(str, v, f"{key}.{k}") for k, v in table.items()}
+        raise TypeError(f"no converter for {hint!r}")  # a bug in this module, not in the file
+
+    def section(self, cls: type[Any], value: Any, key: str) -> Any:
+        """Build dataclass ``cls`` from the TOML table ``value`` at ``key``."""
+        table = self.table(value, key)
+        hints = typing.get_type_hints(cls)
+        names = [f.name for f in dataclasses.fields(cls)]
+        for k in table:
+            if k not in names:
+                raise self.error(f"{key}.{k}", f"unknown key (known: {', '.join(names)})")
+        kwargs = {}
+        for f in dataclasses.fields(cls):
+            if f.name in table:
+                kwargs[f.name] = self.convert(hints[f.name], table[f.name], f"{key}.{f.name}")
+            elif f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
+                raise self.error(f"{key}.{f.name}", "missing")
+        return cls(**kwargs)
+
+    def positive(self, obj: Any, key: str, *names: str, allow_zero: bool = False) -> None:
+        for name in names:
+            value = getattr(obj, name)
+            if value < 0 or (value == 0 and not allow_zero):
+                bound = ">= 0" if allow_zero else "> 0"
+                raise self.error(f"{key}.{name}", f"must be {bound}, got {value!r}")
+
+
+TOP_LEVEL_KEYS = (
+    "var_dir",
+    "site",
+    "anchors",
+    "machines",
+    "bus",
+    "ingest",
+    "locator",
+    "pose",
+    "store",
+    "archive",
+    "plc",
+)
+BUS_KEYS = ("mode", "connect", "listen", "multicast_scouting", "tls", "router", "zenoh")
+ROUTER_KEYS = ("listen",)
+
+
+def _anchors(r: _Reader, value: Any) -> tuple[Anchor, ...]:
+    if value is None:
+        raise r.error("anchors", f"missing: at least {MIN_ANCHORS} [[anchors]] are needed")
+    if not isinstance(value, list):
+        raise r.error("anchors", "expected an array of tables [[anchors]]")
+    anchors = []
+    for i, item in enumerate(value):
+        a = r.section(Anchor, item, f"anchors[{i}]")
+        r.ident(a.id, f"anchors[{i}].id")
+        anchors.append(a)
+    if len(anchors) < MIN_ANCHORS:
+        raise r.error("anchors", f"{len(anchors)} anchors; a 3-D fix needs {MIN_ANCHORS}")
+    seen: dict[str, int] = {}
+    for i, a in enumerate(anchors):
+        if a.id in seen:
+            raise r.error(
+                f"anchors[{i}].id", f"duplicate anchor id {a.id!r} (anchors[{seen[a.id]}])"
+            )
+        seen[a.id] = i
+    pos = np.array([a.position_m for a in anchors])
+    dist = np.linalg.norm(pos[:, None, :] - pos[None, :, :], axis=-1)  # |a_i - a_j|
+    close = np.argwhere(np.triu(dist < MIN_ANCHOR_SEPARATION_M, k=1))
+    if len(close):
+        i, j = close[0]
+        raise r.error(f"anchors[{j}].position_m", f"same position as anchors[{i}]")
+    return tuple(anchors)
+
+
+def _machines(r: _Reader, value: Any, anchor_ids: set[str]) -> tuple[Machine, ...]:
+    if value is None:
+        return ()
+    if not isinstance(value, list):
+        raise r.error("machines", "expected an array of tables [[machines]]")
+    machines = []
+    tag_owner: dict[str, str] = {}
+    for i, item in enumerate(value):
+        key = f"machines[{i}]"
+        table = r.table(item, key)
+        for k in table:
+            if k not in ("id", "tags"):
+                raise r.error(f"{key}.{k}", "unknown key (known: id, tags)")
+        if "id" not in table:
+            raise r.error(f"{key}.id", "missing")
+        mid = r.ident(table["id"], f"{key}.id")
+        if any(mach.id == mid for mach in machines):
+            raise r.error(f"{key}.id", f"duplicate machine id {mid!r}")
+        if "tags" not in table:
+            raise r.error(f"{key}.tags", "missing: a table {E = [x, y, z], ...} in metres")
+        tags_table = r.table(table["tags"], f"{key}.tags")
+        tags: dict[str, Position] = {}
+        for tag, pos in tags_table.items():
+            tkey = f"{key}.tags.{tag}"
+            r.ident(tag, tkey)
+            if tag in tag_owner:
+                raise r.error(tkey, f"tag {tag!r} is already on machine {tag_owner[tag]!r}")
+            if tag in anchor_ids:
+                raise r.error(tkey, f"tag id {tag!r} is also an anchor id")
+            tags[tag] = r.position(pos, tkey)
+            tag_owner[tag] = mid
+        if len(tags) < MIN_TAGS_PER_MACHINE:
+            raise r.error(
+                f"{key}.tags", f"{len(tags)} tags; a pose needs {MIN_TAGS_PER_MACHINE} or more"
+            )
+        body = np.array(list(tags.values()))
+        # Non-collinear tags: the centred positions must span at least a plane (rank >= 2).
+        if np.linalg.matrix_rank(body - body.mean(axis=0), tol=MIN_ANCHOR_SEPARATION_M) < 2:
+            raise r.error(f"{key}.tags", "tags are collinear: the roll about their line is lost")
+        machines.append(Machine(mid, tags))
+    return tuple(machines)
+
+
+def _bus(r: _Reader, value: Any) -> tuple[BusConfig, BusConfig | None]:
+    table = r.table(value, "bus")
+    for k in table:
+        if k not in BUS_KEYS:
+            raise r.error(f"bus.{k}", f"unknown key (known: {', '.join(BUS_KEYS)})")
+    tls = None
+    if "tls" in table:
+        tls = r.section(TlsConfig, table["tls"], "bus.tls")
+    extra = tuple(
+        (k, r.convert(str, v, f"bus.zenoh.{k}"))
+        for k, v in r.table(table.get("zenoh"), "bus.zenoh").items()
+    )
+    str_list = tuple[str, ...]
+    try:
+        bus = BusConfig(
+            mode=r.convert(str, table.get("mode", "client"), "bus.mode"),  # type: ignore[arg-type]
+            connect=r.convert(str_list, table.get("connect", []), "bus.connect"),
+            listen=r.convert(str_list, table.get("listen", []), "bus.listen"),
+            multicast_scouting=r.convert(
+                bool, table.get("multicast_scouting", False), "bus.multicast_scouting"
+            ),
+            tls=tls,
+            extra_json5=extra,
+        )
+        router_table = r.table(table.get("router"), "bus.router")
+        for k in router_table:
+            if k not in ROUTER_KEYS:
+                raise r.error(f"bus.router.{k}", f"unknown key (known: {', '.join(ROUTER_KEYS)})")
+        if "listen" in router_table:
+            router_listen = r.convert(str_list, router_table["listen"], "bus.router.listen")
+        else:  # the router listens where the clients connect
+            router_listen = bus.connect if bus.mode == "client" else ()
+        router = None
+        if router_listen:
+            router = BusConfig(
+                mode="router",
+                listen=router_listen,
+                multicast_scouting=bus.multicast_scouting,
+                tls=tls,
+            )
+    except ConfigError as exc:
+        if str(exc).startswith(r.source):
+            raise
+        raise ConfigError(f"{r.source}: {exc}") from None
+    return bus, router
+
+
+def parse_site(data: Mapping[str, Any], source: str = "<site>") -> SiteConfig:
+    """Validate a decoded site file (the dict tomllib gives) into a SiteConfig."""
+    r = _Reader(source)
+    for k in data:
+        if k not in TOP_LEVEL_KEYS:
+            raise r.error(k, f"unknown key (known: {', '.join(TOP_LEVEL_KEYS)})")
+    if "site" not in data:
+        raise r.error("site", "missing [site] table")
+    site = r.section(SiteSection, data["site"], "site")
+    r.ident(site.name, "site.name")
+    anchors = _anchors(r, data.get("anchors"))
+    anchor_ids = {a.id for a in anchors}
+    machines = _machines(r, data.get("machines"), anchor_ids)
+    bus, router = _bus(r, data.get("bus"))
+
+    ingest = r.section(IngestConfig, data.get("ingest"), "ingest")
+    if not 0 < ingest.udp_port <= MAX_PORT:
+        raise r.error("ingest.udp_port", f"expected 1..{MAX_PORT}, got {ingest.udp_port}")
+    if ingest.reference_anchor and ingest.reference_anchor not in anchor_ids:
+        raise r.error(
+            "ingest.reference_anchor", f"no anchor {ingest.reference_anchor!r} in [[anchors]]"
+        )
+    r.positive(ingest, "ingest", "max_skew_ns", "blink_timeout_ms", "health_interval_s")
+    r.positive(ingest, "ingest", "max_open_blinks_per_tag", "seq_window", "seq_restart_gap")
+    r.positive(ingest, "ingest", "tdoa_margin_m", "clock_epoch_unix_ns", allow_zero=True)
+    r.ident(ingest.instance, "ingest.instance")
+
+    locator = r.section(LocatorConfig, data.get("locator"), "locator")
+    r.positive(locator, "locator", "sigma_toa_m", "mckf_sigma", "mckf_max_iter", "mckf_eps")
+    r.positive(locator, "locator", "taylor_max_iter", "taylor_tol_m", "health_interval_s")
+    r.positive(locator, "locator", "accel_sigma_mps2", allow_zero=True)
+
+    pose = r.section(PoseConfig, data.get("pose"), "pose")
+    r.positive(pose, "pose", "max_tag_skew_ms", "stale_ms", "health_interval_s")
+    r.positive(pose, "pose", "fit_rms_degraded_m", "fit_rms_bad_m")
+    if pose.fit_rms_bad_m < pose.fit_rms_degraded_m:
+        raise r.error("pose.fit_rms_bad_m", "must be >= pose.fit_rms_degraded_m")
+
+    if "var_dir" in data:
+        var_dir = Path(r.convert(str, data["var_dir"], "var_dir"))
+    else:
+        var_dir = Path("./var")
+
+    store = r.section(StoreConfig, data.get("store"), "store")
+    r.positive(store, "store", "batch_size", "flush_interval_ms", "health_interval_s")
+    store = dataclasses.replace(
+        store,
+        sqlite_path=store.sqlite_path or str(var_dir / "roadtwin.sqlite3"),
+        spool_dir=store.spool_dir or str(var_dir / "spool"),
+    )
+
+    archive = r.section(ArchiveConfig, data.get("archive"), "archive")
+    r.positive(archive, "archive", "rotate_mb", "rotate_s")
+    archive = dataclasses.replace(archive, dir=archive.dir or str(var_dir / "archive"))
+
+    plc = r.section(PlcConfig, data.get("plc"), "plc")
+    r.positive(plc, "plc", "sample_interval_ms")
+    if plc.endpoint and not plc.endpoint.startswith("opc.tcp://"):
+        raise r.error("plc.endpoint", f"expected opc.tcp://host:port, got {plc.endpoint!r}")
+    machine_ids = [mach.id for mach in machines]
+    if plc.machine and plc.machine not in machine_ids:
+        raise r.error("plc.machine", f"no machine {plc.machine!r} in [[machines]]")
+    if plc.endpoint and not plc.machine:
+        if not machine_ids:
+            raise r.error("plc.machine", "a PLC endpoint needs a machine")
+        plc = dataclasses.replace(plc, machine=machine_ids[0])
+
+    return SiteConfig(
+        site=site,
+        anchors=anchors,
+        machines=machines,
+        bus=bus,
+        router=router,
+        ingest=ingest,
+        locator=locator,
+        pose=pose,
+        store=store,
+        archive=archive,
+        plc=plc,
+        var_dir=var_dir,
+        source=source,
+    )
+
+
+def load_site(path: str | Path | None = None) -> SiteConfig:
+    """Load and validate a site file; None = the embedded default (the paper's lab)."""
+    if path is None:
+        source = DEFAULT_SITE_SOURCE
+        text = resources.files("roadtwin").joinpath(DEFAULT_SITE_RESOURCE).read_text("utf-8")
+    else:
+        source = str(path)
+        try:
+            text = Path(path).read_text(encoding="utf-8")
+        except (OSError, UnicodeDecodeError) as exc:
+            raise ConfigError(f"{source}: cannot read site file: {exc}") from None
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{source}: invalid TOML: {exc}") from None
+    return parse_site(data, source)

@@ -1,0 +1,211 @@
+"""Site file: the embedded default, the deploy example, and clear errors on bad files."""
+
+from __future__ import annotations
+
+import json
+import re
+import tomllib
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+import zenoh
+
+from roadtwin.config import load_site, parse_site
+from roadtwin.errors import ConfigError
+
+REPO = Path(__file__).resolve().parents[1]
+EXAMPLE = REPO / "deploy" / "site.example.toml"
+ROUTER_JSON5 = REPO / "deploy" / "zenoh-router.json5"
+DEFAULT_TOML = REPO / "services" / "roadtwin" / "data" / "site_default.toml"
+
+
+def test_default_site_is_the_paper_lab():
+    site = load_site(None)
+    assert site.name == "paper-lab" and site.source == "<default site>"
+    assert site.anchor_ids == ("A", "B", "C", "D")
+    np.testing.assert_array_equal(
+        site.anchor_positions_m(),
+        [[0.0, 0.0, 2.8], [5.0, 0.0, 0.3], [5.0, 3.0, 2.8], [0.0, 3.0, 0.3]],
+    )
+    rh1 = site.machine("RH1")
+    assert rh1.tag_ids == ("E", "F", "G") and site.tags == ("E", "F", "G")
+    np.testing.assert_array_equal(
+        rh1.body_positions_m(), [[-0.75, 0.75, 0.35], [0.75, 0.75, 0.35], [-0.75, -0.75, 0.35]]
+    )
+    assert site.machine_of_tag("F") is rh1
+    assert site.router is not None and site.router.mode == "router"
+    assert site.router.listen == ("tcp/127.0.0.1:7447",)
+    assert site.bus.mode == "client" and site.bus.connect == ("tcp/127.0.0.1:7447",)
+    assert site.bus.multicast_scouting is False
+    assert (site.ingest.udp_host, site.ingest.udp_port) == ("127.0.0.1", 47600)
+    assert site.var_dir == Path("./var")
+    assert site.store.url == "" and Path(site.store.sqlite_path) == Path("var/roadtwin.sqlite3")
+    assert Path(site.store.spool_dir) == Path("var/spool")
+    assert Path(site.archive.dir) == Path("var/archive")
+    assert site.plc.endpoint == "" and dict(site.plc.nodes) == {}
+
+
+def test_embedded_default_is_the_packaged_file():
+    assert load_site(DEFAULT_TOML) == parse_site(
+        tomllib.loads(DEFAULT_TOML.read_text()), str(DEFAULT_TOML)
+    )
+    assert load_site(DEFAULT_TOML).anchors == load_site(None).anchors
+
+
+def test_example_site_loads():
+    site = load_site(EXAMPLE)
+    assert site.name == "panel-3102-heading"
+    assert len(site.anchors) == 6 and site.tags == ("E", "F", "G")
+    assert site.bus.connect == ("tls/roadtwin-router.mine.local:7447",)
+    assert site.bus.tls is not None and site.bus.tls.enable_mtls
+    assert site.router is not None and site.router.listen == ("tls/0.0.0.0:7447",)
+    assert site.plc.machine == "RH1" and site.plc.nodes["methane_pct"] == "ns=2;s=RH1.Sensors.CH4"
+    assert site.store.url.startswith("mysql://") and site.store.password_file
+    conf = site.bus.to_zenoh()
+    assert json.loads(conf.get_json("connect/timeout_ms")) == -1
+    site.router.to_zenoh()
+
+
+def _uncomment_block(text: str, name: str) -> str:
+    """The JSON5 of a commented-out ``// name: { ... },`` block of the router config."""
+    lines = text.splitlines()
+    start = next(i for i, ln in enumerate(lines) if re.match(rf"^\s*// {name}: \{{$", ln))
+    indent = lines[start].index("//")
+    body = []
+    for ln in lines[start:]:
+        body.append(ln[indent + 3 :] if ln[indent : indent + 3] == "// " else ln[indent + 2 :])
+        if ln.strip() == "// },":
+            break
+    block = "\n".join(body)
+    return block[block.index("{") :].rstrip().rstrip(",")
+
+
+def test_router_config_is_valid_zenoh_config_with_its_commented_sections():
+    conf = zenoh.Config.from_file(str(ROUTER_JSON5))
+    assert json.loads(conf.get_json("mode")) == "router"
+    assert json.loads(conf.get_json("scouting/multicast/enabled")) is False
+    assert json.loads(conf.get_json("listen/endpoints")) == ["tcp/127.0.0.1:7447"]
+    text = ROUTER_JSON5.read_text()
+    for name, key in (("access_control", "access_control"), ("tls", "transport/link/tls")):
+        conf.insert_json5(key, _uncomment_block(text, name))  # zenoh validates the section
+    acl = json.loads(conf.get_json("access_control"))
+    assert acl["enabled"] is True and acl["default_permission"] == "deny"
+    assert {s["id"] for s in acl["subjects"]} >= {"uwb-ingest", "locator", "plc-collector"}
+    assert json.loads(conf.get_json("transport/link/tls"))["enable_mtls"] is True
+
+
+# ---------------------------------------------------------------------------- bad files
+
+
+def base() -> dict[str, Any]:
+    return tomllib.loads(DEFAULT_TOML.read_text())
+
+
+def with_change(path: str, value: Any) -> dict[str, Any]:
+    """The default site with the value at dotted ``path`` replaced (``None`` deletes it)."""
+    data = base()
+    parts = path.split(".")
+    node: Any = data
+    for p in parts[:-1]:
+        node = node[int(p)] if isinstance(node, list) else node.setdefault(p, {})
+    last = parts[-1]
+    if isinstance(node, list):
+        if value is None:
+            del node[int(last)]
+        else:
+            node[int(last)] = value
+    elif value is None:
+        del node[last]
+    else:
+        node[last] = value
+    return data
+
+
+BAD = [
+    ("site.name", None, "site.name: missing"),
+    ("site.name", "lab/1", "site.name: 'lab/1' is not a valid id"),
+    ("site.colour", "red", "site.colour: unknown key"),
+    ("speed", 3, "speed: unknown key"),
+    ("anchors.3", None, "anchors: 3 anchors; a 3-D fix needs 4"),
+    ("anchors.1.id", "A", r"anchors\[1\].id: duplicate anchor id 'A'"),
+    ("anchors.2.position_m", [5.0, 3.0], r"anchors\[2\].position_m: expected 3 numbers"),
+    ("anchors.2.position_m", [5.0, "3", 2.8], r"anchors\[2\].position_m\[1\]: expected a number"),
+    ("anchors.2.position_m", [5.0, 0.0, 0.3], r"anchors\[2\].position_m: same position"),
+    ("anchors.0.height", 1.0, r"anchors\[0\].height: unknown key"),
+    ("machines.0.tags.F", ["x", 0.75, 0.35], r"machines\[0\].tags.F\[0\]: expected a number"),
+    ("machines.0.tags.F", [0.75, 0.75], r"machines\[0\].tags.F: expected 3 numbers"),
+    ("machines.0.tags.G", None, r"machines\[0\].tags: 2 tags"),
+    ("machines.0.tags.G", [0.0, 0.75, 0.35], r"machines\[0\].tags: tags are collinear"),
+    ("machines.0.tags.A", [0.0, 0.0, 0.0], r"machines\[0\].tags.A: tag id 'A' is also an anchor"),
+    ("machines.0.id", None, r"machines\[0\].id: missing"),
+    ("machines.0.wheels", 4, r"machines\[0\].wheels: unknown key"),
+    ("ingest.udp_port", 70000, "ingest.udp_port: expected 1..65535"),
+    ("ingest.udp_port", "47600", "ingest.udp_port: expected an integer"),
+    ("ingest.blink_timeout_ms", 0, "ingest.blink_timeout_ms: must be > 0"),
+    ("ingest.reference_anchor", "Z", "ingest.reference_anchor: no anchor 'Z'"),
+    ("ingest.udp_prot", 1, "ingest.udp_prot: unknown key"),
+    ("locator.solver", "newton", "locator.solver: expected one of chan, taylor, chan-taylor"),
+    ("locator.sigma_toa_m", -0.1, "locator.sigma_toa_m: must be > 0"),
+    ("locator.sigma_toa_m", True, "locator.sigma_toa_m: expected a number"),
+    ("pose.fit_rms_bad_m", 0.01, "pose.fit_rms_bad_m: must be >= pose.fit_rms_degraded_m"),
+    ("store.batch_size", 0, "store.batch_size: must be > 0"),
+    ("archive.rotate_mb", -1, "archive.rotate_mb: must be > 0"),
+    ("plc.endpoint", "http://plc:80", "plc.endpoint: expected opc.tcp://"),
+    ("plc.machine", "RH9", "plc.machine: no machine 'RH9'"),
+    ("plc.nodes", {"x": 1}, "plc.nodes.x: expected a string"),
+    ("bus.mode", "broker", "bus.mode: expected one of router, peer, client"),
+    ("bus.connect", ["127.0.0.1:7447"], "bus.connect: endpoint '127.0.0.1:7447'"),
+    ("bus.connect", "tcp/127.0.0.1:7447", "bus.connect: expected a list"),
+    ("bus.router.listen", ["tls/0.0.0.0:7447"], "bus.tls: listening on tls/0.0.0.0:7447"),
+    ("bus.router.port", 7447, "bus.router.port: unknown key"),
+    ("bus.tls", {"root_ca": "x"}, "bus.tls.root_ca: unknown key"),
+    ("bus.multicast", True, "bus.multicast: unknown key"),
+    ("var_dir", 3, "var_dir: expected a string"),
+]
+
+
+@pytest.mark.parametrize("path, value, message", BAD, ids=[f"{p}={v!r}" for p, v, _ in BAD])
+def test_bad_site_is_a_config_error_naming_the_key(path, value, message):
+    with pytest.raises(ConfigError, match=message) as info:
+        parse_site(with_change(path, value), "bad.toml")
+    assert str(info.value).startswith("bad.toml: ")
+
+
+def test_duplicate_machines_and_shared_tags_are_refused():
+    data = base()
+    data["machines"].append({"id": "RH1", "tags": {"H": [0, 0, 0], "I": [1, 0, 0]}})
+    with pytest.raises(ConfigError, match=r"machines\[1\].id: duplicate machine id 'RH1'"):
+        parse_site(data, "bad.toml")
+    data["machines"][1] = {"id": "RH2", "tags": {"E": [0, 0, 0], "H": [1, 0, 0], "I": [0, 1, 0]}}
+    with pytest.raises(ConfigError, match=r"machines\[1\].tags.E: tag 'E' is already on .*RH1"):
+        parse_site(data, "bad.toml")
+
+
+def test_missing_sections_and_files(tmp_path):
+    with pytest.raises(ConfigError, match="site: missing"):
+        parse_site({"anchors": base()["anchors"]}, "bad.toml")
+    with pytest.raises(ConfigError, match="anchors: missing"):
+        parse_site({"site": {"name": "x"}}, "bad.toml")
+    with pytest.raises(ConfigError, match="cannot read site file"):
+        load_site(tmp_path / "nope.toml")
+    broken = tmp_path / "broken.toml"
+    broken.write_text("[site\nname = 'x'\n")
+    with pytest.raises(ConfigError, match=r"broken.toml: invalid TOML"):
+        load_site(broken)
+
+
+def test_minimal_site_gets_the_documented_defaults(tmp_path):
+    path = tmp_path / "min.toml"
+    anchors = "".join(
+        f'[[anchors]]\nid = "{a}"\nposition_m = {p}\n\n'
+        for a, p in (("a", [0, 0, 3]), ("b", [9, 0, 1]), ("c", [9, 4, 3]), ("d", [0, 4, 1]))
+    )
+    path.write_text('[site]\nname = "min"\n[bus]\nconnect = ["tcp/10.0.0.2:7447"]\n' + anchors)
+    site = load_site(path)
+    assert site.machines == () and site.tags == ()
+    assert site.anchors[1].position_m == (9.0, 0.0, 1.0)  # integers read as floats
+    assert site.locator.solver == "chan-taylor" and site.locator.filter == "mckf"
+    assert site.pose.method == "rigid" and site.ingest.udp_port == 47600
+    assert site.router is not None and site.router.listen == ("tcp/10.0.0.2:7447",)
