@@ -249,3 +249,27 @@ def test_timeouts_across_tags_close_in_arrival_order() -> None:
     (f,) = asm.push_reports(_reports("F", 5, (1, 1, 1), 0, anchors=("A1", "A4")), 61 * MS)
     assert (f.tag, f.seq, f.anchor_a) == ("F", 5, "A1")
     assert asm.next_deadline_ns() is None and asm.poll(10**12) == []
+
+
+def test_configured_reference_anchor_and_skew_cap() -> None:
+    asm = BlinkAssembler(_cfg(reference_anchor="A3"))
+    pos = (1.0, 2.0, 1.0)
+    (f,) = asm.push_reports(_reports("E", 1, pos, 0), 0)
+    assert f.anchor_a == "A3" and f.anchor_b == ["A1", "A2", "A4"]
+    for b, d in zip(f.anchor_b, f.tdoa_m, strict=True):
+        assert abs(d - _true_tdoa(pos, "A3", b)) <= TDOA_TOL_M
+    # Not heard by A3: back to the default rule.
+    assert asm.push_reports(_reports("E", 2, pos, 0, anchors=("A1", "A2", "A4")), 0) == []
+    (g,) = asm.poll(10**12)
+    assert g.anchor_a == "A1" and g.anchor_b == ["A2", "A4"]
+    with pytest.raises(ConfigError):
+        _cfg(reference_anchor="nope")
+    # A 2 ns skew cap (0.6 m) rejects a 1 m range difference the 6.4 m anchor spread allows.
+    capped = BlinkAssembler(_cfg(max_skew_ns=2))
+    r0 = AnchorReport("E", 1, "A1", 10**9)
+    r1 = AnchorReport("E", 1, "A3", 10**9 + round(1.0 / SPEED_OF_LIGHT_MPS * 1e12))
+    capped.push_reports([r0, r1], 0)
+    assert capped.poll(10**9) == [] and capped.counters["nonphysical_tdoa"] == 1
+    loose = BlinkAssembler(_cfg())
+    loose.push_reports([r0, r1], 0)
+    assert len(loose.poll(10**9)) == 1

@@ -162,6 +162,17 @@ def test_partial_blink_is_published_after_timeout_and_flush_on_stop() -> None:
     assert server.counters["blinks_timed_out"] == 1
 
 
+def test_settings_from_loaded_site_file() -> None:
+    from roadtwin.config import load_site
+
+    site = load_site(None)
+    s = settings_from_site(site)
+    assert s.assembler.site == site.name and s.assembler.anchors == site.anchor_ids
+    assert s.assembler.tags == frozenset(site.tags)
+    assert s.udp_port == site.ingest.udp_port and s.udp_host == site.ingest.udp_host
+    np.testing.assert_array_equal(s.assembler.anchor_positions_m, site.anchor_positions_m())
+
+
 def test_settings_from_site_mapping() -> None:
     site = {
         "site": {"name": "lab"},

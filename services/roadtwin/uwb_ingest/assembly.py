@@ -11,7 +11,8 @@ which equals dist(tag, b_i) - dist(tag, ref) because the emission instant is com
 anchors and cancels. Times are integer picoseconds, so the difference is exact before scaling.
 
 Decisions (see schemas/uwb-udp-wire.md):
-- Reference anchor: the first anchor *in configured order* that heard the blink and did not
+- Reference anchor: ``reference_anchor`` when set and it heard the blink (and passed the
+  gate); otherwise the first anchor *in configured order* that heard the blink and did not
   flag it NLOS; if every one flagged NLOS, the first that heard it. Configured order (not best
   RSSI) keeps the reference stable from blink to blink, which the locator's filter prefers,
   and the NLOS hint keeps an obstructed anchor from biasing every range difference.
@@ -20,8 +21,8 @@ Decisions (see schemas/uwb-udp-wire.md):
   emission instant only by the time of flight (tens of ns).
 - Blinks heard by 2 or 3 anchors are emitted (a tightly coupled filter can use them); a blink
   that cannot form a single TDOA (fewer than 2 anchors) is counted ``too_few_anchors``.
-- Physical gate: |c (t_i - t_j)| <= |a_i - a_j| + tdoa_margin_m must hold for every pair (a
-  range difference cannot exceed the anchor separation). Offending reports are removed one at a
+- Physical gate: |c (t_i - t_j)| <= min(|a_i - a_j| + tdoa_margin_m, c max_skew_ns) must hold
+  for every pair (a range difference cannot exceed the anchor separation). Offending reports are removed one at a
   time, the one violating most pairs first (ties: the one farthest from the median time), each
   counted ``nonphysical_tdoa``.
 - Sequence numbers are u32 and wrap; ordering uses serial-number arithmetic (RFC 1982): seq s
@@ -71,6 +72,9 @@ DEFAULT_MAX_OPEN_BLINKS = 8
 DEFAULT_SEQ_WINDOW = 256
 #: Further behind than this, the tag must have restarted its counter (~1.8 h at 10 Hz).
 DEFAULT_SEQ_RESTART_GAP = 65_536
+#: Largest plausible spread of one blink's receive times (1 us = 300 m of light travel): caps
+#: the physical gate on sites whose anchors are far apart.
+DEFAULT_MAX_SKEW_NS = 1_000
 
 #: Every counter the assembler keeps, so a Health heartbeat always lists all of them.
 COUNTER_NAMES = (
@@ -112,6 +116,8 @@ class AssemblerConfig:
     max_open_blinks_per_tag: int = DEFAULT_MAX_OPEN_BLINKS
     seq_window: int = DEFAULT_SEQ_WINDOW
     seq_restart_gap: int = DEFAULT_SEQ_RESTART_GAP
+    max_skew_ns: int = DEFAULT_MAX_SKEW_NS
+    reference_anchor: str = ""  # "" = first configured anchor that heard it (see module doc)
     source: str = "uwb-ingest"
 
     def __post_init__(self) -> None:
@@ -129,6 +135,10 @@ class AssemblerConfig:
             raise ConfigError("ingest: max_open_blinks_per_tag must be >= 1")
         if not 0 < self.seq_window < self.seq_restart_gap < SEQ_HALF:
             raise ConfigError("ingest: need 0 < seq_window < seq_restart_gap < 2**31")
+        if not self.max_skew_ns > 0:
+            raise ConfigError("ingest: max_skew_ns must be > 0")
+        if self.reference_anchor and self.reference_anchor not in self.anchors:
+            raise ConfigError(f"ingest: reference_anchor {self.reference_anchor!r} is no anchor")
 
 
 @dataclass
@@ -192,6 +202,9 @@ class BlinkAssembler:
         pos = np.asarray(config.anchor_positions_m, dtype=float)
         # |a_i - a_j| for every anchor pair, (M, M).
         self._separation_m = np.linalg.norm(pos[:, None, :] - pos[None, :, :], axis=-1)
+        # Gate bound per pair: min(|a_i - a_j| + margin, c * max_skew) (margin folded in here).
+        skew_m = SPEED_OF_LIGHT_MPS * config.max_skew_ns * 1e-9
+        self._gate_m = np.minimum(self._separation_m + config.tdoa_margin_m, skew_m)
         self._timeout_ns = round(config.blink_timeout_ms * 1e6)
         self._closed_memory = 2 * config.seq_window
         self._tags: dict[str, _TagState] = {t: _TagState() for t in config.tags}
@@ -327,13 +340,15 @@ class BlinkAssembler:
         heard = sorted(blink.reports.values(), key=lambda r: self._index[r.anchor])
         idx = np.array([self._index[r.anchor] for r in heard])
         rx_ps = [r.rx_ps for r in heard]
-        keep = physical_inliers(rx_ps, self._separation_m[np.ix_(idx, idx)], cfg.tdoa_margin_m)
+        keep = physical_inliers(rx_ps, self._gate_m[np.ix_(idx, idx)], 0.0)
         self._count("nonphysical_tdoa", int((~keep).sum()))
         used = [r for r, k in zip(heard, keep, strict=True) if k]
         if len(used) < 2:
             self._count("too_few_anchors")
             return None
-        ref = next((r for r in used if r.nlos_hint is not True), used[0])
+        ref = next((r for r in used if r.anchor == cfg.reference_anchor), None)
+        if ref is None:
+            ref = next((r for r in used if r.nlos_hint is not True), used[0])
         others = [r for r in used if r is not ref]
         try:
             frame = TdoaFrame(

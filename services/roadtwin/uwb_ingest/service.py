@@ -34,6 +34,7 @@ from roadtwin.uwb_ingest.assembly import (
     DATAGRAM_COUNTER_PREFIX,
     DEFAULT_BLINK_TIMEOUT_MS,
     DEFAULT_MAX_OPEN_BLINKS,
+    DEFAULT_MAX_SKEW_NS,
     DEFAULT_SEQ_RESTART_GAP,
     DEFAULT_SEQ_WINDOW,
     DEFAULT_TDOA_MARGIN_M,
@@ -46,7 +47,7 @@ _log = logging.getLogger(__name__)
 
 SERVICE_NAME = "uwb-ingest"
 #: Default UDP port of the anchors' reports (unassigned by IANA, above the registered range).
-DEFAULT_UDP_PORT = 49_750
+DEFAULT_UDP_PORT = 47_600
 #: Heartbeat period: often enough for a dashboard, rare enough to cost nothing.
 DEFAULT_HEALTH_INTERVAL_S = 5.0
 #: Kernel receive buffer asked for: ~2 s of a 1000-anchor-report/s site at 1400 B, so a burst
@@ -256,7 +257,8 @@ def _get(obj: Any, name: str, default: Any = None) -> Any:
 def settings_from_site(site_config: Any) -> IngestSettings:
     """IngestSettings from the loaded site file ([site] name, [[anchors]], [[machines]] tags,
     [ingest] udp_host, udp_port, blink_timeout_ms, clock_epoch_unix_ns, tdoa_margin_m,
-    max_open_blinks_per_tag, seq_window, seq_restart_gap, health_interval_s, instance)."""
+    max_open_blinks_per_tag, seq_window, seq_restart_gap, max_skew_ns, reference_anchor,
+    health_interval_s, instance). Accepts roadtwin.config.SiteConfig or the same as dicts."""
     site = _get(site_config, "site")
     name = _get(site, "name", site if isinstance(site, str) else None)
     if not isinstance(name, str):
@@ -282,6 +284,8 @@ def settings_from_site(site_config: Any) -> IngestSettings:
         max_open_blinks_per_tag=int(_get(ing, "max_open_blinks_per_tag", DEFAULT_MAX_OPEN_BLINKS)),
         seq_window=int(_get(ing, "seq_window", DEFAULT_SEQ_WINDOW)),
         seq_restart_gap=int(_get(ing, "seq_restart_gap", DEFAULT_SEQ_RESTART_GAP)),
+        max_skew_ns=int(_get(ing, "max_skew_ns", DEFAULT_MAX_SKEW_NS)),
+        reference_anchor=str(_get(ing, "reference_anchor", "") or ""),
     )
     return IngestSettings(
         assembler=asm,
