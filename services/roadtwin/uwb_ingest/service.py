@@ -369,3 +369,12 @@ def _serve(
             bound(addr)
         server.run(stop)
         _log.info("uwb-ingest: stopped; counters %s", server.counters)
+
+
+if __name__ == "__main__":  # python -m roadtwin.uwb_ingest.service [SITE.toml]
+    import sys
+
+    from roadtwin.config import load_site
+
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
+    sys.exit(main(load_site(sys.argv[1] if len(sys.argv) > 1 else None)))
