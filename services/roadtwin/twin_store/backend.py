@@ -339,6 +339,14 @@ class MySQLBackend(Backend):
         Returns the partitions created. The first partition created also holds everything older
         (its lower bound is the previous partition, or nothing).
         """
+        import pymysql
+
+        try:
+            return self._ensure_day_partitions(now_ns, days_ahead)
+        except pymysql.err.Error as exc:
+            raise BackendError(f"MySQL partition maintenance: {exc}") from exc
+
+    def _ensure_day_partitions(self, now_ns: int, days_ahead: int) -> list[str]:
         created: list[str] = []
         today = day_start_ns(now_ns)
         wanted = [today + (k + 1) * NS_PER_DAY for k in range(days_ahead + 1)]
@@ -360,6 +368,14 @@ class MySQLBackend(Backend):
 
     def drop_partitions_before(self, cutoff_ns: int) -> list[str]:
         """Retention: drop day partitions whose rows are all older than ``cutoff_ns``."""
+        import pymysql
+
+        try:
+            return self._drop_partitions_before(cutoff_ns)
+        except pymysql.err.Error as exc:
+            raise BackendError(f"MySQL retention: {exc}") from exc
+
+    def _drop_partitions_before(self, cutoff_ns: int) -> list[str]:
         dropped: list[str] = []
         for table in TIME_SERIES_TABLES:
             old = [n for n, d in self.partitions(table) if d.isdigit() and int(d) <= cutoff_ns]
