@@ -27,16 +27,17 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     from roadtwin.sim.files import simulate_to_dir
 
     written = simulate_to_dir(
-        out_dir=Path(args.out),
-        scenario=args.scenario,
+        Path(args.out),
+        args.scenario.replace("-", "_"),
         duration_s=args.duration,
         seed=args.seed,
         mode=args.mode,
         los=args.los,
+        motion=args.motion.replace("-", "_"),
         n_tags=args.tags,
         sigma_toa_m=args.sigma_toa,
     )
-    for p in written:
+    for p in written.values():
         print(p)
     return EXIT_OK
 
@@ -74,7 +75,14 @@ def _cmd_pose(args: argparse.Namespace) -> int:
 def _cmd_evaluate(args: argparse.Namespace) -> int:
     from roadtwin.evaluate import run_report
 
-    print(run_report(scenario=args.scenario, duration_s=args.duration, seed=args.seed))
+    print(
+        run_report(
+            scenario=args.scenario,
+            duration_s=args.duration,
+            seed=args.seed,
+            sigma_toa_m=args.sigma_toa,
+        )
+    )
     return EXIT_OK
 
 
@@ -109,10 +117,22 @@ def build_parser() -> argparse.ArgumentParser:
         "tdoa.csv (t,tag,anchor_a,anchor_b,tdoa_m), truth_fixes.csv and truth_pose.csv.",
     )
     s.add_argument(
-        "--scenario", default="paper-lab", help="paper-lab | roadway (default paper-lab)"
+        "--scenario",
+        choices=("paper-lab", "roadway", "many-tags"),
+        default="paper-lab",
+        help="paper-lab: the paper's 5x3x3 m lab, 4 anchors; roadway: 80 m roadway, 21 anchors; "
+        "many-tags: --tags machines for load tests",
+    )
+    s.add_argument(
+        "--motion",
+        choices=("stop-and-go", "continuous"),
+        default="stop-and-go",
+        help="paper-lab trajectory (default stop-and-go, like the paper's experiment)",
     )
     s.add_argument("--out", required=True, help="output folder (created)")
-    s.add_argument("--duration", type=float, default=60.0, help="seconds of data (default 60)")
+    s.add_argument(
+        "--duration", type=float, default=None, help="seconds of data (default: the scenario's)"
+    )
     s.add_argument("--seed", type=int, default=1, help="random seed (default 1)")
     s.add_argument(
         "--mode",
@@ -124,7 +144,7 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--los", dest="los", action="store_true", help="line of sight only")
     g.add_argument("--nlos", dest="los", action="store_false", help="with NLOS channel (default)")
     s.set_defaults(los=False)
-    s.add_argument("--tags", type=int, default=None, help="extra tags for load tests")
+    s.add_argument("--tags", type=int, default=100, help="machines of many-tags (default 100)")
     s.add_argument("--sigma-toa", type=float, default=None, help="TOA noise std, metres")
     s.set_defaults(func=_cmd_simulate)
 
@@ -188,9 +208,10 @@ def build_parser() -> argparse.ArgumentParser:
         "evaluate",
         help="accuracy report: solvers x filters, LOS and NLOS, against the CRLB",
     )
-    s.add_argument("--scenario", default="paper-lab")
-    s.add_argument("--duration", type=float, default=60.0)
+    s.add_argument("--scenario", choices=("paper-lab", "roadway"), default="paper-lab")
+    s.add_argument("--duration", type=float, default=None, help="seconds (default: scenario's)")
     s.add_argument("--seed", type=int, default=7)
+    s.add_argument("--sigma-toa", type=float, default=0.05, help="TOA noise std, m (default 0.05)")
     s.set_defaults(func=_cmd_evaluate)
 
     s = sub.add_parser("service", help="run one service: router, uwb-ingest, locator, ...")

@@ -1,0 +1,182 @@
+"""Accuracy report: the paper's Table 2 experiment in simulation (`roadtwin evaluate`).
+
+For every solver (chan / taylor / chan-taylor) x filter (none / kf / mckf), in line of sight and
+with the NLOS channel, it simulates the site, locates every tag, fits the machine pose and prints
+per-axis tag position errors, machine position and angle errors, and the snapshot RMSE against
+the Cramér-Rao lower bound of the geometry at the true positions.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from roadtwin.formats import AnchorSet, FixTable, TdoaTable
+from roadtwin.geometry.crlb import crlb_covariance
+from roadtwin.locator.batch import FILTERS, SOLVERS, Fixes, LocateOptions, locate_table
+from roadtwin.pose_fusion.batch import poses_from_fixes
+from roadtwin.sim.channel import ChannelConfig
+from roadtwin.sim.files import build_scenario
+from roadtwin.sim.generate import Simulation, TdoaRows, simulate, sync_frames
+
+FloatArray = NDArray[np.float64]
+
+#: Filters need a moment to converge from their first fix; errors are scored after this (s).
+SETTLE_S = 2.0
+
+
+@dataclass(frozen=True)
+class Score:
+    """Errors of one run. Position errors in metres, angles in degrees."""
+
+    solver: str
+    filter: str
+    channel: str
+    tag_rmse_xyz_m: FloatArray  # (3,)
+    tag_rmse_m: float
+    crlb_rmse_m: float
+    machine_max_abs_xyz_m: FloatArray  # (3,)
+    machine_rmse_m: float
+    angle_max_abs_deg: FloatArray  # (3,) heading, pitch, roll
+    angle_rmse_deg: FloatArray  # (3,)
+    n_fixes: int
+
+
+def anchor_set(sim: Simulation) -> AnchorSet:
+    sc = sim.scenario
+    return AnchorSet(frame=sc.frame, ids=sc.anchor_ids, positions_m=sc.anchor_positions)
+
+
+def tdoa_table(rows: TdoaRows) -> TdoaTable:
+    return TdoaTable(
+        t_s=rows.t_s,
+        tag=np.asarray(rows.tag_ids)[rows.tag],
+        anchor_a=rows.anchor_a.astype(np.int64),
+        anchor_b=rows.anchor_b.astype(np.int64),
+        tdoa_m=rows.tdoa_m,
+    )
+
+
+def tag_truth(sim: Simulation) -> dict[tuple[str, float], FloatArray]:
+    rec = sim.records
+    names = np.asarray(rec.tag_ids)[rec.tag]
+    return {(n, t): p for n, t, p in zip(names, rec.t_s, sim.truth.tag_pos_m, strict=True)}
+
+
+def crlb_of_truth(sim: Simulation, sigma_toa_m: float) -> float:
+    """sqrt(mean trace CRLB) over the blinks heard by >= 4 anchors (reference = first heard)."""
+    rec = sim.records
+    pos = sim.scenario.anchor_positions
+    total, count = 0.0, 0
+    for m in np.unique(rec.heard.sum(axis=1)):
+        if m < 4:
+            continue
+        sel = np.flatnonzero(rec.heard.sum(axis=1) == m)
+        order = np.argsort(~rec.heard[sel], axis=1, kind="stable")[:, :m]  # heard anchors first
+        anchors = pos[order]
+        cov = crlb_covariance(sim.truth.tag_pos_m[sel], anchors, sigma_toa_m)
+        tr = np.trace(cov, axis1=-2, axis2=-1)
+        total += float(np.sum(tr[np.isfinite(tr)]))
+        count += int(np.count_nonzero(np.isfinite(tr)))
+    return float(np.sqrt(total / max(count, 1)))
+
+
+def score_run(
+    sim: Simulation, fixes: Fixes, solver: str, filt: str, channel: str, crlb_m: float
+) -> Score:
+    truth = tag_truth(sim)
+    keep = fixes.t_s >= SETTLE_S
+    err = np.array(
+        [fixes.pos_m[k] - truth[(fixes.tag[k], fixes.t_s[k])] for k in np.flatnonzero(keep)]
+    ).reshape(-1, 3)
+    tag_rmse_xyz = np.sqrt(np.mean(err**2, axis=0))
+    machine = sim.scenario.machines[0]
+    body = {k: np.asarray(v, dtype=float) for k, v in machine.tags.items()}
+    table = poses_from_fixes(
+        FixTable(fixes.t_s, fixes.tag, fixes.pos_m, {}), body, method="rigid", max_gap_s=0.5
+    )
+    t_true = sim.truth.pose_t_s[machine.id]
+    idx = np.searchsorted(t_true, table.t_s)
+    idx = np.clip(idx, 0, t_true.size - 1)
+    ok = (np.abs(t_true[idx] - table.t_s) < 1e-9) & (table.t_s >= SETTLE_S)
+    dpos = table.fit.t[ok] - sim.truth.pose_pos_m[machine.id][idx[ok]]
+    ang = np.stack([table.fit.heading_deg, table.fit.pitch_deg, table.fit.roll_deg], axis=1)
+    dang = ang[ok] - sim.truth.pose_angles_deg[machine.id][idx[ok]]
+    dang = (dang + 180.0) % 360.0 - 180.0
+    return Score(
+        solver=solver,
+        filter=filt,
+        channel=channel,
+        tag_rmse_xyz_m=tag_rmse_xyz,
+        tag_rmse_m=float(np.sqrt(np.sum(tag_rmse_xyz**2))),
+        crlb_rmse_m=crlb_m,
+        machine_max_abs_xyz_m=np.max(np.abs(dpos), axis=0),
+        machine_rmse_m=float(np.sqrt(np.mean(np.sum(dpos**2, axis=1)))),
+        angle_max_abs_deg=np.max(np.abs(dang), axis=0),
+        angle_rmse_deg=np.sqrt(np.mean(dang**2, axis=0)),
+        n_fixes=int(keep.sum()),
+    )
+
+
+def run_matrix(
+    scenario: str = "paper-lab", duration_s: float | None = None, seed: int = 7,
+    sigma_toa_m: float = 0.05, solvers: tuple[str, ...] = SOLVERS,
+    filters: tuple[str, ...] = FILTERS,
+) -> list[Score]:  # fmt: skip
+    sc = build_scenario(scenario.replace("-", "_"))
+    scores = []
+    for channel, cfg in (
+        ("LOS", ChannelConfig.los(sigma_toa_m)),
+        ("NLOS", ChannelConfig(sigma_toa_m=sigma_toa_m)),
+    ):
+        sim = simulate(sc, duration_s, seed, cfg)
+        rows = sync_frames(sim.records)
+        table = tdoa_table(rows)
+        anchors = anchor_set(sim)
+        crlb_m = crlb_of_truth(sim, sigma_toa_m)
+        for solver in solvers:
+            for filt in filters:
+                opts = LocateOptions(solver=solver, filter=filt, sigma_toa_m=sigma_toa_m)
+                fixes = locate_table(table, anchors, opts)
+                scores.append(score_run(sim, fixes, solver, filt, channel, crlb_m))
+    return scores
+
+
+def format_table(scores: list[Score]) -> str:
+    head = (
+        f"{'channel':7} {'solver':11} {'filter':6} | {'tag RMSE x/y/z (cm)':>20} {'RMSE':>6} "
+        f"{'CRLB':>6} {'ratio':>5} | {'machine max |err| x/y/z (cm)':>28} | "
+        f"{'angle max |err| h/p/r (deg)':>27} {'angle RMSE h/p/r':>17}"
+    )
+    lines = [head, "-" * len(head)]
+    for s in scores:
+        lines.append(
+            f"{s.channel:7} {s.solver:11} {s.filter:6} | "
+            f"{'/'.join(f'{100 * v:5.2f}' for v in s.tag_rmse_xyz_m):>20} "
+            f"{100 * s.tag_rmse_m:6.2f} {100 * s.crlb_rmse_m:6.2f} "
+            f"{s.tag_rmse_m / s.crlb_rmse_m:5.2f} | "
+            f"{'/'.join(f'{100 * v:6.2f}' for v in s.machine_max_abs_xyz_m):>28} | "
+            f"{'/'.join(f'{v:5.2f}' for v in s.angle_max_abs_deg):>27} "
+            f"{'/'.join(f'{v:4.2f}' for v in s.angle_rmse_deg):>17}"
+        )
+    return "\n".join(lines)
+
+
+def run_report(scenario: str = "paper-lab", duration_s: float | None = None, seed: int = 7,
+               sigma_toa_m: float = 0.05) -> str:  # fmt: skip
+    scores = run_matrix(scenario, duration_s, seed, sigma_toa_m)
+    ratio = {}
+    for ch in ("NLOS",):
+        kf = next(s for s in scores if s.channel == ch and s.solver == "chan-taylor"
+                  and s.filter == "kf")  # fmt: skip
+        mc = next(s for s in scores if s.channel == ch and s.solver == "chan-taylor"
+                  and s.filter == "mckf")  # fmt: skip
+        ratio[ch] = mc.tag_rmse_m / kf.tag_rmse_m
+    return (
+        f"scenario {scenario}, seed {seed}, TOA sigma {100 * sigma_toa_m:.1f} cm; errors after "
+        f"{SETTLE_S:.0f} s; CRLB = sqrt(mean trace) of the snapshot bound at the true positions\n"
+        + format_table(scores)
+        + f"\nNLOS, C-T: MCKF / KF tag RMSE = {ratio['NLOS']:.2f}"
+    )

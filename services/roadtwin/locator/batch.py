@@ -1,0 +1,475 @@
+"""Offline `roadtwin locate`: TDOA rows -> tag fixes.
+
+Synchronous input (the rows of one blink share t and the reference anchor_a) is solved per blink
+with the chosen snapshot solver, vectorised over every blink of every tag, then filtered per tag
+(KF / MCKF, loosely coupled as in the paper). Blinks heard by fewer than 4 anchors cannot give a
+snapshot fix; the filter still uses them tightly. Asynchronous input (single pairs at their own
+instants) is tracked by the tightly coupled filter; with --filter none it is solved in short
+windows by weighted Gauss-Newton over the window's pairs.
+"""
+
+from __future__ import annotations
+
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from numpy.typing import NDArray
+
+from roadtwin.errors import InputError
+from roadtwin.formats import AnchorSet, TdoaTable, read_anchors, read_tdoa_csv, write_csv
+from roadtwin.geometry.chan import chan
+from roadtwin.geometry.crlb import crlb_covariance
+from roadtwin.geometry.gating import physically_plausible
+from roadtwin.geometry.mckf import DEFAULT_SIGMA
+from roadtwin.geometry.taylor import chan_taylor, taylor, taylor_pairs
+from roadtwin.geometry.tdoa import frame_covariance
+from roadtwin.geometry.tight import DEFAULT_ACCEL_PSD
+from roadtwin.locator.tracking import DEFAULT_SIGMA_TOA_M, TrackBank, TrackOptions
+from roadtwin.progress import Progress
+
+FloatArray = NDArray[np.float64]
+IntArray = NDArray[np.int_]
+
+SOLVERS = ("chan", "taylor", "chan-taylor")
+FILTERS = ("none", "kf", "mckf")
+MODES = ("auto", "sync", "async")
+
+#: Auto mode calls the input synchronous when at least this share of rows sits in blinks of
+#: >= 3 TDOAs sharing one reference anchor (real sync logs lose a few anchors per blink).
+SYNC_ROW_SHARE = 0.5
+#: Asynchronous initialisation / windowed solving: a window collects pairs until they touch at
+#: least this many anchors and hold at least this many pairs (3-D needs 3 independent TDOAs).
+WINDOW_MIN_ANCHORS = 4
+WINDOW_MIN_PAIRS = 4
+#: ... or until it is this long (s); a tag moving 1 m/s moves 10 cm in a 0.1 s window.
+WINDOW_MAX_S = 0.1
+#: A window whose weighted GN did not converge, or whose RMS residual is this many TOA sigmas,
+#: does not start a track.
+WINDOW_MAX_RMS_SIGMAS = 6.0
+
+FIX_COLUMNS_OUT = ("t", "tag", "x", "y", "z", "std_x_m", "std_y_m", "std_z_m", "n_anchors")
+
+
+@dataclass(frozen=True)
+class LocateOptions:
+    solver: str = "chan-taylor"
+    filter: str = "mckf"
+    sigma_toa_m: float | None = None
+    mckf_sigma: float | None = None
+    accel_psd: float | None = None
+    mode: str = "auto"
+
+    def track_options(self) -> TrackOptions:
+        return TrackOptions(
+            filter=self.filter,
+            sigma_toa_m=self.sigma_toa(),
+            mckf_sigma=self.mckf_sigma if self.mckf_sigma is not None else DEFAULT_SIGMA,
+            accel_psd=self.accel_psd if self.accel_psd is not None else DEFAULT_ACCEL_PSD,
+        )
+
+    def sigma_toa(self) -> float:
+        return self.sigma_toa_m if self.sigma_toa_m is not None else DEFAULT_SIGMA_TOA_M
+
+    def validate(self) -> None:
+        for name, value, allowed in (
+            ("--solver", self.solver, SOLVERS),
+            ("--filter", self.filter, FILTERS),
+            ("--mode", self.mode, MODES),
+        ):
+            if value not in allowed:
+                raise InputError(name, f"unknown value {value!r}; use one of {', '.join(allowed)}")
+        for name, value in (
+            ("--sigma-toa", self.sigma_toa_m),
+            ("--mckf-sigma", self.mckf_sigma),
+            ("--accel-psd", self.accel_psd),
+        ):
+            if value is not None and not (np.isfinite(value) and value > 0):
+                raise InputError(name, f"must be a positive number, got {value}")
+
+
+@dataclass
+class Fixes:
+    """Located fixes as columns (sorted by tag, then time)."""
+
+    t_s: FloatArray
+    tag: NDArray[np.str_]
+    pos_m: FloatArray
+    cov_m2: FloatArray
+    n_anchors: IntArray
+    counters: dict[str, int] = field(default_factory=dict)
+    mode: str = "sync"
+
+    def __len__(self) -> int:
+        return int(self.t_s.shape[0])
+
+
+@dataclass(frozen=True)
+class Frames:
+    """Blinks as padded arrays: anchors (E, M, 3) ref first, d (E, M-1), valid (E, M-1)."""
+
+    tag: IntArray
+    t_s: FloatArray
+    anchors: FloatArray
+    d: FloatArray
+    valid: NDArray[np.bool_]
+    n_tdoa: IntArray
+
+
+def _drop_implausible(table: TdoaTable, anchors: AnchorSet) -> tuple[TdoaTable, int]:
+    """Physical gate before anything else: |d_ab| <= |a - b| + margin (triangle inequality)."""
+    pos = anchors.positions_m
+    ok = physically_plausible(pos[table.anchor_a], pos[table.anchor_b], table.tdoa_m)
+    if np.all(ok):
+        return table, 0
+    return (
+        TdoaTable(
+            t_s=table.t_s[ok],
+            tag=table.tag[ok],
+            anchor_a=table.anchor_a[ok],
+            anchor_b=table.anchor_b[ok],
+            tdoa_m=table.tdoa_m[ok],
+        ),
+        int(np.count_nonzero(~ok)),
+    )
+
+
+def group_frames(
+    tag_idx: IntArray, table: TdoaTable, anchors: AnchorSet
+) -> tuple[Frames, int, int]:
+    """Group rows by (tag, t) into reference-anchor frames.
+
+    Returns the frames, the number of rows in groups that are not a frame (several reference
+    anchors, or an anchor twice) and the number of rows in valid frames.
+    """
+    order = np.lexsort((table.anchor_b, table.t_s, tag_idx))
+    tg, t, a, b, d = (tag_idx[order], table.t_s[order], table.anchor_a[order],
+                      table.anchor_b[order], table.tdoa_m[order])  # fmt: skip
+    new = np.ones(t.size, dtype=bool)
+    new[1:] = (tg[1:] != tg[:-1]) | (t[1:] != t[:-1])
+    gid = np.cumsum(new) - 1
+    starts = np.flatnonzero(new)
+    size = np.diff(np.append(starts, t.size))
+    # a frame: one reference anchor, each other anchor once, not the reference itself
+    a_min = np.minimum.reduceat(a, starts)
+    a_max = np.maximum.reduceat(a, starts)
+    dup = np.zeros(t.size, dtype=bool)
+    dup[1:] = (~new[1:]) & (b[1:] == b[:-1])
+    bad = (a_min != a_max) | (np.add.reduceat(dup.astype(int), starts) > 0)
+    bad |= np.add.reduceat((b == a).astype(int), starts) > 0
+    good = ~bad
+    m_max = int(size[good].max()) + 1 if np.any(good) else 2
+    E = int(good.sum())
+    pos = anchors.positions_m
+    anc = np.zeros((E, m_max, 3))
+    dd = np.zeros((E, m_max - 1))
+    valid = np.zeros((E, m_max - 1), dtype=bool)
+    frame_of_group = np.full(starts.size, -1)
+    frame_of_group[good] = np.arange(E)
+    rows = np.flatnonzero(good[gid])
+    f = frame_of_group[gid[rows]]
+    slot = rows - starts[gid[rows]]
+    anc[:, 0] = pos[a[starts[good]]]
+    anc[f, slot + 1] = pos[b[rows]]
+    dd[f, slot] = d[rows]
+    valid[f, slot] = True
+    frames = Frames(
+        tag=tg[starts[good]],
+        t_s=t[starts[good]],
+        anchors=anc,
+        d=dd,
+        valid=valid,
+        n_tdoa=size[good],
+    )
+    return frames, int(size[bad].sum()), int(size[good].sum())
+
+
+def solve_snapshots(
+    anchors: FloatArray, d: FloatArray, solver: str, sigma_toa_m: float
+) -> tuple[FloatArray, FloatArray, NDArray[np.bool_]]:
+    """Snapshot fixes of frames of one size M >= 4: (pos (E,3), cov (E,3,3), ok (E,)).
+
+    Q = s^2 (I + 11^T) (frame_covariance) weights the TDOAs; cov is (H^T Q^-1 H)^-1 at the fix.
+    """
+    m = anchors.shape[-2]
+    Q = frame_covariance(sigma_toa_m, m)
+    if solver == "chan":
+        pos = chan(anchors, d, Q=Q)
+        cov = crlb_covariance(pos, anchors, sigma_toa_m)
+        ok = np.all(np.isfinite(pos), axis=-1)
+    else:
+        if solver == "taylor":
+            # Taylor alone needs a seed; the frame's anchor centroid is the honest choice
+            res = taylor(anchors, d, anchors.mean(axis=-2), Q)
+        else:
+            res = chan_taylor(anchors, d, Q)
+        pos, cov = res.pos, res.cov
+        ok = np.all(np.isfinite(pos), axis=-1)
+    ok &= np.all(np.isfinite(cov.reshape(cov.shape[0], -1)), axis=-1)
+    return pos, cov, ok
+
+
+def _rounds(tag: IntArray) -> IntArray:
+    """The k-th epoch of each tag goes in round k (input sorted by tag, then time)."""
+    starts = np.flatnonzero(np.r_[True, tag[1:] != tag[:-1]])
+    size = np.diff(np.append(starts, tag.size))
+    return np.arange(tag.size) - np.repeat(starts, size)
+
+
+def locate_sync(
+    frames: Frames, tag_names: NDArray[np.str_], opts: LocateOptions, progress: Progress | None
+) -> Fixes:
+    E = frames.tag.size
+    pos = np.full((E, 3), np.nan)
+    cov = np.full((E, 3, 3), np.nan)
+    have_fix = np.zeros(E, dtype=bool)
+    m_of = frames.n_tdoa + 1
+    for m in np.unique(m_of[m_of >= 4]):
+        sel = np.flatnonzero(m_of == m)
+        p, c, ok = solve_snapshots(
+            frames.anchors[sel, :m], frames.d[sel, : m - 1], opts.solver, opts.sigma_toa()
+        )
+        pos[sel], cov[sel], have_fix[sel] = p, c, ok
+    counters = {
+        "frames": E,
+        "snapshot_fixes": int(have_fix.sum()),
+        "partial_frames": int(np.count_nonzero(m_of < 4)),
+    }
+    if opts.filter == "none":
+        keep = have_fix
+        return Fixes(frames.t_s[keep], tag_names[frames.tag[keep]], pos[keep], cov[keep],
+                     m_of[keep], counters)  # fmt: skip
+
+    bank = TrackBank(len(tag_names), opts.track_options())
+    out_pos = np.full((E, 3), np.nan)
+    out_cov = np.full((E, 3, 3), np.nan)
+    emitted = np.zeros(E, dtype=bool)
+    rnd = _rounds(frames.tag)
+    n_rounds = int(rnd.max()) + 1 if E else 0
+    by_round = np.argsort(rnd, kind="stable")
+    bounds = np.searchsorted(rnd[by_round], np.arange(n_rounds + 1))
+    for r in range(n_rounds):
+        sel = by_round[bounds[r] : bounds[r + 1]]
+        fix_sel = sel[have_fix[sel]]
+        part_sel = sel[~have_fix[sel]]
+        if fix_sel.size:
+            p, c, e = bank.fixes(frames.tag[fix_sel], frames.t_s[fix_sel], pos[fix_sel],
+                                 cov[fix_sel])  # fmt: skip
+            out_pos[fix_sel], out_cov[fix_sel], emitted[fix_sel] = p, c, e
+        if part_sel.size:
+            p, c, e = bank.frames(frames.tag[part_sel], frames.t_s[part_sel],
+                                         frames.anchors[part_sel], frames.d[part_sel],
+                                         frames.valid[part_sel])  # fmt: skip
+            out_pos[part_sel], out_cov[part_sel], emitted[part_sel] = p, c, e
+        if progress is not None:
+            progress.update(int(bounds[r + 1]))
+    counters.update(bank.counters())
+    keep = emitted
+    return Fixes(frames.t_s[keep], tag_names[frames.tag[keep]], out_pos[keep], out_cov[keep],
+                 m_of[keep], counters)  # fmt: skip
+
+
+def _windows(t: FloatArray, a: IntArray, b: IntArray) -> IntArray:
+    """Window id per row of one tag's time-sorted pairs (see WINDOW_* constants)."""
+    wid = np.empty(t.size, dtype=np.int_)
+    w, start, seen, n = 0, 0, set(), 0
+    for k in range(t.size):
+        if n and (t[k] - t[start] > WINDOW_MAX_S) and (len(seen) >= WINDOW_MIN_ANCHORS
+                                                       and n >= WINDOW_MIN_PAIRS):  # fmt: skip
+            w, start, seen, n = w + 1, k, set(), 0
+        wid[k] = w
+        seen.update((int(a[k]), int(b[k])))
+        n += 1
+        if len(seen) >= WINDOW_MIN_ANCHORS and n >= WINDOW_MIN_PAIRS and t[k] - t[start] > 0:
+            # close as soon as the window can give a fix and the next row is a new instant
+            if k + 1 < t.size and t[k + 1] != t[k]:
+                w, start, seen, n = w + 1, k + 1, set(), 0
+    return wid
+
+
+def solve_windows(
+    t: FloatArray, a: IntArray, b: IntArray, d: FloatArray, positions: FloatArray, sigma: float
+) -> tuple[FloatArray, FloatArray, FloatArray, NDArray[np.bool_], IntArray]:
+    """Windowed weighted GN over one tag's pairs: (t_mid, pos, cov, ok, n_anchors) per window.
+
+    Pairs of different instants are independent: Q = 2 s^2 I. Windows are grouped by pair count
+    so each group is one vectorised taylor_pairs call seeded at the anchors' centroid.
+    """
+    wid = _windows(t, a, b)
+    n_w = int(wid.max()) + 1
+    counts = np.bincount(wid, minlength=n_w)
+    starts = np.cumsum(counts) - counts
+    t_mid = np.add.reduceat(t, starts) / counts
+    pos = np.full((n_w, 3), np.nan)
+    cov = np.full((n_w, 3, 3), np.nan)
+    ok = np.zeros(n_w, dtype=bool)
+    n_anc = np.zeros(n_w, dtype=np.int_)
+    seed = positions.mean(axis=0)
+    for p in np.unique(counts[counts >= 3]):
+        ws = np.flatnonzero(counts == p)
+        rows = starts[ws, None] + np.arange(p)
+        Q = 2.0 * sigma**2 * np.eye(p)
+        res = taylor_pairs(positions[a[rows]], positions[b[rows]], d[rows],
+                           np.broadcast_to(seed, (ws.size, 3)), Q)  # fmt: skip
+        good = res.converged & (res.rms_residual_m < WINDOW_MAX_RMS_SIGMAS * sigma)
+        good &= np.all(np.isfinite(res.pos), axis=-1)
+        pos[ws], cov[ws], ok[ws] = res.pos, res.cov, good
+        n_anc[ws] = [np.unique(np.r_[a[r], b[r]]).size for r in rows]
+    return t_mid, pos, cov, ok, n_anc
+
+
+def locate_async(
+    tag_idx: IntArray, table: TdoaTable, anchors: AnchorSet, tag_names: NDArray[np.str_],
+    opts: LocateOptions, progress: Progress | None,
+) -> Fixes:  # fmt: skip
+    order = np.lexsort((table.t_s, tag_idx))
+    tg, t = tag_idx[order], table.t_s[order]
+    a, b, d = table.anchor_a[order], table.anchor_b[order], table.tdoa_m[order]
+    positions = anchors.positions_m
+    sigma = opts.sigma_toa()
+    out: list[tuple[FloatArray, ...]] = []
+    counters: dict[str, int] = {"pairs": int(t.size)}
+    bank = TrackBank(len(tag_names), opts.track_options()) if opts.filter != "none" else None
+    done = 0
+    for k in range(len(tag_names)):
+        rows = np.flatnonzero(tg == k)
+        if rows.size == 0:
+            continue
+        tw, pw, cw, okw, naw = solve_windows(t[rows], a[rows], b[rows], d[rows], positions, sigma)
+        if bank is None:
+            out.append((tw[okw], np.full(int(okw.sum()), k), pw[okw], cw[okw], naw[okw]))
+            counters["windows"] = counters.get("windows", 0) + int(tw.size)
+            counters["window_fixes"] = counters.get("window_fixes", 0) + int(okw.sum())
+            continue
+        if not np.any(okw):
+            counters["tags_never_started"] = counters.get("tags_never_started", 0) + 1
+            continue
+        first = int(np.argmax(okw))
+        idx1 = np.array([k])
+        bank.start(idx1, tw[first : first + 1], pw[first : first + 1], cw[first : first + 1])
+        t_start = tw[first]
+        r_use = rows[t[rows] > t_start]
+        # one update per distinct instant: the pairs of one instant are applied jointly
+        ts = t[r_use]
+        new = np.r_[True, ts[1:] != ts[:-1]] if ts.size else np.zeros(0, bool)
+        gstart = np.flatnonzero(new)
+        gend = np.append(gstart[1:], ts.size)
+        res_t, res_p, res_c = [], [], []
+        for s0, s1 in zip(gstart, gend, strict=True):
+            rr = r_use[s0:s1]
+            ii = np.full(rr.size, k)
+            p, c, e = bank.pairs(ii, t[rr], positions[a[rr]], positions[b[rr]], d[rr])
+            if e[0]:
+                res_t.append(t[rr[0]])
+                res_p.append(p[0])
+                res_c.append(c[0])
+            done += rr.size
+            if progress is not None:
+                progress.update(done)
+        if res_t:
+            out.append((np.array(res_t), np.full(len(res_t), k), np.array(res_p),
+                        np.array(res_c), np.full(len(res_t), 2)))  # fmt: skip
+    if bank is not None:
+        counters.update(bank.counters())
+    if not out:
+        return Fixes(np.zeros(0), np.zeros(0, dtype=str), np.zeros((0, 3)), np.zeros((0, 3, 3)),
+                     np.zeros(0, dtype=np.int_), counters, "async")  # fmt: skip
+    cols = [np.concatenate(c) for c in zip(*out, strict=True)]
+    return Fixes(cols[0], tag_names[cols[1]], cols[2], cols[3], cols[4].astype(np.int_),
+                 counters, "async")  # fmt: skip
+
+
+def detect_mode(n_rows: int, rows_in_frames: int, frames: Frames) -> str:
+    rows_in_full = int(frames.n_tdoa[frames.n_tdoa >= 3].sum())
+    return "sync" if rows_in_full >= SYNC_ROW_SHARE * n_rows else "async"
+
+
+def locate_table(
+    table: TdoaTable, anchors: AnchorSet, opts: LocateOptions, progress: Progress | None = None
+) -> Fixes:
+    """Locate every tag of a TDOA table (see the module docstring for the two paths)."""
+    opts.validate()
+    table, n_implausible = _drop_implausible(table, anchors)
+    if len(table) == 0:
+        raise InputError("input", "no plausible TDOA rows (every |tdoa| exceeds its baseline)")
+    tag_names, tag_idx = np.unique(table.tag, return_inverse=True)
+    frames, rows_not_frames, rows_in_frames = group_frames(tag_idx, table, anchors)
+    mode = opts.mode if opts.mode != "auto" else detect_mode(len(table), rows_in_frames, frames)
+    if mode == "sync":
+        fixes = locate_sync(frames, tag_names, opts, progress)
+        fixes.counters["rows_not_in_frames"] = rows_not_frames
+    else:
+        fixes = locate_async(tag_idx, table, anchors, tag_names, opts, progress)
+    fixes.mode = mode
+    fixes.counters["rows_physically_implausible"] = n_implausible
+    order = np.lexsort((fixes.t_s, fixes.tag))
+    fixes.t_s, fixes.tag = fixes.t_s[order], fixes.tag[order]
+    fixes.pos_m, fixes.cov_m2, fixes.n_anchors = (fixes.pos_m[order], fixes.cov_m2[order],
+                                                  fixes.n_anchors[order])  # fmt: skip
+    return fixes
+
+
+def write_fixes(path: Path, fixes: Fixes) -> int:
+    std = np.sqrt(np.clip(np.diagonal(fixes.cov_m2, axis1=1, axis2=2), 0.0, None))
+    return write_csv(
+        path,
+        FIX_COLUMNS_OUT,
+        [
+            fixes.t_s.tolist(),
+            fixes.tag.tolist(),
+            fixes.pos_m[:, 0].tolist(),
+            fixes.pos_m[:, 1].tolist(),
+            fixes.pos_m[:, 2].tolist(),
+            std[:, 0].tolist(),
+            std[:, 1].tolist(),
+            std[:, 2].tolist(),
+            fixes.n_anchors.tolist(),
+        ],
+    )
+
+
+def locate_files(
+    anchors_path: Path, input_path: Path, output_path: Path, opts: LocateOptions
+) -> int:
+    opts.validate()
+    anchors = read_anchors(anchors_path)
+    if input_path.suffix == ".mcap":
+        from roadtwin.archive.reader import tdoa_rows_from_mcap
+
+        table = _table_from_columns(tdoa_rows_from_mcap(input_path), anchors, input_path)
+    else:
+        table = read_tdoa_csv(input_path, anchors)
+    progress = Progress("locate", len(table))
+    try:
+        fixes = locate_table(table, anchors, opts, progress)
+    finally:
+        progress.close()
+    dropped = ("rows_physically_implausible", "rows_not_in_frames")
+    rejected = {
+        k: v for k, v in fixes.counters.items() if v and (k.startswith("rejected") or k in dropped)
+    }
+    if rejected:
+        detail = ", ".join(f"{k}={v}" for k, v in rejected.items())
+        print(f"roadtwin locate: rejected input: {detail}", file=sys.stderr)
+    if len(fixes) == 0:
+        raise InputError(str(input_path), "no fix could be computed from this input")
+    return write_fixes(output_path, fixes)
+
+
+def _table_from_columns(cols: object, anchors: AnchorSet, path: Path) -> TdoaTable:
+    t_s, tag, a, b, d = cols  # type: ignore[misc]
+    index = anchors.index()
+    for name, ids in (("anchor_a", a), ("anchor_b", b)):
+        unknown = sorted({x for x in ids if x not in index})
+        if unknown:
+            raise InputError(str(path), f"{name}: unknown anchor id(s) {', '.join(unknown)}")
+    if len(t_s) == 0:
+        raise InputError(str(path), "archive holds no TDOA frames")
+    return TdoaTable(
+        t_s=np.asarray(t_s, dtype=float),
+        tag=np.asarray(tag),
+        anchor_a=np.array([index[x] for x in a], dtype=np.int64),
+        anchor_b=np.array([index[x] for x in b], dtype=np.int64),
+        tdoa_m=np.asarray(d, dtype=float),
+    )

@@ -1,0 +1,269 @@
+"""A bank of per-tag trackers shared by the offline batch and the locator service.
+
+One constant-velocity state per tag (roadtwin.geometry.tight.TdoaTracker holds the arrays).
+Three kinds of update reach the same state, so a tag never loses its track when the input
+changes kind:
+
+- `fixes`: the paper's loosely coupled chain (section 2.2): a snapshot C-T fix z = p with its
+  covariance R = (H^T Q^-1 H)^-1 is filtered by KF or MCKF with H = [I 0] (eq. 9, 18-21);
+- `frames`: a blink heard by fewer than 4 anchors, used tightly (EKF / MC-EKF on the TDOAs);
+- `pairs`: asynchronous single-pair TDOAs, used tightly.
+
+Every call takes unique tag indices (one measurement epoch per tag per call), so a batch of many
+tags is one vectorised update. Tags start at their first snapshot fix.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from roadtwin.geometry.kalman import kf_update
+from roadtwin.geometry.mckf import DEFAULT_SIGMA, mckf_update
+from roadtwin.geometry.tight import DEFAULT_ACCEL_PSD, STATE_DIM, TdoaTracker
+
+FloatArray = NDArray[np.float64]
+IntArray = NDArray[np.int_]
+BoolArray = NDArray[np.bool_]
+
+#: Default TOA noise (m) used for weighting when the site does not say: DW1000-class receivers
+#: time-stamp with ~0.1-0.2 ns jitter (3-6 cm) in line of sight.
+DEFAULT_SIGMA_TOA_M = 0.05
+#: Velocity uncertainty at track start (m/s): a roadheader trams at < 0.2 m/s, a hand-carried
+#: or flying tag at a few m/s; 1 m/s covers both and is forgotten within a few updates.
+INITIAL_VEL_SIGMA_MPS = 1.0
+#: Floor on the position variance given to a new track (m^2), so a lucky snapshot with a tiny
+#: covariance does not freeze the filter at its first error.
+INITIAL_POS_VAR_FLOOR_M2 = 0.01**2
+#: Track/snapshot consistency gate: squared Mahalanobis distance of a snapshot fix from the
+#: predicted track with S = P_pos + R_fix; 16.27 is the 99.9 % quantile of chi^2(3).
+RESET_GATE_NIS = 16.27
+#: A track whose snapshot fixes stay outside that gate this long has locked out (a robust
+#: filter that rejected an NLOS burst and now rejects correct fixes too) and restarts at the
+#: snapshot fix (s). Shorter than an NLOS episode would restart onto biased fixes.
+LOCKOUT_S = 1.5
+#: ... and a track whose predicted position variance exceeds its snapshot fix's by this factor
+#: restarts too: the MCKF whitens a fix by R alone, so a prior that has grown wider than the fix
+#: still rejects it ("lock-out"), and the snapshot is then simply the better estimate.
+PRIOR_WORSE_FACTOR = 4.0
+#: H = [I 0]: the loosely coupled measurement picks the position from [p, v].
+POSITION_H = np.hstack([np.eye(3), np.zeros((3, 3))])
+
+
+@dataclass(frozen=True)
+class TrackOptions:
+    filter: str = "mckf"  # "kf" | "mckf"
+    sigma_toa_m: float = DEFAULT_SIGMA_TOA_M
+    mckf_sigma: float = DEFAULT_SIGMA
+    accel_psd: float = DEFAULT_ACCEL_PSD
+    coupling: str = "loose"  # "loose": filter snapshot fixes (paper); "tight": filter TDOAs
+
+
+class TrackBank:
+    """Per-tag CV trackers for `n_tags` tags, all updated in vectorised batches."""
+
+    def __init__(self, n_tags: int, options: TrackOptions) -> None:
+        self.options = options
+        self.robust = options.filter == "mckf"
+        x0 = np.zeros((n_tags, STATE_DIM))
+        P0 = np.broadcast_to(np.eye(STATE_DIM), (n_tags, STATE_DIM, STATE_DIM))
+        self.tracker = TdoaTracker(
+            x0,
+            P0,
+            0.0,
+            accel_psd=options.accel_psd,
+            robust=self.robust,
+            sigma=options.mckf_sigma,
+        )
+        self.started = np.zeros(n_tags, dtype=bool)
+        self.disagree_since = np.full(n_tags, np.nan)
+        self.restarts = 0
+
+    @property
+    def n_tags(self) -> int:
+        return self.tracker.n_tags
+
+    def grow(self, n_tags: int) -> None:
+        """Make room for more tags (the service learns tags as they appear)."""
+        old = self.started.shape[0]
+        extra = n_tags - old
+        if extra <= 0:
+            return
+        trk = self.tracker
+        trk.x = np.concatenate([trk.x, np.zeros((extra, STATE_DIM))])
+        eye = np.broadcast_to(np.eye(STATE_DIM), (extra, STATE_DIM, STATE_DIM))
+        trk.P = np.concatenate([trk.P, eye])
+        trk.t_s = np.concatenate([trk.t_s, np.zeros(extra)])
+        trk.n_iter = np.concatenate([trk.n_iter, np.zeros(extra, dtype=np.int_)])
+        g = trk.gate
+        gate = type(g)(n_tags, g.margin_m, g.nis_threshold, g.reopen_after_s)
+        gate.last_accept_s[:old] = g.last_accept_s
+        for reason, counts in g.rejected.items():
+            gate.rejected[reason][:old] = counts
+        gate.accepted[:old] = g.accepted
+        gate.accepted_while_open[:old] = g.accepted_while_open
+        trk.gate = gate
+        self.started = np.concatenate([self.started, np.zeros(extra, dtype=bool)])
+        self.disagree_since = np.concatenate([self.disagree_since, np.full(extra, np.nan)])
+
+    def _start(self, idx: IntArray, t_s: FloatArray, pos: FloatArray, cov: FloatArray) -> None:
+        trk = self.tracker
+        trk.x[idx] = 0.0
+        trk.x[idx, :3] = pos
+        P = np.zeros((idx.size, STATE_DIM, STATE_DIM))
+        P[:, :3, :3] = cov
+        k = np.arange(3)
+        P[:, k, k] = np.maximum(P[:, k, k], INITIAL_POS_VAR_FLOOR_M2)
+        P[:, 3 + k, 3 + k] = INITIAL_VEL_SIGMA_MPS**2
+        trk.P[idx] = P
+        trk.t_s[idx] = t_s
+        self.started[idx] = True
+        self.disagree_since[idx] = np.nan
+
+    def _lockout(
+        self, idx: IntArray, t_s: FloatArray, pos: FloatArray, cov: FloatArray
+    ) -> BoolArray:
+        """Restart the (predicted) tracks that disagreed with their snapshot fixes for LOCKOUT_S.
+
+        d^2 = (z - p)^T (P_pos + R)^-1 (z - p) > RESET_GATE_NIS starts the clock; a fix inside
+        the gate stops it. Returns the mask of tracks restarted at their fix.
+        """
+        trk = self.tracker
+        r = pos - trk.x[idx, :3]
+        S = trk.P[idx, :3, :3] + cov
+        d2 = np.einsum("ki,ki->k", r, np.linalg.solve(S, r[..., None])[..., 0])
+        outside = ~(d2 <= RESET_GATE_NIS)  # NaN counts as outside
+        since = self.disagree_since[idx]
+        since = np.where(outside, np.where(np.isnan(since), t_s, since), np.nan)
+        self.disagree_since[idx] = since
+        prior_worse = np.trace(
+            trk.P[idx, :3, :3], axis1=1, axis2=2
+        ) > PRIOR_WORSE_FACTOR * np.trace(cov, axis1=1, axis2=2)
+        restart = (outside & (t_s - since >= LOCKOUT_S)) | prior_worse
+        if np.any(restart):
+            self._start(idx[restart], t_s[restart], pos[restart], cov[restart])
+            self.restarts += int(restart.sum())
+        return restart
+
+    def _predict(self, idx: IntArray, t_s: FloatArray) -> BoolArray:
+        """Predict started tags to t; returns the mask of tags whose time did not go backwards."""
+        forward = t_s >= self.tracker.t_s[idx]
+        if np.any(forward):
+            self.tracker.predict_to(t_s[forward], idx[forward])
+        return forward
+
+    def fixes(
+        self, idx: IntArray, t_s: FloatArray, pos: FloatArray, cov: FloatArray
+    ) -> tuple[FloatArray, FloatArray, BoolArray]:
+        """Loosely coupled update with snapshot fixes; returns filtered (pos, cov, emitted).
+
+        idx (K,) unique; t_s (K,); pos (K, 3); cov (K, 3, 3). Tags not started yet start here
+        (their output is the fix itself). A fix older than the tag's state is not emitted.
+        """
+        out_pos = pos.copy()
+        out_cov = cov.copy()
+        emitted = np.ones(idx.size, dtype=bool)
+        new = ~self.started[idx]
+        if np.any(new):
+            self._start(idx[new], t_s[new], pos[new], cov[new])
+        old = np.flatnonzero(~new)
+        if old.size:
+            fwd = self._predict(idx[old], t_s[old])
+            emitted[old[~fwd]] = False
+            use = old[fwd]
+            if use.size:
+                restarted = self._lockout(idx[use], t_s[use], pos[use], cov[use])
+                use = use[~restarted]
+            if use.size:
+                k = idx[use]
+                trk = self.tracker
+                if self.robust:
+                    res = mckf_update(
+                        trk.x[k], trk.P[k], pos[use], POSITION_H, cov[use], self.options.mckf_sigma
+                    )
+                else:
+                    res = kf_update(trk.x[k], trk.P[k], pos[use], POSITION_H, cov[use])
+                trk.x[k], trk.P[k] = res.x, res.P
+                out_pos[use] = res.x[:, :3]
+                out_cov[use] = res.P[:, :3, :3]
+        return out_pos, out_cov, emitted
+
+    def frames(
+        self,
+        idx: IntArray,
+        t_s: FloatArray,
+        anchors: FloatArray,
+        tdoa_m: FloatArray,
+        valid: NDArray[np.bool_] | None = None,
+    ) -> tuple[FloatArray, FloatArray, BoolArray]:
+        """Tightly coupled update with frames of any size (anchor 0 the reference).
+
+        Only started tags are updated and emitted. anchors (K, M, 3), tdoa_m (K, M-1),
+        valid (K, M-1) marks the TDOAs present (padded frames).
+        """
+        emitted = self.started[idx].copy()
+        use = np.flatnonzero(emitted)
+        if use.size:
+            fwd = self._predict(idx[use], t_s[use])
+            emitted[use[~fwd]] = False
+            use = use[fwd]
+        if use.size:
+            self.tracker.update_frame(
+                idx[use],
+                anchors[use],
+                tdoa_m[use],
+                self.options.sigma_toa_m,
+                None if valid is None else valid[use],
+            )
+        return self.tracker.x[idx, :3].copy(), self.tracker.P[idx, :3, :3].copy(), emitted
+
+    def pairs(
+        self,
+        idx: IntArray,
+        t_s: FloatArray,
+        anchor_a: FloatArray,
+        anchor_b: FloatArray,
+        tdoa_m: FloatArray,
+    ) -> tuple[FloatArray, FloatArray, BoolArray]:
+        """Tightly coupled update with one TDOA pair per tag (asynchronous input)."""
+        emitted = self.started[idx].copy()
+        use = np.flatnonzero(emitted)
+        if use.size:
+            fwd = self._predict(idx[use], t_s[use])
+            emitted[use[~fwd]] = False
+            use = use[fwd]
+        if use.size:
+            var = np.full(use.size, 2.0 * self.options.sigma_toa_m**2)  # var(n_b - n_a)
+            self.tracker.update_pairs(idx[use], anchor_a[use], anchor_b[use], tdoa_m[use], var)
+        return self.tracker.x[idx, :3].copy(), self.tracker.P[idx, :3, :3].copy(), emitted
+
+    def start(self, idx: IntArray, t_s: FloatArray, pos: FloatArray, cov: FloatArray) -> None:
+        """Start (or restart) tracks from externally solved positions (async initialisation)."""
+        self._start(idx, t_s, pos, cov)
+
+    def snapshot_check(
+        self, idx: IntArray, t_s: FloatArray, pos: FloatArray, cov: FloatArray
+    ) -> BoolArray:
+        """Tight coupling: start new tracks at snapshot fixes and restart locked-out ones.
+
+        Call with the snapshot fixes of an epoch before `frames`; returns the mask of fixes that
+        (re)started a track (their frame must not be applied again).
+        """
+        new = ~self.started[idx]
+        if np.any(new):
+            self._start(idx[new], t_s[new], pos[new], cov[new])
+        done = new.copy()
+        old = np.flatnonzero(~new)
+        if old.size:
+            fwd = self._predict(idx[old], t_s[old])
+            use = old[fwd]
+            if use.size:
+                done[use] = self._lockout(idx[use], t_s[use], pos[use], cov[use])
+        return done
+
+    def counters(self) -> dict[str, int]:
+        out = self.tracker.gate.totals()
+        out["track_restarts"] = self.restarts
+        return out
