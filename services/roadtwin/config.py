@@ -131,6 +131,11 @@ class LocatorConfig:
     #: Process noise of the constant-velocity model: white acceleration (m/s^2).
     accel_sigma_mps2: float = 0.5
     health_interval_s: float = 5.0
+    #: Service: a micro-batch of pending frames is solved at most this often (ms).
+    batch_ms: float = 5.0
+    #: Service: frames waiting for the worker; beyond this they are dropped and counted.
+    queue_size: int = 10_000
+    instance: str = "main"
 
 
 @dataclass(frozen=True)
@@ -145,7 +150,10 @@ class PoseConfig:
     #: fit_rms_m above this -> quality "degraded"; above fit_rms_bad_m -> "bad" (m).
     fit_rms_degraded_m: float = 0.05
     fit_rms_bad_m: float = 0.15
+    #: A used tag whose fix is this far from the fitted pose is flagged "tag_residual:<tag>" (m).
+    tag_residual_m: float = 0.10
     health_interval_s: float = 5.0
+    instance: str = "main"
 
 
 @dataclass(frozen=True)
@@ -160,6 +168,12 @@ class StoreConfig:
     batch_size: int = 500
     flush_interval_ms: float = 1000.0
     health_interval_s: float = 5.0
+    #: MySQL url with DDL rights (migrations, partitions); "" = use url.
+    admin_url: str = ""
+    admin_password_file: str = ""
+    instance: str = "main"
+    #: Days of time series kept (old day partitions dropped); 0 = keep everything.
+    retention_days: int = 0
 
 
 @dataclass(frozen=True)
@@ -509,10 +523,13 @@ def parse_site(data: Mapping[str, Any], source: str = "<site>") -> SiteConfig:
     r.positive(locator, "locator", "sigma_toa_m", "mckf_sigma", "mckf_max_iter", "mckf_eps")
     r.positive(locator, "locator", "taylor_max_iter", "taylor_tol_m", "health_interval_s")
     r.positive(locator, "locator", "accel_sigma_mps2", allow_zero=True)
+    r.positive(locator, "locator", "batch_ms", "queue_size")
+    r.ident(locator.instance, "locator.instance")
 
     pose = r.section(PoseConfig, data.get("pose"), "pose")
     r.positive(pose, "pose", "max_tag_skew_ms", "stale_ms", "health_interval_s")
-    r.positive(pose, "pose", "fit_rms_degraded_m", "fit_rms_bad_m")
+    r.positive(pose, "pose", "fit_rms_degraded_m", "fit_rms_bad_m", "tag_residual_m")
+    r.ident(pose.instance, "pose.instance")
     if pose.fit_rms_bad_m < pose.fit_rms_degraded_m:
         raise r.error("pose.fit_rms_bad_m", "must be >= pose.fit_rms_degraded_m")
 
@@ -523,6 +540,8 @@ def parse_site(data: Mapping[str, Any], source: str = "<site>") -> SiteConfig:
 
     store = r.section(StoreConfig, data.get("store"), "store")
     r.positive(store, "store", "batch_size", "flush_interval_ms", "health_interval_s")
+    r.positive(store, "store", "retention_days", allow_zero=True)
+    r.ident(store.instance, "store.instance")
     store = dataclasses.replace(
         store,
         sqlite_path=store.sqlite_path or str(var_dir / "roadtwin.sqlite3"),
