@@ -1,0 +1,258 @@
+"""sim-anchors: the site's scenario simulated in real time and sent to uwb-ingest over UDP.
+
+``scenario_for_site(site)`` builds the scenario from the SITE FILE: its anchors and its machines'
+body-frame tag layouts; each machine drives slowly along the longest horizontal axis of the
+anchors' bounding box (inside it, where the TDOA geometry is good), with a small attitude
+change. The embedded default site (the paper's lab) uses the paper-lab scenario instead
+(stop-and-go along the Table 1 stations).
+
+``run_live(site, stop=...)`` simulates a lap of the scenario and sends it paced at ``speed``
+simulated seconds per wall second, lap after lap, until ``stop`` is set. Sequence numbers and
+anchor-clock times continue across laps (the trajectory jumps back to its start, as if the
+machine were driven back), so ingest never sees a restart.
+
+Anchor clock: receive times are sent as integer picoseconds since
+``[ingest] clock_epoch_unix_ns``. When the epoch is set (``roadtwin up`` sets it to the start of
+the run), a lap starting at wall time W has rx_ps = (W - epoch) * 1000 + round(rx_s * 1e12), so
+the TdoaFrame t_ns that ingest derives is the Unix time of the blink. With epoch 0 the anchor
+clock starts at 0 when the runner starts (Unix times near 1970: the u64 picosecond counter of
+the wire format spans only ~213 days).
+
+``python -m roadtwin.sim.live --config SITE.toml [--seed N] [--speed X] [--los]``
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import math
+import signal
+import socket
+import sys
+import threading
+import time
+from collections.abc import Callable, Iterator, Sequence
+from dataclasses import dataclass
+from itertools import groupby
+from pathlib import Path
+from types import FrameType
+
+import numpy as np
+
+from roadtwin.config import DEFAULT_SITE_SOURCE, SiteConfig, load_site
+from roadtwin.errors import ConfigError, RoadtwinError
+from roadtwin.sim.channel import ChannelConfig
+from roadtwin.sim.generate import ReceiveRecords, simulate
+from roadtwin.sim.site import PAPER_BLINK_RATE_HZ, Anchor, Machine, Scenario, paper_lab
+from roadtwin.sim.trajectory import continuous
+from roadtwin.uwb_ingest.wire import MAX_RX_PS, AnchorReport, encode
+
+_log = logging.getLogger(__name__)
+
+#: Picoseconds per second / per nanosecond.
+PS_PER_S = 10**12
+PS_PER_NS = 1_000
+NS_PER_S = 10**9
+#: Lap length of a derived (non paper-lab) scenario, simulated seconds.
+DERIVED_LAP_S = 60.0
+#: Speed of a derived machine along the site's long axis: a roadheader tramming slowly.
+DERIVED_SPEED_MPS = 0.05
+#: Machines stay this fraction of the bounding-box extent away from its sides.
+DERIVED_MARGIN_FRACTION = 0.2
+#: Attitude (heading, pitch, roll, degrees) at the start and at the end of a derived lap: a
+#: small turn and tilt, so all three angles are exercised.
+DERIVED_ANGLES_DEG = ((0.0, 0.5, 0.0), (2.0, -0.5, 0.5))
+#: Machine centre height above the lowest anchor as a fraction of the anchors' z extent.
+DERIVED_CENTRE_Z_FRACTION = 0.3
+#: Longest single sleep, so a stop request is seen promptly.
+STOP_POLL_S = 0.1
+
+
+def is_default_site(site: SiteConfig) -> bool:
+    """True for the embedded default site (the paper's lab)."""
+    return site.source == DEFAULT_SITE_SOURCE
+
+
+def scenario_for_site(site: SiteConfig, lap_s: float = DERIVED_LAP_S) -> Scenario:
+    """The scenario of a site: paper_lab for the default site, else derived from its file."""
+    if is_default_site(site):
+        return paper_lab()
+    if not site.machines:
+        raise ConfigError(f"{site.source}: no [[machines]]: nothing to simulate")
+    pos = site.anchor_positions_m()
+    lo, hi = pos.min(axis=0), pos.max(axis=0)
+    ext = hi - lo
+    axis = 0 if ext[0] >= ext[1] else 1  # drive along the longer horizontal side
+    other = 1 - axis
+    margin = DERIVED_MARGIN_FRACTION * ext[axis]
+    span = max(ext[axis] - 2 * margin, 1e-3)
+    travel = min(DERIVED_SPEED_MPS * lap_s, span)
+    machines = []
+    for j, m in enumerate(site.machines):
+        # Start points spread over the usable span, so many machines do not stack up.
+        start_along = (
+            lo[axis] + margin + (j * span / max(len(site.machines), 1)) % max(span - travel, 1e-3)
+        )
+        start = np.empty(3)
+        start[axis] = start_along
+        start[other] = lo[other] + ext[other] / 2
+        start[2] = lo[2] + DERIVED_CENTRE_Z_FRACTION * ext[2]
+        end = start.copy()
+        end[axis] += travel
+        traj = continuous(np.stack([start, end]), np.array(DERIVED_ANGLES_DEG), DERIVED_SPEED_MPS)
+        machines.append(Machine(m.id, dict(m.tags), traj, PAPER_BLINK_RATE_HZ))
+    anchors = tuple(Anchor(a.id, a.position_m) for a in site.anchors)
+    return Scenario(site.name, anchors, tuple(machines), default_duration_s=lap_s)
+
+
+@dataclass
+class LiveStats:
+    """What the runner sent: laps, blinks heard by >= 1 anchor, datagrams."""
+
+    laps: int = 0
+    blinks: int = 0
+    datagrams: int = 0
+
+
+def lap_datagrams(
+    records: ReceiveRecords, seq_offset: int, clock_offset_ps: int
+) -> Iterator[tuple[float, int, bytes]]:
+    """(t_s, heard anchors, datagram) per heard (blink, anchor), blinks in emission order.
+
+    rx_ps = clock_offset_ps + round(rx_time_s * 1e12): integer arithmetic for the large offset,
+    so the float64 rx_time_s (relative to the lap) keeps its sub-picosecond resolution.
+    """
+    rx_rel_ps = np.rint(np.nan_to_num(records.rx_time_s) * PS_PER_S).astype(np.int64)
+    for b in range(records.t_s.shape[0]):
+        heard = np.flatnonzero(records.heard[b])
+        tag = records.tag_ids[int(records.tag[b])]
+        seq = (int(records.seq[b]) + seq_offset) % 2**32
+        for i, a in enumerate(heard):
+            rx_ps = clock_offset_ps + int(rx_rel_ps[b, a])
+            if not 0 <= rx_ps <= MAX_RX_PS:
+                raise ConfigError("sim-anchors: anchor clock outside the u64 ps range")
+            report = AnchorReport(tag=tag, seq=seq, anchor=records.anchor_ids[int(a)], rx_ps=rx_ps)
+            yield float(records.t_s[b]), (len(heard) if i == 0 else 0), encode([report])
+
+
+def run_live(
+    site: SiteConfig,
+    *,
+    stop: threading.Event,
+    seed: int = 0,
+    speed: float = 1.0,
+    channel: ChannelConfig | None = None,
+    scenario: Scenario | None = None,
+    max_laps: int | None = None,
+    clock: Callable[[], float] = time.monotonic,
+    wall_clock_ns: Callable[[], int] = time.time_ns,
+    on_blink: Callable[[int, int], None] | None = None,
+) -> LiveStats:
+    """Send the site's scenario over UDP to [ingest] udp_host:udp_port until ``stop``.
+
+    speed: simulated seconds per wall second (math.inf: no pacing). seed: lap k uses seed + k.
+    on_blink(send_time_unix_ns, heard_anchors) is called as the first report of a blink goes.
+    """
+    sc = scenario if scenario is not None else scenario_for_site(site)
+    ch = channel if channel is not None else ChannelConfig()
+    target = (site.ingest.udp_host, site.ingest.udp_port)
+    if target[0] in ("0.0.0.0", ""):
+        target = ("127.0.0.1", target[1])
+    epoch_ns = site.ingest.clock_epoch_unix_ns
+    stats = LiveStats()
+    seq_offset = 0
+    lap_start_sim = 0.0  # anchor-clock seconds at the start of the lap (epoch 0 case)
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
+        while not stop.is_set() and (max_laps is None or stats.laps < max_laps):
+            sim = simulate(sc, None, seed + stats.laps, ch)
+            if epoch_ns > 0:
+                clock_offset_ps = (wall_clock_ns() - epoch_ns) * PS_PER_NS
+            else:
+                clock_offset_ps = round(lap_start_sim * PS_PER_S)
+            wall0 = clock()
+            for t_s, group in groupby(
+                lap_datagrams(sim.records, seq_offset, clock_offset_ps), key=lambda g: g[0]
+            ):
+                if math.isfinite(speed):
+                    due = wall0 + t_s / speed  # sim time -> wall time
+                    while not stop.is_set():
+                        wait = due - clock()
+                        if wait <= 0:
+                            break
+                        time.sleep(min(wait, STOP_POLL_S))
+                if stop.is_set():
+                    break
+                for _t, n_heard, dgram in group:
+                    if n_heard:
+                        stats.blinks += 1
+                        if on_blink is not None:
+                            on_blink(wall_clock_ns(), n_heard)
+                    sock.sendto(dgram, target)
+                    stats.datagrams += 1
+            n_per_tag = int(sim.records.seq.max()) + 1 if sim.records.seq.size else 0
+            seq_offset += n_per_tag
+            lap_start_sim += sim.duration_s
+            stats.laps += 1
+    return stats
+
+
+def main(
+    site: SiteConfig,
+    *,
+    stop: threading.Event | None = None,
+    seed: int = 0,
+    speed: float = 1.0,
+    los: bool = False,
+) -> int:
+    """Run until SIGINT/SIGTERM (or ``stop``); returns 0."""
+    stop = stop if stop is not None else threading.Event()
+    old = {}
+    if threading.current_thread() is threading.main_thread():
+
+        def handler(signum: int, frame: FrameType | None) -> None:
+            stop.set()
+
+        old = {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        ch = ChannelConfig.los() if los else None
+        _log.info(
+            "sim-anchors: %s -> udp %s:%d at x%s",
+            site.name,
+            site.ingest.udp_host,
+            site.ingest.udp_port,
+            speed,
+        )
+        stats = run_live(site, stop=stop, seed=seed, speed=speed, channel=ch)
+        _log.info(
+            "sim-anchors: stopped after %d laps, %d blinks, %d datagrams",
+            stats.laps,
+            stats.blinks,
+            stats.datagrams,
+        )
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
+    return 0
+
+
+def cli(argv: Sequence[str] | None = None) -> int:
+    p = argparse.ArgumentParser(
+        prog="python -m roadtwin.sim.live",
+        description="Simulated anchors: the site's scenario in real time over UDP to uwb-ingest.",
+    )
+    p.add_argument("--config", default=None, help="site file (TOML); default: embedded site")
+    p.add_argument("--seed", type=int, default=0, help="random seed of lap 0 (default 0)")
+    p.add_argument("--speed", type=float, default=1.0, help="sim seconds per wall second")
+    p.add_argument("--los", action="store_true", help="line-of-sight channel only")
+    args = p.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s %(message)s")
+    try:
+        site = load_site(Path(args.config) if args.config else None)
+        return main(site, seed=args.seed, speed=args.speed, los=args.los)
+    except RoadtwinError as exc:
+        print(f"sim-anchors: error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(cli())

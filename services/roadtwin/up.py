@@ -1,0 +1,552 @@
+"""`roadtwin up`: the whole simulated site on one host, every service its own process.
+
+``run_up(config, mysql_url, duration_s)``:
+
+1. writes a resolved site file ``<var_dir>/up/site.toml`` (the given or embedded site, with
+   ``[store] url`` set from ``--mysql`` and, when the site leaves it 0, ``[ingest]
+   clock_epoch_unix_ns`` set to the start of the run, so the simulated anchors' clock gives
+   frames Unix timestamps);
+2. starts the router, waits until it accepts connections, then twin-store, archiver,
+   pose-fusion, locator, uwb-ingest (consumers before producers, so nothing published is
+   missed), each as ``python -m roadtwin.cli service NAME --config <resolved site>``, and waits
+   for each one's first Health on the bus (or a short readiness timeout);
+3. starts the simulated anchors (``python -m roadtwin.sim.live``), prints what runs where, and
+   while running prints a status line every few seconds when stdout is a terminal;
+4. on SIGINT/SIGTERM or after ``duration_s`` stops everything in reverse order with SIGINT,
+   and kills what is still alive after a grace period, so that all is gone within
+   STOP_BUDGET_S. Exit code 0 when every process stopped by itself with code 0.
+
+Children run in their own process group (a Ctrl-C in the terminal reaches only this process,
+which then stops them in order) and get SIGTERM if this process dies (Linux PR_SET_PDEATHSIG).
+Their output goes to ``<var_dir>/up/logs/<service>.log``.
+
+:class:`Stack` is the reusable part (tests and benchmarks start a stack without the CLI).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import ctypes
+import json
+import math
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+import tomllib
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+from types import FrameType
+from typing import IO, Any, TextIO
+from urllib.parse import urlsplit, urlunsplit
+
+from roadtwin import keys
+from roadtwin.config import DEFAULT_SITE_RESOURCE, SiteConfig, load_site
+from roadtwin.errors import ConfigError, RoadtwinError
+from roadtwin.messages import Health, MachinePose, Message, TagFix
+
+#: Services in start order (consumers first); they stop in the reverse order.
+SERVICES = ("router", "twin-store", "archiver", "pose-fusion", "locator", "uwb-ingest")
+#: The simulated anchors, started last, stopped first.
+SIM_ANCHORS = "sim-anchors"
+#: Health.service name of each service that publishes Health (the router does not).
+HEALTH_NAME = {
+    "twin-store": "twin-store",
+    "archiver": "archiver",
+    "pose-fusion": "pose-fusion",
+    "locator": "locator",
+    "uwb-ingest": "uwb-ingest",
+}
+#: Longest wait for the router to accept connections (s): a zenoh router opens in < 1 s.
+ROUTER_READY_S = 10.0
+#: Longest wait for a service's first Health (s); after it, a live process is taken as ready.
+SERVICE_READY_S = 8.0
+#: Everything must be gone this long after the stop starts (s).
+STOP_BUDGET_S = 4.5
+#: Longest wait for one process after its SIGINT before going on to the next (s).
+STOP_STEP_S = 1.5
+#: Pause after the anchors stop, so blinks in flight reach the store before ingest stops (s):
+#: blink timeout (50 ms) + locator and pose latency, with margin.
+DRAIN_S = 0.4
+#: Period of the live status line (s).
+STATUS_INTERVAL_S = 3.0
+#: Poll period of the supervision loop (s).
+POLL_S = 0.1
+#: Linux prctl option: signal sent to the child when its parent dies.
+PR_SET_PDEATHSIG = 1
+#: Resolved site file, below var_dir.
+RESOLVED_SITE = Path("up") / "site.toml"
+LOG_DIR = Path("up") / "logs"
+
+
+# --------------------------------------------------------------------------------------------
+# The resolved site file.
+
+
+def _toml_value(value: Any) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, int):
+        return str(value)
+    if isinstance(value, float):
+        if not math.isfinite(value):
+            raise ConfigError(f"site file: cannot write non-finite number {value!r}")
+        return repr(value)
+    if isinstance(value, str):
+        return json.dumps(value)  # a JSON string is a valid TOML basic string
+    if isinstance(value, list):
+        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
+    if isinstance(value, dict):
+        return (
+            "{ " + ", ".join(f"{json.dumps(k)} = {_toml_value(v)}" for k, v in value.items()) + " }"
+        )
+    raise ConfigError(f"site file: cannot write {type(value).__name__} value")
+
+
+def dump_toml(data: Mapping[str, Any]) -> str:
+    """TOML text of a decoded site file (what tomllib gives): scalars first, then tables and
+    arrays of tables, sub-tables as dotted headers. ``tomllib.loads(dump_toml(d)) == d``."""
+    lines: list[str] = []
+
+    def is_table_array(v: Any) -> bool:
+        return isinstance(v, list) and bool(v) and all(isinstance(x, dict) for x in v)
+
+    def emit(prefix: str, table: Mapping[str, Any]) -> None:
+        subs = []
+        for k, v in table.items():
+            if isinstance(v, dict) or is_table_array(v):
+                subs.append((k, v))
+            else:
+                lines.append(f"{json.dumps(k)} = {_toml_value(v)}")
+        for k, v in subs:
+            name = f"{prefix}.{json.dumps(k)}" if prefix else json.dumps(k)
+            if isinstance(v, dict):
+                lines.append("")
+                lines.append(f"[{name}]")
+                emit(name, v)
+            else:
+                for item in v:
+                    lines.append("")
+                    lines.append(f"[[{name}]]")
+                    emit(name, item)
+
+    emit("", data)
+    return "\n".join(lines) + "\n"
+
+
+def _raw_site(config: Path | None) -> tuple[dict[str, Any], str]:
+    if config is None:
+        text = resources.files("roadtwin").joinpath(DEFAULT_SITE_RESOURCE).read_text("utf-8")
+    else:
+        try:
+            text = Path(config).read_text("utf-8")
+        except OSError as exc:
+            raise ConfigError(f"{config}: cannot read site file: {exc}") from None
+    return tomllib.loads(text), str(config) if config else "<default site>"
+
+
+def resolve_site(
+    config: Path | None, mysql_url: str | None = None, *, epoch_unix_ns: int | None = None
+) -> tuple[SiteConfig, Path]:
+    """Write ``<var_dir>/up/site.toml`` and return (its SiteConfig, its path).
+
+    mysql_url: sets [store] url. epoch_unix_ns: sets [ingest] clock_epoch_unix_ns when the site
+    leaves it 0 (default: now). Relative paths stay relative to the working directory.
+    """
+    base = load_site(config)  # validates the original first: its errors name its own file
+    data, _source = _raw_site(config)
+    if mysql_url:
+        data.setdefault("store", {})["url"] = mysql_url
+    ingest = data.setdefault("ingest", {})
+    if not ingest.get("clock_epoch_unix_ns"):
+        ingest["clock_epoch_unix_ns"] = int(epoch_unix_ns if epoch_unix_ns else time.time_ns())
+    path = base.var_dir / RESOLVED_SITE
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(
+        f"# Written by `roadtwin up` from {base.source}; edit the original, not this file.\n"
+        + dump_toml(data),
+        encoding="utf-8",
+    )
+    return load_site(path), path
+
+
+def redact_url(url: str) -> str:
+    """The URL without its password (``mysql://user@host:port/db``)."""
+    parts = urlsplit(url)
+    if parts.password is None:
+        return url
+    netloc = (parts.username or "") + "@" + (parts.hostname or "")
+    if parts.port:
+        netloc += f":{parts.port}"
+    return urlunsplit((parts.scheme, netloc, parts.path, parts.query, parts.fragment))
+
+
+def endpoint_of(name: str, site: SiteConfig) -> str:
+    """What a service listens on / writes to, for the table."""
+    bus = ",".join(site.bus.connect) or "-"
+    if name == "router":
+        return ",".join(site.router.listen) if site.router else "-"
+    if name == "uwb-ingest":
+        return f"udp/{site.ingest.udp_host}:{site.ingest.udp_port} -> {bus}"
+    if name == "twin-store":
+        target = (
+            redact_url(site.store.url) if site.store.url else f"sqlite {site.store.sqlite_path}"
+        )
+        return f"{bus} -> {target}"
+    if name == "archiver":
+        return f"{bus} -> {site.archive.dir}"
+    if name == SIM_ANCHORS:
+        return f"-> udp/{site.ingest.udp_host}:{site.ingest.udp_port}"
+    return bus
+
+
+# --------------------------------------------------------------------------------------------
+# Processes.
+
+
+def _child_setup() -> None:  # pragma: no cover - runs in the forked child
+    """Die with the parent (Linux): a SIGKILLed `up` must not leave services behind."""
+    with contextlib.suppress(OSError, AttributeError):
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
+
+
+def service_argv(name: str, site_path: Path, python: str = sys.executable) -> list[str]:
+    """Command line of one service (or of the simulated anchors)."""
+    if name == SIM_ANCHORS:
+        return [python, "-m", "roadtwin.sim.live", "--config", str(site_path)]
+    return [python, "-m", "roadtwin.cli", "service", name, "--config", str(site_path)]
+
+
+@dataclass
+class Managed:
+    """One child process."""
+
+    name: str
+    popen: subprocess.Popen[bytes]
+    endpoint: str
+    log_path: Path | None = None
+    killed: bool = False
+
+    @property
+    def pid(self) -> int:
+        return self.popen.pid
+
+    def alive(self) -> bool:
+        return self.popen.poll() is None
+
+
+@dataclass
+class BusWatch:
+    """Counts fixes and poses and keeps each service's latest Health (zenoh threads write)."""
+
+    site: str
+    health: dict[str, Health] = field(default_factory=dict)
+    fixes: int = 0
+    poses: int = 0
+    _lock: threading.Lock = field(default_factory=threading.Lock)
+
+    def on_message(self, key: str, msg: Message) -> None:
+        with self._lock:
+            if isinstance(msg, Health):
+                self.health[msg.service] = msg
+            elif isinstance(msg, TagFix):
+                self.fixes += 1
+            elif isinstance(msg, MachinePose):
+                self.poses += 1
+
+    def snapshot(self) -> tuple[int, int, dict[str, Health]]:
+        with self._lock:
+            return self.fixes, self.poses, dict(self.health)
+
+    def rows_stored(self) -> int | None:
+        """Rows committed by the twin-store, from its latest Health (None before the first)."""
+        h = self.snapshot()[2].get("twin-store")
+        if h is None:
+            return None
+        return int(h.counters.get("written", 0)) + int(h.counters.get("backfilled", 0))
+
+
+def _tcp_endpoints(endpoints: Iterable[str]) -> list[tuple[str, int]]:
+    out = []
+    for ep in endpoints:
+        proto, _, addr = ep.partition("/")
+        host, _, port = addr.rpartition(":")
+        if proto == "tcp" and port.isdigit():
+            out.append(("127.0.0.1" if host in ("0.0.0.0", "[::]", "") else host, int(port)))
+    return out
+
+
+class Stack:
+    """Router + services (+ simulated anchors) as child processes of this one.
+
+    ``with Stack(site_path) as stack: stack.start_all(); ...`` stops everything on exit.
+    """
+
+    def __init__(
+        self,
+        site_path: Path,
+        *,
+        python: str = sys.executable,
+        log_dir: Path | None = None,
+        env: Mapping[str, str] | None = None,
+    ) -> None:
+        self.site_path = Path(site_path)
+        self.site = load_site(self.site_path)
+        self.python = python
+        self.log_dir = log_dir if log_dir is not None else self.site.var_dir / LOG_DIR
+        self.env = dict(os.environ if env is None else env)
+        self.procs: list[Managed] = []
+        self.watch = BusWatch(self.site.name)
+        self._bus: Any = None
+        self._logs: list[IO[bytes]] = []
+
+    # ---------------------------------------------------------------- start
+
+    def start(self, name: str, argv: Sequence[str] | None = None) -> Managed:
+        """Start one child (its output to ``<log_dir>/<name>.log``)."""
+        self.log_dir.mkdir(parents=True, exist_ok=True)
+        log_path = self.log_dir / f"{name}.log"
+        log = open(log_path, "ab")
+        self._logs.append(log)
+        popen = subprocess.Popen(
+            list(argv) if argv is not None else service_argv(name, self.site_path, self.python),
+            stdin=subprocess.DEVNULL,
+            stdout=log,
+            stderr=subprocess.STDOUT,
+            env=self.env,
+            process_group=0,
+            preexec_fn=_child_setup,
+        )
+        proc = Managed(name, popen, endpoint_of(name, self.site), log_path)
+        self.procs.append(proc)
+        return proc
+
+    def wait_router(self, proc: Managed, timeout_s: float = ROUTER_READY_S) -> None:
+        """Until the router accepts TCP connections on its endpoints (RoadtwinError if not)."""
+        targets = _tcp_endpoints(self.site.router.listen if self.site.router else ())
+        deadline = time.monotonic() + timeout_s
+        while targets:
+            if not proc.alive():
+                raise RoadtwinError(
+                    f"router exited with code {proc.popen.returncode}; see {proc.log_path}"
+                )
+            try:
+                with socket.create_connection(targets[0], timeout=0.2):
+                    return
+            except OSError:
+                if time.monotonic() > deadline:
+                    raise RoadtwinError(
+                        f"router not listening on {targets[0]} after {timeout_s} s"
+                    ) from None
+                time.sleep(POLL_S)
+
+    def open_watch(self) -> None:
+        """Join the bus and watch Health, fixes and poses."""
+        from roadtwin.bus import Bus
+
+        if self._bus is None:
+            self._bus = Bus(self.site.bus).open()
+            self._bus.subscribe(keys.site_wildcard(self.site.name), self.watch.on_message)
+
+    def wait_health(self, proc: Managed, timeout_s: float = SERVICE_READY_S) -> bool:
+        """Until the service's first Health arrives (True), or the timeout passes with it still
+        running (False). RoadtwinError if it exits."""
+        hname = HEALTH_NAME.get(proc.name)
+        deadline = time.monotonic() + timeout_s
+        while True:
+            if not proc.alive():
+                raise RoadtwinError(
+                    f"{proc.name} exited with code {proc.popen.returncode}; see {proc.log_path}"
+                )
+            if hname is None or hname in self.watch.snapshot()[2]:
+                return True
+            if time.monotonic() > deadline:
+                return False
+            time.sleep(POLL_S)
+
+    def start_services(self, names: Sequence[str] = SERVICES) -> None:
+        """Router first (waited for), then the others, each waited for by its Health."""
+        for name in names:
+            proc = self.start(name)
+            if name == "router":
+                self.wait_router(proc)
+                self.open_watch()
+            else:
+                self.open_watch()
+                self.wait_health(proc)
+
+    def start_all(self, with_sim: bool = True) -> None:
+        self.start_services()
+        if with_sim:
+            self.start(SIM_ANCHORS)
+
+    # ---------------------------------------------------------------- supervise
+
+    def exited(self) -> list[Managed]:
+        """Children that ended on their own."""
+        return [p for p in self.procs if not p.alive()]
+
+    def table(self) -> str:
+        rows = [("pid", "service", "endpoint")] + [
+            (str(p.pid), p.name, p.endpoint) for p in self.procs
+        ]
+        w0 = max(len(r[0]) for r in rows)
+        w1 = max(len(r[1]) for r in rows)
+        return "\n".join(f"{a:>{w0}}  {b:<{w1}}  {c}" for a, b, c in rows)
+
+    # ---------------------------------------------------------------- stop
+
+    def stop(self, budget_s: float = STOP_BUDGET_S) -> bool:
+        """SIGINT each child in reverse start order, then SIGKILL what is left at the end of
+        the budget. True when every child exited by itself with code 0."""
+        deadline = time.monotonic() + budget_s
+        for p in reversed(self.procs):
+            if p.alive():
+                with contextlib.suppress(ProcessLookupError):
+                    p.popen.send_signal(signal.SIGINT)
+                step_end = min(deadline, time.monotonic() + STOP_STEP_S)
+                while p.alive() and time.monotonic() < step_end:
+                    time.sleep(0.02)
+            if p.name == SIM_ANCHORS:
+                time.sleep(min(DRAIN_S, max(deadline - time.monotonic(), 0.0)))
+            if p.name == "router" or p is self.procs[0]:
+                self._close_bus()  # before the router goes, so the session closes cleanly
+        while any(p.alive() for p in self.procs) and time.monotonic() < deadline:
+            time.sleep(0.02)
+        for p in self.procs:
+            if p.alive():
+                p.killed = True
+                with contextlib.suppress(ProcessLookupError):
+                    p.popen.kill()
+        for p in self.procs:
+            with contextlib.suppress(subprocess.TimeoutExpired):
+                p.popen.wait(timeout=0.5)
+        self._close_bus()
+        for log in self._logs:
+            log.close()
+        self._logs.clear()
+        return all(not p.killed and p.popen.returncode == 0 for p in self.procs)
+
+    def _close_bus(self) -> None:
+        if self._bus is not None:
+            bus, self._bus = self._bus, None
+            bus.close()
+
+    def __enter__(self) -> Stack:
+        return self
+
+    def __exit__(self, *exc_info: object) -> None:
+        if any(p.alive() for p in self.procs) or self._bus is not None:
+            self.stop()
+
+
+# --------------------------------------------------------------------------------------------
+# run_up.
+
+
+def _status_line(stack: Stack, last: tuple[float, int, int]) -> tuple[str, tuple[float, int, int]]:
+    now = time.monotonic()
+    fixes, poses, _ = stack.watch.snapshot()
+    dt = max(now - last[0], 1e-9)
+    rows = stack.watch.rows_stored()
+    line = (
+        f"fixes/s {(fixes - last[1]) / dt:6.1f}  poses/s {(poses - last[2]) / dt:5.1f}  "
+        f"rows stored {rows if rows is not None else '-'}"
+    )
+    return line, (now, fixes, poses)
+
+
+def run_up(
+    config: Path | None,
+    mysql_url: str | None,
+    duration_s: float | None,
+    *,
+    out: TextIO | None = None,
+    stop: threading.Event | None = None,
+) -> int:
+    """Run the simulated site until SIGINT/SIGTERM or ``duration_s``; 0 on a clean stop."""
+    out = out if out is not None else sys.stdout
+    stop = stop if stop is not None else threading.Event()
+    site, site_path = resolve_site(config, mysql_url)
+    old: dict[int, Any] = {}
+    if threading.current_thread() is threading.main_thread():
+
+        def handler(signum: int, frame: FrameType | None) -> None:
+            stop.set()
+
+        old = {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
+    tty = out.isatty()
+    failed = False
+    stack = Stack(site_path)
+    try:
+        try:
+            for name in SERVICES:
+                if stop.is_set():
+                    break
+                proc = stack.start(name)
+                if name == "router":
+                    stack.wait_router(proc)
+                    stack.open_watch()
+                elif not stack.wait_health(proc):
+                    print(
+                        f"roadtwin up: {name}: no Health within {SERVICE_READY_S} s, going on",
+                        file=out,
+                    )
+            if not stop.is_set():
+                stack.start(SIM_ANCHORS)
+        except RoadtwinError as exc:
+            print(f"roadtwin up: {exc}", file=out)
+            failed = True
+            stop.set()
+        if not failed:
+            print(f"roadtwin up: site {site.name!r} from {site_path}", file=out)
+            print(stack.table(), file=out)
+            print(f"logs: {stack.log_dir}", file=out)
+            out.flush()
+        started = time.monotonic()
+        next_status = started + STATUS_INTERVAL_S
+        last = (started, 0, 0)
+        while not stop.is_set():
+            now = time.monotonic()
+            if duration_s is not None and now - started >= duration_s:
+                break
+            gone = stack.exited()
+            if gone:
+                for p in gone:
+                    print(
+                        f"roadtwin up: {p.name} exited with code {p.popen.returncode}; see {p.log_path}",
+                        file=out,
+                    )
+                failed = True
+                break
+            if tty and now >= next_status:
+                line, last = _status_line(stack, last)
+                print(line, file=out, flush=True)
+                next_status = now + STATUS_INTERVAL_S
+            stop.wait(POLL_S)
+        clean = stack.stop()
+        if not clean:
+            for p in stack.procs:
+                if p.killed or p.popen.returncode != 0:
+                    print(
+                        f"roadtwin up: {p.name} (pid {p.pid}) "
+                        + (
+                            "killed after the grace period"
+                            if p.killed
+                            else f"exit code {p.popen.returncode}"
+                        ),
+                        file=out,
+                    )
+        print("roadtwin up: stopped", file=out, flush=True)
+        return 0 if clean and not failed else 1
+    finally:
+        if stack.procs:
+            stack.__exit__(None, None, None)
+        for s, h in old.items():
+            signal.signal(s, h)
