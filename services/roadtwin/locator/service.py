@@ -1,0 +1,478 @@
+"""The locator service: TdoaFrame of every tag -> TagFix, in vectorised micro-batches.
+
+``main(site_config)`` subscribes ``roadtwin/<site>/uwb/*/tdoa``. The bus callback only enqueues
+(a bounded queue: overflow is counted as ``dropped``, never silent). A worker thread takes every
+pending frame at most once per ``[locator] batch_ms`` and hands the batch to
+:class:`LocatorCore`, which
+
+1. maps anchor ids to site positions (unknown anchor -> ``rejected_unknown_anchor``), refuses
+   frames of another site and frames not newer than the tag's last one
+   (``rejected_out_of_order`` / ``rejected_duplicate``);
+2. solves every frame of >= 4 anchors with the snapshot solver (Chan / Taylor / C-T, paper
+   sec. 2.2), one ``solve_snapshots`` call per frame size;
+3. filters per tag in a :class:`TrackBank` (KF / MCKF, paper eq. 9-21; loosely coupled on the
+   snapshot fixes, tightly coupled on frames of 2-3 anchors), in rounds so that each bank call
+   has unique tags, in time order;
+4. returns one TagFix per emitted estimate (seq and t_ns of the frame).
+
+One process hosts every tag of the site; the bank grows as tags appear. Health (all counters,
+the bank's gate counters as ``track.*`` and the bus's as ``bus.*``) is published on
+``roadtwin/<site>/health/locator/<instance>`` every ``health_interval_s``.
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import threading
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from roadtwin import keys
+from roadtwin.errors import ConfigError, RoadtwinError
+from roadtwin.geometry.tdoa import frame_residual
+from roadtwin.locator.batch import FILTERS, SOLVERS, solve_snapshots
+from roadtwin.locator.tracking import TrackBank, TrackOptions
+from roadtwin.messages import Message, TagFix, TdoaFrame
+from roadtwin.services import Heartbeat, bus_counters, stop_on_signals
+
+_log = logging.getLogger(__name__)
+
+FloatArray = NDArray[np.float64]
+IntArray = NDArray[np.int_]
+
+SERVICE = "locator"
+#: A snapshot fix needs 3 independent TDOAs: a reference anchor and 3 others.
+MIN_SNAPSHOT_ANCHORS = 4
+#: Nanoseconds per second.
+NS_PER_S = 1_000_000_000
+#: The site's [locator] accel_sigma_mps2 is a white-acceleration standard deviation; the
+#: tracker takes a PSD q (m^2/s^3). q = sigma_a^2 * T over this reference time T (s), i.e. the
+#: velocity random walk grows by sigma_a in one second.
+ACCEL_REFERENCE_S = 1.0
+#: Longest the worker waits for a first frame, so a stop request is seen within this time (s).
+STOP_POLL_S = 0.1
+#: Upper-triangle indices of a 3x3 covariance, row by row: xx, xy, xz, yy, yz, zz (TagFix).
+TRIU_ROWS, TRIU_COLS = np.triu_indices(3)
+#: Flag of a fix from a tightly coupled update (frame of fewer than 4 anchors).
+FLAG_TIGHT = "tight"
+
+#: Counters of the service, all present from the start.
+COUNTERS = (
+    "frames_received",
+    "frames_processed",
+    "fixes_published",
+    "dropped",
+    "batches",
+    "snapshot_fixes",
+    "snapshot_failed",
+    "rejected_site",
+    "rejected_unknown_anchor",
+    "rejected_out_of_order",
+    "rejected_duplicate",
+    "rejected_too_few_anchors",
+    "rejected_no_track",
+    "rejected_nonfinite",
+    "publish_errors",
+)
+
+
+@dataclass(frozen=True, eq=False)
+class LocatorSettings:
+    """Everything the service needs; :func:`settings_from_site` builds it from the site file."""
+
+    site: str
+    anchor_ids: tuple[str, ...]
+    anchor_positions_m: FloatArray  # (M, 3)
+    solver: str = "chan-taylor"
+    filter: str = "mckf"
+    sigma_toa_m: float = 0.03
+    mckf_sigma: float = 2.0
+    accel_psd: float = 0.25
+    batch_ms: float = 5.0
+    queue_size: int = 10_000
+    health_interval_s: float = 5.0
+    instance: str = "main"
+
+    def __post_init__(self) -> None:
+        if self.solver not in SOLVERS:
+            raise ConfigError(f"locator.solver: {self.solver!r} not one of {', '.join(SOLVERS)}")
+        if self.filter not in FILTERS:
+            raise ConfigError(f"locator.filter: {self.filter!r} not one of {', '.join(FILTERS)}")
+        if self.anchor_positions_m.shape != (len(self.anchor_ids), 3):
+            raise ConfigError("locator: anchor positions must be (M, 3) for the M anchor ids")
+        for name in ("sigma_toa_m", "mckf_sigma", "batch_ms", "health_interval_s"):
+            if not getattr(self, name) > 0:
+                raise ConfigError(f"locator.{name} must be > 0")
+        if self.queue_size < 1:
+            raise ConfigError("locator.queue_size must be >= 1")
+
+    def track_options(self) -> TrackOptions:
+        return TrackOptions(
+            filter=self.filter,
+            sigma_toa_m=self.sigma_toa_m,
+            mckf_sigma=self.mckf_sigma,
+            accel_psd=self.accel_psd,
+        )
+
+
+def settings_from_site(site_config: Any) -> LocatorSettings:
+    """LocatorSettings from a loaded SiteConfig ([site] name, [[anchors]], [locator])."""
+    loc = site_config.locator
+    return LocatorSettings(
+        site=site_config.name,
+        anchor_ids=site_config.anchor_ids,
+        anchor_positions_m=site_config.anchor_positions_m(),
+        solver=loc.solver,
+        filter=loc.filter,
+        sigma_toa_m=loc.sigma_toa_m,
+        mckf_sigma=loc.mckf_sigma,
+        accel_psd=loc.accel_sigma_mps2**2 * ACCEL_REFERENCE_S,  # q = sigma_a^2 T
+        batch_ms=loc.batch_ms,
+        queue_size=loc.queue_size,
+        health_interval_s=loc.health_interval_s,
+        instance=loc.instance,
+    )
+
+
+def _rank_within(group: IntArray) -> IntArray:
+    """k for the k-th element of each group (input sorted by group): the bank round."""
+    if group.size == 0:
+        return group.copy()
+    starts = np.flatnonzero(np.r_[True, group[1:] != group[:-1]])
+    size = np.diff(np.append(starts, group.size))
+    return np.arange(group.size) - np.repeat(starts, size)
+
+
+class LocatorCore:
+    """Frames -> fixes for every tag of a site; no bus, no clock (tests drive it directly).
+
+    Not thread-safe: one worker calls :meth:`process`; :meth:`counters` may be read anywhere.
+    """
+
+    def __init__(self, settings: LocatorSettings) -> None:
+        self.settings = settings
+        self._anchor_index = {a: i for i, a in enumerate(settings.anchor_ids)}
+        self._pos = settings.anchor_positions_m
+        self._tag_index: dict[str, int] = {}
+        self._tags: list[str] = []
+        self._last_t_ns = np.zeros(0, dtype=np.int64)
+        self._t0_ns: int | None = None  # time origin of the bank (float seconds keep ns detail)
+        self._bank: TrackBank | None = None  # made at the first tag (a bank holds >= 1 tag)
+        self._lock = threading.Lock()
+        self._counters = dict.fromkeys(COUNTERS, 0)
+
+    # ---------------------------------------------------------------- counters
+
+    def count(self, name: str, n: int = 1) -> None:
+        with self._lock:
+            self._counters[name] = self._counters.get(name, 0) + n
+
+    def counters(self) -> dict[str, int]:
+        with self._lock:
+            out = dict(self._counters)
+        if self._bank is not None:
+            out.update({f"track.{k}": int(v) for k, v in self._bank.counters().items()})
+        out["tags"] = len(self._tags)
+        return out
+
+    def _tag(self, tag: str) -> int:
+        idx = self._tag_index.get(tag)
+        if idx is None:
+            idx = self._tag_index[tag] = len(self._tags)
+            self._tags.append(tag)
+            self._last_t_ns = np.append(self._last_t_ns, np.iinfo(np.int64).min)
+            if self.settings.filter == "none":
+                pass
+            elif self._bank is None:
+                self._bank = TrackBank(1, self.settings.track_options())
+            else:
+                self._bank.grow(len(self._tags))
+        return idx
+
+    # ---------------------------------------------------------------- one micro-batch
+
+    def process(self, frames: Sequence[TdoaFrame]) -> list[TagFix]:
+        """Locate a batch of frames (any tags, any order); returns the fixes, in time order."""
+        s = self.settings
+        self.count("batches")
+        self.count("frames_received", len(frames))
+        kept: list[TdoaFrame] = []
+        for f in frames:
+            if f.site != s.site:
+                self.count("rejected_site")
+            elif f.anchor_a not in self._anchor_index or any(
+                b not in self._anchor_index for b in f.anchor_b
+            ):
+                self.count("rejected_unknown_anchor")
+            else:
+                kept.append(f)
+        if not kept:
+            return []
+        if self._t0_ns is None:
+            self._t0_ns = min(f.t_ns for f in kept)
+        tag = np.array([self._tag(f.tag) for f in kept], dtype=np.int_)
+        t_ns = np.array([f.t_ns for f in kept], dtype=np.int64)
+
+        # Order by tag, then time; a frame must be newer than its tag's previous one.
+        order = np.lexsort((t_ns, tag))
+        tag, t_ns = tag[order], t_ns[order]
+        prev = self._last_t_ns[tag]
+        same_tag = np.r_[False, tag[1:] == tag[:-1]]
+        prev = np.where(same_tag, np.r_[np.iinfo(np.int64).min, t_ns[:-1]], prev)
+        dup = t_ns == prev
+        late = t_ns < prev
+        self.count("rejected_duplicate", int(dup.sum()))
+        self.count("rejected_out_of_order", int(late.sum()))
+        ok = ~(dup | late)
+        order, tag, t_ns = order[ok], tag[ok], t_ns[ok]
+        if order.size == 0:
+            return []
+        np.maximum.at(self._last_t_ns, tag, t_ns)
+        batch = [kept[i] for i in order]
+        self.count("frames_processed", len(batch))
+        return self._locate(batch, tag, t_ns)
+
+    def _arrays(self, batch: list[TdoaFrame]) -> tuple[FloatArray, FloatArray, Any, IntArray]:
+        """Padded frames: anchors (N, M, 3) ref first, d (N, M-1), valid (N, M-1), m (N,).
+
+        Missing slots repeat the reference anchor with d = 0, and are masked by ``valid``.
+        """
+        m_of = np.array([1 + len(f.anchor_b) for f in batch], dtype=np.int_)
+        m_max = int(m_of.max())
+        idx = np.zeros((len(batch), m_max), dtype=np.int_)
+        d = np.zeros((len(batch), m_max - 1))
+        for k, f in enumerate(batch):  # message -> index rows; all numerics below are batched
+            row = [self._anchor_index[f.anchor_a], *(self._anchor_index[b] for b in f.anchor_b)]
+            idx[k, : len(row)] = row
+            idx[k, len(row) :] = row[0]
+            d[k, : len(f.tdoa_m)] = f.tdoa_m
+        valid = np.arange(m_max - 1)[None, :] < (m_of - 1)[:, None]
+        return self._pos[idx], d, valid, m_of
+
+    def _locate(
+        self, batch: list[TdoaFrame], tag: IntArray, t_ns: NDArray[np.int64]
+    ) -> list[TagFix]:
+        s = self.settings
+        anchors, d, valid, m_of = self._arrays(batch)
+        n = len(batch)
+        assert self._t0_ns is not None
+        t_s = (t_ns - self._t0_ns) / NS_PER_S
+        snap_pos = np.full((n, 3), np.nan)
+        snap_cov = np.full((n, 3, 3), np.nan)
+        have = np.zeros(n, dtype=bool)
+        for m in np.unique(m_of[m_of >= MIN_SNAPSHOT_ANCHORS]):
+            sel = np.flatnonzero(m_of == m)
+            p, c, good = solve_snapshots(anchors[sel, :m], d[sel, : m - 1], s.solver, s.sigma_toa_m)
+            snap_pos[sel], snap_cov[sel], have[sel] = p, c, good
+        big = m_of >= MIN_SNAPSHOT_ANCHORS
+        self.count("snapshot_fixes", int(have.sum()))
+        self.count("snapshot_failed", int(np.count_nonzero(big & ~have)))
+
+        out_pos = np.full((n, 3), np.nan)
+        out_cov = np.full((n, 3, 3), np.nan)
+        emitted = np.zeros(n, dtype=bool)
+        tight = np.zeros(n, dtype=bool)
+        if self._bank is None:  # filter "none": the snapshot fixes themselves
+            out_pos, out_cov, emitted = snap_pos, snap_cov, have
+            self.count("rejected_too_few_anchors", int(np.count_nonzero(~big)))
+        else:
+            # Round r holds the r-th frame of each tag (batch sorted by tag, time): unique tags.
+            rnd = _rank_within(tag)
+            for r in range(int(rnd.max()) + 1):
+                sel = np.flatnonzero(rnd == r)
+                fix_sel = sel[have[sel]]
+                part_sel = sel[~have[sel]]
+                if fix_sel.size:
+                    p, c, e = self._bank.fixes(
+                        tag[fix_sel], t_s[fix_sel], snap_pos[fix_sel], snap_cov[fix_sel]
+                    )
+                    out_pos[fix_sel], out_cov[fix_sel], emitted[fix_sel] = p, c, e
+                if part_sel.size:
+                    p, c, e = self._bank.frames(
+                        tag[part_sel], t_s[part_sel], anchors[part_sel], d[part_sel],
+                        valid[part_sel],
+                    )  # fmt: skip
+                    out_pos[part_sel], out_cov[part_sel], emitted[part_sel] = p, c, e
+                    tight[part_sel] = e
+            self.count("rejected_no_track", int(np.count_nonzero(~have & ~emitted)))
+
+        # RMS TDOA residual at the published position: sqrt(mean_i (d_i - h_i(p))^2) (eq. 6).
+        safe = np.where(np.isfinite(out_pos), out_pos, 0.0)
+        _, res, _ = frame_residual(safe, anchors, d)
+        res = np.where(valid, res, 0.0)
+        rms = np.sqrt(np.sum(res**2, axis=-1) / np.maximum(valid.sum(axis=-1), 1))
+        cov = 0.5 * (out_cov + np.swapaxes(out_cov, -1, -2))  # symmetrise before taking a triangle
+        tri = cov[:, TRIU_ROWS, TRIU_COLS]  # (N, 6): xx, xy, xz, yy, yz, zz
+        finite = (
+            np.all(np.isfinite(out_pos), axis=-1)
+            & np.all(np.isfinite(tri), axis=-1)
+            & np.isfinite(rms)
+            & np.all(tri[:, [0, 3, 5]] >= 0, axis=-1)
+        )
+        self.count("rejected_nonfinite", int(np.count_nonzero(emitted & ~finite)))
+        emit = np.flatnonzero(emitted & finite)
+        emit = emit[np.argsort(t_ns[emit], kind="stable")]
+        out = []
+        for k in emit:
+            f = batch[k]
+            out.append(
+                TagFix(
+                    site=s.site,
+                    tag=f.tag,
+                    seq=f.seq,
+                    t_ns=f.t_ns,
+                    x_m=float(out_pos[k, 0]),
+                    y_m=float(out_pos[k, 1]),
+                    z_m=float(out_pos[k, 2]),
+                    cov_m2=[float(v) for v in tri[k]],
+                    solver=s.solver,
+                    filter=s.filter,
+                    n_anchors=int(m_of[k]),
+                    residual_m=float(rms[k]),
+                    flags=[FLAG_TIGHT] if tight[k] else [],
+                )
+            )
+        return out
+
+
+# -------------------------------------------------------------------- the service
+
+
+class _Publisher:
+    """One declared publisher per key, reused."""
+
+    def __init__(self, bus: Any) -> None:
+        self._bus = bus
+        self._pubs: dict[str, Any] = {}
+
+    def __call__(self, msg: Message) -> None:
+        key = msg.key()
+        pub = self._pubs.get(key)
+        if pub is None:
+            pub = self._pubs[key] = self._bus.publisher(key, type(msg))
+        pub.put(msg)
+
+
+class LocatorWorker:
+    """The bounded inbox and the micro-batch loop around a LocatorCore.
+
+    ``offer(frame)`` is the bus callback (never blocks); ``run(stop)`` processes until ``stop``
+    is set, then drains what is queued.
+    """
+
+    def __init__(self, core: LocatorCore, publish: Callable[[Message], None]) -> None:
+        self.core = core
+        self._publish = publish
+        self._inbox: queue.Queue[TdoaFrame] = queue.Queue(core.settings.queue_size)
+
+    def offer(self, _key: str, msg: Message) -> None:
+        if not isinstance(msg, TdoaFrame):  # the subscription accepts TdoaFrame only
+            return
+        try:
+            self._inbox.put_nowait(msg)
+        except queue.Full:
+            self.core.count("dropped")
+
+    def _drain(self, first: TdoaFrame | None) -> list[TdoaFrame]:
+        batch = [] if first is None else [first]
+        while True:
+            try:
+                batch.append(self._inbox.get_nowait())
+            except queue.Empty:
+                return batch
+
+    def _handle(self, batch: list[TdoaFrame]) -> None:
+        try:
+            fixes = self.core.process(batch)
+        except RoadtwinError as exc:  # e.g. a degenerate batch: count, log, keep serving
+            self.core.count("batch_errors")
+            _log.warning("%s: batch of %d frames failed: %s", SERVICE, len(batch), exc)
+            return
+        for fix in fixes:
+            try:
+                self._publish(fix)
+            except RoadtwinError as exc:
+                self.core.count("publish_errors")
+                _log.warning("%s: publish failed: %s", SERVICE, exc)
+            else:
+                self.core.count("fixes_published")
+
+    def run(self, stop: threading.Event) -> None:
+        period_s = self.core.settings.batch_ms / 1000.0
+        while not stop.is_set():
+            try:
+                first = self._inbox.get(timeout=STOP_POLL_S)
+            except queue.Empty:
+                continue
+            started = time.monotonic()
+            self._handle(self._drain(first))
+            # at most one batch per batch_ms: frames arriving meanwhile join the next batch
+            stop.wait(max(0.0, period_s - (time.monotonic() - started)))
+        rest = self._drain(None)
+        if rest:
+            self._handle(rest)
+
+
+def main(
+    site_config: Any,
+    *,
+    stop: threading.Event | None = None,
+    ready: Callable[[LocatorCore], None] | None = None,
+) -> int:
+    """Run the locator until SIGINT/SIGTERM (or ``stop``); returns 0.
+
+    ready: called with the LocatorCore once subscribed (tests read its counters).
+    """
+    from roadtwin.bus import Bus  # here: the core needs no zenoh
+
+    settings = settings_from_site(site_config)
+    stop = stop if stop is not None else threading.Event()
+    core = LocatorCore(settings)
+    with stop_on_signals(stop, SERVICE), Bus(site_config.bus) as bus:
+        worker = LocatorWorker(core, _Publisher(bus))
+        beat = Heartbeat(
+            settings.site,
+            SERVICE,
+            settings.instance,
+            bus.put,
+            lambda: {**core.counters(), **bus_counters(bus)},
+        )
+        sub = bus.subscribe(keys.kind_wildcard(settings.site, keys.KIND_TDOA), worker.offer,
+                            [TdoaFrame])  # fmt: skip
+        thread = threading.Thread(target=worker.run, args=(stop,), name="locator-worker")
+        thread.start()
+        _log.info(
+            "%s: subscribed %s; solver=%s filter=%s batch_ms=%s",
+            SERVICE, sub.key_expr, settings.solver, settings.filter, settings.batch_ms,
+        )  # fmt: skip
+        beat.emit("starting")
+        if ready is not None:
+            ready(core)
+        last = core.counters()
+        try:
+            while not stop.wait(settings.health_interval_s):
+                now = core.counters()
+                trouble = any(now[c] > last[c] for c in ("dropped", "publish_errors"))
+                beat.emit("degraded" if trouble else "ok")
+                last = now
+        finally:
+            stop.set()
+            sub.close()
+            thread.join()
+            beat.emit("stopping")
+            _log.info("%s: stopped; counters %s", SERVICE, core.counters())
+    return 0
+
+
+if __name__ == "__main__":  # python -m roadtwin.locator.service [SITE.toml]
+    import sys
+
+    from roadtwin.services import run_service
+
+    sys.exit(run_service(SERVICE, sys.argv[1] if len(sys.argv) > 1 else None))

@@ -1,0 +1,63 @@
+"""The zenoh router of a site: ``roadtwin service router``.
+
+A zenoh session in router mode listening on ``[bus.router] listen`` (SiteConfig.router); every
+service connects to it as a client. It publishes its own Health on
+``roadtwin/<site>/health/router/main`` every ``health_interval_s`` and stops cleanly on
+SIGINT/SIGTERM (final "stopping" heartbeat, session closed).
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+from collections.abc import Callable
+from typing import Any
+
+from roadtwin.bus import Bus
+from roadtwin.errors import ConfigError
+from roadtwin.services import Heartbeat, bus_counters, stop_on_signals
+
+_log = logging.getLogger(__name__)
+
+SERVICE = "router"
+INSTANCE = "main"
+#: Heartbeat period of the router (s): a dashboard sees a dead router within two periods.
+DEFAULT_HEALTH_INTERVAL_S = 5.0
+
+
+def main(
+    site_config: Any,
+    *,
+    stop: threading.Event | None = None,
+    health_interval_s: float = DEFAULT_HEALTH_INTERVAL_S,
+    ready: Callable[[Bus], None] | None = None,
+) -> int:
+    """Run the router until SIGINT/SIGTERM (or ``stop``); returns 0.
+
+    ready: called with the open router Bus once it listens (tests).
+    """
+    cfg = site_config.router
+    if cfg is None:
+        raise ConfigError(f"{site_config.source}: no [bus.router] listen endpoints configured")
+    if not health_interval_s > 0:
+        raise ConfigError("router: health_interval_s must be > 0")
+    stop = stop if stop is not None else threading.Event()
+    with stop_on_signals(stop, SERVICE), Bus(cfg) as bus:
+        beat = Heartbeat(site_config.name, SERVICE, INSTANCE, bus.put, lambda: bus_counters(bus))
+        _log.info("%s: listening on %s", SERVICE, ", ".join(cfg.listen))
+        beat.emit("starting")
+        if ready is not None:
+            ready(bus)
+        while not stop.wait(health_interval_s):
+            beat.emit("ok")
+        beat.emit("stopping")
+        _log.info("%s: stopped", SERVICE)
+    return 0
+
+
+if __name__ == "__main__":  # python -m roadtwin.router [SITE.toml]
+    import sys
+
+    from roadtwin.services import run_service
+
+    sys.exit(run_service(SERVICE, sys.argv[1] if len(sys.argv) > 1 else None))
