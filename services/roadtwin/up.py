@@ -175,6 +175,49 @@ def resolve_site(
     return load_site(path), path
 
 
+def free_port(kind: int = socket.SOCK_STREAM) -> int:
+    """A port the kernel has just handed out on 127.0.0.1 (TCP by default, SOCK_DGRAM: UDP)."""
+    with socket.socket(socket.AF_INET, kind) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def write_local_site(
+    path: Path,
+    var_dir: Path,
+    *,
+    base: Path | None = None,
+    router_port: int | None = None,
+    udp_port: int | None = None,
+    overrides: Mapping[str, Mapping[str, Any]] | None = None,
+) -> Path:
+    """Copy of site ``base`` (None: the embedded one) on 127.0.0.1 with its own var_dir and
+    router / UDP ports (None: free ones), so several stacks can run on one host.
+
+    overrides: section -> {key: value} merged in (e.g. {"ingest": {"health_interval_s": 1.0}}).
+    """
+    load_site(base)  # validate the original
+    data, _ = _raw_site(base)
+    rport = router_port if router_port is not None else free_port()
+    uport = udp_port if udp_port is not None else free_port(socket.SOCK_DGRAM)
+    data["var_dir"] = str(var_dir)
+    bus = data.setdefault("bus", {})
+    bus["mode"] = "client"
+    bus["connect"] = [f"tcp/127.0.0.1:{rport}"]
+    bus.pop("tls", None)
+    bus["router"] = {"listen": [f"tcp/127.0.0.1:{rport}"]}
+    ingest = data.setdefault("ingest", {})
+    ingest["udp_host"] = "127.0.0.1"
+    ingest["udp_port"] = uport
+    for section, values in (overrides or {}).items():
+        data.setdefault(section, {}).update(values)
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(dump_toml(data), encoding="utf-8")
+    load_site(path)  # what was written must load
+    return path
+
+
 def redact_url(url: str) -> str:
     """The URL without its password (``mysql://user@host:port/db``)."""
     parts = urlsplit(url)

@@ -1,0 +1,157 @@
+"""`roadtwin up` as a user runs it: a subprocess on its own ports and var_dir.
+
+Checks: it stores poses in the embedded SQLite, exits 0, leaves no process behind; SIGINT in
+the middle stops everything (up included) within its 5 s stop budget. Also the resolved site
+file and the TOML writer it relies on.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import sqlite3
+import subprocess
+import sys
+import tomllib
+from pathlib import Path
+
+import pytest
+
+from roadtwin.config import load_site
+from roadtwin.up import dump_toml, redact_url, resolve_site, write_local_site
+
+pytestmark = pytest.mark.integration
+
+#: `up` must be gone this long after SIGINT (its stop budget is 4.5 s).
+STOP_LIMIT_S = 5.0
+#: Upper bound for the whole `up --duration` run: start-up + duration + stop.
+RUN_LIMIT_S = 40.0
+
+
+def _site(tmp_path: Path) -> Path:
+    return write_local_site(
+        tmp_path / "site.toml",
+        tmp_path / "var",
+        overrides={
+            "ingest": {"health_interval_s": 1.0},
+            "store": {"health_interval_s": 1.0, "flush_interval_ms": 200.0},
+        },
+    )
+
+
+def _pids_in_table(text: str) -> dict[str, int]:
+    """pid of each row of the table `up` prints (lines '<pid>  <service>  <endpoint>')."""
+    out = {}
+    for line in text.splitlines():
+        parts = line.split()
+        if len(parts) >= 2 and parts[0].isdigit():
+            out[parts[1]] = int(parts[0])
+    return out
+
+
+def _alive(pid: int) -> bool:
+    """True if pid exists and is not a zombie."""
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return False
+    return stat.rsplit(")", 1)[1].split()[0] != "Z"
+
+
+def _processes_mentioning(text: str) -> list[int]:
+    """Live processes whose command line contains ``text`` (this test's own paths)."""
+    found = []
+    for d in Path("/proc").iterdir():
+        if not d.name.isdigit() or int(d.name) == os.getpid():
+            continue
+        try:
+            cmd = (d / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
+        except OSError:
+            continue
+        if text in cmd and _alive(int(d.name)):
+            found.append(int(d.name))
+    return found
+
+
+def _up(site: Path, *extra: str) -> subprocess.Popen[str]:
+    return subprocess.Popen(
+        [sys.executable, "-m", "roadtwin.cli", "up", "--config", str(site), *extra],
+        cwd=site.parent,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
+
+
+def test_up_runs_stores_poses_and_leaves_nothing(tmp_path: Path) -> None:
+    site = _site(tmp_path)
+    proc = _up(site, "--duration", "8")
+    out, _ = proc.communicate(timeout=RUN_LIMIT_S)
+    assert proc.returncode == 0, out
+    pids = _pids_in_table(out)
+    expected = {"router", "twin-store", "archiver", "pose-fusion", "locator", "uwb-ingest"}
+    assert expected | {"sim-anchors"} == set(pids), out
+    assert "sqlite " + str(tmp_path / "var" / "roadtwin.sqlite3") in out
+    assert [p for p in pids.values() if _alive(p)] == []
+    assert _processes_mentioning(str(tmp_path)) == []
+    # Poses of RH1 in the SQLite store, at the 10 Hz blink rate for several seconds.
+    db = sqlite3.connect(tmp_path / "var" / "roadtwin.sqlite3")
+    try:
+        (n_pose,) = db.execute("SELECT COUNT(*) FROM machine_pose WHERE machine='RH1'").fetchone()
+        (n_fix,) = db.execute("SELECT COUNT(*) FROM tag_fix").fetchone()
+        services = {r[0] for r in db.execute("SELECT service FROM health")}
+    finally:
+        db.close()
+    assert n_pose >= 20, out
+    assert n_fix >= 3 * 20
+    assert expected - {"router"} <= services
+    # The archive got written and closed.
+    assert list((tmp_path / "var" / "archive").glob("*.mcap"))
+
+
+def test_sigint_stops_everything_within_budget(tmp_path: Path) -> None:
+    site = _site(tmp_path)
+    proc = _up(site)
+    assert proc.stdout is not None
+    lines = []
+    for line in proc.stdout:  # until the table and the log line are printed: all started
+        lines.append(line)
+        if line.startswith("logs:"):
+            break
+    text = "".join(lines)
+    pids = _pids_in_table(text)
+    assert len(pids) == 7, text
+    assert all(_alive(p) for p in pids.values())
+    proc.send_signal(signal.SIGINT)
+    try:
+        rc = proc.wait(timeout=STOP_LIMIT_S)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        raise
+    rest = proc.stdout.read()
+    assert rc == 0, text + rest
+    assert "stopped" in rest
+    assert [n for n, p in pids.items() if _alive(p)] == []
+    assert _processes_mentioning(str(tmp_path)) == []
+
+
+def test_resolved_site_sets_mysql_url_and_anchor_epoch(tmp_path: Path) -> None:
+    site = _site(tmp_path)
+    cfg, path = resolve_site(site, "mysql://w:secret@db:3306/rt", epoch_unix_ns=123)
+    assert path == tmp_path / "var" / "up" / "site.toml"
+    assert cfg.store.url == "mysql://w:secret@db:3306/rt"
+    assert cfg.ingest.clock_epoch_unix_ns == 123
+    assert cfg.anchors == load_site(site).anchors
+    assert redact_url(cfg.store.url) == "mysql://w@db:3306/rt"
+    assert redact_url("mysql://w@db/rt") == "mysql://w@db/rt"
+
+
+def test_dump_toml_round_trips_the_default_and_example_sites() -> None:
+    from importlib import resources
+
+    texts = [resources.files("roadtwin").joinpath("data/site_default.toml").read_text("utf-8")]
+    example = Path(__file__).resolve().parents[1] / "deploy" / "site.example.toml"
+    texts.append(example.read_text("utf-8"))
+    for text in texts:
+        data = tomllib.loads(text)
+        assert tomllib.loads(dump_toml(data)) == data
