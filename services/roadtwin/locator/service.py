@@ -198,7 +198,7 @@ class LocatorCore:
     # ---------------------------------------------------------------- one micro-batch
 
     def process(self, frames: Sequence[TdoaFrame]) -> list[TagFix]:
-        """Locate a batch of frames (any tags, any order); returns the fixes, in time order."""
+        """Locate a batch of frames (any tags, any order); returns the fixes by time, then tag."""
         s = self.settings
         self.count("batches")
         self.count("frames_received", len(frames))
@@ -224,7 +224,8 @@ class LocatorCore:
         tag, t_ns = tag[order], t_ns[order]
         prev = self._last_t_ns[tag]
         same_tag = np.r_[False, tag[1:] == tag[:-1]]
-        prev = np.where(same_tag, np.r_[np.iinfo(np.int64).min, t_ns[:-1]], prev)
+        # newest time seen before each frame: the tag's last, or the previous frame of the batch
+        prev = np.where(same_tag, np.maximum(prev, np.r_[np.iinfo(np.int64).min, t_ns[:-1]]), prev)
         dup = t_ns == prev
         late = t_ns < prev
         self.count("rejected_duplicate", int(dup.sum()))
@@ -317,7 +318,6 @@ class LocatorCore:
         )
         self.count("rejected_nonfinite", int(np.count_nonzero(emitted & ~finite)))
         emit = np.flatnonzero(emitted & finite)
-        emit = emit[np.argsort(t_ns[emit], kind="stable")]
         out = []
         for k in emit:
             f = batch[k]
@@ -338,6 +338,7 @@ class LocatorCore:
                     flags=[FLAG_TIGHT] if tight[k] else [],
                 )
             )
+        out.sort(key=lambda fix: (fix.t_ns, fix.tag))  # time order, ties by tag id
         return out
 
 

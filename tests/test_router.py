@@ -1,0 +1,90 @@
+"""The router service on a real loopback port: clients meet through it, it sends Health."""
+
+from __future__ import annotations
+
+import socket
+import threading
+import time
+import tomllib
+from importlib import resources
+
+import pytest
+
+from roadtwin.bus import Bus, BusConfig
+from roadtwin.config import SiteConfig, parse_site
+from roadtwin.errors import ConfigError
+from roadtwin.messages import Health, Message, TagFix
+from roadtwin.router import main
+
+pytestmark = pytest.mark.integration
+
+LIVENESS_S = 20.0  # bound for things to happen at all, not a speed assertion
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def site_on(port: int) -> SiteConfig:
+    text = resources.files("roadtwin").joinpath("data/site_default.toml").read_text("utf-8")
+    data = tomllib.loads(text)
+    data["bus"]["connect"] = [f"tcp/127.0.0.1:{port}"]
+    data["bus"]["router"]["listen"] = [f"tcp/127.0.0.1:{port}"]
+    return parse_site(data, "test-site")
+
+
+def until(pred, what: str) -> None:
+    limit = time.monotonic() + LIVENESS_S
+    while not pred():
+        assert time.monotonic() < limit, what
+        time.sleep(0.01)
+
+
+def test_router_links_clients_and_publishes_health():
+    site = site_on(free_port())
+    stop = threading.Event()
+    up = threading.Event()
+    rc: list[int] = []
+    thread = threading.Thread(
+        target=lambda: rc.append(
+            main(site, stop=stop, health_interval_s=0.2, ready=lambda b: up.set())
+        )
+    )
+    thread.start()
+    try:
+        assert up.wait(LIVENESS_S)
+        got: list[Message] = []
+        with Bus(site.bus) as a, Bus(site.bus) as b:
+            b.subscribe(f"roadtwin/{site.name}/**", lambda k, m: got.append(m))
+            time.sleep(0.2)  # let the subscription reach the router
+            fix = TagFix(site=site.name, tag="E", seq=1, t_ns=5, x_m=1.0, y_m=2.0, z_m=0.5,
+                         cov_m2=[1e-4, 0, 0, 1e-4, 0, 1e-4], solver="chan", filter="none",
+                         n_anchors=4, residual_m=0.0)  # fmt: skip
+            a.put(fix)
+            until(lambda: fix in got, "fix did not cross the router")
+            until(lambda: any(isinstance(m, Health) and m.service == "router" for m in got),
+                  "no router heartbeat")  # fmt: skip
+            beat = next(m for m in got if isinstance(m, Health))
+            assert beat.key() == f"roadtwin/{site.name}/health/router/main"
+            assert beat.status in ("ok", "starting")
+    finally:
+        stop.set()
+        thread.join(LIVENESS_S)
+    assert rc == [0]
+
+
+def test_router_needs_listen_endpoints():
+    site = site_on(free_port())
+    no_router = SiteConfig(**{**site.__dict__, "router": None})
+    with pytest.raises(ConfigError, match=r"bus\.router"):
+        main(no_router, stop=threading.Event())
+
+
+def test_client_without_router_is_a_bus_error():
+    from roadtwin.bus import BusError
+
+    site = site_on(free_port())
+    with pytest.raises(BusError):
+        Bus(BusConfig(mode="client", connect=site.bus.connect)).open()
