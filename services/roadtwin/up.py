@@ -79,6 +79,9 @@ STATUS_INTERVAL_S = 3.0
 POLL_S = 0.1
 #: Linux prctl option: signal sent to the child when its parent dies.
 PR_SET_PDEATHSIG = 1
+#: Exit codes of a clean stop: 0, or death by the SIGINT we sent (a child still starting up,
+#: before its handler is installed, dies of SIGINT's default action: it stopped as asked).
+CLEAN_EXIT = (0, -signal.SIGINT)
 #: Resolved site file, below var_dir.
 RESOLVED_SITE = Path("up") / "site.toml"
 LOG_DIR = Path("up") / "logs"
@@ -474,7 +477,7 @@ class Stack:
         for log in self._logs:
             log.close()
         self._logs.clear()
-        return all(not p.killed and p.popen.returncode == 0 for p in self.procs)
+        return all(not p.killed and p.popen.returncode in CLEAN_EXIT for p in self.procs)
 
     def _close_bus(self) -> None:
         if self._bus is not None:
@@ -576,7 +579,7 @@ def run_up(
         clean = stack.stop()
         if not clean:
             for p in stack.procs:
-                if p.killed or p.popen.returncode != 0:
+                if p.killed or p.popen.returncode not in CLEAN_EXIT:
                     print(
                         f"roadtwin up: {p.name} (pid {p.pid}) "
                         + (

@@ -255,4 +255,7 @@ def cli(argv: Sequence[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(cli())
+    try:
+        sys.exit(cli())
+    except KeyboardInterrupt:  # SIGINT before the handler was installed: nothing was running
+        sys.exit(0)
