@@ -1,0 +1,330 @@
+"""The pose-fusion service: TagFix of a machine's body tags -> MachinePose.
+
+``main(site_config)`` subscribes ``roadtwin/<site>/tag/*/fix``. :class:`PoseCore` keeps, per
+machine of the site, the latest fix of each body tag. A machine's epoch is complete when every
+tag that is not missing has a fix not yet used in a pose, all within ``[pose] max_tag_skew_ms``
+of the newest (the tags of one machine blink together), and at least 3 tags take part. A tag is
+missing when its fix is older than ``stale_ms`` before the newest (or it never reported, and the
+machine's first fix is that old): the pose is then formed from the others and flagged ``stale_tag:<tag>``. Complete epochs are solved by the
+rigid-body fit (weighted Kabsch, ``geometry.pose.rigid_fit``; or the paper's eq. 22-23 with
+``method = "paper"``), one vectorised call per machine over its complete epochs of the batch, and
+published on ``roadtwin/<site>/machine/<id>/pose`` with t_ns = the newest fix used. A pose is
+published once per (machine, t_ns): a repeated fix does not produce a second one.
+
+quality: "ok" when fit_rms_m <= fit_rms_degraded_m and no tag is missing, "degraded" up to
+fit_rms_bad_m (or with a missing tag), else "bad". Tags farther than ``tag_residual_m`` from the
+fitted pose are flagged ``tag_residual:<tag>``. Fixes of tags on no machine are counted
+(``rejected_unknown_tag``) and ignored.
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import threading
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from roadtwin import keys
+from roadtwin.errors import ConfigError, RoadtwinError
+from roadtwin.geometry.pose import MIN_TAGS, flag_bad_tags, pose_small_angle, rigid_fit
+from roadtwin.messages import MachinePose, Message, TagFix
+from roadtwin.services import Heartbeat, bus_counters, stop_on_signals
+
+_log = logging.getLogger(__name__)
+
+FloatArray = NDArray[np.float64]
+
+SERVICE = "pose-fusion"
+METHODS = ("rigid", "paper")
+#: Nanoseconds per millisecond.
+NS_PER_MS = 1_000_000
+#: Longest the loop blocks waiting for fixes, so a stop request is seen within this time (s).
+STOP_POLL_S = 0.1
+#: Fixes waiting for the loop; beyond this they are dropped and counted (a few seconds of a
+#: large site: 100 tags at 10 Hz).
+QUEUE_SIZE = 10_000
+#: The paper's model (eq. 22-23) names its tags E, F, G.
+PAPER_TAGS = ("E", "F", "G")
+
+COUNTERS = (
+    "fixes_received",
+    "poses_published",
+    "dropped",
+    "rejected_site",
+    "rejected_unknown_tag",
+    "rejected_out_of_order",
+    "rejected_duplicate",
+    "epochs_incomplete_skew",
+    "fit_invalid",
+    "publish_errors",
+)
+
+
+@dataclass(frozen=True, eq=False)
+class MachineBody:
+    """A machine's tags (ids in order) and their body-frame positions (K, 3)."""
+
+    id: str
+    tags: tuple[str, ...]
+    body_m: FloatArray
+
+
+@dataclass(frozen=True, eq=False)
+class PoseSettings:
+    site: str
+    machines: tuple[MachineBody, ...]
+    method: str = "rigid"
+    max_tag_skew_ms: float = 100.0
+    stale_ms: float = 500.0
+    fit_rms_degraded_m: float = 0.05
+    fit_rms_bad_m: float = 0.15
+    tag_residual_m: float = 0.10
+    health_interval_s: float = 5.0
+    instance: str = "main"
+
+    def __post_init__(self) -> None:
+        if self.method not in METHODS:
+            raise ConfigError(f"pose.method: {self.method!r} not one of {', '.join(METHODS)}")
+        if self.method == "paper":
+            for m in self.machines:
+                if m.tags != PAPER_TAGS:
+                    raise ConfigError(f"pose.method paper: machine {m.id} needs tags E, F, G")
+        if not self.stale_ms >= self.max_tag_skew_ms > 0:
+            raise ConfigError("pose: need stale_ms >= max_tag_skew_ms > 0")
+
+
+def settings_from_site(site_config: Any) -> PoseSettings:
+    """PoseSettings from a loaded SiteConfig ([site] name, [[machines]], [pose])."""
+    p = site_config.pose
+    return PoseSettings(
+        site=site_config.name,
+        machines=tuple(
+            MachineBody(m.id, m.tag_ids, m.body_positions_m()) for m in site_config.machines
+        ),
+        method=p.method,
+        max_tag_skew_ms=p.max_tag_skew_ms,
+        stale_ms=p.stale_ms,
+        fit_rms_degraded_m=p.fit_rms_degraded_m,
+        fit_rms_bad_m=p.fit_rms_bad_m,
+        tag_residual_m=p.tag_residual_m,
+        health_interval_s=p.health_interval_s,
+        instance=p.instance,
+    )
+
+
+@dataclass
+class _Epoch:
+    """A complete epoch waiting for its fit: world (K, 3) with NaN rows for missing tags."""
+
+    machine: int
+    t_ns: int
+    world: FloatArray
+    missing: NDArray[np.bool_]
+
+
+class PoseCore:
+    """Tag fixes -> machine poses; no bus, no clock. One thread calls :meth:`process`."""
+
+    def __init__(self, settings: PoseSettings) -> None:
+        self.settings = settings
+        self._slot: dict[str, tuple[int, int]] = {}
+        for mi, m in enumerate(settings.machines):
+            for k, tag in enumerate(m.tags):
+                self._slot[tag] = (mi, k)
+        k_max = max((len(m.tags) for m in settings.machines), default=0)
+        n = len(settings.machines)
+        self._pos = np.full((n, k_max, 3), np.nan)
+        self._t_ns = np.full((n, k_max), -1, dtype=np.int64)  # -1: no fix yet
+        self._used = np.zeros((n, k_max), dtype=bool)
+        self._last_pub = np.full(n, -1, dtype=np.int64)
+        self._first_ns = np.full(n, -1, dtype=np.int64)  # first fix of the machine
+        self._skew_ns = round(settings.max_tag_skew_ms * NS_PER_MS)
+        self._stale_ns = round(settings.stale_ms * NS_PER_MS)
+        self._lock = threading.Lock()
+        self._counters = dict.fromkeys(COUNTERS, 0)
+
+    def count(self, name: str, n: int = 1) -> None:
+        with self._lock:
+            self._counters[name] = self._counters.get(name, 0) + n
+
+    def counters(self) -> dict[str, int]:
+        with self._lock:
+            return dict(self._counters)
+
+    def process(self, fixes: Sequence[TagFix]) -> list[MachinePose]:
+        """Take a batch of fixes (any order); returns the poses they complete, in time order."""
+        self.count("fixes_received", len(fixes))
+        epochs: list[_Epoch] = []
+        for fix in sorted(fixes, key=lambda f: f.t_ns):  # bookkeeping only; fits are batched
+            if fix.site != self.settings.site:
+                self.count("rejected_site")
+                continue
+            slot = self._slot.get(fix.tag)
+            if slot is None:
+                self.count("rejected_unknown_tag")
+                continue
+            mi, k = slot
+            if fix.t_ns < self._t_ns[mi, k]:
+                self.count("rejected_out_of_order")
+                continue
+            if fix.t_ns == self._t_ns[mi, k]:
+                self.count("rejected_duplicate")
+                continue
+            self._pos[mi, k] = (fix.x_m, fix.y_m, fix.z_m)
+            self._t_ns[mi, k] = fix.t_ns
+            self._used[mi, k] = False
+            if self._first_ns[mi] < 0:
+                self._first_ns[mi] = fix.t_ns
+            epoch = self._complete(mi)
+            if epoch is not None:
+                epochs.append(epoch)
+        return self._solve(epochs)
+
+    def _complete(self, mi: int) -> _Epoch | None:
+        """The epoch of machine mi if it is complete now (and mark its fixes used)."""
+        K = len(self.settings.machines[mi].tags)
+        t = self._t_ns[mi, :K]
+        newest = int(t.max())
+        # a tag that never reported is waited for during stale_ms after the machine's first fix
+        never = (t < 0) & (newest - self._first_ns[mi] >= self._stale_ns)
+        missing = never | ((t >= 0) & (t < newest - self._stale_ns))
+        waiting = ~missing & ((t < 0) | self._used[mi, :K] | (t < newest - self._skew_ns))
+        if np.any(waiting) or np.count_nonzero(~missing) < MIN_TAGS:
+            return None
+        if newest <= self._last_pub[mi]:
+            return None
+        self._used[mi, :K] |= ~missing
+        self._last_pub[mi] = newest
+        world = np.where(missing[:, None], np.nan, self._pos[mi, :K])
+        return _Epoch(mi, newest, world, missing)
+
+    def _solve(self, epochs: list[_Epoch]) -> list[MachinePose]:
+        s = self.settings
+        out: list[MachinePose] = []
+        for mi in sorted({e.machine for e in epochs}):
+            mine = [e for e in epochs if e.machine == mi]
+            mach = s.machines[mi]
+            world = np.stack([e.world for e in mine])  # (N, K, 3)
+            if s.method == "paper":
+                fit = pose_small_angle(world[:, 0], world[:, 1], world[:, 2], mach.body_m)
+            else:
+                fit = rigid_fit(world, mach.body_m)
+            bad = flag_bad_tags(fit, s.tag_residual_m)  # (N, K)
+            for n, e in enumerate(mine):
+                if not fit.valid[n]:
+                    self.count("fit_invalid")
+                    continue
+                rms = float(fit.rms_m[n])
+                flags = [f"tag_residual:{tag}" for k, tag in enumerate(mach.tags)
+                         if bad[n, k] and not e.missing[k]]  # fmt: skip
+                flags += [f"stale_tag:{tag}" for k, tag in enumerate(mach.tags) if e.missing[k]]
+                if rms > s.fit_rms_bad_m:
+                    quality = "bad"
+                elif rms > s.fit_rms_degraded_m or np.any(e.missing):
+                    quality = "degraded"
+                else:
+                    quality = "ok"
+                out.append(
+                    MachinePose(
+                        site=s.site,
+                        machine=mach.id,
+                        t_ns=e.t_ns,
+                        x_m=float(fit.t[n, 0]),
+                        y_m=float(fit.t[n, 1]),
+                        z_m=float(fit.t[n, 2]),
+                        heading_deg=float(fit.heading_deg[n]),
+                        pitch_deg=float(fit.pitch_deg[n]),
+                        roll_deg=float(fit.roll_deg[n]),
+                        fit_rms_m=rms,
+                        tags=[tag for k, tag in enumerate(mach.tags) if not e.missing[k]],
+                        quality=quality,  # type: ignore[arg-type]
+                        flags=flags,
+                    )
+                )
+        out.sort(key=lambda p: p.t_ns)
+        return out
+
+
+def main(
+    site_config: Any,
+    *,
+    stop: threading.Event | None = None,
+    ready: Callable[[PoseCore], None] | None = None,
+) -> int:
+    """Run pose-fusion until SIGINT/SIGTERM (or ``stop``); returns 0."""
+    from roadtwin.bus import Bus
+
+    settings = settings_from_site(site_config)
+    stop = stop if stop is not None else threading.Event()
+    core = PoseCore(settings)
+    inbox: queue.Queue[TagFix] = queue.Queue(QUEUE_SIZE)
+
+    def offer(_key: str, msg: Message) -> None:
+        if isinstance(msg, TagFix):
+            try:
+                inbox.put_nowait(msg)
+            except queue.Full:
+                core.count("dropped")
+
+    def drain(first: TagFix | None) -> list[TagFix]:
+        batch = [] if first is None else [first]
+        while True:
+            try:
+                batch.append(inbox.get_nowait())
+            except queue.Empty:
+                return batch
+
+    with stop_on_signals(stop, SERVICE), Bus(site_config.bus) as bus:
+        pubs: dict[str, Any] = {}
+
+        def handle(batch: list[TagFix]) -> None:
+            for pose in core.process(batch):
+                try:
+                    key = pose.key()
+                    if key not in pubs:
+                        pubs[key] = bus.publisher(key, MachinePose)
+                    pubs[key].put(pose)
+                except RoadtwinError as exc:
+                    core.count("publish_errors")
+                    _log.warning("%s: publish failed: %s", SERVICE, exc)
+                else:
+                    core.count("poses_published")
+
+        beat = Heartbeat(settings.site, SERVICE, settings.instance, bus.put,
+                         lambda: {**core.counters(), **bus_counters(bus)})  # fmt: skip
+        sub = bus.subscribe(keys.kind_wildcard(settings.site, keys.KIND_FIX), offer, [TagFix])
+        _log.info("%s: subscribed %s; machines %s", SERVICE, sub.key_expr,
+                  [m.id for m in settings.machines])  # fmt: skip
+        beat.emit("starting")
+        if ready is not None:
+            ready(core)
+        next_health = time.monotonic() + settings.health_interval_s
+        try:
+            while not stop.is_set():
+                try:
+                    handle(drain(inbox.get(timeout=STOP_POLL_S)))
+                except queue.Empty:
+                    pass
+                if time.monotonic() >= next_health:
+                    next_health = time.monotonic() + settings.health_interval_s
+                    beat.emit("ok")
+        finally:
+            sub.close()
+            handle(drain(None))
+            beat.emit("stopping")
+            _log.info("%s: stopped; counters %s", SERVICE, core.counters())
+    return 0
+
+
+if __name__ == "__main__":  # python -m roadtwin.pose_fusion.service [SITE.toml]
+    import sys
+
+    from roadtwin.services import run_service
+
+    sys.exit(run_service(SERVICE, sys.argv[1] if len(sys.argv) > 1 else None))

@@ -1,0 +1,190 @@
+"""Pose-fusion: tag fixes of a known pose -> the right MachinePose, once; on a real router."""
+
+from __future__ import annotations
+
+import socket
+import threading
+import time
+import tomllib
+from importlib import resources
+
+import numpy as np
+import pytest
+
+from roadtwin import keys
+from roadtwin.bus import Bus
+from roadtwin.config import SiteConfig, parse_site
+from roadtwin.geometry.pose import rotation_from_euler
+from roadtwin.messages import Health, MachinePose, Message, TagFix
+from roadtwin.pose_fusion import service as pf
+from roadtwin.pose_fusion.service import PoseCore, settings_from_site
+
+LIVENESS_S = 20.0  # bound for things to happen at all, not a speed assertion
+CENTRE = np.array([2.5, 1.2, 0.7])
+ANGLES = (12.0, 3.0, -2.0)  # heading, pitch, roll (deg)
+MS = 1_000_000
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def site_with(port: int = 7447, **pose: object) -> SiteConfig:
+    text = resources.files("roadtwin").joinpath("data/site_default.toml").read_text("utf-8")
+    data = tomllib.loads(text)
+    data["bus"]["connect"] = [f"tcp/127.0.0.1:{port}"]
+    data["bus"]["router"]["listen"] = [f"tcp/127.0.0.1:{port}"]
+    data["pose"].update(pose)
+    return parse_site(data, "test-site")
+
+
+def world_tags(site: SiteConfig, centre=CENTRE, angles=ANGLES) -> dict[str, np.ndarray]:
+    mach = site.machines[0]
+    R = rotation_from_euler(*angles)
+    return {t: R @ np.asarray(b) + centre for t, b in mach.tags.items()}  # w = R b + c
+
+
+def fix(site: SiteConfig, tag: str, p, t_ns: int, seq: int = 1) -> TagFix:
+    return TagFix(site=site.name, tag=tag, seq=seq, t_ns=t_ns, x_m=float(p[0]), y_m=float(p[1]),
+                  z_m=float(p[2]), cov_m2=[1e-4, 0, 0, 1e-4, 0, 1e-4], solver="chan-taylor",
+                  filter="mckf", n_anchors=4, residual_m=0.0)  # fmt: skip
+
+
+def check_pose(pose: MachinePose, centre=CENTRE, angles=ANGLES) -> None:
+    np.testing.assert_allclose([pose.x_m, pose.y_m, pose.z_m], centre, atol=1e-9)
+    np.testing.assert_allclose([pose.heading_deg, pose.pitch_deg, pose.roll_deg], angles,
+                               atol=1e-7)  # fmt: skip
+
+
+def test_three_fixes_of_a_known_pose_give_that_pose_once():
+    site = site_with()
+    core = PoseCore(settings_from_site(site))
+    w = world_tags(site)
+    t = 1_000 * MS
+    assert core.process([fix(site, "E", w["E"], t), fix(site, "F", w["F"], t)]) == []
+    (pose,) = core.process([fix(site, "G", w["G"], t)])
+    check_pose(pose)
+    assert pose.machine == "RH1" and pose.t_ns == t and pose.tags == ["E", "F", "G"]
+    assert pose.quality == "ok" and pose.flags == [] and pose.fit_rms_m < 1e-9
+    assert pose.key() == keys.pose_key(site.name, "RH1")
+    # a repeated fix: no second pose, counted
+    assert core.process([fix(site, "G", w["G"], t)]) == []
+    assert core.counters()["rejected_duplicate"] == 1
+
+
+def test_epochs_wait_for_every_tag_and_take_the_newest_time():
+    site = site_with()
+    core = PoseCore(settings_from_site(site))
+    w0, w1 = world_tags(site), world_tags(site, CENTRE + np.array([0.1, 0.0, 0.0]))
+    first = [fix(site, k, w0[k], 1_000 * MS) for k in "EFG"]
+    assert len(core.process(first)) == 1
+    # next epoch, tags in TDMA slots 2 ms apart: one pose, when the last tag arrives
+    out = [p for k, dt in zip("EFG", (0, 2, 4), strict=True)
+           for p in core.process([fix(site, k, w1[k], (1_100 + dt) * MS)])]  # fmt: skip
+    assert len(out) == 1 and out[0].t_ns == 1_104 * MS
+    check_pose(out[0], CENTRE + np.array([0.1, 0.0, 0.0]))
+
+
+def test_skew_stale_residual_flags_and_unknown_tags():
+    site = site_with(max_tag_skew_ms=50.0, stale_ms=400.0)
+    core = PoseCore(settings_from_site(site))
+    w = world_tags(site)
+    # tags 80 ms apart exceed the skew: no pose until the late tag has a fresh fix
+    assert core.process([fix(site, "E", w["E"], 1_000 * MS), fix(site, "F", w["F"], 1_000 * MS),
+                         fix(site, "G", w["G"], 920 * MS)]) == []  # fmt: skip
+    (pose,) = core.process([fix(site, "G", w["G"], 1_010 * MS)])
+    assert pose.t_ns == 1_010 * MS
+    # a 60 cm error on F bends the 3-tag fit: quality bad, residual flags
+    bad = w["F"] + [0.0, 0.6, 0.0]
+    out = core.process([fix(site, "E", w["E"], 1_100 * MS), fix(site, "F", bad, 1_100 * MS),
+                        fix(site, "G", w["G"], 1_100 * MS)])  # fmt: skip
+    assert len(out) == 1 and out[0].quality == "bad"
+    assert any(f.startswith("tag_residual:") for f in out[0].flags)
+    assert core.process([fix(site, "X9", w["E"], 1_200 * MS)]) == []
+    assert core.process([fix(site, "E", w["E"], 900 * MS)]) == []
+    c = core.counters()
+    assert c["rejected_unknown_tag"] == 1 and c["rejected_out_of_order"] == 1
+
+
+def test_a_dead_tag_of_a_four_tag_machine_is_flagged_stale():
+    text = resources.files("roadtwin").joinpath("data/site_default.toml").read_text("utf-8")
+    data = tomllib.loads(text)
+    data["machines"][0]["tags"]["H"] = [0.75, -0.75, 0.35]
+    site = parse_site(data, "four-tags")
+    core = PoseCore(settings_from_site(site))
+    w = world_tags(site)
+    assert len(core.process([fix(site, k, w[k], 1_000 * MS) for k in "EFGH"])) == 1
+    # H stops; after stale_ms (500 ms) the others form poses on their own, flagged
+    poses = []
+    for n in range(1, 8):
+        poses += core.process([fix(site, k, w[k], (1_000 + 100 * n) * MS) for k in "EFG"])
+    assert poses, "no pose without the dead tag"
+    assert all(p.tags == ["E", "F", "G"] and "stale_tag:H" in p.flags for p in poses)
+    assert all(p.quality == "degraded" for p in poses)
+    assert poses[0].t_ns == 1_600 * MS  # the first epoch where H is older than 500 ms
+    check_pose(poses[-1])
+
+
+@pytest.mark.integration
+def test_service_on_a_real_router():
+    from roadtwin.router import main as router_main
+
+    site = site_with(free_port(), health_interval_s=0.2)
+    stop = threading.Event()
+    router_up, up = threading.Event(), threading.Event()
+    rcs: list[int] = []
+    cores: list[PoseCore] = []
+    r = threading.Thread(target=lambda: rcs.append(
+        router_main(site, stop=stop, ready=lambda b: router_up.set())))  # fmt: skip
+    r.start()
+    assert router_up.wait(LIVENESS_S)
+
+    def ready(core: PoseCore) -> None:
+        cores.append(core)
+        up.set()
+
+    s = threading.Thread(target=lambda: rcs.append(pf.main(site, stop=stop, ready=ready)))
+    s.start()
+    got: list[Message] = []
+    lock = threading.Lock()
+
+    def on_msg(_k: str, m: Message) -> None:
+        with lock:
+            got.append(m)
+
+    def of(kind):
+        with lock:
+            return [m for m in got if isinstance(m, kind)]
+
+    try:
+        assert up.wait(LIVENESS_S)
+        w = world_tags(site)
+        with Bus(site.bus) as bus:
+            bus.subscribe(keys.site_wildcard(site.name), on_msg, [MachinePose, Health])
+            time.sleep(0.3)  # subscriptions propagate through the router
+            for k in "EFG":
+                bus.put(fix(site, k, w[k], 5_000 * MS))
+            bus.put(fix(site, "G", w["G"], 5_000 * MS))  # repeat: no second pose
+            bus.put(fix(site, "nobody", w["G"], 5_000 * MS))
+            until(lambda: cores[0].counters()["fixes_received"] == 5, "fixes not received")
+            until(lambda: len(of(MachinePose)) == 1, "no pose")
+            until(lambda: any(h.service == "pose-fusion" and
+                              h.counters.get("rejected_unknown_tag") == 1 for h in of(Health)),
+                  "no heartbeat with the counters")  # fmt: skip
+    finally:
+        stop.set()
+        s.join(LIVENESS_S)
+        r.join(LIVENESS_S)
+    assert rcs == [0, 0]
+    (pose,) = of(MachinePose)
+    check_pose(pose)
+    assert pose.t_ns == 5_000 * MS and pose.quality == "ok"
+
+
+def until(pred, what: str) -> None:
+    limit = time.monotonic() + LIVENESS_S
+    while not pred():
+        assert time.monotonic() < limit, what
+        time.sleep(0.01)
