@@ -37,7 +37,8 @@ FILTERS = ("none", "kf", "mckf")
 MODES = ("auto", "sync", "async")
 
 #: Auto mode calls the input synchronous when at least this share of rows sits in blinks of
-#: >= 3 TDOAs sharing one reference anchor (real sync logs lose a few anchors per blink).
+#: >= 2 TDOAs sharing one reference anchor (asynchronous input has one pair per instant; real
+#: synchronous logs lose a few anchors per blink).
 SYNC_ROW_SHARE = 0.5
 #: Asynchronous initialisation / windowed solving: a window collects pairs until they touch at
 #: least this many anchors and hold at least this many pairs (3-D needs 3 independent TDOAs).
@@ -290,8 +291,8 @@ def _windows(t: FloatArray, a: IntArray, b: IntArray) -> IntArray:
 
 def solve_windows(
     t: FloatArray, a: IntArray, b: IntArray, d: FloatArray, positions: FloatArray, sigma: float
-) -> tuple[FloatArray, FloatArray, FloatArray, NDArray[np.bool_], IntArray]:
-    """Windowed weighted GN over one tag's pairs: (t_mid, pos, cov, ok, n_anchors) per window.
+) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, NDArray[np.bool_], IntArray]:
+    """Windowed weighted GN over one tag's pairs: (t_mid, t_end, pos, cov, ok, n_anchors).
 
     Pairs of different instants are independent: Q = 2 s^2 I. Windows are grouped by pair count
     so each group is one vectorised taylor_pairs call seeded at the anchors' centroid.
@@ -301,6 +302,7 @@ def solve_windows(
     counts = np.bincount(wid, minlength=n_w)
     starts = np.cumsum(counts) - counts
     t_mid = np.add.reduceat(t, starts) / counts
+    t_end = np.maximum.reduceat(t, starts)
     pos = np.full((n_w, 3), np.nan)
     cov = np.full((n_w, 3, 3), np.nan)
     ok = np.zeros(n_w, dtype=bool)
@@ -316,7 +318,7 @@ def solve_windows(
         good &= np.all(np.isfinite(res.pos), axis=-1)
         pos[ws], cov[ws], ok[ws] = res.pos, res.cov, good
         n_anc[ws] = [np.unique(np.r_[a[r], b[r]]).size for r in rows]
-    return t_mid, pos, cov, ok, n_anc
+    return t_mid, t_end, pos, cov, ok, n_anc
 
 
 def locate_async(
@@ -336,7 +338,9 @@ def locate_async(
         rows = np.flatnonzero(tg == k)
         if rows.size == 0:
             continue
-        tw, pw, cw, okw, naw = solve_windows(t[rows], a[rows], b[rows], d[rows], positions, sigma)
+        tw, tend, pw, cw, okw, naw = solve_windows(
+            t[rows], a[rows], b[rows], d[rows], positions, sigma
+        )
         if bank is None:
             out.append((tw[okw], np.full(int(okw.sum()), k), pw[okw], cw[okw], naw[okw]))
             counters["windows"] = counters.get("windows", 0) + int(tw.size)
@@ -347,8 +351,11 @@ def locate_async(
             continue
         first = int(np.argmax(okw))
         idx1 = np.array([k])
-        bank.start(idx1, tw[first : first + 1], pw[first : first + 1], cw[first : first + 1])
-        t_start = tw[first]
+        bank.start(idx1, tend[first : first + 1], pw[first : first + 1], cw[first : first + 1])
+        t_start = tend[first]
+        # the later window fixes check the track for lock-out (see TrackBank.snapshot_check)
+        checks = np.flatnonzero(okw & (tend > t_start))
+        next_check = 0
         r_use = rows[t[rows] > t_start]
         # one update per distinct instant: the pairs of one instant are applied jointly
         ts = t[r_use]
@@ -358,6 +365,10 @@ def locate_async(
         res_t, res_p, res_c = [], [], []
         for s0, s1 in zip(gstart, gend, strict=True):
             rr = r_use[s0:s1]
+            while next_check < checks.size and tend[checks[next_check]] <= t[rr[0]]:
+                w = checks[next_check : next_check + 1]
+                bank.snapshot_check(idx1, tend[w], pw[w], cw[w])
+                next_check += 1
             ii = np.full(rr.size, k)
             p, c, e = bank.pairs(ii, t[rr], positions[a[rr]], positions[b[rr]], d[rr])
             if e[0]:
@@ -381,7 +392,7 @@ def locate_async(
 
 
 def detect_mode(n_rows: int, rows_in_frames: int, frames: Frames) -> str:
-    rows_in_full = int(frames.n_tdoa[frames.n_tdoa >= 3].sum())
+    rows_in_full = int(frames.n_tdoa[frames.n_tdoa >= 2].sum())
     return "sync" if rows_in_full >= SYNC_ROW_SHARE * n_rows else "async"
 
 

@@ -58,7 +58,6 @@ class TrackOptions:
     sigma_toa_m: float = DEFAULT_SIGMA_TOA_M
     mckf_sigma: float = DEFAULT_SIGMA
     accel_psd: float = DEFAULT_ACCEL_PSD
-    coupling: str = "loose"  # "loose": filter snapshot fixes (paper); "tight": filter TDOAs
 
 
 class TrackBank:
@@ -79,6 +78,7 @@ class TrackBank:
         )
         self.started = np.zeros(n_tags, dtype=bool)
         self.disagree_since = np.full(n_tags, np.nan)
+        self.started_at = np.full(n_tags, np.nan)
         self.restarts = 0
 
     @property
@@ -107,6 +107,7 @@ class TrackBank:
         trk.gate = gate
         self.started = np.concatenate([self.started, np.zeros(extra, dtype=bool)])
         self.disagree_since = np.concatenate([self.disagree_since, np.full(extra, np.nan)])
+        self.started_at = np.concatenate([self.started_at, np.full(extra, np.nan)])
 
     def _start(self, idx: IntArray, t_s: FloatArray, pos: FloatArray, cov: FloatArray) -> None:
         trk = self.tracker
@@ -121,6 +122,7 @@ class TrackBank:
         trk.t_s[idx] = t_s
         self.started[idx] = True
         self.disagree_since[idx] = np.nan
+        self.started_at[idx] = t_s
 
     def _lockout(
         self, idx: IntArray, t_s: FloatArray, pos: FloatArray, cov: FloatArray
@@ -141,7 +143,9 @@ class TrackBank:
         prior_worse = np.trace(
             trk.P[idx, :3, :3], axis1=1, axis2=2
         ) > PRIOR_WORSE_FACTOR * np.trace(cov, axis1=1, axis2=2)
-        restart = (outside & (t_s - since >= LOCKOUT_S)) | prior_worse
+        # a young track still carries its initial velocity uncertainty: judge mature ones only
+        mature = t_s - self.started_at[idx] >= LOCKOUT_S
+        restart = mature & ((outside & (t_s - since >= LOCKOUT_S)) | prior_worse)
         if np.any(restart):
             self._start(idx[restart], t_s[restart], pos[restart], cov[restart])
             self.restarts += int(restart.sum())
@@ -227,13 +231,18 @@ class TrackBank:
         anchor_b: FloatArray,
         tdoa_m: FloatArray,
     ) -> tuple[FloatArray, FloatArray, BoolArray]:
-        """Tightly coupled update with one TDOA pair per tag (asynchronous input)."""
+        """Tightly coupled update with TDOA pairs (asynchronous input).
+
+        A tag may appear several times when its pairs share one instant: they are applied
+        jointly (independent noise). Rows of a tag must share t_s.
+        """
         emitted = self.started[idx].copy()
+        tags, first = np.unique(idx[emitted], return_index=True)
+        if tags.size:
+            t_first = t_s[emitted][first]
+            fwd = self._predict(tags, t_first)
+            emitted &= np.isin(idx, tags[fwd])
         use = np.flatnonzero(emitted)
-        if use.size:
-            fwd = self._predict(idx[use], t_s[use])
-            emitted[use[~fwd]] = False
-            use = use[fwd]
         if use.size:
             var = np.full(use.size, 2.0 * self.options.sigma_toa_m**2)  # var(n_b - n_a)
             self.tracker.update_pairs(idx[use], anchor_a[use], anchor_b[use], tdoa_m[use], var)
