@@ -25,6 +25,12 @@ FloatArray = NDArray[np.float64]
 
 #: Filters need a moment to converge from their first fix; errors are scored after this (s).
 SETTLE_S = 2.0
+#: Process noise of a roadheader (white-acceleration PSD, m^2/s^3): it trams at < 0.1 m/s and
+#: changes speed by ~1 cm/s within a second (sqrt(q * 1 s) = 4.5 cm/s of velocity drift).
+ROADHEADER_ACCEL_PSD = 0.002
+#: The paper samples its stop stations (Table 1-2): a station is a run of truth poses that
+#: did not move for at least this long; it is scored at the run's last epoch (s).
+STATION_MIN_S = 3.0
 
 
 @dataclass(frozen=True)
@@ -42,6 +48,8 @@ class Score:
     angle_max_abs_deg: FloatArray  # (3,) heading, pitch, roll
     angle_rmse_deg: FloatArray  # (3,)
     n_fixes: int
+    station_max_abs_xyz_m: FloatArray  # (3,) machine position at the stop stations
+    station_angle_max_abs_deg: FloatArray  # (3,)
 
 
 def anchor_set(sim: Simulation) -> AnchorSet:
@@ -105,6 +113,11 @@ def score_run(
     ang = np.stack([table.fit.heading_deg, table.fit.pitch_deg, table.fit.roll_deg], axis=1)
     dang = ang[ok] - sim.truth.pose_angles_deg[machine.id][idx[ok]]
     dang = (dang + 180.0) % 360.0 - 180.0
+    st = stations(t_true, sim.truth.pose_pos_m[machine.id])
+    at = np.isin(idx[ok], st)
+    nan3 = np.full(3, np.nan)
+    st_pos = np.max(np.abs(dpos[at]), axis=0) if np.any(at) else nan3
+    st_ang = np.max(np.abs(dang[at]), axis=0) if np.any(at) else nan3
     return Score(
         solver=solver,
         filter=filt,
@@ -117,7 +130,18 @@ def score_run(
         angle_max_abs_deg=np.max(np.abs(dang), axis=0),
         angle_rmse_deg=np.sqrt(np.mean(dang**2, axis=0)),
         n_fixes=int(keep.sum()),
+        station_max_abs_xyz_m=st_pos,
+        station_angle_max_abs_deg=st_ang,
     )
+
+
+def stations(t_s: FloatArray, pos_m: FloatArray) -> NDArray[np.int_]:
+    """Indices of the last epoch of every run of >= STATION_MIN_S without motion."""
+    moving = np.r_[True, np.any(np.abs(np.diff(pos_m, axis=0)) > 1e-9, axis=1)]
+    run_start = np.maximum.accumulate(np.where(moving, np.arange(t_s.size), 0))
+    last = np.r_[moving[1:], True]  # the epoch before motion resumes (or the end)
+    long_enough = t_s - t_s[run_start] >= STATION_MIN_S
+    return np.flatnonzero(last & long_enough)
 
 
 def run_matrix(
@@ -138,7 +162,12 @@ def run_matrix(
         crlb_m = crlb_of_truth(sim, sigma_toa_m)
         for solver in solvers:
             for filt in filters:
-                opts = LocateOptions(solver=solver, filter=filt, sigma_toa_m=sigma_toa_m)
+                opts = LocateOptions(
+                    solver=solver,
+                    filter=filt,
+                    sigma_toa_m=sigma_toa_m,
+                    accel_psd=ROADHEADER_ACCEL_PSD,
+                )
                 fixes = locate_table(table, anchors, opts)
                 scores.append(score_run(sim, fixes, solver, filt, channel, crlb_m))
     return scores
@@ -148,7 +177,8 @@ def format_table(scores: list[Score]) -> str:
     head = (
         f"{'channel':7} {'solver':11} {'filter':6} | {'tag RMSE x/y/z (cm)':>20} {'RMSE':>6} "
         f"{'CRLB':>6} {'ratio':>5} | {'machine max |err| x/y/z (cm)':>28} | "
-        f"{'angle max |err| h/p/r (deg)':>27} {'angle RMSE h/p/r':>17}"
+        f"{'angle max |err| h/p/r (deg)':>27} {'angle RMSE h/p/r':>17} | "
+        f"{'stations: max |err| x/y/z cm':>28} {'h/p/r deg':>17}"
     )
     lines = [head, "-" * len(head)]
     for s in scores:
@@ -159,7 +189,9 @@ def format_table(scores: list[Score]) -> str:
             f"{s.tag_rmse_m / s.crlb_rmse_m:5.2f} | "
             f"{'/'.join(f'{100 * v:6.2f}' for v in s.machine_max_abs_xyz_m):>28} | "
             f"{'/'.join(f'{v:5.2f}' for v in s.angle_max_abs_deg):>27} "
-            f"{'/'.join(f'{v:4.2f}' for v in s.angle_rmse_deg):>17}"
+            f"{'/'.join(f'{v:4.2f}' for v in s.angle_rmse_deg):>17} | "
+            f"{'/'.join(f'{100 * v:5.2f}' for v in s.station_max_abs_xyz_m):>28} "
+            f"{'/'.join(f'{v:5.2f}' for v in s.station_angle_max_abs_deg):>17}"
         )
     return "\n".join(lines)
 
@@ -176,7 +208,9 @@ def run_report(scenario: str = "paper-lab", duration_s: float | None = None, see
         ratio[ch] = mc.tag_rmse_m / kf.tag_rmse_m
     return (
         f"scenario {scenario}, seed {seed}, TOA sigma {100 * sigma_toa_m:.1f} cm; errors after "
-        f"{SETTLE_S:.0f} s; CRLB = sqrt(mean trace) of the snapshot bound at the true positions\n"
+        f"{SETTLE_S:.0f} s; CRLB = sqrt(mean trace) of the snapshot bound at the true positions; "
+        f"filters with roadheader process noise q = {ROADHEADER_ACCEL_PSD} m^2/s^3; stations = "
+        f"the end of each stop of >= {STATION_MIN_S:.0f} s (the paper's Table 2 points)\n"
         + format_table(scores)
         + f"\nNLOS, C-T: MCKF / KF tag RMSE = {ratio['NLOS']:.2f}"
     )
