@@ -42,7 +42,7 @@ import numpy as np
 from roadtwin.config import DEFAULT_SITE_SOURCE, SiteConfig, load_site
 from roadtwin.errors import ConfigError, RoadtwinError
 from roadtwin.sim.channel import ChannelConfig
-from roadtwin.sim.generate import ReceiveRecords, simulate
+from roadtwin.sim.generate import ReceiveRecords, Simulation, simulate
 from roadtwin.sim.site import PAPER_BLINK_RATE_HZ, Anchor, Machine, Scenario, paper_lab
 from roadtwin.sim.trajectory import continuous
 from roadtwin.uwb_ingest.wire import MAX_RX_PS, AnchorReport, encode
@@ -144,6 +144,8 @@ def run_live(
     channel: ChannelConfig | None = None,
     scenario: Scenario | None = None,
     max_laps: int | None = None,
+    lap_s: float | None = None,
+    on_lap: Callable[[Simulation, int], None] | None = None,
     clock: Callable[[], float] = time.monotonic,
     wall_clock_ns: Callable[[], int] = time.time_ns,
     on_blink: Callable[[int, int], None] | None = None,
@@ -152,6 +154,9 @@ def run_live(
 
     speed: simulated seconds per wall second (math.inf: no pacing). seed: lap k uses seed + k.
     on_blink(send_time_unix_ns, heard_anchors) is called as the first report of a blink goes.
+    lap_s: simulated seconds per lap (default: the scenario's duration). on_lap(simulation,
+    clock_offset_ps) is called before a lap is sent (its truth, and where its anchor clock
+    starts: rx_ps = clock_offset_ps + round(rx_time_s * 1e12)).
     """
     sc = scenario if scenario is not None else scenario_for_site(site)
     ch = channel if channel is not None else ChannelConfig()
@@ -164,11 +169,13 @@ def run_live(
     lap_start_sim = 0.0  # anchor-clock seconds at the start of the lap (epoch 0 case)
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
         while not stop.is_set() and (max_laps is None or stats.laps < max_laps):
-            sim = simulate(sc, None, seed + stats.laps, ch)
+            sim = simulate(sc, lap_s, seed + stats.laps, ch)
             if epoch_ns > 0:
                 clock_offset_ps = (wall_clock_ns() - epoch_ns) * PS_PER_NS
             else:
                 clock_offset_ps = round(lap_start_sim * PS_PER_S)
+            if on_lap is not None:
+                on_lap(sim, clock_offset_ps)
             wall0 = clock()
             for t_s, group in groupby(
                 lap_datagrams(sim.records, seq_offset, clock_offset_ps), key=lambda g: g[0]
