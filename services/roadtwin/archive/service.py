@@ -17,14 +17,11 @@ from __future__ import annotations
 import logging
 import os
 import queue
-import signal
 import threading
 import time
-from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
-from contextlib import contextmanager
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from types import FrameType
 from typing import Any
 
 from roadtwin import keys
@@ -33,6 +30,7 @@ from roadtwin.archive.replay import ReplayStats, replay
 from roadtwin.archive.writer import DEFAULT_CHUNK_BYTES, DEFAULT_FLUSH_S, ArchiveWriter
 from roadtwin.errors import RoadtwinError
 from roadtwin.messages import Health, Message
+from roadtwin.services import stop_on_signals
 
 _log = logging.getLogger(__name__)
 
@@ -195,32 +193,13 @@ class _BusPublish:
         pub.put(msg)
 
 
-@contextmanager
-def _stop_on_signals(stop: threading.Event) -> Iterator[None]:
-    """Set ``stop`` on SIGINT/SIGTERM while inside (only possible in the main thread)."""
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-
-    def handler(signum: int, frame: FrameType | None) -> None:
-        _log.info("archiver: signal %d, stopping", signum)
-        stop.set()
-
-    old = {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
-    try:
-        yield
-    finally:
-        for s, h in old.items():
-            signal.signal(s, h)
-
-
 def main(site_config: Any, *, stop: threading.Event | None = None) -> int:
     """Run the archiver until SIGINT/SIGTERM (or ``stop``); returns the exit code 0."""
     from roadtwin.bus import Bus  # here: the writer/reader need no zenoh
 
     settings = settings_from_site(site_config)
     stop = stop if stop is not None else threading.Event()
-    with _stop_on_signals(stop), Bus(site_config.bus) as bus:
+    with stop_on_signals(stop, "archiver"), Bus(site_config.bus) as bus:
         archiver = Archiver(settings, _BusPublish(bus))
         bus.subscribe(keys.site_wildcard(settings.site), archiver.on_message)
         _log.info("archiver: %s -> %s", keys.site_wildcard(settings.site), settings.dir)

@@ -15,20 +15,18 @@ from __future__ import annotations
 
 import logging
 import queue
-import signal
 import threading
 import time
-from collections.abc import Callable, Iterator
-from contextlib import contextmanager
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from types import FrameType
 from typing import Any
 from urllib.parse import quote, urlsplit, urlunsplit
 
 from roadtwin import keys
 from roadtwin.errors import ConfigError, RoadtwinError
 from roadtwin.messages import Health
+from roadtwin.services import stop_on_signals
 from roadtwin.twin_store.backend import Backend, BackendError, MySQLBackend, SQLiteBackend
 from roadtwin.twin_store.spool import Spool
 from roadtwin.twin_store.store import BATCH_SIZE, FLUSH_INTERVAL_MS, TwinStore
@@ -120,25 +118,6 @@ def make_backend(settings: StoreSettings) -> Backend:
     return SQLiteBackend(settings.sqlite_path)
 
 
-@contextmanager
-def _stop_on_signals(stop: threading.Event) -> Iterator[None]:
-    """Set ``stop`` on SIGINT/SIGTERM while inside (main thread only; elsewhere a no-op)."""
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-
-    def handler(signum: int, frame: FrameType | None) -> None:
-        _log.info("%s: signal %d, stopping", SERVICE, signum)
-        stop.set()
-
-    old = {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
-    try:
-        yield
-    finally:
-        for s, h in old.items():
-            signal.signal(s, h)
-
-
 def main(
     site_config: Any,
     *,
@@ -156,7 +135,7 @@ def main(
     settings = settings_from_site(site_config)
     stop = stop if stop is not None else threading.Event()
     be = backend if backend is not None else make_backend(settings)
-    with _stop_on_signals(stop):
+    with stop_on_signals(stop, SERVICE):
         if bus is not None:
             _serve(settings, be, bus, stop, ready)
             return 0

@@ -18,18 +18,16 @@ The publisher is injectable (``publish``), so the loop is tested with a real soc
 from __future__ import annotations
 
 import logging
-import signal
 import socket
 import threading
 import time
-from collections.abc import Callable, Iterator
-from contextlib import contextmanager
+from collections.abc import Callable
 from dataclasses import dataclass
-from types import FrameType
 from typing import Any
 
 from roadtwin.errors import ConfigError, RoadtwinError
 from roadtwin.messages import Health, Message
+from roadtwin.services import stop_on_signals
 from roadtwin.uwb_ingest.assembly import (
     DATAGRAM_COUNTER_PREFIX,
     DEFAULT_BLINK_TIMEOUT_MS,
@@ -311,25 +309,6 @@ class BusPublisher:
         pub.put(msg)
 
 
-@contextmanager
-def _stop_on_signals(stop: threading.Event) -> Iterator[None]:
-    """Set ``stop`` on SIGINT/SIGTERM while inside (main thread only; elsewhere a no-op)."""
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-
-    def handler(signum: int, frame: FrameType | None) -> None:
-        _log.info("uwb-ingest: signal %d, stopping", signum)
-        stop.set()
-
-    old = {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
-    try:
-        yield
-    finally:
-        for s, h in old.items():
-            signal.signal(s, h)
-
-
 def main(
     site_config: Any,
     *,
@@ -344,7 +323,7 @@ def main(
     """
     settings = settings_from_site(site_config)
     stop = stop if stop is not None else threading.Event()
-    with _stop_on_signals(stop):
+    with stop_on_signals(stop, "uwb-ingest"):
         if publish is not None:
             _serve(settings, publish, stop, bound)
             return 0
