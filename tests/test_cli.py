@@ -167,3 +167,43 @@ def test_pose_of_true_fixes_is_exact(capsys, tmp_path: Path) -> None:
     assert pose["t"].size == true_pose["t"].size
     for c in ("x", "y", "z", "heading_deg", "pitch_deg", "roll_deg"):
         assert np.max(np.abs(pose[c] - true_pose[c])) < 1e-5, c  # CSV keeps 6 decimals
+
+
+def test_replay_command_publishes_an_archive(tmp_path: Path) -> None:
+    """`roadtwin replay` re-publishes an archive on a real router; a subscriber receives it."""
+    import threading
+    import time
+
+    import roadtwin.config as roadtwin_config
+    from roadtwin.archive.writer import ArchiveWriter
+    from roadtwin.bus import Bus, BusConfig
+    from roadtwin.messages import TagFix, examples
+    from roadtwin.up import free_port
+
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    fix = examples()[TagFix]
+    with ArchiveWriter(tmp_path / "arch", foxglove_channels=False) as w:
+        for k in range(5):
+            w.write(fix.key(), fix, fix.t_ns + k)
+    site = tmp_path / "site.toml"
+    base = Path(roadtwin_config.__file__).parent
+    text = (base / "data" / "site_default.toml").read_text()
+    text = text.replace("tcp/127.0.0.1:7447", endpoint)
+    site.write_text(text.replace('name = "paper-lab"', f'name = "{fix.site}"', 1))
+    got: list[object] = []
+    router = BusConfig(mode="router", listen=(endpoint,))
+    client = BusConfig(mode="client", connect=(endpoint,))
+    with Bus(router), Bus(client) as sub:
+        sub.subscribe(f"roadtwin/{fix.site}/**", lambda key, msg: got.append(msg))
+        time.sleep(0.5)
+        proc = subprocess.run(
+            [sys.executable, "-m", "roadtwin.cli", "replay", str(tmp_path / "arch"),
+             "--config", str(site), "--speed", "max"],
+            capture_output=True, text=True, timeout=60,
+        )  # fmt: skip
+        deadline = time.monotonic() + 5
+        while len(got) < 5 and time.monotonic() < deadline:
+            threading.Event().wait(0.05)
+    assert proc.returncode == 0, proc.stderr
+    assert len(got) == 5 and all(m == fix for m in got)

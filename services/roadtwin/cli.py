@@ -92,6 +92,29 @@ def _cmd_service(args: argparse.Namespace) -> int:
     return run_service(args.name, Path(args.config) if args.config else None)
 
 
+def _cmd_replay(args: argparse.Namespace) -> int:
+    from roadtwin.archive.service import replay_main
+    from roadtwin.config import load_site
+
+    site = load_site(Path(args.config) if args.config else None)
+    speed = None if args.speed == "max" else _positive_float(args.speed, "--speed")
+    stats = replay_main(site, [Path(f) for f in args.files], speed)
+    print(stats.summary(), file=sys.stderr)
+    return EXIT_OK
+
+
+def _positive_float(text: str, name: str) -> float:
+    from roadtwin.errors import InputError
+
+    try:
+        value = float(text)
+    except ValueError:
+        raise InputError(name, f"expected a number or 'max', got {text!r}") from None
+    if not value > 0:
+        raise InputError(name, f"must be > 0, got {text!r}")
+    return value
+
+
 def _cmd_up(args: argparse.Namespace) -> int:
     from roadtwin.up import run_up
 
@@ -219,6 +242,18 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--config", default=None, help="site file (TOML); default: embedded site")
     s.set_defaults(func=_cmd_service)
 
+    s = sub.add_parser(
+        "replay",
+        help="re-publish .mcap archives on the bus (recorded pace, N times faster, or max)",
+        description="Re-publish the typed roadtwin channels of archives (files or folders of "
+        "rotated files) on the site's bus, in recorded order. A running twin-store stores them "
+        "again without duplicates.",
+    )
+    s.add_argument("files", nargs="+", help=".mcap files or folders")
+    s.add_argument("--config", default=None, help="site file (TOML); default: embedded site")
+    s.add_argument("--speed", default="1", help="1 = recorded pace, N = N times faster, max")
+    s.set_defaults(func=_cmd_replay)
+
     s = sub.add_parser("up", help="run the whole simulated site: router, services, anchors")
     s.add_argument("--config", default=None, help="site file (TOML); default: embedded site")
     s.add_argument("--mysql", default=None, help="mysql://user:pass@host:port/db (default SQLite)")
@@ -230,7 +265,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    if args.command in ("service", "up"):
+    if args.command in ("service", "up", "replay"):
         logging.basicConfig(
             level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s %(message)s"
         )
