@@ -141,10 +141,11 @@ def build_parser() -> argparse.ArgumentParser:
     )
     s.add_argument(
         "--scenario",
-        choices=("paper-lab", "roadway", "many-tags"),
+        choices=("paper-lab", "roadway", "many-tags", "indoor"),
         default="paper-lab",
         help="paper-lab: the paper's 5x3x3 m lab, 4 anchors; roadway: 80 m roadway, 21 anchors; "
-        "many-tags: --tags machines for load tests",
+        "many-tags: --tags machines for load tests; indoor: cluttered 7x8 m hall, 8 anchors, "
+        "4 obstacles, one tag flying at ~1 m/s, 100 Hz",
     )
     s.add_argument(
         "--motion",
@@ -231,7 +232,7 @@ def build_parser() -> argparse.ArgumentParser:
         "evaluate",
         help="accuracy report: solvers x filters, LOS and NLOS, against the CRLB",
     )
-    s.add_argument("--scenario", choices=("paper-lab", "roadway"), default="paper-lab")
+    s.add_argument("--scenario", choices=("paper-lab", "roadway", "indoor"), default="paper-lab")
     s.add_argument("--duration", type=float, default=None, help="seconds (default: scenario's)")
     s.add_argument("--seed", type=int, default=7)
     s.add_argument("--sigma-toa", type=float, default=0.05, help="TOA noise std, m (default 0.05)")

@@ -172,3 +172,51 @@ def link_errors(
 
     heard = (s_miss.random(n) >= cfg.p_miss) & (range_m <= cfg.max_range_m)
     return LinkErrors(error_m=error, nlos=nlos, nlos_bias_m=bias, outlier=outlier, heard=heard)
+
+
+def segments_cross_box(p: FloatArray, q: FloatArray, lo: FloatArray, hi: FloatArray) -> BoolArray:
+    """Does the segment p -> q (..., 3) cross the axis-aligned box [lo, hi]? (slab method)
+
+    Points on the segment are p + u (q - p), u in [0, 1]; per axis the box holds
+    u in [(lo - p) / (q - p), (hi - p) / (q - p)] (ordered); the segment crosses the box when
+    the intersection of the three intervals with [0, 1] is not empty.
+    """
+    dvec = q - p
+    with np.errstate(divide="ignore", invalid="ignore"):
+        u1 = (lo - p) / dvec
+        u2 = (hi - p) / dvec
+    parallel = dvec == 0.0  # then the slab holds every u or none
+    inside = (p >= lo) & (p <= hi)
+    u_lo = np.where(parallel, np.where(inside, -np.inf, np.inf), np.minimum(u1, u2))
+    u_hi = np.where(parallel, np.where(inside, np.inf, -np.inf), np.maximum(u1, u2))
+    enter = np.maximum(u_lo.max(axis=-1), 0.0)
+    leave = np.minimum(u_hi.min(axis=-1), 1.0)
+    return enter <= leave
+
+
+def obstacle_errors(
+    rng: np.random.Generator,
+    tag_pos_m: FloatArray,
+    anchors_m: FloatArray,
+    lo: FloatArray,
+    hi: FloatArray,
+    excess_m: FloatArray,
+    spread_m: FloatArray,
+    p_block: FloatArray,
+) -> tuple[FloatArray, BoolArray, BoolArray]:
+    """Excess path (B, M), obstructed mask (B, M) and lost mask (B, M) of receptions of tags at
+    tag_pos_m (B, 3) by anchors (M, 3) behind K boxes lo, hi (K, 3) with excess_m, spread_m,
+    p_block (K,): e = sum over crossed boxes of excess_k + |N(0, spread_k^2)| (always >= 0)."""
+    B, M = tag_pos_m.shape[0], anchors_m.shape[0]
+    excess = np.zeros((B, M))
+    crossed_any = np.zeros((B, M), dtype=bool)
+    lost = np.zeros((B, M), dtype=bool)
+    p = tag_pos_m[:, None, :]
+    q = anchors_m[None, :, :]
+    for k in range(lo.shape[0]):
+        c = segments_cross_box(p, q, lo[k], hi[k])
+        n = int(c.sum())
+        excess[c] += excess_m[k] + np.abs(rng.normal(0.0, 1.0, n)) * spread_m[k]
+        lost[c] |= rng.random(n) < p_block[k]
+        crossed_any |= c
+    return excess, crossed_any, lost

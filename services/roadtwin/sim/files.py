@@ -18,7 +18,7 @@ from numpy.typing import NDArray
 from roadtwin.errors import ConfigError
 from roadtwin.sim.channel import ChannelConfig
 from roadtwin.sim.generate import Simulation, TdoaRows, async_pairs, simulate, sync_frames
-from roadtwin.sim.site import Scenario, many_tags, paper_lab, roadway
+from roadtwin.sim.site import Scenario, indoor, many_tags, paper_lab, roadway
 
 TDOA_HEADER = "t,tag,anchor_a,anchor_b,tdoa_m"
 FIXES_HEADER = "t,tag,x,y,z"
@@ -28,7 +28,7 @@ POSE_HEADER = "t,x,y,z,heading_deg,pitch_deg,roll_deg"
 #: below every physical error, so the files carry the simulation at full useful precision.
 DECIMALS = 9
 
-SCENARIOS = ("paper_lab", "roadway", "many_tags")
+SCENARIOS = ("paper_lab", "roadway", "many_tags", "indoor")
 MODES = ("sync", "async")
 
 
@@ -138,13 +138,15 @@ def write_simulation(
 
 def build_scenario(name: str, n_tags: int = 1000, motion: str = "stop_and_go") -> Scenario:
     """Scenario by name: "paper_lab" (motion "stop_and_go" | "continuous"), "roadway",
-    "many_tags" (n_tags tags in the roadway)."""
+    "many_tags" (n_tags tags in the roadway), "indoor" (cluttered 8-anchor hall, a flying tag)."""
     if name == "paper_lab":
         return paper_lab(motion)
     if name == "roadway":
         return roadway()
     if name == "many_tags":
         return many_tags(n_tags)
+    if name == "indoor":
+        return indoor()
     raise ConfigError(f"scenario must be one of {SCENARIOS}, got {name!r}")
 
 

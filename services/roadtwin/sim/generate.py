@@ -19,7 +19,7 @@ from numpy.typing import NDArray
 from roadtwin.errors import ConfigError
 from roadtwin.geometry.pose import rotation_from_euler
 from roadtwin.geometry.tdoa import ranges
-from roadtwin.sim.channel import SPEED_OF_LIGHT_MPS, ChannelConfig, link_errors
+from roadtwin.sim.channel import SPEED_OF_LIGHT_MPS, ChannelConfig, link_errors, obstacle_errors
 from roadtwin.sim.site import Scenario
 
 FloatArray = NDArray[np.float64]
@@ -156,8 +156,9 @@ def simulate(
     rng_r = ranges(pos, anchors)  # R_i = |p - a_i|, (B, M)
     B = t.shape[0]
     link = (tag[:, None] * M + np.arange(M)[None, :]).ravel()  # link id of (tag, anchor)
+    seeds = np.random.SeedSequence(seed)
     err = link_errors(
-        np.random.SeedSequence(seed),
+        seeds,
         np.repeat(t, M),
         link,
         len(scenario.tag_ids) * M,
@@ -167,6 +168,22 @@ def simulate(
     shape = (B, M)
     heard = err.heard.reshape(shape)
     error = err.error_m.reshape(shape)
+    nlos = err.nlos.reshape(shape)
+    bias = err.nlos_bias_m.reshape(shape)
+    if cfg.nlos and scenario.obstacles:
+        # static obstacles: a separate random stream (spawned after link_errors' four), so the
+        # other components draw the same numbers with or without obstacles
+        obs = scenario.obstacles
+        excess, crossed, lost = obstacle_errors(
+            np.random.default_rng(seeds.spawn(1)[0]), pos, anchors,
+            np.array([o.lo for o in obs]), np.array([o.hi for o in obs]),
+            np.array([o.excess_m for o in obs]), np.array([o.spread_m for o in obs]),
+            np.array([o.p_block for o in obs]),
+        )  # fmt: skip
+        error = error + excess
+        bias = bias + excess
+        nlos = nlos | crossed
+        heard = heard & ~lost
     rx = t[:, None] + (rng_r + error) / SPEED_OF_LIGHT_MPS  # rx = t_tx + (R + e) / c
     rx = np.where(heard, rx, np.nan)
     rec = ReceiveRecords(
@@ -177,10 +194,10 @@ def simulate(
         t_s=t,
         rx_time_s=rx,
         heard=heard,
-        nlos=err.nlos.reshape(shape),
+        nlos=nlos,
         range_m=rng_r,
         error_m=error,
-        nlos_bias_m=err.nlos_bias_m.reshape(shape),
+        nlos_bias_m=bias,
         outlier=err.outlier.reshape(shape),
     )
     return Simulation(scenario, dur, seed, cfg, rec, _truth(scenario, dur, pos))
