@@ -95,8 +95,11 @@ class TdoaOutlierGate:
         tdoa_m: ArrayLike,
         residual_m: ArrayLike,
         innovation_var_m2: ArrayLike,
+        statistical: bool = True,
     ) -> BoolArray:
         """Gate K measurements; returns the accepted mask (K,) and updates the counters.
+
+        statistical=False skips the NIS test (for a robust update that weights outliers itself).
 
         now_s: scalar or (K,); tag_index (K,) ints; anchor_a, anchor_b (K, 3); tdoa_m (K,);
         residual_m (K,): d - h(x_prior); innovation_var_m2 (K,): H P H^T + var of each TDOA.
@@ -119,13 +122,16 @@ class TdoaOutlierGate:
         with np.errstate(invalid="ignore", divide="ignore"):
             nis = r**2 / s  # normalised innovation squared, chi^2(1)
         is_open = self.statistical_gate_open(now, tag)
+        if not statistical:
+            is_open = np.ones(K, dtype=bool)
         ok = plausible & ((nis <= self.nis_threshold) | is_open)
 
         np.add.at(self.rejected["non_finite"], tag[~finite], 1)
         np.add.at(self.rejected["physical"], tag[finite & ~plausible], 1)
         np.add.at(self.rejected["statistical"], tag[plausible & ~ok], 1)
         np.add.at(self.accepted, tag[ok], 1)
-        np.add.at(self.accepted_while_open, tag[ok & is_open & (nis > self.nis_threshold)], 1)
+        if statistical:
+            np.add.at(self.accepted_while_open, tag[ok & is_open & (nis > self.nis_threshold)], 1)
         np.fmax.at(self.last_accept_s, tag[ok], now[ok])  # latest accepted time per tag
         return ok
 

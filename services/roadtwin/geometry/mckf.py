@@ -18,6 +18,18 @@ The fixed point is the maximiser of the correntropy cost (eq. 15-17): a Kalman u
 samples with large whitened residuals get their variance inflated by 1/G. As sigma -> inf all
 weights -> 1 and the update is exactly the Kalman filter.
 
+Where the iteration starts decides which fixed point it finds, because the correntropy cost is
+not convex. Chen et al. start at x_prior, which makes the prior the judge: measurements far from
+it are rejected, even when they all agree with each other and the prior is what is wrong (the
+"lock-out" of a filter that coasted through an NLOS episode). start="huber" first runs the same
+reweighting with Huber weights, w = min(1, k / |e|) (k = 1.345: 95 % efficiency under Gaussian
+noise), whose cost is convex, so its minimiser does not depend on the start and sits with the
+consensus of prior and measurements; the Gaussian-kernel iteration then starts there (the usual
+M-estimation recipe: a convex loss for the start, a redescending one for the answer). Callers
+can also pass other starting points (x_start, e.g. a robust snapshot fix); of all the fixed
+points found, the one with the highest correntropy, the objective itself, is kept. With
+sigma -> inf every stage reduces to the Kalman update, so the filterpy equivalence holds.
+
 Shapes as in `roadtwin.geometry.kalman`: x (T, n), P (T, n, n), z (T, m), H (T, m, n) or (m, n),
 R (T, m, m) or (m, m); sigma scalar, (T,) per tag, or (T, n + m) per whitened sample (a
 generalisation used by the tracker's adaptive kernel; Chen et al. use one scalar).
@@ -50,12 +62,22 @@ DEFAULT_MAX_ITER = 50
 #: inf; flooring at 1e-12 inflates that sample's variance by at most 1e12 (its gain becomes
 #: ~1e-12 of normal), which is "ignored" in practice and keeps every product finite.
 DEFAULT_WEIGHT_FLOOR = 1e-12
+#: Lowest kernel weight of the PRIOR part (diag C_x). Chen et al. floor nothing but the
+#: numerics; then a state component the measurement does not observe (the velocity, under a
+#: position or TDOA update) can lose its prior altogether and take an unbounded gain through the
+#: cross-covariances (seen: a tracker jumping 13 m). Flooring at 1e-4 inflates a prior by at most
+#: 100x in standard deviation: weak against the measurements, never absent.
+DEFAULT_PRIOR_WEIGHT_FLOOR = 1e-4
 #: Absolute change (state units) under which eq. 20 counts as converged: guards the division
 #: by |x_t| when the state is (near) zero.
 DEFAULT_ATOL = 1e-12
 #: Kernel bandwidth in whitened (unit-variance) residual units. Residuals of a few sigma keep
 #: weight ~ 1; 3-4 sigma NLOS excursions are strongly down-weighted.
 DEFAULT_SIGMA = 2.0
+#: Huber threshold of the convex start (whitened units): 95 % efficiency at the Gaussian.
+HUBER_K = 1.345
+#: Fixed-point starts: "prior" (Chen et al.) or "huber" (see the module docstring).
+STARTS = ("prior", "huber")
 
 IntArray = NDArray[np.int_]
 
@@ -99,12 +121,20 @@ def mckf_update(
     max_iter: int = DEFAULT_MAX_ITER,
     weight_floor: float = DEFAULT_WEIGHT_FLOOR,
     atol: float = DEFAULT_ATOL,
+    start: str = "prior",
+    x_start: ArrayLike | None = None,
+    prior_weight_floor: float = DEFAULT_PRIOR_WEIGHT_FLOOR,
 ) -> MCKFUpdate:
     """MCKF measurement update by fixed-point iteration (Chen et al. 2017; paper eq. 12-21).
 
+    start: "prior" (Chen et al.) or "huber" (a convex Huber M-estimate first; module docstring).
+    x_start (T, S, n): further starting points; per tag the fixed point with the highest
+    correntropy sum_j G_sigma(e_j) (the objective of eq. 15-17) wins. NaN rows are skipped.
     Vectorised over tags: each iteration works on the tags not yet converged (a mask), so
     batched results equal tag-by-tag results.
     """
+    if start not in STARTS:
+        raise GeometryError(f"start must be one of {STARTS}, got {start!r}")
     x_prior, P_prior = _as_state(x_prior, P_prior)
     z, H, R = measurement_arrays(x_prior, z, H, R)
     T, n = x_prior.shape
@@ -129,39 +159,78 @@ def mckf_update(
     Ht = np.swapaxes(H, -1, -2)
     y, S, nis = innovation(x_prior, P_prior, z, H, R)  # y = z - H x_prior (fixed in eq. 18)
 
-    x = x_prior.copy()  # x^0 = x_prior
-    K = np.zeros((T, n, m))
-    weights = np.ones((T, n + m))
-    n_iter = np.zeros(T, dtype=np.int_)
-    active = np.ones(T, dtype=bool)
-    for _ in range(max_iter):
-        idx = np.flatnonzero(active)
-        if idx.size == 0:
-            break
-        xt = x[idx]
-        # e = d - W x_t, split into prior and measurement parts               (eq. 13-14)
-        e_x = np.einsum("tij,tj->ti", Bp_inv[idx], x_prior[idx] - xt)  # B_p^-1 (x_prior - x_t)
-        e_y = np.einsum(
-            "tij,tj->ti", Br_inv[idx], z[idx] - np.einsum("tij,tj->ti", H[idx], xt)
-        )  # B_r^-1 (z - H x_t)
+    huber_k = np.where(np.isfinite(sig), HUBER_K, np.inf)  # sigma = inf: plain KF in both stages
+
+    def fixed_point(x0: FloatArray, stage: str) -> tuple[FloatArray, ...]:
+        """Iterate eq. 18-20 from x0 with Gaussian (Chen) or Huber weights."""
+        x = x0.copy()
+        K = np.zeros((T, n, m))
+        weights = np.ones((T, n + m))
+        n_iter = np.zeros(T, dtype=np.int_)
+        active = np.ones(T, dtype=bool)
+        for _ in range(max_iter):
+            idx = np.flatnonzero(active)
+            if idx.size == 0:
+                break
+            xt = x[idx]
+            # e = d - W x_t, split into prior and measurement parts           (eq. 13-14)
+            e_x = np.einsum("tij,tj->ti", Bp_inv[idx], x_prior[idx] - xt)  # B_p^-1 (x_prior - x_t)
+            e_y = np.einsum(
+                "tij,tj->ti", Br_inv[idx], z[idx] - np.einsum("tij,tj->ti", H[idx], xt)
+            )  # B_r^-1 (z - H x_t)
+            e = np.concatenate([e_x, e_y], axis=1)
+            if stage == "gaussian":
+                w = np.exp(-(e**2) * inv_2sig2[idx])  # G_sigma(e)           (eq. 14, 17)
+            else:
+                w = np.minimum(1.0, huber_k[idx] / np.maximum(np.abs(e), 1e-300))  # Huber
+            w = np.maximum(w, weight_floor)  # floored so C^-1 stays finite
+            w[:, :n] = np.maximum(w[:, :n], prior_weight_floor)  # the prior stays a prior
+            bp = Bp[idx]
+            br = Br[idx]
+            P_t = (bp / w[:, None, :n]) @ np.swapaxes(bp, -1, -2)  # P~ = B_p C_x^-1 B_p^T
+            R_t = (br / w[:, None, n:]) @ np.swapaxes(br, -1, -2)  # R~ = B_r C_y^-1 B_r^T
+            h = H[idx]
+            S_t = h @ P_t @ Ht[idx] + R_t  # H P~ H^T + R~
+            K_t = np.swapaxes(np.linalg.solve(S_t, h @ P_t), -1, -2)  # K~ = P~ H^T S~^-1 (eq. 18)
+            x_new = x_prior[idx] + np.einsum("tij,tj->ti", K_t, y[idx])  # eq. 18-19
+            change = np.linalg.norm(x_new - xt, axis=1)  # |x_t+1 - x_t|
+            done = (change <= eps * np.linalg.norm(xt, axis=1)) | (change <= atol)  # eq. 20
+            x[idx] = x_new
+            K[idx] = K_t
+            weights[idx] = w
+            n_iter[idx] += 1
+            active[idx[done]] = False
+        return x, K, weights, n_iter
+
+    def correntropy(x: FloatArray) -> FloatArray:
+        """The objective the fixed point maximises: sum_j G_sigma(e_j(x)) (eq. 15-17)."""
+        e_x = np.einsum("tij,tj->ti", Bp_inv, x_prior - x)
+        e_y = np.einsum("tij,tj->ti", Br_inv, z - np.einsum("tij,tj->ti", H, x))
         e = np.concatenate([e_x, e_y], axis=1)
-        w = np.exp(-(e**2) * inv_2sig2[idx])  # G_sigma(e)               (eq. 14, 17)
-        w = np.maximum(w, weight_floor)  # floored so C^-1 stays finite
-        bp = Bp[idx]
-        br = Br[idx]
-        P_t = (bp / w[:, None, :n]) @ np.swapaxes(bp, -1, -2)  # P~ = B_p C_x^-1 B_p^T
-        R_t = (br / w[:, None, n:]) @ np.swapaxes(br, -1, -2)  # R~ = B_r C_y^-1 B_r^T
-        h = H[idx]
-        S_t = h @ P_t @ Ht[idx] + R_t  # H P~ H^T + R~
-        K_t = np.swapaxes(np.linalg.solve(S_t, h @ P_t), -1, -2)  # K~ = P~ H^T S~^-1 (eq. 18)
-        x_new = x_prior[idx] + np.einsum("tij,tj->ti", K_t, y[idx])  # eq. 18-19
-        change = np.linalg.norm(x_new - xt, axis=1)  # |x_t+1 - x_t|
-        done = (change <= eps * np.linalg.norm(xt, axis=1)) | (change <= atol)  # eq. 20
-        x[idx] = x_new
-        K[idx] = K_t
-        weights[idx] = w
-        n_iter[idx] += 1
-        active[idx[done]] = False
+        return np.sum(np.exp(-(e**2) * inv_2sig2), axis=1)
+
+    if start == "huber":
+        x_h, _, _, it_h = fixed_point(x_prior, "huber")
+        x, K, weights, n_iter = fixed_point(x_h, "gaussian")
+        n_iter = n_iter + it_h
+    else:
+        x, K, weights, n_iter = fixed_point(x_prior, "gaussian")
+    if x_start is not None:
+        # other starting points (e.g. a robust snapshot fix): keep the fixed point of highest
+        # correntropy per tag; a NaN start is skipped
+        starts = np.asarray(x_start, dtype=float).reshape(T, -1, n)
+        best = correntropy(x)
+        for k in range(starts.shape[1]):
+            x0 = starts[:, k]
+            have = np.all(np.isfinite(x0), axis=1)
+            if not np.any(have):
+                continue
+            xk, Kk, wk, ik = fixed_point(np.where(have[:, None], x0, x_prior), "gaussian")
+            ck = np.where(have, correntropy(xk), -np.inf)
+            better = ck > best
+            x[better], K[better], weights[better] = xk[better], Kk[better], wk[better]
+            n_iter = n_iter + np.where(have, ik, 0)
+            best = np.maximum(best, ck)
 
     P = joseph_update(P_prior, K, H, R)  # eq. 21 with the original R (Chen et al.)
     _, logdet = np.linalg.slogdet(S)

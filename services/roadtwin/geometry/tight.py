@@ -17,7 +17,15 @@ measurement z_lin = residual + H x_bar with the Jacobian H evaluated at the prio
 Plain variant: the Kalman update (`kf_update`). Robust variant ("MC-EKF"): the MCKF fixed-point
 update (`mckf_update`, paper eq. 12-21, Chen et al. 2017) applied to the same linearised model.
 
-Each measurement first passes a `TdoaOutlierGate` (physical plausibility, then NIS).
+Synchronous frames under the robust variant are updated in the TOA domain: with rho_0 = 0 and
+rho_i = d_i, every heard anchor gives rho_i = |p - a_i| + beta + n_i with independent n_i and a
+common nuisance offset beta (beta = -(R_0 + n_0)), so the state is augmented with a diffuse beta
+for the update. Eliminating beta gives back the correlated TDOA model (frame_covariance); keeping
+it makes the MCKF's kernel weights belong to single anchors: an obstructed anchor (the reference
+included) is down-weighted alone instead of dragging every TDOA of its frame.
+
+Each measurement first passes a `TdoaOutlierGate` (physical plausibility, then NIS; the robust
+frame update skips the NIS test, its kernel does that job per anchor).
 Initialisation is the caller's job: give x0, P0 (see `initial_state`, `initial_covariance`).
 """
 
@@ -40,6 +48,18 @@ STATE_DIM = 6
 #: Default white-acceleration PSD (m^2/s^3): a roadheader or a walking test tag changes speed by
 #: a few cm/s per second; q = 0.05 lets v drift ~0.22 m/s in one second (sqrt(q * 1 s)).
 DEFAULT_ACCEL_PSD = 0.05
+#: Lock-in watch of the robust variant (`TdoaTracker._watch_lockin`): time constant (s) of the
+#: smoothed share of measurements the kernel keeps, the share under which the prior is deemed
+#: wrong (in line of sight ~0.95 are kept; with 2 of 8 anchors obstructed ~0.75; a dragged
+#: state rejects nearly all), and the variance added to P then: NLOS excursions are decimetres,
+#: so (0.5 m)^2 lets the anchors' consensus win within a few updates; velocity (0.5 m/s)^2.
+LOCKIN_TAU_S = 0.5
+LOCKIN_SHARE = 0.25
+LOCKIN_POS_VAR_M2 = 0.25
+LOCKIN_VEL_VAR_M2S2 = 0.25
+#: Prior variance of the nuisance clock offset beta of a TOA-domain frame update (m^2): 100 m
+#: std is diffuse against any range in a site, yet keeps the Cholesky factors well conditioned.
+BETA_PRIOR_VAR_M2 = 1.0e4
 
 
 def initial_state(pos_m: ArrayLike, vel_mps: ArrayLike | None = None) -> FloatArray:
@@ -109,6 +129,9 @@ class TdoaTracker:
         if self.gate.n_tags != T:
             raise GeometryError(f"gate is for {self.gate.n_tags} tags, tracker has {T}")
         self.n_iter = np.zeros(T, dtype=np.int_)
+        self.inlier_share = np.ones(T)
+        self.share_t_s = self.t_s.copy()
+        self.lockin_inflations = np.zeros(T, dtype=np.int_)
 
     @property
     def n_tags(self) -> int:
@@ -168,14 +191,38 @@ class TdoaTracker:
             if self.adaptive_kernel:
                 # measurement bandwidth in innovation units: sigma * sqrt(s_k / R_kk)
                 sig[:, STATE_DIM:] *= np.sqrt(s / np.diagonal(R, axis1=1, axis2=2))
-            res = mckf_update(self.x[tags], self.P[tags], z, H, R, sig, self.eps, self.max_iter)
+            res = mckf_update(self.x[tags], self.P[tags], z, H, R, sig, self.eps, self.max_iter,
+                              start="huber")  # fmt: skip
             self.n_iter[tags] = res.n_iter
         else:
             res = kf_update(self.x[tags], self.P[tags], z, H, R)
         if not (np.all(np.isfinite(res.x)) and np.all(np.isfinite(res.P))):
             raise GeometryError("TDOA update produced a non-finite state")
         self.x[tags] = res.x
-        self.P[tags] = res.P
+        self.P[tags] = 0.5 * (res.P + np.swapaxes(res.P, 1, 2))  # keep it symmetric (round-off)
+        if self.robust:
+            real = np.any(H != 0.0, axis=2)  # padding rows have H = 0
+            self._watch_lockin(tags, res.weights[:, STATE_DIM:], real)
+
+    def _watch_lockin(self, tags: NDArray[np.int_], w: FloatArray, real: BoolArray) -> None:
+        """Track the share of measurements the kernel keeps (weight >= 1/2) per tag, smoothed
+        over LOCKIN_TAU_S; when it falls below LOCKIN_SHARE the prior, not the anchors, is what
+        is wrong (a state dragged by an NLOS majority, defended by its own small covariance):
+        inflate P so the next updates can follow the anchors' consensus again."""
+        share = np.sum((w >= 0.5) & real, axis=1) / np.maximum(real.sum(axis=1), 1)
+        dt = np.maximum(self.t_s[tags] - self.share_t_s[tags], 0.0)
+        alpha = 1.0 - np.exp(-dt / LOCKIN_TAU_S)
+        f = (1.0 - alpha) * self.inlier_share[tags] + alpha * share
+        locked = f < LOCKIN_SHARE
+        if np.any(locked):
+            k = tags[locked]
+            i3 = np.arange(3)
+            self.P[k[:, None], i3, i3] += LOCKIN_POS_VAR_M2
+            self.P[k[:, None], 3 + i3, 3 + i3] += LOCKIN_VEL_VAR_M2S2
+            f[locked] = 1.0
+            self.lockin_inflations[k] += 1
+        self.inlier_share[tags] = f
+        self.share_t_s[tags] = self.t_s[tags]
 
     def update_pairs(
         self,
@@ -202,7 +249,7 @@ class TdoaTracker:
         h, Hp = h[:, 0], Hp[:, 0, :]
         resid = d - h  # d - h(x_prior)
         s = np.einsum("ki,kij,kj->k", Hp, self.P[tag, :3, :3], Hp) + var  # H P H^T + var
-        ok = self.gate.check(self.t_s[tag], tag, a, b, d, resid, s)
+        ok = self.gate.check(self.t_s[tag], tag, a, b, d, resid, s, statistical=not self.robust)
         if not np.any(ok):
             return ok
         tag_ok, Hp_ok, var_ok = tag[ok], Hp[ok], var[ok]
@@ -234,13 +281,17 @@ class TdoaTracker:
         tdoa_m: ArrayLike,
         sigma_toa_m: float | ArrayLike,
         valid: ArrayLike | None = None,
+        start_pos: ArrayLike | None = None,
     ) -> BoolArray:
         """Update from synchronous frames, anchor 0 the reference: d_i = R_i - R_0 (eq. 1).
 
         tag_index (F,) distinct tags; anchors (F, M, 3); tdoa_m (F, M-1); sigma_toa_m: TOA
         noise, scalar or (F, M) (gives the correlated covariance of `frame_covariance`);
         valid (F, M-1) marks the TDOAs present (blinks heard by fewer anchors; anchor 0 must
-        be heard). Returns the accepted mask (F, M-1) (False where invalid or gated out).
+        be heard). start_pos (F, 3), robust variant only: a second starting point of the MCKF
+        fixed point (a robust snapshot fix; NaN rows: none), so a consensus of anchors far from
+        an overconfident prior can still win. Returns the accepted mask (F, M-1) (False where
+        invalid or gated out).
         """
         tag = self._tags(tag_index)
         if np.unique(tag).size != tag.size:
@@ -265,10 +316,15 @@ class TdoaTracker:
         fi, ki = np.nonzero(v)
         ok[fi, ki] = self.gate.check(
             self.t_s[tag[fi]], tag[fi], anc[fi, 0], anc[fi, ki + 1], d[fi, ki],
-            resid[fi, ki], s[fi, ki],
+            resid[fi, ki], s[fi, ki], statistical=not self.robust,
         )  # fmt: skip
         use = ok.any(axis=1)
         if not np.any(use):
+            return ok
+        if self.robust:
+            sig_fm = np.broadcast_to(sig, (Fn, M))
+            sp = None if start_pos is None else np.asarray(start_pos, dtype=float)[use]
+            self._apply_toa(tag[use], anc[use], d[use], ok[use], sig_fm[use], sp)
             return ok
         okf = ok[use]
         z = np.where(okf, resid[use] + np.einsum("fki,fi->fk", Hp[use], pos[use]), 0.0)
@@ -281,3 +337,64 @@ class TdoaTracker:
         Ru[:, k, k] = np.where(okf, Ru[:, k, k], 1.0)  # ... and give them unit variance
         self._apply(tag[use], z, H, Ru, np.where(okf, s[use], 1.0))
         return ok
+
+    def _apply_toa(
+        self, tags: NDArray[np.int_], anc: FloatArray, d: FloatArray, ok: BoolArray,
+        sigma_toa_m: FloatArray, start_pos: FloatArray | None = None,
+    ) -> None:  # fmt: skip
+        """Robust frame update in the TOA domain (module docstring), unique tags (U,).
+
+        anc (U, M, 3) reference first; d (U, M-1); ok (U, M-1) TDOAs that passed the gate (the
+        reference takes part when any did); sigma_toa_m (U, M) or broadcastable.
+        Augmented state [p, v, beta]; rho = [0, d]; h_i = |p - a_i| + beta;
+        H_i = [(p - a_i)^T / |p - a_i|, 0 0 0, 1]; R = diag(s_i^2) (independent TOA noise).
+        """
+        U, M = anc.shape[0], anc.shape[1]
+        n = STATE_DIM + 1
+        x = self.x[tags]
+        p = x[:, :3]
+        diff = p[:, None, :] - anc  # p - a_i, (U, M, 3)
+        rng_i = np.linalg.norm(diff, axis=-1)  # R_i = |p - a_i|
+        u = diff / np.maximum(rng_i, 1e-9)[..., None]  # dR_i/dp
+        rho = np.concatenate([np.zeros((U, 1)), d], axis=1)
+        used = np.concatenate([np.ones((U, 1), bool), ok], axis=1)
+        beta0 = _offset(rho, rng_i, used)
+        xa = np.concatenate([x, beta0[:, None]], axis=1)
+        Pa = np.zeros((U, n, n))
+        Pa[:, :STATE_DIM, :STATE_DIM] = self.P[tags]
+        Pa[:, STATE_DIM, STATE_DIM] = BETA_PRIOR_VAR_M2
+        H = np.zeros((U, M, n))
+        H[:, :, :3] = u
+        H[:, :, STATE_DIM] = 1.0
+        z = rho - (rng_i + beta0[:, None]) + np.einsum("umk,uk->um", H, xa)  # residual + H x_bar
+        H = np.where(used[..., None], H, 0.0)  # unused anchors: padding rows
+        z = np.where(used, z, 0.0)
+        var = np.broadcast_to(np.asarray(sigma_toa_m, dtype=float), (U, M)) ** 2
+        R = np.zeros((U, M, M))
+        k = np.arange(M)
+        R[:, k, k] = np.where(used, var, 1.0)
+        x_start = None
+        if start_pos is not None:
+            sp = np.asarray(start_pos, dtype=float)
+            have = np.all(np.isfinite(sp), axis=1)
+            beta_s = np.full(U, np.nan)
+            if np.any(have):
+                rng_s = np.linalg.norm(sp[have, None, :] - anc[have], axis=-1)
+                beta_s[have] = _offset(rho[have], rng_s, used[have])
+            x_start = np.concatenate([sp, x[:, 3:], beta_s[:, None]], axis=1)[:, None, :]
+        res = mckf_update(xa, Pa, z, H, R, self.sigma, self.eps, self.max_iter, start="huber",
+                          x_start=x_start)  # fmt: skip
+        if not (np.all(np.isfinite(res.x)) and np.all(np.isfinite(res.P))):
+            raise GeometryError("TDOA update produced a non-finite state")
+        self.n_iter[tags] = res.n_iter
+        self.x[tags] = res.x[:, :STATE_DIM]
+        Pn = res.P[:, :STATE_DIM, :STATE_DIM]
+        self.P[tags] = 0.5 * (Pn + np.swapaxes(Pn, 1, 2))  # keep it symmetric (round-off)
+        self._watch_lockin(tags, res.weights[:, n:], used)
+
+
+def _offset(rho: FloatArray, rng_i: FloatArray, used: BoolArray) -> FloatArray:
+    """Start value of the TOA-domain offset beta: the median of rho_i - R_i over the anchors used
+    (a median, so an obstructed anchor does not shift it)."""
+    r = np.where(used, rho - rng_i, np.nan)
+    return np.nan_to_num(np.nanmedian(r, axis=1))
