@@ -23,6 +23,7 @@ from roadtwin.geometry.chan import chan
 from roadtwin.geometry.crlb import crlb_covariance
 from roadtwin.geometry.gating import physically_plausible
 from roadtwin.geometry.mckf import DEFAULT_SIGMA
+from roadtwin.geometry.robust import robust_pairs_fix
 from roadtwin.geometry.taylor import chan_taylor, taylor, taylor_pairs
 from roadtwin.geometry.tdoa import frame_covariance
 from roadtwin.geometry.tight import DEFAULT_ACCEL_PSD
@@ -35,6 +36,7 @@ IntArray = NDArray[np.int_]
 SOLVERS = ("chan", "taylor", "chan-taylor")
 FILTERS = ("none", "kf", "mckf")
 MODES = ("auto", "sync", "async")
+COUPLINGS = ("auto", "loose", "tight")
 
 #: Auto mode calls the input synchronous when at least this share of rows sits in blinks of
 #: >= 2 TDOAs sharing one reference anchor (asynchronous input has one pair per instant; real
@@ -46,6 +48,10 @@ WINDOW_MIN_ANCHORS = 4
 WINDOW_MIN_PAIRS = 4
 #: ... or until it is this long (s); a tag moving 1 m/s moves 10 cm in a 0.1 s window.
 WINDOW_MAX_S = 0.1
+#: Tracking from pairs checks its track against windows of at least this many pairs (a ring of
+#: 8 anchors once round), solved robustly; a fit counts when this many pairs agree with it.
+ROBUST_WINDOW_MIN_PAIRS = 8
+ROBUST_WINDOW_MIN_INLIERS = 6
 #: A window whose weighted GN did not converge, or whose RMS residual is this many TOA sigmas,
 #: does not start a track.
 WINDOW_MAX_RMS_SIGMAS = 6.0
@@ -61,6 +67,15 @@ class LocateOptions:
     mckf_sigma: float | None = None
     accel_psd: float | None = None
     mode: str = "auto"
+    coupling: str = "auto"
+
+    def coupling_for_filter(self) -> str:
+        """Synchronous frames: "loose" (snapshot fix -> filter, the paper) or "tight" (the
+        filter updates from the frame's TDOAs). auto: tight for the MCKF, whose kernel then
+        weights single anchors, loose for the KF (same result in line of sight)."""
+        if self.coupling != "auto":
+            return self.coupling
+        return "tight" if self.filter == "mckf" else "loose"
 
     def track_options(self) -> TrackOptions:
         return TrackOptions(
@@ -78,6 +93,7 @@ class LocateOptions:
             ("--solver", self.solver, SOLVERS),
             ("--filter", self.filter, FILTERS),
             ("--mode", self.mode, MODES),
+            ("--coupling", self.coupling, COUPLINGS),
         ):
             if value not in allowed:
                 raise InputError(name, f"unknown value {value!r}; use one of {', '.join(allowed)}")
@@ -243,6 +259,7 @@ def locate_sync(
                      m_of[keep], counters)  # fmt: skip
 
     bank = TrackBank(len(tag_names), opts.track_options())
+    tight = opts.coupling_for_filter() == "tight"
     out_pos = np.full((E, 3), np.nan)
     out_cov = np.full((E, 3, 3), np.nan)
     emitted = np.zeros(E, dtype=bool)
@@ -254,7 +271,21 @@ def locate_sync(
         sel = by_round[bounds[r] : bounds[r + 1]]
         fix_sel = sel[have_fix[sel]]
         part_sel = sel[~have_fix[sel]]
-        if fix_sel.size:
+        if fix_sel.size and tight:
+            # tightly coupled: the snapshot fix starts / restarts tracks (lock-out check), the
+            # frame's TDOAs update the others
+            done, p, c, start = bank.robust_check(
+                frames.tag[fix_sel], frames.t_s[fix_sel], frames.anchors[fix_sel],
+                frames.d[fix_sel], frames.valid[fix_sel], pos[fix_sel], cov[fix_sel],
+            )  # fmt: skip
+            st = fix_sel[done]
+            out_pos[st], out_cov[st], emitted[st] = p[done], c[done], True
+            rest = fix_sel[~done]
+            if rest.size:
+                q, c2, e = bank.frames(frames.tag[rest], frames.t_s[rest], frames.anchors[rest],
+                                       frames.d[rest], frames.valid[rest], start[~done])  # fmt: skip
+                out_pos[rest], out_cov[rest], emitted[rest] = q, c2, e
+        elif fix_sel.size:
             p, c, e = bank.fixes(frames.tag[fix_sel], frames.t_s[fix_sel], pos[fix_sel],
                                  cov[fix_sel])  # fmt: skip
             out_pos[fix_sel], out_cov[fix_sel], emitted[fix_sel] = p, c, e
@@ -271,18 +302,20 @@ def locate_sync(
                  m_of[keep], counters)  # fmt: skip
 
 
-def _windows(t: FloatArray, a: IntArray, b: IntArray) -> IntArray:
+def _windows(
+    t: FloatArray, a: IntArray, b: IntArray, min_pairs: int = WINDOW_MIN_PAIRS
+) -> IntArray:
     """Window id per row of one tag's time-sorted pairs (see WINDOW_* constants)."""
     wid = np.empty(t.size, dtype=np.int_)
     w, start, seen, n = 0, 0, set(), 0
     for k in range(t.size):
         if n and (t[k] - t[start] > WINDOW_MAX_S) and (len(seen) >= WINDOW_MIN_ANCHORS
-                                                       and n >= WINDOW_MIN_PAIRS):  # fmt: skip
+                                                       and n >= min_pairs):  # fmt: skip
             w, start, seen, n = w + 1, k, set(), 0
         wid[k] = w
         seen.update((int(a[k]), int(b[k])))
         n += 1
-        if len(seen) >= WINDOW_MIN_ANCHORS and n >= WINDOW_MIN_PAIRS and t[k] - t[start] > 0:
+        if len(seen) >= WINDOW_MIN_ANCHORS and n >= min_pairs and t[k] - t[start] > 0:
             # close as soon as the window can give a fix and the next row is a new instant
             if k + 1 < t.size and t[k + 1] != t[k]:
                 w, start, seen, n = w + 1, k + 1, set(), 0
@@ -290,14 +323,18 @@ def _windows(t: FloatArray, a: IntArray, b: IntArray) -> IntArray:
 
 
 def solve_windows(
-    t: FloatArray, a: IntArray, b: IntArray, d: FloatArray, positions: FloatArray, sigma: float
-) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, NDArray[np.bool_], IntArray]:
+    t: FloatArray, a: IntArray, b: IntArray, d: FloatArray, positions: FloatArray, sigma: float,
+    min_pairs: int = WINDOW_MIN_PAIRS, robust: bool = False, kernel_sigma: float = DEFAULT_SIGMA,
+) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, NDArray[np.bool_], IntArray]:  # fmt: skip
     """Windowed weighted GN over one tag's pairs: (t_mid, t_end, pos, cov, ok, n_anchors).
 
     Pairs of different instants are independent: Q = 2 s^2 I. Windows are grouped by pair count
     so each group is one vectorised taylor_pairs call seeded at the anchors' centroid.
+    robust: windows of >= ROBUST_WINDOW_MIN_PAIRS pairs are re-solved by the correntropy
+    M-estimator (roadtwin.geometry.robust.robust_pairs_fix) seeded at the GN fix, and kept when
+    enough pairs agree (ROBUST_WINDOW_MIN_INLIERS): an obstructed anchor spoils a plain fit.
     """
-    wid = _windows(t, a, b)
+    wid = _windows(t, a, b, min_pairs)
     n_w = int(wid.max()) + 1
     counts = np.bincount(wid, minlength=n_w)
     starts = np.cumsum(counts) - counts
@@ -317,6 +354,12 @@ def solve_windows(
         good = res.converged & (res.rms_residual_m < WINDOW_MAX_RMS_SIGMAS * sigma)
         good &= np.all(np.isfinite(res.pos), axis=-1)
         pos[ws], cov[ws], ok[ws] = res.pos, res.cov, good
+        if robust and p >= ROBUST_WINDOW_MIN_PAIRS:
+            rf = robust_pairs_fix(positions[a[rows]], positions[b[rows]], d[rows],
+                                  np.ones(rows.shape, bool), res.pos[:, None, :],
+                                  np.sqrt(2.0) * sigma, kernel_sigma)  # fmt: skip
+            pos[ws], cov[ws] = rf.pos, rf.cov
+            ok[ws] = rf.ok & (rf.n_inliers >= ROBUST_WINDOW_MIN_INLIERS)
         n_anc[ws] = [np.unique(np.r_[a[r], b[r]]).size for r in rows]
     return t_mid, t_end, pos, cov, ok, n_anc
 
@@ -338,9 +381,16 @@ def locate_async(
         rows = np.flatnonzero(tg == k)
         if rows.size == 0:
             continue
-        tw, tend, pw, cw, okw, naw = solve_windows(
-            t[rows], a[rows], b[rows], d[rows], positions, sigma
-        )
+        if bank is None:
+            tw, tend, pw, cw, okw, naw = solve_windows(
+                t[rows], a[rows], b[rows], d[rows], positions, sigma
+            )
+        else:
+            tw, tend, pw, cw, okw, naw = solve_windows(
+                t[rows], a[rows], b[rows], d[rows], positions, sigma,
+                ROBUST_WINDOW_MIN_PAIRS, robust=True,
+                kernel_sigma=opts.track_options().mckf_sigma,
+            )  # fmt: skip
         if bank is None:
             out.append((tw[okw], np.full(int(okw.sum()), k), pw[okw], cw[okw], naw[okw]))
             counters["windows"] = counters.get("windows", 0) + int(tw.size)

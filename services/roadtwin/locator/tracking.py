@@ -22,6 +22,7 @@ from numpy.typing import NDArray
 
 from roadtwin.geometry.kalman import kf_update
 from roadtwin.geometry.mckf import DEFAULT_SIGMA, mckf_update
+from roadtwin.geometry.robust import robust_fix
 from roadtwin.geometry.tight import DEFAULT_ACCEL_PSD, STATE_DIM, TdoaTracker
 
 FloatArray = NDArray[np.float64]
@@ -48,6 +49,10 @@ LOCKOUT_S = 1.5
 #: restarts too: the MCKF whitens a fix by R alone, so a prior that has grown wider than the fix
 #: still rejects it ("lock-out"), and the snapshot is then simply the better estimate.
 PRIOR_WORSE_FACTOR = 4.0
+#: A robust snapshot is offered to the MC-EKF as a second start only when this many anchors agree
+#: with it: (p, beta) has 4 unknowns, so 4-5 anchors cannot out-vote one bad anchor, and an exact
+#: 4-anchor fit would only add its noise (measured: LOS max error 11 -> 27 cm on the paper lab).
+ROBUST_START_MIN_INLIERS = 6
 #: H = [I 0]: the loosely coupled measurement picks the position from [p, v].
 POSITION_H = np.hstack([np.eye(3), np.zeros((3, 3))])
 
@@ -97,6 +102,11 @@ class TrackBank:
         trk.P = np.concatenate([trk.P, eye])
         trk.t_s = np.concatenate([trk.t_s, np.zeros(extra)])
         trk.n_iter = np.concatenate([trk.n_iter, np.zeros(extra, dtype=np.int_)])
+        trk.inlier_share = np.concatenate([trk.inlier_share, np.ones(extra)])
+        trk.share_t_s = np.concatenate([trk.share_t_s, np.zeros(extra)])
+        trk.lockin_inflations = np.concatenate(
+            [trk.lockin_inflations, np.zeros(extra, dtype=np.int_)]
+        )
         g = trk.gate
         gate = type(g)(n_tags, g.margin_m, g.nis_threshold, g.reopen_after_s)
         gate.last_accept_s[:old] = g.last_accept_s
@@ -120,6 +130,8 @@ class TrackBank:
         P[:, 3 + k, 3 + k] = INITIAL_VEL_SIGMA_MPS**2
         trk.P[idx] = P
         trk.t_s[idx] = t_s
+        trk.inlier_share[idx] = 1.0
+        trk.share_t_s[idx] = t_s
         self.started[idx] = True
         self.disagree_since[idx] = np.nan
         self.started_at[idx] = t_s
@@ -201,11 +213,13 @@ class TrackBank:
         anchors: FloatArray,
         tdoa_m: FloatArray,
         valid: NDArray[np.bool_] | None = None,
+        start_pos: FloatArray | None = None,
     ) -> tuple[FloatArray, FloatArray, BoolArray]:
         """Tightly coupled update with frames of any size (anchor 0 the reference).
 
         Only started tags are updated and emitted. anchors (K, M, 3), tdoa_m (K, M-1),
-        valid (K, M-1) marks the TDOAs present (padded frames).
+        valid (K, M-1) marks the TDOAs present (padded frames); start_pos (K, 3) robust
+        snapshot fixes offered to the MC-EKF as a second start (NaN: none).
         """
         emitted = self.started[idx].copy()
         use = np.flatnonzero(emitted)
@@ -220,6 +234,7 @@ class TrackBank:
                 tdoa_m[use],
                 self.options.sigma_toa_m,
                 None if valid is None else valid[use],
+                None if start_pos is None else start_pos[use],
             )
         return self.tracker.x[idx, :3].copy(), self.tracker.P[idx, :3, :3].copy(), emitted
 
@@ -272,7 +287,36 @@ class TrackBank:
                 done[use] = self._lockout(idx[use], t_s[use], pos[use], cov[use])
         return done
 
+    def robust_check(
+        self, idx: IntArray, t_s: FloatArray, anchors: FloatArray, tdoa_m: FloatArray,
+        valid: BoolArray, pos: FloatArray, cov: FloatArray,
+    ) -> tuple[BoolArray, FloatArray, FloatArray, FloatArray]:  # fmt: skip
+        """`snapshot_check` with a robust snapshot (roadtwin.geometry.robust) of each frame.
+
+        The frame is re-solved in the TOA domain with the correntropy kernel, seeded at its C-T
+        fix pos and at the track's prediction, so an obstructed anchor cannot drag the fix that
+        judges the track (a plain C-T fix would restart a good track onto a biased fix). Where
+        the robust fit fails, the C-T fix (pos, cov) stands. Returns (restarted or started mask,
+        the fixes used, their covariances, and the robust fixes to offer the MC-EKF as a second
+        start: NaN unless >= ROBUST_START_MIN_INLIERS anchors agree with the fit).
+        """
+        pred = np.full(pos.shape, np.nan)
+        old = np.flatnonzero(self.started[idx])
+        if old.size:
+            fwd = self._predict(idx[old], t_s[old])
+            pred[old[fwd]] = self.tracker.x[idx[old[fwd]], :3]
+        rf = robust_fix(anchors, tdoa_m, valid, np.stack([pos, pred], axis=1),
+                        self.options.sigma_toa_m, self.options.mckf_sigma)  # fmt: skip
+        use_pos = np.where(rf.ok[:, None], rf.pos, pos)
+        use_cov = np.where(rf.ok[:, None, None], rf.cov, cov)
+        done = self.snapshot_check(idx, t_s, use_pos, use_cov)
+        # as a start for the MC-EKF only where the frame can out-vote a bad anchor
+        redundant = rf.ok & (rf.n_inliers >= ROBUST_START_MIN_INLIERS)
+        start = np.where(redundant[:, None], rf.pos, np.nan)
+        return done, use_pos, use_cov, start
+
     def counters(self) -> dict[str, int]:
         out = self.tracker.gate.totals()
         out["track_restarts"] = self.restarts
+        out["lockin_inflations"] = int(self.tracker.lockin_inflations.sum())
         return out
