@@ -154,10 +154,10 @@ def test_a_dragged_confident_state_returns_to_the_anchors() -> None:
     rng = np.random.default_rng(6)
     trk = TdoaTracker(initial_state(truth + np.array([0.8, 0.0, 0.0])), initial_covariance(1, 0.01, 0.01),
                       0.0, accel_psd=0.001, robust=True)  # fmt: skip
-    for k in range(1, 61):
-        r = ranges(truth, HALL[:5]) + SIGMA_TOA * rng.standard_normal(5)
+    for k in range(1, 61):  # frames of all 8 anchors (the robust path is for >= 6)
+        r = ranges(truth, HALL) + SIGMA_TOA * rng.standard_normal(8)
         trk.predict_to(0.05 * k)
-        trk.update_frame([0], HALL[None, :5], (r[1:] - r[0])[None], SIGMA_TOA)
+        trk.update_frame([0], HALL[None], (r[1:] - r[0])[None], SIGMA_TOA)
     assert np.linalg.norm(trk.position[0] - truth) < 0.1
     assert np.linalg.norm(trk.x[0, 3:]) < 0.2  # and the velocity did not run away
 

@@ -232,7 +232,7 @@ def build_parser() -> argparse.ArgumentParser:
         "evaluate",
         help="accuracy report: solvers x filters, LOS and NLOS, against the CRLB",
     )
-    s.add_argument("--scenario", choices=("paper-lab", "roadway", "indoor"), default="paper-lab")
+    s.add_argument("--scenario", choices=("paper-lab", "roadway"), default="paper-lab")
     s.add_argument("--duration", type=float, default=None, help="seconds (default: scenario's)")
     s.add_argument("--seed", type=int, default=7)
     s.add_argument("--sigma-toa", type=float, default=0.05, help="TOA noise std, m (default 0.05)")

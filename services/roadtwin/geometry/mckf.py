@@ -62,7 +62,8 @@ DEFAULT_MAX_ITER = 50
 #: inf; flooring at 1e-12 inflates that sample's variance by at most 1e12 (its gain becomes
 #: ~1e-12 of normal), which is "ignored" in practice and keeps every product finite.
 DEFAULT_WEIGHT_FLOOR = 1e-12
-#: Lowest kernel weight of the PRIOR part (diag C_x). Chen et al. floor nothing but the
+#: Lowest kernel weight of the PRIOR part (diag C_x) used by the tightly coupled tracker
+#: (`mckf_update(prior_weight_floor=...)`; the default is Chen's plain floor). Chen et al. floor nothing but the
 #: numerics; then a state component the measurement does not observe (the velocity, under a
 #: position or TDOA update) can lose its prior altogether and take an unbounded gain through the
 #: cross-covariances (seen: a tracker jumping 13 m). Flooring at 1e-4 inflates a prior by at most
@@ -123,7 +124,7 @@ def mckf_update(
     atol: float = DEFAULT_ATOL,
     start: str = "prior",
     x_start: ArrayLike | None = None,
-    prior_weight_floor: float = DEFAULT_PRIOR_WEIGHT_FLOOR,
+    prior_weight_floor: float = DEFAULT_WEIGHT_FLOOR,
 ) -> MCKFUpdate:
     """MCKF measurement update by fixed-point iteration (Chen et al. 2017; paper eq. 12-21).
 

@@ -37,7 +37,13 @@ from numpy.typing import ArrayLike, NDArray
 from roadtwin.errors import GeometryError, InputError
 from roadtwin.geometry.gating import TdoaOutlierGate
 from roadtwin.geometry.kalman import cv_process_noise, cv_transition, kf_predict, kf_update
-from roadtwin.geometry.mckf import DEFAULT_EPS, DEFAULT_MAX_ITER, DEFAULT_SIGMA, mckf_update
+from roadtwin.geometry.mckf import (
+    DEFAULT_EPS,
+    DEFAULT_MAX_ITER,
+    DEFAULT_PRIOR_WEIGHT_FLOOR,
+    DEFAULT_SIGMA,
+    mckf_update,
+)
 from roadtwin.geometry.tdoa import frame_covariance, frame_model, pair_model
 
 FloatArray = NDArray[np.float64]
@@ -192,7 +198,7 @@ class TdoaTracker:
                 # measurement bandwidth in innovation units: sigma * sqrt(s_k / R_kk)
                 sig[:, STATE_DIM:] *= np.sqrt(s / np.diagonal(R, axis1=1, axis2=2))
             res = mckf_update(self.x[tags], self.P[tags], z, H, R, sig, self.eps, self.max_iter,
-                              start="huber")  # fmt: skip
+                              start="huber", prior_weight_floor=DEFAULT_PRIOR_WEIGHT_FLOOR)  # fmt: skip
             self.n_iter[tags] = res.n_iter
         else:
             res = kf_update(self.x[tags], self.P[tags], z, H, R)
@@ -316,7 +322,7 @@ class TdoaTracker:
         fi, ki = np.nonzero(v)
         ok[fi, ki] = self.gate.check(
             self.t_s[tag[fi]], tag[fi], anc[fi, 0], anc[fi, ki + 1], d[fi, ki],
-            resid[fi, ki], s[fi, ki], statistical=not self.robust,
+            resid[fi, ki], s[fi, ki], statistical=not self.robust or M < 6,
         )  # fmt: skip
         use = ok.any(axis=1)
         if not np.any(use):
@@ -383,7 +389,7 @@ class TdoaTracker:
                 beta_s[have] = _offset(rho[have], rng_s, used[have])
             x_start = np.concatenate([sp, x[:, 3:], beta_s[:, None]], axis=1)[:, None, :]
         res = mckf_update(xa, Pa, z, H, R, self.sigma, self.eps, self.max_iter, start="huber",
-                          x_start=x_start)  # fmt: skip
+                          x_start=x_start, prior_weight_floor=DEFAULT_PRIOR_WEIGHT_FLOOR)  # fmt: skip
         if not (np.all(np.isfinite(res.x)) and np.all(np.isfinite(res.P))):
             raise GeometryError("TDOA update produced a non-finite state")
         self.n_iter[tags] = res.n_iter

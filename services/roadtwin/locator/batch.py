@@ -27,7 +27,12 @@ from roadtwin.geometry.robust import robust_pairs_fix
 from roadtwin.geometry.taylor import chan_taylor, taylor, taylor_pairs
 from roadtwin.geometry.tdoa import frame_covariance
 from roadtwin.geometry.tight import DEFAULT_ACCEL_PSD
-from roadtwin.locator.tracking import DEFAULT_SIGMA_TOA_M, TrackBank, TrackOptions
+from roadtwin.locator.tracking import (
+    DEFAULT_SIGMA_TOA_M,
+    ROBUST_START_MIN_INLIERS,
+    TrackBank,
+    TrackOptions,
+)
 from roadtwin.progress import Progress
 
 FloatArray = NDArray[np.float64]
@@ -72,7 +77,9 @@ class LocateOptions:
     def coupling_for_filter(self) -> str:
         """Synchronous frames: "loose" (snapshot fix -> filter, the paper) or "tight" (the
         filter updates from the frame's TDOAs). auto: tight for the MCKF, whose kernel then
-        weights single anchors, loose for the KF (same result in line of sight)."""
+        weights single anchors, loose for the KF (same result in line of sight). Tight applies
+        to frames of >= ROBUST_START_MIN_INLIERS anchors; smaller ones are filtered loosely
+        (with 4 anchors the tight MC-EKF was worse: paper lab NLOS 78 cm against 64 cm)."""
         if self.coupling != "auto":
             return self.coupling
         return "tight" if self.filter == "mckf" else "loose"
@@ -271,6 +278,14 @@ def locate_sync(
         sel = by_round[bounds[r] : bounds[r + 1]]
         fix_sel = sel[have_fix[sel]]
         part_sel = sel[~have_fix[sel]]
+        if tight:
+            # the per-anchor kernel needs anchors to out-vote a bad one (ROBUST_START_MIN_INLIERS);
+            # smaller frames go the paper's loose way
+            small = fix_sel[m_of[fix_sel] < ROBUST_START_MIN_INLIERS]
+            fix_sel = fix_sel[m_of[fix_sel] >= ROBUST_START_MIN_INLIERS]
+            if small.size:
+                p, c, e = bank.fixes(frames.tag[small], frames.t_s[small], pos[small], cov[small])
+                out_pos[small], out_cov[small], emitted[small] = p, c, e
         if fix_sel.size and tight:
             # tightly coupled: the snapshot fix starts / restarts tracks (lock-out check), the
             # frame's TDOAs update the others
