@@ -2,12 +2,15 @@
 the plain Kalman filter on the same TDOA data, through `locate_table` as `roadtwin locate` runs.
 
 Measured (seeds 1-5, see tests/bench/bench_nlos.py for the full table): roadway NLOS MCKF/KF
-0.43-0.59; indoor hall with obstacles 0.68-0.73; line of sight equal. Where the geometry has no
+0.43-0.59; indoor hall with obstacles 0.68-0.73 (as asynchronous ring pairs 0.66-0.83); line of
+sight equal. Where the geometry has no
 redundancy (4 anchors) a biased anchor cannot be out-voted and the MCKF does not win; that case
 is reported by the benchmark, not hidden here.
 """
 
 from __future__ import annotations
+
+import dataclasses
 
 import numpy as np
 
@@ -15,24 +18,31 @@ from roadtwin.evaluate import ROADHEADER_ACCEL_PSD, anchor_set, tdoa_table
 from roadtwin.locator.batch import LocateOptions, locate_table
 from roadtwin.sim.channel import ChannelConfig
 from roadtwin.sim.files import build_scenario
-from roadtwin.sim.generate import Simulation, simulate, sync_frames
+from roadtwin.sim.generate import Simulation, async_pairs, simulate, sync_frames
 
 SETTLE_S = 2.0
 
 
-def rmse(sim: Simulation, filt: str, accel_psd: float | None) -> float:
-    rows = sync_frames(sim.records)
-    fixes = locate_table(tdoa_table(rows), anchor_set(sim),
-                         LocateOptions(filter=filt, sigma_toa_m=0.05, accel_psd=accel_psd))  # fmt: skip
+def rmse(
+    sim: Simulation, filt: str, accel_psd: float | None, mode: str = "sync",
+    sigma_toa_m: float | None = 0.05,
+) -> float:  # fmt: skip
+    rows = sync_frames(sim.records) if mode == "sync" else async_pairs(sim.records)
+    opts = LocateOptions(filter=filt, sigma_toa_m=sigma_toa_m, accel_psd=accel_psd, mode=mode)
+    fixes = locate_table(tdoa_table(rows), anchor_set(sim), opts)
     rec = sim.records
-    key = {
-        (n, t): i
-        for i, (n, t) in enumerate(zip(np.asarray(rec.tag_ids)[rec.tag], rec.t_s, strict=True))
-    }
     keep = fixes.t_s >= SETTLE_S
-    idx = np.array([key[(n, t)] for n, t in zip(fixes.tag[keep], fixes.t_s[keep], strict=True)])
-    err = fixes.pos_m[keep] - sim.truth.tag_pos_m[idx]
-    return float(np.sqrt(np.mean(np.sum(err**2, axis=1))))
+    # every fix is at a blink instant of its tag (async: a window's last pair)
+    names = np.asarray(rec.tag_ids)[rec.tag]
+    err = []
+    for tag in np.unique(fixes.tag[keep]):
+        own = np.flatnonzero(names == tag)
+        sel = keep & (fixes.tag == tag)
+        i = own[np.searchsorted(rec.t_s[own], fixes.t_s[sel])]
+        assert np.array_equal(rec.t_s[i], fixes.t_s[sel])
+        err.append(fixes.pos_m[sel] - sim.truth.tag_pos_m[i])
+    e = np.concatenate(err)
+    return float(np.sqrt(np.mean(np.sum(e**2, axis=1))))
 
 
 def test_roadway_nlos_mckf_clearly_below_kf() -> None:
@@ -54,4 +64,24 @@ def test_line_of_sight_mckf_as_good_as_kf() -> None:
     sim = simulate(build_scenario("paper_lab"), 30.0, 3, ChannelConfig.los())
     kf = rmse(sim, "kf", ROADHEADER_ACCEL_PSD)
     mc = rmse(sim, "mckf", ROADHEADER_ACCEL_PSD)
+    assert mc < 1.1 * kf, (mc, kf)
+
+
+def test_cluttered_hall_async_ring_pairs_mckf_clearly_below_kf() -> None:
+    # one anchor pair per blink, in ring order (TDOA2/TDOA3 style): the joint, motion-compensated
+    # window update lets the kernel out-vote an obstructed anchor's two pairs
+    obstacles_only = ChannelConfig(mean_clear_s=1e9, mean_obstructed_s=1e-9)
+    sim = simulate(build_scenario("indoor"), 40.0, 3, obstacles_only)
+    kf = rmse(sim, "kf", None, "async")
+    mc = rmse(sim, "mckf", None, "async")
+    assert mc < 0.8 * kf, (mc, kf)  # measured 0.27 m against 0.41 m
+
+
+def test_async_ring_pairs_line_of_sight_a_few_cm_with_estimated_noise() -> None:
+    # no sigma_toa given: the locator estimates the TOA noise (true 0.05 m) from the data
+    hall = dataclasses.replace(build_scenario("indoor"), obstacles=())
+    sim = simulate(hall, 30.0, 4, ChannelConfig.los())
+    kf = rmse(sim, "kf", None, "async", None)
+    mc = rmse(sim, "mckf", None, "async", None)
+    assert mc < 0.07 and kf < 0.07, (mc, kf)  # measured 0.049 / 0.047 m
     assert mc < 1.1 * kf, (mc, kf)

@@ -194,7 +194,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--sigma-toa",
         type=float,
         default=None,
-        help="TOA noise std in metres used for weighting (default 0.05)",
+        help="TOA noise std in metres used for weighting (default: estimated from the data, "
+        "from the fixes' jitter and per-link residuals; 0.05 where the data are too few)",
     )
     s.add_argument(
         "--mckf-sigma",

@@ -4,7 +4,8 @@ Run:  python tests/bench/bench_nlos.py [--seeds 1,2,3]
 For each site and channel it prints the tag position RMSE of the plain Kalman filter and of the
 MCKF (both as `roadtwin locate` runs them, default options but the process noise: q = 0.002 for
 the roadheader sites, the default for the flying tag of `indoor`), the MCKF/KF ratio per seed
-and the median ratio. No assertions: tests/test_nlos_filters.py holds the bar.
+and the median ratio. The simulated TOA noise is given to the locator, or with --auto-sigma
+estimated by it from the data (as `roadtwin locate` does without --sigma-toa). No assertions: tests/test_nlos_filters.py holds the bar.
 
 Sites: roadway (21 anchors), indoor (8 anchors, 4 obstacles; channel "obstacles" = obstacles
 only, "NLOS" = obstacles plus the Markov episodes), paper-lab (4 anchors), and the indoor hall
@@ -53,8 +54,16 @@ def rmse(sim: Simulation, fixes_t: np.ndarray, tags: np.ndarray, pos: np.ndarray
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", default="1,2,3")
-    seeds = [int(s) for s in ap.parse_args().seeds.split(",")]
-    print(f"{'site':9} {'channel':9} {'mode':5} | per seed: KF / MCKF RMSE cm (ratio) | median ratio")
+    ap.add_argument(
+        "--auto-sigma",
+        action="store_true",
+        help="do not give the simulated TOA noise: the locator estimates it",
+    )
+    args = ap.parse_args()
+    seeds = [int(s) for s in args.seeds.split(",")]
+    print(
+        f"{'site':9} {'channel':9} {'mode':5} | per seed: KF / MCKF RMSE cm (ratio) | median ratio"
+    )
     for site, chan, cfg, dur, mode, q in CASES:
         ratios, cells = [], []
         for seed in seeds:
@@ -63,13 +72,17 @@ def main() -> None:
             table, anchors = tdoa_table(rows), anchor_set(sim)
             r = {}
             for filt in ("kf", "mckf"):
-                opts = LocateOptions(filter=filt, sigma_toa_m=cfg.sigma_toa_m, accel_psd=q, mode=mode)
+                sig = None if args.auto_sigma else cfg.sigma_toa_m
+                opts = LocateOptions(filter=filt, sigma_toa_m=sig, accel_psd=q, mode=mode)
                 fx = locate_table(table, anchors, opts)
                 r[filt] = rmse(sim, fx.t_s, fx.tag, fx.pos_m)
             ratios.append(r["mckf"] / r["kf"])
             cells.append(f"{100 * r['kf']:.1f}/{100 * r['mckf']:.1f} ({ratios[-1]:.2f})")
-        print(f"{site:9} {chan:9} {mode:5} | {'  '.join(cells)} | {np.median(ratios):.2f}", flush=True)
-    print(f"rerun: python tests/bench/bench_nlos.py --seeds {','.join(map(str, seeds))}")
+        print(
+            f"{site:9} {chan:9} {mode:5} | {'  '.join(cells)} | {np.median(ratios):.2f}", flush=True
+        )
+    auto = " --auto-sigma" if args.auto_sigma else ""
+    print(f"rerun: python tests/bench/bench_nlos.py --seeds {','.join(map(str, seeds))}{auto}")
 
 
 if __name__ == "__main__":

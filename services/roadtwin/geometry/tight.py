@@ -63,6 +63,9 @@ LOCKIN_TAU_S = 0.5
 LOCKIN_SHARE = 0.25
 LOCKIN_POS_VAR_M2 = 0.25
 LOCKIN_VEL_VAR_M2S2 = 0.25
+#: A joint robust pair update skips the NIS gate from this many pairs on: a ring of 8 anchors
+#: once round, where an obstructed anchor spoils 2 pairs and 6 out-vote them.
+JOINT_ROBUST_MIN_PAIRS = 8
 #: Prior variance of the nuisance clock offset beta of a TOA-domain frame update (m^2): 100 m
 #: std is diffuse against any range in a site, yet keeps the Cholesky factors well conditioned.
 BETA_PRIOR_VAR_M2 = 1.0e4
@@ -185,11 +188,13 @@ class TdoaTracker:
     # ---------------------------------------------------------------------------------------
 
     def _apply(
-        self, tags: NDArray[np.int_], z: FloatArray, H: FloatArray, R: FloatArray, s: FloatArray
-    ) -> None:
+        self, tags: NDArray[np.int_], z: FloatArray, H: FloatArray, R: FloatArray, s: FloatArray,
+        x_start: FloatArray | None = None,
+    ) -> None:  # fmt: skip
         """One (robust) Kalman update of the unique tags `tags` with linear z (U, m).
 
         s (U, m): innovation variances diag(H P H^T + R) (padding rows: 1), for the kernel.
+        x_start (U, S, 6): extra starting points of the robust fixed point (NaN rows: none).
         """
         if self.robust:
             U, m = z.shape
@@ -198,7 +203,8 @@ class TdoaTracker:
                 # measurement bandwidth in innovation units: sigma * sqrt(s_k / R_kk)
                 sig[:, STATE_DIM:] *= np.sqrt(s / np.diagonal(R, axis1=1, axis2=2))
             res = mckf_update(self.x[tags], self.P[tags], z, H, R, sig, self.eps, self.max_iter,
-                              start="huber", prior_weight_floor=DEFAULT_PRIOR_WEIGHT_FLOOR)  # fmt: skip
+                              start="huber", x_start=x_start,
+                              prior_weight_floor=DEFAULT_PRIOR_WEIGHT_FLOOR)  # fmt: skip
             self.n_iter[tags] = res.n_iter
         else:
             res = kf_update(self.x[tags], self.P[tags], z, H, R)
@@ -237,12 +243,24 @@ class TdoaTracker:
         anchor_b: ArrayLike,
         tdoa_m: ArrayLike,
         var_m2: ArrayLike,
+        tau_s: ArrayLike | None = None,
+        start_pos: ArrayLike | None = None,
     ) -> BoolArray:
-        """Update from K independent TDOAs d_k = |p - b_k| - |p - a_k| taken at the tags' time.
+        """Update from K independent TDOAs d_k = |p(t_k) - b_k| - |p(t_k) - a_k|.
 
         tag_index (K,) ints (a tag may repeat: its pairs are applied jointly, with independent
         noise, i.e. diagonal R); anchor_a, anchor_b (K, 3); tdoa_m (K,); var_m2 (K,) noise
         variances. Returns the accepted mask (K,) of the gate.
+
+        tau_s (K,): how long before the tag's state time t each pair was taken (default 0: at t).
+        A window of pairs taken at different instants is then one joint update at its last
+        instant, motion-compensated through the constant-velocity model: p(t_k) = p - v tau_k,
+        so h_k = |p - v tau_k - b_k| - |p - v tau_k - a_k| and dh_k/dx = [g_k, -tau_k g_k] with
+        g_k = u(p_k - b_k) - u(p_k - a_k) (eq. 1 at p_k). Jointly, the robust variant's kernel
+        can out-vote the pairs of an obstructed anchor, which one pair at a time it cannot; the
+        NIS gate is then skipped for tags with >= JOINT_ROBUST_MIN_PAIRS pairs (the kernel
+        does that job). start_pos (K, 3), robust only: a second starting point of the fixed
+        point per tag (a robust window fix; NaN: none; the first row of each tag counts).
         """
         tag = self._tags(tag_index)
         K = tag.shape[0]
@@ -250,16 +268,26 @@ class TdoaTracker:
         b = np.asarray(anchor_b, dtype=float).reshape(K, 3)
         d = np.asarray(tdoa_m, dtype=float).reshape(K)
         var = np.broadcast_to(np.asarray(var_m2, dtype=float), (K,))
-        pos = self.x[tag, :3]
+        tau = np.zeros(K) if tau_s is None else np.broadcast_to(np.asarray(tau_s, float), (K,))
+        vel = self.x[tag, 3:]
+        pos = self.x[tag, :3] - vel * tau[:, None]  # p(t_k) under constant velocity
         h, Hp = pair_model(pos, a[:, None, :], b[:, None, :])  # h (K,1), H (K,1,3), eq. 1
         h, Hp = h[:, 0], Hp[:, 0, :]
+        Hx = np.concatenate([Hp, -tau[:, None] * Hp], axis=1)  # (K, 6)
         resid = d - h  # d - h(x_prior)
-        s = np.einsum("ki,kij,kj->k", Hp, self.P[tag, :3, :3], Hp) + var  # H P H^T + var
-        ok = self.gate.check(self.t_s[tag], tag, a, b, d, resid, s, statistical=not self.robust)
+        s = np.einsum("ki,kij,kj->k", Hx, self.P[tag], Hx) + var  # H P H^T + var
+        n_of_tag = np.bincount(tag, minlength=self.n_tags)[tag]
+        statistical = ~(self.robust & (n_of_tag >= JOINT_ROBUST_MIN_PAIRS))
+        ok = np.zeros(K, dtype=bool)
+        for stat in (True, False):
+            sel = statistical == stat
+            if np.any(sel):
+                ok[sel] = self.gate.check(self.t_s[tag[sel]], tag[sel], a[sel], b[sel], d[sel],
+                                          resid[sel], s[sel], statistical=stat)  # fmt: skip
         if not np.any(ok):
             return ok
-        tag_ok, Hp_ok, var_ok = tag[ok], Hp[ok], var[ok]
-        z_lin_ok = resid[ok] + np.einsum("ki,ki->k", Hp_ok, pos[ok])  # residual + H x_bar
+        tag_ok, Hx_ok, var_ok = tag[ok], Hx[ok], var[ok]
+        z_lin_ok = resid[ok] + np.einsum("ki,ki->k", Hx_ok, self.x[tag_ok])  # residual + H x_bar
         # group the accepted pairs by tag into padded (U, m_max) measurement vectors; padding
         # rows have H = 0, z = 0, R = 1 (no effect on a Kalman or MCKF update)
         tags_u, inv = np.unique(tag_ok, return_inverse=True)
@@ -273,11 +301,17 @@ class TdoaTracker:
         H = np.zeros((U, m, STATE_DIM))
         R = np.broadcast_to(np.eye(m), (U, m, m)).copy()
         z[inv, slot] = z_lin_ok
-        H[inv, slot, :3] = Hp_ok  # velocity columns stay 0
+        H[inv, slot] = Hx_ok
         R[inv, slot, slot] = var_ok
         s_pad = np.ones((U, m))
         s_pad[inv, slot] = s[ok]
-        self._apply(tags_u, z, H, R, s_pad)
+        x_start = None
+        if start_pos is not None and self.robust:
+            sp = np.asarray(start_pos, dtype=float).reshape(K, 3)[ok]
+            first = np.zeros(U, dtype=np.int_)
+            first[inv[::-1]] = np.arange(inv.size)[::-1]  # first accepted row of each tag
+            x_start = np.concatenate([sp[first], self.x[tags_u, 3:]], axis=1)[:, None, :]
+        self._apply(tags_u, z, H, R, s_pad, x_start)
         return ok
 
     def update_frame(

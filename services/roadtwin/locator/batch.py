@@ -2,16 +2,18 @@
 
 Synchronous input (the rows of one blink share t and the reference anchor_a) is solved per blink
 with the chosen snapshot solver, vectorised over every blink of every tag, then filtered per tag
-(KF / MCKF, loosely coupled as in the paper). Blinks heard by fewer than 4 anchors cannot give a
-snapshot fix; the filter still uses them tightly. Asynchronous input (single pairs at their own
-instants) is tracked by the tightly coupled filter; with --filter none it is solved in short
-windows by weighted Gauss-Newton over the window's pairs.
+(KF loosely coupled, as in the paper; MCKF tightly coupled on frames of >= 6 anchors, loosely on
+smaller ones). Blinks heard by fewer than 4 anchors cannot give a snapshot fix; the filter still
+uses them tightly. Asynchronous input (single pairs at their own instants) is cut into windows
+of a ring of pairs: each window is solved robustly (the output with --filter none; the track's
+start and lock-out check otherwise) and applied as one joint, motion-compensated update.
+Without --sigma-toa the TOA noise is estimated from the data (roadtwin.geometry.noise).
 """
 
 from __future__ import annotations
 
 import sys
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -23,7 +25,8 @@ from roadtwin.geometry.chan import chan
 from roadtwin.geometry.crlb import crlb_covariance
 from roadtwin.geometry.gating import physically_plausible
 from roadtwin.geometry.mckf import DEFAULT_SIGMA
-from roadtwin.geometry.robust import robust_pairs_fix
+from roadtwin.geometry.noise import sigma_from_fix_jitter, sigma_from_residuals
+from roadtwin.geometry.robust import robust_fix, robust_pairs_fix
 from roadtwin.geometry.taylor import chan_taylor, taylor, taylor_pairs
 from roadtwin.geometry.tdoa import frame_covariance
 from roadtwin.geometry.tight import DEFAULT_ACCEL_PSD
@@ -57,6 +60,18 @@ WINDOW_MAX_S = 0.1
 #: 8 anchors once round), solved robustly; a fit counts when this many pairs agree with it.
 ROBUST_WINDOW_MIN_PAIRS = 8
 ROBUST_WINDOW_MIN_INLIERS = 6
+#: A window of pairs is one joint, motion-compensated update when it spans at most this (s): a
+#: ring of 8 anchors at 100 blinks/s takes 0.08-0.15 s. Slower streams go one instant at a time (the
+#: constant-velocity model over 0.8 s of a 10 Hz ring drove the paper lab's KF 2.5 m off).
+JOINT_MAX_SPAN_S = 0.25
+#: Estimating the TOA noise of asynchronous input re-solves the windows with the new estimate
+#: at most this many times, stopping once it changes by less than SIGMA_SETTLED (relative).
+SIGMA_REFITS = 3
+SIGMA_SETTLED = 0.1
+#: The per-link noise estimate of synchronous input uses frames of at least this many anchors
+#: (p and the offset beta take 4), at most SIGMA_MAX_FRAMES of them spread over the input.
+SIGMA_FRAME_MIN_ANCHORS = 6
+SIGMA_MAX_FRAMES = 5000
 #: A window whose weighted GN did not converge, or whose RMS residual is this many TOA sigmas,
 #: does not start a track.
 WINDOW_MAX_RMS_SIGMAS = 6.0
@@ -124,6 +139,9 @@ class Fixes:
     n_anchors: IntArray
     counters: dict[str, int] = field(default_factory=dict)
     mode: str = "sync"
+    #: TOA noise the locator weighted with (m), and whether it was estimated from the data
+    sigma_toa_m: float = float("nan")
+    sigma_estimated: bool = False
 
     def __len__(self) -> int:
         return int(self.t_s.shape[0])
@@ -234,6 +252,33 @@ def solve_snapshots(
     return pos, cov, ok
 
 
+def _sigma_per_link(
+    frames: Frames, pos: FloatArray, have_fix: NDArray[np.bool_], sigma_jitter: float,
+    opts: LocateOptions,
+) -> float:  # fmt: skip
+    """Refine the fix-jitter estimate with per-link residuals of robust TOA-domain fits of the
+    frames heard by >= SIGMA_FRAME_MIN_ANCHORS anchors (roadtwin.geometry.noise); the jitter
+    estimate stands where there are none (4-anchor sites)."""
+    m_of = frames.n_tdoa + 1
+    sel = np.flatnonzero(have_fix & (m_of >= SIGMA_FRAME_MIN_ANCHORS))
+    if sel.size == 0:
+        return sigma_jitter
+    sel = sel[np.linspace(0, sel.size - 1, min(sel.size, SIGMA_MAX_FRAMES)).astype(int)]
+    kernel = opts.mckf_sigma if opts.mckf_sigma is not None else DEFAULT_SIGMA
+    anc, d, v = frames.anchors[sel], frames.d[sel], frames.valid[sel]
+    rf = robust_fix(anc, d, v, pos[sel][:, None, :], sigma_jitter, kernel)
+    rho = np.concatenate([np.zeros((sel.size, 1)), d], axis=1)  # rho_0 = 0, rho_i = d_i
+    used = np.concatenate([np.ones((sel.size, 1), bool), v], axis=1) & rf.ok[:, None]
+    r = np.where(used, rho - np.linalg.norm(rf.pos[:, None, :] - anc, axis=-1), np.nan)
+    w = np.where(used, rf.weights, 0.0)
+    beta = np.nansum(w * r, axis=1, keepdims=True) / np.maximum(
+        w.sum(axis=1, keepdims=True), 1e-300
+    )
+    e = r - beta  # the fit's own offset (its weighted mean): a median would zero two residuals
+    est, _ = sigma_from_residuals(e[used], float(used.sum(axis=1)[rf.ok].mean()), 4.0)
+    return est if np.isfinite(est) else sigma_jitter
+
+
 def _rounds(tag: IntArray) -> IntArray:
     """The k-th epoch of each tag goes in round k (input sorted by tag, then time)."""
     starts = np.flatnonzero(np.r_[True, tag[1:] != tag[:-1]])
@@ -260,10 +305,23 @@ def locate_sync(
         "snapshot_fixes": int(have_fix.sum()),
         "partial_frames": int(np.count_nonzero(m_of < 4)),
     }
+    estimated = False
+    if opts.sigma_toa_m is None:
+        # the TOA noise from the snapshot fixes' jitter (roadtwin.geometry.noise); the C-T fix
+        # does not depend on the scale of Q, its covariance scales with it
+        sel = np.flatnonzero(have_fix)
+        est, _ = sigma_from_fix_jitter(frames.tag[sel], frames.t_s[sel], pos[sel], cov[sel],
+                                       opts.sigma_toa())  # fmt: skip
+        if np.isfinite(est):
+            est = _sigma_per_link(frames, pos, have_fix, est, opts)
+            cov *= (est / opts.sigma_toa()) ** 2
+            opts = replace(opts, sigma_toa_m=est)
+            estimated = True
     if opts.filter == "none":
         keep = have_fix
         return Fixes(frames.t_s[keep], tag_names[frames.tag[keep]], pos[keep], cov[keep],
-                     m_of[keep], counters)  # fmt: skip
+                     m_of[keep], counters, sigma_toa_m=opts.sigma_toa(),
+                     sigma_estimated=estimated)  # fmt: skip
 
     bank = TrackBank(len(tag_names), opts.track_options())
     tight = opts.coupling_for_filter() == "tight"
@@ -314,7 +372,8 @@ def locate_sync(
     counters.update(bank.counters())
     keep = emitted
     return Fixes(frames.t_s[keep], tag_names[frames.tag[keep]], out_pos[keep], out_cov[keep],
-                 m_of[keep], counters)  # fmt: skip
+                 m_of[keep], counters, sigma_toa_m=opts.sigma_toa(),
+                 sigma_estimated=estimated)  # fmt: skip
 
 
 def _windows(
@@ -383,29 +442,59 @@ def locate_async(
     tag_idx: IntArray, table: TdoaTable, anchors: AnchorSet, tag_names: NDArray[np.str_],
     opts: LocateOptions, progress: Progress | None,
 ) -> Fixes:  # fmt: skip
+    """Pairs per tag: windows of ROBUST_WINDOW_MIN_PAIRS pairs solved robustly (the output with
+    --filter none; a tracker's start and lock-out checks otherwise), then one joint update per
+    window (TrackBank.windows). Without --sigma-toa, the TOA noise comes from the window fixes'
+    jitter (roadtwin.geometry.noise), re-solving the windows until it settles."""
     order = np.lexsort((table.t_s, tag_idx))
     tg, t = tag_idx[order], table.t_s[order]
     a, b, d = table.anchor_a[order], table.anchor_b[order], table.tdoa_m[order]
     positions = anchors.positions_m
-    sigma = opts.sigma_toa()
     out: list[tuple[FloatArray, ...]] = []
     counters: dict[str, int] = {"pairs": int(t.size)}
+    tag_rows = [np.flatnonzero(tg == k) for k in range(len(tag_names))]
+    kernel = opts.mckf_sigma if opts.mckf_sigma is not None else DEFAULT_SIGMA
+    minp = ROBUST_WINDOW_MIN_PAIRS
+
+    def solve_all(sigma: float) -> list[tuple[FloatArray, ...] | None]:
+        out: list[tuple[FloatArray, ...] | None] = []
+        for r in tag_rows:
+            sol = None
+            if r.size:
+                sol = solve_windows(t[r], a[r], b[r], d[r], positions, sigma, minp, robust=True,
+                                    kernel_sigma=kernel)  # fmt: skip
+            out.append(sol)
+        return out
+
+    sigma = opts.sigma_toa()
+    sols = solve_all(sigma)
+    estimated = False
+    if opts.sigma_toa_m is None:
+        # the TOA noise from the window fixes' jitter (roadtwin.geometry.noise); the robust
+        # fits depend on it, so they are re-solved until it settles
+        for _ in range(SIGMA_REFITS):
+            fits = [(np.full(int(sol[4].sum()), k), sol[0][sol[4]], sol[2][sol[4]], sol[3][sol[4]])
+                    for k, sol in enumerate(sols) if sol is not None]  # fmt: skip
+            if not fits:
+                break
+            cols = [np.concatenate(c) for c in zip(*fits, strict=True)]
+            est, _ = sigma_from_fix_jitter(*cols, sigma)
+            if not np.isfinite(est):
+                break
+            estimated = True
+            settled = abs(est / sigma - 1.0) < SIGMA_SETTLED
+            sigma = est
+            if settled:
+                break
+            sols = solve_all(sigma)
+    opts = replace(opts, sigma_toa_m=sigma)
     bank = TrackBank(len(tag_names), opts.track_options()) if opts.filter != "none" else None
     done = 0
     for k in range(len(tag_names)):
-        rows = np.flatnonzero(tg == k)
+        rows = tag_rows[k]
         if rows.size == 0:
             continue
-        if bank is None:
-            tw, tend, pw, cw, okw, naw = solve_windows(
-                t[rows], a[rows], b[rows], d[rows], positions, sigma
-            )
-        else:
-            tw, tend, pw, cw, okw, naw = solve_windows(
-                t[rows], a[rows], b[rows], d[rows], positions, sigma,
-                ROBUST_WINDOW_MIN_PAIRS, robust=True,
-                kernel_sigma=opts.track_options().mckf_sigma,
-            )  # fmt: skip
+        tw, tend, pw, cw, okw, naw = sols[k]  # type: ignore[misc]
         if bank is None:
             out.append((tw[okw], np.full(int(okw.sum()), k), pw[okw], cw[okw], naw[okw]))
             counters["windows"] = counters.get("windows", 0) + int(tw.size)
@@ -417,43 +506,56 @@ def locate_async(
         first = int(np.argmax(okw))
         idx1 = np.array([k])
         bank.start(idx1, tend[first : first + 1], pw[first : first + 1], cw[first : first + 1])
-        t_start = tend[first]
-        # the later window fixes check the track for lock-out (see TrackBank.snapshot_check)
-        checks = np.flatnonzero(okw & (tend > t_start))
-        next_check = 0
-        r_use = rows[t[rows] > t_start]
-        # one update per distinct instant: the pairs of one instant are applied jointly
-        ts = t[r_use]
-        new = np.r_[True, ts[1:] != ts[:-1]] if ts.size else np.zeros(0, bool)
-        gstart = np.flatnonzero(new)
-        gend = np.append(gstart[1:], ts.size)
-        res_t, res_p, res_c = [], [], []
-        for s0, s1 in zip(gstart, gend, strict=True):
-            rr = r_use[s0:s1]
-            while next_check < checks.size and tend[checks[next_check]] <= t[rr[0]]:
-                w = checks[next_check : next_check + 1]
-                bank.snapshot_check(idx1, tend[w], pw[w], cw[w])
-                next_check += 1
-            ii = np.full(rr.size, k)
-            p, c, e = bank.pairs(ii, t[rr], positions[a[rr]], positions[b[rr]], d[rr])
-            if e[0]:
-                res_t.append(t[rr[0]])
-                res_p.append(p[0])
-                res_c.append(c[0])
-            done += rr.size
+        # every later window is one joint, motion-compensated update (TrackBank.windows)
+        wid = _windows(t[rows], a[rows], b[rows], ROBUST_WINDOW_MIN_PAIRS)
+        wstarts = np.flatnonzero(np.r_[True, wid[1:] != wid[:-1]])
+        wends = np.append(wstarts[1:], rows.size)
+        res_t, res_p, res_c, res_n = [], [], [], []
+        for w in range(first + 1, wstarts.size):
+            rr = rows[wstarts[w] : wends[w]]
+            P = rr.size
+            t_end = t[rr].max()
+            if t_end - t[rr].min() <= JOINT_MAX_SPAN_S:
+                p, c, e = bank.windows(
+                    idx1, np.array([t_end]), t[rr][None], positions[a[rr]][None],
+                    positions[b[rr]][None], d[rr][None], np.ones((1, P), bool),
+                    np.where(okw[w], pw[w], np.nan)[None], naw[w : w + 1],
+                )  # fmt: skip
+                if e[0]:
+                    res_t.append(t_end)
+                    res_p.append(p[0])
+                    res_c.append(c[0])
+                    res_n.append(naw[w])
+            else:
+                # a slow stream: the constant-velocity model is not trusted across the window,
+                # so its pairs are applied one instant at a time, then its fit checks the track
+                ts = t[rr]
+                g0 = np.flatnonzero(np.r_[True, ts[1:] != ts[:-1]])
+                for s0, s1 in zip(g0, np.append(g0[1:], P), strict=True):
+                    rg = rr[s0:s1]
+                    ii = np.full(rg.size, k)
+                    p, c, e = bank.pairs(ii, t[rg], positions[a[rg]], positions[b[rg]], d[rg])
+                    if e[0]:
+                        res_t.append(t[rg[0]])
+                        res_p.append(p[0])
+                        res_c.append(c[0])
+                        res_n.append(2)
+                if okw[w]:
+                    bank.snapshot_check(idx1, tend[w : w + 1], pw[w : w + 1], cw[w : w + 1])
+            done += P
             if progress is not None:
                 progress.update(done)
         if res_t:
             out.append((np.array(res_t), np.full(len(res_t), k), np.array(res_p),
-                        np.array(res_c), np.full(len(res_t), 2)))  # fmt: skip
+                        np.array(res_c), np.array(res_n)))  # fmt: skip
     if bank is not None:
         counters.update(bank.counters())
     if not out:
         return Fixes(np.zeros(0), np.zeros(0, dtype=str), np.zeros((0, 3)), np.zeros((0, 3, 3)),
-                     np.zeros(0, dtype=np.int_), counters, "async")  # fmt: skip
+                     np.zeros(0, dtype=np.int_), counters, "async", sigma, estimated)  # fmt: skip
     cols = [np.concatenate(c) for c in zip(*out, strict=True)]
     return Fixes(cols[0], tag_names[cols[1]], cols[2], cols[3], cols[4].astype(np.int_),
-                 counters, "async")  # fmt: skip
+                 counters, "async", sigma, estimated)  # fmt: skip
 
 
 def detect_mode(n_rows: int, rows_in_frames: int, frames: Frames) -> str:
@@ -528,6 +630,9 @@ def locate_files(
     if rejected:
         detail = ", ".join(f"{k}={v}" for k, v in rejected.items())
         print(f"roadtwin locate: rejected input: {detail}", file=sys.stderr)
+    if fixes.sigma_estimated:
+        print(f"roadtwin locate: TOA noise estimated from the data: {fixes.sigma_toa_m:.4f} m "
+              "(--sigma-toa sets it)", file=sys.stderr)  # fmt: skip
     if len(fixes) == 0:
         raise InputError(str(input_path), "no fix could be computed from this input")
     return write_fixes(output_path, fixes)

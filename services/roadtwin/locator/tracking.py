@@ -7,7 +7,9 @@ changes kind:
 - `fixes`: the paper's loosely coupled chain (section 2.2): a snapshot C-T fix z = p with its
   covariance R = (H^T Q^-1 H)^-1 is filtered by KF or MCKF with H = [I 0] (eq. 9, 18-21);
 - `frames`: a blink heard by fewer than 4 anchors, used tightly (EKF / MC-EKF on the TDOAs);
-- `pairs`: asynchronous single-pair TDOAs, used tightly.
+- `pairs`: asynchronous single-pair TDOAs, used tightly;
+- `windows`: a window of asynchronous pairs (a ring of anchors once round, each pair at its own
+  instant), checked against a robust window fix and then used jointly and motion-compensated.
 
 Every call takes unique tag indices (one measurement epoch per tag per call), so a batch of many
 tags is one vectorised update. Tags start at their first snapshot fix.
@@ -22,7 +24,7 @@ from numpy.typing import NDArray
 
 from roadtwin.geometry.kalman import kf_update
 from roadtwin.geometry.mckf import DEFAULT_SIGMA, mckf_update
-from roadtwin.geometry.robust import robust_fix
+from roadtwin.geometry.robust import robust_fix, robust_pairs_fix
 from roadtwin.geometry.tight import DEFAULT_ACCEL_PSD, STATE_DIM, TdoaTracker
 
 FloatArray = NDArray[np.float64]
@@ -261,6 +263,63 @@ class TrackBank:
         if use.size:
             var = np.full(use.size, 2.0 * self.options.sigma_toa_m**2)  # var(n_b - n_a)
             self.tracker.update_pairs(idx[use], anchor_a[use], anchor_b[use], tdoa_m[use], var)
+        return self.tracker.x[idx, :3].copy(), self.tracker.P[idx, :3, :3].copy(), emitted
+
+    def windows(
+        self, idx: IntArray, t_s: FloatArray, t_pair: FloatArray, anchor_a: FloatArray,
+        anchor_b: FloatArray, tdoa_m: FloatArray, valid: BoolArray, seed_pos: FloatArray,
+        n_anchors: IntArray,
+    ) -> tuple[FloatArray, FloatArray, BoolArray]:  # fmt: skip
+        """One window of asynchronous pairs per tag, applied at the window's end t_s.
+
+        idx (K,) unique; t_s (K,) window ends; t_pair (K, P) pair instants (<= t_s); anchor_a,
+        anchor_b (K, P, 3); tdoa_m (K, P); valid (K, P) marks real pairs (padding);
+        seed_pos (K, 3) a second seed for the robust window fix (e.g. a plain window fit; NaN:
+        none). Started tags only. Steps: predict to t_s; solve the window robustly
+        (roadtwin.geometry.robust.robust_pairs_fix) with every pair moved to t_s along the
+        track's velocity (|p - v tau - a| = |p - (a + v tau)|), seeded at the prediction and at
+        seed_pos. Where >= ROBUST_START_MIN_INLIERS pairs agree with it, that fix judges the
+        track (lock-out restart, as `snapshot_check`: with 4 anchors the restarts land on biased
+        fixes, but without them the paper lab's NLOS pairs drove both filters 2.5 m off); where
+        the window also spans that many distinct anchors (n_anchors (K,)), so it can out-vote an
+        obstructed one, it is offered to the MC-EKF as a second start. Then the joint
+        motion-compensated update (`TdoaTracker.update_pairs` with tau).
+        Returns the tags' (pos, cov, emitted) at t_s.
+        """
+        emitted = self.started[idx].copy()
+        use = np.flatnonzero(emitted)
+        if use.size:
+            fwd = self._predict(idx[use], t_s[use])
+            emitted[use[~fwd]] = False
+            use = use[fwd]
+        if use.size:
+            k = idx[use]
+            trk = self.tracker
+            tau = np.where(valid[use], t_s[use, None] - t_pair[use], 0.0)  # (U, P) >= 0
+            shift = trk.x[k, None, 3:] * tau[..., None]  # v tau
+            a_c, b_c = anchor_a[use] + shift, anchor_b[use] + shift
+            seeds = np.stack([trk.x[k, :3], seed_pos[use]], axis=1)
+            rf = robust_pairs_fix(a_c, b_c, tdoa_m[use], valid[use], seeds,
+                                  np.sqrt(2.0) * self.options.sigma_toa_m,
+                                  self.options.mckf_sigma)  # fmt: skip
+            agree = rf.ok & (rf.n_inliers >= ROBUST_START_MIN_INLIERS)
+            if np.any(agree):
+                restarted = self._lockout(k[agree], t_s[use][agree], rf.pos[agree], rf.cov[agree])
+                keep = np.ones(use.size, dtype=bool)
+                keep[np.flatnonzero(agree)[restarted]] = False
+                use, tau, rf_pos, agree = use[keep], tau[keep], rf.pos[keep], agree[keep]
+            else:
+                rf_pos = rf.pos
+            n_of = n_anchors[use]
+            if use.size:
+                rows_k, rows_j = np.nonzero(valid[use])
+                redundant = agree & (n_of >= ROBUST_START_MIN_INLIERS)
+                start = np.where(redundant[:, None], rf_pos, np.nan)
+                var = np.full(rows_k.size, 2.0 * self.options.sigma_toa_m**2)  # var(n_b - n_a)
+                trk.update_pairs(
+                    idx[use][rows_k], anchor_a[use][rows_k, rows_j], anchor_b[use][rows_k, rows_j],
+                    tdoa_m[use][rows_k, rows_j], var, tau[rows_k, rows_j], start[rows_k],
+                )  # fmt: skip
         return self.tracker.x[idx, :3].copy(), self.tracker.P[idx, :3, :3].copy(), emitted
 
     def start(self, idx: IntArray, t_s: FloatArray, pos: FloatArray, cov: FloatArray) -> None:
