@@ -179,3 +179,26 @@ def test_physical_gate_runs_before_update_and_time_checks() -> None:
         tr.predict_to(0.05)  # backwards in time
     with pytest.raises(InputError):
         tr.update_pairs([3], ANCHORS[[0]], ANCHORS[[1]], [0.0], [PAIR_VAR_M2])
+
+
+@pytest.mark.parametrize("robust", [False, True])
+def test_window_of_pairs_is_motion_compensated(robust: bool) -> None:
+    # 8 noise-free ring pairs taken over 0.2 s by a tag moving at 1.5 m/s, applied jointly at the
+    # window's end: with tau the model sees each pair where the tag was, so a true state has zero
+    # innovation and stays put; without tau the same pairs pull it (the tag moved 0.3 m)
+    vel = np.array([1.5, 0.0, 0.0])
+    t_pair = np.linspace(0.0, 0.2, 8)
+    t_end = t_pair[-1]
+    pos_at = START_M + t_pair[:, None] * vel
+    ia, ib = RING[np.arange(8) % 4, 0], RING[np.arange(8) % 4, 1]
+    d = tdoa(pos_at, ia, ib)
+    x_true = np.concatenate([START_M + t_end * vel, vel])
+    moved = {}
+    for with_tau in (True, False):
+        trk = TdoaTracker(x_true, initial_covariance(1, 0.2, 0.5), t_end, robust=robust)
+        tau = t_end - t_pair if with_tau else None
+        ok = trk.update_pairs(np.zeros(8, int), ANCHORS[ia], ANCHORS[ib], d, PAIR_VAR_M2, tau)
+        assert ok.all()
+        moved[with_tau] = float(np.linalg.norm(trk.x[0, :3] - x_true[:3]))
+    assert moved[True] < 1e-9
+    assert moved[False] > 0.02

@@ -66,6 +66,11 @@ LOCKIN_VEL_VAR_M2S2 = 0.25
 #: A joint robust pair update skips the NIS gate from this many pairs on: a ring of 8 anchors
 #: once round, where an obstructed anchor spoils 2 pairs and 6 out-vote them.
 JOINT_ROBUST_MIN_PAIRS = 8
+#: The robust frame update works in the TOA domain on frames where this many anchors take
+#: part; smaller frames, where no anchor can be out-voted, are updated on the correlated TDOAs
+#: (paper lab, 4 anchors, NLOS: its partial blinks in the TOA domain made the MCKF 87 cm
+#: against 64 cm).
+TOA_DOMAIN_MIN_ANCHORS = 6
 #: Prior variance of the nuisance clock offset beta of a TOA-domain frame update (m^2): 100 m
 #: std is diffuse against any range in a site, yet keeps the Cholesky factors well conditioned.
 BETA_PRIOR_VAR_M2 = 1.0e4
@@ -189,14 +194,16 @@ class TdoaTracker:
 
     def _apply(
         self, tags: NDArray[np.int_], z: FloatArray, H: FloatArray, R: FloatArray, s: FloatArray,
-        x_start: FloatArray | None = None,
+        x_start: FloatArray | None = None, robust: bool | None = None,
     ) -> None:  # fmt: skip
         """One (robust) Kalman update of the unique tags `tags` with linear z (U, m).
 
         s (U, m): innovation variances diag(H P H^T + R) (padding rows: 1), for the kernel.
         x_start (U, S, 6): extra starting points of the robust fixed point (NaN rows: none).
+        robust: override the tracker's variant for this update (None: the tracker's).
         """
-        if self.robust:
+        robust = self.robust if robust is None else robust
+        if robust:
             U, m = z.shape
             sig = np.full((U, STATE_DIM + m), self.sigma)
             if self.adaptive_kernel:
@@ -212,7 +219,7 @@ class TdoaTracker:
             raise GeometryError("TDOA update produced a non-finite state")
         self.x[tags] = res.x
         self.P[tags] = 0.5 * (res.P + np.swapaxes(res.P, 1, 2))  # keep it symmetric (round-off)
-        if self.robust:
+        if robust:
             real = np.any(H != 0.0, axis=2)  # padding rows have H = 0
             self._watch_lockin(tags, res.weights[:, STATE_DIM:], real)
 
@@ -361,10 +368,14 @@ class TdoaTracker:
         use = ok.any(axis=1)
         if not np.any(use):
             return ok
-        if self.robust:
+        heard = ok.sum(axis=1) + 1  # anchors taking part, the reference included
+        toa = use & self.robust & (heard >= TOA_DOMAIN_MIN_ANCHORS)
+        if np.any(toa):
             sig_fm = np.broadcast_to(sig, (Fn, M))
-            sp = None if start_pos is None else np.asarray(start_pos, dtype=float)[use]
-            self._apply_toa(tag[use], anc[use], d[use], ok[use], sig_fm[use], sp)
+            sp = None if start_pos is None else np.asarray(start_pos, dtype=float)[toa]
+            self._apply_toa(tag[toa], anc[toa], d[toa], ok[toa], sig_fm[toa], sp)
+        use &= ~toa
+        if not np.any(use):
             return ok
         okf = ok[use]
         z = np.where(okf, resid[use] + np.einsum("fki,fi->fk", Hp[use], pos[use]), 0.0)
@@ -375,7 +386,18 @@ class TdoaTracker:
         Ru = np.where(keep, Ru, 0.0)  # decouple rejected rows ...
         k = np.arange(M - 1)
         Ru[:, k, k] = np.where(okf, Ru[:, k, k], 1.0)  # ... and give them unit variance
-        self._apply(tag[use], z, H, Ru, np.where(okf, s[use], 1.0))
+        # a blink heard by < 4 anchors (1-2 TDOAs) gives the kernel nothing to out-vote: it can
+        # only trade the prior against the measurement, and Chen's kernel, whitened by R alone,
+        # drops a prior grown wider than R. The NIS gate does the rejecting there, and the
+        # update is the EKF's (paper lab NLOS: MCKF 74 -> 66 cm, KF 53 cm)
+        kernel = None if np.all(heard[use] >= 4) else False
+        if kernel is False and np.any(heard[use] >= 4):
+            big = heard[use] >= 4
+            tu, su = tag[use], np.where(okf, s[use], 1.0)
+            self._apply(tu[big], z[big], H[big], Ru[big], su[big])
+            self._apply(tu[~big], z[~big], H[~big], Ru[~big], su[~big], robust=False)
+            return ok
+        self._apply(tag[use], z, H, Ru, np.where(okf, s[use], 1.0), robust=kernel)
         return ok
 
     def _apply_toa(
