@@ -83,6 +83,21 @@ def test_statistical_gate_reopens_after_silence_with_time_passed_in() -> None:
     assert gate.rejected["physical"][0] == 1
 
 
+def test_hold_closed_keeps_the_gate_shut_without_counting() -> None:
+    gate = TdoaOutlierGate(n_tags=2)
+    a, b = pairs(2)
+    bad = dict(anchor_a=a, anchor_b=b, tdoa_m=[1.0, 1.0], residual_m=[10.0, 10.0],
+               innovation_var_m2=[1.0, 1.0])  # fmt: skip
+    assert not gate.check(now_s=0.0, tag_index=[0, 1], **bad).any()
+    later = 1.5 * REOPEN_AFTER_S
+    gate.hold_closed(later - 0.1, [0])  # tag 0 was kept honest by another path just before
+    ok = gate.check(now_s=later, tag_index=[0, 1], **bad)
+    np.testing.assert_array_equal(ok, [False, True])  # only tag 1's gate had reopened
+    assert gate.accepted[0] == 0 and gate.accepted_while_open[1] == 1
+    gate.hold_closed(0.0, [1])  # never moves the timer backwards
+    assert gate.last_accept_s[1] == later
+
+
 def test_bad_arguments() -> None:
     with pytest.raises(GeometryError):
         TdoaOutlierGate(0)

@@ -103,3 +103,30 @@ def test_robust_filter_does_not_diverge_in_nlos() -> None:
     assert mc.counters["track_restarts"] > 0
     assert _rmse(sim, mc) < 1.5 * _rmse(sim, kf)
     assert _rmse(sim, mc) < 1.0
+
+
+def test_open_gate_does_not_let_a_biased_partial_blink_through() -> None:
+    """Regression (paper lab NLOS): the TDOA gate of a loosely filtered track reopened after
+    1 s without partial blinks, and the next 3-anchor blink, NLOS-biased, moved the MCKF track
+    57 cm and 0.5 m/s in one EKF update. Snapshot fixes now hold the gate closed."""
+    sc = build_scenario("paper_lab")
+    sim = simulate(sc, None, 1, ChannelConfig(sigma_toa_m=0.05))
+    table = tdoa_table(sync_frames(sim.records))
+    mc = locate_table(table, anchor_set(sim), LocateOptions(filter="mckf", sigma_toa_m=0.05))
+    assert mc.counters["partial_frames"] > 100
+    assert mc.counters["accepted_while_open"] == 0
+
+
+def test_speed_sigma_sets_the_velocity_prior_of_new_tracks() -> None:
+    from roadtwin.errors import InputError
+    from roadtwin.locator.tracking import TrackBank
+
+    opts = LocateOptions(filter="mckf", speed_sigma_mps=0.2)
+    bank = TrackBank(2, opts.track_options())
+    bank.start(np.array([1]), np.array([0.0]), np.zeros((1, 3)), 1e-4 * np.eye(3)[None])
+    np.testing.assert_allclose(np.diagonal(bank.tracker.P[1])[3:], 0.04)
+    default = TrackBank(1, LocateOptions().track_options())
+    default.start(np.array([0]), np.array([0.0]), np.zeros((1, 3)), 1e-4 * np.eye(3)[None])
+    np.testing.assert_allclose(np.diagonal(default.tracker.P[0])[3:], 1.0)
+    with pytest.raises(InputError, match="--speed-sigma"):
+        LocateOptions(speed_sigma_mps=-0.1).validate()

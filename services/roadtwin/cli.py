@@ -51,6 +51,7 @@ def _cmd_locate(args: argparse.Namespace) -> int:
         sigma_toa_m=args.sigma_toa,
         mckf_sigma=args.mckf_sigma,
         accel_psd=args.accel_psd,
+        speed_sigma_mps=args.speed_sigma,
         mode=args.mode,
     )
     n = locate_files(Path(args.anchors), Path(args.input), Path(args.output), opts)
@@ -208,6 +209,13 @@ def build_parser() -> argparse.ArgumentParser:
         type=float,
         default=None,
         help="process noise: white-acceleration PSD, m^2/s^3 (default in locator)",
+    )
+    s.add_argument(
+        "--speed-sigma",
+        type=float,
+        default=None,
+        help="velocity std of a new or restarted track, m/s: what the machine can do "
+        "(default 1.0; a roadheader: 0.2)",
     )
     s.set_defaults(func=_cmd_locate)
 

@@ -130,6 +130,8 @@ class LocatorConfig:
     taylor_tol_m: float = 1e-4
     #: Process noise of the constant-velocity model: white acceleration (m/s^2).
     accel_sigma_mps2: float = 0.5
+    #: Velocity std of a new or restarted track (m/s): what the machine can do.
+    speed_sigma_mps: float = 1.0
     health_interval_s: float = 5.0
     #: Service: a micro-batch of pending frames is solved at most this often (ms).
     batch_ms: float = 5.0
@@ -523,6 +525,7 @@ def parse_site(data: Mapping[str, Any], source: str = "<site>") -> SiteConfig:
     r.positive(locator, "locator", "sigma_toa_m", "mckf_sigma", "mckf_max_iter", "mckf_eps")
     r.positive(locator, "locator", "taylor_max_iter", "taylor_tol_m", "health_interval_s")
     r.positive(locator, "locator", "accel_sigma_mps2", allow_zero=True)
+    r.positive(locator, "locator", "speed_sigma_mps")
     r.positive(locator, "locator", "batch_ms", "queue_size")
     r.ident(locator.instance, "locator.instance")
 

@@ -28,6 +28,9 @@ SETTLE_S = 2.0
 #: Process noise of a roadheader (white-acceleration PSD, m^2/s^3): it trams at < 0.1 m/s and
 #: changes speed by ~1 cm/s within a second (sqrt(q * 1 s) = 4.5 cm/s of velocity drift).
 ROADHEADER_ACCEL_PSD = 0.002
+#: Velocity std of a new or restarted roadheader track (m/s; `roadtwin locate --speed-sigma`):
+#: it trams at < 0.1 m/s.
+ROADHEADER_SPEED_SIGMA_MPS = 0.2
 #: The paper samples its stop stations (Table 1-2): a station is a run of truth poses that
 #: did not move for at least this long; it is scored at the run's last epoch (s).
 STATION_MIN_S = 3.0
@@ -167,6 +170,7 @@ def run_matrix(
                     filter=filt,
                     sigma_toa_m=sigma_toa_m,
                     accel_psd=ROADHEADER_ACCEL_PSD,
+                    speed_sigma_mps=ROADHEADER_SPEED_SIGMA_MPS,
                 )
                 fixes = locate_table(table, anchors, opts)
                 scores.append(score_run(sim, fixes, solver, filt, channel, crlb_m))

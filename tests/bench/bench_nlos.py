@@ -2,8 +2,8 @@
 
 Run:  python tests/bench/bench_nlos.py [--seeds 1,2,3]
 For each site and channel it prints the tag position RMSE of the plain Kalman filter and of the
-MCKF (both as `roadtwin locate` runs them, default options but the process noise: q = 0.002 for
-the roadheader sites, the default for the flying tag of `indoor`), the MCKF/KF ratio per seed
+MCKF (both as `roadtwin locate` runs them, default options but the machine: q = 0.002 and a
+speed sigma of 0.2 m/s for the roadheader sites, the defaults for the flying tag of `indoor`), the MCKF/KF ratio per seed
 and the median ratio. The simulated TOA noise is given to the locator, or with --auto-sigma
 estimated by it from the data (as `roadtwin locate` does without --sigma-toa). No assertions: tests/test_nlos_filters.py holds the bar.
 
@@ -18,7 +18,12 @@ import argparse
 
 import numpy as np
 
-from roadtwin.evaluate import ROADHEADER_ACCEL_PSD, anchor_set, tdoa_table
+from roadtwin.evaluate import (
+    ROADHEADER_ACCEL_PSD,
+    ROADHEADER_SPEED_SIGMA_MPS,
+    anchor_set,
+    tdoa_table,
+)
 from roadtwin.locator.batch import LocateOptions, locate_table
 from roadtwin.sim.channel import ChannelConfig
 from roadtwin.sim.files import build_scenario
@@ -73,7 +78,9 @@ def main() -> None:
             r = {}
             for filt in ("kf", "mckf"):
                 sig = None if args.auto_sigma else cfg.sigma_toa_m
-                opts = LocateOptions(filter=filt, sigma_toa_m=sig, accel_psd=q, mode=mode)
+                speed = ROADHEADER_SPEED_SIGMA_MPS if q == ROADHEADER_ACCEL_PSD else None
+                opts = LocateOptions(filter=filt, sigma_toa_m=sig, accel_psd=q, mode=mode,
+                                     speed_sigma_mps=speed)  # fmt: skip
                 fx = locate_table(table, anchors, opts)
                 r[filt] = rmse(sim, fx.t_s, fx.tag, fx.pos_m)
             ratios.append(r["mckf"] / r["kf"])

@@ -86,6 +86,17 @@ class TdoaOutlierGate:
         last = self.last_accept_s[tag]
         return np.asarray(now_s, dtype=float) - last > self.reopen_after_s  # NaN -> False
 
+    def hold_closed(self, now_s: ArrayLike, tag_index: ArrayLike) -> None:
+        """Restart the reopening timer of these tags without counting an acceptance.
+
+        For a track that another path keeps honest (the locator's snapshot fixes, whose
+        lock-out check restarts a track that has drifted): its statistical gate must not open
+        in an NLOS episode, where the next measurement it would let through is the biased one.
+        """
+        tag = np.asarray(tag_index, dtype=np.int_)
+        now = np.broadcast_to(np.asarray(now_s, dtype=float), tag.shape)
+        np.fmax.at(self.last_accept_s, tag, now)
+
     def check(
         self,
         now_s: float | ArrayLike,
@@ -95,11 +106,12 @@ class TdoaOutlierGate:
         tdoa_m: ArrayLike,
         residual_m: ArrayLike,
         innovation_var_m2: ArrayLike,
-        statistical: bool = True,
+        statistical: bool | ArrayLike = True,
     ) -> BoolArray:
         """Gate K measurements; returns the accepted mask (K,) and updates the counters.
 
-        statistical=False skips the NIS test (for a robust update that weights outliers itself).
+        statistical=False skips the NIS test (for a robust update that weights outliers itself);
+        a (K,) mask decides it per measurement.
 
         now_s: scalar or (K,); tag_index (K,) ints; anchor_a, anchor_b (K, 3); tdoa_m (K,);
         residual_m (K,): d - h(x_prior); innovation_var_m2 (K,): H P H^T + var of each TDOA.
@@ -122,16 +134,16 @@ class TdoaOutlierGate:
         with np.errstate(invalid="ignore", divide="ignore"):
             nis = r**2 / s  # normalised innovation squared, chi^2(1)
         is_open = self.statistical_gate_open(now, tag)
-        if not statistical:
-            is_open = np.ones(K, dtype=bool)
-        ok = plausible & ((nis <= self.nis_threshold) | is_open)
+        stat = np.broadcast_to(np.asarray(statistical, dtype=bool), (K,))
+        ok = plausible & ((nis <= self.nis_threshold) | is_open | ~stat)
 
         np.add.at(self.rejected["non_finite"], tag[~finite], 1)
         np.add.at(self.rejected["physical"], tag[finite & ~plausible], 1)
         np.add.at(self.rejected["statistical"], tag[plausible & ~ok], 1)
         np.add.at(self.accepted, tag[ok], 1)
-        if statistical:
-            np.add.at(self.accepted_while_open, tag[ok & is_open & (nis > self.nis_threshold)], 1)
+        np.add.at(
+            self.accepted_while_open, tag[stat & ok & is_open & (nis > self.nis_threshold)], 1
+        )
         np.fmax.at(self.last_accept_s, tag[ok], now[ok])  # latest accepted time per tag
         return ok
 

@@ -66,6 +66,7 @@ def _irls(
     """One IRLS stage for N problems: returns p (N, 3), beta (N,), weights (N, M), e (N, M)."""
     w = np.zeros(rho.shape)
     e = np.zeros(rho.shape)
+    active = np.ones(rho.shape[0], dtype=bool)  # per problem, so a batch equals one by one
     for _ in range(ROBUST_ITERATIONS):
         diff = p[:, None, :] - anchors  # p - a_i
         rng_i = np.maximum(np.linalg.norm(diff, axis=-1), 1e-9)  # R_i
@@ -80,9 +81,11 @@ def _irls(
         N = np.einsum("nmi,nmj->nij", Aw, A)  # A^T W A (s^2 cancels)
         g = np.einsum("nmi,nm->ni", Aw, e * s)  # A^T W r
         step = np.linalg.solve(N + 1e-12 * np.eye(4), g[..., None])[..., 0]
+        step = np.where(active[:, None], step, 0.0)
         p = p + step[:, :3]
         beta = beta + step[:, 3]
-        if np.all(np.linalg.norm(step[:, :3], axis=1) < ROBUST_TOL_M):
+        active &= np.linalg.norm(step[:, :3], axis=1) >= ROBUST_TOL_M
+        if not np.any(active):
             break
     return p, beta, w, e
 
@@ -187,6 +190,7 @@ def robust_pairs_fix(
     w = np.zeros(d_n.shape)
     e = np.zeros(d_n.shape)
     for stage in ("huber", "gaussian"):
+        active = np.ones(p.shape[0], dtype=bool)  # per problem, so a batch equals one by one
         for _ in range(ROBUST_ITERATIONS):
             e, J = residuals(p)
             if stage == "huber":
@@ -198,8 +202,10 @@ def robust_pairs_fix(
             N = np.einsum("nki,nkj->nij", Jw, J)
             g = np.einsum("nki,nk->ni", Jw, e * s)
             step = np.linalg.solve(N + 1e-12 * np.eye(3), g[..., None])[..., 0]
+            step = np.where(active[:, None], step, 0.0)
             p = p + step
-            if np.all(np.linalg.norm(step, axis=1) < ROBUST_TOL_M):
+            active &= np.linalg.norm(step, axis=1) >= ROBUST_TOL_M
+            if not np.any(active):
                 break
     e, J = residuals(p)
     loss = np.sum(np.where(v_n, 1.0 - np.exp(-(e**2) / (2.0 * sigma**2)), 0.0), axis=1)

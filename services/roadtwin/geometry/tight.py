@@ -285,12 +285,7 @@ class TdoaTracker:
         s = np.einsum("ki,kij,kj->k", Hx, self.P[tag], Hx) + var  # H P H^T + var
         n_of_tag = np.bincount(tag, minlength=self.n_tags)[tag]
         statistical = ~(self.robust & (n_of_tag >= JOINT_ROBUST_MIN_PAIRS))
-        ok = np.zeros(K, dtype=bool)
-        for stat in (True, False):
-            sel = statistical == stat
-            if np.any(sel):
-                ok[sel] = self.gate.check(self.t_s[tag[sel]], tag[sel], a[sel], b[sel], d[sel],
-                                          resid[sel], s[sel], statistical=stat)  # fmt: skip
+        ok = self.gate.check(self.t_s[tag], tag, a, b, d, resid, s, statistical=statistical)
         if not np.any(ok):
             return ok
         tag_ok, Hx_ok, var_ok = tag[ok], Hx[ok], var[ok]
@@ -360,10 +355,12 @@ class TdoaTracker:
         s = np.einsum("fki,fij,fkj->fk", Hp, self.P[tag, :3, :3], Hp)  # diag of H P H^T
         s = s + np.diagonal(R, axis1=1, axis2=2)  # ... + R_kk
         ok = np.zeros((Fn, M - 1), bool)
+        # per frame, not per padded batch width: the same frame is gated alike in any batch
+        m_frame = v.sum(axis=1) + 1
         fi, ki = np.nonzero(v)
         ok[fi, ki] = self.gate.check(
             self.t_s[tag[fi]], tag[fi], anc[fi, 0], anc[fi, ki + 1], d[fi, ki],
-            resid[fi, ki], s[fi, ki], statistical=not self.robust or M < 6,
+            resid[fi, ki], s[fi, ki], statistical=(not self.robust) | (m_frame[fi] < 6),
         )  # fmt: skip
         use = ok.any(axis=1)
         if not np.any(use):

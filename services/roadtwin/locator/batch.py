@@ -32,7 +32,7 @@ from roadtwin.geometry.tdoa import frame_covariance
 from roadtwin.geometry.tight import DEFAULT_ACCEL_PSD
 from roadtwin.locator.tracking import (
     DEFAULT_SIGMA_TOA_M,
-    ROBUST_START_MIN_INLIERS,
+    INITIAL_VEL_SIGMA_MPS,
     TrackBank,
     TrackOptions,
 )
@@ -86,6 +86,7 @@ class LocateOptions:
     sigma_toa_m: float | None = None
     mckf_sigma: float | None = None
     accel_psd: float | None = None
+    speed_sigma_mps: float | None = None
     mode: str = "auto"
     coupling: str = "auto"
 
@@ -105,6 +106,9 @@ class LocateOptions:
             sigma_toa_m=self.sigma_toa(),
             mckf_sigma=self.mckf_sigma if self.mckf_sigma is not None else DEFAULT_SIGMA,
             accel_psd=self.accel_psd if self.accel_psd is not None else DEFAULT_ACCEL_PSD,
+            speed_sigma_mps=(
+                self.speed_sigma_mps if self.speed_sigma_mps is not None else INITIAL_VEL_SIGMA_MPS
+            ),
         )
 
     def sigma_toa(self) -> float:
@@ -123,6 +127,7 @@ class LocateOptions:
             ("--sigma-toa", self.sigma_toa_m),
             ("--mckf-sigma", self.mckf_sigma),
             ("--accel-psd", self.accel_psd),
+            ("--speed-sigma", self.speed_sigma_mps),
         ):
             if value is not None and not (np.isfinite(value) and value > 0):
                 raise InputError(name, f"must be a positive number, got {value}")
@@ -334,39 +339,10 @@ def locate_sync(
     bounds = np.searchsorted(rnd[by_round], np.arange(n_rounds + 1))
     for r in range(n_rounds):
         sel = by_round[bounds[r] : bounds[r + 1]]
-        fix_sel = sel[have_fix[sel]]
-        part_sel = sel[~have_fix[sel]]
-        if tight:
-            # the per-anchor kernel needs anchors to out-vote a bad one (ROBUST_START_MIN_INLIERS);
-            # smaller frames go the paper's loose way
-            small = fix_sel[m_of[fix_sel] < ROBUST_START_MIN_INLIERS]
-            fix_sel = fix_sel[m_of[fix_sel] >= ROBUST_START_MIN_INLIERS]
-            if small.size:
-                p, c, e = bank.fixes(frames.tag[small], frames.t_s[small], pos[small], cov[small])
-                out_pos[small], out_cov[small], emitted[small] = p, c, e
-        if fix_sel.size and tight:
-            # tightly coupled: the snapshot fix starts / restarts tracks (lock-out check), the
-            # frame's TDOAs update the others
-            done, p, c, start = bank.robust_check(
-                frames.tag[fix_sel], frames.t_s[fix_sel], frames.anchors[fix_sel],
-                frames.d[fix_sel], frames.valid[fix_sel], pos[fix_sel], cov[fix_sel],
-            )  # fmt: skip
-            st = fix_sel[done]
-            out_pos[st], out_cov[st], emitted[st] = p[done], c[done], True
-            rest = fix_sel[~done]
-            if rest.size:
-                q, c2, e = bank.frames(frames.tag[rest], frames.t_s[rest], frames.anchors[rest],
-                                       frames.d[rest], frames.valid[rest], start[~done])  # fmt: skip
-                out_pos[rest], out_cov[rest], emitted[rest] = q, c2, e
-        elif fix_sel.size:
-            p, c, e = bank.fixes(frames.tag[fix_sel], frames.t_s[fix_sel], pos[fix_sel],
-                                 cov[fix_sel])  # fmt: skip
-            out_pos[fix_sel], out_cov[fix_sel], emitted[fix_sel] = p, c, e
-        if part_sel.size:
-            p, c, e = bank.frames(frames.tag[part_sel], frames.t_s[part_sel],
-                                         frames.anchors[part_sel], frames.d[part_sel],
-                                         frames.valid[part_sel])  # fmt: skip
-            out_pos[part_sel], out_cov[part_sel], emitted[part_sel] = p, c, e
+        p, c, e, _ = bank.epoch(frames.tag[sel], frames.t_s[sel], frames.anchors[sel],
+                                frames.d[sel], frames.valid[sel], pos[sel], cov[sel],
+                                have_fix[sel], tight)  # fmt: skip
+        out_pos[sel], out_cov[sel], emitted[sel] = p, c, e
         if progress is not None:
             progress.update(int(bounds[r + 1]))
     counters.update(bank.counters())

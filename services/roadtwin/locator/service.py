@@ -10,9 +10,11 @@ pending frame at most once per ``[locator] batch_ms`` and hands the batch to
    (``rejected_out_of_order`` / ``rejected_duplicate``);
 2. solves every frame of >= 4 anchors with the snapshot solver (Chan / Taylor / C-T, paper
    sec. 2.2), one ``solve_snapshots`` call per frame size;
-3. filters per tag in a :class:`TrackBank` (KF / MCKF, paper eq. 9-21; loosely coupled on the
-   snapshot fixes, tightly coupled on frames of 2-3 anchors), in rounds so that each bank call
-   has unique tags, in time order;
+3. filters per tag in a :class:`TrackBank` (KF / MCKF, paper eq. 9-21), in rounds so that each
+   bank call has unique tags, in time order, by the chain `roadtwin locate` uses
+   (`TrackBank.epoch`): the KF loosely coupled on the snapshot fixes; the MCKF tightly coupled
+   on frames of >= 6 anchors (robust snapshot check, per-anchor kernel), loosely on 4-5; both
+   tightly on frames of 2-3 anchors;
 4. returns one TagFix per emitted estimate (seq and t_ns of the frame).
 
 One process hosts every tag of the site; the bank grows as tags appear. Health (all counters,
@@ -35,6 +37,7 @@ from numpy.typing import NDArray
 
 from roadtwin import keys
 from roadtwin.errors import ConfigError, RoadtwinError
+from roadtwin.geometry.gating import physically_plausible
 from roadtwin.geometry.tdoa import frame_residual
 from roadtwin.locator.batch import FILTERS, SOLVERS, solve_snapshots
 from roadtwin.locator.tracking import TrackBank, TrackOptions
@@ -59,7 +62,7 @@ ACCEL_REFERENCE_S = 1.0
 STOP_POLL_S = 0.1
 #: Upper-triangle indices of a 3x3 covariance, row by row: xx, xy, xz, yy, yz, zz (TagFix).
 TRIU_ROWS, TRIU_COLS = np.triu_indices(3)
-#: Flag of a fix from a tightly coupled update (frame of fewer than 4 anchors).
+#: Flag of a fix from a tightly coupled update (the frame's TDOAs, not its snapshot fix).
 FLAG_TIGHT = "tight"
 
 #: Counters of the service, all present from the start.
@@ -76,6 +79,7 @@ COUNTERS = (
     "rejected_out_of_order",
     "rejected_duplicate",
     "rejected_too_few_anchors",
+    "rejected_physical_tdoa",
     "rejected_no_track",
     "rejected_nonfinite",
     "publish_errors",
@@ -94,6 +98,7 @@ class LocatorSettings:
     sigma_toa_m: float = 0.03
     mckf_sigma: float = 2.0
     accel_psd: float = 0.25
+    speed_sigma_mps: float = 1.0
     batch_ms: float = 5.0
     queue_size: int = 10_000
     health_interval_s: float = 5.0
@@ -106,7 +111,13 @@ class LocatorSettings:
             raise ConfigError(f"locator.filter: {self.filter!r} not one of {', '.join(FILTERS)}")
         if self.anchor_positions_m.shape != (len(self.anchor_ids), 3):
             raise ConfigError("locator: anchor positions must be (M, 3) for the M anchor ids")
-        for name in ("sigma_toa_m", "mckf_sigma", "batch_ms", "health_interval_s"):
+        for name in (
+            "sigma_toa_m",
+            "mckf_sigma",
+            "speed_sigma_mps",
+            "batch_ms",
+            "health_interval_s",
+        ):
             if not getattr(self, name) > 0:
                 raise ConfigError(f"locator.{name} must be > 0")
         if self.queue_size < 1:
@@ -118,6 +129,7 @@ class LocatorSettings:
             sigma_toa_m=self.sigma_toa_m,
             mckf_sigma=self.mckf_sigma,
             accel_psd=self.accel_psd,
+            speed_sigma_mps=self.speed_sigma_mps,
         )
 
 
@@ -133,6 +145,7 @@ def settings_from_site(site_config: Any) -> LocatorSettings:
         sigma_toa_m=loc.sigma_toa_m,
         mckf_sigma=loc.mckf_sigma,
         accel_psd=loc.accel_sigma_mps2**2 * ACCEL_REFERENCE_S,  # q = sigma_a^2 T
+        speed_sigma_mps=loc.speed_sigma_mps,
         batch_ms=loc.batch_ms,
         queue_size=loc.queue_size,
         health_interval_s=loc.health_interval_s,
@@ -254,7 +267,21 @@ class LocatorCore:
             idx[k, len(row) :] = row[0]
             d[k, : len(f.tdoa_m)] = f.tdoa_m
         valid = np.arange(m_max - 1)[None, :] < (m_of - 1)[:, None]
-        return self._pos[idx], d, valid, m_of
+        # the physical gate before anything else, as `roadtwin locate` does: |d| <= |a - b| +
+        # margin; an impossible TDOA (a gross outlier) leaves its frame, counted
+        pos = self._pos
+        ok = valid & physically_plausible(pos[idx[:, :1]], pos[idx[:, 1:]], d)
+        bad = valid & ~ok
+        if np.any(bad):
+            self.count("rejected_physical_tdoa", int(bad.sum()))
+            keep_first = np.argsort(~ok, axis=1, kind="stable")  # kept TDOAs first, in order
+            idx[:, 1:] = np.take_along_axis(idx[:, 1:], keep_first, axis=1)
+            d = np.take_along_axis(d, keep_first, axis=1)
+            m_of = ok.sum(axis=1) + 1
+            valid = np.arange(m_max - 1)[None, :] < (m_of - 1)[:, None]
+            idx[:, 1:] = np.where(valid, idx[:, 1:], idx[:, :1])
+            d = np.where(valid, d, 0.0)
+        return pos[idx], d, valid, m_of
 
     def _locate(
         self, batch: list[TdoaFrame], tag: IntArray, t_ns: NDArray[np.int64]
@@ -287,20 +314,11 @@ class LocatorCore:
             rnd = _rank_within(tag)
             for r in range(int(rnd.max()) + 1):
                 sel = np.flatnonzero(rnd == r)
-                fix_sel = sel[have[sel]]
-                part_sel = sel[~have[sel]]
-                if fix_sel.size:
-                    p, c, e = self._bank.fixes(
-                        tag[fix_sel], t_s[fix_sel], snap_pos[fix_sel], snap_cov[fix_sel]
-                    )
-                    out_pos[fix_sel], out_cov[fix_sel], emitted[fix_sel] = p, c, e
-                if part_sel.size:
-                    p, c, e = self._bank.frames(
-                        tag[part_sel], t_s[part_sel], anchors[part_sel], d[part_sel],
-                        valid[part_sel],
-                    )  # fmt: skip
-                    out_pos[part_sel], out_cov[part_sel], emitted[part_sel] = p, c, e
-                    tight[part_sel] = e
+                p, c, e, from_tdoa = self._bank.epoch(
+                    tag[sel], t_s[sel], anchors[sel], d[sel], valid[sel], snap_pos[sel],
+                    snap_cov[sel], have[sel], tight=s.filter == "mckf",
+                )  # fmt: skip
+                out_pos[sel], out_cov[sel], emitted[sel], tight[sel] = p, c, e, from_tdoa
             self.count("rejected_no_track", int(np.count_nonzero(~have & ~emitted)))
 
         # RMS TDOA residual at the published position: sqrt(mean_i (d_i - h_i(p))^2) (eq. 6).

@@ -34,8 +34,9 @@ BoolArray = NDArray[np.bool_]
 #: Default TOA noise (m) used for weighting when the site does not say: DW1000-class receivers
 #: time-stamp with ~0.1-0.2 ns jitter (3-6 cm) in line of sight.
 DEFAULT_SIGMA_TOA_M = 0.05
-#: Velocity uncertainty at track start (m/s): a roadheader trams at < 0.2 m/s, a hand-carried
-#: or flying tag at a few m/s; 1 m/s covers both and is forgotten within a few updates.
+#: Default velocity uncertainty at track start (m/s; TrackOptions.speed_sigma_mps): a
+#: hand-carried or flying tag moves at a few m/s, a roadheader at < 0.2 m/s; 1 m/s covers both
+#: and is forgotten within a few updates in line of sight.
 INITIAL_VEL_SIGMA_MPS = 1.0
 #: Floor on the position variance given to a new track (m^2), so a lucky snapshot with a tiny
 #: covariance does not freeze the filter at its first error.
@@ -65,6 +66,10 @@ class TrackOptions:
     sigma_toa_m: float = DEFAULT_SIGMA_TOA_M
     mckf_sigma: float = DEFAULT_SIGMA
     accel_psd: float = DEFAULT_ACCEL_PSD
+    #: Velocity std of a new or restarted track (m/s): what the machine class allows. A
+    #: restart happens inside NLOS episodes too, where a loose velocity takes the next biased
+    #: fixes as motion; a roadheader is known to tram at < 0.1 m/s.
+    speed_sigma_mps: float = INITIAL_VEL_SIGMA_MPS
 
 
 class TrackBank:
@@ -129,7 +134,7 @@ class TrackBank:
         P[:, :3, :3] = cov
         k = np.arange(3)
         P[:, k, k] = np.maximum(P[:, k, k], INITIAL_POS_VAR_FLOOR_M2)
-        P[:, 3 + k, 3 + k] = INITIAL_VEL_SIGMA_MPS**2
+        P[:, 3 + k, 3 + k] = self.options.speed_sigma_mps**2
         trk.P[idx] = P
         trk.t_s[idx] = t_s
         trk.inlier_share[idx] = 1.0
@@ -204,6 +209,10 @@ class TrackBank:
                 else:
                     res = kf_update(trk.x[k], trk.P[k], pos[use], POSITION_H, cov[use])
                 trk.x[k], trk.P[k] = res.x, res.P
+                # the lock-out check above keeps these tracks honest: their TDOA gate must not
+                # reopen (paper lab NLOS: a 3-anchor blink let through an open gate moved the
+                # MCKF 57 cm and 0.5 m/s in one update)
+                trk.gate.hold_closed(t_s[use], k)
                 out_pos[use] = res.x[:, :3]
                 out_cov[use] = res.P[:, :3, :3]
         return out_pos, out_cov, emitted
@@ -321,6 +330,56 @@ class TrackBank:
                     tdoa_m[use][rows_k, rows_j], var, tau[rows_k, rows_j], start[rows_k],
                 )  # fmt: skip
         return self.tracker.x[idx, :3].copy(), self.tracker.P[idx, :3, :3].copy(), emitted
+
+    def epoch(
+        self, idx: IntArray, t_s: FloatArray, anchors: FloatArray, tdoa_m: FloatArray,
+        valid: BoolArray, pos: FloatArray, cov: FloatArray, have_fix: BoolArray, tight: bool,
+    ) -> tuple[FloatArray, FloatArray, BoolArray, BoolArray]:  # fmt: skip
+        """One synchronous frame per tag (unique idx): the chain `roadtwin locate` and the
+        locator service share.
+
+        anchors (K, M, 3) reference first, tdoa_m and valid (K, M-1) (padded frames); pos, cov
+        the frames' snapshot fixes where have_fix (K,). Frames with a fix start tracks and are
+        filtered loosely (`fixes`), or with tight=True (the MCKF's default), where the frame
+        has >= ROBUST_START_MIN_INLIERS anchors to out-vote a bad one, judged by their robust
+        snapshot (`robust_check`) and applied tightly (`frames`). Frames without a fix (< 4
+        anchors) update started tracks tightly. Returns (pos, cov, emitted, from_tdoa): the
+        filtered estimates and which of them came from a TDOA (tight) update.
+        """
+        K = idx.size
+        out_pos = np.full((K, 3), np.nan)
+        out_cov = np.full((K, 3, 3), np.nan)
+        emitted = np.zeros(K, dtype=bool)
+        from_tdoa = np.zeros(K, dtype=bool)
+        n_anchors = valid.sum(axis=1) + 1
+        fix_sel = np.flatnonzero(have_fix)
+        part_sel = np.flatnonzero(~have_fix)
+        loose = fix_sel
+        if tight:
+            loose = fix_sel[n_anchors[fix_sel] < ROBUST_START_MIN_INLIERS]
+            fix_sel = fix_sel[n_anchors[fix_sel] >= ROBUST_START_MIN_INLIERS]
+            if fix_sel.size:
+                done, p, c, start = self.robust_check(
+                    idx[fix_sel], t_s[fix_sel], anchors[fix_sel], tdoa_m[fix_sel],
+                    valid[fix_sel], pos[fix_sel], cov[fix_sel],
+                )  # fmt: skip
+                st = fix_sel[done]
+                out_pos[st], out_cov[st], emitted[st] = p[done], c[done], True
+                rest = fix_sel[~done]
+                if rest.size:
+                    q, c2, e = self.frames(idx[rest], t_s[rest], anchors[rest], tdoa_m[rest],
+                                           valid[rest], start[~done])  # fmt: skip
+                    out_pos[rest], out_cov[rest], emitted[rest], from_tdoa[rest] = q, c2, e, e
+        if loose.size:
+            p, c, e = self.fixes(idx[loose], t_s[loose], pos[loose], cov[loose])
+            out_pos[loose], out_cov[loose], emitted[loose] = p, c, e
+        if part_sel.size:
+            p, c, e = self.frames(idx[part_sel], t_s[part_sel], anchors[part_sel],
+                                  tdoa_m[part_sel], valid[part_sel])  # fmt: skip
+            out_pos[part_sel], out_cov[part_sel], emitted[part_sel], from_tdoa[part_sel] = (
+                p, c, e, e,
+            )  # fmt: skip
+        return out_pos, out_cov, emitted, from_tdoa
 
     def start(self, idx: IntArray, t_s: FloatArray, pos: FloatArray, cov: FloatArray) -> None:
         """Start (or restart) tracks from externally solved positions (async initialisation)."""
