@@ -4,17 +4,15 @@ from __future__ import annotations
 
 import queue
 import signal
-import socket
 import subprocess
 import sys
-import time
-from collections.abc import Callable, Iterator
 from importlib import resources
 from pathlib import Path
 
 import pytest
 from mcap.reader import make_reader
 
+from netutil import wait_until
 from roadtwin import keys
 from roadtwin import messages as m
 from roadtwin.archive.reader import read_archive
@@ -27,30 +25,6 @@ pytestmark = pytest.mark.integration
 
 #: Upper bound of any wait (a hang guard, not a speed assertion).
 WAIT_S = 20.0
-POLL_S = 0.05
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def wait_until(predicate: Callable[[], bool], timeout_s: float = WAIT_S) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if predicate():
-            return True
-        time.sleep(POLL_S)
-    return predicate()
-
-
-@pytest.fixture(scope="module")
-def router_endpoint() -> Iterator[str]:
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    with Bus(BusConfig(mode="router", listen=(endpoint,))) as router:
-        assert router.is_open
-        yield endpoint
 
 
 def site_file(tmp_path: Path, endpoint: str) -> Path:

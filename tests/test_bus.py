@@ -6,17 +6,16 @@ import json
 import os
 import queue
 import signal
-import socket
 import subprocess
 import sys
 import textwrap
 import threading
-import time
 from collections.abc import Callable, Iterator
 
 import pytest
 import zenoh
 
+from netutil import free_port, wait_until
 from roadtwin import keys
 from roadtwin import messages as m
 from roadtwin.bus import (
@@ -35,30 +34,6 @@ SAMPLES = m.examples()
 
 #: Upper bound of any wait for the network (a hang guard, not a speed assertion).
 WAIT_S = 15.0
-POLL_S = 0.01
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def wait_until(predicate: Callable[[], bool], timeout_s: float = WAIT_S) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if predicate():
-            return True
-        time.sleep(POLL_S)
-    return predicate()
-
-
-@pytest.fixture(scope="module")
-def router_endpoint() -> Iterator[str]:
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    with Bus(BusConfig(mode="router", listen=(endpoint,))) as router:
-        assert router.is_open
-        yield endpoint
 
 
 @pytest.fixture

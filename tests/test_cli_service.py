@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -12,6 +11,7 @@ from pathlib import Path
 
 import pytest
 
+from netutil import free_port
 from roadtwin.bus import Bus, BusConfig
 from roadtwin.messages import Health, Message
 
@@ -21,12 +21,6 @@ LIVENESS_S = 20.0  # bound for the process to come up at all, not a speed assert
 #: The brief's contract: a service exits within 5 s of SIGINT.
 SIGINT_EXIT_S = 5.0
 CLI = [sys.executable, "-m", "roadtwin.cli"]
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def site_file(tmp_path: Path, port: int) -> Path:

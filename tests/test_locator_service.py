@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import socket
 import threading
 import time
 import tomllib
@@ -12,6 +11,7 @@ import numpy as np
 import pytest
 import zenoh
 
+from netutil import free_port
 from roadtwin import keys
 from roadtwin.bus import Bus
 from roadtwin.config import SiteConfig, parse_site
@@ -28,12 +28,6 @@ SEED = 11
 SIGMA_TOA_M = 0.03
 #: LOS tolerance: the paper-lab CRLB is a few cm at sigma 3 cm; 0.3 m is "a few decimetres".
 LOS_TOL_M = 0.3
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def site_with(port: int = 7447, **locator: object) -> SiteConfig:
@@ -120,6 +114,55 @@ def test_one_batch_with_many_frames_of_a_tag_equals_frame_by_frame():
     assert [(f.tag, f.t_ns) for f in one] == [(f.tag, f.t_ns) for f in each]
     np.testing.assert_allclose([[f.x_m, f.y_m, f.z_m] for f in one],
                                [[f.x_m, f.y_m, f.z_m] for f in each], atol=1e-9)  # fmt: skip
+
+
+@pytest.mark.parametrize("filt", ["kf", "mckf"])
+def test_core_runs_the_chain_of_roadtwin_locate(filt):
+    """NLOS frames of 8 anchors (the MCKF's tight path) and of 2-3 (partial blinks): the
+    service's fixes are those of `roadtwin locate` on the same frames."""
+    from roadtwin.evaluate import anchor_set, tdoa_table
+    from roadtwin.locator.batch import LocateOptions, locate_table
+    from roadtwin.sim.files import build_scenario
+
+    channel = ChannelConfig(sigma_toa_m=SIGMA_TOA_M, p_miss=0.3)  # many partial blinks
+    sim = simulate(build_scenario("indoor"), 6.0, SEED, channel)
+    rows = sync_frames(sim.records)
+    data = tomllib.loads(
+        resources.files("roadtwin").joinpath("data/site_default.toml").read_text("utf-8")
+    )
+    data["anchors"] = [
+        {"id": a, "position_m": [float(v) for v in p]}
+        for a, p in zip(sim.scenario.anchor_ids, sim.scenario.anchor_positions, strict=True)
+    ]
+    data["locator"].update({"sigma_toa_m": SIGMA_TOA_M, "filter": filt})
+    site = parse_site(data, "test-site")
+    frames = []
+    for blk in np.unique(rows.blink):
+        sel = np.flatnonzero(rows.blink == blk)
+        frames.append(TdoaFrame(
+            site=site.name, tag=rows.tag_ids[rows.tag[sel[0]]], seq=int(blk),
+            t_ns=round(float(rows.t_s[sel[0]]) * 1e9),
+            anchor_a=rows.anchor_ids[rows.anchor_a[sel[0]]],
+            anchor_b=[rows.anchor_ids[i] for i in rows.anchor_b[sel]],
+            tdoa_m=[float(v) for v in rows.tdoa_m[sel]], rx_count=1 + sel.size, source="sim",
+        ))  # fmt: skip
+    # one micro-batch: the same padding and rounds as the batch run, so the same arithmetic
+    # (eq. 20 stops the MCKF within 1e-6 relative; other paddings round differently, and under
+    # NLOS a gate decision flipped by that noise grows into a different track)
+    fixes = LocatorCore(settings_from_site(site)).process(frames)
+    opts = LocateOptions(filter=filt, sigma_toa_m=SIGMA_TOA_M,
+                         accel_psd=settings_from_site(site).accel_psd)  # fmt: skip
+    ref = locate_table(tdoa_table(rows), anchor_set(sim), opts)
+    sizes = {f.n_anchors for f in fixes}
+    assert 3 in sizes and max(sizes) >= 7  # partial blinks and frames of many anchors
+    assert any(loc.FLAG_TIGHT in f.flags and f.n_anchors >= 6 for f in fixes) == (filt == "mckf")
+    got = {(f.tag, f.t_ns): (f.x_m, f.y_m, f.z_m) for f in fixes}
+    want = {(str(tg), round(t * 1e9)): p
+            for tg, t, p in zip(ref.tag, ref.t_s, ref.pos_m, strict=True)}  # fmt: skip
+    assert len(got) == len(want) > 100
+    common = sorted(set(got) & set(want))
+    assert len(common) == len(want)
+    np.testing.assert_allclose([got[k] for k in common], [want[k] for k in common], atol=1e-6)
 
 
 def test_bad_frames_are_counted_not_fatal():

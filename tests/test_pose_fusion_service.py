@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import socket
 import threading
 import time
 import tomllib
@@ -11,6 +10,7 @@ from importlib import resources
 import numpy as np
 import pytest
 
+from netutil import free_port
 from roadtwin import keys
 from roadtwin.bus import Bus
 from roadtwin.config import SiteConfig, parse_site
@@ -23,12 +23,6 @@ LIVENESS_S = 20.0  # bound for things to happen at all, not a speed assertion
 CENTRE = np.array([2.5, 1.2, 0.7])
 ANGLES = (12.0, 3.0, -2.0)  # heading, pitch, roll (deg)
 MS = 1_000_000
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def site_with(port: int = 7447, **pose: object) -> SiteConfig:

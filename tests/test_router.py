@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import socket
 import threading
 import time
 import tomllib
@@ -10,6 +9,7 @@ from importlib import resources
 
 import pytest
 
+from netutil import free_port
 from roadtwin.bus import Bus, BusConfig
 from roadtwin.config import SiteConfig, parse_site
 from roadtwin.errors import ConfigError
@@ -19,12 +19,6 @@ from roadtwin.router import main
 pytestmark = pytest.mark.integration
 
 LIVENESS_S = 20.0  # bound for things to happen at all, not a speed assertion
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def site_on(port: int) -> SiteConfig:

@@ -6,19 +6,17 @@ from __future__ import annotations
 import dataclasses
 import os
 import signal
-import socket
 import sqlite3
 import subprocess
 import sys
 import textwrap
 import threading
-import time
-from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import pytest
 import zenoh
 
+from netutil import wait_until
 from roadtwin import keys
 from roadtwin.bus import Bus, BusConfig
 from roadtwin.messages import EXAMPLE_T_NS, Health, TagFix, examples
@@ -30,29 +28,11 @@ pytestmark = pytest.mark.integration
 EX = examples()
 #: Longest wait for something to cross the bus (a bound, not a timed assertion).
 WAIT_S = 10.0
-POLL_S = 0.02
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def wait_until(predicate: Callable[[], bool], timeout_s: float = WAIT_S) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if predicate():
-            return True
-        time.sleep(POLL_S)
-    return predicate()
 
 
 @pytest.fixture(scope="module")
-def endpoint() -> Iterator[str]:
-    ep = f"tcp/127.0.0.1:{free_port()}"
-    with Bus(BusConfig(mode="router", listen=(ep,))):
-        yield ep
+def endpoint(router_endpoint: str) -> str:
+    return router_endpoint
 
 
 def site(tmp_path: Path, endpoint: str) -> dict[str, object]:
