@@ -141,6 +141,28 @@ def test_day_partitions_and_retention(fresh_db: ScratchDb) -> None:
     assert fresh_db.query("SELECT seq FROM tag_fix") == [(1,)]
 
 
+def test_hourly_maintenance_applies_the_sites_retention(fresh_db: ScratchDb) -> None:
+    """[store] retention_days is carried out by the service's hourly maintenance."""
+    from roadtwin.twin_store.service import maintain_partitions, settings_from_site
+
+    site = {"site": {"name": "lab"}, "store": {"url": "mysql://x@h/db", "retention_days": 2}}
+    assert settings_from_site(site).retention_days == 2
+    be = backend(fresh_db)
+    be.open()
+    be.apply_migrations()
+    assert maintain_partitions(be, EXAMPLE_T_NS, retention_days=2) == []  # nothing old yet
+    be.write_batch("tag_fix", [to_row(fix(0))[1], to_row(  # type: ignore[index]
+        dataclasses.replace(fix(1), t_ns=EXAMPLE_T_NS + 2 * NS_PER_DAY))[1]])  # type: ignore[index]  # fmt: skip
+    three_days_on = EXAMPLE_T_NS + 3 * NS_PER_DAY
+    assert maintain_partitions(be, three_days_on, retention_days=0) == []  # 0: keep all
+    assert fresh_db.query("SELECT COUNT(*) FROM tag_fix") == [(2,)]
+    dropped = maintain_partitions(be, three_days_on, retention_days=2)
+    assert dropped == [f"{t}.p20251213" for t in ("tag_fix", "machine_pose", "plc_sample")]
+    assert fresh_db.query("SELECT seq FROM tag_fix") == [(1,)]  # the day-2 row stays
+    assert "p20251216" in [n for n, _ in be.partitions("tag_fix")]  # still made ahead
+    be.close()
+
+
 def test_outage_through_proxy_spools_and_backfills_all(db: ScratchDb, tmp_path: Path) -> None:
     clock = FakeClock()
     with TcpProxy((HOST, PORT)) as proxy:

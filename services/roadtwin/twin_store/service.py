@@ -27,7 +27,13 @@ from roadtwin import keys
 from roadtwin.errors import ConfigError, RoadtwinError
 from roadtwin.messages import Health
 from roadtwin.services import stop_on_signals
-from roadtwin.twin_store.backend import Backend, BackendError, MySQLBackend, SQLiteBackend
+from roadtwin.twin_store.backend import (
+    NS_PER_DAY,
+    Backend,
+    BackendError,
+    MySQLBackend,
+    SQLiteBackend,
+)
 from roadtwin.twin_store.spool import Spool
 from roadtwin.twin_store.store import BATCH_SIZE, FLUSH_INTERVAL_MS, TwinStore
 
@@ -57,6 +63,9 @@ class StoreSettings:
     flush_interval_ms: int = FLUSH_INTERVAL_MS
     health_interval_s: float = DEFAULT_HEALTH_INTERVAL_S
     instance: str = "main"
+    #: Days of time series kept in MySQL: older day partitions are dropped by the hourly
+    #: maintenance (0: keep everything).
+    retention_days: int = 0
 
 
 def _get(obj: Any, name: str, default: Any = None) -> Any:
@@ -108,6 +117,7 @@ def settings_from_site(site_config: Any) -> StoreSettings:
         flush_interval_ms=int(_get(store, "flush_interval_ms", FLUSH_INTERVAL_MS)),
         health_interval_s=float(_get(store, "health_interval_s", DEFAULT_HEALTH_INTERVAL_S)),
         instance=str(_get(store, "instance", "main") or "main"),
+        retention_days=int(_get(store, "retention_days", 0) or 0),
     )
 
 
@@ -210,7 +220,7 @@ def _serve(
             now = time.monotonic()
             if isinstance(backend, MySQLBackend) and now >= next_partition_check:
                 next_partition_check = now + PARTITION_CHECK_S
-                _ensure_partitions(backend)
+                maintain_partitions(backend, time.time_ns(), settings.retention_days)
             if now >= next_health:
                 next_health = now + settings.health_interval_s
                 publish_health("ok" if store.backend_up else "degraded")
@@ -233,11 +243,27 @@ def _serve(
         _log.info("%s: stopped; counters %s", SERVICE, store.counters())
 
 
-def _ensure_partitions(backend: MySQLBackend) -> None:
+def maintain_partitions(backend: MySQLBackend, now_ns: int, retention_days: int) -> list[str]:
+    """The hourly MySQL maintenance: day partitions PARTITION_DAYS_AHEAD ahead, and with
+    retention_days > 0 the day partitions wholly older than now - retention_days dropped.
+
+    A failure (MySQL away, no ALTER/DROP privilege) is logged and retried next hour: storing
+    goes on. Returns the partitions dropped.
+    """
     try:
-        created = backend.ensure_day_partitions(time.time_ns(), PARTITION_DAYS_AHEAD)
+        created = backend.ensure_day_partitions(now_ns, PARTITION_DAYS_AHEAD)
     except BackendError as exc:  # e.g. MySQL away or no ALTER privilege: keep storing
         _log.warning("%s: partition maintenance failed (retried in an hour): %s", SERVICE, exc)
-        return
+        return []
     if created:
         _log.info("%s: created partitions %s", SERVICE, created)
+    if retention_days <= 0:
+        return []
+    try:
+        dropped = backend.drop_partitions_before(now_ns - retention_days * NS_PER_DAY)
+    except BackendError as exc:
+        _log.warning("%s: retention failed (retried in an hour): %s", SERVICE, exc)
+        return []
+    if dropped:
+        _log.info("%s: retention %d days dropped %s", SERVICE, retention_days, dropped)
+    return dropped
