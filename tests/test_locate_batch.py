@@ -93,13 +93,14 @@ def test_blinks_heard_by_few_anchors_keep_the_track() -> None:
 
 
 def test_robust_filter_does_not_diverge_in_nlos() -> None:
-    """Regression: the MCKF locked out under NLOS (rejecting every correct fix) and drifted
-    tens of metres. The track restart keeps it bounded, near the plain KF."""
+    """Regression: the single-hypothesis MCKF chain (coupling "tight") locked out under NLOS
+    (rejecting every correct fix) and drifted tens of metres. The track restart keeps it
+    bounded, near the plain KF."""
     sc = build_scenario("paper_lab")
     sim = simulate(sc, None, 7, ChannelConfig(sigma_toa_m=0.05))
     table = tdoa_table(sync_frames(sim.records))
     kf = locate_table(table, anchor_set(sim), LocateOptions(filter="kf"))
-    mc = locate_table(table, anchor_set(sim), LocateOptions(filter="mckf"))
+    mc = locate_table(table, anchor_set(sim), LocateOptions(filter="mckf", coupling="tight"))
     assert mc.counters["track_restarts"] > 0
     assert _rmse(sim, mc) < 1.5 * _rmse(sim, kf)
     assert _rmse(sim, mc) < 1.0
@@ -108,11 +109,13 @@ def test_robust_filter_does_not_diverge_in_nlos() -> None:
 def test_open_gate_does_not_let_a_biased_partial_blink_through() -> None:
     """Regression (paper lab NLOS): the TDOA gate of a loosely filtered track reopened after
     1 s without partial blinks, and the next 3-anchor blink, NLOS-biased, moved the MCKF track
-    57 cm and 0.5 m/s in one EKF update. Snapshot fixes now hold the gate closed."""
+    57 cm and 0.5 m/s in one EKF update. Snapshot fixes now hold the gate closed. (The
+    single-hypothesis chain, coupling "tight"; the mode bank has no such gate.)"""
     sc = build_scenario("paper_lab")
     sim = simulate(sc, None, 1, ChannelConfig(sigma_toa_m=0.05))
     table = tdoa_table(sync_frames(sim.records))
-    mc = locate_table(table, anchor_set(sim), LocateOptions(filter="mckf", sigma_toa_m=0.05))
+    opts = LocateOptions(filter="mckf", sigma_toa_m=0.05, coupling="tight")
+    mc = locate_table(table, anchor_set(sim), opts)
     assert mc.counters["partial_frames"] > 100
     assert mc.counters["accepted_while_open"] == 0
 

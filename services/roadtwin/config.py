@@ -132,6 +132,9 @@ class LocatorConfig:
     accel_sigma_mps2: float = 0.5
     #: Velocity std of a new or restarted track (m/s): what the machine can do.
     speed_sigma_mps: float = 1.0
+    #: MCKF: frames go through the NLOS mode bank (per-link clear/obstructed hypotheses with
+    #: link bias states, roadtwin.geometry.nlos_modes); false: the single-hypothesis chain.
+    nlos_modes: bool = True
     health_interval_s: float = 5.0
     #: Service: a micro-batch of pending frames is solved at most this often (ms).
     batch_ms: float = 5.0

@@ -44,7 +44,7 @@ IntArray = NDArray[np.int_]
 SOLVERS = ("chan", "taylor", "chan-taylor")
 FILTERS = ("none", "kf", "mckf")
 MODES = ("auto", "sync", "async")
-COUPLINGS = ("auto", "loose", "tight")
+COUPLINGS = ("auto", "loose", "tight", "modes")
 
 #: Auto mode calls the input synchronous when at least this share of rows sits in blinks of
 #: >= 2 TDOAs sharing one reference anchor (asynchronous input has one pair per instant; real
@@ -91,14 +91,15 @@ class LocateOptions:
     coupling: str = "auto"
 
     def coupling_for_filter(self) -> str:
-        """Synchronous frames: "loose" (snapshot fix -> filter, the paper) or "tight" (the
-        filter updates from the frame's TDOAs). auto: tight for the MCKF, whose kernel then
-        weights single anchors, loose for the KF (same result in line of sight). Tight applies
-        to frames of >= ROBUST_START_MIN_INLIERS anchors; smaller ones are filtered loosely
-        (with 4 anchors the tight MC-EKF was worse: paper lab NLOS 78 cm against 64 cm)."""
+        """Synchronous frames: "loose" (snapshot fix -> filter, the paper), "tight" (the filter
+        updates from the frame's TDOAs; frames of >= ROBUST_START_MIN_INLIERS anchors, smaller
+        ones loosely) or "modes" (the NLOS mode bank: a bank of Kalman filters over per-link
+        clear/obstructed hypotheses with link bias states, roadtwin.geometry.nlos_modes).
+        auto: modes for the MCKF, loose for the KF (the paper's chain, the baseline). Measured
+        MCKF/KF on the paper lab NLOS: tight 1.01-1.07, modes 0.12-0.16."""
         if self.coupling != "auto":
             return self.coupling
-        return "tight" if self.filter == "mckf" else "loose"
+        return "modes" if self.filter == "mckf" else "loose"
 
     def track_options(self) -> TrackOptions:
         return TrackOptions(
@@ -109,6 +110,7 @@ class LocateOptions:
             speed_sigma_mps=(
                 self.speed_sigma_mps if self.speed_sigma_mps is not None else INITIAL_VEL_SIGMA_MPS
             ),
+            nlos_modes=self.coupling_for_filter() == "modes",
         )
 
     def sigma_toa(self) -> float:
@@ -154,7 +156,8 @@ class Fixes:
 
 @dataclass(frozen=True)
 class Frames:
-    """Blinks as padded arrays: anchors (E, M, 3) ref first, d (E, M-1), valid (E, M-1)."""
+    """Blinks as padded arrays: anchors (E, M, 3) ref first, d (E, M-1), valid (E, M-1);
+    anchor_idx (E, M) the site index of each column (padding repeats the reference)."""
 
     tag: IntArray
     t_s: FloatArray
@@ -162,6 +165,7 @@ class Frames:
     d: FloatArray
     valid: NDArray[np.bool_]
     n_tdoa: IntArray
+    anchor_idx: IntArray
 
 
 def _drop_implausible(table: TdoaTable, anchors: AnchorSet) -> tuple[TdoaTable, int]:
@@ -209,7 +213,6 @@ def group_frames(
     m_max = int(size[good].max()) + 1 if np.any(good) else 2
     E = int(good.sum())
     pos = anchors.positions_m
-    anc = np.zeros((E, m_max, 3))
     dd = np.zeros((E, m_max - 1))
     valid = np.zeros((E, m_max - 1), dtype=bool)
     frame_of_group = np.full(starts.size, -1)
@@ -217,8 +220,9 @@ def group_frames(
     rows = np.flatnonzero(good[gid])
     f = frame_of_group[gid[rows]]
     slot = rows - starts[gid[rows]]
-    anc[:, 0] = pos[a[starts[good]]]
-    anc[f, slot + 1] = pos[b[rows]]
+    aidx = np.repeat(a[starts[good]][:, None], m_max, axis=1)  # padding: the reference
+    aidx[f, slot + 1] = b[rows]
+    anc = pos[aidx]
     dd[f, slot] = d[rows]
     valid[f, slot] = True
     frames = Frames(
@@ -228,6 +232,7 @@ def group_frames(
         d=dd,
         valid=valid,
         n_tdoa=size[good],
+        anchor_idx=aidx,
     )
     return frames, int(size[bad].sum()), int(size[good].sum())
 
@@ -292,8 +297,9 @@ def _rounds(tag: IntArray) -> IntArray:
 
 
 def locate_sync(
-    frames: Frames, tag_names: NDArray[np.str_], opts: LocateOptions, progress: Progress | None
-) -> Fixes:
+    frames: Frames, tag_names: NDArray[np.str_], opts: LocateOptions, progress: Progress | None,
+    n_anchors: int = 0,
+) -> Fixes:  # fmt: skip
     E = frames.tag.size
     pos = np.full((E, 3), np.nan)
     cov = np.full((E, 3, 3), np.nan)
@@ -328,7 +334,7 @@ def locate_sync(
                      m_of[keep], counters, sigma_toa_m=opts.sigma_toa(),
                      sigma_estimated=estimated)  # fmt: skip
 
-    bank = TrackBank(len(tag_names), opts.track_options())
+    bank = TrackBank(len(tag_names), opts.track_options(), n_anchors)
     tight = opts.coupling_for_filter() == "tight"
     out_pos = np.full((E, 3), np.nan)
     out_cov = np.full((E, 3, 3), np.nan)
@@ -341,7 +347,7 @@ def locate_sync(
         sel = by_round[bounds[r] : bounds[r + 1]]
         p, c, e, _ = bank.epoch(frames.tag[sel], frames.t_s[sel], frames.anchors[sel],
                                 frames.d[sel], frames.valid[sel], pos[sel], cov[sel],
-                                have_fix[sel], tight)  # fmt: skip
+                                have_fix[sel], tight, frames.anchor_idx[sel])  # fmt: skip
         out_pos[sel], out_cov[sel], emitted[sel] = p, c, e
         if progress is not None:
             progress.update(int(bounds[r + 1]))
@@ -551,7 +557,7 @@ def locate_table(
     frames, rows_not_frames, rows_in_frames = group_frames(tag_idx, table, anchors)
     mode = opts.mode if opts.mode != "auto" else detect_mode(len(table), rows_in_frames, frames)
     if mode == "sync":
-        fixes = locate_sync(frames, tag_names, opts, progress)
+        fixes = locate_sync(frames, tag_names, opts, progress, len(anchors.positions_m))
         fixes.counters["rows_not_in_frames"] = rows_not_frames
     else:
         fixes = locate_async(tag_idx, table, anchors, tag_names, opts, progress)

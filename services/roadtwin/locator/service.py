@@ -99,6 +99,8 @@ class LocatorSettings:
     mckf_sigma: float = 2.0
     accel_psd: float = 0.25
     speed_sigma_mps: float = 1.0
+    #: The MCKF chain runs the NLOS mode bank on frames (TrackOptions.nlos_modes).
+    nlos_modes: bool = True
     batch_ms: float = 5.0
     queue_size: int = 10_000
     health_interval_s: float = 5.0
@@ -130,6 +132,7 @@ class LocatorSettings:
             mckf_sigma=self.mckf_sigma,
             accel_psd=self.accel_psd,
             speed_sigma_mps=self.speed_sigma_mps,
+            nlos_modes=self.nlos_modes and self.filter == "mckf",
         )
 
 
@@ -146,6 +149,7 @@ def settings_from_site(site_config: Any) -> LocatorSettings:
         mckf_sigma=loc.mckf_sigma,
         accel_psd=loc.accel_sigma_mps2**2 * ACCEL_REFERENCE_S,  # q = sigma_a^2 T
         speed_sigma_mps=loc.speed_sigma_mps,
+        nlos_modes=loc.nlos_modes,
         batch_ms=loc.batch_ms,
         queue_size=loc.queue_size,
         health_interval_s=loc.health_interval_s,
@@ -203,7 +207,7 @@ class LocatorCore:
             if self.settings.filter == "none":
                 pass
             elif self._bank is None:
-                self._bank = TrackBank(1, self.settings.track_options())
+                self._bank = TrackBank(1, self.settings.track_options(), len(self._pos))
             else:
                 self._bank.grow(len(self._tags))
         return idx
@@ -252,8 +256,11 @@ class LocatorCore:
         self.count("frames_processed", len(batch))
         return self._locate(batch, tag, t_ns)
 
-    def _arrays(self, batch: list[TdoaFrame]) -> tuple[FloatArray, FloatArray, Any, IntArray]:
-        """Padded frames: anchors (N, M, 3) ref first, d (N, M-1), valid (N, M-1), m (N,).
+    def _arrays(
+        self, batch: list[TdoaFrame]
+    ) -> tuple[FloatArray, FloatArray, Any, IntArray, IntArray]:
+        """Padded frames: anchors (N, M, 3) ref first, d (N, M-1), valid (N, M-1), m (N,),
+        and the anchors' site indices (N, M).
 
         Missing slots repeat the reference anchor with d = 0, and are masked by ``valid``.
         """
@@ -281,13 +288,13 @@ class LocatorCore:
             valid = np.arange(m_max - 1)[None, :] < (m_of - 1)[:, None]
             idx[:, 1:] = np.where(valid, idx[:, 1:], idx[:, :1])
             d = np.where(valid, d, 0.0)
-        return pos[idx], d, valid, m_of
+        return pos[idx], d, valid, m_of, idx
 
     def _locate(
         self, batch: list[TdoaFrame], tag: IntArray, t_ns: NDArray[np.int64]
     ) -> list[TagFix]:
         s = self.settings
-        anchors, d, valid, m_of = self._arrays(batch)
+        anchors, d, valid, m_of, anchor_idx = self._arrays(batch)
         n = len(batch)
         assert self._t0_ns is not None
         t_s = (t_ns - self._t0_ns) / NS_PER_S
@@ -317,6 +324,7 @@ class LocatorCore:
                 p, c, e, from_tdoa = self._bank.epoch(
                     tag[sel], t_s[sel], anchors[sel], d[sel], valid[sel], snap_pos[sel],
                     snap_cov[sel], have[sel], tight=s.filter == "mckf",
+                    anchor_idx=anchor_idx[sel],
                 )  # fmt: skip
                 out_pos[sel], out_cov[sel], emitted[sel], tight[sel] = p, c, e, from_tdoa
             self.count("rejected_no_track", int(np.count_nonzero(~have & ~emitted)))

@@ -17,13 +17,14 @@ tags is one vectorised update. Tags start at their first snapshot fix.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import NDArray
 
 from roadtwin.geometry.kalman import kf_update
 from roadtwin.geometry.mckf import DEFAULT_SIGMA, mckf_update
+from roadtwin.geometry.nlos_modes import ModeBank, NlosModeModel
 from roadtwin.geometry.robust import robust_fix, robust_pairs_fix
 from roadtwin.geometry.tight import DEFAULT_ACCEL_PSD, STATE_DIM, TdoaTracker
 
@@ -48,6 +49,11 @@ RESET_GATE_NIS = 16.27
 #: filter that rejected an NLOS burst and now rejects correct fixes too) and restarts at the
 #: snapshot fix (s). Shorter than an NLOS episode would restart onto biased fixes.
 LOCKOUT_S = 1.5
+#: The NLOS mode bank is judged by robust snapshots far more patiently: it models the NLOS
+#: that makes a snapshot and the bank disagree (roadway NLOS: restarts after 1.5 s of
+#: disagreement made it 19.9 cm against 8.6 cm without), so only a bank lost for this long
+#: (s) restarts.
+MODES_LOCKOUT_S = 10.0
 #: ... and a track whose predicted position variance exceeds its snapshot fix's by this factor
 #: restarts too: the MCKF whitens a fix by R alone, so a prior that has grown wider than the fix
 #: still rejects it ("lock-out"), and the snapshot is then simply the better estimate.
@@ -70,12 +76,17 @@ class TrackOptions:
     #: restart happens inside NLOS episodes too, where a loose velocity takes the next biased
     #: fixes as motion; a roadheader is known to tram at < 0.1 m/s.
     speed_sigma_mps: float = INITIAL_VEL_SIGMA_MPS
+    #: Synchronous frames go to the NLOS mode bank (roadtwin.geometry.nlos_modes) instead of
+    #: the single-hypothesis chain; needs the anchor identities (`epoch(anchor_idx=...)`).
+    nlos_modes: bool = False
+    nlos_model: NlosModeModel = field(default_factory=NlosModeModel)
 
 
 class TrackBank:
     """Per-tag CV trackers for `n_tags` tags, all updated in vectorised batches."""
 
-    def __init__(self, n_tags: int, options: TrackOptions) -> None:
+    def __init__(self, n_tags: int, options: TrackOptions, n_anchors: int = 0) -> None:
+        """n_anchors: the site's anchor count, for the NLOS mode bank (options.nlos_modes)."""
         self.options = options
         self.robust = options.filter == "mckf"
         x0 = np.zeros((n_tags, STATE_DIM))
@@ -92,6 +103,12 @@ class TrackBank:
         self.disagree_since = np.full(n_tags, np.nan)
         self.started_at = np.full(n_tags, np.nan)
         self.restarts = 0
+        self.modes: ModeBank | None = None
+        if options.nlos_modes and n_anchors >= 2:
+            # each hypothesis's update is the MCKF's (eq. 12-21): the kernel takes what the
+            # mode model does not describe; the hypotheses are ranked by the Gaussian model
+            self.modes = ModeBank(n_tags, n_anchors, options.accel_psd, options.nlos_model,
+                                  kernel_sigma=options.mckf_sigma if self.robust else None)  # fmt: skip
 
     @property
     def n_tags(self) -> int:
@@ -125,6 +142,8 @@ class TrackBank:
         self.started = np.concatenate([self.started, np.zeros(extra, dtype=bool)])
         self.disagree_since = np.concatenate([self.disagree_since, np.full(extra, np.nan)])
         self.started_at = np.concatenate([self.started_at, np.full(extra, np.nan)])
+        if self.modes is not None:
+            self.modes.grow(n_tags)
 
     def _start(self, idx: IntArray, t_s: FloatArray, pos: FloatArray, cov: FloatArray) -> None:
         trk = self.tracker
@@ -143,28 +162,39 @@ class TrackBank:
         self.disagree_since[idx] = np.nan
         self.started_at[idx] = t_s
 
-    def _lockout(
-        self, idx: IntArray, t_s: FloatArray, pos: FloatArray, cov: FloatArray
-    ) -> BoolArray:
-        """Restart the (predicted) tracks that disagreed with their snapshot fixes for LOCKOUT_S.
+    def _disagree(
+        self, idx: IntArray, t_s: FloatArray, pos: FloatArray, cov: FloatArray,
+        est_pos: FloatArray, est_cov: FloatArray, lockout_s: float = LOCKOUT_S,
+    ) -> tuple[BoolArray, BoolArray]:  # fmt: skip
+        """Lock-out clock of tracks idx against snapshot fixes (pos, cov).
 
         d^2 = (z - p)^T (P_pos + R)^-1 (z - p) > RESET_GATE_NIS starts the clock; a fix inside
-        the gate stops it. Returns the mask of tracks restarted at their fix.
+        the gate stops it. Returns (locked out for lockout_s, mature: older than LOCKOUT_S).
         """
-        trk = self.tracker
-        r = pos - trk.x[idx, :3]
-        S = trk.P[idx, :3, :3] + cov
+        r = pos - est_pos
+        S = est_cov + cov
         d2 = np.einsum("ki,ki->k", r, np.linalg.solve(S, r[..., None])[..., 0])
         outside = ~(d2 <= RESET_GATE_NIS)  # NaN counts as outside
         since = self.disagree_since[idx]
         since = np.where(outside, np.where(np.isnan(since), t_s, since), np.nan)
         self.disagree_since[idx] = since
+        # a young track still carries its initial velocity uncertainty: judge mature ones only
+        mature = t_s - self.started_at[idx] >= LOCKOUT_S
+        return mature & outside & (t_s - since >= lockout_s), mature
+
+    def _lockout(
+        self, idx: IntArray, t_s: FloatArray, pos: FloatArray, cov: FloatArray
+    ) -> BoolArray:
+        """Restart the (predicted) tracks that disagreed with their snapshot fixes for LOCKOUT_S
+        (`_disagree`), or whose prior grew PRIOR_WORSE_FACTOR wider than the fix. Returns the
+        mask of tracks restarted at their fix.
+        """
+        trk = self.tracker
+        locked, mature = self._disagree(idx, t_s, pos, cov, trk.x[idx, :3], trk.P[idx, :3, :3])
         prior_worse = np.trace(
             trk.P[idx, :3, :3], axis1=1, axis2=2
         ) > PRIOR_WORSE_FACTOR * np.trace(cov, axis1=1, axis2=2)
-        # a young track still carries its initial velocity uncertainty: judge mature ones only
-        mature = t_s - self.started_at[idx] >= LOCKOUT_S
-        restart = mature & ((outside & (t_s - since >= LOCKOUT_S)) | prior_worse)
+        restart = locked | (mature & prior_worse)
         if np.any(restart):
             self._start(idx[restart], t_s[restart], pos[restart], cov[restart])
             self.restarts += int(restart.sum())
@@ -334,6 +364,7 @@ class TrackBank:
     def epoch(
         self, idx: IntArray, t_s: FloatArray, anchors: FloatArray, tdoa_m: FloatArray,
         valid: BoolArray, pos: FloatArray, cov: FloatArray, have_fix: BoolArray, tight: bool,
+        anchor_idx: IntArray | None = None,
     ) -> tuple[FloatArray, FloatArray, BoolArray, BoolArray]:  # fmt: skip
         """One synchronous frame per tag (unique idx): the chain `roadtwin locate` and the
         locator service share.
@@ -345,7 +376,13 @@ class TrackBank:
         snapshot (`robust_check`) and applied tightly (`frames`). Frames without a fix (< 4
         anchors) update started tracks tightly. Returns (pos, cov, emitted, from_tdoa): the
         filtered estimates and which of them came from a TDOA (tight) update.
+
+        With the NLOS mode bank (options.nlos_modes) and anchor_idx (K, M) (the site index of
+        each frame column, padding repeating the reference) every frame goes to `modes_epoch`.
         """
+        if self.modes is not None and anchor_idx is not None:
+            return self.modes_epoch(idx, t_s, anchor_idx, anchors, tdoa_m, valid, pos, cov,
+                                    have_fix)  # fmt: skip
         K = idx.size
         out_pos = np.full((K, 3), np.nan)
         out_cov = np.full((K, 3, 3), np.nan)
@@ -380,6 +417,78 @@ class TrackBank:
                 p, c, e, e,
             )  # fmt: skip
         return out_pos, out_cov, emitted, from_tdoa
+
+    def modes_epoch(
+        self, idx: IntArray, t_s: FloatArray, anchor_idx: IntArray, anchors: FloatArray,
+        tdoa_m: FloatArray, valid: BoolArray, pos: FloatArray, cov: FloatArray,
+        have_fix: BoolArray,
+    ) -> tuple[FloatArray, FloatArray, BoolArray, BoolArray]:  # fmt: skip
+        """One synchronous frame per tag (unique idx) through the NLOS mode bank.
+
+        A tag starts at its first snapshot fix: the robust one (roadtwin.geometry.robust)
+        where the frame has >= ROBUST_START_MIN_INLIERS anchors to out-vote an obstructed
+        one, else the C-T fix (pos, cov where have_fix). Started tags are updated by the bank
+        from every frame (2 anchors and more). Where a robust snapshot agreed by
+        >= ROBUST_START_MIN_INLIERS anchors disagrees with the bank for MODES_LOCKOUT_S, the tag
+        restarts there (a bank whose every hypothesis went wrong). Returns (pos, cov, emitted,
+        from_tdoa) as `epoch`.
+        """
+        modes = self.modes
+        assert modes is not None
+        K = idx.size
+        out_pos = np.full((K, 3), np.nan)
+        out_cov = np.full((K, 3, 3), np.nan)
+        emitted = np.zeros(K, dtype=bool)
+        started = self.started[idx]
+        n_anchors = valid.sum(axis=1) + 1
+        fix_pos, fix_cov = pos.copy(), cov.copy()
+        judge = np.zeros(K, dtype=bool)
+        big = np.flatnonzero(have_fix & (n_anchors >= ROBUST_START_MIN_INLIERS))
+        if big.size:
+            pred = np.full((big.size, 3), np.nan)
+            sb = started[big]
+            if np.any(sb):
+                pred[sb] = modes.estimate(idx[big[sb]])[0]
+            rf = robust_fix(anchors[big], tdoa_m[big], valid[big],
+                            np.stack([pos[big], pred], axis=1), self.options.sigma_toa_m,
+                            self.options.mckf_sigma)  # fmt: skip
+            fix_pos[big] = np.where(rf.ok[:, None], rf.pos, pos[big])
+            fix_cov[big] = np.where(rf.ok[:, None, None], rf.cov, cov[big])
+            judge[big] = rf.ok & (rf.n_inliers >= ROBUST_START_MIN_INLIERS)
+        new = np.flatnonzero(~started & have_fix)
+        if new.size:
+            self._start_modes(idx[new], t_s[new], fix_pos[new], fix_cov[new])
+            out_pos[new], out_cov[new], emitted[new] = fix_pos[new], fix_cov[new], True
+        old = np.flatnonzero(started)
+        old = old[t_s[old] >= modes.t_s[idx[old]]]  # a frame older than the state: not used
+        from_tdoa = np.zeros(K, dtype=bool)
+        if old.size:
+            p, c = modes.update(idx[old], t_s[old], anchor_idx[old], anchors[old],
+                                tdoa_m[old], valid[old], self.options.sigma_toa_m)  # fmt: skip
+            out_pos[old], out_cov[old], emitted[old], from_tdoa[old] = p, c, True, True
+            jo = old[judge[old]]
+            if jo.size:
+                sel = judge[old]
+                locked, _ = self._disagree(idx[jo], t_s[jo], fix_pos[jo], fix_cov[jo], p[sel],
+                                           c[sel], MODES_LOCKOUT_S)  # fmt: skip
+                if np.any(locked):
+                    r = jo[locked]
+                    self._start_modes(idx[r], t_s[r], fix_pos[r], fix_cov[r])
+                    self.restarts += int(r.size)
+                    out_pos[r], out_cov[r], from_tdoa[r] = fix_pos[r], fix_cov[r], False
+        return out_pos, out_cov, emitted, from_tdoa
+
+    def _start_modes(
+        self, idx: IntArray, t_s: FloatArray, pos: FloatArray, cov: FloatArray
+    ) -> None:
+        assert self.modes is not None
+        c = cov.copy()
+        k = np.arange(3)
+        c[:, k, k] = np.maximum(c[:, k, k], INITIAL_POS_VAR_FLOOR_M2)
+        self.modes.start(idx, t_s, pos, c, self.options.speed_sigma_mps)
+        self.started[idx] = True
+        self.disagree_since[idx] = np.nan
+        self.started_at[idx] = t_s
 
     def start(self, idx: IntArray, t_s: FloatArray, pos: FloatArray, cov: FloatArray) -> None:
         """Start (or restart) tracks from externally solved positions (async initialisation)."""

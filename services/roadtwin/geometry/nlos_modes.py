@@ -1,0 +1,390 @@
+"""Per-link NLOS modes: a bank of Kalman filters over clear/obstructed hypotheses.
+
+Why. With 4 anchors a synchronous frame holds 3 TDOAs for 3 unknowns: no snapshot can tell a
+biased anchor from the others, and a robust kernel cannot out-vote it (there is nothing to
+out-vote it with). Time can: under the motion model a range cannot jump 0.5 m in 0.1 s, so the
+step at the start of an obstruction names its link (a step in TDOA k alone: anchor k; the
+same step in every TDOA: the reference), and the bias is then carried as a state while the
+episode lasts, and dropped at the step back.
+
+Model. Each tag-anchor link l is clear (range bias b_l = 0) or obstructed (b_l > 0, constant over
+the episode but for a slow walk, plus an extra spread per reception), and switches as a
+two-state Markov chain in continuous time with mean sojourns T_c (clear) and T_o (obstructed):
+over dt the switch probabilities are 1 - exp(-dt / T) (the channel of roadtwin.sim.channel).
+Given the modes m_l, the frame with reference anchor 0 is (paper eq. 1 with link biases)
+
+    d_k = (|p - a_k| + m_k b_k) - (|p - a_0| + m_0 b_0) + n_k - n_0,
+    var(n_l) = sigma_toa^2 + m_l sigma_x^2,
+
+linear-Gaussian in x = [p, v, b_1 .. b_M] once linearised at the prior (an EKF).
+
+Filter. The posterior is a mixture over mode histories (a jump-Markov linear system). The bank
+keeps, per tag, the N most probable mode vectors ("hypotheses"), each with its Kalman filter
+(Rao-Blackwellised: the biases are Kalman states, the modes the discrete part; Bar-Shalom, Li,
+Kirubarajan 2001, ch. 11). Each epoch every hypothesis spawns its children: no change, or one
+heard link flipped (clear -> obstructed: b ~ N(mu_b, s_b^2); obstructed -> clear: b = 0). A
+child's weight is
+
+    w_child = w_parent * P(transition) * N(nu; 0, S)        (innovation likelihood),
+
+children with the same mode vector are merged by moment matching (GPB1), and the N heaviest
+kept. The published estimate is the mixture's mean and covariance. Liao and Chen (IEEE Trans.
+Veh. Technol. 55(4), 2006) track LOS/NLOS per base station with an IMM in the same spirit.
+
+Update inside a hypothesis: the Kalman update, or with kernel_sigma the MCKF's fixed point
+(roadtwin.geometry.mckf, paper eq. 12-21) on the same linearised model, so a reception the mode
+model does not describe is down-weighted by the kernel; the weights above stay the Gaussian
+model's likelihoods (measured on the simulated sites: the same RMSE either way, 6.4-8.3 cm on
+the paper lab).
+
+Pure numpy, no I/O, vectorised over tags; all arrays are owned by the caller's `ModeBank`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+from scipy.special import log_ndtr
+
+from roadtwin.errors import ConfigError, GeometryError, InputError
+from roadtwin.geometry.kalman import cv_process_noise, cv_transition, kf_update
+from roadtwin.geometry.mckf import DEFAULT_PRIOR_WEIGHT_FLOOR, mckf_update
+
+FloatArray = NDArray[np.float64]
+BoolArray = NDArray[np.bool_]
+IntArray = NDArray[np.int_]
+
+#: Kinematic state size: position and velocity.
+KIN_DIM = 6
+#: log(2 pi), for the Gaussian densities of unit padding rows.
+_LOG_2PI = float(np.log(2.0 * np.pi))
+#: Random 64-bit weights that turn a mode vector into a key for merging (a sum that wraps:
+#: equal vectors give equal keys; two different ones collide with probability ~2^-64).
+_KEY_RNG = np.random.default_rng(0x5EED)
+
+
+@dataclass(frozen=True)
+class NlosModeModel:
+    """Prior of the link modes (metres, seconds).
+
+    mean_clear_s / mean_obstructed_s: T_c, T_o (8 s / 2 s: a link is obstructed 20 % of the
+        time, by the boom, people, a shuttle car).
+    bias_mean_m / bias_sigma_m: prior of a new episode's bias, N(mu_b, s_b^2) (0.5 / 0.4 m: the
+        excess path of a detour is decimetres to a metre).
+    extra_sigma_m: extra spread per obstructed reception (0.10 m).
+    bias_walk_m2_per_s: random walk of a held bias (1e-4 m^2/s: 1 cm over a 1 s episode), so a
+        slowly changing detour is followed.
+    p_outlier / outlier_span_m: probability per reception of a gross error (a multipath
+        component taken as first path) and the span its size is spread over (0.01, 10 m): such
+        a reception is dropped for its epoch, the mode of its link unchanged.
+    hypotheses: N, the mode vectors kept per tag (8).
+    """
+
+    mean_clear_s: float = 8.0
+    mean_obstructed_s: float = 2.0
+    bias_mean_m: float = 0.5
+    bias_sigma_m: float = 0.4
+    extra_sigma_m: float = 0.10
+    bias_walk_m2_per_s: float = 1.0e-4
+    p_outlier: float = 0.01
+    outlier_span_m: float = 10.0
+    hypotheses: int = 8
+
+    def __post_init__(self) -> None:
+        if not (self.mean_clear_s > 0 and self.mean_obstructed_s > 0):
+            raise ConfigError("nlos modes: mean sojourn times must be > 0")
+        if not (self.bias_sigma_m > 0 and self.extra_sigma_m >= 0 and self.bias_walk_m2_per_s >= 0):
+            raise ConfigError("nlos modes: bias_sigma_m > 0, extra_sigma_m and walk >= 0")
+        if not (0.0 <= self.p_outlier < 1.0 and self.outlier_span_m > 0):
+            raise ConfigError("nlos modes: p_outlier in [0, 1), outlier_span_m > 0")
+        if self.hypotheses < 1:
+            raise ConfigError("nlos modes: hypotheses must be >= 1")
+
+
+class ModeBank:
+    """Hypothesis bank of T tags over the M anchors of a site (global anchor indices 0..M-1).
+
+    Arrays (N = model.hypotheses, n = 6 + M): x (T, N, n), P (T, N, n, n), mode (T, N, M) bool,
+    logw (T, N) normalised log weights (-inf: empty slot), t_s (T,).
+    A tag's bank starts at a position fix (`start`); `update` takes one synchronous frame per tag.
+    kernel_sigma: None for Kalman updates inside the hypotheses, else the MCKF kernel bandwidth
+    (whitened units; kernel_start as `mckf_update`'s start).
+    """
+
+    def __init__(
+        self, n_tags: int, n_anchors: int, accel_psd: float, model: NlosModeModel | None = None,
+        kernel_sigma: float | None = None, kernel_start: str = "prior",
+    ) -> None:  # fmt: skip
+        if n_anchors < 2:
+            raise GeometryError("a mode bank needs at least 2 anchors")
+        self.model = NlosModeModel() if model is None else model
+        self.accel_psd = accel_psd
+        self.kernel_sigma = kernel_sigma
+        self.kernel_start = kernel_start
+        self.n_anchors = n_anchors
+        N, n = self.model.hypotheses, KIN_DIM + n_anchors
+        self.x = np.zeros((n_tags, N, n))
+        self.P = np.zeros((n_tags, N, n, n))
+        self.mode = np.zeros((n_tags, N, n_anchors), dtype=bool)
+        self.logw = np.full((n_tags, N), -np.inf)
+        self.t_s = np.zeros(n_tags)
+        self._key_w = _KEY_RNG.integers(1, 2**63, size=n_anchors, dtype=np.uint64) | np.uint64(1)
+
+    @property
+    def n_tags(self) -> int:
+        return int(self.x.shape[0])
+
+    def grow(self, n_tags: int) -> None:
+        """Make room for more tags (a service learns tags as they appear)."""
+        extra = n_tags - self.n_tags
+        if extra <= 0:
+            return
+        N, n = self.x.shape[1], self.x.shape[2]
+        self.x = np.concatenate([self.x, np.zeros((extra, N, n))])
+        self.P = np.concatenate([self.P, np.zeros((extra, N, n, n))])
+        self.mode = np.concatenate([self.mode, np.zeros((extra, N, self.n_anchors), bool)])
+        self.logw = np.concatenate([self.logw, np.full((extra, N), -np.inf)])
+        self.t_s = np.concatenate([self.t_s, np.zeros(extra)])
+
+    def start(
+        self, idx: ArrayLike, t_s: ArrayLike, pos: ArrayLike, cov: ArrayLike, vel_sigma_mps: float
+    ) -> None:
+        """(Re)start tags idx (K,) at fixes pos (K, 3), cov (K, 3, 3): one hypothesis, all clear."""
+        k = np.asarray(idx, dtype=np.int_)
+        n = self.x.shape[2]
+        self.x[k] = 0.0
+        self.x[k, 0, :3] = pos
+        self.P[k] = 0.0
+        self.P[k, 0, :3, :3] = cov
+        i3 = np.arange(3)
+        self.P[k[:, None], 0, 3 + i3, 3 + i3] = vel_sigma_mps**2
+        self.mode[k] = False
+        self.logw[k] = -np.inf
+        self.logw[k, 0] = 0.0
+        self.t_s[k] = t_s
+        assert n == KIN_DIM + self.n_anchors
+
+    def estimate(self, idx: ArrayLike) -> tuple[FloatArray, FloatArray]:
+        """Mixture mean (K, 3) and covariance (K, 3, 3) of the tags' positions."""
+        k = np.asarray(idx, dtype=np.int_)
+        w = _weights(self.logw[k])  # (K, N)
+        p = self.x[k, :, :3]
+        mean = np.einsum("kn,kni->ki", w, p)
+        d = p - mean[:, None, :]
+        cov = np.einsum("kn,knij->kij", w, self.P[k, :, :3, :3] + d[..., :, None] * d[..., None, :])
+        return mean, cov
+
+    def obstructed_share(self, idx: ArrayLike) -> FloatArray:
+        """(K, M): posterior probability that each link is obstructed (telemetry, tests)."""
+        k = np.asarray(idx, dtype=np.int_)
+        return np.einsum("kn,knm->km", _weights(self.logw[k]), self.mode[k].astype(float))
+
+    def _predict(self, k: IntArray, t_s: FloatArray) -> None:
+        dt = t_s - self.t_s[k]
+        if np.any(~np.isfinite(dt)) or np.any(dt < 0):
+            raise InputError("t_s", "time must be finite and not earlier than the tag's state")
+        F = cv_transition(dt)[:, None]  # (K, 1, 6, 6)
+        Q = cv_process_noise(dt, self.accel_psd)[:, None]
+        x, P = self.x[k], self.P[k]
+        x[..., :KIN_DIM] = np.einsum("knij,knj->kni", F, x[..., :KIN_DIM])
+        Pkk = F @ P[..., :KIN_DIM, :KIN_DIM] @ np.swapaxes(F, -1, -2) + Q
+        Pkb = F @ P[..., :KIN_DIM, KIN_DIM:]
+        P[..., :KIN_DIM, :KIN_DIM] = Pkk
+        P[..., :KIN_DIM, KIN_DIM:] = Pkb
+        P[..., KIN_DIM:, :KIN_DIM] = np.swapaxes(Pkb, -1, -2)
+        b = np.arange(self.n_anchors)
+        walk = self.model.bias_walk_m2_per_s * dt[:, None, None] * self.mode[k]
+        P[..., KIN_DIM + b, KIN_DIM + b] += walk
+        self.x[k], self.P[k] = x, P
+        self.t_s[k] = t_s
+
+    def update(
+        self,
+        idx: ArrayLike,
+        t_s: ArrayLike,
+        cols: ArrayLike,
+        anchors: ArrayLike,
+        tdoa_m: ArrayLike,
+        valid: ArrayLike,
+        sigma_toa_m: float,
+    ) -> tuple[FloatArray, FloatArray]:
+        """Predict started tags idx (K,) (unique) to t_s (K,) and update each with one frame.
+
+        cols (K, F) global anchor index of each frame column (reference first; padding repeats
+        the reference); anchors (K, F, 3); tdoa_m (K, F-1); valid (K, F-1) marks the TDOAs
+        present. Returns the mixture estimate (pos (K, 3), cov (K, 3, 3)).
+        """
+        k = np.asarray(idx, dtype=np.int_)
+        t = np.asarray(t_s, dtype=float)
+        g = np.asarray(cols, dtype=np.int_)
+        A = np.asarray(anchors, dtype=float)
+        d = np.asarray(tdoa_m, dtype=float)
+        v = np.asarray(valid, dtype=bool)
+        K, F = g.shape
+        if np.unique(k).size != K:
+            raise InputError("idx", "one frame per tag per update")
+        dt = t - self.t_s[k]  # for the transition probabilities (checked by _predict)
+        self._predict(k, t)
+        md, N, n = self.model, self.x.shape[1], self.x.shape[2]
+        # children per hypothesis: c = 0 stay; c = 1..F flip the link of frame column c-1;
+        # c = F+1..2F drop the reception of column c-F-1 as a gross error (modes unchanged)
+        C = 2 * F + 1
+        heard = np.concatenate([np.ones((K, 1), bool), v], axis=1)  # (K, F)
+
+        # --- children: modes, states, transition log prior -------------------------------
+        x = np.repeat(self.x[k][:, :, None], C, axis=2)  # (K, N, C, n)
+        P = np.repeat(self.P[k][:, :, None], C, axis=2)  # (K, N, C, n, n)
+        mode = np.repeat(self.mode[k][:, :, None], C, axis=2)  # (K, N, C, M)
+        p_on = -np.expm1(-dt / md.mean_clear_s)[:, None]  # (K, 1)
+        p_off = -np.expm1(-dt / md.mean_obstructed_s)[:, None]
+        m_heard = np.take_along_axis(self.mode[k], g[:, None, :], axis=2)  # (K, N, F)
+        p_flip = np.where(m_heard, p_off[..., None], p_on[..., None])  # (K, N, F)
+        log_stay = np.log1p(-p_flip)
+        stay = np.sum(np.where(heard[:, None, :], log_stay, 0.0), axis=2)  # (K, N)
+        n_heard = heard.sum(axis=1)
+        lp = np.full((K, N, C), -np.inf)
+        lp[..., 0] = stay
+        flip = stay[..., None] - log_stay + np.log(np.maximum(p_flip, 1e-300))
+        lp[..., 1 : F + 1] = np.where(heard[:, None, :], flip, -np.inf)  # padding: no child
+        # a dropped reception: P(gross error) times its density 1/span, in place of the
+        # Gaussian density of that TDOA; only where >= 2 TDOAs remain
+        can_drop = heard & (n_heard >= 4)[:, None]
+        if md.p_outlier > 0:
+            drop = stay[..., None] + np.log(md.p_outlier / md.outlier_span_m)
+            lp[..., F + 1 :] = np.where(can_drop[:, None, :], drop, -np.inf)
+        kk, nn, cc = np.meshgrid(np.arange(K), np.arange(N), np.arange(1, F + 1), indexing="ij")
+        gl = g[kk, cc - 1]  # global anchor flipped by child c
+        on = ~mode[kk, nn, cc, gl]
+        mode[kk, nn, cc, gl] = on
+        sb = KIN_DIM + gl
+        P[kk, nn, cc, sb, :] = 0.0
+        P[kk, nn, cc, :, sb] = 0.0
+        P[kk, nn, cc, sb, sb] = np.where(on, md.bias_sigma_m**2, 0.0)
+        x[kk, nn, cc, sb] = np.where(on, md.bias_mean_m, 0.0)
+
+        # --- measurement model per child (flattened batch B = K N C) ---------------------
+        B = K * N * C
+        xf, Pf, mf = x.reshape(B, n), P.reshape(B, n, n), mode.reshape(B, self.n_anchors)
+        kb = np.repeat(np.arange(K), N * C)  # tag row of each child
+        cb = np.tile(np.arange(C), K * N)  # child kind of each child
+        gb, Ab, db, vb = g[kb], A[kb], d[kb], v[kb]
+        diff = xf[:, None, :3] - Ab  # (B, F, 3)
+        rng = np.linalg.norm(diff, axis=-1)
+        u = diff / np.maximum(rng, 1e-9)[..., None]
+        mcol = np.take_along_axis(mf, gb, axis=1).astype(float)  # (B, F) mode of each link
+        bcol = np.where(mcol > 0, np.take_along_axis(xf, KIN_DIM + gb, axis=1), 0.0)
+        h = (rng[:, 1:] + bcol[:, 1:]) - (rng[:, :1] + bcol[:, :1])
+        H = np.zeros((B, F - 1, n))
+        H[:, :, :3] = u[:, 1:] - u[:, :1]
+        rows = np.arange(F - 1)
+        bi = np.arange(B)[:, None]
+        H[bi, rows[None, :], KIN_DIM + gb[:, 1:]] = mcol[:, 1:]
+        H[bi, rows[None, :], (KIN_DIM + gb[:, :1])] = -mcol[:, :1]
+        H = np.where(vb[..., None], H, 0.0)
+        var = sigma_toa_m**2 + mcol * md.extra_sigma_m**2  # (B, F) TOA variance per column
+        R = var[:, :1, None] * (vb[:, :, None] & vb[:, None, :])  # common reference part
+        R[:, rows, rows] += np.where(vb, var[:, 1:], 0.0)  # own part
+        nu = np.where(vb, db - h, 0.0)  # d - h(x_bar)
+        # drop children: a linear map T of the TDOAs without the dropped reception (a dropped
+        # reference: the first other anchor becomes the reference, d_k - d_m)
+        T = np.broadcast_to(np.eye(F - 1), (B, F - 1, F - 1)) * vb[:, :, None]  # padding: 0
+        j = cb - F - 1  # dropped column, or < 0
+        dr = np.flatnonzero(j >= 1)
+        T[dr, j[dr] - 1, :] = 0.0
+        d0 = np.flatnonzero(j == 0)
+        if d0.size:
+            m_new = np.argmax(vb[d0], axis=1)  # first present TDOA row
+            T[d0, :, m_new] -= vb[d0]  # rows present: d_k - d_m
+            T[d0, m_new, :] = 0.0
+        kept = np.any(T != 0.0, axis=2).astype(float)  # rows left after the map
+        nu = np.einsum("bij,bj->bi", T, nu)
+        H = T @ H
+        R = T @ R @ np.swapaxes(T, 1, 2)
+        R[:, rows, rows] += 1.0 - kept  # padding and dropped rows: unit, decoupled, z = 0
+        z = nu + np.einsum("bij,bj->bi", H, xf)  # residual + H x_bar
+        if self.kernel_sigma is None:
+            res = kf_update(xf, Pf, z, H, R)
+        else:
+            # the MCKF whitens the prior by its Cholesky factor: clear links' biases (known
+            # zeros, no H column) get a negligible variance so the factor exists
+            Pk = Pf.copy()
+            bd = KIN_DIM + np.arange(self.n_anchors)
+            Pk[:, bd, bd] = np.maximum(Pk[:, bd, bd], 1e-12)
+            res = mckf_update(xf, Pk, z, H, R, self.kernel_sigma, start=self.kernel_start,
+                              prior_weight_floor=DEFAULT_PRIOR_WEIGHT_FLOOR)  # fmt: skip
+        # the unit padding rows each add log N(0; 0, 1): the same for every child of a tag
+        # but for the dropped one, whose row is paid for by its 1/span term instead
+        ll = res.log_likelihood + 0.5 * _LOG_2PI * (1.0 - kept).sum(axis=1)
+        # biases are positive: weight by P(b > 0) after / before the update (a truncated prior
+        # carried by Gaussian states; the factors telescope to P(b > 0 | data) / P(b > 0))
+        bidx = np.arange(self.n_anchors)
+        b_pri, s_pri = (
+            xf[:, KIN_DIM:],
+            np.sqrt(np.maximum(Pf[:, KIN_DIM + bidx, KIN_DIM + bidx], 1e-30)),
+        )
+        b_pos = res.x[:, KIN_DIM:]
+        s_pos = np.sqrt(np.maximum(res.P[:, KIN_DIM + bidx, KIN_DIM + bidx], 1e-30))
+        trunc = np.where(mf, log_ndtr(b_pos / s_pos) - log_ndtr(b_pri / s_pri), 0.0).sum(axis=1)
+        lw = self.logw[k][:, :, None] + lp + (ll + trunc).reshape(K, N, C)  # (K, N, C)
+        self._merge_prune(k, lw.reshape(B), kb, mf, res.x, res.P)
+        return self.estimate(k)
+
+    def _merge_prune(
+        self, k: IntArray, lw: FloatArray, kb: IntArray, mode: BoolArray, x: FloatArray,
+        P: FloatArray,
+    ) -> None:  # fmt: skip
+        live = np.isfinite(lw)
+        if not np.all(np.isfinite(x[live])) or not np.all(np.isfinite(P[live])):
+            raise GeometryError("NLOS mode bank produced a non-finite state")
+        c = np.flatnonzero(live)
+        key = (mode[c].astype(np.uint64) * self._key_w).sum(axis=1, dtype=np.uint64)
+        pair = np.stack([kb[c].astype(np.uint64), key], axis=1)
+        _, grp = np.unique(pair, axis=0, return_inverse=True)
+        grp = grp.ravel()
+        G = int(grp.max()) + 1
+        gmax = np.full(G, -np.inf)
+        np.maximum.at(gmax, grp, lw[c])
+        w = np.exp(lw[c] - gmax[grp])
+        wsum = np.zeros(G)
+        np.add.at(wsum, grp, w)
+        glw = gmax + np.log(wsum)
+        wn = w / wsum[grp]
+        n = x.shape[1]
+        gx = np.zeros((G, n))
+        np.add.at(gx, grp, wn[:, None] * x[c])
+        dx = x[c] - gx[grp]
+        gP = np.zeros((G, n, n))
+        np.add.at(gP, grp, wn[:, None, None] * (P[c] + dx[:, :, None] * dx[:, None, :]))
+        gk = np.zeros(G, dtype=np.int_)
+        gk[grp] = kb[c]
+        gmode = np.zeros((G, mode.shape[1]), dtype=bool)
+        gmode[grp] = mode[c]
+        # per tag: the N heaviest groups, heaviest first
+        order = np.lexsort((-glw, gk))
+        gk_o = gk[order]
+        first = np.searchsorted(gk_o, gk_o, side="left")
+        rank = np.arange(G) - first
+        N = self.x.shape[1]
+        keep = order[rank < N]
+        slot = rank[rank < N]
+        row = gk[keep]
+        K = k.size
+        nx = np.zeros((K, N, n))
+        nP = np.zeros((K, N, n, n))
+        nm = np.zeros((K, N, mode.shape[1]), dtype=bool)
+        nl = np.full((K, N), -np.inf)
+        nx[row, slot], nP[row, slot], nm[row, slot], nl[row, slot] = (
+            gx[keep], 0.5 * (gP[keep] + np.swapaxes(gP[keep], 1, 2)), gmode[keep], glw[keep],
+        )  # fmt: skip
+        top = np.max(nl, axis=1, keepdims=True)
+        nl = nl - (top + np.log(np.sum(np.exp(nl - top), axis=1, keepdims=True)))
+        self.x[k], self.P[k], self.mode[k], self.logw[k] = nx, nP, nm, nl
+
+
+def _weights(logw: FloatArray) -> FloatArray:
+    """Normalised weights from log weights (..., N) (-inf slots: 0)."""
+    top = np.max(logw, axis=-1, keepdims=True)
+    w = np.exp(logw - top)
+    return w / np.sum(w, axis=-1, keepdims=True)
