@@ -1,11 +1,12 @@
-"""The NLOS bar on whole simulated sites: the MCKF (tightly coupled, per-anchor kernel) against
-the plain Kalman filter on the same TDOA data, through `locate_table` as `roadtwin locate` runs.
+"""The NLOS bar on whole simulated sites: the MCKF chain against the plain Kalman filter on the
+same TDOA data, through `locate_table` as `roadtwin locate` runs.
 
-Measured (seeds 1-5, see tests/bench/bench_nlos.py for the full table): roadway NLOS MCKF/KF
-0.43-0.59; indoor hall with obstacles 0.68-0.73 (as asynchronous ring pairs 0.66-0.83); line of
-sight equal. Where the geometry has no
-redundancy (4 anchors) a biased anchor cannot be out-voted and the MCKF does not win; that case
-is reported by the benchmark, not hidden here.
+On synchronous frames the MCKF chain runs the NLOS mode bank (roadtwin.geometry.nlos_modes:
+per-link clear/obstructed hypotheses with link bias states), which also wins where no anchor
+can be out-voted (4 anchors); on asynchronous pairs the motion-compensated MC-EKF windows.
+Measured MCKF/KF (seeds 1-3, tests/bench/bench_nlos.py): roadway NLOS 0.07-0.11; indoor hall
+with obstacles 0.33-0.34, with obstacles and Markov episodes 0.29-0.33; paper lab (4 anchors)
+NLOS 0.12-0.16; hall as asynchronous ring pairs 0.66-0.83; line of sight equal.
 """
 
 from __future__ import annotations
@@ -49,7 +50,7 @@ def test_roadway_nlos_mckf_clearly_below_kf() -> None:
     sim = simulate(build_scenario("roadway"), 60.0, 2, ChannelConfig())
     kf = rmse(sim, "kf", ROADHEADER_ACCEL_PSD)
     mc = rmse(sim, "mckf", ROADHEADER_ACCEL_PSD)
-    assert mc < 0.7 * kf, (mc, kf)  # measured 0.36 m against 0.83 m
+    assert mc < 0.3 * kf, (mc, kf)  # measured 0.08 m against 0.82 m
 
 
 def test_cluttered_hall_obstacles_mckf_clearly_below_kf() -> None:
@@ -57,7 +58,22 @@ def test_cluttered_hall_obstacles_mckf_clearly_below_kf() -> None:
     sim = simulate(build_scenario("indoor"), 40.0, 1, obstacles_only)
     kf = rmse(sim, "kf", None)
     mc = rmse(sim, "mckf", None)
-    assert mc < 0.8 * kf, (mc, kf)  # measured 0.15 m against 0.22 m
+    assert mc < 0.5 * kf, (mc, kf)  # measured 0.07 m against 0.22 m
+
+
+def test_cluttered_hall_obstacles_and_markov_episodes_mckf_clearly_below_kf() -> None:
+    sim = simulate(build_scenario("indoor"), 40.0, 3, ChannelConfig())
+    kf = rmse(sim, "kf", None)
+    mc = rmse(sim, "mckf", None)
+    assert mc < 0.5 * kf, (mc, kf)  # measured 0.16 m against 0.50 m
+
+
+def test_paper_lab_four_anchors_nlos_mckf_clearly_below_kf() -> None:
+    # 3 TDOAs for 3 unknowns: only the mode bank's link model can tell a bias from motion
+    sim = simulate(build_scenario("paper_lab"), None, 2, ChannelConfig())
+    kf = rmse(sim, "kf", ROADHEADER_ACCEL_PSD)
+    mc = rmse(sim, "mckf", ROADHEADER_ACCEL_PSD)
+    assert mc < 0.3 * kf, (mc, kf)  # measured 0.07 m against 0.54 m
 
 
 def test_line_of_sight_mckf_as_good_as_kf() -> None:

@@ -53,6 +53,7 @@ def _cmd_locate(args: argparse.Namespace) -> int:
         accel_psd=args.accel_psd,
         speed_sigma_mps=args.speed_sigma,
         mode=args.mode,
+        coupling=args.coupling,
     )
     n = locate_files(Path(args.anchors), Path(args.input), Path(args.output), opts)
     print(f"{n} fixes -> {args.output}", file=sys.stderr)
@@ -216,6 +217,15 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help="velocity std of a new or restarted track, m/s: what the machine can do "
         "(default 1.0; a roadheader: 0.2)",
+    )
+    s.add_argument(
+        "--coupling",
+        choices=("auto", "loose", "tight", "modes"),
+        default="auto",
+        help="synchronous frames: loose = snapshot fix -> filter (the paper's chain); tight = "
+        "the filter updates from the TDOAs of frames of >= 6 anchors; modes = the NLOS mode "
+        "bank (per-link clear/obstructed hypotheses with link bias states). auto (default): "
+        "modes for mckf, loose for kf",
     )
     s.set_defaults(func=_cmd_locate)
 

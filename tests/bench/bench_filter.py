@@ -1,4 +1,5 @@
-"""Cost of one KF and one MCKF update (T=1, and per tag at T=1000 batched), one core.
+"""Cost of one KF and one MCKF update (T=1, and per tag at T=1000 batched), one core, and of
+one NLOS mode-bank epoch (roadtwin.geometry.nlos_modes: 8 hypotheses, children screened).
 
 Run:  python tests/bench/bench_filter.py
 Prints median wall time over several runs; no assertions (speed is reported, not tested).
@@ -18,6 +19,7 @@ import numpy as np
 
 from roadtwin.geometry.kalman import cv_process_noise, cv_transition, kf_predict, kf_update
 from roadtwin.geometry.mckf import mckf_update
+from roadtwin.geometry.nlos_modes import ModeBank
 
 RUNS = 7  # medians over this many runs
 INNER = {1: 300, 1000: 5}  # updates per run, by batch size
@@ -49,6 +51,41 @@ def median_per_update_s(fn, T: int) -> float:  # type: ignore[no-untyped-def]
     return float(np.median(runs))
 
 
+def median_mode_epoch_s(n_site: int, n_heard: int, T: int) -> float:
+    """One `ModeBank.update` of T tags with frames of n_heard of the site's n_site anchors,
+    after a warm-up that fills the hypotheses (one link biased, so the bank is not idle)."""
+    rng = np.random.default_rng(1)
+    site = rng.uniform([0, 0, 0], [5.0 * n_site, 5.0, 3.5], (n_site, 3))
+    tags = site[:n_heard].mean(axis=0) + rng.normal(0.0, 0.5, (T, 3))
+    cols = np.tile(np.arange(n_heard), (T, 1))
+    anchors = site[cols]
+    valid = np.ones((T, n_heard - 1), dtype=bool)
+    bank = ModeBank(T, n_site, 0.002)
+    idx = np.arange(T)
+    bank.start(idx, np.zeros(T), tags, np.broadcast_to(np.eye(3) * 1e-4, (T, 3, 3)), 0.2)
+    t = [0.0]
+
+    def step() -> None:
+        t[0] += 0.1
+        r = np.linalg.norm(tags[:, None] - anchors, axis=2) + 0.05 * rng.standard_normal(
+            (T, n_heard)
+        )
+        r[:, 1] += 0.5  # one obstructed link
+        d = r[:, 1:] - r[:, :1]
+        bank.update(idx, np.full(T, t[0]), cols, anchors, d, valid, 0.05)
+
+    for _ in range(10):
+        step()
+    runs = []
+    inner = max(1, 100 // T)
+    for _ in range(RUNS):
+        t0 = time.perf_counter()
+        for _ in range(inner):
+            step()
+        runs.append((time.perf_counter() - t0) / inner)
+    return float(np.median(runs))
+
+
 def main() -> None:
     kf = lambda x, P, z, H, R: kf_update(x, P, z, H, R)  # noqa: E731
     mc = lambda x, P, z, H, R: mckf_update(x, P, z, H, R, SIGMA)  # noqa: E731
@@ -65,6 +102,14 @@ def main() -> None:
     print(
         f"MCKF fixed-point iterations at T=1000: median {np.median(iters):.0f}, max {iters.max()}"
     )
+    print("NLOS mode bank, one epoch (predict + update), 8 hypotheses, median of", RUNS, "runs")
+    for n_site, n_heard in ((4, 4), (8, 8), (21, 10)):
+        for T in (1, 100):
+            e = median_mode_epoch_s(n_site, n_heard, T)
+            print(
+                f"site {n_site:2d} anchors, {n_heard:2d} heard, T={T:3d}: {e * 1e3:7.2f} ms/epoch"
+                f" = {e / T * 1e3:6.3f} ms/tag"
+            )
     print("rerun: python tests/bench/bench_filter.py")
 
 

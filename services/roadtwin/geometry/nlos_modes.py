@@ -32,10 +32,15 @@ kept. The published estimate is the mixture's mean and covariance. Liao and Chen
 Veh. Technol. 55(4), 2006) track LOS/NLOS per base station with an IMM in the same spirit.
 
 Update inside a hypothesis: the Kalman update, or with kernel_sigma the MCKF's fixed point
-(roadtwin.geometry.mckf, paper eq. 12-21) on the same linearised model, so a reception the mode
-model does not describe is down-weighted by the kernel; the weights above stay the Gaussian
-model's likelihoods (measured on the simulated sites: the same RMSE either way, 6.4-8.3 cm on
-the paper lab).
+(roadtwin.geometry.mckf, paper eq. 12-21) on the same linearised model; the weights above stay
+the Gaussian model's likelihoods. Measured on the simulated sites, the kernel adds nothing here
+(paper lab NLOS 6.6 cm either way, roadway 9.9 cm against 8.7) at 4x the cost: the drop
+children already take the gross errors, so the locator uses Kalman updates.
+
+Cost: children are screened before their update. The flips to obstructed and the drops are
+ranked by closed-form estimates of their likelihood (rank-one changes of the stay child's S),
+and only the stay and clear-going children and the N best of the rest per tag are updated
+(roadway, 21 anchors: 20 s -> 3.7 s for 20 s of 3 tags, the same RMSE).
 
 Pure numpy, no I/O, vectorised over tags; all arrays are owned by the caller's `ModeBank`.
 """
@@ -49,7 +54,7 @@ from numpy.typing import ArrayLike, NDArray
 from scipy.special import log_ndtr
 
 from roadtwin.errors import ConfigError, GeometryError, InputError
-from roadtwin.geometry.kalman import cv_process_noise, cv_transition, kf_update
+from roadtwin.geometry.kalman import cv_process_noise, cv_transition
 from roadtwin.geometry.mckf import DEFAULT_PRIOR_WEIGHT_FLOOR, mckf_update
 
 FloatArray = NDArray[np.float64]
@@ -287,6 +292,45 @@ class ModeBank:
         R = var[:, :1, None] * (vb[:, :, None] & vb[:, None, :])  # common reference part
         R[:, rows, rows] += np.where(vb, var[:, 1:], 0.0)  # own part
         nu = np.where(vb, db - h, 0.0)  # d - h(x_bar)
+
+        # --- screening: with many anchors most children are hopeless; rank the flips to
+        # obstructed and the drops by closed-form estimates of their likelihood against the
+        # stay child (rank-one changes of its S), and update only the stay and clear-going
+        # children and the N best of the rest per tag
+        s0 = np.flatnonzero(cb == 0)  # stay children, (k, n) order
+        R0 = R[s0] + np.eye(F - 1) * (~vb[s0])[:, :, None]  # padding rows: unit
+        S0 = H[s0] @ Pf[s0] @ np.swapaxes(H[s0], 1, 2) + R0
+        vs = vb[s0].astype(float)[:, :, None]
+        G = np.concatenate([-vs, np.eye(F - 1) * vs], axis=2)  # TDOA signature of each link
+        sol = np.linalg.solve(S0, np.concatenate([nu[s0][:, :, None], G], axis=2))
+        s_nu, s_g = sol[..., 0], sol[..., 1:]  # S^-1 nu, S^-1 G
+        nis0 = np.einsum("bi,bi->b", nu[s0], s_nu)[:, None]
+        uj = np.einsum("bij,bi->bj", G, s_nu)  # g_j^T S^-1 nu, (K N, F)
+        aj = np.maximum(np.einsum("bij,bij->bj", G, s_g), 1e-300)  # g_j^T S^-1 g_j
+        mu, s2 = md.bias_mean_m, md.bias_sigma_m**2
+        # to obstructed: nu -> nu - mu g, S -> S + s_b^2 g g^T (Sherman-Morrison)
+        q = nis0 - 2.0 * mu * uj + mu**2 * aj
+        nis_on = q - s2 * (uj - mu * aj) ** 2 / (1.0 + s2 * aj)
+        d_on = -0.5 * (nis_on - nis0) - 0.5 * np.log1p(s2 * aj)
+        # dropped: the TDOA direction g no longer measured
+        d_drop = 0.5 * uj**2 / aj + 0.5 * np.log(2.0 * np.pi / aj)
+        est = self.logw[k][:, :, None] + lp  # (K, N, C)
+        est[..., 1 : F + 1] += d_on.reshape(K, N, F)
+        est[..., F + 1 :] += d_drop.reshape(K, N, F)
+        must = np.zeros((K, N, C), dtype=bool)
+        must[..., 0] = True
+        must[..., 1 : F + 1] = m_heard  # to clear: always (an episode's end)
+        must &= np.isfinite(lp) & np.isfinite(self.logw[k])[:, :, None]  # no empty slots
+        cand = np.where(~must & np.isfinite(lp), est, -np.inf).reshape(K, N * C)
+        Qn = min(N, N * C)
+        best = np.argpartition(-cand, Qn - 1, axis=1)[:, :Qn]
+        chosen = np.zeros((K, N * C), dtype=bool)
+        np.put_along_axis(chosen, best, np.take_along_axis(np.isfinite(cand), best, axis=1), 1)
+        live = np.flatnonzero(must.reshape(B) | chosen.reshape(B))
+        lw0 = (self.logw[k][:, :, None] + lp).reshape(B)[live]
+        xf, Pf, mf, H, R, nu, vb, cb, kb = (a[live] for a in (xf, Pf, mf, H, R, nu, vb, cb, kb))
+        B = live.size
+
         # drop children: a linear map T of the TDOAs without the dropped reception (a dropped
         # reference: the first other anchor becomes the reference, d_k - d_m)
         T = np.broadcast_to(np.eye(F - 1), (B, F - 1, F - 1)) * vb[:, :, None]  # padding: 0
@@ -305,7 +349,7 @@ class ModeBank:
         R[:, rows, rows] += 1.0 - kept  # padding and dropped rows: unit, decoupled, z = 0
         z = nu + np.einsum("bij,bj->bi", H, xf)  # residual + H x_bar
         if self.kernel_sigma is None:
-            res = kf_update(xf, Pf, z, H, R)
+            x_new, P_new, loglik = _kalman(xf, Pf, z - np.einsum("bij,bj->bi", H, xf), H, R)
         else:
             # the MCKF whitens the prior by its Cholesky factor: clear links' biases (known
             # zeros, no H column) get a negligible variance so the factor exists
@@ -314,9 +358,8 @@ class ModeBank:
             Pk[:, bd, bd] = np.maximum(Pk[:, bd, bd], 1e-12)
             res = mckf_update(xf, Pk, z, H, R, self.kernel_sigma, start=self.kernel_start,
                               prior_weight_floor=DEFAULT_PRIOR_WEIGHT_FLOOR)  # fmt: skip
-        # the unit padding rows each add log N(0; 0, 1): the same for every child of a tag
-        # but for the dropped one, whose row is paid for by its 1/span term instead
-        ll = res.log_likelihood + 0.5 * _LOG_2PI * (1.0 - kept).sum(axis=1)
+            x_new, P_new, loglik = res.x, res.P, res.log_likelihood
+        ll = loglik + 0.5 * _LOG_2PI * (1.0 - kept).sum(axis=1)
         # biases are positive: weight by P(b > 0) after / before the update (a truncated prior
         # carried by Gaussian states; the factors telescope to P(b > 0 | data) / P(b > 0))
         bidx = np.arange(self.n_anchors)
@@ -324,63 +367,86 @@ class ModeBank:
             xf[:, KIN_DIM:],
             np.sqrt(np.maximum(Pf[:, KIN_DIM + bidx, KIN_DIM + bidx], 1e-30)),
         )
-        b_pos = res.x[:, KIN_DIM:]
-        s_pos = np.sqrt(np.maximum(res.P[:, KIN_DIM + bidx, KIN_DIM + bidx], 1e-30))
+        b_pos = x_new[:, KIN_DIM:]
+        s_pos = np.sqrt(np.maximum(P_new[:, KIN_DIM + bidx, KIN_DIM + bidx], 1e-30))
         trunc = np.where(mf, log_ndtr(b_pos / s_pos) - log_ndtr(b_pri / s_pri), 0.0).sum(axis=1)
-        lw = self.logw[k][:, :, None] + lp + (ll + trunc).reshape(K, N, C)  # (K, N, C)
-        self._merge_prune(k, lw.reshape(B), kb, mf, res.x, res.P)
+        self._merge_prune(k, lw0 + ll + trunc, kb, mf, x_new, P_new)
         return self.estimate(k)
 
     def _merge_prune(
         self, k: IntArray, lw: FloatArray, kb: IntArray, mode: BoolArray, x: FloatArray,
         P: FloatArray,
     ) -> None:  # fmt: skip
-        live = np.isfinite(lw)
-        if not np.all(np.isfinite(x[live])) or not np.all(np.isfinite(P[live])):
-            raise GeometryError("NLOS mode bank produced a non-finite state")
-        c = np.flatnonzero(live)
+        """Merge children of equal (tag, mode vector) by moment matching; keep N per tag."""
+        c = np.flatnonzero(np.isfinite(lw))
         key = (mode[c].astype(np.uint64) * self._key_w).sum(axis=1, dtype=np.uint64)
-        pair = np.stack([kb[c].astype(np.uint64), key], axis=1)
-        _, grp = np.unique(pair, axis=0, return_inverse=True)
-        grp = grp.ravel()
-        G = int(grp.max()) + 1
-        gmax = np.full(G, -np.inf)
-        np.maximum.at(gmax, grp, lw[c])
-        w = np.exp(lw[c] - gmax[grp])
-        wsum = np.zeros(G)
-        np.add.at(wsum, grp, w)
-        glw = gmax + np.log(wsum)
-        wn = w / wsum[grp]
-        n = x.shape[1]
-        gx = np.zeros((G, n))
-        np.add.at(gx, grp, wn[:, None] * x[c])
-        dx = x[c] - gx[grp]
-        gP = np.zeros((G, n, n))
-        np.add.at(gP, grp, wn[:, None, None] * (P[c] + dx[:, :, None] * dx[:, None, :]))
-        gk = np.zeros(G, dtype=np.int_)
-        gk[grp] = kb[c]
-        gmode = np.zeros((G, mode.shape[1]), dtype=bool)
-        gmode[grp] = mode[c]
+        order = np.lexsort((key, kb[c]))
+        c, key = c[order], key[order]  # children sorted by tag, then mode key: groups contiguous
+        tag_c = kb[c]
+        new = np.r_[True, (tag_c[1:] != tag_c[:-1]) | (key[1:] != key[:-1])]
+        starts = np.flatnonzero(new)
+        grp = np.cumsum(new) - 1
+        lw_c = lw[c]
+        gmax = np.maximum.reduceat(lw_c, starts)
+        w = np.exp(lw_c - gmax[grp])
+        wsum = np.add.reduceat(w, starts)
+        glw = gmax + np.log(wsum)  # log of the group's total weight
+        gk = tag_c[starts]
         # per tag: the N heaviest groups, heaviest first
-        order = np.lexsort((-glw, gk))
-        gk_o = gk[order]
-        first = np.searchsorted(gk_o, gk_o, side="left")
-        rank = np.arange(G) - first
         N = self.x.shape[1]
-        keep = order[rank < N]
+        rank_order = np.lexsort((-glw, gk))
+        gk_o = gk[rank_order]
+        rank = np.arange(gk.size) - np.searchsorted(gk_o, gk_o, side="left")
+        keep = rank_order[rank < N]  # group ids kept
         slot = rank[rank < N]
-        row = gk[keep]
-        K = k.size
+        # moments of the kept groups only (their children, contiguous in c)
+        sizes = np.diff(np.append(starts, c.size))
+        ks = sizes[keep]
+        mstarts = np.cumsum(np.r_[0, ks[:-1]])
+        members = np.repeat(starts[keep] - mstarts, ks) + np.arange(ks.sum())
+        cm = c[members]
+        wn = w[members] / wsum[grp[members]]
+        if not (np.all(np.isfinite(x[cm])) and np.all(np.isfinite(P[cm]))):
+            raise GeometryError("NLOS mode bank produced a non-finite state")
+        gx = np.add.reduceat(wn[:, None] * x[cm], mstarts, axis=0)
+        dx = x[cm] - np.repeat(gx, ks, axis=0)
+        gP = np.add.reduceat(
+            wn[:, None, None] * (P[cm] + dx[:, :, None] * dx[:, None, :]), mstarts, axis=0
+        )
+        row = gk[keep]  # kb counts the rows of k
+        K, n = k.size, x.shape[1]
         nx = np.zeros((K, N, n))
         nP = np.zeros((K, N, n, n))
         nm = np.zeros((K, N, mode.shape[1]), dtype=bool)
         nl = np.full((K, N), -np.inf)
-        nx[row, slot], nP[row, slot], nm[row, slot], nl[row, slot] = (
-            gx[keep], 0.5 * (gP[keep] + np.swapaxes(gP[keep], 1, 2)), gmode[keep], glw[keep],
-        )  # fmt: skip
+        nx[row, slot], nP[row, slot] = gx, 0.5 * (gP + np.swapaxes(gP, 1, 2))
+        nm[row, slot], nl[row, slot] = mode[c[starts[keep]]], glw[keep]
         top = np.max(nl, axis=1, keepdims=True)
         nl = nl - (top + np.log(np.sum(np.exp(nl - top), axis=1, keepdims=True)))
         self.x[k], self.P[k], self.mode[k], self.logw[k] = nx, nP, nm, nl
+
+
+def _kalman(
+    x: FloatArray, P: FloatArray, nu: FloatArray, H: FloatArray, R: FloatArray
+) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """Kalman update of a batch (B,) with innovation nu = z - H x: (x+, P+, log N(nu; 0, S)).
+
+    S = H P H^T + R;  x+ = x + (S^-1 H P)^T nu;  P+ = P - (H P)^T S^-1 H P (the optimal-gain
+    form: the gain is exact here, and it costs one product where Joseph's costs three; the
+    result is re-symmetrised). One solve gives S^-1 [H P, nu].
+    """
+    HP = H @ P  # (B, m, n)
+    S = HP @ np.swapaxes(H, 1, 2) + R
+    S = 0.5 * (S + np.swapaxes(S, 1, 2))
+    L = np.linalg.cholesky(S)
+    sol = np.linalg.solve(S, np.concatenate([HP, nu[..., None]], axis=2))
+    A, s_nu = sol[..., :-1], sol[..., -1]  # S^-1 H P, S^-1 nu
+    x_new = x + np.einsum("bmn,bm->bn", A, nu)
+    P_new = P - np.swapaxes(HP, 1, 2) @ A
+    P_new = 0.5 * (P_new + np.swapaxes(P_new, 1, 2))
+    logdet = 2.0 * np.sum(np.log(np.diagonal(L, axis1=1, axis2=2)), axis=1)
+    nis = np.einsum("bm,bm->b", nu, s_nu)
+    return x_new, P_new, -0.5 * (nis + logdet + nu.shape[1] * _LOG_2PI)
 
 
 def _weights(logw: FloatArray) -> FloatArray:

@@ -105,10 +105,9 @@ class TrackBank:
         self.restarts = 0
         self.modes: ModeBank | None = None
         if options.nlos_modes and n_anchors >= 2:
-            # each hypothesis's update is the MCKF's (eq. 12-21): the kernel takes what the
-            # mode model does not describe; the hypotheses are ranked by the Gaussian model
-            self.modes = ModeBank(n_tags, n_anchors, options.accel_psd, options.nlos_model,
-                                  kernel_sigma=options.mckf_sigma if self.robust else None)  # fmt: skip
+            # Kalman updates inside the hypotheses: MCKF updates there (kernel_sigma) measured
+            # no better (paper lab 6.6 cm either way, roadway 9.9 against 8.7) at 4x the cost
+            self.modes = ModeBank(n_tags, n_anchors, options.accel_psd, options.nlos_model)
 
     @property
     def n_tags(self) -> int:
