@@ -85,6 +85,9 @@ class NlosModeModel:
         component taken as first path) and the span its size is spread over (0.01, 10 m): such
         a reception is dropped for its epoch, the mode of its link unchanged.
     hypotheses: N, the mode vectors kept per tag (8).
+    bias_slots: S, the links a hypothesis can hold obstructed at once (8): the state carries a
+        bias for each slot, not for every anchor of the site, so its size is 6 + S whatever the
+        site (a 21-anchor roadway: 14, not 27).
     """
 
     mean_clear_s: float = 8.0
@@ -96,6 +99,7 @@ class NlosModeModel:
     p_outlier: float = 0.01
     outlier_span_m: float = 10.0
     hypotheses: int = 8
+    bias_slots: int = 8
 
     def __post_init__(self) -> None:
         if not (self.mean_clear_s > 0 and self.mean_obstructed_s > 0):
@@ -104,15 +108,17 @@ class NlosModeModel:
             raise ConfigError("nlos modes: bias_sigma_m > 0, extra_sigma_m and walk >= 0")
         if not (0.0 <= self.p_outlier < 1.0 and self.outlier_span_m > 0):
             raise ConfigError("nlos modes: p_outlier in [0, 1), outlier_span_m > 0")
-        if self.hypotheses < 1:
-            raise ConfigError("nlos modes: hypotheses must be >= 1")
+        if self.hypotheses < 1 or self.bias_slots < 1:
+            raise ConfigError("nlos modes: hypotheses and bias_slots must be >= 1")
 
 
 class ModeBank:
     """Hypothesis bank of T tags over the M anchors of a site (global anchor indices 0..M-1).
 
-    Arrays (N = model.hypotheses, n = 6 + M): x (T, N, n), P (T, N, n, n), mode (T, N, M) bool,
-    logw (T, N) normalised log weights (-inf: empty slot), t_s (T,).
+    Arrays (N = model.hypotheses, S = min(model.bias_slots, M), n = 6 + S): x (T, N, n),
+    P (T, N, n, n), mode (T, N, M) bool, slot (T, N, S) the anchor whose bias each slot holds
+    (-1: free; sorted, free last, so equal mode vectors have equal layouts), logw (T, N)
+    normalised log weights (-inf: empty hypothesis), t_s (T,).
     A tag's bank starts at a position fix (`start`); `update` takes one synchronous frame per tag.
     kernel_sigma: None for Kalman updates inside the hypotheses, else the MCKF kernel bandwidth
     (whitened units; kernel_start as `mckf_update`'s start).
@@ -129,10 +135,12 @@ class ModeBank:
         self.kernel_sigma = kernel_sigma
         self.kernel_start = kernel_start
         self.n_anchors = n_anchors
-        N, n = self.model.hypotheses, KIN_DIM + n_anchors
+        S = min(self.model.bias_slots, n_anchors)
+        N, n = self.model.hypotheses, KIN_DIM + S
         self.x = np.zeros((n_tags, N, n))
         self.P = np.zeros((n_tags, N, n, n))
         self.mode = np.zeros((n_tags, N, n_anchors), dtype=bool)
+        self.slot = np.full((n_tags, N, S), -1, dtype=np.int_)
         self.logw = np.full((n_tags, N), -np.inf)
         self.t_s = np.zeros(n_tags)
         self._key_w = _KEY_RNG.integers(1, 2**63, size=n_anchors, dtype=np.uint64) | np.uint64(1)
@@ -150,6 +158,8 @@ class ModeBank:
         self.x = np.concatenate([self.x, np.zeros((extra, N, n))])
         self.P = np.concatenate([self.P, np.zeros((extra, N, n, n))])
         self.mode = np.concatenate([self.mode, np.zeros((extra, N, self.n_anchors), bool)])
+        S = self.slot.shape[2]
+        self.slot = np.concatenate([self.slot, np.full((extra, N, S), -1, dtype=np.int_)])
         self.logw = np.concatenate([self.logw, np.full((extra, N), -np.inf)])
         self.t_s = np.concatenate([self.t_s, np.zeros(extra)])
 
@@ -166,10 +176,11 @@ class ModeBank:
         i3 = np.arange(3)
         self.P[k[:, None], 0, 3 + i3, 3 + i3] = vel_sigma_mps**2
         self.mode[k] = False
+        self.slot[k] = -1
         self.logw[k] = -np.inf
         self.logw[k, 0] = 0.0
         self.t_s[k] = t_s
-        assert n == KIN_DIM + self.n_anchors
+        assert n == KIN_DIM + self.slot.shape[2]
 
     def estimate(self, idx: ArrayLike) -> tuple[FloatArray, FloatArray]:
         """Mixture mean (K, 3) and covariance (K, 3, 3) of the tags' positions."""
@@ -199,8 +210,8 @@ class ModeBank:
         P[..., :KIN_DIM, :KIN_DIM] = Pkk
         P[..., :KIN_DIM, KIN_DIM:] = Pkb
         P[..., KIN_DIM:, :KIN_DIM] = np.swapaxes(Pkb, -1, -2)
-        b = np.arange(self.n_anchors)
-        walk = self.model.bias_walk_m2_per_s * dt[:, None, None] * self.mode[k]
+        b = np.arange(self.slot.shape[2])
+        walk = self.model.bias_walk_m2_per_s * dt[:, None, None] * (self.slot[k] >= 0)
         P[..., KIN_DIM + b, KIN_DIM + b] += walk
         self.x[k], self.P[k] = x, P
         self.t_s[k] = t_s
@@ -242,6 +253,7 @@ class ModeBank:
         x = np.repeat(self.x[k][:, :, None], C, axis=2)  # (K, N, C, n)
         P = np.repeat(self.P[k][:, :, None], C, axis=2)  # (K, N, C, n, n)
         mode = np.repeat(self.mode[k][:, :, None], C, axis=2)  # (K, N, C, M)
+        slot = np.repeat(self.slot[k][:, :, None], C, axis=2)  # (K, N, C, S)
         p_on = -np.expm1(-dt / md.mean_clear_s)[:, None]  # (K, 1)
         p_off = -np.expm1(-dt / md.mean_obstructed_s)[:, None]
         m_heard = np.take_along_axis(self.mode[k], g[:, None, :], axis=2)  # (K, N, F)
@@ -263,7 +275,22 @@ class ModeBank:
         gl = g[kk, cc - 1]  # global anchor flipped by child c
         on = ~mode[kk, nn, cc, gl]
         mode[kk, nn, cc, gl] = on
-        sb = KIN_DIM + gl
+        sl = slot[kk, nn, cc]  # (K, N, F, S)
+        # a new bias takes a free slot, else the slot of an obstructed link this frame does
+        # not hear, else that of the smallest bias (the most clear-like link); the evicted
+        # link is clear again (21-anchor roadway NLOS, seed 2, 20 s: 8 slots 8.7 cm as with a
+        # bias per anchor, 6 slots 9.4 cm; with no eviction 6 slots gave 20 cm)
+        in_frame = np.any(sl[..., None] == g[:, None, None, None, :], axis=-1)
+        b_held = np.abs(x[kk, nn, cc, KIN_DIM:])  # (K, N, F, S)
+        rank = np.where(sl < 0, 2e9, np.where(in_frame, -b_held, 1e9))
+        s_new = np.argmax(rank, axis=-1)
+        s_sel = np.where(on, s_new, np.argmax(sl == gl[..., None], axis=-1))
+        evicted = np.take_along_axis(sl, s_sel[..., None], axis=-1)[..., 0]
+        ev = on & (evicted >= 0)
+        if np.any(ev):
+            mode[kk[ev], nn[ev], cc[ev], evicted[ev]] = False
+        slot[kk, nn, cc, s_sel] = np.where(on, gl, -1)
+        sb = KIN_DIM + s_sel
         P[kk, nn, cc, sb, :] = 0.0
         P[kk, nn, cc, :, sb] = 0.0
         P[kk, nn, cc, sb, sb] = np.where(on, md.bias_sigma_m**2, 0.0)
@@ -271,7 +298,9 @@ class ModeBank:
 
         # --- measurement model per child (flattened batch B = K N C) ---------------------
         B = K * N * C
+        S = slot.shape[-1]
         xf, Pf, mf = x.reshape(B, n), P.reshape(B, n, n), mode.reshape(B, self.n_anchors)
+        sf = slot.reshape(B, S)
         kb = np.repeat(np.arange(K), N * C)  # tag row of each child
         cb = np.tile(np.arange(C), K * N)  # child kind of each child
         gb, Ab, db, vb = g[kb], A[kb], d[kb], v[kb]
@@ -279,14 +308,15 @@ class ModeBank:
         rng = np.linalg.norm(diff, axis=-1)
         u = diff / np.maximum(rng, 1e-9)[..., None]
         mcol = np.take_along_axis(mf, gb, axis=1).astype(float)  # (B, F) mode of each link
-        bcol = np.where(mcol > 0, np.take_along_axis(xf, KIN_DIM + gb, axis=1), 0.0)
+        scol = KIN_DIM + np.argmax(sf[:, None, :] == gb[:, :, None], axis=-1)  # its bias state
+        bcol = np.where(mcol > 0, np.take_along_axis(xf, scol, axis=1), 0.0)
         h = (rng[:, 1:] + bcol[:, 1:]) - (rng[:, :1] + bcol[:, :1])
         H = np.zeros((B, F - 1, n))
         H[:, :, :3] = u[:, 1:] - u[:, :1]
         rows = np.arange(F - 1)
         bi = np.arange(B)[:, None]
-        H[bi, rows[None, :], KIN_DIM + gb[:, 1:]] = mcol[:, 1:]
-        H[bi, rows[None, :], (KIN_DIM + gb[:, :1])] = -mcol[:, :1]
+        H[bi, rows[None, :], scol[:, 1:]] += mcol[:, 1:]  # += : a clear link's 0 lands on
+        H[bi, rows[None, :], scol[:, :1]] -= mcol[:, :1]  # whatever slot, adding nothing
         H = np.where(vb[..., None], H, 0.0)
         var = sigma_toa_m**2 + mcol * md.extra_sigma_m**2  # (B, F) TOA variance per column
         R = var[:, :1, None] * (vb[:, :, None] & vb[:, None, :])  # common reference part
@@ -328,7 +358,9 @@ class ModeBank:
         np.put_along_axis(chosen, best, np.take_along_axis(np.isfinite(cand), best, axis=1), 1)
         live = np.flatnonzero(must.reshape(B) | chosen.reshape(B))
         lw0 = (self.logw[k][:, :, None] + lp).reshape(B)[live]
-        xf, Pf, mf, H, R, nu, vb, cb, kb = (a[live] for a in (xf, Pf, mf, H, R, nu, vb, cb, kb))
+        xf, Pf, mf, sf, H, R, nu, vb, cb, kb = (
+            a[live] for a in (xf, Pf, mf, sf, H, R, nu, vb, cb, kb)
+        )
         B = live.size
 
         # drop children: a linear map T of the TDOAs without the dropped reception (a dropped
@@ -354,7 +386,7 @@ class ModeBank:
             # the MCKF whitens the prior by its Cholesky factor: clear links' biases (known
             # zeros, no H column) get a negligible variance so the factor exists
             Pk = Pf.copy()
-            bd = KIN_DIM + np.arange(self.n_anchors)
+            bd = KIN_DIM + np.arange(S)
             Pk[:, bd, bd] = np.maximum(Pk[:, bd, bd], 1e-12)
             res = mckf_update(xf, Pk, z, H, R, self.kernel_sigma, start=self.kernel_start,
                               prior_weight_floor=DEFAULT_PRIOR_WEIGHT_FLOOR)  # fmt: skip
@@ -362,20 +394,30 @@ class ModeBank:
         ll = loglik + 0.5 * _LOG_2PI * (1.0 - kept).sum(axis=1)
         # biases are positive: weight by P(b > 0) after / before the update (a truncated prior
         # carried by Gaussian states; the factors telescope to P(b > 0 | data) / P(b > 0))
-        bidx = np.arange(self.n_anchors)
+        bidx = np.arange(S)
         b_pri, s_pri = (
             xf[:, KIN_DIM:],
             np.sqrt(np.maximum(Pf[:, KIN_DIM + bidx, KIN_DIM + bidx], 1e-30)),
         )
         b_pos = x_new[:, KIN_DIM:]
         s_pos = np.sqrt(np.maximum(P_new[:, KIN_DIM + bidx, KIN_DIM + bidx], 1e-30))
-        trunc = np.where(mf, log_ndtr(b_pos / s_pos) - log_ndtr(b_pri / s_pri), 0.0).sum(axis=1)
-        self._merge_prune(k, lw0 + ll + trunc, kb, mf, x_new, P_new)
+        trunc = np.where(sf >= 0, log_ndtr(b_pos / s_pos) - log_ndtr(b_pri / s_pri), 0.0)
+        trunc = trunc.sum(axis=1)
+        # canonical slot layout (sorted anchors, free last) so that equal modes merge aligned
+        perm = np.argsort(np.where(sf < 0, np.iinfo(np.int_).max, sf), axis=1, kind="stable")
+        sf = np.take_along_axis(sf, perm, axis=1)
+        order = np.concatenate(
+            [np.broadcast_to(np.arange(KIN_DIM), (B, KIN_DIM)), KIN_DIM + perm], 1
+        )
+        x_new = np.take_along_axis(x_new, order, axis=1)
+        bi = np.arange(B)[:, None, None]
+        P_new = P_new[bi, order[:, :, None], order[:, None, :]]
+        self._merge_prune(k, lw0 + ll + trunc, kb, mf, sf, x_new, P_new)
         return self.estimate(k)
 
     def _merge_prune(
-        self, k: IntArray, lw: FloatArray, kb: IntArray, mode: BoolArray, x: FloatArray,
-        P: FloatArray,
+        self, k: IntArray, lw: FloatArray, kb: IntArray, mode: BoolArray, slot: IntArray,
+        x: FloatArray, P: FloatArray,
     ) -> None:  # fmt: skip
         """Merge children of equal (tag, mode vector) by moment matching; keep N per tag."""
         c = np.flatnonzero(np.isfinite(lw))
@@ -398,7 +440,7 @@ class ModeBank:
         gk_o = gk[rank_order]
         rank = np.arange(gk.size) - np.searchsorted(gk_o, gk_o, side="left")
         keep = rank_order[rank < N]  # group ids kept
-        slot = rank[rank < N]
+        slot_ = rank[rank < N]  # place in the bank
         # moments of the kept groups only (their children, contiguous in c)
         sizes = np.diff(np.append(starts, c.size))
         ks = sizes[keep]
@@ -418,12 +460,15 @@ class ModeBank:
         nx = np.zeros((K, N, n))
         nP = np.zeros((K, N, n, n))
         nm = np.zeros((K, N, mode.shape[1]), dtype=bool)
+        ns = np.full((K, N, slot.shape[1]), -1, dtype=np.int_)
         nl = np.full((K, N), -np.inf)
-        nx[row, slot], nP[row, slot] = gx, 0.5 * (gP + np.swapaxes(gP, 1, 2))
-        nm[row, slot], nl[row, slot] = mode[c[starts[keep]]], glw[keep]
+        nx[row, slot_], nP[row, slot_] = gx, 0.5 * (gP + np.swapaxes(gP, 1, 2))
+        first = c[starts[keep]]
+        nm[row, slot_], nl[row, slot_], ns[row, slot_] = mode[first], glw[keep], slot[first]
         top = np.max(nl, axis=1, keepdims=True)
         nl = nl - (top + np.log(np.sum(np.exp(nl - top), axis=1, keepdims=True)))
         self.x[k], self.P[k], self.mode[k], self.logw[k] = nx, nP, nm, nl
+        self.slot[k] = ns
 
 
 def _kalman(
