@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from roadtwin.errors import InputError
+from roadtwin.geometry.chan import chan
 from roadtwin.geometry.nlos_modes import ModeBank, NlosModeModel
 from roadtwin.geometry.tight import TdoaTracker, initial_covariance, initial_state
 
@@ -21,10 +22,12 @@ DT = 0.1
 Q = 0.002
 
 
-def frames(n: int, bias: np.ndarray, sigma: float, seed: int) -> np.ndarray:
-    """TDOAs (n, 3) of a static tag, reference anchor 0, range errors noise + bias (n, 4)."""
+def frames(n: int, bias: np.ndarray, sigma: float, seed: int, extra: float = 0.0) -> np.ndarray:
+    """TDOAs (n, 3) of a static tag, reference anchor 0, range errors noise + bias (n, 4),
+    plus an extra spread on the biased receptions (the channel of roadtwin.sim: 0.1 m)."""
     rng = np.random.default_rng(seed)
-    r = np.linalg.norm(TAG - ANCHORS, axis=1) + bias + sigma * rng.standard_normal((n, 4))
+    noise = sigma * rng.standard_normal((n, 4)) + extra * rng.standard_normal((n, 4)) * (bias > 0)
+    r = np.linalg.norm(TAG - ANCHORS, axis=1) + bias + noise
     return r[:, 1:] - r[:, :1]
 
 
@@ -94,6 +97,33 @@ def test_mckf_updates_with_a_huge_kernel_equal_the_kalman_bank() -> None:
     mc2, share2 = run_bank(d, 0.03, kernel_sigma=2.0)
     assert share2[25:45, 1].min() > 0.9
     assert np.sqrt(np.mean(np.sum((mc2 - TAG) ** 2, axis=1))) < 0.1
+
+
+@pytest.mark.parametrize("link", [0, 1, 2, 3])
+def test_a_start_inside_an_episode_recovers_with_the_stationary_start(link: int) -> None:
+    # the first fix is biased (about 60 % of the paper lab's blinks are): started from the
+    # frame, the bank also holds "link j was obstructed" hypotheses and recovers when the
+    # episode ends; started all-clear it is left off (measured 4-5 cm against 8-81 cm)
+    n = 100
+    bias = np.zeros((n, 4))
+    bias[:30, link] = 0.5
+    d = frames(n, bias, 0.03, 2, extra=0.1)
+    fix = np.asarray(chan(ANCHORS[None], d[:1])).reshape(1, 3)
+    assert np.linalg.norm(fix[0] - TAG) > 0.5  # the start is decimetres off
+    after = {}
+    for name, frame in (("plain", None),
+                        ("frame", (np.arange(4)[None], ANCHORS[None], np.ones((1, 3), bool), 0.03))):  # fmt: skip
+        bank = ModeBank(1, 4, Q)
+        bank.start([0], [0.0], fix, np.eye(3)[None] * 0.03**2, 0.05, frame)
+        est = []
+        for i in range(1, n):
+            p, _ = bank.update([0], [DT * i], np.arange(4)[None], ANCHORS[None], d[i][None],
+                               np.ones((1, 3), bool), 0.03)  # fmt: skip
+            est.append(p[0])
+        e = np.linalg.norm(np.array(est)[35:] - TAG, axis=1)
+        after[name] = float(np.sqrt(np.mean(e**2)))
+    assert after["frame"] < 0.06, after
+    assert after["plain"] > 1.5 * after["frame"], after
 
 
 def test_a_gross_error_is_dropped_not_taken_as_an_episode() -> None:

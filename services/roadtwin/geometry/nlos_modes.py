@@ -39,8 +39,9 @@ children already take the gross errors, so the locator uses Kalman updates.
 
 Cost: children are screened before their update. The flips to obstructed and the drops are
 ranked by closed-form estimates of their likelihood (rank-one changes of the stay child's S),
-and only the stay and clear-going children and the N best of the rest per tag are updated
-(roadway, 21 anchors: 20 s -> 3.7 s for 20 s of 3 tags, the same RMSE).
+and only the stay and clear-going children and the 2N best of the rest per tag are updated
+(roadway, 21 anchors, 3 tags: 3x faster than updating every child; the RMSE 8.6 -> 13.8 cm
+on the worst seed, the same on the others).
 
 Pure numpy, no I/O, vectorised over tags; all arrays are owned by the caller's `ModeBank`.
 """
@@ -56,6 +57,7 @@ from scipy.special import log_ndtr
 from roadtwin.errors import ConfigError, GeometryError, InputError
 from roadtwin.geometry.kalman import cv_process_noise, cv_transition
 from roadtwin.geometry.mckf import DEFAULT_PRIOR_WEIGHT_FLOOR, mckf_update
+from roadtwin.geometry.tdoa import frame_covariance, frame_model
 
 FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
@@ -63,6 +65,9 @@ IntArray = NDArray[np.int_]
 
 #: Kinematic state size: position and velocity.
 KIN_DIM = 6
+#: Children updated per tag beyond the stay and clear-going ones, in hypotheses: the best by
+#: their screening estimate.
+SCREEN_KEEP = 2
 #: log(2 pi), for the Gaussian densities of unit padding rows.
 _LOG_2PI = float(np.log(2.0 * np.pi))
 #: Random 64-bit weights that turn a mode vector into a key for merging (a sum that wraps:
@@ -164,23 +169,77 @@ class ModeBank:
         self.t_s = np.concatenate([self.t_s, np.zeros(extra)])
 
     def start(
-        self, idx: ArrayLike, t_s: ArrayLike, pos: ArrayLike, cov: ArrayLike, vel_sigma_mps: float
-    ) -> None:
-        """(Re)start tags idx (K,) at fixes pos (K, 3), cov (K, 3, 3): one hypothesis, all clear."""
+        self, idx: ArrayLike, t_s: ArrayLike, pos: ArrayLike, cov: ArrayLike, vel_sigma_mps: float,
+        frame: tuple[ArrayLike, ArrayLike, ArrayLike, float] | None = None,
+    ) -> None:  # fmt: skip
+        """(Re)start tags idx (K,) at snapshot fixes pos (K, 3), cov (K, 3, 3).
+
+        Without frame: one hypothesis, all links clear. With frame = (cols (K, F), anchors
+        (K, F, 3), valid (K, F-1), sigma_toa_m), the frame the fixes were solved from, the modes
+        start from the chain's stationary distribution instead (a first fix is as likely to
+        be biased as any other: about 60 % of the paper lab's blinks carry an obstructed link):
+        besides all-clear, one hypothesis per heard link (up to N - 1) with that link
+        obstructed, weighted pi / (1 - pi), pi = T_o / (T_c + T_o). Its bias b ~ N(mu_b, s_b^2)
+        moved the fix by J_j b, J_j = (H^T W H)^-1 H^T W g_j (the fix's sensitivity to the
+        TDOA signature g_j of link j), so it starts at p = fix - J_j mu_b with
+        P_pp = cov + s_b^2 J_j J_j^T, P_pb = -s_b^2 J_j, P_bb = s_b^2.
+        """
         k = np.asarray(idx, dtype=np.int_)
+        pos = np.asarray(pos, dtype=float)
+        cov = np.asarray(cov, dtype=float)
         n = self.x.shape[2]
+        assert n == KIN_DIM + self.slot.shape[2]
         self.x[k] = 0.0
-        self.x[k, 0, :3] = pos
+        self.x[k, :, :3] = pos[:, None, :]
         self.P[k] = 0.0
-        self.P[k, 0, :3, :3] = cov
+        self.P[k, :, :3, :3] = cov[:, None]
         i3 = np.arange(3)
-        self.P[k[:, None], 0, 3 + i3, 3 + i3] = vel_sigma_mps**2
+        self.P[k[:, None, None], np.arange(self.x.shape[1])[None, :, None], 3 + i3, 3 + i3] = (
+            vel_sigma_mps**2
+        )
         self.mode[k] = False
         self.slot[k] = -1
         self.logw[k] = -np.inf
         self.logw[k, 0] = 0.0
         self.t_s[k] = t_s
-        assert n == KIN_DIM + self.slot.shape[2]
+        if frame is None:
+            return
+        cols, anc, valid, sigma = frame
+        cols = np.asarray(cols, dtype=np.int_)
+        anc = np.asarray(anc, dtype=float)
+        v = np.asarray(valid, dtype=bool)
+        K, F = cols.shape
+        md = self.model
+        _, Hp = frame_model(pos, anc)  # (K, F-1, 3) at the fix
+        Hp = np.where(v[..., None], Hp, 0.0)
+        R = frame_covariance(float(sigma), F) * (v[:, :, None] & v[:, None, :])
+        R = R + np.eye(F - 1) * (~v)[:, :, None]  # padding: unit, decoupled
+        WH = np.linalg.solve(R, Hp)  # W H, (K, F-1, 3)
+        A = np.linalg.solve(np.swapaxes(Hp, 1, 2) @ WH, np.swapaxes(WH, 1, 2))  # (K, 3, F-1)
+        vs = v.astype(float)[:, :, None]
+        G = np.concatenate([-vs, np.eye(F - 1) * vs], axis=2)  # (K, F-1, F) signatures
+        J = np.swapaxes(A @ G, 1, 2)  # (K, F, 3): dp/db_j
+        heard = np.concatenate([np.ones((K, 1), bool), v], axis=1)
+        pi = md.mean_obstructed_s / (md.mean_clear_s + md.mean_obstructed_s)
+        N = self.x.shape[1]
+        s2 = md.bias_sigma_m**2
+        for j in range(min(F, N - 1)):
+            rows = np.flatnonzero(heard[:, j] & np.all(np.isfinite(J[:, j]), axis=1))
+            if rows.size == 0:
+                continue
+            kk, h, Jj = k[rows], j + 1, J[rows, j]
+            self.x[kk, h, :3] = pos[rows] - Jj * md.bias_mean_m
+            self.x[kk, h, KIN_DIM] = md.bias_mean_m
+            self.P[kk, h, :3, :3] = cov[rows] + s2 * Jj[:, :, None] * Jj[:, None, :]
+            self.P[kk, h, :3, KIN_DIM] = -s2 * Jj
+            self.P[kk, h, KIN_DIM, :3] = -s2 * Jj
+            self.P[kk, h, KIN_DIM, KIN_DIM] = s2
+            self.mode[kk, h, cols[rows, j]] = True
+            self.slot[kk, h, 0] = cols[rows, j]
+            self.logw[kk, h] = np.log(pi / (1.0 - pi))
+        lw = self.logw[k]
+        top = np.max(lw, axis=1, keepdims=True)
+        self.logw[k] = lw - (top + np.log(np.sum(np.exp(lw - top), axis=1, keepdims=True)))
 
     def estimate(self, idx: ArrayLike) -> tuple[FloatArray, FloatArray]:
         """Mixture mean (K, 3) and covariance (K, 3, 3) of the tags' positions."""
@@ -326,7 +385,7 @@ class ModeBank:
         # --- screening: with many anchors most children are hopeless; rank the flips to
         # obstructed and the drops by closed-form estimates of their likelihood against the
         # stay child (rank-one changes of its S), and update only the stay and clear-going
-        # children and the N best of the rest per tag
+        # children and the 2N best of the rest per tag
         s0 = np.flatnonzero(cb == 0)  # stay children, (k, n) order
         R0 = R[s0] + np.eye(F - 1) * (~vb[s0])[:, :, None]  # padding rows: unit
         S0 = H[s0] @ Pf[s0] @ np.swapaxes(H[s0], 1, 2) + R0
@@ -337,7 +396,7 @@ class ModeBank:
         nis0 = np.einsum("bi,bi->b", nu[s0], s_nu)[:, None]
         uj = np.einsum("bij,bi->bj", G, s_nu)  # g_j^T S^-1 nu, (K N, F)
         aj = np.maximum(np.einsum("bij,bij->bj", G, s_g), 1e-300)  # g_j^T S^-1 g_j
-        mu, s2 = md.bias_mean_m, md.bias_sigma_m**2
+        mu, s2 = md.bias_mean_m, md.bias_sigma_m**2 + md.extra_sigma_m**2  # both along g
         # to obstructed: nu -> nu - mu g, S -> S + s_b^2 g g^T (Sherman-Morrison)
         q = nis0 - 2.0 * mu * uj + mu**2 * aj
         nis_on = q - s2 * (uj - mu * aj) ** 2 / (1.0 + s2 * aj)
@@ -351,8 +410,9 @@ class ModeBank:
         must[..., 0] = True
         must[..., 1 : F + 1] = m_heard  # to clear: always (an episode's end)
         must &= np.isfinite(lp) & np.isfinite(self.logw[k])[:, :, None]  # no empty slots
+        # 2N: on the 21-anchor roadway (seed 3) N kept gave 20 cm, 2N 13.6, all 8.6 at 3x
         cand = np.where(~must & np.isfinite(lp), est, -np.inf).reshape(K, N * C)
-        Qn = min(N, N * C)
+        Qn = min(SCREEN_KEEP * N, N * C)
         best = np.argpartition(-cand, Qn - 1, axis=1)[:, :Qn]
         chosen = np.zeros((K, N * C), dtype=bool)
         np.put_along_axis(chosen, best, np.take_along_axis(np.isfinite(cand), best, axis=1), 1)

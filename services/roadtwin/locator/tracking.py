@@ -429,7 +429,8 @@ class TrackBank:
         one, else the C-T fix (pos, cov where have_fix). Started tags are updated by the bank
         from every frame (2 anchors and more). Where a robust snapshot agreed by
         >= ROBUST_START_MIN_INLIERS anchors disagrees with the bank for MODES_LOCKOUT_S, the tag
-        restarts there (a bank whose every hypothesis went wrong). Returns (pos, cov, emitted,
+        restarts there (a bank whose every hypothesis went wrong). Smaller frames do not judge:
+        their C-T fixes as judges (10 s) restarted good banks (paper lab 6.6 -> 8.7 cm). Returns (pos, cov, emitted,
         from_tdoa) as `epoch`.
         """
         modes = self.modes
@@ -456,7 +457,8 @@ class TrackBank:
             judge[big] = rf.ok & (rf.n_inliers >= ROBUST_START_MIN_INLIERS)
         new = np.flatnonzero(~started & have_fix)
         if new.size:
-            self._start_modes(idx[new], t_s[new], fix_pos[new], fix_cov[new])
+            self._start_modes(idx[new], t_s[new], fix_pos[new], fix_cov[new],
+                              (anchor_idx[new], anchors[new], valid[new]))  # fmt: skip
             out_pos[new], out_cov[new], emitted[new] = fix_pos[new], fix_cov[new], True
         old = np.flatnonzero(started)
         old = old[t_s[old] >= modes.t_s[idx[old]]]  # a frame older than the state: not used
@@ -472,19 +474,24 @@ class TrackBank:
                                            c[sel], MODES_LOCKOUT_S)  # fmt: skip
                 if np.any(locked):
                     r = jo[locked]
-                    self._start_modes(idx[r], t_s[r], fix_pos[r], fix_cov[r])
+                    self._start_modes(idx[r], t_s[r], fix_pos[r], fix_cov[r],
+                                      (anchor_idx[r], anchors[r], valid[r]))  # fmt: skip
                     self.restarts += int(r.size)
                     out_pos[r], out_cov[r], from_tdoa[r] = fix_pos[r], fix_cov[r], False
         return out_pos, out_cov, emitted, from_tdoa
 
     def _start_modes(
-        self, idx: IntArray, t_s: FloatArray, pos: FloatArray, cov: FloatArray
-    ) -> None:
+        self, idx: IntArray, t_s: FloatArray, pos: FloatArray, cov: FloatArray,
+        frame: tuple[IntArray, FloatArray, BoolArray] | None = None,
+    ) -> None:  # fmt: skip
+        """(Re)start tags in the mode bank at fixes; frame = (anchor_idx, anchors, valid) of the
+        fixes' frames starts the modes from their stationary distribution (`ModeBank.start`)."""
         assert self.modes is not None
         c = cov.copy()
         k = np.arange(3)
         c[:, k, k] = np.maximum(c[:, k, k], INITIAL_POS_VAR_FLOOR_M2)
-        self.modes.start(idx, t_s, pos, c, self.options.speed_sigma_mps)
+        fr = None if frame is None else (*frame, self.options.sigma_toa_m)
+        self.modes.start(idx, t_s, pos, c, self.options.speed_sigma_mps, fr)
         self.started[idx] = True
         self.disagree_since[idx] = np.nan
         self.started_at[idx] = t_s
