@@ -308,11 +308,7 @@ class ModeBank:
         C = 2 * F + 1
         heard = np.concatenate([np.ones((K, 1), bool), v], axis=1)  # (K, F)
 
-        # --- children: modes, states, transition log prior -------------------------------
-        x = np.repeat(self.x[k][:, :, None], C, axis=2)  # (K, N, C, n)
-        P = np.repeat(self.P[k][:, :, None], C, axis=2)  # (K, N, C, n, n)
-        mode = np.repeat(self.mode[k][:, :, None], C, axis=2)  # (K, N, C, M)
-        slot = np.repeat(self.slot[k][:, :, None], C, axis=2)  # (K, N, C, S)
+        # --- transition log prior of every child (K, N, C) ------------------------------
         p_on = -np.expm1(-dt / md.mean_clear_s)[:, None]  # (K, 1)
         p_off = -np.expm1(-dt / md.mean_obstructed_s)[:, None]
         m_heard = np.take_along_axis(self.mode[k], g[:, None, :], axis=2)  # (K, N, F)
@@ -330,74 +326,28 @@ class ModeBank:
         if md.p_outlier > 0:
             drop = stay[..., None] + np.log(md.p_outlier / md.outlier_span_m)
             lp[..., F + 1 :] = np.where(can_drop[:, None, :], drop, -np.inf)
-        kk, nn, cc = np.meshgrid(np.arange(K), np.arange(N), np.arange(1, F + 1), indexing="ij")
-        gl = g[kk, cc - 1]  # global anchor flipped by child c
-        on = ~mode[kk, nn, cc, gl]
-        mode[kk, nn, cc, gl] = on
-        sl = slot[kk, nn, cc]  # (K, N, F, S)
-        # a new bias takes a free slot, else the slot of an obstructed link this frame does
-        # not hear, else that of the smallest bias (the most clear-like link); the evicted
-        # link is clear again (21-anchor roadway NLOS, seed 2, 20 s: 8 slots 8.7 cm as with a
-        # bias per anchor, 6 slots 9.4 cm; with no eviction 6 slots gave 20 cm)
-        in_frame = np.any(sl[..., None] == g[:, None, None, None, :], axis=-1)
-        b_held = np.abs(x[kk, nn, cc, KIN_DIM:])  # (K, N, F, S)
-        rank = np.where(sl < 0, 2e9, np.where(in_frame, -b_held, 1e9))
-        s_new = np.argmax(rank, axis=-1)
-        s_sel = np.where(on, s_new, np.argmax(sl == gl[..., None], axis=-1))
-        evicted = np.take_along_axis(sl, s_sel[..., None], axis=-1)[..., 0]
-        ev = on & (evicted >= 0)
-        if np.any(ev):
-            mode[kk[ev], nn[ev], cc[ev], evicted[ev]] = False
-        slot[kk, nn, cc, s_sel] = np.where(on, gl, -1)
-        sb = KIN_DIM + s_sel
-        P[kk, nn, cc, sb, :] = 0.0
-        P[kk, nn, cc, :, sb] = 0.0
-        P[kk, nn, cc, sb, sb] = np.where(on, md.bias_sigma_m**2, 0.0)
-        x[kk, nn, cc, sb] = np.where(on, md.bias_mean_m, 0.0)
 
-        # --- measurement model per child (flattened batch B = K N C) ---------------------
-        B = K * N * C
-        S = slot.shape[-1]
-        xf, Pf, mf = x.reshape(B, n), P.reshape(B, n, n), mode.reshape(B, self.n_anchors)
-        sf = slot.reshape(B, S)
-        kb = np.repeat(np.arange(K), N * C)  # tag row of each child
-        cb = np.tile(np.arange(C), K * N)  # child kind of each child
-        gb, Ab, db, vb = g[kb], A[kb], d[kb], v[kb]
-        diff = xf[:, None, :3] - Ab  # (B, F, 3)
-        rng = np.linalg.norm(diff, axis=-1)
-        u = diff / np.maximum(rng, 1e-9)[..., None]
-        mcol = np.take_along_axis(mf, gb, axis=1).astype(float)  # (B, F) mode of each link
-        scol = KIN_DIM + np.argmax(sf[:, None, :] == gb[:, :, None], axis=-1)  # its bias state
-        bcol = np.where(mcol > 0, np.take_along_axis(xf, scol, axis=1), 0.0)
-        h = (rng[:, 1:] + bcol[:, 1:]) - (rng[:, :1] + bcol[:, :1])
-        H = np.zeros((B, F - 1, n))
-        H[:, :, :3] = u[:, 1:] - u[:, :1]
-        rows = np.arange(F - 1)
-        bi = np.arange(B)[:, None]
-        H[bi, rows[None, :], scol[:, 1:]] += mcol[:, 1:]  # += : a clear link's 0 lands on
-        H[bi, rows[None, :], scol[:, :1]] -= mcol[:, :1]  # whatever slot, adding nothing
-        H = np.where(vb[..., None], H, 0.0)
-        var = sigma_toa_m**2 + mcol * md.extra_sigma_m**2  # (B, F) TOA variance per column
-        R = var[:, :1, None] * (vb[:, :, None] & vb[:, None, :])  # common reference part
-        R[:, rows, rows] += np.where(vb, var[:, 1:], 0.0)  # own part
-        nu = np.where(vb, db - h, 0.0)  # d - h(x_bar)
-
-        # --- screening: with many anchors most children are hopeless; rank the flips to
-        # obstructed and the drops by closed-form estimates of their likelihood against the
-        # stay child (rank-one changes of its S), and update only the stay and clear-going
-        # children and the 2N best of the rest per tag
-        s0 = np.flatnonzero(cb == 0)  # stay children, (k, n) order
-        R0 = R[s0] + np.eye(F - 1) * (~vb[s0])[:, :, None]  # padding rows: unit
-        S0 = H[s0] @ Pf[s0] @ np.swapaxes(H[s0], 1, 2) + R0
-        vs = vb[s0].astype(float)[:, :, None]
+        # --- screening on the parents: with many anchors most children are hopeless; rank
+        # the flips to obstructed and the drops by closed-form estimates of their likelihood
+        # against the stay child (rank-one changes of its S), and build and update only the
+        # stay and clear-going children and the 2N best of the rest per tag
+        S = self.slot.shape[2]
+        k0 = np.repeat(np.arange(K), N)  # row of each parent
+        x0, P0 = self.x[k].reshape(K * N, n), self.P[k].reshape(K * N, n, n)
+        nu0, H0, R0 = self._model(x0, self.mode[k].reshape(K * N, -1),
+                                  self.slot[k].reshape(K * N, S), g[k0], A[k0], d[k0], v[k0],
+                                  sigma_toa_m)  # fmt: skip
+        v0 = v[k0]
+        S0 = H0 @ P0 @ np.swapaxes(H0, 1, 2) + R0 + np.eye(F - 1) * (~v0)[:, :, None]
+        vs = v0.astype(float)[:, :, None]
         G = np.concatenate([-vs, np.eye(F - 1) * vs], axis=2)  # TDOA signature of each link
-        sol = np.linalg.solve(S0, np.concatenate([nu[s0][:, :, None], G], axis=2))
+        sol = np.linalg.solve(S0, np.concatenate([nu0[:, :, None], G], axis=2))
         s_nu, s_g = sol[..., 0], sol[..., 1:]  # S^-1 nu, S^-1 G
-        nis0 = np.einsum("bi,bi->b", nu[s0], s_nu)[:, None]
+        nis0 = np.einsum("bi,bi->b", nu0, s_nu)[:, None]
         uj = np.einsum("bij,bi->bj", G, s_nu)  # g_j^T S^-1 nu, (K N, F)
         aj = np.maximum(np.einsum("bij,bij->bj", G, s_g), 1e-300)  # g_j^T S^-1 g_j
         mu, s2 = md.bias_mean_m, md.bias_sigma_m**2 + md.extra_sigma_m**2  # both along g
-        # to obstructed: nu -> nu - mu g, S -> S + s_b^2 g g^T (Sherman-Morrison)
+        # to obstructed: nu -> nu - mu g, S -> S + s2 g g^T (Sherman-Morrison)
         q = nis0 - 2.0 * mu * uj + mu**2 * aj
         nis_on = q - s2 * (uj - mu * aj) ** 2 / (1.0 + s2 * aj)
         d_on = -0.5 * (nis_on - nis0) - 0.5 * np.log1p(s2 * aj)
@@ -416,28 +366,60 @@ class ModeBank:
         best = np.argpartition(-cand, Qn - 1, axis=1)[:, :Qn]
         chosen = np.zeros((K, N * C), dtype=bool)
         np.put_along_axis(chosen, best, np.take_along_axis(np.isfinite(cand), best, axis=1), 1)
-        live = np.flatnonzero(must.reshape(B) | chosen.reshape(B))
-        lw0 = (self.logw[k][:, :, None] + lp).reshape(B)[live]
-        xf, Pf, mf, sf, H, R, nu, vb, cb, kb = (
-            a[live] for a in (xf, Pf, mf, sf, H, R, nu, vb, cb, kb)
-        )
-        B = live.size
+        kb, nb, cb = np.nonzero(must | chosen.reshape(K, N, C))  # the live children
+        lw0 = self.logw[k][kb, nb] + lp[kb, nb, cb]
+
+        # --- build the live children: copy the parent, apply the flip -------------------
+        xf = self.x[k][kb, nb]  # (B, n) copies
+        Pf = self.P[k][kb, nb]
+        mf = self.mode[k][kb, nb]
+        sf = self.slot[k][kb, nb]
+        B = kb.size
+        fl = np.flatnonzero((cb >= 1) & (cb <= F))
+        gl = g[kb[fl], cb[fl] - 1]  # global anchor flipped
+        on = ~mf[fl, gl]
+        mf[fl, gl] = on
+        sl = sf[fl]  # (Bf, S)
+        # a new bias takes a free slot, else the slot of an obstructed link this frame does
+        # not hear, else that of the smallest bias (the most clear-like link); the evicted
+        # link is clear again (21-anchor roadway NLOS, seed 2, 20 s: 8 slots 8.7 cm as with a
+        # bias per anchor, 6 slots 9.4 cm; with no eviction 6 slots gave 20 cm)
+        in_frame = np.any(sl[..., None] == g[kb[fl]][:, None, :], axis=-1)
+        b_held = np.abs(xf[fl, KIN_DIM:])
+        rank = np.where(sl < 0, 2e9, np.where(in_frame, -b_held, 1e9))
+        s_sel = np.where(on, np.argmax(rank, axis=-1), np.argmax(sl == gl[:, None], axis=-1))
+        evicted = sl[np.arange(fl.size), s_sel]
+        ev = on & (evicted >= 0)
+        mf[fl[ev], evicted[ev]] = False
+        sf[fl, s_sel] = np.where(on, gl, -1)
+        sb = KIN_DIM + s_sel
+        Pf[fl, sb, :] = 0.0
+        Pf[fl, :, sb] = 0.0
+        Pf[fl, sb, sb] = np.where(on, md.bias_sigma_m**2, 0.0)
+        xf[fl, sb] = np.where(on, md.bias_mean_m, 0.0)
+        vb = v[kb]
+        nu, H, R = self._model(xf, mf, sf, g[kb], A[kb], d[kb], vb, sigma_toa_m)
+        rows = np.arange(F - 1)
 
         # drop children: a linear map T of the TDOAs without the dropped reception (a dropped
         # reference: the first other anchor becomes the reference, d_k - d_m)
-        T = np.broadcast_to(np.eye(F - 1), (B, F - 1, F - 1)) * vb[:, :, None]  # padding: 0
+        kept = vb.astype(float)  # rows measured
         j = cb - F - 1  # dropped column, or < 0
-        dr = np.flatnonzero(j >= 1)
-        T[dr, j[dr] - 1, :] = 0.0
-        d0 = np.flatnonzero(j == 0)
-        if d0.size:
-            m_new = np.argmax(vb[d0], axis=1)  # first present TDOA row
-            T[d0, :, m_new] -= vb[d0]  # rows present: d_k - d_m
-            T[d0, m_new, :] = 0.0
-        kept = np.any(T != 0.0, axis=2).astype(float)  # rows left after the map
-        nu = np.einsum("bij,bj->bi", T, nu)
-        H = T @ H
-        R = T @ R @ np.swapaxes(T, 1, 2)
+        dc = np.flatnonzero(j >= 0)
+        if dc.size:
+            T = np.broadcast_to(np.eye(F - 1), (dc.size, F - 1, F - 1)) * vb[dc][:, :, None]
+            jd = j[dc]
+            dr = np.flatnonzero(jd >= 1)
+            T[dr, jd[dr] - 1, :] = 0.0
+            d0 = np.flatnonzero(jd == 0)
+            if d0.size:
+                m_new = np.argmax(vb[dc[d0]], axis=1)  # first present TDOA row
+                T[d0, :, m_new] -= vb[dc[d0]]  # rows present: d_k - d_m
+                T[d0, m_new, :] = 0.0
+            kept[dc] = np.any(T != 0.0, axis=2)  # rows left after the map
+            nu[dc] = np.einsum("bij,bj->bi", T, nu[dc])
+            H[dc] = T @ H[dc]
+            R[dc] = T @ R[dc] @ np.swapaxes(T, 1, 2)
         R[:, rows, rows] += 1.0 - kept  # padding and dropped rows: unit, decoupled, z = 0
         z = nu + np.einsum("bij,bj->bi", H, xf)  # residual + H x_bar
         if self.kernel_sigma is None:
@@ -474,6 +456,38 @@ class ModeBank:
         P_new = P_new[bi, order[:, :, None], order[:, None, :]]
         self._merge_prune(k, lw0 + ll + trunc, kb, mf, sf, x_new, P_new)
         return self.estimate(k)
+
+    def _model(
+        self, xf: FloatArray, mf: BoolArray, sf: IntArray, gb: IntArray, Ab: FloatArray,
+        db: FloatArray, vb: BoolArray, sigma_toa_m: float,
+    ) -> tuple[FloatArray, FloatArray, FloatArray]:  # fmt: skip
+        """Frame model of a batch (B,) of hypotheses: (nu = d - h(x), H (B, F-1, n), R).
+
+        xf (B, n) states, mf (B, M) modes, sf (B, S) slots; gb (B, F) the frame's anchors,
+        Ab (B, F, 3), db (B, F-1), vb (B, F-1). Padding rows: nu = 0, H = 0, R = 0 (the caller
+        gives them unit variance).
+        """
+        B, F = gb.shape
+        n = xf.shape[1]
+        diff = xf[:, None, :3] - Ab  # (B, F, 3)
+        rng = np.linalg.norm(diff, axis=-1)
+        u = diff / np.maximum(rng, 1e-9)[..., None]
+        mcol = np.take_along_axis(mf, gb, axis=1).astype(float)  # (B, F) mode of each link
+        scol = KIN_DIM + np.argmax(sf[:, None, :] == gb[:, :, None], axis=-1)  # its bias state
+        bcol = np.where(mcol > 0, np.take_along_axis(xf, scol, axis=1), 0.0)
+        h = (rng[:, 1:] + bcol[:, 1:]) - (rng[:, :1] + bcol[:, :1])
+        H = np.zeros((B, F - 1, n))
+        H[:, :, :3] = u[:, 1:] - u[:, :1]
+        rows = np.arange(F - 1)
+        bi = np.arange(B)[:, None]
+        H[bi, rows[None, :], scol[:, 1:]] += mcol[:, 1:]  # += : a clear link's 0 lands on
+        H[bi, rows[None, :], scol[:, :1]] -= mcol[:, :1]  # whatever slot, adding nothing
+        H = np.where(vb[..., None], H, 0.0)
+        var = sigma_toa_m**2 + mcol * self.model.extra_sigma_m**2  # TOA variance per column
+        R = var[:, :1, None] * (vb[:, :, None] & vb[:, None, :])  # common reference part
+        R[:, rows, rows] += np.where(vb, var[:, 1:], 0.0)  # own part
+        nu = np.where(vb, db - h, 0.0)  # d - h(x_bar)
+        return nu, H, R
 
     def _merge_prune(
         self, k: IntArray, lw: FloatArray, kb: IntArray, mode: BoolArray, slot: IntArray,
