@@ -14,6 +14,7 @@ from __future__ import annotations
 import dataclasses
 
 import numpy as np
+import pytest
 
 from roadtwin.evaluate import ROADHEADER_ACCEL_PSD, anchor_set, tdoa_table
 from roadtwin.locator.batch import LocateOptions, locate_table
@@ -46,34 +47,32 @@ def rmse(
     return float(np.sqrt(np.mean(np.sum(e**2, axis=1))))
 
 
-def test_roadway_nlos_mckf_clearly_below_kf() -> None:
-    sim = simulate(build_scenario("roadway"), 60.0, 2, ChannelConfig())
-    kf = rmse(sim, "kf", ROADHEADER_ACCEL_PSD)
-    mc = rmse(sim, "mckf", ROADHEADER_ACCEL_PSD)
-    assert mc < 0.3 * kf, (mc, kf)  # measured 0.08 m against 0.82 m
+OBSTACLES_ONLY = ChannelConfig(mean_clear_s=1e9, mean_obstructed_s=1e-9)
 
 
-def test_cluttered_hall_obstacles_mckf_clearly_below_kf() -> None:
-    obstacles_only = ChannelConfig(mean_clear_s=1e9, mean_obstructed_s=1e-9)
-    sim = simulate(build_scenario("indoor"), 40.0, 1, obstacles_only)
-    kf = rmse(sim, "kf", None)
-    mc = rmse(sim, "mckf", None)
-    assert mc < 0.5 * kf, (mc, kf)  # measured 0.07 m against 0.22 m
-
-
-def test_cluttered_hall_obstacles_and_markov_episodes_mckf_clearly_below_kf() -> None:
-    sim = simulate(build_scenario("indoor"), 40.0, 3, ChannelConfig())
-    kf = rmse(sim, "kf", None)
-    mc = rmse(sim, "mckf", None)
-    assert mc < 0.5 * kf, (mc, kf)  # measured 0.16 m against 0.50 m
-
-
-def test_paper_lab_four_anchors_nlos_mckf_clearly_below_kf() -> None:
-    # 3 TDOAs for 3 unknowns: only the mode bank's link model can tell a bias from motion
-    sim = simulate(build_scenario("paper_lab"), None, 2, ChannelConfig())
-    kf = rmse(sim, "kf", ROADHEADER_ACCEL_PSD)
-    mc = rmse(sim, "mckf", ROADHEADER_ACCEL_PSD)
-    assert mc < 0.3 * kf, (mc, kf)  # measured 0.07 m against 0.54 m
+@pytest.mark.parametrize(
+    ("site", "duration_s", "seed", "channel", "accel_psd", "bound"),
+    [
+        # measured MCKF / KF: 0.08 / 0.82 m
+        ("roadway", 60.0, 2, ChannelConfig(), ROADHEADER_ACCEL_PSD, 0.3),
+        # cluttered hall, obstacles only: 0.07 / 0.22 m
+        ("indoor", 40.0, 1, OBSTACLES_ONLY, None, 0.5),
+        # ... with the Markov episodes on top: 0.16 / 0.50 m
+        ("indoor", 40.0, 3, ChannelConfig(), None, 0.5),
+        # 4 anchors, 3 TDOAs for 3 unknowns: only the link model tells a bias from motion;
+        # 0.07 / 0.54 m
+        ("paper_lab", None, 2, ChannelConfig(), ROADHEADER_ACCEL_PSD, 0.3),
+    ],
+    ids=["roadway", "hall-obstacles", "hall-obstacles-markov", "paper-lab-4-anchors"],
+)
+def test_nlos_mckf_clearly_below_kf(
+    site: str, duration_s: float | None, seed: int, channel: ChannelConfig,
+    accel_psd: float | None, bound: float,
+) -> None:  # fmt: skip
+    sim = simulate(build_scenario(site), duration_s, seed, channel)
+    kf = rmse(sim, "kf", accel_psd)
+    mc = rmse(sim, "mckf", accel_psd)
+    assert mc < bound * kf, (mc, kf)
 
 
 def test_line_of_sight_mckf_as_good_as_kf() -> None:
@@ -86,8 +85,7 @@ def test_line_of_sight_mckf_as_good_as_kf() -> None:
 def test_cluttered_hall_async_ring_pairs_mckf_clearly_below_kf() -> None:
     # one anchor pair per blink, in ring order (TDOA2/TDOA3 style): the joint, motion-compensated
     # window update lets the kernel out-vote an obstructed anchor's two pairs
-    obstacles_only = ChannelConfig(mean_clear_s=1e9, mean_obstructed_s=1e-9)
-    sim = simulate(build_scenario("indoor"), 40.0, 3, obstacles_only)
+    sim = simulate(build_scenario("indoor"), 40.0, 3, OBSTACLES_ONLY)
     kf = rmse(sim, "kf", None, "async")
     mc = rmse(sim, "mckf", None, "async")
     assert mc < 0.8 * kf, (mc, kf)  # measured 0.27 m against 0.41 m
