@@ -149,6 +149,9 @@ BAD = [
     ("locator.solver", "newton", "locator.solver: expected one of chan, taylor, chan-taylor"),
     ("locator.sigma_toa_m", -0.1, "locator.sigma_toa_m: must be > 0"),
     ("locator.sigma_toa_m", True, "locator.sigma_toa_m: expected a number"),
+    ("locator.nlos_p_outlier", 1.0, "locator.nlos_p_outlier: must be < 1"),
+    ("locator.nlos_mean_obstructed_s", 0, "locator.nlos_mean_obstructed_s: must be > 0"),
+    ("locator.nlos_hypotheses", 2.5, "locator.nlos_hypotheses: expected an integer"),
     ("pose.fit_rms_bad_m", 0.01, "pose.fit_rms_bad_m: must be >= pose.fit_rms_degraded_m"),
     ("store.batch_size", 0, "store.batch_size: must be > 0"),
     ("archive.rotate_mb", -1, "archive.rotate_mb: must be > 0"),
@@ -171,6 +174,22 @@ def test_bad_site_is_a_config_error_naming_the_key(path, value, message):
     with pytest.raises(ConfigError, match=message) as info:
         parse_site(with_change(path, value), "bad.toml")
     assert str(info.value).startswith("bad.toml: ")
+
+
+def test_the_nlos_prior_reaches_the_locator_bank():
+    from roadtwin.locator.service import settings_from_site
+    from roadtwin.locator.tracking import TrackBank
+
+    data = with_change("locator.nlos_mean_obstructed_s", 3.5)
+    data["locator"]["nlos_hypotheses"] = 5
+    site = parse_site(data, "site.toml")
+    settings = settings_from_site(site)
+    bank = TrackBank(1, settings.track_options(), len(settings.anchor_ids))
+    assert bank.modes is not None
+    assert bank.modes.model.mean_obstructed_s == 3.5
+    assert bank.modes.x.shape[1] == 5  # hypotheses kept
+    off = settings_from_site(parse_site(with_change("locator.nlos_modes", False), "site.toml"))
+    assert TrackBank(1, off.track_options(), len(off.anchor_ids)).modes is None
 
 
 def test_duplicate_machines_and_shared_tags_are_refused():

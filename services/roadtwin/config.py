@@ -28,6 +28,7 @@ from numpy.typing import NDArray
 from roadtwin import keys
 from roadtwin.bus import BusConfig, TlsConfig
 from roadtwin.errors import ConfigError
+from roadtwin.geometry.nlos_modes import NlosModeModel
 
 #: Package resource of the embedded default site.
 DEFAULT_SITE_RESOURCE = "data/site_default.toml"
@@ -114,6 +115,9 @@ class IngestConfig:
     instance: str = "main"
 
 
+_NLOS = NlosModeModel()  # the defaults of the [locator] nlos_* keys
+
+
 @dataclass(frozen=True)
 class LocatorConfig:
     """[locator]: snapshot solver, filter and their tuning."""
@@ -135,6 +139,16 @@ class LocatorConfig:
     #: MCKF: frames go through the NLOS mode bank (per-link clear/obstructed hypotheses with
     #: link bias states, roadtwin.geometry.nlos_modes); false: the single-hypothesis chain.
     nlos_modes: bool = True
+    #: The bank's prior of the links (roadtwin.geometry.nlos_modes.NlosModeModel): mean
+    #: sojourns clear / obstructed (s), a new episode's bias N(mean, sigma^2) (m), the extra
+    #: spread of an obstructed reception (m), the share of gross errors, hypotheses kept.
+    nlos_mean_clear_s: float = _NLOS.mean_clear_s
+    nlos_mean_obstructed_s: float = _NLOS.mean_obstructed_s
+    nlos_bias_mean_m: float = _NLOS.bias_mean_m
+    nlos_bias_sigma_m: float = _NLOS.bias_sigma_m
+    nlos_extra_sigma_m: float = _NLOS.extra_sigma_m
+    nlos_p_outlier: float = _NLOS.p_outlier
+    nlos_hypotheses: int = _NLOS.hypotheses
     health_interval_s: float = 5.0
     #: Service: a micro-batch of pending frames is solved at most this often (ms).
     batch_ms: float = 5.0
@@ -530,6 +544,11 @@ def parse_site(data: Mapping[str, Any], source: str = "<site>") -> SiteConfig:
     r.positive(locator, "locator", "accel_sigma_mps2", allow_zero=True)
     r.positive(locator, "locator", "speed_sigma_mps")
     r.positive(locator, "locator", "batch_ms", "queue_size")
+    r.positive(locator, "locator", "nlos_mean_clear_s", "nlos_mean_obstructed_s")
+    r.positive(locator, "locator", "nlos_bias_sigma_m", "nlos_hypotheses")
+    r.positive(locator, "locator", "nlos_extra_sigma_m", "nlos_p_outlier", allow_zero=True)
+    if locator.nlos_p_outlier >= 1.0:
+        raise r.error("locator.nlos_p_outlier", f"must be < 1, got {locator.nlos_p_outlier!r}")
     r.ident(locator.instance, "locator.instance")
 
     pose = r.section(PoseConfig, data.get("pose"), "pose")

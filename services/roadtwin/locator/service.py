@@ -29,7 +29,7 @@ import queue
 import threading
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -38,6 +38,7 @@ from numpy.typing import NDArray
 from roadtwin import keys
 from roadtwin.errors import ConfigError, RoadtwinError
 from roadtwin.geometry.gating import physically_plausible
+from roadtwin.geometry.nlos_modes import NlosModeModel
 from roadtwin.geometry.tdoa import frame_residual
 from roadtwin.locator.batch import FILTERS, SOLVERS, solve_snapshots
 from roadtwin.locator.tracking import TrackBank, TrackOptions
@@ -99,8 +100,10 @@ class LocatorSettings:
     mckf_sigma: float = 2.0
     accel_psd: float = 0.25
     speed_sigma_mps: float = 1.0
-    #: The MCKF chain runs the NLOS mode bank on frames (TrackOptions.nlos_modes).
+    #: The MCKF chain runs the NLOS mode bank on frames (TrackOptions.nlos_modes), with this
+    #: prior of the links.
     nlos_modes: bool = True
+    nlos_model: NlosModeModel = field(default_factory=NlosModeModel)
     batch_ms: float = 5.0
     queue_size: int = 10_000
     health_interval_s: float = 5.0
@@ -133,6 +136,7 @@ class LocatorSettings:
             accel_psd=self.accel_psd,
             speed_sigma_mps=self.speed_sigma_mps,
             nlos_modes=self.nlos_modes and self.filter == "mckf",
+            nlos_model=self.nlos_model,
         )
 
 
@@ -150,6 +154,15 @@ def settings_from_site(site_config: Any) -> LocatorSettings:
         accel_psd=loc.accel_sigma_mps2**2 * ACCEL_REFERENCE_S,  # q = sigma_a^2 T
         speed_sigma_mps=loc.speed_sigma_mps,
         nlos_modes=loc.nlos_modes,
+        nlos_model=NlosModeModel(
+            mean_clear_s=loc.nlos_mean_clear_s,
+            mean_obstructed_s=loc.nlos_mean_obstructed_s,
+            bias_mean_m=loc.nlos_bias_mean_m,
+            bias_sigma_m=loc.nlos_bias_sigma_m,
+            extra_sigma_m=loc.nlos_extra_sigma_m,
+            p_outlier=loc.nlos_p_outlier,
+            hypotheses=loc.nlos_hypotheses,
+        ),
         batch_ms=loc.batch_ms,
         queue_size=loc.queue_size,
         health_interval_s=loc.health_interval_s,
