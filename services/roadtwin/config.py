@@ -62,6 +62,10 @@ class SiteSection:
     name: str
     frame: str = "roadway"
     description: str = ""
+    #: How far ahead of the receiving host's own clock a message's time may be (s). Every
+    #: service refuses and counts (``rejected_future``) input dated further ahead, so one
+    #: poisoned time cannot move a watermark or a "latest" (issue 10).
+    max_ahead_s: float = 5.0
 
 
 @dataclass(frozen=True)
@@ -521,6 +525,7 @@ def parse_site(data: Mapping[str, Any], source: str = "<site>") -> SiteConfig:
         raise r.error("site", "missing [site] table")
     site = r.section(SiteSection, data["site"], "site")
     r.ident(site.name, "site.name")
+    r.positive(site, "site", "max_ahead_s")
     anchors = _anchors(r, data.get("anchors"))
     anchor_ids = {a.id for a in anchors}
     machines = _machines(r, data.get("machines"), anchor_ids)

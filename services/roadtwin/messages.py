@@ -50,7 +50,7 @@ T_NS_DESCRIPTION = (
 
 Quality = Literal["ok", "degraded", "bad"]
 CommandStatus = Literal["executed", "rejected", "failed"]
-HealthStatus = Literal["starting", "ok", "degraded", "stopping"]
+HealthStatus = Literal["starting", "ok", "degraded", "failed", "stopping"]
 PlcValue = float | int | bool | str
 CommandValue = float | int | bool
 

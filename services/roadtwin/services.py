@@ -147,6 +147,112 @@ class Heartbeat:
         return health
 
 
+class AheadGuard:
+    """Refuses times further ahead of this host's clock than ``max_ahead_s`` (issue 10).
+
+    A message dated in the future must never move a watermark, a "latest" or a dedup record:
+    one such message would otherwise block every real one until its time is reached. Services
+    ask :meth:`refuses` before any state is touched and count a refusal as ``rejected_future``.
+    The clock is injected (tests pass a fake one).
+    """
+
+    def __init__(self, max_ahead_s: float, clock_ns: Callable[[], int] = time.time_ns) -> None:
+        if not max_ahead_s > 0:
+            raise ServiceError(f"max_ahead_s must be > 0, got {max_ahead_s!r}")
+        self.max_ahead_ns = int(max_ahead_s * NS_PER_S)
+        self._clock_ns = clock_ns
+
+    def limit_ns(self) -> int:
+        """The latest acceptable time now (ns since the Unix epoch)."""
+        return self._clock_ns() + self.max_ahead_ns
+
+    def refuses(self, t_ns: int) -> bool:
+        """True when ``t_ns`` lies more than ``max_ahead_s`` ahead of the clock."""
+        return t_ns > self.limit_ns()
+
+
+#: Exit status of a service whose worker kept failing (EX_SOFTWARE of sysexits.h).
+EXIT_WORKER_FAILED = 70
+
+
+class WorkerGuard:
+    """Runs one worker loop ``target(stop)`` in a thread, so that it cannot die quietly.
+
+    An unexpected exception (anything but a clean return) is logged with its traceback and
+    counted in ``crashes``; the loop is then started again after ``backoff_s`` while at most
+    ``max_crashes`` happened within ``window_s``. Past that the worker has ``failed``: ``stop``
+    is set, so the service shuts down and its ``main`` returns :data:`EXIT_WORKER_FAILED`.
+    :meth:`status` turns this into the Health status ("failed", "degraded" after a recent
+    crash, else the caller's own).
+    """
+
+    def __init__(
+        self,
+        name: str,
+        target: Callable[[threading.Event], None],
+        stop: threading.Event,
+        *,
+        max_crashes: int = 5,
+        window_s: float = 60.0,
+        backoff_s: float = 0.5,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
+        self.name = name
+        self._target = target
+        self._stop = stop
+        self.max_crashes = max_crashes
+        self.window_s = window_s
+        self.backoff_s = backoff_s
+        self._clock = clock
+        self.crashes = 0
+        self._recent: list[float] = []
+        self.failed = threading.Event()
+        self._thread = threading.Thread(target=self._run, name=name, daemon=True)
+
+    def start(self) -> WorkerGuard:
+        self._thread.start()
+        return self
+
+    def join(self, timeout_s: float | None = None) -> None:
+        self._thread.join(timeout_s)
+
+    def alive(self) -> bool:
+        return self._thread.is_alive()
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            try:
+                self._target(self._stop)
+                return  # a clean return: the worker saw stop
+            except Exception:
+                now = self._clock()
+                self.crashes += 1
+                self._recent = [t for t in self._recent if now - t <= self.window_s] + [now]
+                _log.exception("%s: worker crashed (%d in %.0f s)", self.name,
+                               len(self._recent), self.window_s)  # fmt: skip
+                if len(self._recent) > self.max_crashes:
+                    _log.error("%s: worker failed %d times in %.0f s; stopping the service",
+                               self.name, len(self._recent), self.window_s)  # fmt: skip
+                    self.failed.set()
+                    self._stop.set()
+                    return
+                self._stop.wait(self.backoff_s)
+
+    def status(self, otherwise: str) -> str:
+        """The Health status: "failed" / "degraded" (a crash in the window) / ``otherwise``."""
+        if self.failed.is_set() or (self._thread.ident is not None and not self.alive()
+                                    and not self._stop.is_set()):  # fmt: skip
+            return "failed"
+        now = self._clock()
+        if any(now - t <= self.window_s for t in self._recent):
+            return "degraded"
+        return otherwise
+
+    def exit_code(self) -> int:
+        """0, or EXIT_WORKER_FAILED once the worker has failed."""
+        return EXIT_WORKER_FAILED if self.failed.is_set() else 0
+
+
 def bus_counters(bus: Any) -> dict[str, int]:
     """The bus counters, prefixed ``bus.`` (received, rejected.payload, ...)."""
     return {f"bus.{k}": int(v) for k, v in dict(getattr(bus, "counters", {})).items()}
