@@ -159,6 +159,11 @@ class LocatorConfig:
     #: Service: frames waiting for the worker; beyond this they are dropped and counted.
     queue_size: int = 10_000
     instance: str = "main"
+    #: A track silent for longer than this is re-initialised at its next snapshot fix (s).
+    max_silence_s: float = 2.0
+    #: A snapshot fix with GDOP = sqrt(tr cov) / sigma_toa above this is refused as
+    #: ill-conditioned (counted as snapshot_ill_conditioned).
+    max_gdop: float = 30.0
 
 
 @dataclass(frozen=True)
@@ -548,7 +553,7 @@ def parse_site(data: Mapping[str, Any], source: str = "<site>") -> SiteConfig:
     r.positive(locator, "locator", "taylor_max_iter", "taylor_tol_m", "health_interval_s")
     r.positive(locator, "locator", "accel_sigma_mps2", allow_zero=True)
     r.positive(locator, "locator", "speed_sigma_mps")
-    r.positive(locator, "locator", "batch_ms", "queue_size")
+    r.positive(locator, "locator", "batch_ms", "queue_size", "max_silence_s", "max_gdop")
     r.positive(locator, "locator", "nlos_mean_clear_s", "nlos_mean_obstructed_s")
     r.positive(locator, "locator", "nlos_bias_sigma_m", "nlos_hypotheses")
     r.positive(locator, "locator", "nlos_extra_sigma_m", "nlos_p_outlier", allow_zero=True)

@@ -75,6 +75,21 @@ def _translate(anchors: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]
     return a0, rel, np.einsum("...ik,...ik->...i", rel, rel)  # K_i = |a_i'|^2
 
 
+def observable(anchors: FloatArray) -> BoolArray:
+    """Per frame (..., M, 3) -> (...): the anchors span 3D (not coplanar, not collinear).
+
+    The rank condition of ``_pinv_checked`` frame by frame, so a caller can drop the frames
+    whose geometry cannot give a 3D fix instead of failing the whole batch.
+    """
+    rel = np.asarray(anchors, dtype=float)
+    rel = rel[..., 1:, :] - rel[..., :1, :]
+    if rel.shape[-2] < 3:
+        return np.zeros(rel.shape[:-2], dtype=bool)
+    s = np.linalg.svd(np.where(np.isfinite(rel), rel, 0.0), compute_uv=False)
+    finite = np.all(np.isfinite(rel), axis=(-2, -1))
+    return finite & (s[..., -1] > ANCHOR_RANK_RTOL * s[..., 0])
+
+
 def _pinv_checked(rel: FloatArray) -> FloatArray:
     """Pseudo-inverse of the anchor matrix A = [a_i'] (..., M-1, 3) -> (..., 3, M-1).
 

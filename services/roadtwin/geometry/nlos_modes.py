@@ -53,6 +53,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.special import log_ndtr
+from scipy.stats import chi2
 
 from roadtwin.errors import ConfigError, GeometryError, InputError
 from roadtwin.geometry.kalman import cv_process_noise, cv_transition
@@ -68,6 +69,13 @@ KIN_DIM = 6
 #: Children updated per tag beyond the stay and clear-going ones, in hypotheses: the best by
 #: their screening estimate.
 SCREEN_KEEP = 2
+#: A frame is "unexplained" when even its best child's innovation is this improbable under
+#: the model: chi^2(dof) tail probability of the child's NIS (a jump no hypothesis explains:
+#: a machine driven back, a tag carried off). The caller decides what to do with it.
+P_UNEXPLAINED = 1e-6
+#: Floor on a transition probability before its log: P(flip) = 1 - exp(-dt/T) is 0 at dt = 0
+#: and its log must stay finite (log P(stay) = -dt/T is computed exactly, never log1p(-1)).
+_P_FLOOR = 1e-300
 #: log(2 pi), for the Gaussian densities of unit padding rows.
 _LOG_2PI = float(np.log(2.0 * np.pi))
 #: Random 64-bit weights that turn a mode vector into a key for merging (a sum that wraps:
@@ -148,6 +156,11 @@ class ModeBank:
         self.slot = np.full((n_tags, N, S), -1, dtype=np.int_)
         self.logw = np.full((n_tags, N), -np.inf)
         self.t_s = np.zeros(n_tags)
+        #: Per tag, of its last update: even the best child left the frame unexplained
+        #: (P_UNEXPLAINED), and the bank lost every hypothesis (no finite child; the state
+        #: was kept at its prediction and the tag must be restarted by the caller).
+        self.unexplained = np.zeros(n_tags, dtype=bool)
+        self.lost = np.zeros(n_tags, dtype=bool)
         self._key_w = _KEY_RNG.integers(1, 2**63, size=n_anchors, dtype=np.uint64) | np.uint64(1)
 
     @property
@@ -167,6 +180,8 @@ class ModeBank:
         self.slot = np.concatenate([self.slot, np.full((extra, N, S), -1, dtype=np.int_)])
         self.logw = np.concatenate([self.logw, np.full((extra, N), -np.inf)])
         self.t_s = np.concatenate([self.t_s, np.zeros(extra)])
+        self.unexplained = np.concatenate([self.unexplained, np.zeros(extra, dtype=bool)])
+        self.lost = np.concatenate([self.lost, np.zeros(extra, dtype=bool)])
 
     def start(
         self, idx: ArrayLike, t_s: ArrayLike, pos: ArrayLike, cov: ArrayLike, vel_sigma_mps: float,
@@ -202,6 +217,8 @@ class ModeBank:
         self.logw[k] = -np.inf
         self.logw[k, 0] = 0.0
         self.t_s[k] = t_s
+        self.unexplained[k] = False
+        self.lost[k] = False
         if frame is None:
             return
         cols, anc, valid, sigma = frame
@@ -309,16 +326,19 @@ class ModeBank:
         heard = np.concatenate([np.ones((K, 1), bool), v], axis=1)  # (K, F)
 
         # --- transition log prior of every child (K, N, C) ------------------------------
-        p_on = -np.expm1(-dt / md.mean_clear_s)[:, None]  # (K, 1)
-        p_off = -np.expm1(-dt / md.mean_obstructed_s)[:, None]
+        # in log form, finite at any dt: log P(stay) = -dt / T exactly, and
+        # log P(flip) = log(1 - exp(-dt / T)) floored (a silence of hours: P(stay) -> 0,
+        # which 1 - P(flip) in floating point would make exactly 0, and its log -inf)
         m_heard = np.take_along_axis(self.mode[k], g[:, None, :], axis=2)  # (K, N, F)
-        p_flip = np.where(m_heard, p_off[..., None], p_on[..., None])  # (K, N, F)
-        log_stay = np.log1p(-p_flip)
+        sojourn = np.where(m_heard, md.mean_obstructed_s, md.mean_clear_s)  # (K, N, F)
+        rate_dt = dt[:, None, None] / sojourn
+        log_stay = -rate_dt
+        log_flip = np.log(np.maximum(-np.expm1(-rate_dt), _P_FLOOR))
         stay = np.sum(np.where(heard[:, None, :], log_stay, 0.0), axis=2)  # (K, N)
         n_heard = heard.sum(axis=1)
         lp = np.full((K, N, C), -np.inf)
         lp[..., 0] = stay
-        flip = stay[..., None] - log_stay + np.log(np.maximum(p_flip, 1e-300))
+        flip = stay[..., None] - log_stay + log_flip
         lp[..., 1 : F + 1] = np.where(heard[:, None, :], flip, -np.inf)  # padding: no child
         # a dropped reception: P(gross error) times its density 1/span, in place of the
         # Gaussian density of that TDOA; only where >= 2 TDOAs remain
@@ -341,7 +361,7 @@ class ModeBank:
         S0 = H0 @ P0 @ np.swapaxes(H0, 1, 2) + R0 + np.eye(F - 1) * (~v0)[:, :, None]
         vs = v0.astype(float)[:, :, None]
         G = np.concatenate([-vs, np.eye(F - 1) * vs], axis=2)  # TDOA signature of each link
-        sol = np.linalg.solve(S0, np.concatenate([nu0[:, :, None], G], axis=2))
+        sol, _ = _solve_spd(S0, np.concatenate([nu0[:, :, None], G], axis=2))
         s_nu, s_g = sol[..., 0], sol[..., 1:]  # S^-1 nu, S^-1 G
         nis0 = np.einsum("bi,bi->b", nu0, s_nu)[:, None]
         uj = np.einsum("bij,bi->bj", G, s_nu)  # g_j^T S^-1 nu, (K N, F)
@@ -423,7 +443,7 @@ class ModeBank:
         R[:, rows, rows] += 1.0 - kept  # padding and dropped rows: unit, decoupled, z = 0
         z = nu + np.einsum("bij,bj->bi", H, xf)  # residual + H x_bar
         if self.kernel_sigma is None:
-            x_new, P_new, loglik = _kalman(xf, Pf, z - np.einsum("bij,bj->bi", H, xf), H, R)
+            x_new, P_new, loglik, nis = _kalman(xf, Pf, nu, H, R)
         else:
             # the MCKF whitens the prior by its Cholesky factor: clear links' biases (known
             # zeros, no H column) get a negligible variance so the factor exists
@@ -433,6 +453,11 @@ class ModeBank:
             res = mckf_update(xf, Pk, z, H, R, self.kernel_sigma, start=self.kernel_start,
                               prior_weight_floor=DEFAULT_PRIOR_WEIGHT_FLOOR)  # fmt: skip
             x_new, P_new, loglik = res.x, res.P, res.log_likelihood
+            nis = _kalman(xf, Pf, nu, H, R)[3]
+        # the best child's innovation judges the frame: chi^2 tail of its NIS, dof = rows kept
+        best = np.full(K, -np.inf)
+        np.maximum.at(best, kb, chi2.logsf(nis, np.maximum(kept.sum(axis=1), 1.0)))
+        self.unexplained[k] = ~(best >= np.log(P_UNEXPLAINED))  # NaN: unexplained too
         ll = loglik + 0.5 * _LOG_2PI * (1.0 - kept).sum(axis=1)
         # biases are positive: weight by P(b > 0) after / before the update (a truncated prior
         # carried by Gaussian states; the factors telescope to P(b > 0 | data) / P(b > 0))
@@ -493,8 +518,13 @@ class ModeBank:
         self, k: IntArray, lw: FloatArray, kb: IntArray, mode: BoolArray, slot: IntArray,
         x: FloatArray, P: FloatArray,
     ) -> None:  # fmt: skip
-        """Merge children of equal (tag, mode vector) by moment matching; keep N per tag."""
-        c = np.flatnonzero(np.isfinite(lw))
+        """Merge children of equal (tag, mode vector) by moment matching; keep N per tag.
+
+        A child with a non-finite weight or state is discarded; a tag left with none keeps its
+        predicted hypotheses and is marked ``lost`` (the caller restarts it).
+        """
+        good = np.isfinite(lw) & np.all(np.isfinite(x), axis=1) & np.all(np.isfinite(P), axis=(1, 2))
+        c = np.flatnonzero(good)
         key = (mode[c].astype(np.uint64) * self._key_w).sum(axis=1, dtype=np.uint64)
         order = np.lexsort((key, kb[c]))
         c, key = c[order], key[order]  # children sorted by tag, then mode key: groups contiguous
@@ -522,8 +552,6 @@ class ModeBank:
         members = np.repeat(starts[keep] - mstarts, ks) + np.arange(ks.sum())
         cm = c[members]
         wn = w[members] / wsum[grp[members]]
-        if not (np.all(np.isfinite(x[cm])) and np.all(np.isfinite(P[cm]))):
-            raise GeometryError("NLOS mode bank produced a non-finite state")
         gx = np.add.reduceat(wn[:, None] * x[cm], mstarts, axis=0)
         dx = x[cm] - np.repeat(gx, ks, axis=0)
         gP = np.add.reduceat(
@@ -539,6 +567,12 @@ class ModeBank:
         nx[row, slot_], nP[row, slot_] = gx, 0.5 * (gP + np.swapaxes(gP, 1, 2))
         first = c[starts[keep]]
         nm[row, slot_], nl[row, slot_], ns[row, slot_] = mode[first], glw[keep], slot[first]
+        lost = ~np.isin(np.arange(K), row)
+        self.lost[k] = lost
+        if np.any(lost):  # keep the prediction of a tag that lost every child
+            li = np.flatnonzero(lost)
+            nx[li], nP[li], nm[li] = self.x[k[li]], self.P[k[li]], self.mode[k[li]]
+            nl[li], ns[li] = self.logw[k[li]], self.slot[k[li]]
         top = np.max(nl, axis=1, keepdims=True)
         nl = nl - (top + np.log(np.sum(np.exp(nl - top), axis=1, keepdims=True)))
         self.x[k], self.P[k], self.mode[k], self.logw[k] = nx, nP, nm, nl
@@ -547,8 +581,9 @@ class ModeBank:
 
 def _kalman(
     x: FloatArray, P: FloatArray, nu: FloatArray, H: FloatArray, R: FloatArray
-) -> tuple[FloatArray, FloatArray, FloatArray]:
-    """Kalman update of a batch (B,) with innovation nu = z - H x: (x+, P+, log N(nu; 0, S)).
+) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+    """Kalman update of a batch (B,) with innovation nu = z - H x:
+    (x+, P+, log N(nu; 0, S), NIS = nu^T S^-1 nu).
 
     S = H P H^T + R;  x+ = x + (S^-1 H P)^T nu;  P+ = P - (H P)^T S^-1 H P (the optimal-gain
     form: the gain is exact here, and it costs one product where Joseph's costs three; the
@@ -557,15 +592,30 @@ def _kalman(
     HP = H @ P  # (B, m, n)
     S = HP @ np.swapaxes(H, 1, 2) + R
     S = 0.5 * (S + np.swapaxes(S, 1, 2))
-    L = np.linalg.cholesky(S)
-    sol = np.linalg.solve(S, np.concatenate([HP, nu[..., None]], axis=2))
+    sol, logdet = _solve_spd(S, np.concatenate([HP, nu[..., None]], axis=2))
     A, s_nu = sol[..., :-1], sol[..., -1]  # S^-1 H P, S^-1 nu
     x_new = x + np.einsum("bmn,bm->bn", A, nu)
     P_new = P - np.swapaxes(HP, 1, 2) @ A
     P_new = 0.5 * (P_new + np.swapaxes(P_new, 1, 2))
-    logdet = 2.0 * np.sum(np.log(np.diagonal(L, axis1=1, axis2=2)), axis=1)
     nis = np.einsum("bm,bm->b", nu, s_nu)
-    return x_new, P_new, -0.5 * (nis + logdet + nu.shape[1] * _LOG_2PI)
+    loglik = -0.5 * (nis + logdet + nu.shape[1] * _LOG_2PI)  # NaN where S was not SPD
+    return x_new, P_new, np.where(np.isfinite(loglik), loglik, -np.inf), nis
+
+
+def _solve_spd(S: FloatArray, rhs: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """S^-1 rhs and log det S for a batch of symmetric positive definite S (B, m, m).
+
+    A batch call of numpy's solve raises for the whole batch when one matrix is singular;
+    here a row whose S is not SPD (or not finite) gets NaN, so one bad hypothesis cannot
+    take the others down (its child is discarded by the merge).
+    """
+    sign, logdet = np.linalg.slogdet(np.where(np.isfinite(S), S, 0.0))
+    bad = ~(sign > 0) | ~np.isfinite(logdet) | ~np.all(np.isfinite(S), axis=(1, 2))
+    if np.any(bad):
+        S = np.where(bad[:, None, None], np.eye(S.shape[1]), S)
+    sol = np.linalg.solve(S, rhs)
+    sol[bad] = np.nan
+    return sol, np.where(bad, np.nan, logdet)
 
 
 def _weights(logw: FloatArray) -> FloatArray:

@@ -21,7 +21,7 @@ from numpy.typing import NDArray
 
 from roadtwin.errors import InputError
 from roadtwin.formats import AnchorSet, TdoaTable, read_anchors, read_tdoa_csv, write_csv
-from roadtwin.geometry.chan import chan
+from roadtwin.geometry.chan import chan, observable
 from roadtwin.geometry.crlb import crlb_covariance
 from roadtwin.geometry.gating import physically_plausible
 from roadtwin.geometry.mckf import DEFAULT_SIGMA
@@ -237,29 +237,51 @@ def group_frames(
     return frames, int(size[bad].sum()), int(size[good].sum())
 
 
+#: Why a frame of >= 4 anchors gave no snapshot fix (`solve_snapshots`), by code.
+SNAPSHOT_REASONS = ("ok", "degenerate_geometry", "ill_conditioned", "no_solution")
+SNAP_OK, SNAP_DEGENERATE, SNAP_ILL_CONDITIONED, SNAP_NO_SOLUTION = range(4)
+#: A snapshot fix whose geometric dilution of precision, GDOP = sqrt(tr cov) / sigma_toa,
+#: exceeds this is refused as ill-conditioned: 3 of 4 anchors nearly collinear, or a tag far
+#: outside the anchors, where the fix is dominated by the noise (the paper lab's GDOP is ~2,
+#: a 40 m tunnel's ~5-10). LocatorConfig.max_gdop.
+DEFAULT_MAX_GDOP = 30.0
+
+
 def solve_snapshots(
-    anchors: FloatArray, d: FloatArray, solver: str, sigma_toa_m: float
-) -> tuple[FloatArray, FloatArray, NDArray[np.bool_]]:
-    """Snapshot fixes of frames of one size M >= 4: (pos (E,3), cov (E,3,3), ok (E,)).
+    anchors: FloatArray, d: FloatArray, solver: str, sigma_toa_m: float,
+    max_gdop: float = DEFAULT_MAX_GDOP,
+) -> tuple[FloatArray, FloatArray, NDArray[np.bool_], NDArray[np.int8]]:  # fmt: skip
+    """Snapshot fixes of frames of one size M >= 4: (pos (E,3), cov (E,3,3), ok (E,), why (E,)).
 
     Q = s^2 (I + 11^T) (frame_covariance) weights the TDOAs; cov is (H^T Q^-1 H)^-1 at the fix.
+    Frame by frame, never for the whole batch: a frame whose anchors do not span 3D
+    (coplanar or collinear: ``chan.observable``), whose fix is not finite, or whose GDOP
+    exceeds max_gdop gets ok False and its reason in why (SNAPSHOT_REASONS).
     """
-    m = anchors.shape[-2]
-    Q = frame_covariance(sigma_toa_m, m)
-    if solver == "chan":
-        pos = chan(anchors, d, Q=Q)
-        cov = crlb_covariance(pos, anchors, sigma_toa_m)
-        ok = np.all(np.isfinite(pos), axis=-1)
-    else:
-        if solver == "taylor":
-            # Taylor alone needs a seed; the frame's anchor centroid is the honest choice
-            res = taylor(anchors, d, anchors.mean(axis=-2), Q)
+    E, m = anchors.shape[0], anchors.shape[-2]
+    pos = np.full((E, 3), np.nan)
+    cov = np.full((E, 3, 3), np.nan)
+    finite_d = np.all(np.isfinite(d), axis=-1)
+    why = np.where(~observable(anchors), SNAP_DEGENERATE,
+                   np.where(finite_d, SNAP_OK, SNAP_NO_SOLUTION)).astype(np.int8)  # fmt: skip
+    sel = np.flatnonzero(why == SNAP_OK)
+    if sel.size:
+        a, dd = anchors[sel], d[sel]
+        Q = frame_covariance(sigma_toa_m, m)
+        if solver == "chan":
+            p = chan(a, dd, Q=Q)
+            c = crlb_covariance(p, a, sigma_toa_m)
         else:
-            res = chan_taylor(anchors, d, Q)
-        pos, cov = res.pos, res.cov
-        ok = np.all(np.isfinite(pos), axis=-1)
-    ok &= np.all(np.isfinite(cov.reshape(cov.shape[0], -1)), axis=-1)
-    return pos, cov, ok
+            # Taylor alone needs a seed; the frame's anchor centroid is the honest choice
+            res = taylor(a, dd, a.mean(axis=-2), Q) if solver == "taylor" else chan_taylor(a, dd, Q)
+            p, c = res.pos, res.cov
+        pos[sel], cov[sel] = p, c
+    finite = np.all(np.isfinite(pos), axis=-1) & np.all(np.isfinite(cov.reshape(E, -1)), axis=-1)
+    why[(why == SNAP_OK) & ~finite] = SNAP_NO_SOLUTION
+    gdop = np.sqrt(np.abs(np.trace(np.where(finite[:, None, None], cov, 0.0), axis1=1, axis2=2)))
+    why[(why == SNAP_OK) & ~(gdop / sigma_toa_m <= max_gdop)] = SNAP_ILL_CONDITIONED
+    ok = why == SNAP_OK
+    return pos, cov, ok, why
 
 
 def _sigma_per_link(
@@ -304,18 +326,21 @@ def locate_sync(
     pos = np.full((E, 3), np.nan)
     cov = np.full((E, 3, 3), np.nan)
     have_fix = np.zeros(E, dtype=bool)
+    reason = np.zeros(E, dtype=np.int8)
     m_of = frames.n_tdoa + 1
     for m in np.unique(m_of[m_of >= 4]):
         sel = np.flatnonzero(m_of == m)
-        p, c, ok = solve_snapshots(
+        p, c, ok, why = solve_snapshots(
             frames.anchors[sel, :m], frames.d[sel, : m - 1], opts.solver, opts.sigma_toa()
         )
-        pos[sel], cov[sel], have_fix[sel] = p, c, ok
+        pos[sel], cov[sel], have_fix[sel], reason[sel] = p, c, ok, why
     counters = {
         "frames": E,
         "snapshot_fixes": int(have_fix.sum()),
         "partial_frames": int(np.count_nonzero(m_of < 4)),
     }
+    for code, name in enumerate(SNAPSHOT_REASONS[1:], start=1):
+        counters[f"snapshot_{name}"] = int(np.count_nonzero(reason == code))
     estimated = False
     if opts.sigma_toa_m is None:
         # the TOA noise from the snapshot fixes' jitter (roadtwin.geometry.noise); the C-T fix
@@ -339,19 +364,23 @@ def locate_sync(
     out_pos = np.full((E, 3), np.nan)
     out_cov = np.full((E, 3, 3), np.nan)
     emitted = np.zeros(E, dtype=bool)
+    failed = 0
     rnd = _rounds(frames.tag)
     n_rounds = int(rnd.max()) + 1 if E else 0
     by_round = np.argsort(rnd, kind="stable")
     bounds = np.searchsorted(rnd[by_round], np.arange(n_rounds + 1))
     for r in range(n_rounds):
         sel = by_round[bounds[r] : bounds[r + 1]]
-        p, c, e, _ = bank.epoch(frames.tag[sel], frames.t_s[sel], frames.anchors[sel],
-                                frames.d[sel], frames.valid[sel], pos[sel], cov[sel],
-                                have_fix[sel], tight, frames.anchor_idx[sel])  # fmt: skip
+        p, c, e, _, bad = bank.epoch_isolated(
+            frames.tag[sel], frames.t_s[sel], frames.anchors[sel], frames.d[sel],
+            frames.valid[sel], pos[sel], cov[sel], have_fix[sel], tight, frames.anchor_idx[sel],
+        )  # fmt: skip
         out_pos[sel], out_cov[sel], emitted[sel] = p, c, e
+        failed += int(bad.sum())
         if progress is not None:
             progress.update(int(bounds[r + 1]))
     counters.update(bank.counters())
+    counters["update_failed"] = failed
     keep = emitted
     return Fixes(frames.t_s[keep], tag_names[frames.tag[keep]], out_pos[keep], out_cov[keep],
                  m_of[keep], counters, sigma_toa_m=opts.sigma_toa(),

@@ -40,10 +40,16 @@ from roadtwin.errors import ConfigError, RoadtwinError
 from roadtwin.geometry.gating import physically_plausible
 from roadtwin.geometry.nlos_modes import NlosModeModel
 from roadtwin.geometry.tdoa import frame_residual
-from roadtwin.locator.batch import FILTERS, SOLVERS, solve_snapshots
-from roadtwin.locator.tracking import TrackBank, TrackOptions
+from roadtwin.locator.batch import (
+    DEFAULT_MAX_GDOP,
+    FILTERS,
+    SNAPSHOT_REASONS,
+    SOLVERS,
+    solve_snapshots,
+)
+from roadtwin.locator.tracking import DEFAULT_MAX_SILENCE_S, TrackBank, TrackOptions
 from roadtwin.messages import Message, TagFix, TdoaFrame
-from roadtwin.services import Heartbeat, bus_counters, stop_on_signals
+from roadtwin.services import AheadGuard, Heartbeat, WorkerGuard, bus_counters, stop_on_signals
 
 _log = logging.getLogger(__name__)
 
@@ -65,6 +71,9 @@ STOP_POLL_S = 0.1
 TRIU_ROWS, TRIU_COLS = np.triu_indices(3)
 #: Flag of a fix from a tightly coupled update (the frame's TDOAs, not its snapshot fix).
 FLAG_TIGHT = "tight"
+#: Flag of a fix at which the tag's track (re)started: a snapshot, not yet filtered (a first
+#: fix, or a restart after a silence, a jump or a lock-out; counted as track.track_restarts*).
+FLAG_RESTART = "restart"
 
 #: Counters of the service, all present from the start.
 COUNTERS = (
@@ -83,8 +92,15 @@ COUNTERS = (
     "rejected_physical_tdoa",
     "rejected_no_track",
     "rejected_nonfinite",
+    "rejected_future",
+    "rejected_update_failed",
     "publish_errors",
+    "batch_errors",
+    "worker_errors",
+    *(f"snapshot_{r}" for r in SNAPSHOT_REASONS[1:]),
 )
+#: A rise of any of these since the last heartbeat makes the Health "degraded".
+TROUBLE_COUNTERS = ("dropped", "publish_errors", "batch_errors", "worker_errors")
 
 
 @dataclass(frozen=True, eq=False)
@@ -108,6 +124,10 @@ class LocatorSettings:
     queue_size: int = 10_000
     health_interval_s: float = 5.0
     instance: str = "main"
+    max_silence_s: float = DEFAULT_MAX_SILENCE_S
+    max_gdop: float = DEFAULT_MAX_GDOP
+    #: Frames dated further ahead of this host's clock are refused ([site] max_ahead_s).
+    max_ahead_s: float = 5.0
 
     def __post_init__(self) -> None:
         if self.solver not in SOLVERS:
@@ -122,6 +142,9 @@ class LocatorSettings:
             "speed_sigma_mps",
             "batch_ms",
             "health_interval_s",
+            "max_silence_s",
+            "max_gdop",
+            "max_ahead_s",
         ):
             if not getattr(self, name) > 0:
                 raise ConfigError(f"locator.{name} must be > 0")
@@ -137,6 +160,7 @@ class LocatorSettings:
             speed_sigma_mps=self.speed_sigma_mps,
             nlos_modes=self.nlos_modes and self.filter == "mckf",
             nlos_model=self.nlos_model,
+            max_silence_s=self.max_silence_s,
         )
 
 
@@ -167,6 +191,9 @@ def settings_from_site(site_config: Any) -> LocatorSettings:
         queue_size=loc.queue_size,
         health_interval_s=loc.health_interval_s,
         instance=loc.instance,
+        max_silence_s=loc.max_silence_s,
+        max_gdop=loc.max_gdop,
+        max_ahead_s=site_config.site.max_ahead_s,
     )
 
 
@@ -180,13 +207,16 @@ def _rank_within(group: IntArray) -> IntArray:
 
 
 class LocatorCore:
-    """Frames -> fixes for every tag of a site; no bus, no clock (tests drive it directly).
+    """Frames -> fixes for every tag of a site; no bus (tests drive it directly).
 
-    Not thread-safe: one worker calls :meth:`process`; :meth:`counters` may be read anywhere.
+    clock_ns: this host's clock (Unix ns), injected, only to refuse frames dated more than
+    max_ahead_s ahead of it. Not thread-safe: one worker calls :meth:`process`;
+    :meth:`counters` may be read anywhere.
     """
 
-    def __init__(self, settings: LocatorSettings) -> None:
+    def __init__(self, settings: LocatorSettings, clock_ns: Callable[[], int] = time.time_ns) -> None:
         self.settings = settings
+        self._ahead = AheadGuard(settings.max_ahead_s, clock_ns)
         self._anchor_index = {a: i for i, a in enumerate(settings.anchor_ids)}
         self._pos = settings.anchor_positions_m
         self._tag_index: dict[str, int] = {}
@@ -225,6 +255,14 @@ class LocatorCore:
                 self._bank.grow(len(self._tags))
         return idx
 
+    def forget(self, tags: Sequence[str]) -> None:
+        """Drop the tracks of these tags (they restart at their next fix): the recovery after
+        an update failed in a way nothing confined, so a poisoned state cannot fail again."""
+        if self._bank is None:
+            return
+        idx = [self._tag_index[t] for t in set(tags) if t in self._tag_index]
+        self._bank.started[idx] = False
+
     # ---------------------------------------------------------------- one micro-batch
 
     def process(self, frames: Sequence[TdoaFrame]) -> list[TagFix]:
@@ -233,9 +271,12 @@ class LocatorCore:
         self.count("batches")
         self.count("frames_received", len(frames))
         kept: list[TdoaFrame] = []
+        limit_ns = self._ahead.limit_ns()
         for f in frames:
             if f.site != s.site:
                 self.count("rejected_site")
+            elif f.t_ns > limit_ns:  # before any watermark or track sees it
+                self.count("rejected_future")
             elif f.anchor_a not in self._anchor_index or any(
                 b not in self._anchor_index for b in f.anchor_b
             ):
@@ -316,8 +357,11 @@ class LocatorCore:
         have = np.zeros(n, dtype=bool)
         for m in np.unique(m_of[m_of >= MIN_SNAPSHOT_ANCHORS]):
             sel = np.flatnonzero(m_of == m)
-            p, c, good = solve_snapshots(anchors[sel, :m], d[sel, : m - 1], s.solver, s.sigma_toa_m)
+            p, c, good, why = solve_snapshots(anchors[sel, :m], d[sel, : m - 1], s.solver,
+                                              s.sigma_toa_m, s.max_gdop)  # fmt: skip
             snap_pos[sel], snap_cov[sel], have[sel] = p, c, good
+            for code in np.unique(why[~good]):
+                self.count(f"snapshot_{SNAPSHOT_REASONS[code]}", int(np.sum(why == code)))
         big = m_of >= MIN_SNAPSHOT_ANCHORS
         self.count("snapshot_fixes", int(have.sum()))
         self.count("snapshot_failed", int(np.count_nonzero(big & ~have)))
@@ -326,6 +370,7 @@ class LocatorCore:
         out_cov = np.full((n, 3, 3), np.nan)
         emitted = np.zeros(n, dtype=bool)
         tight = np.zeros(n, dtype=bool)
+        restarted = np.zeros(n, dtype=bool)
         if self._bank is None:  # filter "none": the snapshot fixes themselves
             out_pos, out_cov, emitted = snap_pos, snap_cov, have
             self.count("rejected_too_few_anchors", int(np.count_nonzero(~big)))
@@ -334,12 +379,14 @@ class LocatorCore:
             rnd = _rank_within(tag)
             for r in range(int(rnd.max()) + 1):
                 sel = np.flatnonzero(rnd == r)
-                p, c, e, from_tdoa = self._bank.epoch(
+                p, c, e, from_tdoa, failed = self._bank.epoch_isolated(
                     tag[sel], t_s[sel], anchors[sel], d[sel], valid[sel], snap_pos[sel],
                     snap_cov[sel], have[sel], tight=s.filter == "mckf",
                     anchor_idx=anchor_idx[sel],
                 )  # fmt: skip
                 out_pos[sel], out_cov[sel], emitted[sel], tight[sel] = p, c, e, from_tdoa
+                restarted[sel] = e & self._bank.restarted_at(tag[sel], t_s[sel])
+                self.count("rejected_update_failed", int(failed.sum()))
             self.count("rejected_no_track", int(np.count_nonzero(~have & ~emitted)))
 
         # RMS TDOA residual at the published position: sqrt(mean_i (d_i - h_i(p))^2) (eq. 6).
@@ -374,7 +421,7 @@ class LocatorCore:
                     filter=s.filter,
                     n_anchors=int(m_of[k]),
                     residual_m=float(rms[k]),
-                    flags=[FLAG_TIGHT] if tight[k] else [],
+                    flags=[FLAG_RESTART] if restarted[k] else ([FLAG_TIGHT] if tight[k] else []),
                 )
             )
         out.sort(key=lambda fix: (fix.t_ns, fix.tag))  # time order, ties by tag id
@@ -430,9 +477,16 @@ class LocatorWorker:
     def _handle(self, batch: list[TdoaFrame]) -> None:
         try:
             fixes = self.core.process(batch)
-        except RoadtwinError as exc:  # e.g. a degenerate batch: count, log, keep serving
+        except RoadtwinError as exc:  # bad input the checks did not catch: count, log, serve on
             self.core.count("batch_errors")
             _log.warning("%s: batch of %d frames failed: %s", SERVICE, len(batch), exc)
+            self.core.forget([f.tag for f in batch])
+            return
+        except Exception:  # a bug: say where, restart the tracks it touched, serve on
+            self.core.count("worker_errors")
+            _log.exception("%s: batch of %d frames raised; their tags' tracks restart",
+                           SERVICE, len(batch))  # fmt: skip
+            self.core.forget([f.tag for f in batch])
             return
         for fix in fixes:
             try:
@@ -465,7 +519,7 @@ def main(
     stop: threading.Event | None = None,
     ready: Callable[[LocatorCore], None] | None = None,
 ) -> int:
-    """Run the locator until SIGINT/SIGTERM (or ``stop``); returns 0.
+    """Run the locator until SIGINT/SIGTERM (or ``stop``); returns 0, or EXIT_WORKER_FAILED.
 
     ready: called with the LocatorCore once subscribed (tests read its counters).
     """
@@ -485,8 +539,7 @@ def main(
         )
         sub = bus.subscribe(keys.kind_wildcard(settings.site, keys.KIND_TDOA), worker.offer,
                             [TdoaFrame])  # fmt: skip
-        thread = threading.Thread(target=worker.run, args=(stop,), name="locator-worker")
-        thread.start()
+        guard = WorkerGuard("locator-worker", worker.run, stop).start()
         _log.info(
             "%s: subscribed %s; solver=%s filter=%s batch_ms=%s",
             SERVICE, sub.key_expr, settings.solver, settings.filter, settings.batch_ms,
@@ -498,16 +551,16 @@ def main(
         try:
             while not stop.wait(settings.health_interval_s):
                 now = core.counters()
-                trouble = any(now[c] > last[c] for c in ("dropped", "publish_errors"))
-                beat.emit("degraded" if trouble else "ok")
+                trouble = any(now[c] > last[c] for c in TROUBLE_COUNTERS)
+                beat.emit(guard.status("degraded" if trouble else "ok"))
                 last = now
         finally:
             stop.set()
             sub.close()
-            thread.join()
-            beat.emit("stopping")
+            guard.join()
+            beat.emit(guard.status("stopping"))
             _log.info("%s: stopped; counters %s", SERVICE, core.counters())
-    return 0
+    return guard.exit_code()
 
 
 if __name__ == "__main__":  # python -m roadtwin.locator.service [SITE.toml]

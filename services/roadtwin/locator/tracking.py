@@ -22,6 +22,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
+from roadtwin.errors import RoadtwinError
 from roadtwin.geometry.kalman import kf_update
 from roadtwin.geometry.mckf import DEFAULT_SIGMA, mckf_update
 from roadtwin.geometry.nlos_modes import ModeBank, NlosModeModel
@@ -62,6 +63,33 @@ PRIOR_WORSE_FACTOR = 4.0
 #: with it: (p, beta) has 4 unknowns, so 4-5 anchors cannot out-vote one bad anchor, and an exact
 #: 4-anchor fit would only add its noise (measured: LOS max error 11 -> 27 cm on the paper lab).
 ROBUST_START_MIN_INLIERS = 6
+#: A track not updated for longer than this (s) is re-initialised at its next snapshot fix:
+#: past a few seconds the constant-velocity prediction of a silent tag is worth less than one
+#: fix, and a bank coasting on it drifts (a static tag was 4 m off after a 10 s silence and
+#: 522 m off a minute later before this limit existed). TrackOptions.max_silence_s.
+DEFAULT_MAX_SILENCE_S = 2.0
+#: The NLOS mode bank restarts a track at its snapshot fix after this many consecutive frames
+#: that even its best hypothesis leaves unexplained (roadtwin.geometry.nlos_modes
+#: P_UNEXPLAINED): a jump (the machine driven back, a tag moved), not an NLOS episode, which
+#: one flipped link explains. Frames of >= ROBUST_START_MIN_INLIERS anchors: three (0.3 s at
+#: 10 Hz) ride out a freak frame (one frame restarted the 21-anchor roadway NLOS run too often:
+#: MCKF/KF 0.63 against 0.2). Smaller frames: the first, since with 4-5 anchors the bank's
+#: link biases absorb a jump within ~3 frames and it is then "explained" (the paper lab's lap
+#: jump went unseen by 2 of 3 tags with three).
+UNEXPLAINED_FRAMES = 3
+UNEXPLAINED_FRAMES_SMALL = 1
+#: On sites where frames cannot out-vote a bad anchor (4-5 anchors), the C-T fixes judge the
+#: mode bank by how often they agree with it (inside RESET_GATE_NIS of S = P_bank + R_fix): an
+#: exponential average over AGREE_TAU_S. Under NLOS a correct bank still agrees with the clean
+#: frames (the paper lab: ~40 % of blinks carry no obstructed link); a bank whose biases
+#: absorbed a wrong position agrees with none. Below AGREE_FLOOR, for a track older than
+#: AGREE_MATURE_S, the tag restarts at its fix (counted as a "disagree" restart).
+AGREE_TAU_S = 3.0
+AGREE_FLOOR = 0.02
+AGREE_MATURE_S = 3.0 * AGREE_TAU_S
+#: What a frame's update may raise (a degenerate frame, a non-finite state) and
+#: `TrackBank.epoch_isolated` confines to that frame.
+FRAME_ERRORS = (RoadtwinError, np.linalg.LinAlgError)
 #: H = [I 0]: the loosely coupled measurement picks the position from [p, v].
 POSITION_H = np.hstack([np.eye(3), np.zeros((3, 3))])
 
@@ -80,6 +108,8 @@ class TrackOptions:
     #: the single-hypothesis chain; needs the anchor identities (`epoch(anchor_idx=...)`).
     nlos_modes: bool = False
     nlos_model: NlosModeModel = field(default_factory=NlosModeModel)
+    #: Re-initialise a track silent for longer than this (s): DEFAULT_MAX_SILENCE_S.
+    max_silence_s: float = DEFAULT_MAX_SILENCE_S
 
 
 class TrackBank:
@@ -102,7 +132,12 @@ class TrackBank:
         self.started = np.zeros(n_tags, dtype=bool)
         self.disagree_since = np.full(n_tags, np.nan)
         self.started_at = np.full(n_tags, np.nan)
+        self.unexplained_run = np.zeros(n_tags, dtype=np.int_)
+        self.agree = np.ones(n_tags)
+        self.agree_t_s = np.zeros(n_tags)
         self.restarts = 0
+        #: Restarts by reason, beyond the lock-out ones counted in ``restarts``.
+        self.restart_reasons = {"silence": 0, "jump": 0, "lost": 0, "disagree": 0}
         self.modes: ModeBank | None = None
         if options.nlos_modes and n_anchors >= 2:
             # Kalman updates inside the hypotheses: MCKF updates there (kernel_sigma) measured
@@ -141,6 +176,11 @@ class TrackBank:
         self.started = np.concatenate([self.started, np.zeros(extra, dtype=bool)])
         self.disagree_since = np.concatenate([self.disagree_since, np.full(extra, np.nan)])
         self.started_at = np.concatenate([self.started_at, np.full(extra, np.nan)])
+        self.unexplained_run = np.concatenate(
+            [self.unexplained_run, np.zeros(extra, dtype=np.int_)]
+        )
+        self.agree = np.concatenate([self.agree, np.ones(extra)])
+        self.agree_t_s = np.concatenate([self.agree_t_s, np.zeros(extra)])
         if self.modes is not None:
             self.modes.grow(n_tags)
 
@@ -378,8 +418,14 @@ class TrackBank:
 
         With the NLOS mode bank (options.nlos_modes) and anchor_idx (K, M) (the site index of
         each frame column, padding repeating the reference) every frame goes to `modes_epoch`.
+
+        A started track silent for more than options.max_silence_s is re-initialised: its
+        frame starts it again as if new (counted as a "silence" restart). A track (re)started
+        at an epoch has ``started_at == t_s`` (`restarted_at`).
         """
-        if self.modes is not None and anchor_idx is not None:
+        modal = self.modes is not None and anchor_idx is not None
+        self._forget_silent(idx, t_s, self.modes.t_s if modal else self.tracker.t_s)  # type: ignore[union-attr]
+        if modal:
             return self.modes_epoch(idx, t_s, anchor_idx, anchors, tdoa_m, valid, pos, cov,
                                     have_fix)  # fmt: skip
         K = idx.size
@@ -416,6 +462,48 @@ class TrackBank:
                 p, c, e, e,
             )  # fmt: skip
         return out_pos, out_cov, emitted, from_tdoa
+
+    def epoch_isolated(
+        self, idx: IntArray, t_s: FloatArray, anchors: FloatArray, tdoa_m: FloatArray,
+        valid: BoolArray, pos: FloatArray, cov: FloatArray, have_fix: BoolArray, tight: bool,
+        anchor_idx: IntArray | None = None,
+    ) -> tuple[FloatArray, FloatArray, BoolArray, BoolArray, BoolArray]:  # fmt: skip
+        """`epoch`, with a failure confined to the frame that caused it.
+
+        The vectorised call runs first; if it raises (FRAME_ERRORS), each frame is run on its
+        own, and a frame that still fails gives no estimate and its tag's track is forgotten
+        (it restarts at its next fix; its state may be half-updated). Returns `epoch`'s
+        (pos, cov, emitted, from_tdoa) and the mask of failed frames.
+        """
+        K = idx.size
+        try:
+            return (*self.epoch(idx, t_s, anchors, tdoa_m, valid, pos, cov, have_fix, tight,
+                                anchor_idx), np.zeros(K, dtype=bool))  # fmt: skip
+        except FRAME_ERRORS:
+            if K == 1:
+                self.started[idx] = False
+                self.restart_reasons["lost"] += 1
+                return (np.full((1, 3), np.nan), np.full((1, 3, 3), np.nan),
+                        np.zeros(1, bool), np.zeros(1, bool), np.ones(1, bool))  # fmt: skip
+        parts = [
+            self.epoch_isolated(idx[i : i + 1], t_s[i : i + 1], anchors[i : i + 1],
+                                tdoa_m[i : i + 1], valid[i : i + 1], pos[i : i + 1],
+                                cov[i : i + 1], have_fix[i : i + 1], tight,
+                                None if anchor_idx is None else anchor_idx[i : i + 1])
+            for i in range(K)
+        ]  # fmt: skip
+        return tuple(np.concatenate([p[j] for p in parts]) for j in range(5))  # type: ignore[return-value]
+
+    def _forget_silent(self, idx: IntArray, t_s: FloatArray, state_t_s: FloatArray) -> None:
+        """Un-start the tracks idx whose state is older than max_silence_s at t_s."""
+        silent = self.started[idx] & ~(t_s - state_t_s[idx] <= self.options.max_silence_s)
+        if np.any(silent):
+            self.started[idx[silent]] = False
+            self.restart_reasons["silence"] += int(silent.sum())
+
+    def restarted_at(self, idx: IntArray, t_s: FloatArray) -> BoolArray:
+        """Mask of the tracks idx that were (re)started at the epoch t_s (its fix is a snapshot)."""
+        return self.started_at[idx] == t_s
 
     def modes_epoch(
         self, idx: IntArray, t_s: FloatArray, anchor_idx: IntArray, anchors: FloatArray,
@@ -467,11 +555,58 @@ class TrackBank:
             p, c = modes.update(idx[old], t_s[old], anchor_idx[old], anchors[old],
                                 tdoa_m[old], valid[old], self.options.sigma_toa_m)  # fmt: skip
             out_pos[old], out_cov[old], emitted[old], from_tdoa[old] = p, c, True, True
+            # a jump no hypothesis explains, for UNEXPLAINED_FRAMES frames in a row, or a bank
+            # that lost every hypothesis: restart at the frame's snapshot fix (a frame with
+            # none leaves the tag to restart at its next fix)
+            ko = idx[old]
+            run = np.where(modes.unexplained[ko], self.unexplained_run[ko] + 1, 0)
+            self.unexplained_run[ko] = run
+            need = np.where(n_anchors[old] >= ROBUST_START_MIN_INLIERS, UNEXPLAINED_FRAMES,
+                            UNEXPLAINED_FRAMES_SMALL)  # fmt: skip
+            jump = run >= need
+            lost = modes.lost[ko]
+            redo = (jump | lost) & have_fix[old]
+            if np.any(redo):
+                r = old[redo]
+                self._start_modes(idx[r], t_s[r], fix_pos[r], fix_cov[r],
+                                  (anchor_idx[r], anchors[r], valid[r]))  # fmt: skip
+                self.restart_reasons["jump"] += int(np.count_nonzero(jump & ~lost & redo))
+                self.restart_reasons["lost"] += int(np.count_nonzero(lost & redo))
+                out_pos[r], out_cov[r], from_tdoa[r] = fix_pos[r], fix_cov[r], False
+            gone = lost & ~have_fix[old]
+            if np.any(gone):  # no fix to restart at: not emitted, restarted at the next fix
+                g = old[gone]
+                self.started[idx[g]] = False
+                emitted[g] = from_tdoa[g] = False
+                self.restart_reasons["lost"] += int(g.size)
+            old = old[~redo & ~gone]
+            # the C-T fixes of small frames judge by agreement (AGREE_*)
+            so = old[have_fix[old] & ~judge[old]]
+            if so.size:
+                ks = idx[so]
+                r_ = fix_pos[so] - out_pos[so]
+                S_ = out_cov[so] + fix_cov[so]
+                ok_ = np.all(np.isfinite(S_), axis=(1, 2)) & np.all(np.isfinite(r_), axis=1)
+                r_ = np.where(ok_[:, None], r_, 0.0)
+                S_ = np.where(ok_[:, None, None], S_, np.eye(3))
+                d2 = np.einsum("ki,ki->k", r_, np.linalg.solve(S_, r_[..., None])[..., 0])
+                inside = ok_ & (d2 <= RESET_GATE_NIS)
+                a = -np.expm1(-np.maximum(t_s[so] - self.agree_t_s[ks], 0.0) / AGREE_TAU_S)
+                self.agree[ks] += a * (inside - self.agree[ks])
+                self.agree_t_s[ks] = t_s[so]
+                lost_faith = (self.agree[ks] < AGREE_FLOOR) & (
+                    t_s[so] - self.started_at[ks] >= AGREE_MATURE_S
+                )
+                if np.any(lost_faith):
+                    r = so[lost_faith]
+                    self._start_modes(idx[r], t_s[r], fix_pos[r], fix_cov[r],
+                                      (anchor_idx[r], anchors[r], valid[r]))  # fmt: skip
+                    self.restart_reasons["disagree"] += int(r.size)
+                    out_pos[r], out_cov[r], from_tdoa[r] = fix_pos[r], fix_cov[r], False
             jo = old[judge[old]]
             if jo.size:
-                sel = judge[old]
-                locked, _ = self._disagree(idx[jo], t_s[jo], fix_pos[jo], fix_cov[jo], p[sel],
-                                           c[sel], MODES_LOCKOUT_S)  # fmt: skip
+                locked, _ = self._disagree(idx[jo], t_s[jo], fix_pos[jo], fix_cov[jo],
+                                           out_pos[jo], out_cov[jo], MODES_LOCKOUT_S)  # fmt: skip
                 if np.any(locked):
                     r = jo[locked]
                     self._start_modes(idx[r], t_s[r], fix_pos[r], fix_cov[r],
@@ -495,6 +630,9 @@ class TrackBank:
         self.started[idx] = True
         self.disagree_since[idx] = np.nan
         self.started_at[idx] = t_s
+        self.unexplained_run[idx] = 0
+        self.agree[idx] = 1.0
+        self.agree_t_s[idx] = t_s
 
     def start(self, idx: IntArray, t_s: FloatArray, pos: FloatArray, cov: FloatArray) -> None:
         """Start (or restart) tracks from externally solved positions (async initialisation)."""
@@ -551,5 +689,7 @@ class TrackBank:
     def counters(self) -> dict[str, int]:
         out = self.tracker.gate.totals()
         out["track_restarts"] = self.restarts
+        for reason, n in self.restart_reasons.items():
+            out[f"track_restarts_{reason}"] = n
         out["lockin_inflations"] = int(self.tracker.lockin_inflations.sum())
         return out

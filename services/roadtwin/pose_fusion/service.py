@@ -11,10 +11,21 @@ rigid-body fit (weighted Kabsch, ``geometry.pose.rigid_fit``; or the paper's eq.
 published on ``roadtwin/<site>/machine/<id>/pose`` with t_ns = the newest fix used. A pose is
 published once per (machine, t_ns): a repeated fix does not produce a second one.
 
-quality: "ok" when fit_rms_m <= fit_rms_degraded_m and no tag is missing, "degraded" up to
-fit_rms_bad_m (or with a missing tag), else "bad". Tags farther than ``tag_residual_m`` from the
-fitted pose are flagged ``tag_residual:<tag>``. Fixes of tags on no machine are counted
-(``rejected_unknown_tag``) and ignored.
+quality (what it means to a user; docs/quality.md):
+
+- "ok": every body tag took part with a fresh, filtered fix (no tag's track restarted at it),
+  and the rigid fit's RMS residual is <= fit_rms_degraded_m: the tags agree with the body
+  geometry to within the positioning noise;
+- "degraded": usable with care: a tag is missing (``stale_tag:<tag>``), a tag's track has just
+  (re)started so its fix is an unfiltered snapshot (``tag_restart:<tag>``), or the residual is
+  between fit_rms_degraded_m and fit_rms_bad_m;
+- "bad": the residual exceeds fit_rms_bad_m: the tags disagree with the body by more than the
+  positioning can explain (NLOS, a wrong fix); do not steer by it.
+
+Tags farther than ``tag_residual_m`` from the fitted pose are flagged ``tag_residual:<tag>``.
+Fixes of tags on no machine are counted (``rejected_unknown_tag``) and ignored; fixes dated
+more than ``[site] max_ahead_s`` ahead of this host's clock are refused (``rejected_future``)
+before they touch any state.
 """
 
 from __future__ import annotations
@@ -34,7 +45,7 @@ from roadtwin import keys
 from roadtwin.errors import ConfigError, RoadtwinError
 from roadtwin.geometry.pose import MIN_TAGS, flag_bad_tags, pose_small_angle, rigid_fit
 from roadtwin.messages import MachinePose, Message, TagFix
-from roadtwin.services import Heartbeat, bus_counters, stop_on_signals
+from roadtwin.services import AheadGuard, Heartbeat, WorkerGuard, bus_counters, stop_on_signals
 
 _log = logging.getLogger(__name__)
 
@@ -63,7 +74,11 @@ COUNTERS = (
     "epochs_incomplete_skew",
     "fit_invalid",
     "publish_errors",
+    "rejected_future",
+    "batch_errors",
 )
+#: TagFix flag of a fix at which the tag's track (re)started (roadtwin.locator.service).
+FIX_FLAG_RESTART = "restart"
 
 
 @dataclass(frozen=True, eq=False)
@@ -87,6 +102,8 @@ class PoseSettings:
     tag_residual_m: float = 0.10
     health_interval_s: float = 5.0
     instance: str = "main"
+    #: Fixes dated further ahead of this host's clock are refused ([site] max_ahead_s).
+    max_ahead_s: float = 5.0
 
     def __post_init__(self) -> None:
         if self.method not in METHODS:
@@ -115,6 +132,7 @@ def settings_from_site(site_config: Any) -> PoseSettings:
         tag_residual_m=p.tag_residual_m,
         health_interval_s=p.health_interval_s,
         instance=p.instance,
+        max_ahead_s=site_config.site.max_ahead_s,
     )
 
 
@@ -126,13 +144,18 @@ class _Epoch:
     t_ns: int
     world: FloatArray
     missing: NDArray[np.bool_]
+    restarted: NDArray[np.bool_]
 
 
 class PoseCore:
-    """Tag fixes -> machine poses; no bus, no clock. One thread calls :meth:`process`."""
+    """Tag fixes -> machine poses; no bus. One thread calls :meth:`process`.
 
-    def __init__(self, settings: PoseSettings) -> None:
+    clock_ns (injected) is read only to refuse fixes dated beyond max_ahead_s.
+    """
+
+    def __init__(self, settings: PoseSettings, clock_ns: Callable[[], int] = time.time_ns) -> None:
         self.settings = settings
+        self._ahead = AheadGuard(settings.max_ahead_s, clock_ns)
         self._slot: dict[str, tuple[int, int]] = {}
         for mi, m in enumerate(settings.machines):
             for k, tag in enumerate(m.tags):
@@ -142,6 +165,7 @@ class PoseCore:
         self._pos = np.full((n, k_max, 3), np.nan)
         self._t_ns = np.full((n, k_max), -1, dtype=np.int64)  # -1: no fix yet
         self._used = np.zeros((n, k_max), dtype=bool)
+        self._restart = np.zeros((n, k_max), dtype=bool)  # the fix held is a track restart
         self._last_pub = np.full(n, -1, dtype=np.int64)
         self._first_ns = np.full(n, -1, dtype=np.int64)  # first fix of the machine
         self._skew_ns = round(settings.max_tag_skew_ms * NS_PER_MS)
@@ -161,9 +185,13 @@ class PoseCore:
         """Take a batch of fixes (any order); returns the poses they complete, in time order."""
         self.count("fixes_received", len(fixes))
         epochs: list[_Epoch] = []
+        limit_ns = self._ahead.limit_ns()
         for fix in sorted(fixes, key=lambda f: f.t_ns):  # bookkeeping only; fits are batched
             if fix.site != self.settings.site:
                 self.count("rejected_site")
+                continue
+            if fix.t_ns > limit_ns:  # never let a future time move the tag's watermark
+                self.count("rejected_future")
                 continue
             slot = self._slot.get(fix.tag)
             if slot is None:
@@ -179,6 +207,7 @@ class PoseCore:
             self._pos[mi, k] = (fix.x_m, fix.y_m, fix.z_m)
             self._t_ns[mi, k] = fix.t_ns
             self._used[mi, k] = False
+            self._restart[mi, k] = FIX_FLAG_RESTART in fix.flags
             if self._first_ns[mi] < 0:
                 self._first_ns[mi] = fix.t_ns
             epoch = self._complete(mi)
@@ -202,7 +231,7 @@ class PoseCore:
         self._used[mi, :K] |= ~missing
         self._last_pub[mi] = newest
         world = np.where(missing[:, None], np.nan, self._pos[mi, :K])
-        return _Epoch(mi, newest, world, missing)
+        return _Epoch(mi, newest, world, missing, self._restart[mi, :K] & ~missing)
 
     def _solve(self, epochs: list[_Epoch]) -> list[MachinePose]:
         s = self.settings
@@ -224,9 +253,11 @@ class PoseCore:
                 flags = [f"tag_residual:{tag}" for k, tag in enumerate(mach.tags)
                          if bad[n, k] and not e.missing[k]]  # fmt: skip
                 flags += [f"stale_tag:{tag}" for k, tag in enumerate(mach.tags) if e.missing[k]]
+                flags += [f"tag_restart:{tag}" for k, tag in enumerate(mach.tags)
+                          if e.restarted[k]]  # fmt: skip
                 if rms > s.fit_rms_bad_m:
                     quality = "bad"
-                elif rms > s.fit_rms_degraded_m or np.any(e.missing):
+                elif rms > s.fit_rms_degraded_m or np.any(e.missing) or np.any(e.restarted):
                     quality = "degraded"
                 else:
                     quality = "ok"
@@ -301,25 +332,33 @@ def main(
         sub = bus.subscribe(keys.kind_wildcard(settings.site, keys.KIND_FIX), offer, [TagFix])
         _log.info("%s: subscribed %s; machines %s", SERVICE, sub.key_expr,
                   [m.id for m in settings.machines])  # fmt: skip
+        def work(stop: threading.Event) -> None:
+            while not stop.is_set():
+                try:
+                    batch = drain(inbox.get(timeout=STOP_POLL_S))
+                except queue.Empty:
+                    continue
+                try:
+                    handle(batch)
+                except RoadtwinError as exc:  # input the checks missed: count, log, serve on
+                    core.count("batch_errors")
+                    _log.warning("%s: batch of %d fixes failed: %s", SERVICE, len(batch), exc)
+
         beat.emit("starting")
         if ready is not None:
             ready(core)
-        next_health = time.monotonic() + settings.health_interval_s
+        guard = WorkerGuard("pose-fusion-worker", work, stop).start()
         try:
-            while not stop.is_set():
-                try:
-                    handle(drain(inbox.get(timeout=STOP_POLL_S)))
-                except queue.Empty:
-                    pass
-                if time.monotonic() >= next_health:
-                    next_health = time.monotonic() + settings.health_interval_s
-                    beat.emit("ok")
+            while not stop.wait(settings.health_interval_s):
+                beat.emit(guard.status("ok"))
         finally:
+            stop.set()
             sub.close()
+            guard.join()
             handle(drain(None))
-            beat.emit("stopping")
+            beat.emit(guard.status("stopping"))
             _log.info("%s: stopped; counters %s", SERVICE, core.counters())
-    return 0
+    return guard.exit_code()
 
 
 if __name__ == "__main__":  # python -m roadtwin.pose_fusion.service [SITE.toml]
