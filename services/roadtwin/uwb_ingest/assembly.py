@@ -25,10 +25,17 @@ Decisions (see schemas/uwb-udp-wire.md):
   for every pair (a range difference cannot exceed the anchor separation). Offending reports are removed one at a
   time, the one violating most pairs first (ties: the one farthest from the median time), each
   counted ``nonphysical_tdoa``.
-- Sequence numbers are u32 and wrap; ordering uses serial-number arithmetic (RFC 1982): seq s
-  is ahead of latest L when (s - L) mod 2^32 < 2^31. A seq more than ``seq_window`` behind the
-  tag's latest is ``stale_seq``; more than ``seq_restart_gap`` behind is taken as the tag
-  having restarted its counter (``seq_restart``) and accepted.
+- Sequence numbers are u32 and wrap; ordering uses serial-number arithmetic (RFC 1982), one
+  :class:`~roadtwin.uwb_ingest.sequence.SeqTracker` per tag: within ``seq_window`` of the tag's
+  line a blink is assembled; further behind (up to ``seq_restart_gap``) it is ``stale_seq``; a
+  jump forward beyond the window or back beyond the gap is held as evidence (``seq_outlier``)
+  and moves the line (``seq_jump`` / ``seq_restart``) only when several reports from several
+  anchors agree, so one datagram can neither silence a tag nor clear its replay record. Old
+  traffic replayed off the line is ``seq_replay``. The closed-blink record is never cleared.
+- Time base (when the service gives a :class:`~roadtwin.uwb_ingest.timebase.TimeBase`): a
+  report whose mapped time is beyond ``[site] max_ahead_s`` ahead of the host clock is
+  ``rejected_future``, one more than ``[ingest] max_behind_s`` behind ``rejected_time_base``;
+  both are refused before any sequence, blink or "latest" state moves.
 - Memory is bounded: at most ``max_open_blinks_per_tag`` open blinks per tag (the oldest is
   dropped, ``evicted_blink``), and the ids of recently closed blinks are remembered (bounded)
   so their stragglers are counted ``late_report``.
@@ -47,7 +54,33 @@ from numpy.typing import NDArray
 
 from roadtwin.errors import ConfigError, InputError
 from roadtwin.messages import TdoaFrame
-from roadtwin.uwb_ingest.wire import SEQ_MODULUS, AnchorReport, WireError, decode
+from roadtwin.uwb_ingest.sequence import (
+    DEFAULT_SEQ_REORDER_MS,
+    DEFAULT_SEQ_RESTART_GAP,
+    DEFAULT_SEQ_RESYNC_ANCHORS,
+    DEFAULT_SEQ_RESYNC_REPORTS,
+    DEFAULT_SEQ_RESYNC_WINDOW_MS,
+    DEFAULT_SEQ_WINDOW,
+    NS_PER_MS,
+    PS_PER_MS,
+    SEQ_HALF,
+    SeqPolicy,
+    SeqTracker,
+    Verdict,
+    seq_ahead,
+)
+from roadtwin.uwb_ingest.timebase import TimeBase
+from roadtwin.uwb_ingest.wire import AnchorReport, WireError, decode
+
+__all__ = [
+    "DEFAULT_SEQ_RESTART_GAP",
+    "DEFAULT_SEQ_WINDOW",
+    "SEQ_HALF",
+    "AssemblerConfig",
+    "BlinkAssembler",
+    "physical_inliers",
+    "seq_ahead",
+]
 
 #: Speed of light in vacuum (m/s); UWB in mine air differs by < 3e-4, far below the noise.
 SPEED_OF_LIGHT_MPS = 299_792_458.0
@@ -55,8 +88,6 @@ SPEED_OF_LIGHT_MPS = 299_792_458.0
 PS_PER_S = 10**12
 #: Picoseconds per nanosecond (wire time -> message t_ns).
 PS_PER_NS = 1000
-#: Serial-number arithmetic half range (RFC 1982): differences below it count as "ahead".
-SEQ_HALF = SEQ_MODULUS // 2
 
 #: Defaults (one place, as the Crazyflie firmware keeps its parameters).
 #: A blink's reports all arrive within a few ms on a mine LAN; 50 ms also stays below the
@@ -68,10 +99,6 @@ DEFAULT_TDOA_MARGIN_M = 0.5
 #: Open blinks kept per tag: at 10 Hz and a 50 ms timeout one or two are open; 8 leaves room
 #: for reordering while bounding memory under a flood of valid-looking sequence numbers.
 DEFAULT_MAX_OPEN_BLINKS = 8
-#: A seq this far behind the tag's latest can no longer be assembled (25 s at 10 Hz).
-DEFAULT_SEQ_WINDOW = 256
-#: Further behind than this, the tag must have restarted its counter (~1.8 h at 10 Hz).
-DEFAULT_SEQ_RESTART_GAP = 65_536
 #: Largest plausible spread of one blink's receive times (1 us = 300 m of light travel): caps
 #: the physical gate on sites whose anchors are far apart.
 DEFAULT_MAX_SKEW_NS = 1_000
@@ -90,6 +117,11 @@ COUNTER_NAMES = (
     "late_report",
     "stale_seq",
     "seq_restart",
+    "seq_jump",
+    "seq_outlier",
+    "seq_replay",
+    "rejected_future",
+    "rejected_time_base",
     "nonphysical_tdoa",
     "too_few_anchors",
     "evicted_blink",
@@ -116,6 +148,10 @@ class AssemblerConfig:
     max_open_blinks_per_tag: int = DEFAULT_MAX_OPEN_BLINKS
     seq_window: int = DEFAULT_SEQ_WINDOW
     seq_restart_gap: int = DEFAULT_SEQ_RESTART_GAP
+    seq_resync_reports: int = DEFAULT_SEQ_RESYNC_REPORTS
+    seq_resync_anchors: int = DEFAULT_SEQ_RESYNC_ANCHORS
+    seq_resync_window_ms: float = DEFAULT_SEQ_RESYNC_WINDOW_MS
+    seq_reorder_ms: float = DEFAULT_SEQ_REORDER_MS
     max_skew_ns: int = DEFAULT_MAX_SKEW_NS
     reference_anchor: str = ""  # "" = first configured anchor that heard it (see module doc)
     source: str = "uwb-ingest"
@@ -133,12 +169,24 @@ class AssemblerConfig:
             raise ConfigError("ingest: blink_timeout_ms must be > 0 and tdoa_margin_m >= 0")
         if self.max_open_blinks_per_tag < 1:
             raise ConfigError("ingest: max_open_blinks_per_tag must be >= 1")
-        if not 0 < self.seq_window < self.seq_restart_gap < SEQ_HALF:
-            raise ConfigError("ingest: need 0 < seq_window < seq_restart_gap < 2**31")
+        self.seq_policy()  # validates the sequence limits
+        if self.seq_resync_anchors > len(self.anchors):
+            raise ConfigError("ingest: seq_resync_anchors exceeds the number of anchors")
         if not self.max_skew_ns > 0:
             raise ConfigError("ingest: max_skew_ns must be > 0")
         if self.reference_anchor and self.reference_anchor not in self.anchors:
             raise ConfigError(f"ingest: reference_anchor {self.reference_anchor!r} is no anchor")
+
+    def seq_policy(self) -> SeqPolicy:
+        """The per-tag sequence limits (ConfigError if inconsistent)."""
+        return SeqPolicy(
+            window=self.seq_window,
+            restart_gap=self.seq_restart_gap,
+            resync_reports=self.seq_resync_reports,
+            resync_anchors=self.seq_resync_anchors,
+            resync_window_ns=round(self.seq_resync_window_ms * NS_PER_MS),
+            reorder_ps=round(self.seq_reorder_ms * PS_PER_MS),
+        )
 
 
 @dataclass
@@ -150,18 +198,9 @@ class _Blink:
 
 @dataclass
 class _TagState:
-    latest: int | None = None
+    seq: SeqTracker
     open: OrderedDict[int, _Blink] = field(default_factory=OrderedDict)  # oldest first
     closed: OrderedDict[int, None] = field(default_factory=OrderedDict)  # bounded memory
-
-
-def seq_ahead(seq: int, latest: int) -> int:
-    """Signed serial-number distance (RFC 1982): > 0 if seq is ahead of latest, < 0 behind.
-
-    d = (seq - latest) mod 2^32, read as a signed 32-bit number.
-    """
-    d = (seq - latest) % SEQ_MODULUS  # modular difference, 0 .. 2^32-1
-    return d if d < SEQ_HALF else d - SEQ_MODULUS  # two's-complement reading
 
 
 def physical_inliers(
@@ -194,10 +233,14 @@ class BlinkAssembler:
 
     Every push / poll returns the frames that closed, in closing order. ``counters`` holds a
     count for every name in COUNTER_NAMES plus ``datagram_<reason>`` for rejected datagrams.
+    time_base: checks each report's mapped time against the host clock (None: no check, for
+    offline use; the service always gives one).
     """
 
-    def __init__(self, config: AssemblerConfig) -> None:
+    def __init__(self, config: AssemblerConfig, time_base: TimeBase | None = None) -> None:
         self.config = config
+        self.time_base = time_base
+        policy = config.seq_policy()
         self._index = {a: i for i, a in enumerate(config.anchors)}
         pos = np.asarray(config.anchor_positions_m, dtype=float)
         # |a_i - a_j| for every anchor pair, (M, M).
@@ -207,7 +250,8 @@ class BlinkAssembler:
         self._gate_m = np.minimum(self._separation_m + config.tdoa_margin_m, skew_m)
         self._timeout_ns = round(config.blink_timeout_ms * 1e6)
         self._closed_memory = 2 * config.seq_window
-        self._tags: dict[str, _TagState] = {t: _TagState() for t in config.tags}
+        self._tags: dict[str, _TagState] = {t: _TagState(SeqTracker(policy)) for t in config.tags}
+        self._delivery = 0  # id of the datagram (or lone report) being assembled
         # Every open blink of every tag in arrival order, so a poll costs O(1) when nothing is
         # due, however many tags the site has (now_ns never decreases between calls).
         self._arrivals: OrderedDict[tuple[str, int], int] = OrderedDict()
@@ -226,43 +270,57 @@ class BlinkAssembler:
             self._count(DATAGRAM_COUNTER_PREFIX + exc.reason.value)
             return self.poll(now_ns)
         self._count("datagrams_ok")
-        return self.push_reports(reports, now_ns)
-
-    def push_reports(self, reports: Iterable[AnchorReport], now_ns: int) -> list[TdoaFrame]:
-        """Add decoded reports; returns frames completed by them or timed out by ``now_ns``."""
+        self._delivery += 1
         out = self.poll(now_ns)
         for r in reports:
-            frame = self._add(r, now_ns)
-            if frame is not None:
-                out.append(frame)
+            out += self._add(r, now_ns, self._delivery)
         return out
 
-    def _add(self, r: AnchorReport, now_ns: int) -> TdoaFrame | None:
+    def push_reports(self, reports: Iterable[AnchorReport], now_ns: int) -> list[TdoaFrame]:
+        """Add decoded reports (each counts as its own datagram); returns frames completed by
+        them or timed out by ``now_ns``."""
+        out = self.poll(now_ns)
+        for r in reports:
+            self._delivery += 1
+            out += self._add(r, now_ns, self._delivery)
+        return out
+
+    def _add(self, r: AnchorReport, now_ns: int, delivery: int) -> list[TdoaFrame]:
         st = self._tags.get(r.tag)
         if st is None:
             self._count("unknown_tag")
-            return None
+            return []
         if r.anchor not in self._index:
             self._count("unknown_anchor")
-            return None
+            return []
+        if self.time_base is not None:
+            refused = self.time_base.check(r.tag, r.rx_ps)
+            if refused is not None:  # before any state moves
+                self._count(refused)
+                return []
+        if r.seq not in st.open and r.seq not in st.closed:
+            decision = st.seq.offer(r, delivery, now_ns)
+            if decision.verdict is not Verdict.ACCEPT:
+                self._count(decision.verdict.value)
+                if not decision.resync:
+                    return []
+                self._count(decision.resync)
+                out: list[TdoaFrame] = []
+                for held in decision.adopted:  # the agreeing evidence, assembled now
+                    frame = self._place(st, held, now_ns)
+                    if frame is not None:
+                        out.append(frame)
+                return out
+        frame = self._place(st, r, now_ns)
+        return [] if frame is None else [frame]
+
+    def _place(self, st: _TagState, r: AnchorReport, now_ns: int) -> TdoaFrame | None:
+        """Put an accepted report into its blink; the frame if that completed the blink."""
         blink = st.open.get(r.seq)
         if blink is None:
             if r.seq in st.closed:
                 self._count("late_report")
                 return None
-            if st.latest is not None:
-                ahead = seq_ahead(r.seq, st.latest)
-                if -ahead > self.config.seq_restart_gap:
-                    self._count("seq_restart")
-                    st.closed.clear()
-                    st.latest = r.seq
-                elif -ahead > self.config.seq_window:
-                    self._count("stale_seq")
-                    return None
-                elif ahead > 0:
-                    st.latest = r.seq
-            else:
-                st.latest = r.seq
             if len(st.open) >= self.config.max_open_blinks_per_tag:
                 old_seq, _ = st.open.popitem(last=False)
                 del self._arrivals[(r.tag, old_seq)]
