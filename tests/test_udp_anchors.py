@@ -104,6 +104,7 @@ def test_simulator_records_through_udp_ingest_match_sync_frames() -> None:
         anchors=sc.anchor_ids,
         anchor_positions_m=tuple(tuple(p) for p in sc.anchor_positions.tolist()),
         tags=frozenset(sc.tag_ids),
+        clock_epoch_unix_ns=time.time_ns() - 60 * 10**9,  # anchor clock zero: a minute ago
     )
     got: list[Message] = []
     server = IngestServer(IngestSettings(asm, udp_port=0, health_interval_s=60.0), got.append)

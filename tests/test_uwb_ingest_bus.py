@@ -55,7 +55,12 @@ def test_service_process_publishes_frames_and_stops_on_sigint() -> None:
         "site": {"name": "lab"},
         "anchors": [{"id": a, "position": p} for a, p in zip(ANCHORS, POS, strict=True)],
         "machines": [{"id": "rh1", "tags": ["E"]}],
-        "ingest": {"udp_host": "127.0.0.1", "udp_port": udp_port, "health_interval_s": 0.3},
+        "ingest": {
+            "udp_host": "127.0.0.1",
+            "udp_port": udp_port,
+            "health_interval_s": 0.3,
+            "clock_epoch_unix_ns": time.time_ns() - 60 * 10**9,  # anchor clock zero a minute ago
+        },
     }
     got: list[tuple[str, Message]] = []
     lock = threading.Lock()

@@ -29,6 +29,8 @@ def _settings() -> IngestSettings:
         anchor_positions_m=POS,
         tags=frozenset({"E", "F", "G"}),
         blink_timeout_ms=30.0,
+        # The anchor clock read 0 a minute ago: blinks at 1..2.5 s map to about now.
+        clock_epoch_unix_ns=time.time_ns() - 60 * 10**9,
     )
     return IngestSettings(assembler=asm, udp_host="127.0.0.1", udp_port=0, health_interval_s=0.2)
 

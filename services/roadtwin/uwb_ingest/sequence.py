@@ -158,7 +158,9 @@ class SeqTracker:
 
     def _evidence(self, report: AnchorReport, delivery: int, now_ns: int) -> Decision:
         p = self.policy
-        self._candidates = [c for c in self._candidates if now_ns - c.first_ns <= p.resync_window_ns]
+        self._candidates = [
+            c for c in self._candidates if now_ns - c.first_ns <= p.resync_window_ns
+        ]
         cand = next(
             (c for c in self._candidates if abs(seq_ahead(report.seq, c.latest)) <= p.window),
             None,

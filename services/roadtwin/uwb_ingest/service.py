@@ -5,6 +5,15 @@
 ``roadtwin/<site>/health/uwb-ingest/<instance>`` every ``health_interval_s``; SIGINT/SIGTERM
 stop it cleanly (open blinks flushed, final "stopping" heartbeat, socket and session closed).
 
+The receive loop runs under :class:`~roadtwin.services.WorkerGuard` (an unexpected exception is
+logged with its traceback, counted ``worker_crashes`` and the loop restarted; after too many the
+service stops with EXIT_WORKER_FAILED); the heartbeat runs in the calling thread, so it keeps
+telling the truth while the loop is down: "degraded" after a recent crash or while blinks are
+refused for a bad time base, "failed" once the worker has failed.
+
+Time base: every report's receive time is mapped to Unix time and checked against this host's
+clock (:mod:`roadtwin.uwb_ingest.timebase`) before it touches any state.
+
 Flood resistance: one socket read per datagram into a preallocated buffer one byte larger than
 the largest legal datagram (so anything bigger is seen as oversize without copying it), cheap
 checks before the CRC (wire.decode), no per-sender state, bounded assembler memory, and a large
@@ -27,17 +36,29 @@ from typing import Any
 
 from roadtwin.errors import ConfigError, RoadtwinError
 from roadtwin.messages import Health, Message
-from roadtwin.services import stop_on_signals
+from roadtwin.services import WorkerGuard, stop_on_signals
 from roadtwin.uwb_ingest.assembly import (
     DATAGRAM_COUNTER_PREFIX,
     DEFAULT_BLINK_TIMEOUT_MS,
     DEFAULT_MAX_OPEN_BLINKS,
     DEFAULT_MAX_SKEW_NS,
-    DEFAULT_SEQ_RESTART_GAP,
-    DEFAULT_SEQ_WINDOW,
     DEFAULT_TDOA_MARGIN_M,
     AssemblerConfig,
     BlinkAssembler,
+)
+from roadtwin.uwb_ingest.sequence import (
+    DEFAULT_SEQ_REORDER_MS,
+    DEFAULT_SEQ_RESTART_GAP,
+    DEFAULT_SEQ_RESYNC_ANCHORS,
+    DEFAULT_SEQ_RESYNC_REPORTS,
+    DEFAULT_SEQ_RESYNC_WINDOW_MS,
+    DEFAULT_SEQ_WINDOW,
+)
+from roadtwin.uwb_ingest.timebase import (
+    DEFAULT_MAX_BEHIND_S,
+    REJECTED_FUTURE,
+    REJECTED_TIME_BASE,
+    TimeBase,
 )
 from roadtwin.uwb_ingest.wire import MAX_DATAGRAM_BYTES, Reason
 
@@ -57,9 +78,17 @@ STOP_POLL_S = 0.1
 REJECT_LOG_EVERY = 1000
 #: Nanoseconds per second.
 NS_PER_S = 1_000_000_000
+#: Default of ``[site] max_ahead_s`` when the site is given as a mapping without it (s).
+DEFAULT_MAX_AHEAD_S = 5.0
 
 #: Service-level counters, beside the assembler's.
-SERVICE_COUNTERS = ("datagrams_received", "publish_errors", "socket_errors", "health_published")
+SERVICE_COUNTERS = (
+    "datagrams_received",
+    "publish_errors",
+    "socket_errors",
+    "health_published",
+    "worker_crashes",
+)
 
 
 @dataclass(frozen=True)
@@ -72,12 +101,18 @@ class IngestSettings:
     health_interval_s: float = DEFAULT_HEALTH_INTERVAL_S
     instance: str = "main"
     rcvbuf_bytes: int = DEFAULT_RCVBUF_BYTES
+    #: [site] max_ahead_s: a blink mapped further ahead of this host's clock is refused (s).
+    max_ahead_s: float = DEFAULT_MAX_AHEAD_S
+    #: [ingest] max_behind_s: a blink mapped further behind means a wrong time base (s).
+    max_behind_s: float = DEFAULT_MAX_BEHIND_S
 
     def __post_init__(self) -> None:
         if not 0 <= self.udp_port <= 65_535:
             raise ConfigError(f"ingest.udp_port: {self.udp_port} is not a UDP port")
         if not self.health_interval_s > 0:
             raise ConfigError("ingest.health_interval_s must be > 0")
+        if not (self.max_ahead_s > 0 and self.max_behind_s > 0):
+            raise ConfigError("site.max_ahead_s and ingest.max_behind_s must be > 0")
 
 
 Publish = Callable[[Message], None]
@@ -86,7 +121,7 @@ Publish = Callable[[Message], None]
 class IngestServer:
     """The receive loop. ``with IngestServer(settings, publish) as srv: srv.run(stop_event)``.
 
-    clock: monotonic ns (blink timeouts, heartbeat period); wall_clock: Unix ns (Health.t_ns).
+    clock: monotonic ns (blink timeouts); wall_clock: Unix ns (time-base check, Health.t_ns).
     """
 
     def __init__(
@@ -98,7 +133,13 @@ class IngestServer:
         wall_clock: Callable[[], int] = time.time_ns,
     ) -> None:
         self.settings = settings
-        self.assembler = BlinkAssembler(settings.assembler)
+        self.time_base = TimeBase(
+            settings.assembler.clock_epoch_unix_ns,
+            settings.max_ahead_s,
+            settings.max_behind_s,
+            clock_ns=wall_clock,
+        )
+        self.assembler = BlinkAssembler(settings.assembler, self.time_base)
         self._publish = publish
         self._clock = clock
         self._wall_clock = wall_clock
@@ -109,6 +150,7 @@ class IngestServer:
             self.assembler.counters.setdefault(DATAGRAM_COUNTER_PREFIX + reason.value, 0)
         self._lock = threading.Lock()  # counters are read from other threads (tests, health)
         self._last_health_counters: dict[str, int] = {}
+        self._guard: WorkerGuard | None = None
 
     # ---------------------------------------------------------------- lifetime
 
@@ -148,52 +190,75 @@ class IngestServer:
     def counters(self) -> dict[str, int]:
         """A snapshot of every counter (assembler rejects by reason + service counters)."""
         with self._lock:
-            return {**self.assembler.counters, **self._service_counters}
+            out = {**self.assembler.counters, **self._service_counters}
+        if self._guard is not None:
+            out["worker_crashes"] = self._guard.crashes
+        return out
 
     def _count(self, name: str) -> None:
         self._service_counters[name] += 1
 
     # ---------------------------------------------------------------- loop
 
-    def run(self, stop: threading.Event) -> None:
-        """Receive until ``stop`` is set; then flush open blinks and send a last heartbeat."""
+    def run(self, stop: threading.Event) -> int:
+        """Receive until ``stop`` is set; then flush open blinks and send a last heartbeat.
+
+        The receive loop runs in a WorkerGuard thread; this thread sends the heartbeats. Returns
+        the exit code: 0, or EXIT_WORKER_FAILED when the loop kept crashing.
+        """
         self.bind()
-        assert self._sock is not None
-        sock = self._sock
-        buf = bytearray(MAX_DATAGRAM_BYTES + 1)  # one more byte: a bigger datagram shows oversize
-        view = memoryview(buf)
-        interval_ns = round(self.settings.health_interval_s * NS_PER_S)
         self._emit_health("starting")
-        next_health = self._clock() + interval_ns
-        while not stop.is_set():
-            now = self._clock()
-            deadline = self.assembler.next_deadline_ns()
-            wake = min(next_health, deadline if deadline is not None else next_health)
-            sock.settimeout(min(STOP_POLL_S, max(wake - now, 0) / NS_PER_S))
-            try:
-                n = sock.recv_into(buf)
-            except TimeoutError:
-                n = -1
-            except OSError as exc:  # e.g. ICMP-induced errors; never fatal
-                with self._lock:
-                    self._count("socket_errors")
-                _log.warning("uwb-ingest: socket error %s", exc)
-                n = -1
-            now = self._clock()
-            with self._lock:
-                if n >= 0:
-                    self._count("datagrams_received")
-                    frames = self.assembler.push_datagram(bytes(view[:n]), now)
-                else:
-                    frames = self.assembler.poll(now)
-            self._publish_frames(frames)
-            if now >= next_health:
-                self._emit_health("ok")
-                next_health = now + interval_ns
+        guard = WorkerGuard(f"{SERVICE_NAME}-receive", self._receive, stop)
+        self._guard = guard
+        guard.start()
+        while not stop.wait(self.settings.health_interval_s):
+            self._emit_health("ok")
+        guard.join()
         with self._lock:
             frames = self.assembler.flush()
         self._publish_frames(frames)
-        self._emit_health("stopping")
+        self._emit_health("failed" if guard.failed.is_set() else "stopping")
+        return guard.exit_code()
+
+    def _receive(self, stop: threading.Event) -> None:
+        """The receive loop (the WorkerGuard's target): datagrams in, frames out, until stop."""
+        buf = bytearray(MAX_DATAGRAM_BYTES + 1)  # one more byte: a bigger datagram shows oversize
+        view = memoryview(buf)
+        while not stop.is_set():
+            now = self._clock()
+            with self._lock:
+                frames = self.assembler.poll(now)  # close what is due, so the wait below is > 0
+                deadline = self.assembler.next_deadline_ns()
+            self._publish_frames(frames)
+            wait_ns = STOP_POLL_S * NS_PER_S if deadline is None else deadline - now
+            n = self.receive_once(min(STOP_POLL_S, max(wait_ns, 0) / NS_PER_S), buf)
+            if n < 0:
+                continue
+            now = self._clock()
+            with self._lock:
+                self._count("datagrams_received")
+                frames = self.assembler.push_datagram(bytes(view[:n]), now)
+            self._publish_frames(frames)
+
+    def receive_once(self, timeout_s: float, buf: bytearray) -> int:
+        """One datagram into ``buf`` within ``timeout_s`` (0: do not wait): its size, or -1.
+
+        No datagram (a timeout, or EAGAIN / EWOULDBLOCK of the non-blocking socket) is no error;
+        anything else (e.g. an ICMP-induced error) is counted ``socket_errors``, never fatal.
+        """
+        assert self._sock is not None
+        self._sock.settimeout(timeout_s)
+        try:
+            return self._sock.recv_into(buf)
+        except (TimeoutError, BlockingIOError):  # BlockingIOError: EAGAIN / EWOULDBLOCK
+            return -1
+        except OSError as exc:
+            with self._lock:
+                self._count("socket_errors")
+                errors = self._service_counters["socket_errors"]
+            if errors % REJECT_LOG_EVERY == 1:
+                _log.warning("uwb-ingest: socket error (%d so far): %s", errors, exc)
+            return -1
 
     def _publish_frames(self, frames: list[Any]) -> None:
         for frame in frames:
@@ -228,16 +293,25 @@ class IngestServer:
             self._count("health_published")
 
     def _status(self, counters: dict[str, int]) -> str:
-        """ "degraded" when, since the last heartbeat, only garbage arrived or publishing failed."""
+        """The heartbeat status. Since the last heartbeat: "degraded" when only garbage arrived,
+        publishing failed, blinks were refused for a bad time base (``rejected_time_base``), or
+        every blink was dated in the future; then the worker's own verdict ("failed" / "degraded"
+        after a recent crash) overrides."""
         prev = self._last_health_counters
 
         def delta(name: str) -> int:
             return counters.get(name, 0) - prev.get(name, 0)
 
         rejected = sum(delta(DATAGRAM_COUNTER_PREFIX + r.value) for r in Reason)
-        if delta("publish_errors") > 0 or (rejected > 0 and delta("datagrams_ok") == 0):
-            return "degraded"
-        return "ok"
+        status = "ok"
+        if (
+            delta("publish_errors") > 0
+            or (rejected > 0 and delta("datagrams_ok") == 0)
+            or delta(REJECTED_TIME_BASE) > 0
+            or (delta(REJECTED_FUTURE) > 0 and delta("frames_emitted") == 0)
+        ):
+            status = "degraded"
+        return self._guard.status(status) if self._guard is not None else status
 
 
 # -------------------------------------------------------------------- site file and main
@@ -254,9 +328,11 @@ def _get(obj: Any, name: str, default: Any = None) -> Any:
 
 def settings_from_site(site_config: Any) -> IngestSettings:
     """IngestSettings from the loaded site file ([site] name, [[anchors]], [[machines]] tags,
-    [ingest] udp_host, udp_port, blink_timeout_ms, clock_epoch_unix_ns, tdoa_margin_m,
-    max_open_blinks_per_tag, seq_window, seq_restart_gap, max_skew_ns, reference_anchor,
-    health_interval_s, instance). Accepts roadtwin.config.SiteConfig or the same as dicts."""
+    [site] max_ahead_s, [ingest] udp_host, udp_port, blink_timeout_ms, clock_epoch_unix_ns,
+    max_behind_s, tdoa_margin_m, max_open_blinks_per_tag, seq_window, seq_restart_gap,
+    seq_resync_reports, seq_resync_anchors, seq_resync_window_ms, seq_reorder_ms, max_skew_ns,
+    reference_anchor, health_interval_s, instance). Accepts roadtwin.config.SiteConfig or the
+    same as dicts."""
     site = _get(site_config, "site")
     name = _get(site, "name", site if isinstance(site, str) else None)
     if not isinstance(name, str):
@@ -282,6 +358,10 @@ def settings_from_site(site_config: Any) -> IngestSettings:
         max_open_blinks_per_tag=int(_get(ing, "max_open_blinks_per_tag", DEFAULT_MAX_OPEN_BLINKS)),
         seq_window=int(_get(ing, "seq_window", DEFAULT_SEQ_WINDOW)),
         seq_restart_gap=int(_get(ing, "seq_restart_gap", DEFAULT_SEQ_RESTART_GAP)),
+        seq_resync_reports=int(_get(ing, "seq_resync_reports", DEFAULT_SEQ_RESYNC_REPORTS)),
+        seq_resync_anchors=int(_get(ing, "seq_resync_anchors", DEFAULT_SEQ_RESYNC_ANCHORS)),
+        seq_resync_window_ms=float(_get(ing, "seq_resync_window_ms", DEFAULT_SEQ_RESYNC_WINDOW_MS)),
+        seq_reorder_ms=float(_get(ing, "seq_reorder_ms", DEFAULT_SEQ_REORDER_MS)),
         max_skew_ns=int(_get(ing, "max_skew_ns", DEFAULT_MAX_SKEW_NS)),
         reference_anchor=str(_get(ing, "reference_anchor", "") or ""),
     )
@@ -291,6 +371,8 @@ def settings_from_site(site_config: Any) -> IngestSettings:
         udp_port=int(_get(ing, "udp_port", DEFAULT_UDP_PORT)),
         health_interval_s=float(_get(ing, "health_interval_s", DEFAULT_HEALTH_INTERVAL_S)),
         instance=str(_get(ing, "instance", "main")),
+        max_ahead_s=float(_get(site, "max_ahead_s", DEFAULT_MAX_AHEAD_S)),
+        max_behind_s=float(_get(ing, "max_behind_s", DEFAULT_MAX_BEHIND_S)),
     )
 
 
@@ -316,23 +398,28 @@ def main(
     stop: threading.Event | None = None,
     bound: Callable[[tuple[str, int]], None] | None = None,
 ) -> int:
-    """Run uwb-ingest until SIGINT/SIGTERM (or ``stop``). Returns the exit code (0).
+    """Run uwb-ingest until SIGINT/SIGTERM (or ``stop``). Returns the exit code: 0, or
+    EXIT_WORKER_FAILED when the receive loop kept crashing.
 
     publish: where messages go (default: a Bus opened from ``site_config.bus``);
     bound: called with the bound (host, port) once the socket is ready.
     """
     settings = settings_from_site(site_config)
     stop = stop if stop is not None else threading.Event()
+    if settings.assembler.clock_epoch_unix_ns == 0:
+        _log.warning(
+            "uwb-ingest: [ingest] clock_epoch_unix_ns = 0 (not set): every blink maps to 1970 "
+            "and will be refused (rejected_time_base). Set it to the Unix time in ns at which "
+            "the anchor clock read 0 (deploy/MULTI-HOST.md, 'Time base')"
+        )
     with stop_on_signals(stop, "uwb-ingest"):
         if publish is not None:
-            _serve(settings, publish, stop, bound)
-            return 0
+            return _serve(settings, publish, stop, bound)
         from roadtwin.bus import Bus  # imported here: the loop itself needs no zenoh
 
         bus_cfg = _get(site_config, "bus")
         with Bus(bus_cfg) as bus:
-            _serve(settings, BusPublisher(bus), stop, bound)
-    return 0
+            return _serve(settings, BusPublisher(bus), stop, bound)
 
 
 def _serve(
@@ -340,14 +427,20 @@ def _serve(
     publish: Publish,
     stop: threading.Event,
     bound: Callable[[tuple[str, int]], None] | None,
-) -> None:
+) -> int:
     with IngestServer(settings, publish) as server:
         addr = server.bind()
-        _log.info("uwb-ingest: listening on udp %s:%d", *addr)
+        _log.info(
+            "uwb-ingest: listening on udp %s:%d; anchor clock zero at %d ns Unix "
+            "([ingest] clock_epoch_unix_ns)",
+            *addr,
+            settings.assembler.clock_epoch_unix_ns,
+        )
         if bound is not None:
             bound(addr)
-        server.run(stop)
-        _log.info("uwb-ingest: stopped; counters %s", server.counters)
+        code = server.run(stop)
+        _log.info("uwb-ingest: stopped (exit %d); counters %s", code, server.counters)
+        return code
 
 
 if __name__ == "__main__":  # python -m roadtwin.uwb_ingest.service [SITE.toml]
