@@ -108,13 +108,27 @@ class IngestConfig:
     blink_timeout_ms: float = 50.0
     #: Reference anchor of the frames ("" = the first configured anchor that heard the blink).
     reference_anchor: str = ""
-    #: Unix time (ns) of the anchors' clock zero.
+    #: Unix time (ns, UTC) at which the anchors' clock read 0: t_ns = this + rx_ps // 1000.
+    #: 0 means "not set": every blink then maps to 1970 and is refused (rejected_time_base).
     clock_epoch_unix_ns: int = 0
+    #: A blink mapped further behind this host's clock than this means the time base is wrong:
+    #: refused and counted ``rejected_time_base``, Health "degraded" (s).
+    max_behind_s: float = 86_400.0
     #: Slack on the physical gate |tdoa| <= anchor separation (m).
     tdoa_margin_m: float = 0.5
     max_open_blinks_per_tag: int = 8
+    #: A blink within this many seqs of the tag's line is assembled.
     seq_window: int = 256
+    #: Further behind than this, a blink may be a restart of the tag's counter.
     seq_restart_gap: int = 65_536
+    #: A jump or restart of a tag's sequence is taken only after this many agreeing reports ...
+    seq_resync_reports: int = 3
+    #: ... from at least this many distinct anchors (in as many datagrams) ...
+    seq_resync_anchors: int = 2
+    #: ... gathered within this time of the first of them (ms).
+    seq_resync_window_ms: float = 2000.0
+    #: A blink older on the anchor clock than the tag's newest by more than this is a replay (ms).
+    seq_reorder_ms: float = 30_000.0
     health_interval_s: float = 5.0
     instance: str = "main"
 
@@ -541,6 +555,16 @@ def parse_site(data: Mapping[str, Any], source: str = "<site>") -> SiteConfig:
     r.positive(ingest, "ingest", "max_skew_ns", "blink_timeout_ms", "health_interval_s")
     r.positive(ingest, "ingest", "max_open_blinks_per_tag", "seq_window", "seq_restart_gap")
     r.positive(ingest, "ingest", "tdoa_margin_m", "clock_epoch_unix_ns", allow_zero=True)
+    r.positive(ingest, "ingest", "max_behind_s", "seq_resync_reports", "seq_resync_window_ms")
+    r.positive(ingest, "ingest", "seq_reorder_ms", allow_zero=True)
+    if not ingest.seq_window < ingest.seq_restart_gap < 2**31:
+        raise r.error("ingest.seq_restart_gap", "need seq_window < seq_restart_gap < 2**31")
+    if not 1 <= ingest.seq_resync_anchors <= min(ingest.seq_resync_reports, len(anchor_ids)):
+        raise r.error(
+            "ingest.seq_resync_anchors",
+            f"expected 1 .. min(seq_resync_reports, anchors) = "
+            f"{min(ingest.seq_resync_reports, len(anchor_ids))}, got {ingest.seq_resync_anchors}",
+        )
     r.ident(ingest.instance, "ingest.instance")
 
     locator = r.section(LocatorConfig, data.get("locator"), "locator")

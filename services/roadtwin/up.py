@@ -166,8 +166,14 @@ def resolve_site(
     if mysql_url:
         data.setdefault("store", {})["url"] = mysql_url
     ingest = data.setdefault("ingest", {})
-    if not ingest.get("clock_epoch_unix_ns"):
-        ingest["clock_epoch_unix_ns"] = int(epoch_unix_ns if epoch_unix_ns else time.time_ns())
+    if not ingest.get("clock_epoch_unix_ns"):  # unset (0): the simulated anchors' clock starts now
+        epoch = int(epoch_unix_ns if epoch_unix_ns else time.time_ns())
+        ingest["clock_epoch_unix_ns"] = epoch
+        print(
+            f"roadtwin up: simulated anchors' clock zero [ingest] clock_epoch_unix_ns = {epoch}"
+            f" ({time.strftime('%Y-%m-%dT%H:%M:%SZ', time.gmtime(epoch // 10**9))}, UTC)",
+            file=sys.stderr,
+        )
     path = base.var_dir / RESOLVED_SITE
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(
