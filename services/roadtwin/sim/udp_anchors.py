@@ -12,6 +12,12 @@ Pacing: a blink emitted at t_s is sent at start + (t_s - t_first) / speed on the
 clock; ``speed=math.inf`` sends as fast as possible. Clock and sleep are arguments, so tests run
 without waiting. Receive times convert to integer picoseconds: rx_ps = round(rx_time_s * 1e12)
 (float64 seconds resolve ~T * 2.2e-16 s, so below 1 ps for T < ~75 min of simulated time).
+
+Time base: ``rx_time_s`` is seconds since the anchors' clock zero, which uwb-ingest maps to Unix
+time with ``[ingest] clock_epoch_unix_ns`` and refuses unless the result is near its host's
+clock (schemas/uwb-udp-wire.md, "Time base check"); give ingest an epoch about ``rx_time_s``
+before now (``roadtwin up`` and ``sim.live`` do), and pace at ``speed`` <= 1 for long runs, or the
+anchors' clock runs ahead of the host's by more than ``[site] max_ahead_s``.
 """
 
 from __future__ import annotations
