@@ -15,15 +15,26 @@ Usage::
 
 Lifetimes follow zenoh's examples: the session is scoped by ``with``, ``close()`` undeclares
 every publisher and subscriber and closes the session, and is idempotent.
+
+Connecting (issue 10): a client keeps trying to reach its router for at most
+``connect_give_up_s`` (default CONNECT_GIVE_UP_S), logging each failed attempt, then raises
+BusError naming the endpoints. zenoh's own ``connect/timeout_ms`` is bounded by what is left of
+that time (``-1``, "wait forever", included), and each attempt runs in a helper thread while the
+calling thread waits, so SIGINT/SIGTERM (or the ``stop`` event) end the wait at once: ``open``
+then raises BusError saying it was stopped while connecting.
 """
 
 from __future__ import annotations
 
 import json
 import logging
+import signal
 import threading
-from collections.abc import Callable, Iterable
+import time
+from collections.abc import Callable, Iterable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
+from types import FrameType
 from typing import Any, Generic, Literal, Self, TypeVar
 
 import zenoh
@@ -46,6 +57,18 @@ TLS_PROTOCOLS = frozenset({"tls", "quic"})
 MIME_JSON = "application/json"
 #: Log one warning per this many rejected payloads (the first is always logged).
 DEFAULT_REJECT_LOG_EVERY = 1000
+#: Longest a client tries to reach its router before ``open`` gives up (s). Under the 20 s a
+#: supervisor (systemd, `roadtwin up`) reasonably waits for a start, over a router restart.
+CONNECT_GIVE_UP_S = 10.0
+#: First pause between two connection attempts (s); it doubles up to CONNECT_RETRY_MAX_S.
+CONNECT_RETRY_INITIAL_S = 0.25
+CONNECT_RETRY_MAX_S = 2.0
+#: Longest one attempt may wait for its endpoints (s), so the retries show in the log.
+CONNECT_ATTEMPT_MAX_S = 2.0
+#: How often the wait for one attempt looks at ``stop`` and signals (s).
+CONNECT_POLL_S = 0.05
+#: zenoh config key of the time one open may wait for its connect endpoints (ms, -1 = forever).
+ZENOH_CONNECT_TIMEOUT = "connect/timeout_ms"
 
 #: Counter names (see :attr:`Bus.counters`).
 C_PUBLISHED = "published"
@@ -282,6 +305,79 @@ def _undeclare(entity: Any, what: str) -> None:
         _log.debug("undeclare %s: %s", what, exc)
 
 
+def _wait_aborted(abort: threading.Event, stop: threading.Event | None, wait_s: float) -> bool:
+    """Wait up to ``wait_s``; True as soon as ``abort`` or ``stop`` is set."""
+    end = time.monotonic() + wait_s
+    while True:
+        if abort.is_set() or (stop is not None and stop.is_set()):
+            return True
+        left = end - time.monotonic()
+        if left <= 0:
+            return False
+        abort.wait(min(left, CONNECT_POLL_S))
+
+
+def _open_interruptibly(
+    conf: zenoh.Config, abort: threading.Event, stop: threading.Event | None
+) -> tuple[zenoh.Session | None, zenoh.ZError | None]:
+    """zenoh.open in a helper thread: (session, None), (None, error), or (None, None) when
+    ``abort``/``stop`` came first (a session opened later by the helper is closed by it)."""
+    done = threading.Event()
+    lock = threading.Lock()
+    box: dict[str, Any] = {}
+
+    def attempt() -> None:
+        try:
+            session = zenoh.open(conf)
+        except zenoh.ZError as exc:
+            box["error"] = exc
+            done.set()
+            return
+        with lock:
+            if box.get("abandoned"):
+                session.close()
+                return
+            box["session"] = session
+        done.set()
+
+    threading.Thread(target=attempt, name="zenoh-connect", daemon=True).start()
+    while not done.wait(CONNECT_POLL_S):
+        if abort.is_set() or (stop is not None and stop.is_set()):
+            with lock:
+                if "session" not in box:
+                    box["abandoned"] = True
+                    return None, None
+            break
+    return box.get("session"), box.get("error")
+
+
+@contextmanager
+def _abort_on_signals(abort: threading.Event) -> Iterator[None]:
+    """While inside (main thread only), SIGINT/SIGTERM also set ``abort``; the handler that was
+    there still runs (a service's stop handler, or Python's KeyboardInterrupt)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    old: dict[int, Any] = {}
+
+    def handler(signum: int, frame: FrameType | None) -> None:
+        prev = old.get(signum)
+        if prev == signal.SIG_IGN:
+            return
+        abort.set()
+        if callable(prev):
+            prev(signum, frame)
+
+    for s in (signal.SIGINT, signal.SIGTERM):
+        old[s] = signal.signal(s, handler)
+    try:
+        yield
+    finally:
+        for s, h in old.items():
+            if h is not None:
+                signal.signal(s, h)
+
+
 class Bus:
     """One zenoh session with typed publishers and subscribers, and counters.
 
@@ -289,12 +385,23 @@ class Bus:
     """
 
     def __init__(
-        self, config: BusConfig, *, reject_log_every: int = DEFAULT_REJECT_LOG_EVERY
+        self,
+        config: BusConfig,
+        *,
+        reject_log_every: int = DEFAULT_REJECT_LOG_EVERY,
+        connect_give_up_s: float = CONNECT_GIVE_UP_S,
+        stop: threading.Event | None = None,
     ) -> None:
         if reject_log_every < 1:
             raise ConfigError("reject_log_every must be >= 1")
+        if not connect_give_up_s >= 0:
+            raise ConfigError("connect_give_up_s must be >= 0")
         self.config = config
         self.reject_log_every = reject_log_every
+        self.connect_give_up_s = float(connect_give_up_s)
+        self._stop = stop
+        #: Connection attempts made by the last ``open``.
+        self.connect_attempts = 0
         self._session: zenoh.Session | None = None
         self._closed = False
         self._lock = threading.Lock()
@@ -315,10 +422,7 @@ class Bus:
         if self._closed:
             raise BusError("bus was closed; make a new Bus")
         if self._session is None:
-            try:
-                self._session = zenoh.open(self.config.to_zenoh())
-            except zenoh.ZError as exc:
-                raise BusError(f"cannot open zenoh session ({self.config.mode}): {exc}") from None
+            self._session = self._connect()
             _log.info(
                 "zenoh session open: mode=%s connect=%s listen=%s",
                 self.config.mode,
@@ -326,6 +430,70 @@ class Bus:
                 list(self.config.listen),
             )
         return self
+
+    def _connect(self) -> zenoh.Session:
+        """Open the session: attempts with backoff (client mode) until CONNECT_GIVE_UP_S,
+        each interruptible by SIGINT/SIGTERM or ``stop`` (see the module docstring)."""
+        mode = self.config.mode
+        where = ", ".join(self.config.connect) or "(scouting)"
+        started = time.monotonic()
+        deadline = started + self.connect_give_up_s
+        delay = CONNECT_RETRY_INITIAL_S
+        abort = threading.Event()
+        self.connect_attempts = 0
+        with _abort_on_signals(abort):
+            while True:
+                self.connect_attempts += 1
+                remaining_s = max(deadline - time.monotonic(), 0.0)
+                conf = self._attempt_config(remaining_s)
+                session, exc = _open_interruptibly(conf, abort, self._stop)
+                elapsed = time.monotonic() - started
+                if session is not None:
+                    if self.connect_attempts > 1:
+                        _log.info("bus: connected to %s at attempt %d after %.1f s", where,
+                                  self.connect_attempts, elapsed)  # fmt: skip
+                    return session
+                if exc is None:  # stopped while connecting
+                    raise self._stopped(where, elapsed)
+                retry = mode == "client" and time.monotonic() + delay < deadline
+                if not retry:
+                    tried = (
+                        f" after {self.connect_attempts} attempts in {elapsed:.1f} s"
+                        if self.connect_attempts > 1
+                        else ""
+                    )
+                    raise BusError(
+                        f"cannot open zenoh session ({mode}): no connection to {where}{tried}: {exc}"
+                    ) from None
+                _log.warning("bus: %s not reachable (attempt %d, %.1f s of %.0f s); retrying in %.2f s",
+                             where, self.connect_attempts, elapsed, self.connect_give_up_s,
+                             delay)  # fmt: skip
+                if _wait_aborted(abort, self._stop, delay):
+                    raise self._stopped(where, time.monotonic() - started)
+                delay = min(delay * 2, CONNECT_RETRY_MAX_S)
+
+    def _stopped(self, where: str, elapsed_s: float) -> BusError:
+        n = self.connect_attempts
+        return BusError(
+            f"cannot open zenoh session ({self.config.mode}): stopped while connecting to "
+            f"{where} ({n} attempt{'s' if n != 1 else ''} in {elapsed_s:.1f} s)"
+        )
+
+    def _attempt_config(self, remaining_s: float) -> zenoh.Config:
+        """The zenoh config of one attempt: a client's connect/timeout_ms bounded by
+        ``remaining_s`` and CONNECT_ATTEMPT_MAX_S (a negative one, "forever", included)."""
+        conf = self.config.to_zenoh()
+        if self.config.mode != "client":
+            return conf
+        configured = dict(self.config.extra_json5).get(ZENOH_CONNECT_TIMEOUT)
+        bound_ms = int(min(remaining_s, CONNECT_ATTEMPT_MAX_S) * 1000)
+        try:
+            value = int(json.loads(configured)) if configured is not None else 0
+        except (ValueError, TypeError):  # a per-mode table: the wait is still bounded above
+            return conf
+        if value < 0 or value > bound_ms:
+            conf.insert_json5(ZENOH_CONNECT_TIMEOUT, str(bound_ms))
+        return conf
 
     def __enter__(self) -> Self:
         return self.open()
