@@ -53,6 +53,17 @@ class BackendUnavailableError(BackendError):
     """The database cannot be reached or the connection broke: retry later, rows are safe."""
 
 
+class BackendConfigError(BackendUnavailableError):
+    """Unavailable for a reason a retry will not cure by itself: an unknown MySQL database or
+    a refused account, a SQLite path that cannot be created or written. The store still spools
+    and retries (a human may fix it meanwhile), but the service reports it as "failed"."""
+
+
+#: MySQL error codes of a BackendConfigError: access denied to the database (1044), access
+#: denied for the user (1045), unknown database (1049).
+MYSQL_CONFIG_ERRORS = frozenset({1044, 1045, 1049})
+
+
 class BackendDataError(BackendError):
     """The database refused the rows (constraint, type, size): retrying the same rows fails."""
 
@@ -209,7 +220,10 @@ class MySQLBackend(Backend):
                 init_command="SET time_zone = '+00:00'",
             )
         except pymysql.err.OperationalError as exc:
-            raise BackendUnavailableError(f"MySQL {args['host']}:{args['port']}: {exc}") from exc
+            code = exc.args[0] if exc.args else None
+            cls = BackendConfigError if code in MYSQL_CONFIG_ERRORS else BackendUnavailableError
+            where = f"MySQL {args['host']}:{args['port']}/{args['database']}"
+            raise cls(f"{where}: {exc}") from exc
 
     def open(self) -> None:
         if self._conn is None:
@@ -416,6 +430,13 @@ def _sqlite_sql(spec: TableSpec) -> str:
     )
 
 
+def _sqlite_unavailable(path: Path, exc: sqlite3.OperationalError) -> BackendUnavailableError:
+    """A lock is transient; anything else at open (cannot open, read-only file, disk I/O
+    error) will not cure itself: BackendConfigError."""
+    cls = BackendUnavailableError if "locked" in str(exc) else BackendConfigError
+    return cls(f"SQLite {path}: {exc}")
+
+
 class SQLiteBackend(Backend):
     """A SQLite file (stdlib sqlite3) in WAL mode with ``synchronous=FULL``.
 
@@ -435,11 +456,23 @@ class SQLiteBackend(Backend):
             return
         try:
             self.path.parent.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:  # a file where the directory should be, no permission, ...
+            raise BackendConfigError(
+                f"SQLite {self.path}: cannot create its directory: {exc}"
+            ) from exc
+        conn = None
+        try:
             conn = sqlite3.connect(self.path, isolation_level=None, check_same_thread=False)
             conn.execute("PRAGMA journal_mode=WAL")
             conn.execute("PRAGMA synchronous=FULL")
             conn.execute("PRAGMA busy_timeout=5000")
+        except sqlite3.OperationalError as exc:  # cannot open / read-only: a human must act
+            if conn is not None:
+                conn.close()
+            raise _sqlite_unavailable(self.path, exc) from exc
         except (sqlite3.Error, OSError) as exc:
+            if conn is not None:
+                conn.close()
             raise BackendUnavailableError(f"SQLite {self.path}: {exc}") from exc
         self._conn = conn
 
@@ -455,6 +488,12 @@ class SQLiteBackend(Backend):
         return self._conn
 
     def apply_migrations(self) -> list[int]:
+        try:
+            return self._apply_migrations()
+        except sqlite3.OperationalError as exc:  # e.g. a read-only file: not a crash
+            raise _sqlite_unavailable(self.path, exc) from exc
+
+    def _apply_migrations(self) -> list[int]:
         conn = self._c()
         conn.execute(
             "CREATE TABLE IF NOT EXISTS schema_migrations ("
