@@ -19,6 +19,7 @@ reader's lazy merge of rotated files relies on.
 
 from __future__ import annotations
 
+import contextlib
 import datetime as dt
 import functools
 import json
@@ -114,6 +115,12 @@ class ArchiveWriter:
         body_size_m: machine body box drawn in machine/<id>.
         foxglove_channels: write /tf and /scene (default True).
         fsync: also fsync after each chunk (survives power loss, not only a killed process).
+        make_dir: create ``dir`` now (OSError here); False: only when a file is opened (a
+            service that must start with its disk away).
+
+    Disk errors (OSError: full, unwritable, gone) propagate from write/tick/flush/close; the
+    caller may then :meth:`abandon` the file (what it held in memory is lost) and write on
+    later, which opens a new file.
 
     Counters: ``messages_written`` (accepted by write), ``messages_on_disk`` (in chunks handed to
     the OS), ``files`` (every path opened, in order). Use as a context manager or call close().
@@ -134,6 +141,7 @@ class ArchiveWriter:
         body_size_m: Sequence[float] = foxglove.DEFAULT_BODY_SIZE_M,
         foxglove_channels: bool = True,
         fsync: bool = False,
+        make_dir: bool = True,
     ) -> None:
         if rotate_bytes <= 0 or rotate_s <= 0 or chunk_size <= 0 or flush_s <= 0:
             raise ConfigError(
@@ -146,7 +154,8 @@ class ArchiveWriter:
         if "/" in prefix or not prefix:
             raise ConfigError(f"archive: bad file prefix {prefix!r}")
         self.dir = Path(dir)
-        self.dir.mkdir(parents=True, exist_ok=True)
+        if make_dir:
+            self.dir.mkdir(parents=True, exist_ok=True)
         self.prefix = prefix
         self.rotate_bytes = int(rotate_bytes)
         self.rotate_ns = int(rotate_s * NS_PER_S)
@@ -245,6 +254,23 @@ class ArchiveWriter:
         self._finish_file()
         self._closed = True
 
+    @property
+    def pending_messages(self) -> int:
+        """Messages written into the open file's in-memory chunk, not yet on disk."""
+        return self._file.pending_messages if self._file is not None else 0
+
+    def abandon(self) -> int:
+        """Give up the open file after a disk error, without writing more to it (its end has
+        no summary nor footer: readers take it as cut short). Returns the messages lost with
+        it (written but not yet on disk); the next write opens a new file."""
+        f, self._file = self._file, None
+        if f is None:
+            return 0
+        lost = f.pending_messages
+        with contextlib.suppress(OSError):  # flushing buffered bytes may fail again
+            f.stream.close()
+        return lost
+
     def __enter__(self) -> ArchiveWriter:
         return self
 
@@ -277,6 +303,7 @@ class ArchiveWriter:
         return f
 
     def _open_file(self, log_ns: int) -> _OpenFile:
+        self.dir.mkdir(parents=True, exist_ok=True)
         stamp = file_stamp(log_ns)
         n = len(self.files)
         while True:  # never overwrite: an earlier run may have used the same stamp
@@ -286,11 +313,16 @@ class ArchiveWriter:
                 break
             except FileExistsError:
                 n += 1
-        writer = Writer(stream, chunk_size=_NEVER_CHUNK, compression=self.compression)
-        writer.start(profile="", library=LIBRARY)
+        self.files.append(path)
+        try:
+            writer = Writer(stream, chunk_size=_NEVER_CHUNK, compression=self.compression)
+            writer.start(profile="", library=LIBRARY)
+        except OSError:
+            with contextlib.suppress(OSError):
+                stream.close()
+            raise
         f = _OpenFile(path, stream, writer, log_ns)
         self._file = f
-        self.files.append(path)
         if self.foxglove_channels and self.anchors:
             # Each file draws the anchors itself, so any one file opens stand-alone.
             self._add_json(
