@@ -12,9 +12,23 @@
    for each one's first Health on the bus (or a short readiness timeout);
 3. starts the simulated anchors (``python -m roadtwin.sim.live``), prints what runs where, and
    while running prints a status line every few seconds when stdout is a terminal;
-4. on SIGINT/SIGTERM or after ``duration_s`` stops everything in reverse order with SIGINT,
+4. supervises (issue 10): a child that exits on its own is reported and started again after
+   a backoff (RestartPolicy: RESTART_BACKOFF_S doubling up to RESTART_BACKOFF_MAX_S); a child
+   that exits more than RESTART_LIMIT times within RESTART_WINDOW_S "keeps failing": the stack
+   is stopped and the exit code is 1. A service whose Health turns "failed" or "degraded" is
+   reported with the last ERROR of its log (a store that cannot write its database is loud).
+   ``up`` publishes its own Health (service "up": ``restarts``, ``restarts.<service>``,
+   ``children_alive``) every STATUS_INTERVAL_S;
+5. on SIGINT/SIGTERM or after ``duration_s`` stops everything in reverse order with SIGINT,
    and kills what is still alive after a grace period, so that all is gone within
-   STOP_BUDGET_S. Exit code 0 when every process stopped by itself with code 0.
+   STOP_BUDGET_S.
+
+Exit code: 0 when every process stopped by itself with code 0 and no service reported "failed"
+during the run; 1 otherwise (a child kept failing, a service reported "failed", e.g. the store
+cannot use its database, or a child did not stop cleanly). Restarts that worked are not a
+failure: they are in the output and in up's Health. A "failed" store does not stop the stack:
+its rows are spooled (nothing lost, and fixing the database is enough), but the run is not a
+success, so the exit code says so.
 
 Children run in their own process group (a Ctrl-C in the terminal reaches only this process,
 which then stops them in order) and get SIGTERM if this process dies (Linux PR_SET_PDEATHSIG).
@@ -37,7 +51,7 @@ import sys
 import threading
 import time
 import tomllib
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
@@ -79,6 +93,17 @@ STATUS_INTERVAL_S = 3.0
 POLL_S = 0.1
 #: Linux prctl option: signal sent to the child when its parent dies.
 PR_SET_PDEATHSIG = 1
+#: Restart policy defaults: first backoff after a child exits (s), doubled per recent exit
+#: up to RESTART_BACKOFF_MAX_S; more than RESTART_LIMIT restarts within RESTART_WINDOW_S
+#: and the child keeps failing: the stack stops.
+RESTART_BACKOFF_S = 0.5
+RESTART_BACKOFF_MAX_S = 8.0
+RESTART_LIMIT = 5
+RESTART_WINDOW_S = 60.0
+#: Health.service name of `up` itself.
+UP_HEALTH_NAME = "up"
+#: Health statuses that `up` reports when a service turns to them.
+BAD_STATUS = ("failed", "degraded")
 #: Exit codes of a clean stop: 0, or death by the SIGINT we sent (a child still starting up,
 #: before its handler is installed, dies of SIGINT's default action: it stopped as asked).
 CLEAN_EXIT = (0, -signal.SIGINT)
@@ -278,6 +303,8 @@ class Managed:
     endpoint: str
     log_path: Path | None = None
     killed: bool = False
+    #: Its exit was handled by the supervision (reported, restarted or given up on).
+    handled: bool = False
 
     @property
     def pid(self) -> int:
@@ -373,6 +400,14 @@ class Stack:
         self.procs.append(proc)
         return proc
 
+    def respawn(self, old: Managed) -> Managed:
+        """Start ``old``'s service again in its place (same stop order); ``old`` must be gone."""
+        old.handled = True
+        new = self.start(old.name)
+        self.procs.remove(new)
+        self.procs[self.procs.index(old)] = new
+        return new
+
     def wait_router(self, proc: Managed, timeout_s: float = ROUTER_READY_S) -> None:
         """Until the router accepts TCP connections on its endpoints (RoadtwinError if not)."""
         targets = _tcp_endpoints(self.site.router.listen if self.site.router else ())
@@ -435,8 +470,8 @@ class Stack:
     # ---------------------------------------------------------------- supervise
 
     def exited(self) -> list[Managed]:
-        """Children that ended on their own."""
-        return [p for p in self.procs if not p.alive()]
+        """Children that ended on their own (and whose exit is not handled yet)."""
+        return [p for p in self.procs if not p.handled and not p.alive()]
 
     def table(self) -> str:
         rows = [("pid", "service", "endpoint")] + [
@@ -477,7 +512,9 @@ class Stack:
         for log in self._logs:
             log.close()
         self._logs.clear()
-        return all(not p.killed and p.popen.returncode in CLEAN_EXIT for p in self.procs)
+        return all(
+            not p.killed and p.popen.returncode in CLEAN_EXIT for p in self.procs if not p.handled
+        )
 
     def _close_bus(self) -> None:
         if self._bus is not None:
@@ -493,10 +530,197 @@ class Stack:
 
 
 # --------------------------------------------------------------------------------------------
+# Supervision.
+
+
+@dataclass(frozen=True)
+class RestartPolicy:
+    """When a child that exited is started again, and when `up` gives up on it."""
+
+    backoff_s: float = RESTART_BACKOFF_S
+    backoff_max_s: float = RESTART_BACKOFF_MAX_S
+    limit: int = RESTART_LIMIT
+    window_s: float = RESTART_WINDOW_S
+
+    def __post_init__(self) -> None:
+        if not (self.backoff_s >= 0 and self.backoff_max_s >= self.backoff_s):
+            raise ConfigError("restart policy: need 0 <= backoff_s <= backoff_max_s")
+        if self.limit < 0 or not self.window_s > 0:
+            raise ConfigError("restart policy: need limit >= 0 and window_s > 0")
+
+    def backoff(self, recent_exits: int) -> float:
+        """Wait before the restart that follows the ``recent_exits``-th exit in the window."""
+        return float(min(self.backoff_s * 2 ** max(recent_exits - 1, 0), self.backoff_max_s))
+
+
+#: Health counters worth showing when a service reports "failed" or "degraded".
+TELLING_COUNTERS = (
+    "backend_errors",
+    "backend_down_s",
+    "spool_pending_rows",
+    "dropped_disk",
+    "disk_errors",
+    "rejected_future",
+    "worker_crashes",
+)
+#: Bytes read from the end of a child's log to find its last error.
+LOG_TAIL_BYTES = 65_536
+#: Longest error line quoted from a child's log (characters).
+ERROR_LINE_CHARS = 400
+
+
+def last_error_line(log_path: Path | None) -> str:
+    """The last ERROR record (or CLI error line) of a child's log, "" if none."""
+    if log_path is None:
+        return ""
+    try:
+        with open(log_path, "rb") as fh:
+            fh.seek(0, os.SEEK_END)
+            fh.seek(max(fh.tell() - LOG_TAIL_BYTES, 0))
+            tail = fh.read().decode("utf-8", errors="replace")
+    except OSError:
+        return ""
+    for line in reversed(tail.splitlines()):
+        if "level=ERROR" in line or ": error: " in line or " ERROR " in line:
+            line = line.strip()
+            return line if len(line) <= ERROR_LINE_CHARS else line[: ERROR_LINE_CHARS - 3] + "..."
+    return ""
+
+
+def describe_exit(code: int | None) -> str:
+    """How a child ended: "exited with code 2" / "was killed by SIGKILL"."""
+    if code is not None and code < 0:
+        try:
+            return f"was killed by {signal.Signals(-code).name}"
+        except ValueError:
+            return f"was killed by signal {-code}"
+    return f"exited with code {code}"
+
+
+class Supervisor:
+    """Restarts the children of a :class:`Stack` that exit, reports services whose Health
+    turns bad, and publishes `up`'s own Health (see the module docstring)."""
+
+    def __init__(
+        self,
+        stack: Stack,
+        out: TextIO,
+        policy: RestartPolicy | None = None,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
+        self.stack = stack
+        self.out = out
+        self.policy = policy if policy is not None else RestartPolicy()
+        self._clock = clock
+        self._started = clock()
+        self.exits: dict[str, list[float]] = {}
+        self.restarts: dict[str, int] = {}
+        self.due: dict[str, tuple[float, Managed]] = {}
+        self.status_seen: dict[str, str] = {}
+        #: Services that reported "failed" at some point of the run.
+        self.failed_services: set[str] = set()
+
+    def say(self, text: str) -> None:
+        print(f"roadtwin up: {text}", file=self.out, flush=True)
+
+    def poll(self) -> str | None:
+        """One supervision step; returns the reason to stop the stack (a child keeps
+        failing), else None."""
+        now = self._clock()
+        p_ = self.policy
+        for p in self.stack.exited():
+            p.handled = True
+            recent = [t for t in self.exits.get(p.name, []) if now - t <= p_.window_s] + [now]
+            self.exits[p.name] = recent
+            why = last_error_line(p.log_path)
+            detail = f" ({why})" if why else ""
+            if len(recent) > p_.limit:
+                return (
+                    f"{p.name} keeps failing: {len(recent)} exits within {p_.window_s:.0f} s "
+                    f"(limit {p_.limit} restarts), the last: it {describe_exit(p.popen.returncode)}"
+                    f"{detail}; see {p.log_path}"
+                )
+            delay = p_.backoff(len(recent))
+            self.due[p.name] = (now + delay, p)
+            self.say(
+                f"{p.name} (pid {p.pid}) {describe_exit(p.popen.returncode)}{detail}; "
+                f"restarting in {delay:.1f} s (exit {len(recent)} of at most {p_.limit + 1} "
+                f"within {p_.window_s:.0f} s); see {p.log_path}"
+            )
+        for name, (at, old) in list(self.due.items()):
+            if now >= at:
+                del self.due[name]
+                new = self.stack.respawn(old)
+                self.restarts[name] = self.restarts.get(name, 0) + 1
+                self.say(f"{name} restarted (pid {new.pid}; {self.restarts[name]} restarts)")
+        self.check_health()
+        return None
+
+    def check_health(self) -> None:
+        """Report a service whose Health turns "failed"/"degraded", and its recovery."""
+        health = self.stack.watch.snapshot()[2]
+        for svc, h in sorted(health.items()):
+            if svc == UP_HEALTH_NAME or h.status == "stopping":
+                continue
+            prev = self.status_seen.get(svc)
+            if h.status == prev:
+                continue
+            self.status_seen[svc] = h.status
+            if h.status in BAD_STATUS:
+                if h.status == "failed":
+                    self.failed_services.add(svc)
+                telling = [f"{k}={h.counters[k]}" for k in TELLING_COUNTERS if h.counters.get(k)]
+                proc = next((p for p in self.stack.procs if HEALTH_NAME.get(p.name) == svc), None)
+                why = last_error_line(proc.log_path if proc else None)
+                self.say(
+                    f"{svc} reports {h.status.upper()}"
+                    + (f" ({', '.join(telling)})" if telling else "")
+                    + (f": {why}" if why else "")
+                    + (f"; see {proc.log_path}" if proc else "")
+                )
+            elif prev in BAD_STATUS and h.status == "ok":
+                self.say(f"{svc} is ok again")
+
+    def counters(self) -> dict[str, int]:
+        names = [p.name for p in self.stack.procs]
+        out = {"restarts": sum(self.restarts.values())}
+        out.update({f"restarts.{n}": self.restarts.get(n, 0) for n in names})
+        out["children_alive"] = sum(1 for p in self.stack.procs if p.alive())
+        out["services_failed"] = len(self.failed_services)
+        return out
+
+    def status(self) -> str:
+        now = self._clock()
+        bad = any(s in BAD_STATUS for s in self.status_seen.values())
+        recent = any(now - t <= self.policy.window_s for ts in self.exits.values() for t in ts)
+        return "degraded" if bad or recent or self.due else "ok"
+
+    def publish_health(self, status: str | None = None) -> None:
+        """up's own Health on the bus (a failed publish, e.g. while the router restarts, is
+        skipped: the next one follows)."""
+        bus = self.stack._bus
+        if bus is None:
+            return
+        health = Health(
+            site=self.stack.site.name,
+            service=UP_HEALTH_NAME,
+            instance="main",
+            t_ns=time.time_ns(),
+            status=status or self.status(),  # type: ignore[arg-type]
+            uptime_s=max(0.0, self._clock() - self._started),
+            counters=self.counters(),
+        )
+        with contextlib.suppress(RoadtwinError):
+            bus.put(health)
+
+
+# --------------------------------------------------------------------------------------------
 # run_up.
 
 
-def _status_line(stack: Stack, last: tuple[float, int, int]) -> tuple[str, tuple[float, int, int]]:
+def _status_line(
+    stack: Stack, last: tuple[float, int, int], sup: Supervisor | None = None
+) -> tuple[str, tuple[float, int, int]]:
     now = time.monotonic()
     fixes, poses, _ = stack.watch.snapshot()
     dt = max(now - last[0], 1e-9)
@@ -505,6 +729,11 @@ def _status_line(stack: Stack, last: tuple[float, int, int]) -> tuple[str, tuple
         f"fixes/s {(fixes - last[1]) / dt:6.1f}  poses/s {(poses - last[2]) / dt:5.1f}  "
         f"rows stored {rows if rows is not None else '-'}"
     )
+    if sup is not None:
+        line += f"  restarts {sum(sup.restarts.values())}"
+        bad = [f"{n} {st}" for n, st in sorted(sup.status_seen.items()) if st in BAD_STATUS]
+        if bad:
+            line += "  " + ", ".join(bad)
     return line, (now, fixes, poses)
 
 
@@ -515,8 +744,10 @@ def run_up(
     *,
     out: TextIO | None = None,
     stop: threading.Event | None = None,
+    policy: RestartPolicy | None = None,
 ) -> int:
-    """Run the simulated site until SIGINT/SIGTERM or ``duration_s``; 0 on a clean stop."""
+    """Run the simulated site until SIGINT/SIGTERM, ``duration_s`` or a child that keeps
+    failing; 0 on a clean run (see the module docstring for the exit code)."""
     out = out if out is not None else sys.stdout
     stop = stop if stop is not None else threading.Event()
     site, site_path = resolve_site(config, mysql_url)
@@ -530,6 +761,7 @@ def run_up(
     tty = out.isatty()
     failed = False
     stack = Stack(site_path)
+    sup = Supervisor(stack, out, policy)
     try:
         try:
             for name in SERVICES:
@@ -556,30 +788,31 @@ def run_up(
             print(f"logs: {stack.log_dir}", file=out)
             out.flush()
         started = time.monotonic()
-        next_status = started + STATUS_INTERVAL_S
+        next_status = started
         last = (started, 0, 0)
         while not stop.is_set():
             now = time.monotonic()
             if duration_s is not None and now - started >= duration_s:
                 break
-            gone = stack.exited()
-            if gone:
-                for p in gone:
-                    print(
-                        f"roadtwin up: {p.name} exited with code {p.popen.returncode}; see {p.log_path}",
-                        file=out,
-                    )
+            reason = sup.poll()
+            if reason is not None:
+                print(f"roadtwin up: {reason}; stopping everything", file=out, flush=True)
                 failed = True
                 break
-            if tty and now >= next_status:
-                line, last = _status_line(stack, last)
-                print(line, file=out, flush=True)
+            if now >= next_status:
+                sup.publish_health()
+                if tty and now > started:
+                    line, last = _status_line(stack, last, sup)
+                    print(line, file=out, flush=True)
                 next_status = now + STATUS_INTERVAL_S
             stop.wait(POLL_S)
+        if not failed:
+            sup.check_health()  # a last look: what the services said before the stop
+        sup.publish_health("stopping")
         clean = stack.stop()
         if not clean:
             for p in stack.procs:
-                if p.killed or p.popen.returncode not in CLEAN_EXIT:
+                if not p.handled and (p.killed or p.popen.returncode not in CLEAN_EXIT):
                     print(
                         f"roadtwin up: {p.name} (pid {p.pid}) "
                         + (
@@ -589,8 +822,15 @@ def run_up(
                         ),
                         file=out,
                     )
+        if sup.failed_services:
+            print(
+                "roadtwin up: the run failed: "
+                + ", ".join(sorted(sup.failed_services))
+                + " reported FAILED (see above and the logs)",
+                file=out,
+            )
         print("roadtwin up: stopped", file=out, flush=True)
-        return 0 if clean and not failed else 1
+        return 0 if clean and not failed and not sup.failed_services else 1
     finally:
         if stack.procs:
             stack.__exit__(None, None, None)
