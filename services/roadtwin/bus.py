@@ -457,11 +457,8 @@ class Bus:
                     raise self._stopped(where, elapsed)
                 retry = mode == "client" and time.monotonic() + delay < deadline
                 if not retry:
-                    tried = (
-                        f" after {self.connect_attempts} attempts in {elapsed:.1f} s"
-                        if self.connect_attempts > 1
-                        else ""
-                    )
+                    n = self.connect_attempts
+                    tried = f" after {n} attempt{'s' if n != 1 else ''} in {elapsed:.1f} s"
                     raise BusError(
                         f"cannot open zenoh session ({mode}): no connection to {where}{tried}: {exc}"
                     ) from None
