@@ -228,3 +228,20 @@ def test_minimal_site_gets_the_documented_defaults(tmp_path):
     assert site.locator.solver == "chan-taylor" and site.locator.filter == "mckf"
     assert site.pose.method == "rigid" and site.ingest.udp_port == 47600
     assert site.router is not None and site.router.listen == ("tcp/10.0.0.2:7447",)
+
+
+@pytest.mark.parametrize(
+    "positions",
+    [
+        [[0, 0, 1.5], [5, 0, 1.5], [5, 3, 1.5], [0, 3, 1.5]],  # one height: coplanar
+        [[0, 1, 1.5], [10, 1, 1.5], [20, 1, 1.5], [30, 1, 1.5]],  # one line
+    ],
+    ids=["coplanar", "collinear"],
+)
+def test_unobservable_anchor_layout_is_refused_at_load(positions):
+    """A layout that can never give a 3-D fix is a config error, not a silent site (issue 10)."""
+    data = base()
+    data["anchors"] = [{"id": f"A{i}", "position_m": p} for i, p in enumerate(positions)]
+    data.pop("machines", None)
+    with pytest.raises(ConfigError, match="coplanar or collinear"):
+        parse_site(data, "flat.toml")

@@ -28,6 +28,7 @@ from numpy.typing import NDArray
 from roadtwin import keys
 from roadtwin.bus import BusConfig, TlsConfig
 from roadtwin.errors import ConfigError
+from roadtwin.geometry.chan import ANCHOR_RANK_RTOL
 from roadtwin.geometry.nlos_modes import NlosModeModel
 
 #: Package resource of the embedded default site.
@@ -441,6 +442,13 @@ def _anchors(r: _Reader, value: Any) -> tuple[Anchor, ...]:
     if len(close):
         i, j = close[0]
         raise r.error(f"anchors[{j}].position_m", f"same position as anchors[{i}]")
+    # all anchors on one plane or line: no frame can ever give a 3-D fix (each would be
+    # refused as degenerate_geometry); say so at load rather than locating nothing
+    rel = pos[1:] - pos[:1]
+    sv = np.linalg.svd(rel, compute_uv=False)
+    if not sv[-1] > ANCHOR_RANK_RTOL * sv[0]:
+        raise r.error("anchors", "all anchors are coplanar or collinear: the 3-D position is not "
+                      "observable (put at least one anchor off the plane of the others)")  # fmt: skip
     return tuple(anchors)
 
 

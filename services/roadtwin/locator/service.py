@@ -91,6 +91,8 @@ COUNTERS = (
     "rejected_too_few_anchors",
     "rejected_physical_tdoa",
     "rejected_no_track",
+    "rejected_no_fix",
+    "rejected_superseded",
     "rejected_nonfinite",
     "rejected_future",
     "rejected_update_failed",
@@ -99,6 +101,13 @@ COUNTERS = (
     "worker_errors",
     *(f"snapshot_{r}" for r in SNAPSHOT_REASONS[1:]),
 )
+#: Every frame received is accounted for exactly once: a fix published, or one of these.
+#: (frames_received = fixes + the sum; `LocatorCore.unaccounted` checks it.)
+FRAME_OUTCOMES = (
+    "rejected_site", "rejected_future", "rejected_unknown_anchor", "rejected_duplicate",
+    "rejected_out_of_order", "rejected_too_few_anchors", "rejected_no_fix", "rejected_no_track",
+    "rejected_superseded", "rejected_update_failed", "rejected_nonfinite",
+)  # fmt: skip
 #: A rise of any of these since the last heartbeat makes the Health "degraded".
 TROUBLE_COUNTERS = ("dropped", "publish_errors", "batch_errors", "worker_errors")
 
@@ -255,6 +264,16 @@ class LocatorCore:
                 self._bank.grow(len(self._tags))
         return idx
 
+    def fixes_emitted(self) -> int:
+        """Fixes returned by :meth:`process` so far (whether published or not)."""
+        with self._lock:
+            return self._counters.get("fixes_emitted", 0)
+
+    def unaccounted(self) -> int:
+        """frames_received minus every outcome (FRAME_OUTCOMES and fixes): 0 unless a bug."""
+        c = self.counters()
+        return c["frames_received"] - self.fixes_emitted() - sum(c[k] for k in FRAME_OUTCOMES)
+
     def forget(self, tags: Sequence[str]) -> None:
         """Drop the tracks of these tags (they restart at their next fix): the recovery after
         an update failed in a way nothing confined, so a poisoned state cannot fail again."""
@@ -371,9 +390,11 @@ class LocatorCore:
         emitted = np.zeros(n, dtype=bool)
         tight = np.zeros(n, dtype=bool)
         restarted = np.zeros(n, dtype=bool)
+        failed_mask = np.zeros(n, dtype=bool)
         if self._bank is None:  # filter "none": the snapshot fixes themselves
             out_pos, out_cov, emitted = snap_pos, snap_cov, have
             self.count("rejected_too_few_anchors", int(np.count_nonzero(~big)))
+            self.count("rejected_no_fix", int(np.count_nonzero(big & ~have)))
         else:
             # Round r holds the r-th frame of each tag (batch sorted by tag, time): unique tags.
             rnd = _rank_within(tag)
@@ -386,8 +407,12 @@ class LocatorCore:
                 )  # fmt: skip
                 out_pos[sel], out_cov[sel], emitted[sel], tight[sel] = p, c, e, from_tdoa
                 restarted[sel] = e & self._bank.restarted_at(tag[sel], t_s[sel])
+                failed_mask[sel] = failed
                 self.count("rejected_update_failed", int(failed.sum()))
-            self.count("rejected_no_track", int(np.count_nonzero(~have & ~emitted)))
+            rest = ~emitted & ~failed_mask
+            self.count("rejected_no_track", int(np.count_nonzero(rest & ~have)))
+            # a frame older than its track's state (its tag restarted in between): superseded
+            self.count("rejected_superseded", int(np.count_nonzero(rest & have)))
 
         # RMS TDOA residual at the published position: sqrt(mean_i (d_i - h_i(p))^2) (eq. 6).
         safe = np.where(np.isfinite(out_pos), out_pos, 0.0)
@@ -425,6 +450,7 @@ class LocatorCore:
                 )
             )
         out.sort(key=lambda fix: (fix.t_ns, fix.tag))  # time order, ties by tag id
+        self.count("fixes_emitted", len(out))
         return out
 
 
