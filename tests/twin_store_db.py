@@ -22,6 +22,7 @@ CI_USERS = {
     "roadtwin_migrator": "ci-migrator",
     "roadtwin_store": "ci-store",
     "roadtwin_reader": "ci-reader",
+    "roadtwin_grafana": "ci-grafana",
 }
 
 

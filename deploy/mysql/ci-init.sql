@@ -7,9 +7,9 @@ CREATE DATABASE IF NOT EXISTS roadtwin CHARACTER SET utf8mb4 COLLATE utf8mb4_uni
 
 CREATE USER IF NOT EXISTS 'roadtwin_migrator'@'127.0.0.1' IDENTIFIED BY 'ci-migrator';
 CREATE USER IF NOT EXISTS 'roadtwin_migrator'@'localhost' IDENTIFIED BY 'ci-migrator';
-GRANT SELECT, INSERT, UPDATE, CREATE, ALTER, DROP, INDEX, REFERENCES
+GRANT SELECT, INSERT, UPDATE, CREATE, ALTER, DROP, INDEX, REFERENCES, CREATE VIEW, SHOW VIEW
   ON roadtwin.* TO 'roadtwin_migrator'@'127.0.0.1', 'roadtwin_migrator'@'localhost';
-GRANT SELECT, INSERT, UPDATE, CREATE, ALTER, DROP, INDEX, REFERENCES
+GRANT SELECT, INSERT, UPDATE, CREATE, ALTER, DROP, INDEX, REFERENCES, CREATE VIEW, SHOW VIEW
   ON `roadtwin\_test\_%`.* TO 'roadtwin_migrator'@'127.0.0.1', 'roadtwin_migrator'@'localhost';
 
 CREATE USER IF NOT EXISTS 'roadtwin_store'@'127.0.0.1' IDENTIFIED BY 'ci-store';
@@ -22,3 +22,12 @@ CREATE USER IF NOT EXISTS 'roadtwin_reader'@'127.0.0.1' IDENTIFIED BY 'ci-reader
 CREATE USER IF NOT EXISTS 'roadtwin_reader'@'localhost' IDENTIFIED BY 'ci-reader';
 GRANT SELECT ON roadtwin.* TO 'roadtwin_reader'@'127.0.0.1', 'roadtwin_reader'@'localhost';
 GRANT SELECT ON `roadtwin\_test\_%`.* TO 'roadtwin_reader'@'127.0.0.1', 'roadtwin_reader'@'localhost';
+
+-- Grafana: read only, with a per-statement time limit (MariaDB) so a heavy dashboard cannot
+-- hold the server; see deploy/mysql/README.md.
+CREATE USER IF NOT EXISTS 'roadtwin_grafana'@'127.0.0.1' IDENTIFIED BY 'ci-grafana';
+CREATE USER IF NOT EXISTS 'roadtwin_grafana'@'localhost' IDENTIFIED BY 'ci-grafana';
+ALTER USER 'roadtwin_grafana'@'127.0.0.1', 'roadtwin_grafana'@'localhost'
+  WITH MAX_USER_CONNECTIONS 10 MAX_STATEMENT_TIME 30;
+GRANT SELECT ON roadtwin.* TO 'roadtwin_grafana'@'127.0.0.1', 'roadtwin_grafana'@'localhost';
+GRANT SELECT ON `roadtwin\_test\_%`.* TO 'roadtwin_grafana'@'127.0.0.1', 'roadtwin_grafana'@'localhost';

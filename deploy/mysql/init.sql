@@ -8,7 +8,8 @@ CREATE DATABASE IF NOT EXISTS roadtwin CHARACTER SET utf8mb4 COLLATE utf8mb4_uni
 
 -- Migrator: applies schemas/sql/mysql/*.sql and maintains day partitions (twin-store admin_url).
 CREATE USER IF NOT EXISTS 'roadtwin_migrator'@'%' IDENTIFIED BY '__SET_ME__' ACCOUNT LOCK;
-GRANT SELECT, INSERT, UPDATE, CREATE, ALTER, DROP, INDEX, REFERENCES
+-- CREATE VIEW, SHOW VIEW: the views for people of migration 0002.
+GRANT SELECT, INSERT, UPDATE, CREATE, ALTER, DROP, INDEX, REFERENCES, CREATE VIEW, SHOW VIEW
   ON roadtwin.* TO 'roadtwin_migrator'@'%';
 
 -- twin-store writer: rows only (no DDL, no DELETE: a writer bug cannot drop history).
@@ -18,6 +19,12 @@ GRANT SELECT, INSERT, UPDATE ON roadtwin.* TO 'roadtwin_store'@'%';
 -- Dashboard, Grafana, stats: read only.
 CREATE USER IF NOT EXISTS 'roadtwin_reader'@'%' IDENTIFIED BY '__SET_ME__' ACCOUNT LOCK;
 GRANT SELECT ON roadtwin.* TO 'roadtwin_reader'@'%';
+
+-- Grafana (dashboards/grafana): read only; at most 10 connections and 30 s per statement
+-- (MariaDB MAX_STATEMENT_TIME; on MySQL 8 drop that clause and set max_execution_time).
+CREATE USER IF NOT EXISTS 'roadtwin_grafana'@'%' IDENTIFIED BY '__SET_ME__' ACCOUNT LOCK;
+ALTER USER 'roadtwin_grafana'@'%' WITH MAX_USER_CONNECTIONS 10 MAX_STATEMENT_TIME 30;
+GRANT SELECT ON roadtwin.* TO 'roadtwin_grafana'@'%';
 
 -- plc-collector has no database account: its command audit (MachineCommand, CommandResult)
 -- reaches MySQL through the bus and twin-store.

@@ -13,6 +13,7 @@ are relative to the working directory of the process that uses them.
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import math
 import tomllib
 import typing
@@ -66,6 +67,11 @@ class SiteSection:
     #: service refuses and counts (``rejected_future``) input dated further ahead, so one
     #: poisoned time cannot move a watermark or a "latest" (issue 10).
     max_ahead_s: float = 5.0
+    #: The planned roadway axis (site frame, metres): a line from axis_start_m towards
+    #: axis_end_m. Deviation from it is what the views and stats report. Both empty = the x
+    #: axis of the site frame (the roadway frame's x runs along the roadway).
+    axis_start_m: tuple[float, ...] = ()
+    axis_end_m: tuple[float, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -247,6 +253,7 @@ class SiteConfig:
     var_dir: Path
     #: Where this config was loaded from (a path, or "<default site>").
     source: str
+    shifts: ShiftsConfig = field(default_factory=lambda: ShiftsConfig())
 
     @property
     def name(self) -> str:
@@ -380,6 +387,112 @@ class _Reader:
                 raise self.error(f"{key}.{name}", f"must be {bound}, got {value!r}")
 
 
+# --------------------------------------------------------------------------------------------
+# [shifts]: the shift calendar (stats, dashboards; issue 15).
+
+
+@dataclass(frozen=True)
+class ShiftInstance:
+    """One shift on one local day: [start_ns, end_ns) in UTC ns, its local date and name."""
+
+    start_ns: int
+    end_ns: int
+    local_date: str
+    name: str
+    utc_offset_min: int
+
+
+@dataclass(frozen=True)
+class ShiftsConfig:
+    """[shifts]: local shift start times in an IANA time zone; a shift ends at the next start.
+
+    Shifts are turned into UTC instants here, with Python's zoneinfo (daylight-saving changes
+    included), and written to the ``shift_calendar`` table: MySQL's own time-zone tables are
+    not needed (they are usually not loaded).
+    """
+
+    #: IANA zone of the mine's clock, e.g. "Asia/Shanghai"; "UTC" by default.
+    timezone: str = "UTC"
+    #: Local start times "HH:MM" of the shifts of a day, in order from the first after midnight.
+    starts: tuple[str, ...] = ("00:00", "08:00", "16:00")
+    #: Name of each shift (same length as starts).
+    names: tuple[str, ...] = ("night", "day", "evening")
+    #: A pose interval longer than this (s) is a gap (v_pose_gap, stats availability).
+    pose_gap_s: float = 1.0
+    #: Days of calendar the store writes before and after today.
+    calendar_days_back: int = 40
+    calendar_days_ahead: int = 40
+
+    def start_minutes(self) -> list[int]:
+        return [int(t[:2]) * 60 + int(t[3:]) for t in self.starts]
+
+    def calendar(self, t0_ns: int, t1_ns: int) -> list[ShiftInstance]:
+        """Every shift overlapping [t0_ns, t1_ns), in time order."""
+        import datetime as dt
+        from zoneinfo import ZoneInfo
+
+        zone = ZoneInfo(self.timezone)
+        utc = dt.UTC
+        first = dt.datetime.fromtimestamp(t0_ns / 1e9, utc).astimezone(zone).date()
+        last = dt.datetime.fromtimestamp(t1_ns / 1e9, utc).astimezone(zone).date()
+        minutes = self.start_minutes()
+        starts: list[tuple[int, str, str, int]] = []
+        day = first - dt.timedelta(days=1)
+        while day <= last + dt.timedelta(days=1):
+            for m, name in zip(minutes, self.names, strict=True):
+                local = dt.datetime.combine(day, dt.time(m // 60, m % 60), tzinfo=zone)
+                off = local.utcoffset()
+                off_min = int(off.total_seconds() // 60) if off is not None else 0
+                t = local.astimezone(utc)
+                ns = int(t.timestamp()) * 1_000_000_000
+                starts.append((ns, day.isoformat(), name, off_min))
+            day += dt.timedelta(days=1)
+        out = []
+        for (s_ns, date, name, off), (e_ns, *_rest) in itertools.pairwise(starts):
+            if e_ns > t0_ns and s_ns < t1_ns:
+                out.append(ShiftInstance(s_ns, e_ns, date, name, off))
+        return out
+
+
+def _shifts(r: _Reader, value: Any) -> ShiftsConfig:
+    shifts = r.section(ShiftsConfig, value, "shifts")
+    try:
+        from zoneinfo import ZoneInfo
+
+        ZoneInfo(shifts.timezone)
+    except (ValueError, OSError, KeyError) as exc:
+        raise r.error("shifts.timezone", f"unknown time zone {shifts.timezone!r} ({exc})") from None
+    if not shifts.starts:
+        raise r.error("shifts.starts", "at least one shift start is needed")
+    if len(shifts.names) != len(shifts.starts):
+        raise r.error("shifts.names", "needs one name per entry of shifts.starts")
+    for i, t in enumerate(shifts.starts):
+        ok = len(t) == 5 and t[2] == ":" and t[:2].isdigit() and t[3:].isdigit()
+        if not ok or int(t[:2]) > 23 or int(t[3:]) > 59:
+            raise r.error(f"shifts.starts[{i}]", f"expected local time HH:MM, got {t!r}")
+    mins = shifts.start_minutes()
+    if any(b <= a for a, b in itertools.pairwise(mins)):
+        raise r.error("shifts.starts", "must be increasing within the day")
+    for i, n in enumerate(shifts.names):
+        if not n or len(n) > 32:
+            raise r.error(f"shifts.names[{i}]", "expected 1..32 characters")
+    r.positive(shifts, "shifts", "pose_gap_s")
+    r.positive(shifts, "shifts", "calendar_days_back", "calendar_days_ahead", allow_zero=True)
+    return shifts
+
+
+def _axis(r: _Reader, site: SiteSection) -> None:
+    if bool(site.axis_start_m) != bool(site.axis_end_m):
+        raise r.error("site.axis_end_m", "axis_start_m and axis_end_m go together")
+    for key in ("axis_start_m", "axis_end_m"):
+        v = getattr(site, key)
+        if v and len(v) != 3:
+            raise r.error(f"site.{key}", f"expected 3 numbers, got {len(v)}")
+    a, b = site.axis_start_m, site.axis_end_m
+    if a and math.hypot(b[0] - a[0], b[1] - a[1]) < MIN_ANCHOR_SEPARATION_M:
+        raise r.error("site.axis_end_m", "the axis needs a horizontal extent")
+
+
 TOP_LEVEL_KEYS = (
     "var_dir",
     "site",
@@ -392,6 +505,7 @@ TOP_LEVEL_KEYS = (
     "store",
     "archive",
     "plc",
+    "shifts",
 )
 BUS_KEYS = ("mode", "connect", "listen", "multicast_scouting", "tls", "router", "zenoh")
 ROUTER_KEYS = ("listen",)
@@ -526,6 +640,7 @@ def parse_site(data: Mapping[str, Any], source: str = "<site>") -> SiteConfig:
     site = r.section(SiteSection, data["site"], "site")
     r.ident(site.name, "site.name")
     r.positive(site, "site", "max_ahead_s")
+    _axis(r, site)
     anchors = _anchors(r, data.get("anchors"))
     anchor_ids = {a.id for a in anchors}
     machines = _machines(r, data.get("machines"), anchor_ids)
@@ -608,6 +723,7 @@ def parse_site(data: Mapping[str, Any], source: str = "<site>") -> SiteConfig:
         plc=plc,
         var_dir=var_dir,
         source=source,
+        shifts=_shifts(r, data.get("shifts")),
     )
 
 

@@ -27,7 +27,7 @@ from urllib.parse import unquote, urlsplit
 
 from roadtwin.errors import ConfigError, RoadtwinError
 from roadtwin.twin_store.migrations import load_migrations
-from roadtwin.twin_store.rows import TABLES, TIME_SERIES_TABLES, Row, TableSpec
+from roadtwin.twin_store.rows import TABLES, TIME_SERIES_TABLES, Row, TableSpec, t_utc_text
 
 _logger = logging.getLogger(__name__)
 
@@ -79,6 +79,19 @@ class Backend(abc.ABC):
     def close(self) -> None:
         """Release the connection; safe to call twice."""
 
+    def write_site(self, site: object, now_ns: int) -> dict[str, int]:
+        """Write the site file's geometry and shift calendar (the SITE_TABLES) in one
+        transaction: rows upserted, anchors and tags no longer in the file kept with
+        ``in_site_file = 0``. Returns rows written per table. The twin store calls it at start,
+        after the migrations: ``backend.write_site(site, time.time_ns())``.
+        """
+        tables = site_rows(site, now_ns)
+        self._write_site_tables(str(site.site.name), tables)  # type: ignore[attr-defined]
+        return {t: len(r) for t, r in tables.items()}
+
+    def _write_site_tables(self, site_name: str, tables: dict[str, list[Row]]) -> None:
+        raise NotImplementedError
+
     def __enter__(self) -> Backend:
         self.open()
         return self
@@ -90,6 +103,158 @@ class Backend(abc.ABC):
         tb: TracebackType | None,
     ) -> None:
         self.close()
+
+
+# ---------------------------------------------------------------------------------------------
+# Tables for people (migration 0002): derived rows written with their source batch, and the
+# site file's geometry and shift calendar.
+# ---------------------------------------------------------------------------------------------
+
+#: Every Health row is also kept in health_history (``health`` keeps the latest only).
+HEALTH_HISTORY = TableSpec(
+    "health_history",
+    ("site", "service", "instance", "t_ns", "t_utc", "status", "uptime_s", "counters_json"),
+    ("site", "service", "instance", "t_ns"),
+)
+#: Catalogue of PLC variable names seen per machine, with the unit their name ends in.
+PLC_TAG = TableSpec(
+    "plc_tag", ("site", "machine", "name", "unit", "first_t_ns"), ("site", "machine", "name")
+)
+SITE_INFO = TableSpec(
+    "site_info",
+    (
+        "site", "frame", "description", "axis_x0_m", "axis_y0_m", "axis_z0_m", "axis_ux",
+        "axis_uy", "axis_grade", "axis_heading_deg", "axis_source", "pose_gap_s", "timezone",
+        "written_t_ns",
+    ),
+    ("site",),
+)  # fmt: skip
+SITE_ANCHOR = TableSpec(
+    "site_anchor",
+    ("site", "anchor", "x_m", "y_m", "z_m", "in_site_file", "written_t_ns"),
+    ("site", "anchor"),
+)
+MACHINE_TAG = TableSpec(
+    "machine_tag",
+    ("site", "machine", "tag", "body_x_m", "body_y_m", "body_z_m", "in_site_file", "written_t_ns"),
+    ("site", "machine", "tag"),
+)
+SHIFT_CALENDAR = TableSpec(
+    "shift_calendar",
+    (
+        "site", "start_utc", "end_utc", "start_ns", "end_ns", "shift_date", "shift_name",
+        "utc_offset_min",
+    ),
+    ("site", "start_utc"),
+)  # fmt: skip
+#: Tables of migration 0002 the store writes (besides rows.TABLES).
+PEOPLE_TABLES: dict[str, TableSpec] = {
+    t.name: t
+    for t in (HEALTH_HISTORY, PLC_TAG, SITE_INFO, SITE_ANCHOR, MACHINE_TAG, SHIFT_CALENDAR)
+}
+#: Site reference tables: rewritten from the site file at every start (upsert).
+SITE_TABLES = ("site_info", "site_anchor", "machine_tag", "shift_calendar")
+
+#: Unit of a PLC variable from the suffix of its name (PlcSample: "units are in the variable
+#: names", e.g. cutter_current_a). Longest suffix first; no known suffix = "".
+PLC_UNIT_SUFFIXES: tuple[tuple[str, str], ...] = (
+    ("_mps2", "m/s²"), ("_mps", "m/s"), ("_mpm", "m/min"), ("_rpm", "rpm"), ("_kw", "kW"),
+    ("_kpa", "kPa"), ("_mpa", "MPa"), ("_bar", "bar"), ("_deg", "°"), ("_degc", "°C"),
+    ("_pct", "%"), ("_ppm", "ppm"), ("_lpm", "L/min"), ("_ms", "ms"), ("_mm", "mm"),
+    ("_hz", "Hz"), ("_kv", "kV"), ("_m", "m"), ("_s", "s"), ("_a", "A"), ("_v", "V"),
+    ("_c", "°C"),
+)  # fmt: skip
+
+
+def plc_unit(name: str) -> str:
+    """Unit of a PLC variable from its name's suffix: ``cutter_current_a`` -> ``"A"``."""
+    low = name.lower()
+    for suffix, unit in sorted(PLC_UNIT_SUFFIXES, key=lambda su: -len(su[0])):
+        if low.endswith(suffix) and len(low) > len(suffix):
+            return unit
+    return ""
+
+
+def derived_rows(table: str, rows: Sequence[Row]) -> list[tuple[TableSpec, list[Row]]]:
+    """Rows of the people tables that go with a batch of ``table`` (same transaction)."""
+    import json
+
+    if table == "health":
+        return [(HEALTH_HISTORY, [{c: r[c] for c in HEALTH_HISTORY.columns} for r in rows])]
+    if table == "plc_sample":
+        seen: dict[tuple[object, object, str], Row] = {}
+        for r in rows:
+            for name in json.loads(str(r["values_json"])):
+                k = (r["site"], r["machine"], name)
+                if k not in seen:
+                    seen[k] = {
+                        "site": r["site"], "machine": r["machine"], "name": name,
+                        "unit": plc_unit(name), "first_t_ns": r["t_ns"],
+                    }  # fmt: skip
+        return [(PLC_TAG, list(seen.values()))] if seen else []
+    return []
+
+
+def axis_of_site(site_section: object) -> dict[str, object]:
+    """Planned-axis columns of site_info from [site] axis_start_m / axis_end_m.
+
+    u = plan-view unit vector (b - a)_xy / |(b - a)_xy|, grade = (b_z - a_z) / |(b - a)_xy|,
+    heading = atan2(u_y, u_x). No axis configured: the site frame's x axis through the origin.
+    """
+    import math
+
+    a = tuple(getattr(site_section, "axis_start_m", ()) or ())
+    b = tuple(getattr(site_section, "axis_end_m", ()) or ())
+    if not a:
+        a, b, source = (0.0, 0.0, 0.0), (1.0, 0.0, 0.0), "site x axis"
+    else:
+        source = "site file"
+    dx, dy, dz = b[0] - a[0], b[1] - a[1], b[2] - a[2]
+    h = math.hypot(dx, dy)
+    return {
+        "axis_x0_m": float(a[0]), "axis_y0_m": float(a[1]), "axis_z0_m": float(a[2]),
+        "axis_ux": dx / h, "axis_uy": dy / h, "axis_grade": dz / h,
+        "axis_heading_deg": math.degrees(math.atan2(dy, dx)), "axis_source": source,
+    }  # fmt: skip
+
+
+def site_rows(site: object, now_ns: int) -> dict[str, list[Row]]:
+    """Rows of site_info, site_anchor, machine_tag and shift_calendar from a SiteConfig.
+
+    The calendar covers ``[shifts] calendar_days_back`` days before ``now_ns`` to
+    ``calendar_days_ahead`` after.
+    """
+    sec = site.site  # type: ignore[attr-defined]
+    shifts = site.shifts  # type: ignore[attr-defined]
+    name = sec.name
+    info: Row = {
+        "site": name, "frame": sec.frame, "description": sec.description,
+        **axis_of_site(sec), "pose_gap_s": float(shifts.pose_gap_s),
+        "timezone": shifts.timezone, "written_t_ns": now_ns,
+    }  # fmt: skip
+    anchors = [
+        {"site": name, "anchor": a.id, "x_m": float(a.position_m[0]),
+         "y_m": float(a.position_m[1]), "z_m": float(a.position_m[2]),
+         "in_site_file": 1, "written_t_ns": now_ns}
+        for a in site.anchors  # type: ignore[attr-defined]
+    ]  # fmt: skip
+    tags = [
+        {"site": name, "machine": m.id, "tag": t, "body_x_m": float(p[0]),
+         "body_y_m": float(p[1]), "body_z_m": float(p[2]), "in_site_file": 1,
+         "written_t_ns": now_ns}
+        for m in site.machines  # type: ignore[attr-defined]
+        for t, p in m.tags.items()
+    ]  # fmt: skip
+    t0 = now_ns - shifts.calendar_days_back * NS_PER_DAY
+    t1 = now_ns + shifts.calendar_days_ahead * NS_PER_DAY
+    cal = [
+        {"site": name, "start_utc": t_utc_text(s.start_ns), "end_utc": t_utc_text(s.end_ns),
+         "start_ns": s.start_ns, "end_ns": s.end_ns, "shift_date": s.local_date,
+         "shift_name": s.name, "utc_offset_min": s.utc_offset_min}
+        for s in shifts.calendar(t0, t1)
+    ]  # fmt: skip
+    return {"site_info": [info], "site_anchor": anchors, "machine_tag": tags,
+            "shift_calendar": cal}  # fmt: skip
 
 
 def _spec(table: str) -> TableSpec:
@@ -162,6 +327,35 @@ def _mysql_latest_sql(spec: TableSpec) -> str:
         f"INSERT INTO {spec.name} ({cols}) VALUES ({marks}) ON DUPLICATE KEY UPDATE "
         + ", ".join(sets)
     )
+
+
+def _mysql_upsert_sql(spec: TableSpec) -> str:
+    cols = ", ".join(spec.columns)
+    marks = ", ".join(["%s"] * len(spec.columns))
+    sets = ", ".join(f"{c} = VALUES({c})" for c in spec.columns if c not in spec.key)
+    return f"INSERT INTO {spec.name} ({cols}) VALUES ({marks}) ON DUPLICATE KEY UPDATE {sets}"
+
+
+def partition_bound_ns(description: str) -> int | None:
+    """Upper bound (ns) of a day partition from information_schema's partition_description.
+
+    Since migration 0002 the time series are partitioned on t_utc (RANGE COLUMNS), whose bound
+    reads ``'2025-12-14 00:00:00'``; a bound in ns (0001, RANGE on t_ns) is read too.
+    ``MAXVALUE`` -> None.
+    """
+    d = description.strip().strip("'")
+    if d.isdigit():
+        return int(d)
+    try:
+        t = _dt.datetime.strptime(d[:19], "%Y-%m-%d %H:%M:%S")
+    except ValueError:
+        return None
+    return int((t - _dt.datetime(1970, 1, 1)).total_seconds()) * 1_000_000_000
+
+
+def day_bound_text(upper_ns: int) -> str:
+    """``'YYYY-MM-DD 00:00:00'``: the t_utc bound of the day partition ending at upper_ns."""
+    return "'" + t_utc_text(upper_ns)[:19] + "'"
 
 
 class MySQLBackend(Backend):
@@ -247,6 +441,8 @@ class MySQLBackend(Backend):
             with conn.cursor() as cur:
                 cur.executemany(sql, values)
                 n = cur.rowcount
+                for dspec, drows in derived_rows(table, rows):
+                    cur.executemany(_mysql_ignore_sql(dspec), _values(dspec, drows))
             conn.commit()
         except (pymysql.err.OperationalError, pymysql.err.InterfaceError, OSError) as exc:
             self._drop_broken()
@@ -259,6 +455,28 @@ class MySQLBackend(Backend):
                 self._drop_broken()
             raise BackendDataError(f"MySQL refused rows for {table}: {exc}") from exc
         return n if spec.policy == "ignore" else len(rows)
+
+    def _write_site_tables(self, site_name: str, tables: dict[str, list[Row]]) -> None:
+        import pymysql
+
+        if self._conn is None:
+            self._conn = self._connect(self._args)
+        conn = self._conn
+        try:
+            with conn.cursor() as cur:
+                for t in ("site_anchor", "machine_tag"):
+                    cur.execute(f"UPDATE {t} SET in_site_file = 0 WHERE site = %s", (site_name,))
+                for t, rows in tables.items():
+                    if rows:
+                        spec = PEOPLE_TABLES[t]
+                        cur.executemany(_mysql_upsert_sql(spec), _values(spec, rows))
+            conn.commit()
+        except (pymysql.err.OperationalError, pymysql.err.InterfaceError, OSError) as exc:
+            self._drop_broken()
+            raise BackendUnavailableError(f"MySQL site tables: {exc}") from exc
+        except pymysql.err.Error as exc:
+            conn.rollback()
+            raise BackendDataError(f"MySQL refused the site tables: {exc}") from exc
 
     # -- migrations and partitions (admin account) --------------------------------------------
 
@@ -351,17 +569,18 @@ class MySQLBackend(Backend):
         today = day_start_ns(now_ns)
         wanted = [today + (k + 1) * NS_PER_DAY for k in range(days_ahead + 1)]
         for table in TIME_SERIES_TABLES:
-            bounds = [int(d) for _, d in self.partitions(table) if d.isdigit()]
-            top = max(bounds, default=-1)
+            bounds = [partition_bound_ns(d) for _, d in self.partitions(table)]
+            top = max((b for b in bounds if b is not None), default=-1)
             new = [u for u in wanted if u > top]
             if not new:
                 continue
             defs = ", ".join(
-                f"PARTITION {day_partition_name(u)} VALUES LESS THAN ({u})" for u in new
+                f"PARTITION {day_partition_name(u)} VALUES LESS THAN ({day_bound_text(u)})"
+                for u in new
             )
             self._admin_exec(
                 f"ALTER TABLE {table} REORGANIZE PARTITION pmax INTO"
-                f" ({defs}, PARTITION pmax VALUES LESS THAN MAXVALUE)"
+                f" ({defs}, PARTITION pmax VALUES LESS THAN (MAXVALUE))"
             )
             created += [f"{table}.{day_partition_name(u)}" for u in new]
         return created
@@ -378,7 +597,11 @@ class MySQLBackend(Backend):
     def _drop_partitions_before(self, cutoff_ns: int) -> list[str]:
         dropped: list[str] = []
         for table in TIME_SERIES_TABLES:
-            old = [n for n, d in self.partitions(table) if d.isdigit() and int(d) <= cutoff_ns]
+            old = [
+                n
+                for n, d in self.partitions(table)
+                if (b := partition_bound_ns(d)) is not None and b <= cutoff_ns
+            ]
             if old:
                 self._admin_exec(f"ALTER TABLE {table} DROP PARTITION {', '.join(old)}")
                 dropped += [f"{table}.{n}" for n in old]
@@ -413,6 +636,16 @@ def _sqlite_sql(spec: TableSpec) -> str:
     return (
         head + f"ON CONFLICT ({', '.join(spec.key)}) DO UPDATE SET {sets}"
         f" WHERE excluded.t_ns >= {spec.name}.t_ns"
+    )
+
+
+def _sqlite_upsert_sql(spec: TableSpec) -> str:
+    cols = ", ".join(spec.columns)
+    marks = ", ".join(["?"] * len(spec.columns))
+    sets = ", ".join(f"{c} = excluded.{c}" for c in spec.columns if c not in spec.key)
+    return (
+        f"INSERT INTO {spec.name} ({cols}) VALUES ({marks}) "
+        f"ON CONFLICT ({', '.join(spec.key)}) DO UPDATE SET {sets}"
     )
 
 
@@ -499,6 +732,8 @@ class SQLiteBackend(Backend):
         try:
             conn.execute("BEGIN IMMEDIATE")
             conn.executemany(_sqlite_sql(spec), values)
+            for dspec, drows in derived_rows(table, rows):
+                conn.executemany(_sqlite_sql(dspec), _values(dspec, drows))
             conn.execute("COMMIT")
         except (sqlite3.IntegrityError, sqlite3.InterfaceError, sqlite3.ProgrammingError) as exc:
             conn.execute("ROLLBACK")
@@ -508,6 +743,21 @@ class SQLiteBackend(Backend):
                 conn.execute("ROLLBACK")
             raise BackendUnavailableError(f"SQLite write to {table}: {exc}") from exc
         return conn.total_changes - before if spec.policy == "ignore" else len(rows)
+
+    def _write_site_tables(self, site_name: str, tables: dict[str, list[Row]]) -> None:
+        conn = self._c()
+        try:
+            conn.execute("BEGIN IMMEDIATE")
+            for t in ("site_anchor", "machine_tag"):
+                conn.execute(f"UPDATE {t} SET in_site_file = 0 WHERE site = ?", (site_name,))
+            for t, rows in tables.items():
+                spec = PEOPLE_TABLES[t]
+                conn.executemany(_sqlite_upsert_sql(spec), _values(spec, rows))
+            conn.execute("COMMIT")
+        except sqlite3.Error as exc:
+            if conn.in_transaction:
+                conn.execute("ROLLBACK")
+            raise BackendUnavailableError(f"SQLite site tables: {exc}") from exc
 
     def delete_before(self, cutoff_ns: int) -> int:
         """Retention for SQLite: delete time-series rows older than ``cutoff_ns``."""
@@ -535,7 +785,9 @@ class MemoryBackend(Backend):
     dialect = "memory"
 
     def __init__(self) -> None:
-        self.tables: dict[str, dict[tuple[object, ...], Row]] = {t: {} for t in TABLES}
+        self.tables: dict[str, dict[tuple[object, ...], Row]] = {
+            t: {} for t in (*TABLES, *PEOPLE_TABLES)
+        }
         self.available = True
         self.refuse = lambda table, row: False
         self.batches = 0
@@ -568,11 +820,25 @@ class MemoryBackend(Backend):
                 new += 1
             elif spec.policy == "latest" and int(r["t_ns"]) >= int(store[k]["t_ns"]):  # type: ignore[call-overload]
                 store[k] = dict(r)
+        for dspec, drows in derived_rows(table, rows):
+            for r in drows:
+                self.tables[dspec.name].setdefault(tuple(r[c] for c in dspec.key), dict(r))
         self.batches += 1
         return new if spec.policy == "ignore" else len(rows)
 
     def close(self) -> None:
         pass
+
+    def _write_site_tables(self, site_name: str, tables: dict[str, list[Row]]) -> None:
+        self.open()
+        for t in ("site_anchor", "machine_tag"):
+            for r in self.tables[t].values():
+                if r["site"] == site_name:
+                    r["in_site_file"] = 0
+        for t, rows in tables.items():
+            spec = PEOPLE_TABLES[t]
+            for r in rows:
+                self.tables[t][tuple(r[c] for c in spec.key)] = dict(r)
 
     def count(self, table: str) -> int:
         return len(self.tables[table])
