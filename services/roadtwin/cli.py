@@ -127,6 +127,101 @@ def _cmd_up(args: argparse.Namespace) -> int:
     )
 
 
+# -- roadtwin stats (issue 15) ---------------------------------------------------------------
+
+
+def _utc_ns(text: str | None) -> int | None:
+    """ISO-8601 UTC time ('2025-12-13T08:00:00', 'Z' allowed) -> ns since the epoch."""
+    import datetime as dt
+
+    from roadtwin.errors import InputError
+
+    if text is None:
+        return None
+    try:
+        t = dt.datetime.fromisoformat(text.replace("Z", "+00:00"))
+    except ValueError:
+        raise InputError("--from/--to", f"expected an ISO-8601 time, got {text!r}") from None
+    if t.tzinfo is None:
+        t = t.replace(tzinfo=dt.UTC)
+    return int(t.timestamp() * 1e6) * 1000
+
+
+def _cmd_stats(args: argparse.Namespace) -> int:
+    from roadtwin.stats import jobs
+
+    out = Path(args.out)
+    if args.stats_command == "table2":
+        written = jobs.table2_job(
+            args.source, Path(args.reference), out, machine=args.machine,
+            reference_epoch_ns=args.reference_epoch_ns, group=args.group, skip_s=args.skip,
+            good_only=args.good_only, max_ref_gap_s=args.max_ref_gap,
+            t0_ns=_utc_ns(args.t_from), t1_ns=_utc_ns(args.t_to),
+            config=Path(args.config) if args.config else None,
+        )  # fmt: skip
+    elif args.stats_command == "shift":
+        written = jobs.shift_job(
+            args.source, Path(args.config), out, machine=args.machine, shift=args.shift,
+            cutting_var=args.cutting_var, cutting_above=args.cutting_above,
+        )  # fmt: skip
+    else:
+        written = jobs.health_job(
+            args.source, out, t0_ns=_utc_ns(args.t_from), t1_ns=_utc_ns(args.t_to)
+        )
+    for p in written.values():
+        print(p)
+    return EXIT_OK
+
+
+def _add_stats_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+    from roadtwin.stats.shift import CUTTING_ABOVE, CUTTING_VAR
+    from roadtwin.stats.table2 import MAX_REF_GAP_S
+
+    s = sub.add_parser(
+        "stats",
+        help="statistics (polars): Table 2 against a reference, shift report, positioning health",
+        description="Read the twin store (mysql://..., sqlite:PATH or *.sqlite3) or .mcap archives "
+        "(files or folders, comma-separated) lazily and write Markdown, CSV, JSON and PNG "
+        "into --out. docs/stats.md describes every figure.",
+    )
+    ss = s.add_subparsers(dest="stats_command", required=True, metavar="JOB")
+    common = argparse.ArgumentParser(add_help=False)
+    common.add_argument(
+        "--source", required=True, help="mysql://u:p@h:port/db | sqlite:PATH | .mcap"
+    )
+    common.add_argument("--out", required=True, help="output folder (created)")
+    t = ss.add_parser("table2", parents=[common], help="pose error against a reference CSV")
+    t.add_argument("--reference", required=True,
+                   help="CSV: t (s), x,y,z (m), heading_deg,pitch_deg,roll_deg (any of them), "
+                   "optional group; e.g. truth_pose.csv of roadtwin simulate")  # fmt: skip
+    t.add_argument("--reference-epoch-ns", type=int, default=0,
+                   help="Unix ns of the reference's t = 0 (default 0: t is Unix seconds)")  # fmt: skip
+    t.add_argument("--machine", default=None, help="machine id (needed if several)")
+    t.add_argument("--group", choices=("all", "station", "reference"), default="all",
+                   help="all; station: each stop of the reference; reference: its group column")  # fmt: skip
+    t.add_argument("--skip", type=float, default=0.0,
+                   help="seconds after the first pose left out (roadtwin evaluate: 2)")  # fmt: skip
+    t.add_argument("--good-only", action="store_true", help="only poses of quality ok")
+    t.add_argument("--max-ref-gap", type=float, default=MAX_REF_GAP_S,
+                   help="widest reference interval interpolated across (s)")  # fmt: skip
+    t.add_argument("--from", dest="t_from", default=None, help="UTC start (ISO-8601)")
+    t.add_argument("--to", dest="t_to", default=None, help="UTC end (ISO-8601)")
+    t.add_argument("--config", default=None, help="site file: the planned axis of the path plot")
+    h = ss.add_parser("shift", parents=[common], help="shift report of one machine")
+    h.add_argument("--config", required=True, help="site file: [shifts] calendar, planned axis")
+    h.add_argument("--machine", required=True)
+    h.add_argument("--shift", default="latest", help="latest (default) or YYYY-MM-DD:name")
+    h.add_argument(
+        "--cutting-var", default=CUTTING_VAR, help=f"PLC variable (default {CUTTING_VAR})"
+    )
+    h.add_argument("--cutting-above", type=float, default=CUTTING_ABOVE,
+                   help=f"cutting when the variable is above this (default {CUTTING_ABOVE})")  # fmt: skip
+    g = ss.add_parser("health", parents=[common], help="positioning health per tag")
+    g.add_argument("--from", dest="t_from", default=None, help="UTC start (ISO-8601)")
+    g.add_argument("--to", dest="t_to", default=None, help="UTC end (ISO-8601)")
+    s.set_defaults(func=_cmd_stats)
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="roadtwin",
@@ -279,6 +374,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--mysql", default=None, help="mysql://user:pass@host:port/db (default SQLite)")
     s.add_argument("--duration", type=float, default=None, help="stop after N seconds")
     s.set_defaults(func=_cmd_up)
+
+    _add_stats_parser(sub)
     return p
 
 

@@ -732,6 +732,7 @@ class SQLiteBackend(Backend):
         try:
             conn.execute("BEGIN IMMEDIATE")
             conn.executemany(_sqlite_sql(spec), values)
+            new_rows = conn.total_changes - before
             for dspec, drows in derived_rows(table, rows):
                 conn.executemany(_sqlite_sql(dspec), _values(dspec, drows))
             conn.execute("COMMIT")
@@ -742,7 +743,7 @@ class SQLiteBackend(Backend):
             if conn.in_transaction:
                 conn.execute("ROLLBACK")
             raise BackendUnavailableError(f"SQLite write to {table}: {exc}") from exc
-        return conn.total_changes - before if spec.policy == "ignore" else len(rows)
+        return new_rows if spec.policy == "ignore" else len(rows)
 
     def _write_site_tables(self, site_name: str, tables: dict[str, list[Row]]) -> None:
         conn = self._c()
