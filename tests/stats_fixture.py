@@ -70,6 +70,8 @@ COMMANDS = (
     (30.0, "cmd-4", None),
 )
 HEALTH_SERVICES = ("locator", "pose-fusion", "twin-store")
+#: Poses dropped in [from, to) seconds after the start: a pose gap of ~2.1 s.
+POSE_GAP_S = (32.0, 34.0)
 
 
 def site_toml(tmp: Path) -> Path:
@@ -137,6 +139,8 @@ def build_run(tmp: Path) -> PipelineRun:
         ))  # fmt: skip
     fit = poses.fit
     for k in range(poses.t_s.size):
+        if POSE_GAP_S[0] <= poses.t_s[k] < POSE_GAP_S[1]:
+            continue
         rms = float(fit.rms_m[k])
         out.append(MachinePose(
             site=SITE, machine=MACHINE, t_ns=run.t_ns(float(poses.t_s[k])),
