@@ -102,7 +102,7 @@ class PipelineRun:
     site_path: Path
 
     def t_ns(self, t_s: float) -> int:
-        return RUN_EPOCH_NS + int(round(t_s * 1e9))
+        return RUN_EPOCH_NS + round(t_s * 1e9)
 
 
 def _moving(sim: Simulation, t_s: np.ndarray) -> np.ndarray:

@@ -13,6 +13,7 @@ import pytest
 from roadtwin.messages import EXAMPLE_T_NS, Health, TagFix, examples
 from roadtwin.twin_store.backend import (
     NS_PER_DAY,
+    PEOPLE_TABLES,
     BackendUnavailableError,
     MySQLBackend,
     day_start_ns,
@@ -66,18 +67,19 @@ def backend(db: ScratchDb, port: int = PORT) -> MySQLBackend:
 def test_migrations_apply_once_and_are_recorded(fresh_db: ScratchDb) -> None:
     be = backend(fresh_db)
     be.open()
-    assert be.apply_migrations() == [1]
+    assert be.apply_migrations() == [1, 2]
     assert be.apply_migrations() == []
-    assert be.applied_versions() == [1]
+    assert be.applied_versions() == [1, 2]
     be.close()
     be2 = backend(fresh_db)
     be2.open()
     assert be2.apply_migrations() == []  # a second start applies nothing
     be2.close()
-    tables = {t for (t,) in fresh_db.query("SHOW TABLES")}
-    assert tables == {*TABLES, "schema_migrations"}
-    ((version, name, applied_at),) = fresh_db.query("SELECT * FROM schema_migrations")
-    assert (version, name) == (1, "init") and applied_at is not None
+    tables = {t for (t, _) in fresh_db.query("SHOW FULL TABLES WHERE Table_type = 'BASE TABLE'")}
+    assert tables == {*TABLES, *PEOPLE_TABLES, "schema_migrations"}
+    rows = fresh_db.query("SELECT * FROM schema_migrations ORDER BY version")
+    assert [(v, n) for v, n, _ in rows] == [(1, "init"), (2, "people")]
+    assert all(at is not None for _, _, at in rows)
 
 
 def test_batch_rewrite_writes_no_duplicates(db: ScratchDb) -> None:

@@ -8,9 +8,9 @@ from pathlib import Path
 
 import pytest
 
-from roadtwin.twin_store.backend import MySQLBackend, SQLiteBackend
+from roadtwin.twin_store.backend import PEOPLE_TABLES, MySQLBackend, SQLiteBackend
 from roadtwin.twin_store.migrations import DEFAULT_MIGRATIONS_ROOT, load_migrations
-from roadtwin.twin_store.rows import TABLES
+from roadtwin.twin_store.rows import TABLES, TIME_SERIES_TABLES
 from twin_store_db import ScratchDb, scratch_database
 
 pytestmark = pytest.mark.integration
@@ -27,8 +27,11 @@ def mysql_schema(db: ScratchDb) -> Schema:
     be = MySQLBackend(db.url("roadtwin_store"), admin_url=db.url("roadtwin_migrator"))
     be.apply_migrations()
     cols = db.query(
-        "SELECT table_name, column_name, is_nullable, column_key FROM information_schema.columns"
-        " WHERE table_schema = %s ORDER BY table_name, ordinal_position",
+        "SELECT c.table_name, c.column_name, c.is_nullable, c.column_key"
+        " FROM information_schema.columns c JOIN information_schema.tables t"
+        " ON t.table_schema = c.table_schema AND t.table_name = c.table_name"
+        " WHERE c.table_schema = %s AND t.table_type = 'BASE TABLE'"
+        " ORDER BY c.table_name, c.ordinal_position",
         (db.name,),
     )
     pk = db.query(
@@ -86,10 +89,12 @@ def test_both_dialects_have_the_same_migration_versions() -> None:
 def test_mysql_and_sqlite_schemas_match(db: ScratchDb, tmp_path: Path) -> None:
     my = mysql_schema(db)
     lite = sqlite_schema(tmp_path / "s.sqlite")
-    assert set(my) == set(lite) == {*TABLES, "schema_migrations"}
+    assert set(my) == set(lite) == {*TABLES, *PEOPLE_TABLES, "schema_migrations"}
     for table in my:
         assert my[table]["columns"] == lite[table]["columns"], table
-        assert my[table]["pk"] == lite[table]["pk"], table
+        # MySQL partitions the time series on t_utc (0002), so t_utc ends their primary key.
+        extra = ["t_utc"] if table in TIME_SERIES_TABLES else []
+        assert my[table]["pk"] == lite[table]["pk"] + extra, table
         assert my[table]["indexes"] == lite[table]["indexes"], table
 
 
@@ -97,4 +102,5 @@ def test_schema_matches_the_rows_the_store_writes(db: ScratchDb) -> None:
     my = mysql_schema(db)
     for name, spec in TABLES.items():
         assert [c for c, _ in my[name]["columns"]] == list(spec.columns), name  # type: ignore[attr-defined]
-        assert tuple(my[name]["pk"]) == spec.key, name  # type: ignore[arg-type]
+        extra = ("t_utc",) if name in TIME_SERIES_TABLES else ()
+        assert tuple(my[name]["pk"]) == spec.key + extra, name  # type: ignore[arg-type]
