@@ -113,7 +113,7 @@ def _moving(sim: Simulation, t_s: np.ndarray) -> np.ndarray:
     return v[np.clip(np.searchsorted(tt, t_s), 0, tt.size - 1)] > 1e-9
 
 
-def build_run(tmp: Path) -> PipelineRun:
+def build_run(tmp: Path, *, pose_gap: bool = True) -> PipelineRun:
     sc = build_scenario("paper_lab")
     sim = simulate(sc, RUN_S, SEED, ChannelConfig.los(SIGMA_TOA_M))
     opts = LocateOptions(
@@ -139,7 +139,7 @@ def build_run(tmp: Path) -> PipelineRun:
         ))  # fmt: skip
     fit = poses.fit
     for k in range(poses.t_s.size):
-        if POSE_GAP_S[0] <= poses.t_s[k] < POSE_GAP_S[1]:
+        if pose_gap and POSE_GAP_S[0] <= poses.t_s[k] < POSE_GAP_S[1]:
             continue
         rms = float(fit.rms_m[k])
         out.append(MachinePose(
