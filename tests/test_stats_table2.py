@@ -141,7 +141,9 @@ def test_matches_evaluate_on_a_pipeline_run(
     assert rc == 0
     e = _errors(out)
     for i, axis in enumerate(("x", "y", "z")):
-        assert e[("all", axis)]["max_abs"] == pytest.approx(score.machine_max_abs_xyz_m[i], abs=1e-9)
+        assert e[("all", axis)]["max_abs"] == pytest.approx(
+            score.machine_max_abs_xyz_m[i], abs=1e-9
+        )
         assert e[("stations@end", axis)]["max_abs"] == pytest.approx(
             score.station_max_abs_xyz_m[i], abs=1e-9
         )

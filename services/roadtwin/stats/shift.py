@@ -2,7 +2,9 @@
 
 Shift report, for one machine over one shift [t0, t1):
 - pose availability = sum of the intervals dt_i = t_{i+1} - t_i that start at a pose of
-  quality "ok" and are not gaps (dt_i <= pose_gap_s), over the shift's length;
+  quality "ok" and are not gaps (dt_i <= pose_gap_s), over the shift's length; gaps are the
+  intervals between two poses longer than pose_gap_s (before the first and after the last
+  pose of the shift there is no data: counted in time_unknown_s, not as a gap);
 - distance advanced = s(last pose) - s(first pose) along the planned axis,
   s = (x - a_x) u_x + (y - a_y) u_y; path length = sum of plan-view steps of the windows below;
 - moving / stopped: the pose is averaged over windows of ``window_s`` (jitter of a 10 Hz pose
@@ -64,7 +66,7 @@ def shift_pose_summary(
     p = pose.filter((pl.col("t_ns") >= t0_ns) & (pl.col("t_ns") < t1_ns)).sort("t_ns")
     gap_ns = int(pose_gap_s * NS)
     iv = p.with_columns(
-        (pl.col("t_ns").shift(-1).fill_null(t1_ns) - pl.col("t_ns")).alias("dt_ns"),
+        (pl.col("t_ns").shift(-1) - pl.col("t_ns")).alias("dt_ns"),
         _along(axis).alias("s_m"),
     )
     agg = iv.select(
