@@ -33,10 +33,6 @@ _log = logging.getLogger(__name__)
 MAX_PLOT_SAMPLES = 20_000
 
 
-def _thin(df: pl.DataFrame, n: int = MAX_PLOT_SAMPLES) -> pl.DataFrame:
-    return df if df.height <= n else df.gather_every(df.height // n + 1)
-
-
 def _axis_of(config: Path | None) -> Axis:
     if config is None:
         return Axis()
@@ -63,7 +59,7 @@ def table2_job(
         ref = read_reference(reference, reference_epoch_ns)
         tab, aligned = table2(
             pose, ref, group=group, skip_s=skip_s, good_only=good_only,
-            max_ref_gap_s=max_ref_gap_s,
+            max_ref_gap_s=max_ref_gap_s, spill_dir=src.scratch,
         )  # fmt: skip
         matched = int(tab.filter(pl.col("group") == "all")["n"].max() or 0)
         if matched == 0:
@@ -79,7 +75,8 @@ def table2_job(
             notes="Errors = pose - reference; x/y/z/xyz in metres, angles in degrees. "
             "max_abs, mean_abs, bias (mean), rmse, p95_abs per axis (docs/stats.md).",
         )  # fmt: skip
-        al = _thin(aligned.sort("t_ns").collect(engine="streaming"))
+        step = matched // MAX_PLOT_SAMPLES + 1
+        al = aligned.sort("t_ns").gather_every(step).collect(engine="streaming")
         written["png:errors"] = report.plot_errors(al, Path(out_dir) / "table2_errors.png",
                                                    f"{machines[0]}: error per sample")  # fmt: skip
         ax = _axis_of(config)
@@ -138,14 +135,15 @@ def shift_job(
         plc_tot, alarms = shift_plc_summary(src.scan("plc"), t0, t1, cutting_var, cutting_above)
         figures.update(plc_tot)
         figures.update(shift_commands(src.scan("command"), t0, t1))
-        pose = src.scan("pose").sort("t_ns").collect(engine="streaming")
+        step = int(figures["poses"]) // MAX_PLOT_SAMPLES + 1  # type: ignore[call-overload]
+        pose = src.scan("pose").sort("t_ns").gather_every(step).collect(engine="streaming")
         written = report.write_report(
             out_dir, "shift", f"Shift report {machine}, {label}", figures, {"alarms": alarms},
             notes="Times in seconds; availability = share of the shift with a good pose "
             "(docs/stats.md).",
         )  # fmt: skip
         ax = _axis_of(config)
-        written["png:path"] = report.plot_path(_thin(pose), Path(out_dir) / "shift_path.png",
+        written["png:path"] = report.plot_path(pose, Path(out_dir) / "shift_path.png",
                                                axis=(ax.x0, ax.y0, ax.ux, ax.uy),
                                                title=f"{machine} {label}")  # fmt: skip
     return written

@@ -178,6 +178,11 @@ class Source:
     def close(self) -> None:
         self._tmp.cleanup()
 
+    @property
+    def scratch(self) -> Path:
+        """The scratch folder (removed on close): jobs may spill intermediate frames here."""
+        return Path(self._tmp.name)
+
     # -- copying -------------------------------------------------------------------------------
 
     def _write_parts(self, kind: str, rows: Iterable[tuple[object, ...]]) -> None:

@@ -191,10 +191,13 @@ def table2(
     skip_s: float = 0.0,
     good_only: bool = False,
     max_ref_gap_s: float = MAX_REF_GAP_S,
+    spill_dir: str | Path | None = None,
 ) -> tuple[pl.DataFrame, pl.LazyFrame]:
     """(error table, aligned frame). ``group``: "all", "station" (stops of the reference, plus
     "stations@end": every stop at its last sample) or "reference" (the reference's group
-    column). ``skip_s``: seconds after the first pose left out (filter convergence)."""
+    column). ``skip_s``: seconds after the first pose left out (filter convergence).
+    ``spill_dir``: the aligned frame is written there once (Parquet) and the statistics read
+    it back, instead of re-running the alignment per axis in memory."""
     if good_only:
         pose = pose.filter(pl.col("quality") == "ok")
     if skip_s > 0:
@@ -202,6 +205,10 @@ def table2(
     if group == "station":
         ref = station_groups(ref)
     aligned = align(pose, ref, max_ref_gap_s)
+    if spill_dir is not None:
+        path = Path(spill_dir) / "aligned.parquet"
+        aligned.sink_parquet(path)
+        aligned = pl.scan_parquet(path)
     overall = error_stats(aligned)
     if group == "all":
         return overall, aligned

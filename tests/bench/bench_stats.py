@@ -1,0 +1,162 @@
+"""`roadtwin stats table2` over a generated stretch of one machine at 10 Hz, from MariaDB and
+from an MCAP archive: wall time and peak memory (RSS) of the stats process.
+
+Run:  python tests/bench/bench_stats.py --hours 168          # one week: ~6.05 million poses
+      python tests/bench/bench_stats.py --hours 2 --sources mysql,mcap   # quick
+Generates a machine advancing along the roadway axis (0.5 mm/s, noise 2 cm / 0.3 deg), writes
+it into a scratch MariaDB database (127.0.0.1:3306, root, dropped afterwards) with the real
+migrations and day partitions, and into a zstd MCAP archive with the real ArchiveWriter, writes
+the truth as the reference CSV, then runs `roadtwin stats table2` in a child process per source
+and prints its wall time and peak RSS (getrusage of the child). Figures only, no assertion.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import secrets
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+EPOCH_NS = 1_765_584_000 * 10**9  # 2025-12-13 00:00 UTC
+RATE_HZ = 10
+BATCH = 20_000
+
+
+def generate(hours: float, seed: int = 1) -> dict[str, np.ndarray]:
+    n = int(hours * 3600 * RATE_HZ)
+    rng = np.random.default_rng(seed)
+    t = np.arange(n, dtype=np.int64) * (10**9 // RATE_HZ)
+    x = 0.0005 * t / 1e9
+    truth = {"t_ns": t, "x": x, "y": np.full(n, 1.5), "z": np.full(n, 0.7),
+             "heading": np.zeros(n), "pitch": np.full(n, 1.0), "roll": np.zeros(n)}  # fmt: skip
+    pose = {
+        k: v + rng.normal(0, 0.02 if k in "xyz" else 0.3, n)
+        for k, v in truth.items()
+        if k != "t_ns"
+    }
+    return {"t_ns": t, **{f"ref_{k}": v for k, v in truth.items() if k != "t_ns"}, **pose}
+
+
+def write_reference(g: dict[str, np.ndarray], path: Path) -> None:
+    import polars as pl
+
+    pl.DataFrame({
+        "t": g["t_ns"] / 1e9, "x": g["ref_x"], "y": g["ref_y"], "z": g["ref_z"],
+        "heading_deg": g["ref_heading"], "pitch_deg": g["ref_pitch"], "roll_deg": g["ref_roll"],
+    }).write_csv(path)  # fmt: skip
+
+
+def fill_mysql(g: dict[str, np.ndarray], db: str) -> float:
+    import pymysql
+
+    from roadtwin.twin_store.backend import MySQLBackend
+    from roadtwin.twin_store.rows import t_utc_text
+    from twin_store_db import apply_ci_init
+
+    apply_ci_init()
+    be = MySQLBackend(f"mysql://roadtwin_migrator:ci-migrator@127.0.0.1:3306/{db}")
+    be.apply_migrations()
+    days = int(g["t_ns"][-1] // (86_400 * 10**9)) + 1
+    be.ensure_day_partitions(EPOCH_NS, days_ahead=days)
+    t0 = time.perf_counter()
+    conn = pymysql.connect(host="127.0.0.1", user="root", password="", database=db)
+    sql = ("INSERT INTO machine_pose (site, machine, t_ns, t_utc, x_m, y_m, z_m, heading_deg,"
+           " pitch_deg, roll_deg, fit_rms_m, tags_json, quality, flags_json) VALUES"
+           " (%s,%s,%s,%s,%s,%s,%s,%s,%s,%s,%s,%s,%s,%s)")  # fmt: skip
+    n = g["t_ns"].size
+    with conn.cursor() as cur:
+        for a in range(0, n, BATCH):
+            rows = [
+                ("bench", "RH1", int(EPOCH_NS + g["t_ns"][i]), t_utc_text(int(EPOCH_NS + g["t_ns"][i])),
+                 float(g["x"][i]), float(g["y"][i]), float(g["z"][i]), float(g["heading"][i]),
+                 float(g["pitch"][i]), float(g["roll"][i]), 0.01, '["E","F","G"]', "ok", "[]")
+                for i in range(a, min(a + BATCH, n))
+            ]  # fmt: skip
+            cur.executemany(sql, rows)
+            conn.commit()
+    conn.close()
+    return time.perf_counter() - t0
+
+
+def fill_mcap(g: dict[str, np.ndarray], folder: Path) -> float:
+    from roadtwin.archive.writer import ArchiveWriter
+    from roadtwin.messages import MachinePose
+
+    t0 = time.perf_counter()
+    with ArchiveWriter(folder, foxglove_channels=False) as w:
+        for i in range(g["t_ns"].size):
+            t = int(EPOCH_NS + g["t_ns"][i])
+            m = MachinePose(
+                site="bench", machine="RH1", t_ns=t, x_m=float(g["x"][i]), y_m=float(g["y"][i]),
+                z_m=float(g["z"][i]), heading_deg=float(g["heading"][i]),
+                pitch_deg=float(g["pitch"][i]), roll_deg=float(g["roll"][i]), fit_rms_m=0.01,
+                tags=["E", "F", "G"], quality="ok",
+            )  # fmt: skip
+            w.write(m.key(), m, t)
+    return time.perf_counter() - t0
+
+
+def run_stats(source: str, ref: Path, out: Path) -> tuple[float, float]:
+    cmd = [sys.executable, "-m", "roadtwin.cli", "stats", "table2", "--source", source,
+           "--reference", str(ref), "--reference-epoch-ns", str(EPOCH_NS), "--out", str(out)]  # fmt: skip
+    t0 = time.perf_counter()
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, env={**os.environ})
+    _, status, usage = os.wait4(proc.pid, 0)  # this child's own rusage
+    wall = time.perf_counter() - t0
+    proc.returncode = os.waitstatus_to_exitcode(status)
+    if proc.returncode != 0:
+        raise SystemExit(f"stats failed ({proc.returncode}): {' '.join(cmd)}")
+    return wall, usage.ru_maxrss / 1024  # ru_maxrss is KiB on Linux
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--hours", type=float, default=168.0, help="hours at 10 Hz (168 = a week)")
+    ap.add_argument("--sources", default="mysql,mcap", help="mysql,mcap")
+    args = ap.parse_args()
+    sources = args.sources.split(",")
+    g = generate(args.hours)
+    n = g["t_ns"].size
+    print(f"bench_stats: {n} poses ({args.hours} h at {RATE_HZ} Hz), one machine")
+    import pymysql
+
+    with tempfile.TemporaryDirectory() as tmp:
+        tmpd = Path(tmp)
+        ref = tmpd / "ref.csv"
+        write_reference(g, ref)
+        if "mysql" in sources:
+            db = f"roadtwin_test_bench_{secrets.token_hex(4)}"
+            root = pymysql.connect(host="127.0.0.1", user="root", password="", autocommit=True)
+            root.cursor().execute(f"CREATE DATABASE `{db}`")
+            try:
+                fill = fill_mysql(g, db)
+                wall, rss = run_stats(
+                    f"mysql://roadtwin_reader:ci-reader@127.0.0.1:3306/{db}", ref, tmpd / "o1"
+                )
+                print(f"  MySQL: fill {fill:.1f} s; stats table2 wall {wall:.1f} s "
+                      f"({n / wall:,.0f} poses/s), peak RSS {rss:.0f} MiB")  # fmt: skip
+            finally:
+                root.cursor().execute(f"DROP DATABASE IF EXISTS `{db}`")
+                root.close()
+        if "mcap" in sources:
+            fill = fill_mcap(g, tmpd / "archive")
+            size = sum(p.stat().st_size for p in (tmpd / "archive").glob("*.mcap")) / 2**20
+            wall, rss = run_stats(str(tmpd / "archive"), ref, tmpd / "o2")
+            print(f"  MCAP ({size:.0f} MiB): fill {fill:.1f} s; stats table2 wall {wall:.1f} s "
+                  f"({n / wall:,.0f} poses/s), peak RSS {rss:.0f} MiB")  # fmt: skip
+    print(
+        f"rerun: python tests/bench/bench_stats.py --hours {args.hours:g} --sources {args.sources}"
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
