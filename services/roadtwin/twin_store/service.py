@@ -39,6 +39,7 @@ from typing import Any
 from urllib.parse import quote, urlsplit, urlunsplit
 
 from roadtwin import keys
+from roadtwin.config import SiteConfig
 from roadtwin.errors import ConfigError, RoadtwinError
 from roadtwin.messages import Health
 from roadtwin.services import AheadGuard, WorkerGuard, stop_on_signals
@@ -161,8 +162,11 @@ class ReportedBackend(Backend):
     """Delegates to the real backend and remembers why it is unavailable (TwinStore only
     counts failures): :attr:`last_error` (None once a call succeeds), :attr:`errors`."""
 
-    def __init__(self, inner: Backend) -> None:
+    def __init__(self, inner: Backend, site: Any = None) -> None:
+        """site: a SiteConfig whose geometry and shift calendar are written after every
+        (re)connection's migrations (Backend.write_site), so the tables follow the site file."""
         self.inner = inner
+        self.site = site
         self.dialect = inner.dialect
         self.last_error: BackendUnavailableError | None = None
         self.errors = 0
@@ -181,7 +185,10 @@ class ReportedBackend(Backend):
         self._call(self.inner.open)
 
     def apply_migrations(self) -> list[int]:
-        return self._call(self.inner.apply_migrations)  # type: ignore[no-any-return]
+        applied = self._call(self.inner.apply_migrations)
+        if self.site is not None:
+            self._call(self.inner.write_site, self.site, time.time_ns())
+        return applied  # type: ignore[no-any-return]
 
     def write_batch(self, table: str, rows: Any) -> int:
         return self._call(self.inner.write_batch, table, rows)  # type: ignore[no-any-return]
@@ -216,12 +223,13 @@ def main(
     stop = stop if stop is not None else threading.Event()
     be = backend if backend is not None else make_backend(settings)
     with stop_on_signals(stop, SERVICE):
+        site = site_config if isinstance(site_config, SiteConfig) else None
         if bus is not None:
-            return _serve(settings, be, bus, stop, ready)
+            return _serve(settings, be, bus, stop, ready, site)
         from roadtwin.bus import Bus  # imported here: the store itself needs no zenoh
 
         with Bus(_get(site_config, "bus"), stop=stop) as own_bus:
-            return _serve(settings, be, own_bus, stop, ready)
+            return _serve(settings, be, own_bus, stop, ready, site)
 
 
 def _health(
@@ -241,12 +249,13 @@ def _health(
 class _Service:
     """The state of one running twin-store: the store, its inbox, counters and Health."""
 
-    def __init__(self, settings: StoreSettings, backend: Backend, bus: Any) -> None:
+    def __init__(self, settings: StoreSettings, backend: Backend, bus: Any,
+                 site: Any = None) -> None:  # fmt: skip
         self.settings = settings
         self.bus = bus
         self.started = time.monotonic()
         self.inbox: queue.SimpleQueue[tuple[str, Any]] = queue.SimpleQueue()
-        self.backend = ReportedBackend(backend)
+        self.backend = ReportedBackend(backend, site)
         self.store = TwinStore(
             self.backend,
             Spool(settings.spool_dir),
@@ -357,8 +366,9 @@ def _serve(
     bus: Any,
     stop: threading.Event,
     ready: Callable[[TwinStore], None] | None,
+    site: Any = None,
 ) -> int:
-    svc = _Service(settings, backend, bus)
+    svc = _Service(settings, backend, bus, site)
     store = svc.store
     store.start()
     svc.watch_backend()
