@@ -150,8 +150,9 @@ def test_core_runs_the_chain_of_roadtwin_locate(filt):
     # (eq. 20 stops the MCKF within 1e-6 relative; other paddings round differently, and under
     # NLOS a gate decision flipped by that noise grows into a different track)
     fixes = LocatorCore(settings_from_site(site)).process(frames)
-    opts = LocateOptions(filter=filt, sigma_toa_m=SIGMA_TOA_M,
-                         accel_psd=settings_from_site(site).accel_psd)  # fmt: skip
+    live = settings_from_site(site)  # the same process noise and start velocity as the service
+    opts = LocateOptions(filter=filt, sigma_toa_m=SIGMA_TOA_M, accel_psd=live.accel_psd,
+                         speed_sigma_mps=live.speed_sigma_mps)  # fmt: skip
     ref = locate_table(tdoa_table(rows), anchor_set(sim), opts)
     sizes = {f.n_anchors for f in fixes}
     assert 3 in sizes and max(sizes) >= 7  # partial blinks and frames of many anchors
