@@ -209,22 +209,85 @@ class ArchiveConfig:
 
 
 @dataclass(frozen=True)
-class PlcConfig:
-    """[plc]: plc-collector (OPC UA). Empty endpoint = no PLC at this site.
+class PlcMachine:
+    """[[plc.machines]]: one machine's PLC: its OPC UA endpoint and node map.
 
-    nodes: PLC variable name (as in PlcSample.values / MachineCommand.target) -> OPC UA node id.
+    nodes: PLC variable name (as in PlcSample.values / MachineCommand.target) -> where it lives
+    on the server: a NodeId string (``ns=2;s=RH1.Cutter.Current``, ``ns=3;i=10001``,
+    ``nsu=urn:...;s=...``) or a browse path from the Objects folder (``/2:RH1/2:Cutter/2:Current``).
+    Empty: the simulator's default layout (``roadtwin.plc.variables.default_nodes``).
+    """
+
+    machine: str
+    endpoint: str
+    nodes: Mapping[str, str] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class PlcSimConfig:
+    """[plc.sim]: plc-sim, the simulated roadheader PLC (an asyncua server, all machines)."""
+
+    #: Where the simulator listens (one server, one object per machine of the site).
+    endpoint: str = "opc.tcp://127.0.0.1:4840"
+    #: Address-space layout: default or vendor (roadtwin.plc.variables).
+    layout: Literal["default", "vendor"] = "default"
+    certificate: str = ""
+    private_key: str = ""
+    #: Folder of trusted client certificates / CAs ("" = no client certificate is trusted).
+    trusted_dir: str = ""
+    #: Users file: NAME ROLE scrypt-hash lines (roadtwin certs user).
+    users_file: str = ""
+    allow_anonymous: bool = False
+    #: Endpoints offered: POLICY:MODE entries, or "None" (only when the site says so).
+    policies: tuple[str, ...] = (
+        "Basic256Sha256:SignAndEncrypt",
+        "Basic256Sha256:Sign",
+        "Aes256_Sha256_RsaPss:SignAndEncrypt",
+        "Aes256_Sha256_RsaPss:Sign",
+    )
+    #: Simulated PLC scan: values are recomputed and time-stamped this often (ms).
+    update_interval_ms: float = 100.0
+    #: Seed of the inclinometer noise.
+    seed: int = 0
+    #: Start of the simulated run (Unix ns); 0 = [ingest] clock_epoch_unix_ns, else own start.
+    start_unix_ns: int = 0
+    #: SIGUSR1: the server drops out for this long, then comes back (fault tests) (s).
+    dropout_s: float = 5.0
+
+
+@dataclass(frozen=True)
+class PlcConfig:
+    """[plc]: plc-collector (OPC UA client) and, in [plc.sim], the simulator.
+
+    endpoint / machine / nodes: the one-machine form, same as one [[plc.machines]] entry.
+    Empty endpoint and no [[plc.machines]] = no PLC at this site.
     """
 
     endpoint: str = ""
     machine: str = ""
-    security_policy: str = ""
+    nodes: Mapping[str, str] = field(default_factory=dict)
+    machines: tuple[PlcMachine, ...] = ()
+    #: None, Basic256Sha256 or Aes256_Sha256_RsaPss; mode Sign or SignAndEncrypt.
+    security_policy: str = "Basic256Sha256"
+    security_mode: Literal["Sign", "SignAndEncrypt"] = "SignAndEncrypt"
+    #: "" = anonymous session.
     username: str = ""
+    #: File holding the collector's password (never the password itself in the site file).
     password_file: str = ""
     certificate: str = ""
     private_key: str = ""
+    #: Pinned server certificate; and/or a folder of trusted server certificates / CAs.
     server_certificate: str = ""
+    trusted_dir: str = ""
     sample_interval_ms: float = 500.0
-    nodes: Mapping[str, str] = field(default_factory=dict)
+    #: Reconnect backoff: first wait, doubling up to the max (s).
+    reconnect_min_s: float = 0.5
+    reconnect_max_s: float = 10.0
+    #: Longest wait for one OPC UA request (s).
+    request_timeout_s: float = 4.0
+    health_interval_s: float = 5.0
+    instance: str = "main"
+    sim: PlcSimConfig = field(default_factory=PlcSimConfig)
 
 
 @dataclass(frozen=True)
@@ -515,6 +578,81 @@ def _bus(r: _Reader, value: Any) -> tuple[BusConfig, BusConfig | None]:
     return bus, router
 
 
+PLC_POLICIES = ("None", "Basic256Sha256", "Aes256_Sha256_RsaPss")
+
+
+def _opc_endpoint(r: _Reader, value: str, key: str) -> None:
+    if not value.startswith("opc.tcp://"):
+        raise r.error(key, f"expected opc.tcp://host:port, got {value!r}")
+
+
+def _plc(r: _Reader, value: Any, machine_ids: list[str]) -> PlcConfig:
+    table = dict(r.table(value, "plc"))
+    sim_table = table.pop("sim", None)
+    machines_value = table.pop("machines", None)
+    plc = r.section(PlcConfig, table, "plc")
+    sim = r.section(PlcSimConfig, sim_table, "plc.sim")
+    r.positive(plc, "plc", "sample_interval_ms", "reconnect_min_s", "reconnect_max_s")
+    r.positive(plc, "plc", "request_timeout_s", "health_interval_s")
+    r.ident(plc.instance, "plc.instance")
+    if plc.reconnect_max_s < plc.reconnect_min_s:
+        raise r.error("plc.reconnect_max_s", "must be >= plc.reconnect_min_s")
+    if plc.security_policy not in PLC_POLICIES:
+        raise r.error("plc.security_policy", f"expected one of {', '.join(PLC_POLICIES)}, "
+                      f"got {plc.security_policy!r}")  # fmt: skip
+    r.positive(sim, "plc.sim", "update_interval_ms", "dropout_s")
+    r.positive(sim, "plc.sim", "start_unix_ns", allow_zero=True)
+    _opc_endpoint(r, sim.endpoint, "plc.sim.endpoint")
+    from roadtwin.plc.security import server_policy_type  # asyncua only when [plc] is read
+
+    for i, entry in enumerate(sim.policies):
+        try:
+            server_policy_type(entry)
+        except ConfigError as exc:
+            raise r.error(f"plc.sim.policies[{i}]", str(exc)) from None
+    if plc.machine and plc.machine not in machine_ids:
+        raise r.error("plc.machine", f"no machine {plc.machine!r} in [[machines]]")
+    machines: list[PlcMachine] = []
+    if machines_value is not None:
+        if not isinstance(machines_value, list):
+            raise r.error("plc.machines", "expected an array of tables [[plc.machines]]")
+        for i, item in enumerate(machines_value):
+            machines.append(r.section(PlcMachine, item, f"plc.machines[{i}]"))
+    if plc.endpoint:
+        machines.insert(0, PlcMachine(plc.machine or (machine_ids[0] if machine_ids else ""),
+                                      plc.endpoint, plc.nodes))  # fmt: skip
+    elif plc.machine or plc.nodes:
+        raise r.error("plc.endpoint", "plc.machine / plc.nodes need plc.endpoint")
+    seen: set[str] = set()
+    for i, m in enumerate(machines):
+        key = "plc" if (plc.endpoint and i == 0) else f"plc.machines[{i - bool(plc.endpoint)}]"
+        if not m.machine:
+            raise r.error(f"{key}.machine", "a PLC endpoint needs a machine")
+        if m.machine not in machine_ids:
+            raise r.error(f"{key}.machine", f"no machine {m.machine!r} in [[machines]]")
+        if m.machine in seen:
+            raise r.error(f"{key}.machine", f"machine {m.machine!r} has two PLCs")
+        seen.add(m.machine)
+        _opc_endpoint(r, m.endpoint, f"{key}.endpoint")
+        for name, node in m.nodes.items():
+            r.ident(name, f"{key}.nodes.{name}")
+            if not node:
+                raise r.error(f"{key}.nodes.{name}", "empty node id")
+    secure = plc.security_policy != "None"
+    if machines and secure:
+        for k in ("certificate", "private_key"):
+            if not getattr(plc, k):
+                raise r.error(f"plc.{k}", f"security_policy {plc.security_policy} needs it "
+                              "(roadtwin certs create)")  # fmt: skip
+        if not plc.server_certificate and not plc.trusted_dir:
+            raise r.error("plc.trusted_dir", "a secured connection needs the server certificate "
+                          "pinned (server_certificate) or a trusted_dir")  # fmt: skip
+    if plc.username and not plc.password_file:
+        raise r.error("plc.password_file", "a username needs its password_file")
+    return dataclasses.replace(plc, machine=machines[0].machine if machines else plc.machine,
+                               machines=tuple(machines), sim=sim)  # fmt: skip
+
+
 def parse_site(data: Mapping[str, Any], source: str = "<site>") -> SiteConfig:
     """Validate a decoded site file (the dict tomllib gives) into a SiteConfig."""
     r = _Reader(source)
@@ -582,17 +720,7 @@ def parse_site(data: Mapping[str, Any], source: str = "<site>") -> SiteConfig:
     r.positive(archive, "archive", "rotate_mb", "rotate_s")
     archive = dataclasses.replace(archive, dir=archive.dir or str(var_dir / "archive"))
 
-    plc = r.section(PlcConfig, data.get("plc"), "plc")
-    r.positive(plc, "plc", "sample_interval_ms")
-    if plc.endpoint and not plc.endpoint.startswith("opc.tcp://"):
-        raise r.error("plc.endpoint", f"expected opc.tcp://host:port, got {plc.endpoint!r}")
-    machine_ids = [mach.id for mach in machines]
-    if plc.machine and plc.machine not in machine_ids:
-        raise r.error("plc.machine", f"no machine {plc.machine!r} in [[machines]]")
-    if plc.endpoint and not plc.machine:
-        if not machine_ids:
-            raise r.error("plc.machine", "a PLC endpoint needs a machine")
-        plc = dataclasses.replace(plc, machine=machine_ids[0])
+    plc = _plc(r, data.get("plc"), [mach.id for mach in machines])
 
     return SiteConfig(
         site=site,
