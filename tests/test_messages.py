@@ -247,7 +247,7 @@ def test_schema_shape(msg_type):
     schema = schemas_gen.schema_for(msg_type)
     jsonschema.Draft202012Validator.check_schema(schema)
     assert schema["$schema"] == "https://json-schema.org/draft/2020-12/schema"
-    assert schema["$id"] == f"urn:roadtwin:schema:{msg_type.SCHEMA_NAME}:v1"
+    assert schema["$id"] == f"urn:roadtwin:schema:{msg_type.SCHEMA_NAME}:v{msg_type.SCHEMA_VERSION}"
     assert schema["additionalProperties"] is False
     assert schema["required"] == [f.name for f in m.message_fields(msg_type)]
     assert schema["properties"]["t_ns"]["type"] == "integer"

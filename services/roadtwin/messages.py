@@ -515,10 +515,17 @@ class MachinePose(Message):
 
 @_message
 class PlcSample(Message):
-    """Working data of a machine read from its PLC (plc-collector output)."""
+    """Working data of a machine read from its PLC (plc-collector output).
+
+    t_ns is the OPC UA SourceTimestamp of the values that changed; values holds the latest value
+    of every mapped variable. quality is the worst OPC UA status severity over the variables
+    (good, uncertain, bad); flags name every variable that is not good
+    (``<severity>:<name>:<StatusCodeName>``) and the gap before the first sample after a lost
+    connection (``gap_ms:<ms>``).
+    """
 
     SCHEMA_NAME: ClassVar[str] = "roadtwin.PlcSample"
-    SCHEMA_VERSION: ClassVar[int] = 1
+    SCHEMA_VERSION: ClassVar[int] = 2
     KEY_KIND: ClassVar[str] = keys.KIND_PLC
 
     site: str = _id("Site name.")
@@ -528,6 +535,10 @@ class PlcSample(Message):
         "PLC variable name -> value; units are in the variable names (e.g. cutter_current_a)."
     )
     quality: str = _f("Quality of the sample as reported by OPC UA, e.g. good, uncertain, bad.")
+    flags: list[str] = _f(
+        "Diagnostic flags, e.g. bad:methane_pct:BadSensorFailure, gap_ms:5200.",
+        default_factory=list,
+    )
 
     def _key_ids(self) -> tuple[str, str]:
         return self.machine, ""
@@ -650,7 +661,8 @@ def examples() -> dict[type[Message], Message]:
             machine="RH1",
             t_ns=EXAMPLE_T_NS,
             values={"cutter_current_a": 101.5, "mode": 2, "running": True, "state": "cutting"},
-            quality="good",
+            quality="uncertain",
+            flags=["uncertain:methane_pct:UncertainLastUsableValue"],
         ),
         MachineCommand: MachineCommand(
             site="lab",

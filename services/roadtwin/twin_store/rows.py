@@ -74,7 +74,7 @@ TABLES: dict[str, TableSpec] = {
         ),
         TableSpec(
             "plc_sample",
-            ("site", "machine", "t_ns", "t_utc", "values_json", "quality"),
+            ("site", "machine", "t_ns", "t_utc", "values_json", "quality", "flags_json"),
             ("site", "machine", "t_ns"),
         ),
         TableSpec(
@@ -248,6 +248,7 @@ def _plc_sample(msg: object) -> Row:
             raise InputError(f"{what}.values.{k}", f"unsupported type {type(v).__name__}")
     row["values_json"] = _json(dict(values), f"{what}.values", BLOB_MAX_CHARS)
     row["quality"] = _text(msg, "quality", what, LABEL_MAX_CHARS)
+    row["flags_json"] = _str_list(msg, "flags", what)
     return row
 
 
