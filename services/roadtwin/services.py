@@ -36,6 +36,8 @@ SERVICES: dict[str, str] = {
     "pose-fusion": "roadtwin.pose_fusion.service:main",
     "twin-store": "roadtwin.twin_store.service:main",
     "archiver": "roadtwin.archive.service:main",
+    "plc-sim": "roadtwin.plc.sim_server:main",
+    "plc-collector": "roadtwin.plc.collector:main",
 }
 
 #: Nanoseconds per second.

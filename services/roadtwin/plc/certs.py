@@ -76,7 +76,7 @@ def _name(common_name: str, site: str) -> x509.Name:
 
 def make_ca(site: str, now: dt.datetime | None = None) -> tuple[x509.Certificate, rsa.RSAPrivateKey]:
     """A self-signed CA (basicConstraints CA, path length 0, keyCertSign and cRLSign)."""
-    now = now or dt.datetime.now(dt.timezone.utc)
+    now = now or dt.datetime.now(dt.UTC)
     key = _key()
     name = _name(f"roadtwin {site} OPC UA CA", site)
     ski = x509.SubjectKeyIdentifier.from_public_key(key.public_key())
@@ -106,7 +106,7 @@ def make_leaf(
     now: dt.datetime | None = None,
 ) -> tuple[x509.Certificate, rsa.RSAPrivateKey]:
     """An application instance certificate signed by ``ca`` for ``uri`` and ``hosts``."""
-    now = now or dt.datetime.now(dt.timezone.utc)
+    now = now or dt.datetime.now(dt.UTC)
     key = _key()
     alt: list[x509.GeneralName] = [x509.UniformResourceIdentifier(uri)]
     for h in hosts:

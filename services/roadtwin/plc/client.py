@@ -9,7 +9,8 @@ the first sample after the gap ``gap_ms:<ms>`` (ms between the last sample befor
 after, by source time), counting ``gaps``. It never raises out of :meth:`run` for a server
 problem; it only returns once ``stop`` is set.
 
-Samples. The notifications of one publish response are grouped by source timestamp; each group
+Samples. The notifications of one publish response are grouped by source timestamp (the first
+response of a subscription, the initial values, is one group at its newest time); each group
 gives one sample carrying the latest value of every mapped variable (``values``), at
 t_ns = the group's SourceTimestamp (ServerTimestamp, flagged ``no_source_timestamp``, if the
 server sent none). A sample dated at or before the last one published is a duplicate (what a
@@ -183,9 +184,11 @@ class PlcClient:
         self._unresolved: dict[str, str] = {}
         self._pending: list[tuple[str, ua.DataValue]] = []
         self._flush_scheduled = False
+        #: The next flush holds the initial values of a new subscription.
+        self._initial = True
         self.last_t_ns = -1
         self._gap_from_ns: int | None = None
-        for name, text in settings.nodes.items():
+        for text in settings.nodes.values():
             parse_node(text)  # a bad entry is a configuration error, at once
 
     # ---------------------------------------------------------------- connection
@@ -211,14 +214,15 @@ class PlcClient:
     async def connect(self) -> None:
         """Connect, resolve the node map, subscribe. PlcError (with the OPC UA reason) if not."""
         self._lost = asyncio.Event()
-        client = await self._make_client()
+        client: Client | None = None
         try:
+            client = await self._make_client()  # may ask the server for its endpoints
             await client.connect()
-        except ua.UaStatusCodeError as exc:
-            await _quiet_disconnect(client)
-            raise PlcError(status_name(exc.code)) from None
-        except (OSError, asyncio.TimeoutError, ua.UaError, RoadtwinError) as exc:
-            await _quiet_disconnect(client)
+        except (TimeoutError, OSError, ua.UaError, RoadtwinError) as exc:
+            if client is not None:
+                await _quiet_disconnect(client)
+            if isinstance(exc, ua.UaStatusCodeError):
+                raise PlcError(status_name(exc.code)) from None
             raise PlcError(f"{type(exc).__name__}: {exc}") from None
 
         async def lost(exc: Exception) -> None:
@@ -228,6 +232,7 @@ class PlcClient:
         self._client = client
         try:
             await self._resolve(client)
+            self._initial, self._pending = True, []
             sub = await client.create_subscription(self.settings.sample_interval_ms, _Handler(self))
             names = [n for n in self.settings.nodes if n in self._nodes]
             results = await sub.subscribe_data_change(
@@ -241,7 +246,7 @@ class PlcClient:
             for name, why in self._unresolved.items():
                 _log.warning("plc %s: node %s (%s) not monitored: %s", self.settings.machine,
                              name, self.settings.nodes[name], why)  # fmt: skip
-        except (OSError, asyncio.TimeoutError, ua.UaError) as exc:
+        except (TimeoutError, OSError, ua.UaError) as exc:
             await self.disconnect()
             raise PlcError(f"subscription: {type(exc).__name__}: {exc}") from None
         self.connected = True
@@ -304,7 +309,7 @@ class PlcClient:
             while not stop.is_set() and not self._lost.is_set():
                 try:
                     await asyncio.wait_for(self._lost.wait(), POLL_S)
-                except asyncio.TimeoutError:
+                except TimeoutError:
                     pass
             if self._lost.is_set() and not stop.is_set():
                 self.counters["disconnects"] += 1
@@ -341,6 +346,12 @@ class PlcClient:
                 t_ns = self._clock_ns()
                 no_source.add(t_ns)
             groups.setdefault(t_ns, []).append((name, dv))
+        if self._initial and groups:
+            # the initial values of a new subscription: one snapshot at the newest time (each
+            # node keeps the time it last changed, e.g. a set-point written long ago)
+            self._initial = False
+            newest = max(groups)
+            groups = {newest: [item for g in groups.values() for item in g]}
         for t_ns in sorted(groups):
             for name, dv in groups[t_ns]:
                 code = dv.StatusCode.value if dv.StatusCode is not None else 0
@@ -415,7 +426,7 @@ class PlcClient:
             dv = await node.read_data_value(raise_on_bad_status=False)
         except ua.UaStatusCodeError as exc:
             return self._write_failed(exc.code)
-        except (OSError, asyncio.TimeoutError, ua.UaError):
+        except (TimeoutError, OSError, ua.UaError):
             return self._write_failed(ua.StatusCodes.BadCommunicationError)
         code = dv.StatusCode.value if dv.StatusCode is not None else 0
         read = plc_value(dv.Value.Value if dv.Value is not None else None)
@@ -463,8 +474,20 @@ async def _wait(stop: threading.Event, seconds: float) -> None:
         await asyncio.sleep(min(POLL_S, max(0.0, deadline - time.monotonic())))
 
 
+#: Longest wait for a polite disconnect before the socket is just closed (s).
+DISCONNECT_WAIT_S = 2.0
+
+
 async def _quiet_disconnect(client: Client) -> None:
+    """Disconnect without hanging on a broken link (asyncua may not give up by itself)."""
+    task = asyncio.ensure_future(client.disconnect())
+    done, _ = await asyncio.wait({task}, timeout=DISCONNECT_WAIT_S)
+    if not done:
+        task.cancel()
+        _log.debug("disconnect did not finish; closing the socket")
+    elif task.exception() is not None:  # the link is already broken: nothing more to do
+        _log.debug("disconnect: %s", task.exception())
     try:
-        await asyncio.wait_for(client.disconnect(), 2.0)
-    except Exception as exc:  # the link is already broken: nothing more to do with it
-        _log.debug("disconnect: %s", exc)
+        client.disconnect_socket()
+    except Exception as exc:  # already closed
+        _log.debug("disconnect_socket: %s", exc)

@@ -214,34 +214,40 @@ class UsersManager:
             self.refused["bad_password"] += 1
             _log.warning("plc-sim: wrong password for user %r", username)
             return None
-        role = UserRole.Admin if entry.role == ROLE_OPERATOR else UserRole.User
-        return User(role=role, name=username)
+        # asyncua's Admin role would bypass the nodes' access levels: every user is a User,
+        # and RoleRuleset tells readers from operators by name
+        return User(role=UserRole.User, name=username)
 
 
 _WRITE_TYPES = frozenset(
-    ua.NodeId(i) for i in (ua.ObjectIds.WriteRequest_Encoding_DefaultBinary,
-                           ua.ObjectIds.CallRequest_Encoding_DefaultBinary)  # fmt: skip
+    ua.NodeId(i)
+    for i in (
+        ua.ObjectIds.WriteRequest_Encoding_DefaultBinary,
+        ua.ObjectIds.CallRequest_Encoding_DefaultBinary,
+    )
 )
 
 
 class RoleRuleset(PermissionRuleset):
-    """operator (asyncua Admin role): the user services incl. Write and Call; reader (User
-    role): the user services without Write and Call; anonymous: read services when allowed.
-
-    (No client may change the address space: asyncua's AddNodes/DeleteNodes stay refused.)
+    """operator: the user services incl. Write and Call (writes still obey each node's access
+    level); reader: the user services without Write and Call; anonymous: those of a reader
+    when allowed, none otherwise. Nobody may change the address space (AddNodes, ...).
     """
 
-    def __init__(self, allow_anonymous: bool = False) -> None:
-        user_ids = {ua.NodeId(i) for i in USER_TYPES}
-        read_ids = user_ids - _WRITE_TYPES
-        self._allowed = {
-            UserRole.Admin: user_ids,
-            UserRole.User: read_ids,
-            UserRole.Anonymous: read_ids if allow_anonymous else set(),
-        }
+    def __init__(self, users: Mapping[str, UserEntry], allow_anonymous: bool = False) -> None:
+        self._user_ids = frozenset(ua.NodeId(i) for i in USER_TYPES)
+        self._read_ids = self._user_ids - _WRITE_TYPES
+        self._operators = frozenset(n for n, u in users.items() if u.role == ROLE_OPERATOR)
+        self.allow_anonymous = allow_anonymous
 
     def check_validity(self, user: Any, action_type_id: Any, body: Any) -> bool:
-        return action_type_id in self._allowed.get(user.role, set())
+        if user.role == UserRole.User:
+            allowed = self._user_ids if user.name in self._operators else self._read_ids
+        elif user.role == UserRole.Anonymous and self.allow_anonymous:
+            allowed = self._read_ids
+        else:
+            allowed = frozenset()
+        return action_type_id in allowed
 
 
 # -------------------------------------------------------------------- certificates

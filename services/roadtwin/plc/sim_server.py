@@ -62,7 +62,7 @@ _log = logging.getLogger(__name__)
 SERVICE = "plc-sim"
 NS_PER_MS = 1_000_000
 #: Unix epoch as an aware datetime (OPC UA DateTime <-> Unix ns).
-EPOCH = dt.datetime(1970, 1, 1, tzinfo=dt.timezone.utc)
+EPOCH = dt.datetime(1970, 1, 1, tzinfo=dt.UTC)
 #: Longest single wait, so stop and SIGUSR1 are seen promptly (s).
 POLL_S = 0.1
 #: Default set-points at power-up.
@@ -84,7 +84,7 @@ def ns_to_datetime(t_ns: int) -> dt.datetime:
 def datetime_to_ns(value: dt.datetime) -> int:
     """Aware or naive-UTC datetime -> Unix ns (exact to the microsecond)."""
     if value.tzinfo is None:
-        value = value.replace(tzinfo=dt.timezone.utc)
+        value = value.replace(tzinfo=dt.UTC)
     return (value - EPOCH) // dt.timedelta(microseconds=1) * 1000
 
 
@@ -198,7 +198,7 @@ class PlcSim:
             uri = application_uri(load_cert(o.certificate))
         await server.set_application_uri(uri)
         policies = [server_policy_type(p) for p in o.policies]
-        server.set_security_policy(policies, permission_ruleset=RoleRuleset(o.allow_anonymous))
+        server.set_security_policy(policies, permission_ruleset=RoleRuleset(users, o.allow_anonymous))
         tokens: list[type] = [ua.UserNameIdentityToken]
         if o.allow_anonymous:
             tokens.append(ua.AnonymousIdentityToken)
@@ -247,7 +247,7 @@ class PlcSim:
 
     def override(self, machine: str, name: str, value: Any | None) -> None:
         """Force ``name`` of ``machine`` to ``value`` from the next scan on (None: release)."""
-        pv.BY_NAME[name]  # noqa: B018 (KeyError for an unknown variable)
+        pv.BY_NAME[name]
         st = self.machines[machine]
         if value is None:
             st.overrides.pop(name, None)
@@ -256,7 +256,7 @@ class PlcSim:
 
     def set_status(self, machine: str, name: str, status: int | None) -> None:
         """Report ``name`` with OPC UA status ``status`` (e.g. BadSensorFailure); None: Good."""
-        pv.BY_NAME[name]  # noqa: B018
+        pv.BY_NAME[name]
         st = self.machines[machine]
         if status is None:
             st.statuses.pop(name, None)
@@ -325,8 +325,7 @@ class PlcSim:
                                             ua.Range(Low=var.low, High=var.high))
                 if var.writable:
                     await node.set_writable()
-                    if var.kind == "double":
-                        server.set_attribute_value_setter(node.nodeid, self._clamp_setter(var))
+                    server.set_attribute_value_setter(node.nodeid, self._setpoint_setter(var))
                 self.node_ids[(m, var.name)] = node.nodeid
         _log.debug("%s: %d nodes in namespace %d", SERVICE, len(self.node_ids), idx)
 
@@ -335,15 +334,20 @@ class PlcSim:
             return st.setpoints[var.name]
         return {"double": 0.0, "int32": 0, "boolean": False}[var.kind]
 
-    @staticmethod
-    def _clamp_setter(var: pv.Variable) -> Callable[[NodeData, ua.AttributeIds, ua.DataValue], None]:
-        """A PLC clamps a set-point to its range: the client reads back what was applied."""
+    def _setpoint_setter(
+        self, var: pv.Variable
+    ) -> Callable[[NodeData, ua.AttributeIds, ua.DataValue], None]:
+        """A PLC clamps a set-point to its range (the client reads back what was applied) and
+        stamps it with the time it took it (SourceTimestamp, when the writer sent none)."""
 
         def setter(node: NodeData, attr: ua.AttributeIds, value: ua.DataValue) -> None:
-            if value.Value is not None and isinstance(value.Value.Value, float):
-                x = min(max(value.Value.Value, var.low), var.high)
-                value = ua.DataValue(ua.Variant(x, ua.VariantType.Double), value.StatusCode,
-                                     value.SourceTimestamp, value.ServerTimestamp)  # fmt: skip
+            variant = value.Value
+            if variant is not None and isinstance(variant.Value, float):
+                x = min(max(variant.Value, var.low), var.high)
+                variant = ua.Variant(x, ua.VariantType.Double)
+            stamp = value.SourceTimestamp or ns_to_datetime(self._clock_ns())
+            value = ua.DataValue(variant, value.StatusCode, SourceTimestamp=stamp,
+                                 ServerTimestamp=value.ServerTimestamp or stamp)  # fmt: skip
             node.attributes[attr].value = value
             node.attributes[attr].value_callback = None
 

@@ -1,0 +1,151 @@
+"""plc-collector: the site's PLCs over OPC UA -> PlcSample on ``roadtwin/<site>/machine/<id>/plc``.
+
+:class:`PlcCollector` runs one :class:`~roadtwin.plc.client.PlcClient` per ``[plc]`` machine
+(``[[plc.machines]]``, or the one-machine ``[plc] endpoint``) concurrently on one asyncio loop
+in a WorkerGuard thread: a PLC that is away or slow never holds up another one nor the bus.
+The bus side is only the ``publish`` callable, so the OPC UA part is reusable as is.
+
+Health (``health/plc-collector/<instance>``): counters per machine, prefixed ``<machine>.``
+(connects, disconnects, gaps, gap_ms_total, samples, duplicates, rejected_future, ...), and
+``connected`` (machines linked now); status "ok" when every machine is connected, "degraded"
+otherwise (or after a worker crash), "failed" when the worker gave up.
+
+The command path (the lead's) calls :meth:`PlcCollector.write` (thread-safe): write a mapped
+node, read it back, the OPC UA status in the outcome.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import threading
+import time
+from collections.abc import Callable
+from typing import Any
+
+from roadtwin.config import SiteConfig
+from roadtwin.errors import ConfigError, RoadtwinError
+from roadtwin.messages import PlcSample
+from roadtwin.plc import security as sec
+from roadtwin.plc.client import ClientSettings, PlcClient, WriteOutcome
+from roadtwin.plc.variables import default_nodes
+from roadtwin.services import Heartbeat, WorkerGuard, bus_counters, stop_on_signals
+
+_log = logging.getLogger(__name__)
+
+SERVICE = "plc-collector"
+POLL_S = 0.1
+
+
+def client_settings(site: SiteConfig) -> list[ClientSettings]:
+    """One ClientSettings per PLC machine of the site (the password read from its file)."""
+    p = site.plc
+    password = sec.read_password_file(p.password_file) if p.username else ""
+    out = []
+    for m in p.machines:
+        out.append(ClientSettings(
+            site=site.name, machine=m.machine, endpoint=m.endpoint,
+            nodes=dict(m.nodes) if m.nodes else default_nodes(m.machine),
+            security_policy=p.security_policy, security_mode=p.security_mode,
+            username=p.username, password=password, certificate=p.certificate,
+            private_key=p.private_key, server_certificate=p.server_certificate,
+            trusted_dir=p.trusted_dir, sample_interval_ms=p.sample_interval_ms,
+            reconnect_min_s=p.reconnect_min_s, reconnect_max_s=p.reconnect_max_s,
+            request_timeout_s=p.request_timeout_s, max_ahead_s=site.site.max_ahead_s,
+        ))  # fmt: skip
+    return out
+
+
+class PlcCollector:
+    """Every PLC of a site; publish(sample) is called on the collector's loop thread."""
+
+    def __init__(self, settings: list[ClientSettings], publish: Callable[[PlcSample], None]) -> None:
+        if not settings:
+            raise ConfigError("plc-collector: no PLC in [plc] (endpoint or [[plc.machines]])")
+        self.clients = {s.machine: PlcClient(s, publish) for s in settings}
+        self.loop: asyncio.AbstractEventLoop | None = None
+
+    def run(self, stop: threading.Event) -> None:
+        """The worker: all clients until ``stop`` (WorkerGuard target)."""
+
+        async def main() -> None:
+            self.loop = asyncio.get_running_loop()
+            await asyncio.gather(*(c.run(stop) for c in self.clients.values()))
+
+        asyncio.run(main())
+
+    def write(self, machine: str, name: str, value: bool | int | float,
+              timeout_s: float = 10.0) -> WriteOutcome:  # fmt: skip
+        """Write ``name`` on ``machine``'s PLC and read it back (from any thread)."""
+        client = self.clients.get(machine)
+        if client is None:
+            raise ConfigError(f"plc-collector: no PLC for machine {machine!r}")
+        return client.write_blocking(name, value, timeout_s)
+
+    def counters(self) -> dict[str, int]:
+        out: dict[str, int] = {"connected": sum(c.connected for c in self.clients.values())}
+        for m, c in self.clients.items():
+            out.update({f"{m}.{k}": v for k, v in c.counters.items()})
+        return out
+
+    def all_connected(self) -> bool:
+        return all(c.connected for c in self.clients.values())
+
+
+def main(site_config: SiteConfig, *, stop: threading.Event | None = None,
+         ready: Callable[[PlcCollector], None] | None = None) -> int:  # fmt: skip
+    """Run plc-collector until SIGINT/SIGTERM (or ``stop``); returns 0 (70: worker failed)."""
+    from roadtwin.bus import Bus
+
+    stop = stop if stop is not None else threading.Event()
+    for noisy in ("asyncua", "asyncua.client", "asyncua.common"):
+        logging.getLogger(noisy).setLevel(logging.WARNING)
+    settings = client_settings(site_config)
+    publish_errors = {"publish_errors": 0, "published": 0}
+    with stop_on_signals(stop, SERVICE), Bus(site_config.bus) as bus:
+        pubs: dict[str, Any] = {}
+
+        def publish(sample: PlcSample) -> None:
+            try:
+                key = sample.key()
+                if key not in pubs:
+                    pubs[key] = bus.publisher(key, PlcSample)
+                pubs[key].put(sample)
+                publish_errors["published"] += 1
+            except RoadtwinError as exc:
+                publish_errors["publish_errors"] += 1
+                _log.warning("%s: publish failed: %s", SERVICE, exc)
+
+        collector = PlcCollector(settings, publish)
+        guard = WorkerGuard(SERVICE, collector.run, stop)
+        beat = Heartbeat(site_config.name, SERVICE, site_config.plc.instance, bus.put,
+                         lambda: {**collector.counters(), **publish_errors, "worker_crashes":
+                                  guard.crashes, **bus_counters(bus)})  # fmt: skip
+        beat.emit("starting")
+        guard.start()
+        _log.info("%s: %s", SERVICE, ", ".join(f"{s.machine} <- {s.endpoint} "
+                  f"({s.security_policy} {s.security_mode}, {len(s.nodes)} nodes)"
+                  for s in settings))  # fmt: skip
+        if ready is not None:
+            ready(collector)
+        next_health = time.monotonic() + site_config.plc.health_interval_s
+        try:
+            while not stop.is_set():
+                stop.wait(POLL_S)
+                if time.monotonic() >= next_health:
+                    next_health = time.monotonic() + site_config.plc.health_interval_s
+                    beat.emit(guard.status("ok" if collector.all_connected() else "degraded"))
+        finally:
+            stop.set()
+            guard.join(10.0)
+            beat.emit("stopping")
+            _log.info("%s: stopped; counters %s", SERVICE, collector.counters())
+    return guard.exit_code()
+
+
+if __name__ == "__main__":  # python -m roadtwin.plc.collector [SITE.toml]
+    import sys
+
+    from roadtwin.services import run_service
+
+    sys.exit(run_service(SERVICE, sys.argv[1] if len(sys.argv) > 1 else None))
