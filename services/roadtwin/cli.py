@@ -117,6 +117,28 @@ def _positive_float(text: str, name: str) -> float:
     return value
 
 
+def _cmd_certs(args: argparse.Namespace) -> int:
+    """`roadtwin certs create|user`: a site's OPC UA certificates and users (deploy/opcua/)."""
+    import getpass
+
+    from roadtwin.plc import certs, security
+
+    if args.certs_command == "create":
+        pki = certs.create_site_pki(Path(args.dir), args.site, server_hosts=args.server_host,
+                                    client_hosts=args.client_host, force=args.force)  # fmt: skip
+        for path in (pki.ca, pki.server, pki.server_key, pki.client, pki.client_key,
+                     pki.trusted_dir):  # fmt: skip
+            print(path)
+        return EXIT_OK
+    if args.password_file:
+        password = security.read_password_file(args.password_file)
+    else:
+        password = getpass.getpass(f"password for {args.name}: ")
+    security.add_user(Path(args.users), args.name, password, args.role)
+    print(f"{args.name} ({args.role}) -> {args.users}")
+    return EXIT_OK
+
+
 def _cmd_up(args: argparse.Namespace) -> int:
     from roadtwin.up import run_up
 
@@ -273,6 +295,25 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--config", default=None, help="site file (TOML); default: embedded site")
     s.add_argument("--speed", default="1", help="1 = recorded pace, N = N times faster, max")
     s.set_defaults(func=_cmd_replay)
+
+    s = sub.add_parser("certs", help="OPC UA: a site's CA, server and client certificates; users",
+                       description="See deploy/opcua/README.md.")
+    certs_sub = s.add_subparsers(dest="certs_command", required=True, metavar="ACTION")
+    c = certs_sub.add_parser("create", help="site CA + server + client certificates (keys 0600)")
+    c.add_argument("--dir", required=True, help="output folder")
+    c.add_argument("--site", required=True, help="site name (in the application URIs)")
+    c.add_argument("--server-host", action="append", default=None,
+                   help="DNS name or IP of the OPC UA server (repeatable; default this host)")
+    c.add_argument("--client-host", action="append", default=None,
+                   help="DNS name or IP of the collector host (repeatable; default this host)")
+    c.add_argument("--force", action="store_true", help="replace existing certificates")
+    c = certs_sub.add_parser("user", help="add or replace a user in a users file (scrypt hash)")
+    c.add_argument("--users", required=True, help="users file ([plc.sim] users_file)")
+    c.add_argument("--name", required=True)
+    c.add_argument("--role", choices=("operator", "reader"), default="operator")
+    c.add_argument("--password-file", default=None,
+                   help="read the password from this file (default: prompt)")
+    s.set_defaults(func=_cmd_certs)
 
     s = sub.add_parser("up", help="run the whole simulated site: router, services, anchors")
     s.add_argument("--config", default=None, help="site file (TOML); default: embedded site")
