@@ -1,0 +1,139 @@
+"""plc-sim as a process and plc-collector on a real router: PlcSample on the bus, the PLC
+killed (SIGKILL) and restarted mid-run survived, the gap reported, nothing duplicated."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from importlib import resources
+from pathlib import Path
+
+import pytest
+
+from netutil import free_port, wait_until
+from plc_fixtures import PASSWORD, USER, make_pki
+from roadtwin import keys
+from roadtwin.bus import Bus
+from roadtwin.config import load_site
+from roadtwin.messages import Health, Message, PlcSample
+from roadtwin.plc import collector as pc
+
+pytestmark = pytest.mark.integration
+WAIT_S = 30.0
+SERVICES_DIR = Path(__file__).resolve().parents[1] / "services"
+
+
+def write_site(tmp: Path, bus_port: int, plc_port: int) -> Path:
+    pki = make_pki(tmp / "pki")
+    (tmp / "pw").write_text(PASSWORD + "\n")
+    os.chmod(tmp / "pw", 0o600)
+    text = resources.files("roadtwin").joinpath("data/site_default.toml").read_text("utf-8")
+    text = text.replace('"tcp/127.0.0.1:7447"', f'"tcp/127.0.0.1:{bus_port}"')  # connect, listen
+    plc = f"""[plc]
+endpoint = "opc.tcp://127.0.0.1:{plc_port}"
+machine = "RH1"
+security_policy = "Basic256Sha256"
+security_mode = "SignAndEncrypt"
+username = "{USER}"
+password_file = "{tmp / 'pw'}"
+certificate = "{pki.site.client}"
+private_key = "{pki.site.client_key}"
+trusted_dir = "{pki.site.trusted_dir}"
+sample_interval_ms = 100.0
+reconnect_min_s = 0.2
+reconnect_max_s = 1.0
+health_interval_s = 0.3
+
+[plc.sim]
+endpoint = "opc.tcp://127.0.0.1:{plc_port}"
+certificate = "{pki.site.server}"
+private_key = "{pki.site.server_key}"
+trusted_dir = "{pki.site.trusted_dir}"
+users_file = "{pki.users_file}"
+update_interval_ms = 100.0
+"""
+    text = text.replace("[plc]\n", plc, 1)
+    path = tmp / "site.toml"
+    path.write_text(text)
+    return path
+
+
+def start_sim(site_path: Path) -> subprocess.Popen[bytes]:
+    env = {**os.environ, "PYTHONPATH": str(SERVICES_DIR)}
+    return subprocess.Popen([sys.executable, "-m", "roadtwin.cli", "service", "plc-sim",
+                             "--config", str(site_path)], env=env,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)  # fmt: skip
+
+
+def test_collector_publishes_and_survives_a_killed_plc(tmp_path: Path) -> None:
+    from roadtwin.router import main as router_main
+
+    site_path = write_site(tmp_path, free_port(), free_port())
+    site = load_site(site_path)
+    stop = threading.Event()
+    router_up, up = threading.Event(), threading.Event()
+    rcs: list[int] = []
+    cols: list[pc.PlcCollector] = []
+    r = threading.Thread(target=lambda: rcs.append(
+        router_main(site, stop=stop, ready=lambda b: router_up.set())))  # fmt: skip
+    r.start()
+    assert router_up.wait(WAIT_S)
+    got: list[Message] = []
+    lock = threading.Lock()
+
+    def on_msg(_k: str, m: Message) -> None:
+        with lock:
+            got.append(m)
+
+    def samples() -> list[PlcSample]:
+        with lock:
+            return [m for m in got if isinstance(m, PlcSample)]
+
+    def health() -> list[Health]:
+        with lock:
+            return [m for m in got if isinstance(m, Health) and m.service == "plc-collector"]
+
+    sim = start_sim(site_path)
+    col = threading.Thread(target=lambda: rcs.append(pc.main(
+        site, stop=stop, ready=lambda c: (cols.append(c), up.set()))))  # fmt: skip
+    try:
+        with Bus(site.bus) as bus:
+            bus.subscribe(keys.site_wildcard(site.name), on_msg, [PlcSample, Health])
+            time.sleep(0.3)
+            col.start()
+            assert up.wait(WAIT_S)
+            assert wait_until(lambda: len(samples()) >= 10, WAIT_S), "no samples"
+            assert wait_until(lambda: any(h.status == "ok" for h in health()), WAIT_S)
+            sim.send_signal(signal.SIGKILL)
+            sim.wait(10)
+            n = len(samples())
+            assert wait_until(lambda: not cols[0].all_connected(), WAIT_S)
+            assert wait_until(lambda: any(h.status == "degraded" for h in health()), WAIT_S)
+            time.sleep(1.0)
+            sim = start_sim(site_path)
+            assert wait_until(lambda: len(samples()) >= n + 10, WAIT_S), "no samples after"
+            assert wait_until(lambda: any(h.counters.get("RH1.gaps") == 1 for h in health()),
+                              WAIT_S)  # fmt: skip
+            # the command path's entry: write, read back, from another thread
+            out = cols[0].write("RH1", "cutter_speed_setpoint_rpm", 38.0)
+            assert out.ok and out.value == 38.0
+    finally:
+        stop.set()
+        if col.is_alive():
+            col.join(WAIT_S)
+        r.join(WAIT_S)
+        sim.send_signal(signal.SIGTERM)
+        _, err = sim.communicate(timeout=WAIT_S)
+    assert sim.returncode == 0, err.decode()[-2000:]
+    assert rcs == [0, 0]
+    xs = samples()
+    t = [x.t_ns for x in xs]
+    assert t == sorted(set(t))  # in order, none twice across the kill
+    gapped = [x for x in xs if any(f.startswith("gap_ms:") for f in x.flags)]
+    assert len(gapped) == 1 and xs.index(gapped[0]) >= n
+    assert all(x.quality == "good" and x.site == site.name for x in xs)
+    assert PASSWORD not in err.decode()  # the sim's log never shows a password
