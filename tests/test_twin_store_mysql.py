@@ -67,9 +67,9 @@ def backend(db: ScratchDb, port: int = PORT) -> MySQLBackend:
 def test_migrations_apply_once_and_are_recorded(fresh_db: ScratchDb) -> None:
     be = backend(fresh_db)
     be.open()
-    assert be.apply_migrations() == [1, 2]
+    assert be.apply_migrations() == [1, 2, 3]
     assert be.apply_migrations() == []
-    assert be.applied_versions() == [1, 2]
+    assert be.applied_versions() == [1, 2, 3]
     be.close()
     be2 = backend(fresh_db)
     be2.open()
