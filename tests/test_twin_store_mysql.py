@@ -78,7 +78,7 @@ def test_migrations_apply_once_and_are_recorded(fresh_db: ScratchDb) -> None:
     tables = {t for (t, _) in fresh_db.query("SHOW FULL TABLES WHERE Table_type = 'BASE TABLE'")}
     assert tables == {*TABLES, *PEOPLE_TABLES, "schema_migrations"}
     rows = fresh_db.query("SELECT * FROM schema_migrations ORDER BY version")
-    assert [(v, n) for v, n, _ in rows] == [(1, "init"), (2, "people")]
+    assert [(v, n) for v, n, _ in rows] == [(1, "init"), (2, "people"), (3, "plc_sample_flags")]
     assert all(at is not None for _, _, at in rows)
 
 
