@@ -10,6 +10,10 @@
 | ``cmd_result`` | ``machine/<id>/cmd/result``    | CommandResult    |
 | ``health``   | ``health/<service>/<instance>``  | Health           |
 
+The simulator's truth (``roadtwin-sim/<site>/machine/<id>/truth``, a MachinePose flagged
+"truth", see :func:`truth_key`) lives OUTSIDE ``roadtwin/<site>/**`` on purpose: the twin-store
+and the archiver subscribe to that wildcard and must never take the truth for a measured pose.
+
 Ids (site, tag, machine, service, instance) are single key chunks: non-empty, and free of the
 characters zenoh gives a meaning to (``/`` separates chunks, ``*`` ``$`` are wildcards, ``?``
 and ``#`` start a selector's parameters or fragment) and of whitespace.
@@ -151,6 +155,26 @@ def cmd_result_key(site: str, machine: str) -> str:
 def health_key(site: str, service: str, instance: str) -> str:
     """``roadtwin/<site>/health/<service>/<instance>``: Health."""
     return _key(site, KIND_HEALTH, service, instance)
+
+
+#: First chunk of the simulator's truth keys (outside ROOT: see the module docstring).
+SIM_ROOT = "roadtwin-sim"
+
+
+def truth_key(site: str, machine: str) -> str:
+    """``roadtwin-sim/<site>/machine/<id>/truth``: the simulator's true MachinePose of a machine.
+
+    Not a roadtwin key kind (parse_key refuses it) and not below ``site_wildcard(site)``, so
+    no service stores or archives it as a measured pose.
+    """
+    return (
+        f"{SIM_ROOT}/{validate_id(site, 'site')}/machine/{validate_id(machine, 'machine id')}/truth"
+    )
+
+
+def truth_wildcard(site: str) -> str:
+    """``roadtwin-sim/<site>/machine/*/truth``: the truth of every machine of a site."""
+    return f"{SIM_ROOT}/{validate_id(site, 'site')}/machine/*/truth"
 
 
 def key_for(kind: str, site: str, ident: str, instance: str = "") -> str:

@@ -18,12 +18,22 @@ the TdoaFrame t_ns that ingest derives is the Unix time of the blink. With epoch
 clock starts at 0 when the runner starts (Unix times near 1970: the u64 picosecond counter of
 the wire format spans only ~213 days).
 
-``python -m roadtwin.sim.live --config SITE.toml [--seed N] [--speed X] [--los]``
+Truth (issue 10): with ``--truth`` (the default) the runner also opens a bus session and
+publishes, once per blink cycle of each machine, its TRUE pose as a MachinePose (quality "ok",
+flags ["truth"], fit_rms_m 0) on ``roadtwin-sim/<site>/machine/<id>/truth``
+(:func:`roadtwin.keys.truth_key`), dated on the same time base as the frames ingest derives
+(t_ns = clock_epoch_unix_ns + clock_offset_ps // 1000 + round(t_cycle_s * 1e9)). The key is
+outside ``roadtwin/<site>/**``, which the twin-store and the archiver subscribe to, so the truth
+is never stored or archived as a measured pose. A bus that cannot be opened turns the truth off
+(logged); the anchors go on. ``--no-truth``: UDP only, no bus session.
+
+``python -m roadtwin.sim.live --config SITE.toml [--seed N] [--speed X] [--los] [--no-truth]``
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import logging
 import math
 import signal
@@ -36,11 +46,14 @@ from dataclasses import dataclass
 from itertools import groupby
 from pathlib import Path
 from types import FrameType
+from typing import Any
 
 import numpy as np
 
+from roadtwin import keys
 from roadtwin.config import DEFAULT_SITE_SOURCE, SiteConfig, load_site
 from roadtwin.errors import ConfigError, RoadtwinError
+from roadtwin.messages import MachinePose
 from roadtwin.sim.channel import ChannelConfig
 from roadtwin.sim.generate import ReceiveRecords, Simulation, simulate
 from roadtwin.sim.site import PAPER_BLINK_RATE_HZ, Anchor, Machine, Scenario, paper_lab
@@ -66,6 +79,10 @@ DERIVED_ANGLES_DEG = ((0.0, 0.5, 0.0), (2.0, -0.5, 0.5))
 DERIVED_CENTRE_Z_FRACTION = 0.3
 #: Longest single sleep, so a stop request is seen promptly.
 STOP_POLL_S = 0.1
+#: Flag of every truth MachinePose.
+TRUTH_FLAG = "truth"
+#: A failing truth publish is logged once per this many failures.
+TRUTH_ERROR_LOG_EVERY = 100
 
 
 def is_default_site(site: SiteConfig) -> bool:
@@ -112,6 +129,59 @@ class LiveStats:
     laps: int = 0
     blinks: int = 0
     datagrams: int = 0
+    truths: int = 0
+
+
+def lap_truth(site: str, sim: Simulation, time0_ns: int) -> tuple[list[float], list[MachinePose]]:
+    """The lap's true poses, one per blink cycle of each machine, sorted by time: (t_s of each
+    in the lap, MachinePose dated time0_ns + round(t_s * 1e9))."""
+    rows: list[tuple[float, str, int]] = []
+    for m_id, t in sim.truth.pose_t_s.items():
+        rows.extend((float(ti), m_id, i) for i, ti in enumerate(t))
+    rows.sort()
+    tags = {m.id: list(m.tag_ids) for m in sim.scenario.machines}
+    poses = []
+    for t_s, m_id, i in rows:
+        x, y, z = (float(v) for v in sim.truth.pose_pos_m[m_id][i])
+        h, p, r = (float(v) for v in sim.truth.pose_angles_deg[m_id][i])
+        poses.append(
+            MachinePose(
+                site=site, machine=m_id, t_ns=time0_ns + round(t_s * NS_PER_S),
+                x_m=x, y_m=y, z_m=z, heading_deg=h, pitch_deg=p, roll_deg=r,
+                fit_rms_m=0.0, tags=tags[m_id], quality="ok", flags=[TRUTH_FLAG],
+            )
+        )  # fmt: skip
+    return [t for t, _m, _i in rows], poses
+
+
+class TruthPublisher:
+    """Publishes MachinePose truth on :func:`roadtwin.keys.truth_key`, one zenoh publisher per
+    machine, on an open roadtwin Bus (its session; the keys are not roadtwin key kinds, so the
+    typed publishers of the Bus do not take them). A failed put is counted, never raised."""
+
+    def __init__(self, bus: Any, site: str) -> None:
+        from roadtwin.bus import encoding_for  # here: UDP-only runs need no zenoh
+
+        self._session = bus.session
+        self._site = site
+        self._encoding = encoding_for(MachinePose)
+        self._pubs: dict[str, Any] = {}
+        self.published = 0
+        self.errors = 0
+
+    def __call__(self, pose: MachinePose) -> None:
+        pub = self._pubs.get(pose.machine)
+        try:
+            if pub is None:
+                pub = self._pubs[pose.machine] = self._session.declare_publisher(
+                    keys.truth_key(self._site, pose.machine), encoding=self._encoding
+                )
+            pub.put(pose.to_json())
+            self.published += 1
+        except Exception as exc:  # zenoh.ZError; the truth is a by-product: count and go on
+            self.errors += 1
+            if self.errors % TRUTH_ERROR_LOG_EVERY == 1:
+                _log.warning("sim-anchors: truth publish failed (%d so far): %s", self.errors, exc)
 
 
 def lap_datagrams(
@@ -149,6 +219,7 @@ def run_live(
     clock: Callable[[], float] = time.monotonic,
     wall_clock_ns: Callable[[], int] = time.time_ns,
     on_blink: Callable[[int, int], None] | None = None,
+    on_truth: Callable[[MachinePose], None] | None = None,
 ) -> LiveStats:
     """Send the site's scenario over UDP to [ingest] udp_host:udp_port until ``stop``.
 
@@ -156,7 +227,10 @@ def run_live(
     on_blink(send_time_unix_ns, heard_anchors) is called as the first report of a blink goes.
     lap_s: simulated seconds per lap (default: the scenario's duration). on_lap(simulation,
     clock_offset_ps) is called before a lap is sent (its truth, and where its anchor clock
-    starts: rx_ps = clock_offset_ps + round(rx_time_s * 1e12)).
+    starts: rx_ps = clock_offset_ps + round(rx_time_s * 1e12)). on_truth(pose) gets each
+    machine's true pose once per blink cycle, just before that cycle's first datagram, dated
+    t_ns = clock_epoch_unix_ns + clock_offset_ps // 1000 + round(t_cycle_s * 1e9) (the time
+    base of the frames ingest derives).
     """
     sc = scenario if scenario is not None else scenario_for_site(site)
     ch = channel if channel is not None else ChannelConfig()
@@ -176,6 +250,11 @@ def run_live(
                 clock_offset_ps = round(lap_start_sim * PS_PER_S)
             if on_lap is not None:
                 on_lap(sim, clock_offset_ps)
+            truth_t: list[float] = []
+            truth: list[MachinePose] = []
+            if on_truth is not None:
+                truth_t, truth = lap_truth(site.name, sim, epoch_ns + clock_offset_ps // PS_PER_NS)
+            next_truth = 0
             wall0 = clock()
             for t_s, group in groupby(
                 lap_datagrams(sim.records, seq_offset, clock_offset_ps), key=lambda g: g[0]
@@ -189,6 +268,11 @@ def run_live(
                         time.sleep(min(wait, STOP_POLL_S))
                 if stop.is_set():
                     break
+                while next_truth < len(truth) and truth_t[next_truth] <= t_s:
+                    assert on_truth is not None
+                    on_truth(truth[next_truth])
+                    stats.truths += 1
+                    next_truth += 1
                 for _t, n_heard, dgram in group:
                     if n_heard:
                         stats.blinks += 1
@@ -210,8 +294,10 @@ def main(
     seed: int = 0,
     speed: float = 1.0,
     los: bool = False,
+    truth: bool = True,
 ) -> int:
-    """Run until SIGINT/SIGTERM (or ``stop``); returns 0."""
+    """Run until SIGINT/SIGTERM (or ``stop``); returns 0. truth: publish the true poses on the
+    bus of the site file (see the module docstring)."""
     stop = stop if stop is not None else threading.Event()
     old = {}
     if threading.current_thread() is threading.main_thread():
@@ -229,17 +315,40 @@ def main(
             site.ingest.udp_port,
             speed,
         )
-        stats = run_live(site, stop=stop, seed=seed, speed=speed, channel=ch)
-        _log.info(
-            "sim-anchors: stopped after %d laps, %d blinks, %d datagrams",
-            stats.laps,
-            stats.blinks,
-            stats.datagrams,
-        )
+        with contextlib.ExitStack() as scope:
+            publisher = _open_truth(site, stop, scope) if truth else None
+            stats = run_live(
+                site, stop=stop, seed=seed, speed=speed, channel=ch, on_truth=publisher
+            )
+            _log.info(
+                "sim-anchors: stopped after %d laps, %d blinks, %d datagrams, %d truth poses "
+                "(%d failed)",
+                stats.laps,
+                stats.blinks,
+                stats.datagrams,
+                publisher.published if publisher is not None else 0,
+                publisher.errors if publisher is not None else 0,
+            )
     finally:
         for s, h in old.items():
             signal.signal(s, h)
     return 0
+
+
+def _open_truth(
+    site: SiteConfig, stop: threading.Event, scope: contextlib.ExitStack
+) -> TruthPublisher | None:
+    """A TruthPublisher on a Bus of the site file (closed with ``scope``), or None (logged)
+    when no session can be opened: the anchors go on without truth."""
+    from roadtwin.bus import Bus
+
+    try:
+        bus = scope.enter_context(Bus(site.bus, stop=stop))
+    except RoadtwinError as exc:
+        _log.warning("sim-anchors: no bus session, the truth is not published: %s", exc)
+        return None
+    _log.info("sim-anchors: truth on %s", keys.truth_wildcard(site.name))
+    return TruthPublisher(bus, site.name)
 
 
 def cli(argv: Sequence[str] | None = None) -> int:
@@ -251,11 +360,17 @@ def cli(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--seed", type=int, default=0, help="random seed of lap 0 (default 0)")
     p.add_argument("--speed", type=float, default=1.0, help="sim seconds per wall second")
     p.add_argument("--los", action="store_true", help="line-of-sight channel only")
+    p.add_argument(
+        "--truth",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="publish the true poses on roadtwin-sim/<site>/machine/<id>/truth (default: on)",
+    )
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s %(message)s")
     try:
         site = load_site(Path(args.config) if args.config else None)
-        return main(site, seed=args.seed, speed=args.speed, los=args.los)
+        return main(site, seed=args.seed, speed=args.speed, los=args.los, truth=args.truth)
     except RoadtwinError as exc:
         print(f"sim-anchors: error: {exc}", file=sys.stderr)
         return 2
