@@ -24,6 +24,8 @@ are judged by their own assertions, not by the per-minute bounds.
 
 from __future__ import annotations
 
+import dataclasses
+import math
 import sqlite3
 import threading
 from dataclasses import dataclass, field
@@ -368,3 +370,33 @@ def test_truth_on_the_bus_is_not_stored_as_a_pose(tmp_path: Path, router_endpoin
     with sqlite3.connect(db) as con:
         rows = con.execute("SELECT t_ns, flags_json FROM machine_pose").fetchall()
     assert rows == [(real.t_ns, "[]")]
+
+
+def test_run_live_gives_the_truth_on_the_frames_time_base(tmp_path: Path) -> None:
+    """run_live calls on_truth once per blink cycle, before that cycle's datagrams, dated
+    clock_epoch_unix_ns + clock_offset_ps // 1000 + t_cycle: the t_ns ingest gives the frames."""
+    from roadtwin.sim.live import run_live
+    from roadtwin.up import write_local_site
+
+    site = load_site(write_local_site(tmp_path / "site.toml", tmp_path / "var"))
+    site = dataclasses.replace(
+        site, ingest=dataclasses.replace(site.ingest, clock_epoch_unix_ns=T0_NS)
+    )
+    truths: list[MachinePose] = []
+    offsets: list[int] = []
+    stats = run_live(
+        site,
+        stop=threading.Event(),
+        speed=math.inf,
+        scenario=paper_lab(),
+        max_laps=2,
+        lap_s=1.0,
+        on_lap=lambda sim, off: offsets.append(off),
+        on_truth=truths.append,
+        wall_clock_ns=lambda: T0_NS + 5 * NS_PER_S,
+    )
+    assert stats.truths == len(truths) == 20  # 10 Hz, 2 laps of 1 s
+    t_rel = np.array([(m.t_ns - T0_NS - offsets[0] // 1000) / NS_PER_S for m in truths[:10]])
+    np.testing.assert_allclose(t_rel, np.arange(10) / 10, atol=1e-9)
+    assert all(m.flags == [TRUTH_FLAG] and m.machine == "RH1" for m in truths)
+    assert truths[10].t_ns == T0_NS + offsets[1] // 1000  # lap 2 starts on its own clock
