@@ -76,6 +76,8 @@ def test_archiver_records_the_bus_and_closes_on_sigint(tmp_path, router_endpoint
                 pub.put(msg)
 
             def on_disk() -> int:  # read the live file: chunks are cut every flush_s
+                if not settings.dir.exists():  # made at the first write (under load: later)
+                    return 0
                 got, _ = read_archive(settings.dir, roadtwin_only=True)
                 return sum(
                     1 for g in got if g.schema_name != "roadtwin.Health" or "locator" in g.topic
