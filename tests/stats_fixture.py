@@ -118,7 +118,7 @@ def build_run(tmp: Path, *, pose_gap: bool = True) -> PipelineRun:
     sim = simulate(sc, RUN_S, SEED, ChannelConfig.los(SIGMA_TOA_M))
     opts = LocateOptions(
         solver="chan-taylor", filter="mckf", sigma_toa_m=SIGMA_TOA_M,
-        accel_psd=ROADHEADER_ACCEL_PSD, speed_sigma_mps=ROADHEADER_SPEED_SIGMA_MPS,
+        accel_psd_m2ps3=ROADHEADER_ACCEL_PSD, speed_sigma_mps=ROADHEADER_SPEED_SIGMA_MPS,
     )  # fmt: skip
     fixes = locate_table(tdoa_table(sync_frames(sim.records)), anchor_set(sim), opts)
     body = {k: np.asarray(v, dtype=float) for k, v in sc.machines[0].tags.items()}

@@ -32,7 +32,7 @@ from roadtwin.sim.generate import Simulation
 from roadtwin.sim.live import run_live
 from roadtwin.sim.site import paper_lab
 from roadtwin.up import Stack, write_local_site
-from roadtwin.uwb_ingest.wire import MAX_DATAGRAM_BYTES, AnchorReport, encode
+from roadtwin.uwb_wire import MAX_DATAGRAM_BYTES, AnchorReport, encode
 from tcp_proxy import TcpProxy
 from twin_store_db import HOST, PORT, ScratchDb, scratch_database
 

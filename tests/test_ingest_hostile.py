@@ -24,7 +24,7 @@ from roadtwin.messages import Health, Message, TdoaFrame
 from roadtwin.services import EXIT_WORKER_FAILED
 from roadtwin.uwb_ingest.assembly import SPEED_OF_LIGHT_MPS, AssemblerConfig
 from roadtwin.uwb_ingest.service import BusPublisher, IngestServer, IngestSettings, main
-from roadtwin.uwb_ingest.wire import MAX_DATAGRAM_BYTES, AnchorReport, encode
+from roadtwin.uwb_wire import MAX_DATAGRAM_BYTES, AnchorReport, encode
 
 pytestmark = pytest.mark.integration
 

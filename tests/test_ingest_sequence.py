@@ -12,7 +12,7 @@ from roadtwin.errors import ConfigError
 from roadtwin.uwb_ingest.assembly import SPEED_OF_LIGHT_MPS, AssemblerConfig, BlinkAssembler
 from roadtwin.uwb_ingest.sequence import SeqPolicy, SeqTracker, Verdict
 from roadtwin.uwb_ingest.timebase import TimeBase
-from roadtwin.uwb_ingest.wire import AnchorReport
+from roadtwin.uwb_wire import AnchorReport
 
 MS = 1_000_000  # ns
 S_PS = 10**12  # ps per s

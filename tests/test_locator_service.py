@@ -151,7 +151,7 @@ def test_core_runs_the_chain_of_roadtwin_locate(filt):
     # NLOS a gate decision flipped by that noise grows into a different track)
     fixes = LocatorCore(settings_from_site(site)).process(frames)
     live = settings_from_site(site)  # the same process noise and start velocity as the service
-    opts = LocateOptions(filter=filt, sigma_toa_m=SIGMA_TOA_M, accel_psd=live.accel_psd,
+    opts = LocateOptions(filter=filt, sigma_toa_m=SIGMA_TOA_M, accel_psd_m2ps3=live.accel_psd_m2ps3,
                          speed_sigma_mps=live.speed_sigma_mps)  # fmt: skip
     ref = locate_table(tdoa_table(rows), anchor_set(sim), opts)
     sizes = {f.n_anchors for f in fixes}

@@ -30,7 +30,8 @@ def rmse(
     sigma_toa_m: float | None = 0.05,
 ) -> float:  # fmt: skip
     rows = sync_frames(sim.records) if mode == "sync" else async_pairs(sim.records)
-    opts = LocateOptions(filter=filt, sigma_toa_m=sigma_toa_m, accel_psd=accel_psd, mode=mode)
+    opts = LocateOptions(filter=filt, sigma_toa_m=sigma_toa_m, accel_psd_m2ps3=accel_psd,
+                         mode=mode)  # fmt: skip
     fixes = locate_table(tdoa_table(rows), anchor_set(sim), opts)
     rec = sim.records
     keep = fixes.t_s >= SETTLE_S

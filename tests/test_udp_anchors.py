@@ -17,7 +17,7 @@ from roadtwin.sim.site import paper_lab
 from roadtwin.sim.udp_anchors import RxRecord, UdpAnchors, datagrams, records_from_sim, to_report
 from roadtwin.uwb_ingest.assembly import SPEED_OF_LIGHT_MPS, AssemblerConfig
 from roadtwin.uwb_ingest.service import IngestServer, IngestSettings
-from roadtwin.uwb_ingest.wire import decode
+from roadtwin.uwb_wire import decode
 
 CATCH_UP_LIMIT_S = 20.0  # liveness bound only
 

@@ -15,7 +15,7 @@ from roadtwin.uwb_ingest.assembly import (
     physical_inliers,
     seq_ahead,
 )
-from roadtwin.uwb_ingest.wire import AnchorReport, encode
+from roadtwin.uwb_wire import AnchorReport, encode
 
 ANCHORS = ("A1", "A2", "A3", "A4")
 POS = ((0.0, 0.0, 2.8), (5.0, 0.0, 0.2), (5.0, 3.0, 2.8), (0.0, 3.0, 0.2))

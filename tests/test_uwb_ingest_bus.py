@@ -16,7 +16,7 @@ import pytest
 from roadtwin.bus import Bus, BusConfig
 from roadtwin.messages import Health, Message, TdoaFrame
 from roadtwin.uwb_ingest.assembly import SPEED_OF_LIGHT_MPS
-from roadtwin.uwb_ingest.wire import AnchorReport, encode
+from roadtwin.uwb_wire import AnchorReport, encode
 
 pytestmark = pytest.mark.integration
 

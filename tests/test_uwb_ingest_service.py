@@ -14,7 +14,7 @@ import numpy as np
 from roadtwin.messages import Health, Message, TdoaFrame
 from roadtwin.uwb_ingest.assembly import SPEED_OF_LIGHT_MPS, AssemblerConfig
 from roadtwin.uwb_ingest.service import IngestServer, IngestSettings, settings_from_site
-from roadtwin.uwb_ingest.wire import AnchorReport, encode
+from roadtwin.uwb_wire import AnchorReport, encode
 
 ANCHORS = ("A1", "A2", "A3", "A4")
 POS = ((0.0, 0.0, 2.8), (5.0, 0.0, 0.3), (5.0, 3.0, 2.8), (0.0, 3.0, 0.3))

@@ -10,7 +10,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from roadtwin.errors import InputError
-from roadtwin.uwb_ingest.wire import (
+from roadtwin.uwb_wire import (
     HEADER_BYTES,
     MAX_DATAGRAM_BYTES,
     MAX_RX_PS,

@@ -33,13 +33,13 @@ import threading
 import time
 from collections.abc import Callable, Iterable, Iterator
 from contextlib import contextmanager
-from dataclasses import dataclass, field
 from types import FrameType
-from typing import Any, Generic, Literal, Self, TypeVar
+from typing import Any, Generic, Self, TypeVar
 
 import zenoh
 
 from roadtwin import keys
+from roadtwin.bus_config import MODES, PROTOCOLS, TLS_PROTOCOLS, BusConfig, TlsConfig  # noqa: F401 (re-exported)
 from roadtwin.errors import ConfigError, InputError, RoadtwinError
 from roadtwin.messages import REGISTRY, Message
 
@@ -47,12 +47,6 @@ _log = logging.getLogger(__name__)
 
 M = TypeVar("M", bound=Message)
 
-#: zenoh session modes.
-MODES = ("router", "peer", "client")
-#: Link protocols zenoh accepts in an endpoint "<proto>/<address>".
-PROTOCOLS = frozenset({"tcp", "udp", "tls", "quic", "ws", "unixsock-stream", "unixpipe"})
-#: Protocols that need TLS files.
-TLS_PROTOCOLS = frozenset({"tls", "quic"})
 #: MIME type of every roadtwin payload; the encoding's schema part is the message SCHEMA_NAME.
 MIME_JSON = "application/json"
 #: Log one warning per this many rejected payloads (the first is always logged).
@@ -84,128 +78,6 @@ R_PAYLOAD = "payload"  # the JSON does not decode into the named message
 
 class BusError(RoadtwinError):
     """The zenoh session could not be opened, or was used after close."""
-
-
-def _endpoints(value: Iterable[str], what: str) -> tuple[str, ...]:
-    if isinstance(value, str):
-        raise ConfigError(f"bus.{what}: expected a list of endpoints, got the string {value!r}")
-    out = tuple(value)
-    for ep in out:
-        if not isinstance(ep, str) or "/" not in ep:
-            raise ConfigError(f"bus.{what}: endpoint {ep!r} is not <proto>/<address>")
-        proto, address = ep.split("/", 1)
-        if proto not in PROTOCOLS or not address:
-            raise ConfigError(
-                f"bus.{what}: endpoint {ep!r}: unknown protocol {proto!r} "
-                f"(known: {', '.join(sorted(PROTOCOLS))})"
-            )
-    return out
-
-
-@dataclass(frozen=True)
-class TlsConfig:
-    """Paths of the TLS files (zenoh ``transport/link/tls``); empty string = not set.
-
-    A node listening on ``tls/...`` needs listen_certificate and listen_private_key; a node
-    connecting to ``tls/...`` needs root_ca_certificate (and, with mTLS, its own
-    connect_certificate / connect_private_key).
-    """
-
-    root_ca_certificate: str = ""
-    listen_certificate: str = ""
-    listen_private_key: str = ""
-    connect_certificate: str = ""
-    connect_private_key: str = ""
-    enable_mtls: bool = False
-    verify_name_on_connect: bool = True
-
-    def json5_items(self) -> list[tuple[str, str]]:
-        """(zenoh config key, JSON5 value) pairs for the fields that are set."""
-        items = [
-            (f"transport/link/tls/{name}", json.dumps(getattr(self, name)))
-            for name in (
-                "root_ca_certificate",
-                "listen_certificate",
-                "listen_private_key",
-                "connect_certificate",
-                "connect_private_key",
-            )
-            if getattr(self, name)
-        ]
-        items.append(("transport/link/tls/enable_mtls", json.dumps(self.enable_mtls)))
-        items.append(
-            ("transport/link/tls/verify_name_on_connect", json.dumps(self.verify_name_on_connect))
-        )
-        return items
-
-
-@dataclass(frozen=True)
-class BusConfig:
-    """How one process joins the bus. Validated on construction (ConfigError).
-
-    mode: "client" (services: connect to a router), "router" (the router), or "peer".
-    connect / listen: zenoh endpoints "<proto>/<address>", e.g. "tcp/127.0.0.1:7447".
-    multicast_scouting: off by default, so nothing is discovered that is not configured.
-    tls: TLS file paths, required when an endpoint is tls/ or quic/.
-    extra_json5: (key, JSON5 value) inserted last into the zenoh config, for any other zenoh
-      setting (e.g. ("connect/timeout_ms", "-1") to wait for the router forever).
-    """
-
-    mode: Literal["router", "peer", "client"] = "client"
-    connect: tuple[str, ...] = ()
-    listen: tuple[str, ...] = ()
-    multicast_scouting: bool = False
-    tls: TlsConfig | None = None
-    extra_json5: tuple[tuple[str, str], ...] = field(default=())
-
-    def __post_init__(self) -> None:
-        if self.mode not in MODES:
-            raise ConfigError(f"bus.mode: expected one of {', '.join(MODES)}, got {self.mode!r}")
-        object.__setattr__(self, "connect", _endpoints(self.connect, "connect"))
-        object.__setattr__(self, "listen", _endpoints(self.listen, "listen"))
-        if not isinstance(self.multicast_scouting, bool):
-            raise ConfigError("bus.multicast_scouting: expected true or false")
-        if self.mode == "client" and not self.connect and not self.multicast_scouting:
-            raise ConfigError("bus.connect: a client needs a router endpoint to connect to")
-        if self.mode == "router" and not self.listen:
-            raise ConfigError("bus.listen: a router needs at least one endpoint to listen on")
-        tls = self.tls or TlsConfig()
-        for ep in self.listen:
-            if ep.split("/", 1)[0] in TLS_PROTOCOLS and not (
-                tls.listen_certificate and tls.listen_private_key
-            ):
-                raise ConfigError(
-                    f"bus.tls: listening on {ep} needs listen_certificate and listen_private_key"
-                )
-        for ep in self.connect:
-            if ep.split("/", 1)[0] in TLS_PROTOCOLS and not tls.root_ca_certificate:
-                raise ConfigError(f"bus.tls: connecting to {ep} needs root_ca_certificate")
-        extra = tuple((str(k), str(v)) for k, v in self.extra_json5)
-        object.__setattr__(self, "extra_json5", extra)
-
-    def json5_items(self) -> list[tuple[str, str]]:
-        """Every (zenoh config key, JSON5 value) this config sets, in insertion order."""
-        items = [
-            ("mode", json.dumps(self.mode)),
-            ("connect/endpoints", json.dumps(list(self.connect))),
-            ("scouting/multicast/enabled", json.dumps(self.multicast_scouting)),
-        ]
-        if self.listen:
-            items.append(("listen/endpoints", json.dumps(list(self.listen))))
-        if self.tls is not None:
-            items.extend(self.tls.json5_items())
-        items.extend(self.extra_json5)
-        return items
-
-    def to_zenoh(self) -> zenoh.Config:
-        """The zenoh.Config of this bus configuration."""
-        conf = zenoh.Config()
-        for key, value in self.json5_items():
-            try:
-                conf.insert_json5(key, value)
-            except zenoh.ZError as exc:
-                raise ConfigError(f"bus: zenoh refused {key} = {value}: {exc}") from None
-        return conf
 
 
 def encoding_for(msg_type: type[Message]) -> zenoh.Encoding:

@@ -19,8 +19,7 @@ EXIT_OK = 0
 EXIT_BAD_INPUT = 2
 EXIT_INTERRUPTED = 130
 
-SOLVERS = ("chan", "taylor", "chan-taylor")
-FILTERS = ("none", "kf", "mckf")
+_log = logging.getLogger("roadtwin.cli")
 
 
 def _cmd_simulate(args: argparse.Namespace) -> int:
@@ -43,19 +42,25 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
 
 
 def _cmd_locate(args: argparse.Namespace) -> int:
-    from roadtwin.locator.batch import LocateOptions, locate_files
+    from roadtwin.locator.batch import LocateOptions, locate_files, rejected_input
 
     opts = LocateOptions(
         solver=args.solver,
         filter=args.filter,
         sigma_toa_m=args.sigma_toa,
         mckf_sigma=args.mckf_sigma,
-        accel_psd=args.accel_psd,
+        accel_psd_m2ps3=args.accel_psd_m2ps3,
         speed_sigma_mps=args.speed_sigma,
         mode=args.mode,
         coupling=args.coupling,
     )
-    n = locate_files(Path(args.anchors), Path(args.input), Path(args.output), opts)
+    n, fixes = locate_files(Path(args.anchors), Path(args.input), Path(args.output), opts)
+    rejected = rejected_input(fixes)
+    if rejected:
+        _log.warning("locate: rejected input: %s", ", ".join(f"{k}={v}" for k, v in rejected.items()))
+    if fixes.sigma_estimated:
+        _log.info("locate: TOA noise estimated from the data: %.4f m (--sigma-toa sets it)",
+                  fixes.sigma_toa_m)  # fmt: skip
     print(f"{n} fixes -> {args.output}", file=sys.stderr)
     return EXIT_OK
 
@@ -63,13 +68,15 @@ def _cmd_locate(args: argparse.Namespace) -> int:
 def _cmd_pose(args: argparse.Namespace) -> int:
     from roadtwin.pose_fusion.batch import pose_files
 
-    n = pose_files(
+    table, n = pose_files(
         Path(args.body),
         Path(args.input),
         Path(args.output),
         method=args.method,
         max_gap_s=args.max_gap,
     )
+    if table.skipped:
+        _log.warning("pose: %d epochs without enough tags were skipped", table.skipped)
     print(f"{n} poses -> {args.output}", file=sys.stderr)
     return EXIT_OK
 
@@ -245,6 +252,10 @@ def _add_stats_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from roadtwin import config  # the defaults below are the site file's (roadtwin.config)
+    from roadtwin.sim.channel import ChannelConfig
+
+    loc = config.LocatorConfig()
     p = argparse.ArgumentParser(
         prog="roadtwin",
         description="Roadheader pose from UWB TDOA: offline tools, services and the simulated site.",
@@ -301,8 +312,10 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--anchors", required=True, help='ANCHORS.json {"frame":..,"anchors":[..]}')
     s.add_argument("--input", required=True, help="TDOA.csv: t,tag,anchor_a,anchor_b,tdoa_m")
     s.add_argument("--output", required=True, help="FIXES.csv: t,tag,x,y,z,...")
-    s.add_argument("--solver", choices=SOLVERS, default="chan-taylor", help="default chan-taylor")
-    s.add_argument("--filter", choices=FILTERS, default="mckf", help="default mckf")
+    s.add_argument("--solver", choices=config.SOLVERS, default=loc.solver,
+                   help=f"default {loc.solver}")  # fmt: skip
+    s.add_argument("--filter", choices=config.FILTERS, default=loc.filter,
+                   help=f"default {loc.filter}")  # fmt: skip
     s.add_argument(
         "--mode",
         choices=("auto", "sync", "async"),
@@ -314,26 +327,31 @@ def build_parser() -> argparse.ArgumentParser:
         type=float,
         default=None,
         help="TOA noise std in metres used for weighting (default: estimated from the data, "
-        "from the fixes' jitter and per-link residuals; 0.05 where the data are too few)",
+        "from the fixes' jitter and per-link residuals; "
+        f"{config.OFFLINE_SIGMA_TOA_M} where the data are too few)",
     )
     s.add_argument(
         "--mckf-sigma",
         type=float,
-        default=None,
-        help="MCKF kernel bandwidth on whitened residuals (default in locator)",
+        default=loc.mckf_sigma,
+        help=f"MCKF kernel bandwidth on whitened residuals (default {loc.mckf_sigma})",
     )
     s.add_argument(
-        "--accel-psd",
+        "--accel-psd-m2ps3",
+        "--accel-psd",  # its name before issue 11
+        dest="accel_psd_m2ps3",
         type=float,
-        default=None,
-        help="process noise: white-acceleration PSD, m^2/s^3 (default in locator)",
+        default=config.OFFLINE_TAG.accel_psd_m2ps3,
+        help="process noise: white-acceleration PSD, m^2/s^3 (default "
+        f"{config.OFFLINE_TAG.accel_psd_m2ps3}; a roadheader: {config.ROADHEADER.accel_psd_m2ps3})",
     )
     s.add_argument(
         "--speed-sigma",
         type=float,
-        default=None,
+        default=config.OFFLINE_TAG.speed_sigma_mps,
         help="velocity std of a new or restarted track, m/s: what the machine can do "
-        "(default 1.0; a roadheader: 0.2)",
+        f"(default {config.OFFLINE_TAG.speed_sigma_mps}; a roadheader: "
+        f"{config.ROADHEADER.speed_sigma_mps})",
     )
     s.add_argument(
         "--coupling",
@@ -371,7 +389,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--scenario", choices=("paper-lab", "roadway"), default="paper-lab")
     s.add_argument("--duration", type=float, default=None, help="seconds (default: scenario's)")
     s.add_argument("--seed", type=int, default=7)
-    s.add_argument("--sigma-toa", type=float, default=0.05, help="TOA noise std, m (default 0.05)")
+    sim_sigma = ChannelConfig.sigma_toa_m  # the simulated receivers' TOA noise
+    s.add_argument("--sigma-toa", type=float, default=sim_sigma,
+                   help=f"TOA noise std, m (default {sim_sigma})")  # fmt: skip
     s.set_defaults(func=_cmd_evaluate)
 
     s = sub.add_parser("service", help="run one service: router, uwb-ingest, locator, ...")
@@ -420,13 +440,34 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+class _StderrHandler(logging.StreamHandler):  # type: ignore[type-arg]
+    """Writes to the sys.stderr of the moment (tests swap it), not the one at set-up."""
+
+    @property  # type: ignore[override]
+    def stream(self) -> object:
+        return sys.stderr
+
+    @stream.setter
+    def stream(self, value: object) -> None:
+        pass
+
+
+def _configure_logging() -> None:
+    """The package's one log format (logfmt, roadtwin.services.LogfmtFormatter) on stderr."""
+    from roadtwin.services import LogfmtFormatter
+
+    root = logging.getLogger()
+    if not any(isinstance(h, _StderrHandler) for h in root.handlers):
+        handler = _StderrHandler()
+        handler.setFormatter(LogfmtFormatter())
+        root.addHandler(handler)
+    root.setLevel(logging.INFO)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    if args.command in ("service", "up", "replay"):
-        logging.basicConfig(
-            level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s %(message)s"
-        )
+    _configure_logging()
     try:
         return int(args.func(args) or 0)
     except RoadtwinError as exc:

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import dataclasses
 import itertools
+import logging
 import math
 import tomllib
 import typing
@@ -27,10 +28,12 @@ import numpy as np
 from numpy.typing import NDArray
 
 from roadtwin import keys
-from roadtwin.bus import BusConfig, TlsConfig
+from roadtwin.bus_config import BusConfig, TlsConfig
 from roadtwin.errors import ConfigError
 from roadtwin.geometry.chan import ANCHOR_RANK_RTOL
 from roadtwin.geometry.nlos_modes import NlosModeModel
+
+_log = logging.getLogger(__name__)
 
 #: Package resource of the embedded default site.
 DEFAULT_SITE_RESOURCE = "data/site_default.toml"
@@ -140,12 +143,75 @@ class IngestConfig:
     instance: str = "main"
 
 
-_NLOS = NlosModeModel()  # the defaults of the [locator] nlos_* keys
+#: Choices of [locator] solver / filter (and of `roadtwin locate --solver / --filter`).
+SOLVERS = ("chan", "taylor", "chan-taylor")
+FILTERS = ("none", "kf", "mckf")
+
+
+@dataclass(frozen=True)
+class MotionPreset:
+    """What carries a tag: the filter's process noise and the velocity prior of a new track.
+
+    accel_psd_m2ps3: white-acceleration power spectral density q of the constant-velocity
+    model (m^2/s^3); the velocity random-walks by sqrt(q * 1 s) within a second.
+    speed_sigma_mps: velocity std of a new or restarted track (m/s). A restart happens inside
+    NLOS episodes too, where a loose velocity takes the next biased fixes as motion.
+    """
+
+    name: str
+    accel_psd_m2ps3: float
+    speed_sigma_mps: float
+
+
+# Motion presets: the one place where the paths differ, and why.
+#
+#   path                                          preset / values
+#   [locator] defaults -> the locator service     FAST_TAG
+#   the embedded default site (site_default.toml) ROADHEADER's speed, q = 0.045^2 = 0.002025
+#   roadtwin evaluate, the NLOS tests, stats      ROADHEADER
+#   roadtwin locate without --accel-psd-m2ps3     OFFLINE_TAG (its default since before issue 11)
+#
+# A site file states its machine's preset in [locator] (site.example.toml: a roadheader).
+#: A hand-carried or flying tag: changes speed by ~0.5 m/s within a second, moves at up to a few
+#: m/s. The [locator] defaults.
+FAST_TAG = MotionPreset("fast-tag", accel_psd_m2ps3=0.25, speed_sigma_mps=1.0)
+#: A roadheader: trams at < 0.1 m/s and changes speed by ~1 cm/s within a second
+#: (sqrt(0.002 * 1 s) = 4.5 cm/s of velocity drift).
+ROADHEADER = MotionPreset("roadheader", accel_psd_m2ps3=0.002, speed_sigma_mps=0.2)
+#: `roadtwin locate` when not told: a walking test tag or a roadheader changes speed by a few
+#: cm/s per second; q = 0.05 lets v drift ~0.22 m/s in one second.
+OFFLINE_TAG = MotionPreset("offline-tag", accel_psd_m2ps3=0.05, speed_sigma_mps=1.0)
+#: `roadtwin locate` without --sigma-toa estimates the TOA noise from the data, weighting with
+#: this until then (m): DW1000-class receivers time-stamp with ~0.1-0.2 ns jitter (3-6 cm) in
+#: line of sight. The service uses [locator] sigma_toa_m.
+OFFLINE_SIGMA_TOA_M = 0.05
+#: The site file's former accel_sigma_mps2 (a white-acceleration std) is q = sigma^2 * T over
+#: this reference time T (s): the velocity random walk grows by sigma in one second.
+ACCEL_REFERENCE_S = 1.0
+
+#: [locator] keys of before [locator.nlos] (still read, with a warning) -> NlosModeModel field.
+DEPRECATED_NLOS_KEYS = {
+    "nlos_mean_clear_s": "mean_clear_s",
+    "nlos_mean_obstructed_s": "mean_obstructed_s",
+    "nlos_bias_mean_m": "bias_mean_m",
+    "nlos_bias_sigma_m": "bias_sigma_m",
+    "nlos_extra_sigma_m": "extra_sigma_m",
+    "nlos_p_outlier": "p_outlier",
+    "nlos_hypotheses": "hypotheses",
+}
+#: [locator.nlos] keys a site may set: the prior of the links (the rest of NlosModeModel are
+#: internals of the bank).
+NLOS_KEYS = tuple(DEPRECATED_NLOS_KEYS.values())
 
 
 @dataclass(frozen=True)
 class LocatorConfig:
-    """[locator]: snapshot solver, filter and their tuning."""
+    """[locator]: snapshot solver, filter and their tuning.
+
+    The service's settings are these (roadtwin.locator.settings); `roadtwin locate` takes its
+    defaults from here too, except the motion preset (OFFLINE_TAG) and the TOA noise (estimated
+    from the data unless --sigma-toa is given).
+    """
 
     solver: Literal["chan", "taylor", "chan-taylor"] = "chan-taylor"
     filter: Literal["none", "kf", "mckf"] = "mckf"
@@ -157,23 +223,17 @@ class LocatorConfig:
     mckf_eps: float = 1e-6
     taylor_max_iter: int = 10
     taylor_tol_m: float = 1e-4
-    #: Process noise of the constant-velocity model: white acceleration (m/s^2).
-    accel_sigma_mps2: float = 0.5
+    #: Process noise of the constant-velocity model: white-acceleration PSD (m^2/s^3).
+    accel_psd_m2ps3: float = FAST_TAG.accel_psd_m2ps3
     #: Velocity std of a new or restarted track (m/s): what the machine can do.
-    speed_sigma_mps: float = 1.0
+    speed_sigma_mps: float = FAST_TAG.speed_sigma_mps
     #: MCKF: frames go through the NLOS mode bank (per-link clear/obstructed hypotheses with
     #: link bias states, roadtwin.geometry.nlos_modes); false: the single-hypothesis chain.
     nlos_modes: bool = True
-    #: The bank's prior of the links (roadtwin.geometry.nlos_modes.NlosModeModel): mean
-    #: sojourns clear / obstructed (s), a new episode's bias N(mean, sigma^2) (m), the extra
-    #: spread of an obstructed reception (m), the share of gross errors, hypotheses kept.
-    nlos_mean_clear_s: float = _NLOS.mean_clear_s
-    nlos_mean_obstructed_s: float = _NLOS.mean_obstructed_s
-    nlos_bias_mean_m: float = _NLOS.bias_mean_m
-    nlos_bias_sigma_m: float = _NLOS.bias_sigma_m
-    nlos_extra_sigma_m: float = _NLOS.extra_sigma_m
-    nlos_p_outlier: float = _NLOS.p_outlier
-    nlos_hypotheses: int = _NLOS.hypotheses
+    #: [locator.nlos]: the bank's prior of the links: mean sojourns clear / obstructed (s), a
+    #: new episode's bias N(mean, sigma^2) (m), the extra spread of an obstructed reception
+    #: (m), the share of gross errors, hypotheses kept (NlosModeModel holds the defaults).
+    nlos: NlosModeModel = field(default_factory=NlosModeModel)
     health_interval_s: float = 5.0
     #: Service: a micro-batch of pending frames is solved at most this often (ms).
     batch_ms: float = 5.0
@@ -182,8 +242,10 @@ class LocatorConfig:
     instance: str = "main"
     #: A track silent for longer than this is re-initialised at its next snapshot fix (s).
     max_silence_s: float = 2.0
-    #: A snapshot fix with GDOP = sqrt(tr cov) / sigma_toa above this is refused as
-    #: ill-conditioned (counted as snapshot_ill_conditioned).
+    #: A snapshot fix whose geometric dilution of precision, GDOP = sqrt(tr cov) / sigma_toa,
+    #: exceeds this is refused as ill-conditioned (snapshot_ill_conditioned): 3 of 4 anchors
+    #: nearly collinear, or a tag far outside the anchors, where the fix is dominated by the
+    #: noise (the paper lab's GDOP is ~2, a 40 m tunnel's ~5-10).
     max_gdop: float = 30.0
 
 
@@ -594,6 +656,58 @@ BUS_KEYS = ("mode", "connect", "listen", "multicast_scouting", "tls", "router", 
 ROUTER_KEYS = ("listen",)
 
 
+def _locator(r: _Reader, value: Any) -> LocatorConfig:
+    table = dict(r.table(value, "locator"))
+    nlos_table = dict(r.table(table.pop("nlos", None), "locator.nlos"))
+    # where each NLOS value came from, so an error names the key as the file wrote it
+    nlos_keys = {name: f"locator.nlos.{name}" for name in NLOS_KEYS}
+    for old, name in DEPRECATED_NLOS_KEYS.items():
+        if old in table:
+            if name in nlos_table:
+                raise r.error(f"locator.{old}", f"given twice: also as [locator.nlos] {name}")
+            _log.warning("%s: locator.%s is deprecated; write %s in [locator.nlos]",
+                         r.source, old, name)  # fmt: skip
+            nlos_table[name] = table.pop(old)
+            nlos_keys[name] = f"locator.{old}"
+    if "accel_sigma_mps2" in table:
+        if "accel_psd_m2ps3" in table:
+            raise r.error("locator.accel_sigma_mps2", "given twice: also as accel_psd_m2ps3")
+        sigma = r.number(table.pop("accel_sigma_mps2"), "locator.accel_sigma_mps2")
+        if sigma < 0:
+            raise r.error("locator.accel_sigma_mps2", f"must be >= 0, got {sigma!r}")
+        _log.warning("%s: locator.accel_sigma_mps2 is deprecated; write accel_psd_m2ps3 = "
+                     "%r (sigma^2 * 1 s)", r.source, sigma**2 * ACCEL_REFERENCE_S)  # fmt: skip
+        table["accel_psd_m2ps3"] = sigma**2 * ACCEL_REFERENCE_S  # q = sigma_a^2 T
+    for k in nlos_table:
+        if k not in NLOS_KEYS:
+            raise r.error(f"locator.nlos.{k}", f"unknown key (known: {', '.join(NLOS_KEYS)})")
+    locator = r.section(LocatorConfig, table, "locator")
+    hints = typing.get_type_hints(NlosModeModel)
+    nlos_values = {k: r.convert(hints[k], v, nlos_keys[k]) for k, v in nlos_table.items()}
+    r.positive(locator, "locator", "sigma_toa_m", "mckf_sigma", "mckf_max_iter", "mckf_eps")
+    r.positive(locator, "locator", "taylor_max_iter", "taylor_tol_m", "health_interval_s")
+    r.positive(locator, "locator", "accel_psd_m2ps3", allow_zero=True)
+    r.positive(locator, "locator", "speed_sigma_mps")
+    r.positive(locator, "locator", "batch_ms", "queue_size", "max_silence_s", "max_gdop")
+    # checked here, before NlosModeModel checks them, so the error names the key
+    merged = {**dataclasses.asdict(locator.nlos), **nlos_values}
+
+    def check(name: str, allow_zero: bool = False) -> None:
+        value = merged[name]
+        if value < 0 or (value == 0 and not allow_zero):
+            raise r.error(nlos_keys[name], f"must be {'>= 0' if allow_zero else '> 0'}, "
+                          f"got {value!r}")  # fmt: skip
+
+    for name in ("mean_clear_s", "mean_obstructed_s", "bias_sigma_m", "hypotheses"):
+        check(name)
+    for name in ("extra_sigma_m", "p_outlier"):
+        check(name, allow_zero=True)
+    if merged["p_outlier"] >= 1.0:
+        raise r.error(nlos_keys["p_outlier"], f"must be < 1, got {merged['p_outlier']!r}")
+    r.ident(locator.instance, "locator.instance")
+    return dataclasses.replace(locator, nlos=NlosModeModel(**merged))
+
+
 def _anchors(r: _Reader, value: Any) -> tuple[Anchor, ...]:
     if value is None:
         raise r.error("anchors", f"missing: at least {MIN_ANCHORS} [[anchors]] are needed")
@@ -833,18 +947,7 @@ def parse_site(data: Mapping[str, Any], source: str = "<site>") -> SiteConfig:
         )
     r.ident(ingest.instance, "ingest.instance")
 
-    locator = r.section(LocatorConfig, data.get("locator"), "locator")
-    r.positive(locator, "locator", "sigma_toa_m", "mckf_sigma", "mckf_max_iter", "mckf_eps")
-    r.positive(locator, "locator", "taylor_max_iter", "taylor_tol_m", "health_interval_s")
-    r.positive(locator, "locator", "accel_sigma_mps2", allow_zero=True)
-    r.positive(locator, "locator", "speed_sigma_mps")
-    r.positive(locator, "locator", "batch_ms", "queue_size", "max_silence_s", "max_gdop")
-    r.positive(locator, "locator", "nlos_mean_clear_s", "nlos_mean_obstructed_s")
-    r.positive(locator, "locator", "nlos_bias_sigma_m", "nlos_hypotheses")
-    r.positive(locator, "locator", "nlos_extra_sigma_m", "nlos_p_outlier", allow_zero=True)
-    if locator.nlos_p_outlier >= 1.0:
-        raise r.error("locator.nlos_p_outlier", f"must be < 1, got {locator.nlos_p_outlier!r}")
-    r.ident(locator.instance, "locator.instance")
+    locator = _locator(r, data.get("locator"))
 
     pose = r.section(PoseConfig, data.get("pose"), "pose")
     r.positive(pose, "pose", "max_tag_skew_ms", "stale_ms", "health_interval_s")

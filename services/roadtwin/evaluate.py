@@ -13,6 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
+from roadtwin.config import ROADHEADER
 from roadtwin.formats import AnchorSet, FixTable, TdoaTable
 from roadtwin.geometry.crlb import crlb_covariance
 from roadtwin.locator.batch import FILTERS, SOLVERS, Fixes, LocateOptions, locate_table
@@ -25,12 +26,10 @@ FloatArray = NDArray[np.float64]
 
 #: Filters need a moment to converge from their first fix; errors are scored after this (s).
 SETTLE_S = 2.0
-#: Process noise of a roadheader (white-acceleration PSD, m^2/s^3): it trams at < 0.1 m/s and
-#: changes speed by ~1 cm/s within a second (sqrt(q * 1 s) = 4.5 cm/s of velocity drift).
-ROADHEADER_ACCEL_PSD = 0.002
-#: Velocity std of a new or restarted roadheader track (m/s; `roadtwin locate --speed-sigma`):
-#: it trams at < 0.1 m/s.
-ROADHEADER_SPEED_SIGMA_MPS = 0.2
+#: The filters run with the roadheader preset (roadtwin.config.ROADHEADER): process noise
+#: (white-acceleration PSD, m^2/s^3) and velocity std of a new or restarted track (m/s).
+ROADHEADER_ACCEL_PSD = ROADHEADER.accel_psd_m2ps3
+ROADHEADER_SPEED_SIGMA_MPS = ROADHEADER.speed_sigma_mps
 #: The paper samples its stop stations (Table 1-2): a station is a run of truth poses that
 #: did not move for at least this long; it is scored at the run's last epoch (s).
 STATION_MIN_S = 3.0
@@ -149,7 +148,7 @@ def stations(t_s: FloatArray, pos_m: FloatArray) -> NDArray[np.int_]:
 
 def run_matrix(
     scenario: str = "paper-lab", duration_s: float | None = None, seed: int = 7,
-    sigma_toa_m: float = 0.05, solvers: tuple[str, ...] = SOLVERS,
+    sigma_toa_m: float = ChannelConfig.sigma_toa_m, solvers: tuple[str, ...] = SOLVERS,
     filters: tuple[str, ...] = FILTERS,
 ) -> list[Score]:  # fmt: skip
     sc = build_scenario(scenario.replace("-", "_"))
@@ -169,7 +168,7 @@ def run_matrix(
                     solver=solver,
                     filter=filt,
                     sigma_toa_m=sigma_toa_m,
-                    accel_psd=ROADHEADER_ACCEL_PSD,
+                    accel_psd_m2ps3=ROADHEADER_ACCEL_PSD,
                     speed_sigma_mps=ROADHEADER_SPEED_SIGMA_MPS,
                 )
                 fixes = locate_table(table, anchors, opts)
@@ -201,7 +200,7 @@ def format_table(scores: list[Score]) -> str:
 
 
 def run_report(scenario: str = "paper-lab", duration_s: float | None = None, seed: int = 7,
-               sigma_toa_m: float = 0.05) -> str:  # fmt: skip
+               sigma_toa_m: float = ChannelConfig.sigma_toa_m) -> str:  # fmt: skip
     scores = run_matrix(scenario, duration_s, seed, sigma_toa_m)
     ratio = {}
     for ch in ("NLOS",):

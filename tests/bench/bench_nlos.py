@@ -79,7 +79,7 @@ def main() -> None:
             for filt in ("kf", "mckf"):
                 sig = None if args.auto_sigma else cfg.sigma_toa_m
                 speed = ROADHEADER_SPEED_SIGMA_MPS if q == ROADHEADER_ACCEL_PSD else None
-                opts = LocateOptions(filter=filt, sigma_toa_m=sig, accel_psd=q, mode=mode,
+                opts = LocateOptions(filter=filt, sigma_toa_m=sig, accel_psd_m2ps3=q, mode=mode,
                                      speed_sigma_mps=speed)  # fmt: skip
                 fx = locate_table(table, anchors, opts)
                 r[filt] = rmse(sim, fx.t_s, fx.tag, fx.pos_m)

@@ -12,37 +12,34 @@ Without --sigma-toa the TOA noise is estimated from the data (roadtwin.geometry.
 
 from __future__ import annotations
 
-import sys
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
 from numpy.typing import NDArray
 
+from roadtwin.config import FILTERS, OFFLINE_SIGMA_TOA_M, OFFLINE_TAG, SOLVERS, LocatorConfig
 from roadtwin.errors import InputError
 from roadtwin.formats import AnchorSet, TdoaTable, read_anchors, read_tdoa_csv, write_csv
-from roadtwin.geometry.chan import chan, observable
-from roadtwin.geometry.crlb import crlb_covariance
 from roadtwin.geometry.gating import physically_plausible
-from roadtwin.geometry.mckf import DEFAULT_SIGMA
 from roadtwin.geometry.noise import sigma_from_fix_jitter, sigma_from_residuals
 from roadtwin.geometry.robust import robust_fix, robust_pairs_fix
-from roadtwin.geometry.taylor import chan_taylor, taylor, taylor_pairs
-from roadtwin.geometry.tdoa import frame_covariance
-from roadtwin.geometry.tight import DEFAULT_ACCEL_PSD
-from roadtwin.locator.tracking import (
-    DEFAULT_SIGMA_TOA_M,
-    INITIAL_VEL_SIGMA_MPS,
-    TrackBank,
-    TrackOptions,
+from roadtwin.geometry.taylor import taylor_pairs
+from roadtwin.locator.snapshot import (  # noqa: F401 (re-exported: evaluate, tests)
+    DEFAULT_MAX_GDOP,
+    SNAP_DEGENERATE,
+    SNAP_ILL_CONDITIONED,
+    SNAP_NO_SOLUTION,
+    SNAP_OK,
+    SNAPSHOT_REASONS,
+    solve_snapshots,
 )
+from roadtwin.locator.tracking import TrackBank, TrackOptions
 from roadtwin.progress import Progress
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int_]
 
-SOLVERS = ("chan", "taylor", "chan-taylor")
-FILTERS = ("none", "kf", "mckf")
 MODES = ("auto", "sync", "async")
 COUPLINGS = ("auto", "loose", "tight", "modes")
 
@@ -79,13 +76,21 @@ WINDOW_MAX_RMS_SIGMAS = 6.0
 FIX_COLUMNS_OUT = ("t", "tag", "x", "y", "z", "std_x_m", "std_y_m", "std_z_m", "n_anchors")
 
 
+#: The [locator] defaults: `roadtwin locate` solves and filters like the service unless told.
+_LOC = LocatorConfig()
+
+
 @dataclass(frozen=True)
 class LocateOptions:
-    solver: str = "chan-taylor"
-    filter: str = "mckf"
+    """Options of `roadtwin locate`; a None takes the default of roadtwin.config: sigma_toa_m
+    estimated from the data (starting at OFFLINE_SIGMA_TOA_M), mckf_sigma of [locator], the
+    process noise and start velocity of the OFFLINE_TAG preset."""
+
+    solver: str = _LOC.solver
+    filter: str = _LOC.filter
     sigma_toa_m: float | None = None
     mckf_sigma: float | None = None
-    accel_psd: float | None = None
+    accel_psd_m2ps3: float | None = None
     speed_sigma_mps: float | None = None
     mode: str = "auto"
     coupling: str = "auto"
@@ -105,16 +110,25 @@ class LocateOptions:
         return TrackOptions(
             filter=self.filter,
             sigma_toa_m=self.sigma_toa(),
-            mckf_sigma=self.mckf_sigma if self.mckf_sigma is not None else DEFAULT_SIGMA,
-            accel_psd=self.accel_psd if self.accel_psd is not None else DEFAULT_ACCEL_PSD,
+            mckf_sigma=self.kernel_sigma(),
+            accel_psd_m2ps3=(
+                self.accel_psd_m2ps3
+                if self.accel_psd_m2ps3 is not None
+                else OFFLINE_TAG.accel_psd_m2ps3
+            ),
             speed_sigma_mps=(
-                self.speed_sigma_mps if self.speed_sigma_mps is not None else INITIAL_VEL_SIGMA_MPS
+                self.speed_sigma_mps
+                if self.speed_sigma_mps is not None
+                else OFFLINE_TAG.speed_sigma_mps
             ),
             nlos_modes=self.coupling_for_filter() == "modes",
         )
 
     def sigma_toa(self) -> float:
-        return self.sigma_toa_m if self.sigma_toa_m is not None else DEFAULT_SIGMA_TOA_M
+        return self.sigma_toa_m if self.sigma_toa_m is not None else OFFLINE_SIGMA_TOA_M
+
+    def kernel_sigma(self) -> float:
+        return self.mckf_sigma if self.mckf_sigma is not None else _LOC.mckf_sigma
 
     def validate(self) -> None:
         for name, value, allowed in (
@@ -128,7 +142,7 @@ class LocateOptions:
         for name, value in (
             ("--sigma-toa", self.sigma_toa_m),
             ("--mckf-sigma", self.mckf_sigma),
-            ("--accel-psd", self.accel_psd),
+            ("--accel-psd-m2ps3", self.accel_psd_m2ps3),
             ("--speed-sigma", self.speed_sigma_mps),
         ):
             if value is not None and not (np.isfinite(value) and value > 0):
@@ -237,53 +251,6 @@ def group_frames(
     return frames, int(size[bad].sum()), int(size[good].sum())
 
 
-#: Why a frame of >= 4 anchors gave no snapshot fix (`solve_snapshots`), by code.
-SNAPSHOT_REASONS = ("ok", "degenerate_geometry", "ill_conditioned", "no_solution")
-SNAP_OK, SNAP_DEGENERATE, SNAP_ILL_CONDITIONED, SNAP_NO_SOLUTION = range(4)
-#: A snapshot fix whose geometric dilution of precision, GDOP = sqrt(tr cov) / sigma_toa,
-#: exceeds this is refused as ill-conditioned: 3 of 4 anchors nearly collinear, or a tag far
-#: outside the anchors, where the fix is dominated by the noise (the paper lab's GDOP is ~2,
-#: a 40 m tunnel's ~5-10). LocatorConfig.max_gdop.
-DEFAULT_MAX_GDOP = 30.0
-
-
-def solve_snapshots(
-    anchors: FloatArray, d: FloatArray, solver: str, sigma_toa_m: float,
-    max_gdop: float = DEFAULT_MAX_GDOP,
-) -> tuple[FloatArray, FloatArray, NDArray[np.bool_], NDArray[np.int8]]:  # fmt: skip
-    """Snapshot fixes of frames of one size M >= 4: (pos (E,3), cov (E,3,3), ok (E,), why (E,)).
-
-    Q = s^2 (I + 11^T) (frame_covariance) weights the TDOAs; cov is (H^T Q^-1 H)^-1 at the fix.
-    Frame by frame, never for the whole batch: a frame whose anchors do not span 3D
-    (coplanar or collinear: ``chan.observable``), whose fix is not finite, or whose GDOP
-    exceeds max_gdop gets ok False and its reason in why (SNAPSHOT_REASONS).
-    """
-    E, m = anchors.shape[0], anchors.shape[-2]
-    pos = np.full((E, 3), np.nan)
-    cov = np.full((E, 3, 3), np.nan)
-    finite_d = np.all(np.isfinite(d), axis=-1)
-    why = np.where(~observable(anchors), SNAP_DEGENERATE,
-                   np.where(finite_d, SNAP_OK, SNAP_NO_SOLUTION)).astype(np.int8)  # fmt: skip
-    sel = np.flatnonzero(why == SNAP_OK)
-    if sel.size:
-        a, dd = anchors[sel], d[sel]
-        Q = frame_covariance(sigma_toa_m, m)
-        if solver == "chan":
-            p = chan(a, dd, Q=Q)
-            c = crlb_covariance(p, a, sigma_toa_m)
-        else:
-            # Taylor alone needs a seed; the frame's anchor centroid is the honest choice
-            res = taylor(a, dd, a.mean(axis=-2), Q) if solver == "taylor" else chan_taylor(a, dd, Q)
-            p, c = res.pos, res.cov
-        pos[sel], cov[sel] = p, c
-    finite = np.all(np.isfinite(pos), axis=-1) & np.all(np.isfinite(cov.reshape(E, -1)), axis=-1)
-    why[(why == SNAP_OK) & ~finite] = SNAP_NO_SOLUTION
-    gdop = np.sqrt(np.abs(np.trace(np.where(finite[:, None, None], cov, 0.0), axis1=1, axis2=2)))
-    why[(why == SNAP_OK) & ~(gdop / sigma_toa_m <= max_gdop)] = SNAP_ILL_CONDITIONED
-    ok = why == SNAP_OK
-    return pos, cov, ok, why
-
-
 def _sigma_per_link(
     frames: Frames, pos: FloatArray, have_fix: NDArray[np.bool_], sigma_jitter: float,
     opts: LocateOptions,
@@ -296,7 +263,7 @@ def _sigma_per_link(
     if sel.size == 0:
         return sigma_jitter
     sel = sel[np.linspace(0, sel.size - 1, min(sel.size, SIGMA_MAX_FRAMES)).astype(int)]
-    kernel = opts.mckf_sigma if opts.mckf_sigma is not None else DEFAULT_SIGMA
+    kernel = opts.kernel_sigma()
     anc, d, v = frames.anchors[sel], frames.d[sel], frames.valid[sel]
     rf = robust_fix(anc, d, v, pos[sel][:, None, :], sigma_jitter, kernel)
     rho = np.concatenate([np.zeros((sel.size, 1)), d], axis=1)  # rho_0 = 0, rho_i = d_i
@@ -409,7 +376,7 @@ def _windows(
 
 def solve_windows(
     t: FloatArray, a: IntArray, b: IntArray, d: FloatArray, positions: FloatArray, sigma: float,
-    min_pairs: int = WINDOW_MIN_PAIRS, robust: bool = False, kernel_sigma: float = DEFAULT_SIGMA,
+    min_pairs: int = WINDOW_MIN_PAIRS, robust: bool = False, kernel_sigma: float = _LOC.mckf_sigma,
 ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, NDArray[np.bool_], IntArray]:  # fmt: skip
     """Windowed weighted GN over one tag's pairs: (t_mid, t_end, pos, cov, ok, n_anchors).
 
@@ -464,7 +431,7 @@ def locate_async(
     out: list[tuple[FloatArray, ...]] = []
     counters: dict[str, int] = {"pairs": int(t.size)}
     tag_rows = [np.flatnonzero(tg == k) for k in range(len(tag_names))]
-    kernel = opts.mckf_sigma if opts.mckf_sigma is not None else DEFAULT_SIGMA
+    kernel = opts.kernel_sigma()
     minp = ROBUST_WINDOW_MIN_PAIRS
 
     def solve_all(sigma: float) -> list[tuple[FloatArray, ...] | None]:
@@ -618,9 +585,19 @@ def write_fixes(path: Path, fixes: Fixes) -> int:
     )
 
 
+def rejected_input(fixes: Fixes) -> dict[str, int]:
+    """The counters of input `locate` refused or could not use (the CLI reports them)."""
+    dropped = ("rows_physically_implausible", "rows_not_in_frames")
+    return {
+        k: v for k, v in fixes.counters.items() if v and (k.startswith("rejected") or k in dropped)
+    }
+
+
 def locate_files(
     anchors_path: Path, input_path: Path, output_path: Path, opts: LocateOptions
-) -> int:
+) -> tuple[int, Fixes]:
+    """Locate a TDOA.csv or .mcap into FIXES.csv: (rows written, the fixes with their counters
+    and the TOA noise used, for the caller to report)."""
     opts.validate()
     anchors = read_anchors(anchors_path)
     if input_path.suffix == ".mcap":
@@ -634,19 +611,11 @@ def locate_files(
         fixes = locate_table(table, anchors, opts, progress)
     finally:
         progress.close()
-    dropped = ("rows_physically_implausible", "rows_not_in_frames")
-    rejected = {
-        k: v for k, v in fixes.counters.items() if v and (k.startswith("rejected") or k in dropped)
-    }
-    if rejected:
-        detail = ", ".join(f"{k}={v}" for k, v in rejected.items())
-        print(f"roadtwin locate: rejected input: {detail}", file=sys.stderr)
-    if fixes.sigma_estimated:
-        print(f"roadtwin locate: TOA noise estimated from the data: {fixes.sigma_toa_m:.4f} m "
-              "(--sigma-toa sets it)", file=sys.stderr)  # fmt: skip
     if len(fixes) == 0:
-        raise InputError(str(input_path), "no fix could be computed from this input")
-    return write_fixes(output_path, fixes)
+        rejected = ", ".join(f"{k}={v}" for k, v in rejected_input(fixes).items())
+        raise InputError(str(input_path), "no fix could be computed from this input"
+                         + (f" (rejected input: {rejected})" if rejected else ""))  # fmt: skip
+    return write_fixes(output_path, fixes), fixes
 
 
 def _table_from_columns(cols: object, anchors: AnchorSet, path: Path) -> TdoaTable:

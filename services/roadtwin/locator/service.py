@@ -29,25 +29,18 @@ import queue
 import threading
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
 from roadtwin import keys
-from roadtwin.errors import ConfigError, RoadtwinError
+from roadtwin.errors import RoadtwinError
 from roadtwin.geometry.gating import physically_plausible
-from roadtwin.geometry.nlos_modes import NlosModeModel
 from roadtwin.geometry.tdoa import frame_residual
-from roadtwin.locator.batch import (
-    DEFAULT_MAX_GDOP,
-    FILTERS,
-    SNAPSHOT_REASONS,
-    SOLVERS,
-    solve_snapshots,
-)
-from roadtwin.locator.tracking import DEFAULT_MAX_SILENCE_S, TrackBank, TrackOptions
+from roadtwin.locator.settings import LocatorSettings, settings_from_site
+from roadtwin.locator.snapshot import SNAPSHOT_REASONS, solve_snapshots
+from roadtwin.locator.tracking import TrackBank
 from roadtwin.messages import Message, TagFix, TdoaFrame
 from roadtwin.services import AheadGuard, Heartbeat, WorkerGuard, bus_counters, stop_on_signals
 
@@ -61,10 +54,6 @@ SERVICE = "locator"
 MIN_SNAPSHOT_ANCHORS = 4
 #: Nanoseconds per second.
 NS_PER_S = 1_000_000_000
-#: The site's [locator] accel_sigma_mps2 is a white-acceleration standard deviation; the
-#: tracker takes a PSD q (m^2/s^3). q = sigma_a^2 * T over this reference time T (s), i.e. the
-#: velocity random walk grows by sigma_a in one second.
-ACCEL_REFERENCE_S = 1.0
 #: Longest the worker waits for a first frame, so a stop request is seen within this time (s).
 STOP_POLL_S = 0.1
 #: Upper-triangle indices of a 3x3 covariance, row by row: xx, xy, xz, yy, yz, zz (TagFix).
@@ -110,100 +99,6 @@ FRAME_OUTCOMES = (
 )  # fmt: skip
 #: A rise of any of these since the last heartbeat makes the Health "degraded".
 TROUBLE_COUNTERS = ("dropped", "publish_errors", "batch_errors", "worker_errors")
-
-
-@dataclass(frozen=True, eq=False)
-class LocatorSettings:
-    """Everything the service needs; :func:`settings_from_site` builds it from the site file."""
-
-    site: str
-    anchor_ids: tuple[str, ...]
-    anchor_positions_m: FloatArray  # (M, 3)
-    solver: str = "chan-taylor"
-    filter: str = "mckf"
-    sigma_toa_m: float = 0.03
-    mckf_sigma: float = 2.0
-    accel_psd: float = 0.25
-    speed_sigma_mps: float = 1.0
-    #: The MCKF chain runs the NLOS mode bank on frames (TrackOptions.nlos_modes), with this
-    #: prior of the links.
-    nlos_modes: bool = True
-    nlos_model: NlosModeModel = field(default_factory=NlosModeModel)
-    batch_ms: float = 5.0
-    queue_size: int = 10_000
-    health_interval_s: float = 5.0
-    instance: str = "main"
-    max_silence_s: float = DEFAULT_MAX_SILENCE_S
-    max_gdop: float = DEFAULT_MAX_GDOP
-    #: Frames dated further ahead of this host's clock are refused ([site] max_ahead_s).
-    max_ahead_s: float = 5.0
-
-    def __post_init__(self) -> None:
-        if self.solver not in SOLVERS:
-            raise ConfigError(f"locator.solver: {self.solver!r} not one of {', '.join(SOLVERS)}")
-        if self.filter not in FILTERS:
-            raise ConfigError(f"locator.filter: {self.filter!r} not one of {', '.join(FILTERS)}")
-        if self.anchor_positions_m.shape != (len(self.anchor_ids), 3):
-            raise ConfigError("locator: anchor positions must be (M, 3) for the M anchor ids")
-        for name in (
-            "sigma_toa_m",
-            "mckf_sigma",
-            "speed_sigma_mps",
-            "batch_ms",
-            "health_interval_s",
-            "max_silence_s",
-            "max_gdop",
-            "max_ahead_s",
-        ):
-            if not getattr(self, name) > 0:
-                raise ConfigError(f"locator.{name} must be > 0")
-        if self.queue_size < 1:
-            raise ConfigError("locator.queue_size must be >= 1")
-
-    def track_options(self) -> TrackOptions:
-        return TrackOptions(
-            filter=self.filter,
-            sigma_toa_m=self.sigma_toa_m,
-            mckf_sigma=self.mckf_sigma,
-            accel_psd=self.accel_psd,
-            speed_sigma_mps=self.speed_sigma_mps,
-            nlos_modes=self.nlos_modes and self.filter == "mckf",
-            nlos_model=self.nlos_model,
-            max_silence_s=self.max_silence_s,
-        )
-
-
-def settings_from_site(site_config: Any) -> LocatorSettings:
-    """LocatorSettings from a loaded SiteConfig ([site] name, [[anchors]], [locator])."""
-    loc = site_config.locator
-    return LocatorSettings(
-        site=site_config.name,
-        anchor_ids=site_config.anchor_ids,
-        anchor_positions_m=site_config.anchor_positions_m(),
-        solver=loc.solver,
-        filter=loc.filter,
-        sigma_toa_m=loc.sigma_toa_m,
-        mckf_sigma=loc.mckf_sigma,
-        accel_psd=loc.accel_sigma_mps2**2 * ACCEL_REFERENCE_S,  # q = sigma_a^2 T
-        speed_sigma_mps=loc.speed_sigma_mps,
-        nlos_modes=loc.nlos_modes,
-        nlos_model=NlosModeModel(
-            mean_clear_s=loc.nlos_mean_clear_s,
-            mean_obstructed_s=loc.nlos_mean_obstructed_s,
-            bias_mean_m=loc.nlos_bias_mean_m,
-            bias_sigma_m=loc.nlos_bias_sigma_m,
-            extra_sigma_m=loc.nlos_extra_sigma_m,
-            p_outlier=loc.nlos_p_outlier,
-            hypotheses=loc.nlos_hypotheses,
-        ),
-        batch_ms=loc.batch_ms,
-        queue_size=loc.queue_size,
-        health_interval_s=loc.health_interval_s,
-        instance=loc.instance,
-        max_silence_s=loc.max_silence_s,
-        max_gdop=loc.max_gdop,
-        max_ahead_s=site_config.site.max_ahead_s,
-    )
 
 
 def _rank_within(group: IntArray) -> IntArray:

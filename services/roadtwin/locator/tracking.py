@@ -22,24 +22,23 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
+from roadtwin.config import OFFLINE_SIGMA_TOA_M, OFFLINE_TAG
 from roadtwin.errors import RoadtwinError
 from roadtwin.geometry.kalman import kf_update
 from roadtwin.geometry.mckf import DEFAULT_SIGMA, mckf_update
 from roadtwin.geometry.nlos_modes import ModeBank, NlosModeModel
 from roadtwin.geometry.robust import robust_fix, robust_pairs_fix
-from roadtwin.geometry.tight import DEFAULT_ACCEL_PSD, STATE_DIM, TdoaTracker
+from roadtwin.geometry.tight import STATE_DIM, TdoaTracker
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int_]
 BoolArray = NDArray[np.bool_]
 
-#: Default TOA noise (m) used for weighting when the site does not say: DW1000-class receivers
-#: time-stamp with ~0.1-0.2 ns jitter (3-6 cm) in line of sight.
-DEFAULT_SIGMA_TOA_M = 0.05
-#: Default velocity uncertainty at track start (m/s; TrackOptions.speed_sigma_mps): a
-#: hand-carried or flying tag moves at a few m/s, a roadheader at < 0.2 m/s; 1 m/s covers both
-#: and is forgotten within a few updates in line of sight.
-INITIAL_VEL_SIGMA_MPS = 1.0
+#: Default TOA noise (m) of TrackOptions: `roadtwin locate`'s (roadtwin.config.OFFLINE_SIGMA_TOA_M).
+DEFAULT_SIGMA_TOA_M = OFFLINE_SIGMA_TOA_M
+#: Default velocity uncertainty at track start (m/s; TrackOptions.speed_sigma_mps): the
+#: OFFLINE_TAG preset of roadtwin.config, where the presets are compared.
+INITIAL_VEL_SIGMA_MPS = OFFLINE_TAG.speed_sigma_mps
 #: Floor on the position variance given to a new track (m^2), so a lucky snapshot with a tiny
 #: covariance does not freeze the filter at its first error.
 INITIAL_POS_VAR_FLOOR_M2 = 0.01**2
@@ -99,7 +98,8 @@ class TrackOptions:
     filter: str = "mckf"  # "kf" | "mckf"
     sigma_toa_m: float = DEFAULT_SIGMA_TOA_M
     mckf_sigma: float = DEFAULT_SIGMA
-    accel_psd: float = DEFAULT_ACCEL_PSD
+    #: Process noise: white-acceleration PSD (m^2/s^3); OFFLINE_TAG unless set.
+    accel_psd_m2ps3: float = OFFLINE_TAG.accel_psd_m2ps3
     #: Velocity std of a new or restarted track (m/s): what the machine class allows. A
     #: restart happens inside NLOS episodes too, where a loose velocity takes the next biased
     #: fixes as motion; a roadheader is known to tram at < 0.1 m/s.
@@ -125,7 +125,7 @@ class TrackBank:
             x0,
             P0,
             0.0,
-            accel_psd=options.accel_psd,
+            accel_psd=options.accel_psd_m2ps3,
             robust=self.robust,
             sigma=options.mckf_sigma,
         )
@@ -142,7 +142,7 @@ class TrackBank:
         if options.nlos_modes and n_anchors >= 2:
             # Kalman updates inside the hypotheses: MCKF updates there (kernel_sigma) measured
             # no better (paper lab 6.6 cm either way, roadway 9.9 against 8.7) at 4x the cost
-            self.modes = ModeBank(n_tags, n_anchors, options.accel_psd, options.nlos_model)
+            self.modes = ModeBank(n_tags, n_anchors, options.accel_psd_m2ps3, options.nlos_model)
 
     @property
     def n_tags(self) -> int:

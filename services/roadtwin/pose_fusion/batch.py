@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import sys
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -55,7 +54,8 @@ def poses_from_fixes(
 
 def pose_files(
     body_path: Path, input_path: Path, output_path: Path, method: str, max_gap_s: float
-) -> int:
+) -> tuple[PoseTable, int]:
+    """POSE.csv from FIXES.csv (or .mcap): (the poses, with the epochs skipped, rows written)."""
     body = read_body(body_path)
     if input_path.suffix == ".mcap":
         from roadtwin.archive.reader import fix_rows_from_mcap
@@ -64,13 +64,8 @@ def pose_files(
     else:
         fixes = read_fixes_csv(input_path)
     table = poses_from_fixes(fixes, body, method=method, max_gap_s=max_gap_s)
-    if table.skipped:
-        print(
-            f"roadtwin pose: {table.skipped} epochs without enough tags were skipped",
-            file=sys.stderr,
-        )
     f = table.fit
-    return write_csv(
+    return table, write_csv(
         output_path,
         POSE_COLUMNS,
         [

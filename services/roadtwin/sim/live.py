@@ -58,7 +58,7 @@ from roadtwin.sim.channel import ChannelConfig
 from roadtwin.sim.generate import ReceiveRecords, Simulation, simulate
 from roadtwin.sim.site import PAPER_BLINK_RATE_HZ, Anchor, Machine, Scenario, paper_lab
 from roadtwin.sim.trajectory import continuous
-from roadtwin.uwb_ingest.wire import MAX_RX_PS, AnchorReport, encode
+from roadtwin.uwb_wire import MAX_RX_PS, AnchorReport, encode
 
 _log = logging.getLogger(__name__)
 

@@ -31,7 +31,7 @@ from itertools import groupby
 from typing import Any, Literal
 
 from roadtwin.errors import InputError
-from roadtwin.uwb_ingest.wire import MAX_RX_PS, AnchorReport, encode, encode_many
+from roadtwin.uwb_wire import MAX_RX_PS, AnchorReport, encode, encode_many
 
 #: Picoseconds per second.
 PS_PER_S = 1e12

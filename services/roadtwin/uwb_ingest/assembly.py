@@ -70,7 +70,7 @@ from roadtwin.uwb_ingest.sequence import (
     seq_ahead,
 )
 from roadtwin.uwb_ingest.timebase import TimeBase
-from roadtwin.uwb_ingest.wire import AnchorReport, WireError, decode
+from roadtwin.uwb_wire import AnchorReport, WireError, decode
 
 __all__ = [
     "DEFAULT_SEQ_RESTART_GAP",

@@ -30,7 +30,7 @@ import enum
 from dataclasses import dataclass, field
 
 from roadtwin.errors import ConfigError
-from roadtwin.uwb_ingest.wire import SEQ_MODULUS, AnchorReport
+from roadtwin.uwb_wire import SEQ_MODULUS, AnchorReport
 
 #: Serial-number arithmetic half range (RFC 1982): differences below it count as "ahead".
 SEQ_HALF = SEQ_MODULUS // 2

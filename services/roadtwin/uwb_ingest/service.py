@@ -60,7 +60,7 @@ from roadtwin.uwb_ingest.timebase import (
     REJECTED_TIME_BASE,
     TimeBase,
 )
-from roadtwin.uwb_ingest.wire import MAX_DATAGRAM_BYTES, Reason
+from roadtwin.uwb_wire import MAX_DATAGRAM_BYTES, Reason
 
 _log = logging.getLogger(__name__)
 
