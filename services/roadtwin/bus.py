@@ -283,19 +283,82 @@ class TypedPublisher(Generic[M]):
             _undeclare(self._pub, self.key)
 
 
-class Subscription:
-    """A live subscription; made by :meth:`Bus.subscribe`."""
+class Declared:
+    """A declared zenoh entity (subscriber, queryable, liveliness token) with a scoped
+    lifetime: ``with bus.subscribe(...) as sub:`` undeclares it on leaving the block."""
 
-    def __init__(self, key_expr: str, subscriber: zenoh.Subscriber[Any]):
+    def __init__(self, key_expr: str, entity: Any):
         self.key_expr = key_expr
-        self._sub = subscriber
+        self._entity = entity
         self._closed = False
 
     def close(self) -> None:
         """Undeclare (idempotent; the bus does it on close)."""
         if not self._closed:
             self._closed = True
-            _undeclare(self._sub, self.key_expr)
+            _undeclare(self._entity, self.key_expr)
+
+    def __enter__(self) -> Self:
+        return self
+
+    def __exit__(self, *exc_info: object) -> None:
+        self.close()
+
+
+class Subscription(Declared):
+    """A live subscription; made by :meth:`Bus.subscribe`."""
+
+
+class LatestValues:
+    """The latest message published on each key (thread-safe): what a queryable answers."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._by_key: dict[str, Message] = {}
+
+    def remember(self, key: str, msg: Message) -> None:
+        with self._lock:
+            self._by_key[key] = msg
+
+    def matching(self, key_expr: str | zenoh.KeyExpr) -> list[tuple[str, Message]]:
+        """(key, message) of every remembered key inside ``key_expr`` (wildcards allowed)."""
+        want = key_expr if isinstance(key_expr, zenoh.KeyExpr) else zenoh.KeyExpr(key_expr)
+        with self._lock:
+            items = list(self._by_key.items())
+        return [(k, m) for k, m in items if want.intersects(k)]
+
+
+class BusPublisher:
+    """``publish(msg)`` over a Bus: one declared publisher per key, reused; each message is
+    remembered in ``latest`` (when given) so the service's queryable can answer with it.
+
+    :meth:`put` publishes on an explicit key (replay re-publishes on the recorded keys).
+    """
+
+    def __init__(self, bus: Bus, latest: LatestValues | None = None) -> None:
+        self._bus = bus
+        self._latest = latest
+        self._pubs: dict[str, TypedPublisher[Any]] = {}
+
+    def __call__(self, msg: Message) -> None:
+        self.put(msg.key(), msg)
+
+    def put(self, key: str, msg: Message) -> None:
+        pub = self._pubs.get(key)
+        if pub is None:
+            pub = self._pubs[key] = self._bus.publisher(key, type(msg))
+        pub.put(msg)
+        if self._latest is not None:
+            self._latest.remember(key, msg)
+
+
+@dataclass(frozen=True)
+class Reply:
+    """One answer to :meth:`Bus.get`: its key and the decoded message (or why not)."""
+
+    key: str
+    msg: Message | None
+    error: str = ""
 
 
 def _undeclare(entity: Any, what: str) -> None:
@@ -413,7 +476,7 @@ class Bus:
             **{f"{C_REJECTED}.{r}": 0 for r in (R_ENCODING, R_SCHEMA, R_TYPE, R_PAYLOAD)},
         }
         self._publishers: list[TypedPublisher[Any]] = []
-        self._subscriptions: list[Subscription] = []
+        self._subscriptions: list[Declared] = []
 
     # ---------------------------------------------------------------- lifetime
 
@@ -609,6 +672,68 @@ class Bus:
         sub = Subscription(key_expr, zsub)
         self._subscriptions.append(sub)
         return sub
+
+    # ---------------------------------------------------------------- late joiners, liveliness
+
+    def serve_latest(self, key_expr: str, latest: LatestValues) -> Declared:
+        """A queryable on ``key_expr`` answering a ``get`` with the latest message of every
+        matching key in ``latest``, on its own key, with the payload and encoding it was
+        published with (a query with wildcards gets every match)."""
+
+        def on_query(query: zenoh.Query) -> None:
+            try:
+                for key, msg in latest.matching(query.key_expr):
+                    query.reply(key, msg.to_json(), encoding=encoding_for(type(msg)))
+            except zenoh.ZError as exc:  # the querier left, or the session is closing
+                _log.debug("reply to %s: %s", query.key_expr, exc)
+
+        try:
+            zq = self.session.declare_queryable(key_expr, on_query)
+        except zenoh.ZError as exc:
+            raise BusError(f"declare queryable {key_expr}: {exc}") from None
+        q = Declared(key_expr, zq)
+        self._subscriptions.append(q)
+        return q
+
+    def declare_token(self, key: str) -> Declared:
+        """A liveliness token on ``key``: alive while this session is (or until closed)."""
+        try:
+            token = self.session.liveliness().declare_token(key)
+        except zenoh.ZError as exc:
+            raise BusError(f"declare liveliness token {key}: {exc}") from None
+        t = Declared(key, token)
+        self._subscriptions.append(t)
+        return t
+
+    def alive(self, key_expr: str, timeout_s: float = 2.0) -> list[str]:
+        """The keys of the liveliness tokens alive now that match ``key_expr`` (sorted)."""
+        try:
+            replies = self.session.liveliness().get(key_expr, timeout=timeout_s)
+            return sorted({str(r.ok.key_expr) for r in replies if r.ok is not None})
+        except zenoh.ZError as exc:
+            raise BusError(f"liveliness get {key_expr}: {exc}") from None
+
+    def get(
+        self,
+        selector: str,
+        timeout_s: float = 2.0,
+        msg_types: Iterable[type[Message]] | None = None,
+    ) -> list[Reply]:
+        """``session.get(selector)``, every reply decoded (a reply that does not decode comes
+        back with ``msg`` None and the reason in ``error``)."""
+        accept = None if msg_types is None else frozenset(msg_types)
+        out: list[Reply] = []
+        try:
+            for r in self.session.get(selector, timeout=timeout_s):
+                if r.ok is None:
+                    out.append(Reply("", None, f"error reply: {r.err}"))
+                    continue
+                s = r.ok
+                msg, reason, detail = _classify(str(s.encoding), s.payload.to_bytes(), accept)
+                out.append(Reply(str(s.key_expr), msg, f"{reason}: {detail}" if msg is None else ""))
+        except zenoh.ZError as exc:
+            raise BusError(f"get {selector}: {exc}") from None
+        return out
 
     def _reject(self, key: str, reason: str, detail: str) -> None:
         self._count(f"{C_REJECTED}.{reason}")

@@ -226,6 +226,20 @@ class StoreConfig:
 
 
 @dataclass(frozen=True)
+class MetricsConfig:
+    """[metrics]: the Health counters as Prometheus metrics, one HTTP port per service.
+
+    Off by default. Each service serves ``http://<host>:<port + offset>/metrics``, its offset
+    fixed by name (``roadtwin.services.METRICS_PORT_OFFSET``: uwb-ingest 0, locator 1, ...).
+    """
+
+    enabled: bool = False
+    host: str = "127.0.0.1"
+    #: Port of the first service; the others follow it.
+    port: int = 9460
+
+
+@dataclass(frozen=True)
 class ArchiveConfig:
     """[archive]: MCAP archiver; a file is rotated at rotate_mb or rotate_s, whichever first."""
 
@@ -337,6 +351,7 @@ class SiteConfig:
     #: Where this config was loaded from (a path, or "<default site>").
     source: str
     shifts: ShiftsConfig = field(default_factory=lambda: ShiftsConfig())
+    metrics: MetricsConfig = field(default_factory=MetricsConfig)
 
     @property
     def name(self) -> str:
@@ -589,6 +604,7 @@ TOP_LEVEL_KEYS = (
     "archive",
     "plc",
     "shifts",
+    "metrics",
 )
 BUS_KEYS = ("mode", "connect", "listen", "multicast_scouting", "tls", "router", "zenoh")
 ROUTER_KEYS = ("listen",)
@@ -889,7 +905,15 @@ def parse_site(data: Mapping[str, Any], source: str = "<site>") -> SiteConfig:
         var_dir=var_dir,
         source=source,
         shifts=_shifts(r, data.get("shifts")),
+        metrics=_metrics(r, data.get("metrics")),
     )
+
+
+def _metrics(r: _Reader, value: Any) -> MetricsConfig:
+    metrics = r.section(MetricsConfig, value, "metrics")
+    if not 0 < metrics.port <= MAX_PORT:
+        raise r.error("metrics.port", f"expected 1..{MAX_PORT}, got {metrics.port}")
+    return metrics
 
 
 def load_site(path: str | Path | None = None) -> SiteConfig:

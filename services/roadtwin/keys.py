@@ -10,6 +10,8 @@
 | ``cmd_result`` | ``machine/<id>/cmd/result``    | CommandResult    |
 | ``health``   | ``health/<service>/<instance>``  | Health           |
 
+Liveliness tokens (not data) live at ``@live/<service>/<instance>`` (:func:`live_key`).
+
 The simulator's truth (``roadtwin-sim/<site>/machine/<id>/truth``, a MachinePose flagged
 "truth", see :func:`truth_key`) lives OUTSIDE ``roadtwin/<site>/**`` on purpose: the twin-store
 and the archiver subscribe to that wildcard and must never take the truth for a measured pose.
@@ -155,6 +157,36 @@ def cmd_result_key(site: str, machine: str) -> str:
 def health_key(site: str, service: str, instance: str) -> str:
     """``roadtwin/<site>/health/<service>/<instance>``: Health."""
     return _key(site, KIND_HEALTH, service, instance)
+
+
+#: Chunk below ``roadtwin/<site>/`` of the liveliness tokens. A zenoh verbatim chunk (``@``):
+#: no ``*`` or ``**`` matches it, so the data wildcards (``roadtwin/<site>/**``) never meet it.
+LIVE_CHUNK = "@live"
+
+
+def live_key(site: str, service: str, instance: str) -> str:
+    """``roadtwin/<site>/@live/<service>/<instance>``: the liveliness token of one running
+    service instance (declared by the service loop, gone when its session is)."""
+    validate_id(site, "site")
+    validate_id(service, "service")
+    validate_id(instance, "instance")
+    return f"{ROOT}/{site}/{LIVE_CHUNK}/{service}/{instance}"
+
+
+def live_wildcard(site: str) -> str:
+    """``roadtwin/<site>/@live/*/*``: the liveliness tokens of every service of a site."""
+    return f"{ROOT}/{validate_id(site, 'site')}/{LIVE_CHUNK}/*/*"
+
+
+def parse_live_key(key: str) -> tuple[str, str, str]:
+    """(site, service, instance) of a :func:`live_key`; InputError if it is not one."""
+    chunks = str(key).split("/")
+    if len(chunks) != 5 or chunks[0] != ROOT or chunks[2] != LIVE_CHUNK:
+        raise InputError("key", f"{key!r} is not a liveliness key (roadtwin/<site>/@live/...)")
+    site, service, instance = chunks[1], chunks[3], chunks[4]
+    for value, what in ((site, "site"), (service, "service"), (instance, "instance")):
+        validate_id(value, f"{what} of key {key!r}")
+    return site, service, instance
 
 
 #: First chunk of the simulator's truth keys (outside ROOT: see the module docstring).

@@ -1,8 +1,11 @@
-"""`roadtwin service NAME`: load the site, configure logging, run one service's ``main``.
+"""`roadtwin service NAME`: load the site, configure logging, run one service's ``main``; and
+the :class:`ServiceLoop` every service runs in.
 
-Every service is ``main(site_config, *, stop=None, ...) -> int`` in its own module; this module
-maps a name to it, and holds the few helpers the services share: the log format, SIGINT/SIGTERM
-handling and the Health heartbeat.
+Every service is ``main(site, *, stop=None, ...) -> int`` in its own module; this module maps a
+name to it, and holds what the services share: the log format, the loop (bounded inbox, drain,
+keyed publishers, Health heartbeat, stop on SIGINT/SIGTERM, a supervised worker), and what a
+bus citizen offers (a liveliness token, a queryable answering the latest value of each output,
+Prometheus metrics of the Health counters).
 
 Logging: one ``key=value`` line per record on stderr (logfmt), e.g.
 ``ts=2024-05-01T10:00:00.123Z level=INFO logger=roadtwin.locator.service msg="subscribed ..."``,
@@ -13,22 +16,29 @@ from __future__ import annotations
 
 import importlib
 import logging
+import queue
 import signal
 import sys
 import threading
 import time
-from collections.abc import Callable, Iterator
-from contextlib import contextmanager
+from collections.abc import Callable, Iterable, Iterator, Sequence
+from contextlib import ExitStack, contextmanager
+from dataclasses import dataclass
 from pathlib import Path
 from types import FrameType
-from typing import Any
+from typing import TYPE_CHECKING, Any, Generic, Self, TypeVar
 
+from roadtwin import keys
 from roadtwin.errors import RoadtwinError
-from roadtwin.messages import Health
+from roadtwin.messages import Health, Message
+
+if TYPE_CHECKING:  # pragma: no cover - typing only
+    from roadtwin.bus import Bus, BusConfig, LatestValues
+    from roadtwin.config import MetricsConfig
 
 _log = logging.getLogger(__name__)
 
-#: Service name -> "module:function" of its main(site_config, *, stop=None) -> int.
+#: Service name -> "module:function" of its main(site, *, stop=None) -> int.
 SERVICES: dict[str, str] = {
     "router": "roadtwin.router:main",
     "uwb-ingest": "roadtwin.uwb_ingest.service:main",
@@ -42,6 +52,16 @@ SERVICES: dict[str, str] = {
 
 #: Nanoseconds per second.
 NS_PER_S = 1_000_000_000
+
+#: Port offset of each service's Prometheus endpoint from ``[metrics] port``.
+METRICS_PORT_OFFSET: dict[str, int] = {
+    "uwb-ingest": 0,
+    "locator": 1,
+    "pose-fusion": 2,
+    "twin-store": 3,
+    "archiver": 4,
+    "plc-collector": 5,
+}
 
 
 class ServiceError(RoadtwinError):
@@ -89,6 +109,77 @@ def configure_logging(level: int = logging.INFO) -> None:
 # -------------------------------------------------------------------- shared service helpers
 
 
+@dataclass(frozen=True)
+class Clock:
+    """The clocks a service reads, injected (tests pass fake ones): ``time_ns`` the wall clock
+    (Unix ns: Health.t_ns, the future bound, receive stamps), ``monotonic`` seconds (uptime,
+    periods)."""
+
+    time_ns: Callable[[], int] = time.time_ns
+    monotonic: Callable[[], float] = time.monotonic
+
+
+SYSTEM_CLOCK = Clock()
+
+
+class Counters:
+    """Named integer counters, thread-safe: ``count(name, n)`` anywhere, ``snapshot()``."""
+
+    def __init__(self, names: Iterable[str] = ()) -> None:
+        self._lock = threading.Lock()
+        self._values = dict.fromkeys(names, 0)
+
+    def count(self, name: str, n: int = 1) -> int:
+        with self._lock:
+            value = self._values[name] = self._values.get(name, 0) + n
+            return value
+
+    def get(self, name: str) -> int:
+        with self._lock:
+            return self._values.get(name, 0)
+
+    def snapshot(self) -> dict[str, int]:
+        with self._lock:
+            return dict(self._values)
+
+
+T = TypeVar("T")
+
+
+class Inbox(Generic[T]):
+    """The queue between the bus callbacks and the worker: :meth:`put` never blocks; past
+    ``size`` items (0: unbounded) an item is dropped and ``on_drop()`` called, never silent."""
+
+    def __init__(self, size: int = 0, on_drop: Callable[[], object] | None = None) -> None:
+        self._queue: queue.Queue[T] = queue.Queue(size)
+        self._on_drop = on_drop
+
+    def put(self, item: T) -> None:
+        try:
+            self._queue.put_nowait(item)
+        except queue.Full:
+            if self._on_drop is not None:
+                self._on_drop()
+
+    def drain(self) -> list[T]:
+        """Everything queued now (without waiting)."""
+        out: list[T] = []
+        while True:
+            try:
+                out.append(self._queue.get_nowait())
+            except queue.Empty:
+                return out
+
+    def take(self, timeout_s: float) -> list[T]:
+        """Wait up to ``timeout_s`` for a first item, then take what is queued with it."""
+        try:
+            first = self._queue.get(timeout=timeout_s)
+        except queue.Empty:
+            return []
+        return [first, *self.drain()]
+
+
+
 @contextmanager
 def stop_on_signals(stop: threading.Event, service: str) -> Iterator[None]:
     """Set ``stop`` on SIGINT/SIGTERM while inside (main thread only; elsewhere a no-op)."""
@@ -122,30 +213,42 @@ class Heartbeat:
         instance: str,
         publish: Callable[[Health], None],
         counters: Callable[[], dict[str, int]],
+        clock: Clock | None = None,
     ) -> None:
         self.site = site
         self.service = service
         self.instance = instance
         self._publish = publish
         self._counters = counters
-        self._started = time.monotonic()
+        self.clock = clock if clock is not None else SYSTEM_CLOCK
+        self._started = self.clock.monotonic()
         self.errors = 0
 
-    def emit(self, status: str) -> Health:
-        health = Health(
+    def uptime_s(self) -> float:
+        return max(0.0, self.clock.monotonic() - self._started)
+
+    def build(self, status: str) -> Health:
+        """The Health of now (counters read now), not yet published."""
+        return Health(
             site=self.site,
             service=self.service,
             instance=self.instance,
-            t_ns=time.time_ns(),
+            t_ns=self.clock.time_ns(),
             status=status,  # type: ignore[arg-type]
-            uptime_s=max(0.0, time.monotonic() - self._started),
+            uptime_s=self.uptime_s(),
             counters={k: int(v) for k, v in self._counters().items()},
         )
+
+    def send(self, health: Health) -> None:
         try:
             self._publish(health)
         except RoadtwinError as exc:
             self.errors += 1
             _log.warning("%s: health publish failed: %s", self.service, exc)
+
+    def emit(self, status: str) -> Health:
+        health = self.build(status)
+        self.send(health)
         return health
 
 
@@ -258,6 +361,291 @@ class WorkerGuard:
 def bus_counters(bus: Any) -> dict[str, int]:
     """The bus counters, prefixed ``bus.`` (received, rejected.payload, ...)."""
     return {f"bus.{k}": int(v) for k, v in dict(getattr(bus, "counters", {})).items()}
+
+
+# -------------------------------------------------------------------- the service loop
+
+#: Longest a worker blocks waiting for input, so a stop request is seen within this time (s).
+STOP_POLL_S = 0.1
+#: Longest the final join of the worker waits (s): a worker stuck in a call (an OPC UA request)
+#: must not hold the stop up beyond a supervisor's patience.
+FINAL_JOIN_S = 10.0
+
+#: status(now, at_last_heartbeat) -> the service's own Health status ("ok", "degraded", ...).
+StatusFn = Callable[[dict[str, int], dict[str, int]], str]
+
+
+class ServiceLoop:
+    """The shape every service runs in; the service brings its core.
+
+    It owns: stop on SIGINT/SIGTERM (or the ``stop`` event), the bus session (opened with
+    connect retries that honour the signals, or one handed in), the keyed publishers
+    (:meth:`publish`, errors counted, never raised), inboxes for the bus callbacks
+    (:meth:`inbox`), the worker under a :class:`WorkerGuard` (exit EXIT_WORKER_FAILED, Health
+    "failed"), the Health heartbeat every ``health_interval_s`` with the clock injected, and
+    for a bus citizen a liveliness token (:func:`roadtwin.keys.live_key`), a queryable
+    answering the latest value of each output (:meth:`serve_latest`, its own Health always),
+    and optionally the counters as Prometheus metrics.
+
+    Use::
+
+        loop = ServiceLoop(SERVICE, site, instance, counters=core.counters, health_interval_s=5)
+        with loop.connect(site_config.bus):
+            inbox = loop.inbox(size, on_drop=lambda: core.count("dropped"))
+            loop.subscribe(key_expr, inbox, [TdoaFrame])
+            loop.serve_latest(keys.kind_wildcard(site, keys.KIND_FIX))
+            return loop.run_batches(inbox, handle, period_s, status=...)
+
+    Health counters are ``counters()`` + ``worker_crashes`` + the bus's (``bus.*``).
+    Without a bus (``publish`` given instead, as tests do), everything but the bus citizen
+    parts works the same.
+    """
+
+    def __init__(
+        self,
+        service: str,
+        site: str,
+        instance: str,
+        *,
+        counters: Callable[[], dict[str, int]],
+        health_interval_s: float,
+        stop: threading.Event | None = None,
+        clock: Clock | None = None,
+        publish: Callable[[Message], None] | None = None,
+        metrics: MetricsConfig | None = None,
+    ) -> None:
+        self.service = service
+        self.site = site
+        self.instance = instance
+        self.stop = stop if stop is not None else threading.Event()
+        self.clock = clock if clock is not None else SYSTEM_CLOCK
+        self.health_interval_s = float(health_interval_s)
+        self._counters = counters
+        self._publish_fn = publish
+        self._metrics = metrics
+        self.bus: Bus | None = None
+        self.latest: LatestValues | None = None
+        self._subs: list[Any] = []
+        self.guard: WorkerGuard | None = None
+        self._stack = ExitStack()
+        self.beat = Heartbeat(site, service, instance, self.publish_health, self.counters,
+                              self.clock)  # fmt: skip
+
+    # ---------------------------------------------------------------- bus
+
+    @contextmanager
+    def connect(self, bus_config: BusConfig | None = None, *,
+                bus: Bus | None = None) -> Iterator[Self]:  # fmt: skip
+        """Inside: stop on SIGINT/SIGTERM, the bus open (``bus`` if given: not closed here;
+        else one opened from ``bus_config``; neither: only the ``publish`` of the constructor),
+        the liveliness token and the Health queryable declared, metrics served if enabled."""
+        with self._stack, stop_on_signals(self.stop, self.service):
+            if bus is None and bus_config is not None:
+                from roadtwin.bus import Bus  # here: a core and its tests need no zenoh
+
+                bus = self._stack.enter_context(Bus(bus_config, stop=self.stop))
+            if bus is not None:
+                self._attach(bus)
+            if self._metrics is not None and self._metrics.enabled:
+                self._stack.enter_context(serve_metrics(self, self._metrics))
+            yield self
+
+    def _attach(self, bus: Bus) -> None:
+        from roadtwin.bus import BusPublisher, LatestValues
+
+        self.bus = bus
+        self.latest = LatestValues()
+        self._publisher = BusPublisher(bus, self.latest)
+        token = bus.declare_token(keys.live_key(self.site, self.service, self.instance))
+        self._stack.callback(token.close)
+        self.serve_latest(keys.health_key(self.site, self.service, self.instance))
+
+    def serve_latest(self, key_expr: str) -> None:
+        """Answer a ``get`` on ``key_expr`` with the latest message published on each
+        matching key (the publication's payload and encoding)."""
+        if self.bus is not None and self.latest is not None:
+            q = self.bus.serve_latest(key_expr, self.latest)
+            self._stack.callback(q.close)
+
+    def subscribe(self, key_expr: str, into: Inbox[Any] | Callable[[str, Message], None],
+                  msg_types: Sequence[type[Message]] | None = None) -> Any:  # fmt: skip
+        """Subscribe ``key_expr``: each message to the inbox (or to ``into(key, msg)``).
+        Closed when the loop stops, before the final drain."""
+        if self.bus is None:
+            raise ServiceError(f"{self.service}: subscribe needs a bus")
+        callback = (lambda _k, m: into.put(m)) if isinstance(into, Inbox) else into
+        sub = self.bus.subscribe(key_expr, callback, msg_types)
+        self._subs.append(sub)
+        return sub
+
+    def inbox(self, size: int = 0, on_drop: Callable[[], object] | None = None) -> Inbox[Any]:
+        return Inbox(size, on_drop)
+
+    # ---------------------------------------------------------------- publish
+
+    def publish(self, msg: Message) -> None:
+        """Publish ``msg`` on its key (one declared publisher per key); raises RoadtwinError."""
+        if self._publish_fn is not None:
+            self._publish_fn(msg)
+            return
+        if self.bus is None:
+            raise ServiceError(f"{self.service}: no bus to publish on")
+        self._publisher(msg)
+
+    def publish_all(self, msgs: Iterable[Message], count: Callable[[str], object],
+                    published: str, errors: str = "publish_errors") -> None:  # fmt: skip
+        """Publish each; ``count(published)`` for a success, ``count(errors)`` (and a warning)
+        for a failure: a bus hiccup must not stop a service."""
+        for msg in msgs:
+            try:
+                self.publish(msg)
+            except RoadtwinError as exc:
+                count(errors)
+                _log.warning("%s: publish failed: %s", self.service, exc)
+            else:
+                count(published)
+
+    def publish_health(self, health: Health) -> None:
+        self.publish(health)
+
+    # ---------------------------------------------------------------- health
+
+    def counters(self) -> dict[str, int]:
+        out = dict(self._counters())
+        out["worker_crashes"] = self.guard.crashes if self.guard is not None else 0
+        out.update(bus_counters(self.bus))
+        return out
+
+    def status(self, own: str) -> str:
+        """The Health status: the worker's verdict ("failed", "degraded" after a crash) or
+        the service's own."""
+        return self.guard.status(own) if self.guard is not None else own
+
+    # ---------------------------------------------------------------- workers
+
+    def batches(self, inbox: Inbox[T], handle: Callable[[list[T]], None],
+                period_s: float = 0.0) -> Callable[[threading.Event], None]:  # fmt: skip
+        """A worker: ``handle(batch)`` with everything queued, at most once per ``period_s``
+        (what arrives meanwhile joins the next batch). The final drain is :meth:`run`'s."""
+
+        def work(stop: threading.Event) -> None:
+            while not stop.is_set():
+                batch = inbox.take(STOP_POLL_S)
+                if not batch:
+                    continue
+                started = self.clock.monotonic()
+                handle(batch)
+                if period_s > 0:
+                    stop.wait(max(0.0, period_s - (self.clock.monotonic() - started)))
+
+        return work
+
+    def run_batches(self, inbox: Inbox[T], handle: Callable[[list[T]], None],
+                    period_s: float = 0.0, **run_kw: Any) -> int:  # fmt: skip
+        """:meth:`run` with the :meth:`batches` worker; at the stop, what is still queued is
+        handled too (after the subscriptions are closed: nothing received is left behind)."""
+
+        def final_drain(_final: Health) -> None:
+            rest = inbox.drain()
+            if rest:
+                handle(rest)
+
+        return self.run(self.batches(inbox, handle, period_s), finish=final_drain, **run_kw)
+
+    def run(
+        self,
+        worker: Callable[[threading.Event], None],
+        *,
+        status: StatusFn | None = None,
+        first_status: str = "starting",
+        ready: Callable[[], object] | None = None,
+        finish: Callable[[Health], object] | None = None,
+        join_s: float | None = None,
+    ) -> int:
+        """Run ``worker(stop)`` under a WorkerGuard and beat the heart in this thread until
+        stop; then close the subscriptions, join the worker, call ``finish(final_health)``
+        (drain, flush, close) and publish that final Health ("stopping", or "failed" when the
+        worker failed). Returns 0, or EXIT_WORKER_FAILED."""
+        own = status if status is not None else (lambda now, last: "ok")
+        guard = self.guard = WorkerGuard(f"{self.service}-worker", worker, self.stop,
+                                         clock=self.clock.monotonic)  # fmt: skip
+        self.beat.emit(first_status)
+        last = self.counters()
+        guard.start()
+        if ready is not None:
+            ready()
+        try:
+            while not self.stop.wait(self.health_interval_s):
+                now = self.counters()
+                self.beat.emit(guard.status(own(now, last)))
+                last = now
+        finally:
+            self.stop.set()
+            for sub in self._subs:
+                sub.close()
+            guard.join(join_s)
+            final = self.beat.build("failed" if guard.failed.is_set() else "stopping")
+            if finish is not None:
+                finish(final)
+            self.beat.send(final)
+            _log.info("%s: stopped; counters %s", self.service, final.counters)
+        return guard.exit_code()
+
+
+# -------------------------------------------------------------------- Prometheus metrics
+
+
+class _HealthCollector:
+    """Prometheus collector of one service loop: its Health counters at scrape time."""
+
+    def __init__(self, loop: ServiceLoop) -> None:
+        self._loop = loop
+
+    def collect(self) -> Iterator[Any]:
+        from prometheus_client.core import GaugeMetricFamily
+
+        loop = self._loop
+        labels = ["site", "service", "instance"]
+        ids = [loop.site, loop.service, loop.instance]
+        # One family, the counter's Health name as a label: names hold dots and machine ids
+        # ("bus.rejected.payload", "RH1.gaps") and some are levels (tags, backend_up).
+        fam = GaugeMetricFamily("roadtwin_health_counter",
+                                "A Health counter of a roadtwin service (name as in Health)",
+                                labels=[*labels, "counter"])  # fmt: skip
+        for name, value in sorted(loop.counters().items()):
+            fam.add_metric([*ids, name], float(value))
+        yield fam
+        up = GaugeMetricFamily("roadtwin_service_uptime_seconds", "Seconds since the start",
+                               labels=labels)  # fmt: skip
+        up.add_metric(ids, loop.beat.uptime_s())
+        yield up
+
+
+def metrics_port(config: MetricsConfig, service: str) -> int:
+    """The port of ``service``'s metrics: ``[metrics] port`` + its METRICS_PORT_OFFSET."""
+    return config.port + METRICS_PORT_OFFSET.get(service, len(METRICS_PORT_OFFSET))
+
+
+@contextmanager
+def serve_metrics(loop: ServiceLoop, config: MetricsConfig) -> Iterator[int]:
+    """Serve ``loop``'s counters on http://host:port/metrics while inside (yields the port)."""
+    from prometheus_client import CollectorRegistry, start_http_server
+
+    registry = CollectorRegistry(auto_describe=True)
+    registry.register(_HealthCollector(loop))  # type: ignore[arg-type]
+    port = metrics_port(config, loop.service)
+    try:
+        server, thread = start_http_server(port, config.host, registry=registry)
+    except OSError as exc:
+        raise ServiceError(f"{loop.service}: cannot serve metrics on {config.host}:{port}: "
+                           f"{exc.strerror or exc}") from None  # fmt: skip
+    _log.info("%s: metrics on http://%s:%d/metrics", loop.service, config.host, port)
+    try:
+        yield port
+    finally:
+        server.shutdown()
+        server.server_close()
+        thread.join(FINAL_JOIN_S)
 
 
 # -------------------------------------------------------------------- dispatch

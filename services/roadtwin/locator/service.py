@@ -17,20 +17,21 @@ pending frame at most once per ``[locator] batch_ms`` and hands the batch to
    tightly on frames of 2-3 anchors;
 4. returns one TagFix per emitted estimate (seq and t_ns of the frame).
 
-One process hosts every tag of the site; the bank grows as tags appear. Health (all counters,
-the bank's gate counters as ``track.*`` and the bus's as ``bus.*``) is published on
-``roadtwin/<site>/health/locator/<instance>`` every ``health_interval_s``.
+One process hosts every tag of the site; the bank grows as tags appear. It runs in a
+:class:`~roadtwin.services.ServiceLoop`: Health (all counters, the bank's gate counters as
+``track.*`` and the bus's as ``bus.*``) on ``roadtwin/<site>/health/locator/<instance>`` every
+``health_interval_s``; a ``get`` on ``roadtwin/<site>/tag/*/fix`` answers the latest fix of
+each tag.
 """
 
 from __future__ import annotations
 
 import logging
-import queue
 import threading
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -48,8 +49,11 @@ from roadtwin.locator.batch import (
     solve_snapshots,
 )
 from roadtwin.locator.tracking import DEFAULT_MAX_SILENCE_S, TrackBank, TrackOptions
-from roadtwin.messages import Message, TagFix, TdoaFrame
-from roadtwin.services import AheadGuard, Heartbeat, WorkerGuard, bus_counters, stop_on_signals
+from roadtwin.messages import TagFix, TdoaFrame
+from roadtwin.services import SYSTEM_CLOCK, AheadGuard, Clock, Counters, ServiceLoop
+
+if TYPE_CHECKING:  # pragma: no cover - typing only
+    from roadtwin.config import SiteConfig
 
 _log = logging.getLogger(__name__)
 
@@ -65,8 +69,6 @@ NS_PER_S = 1_000_000_000
 #: tracker takes a PSD q (m^2/s^3). q = sigma_a^2 * T over this reference time T (s), i.e. the
 #: velocity random walk grows by sigma_a in one second.
 ACCEL_REFERENCE_S = 1.0
-#: Longest the worker waits for a first frame, so a stop request is seen within this time (s).
-STOP_POLL_S = 0.1
 #: Upper-triangle indices of a 3x3 covariance, row by row: xx, xy, xz, yy, yz, zz (TagFix).
 TRIU_ROWS, TRIU_COLS = np.triu_indices(3)
 #: Flag of a fix from a tightly coupled update (the frame's TDOAs, not its snapshot fix).
@@ -173,7 +175,7 @@ class LocatorSettings:
         )
 
 
-def settings_from_site(site_config: Any) -> LocatorSettings:
+def settings_from_site(site_config: SiteConfig) -> LocatorSettings:
     """LocatorSettings from a loaded SiteConfig ([site] name, [[anchors]], [locator])."""
     loc = site_config.locator
     return LocatorSettings(
@@ -233,18 +235,13 @@ class LocatorCore:
         self._last_t_ns = np.zeros(0, dtype=np.int64)
         self._t0_ns: int | None = None  # time origin of the bank (float seconds keep ns detail)
         self._bank: TrackBank | None = None  # made at the first tag (a bank holds >= 1 tag)
-        self._lock = threading.Lock()
-        self._counters = dict.fromkeys(COUNTERS, 0)
+        self._counters = Counters(COUNTERS)
+        self.count = self._counters.count
 
     # ---------------------------------------------------------------- counters
 
-    def count(self, name: str, n: int = 1) -> None:
-        with self._lock:
-            self._counters[name] = self._counters.get(name, 0) + n
-
     def counters(self) -> dict[str, int]:
-        with self._lock:
-            out = dict(self._counters)
+        out = self._counters.snapshot()
         if self._bank is not None:
             out.update({f"track.{k}": int(v) for k, v in self._bank.counters().items()})
         out["tags"] = len(self._tags)
@@ -266,8 +263,7 @@ class LocatorCore:
 
     def fixes_emitted(self) -> int:
         """Fixes returned by :meth:`process` so far (whether published or not)."""
-        with self._lock:
-            return self._counters.get("fixes_emitted", 0)
+        return self._counters.get("fixes_emitted")
 
     def unaccounted(self) -> int:
         """frames_received minus every outcome (FRAME_OUTCOMES and fixes): 0 unless a bug."""
@@ -457,136 +453,60 @@ class LocatorCore:
 # -------------------------------------------------------------------- the service
 
 
-class _Publisher:
-    """One declared publisher per key, reused."""
+def handle_batch(core: LocatorCore, loop: ServiceLoop, batch: list[TdoaFrame]) -> None:
+    """One micro-batch: locate, publish; a failed batch is counted and its tags' tracks
+    restart (a poisoned state cannot fail again), and the service serves on."""
+    try:
+        fixes = core.process(batch)
+    except RoadtwinError as exc:  # bad input the checks did not catch: count, log, serve on
+        core.count("batch_errors")
+        _log.warning("%s: batch of %d frames failed: %s", SERVICE, len(batch), exc)
+        core.forget([f.tag for f in batch])
+        return
+    except Exception:  # a bug: say where, restart the tracks it touched, serve on
+        core.count("worker_errors")
+        _log.exception("%s: batch of %d frames raised; their tags' tracks restart",
+                       SERVICE, len(batch))  # fmt: skip
+        core.forget([f.tag for f in batch])
+        return
+    loop.publish_all(fixes, core.count, "fixes_published")
 
-    def __init__(self, bus: Any) -> None:
-        self._bus = bus
-        self._pubs: dict[str, Any] = {}
 
-    def __call__(self, msg: Message) -> None:
-        key = msg.key()
-        pub = self._pubs.get(key)
-        if pub is None:
-            pub = self._pubs[key] = self._bus.publisher(key, type(msg))
-        pub.put(msg)
-
-
-class LocatorWorker:
-    """The bounded inbox and the micro-batch loop around a LocatorCore.
-
-    ``offer(frame)`` is the bus callback (never blocks); ``run(stop)`` processes until ``stop``
-    is set, then drains what is queued.
-    """
-
-    def __init__(self, core: LocatorCore, publish: Callable[[Message], None]) -> None:
-        self.core = core
-        self._publish = publish
-        self._inbox: queue.Queue[TdoaFrame] = queue.Queue(core.settings.queue_size)
-
-    def offer(self, _key: str, msg: Message) -> None:
-        if not isinstance(msg, TdoaFrame):  # the subscription accepts TdoaFrame only
-            return
-        try:
-            self._inbox.put_nowait(msg)
-        except queue.Full:
-            self.core.count("dropped")
-
-    def _drain(self, first: TdoaFrame | None) -> list[TdoaFrame]:
-        batch = [] if first is None else [first]
-        while True:
-            try:
-                batch.append(self._inbox.get_nowait())
-            except queue.Empty:
-                return batch
-
-    def _handle(self, batch: list[TdoaFrame]) -> None:
-        try:
-            fixes = self.core.process(batch)
-        except RoadtwinError as exc:  # bad input the checks did not catch: count, log, serve on
-            self.core.count("batch_errors")
-            _log.warning("%s: batch of %d frames failed: %s", SERVICE, len(batch), exc)
-            self.core.forget([f.tag for f in batch])
-            return
-        except Exception:  # a bug: say where, restart the tracks it touched, serve on
-            self.core.count("worker_errors")
-            _log.exception("%s: batch of %d frames raised; their tags' tracks restart",
-                           SERVICE, len(batch))  # fmt: skip
-            self.core.forget([f.tag for f in batch])
-            return
-        for fix in fixes:
-            try:
-                self._publish(fix)
-            except RoadtwinError as exc:
-                self.core.count("publish_errors")
-                _log.warning("%s: publish failed: %s", SERVICE, exc)
-            else:
-                self.core.count("fixes_published")
-
-    def run(self, stop: threading.Event) -> None:
-        period_s = self.core.settings.batch_ms / 1000.0
-        while not stop.is_set():
-            try:
-                first = self._inbox.get(timeout=STOP_POLL_S)
-            except queue.Empty:
-                continue
-            started = time.monotonic()
-            self._handle(self._drain(first))
-            # at most one batch per batch_ms: frames arriving meanwhile join the next batch
-            stop.wait(max(0.0, period_s - (time.monotonic() - started)))
-        rest = self._drain(None)
-        if rest:
-            self._handle(rest)
+def trouble_status(now: dict[str, int], last: dict[str, int]) -> str:
+    """"degraded" when a TROUBLE_COUNTERS rose since the last heartbeat, else "ok"."""
+    return "degraded" if any(now[c] > last[c] for c in TROUBLE_COUNTERS) else "ok"
 
 
 def main(
-    site_config: Any,
+    site: SiteConfig,
     *,
     stop: threading.Event | None = None,
     ready: Callable[[LocatorCore], None] | None = None,
+    clock: Clock | None = None,
 ) -> int:
     """Run the locator until SIGINT/SIGTERM (or ``stop``); returns 0, or EXIT_WORKER_FAILED.
 
     ready: called with the LocatorCore once subscribed (tests read its counters).
     """
-    from roadtwin.bus import Bus  # here: the core needs no zenoh
+    settings = settings_from_site(site)
+    clock = clock if clock is not None else SYSTEM_CLOCK
+    core = LocatorCore(settings, clock.time_ns)
+    loop = ServiceLoop(SERVICE, settings.site, settings.instance, counters=core.counters,
+                       health_interval_s=settings.health_interval_s, stop=stop, clock=clock,
+                       metrics=site.metrics)  # fmt: skip
+    with loop.connect(site.bus):
+        inbox = loop.inbox(settings.queue_size, on_drop=lambda: core.count("dropped"))
+        sub = loop.subscribe(keys.kind_wildcard(settings.site, keys.KIND_TDOA), inbox,
+                             [TdoaFrame])  # fmt: skip
+        loop.serve_latest(keys.kind_wildcard(settings.site, keys.KIND_FIX))
+        _log.info("%s: subscribed %s; solver=%s filter=%s batch_ms=%s", SERVICE, sub.key_expr,
+                  settings.solver, settings.filter, settings.batch_ms)  # fmt: skip
 
-    settings = settings_from_site(site_config)
-    stop = stop if stop is not None else threading.Event()
-    core = LocatorCore(settings)
-    with stop_on_signals(stop, SERVICE), Bus(site_config.bus) as bus:
-        worker = LocatorWorker(core, _Publisher(bus))
-        beat = Heartbeat(
-            settings.site,
-            SERVICE,
-            settings.instance,
-            bus.put,
-            lambda: {**core.counters(), **bus_counters(bus)},
-        )
-        sub = bus.subscribe(keys.kind_wildcard(settings.site, keys.KIND_TDOA), worker.offer,
-                            [TdoaFrame])  # fmt: skip
-        guard = WorkerGuard("locator-worker", worker.run, stop).start()
-        _log.info(
-            "%s: subscribed %s; solver=%s filter=%s batch_ms=%s",
-            SERVICE, sub.key_expr, settings.solver, settings.filter, settings.batch_ms,
-        )  # fmt: skip
-        beat.emit("starting")
-        if ready is not None:
-            ready(core)
-        last = core.counters()
-        try:
-            while not stop.wait(settings.health_interval_s):
-                now = core.counters()
-                trouble = any(now[c] > last[c] for c in TROUBLE_COUNTERS)
-                beat.emit(guard.status("degraded" if trouble else "ok"))
-                last = now
-        finally:
-            stop.set()
-            sub.close()
-            guard.join()
-            beat.emit(guard.status("stopping"))
-            _log.info("%s: stopped; counters %s", SERVICE, core.counters())
-    return guard.exit_code()
+        def handle(batch: list[TdoaFrame]) -> None:
+            handle_batch(core, loop, batch)
+
+        return loop.run_batches(inbox, handle, settings.batch_ms / 1000.0, status=trouble_status,
+                                ready=None if ready is None else lambda: ready(core))  # fmt: skip
 
 
 if __name__ == "__main__":  # python -m roadtwin.locator.service [SITE.toml]

@@ -31,12 +31,11 @@ before they touch any state.
 from __future__ import annotations
 
 import logging
-import queue
 import threading
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING
 
 import numpy as np
 from numpy.typing import NDArray
@@ -44,8 +43,11 @@ from numpy.typing import NDArray
 from roadtwin import keys
 from roadtwin.errors import ConfigError, RoadtwinError
 from roadtwin.geometry.pose import MIN_TAGS, flag_bad_tags, pose_small_angle, rigid_fit
-from roadtwin.messages import MachinePose, Message, TagFix
-from roadtwin.services import AheadGuard, Heartbeat, WorkerGuard, bus_counters, stop_on_signals
+from roadtwin.messages import MachinePose, TagFix
+from roadtwin.services import SYSTEM_CLOCK, AheadGuard, Clock, Counters, ServiceLoop
+
+if TYPE_CHECKING:  # pragma: no cover - typing only
+    from roadtwin.config import SiteConfig
 
 _log = logging.getLogger(__name__)
 
@@ -55,8 +57,6 @@ SERVICE = "pose-fusion"
 METHODS = ("rigid", "paper")
 #: Nanoseconds per millisecond.
 NS_PER_MS = 1_000_000
-#: Longest the loop blocks waiting for fixes, so a stop request is seen within this time (s).
-STOP_POLL_S = 0.1
 #: Fixes waiting for the loop; beyond this they are dropped and counted (a few seconds of a
 #: large site: 100 tags at 10 Hz).
 QUEUE_SIZE = 10_000
@@ -116,7 +116,7 @@ class PoseSettings:
             raise ConfigError("pose: need stale_ms >= max_tag_skew_ms > 0")
 
 
-def settings_from_site(site_config: Any) -> PoseSettings:
+def settings_from_site(site_config: SiteConfig) -> PoseSettings:
     """PoseSettings from a loaded SiteConfig ([site] name, [[machines]], [pose])."""
     p = site_config.pose
     return PoseSettings(
@@ -170,16 +170,9 @@ class PoseCore:
         self._first_ns = np.full(n, -1, dtype=np.int64)  # first fix of the machine
         self._skew_ns = round(settings.max_tag_skew_ms * NS_PER_MS)
         self._stale_ns = round(settings.stale_ms * NS_PER_MS)
-        self._lock = threading.Lock()
-        self._counters = dict.fromkeys(COUNTERS, 0)
-
-    def count(self, name: str, n: int = 1) -> None:
-        with self._lock:
-            self._counters[name] = self._counters.get(name, 0) + n
-
-    def counters(self) -> dict[str, int]:
-        with self._lock:
-            return dict(self._counters)
+        self._counters = Counters(COUNTERS)
+        self.count = self._counters.count
+        self.counters = self._counters.snapshot
 
     def process(self, fixes: Sequence[TagFix]) -> list[MachinePose]:
         """Take a batch of fixes (any order); returns the poses they complete, in time order."""
@@ -283,82 +276,40 @@ class PoseCore:
 
 
 def main(
-    site_config: Any,
+    site: SiteConfig,
     *,
     stop: threading.Event | None = None,
     ready: Callable[[PoseCore], None] | None = None,
+    clock: Clock | None = None,
 ) -> int:
-    """Run pose-fusion until SIGINT/SIGTERM (or ``stop``); returns 0."""
-    from roadtwin.bus import Bus
+    """Run pose-fusion until SIGINT/SIGTERM (or ``stop``); returns 0, or EXIT_WORKER_FAILED.
 
-    settings = settings_from_site(site_config)
-    stop = stop if stop is not None else threading.Event()
-    core = PoseCore(settings)
-    inbox: queue.Queue[TagFix] = queue.Queue(QUEUE_SIZE)
-
-    def offer(_key: str, msg: Message) -> None:
-        if isinstance(msg, TagFix):
-            try:
-                inbox.put_nowait(msg)
-            except queue.Full:
-                core.count("dropped")
-
-    def drain(first: TagFix | None) -> list[TagFix]:
-        batch = [] if first is None else [first]
-        while True:
-            try:
-                batch.append(inbox.get_nowait())
-            except queue.Empty:
-                return batch
-
-    with stop_on_signals(stop, SERVICE), Bus(site_config.bus) as bus:
-        pubs: dict[str, Any] = {}
-
-        def handle(batch: list[TagFix]) -> None:
-            for pose in core.process(batch):
-                try:
-                    key = pose.key()
-                    if key not in pubs:
-                        pubs[key] = bus.publisher(key, MachinePose)
-                    pubs[key].put(pose)
-                except RoadtwinError as exc:
-                    core.count("publish_errors")
-                    _log.warning("%s: publish failed: %s", SERVICE, exc)
-                else:
-                    core.count("poses_published")
-
-        beat = Heartbeat(settings.site, SERVICE, settings.instance, bus.put,
-                         lambda: {**core.counters(), **bus_counters(bus)})  # fmt: skip
-        sub = bus.subscribe(keys.kind_wildcard(settings.site, keys.KIND_FIX), offer, [TagFix])
+    A ``get`` on ``roadtwin/<site>/machine/*/pose`` answers the latest pose of each machine.
+    """
+    settings = settings_from_site(site)
+    clock = clock if clock is not None else SYSTEM_CLOCK
+    core = PoseCore(settings, clock.time_ns)
+    loop = ServiceLoop(SERVICE, settings.site, settings.instance, counters=core.counters,
+                       health_interval_s=settings.health_interval_s, stop=stop, clock=clock,
+                       metrics=site.metrics)  # fmt: skip
+    with loop.connect(site.bus):
+        inbox = loop.inbox(QUEUE_SIZE, on_drop=lambda: core.count("dropped"))
+        sub = loop.subscribe(keys.kind_wildcard(settings.site, keys.KIND_FIX), inbox, [TagFix])
+        loop.serve_latest(keys.kind_wildcard(settings.site, keys.KIND_POSE))
         _log.info("%s: subscribed %s; machines %s", SERVICE, sub.key_expr,
                   [m.id for m in settings.machines])  # fmt: skip
-        def work(stop: threading.Event) -> None:
-            while not stop.is_set():
-                try:
-                    batch = drain(inbox.get(timeout=STOP_POLL_S))
-                except queue.Empty:
-                    continue
-                try:
-                    handle(batch)
-                except RoadtwinError as exc:  # input the checks missed: count, log, serve on
-                    core.count("batch_errors")
-                    _log.warning("%s: batch of %d fixes failed: %s", SERVICE, len(batch), exc)
 
-        beat.emit("starting")
-        if ready is not None:
-            ready(core)
-        guard = WorkerGuard("pose-fusion-worker", work, stop).start()
-        try:
-            while not stop.wait(settings.health_interval_s):
-                beat.emit(guard.status("ok"))
-        finally:
-            stop.set()
-            sub.close()
-            guard.join()
-            handle(drain(None))
-            beat.emit(guard.status("stopping"))
-            _log.info("%s: stopped; counters %s", SERVICE, core.counters())
-    return guard.exit_code()
+        def handle(batch: list[TagFix]) -> None:
+            try:
+                poses = core.process(batch)
+            except RoadtwinError as exc:  # input the checks missed: count, log, serve on
+                core.count("batch_errors")
+                _log.warning("%s: batch of %d fixes failed: %s", SERVICE, len(batch), exc)
+                return
+            loop.publish_all(poses, core.count, "poses_published")
+
+        return loop.run_batches(inbox, handle,
+                                ready=None if ready is None else lambda: ready(core))  # fmt: skip
 
 
 if __name__ == "__main__":  # python -m roadtwin.pose_fusion.service [SITE.toml]
