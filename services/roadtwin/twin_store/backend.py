@@ -31,6 +31,11 @@ from roadtwin.twin_store.rows import TABLES, TIME_SERIES_TABLES, Row, TableSpec,
 
 _logger = logging.getLogger(__name__)
 
+#: How often the twin-store runs Backend.maintain (s).
+MAINTENANCE_INTERVAL_S = 3600.0
+#: Days of MySQL day partitions kept ready ahead of today.
+PARTITION_DAYS_AHEAD = 3
+
 #: Seconds to wait for a TCP connect to MySQL before calling it unavailable.
 MYSQL_CONNECT_TIMEOUT_S = 3
 #: Seconds a MySQL read/write may block (a dead peer without RST must not hang the store).
@@ -102,6 +107,11 @@ class Backend(abc.ABC):
 
     def _write_site_tables(self, site_name: str, tables: dict[str, list[Row]]) -> None:
         raise NotImplementedError
+
+    def maintain(self, now_ns: int, retention_days: int) -> list[str]:
+        """The periodic upkeep the twin-store runs every MAINTENANCE_INTERVAL_S while the
+        database is up; returns what it dropped. Nothing to do for most backends."""
+        return []
 
     def __enter__(self) -> Backend:
         self.open()
@@ -564,6 +574,31 @@ class MySQLBackend(Backend):
                 return [(str(n), str(d)) for n, d in cur.fetchall()]
         finally:
             conn.close()
+
+    def maintain(self, now_ns: int, retention_days: int) -> list[str]:
+        """Day partitions PARTITION_DAYS_AHEAD ahead, and with retention_days > 0 the day
+        partitions wholly older than now - retention_days dropped.
+
+        A failure (MySQL away, no ALTER/DROP privilege) is logged and retried at the next
+        maintenance: storing goes on. Returns the partitions dropped.
+        """
+        try:
+            created = self.ensure_day_partitions(now_ns, PARTITION_DAYS_AHEAD)
+        except BackendError as exc:  # e.g. MySQL away or no ALTER privilege: keep storing
+            _logger.warning("partition maintenance failed (retried in an hour): %s", exc)
+            return []
+        if created:
+            _logger.info("created partitions %s", created)
+        if retention_days <= 0:
+            return []
+        try:
+            dropped = self.drop_partitions_before(now_ns - retention_days * NS_PER_DAY)
+        except BackendError as exc:
+            _logger.warning("retention failed (retried in an hour): %s", exc)
+            return []
+        if dropped:
+            _logger.info("retention %d days dropped %s", retention_days, dropped)
+        return dropped
 
     def ensure_day_partitions(self, now_ns: int, days_ahead: int = 3) -> list[str]:
         """Split ``pmax`` so that every UTC day up to ``days_ahead`` after now has a partition.

@@ -4,10 +4,11 @@ Threads: zenoh's callback threads only put ``(key, msg)`` on a queue (never bloc
 database); the thread that runs :func:`main` owns the TwinStore and does every database and
 spool call. SIGINT/SIGTERM (or the ``stop`` event) end the loop: the queue is drained, the store
 flushed and closed, a final ``stopping`` Health is published, and the bus session is closed.
-The loop runs under a :class:`~roadtwin.services.WorkerGuard` (a crash is logged with its
-traceback, counted as ``worker_crashes`` and the loop restarted; too many and the service
-exits EXIT_WORKER_FAILED), so the thread that owns the store is the guard's, and the thread of
-:func:`main` waits for the stop and then closes the store.
+It runs in a :class:`~roadtwin.services.ServiceLoop`: the worker (under a WorkerGuard: a
+crash is logged with its traceback, counted as ``worker_crashes`` and the worker restarted; too
+many and the service exits EXIT_WORKER_FAILED) owns the store; the thread of :func:`main`
+beats the Health and, at the stop, closes the store. The backend's periodic upkeep
+(``Backend.maintain``: MySQL day partitions and retention) runs hourly from the worker.
 
 Refused input: a message dated more than ``[site] max_ahead_s`` ahead of this host's clock is
 counted as ``rejected_future`` and never stored (a Health from the future would otherwise hold
@@ -29,31 +30,32 @@ partitions) run with ``admin_url`` when the store section has one, else with ``u
 from __future__ import annotations
 
 import logging
-import queue
 import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 from urllib.parse import quote, urlsplit, urlunsplit
 
 from roadtwin import keys
 from roadtwin.config import SiteConfig
-from roadtwin.errors import ConfigError, RoadtwinError
+from roadtwin.errors import ConfigError
 from roadtwin.messages import Health
-from roadtwin.services import AheadGuard, WorkerGuard, stop_on_signals
+from roadtwin.services import SYSTEM_CLOCK, AheadGuard, Clock, Inbox, ServiceLoop
 from roadtwin.twin_store.backend import (
-    NS_PER_DAY,
+    MAINTENANCE_INTERVAL_S,
     Backend,
     BackendConfigError,
-    BackendError,
     BackendUnavailableError,
     MySQLBackend,
     SQLiteBackend,
 )
 from roadtwin.twin_store.spool import Spool
 from roadtwin.twin_store.store import BATCH_SIZE, FLUSH_INTERVAL_MS, TwinStore
+
+if TYPE_CHECKING:  # pragma: no cover - typing only
+    from roadtwin.bus import Bus
 
 _log = logging.getLogger(__name__)
 
@@ -62,10 +64,6 @@ SERVICE = "twin-store"
 DEFAULT_HEALTH_INTERVAL_S = 5.0
 #: Longest the loop waits for a message before running the store's periodic work.
 TICK_S = 0.05
-#: How often day partitions are extended ahead (MySQL).
-PARTITION_CHECK_S = 3600.0
-#: Days of partitions kept ready ahead of today.
-PARTITION_DAYS_AHEAD = 3
 #: While the database stays unusable, its cause is logged again this often (s).
 BACKEND_DOWN_LOG_S = 60.0
 #: Default of [site] max_ahead_s when the site config gives none (s).
@@ -193,6 +191,9 @@ class ReportedBackend(Backend):
     def write_batch(self, table: str, rows: Any) -> int:
         return self._call(self.inner.write_batch, table, rows)  # type: ignore[no-any-return]
 
+    def maintain(self, now_ns: int, retention_days: int) -> list[str]:
+        return self.inner.maintain(now_ns, retention_days)
+
     def close(self) -> None:
         self.inner.close()
 
@@ -205,56 +206,51 @@ def make_backend(settings: StoreSettings) -> Backend:
 
 
 def main(
-    site_config: Any,
+    site: SiteConfig,
     *,
     stop: threading.Event | None = None,
     backend: Backend | None = None,
-    bus: Any = None,
+    bus: Bus | None = None,
     ready: Callable[[TwinStore], None] | None = None,
+    clock: Clock | None = None,
 ) -> int:
     """Run twin-store until SIGINT/SIGTERM (or ``stop``). Returns the exit code: 0, or
     EXIT_WORKER_FAILED when its loop kept crashing.
 
     backend: override the one the site file names (tests); bus: an open Bus to use instead of
-    opening one from ``site_config.bus`` (it is then not closed here); ready: called with the
+    opening one from ``site.bus`` (it is then not closed here); ready: called with the
     started TwinStore once subscribed.
     """
-    settings = settings_from_site(site_config)
-    stop = stop if stop is not None else threading.Event()
+    settings = settings_from_site(site)
     be = backend if backend is not None else make_backend(settings)
-    with stop_on_signals(stop, SERVICE):
-        site = site_config if isinstance(site_config, SiteConfig) else None
-        if bus is not None:
-            return _serve(settings, be, bus, stop, ready, site)
-        from roadtwin.bus import Bus  # imported here: the store itself needs no zenoh
-
-        with Bus(_get(site_config, "bus"), stop=stop) as own_bus:
-            return _serve(settings, be, own_bus, stop, ready, site)
-
-
-def _health(
-    settings: StoreSettings, status: str, started: float, counters: dict[str, int]
-) -> Health:
-    return Health(
-        site=settings.site,
-        service=SERVICE,
-        instance=settings.instance,
-        t_ns=time.time_ns(),
-        status=status,
-        uptime_s=max(0.0, time.monotonic() - started),
-        counters=counters,
-    )
+    svc = _Service(settings, be, site if isinstance(site, SiteConfig) else None, clock)
+    loop = ServiceLoop(SERVICE, settings.site, settings.instance, counters=svc.counters,
+                       health_interval_s=settings.health_interval_s, stop=stop, clock=clock,
+                       metrics=_get(site, "metrics"))  # fmt: skip
+    with loop.connect(_get(site, "bus"), bus=bus):
+        svc.store.start()
+        svc.watch_backend()
+        inbox = loop.inbox()
+        sub = loop.subscribe(keys.site_wildcard(settings.site), inbox)
+        _log.info("%s: subscribed %s; backend %s (%s)", SERVICE, sub.key_expr, be.dialect,
+                  describe_target(settings))  # fmt: skip
+        return loop.run(
+            svc.work(inbox),
+            status=lambda _now, _last: svc.status(),
+            first_status="starting" if svc.store.backend_up else svc.status(),
+            ready=None if ready is None else lambda: ready(svc.store),
+            finish=lambda final: svc.finish(inbox, final),
+        )
 
 
 class _Service:
-    """The state of one running twin-store: the store, its inbox, counters and Health."""
+    """The core of one running twin-store: the store, the future guard, the watch on the
+    database and its counters. The worker thread owns the store until :meth:`finish`."""
 
-    def __init__(self, settings: StoreSettings, backend: Backend, bus: Any,
-                 site: Any = None) -> None:  # fmt: skip
+    def __init__(self, settings: StoreSettings, backend: Backend, site: SiteConfig | None,
+                 clock: Clock | None = None) -> None:  # fmt: skip
         self.settings = settings
-        self.bus = bus
-        self.started = time.monotonic()
-        self.inbox: queue.SimpleQueue[tuple[str, Any]] = queue.SimpleQueue()
+        self.clock = clock if clock is not None else SYSTEM_CLOCK
         self.backend = ReportedBackend(backend, site)
         self.store = TwinStore(
             self.backend,
@@ -262,13 +258,10 @@ class _Service:
             batch_size=settings.batch_size,
             flush_interval_ms=settings.flush_interval_ms,
         )
-        self.ahead = AheadGuard(settings.max_ahead_s)
+        self.ahead = AheadGuard(settings.max_ahead_s, self.clock.time_ns)
         self.rejected_future = 0
         self.down_since: float | None = None
         self.next_down_log = 0.0
-        self.guard: WorkerGuard | None = None
-
-    # -- intake (the loop thread) --------------------------------------------------------------
 
     def submit(self, msg: Any) -> None:
         t_ns = getattr(msg, "t_ns", None)
@@ -277,43 +270,30 @@ class _Service:
             if self.rejected_future % FUTURE_LOG_EVERY == 1:
                 _log.warning("%s: refused %s dated %.1f s ahead of this host's clock (> %s s; "
                              "%d refused so far)", SERVICE, type(msg).__name__,
-                             (t_ns - time.time_ns()) / 1e9, self.settings.max_ahead_s,
+                             (t_ns - self.clock.time_ns()) / 1e9, self.settings.max_ahead_s,
                              self.rejected_future)  # fmt: skip
             return
         self.store.submit(msg)
-
-    # -- health --------------------------------------------------------------------------------
 
     def counters(self) -> dict[str, int]:
         out = dict(self.store.counters())
         out["rejected_future"] = self.rejected_future
         out["backend_errors"] = self.backend.errors
-        down = 0.0 if self.down_since is None else time.monotonic() - self.down_since
+        down = 0.0 if self.down_since is None else self.clock.monotonic() - self.down_since
         out["backend_down_s"] = int(down)
-        out["worker_crashes"] = self.guard.crashes if self.guard is not None else 0
-        bus_counters = getattr(self.bus, "counters", {})
-        out.update({f"bus.{k}": int(v) for k, v in dict(bus_counters).items()})
         return out
 
     def status(self) -> str:
         if self.store.backend_up:
-            own = "ok"
-        elif isinstance(self.backend.last_error, BackendConfigError):
-            own = "failed"
-        else:
-            own = "degraded"
-        return self.guard.status(own) if self.guard is not None else own
-
-    def publish_health(self, status: str) -> None:
-        try:
-            self.bus.put(_health(self.settings, status, self.started, self.counters()))
-        except RoadtwinError as exc:  # a bus hiccup must not stop the store
-            _log.warning("%s: health publish failed: %s", SERVICE, exc)
+            return "ok"
+        if isinstance(self.backend.last_error, BackendConfigError):
+            return "failed"
+        return "degraded"
 
     def watch_backend(self) -> None:
         """Log (ERROR) why the database is unusable, when it starts and every
         BACKEND_DOWN_LOG_S; INFO when it is back."""
-        now = time.monotonic()
+        now = self.clock.monotonic()
         if self.store.backend_up:
             if self.down_since is not None:
                 _log.info("%s: %s is back after %.0f s; backfilling the spool", SERVICE,
@@ -332,99 +312,32 @@ class _Service:
                        err if err is not None else "not connected", human,
                        self.settings.spool_dir)  # fmt: skip
 
-    # -- the loop (run by the WorkerGuard) -----------------------------------------------------
+    def work(self, inbox: Inbox[Any]) -> Callable[[threading.Event], None]:
+        """The worker: store what comes, then the store's periodic work, every TICK_S."""
 
-    def loop(self, stop: threading.Event) -> None:
-        settings = self.settings
-        next_partition_check = 0.0
-        next_health = time.monotonic() + settings.health_interval_s
-        while not stop.is_set():
-            try:
-                _key, msg = self.inbox.get(timeout=TICK_S)
-                self.submit(msg)
-                while True:  # drain what is already queued before the periodic work
-                    _key, msg = self.inbox.get_nowait()
+        def loop(stop: threading.Event) -> None:
+            next_maintenance = 0.0
+            while not stop.is_set():
+                for msg in inbox.take(TICK_S):
                     self.submit(msg)
-            except queue.Empty:
-                pass
-            self.store.tick()
-            self.watch_backend()
-            now = time.monotonic()
-            inner = self.backend.inner
-            if isinstance(inner, MySQLBackend) and self.store.backend_up:
-                if now >= next_partition_check:
-                    next_partition_check = now + PARTITION_CHECK_S
-                    maintain_partitions(inner, time.time_ns(), settings.retention_days)
-            if now >= next_health:
-                next_health = now + settings.health_interval_s
-                self.publish_health(self.status())
+                self.store.tick()
+                self.watch_backend()
+                now = self.clock.monotonic()
+                if self.store.backend_up and now >= next_maintenance:
+                    next_maintenance = now + MAINTENANCE_INTERVAL_S
+                    self.backend.maintain(self.clock.time_ns(), self.settings.retention_days)
 
+        return loop
 
-def _serve(
-    settings: StoreSettings,
-    backend: Backend,
-    bus: Any,
-    stop: threading.Event,
-    ready: Callable[[TwinStore], None] | None,
-    site: Any = None,
-) -> int:
-    svc = _Service(settings, backend, bus, site)
-    store = svc.store
-    store.start()
-    svc.watch_backend()
-    sub = bus.subscribe(keys.site_wildcard(settings.site), lambda k, m: svc.inbox.put((k, m)))
-    _log.info("%s: subscribed %s; backend %s (%s)", SERVICE, sub.key_expr, backend.dialect,
-              describe_target(settings))  # fmt: skip
-    svc.publish_health("starting" if store.backend_up else svc.status())
-    if ready is not None:
-        ready(store)
-    guard = svc.guard = WorkerGuard(f"{SERVICE} loop", svc.loop, stop)
-    try:
-        guard.start()
-        while not stop.wait(TICK_S * 4):
-            pass
-        guard.join()
-    finally:
-        sub.close()
-        while True:
-            try:
-                _key, msg = svc.inbox.get_nowait()
-            except queue.Empty:
-                break
-            svc.submit(msg)
-        # The last heartbeat is stored directly (our subscription is gone), then published.
-        final = _health(settings, guard.status("stopping"), svc.started, svc.counters())
-        store.submit(final)
-        store.close()
-        try:
-            bus.put(final)
-        except RoadtwinError as exc:
-            _log.warning("%s: health publish failed: %s", SERVICE, exc)
-        _log.info("%s: stopped; counters %s", SERVICE, store.counters())
-    return guard.exit_code()
+    def finish(self, inbox: Inbox[Any], final: Health) -> None:
+        """At the stop (subscription closed, worker joined): store what is queued and the
+        final Health (our subscription is gone, so it is stored directly), flush, close."""
+        for msg in inbox.drain():
+            self.submit(msg)
+        self.store.submit(final)
+        self.store.close()
 
 
 def maintain_partitions(backend: MySQLBackend, now_ns: int, retention_days: int) -> list[str]:
-    """The hourly MySQL maintenance: day partitions PARTITION_DAYS_AHEAD ahead, and with
-    retention_days > 0 the day partitions wholly older than now - retention_days dropped.
-
-    A failure (MySQL away, no ALTER/DROP privilege) is logged and retried next hour: storing
-    goes on. Returns the partitions dropped.
-    """
-    try:
-        created = backend.ensure_day_partitions(now_ns, PARTITION_DAYS_AHEAD)
-    except BackendError as exc:  # e.g. MySQL away or no ALTER privilege: keep storing
-        _log.warning("%s: partition maintenance failed (retried in an hour): %s", SERVICE, exc)
-        return []
-    if created:
-        _log.info("%s: created partitions %s", SERVICE, created)
-    if retention_days <= 0:
-        return []
-    try:
-        dropped = backend.drop_partitions_before(now_ns - retention_days * NS_PER_DAY)
-    except BackendError as exc:
-        _log.warning("%s: retention failed (retried in an hour): %s", SERVICE, exc)
-        return []
-    if dropped:
-        _log.info("%s: retention %d days dropped %s", SERVICE, retention_days, dropped)
-    return dropped
+    """The MySQL maintenance the service runs hourly (:meth:`MySQLBackend.maintain`)."""
+    return backend.maintain(now_ns, retention_days)
