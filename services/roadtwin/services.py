@@ -545,7 +545,7 @@ class ServiceLoop:
         """:meth:`run` with the :meth:`batches` worker; at the stop, what is still queued is
         handled too (after the subscriptions are closed: nothing received is left behind)."""
 
-        def final_drain(_final: Health) -> None:
+        def final_drain() -> None:
             rest = inbox.drain()
             if rest:
                 handle(rest)
@@ -559,13 +559,15 @@ class ServiceLoop:
         status: StatusFn | None = None,
         first_status: str = "starting",
         ready: Callable[[], object] | None = None,
-        finish: Callable[[Health], object] | None = None,
+        finish: Callable[[], object] | None = None,
+        keep_final: Callable[[Health], object] | None = None,
         join_s: float | None = None,
     ) -> int:
         """Run ``worker(stop)`` under a WorkerGuard and beat the heart in this thread until
-        stop; then close the subscriptions, join the worker, call ``finish(final_health)``
-        (drain, flush, close) and publish that final Health ("stopping", or "failed" when the
-        worker failed). Returns 0, or EXIT_WORKER_FAILED."""
+        stop; then close the subscriptions, join the worker, call ``finish()`` (drain, flush,
+        close), build the final Health ("stopping", or "failed" when the worker failed), hand
+        it to ``keep_final`` (a store keeps its own) and publish it. Returns 0, or
+        EXIT_WORKER_FAILED."""
         own = status if status is not None else (lambda now, last: "ok")
         guard = self.guard = WorkerGuard(f"{self.service}-worker", worker, self.stop,
                                          clock=self.clock.monotonic)  # fmt: skip
@@ -584,9 +586,11 @@ class ServiceLoop:
             for sub in self._subs:
                 sub.close()
             guard.join(join_s)
-            final = self.beat.build("failed" if guard.failed.is_set() else "stopping")
             if finish is not None:
-                finish(final)
+                finish()
+            final = self.beat.build("failed" if guard.failed.is_set() else "stopping")
+            if keep_final is not None:
+                keep_final(final)
             self.beat.send(final)
             _log.info("%s: stopped; counters %s", self.service, final.counters)
         return guard.exit_code()

@@ -9,10 +9,10 @@ received, closes the file with its footer and closes the bus session.
 (:func:`roadtwin.archive.replay.replay`).
 
 Threading: the bus calls :meth:`Archiver.on_message` on zenoh threads; it only stamps the
-receive time and queues. One loop thread owns the writer: :meth:`Archiver.run` runs it under a
-:class:`~roadtwin.services.WorkerGuard` (a crash is logged with its traceback, counted as
-``worker_crashes``, the loop restarted; too many and ``main`` returns EXIT_WORKER_FAILED) and,
-once stopped, drains the queue and closes the file itself.
+receive time and queues. One worker thread owns the writer: :meth:`Archiver.run` runs it in a
+:class:`~roadtwin.services.ServiceLoop` (under a WorkerGuard: a crash is logged with its
+traceback, counted as ``worker_crashes``, the worker restarted; too many and ``main`` returns
+EXIT_WORKER_FAILED) and, once stopped, drains the queue and closes the file itself.
 
 A full, unwritable or vanished archive disk never stops the archiver (issue 10): the file being
 written is abandoned (what it held in memory is lost), and until a retry succeeds every message
@@ -32,21 +32,23 @@ from __future__ import annotations
 
 import logging
 import os
-import queue
 import threading
 import time
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING
 
 from roadtwin import keys
 from roadtwin.archive import foxglove
 from roadtwin.archive.replay import ReplayStats, replay
 from roadtwin.archive.writer import DEFAULT_CHUNK_BYTES, DEFAULT_FLUSH_S, ArchiveWriter
 from roadtwin.errors import RoadtwinError
-from roadtwin.messages import Health, Message
-from roadtwin.services import AheadGuard, WorkerGuard, stop_on_signals
+from roadtwin.messages import Message
+from roadtwin.services import SYSTEM_CLOCK, AheadGuard, Clock, Inbox, ServiceLoop
+
+if TYPE_CHECKING:  # pragma: no cover - typing only
+    from roadtwin.config import SiteConfig
 
 _log = logging.getLogger(__name__)
 
@@ -87,7 +89,7 @@ class ArchiverSettings:
     max_ahead_s: float = DEFAULT_MAX_AHEAD_S
 
 
-def settings_from_site(site_config: Any) -> ArchiverSettings:
+def settings_from_site(site_config: SiteConfig) -> ArchiverSettings:
     """ArchiverSettings of a :class:`roadtwin.config.SiteConfig`."""
     arch = site_config.archive
     directory = Path(arch.dir) if arch.dir else Path(site_config.var_dir) / "archive"
@@ -120,10 +122,10 @@ class Archiver:
     ) -> None:
         self.settings = settings
         self._health = health
+        self.clock = Clock(clock_ns, monotonic)
         self._clock_ns = clock_ns
         self._monotonic = monotonic
-        self._queue: queue.SimpleQueue[tuple[str, Message, int]] = queue.SimpleQueue()
-        self._started = monotonic()
+        self._inbox: Inbox[tuple[str, Message, int]] = Inbox()
         self.counters: dict[str, int] = {
             "received": 0,
             "written": 0,
@@ -148,7 +150,6 @@ class Archiver:
         #: Monotonic time of the next write attempt while the disk fails; None: disk fine.
         self.retry_at: float | None = None
         self._retry_s = DISK_RETRY_INITIAL_S
-        self.guard: WorkerGuard | None = None
 
     @property
     def disk_ok(self) -> bool:
@@ -156,7 +157,7 @@ class Archiver:
 
     def on_message(self, key: str, msg: Message) -> None:
         """Bus callback: stamp the receive time and queue (never blocks)."""
-        self._queue.put((key, msg, self._clock_ns()))
+        self._inbox.put((key, msg, self._clock_ns()))
 
     def _write(self, key: str, msg: Message, log_ns: int) -> None:
         c = self.counters
@@ -226,111 +227,64 @@ class Archiver:
         self.retry_at = None
         self._retry_s = DISK_RETRY_INITIAL_S
 
-    def _drain(self) -> None:
-        while True:
-            try:
-                item = self._queue.get_nowait()
-            except queue.Empty:
-                return
-            self._write(*item)
-
     def status(self) -> str:
-        """Health status: "degraded" while the disk fails, else "ok" (or the guard's say)."""
-        own = "ok" if self.retry_at is None else "degraded"
-        return self.guard.status(own) if self.guard is not None else own
+        """Own Health status: "degraded" while the disk fails, else "ok"."""
+        return "ok" if self.retry_at is None else "degraded"
 
-    def _publish_health(self, status: str) -> None:
-        if self._health is None:
-            return
-        s = self.settings
-        counters = {**self.counters, "on_disk": self.writer.messages_on_disk}
-        counters["worker_crashes"] = self.guard.crashes if self.guard is not None else 0
-        msg = Health(
-            site=s.site,
-            service=SERVICE,
-            instance=s.instance,
-            t_ns=self._clock_ns(),
-            status=status,  # type: ignore[arg-type]
-            uptime_s=max(0.0, self._monotonic() - self._started),
-            counters=counters,
-        )
-        try:
-            self._health(msg)
-        except RoadtwinError as exc:
-            _log.warning("archiver: health publish failed: %s", exc)
+    def health_counters(self) -> dict[str, int]:
+        return {**self.counters, "on_disk": self.writer.messages_on_disk}
 
     def loop(self, stop: threading.Event) -> None:
-        """The writer loop: archive what comes, tick the writer, publish Health."""
-        next_health = self._monotonic() + self.settings.health_interval_s
+        """The worker: archive what comes, tick the writer (chunk age, file age)."""
         while not stop.is_set():
-            try:
-                item = self._queue.get(timeout=TICK_S)
-            except queue.Empty:
-                item = None
-            if item is not None:
+            for item in self._inbox.take(TICK_S):
                 self._write(*item)
             self._tick()
-            if self._monotonic() >= next_health:
-                self._publish_health(self.status())
-                next_health = self._monotonic() + self.settings.health_interval_s
 
-    def run(self, stop: threading.Event) -> int:
-        """Archive until ``stop`` is set (the loop under a WorkerGuard); then drain the queue
-        and close the file (footer). Returns the exit code (0, or EXIT_WORKER_FAILED)."""
-        self._publish_health("starting")
-        guard = self.guard = WorkerGuard(f"{SERVICE} loop", self.loop, stop)
+    def close(self) -> None:
+        """At the stop: archive what is still queued, close the file (footer)."""
+        for item in self._inbox.drain():
+            self._write(*item)
+        lost = self.writer.pending_messages
         try:
-            guard.start()
-            while not stop.wait(TICK_S):
-                pass
-            guard.join()
-        finally:
-            self._drain()
-            lost = self.writer.pending_messages
-            try:
-                self.writer.close()
-            except OSError as exc:
-                self._disk_failed(exc, lost)
-            self._publish_health(guard.status("stopping"))
-            _log.info("archiver: closed %s; counters %s", self.writer.files[-1:], self.counters)
-        return guard.exit_code()
+            self.writer.close()
+        except OSError as exc:
+            self._disk_failed(exc, lost)
+        _log.info("archiver: closed %s; counters %s", self.writer.files[-1:], self.counters)
+
+    def run(self, stop: threading.Event, loop: ServiceLoop | None = None) -> int:
+        """Archive until ``stop`` is set (the loop's worker), then :meth:`close`. Returns the
+        exit code (0, or EXIT_WORKER_FAILED). Without ``loop`` (tests), Health goes to the
+        ``health`` callable of the constructor."""
+        if loop is not None:
+            return loop.run(self.loop, status=lambda _now, _last: self.status(),
+                            finish=self.close)  # fmt: skip
+        s = self.settings
+        own = ServiceLoop(SERVICE, s.site, s.instance, counters=self.health_counters,
+                          health_interval_s=s.health_interval_s, stop=stop, clock=self.clock,
+                          publish=self._health or (lambda _msg: None))  # fmt: skip
+        with own.connect():
+            return self.run(stop, own)
 
 
-class _BusPublish:
-    """publish(msg) / publish(key, msg) over a Bus, one declared publisher per key."""
-
-    def __init__(self, bus: Any) -> None:
-        self._bus = bus
-        self._pubs: dict[str, Any] = {}
-
-    def __call__(self, key_or_msg: str | Message, msg: Message | None = None) -> None:
-        if msg is None:
-            assert isinstance(key_or_msg, Message)
-            key, msg = key_or_msg.key(), key_or_msg
-        else:
-            key = str(key_or_msg)
-        pub = self._pubs.get(key)
-        if pub is None:
-            pub = self._pubs[key] = self._bus.publisher(key, type(msg))
-        pub.put(msg)
-
-
-def main(site_config: Any, *, stop: threading.Event | None = None) -> int:
+def main(site: SiteConfig, *, stop: threading.Event | None = None,
+         clock: Clock | None = None) -> int:  # fmt: skip
     """Run the archiver until SIGINT/SIGTERM (or ``stop``); returns the exit code (0, or
     EXIT_WORKER_FAILED when its loop kept crashing)."""
-    from roadtwin.bus import Bus  # here: the writer/reader need no zenoh
-
-    settings = settings_from_site(site_config)
-    stop = stop if stop is not None else threading.Event()
-    with stop_on_signals(stop, "archiver"), Bus(site_config.bus, stop=stop) as bus:
-        archiver = Archiver(settings, _BusPublish(bus))
-        bus.subscribe(keys.site_wildcard(settings.site), archiver.on_message)
+    settings = settings_from_site(site)
+    clock = clock if clock is not None else SYSTEM_CLOCK
+    archiver = Archiver(settings, clock_ns=clock.time_ns, monotonic=clock.monotonic)
+    loop = ServiceLoop(SERVICE, settings.site, settings.instance,
+                       counters=archiver.health_counters, clock=clock, stop=stop,
+                       health_interval_s=settings.health_interval_s, metrics=site.metrics)  # fmt: skip
+    with loop.connect(site.bus):
+        loop.subscribe(keys.site_wildcard(settings.site), archiver.on_message)
         _log.info("archiver: %s -> %s", keys.site_wildcard(settings.site), settings.dir)
-        return archiver.run(stop)
+        return archiver.run(loop.stop, loop)
 
 
 def replay_main(
-    site_config: Any,
+    site_config: SiteConfig,
     files: str | os.PathLike[str] | Iterable[str | os.PathLike[str]] | Sequence[str],
     speed: float | None = 1.0,
     *,
@@ -339,16 +293,16 @@ def replay_main(
     """Publish an archive on the bus of ``site_config`` (speed: 1.0 recorded pace, N faster,
     None as fast as possible). ``site_check``: refuse messages of another site (they would
     land on keys of a site this bus does not serve). Returns the ReplayStats."""
-    from roadtwin.bus import Bus
+    from roadtwin.bus import Bus, BusPublisher
 
     site = site_config.site.name
     with Bus(site_config.bus) as bus:
-        out = _BusPublish(bus)
+        out = BusPublisher(bus)
 
         def publish(key: str, msg: Message) -> None:
             if site_check and keys.parse_key_full(key).site != site:
                 raise RoadtwinError(f"replay: {key} is not of site {site!r}")
-            out(key, msg)
+            out.put(key, msg)
 
         stats = replay(files, publish, speed)
     _log.info("replay: %s", stats.summary())

@@ -239,7 +239,8 @@ def main(
             status=lambda _now, _last: svc.status(),
             first_status="starting" if svc.store.backend_up else svc.status(),
             ready=None if ready is None else lambda: ready(svc.store),
-            finish=lambda final: svc.finish(inbox, final),
+            finish=lambda: [svc.submit(m) for m in inbox.drain()],
+            keep_final=svc.keep_final,
         )
 
 
@@ -329,11 +330,9 @@ class _Service:
 
         return loop
 
-    def finish(self, inbox: Inbox[Any], final: Health) -> None:
-        """At the stop (subscription closed, worker joined): store what is queued and the
-        final Health (our subscription is gone, so it is stored directly), flush, close."""
-        for msg in inbox.drain():
-            self.submit(msg)
+    def keep_final(self, final: Health) -> None:
+        """At the stop, after the last of the inbox: the final Health is stored directly (our
+        subscription is gone); then flush and close."""
         self.store.submit(final)
         self.store.close()
 
