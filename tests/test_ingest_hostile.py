@@ -7,6 +7,7 @@ still reaches the bus exactly once.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import socket
 import threading
@@ -19,11 +20,12 @@ import numpy as np
 import pytest
 
 from netutil import wait_until
-from roadtwin.bus import Bus, BusConfig
+from roadtwin.bus import Bus, BusConfig, BusPublisher
+from roadtwin.config import parse_site
 from roadtwin.messages import Health, Message, TdoaFrame
 from roadtwin.services import EXIT_WORKER_FAILED
 from roadtwin.uwb_ingest.assembly import SPEED_OF_LIGHT_MPS, AssemblerConfig
-from roadtwin.uwb_ingest.service import BusPublisher, IngestServer, IngestSettings, main
+from roadtwin.uwb_ingest.service import IngestServer, IngestSettings, main
 from roadtwin.uwb_ingest.wire import MAX_DATAGRAM_BYTES, AnchorReport, encode
 
 pytestmark = pytest.mark.integration
@@ -301,12 +303,14 @@ def test_worker_that_keeps_crashing_fails_the_service() -> None:
         got.append(msg)
 
     epoch = time.time_ns() - int(ANCHOR_NOW_S * NS_PER_S)
-    site = {
+    site = parse_site({
         "site": {"name": "lab"},
-        "anchors": [{"id": a, "position": p} for a, p in zip(ANCHORS, POS, strict=True)],
-        "machines": [{"id": "rh1", "tags": ["E"]}],
-        "ingest": {"udp_port": 0, "health_interval_s": 0.2, "clock_epoch_unix_ns": epoch},
-    }
+        "anchors": [{"id": a, "position_m": list(p)} for a, p in zip(ANCHORS, POS, strict=True)],
+        "machines": [{"id": "rh1", "tags": {"E": [0.5, 0, 0], "F": [0, 0.5, 0], "G": [0, 0, 0.5]}}],
+        "ingest": {"udp_port": 1, "health_interval_s": 0.2, "clock_epoch_unix_ns": epoch},
+        "bus": {"connect": ["tcp/127.0.0.1:7447"]},  # unused: publish is given
+    })
+    site = dataclasses.replace(site, ingest=dataclasses.replace(site.ingest, udp_port=0))
     bound: list[tuple[str, int]] = []
     result: list[int] = []
     stop = threading.Event()

@@ -26,12 +26,12 @@ LIVENESS_S = 20.0  # bound for the process to come up / exit, not a speed assert
 
 _SERVICE = """
 import json, logging, sys
-from roadtwin.bus import BusConfig
+from roadtwin.config import parse_site
 from roadtwin.uwb_ingest.service import main
 logging.basicConfig(level=logging.INFO)
 site = json.loads(sys.argv[1])
-site["bus"] = BusConfig(mode="client", connect=(sys.argv[2],))
-sys.exit(main(site))
+site["bus"] = {"mode": "client", "connect": [sys.argv[2]]}
+sys.exit(main(parse_site(site)))
 """
 
 
@@ -53,8 +53,8 @@ def test_service_process_publishes_frames_and_stops_on_sigint() -> None:
     udp_port = _free_port(socket.SOCK_DGRAM)
     site = {
         "site": {"name": "lab"},
-        "anchors": [{"id": a, "position": p} for a, p in zip(ANCHORS, POS, strict=True)],
-        "machines": [{"id": "rh1", "tags": ["E"]}],
+        "anchors": [{"id": a, "position_m": list(p)} for a, p in zip(ANCHORS, POS, strict=True)],
+        "machines": [{"id": "rh1", "tags": {"E": [0.5, 0, 0], "F": [0, 0.5, 0], "G": [0, 0, 0.5]}}],
         "ingest": {
             "udp_host": "127.0.0.1",
             "udp_port": udp_port,

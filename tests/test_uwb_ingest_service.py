@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import random
 import socket
 import struct
@@ -11,6 +12,7 @@ import zlib
 
 import numpy as np
 
+from roadtwin.config import Machine, parse_site
 from roadtwin.messages import Health, Message, TdoaFrame
 from roadtwin.uwb_ingest.assembly import SPEED_OF_LIGHT_MPS, AssemblerConfig
 from roadtwin.uwb_ingest.service import IngestServer, IngestSettings, settings_from_site
@@ -176,12 +178,16 @@ def test_settings_from_loaded_site_file() -> None:
 
 
 def test_settings_from_site_mapping() -> None:
-    site = {
+    # settings come from the SiteConfig only (the [ingest] dataclass holds the defaults); a
+    # machine of two tags is below what a site file may declare, so it is put in directly
+    site = parse_site({
         "site": {"name": "lab"},
-        "anchors": [{"id": a, "position": p} for a, p in zip(ANCHORS, POS, strict=True)],
-        "machines": [{"id": "rh1", "tags": {"E": [0, 0, 0], "F": [1, 0, 0]}}],
+        "anchors": [{"id": a, "position_m": list(p)} for a, p in zip(ANCHORS, POS, strict=True)],
+        "machines": [{"id": "rh1", "tags": {"E": [0, 0, 0], "F": [1, 0, 0], "G": [0, 1, 0]}}],
         "ingest": {"udp_host": "0.0.0.0", "udp_port": 50000, "blink_timeout_ms": 20},
-    }
+        "bus": {"connect": ["tcp/127.0.0.1:7447"]},
+    })
+    site = dataclasses.replace(site, machines=(Machine("rh1", {"E": (0, 0, 0), "F": (1, 0, 0)}),))
     s = settings_from_site(site)
     assert s.udp_host == "0.0.0.0" and s.udp_port == 50000
     assert s.assembler.anchors == ANCHORS and s.assembler.tags == frozenset({"E", "F"})

@@ -223,6 +223,8 @@ class Heartbeat:
         self.clock = clock if clock is not None else SYSTEM_CLOCK
         self._started = self.clock.monotonic()
         self.errors = 0
+        #: Heartbeats published.
+        self.sent = 0
 
     def uptime_s(self) -> float:
         return max(0.0, self.clock.monotonic() - self._started)
@@ -245,6 +247,8 @@ class Heartbeat:
         except RoadtwinError as exc:
             self.errors += 1
             _log.warning("%s: health publish failed: %s", self.service, exc)
+        else:
+            self.sent += 1
 
     def emit(self, status: str) -> Health:
         health = self.build(status)

@@ -21,7 +21,8 @@ kernel receive buffer so bursts queue instead of being dropped. Only a sender th
 CRCs *and* known tag ids can disturb assembly; authenticating anchors needs a MAC (the header
 flags are reserved for it).
 
-The publisher is injectable (``publish``), so the loop is tested with a real socket and no bus.
+It runs in a :class:`~roadtwin.services.ServiceLoop`. The publisher is injectable
+(``publish``), so the loop is tested with a real socket and no bus.
 """
 
 from __future__ import annotations
@@ -32,28 +33,13 @@ import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
+from roadtwin import keys
 from roadtwin.errors import ConfigError, RoadtwinError
-from roadtwin.messages import Health, Message
-from roadtwin.services import WorkerGuard, stop_on_signals
-from roadtwin.uwb_ingest.assembly import (
-    DATAGRAM_COUNTER_PREFIX,
-    DEFAULT_BLINK_TIMEOUT_MS,
-    DEFAULT_MAX_OPEN_BLINKS,
-    DEFAULT_MAX_SKEW_NS,
-    DEFAULT_TDOA_MARGIN_M,
-    AssemblerConfig,
-    BlinkAssembler,
-)
-from roadtwin.uwb_ingest.sequence import (
-    DEFAULT_SEQ_REORDER_MS,
-    DEFAULT_SEQ_RESTART_GAP,
-    DEFAULT_SEQ_RESYNC_ANCHORS,
-    DEFAULT_SEQ_RESYNC_REPORTS,
-    DEFAULT_SEQ_RESYNC_WINDOW_MS,
-    DEFAULT_SEQ_WINDOW,
-)
+from roadtwin.messages import Message
+from roadtwin.services import SYSTEM_CLOCK, Clock, ServiceLoop
+from roadtwin.uwb_ingest.assembly import DATAGRAM_COUNTER_PREFIX, AssemblerConfig, BlinkAssembler
 from roadtwin.uwb_ingest.timebase import (
     DEFAULT_MAX_BEHIND_S,
     REJECTED_FUTURE,
@@ -61,6 +47,9 @@ from roadtwin.uwb_ingest.timebase import (
     TimeBase,
 )
 from roadtwin.uwb_ingest.wire import MAX_DATAGRAM_BYTES, Reason
+
+if TYPE_CHECKING:  # pragma: no cover - typing only
+    from roadtwin.config import SiteConfig
 
 _log = logging.getLogger(__name__)
 
@@ -78,7 +67,7 @@ STOP_POLL_S = 0.1
 REJECT_LOG_EVERY = 1000
 #: Nanoseconds per second.
 NS_PER_S = 1_000_000_000
-#: Default of ``[site] max_ahead_s`` when the site is given as a mapping without it (s).
+#: Default of ``[site] max_ahead_s`` (s).
 DEFAULT_MAX_AHEAD_S = 5.0
 
 #: Service-level counters, beside the assembler's.
@@ -144,13 +133,11 @@ class IngestServer:
         self._clock = clock
         self._wall_clock = wall_clock
         self._sock: socket.socket | None = None
-        self._started_ns = clock()
         self._service_counters = dict.fromkeys(SERVICE_COUNTERS, 0)
         for reason in Reason:
             self.assembler.counters.setdefault(DATAGRAM_COUNTER_PREFIX + reason.value, 0)
         self._lock = threading.Lock()  # counters are read from other threads (tests, health)
-        self._last_health_counters: dict[str, int] = {}
-        self._guard: WorkerGuard | None = None
+        self._loop: ServiceLoop | None = None
 
     # ---------------------------------------------------------------- lifetime
 
@@ -191,8 +178,10 @@ class IngestServer:
         """A snapshot of every counter (assembler rejects by reason + service counters)."""
         with self._lock:
             out = {**self.assembler.counters, **self._service_counters}
-        if self._guard is not None:
-            out["worker_crashes"] = self._guard.crashes
+        if self._loop is not None:
+            out["health_published"] = self._loop.beat.sent
+            if self._loop.guard is not None:
+                out["worker_crashes"] = self._loop.guard.crashes
         return out
 
     def _count(self, name: str) -> None:
@@ -200,25 +189,30 @@ class IngestServer:
 
     # ---------------------------------------------------------------- loop
 
-    def run(self, stop: threading.Event) -> int:
+    def run(self, stop: threading.Event, loop: ServiceLoop | None = None) -> int:
         """Receive until ``stop`` is set; then flush open blinks and send a last heartbeat.
 
-        The receive loop runs in a WorkerGuard thread; this thread sends the heartbeats. Returns
-        the exit code: 0, or EXIT_WORKER_FAILED when the loop kept crashing.
+        The receive loop is the ServiceLoop's worker; the loop's thread sends the heartbeats.
+        Without ``loop`` (tests) one is made that publishes through this server's ``publish``.
+        Returns the exit code: 0, or EXIT_WORKER_FAILED when the loop kept crashing.
         """
+        if loop is None:
+            s = self.settings
+            clock = Clock(self._wall_clock, lambda: self._clock() / NS_PER_S)
+            own = ServiceLoop(SERVICE_NAME, s.assembler.site, s.instance,
+                              counters=lambda: self.counters, clock=clock, stop=stop,
+                              health_interval_s=s.health_interval_s,
+                              publish=self._safe_publish)  # fmt: skip
+            with own.connect():
+                return self.run(stop, own)
         self.bind()
-        self._emit_health("starting")
-        guard = WorkerGuard(f"{SERVICE_NAME}-receive", self._receive, stop)
-        self._guard = guard
-        guard.start()
-        while not stop.wait(self.settings.health_interval_s):
-            self._emit_health("ok")
-        guard.join()
+        self._loop = loop
+        return loop.run(self._receive, status=self._status, finish=self._flush)
+
+    def _flush(self) -> None:
         with self._lock:
             frames = self.assembler.flush()
         self._publish_frames(frames)
-        self._emit_health("failed" if guard.failed.is_set() else "stopping")
-        return guard.exit_code()
 
     def _receive(self, stop: threading.Event) -> None:
         """The receive loop (the WorkerGuard's target): datagrams in, frames out, until stop."""
@@ -274,162 +268,93 @@ class IngestServer:
             if errors % REJECT_LOG_EVERY == 1:
                 _log.warning("uwb-ingest: publish failed (%d so far): %s", errors, exc)
 
-    def _emit_health(self, status: str) -> None:
-        counters = self.counters
-        if status == "ok":
-            status = self._status(counters)
-        self._last_health_counters = counters
-        health = Health(
-            site=self.settings.assembler.site,
-            service=SERVICE_NAME,
-            instance=self.settings.instance,
-            t_ns=self._wall_clock(),
-            status=status,  # type: ignore[arg-type]
-            uptime_s=max(self._clock() - self._started_ns, 0) / NS_PER_S,
-            counters=counters,
-        )
-        self._safe_publish(health)
-        with self._lock:
-            self._count("health_published")
-
-    def _status(self, counters: dict[str, int]) -> str:
+    def _status(self, counters: dict[str, int], prev: dict[str, int]) -> str:
         """The heartbeat status. Since the last heartbeat: "degraded" when only garbage arrived,
         publishing failed, blinks were refused for a bad time base (``rejected_time_base``), or
-        every blink was dated in the future; then the worker's own verdict ("failed" / "degraded"
-        after a recent crash) overrides."""
-        prev = self._last_health_counters
+        every blink was dated in the future; else "ok" (the worker's own verdict, "failed" /
+        "degraded" after a recent crash, overrides it in the loop)."""
 
         def delta(name: str) -> int:
             return counters.get(name, 0) - prev.get(name, 0)
 
         rejected = sum(delta(DATAGRAM_COUNTER_PREFIX + r.value) for r in Reason)
-        status = "ok"
         if (
             delta("publish_errors") > 0
             or (rejected > 0 and delta("datagrams_ok") == 0)
             or delta(REJECTED_TIME_BASE) > 0
             or (delta(REJECTED_FUTURE) > 0 and delta("frames_emitted") == 0)
         ):
-            status = "degraded"
-        return self._guard.status(status) if self._guard is not None else status
+            return "degraded"
+        return "ok"
 
 
 # -------------------------------------------------------------------- site file and main
 
 
-def _get(obj: Any, name: str, default: Any = None) -> Any:
-    """Attribute or mapping key ``name`` of ``obj`` (the site config may be either)."""
-    if obj is None:
-        return default
-    if isinstance(obj, dict):
-        return obj.get(name, default)
-    return getattr(obj, name, default)
-
-
-def settings_from_site(site_config: Any) -> IngestSettings:
-    """IngestSettings from the loaded site file ([site] name, [[anchors]], [[machines]] tags,
-    [site] max_ahead_s, [ingest] udp_host, udp_port, blink_timeout_ms, clock_epoch_unix_ns,
-    max_behind_s, tdoa_margin_m, max_open_blinks_per_tag, seq_window, seq_restart_gap,
-    seq_resync_reports, seq_resync_anchors, seq_resync_window_ms, seq_reorder_ms, max_skew_ns,
-    reference_anchor, health_interval_s, instance). Accepts roadtwin.config.SiteConfig or the
-    same as dicts."""
-    site = _get(site_config, "site")
-    name = _get(site, "name", site if isinstance(site, str) else None)
-    if not isinstance(name, str):
-        raise ConfigError("site.name missing")
-    anchors = _get(site_config, "anchors") or ()
-    ids = tuple(str(_get(a, "id")) for a in anchors)
-    positions = tuple(
-        tuple(float(v) for v in (_get(a, "position_m") or _get(a, "position"))) for a in anchors
-    )
-    tags: set[str] = set(_get(site_config, "tags") or ())
-    for machine in _get(site_config, "machines") or ():
-        mtags = _get(machine, "tags") or ()
-        tags.update(mtags.keys() if isinstance(mtags, dict) else (_get(t, "id", t) for t in mtags))
-    ing = _get(site_config, "ingest") or {}
+def settings_from_site(site: SiteConfig) -> IngestSettings:
+    """IngestSettings from the loaded site file: [site] name and max_ahead_s, [[anchors]], the
+    tags of [[machines]], and [ingest] (:class:`roadtwin.config.IngestConfig`)."""
+    ing = site.ingest
     asm = AssemblerConfig(
-        site=name,
-        anchors=ids,
-        anchor_positions_m=positions,  # type: ignore[arg-type]
-        tags=frozenset(str(t) for t in tags),
-        blink_timeout_ms=float(_get(ing, "blink_timeout_ms", DEFAULT_BLINK_TIMEOUT_MS)),
-        clock_epoch_unix_ns=int(_get(ing, "clock_epoch_unix_ns", 0)),
-        tdoa_margin_m=float(_get(ing, "tdoa_margin_m", DEFAULT_TDOA_MARGIN_M)),
-        max_open_blinks_per_tag=int(_get(ing, "max_open_blinks_per_tag", DEFAULT_MAX_OPEN_BLINKS)),
-        seq_window=int(_get(ing, "seq_window", DEFAULT_SEQ_WINDOW)),
-        seq_restart_gap=int(_get(ing, "seq_restart_gap", DEFAULT_SEQ_RESTART_GAP)),
-        seq_resync_reports=int(_get(ing, "seq_resync_reports", DEFAULT_SEQ_RESYNC_REPORTS)),
-        seq_resync_anchors=int(_get(ing, "seq_resync_anchors", DEFAULT_SEQ_RESYNC_ANCHORS)),
-        seq_resync_window_ms=float(_get(ing, "seq_resync_window_ms", DEFAULT_SEQ_RESYNC_WINDOW_MS)),
-        seq_reorder_ms=float(_get(ing, "seq_reorder_ms", DEFAULT_SEQ_REORDER_MS)),
-        max_skew_ns=int(_get(ing, "max_skew_ns", DEFAULT_MAX_SKEW_NS)),
-        reference_anchor=str(_get(ing, "reference_anchor", "") or ""),
+        site=site.name,
+        anchors=site.anchor_ids,
+        anchor_positions_m=tuple(tuple(float(v) for v in a.position_m) for a in site.anchors),  # type: ignore[misc]
+        tags=frozenset(site.tags),
+        blink_timeout_ms=float(ing.blink_timeout_ms),
+        clock_epoch_unix_ns=int(ing.clock_epoch_unix_ns),
+        tdoa_margin_m=float(ing.tdoa_margin_m),
+        max_open_blinks_per_tag=int(ing.max_open_blinks_per_tag),
+        seq_window=int(ing.seq_window),
+        seq_restart_gap=int(ing.seq_restart_gap),
+        seq_resync_reports=int(ing.seq_resync_reports),
+        seq_resync_anchors=int(ing.seq_resync_anchors),
+        seq_resync_window_ms=float(ing.seq_resync_window_ms),
+        seq_reorder_ms=float(ing.seq_reorder_ms),
+        max_skew_ns=int(ing.max_skew_ns),
+        reference_anchor=ing.reference_anchor,
     )
     return IngestSettings(
         assembler=asm,
-        udp_host=str(_get(ing, "udp_host", "127.0.0.1")),
-        udp_port=int(_get(ing, "udp_port", DEFAULT_UDP_PORT)),
-        health_interval_s=float(_get(ing, "health_interval_s", DEFAULT_HEALTH_INTERVAL_S)),
-        instance=str(_get(ing, "instance", "main")),
-        max_ahead_s=float(_get(site, "max_ahead_s", DEFAULT_MAX_AHEAD_S)),
-        max_behind_s=float(_get(ing, "max_behind_s", DEFAULT_MAX_BEHIND_S)),
+        udp_host=ing.udp_host,
+        udp_port=int(ing.udp_port),
+        health_interval_s=float(ing.health_interval_s),
+        instance=ing.instance,
+        max_ahead_s=float(site.site.max_ahead_s),
+        max_behind_s=float(ing.max_behind_s),
     )
 
 
-class BusPublisher:
-    """Publish callable over a roadtwin Bus: one declared publisher per key, reused."""
-
-    def __init__(self, bus: Any) -> None:
-        self._bus = bus
-        self._pubs: dict[str, Any] = {}
-
-    def __call__(self, msg: Message) -> None:
-        key = msg.key()
-        pub = self._pubs.get(key)
-        if pub is None:
-            pub = self._pubs[key] = self._bus.publisher(key, type(msg))
-        pub.put(msg)
-
-
 def main(
-    site_config: Any,
+    site: SiteConfig,
     *,
     publish: Publish | None = None,
     stop: threading.Event | None = None,
     bound: Callable[[tuple[str, int]], None] | None = None,
+    clock: Clock | None = None,
 ) -> int:
     """Run uwb-ingest until SIGINT/SIGTERM (or ``stop``). Returns the exit code: 0, or
     EXIT_WORKER_FAILED when the receive loop kept crashing.
 
-    publish: where messages go (default: a Bus opened from ``site_config.bus``);
-    bound: called with the bound (host, port) once the socket is ready.
+    publish: where messages go (default: a Bus opened from ``site.bus``); bound: called with
+    the bound (host, port) once the socket is ready. A ``get`` on ``roadtwin/<site>/uwb/*/tdoa``
+    answers the latest frame of each tag.
     """
-    settings = settings_from_site(site_config)
-    stop = stop if stop is not None else threading.Event()
+    settings = settings_from_site(site)
     if settings.assembler.clock_epoch_unix_ns == 0:
         _log.warning(
             "uwb-ingest: [ingest] clock_epoch_unix_ns = 0 (not set): every blink maps to 1970 "
             "and will be refused (rejected_time_base). Set it to the Unix time in ns at which "
             "the anchor clock read 0 (deploy/MULTI-HOST.md, 'Time base')"
         )
-    with stop_on_signals(stop, "uwb-ingest"):
-        if publish is not None:
-            return _serve(settings, publish, stop, bound)
-        from roadtwin.bus import Bus  # imported here: the loop itself needs no zenoh
-
-        bus_cfg = _get(site_config, "bus")
-        with Bus(bus_cfg) as bus:
-            return _serve(settings, BusPublisher(bus), stop, bound)
-
-
-def _serve(
-    settings: IngestSettings,
-    publish: Publish,
-    stop: threading.Event,
-    bound: Callable[[tuple[str, int]], None] | None,
-) -> int:
-    with IngestServer(settings, publish) as server:
+    clock = clock if clock is not None else SYSTEM_CLOCK
+    loop = ServiceLoop(SERVICE_NAME, site.name, settings.instance, publish=publish,
+                       counters=lambda: server.counters, clock=clock, stop=stop,
+                       health_interval_s=settings.health_interval_s, metrics=site.metrics)  # fmt: skip
+    server = IngestServer(settings, loop.publish, wall_clock=clock.time_ns,
+                          clock=lambda: int(clock.monotonic() * NS_PER_S))  # fmt: skip
+    with loop.connect(None if publish is not None else site.bus), server:
         addr = server.bind()
+        loop.serve_latest(keys.kind_wildcard(site.name, keys.KIND_TDOA))
         _log.info(
             "uwb-ingest: listening on udp %s:%d; anchor clock zero at %d ns Unix "
             "([ingest] clock_epoch_unix_ns)",
@@ -438,7 +363,7 @@ def _serve(
         )
         if bound is not None:
             bound(addr)
-        code = server.run(stop)
+        code = server.run(loop.stop, loop)
         _log.info("uwb-ingest: stopped (exit %d); counters %s", code, server.counters)
         return code
 
@@ -446,7 +371,6 @@ def _serve(
 if __name__ == "__main__":  # python -m roadtwin.uwb_ingest.service [SITE.toml]
     import sys
 
-    from roadtwin.config import load_site
+    from roadtwin.services import run_service
 
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
-    sys.exit(main(load_site(sys.argv[1] if len(sys.argv) > 1 else None)))
+    sys.exit(run_service(SERVICE_NAME, sys.argv[1] if len(sys.argv) > 1 else None))
