@@ -19,22 +19,20 @@ from __future__ import annotations
 import asyncio
 import logging
 import threading
-import time
 from collections.abc import Callable
-from typing import Any
 
+from roadtwin import keys
 from roadtwin.config import SiteConfig
-from roadtwin.errors import ConfigError, RoadtwinError
+from roadtwin.errors import ConfigError
 from roadtwin.messages import PlcSample
 from roadtwin.plc import security as sec
 from roadtwin.plc.client import ClientSettings, PlcClient, WriteOutcome
 from roadtwin.plc.variables import default_nodes
-from roadtwin.services import Heartbeat, WorkerGuard, bus_counters, stop_on_signals
+from roadtwin.services import FINAL_JOIN_S, Clock, Counters, ServiceLoop
 
 _log = logging.getLogger(__name__)
 
 SERVICE = "plc-collector"
-POLL_S = 0.1
 
 
 def client_settings(site: SiteConfig) -> list[ClientSettings]:
@@ -92,55 +90,32 @@ class PlcCollector:
         return all(c.connected for c in self.clients.values())
 
 
-def main(site_config: SiteConfig, *, stop: threading.Event | None = None,
-         ready: Callable[[PlcCollector], None] | None = None) -> int:  # fmt: skip
-    """Run plc-collector until SIGINT/SIGTERM (or ``stop``); returns 0 (70: worker failed)."""
-    from roadtwin.bus import Bus
+def main(site: SiteConfig, *, stop: threading.Event | None = None,
+         ready: Callable[[PlcCollector], None] | None = None,
+         clock: Clock | None = None) -> int:  # fmt: skip
+    """Run plc-collector until SIGINT/SIGTERM (or ``stop``); returns 0 (70: worker failed).
 
-    stop = stop if stop is not None else threading.Event()
+    A ``get`` on ``roadtwin/<site>/machine/*/plc`` answers the latest sample of each machine.
+    """
     for noisy in ("asyncua", "asyncua.client", "asyncua.common"):
         logging.getLogger(noisy).setLevel(logging.WARNING)
-    settings = client_settings(site_config)
-    publish_errors = {"publish_errors": 0, "published": 0}
-    with stop_on_signals(stop, SERVICE), Bus(site_config.bus) as bus:
-        pubs: dict[str, Any] = {}
-
-        def publish(sample: PlcSample) -> None:
-            try:
-                key = sample.key()
-                if key not in pubs:
-                    pubs[key] = bus.publisher(key, PlcSample)
-                pubs[key].put(sample)
-                publish_errors["published"] += 1
-            except RoadtwinError as exc:
-                publish_errors["publish_errors"] += 1
-                _log.warning("%s: publish failed: %s", SERVICE, exc)
-
-        collector = PlcCollector(settings, publish)
-        guard = WorkerGuard(SERVICE, collector.run, stop)
-        beat = Heartbeat(site_config.name, SERVICE, site_config.plc.instance, bus.put,
-                         lambda: {**collector.counters(), **publish_errors, "worker_crashes":
-                                  guard.crashes, **bus_counters(bus)})  # fmt: skip
-        beat.emit("starting")
-        guard.start()
+    settings = client_settings(site)
+    counts = Counters(("published", "publish_errors"))
+    loop = ServiceLoop(SERVICE, site.name, site.plc.instance, clock=clock, stop=stop,
+                       counters=lambda: {**collector.counters(), **counts.snapshot()},
+                       health_interval_s=site.plc.health_interval_s, metrics=site.metrics)  # fmt: skip
+    collector = PlcCollector(settings, lambda s: loop.publish_all([s], counts.count, "published"))
+    with loop.connect(site.bus):
+        loop.serve_latest(keys.kind_wildcard(site.name, keys.KIND_PLC))
         _log.info("%s: %s", SERVICE, ", ".join(f"{s.machine} <- {s.endpoint} "
                   f"({s.security_policy} {s.security_mode}, {len(s.nodes)} nodes)"
                   for s in settings))  # fmt: skip
-        if ready is not None:
-            ready(collector)
-        next_health = time.monotonic() + site_config.plc.health_interval_s
-        try:
-            while not stop.is_set():
-                stop.wait(POLL_S)
-                if time.monotonic() >= next_health:
-                    next_health = time.monotonic() + site_config.plc.health_interval_s
-                    beat.emit(guard.status("ok" if collector.all_connected() else "degraded"))
-        finally:
-            stop.set()
-            guard.join(10.0)
-            beat.emit("stopping")
-            _log.info("%s: stopped; counters %s", SERVICE, collector.counters())
-    return guard.exit_code()
+        return loop.run(
+            collector.run,
+            status=lambda _now, _last: "ok" if collector.all_connected() else "degraded",
+            ready=None if ready is None else lambda: ready(collector),
+            join_s=FINAL_JOIN_S,
+        )
 
 
 if __name__ == "__main__":  # python -m roadtwin.plc.collector [SITE.toml]
