@@ -600,6 +600,29 @@ class ServiceLoop:
         return guard.exit_code()
 
 
+def serve_batches(
+    loop: ServiceLoop,
+    bus_config: BusConfig,
+    *,
+    source: str,
+    msg_type: type[Message],
+    output: str,
+    handle: Callable[[list[Any]], None],
+    queue_size: int,
+    on_drop: Callable[[], object],
+    period_s: float = 0.0,
+    **run_kw: Any,
+) -> int:
+    """The whole life of a stream service (locator, pose-fusion): messages of ``msg_type`` on
+    ``source`` into a bounded inbox, ``handle(batch)``, the latest of ``output`` answered."""
+    with loop.connect(bus_config):
+        inbox = loop.inbox(queue_size, on_drop)
+        loop.subscribe(source, inbox, [msg_type])
+        loop.serve_latest(output)
+        _log.info("%s: subscribed %s; answering %s", loop.service, source, output)
+        return loop.run_batches(inbox, handle, period_s, **run_kw)
+
+
 # -------------------------------------------------------------------- Prometheus metrics
 
 

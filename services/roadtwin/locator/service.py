@@ -50,7 +50,7 @@ from roadtwin.locator.batch import (
 )
 from roadtwin.locator.tracking import DEFAULT_MAX_SILENCE_S, TrackBank, TrackOptions
 from roadtwin.messages import TagFix, TdoaFrame
-from roadtwin.services import SYSTEM_CLOCK, AheadGuard, Clock, Counters, ServiceLoop
+from roadtwin.services import SYSTEM_CLOCK, AheadGuard, Clock, Counters, ServiceLoop, serve_batches
 
 if TYPE_CHECKING:  # pragma: no cover - typing only
     from roadtwin.config import SiteConfig
@@ -494,19 +494,15 @@ def main(
     loop = ServiceLoop(SERVICE, settings.site, settings.instance, counters=core.counters,
                        health_interval_s=settings.health_interval_s, stop=stop, clock=clock,
                        metrics=site.metrics)  # fmt: skip
-    with loop.connect(site.bus):
-        inbox = loop.inbox(settings.queue_size, on_drop=lambda: core.count("dropped"))
-        sub = loop.subscribe(keys.kind_wildcard(settings.site, keys.KIND_TDOA), inbox,
-                             [TdoaFrame])  # fmt: skip
-        loop.serve_latest(keys.kind_wildcard(settings.site, keys.KIND_FIX))
-        _log.info("%s: subscribed %s; solver=%s filter=%s batch_ms=%s", SERVICE, sub.key_expr,
-                  settings.solver, settings.filter, settings.batch_ms)  # fmt: skip
-
-        def handle(batch: list[TdoaFrame]) -> None:
-            handle_batch(core, loop, batch)
-
-        return loop.run_batches(inbox, handle, settings.batch_ms / 1000.0, status=trouble_status,
-                                ready=None if ready is None else lambda: ready(core))  # fmt: skip
+    _log.info("%s: solver=%s filter=%s batch_ms=%s", SERVICE, settings.solver, settings.filter,
+              settings.batch_ms)  # fmt: skip
+    return serve_batches(
+        loop, site.bus, source=keys.kind_wildcard(settings.site, keys.KIND_TDOA),
+        msg_type=TdoaFrame, output=keys.kind_wildcard(settings.site, keys.KIND_FIX),
+        handle=lambda batch: handle_batch(core, loop, batch), queue_size=settings.queue_size,
+        on_drop=lambda: core.count("dropped"), period_s=settings.batch_ms / 1000.0,
+        status=trouble_status, ready=None if ready is None else lambda: ready(core),
+    )  # fmt: skip
 
 
 if __name__ == "__main__":  # python -m roadtwin.locator.service [SITE.toml]

@@ -44,7 +44,7 @@ from roadtwin import keys
 from roadtwin.errors import ConfigError, RoadtwinError
 from roadtwin.geometry.pose import MIN_TAGS, flag_bad_tags, pose_small_angle, rigid_fit
 from roadtwin.messages import MachinePose, TagFix
-from roadtwin.services import SYSTEM_CLOCK, AheadGuard, Clock, Counters, ServiceLoop
+from roadtwin.services import SYSTEM_CLOCK, AheadGuard, Clock, Counters, ServiceLoop, serve_batches
 
 if TYPE_CHECKING:  # pragma: no cover - typing only
     from roadtwin.config import SiteConfig
@@ -292,24 +292,23 @@ def main(
     loop = ServiceLoop(SERVICE, settings.site, settings.instance, counters=core.counters,
                        health_interval_s=settings.health_interval_s, stop=stop, clock=clock,
                        metrics=site.metrics)  # fmt: skip
-    with loop.connect(site.bus):
-        inbox = loop.inbox(QUEUE_SIZE, on_drop=lambda: core.count("dropped"))
-        sub = loop.subscribe(keys.kind_wildcard(settings.site, keys.KIND_FIX), inbox, [TagFix])
-        loop.serve_latest(keys.kind_wildcard(settings.site, keys.KIND_POSE))
-        _log.info("%s: subscribed %s; machines %s", SERVICE, sub.key_expr,
-                  [m.id for m in settings.machines])  # fmt: skip
+    _log.info("%s: machines %s", SERVICE, [m.id for m in settings.machines])
 
-        def handle(batch: list[TagFix]) -> None:
-            try:
-                poses = core.process(batch)
-            except RoadtwinError as exc:  # input the checks missed: count, log, serve on
-                core.count("batch_errors")
-                _log.warning("%s: batch of %d fixes failed: %s", SERVICE, len(batch), exc)
-                return
-            loop.publish_all(poses, core.count, "poses_published")
+    def handle(batch: list[TagFix]) -> None:
+        try:
+            poses = core.process(batch)
+        except RoadtwinError as exc:  # input the checks missed: count, log, serve on
+            core.count("batch_errors")
+            _log.warning("%s: batch of %d fixes failed: %s", SERVICE, len(batch), exc)
+            return
+        loop.publish_all(poses, core.count, "poses_published")
 
-        return loop.run_batches(inbox, handle,
-                                ready=None if ready is None else lambda: ready(core))  # fmt: skip
+    return serve_batches(
+        loop, site.bus, source=keys.kind_wildcard(settings.site, keys.KIND_FIX), msg_type=TagFix,
+        output=keys.kind_wildcard(settings.site, keys.KIND_POSE), handle=handle,
+        queue_size=QUEUE_SIZE, on_drop=lambda: core.count("dropped"),
+        ready=None if ready is None else lambda: ready(core),
+    )  # fmt: skip
 
 
 if __name__ == "__main__":  # python -m roadtwin.pose_fusion.service [SITE.toml]
