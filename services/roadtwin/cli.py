@@ -1,4 +1,4 @@
-"""`roadtwin ...`: offline batch commands, `service NAME`, and `up`.
+"""`roadtwin ...`: offline batch commands, `service NAME`, `up` and `status`.
 
 Argument parsing lives here only; every command body is a function taking plain values, so the
 same code runs from tests without argv. Bad input is one line on stderr and exit code 2.
@@ -115,6 +115,17 @@ def _positive_float(text: str, name: str) -> float:
     if not value > 0:
         raise InputError(name, f"must be > 0, got {text!r}")
     return value
+
+
+def _cmd_status(args: argparse.Namespace) -> int:
+    from roadtwin import status
+    from roadtwin.config import load_site
+
+    site = load_site(Path(args.config) if args.config else None)
+    got = status.collect(site, window_s=args.window, timeout_s=args.timeout)
+    as_json = args.json or not sys.stdout.isatty()
+    print(status.to_json(got) if as_json else status.to_table(got))
+    return EXIT_OK
 
 
 def _cmd_certs(args: argparse.Namespace) -> int:
@@ -415,6 +426,14 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--mysql", default=None, help="mysql://user:pass@host:port/db (default SQLite)")
     s.add_argument("--duration", type=float, default=None, help="stop after N seconds")
     s.set_defaults(func=_cmd_up)
+
+    s = sub.add_parser("status", help="the site's services: liveliness, Health, data rates")
+    s.add_argument("--config", default=None, help="site file (TOML); default: embedded site")
+    s.add_argument("--json", action="store_true", help="JSON (the default when not a terminal)")
+    s.add_argument("--window", type=float, default=1.0, help="s over which rates are measured")
+    s.add_argument("--timeout", type=float, default=3.0,
+                   help="s to reach the router and for each query")  # fmt: skip
+    s.set_defaults(func=_cmd_status)
 
     _add_stats_parser(sub)
     return p

@@ -510,7 +510,14 @@ class ServiceLoop:
                 count(published)
 
     def publish_health(self, health: Health) -> None:
-        self.publish(health)
+        """One-off put (as before the loop): a publisher declared just now could miss the
+        subscribers the router has not told it of yet, and the "starting" Health matters."""
+        if self._publish_fn is not None or self.bus is None:
+            self.publish(health)
+            return
+        self.bus.put(health)
+        if self.latest is not None:
+            self.latest.remember(health.key(), health)
 
     # ---------------------------------------------------------------- health
 
