@@ -10,18 +10,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from helpers import LAB_4_JSON
 from roadtwin.cli import main
 from roadtwin.formats import read_fixes_csv, read_pose_csv
 
-LAB_ANCHORS = {
-    "frame": "roadway",
-    "anchors": [
-        {"id": "A", "position": [0.0, 0.0, 2.8]},
-        {"id": "B", "position": [5.0, 0.0, 0.3]},
-        {"id": "C", "position": [5.0, 3.0, 2.8]},
-        {"id": "D", "position": [0.0, 3.0, 0.3]},
-    ],
-}
 GOOD_ROW = "0.0,E,A,B,0.5\n0.0,E,A,C,0.4\n0.0,E,A,D,0.1\n"
 
 
@@ -33,7 +25,7 @@ def _write(tmp: Path, name: str, text: str) -> Path:
 
 @pytest.fixture
 def anchors_json(tmp_path: Path) -> Path:
-    return _write(tmp_path, "anchors.json", json.dumps(LAB_ANCHORS))
+    return _write(tmp_path, "anchors.json", json.dumps(LAB_4_JSON))
 
 
 def _locate(capsys, anchors: Path, tdoa: Path, out: Path) -> tuple[int, str]:

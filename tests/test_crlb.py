@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from helpers import LAB_4, ROOM_8
 from roadtwin.geometry.crlb import (
     crlb_covariance,
     crlb_covariance_pairs,
@@ -13,12 +14,6 @@ from roadtwin.geometry.crlb import (
     inv3,
 )
 from roadtwin.geometry.tdoa import frame_covariance, pair_covariance, ranges
-
-ROOM_8 = np.array(
-    [[0, 0, 0], [5, 3, 3], [0, 0, 3], [0, 3, 0], [0, 3, 3], [5, 0, 0], [5, 0, 3], [5, 3, 0]],
-    dtype=float,
-)
-LAB_4 = np.array([[0, 0, 2.8], [5, 0, 0.3], [5, 3, 2.8], [0, 3, 0.3]], dtype=float)
 
 
 def test_inv3_matches_numpy_and_flags_singular() -> None:

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from helpers import LAB_4
 from roadtwin.geometry.tdoa import ranges
 from roadtwin.locator.service import LocatorCore, LocatorSettings
 from roadtwin.messages import TagFix, TdoaFrame
@@ -13,7 +14,6 @@ from roadtwin.pose_fusion.service import MachineBody, PoseCore, PoseSettings
 SITE = "lab"
 NOW_NS = 1_765_620_000 * 10**9
 HOUR_NS = 3600 * 10**9
-LAB4 = np.array([[0, 0, 2.8], [5, 0, 0.3], [5, 3, 2.8], [0, 3, 0.3]], dtype=float)
 IDS = ("A", "B", "C", "D")
 BODY = np.array([[-0.75, 0.75, 0.35], [0.75, 0.75, 0.35], [-0.75, -0.75, 0.35]])
 
@@ -23,13 +23,13 @@ def clock() -> int:
 
 
 def frame(tag: str, seq: int, t_ns: int, p: np.ndarray) -> TdoaFrame:
-    r = ranges(p, LAB4)
+    r = ranges(p, LAB_4)
     return TdoaFrame(site=SITE, tag=tag, seq=seq, t_ns=t_ns, anchor_a="A", anchor_b=["B", "C", "D"],
                      tdoa_m=[float(x) for x in r[1:] - r[0]], rx_count=4, source="test")  # fmt: skip
 
 
 def test_locator_refuses_a_future_frame_and_keeps_tracking_the_tag() -> None:
-    core = LocatorCore(LocatorSettings(site=SITE, anchor_ids=IDS, anchor_positions_m=LAB4,
+    core = LocatorCore(LocatorSettings(site=SITE, anchor_ids=IDS, anchor_positions_m=LAB_4,
                                        max_ahead_s=5.0), clock_ns=clock)  # fmt: skip
     p = np.array([2.0, 1.5, 1.0])
     start = NOW_NS - 10 * 10**9

@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from helpers import LAB_4
 from roadtwin.evaluate import anchor_set, tag_truth, tdoa_table
 from roadtwin.formats import AnchorSet, TdoaTable
 from roadtwin.geometry.tdoa import ranges
@@ -16,7 +17,6 @@ from roadtwin.sim.generate import async_pairs, simulate, sync_frames
 ROOM8 = np.array(
     [[x, y, z] for x in (0.0, 5.0) for y in (0.0, 3.0) for z in (0.2, 2.9)], dtype=float
 )
-LAB4 = np.array([[0, 0, 2.8], [5, 0, 0.3], [5, 3, 2.8], [0, 3, 0.3]], dtype=float)
 
 
 def exact_table(anchors: np.ndarray, tags: np.ndarray) -> TdoaTable:
@@ -33,7 +33,7 @@ def exact_table(anchors: np.ndarray, tags: np.ndarray) -> TdoaTable:
     return TdoaTable(np.array(t), np.array(tag), np.array(a), np.array(b), np.array(d))
 
 
-@pytest.mark.parametrize("anchors", [LAB4, ROOM8], ids=["4 anchors", "8 anchors"])
+@pytest.mark.parametrize("anchors", [LAB_4, ROOM8], ids=["4 anchors", "8 anchors"])
 @pytest.mark.parametrize("solver", ["chan", "chan-taylor"])
 def test_noise_free_exact(anchors: np.ndarray, solver: str) -> None:
     rng = np.random.default_rng(3)

@@ -6,28 +6,13 @@ import math
 
 import pytest
 
+from helpers import FakeClock
 from roadtwin import messages as m
 from roadtwin.archive.replay import replay
 from roadtwin.errors import InputError
 from test_archive import T0_NS, stream, write_all
 
 MS = 1_000_000
-
-
-class FakeClock:
-    """A clock that only moves when slept on; records every sleep."""
-
-    def __init__(self, t0: float = 1000.0) -> None:
-        self.t = t0
-        self.sleeps: list[float] = []
-
-    def __call__(self) -> float:
-        return self.t
-
-    def sleep(self, s: float) -> None:
-        assert s > 0
-        self.sleeps.append(s)
-        self.t += s
 
 
 def recorder(clock: FakeClock):
@@ -42,7 +27,7 @@ def recorder(clock: FakeClock):
 def test_replay_output_is_identical_to_input_and_skips_foxglove(tmp_path):
     items = stream(120)
     write_all(tmp_path, items, rotate_bytes=10_000, chunk_size=2_000)  # several files
-    clock = FakeClock()
+    clock = FakeClock(1000.0)
     out, publish = recorder(clock)
     stats = replay(tmp_path, publish, speed=None, clock=clock, sleep=clock.sleep)
     assert [(k, msg) for _, k, msg in out] == [(k, msg) for k, msg, _ in items]
@@ -60,7 +45,7 @@ def test_replay_keeps_recorded_pace_times_speed(tmp_path, speed):
         (k, msg, T0_NS + off * MS) for off, (k, msg, _) in zip(offsets_ms, stream(6), strict=True)
     ]
     write_all(tmp_path, items)
-    clock = FakeClock()
+    clock = FakeClock(1000.0)
     out, publish = recorder(clock)
     stats = replay(tmp_path, publish, speed=speed, clock=clock, sleep=clock.sleep)
     published_at = [t - 1000.0 for t, _, _ in out]
@@ -75,10 +60,10 @@ def test_replay_keeps_recorded_pace_times_speed(tmp_path, speed):
 def test_replay_does_not_sleep_when_publishing_is_late(tmp_path):
     items = [(k, msg, T0_NS + i * 100 * MS) for i, (k, msg, _) in enumerate(stream(5))]
     write_all(tmp_path, items)
-    clock = FakeClock()
+    clock = FakeClock(1000.0)
 
     def slow_publish(key: str, msg: m.Message) -> None:
-        clock.t += 0.25  # publishing takes longer than the recorded gap of 0.1 s
+        clock.now += 0.25  # publishing takes longer than the recorded gap of 0.1 s
 
     stats = replay(tmp_path, slow_publish, speed=1.0, clock=clock, sleep=clock.sleep)
     assert clock.sleeps == []
@@ -102,7 +87,7 @@ def test_replay_counts_undecodable_payloads(tmp_path):
         cid = w.register_channel("roadtwin/lab/tag/E/fix", "json", sid)
         w.add_message(cid, log_time=T0_NS + 10**9, data=b'{"site": "lab"}', publish_time=T0_NS)
         w.finish()
-    clock = FakeClock()
+    clock = FakeClock(1000.0)
     out, publish = recorder(clock)
     stats = replay(tmp_path, publish, speed=None, clock=clock, sleep=clock.sleep)
     assert stats.undecodable == 1 and stats.published == len(items) == len(out)

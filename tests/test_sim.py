@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from helpers import LAB_4_JSON
 from roadtwin.errors import ConfigError
 from roadtwin.geometry.pose import rigid_fit
 from roadtwin.geometry.tdoa import ranges
@@ -255,15 +256,7 @@ def test_files_written_with_exact_formats(tmp_path: Path, mode: str) -> None:
     sc = paper_lab()
     paths = write_scenario_files(tmp_path, sc, 10.0, SEED, mode=mode, los=False)
     anchors = json.loads(paths["anchors"].read_text())
-    assert anchors == {
-        "frame": "roadway",
-        "anchors": [
-            {"id": "A", "position": [0.0, 0.0, 2.8]},
-            {"id": "B", "position": [5.0, 0.0, 0.3]},
-            {"id": "C", "position": [5.0, 3.0, 2.8]},
-            {"id": "D", "position": [0.0, 3.0, 0.3]},
-        ],
-    }
+    assert anchors == LAB_4_JSON
     body = json.loads(paths["body"].read_text())
     assert body == {
         "tags": {"E": [-0.75, 0.75, 0.35], "F": [0.75, 0.75, 0.35], "G": [-0.75, -0.75, 0.35]}

@@ -7,28 +7,12 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from helpers import LAB_4, ROOM_8, TUNNEL_8
 from roadtwin.errors import GeometryError
 from roadtwin.geometry.crlb import crlb_covariance, crlb_covariance_pairs, crlb_rmse
 from roadtwin.geometry.taylor import TaylorResult, chan_taylor, taylor, taylor_pairs
 from roadtwin.geometry.tdoa import frame_covariance, pair_covariance, ranges
 
-ROOM_8 = np.array(
-    [[0, 0, 0], [5, 3, 3], [0, 0, 3], [0, 3, 0], [0, 3, 3], [5, 0, 0], [5, 0, 3], [5, 3, 0]],
-    dtype=float,
-)
-LAB_4 = np.array([[0, 0, 2.8], [5, 0, 0.3], [5, 3, 2.8], [0, 3, 0.3]], dtype=float)
-TUNNEL_8 = np.array(
-    [
-        [20, 2, 3.0],
-        [0, 0, 2.4],
-        [13, 0, 0.8],
-        [27, 0, 2.4],
-        [40, 0, 0.8],
-        [6, 4, 0.8],
-        [20, 4, 2.4],
-        [34, 4, 0.8],
-    ]
-)
 N_TRIALS = 4000
 
 

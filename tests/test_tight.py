@@ -5,12 +5,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from helpers import LAB_4
 from roadtwin.errors import InputError
 from roadtwin.geometry.gating import TdoaOutlierGate
 from roadtwin.geometry.tight import TdoaTracker, initial_covariance, initial_state
 
-#: anchors A, B, C, D of the lab room (paper's 5 x 3 x 3 m layout, alternating heights)
-ANCHORS = np.array([[0, 0, 2.8], [5, 0, 0.3], [5, 3, 2.8], [0, 3, 0.3]], dtype=float)
 RING = np.array([[0, 1], [1, 2], [2, 3], [3, 0]])  # A-B, B-C, C-D, D-A
 SIGMA_TOA_M = 0.05
 PAIR_VAR_M2 = 2 * SIGMA_TOA_M**2  # two independent TOA errors per pair
@@ -33,7 +32,7 @@ def truth_at(t: np.ndarray) -> np.ndarray:
 
 def tdoa(pos: np.ndarray, ia: np.ndarray, ib: np.ndarray) -> np.ndarray:
     """d = |p - b| - |p - a| (the DESIGN.md contract), computed independently of tdoa.py."""
-    return np.linalg.norm(pos - ANCHORS[ib], axis=-1) - np.linalg.norm(pos - ANCHORS[ia], axis=-1)
+    return np.linalg.norm(pos - LAB_4[ib], axis=-1) - np.linalg.norm(pos - LAB_4[ia], axis=-1)
 
 
 def async_ring(seed: int, nlos: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -61,7 +60,7 @@ def run_async(tracker: TdoaTracker, t: np.ndarray, ia: np.ndarray, ib: np.ndarra
     est = np.empty((t.size, 3))
     for k in range(t.size):
         tracker.predict_to(t[k])
-        tracker.update_pairs([0], ANCHORS[ia[k]][None], ANCHORS[ib[k]][None], [d[k]],
+        tracker.update_pairs([0], LAB_4[ia[k]][None], LAB_4[ib[k]][None], [d[k]],
                              [PAIR_VAR_M2])  # fmt: skip
         est[k] = tracker.position[0]
     err = np.linalg.norm(est - truth_at(t), axis=1)
@@ -100,7 +99,7 @@ def frames(seed: int, rate_hz: float, subsets: list[list[int]]) -> list[tuple]:
     for k, t in enumerate(np.arange(int(DURATION_S * rate_hz)) / rate_hz):
         ids = np.array(subsets[k % len(subsets)])
         p = truth_at(np.array([t]))[0]
-        toa = np.linalg.norm(p - ANCHORS[ids], axis=1) + SIGMA_TOA_M * rng.standard_normal(ids.size)
+        toa = np.linalg.norm(p - LAB_4[ids], axis=1) + SIGMA_TOA_M * rng.standard_normal(ids.size)
         out.append((t, ids, toa[1:] - toa[0]))
     return out
 
@@ -114,7 +113,7 @@ def test_frames_with_only_two_tdoas_keep_the_track() -> None:
             tr.predict_to(t)
             # pad to 4 anchors with a `valid` mask, as a mixed batch of blinks would be
             anc = np.zeros((1, 4, 3))
-            anc[0, :3] = ANCHORS[ids]
+            anc[0, :3] = LAB_4[ids]
             dd = np.full((1, 3), np.nan)
             dd[0, :2] = d
             ok = tr.update_frame([0], anc, dd, SIGMA_TOA_M, valid=[[True, True, False]])
@@ -135,7 +134,7 @@ def test_full_frames_batched_tags_equal_single_runs() -> None:
     singles = [new_tracker(1, robust=True) for _ in range(T)]
     for k in range(len(data[0])):
         t = data[0][k][0]
-        anc = np.stack([ANCHORS[d[k][1]] for d in data])
+        anc = np.stack([LAB_4[d[k][1]] for d in data])
         dd = np.stack([d[k][2] for d in data])
         batched.predict_to(t)
         batched.update_frame(np.arange(T), anc, dd, SIGMA_TOA_M)
@@ -158,7 +157,7 @@ def test_single_pair_blinks_and_mixed_tags_in_one_call() -> None:
         tags = np.array([0, 1, 1])  # tag 0: one TDOA, tag 1: two TDOAs
         p = truth_at(np.array([t]))[0]
         d = tdoa(p, pairs[:, 0], pairs[:, 1]) + np.sqrt(PAIR_VAR_M2) * rng.standard_normal(3)
-        tr.update_pairs(tags, ANCHORS[pairs[:, 0]], ANCHORS[pairs[:, 1]], d, PAIR_VAR_M2)
+        tr.update_pairs(tags, LAB_4[pairs[:, 0]], LAB_4[pairs[:, 1]], d, PAIR_VAR_M2)
     err = np.linalg.norm(tr.position - truth_at(np.array([10.0])), axis=1)
     assert np.all(err < 0.1)
     np.testing.assert_allclose(tr.x[:, 3:], np.broadcast_to(VELOCITY_MPS, (2, 3)), atol=0.1)
@@ -168,17 +167,17 @@ def test_physical_gate_runs_before_update_and_time_checks() -> None:
     tr = new_tracker(robust=True)
     tr.predict_to(0.1)
     x_before = tr.x.copy()
-    sep_ab = np.linalg.norm(ANCHORS[1] - ANCHORS[0])
-    ok = tr.update_pairs([0], ANCHORS[[0]], ANCHORS[[1]], [sep_ab + 1.0], [PAIR_VAR_M2])
+    sep_ab = np.linalg.norm(LAB_4[1] - LAB_4[0])
+    ok = tr.update_pairs([0], LAB_4[[0]], LAB_4[[1]], [sep_ab + 1.0], [PAIR_VAR_M2])
     assert not ok[0]
     np.testing.assert_array_equal(tr.x, x_before)
     assert tr.gate.rejected["physical"][0] == 1
-    ok = tr.update_pairs([0], ANCHORS[[0]], ANCHORS[[1]], [np.nan], [PAIR_VAR_M2])
+    ok = tr.update_pairs([0], LAB_4[[0]], LAB_4[[1]], [np.nan], [PAIR_VAR_M2])
     assert not ok[0] and tr.gate.rejected["non_finite"][0] == 1
     with pytest.raises(InputError):
         tr.predict_to(0.05)  # backwards in time
     with pytest.raises(InputError):
-        tr.update_pairs([3], ANCHORS[[0]], ANCHORS[[1]], [0.0], [PAIR_VAR_M2])
+        tr.update_pairs([3], LAB_4[[0]], LAB_4[[1]], [0.0], [PAIR_VAR_M2])
 
 
 @pytest.mark.parametrize("robust", [False, True])
@@ -197,7 +196,7 @@ def test_window_of_pairs_is_motion_compensated(robust: bool) -> None:
     for with_tau in (True, False):
         trk = TdoaTracker(x_true, initial_covariance(1, 0.2, 0.5), t_end, robust=robust)
         tau = t_end - t_pair if with_tau else None
-        ok = trk.update_pairs(np.zeros(8, int), ANCHORS[ia], ANCHORS[ib], d, PAIR_VAR_M2, tau)
+        ok = trk.update_pairs(np.zeros(8, int), LAB_4[ia], LAB_4[ib], d, PAIR_VAR_M2, tau)
         assert ok.all()
         moved[with_tau] = float(np.linalg.norm(trk.x[0, :3] - x_true[:3]))
     assert moved[True] < 1e-9

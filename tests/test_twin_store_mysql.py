@@ -10,6 +10,7 @@ from pathlib import Path
 import pymysql
 import pytest
 
+from helpers import FakeClock
 from roadtwin.messages import EXAMPLE_T_NS, Health, TagFix, examples
 from roadtwin.twin_store.backend import (
     NS_PER_DAY,
@@ -27,17 +28,6 @@ from twin_store_db import HOST, PORT, ScratchDb, scratch_database
 pytestmark = pytest.mark.integration
 
 EX = examples()
-
-
-class FakeClock:
-    def __init__(self) -> None:
-        self.now = 1_000_000_000
-
-    def __call__(self) -> int:
-        return self.now
-
-    def advance_ms(self, ms: int) -> None:
-        self.now += ms * 1_000_000
 
 
 @pytest.fixture(scope="module")
@@ -100,7 +90,7 @@ def test_batch_rewrite_writes_no_duplicates(db: ScratchDb) -> None:
 def test_every_type_through_the_store_and_health_keeps_newest(
     db: ScratchDb, tmp_path: Path
 ) -> None:
-    st = TwinStore(backend(db), Spool(tmp_path / "spool"), clock=FakeClock())
+    st = TwinStore(backend(db), Spool(tmp_path / "spool"), clock=FakeClock.ns())
     assert st.start()
     for msg in EX.values():
         st.submit(msg)
@@ -166,7 +156,7 @@ def test_hourly_maintenance_applies_the_sites_retention(fresh_db: ScratchDb) -> 
 
 
 def test_outage_through_proxy_spools_and_backfills_all(db: ScratchDb, tmp_path: Path) -> None:
-    clock = FakeClock()
+    clock = FakeClock.ns()
     with TcpProxy((HOST, PORT)) as proxy:
         st = TwinStore(
             backend(db, proxy.port),
@@ -210,7 +200,7 @@ def test_spool_survives_a_store_restart(db: ScratchDb, tmp_path: Path) -> None:
     proxy.start()
     port = proxy.port
     proxy.stop()  # MySQL unreachable from the start
-    st = TwinStore(backend(db, port), Spool(spool_dir), clock=FakeClock())
+    st = TwinStore(backend(db, port), Spool(spool_dir), clock=FakeClock.ns())
     assert not st.start()
     for i in range(75):
         st.submit(fix(i, tag="R1"))
@@ -218,7 +208,7 @@ def test_spool_survives_a_store_restart(db: ScratchDb, tmp_path: Path) -> None:
     assert st.counters()["spool_pending_rows"] == 75
     proxy2 = TcpProxy((HOST, PORT), port=port)
     with proxy2:
-        st2 = TwinStore(backend(db, port), Spool(spool_dir), clock=FakeClock())
+        st2 = TwinStore(backend(db, port), Spool(spool_dir), clock=FakeClock.ns())
         assert st2.counters()["spool_pending_rows"] == 75  # read back on start
         assert st2.start()
         st2.tick()

@@ -9,6 +9,7 @@ from pathlib import Path
 
 import pytest
 
+from helpers import FakeClock
 from roadtwin import keys
 from roadtwin.errors import InputError
 from roadtwin.messages import (
@@ -28,19 +29,6 @@ from roadtwin.twin_store.spool import Spool
 from roadtwin.twin_store.store import TwinStore
 
 EX = examples()
-
-
-class FakeClock:
-    """Monotonic ns clock the test advances."""
-
-    def __init__(self) -> None:
-        self.now = 1_000_000_000
-
-    def __call__(self) -> int:
-        return self.now
-
-    def advance_ms(self, ms: int) -> None:
-        self.now += ms * 1_000_000
 
 
 def fix(i: int, tag: str = "E") -> TagFix:
@@ -182,7 +170,7 @@ def make_store(tmp_path: Path, backend: MemoryBackend, clock: FakeClock, **kw: i
 
 
 def test_batches_flush_on_size_and_on_interval(tmp_path: Path) -> None:
-    be, clock = MemoryBackend(), FakeClock()
+    be, clock = MemoryBackend(), FakeClock.ns()
     st = make_store(tmp_path, be, clock)
     assert st.start()
     for i in range(4):
@@ -198,7 +186,7 @@ def test_batches_flush_on_size_and_on_interval(tmp_path: Path) -> None:
 
 
 def test_rewrite_counts_duplicates_and_stores_once(tmp_path: Path) -> None:
-    be, clock = MemoryBackend(), FakeClock()
+    be, clock = MemoryBackend(), FakeClock.ns()
     st = make_store(tmp_path, be, clock)
     st.start()
     for _ in range(2):
@@ -211,7 +199,7 @@ def test_rewrite_counts_duplicates_and_stores_once(tmp_path: Path) -> None:
 
 
 def test_malformed_message_and_payload_are_rejected_not_raised(tmp_path: Path) -> None:
-    be, clock = MemoryBackend(), FakeClock()
+    be, clock = MemoryBackend(), FakeClock.ns()
     st = make_store(tmp_path, be, clock)
     st.start()
     assert not st.submit(LooseFix(x_m=float("nan")))
@@ -227,7 +215,7 @@ def test_malformed_message_and_payload_are_rejected_not_raised(tmp_path: Path) -
 
 
 def test_outage_spools_then_backfills_everything_with_backoff(tmp_path: Path) -> None:
-    be, clock = MemoryBackend(), FakeClock()
+    be, clock = MemoryBackend(), FakeClock.ns()
     st = make_store(tmp_path, be, clock, retry_initial_ms=500)
     st.start()
     st.submit(fix(0))
@@ -252,7 +240,7 @@ def test_outage_spools_then_backfills_everything_with_backoff(tmp_path: Path) ->
 
 
 def test_backoff_doubles_between_failed_retries(tmp_path: Path) -> None:
-    be, clock = MemoryBackend(), FakeClock()
+    be, clock = MemoryBackend(), FakeClock.ns()
     be.available = False
     st = make_store(tmp_path, be, clock, retry_initial_ms=100, retry_max_ms=250)
     assert not st.start()  # first failure: retry in 100 ms
@@ -279,7 +267,7 @@ def test_backoff_doubles_between_failed_retries(tmp_path: Path) -> None:
 
 
 def test_spool_survives_store_restart(tmp_path: Path) -> None:
-    be, clock = MemoryBackend(), FakeClock()
+    be, clock = MemoryBackend(), FakeClock.ns()
     be.available = False
     st = make_store(tmp_path, be, clock)
     st.start()
@@ -298,7 +286,7 @@ def test_spool_survives_store_restart(tmp_path: Path) -> None:
 
 
 def test_a_refused_row_is_isolated_from_its_batch(tmp_path: Path) -> None:
-    be, clock = MemoryBackend(), FakeClock()
+    be, clock = MemoryBackend(), FakeClock.ns()
     be.refuse = lambda table, row: row["seq"] == 2
     st = make_store(tmp_path, be, clock)
     st.start()
@@ -310,7 +298,7 @@ def test_a_refused_row_is_isolated_from_its_batch(tmp_path: Path) -> None:
 
 
 def test_health_keeps_the_newest(tmp_path: Path) -> None:
-    be, clock = MemoryBackend(), FakeClock()
+    be, clock = MemoryBackend(), FakeClock.ns()
     st = make_store(tmp_path, be, clock)
     st.start()
     h = EX[Health]
@@ -353,7 +341,7 @@ def test_sqlite_migrations_idempotent_and_writes_deduplicated(tmp_path: Path) ->
 
 def test_sqlite_store_end_to_end_with_every_type(tmp_path: Path) -> None:
     be = SQLiteBackend(tmp_path / "twin.sqlite")
-    st = TwinStore(be, Spool(tmp_path / "spool"), clock=FakeClock())
+    st = TwinStore(be, Spool(tmp_path / "spool"), clock=FakeClock.ns())
     st.start()
     for msg in EX.values():
         st.submit(msg)

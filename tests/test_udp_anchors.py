@@ -9,6 +9,7 @@ import time
 import numpy as np
 import pytest
 
+from helpers import FakeClock
 from roadtwin.errors import InputError
 from roadtwin.messages import Message, TdoaFrame
 from roadtwin.sim.channel import ChannelConfig
@@ -65,30 +66,17 @@ def test_bad_records_and_options_are_rejected() -> None:
         UdpAnchors(("127.0.0.1", 9), speed=0)
 
 
-class FakeClock:
-    def __init__(self) -> None:
-        self.now = 100.0
-        self.sleeps: list[float] = []
-
-    def clock(self) -> float:
-        return self.now
-
-    def sleep(self, s: float) -> None:
-        self.sleeps.append(s)
-        self.now += s
-
-
 def test_pacing_follows_emission_times_scaled_by_speed() -> None:
-    fake = FakeClock()
-    with UdpAnchors(("127.0.0.1", 9), speed=2.0, clock=fake.clock, sleep=fake.sleep) as tx:
+    fake = FakeClock(100.0)
+    with UdpAnchors(("127.0.0.1", 9), speed=2.0, clock=fake, sleep=fake.sleep) as tx:
         sent_at: list[float] = []
         tx.send_raw = lambda data: sent_at.append(fake.now)  # type: ignore[method-assign]
         n = tx.send(_recs())
     assert n == 16
     # Blinks at 0, 0.1, 0.2 s of sim time, at speed 2: sent at +0, +0.05, +0.1 s.
     assert sorted(set(sent_at)) == pytest.approx([100.0, 100.05, 100.1])
-    fast = FakeClock()
-    with UdpAnchors(("127.0.0.1", 9), speed=math.inf, clock=fast.clock, sleep=fast.sleep) as tx:
+    fast = FakeClock(100.0)
+    with UdpAnchors(("127.0.0.1", 9), speed=math.inf, clock=fast, sleep=fast.sleep) as tx:
         tx.send_raw = lambda data: None  # type: ignore[method-assign]
         tx.send(_recs())
     assert fast.sleeps == []
