@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import threading
 import time
 import tomllib
 from importlib import resources
@@ -11,13 +10,14 @@ import numpy as np
 import pytest
 import zenoh
 
+from helpers import Inbox
 from netutil import free_port
 from roadtwin import keys
 from roadtwin.bus import Bus
 from roadtwin.config import SiteConfig, parse_site
 from roadtwin.locator import service as loc
 from roadtwin.locator.service import LocatorCore, settings_from_site
-from roadtwin.messages import Health, Message, TagFix, TdoaFrame
+from roadtwin.messages import Health, TagFix, TdoaFrame
 from roadtwin.sim.channel import ChannelConfig
 from roadtwin.sim.generate import Simulation, simulate, sync_frames
 from roadtwin.sim.site import paper_lab
@@ -220,41 +220,18 @@ def test_tight_frame_before_any_track_is_counted():
 
 
 @pytest.mark.integration
-def test_service_on_a_real_router(monkeypatch):
-    from roadtwin.router import main as router_main
-
+def test_service_on_a_real_router(router_thread, main_thread):
     site = site_with(free_port(), filter="mckf", health_interval_s=0.2)
-    stop = threading.Event()
-    router_up, loc_up = threading.Event(), threading.Event()
-    cores: list[LocatorCore] = []
-    rcs: list[int] = []
-    r = threading.Thread(target=lambda: rcs.append(
-        router_main(site, stop=stop, ready=lambda b: router_up.set())))  # fmt: skip
-    r.start()
-    assert router_up.wait(LIVENESS_S)
-
-    def ready(core: LocatorCore) -> None:
-        cores.append(core)
-        loc_up.set()
-
-    s = threading.Thread(target=lambda: rcs.append(loc.main(site, stop=stop, ready=ready)))
-    s.start()
-    got: list[Message] = []
-    lock = threading.Lock()
-
-    def on_msg(_key: str, msg: Message) -> None:
-        with lock:
-            got.append(msg)
-
-    def of(kind):
-        with lock:
-            return [m for m in got if isinstance(m, kind)]
+    router = router_thread(site)
+    svc = main_thread(loc.main, site).start()
+    got = Inbox()
+    of = got.of
 
     try:
-        assert loc_up.wait(LIVENESS_S)
+        assert svc.ready.wait(LIVENESS_S)
         frames, sim = sim_frames(site, 3.0)
         with Bus(site.bus) as bus:
-            bus.subscribe(keys.site_wildcard(site.name), on_msg, [TagFix, Health])
+            bus.subscribe(keys.site_wildcard(site.name), got, [TagFix, Health])
             time.sleep(0.3)  # subscriptions propagate through the router
             pub = {}
             for f in frames:
@@ -268,7 +245,7 @@ def test_service_on_a_real_router(monkeypatch):
                             encoding=zenoh.Encoding.APPLICATION_JSON.with_schema("roadtwin.TdoaFrame"))  # fmt: skip
 
             def done() -> bool:
-                c = cores[0].counters()
+                c = svc.handle.counters()
                 return c["frames_received"] == len(frames) + 1 and len(of(TagFix)) == len(frames)
 
             until(done, "fixes did not come back")
@@ -276,15 +253,14 @@ def test_service_on_a_real_router(monkeypatch):
                               and h.counters.get("rejected_unknown_anchor") == 1
                               for h in of(Health)), "no heartbeat with the reject counters")  # fmt: skip
     finally:
-        stop.set()
-        s.join(LIVENESS_S)
-        r.join(LIVENESS_S)
-    assert rcs == [0, 0]
+        svc.close(LIVENESS_S)
+        router.close(LIVENESS_S)
+    assert (svc.rc, router.rc) == (0, 0)
     fixes = of(TagFix)
     assert all(f.key() == keys.fix_key(site.name, f.tag) for f in fixes)
     err = errors(fixes, sim)
     assert err.size > 0 and err.max() < LOS_TOL_M
-    c = cores[0].counters()
+    c = svc.handle.counters()
     assert c["fixes_published"] == len(frames) and c["dropped"] == 0
     final = [h for h in of(Health) if h.service == "locator"]
     assert final and final[0].status in ("starting", "ok")

@@ -7,19 +7,19 @@ import os
 import signal
 import subprocess
 import sys
-import threading
 import time
 from importlib import resources
 from pathlib import Path
 
 import pytest
 
+from helpers import Inbox
 from netutil import free_port, wait_until
 from plc_fixtures import PASSWORD, USER, make_pki
 from roadtwin import keys
 from roadtwin.bus import Bus
 from roadtwin.config import load_site
-from roadtwin.messages import Health, Message, PlcSample
+from roadtwin.messages import Health, PlcSample
 from roadtwin.plc import collector as pc
 
 pytestmark = pytest.mark.integration
@@ -69,49 +69,34 @@ def start_sim(site_path: Path) -> subprocess.Popen[bytes]:
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)  # fmt: skip
 
 
-def test_collector_publishes_and_survives_a_killed_plc(tmp_path: Path) -> None:
-    from roadtwin.router import main as router_main
-
+def test_collector_publishes_and_survives_a_killed_plc(
+    tmp_path: Path, router_thread, main_thread
+) -> None:
     site_path = write_site(tmp_path, free_port(), free_port())
     site = load_site(site_path)
-    stop = threading.Event()
-    router_up, up = threading.Event(), threading.Event()
-    rcs: list[int] = []
-    cols: list[pc.PlcCollector] = []
-    r = threading.Thread(target=lambda: rcs.append(
-        router_main(site, stop=stop, ready=lambda b: router_up.set())))  # fmt: skip
-    r.start()
-    assert router_up.wait(WAIT_S)
-    got: list[Message] = []
-    lock = threading.Lock()
-
-    def on_msg(_k: str, m: Message) -> None:
-        with lock:
-            got.append(m)
+    router = router_thread(site)
+    got = Inbox()
 
     def samples() -> list[PlcSample]:
-        with lock:
-            return [m for m in got if isinstance(m, PlcSample)]
+        return got.of(PlcSample)
 
     def health() -> list[Health]:
-        with lock:
-            return [m for m in got if isinstance(m, Health) and m.service == "plc-collector"]
+        return [m for m in got.of(Health) if m.service == "plc-collector"]
 
     sim = start_sim(site_path)
-    col = threading.Thread(target=lambda: rcs.append(pc.main(
-        site, stop=stop, ready=lambda c: (cols.append(c), up.set()))))  # fmt: skip
+    col = main_thread(pc.main, site)
     try:
         with Bus(site.bus) as bus:
-            bus.subscribe(keys.site_wildcard(site.name), on_msg, [PlcSample, Health])
+            bus.subscribe(keys.site_wildcard(site.name), got, [PlcSample, Health])
             time.sleep(0.3)
             col.start()
-            assert up.wait(WAIT_S)
+            assert col.ready.wait(WAIT_S)
             assert wait_until(lambda: len(samples()) >= 10, WAIT_S), "no samples"
             assert wait_until(lambda: any(h.status == "ok" for h in health()), WAIT_S)
             sim.send_signal(signal.SIGKILL)
             sim.wait(10)
             n = len(samples())
-            assert wait_until(lambda: not cols[0].all_connected(), WAIT_S)
+            assert wait_until(lambda: not col.handle.all_connected(), WAIT_S)
             assert wait_until(lambda: any(h.status == "degraded" for h in health()), WAIT_S)
             time.sleep(1.0)
             sim = start_sim(site_path)
@@ -119,17 +104,15 @@ def test_collector_publishes_and_survives_a_killed_plc(tmp_path: Path) -> None:
             assert wait_until(lambda: any(h.counters.get("RH1.gaps") == 1 for h in health()),
                               WAIT_S)  # fmt: skip
             # the command path's entry: write, read back, from another thread
-            out = cols[0].write("RH1", "cutter_speed_setpoint_rpm", 38.0)
+            out = col.handle.write("RH1", "cutter_speed_setpoint_rpm", 38.0)
             assert out.ok and out.value == 38.0
     finally:
-        stop.set()
-        if col.is_alive():
-            col.join(WAIT_S)
-        r.join(WAIT_S)
+        col.close(WAIT_S)
+        router.close(WAIT_S)
         sim.send_signal(signal.SIGTERM)
         _, err = sim.communicate(timeout=WAIT_S)
     assert sim.returncode == 0, err.decode()[-2000:]
-    assert rcs == [0, 0]
+    assert (col.rc, router.rc) == (0, 0)
     xs = samples()
     t = [x.t_ns for x in xs]
     assert t == sorted(set(t))  # in order, none twice across the kill

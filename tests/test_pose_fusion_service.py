@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import threading
 import time
 import tomllib
 from importlib import resources
@@ -10,12 +9,13 @@ from importlib import resources
 import numpy as np
 import pytest
 
+from helpers import Inbox
 from netutil import free_port
 from roadtwin import keys
 from roadtwin.bus import Bus
 from roadtwin.config import SiteConfig, parse_site
 from roadtwin.geometry.pose import rotation_from_euler
-from roadtwin.messages import Health, MachinePose, Message, TagFix
+from roadtwin.messages import Health, MachinePose, TagFix
 from roadtwin.pose_fusion import service as pf
 from roadtwin.pose_fusion.service import PoseCore, settings_from_site
 
@@ -122,56 +122,32 @@ def test_a_dead_tag_of_a_four_tag_machine_is_flagged_stale():
 
 
 @pytest.mark.integration
-def test_service_on_a_real_router():
-    from roadtwin.router import main as router_main
-
+def test_service_on_a_real_router(router_thread, main_thread):
     site = site_with(free_port(), health_interval_s=0.2)
-    stop = threading.Event()
-    router_up, up = threading.Event(), threading.Event()
-    rcs: list[int] = []
-    cores: list[PoseCore] = []
-    r = threading.Thread(target=lambda: rcs.append(
-        router_main(site, stop=stop, ready=lambda b: router_up.set())))  # fmt: skip
-    r.start()
-    assert router_up.wait(LIVENESS_S)
-
-    def ready(core: PoseCore) -> None:
-        cores.append(core)
-        up.set()
-
-    s = threading.Thread(target=lambda: rcs.append(pf.main(site, stop=stop, ready=ready)))
-    s.start()
-    got: list[Message] = []
-    lock = threading.Lock()
-
-    def on_msg(_k: str, m: Message) -> None:
-        with lock:
-            got.append(m)
-
-    def of(kind):
-        with lock:
-            return [m for m in got if isinstance(m, kind)]
+    router = router_thread(site)
+    svc = main_thread(pf.main, site).start()
+    got = Inbox()
+    of = got.of
 
     try:
-        assert up.wait(LIVENESS_S)
+        assert svc.ready.wait(LIVENESS_S)
         w = world_tags(site)
         with Bus(site.bus) as bus:
-            bus.subscribe(keys.site_wildcard(site.name), on_msg, [MachinePose, Health])
+            bus.subscribe(keys.site_wildcard(site.name), got, [MachinePose, Health])
             time.sleep(0.3)  # subscriptions propagate through the router
             for k in "EFG":
                 bus.put(fix(site, k, w[k], 5_000 * MS))
             bus.put(fix(site, "G", w["G"], 5_000 * MS))  # repeat: no second pose
             bus.put(fix(site, "nobody", w["G"], 5_000 * MS))
-            until(lambda: cores[0].counters()["fixes_received"] == 5, "fixes not received")
+            until(lambda: svc.handle.counters()["fixes_received"] == 5, "fixes not received")
             until(lambda: len(of(MachinePose)) == 1, "no pose")
             until(lambda: any(h.service == "pose-fusion" and
                               h.counters.get("rejected_unknown_tag") == 1 for h in of(Health)),
                   "no heartbeat with the counters")  # fmt: skip
     finally:
-        stop.set()
-        s.join(LIVENESS_S)
-        r.join(LIVENESS_S)
-    assert rcs == [0, 0]
+        svc.close(LIVENESS_S)
+        router.close(LIVENESS_S)
+    assert (svc.rc, router.rc) == (0, 0)
     (pose,) = of(MachinePose)
     check_pose(pose)
     assert pose.t_ns == 5_000 * MS and pose.quality == "ok"

@@ -36,19 +36,11 @@ def until(pred, what: str) -> None:
         time.sleep(0.01)
 
 
-def test_router_links_clients_and_publishes_health():
+def test_router_links_clients_and_publishes_health(main_thread):
     site = site_on(free_port())
-    stop = threading.Event()
-    up = threading.Event()
-    rc: list[int] = []
-    thread = threading.Thread(
-        target=lambda: rc.append(
-            main(site, stop=stop, health_interval_s=0.2, ready=lambda b: up.set())
-        )
-    )
-    thread.start()
+    router = main_thread(main, site, health_interval_s=0.2).start()
     try:
-        assert up.wait(LIVENESS_S)
+        assert router.ready.wait(LIVENESS_S)
         got: list[Message] = []
         with Bus(site.bus) as a, Bus(site.bus) as b:
             b.subscribe(f"roadtwin/{site.name}/**", lambda k, m: got.append(m))
@@ -64,9 +56,8 @@ def test_router_links_clients_and_publishes_health():
             assert beat.key() == f"roadtwin/{site.name}/health/router/main"
             assert beat.status in ("ok", "starting")
     finally:
-        stop.set()
-        thread.join(LIVENESS_S)
-    assert rc == [0]
+        router.close(LIVENESS_S)
+    assert router.rc == 0
 
 
 def test_router_needs_listen_endpoints():
