@@ -1,13 +1,17 @@
-"""Test doubles and fixed data the tests share: a fake clock, the anchor layouts, and a
-service's main() on a thread with a thread-safe inbox for what comes back on the bus.
+"""Test doubles and fixed data the tests share: a fake clock, the anchor layouts, a
+service's main() on a thread with a thread-safe inbox for what comes back on the bus, and
+`roadtwin up` as a subprocess.
 
 One copy of each, so two tests that say "the paper lab" mean the same four anchors.
 """
 
 from __future__ import annotations
 
+import subprocess
+import sys
 import threading
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -134,3 +138,40 @@ class Inbox:
     def of(self, kind: type) -> list[Any]:
         with self._lock:
             return [m for m in self._got if isinstance(m, kind)]
+
+
+def up_site(tmp_path: Path, health_interval_s: float, **overrides: dict[str, object]) -> Path:
+    """A local site file for `roadtwin up` under tmp_path (its own ports and var_dir), with
+    quick heartbeats and a 200 ms store flush so a test sees data soon."""
+    from roadtwin.up import write_local_site
+
+    return write_local_site(
+        tmp_path / "site.toml",
+        tmp_path / "var",
+        overrides={
+            "ingest": {"health_interval_s": health_interval_s},
+            "store": {"health_interval_s": health_interval_s, "flush_interval_ms": 200.0},
+            **overrides,
+        },
+    )
+
+
+def start_up(site: Path, *extra: str) -> subprocess.Popen[str]:
+    """`roadtwin up --config site` as a user runs it, stdout and stderr on one text pipe."""
+    return subprocess.Popen(
+        [sys.executable, "-m", "roadtwin.cli", "up", "--config", str(site), *extra],
+        cwd=site.parent,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
+
+
+def up_pids(text: str) -> dict[str, int]:
+    """pid of each row of the table `up` prints (lines '<pid>  <service>  <endpoint>')."""
+    out = {}
+    for line in text.splitlines():
+        parts = line.split()
+        if len(parts) >= 2 and parts[0].isdigit():
+            out[parts[1]] = int(parts[0])
+    return out

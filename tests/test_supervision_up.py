@@ -16,7 +16,6 @@ import signal
 import socket
 import sqlite3
 import subprocess
-import sys
 import threading
 import time
 import uuid
@@ -24,35 +23,15 @@ from pathlib import Path
 
 import pytest
 
+from helpers import start_up, up_pids, up_site
 from netutil import wait_until
 from roadtwin.config import load_site
-from roadtwin.up import RestartPolicy, run_up, write_local_site
+from roadtwin.up import RestartPolicy, run_up
 
 pytestmark = pytest.mark.integration
 
 #: Bound of any wait for the stack (a hang guard, not a speed assertion).
 WAIT_S = 40.0
-
-
-def _site(tmp_path: Path, **overrides: dict[str, object]) -> Path:
-    return write_local_site(
-        tmp_path / "site.toml",
-        tmp_path / "var",
-        overrides={
-            "ingest": {"health_interval_s": 0.5},
-            "store": {"health_interval_s": 0.5, "flush_interval_ms": 200.0},
-            **overrides,
-        },
-    )
-
-
-def _pids(text: str) -> dict[str, int]:
-    out = {}
-    for line in text.splitlines():
-        parts = line.split()
-        if len(parts) >= 2 and parts[0].isdigit():
-            out[parts[1]] = int(parts[0])
-    return out
 
 
 class _Lines:
@@ -79,16 +58,6 @@ class _Lines:
         return self.text()
 
 
-def _up(site: Path, *extra: str) -> subprocess.Popen[str]:
-    return subprocess.Popen(
-        [sys.executable, "-m", "roadtwin.cli", "up", "--config", str(site), *extra],
-        cwd=site.parent,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.STDOUT,
-        text=True,
-    )
-
-
 def _stop(proc: subprocess.Popen[str]) -> int:
     proc.send_signal(signal.SIGINT)
     try:
@@ -107,13 +76,13 @@ def _count(db: Path, sql: str, *args: object) -> int:
 
 
 def test_a_killed_child_is_restarted_and_the_pipeline_keeps_storing(tmp_path: Path) -> None:
-    site = _site(tmp_path)
+    site = up_site(tmp_path, 0.5)
     db = tmp_path / "var" / "roadtwin.sqlite3"
-    proc = _up(site)
+    proc = start_up(site)
     out = _Lines(proc)
     try:
         assert wait_until(lambda: "logs:" in out.text(), WAIT_S), out.text()
-        pids = _pids(out.text())
+        pids = up_pids(out.text())
         for name in ("locator", "pose-fusion"):
             os.kill(pids[name], signal.SIGKILL)
             assert wait_until(lambda n=name: f"{n} restarted" in out.text(), WAIT_S), out.text()
@@ -151,7 +120,7 @@ def test_a_killed_child_is_restarted_and_the_pipeline_keeps_storing(tmp_path: Pa
 
 
 def test_a_child_that_keeps_failing_stops_the_stack_nonzero(tmp_path: Path) -> None:
-    site = _site(tmp_path)
+    site = up_site(tmp_path, 0.5)
     port = load_site(site).ingest.udp_port
     out = io.StringIO()
     stop = threading.Event()
@@ -165,7 +134,7 @@ def test_a_child_that_keeps_failing_stops_the_stack_nonzero(tmp_path: Path) -> N
     blocker = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     try:
         assert wait_until(lambda: "logs:" in out.getvalue(), WAIT_S), out.getvalue()
-        os.kill(_pids(out.getvalue())["uwb-ingest"], signal.SIGKILL)
+        os.kill(up_pids(out.getvalue())["uwb-ingest"], signal.SIGKILL)
 
         def take_port() -> bool:  # the port is free once the killed process is gone
             try:
@@ -194,8 +163,8 @@ def test_unwritable_archive_degrades_the_archiver_and_the_store_keeps_storing(
 ) -> None:
     blocked = tmp_path / "archive-is-a-file"
     blocked.write_text("a file where the archive directory should be\n")
-    site = _site(tmp_path, archive={"dir": str(blocked)})
-    proc = _up(site, "--duration", "8")
+    site = up_site(tmp_path, 0.5, archive={"dir": str(blocked)})
+    proc = start_up(site, "--duration", "8")
     try:
         rc = proc.wait(timeout=WAIT_S + 8)
     finally:
@@ -225,8 +194,8 @@ def test_unwritable_archive_degrades_the_archiver_and_the_store_keeps_storing(
 
 def test_missing_mysql_database_is_loud_and_exits_nonzero(tmp_path: Path) -> None:
     name = f"rt_missing_{uuid.uuid4().hex[:10]}"
-    site = _site(tmp_path)
-    proc = _up(site, "--mysql", f"mysql://root@127.0.0.1:3306/{name}", "--duration", "5")
+    site = up_site(tmp_path, 0.5)
+    proc = start_up(site, "--mysql", f"mysql://root@127.0.0.1:3306/{name}", "--duration", "5")
     try:
         rc = proc.wait(timeout=WAIT_S + 5)
     finally:

@@ -11,14 +11,14 @@ import os
 import signal
 import sqlite3
 import subprocess
-import sys
 import tomllib
 from pathlib import Path
 
 import pytest
 
+from helpers import start_up, up_pids, up_site
 from roadtwin.config import load_site
-from roadtwin.up import dump_toml, redact_url, resolve_site, write_local_site
+from roadtwin.up import dump_toml, redact_url, resolve_site
 
 pytestmark = pytest.mark.integration
 
@@ -26,27 +26,6 @@ pytestmark = pytest.mark.integration
 STOP_LIMIT_S = 5.0
 #: Upper bound for the whole `up --duration` run: start-up + duration + stop.
 RUN_LIMIT_S = 40.0
-
-
-def _site(tmp_path: Path) -> Path:
-    return write_local_site(
-        tmp_path / "site.toml",
-        tmp_path / "var",
-        overrides={
-            "ingest": {"health_interval_s": 1.0},
-            "store": {"health_interval_s": 1.0, "flush_interval_ms": 200.0},
-        },
-    )
-
-
-def _pids_in_table(text: str) -> dict[str, int]:
-    """pid of each row of the table `up` prints (lines '<pid>  <service>  <endpoint>')."""
-    out = {}
-    for line in text.splitlines():
-        parts = line.split()
-        if len(parts) >= 2 and parts[0].isdigit():
-            out[parts[1]] = int(parts[0])
-    return out
 
 
 def _alive(pid: int) -> bool:
@@ -73,22 +52,12 @@ def _processes_mentioning(text: str) -> list[int]:
     return found
 
 
-def _up(site: Path, *extra: str) -> subprocess.Popen[str]:
-    return subprocess.Popen(
-        [sys.executable, "-m", "roadtwin.cli", "up", "--config", str(site), *extra],
-        cwd=site.parent,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.STDOUT,
-        text=True,
-    )
-
-
 def test_up_runs_stores_poses_and_leaves_nothing(tmp_path: Path) -> None:
-    site = _site(tmp_path)
-    proc = _up(site, "--duration", "8")
+    site = up_site(tmp_path, 1.0)
+    proc = start_up(site, "--duration", "8")
     out, _ = proc.communicate(timeout=RUN_LIMIT_S)
     assert proc.returncode == 0, out
-    pids = _pids_in_table(out)
+    pids = up_pids(out)
     expected = {"router", "twin-store", "archiver", "pose-fusion", "locator", "uwb-ingest"}
     assert expected | {"sim-anchors"} == set(pids), out
     assert "sqlite " + str(tmp_path / "var" / "roadtwin.sqlite3") in out
@@ -110,8 +79,8 @@ def test_up_runs_stores_poses_and_leaves_nothing(tmp_path: Path) -> None:
 
 
 def test_sigint_stops_everything_within_budget(tmp_path: Path) -> None:
-    site = _site(tmp_path)
-    proc = _up(site)
+    site = up_site(tmp_path, 1.0)
+    proc = start_up(site)
     assert proc.stdout is not None
     lines = []
     for line in proc.stdout:  # until the table and the log line are printed: all started
@@ -119,7 +88,7 @@ def test_sigint_stops_everything_within_budget(tmp_path: Path) -> None:
         if line.startswith("logs:"):
             break
     text = "".join(lines)
-    pids = _pids_in_table(text)
+    pids = up_pids(text)
     assert len(pids) == 7, text
     assert all(_alive(p) for p in pids.values())
     proc.send_signal(signal.SIGINT)
@@ -136,7 +105,7 @@ def test_sigint_stops_everything_within_budget(tmp_path: Path) -> None:
 
 
 def test_resolved_site_sets_mysql_url_and_anchor_epoch(tmp_path: Path) -> None:
-    site = _site(tmp_path)
+    site = up_site(tmp_path, 1.0)
     cfg, path = resolve_site(site, "mysql://w:secret@db:3306/rt", epoch_unix_ns=123)
     assert path == tmp_path / "var" / "up" / "site.toml"
     assert cfg.store.url == "mysql://w:secret@db:3306/rt"
