@@ -181,10 +181,14 @@ ROADHEADER = MotionPreset("roadheader", accel_psd_m2ps3=0.002, speed_sigma_mps=0
 #: `roadtwin locate` when not told: a walking test tag or a roadheader changes speed by a few
 #: cm/s per second; q = 0.05 lets v drift ~0.22 m/s in one second.
 OFFLINE_TAG = MotionPreset("offline-tag", accel_psd_m2ps3=0.05, speed_sigma_mps=1.0)
-#: `roadtwin locate` without --sigma-toa estimates the TOA noise from the data, weighting with
-#: this until then (m): DW1000-class receivers time-stamp with ~0.1-0.2 ns jitter (3-6 cm) in
-#: line of sight. The service uses [locator] sigma_toa_m.
-OFFLINE_SIGMA_TOA_M = 0.05
+#: TOA noise of one reception (m): DW1000-class receivers time-stamp with ~0.1-0.2 ns jitter
+#: (3-6 cm) in line of sight; the simulator's channel uses the same 5 cm. The [locator]
+#: default, and what `roadtwin locate` without --sigma-toa weights with until it has estimated
+#: the noise from the data. One value on purpose: the service ran with 3 cm against receivers
+#: of 5 cm, and the too narrow clear hypothesis lost to biased ones in line of sight, leaving
+#: tracks up to 1 m off for tens of seconds (issue 10).
+RECEIVER_SIGMA_TOA_M = 0.05
+OFFLINE_SIGMA_TOA_M = RECEIVER_SIGMA_TOA_M
 #: The site file's former accel_sigma_mps2 (a white-acceleration std) is q = sigma^2 * T over
 #: this reference time T (s): the velocity random walk grows by sigma in one second.
 ACCEL_REFERENCE_S = 1.0
@@ -216,7 +220,7 @@ class LocatorConfig:
     solver: Literal["chan", "taylor", "chan-taylor"] = "chan-taylor"
     filter: Literal["none", "kf", "mckf"] = "mckf"
     #: Standard deviation of one TOA measurement (m); TDOA covariance follows from it.
-    sigma_toa_m: float = 0.03
+    sigma_toa_m: float = RECEIVER_SIGMA_TOA_M
     #: MCKF Gaussian kernel bandwidth (in units of the normalised innovation).
     mckf_sigma: float = 2.0
     mckf_max_iter: int = 10

@@ -87,6 +87,7 @@ COUNTERS = (
     "rejected_nonfinite",
     "rejected_future",
     "rejected_update_failed",
+    "rejected_unexplained",
     "publish_errors",
     "batch_errors",
     "worker_errors",
@@ -97,7 +98,7 @@ COUNTERS = (
 FRAME_OUTCOMES = (
     "rejected_site", "rejected_future", "rejected_unknown_anchor", "rejected_duplicate",
     "rejected_out_of_order", "rejected_too_few_anchors", "rejected_no_fix", "rejected_no_track",
-    "rejected_superseded", "rejected_update_failed", "rejected_nonfinite",
+    "rejected_superseded", "rejected_update_failed", "rejected_nonfinite", "rejected_unexplained",
 )  # fmt: skip
 #: A rise of any of these since the last heartbeat makes the Health "degraded".
 TROUBLE_COUNTERS = ("dropped", "publish_errors", "batch_errors", "worker_errors")
@@ -282,6 +283,7 @@ class LocatorCore:
         tight = np.zeros(n, dtype=bool)
         restarted = np.zeros(n, dtype=bool)
         failed_mask = np.zeros(n, dtype=bool)
+        refused_mask = np.zeros(n, dtype=bool)
         if self._bank is None:  # filter "none": the snapshot fixes themselves
             out_pos, out_cov, emitted = snap_pos, snap_cov, have
             self.count("rejected_too_few_anchors", int(np.count_nonzero(~big)))
@@ -299,8 +301,10 @@ class LocatorCore:
                 out_pos[sel], out_cov[sel], emitted[sel], tight[sel] = p, c, e, from_tdoa
                 restarted[sel] = e & self._bank.restarted_at(tag[sel], t_s[sel])
                 failed_mask[sel] = failed
+                refused_mask[sel] = ~e & ~failed & self._bank.refused_at(tag[sel], t_s[sel])
                 self.count("rejected_update_failed", int(failed.sum()))
-            rest = ~emitted & ~failed_mask
+            self.count("rejected_unexplained", int(refused_mask.sum()))
+            rest = ~emitted & ~failed_mask & ~refused_mask
             self.count("rejected_no_track", int(np.count_nonzero(rest & ~have)))
             # a frame older than its track's state (its tag restarted in between): superseded
             self.count("rejected_superseded", int(np.count_nonzero(rest & have)))

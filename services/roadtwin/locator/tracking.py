@@ -132,6 +132,8 @@ class TrackBank:
         self.started = np.zeros(n_tags, dtype=bool)
         self.disagree_since = np.full(n_tags, np.nan)
         self.started_at = np.full(n_tags, np.nan)
+        #: Time of the last frame each tag's bank refused as unexplained (`refused_at`).
+        self.refused_t_s = np.full(n_tags, np.nan)
         self.unexplained_run = np.zeros(n_tags, dtype=np.int_)
         self.agree = np.ones(n_tags)
         self.agree_t_s = np.zeros(n_tags)
@@ -176,6 +178,7 @@ class TrackBank:
         self.started = np.concatenate([self.started, np.zeros(extra, dtype=bool)])
         self.disagree_since = np.concatenate([self.disagree_since, np.full(extra, np.nan)])
         self.started_at = np.concatenate([self.started_at, np.full(extra, np.nan)])
+        self.refused_t_s = np.concatenate([self.refused_t_s, np.full(extra, np.nan)])
         self.unexplained_run = np.concatenate(
             [self.unexplained_run, np.zeros(extra, dtype=np.int_)]
         )
@@ -505,6 +508,11 @@ class TrackBank:
         """Mask of the tracks idx that were (re)started at the epoch t_s (its fix is a snapshot)."""
         return self.started_at[idx] == t_s
 
+    def refused_at(self, idx: IntArray, t_s: FloatArray) -> BoolArray:
+        """Mask of the frames (tag idx, time t_s) the mode bank refused as unexplained: no
+        hypothesis explained them, there was no restart, and the bank kept its prediction."""
+        return self.refused_t_s[idx] == t_s
+
     def modes_epoch(
         self, idx: IntArray, t_s: FloatArray, anchor_idx: IntArray, anchors: FloatArray,
         tdoa_m: FloatArray, valid: BoolArray, pos: FloatArray, cov: FloatArray,
@@ -580,6 +588,14 @@ class TrackBank:
                 emitted[g] = from_tdoa[g] = False
                 self.restart_reasons["lost"] += int(g.size)
             old = old[~redo & ~gone]
+            # an unexplained frame that restarted nothing was not taken (ModeBank keeps the
+            # prediction): no fix from it; a jump restarts at the next frame with a fix
+            refused = modes.unexplained[idx[old]]
+            if np.any(refused):
+                rf_ = old[refused]
+                emitted[rf_] = from_tdoa[rf_] = False
+                self.refused_t_s[idx[rf_]] = t_s[rf_]
+                old = old[~refused]
             # the C-T fixes of small frames judge by agreement (AGREE_*)
             so = old[have_fix[old] & ~judge[old]]
             if so.size:
