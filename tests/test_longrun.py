@@ -72,34 +72,35 @@ SEED = 7
 #: of the run is longer, so each must restart every tag.
 SILENCE_LIMIT_S = 2.0
 
-# Bounds, measured on this very run (deterministic: seeds fixed) with the default site's chain
-# (chan-taylor, mckf, NLOS mode bank, max_silence_s 2 s) at commit time. For scale,
-# `roadtwin evaluate --seed 7` (paper lab, chan-taylor mckf, errors after 2 s) gives machine
-# max |err| per axis LOS 4.1 / 4.6 / 5.7 cm and NLOS 16.7 / 21.9 / 13.3 cm. THE LOCATOR DOES
-# NOT MEET THOSE FIGURES IN EVERY MINUTE of a long run: after a lap jump or a return from
-# silence a track can stay 0.4-4 m off for 15-65 s, even in line of sight, until a
-# "disagree" restart (laps 3, 4, 7), and in NLOS one tag diverged mid-lap to 18 m for 10 s
-# (lap 2, 60-70 s). The bounds are the measured worst cases with ~10 % margin, so the test
-# catches a regression beyond today's state; tighten them when the locator is fixed.
+# Bounds. Line of sight: the figures of `roadtwin evaluate --seed 7` (paper lab, chan-taylor
+# mckf, errors after 2 s): tag RMSE 4.1 cm, machine max |err| per axis 4.1 / 4.6 / 5.7 cm,
+# i.e. |err| <= 8.4 cm. NLOS: the median within evaluate's NLOS tag RMSE (8.8 cm); the p95 and
+# the max are this run's measured worst with ~10 % margin (deterministic: seeds fixed), above
+# evaluate's 16.7 / 21.9 / 13.3 cm (|err| <= 30.6 cm) in one minute: lap 5 starts (a jump
+# back) with three of the four links obstructed by 0.8-1.0 m, which no snapshot and no
+# single-link start hypothesis can tell from a clear start, and its tags are 0.5-0.8 m off for
+# 6 s until the links clear. Every other NLOS minute has p95 <= 0.15 m, max <= 0.42 m.
 #: Seconds after a lap's start left out of the per-minute bounds ("errors after 2 s", as
 #: `roadtwin evaluate`); the restart itself is checked by the restart assertions.
 SETTLE_S = 2.0
-#: Per simulated minute, LOS laps: worst median / p95 / max |err| (m). Measured: 1.257 /
-#: 2.903 / 4.276 (minutes 8 and 9: lap 7 after the jump); good minutes 0.06 / 0.14 / 0.24.
-LOS_MEDIAN_M = 1.4
-LOS_P95_M = 3.2
-LOS_MAX_M = 4.7
-#: Per simulated minute, NLOS laps: worst median / p95 / max |err| (m). Measured: 0.161 /
-#: 14.496 / 18.190 (minute 3: lap 2's divergence); good minutes 0.11 / 0.26 / 0.55.
-NLOS_MEDIAN_M = 0.18
-NLOS_P95_M = 16.0
-NLOS_MAX_M = 20.0
+#: Per simulated minute, LOS laps: median / p95 / max |err| (m), evaluate's LOS figures.
+#: Measured: worst 0.029 / 0.058 / 0.072.
+LOS_MEDIAN_M = 0.041
+LOS_P95_M = 0.084
+LOS_MAX_M = 0.084
+#: Per simulated minute, NLOS laps: median / p95 / max |err| (m). Measured: worst 0.056 /
+#: 0.553 / 0.777 (minute 6: lap 5's start, above).
+NLOS_MEDIAN_M = 0.088
+NLOS_P95_M = 0.61
+NLOS_MAX_M = 0.86
+#: Share of "ok" poses per minute. Measured: LOS 99-100 %, NLOS 72-91 %.
+LOS_OK_SHARE = 0.9
+NLOS_OK_SHARE = 0.65
 #: A lap is recovered once its error stays below RECOVERED_M until the lap ends.
 RECOVERED_M = 0.5
-#: ... and that happens within this time of the lap's start (s). Measured worst: 70.4 s
-#: (lap 2: the mid-lap NLOS divergence), 63.3 s (lap 7, LOS, after the jump), 17.7 s (laps
-#: 3, 5), 15.8 s (lap 4, after 5 min of silence); the issue asks for "a few seconds".
-JUMP_RECOVERY_S = 72.0
+#: ... and that happens within this time of the lap's start (s). Measured: 0 s on 7 laps, 6.0 s
+#: on lap 5 (three links obstructed at its start).
+JUMP_RECOVERY_S = 7.0
 #: After a silence each tag's first fix comes within this time of its first frame (s).
 RESUME_S = 1.0
 #: Tags of the default site's machine RH1.
@@ -246,7 +247,7 @@ def run() -> Run:
 def test_every_simulated_minute_stays_bounded(run: Run) -> None:
     stats = minute_stats(run)
     assert {m for m, *_ in stats} == set(range(10))  # 10 simulated minutes of blinks
-    for minute, los, n, median, p95, worst, _ok in stats:
+    for minute, los, n, median, p95, worst, ok in stats:
         bounds = (
             (LOS_MEDIAN_M, LOS_P95_M, LOS_MAX_M) if los else (NLOS_MEDIAN_M, NLOS_P95_M, NLOS_MAX_M)
         )
@@ -256,6 +257,7 @@ def test_every_simulated_minute_stays_bounded(run: Run) -> None:
             f"minute {minute} {'LOS' if los else 'NLOS'}: median/p95/max {median:.3f}/"
             f"{p95:.3f}/{worst:.3f} m over {bounds}"
         )
+        assert ok >= (LOS_OK_SHARE if los else NLOS_OK_SHARE), (minute, los, ok)
 
 
 def test_every_lap_jump_restarts_and_recovers(run: Run) -> None:
