@@ -301,12 +301,15 @@ class ModeBank:
         tdoa_m: ArrayLike,
         valid: ArrayLike,
         sigma_toa_m: float,
+        hold_unexplained: ArrayLike | None = None,
     ) -> tuple[FloatArray, FloatArray]:
         """Predict started tags idx (K,) (unique) to t_s (K,) and update each with one frame.
 
         cols (K, F) global anchor index of each frame column (reference first; padding repeats
         the reference); anchors (K, F, 3); tdoa_m (K, F-1); valid (K, F-1) marks the TDOAs
-        present. Returns the mixture estimate (pos (K, 3), cov (K, 3, 3)).
+        present. hold_unexplained (K,) bool: where the frame is unexplained (``unexplained``),
+        keep the prediction instead of the update (the caller refuses the frame). Returns the
+        mixture estimate (pos (K, 3), cov (K, 3, 3)).
         """
         k = np.asarray(idx, dtype=np.int_)
         t = np.asarray(t_s, dtype=float)
@@ -483,7 +486,11 @@ class ModeBank:
         x_new = np.take_along_axis(x_new, order, axis=1)
         bi = np.arange(B)[:, None, None]
         P_new = P_new[bi, order[:, :, None], order[:, None, :]]
-        self._merge_prune(k, lw0 + ll + trunc, kb, mf, sf, x_new, P_new, unexplained)
+        hold = unexplained & (
+            np.zeros(K, dtype=bool) if hold_unexplained is None
+            else np.asarray(hold_unexplained, dtype=bool)
+        )  # fmt: skip
+        self._merge_prune(k, lw0 + ll + trunc, kb, mf, sf, x_new, P_new, hold)
         return self.estimate(k)
 
     def _model(

@@ -560,8 +560,11 @@ class TrackBank:
         old = old[t_s[old] >= modes.t_s[idx[old]]]  # a frame older than the state: not used
         from_tdoa = np.zeros(K, dtype=bool)
         if old.size:
+            # a frame with no snapshot fix (2-3 anchors) that no hypothesis explains is held
+            # out (there is nothing to restart at); one with a fix restarts or is absorbed
             p, c = modes.update(idx[old], t_s[old], anchor_idx[old], anchors[old],
-                                tdoa_m[old], valid[old], self.options.sigma_toa_m)  # fmt: skip
+                                tdoa_m[old], valid[old], self.options.sigma_toa_m,
+                                hold_unexplained=~have_fix[old])  # fmt: skip
             out_pos[old], out_cov[old], emitted[old], from_tdoa[old] = p, c, True, True
             # a jump no hypothesis explains, for UNEXPLAINED_FRAMES frames in a row, or a bank
             # that lost every hypothesis: restart at the frame's snapshot fix (a frame with
@@ -590,7 +593,7 @@ class TrackBank:
             old = old[~redo & ~gone]
             # an unexplained frame that restarted nothing was not taken (ModeBank keeps the
             # prediction): no fix from it; a jump restarts at the next frame with a fix
-            refused = modes.unexplained[idx[old]]
+            refused = modes.unexplained[idx[old]] & ~have_fix[old]
             if np.any(refused):
                 rf_ = old[refused]
                 emitted[rf_] = from_tdoa[rf_] = False
