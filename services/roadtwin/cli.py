@@ -157,6 +157,41 @@ def _cmd_certs(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+#: `roadtwin command send` exit codes by CommandResult status (no answer: EXIT_NO_ANSWER).
+EXIT_COMMAND = {"executed": 0, "rejected": 3, "failed": 4}
+EXIT_NO_ANSWER = 5
+
+
+def _cmd_command(args: argparse.Namespace) -> int:
+    """`roadtwin command keygen|send`: operator keys and signed commands (docs/commands.md)."""
+    from roadtwin.plc import commands
+
+    if args.command_action == "keygen":
+        out = Path(args.out or f"{args.operator}.ed25519.pem")
+        key = commands.generate_key(args.operator, out)
+        line = key.line()
+        if args.operators_file:
+            with open(args.operators_file, "a", encoding="utf-8") as f:
+                f.write(line + "\n")
+        print(f"private key: {out} (0600: keep it with the operator)")
+        print(f"public key line for [plc.commands] operators_file:\n{line}")
+        return EXIT_OK
+    from roadtwin.config import load_site
+    from roadtwin.plc import command_client
+
+    site = load_site(Path(args.config) if args.config else None)
+    cmd = command_client.signed_command(
+        site.name, args.machine, args.operator, commands.load_private_key(Path(args.key)),
+        args.target, command_client.parse_value(args.value), args.reason,
+    )  # fmt: skip
+    result = command_client.send(site.bus, cmd, args.timeout)
+    if result is None:
+        print(f"command {cmd.command_id}: no answer within {args.timeout:g} s", file=sys.stderr)
+        return EXIT_NO_ANSWER
+    print(result.to_json().decode("utf-8"))
+    return EXIT_COMMAND[result.status]
+
+
 def _cmd_up(args: argparse.Namespace) -> int:
     from roadtwin.up import run_up
 
@@ -440,6 +475,27 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--password-file", default=None,
                    help="read the password from this file (default: prompt)")
     s.set_defaults(func=_cmd_certs)
+
+    s = sub.add_parser("command", help="operator keys and signed commands to a machine's PLC",
+                       description="See docs/commands.md.")
+    cmd_sub = s.add_subparsers(dest="command_action", required=True, metavar="ACTION")
+    c = cmd_sub.add_parser("keygen", help="a new Ed25519 operator key (private key file 0600)")
+    c.add_argument("--operator", required=True)
+    c.add_argument("--out", default=None,
+                   help="private key file (default ./OPERATOR.ed25519.pem; never overwritten)")
+    c.add_argument("--operators-file", default=None,
+                   help="also append the public key line to this operators file")
+    c = cmd_sub.add_parser("send", help="sign and send a command, print its CommandResult "
+                           "(exit 0 executed, 3 rejected, 4 failed, 5 no answer)")  # fmt: skip
+    c.add_argument("--config", default=None, help="site file (TOML); default: embedded site")
+    c.add_argument("--operator", required=True)
+    c.add_argument("--key", required=True, help="the operator's private key file")
+    c.add_argument("--machine", required=True)
+    c.add_argument("--target", required=True, help="a [plc.commands.targets] name")
+    c.add_argument("--value", required=True, help="true, false or a number")
+    c.add_argument("--reason", required=True, help="why (kept in the audit)")
+    c.add_argument("--timeout", type=float, default=15.0, help="s to wait for the result")
+    s.set_defaults(func=_cmd_command)
 
     s = sub.add_parser("up", help="run the whole simulated site: router, services, anchors")
     s.add_argument("--config", default=None, help="site file (TOML); default: embedded site")

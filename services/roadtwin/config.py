@@ -394,6 +394,7 @@ class PlcConfig:
     health_interval_s: float = 5.0
     instance: str = "main"
     sim: PlcSimConfig = field(default_factory=PlcSimConfig)
+    commands: PlcCommandsConfig = field(default_factory=lambda: PlcCommandsConfig())
 
 
 @dataclass(frozen=True)
@@ -861,10 +862,180 @@ def _opc_endpoint(r: _Reader, value: str, key: str) -> None:
         raise r.error(key, f"expected opc.tcp://host:port, got {value!r}")
 
 
+# --------------------------------------------------------------------------------------------
+# [plc.commands]: the command path of plc-collector (roadtwin.plc.commands; docs/commands.md).
+
+
+@dataclass(frozen=True)
+class CommandTarget:
+    """[plc.commands.targets.NAME]: a command an operator may ask for, and its limits.
+
+    variable: the PLC variable written (a [plc.nodes] name). type float/int: the value must lie
+    in [min, max] and change by at most max_rate_per_s x elapsed (0: no rate limit); bool: the
+    value must be one of ``values``, written negated when ``invert`` (start_cutting writes
+    stop_cutting = false). Interlocked ("moves the machine"): a number above ``moves_above``,
+    a bool equal to ``moves_if``; None: never interlocked (a stop must never be blocked).
+    """
+
+    name: str
+    variable: str
+    type: Literal["float", "int", "bool"] = "float"
+    min: float = 0.0
+    max: float = 0.0
+    max_rate_per_s: float = 0.0
+    moves_above: float | None = None
+    values: tuple[bool, ...] = (True, False)
+    invert: bool = False
+    moves_if: bool | None = None
+
+
+@dataclass(frozen=True)
+class OperatorGrant:
+    """[plc.commands.operators] NAME = { roles = [...], machines = [...] } ("*": every machine)."""
+
+    roles: tuple[str, ...]
+    machines: tuple[str, ...]
+
+
+#: The targets of a site that names none: the simulator's set-points (roadtwin.plc.variables).
+DEFAULT_COMMAND_TARGETS: tuple[CommandTarget, ...] = (
+    CommandTarget("stop_cutting", "stop_cutting", "bool", values=(True,)),
+    CommandTarget("start_cutting", "stop_cutting", "bool", values=(True,), invert=True,
+                  moves_if=True),
+    CommandTarget("ack_fault", "fault_ack", "bool", values=(True,)),
+    CommandTarget("cutting_head_speed_setpoint", "cutter_speed_setpoint_rpm", "float", 20.0,
+                  60.0, max_rate_per_s=10.0, moves_above=0.0),
+    CommandTarget("travel_speed_setpoint", "travel_speed_setpoint_mps", "float", 0.0, 0.15,
+                  max_rate_per_s=0.05, moves_above=0.0),
+)  # fmt: skip
+#: The roles of a site that names none.
+DEFAULT_COMMAND_ROLES: Mapping[str, tuple[str, ...]] = {
+    "operator": tuple(t.name for t in DEFAULT_COMMAND_TARGETS),
+    "safety": ("stop_cutting", "ack_fault"),
+}
+
+
+@dataclass(frozen=True)
+class PlcCommandsConfig:
+    """[plc.commands]: who may command which machine, with what, within which limits.
+
+    operators_file: the operators' public keys, ``OPERATOR KEY_ID ed25519 BASE64`` lines
+    (``roadtwin command keygen``); "" = no operator can be authenticated (all refused).
+    max_age_s: a command dated further from the collector's clock (past or future) is refused.
+    audit_file: the collector's audit and seen-ids SQLite ("" = var_dir/plc-commands-<instance>.sqlite3).
+    """
+
+    operators_file: str = ""
+    max_age_s: float = 5.0
+    methane_limit_pct: float = 1.0
+    #: Longest elapsed time the rate of change limit credits between two commands (s).
+    rate_window_s: float = 1.0
+    audit_file: str = ""
+    targets: Mapping[str, CommandTarget] = field(
+        default_factory=lambda: {t.name: t for t in DEFAULT_COMMAND_TARGETS})
+    roles: Mapping[str, tuple[str, ...]] = field(default_factory=lambda: dict(DEFAULT_COMMAND_ROLES))
+    operators: Mapping[str, OperatorGrant] = field(default_factory=dict)
+    #: Machine -> its command list (target names); a machine not named has every target.
+    machines: Mapping[str, tuple[str, ...]] = field(default_factory=dict)
+
+    def machine_targets(self, machine: str) -> tuple[str, ...]:
+        return self.machines.get(machine, tuple(self.targets))
+
+
+COMMAND_TARGET_KEYS = ("variable", "type", "min", "max", "max_rate_per_s", "moves_above",
+                       "values", "invert", "moves_if")  # fmt: skip
+
+
+def _str_list(r: _Reader, value: Any, key: str) -> tuple[str, ...]:
+    return typing.cast(tuple[str, ...], r.convert(tuple[str, ...], value, key))
+
+
+def _command_target(r: _Reader, name: str, value: Any, key: str) -> CommandTarget:
+    t = dict(r.table(value, key))
+    for k in t:
+        if k not in COMMAND_TARGET_KEYS:
+            raise r.error(f"{key}.{k}", f"unknown key (known: {', '.join(COMMAND_TARGET_KEYS)})")
+    kind = r.convert(Literal["float", "int", "bool"], t.get("type", "float"), f"{key}.type")
+    variable = r.ident(t.get("variable", name), f"{key}.variable")
+    if kind == "bool":
+        for k in ("min", "max", "max_rate_per_s", "moves_above"):
+            if k in t:
+                raise r.error(f"{key}.{k}", "not for a bool target (use values / moves_if)")
+        values = r.convert(tuple[bool, ...], t.get("values", [True, False]), f"{key}.values")
+        if not values:
+            raise r.error(f"{key}.values", "needs at least one value")
+        moves_if = r.convert(bool, t["moves_if"], f"{key}.moves_if") if "moves_if" in t else None
+        return CommandTarget(name, variable, "bool", values=values,
+                             invert=r.convert(bool, t.get("invert", False), f"{key}.invert"),
+                             moves_if=moves_if)  # fmt: skip
+    for k in ("values", "invert", "moves_if"):
+        if k in t:
+            raise r.error(f"{key}.{k}", "only for a bool target")
+    for k in ("min", "max"):
+        if k not in t:
+            raise r.error(f"{key}.{k}", "missing (a numeric target needs its limits)")
+    lo, hi = r.number(t["min"], f"{key}.min"), r.number(t["max"], f"{key}.max")
+    if hi < lo:
+        raise r.error(f"{key}.max", "must be >= min")
+    rate = r.number(t.get("max_rate_per_s", 0.0), f"{key}.max_rate_per_s")
+    if rate < 0:
+        raise r.error(f"{key}.max_rate_per_s", f"must be >= 0, got {rate!r}")
+    moves = r.number(t["moves_above"], f"{key}.moves_above") if "moves_above" in t else None
+    return CommandTarget(name, variable, kind, lo, hi, rate, moves)
+
+
+def _plc_commands(r: _Reader, value: Any, machine_ids: list[str]) -> PlcCommandsConfig:
+    key = "plc.commands"
+    table = dict(r.table(value, key))
+    targets_v, roles_v = table.pop("targets", None), table.pop("roles", None)
+    operators_v, machines_v = table.pop("operators", None), table.pop("machines", None)
+    cfg = r.section(PlcCommandsConfig, table, key)
+    r.positive(cfg, key, "max_age_s", "methane_limit_pct", "rate_window_s")
+    targets = cfg.targets
+    if targets_v is not None:
+        targets = {r.ident(n, f"{key}.targets.{n}"): _command_target(r, n, v, f"{key}.targets.{n}")
+                   for n, v in r.table(targets_v, f"{key}.targets").items()}  # fmt: skip
+    roles = cfg.roles
+    if roles_v is not None:
+        roles = {n: _str_list(r, v, f"{key}.roles.{n}")
+                 for n, v in r.table(roles_v, f"{key}.roles").items()}  # fmt: skip
+    for n, names in roles.items():
+        for i, t in enumerate(names):
+            if t != "*" and t not in targets:
+                raise r.error(f"{key}.roles.{n}[{i}]", f"no target {t!r} in [plc.commands.targets]")
+    operators: dict[str, OperatorGrant] = {}
+    for n, v in r.table(operators_v, f"{key}.operators").items():
+        k = f"{key}.operators.{n}"
+        r.ident(n, k)
+        g = dict(r.table(v, k))
+        for extra in set(g) - {"roles", "machines"}:
+            raise r.error(f"{k}.{extra}", "unknown key (known: roles, machines)")
+        grant = OperatorGrant(_str_list(r, g.get("roles", []), f"{k}.roles"),
+                              _str_list(r, g.get("machines", []), f"{k}.machines"))  # fmt: skip
+        for i, role in enumerate(grant.roles):
+            if role not in roles:
+                raise r.error(f"{k}.roles[{i}]", f"no role {role!r} in [plc.commands.roles]")
+        for i, m in enumerate(grant.machines):
+            if m != "*" and m not in machine_ids:
+                raise r.error(f"{k}.machines[{i}]", f"no machine {m!r} in [[machines]]")
+        operators[n] = grant
+    machines: dict[str, tuple[str, ...]] = {}
+    for m, v in r.table(machines_v, f"{key}.machines").items():
+        if m not in machine_ids:
+            raise r.error(f"{key}.machines.{m}", f"no machine {m!r} in [[machines]]")
+        machines[m] = _str_list(r, v, f"{key}.machines.{m}")
+        for i, t in enumerate(machines[m]):
+            if t not in targets:
+                raise r.error(f"{key}.machines.{m}[{i}]", f"no target {t!r}")
+    return dataclasses.replace(cfg, targets=targets, roles=roles, operators=operators,
+                               machines=machines)  # fmt: skip
+
+
 def _plc(r: _Reader, value: Any, machine_ids: list[str]) -> PlcConfig:
     table = dict(r.table(value, "plc"))
     sim_table = table.pop("sim", None)
     machines_value = table.pop("machines", None)
+    commands_table = table.pop("commands", None)
     plc = r.section(PlcConfig, table, "plc")
     sim = r.section(PlcSimConfig, sim_table, "plc.sim")
     r.positive(plc, "plc", "sample_interval_ms", "reconnect_min_s", "reconnect_max_s")
@@ -925,7 +1096,8 @@ def _plc(r: _Reader, value: Any, machine_ids: list[str]) -> PlcConfig:
     if plc.username and not plc.password_file:
         raise r.error("plc.password_file", "a username needs its password_file")
     return dataclasses.replace(plc, machine=machines[0].machine if machines else plc.machine,
-                               machines=tuple(machines), sim=sim)  # fmt: skip
+                               machines=tuple(machines), sim=sim,
+                               commands=_plc_commands(r, commands_table, machine_ids))  # fmt: skip
 
 
 def parse_site(data: Mapping[str, Any], source: str = "<site>") -> SiteConfig:

@@ -546,10 +546,17 @@ class PlcSample(Message):
 
 @_message
 class MachineCommand(Message):
-    """A request to write one PLC variable, issued by an operator; audited by plc-collector."""
+    """A request to write one PLC variable, issued by an operator; audited by plc-collector.
+
+    The credential (v2): ``signature`` is the operator's Ed25519 signature (``sig_alg``
+    "ed25519", base64) over the canonical encoding of every other field
+    (:func:`roadtwin.plc.commands.canonical_bytes`), made with the private key ``key_id``
+    names; plc-collector holds the operators' public keys. An unsigned command has empty
+    key_id, sig_alg and signature, and is refused.
+    """
 
     SCHEMA_NAME: ClassVar[str] = "roadtwin.MachineCommand"
-    SCHEMA_VERSION: ClassVar[int] = 1
+    SCHEMA_VERSION: ClassVar[int] = 2
     KEY_KIND: ClassVar[str] = keys.KIND_CMD
 
     site: str = _id("Site name.")
@@ -562,6 +569,12 @@ class MachineCommand(Message):
     target: str = _f("PLC variable to write.", min_length=1)
     value: CommandValue = _f("Value to write.")
     reason: str = _f("Free-text reason, kept in the audit log.")
+    key_id: str = _f("Id of the operator's signing key (empty: unsigned).", default_factory=str)
+    sig_alg: str = _f("Signature algorithm: ed25519 (empty: unsigned).", default_factory=str)
+    signature: str = _f(
+        "Base64 signature over the canonical encoding of all other fields (empty: unsigned).",
+        default_factory=str,
+    )
 
     def _key_ids(self) -> tuple[str, str]:
         return self.machine, ""
@@ -569,10 +582,11 @@ class MachineCommand(Message):
 
 @_message
 class CommandResult(Message):
-    """Outcome of a MachineCommand."""
+    """Outcome of a MachineCommand: executed (message gives the value read back), rejected
+    (``check`` names the check that refused it) or failed (the OPC UA status)."""
 
     SCHEMA_NAME: ClassVar[str] = "roadtwin.CommandResult"
-    SCHEMA_VERSION: ClassVar[int] = 1
+    SCHEMA_VERSION: ClassVar[int] = 2
     KEY_KIND: ClassVar[str] = keys.KIND_CMD_RESULT
 
     site: str = _id("Site name.")
@@ -581,6 +595,11 @@ class CommandResult(Message):
     t_ns: int = _t_ns()
     status: CommandStatus = _f("executed, rejected (not authorised / out of limits) or failed.")
     message: str = _f("Human-readable detail.")
+    check: str = _f(
+        "The check that refused the command (e.g. bad_signature, out_of_range, "
+        "interlock_methane), plc_write when the write failed; empty when executed.",
+        default_factory=str,
+    )
 
     def _key_ids(self) -> tuple[str, str]:
         return self.machine, ""
@@ -673,6 +692,9 @@ def examples() -> dict[type[Message], Message]:
             target="cutter_speed_setpoint_rpm",
             value=42.0,
             reason="test cut",
+            key_id="zhang.wei-3f2a9c1b",
+            sig_alg="ed25519",
+            signature="q83vEjRWeJq83vEjRWeJq83vEjRWeJq83vEjRWeJq83vEjRWeJq83vEjRWeJq83vEjRWeJq83vEjRWeJq83vEg==",
         ),
         CommandResult: CommandResult(
             site="lab",
@@ -680,7 +702,8 @@ def examples() -> dict[type[Message], Message]:
             command_id="0f8e2c4a-1b7d-4c55-9d2e-6a1b2c3d4e5f",
             t_ns=EXAMPLE_T_NS,
             status="rejected",
-            message="value above limit 40",
+            message="out_of_range: 42.0 above the maximum 40.0",
+            check="out_of_range",
         ),
         Health: Health(
             site="lab",

@@ -25,7 +25,8 @@ from roadtwin.bus_config import TlsConfig
 from roadtwin.geometry.nlos_modes import NlosModeModel
 
 #: Keys of a section that are not plain values (tables of their own, or read separately).
-_NOT_KEYS = {"plc": ("machines", "sim", "nodes"), "locator": ("nlos",)}
+_NOT_KEYS = {"plc": ("machines", "sim", "nodes", "commands"), "locator": ("nlos",),
+             "plc.commands": ("targets", "roles", "operators", "machines")}
 #: Keys without a default (the site must give them).
 _REQUIRED = {"site": ("name",)}
 
@@ -45,6 +46,7 @@ def sections() -> dict[str, tuple[Any, tuple[str, ...]]]:
         ("archive", config.ArchiveConfig),
         ("plc", config.PlcConfig),
         ("plc.sim", config.PlcSimConfig),
+        ("plc.commands", config.PlcCommandsConfig),
         ("shifts", config.ShiftsConfig),
         ("bus.tls", TlsConfig),
     ):

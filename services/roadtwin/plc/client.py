@@ -37,7 +37,7 @@ import logging
 import math
 import threading
 import time
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -449,6 +449,37 @@ class PlcClient:
         except TimeoutError:
             fut.cancel()
             return self._write_failed(ua.StatusCodes.BadTimeout)
+
+
+    async def read_values(self, names: Iterable[str]) -> dict[str, tuple[Any, int]]:
+        """name -> (value, status code) read from the server now (the command path's
+        interlocks); a name that is unmapped, unresolved or unreadable is absent."""
+        out: dict[str, tuple[Any, int]] = {}
+        if not self.connected or self._client is None:
+            return out
+        for name in names:
+            node = self._nodes.get(name)
+            if node is None or name in self._unresolved:
+                continue
+            try:
+                dv = await node.read_data_value(raise_on_bad_status=False)
+            except (TimeoutError, OSError, ua.UaError):
+                continue
+            code = dv.StatusCode.value if dv.StatusCode is not None else 0
+            out[name] = (plc_value(dv.Value.Value if dv.Value is not None else None), code)
+        return out
+
+    def read_blocking(self, names: Iterable[str], timeout_s: float = 10.0) -> dict[str, tuple[Any, int]]:
+        """:meth:`read_values` from another thread; {} when the PLC is away or slow."""
+        loop = self._loop
+        if loop is None or not loop.is_running():
+            return {}
+        fut = asyncio.run_coroutine_threadsafe(self.read_values(list(names)), loop)
+        try:
+            return fut.result(timeout_s)
+        except TimeoutError:
+            fut.cancel()
+            return {}
 
 
 def _convert(value: bool | int | float, vtype: ua.VariantType) -> Any:

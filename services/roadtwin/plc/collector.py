@@ -10,8 +10,10 @@ Health (``health/plc-collector/<instance>``): counters per machine, prefixed ``<
 ``connected`` (machines linked now); status "ok" when every machine is connected, "degraded"
 otherwise (or after a worker crash), "failed" when the worker gave up.
 
-The command path (the lead's) calls :meth:`PlcCollector.write` (thread-safe): write a mapped
-node, read it back, the OPC UA status in the outcome.
+The command path (:mod:`roadtwin.plc.command_service`): MachineCommand on
+``machine/<id>/cmd`` of each served machine -> the checks -> :meth:`PlcCollector.write`
+(thread-safe: write a mapped node, read it back) -> CommandResult on ``machine/<id>/cmd/result``;
+every command audited in ``[plc.commands] audit_file``; counters ``commands.*`` in Health.
 """
 
 from __future__ import annotations
@@ -24,9 +26,10 @@ from collections.abc import Callable
 from roadtwin import keys
 from roadtwin.config import SiteConfig
 from roadtwin.errors import ConfigError
-from roadtwin.messages import PlcSample
+from roadtwin.messages import MachineCommand, PlcSample
 from roadtwin.plc import security as sec
 from roadtwin.plc.client import ClientSettings, PlcClient, WriteOutcome
+from roadtwin.plc.command_service import make_processor
 from roadtwin.plc.variables import default_nodes
 from roadtwin.services import FINAL_JOIN_S, Clock, Counters, ServiceLoop
 
@@ -63,14 +66,24 @@ class PlcCollector:
         self.clients = {s.machine: PlcClient(s, publish) for s in settings}
         self.loop: asyncio.AbstractEventLoop | None = None
 
-    def run(self, stop: threading.Event) -> None:
-        """The worker: all clients until ``stop`` (WorkerGuard target)."""
+    def run(self, stop: threading.Event,
+            beside: Callable[[threading.Event], None] | None = None) -> None:  # fmt: skip
+        """The worker: all clients until ``stop`` (WorkerGuard target); ``beside(stop)`` (the
+        command path) on a thread of the same worker, so a crash of either is the worker's."""
 
         async def main() -> None:
             self.loop = asyncio.get_running_loop()
-            await asyncio.gather(*(c.run(stop) for c in self.clients.values()))
+            extra = [] if beside is None else [asyncio.to_thread(beside, stop)]
+            await asyncio.gather(*(c.run(stop) for c in self.clients.values()), *extra)
 
         asyncio.run(main())
+
+    def read(self, machine: str, names: list[str], timeout_s: float = 10.0) -> dict[str, tuple]:
+        """(value, status code) of ``names`` on ``machine``'s PLC now (from any thread)."""
+        client = self.clients.get(machine)
+        if client is None:
+            raise ConfigError(f"plc-collector: no PLC for machine {machine!r}")
+        return client.read_blocking(names, timeout_s)
 
     def write(self, machine: str, name: str, value: bool | int | float,
               timeout_s: float = 10.0) -> WriteOutcome:  # fmt: skip
@@ -105,13 +118,19 @@ def main(site: SiteConfig, *, stop: threading.Event | None = None,
                        counters=lambda: {**collector.counters(), **counts.snapshot()},
                        health_interval_s=site.plc.health_interval_s, metrics=site.metrics)  # fmt: skip
     collector = PlcCollector(settings, lambda s: loop.publish_all([s], counts.count, "published"))
-    with loop.connect(site.bus):
+    commands = make_processor(site, collector,
+                              lambda r: loop.publish_all([r], counts.count, "results_published"),
+                              loop.clock.time_ns, [s.machine for s in settings], counts)  # fmt: skip
+    with commands.audit, loop.connect(site.bus):
         loop.serve_latest(keys.kind_wildcard(site.name, keys.KIND_PLC))
+        loop.serve_latest(keys.kind_wildcard(site.name, keys.KIND_CMD_RESULT))
+        for s in settings:  # only the machines served here: another collector owns the rest
+            loop.subscribe(keys.cmd_key(site.name, s.machine), commands.inbox, [MachineCommand])
         _log.info("%s: %s", SERVICE, ", ".join(f"{s.machine} <- {s.endpoint} "
                   f"({s.security_policy} {s.security_mode}, {len(s.nodes)} nodes)"
                   for s in settings))  # fmt: skip
         return loop.run(
-            collector.run,
+            lambda st: collector.run(st, beside=commands.run),
             status=lambda _now, _last: "ok" if collector.all_connected() else "degraded",
             ready=None if ready is None else lambda: ready(collector),
             join_s=FINAL_JOIN_S,
