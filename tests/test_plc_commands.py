@@ -303,14 +303,13 @@ class Rig:
         self.got = Inbox()
 
     def start(self) -> None:
-        router = self._thread(router_main)
+        self._thread(router_main)
         sim = self._thread(sim_server.main)
         self.sim: sim_server.PlcSim = sim.handle
         self.bus = Bus(self.site.bus).__enter__()
         self.bus.subscribe(keys.site_wildcard(self.site.name), self.got, [CommandResult, Health])
         self.collector = self._thread(pc.main)
         assert wait_until(self.collector.handle.all_connected, WAIT_S)
-        del router
 
     def _thread(self, main: Any) -> MainThread:
         t = MainThread(main, self.site).start()
@@ -495,7 +494,9 @@ def test_interlocks_refuse_motion_but_never_a_stop(rig: Rig, interlock: str) -> 
         rig.sim.set_emergency_stop("RH1", False)
         rig.sim.override("RH1", "methane_pct", None)
         rig.sim.inject_fault("RH1", 0)
-    _wait_plc(rig, "emergency_stop", False)
+    assert wait_until(lambda: rig.plc("emergency_stop", "methane_pct", "fault_code")
+                      == {"emergency_stop": False, "methane_pct": pytest.approx(0.3, abs=0.2),
+                          "fault_code": 0}, WAIT_S)  # fmt: skip
 
 
 @pytest.mark.integration

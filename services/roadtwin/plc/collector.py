@@ -25,8 +25,8 @@ from collections.abc import Callable
 
 from roadtwin import keys
 from roadtwin.config import SiteConfig
-from roadtwin.errors import ConfigError
-from roadtwin.messages import MachineCommand, PlcSample
+from roadtwin.errors import ConfigError, RoadtwinError
+from roadtwin.messages import CommandResult, MachineCommand, PlcSample
 from roadtwin.plc import security as sec
 from roadtwin.plc.client import ClientSettings, PlcClient, WriteOutcome
 from roadtwin.plc.command_service import make_processor
@@ -118,9 +118,25 @@ def main(site: SiteConfig, *, stop: threading.Event | None = None,
                        counters=lambda: {**collector.counters(), **counts.snapshot()},
                        health_interval_s=site.plc.health_interval_s, metrics=site.metrics)  # fmt: skip
     collector = PlcCollector(settings, lambda s: loop.publish_all([s], counts.count, "published"))
-    commands = make_processor(site, collector,
-                              lambda r: loop.publish_all([r], counts.count, "results_published"),
-                              loop.clock.time_ns, [s.machine for s in settings], counts)  # fmt: skip
+
+    def publish_result(result: CommandResult) -> None:
+        # a one-off put, as for Health: a publisher declared at the first result could miss
+        # the operator's subscriber, and a lost answer is an operator left guessing
+        try:
+            if loop.bus is None:
+                loop.publish(result)
+            else:
+                loop.bus.put(result)
+                if loop.latest is not None:
+                    loop.latest.remember(result.key(), result)
+        except RoadtwinError as exc:
+            counts.count("publish_errors")
+            _log.warning("%s: result publish failed: %s", SERVICE, exc)
+        else:
+            counts.count("results_published")
+
+    commands = make_processor(site, collector, publish_result, loop.clock.time_ns,
+                              [s.machine for s in settings], counts)  # fmt: skip
     with commands.audit, loop.connect(site.bus):
         loop.serve_latest(keys.kind_wildcard(site.name, keys.KIND_PLC))
         loop.serve_latest(keys.kind_wildcard(site.name, keys.KIND_CMD_RESULT))
