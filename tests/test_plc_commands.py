@@ -233,6 +233,66 @@ def test_audit_replay_survives_reopen(tmp_path: Path) -> None:
     assert rows[0]["read_back_json"] == "40.0" and rows[1]["authenticated"] == 0
 
 
+class FakePlc:
+    """The collector's read/write as the processor sees them, recording every write."""
+
+    def __init__(self, write_ok: bool = True) -> None:
+        self.values: dict[str, Any] = {"emergency_stop": False, "methane_pct": 0.2,
+                                       "fault_code": 0, "cutter_speed_setpoint_rpm": 46.0,
+                                       "stop_cutting": False}  # fmt: skip
+        self.writes: list[tuple[str, Any]] = []
+        self.write_ok = write_ok
+
+    def read(self, machine: str, names: list[str], timeout_s: float) -> dict[str, tuple[Any, int]]:
+        return {n: (self.values[n], 0) for n in names if n in self.values}
+
+    def write(self, machine: str, name: str, value: Any, timeout_s: float) -> Any:
+        from roadtwin.plc.client import WriteOutcome
+
+        self.writes.append((name, value))
+        if not self.write_ok:
+            return WriteOutcome(False, "BadUserAccessDenied", 0x801F0000)
+        self.values[name] = value
+        return WriteOutcome(True, "Good", 0, value)
+
+
+def _processor(tmp: Path, plc: FakePlc) -> tuple[Any, Ed25519PrivateKey, str, list[CommandResult]]:
+    from roadtwin.plc.command_service import CommandProcessor
+
+    key = Ed25519PrivateKey.generate()
+    ok = pcmd.OperatorKey("alice", pcmd.key_id_for("alice", key.public_key()), key.public_key())
+    out: list[CommandResult] = []
+    proc = CommandProcessor(_policy({ok.key_id: ok}), pa.CommandAudit(tmp / "a.sqlite3"), plc,
+                            out.append, lambda: T0)  # fmt: skip
+    return proc, key, ok.key_id, out
+
+
+def test_processor_write_failure_and_audit_failure(tmp_path: Path) -> None:
+    plc = FakePlc(write_ok=False)
+    proc, key, kid, out = _processor(tmp_path, plc)
+    res = proc.handle(pcmd.sign(_cmd(value=44.0), key, kid))
+    assert (res.status, res.check) == ("failed", "plc_write") and "BadUserAccessDenied" in res.message
+    assert [r["outcome"] for r in proc.audit.rows()] == ["failed"]
+    # no audit row, no command: with the audit file unusable nothing is written
+    proc.audit.close()
+    plc.write_ok, plc.writes = True, []
+    res = proc.handle(pcmd.sign(_cmd(command_id="c-2", value=44.0), key, kid))
+    assert (res.status, res.check) == ("rejected", "audit_unavailable") and plc.writes == []
+    assert out[-1] == res
+    c = proc.counters.snapshot()
+    assert (c["commands.failed"], c["commands.rejected.audit_unavailable"]) == (1, 1)
+
+
+def test_processor_rate_counts_from_the_last_executed_command(tmp_path: Path) -> None:
+    plc = FakePlc()
+    proc, key, kid, _ = _processor(tmp_path, plc)
+    assert proc.handle(pcmd.sign(_cmd(command_id="a", value=50.0), key, kid)).status == "executed"
+    # the fake clock stands still: no time has passed since, so no further change is allowed
+    res = proc.handle(pcmd.sign(_cmd(command_id="b", value=51.0), key, kid))
+    assert res.check == "rate_of_change"
+    assert plc.writes == [("cutter_speed_setpoint_rpm", 50.0)]
+
+
 # ------------------------------------------------------------------ integration
 
 
