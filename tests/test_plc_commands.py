@@ -37,7 +37,7 @@ from roadtwin.plc import commands as pcmd
 from roadtwin.plc import security as sec
 from roadtwin.plc import sim_server
 from roadtwin.plc.command_client import parse_value, signed_command
-from roadtwin.plc.variables import BY_NAME, default_node_id
+from roadtwin.plc.variables import BY_NAME, DEFAULT_NAMESPACE_URI
 from roadtwin.router import main as router_main
 
 WAIT_S = 30.0
@@ -367,7 +367,9 @@ class Rig:
         sim = self._thread(sim_server.main)
         self.sim: sim_server.PlcSim = sim.handle
         self.bus = Bus(self.site.bus).__enter__()
-        self.bus.subscribe(keys.site_wildcard(self.site.name), self.got, [CommandResult, Health])
+        self.bus.subscribe(keys.kind_wildcard(self.site.name, keys.KIND_CMD_RESULT), self.got,
+                           [CommandResult])  # fmt: skip
+        self.bus.subscribe(keys.kind_wildcard(self.site.name, keys.KIND_HEALTH), self.got, [Health])
         self.collector = self._thread(pc.main)
         assert wait_until(self.collector.handle.all_connected, WAIT_S)
 
@@ -428,8 +430,9 @@ class Rig:
             client.set_password(READER_PASSWORD)
             async with client:
                 out = {}
+                ns = await client.get_namespace_index(DEFAULT_NAMESPACE_URI)
                 for n in names:
-                    node = client.get_node(default_node_id("RH1", BY_NAME[n]))
+                    node = client.get_node(f"ns={ns};s=RH1.{BY_NAME[n].path}")
                     out[n] = await node.read_value()
                 return out
 
