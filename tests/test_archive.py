@@ -385,7 +385,8 @@ KILL_SCRIPT = textwrap.dedent(
     sys.path.insert(0, {tests!r})
     from test_archive import stream
     from roadtwin.archive.writer import ArchiveWriter
-    w = ArchiveWriter({dir!r}, "killed", chunk_size=3000, flush_s=3600.0)
+    # chunk_size: not a multiple of the stream's chunk fill, so the last chunk stays open
+    w = ArchiveWriter({dir!r}, "killed", chunk_size=3100, flush_s=3600.0)
     items = stream({n})
     for key, msg, log in items:
         w.write(key, msg, log)
