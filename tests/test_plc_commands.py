@@ -39,6 +39,7 @@ from roadtwin.plc import sim_server
 from roadtwin.plc.command_client import parse_value, signed_command
 from roadtwin.plc.variables import BY_NAME, DEFAULT_NAMESPACE_URI
 from roadtwin.router import main as router_main
+from roadtwin.twin_store.service import main as store_main
 
 WAIT_S = 30.0
 T0 = 1_765_620_000_000_000_000
@@ -267,11 +268,15 @@ def _processor(tmp: Path, plc: FakePlc) -> tuple[Any, Ed25519PrivateKey, str, li
     return proc, key, ok.key_id, out
 
 
-def test_processor_write_failure_and_audit_failure(tmp_path: Path) -> None:
+def test_processor_write_failure_and_audit_failure(tmp_path: Path,
+                                                   caplog: pytest.LogCaptureFixture) -> None:  # fmt: skip
     plc = FakePlc(write_ok=False)
     proc, key, kid, out = _processor(tmp_path, plc)
-    res = proc.handle(pcmd.sign(_cmd(value=44.0), key, kid))
+    with caplog.at_level("INFO", logger="roadtwin.plc.command_service"):
+        res = proc.handle(pcmd.sign(_cmd(value=44.0), key, kid))
     assert (res.status, res.check) == ("failed", "plc_write") and "BadUserAccessDenied" in res.message
+    # one structured line per decision: who, what, the outcome and the check
+    assert "operator=alice" in caplog.text and "outcome=failed check=plc_write" in caplog.text
     assert [r["outcome"] for r in proc.audit.rows()] == ["failed"]
     # no audit row, no command: with the audit file unusable nothing is written
     proc.audit.close()
@@ -337,6 +342,8 @@ users_file = "{pki.users_file}"
 update_interval_ms = 100.0
 """
     text = text.replace("[plc]\n", plc, 1)
+    text = text.replace('var_dir = "./var"', f'var_dir = "{tmp / "var"}"', 1)
+    text = text.replace("[store]\n", "[store]\nflush_interval_ms = 100.0\n", 1)
     path = tmp / "site.toml"
     path.write_text(text)
     return path
@@ -370,6 +377,7 @@ class Rig:
         self.bus.subscribe(keys.kind_wildcard(self.site.name, keys.KIND_CMD_RESULT), self.got,
                            [CommandResult])  # fmt: skip
         self.bus.subscribe(keys.kind_wildcard(self.site.name, keys.KIND_HEALTH), self.got, [Health])
+        self._thread(store_main)
         self.collector = self._thread(pc.main)
         assert wait_until(self.collector.handle.all_connected, WAIT_S)
 
@@ -560,6 +568,34 @@ def test_interlocks_refuse_motion_but_never_a_stop(rig: Rig, interlock: str) -> 
     assert wait_until(lambda: rig.plc("emergency_stop", "methane_pct", "fault_code")
                       == {"emergency_stop": False, "methane_pct": pytest.approx(0.3, abs=0.2),
                           "fault_code": 0}, WAIT_S)  # fmt: skip
+
+
+@pytest.mark.integration
+def test_commands_and_results_reach_the_twin_store(rig: Rig) -> None:
+    import sqlite3
+
+    ok = rig.command("bob", "stop_cutting", True)
+    bad = rig.command(value=61.0)
+    assert rig.send(ok).status == "executed" and rig.send(bad).check == "out_of_range"
+
+    def rows() -> dict[str, tuple[str, str, str]]:
+        db = sqlite3.connect(rig.site.store.sqlite_path)
+        try:
+            got = db.execute(
+                "SELECT c.command_id, c.operator, r.status, r.message FROM machine_command c"
+                " JOIN command_result r ON r.command_id = c.command_id"
+                " WHERE c.command_id IN (?, ?)", (ok.command_id, bad.command_id)).fetchall()
+        except sqlite3.OperationalError:  # tables not created yet
+            return {}
+        finally:
+            db.close()
+        return {cid: (op, status, msg) for cid, op, status, msg in got}
+
+    assert wait_until(lambda: len(rows()) == 2, WAIT_S), rows()
+    got = rows()
+    assert got[ok.command_id][:2] == ("bob", "executed")
+    assert got[bad.command_id][:2] == ("alice", "rejected")
+    assert got[bad.command_id][2].startswith("out_of_range: ")
 
 
 @pytest.mark.integration

@@ -82,7 +82,9 @@ FAULT_VARIABLE = "fault_code"
 INTERLOCK_VARIABLES = (ESTOP_VARIABLE, METHANE_VARIABLE, FAULT_VARIABLE)
 
 #: Every refusal a check can give, in check order (the Health counters are pre-seeded).
-CHECKS = ("malformed", "wrong_site", "unknown_machine", "unsigned", "unknown_operator",
+#: (A payload that is not a valid MachineCommand never gets here: the bus refuses and counts
+#: it, ``bus.rejected.*``.)
+CHECKS = ("wrong_site", "unknown_machine", "unsigned", "unknown_operator",
           "unknown_key", "bad_signature", "stale", "future", "replayed", "unknown_target",
           "not_authorised", "out_of_range", "rate_of_change", "interlock_estop",
           "interlock_methane", "interlock_fault", "interlock_unknown",
