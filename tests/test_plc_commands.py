@@ -20,7 +20,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from asyncua import Client
+from asyncua import Client, ua
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
 
 from helpers import Inbox, MainThread
@@ -533,7 +533,7 @@ def _wait_plc(rig: Rig, name: str, value: Any) -> None:
 
 
 @pytest.mark.integration
-@pytest.mark.parametrize("interlock", ["estop", "methane", "fault"])
+@pytest.mark.parametrize("interlock", ["estop", "methane", "fault", "unknown"])
 def test_interlocks_refuse_motion_but_never_a_stop(rig: Rig, interlock: str) -> None:
     assert rig.send(rig.command("bob", "stop_cutting", True)).status == "executed"
     travel = rig.plc("travel_speed_setpoint_mps")["travel_speed_setpoint_mps"]
@@ -543,9 +543,12 @@ def test_interlocks_refuse_motion_but_never_a_stop(rig: Rig, interlock: str) -> 
     elif interlock == "methane":
         rig.sim.override("RH1", "methane_pct", 1.5)
         _wait_plc(rig, "methane_pct", 1.5)
-    else:
+    elif interlock == "fault":
         rig.sim.inject_fault("RH1", 42)
         _wait_plc(rig, "fault_code", 42)
+    else:  # the methane sensor fails: fail safe, no motion without knowing the gas
+        rig.sim.set_status("RH1", "methane_pct", ua.StatusCodes.BadSensorFailure)
+        assert wait_until(lambda: rig.sim.value("RH1", "methane_pct") is None, WAIT_S)
     try:
         for cmd in (rig.command("alice", "start_cutting", True),
                     rig.command("alice", "travel_speed_setpoint", round(travel + 0.01, 3))):
@@ -565,6 +568,7 @@ def test_interlocks_refuse_motion_but_never_a_stop(rig: Rig, interlock: str) -> 
         rig.sim.set_emergency_stop("RH1", False)
         rig.sim.override("RH1", "methane_pct", None)
         rig.sim.inject_fault("RH1", 0)
+        rig.sim.set_status("RH1", "methane_pct", None)
     assert wait_until(lambda: rig.plc("emergency_stop", "methane_pct", "fault_code")
                       == {"emergency_stop": False, "methane_pct": pytest.approx(0.3, abs=0.2),
                           "fault_code": 0}, WAIT_S)  # fmt: skip

@@ -15,7 +15,8 @@ samples) and for each one:
 
 Nothing reaches the PLC unless its audit row is committed first (see :mod:`roadtwin.plc.audit`).
 Health counters: ``commands.received``, ``commands.executed``, ``commands.failed``,
-``commands.rejected`` and ``commands.rejected.<check>`` for every check.
+``commands.dropped`` (queue full), ``commands.rejected`` and ``commands.rejected.<check>``
+for every check.
 """
 
 from __future__ import annotations
@@ -46,6 +47,8 @@ _log = logging.getLogger(__name__)
 
 #: Longest wait for one PLC read or write of the command path (s).
 PLC_TIMEOUT_S = 10.0
+#: Commands queued at most; more are dropped (``commands.dropped``), unanswered.
+INBOX_SIZE = 1000
 
 
 class Plc(Protocol):
@@ -66,7 +69,8 @@ def audit_path(site: SiteConfig) -> Path:
 
 
 def counter_names() -> tuple[str, ...]:
-    return ("commands.received", "commands.executed", "commands.failed", "commands.rejected",
+    return ("commands.received", "commands.executed", "commands.failed", "commands.dropped",
+            "commands.rejected",
             *(f"commands.rejected.{c}" for c in CHECKS))  # fmt: skip
 
 
@@ -84,7 +88,10 @@ class CommandProcessor:
         self.counters = counters if counters is not None else Counters()
         for name in counter_names():
             self.counters.count(name, 0)
-        self.inbox: Inbox[MachineCommand] = Inbox()
+        # bounded: a flood of (unauthenticated) commands is dropped and counted, not queued
+        # until the disk fills with their audit rows
+        self.inbox: Inbox[MachineCommand] = Inbox(INBOX_SIZE,
+                                                  lambda: self.counters.count("commands.dropped"))
         #: (machine, variable) -> collector time of the last executed command on it.
         self._last_ns: dict[tuple[str, str], int] = {}
 
