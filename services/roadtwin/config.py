@@ -922,7 +922,8 @@ class PlcCommandsConfig:
     operators_file: the operators' public keys, ``OPERATOR KEY_ID ed25519 BASE64`` lines
     (``roadtwin command keygen``); "" = no operator can be authenticated (all refused).
     max_age_s: a command dated further from the collector's clock (past or future) is refused.
-    audit_file: the collector's audit and seen-ids SQLite ("" = var_dir/plc-commands-<instance>.sqlite3).
+    audit_file: the collector's audit and seen-ids SQLite
+    ("" = ``<var_dir>/plc-commands-<instance>.sqlite3``).
     """
 
     operators_file: str = ""
@@ -933,7 +934,8 @@ class PlcCommandsConfig:
     audit_file: str = ""
     targets: Mapping[str, CommandTarget] = field(
         default_factory=lambda: {t.name: t for t in DEFAULT_COMMAND_TARGETS})
-    roles: Mapping[str, tuple[str, ...]] = field(default_factory=lambda: dict(DEFAULT_COMMAND_ROLES))
+    roles: Mapping[str, tuple[str, ...]] = field(
+        default_factory=lambda: dict(DEFAULT_COMMAND_ROLES))
     operators: Mapping[str, OperatorGrant] = field(default_factory=dict)
     #: Machine -> its command list (target names); a machine not named has every target.
     machines: Mapping[str, tuple[str, ...]] = field(default_factory=dict)

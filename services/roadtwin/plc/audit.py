@@ -113,7 +113,8 @@ class CommandAudit:
         except sqlite3.Error as exc:
             raise AuditError(f"audit {self.path}: {exc}") from None
 
-    def first_sight(self, cmd: MachineCommand, received_ns: int, prune_before_ns: int) -> int | None:
+    def first_sight(self, cmd: MachineCommand, received_ns: int,
+                    prune_before_ns: int) -> int | None:  # fmt: skip
         """Record an authenticated command's id and its ``pending`` row in one transaction;
         None (and a ``replayed`` row) when the id was seen before."""
         try:

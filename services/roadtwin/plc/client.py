@@ -469,7 +469,8 @@ class PlcClient:
             out[name] = (plc_value(dv.Value.Value if dv.Value is not None else None), code)
         return out
 
-    def read_blocking(self, names: Iterable[str], timeout_s: float = 10.0) -> dict[str, tuple[Any, int]]:
+    def read_blocking(self, names: Iterable[str],
+                      timeout_s: float = 10.0) -> dict[str, tuple[Any, int]]:  # fmt: skip
         """:meth:`read_values` from another thread; {} when the PLC is away or slow."""
         loop = self._loop
         if loop is None or not loop.is_running():

@@ -54,7 +54,8 @@ INBOX_SIZE = 1000
 class Plc(Protocol):
     """What the processor needs of the collector (PlcCollector)."""
 
-    def read(self, machine: str, names: list[str], timeout_s: float) -> dict[str, tuple[Any, int]]: ...
+    def read(self, machine: str, names: list[str],
+             timeout_s: float) -> dict[str, tuple[Any, int]]: ...  # fmt: skip
 
     def write(self, machine: str, name: str, value: bool | int | float,
               timeout_s: float) -> WriteOutcome: ...  # fmt: skip
@@ -78,8 +79,8 @@ class CommandProcessor:
     """The command path of one collector; :meth:`handle` decides one command."""
 
     def __init__(self, policy: CommandPolicy, audit: CommandAudit, plc: Plc,
-                 publish: Callable[[CommandResult], None],
-                 clock_ns: Callable[[], int], counters: Counters | None = None) -> None:  # fmt: skip
+                 publish: Callable[[CommandResult], None], clock_ns: Callable[[], int],
+                 counters: Counters | None = None) -> None:  # fmt: skip
         self.policy = policy
         self.audit = audit
         self.plc = plc
@@ -143,8 +144,8 @@ class CommandProcessor:
             return self._decide(seq, cmd, "failed", CHECK_PLC_WRITE,
                                 f"{CHECK_PLC_WRITE}: {target.variable}: {out.status}")  # fmt: skip
         self._last_ns[(cmd.machine, target.variable)] = self._clock_ns()
-        return self._decide(seq, cmd, "executed", "",
-                            f"{target.variable} = {out.value!r} (read back)", out.value)  # fmt: skip
+        detail = f"{target.variable} = {out.value!r} (read back)"
+        return self._decide(seq, cmd, "executed", "", detail, out.value)
 
     def _decide(self, seq: int, cmd: MachineCommand, status: str, check: str, message: str,
                 read_back: Any = None) -> CommandResult:  # fmt: skip

@@ -307,7 +307,8 @@ class CommandPolicy:
     def admit(self, cmd: MachineCommand) -> Admitted | Refusal:
         """Target on the machine's list, operator authorised, value in range (after the id
         was recorded)."""
-        if cmd.target not in self.cfg.machine_targets(cmd.machine) or cmd.target not in self.cfg.targets:
+        known = cmd.target in self.cfg.targets
+        if not known or cmd.target not in self.cfg.machine_targets(cmd.machine):
             return Refusal("unknown_target", f"{cmd.target!r} is not a command of {cmd.machine}")
         target = self.cfg.targets[cmd.target]
         grant = self.cfg.operators.get(cmd.operator)
@@ -370,7 +371,7 @@ class CommandPolicy:
         for name, r in readings.items():
             if r is None or not r.good or r.value is None:
                 return Refusal("interlock_unknown", f"{name} cannot be read")
-        estop, methane, fault = (readings[n].value for n in INTERLOCK_VARIABLES)  # type: ignore[union-attr]
+        estop, methane, fault = (r.value for r in readings.values() if r is not None)
         if estop:
             return Refusal("interlock_estop", "emergency stop is set")
         if float(methane) > self.cfg.methane_limit_pct:
