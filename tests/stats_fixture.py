@@ -69,6 +69,9 @@ COMMANDS = (
     (25.0, "cmd-3", "failed"),
     (30.0, "cmd-4", None),
 )
+#: A replay of cmd-1 (seconds after start): plc-collector answers it "rejected" (replayed);
+#: v_command must keep cmd-1's first outcome, "executed".
+REPLAY_S = (8.0, "cmd-1")
 HEALTH_SERVICES = ("locator", "pose-fusion", "twin-store")
 #: Poses dropped in [from, to) seconds after the start: a pose gap of ~2.1 s.
 POSE_GAP_S = (32.0, 34.0)
@@ -172,6 +175,11 @@ def build_run(tmp: Path, *, pose_gap: bool = True) -> PipelineRun:
                 site=SITE, machine=MACHINE, command_id=cid, t_ns=run.t_ns(t + 0.2),
                 status=status, message=status,
             ))  # fmt: skip
+    t, cid = REPLAY_S
+    out.append(CommandResult(
+        site=SITE, machine=MACHINE, command_id=cid, t_ns=run.t_ns(t), status="rejected",
+        message="replayed: command_id already seen", check="replayed",
+    ))  # fmt: skip
     for i, t in enumerate(np.arange(0.0, RUN_S, 1.0)):
         for svc in HEALTH_SERVICES:
             out.append(Health(

@@ -57,9 +57,9 @@ def backend(db: ScratchDb, port: int = PORT) -> MySQLBackend:
 def test_migrations_apply_once_and_are_recorded(fresh_db: ScratchDb) -> None:
     be = backend(fresh_db)
     be.open()
-    assert be.apply_migrations() == [1, 2, 3]
+    assert be.apply_migrations() == [1, 2, 3, 4]
     assert be.apply_migrations() == []
-    assert be.applied_versions() == [1, 2, 3]
+    assert be.applied_versions() == [1, 2, 3, 4]
     be.close()
     be2 = backend(fresh_db)
     be2.open()
@@ -68,7 +68,9 @@ def test_migrations_apply_once_and_are_recorded(fresh_db: ScratchDb) -> None:
     tables = {t for (t, _) in fresh_db.query("SHOW FULL TABLES WHERE Table_type = 'BASE TABLE'")}
     assert tables == {*TABLES, *PEOPLE_TABLES, "schema_migrations"}
     rows = fresh_db.query("SELECT * FROM schema_migrations ORDER BY version")
-    assert [(v, n) for v, n, _ in rows] == [(1, "init"), (2, "people"), (3, "plc_sample_flags")]
+    assert [(v, n) for v, n, _ in rows] == [
+        (1, "init"), (2, "people"), (3, "plc_sample_flags"), (4, "command_first_result"),
+    ]
     assert all(at is not None for _, _, at in rows)
 
 

@@ -159,7 +159,8 @@ def shift_commands(command: pl.LazyFrame, t0_ns: int, t1_ns: int) -> dict[str, i
     c = (
         command.filter((pl.col("t_ns") >= t0_ns) & (pl.col("t_ns") < t1_ns))
         .group_by("command_id")
-        .agg(pl.col("outcome").sort_by(pl.col("outcome_t_ns").fill_null(0)).last())
+        # the first result decides a command id; a later one answers a replay ("rejected")
+        .agg(pl.col("outcome").sort_by(pl.col("outcome_t_ns").fill_null(2**63 - 1)).first())
         .group_by("outcome")
         .len()
         .collect()
