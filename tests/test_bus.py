@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import queue
@@ -176,6 +177,40 @@ def test_bad_payloads_are_counted_not_raised(clients):
     assert counters["rejected.type"] == 1
     assert counters["received"] == 1
     assert got.empty()
+
+
+def test_a_message_on_another_messages_key_is_refused_and_counted(clients):
+    """Never trust the bus: a well-formed pose of machine RH2, or of another site, published on
+    RH1's pose key is not RH1's pose (issue 13, point 4); the real one still passes."""
+    a, b = clients
+    got, on_msg = collector()
+    b.subscribe(keys.kind_wildcard("lab", "pose"), on_msg, msg_types=[m.MachinePose])
+    key = keys.pose_key("lab", "RH1")
+    pub = a.publisher(key, m.MachinePose)
+    assert wait_until(pub.has_subscribers)
+    real = SAMPLES[m.MachinePose]
+    assert real.key() == key
+    enc = encoding_for(m.MachinePose)
+    other_machine = dataclasses.replace(real, machine="RH2", x_m=999.0)
+    other_site = dataclasses.replace(real, site="elsewhere", x_m=999.0)
+    a.session.put(key, other_machine.to_json(), encoding=enc)
+    a.session.put(key, other_site.to_json(), encoding=enc)
+    pub.put(real)
+    assert got.get(timeout=WAIT_S) == (key, real)
+    assert wait_until(lambda: b.counters["rejected.key"] == 2)
+    assert b.counters["received"] == 1
+    assert got.empty()
+    # the same check on a late joiner's get: a queryable answering with a foreign pose
+    q = a.session.declare_queryable(
+        keys.pose_key("lab", "RH3"),
+        lambda query: query.reply(keys.pose_key("lab", "RH3"), other_machine.to_json(),
+                                  encoding=enc),
+    )  # fmt: skip
+    try:
+        replies = b.get(keys.pose_key("lab", "RH3"), msg_types=[m.MachinePose])
+    finally:
+        q.undeclare()
+    assert [r.msg for r in replies] == [None] and "key" in replies[0].error
 
 
 def test_callback_errors_are_counted_and_delivery_goes_on(clients):

@@ -26,6 +26,7 @@ then raises BusError saying it was stopped while connecting.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import signal
@@ -75,6 +76,7 @@ R_ENCODING = "encoding"  # not application/json
 R_SCHEMA = "schema"  # no or unknown schema name
 R_TYPE = "type"  # a roadtwin message, but not one this subscriber accepts
 R_PAYLOAD = "payload"  # the JSON does not decode into the named message
+R_KEY = "key"  # the message's site / machine / tag / service do not match the key it came on
 
 
 class BusError(RoadtwinError):
@@ -86,10 +88,33 @@ def encoding_for(msg_type: type[Message]) -> zenoh.Encoding:
     return zenoh.Encoding.APPLICATION_JSON.with_schema(msg_type.SCHEMA_NAME)
 
 
+def _key_mismatch(key: str, msg: Message) -> str:
+    """Why ``msg`` may not arrive on ``key`` ("" if it may).
+
+    A message belongs on its own key (`Message.key`: site, kind and ids from its fields);
+    the simulator's truth pose on `keys.truth_key` of its site and machine. Never trust the
+    bus: a pose of machine RH2 on RH1's key, or of another site, would otherwise be taken for
+    RH1's (issue 13).
+    """
+    try:
+        own = msg.key()
+    except RoadtwinError as exc:
+        return f"no key for the message: {exc}"
+    if key == own:
+        return ""
+    site, machine = getattr(msg, "site", None), getattr(msg, "machine", None)
+    if key.startswith(keys.SIM_ROOT + "/") and isinstance(site, str) and isinstance(machine, str):
+        with contextlib.suppress(RoadtwinError):
+            if key == keys.truth_key(site, machine):
+                return ""
+    return f"a {msg.SCHEMA_NAME} of this content belongs on {own!r}"
+
+
 def _classify(
-    encoding: str, payload: bytes, accept: frozenset[type[Message]] | None
+    encoding: str, payload: bytes, accept: frozenset[type[Message]] | None, key: str | None = None
 ) -> tuple[Message | None, str, str]:
-    """Decode one sample: (message, "", "") or (None, reason, detail)."""
+    """Decode one sample: (message, "", "") or (None, reason, detail). With ``key``, the
+    message must also belong on the key it arrived on (R_KEY)."""
     mime, _, schema = encoding.partition(";")
     if mime != MIME_JSON:
         return None, R_ENCODING, f"encoding {encoding!r} is not {MIME_JSON}"
@@ -103,9 +128,14 @@ def _classify(
     if accept is not None and msg_type not in accept:
         return None, R_TYPE, f"{msg_type.SCHEMA_NAME} is not accepted here"
     try:
-        return msg_type.from_json(payload), "", ""
+        msg = msg_type.from_json(payload)
     except InputError as exc:
         return None, R_PAYLOAD, str(exc)
+    if key is not None:
+        why = _key_mismatch(key, msg)
+        if why:
+            return None, R_KEY, why
+    return msg, "", ""
 
 
 def decode_payload(
@@ -346,7 +376,7 @@ class Bus:
             C_RECEIVED: 0,
             C_REJECTED: 0,
             C_CALLBACK_ERRORS: 0,
-            **{f"{C_REJECTED}.{r}": 0 for r in (R_ENCODING, R_SCHEMA, R_TYPE, R_PAYLOAD)},
+            **{f"{C_REJECTED}.{r}": 0 for r in (R_ENCODING, R_SCHEMA, R_TYPE, R_PAYLOAD, R_KEY)},
         }
         self._publishers: list[TypedPublisher[Any]] = []
         self._subscriptions: list[Declared] = []
@@ -526,7 +556,9 @@ class Bus:
 
         def on_sample(sample: zenoh.Sample) -> None:
             key = str(sample.key_expr)
-            msg, reason, detail = _classify(str(sample.encoding), sample.payload.to_bytes(), accept)
+            msg, reason, detail = _classify(
+                str(sample.encoding), sample.payload.to_bytes(), accept, key
+            )
             if msg is None:
                 self._reject(key, reason, detail)
                 return
@@ -602,7 +634,9 @@ class Bus:
                     out.append(Reply("", None, f"error reply: {r.err}"))
                     continue
                 s = r.ok
-                msg, reason, detail = _classify(str(s.encoding), s.payload.to_bytes(), accept)
+                msg, reason, detail = _classify(
+                    str(s.encoding), s.payload.to_bytes(), accept, str(s.key_expr)
+                )
                 out.append(Reply(str(s.key_expr), msg, f"{reason}: {detail}" if msg is None else ""))
         except zenoh.ZError as exc:
             raise BusError(f"get {selector}: {exc}") from None
