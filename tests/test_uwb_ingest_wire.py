@@ -121,7 +121,10 @@ def test_malformed_variants_have_their_reason() -> None:
     flipped[HEADER_BYTES + 3] ^= 0x40
     assert _reason(bytes(flipped)) == Reason.BAD_CRC
     assert _reason(good[:-4] + b"\x00\x00\x00\x00") == Reason.BAD_CRC
-    assert _reason(_with_header(good, flags=1)) == Reason.BAD_FLAGS
+    assert _reason(_with_header(good, flags=2)) == Reason.BAD_FLAGS  # reserved bits
+    assert _reason(_with_header(good, flags=0x80)) == Reason.BAD_FLAGS
+    # the MAC flag (0x01) on a datagram without its trailer: the reports fill it, no room
+    assert _reason(_with_header(good, flags=1)) == Reason.BAD_LENGTH
     assert _reason(_with_header(good, count=0)) == Reason.BAD_COUNT
     # Count says 3 but only 2 reports are there / count 1 leaves a report unread.
     assert _reason(_with_header(good, count=3)) == Reason.BAD_LENGTH
@@ -175,3 +178,29 @@ def test_layout_is_little_endian_as_documented() -> None:
     assert data[19:27] == bytes((8, 7, 6, 5, 4, 3, 2, 1))
     assert data[27] == 0x01 and struct.unpack_from("<hh", data, 28) == (-100, 0)
     assert struct.unpack_from("<I", data, len(data) - 4)[0] == zlib.crc32(data[:-4])
+
+
+def test_mac_trailer_round_trips_and_any_changed_byte_breaks_it() -> None:
+    from roadtwin.uwb_wire import FLAG_MAC, MacKey, decode_datagram, mac_ok
+
+    secret = bytes(range(32))
+    reports = [AnchorReport("E", 7, "A1", 123_456_789), AnchorReport("F", 8, "A1", 5)]
+    data = encode(reports, MacKey("A1", secret, 1_765_000_000_000_000))
+    assert data[5] == FLAG_MAC
+    dg = decode_datagram(data)
+    assert dg.reports == reports and dg.key_id == "A1" and dg.counter == 1_765_000_000_000_000
+    assert mac_ok(dg, secret) and not mac_ok(dg, bytes(32))
+    assert decode(data) == reports  # decode parses the trailer, authenticates nothing
+    # flip each byte the tag covers (then fix the CRC so only the MAC can notice)
+    end = len(data) - 4
+    for i in range(10, end - 16):
+        bad = bytearray(data[:end])
+        bad[i] ^= 0x01
+        bad += struct.pack("<I", zlib.crc32(bad))
+        try:
+            dgb = decode_datagram(bytes(bad))
+        except WireError:
+            continue  # the change broke the format itself: refused before the MAC
+        assert not mac_ok(dgb, secret), i
+    plain = decode_datagram(encode(reports))
+    assert not plain.authenticated and not mac_ok(plain, secret)

@@ -139,6 +139,14 @@ class IngestConfig:
     seq_resync_window_ms: float = 2000.0
     #: A blink older on the anchor clock than the tag's newest by more than this is a replay (ms).
     seq_reorder_ms: float = 30_000.0
+    #: Anchor secrets for the datagrams' MAC (lines "<anchor id> <hex key>", mode 0600;
+    #: uwb_ingest.auth); "" = none. With keys, a datagram with a MAC must verify.
+    anchor_keys_file: str = ""
+    #: Refuse datagrams without a MAC (needs anchor_keys_file).
+    require_mac: bool = False
+    #: A MAC counter (the sender's Unix time, us) further than this from this host's clock is
+    #: refused as stale (s): replay protection that survives an ingest restart.
+    mac_window_s: float = 5.0
     health_interval_s: float = 5.0
     instance: str = "main"
 

@@ -6,7 +6,15 @@ tag T at time `rx_ps` on the synchronised anchor clock". Everything is little-en
     header  (10 bytes)  magic b"RTUW" | version u8 | flags u8 | length u16 | count u16
     report  (variable)  tag_len u8 | tag utf-8 | anchor_len u8 | anchor utf-8 |
                         seq u32 | rx_ps u64 | quality u8 | rssi_cdbm i16 | fp_cdbm i16
+    [mac]   (variable)  key_len u8 | key id utf-8 | counter u64 | tag 16 bytes   (flag MAC)
     trailer (4 bytes)   crc32 u32  (zlib/IEEE CRC-32 of every byte before it)
+
+With the header flag MAC (0x01) the datagram carries an HMAC-SHA256 (RFC 2104), truncated to
+16 bytes, keyed by the sending anchor's secret, over every byte before the tag (header,
+reports, key id and counter). The CRC still catches line noise; only the MAC authenticates.
+The counter is the sender's Unix time in microseconds, strictly increasing per key: the
+receiver refuses one outside its time window or not above the last one it accepted, so replay
+protection rests on authenticated bytes, never on the (unauthenticated) blink sequence.
 
 ``length`` is the whole datagram including the trailer, so truncation and trailing bytes are
 told apart from corruption. :func:`encode` and :func:`decode` are pure; :func:`decode` raises
@@ -16,6 +24,8 @@ told apart from corruption. :func:`encode` and :func:`decode` are pure; :func:`d
 from __future__ import annotations
 
 import enum
+import hashlib
+import hmac
 import struct
 import zlib
 from collections.abc import Sequence
@@ -45,8 +55,13 @@ HEADER_BYTES = _HEADER.size  # 10
 CRC_BYTES = _CRC.size  # 4
 MIN_DATAGRAM_BYTES = HEADER_BYTES + CRC_BYTES
 
-#: Header flags: none defined in version 1; a set bit is rejected (reserved for extensions).
-HEADER_FLAGS_KNOWN = 0x00
+#: Header flag: the datagram carries a MAC trailer (see the module docstring).
+FLAG_MAC = 0x01
+#: Header flags defined; any other set bit is rejected (reserved for extensions).
+HEADER_FLAGS_KNOWN = FLAG_MAC
+#: Bytes of the truncated HMAC-SHA256 tag (128 bits: NIST SP 800-107 allows truncation).
+MAC_TAG_BYTES = 16
+_MAC_COUNTER = struct.Struct("<Q")
 
 #: Quality byte bits.
 Q_RSSI = 0x01  # rssi_cdbm is valid
@@ -71,6 +86,13 @@ class Reason(enum.StrEnum):
     BAD_FLAGS = "bad_flags"  # reserved header or quality bits set
     BAD_COUNT = "bad_count"  # zero reports
     BAD_ID = "bad_id"  # empty, too long, not UTF-8, or not a valid key chunk
+    # authentication (uwb_ingest.auth: the receiver's policy, not the format's)
+    UNAUTHENTICATED = "unauthenticated"  # no MAC where the site requires one
+    UNKNOWN_KEY = "unknown_key"  # MAC under a key id the site does not know
+    BAD_MAC = "bad_mac"  # the tag does not verify
+    MAC_ANCHOR = "mac_anchor"  # a report of another anchor than the key's
+    MAC_STALE = "mac_stale"  # counter outside the receiver's time window
+    MAC_REPLAYED = "mac_replayed"  # counter not above the last accepted for that key
 
 
 class WireError(InputError):
@@ -153,16 +175,64 @@ def _encode_report(r: AnchorReport) -> bytes:
     )
 
 
-def encode(reports: Sequence[AnchorReport]) -> bytes:
-    """One datagram carrying ``reports`` (at least one). InputError if a report is invalid or
-    the datagram would exceed MAX_DATAGRAM_BYTES (use :func:`encode_many` to split)."""
+@dataclass(frozen=True, slots=True)
+class MacKey:
+    """What a sender signs with: its key id (the anchor id), secret and the counter to use."""
+
+    key_id: str
+    secret: bytes
+    counter: int
+
+
+@dataclass(frozen=True, slots=True)
+class Datagram:
+    """A decoded datagram: its reports and, with the MAC flag, the key id, counter, tag and
+    the bytes the tag covers (for :func:`mac_ok`)."""
+
+    reports: list[AnchorReport]
+    key_id: str = ""
+    counter: int = 0
+    tag: bytes = b""
+    signed: bytes = b""
+
+    @property
+    def authenticated(self) -> bool:
+        return bool(self.tag)
+
+
+def mac_tag(secret: bytes, signed: bytes) -> bytes:
+    """HMAC-SHA256(secret, signed) truncated to MAC_TAG_BYTES."""
+    return hmac.new(secret, signed, hashlib.sha256).digest()[:MAC_TAG_BYTES]
+
+
+def mac_ok(dg: Datagram, secret: bytes) -> bool:
+    """The datagram's tag verifies under ``secret`` (constant-time compare)."""
+    return dg.authenticated and hmac.compare_digest(mac_tag(secret, dg.signed), dg.tag)
+
+
+def encode(reports: Sequence[AnchorReport], mac: MacKey | None = None) -> bytes:
+    """One datagram carrying ``reports`` (at least one), with a MAC trailer when ``mac`` is
+    given. InputError if a report is invalid or the datagram would exceed MAX_DATAGRAM_BYTES
+    (use :func:`encode_many` to split)."""
     if not reports:
         raise InputError("uwb datagram", "needs at least one report")
     body = b"".join(_encode_report(r) for r in reports)
-    length = HEADER_BYTES + len(body) + CRC_BYTES
+    trailer = b""
+    if mac is not None:
+        problem = _id_error("mac key id", mac.key_id)
+        if problem:
+            raise InputError("uwb datagram", problem)
+        if not (isinstance(mac.counter, int) and 0 <= mac.counter < 2**64):
+            raise InputError("uwb datagram", f"mac counter {mac.counter!r} is not a u64")
+        kid = mac.key_id.encode("utf-8")
+        trailer = bytes((len(kid),)) + kid + _MAC_COUNTER.pack(mac.counter)
+    length = HEADER_BYTES + len(body) + len(trailer) + (MAC_TAG_BYTES if mac else 0) + CRC_BYTES
     if length > MAX_DATAGRAM_BYTES:
         raise InputError("uwb datagram", f"{length} bytes exceeds {MAX_DATAGRAM_BYTES}")
-    head = _HEADER.pack(MAGIC, VERSION, 0, length, len(reports)) + body
+    flags = FLAG_MAC if mac is not None else 0
+    head = _HEADER.pack(MAGIC, VERSION, flags, length, len(reports)) + body + trailer
+    if mac is not None:
+        head += mac_tag(mac.secret, head)
     return head + _CRC.pack(zlib.crc32(head))
 
 
@@ -208,7 +278,13 @@ def _read_id(data: bytes, pos: int, end: int, what: str) -> tuple[str, int]:
 
 
 def decode(data: bytes) -> list[AnchorReport]:
-    """The reports of one datagram; WireError (an InputError) with a Reason if it is malformed.
+    """The reports of one datagram; WireError (an InputError) with a Reason if it is malformed
+    (a MAC trailer is parsed, not verified: :func:`decode_datagram` and :func:`mac_ok`)."""
+    return decode_datagram(data).reports
+
+
+def decode_datagram(data: bytes) -> Datagram:
+    """One datagram: its reports and MAC trailer; WireError with a Reason if it is malformed.
 
     Checks run cheapest first, so a flood of random bytes costs a length test and a 4-byte
     compare per datagram before the CRC is ever computed.
@@ -259,6 +335,13 @@ def decode(data: bytes) -> list[AnchorReport]:
                 nlos_hint=bool(quality & Q_NLOS) if quality & Q_NLOS_HINT_VALID else None,
             )
         )
-    if pos != end:
-        raise WireError(Reason.BAD_LENGTH, f"{end - pos} bytes after the {count} reports")
-    return reports
+    if not flags & FLAG_MAC:
+        if pos != end:
+            raise WireError(Reason.BAD_LENGTH, f"{end - pos} bytes after the {count} reports")
+        return Datagram(reports)
+    key_id, pos = _read_id(data, pos, end, "mac key id")
+    if pos + _MAC_COUNTER.size + MAC_TAG_BYTES != end:
+        raise WireError(Reason.BAD_LENGTH, "MAC trailer does not end at the CRC")
+    (counter,) = _MAC_COUNTER.unpack_from(data, pos)
+    pos += _MAC_COUNTER.size
+    return Datagram(reports, key_id, counter, bytes(data[pos:end]), bytes(data[:pos]))

@@ -46,7 +46,7 @@ Time is passed in (``now_ns``, a monotonic clock); this module never reads a clo
 from __future__ import annotations
 
 from collections import OrderedDict
-from collections.abc import Iterable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -70,7 +70,7 @@ from roadtwin.uwb_ingest.sequence import (
     seq_ahead,
 )
 from roadtwin.uwb_ingest.timebase import TimeBase
-from roadtwin.uwb_wire import AnchorReport, WireError, decode
+from roadtwin.uwb_wire import AnchorReport, Datagram, Reason, WireError, decode_datagram
 
 __all__ = [
     "DEFAULT_SEQ_RESTART_GAP",
@@ -240,6 +240,8 @@ class BlinkAssembler:
     def __init__(self, config: AssemblerConfig, time_base: TimeBase | None = None) -> None:
         self.config = config
         self.time_base = time_base
+        #: Authentication of datagrams (uwb_ingest.auth.DatagramAuth.check): None takes all.
+        self.auth: Callable[[Datagram], Reason | None] | None = None
         policy = config.seq_policy()
         self._index = {a: i for i, a in enumerate(config.anchors)}
         pos = np.asarray(config.anchor_positions_m, dtype=float)
@@ -263,12 +265,18 @@ class BlinkAssembler:
     # -- input ------------------------------------------------------------------------------
 
     def push_datagram(self, data: bytes, now_ns: int) -> list[TdoaFrame]:
-        """Decode one datagram and assemble its reports; a malformed one is counted, not raised."""
+        """Decode one datagram and assemble its reports; a malformed one, or one that
+        ``self.auth`` refuses (uwb_ingest.auth), is counted, not raised."""
         try:
-            reports = decode(data)
+            dg = decode_datagram(data)
         except WireError as exc:
             self._count(DATAGRAM_COUNTER_PREFIX + exc.reason.value)
             return self.poll(now_ns)
+        refused = None if self.auth is None else self.auth(dg)
+        if refused is not None:
+            self._count(DATAGRAM_COUNTER_PREFIX + refused.value)
+            return self.poll(now_ns)
+        reports = dg.reports
         self._count("datagrams_ok")
         self._delivery += 1
         out = self.poll(now_ns)

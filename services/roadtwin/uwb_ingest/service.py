@@ -40,6 +40,7 @@ from roadtwin.errors import ConfigError, RoadtwinError
 from roadtwin.messages import Message
 from roadtwin.services import SYSTEM_CLOCK, Clock, ServiceLoop
 from roadtwin.uwb_ingest.assembly import DATAGRAM_COUNTER_PREFIX, AssemblerConfig, BlinkAssembler
+from roadtwin.uwb_ingest.auth import DatagramAuth, load_anchor_keys
 from roadtwin.uwb_ingest.timebase import (
     DEFAULT_MAX_BEHIND_S,
     REJECTED_FUTURE,
@@ -94,6 +95,10 @@ class IngestSettings:
     max_ahead_s: float = DEFAULT_MAX_AHEAD_S
     #: [ingest] max_behind_s: a blink mapped further behind means a wrong time base (s).
     max_behind_s: float = DEFAULT_MAX_BEHIND_S
+    #: [ingest] anchor_keys_file / require_mac / mac_window_s (uwb_ingest.auth).
+    anchor_keys_file: str = ""
+    require_mac: bool = False
+    mac_window_s: float = 5.0
 
     def __post_init__(self) -> None:
         if not 0 <= self.udp_port <= 65_535:
@@ -102,6 +107,8 @@ class IngestSettings:
             raise ConfigError("ingest.health_interval_s must be > 0")
         if not (self.max_ahead_s > 0 and self.max_behind_s > 0):
             raise ConfigError("site.max_ahead_s and ingest.max_behind_s must be > 0")
+        if self.require_mac and not self.anchor_keys_file:
+            raise ConfigError("ingest.require_mac needs ingest.anchor_keys_file")
 
 
 Publish = Callable[[Message], None]
@@ -129,6 +136,15 @@ class IngestServer:
             clock_ns=wall_clock,
         )
         self.assembler = BlinkAssembler(settings.assembler, self.time_base)
+        if settings.anchor_keys_file or settings.require_mac:
+            secrets = load_anchor_keys(settings.anchor_keys_file)
+            unknown = set(secrets) - set(settings.assembler.anchors)
+            if unknown:
+                raise ConfigError(f"ingest.anchor_keys_file: keys of unknown anchors {sorted(unknown)}")
+            self.assembler.auth = DatagramAuth(
+                secrets, require=settings.require_mac, window_s=settings.mac_window_s,
+                clock_ns=wall_clock,
+            ).check  # fmt: skip
         self._publish = publish
         self._clock = clock
         self._wall_clock = wall_clock
@@ -321,6 +337,9 @@ def settings_from_site(site: SiteConfig) -> IngestSettings:
         instance=ing.instance,
         max_ahead_s=float(site.site.max_ahead_s),
         max_behind_s=float(ing.max_behind_s),
+        anchor_keys_file=ing.anchor_keys_file,
+        require_mac=bool(ing.require_mac),
+        mac_window_s=float(ing.mac_window_s),
     )
 
 
