@@ -27,8 +27,9 @@ import enum
 import hashlib
 import hmac
 import struct
+import time
 import zlib
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 from roadtwin.errors import InputError
@@ -198,6 +199,25 @@ class Datagram:
     @property
     def authenticated(self) -> bool:
         return bool(self.tag)
+
+
+class MacSigner:
+    """The sending side: per anchor its secret and a strictly increasing counter, the
+    sender's Unix time in microseconds (``clock_ns``: Unix ns). ``key(anchor)`` is the
+    MacKey for the anchor's next datagram."""
+
+    def __init__(self, secrets: dict[str, bytes], clock_ns: Callable[[], int] = time.time_ns):
+        self._secrets = dict(secrets)
+        self._clock_ns = clock_ns
+        self._last: dict[str, int] = {}
+
+    def key(self, anchor: str) -> MacKey:
+        secret = self._secrets.get(anchor)
+        if secret is None:
+            raise InputError("uwb datagram", f"no MAC secret for anchor {anchor!r}")
+        counter = max(self._clock_ns() // 1000, self._last.get(anchor, -1) + 1)
+        self._last[anchor] = counter
+        return MacKey(anchor, secret, counter)
 
 
 def mac_tag(secret: bytes, signed: bytes) -> bytes:
