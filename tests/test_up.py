@@ -58,8 +58,9 @@ def test_up_runs_stores_poses_and_leaves_nothing(tmp_path: Path) -> None:
     out, _ = proc.communicate(timeout=RUN_LIMIT_S)
     assert proc.returncode == 0, out
     pids = up_pids(out)
-    expected = {"router", "twin-store", "archiver", "pose-fusion", "locator", "uwb-ingest"}
-    assert expected | {"sim-anchors"} == set(pids), out
+    expected = {"router", "twin-store", "archiver", "pose-fusion", "plc-collector", "locator",
+                "uwb-ingest"}  # fmt: skip
+    assert expected | {"sim-anchors", "plc-sim"} == set(pids), out
     assert "sqlite " + str(tmp_path / "var" / "roadtwin.sqlite3") in out
     assert [p for p in pids.values() if _alive(p)] == []
     assert _processes_mentioning(str(tmp_path)) == []

@@ -10,6 +10,11 @@
    pose-fusion, locator, uwb-ingest (consumers before producers, so nothing published is
    missed), each as ``python -m roadtwin.cli service NAME --config <resolved site>``, and waits
    for each one's first Health on the bus (or a short readiness timeout);
+   When the site has no PLC, the resolved site gets a simulated one per machine, secured as
+   a real one (roadtwin.plc.local: site PKI and users under ``<var_dir>/opcua``,
+   Basic256Sha256 SignAndEncrypt, a username with a fresh random password in a 0600 file,
+   anonymous refused): plc-sim starts just before plc-collector (once it listens). A site
+   with a PLC of its own gets plc-collector only, pointed at that PLC;
 3. starts the simulated anchors (``python -m roadtwin.sim.live``), prints what runs where, and
    while running prints a status line every few seconds when stdout is a terminal;
 4. supervises (issue 10): a child that exits on its own is reported and started again after
@@ -62,17 +67,25 @@ from urllib.parse import urlsplit, urlunsplit
 from roadtwin import keys
 from roadtwin.config import DEFAULT_SITE_RESOURCE, SiteConfig, load_site
 from roadtwin.errors import ConfigError, RoadtwinError
-from roadtwin.messages import Health, MachinePose, Message, TagFix
+from roadtwin.messages import Health, MachinePose, Message, PlcSample, TagFix
+from roadtwin.plc.local import has_plc, provision_sim_plc, uses_sim
 
-#: Services in start order (consumers first); they stop in the reverse order.
-SERVICES = ("router", "twin-store", "archiver", "pose-fusion", "locator", "uwb-ingest")
+#: Services in start order (consumers first); they stop in the reverse order. plc-collector
+#: runs when the site has a PLC ([plc] machines; `up` gives a site without one the simulator).
+SERVICES = ("router", "twin-store", "archiver", "pose-fusion", "plc-collector", "locator",
+            "uwb-ingest")  # fmt: skip
+PLC_COLLECTOR = "plc-collector"
 #: The simulated anchors, started last, stopped first.
 SIM_ANCHORS = "sim-anchors"
+#: The simulated PLC (hardware, not on the bus), started just before the collector when a
+#: machine's PLC endpoint is [plc.sim] endpoint.
+SIM_PLC = "plc-sim"
 #: Health.service name of each service that publishes Health (the router does not).
 HEALTH_NAME = {
     "twin-store": "twin-store",
     "archiver": "archiver",
     "pose-fusion": "pose-fusion",
+    "plc-collector": "plc-collector",
     "locator": "locator",
     "uwb-ingest": "uwb-ingest",
 }
@@ -80,6 +93,9 @@ HEALTH_NAME = {
 ROUTER_READY_S = 10.0
 #: Longest wait for a service's first Health (s); after it, a live process is taken as ready.
 SERVICE_READY_S = 8.0
+#: Longest wait for plc-sim to listen (s): asyncua imports and builds the address space in
+#: ~2 s on a loaded host.
+SIM_PLC_READY_S = 15.0
 #: Everything must be gone this long after the stop starts (s).
 STOP_BUDGET_S = 4.5
 #: Longest wait for one process after its SIGINT before going on to the next (s).
@@ -183,13 +199,16 @@ def resolve_site(
 ) -> tuple[SiteConfig, Path]:
     """Write ``<var_dir>/up/site.toml`` and return (its SiteConfig, its path).
 
-    mysql_url: sets [store] url. epoch_unix_ns: sets [ingest] clock_epoch_unix_ns when the site
+    mysql_url: sets [store] url. A site without a PLC gets the simulated one
+    (roadtwin.plc.local.provision_sim_plc). epoch_unix_ns: sets [ingest] clock_epoch_unix_ns when the site
     leaves it 0 (default: now). Relative paths stay relative to the working directory.
     """
     base = load_site(config)  # validates the original first: its errors name its own file
     data, _source = _raw_site(config)
     if mysql_url:
         data.setdefault("store", {})["url"] = mysql_url
+    if base.machines and not has_plc(data):
+        provision_sim_plc(data, base.name, base.var_dir, [m.id for m in base.machines])
     ingest = data.setdefault("ingest", {})
     if not ingest.get("clock_epoch_unix_ns"):  # unset (0): the simulated anchors' clock starts now
         epoch = int(epoch_unix_ns if epoch_unix_ns else time.time_ns())
@@ -226,7 +245,8 @@ def write_local_site(
     overrides: Mapping[str, Mapping[str, Any]] | None = None,
 ) -> Path:
     """Copy of site ``base`` (None: the embedded one) on 127.0.0.1 with its own var_dir and
-    router / UDP ports (None: free ones), so several stacks can run on one host.
+    router / UDP ports (None: free ones), and a free port for the simulated PLC of a site
+    without a PLC, so several stacks can run on one host.
 
     overrides: section -> {key: value} merged in (e.g. {"ingest": {"health_interval_s": 1.0}}).
     """
@@ -243,6 +263,9 @@ def write_local_site(
     ingest = data.setdefault("ingest", {})
     ingest["udp_host"] = "127.0.0.1"
     ingest["udp_port"] = uport
+    plc = data.setdefault("plc", {})
+    if not has_plc(data):  # the simulated PLC `up` adds listens on a port of its own
+        plc.setdefault("sim", {})["endpoint"] = f"opc.tcp://127.0.0.1:{free_port()}"
     for section, values in (overrides or {}).items():
         data.setdefault(section, {}).update(values)
     path = Path(path)
@@ -279,7 +302,26 @@ def endpoint_of(name: str, site: SiteConfig) -> str:
         return f"{bus} -> {site.archive.dir}"
     if name == SIM_ANCHORS:
         return f"-> udp/{site.ingest.udp_host}:{site.ingest.udp_port}"
+    if name == SIM_PLC:
+        p = site.plc
+        return f"{p.sim.endpoint} ({p.security_policy} {p.security_mode}, users {p.sim.users_file})"
+    if name == PLC_COLLECTOR:
+        return f"{','.join(sorted({m.endpoint for m in site.plc.machines}))} -> {bus}"
     return bus
+
+
+def site_services(site: SiteConfig) -> tuple[str, ...]:
+    """What `up` runs for ``site``, in start order: SERVICES (plc-collector only with a PLC),
+    plc-sim just before plc-collector when a machine's PLC is the simulator."""
+    out: list[str] = []
+    for name in SERVICES:
+        if name == PLC_COLLECTOR:
+            if not site.plc.machines:
+                continue
+            if uses_sim(site.plc):
+                out.append(SIM_PLC)
+        out.append(name)
+    return tuple(out)
 
 
 # --------------------------------------------------------------------------------------------
@@ -322,12 +364,14 @@ class Managed:
 
 @dataclass
 class BusWatch:
-    """Counts fixes and poses and keeps each service's latest Health (zenoh threads write)."""
+    """Counts fixes, poses and PLC samples and keeps each service's latest Health (zenoh
+    threads write)."""
 
     site: str
     health: dict[str, Health] = field(default_factory=dict)
     fixes: int = 0
     poses: int = 0
+    plc_samples: int = 0
     _lock: threading.Lock = field(default_factory=threading.Lock)
 
     def on_message(self, key: str, msg: Message) -> None:
@@ -338,6 +382,8 @@ class BusWatch:
                 self.fixes += 1
             elif isinstance(msg, MachinePose):
                 self.poses += 1
+            elif isinstance(msg, PlcSample):
+                self.plc_samples += 1
 
     def snapshot(self) -> tuple[int, int, dict[str, Health]]:
         with self._lock:
@@ -349,6 +395,15 @@ class BusWatch:
         if h is None:
             return None
         return int(h.counters.get("written", 0)) + int(h.counters.get("backfilled", 0))
+
+
+def _opc_tcp_target(endpoint: str) -> list[tuple[str, int]]:
+    """[(host, port)] of an opc.tcp://host:port endpoint ([] if it names no port)."""
+    parts = urlsplit(endpoint)
+    host = parts.hostname or "127.0.0.1"
+    if parts.port is None:
+        return []
+    return [("127.0.0.1" if host in ("0.0.0.0", "::") else host, parts.port)]
 
 
 def _tcp_endpoints(endpoints: Iterable[str]) -> list[tuple[str, int]]:
@@ -416,12 +471,18 @@ class Stack:
 
     def wait_router(self, proc: Managed, timeout_s: float = ROUTER_READY_S) -> None:
         """Until the router accepts TCP connections on its endpoints (RoadtwinError if not)."""
-        targets = _tcp_endpoints(self.site.router.listen if self.site.router else ())
+        self.wait_listening(proc, _tcp_endpoints(self.site.router.listen if self.site.router
+                                                 else ()), timeout_s)  # fmt: skip
+
+    def wait_listening(self, proc: Managed, targets: Sequence[tuple[str, int]],
+                       timeout_s: float) -> None:  # fmt: skip
+        """Until ``proc`` accepts TCP connections on ``targets[0]`` (RoadtwinError if it exits
+        or does not within timeout_s)."""
         deadline = time.monotonic() + timeout_s
         while targets:
             if not proc.alive():
                 raise RoadtwinError(
-                    f"router exited with code {proc.popen.returncode}; see {proc.log_path}"
+                    f"{proc.name} exited with code {proc.popen.returncode}; see {proc.log_path}"
                 )
             try:
                 with socket.create_connection(targets[0], timeout=0.2):
@@ -429,9 +490,22 @@ class Stack:
             except OSError:
                 if time.monotonic() > deadline:
                     raise RoadtwinError(
-                        f"router not listening on {targets[0]} after {timeout_s} s"
+                        f"{proc.name} not listening on {targets[0]} after {timeout_s} s"
                     ) from None
                 time.sleep(POLL_S)
+
+    def wait_ready(self, proc: Managed) -> bool:
+        """Until a just started child is ready: the router and plc-sim listening (raises if
+        not), a service's first Health (False when it is late but alive)."""
+        if proc.name == "router":
+            self.wait_router(proc)
+            self.open_watch()
+            return True
+        if proc.name == SIM_PLC:
+            self.wait_listening(proc, _opc_tcp_target(self.site.plc.sim.endpoint), SIM_PLC_READY_S)
+            return True
+        self.open_watch()
+        return self.wait_health(proc)
 
     def open_watch(self) -> None:
         """Join the bus and watch Health, fixes and poses."""
@@ -457,16 +531,11 @@ class Stack:
                 return False
             time.sleep(POLL_S)
 
-    def start_services(self, names: Sequence[str] = SERVICES) -> None:
-        """Router first (waited for), then the others, each waited for by its Health."""
-        for name in names:
-            proc = self.start(name)
-            if name == "router":
-                self.wait_router(proc)
-                self.open_watch()
-            else:
-                self.open_watch()
-                self.wait_health(proc)
+    def start_services(self, names: Sequence[str] | None = None) -> None:
+        """Router first (waited for), then the others (default: site_services), each waited
+        for by its Health (plc-sim: until it listens)."""
+        for name in site_services(self.site) if names is None else names:
+            self.wait_ready(self.start(name))
 
     def start_all(self, with_sim: bool = True) -> None:
         self.start_services()
@@ -735,6 +804,8 @@ def _status_line(
         f"fixes/s {(fixes - last[1]) / dt:6.1f}  poses/s {(poses - last[2]) / dt:5.1f}  "
         f"rows stored {rows if rows is not None else '-'}"
     )
+    if stack.site.plc.machines:
+        line += f"  plc samples {stack.watch.plc_samples}"
     if sup is not None:
         line += f"  restarts {sum(sup.restarts.values())}"
         bad = [f"{n} {st}" for n, st in sorted(sup.status_seen.items()) if st in BAD_STATUS]
@@ -770,14 +841,10 @@ def run_up(
     sup = Supervisor(stack, out, policy)
     try:
         try:
-            for name in SERVICES:
+            for name in site_services(stack.site):
                 if stop.is_set():
                     break
-                proc = stack.start(name)
-                if name == "router":
-                    stack.wait_router(proc)
-                    stack.open_watch()
-                elif not stack.wait_health(proc):
+                if not stack.wait_ready(stack.start(name)):
                     print(
                         f"roadtwin up: {name}: no Health within {SERVICE_READY_S} s, going on",
                         file=out,
