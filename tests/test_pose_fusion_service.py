@@ -15,7 +15,7 @@ from roadtwin import keys
 from roadtwin.bus import Bus
 from roadtwin.config import SiteConfig, parse_site
 from roadtwin.geometry.pose import rotation_from_euler
-from roadtwin.messages import Health, MachinePose, TagFix
+from roadtwin.messages import Health, MachinePose, PlcSample, TagFix
 from roadtwin.pose_fusion import service as pf
 from roadtwin.pose_fusion.service import PoseCore, settings_from_site
 
@@ -158,3 +158,53 @@ def until(pred, what: str) -> None:
     while not pred():
         assert time.monotonic() < limit, what
         time.sleep(0.01)
+
+
+def plc(site: SiteConfig, t_ns: int, machine: str = "RH1", pitch: float = 0.5) -> PlcSample:
+    return PlcSample(site=site.name, machine=machine, t_ns=t_ns,
+                     values={"inclinometer_pitch_deg": pitch, "track_left_speed_mps": 0.05},
+                     quality="good")  # fmt: skip
+
+
+def test_the_latest_plc_sample_of_each_machine_is_kept_and_the_poses_are_unchanged():
+    site = site_with()
+    core = PoseCore(settings_from_site(site), clock_ns=lambda: 10_000 * MS)
+    assert core.latest_plc("RH1") is None
+    newer, older = plc(site, 2_000 * MS, pitch=0.7), plc(site, 1_000 * MS)
+    core.take_plc([newer, older, plc(site, 2_000 * MS, pitch=9.0)])  # older, then a repeat
+    core.take_plc([plc(site, 3_000 * MS, machine="RH9"), plc(site, 60_000 * MS)])
+    assert core.latest_plc("RH1") == newer
+    c = core.counters()
+    assert (c["plc_samples_received"], c["plc_samples_kept"]) == (5, 1)
+    assert (c["plc_rejected_out_of_order"], c["plc_rejected_unknown"],
+            c["plc_rejected_future"]) == (2, 1, 1)  # fmt: skip
+    w = world_tags(site)
+    (pose,) = core.process([fix(site, k, w[k], 2_500 * MS) for k in "EFG"])
+    check_pose(pose)
+
+
+@pytest.mark.integration
+def test_service_keeps_the_latest_plc_sample_from_the_bus(router_thread, main_thread):
+    site = site_with(free_port(), health_interval_s=0.2)
+    router = router_thread(site)
+    svc = main_thread(pf.main, site).start()
+    got = Inbox()
+    now_ns = time.time_ns()
+    try:
+        assert svc.ready.wait(LIVENESS_S)
+        with Bus(site.bus) as bus:
+            bus.subscribe(keys.site_wildcard(site.name), got, [Health])
+            time.sleep(0.3)  # subscriptions propagate through the router
+            for n in range(3):
+                bus.put(plc(site, now_ns + n * 100 * MS, pitch=float(n)))
+            until(lambda: svc.handle.counters()["plc_samples_received"] == 3, "no PLC sample")
+            until(lambda: any(h.service == "pose-fusion" and
+                              h.counters.get("plc_samples_kept") == 3 for h in got.of(Health)),
+                  "no heartbeat with the PLC counters")  # fmt: skip
+            latest = svc.handle.latest_plc("RH1")
+    finally:
+        svc.close(LIVENESS_S)
+        router.close(LIVENESS_S)
+    assert (svc.rc, router.rc) == (0, 0)
+    assert latest is not None and latest.t_ns == now_ns + 200 * MS
+    assert latest.values["inclinometer_pitch_deg"] == 2.0 and latest.quality == "good"

@@ -618,13 +618,17 @@ def serve_batches(
     queue_size: int,
     on_drop: Callable[[], object],
     period_s: float = 0.0,
+    also: Sequence[tuple[str, type[Message]]] = (),
     **run_kw: Any,
 ) -> int:
     """The whole life of a stream service (locator, pose-fusion): messages of ``msg_type`` on
-    ``source`` into a bounded inbox, ``handle(batch)``, the latest of ``output`` answered."""
+    ``source`` (and of each (key, type) of ``also``) into one bounded inbox, ``handle(batch)``,
+    the latest of ``output`` answered."""
     with loop.connect(bus_config):
         inbox = loop.inbox(queue_size, on_drop)
         loop.subscribe(source, inbox, [msg_type])
+        for key_expr, extra_type in also:
+            loop.subscribe(key_expr, inbox, [extra_type])
         loop.serve_latest(output)
         _log.info("%s: subscribed %s; answering %s", loop.service, source, output)
         return loop.run_batches(inbox, handle, period_s, **run_kw)

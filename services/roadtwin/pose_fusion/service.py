@@ -1,6 +1,6 @@
 """The pose-fusion service: TagFix of a machine's body tags -> MachinePose.
 
-``main(site_config)`` subscribes ``roadtwin/<site>/tag/*/fix``. :class:`PoseCore` keeps, per
+``main(site_config)`` subscribes ``roadtwin/<site>/tag/*/fix`` and ``machine/*/plc``. :class:`PoseCore` keeps, per
 machine of the site, the latest fix of each body tag. A machine's epoch is complete when every
 tag that is not missing has a fix not yet used in a pose, all within ``[pose] max_tag_skew_ms``
 of the newest (the tags of one machine blink together), and at least 3 tags take part. A tag is
@@ -22,6 +22,11 @@ quality (what it means to a user; docs/quality.md):
 - "bad": the residual exceeds fit_rms_bad_m: the tags disagree with the body by more than the
   positioning can explain (NLOS, a wrong fix); do not steer by it.
 
+The latest PlcSample of each machine (``roadtwin/<site>/machine/<id>/plc``, from plc-collector)
+is kept: :meth:`PoseCore.latest_plc` (the inclinometer and track speeds a later fusion uses; the
+pose is not changed by it yet). Older or equally old samples, samples of other sites or
+machines and samples dated beyond ``max_ahead_s`` are counted and ignored.
+
 Tags farther than ``tag_residual_m`` from the fitted pose are flagged ``tag_residual:<tag>``.
 Fixes of tags on no machine are counted (``rejected_unknown_tag``) and ignored; fixes dated
 more than ``[site] max_ahead_s`` ahead of this host's clock are refused (``rejected_future``)
@@ -33,7 +38,7 @@ from __future__ import annotations
 import logging
 import threading
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
@@ -43,7 +48,7 @@ from numpy.typing import NDArray
 from roadtwin import keys
 from roadtwin.errors import ConfigError, RoadtwinError
 from roadtwin.geometry.pose import MIN_TAGS, flag_bad_tags, pose_small_angle, rigid_fit
-from roadtwin.messages import MachinePose, TagFix
+from roadtwin.messages import MachinePose, PlcSample, TagFix
 from roadtwin.services import SYSTEM_CLOCK, AheadGuard, Clock, Counters, ServiceLoop, serve_batches
 
 if TYPE_CHECKING:  # pragma: no cover - typing only
@@ -76,6 +81,11 @@ COUNTERS = (
     "publish_errors",
     "rejected_future",
     "batch_errors",
+    "plc_samples_received",
+    "plc_samples_kept",
+    "plc_rejected_unknown",
+    "plc_rejected_out_of_order",
+    "plc_rejected_future",
 )
 #: TagFix flag of a fix at which the tag's track (re)started (roadtwin.locator.service).
 FIX_FLAG_RESTART = "restart"
@@ -148,9 +158,10 @@ class _Epoch:
 
 
 class PoseCore:
-    """Tag fixes -> machine poses; no bus. One thread calls :meth:`process`.
+    """Tag fixes -> machine poses; no bus. One thread calls :meth:`process` and
+    :meth:`take_plc`; :meth:`latest_plc` may be called from any thread.
 
-    clock_ns (injected) is read only to refuse fixes dated beyond max_ahead_s.
+    clock_ns (injected) is read only to refuse fixes and samples dated beyond max_ahead_s.
     """
 
     def __init__(self, settings: PoseSettings, clock_ns: Callable[[], int] = time.time_ns) -> None:
@@ -173,6 +184,32 @@ class PoseCore:
         self._counters = Counters(COUNTERS)
         self.count = self._counters.count
         self.counters = self._counters.snapshot
+        self._plc: dict[str, PlcSample] = {}
+        self._plc_lock = threading.Lock()
+
+    def take_plc(self, samples: Iterable[PlcSample]) -> None:
+        """Keep each machine's newest PlcSample (by its OPC UA source time t_ns)."""
+        limit_ns = self._ahead.limit_ns()
+        machines = {m.id for m in self.settings.machines}
+        for s in samples:
+            self.count("plc_samples_received")
+            if s.site != self.settings.site or s.machine not in machines:
+                self.count("plc_rejected_unknown")
+            elif s.t_ns > limit_ns:  # a future time would hide every later sample
+                self.count("plc_rejected_future")
+            else:
+                with self._plc_lock:
+                    held = self._plc.get(s.machine)
+                    if held is not None and s.t_ns <= held.t_ns:
+                        self.count("plc_rejected_out_of_order")
+                        continue
+                    self._plc[s.machine] = s
+                self.count("plc_samples_kept")
+
+    def latest_plc(self, machine: str) -> PlcSample | None:
+        """The newest PlcSample of ``machine`` taken so far (None before the first)."""
+        with self._plc_lock:
+            return self._plc.get(machine)
 
     def process(self, fixes: Sequence[TagFix]) -> list[MachinePose]:
         """Take a batch of fixes (any order); returns the poses they complete, in time order."""
@@ -294,9 +331,10 @@ def main(
                        metrics=site.metrics)  # fmt: skip
     _log.info("%s: machines %s", SERVICE, [m.id for m in settings.machines])
 
-    def handle(batch: list[TagFix]) -> None:
+    def handle(batch: list[TagFix | PlcSample]) -> None:
+        core.take_plc(m for m in batch if isinstance(m, PlcSample))
         try:
-            poses = core.process(batch)
+            poses = core.process([m for m in batch if isinstance(m, TagFix)])
         except RoadtwinError as exc:  # input the checks missed: count, log, serve on
             core.count("batch_errors")
             _log.warning("%s: batch of %d fixes failed: %s", SERVICE, len(batch), exc)
@@ -307,6 +345,7 @@ def main(
         loop, site.bus, source=keys.kind_wildcard(settings.site, keys.KIND_FIX), msg_type=TagFix,
         output=keys.kind_wildcard(settings.site, keys.KIND_POSE), handle=handle,
         queue_size=QUEUE_SIZE, on_drop=lambda: core.count("dropped"),
+        also=[(keys.kind_wildcard(settings.site, keys.KIND_PLC), PlcSample)],
         ready=None if ready is None else lambda: ready(core),
     )  # fmt: skip
 
