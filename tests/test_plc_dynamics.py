@@ -111,3 +111,37 @@ def test_engineering_unit_ids_and_hashed_passwords() -> None:
         sec.parse_users(f"a operator {digest}\nb admin {digest}\n", "users")
     with pytest.raises(sec.SecurityError, match="scrypt"):
         sec.parse_users("a operator plaintext\n", "users")
+
+
+def test_aligned_live_laps_put_the_uwb_truth_on_the_plc_lap_time(tmp_path) -> None:
+    """sim-anchors (run_live with align_laps, as its main runs) starts its laps on the grid
+    epoch + k * lap that plc-sim evaluates the trajectory on: the true pose of every blink is
+    the trajectory at plc-sim's lap time (t - epoch) mod lap, also for a lap joined late."""
+    import dataclasses
+    import itertools
+    import threading
+
+    from roadtwin.config import load_site
+    from roadtwin.sim.live import run_live, scenario_for_site
+    from roadtwin.up import write_local_site
+
+    site = load_site(write_local_site(tmp_path / "site.toml", tmp_path / "var"))
+    site = dataclasses.replace(site, ingest=dataclasses.replace(site.ingest,
+                                                                clock_epoch_unix_ns=START))  # fmt: skip
+    sc = scenario_for_site(site)
+    lap_ns = round(sc.default_duration_s * 1e9)
+    now_ns = START + 2 * lap_ns + 12_340_000_000  # joined 12.34 s into the third lap
+    truths, offsets = [], []
+    # a monotonic clock far ahead of every blink's due time: the runner never waits
+    run_live(site, stop=threading.Event(), scenario=sc, max_laps=1, align_laps=True,
+             on_lap=lambda _sim, off: offsets.append(off), on_truth=truths.append,
+             wall_clock_ns=lambda: now_ns,
+             clock=itertools.count(0.0, 1e3).__next__)  # fmt: skip
+    assert offsets == [2 * lap_ns * 1000]  # ps: the lap starts on the grid
+    assert truths and min(m.t_ns for m in truths) >= now_ns  # nothing of the past is sent
+    assert min(m.t_ns for m in truths) - now_ns <= 100_000_000  # the next blink cycle
+    traj = sc.machines[0].trajectory
+    lap_t = np.array([((m.t_ns - START) % lap_ns) / 1e9 for m in truths])
+    pos, ang = traj.evaluate(lap_t)  # what plc-sim's working_data evaluates
+    np.testing.assert_allclose(pos, [[m.x_m, m.y_m, m.z_m] for m in truths], atol=1e-6)
+    np.testing.assert_allclose(ang[:, 1], [m.pitch_deg for m in truths], atol=1e-6)

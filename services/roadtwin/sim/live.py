@@ -14,7 +14,9 @@ machine were driven back), so ingest never sees a restart.
 Anchor clock: receive times are sent as integer picoseconds since
 ``[ingest] clock_epoch_unix_ns``. When the epoch is set (``roadtwin up`` sets it to the start of
 the run), a lap starting at wall time W has rx_ps = (W - epoch) * 1000 + round(rx_s * 1e12), so
-the TdoaFrame t_ns that ingest derives is the Unix time of the blink. With epoch 0 the anchor
+the TdoaFrame t_ns that ingest derives is the Unix time of the blink; the runner (``main``)
+starts its laps on the grid epoch + k * lap, as plc-sim does, skipping what is already past of
+a lap, so the PLC and the UWB side see the same motion at the same time. With epoch 0 the anchor
 clock starts at 0 when the runner starts (Unix times near 1970: the u64 picosecond counter of
 the wire format spans only ~213 days).
 
@@ -33,6 +35,7 @@ is never stored or archived as a measured pose. A bus that cannot be opened turn
 from __future__ import annotations
 
 import argparse
+import bisect
 import contextlib
 import logging
 import math
@@ -220,6 +223,7 @@ def run_live(
     wall_clock_ns: Callable[[], int] = time.time_ns,
     on_blink: Callable[[int, int], None] | None = None,
     on_truth: Callable[[MachinePose], None] | None = None,
+    align_laps: bool = False,
 ) -> LiveStats:
     """Send the site's scenario over UDP to [ingest] udp_host:udp_port until ``stop``.
 
@@ -231,6 +235,11 @@ def run_live(
     machine's true pose once per blink cycle, just before that cycle's first datagram, dated
     t_ns = clock_epoch_unix_ns + clock_offset_ps // 1000 + round(t_cycle_s * 1e9) (the time
     base of the frames ingest derives).
+
+    align_laps (with an epoch set and speed 1): laps start on the grid epoch + k * lap, the
+    lap time plc-sim evaluates the same trajectory at ((t - epoch) mod lap), so the PLC's
+    track speeds and inclinometer agree with the UWB motion; the part of a lap that is
+    already past when it is ready (the start of `up`, the simulation of the lap) is skipped.
     """
     sc = scenario if scenario is not None else scenario_for_site(site)
     ch = channel if channel is not None else ChannelConfig()
@@ -244,7 +253,14 @@ def run_live(
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
         while not stop.is_set() and (max_laps is None or stats.laps < max_laps):
             sim = simulate(sc, lap_s, seed + stats.laps, ch)
-            if epoch_ns > 0:
+            skip_s = 0.0  # lap time already past (aligned laps)
+            if epoch_ns > 0 and align_laps and speed == 1.0:
+                now_ns = wall_clock_ns()
+                lap_ns = max(round(sim.duration_s * NS_PER_S), 1)
+                lap_start_ns = epoch_ns + (now_ns - epoch_ns) // lap_ns * lap_ns
+                clock_offset_ps = (lap_start_ns - epoch_ns) * PS_PER_NS
+                skip_s = (now_ns - lap_start_ns) / NS_PER_S
+            elif epoch_ns > 0:
                 clock_offset_ps = (wall_clock_ns() - epoch_ns) * PS_PER_NS
             else:
                 clock_offset_ps = round(lap_start_sim * PS_PER_S)
@@ -254,11 +270,13 @@ def run_live(
             truth: list[MachinePose] = []
             if on_truth is not None:
                 truth_t, truth = lap_truth(site.name, sim, epoch_ns + clock_offset_ps // PS_PER_NS)
-            next_truth = 0
-            wall0 = clock()
+            next_truth = bisect.bisect_left(truth_t, skip_s)
+            wall0 = clock() - skip_s
             for t_s, group in groupby(
                 lap_datagrams(sim.records, seq_offset, clock_offset_ps), key=lambda g: g[0]
             ):
+                if t_s < skip_s:
+                    continue
                 if math.isfinite(speed):
                     due = wall0 + t_s / speed  # sim time -> wall time
                     while not stop.is_set():
@@ -318,7 +336,13 @@ def main(
         with contextlib.ExitStack() as scope:
             publisher = _open_truth(site, stop, scope) if truth else None
             stats = run_live(
-                site, stop=stop, seed=seed, speed=speed, channel=ch, on_truth=publisher
+                site,
+                stop=stop,
+                seed=seed,
+                speed=speed,
+                channel=ch,
+                on_truth=publisher,
+                align_laps=True,  # the laps of plc-sim (roadtwin.plc.dynamics)
             )
             _log.info(
                 "sim-anchors: stopped after %d laps, %d blinks, %d datagrams, %d truth poses "
