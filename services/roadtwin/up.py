@@ -199,9 +199,10 @@ def resolve_site(
 ) -> tuple[SiteConfig, Path]:
     """Write ``<var_dir>/up/site.toml`` and return (its SiteConfig, its path).
 
-    mysql_url: sets [store] url. A site without a PLC gets the simulated one
-    (roadtwin.plc.local.provision_sim_plc). epoch_unix_ns: sets [ingest] clock_epoch_unix_ns when the site
-    leaves it 0 (default: now). Relative paths stay relative to the working directory.
+    mysql_url: sets [store] url. epoch_unix_ns: sets [ingest] clock_epoch_unix_ns when the site
+    leaves it 0 (default: now). A site without a PLC gets the simulated one
+    (roadtwin.plc.local.provision_sim_plc). Relative paths stay relative to the working
+    directory.
     """
     base = load_site(config)  # validates the original first: its errors name its own file
     data, _source = _raw_site(config)
