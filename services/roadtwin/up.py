@@ -7,9 +7,9 @@
    clock_epoch_unix_ns`` set to the start of the run, so the simulated anchors' clock gives
    frames Unix timestamps);
 2. starts the router, waits until it accepts connections, then twin-store, archiver,
-   pose-fusion, locator, uwb-ingest (consumers before producers, so nothing published is
-   missed), each as ``python -m roadtwin.cli service NAME --config <resolved site>``, and waits
-   for each one's first Health on the bus (or a short readiness timeout);
+   pose-fusion, plc-collector, locator, uwb-ingest (consumers before producers, so nothing
+   published is missed), each as ``python -m roadtwin.cli service NAME --config <resolved
+   site>``, and waits for each one's first Health on the bus (or a short readiness timeout).
    When the site has no PLC, the resolved site gets a simulated one per machine, secured as
    a real one (roadtwin.plc.local: site PKI and users under ``<var_dir>/opcua``,
    Basic256Sha256 SignAndEncrypt, a username with a fresh random password in a 0600 file,
