@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import json
 import os
+import signal
 import sqlite3
 import time
 from collections.abc import Iterator
@@ -22,8 +23,9 @@ from twin_store_db import ScratchDb, scratch_database
 
 pytestmark = pytest.mark.integration
 
-#: Upper bound for one `up --duration` run: start-up (asyncua server included) + run + stop.
-RUN_LIMIT_S = 60.0
+#: Upper bound for one `up --duration` run: start-up (9 processes, asyncua server included;
+#: about a minute on a loaded 2-core host) + run + stop. A hang guard, not a speed assertion.
+RUN_LIMIT_S = 240.0
 DURATION_S = "8"
 #: The simulator's scan: source timestamps are multiples of it (ns).
 SCAN_NS = 100_000_000
@@ -45,7 +47,12 @@ def _run(tmp_path: Path, **store: object) -> tuple[str, Path, int, int]:
                    store={"health_interval_s": 1.0, "flush_interval_ms": 200.0, **store})  # fmt: skip
     t0 = time.time_ns()
     proc = start_up(site, "--duration", DURATION_S)
-    out, _ = proc.communicate(timeout=RUN_LIMIT_S)
+    try:
+        out, _ = proc.communicate(timeout=RUN_LIMIT_S)
+    finally:
+        if proc.poll() is None:  # hung: up's SIGINT stops its children too
+            proc.send_signal(signal.SIGINT)
+            proc.communicate(timeout=30)
     t1 = time.time_ns()
     assert proc.returncode == 0, out
     pids = up_pids(out)

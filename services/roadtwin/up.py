@@ -560,14 +560,24 @@ class Stack:
     # ---------------------------------------------------------------- stop
 
     def stop(self, budget_s: float = STOP_BUDGET_S) -> bool:
-        """SIGINT each child in reverse start order, then SIGKILL what is left at the end of
-        the budget. True when every child exited by itself with code 0."""
+        """SIGINT each child in reverse start order (plc-collector at once, plc-sim without a
+        wait), then SIGKILL what is left at the end of the budget. True when every child
+        exited by itself with code 0."""
         deadline = time.monotonic() + budget_s
+        # The collector does not wait for the UWB chain: it stops while the anchors, ingest
+        # and locator drain (what it published last still reaches the store, stopped last).
+        early = [p for p in self.procs if p.name == PLC_COLLECTOR and p.alive()]
+        for p in early:
+            with contextlib.suppress(ProcessLookupError):
+                p.popen.send_signal(signal.SIGINT)
         for p in reversed(self.procs):
             if p.alive():
-                with contextlib.suppress(ProcessLookupError):
-                    p.popen.send_signal(signal.SIGINT)
-                step_end = min(deadline, time.monotonic() + STOP_STEP_S)
+                if p not in early:  # one SIGINT each: a second could cut a clean stop short
+                    with contextlib.suppress(ProcessLookupError):
+                        p.popen.send_signal(signal.SIGINT)
+                # plc-sim (hardware, its only client gone by now) is not waited for here
+                step_end = min(deadline, time.monotonic() + (0 if p.name == SIM_PLC
+                                                             else STOP_STEP_S))  # fmt: skip
                 while p.alive() and time.monotonic() < step_end:
                     time.sleep(0.02)
             if p.name == SIM_ANCHORS:
