@@ -116,7 +116,8 @@ def test_engineering_unit_ids_and_hashed_passwords() -> None:
 def test_aligned_live_laps_put_the_uwb_truth_on_the_plc_lap_time(tmp_path) -> None:
     """sim-anchors (run_live with align_laps, as its main runs) starts its laps on the grid
     epoch + k * lap that plc-sim evaluates the trajectory on: the true pose of every blink is
-    the trajectory at plc-sim's lap time (t - epoch) mod lap, also for a lap joined late."""
+    the trajectory at plc-sim's lap time (t - epoch) mod lap, for a lap joined late and for
+    the next one, ready before its start."""
     import dataclasses
     import itertools
     import threading
@@ -133,12 +134,15 @@ def test_aligned_live_laps_put_the_uwb_truth_on_the_plc_lap_time(tmp_path) -> No
     now_ns = START + 2 * lap_ns + 12_340_000_000  # joined 12.34 s into the third lap
     truths, offsets = [], []
     # a monotonic clock far ahead of every blink's due time: the runner never waits
-    run_live(site, stop=threading.Event(), scenario=sc, max_laps=1, align_laps=True,
+    run_live(site, stop=threading.Event(), scenario=sc, max_laps=2, align_laps=True,
              on_lap=lambda _sim, off: offsets.append(off), on_truth=truths.append,
              wall_clock_ns=lambda: now_ns,
              clock=itertools.count(0.0, 1e3).__next__)  # fmt: skip
-    assert offsets == [2 * lap_ns * 1000]  # ps: the lap starts on the grid
+    # ps: laps on the grid; the second is the next one, though the clock still reads the third
+    assert offsets == [2 * lap_ns * 1000, 3 * lap_ns * 1000]
     assert truths and min(m.t_ns for m in truths) >= now_ns  # nothing of the past is sent
+    assert len({(m.machine, m.t_ns) for m in truths}) == len(truths)  # no time sent twice
+    assert sum(m.t_ns >= START + 3 * lap_ns for m in truths) >= 10 * sc.default_duration_s - 1
     assert min(m.t_ns for m in truths) - now_ns <= 100_000_000  # the next blink cycle
     traj = sc.machines[0].trajectory
     lap_t = np.array([((m.t_ns - START) % lap_ns) / 1e9 for m in truths])

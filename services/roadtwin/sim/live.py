@@ -239,7 +239,8 @@ def run_live(
     align_laps (with an epoch set and speed 1): laps start on the grid epoch + k * lap, the
     lap time plc-sim evaluates the same trajectory at ((t - epoch) mod lap), so the PLC's
     track speeds and inclinometer agree with the UWB motion; the part of a lap that is
-    already past when it is ready (the start of `up`, the simulation of the lap) is skipped.
+    already past when it is ready (the start of `up`, the simulation of the lap) is skipped;
+    a lap ready before its start waits for it.
     """
     sc = scenario if scenario is not None else scenario_for_site(site)
     ch = channel if channel is not None else ChannelConfig()
@@ -250,6 +251,7 @@ def run_live(
     stats = LiveStats()
     seq_offset = 0
     lap_start_sim = 0.0  # anchor-clock seconds at the start of the lap (epoch 0 case)
+    last_k = -1  # grid index of the last aligned lap
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
         while not stop.is_set() and (max_laps is None or stats.laps < max_laps):
             sim = simulate(sc, lap_s, seed + stats.laps, ch)
@@ -257,7 +259,11 @@ def run_live(
             if epoch_ns > 0 and align_laps and speed == 1.0:
                 now_ns = wall_clock_ns()
                 lap_ns = max(round(sim.duration_s * NS_PER_S), 1)
-                lap_start_ns = epoch_ns + (now_ns - epoch_ns) // lap_ns * lap_ns
+                # the lap running now, or the next one when this one was already sent (a lap
+                # is sent once: skip_s < 0 waits for its start)
+                k = max((now_ns - epoch_ns) // lap_ns, last_k + 1)
+                last_k = k
+                lap_start_ns = epoch_ns + k * lap_ns
                 clock_offset_ps = (lap_start_ns - epoch_ns) * PS_PER_NS
                 skip_s = (now_ns - lap_start_ns) / NS_PER_S
             elif epoch_ns > 0:
