@@ -566,20 +566,33 @@ class Stack:
         deadline = time.monotonic() + budget_s
         # The collector does not wait for the UWB chain: it stops while the anchors, ingest
         # and locator drain (what it published last still reaches the store, stopped last).
+        # plc-sim (hardware; ~1 s to close its server) follows as soon as its client is gone.
         early = [p for p in self.procs if p.name == PLC_COLLECTOR and p.alive()]
+        signalled: set[int] = set()
+
+        def interrupt(p: Managed) -> None:
+            if p.pid not in signalled:  # one SIGINT each: a second could cut a stop short
+                signalled.add(p.pid)
+                with contextlib.suppress(ProcessLookupError):
+                    p.popen.send_signal(signal.SIGINT)
+
+        def release_sim() -> None:
+            if not any(c.alive() for c in early):
+                for sim in (c for c in self.procs if c.name == SIM_PLC and c.alive()):
+                    interrupt(sim)
+
         for p in early:
-            with contextlib.suppress(ProcessLookupError):
-                p.popen.send_signal(signal.SIGINT)
+            interrupt(p)
         for p in reversed(self.procs):
+            release_sim()
             if p.alive():
-                if p not in early:  # one SIGINT each: a second could cut a clean stop short
-                    with contextlib.suppress(ProcessLookupError):
-                        p.popen.send_signal(signal.SIGINT)
-                # plc-sim (hardware, its only client gone by now) is not waited for here
+                interrupt(p)
+                # plc-sim is not waited for here: nothing on the bus depends on it
                 step_end = min(deadline, time.monotonic() + (0 if p.name == SIM_PLC
                                                              else STOP_STEP_S))  # fmt: skip
                 while p.alive() and time.monotonic() < step_end:
                     time.sleep(0.02)
+                    release_sim()
             if p.name == SIM_ANCHORS:
                 time.sleep(min(DRAIN_S, max(deadline - time.monotonic(), 0.0)))
             if p.name == "router" or p is self.procs[0]:
