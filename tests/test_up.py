@@ -90,7 +90,7 @@ def test_sigint_stops_everything_within_budget(tmp_path: Path) -> None:
             break
     text = "".join(lines)
     pids = up_pids(text)
-    assert len(pids) == 7, text
+    assert len(pids) == 9, text  # 7 services (plc-collector too), anchors and plc-sim
     assert all(_alive(p) for p in pids.values())
     proc.send_signal(signal.SIGINT)
     try:

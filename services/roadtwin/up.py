@@ -13,8 +13,8 @@
    When the site has no PLC, the resolved site gets a simulated one per machine, secured as
    a real one (roadtwin.plc.local: site PKI and users under ``<var_dir>/opcua``,
    Basic256Sha256 SignAndEncrypt, a username with a fresh random password in a 0600 file,
-   anonymous refused): plc-sim starts just before plc-collector (once it listens). A site
-   with a PLC of its own gets plc-collector only, pointed at that PLC;
+   anonymous refused): plc-sim starts right after the router, plc-collector once it listens.
+   A site with a PLC of its own gets plc-collector only, pointed at that PLC;
 3. starts the simulated anchors (``python -m roadtwin.sim.live``), prints what runs where, and
    while running prints a status line every few seconds when stdout is a terminal;
 4. supervises (issue 10): a child that exits on its own is reported and started again after
@@ -313,15 +313,15 @@ def endpoint_of(name: str, site: SiteConfig) -> str:
 
 def site_services(site: SiteConfig) -> tuple[str, ...]:
     """What `up` runs for ``site``, in start order: SERVICES (plc-collector only with a PLC),
-    plc-sim just before plc-collector when a machine's PLC is the simulator."""
+    plc-sim right after the router when a machine's PLC is the simulator (it is off the bus:
+    its start-up overlaps the others'; plc-collector waits until it listens)."""
     out: list[str] = []
     for name in SERVICES:
-        if name == PLC_COLLECTOR:
-            if not site.plc.machines:
-                continue
-            if uses_sim(site.plc):
-                out.append(SIM_PLC)
+        if name == PLC_COLLECTOR and not site.plc.machines:
+            continue
         out.append(name)
+        if name == "router" and site.plc.machines and uses_sim(site.plc):
+            out.append(SIM_PLC)
     return tuple(out)
 
 
@@ -496,15 +496,19 @@ class Stack:
                 time.sleep(POLL_S)
 
     def wait_ready(self, proc: Managed) -> bool:
-        """Until a just started child is ready: the router and plc-sim listening (raises if
-        not), a service's first Health (False when it is late but alive)."""
+        """Until a just started child is ready: the router listening (raises if not), a
+        service's first Health (False when it is late but alive); plc-collector first waits
+        until plc-sim listens (raises if it does not)."""
         if proc.name == "router":
             self.wait_router(proc)
             self.open_watch()
             return True
         if proc.name == SIM_PLC:
-            self.wait_listening(proc, _opc_tcp_target(self.site.plc.sim.endpoint), SIM_PLC_READY_S)
-            return True
+            return True  # waited for by plc-collector
+        if proc.name == PLC_COLLECTOR:
+            for sim in (p for p in self.procs if p.name == SIM_PLC):
+                self.wait_listening(sim, _opc_tcp_target(self.site.plc.sim.endpoint),
+                                    SIM_PLC_READY_S)  # fmt: skip
         self.open_watch()
         return self.wait_health(proc)
 
