@@ -13,7 +13,8 @@
    When the site has no PLC, the resolved site gets a simulated one per machine, secured as
    a real one (roadtwin.plc.local: site PKI and users under ``<var_dir>/opcua``,
    Basic256Sha256 SignAndEncrypt, a username with a fresh random password in a 0600 file,
-   anonymous refused): plc-sim starts right after the router, plc-collector once it listens.
+   anonymous refused): plc-sim starts right after the router, plc-collector once it listens
+   (neither is waited for: nothing needs them to start).
    A site with a PLC of its own gets plc-collector only, pointed at that PLC;
 3. starts the simulated anchors (``python -m roadtwin.sim.live``), prints what runs where, and
    while running prints a status line every few seconds when stdout is a terminal;
@@ -497,19 +498,18 @@ class Stack:
 
     def wait_ready(self, proc: Managed) -> bool:
         """Until a just started child is ready: the router listening (raises if not), a
-        service's first Health (False when it is late but alive); plc-collector first waits
-        until plc-sim listens (raises if it does not)."""
+        service's first Health (False when it is late but alive); plc-sim and plc-collector
+        at once (start_ready starts the collector once the simulator listens)."""
         if proc.name == "router":
             self.wait_router(proc)
             self.open_watch()
             return True
         if proc.name == SIM_PLC:
             return True  # waited for by plc-collector
-        if proc.name == PLC_COLLECTOR:
-            for sim in (p for p in self.procs if p.name == SIM_PLC):
-                self.wait_listening(sim, _opc_tcp_target(self.site.plc.sim.endpoint),
-                                    SIM_PLC_READY_S)  # fmt: skip
         self.open_watch()
+        if proc.name == PLC_COLLECTOR:
+            # a producer nothing else waits for: its start-up overlaps the UWB chain's
+            return True
         return self.wait_health(proc)
 
     def open_watch(self) -> None:
@@ -536,11 +536,20 @@ class Stack:
                 return False
             time.sleep(POLL_S)
 
+    def start_ready(self, name: str) -> bool:
+        """Start ``name`` once what it needs is there (plc-collector: plc-sim listening) and
+        wait until it is ready (:meth:`wait_ready`)."""
+        if name == PLC_COLLECTOR:
+            for sim in (p for p in self.procs if p.name == SIM_PLC):
+                self.wait_listening(sim, _opc_tcp_target(self.site.plc.sim.endpoint),
+                                    SIM_PLC_READY_S)  # fmt: skip
+        return self.wait_ready(self.start(name))
+
     def start_services(self, names: Sequence[str] | None = None) -> None:
         """Router first (waited for), then the others (default: site_services), each waited
-        for by its Health (plc-sim: until it listens)."""
+        for by its first Health (not plc-sim and plc-collector: nothing waits for them)."""
         for name in site_services(self.site) if names is None else names:
-            self.wait_ready(self.start(name))
+            self.start_ready(name)
 
     def start_all(self, with_sim: bool = True) -> None:
         self.start_services()
@@ -872,7 +881,7 @@ def run_up(
             for name in site_services(stack.site):
                 if stop.is_set():
                     break
-                if not stack.wait_ready(stack.start(name)):
+                if not stack.start_ready(name):
                     print(
                         f"roadtwin up: {name}: no Health within {SERVICE_READY_S} s, going on",
                         file=out,
