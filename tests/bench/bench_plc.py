@@ -93,11 +93,13 @@ def _poller(site_path: Path, mysql: str | None) -> Callable[[int], list[int]]:
     return new_rows_sqlite
 
 
-def _run(tmp: Path, seconds: float, flush_ms: float, mysql: str | None) -> tuple[list[float], int]:
-    """(latencies in ms, values per row) of one run."""
+def _run(tmp: Path, seconds: float, flush_ms: float,
+         mysql: str | None) -> tuple[list[float], float, int]:  # fmt: skip
+    """(latencies in ms, rows per second of source time, values per row) of one run."""
     site_path = _site(tmp, flush_ms, mysql)
     new_rows = _poller(site_path, mysql)
     lat: list[float] = []
+    times: list[int] = []
     with Stack(site_path) as stack:
         stack.start_services(NAMES)
         start_ns = time.time_ns()
@@ -108,11 +110,13 @@ def _run(tmp: Path, seconds: float, flush_ms: float, mysql: str | None) -> tuple
             now = time.time_ns()
             for t in rows:
                 lat.append((now - t) / 1e6)
+                times.append(t)
                 seen = max(seen, t)
             time.sleep(POLL_S)
         n_vars = len(stack.site.plc.machines[0].nodes) or len(VARIABLES)  # {}: every variable
         stack.stop()
-    return lat, n_vars
+    span_s = (max(times) - min(times)) / 1e9 if len(times) > 1 else float("nan")
+    return lat, (len(times) - 1) / span_s, n_vars
 
 
 def _pct(xs: list[float], q: float) -> float:
@@ -132,15 +136,16 @@ def main(argv: list[str] | None = None) -> int:
         for flush in (float(x) for x in args.flush_ms.split(",")):
             p50, p99, rates = [], [], []
             for i in range(args.runs):
-                lat, n_vars = _run(Path(td) / f"f{flush:g}_{i}", args.seconds, flush, args.mysql)
+                lat, rate, n_vars = _run(Path(td) / f"f{flush:g}_{i}", args.seconds, flush,
+                                         args.mysql)  # fmt: skip
                 p50.append(_pct(lat, 50))
                 p99.append(_pct(lat, 99))
-                rates.append(len(lat) / max(args.seconds - WARMUP_S, 1e-9))
+                rates.append(rate)
             med = statistics.median
             print(f"{n_vars} variables x {1000 / SCAN_MS:g} Hz, {store}, flush_interval_ms "
                   f"{flush:g}, median of {args.runs} runs of {args.seconds:g} s: "
                   f"source timestamp -> committed row p50 {med(p50):7.1f} ms  "
-                  f"p99 {med(p99):7.1f} ms  ({med(rates):.1f} rows/s)")  # fmt: skip
+                  f"p99 {med(p99):7.1f} ms  ({med(rates):.1f} rows per s of source time)")  # fmt: skip
     return 0
 
 
