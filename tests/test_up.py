@@ -58,8 +58,9 @@ def test_up_runs_stores_poses_and_leaves_nothing(tmp_path: Path) -> None:
     out, _ = proc.communicate(timeout=RUN_LIMIT_S)
     assert proc.returncode == 0, out
     pids = up_pids(out)
-    expected = {"router", "twin-store", "archiver", "pose-fusion", "locator", "uwb-ingest"}
-    assert expected | {"sim-anchors"} == set(pids), out
+    expected = {"router", "twin-store", "archiver", "pose-fusion", "plc-collector", "locator",
+                "uwb-ingest"}  # fmt: skip
+    assert expected | {"sim-anchors", "plc-sim"} == set(pids), out
     assert "sqlite " + str(tmp_path / "var" / "roadtwin.sqlite3") in out
     assert [p for p in pids.values() if _alive(p)] == []
     assert _processes_mentioning(str(tmp_path)) == []
@@ -89,7 +90,7 @@ def test_sigint_stops_everything_within_budget(tmp_path: Path) -> None:
             break
     text = "".join(lines)
     pids = up_pids(text)
-    assert len(pids) == 7, text
+    assert len(pids) == 9, text  # 7 services (plc-collector too), anchors and plc-sim
     assert all(_alive(p) for p in pids.values())
     proc.send_signal(signal.SIGINT)
     try:
