@@ -15,9 +15,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from roadtwin.anchor_keys import load_anchor_keys, write_anchor_keys
 from roadtwin.errors import ConfigError
 from roadtwin.messages import Message, TdoaFrame
-from roadtwin.uwb_ingest.auth import load_anchor_keys, write_anchor_keys
 from roadtwin.uwb_ingest.service import IngestServer
 from roadtwin.uwb_wire import AnchorReport, MacKey, encode
 from test_uwb_ingest_service import ANCHORS, _blink, _settings, _wait_for

@@ -31,7 +31,7 @@ from roadtwin import keys
 from roadtwin.bus_config import BusConfig, TlsConfig
 from roadtwin.errors import ConfigError
 from roadtwin.geometry.chan import ANCHOR_RANK_RTOL
-from roadtwin.geometry.nlos_modes import NlosModeModel
+from roadtwin.geometry.nlos_prior import NlosModeModel
 
 _log = logging.getLogger(__name__)
 

@@ -66,6 +66,7 @@ from typing import IO, Any, TextIO
 from urllib.parse import urlsplit, urlunsplit
 
 from roadtwin import keys
+from roadtwin.anchor_keys import write_anchor_keys
 from roadtwin.config import DEFAULT_SITE_RESOURCE, SiteConfig, load_site
 from roadtwin.errors import ConfigError, RoadtwinError
 from roadtwin.messages import Health, MachinePose, Message, PlcSample, TagFix
@@ -195,6 +196,10 @@ def _raw_site(config: Path | None) -> tuple[dict[str, Any], str]:
     return tomllib.loads(text), str(config) if config else "<default site>"
 
 
+#: The simulated anchors' MAC secrets `up` writes for a site that names none (var_dir-relative).
+ANCHOR_KEYS = Path("up") / "anchor-keys"
+
+
 def resolve_site(
     config: Path | None, mysql_url: str | None = None, *, epoch_unix_ns: int | None = None
 ) -> tuple[SiteConfig, Path]:
@@ -212,6 +217,13 @@ def resolve_site(
     if base.machines and not has_plc(data):
         provision_sim_plc(data, base.name, base.var_dir, [m.id for m in base.machines])
     ingest = data.setdefault("ingest", {})
+    if not ingest.get("anchor_keys_file"):
+        # authenticated anchors by default (issue 13): a fresh secret per simulated anchor,
+        # 0600, known to sim-anchors and uwb-ingest only; unsigned datagrams are refused
+        keys_path = base.var_dir / ANCHOR_KEYS
+        write_anchor_keys(keys_path, list(base.anchor_ids))
+        ingest["anchor_keys_file"] = str(keys_path)
+        ingest.setdefault("require_mac", True)
     if not ingest.get("clock_epoch_unix_ns"):  # unset (0): the simulated anchors' clock starts now
         epoch = int(epoch_unix_ns if epoch_unix_ns else time.time_ns())
         ingest["clock_epoch_unix_ns"] = epoch

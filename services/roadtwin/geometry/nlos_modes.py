@@ -48,17 +48,17 @@ Pure numpy, no I/O, vectorised over tags; all arrays are owned by the caller's `
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from scipy.special import log_ndtr
-from scipy.stats import chi2
+from scipy.special import chdtrc, log_ndtr
 
-from roadtwin.errors import ConfigError, GeometryError, InputError
+from roadtwin.errors import GeometryError, InputError
 from roadtwin.geometry.kalman import cv_process_noise, cv_transition
 from roadtwin.geometry.mckf import DEFAULT_PRIOR_WEIGHT_FLOOR, mckf_update
+from roadtwin.geometry.nlos_prior import NlosModeModel
 from roadtwin.geometry.tdoa import frame_covariance, frame_model
+
+__all__ = ["KIN_DIM", "P_UNEXPLAINED", "ModeBank", "NlosModeModel"]
 
 FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
@@ -81,48 +81,6 @@ _LOG_2PI = float(np.log(2.0 * np.pi))
 #: Random 64-bit weights that turn a mode vector into a key for merging (a sum that wraps:
 #: equal vectors give equal keys; two different ones collide with probability ~2^-64).
 _KEY_RNG = np.random.default_rng(0x5EED)
-
-
-@dataclass(frozen=True)
-class NlosModeModel:
-    """Prior of the link modes (metres, seconds).
-
-    mean_clear_s / mean_obstructed_s: T_c, T_o (8 s / 2 s: a link is obstructed 20 % of the
-        time, by the boom, people, a shuttle car).
-    bias_mean_m / bias_sigma_m: prior of a new episode's bias, N(mu_b, s_b^2) (0.5 / 0.4 m: the
-        excess path of a detour is decimetres to a metre).
-    extra_sigma_m: extra spread per obstructed reception (0.10 m).
-    bias_walk_m2_per_s: random walk of a held bias (1e-4 m^2/s: 1 cm over a 1 s episode), so a
-        slowly changing detour is followed.
-    p_outlier / outlier_span_m: probability per reception of a gross error (a multipath
-        component taken as first path) and the span its size is spread over (0.01, 10 m): such
-        a reception is dropped for its epoch, the mode of its link unchanged.
-    hypotheses: N, the mode vectors kept per tag (8).
-    bias_slots: S, the links a hypothesis can hold obstructed at once (8): the state carries a
-        bias for each slot, not for every anchor of the site, so its size is 6 + S whatever the
-        site (a 21-anchor roadway: 14, not 27).
-    """
-
-    mean_clear_s: float = 8.0
-    mean_obstructed_s: float = 2.0
-    bias_mean_m: float = 0.5
-    bias_sigma_m: float = 0.4
-    extra_sigma_m: float = 0.10
-    bias_walk_m2_per_s: float = 1.0e-4
-    p_outlier: float = 0.01
-    outlier_span_m: float = 10.0
-    hypotheses: int = 8
-    bias_slots: int = 8
-
-    def __post_init__(self) -> None:
-        if not (self.mean_clear_s > 0 and self.mean_obstructed_s > 0):
-            raise ConfigError("nlos modes: mean sojourn times must be > 0")
-        if not (self.bias_sigma_m > 0 and self.extra_sigma_m >= 0 and self.bias_walk_m2_per_s >= 0):
-            raise ConfigError("nlos modes: bias_sigma_m > 0, extra_sigma_m and walk >= 0")
-        if not (0.0 <= self.p_outlier < 1.0 and self.outlier_span_m > 0):
-            raise ConfigError("nlos modes: p_outlier in [0, 1), outlier_span_m > 0")
-        if self.hypotheses < 1 or self.bias_slots < 1:
-            raise ConfigError("nlos modes: hypotheses and bias_slots must be >= 1")
 
 
 class ModeBank:
@@ -462,7 +420,11 @@ class ModeBank:
             nis = _kalman(xf, Pf, nu, H, R)[3]
         # the best child's innovation judges the frame: chi^2 tail of its NIS, dof = rows kept
         best = np.full(K, -np.inf)
-        np.maximum.at(best, kb, chi2.logsf(nis, np.maximum(kept.sum(axis=1), 1.0)))
+        # log of the chi^2 tail Q(dof, nis) (scipy.special.chdtrc: scipy.stats costs 1.7 s of
+        # import in every process that reads the site file); 0 underflows to -inf: unexplained
+        with np.errstate(divide="ignore"):
+            tail = np.log(chdtrc(np.maximum(kept.sum(axis=1), 1.0), nis))
+        np.maximum.at(best, kb, tail)
         unexplained = ~(best >= np.log(P_UNEXPLAINED))  # NaN: unexplained too
         self.unexplained[k] = unexplained
         ll = loglik + 0.5 * _LOG_2PI * (1.0 - kept).sum(axis=1)

@@ -54,6 +54,7 @@ from typing import Any
 import numpy as np
 
 from roadtwin import keys
+from roadtwin.anchor_keys import load_anchor_keys
 from roadtwin.config import DEFAULT_SITE_SOURCE, SiteConfig, load_site
 from roadtwin.errors import ConfigError, RoadtwinError
 from roadtwin.messages import MachinePose
@@ -61,7 +62,7 @@ from roadtwin.sim.channel import ChannelConfig
 from roadtwin.sim.generate import ReceiveRecords, Simulation, simulate
 from roadtwin.sim.site import PAPER_BLINK_RATE_HZ, Anchor, Machine, Scenario, paper_lab
 from roadtwin.sim.trajectory import continuous
-from roadtwin.uwb_wire import MAX_RX_PS, AnchorReport, encode
+from roadtwin.uwb_wire import MAX_RX_PS, AnchorReport, MacSigner, encode
 
 _log = logging.getLogger(__name__)
 
@@ -188,9 +189,11 @@ class TruthPublisher:
 
 
 def lap_datagrams(
-    records: ReceiveRecords, seq_offset: int, clock_offset_ps: int
-) -> Iterator[tuple[float, int, bytes]]:
-    """(t_s, heard anchors, datagram) per heard (blink, anchor), blinks in emission order.
+    records: ReceiveRecords, seq_offset: int, clock_offset_ps: int,
+    signer: MacSigner | None = None,
+) -> Iterator[tuple[float, int, bytes]]:  # fmt: skip
+    """(t_s, heard anchors, datagram) per heard (blink, anchor), blinks in emission order;
+    with ``signer`` each datagram carries its anchor's MAC (uwb_wire, [ingest] anchor_keys_file).
 
     rx_ps = clock_offset_ps + round(rx_time_s * 1e12): integer arithmetic for the large offset,
     so the float64 rx_time_s (relative to the lap) keeps its sub-picosecond resolution.
@@ -204,8 +207,10 @@ def lap_datagrams(
             rx_ps = clock_offset_ps + int(rx_rel_ps[b, a])
             if not 0 <= rx_ps <= MAX_RX_PS:
                 raise ConfigError("sim-anchors: anchor clock outside the u64 ps range")
-            report = AnchorReport(tag=tag, seq=seq, anchor=records.anchor_ids[int(a)], rx_ps=rx_ps)
-            yield float(records.t_s[b]), (len(heard) if i == 0 else 0), encode([report])
+            anchor = records.anchor_ids[int(a)]
+            report = AnchorReport(tag=tag, seq=seq, anchor=anchor, rx_ps=rx_ps)
+            mac = None if signer is None else signer.key(anchor)
+            yield float(records.t_s[b]), (len(heard) if i == 0 else 0), encode([report], mac)
 
 
 def run_live(
@@ -248,6 +253,9 @@ def run_live(
     if target[0] in ("0.0.0.0", ""):
         target = ("127.0.0.1", target[1])
     epoch_ns = site.ingest.clock_epoch_unix_ns
+    signer = None
+    if site.ingest.anchor_keys_file:  # sign as the real anchors of this site would
+        signer = MacSigner(load_anchor_keys(site.ingest.anchor_keys_file), clock_ns=wall_clock_ns)
     stats = LiveStats()
     seq_offset = 0
     lap_start_sim = 0.0  # anchor-clock seconds at the start of the lap (epoch 0 case)
@@ -279,7 +287,7 @@ def run_live(
             next_truth = bisect.bisect_left(truth_t, skip_s)
             wall0 = clock() - skip_s
             for t_s, group in groupby(
-                lap_datagrams(sim.records, seq_offset, clock_offset_ps), key=lambda g: g[0]
+                lap_datagrams(sim.records, seq_offset, clock_offset_ps, signer), key=lambda g: g[0]
             ):
                 if t_s < skip_s:
                     continue

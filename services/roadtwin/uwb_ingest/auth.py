@@ -13,59 +13,11 @@ accepted counter is gone.
 
 from __future__ import annotations
 
-import os
-import stat
 import time
 from collections.abc import Callable, Mapping
-from pathlib import Path
 
 from roadtwin.errors import ConfigError
 from roadtwin.uwb_wire import Datagram, Reason, mac_ok
-
-#: Shortest secret accepted (bytes): 128 bits, the tag's strength.
-MIN_SECRET_BYTES = 16
-
-
-def load_anchor_keys(path: str | Path) -> dict[str, bytes]:
-    """Anchor secrets from ``path`` (``<anchor id> <hex>`` per line, # comments). ConfigError
-    if the file is readable by others than its owner, or a line or key is malformed."""
-    p = Path(path)
-    try:
-        mode = p.stat().st_mode
-        text = p.read_text("utf-8")
-    except OSError as exc:
-        raise ConfigError(f"ingest.anchor_keys_file: {p}: {exc.strerror}") from None
-    if mode & (stat.S_IRWXG | stat.S_IRWXO):
-        raise ConfigError(f"ingest.anchor_keys_file: {p} is readable by others (chmod 600)")
-    keys: dict[str, bytes] = {}
-    for n, line in enumerate(text.splitlines(), 1):
-        line = line.split("#", 1)[0].strip()
-        if not line:
-            continue
-        parts = line.split()
-        try:
-            if len(parts) != 2:
-                raise ValueError("expected '<anchor id> <hex key>'")
-            secret = bytes.fromhex(parts[1])
-        except ValueError as exc:
-            raise ConfigError(f"ingest.anchor_keys_file: {p}:{n}: {exc}") from None
-        if len(secret) < MIN_SECRET_BYTES:
-            raise ConfigError(f"ingest.anchor_keys_file: {p}:{n}: key shorter than 16 bytes")
-        keys[parts[0]] = secret
-    return keys
-
-
-def write_anchor_keys(path: str | Path, anchors: list[str]) -> dict[str, bytes]:
-    """A new random 32-byte secret per anchor, written to ``path`` with mode 0600."""
-    keys = {a: os.urandom(32) for a in anchors}
-    p = Path(path)
-    p.parent.mkdir(parents=True, exist_ok=True)
-    fd = os.open(p, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
-    with os.fdopen(fd, "w", encoding="utf-8") as f:
-        f.write("# anchor secrets for the UDP MAC (roadtwin.uwb_ingest.auth); keep private\n")
-        for a, k in keys.items():
-            f.write(f"{a} {k.hex()}\n")
-    return keys
 
 
 class DatagramAuth:

@@ -36,11 +36,12 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
 from roadtwin import keys
+from roadtwin.anchor_keys import load_anchor_keys
 from roadtwin.errors import ConfigError, RoadtwinError
 from roadtwin.messages import Message
 from roadtwin.services import SYSTEM_CLOCK, Clock, ServiceLoop
 from roadtwin.uwb_ingest.assembly import DATAGRAM_COUNTER_PREFIX, AssemblerConfig, BlinkAssembler
-from roadtwin.uwb_ingest.auth import DatagramAuth, load_anchor_keys
+from roadtwin.uwb_ingest.auth import DatagramAuth
 from roadtwin.uwb_ingest.timebase import (
     DEFAULT_MAX_BEHIND_S,
     REJECTED_FUTURE,
