@@ -4,8 +4,10 @@ from __future__ import annotations
 
 import asyncio
 import dataclasses
+import os
 import threading
 from collections.abc import Awaitable, Callable
+from importlib import resources
 from pathlib import Path
 from typing import Any
 
@@ -102,3 +104,38 @@ class Running:
                 return True
             await asyncio.sleep(0.02)
         return predicate()
+
+
+def plc_site_text(tmp: Path, pki: Pki, bus_port: int, plc_port: int, extra: str = "") -> str:
+    """The embedded default site on bus port ``bus_port`` with a secure [plc] (collector) and
+    [plc.sim] section for ``pki`` on ``plc_port``; the password in a 0600 file under ``tmp``;
+    ``extra`` goes between them (e.g. a [plc.commands] table)."""
+    (tmp / "pw").write_text(PASSWORD + "\n")
+    os.chmod(tmp / "pw", 0o600)
+    text = resources.files("roadtwin").joinpath("data/site_default.toml").read_text("utf-8")
+    text = text.replace('"tcp/127.0.0.1:7447"', f'"tcp/127.0.0.1:{bus_port}"')  # connect, listen
+    plc = f"""[plc]
+endpoint = "opc.tcp://127.0.0.1:{plc_port}"
+machine = "RH1"
+security_policy = "Basic256Sha256"
+security_mode = "SignAndEncrypt"
+username = "{USER}"
+password_file = "{tmp / 'pw'}"
+certificate = "{pki.site.client}"
+private_key = "{pki.site.client_key}"
+trusted_dir = "{pki.site.trusted_dir}"
+sample_interval_ms = 100.0
+reconnect_min_s = 0.2
+reconnect_max_s = 1.0
+health_interval_s = 0.3
+{extra}
+[plc.sim]
+endpoint = "opc.tcp://127.0.0.1:{plc_port}"
+certificate = "{pki.site.server}"
+private_key = "{pki.site.server_key}"
+trusted_dir = "{pki.site.trusted_dir}"
+users_file = "{pki.users_file}"
+update_interval_ms = 100.0
+"""
+    return text.replace("[plc]\n", plc, 1)
+

@@ -25,7 +25,7 @@ from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
 
 from helpers import Inbox, MainThread
 from netutil import free_port, wait_until
-from plc_fixtures import PASSWORD, READER, READER_PASSWORD, USER, Pki, make_pki
+from plc_fixtures import READER, READER_PASSWORD, Pki, make_pki, plc_site_text
 from roadtwin import cli, keys
 from roadtwin.bus import Bus
 from roadtwin.config import PlcCommandsConfig, SiteConfig, load_site, parse_site
@@ -305,25 +305,7 @@ OPERATORS = ("alice", "bob", "carol")
 
 
 def write_site(tmp: Path, pki: Pki, bus_port: int, plc_port: int) -> Path:
-    (tmp / "pw").write_text(PASSWORD + "\n")
-    os.chmod(tmp / "pw", 0o600)
-    text = resources.files("roadtwin").joinpath("data/site_default.toml").read_text("utf-8")
-    text = text.replace('"tcp/127.0.0.1:7447"', f'"tcp/127.0.0.1:{bus_port}"')
-    plc = f"""[plc]
-endpoint = "opc.tcp://127.0.0.1:{plc_port}"
-machine = "RH1"
-security_policy = "Basic256Sha256"
-security_mode = "SignAndEncrypt"
-username = "{USER}"
-password_file = "{tmp / 'pw'}"
-certificate = "{pki.site.client}"
-private_key = "{pki.site.client_key}"
-trusted_dir = "{pki.site.trusted_dir}"
-sample_interval_ms = 100.0
-reconnect_min_s = 0.2
-reconnect_max_s = 1.0
-health_interval_s = 0.3
-
+    commands = f"""
 [plc.commands]
 operators_file = "{tmp / 'operators.keys'}"
 audit_file = "{tmp / 'audit.sqlite3'}"
@@ -333,15 +315,8 @@ max_age_s = 30.0
 alice = {{ roles = ["operator"], machines = ["RH1"] }}
 bob = {{ roles = ["safety"], machines = ["*"] }}
 
-[plc.sim]
-endpoint = "opc.tcp://127.0.0.1:{plc_port}"
-certificate = "{pki.site.server}"
-private_key = "{pki.site.server_key}"
-trusted_dir = "{pki.site.trusted_dir}"
-users_file = "{pki.users_file}"
-update_interval_ms = 100.0
 """
-    text = text.replace("[plc]\n", plc, 1)
+    text = plc_site_text(tmp, pki, bus_port, plc_port, commands)
     text = text.replace('var_dir = "./var"', f'var_dir = "{tmp / "var"}"', 1)
     text = text.replace("[store]\n", "[store]\nflush_interval_ms = 100.0\n", 1)
     path = tmp / "site.toml"

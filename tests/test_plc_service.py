@@ -8,14 +8,13 @@ import signal
 import subprocess
 import sys
 import time
-from importlib import resources
 from pathlib import Path
 
 import pytest
 
 from helpers import Inbox
 from netutil import free_port, wait_until
-from plc_fixtures import PASSWORD, USER, make_pki
+from plc_fixtures import PASSWORD, make_pki, plc_site_text
 from roadtwin import keys
 from roadtwin.bus import Bus
 from roadtwin.config import load_site
@@ -29,36 +28,8 @@ SERVICES_DIR = Path(__file__).resolve().parents[1] / "services"
 
 def write_site(tmp: Path, bus_port: int, plc_port: int) -> Path:
     pki = make_pki(tmp / "pki")
-    (tmp / "pw").write_text(PASSWORD + "\n")
-    os.chmod(tmp / "pw", 0o600)
-    text = resources.files("roadtwin").joinpath("data/site_default.toml").read_text("utf-8")
-    text = text.replace('"tcp/127.0.0.1:7447"', f'"tcp/127.0.0.1:{bus_port}"')  # connect, listen
-    plc = f"""[plc]
-endpoint = "opc.tcp://127.0.0.1:{plc_port}"
-machine = "RH1"
-security_policy = "Basic256Sha256"
-security_mode = "SignAndEncrypt"
-username = "{USER}"
-password_file = "{tmp / 'pw'}"
-certificate = "{pki.site.client}"
-private_key = "{pki.site.client_key}"
-trusted_dir = "{pki.site.trusted_dir}"
-sample_interval_ms = 100.0
-reconnect_min_s = 0.2
-reconnect_max_s = 1.0
-health_interval_s = 0.3
-
-[plc.sim]
-endpoint = "opc.tcp://127.0.0.1:{plc_port}"
-certificate = "{pki.site.server}"
-private_key = "{pki.site.server_key}"
-trusted_dir = "{pki.site.trusted_dir}"
-users_file = "{pki.users_file}"
-update_interval_ms = 100.0
-"""
-    text = text.replace("[plc]\n", plc, 1)
     path = tmp / "site.toml"
-    path.write_text(text)
+    path.write_text(plc_site_text(tmp, pki, bus_port, plc_port))
     return path
 
 
