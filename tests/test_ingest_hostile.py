@@ -241,14 +241,23 @@ def test_loop_with_blinks_always_due_counts_no_socket_error(
                 for d in _blink(k, ANCHOR_NOW_S + k * BLINK_S)[:3]:
                     tx.sendto(d, addr)
                 time.sleep(0.01)
-            assert wait_until(lambda: server.counters["frames_emitted"] == 20), server.counters
+            # Every datagram is read and every blink closed by its timeout. How many reports a blink
+            # got before the jumping clock closed it depends on scheduling: a report after the close
+            # is late_report, a blink left with too few anchors is too_few_anchors, never lost.
+            def all_closed() -> bool:
+                c = server.counters
+                return c["datagrams_received"] == 60 and c["blinks_timed_out"] == 20
+
+            assert wait_until(all_closed), server.counters
         finally:
             tx.close()
             stop.set()
             loop.join(10.0)
             server.close()
-    assert server.counters["blinks_timed_out"] == 20
-    assert server.counters["socket_errors"] == 0 and caplog.records == []
+    c = server.counters
+    assert c["frames_emitted"] + c["too_few_anchors"] == 20
+    assert c["reports_ok"] + c["late_report"] == 60
+    assert c["socket_errors"] == 0 and caplog.records == []
 
 
 def test_worker_crash_is_logged_counted_recovered_and_degraded(
