@@ -11,6 +11,7 @@ import subprocess
 import sys
 import textwrap
 import threading
+import time
 from collections.abc import Callable, Iterator
 
 import pytest
@@ -281,8 +282,10 @@ def test_close_is_idempotent_and_final(router_endpoint):
 
 SCRIPT = textwrap.dedent(
     """
-    import sys, threading
+    import faulthandler, signal, sys, threading
     from roadtwin.bus import Bus, BusConfig
+
+    faulthandler.register(signal.SIGUSR1, all_threads=True)  # the test's view of a hang
 
     def main(endpoint):
         with Bus(BusConfig(mode="client", connect=(endpoint,))) as bus:
@@ -317,7 +320,14 @@ def test_process_using_bus_exits_on_sigint(router_endpoint, tmp_path):
         reader.join(WAIT_S)
         assert line == ["ready\n"], proc.stderr.read() if proc.poll() is not None else line
         proc.send_signal(signal.SIGINT)
-        out, err = proc.communicate(timeout=WAIT_S)
+        try:
+            out, err = proc.communicate(timeout=WAIT_S)
+        except subprocess.TimeoutExpired:
+            proc.send_signal(signal.SIGUSR1)  # every thread's stack to stderr, then fail with it
+            time.sleep(1.0)
+            proc.kill()
+            out, err = proc.communicate()
+            pytest.fail(f"no exit {WAIT_S} s after SIGINT; stdout {out!r}; stderr:\n{err}")
     finally:
         if proc.poll() is None:
             proc.kill()
