@@ -241,6 +241,7 @@ def test_loop_with_blinks_always_due_counts_no_socket_error(
                 for d in _blink(k, ANCHOR_NOW_S + k * BLINK_S)[:3]:
                     tx.sendto(d, addr)
                 time.sleep(0.01)
+
             # Every datagram is read and every blink closed by its timeout. How many reports a blink
             # got before the jumping clock closed it depends on scheduling: a report after the close
             # is late_report, a blink left with too few anchors is too_few_anchors, never lost.
@@ -312,13 +313,19 @@ def test_worker_that_keeps_crashing_fails_the_service() -> None:
         got.append(msg)
 
     epoch = time.time_ns() - int(ANCHOR_NOW_S * NS_PER_S)
-    site = parse_site({
-        "site": {"name": "lab"},
-        "anchors": [{"id": a, "position_m": list(p)} for a, p in zip(ANCHORS, POS, strict=True)],
-        "machines": [{"id": "rh1", "tags": {"E": [0.5, 0, 0], "F": [0, 0.5, 0], "G": [0, 0, 0.5]}}],
-        "ingest": {"udp_port": 1, "health_interval_s": 0.2, "clock_epoch_unix_ns": epoch},
-        "bus": {"connect": ["tcp/127.0.0.1:7447"]},  # unused: publish is given
-    })
+    site = parse_site(
+        {
+            "site": {"name": "lab"},
+            "anchors": [
+                {"id": a, "position_m": list(p)} for a, p in zip(ANCHORS, POS, strict=True)
+            ],
+            "machines": [
+                {"id": "rh1", "tags": {"E": [0.5, 0, 0], "F": [0, 0.5, 0], "G": [0, 0, 0.5]}}
+            ],
+            "ingest": {"udp_port": 1, "health_interval_s": 0.2, "clock_epoch_unix_ns": epoch},
+            "bus": {"connect": ["tcp/127.0.0.1:7447"]},  # unused: publish is given
+        }
+    )
     site = dataclasses.replace(site, ingest=dataclasses.replace(site.ingest, udp_port=0))
     bound: list[tuple[str, int]] = []
     result: list[int] = []

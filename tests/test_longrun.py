@@ -38,6 +38,7 @@ from netutil import wait_until
 from roadtwin import keys
 from roadtwin.bus import Bus, BusConfig
 from roadtwin.config import load_site
+from roadtwin.evaluate import score_simulation
 from roadtwin.locator.service import LocatorCore
 from roadtwin.locator.service import settings_from_site as locator_settings
 from roadtwin.messages import MachinePose, TagFix, TdoaFrame
@@ -258,6 +259,38 @@ def test_every_simulated_minute_stays_bounded(run: Run) -> None:
             f"{p95:.3f}/{worst:.3f} m over {bounds}"
         )
         assert ok >= (LOS_OK_SHARE if los else NLOS_OK_SHARE), (minute, los, ok)
+
+
+#: The default site's chain, as `roadtwin evaluate` names it.
+LIVE_CHAIN = ("chan-taylor", "mckf")
+#: The live chain takes 0.1 s batches and restarts after each jump or silence; evaluate locates
+#: the lap's whole table from a fresh start. Their RMSE agree within this factor (measured
+#: worst 1.07: 0.031 against 0.029 m).
+RMSE_AGREEMENT = 1.1
+
+
+def test_every_lap_and_minute_within_evaluate_on_the_same_data(run: Run) -> None:
+    """The issue's criterion: the stored pose stays within `roadtwin evaluate`'s figures in every
+    minute. Evaluate is run here on each lap's own simulated data (its seed and channel), so a
+    lap whose start no method can resolve (lap 5, three links obstructed) is judged against what
+    the offline chain achieves on the same blinks, not against another seed's luck."""
+    keep = settled(run)
+    for lap in run.laps:
+        score = score_simulation(lap.sim, *LIVE_CHAIN)
+        # evaluate's machine max |err| per axis bounds every settled pose's |err| (its norm)
+        worst_m = float(np.linalg.norm(score.machine_max_abs_xyz_m))
+        sel = (run.pose_lap == lap.k) & keep
+        e = run.err_m[sel]
+        where = f"lap {lap.k} ({'LOS' if lap.los else 'NLOS'})"
+        assert e.size > 500, where
+        assert e.max() <= worst_m, f"{where}: max {e.max():.3f} m over evaluate's {worst_m:.3f}"
+        rmse = float(np.sqrt(np.mean(e**2)))
+        assert rmse <= RMSE_AGREEMENT * score.machine_rmse_m, (where, rmse, score.machine_rmse_m)
+        # ... and in every minute of the lap the median is within evaluate's RMSE
+        minute = np.floor((run.pose_t_s[sel] - lap.start_s) / 60.0)
+        for m in np.unique(minute):
+            median = float(np.median(e[minute == m]))
+            assert median <= score.machine_rmse_m, (where, int(m), median, score.machine_rmse_m)
 
 
 def test_every_lap_jump_restarts_and_recovers(run: Run) -> None:

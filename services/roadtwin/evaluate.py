@@ -158,22 +158,34 @@ def run_matrix(
         ("NLOS", ChannelConfig(sigma_toa_m=sigma_toa_m)),
     ):
         sim = simulate(sc, duration_s, seed, cfg)
-        rows = sync_frames(sim.records)
-        table = tdoa_table(rows)
-        anchors = anchor_set(sim)
+        table = tdoa_table(sync_frames(sim.records))
         crlb_m = crlb_of_truth(sim, sigma_toa_m)
         for solver in solvers:
             for filt in filters:
-                opts = LocateOptions(
-                    solver=solver,
-                    filter=filt,
-                    sigma_toa_m=sigma_toa_m,
-                    accel_psd_m2ps3=ROADHEADER_ACCEL_PSD,
-                    speed_sigma_mps=ROADHEADER_SPEED_SIGMA_MPS,
-                )
-                fixes = locate_table(table, anchors, opts)
-                scores.append(score_run(sim, fixes, solver, filt, channel, crlb_m))
+                scores.append(score_simulation(sim, solver, filt, channel, sigma_toa_m,
+                                               crlb_m, table))  # fmt: skip
     return scores
+
+
+def score_simulation(
+    sim: Simulation, solver: str, filt: str, channel: str = "",
+    sigma_toa_m: float = ChannelConfig.sigma_toa_m, crlb_m: float = float("nan"),
+    table: TdoaTable | None = None,
+) -> Score:  # fmt: skip
+    """One cell of the report: ``sim``'s frames located by ``solver`` x ``filt`` (roadheader
+    process noise), the machine fitted, scored against the truth. The long-run test scores
+    each lap of the live chain against this on the same simulated data."""
+    opts = LocateOptions(
+        solver=solver,
+        filter=filt,
+        sigma_toa_m=sigma_toa_m,
+        accel_psd_m2ps3=ROADHEADER_ACCEL_PSD,
+        speed_sigma_mps=ROADHEADER_SPEED_SIGMA_MPS,
+    )
+    if table is None:
+        table = tdoa_table(sync_frames(sim.records))
+    fixes = locate_table(table, anchor_set(sim), opts)
+    return score_run(sim, fixes, solver, filt, channel, crlb_m)
 
 
 def format_table(scores: list[Score]) -> str:
