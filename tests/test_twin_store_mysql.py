@@ -57,9 +57,9 @@ def backend(db: ScratchDb, port: int = PORT) -> MySQLBackend:
 def test_migrations_apply_once_and_are_recorded(fresh_db: ScratchDb) -> None:
     be = backend(fresh_db)
     be.open()
-    assert be.apply_migrations() == [1, 2, 3, 4]
+    assert be.apply_migrations() == [1, 2, 3, 4, 5]
     assert be.apply_migrations() == []
-    assert be.applied_versions() == [1, 2, 3, 4]
+    assert be.applied_versions() == [1, 2, 3, 4, 5]
     be.close()
     be2 = backend(fresh_db)
     be2.open()
@@ -69,7 +69,11 @@ def test_migrations_apply_once_and_are_recorded(fresh_db: ScratchDb) -> None:
     assert tables == {*TABLES, *PEOPLE_TABLES, "schema_migrations"}
     rows = fresh_db.query("SELECT * FROM schema_migrations ORDER BY version")
     assert [(v, n) for v, n, _ in rows] == [
-        (1, "init"), (2, "people"), (3, "plc_sample_flags"), (4, "command_first_result"),
+        (1, "init"),
+        (2, "people"),
+        (3, "plc_sample_flags"),
+        (4, "command_first_result"),
+        (5, "health_history_time"),
     ]
     assert all(at is not None for _, _, at in rows)
 
@@ -259,3 +263,52 @@ def test_reader_cannot_write_and_writer_cannot_alter(db: ScratchDb) -> None:
                 assert err.value.args[0] == 1142, ddl
     finally:
         writer.close()
+
+
+def health_rows(*t_ns: int) -> list[dict[str, object]]:
+    return [to_row(dataclasses.replace(EX[Health], t_ns=t))[1] for t in t_ns]  # type: ignore[misc]
+
+
+def test_hourly_maintenance_keeps_health_history_for_its_days(fresh_db: ScratchDb) -> None:
+    """[store] health_history_days: older history rows are deleted in chunks by the migrator
+    account (the writer has no DELETE); the latest-row table `health` is untouched."""
+    from roadtwin.twin_store import backend as backend_module
+    from roadtwin.twin_store.service import settings_from_site
+
+    site = {"site": {"name": "lab"}, "store": {"url": "mysql://x@h/db", "health_history_days": 2}}
+    assert settings_from_site(site).health_history_days == 2
+    assert settings_from_site({"site": {"name": "lab"}}).health_history_days == 30
+    be = backend(fresh_db)
+    be.open()
+    be.apply_migrations()
+    old = [EXAMPLE_T_NS + i * 1_000_000 for i in range(12)]
+    be.write_batch("health", health_rows(*old, EXAMPLE_T_NS + 2 * NS_PER_DAY))
+    assert fresh_db.query("SELECT COUNT(*) FROM health_history") == [(13,)]
+    three_days_on = EXAMPLE_T_NS + 3 * NS_PER_DAY
+    assert be.maintain(three_days_on, 0, health_history_days=0) == []  # 0: keep all
+    chunk = backend_module.RETENTION_CHUNK_ROWS
+    backend_module.RETENTION_CHUNK_ROWS = 5  # 12 old rows: chunks of 5, 5, 2
+    try:
+        assert be.maintain(three_days_on, 0, health_history_days=2) == ["health_history:12"]
+    finally:
+        backend_module.RETENTION_CHUNK_ROWS = chunk
+    assert fresh_db.query("SELECT t_ns FROM health_history") == [(EXAMPLE_T_NS + 2 * NS_PER_DAY,)]
+    assert fresh_db.query("SELECT t_ns FROM health") == [(EXAMPLE_T_NS + 2 * NS_PER_DAY,)]
+    be.close()
+
+
+def test_health_history_retention_without_delete_right_is_logged_and_storing_goes_on(
+    fresh_db: ScratchDb, caplog: pytest.LogCaptureFixture
+) -> None:
+    """An admin account without DELETE (an older deploy/mysql/init.sql): a warning, no raise."""
+    be = MySQLBackend(fresh_db.url("roadtwin_store"), connect_timeout_s=2, io_timeout_s=5)
+    be.open()
+    MySQLBackend(fresh_db.url("roadtwin_store"), admin_url=fresh_db.url("roadtwin_migrator"),
+                 connect_timeout_s=2, io_timeout_s=5).apply_migrations()  # fmt: skip
+    be.write_batch("health", health_rows(EXAMPLE_T_NS))
+    with caplog.at_level("WARNING"):
+        assert be.maintain(EXAMPLE_T_NS + 3 * NS_PER_DAY, 0, health_history_days=2) == []
+    assert "health_history retention failed" in caplog.text and "DELETE" in caplog.text
+    be.write_batch("health", health_rows(EXAMPLE_T_NS + 3 * NS_PER_DAY))
+    assert fresh_db.query("SELECT COUNT(*) FROM health_history") == [(2,)]
+    be.close()

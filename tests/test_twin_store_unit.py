@@ -313,13 +313,45 @@ def test_health_keeps_the_newest(tmp_path: Path) -> None:
 # ----------------------------------------------------------------------------------- SQLite
 
 
+def test_sqlite_maintenance_applies_both_retentions(tmp_path: Path) -> None:
+    """SQLite, the embedded default: [store] retention_days deletes time series, and
+    health_history_days the health history, each by its own horizon; `health` stays."""
+    from roadtwin.twin_store import backend as backend_module
+
+    day = backend_module.NS_PER_DAY
+    db = tmp_path / "twin.sqlite"
+    be = SQLiteBackend(db)
+    be.open()
+    be.apply_migrations()
+    be.write_batch("tag_fix", [to_row(fix(0))[1], to_row(  # type: ignore[index]
+        dataclasses.replace(fix(1), t_ns=EXAMPLE_T_NS + 5 * day))[1]])  # type: ignore[index]  # fmt: skip
+    healths = [dataclasses.replace(EX[Health], t_ns=EXAMPLE_T_NS + i) for i in range(7)]
+    healths.append(dataclasses.replace(EX[Health], t_ns=EXAMPLE_T_NS + 5 * day))
+    be.write_batch("health", [to_row(h)[1] for h in healths])  # type: ignore[misc]
+    now = EXAMPLE_T_NS + 6 * day
+    assert be.maintain(now, 0, 0) == []
+    chunk = backend_module.RETENTION_CHUNK_ROWS
+    backend_module.RETENTION_CHUNK_ROWS = 3  # 7 old rows: chunks of 3, 3, 1
+    try:
+        assert be.maintain(now, 10, 2) == ["health_history:7"]  # no fix older than 10 days
+        assert be.maintain(now, 3, 2) == ["time_series:1"]
+    finally:
+        backend_module.RETENTION_CHUNK_ROWS = chunk
+    be.close()
+    conn = sqlite3.connect(db)
+    assert conn.execute("SELECT seq FROM tag_fix").fetchall() == [(1,)]
+    assert conn.execute("SELECT t_ns FROM health_history").fetchall() == [(EXAMPLE_T_NS + 5 * day,)]
+    assert conn.execute("SELECT t_ns FROM health").fetchall() == [(EXAMPLE_T_NS + 5 * day,)]
+    conn.close()
+
+
 def test_sqlite_migrations_idempotent_and_writes_deduplicated(tmp_path: Path) -> None:
     db = tmp_path / "twin.sqlite"
     be = SQLiteBackend(db)
     be.open()
-    assert be.apply_migrations() == [1, 2, 3, 4]
+    assert be.apply_migrations() == [1, 2, 3, 4, 5]
     assert be.apply_migrations() == []
-    assert be.applied_versions() == [1, 2, 3, 4]
+    assert be.applied_versions() == [1, 2, 3, 4, 5]
     rows = [to_row(fix(i))[1] for i in range(5)]  # type: ignore[index]
     assert be.write_batch("tag_fix", rows) == 5
     assert be.write_batch("tag_fix", rows) == 0

@@ -8,8 +8,9 @@ CREATE DATABASE IF NOT EXISTS roadtwin CHARACTER SET utf8mb4 COLLATE utf8mb4_uni
 
 -- Migrator: applies schemas/sql/mysql/*.sql and maintains day partitions (twin-store admin_url).
 CREATE USER IF NOT EXISTS 'roadtwin_migrator'@'%' IDENTIFIED BY '__SET_ME__' ACCOUNT LOCK;
--- CREATE VIEW, SHOW VIEW: the views for people of migration 0002.
-GRANT SELECT, INSERT, UPDATE, CREATE, ALTER, DROP, INDEX, REFERENCES, CREATE VIEW, SHOW VIEW
+-- CREATE VIEW, SHOW VIEW: the views for people of migration 0002. DELETE: the hourly retention
+-- of health_history ([store] health_history_days; time series go by dropped day partitions).
+GRANT SELECT, INSERT, UPDATE, DELETE, CREATE, ALTER, DROP, INDEX, REFERENCES, CREATE VIEW, SHOW VIEW
   ON roadtwin.* TO 'roadtwin_migrator'@'%';
 
 -- twin-store writer: rows only (no DDL, no DELETE: a writer bug cannot drop history).

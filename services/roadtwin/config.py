@@ -297,6 +297,9 @@ class StoreConfig:
     instance: str = "main"
     #: Days of time series kept (old day partitions dropped); 0 = keep everything.
     retention_days: int = 0
+    #: Days of health_history kept (every Health of every service: ~1 row per service per
+    #: 5 s, with its counters); 0 = keep everything.
+    health_history_days: int = 30
 
 
 @dataclass(frozen=True)
@@ -1165,7 +1168,7 @@ def parse_site(data: Mapping[str, Any], source: str = "<site>") -> SiteConfig:
 
     store = r.section(StoreConfig, data.get("store"), "store")
     r.positive(store, "store", "batch_size", "flush_interval_ms", "health_interval_s")
-    r.positive(store, "store", "retention_days", allow_zero=True)
+    r.positive(store, "store", "retention_days", "health_history_days", allow_zero=True)
     r.ident(store.instance, "store.instance")
     store = dataclasses.replace(
         store,

@@ -35,6 +35,9 @@ _logger = logging.getLogger(__name__)
 MAINTENANCE_INTERVAL_S = 3600.0
 #: Days of MySQL day partitions kept ready ahead of today.
 PARTITION_DAYS_AHEAD = 3
+#: Rows deleted per transaction by row retention (health_history; SQLite's time series are
+#: deleted in one transaction per maintenance).
+RETENTION_CHUNK_ROWS = 5000
 
 #: Seconds to wait for a TCP connect to MySQL before calling it unavailable.
 MYSQL_CONNECT_TIMEOUT_S = 3
@@ -108,9 +111,11 @@ class Backend(abc.ABC):
     def _write_site_tables(self, site_name: str, tables: dict[str, list[Row]]) -> None:
         raise NotImplementedError
 
-    def maintain(self, now_ns: int, retention_days: int) -> list[str]:
+    def maintain(self, now_ns: int, retention_days: int, health_history_days: int = 0) -> list[str]:
         """The periodic upkeep the twin-store runs every MAINTENANCE_INTERVAL_S while the
-        database is up; returns what it dropped. Nothing to do for most backends."""
+        database is up: time series older than ``retention_days`` and health_history older than
+        ``health_history_days`` removed (0: keep). Returns what it dropped, as
+        ``table.partition`` or ``table:<rows>``. Nothing to do for the memory backend."""
         return []
 
     def __enter__(self) -> Backend:
@@ -575,30 +580,66 @@ class MySQLBackend(Backend):
         finally:
             conn.close()
 
-    def maintain(self, now_ns: int, retention_days: int) -> list[str]:
-        """Day partitions PARTITION_DAYS_AHEAD ahead, and with retention_days > 0 the day
-        partitions wholly older than now - retention_days dropped.
+    def maintain(self, now_ns: int, retention_days: int, health_history_days: int = 0) -> list[str]:
+        """Day partitions PARTITION_DAYS_AHEAD ahead; with retention_days > 0 the day
+        partitions wholly older than now - retention_days dropped; with health_history_days > 0
+        the older health_history rows deleted (in chunks, so the writer is never held long).
 
-        A failure (MySQL away, no ALTER/DROP privilege) is logged and retried at the next
-        maintenance: storing goes on. Returns the partitions dropped.
+        A failure (MySQL away, no ALTER/DROP/DELETE privilege) is logged and retried at the next
+        maintenance: storing goes on. Returns what was dropped.
         """
+        dropped: list[str] = []
         try:
             created = self.ensure_day_partitions(now_ns, PARTITION_DAYS_AHEAD)
         except BackendError as exc:  # e.g. MySQL away or no ALTER privilege: keep storing
             _logger.warning("partition maintenance failed (retried in an hour): %s", exc)
-            return []
+            created = None
         if created:
             _logger.info("created partitions %s", created)
-        if retention_days <= 0:
-            return []
-        try:
-            dropped = self.drop_partitions_before(now_ns - retention_days * NS_PER_DAY)
-        except BackendError as exc:
-            _logger.warning("retention failed (retried in an hour): %s", exc)
-            return []
-        if dropped:
-            _logger.info("retention %d days dropped %s", retention_days, dropped)
+        if retention_days > 0 and created is not None:
+            try:
+                parts = self.drop_partitions_before(now_ns - retention_days * NS_PER_DAY)
+            except BackendError as exc:
+                _logger.warning("retention failed (retried in an hour): %s", exc)
+                parts = []
+            if parts:
+                _logger.info("retention %d days dropped %s", retention_days, parts)
+            dropped += parts
+        if health_history_days > 0:
+            try:
+                n = self.delete_health_history_before(now_ns - health_history_days * NS_PER_DAY)
+            except BackendError as exc:
+                _logger.warning("health_history retention failed (retried in an hour): %s", exc)
+                n = 0
+            if n:
+                _logger.info("health_history: %d rows older than %d days deleted", n,
+                             health_history_days)  # fmt: skip
+                dropped.append(f"health_history:{n}")
         return dropped
+
+    def delete_health_history_before(self, cutoff_ns: int) -> int:
+        """Delete health_history rows with t_ns < ``cutoff_ns`` (admin account: the writer has
+        no DELETE), RETENTION_CHUNK_ROWS per transaction so the writer is never held long
+        (index ix_health_history_t_ns, migration 0005). Returns the rows deleted."""
+        import pymysql
+
+        total = 0
+        conn = self._admin()
+        try:
+            while True:
+                with conn.cursor() as cur:
+                    n = cur.execute(
+                        "DELETE FROM health_history WHERE t_ns < %s LIMIT %s",
+                        (int(cutoff_ns), RETENTION_CHUNK_ROWS),
+                    )
+                conn.commit()
+                total += n
+                if n < RETENTION_CHUNK_ROWS:
+                    return total
+        except pymysql.err.Error as exc:
+            raise BackendError(f"MySQL health_history retention: {exc}") from exc
+        finally:
+            conn.close()
 
     def ensure_day_partitions(self, now_ns: int, days_ahead: int = 3) -> list[str]:
         """Split ``pmax`` so that every UTC day up to ``days_ahead`` after now has a partition.
@@ -833,6 +874,48 @@ class SQLiteBackend(Backend):
             if conn.in_transaction:
                 conn.execute("ROLLBACK")
             raise BackendUnavailableError(f"SQLite site tables: {exc}") from exc
+
+    def maintain(self, now_ns: int, retention_days: int, health_history_days: int = 0) -> list[str]:
+        """Retention: time series older than ``retention_days`` and health_history older than
+        ``health_history_days`` deleted (0: keep). A failure (e.g. the database locked for longer
+        than busy_timeout) is logged and retried at the next maintenance."""
+        dropped: list[str] = []
+        for days, what, delete in (
+            (retention_days, "time series", self.delete_before),
+            (health_history_days, "health_history", self.delete_health_history_before),
+        ):
+            if days <= 0:
+                continue
+            try:
+                n = delete(now_ns - days * NS_PER_DAY)
+            except sqlite3.Error as exc:
+                _logger.warning("%s retention failed (retried in an hour): %s", what, exc)
+                continue
+            if n:
+                _logger.info("%s: %d rows older than %d days deleted", what, n, days)
+                dropped.append(f"{what.replace(' ', '_')}:{n}")
+        return dropped
+
+    def delete_health_history_before(self, cutoff_ns: int) -> int:
+        """Delete health_history rows with t_ns < ``cutoff_ns``, RETENTION_CHUNK_ROWS per
+        transaction (the writer waits at most one chunk)."""
+        conn = self._c()
+        total = 0
+        while True:
+            conn.execute("BEGIN IMMEDIATE")
+            try:
+                cur = conn.execute(
+                    "DELETE FROM health_history WHERE rowid IN (SELECT rowid FROM health_history"
+                    " WHERE t_ns < ? LIMIT ?)",
+                    (int(cutoff_ns), RETENTION_CHUNK_ROWS),
+                )
+                conn.execute("COMMIT")
+            except sqlite3.Error:
+                conn.execute("ROLLBACK")
+                raise
+            total += cur.rowcount
+            if cur.rowcount < RETENTION_CHUNK_ROWS:
+                return total
 
     def delete_before(self, cutoff_ns: int) -> int:
         """Retention for SQLite: delete time-series rows older than ``cutoff_ns``."""

@@ -8,7 +8,8 @@ It runs in a :class:`~roadtwin.services.ServiceLoop`: the worker (under a Worker
 crash is logged with its traceback, counted as ``worker_crashes`` and the worker restarted; too
 many and the service exits EXIT_WORKER_FAILED) owns the store; the thread of :func:`main`
 beats the Health and, at the stop, closes the store. The backend's periodic upkeep
-(``Backend.maintain``: MySQL day partitions and retention) runs hourly from the worker.
+(``Backend.maintain``: MySQL day partitions, retention of time series and of health_history)
+runs hourly from the worker.
 
 Refused input: a message dated more than ``[site] max_ahead_s`` ahead of this host's clock is
 counted as ``rejected_future`` and never stored (a Health from the future would otherwise hold
@@ -39,7 +40,7 @@ from typing import TYPE_CHECKING, Any
 from urllib.parse import quote, urlsplit, urlunsplit
 
 from roadtwin import keys
-from roadtwin.config import SiteConfig
+from roadtwin.config import SiteConfig, StoreConfig
 from roadtwin.errors import ConfigError
 from roadtwin.messages import Health
 from roadtwin.services import SYSTEM_CLOCK, AheadGuard, Clock, Inbox, ServiceLoop
@@ -85,9 +86,11 @@ class StoreSettings:
     flush_interval_ms: int = FLUSH_INTERVAL_MS
     health_interval_s: float = DEFAULT_HEALTH_INTERVAL_S
     instance: str = "main"
-    #: Days of time series kept in MySQL: older day partitions are dropped by the hourly
-    #: maintenance (0: keep everything).
+    #: Days of time series kept: the hourly maintenance drops older MySQL day partitions and
+    #: deletes older SQLite rows (0: keep everything).
     retention_days: int = 0
+    #: Days of health_history kept (the hourly maintenance deletes older rows; 0: keep all).
+    health_history_days: int = StoreConfig.health_history_days
     #: [site] max_ahead_s: messages dated further ahead of this host's clock are refused (s).
     max_ahead_s: float = DEFAULT_MAX_AHEAD_S
 
@@ -142,6 +145,9 @@ def settings_from_site(site_config: Any) -> StoreSettings:
         health_interval_s=float(_get(store, "health_interval_s", DEFAULT_HEALTH_INTERVAL_S)),
         instance=str(_get(store, "instance", "main") or "main"),
         retention_days=int(_get(store, "retention_days", 0) or 0),
+        health_history_days=int(
+            _get(store, "health_history_days", StoreConfig.health_history_days) or 0
+        ),
         max_ahead_s=float(_get(site, "max_ahead_s", DEFAULT_MAX_AHEAD_S)),
     )
 
@@ -191,8 +197,8 @@ class ReportedBackend(Backend):
     def write_batch(self, table: str, rows: Any) -> int:
         return self._call(self.inner.write_batch, table, rows)  # type: ignore[no-any-return]
 
-    def maintain(self, now_ns: int, retention_days: int) -> list[str]:
-        return self.inner.maintain(now_ns, retention_days)
+    def maintain(self, now_ns: int, retention_days: int, health_history_days: int = 0) -> list[str]:
+        return self.inner.maintain(now_ns, retention_days, health_history_days)
 
     def close(self) -> None:
         self.inner.close()
@@ -326,7 +332,8 @@ class _Service:
                 now = self.clock.monotonic()
                 if self.store.backend_up and now >= next_maintenance:
                     next_maintenance = now + MAINTENANCE_INTERVAL_S
-                    self.backend.maintain(self.clock.time_ns(), self.settings.retention_days)
+                    self.backend.maintain(self.clock.time_ns(), self.settings.retention_days,
+                                          self.settings.health_history_days)  # fmt: skip
 
         return loop
 
