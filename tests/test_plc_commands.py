@@ -288,6 +288,28 @@ def test_processor_write_failure_and_audit_failure(tmp_path: Path,
     assert (c["commands.failed"], c["commands.rejected.audit_unavailable"]) == (1, 1)
 
 
+def test_commands_queued_at_the_stop_are_answered_audited_not_executed(tmp_path: Path) -> None:
+    import threading
+
+    plc = FakePlc()
+    proc, key, kid, out = _processor(tmp_path, plc)
+    stop = threading.Event()
+    stop.set()  # the collector is stopping: the loop ends at once, the queue is drained
+    proc.inbox.put(pcmd.sign(_cmd(command_id="q-1", value=44.0), key, kid))
+    proc.inbox.put(pcmd.sign(_cmd(command_id="q-2", value=44.0), key, "alice:forged"))
+    proc.run(stop)
+    assert plc.writes == []
+    assert [(r.command_id, r.status, r.check) for r in out] == [
+        ("q-1", "rejected", "stopping"),
+        ("q-2", "rejected", "unknown_key"),  # authentication still comes first
+    ]
+    assert [(r["command_id"], r["outcome"], r["check_name"]) for r in proc.audit.rows()] == [
+        ("q-1", "rejected", "stopping"),
+        ("q-2", "rejected", "unknown_key"),
+    ]
+    assert proc.counters.snapshot()["commands.rejected.stopping"] == 1
+
+
 def test_processor_rate_counts_from_the_last_executed_command(tmp_path: Path) -> None:
     plc = FakePlc()
     proc, key, kid, _ = _processor(tmp_path, plc)

@@ -33,6 +33,7 @@ from roadtwin.plc.audit import AuditError, CommandAudit
 from roadtwin.plc.client import WriteOutcome, severity
 from roadtwin.plc.commands import (
     CHECK_PLC_WRITE,
+    CHECK_STOPPING,
     CHECKS,
     NS_PER_S,
     Admitted,
@@ -101,8 +102,14 @@ class CommandProcessor:
         while not stop.is_set():
             for cmd in self.inbox.take(STOP_POLL_S):
                 self.handle(cmd)
+        # what is still queued is answered and audited, not executed and not left unanswered:
+        # an operator waiting on a result learns that it was not carried out
+        for cmd in self.inbox.drain():
+            self.handle(cmd, stopping=True)
 
-    def handle(self, cmd: MachineCommand) -> CommandResult:
+    def handle(self, cmd: MachineCommand, stopping: bool = False) -> CommandResult:
+        """Authenticate, audit, check and execute ``cmd``; with ``stopping`` it is refused
+        (check "stopping") once authenticated and audited."""
         received_ns = self._clock_ns()
         self.counters.count("commands.received")
         refusal = self.policy.authenticate(cmd, received_ns)
@@ -124,6 +131,10 @@ class CommandProcessor:
         if seq is None:
             return self._answer(cmd, "rejected", "replayed",
                                 f"replayed: command_id {cmd.command_id} already seen")  # fmt: skip
+        if stopping:
+            return self._decide(seq, cmd, "rejected", CHECK_STOPPING,
+                                f"{CHECK_STOPPING}: the collector stopped before executing it;"
+                                " send a new command once it is back")  # fmt: skip
         decided = self.policy.admit(cmd)
         if isinstance(decided, Refusal):
             return self._decide(seq, cmd, "rejected", decided.check, decided.message)

@@ -88,9 +88,11 @@ CHECKS = ("wrong_site", "unknown_machine", "unsigned", "unknown_operator",
           "unknown_key", "bad_signature", "stale", "future", "replayed", "unknown_target",
           "not_authorised", "out_of_range", "rate_of_change", "interlock_estop",
           "interlock_methane", "interlock_fault", "interlock_unknown",
-          "audit_unavailable")  # fmt: skip
+          "audit_unavailable", "stopping")  # fmt: skip
 #: The check of a command whose PLC write failed (status "failed").
 CHECK_PLC_WRITE = "plc_write"
+#: The check of a command still queued when the collector stops: answered, never executed.
+CHECK_STOPPING = "stopping"
 
 
 # -------------------------------------------------------------------- canonical encoding
