@@ -16,6 +16,7 @@ Also the ``.mcap`` input of the offline commands: :func:`tdoa_rows_from_mcap` an
 from __future__ import annotations
 
 import heapq
+import json
 import os
 import struct
 from collections.abc import Iterable, Iterator
@@ -26,7 +27,7 @@ from typing import IO
 import numpy as np
 import zstandard
 from mcap.exceptions import McapError
-from mcap.records import Channel, Footer, Message, Schema
+from mcap.records import Attachment, Channel, Footer, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
 from numpy.typing import NDArray
 
@@ -178,6 +179,53 @@ def iter_file(
         if not report.complete and report.error is None:
             report.error = "no footer"
             report.unread_bytes = size - good_end
+
+
+@dataclass
+class SiteInfo:
+    """What an archive file says about its site: its Metadata records (name -> key/value) and
+    Attachments (name -> bytes). Files of roadtwin 0.x before issue 14 have neither."""
+
+    metadata: dict[str, dict[str, str]] = field(default_factory=dict)
+    attachments: dict[str, bytes] = field(default_factory=dict)
+
+    @property
+    def site(self) -> str:
+        """The site name ("" when the file does not say)."""
+        return self.metadata.get("roadtwin.site", {}).get("site", "")
+
+    def anchors(self) -> dict[str, tuple[float, float, float]]:
+        """Anchor id -> (x, y, z) in the site frame, from the ``roadtwin.anchors`` metadata."""
+        out: dict[str, tuple[float, float, float]] = {}
+        for aid, text in self.metadata.get("roadtwin.anchors", {}).items():
+            x, y, z = (float(v) for v in json.loads(text))
+            out[aid] = (x, y, z)
+        return out
+
+    def site_document(self) -> dict[str, object] | None:
+        """The site file (secrets redacted) of the ``site.json`` attachment, None without."""
+        data = self.attachments.get("site.json")
+        return None if data is None else dict(json.loads(data))
+
+
+def read_site_info(path: str | os.PathLike[str]) -> SiteInfo:
+    """The metadata and attachments of one archive file (read from its start, so a file
+    without footer works too; they are written before the first message)."""
+    info = SiteInfo()
+    with open(path, "rb") as fh:
+        records = StreamReader(fh).records
+        while True:
+            try:
+                record = next(records)
+            except (StopIteration, *_TAIL_ERRORS):
+                break
+            if isinstance(record, Metadata):
+                info.metadata[record.name] = dict(record.metadata)
+            elif isinstance(record, Attachment):
+                info.attachments[record.name] = bytes(record.data)
+            elif isinstance(record, (Message, Footer)):
+                break  # written before the first message: nothing more to find
+    return info
 
 
 def _tell(fh: IO[bytes]) -> int:

@@ -30,14 +30,19 @@ max_ahead_s`` ahead of this host's clock: refused, not archived), ``files``.
 
 from __future__ import annotations
 
+import json
 import logging
 import os
+import re
+import tomllib
 import threading
 import time
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING
+from importlib import resources
+from typing import TYPE_CHECKING, Any
+from urllib.parse import urlsplit, urlunsplit
 
 from roadtwin import keys
 from roadtwin.archive import foxglove
@@ -87,6 +92,13 @@ class ArchiverSettings:
     prefix: str = "roadtwin"
     #: [site] max_ahead_s: messages dated further ahead of this host's clock are refused (s).
     max_ahead_s: float = DEFAULT_MAX_AHEAD_S
+    #: [site] planned axis (the roadway drawn on /scene follows it).
+    axis_start_m: tuple[float, ...] = ()
+    axis_end_m: tuple[float, ...] = ()
+    #: Where the site file came from, and its content as JSON without secrets (site_document),
+    #: written into every archive file (metadata and the site.json attachment).
+    site_source: str = ""
+    site_json: str | None = None
 
 
 def settings_from_site(site_config: SiteConfig) -> ArchiverSettings:
@@ -102,7 +114,55 @@ def settings_from_site(site_config: SiteConfig) -> ArchiverSettings:
         anchors={a.id: tuple(a.position_m) for a in site_config.anchors},
         prefix=site_config.site.name,
         max_ahead_s=float(site_config.site.max_ahead_s),
+        axis_start_m=tuple(site_config.site.axis_start_m),
+        axis_end_m=tuple(site_config.site.axis_end_m),
+        site_source=site_config.source,
+        site_json=site_document(site_config),
     )
+
+
+#: Keys whose values are secrets (never archived): any key naming a password, secret, token or
+#: passphrase, except the ``*_file`` / ``*_dir`` keys that only say where one is kept.
+_SECRET_KEY = re.compile(r"password|secret|token|passphrase", re.I)
+REDACTED = "<redacted>"
+
+
+def _redact(value: Any, key: str = "") -> Any:
+    if isinstance(value, dict):
+        return {k: _redact(v, k) for k, v in value.items()}
+    if isinstance(value, list):
+        return [_redact(v, key) for v in value]
+    if isinstance(value, str) and value:
+        if _SECRET_KEY.search(key) and not key.endswith(("_file", "_dir")):
+            return REDACTED
+        if "://" in value:  # a URL's password (mysql://user:pw@host/db)
+            parts = urlsplit(value)
+            if parts.password is not None:
+                netloc = f"{parts.username or ''}:{REDACTED}@{parts.hostname or ''}"
+                if parts.port:
+                    netloc += f":{parts.port}"
+                return urlunsplit((parts.scheme, netloc, parts.path, parts.query,
+                                   parts.fragment))  # fmt: skip
+    return value
+
+
+def site_document(site_config: SiteConfig) -> str | None:
+    """The site file ``site_config`` was loaded from, as JSON with its secrets replaced by
+    "<redacted>" (URL passwords, keys naming a password, secret or token); None if the file
+    cannot be read again. A path to a key or password file is kept: it is not the secret."""
+    from roadtwin.config import DEFAULT_SITE_RESOURCE, DEFAULT_SITE_SOURCE
+
+    try:
+        if site_config.source == DEFAULT_SITE_SOURCE:
+            text = resources.files("roadtwin").joinpath(DEFAULT_SITE_RESOURCE).read_text("utf-8")
+        else:
+            text = Path(site_config.source).read_text(encoding="utf-8")
+        data = tomllib.loads(text)
+    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as exc:
+        _log.warning("archiver: cannot read the site file %s again (%s); archiving without it",
+                     site_config.source, exc)  # fmt: skip
+        return None
+    return json.dumps(_redact(data), indent=1, sort_keys=True, allow_nan=False)
 
 
 class Archiver:
@@ -145,6 +205,11 @@ class Archiver:
             flush_s=settings.flush_s,
             anchors=settings.anchors,
             frame=settings.frame,
+            axis_start_m=settings.axis_start_m,
+            axis_end_m=settings.axis_end_m,
+            site_name=settings.site,
+            site_json=settings.site_json,
+            site_source=settings.site_source,
             make_dir=False,  # an unwritable disk must not stop the start: see the docstring
         )
         #: Monotonic time of the next write attempt while the disk fails; None: disk fine.

@@ -4,7 +4,22 @@ One channel per bus key (topic = the key, e.g. ``roadtwin/lab/tag/E/fix``), mess
 ``json``, schema encoding ``jsonschema`` with the message's generated JSON Schema
 (``roadtwin.schemas_gen``). ``log_time`` is the receive time, ``publish_time`` the message's
 ``t_ns``. Beside them, ``/tf`` (foxglove.FrameTransform, roadway -> machine/<id> from every
-MachinePose) and ``/scene`` (foxglove.SceneUpdate: anchors, machine body, tag fixes).
+MachinePose) and ``/scene`` (foxglove.SceneUpdate: roadway, anchors, machine body and boom, tag
+fixes), both with the official schemas of @foxglove/schemas (:mod:`roadtwin.archive.foxglove`).
+Every message has a sequence number, 1, 2, ... per channel and file.
+
+Self-describing: each file opens with a Metadata record ``roadtwin.site`` (site name, frame,
+where the site file came from, roadtwin version), one ``roadtwin.anchors`` (anchor id -> "[x,
+y, z]" in the site frame) and, when given, an Attachment ``site.json`` (application/json): the
+site file's content as JSON, secrets removed (roadtwin.archive.service.site_document);
+:func:`roadtwin.archive.reader.read_site_info` reads them back.
+
+Why not foxglove-sdk's MCAP writer (``foxglove.open_mcap``): it writes publish_time = log_time
+(the source time ``t_ns`` kept in publish_time would be lost), its typed channels encode
+protobuf (the archive is JSON, read back by replay and the offline commands), and it does not
+expose the chunk cuts the crash safety and the disk-error accounting below rely on. The
+official schema text and the JSON encoding are written here instead, the same the live
+service (roadtwin.foxglove_live) serves through the SDK.
 
 Crash safety: the writer cuts chunks itself (``mcap.Writer.flush``) once ``chunk_size`` bytes or
 ``flush_s`` seconds of messages are pending, and each cut is pushed to the OS at once. A file of a
@@ -35,7 +50,7 @@ from mcap.writer import CompressionType, Writer
 from roadtwin import __version__, keys
 from roadtwin.archive import foxglove
 from roadtwin.errors import ConfigError, InputError
-from roadtwin.messages import MachinePose, Message, TagFix
+from roadtwin.messages import Message
 from roadtwin.schemas_gen import render, schema_for
 
 #: Bytes of an MCAP Message record besides its payload: opcode 1 + length 8 + channel 2 +
@@ -65,11 +80,11 @@ _COMPRESSION = {
 
 LIBRARY = f"roadtwin.archive {__version__}"
 
-#: Stored schema text of the two Foxglove channels.
-_FOXGLOVE_SCHEMA_BYTES = {
-    foxglove.FRAME_TRANSFORM_SCHEMA_NAME: json.dumps(foxglove.FRAME_TRANSFORM_SCHEMA).encode(),
-    foxglove.SCENE_UPDATE_SCHEMA_NAME: json.dumps(foxglove.SCENE_UPDATE_SCHEMA).encode(),
-}
+#: Metadata record names and the attachment of the site file.
+SITE_METADATA = "roadtwin.site"
+ANCHORS_METADATA = "roadtwin.anchors"
+SITE_ATTACHMENT = "site.json"
+SITE_MEDIA_TYPE = "application/json"
 
 
 def file_stamp(t_ns: int) -> str:
@@ -97,6 +112,7 @@ class _OpenFile:
         self.pending_bytes = 0  # estimated size of the open (in-memory) chunk
         self.pending_messages = 0
         self.pending_since_ns: int | None = None  # log time of the oldest message not on disk
+        self.sequence: dict[int, int] = {}  # channel id -> last sequence number written
 
 
 class ArchiveWriter:
@@ -114,6 +130,11 @@ class ArchiveWriter:
         frame: the site frame (parent of machine/<id> on /tf).
         body_size_m: machine body box drawn in machine/<id>.
         foxglove_channels: write /tf and /scene (default True).
+        axis_start_m, axis_end_m: the planned axis ([site]), along which the roadway is drawn.
+        site_name: written in the ``roadtwin.site`` metadata of each file.
+        site_json: the site file as JSON (no secrets), attached to each file as ``site.json``
+            (None: no attachment).
+        site_source: where the site file came from (a path), in the metadata.
         fsync: also fsync after each chunk (survives power loss, not only a killed process).
         make_dir: create ``dir`` now (OSError here); False: only when a file is opened (a
             service that must start with its disk away).
@@ -142,6 +163,11 @@ class ArchiveWriter:
         foxglove_channels: bool = True,
         fsync: bool = False,
         make_dir: bool = True,
+        axis_start_m: Sequence[float] = (),
+        axis_end_m: Sequence[float] = (),
+        site_name: str = "",
+        site_json: str | None = None,
+        site_source: str = "",
     ) -> None:
         if rotate_bytes <= 0 or rotate_s <= 0 or chunk_size <= 0 or flush_s <= 0:
             raise ConfigError(
@@ -166,6 +192,11 @@ class ArchiveWriter:
         self.frame = frame
         self.body_size_m = tuple(float(c) for c in body_size_m)
         self.foxglove_channels = foxglove_channels
+        self.scene = foxglove.SceneBuilder(self.anchors, frame=frame, body_size_m=self.body_size_m,
+                                           axis_start_m=axis_start_m, axis_end_m=axis_end_m)
+        self.site_name = site_name
+        self.site_json = site_json
+        self.site_source = site_source
         self.fsync = fsync
         self.files: list[Path] = []
         self.messages_written = 0
@@ -203,32 +234,8 @@ class ArchiveWriter:
         )
         self.messages_written += 1
         if self.foxglove_channels:
-            if isinstance(msg, MachinePose):
-                self._add_json(
-                    f,
-                    foxglove.TF_TOPIC,
-                    foxglove.FRAME_TRANSFORM_SCHEMA_NAME,
-                    foxglove.frame_transform(msg, self.frame),
-                    log_ns,
-                    msg.t_ns,
-                )
-                self._add_json(
-                    f,
-                    foxglove.SCENE_TOPIC,
-                    foxglove.SCENE_UPDATE_SCHEMA_NAME,
-                    foxglove.body_scene(msg, self.body_size_m),
-                    log_ns,
-                    msg.t_ns,
-                )
-            elif isinstance(msg, TagFix):
-                self._add_json(
-                    f,
-                    foxglove.SCENE_TOPIC,
-                    foxglove.SCENE_UPDATE_SCHEMA_NAME,
-                    foxglove.fix_scene(msg, self.frame),
-                    log_ns,
-                    msg.t_ns,
-                )
+            for topic, obj in self.scene.views(msg):
+                self._add_json(f, topic, obj, log_ns, msg.t_ns)
         self._maybe_cut(f, log_ns)
 
     def tick(self, now_ns: int) -> None:
@@ -323,17 +330,29 @@ class ArchiveWriter:
             raise
         f = _OpenFile(path, stream, writer, log_ns)
         self._file = f
-        if self.foxglove_channels and self.anchors:
-            # Each file draws the anchors itself, so any one file opens stand-alone.
-            self._add_json(
-                f,
-                foxglove.SCENE_TOPIC,
-                foxglove.SCENE_UPDATE_SCHEMA_NAME,
-                foxglove.anchors_scene(self.anchors, log_ns, self.frame),
-                log_ns,
-                log_ns,
-            )
+        self._describe(f, log_ns)
+        if self.foxglove_channels:
+            # Each file draws the roadway and anchors itself, so any one file opens stand-alone.
+            for topic, obj in self.scene.static(log_ns):
+                self._add_json(f, topic, obj, log_ns, log_ns)
         return f
+
+    def _describe(self, f: _OpenFile, log_ns: int) -> None:
+        """The site metadata and attachment of a new file (before any chunk)."""
+        f.writer.add_metadata(SITE_METADATA, {
+            "site": self.site_name,
+            "frame": self.frame,
+            "source": self.site_source,
+            "library": LIBRARY,
+            "foxglove_schemas": foxglove.SCHEMAS_VERSION,
+        })  # fmt: skip
+        f.writer.add_metadata(ANCHORS_METADATA, {
+            aid: json.dumps(list(pos)) for aid, pos in self.anchors.items()
+        })  # fmt: skip
+        if self.site_json is not None:
+            f.writer.add_attachment(create_time=log_ns, log_time=log_ns, name=SITE_ATTACHMENT,
+                                    media_type=SITE_MEDIA_TYPE,
+                                    data=self.site_json.encode("utf-8"))  # fmt: skip
 
     def _channel(self, f: _OpenFile, topic: str, schema_name: str, schema: bytes) -> int:
         cid = f.channel_ids.get(topic)
@@ -358,7 +377,9 @@ class ArchiveWriter:
         publish_ns: int,
     ) -> None:
         cid = self._channel(f, topic, schema_name, schema)
-        f.writer.add_message(cid, log_time=log_ns, data=payload, publish_time=int(publish_ns))
+        seq = f.sequence[cid] = f.sequence.get(cid, 0) + 1
+        f.writer.add_message(cid, log_time=log_ns, data=payload, publish_time=int(publish_ns),
+                             sequence=seq)  # fmt: skip
         f.pending_bytes += len(payload) + MESSAGE_RECORD_OVERHEAD_BYTES
         if topic.startswith(keys.ROOT + "/"):
             f.pending_messages += 1
@@ -366,17 +387,11 @@ class ArchiveWriter:
             f.pending_since_ns = log_ns
 
     def _add_json(
-        self,
-        f: _OpenFile,
-        topic: str,
-        schema_name: str,
-        obj: Mapping[str, Any],
-        log_ns: int,
-        publish_ns: int,
+        self, f: _OpenFile, topic: str, obj: Mapping[str, Any], log_ns: int, publish_ns: int
     ) -> None:
-        data = json.dumps(obj, separators=(",", ":"), allow_nan=False).encode("utf-8")
-        schema = _FOXGLOVE_SCHEMA_BYTES[schema_name]
-        self._add(f, topic, schema_name, schema, data, log_ns, publish_ns)
+        schema_name = foxglove.TOPIC_SCHEMAS[topic]
+        schema = foxglove.official_schema_bytes(schema_name)
+        self._add(f, topic, schema_name, schema, foxglove.encode(obj), log_ns, publish_ns)
 
     def _maybe_cut(self, f: _OpenFile, log_ns: int) -> None:
         old = f.pending_since_ns is not None and log_ns - f.pending_since_ns >= self.flush_ns
