@@ -314,6 +314,29 @@ class MetricsConfig:
 
 
 @dataclass(frozen=True)
+class FoxgloveConfig:
+    """[foxglove]: roadtwin service foxglove, the live Foxglove WebSocket server (the channels
+    of the archive: /tf, /scene and one per bus key; docs/foxglove.md).
+
+    The Foxglove WebSocket protocol has no authentication: anyone who reaches the port sees
+    the live data (nothing can be commanded through it). Loopback by default; bind it to the
+    mine network only on purpose, and set tls_certificate + tls_private_key for wss://.
+    """
+
+    #: `roadtwin up` starts the service (the service itself runs whatever this says).
+    enabled: bool = True
+    host: str = "127.0.0.1"
+    port: int = 8765
+    #: PEM certificate and its PKCS#8 PEM private key: both set = wss:// only; both "" = ws://.
+    tls_certificate: str = ""
+    tls_private_key: str = ""
+    #: Messages queued per client before its oldest is dropped (a slow client loses data).
+    backlog: int = 1024
+    health_interval_s: float = 5.0
+    instance: str = "main"
+
+
+@dataclass(frozen=True)
 class ArchiveConfig:
     """[archive]: MCAP archiver; a file is rotated at rotate_mb or rotate_s, whichever first."""
 
@@ -427,6 +450,7 @@ class SiteConfig:
     source: str
     shifts: ShiftsConfig = field(default_factory=lambda: ShiftsConfig())
     metrics: MetricsConfig = field(default_factory=MetricsConfig)
+    foxglove: FoxgloveConfig = field(default_factory=FoxgloveConfig)
 
     @property
     def name(self) -> str:
@@ -680,6 +704,7 @@ TOP_LEVEL_KEYS = (
     "plc",
     "shifts",
     "metrics",
+    "foxglove",
 )
 BUS_KEYS = ("mode", "connect", "listen", "multicast_scouting", "tls", "router", "zenoh")
 ROUTER_KEYS = ("listen",)
@@ -1195,7 +1220,20 @@ def parse_site(data: Mapping[str, Any], source: str = "<site>") -> SiteConfig:
         source=source,
         shifts=_shifts(r, data.get("shifts")),
         metrics=_metrics(r, data.get("metrics")),
+        foxglove=_foxglove(r, data.get("foxglove")),
     )
+
+
+def _foxglove(r: _Reader, value: Any) -> FoxgloveConfig:
+    fox = r.section(FoxgloveConfig, value, "foxglove")
+    if not 0 < fox.port <= MAX_PORT:
+        raise r.error("foxglove.port", f"expected 1..{MAX_PORT}, got {fox.port}")
+    r.positive(fox, "foxglove", "backlog", "health_interval_s")
+    r.ident(fox.instance, "foxglove.instance")
+    if bool(fox.tls_certificate) != bool(fox.tls_private_key):
+        raise r.error("foxglove.tls_certificate",
+                      "set both tls_certificate and tls_private_key, or neither")  # fmt: skip
+    return fox
 
 
 def _metrics(r: _Reader, value: Any) -> MetricsConfig:

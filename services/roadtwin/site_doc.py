@@ -44,6 +44,7 @@ def sections() -> dict[str, tuple[Any, tuple[str, ...]]]:
         ("pose", config.PoseConfig),
         ("store", config.StoreConfig),
         ("archive", config.ArchiveConfig),
+        ("foxglove", config.FoxgloveConfig),
         ("plc", config.PlcConfig),
         ("plc.sim", config.PlcSimConfig),
         ("plc.commands", config.PlcCommandsConfig),

@@ -192,8 +192,13 @@ class ArchiveWriter:
         self.frame = frame
         self.body_size_m = tuple(float(c) for c in body_size_m)
         self.foxglove_channels = foxglove_channels
-        self.scene = foxglove.SceneBuilder(self.anchors, frame=frame, body_size_m=self.body_size_m,
-                                           axis_start_m=axis_start_m, axis_end_m=axis_end_m)
+        self.scene = foxglove.SceneBuilder(
+            self.anchors,
+            frame=frame,
+            body_size_m=self.body_size_m,
+            axis_start_m=axis_start_m,
+            axis_end_m=axis_end_m,
+        )
         self.site_name = site_name
         self.site_json = site_json
         self.site_source = site_source
