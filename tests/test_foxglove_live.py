@@ -145,3 +145,44 @@ def test_foxglove_settings_are_checked():
                 {"bind": "0.0.0.0"}):  # fmt: skip
         with pytest.raises(ConfigError, match="foxglove"):
             parse_site({**base, "foxglove": bad}, "t")
+
+
+def test_tls_serves_wss_only(tmp_path, router_endpoint, main_thread):
+    import asyncio
+    import ssl
+
+    import websockets
+    from cryptography.hazmat.primitives import serialization
+
+    from foxglove_client import SUBPROTOCOLS
+    from roadtwin.plc import certs
+
+    ca, ca_key = certs.make_ca("lab")
+    leaf, key = certs.make_leaf(ca, ca_key, "lab foxglove", "urn:roadtwin:lab:foxglove",
+                                ["127.0.0.1", "localhost"], "lab")  # fmt: skip
+    pem = serialization.Encoding.PEM
+    (tmp_path / "ca.pem").write_bytes(ca.public_bytes(pem))
+    (tmp_path / "fox.pem").write_bytes(leaf.public_bytes(pem))
+    (tmp_path / "fox.key.pem").write_bytes(key.private_bytes(
+        pem, serialization.PrivateFormat.PKCS8, serialization.NoEncryption()))  # fmt: skip
+    site, port = _site(tmp_path, router_endpoint)
+    site = dataclasses.replace(site, foxglove=dataclasses.replace(
+        site.foxglove, port=port, tls_certificate=str(tmp_path / "fox.pem"),
+        tls_private_key=str(tmp_path / "fox.key.pem")))  # fmt: skip
+    service = main_thread(main, site).start()
+    assert service.ready.wait(WAIT_S), "the foxglove service did not come up"
+    assert url_of("127.0.0.1", port, True) == f"wss://127.0.0.1:{port}"
+    trust = ssl.create_default_context(cafile=str(tmp_path / "ca.pem"))
+
+    async def server_info(url: str, **kw) -> dict:
+        async with websockets.connect(url, subprotocols=list(SUBPROTOCOLS), open_timeout=WAIT_S,
+                                      **kw) as ws:  # fmt: skip
+            return json.loads(await asyncio.wait_for(ws.recv(), WAIT_S))
+
+    info = asyncio.run(server_info(f"wss://127.0.0.1:{port}", ssl=trust))
+    assert info["op"] == "serverInfo" and info["name"] == "roadtwin lab"
+    with pytest.raises((OSError, websockets.exceptions.WebSocketException, asyncio.TimeoutError)):
+        asyncio.run(server_info(f"ws://127.0.0.1:{port}"))  # plain ws:// is refused
+    with pytest.raises(ssl.SSLError):  # a client that does not trust the certificate
+        asyncio.run(server_info(f"wss://127.0.0.1:{port}", ssl=ssl.create_default_context()))
+    assert service.close(WAIT_S) == 0

@@ -58,9 +58,10 @@ def test_up_runs_stores_poses_and_leaves_nothing(tmp_path: Path) -> None:
     out, _ = proc.communicate(timeout=RUN_LIMIT_S)
     assert proc.returncode == 0, out
     pids = up_pids(out)
-    expected = {"router", "twin-store", "archiver", "pose-fusion", "plc-collector", "locator",
-                "uwb-ingest"}  # fmt: skip
+    expected = {"router", "twin-store", "archiver", "foxglove", "pose-fusion", "plc-collector",
+                "locator", "uwb-ingest"}  # fmt: skip
     assert expected | {"sim-anchors", "plc-sim"} == set(pids), out
+    assert "-> ws://127.0.0.1:" in out  # the Foxglove URL in the table
     assert "sqlite " + str(tmp_path / "var" / "roadtwin.sqlite3") in out
     assert [p for p in pids.values() if _alive(p)] == []
     assert _processes_mentioning(str(tmp_path)) == []
@@ -90,7 +91,7 @@ def test_sigint_stops_everything_within_budget(tmp_path: Path) -> None:
             break
     text = "".join(lines)
     pids = up_pids(text)
-    assert len(pids) == 9, text  # 7 services (plc-collector too), anchors and plc-sim
+    assert len(pids) == 10, text  # 8 services (plc-collector, foxglove), anchors and plc-sim
     assert all(_alive(p) for p in pids.values())
     proc.send_signal(signal.SIGINT)
     try:

@@ -7,14 +7,15 @@
    clock_epoch_unix_ns`` set to the start of the run, so the simulated anchors' clock gives
    frames Unix timestamps);
 2. starts the router, waits until it accepts connections, then twin-store, archiver,
-   pose-fusion, plc-collector, locator, uwb-ingest (consumers before producers, so nothing
+   foxglove, pose-fusion, plc-collector, locator, uwb-ingest (consumers before producers, so nothing
    published is missed), each as ``python -m roadtwin.cli service NAME --config <resolved
    site>``, and waits for each one's first Health on the bus (or a short readiness timeout).
    When the site has no PLC, the resolved site gets a simulated one per machine, secured as
    a real one (roadtwin.plc.local: site PKI and users under ``<var_dir>/opcua``,
    Basic256Sha256 SignAndEncrypt, a username with a fresh random password in a 0600 file,
    anonymous refused): plc-sim starts right after the router, plc-collector once it listens
-   (neither is waited for: nothing needs them to start).
+   (neither is waited for: nothing needs them to start). foxglove (the live Foxglove
+   WebSocket server, when ``[foxglove] enabled``) is not waited for either: a viewer.
    A site with a PLC of its own gets plc-collector only, pointed at that PLC;
 3. starts the simulated anchors (``python -m roadtwin.sim.live``), prints what runs where, and
    while running prints a status line every few seconds when stdout is a terminal;
@@ -74,9 +75,11 @@ from roadtwin.plc.local import has_plc, provision_sim_plc, uses_sim
 
 #: Services in start order (consumers first); they stop in the reverse order. plc-collector
 #: runs when the site has a PLC ([plc] machines; `up` gives a site without one the simulator).
-SERVICES = ("router", "twin-store", "archiver", "pose-fusion", "plc-collector", "locator",
-            "uwb-ingest")  # fmt: skip
+SERVICES = ("router", "twin-store", "archiver", "foxglove", "pose-fusion", "plc-collector",
+            "locator", "uwb-ingest")  # fmt: skip
 PLC_COLLECTOR = "plc-collector"
+#: The live Foxglove WebSocket server: runs when [foxglove] enabled; nothing waits for it.
+FOXGLOVE = "foxglove"
 #: The simulated anchors, started last, stopped first.
 SIM_ANCHORS = "sim-anchors"
 #: The simulated PLC (hardware, not on the bus), started just before the collector when a
@@ -86,6 +89,7 @@ SIM_PLC = "plc-sim"
 HEALTH_NAME = {
     "twin-store": "twin-store",
     "archiver": "archiver",
+    "foxglove": "foxglove",
     "pose-fusion": "pose-fusion",
     "plc-collector": "plc-collector",
     "locator": "locator",
@@ -259,8 +263,8 @@ def write_local_site(
     overrides: Mapping[str, Mapping[str, Any]] | None = None,
 ) -> Path:
     """Copy of site ``base`` (None: the embedded one) on 127.0.0.1 with its own var_dir and
-    router / UDP ports (None: free ones), and a free port for the simulated PLC of a site
-    without a PLC, so several stacks can run on one host.
+    router / UDP ports (None: free ones), and free ports for the Foxglove server and the
+    simulated PLC of a site without a PLC, so several stacks can run on one host.
 
     overrides: section -> {key: value} merged in (e.g. {"ingest": {"health_interval_s": 1.0}}).
     """
@@ -277,6 +281,7 @@ def write_local_site(
     ingest = data.setdefault("ingest", {})
     ingest["udp_host"] = "127.0.0.1"
     ingest["udp_port"] = uport
+    data.setdefault("foxglove", {})["port"] = free_port()
     plc = data.setdefault("plc", {})
     if not has_plc(data):  # the simulated PLC `up` adds listens on a port of its own
         plc.setdefault("sim", {})["endpoint"] = f"opc.tcp://127.0.0.1:{free_port()}"
@@ -314,6 +319,11 @@ def endpoint_of(name: str, site: SiteConfig) -> str:
         return f"{bus} -> {target}"
     if name == "archiver":
         return f"{bus} -> {site.archive.dir}"
+    if name == FOXGLOVE:
+        from roadtwin.foxglove_live.service import url_of
+
+        fox = site.foxglove
+        return f"{bus} -> {url_of(fox.host, fox.port, bool(fox.tls_certificate))}"
     if name == SIM_ANCHORS:
         return f"-> udp/{site.ingest.udp_host}:{site.ingest.udp_port}"
     if name == SIM_PLC:
@@ -331,6 +341,8 @@ def site_services(site: SiteConfig) -> tuple[str, ...]:
     out: list[str] = []
     for name in SERVICES:
         if name == PLC_COLLECTOR and not site.plc.machines:
+            continue
+        if name == FOXGLOVE and not site.foxglove.enabled:
             continue
         out.append(name)
         if name == "router" and site.plc.machines and uses_sim(site.plc):
@@ -519,8 +531,8 @@ class Stack:
         if proc.name == SIM_PLC:
             return True  # waited for by plc-collector
         self.open_watch()
-        if proc.name == PLC_COLLECTOR:
-            # a producer nothing else waits for: its start-up overlaps the UWB chain's
+        if proc.name in (PLC_COLLECTOR, FOXGLOVE):
+            # a producer / a viewer nothing else waits for: its start-up overlaps the others'
             return True
         return self.wait_health(proc)
 
@@ -593,6 +605,8 @@ class Stack:
         # and locator drain (what it published last still reaches the store, stopped last).
         # plc-sim (hardware; ~1 s to close its server) follows as soon as its client is gone.
         early = [p for p in self.procs if p.name == PLC_COLLECTOR and p.alive()]
+        # foxglove, a viewer, goes at once too (its clients see the end either way).
+        viewers = [p for p in self.procs if p.name == FOXGLOVE and p.alive()]
         signalled: set[int] = set()
 
         def interrupt(p: Managed) -> None:
@@ -606,7 +620,7 @@ class Stack:
                 for sim in (c for c in self.procs if c.name == SIM_PLC and c.alive()):
                     interrupt(sim)
 
-        for p in early:
+        for p in early + viewers:
             interrupt(p)
         for p in reversed(self.procs):
             release_sim()

@@ -321,15 +321,21 @@ def anchors_scene(
 class Roadway:
     """The drawn roadway: a box along the planned axis (site frame, metres).
 
-    ``start`` / ``end``: (x, y) of its two ends on the axis; ``half_width``: from the axis to
-    each wall; ``floor_z`` / ``roof_z``: heights of floor and roof.
+    ``start`` / ``end``: (x, y) of its two ends on the axis; ``left_m`` / ``right_m``: signed
+    offsets of the left and right walls from the axis (left positive, so left_m > right_m; the
+    axis need not run down the middle); ``floor_z`` / ``roof_z``: heights of floor and roof.
     """
 
     start: tuple[float, float]
     end: tuple[float, float]
-    half_width: float
+    left_m: float
+    right_m: float
     floor_z: float
     roof_z: float
+
+    @property
+    def width_m(self) -> float:
+        return self.left_m - self.right_m
 
 
 def roadway_of(
@@ -339,8 +345,8 @@ def roadway_of(
 ) -> Roadway | None:
     """The roadway spanned by the anchors, along the site's planned axis ([site] axis_start_m
     -> axis_end_m; none: the site frame's x axis): from the first to the last anchor along the
-    axis, as wide as the farthest anchor from the axis, floor at min(0, lowest anchor), roof at
-    the highest anchor, all plus ROADWAY_MARGIN_M. None without anchors."""
+    axis, from the rightmost to the leftmost anchor across it, floor at min(0, lowest anchor),
+    roof at the highest anchor, all plus ROADWAY_MARGIN_M. None without anchors."""
     if not anchors:
         return None
     pts = np.array([tuple(p) for p in anchors.values()], dtype=float)
@@ -359,7 +365,8 @@ def roadway_of(
     return Roadway(
         start=(float(start[0]), float(start[1])),
         end=(float(end[0]), float(end[1])),
-        half_width=float(np.abs(across).max()) + m,
+        left_m=float(across.max()) + m,
+        right_m=float(across.min()) - m,
         floor_z=min(0.0, float(pts[:, 2].min())),
         roof_z=float(pts[:, 2].max()) + m,
     )
@@ -372,16 +379,20 @@ def roadway_scene(road: Roadway, t_ns: int, frame: str = DEFAULT_FRAME) -> dict[
     length = math.hypot(x1 - x0, y1 - y0)
     yaw = math.degrees(math.atan2(y1 - y0, x1 - x0))
     q = quaternion_from_euler(yaw, 0.0, 0.0)
-    cx, cy = (x0 + x1) / 2, (y0 + y1) / 2
     height = road.roof_z - road.floor_z
     mid_z = (road.floor_z + road.roof_z) / 2
-    w = road.half_width
-    left = _rotate(q, (0.0, w, 0.0))
+    width = road.width_m
+
+    def at(across: float) -> tuple[float, float]:  # (x, y) mid-length, ``across`` left of the axis
+        off = _rotate(q, (0.0, across, 0.0))
+        return (x0 + x1) / 2 + float(off[0]), (y0 + y1) / 2 + float(off[1])
+
+    mid = (road.left_m + road.right_m) / 2
     cubes = [
-        _solid((cx, cy, road.floor_z - SLAB_M / 2), (length, 2 * w, SLAB_M), FLOOR_COLOR, q),
-        _solid((cx + left[0], cy + left[1], mid_z), (length, SLAB_M, height), WALL_COLOR, q),
-        _solid((cx - left[0], cy - left[1], mid_z), (length, SLAB_M, height), WALL_COLOR, q),
-        _solid((cx, cy, road.roof_z + SLAB_M / 2), (length, 2 * w, SLAB_M), WALL_COLOR, q),
+        _solid((*at(mid), road.floor_z - SLAB_M / 2), (length, width, SLAB_M), FLOOR_COLOR, q),
+        _solid((*at(road.left_m), mid_z), (length, SLAB_M, height), WALL_COLOR, q),
+        _solid((*at(road.right_m), mid_z), (length, SLAB_M, height), WALL_COLOR, q),
+        _solid((*at(mid), road.roof_z + SLAB_M / 2), (length, width, SLAB_M), WALL_COLOR, q),
     ]
     z = road.floor_z + 0.01
     axis = _line([(x0, y0, z), (x1, y1, z)], AXIS_COLOR)
