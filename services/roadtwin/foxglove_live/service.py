@@ -180,8 +180,9 @@ class FoxgloveLive:
     def close(self) -> None:
         """Stop the server and close the channels (idempotent)."""
         server, self.server = self.server, None
-        if server is not None:
-            server.stop()
+        if server is None:
+            return
+        server.stop()
         for ch in self._channels.values():
             ch.close()
         self._channels.clear()
