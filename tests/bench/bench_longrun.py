@@ -40,7 +40,7 @@ import numpy as np
 
 from roadtwin import keys
 from roadtwin.bus import Bus
-from roadtwin.config import load_site
+from roadtwin.config import SiteConfig, load_site
 from roadtwin.messages import Health, MachinePose, Message
 
 #: Default run length (s).
@@ -151,6 +151,61 @@ def table(col: Collected, epoch_ns: int) -> tuple[str, dict[str, int]]:
     return "\n".join(lines), totals
 
 
+def lap_table(col: Collected, site: SiteConfig, seed: int = 0) -> str:
+    """Every lap of the run against `roadtwin evaluate` on the same simulated blinks.
+
+    The simulated anchors (``up``'s sim-anchors: seed 0, the default NLOS channel, laps of the
+    scenario's length aligned to the grid epoch + k * lap) send lap number j with seed
+    ``seed + j``; so a pose at t_ns lies in grid lap g = (t_ns - epoch) // lap and was measured
+    on the blinks of seed ``seed + g - g0`` (g0: the grid lap of the first truth sample; that
+    first lap is joined part-way, the last may be cut by the stop). Evaluate
+    (``score_simulation``, the default chain chan-taylor + mckf, from a fresh start) is run on
+    each lap's simulation; both sides leave out the first SETTLE_S of a lap.
+    """
+    from roadtwin.evaluate import SETTLE_S, score_simulation
+    from roadtwin.sim.channel import ChannelConfig
+    from roadtwin.sim.generate import simulate
+    from roadtwin.sim.live import scenario_for_site
+
+    lines = [
+        "| lap (seed) | poses | live RMSE (m) | live max (m) | evaluate RMSE (m) |"
+        " evaluate max-norm (m) | part |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    with col.lock:
+        poses = list(col.poses)
+        truths = {m: np.array(sorted(v), dtype=float) for m, v in col.truth.items()}
+    sc = scenario_for_site(site)
+    machine = sc.machines[0].id
+    tr = truths.get(machine)
+    if tr is None or len(tr) < 2:
+        return "(no truth)"
+    mine = [p for p in poses if p[0] == machine]
+    t_ns = np.array([p[1] for p in mine], dtype=float)
+    err = np.linalg.norm(np.array([p[2:5] for p in mine], dtype=float) - truth_at(tr, t_ns), axis=1)
+    epoch = site.ingest.clock_epoch_unix_ns
+    probe = simulate(sc, None, seed, ChannelConfig())
+    lap_ns = round(probe.duration_s * 1e9)
+    g = ((t_ns - epoch) // lap_ns).astype(int)
+    g0 = int((tr[0, 0] - epoch) // lap_ns)
+    lap_t_s = (t_ns - epoch - g * lap_ns) / 1e9
+    for lap in np.unique(g):
+        sel = (g == lap) & (lap_t_s >= SETTLE_S) & np.isfinite(err)
+        if not sel.any():
+            continue
+        k = int(lap - g0)
+        sim = probe if k == 0 else simulate(sc, None, seed + k, ChannelConfig())
+        score = score_simulation(sim, "chan-taylor", "mckf")
+        e = err[sel]
+        covered = (lap_t_s[sel].max() - lap_t_s[sel].min() + SETTLE_S) / probe.duration_s
+        lines.append(
+            f"| {k} ({seed + k}) | {e.size} | {np.sqrt(np.mean(e**2)):.3f} | {e.max():.3f} | "
+            f"{score.machine_rmse_m:.3f} | {np.linalg.norm(score.machine_max_abs_xyz_m):.3f} | "
+            f"{'whole' if covered > 0.97 else f'{100 * covered:.0f} %'} |"
+        )
+    return "\n".join(lines)
+
+
 def stored_poses(sqlite_path: Path) -> tuple[int, int]:
     """(rows in machine_pose, rows flagged truth)."""
     with sqlite3.connect(f"file:{sqlite_path}?mode=ro", uri=True) as db:
@@ -207,6 +262,8 @@ def main(argv: list[str] | None = None) -> int:
           f"exit {up.returncode}); truth samples {n_truth}, poses on the bus {totals['poses']} "
           f"({totals['no_truth']} outside the truth span)")  # fmt: skip
     print(tab)
+    print("\nper lap, against `roadtwin evaluate` on the same simulated blinks:")
+    print(lap_table(col, site))
     if loc is not None:
         c = loc.counters
         restarts = {k.removeprefix("track."): v for k, v in sorted(c.items()) if "restart" in k}
