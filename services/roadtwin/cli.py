@@ -192,6 +192,32 @@ def _cmd_command(args: argparse.Namespace) -> int:
     return EXIT_COMMAND[result.status]
 
 
+def _cmd_dashboard(args: argparse.Namespace) -> int:
+    """`roadtwin dashboard user|gateway-key`: operator logins and the gateway key
+    (docs/dashboard.md)."""
+    import getpass
+
+    from roadtwin.dashboard import provision
+    from roadtwin.plc import security
+
+    if args.dashboard_action == "gateway-key":
+        key = provision.gateway_key(Path(args.key))
+        print(f"gateway key: {args.key} (0600: keep it on the dashboard host)")
+        for op in args.operator or []:
+            line = provision.operator_line(op, key)
+            if args.operators_file:
+                provision.add_operator_line(Path(args.operators_file), line)
+            print(line)
+        return EXIT_OK
+    if args.password_file:
+        password = security.read_password_file(args.password_file)
+    else:
+        password = getpass.getpass(f"password for {args.name}: ")
+    security.add_user(Path(args.users), args.name, password, args.role)
+    print(f"{args.name} ({args.role}) -> {args.users}")
+    return EXIT_OK
+
+
 def _cmd_up(args: argparse.Namespace) -> int:
     from roadtwin.up import run_up
 
@@ -496,6 +522,23 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--reason", required=True, help="why (kept in the audit)")
     c.add_argument("--timeout", type=float, default=15.0, help="s to wait for the result")
     s.set_defaults(func=_cmd_command)
+
+    s = sub.add_parser("dashboard", help="the twin view's operator logins and gateway key",
+                       description="See docs/dashboard.md.")
+    d_sub = s.add_subparsers(dest="dashboard_action", required=True, metavar="ACTION")
+    c = d_sub.add_parser("user", help="add or replace a login in [dashboard] users_file (scrypt)")
+    c.add_argument("--users", required=True, help="users file ([dashboard] users_file; 0600)")
+    c.add_argument("--name", required=True)
+    c.add_argument("--role", choices=("operator", "reader"), default="operator")
+    c.add_argument("--password-file", default=None,
+                   help="read the password from this file (default: prompt)")
+    c = d_sub.add_parser("gateway-key", help="the gateway key (made if missing) and the "
+                         "operators-file line of each --operator")  # fmt: skip
+    c.add_argument("--key", required=True, help="[dashboard] gateway_key file (0600)")
+    c.add_argument("--operator", action="append", default=None,
+                   help="print (and with --operators-file add) this operator's line; repeatable")
+    c.add_argument("--operators-file", default=None, help="[plc.commands] operators_file")
+    s.set_defaults(func=_cmd_dashboard)
 
     s = sub.add_parser("up", help="run the whole simulated site: router, services, anchors")
     s.add_argument("--config", default=None, help="site file (TOML); default: embedded site")

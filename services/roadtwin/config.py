@@ -323,6 +323,56 @@ class ArchiveConfig:
 
 
 @dataclass(frozen=True)
+class DashboardConfig:
+    """[dashboard]: the web twin view (``roadtwin service dashboard``, docs/dashboard.md).
+
+    Served on https://host:port/ with the certificate ``tls_certificate`` / ``tls_private_key``
+    (both "" = plain HTTP: only behind a TLS proxy or on a test bench). ``viewing``: "open" =
+    the read-only view needs no login; "login" = every page, API and the WebSocket need one.
+    Commands always need an operator login (``users_file``: ``NAME ROLE scrypt-hash`` lines,
+    role operator or reader, ``roadtwin dashboard user``), and are signed on the server with
+    ``gateway_key`` (Ed25519 PEM, 0600) on behalf of the logged-in operator.
+    The scene sizes: 0 = from the anchors' bounding box (roadway) or the tag layout (body).
+    """
+
+    host: str = "127.0.0.1"
+    port: int = 8443
+    tls_certificate: str = ""
+    tls_private_key: str = ""
+    viewing: Literal["open", "login"] = "open"
+    users_file: str = ""
+    gateway_key: str = ""
+    #: History the page loads at start and the API serves at most (s).
+    history_s: float = 300.0
+    #: Most points one history query returns per series (older ones are thinned evenly).
+    history_max_points: int = 2000
+    #: Messages queued per browser; past it the oldest is dropped and counted (ws.dropped).
+    client_queue: int = 512
+    #: The page shows a machine stale when its pose is older than this (s).
+    stale_after_s: float = 2.0
+    #: Longest wait for the CommandResult of a command (s).
+    command_timeout_s: float = 10.0
+    #: A browser session lasts this long (s).
+    session_ttl_s: float = 28_800.0
+    #: Failed logins allowed per client address (and per user name) within login_window_s.
+    login_attempts: int = 5
+    login_window_s: float = 60.0
+    #: Folder holding three/ ("" = node_modules at the repository root, where npm ci puts it).
+    node_modules: str = ""
+    roadway_width_m: float = 0.0
+    roadway_height_m: float = 0.0
+    roadway_length_m: float = 0.0
+    body_length_m: float = 0.0
+    body_width_m: float = 0.0
+    body_height_m: float = 0.0
+    boom_length_m: float = 1.2
+    cutting_head_radius_m: float = 0.3
+    cutting_head_length_m: float = 0.5
+    health_interval_s: float = 5.0
+    instance: str = "main"
+
+
+@dataclass(frozen=True)
 class PlcMachine:
     """[[plc.machines]]: one machine's PLC: its OPC UA endpoint and node map.
 
@@ -427,6 +477,7 @@ class SiteConfig:
     source: str
     shifts: ShiftsConfig = field(default_factory=lambda: ShiftsConfig())
     metrics: MetricsConfig = field(default_factory=MetricsConfig)
+    dashboard: DashboardConfig = field(default_factory=DashboardConfig)
 
     @property
     def name(self) -> str:
@@ -680,6 +731,7 @@ TOP_LEVEL_KEYS = (
     "plc",
     "shifts",
     "metrics",
+    "dashboard",
 )
 BUS_KEYS = ("mode", "connect", "listen", "multicast_scouting", "tls", "router", "zenoh")
 ROUTER_KEYS = ("listen",)
@@ -1195,7 +1247,24 @@ def parse_site(data: Mapping[str, Any], source: str = "<site>") -> SiteConfig:
         source=source,
         shifts=_shifts(r, data.get("shifts")),
         metrics=_metrics(r, data.get("metrics")),
+        dashboard=_dashboard(r, data.get("dashboard")),
     )
+
+
+def _dashboard(r: _Reader, value: Any) -> DashboardConfig:
+    d = r.section(DashboardConfig, value, "dashboard")
+    if not 0 < d.port <= MAX_PORT:
+        raise r.error("dashboard.port", f"expected 1..{MAX_PORT}, got {d.port}")
+    if bool(d.tls_certificate) != bool(d.tls_private_key):
+        raise r.error("dashboard.tls_private_key", "give tls_certificate and tls_private_key both")
+    r.positive(d, "dashboard", "history_s", "history_max_points", "client_queue",
+               "stale_after_s", "command_timeout_s", "session_ttl_s", "login_attempts",
+               "login_window_s", "boom_length_m", "cutting_head_radius_m",
+               "cutting_head_length_m", "health_interval_s")  # fmt: skip
+    r.positive(d, "dashboard", "roadway_width_m", "roadway_height_m", "roadway_length_m",
+               "body_length_m", "body_width_m", "body_height_m", allow_zero=True)  # fmt: skip
+    r.ident(d.instance, "dashboard.instance")
+    return d
 
 
 def _metrics(r: _Reader, value: Any) -> MetricsConfig:

@@ -48,6 +48,7 @@ SERVICES: dict[str, str] = {
     "archiver": "roadtwin.archive.service:main",
     "plc-sim": "roadtwin.plc.sim_server:main",
     "plc-collector": "roadtwin.plc.collector:main",
+    "dashboard": "roadtwin.dashboard.service:main",
 }
 
 #: Nanoseconds per second.
@@ -61,6 +62,7 @@ METRICS_PORT_OFFSET: dict[str, int] = {
     "twin-store": 3,
     "archiver": 4,
     "plc-collector": 5,
+    "dashboard": 6,
 }
 
 

@@ -48,6 +48,7 @@ def sections() -> dict[str, tuple[Any, tuple[str, ...]]]:
         ("plc.sim", config.PlcSimConfig),
         ("plc.commands", config.PlcCommandsConfig),
         ("shifts", config.ShiftsConfig),
+        ("dashboard", config.DashboardConfig),
         ("bus.tls", TlsConfig),
     ):
         required = _REQUIRED.get(table, ())

@@ -1,0 +1,1 @@
+"""The web twin view: `roadtwin service dashboard` (docs/dashboard.md)."""

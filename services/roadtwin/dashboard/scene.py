@@ -1,0 +1,106 @@
+"""What the page draws and labels, from the site file: roadway, axis, anchors, machines, units.
+
+All in the site's roadway frame (right-handed, metres: x along the roadway, y to the left,
+z up; the body frame of a machine: x forward, y left, z up). The page converts to three.js
+(see static/app.js, ``roadwayToThree``); nothing here knows three.js. No secret is in it.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+
+from roadtwin.config import SiteConfig
+from roadtwin.plc.variables import BY_NAME, MODE_NAMES
+
+#: Roadway margin around the anchors' bounding box when the site gives no size (m).
+ROADWAY_MARGIN_M = 0.0
+#: Body margin around the tag layout when the site gives no size (m).
+BODY_MARGIN_M = 0.25
+#: Unit of a variable by its name's suffix (roadtwin.plc.variables naming).
+SUFFIX_UNITS = {"_a": "A", "_kw": "kW", "_rpm": "r/min", "_deg": "°", "_mps": "m/s",
+                "_mpa": "MPa", "_c": "°C", "_pct": "%"}  # fmt: skip
+
+
+def unit_of(name: str) -> str:
+    var = BY_NAME.get(name)
+    if var is not None and var.unit is not None:
+        return var.unit.display
+    for suffix, unit in SUFFIX_UNITS.items():
+        if name.endswith(suffix):
+            return unit
+    return ""
+
+
+def axis(site: SiteConfig) -> tuple[list[float], list[float]]:
+    """The planned axis: start and end points (the x axis of the site frame when unset)."""
+    if site.site.axis_start_m and site.site.axis_end_m:
+        return list(site.site.axis_start_m), list(site.site.axis_end_m)
+    xs = site.anchor_positions_m()[:, 0]
+    return [float(xs.min()), 0.0, 0.0], [float(xs.max()), 0.0, 0.0]
+
+
+def roadway(site: SiteConfig) -> dict[str, float]:
+    """Floor/walls/roof box: x from..to, y right..left wall, z floor..roof."""
+    d = site.dashboard
+    p = site.anchor_positions_m()
+    lo, hi = p.min(axis=0) - ROADWAY_MARGIN_M, p.max(axis=0) + ROADWAY_MARGIN_M
+    x0, x1 = float(lo[0]), float(hi[0])
+    if d.roadway_length_m > 0:
+        x1 = x0 + d.roadway_length_m
+    y0, y1 = float(lo[1]), float(hi[1])
+    if d.roadway_width_m > 0:
+        mid = (y0 + y1) / 2
+        y0, y1 = mid - d.roadway_width_m / 2, mid + d.roadway_width_m / 2
+    z0 = min(0.0, float(lo[2]))
+    z1 = z0 + d.roadway_height_m if d.roadway_height_m > 0 else max(float(hi[2]), z0 + 1.0)
+    return {"x0": x0, "x1": x1, "y0": y0, "y1": y1, "z0": z0, "z1": z1}
+
+
+def body_size(site: SiteConfig, tags: np.ndarray) -> dict[str, float]:
+    d = site.dashboard
+    span = tags.max(axis=0) - tags.min(axis=0)
+    length = d.body_length_m or float(span[0]) + 2 * BODY_MARGIN_M
+    width = d.body_width_m or float(span[1]) + 2 * BODY_MARGIN_M
+    height = d.body_height_m or max(float(tags[:, 2].max()), 0.3)
+    return {"length_m": length, "width_m": width, "height_m": height,
+            "boom_length_m": d.boom_length_m, "head_radius_m": d.cutting_head_radius_m,
+            "head_length_m": d.cutting_head_length_m}  # fmt: skip
+
+
+def tag_baseline_m(tags: np.ndarray) -> float:
+    """Shortest distance between two tags: angle uncertainty ~ atan(fit_rms / this)."""
+    best = math.inf
+    for i in range(len(tags)):
+        for j in range(i + 1, len(tags)):
+            best = min(best, float(np.linalg.norm(tags[i] - tags[j])))
+    return best if math.isfinite(best) else 1.0
+
+
+def scene(site: SiteConfig, commands_enabled: bool) -> dict[str, Any]:
+    cmds = site.plc.commands
+    start, end = axis(site)
+    machines = []
+    for m in site.machines:
+        tags = m.body_positions_m()
+        targets = []
+        for name in cmds.machine_targets(m.id):
+            t = cmds.targets[name]
+            targets.append({"name": t.name, "type": t.type, "min": t.min, "max": t.max,
+                            "values": list(t.values), "variable": t.variable,
+                            "unit": unit_of(t.variable)})  # fmt: skip
+        machines.append({"id": m.id, "tags": {k: list(v) for k, v in m.tags.items()},
+                         "body": body_size(site, tags), "tag_baseline_m": tag_baseline_m(tags),
+                         "targets": targets})  # fmt: skip
+    units = {name: unit_of(name) for name in BY_NAME}
+    return {
+        "site": site.name, "frame": site.site.frame, "description": site.site.description,
+        "roadway": roadway(site), "axis": {"start_m": start, "end_m": end},
+        "anchors": [{"id": a.id, "position_m": list(a.position_m)} for a in site.anchors],
+        "machines": machines, "units": units, "modes": {str(k): v for k, v in MODE_NAMES.items()},
+        "methane_limit_pct": cmds.methane_limit_pct,
+        "stale_after_s": site.dashboard.stale_after_s, "history_s": site.dashboard.history_s,
+        "viewing": site.dashboard.viewing, "commands_enabled": commands_enabled,
+    }  # fmt: skip

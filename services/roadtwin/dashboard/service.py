@@ -1,0 +1,164 @@
+"""`roadtwin service dashboard`: the web twin view on the shared ServiceLoop.
+
+Subscribes to the site's poses, fixes, PLC samples, command results and Health
+(``roadtwin/<site>/machine/*/pose`` ...) into the :class:`~roadtwin.dashboard.hub.Hub`, which
+pushes them to the browsers; asks the bus once at start for the latest of each (so a page
+opened on a quiet site shows the current state); serves the app (uvicorn, TLS with the
+configured certificate) on a worker thread under the loop's WorkerGuard.
+
+Health counters: ``messages.received``, ``ws.clients`` (now), ``ws.connects``, ``ws.sent``,
+``ws.dropped`` (frames a slow browser lost), ``login.ok|failed|limited``,
+``http.rejected.csrf|bad_input|auth``, ``history.queries|errors``,
+``commands.sent|executed|rejected|failed|no_answer``, plus the loop's and the bus's.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import socket
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+from roadtwin import keys
+from roadtwin.config import SiteConfig
+from roadtwin.dashboard.app import Dashboard, build_app
+from roadtwin.dashboard.gateway import Gateway
+from roadtwin.dashboard.history import reader_for
+from roadtwin.dashboard.hub import PUSHED_KINDS, Hub
+from roadtwin.messages import Message
+from roadtwin.plc.commands import load_private_key
+from roadtwin.services import STOP_POLL_S, Clock, Counters, ServiceError, ServiceLoop
+
+_log = logging.getLogger(__name__)
+
+SERVICE = "dashboard"
+#: Longest wait for the HTTP server to listen before the service calls itself ready (s).
+START_WAIT_S = 15.0
+#: Bound of the start-up query for the latest values (s).
+PRIME_TIMEOUT_S = 1.0
+COUNTERS = ("messages.received", "ws.connects", "ws.sent", "ws.dropped", "login.ok",
+            "login.failed", "login.limited", "http.rejected.csrf", "http.rejected.bad_input",
+            "http.rejected.auth", "history.queries", "history.errors", "commands.sent",
+            "commands.executed", "commands.rejected", "commands.failed",
+            "commands.no_answer")  # fmt: skip
+
+
+@dataclass
+class DashboardHandle:
+    """What ``ready`` gets: the bound port, the URL, the app state."""
+
+    url: str
+    port: int
+    dash: Dashboard
+
+
+def _bind(host: str, port: int) -> socket.socket:
+    family = socket.AF_INET6 if ":" in host else socket.AF_INET
+    sock = socket.socket(family, socket.SOCK_STREAM)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    try:
+        sock.bind((host, port))
+    except OSError as exc:
+        sock.close()
+        raise ServiceError(f"dashboard: cannot listen on {host}:{port}: "
+                           f"{exc.strerror or exc}") from None  # fmt: skip
+    sock.listen(128)
+    sock.set_inheritable(True)
+    return sock
+
+
+def main(site: SiteConfig, *, stop: threading.Event | None = None,
+         ready: Callable[[DashboardHandle], None] | None = None,
+         clock: Clock | None = None, port: int | None = None) -> int:  # fmt: skip
+    """Run the dashboard until SIGINT/SIGTERM (or ``stop``); ``port`` overrides [dashboard]
+    port (0: any free one, tests)."""
+    import uvicorn
+
+    cfg = site.dashboard
+    counters = Counters(COUNTERS)
+    clk = clock if clock is not None else Clock()
+    tls = bool(cfg.tls_certificate)
+    key = load_private_key(cfg.gateway_key) if cfg.gateway_key else None  # type: ignore[arg-type]
+    hub = Hub(counters, clk.time_ns, cfg.client_queue)
+    loop = ServiceLoop(SERVICE, site.name, cfg.instance, clock=clk, stop=stop,
+                       counters=lambda: {**counters.snapshot(), "ws.clients": hub.clients()},
+                       health_interval_s=cfg.health_interval_s, metrics=site.metrics)  # fmt: skip
+
+    def publish_command(msg: Message) -> None:
+        # a one-off put, as `roadtwin command send` does
+        if loop.bus is None:
+            loop.publish(msg)
+        else:
+            loop.bus.put(msg)
+
+    gateway = Gateway(site.name, key, publish_command, counters, clk.time_ns)
+    hub.observers.append(gateway.observe)
+    dash = Dashboard(site, counters, hub, gateway, reader_for(site), tls=tls,
+                     clock_ns=clk.time_ns)  # fmt: skip
+    app = build_app(dash)
+    sock = _bind(cfg.host, cfg.port if port is None else port)
+    bound = sock.getsockname()[1]
+    scheme = "https" if tls else "http"
+    url = f"{scheme}://{cfg.host}:{bound}/"
+    if not tls:
+        _log.warning("dashboard: no [dashboard] tls_certificate: serving plain HTTP")
+    uv = uvicorn.Config(app, log_level="warning", lifespan="off", access_log=False,
+                        ssl_certfile=cfg.tls_certificate or None,
+                        ssl_keyfile=cfg.tls_private_key or None,
+                        ws_ping_interval=20.0, ws_ping_timeout=20.0)  # fmt: skip
+    server = uvicorn.Server(uv)
+
+    def work(stop_event: threading.Event) -> None:
+        async def serve() -> None:
+            async def watch() -> None:
+                while not stop_event.is_set():
+                    await asyncio.sleep(STOP_POLL_S)
+                server.should_exit = True
+
+            watcher = asyncio.ensure_future(watch())
+            try:
+                await server.serve(sockets=[sock])
+            finally:
+                watcher.cancel()
+
+        server.should_exit = False
+        try:
+            asyncio.run(serve())
+        except SystemExit as exc:  # uvicorn exits on a startup failure (a bad certificate)
+            raise ServiceError(f"dashboard: the HTTP server could not start ({exc})") from None
+        if not stop_event.is_set():
+            raise ServiceError("dashboard: the HTTP server stopped")
+
+    def on_ready() -> None:
+        deadline = time.monotonic() + START_WAIT_S
+        while not server.started and time.monotonic() < deadline and not loop.stop.is_set():
+            time.sleep(0.02)
+        _log.info("dashboard: serving %s (viewing %s, commands %s)", url, cfg.viewing,
+                  "on" if gateway.enabled else "off")  # fmt: skip
+        if ready is not None:
+            ready(DashboardHandle(url, bound, dash))
+
+    try:
+        with loop.connect(site.bus):
+            for kind in PUSHED_KINDS:
+                loop.subscribe(keys.kind_wildcard(site.name, kind), hub.offer)
+            _prime(loop, site, hub)
+            return loop.run(work, ready=on_ready, status=lambda now, last: "ok")
+    finally:
+        sock.close()
+
+
+def _prime(loop: ServiceLoop, site: SiteConfig, hub: Hub) -> None:
+    """The latest pose and PLC sample of each machine, from the services' queryables."""
+    if loop.bus is None:
+        return
+    for kind in (keys.KIND_POSE, keys.KIND_PLC):
+        for reply in loop.bus.get(keys.kind_wildcard(site.name, kind), PRIME_TIMEOUT_S):
+            if reply.msg is not None:
+                hub.offer(reply.key, reply.msg)
+
+
+__all__ = ["SERVICE", "DashboardHandle", "main"]
