@@ -22,15 +22,16 @@ from typing import Any
 import pytest
 
 from dashboard_fixtures import WAIT_S, DashRig, pose, rig_fixture
-from plc_fixtures import READER, READER_PASSWORD  # noqa: F401  (the PLC's own users)
 from roadtwin.plc import audit as pa
 
 CHROMIUM, CHROMEDRIVER = "/usr/bin/chromium", "/usr/bin/chromedriver"
 
 pytestmark = [
     pytest.mark.integration,
-    pytest.mark.skipif(not (shutil.which(CHROMIUM) and shutil.which(CHROMEDRIVER)),
-                       reason="needs Debian's chromium and chromium-driver"),  # fmt: skip
+    pytest.mark.skipif(
+        not (shutil.which(CHROMIUM) and shutil.which(CHROMEDRIVER)),
+        reason="needs Debian's chromium and chromium-driver",
+    ),
 ]
 
 
@@ -98,7 +99,8 @@ def wait_js(driver: Any, script: str, timeout_s: float = WAIT_S) -> Any:
     from selenium.webdriver.support.ui import WebDriverWait
 
     return WebDriverWait(driver, timeout_s, poll_frequency=0.02).until(
-        lambda d: d.execute_script(script))
+        lambda d: d.execute_script(script)
+    )
 
 
 def text_of(driver: Any, element_id: str) -> str:
@@ -207,25 +209,32 @@ def test_logged_in_commands_round_trip_to_their_results(rig: DashRig, browser: A
     driver.find_element(By.ID, "login-user").send_keys("operator")
     driver.find_element(By.ID, "login-password").send_keys(rig.password)
     driver.find_element(By.ID, "login-button").click()
-    wait_js(driver, "return document.querySelector('#commands button[data-target=\"stop_cutting\"]')")
+    wait_js(
+        driver, "return document.querySelector('#commands button[data-target=\"stop_cutting\"]')"
+    )
     assert "operator" in text_of(driver, "user-name")
     assert rig.password not in driver.page_source
     assert not driver.get_cookies() or all(c["httpOnly"] for c in driver.get_cookies())
     driver.find_element(By.CSS_SELECTOR, '#commands button[data-target="stop_cutting"]').click()
-    li = wait_js(driver, "return document.querySelector('#cmd-results li[data-status=\"executed\"]')")
+    li = wait_js(
+        driver, "return document.querySelector('#cmd-results li[data-status=\"executed\"]')"
+    )
     assert "stop_cutting" in li.text and "executed" in li.text and "read back" in li.text
     # a value the collector refuses: its answer is shown too
     inp = driver.find_element(By.CSS_SELECTOR, 'input[data-target="cutting_head_speed_setpoint"]')
     driver.execute_script("arguments[0].value = '99'", inp)
     driver.find_element(By.CSS_SELECTOR,
                         '#commands button[data-target="cutting_head_speed_setpoint"]').click()  # fmt: skip
-    li = wait_js(driver, "return document.querySelector('#cmd-results li[data-status=\"rejected\"]')")
+    li = wait_js(
+        driver, "return document.querySelector('#cmd-results li[data-status=\"rejected\"]')"
+    )
     assert "out_of_range" in li.text
     driver.save_screenshot(str(tmp_path / "commands.png"))
     # audited by the collector as the logged-in operator
     rows = pa.read_rows(rig.site.plc.commands.audit_file)
     assert {(r["operator"], r["target"], r["outcome"]) for r in rows} >= {
         ("operator", "stop_cutting", "executed"),
-        ("operator", "cutting_head_speed_setpoint", "rejected")}
+        ("operator", "cutting_head_speed_setpoint", "rejected"),
+    }
     errors = [e for e in driver.get_log("browser") if e["level"] == "SEVERE"]
     assert not [e for e in errors if "/ws" not in e["message"]], errors

@@ -6,7 +6,10 @@ import { Chart } from '/static/chart.js';
 
 const $ = (id) => document.getElementById(id);
 const DEG = Math.PI / 180;
-const twin = (window.__twin = { latencies: [], frames: 0, drawn: {}, state: 'connecting', site: null });
+// frames: animation frames of the page; renders: those that drew the scene (it is drawn only
+// when something changed: new data, the camera moved, a resize; three.js "render on demand")
+const twin = (window.__twin = { latencies: [], frames: 0, renders: 0, drawn: {}, state: 'connecting', site: null });
+let dirty = true;
 const nowMs = () => performance.timeOrigin + performance.now();
 
 let site = null;
@@ -44,12 +47,13 @@ async function api(path, body) {
 }
 
 // ------------------------------------------------------------------ scene
-const renderer = new THREE.WebGLRenderer({ canvas: $('scene-canvas'), antialias: true, preserveDrawingBuffer: true });
+const renderer = new THREE.WebGLRenderer({ canvas: $('scene-canvas'), antialias: false, preserveDrawingBuffer: true, powerPreference: 'high-performance' });
 const scene = new THREE.Scene();
 scene.background = new THREE.Color(0x20262e);
 scene.add(roadwayGroup);
 const camera = new THREE.PerspectiveCamera(55, 1, 0.05, 500);
 const controls = new OrbitControls(camera, renderer.domElement);
+controls.addEventListener('change', () => { dirty = true; });
 scene.add(new THREE.HemisphereLight(0xdde8ff, 0x30302a, 1.6));
 const sun = new THREE.DirectionalLight(0xffffff, 1.4);
 sun.position.set(5, 12, 6);
@@ -150,6 +154,7 @@ function pushTrail(st, x, y, z) {
   pts.forEach((p, i) => { arr[3 * i] = p[0]; arr[3 * i + 1] = p[1]; arr[3 * i + 2] = p[2]; });
   st.trail.geometry.attributes.position.needsUpdate = true;
   st.trail.geometry.setDrawRange(0, pts.length);
+  dirty = true;
 }
 
 function resize() {
@@ -159,6 +164,7 @@ function resize() {
     renderer.setSize(w, h, false);
     camera.aspect = w / h;
     camera.updateProjectionMatrix();
+    dirty = true;
   }
 }
 
@@ -166,8 +172,11 @@ function frame() {
   requestAnimationFrame(frame);
   resize();
   controls.update();
-  renderer.render(scene, camera);
   twin.frames++;
+  if (!dirty) return;
+  dirty = false;
+  renderer.render(scene, camera);
+  twin.renders++;
   const now = nowMs();
   for (const [id, st] of Object.entries(machines)) {
     if (st.newPose) { // drawn now: blink time -> on screen
@@ -315,6 +324,7 @@ function onPose(msg, rxMs) {
   st.pose = msg;
   st.poseRx = rxMs;
   st.newPose = true;
+  dirty = true;
   st.group.visible = true;
   st.group.position.set(msg.x_m, msg.y_m, msg.z_m);
   setPose(st.group, msg.heading_deg, msg.pitch_deg, msg.roll_deg);
@@ -329,6 +339,7 @@ function onPlc(msg) {
   const v = msg.values;
   if (typeof v.boom_swing_deg === 'number' || typeof v.boom_lift_deg === 'number') {
     st.boom.rotation.set(0, -(v.boom_lift_deg || 0) * DEG, (v.boom_swing_deg || 0) * DEG, 'ZYX');
+    dirty = true;
   }
   if (msg.machine === selected) { chartPlc(msg.t_ns, v); showPlc(); }
 }
