@@ -10,6 +10,7 @@ from __future__ import annotations
 import os
 import signal
 import sqlite3
+import stat
 import subprocess
 import tomllib
 from pathlib import Path
@@ -58,9 +59,16 @@ def test_up_runs_stores_poses_and_leaves_nothing(tmp_path: Path) -> None:
     out, _ = proc.communicate(timeout=RUN_LIMIT_S)
     assert proc.returncode == 0, out
     pids = up_pids(out)
-    expected = {"router", "twin-store", "archiver", "pose-fusion", "plc-collector", "locator",
-                "uwb-ingest"}  # fmt: skip
+    expected = {"router", "twin-store", "archiver", "dashboard", "pose-fusion", "plc-collector",
+                "locator", "uwb-ingest"}  # fmt: skip
     assert expected | {"sim-anchors", "plc-sim"} == set(pids), out
+    # the twin view, secured by default: TLS, an operator login whose password is in a 0600 file
+    pw_file = tmp_path / "var" / "up" / "dashboard" / "operator.password"
+    assert "twin view: https://127.0.0.1:" in out and str(pw_file) in out
+    assert stat.S_IMODE(os.stat(pw_file).st_mode) == 0o600
+    password = pw_file.read_text().strip()
+    logs = "".join(p.read_text() for p in (tmp_path / "var" / "up" / "logs").glob("*.log"))
+    assert password not in out and password not in logs
     assert "sqlite " + str(tmp_path / "var" / "roadtwin.sqlite3") in out
     assert [p for p in pids.values() if _alive(p)] == []
     assert _processes_mentioning(str(tmp_path)) == []
@@ -90,7 +98,7 @@ def test_sigint_stops_everything_within_budget(tmp_path: Path) -> None:
             break
     text = "".join(lines)
     pids = up_pids(text)
-    assert len(pids) == 9, text  # 7 services (plc-collector too), anchors and plc-sim
+    assert len(pids) == 10, text  # 8 services (plc-collector, dashboard), anchors and plc-sim
     assert all(_alive(p) for p in pids.values())
     proc.send_signal(signal.SIGINT)
     try:

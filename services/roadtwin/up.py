@@ -74,9 +74,11 @@ from roadtwin.plc.local import has_plc, provision_sim_plc, uses_sim
 
 #: Services in start order (consumers first); they stop in the reverse order. plc-collector
 #: runs when the site has a PLC ([plc] machines; `up` gives a site without one the simulator).
-SERVICES = ("router", "twin-store", "archiver", "pose-fusion", "plc-collector", "locator",
-            "uwb-ingest")  # fmt: skip
+SERVICES = ("router", "twin-store", "archiver", "dashboard", "pose-fusion", "plc-collector",
+            "locator", "uwb-ingest")  # fmt: skip
 PLC_COLLECTOR = "plc-collector"
+#: The web twin view; started only when three.js is installed (npm ci), else `up` says so.
+DASHBOARD = "dashboard"
 #: The simulated anchors, started last, stopped first.
 SIM_ANCHORS = "sim-anchors"
 #: The simulated PLC (hardware, not on the bus), started just before the collector when a
@@ -86,6 +88,7 @@ SIM_PLC = "plc-sim"
 HEALTH_NAME = {
     "twin-store": "twin-store",
     "archiver": "archiver",
+    "dashboard": "dashboard",
     "pose-fusion": "pose-fusion",
     "plc-collector": "plc-collector",
     "locator": "locator",
@@ -216,6 +219,14 @@ def resolve_site(
         data.setdefault("store", {})["url"] = mysql_url
     if base.machines and not has_plc(data):
         provision_sim_plc(data, base.name, base.var_dir, [m.id for m in base.machines])
+    # the dashboard's secure default (issue 14): TLS, the gateway key trusted by plc-collector,
+    # one operator login whose password is only in a 0600 file
+    from roadtwin.dashboard.provision import provision_dashboard
+
+    pw_file = provision_dashboard(data, base.var_dir)
+    if pw_file is not None:
+        print(f"roadtwin up: dashboard login: user operator, password in {pw_file}",
+              file=sys.stderr)  # fmt: skip
     ingest = data.setdefault("ingest", {})
     if not ingest.get("anchor_keys_file"):
         # authenticated anchors by default (issue 13): a fresh secret per simulated anchor,
@@ -277,6 +288,9 @@ def write_local_site(
     ingest = data.setdefault("ingest", {})
     ingest["udp_host"] = "127.0.0.1"
     ingest["udp_port"] = uport
+    dash = data.setdefault("dashboard", {})
+    dash["host"] = "127.0.0.1"
+    dash["port"] = free_port()
     plc = data.setdefault("plc", {})
     if not has_plc(data):  # the simulated PLC `up` adds listens on a port of its own
         plc.setdefault("sim", {})["endpoint"] = f"opc.tcp://127.0.0.1:{free_port()}"
@@ -314,6 +328,11 @@ def endpoint_of(name: str, site: SiteConfig) -> str:
         return f"{bus} -> {target}"
     if name == "archiver":
         return f"{bus} -> {site.archive.dir}"
+    if name == DASHBOARD:
+        d = site.dashboard
+        scheme = "https" if d.tls_certificate else "http"
+        host = "127.0.0.1" if d.host in ("0.0.0.0", "::") else d.host
+        return f"{scheme}://{host}:{d.port}/ (users {d.users_file or '-'}) <- {bus}"
     if name == SIM_ANCHORS:
         return f"-> udp/{site.ingest.udp_host}:{site.ingest.udp_port}"
     if name == SIM_PLC:
@@ -332,10 +351,20 @@ def site_services(site: SiteConfig) -> tuple[str, ...]:
     for name in SERVICES:
         if name == PLC_COLLECTOR and not site.plc.machines:
             continue
+        if name == DASHBOARD and not _three_installed(site):
+            print("roadtwin up: dashboard not started: three.js is not installed "
+                  "(run `npm ci` at the repository root)", file=sys.stderr)  # fmt: skip
+            continue
         out.append(name)
         if name == "router" and site.plc.machines and uses_sim(site.plc):
             out.append(SIM_PLC)
     return tuple(out)
+
+
+def _three_installed(site: SiteConfig) -> bool:
+    from roadtwin.dashboard.app import three_dir
+
+    return (three_dir(site) / "build" / "three.module.js").exists()
 
 
 # --------------------------------------------------------------------------------------------
@@ -519,8 +548,8 @@ class Stack:
         if proc.name == SIM_PLC:
             return True  # waited for by plc-collector
         self.open_watch()
-        if proc.name == PLC_COLLECTOR:
-            # a producer nothing else waits for: its start-up overlaps the UWB chain's
+        if proc.name in (PLC_COLLECTOR, DASHBOARD):
+            # nothing else waits for them: their start-up overlaps the UWB chain's
             return True
         return self.wait_health(proc)
 
@@ -907,6 +936,8 @@ def run_up(
         if not failed:
             print(f"roadtwin up: site {site.name!r} from {site_path}", file=out)
             print(stack.table(), file=out)
+            if any(p.name == DASHBOARD for p in stack.procs):
+                print(f"twin view: {endpoint_of(DASHBOARD, stack.site).split(' ')[0]}", file=out)
             print(f"logs: {stack.log_dir}", file=out)
             out.flush()
         started = time.monotonic()

@@ -108,7 +108,7 @@ def main(site: SiteConfig, *, stop: threading.Event | None = None,
     uv = uvicorn.Config(app, log_level="warning", lifespan="off", access_log=False,
                         ssl_certfile=cfg.tls_certificate or None,
                         ssl_keyfile=cfg.tls_private_key or None,
-                        ws_ping_interval=20.0, ws_ping_timeout=20.0)  # fmt: skip
+                        ws_ping_interval=20.0, timeout_graceful_shutdown=1.0, ws_ping_timeout=20.0)  # fmt: skip
     server = uvicorn.Server(uv)
 
     def work(stop_event: threading.Event) -> None:
