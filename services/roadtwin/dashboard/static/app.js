@@ -332,6 +332,19 @@ function onPose(msg, rxMs) {
   if (msg.machine === selected) { chartPose(msg); showPose(); }
 }
 
+// the tags' own fixes (TagFix), small markers where the locator puts them
+const tagMarkers = {};
+const tagMaterial = new THREE.MeshBasicMaterial({ color: 0x9dff6a });
+function onFix(msg) {
+  let m = tagMarkers[msg.tag];
+  if (!m) {
+    m = tagMarkers[msg.tag] = new THREE.Mesh(new THREE.SphereGeometry(0.035, 8, 6), tagMaterial);
+    roadwayGroup.add(m);
+  }
+  m.position.set(msg.x_m, msg.y_m, msg.z_m);
+  dirty = true;
+}
+
 function onPlc(msg) {
   const st = machines[msg.machine];
   if (!st) return;
@@ -358,6 +371,7 @@ function connect() {
     for (const f of JSON.parse(ev.data)) {
       if (f.kind === 'pose') onPose(f.msg, rx);
       else if (f.kind === 'plc') onPlc(f.msg);
+      else if (f.kind === 'fix') onFix(f.msg);
       else if (f.kind === 'cmd_result') onResult(f.msg);
     }
   };
