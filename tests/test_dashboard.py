@@ -198,7 +198,8 @@ def test_commands_need_an_operator_and_are_signed_for_them_by_the_gateway(rig: D
                 {**cmd, "target": "a/b"}, {**cmd, "reason": "x" * 201}, {**cmd, "reason": "\n"}):  # fmt: skip
         assert rig.http("POST", "/api/command", bad, cookie=op)[0] == 400, bad
     assert rig.http("POST", "/api/command", b"[1", cookie=op)[0] == 400
-    assert rig.counters()["http.rejected.bad_input"] == before + 7
+    assert rig.http("POST", "/api/command", b"{" + b" " * 10_000 + b"}", cookie=op)[0] == 400
+    assert rig.counters()["http.rejected.bad_input"] == before + 8
     # no plc-collector on this rig: the command goes out signed, nobody answers
     status, _, body = rig.http("POST", "/api/command", cmd, cookie=op)
     assert status == 504 and body["result"] is None

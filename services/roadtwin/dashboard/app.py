@@ -59,6 +59,7 @@ from roadtwin.dashboard.gateway import Gateway
 from roadtwin.dashboard.history import HistoryError, HistoryReader
 from roadtwin.dashboard.hub import Hub
 from roadtwin.dashboard.scene import scene
+from roadtwin.plc.security import SecurityError
 from roadtwin.services import Counters
 
 _log = logging.getLogger(__name__)
@@ -140,9 +141,19 @@ class Dashboard:
         return None
 
     async def json_body(self, request: Request) -> dict[str, Any] | None:
-        body = await request.body()
-        if len(body) > MAX_BODY:
+        """The JSON object of a POST (None: not one, or longer than MAX_BODY; a longer body
+        is not read)."""
+        try:
+            declared = int(request.headers.get("content-length", "0"))
+        except ValueError:
             return None
+        if declared > MAX_BODY:
+            return None
+        body = b""
+        async for chunk in request.stream():
+            body += chunk
+            if len(body) > MAX_BODY:
+                return None
         try:
             data = json.loads(body)
         except (ValueError, UnicodeDecodeError):
@@ -175,7 +186,11 @@ class Dashboard:
             self.counters.count("login.limited")
             return JSONResponse({"error": "too many failed logins; wait and retry"},
                                 status_code=429)  # fmt: skip
-        role = await run_in_threadpool(check_password, self.cfg.users_file, user, password)
+        try:
+            role = await run_in_threadpool(check_password, self.cfg.users_file, user, password)
+        except SecurityError as exc:
+            _log.error("dashboard: users file: %s", exc)
+            return JSONResponse({"error": "logins unavailable (users file)"}, status_code=503)
         if role is None:
             self.limiter.failed(*limit_keys)
             self.counters.count("login.failed")
