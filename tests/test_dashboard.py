@@ -17,7 +17,15 @@ import pytest
 from websockets.exceptions import InvalidStatus
 from websockets.sync.client import connect
 
-from dashboard_fixtures import READER_PW, READER_USER, WAIT_S, DashRig, pose, rig_fixture
+from dashboard_fixtures import (
+    READER_PW,
+    READER_USER,
+    WAIT_S,
+    DashRig,
+    pose,
+    rig_fixture,
+    write_site,
+)
 from netutil import wait_until
 from roadtwin import keys
 from roadtwin.config import load_site
@@ -275,3 +283,54 @@ def test_site_file_dashboard_errors(tmp_path: Path) -> None:
         p.write_text(base.read_text() + f"\n[dashboard]\n{bad}\n")
         with pytest.raises(ConfigError, match="dashboard"):
             load_site(p)
+
+
+@pytest.mark.integration
+def test_service_process_stops_on_sigint_with_a_browser_connected(tmp_path: Path) -> None:
+    import signal
+    import subprocess
+    import sys
+
+    from netutil import free_port
+    from roadtwin.bus import Bus, BusConfig
+    from roadtwin.messages import Health
+
+    port = free_port()
+    site_path, _ = write_site(tmp_path, with_plc=False, dashboard={"port": port})
+    site = load_site(site_path)
+    got: list[Health] = []
+    with Bus(BusConfig(mode="router", listen=tuple(site.router.listen))) as router:  # type: ignore[union-attr]
+        router.subscribe(keys.kind_wildcard(site.name, keys.KIND_HEALTH),
+                         lambda _k, m: got.append(m), [Health])  # fmt: skip
+        proc = subprocess.Popen([sys.executable, "-m", "roadtwin.cli", "service", "dashboard",
+                                 "--config", str(site_path)], stderr=subprocess.PIPE, text=True)  # fmt: skip
+        try:
+            assert wait_until(lambda: any(h.service == "dashboard" for h in got), WAIT_S)
+            ctx = ssl_context_for(site)
+            assert wait_until(lambda: _listening(port), WAIT_S)
+            with connect(f"wss://127.0.0.1:{port}/ws", ssl=ctx,
+                         origin=f"https://127.0.0.1:{port}", open_timeout=WAIT_S):  # fmt: skip
+                proc.send_signal(signal.SIGINT)
+                rc = proc.wait(5.0)  # the brief's contract: a service exits within 5 s
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
+        err = proc.stderr.read() if proc.stderr else ""
+        assert rc == 0, err
+        assert "Traceback" not in err
+        assert wait_until(lambda: any(h.service == "dashboard" and h.status == "stopping"
+                                      for h in got), WAIT_S)  # fmt: skip
+
+
+def ssl_context_for(site):  # type: ignore[no-untyped-def]
+    import ssl
+
+    return ssl.create_default_context(cafile=site.dashboard.tls_certificate)
+
+
+def _listening(port: int) -> bool:
+    import socket
+
+    with socket.socket() as s:
+        return s.connect_ex(("127.0.0.1", port)) == 0
