@@ -60,7 +60,7 @@ sun.position.set(5, 12, 6);
 scene.add(sun);
 
 function box(w, d, h, color, opts = {}) {
-  return new THREE.Mesh(new THREE.BoxGeometry(w, d, h), new THREE.MeshStandardMaterial({ color, ...opts }));
+  return new THREE.Mesh(new THREE.BoxGeometry(w, d, h), new THREE.MeshLambertMaterial({ color, ...opts }));
 }
 
 function buildRoadway(s) {
@@ -68,14 +68,14 @@ function buildRoadway(s) {
   const L = r.x1 - r.x0, W = r.y1 - r.y0, H = r.z1 - r.z0;
   const cx = (r.x0 + r.x1) / 2, cy = (r.y0 + r.y1) / 2;
   const floor = new THREE.Mesh(new THREE.PlaneGeometry(L, W),
-    new THREE.MeshStandardMaterial({ color: 0x4a4438, side: THREE.DoubleSide }));
+    new THREE.MeshLambertMaterial({ color: 0x4a4438, side: THREE.DoubleSide }));
   floor.position.set(cx, cy, r.z0);
   roadwayGroup.add(floor);
   const grid = new THREE.GridHelper(Math.max(L, W), Math.max(1, Math.round(Math.max(L, W))), 0x6d6655, 0x57513f);
   grid.rotation.x = Math.PI / 2; // GridHelper lies in its x-z plane: into the roadway x-y plane
   grid.position.set(cx, cy, r.z0 + 0.002);
   roadwayGroup.add(grid);
-  const wallMat = new THREE.MeshStandardMaterial({ color: 0x59616b, transparent: true, opacity: 0.35, side: THREE.DoubleSide, depthWrite: false });
+  const wallMat = new THREE.MeshLambertMaterial({ color: 0x59616b, transparent: true, opacity: 0.35, side: THREE.DoubleSide, depthWrite: false });
   for (const y of [r.y0, r.y1]) {
     const wall = new THREE.Mesh(new THREE.PlaneGeometry(L, H), wallMat);
     wall.rotation.x = Math.PI / 2; // plane normal +z -> -y: a wall standing on the floor
@@ -83,7 +83,7 @@ function buildRoadway(s) {
     roadwayGroup.add(wall);
   }
   const roof = new THREE.Mesh(new THREE.PlaneGeometry(L, W),
-    new THREE.MeshStandardMaterial({ color: 0x6b7077, transparent: true, opacity: 0.12, side: THREE.DoubleSide, depthWrite: false }));
+    new THREE.MeshLambertMaterial({ color: 0x6b7077, transparent: true, opacity: 0.12, side: THREE.DoubleSide, depthWrite: false }));
   roof.position.set(cx, cy, r.z1);
   roadwayGroup.add(roof);
   const ax = s.axis;
@@ -94,7 +94,7 @@ function buildRoadway(s) {
   axisLine.position.z = 0.01;
   roadwayGroup.add(axisLine);
   for (const a of s.anchors) {
-    const m = new THREE.Mesh(new THREE.SphereGeometry(0.07, 16, 12), new THREE.MeshStandardMaterial({ color: 0x3fa7ff, emissive: 0x0b3a66 }));
+    const m = new THREE.Mesh(new THREE.SphereGeometry(0.07, 16, 12), new THREE.MeshLambertMaterial({ color: 0x3fa7ff, emissive: 0x0b3a66 }));
     m.position.set(...a.position_m);
     roadwayGroup.add(m);
   }
@@ -110,13 +110,13 @@ function buildRoadway(s) {
 function buildMachine(m) {
   const b = m.body;
   const group = new THREE.Group();
-  const body = box(b.length_m, b.width_m, b.height_m, 0xd8a21a, { metalness: 0.2, roughness: 0.6 });
+  const body = box(b.length_m, b.width_m, b.height_m, 0xd8a21a);
   group.add(body);
   const cab = box(b.length_m * 0.25, b.width_m * 0.35, b.height_m * 0.5, 0x30343a);
   cab.position.set(-b.length_m * 0.25, -b.width_m * 0.25, b.height_m * 0.75);
   group.add(cab);
   for (const p of Object.values(m.tags)) {
-    const t = new THREE.Mesh(new THREE.SphereGeometry(0.05, 12, 8), new THREE.MeshStandardMaterial({ color: 0xff4d6d }));
+    const t = new THREE.Mesh(new THREE.SphereGeometry(0.05, 12, 8), new THREE.MeshLambertMaterial({ color: 0xff4d6d }));
     t.position.set(...p);
     group.add(t);
   }
@@ -124,12 +124,12 @@ function buildMachine(m) {
   // (positive left), lift about body -y (positive up), as the PLC reports them
   const boom = new THREE.Group();
   boom.position.set(b.length_m / 2, 0, b.height_m / 2);
-  const arm = new THREE.Mesh(new THREE.CylinderGeometry(0.12, 0.15, b.boom_length_m, 16), new THREE.MeshStandardMaterial({ color: 0xb08614 }));
+  const arm = new THREE.Mesh(new THREE.CylinderGeometry(0.12, 0.15, b.boom_length_m, 16), new THREE.MeshLambertMaterial({ color: 0xb08614 }));
   arm.rotation.z = -Math.PI / 2; // cylinder axis y -> boom axis x
   arm.position.x = b.boom_length_m / 2;
   boom.add(arm);
   const head = new THREE.Mesh(new THREE.CylinderGeometry(b.head_radius_m * 0.8, b.head_radius_m, b.head_length_m, 20),
-    new THREE.MeshStandardMaterial({ color: 0x8c9096, metalness: 0.6, roughness: 0.35 }));
+    new THREE.MeshLambertMaterial({ color: 0x8c9096 }));
   head.rotation.z = -Math.PI / 2;
   head.position.x = b.boom_length_m + b.head_length_m / 2;
   boom.add(head);
@@ -137,22 +137,33 @@ function buildMachine(m) {
   group.visible = false;
   roadwayGroup.add(group);
   const trailGeom = new THREE.BufferGeometry();
-  trailGeom.setAttribute('position', new THREE.BufferAttribute(new Float32Array(3 * 4000), 3));
+  trailGeom.setAttribute('position', new THREE.BufferAttribute(new Float32Array(3 * TRAIL_POINTS), 3));
   trailGeom.setDrawRange(0, 0);
   const trail = new THREE.Line(trailGeom, new THREE.LineBasicMaterial({ color: 0x7cf0ff }));
   roadwayGroup.add(trail);
-  return { group, boom, trail, trailPts: [] };
+  return { group, boom, trail, trailPts: [], trailRewrite: true };
 }
 
+const TRAIL_POINTS = 4000;
+// The trail is appended to its buffer; only the new point is uploaded, except after the
+// buffer was compacted (then all of it, until the next render).
 function pushTrail(st, x, y, z) {
   const pts = st.trailPts;
   const last = pts[pts.length - 1];
   if (last && Math.hypot(last[0] - x, last[1] - y, last[2] - z) < 0.01) return;
+  const attr = st.trail.geometry.attributes.position;
+  const arr = attr.array;
+  if (pts.length >= TRAIL_POINTS) { // full: keep the newer half
+    pts.splice(0, TRAIL_POINTS / 2);
+    pts.forEach((p, i) => { arr[3 * i] = p[0]; arr[3 * i + 1] = p[1]; arr[3 * i + 2] = p[2]; });
+    st.trailRewrite = true;
+  }
+  const i = pts.length;
   pts.push([x, y, z]);
-  if (pts.length > 4000) pts.splice(0, pts.length - 4000);
-  const arr = st.trail.geometry.attributes.position.array;
-  pts.forEach((p, i) => { arr[3 * i] = p[0]; arr[3 * i + 1] = p[1]; arr[3 * i + 2] = p[2]; });
-  st.trail.geometry.attributes.position.needsUpdate = true;
+  arr[3 * i] = x; arr[3 * i + 1] = y; arr[3 * i + 2] = z;
+  if (st.trailRewrite) attr.clearUpdateRanges(); // no range: the whole buffer
+  else attr.addUpdateRange(3 * i, 3);
+  attr.needsUpdate = true;
   st.trail.geometry.setDrawRange(0, pts.length);
   dirty = true;
 }
@@ -177,6 +188,7 @@ function frame() {
   dirty = false;
   renderer.render(scene, camera);
   twin.renders++;
+  for (const st of Object.values(machines)) st.trailRewrite = false;
   const now = nowMs();
   for (const [id, st] of Object.entries(machines)) {
     if (st.newPose) { // drawn now: blink time -> on screen
