@@ -33,7 +33,7 @@ READER_USER, READER_PW = "watcher", "just watching"
 
 
 def write_site(
-    tmp: Path, *, with_plc: bool, dashboard: dict[str, Any] | None = None
+    tmp: Path, *, with_plc: bool, dashboard: dict[str, Any] | None = None, machines: int = 1
 ) -> tuple[Path, Path]:
     """(site file, operator password file) of a secured local site on free ports."""
     pki = make_pki(tmp / "pki")
@@ -45,6 +45,9 @@ max_age_s = 30.0
     text = plc_site_text(tmp, pki, free_port(), free_port(), commands)
     data = tomllib.loads(text)
     data["var_dir"] = str(tmp / "var")
+    for i in range(2, machines + 1):  # more machines like RH1 (their PLC: none)
+        tags = {f"{t}{i}": p for t, p in data["machines"][0]["tags"].items()}
+        data["machines"].append({"id": f"RH{i}", "tags": tags})
     if not with_plc:
         plc = data["plc"]
         for k in ("endpoint", "machine"):
@@ -63,9 +66,11 @@ max_age_s = 30.0
 class DashRig:
     """Router, twin-store, [plc-sim, plc-collector,] dashboard on threads; a bus client."""
 
-    def __init__(self, tmp: Path, *, with_plc: bool, dashboard: dict[str, Any] | None = None):
+    def __init__(self, tmp: Path, *, with_plc: bool, dashboard: dict[str, Any] | None = None,
+                 machines: int = 1) -> None:  # fmt: skip
         self.tmp = tmp
-        self.site_path, pw_file = write_site(tmp, with_plc=with_plc, dashboard=dashboard)
+        self.site_path, pw_file = write_site(tmp, with_plc=with_plc, dashboard=dashboard,
+                                             machines=machines)  # fmt: skip
         self.password = pw_file.read_text().strip()
         self.site: SiteConfig = load_site(self.site_path)
         self.with_plc = with_plc

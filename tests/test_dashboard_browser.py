@@ -82,7 +82,7 @@ class Publisher:
 
 @pytest.fixture(scope="module")
 def rig(tmp_path_factory: pytest.TempPathFactory) -> Iterator[DashRig]:
-    yield from rig_fixture(tmp_path_factory.mktemp("dashb"), with_plc=True)
+    yield from rig_fixture(tmp_path_factory.mktemp("dashb"), with_plc=True, machines=2)
 
 
 @pytest.fixture(scope="module")
@@ -146,6 +146,20 @@ def test_the_twin_view_live(rig: DashRig, browser: Any, tmp_path: Path) -> None:
         share, colours, w, h = driver.execute_script(NON_BLANK)
         assert w > 100 and h > 100 and share > 0.05 and colours > 8, (share, colours)
         driver.save_screenshot(str(tmp_path / "live.png"))
+        # a second machine: its own panels when selected; back to RH1
+        rig.bus.put(pose(rig.site.name, "RH2", 4.0, heading=-30.0))
+        wait_js(driver, "return window.__twin.drawn.RH2 !== undefined")
+        driver.execute_script("const s = document.getElementById('machine-select'); "
+                              "s.value = 'RH2'; s.dispatchEvent(new Event('change'))")  # fmt: skip
+        wait_js(driver, "return document.getElementById('pose-x').textContent.startsWith('4.000')")
+        assert text_of(driver, "pose-machine") == "RH2"
+        assert text_of(driver, "pose-heading").startswith("-30.00")
+        options = driver.execute_script("return [...document.getElementById('machine-select')"
+                                        ".options].map(o => o.textContent)")  # fmt: skip
+        assert options[0].startswith("RH1") and options[1].startswith("RH2"), options
+        driver.execute_script("const s = document.getElementById('machine-select'); "
+                              "s.value = 'RH1'; s.dispatchEvent(new Event('change'))")  # fmt: skip
+        wait_js(driver, "return document.getElementById('pose-x').textContent.startsWith('2.345')")
         pub.x = 2.5
     # the data stops: stale
     t1 = time.monotonic()

@@ -305,7 +305,7 @@ class Dashboard:
 
         closed = asyncio.ensure_future(reader())
         try:
-            while not closed.done():
+            while not closed.done() and not client.closed:
                 waker = asyncio.ensure_future(client.event.wait())
                 await asyncio.wait({waker, closed}, return_when=asyncio.FIRST_COMPLETED)
                 waker.cancel()
@@ -314,6 +314,8 @@ class Dashboard:
                 if frames and not closed.done():
                     await websocket.send_text("[" + ",".join(frames) + "]")
                     self.counters.count("ws.sent", len(frames))
+            if client.closed and not closed.done():
+                await websocket.close(code=1001)  # going away: the server stops
         except (WebSocketDisconnect, RuntimeError, OSError):
             pass
         finally:

@@ -112,6 +112,17 @@ class Hub:
             self._clients.discard(client)
         client.closed = True
 
+    def shutdown(self) -> None:
+        """Tell every client's sender to close its WebSocket (the server is stopping)."""
+        with self._lock:
+            clients = list(self._clients)
+        for c in clients:
+            c.closed = True
+            try:
+                c.loop.call_soon_threadsafe(c.event.set)
+            except RuntimeError:
+                pass
+
     def clients(self) -> int:
         with self._lock:
             return len(self._clients)

@@ -108,7 +108,7 @@ def main(site: SiteConfig, *, stop: threading.Event | None = None,
     uv = uvicorn.Config(app, log_level="warning", lifespan="off", access_log=False,
                         ssl_certfile=cfg.tls_certificate or None,
                         ssl_keyfile=cfg.tls_private_key or None,
-                        ws_ping_interval=20.0, timeout_graceful_shutdown=1.0, ws_ping_timeout=20.0)  # fmt: skip
+                        ws_ping_interval=20.0, timeout_graceful_shutdown=0.5, ws_ping_timeout=20.0)  # fmt: skip
     server = uvicorn.Server(uv)
 
     def work(stop_event: threading.Event) -> None:
@@ -116,6 +116,8 @@ def main(site: SiteConfig, *, stop: threading.Event | None = None,
             async def watch() -> None:
                 while not stop_event.is_set():
                     await asyncio.sleep(STOP_POLL_S)
+                hub.shutdown()  # the browsers' WebSockets closed by us: a quick, clean stop
+                await asyncio.sleep(STOP_POLL_S)
                 server.should_exit = True
 
             watcher = asyncio.ensure_future(watch())
