@@ -252,3 +252,30 @@ def test_logged_in_commands_round_trip_to_their_results(rig: DashRig, browser: A
     }
     errors = [e for e in driver.get_log("browser") if e["level"] == "SEVERE"]
     assert not [e for e in errors if "/ws" not in e["message"]], errors
+
+
+def test_viewing_behind_a_login(browser: Any, tmp_path: Path) -> None:
+    from selenium.webdriver.common.by import By
+
+    from dashboard_fixtures import READER_PW, READER_USER
+
+    gen = rig_fixture(tmp_path / "rig", with_plc=False, dashboard={"viewing": "login"})
+    rig = next(gen)
+    driver = browser
+    try:
+        driver.get(rig.origin + "/")
+        wait_js(driver, "return !document.getElementById('login-form').hidden")
+        assert driver.execute_script("return document.getElementById('main').hidden")
+        assert driver.execute_script("return window.__twin.site") is None
+        driver.find_element(By.ID, "login-user").send_keys(READER_USER)
+        driver.find_element(By.ID, "login-password").send_keys(READER_PW)
+        driver.find_element(By.ID, "login-button").click()
+        wait_js(driver, "return window.__twin.site && window.__twin.frames > 2")
+        rig.bus.put(pose(rig.site.name, "RH1", 1.75))
+        wait_js(driver, "return document.getElementById('pose-x').textContent.startsWith('1.750')")
+        assert "operator" in text_of(driver, "commands")  # a reader sees no buttons
+        driver.save_screenshot(str(tmp_path / "reader.png"))
+        errors = [e for e in driver.get_log("browser") if e["level"] == "SEVERE"]
+        assert not [e for e in errors if "/ws" not in e["message"]], errors
+    finally:
+        gen.close()
