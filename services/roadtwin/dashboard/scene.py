@@ -15,10 +15,10 @@ import numpy as np
 from roadtwin.config import SiteConfig
 from roadtwin.plc.variables import BY_NAME, MODE_NAMES
 
-#: Roadway margin around the anchors' bounding box when the site gives no size (m).
-ROADWAY_MARGIN_M = 0.0
 #: Body margin around the tag layout when the site gives no size (m).
 BODY_MARGIN_M = 0.25
+#: Body height when the tags give none (all at or below the centre) (m).
+MIN_BODY_HEIGHT_M = 0.6
 #: Unit of a variable by its name's suffix (roadtwin.plc.variables naming).
 SUFFIX_UNITS = {"_a": "A", "_kw": "kW", "_rpm": "r/min", "_deg": "°", "_mps": "m/s",
                 "_mpa": "MPa", "_c": "°C", "_pct": "%"}  # fmt: skip
@@ -46,7 +46,7 @@ def roadway(site: SiteConfig) -> dict[str, float]:
     """Floor/walls/roof box: x from..to, y right..left wall, z floor..roof."""
     d = site.dashboard
     p = site.anchor_positions_m()
-    lo, hi = p.min(axis=0) - ROADWAY_MARGIN_M, p.max(axis=0) + ROADWAY_MARGIN_M
+    lo, hi = p.min(axis=0), p.max(axis=0)
     x0, x1 = float(lo[0]), float(hi[0])
     if d.roadway_length_m > 0:
         x1 = x0 + d.roadway_length_m
@@ -64,7 +64,8 @@ def body_size(site: SiteConfig, tags: np.ndarray) -> dict[str, float]:
     span = tags.max(axis=0) - tags.min(axis=0)
     length = d.body_length_m or float(span[0]) + 2 * BODY_MARGIN_M
     width = d.body_width_m or float(span[1]) + 2 * BODY_MARGIN_M
-    height = d.body_height_m or max(float(tags[:, 2].max()), 0.3)
+    # the body frame's origin is the machine centre: tags on the top surface -> twice their z
+    height = d.body_height_m or max(2 * float(tags[:, 2].max()), MIN_BODY_HEIGHT_M)
     return {"length_m": length, "width_m": width, "height_m": height,
             "boom_length_m": d.boom_length_m, "head_radius_m": d.cutting_head_radius_m,
             "head_length_m": d.cutting_head_length_m}  # fmt: skip
