@@ -49,6 +49,7 @@ SERVICES: dict[str, str] = {
     "plc-sim": "roadtwin.plc.sim_server:main",
     "plc-collector": "roadtwin.plc.collector:main",
     "foxglove": "roadtwin.foxglove_live.service:main",
+    "dashboard": "roadtwin.dashboard.service:main",
 }
 
 #: Nanoseconds per second.
@@ -63,6 +64,7 @@ METRICS_PORT_OFFSET: dict[str, int] = {
     "archiver": 4,
     "plc-collector": 5,
     "foxglove": 6,
+    "dashboard": 7,
 }
 
 
