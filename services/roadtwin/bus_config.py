@@ -7,6 +7,7 @@ works where zenoh is not installed. ``roadtwin.bus`` re-exports both classes.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from collections.abc import Iterable
 from dataclasses import dataclass, field
@@ -23,6 +24,10 @@ MODES = ("router", "peer", "client")
 PROTOCOLS = frozenset({"tcp", "udp", "tls", "quic", "ws", "unixsock-stream", "unixpipe"})
 #: Protocols that need TLS files.
 TLS_PROTOCOLS = frozenset({"tls", "quic"})
+#: Placeholder in [bus.tls] connect_* and [bus.auth] paths and user: replaced by the identity of
+#: the process that joins the bus (``<service>.<instance>``, e.g. ``locator.main``; clients:
+#: ``viewer.<name>``), so one site file serves every service of a site (issue 13).
+IDENTITY_PLACEHOLDER = "{identity}"
 
 
 def _endpoints(value: Iterable[str], what: str) -> tuple[str, ...]:
@@ -79,6 +84,50 @@ class TlsConfig:
 
 
 @dataclass(frozen=True)
+class AuthConfig:
+    """zenoh user/password authentication (``transport/auth/usrpwd``); empty = not set.
+
+    A client sets ``user`` and ``password_file`` (a 0600 file holding the password on its
+    first line: never the password in the site file); the router sets ``users_file``, the
+    ``user:password`` dictionary of every identity (``roadtwin certs bus --passwords``).
+    """
+
+    user: str = ""
+    password_file: str = ""
+    users_file: str = ""
+
+    def json5_items(self) -> list[tuple[str, str]]:
+        items = []
+        if self.user:
+            items.append(("transport/auth/usrpwd/user", json.dumps(self.user)))
+        if self.password_file:
+            items.append(("transport/auth/usrpwd/password", json.dumps(_read_password(self))))
+        if self.users_file:
+            items.append(("transport/auth/usrpwd/dictionary_file", json.dumps(self.users_file)))
+        return items
+
+
+def _read_password(auth: AuthConfig) -> str:
+    _check_identity(auth.password_file, "bus.auth.password_file")
+    try:
+        with open(auth.password_file, encoding="utf-8") as f:
+            password = f.readline().rstrip("\r\n")
+    except OSError as exc:
+        raise ConfigError(f"bus.auth.password_file: cannot read: {exc}") from None
+    if not password:
+        raise ConfigError(f"bus.auth.password_file: {auth.password_file} is empty")
+    return password
+
+
+def _check_identity(value: str, what: str) -> None:
+    if IDENTITY_PLACEHOLDER in value:
+        raise ConfigError(
+            f"{what}: {value!r} names {IDENTITY_PLACEHOLDER} but this process has no identity "
+            "(services get <service>.<instance>; clients pass --identity)"
+        )
+
+
+@dataclass(frozen=True)
 class BusConfig:
     """How one process joins the bus. Validated on construction (ConfigError).
 
@@ -88,6 +137,10 @@ class BusConfig:
     tls: TLS file paths, required when an endpoint is tls/ or quic/.
     extra_json5: (key, JSON5 value) inserted last into the zenoh config, for any other zenoh
       setting (e.g. ("connect/timeout_ms", "-1") to wait for the router forever).
+    auth: user/password authentication (see AuthConfig).
+    config_file: a zenoh JSON5 config file read first; every setting above goes on top of it
+      (the router's ``[bus.router] config_file``: anything zenoh knows, e.g. its own
+      access_control, transport limits, a REST plugin).
     """
 
     mode: Literal["router", "peer", "client"] = "client"
@@ -96,6 +149,8 @@ class BusConfig:
     multicast_scouting: bool = False
     tls: TlsConfig | None = None
     extra_json5: tuple[tuple[str, str], ...] = field(default=())
+    auth: AuthConfig | None = None
+    config_file: str = ""
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:
@@ -133,14 +188,50 @@ class BusConfig:
             items.append(("listen/endpoints", json.dumps(list(self.listen))))
         if self.tls is not None:
             items.extend(self.tls.json5_items())
+        if self.auth is not None:
+            items.extend(self.auth.json5_items())
         items.extend(self.extra_json5)
+        for key, value in items:
+            _check_identity(value, f"bus ({key})")
         return items
+
+    def for_identity(self, identity: str) -> BusConfig:
+        """This config for the process ``identity`` (``{identity}`` replaced in the TLS
+        connect certificate / key and in the user/password settings)."""
+
+        def sub(value: str) -> str:
+            return value.replace(IDENTITY_PLACEHOLDER, identity)
+
+        tls, auth = self.tls, self.auth
+        if tls is not None:
+            tls = dataclasses.replace(tls, connect_certificate=sub(tls.connect_certificate),
+                                      connect_private_key=sub(tls.connect_private_key))  # fmt: skip
+        if auth is not None:
+            auth = dataclasses.replace(auth, user=sub(auth.user),
+                                       password_file=sub(auth.password_file))  # fmt: skip
+        return dataclasses.replace(self, tls=tls, auth=auth)
+
+    @property
+    def identity_bound(self) -> bool:
+        """True when nothing in this config still waits for ``{identity}``."""
+        fields = []
+        if self.tls is not None:
+            fields += [self.tls.connect_certificate, self.tls.connect_private_key]
+        if self.auth is not None:
+            fields += [self.auth.user, self.auth.password_file]
+        return not any(IDENTITY_PLACEHOLDER in f for f in fields)
 
     def to_zenoh(self) -> zenoh.Config:
         """The zenoh.Config of this bus configuration (the one place that needs zenoh)."""
         import zenoh  # here: reading a site file must not need the transport
 
-        conf = zenoh.Config()
+        if self.config_file:
+            try:
+                conf = zenoh.Config.from_file(self.config_file)
+            except (zenoh.ZError, OSError) as exc:
+                raise ConfigError(f"bus: zenoh config file {self.config_file}: {exc}") from None
+        else:
+            conf = zenoh.Config()
         for key, value in self.json5_items():
             try:
                 conf.insert_json5(key, value)

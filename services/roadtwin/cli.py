@@ -129,18 +129,48 @@ def _cmd_status(args: argparse.Namespace) -> int:
     from roadtwin.config import load_site
 
     site = load_site(Path(args.config) if args.config else None)
-    got = status.collect(site, window_s=args.window, timeout_s=args.timeout)
+    got = status.collect(site, window_s=args.window, timeout_s=args.timeout,
+                         identity=args.identity)  # fmt: skip
     as_json = args.json or not sys.stdout.isatty()
     print(status.to_json(got) if as_json else status.to_table(got))
     return EXIT_OK
 
 
+def _cmd_acl(args: argparse.Namespace) -> int:
+    from roadtwin import acl
+    from roadtwin.config import load_site
+
+    site = load_site(Path(args.config) if args.config else None)
+    if args.identities:
+        print("\n".join(acl.identities(site)))
+    else:
+        print(acl.policy_json5(site), end="")
+    return EXIT_OK
+
+
 def _cmd_certs(args: argparse.Namespace) -> int:
-    """`roadtwin certs create|user`: a site's OPC UA certificates and users (deploy/opcua/)."""
+    """`roadtwin certs create|user|bus`: a site's OPC UA certificates and users
+    (deploy/opcua/), and its bus identities (roadtwin.bus_pki)."""
     import getpass
 
     from roadtwin.plc import certs, security
 
+    if args.certs_command == "bus":
+        from roadtwin import acl, bus_pki
+        from roadtwin.config import load_site
+
+        site = load_site(Path(args.config) if args.config else None)
+        hosts = args.router_host or ["localhost", "127.0.0.1"]
+        pki = bus_pki.create_bus_pki(Path(args.dir), site.name, acl.identities(site),
+                                     router_hosts=hosts, passwords=args.passwords,
+                                     force=args.force)  # fmt: skip
+        print(pki.ca)
+        print(pki.router)
+        for ident in pki.identities:
+            print(pki.certificate(ident))
+        if pki.users_file is not None:
+            print(pki.users_file)
+        return EXIT_OK
     if args.certs_command == "create":
         pki = certs.create_site_pki(Path(args.dir), args.site, server_hosts=args.server_host,
                                     client_hosts=args.client_host, force=args.force)  # fmt: skip
@@ -184,7 +214,7 @@ def _cmd_command(args: argparse.Namespace) -> int:
         site.name, args.machine, args.operator, commands.load_private_key(Path(args.key)),
         args.target, command_client.parse_value(args.value), args.reason,
     )  # fmt: skip
-    result = command_client.send(site.bus, cmd, args.timeout)
+    result = command_client.send(site.bus.for_identity(args.identity), cmd, args.timeout)
     if result is None:
         print(f"command {cmd.command_id}: no answer within {args.timeout:g} s", file=sys.stderr)
         return EXIT_NO_ANSWER
@@ -457,7 +487,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--speed", default="1", help="1 = recorded pace, N = N times faster, max")
     s.set_defaults(func=_cmd_replay)
 
-    s = sub.add_parser("certs", help="OPC UA: a site's CA, server and client certificates; users",
+    s = sub.add_parser("certs", help="OPC UA and bus certificates of a site; users",
                        description="See deploy/opcua/README.md.")
     certs_sub = s.add_subparsers(dest="certs_command", required=True, metavar="ACTION")
     c = certs_sub.add_parser("create", help="site CA + server + client certificates (keys 0600)")
@@ -467,6 +497,16 @@ def build_parser() -> argparse.ArgumentParser:
                    help="DNS name or IP of the OPC UA server (repeatable; default this host)")
     c.add_argument("--client-host", action="append", default=None,
                    help="DNS name or IP of the collector host (repeatable; default this host)")
+    c.add_argument("--force", action="store_true", help="replace existing certificates")
+    c = certs_sub.add_parser("bus", help="bus: site CA, router certificate and one per identity "
+                             "of the site (common name = identity; keys 0600)")  # fmt: skip
+    c.add_argument("--dir", required=True, help="output folder")
+    c.add_argument("--config", default=None, help="site file (TOML); default: embedded site")
+    c.add_argument("--router-host", action="append", default=None,
+                   help="DNS name or IP the clients connect to (repeatable; default localhost "
+                   "and 127.0.0.1)")
+    c.add_argument("--passwords", action="store_true",
+                   help="also a random password per identity and the router's users.txt")
     c.add_argument("--force", action="store_true", help="replace existing certificates")
     c = certs_sub.add_parser("user", help="add or replace a user in a users file (scrypt hash)")
     c.add_argument("--users", required=True, help="users file ([plc.sim] users_file)")
@@ -495,6 +535,9 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--value", required=True, help="true, false or a number")
     c.add_argument("--reason", required=True, help="why (kept in the audit)")
     c.add_argument("--timeout", type=float, default=15.0, help="s to wait for the result")
+    c.add_argument("--identity", default="dashboard.main",
+                   help="bus identity ({identity} of the site's [bus.tls] / [bus.auth]); only "
+                   "the command gateway may publish commands (default dashboard.main)")
     s.set_defaults(func=_cmd_command)
 
     s = sub.add_parser("up", help="run the whole simulated site: router, services, anchors")
@@ -509,7 +552,17 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--window", type=float, default=1.0, help="s over which rates are measured")
     s.add_argument("--timeout", type=float, default=3.0,
                    help="s to reach the router and for each query")  # fmt: skip
+    s.add_argument("--identity", default="viewer.main",
+                   help="bus identity ({identity} of the site's [bus.tls] / [bus.auth])")
     s.set_defaults(func=_cmd_status)
+
+    s = sub.add_parser("acl", help="the router's access-control policy of a site (zenoh JSON5)",
+                       description="Prints the policy [bus.router] access_control = true loads "
+                       "(roadtwin.acl; schemas/README.md).")
+    s.add_argument("--config", default=None, help="site file (TOML); default: embedded site")
+    s.add_argument("--identities", action="store_true",
+                   help="print only the identities (one a line)")
+    s.set_defaults(func=_cmd_acl)
 
     _add_stats_parser(sub)
     return p

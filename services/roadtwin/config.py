@@ -28,7 +28,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from roadtwin import keys
-from roadtwin.bus_config import BusConfig, TlsConfig
+from roadtwin.bus_config import AuthConfig, BusConfig, TlsConfig
 from roadtwin.errors import ConfigError
 from roadtwin.geometry.chan import ANCHOR_RANK_RTOL
 from roadtwin.geometry.nlos_prior import NlosModeModel
@@ -427,6 +427,8 @@ class SiteConfig:
     source: str
     shifts: ShiftsConfig = field(default_factory=lambda: ShiftsConfig())
     metrics: MetricsConfig = field(default_factory=MetricsConfig)
+    #: The router's generated access control ([bus.router] access_control, viewers).
+    acl: AclSettings = field(default_factory=lambda: AclSettings())
 
     @property
     def name(self) -> str:
@@ -681,8 +683,24 @@ TOP_LEVEL_KEYS = (
     "shifts",
     "metrics",
 )
-BUS_KEYS = ("mode", "connect", "listen", "multicast_scouting", "tls", "router", "zenoh")
-ROUTER_KEYS = ("listen",)
+BUS_KEYS = ("mode", "connect", "listen", "multicast_scouting", "tls", "auth", "router", "zenoh")
+ROUTER_KEYS = ("listen", "config_file", "users_file", "access_control", "viewers")
+CLIENT_AUTH_KEYS = ("user", "password_file")
+
+
+@dataclass(frozen=True)
+class AclSettings:
+    """[bus.router] access_control, viewers: the router's generated access-control policy.
+
+    enabled: the router loads :func:`roadtwin.acl.policy` of the site (default deny; each
+      identity may say only what it owns). Needs mutual TLS or user/password, which is what
+      tells the router who a client is.
+    viewers: names of the read-only client identities (``viewer.<name>``: subscribe, query,
+      liveliness; nothing else). ``roadtwin status`` is ``viewer.main`` unless told otherwise.
+    """
+
+    enabled: bool = False
+    viewers: tuple[str, ...] = ("main",)
 
 
 def _locator(r: _Reader, value: Any) -> LocatorConfig:
@@ -815,7 +833,7 @@ def _machines(r: _Reader, value: Any, anchor_ids: set[str]) -> tuple[Machine, ..
     return tuple(machines)
 
 
-def _bus(r: _Reader, value: Any) -> tuple[BusConfig, BusConfig | None]:
+def _bus(r: _Reader, value: Any) -> tuple[BusConfig, BusConfig | None, AclSettings]:
     table = r.table(value, "bus")
     for k in table:
         if k not in BUS_KEYS:
@@ -823,6 +841,13 @@ def _bus(r: _Reader, value: Any) -> tuple[BusConfig, BusConfig | None]:
     tls = None
     if "tls" in table:
         tls = r.section(TlsConfig, table["tls"], "bus.tls")
+    auth_table = r.table(table.get("auth"), "bus.auth")
+    for k in auth_table:
+        if k not in CLIENT_AUTH_KEYS:
+            raise r.error(f"bus.auth.{k}", f"unknown key (known: {', '.join(CLIENT_AUTH_KEYS)})")
+    auth = r.section(AuthConfig, auth_table, "bus.auth") if auth_table else None
+    if auth is not None and bool(auth.user) != bool(auth.password_file):
+        raise r.error("bus.auth", "user and password_file go together")
     extra = tuple(
         (k, r.convert(str, v, f"bus.zenoh.{k}"))
         for k, v in r.table(table.get("zenoh"), "bus.zenoh").items()
@@ -838,6 +863,7 @@ def _bus(r: _Reader, value: Any) -> tuple[BusConfig, BusConfig | None]:
             ),
             tls=tls,
             extra_json5=extra,
+            auth=auth,
         )
         router_table = r.table(table.get("router"), "bus.router")
         for k in router_table:
@@ -847,6 +873,15 @@ def _bus(r: _Reader, value: Any) -> tuple[BusConfig, BusConfig | None]:
             router_listen = r.convert(str_list, router_table["listen"], "bus.router.listen")
         else:  # the router listens where the clients connect
             router_listen = bus.connect if bus.mode == "client" else ()
+        acl = AclSettings(
+            enabled=r.convert(bool, router_table.get("access_control", False),
+                              "bus.router.access_control"),
+            viewers=r.convert(str_list, router_table.get("viewers", ["main"]),
+                              "bus.router.viewers"),
+        )  # fmt: skip
+        for i, name in enumerate(acl.viewers):
+            r.ident(name, f"bus.router.viewers[{i}]")
+        users_file = r.convert(str, router_table.get("users_file", ""), "bus.router.users_file")
         router = None
         if router_listen:
             router = BusConfig(
@@ -854,12 +889,18 @@ def _bus(r: _Reader, value: Any) -> tuple[BusConfig, BusConfig | None]:
                 listen=router_listen,
                 multicast_scouting=bus.multicast_scouting,
                 tls=tls,
-            )
+                auth=AuthConfig(users_file=users_file) if users_file else None,
+                config_file=r.convert(str, router_table.get("config_file", ""),
+                                      "bus.router.config_file"),
+            )  # fmt: skip
+        if acl.enabled and not ((tls is not None and tls.enable_mtls) or users_file):
+            raise r.error("bus.router.access_control", "needs [bus.tls] enable_mtls = true or "
+                          "[bus.router] users_file: the router must know who each client is")
     except ConfigError as exc:
         if str(exc).startswith(r.source):
             raise
         raise ConfigError(f"{r.source}: {exc}") from None
-    return bus, router
+    return bus, router, acl
 
 
 PLC_POLICIES = ("None", "Basic256Sha256", "Aes256_Sha256_RsaPss")
@@ -1125,7 +1166,7 @@ def parse_site(data: Mapping[str, Any], source: str = "<site>") -> SiteConfig:
     anchors = _anchors(r, data.get("anchors"))
     anchor_ids = {a.id for a in anchors}
     machines = _machines(r, data.get("machines"), anchor_ids)
-    bus, router = _bus(r, data.get("bus"))
+    bus, router, acl = _bus(r, data.get("bus"))
 
     ingest = r.section(IngestConfig, data.get("ingest"), "ingest")
     if not 0 < ingest.udp_port <= MAX_PORT:
@@ -1185,6 +1226,7 @@ def parse_site(data: Mapping[str, Any], source: str = "<site>") -> SiteConfig:
         machines=machines,
         bus=bus,
         router=router,
+        acl=acl,
         ingest=ingest,
         locator=locator,
         pose=pose,

@@ -1,7 +1,11 @@
 """The zenoh router of a site: ``roadtwin service router``.
 
 A zenoh session in router mode listening on ``[bus.router] listen`` (SiteConfig.router); every
-service connects to it as a client. It publishes its own Health on
+service connects to it as a client. Its zenoh configuration is the site's (issue 13):
+``[bus.router] config_file`` (any zenoh JSON5 config) first, then the listen endpoints,
+``[bus.tls]`` (TLS, mutual TLS), ``[bus.router] users_file`` (user/password) and, with
+``[bus.router] access_control = true``, the access-control policy generated from the site
+(:func:`roadtwin.acl.router_config`; ``roadtwin acl`` prints it). It publishes its own Health on
 ``roadtwin/<site>/health/router/main`` every ``health_interval_s`` and stops cleanly on
 SIGINT/SIGTERM (final "stopping" heartbeat, session closed).
 """
@@ -36,15 +40,17 @@ def main(
 
     ready: called with the open router Bus once it listens (tests).
     """
-    cfg = site_config.router
-    if cfg is None:
-        raise ConfigError(f"{site_config.source}: no [bus.router] listen endpoints configured")
+    from roadtwin.acl import router_config
+
+    cfg = router_config(site_config)
     if not health_interval_s > 0:
         raise ConfigError("router: health_interval_s must be > 0")
     stop = stop if stop is not None else threading.Event()
     with stop_on_signals(stop, SERVICE), Bus(cfg) as bus:
         beat = Heartbeat(site_config.name, SERVICE, INSTANCE, bus.put, lambda: bus_counters(bus))
-        _log.info("%s: listening on %s", SERVICE, ", ".join(cfg.listen))
+        _log.info("%s: listening on %s (access control %s)", SERVICE, ", ".join(cfg.listen),
+                  "generated from the site" if site_config.acl.enabled else "from the config "
+                  "file" if cfg.config_file else "off")  # fmt: skip
         beat.emit("starting")
         if ready is not None:
             ready(bus)

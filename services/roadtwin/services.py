@@ -447,6 +447,9 @@ class ServiceLoop:
             if bus is None and bus_config is not None:
                 from roadtwin.bus import Bus  # here: a core and its tests need no zenoh
 
+                # this process's own certificate / user ({identity} = <service>.<instance>)
+                if callable(getattr(bus_config, "for_identity", None)):
+                    bus_config = bus_config.for_identity(f"{self.service}.{self.instance}")
                 bus = self._stack.enter_context(Bus(bus_config, stop=self.stop))
             if bus is not None:
                 self._attach(bus)

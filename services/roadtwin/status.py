@@ -57,9 +57,15 @@ class SiteStatus:
     rates_hz: dict[str, float]
 
 
+#: The read-only client identity `roadtwin status` joins the bus as (``viewer.<name>``).
+DEFAULT_IDENTITY = "viewer.main"
+
+
 def collect(site: SiteConfig, *, window_s: float = DEFAULT_WINDOW_S,
-            timeout_s: float = DEFAULT_TIMEOUT_S) -> SiteStatus:  # fmt: skip
-    """Ask the site's bus (see the module docstring)."""
+            timeout_s: float = DEFAULT_TIMEOUT_S,
+            identity: str = DEFAULT_IDENTITY) -> SiteStatus:  # fmt: skip
+    """Ask the site's bus (see the module docstring), as client ``identity`` (its
+    certificate / user when the site file names ``{identity}``)."""
     from roadtwin.bus import Bus
 
     if not window_s >= 0 or not timeout_s > 0:
@@ -76,7 +82,7 @@ def collect(site: SiteConfig, *, window_s: float = DEFAULT_WINDOW_S,
             if isinstance(msg, Health):
                 late.append(msg)
 
-    with Bus(site.bus, connect_give_up_s=timeout_s) as bus:
+    with Bus(site.bus.for_identity(identity), connect_give_up_s=timeout_s) as bus:
         with bus.subscribe(keys.site_wildcard(name), on_message):
             started = time.monotonic()
             alive = bus.alive(keys.live_wildcard(name), timeout_s)

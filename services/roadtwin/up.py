@@ -529,7 +529,7 @@ class Stack:
         from roadtwin.bus import Bus
 
         if self._bus is None:
-            self._bus = Bus(self.site.bus).open()
+            self._bus = Bus(self.site.bus.for_identity(f"{UP_HEALTH_NAME}.main")).open()
             self._bus.subscribe(keys.site_wildcard(self.site.name), self.watch.on_message)
 
     def wait_health(self, proc: Managed, timeout_s: float = SERVICE_READY_S) -> bool:

@@ -381,7 +381,7 @@ def _open_truth(
     from roadtwin.bus import Bus
 
     try:
-        bus = scope.enter_context(Bus(site.bus, stop=stop))
+        bus = scope.enter_context(Bus(site.bus.for_identity("sim-anchors.main"), stop=stop))
     except RoadtwinError as exc:
         _log.warning("sim-anchors: no bus session, the truth is not published: %s", exc)
         return None

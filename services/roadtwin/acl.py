@@ -1,0 +1,245 @@
+"""Who may say what on the bus: identities and the router's access-control policy of a site.
+
+:func:`identities` lists every process that joins a site's bus, each with an identity
+``<service>.<instance>`` (``locator.main``; clients ``viewer.<name>``) that is the common name
+of its certificate (``roadtwin certs bus``) and its user name; :func:`grants` says, from the
+site file, what each may publish and read; :func:`policy` turns that into the zenoh
+``access_control`` object the router loads (``[bus.router] access_control = true``), and
+``roadtwin acl`` prints it, so the policy cannot drift from the services.
+
+The policy is default deny. Per identity:
+
+- **publish** (ingress ``put``; ingress ``reply`` to a latest-value query): its own outputs,
+  key by key (uwb-ingest the TDOA frames of the site's tags, locator their fixes, pose-fusion
+  the poses of the site's machines, plc-collector the samples and command results of its
+  machines, the command gateway ``dashboard`` the commands), and its own Health;
+- **queryables** (ingress ``declare_queryable``): the key kinds of its outputs and its Health
+  (a queryable may be declared on the kind's wildcard; its replies are still checked key by
+  key), and the queries reaching it (egress ``query``, any key of the site: a ``get`` on
+  ``health/*/*`` must reach every service);
+- **liveliness** (ingress ``liveliness_token``): its own ``@live/<service>/<instance>``;
+- **matching** (egress ``declare_subscriber``, any key of the site): a zenoh publisher sends
+  only once it knows of a matching subscriber, so whoever publishes must be told of them;
+- **read** (ingress ``declare_subscriber`` and ``query``; egress ``put`` and ``reply``): what
+  it subscribes to; readers of the whole site (twin-store, archiver, up, dashboard, viewers)
+  may also query liveliness (ingress ``liveliness_query``, ``declare_liveliness_subscriber``;
+  egress ``liveliness_token``) on ``@live/**`` (a verbatim chunk: ``**`` does not reach it).
+
+The router's own session (its Health) is not a transport face: the access control does not
+apply to it.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Iterable
+from dataclasses import dataclass
+from typing import Any
+
+from roadtwin import keys
+from roadtwin.config import SiteConfig
+from roadtwin.errors import ConfigError
+
+#: The command gateway (the twin view's dashboard service): the only publisher of commands.
+DASHBOARD = "dashboard"
+DASHBOARD_INSTANCE = "main"
+#: `roadtwin up`'s own client (watches the site, publishes its Health).
+UP = "up"
+#: The simulated anchors (publish the simulator's truth outside roadtwin/<site>/**).
+SIM_ANCHORS = "sim-anchors"
+#: The router's identity (its certificate ``router.pem``, see roadtwin.bus_pki).
+ROUTER = "router"
+#: Read-only clients: ``viewer.<name>`` for each name of ``[bus.router] viewers``.
+VIEWER = "viewer"
+
+#: zenoh access-control message names (zenoh 1.x ``access_control.rules[].messages``).
+PUT = "put"
+DECLARE_SUBSCRIBER = "declare_subscriber"
+QUERY = "query"
+REPLY = "reply"
+DECLARE_QUERYABLE = "declare_queryable"
+LIVELINESS_TOKEN = "liveliness_token"
+LIVELINESS_QUERY = "liveliness_query"
+DECLARE_LIVELINESS_SUBSCRIBER = "declare_liveliness_subscriber"
+INGRESS = "ingress"
+EGRESS = "egress"
+
+
+@dataclass(frozen=True)
+class Grant:
+    """What one identity may do (key expressions; see the module docstring)."""
+
+    identity: str
+    service: str
+    instance: str
+    publishes: tuple[str, ...] = ()
+    queryables: tuple[str, ...] = ()
+    reads: tuple[str, ...] = ()
+    #: Its liveliness token ("" = none: clients).
+    live: str = ""
+    #: May query and watch the liveliness tokens of the site.
+    reads_liveliness: bool = False
+
+
+def identity(service: str, instance: str) -> str:
+    """``<service>.<instance>``: certificate common name and user name of a process."""
+    return f"{keys.validate_id(service, 'service')}.{keys.validate_id(instance, 'instance')}"
+
+
+def _service(site: str, service: str, instance: str, outputs: Iterable[str],
+             output_kinds: Iterable[str], reads: Iterable[str] = (),
+             reads_liveliness: bool = False) -> Grant:  # fmt: skip
+    health = keys.health_key(site, service, instance)
+    return Grant(
+        identity=identity(service, instance), service=service, instance=instance,
+        publishes=(*outputs, health),
+        queryables=(*(keys.kind_wildcard(site, k) for k in output_kinds), health),
+        reads=tuple(reads), live=keys.live_key(site, service, instance),
+        reads_liveliness=reads_liveliness,
+    )  # fmt: skip
+
+
+def plc_machines(site: SiteConfig) -> tuple[str, ...]:
+    """The machines whose PLC the collector serves (every machine when [plc] names none:
+    ``roadtwin up`` then gives each one a simulated PLC)."""
+    named = tuple(dict.fromkeys(m.machine for m in site.plc.machines))
+    return named or tuple(m.id for m in site.machines)
+
+
+def grants(site: SiteConfig) -> tuple[Grant, ...]:
+    """Every identity of the site and what it may do, services in pipeline order."""
+    name = site.name
+    tags = site.tags
+    machines = tuple(m.id for m in site.machines)
+    plc = plc_machines(site)
+    everything = (keys.site_wildcard(name),)
+    out = [
+        _service(name, "uwb-ingest", site.ingest.instance,
+                 [keys.tdoa_key(name, t) for t in tags], [keys.KIND_TDOA]),
+        _service(name, "locator", site.locator.instance,
+                 [keys.fix_key(name, t) for t in tags], [keys.KIND_FIX],
+                 [keys.kind_wildcard(name, keys.KIND_TDOA)]),
+        _service(name, "pose-fusion", site.pose.instance,
+                 [keys.pose_key(name, m) for m in machines], [keys.KIND_POSE],
+                 [keys.kind_wildcard(name, keys.KIND_FIX),
+                  keys.kind_wildcard(name, keys.KIND_PLC)]),
+        _service(name, "plc-collector", site.plc.instance,
+                 [k for m in plc for k in (keys.plc_key(name, m), keys.cmd_result_key(name, m))],
+                 [keys.KIND_PLC, keys.KIND_CMD_RESULT],
+                 [keys.cmd_key(name, m) for m in plc]),
+        _service(name, "twin-store", site.store.instance, [], [], everything, True),
+        _service(name, "archiver", "main", [], [], everything, True),
+        _service(name, DASHBOARD, DASHBOARD_INSTANCE,
+                 [keys.cmd_key(name, m) for m in machines], [keys.KIND_CMD], everything, True),
+        _service(name, UP, "main", [], [], everything, True),
+        # no Health, no token: the simulated anchors only publish the truth
+        Grant(identity(SIM_ANCHORS, "main"), SIM_ANCHORS, "main",
+              publishes=tuple(keys.truth_key(name, m) for m in machines)),
+    ]  # fmt: skip
+    truth = keys.truth_wildcard(name)
+    for viewer in site.acl.viewers:
+        out.append(Grant(identity(VIEWER, viewer), VIEWER, viewer, reads=(*everything, truth),
+                         reads_liveliness=True))  # fmt: skip
+    return tuple(out)
+
+
+def identities(site: SiteConfig) -> tuple[str, ...]:
+    """Every identity of the site (the certificates ``roadtwin certs bus`` issues)."""
+    return tuple(g.identity for g in grants(site))
+
+
+def _roots(site: str, g: Grant) -> tuple[str, ...]:
+    """The key spaces an identity's publishers and queryables live in (for matching and
+    queries reaching it)."""
+    roots = []
+    if any(not k.startswith(keys.SIM_ROOT + "/") for k in g.publishes):
+        roots.append(keys.site_wildcard(site))
+    if any(k.startswith(keys.SIM_ROOT + "/") for k in g.publishes):
+        roots.append(f"{keys.SIM_ROOT}/{site}/**")
+    return tuple(roots)
+
+
+def _rule(rule_id: str, messages: list[str], flows: list[str], key_exprs: Iterable[str]) -> dict:
+    return {"id": rule_id, "messages": messages, "flows": flows, "permission": "allow",
+            "key_exprs": list(key_exprs)}  # fmt: skip
+
+
+def _subject(site: SiteConfig, ident: str) -> dict[str, Any]:
+    """A subject by certificate common name (mutual TLS) and/or user name (the router's
+    users_file); a site with neither (a router without access control) gets the common name,
+    the deployment the policy is meant for (``[bus.router] access_control`` refuses to load
+    without one of them)."""
+    tls = site.bus.tls
+    router = site.router
+    subject: dict[str, Any] = {"id": ident}
+    users = router is not None and router.auth is not None and bool(router.auth.users_file)
+    if (tls is not None and tls.enable_mtls) or not users:
+        subject["cert_common_names"] = [ident]
+    if users:
+        subject["usernames"] = [ident]
+    return subject
+
+
+def policy(site: SiteConfig) -> dict[str, Any]:
+    """The zenoh ``access_control`` object of the site (see the module docstring)."""
+    rules: list[dict[str, Any]] = []
+    subjects: list[dict[str, Any]] = []
+    policies: list[dict[str, Any]] = []
+    for g in grants(site):
+        ids: list[str] = []
+
+        def add(suffix: str, messages: list[str], flows: list[str], key_exprs: Iterable[str],
+                g: Grant = g, ids: list[str] = ids) -> None:  # fmt: skip
+            exprs = list(key_exprs)
+            if exprs:
+                rules.append(_rule(f"{g.identity}/{suffix}", messages, flows, exprs))
+                ids.append(f"{g.identity}/{suffix}")
+
+        add("publish", [PUT, REPLY], [INGRESS], g.publishes)
+        add("queryable", [DECLARE_QUERYABLE], [INGRESS], g.queryables)
+        add("queries-in", [QUERY], [EGRESS], _roots(site.name, g) if g.queryables else ())
+        add("matching", [DECLARE_SUBSCRIBER], [EGRESS], _roots(site.name, g))
+        add("liveliness", [LIVELINESS_TOKEN], [INGRESS], [g.live] if g.live else [])
+        add("read", [DECLARE_SUBSCRIBER, QUERY], [INGRESS], g.reads)
+        add("read-data", [PUT, REPLY, DECLARE_QUERYABLE], [EGRESS], g.reads)
+        live = f"{keys.ROOT}/{site.name}/{keys.LIVE_CHUNK}/**"
+        add("read-liveliness", [LIVELINESS_QUERY, DECLARE_LIVELINESS_SUBSCRIBER], [INGRESS],
+            [live] if g.reads_liveliness else [])  # fmt: skip
+        add("read-liveliness-tokens", [LIVELINESS_TOKEN], [EGRESS],
+            [live] if g.reads_liveliness else [])  # fmt: skip
+        subjects.append(_subject(site, g.identity))
+        policies.append({"id": g.identity, "rules": ids, "subjects": [g.identity]})
+    return {"enabled": True, "default_permission": "deny", "rules": rules,
+            "subjects": subjects, "policies": policies}  # fmt: skip
+
+
+def policy_json5(site: SiteConfig) -> str:
+    """:func:`policy` as the text of a zenoh config file (``{access_control: {...}}``; JSON is
+    JSON5): one rule, subject or policy a line, with a header saying where it came from."""
+    acl = policy(site)
+    lines = [f"// zenoh access control of site {site.name!r}, generated by `roadtwin acl` from",
+             f"// {site.source}. Do not edit: regenerate it from the site file.",
+             "{", '  "access_control": {',
+             f'    "enabled": {json.dumps(acl["enabled"])},',
+             f'    "default_permission": {json.dumps(acl["default_permission"])},']  # fmt: skip
+    for i, part in enumerate(("rules", "subjects", "policies")):
+        lines.append(f'    "{part}": [')
+        lines.extend(f"      {json.dumps(item)}," for item in acl[part])
+        lines.append("    ]," if i < 2 else "    ]")
+    lines += ["  }", "}"]
+    return "\n".join(lines) + "\n"
+
+
+def router_config(site: SiteConfig) -> Any:
+    """The router's BusConfig: [bus.router] as identity ``router`` with, when
+    ``access_control`` is on, the generated policy on top of everything else (ConfigError when
+    no router is configured)."""
+    import dataclasses
+
+    if site.router is None:
+        raise ConfigError(f"{site.source}: no [bus.router] listen endpoints configured")
+    router = site.router.for_identity(ROUTER)
+    if not site.acl.enabled:
+        return router
+    extra = (*router.extra_json5, ("access_control", json.dumps(policy(site))))
+    return dataclasses.replace(router, extra_json5=extra)

@@ -1,0 +1,208 @@
+"""Bus identities of a site: a site bus CA, one certificate per identity, and user/passwords.
+
+``roadtwin certs bus --dir DIR [--config SITE]`` writes (PEM; private keys and secrets 0600)::
+
+    DIR/ca.pem  DIR/ca.key.pem              the site's bus CA ([bus.tls] root_ca_certificate;
+                                            keep ca.key.pem offline once the site is issued)
+    DIR/router.pem  DIR/router.key.pem      the router's listening certificate (its host names)
+    DIR/<identity>.pem  .key.pem            one per service instance and client, common name =
+                                            the identity (``locator.main``, ``viewer.main``):
+                                            what the access-control policy names
+    DIR/users.txt                           the router's user/password dictionary
+                                            (``<identity>:<password>`` lines; with --passwords)
+    DIR/<identity>.password                 each identity's password (with --passwords)
+
+The identities are :func:`roadtwin.acl.identities` of the site, so the certificates and the
+policy cannot disagree. Keys are ECDSA P-256 (a site's worth is made in well under a second,
+which is what lets ``roadtwin up`` issue a fresh set on every run); signatures SHA-256.
+Nothing secret is logged or printed: the command prints paths only.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import ipaddress
+import secrets
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+from cryptography import x509
+from cryptography.hazmat.primitives import hashes, serialization
+from cryptography.hazmat.primitives.asymmetric import ec
+from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
+
+from roadtwin.errors import ConfigError
+
+CA_DAYS = 3650
+LEAF_DAYS = 825
+#: Valid from a little before now (clocks of mine hosts drift).
+BACKDATE = dt.timedelta(minutes=10)
+#: Identity of the router's listening certificate.
+ROUTER_IDENTITY = "router"
+#: Length of a generated password (URL-safe characters; ~190 bits).
+PASSWORD_BYTES = 24
+USERS_FILE = "users.txt"
+
+
+@dataclass(frozen=True)
+class BusPki:
+    """Paths written by :func:`create_bus_pki`."""
+
+    dir: Path
+    ca: Path
+    ca_key: Path
+    router: Path
+    router_key: Path
+    identities: tuple[str, ...]
+    users_file: Path | None
+
+    def certificate(self, identity: str) -> Path:
+        return self.dir / f"{identity}.pem"
+
+    def private_key(self, identity: str) -> Path:
+        return self.dir / f"{identity}.key.pem"
+
+    def password_file(self, identity: str) -> Path:
+        return self.dir / f"{identity}.password"
+
+
+def write_secret(path: Path, data: bytes) -> None:
+    """A file readable by its owner only (0600), replaced atomically (see plc.security)."""
+    from roadtwin.plc.security import write_secret as _write
+
+    _write(path, data)
+
+
+def _key() -> ec.EllipticCurvePrivateKey:
+    return ec.generate_private_key(ec.SECP256R1())
+
+
+def _key_pem(key: ec.EllipticCurvePrivateKey) -> bytes:
+    return key.private_bytes(serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8,
+                             serialization.NoEncryption())  # fmt: skip
+
+
+def _name(common_name: str, site: str) -> x509.Name:
+    return x509.Name([
+        x509.NameAttribute(NameOID.COMMON_NAME, common_name),
+        x509.NameAttribute(NameOID.ORGANIZATION_NAME, f"roadtwin {site}"),
+    ])  # fmt: skip
+
+
+def make_ca(site: str, now: dt.datetime) -> tuple[x509.Certificate, ec.EllipticCurvePrivateKey]:
+    """A self-signed CA (basicConstraints CA, path length 0, keyCertSign and cRLSign)."""
+    key = _key()
+    name = _name(f"roadtwin {site} bus CA", site)
+    cert = (
+        x509.CertificateBuilder()
+        .subject_name(name).issuer_name(name).public_key(key.public_key())
+        .serial_number(x509.random_serial_number())
+        .not_valid_before(now - BACKDATE).not_valid_after(now + dt.timedelta(days=CA_DAYS))
+        .add_extension(x509.BasicConstraints(ca=True, path_length=0), critical=True)
+        .add_extension(x509.KeyUsage(digital_signature=True, content_commitment=False,
+                                     key_encipherment=False, data_encipherment=False,
+                                     key_agreement=False, key_cert_sign=True, crl_sign=True,
+                                     encipher_only=False, decipher_only=False), critical=True)
+        .add_extension(x509.SubjectKeyIdentifier.from_public_key(key.public_key()),
+                       critical=False)
+        .sign(key, hashes.SHA256())
+    )  # fmt: skip
+    return cert, key
+
+
+def make_leaf(
+    ca: x509.Certificate,
+    ca_key: ec.EllipticCurvePrivateKey,
+    common_name: str,
+    hosts: Sequence[str],
+    site: str,
+    now: dt.datetime,
+) -> tuple[x509.Certificate, ec.EllipticCurvePrivateKey]:
+    """A TLS certificate (server and client auth) for ``common_name`` signed by ``ca``.
+
+    hosts: DNS names / IP addresses for subjectAltName (the router's; a client needs none, but
+    a SAN is required by TLS libraries, so the common name goes in as a DNS name when it is one).
+    """
+    key = _key()
+    alt: list[x509.GeneralName] = []
+    for h in hosts:
+        try:
+            alt.append(x509.IPAddress(ipaddress.ip_address(h)))
+        except ValueError:
+            alt.append(x509.DNSName(h))
+    if not alt:
+        alt.append(x509.DNSName(common_name))
+    ca_ski = ca.extensions.get_extension_for_class(x509.SubjectKeyIdentifier).value
+    cert = (
+        x509.CertificateBuilder()
+        .subject_name(_name(common_name, site)).issuer_name(ca.subject)
+        .public_key(key.public_key()).serial_number(x509.random_serial_number())
+        .not_valid_before(now - BACKDATE).not_valid_after(now + dt.timedelta(days=LEAF_DAYS))
+        .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
+        .add_extension(x509.KeyUsage(digital_signature=True, content_commitment=False,
+                                     key_encipherment=False, data_encipherment=False,
+                                     key_agreement=True, key_cert_sign=False, crl_sign=False,
+                                     encipher_only=False, decipher_only=False), critical=True)
+        .add_extension(x509.ExtendedKeyUsage([ExtendedKeyUsageOID.SERVER_AUTH,
+                                              ExtendedKeyUsageOID.CLIENT_AUTH]), critical=False)
+        .add_extension(x509.SubjectAlternativeName(alt), critical=False)
+        .add_extension(x509.SubjectKeyIdentifier.from_public_key(key.public_key()), critical=False)
+        .add_extension(x509.AuthorityKeyIdentifier.from_issuer_subject_key_identifier(ca_ski),
+                       critical=False)
+        .sign(ca_key, hashes.SHA256())
+    )  # fmt: skip
+    return cert, key
+
+
+def common_name(cert_path: str | Path) -> str:
+    """The subject common name of a PEM certificate file."""
+    cert = x509.load_pem_x509_certificate(Path(cert_path).read_bytes())
+    return str(cert.subject.get_attributes_for_oid(NameOID.COMMON_NAME)[0].value)
+
+
+def create_bus_pki(
+    out_dir: str | Path,
+    site: str,
+    identities: Iterable[str],
+    *,
+    router_hosts: Sequence[str] = ("localhost", "127.0.0.1"),
+    passwords: bool = False,
+    force: bool = False,
+    now: dt.datetime | None = None,
+) -> BusPki:
+    """Write the site's bus CA, the router's certificate and one per identity (module doc).
+
+    Existing files are kept (ConfigError) unless ``force``: re-issuing the CA silently would
+    lock every deployed service out.
+    """
+    d = Path(out_dir)
+    ids = tuple(dict.fromkeys(identities))
+    for ident in ids:
+        if not ident or "/" in ident or ident.startswith(".") or ident == ROUTER_IDENTITY:
+            raise ConfigError(f"bus identity {ident!r}: not usable as a certificate name")
+    pki = BusPki(d, d / "ca.pem", d / "ca.key.pem", d / "router.pem", d / "router.key.pem", ids,
+                 d / USERS_FILE if passwords else None)  # fmt: skip
+    if pki.ca.exists() and not force:
+        raise ConfigError(f"{pki.ca} exists; pass --force to replace the site's bus certificates")
+    d.mkdir(parents=True, exist_ok=True)
+    now = now or dt.datetime.now(dt.UTC)
+    ca, ca_key = make_ca(site, now)
+    pem = serialization.Encoding.PEM
+    write_secret(pki.ca_key, _key_pem(ca_key))
+    pki.ca.write_bytes(ca.public_bytes(pem))
+    cert, key = make_leaf(ca, ca_key, ROUTER_IDENTITY, router_hosts, site, now)
+    write_secret(pki.router_key, _key_pem(key))
+    pki.router.write_bytes(cert.public_bytes(pem))
+    users: list[str] = []
+    for ident in ids:
+        cert, key = make_leaf(ca, ca_key, ident, (), site, now)
+        write_secret(pki.private_key(ident), _key_pem(key))
+        pki.certificate(ident).write_bytes(cert.public_bytes(pem))
+        if passwords:
+            password = secrets.token_urlsafe(PASSWORD_BYTES)
+            write_secret(pki.password_file(ident), (password + "\n").encode("ascii"))
+            users.append(f"{ident}:{password}\n")
+    if pki.users_file is not None:
+        write_secret(pki.users_file, "".join(users).encode("ascii"))
+    return pki

@@ -1,0 +1,257 @@
+"""The router's own security on loopback (issue 13): TLS, mutual TLS, user/password and the
+access-control policy generated from the site, each taking effect on `roadtwin service
+router` with real clients.
+
+"Refused" is shown against a positive control on the same router: the same message from the
+identity that owns it arrives, the refused one never does (checked after a later message from
+the owner has arrived, and a short settle on top).
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+import tomllib
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from netutil import free_port
+from roadtwin import acl, keys
+from roadtwin.bus import Bus, BusConfig, BusError, TlsConfig
+from roadtwin.bus_pki import common_name, create_bus_pki
+from roadtwin.config import SiteConfig, parse_site
+from roadtwin.errors import ConfigError
+from roadtwin.messages import MachineCommand, MachinePose, Message, TagFix
+
+pytestmark = pytest.mark.integration
+
+LIVENESS_S = 20.0  # bound for things to happen at all, not a speed assertion
+#: After the owner's later message arrived, how long a refused one could still be on its way.
+SETTLE_S = 0.3
+#: A client that must not get in gives up after this (s).
+REFUSED_GIVE_UP_S = 1.0
+
+
+@pytest.fixture(scope="module")
+def pki(tmp_path_factory: pytest.TempPathFactory) -> Any:
+    site = site_for(free_port(), Path("/nonexistent"), tls=False, access_control=False)
+    return create_bus_pki(tmp_path_factory.mktemp("pki"), site.name, acl.identities(site),
+                          passwords=True)  # fmt: skip
+
+
+def site_for(port: int, pki_dir: Path, *, tls: bool = True, mtls: bool = True,
+             users: bool = False, access_control: bool = True) -> SiteConfig:  # fmt: skip
+    text = resources.files("roadtwin").joinpath("data/site_default.toml").read_text("utf-8")
+    data = tomllib.loads(text)
+    proto = "tls" if tls else "tcp"
+    bus = data["bus"]
+    bus["connect"] = [f"{proto}/127.0.0.1:{port}"]
+    bus["router"] = {"listen": [f"{proto}/127.0.0.1:{port}"], "access_control": access_control}
+    if tls:
+        bus["tls"] = {
+            "root_ca_certificate": str(pki_dir / "ca.pem"),
+            "listen_certificate": str(pki_dir / "router.pem"),
+            "listen_private_key": str(pki_dir / "router.key.pem"),
+            "enable_mtls": mtls,
+        }
+        if mtls:
+            bus["tls"]["connect_certificate"] = str(pki_dir / "{identity}.pem")
+            bus["tls"]["connect_private_key"] = str(pki_dir / "{identity}.key.pem")
+    if users:
+        bus["router"]["users_file"] = str(pki_dir / "users.txt")
+        bus["auth"] = {"user": "{identity}", "password_file": str(pki_dir / "{identity}.password")}
+    return parse_site(data, "test-site")
+
+
+def fix(site: str, tag: str = "E", seq: int = 1) -> TagFix:
+    return TagFix(site=site, tag=tag, seq=seq, t_ns=5 + seq, x_m=1.0, y_m=2.0, z_m=0.5,
+                  cov_m2=[1e-4, 0, 0, 1e-4, 0, 1e-4], solver="chan", filter="none",
+                  n_anchors=4, residual_m=0.0)  # fmt: skip
+
+
+def pose(site: str, x_m: float = 1.0) -> MachinePose:
+    return MachinePose(site=site, machine="RH1", t_ns=7, x_m=x_m, y_m=0.0, z_m=0.0,
+                       heading_deg=0.0, pitch_deg=0.0, roll_deg=0.0, fit_rms_m=0.01,
+                       tags=["E", "F", "G"], quality="ok")  # fmt: skip
+
+
+def command(site: str, command_id: str = "c-1") -> MachineCommand:
+    return MachineCommand(site=site, machine="RH1", command_id=command_id, t_ns=9,
+                          operator="shift.boss", target="cutter_speed_setpoint", value=9999.0,
+                          reason="test")  # fmt: skip
+
+
+class Watcher:
+    """A client subscribed to the whole site; what it received, in order."""
+
+    def __init__(self, bus: Bus, site: str) -> None:
+        self.got: list[Message] = []
+        self._lock = threading.Lock()
+        bus.subscribe(keys.site_wildcard(site), self._on)
+
+    def _on(self, _key: str, msg: Message) -> None:
+        with self._lock:
+            self.got.append(msg)
+
+    def has(self, msg: Message) -> bool:
+        with self._lock:
+            return msg in self.got
+
+    def wait_for(self, msg: Message, what: str) -> None:
+        limit = time.monotonic() + LIVENESS_S
+        while not self.has(msg):
+            assert time.monotonic() < limit, what
+            time.sleep(0.01)
+
+
+def client(site: SiteConfig, identity: str) -> Bus:
+    return Bus(site.bus.for_identity(identity), connect_give_up_s=LIVENESS_S)
+
+
+def publish_until_seen(bus: Bus, watcher: Watcher, msg: Message, what: str) -> None:
+    """Put ``msg`` (again) until the watcher has it: a publisher's first put may precede the
+    router telling it of the watcher."""
+    limit = time.monotonic() + LIVENESS_S
+    while not watcher.has(msg):
+        assert time.monotonic() < limit, what
+        bus.put(msg)
+        time.sleep(0.05)
+
+
+def refused_then_control(offender: Bus, bad: list[Message], owner: Bus, control: Message,
+                         watcher: Watcher) -> None:  # fmt: skip
+    """``offender`` puts ``bad``; ``owner`` then puts ``control`` until the watcher has it; a
+    settle later, none of ``bad`` may have arrived."""
+    for m in bad:
+        offender.put(m)
+    publish_until_seen(owner, watcher, control, f"{control.SCHEMA_NAME} of its owner not seen")
+    time.sleep(SETTLE_S)
+    for m in bad:
+        assert not watcher.has(m), f"the router let through {m.SCHEMA_NAME} of the wrong identity"
+
+
+def test_certificates_carry_the_identities_and_keys_are_private(pki):
+    for ident in pki.identities:
+        assert common_name(pki.certificate(ident)) == ident
+        assert pki.private_key(ident).stat().st_mode & 0o777 == 0o600
+        assert pki.password_file(ident).stat().st_mode & 0o777 == 0o600
+    assert pki.ca_key.stat().st_mode & 0o777 == 0o600
+    assert pki.users_file.stat().st_mode & 0o777 == 0o600
+    assert "viewer.main" in pki.identities and "dashboard.main" in pki.identities
+
+
+def test_mtls_router_refuses_anonymous_and_plain_tcp_clients(pki, router_thread):
+    port = free_port()
+    site = site_for(port, pki.dir)
+    router_thread(site, health_interval_s=0.2)
+    anonymous = BusConfig(mode="client", connect=site.bus.connect,
+                          tls=TlsConfig(root_ca_certificate=str(pki.ca)))  # fmt: skip
+    with pytest.raises(BusError):
+        Bus(anonymous, connect_give_up_s=REFUSED_GIVE_UP_S).open()
+    plain = BusConfig(mode="client", connect=(f"tcp/127.0.0.1:{port}",))
+    with pytest.raises(BusError):
+        Bus(plain, connect_give_up_s=REFUSED_GIVE_UP_S).open()
+    with client(site, "viewer.main") as viewer:  # the same router takes a known identity
+        assert viewer.is_open
+
+
+def test_viewer_reads_but_its_pose_and_command_are_refused(pki, router_thread):
+    site = site_for(free_port(), pki.dir)
+    router_thread(site, health_interval_s=0.2)
+    name = site.name
+    with (
+        client(site, "viewer.main") as viewer,
+        client(site, "twin-store.main") as store,
+        client(site, "pose-fusion.main") as fusion,
+        client(site, "locator.main") as loc,
+    ):
+        watcher, seen_by_viewer = Watcher(store, name), Watcher(viewer, name)
+        # the viewer reads: a fix of the locator reaches it
+        publish_until_seen(loc, seen_by_viewer, fix(name), "viewer did not receive a fix")
+        refused_then_control(viewer, [pose(name, x_m=999.0), command(name)], fusion, pose(name),
+                             watcher)  # fmt: skip
+
+
+def test_locator_publishes_fixes_not_poses(pki, router_thread):
+    site = site_for(free_port(), pki.dir)
+    router_thread(site, health_interval_s=0.2)
+    with (
+        client(site, "twin-store.main") as store,
+        client(site, "locator.main") as loc,
+        client(site, "pose-fusion.main") as fusion,
+    ):
+        watcher = Watcher(store, site.name)
+        publish_until_seen(loc, watcher, fix(site.name), "the locator's fix did not arrive")
+        refused_then_control(loc, [pose(site.name, x_m=999.0)], fusion, pose(site.name),
+                             watcher)  # fmt: skip
+        # a tag the site does not have is not the locator's either
+        refused_then_control(loc, [fix(site.name, tag="X")], loc, fix(site.name, seq=2),
+                             watcher)  # fmt: skip
+
+
+def test_pose_fusion_cannot_publish_commands(pki, router_thread):
+    site = site_for(free_port(), pki.dir)
+    router_thread(site, health_interval_s=0.2)
+    with (
+        client(site, "twin-store.main") as store,
+        client(site, "pose-fusion.main") as fusion,
+        client(site, "dashboard.main") as gateway,
+    ):
+        watcher = Watcher(store, site.name)
+        refused_then_control(fusion, [command(site.name, "from-fusion")], gateway,
+                             command(site.name, "from-gateway"), watcher)  # fmt: skip
+
+
+def test_user_password_router_refuses_a_wrong_password(pki, router_thread, tmp_path):
+    site = site_for(free_port(), pki.dir, tls=False, users=True)
+    router_thread(site, health_interval_s=0.2)
+    wrong = tmp_path / "wrong.password"
+    wrong.write_text("not-the-password\n")
+    cfg = site.bus.for_identity("viewer.main")
+    bad = BusConfig(mode="client", connect=cfg.connect,
+                    auth=type(cfg.auth)(user="viewer.main", password_file=str(wrong)))  # fmt: skip
+    with pytest.raises(BusError):
+        Bus(bad, connect_give_up_s=REFUSED_GIVE_UP_S).open()
+    with client(site, "twin-store.main") as store, client(site, "locator.main") as loc:
+        watcher = Watcher(store, site.name)
+        publish_until_seen(loc, watcher, fix(site.name), "fix under user/password not seen")
+        refused_then_control(loc, [pose(site.name, x_m=999.0)], loc, fix(site.name, seq=2),
+                             watcher)  # fmt: skip
+
+
+def test_router_config_file_is_read_first(pki, router_thread, tmp_path):
+    """[bus.router] config_file: the router takes a zenoh JSON5 file; the site's settings go on
+    top. Here the file carries the generated policy and the site turns its own off."""
+    port = free_port()
+    site = site_for(port, pki.dir, access_control=False)
+    policy_file = tmp_path / "router.json5"
+    policy_file.write_text(acl.policy_json5(site_for(port, pki.dir)))
+    import dataclasses
+
+    with_file = dataclasses.replace(
+        site, router=dataclasses.replace(site.router, config_file=str(policy_file))
+    )
+    router_thread(with_file, health_interval_s=0.2)
+    with (
+        client(site, "twin-store.main") as store,
+        client(site, "locator.main") as loc,
+        client(site, "pose-fusion.main") as fusion,
+    ):
+        watcher = Watcher(store, site.name)
+        publish_until_seen(loc, watcher, fix(site.name), "fix did not arrive")
+        refused_then_control(loc, [pose(site.name, x_m=999.0)], fusion, pose(site.name),
+                             watcher)  # fmt: skip
+
+
+def test_access_control_needs_a_way_to_tell_clients_apart():
+    with pytest.raises(ConfigError, match="access_control"):
+        site_for(free_port(), Path("/x"), tls=False)
+
+
+def test_identity_placeholder_without_identity_is_a_config_error(pki):
+    site = site_for(free_port(), pki.dir)
+    with pytest.raises(ConfigError, match="identity"):
+        site.bus.to_zenoh()
