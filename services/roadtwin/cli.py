@@ -229,6 +229,7 @@ def _cmd_up(args: argparse.Namespace) -> int:
         config=Path(args.config) if args.config else None,
         mysql_url=args.mysql,
         duration_s=args.duration,
+        secure_bus=not args.insecure_bus,
     )
 
 
@@ -544,6 +545,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--config", default=None, help="site file (TOML); default: embedded site")
     s.add_argument("--mysql", default=None, help="mysql://user:pass@host:port/db (default SQLite)")
     s.add_argument("--duration", type=float, default=None, help="stop after N seconds")
+    s.add_argument("--insecure-bus", action="store_true",
+                   help="keep a site's plain-TCP bus as it is (default: mutual TLS, one "
+                   "certificate per identity, the generated access control)")
     s.set_defaults(func=_cmd_up)
 
     s = sub.add_parser("status", help="the site's services: liveliness, Health, data rates")

@@ -200,15 +200,58 @@ def _raw_site(config: Path | None) -> tuple[dict[str, Any], str]:
 ANCHOR_KEYS = Path("up") / "anchor-keys"
 
 
+#: The bus identities `up` issues for a site whose bus is not secured (var_dir-relative).
+BUS_PKI = Path("up") / "bus-pki"
+
+
+def secure_local_bus(data: dict[str, Any], base: SiteConfig) -> bool:
+    """Secure the bus of a decoded site file whose bus has no TLS and no user/password
+    (issue 13): a fresh bus CA and one certificate per identity under ``<var_dir>/up/bus-pki``
+    (roadtwin.bus_pki, keys 0600), every tcp/ endpoint turned into tls/, mutual TLS, and the
+    router's generated access control. False (nothing changed) when the site already secures
+    its bus, or has an endpoint that is not tcp/."""
+    from roadtwin import acl, bus_pki
+
+    bus = data.setdefault("bus", {})
+    router = bus.setdefault("router", {})
+    if bus.get("tls") or bus.get("auth") or router.get("users_file"):
+        return False
+    connect = list(bus.get("connect") or [])
+    listen = list(router.get("listen") or connect)
+    if not connect or not all(ep.startswith("tcp/") for ep in connect + listen):
+        return False
+    hosts = {"localhost", "127.0.0.1"}
+    hosts.update(ep[4:].rsplit(":", 1)[0].strip("[]") for ep in connect + listen)
+    pki = bus_pki.create_bus_pki(base.var_dir / BUS_PKI, base.name, acl.identities(base),
+                                 router_hosts=sorted(hosts), force=True)  # fmt: skip
+    bus["connect"] = ["tls/" + ep[4:] for ep in connect]
+    router["listen"] = ["tls/" + ep[4:] for ep in listen]
+    router["access_control"] = True
+    bus["tls"] = {
+        "root_ca_certificate": str(pki.ca),
+        "listen_certificate": str(pki.router),
+        "listen_private_key": str(pki.router_key),
+        "connect_certificate": str(pki.dir / "{identity}.pem"),
+        "connect_private_key": str(pki.dir / "{identity}.key.pem"),
+        "enable_mtls": True,
+    }
+    return True
+
+
 def resolve_site(
-    config: Path | None, mysql_url: str | None = None, *, epoch_unix_ns: int | None = None
+    config: Path | None,
+    mysql_url: str | None = None,
+    *,
+    epoch_unix_ns: int | None = None,
+    secure_bus: bool = True,
 ) -> tuple[SiteConfig, Path]:
     """Write ``<var_dir>/up/site.toml`` and return (its SiteConfig, its path).
 
     mysql_url: sets [store] url. epoch_unix_ns: sets [ingest] clock_epoch_unix_ns when the site
     leaves it 0 (default: now). A site without a PLC gets the simulated one
-    (roadtwin.plc.local.provision_sim_plc). Relative paths stay relative to the working
-    directory.
+    (roadtwin.plc.local.provision_sim_plc). secure_bus: a site whose bus is not secured gets
+    mutual TLS with a certificate per identity and the generated access control
+    (:func:`secure_local_bus`). Relative paths stay relative to the working directory.
     """
     base = load_site(config)  # validates the original first: its errors name its own file
     data, _source = _raw_site(config)
@@ -216,6 +259,10 @@ def resolve_site(
         data.setdefault("store", {})["url"] = mysql_url
     if base.machines and not has_plc(data):
         provision_sim_plc(data, base.name, base.var_dir, [m.id for m in base.machines])
+    if secure_bus and secure_local_bus(data, base):
+        print(f"roadtwin up: bus secured: mutual TLS, one certificate per identity under "
+              f"{base.var_dir / BUS_PKI}, access control generated from the site "
+              "(`roadtwin acl`)", file=sys.stderr)  # fmt: skip
     ingest = data.setdefault("ingest", {})
     if not ingest.get("anchor_keys_file"):
         # authenticated anchors by default (issue 13): a fresh secret per simulated anchor,
@@ -425,7 +472,7 @@ def _tcp_endpoints(endpoints: Iterable[str]) -> list[tuple[str, int]]:
     for ep in endpoints:
         proto, _, addr = ep.partition("/")
         host, _, port = addr.rpartition(":")
-        if proto == "tcp" and port.isdigit():
+        if proto in ("tcp", "tls") and port.isdigit():  # both are TCP underneath
             out.append(("127.0.0.1" if host in ("0.0.0.0", "[::]", "") else host, int(port)))
     return out
 
@@ -871,12 +918,14 @@ def run_up(
     out: TextIO | None = None,
     stop: threading.Event | None = None,
     policy: RestartPolicy | None = None,
+    secure_bus: bool = True,
 ) -> int:
     """Run the simulated site until SIGINT/SIGTERM, ``duration_s`` or a child that keeps
-    failing; 0 on a clean run (see the module docstring for the exit code)."""
+    failing; 0 on a clean run (see the module docstring for the exit code). secure_bus: see
+    :func:`resolve_site`."""
     out = out if out is not None else sys.stdout
     stop = stop if stop is not None else threading.Event()
-    site, site_path = resolve_site(config, mysql_url)
+    site, site_path = resolve_site(config, mysql_url, secure_bus=secure_bus)
     old: dict[int, Any] = {}
     if threading.current_thread() is threading.main_thread():
 
