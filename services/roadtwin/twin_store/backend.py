@@ -23,7 +23,7 @@ import sqlite3
 from collections.abc import Sequence
 from pathlib import Path
 from types import TracebackType
-from urllib.parse import unquote, urlsplit
+from urllib.parse import parse_qs, unquote, urlsplit
 
 from roadtwin.errors import ConfigError, RoadtwinError
 from roadtwin.twin_store.migrations import load_migrations
@@ -307,10 +307,20 @@ def day_partition_name(upper_ns: int) -> str:
 # ---------------------------------------------------------------------------------------------
 
 
-def parse_mysql_url(url: str) -> dict[str, object]:
-    """``mysql://user:pass@host:port/db`` -> pymysql.connect keyword arguments.
+#: TLS options of a store URL's query (pymysql.connect keywords of the same name): file paths,
+#: and ssl_verify_identity (true/false: the server certificate must name the URL's host).
+MYSQL_TLS_PATHS = ("ssl_ca", "ssl_cert", "ssl_key")
+MYSQL_TLS_FLAGS = ("ssl_verify_identity",)
 
-    User and password are percent-decoded (a password with ``@`` is written ``%40``).
+
+def parse_mysql_url(url: str) -> dict[str, object]:
+    """``mysql://user:pass@host:port/db[?ssl_ca=...]`` -> pymysql.connect keyword arguments.
+
+    User and password are percent-decoded (a password with ``@`` is written ``%40``). TLS
+    (for an account created ``REQUIRE SSL``, deploy/mysql/README.md): ``ssl_ca`` (the CA
+    that signed the server's certificate; the connection is then TLS with the certificate
+    verified), ``ssl_cert`` / ``ssl_key`` (a client certificate, for ``REQUIRE X509``),
+    ``ssl_verify_identity=true`` (also check the host name). Any other query key: ConfigError.
     """
     parts = urlsplit(url)
     if parts.scheme not in ("mysql", "mysql+pymysql", "mariadb"):
@@ -318,13 +328,27 @@ def parse_mysql_url(url: str) -> dict[str, object]:
     db = parts.path.lstrip("/")
     if not parts.hostname or not db or "/" in db:
         raise ConfigError("store URL: expected mysql://user:pass@host:port/database")
-    return {
+    out: dict[str, object] = {
         "host": parts.hostname,
         "port": parts.port or 3306,
         "user": unquote(parts.username or ""),
         "password": unquote(parts.password or ""),
         "database": db,
     }
+    for key, values in parse_qs(parts.query, keep_blank_values=True).items():
+        value = values[-1]
+        if key in MYSQL_TLS_PATHS and value:
+            out[key] = value
+        elif key in MYSQL_TLS_FLAGS and value in ("true", "false"):
+            out[key] = value == "true"
+        else:
+            known = ", ".join(MYSQL_TLS_PATHS + MYSQL_TLS_FLAGS)
+            raise ConfigError(f"store URL: query {key}={value!r} not understood (known: {known})")
+    if ("ssl_cert" in out) != ("ssl_key" in out):
+        raise ConfigError("store URL: ssl_cert and ssl_key go together")
+    if "ssl_verify_identity" in out and "ssl_ca" not in out:
+        raise ConfigError("store URL: ssl_verify_identity needs ssl_ca")
+    return out
 
 
 def _mysql_ignore_sql(spec: TableSpec) -> str:
