@@ -11,6 +11,7 @@ import logging
 import sys
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 from roadtwin import __version__
 from roadtwin.errors import RoadtwinError
@@ -124,11 +125,31 @@ def _positive_float(text: str, name: str) -> float:
     return value
 
 
+def _client_site(config: str | None) -> Any:
+    """The site file a bus client uses: ``config``, or, when its bus is plain and `roadtwin
+    up` runs it secured (up's resolved ``<var_dir>/up/site.toml`` of the same site, with TLS),
+    that resolved file: its certificates are the ones the running router trusts."""
+    from roadtwin.config import load_site
+    from roadtwin.up import RESOLVED_SITE
+
+    site = load_site(Path(config) if config else None)
+    if site.bus.tls is not None or site.bus.auth is not None:
+        return site
+    resolved = site.var_dir / RESOLVED_SITE
+    if not resolved.exists():
+        return site
+    up_site = load_site(resolved)
+    if up_site.name == site.name and up_site.bus.tls is not None and up_site.acl.enabled:
+        print(f"roadtwin: the bus of {site.source} is secured by `roadtwin up`: using {resolved}",
+              file=sys.stderr)  # fmt: skip
+        return up_site
+    return site
+
+
 def _cmd_status(args: argparse.Namespace) -> int:
     from roadtwin import status
-    from roadtwin.config import load_site
 
-    site = load_site(Path(args.config) if args.config else None)
+    site = _client_site(args.config)
     got = status.collect(site, window_s=args.window, timeout_s=args.timeout,
                          identity=args.identity)  # fmt: skip
     as_json = args.json or not sys.stdout.isatty()
@@ -206,10 +227,9 @@ def _cmd_command(args: argparse.Namespace) -> int:
         print(f"private key: {out} (0600: keep it with the operator)")
         print(f"public key line for [plc.commands] operators_file:\n{line}")
         return EXIT_OK
-    from roadtwin.config import load_site
     from roadtwin.plc import command_client
 
-    site = load_site(Path(args.config) if args.config else None)
+    site = _client_site(args.config)
     cmd = command_client.signed_command(
         site.name, args.machine, args.operator, commands.load_private_key(Path(args.key)),
         args.target, command_client.parse_value(args.value), args.reason,
