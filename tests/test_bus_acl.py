@@ -255,3 +255,25 @@ def test_identity_placeholder_without_identity_is_a_config_error(pki):
     site = site_for(free_port(), pki.dir)
     with pytest.raises(ConfigError, match="identity"):
         site.bus.to_zenoh()
+
+
+def test_example_policy_is_the_one_generated_from_the_example_site():
+    """deploy/access-control.example.json5 is `roadtwin acl --config deploy/site.example.toml`
+    (regenerate it when this fails)."""
+    import json
+
+    import zenoh
+
+    from roadtwin.config import load_site
+
+    deploy = Path(__file__).resolve().parents[1] / "deploy"
+    site = load_site(deploy / "site.example.toml")
+    example = deploy / "access-control.example.json5"
+
+    def body(text: str) -> list[str]:
+        return [line for line in text.splitlines() if not line.startswith("//")]
+
+    assert body(example.read_text()) == body(acl.policy_json5(site))
+    loaded = json.loads(zenoh.Config.from_file(str(example)).get_json("access_control"))
+    assert [r["id"] for r in loaded["rules"]] == [r["id"] for r in acl.policy(site)["rules"]]
+    assert zenoh.Config.from_file(str(deploy / "zenoh-router.json5"))  # the router's base file

@@ -65,7 +65,25 @@ def test_units_found() -> None:
         "roadtwin-locator",
         "roadtwin-pose-fusion",
         "roadtwin-uwb-ingest",
+        "roadtwin-plc-collector",
     }
+
+
+@pytest.mark.parametrize("unit", UNITS, ids=lambda u: u.stem)
+def test_unit_runs_one_identity_of_the_example_site(unit: Path) -> None:
+    """Each unit runs one service whose bus identity the example site's policy names, and only
+    that unit gets the group that reads the identity's key (issue 13)."""
+    from roadtwin import acl
+    from roadtwin.config import load_site
+
+    site = load_site(unit.parents[1] / "site.example.toml")
+    service = unit.stem.removeprefix("roadtwin-")
+    (exec_start,) = _settings(unit, "ExecStart")
+    assert f" service {service} --config /etc/roadtwin/site.toml" in exec_start
+    if service != "router":
+        assert f"{service}.main" in acl.identities(site)
+    assert _settings(unit, "SupplementaryGroups") == [f"roadtwin-{service}"]
+    assert "{identity}" in site.bus.tls.connect_certificate
 
 
 @pytest.mark.parametrize("unit", UNITS, ids=lambda u: u.stem)

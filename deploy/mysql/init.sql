@@ -3,6 +3,10 @@
 -- Accounts are created LOCKED with a placeholder password; set real secrets and unlock them
 -- (see README.md). Re-running is harmless (IF NOT EXISTS everywhere, GRANTs are idempotent).
 -- Replace '%' by the subnet of the service hosts where you can (e.g. '10.1.2.%').
+-- The services read each password from /etc/roadtwin/secrets/<account>.password
+-- ([store] password_file / admin_password_file of deploy/site.example.toml, host rt-db.mine.local).
+-- Over the network require TLS: ALTER USER '<account>'@'%' REQUIRE SSL; the store's URL then
+-- carries ?ssl_ca=/etc/roadtwin/tls/mysql-ca.pem (deploy/mysql/README.md).
 
 CREATE DATABASE IF NOT EXISTS roadtwin CHARACTER SET utf8mb4 COLLATE utf8mb4_unicode_ci;
 
