@@ -106,3 +106,90 @@ def test_filter_allows_numpy_and_keeps_the_hardening(unit: Path) -> None:
     for call in ("chroot", "setuid", "mount", "reboot"):
         assert call not in allowed
     assert _settings(unit, "SystemCallErrorNumber") == ["EPERM"]
+
+
+#: Bound for a service under the filter to publish its first Health or to stop (not a speed
+#: assertion).
+SERVICE_WAIT_S = 30.0
+
+
+def test_without_mbind_numpy_dies_of_the_filter() -> None:
+    """The emulation reproduces issue 13's finding: @resources without mbind kills numpy."""
+    seccomp_filter = pytest.importorskip("seccomp_filter")
+    if not seccomp_filter.available():
+        pytest.skip("no libseccomp")
+    import sys
+
+    unit = next(u for u in UNITS if u.stem == "roadtwin-locator")
+    code = "import numpy; a = numpy.ones((400, 400)); print((a @ a).sum())"
+    for allowed, rc in ((_allowed(unit), 0), (_allowed(unit) - {"mbind"}, -31)):
+        run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                             preexec_fn=seccomp_filter.allow_only(
+                                 allowed, seccomp_filter.SCMP_ACT_KILL_PROCESS))  # fmt: skip
+        assert run.returncode == rc, run.stderr
+
+
+@pytest.mark.integration
+@pytest.mark.parametrize("unit", UNITS, ids=lambda u: u.stem)
+def test_real_service_runs_under_its_units_filter(unit: Path, tmp_path: Path) -> None:
+    """The service of the unit, as the unit starts it, under the unit's effective system call
+    filter (a call outside it fails with the unit's SystemCallErrorNumber=), on the secured bus
+    of `roadtwin up` (TLS, access control): it publishes its Health and stops cleanly on SIGINT.
+
+    (With "kill" instead of EPERM, twin-store and plc-collector die here of fchown: SQLite
+    gives its journal to the database's owner when it runs as root, as this test does; under
+    the unit's User=roadtwin it does not call it.)"""
+    seccomp_filter = pytest.importorskip("seccomp_filter")
+    if not seccomp_filter.available():
+        pytest.skip("no libseccomp")
+    import signal
+    import sys
+    import threading
+    import time
+
+    from helpers import up_site
+    from roadtwin import keys
+    from roadtwin.bus import Bus
+    from roadtwin.messages import Health
+    from roadtwin.router import main as router_main
+    from roadtwin.up import resolve_site
+
+    import errno as errnos
+
+    (errno_name,) = _settings(unit, "SystemCallErrorNumber")
+    errno = getattr(errnos, errno_name)
+    site, site_path = resolve_site(up_site(tmp_path, 0.5), secure_bus=True)
+    service = unit.stem.removeprefix("roadtwin-")
+    stop = threading.Event()
+    router = None
+    if service != "router":
+        ready = threading.Event()
+        router = threading.Thread(target=router_main, args=(site,), daemon=True,
+                                  kwargs={"stop": stop, "ready": lambda _b: ready.set()})  # fmt: skip
+        router.start()
+        assert ready.wait(SERVICE_WAIT_S)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "roadtwin.cli", "service", service, "--config", str(site_path)],
+        stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, cwd=tmp_path,
+        preexec_fn=seccomp_filter.allow_only(_allowed(unit), seccomp_filter.scmp_act_errno(errno)),
+    )  # fmt: skip
+    try:
+        seen = threading.Event()
+        instance = {"plc-collector": site.plc.instance}.get(service, "main")
+        health = keys.health_key(site.name, service, instance)
+        with Bus(site.bus.for_identity("viewer.main"), connect_give_up_s=SERVICE_WAIT_S) as bus:
+            bus.subscribe(health, lambda _k, m: seen.set(), [Health])
+            limit = time.monotonic() + SERVICE_WAIT_S
+            while not seen.wait(0.1):
+                assert proc.poll() is None, f"{service} died: {proc.returncode}"
+                assert time.monotonic() < limit, f"no Health of {service}"
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=SERVICE_WAIT_S)
+        assert proc.returncode == 0, err[-2000:]
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        stop.set()
+        if router is not None:
+            router.join(SERVICE_WAIT_S)
