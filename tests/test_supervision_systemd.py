@@ -142,6 +142,7 @@ def test_real_service_runs_under_its_units_filter(unit: Path, tmp_path: Path) ->
     seccomp_filter = pytest.importorskip("seccomp_filter")
     if not seccomp_filter.available():
         pytest.skip("no libseccomp")
+    import errno as errnos
     import signal
     import sys
     import threading
@@ -153,8 +154,6 @@ def test_real_service_runs_under_its_units_filter(unit: Path, tmp_path: Path) ->
     from roadtwin.messages import Health
     from roadtwin.router import main as router_main
     from roadtwin.up import resolve_site
-
-    import errno as errnos
 
     (errno_name,) = _settings(unit, "SystemCallErrorNumber")
     errno = getattr(errnos, errno_name)
