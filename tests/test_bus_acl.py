@@ -158,6 +158,25 @@ def test_mtls_router_refuses_anonymous_and_plain_tcp_clients(pki, router_thread)
         assert viewer.is_open
 
 
+def test_tls_router_takes_a_client_of_its_ca_and_refuses_plain_tcp_and_other_cas(
+    pki, router_thread, tmp_path
+):
+    """TLS without mTLS (no access control): the router's own certificate is what matters."""
+    port = free_port()
+    site = site_for(port, pki.dir, mtls=False, access_control=False)
+    router_thread(site, health_interval_s=0.2)
+    with Bus(site.bus, connect_give_up_s=LIVENESS_S) as ok:  # CA only, no client certificate
+        assert ok.is_open
+    plain = BusConfig(mode="client", connect=(f"tcp/127.0.0.1:{port}",))
+    with pytest.raises(BusError):
+        Bus(plain, connect_give_up_s=REFUSED_GIVE_UP_S).open()
+    other = create_bus_pki(tmp_path / "other", "elsewhere", [])
+    stranger = BusConfig(mode="client", connect=site.bus.connect,
+                         tls=TlsConfig(root_ca_certificate=str(other.ca)))  # fmt: skip
+    with pytest.raises(BusError):  # the router's certificate is not of this CA
+        Bus(stranger, connect_give_up_s=REFUSED_GIVE_UP_S).open()
+
+
 def test_viewer_reads_but_its_pose_and_command_are_refused(pki, router_thread):
     site = site_for(free_port(), pki.dir)
     router_thread(site, health_interval_s=0.2)
