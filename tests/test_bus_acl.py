@@ -296,3 +296,27 @@ def test_example_policy_is_the_one_generated_from_the_example_site():
     loaded = json.loads(zenoh.Config.from_file(str(example)).get_json("access_control"))
     assert [r["id"] for r in loaded["rules"]] == [r["id"] for r in acl.policy(site)["rules"]]
     assert zenoh.Config.from_file(str(deploy / "zenoh-router.json5"))  # the router's base file
+
+
+def test_certs_bus_and_acl_commands(tmp_path, capsys):
+    """`roadtwin certs bus` issues one certificate per identity `roadtwin acl --identities`
+    lists, keys 0600, and prints paths only (nothing secret)."""
+    from roadtwin.cli import main as cli
+
+    assert cli(["acl", "--identities"]) == 0
+    identities = capsys.readouterr().out.split()
+    assert "locator.main" in identities and "viewer.main" in identities
+    out_dir = tmp_path / "pki"
+    assert cli(["certs", "bus", "--dir", str(out_dir), "--passwords"]) == 0
+    captured = capsys.readouterr()
+    printed = captured.out + captured.err
+    assert "PRIVATE KEY" not in printed
+    for ident in identities:
+        assert str(out_dir / f"{ident}.pem") in printed
+        assert common_name(out_dir / f"{ident}.pem") == ident
+        assert (out_dir / f"{ident}.key.pem").stat().st_mode & 0o777 == 0o600
+        password = (out_dir / f"{ident}.password").read_text().strip()
+        assert password not in printed
+    assert cli(["certs", "bus", "--dir", str(out_dir)]) != 0  # never replaced without --force
+    assert cli(["acl"]) == 0
+    assert '"default_permission": "deny"' in capsys.readouterr().out
