@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import re
 import tomllib
 from pathlib import Path
 from typing import Any
@@ -55,45 +54,41 @@ def test_embedded_default_is_the_packaged_file():
 
 
 def test_example_site_loads():
+    import dataclasses
+
+    from roadtwin import acl
+
     site = load_site(EXAMPLE)
     assert site.name == "panel-3102-heading"
     assert len(site.anchors) == 6 and site.tags == ("E", "F", "G")
-    assert site.bus.connect == ("tls/roadtwin-router.mine.local:7447",)
+    assert site.bus.connect == ("tls/rt-app.mine.local:7447",)
     assert site.bus.tls is not None and site.bus.tls.enable_mtls
-    assert site.router is not None and site.router.listen == ("tls/0.0.0.0:7447",)
+    assert site.router is not None and site.router.listen == ("tls/10.10.0.10:7447",)
+    assert site.acl.enabled
     assert site.plc.machine == "RH1" and site.plc.nodes["methane_pct"] == "ns=2;s=RH1.Sensors.CH4"
     assert site.store.url.startswith("mysql://") and site.store.password_file
-    conf = site.bus.to_zenoh()
+    conf = site.bus.for_identity("locator.main").to_zenoh()
     assert json.loads(conf.get_json("connect/timeout_ms")) == -1
-    site.router.to_zenoh()
+    assert json.loads(conf.get_json("transport/link/tls/connect_certificate")) == (
+        "/etc/roadtwin/tls/locator.main.pem"
+    )
+    here = dataclasses.replace(site.router, config_file=str(ROUTER_JSON5))
+    router = acl.router_config(dataclasses.replace(site, router=here)).to_zenoh()
+    assert json.loads(router.get_json("access_control"))["default_permission"] == "deny"
 
 
-def _uncomment_block(text: str, name: str) -> str:
-    """The JSON5 of a commented-out ``// name: { ... },`` block of the router config."""
-    lines = text.splitlines()
-    start = next(i for i, ln in enumerate(lines) if re.match(rf"^\s*// {name}: \{{$", ln))
-    indent = lines[start].index("//")
-    body = []
-    for ln in lines[start:]:
-        body.append(ln[indent + 3 :] if ln[indent : indent + 3] == "// " else ln[indent + 2 :])
-        if ln.strip() == "// },":
-            break
-    block = "\n".join(body)
-    return block[block.index("{") :].rstrip().rstrip(",")
+def test_router_config_file_is_valid_zenoh_config_that_takes_the_generated_policy():
+    from roadtwin import acl
 
-
-def test_router_config_is_valid_zenoh_config_with_its_commented_sections():
     conf = zenoh.Config.from_file(str(ROUTER_JSON5))
     assert json.loads(conf.get_json("mode")) == "router"
     assert json.loads(conf.get_json("scouting/multicast/enabled")) is False
-    assert json.loads(conf.get_json("listen/endpoints")) == ["tcp/127.0.0.1:7447"]
-    text = ROUTER_JSON5.read_text()
-    for name, key in (("access_control", "access_control"), ("tls", "transport/link/tls")):
-        conf.insert_json5(key, _uncomment_block(text, name))  # zenoh validates the section
-    acl = json.loads(conf.get_json("access_control"))
-    assert acl["enabled"] is True and acl["default_permission"] == "deny"
-    assert {s["id"] for s in acl["subjects"]} >= {"uwb-ingest", "locator", "plc-collector"}
-    assert json.loads(conf.get_json("transport/link/tls"))["enable_mtls"] is True
+    assert json.loads(conf.get_json("adminspace/permissions/write")) is False
+    conf.insert_json5("access_control", json.dumps(acl.policy(load_site(EXAMPLE))))
+    got = json.loads(conf.get_json("access_control"))
+    assert got["enabled"] is True and got["default_permission"] == "deny"
+    assert {s["id"] for s in got["subjects"]} >= {"uwb-ingest.main", "locator.main",
+                                                 "plc-collector.main", "dashboard.main"}  # fmt: skip
 
 
 # ---------------------------------------------------------------------------- bad files
