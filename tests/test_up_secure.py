@@ -48,8 +48,12 @@ def test_secured_stack_passes_the_generated_policy(tmp_path: Path) -> None:
         for s in got.services:
             if (s.service, s.instance) in expected:
                 assert s.counters.get("bus.rejected", 0) == 0, (s.service, s.counters)
-        # the viewer reads, but a pose it puts never reaches the store
+        # the viewer reads, and late joiners get the latest values; but a pose it puts never
+        # reaches the store
         with Bus(site.bus.for_identity("viewer.main")) as viewer:
+            for kind in (keys.KIND_FIX, keys.KIND_POSE, keys.KIND_TDOA, keys.KIND_PLC):
+                replies = viewer.get(keys.kind_wildcard(site.name, kind), timeout_s=3.0)
+                assert [r for r in replies if r.msg is not None], f"no latest {kind}"
             viewer.put(MachinePose(site=site.name, machine="RH1", t_ns=time.time_ns(),
                                    x_m=999.0, y_m=0.0, z_m=0.0, heading_deg=0.0, pitch_deg=0.0,
                                    roll_deg=0.0, fit_rms_m=0.0, tags=["E", "F", "G"],
@@ -65,4 +69,3 @@ def test_secured_stack_passes_the_generated_policy(tmp_path: Path) -> None:
         db.close()
     assert n_pose > 0
     assert n_fake == 0
-    assert keys.site_wildcard(site.name)  # the key space the policy is written in

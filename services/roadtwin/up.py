@@ -263,6 +263,9 @@ def resolve_site(
         print(f"roadtwin up: bus secured: mutual TLS, one certificate per identity under "
               f"{base.var_dir / BUS_PKI}, access control generated from the site "
               "(`roadtwin acl`)", file=sys.stderr)  # fmt: skip
+    elif base.bus.tls is None and base.bus.auth is None:
+        print("roadtwin up: warning: the bus is NOT secured (plain endpoints, no TLS, no "
+              "access control): anyone who reaches the router may publish", file=sys.stderr)  # fmt: skip
     ingest = data.setdefault("ingest", {})
     if not ingest.get("anchor_keys_file"):
         # authenticated anchors by default (issue 13): a fresh secret per simulated anchor,
