@@ -108,7 +108,7 @@ def _cmd_replay(args: argparse.Namespace) -> int:
 
     site = load_site(Path(args.config) if args.config else None)
     speed = None if args.speed == "max" else _positive_float(args.speed, "--speed")
-    stats = replay_main(site, [Path(f) for f in args.files], speed)
+    stats = replay_main(site, [Path(f) for f in args.files], speed, identity=args.identity)
     print(stats.summary(), file=sys.stderr)
     return EXIT_OK
 
@@ -506,6 +506,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("files", nargs="+", help=".mcap files or folders")
     s.add_argument("--config", default=None, help="site file (TOML); default: embedded site")
     s.add_argument("--speed", default="1", help="1 = recorded pace, N = N times faster, max")
+    s.add_argument("--identity", default="replay.main",
+                   help="bus identity ({identity} of the site's [bus.tls] / [bus.auth]); the "
+                   "generated access control grants a replay nothing")
     s.set_defaults(func=_cmd_replay)
 
     s = sub.add_parser("certs", help="OPC UA and bus certificates of a site; users",

@@ -289,14 +289,18 @@ def replay_main(
     speed: float | None = 1.0,
     *,
     site_check: bool = True,
+    identity: str = "replay.main",
 ) -> ReplayStats:
     """Publish an archive on the bus of ``site_config`` (speed: 1.0 recorded pace, N faster,
     None as fast as possible). ``site_check``: refuse messages of another site (they would
-    land on keys of a site this bus does not serve). Returns the ReplayStats."""
+    land on keys of a site this bus does not serve). ``identity``: the bus identity
+    ({identity} of the site's TLS / user settings); the generated access control grants a
+    replay nothing (it re-publishes every kind): replay into a router without it. Returns the
+    ReplayStats."""
     from roadtwin.bus import Bus, BusPublisher
 
     site = site_config.site.name
-    with Bus(site_config.bus) as bus:
+    with Bus(site_config.bus.for_identity(identity)) as bus:
         out = BusPublisher(bus)
 
         def publish(key: str, msg: Message) -> None:
