@@ -21,7 +21,8 @@ The policy is default deny. Per identity:
 - **matching** (egress ``declare_subscriber``, any key of the site): a zenoh publisher sends
   only once it knows of a matching subscriber, so whoever publishes must be told of them;
 - **read** (ingress ``declare_subscriber`` and ``query``; egress ``put`` and ``reply``): what
-  it subscribes to; readers of the whole site (twin-store, archiver, up, dashboard, viewers)
+  it subscribes to; readers of the whole site (twin-store, archiver, foxglove, dashboard, up,
+  viewers)
   may also query liveliness (ingress ``liveliness_query``, ``declare_liveliness_subscriber``;
   egress ``liveliness_token``) on ``@live/**`` (a verbatim chunk: ``**`` does not reach it).
 
@@ -42,7 +43,8 @@ from roadtwin.errors import ConfigError
 
 #: The command gateway (the twin view's dashboard service): the only publisher of commands.
 DASHBOARD = "dashboard"
-DASHBOARD_INSTANCE = "main"
+#: The live Foxglove WebSocket server (reads the site).
+FOXGLOVE = "foxglove"
 #: `roadtwin up`'s own client (watches the site, publishes its Health).
 UP = "up"
 #: The simulated anchors (publish the simulator's truth outside roadtwin/<site>/**).
@@ -99,6 +101,11 @@ def _service(site: str, service: str, instance: str, outputs: Iterable[str],
     )  # fmt: skip
 
 
+def _instance(site: SiteConfig, section: str) -> str:
+    """The instance of a service whose site section ([dashboard], [foxglove]) may name one."""
+    return str(getattr(getattr(site, section, None), "instance", "main") or "main")
+
+
 def plc_machines(site: SiteConfig) -> tuple[str, ...]:
     """The machines whose PLC the collector serves (every machine when [plc] names none:
     ``roadtwin up`` then gives each one a simulated PLC)."""
@@ -129,7 +136,8 @@ def grants(site: SiteConfig) -> tuple[Grant, ...]:
                  [keys.cmd_key(name, m) for m in plc]),
         _service(name, "twin-store", site.store.instance, [], [], everything, True),
         _service(name, "archiver", "main", [], [], everything, True),
-        _service(name, DASHBOARD, DASHBOARD_INSTANCE,
+        _service(name, FOXGLOVE, _instance(site, "foxglove"), [], [], everything, True),
+        _service(name, DASHBOARD, _instance(site, DASHBOARD),
                  [keys.cmd_key(name, m) for m in machines], [keys.KIND_CMD], everything, True),
         _service(name, UP, "main", [], [], everything, True),
         # no Health, no token: the simulated anchors only publish the truth
