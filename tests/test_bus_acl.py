@@ -37,19 +37,22 @@ REFUSED_GIVE_UP_S = 1.0
 
 @pytest.fixture(scope="module")
 def pki(tmp_path_factory: pytest.TempPathFactory) -> Any:
-    site = site_for(free_port(), Path("/nonexistent"), tls=False, access_control=False)
+    site = site_for(free_port(), Path("/nonexistent"), tls=False, access_control=False,
+                    replayers=("main",))  # fmt: skip
     return create_bus_pki(tmp_path_factory.mktemp("pki"), site.name, acl.identities(site),
                           passwords=True)  # fmt: skip
 
 
 def site_for(port: int, pki_dir: Path, *, tls: bool = True, mtls: bool = True,
-             users: bool = False, access_control: bool = True) -> SiteConfig:  # fmt: skip
+             users: bool = False, access_control: bool = True,
+             replayers: tuple[str, ...] = ()) -> SiteConfig:  # fmt: skip
     text = resources.files("roadtwin").joinpath("data/site_default.toml").read_text("utf-8")
     data = tomllib.loads(text)
     proto = "tls" if tls else "tcp"
     bus = data["bus"]
     bus["connect"] = [f"{proto}/127.0.0.1:{port}"]
-    bus["router"] = {"listen": [f"{proto}/127.0.0.1:{port}"], "access_control": access_control}
+    bus["router"] = {"listen": [f"{proto}/127.0.0.1:{port}"], "access_control": access_control,
+                     "replayers": list(replayers)}  # fmt: skip
     if tls:
         bus["tls"] = {
             "root_ca_certificate": str(pki_dir / "ca.pem"),
@@ -222,6 +225,35 @@ def test_pose_fusion_cannot_publish_commands(pki, router_thread):
         watcher = Watcher(store, site.name)
         refused_then_control(fusion, [command(site.name, "from-fusion")], gateway,
                              command(site.name, "from-gateway"), watcher)  # fmt: skip
+
+
+def test_replay_republishes_data_but_never_commands_and_only_when_the_site_says_so(
+    pki, router_thread
+):
+    site = site_for(free_port(), pki.dir, replayers=("main",))
+    assert "replay.main" in acl.identities(site)
+    router_thread(site, health_interval_s=0.2)
+    with (
+        client(site, "twin-store.main") as store,
+        client(site, "replay.main") as replay,
+        client(site, "dashboard.main") as gateway,
+    ):
+        watcher = Watcher(store, site.name)
+        publish_until_seen(replay, watcher, pose(site.name, x_m=2.0), "a replayed pose not seen")
+        publish_until_seen(replay, watcher, fix(site.name, seq=7), "a replayed fix not seen")
+        refused_then_control(replay, [command(site.name, "replayed")], gateway,
+                             command(site.name, "from-gateway"), watcher)  # fmt: skip
+    # a site that names no replayer: replay.main's certificate is of the CA, but it has no grant
+    site = site_for(free_port(), pki.dir)
+    assert "replay.main" not in acl.identities(site)
+    router_thread(site, health_interval_s=0.2)
+    with (
+        client(site, "twin-store.main") as store,
+        client(site, "replay.main") as replay,
+        client(site, "pose-fusion.main") as fusion,
+    ):
+        refused_then_control(replay, [pose(site.name, x_m=999.0)], fusion, pose(site.name),
+                             Watcher(store, site.name))  # fmt: skip
 
 
 def test_user_password_router_refuses_a_wrong_password(pki, router_thread, tmp_path):

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import json
 import random
+import tomllib
 import threading
 import time
 from collections.abc import Iterator
@@ -31,7 +32,7 @@ from roadtwin.sim.channel import ChannelConfig
 from roadtwin.sim.generate import Simulation
 from roadtwin.sim.live import run_live
 from roadtwin.sim.site import paper_lab
-from roadtwin.up import Stack, write_local_site
+from roadtwin.up import Stack, dump_toml, resolve_site, write_local_site
 from roadtwin.uwb_wire import MAX_DATAGRAM_BYTES, AnchorReport, encode
 from tcp_proxy import TcpProxy
 from twin_store_db import HOST, PORT, ScratchDb, scratch_database
@@ -112,6 +113,19 @@ def _db_counters(db: ScratchDb, service: str) -> dict[str, int]:
     return json.loads(str(rows[0][0]))
 
 
+def secured(site_path: Path) -> Path:
+    """The site as `roadtwin up` runs it (issue 13): the bus secured with mutual TLS, one
+    certificate per identity and the generated access control; ``replay.main`` may re-publish
+    (``[bus.router] replayers``). Returns the resolved site file."""
+    data = tomllib.loads(site_path.read_text("utf-8"))
+    data.setdefault("bus", {}).setdefault("router", {})["replayers"] = ["main"]
+    site_path.write_text(dump_toml(data), "utf-8")
+    site, resolved = resolve_site(site_path, secure_bus=True)
+    assert site.acl.enabled and site.bus.tls is not None and site.bus.tls.enable_mtls
+    assert all(ep.startswith("tls/") for ep in site.bus.connect)
+    return resolved
+
+
 @pytest.fixture(scope="module")
 def db() -> Iterator[ScratchDb]:
     yield from scratch_database()
@@ -135,6 +149,7 @@ def run(tmp_path_factory: pytest.TempPathFactory, db: ScratchDb) -> Iterator[Run
                 "locator": {"sigma_toa_m": SIGMA_TOA_M},
             },
         )
+        site_path = secured(site_path)
         r = Run(site_path, tmp / "var", db)
         stop = threading.Event()
         with Stack(site_path) as stack:
@@ -285,7 +300,7 @@ def test_replaying_the_archive_reproduces_the_rows_once(run: Run, tmp_path: Path
                 }
             },
         )
-        with Stack(site_path) as stack:
+        with Stack(secured(site_path)) as stack:
             stack.start_services(["router", "twin-store"])
             first = replay_main(stack.site, run.var_dir / "archive", speed=None)
             assert first.published > 0 and first.undecodable == 0

@@ -21,7 +21,8 @@ The policy is default deny. Per identity:
 - **matching** (egress ``declare_subscriber``, any key of the site): a zenoh publisher sends
   only once it knows of a matching subscriber, so whoever publishes must be told of them;
 - **read** (ingress ``declare_subscriber`` and ``query``; egress ``put`` and ``reply``): what
-  it subscribes to; readers of the whole site (twin-store, archiver, foxglove, dashboard, up,
+  it subscribes to; a replay (``[bus.router] replayers``) every recorded kind but commands;
+  readers of the whole site (twin-store, archiver, foxglove, dashboard, up,
   viewers)
   may also query liveliness (ingress ``liveliness_query``, ``declare_liveliness_subscriber``;
   egress ``liveliness_token``) on ``@live/**`` (a verbatim chunk: ``**`` does not reach it).
@@ -53,6 +54,11 @@ SIM_ANCHORS = "sim-anchors"
 ROUTER = "router"
 #: Read-only clients: ``viewer.<name>`` for each name of ``[bus.router] viewers``.
 VIEWER = "viewer"
+#: `roadtwin replay`: ``replay.<name>`` for each name of ``[bus.router] replayers``.
+REPLAY = "replay"
+#: What a replay may re-publish: every recorded kind but commands (a recorded command is never
+#: sent to a machine again; the collector would refuse it as replayed anyway).
+REPLAY_KINDS = tuple(k for k in keys.KINDS if k != keys.KIND_CMD)
 
 #: zenoh access-control message names (zenoh 1.x ``access_control.rules[].messages``).
 PUT = "put"
@@ -148,6 +154,9 @@ def grants(site: SiteConfig) -> tuple[Grant, ...]:
     for viewer in site.acl.viewers:
         out.append(Grant(identity(VIEWER, viewer), VIEWER, viewer, reads=(*everything, truth),
                          reads_liveliness=True))  # fmt: skip
+    for replayer in site.acl.replayers:
+        out.append(Grant(identity(REPLAY, replayer), REPLAY, replayer,
+                         publishes=tuple(keys.kind_wildcard(name, k) for k in REPLAY_KINDS)))  # fmt: skip
     return tuple(out)
 
 

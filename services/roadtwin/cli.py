@@ -534,7 +534,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--speed", default="1", help="1 = recorded pace, N = N times faster, max")
     s.add_argument("--identity", default="replay.main",
                    help="bus identity ({identity} of the site's [bus.tls] / [bus.auth]); the "
-                   "generated access control grants a replay nothing")
+                   "generated access control grants replay.<name> only for the names of "
+                   "[bus.router] replayers, and never commands")
     s.set_defaults(func=_cmd_replay)
 
     s = sub.add_parser("certs", help="OPC UA and bus certificates of a site; users",

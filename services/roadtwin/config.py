@@ -764,7 +764,7 @@ TOP_LEVEL_KEYS = (
     "dashboard",
 )
 BUS_KEYS = ("mode", "connect", "listen", "multicast_scouting", "tls", "auth", "router", "zenoh")
-ROUTER_KEYS = ("listen", "config_file", "users_file", "access_control", "viewers")
+ROUTER_KEYS = ("listen", "config_file", "users_file", "access_control", "viewers", "replayers")
 CLIENT_AUTH_KEYS = ("user", "password_file")
 
 
@@ -781,6 +781,10 @@ class AclSettings:
 
     enabled: bool = False
     viewers: tuple[str, ...] = ("main",)
+    #: Names of the replay identities (``replay.<name>``, `roadtwin replay --identity`): they may
+    #: publish every recorded kind of the site except commands. None by default: a replay
+    #: onto a live site's bus is a decision of its owner, written in the site file.
+    replayers: tuple[str, ...] = ()
 
 
 def _locator(r: _Reader, value: Any) -> LocatorConfig:
@@ -958,9 +962,13 @@ def _bus(r: _Reader, value: Any) -> tuple[BusConfig, BusConfig | None, AclSettin
                               "bus.router.access_control"),
             viewers=r.convert(str_list, router_table.get("viewers", ["main"]),
                               "bus.router.viewers"),
+            replayers=r.convert(str_list, router_table.get("replayers", []),
+                                "bus.router.replayers"),
         )  # fmt: skip
         for i, name in enumerate(acl.viewers):
             r.ident(name, f"bus.router.viewers[{i}]")
+        for i, name in enumerate(acl.replayers):
+            r.ident(name, f"bus.router.replayers[{i}]")
         users_file = r.convert(str, router_table.get("users_file", ""), "bus.router.users_file")
         router = None
         if router_listen:

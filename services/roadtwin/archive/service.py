@@ -359,9 +359,9 @@ def replay_main(
     """Publish an archive on the bus of ``site_config`` (speed: 1.0 recorded pace, N faster,
     None as fast as possible). ``site_check``: refuse messages of another site (they would
     land on keys of a site this bus does not serve). ``identity``: the bus identity
-    ({identity} of the site's TLS / user settings); the generated access control grants a
-    replay nothing (it re-publishes every kind): replay into a router without it. Returns the
-    ReplayStats."""
+    ({identity} of the site's TLS / user settings); the generated access control lets
+    ``replay.<name>`` re-publish every kind but commands when the site names it in
+    ``[bus.router] replayers``, and nothing otherwise. Returns the ReplayStats."""
     from roadtwin.bus import Bus, BusPublisher
 
     site = site_config.site.name
