@@ -15,9 +15,9 @@ from __future__ import annotations
 
 import json
 import random
-import tomllib
 import threading
 import time
+import tomllib
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
