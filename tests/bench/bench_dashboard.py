@@ -57,7 +57,8 @@ def _direct(stack: Stack, stop: threading.Event) -> None:
     from roadtwin.bus import Bus
     from roadtwin.messages import MachinePose
 
-    with Bus(stack.site.bus) as bus:
+    # the poses' owner on the secured bus (the generated policy lets no one else publish them)
+    with Bus(stack.site.bus.for_identity("pose-fusion.main")) as bus:
         i = 0
         while not stop.wait(1 / RATE_HZ):
             for j, m in enumerate(MACHINES):
@@ -102,7 +103,7 @@ def main(argv: list[str] | None = None) -> int:
                 if measuring.is_set() and isinstance(msg, MachinePose):
                     on_bus.append((time.time_ns() - msg.t_ns) / 1e6)
 
-            watcher = Bus(stack.site.bus).__enter__()
+            watcher = Bus(stack.site.bus.for_identity("viewer.main")).__enter__()
             watcher.subscribe(keys.kind_wildcard(stack.site.name, keys.KIND_POSE), seen)
             driver = start_chromium(tmp / "profile")
             try:

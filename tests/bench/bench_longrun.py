@@ -225,6 +225,7 @@ def main(argv: list[str] | None = None) -> int:
         )
         return 2
     work = Path(args.keep) if args.keep else Path(tempfile.mkdtemp(prefix="bench_longrun_"))
+    work = work.resolve()
     work.mkdir(parents=True, exist_ok=True)
     site_file = work / "var" / "up" / "site.toml"
     out_path = work / "up.out"
@@ -242,8 +243,9 @@ def main(argv: list[str] | None = None) -> int:
                     raise SystemExit("bench_longrun: `up` wrote no site file")
                 time.sleep(0.05)
             time.sleep(0.2)  # written in one go; let the write finish
+            os.chdir(work)  # up's site file names its files (bus certificates) relative to it
             site = load_site(site_file)
-            with Bus(site.bus) as bus:
+            with Bus(site.bus.for_identity("viewer.main")) as bus:  # up's bus is secured
                 bus.subscribe(keys.truth_wildcard(site.name), col.on_truth, [MachinePose])
                 for kind in (keys.KIND_POSE, keys.KIND_HEALTH):
                     bus.subscribe(keys.kind_wildcard(site.name, kind), col.on_site)

@@ -78,7 +78,7 @@ def _run(scenario: Scenario, seconds: float, tmp: Path, with_db_poll: bool) -> d
             if isinstance(msg, MachinePose):
                 pose_lat.append((time.time_ns() - msg.t_ns) / 1e6)  # ms
 
-        bus = Bus(stack.site.bus).open()
+        bus = Bus(stack.site.bus.for_identity("viewer.main")).open()
         bus.subscribe(f"roadtwin/{stack.site.name}/machine/*/pose", on_msg)
         stop = threading.Event()
         sent = {"blinks": 0}
