@@ -21,7 +21,6 @@ Nothing secret is logged or printed: the command prints paths only.
 from __future__ import annotations
 
 import datetime as dt
-import ipaddress
 import secrets
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
@@ -33,6 +32,7 @@ from cryptography.hazmat.primitives.asymmetric import ec
 from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 
 from roadtwin.errors import ConfigError
+from roadtwin.pki import host_names
 
 CA_DAYS = 3650
 LEAF_DAYS = 825
@@ -125,12 +125,7 @@ def make_leaf(
     a SAN is required by TLS libraries, so the common name goes in as a DNS name when it is one).
     """
     key = _key()
-    alt: list[x509.GeneralName] = []
-    for h in hosts:
-        try:
-            alt.append(x509.IPAddress(ipaddress.ip_address(h)))
-        except ValueError:
-            alt.append(x509.DNSName(h))
+    alt = host_names(hosts)
     if not alt:
         alt.append(x509.DNSName(common_name))
     ca_ski = ca.extensions.get_extension_for_class(x509.SubjectKeyIdentifier).value

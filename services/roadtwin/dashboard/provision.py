@@ -16,7 +16,6 @@ goes to a browser.
 from __future__ import annotations
 
 import datetime as dt
-import ipaddress
 import secrets
 from pathlib import Path
 from typing import Any
@@ -28,6 +27,7 @@ from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
 from cryptography.x509.oid import NameOID
 
 from roadtwin import keys
+from roadtwin.pki import host_names
 from roadtwin.plc.commands import OperatorKey, key_id_for, load_private_key
 
 #: Random bytes of a generated operator password (URL-safe base64).
@@ -54,12 +54,7 @@ def self_signed_certificate(cert_path: Path, key_path: Path, hosts: list[str]) -
     key = ec.generate_private_key(ec.SECP256R1())
     name = x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, hosts[0] if hosts else "roadtwin"),
                       x509.NameAttribute(NameOID.ORGANIZATION_NAME, "roadtwin dashboard")])  # fmt: skip
-    alt: list[x509.GeneralName] = []
-    for h in hosts:
-        try:
-            alt.append(x509.IPAddress(ipaddress.ip_address(h)))
-        except ValueError:
-            alt.append(x509.DNSName(h))
+    alt = host_names(hosts)
     now = dt.datetime.now(dt.UTC)
     cert = (x509.CertificateBuilder().subject_name(name).issuer_name(name)
             .public_key(key.public_key()).serial_number(x509.random_serial_number())

@@ -17,7 +17,6 @@ Aes256_Sha256_RsaPss), SHA-256 signatures.
 from __future__ import annotations
 
 import datetime as dt
-import ipaddress
 import socket
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -28,6 +27,7 @@ from cryptography.hazmat.primitives import hashes, serialization
 from cryptography.hazmat.primitives.asymmetric import rsa
 from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 
+from roadtwin.pki import host_names
 from roadtwin.plc.security import SecurityError, write_secret
 
 RSA_BITS = 2048
@@ -108,12 +108,7 @@ def make_leaf(
     """An application instance certificate signed by ``ca`` for ``uri`` and ``hosts``."""
     now = now or dt.datetime.now(dt.UTC)
     key = _key()
-    alt: list[x509.GeneralName] = [x509.UniformResourceIdentifier(uri)]
-    for h in hosts:
-        try:
-            alt.append(x509.IPAddress(ipaddress.ip_address(h)))
-        except ValueError:
-            alt.append(x509.DNSName(h))
+    alt: list[x509.GeneralName] = [x509.UniformResourceIdentifier(uri), *host_names(hosts)]
     ca_ski = ca.extensions.get_extension_for_class(x509.SubjectKeyIdentifier).value
     cert = (
         x509.CertificateBuilder()
