@@ -199,3 +199,25 @@ def test_replay_command_publishes_an_archive(tmp_path: Path) -> None:
             threading.Event().wait(0.05)
     assert proc.returncode == 0, proc.stderr
     assert len(got) == 5 and all(m == fix for m in got)
+
+
+@pytest.mark.parametrize("command", [["certs", "user"], ["dashboard", "user"]])
+def test_user_commands_add_a_login_the_service_accepts(
+    command: list[str], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """`roadtwin certs user` (OPC UA) and `roadtwin dashboard user` (the twin view) write one
+    scrypt line to a 0600 users file; the password is read from a file, never printed."""
+    import os
+    import stat
+
+    from roadtwin.dashboard.auth import check_password
+
+    users, pw = tmp_path / "users", tmp_path / "pw"
+    pw.write_text("s3cret-Passw0rd\n")
+    assert main([*command, "--users", str(users), "--name", "bob", "--role", "reader",
+                 "--password-file", str(pw)]) == 0  # fmt: skip
+    out = capsys.readouterr().out
+    assert "bob (reader)" in out and "s3cret" not in out and "s3cret" not in users.read_text()
+    assert stat.S_IMODE(os.stat(users).st_mode) == 0o600
+    assert check_password(str(users), "bob", "s3cret-Passw0rd") == "reader"
+    assert check_password(str(users), "bob", "wrong") is None

@@ -169,12 +169,27 @@ def _cmd_acl(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def _add_user(args: argparse.Namespace) -> int:
+    """`certs user` and `dashboard user`: one scrypt users-file line (roadtwin.plc.security),
+    the password from --password-file or asked for, never echoed."""
+    import getpass
+
+    from roadtwin.plc import security
+
+    if args.password_file:
+        password = security.read_password_file(args.password_file)
+    else:
+        password = getpass.getpass(f"password for {args.name}: ")
+    security.add_user(Path(args.users), args.name, password, args.role)
+    print(f"{args.name} ({args.role}) -> {args.users}")
+    return EXIT_OK
+
+
 def _cmd_certs(args: argparse.Namespace) -> int:
     """`roadtwin certs create|user|bus`: a site's OPC UA certificates and users
     (deploy/opcua/), and its bus identities (roadtwin.bus_pki)."""
-    import getpass
 
-    from roadtwin.plc import certs, security
+    from roadtwin.plc import certs
 
     if args.certs_command == "bus":
         from roadtwin import acl, bus_pki
@@ -199,13 +214,7 @@ def _cmd_certs(args: argparse.Namespace) -> int:
                      pki.trusted_dir):  # fmt: skip
             print(path)
         return EXIT_OK
-    if args.password_file:
-        password = security.read_password_file(args.password_file)
-    else:
-        password = getpass.getpass(f"password for {args.name}: ")
-    security.add_user(Path(args.users), args.name, password, args.role)
-    print(f"{args.name} ({args.role}) -> {args.users}")
-    return EXIT_OK
+    return _add_user(args)
 
 
 #: `roadtwin command send` exit codes by CommandResult status (no answer: EXIT_NO_ANSWER).
@@ -245,10 +254,8 @@ def _cmd_command(args: argparse.Namespace) -> int:
 def _cmd_dashboard(args: argparse.Namespace) -> int:
     """`roadtwin dashboard user|gateway-key`: operator logins and the gateway key
     (docs/dashboard.md)."""
-    import getpass
 
     from roadtwin.dashboard import provision
-    from roadtwin.plc import security
 
     if args.dashboard_action == "gateway-key":
         key = provision.gateway_key(Path(args.key))
@@ -259,13 +266,7 @@ def _cmd_dashboard(args: argparse.Namespace) -> int:
                 provision.add_operator_line(Path(args.operators_file), line)
             print(line)
         return EXIT_OK
-    if args.password_file:
-        password = security.read_password_file(args.password_file)
-    else:
-        password = getpass.getpass(f"password for {args.name}: ")
-    security.add_user(Path(args.users), args.name, password, args.role)
-    print(f"{args.name} ({args.role}) -> {args.users}")
-    return EXIT_OK
+    return _add_user(args)
 
 
 def _cmd_up(args: argparse.Namespace) -> int:
