@@ -347,18 +347,37 @@ class Message:
     @classmethod
     def from_json(cls, payload: bytes | bytearray | memoryview | str) -> Self:
         """Decode and validate a bus payload; InputError on anything but a valid message."""
-        name = cls.SCHEMA_NAME
-        try:
-            text = payload if isinstance(payload, str) else bytes(payload).decode("utf-8")
-        except UnicodeDecodeError as exc:
-            raise InputError(name, f"payload is not UTF-8: {exc}") from None
-        try:
-            data = json.loads(
-                text, parse_constant=_reject_constant, object_pairs_hook=_no_duplicate_keys
-            )
-        except ValueError as exc:  # JSONDecodeError is a ValueError, as are our hooks'
-            raise InputError(name, f"payload is not valid JSON: {exc}") from None
+        return cls.from_dict(_parse_json(cls.SCHEMA_NAME, payload))
+
+    @classmethod
+    def from_json_version(
+        cls, payload: bytes | bytearray | memoryview | str, version: int | None
+    ) -> Self:
+        """Decode a payload written with ``version`` of this schema (an archive's channel says
+        which; None: the current one). An older version is upgraded first: every field added
+        since with a default gets it (MachineCommand v1: unsigned; CommandResult v1: no check;
+        PlcSample v1: no flags), then it is validated as strictly as :meth:`from_json`. No
+        field has been removed or changed meaning yet; such a change needs its own step."""
+        if version is None or version >= cls.SCHEMA_VERSION:
+            return cls.from_json(payload)
+        data = _parse_json(cls.SCHEMA_NAME, payload)
+        if isinstance(data, dict):
+            for f in dataclasses.fields(cls):
+                if f.name not in data and f.default_factory is not dataclasses.MISSING:
+                    data[f.name] = f.default_factory()
         return cls.from_dict(data)
+
+
+def _parse_json(name: str, payload: bytes | bytearray | memoryview | str) -> Any:
+    """The JSON value of a payload: UTF-8, no NaN / Infinity, no duplicate keys."""
+    try:
+        text = payload if isinstance(payload, str) else bytes(payload).decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise InputError(name, f"payload is not UTF-8: {exc}") from None
+    try:
+        return json.loads(text, parse_constant=_reject_constant, object_pairs_hook=_no_duplicate_keys)
+    except ValueError as exc:  # JSONDecodeError is a ValueError, as are our hooks'
+        raise InputError(name, f"payload is not valid JSON: {exc}") from None
 
 
 #: Schema name -> message class.
@@ -384,9 +403,13 @@ def message_type(schema_name: str) -> type[Message]:
         raise InputError("schema", f"unknown message schema {schema_name!r}") from None
 
 
-def decode(schema_name: str, payload: bytes | bytearray | memoryview | str) -> Message:
-    """Decode a payload of the named schema (what a generic subscriber does)."""
-    return message_type(schema_name).from_json(payload)
+def decode(
+    schema_name: str, payload: bytes | bytearray | memoryview | str, version: int | None = None
+) -> Message:
+    """Decode a payload of the named schema (what a generic subscriber does); ``version``: the
+    schema version it was written with, when known (archives), see
+    :meth:`Message.from_json_version`."""
+    return message_type(schema_name).from_json_version(payload, version)
 
 
 # --------------------------------------------------------------------------------------------

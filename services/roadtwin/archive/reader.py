@@ -64,6 +64,8 @@ class ArchivedMessage:
     t_ns: int
     log_time_ns: int
     payload: bytes
+    #: The version of its schema the channel was written with (None: not said; the current).
+    schema_version: int | None = None
 
     @property
     def is_roadtwin(self) -> bool:
@@ -72,7 +74,7 @@ class ArchivedMessage:
 
     def decode(self) -> messages.Message:
         """The roadtwin message (InputError if this is not a valid roadtwin message)."""
-        return messages.decode(self.schema_name, self.payload)
+        return messages.decode(self.schema_name, self.payload, self.schema_version)
 
 
 @dataclass
@@ -139,6 +141,7 @@ def iter_file(
     size = path.stat().st_size
     with open(path, "rb") as fh:
         schemas: dict[int, Schema] = {}
+        versions: dict[int, int | None] = {}  # schema id -> the roadtwin schema version
         channels: dict[int, Channel] = {}
         good_end = 0
         records = StreamReader(fh).records
@@ -159,6 +162,7 @@ def iter_file(
             good_end = _tell(fh)
             if isinstance(record, Schema):
                 schemas[record.id] = record
+                versions[record.id] = _schema_version(record)
             elif isinstance(record, Channel):
                 channels[record.id] = record
             elif isinstance(record, Message):
@@ -173,12 +177,24 @@ def iter_file(
                     t_ns=record.publish_time,
                     log_time_ns=record.log_time,
                     payload=bytes(record.data),
+                    schema_version=versions.get(channel.schema_id),
                 )
             elif isinstance(record, Footer):
                 report.complete = True
         if not report.complete and report.error is None:
             report.error = "no footer"
             report.unread_bytes = size - good_end
+
+
+def _schema_version(schema: Schema) -> int | None:
+    """``x-schema-version`` of a roadtwin JSON schema record (None: another schema, or none)."""
+    if not schema.name.startswith("roadtwin."):
+        return None
+    try:
+        v = json.loads(schema.data).get("x-schema-version")
+    except (ValueError, AttributeError):
+        return None
+    return v if isinstance(v, int) and not isinstance(v, bool) else None
 
 
 @dataclass
