@@ -147,19 +147,24 @@ def test_the_twin_view_live(rig: DashRig, browser: Any, tmp_path: Path) -> None:
         assert w > 100 and h > 100 and share > 0.05 and colours > 8, (share, colours)
         driver.save_screenshot(str(tmp_path / "live.png"))
         # a second machine: its own panels when selected; back to RH1
-        rig.bus.put(pose(rig.site.name, "RH2", 4.0, heading=-30.0))
+        rig.bus.put(pose(rig.site.name, "RH2", 4.0, heading=-30.0, sigma_m=[0.021, 0.034, 0.05],
+                         sigma_deg=[0.8, 1.25, 2.5]))  # fmt: skip
         wait_js(driver, "return window.__twin.drawn.RH2 !== undefined")
         driver.execute_script("const s = document.getElementById('machine-select'); "
                               "s.value = 'RH2'; s.dispatchEvent(new Event('change'))")  # fmt: skip
         wait_js(driver, "return document.getElementById('pose-x').textContent.startsWith('4.000')")
         assert text_of(driver, "pose-machine") == "RH2"
         assert text_of(driver, "pose-heading").startswith("-30.00")
+        # MachinePose v2's 1-sigma, per axis; RH1's poses carry none: an estimate, marked "~"
+        assert text_of(driver, "pose-y") == "1.500 ± 0.034 m"
+        assert text_of(driver, "pose-roll") == "-0.50 ± 2.50°"
         options = driver.execute_script("return [...document.getElementById('machine-select')"
                                         ".options].map(o => o.textContent)")  # fmt: skip
         assert options[0].startswith("RH1") and options[1].startswith("RH2"), options
         driver.execute_script("const s = document.getElementById('machine-select'); "
                               "s.value = 'RH1'; s.dispatchEvent(new Event('change'))")  # fmt: skip
         wait_js(driver, "return document.getElementById('pose-x').textContent.startsWith('2.345')")
+        assert text_of(driver, "pose-x") == "2.345 ±~ 0.012 m"  # no sigma: the fit RMS, marked
         pub.x = 2.5
     # the data stops: stale
     t1 = time.monotonic()

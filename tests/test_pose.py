@@ -218,3 +218,47 @@ def test_bad_shapes_raise() -> None:
         rigid_fit(np.zeros((4, 3)), BODY)
     with pytest.raises(GeometryError):
         rigid_fit(np.zeros((3, 3)), BODY, weights=[1, -1, 1])
+
+
+# ------------------------------------------------------------------ pose covariance
+
+
+def _noisy_fits(cov: np.ndarray, n: int = 4000, seed: int = 3):
+    from roadtwin.geometry.pose import rigid_fit, rotation_from_euler
+
+    rng = np.random.default_rng(seed)
+    body = np.array([[0.75, 0.0, 0.9], [-0.75, 0.6, 0.9], [-0.75, -0.6, 0.9]])
+    R = rotation_from_euler(30.0, 5.0, -3.0)
+    clean = body @ R.T + np.array([2.0, 1.5, 0.6])
+    noise = rng.multivariate_normal(np.zeros(3), cov, size=(n, 3))
+    return body, rigid_fit(clean + noise, body)
+
+
+def test_pose_covariance_matches_the_spread_of_the_fit() -> None:
+    """Isotropic, equal tag noise (the Kabsch fit's own weighting): the propagated 1-sigma of
+    position and angles equals the Monte Carlo spread of the fit over 4000 noisy epochs."""
+    from roadtwin.geometry.pose import pose_covariance
+
+    cov = 0.05**2 * np.eye(3)
+    body, fit = _noisy_fits(cov)
+    sig_t, sig_a = pose_covariance(fit, body, np.broadcast_to(cov, (*fit.used.shape, 3, 3)))
+    mc_t = fit.t.std(axis=0)
+    mc_a = np.stack([fit.heading_deg, fit.pitch_deg, fit.roll_deg], axis=1).std(axis=0)
+    # 4000 samples: the standard error of a standard deviation is ~1.1 %
+    np.testing.assert_allclose(np.median(sig_t, axis=0), mc_t, rtol=0.05)
+    np.testing.assert_allclose(np.median(sig_a, axis=0), mc_a, rtol=0.05)
+    assert np.all(sig_a > 1.0)  # 5 cm over a 1.2-1.5 m triangle: degrees, as docs/accuracy says
+
+
+def test_pose_covariance_is_nan_where_the_fit_is_not_and_never_raises() -> None:
+    from roadtwin.geometry.pose import pose_covariance, rigid_fit
+
+    body = np.array([[0.75, 0.0, 0.9], [-0.75, 0.6, 0.9], [-0.75, -0.6, 0.9]])
+    world = np.stack([body, body.copy()])
+    world[1, 2] = np.nan  # two tags only: no fit
+    fit = rigid_fit(world, body)
+    cov = np.broadcast_to(0.01 * np.eye(3), (2, 3, 3, 3)).copy()
+    cov[0, 1] = 0.0  # a fix claiming zero variance: floored, still finite
+    sig_t, sig_a = pose_covariance(fit, body, cov)
+    assert np.all(np.isfinite(sig_t[0])) and np.all(np.isfinite(sig_a[0]))
+    assert np.all(np.isnan(sig_t[1])) and np.all(np.isnan(sig_a[1]))

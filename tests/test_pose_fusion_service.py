@@ -63,6 +63,15 @@ def test_three_fixes_of_a_known_pose_give_that_pose_once():
     assert pose.machine == "RH1" and pose.t_ns == t and pose.tags == ["E", "F", "G"]
     assert pose.quality == "ok" and pose.flags == [] and pose.fit_rms_m < 1e-9
     assert pose.key() == keys.pose_key(site.name, "RH1")
+    # its 1-sigma from the fixes' covariances (1 cm per axis): the fit's, as pose_covariance
+    from roadtwin.geometry.pose import pose_covariance, rigid_fit
+
+    body = np.array(list(site.machines[0].tags.values()))
+    ref = rigid_fit(np.array([w[t] for t in ("E", "F", "G")]), body)
+    want_m, want_deg = pose_covariance(ref, body, np.broadcast_to(1e-4 * np.eye(3), (3, 3, 3)))
+    np.testing.assert_allclose(pose.sigma_m, want_m, rtol=1e-9)
+    np.testing.assert_allclose(pose.sigma_deg, want_deg, rtol=1e-9)
+    assert 0.004 < min(pose.sigma_m) and max(pose.sigma_m) < 0.02 and min(pose.sigma_deg) > 0.1
     # a repeated fix: no second pose, counted
     assert core.process([fix(site, "G", w["G"], t)]) == []
     assert core.counters()["rejected_duplicate"] == 1

@@ -57,9 +57,9 @@ def backend(db: ScratchDb, port: int = PORT) -> MySQLBackend:
 def test_migrations_apply_once_and_are_recorded(fresh_db: ScratchDb) -> None:
     be = backend(fresh_db)
     be.open()
-    assert be.apply_migrations() == [1, 2, 3, 4, 5]
+    assert be.apply_migrations() == [1, 2, 3, 4, 5, 6]
     assert be.apply_migrations() == []
-    assert be.applied_versions() == [1, 2, 3, 4, 5]
+    assert be.applied_versions() == [1, 2, 3, 4, 5, 6]
     be.close()
     be2 = backend(fresh_db)
     be2.open()
@@ -74,6 +74,7 @@ def test_migrations_apply_once_and_are_recorded(fresh_db: ScratchDb) -> None:
         (3, "plc_sample_flags"),
         (4, "command_first_result"),
         (5, "health_history_time"),
+        (6, "pose_sigma"),
     ]
     assert all(at is not None for _, _, at in rows)
 

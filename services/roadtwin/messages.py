@@ -510,10 +510,15 @@ class MachinePose(Message):
 
     World-from-body rotation R = Rz(heading) * Ry(-pitch) * Rx(roll): heading counter-clockwise
     from +x seen from above, pitch positive nose up, roll positive about +x.
+
+    v2 adds the uncertainty: sigma_m (x, y, z) and sigma_deg (heading, pitch, roll), 1-sigma,
+    propagated from the tags' fix covariances through the rigid fit
+    (:func:`roadtwin.geometry.pose.pose_covariance`); empty when not known (v1, or a fit
+    whose information is singular).
     """
 
     SCHEMA_NAME: ClassVar[str] = "roadtwin.MachinePose"
-    SCHEMA_VERSION: ClassVar[int] = 1
+    SCHEMA_VERSION: ClassVar[int] = 2
     KEY_KIND: ClassVar[str] = keys.KIND_POSE
 
     site: str = _id("Site name.")
@@ -531,6 +536,24 @@ class MachinePose(Message):
     flags: list[str] = _f(
         "Diagnostic flags, e.g. stale_tag, ill_conditioned.", default_factory=list
     )
+    sigma_m: list[float] = _f(
+        "1-sigma of x, y, z (m) from the tags' covariances through the fit; empty: not known.",
+        max_items=3,
+        default_factory=list,
+    )
+    sigma_deg: list[float] = _f(
+        "1-sigma of heading, pitch, roll (deg), likewise; empty: not known.",
+        max_items=3,
+        default_factory=list,
+    )
+
+    def _check(self) -> None:
+        for name in ("sigma_m", "sigma_deg"):
+            values = getattr(self, name)
+            if len(values) not in (0, 3):
+                raise InputError(f"{self.SCHEMA_NAME}.{name}", "expected 3 values or none")
+            if any(v < 0 for v in values):
+                raise InputError(f"{self.SCHEMA_NAME}.{name}", "a standard deviation is negative")
 
     def _key_ids(self) -> tuple[str, str]:
         return self.machine, ""
@@ -697,6 +720,8 @@ def examples() -> dict[type[Message], Message]:
             fit_rms_m=0.02,
             tags=["E", "F", "G"],
             quality="ok",
+            sigma_m=[0.021, 0.024, 0.018],
+            sigma_deg=[0.9, 1.1, 1.6],
         ),
         PlcSample: PlcSample(
             site="lab",

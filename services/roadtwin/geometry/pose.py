@@ -224,6 +224,81 @@ def _finish(
     )
 
 
+#: Variance floor added to each tag covariance before it is inverted (m^2): a fix that reports
+#: a zero or singular covariance must not claim infinite information.
+COV_FLOOR_M2 = 1e-8
+#: Step of the numerical Euler-angle Jacobian (rad); 1e-6 rad keeps the central difference
+#: error (~step^2) far below any angle uncertainty the tags can give.
+EULER_STEP_RAD = 1e-6
+
+
+def _skew(v: FloatArray) -> FloatArray:
+    """[v]x, the cross-product matrix of v (..., 3) -> (..., 3, 3): [v]x u = v x u."""
+    z = np.zeros(v.shape[:-1])
+    x, y, w = v[..., 0], v[..., 1], v[..., 2]
+    return np.stack([z, -w, y, w, z, -x, -y, x, z], axis=-1).reshape(*v.shape[:-1], 3, 3)
+
+
+def _small_rotation(v: FloatArray) -> FloatArray:
+    """exp([v]x) for small v (..., 3) by Rodrigues' formula."""
+    theta = np.linalg.norm(v, axis=-1)[..., None, None]
+    K = _skew(v)
+    safe = np.where(theta > 0, theta, 1.0)
+    return np.eye(3) + np.sin(safe) / safe * K + (1 - np.cos(safe)) / safe**2 * (K @ K)
+
+
+def pose_covariance(
+    fit: RigidFit, body: ArrayLike | Mapping[str, ArrayLike], cov_world_m2: ArrayLike
+) -> tuple[FloatArray, FloatArray]:
+    """1-sigma of the machine centre (x, y, z in m) and of (heading, pitch, roll in deg) of a
+    rigid fit, from the tags' fix covariances, to first order.
+
+    Model: x_k = R b_k + t + e_k, Cov(e_k) = C_k. Perturbing the pose by dt and a small rotation
+    d (R -> exp([d]x) R, about the machine centre) moves tag k by J_k [dt; d] with
+        J_k = [ I3 , -[R b_k]x ]                                            (3 x 6)
+    The Gauss-Newton information of the used tags and the covariance of (t, d) are
+        F = sum_k J_k^T C_k^-1 J_k,     Cov(t, d) = F^-1                     (6 x 6)
+    (the weighted least-squares / Cramer-Rao covariance; equal to the spread of the Kabsch fit
+    when every C_k is the same multiple of I3, the fit's own weighting). The Euler angles follow
+    through their Jacobian G = d(h, p, r)/d d, taken numerically (central differences, wrapped):
+        Cov(h, p, r) = G Cov(d) G^T.
+    cov_world_m2: (..., K, 3, 3). Returns (sigma_xyz_m, sigma_hpr_deg), each (..., 3); NaN
+    where the fit is invalid or the information is singular (e.g. 3 tags whose covariances
+    leave a rotation unobserved). No exception.
+    """
+    b = _as_body(body)
+    C = np.asarray(cov_world_m2, dtype=float)
+    if C.shape[-3:] != (b.shape[0], 3, 3):
+        raise GeometryError(f"tag covariances must be (..., {b.shape[0]}, 3, 3), got {C.shape}")
+    valid = fit.valid
+    R = np.where(valid[..., None, None], fit.R, np.eye(3))
+    used = fit.used & np.all(np.isfinite(C), axis=(-2, -1))
+    C = np.where(used[..., None, None], C, np.eye(3))
+    W = np.linalg.inv(C + COV_FLOOR_M2 * np.eye(3))  # C_k^-1
+    W = np.where(used[..., None, None], W, 0.0)  # unused tags give no information
+    r = np.einsum("...ij,kj->...ki", R, b)  # R b_k, (..., K, 3)
+    J = np.concatenate([np.broadcast_to(np.eye(3), (*r.shape[:-1], 3, 3)), -_skew(r)], axis=-1)
+    F = np.einsum("...kai,...kab,...kbj->...ij", J, W, J)  # sum_k J^T W J, (..., 6, 6)
+    # a singular F (rank < 6) has no inverse: its rows become NaN instead of raising
+    ok = valid & (np.linalg.matrix_rank(F, tol=1e-12 * np.max(np.abs(F), initial=1.0)) == 6)
+    cov = np.linalg.inv(np.where(ok[..., None, None], F, np.eye(6)))
+    sigma_t = np.sqrt(np.clip(np.diagonal(cov[..., :3, :3], axis1=-2, axis2=-1), 0, None))
+    cov_d = cov[..., 3:, 3:]
+    h0 = np.stack(euler_from_rotation(R), axis=-1)  # (..., 3) deg
+    G = np.empty((*h0.shape, 3))
+    for i in range(3):
+        step = np.zeros(3)
+        step[i] = EULER_STEP_RAD
+        hp = np.stack(euler_from_rotation(_small_rotation(step) @ R), axis=-1)
+        hm = np.stack(euler_from_rotation(_small_rotation(-step) @ R), axis=-1)
+        dh = (hp - hm + 180.0) % 360.0 - 180.0  # wrapped difference, deg
+        G[..., i] = dh / (2 * EULER_STEP_RAD)
+    cov_a = G @ cov_d @ np.swapaxes(G, -1, -2)
+    sigma_a = np.sqrt(np.clip(np.diagonal(cov_a, axis1=-2, axis2=-1), 0, None))
+    nan3 = np.full((*valid.shape, 3), np.nan)
+    return np.where(ok[..., None], sigma_t, nan3), np.where(ok[..., None], sigma_a, nan3)
+
+
 def flag_bad_tags(fit: RigidFit, threshold_m: float) -> BoolArray:
     """(..., K) True for a tag whose fix disagrees with the fitted pose by more than threshold_m,
     or that has no usable residual (missing fix, or the epoch could not be fitted).

@@ -47,7 +47,13 @@ from numpy.typing import NDArray
 
 from roadtwin import keys
 from roadtwin.errors import ConfigError, RoadtwinError
-from roadtwin.geometry.pose import MIN_TAGS, flag_bad_tags, pose_small_angle, rigid_fit
+from roadtwin.geometry.pose import (
+    MIN_TAGS,
+    flag_bad_tags,
+    pose_covariance,
+    pose_small_angle,
+    rigid_fit,
+)
 from roadtwin.messages import MachinePose, PlcSample, TagFix
 from roadtwin.services import SYSTEM_CLOCK, AheadGuard, Clock, Counters, ServiceLoop, serve_batches
 
@@ -155,6 +161,18 @@ class _Epoch:
     world: FloatArray
     missing: NDArray[np.bool_]
     restarted: NDArray[np.bool_]
+    cov: FloatArray  # (K, 3, 3) the fixes' covariances (NaN for missing tags)
+
+
+def _full_cov(upper: list[float]) -> FloatArray:
+    """The 3x3 covariance of a TagFix's upper triangle [xx, xy, xz, yy, yz, zz]."""
+    xx, xy, xz, yy, yz, zz = upper
+    return np.array([[xx, xy, xz], [xy, yy, yz], [xz, yz, zz]], dtype=float)
+
+
+def _sigmas(values: FloatArray) -> list[float]:
+    """The three standard deviations of a pose, or none when they are not finite."""
+    return [float(v) for v in values] if np.all(np.isfinite(values)) else []
 
 
 class PoseCore:
@@ -174,6 +192,7 @@ class PoseCore:
         k_max = max((len(m.tags) for m in settings.machines), default=0)
         n = len(settings.machines)
         self._pos = np.full((n, k_max, 3), np.nan)
+        self._cov = np.full((n, k_max, 3, 3), np.nan)  # each held fix's covariance (m^2)
         self._t_ns = np.full((n, k_max), -1, dtype=np.int64)  # -1: no fix yet
         self._used = np.zeros((n, k_max), dtype=bool)
         self._restart = np.zeros((n, k_max), dtype=bool)  # the fix held is a track restart
@@ -235,6 +254,7 @@ class PoseCore:
                 self.count("rejected_duplicate")
                 continue
             self._pos[mi, k] = (fix.x_m, fix.y_m, fix.z_m)
+            self._cov[mi, k] = _full_cov(fix.cov_m2)
             self._t_ns[mi, k] = fix.t_ns
             self._used[mi, k] = False
             self._restart[mi, k] = FIX_FLAG_RESTART in fix.flags
@@ -261,7 +281,8 @@ class PoseCore:
         self._used[mi, :K] |= ~missing
         self._last_pub[mi] = newest
         world = np.where(missing[:, None], np.nan, self._pos[mi, :K])
-        return _Epoch(mi, newest, world, missing, self._restart[mi, :K] & ~missing)
+        return _Epoch(mi, newest, world, missing, self._restart[mi, :K] & ~missing,
+                      self._cov[mi, :K].copy())  # fmt: skip
 
     def _solve(self, epochs: list[_Epoch]) -> list[MachinePose]:
         s = self.settings
@@ -274,6 +295,13 @@ class PoseCore:
                 fit = pose_small_angle(world[:, 0], world[:, 1], world[:, 2], mach.body_m)
             else:
                 fit = rigid_fit(world, mach.body_m)
+            # the uncertainty of the rigid fit, from the fixes' covariances (first order); the
+            # paper's small-angle model has no such propagation here: none is given
+            if s.method == "paper":
+                sigma_m = sigma_deg = np.full((len(mine), 3), np.nan)
+            else:
+                sigma_m, sigma_deg = pose_covariance(fit, mach.body_m,
+                                                     np.stack([e.cov for e in mine]))  # fmt: skip
             bad = flag_bad_tags(fit, s.tag_residual_m)  # (N, K)
             for n, e in enumerate(mine):
                 if not fit.valid[n]:
@@ -306,6 +334,8 @@ class PoseCore:
                         tags=[tag for k, tag in enumerate(mach.tags) if not e.missing[k]],
                         quality=quality,  # type: ignore[arg-type]
                         flags=flags,
+                        sigma_m=_sigmas(sigma_m[n]),
+                        sigma_deg=_sigmas(sigma_deg[n]),
                     )
                 )
         out.sort(key=lambda p: p.t_ns)

@@ -51,6 +51,10 @@ class TableSpec:
     policy: str = "ignore"
 
 
+#: machine_pose's uncertainty columns (migration 0006), in MachinePose v2's order.
+POSE_SIGMA_COLUMNS = ("sigma_x_m", "sigma_y_m", "sigma_z_m",
+                      "sigma_heading_deg", "sigma_pitch_deg", "sigma_roll_deg")  # fmt: skip
+
 TABLES: dict[str, TableSpec] = {
     t.name: t
     for t in (
@@ -68,7 +72,7 @@ TABLES: dict[str, TableSpec] = {
             (
                 "site", "machine", "t_ns", "t_utc", "x_m", "y_m", "z_m",
                 "heading_deg", "pitch_deg", "roll_deg", "fit_rms_m", "tags_json", "quality",
-                "flags_json",
+                "flags_json", *POSE_SIGMA_COLUMNS,
             ),
             ("site", "machine", "t_ns"),
         ),
@@ -232,6 +236,11 @@ def _machine_pose(msg: object) -> Row:
     row["tags_json"] = _str_list(msg, "tags", what)
     row["quality"] = _text(msg, "quality", what, NAME_MAX_CHARS)
     row["flags_json"] = _str_list(msg, "flags", what)
+    # v2: the 1-sigma of (x, y, z) and (heading, pitch, roll); NULL when not known
+    sigmas = [*(getattr(msg, "sigma_m", None) or [None] * 3),
+              *(getattr(msg, "sigma_deg", None) or [None] * 3)]  # fmt: skip
+    for col, v in zip(POSE_SIGMA_COLUMNS, sigmas, strict=True):
+        row[col] = None if v is None else _quality_float(v, f"{what}.{col}")
     return row
 
 

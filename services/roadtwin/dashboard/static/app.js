@@ -220,14 +220,21 @@ function showPose() {
   $('pose-machine').textContent = selected || '';
   if (!p) return;
   const m = site.machines.find((x) => x.id === selected);
-  const sPos = p.fit_rms_m; // per-axis position uncertainty ~ the fit RMS (no covariance in MachinePose)
-  const sAng = Math.atan2(p.fit_rms_m, m.tag_baseline_m) / DEG; // angle ~ RMS over the tag baseline
-  $('pose-x').textContent = `${fmt(p.x_m)} ± ${fmt(sPos)} m`;
-  $('pose-y').textContent = `${fmt(p.y_m)} ± ${fmt(sPos)} m`;
-  $('pose-z').textContent = `${fmt(p.z_m)} ± ${fmt(sPos)} m`;
-  $('pose-heading').textContent = `${fmt(p.heading_deg, 2)} ± ${fmt(sAng, 2)}°`;
-  $('pose-pitch').textContent = `${fmt(p.pitch_deg, 2)} ± ${fmt(sAng, 2)}°`;
-  $('pose-roll').textContent = `${fmt(p.roll_deg, 2)} ± ${fmt(sAng, 2)}°`;
+  // 1-sigma from MachinePose v2 (the tags' covariances through the rigid fit); a pose without
+  // it (v1, a singular fit) shows an estimate marked "~": the fit RMS, and for the angles the
+  // RMS over the shortest tag baseline
+  const known = (v) => Array.isArray(v) && v.length === 3;
+  const rmsAng = Math.atan2(p.fit_rms_m, m.tag_baseline_m) / DEG;
+  const sPos = known(p.sigma_m) ? p.sigma_m : [p.fit_rms_m, p.fit_rms_m, p.fit_rms_m];
+  const sAng = known(p.sigma_deg) ? p.sigma_deg : [rmsAng, rmsAng, rmsAng];
+  const pm = known(p.sigma_m) ? '±' : '±~';
+  const pa = known(p.sigma_deg) ? '±' : '±~';
+  $('pose-x').textContent = `${fmt(p.x_m)} ${pm} ${fmt(sPos[0])} m`;
+  $('pose-y').textContent = `${fmt(p.y_m)} ${pm} ${fmt(sPos[1])} m`;
+  $('pose-z').textContent = `${fmt(p.z_m)} ${pm} ${fmt(sPos[2])} m`;
+  $('pose-heading').textContent = `${fmt(p.heading_deg, 2)} ${pa} ${fmt(sAng[0], 2)}°`;
+  $('pose-pitch').textContent = `${fmt(p.pitch_deg, 2)} ${pa} ${fmt(sAng[1], 2)}°`;
+  $('pose-roll').textContent = `${fmt(p.roll_deg, 2)} ${pa} ${fmt(sAng[2], 2)}°`;
   $('pose-fit').textContent = `${fmt(p.fit_rms_m * 100, 1)} cm rms (${p.tags.length} tags)`;
   $('pose-quality').textContent = p.quality;
   $('pose-quality').className = p.quality === 'ok' ? '' : 'warn';
