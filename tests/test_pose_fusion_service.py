@@ -217,3 +217,41 @@ def test_service_keeps_the_latest_plc_sample_from_the_bus(router_thread, main_th
     assert (svc.rc, router.rc) == (0, 0)
     assert latest is not None and latest.t_ns == now_ns + 200 * MS
     assert latest.values["inclinometer_pitch_deg"] == 2.0 and latest.quality == "good"
+
+
+def test_a_fit_mixing_new_and_old_tracks_of_a_jump_is_withheld():
+    """After a lap jump the tags' tracks restart a frame or a few apart: a fit of restarted
+    fixes (at the new place) with fixes of a track not yet restarted (the old place) is no pose
+    of the machine: withheld and counted. Once every tag has restarted, poses come again; a
+    restart whose fixes agree is published (degraded, flagged)."""
+    import dataclasses
+
+    from roadtwin.pose_fusion.service import FIX_FLAG_RESTART
+
+    site = site_with()
+    core = PoseCore(settings_from_site(site))
+    old, new = world_tags(site), world_tags(site, centre=CENTRE - [2.5, 0.0, 0.0])
+    t = 1_000 * MS
+
+    def restart(f: TagFix) -> TagFix:
+        return dataclasses.replace(f, flags=[FIX_FLAG_RESTART])
+
+    assert len(core.process([fix(site, g, old[g], t) for g in ("E", "F", "G")])) == 1
+    t += 100 * MS  # the jump: F and G restart at the new place, E's track is still at the old
+    mixed = [fix(site, "E", old["E"], t), restart(fix(site, "F", new["F"], t)),
+             restart(fix(site, "G", new["G"], t))]  # fmt: skip
+    assert core.process(mixed) == []
+    t += 100 * MS  # F, G filtered now (no flag), E still old: the same mix
+    assert core.process([fix(site, "E", old["E"], t), fix(site, "F", new["F"], t),
+                         fix(site, "G", new["G"], t)]) == []  # fmt: skip
+    assert core.counters()["withheld_mixed_restart"] == 2
+    t += 100 * MS  # E restarts too: every tag on its new track
+    (pose,) = core.process([restart(fix(site, "E", new["E"], t)), fix(site, "F", new["F"], t),
+                            fix(site, "G", new["G"], t)])  # fmt: skip
+    check_pose(pose, centre=CENTRE - [2.5, 0.0, 0.0])
+    assert pose.quality == "degraded" and "tag_restart:E" in pose.flags
+    t += 100 * MS  # one tag restarts alone, in agreement: published as before
+    (pose,) = core.process([fix(site, "E", new["E"], t), restart(fix(site, "F", new["F"], t)),
+                            fix(site, "G", new["G"], t)])  # fmt: skip
+    assert pose.quality == "degraded" and pose.flags == ["tag_restart:F"]
+    assert core.counters()["withheld_mixed_restart"] == 2

@@ -55,7 +55,15 @@ from roadtwin.geometry.pose import (
     rigid_fit,
 )
 from roadtwin.messages import MachinePose, PlcSample, TagFix
-from roadtwin.services import SYSTEM_CLOCK, AheadGuard, Clock, Counters, ServiceLoop, serve_batches
+from roadtwin.services import (
+    NS_PER_S,
+    SYSTEM_CLOCK,
+    AheadGuard,
+    Clock,
+    Counters,
+    ServiceLoop,
+    serve_batches,
+)
 
 if TYPE_CHECKING:  # pragma: no cover - typing only
     from roadtwin.config import SiteConfig
@@ -74,6 +82,12 @@ QUEUE_SIZE = 10_000
 #: The paper's model (eq. 22-23) names its tags E, F, G.
 PAPER_TAGS = ("E", "F", "G")
 
+#: A tag whose track restarted within this time (s) is on a new track: an epoch that fits such
+#: tags together with tags not restarted as recently, and disagrees (rms > fit_rms_bad_m), is a
+#: mix of two tracks of one jump (the tags' tracks see a lap jump a frame or a few apart), and
+#: gives no pose.
+RESTART_MIX_S = 1.0
+
 COUNTERS = (
     "fixes_received",
     "poses_published",
@@ -84,6 +98,7 @@ COUNTERS = (
     "rejected_duplicate",
     "epochs_incomplete_skew",
     "fit_invalid",
+    "withheld_mixed_restart",
     "publish_errors",
     "rejected_future",
     "batch_errors",
@@ -162,6 +177,8 @@ class _Epoch:
     missing: NDArray[np.bool_]
     restarted: NDArray[np.bool_]
     cov: FloatArray  # (K, 3, 3) the fixes' covariances (NaN for missing tags)
+    #: Some of the present tags' tracks restarted within RESTART_MIX_S, the others not.
+    mixed_restart: bool = False
 
 
 def _full_cov(upper: list[float]) -> FloatArray:
@@ -196,6 +213,7 @@ class PoseCore:
         self._t_ns = np.full((n, k_max), -1, dtype=np.int64)  # -1: no fix yet
         self._used = np.zeros((n, k_max), dtype=bool)
         self._restart = np.zeros((n, k_max), dtype=bool)  # the fix held is a track restart
+        self._restart_ns = np.full((n, k_max), -1, dtype=np.int64)  # its track's last restart
         self._last_pub = np.full(n, -1, dtype=np.int64)
         self._first_ns = np.full(n, -1, dtype=np.int64)  # first fix of the machine
         self._skew_ns = round(settings.max_tag_skew_ms * NS_PER_MS)
@@ -258,6 +276,8 @@ class PoseCore:
             self._t_ns[mi, k] = fix.t_ns
             self._used[mi, k] = False
             self._restart[mi, k] = FIX_FLAG_RESTART in fix.flags
+            if self._restart[mi, k]:
+                self._restart_ns[mi, k] = fix.t_ns
             if self._first_ns[mi] < 0:
                 self._first_ns[mi] = fix.t_ns
             epoch = self._complete(mi)
@@ -281,8 +301,13 @@ class PoseCore:
         self._used[mi, :K] |= ~missing
         self._last_pub[mi] = newest
         world = np.where(missing[:, None], np.nan, self._pos[mi, :K])
+        recent = (self._restart_ns[mi, :K] >= 0) & (
+            newest - self._restart_ns[mi, :K] <= RESTART_MIX_S * NS_PER_S
+        )
+        present = ~missing
+        mixed = bool(np.any(recent & present) and not np.all(recent[present]))
         return _Epoch(mi, newest, world, missing, self._restart[mi, :K] & ~missing,
-                      self._cov[mi, :K].copy())  # fmt: skip
+                      self._cov[mi, :K].copy(), mixed)  # fmt: skip
 
     def _solve(self, epochs: list[_Epoch]) -> list[MachinePose]:
         s = self.settings
@@ -308,6 +333,12 @@ class PoseCore:
                     self.count("fit_invalid")
                     continue
                 rms = float(fit.rms_m[n])
+                if e.mixed_restart and rms > s.fit_rms_bad_m:
+                    # fixes of new tracks fitted with those of tracks that have not yet seen the
+                    # same jump: no pose of the machine at all (2-3 m off for ~0.5 s after a lap
+                    # jump, docs/longrun.md); withheld, the twin keeps its last pose
+                    self.count("withheld_mixed_restart")
+                    continue
                 flags = [f"tag_residual:{tag}" for k, tag in enumerate(mach.tags)
                          if bad[n, k] and not e.missing[k]]  # fmt: skip
                 flags += [f"stale_tag:{tag}" for k, tag in enumerate(mach.tags) if e.missing[k]]
