@@ -335,8 +335,8 @@ class PoseCore:
                 rms = float(fit.rms_m[n])
                 if e.mixed_restart and rms > s.fit_rms_bad_m:
                     # fixes of new tracks fitted with those of tracks that have not yet seen the
-                    # same jump: no pose of the machine at all (2-3 m off for ~0.5 s after a lap
-                    # jump, docs/longrun.md); withheld, the twin keeps its last pose
+                    # same jump: no pose of the machine at all (docs/quality.md); withheld, the
+                    # twin keeps its last pose
                     self.count("withheld_mixed_restart")
                     continue
                 flags = [f"tag_residual:{tag}" for k, tag in enumerate(mach.tags)
