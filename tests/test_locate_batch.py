@@ -133,3 +133,28 @@ def test_speed_sigma_sets_the_velocity_prior_of_new_tracks() -> None:
     np.testing.assert_allclose(np.diagonal(default.tracker.P[0])[3:], 1.0)
     with pytest.raises(InputError, match="--speed-sigma"):
         LocateOptions(speed_sigma_mps=-0.1).validate()
+
+
+def test_a_snapshot_outside_the_sites_band_is_refused_with_its_reason() -> None:
+    """[locator] site_margin_m: a fix beyond the anchors' span across the axis or in height (a
+    tag cannot be 3 m inside the rock) is no snapshot: reason outside_site; along the axis, a
+    tag beyond the last anchors is still solved."""
+    from roadtwin.locator.snapshot import (
+        SNAP_OK,
+        SNAP_OUTSIDE_SITE,
+        site_band,
+        solve_snapshots,
+    )
+
+    anchors = np.array([[0.0, 0.0, 2.8], [5.0, 0.0, 0.3], [5.0, 3.0, 2.8], [0.0, 3.0, 0.3]])
+    tags = np.array([[2.0, 1.5, 1.2], [-0.7, 5.9, 4.4], [7.0, 1.5, 1.2]])  # in, beyond wall, ahead
+    r = np.linalg.norm(tags[:, None, :] - anchors[None], axis=-1)
+    d = r[:, 1:] - r[:, :1]  # exact TDOAs to the first anchor
+    band = site_band(anchors, margin_m=1.0)
+    assert band is not None and site_band(anchors, margin_m=0.0) is None
+    A = np.broadcast_to(anchors, (3, 4, 3))
+    pos, _, ok, why = solve_snapshots(A, d, "chan-taylor", 0.05, max_gdop=1e9, band=band)
+    np.testing.assert_allclose(pos[0], tags[0], atol=1e-6)
+    assert list(why) == [SNAP_OK, SNAP_OUTSIDE_SITE, SNAP_OK] and list(ok) == [True, False, True]
+    _, _, ok_all, _ = solve_snapshots(A, d, "chan-taylor", 0.05, max_gdop=1e9)
+    assert ok_all.all()  # without a band every one is solved

@@ -149,14 +149,19 @@ def test_core_runs_the_chain_of_roadtwin_locate(filt):
     # one micro-batch: the same padding and rounds as the batch run, so the same arithmetic
     # (eq. 20 stops the MCKF within 1e-6 relative; other paddings round differently, and under
     # NLOS a gate decision flipped by that noise grows into a different track)
-    fixes = LocatorCore(settings_from_site(site)).process(frames)
+    core = LocatorCore(settings_from_site(site))
+    fixes = core.process(frames)
     live = settings_from_site(site)  # the same process noise and start velocity as the service
     opts = LocateOptions(filter=filt, sigma_toa_m=SIGMA_TOA_M, accel_psd_m2ps3=live.accel_psd_m2ps3,
                          speed_sigma_mps=live.speed_sigma_mps)  # fmt: skip
     ref = locate_table(tdoa_table(rows), anchor_set(sim), opts)
     sizes = {f.n_anchors for f in fixes}
     assert 3 in sizes and max(sizes) >= 7  # partial blinks and frames of many anchors
-    assert any(loc.FLAG_TIGHT in f.flags and f.n_anchors >= 6 for f in fixes) == (filt == "mckf")
+    big_tight = sum(loc.FLAG_TIGHT in f.flags and f.n_anchors >= 6 for f in fixes)
+    if filt == "mckf":
+        assert big_tight > 0
+    else:  # the KF takes a big frame tightly only when its snapshot fix was refused
+        assert big_tight <= core.counters()["snapshot_failed"]
     got = {(f.tag, f.t_ns): (f.x_m, f.y_m, f.z_m) for f in fixes}
     want = {(str(tg), round(t * 1e9)): p
             for tg, t, p in zip(ref.tag, ref.t_s, ref.pos_m, strict=True)}  # fmt: skip

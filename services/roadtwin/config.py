@@ -259,6 +259,12 @@ class LocatorConfig:
     #: nearly collinear, or a tag far outside the anchors, where the fix is dominated by the
     #: noise (the paper lab's GDOP is ~2, a 40 m tunnel's ~5-10).
     max_gdop: float = 30.0
+    #: A snapshot fix farther than this (m) outside the band the anchors span, across the
+    #: planned axis (horizontally) or in height, is refused (snapshot_outside_site): a tag rides
+    #: on a machine inside the roadway, and a fix 3 m beyond the wall is an NLOS-biased
+    #: solution that must not start a track. No bound along the axis: the machine may stand
+    #: beyond the last anchors. 0 = no gate.
+    site_margin_m: float = 1.0
 
 
 @dataclass(frozen=True)
@@ -820,6 +826,7 @@ def _locator(r: _Reader, value: Any) -> LocatorConfig:
     r.positive(locator, "locator", "accel_psd_m2ps3", allow_zero=True)
     r.positive(locator, "locator", "speed_sigma_mps")
     r.positive(locator, "locator", "batch_ms", "queue_size", "max_silence_s", "max_gdop")
+    r.positive(locator, "locator", "site_margin_m", allow_zero=True)
     # checked here, before NlosModeModel checks them, so the error names the key
     merged = {**dataclasses.asdict(locator.nlos), **nlos_values}
 

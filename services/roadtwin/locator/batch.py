@@ -32,6 +32,8 @@ from roadtwin.locator.snapshot import (  # noqa: F401 (re-exported: evaluate, te
     SNAP_NO_SOLUTION,
     SNAP_OK,
     SNAPSHOT_REASONS,
+    SiteBand,
+    site_band,
     solve_snapshots,
 )
 from roadtwin.locator.tracking import TrackBank, TrackOptions
@@ -94,6 +96,9 @@ class LocateOptions:
     speed_sigma_mps: float | None = None
     mode: str = "auto"
     coupling: str = "auto"
+    #: Snapshot fixes this far outside the anchors' band (across the site x axis, in height)
+    #: are refused, as by the live locator ([locator] site_margin_m; 0 = no gate).
+    site_margin_m: float = _LOC.site_margin_m
 
     def coupling_for_filter(self) -> str:
         """Synchronous frames: "loose" (snapshot fix -> filter, the paper), "tight" (the filter
@@ -287,7 +292,7 @@ def _rounds(tag: IntArray) -> IntArray:
 
 def locate_sync(
     frames: Frames, tag_names: NDArray[np.str_], opts: LocateOptions, progress: Progress | None,
-    n_anchors: int = 0,
+    n_anchors: int = 0, band: SiteBand | None = None,
 ) -> Fixes:  # fmt: skip
     E = frames.tag.size
     pos = np.full((E, 3), np.nan)
@@ -298,7 +303,8 @@ def locate_sync(
     for m in np.unique(m_of[m_of >= 4]):
         sel = np.flatnonzero(m_of == m)
         p, c, ok, why = solve_snapshots(
-            frames.anchors[sel, :m], frames.d[sel, : m - 1], opts.solver, opts.sigma_toa()
+            frames.anchors[sel, :m], frames.d[sel, : m - 1], opts.solver, opts.sigma_toa(),
+            band=band,
         )
         pos[sel], cov[sel], have_fix[sel], reason[sel] = p, c, ok, why
     counters = {
@@ -553,7 +559,8 @@ def locate_table(
     frames, rows_not_frames, rows_in_frames = group_frames(tag_idx, table, anchors)
     mode = opts.mode if opts.mode != "auto" else detect_mode(len(table), rows_in_frames, frames)
     if mode == "sync":
-        fixes = locate_sync(frames, tag_names, opts, progress, len(anchors.positions_m))
+        band = site_band(anchors.positions_m, margin_m=opts.site_margin_m)
+        fixes = locate_sync(frames, tag_names, opts, progress, len(anchors.positions_m), band)
         fixes.counters["rows_not_in_frames"] = rows_not_frames
     else:
         fixes = locate_async(tag_idx, table, anchors, tag_names, opts, progress)

@@ -269,7 +269,7 @@ class LocatorCore:
         for m in np.unique(m_of[m_of >= MIN_SNAPSHOT_ANCHORS]):
             sel = np.flatnonzero(m_of == m)
             p, c, good, why = solve_snapshots(anchors[sel, :m], d[sel, : m - 1], s.solver,
-                                              s.sigma_toa_m, s.max_gdop)  # fmt: skip
+                                              s.sigma_toa_m, s.max_gdop, s.band)  # fmt: skip
             snap_pos[sel], snap_cov[sel], have[sel] = p, c, good
             for code in np.unique(why[~good]):
                 self.count(f"snapshot_{SNAPSHOT_REASONS[code]}", int(np.sum(why == code)))

@@ -15,6 +15,7 @@ from numpy.typing import NDArray
 from roadtwin.config import FILTERS, SOLVERS, LocatorConfig, SiteConfig, SiteSection
 from roadtwin.errors import ConfigError
 from roadtwin.geometry.nlos_modes import NlosModeModel
+from roadtwin.locator.snapshot import SiteBand, site_band
 from roadtwin.locator.tracking import TrackOptions
 
 FloatArray = NDArray[np.float64]
@@ -46,6 +47,8 @@ class LocatorSettings:
     instance: str = _LOC.instance
     max_silence_s: float = _LOC.max_silence_s
     max_gdop: float = _LOC.max_gdop
+    #: Snapshot fixes outside this band are refused ([locator] site_margin_m; None: no gate).
+    band: SiteBand | None = None
     #: Frames dated further ahead of this host's clock are refused ([site] max_ahead_s).
     max_ahead_s: float = SiteSection.max_ahead_s
 
@@ -105,5 +108,11 @@ def settings_from_site(site_config: SiteConfig) -> LocatorSettings:
         instance=loc.instance,
         max_silence_s=loc.max_silence_s,
         max_gdop=loc.max_gdop,
+        band=site_band(
+            site_config.anchor_positions_m(),
+            site_config.site.axis_start_m,
+            site_config.site.axis_end_m,
+            loc.site_margin_m,
+        ),
         max_ahead_s=site_config.site.max_ahead_s,
     )

@@ -6,6 +6,8 @@ vectorised, and says frame by frame why a frame gave no fix (SNAPSHOT_REASONS).
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 from numpy.typing import NDArray
 
@@ -17,25 +19,68 @@ from roadtwin.geometry.tdoa import frame_covariance
 
 FloatArray = NDArray[np.float64]
 
-__all__ = ["DEFAULT_MAX_GDOP", "SNAPSHOT_REASONS", "SOLVERS", "solve_snapshots"]
+__all__ = ["DEFAULT_MAX_GDOP", "SNAPSHOT_REASONS", "SOLVERS", "SiteBand", "site_band",
+           "solve_snapshots"]
 
 #: Why a frame of >= 4 anchors gave no snapshot fix (`solve_snapshots`), by code.
-SNAPSHOT_REASONS = ("ok", "degenerate_geometry", "ill_conditioned", "no_solution")
-SNAP_OK, SNAP_DEGENERATE, SNAP_ILL_CONDITIONED, SNAP_NO_SOLUTION = range(4)
+SNAPSHOT_REASONS = ("ok", "degenerate_geometry", "ill_conditioned", "no_solution", "outside_site")
+SNAP_OK, SNAP_DEGENERATE, SNAP_ILL_CONDITIONED, SNAP_NO_SOLUTION, SNAP_OUTSIDE_SITE = range(5)
+
+
+@dataclass(frozen=True)
+class SiteBand:
+    """Where a tag can be: within ``margin`` of the span of the anchors across the planned axis
+    (horizontally) and in height; along the axis unbounded (:func:`site_band`)."""
+
+    origin: FloatArray  # (3,) a point of the axis
+    across: FloatArray  # (3,) horizontal unit vector normal to the axis
+    across_lo: float
+    across_hi: float
+    z_lo: float
+    z_hi: float
+
+    def inside(self, pos: FloatArray) -> NDArray[np.bool_]:
+        """(E,) True where pos (E, 3) lies in the band (NaN rows: False)."""
+        c = (pos - self.origin) @ self.across  # the lateral coordinate
+        z = pos[:, 2]
+        return (c >= self.across_lo) & (c <= self.across_hi) & (z >= self.z_lo) & (z <= self.z_hi)
+
+
+def site_band(
+    anchors_m: FloatArray, axis_start_m: tuple[float, ...] = (), axis_end_m: tuple[float, ...] = (),
+    margin_m: float = LocatorConfig.site_margin_m,
+) -> SiteBand | None:  # fmt: skip
+    """The band of a site's anchors, widened by margin_m; None for margin 0 (no gate). The axis
+    is [site] axis_start_m -> axis_end_m, or the site frame's x axis when not given."""
+    if margin_m <= 0:
+        return None
+    a = np.asarray(anchors_m, dtype=float)
+    if axis_start_m and axis_end_m:
+        origin = np.asarray(axis_start_m, dtype=float)[:3]
+        u = np.asarray(axis_end_m, dtype=float)[:3] - origin
+    else:
+        origin, u = np.zeros(3), np.array([1.0, 0.0, 0.0])
+    across = np.array([-u[1], u[0], 0.0])
+    norm = np.linalg.norm(across)
+    across = across / norm if norm > 0 else np.array([0.0, 1.0, 0.0])  # a vertical axis
+    c = (a - origin) @ across
+    return SiteBand(origin, across, float(c.min() - margin_m), float(c.max() + margin_m),
+                    float(a[:, 2].min() - margin_m), float(a[:, 2].max() + margin_m))  # fmt: skip
 #: The GDOP limit of `roadtwin locate` and of the service: [locator] max_gdop (config.py says why).
 DEFAULT_MAX_GDOP = LocatorConfig.max_gdop
 
 
 def solve_snapshots(
     anchors: FloatArray, d: FloatArray, solver: str, sigma_toa_m: float,
-    max_gdop: float = DEFAULT_MAX_GDOP,
+    max_gdop: float = DEFAULT_MAX_GDOP, band: SiteBand | None = None,
 ) -> tuple[FloatArray, FloatArray, NDArray[np.bool_], NDArray[np.int8]]:  # fmt: skip
     """Snapshot fixes of frames of one size M >= 4: (pos (E,3), cov (E,3,3), ok (E,), why (E,)).
 
     Q = s^2 (I + 11^T) (frame_covariance) weights the TDOAs; cov is (H^T Q^-1 H)^-1 at the fix.
     Frame by frame, never for the whole batch: a frame whose anchors do not span 3D
     (coplanar or collinear: ``chan.observable``), whose fix is not finite, or whose GDOP
-    exceeds max_gdop gets ok False and its reason in why (SNAPSHOT_REASONS).
+    exceeds max_gdop, or that lies outside ``band`` (the site's, :func:`site_band`), gets ok
+    False and its reason in why (SNAPSHOT_REASONS).
     """
     E, m = anchors.shape[0], anchors.shape[-2]
     pos = np.full((E, 3), np.nan)
@@ -59,5 +104,7 @@ def solve_snapshots(
     why[(why == SNAP_OK) & ~finite] = SNAP_NO_SOLUTION
     gdop = np.sqrt(np.abs(np.trace(np.where(finite[:, None, None], cov, 0.0), axis1=1, axis2=2)))
     why[(why == SNAP_OK) & ~(gdop / sigma_toa_m <= max_gdop)] = SNAP_ILL_CONDITIONED
+    if band is not None:
+        why[(why == SNAP_OK) & ~band.inside(np.where(finite[:, None], pos, 0.0))] = SNAP_OUTSIDE_SITE
     ok = why == SNAP_OK
     return pos, cov, ok, why
