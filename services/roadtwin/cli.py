@@ -36,6 +36,7 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
         motion=args.motion.replace("-", "_"),
         n_tags=args.tags,
         sigma_toa_m=args.sigma_toa,
+        channel=args.channel,
     )
     for p in written.values():
         print(p)
@@ -395,11 +396,14 @@ def build_parser() -> argparse.ArgumentParser:
     )
     s.add_argument(
         "--scenario",
-        choices=("paper-lab", "roadway", "many-tags", "indoor"),
+        choices=("paper-lab", "roadway", "many-tags", "indoor", "indoor-walk", "roadway-vehicle",
+                 "roadway8"),
         default="paper-lab",
         help="paper-lab: the paper's 5x3x3 m lab, 4 anchors; roadway: 80 m roadway, 21 anchors; "
         "many-tags: --tags machines for load tests; indoor: cluttered 7x8 m hall, 8 anchors, "
-        "4 obstacles, one tag flying at ~1 m/s, 100 Hz",
+        "4 obstacles, one tag flying at ~1 m/s, 100 Hz; indoor-walk: the hall, a person walking "
+        "0-1.9 m/s and stopping, 50 Hz; roadway-vehicle: a shuttle car 0-4 m/s, stop and go; "
+        "roadway8: 40 m, 8 anchors, a roadheader cutting, standing and tramming",
     )
     s.add_argument(
         "--motion",
@@ -422,6 +426,10 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--los", dest="los", action="store_true", help="line of sight only")
     g.add_argument("--nlos", dest="los", action="store_false", help="with NLOS channel (default)")
     s.set_defaults(los=False)
+    s.add_argument("--channel", choices=("nlos", "los", "realistic"), default=None,
+                   help="radio channel (default nlos, or los with --los); realistic: heavy-tailed "
+                   "noise, antenna-pattern biases, anchor clock residuals, burst losses on top "
+                   "of nlos")  # fmt: skip
     s.add_argument("--tags", type=int, default=100, help="machines of many-tags (default 100)")
     s.add_argument("--sigma-toa", type=float, default=None, help="TOA noise std, metres")
     s.set_defaults(func=_cmd_simulate)

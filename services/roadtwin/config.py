@@ -76,6 +76,10 @@ class SiteSection:
     #: axis of the site frame (the roadway frame's x runs along the roadway).
     axis_start_m: tuple[float, ...] = ()
     axis_end_m: tuple[float, ...] = ()
+    #: The radio channel of the simulated anchors (sim-anchors, `roadtwin up`): "nlos" (Markov
+    #: NLOS episodes), "los" or "realistic" (heavy tails, antenna pattern, anchor clock
+    #: residuals, burst losses; roadtwin.sim.files.CHANNELS).
+    sim_channel: Literal["nlos", "los", "realistic"] = "nlos"
 
 
 @dataclass(frozen=True)

@@ -18,7 +18,16 @@ from numpy.typing import NDArray
 from roadtwin.errors import ConfigError
 from roadtwin.sim.channel import ChannelConfig
 from roadtwin.sim.generate import Simulation, TdoaRows, async_pairs, simulate, sync_frames
-from roadtwin.sim.site import Scenario, indoor, many_tags, paper_lab, roadway
+from roadtwin.sim.site import (
+    Scenario,
+    indoor,
+    indoor_walk,
+    many_tags,
+    paper_lab,
+    roadway,
+    roadway8,
+    roadway_vehicle,
+)
 
 TDOA_HEADER = "t,tag,anchor_a,anchor_b,tdoa_m"
 FIXES_HEADER = "t,tag,x,y,z"
@@ -28,8 +37,24 @@ POSE_HEADER = "t,x,y,z,heading_deg,pitch_deg,roll_deg"
 #: below every physical error, so the files carry the simulation at full useful precision.
 DECIMALS = 9
 
-SCENARIOS = ("paper_lab", "roadway", "many_tags", "indoor")
+SCENARIOS = ("paper_lab", "roadway", "many_tags", "indoor", "indoor_walk", "roadway_vehicle",
+             "roadway8")  # fmt: skip
 MODES = ("sync", "async")
+#: Named channels of `roadtwin simulate --channel` and the site file's [site] sim_channel.
+CHANNELS = ("nlos", "los", "realistic")
+
+
+def channel_by_name(name: str) -> ChannelConfig:
+    """"nlos" (ChannelConfig(): Markov NLOS episodes, outliers, misses), "los" (line of sight
+    only) or "realistic" (ChannelConfig.realistic(): heavy tails, antenna pattern, anchor clock
+    residuals, burst losses on top of "nlos")."""
+    if name == "nlos":
+        return ChannelConfig()
+    if name == "los":
+        return ChannelConfig.los()
+    if name == "realistic":
+        return ChannelConfig.realistic()
+    raise ConfigError(f"channel must be one of {CHANNELS}, got {name!r}")
 
 
 def _fmt(a: NDArray) -> NDArray:
@@ -138,7 +163,9 @@ def write_simulation(
 
 def build_scenario(name: str, n_tags: int = 1000, motion: str = "stop_and_go") -> Scenario:
     """Scenario by name: "paper_lab" (motion "stop_and_go" | "continuous"), "roadway",
-    "many_tags" (n_tags tags in the roadway), "indoor" (cluttered 8-anchor hall, a flying tag)."""
+    "many_tags" (n_tags tags in the roadway), "indoor" (cluttered 8-anchor hall, a flying tag),
+    "indoor_walk" (the hall, a person walking and stopping), "roadway_vehicle" (a shuttle car,
+    stop and go), "roadway8" (40 m, 8 anchors, a roadheader cutting, standing, tramming)."""
     if name == "paper_lab":
         return paper_lab(motion)
     if name == "roadway":
@@ -147,6 +174,12 @@ def build_scenario(name: str, n_tags: int = 1000, motion: str = "stop_and_go") -
         return many_tags(n_tags)
     if name == "indoor":
         return indoor()
+    if name == "indoor_walk":
+        return indoor_walk()
+    if name == "roadway_vehicle":
+        return roadway_vehicle()
+    if name == "roadway8":
+        return roadway8()
     raise ConfigError(f"scenario must be one of {SCENARIOS}, got {name!r}")
 
 
@@ -165,14 +198,15 @@ def simulate_to_dir(
     nlos: bool | None = None,
     reference: str = "first",
     machine: str | None = None,
+    channel: str | None = None,
 ) -> dict[str, Path]:
     """CLI entry (`roadtwin simulate`): build a named scenario, pick the channel, write the files.
 
     los=True starts from ChannelConfig.los(); sigma_toa_m / p_miss / nlos override single
-    parameters of the chosen channel when given.
+    parameters of the chosen channel when given. channel: a name of CHANNELS (wins over los).
     """
     sc = build_scenario(scenario, n_tags=n_tags, motion=motion)
-    cfg = ChannelConfig.los() if los else ChannelConfig()
+    cfg = channel_by_name(channel if channel is not None else ("los" if los else "nlos"))
     changes: dict[str, float | bool] = {}
     if sigma_toa_m is not None:
         changes["sigma_toa_m"] = float(sigma_toa_m)

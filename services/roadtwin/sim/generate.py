@@ -19,7 +19,13 @@ from numpy.typing import NDArray
 from roadtwin.errors import ConfigError
 from roadtwin.geometry.pose import rotation_from_euler
 from roadtwin.geometry.tdoa import ranges
-from roadtwin.sim.channel import SPEED_OF_LIGHT_MPS, ChannelConfig, link_errors, obstacle_errors
+from roadtwin.sim.channel import (
+    SPEED_OF_LIGHT_MPS,
+    ChannelConfig,
+    link_errors,
+    obstacle_errors,
+    realistic_errors,
+)
 from roadtwin.sim.site import Scenario
 
 FloatArray = NDArray[np.float64]
@@ -184,6 +190,13 @@ def simulate(
         bias = bias + excess
         nlos = nlos | crossed
         heard = heard & ~lost
+    if cfg.pattern_bias_m > 0 or cfg.clock_offset_sigma_m > 0 or cfg.clock_wander_sigma_m > 0 \
+            or cfg.p_miss_burst > 0:  # fmt: skip
+        # the realistic channel (issue 23): antenna pattern, anchor clocks, burst losses; the
+        # clock residual moves the anchor's time stamp, counted in error_m as range-equivalent
+        pattern, clock, burst = realistic_errors(seed, t, tag, pos, anchors, cfg)
+        error = error + pattern + clock
+        heard = heard & ~burst
     rx = t[:, None] + (rng_r + error) / SPEED_OF_LIGHT_MPS  # rx = t_tx + (R + e) / c
     rx = np.where(heard, rx, np.nan)
     rec = ReceiveRecords(

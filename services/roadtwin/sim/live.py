@@ -339,7 +339,9 @@ def main(
 
         old = {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
-        ch = ChannelConfig.los() if los else None
+        from roadtwin.sim.files import channel_by_name
+
+        ch = ChannelConfig.los() if los else channel_by_name(site.site.sim_channel)
         _log.info(
             "sim-anchors: %s -> udp %s:%d at x%s",
             site.name,

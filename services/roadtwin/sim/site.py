@@ -312,3 +312,81 @@ def indoor(duration_s: float = 120.0) -> Scenario:
     d1 = Machine("D1", {"T1": (0.0, 0.0, 0.0)}, traj, INDOOR_BLINK_RATE_HZ)
     return Scenario("indoor", INDOOR_ANCHORS, (d1,), frame="hall",
                     default_duration_s=duration_s, obstacles=INDOOR_OBSTACLES)  # fmt: skip
+
+
+#: indoor_walk: a person carries the tag through the cluttered hall (INDOOR_*), walking
+#: 0.6-1.9 m/s between stands of 2-4 s, around and between the obstacles; 50 blinks per second
+#: (a real log of this kind: 8 anchors, metal/wood/plastic obstacles, up to ~2 m/s).
+INDOOR_WALK_BLINK_RATE_HZ = 50.0
+INDOOR_WALK_WAYPOINTS = (
+    (0.8, 0.8, 1.2), (6.2, 0.9, 1.2), (6.3, 3.2, 1.2), (3.5, 4.8, 1.2), (1.2, 5.2, 1.2),
+    (1.0, 7.4, 1.2), (6.0, 7.5, 1.2), (6.4, 4.6, 1.2), (4.0, 2.2, 1.2), (0.8, 2.0, 1.2),
+    (0.8, 0.8, 1.2),
+)  # fmt: skip
+#: (time s, speed m/s) knots: accelerate, walk, slow down, stand, walk faster, ...
+INDOOR_WALK_KNOTS = (
+    (0, 0.0), (1.5, 1.2), (5, 1.3), (6.5, 0.0), (9, 0.0), (10, 1.8), (15, 1.9), (16.5, 0.6),
+    (20, 0.7), (21, 0.0), (24, 0.0), (25.5, 1.5), (31, 1.4), (32, 0.0), (34, 0.0), (35, 1.0),
+    (42, 1.1), (43, 1.9), (47, 1.8), (48, 0.0), (51, 0.0), (52, 1.3), (60, 1.2),
+)  # fmt: skip
+
+
+def indoor_walk(duration_s: float = 60.0) -> Scenario:
+    """The indoor hall (8 anchors, 4 obstacles) with a walking person's tag P1 at 50 Hz."""
+    from roadtwin.sim.trajectory import speed_profile
+
+    kt, kv = np.array(INDOOR_WALK_KNOTS, dtype=float).T
+    traj = speed_profile(INDOOR_WALK_WAYPOINTS, kt, kv, duration_s)
+    p1 = Machine("W1", {"P1": (0.0, 0.0, 0.0)}, traj, INDOOR_WALK_BLINK_RATE_HZ)
+    return Scenario("indoor_walk", INDOOR_ANCHORS, (p1,), frame="hall",
+                    default_duration_s=duration_s, obstacles=INDOOR_OBSTACLES)  # fmt: skip
+
+
+#: roadway_vehicle: a shuttle car in the 21-anchor roadway, one tag on its roof, driving
+#: 0-4 m/s (pulling away, cruising, braking to a stop, reversing is not modelled) at 20 Hz.
+VEHICLE_BLINK_RATE_HZ = 20.0
+VEHICLE_KNOTS = (
+    (0, 0.0), (4, 3.0), (10, 3.2), (13, 0.0), (16, 0.0), (19, 4.0), (24, 3.8), (27, 1.0),
+    (32, 1.2), (34, 0.0), (40, 0.0),
+)  # fmt: skip
+
+
+def roadway_vehicle(duration_s: float = 40.0) -> Scenario:
+    """A shuttle car (tag V1 at 2.2 m height) driving along the roadway, stop and go."""
+    from roadtwin.sim.trajectory import speed_profile
+
+    kt, kv = np.array(VEHICLE_KNOTS, dtype=float).T
+    wp = ((4.0, 3.2, 2.2), (76.0, 3.2, 2.2))
+    traj = speed_profile(wp, kt, kv, duration_s)
+    car = Machine("SC1", {"V1": (0.0, 0.0, 0.0)}, traj, VEHICLE_BLINK_RATE_HZ)
+    return Scenario("roadway_vehicle", roadway_anchors(), (car,), default_duration_s=duration_s)
+
+
+#: roadway8: a 40 m roadway with 8 anchors (4 per rib, staggered, high and low), the
+#: roadheader's three tags cutting (0.05 m/s), standing and tramming (0.3 m/s) at 10 Hz.
+ROADWAY8_LENGTH_M = 40.0
+ROADHEADER_KNOTS = (
+    (0, 0.0), (5, 0.05), (60, 0.05), (62, 0.0), (90, 0.0), (93, 0.3), (110, 0.3), (113, 0.0),
+    (140, 0.0), (142, 0.05), (300, 0.05),
+)  # fmt: skip
+
+
+def roadway8_anchors() -> tuple[Anchor, ...]:
+    w = ROADWAY_WIDTH_M
+    out = [Anchor(f"L{i + 1:02d}", (x, w - ROADWAY_WALL_INSET_M, ROADWAY_LEFT_Z_M if i % 2 == 0
+                                    else ROADWAY_RIGHT_Z_M)) for i, x in enumerate((0.0, 13.0, 26.0, 39.0))]
+    out += [Anchor(f"R{i + 1:02d}", (x, ROADWAY_WALL_INSET_M, ROADWAY_RIGHT_Z_M if i % 2 == 0
+                                     else ROADWAY_LEFT_Z_M)) for i, x in enumerate((6.5, 19.5, 32.5, 40.0))]
+    return tuple(out)  # fmt: skip
+
+
+def roadway8(duration_s: float = 300.0) -> Scenario:
+    """40 m roadway, 8 anchors; roadheader RH1 (tags E, F, G) cutting, standing and tramming."""
+    from roadtwin.sim.trajectory import DEFAULT_WOBBLE, speed_profile
+
+    kt, kv = np.array(ROADHEADER_KNOTS, dtype=float).T
+    y = ROADWAY_WIDTH_M / 2
+    wp = ((8.0, y, ROADHEADER_CENTRE_Z_M), (34.0, y, ROADHEADER_CENTRE_Z_M))
+    traj = speed_profile(wp, kt, kv, duration_s, wobble=DEFAULT_WOBBLE)
+    rh1 = Machine("RH1", dict(ROADHEADER_BODY), traj, PAPER_BLINK_RATE_HZ)
+    return Scenario("roadway8", roadway8_anchors(), (rh1,), default_duration_s=duration_s)

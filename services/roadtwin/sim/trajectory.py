@@ -136,3 +136,40 @@ def continuous(
     return Trajectory(
         times, st, np.asarray(station_angles_deg, dtype=float), ease=False, wobble=wobble
     )
+
+
+def speed_profile(
+    waypoints_m: ArrayLike,
+    knot_t_s: ArrayLike,
+    knot_speed_mps: ArrayLike,
+    duration_s: float,
+    height_follows: bool = True,
+    wobble: Wobble = NO_WOBBLE,
+    step_s: float = 0.02,
+) -> Trajectory:
+    """Move along the polyline of waypoints (W, 3) with a speed that changes over time: v(t) is
+    linear between the knots (knot_t_s (K,) increasing, knot_speed_mps (K,) >= 0; held after the
+    last), the distance travelled s(t) = int_0^t v its trapezoidal integral, and the position the
+    point at arc length s on the polyline (the end once reached). Sampled every step_s (linear in
+    between); heading along the motion (held while standing), pitch and roll 0. A person walking
+    and stopping, a vehicle accelerating and braking, a roadheader cutting and tramming."""
+    wp = np.asarray(waypoints_m, dtype=float)
+    kt, kv = np.asarray(knot_t_s, dtype=float), np.asarray(knot_speed_mps, dtype=float)
+    if wp.ndim != 2 or wp.shape[0] < 2 or np.any(kv < 0) or kt.shape != kv.shape:
+        raise ConfigError("speed_profile: >= 2 waypoints (W, 3), knots of equal length, v >= 0")
+    t = np.arange(0.0, duration_s + step_s, step_s)
+    v = np.interp(t, kt, kv)
+    s = np.concatenate([[0.0], np.cumsum(0.5 * (v[1:] + v[:-1]) * np.diff(t))])
+    seg = np.linalg.norm(np.diff(wp, axis=0), axis=1)
+    arc = np.concatenate([[0.0], np.cumsum(seg)])
+    s = np.minimum(s, arc[-1])
+    pos = np.stack([np.interp(s, arc, wp[:, i]) for i in range(3)], axis=1)
+    if not height_follows:
+        pos[:, 2] = wp[0, 2]
+    dx, dy = np.gradient(pos[:, 0]), np.gradient(pos[:, 1])
+    moving = np.hypot(dx, dy) > 1e-9
+    raw = np.where(moving, np.arctan2(dy, dx), np.nan)
+    idx = np.maximum.accumulate(np.where(moving, np.arange(t.size), 0))
+    heading = np.degrees(np.unwrap(np.nan_to_num(raw[idx], nan=0.0)))
+    angles = np.stack([heading, np.zeros_like(t), np.zeros_like(t)], axis=1)
+    return Trajectory(t, pos, angles, ease=False, wobble=wobble)
