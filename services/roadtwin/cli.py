@@ -55,6 +55,7 @@ def _cmd_locate(args: argparse.Namespace) -> int:
         speed_sigma_mps=args.speed_sigma,
         mode=args.mode,
         coupling=args.coupling,
+        max_gdop=args.max_gdop,
     )
     n, fixes = locate_files(Path(args.anchors), Path(args.input), Path(args.output), opts)
     rejected = rejected_input(fixes)
@@ -492,8 +493,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="synchronous frames: loose = snapshot fix -> filter (the paper's chain); tight = "
         "the filter updates from the TDOAs of frames of >= 6 anchors; modes = the NLOS mode "
         "bank (per-link clear/obstructed hypotheses with link bias states). auto (default): "
-        "modes for mckf, loose for kf",
+        "modes for mckf, loose for kf. The choice is roadtwin.locator.chain.decide_chain's, as "
+        "the locator service's; a combination no chain runs is an error",
     )
+    s.add_argument("--max-gdop", type=float, default=loc.max_gdop,
+                   help=f"refuse snapshot fixes of a higher GDOP, as [locator] max_gdop "
+                   f"(default {loc.max_gdop})")  # fmt: skip
     s.set_defaults(func=_cmd_locate)
 
     s = sub.add_parser(

@@ -231,6 +231,10 @@ class ModeBank:
         k = np.asarray(idx, dtype=np.int_)
         return np.einsum("kn,knm->km", _weights(self.logw[k]), self.mode[k].astype(float))
 
+    def predict(self, idx: ArrayLike, t_s: ArrayLike) -> None:
+        """Predict tags idx (K,) to t_s (K,) (not earlier than their state): F x, F P F^T + Q."""
+        self._predict(np.asarray(idx, dtype=np.int_), np.asarray(t_s, dtype=float))
+
     def _predict(self, k: IntArray, t_s: FloatArray) -> None:
         dt = t_s - self.t_s[k]
         if np.any(~np.isfinite(dt)) or np.any(dt < 0):

@@ -25,6 +25,16 @@ from roadtwin.geometry.gating import physically_plausible
 from roadtwin.geometry.noise import sigma_from_fix_jitter, sigma_from_residuals
 from roadtwin.geometry.robust import robust_fix, robust_pairs_fix
 from roadtwin.geometry.taylor import taylor_pairs
+from roadtwin.locator.chain import (
+    COUPLINGS,
+    Chain,
+    FrameBatch,
+    decide_chain,
+    filter_frames,
+    make_filter,
+    rank_within,
+    solve_frame_snapshots,
+)
 from roadtwin.locator.snapshot import (  # noqa: F401 (re-exported: evaluate, tests)
     DEFAULT_MAX_GDOP,
     SNAP_DEGENERATE,
@@ -36,14 +46,13 @@ from roadtwin.locator.snapshot import (  # noqa: F401 (re-exported: evaluate, te
     site_band,
     solve_snapshots,
 )
-from roadtwin.locator.tracking import TrackBank, TrackOptions
+from roadtwin.locator.tracking import TrackOptions
 from roadtwin.progress import Progress
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int_]
 
 MODES = ("auto", "sync", "async")
-COUPLINGS = ("auto", "loose", "tight", "modes")
 
 #: Auto mode calls the input synchronous when at least this share of rows sits in blinks of
 #: >= 2 TDOAs sharing one reference anchor (asynchronous input has one pair per instant; real
@@ -99,20 +108,25 @@ class LocateOptions:
     #: Snapshot fixes this far outside the anchors' band (across the site x axis, in height)
     #: are refused, as by the live locator ([locator] site_margin_m; 0 = no gate).
     site_margin_m: float = _LOC.site_margin_m
+    #: Snapshot fixes of a GDOP above this are refused, as by the live locator ([locator]).
+    max_gdop: float = _LOC.max_gdop
+    #: auto coupling runs the NLOS mode bank for the MCKF, as [locator] nlos_modes.
+    nlos_modes: bool = _LOC.nlos_modes
+
+    def chain(self, input_kind: str = "sync") -> Chain:
+        """The chain that runs (roadtwin.locator.chain.decide_chain, as the service's): on
+        frames "loose" is the paper's chain, "tight" the TDOA update on frames of >= 6
+        anchors, "modes" the NLOS mode bank; auto: modes for the MCKF, loose for the KF.
+        Measured MCKF/KF on the paper lab NLOS: tight 1.01-1.07, modes 0.12-0.16."""
+        return decide_chain(self.filter, self.coupling, input_kind, self.nlos_modes)
 
     def coupling_for_filter(self) -> str:
-        """Synchronous frames: "loose" (snapshot fix -> filter, the paper), "tight" (the filter
-        updates from the frame's TDOAs; frames of >= ROBUST_START_MIN_INLIERS anchors, smaller
-        ones loosely) or "modes" (the NLOS mode bank: a bank of Kalman filters over per-link
-        clear/obstructed hypotheses with link bias states, roadtwin.geometry.nlos_modes).
-        auto: modes for the MCKF, loose for the KF (the paper's chain, the baseline). Measured
-        MCKF/KF on the paper lab NLOS: tight 1.01-1.07, modes 0.12-0.16."""
-        if self.coupling != "auto":
-            return self.coupling
-        return "modes" if self.filter == "mckf" else "loose"
+        """The coupling of synchronous frames that `chain` resolves auto to."""
+        c = self.chain("sync").coupling
+        return "loose" if c == "none" else c
 
-    def track_options(self) -> TrackOptions:
-        return TrackOptions(
+    def track_options(self, input_kind: str = "sync") -> TrackOptions:
+        opts = TrackOptions(
             filter=self.filter,
             sigma_toa_m=self.sigma_toa(),
             mckf_sigma=self.kernel_sigma(),
@@ -126,8 +140,9 @@ class LocateOptions:
                 if self.speed_sigma_mps is not None
                 else OFFLINE_TAG.speed_sigma_mps
             ),
-            nlos_modes=self.coupling_for_filter() == "modes",
         )
+        chain = self.chain(input_kind)
+        return chain.track_options(opts) if chain.filtered else opts
 
     def sigma_toa(self) -> float:
         return self.sigma_toa_m if self.sigma_toa_m is not None else OFFLINE_SIGMA_TOA_M
@@ -147,6 +162,7 @@ class LocateOptions:
         for name, value in (
             ("--sigma-toa", self.sigma_toa_m),
             ("--mckf-sigma", self.mckf_sigma),
+            ("max_gdop", self.max_gdop),
             ("--accel-psd-m2ps3", self.accel_psd_m2ps3),
             ("--speed-sigma", self.speed_sigma_mps),
         ):
@@ -283,30 +299,15 @@ def _sigma_per_link(
     return est if np.isfinite(est) else sigma_jitter
 
 
-def _rounds(tag: IntArray) -> IntArray:
-    """The k-th epoch of each tag goes in round k (input sorted by tag, then time)."""
-    starts = np.flatnonzero(np.r_[True, tag[1:] != tag[:-1]])
-    size = np.diff(np.append(starts, tag.size))
-    return np.arange(tag.size) - np.repeat(starts, size)
-
-
 def locate_sync(
     frames: Frames, tag_names: NDArray[np.str_], opts: LocateOptions, progress: Progress | None,
     n_anchors: int = 0, band: SiteBand | None = None,
 ) -> Fixes:  # fmt: skip
     E = frames.tag.size
-    pos = np.full((E, 3), np.nan)
-    cov = np.full((E, 3, 3), np.nan)
-    have_fix = np.zeros(E, dtype=bool)
-    reason = np.zeros(E, dtype=np.int8)
     m_of = frames.n_tdoa + 1
-    for m in np.unique(m_of[m_of >= 4]):
-        sel = np.flatnonzero(m_of == m)
-        p, c, ok, why = solve_snapshots(
-            frames.anchors[sel, :m], frames.d[sel, : m - 1], opts.solver, opts.sigma_toa(),
-            band=band,
-        )
-        pos[sel], cov[sel], have_fix[sel], reason[sel] = p, c, ok, why
+    pos, cov, have_fix, reason = solve_frame_snapshots(
+        frames.anchors, frames.d, m_of, opts.solver, opts.sigma_toa(), opts.max_gdop, band
+    )
     counters = {
         "frames": E,
         "snapshot_fixes": int(have_fix.sum()),
@@ -326,34 +327,21 @@ def locate_sync(
             cov *= (est / opts.sigma_toa()) ** 2
             opts = replace(opts, sigma_toa_m=est)
             estimated = True
-    if opts.filter == "none":
+    if not opts.chain("sync").filtered:
         keep = have_fix
         return Fixes(frames.t_s[keep], tag_names[frames.tag[keep]], pos[keep], cov[keep],
                      m_of[keep], counters, sigma_toa_m=opts.sigma_toa(),
                      sigma_estimated=estimated)  # fmt: skip
 
-    bank = TrackBank(len(tag_names), opts.track_options(), n_anchors)
-    tight = opts.coupling_for_filter() == "tight"
-    out_pos = np.full((E, 3), np.nan)
-    out_cov = np.full((E, 3, 3), np.nan)
-    emitted = np.zeros(E, dtype=bool)
-    failed = 0
-    rnd = _rounds(frames.tag)
-    n_rounds = int(rnd.max()) + 1 if E else 0
-    by_round = np.argsort(rnd, kind="stable")
-    bounds = np.searchsorted(rnd[by_round], np.arange(n_rounds + 1))
-    for r in range(n_rounds):
-        sel = by_round[bounds[r] : bounds[r + 1]]
-        p, c, e, _, bad = bank.epoch_isolated(
-            frames.tag[sel], frames.t_s[sel], frames.anchors[sel], frames.d[sel],
-            frames.valid[sel], pos[sel], cov[sel], have_fix[sel], tight, frames.anchor_idx[sel],
-        )  # fmt: skip
-        out_pos[sel], out_cov[sel], emitted[sel] = p, c, e
-        failed += int(bad.sum())
-        if progress is not None:
-            progress.update(int(bounds[r + 1]))
-    counters.update(bank.counters())
-    counters["update_failed"] = failed
+    chain = opts.chain("sync")
+    tf = make_filter(chain, len(tag_names), opts.track_options("sync"), n_anchors)
+    fb = FrameBatch(frames.tag, frames.t_s, frames.anchors, frames.d, frames.valid,
+                    frames.anchor_idx, pos, cov, have_fix)  # fmt: skip
+    res = filter_frames(tf, fb, rank_within(frames.tag),
+                        None if progress is None else progress.update)  # fmt: skip
+    out_pos, out_cov, emitted = res.pos, res.cov, res.emitted
+    counters.update(tf.counters())
+    counters["update_failed"] = int(res.failed.sum())
     keep = emitted
     return Fixes(frames.t_s[keep], tag_names[frames.tag[keep]], out_pos[keep], out_cov[keep],
                  m_of[keep], counters, sigma_toa_m=opts.sigma_toa(),
@@ -472,7 +460,10 @@ def locate_async(
                 break
             sols = solve_all(sigma)
     opts = replace(opts, sigma_toa_m=sigma)
-    bank = TrackBank(len(tag_names), opts.track_options()) if opts.filter != "none" else None
+    chain = opts.chain("async")
+    tf = make_filter(chain, len(tag_names), opts.track_options("async"), len(positions)) \
+        if chain.filtered else None  # fmt: skip
+    bank = None if tf is None else tf.bank  # type: ignore[attr-defined]
     done = 0
     for k in range(len(tag_names)):
         rows = tag_rows[k]
@@ -500,7 +491,7 @@ def locate_async(
             P = rr.size
             t_end = t[rr].max()
             if t_end - t[rr].min() <= JOINT_MAX_SPAN_S:
-                p, c, e = bank.windows(
+                p, c, e = tf.update_window(  # type: ignore[union-attr]
                     idx1, np.array([t_end]), t[rr][None], positions[a[rr]][None],
                     positions[b[rr]][None], d[rr][None], np.ones((1, P), bool),
                     np.where(okw[w], pw[w], np.nan)[None], naw[w : w + 1],
@@ -532,8 +523,8 @@ def locate_async(
         if res_t:
             out.append((np.array(res_t), np.full(len(res_t), k), np.array(res_p),
                         np.array(res_c), np.array(res_n)))  # fmt: skip
-    if bank is not None:
-        counters.update(bank.counters())
+    if tf is not None:
+        counters.update(tf.counters())
     if not out:
         return Fixes(np.zeros(0), np.zeros(0, dtype=str), np.zeros((0, 3)), np.zeros((0, 3, 3)),
                      np.zeros(0, dtype=np.int_), counters, "async", sigma, estimated)  # fmt: skip
@@ -558,6 +549,7 @@ def locate_table(
     tag_names, tag_idx = np.unique(table.tag, return_inverse=True)
     frames, rows_not_frames, rows_in_frames = group_frames(tag_idx, table, anchors)
     mode = opts.mode if opts.mode != "auto" else detect_mode(len(table), rows_in_frames, frames)
+    opts.chain(mode)  # a combination no chain runs is an error, before any work
     if mode == "sync":
         band = site_band(anchors.positions_m, margin_m=opts.site_margin_m)
         fixes = locate_sync(frames, tag_names, opts, progress, len(anchors.positions_m), band)

@@ -39,9 +39,17 @@ from roadtwin import keys
 from roadtwin.errors import RoadtwinError
 from roadtwin.geometry.gating import physically_plausible
 from roadtwin.geometry.tdoa import frame_residual
+from roadtwin.locator.chain import (
+    MIN_SNAPSHOT_ANCHORS,
+    FrameBatch,
+    TagFilter,
+    filter_frames,
+    make_filter,
+    rank_within,
+    solve_frame_snapshots,
+)
 from roadtwin.locator.settings import LocatorSettings, settings_from_site
-from roadtwin.locator.snapshot import SNAPSHOT_REASONS, solve_snapshots
-from roadtwin.locator.tracking import TrackBank
+from roadtwin.locator.snapshot import SNAPSHOT_REASONS
 from roadtwin.messages import TagFix, TdoaFrame
 from roadtwin.services import SYSTEM_CLOCK, AheadGuard, Clock, Counters, ServiceLoop, serve_batches
 
@@ -54,8 +62,6 @@ FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int_]
 
 SERVICE = "locator"
-#: A snapshot fix needs 3 independent TDOAs: a reference anchor and 3 others.
-MIN_SNAPSHOT_ANCHORS = 4
 #: Nanoseconds per second.
 NS_PER_S = 1_000_000_000
 #: Upper-triangle indices of a 3x3 covariance, row by row: xx, xy, xz, yy, yz, zz (TagFix).
@@ -104,15 +110,6 @@ FRAME_OUTCOMES = (
 TROUBLE_COUNTERS = ("dropped", "publish_errors", "batch_errors", "worker_errors")
 
 
-def _rank_within(group: IntArray) -> IntArray:
-    """k for the k-th element of each group (input sorted by group): the bank round."""
-    if group.size == 0:
-        return group.copy()
-    starts = np.flatnonzero(np.r_[True, group[1:] != group[:-1]])
-    size = np.diff(np.append(starts, group.size))
-    return np.arange(group.size) - np.repeat(starts, size)
-
-
 class LocatorCore:
     """Frames -> fixes for every tag of a site; no bus (tests drive it directly).
 
@@ -130,7 +127,10 @@ class LocatorCore:
         self._tags: list[str] = []
         self._last_t_ns = np.zeros(0, dtype=np.int64)
         self._t0_ns: int | None = None  # time origin of the bank (float seconds keep ns detail)
-        self._bank: TrackBank | None = None  # made at the first tag (a bank holds >= 1 tag)
+        #: the chain of roadtwin.locator.chain.decide_chain (an unsupported one raised in the
+        #: settings); its filter is made at the first tag (a bank holds >= 1 tag)
+        self.chain = settings.chain()
+        self._bank: TagFilter | None = None
         self._counters = Counters(COUNTERS)
         self.count = self._counters.count
 
@@ -149,10 +149,11 @@ class LocatorCore:
             idx = self._tag_index[tag] = len(self._tags)
             self._tags.append(tag)
             self._last_t_ns = np.append(self._last_t_ns, np.iinfo(np.int64).min)
-            if self.settings.filter == "none":
+            if not self.chain.filtered:
                 pass
             elif self._bank is None:
-                self._bank = TrackBank(1, self.settings.track_options(), len(self._pos))
+                self._bank = make_filter(self.chain, 1, self.settings.track_options(),
+                                         len(self._pos))  # fmt: skip
             else:
                 self._bank.grow(len(self._tags))
         return idx
@@ -172,7 +173,7 @@ class LocatorCore:
         if self._bank is None:
             return
         idx = [self._tag_index[t] for t in set(tags) if t in self._tag_index]
-        self._bank.started[idx] = False
+        self._bank.forget(np.array(idx, dtype=np.int_))
 
     # ---------------------------------------------------------------- one micro-batch
 
@@ -255,6 +256,15 @@ class LocatorCore:
             d = np.where(valid, d, 0.0)
         return pos[idx], d, valid, m_of, idx
 
+    def _count_outcomes(self, res: Any, have: NDArray[np.bool_]) -> None:
+        """Every frame the filter did not emit is counted once (FRAME_OUTCOMES)."""
+        self.count("rejected_update_failed", int(res.failed.sum()))
+        self.count("rejected_unexplained", int(res.refused.sum()))
+        rest = ~res.emitted & ~res.failed & ~res.refused
+        self.count("rejected_no_track", int(np.count_nonzero(rest & ~have)))
+        # a frame older than its track's state (its tag restarted in between): superseded
+        self.count("rejected_superseded", int(np.count_nonzero(rest & have)))
+
     def _locate(
         self, batch: list[TdoaFrame], tag: IntArray, t_ns: NDArray[np.int64]
     ) -> list[TagFix]:
@@ -263,51 +273,26 @@ class LocatorCore:
         n = len(batch)
         assert self._t0_ns is not None
         t_s = (t_ns - self._t0_ns) / NS_PER_S
-        snap_pos = np.full((n, 3), np.nan)
-        snap_cov = np.full((n, 3, 3), np.nan)
-        have = np.zeros(n, dtype=bool)
-        for m in np.unique(m_of[m_of >= MIN_SNAPSHOT_ANCHORS]):
-            sel = np.flatnonzero(m_of == m)
-            p, c, good, why = solve_snapshots(anchors[sel, :m], d[sel, : m - 1], s.solver,
-                                              s.sigma_toa_m, s.max_gdop, s.band)  # fmt: skip
-            snap_pos[sel], snap_cov[sel], have[sel] = p, c, good
-            for code in np.unique(why[~good]):
-                self.count(f"snapshot_{SNAPSHOT_REASONS[code]}", int(np.sum(why == code)))
+        snap_pos, snap_cov, have, why = solve_frame_snapshots(
+            anchors, d, m_of, s.solver, s.sigma_toa_m, s.max_gdop, s.band
+        )
+        for code in np.unique(why[why > 0]):
+            self.count(f"snapshot_{SNAPSHOT_REASONS[code]}", int(np.sum(why == code)))
         big = m_of >= MIN_SNAPSHOT_ANCHORS
         self.count("snapshot_fixes", int(have.sum()))
         self.count("snapshot_failed", int(np.count_nonzero(big & ~have)))
-
-        out_pos = np.full((n, 3), np.nan)
-        out_cov = np.full((n, 3, 3), np.nan)
-        emitted = np.zeros(n, dtype=bool)
-        tight = np.zeros(n, dtype=bool)
-        restarted = np.zeros(n, dtype=bool)
-        failed_mask = np.zeros(n, dtype=bool)
-        refused_mask = np.zeros(n, dtype=bool)
         if self._bank is None:  # filter "none": the snapshot fixes themselves
             out_pos, out_cov, emitted = snap_pos, snap_cov, have
+            tight = restarted = np.zeros(n, dtype=bool)
             self.count("rejected_too_few_anchors", int(np.count_nonzero(~big)))
             self.count("rejected_no_fix", int(np.count_nonzero(big & ~have)))
         else:
             # Round r holds the r-th frame of each tag (batch sorted by tag, time): unique tags.
-            rnd = _rank_within(tag)
-            for r in range(int(rnd.max()) + 1):
-                sel = np.flatnonzero(rnd == r)
-                p, c, e, from_tdoa, failed = self._bank.epoch_isolated(
-                    tag[sel], t_s[sel], anchors[sel], d[sel], valid[sel], snap_pos[sel],
-                    snap_cov[sel], have[sel], tight=s.filter == "mckf",
-                    anchor_idx=anchor_idx[sel],
-                )  # fmt: skip
-                out_pos[sel], out_cov[sel], emitted[sel], tight[sel] = p, c, e, from_tdoa
-                restarted[sel] = e & self._bank.restarted_at(tag[sel], t_s[sel])
-                failed_mask[sel] = failed
-                refused_mask[sel] = ~e & ~failed & self._bank.refused_at(tag[sel], t_s[sel])
-                self.count("rejected_update_failed", int(failed.sum()))
-            self.count("rejected_unexplained", int(refused_mask.sum()))
-            rest = ~emitted & ~failed_mask & ~refused_mask
-            self.count("rejected_no_track", int(np.count_nonzero(rest & ~have)))
-            # a frame older than its track's state (its tag restarted in between): superseded
-            self.count("rejected_superseded", int(np.count_nonzero(rest & have)))
+            frames = FrameBatch(tag, t_s, anchors, d, valid, anchor_idx, snap_pos, snap_cov, have)
+            res = filter_frames(self._bank, frames, rank_within(tag))
+            out_pos, out_cov, emitted = res.pos, res.cov, res.emitted
+            tight, restarted = res.from_tdoa, res.restarted
+            self._count_outcomes(res, have)
 
         # RMS TDOA residual at the published position: sqrt(mean_i (d_i - h_i(p))^2) (eq. 6).
         safe = np.where(np.isfinite(out_pos), out_pos, 0.0)

@@ -15,6 +15,7 @@ from numpy.typing import NDArray
 from roadtwin.config import FILTERS, SOLVERS, LocatorConfig, SiteConfig, SiteSection
 from roadtwin.errors import ConfigError
 from roadtwin.geometry.nlos_modes import NlosModeModel
+from roadtwin.locator.chain import Chain, decide_chain
 from roadtwin.locator.snapshot import SiteBand, site_band
 from roadtwin.locator.tracking import TrackOptions
 
@@ -41,6 +42,8 @@ class LocatorSettings:
     #: prior of the links.
     nlos_modes: bool = _LOC.nlos_modes
     nlos_model: NlosModeModel = field(default_factory=lambda: _LOC.nlos)
+    #: [locator] coupling: with filter and nlos_modes, what decide_chain runs on frames.
+    coupling: str = _LOC.coupling
     batch_ms: float = _LOC.batch_ms
     queue_size: int = _LOC.queue_size
     health_interval_s: float = _LOC.health_interval_s
@@ -73,18 +76,24 @@ class LocatorSettings:
                 raise ConfigError(f"locator.{name} must be > 0")
         if self.queue_size < 1:
             raise ConfigError("locator.queue_size must be >= 1")
+        self.chain()  # a combination no chain runs is refused here
+
+    def chain(self) -> Chain:
+        """The chain of the service's frames (roadtwin.locator.chain.decide_chain)."""
+        return decide_chain(self.filter, self.coupling, "sync", self.nlos_modes)
 
     def track_options(self) -> TrackOptions:
-        return TrackOptions(
+        opts = TrackOptions(
             filter=self.filter,
             sigma_toa_m=self.sigma_toa_m,
             mckf_sigma=self.mckf_sigma,
             accel_psd_m2ps3=self.accel_psd_m2ps3,
             speed_sigma_mps=self.speed_sigma_mps,
-            nlos_modes=self.nlos_modes and self.filter == "mckf",
             nlos_model=self.nlos_model,
             max_silence_s=self.max_silence_s,
         )
+        chain = self.chain()
+        return chain.track_options(opts) if chain.filtered else opts
 
 
 def settings_from_site(site_config: SiteConfig) -> LocatorSettings:
@@ -102,6 +111,7 @@ def settings_from_site(site_config: SiteConfig) -> LocatorSettings:
         speed_sigma_mps=loc.speed_sigma_mps,
         nlos_modes=loc.nlos_modes,
         nlos_model=loc.nlos,
+        coupling=loc.coupling,
         batch_ms=loc.batch_ms,
         queue_size=loc.queue_size,
         health_interval_s=loc.health_interval_s,

@@ -249,6 +249,24 @@ class TrackBank:
             self.tracker.predict_to(t_s[forward], idx[forward])
         return forward
 
+    def predict(self, idx: IntArray, t_s: FloatArray) -> tuple[FloatArray, FloatArray]:
+        """Predict the started tracks idx (K,) to t_s (K,) (not before their state) and return
+        their position estimates (K, 3), (K, 3, 3); NaN for tracks not started."""
+        pos = np.full((idx.size, 3), np.nan)
+        cov = np.full((idx.size, 3, 3), np.nan)
+        if self.modes is not None:
+            sel = np.flatnonzero(self.started[idx] & (t_s >= self.modes.t_s[idx]))
+            if sel.size:
+                self.modes.predict(idx[sel], t_s[sel])
+                pos[sel], cov[sel] = self.modes.estimate(idx[sel])
+            return pos, cov
+        sel = np.flatnonzero(self.started[idx])
+        if sel.size:
+            fwd = self._predict(idx[sel], t_s[sel])
+            k = idx[sel[fwd]]
+            pos[sel[fwd]], cov[sel[fwd]] = self.tracker.x[k, :3], self.tracker.P[k, :3, :3]
+        return pos, cov
+
     def fixes(
         self, idx: IntArray, t_s: FloatArray, pos: FloatArray, cov: FloatArray
     ) -> tuple[FloatArray, FloatArray, BoolArray]:
