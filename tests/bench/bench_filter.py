@@ -1,5 +1,9 @@
 """Cost of one KF and one MCKF update (T=1, and per tag at T=1000 batched), one core, and of
-one NLOS mode-bank epoch (roadtwin.geometry.nlos_modes: 8 hypotheses, children screened).
+one NLOS mode-bank epoch (roadtwin.geometry.nlos_modes: 8 hypotheses, children screened) on
+4, 8 and 21-anchor sites, single tag and batched, with the single-hypothesis gating (the
+default: one Kalman update while the frames agree with one hypothesis) and without it (the
+bank every epoch, as before issue 23), on clear links and with one link obstructed and
+switching every 2 s.
 
 Run:  python tests/bench/bench_filter.py
 Prints median wall time over several runs; no assertions (speed is reported, not tested).
@@ -51,16 +55,18 @@ def median_per_update_s(fn, T: int) -> float:  # type: ignore[no-untyped-def]
     return float(np.median(runs))
 
 
-def median_mode_epoch_s(n_site: int, n_heard: int, T: int) -> float:
+def median_mode_epoch_s(n_site: int, n_heard: int, T: int, gated: bool = True,
+                        switching: bool = True) -> float:  # fmt: skip
     """One `ModeBank.update` of T tags with frames of n_heard of the site's n_site anchors,
-    after a warm-up that fills the hypotheses (one link biased, so the bank is not idle)."""
+    after a warm-up. switching: link 1 is obstructed (0.5 m) 2 s of every 4 (the bank has to
+    notice each step); else every link is clear."""
     rng = np.random.default_rng(1)
     site = rng.uniform([0, 0, 0], [5.0 * n_site, 5.0, 3.5], (n_site, 3))
     tags = site[:n_heard].mean(axis=0) + rng.normal(0.0, 0.5, (T, 3))
     cols = np.tile(np.arange(n_heard), (T, 1))
     anchors = site[cols]
     valid = np.ones((T, n_heard - 1), dtype=bool)
-    bank = ModeBank(T, n_site, 0.002)
+    bank = ModeBank(T, n_site, 0.002, gated=gated)
     idx = np.arange(T)
     bank.start(idx, np.zeros(T), tags, np.broadcast_to(np.eye(3) * 1e-4, (T, 3, 3)), 0.2)
     t = [0.0]
@@ -70,14 +76,15 @@ def median_mode_epoch_s(n_site: int, n_heard: int, T: int) -> float:
         r = np.linalg.norm(tags[:, None] - anchors, axis=2) + 0.05 * rng.standard_normal(
             (T, n_heard)
         )
-        r[:, 1] += 0.5  # one obstructed link
+        if switching and (t[0] % 4.0) < 2.0:
+            r[:, 1] += 0.5  # one obstructed link
         d = r[:, 1:] - r[:, :1]
         bank.update(idx, np.full(T, t[0]), cols, anchors, d, valid, 0.05)
 
     for _ in range(10):
         step()
     runs = []
-    inner = max(1, 100 // T)
+    inner = max(40, 400 // T)  # >= 4 s of blinks: both link states
     for _ in range(RUNS):
         t0 = time.perf_counter()
         for _ in range(inner):
@@ -102,14 +109,16 @@ def main() -> None:
     print(
         f"MCKF fixed-point iterations at T=1000: median {np.median(iters):.0f}, max {iters.max()}"
     )
-    print("NLOS mode bank, one epoch (predict + update), 8 hypotheses, median of", RUNS, "runs")
+    print("NLOS mode bank, one epoch (predict + update), 8 hypotheses, median of", RUNS, "runs;")
+    print("ms per tag-epoch: gated (default) / bank every epoch (before issue 23)")
     for n_site, n_heard in ((4, 4), (8, 8), (21, 10)):
         for T in (1, 100):
-            e = median_mode_epoch_s(n_site, n_heard, T)
-            print(
-                f"site {n_site:2d} anchors, {n_heard:2d} heard, T={T:3d}: {e * 1e3:7.2f} ms/epoch"
-                f" = {e / T * 1e3:6.3f} ms/tag"
-            )
+            cells = []
+            for sw in (False, True):
+                g = median_mode_epoch_s(n_site, n_heard, T, True, sw) / T * 1e3
+                b = median_mode_epoch_s(n_site, n_heard, T, False, sw) / T * 1e3
+                cells.append(f"{'switching' if sw else 'clear':9s} {g:6.3f} / {b:6.3f}")
+            print(f"site {n_site:2d} anchors, {n_heard:2d} heard, T={T:3d}: " + "   ".join(cells))
     print("rerun: python tests/bench/bench_filter.py")
 
 

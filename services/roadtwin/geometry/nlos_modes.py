@@ -73,6 +73,13 @@ SCREEN_KEEP = 2
 #: the model: chi^2(dof) tail probability of the child's NIS (a jump no hypothesis explains:
 #: a machine driven back, a tag carried off). The caller decides what to do with it.
 P_UNEXPLAINED = 1e-6
+#: Single-hypothesis gating (issue 23, the cost of the bank): a bank whose heaviest hypothesis
+#: holds this weight keeps it alone, and while a frame agrees with it (chi^2 tail of the NIS at
+#: least SINGLE_GATE_P) that one Kalman update is the whole epoch; a frame outside the gate
+#: runs the bank, which spawns the flips from the same prior.
+SINGLE_WEIGHT = 0.98
+SINGLE_GATE_P = 1e-3
+SINGLE_CHILD_SHARE = 0.02
 #: Floor on a transition probability before its log: P(flip) = 1 - exp(-dt/T) is 0 at dt = 0
 #: and its log must stay finite (log P(stay) = -dt/T is computed exactly, never log1p(-1)).
 _P_FLOOR = 1e-300
@@ -97,7 +104,7 @@ class ModeBank:
 
     def __init__(
         self, n_tags: int, n_anchors: int, accel_psd: float, model: NlosModeModel | None = None,
-        kernel_sigma: float | None = None, kernel_start: str = "prior",
+        kernel_sigma: float | None = None, kernel_start: str = "prior", gated: bool = True,
     ) -> None:  # fmt: skip
         if n_anchors < 2:
             raise GeometryError("a mode bank needs at least 2 anchors")
@@ -119,6 +126,10 @@ class ModeBank:
         #: was kept at its prediction and the tag must be restarted by the caller).
         self.unexplained = np.zeros(n_tags, dtype=bool)
         self.lost = np.zeros(n_tags, dtype=bool)
+        #: Per tag, of its last update: the single hypothesis took the frame (`_single_step`).
+        self.quiet = np.zeros(n_tags, dtype=bool)
+        #: Single-hypothesis gating on (SINGLE_WEIGHT, SINGLE_GATE_P); off: the bank every epoch.
+        self.gated = gated
         self._key_w = _KEY_RNG.integers(1, 2**63, size=n_anchors, dtype=np.uint64) | np.uint64(1)
 
     @property
@@ -140,6 +151,7 @@ class ModeBank:
         self.t_s = np.concatenate([self.t_s, np.zeros(extra)])
         self.unexplained = np.concatenate([self.unexplained, np.zeros(extra, dtype=bool)])
         self.lost = np.concatenate([self.lost, np.zeros(extra, dtype=bool)])
+        self.quiet = np.concatenate([self.quiet, np.zeros(extra, dtype=bool)])
 
     def start(
         self, idx: ArrayLike, t_s: ArrayLike, pos: ArrayLike, cov: ArrayLike, vel_sigma_mps: float,
@@ -177,6 +189,7 @@ class ModeBank:
         self.t_s[k] = t_s
         self.unexplained[k] = False
         self.lost[k] = False
+        self.quiet[k] = False
         if frame is None:
             return
         cols, anc, valid, sigma = frame
@@ -272,36 +285,155 @@ class ModeBank:
         present. hold_unexplained (K,) bool: where the frame is unexplained (``unexplained``),
         keep the prediction instead of the update (the caller refuses the frame). Returns the
         mixture estimate (pos (K, 3), cov (K, 3, 3)).
+
+        A tag whose bank holds one hypothesis (`single`) is updated by that hypothesis alone
+        while its frames agree with it (`_single_step`: NIS inside the chi^2 gate SINGLE_GATE_P);
+        a frame outside the gate, and every tag of several hypotheses, runs the bank
+        (`_bank_step`), which collapses back to one hypothesis once it holds SINGLE_WEIGHT.
         """
         k = np.asarray(idx, dtype=np.int_)
-        t = np.asarray(t_s, dtype=float)
-        g = np.asarray(cols, dtype=np.int_)
-        A = np.asarray(anchors, dtype=float)
-        d = np.asarray(tdoa_m, dtype=float)
-        v = np.asarray(valid, dtype=bool)
-        K, F = g.shape
+        fr = _Frame(np.asarray(cols, dtype=np.int_), np.asarray(anchors, dtype=float),
+                    np.asarray(tdoa_m, dtype=float), np.asarray(valid, dtype=bool),
+                    float(sigma_toa_m))  # fmt: skip
+        K = k.size
         if np.unique(k).size != K:
             raise InputError("idx", "one frame per tag per update")
+        t = np.asarray(t_s, dtype=float)
         dt = t - self.t_s[k]  # for the transition probabilities (checked by _predict)
         self._predict(k, t)
-        md, N, n = self.model, self.x.shape[1], self.x.shape[2]
-        # children per hypothesis: c = 0 stay; c = 1..F flip the link of frame column c-1;
-        # c = F+1..2F drop the reception of column c-F-1 as a gross error (modes unchanged)
-        C = 2 * F + 1
-        heard = np.concatenate([np.ones((K, 1), bool), v], axis=1)  # (K, F)
+        hold = np.zeros(K, dtype=bool) if hold_unexplained is None else np.asarray(
+            hold_unexplained, dtype=bool)  # fmt: skip
+        quiet = np.zeros(K, dtype=bool)
+        single = np.flatnonzero(self.single(k)) if self.gated else np.zeros(0, dtype=np.int_)
+        if single.size:
+            quiet[single] = self._single_step(k[single], fr.take(single), dt[single])
+        full = np.flatnonzero(~quiet)
+        if full.size:
+            self._bank_step(k[full], dt[full], fr.take(full), hold[full])
+        self.quiet[k] = quiet
+        return self.estimate(k)
 
-        # --- transition log prior of every child (K, N, C) ------------------------------
-        # in log form, finite at any dt: log P(stay) = -dt / T exactly, and
-        # log P(flip) = log(1 - exp(-dt / T)) floored (a silence of hours: P(stay) -> 0,
-        # which 1 - P(flip) in floating point would make exactly 0, and its log -inf)
-        m_heard = np.take_along_axis(self.mode[k], g[:, None, :], axis=2)  # (K, N, F)
+    def single(self, idx: ArrayLike) -> BoolArray:
+        """(K,): the tags' banks hold one hypothesis (the others empty)."""
+        return np.sum(np.isfinite(self.logw[np.asarray(idx, dtype=np.int_)]), axis=1) == 1
+
+    def _single_step(self, k: IntArray, fr: _Frame, dt: FloatArray) -> BoolArray:
+        """One Kalman update of the single hypothesis of tags k with their frames, applied where
+        no child of it is suspected (`_suspicion` below SINGLE_CHILD_SHARE) and the frame agrees
+        with it (chi^2 tail of the NIS >= SINGLE_GATE_P); the others are left predicted for the
+        bank. Returns the mask of frames applied."""
+        h = np.argmax(self.logw[k], axis=1)
+        x, P, mode, slot = self.x[k, h], self.P[k, h], self.mode[k, h], self.slot[k, h]
+        _, nu, H, R = self._model(x, mode, slot, fr.cols, fr.anchors, fr.tdoa_m, fr.valid,
+                                  fr.sigma)  # fmt: skip
+        rows = np.arange(fr.valid.shape[1])
+        R[:, rows, rows] += 1.0 - fr.valid  # padding: unit, decoupled, z = 0
+        x_new, P_new, _, nis = _kalman(x, P, nu, H, R)
+        dof = np.maximum(fr.valid.sum(axis=1), 1.0)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            ok = chdtrc(dof, nis) >= SINGLE_GATE_P
+        ok &= self._suspicion(x, P, mode, slot, nu, H, R, fr, dt) <= SINGLE_CHILD_SHARE
+        ok &= np.all(np.isfinite(x_new), axis=1) & np.all(np.isfinite(P_new), axis=(1, 2))
+        a = np.flatnonzero(ok)
+        self.x[k[a], h[a]], self.P[k[a], h[a]] = x_new[a], P_new[a]
+        self.unexplained[k[a]] = False
+        self.lost[k[a]] = False
+        return ok
+
+    def _suspicion(
+        self, x: FloatArray, P: FloatArray, mode: BoolArray, slot: IntArray, nu: FloatArray,
+        H: FloatArray, R: FloatArray, fr: _Frame, dt: FloatArray,
+    ) -> FloatArray:  # fmt: skip
+        """(K,): the weight the bank would give the children of a single hypothesis against its
+        stay child, sum_j P(child_j) / P(stay) * L(child_j) / L(stay), in closed form (rank-one
+        changes of the stay child's S, as `_screen`): a clear link turning obstructed (nu ->
+        nu - mu g, S -> S + s2 g g^T), an obstructed one turning clear (its bias b taken out:
+        nu -> nu + b g, S -> S - c g g^T, c = P_bb + sigma_x^2), a reception dropped as a gross
+        error; transition priors over the epoch's dt (K,)."""
+        md = self.model
+        F = fr.cols.shape[1]
+        S = H @ P @ np.swapaxes(H, 1, 2) + R
+        G = _signatures(fr.valid)
+        sol, _ = _solve_spd(S, np.concatenate([nu[:, :, None], G], axis=2))
+        s_nu, s_g = sol[..., 0], sol[..., 1:]
+        uj = np.einsum("bij,bi->bj", G, s_nu)
+        aj = np.maximum(np.einsum("bij,bij->bj", G, s_g), 1e-300)
+        mu, s2 = md.bias_mean_m, md.bias_sigma_m**2 + md.extra_sigma_m**2
+        d_on = 0.5 * s2 * (uj - mu * aj) ** 2 / (1.0 + s2 * aj) + mu * uj - 0.5 * mu**2 * aj \
+            - 0.5 * np.log1p(s2 * aj)  # fmt: skip
+        m_col = np.take_along_axis(mode, fr.cols, axis=1)  # (K, F) obstructed in the hypothesis
+        scol = KIN_DIM + np.argmax(slot[:, None, :] == fr.cols[:, :, None], axis=-1)
+        b = np.where(m_col, np.take_along_axis(x, scol, axis=1), 0.0)
+        c = np.where(m_col, np.take_along_axis(np.diagonal(P, axis1=1, axis2=2), scol, axis=1),
+                     0.0) + md.extra_sigma_m**2  # fmt: skip
+        den = 1.0 - c * aj
+        with np.errstate(divide="ignore", invalid="ignore"):
+            d_off = -b * uj - 0.5 * b**2 * aj - 0.5 * c * (uj + b * aj) ** 2 / den \
+                - 0.5 * np.log(den)  # fmt: skip
+        d_off = np.where(den > 0, d_off, np.inf)  # the downdate fails: suspect
+        rc, ro = dt[:, None] / md.mean_clear_s, dt[:, None] / md.mean_obstructed_s
+        heard = np.concatenate([np.ones((fr.cols.shape[0], 1), bool), fr.valid], axis=1)
+        lp_on = np.log(np.maximum(-np.expm1(-rc), _P_FLOOR)) + rc
+        lp_off = np.log(np.maximum(-np.expm1(-ro), _P_FLOOR)) + ro
+        rel = np.where(m_col, lp_off + d_off, lp_on + d_on)
+        share = np.sum(np.where(heard, np.exp(np.minimum(rel, 50.0)), 0.0), axis=1)
+        if md.p_outlier > 0 and F >= 4:
+            d_drop = 0.5 * uj**2 / aj + 0.5 * np.log(2.0 * np.pi / aj)
+            drop = np.log(md.p_outlier / md.outlier_span_m) + d_drop
+            share += np.sum(np.where(heard, np.exp(np.minimum(drop, 50.0)), 0.0), axis=1)
+        return np.where(np.isfinite(share), share, np.inf)
+
+    def _bank_step(self, k: IntArray, dt: FloatArray, fr: _Frame, hold: BoolArray) -> None:
+        """The bank's epoch for (predicted) tags k: children of every hypothesis (stay, flip a
+        link, drop a reception), screened, updated, weighed, merged and pruned to N."""
+        lp = self._child_priors(k, dt, fr)
+        kb, nb, cb = self._screen(k, lp, fr)
+        lw0 = self.logw[k][kb, nb] + lp[kb, nb, cb]
+        xf, Pf, mf, sf = self._children(k, kb, nb, cb, fr)
+        frb = fr.take(kb)
+        _, nu, H, R = self._model(xf, mf, sf, frb.cols, frb.anchors, frb.tdoa_m, frb.valid,
+                                  fr.sigma)  # fmt: skip
+        nu, H, R, kept = _drop_map(nu, H, R, cb - fr.cols.shape[1] - 1, frb.valid)
+        x_new, P_new, loglik, nis = self._child_update(xf, Pf, nu, H, R)
+        unexplained = _unexplained(kb, k.size, kept, nis)
+        self.unexplained[k] = unexplained
+        ll = loglik + 0.5 * _LOG_2PI * (1.0 - kept).sum(axis=1)
+        trunc = _positive_bias_factor(xf, Pf, x_new, P_new, sf)
+        sf, x_new, P_new = _canonical(sf, x_new, P_new)
+        self._merge_prune(k, lw0 + ll + trunc, kb, mf, sf, x_new, P_new, unexplained & hold)
+        self._collapse(k)
+
+    def _collapse(self, k: IntArray) -> None:
+        """Tags whose heaviest hypothesis holds SINGLE_WEIGHT keep it alone (`single`)."""
+        if not self.gated:
+            return
+        w = _weights(self.logw[k])
+        top = np.argmax(w, axis=1)
+        r = np.arange(k.size)
+        c = np.flatnonzero(w[r, top] >= SINGLE_WEIGHT)
+        if c.size:
+            kc, hc = k[c], top[c]
+            self.logw[kc] = -np.inf
+            self.logw[kc, hc] = 0.0
+
+    def _child_priors(self, k: IntArray, dt: FloatArray, fr: _Frame) -> FloatArray:
+        """Transition log prior (K, N, C) of every child: c = 0 stay; c = 1..F flip the link of
+        frame column c-1; c = F+1..2F drop the reception of column c-F-1 as a gross error.
+
+        In log form, finite at any dt: log P(stay) = -dt / T exactly, and log P(flip) =
+        log(1 - exp(-dt / T)) floored (a silence of hours: P(stay) -> 0, which 1 - P(flip) in
+        floating point would make exactly 0, and its log -inf).
+        """
+        md, N = self.model, self.x.shape[1]
+        K, F = fr.cols.shape
+        heard = np.concatenate([np.ones((K, 1), bool), fr.valid], axis=1)  # (K, F)
+        m_heard = np.take_along_axis(self.mode[k], fr.cols[:, None, :], axis=2)  # (K, N, F)
         sojourn = np.where(m_heard, md.mean_obstructed_s, md.mean_clear_s)  # (K, N, F)
         rate_dt = dt[:, None, None] / sojourn
         log_stay = -rate_dt
         log_flip = np.log(np.maximum(-np.expm1(-rate_dt), _P_FLOOR))
         stay = np.sum(np.where(heard[:, None, :], log_stay, 0.0), axis=2)  # (K, N)
-        n_heard = heard.sum(axis=1)
-        lp = np.full((K, N, C), -np.inf)
+        lp = np.full((K, N, 2 * F + 1), -np.inf)
         lp[..., 0] = stay
         flip = stay[..., None] - log_stay + log_flip
         lp[..., 1 : F + 1] = np.where(heard[:, None, :], flip, -np.inf)  # padding: no child
@@ -310,25 +442,27 @@ class ModeBank:
         # without the drop child a gross error there (paper lab, a missed anchor and a 2.6 m
         # outlier on another) had to be explained by moving the biases and the position, and
         # the track stayed 1 m off for 10 s (NLOS seed 9: p95 0.47 -> 0.08 m)
-        can_drop = heard & (n_heard >= 4)[:, None]
+        can_drop = heard & (heard.sum(axis=1) >= 4)[:, None]
         if md.p_outlier > 0:
             drop = stay[..., None] + np.log(md.p_outlier / md.outlier_span_m)
             lp[..., F + 1 :] = np.where(can_drop[:, None, :], drop, -np.inf)
+        return lp
 
-        # --- screening on the parents: with many anchors most children are hopeless; rank
-        # the flips to obstructed and the drops by closed-form estimates of their likelihood
-        # against the stay child (rank-one changes of its S), and build and update only the
-        # stay and clear-going children and the 2N best of the rest per tag
-        S = self.slot.shape[2]
+    def _screen(self, k: IntArray, lp: FloatArray, fr: _Frame) -> tuple[IntArray, ...]:
+        """The live children (kb, nb, cb): with many anchors most children are hopeless, so
+        the flips to obstructed and the drops are ranked by closed-form estimates of their
+        likelihood against the stay child (rank-one changes of its S), and only the stay and
+        clear-going children and the SCREEN_KEEP N best of the rest per tag are built."""
+        md, N, n, S = self.model, self.x.shape[1], self.x.shape[2], self.slot.shape[2]
+        K, F = fr.cols.shape
         k0 = np.repeat(np.arange(K), N)  # row of each parent
         x0, P0 = self.x[k].reshape(K * N, n), self.P[k].reshape(K * N, n, n)
-        nu0, H0, R0 = self._model(x0, self.mode[k].reshape(K * N, -1),
-                                  self.slot[k].reshape(K * N, S), g[k0], A[k0], d[k0], v[k0],
-                                  sigma_toa_m)  # fmt: skip
-        v0 = v[k0]
-        S0 = H0 @ P0 @ np.swapaxes(H0, 1, 2) + R0 + np.eye(F - 1) * (~v0)[:, :, None]
-        vs = v0.astype(float)[:, :, None]
-        G = np.concatenate([-vs, np.eye(F - 1) * vs], axis=2)  # TDOA signature of each link
+        f0 = fr.take(k0)
+        _, nu0, H0, R0 = self._model(x0, self.mode[k].reshape(K * N, -1),
+                                     self.slot[k].reshape(K * N, S), f0.cols, f0.anchors,
+                                     f0.tdoa_m, f0.valid, fr.sigma)  # fmt: skip
+        S0 = H0 @ P0 @ np.swapaxes(H0, 1, 2) + R0 + np.eye(F - 1) * (~f0.valid)[:, :, None]
+        G = _signatures(f0.valid)  # TDOA signature of each link
         sol, _ = _solve_spd(S0, np.concatenate([nu0[:, :, None], G], axis=2))
         s_nu, s_g = sol[..., 0], sol[..., 1:]  # S^-1 nu, S^-1 G
         nis0 = np.einsum("bi,bi->b", nu0, s_nu)[:, None]
@@ -344,35 +478,38 @@ class ModeBank:
         est = self.logw[k][:, :, None] + lp  # (K, N, C)
         est[..., 1 : F + 1] += d_on.reshape(K, N, F)
         est[..., F + 1 :] += d_drop.reshape(K, N, F)
-        must = np.zeros((K, N, C), dtype=bool)
+        must = np.zeros(lp.shape, dtype=bool)
         must[..., 0] = True
-        must[..., 1 : F + 1] = m_heard  # to clear: always (an episode's end)
+        must[..., 1 : F + 1] = np.take_along_axis(self.mode[k], fr.cols[:, None, :], axis=2)
         must &= np.isfinite(lp) & np.isfinite(self.logw[k])[:, :, None]  # no empty slots
         # 2N: on the 21-anchor roadway (seed 3) N kept gave 20 cm, 2N 13.6, all 8.6 at 3x
+        C = lp.shape[2]
         cand = np.where(~must & np.isfinite(lp), est, -np.inf).reshape(K, N * C)
         Qn = min(SCREEN_KEEP * N, N * C)
         best = np.argpartition(-cand, Qn - 1, axis=1)[:, :Qn]
         chosen = np.zeros((K, N * C), dtype=bool)
         np.put_along_axis(chosen, best, np.take_along_axis(np.isfinite(cand), best, axis=1), 1)
-        kb, nb, cb = np.nonzero(must | chosen.reshape(K, N, C))  # the live children
-        lw0 = self.logw[k][kb, nb] + lp[kb, nb, cb]
+        return np.nonzero(must | chosen.reshape(K, N, C))
 
-        # --- build the live children: copy the parent, apply the flip -------------------
-        xf = self.x[k][kb, nb]  # (B, n) copies
-        Pf = self.P[k][kb, nb]
-        mf = self.mode[k][kb, nb]
-        sf = self.slot[k][kb, nb]
-        B = kb.size
+    def _children(
+        self, k: IntArray, kb: IntArray, nb: IntArray, cb: IntArray, fr: _Frame
+    ) -> tuple[FloatArray, FloatArray, BoolArray, IntArray]:
+        """The live children's (x, P, mode, slot): copies of the parents with the flip applied.
+
+        A new bias takes a free slot, else the slot of an obstructed link this frame does not
+        hear, else that of the smallest bias (the most clear-like link); the evicted link is
+        clear again (21-anchor roadway NLOS, seed 2, 20 s: 8 slots 8.7 cm as with a bias per
+        anchor, 6 slots 9.4 cm; with no eviction 6 slots gave 20 cm).
+        """
+        md, F = self.model, fr.cols.shape[1]
+        xf, Pf = self.x[k][kb, nb], self.P[k][kb, nb]  # (B, n) copies
+        mf, sf = self.mode[k][kb, nb], self.slot[k][kb, nb]
         fl = np.flatnonzero((cb >= 1) & (cb <= F))
-        gl = g[kb[fl], cb[fl] - 1]  # global anchor flipped
+        gl = fr.cols[kb[fl], cb[fl] - 1]  # global anchor flipped
         on = ~mf[fl, gl]
         mf[fl, gl] = on
         sl = sf[fl]  # (Bf, S)
-        # a new bias takes a free slot, else the slot of an obstructed link this frame does
-        # not hear, else that of the smallest bias (the most clear-like link); the evicted
-        # link is clear again (21-anchor roadway NLOS, seed 2, 20 s: 8 slots 8.7 cm as with a
-        # bias per anchor, 6 slots 9.4 cm; with no eviction 6 slots gave 20 cm)
-        in_frame = np.any(sl[..., None] == g[kb[fl]][:, None, :], axis=-1)
+        in_frame = np.any(sl[..., None] == fr.cols[kb[fl]][:, None, :], axis=-1)
         b_held = np.abs(xf[fl, KIN_DIM:])
         rank = np.where(sl < 0, 2e9, np.where(in_frame, -b_held, 1e9))
         s_sel = np.where(on, np.argmax(rank, axis=-1), np.argmax(sl == gl[:, None], axis=-1))
@@ -385,85 +522,30 @@ class ModeBank:
         Pf[fl, :, sb] = 0.0
         Pf[fl, sb, sb] = np.where(on, md.bias_sigma_m**2, 0.0)
         xf[fl, sb] = np.where(on, md.bias_mean_m, 0.0)
-        vb = v[kb]
-        nu, H, R = self._model(xf, mf, sf, g[kb], A[kb], d[kb], vb, sigma_toa_m)
-        rows = np.arange(F - 1)
+        return xf, Pf, mf, sf
 
-        # drop children: a linear map T of the TDOAs without the dropped reception (a dropped
-        # reference: the first other anchor becomes the reference, d_k - d_m)
-        kept = vb.astype(float)  # rows measured
-        j = cb - F - 1  # dropped column, or < 0
-        dc = np.flatnonzero(j >= 0)
-        if dc.size:
-            T = np.broadcast_to(np.eye(F - 1), (dc.size, F - 1, F - 1)) * vb[dc][:, :, None]
-            jd = j[dc]
-            dr = np.flatnonzero(jd >= 1)
-            T[dr, jd[dr] - 1, :] = 0.0
-            d0 = np.flatnonzero(jd == 0)
-            if d0.size:
-                m_new = np.argmax(vb[dc[d0]], axis=1)  # first present TDOA row
-                T[d0, :, m_new] -= vb[dc[d0]]  # rows present: d_k - d_m
-                T[d0, m_new, :] = 0.0
-            kept[dc] = np.any(T != 0.0, axis=2)  # rows left after the map
-            nu[dc] = np.einsum("bij,bj->bi", T, nu[dc])
-            H[dc] = T @ H[dc]
-            R[dc] = T @ R[dc] @ np.swapaxes(T, 1, 2)
-        R[:, rows, rows] += 1.0 - kept  # padding and dropped rows: unit, decoupled, z = 0
-        z = nu + np.einsum("bij,bj->bi", H, xf)  # residual + H x_bar
+    def _child_update(
+        self, xf: FloatArray, Pf: FloatArray, nu: FloatArray, H: FloatArray, R: FloatArray
+    ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+        """(x+, P+, log-likelihood, NIS) of the children: Kalman, or the MCKF's fixed point."""
         if self.kernel_sigma is None:
-            x_new, P_new, loglik, nis = _kalman(xf, Pf, nu, H, R)
-        else:
-            # the MCKF whitens the prior by its Cholesky factor: clear links' biases (known
-            # zeros, no H column) get a negligible variance so the factor exists
-            Pk = Pf.copy()
-            bd = KIN_DIM + np.arange(S)
-            Pk[:, bd, bd] = np.maximum(Pk[:, bd, bd], 1e-12)
-            res = mckf_update(xf, Pk, z, H, R, self.kernel_sigma, start=self.kernel_start,
-                              prior_weight_floor=DEFAULT_PRIOR_WEIGHT_FLOOR)  # fmt: skip
-            x_new, P_new, loglik = res.x, res.P, res.log_likelihood
-            nis = _kalman(xf, Pf, nu, H, R)[3]
-        # the best child's innovation judges the frame: chi^2 tail of its NIS, dof = rows kept
-        best = np.full(K, -np.inf)
-        # log of the chi^2 tail Q(dof, nis) (scipy.special.chdtrc: scipy.stats costs 1.7 s of
-        # import in every process that reads the site file); 0 underflows to -inf: unexplained
-        with np.errstate(divide="ignore"):
-            tail = np.log(chdtrc(np.maximum(kept.sum(axis=1), 1.0), nis))
-        np.maximum.at(best, kb, tail)
-        unexplained = ~(best >= np.log(P_UNEXPLAINED))  # NaN: unexplained too
-        self.unexplained[k] = unexplained
-        ll = loglik + 0.5 * _LOG_2PI * (1.0 - kept).sum(axis=1)
-        # biases are positive: weight by P(b > 0) after / before the update (a truncated prior
-        # carried by Gaussian states; the factors telescope to P(b > 0 | data) / P(b > 0))
-        bidx = np.arange(S)
-        b_pri, s_pri = (
-            xf[:, KIN_DIM:],
-            np.sqrt(np.maximum(Pf[:, KIN_DIM + bidx, KIN_DIM + bidx], 1e-30)),
-        )
-        b_pos = x_new[:, KIN_DIM:]
-        s_pos = np.sqrt(np.maximum(P_new[:, KIN_DIM + bidx, KIN_DIM + bidx], 1e-30))
-        trunc = np.where(sf >= 0, log_ndtr(b_pos / s_pos) - log_ndtr(b_pri / s_pri), 0.0)
-        trunc = trunc.sum(axis=1)
-        # canonical slot layout (sorted anchors, free last) so that equal modes merge aligned
-        perm = np.argsort(np.where(sf < 0, np.iinfo(np.int_).max, sf), axis=1, kind="stable")
-        sf = np.take_along_axis(sf, perm, axis=1)
-        order = np.concatenate(
-            [np.broadcast_to(np.arange(KIN_DIM), (B, KIN_DIM)), KIN_DIM + perm], 1
-        )
-        x_new = np.take_along_axis(x_new, order, axis=1)
-        bi = np.arange(B)[:, None, None]
-        P_new = P_new[bi, order[:, :, None], order[:, None, :]]
-        hold = unexplained & (
-            np.zeros(K, dtype=bool) if hold_unexplained is None
-            else np.asarray(hold_unexplained, dtype=bool)
-        )  # fmt: skip
-        self._merge_prune(k, lw0 + ll + trunc, kb, mf, sf, x_new, P_new, hold)
-        return self.estimate(k)
+            return _kalman(xf, Pf, nu, H, R)
+        # the MCKF whitens the prior by its Cholesky factor: clear links' biases (known zeros,
+        # no H column) get a negligible variance so the factor exists
+        Pk = Pf.copy()
+        bd = KIN_DIM + np.arange(self.slot.shape[2])
+        Pk[:, bd, bd] = np.maximum(Pk[:, bd, bd], 1e-12)
+        z = nu + np.einsum("bij,bj->bi", H, xf)  # residual + H x_bar
+        res = mckf_update(xf, Pk, z, H, R, self.kernel_sigma, start=self.kernel_start,
+                          prior_weight_floor=DEFAULT_PRIOR_WEIGHT_FLOOR)  # fmt: skip
+        return res.x, res.P, res.log_likelihood, _kalman(xf, Pf, nu, H, R)[3]
 
     def _model(
         self, xf: FloatArray, mf: BoolArray, sf: IntArray, gb: IntArray, Ab: FloatArray,
         db: FloatArray, vb: BoolArray, sigma_toa_m: float,
-    ) -> tuple[FloatArray, FloatArray, FloatArray]:  # fmt: skip
-        """Frame model of a batch (B,) of hypotheses: (nu = d - h(x), H (B, F-1, n), R).
+    ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:  # fmt: skip
+        """Frame model of a batch (B,) of hypotheses, the step of every update: (predicted
+        h(x) (B, F-1), residual nu = d - h(x), H (B, F-1, n), R), as the Crazyflie estimator's.
 
         xf (B, n) states, mf (B, M) modes, sf (B, S) slots; gb (B, F) the frame's anchors,
         Ab (B, F, 3), db (B, F-1), vb (B, F-1). Padding rows: nu = 0, H = 0, R = 0 (the caller
@@ -489,7 +571,7 @@ class ModeBank:
         R = var[:, :1, None] * (vb[:, :, None] & vb[:, None, :])  # common reference part
         R[:, rows, rows] += np.where(vb, var[:, 1:], 0.0)  # own part
         nu = np.where(vb, db - h, 0.0)  # d - h(x_bar)
-        return nu, H, R
+        return h, nu, H, R
 
     def _merge_prune(
         self, k: IntArray, lw: FloatArray, kb: IntArray, mode: BoolArray, slot: IntArray,
@@ -558,6 +640,99 @@ class ModeBank:
         nl = nl - (top + np.log(np.sum(np.exp(nl - top), axis=1, keepdims=True)))
         self.x[k], self.P[k], self.mode[k], self.logw[k] = nx, nP, nm, nl
         self.slot[k] = ns
+
+
+class _Frame:
+    """One synchronous frame per row: cols (K, F) global anchor indices, anchors (K, F, 3),
+    tdoa_m (K, F-1), valid (K, F-1), and the TOA noise sigma."""
+
+    __slots__ = ("anchors", "cols", "sigma", "tdoa_m", "valid")
+
+    def __init__(self, cols: IntArray, anchors: FloatArray, tdoa_m: FloatArray, valid: BoolArray,
+                 sigma: float) -> None:  # fmt: skip
+        self.cols, self.anchors, self.tdoa_m, self.valid, self.sigma = (cols, anchors, tdoa_m,
+                                                                        valid, sigma)  # fmt: skip
+
+    def take(self, rows: IntArray) -> _Frame:
+        return _Frame(self.cols[rows], self.anchors[rows], self.tdoa_m[rows], self.valid[rows],
+                      self.sigma)  # fmt: skip
+
+
+def _signatures(valid: BoolArray) -> FloatArray:
+    """(B, F-1, F): the TDOA signature g_j of a range bias on link j (column j of the frame):
+    -1 in every present row for the reference, +1 in its own row for the others."""
+    vs = valid.astype(float)[:, :, None]
+    F1 = valid.shape[1]
+    return np.concatenate([-vs, np.eye(F1) * vs], axis=2)
+
+
+def _drop_map(
+    nu: FloatArray, H: FloatArray, R: FloatArray, j: IntArray, vb: BoolArray
+) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+    """Drop children (j >= 0: the frame column whose reception is a gross error): a linear map
+    T of the TDOAs without that reception (a dropped reference: the first other anchor becomes
+    the reference, d_k - d_m). Returns (T nu, T H, T R T^T with unit padding rows, kept (B, F-1)
+    the rows still measured)."""
+    F1 = vb.shape[1]
+    kept = vb.astype(float)  # rows measured
+    dc = np.flatnonzero(j >= 0)
+    if dc.size:
+        T = np.broadcast_to(np.eye(F1), (dc.size, F1, F1)) * vb[dc][:, :, None]
+        jd = j[dc]
+        dr = np.flatnonzero(jd >= 1)
+        T[dr, jd[dr] - 1, :] = 0.0
+        d0 = np.flatnonzero(jd == 0)
+        if d0.size:
+            m_new = np.argmax(vb[dc[d0]], axis=1)  # first present TDOA row
+            T[d0, :, m_new] -= vb[dc[d0]]  # rows present: d_k - d_m
+            T[d0, m_new, :] = 0.0
+        kept[dc] = np.any(T != 0.0, axis=2)  # rows left after the map
+        nu[dc] = np.einsum("bij,bj->bi", T, nu[dc])
+        H[dc] = T @ H[dc]
+        R[dc] = T @ R[dc] @ np.swapaxes(T, 1, 2)
+    rows = np.arange(F1)
+    R[:, rows, rows] += 1.0 - kept  # padding and dropped rows: unit, decoupled, z = 0
+    return nu, H, R, kept
+
+
+def _unexplained(kb: IntArray, K: int, kept: FloatArray, nis: FloatArray) -> BoolArray:
+    """(K,): even the best child's innovation is improbable, chi^2 tail of its NIS (dof = rows
+    kept) below P_UNEXPLAINED (NaN: unexplained too)."""
+    best = np.full(K, -np.inf)
+    # log of the chi^2 tail Q(dof, nis) (scipy.special.chdtrc: scipy.stats costs 1.7 s of
+    # import in every process that reads the site file); 0 underflows to -inf: unexplained
+    with np.errstate(divide="ignore"):
+        tail = np.log(chdtrc(np.maximum(kept.sum(axis=1), 1.0), nis))
+    np.maximum.at(best, kb, tail)
+    return ~(best >= np.log(P_UNEXPLAINED))
+
+
+def _positive_bias_factor(
+    xf: FloatArray, Pf: FloatArray, x_new: FloatArray, P_new: FloatArray, sf: IntArray
+) -> FloatArray:
+    """Biases are positive: log P(b > 0) after minus before the update, summed over the held
+    slots (a truncated prior carried by Gaussian states; the factors telescope to
+    P(b > 0 | data) / P(b > 0))."""
+    S = sf.shape[1]
+    bidx = KIN_DIM + np.arange(S)
+    s_pri = np.sqrt(np.maximum(Pf[:, bidx, bidx], 1e-30))
+    s_pos = np.sqrt(np.maximum(P_new[:, bidx, bidx], 1e-30))
+    trunc = np.where(sf >= 0, log_ndtr(x_new[:, KIN_DIM:] / s_pos)
+                     - log_ndtr(xf[:, KIN_DIM:] / s_pri), 0.0)  # fmt: skip
+    return trunc.sum(axis=1)
+
+
+def _canonical(
+    sf: IntArray, x: FloatArray, P: FloatArray
+) -> tuple[IntArray, FloatArray, FloatArray]:
+    """Canonical slot layout (sorted anchors, free last) so that equal modes merge aligned."""
+    B = sf.shape[0]
+    perm = np.argsort(np.where(sf < 0, np.iinfo(np.int_).max, sf), axis=1, kind="stable")
+    sf = np.take_along_axis(sf, perm, axis=1)
+    order = np.concatenate([np.broadcast_to(np.arange(KIN_DIM), (B, KIN_DIM)), KIN_DIM + perm], 1)
+    x = np.take_along_axis(x, order, axis=1)
+    bi = np.arange(B)[:, None, None]
+    return sf, x, P[bi, order[:, :, None], order[:, None, :]]
 
 
 def _kalman(

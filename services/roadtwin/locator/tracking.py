@@ -54,6 +54,12 @@ LOCKOUT_S = 1.5
 #: disagreement made it 19.9 cm against 8.6 cm without), so only a bank lost for this long
 #: (s) restarts.
 MODES_LOCKOUT_S = 10.0
+#: The mode bank's robust judge (a TOA-domain IRLS per frame, the costliest step of an epoch) is
+#: consulted at most this often per tag (s), and at every frame the bank left unexplained or
+#: lost (a restart needs its fix): a lock-out takes MODES_LOCKOUT_S of disagreement, so a
+#: judge every 0.5 s sees it start within half a second. Frames the bank's single hypothesis
+#: took (ModeBank.quiet) agree with it and stop the lock-out clock.
+MODES_JUDGE_INTERVAL_S = 0.5
 #: ... and a track whose predicted position variance exceeds its snapshot fix's by this factor
 #: restarts too: the MCKF whitens a fix by R alone, so a prior that has grown wider than the fix
 #: still rejects it ("lock-out"), and the snapshot is then simply the better estimate.
@@ -91,6 +97,29 @@ AGREE_MATURE_S = 3.0 * AGREE_TAU_S
 FRAME_ERRORS = (RoadtwinError, np.linalg.LinAlgError)
 #: H = [I 0]: the loosely coupled measurement picks the position from [p, v].
 POSITION_H = np.hstack([np.eye(3), np.zeros((3, 3))])
+
+
+class _ModesFrame:
+    """The frames of a mode-bank epoch (TrackBank.modes_epoch) and their snapshot fixes pos,
+    cov (copies: robust re-solves replace them), judge: a robust fit agreed by enough anchors."""
+
+    def __init__(self, idx: IntArray, t_s: FloatArray, anchor_idx: IntArray, anchors: FloatArray,
+                 tdoa_m: FloatArray, valid: BoolArray, pos: FloatArray, cov: FloatArray,
+                 have_fix: BoolArray) -> None:  # fmt: skip
+        self.idx, self.t_s, self.anchor_idx, self.anchors = idx, t_s, anchor_idx, anchors
+        self.tdoa_m, self.valid, self.pos, self.cov, self.have_fix = tdoa_m, valid, pos, cov, have_fix
+        self.n_anchors = valid.sum(axis=1) + 1
+        self.judge = np.zeros(idx.size, dtype=bool)
+
+
+class _ModesOut:
+    """What a mode-bank epoch emits per frame: pos, cov, emitted, from_tdoa."""
+
+    def __init__(self, K: int) -> None:
+        self.pos = np.full((K, 3), np.nan)
+        self.cov = np.full((K, 3, 3), np.nan)
+        self.emitted = np.zeros(K, dtype=bool)
+        self.from_tdoa = np.zeros(K, dtype=bool)
 
 
 @dataclass(frozen=True)
@@ -135,6 +164,8 @@ class TrackBank:
         #: Time of the last frame each tag's bank refused as unexplained (`refused_at`).
         self.refused_t_s = np.full(n_tags, np.nan)
         self.unexplained_run = np.zeros(n_tags, dtype=np.int_)
+        #: When each tag's mode bank was last judged by a robust snapshot (MODES_JUDGE_INTERVAL_S).
+        self.judged_t_s = np.full(n_tags, -np.inf)
         self.agree = np.ones(n_tags)
         self.agree_t_s = np.zeros(n_tags)
         self.restarts = 0
@@ -183,6 +214,7 @@ class TrackBank:
             [self.unexplained_run, np.zeros(extra, dtype=np.int_)]
         )
         self.agree = np.concatenate([self.agree, np.ones(extra)])
+        self.judged_t_s = np.concatenate([self.judged_t_s, np.full(extra, -np.inf)])
         self.agree_t_s = np.concatenate([self.agree_t_s, np.zeros(extra)])
         if self.modes is not None:
             self.modes.grow(n_tags)
@@ -544,113 +576,134 @@ class TrackBank:
         from every frame (2 anchors and more). Where a robust snapshot agreed by
         >= ROBUST_START_MIN_INLIERS anchors disagrees with the bank for MODES_LOCKOUT_S, the tag
         restarts there (a bank whose every hypothesis went wrong). Smaller frames do not judge:
-        their C-T fixes as judges (10 s) restarted good banks (paper lab 6.6 -> 8.7 cm). Returns (pos, cov, emitted,
-        from_tdoa) as `epoch`.
+        their C-T fixes as judges (10 s) restarted good banks (paper lab 6.6 -> 8.7 cm). A
+        frame the bank's single hypothesis took inside its gate (ModeBank.quiet) agrees with
+        the bank by construction: it is not re-solved robustly, and its lock-out clock stops.
+        Returns (pos, cov, emitted, from_tdoa) as `epoch`.
         """
         modes = self.modes
         assert modes is not None
         K = idx.size
-        out_pos = np.full((K, 3), np.nan)
-        out_cov = np.full((K, 3, 3), np.nan)
-        emitted = np.zeros(K, dtype=bool)
+        fr = _ModesFrame(idx, t_s, anchor_idx, anchors, tdoa_m, valid, pos.copy(), cov.copy(),
+                         have_fix)  # fmt: skip
+        out = _ModesOut(K)
         started = self.started[idx]
-        n_anchors = valid.sum(axis=1) + 1
-        fix_pos, fix_cov = pos.copy(), cov.copy()
-        judge = np.zeros(K, dtype=bool)
-        big = np.flatnonzero(have_fix & (n_anchors >= ROBUST_START_MIN_INLIERS))
-        if big.size:
-            pred = np.full((big.size, 3), np.nan)
-            sb = started[big]
-            if np.any(sb):
-                pred[sb] = modes.estimate(idx[big[sb]])[0]
-            rf = robust_fix(anchors[big], tdoa_m[big], valid[big],
-                            np.stack([pos[big], pred], axis=1), self.options.sigma_toa_m,
-                            self.options.mckf_sigma)  # fmt: skip
-            fix_pos[big] = np.where(rf.ok[:, None], rf.pos, pos[big])
-            fix_cov[big] = np.where(rf.ok[:, None, None], rf.cov, cov[big])
-            judge[big] = rf.ok & (rf.n_inliers >= ROBUST_START_MIN_INLIERS)
+        big = have_fix & (fr.n_anchors >= ROBUST_START_MIN_INLIERS)
         new = np.flatnonzero(~started & have_fix)
         if new.size:
-            self._start_modes(idx[new], t_s[new], fix_pos[new], fix_cov[new],
+            self._robust_snapshots(fr, new[big[new]], None)
+            self._start_modes(idx[new], t_s[new], fr.pos[new], fr.cov[new],
                               (anchor_idx[new], anchors[new], valid[new]))  # fmt: skip
-            out_pos[new], out_cov[new], emitted[new] = fix_pos[new], fix_cov[new], True
+            out.pos[new], out.cov[new], out.emitted[new] = fr.pos[new], fr.cov[new], True
         old = np.flatnonzero(started)
         old = old[t_s[old] >= modes.t_s[idx[old]]]  # a frame older than the state: not used
-        from_tdoa = np.zeros(K, dtype=bool)
-        if old.size:
-            # a frame with no snapshot fix (2-3 anchors) that no hypothesis explains is held
-            # out (there is nothing to restart at); one with a fix restarts or is absorbed
-            p, c = modes.update(idx[old], t_s[old], anchor_idx[old], anchors[old],
-                                tdoa_m[old], valid[old], self.options.sigma_toa_m,
-                                hold_unexplained=~have_fix[old])  # fmt: skip
-            out_pos[old], out_cov[old], emitted[old], from_tdoa[old] = p, c, True, True
-            # a jump no hypothesis explains, for UNEXPLAINED_FRAMES frames in a row, or a bank
-            # that lost every hypothesis: restart at the frame's snapshot fix (a frame with
-            # none leaves the tag to restart at its next fix)
-            ko = idx[old]
-            run = np.where(modes.unexplained[ko], self.unexplained_run[ko] + 1, 0)
-            self.unexplained_run[ko] = run
-            need = np.where(n_anchors[old] >= ROBUST_START_MIN_INLIERS, UNEXPLAINED_FRAMES,
-                            UNEXPLAINED_FRAMES_SMALL)  # fmt: skip
-            jump = run >= need
-            lost = modes.lost[ko]
-            redo = (jump | lost) & have_fix[old]
-            if np.any(redo):
-                r = old[redo]
-                self._start_modes(idx[r], t_s[r], fix_pos[r], fix_cov[r],
-                                  (anchor_idx[r], anchors[r], valid[r]))  # fmt: skip
-                self.restart_reasons["jump"] += int(np.count_nonzero(jump & ~lost & redo))
-                self.restart_reasons["lost"] += int(np.count_nonzero(lost & redo))
-                out_pos[r], out_cov[r], from_tdoa[r] = fix_pos[r], fix_cov[r], False
-            gone = lost & ~have_fix[old]
-            if np.any(gone):  # no fix to restart at: not emitted, restarted at the next fix
-                g = old[gone]
-                self.started[idx[g]] = False
-                emitted[g] = from_tdoa[g] = False
-                self.restart_reasons["lost"] += int(g.size)
-            old = old[~redo & ~gone]
-            # an unexplained frame that restarted nothing was not taken (ModeBank keeps the
-            # prediction): no fix from it; a jump restarts at the next frame with a fix
-            refused = modes.unexplained[idx[old]] & ~have_fix[old]
-            if np.any(refused):
-                rf_ = old[refused]
-                emitted[rf_] = from_tdoa[rf_] = False
-                self.refused_t_s[idx[rf_]] = t_s[rf_]
-                old = old[~refused]
-            # the C-T fixes of small frames judge by agreement (AGREE_*)
-            so = old[have_fix[old] & ~judge[old]]
-            if so.size:
-                ks = idx[so]
-                r_ = fix_pos[so] - out_pos[so]
-                S_ = out_cov[so] + fix_cov[so]
-                ok_ = np.all(np.isfinite(S_), axis=(1, 2)) & np.all(np.isfinite(r_), axis=1)
-                r_ = np.where(ok_[:, None], r_, 0.0)
-                S_ = np.where(ok_[:, None, None], S_, np.eye(3))
-                d2 = np.einsum("ki,ki->k", r_, np.linalg.solve(S_, r_[..., None])[..., 0])
-                inside = ok_ & (d2 <= RESET_GATE_NIS)
-                a = -np.expm1(-np.maximum(t_s[so] - self.agree_t_s[ks], 0.0) / AGREE_TAU_S)
-                self.agree[ks] += a * (inside - self.agree[ks])
-                self.agree_t_s[ks] = t_s[so]
-                lost_faith = (self.agree[ks] < AGREE_FLOOR) & (
-                    t_s[so] - self.started_at[ks] >= AGREE_MATURE_S
-                )
-                if np.any(lost_faith):
-                    r = so[lost_faith]
-                    self._start_modes(idx[r], t_s[r], fix_pos[r], fix_cov[r],
-                                      (anchor_idx[r], anchors[r], valid[r]))  # fmt: skip
-                    self.restart_reasons["disagree"] += int(r.size)
-                    out_pos[r], out_cov[r], from_tdoa[r] = fix_pos[r], fix_cov[r], False
-            jo = old[judge[old]]
-            if jo.size:
-                locked, _ = self._disagree(idx[jo], t_s[jo], fix_pos[jo], fix_cov[jo],
-                                           out_pos[jo], out_cov[jo], MODES_LOCKOUT_S)  # fmt: skip
-                if np.any(locked):
-                    r = jo[locked]
-                    self._start_modes(idx[r], t_s[r], fix_pos[r], fix_cov[r],
-                                      (anchor_idx[r], anchors[r], valid[r]))  # fmt: skip
-                    self.restarts += int(r.size)
-                    out_pos[r], out_cov[r], from_tdoa[r] = fix_pos[r], fix_cov[r], False
-        return out_pos, out_cov, emitted, from_tdoa
+        if old.size == 0:
+            return out.pos, out.cov, out.emitted, out.from_tdoa
+        # a frame with no snapshot fix (2-3 anchors) that no hypothesis explains is held out
+        # (there is nothing to restart at); one with a fix restarts or is absorbed
+        p, c = modes.update(idx[old], t_s[old], anchor_idx[old], anchors[old], tdoa_m[old],
+                            valid[old], self.options.sigma_toa_m,
+                            hold_unexplained=~have_fix[old])  # fmt: skip
+        out.pos[old], out.cov[old], out.emitted[old], out.from_tdoa[old] = p, c, True, True
+        quiet = np.zeros(K, dtype=bool)
+        quiet[old] = modes.quiet[idx[old]]
+        ko = idx[old]
+        due = (t_s[old] - self.judged_t_s[ko] >= MODES_JUDGE_INTERVAL_S) | modes.unexplained[ko] \
+            | modes.lost[ko]  # fmt: skip
+        loud = old[big[old] & ~quiet[old] & due]
+        self.judged_t_s[idx[loud]] = t_s[loud]
+        self._robust_snapshots(fr, loud, out.pos[loud])
+        old = self._modes_restarts(fr, out, old)
+        unsolved = big.copy()
+        unsolved[loud] = False  # a big frame not re-solved this epoch judges nothing
+        self._modes_agreement(fr, out, old[have_fix[old] & ~fr.judge[old] & ~unsolved[old]])
+        self.disagree_since[idx[old[quiet[old] & big[old]]]] = np.nan  # agrees: clock stops
+        self._modes_lockout(fr, out, old[fr.judge[old]])
+        return out.pos, out.cov, out.emitted, out.from_tdoa
+
+    def _robust_snapshots(self, fr: _ModesFrame, rows: IntArray, seed: FloatArray | None) -> None:
+        """Re-solve the frames rows robustly (seeded at their C-T fix and at seed (R, 3), the
+        bank's estimate): fr.pos, fr.cov take the fit where it converged, fr.judge marks the
+        fits >= ROBUST_START_MIN_INLIERS anchors agree with."""
+        if rows.size == 0:
+            return
+        s2 = np.full((rows.size, 3), np.nan) if seed is None else seed
+        rf = robust_fix(fr.anchors[rows], fr.tdoa_m[rows], fr.valid[rows],
+                        np.stack([fr.pos[rows], s2], axis=1), self.options.sigma_toa_m,
+                        self.options.mckf_sigma)  # fmt: skip
+        fr.pos[rows] = np.where(rf.ok[:, None], rf.pos, fr.pos[rows])
+        fr.cov[rows] = np.where(rf.ok[:, None, None], rf.cov, fr.cov[rows])
+        fr.judge[rows] = rf.ok & (rf.n_inliers >= ROBUST_START_MIN_INLIERS)
+
+    def _restart_modes_at(self, fr: _ModesFrame, out: _ModesOut, rows: IntArray) -> None:
+        """Restart the tags of frames rows at their (robust) snapshot fixes; output the fix."""
+        self._start_modes(fr.idx[rows], fr.t_s[rows], fr.pos[rows], fr.cov[rows],
+                          (fr.anchor_idx[rows], fr.anchors[rows], fr.valid[rows]))  # fmt: skip
+        out.pos[rows], out.cov[rows], out.from_tdoa[rows] = fr.pos[rows], fr.cov[rows], False
+
+    def _modes_restarts(self, fr: _ModesFrame, out: _ModesOut, old: IntArray) -> IntArray:
+        """A jump no hypothesis explains, for UNEXPLAINED_FRAMES frames in a row, or a bank that
+        lost every hypothesis: restart at the frame's snapshot fix (a frame with none leaves
+        the tag to restart at its next fix). An unexplained frame that restarted nothing was
+        not taken (ModeBank keeps the prediction): no fix from it. Returns the rows left."""
+        modes = self.modes
+        assert modes is not None
+        ko = fr.idx[old]
+        run = np.where(modes.unexplained[ko], self.unexplained_run[ko] + 1, 0)
+        self.unexplained_run[ko] = run
+        need = np.where(fr.n_anchors[old] >= ROBUST_START_MIN_INLIERS, UNEXPLAINED_FRAMES,
+                        UNEXPLAINED_FRAMES_SMALL)  # fmt: skip
+        jump, lost, have = run >= need, modes.lost[ko], fr.have_fix[old]
+        redo = (jump | lost) & have
+        if np.any(redo):
+            self._restart_modes_at(fr, out, old[redo])
+            self.restart_reasons["jump"] += int(np.count_nonzero(jump & ~lost & redo))
+            self.restart_reasons["lost"] += int(np.count_nonzero(lost & redo))
+        gone = lost & ~have
+        if np.any(gone):  # no fix to restart at: not emitted, restarted at the next fix
+            g = old[gone]
+            self.started[fr.idx[g]] = False
+            out.emitted[g] = out.from_tdoa[g] = False
+            self.restart_reasons["lost"] += int(g.size)
+        old = old[~redo & ~gone]
+        refused = modes.unexplained[fr.idx[old]] & ~fr.have_fix[old]
+        if np.any(refused):
+            r = old[refused]
+            out.emitted[r] = out.from_tdoa[r] = False
+            self.refused_t_s[fr.idx[r]] = fr.t_s[r]
+        return old[~refused]
+
+    def _modes_agreement(self, fr: _ModesFrame, out: _ModesOut, so: IntArray) -> None:
+        """The C-T fixes of small frames judge by agreement (AGREE_*): inside RESET_GATE_NIS of
+        S = P_bank + R_fix, an exponential average over AGREE_TAU_S; below AGREE_FLOOR for a
+        mature track, the tag restarts at its fix (a "disagree" restart)."""
+        if so.size == 0:
+            return
+        ks, t = fr.idx[so], fr.t_s[so]
+        r_ = fr.pos[so] - out.pos[so]
+        S_ = out.cov[so] + fr.cov[so]
+        ok_ = np.all(np.isfinite(S_), axis=(1, 2)) & np.all(np.isfinite(r_), axis=1)
+        r_ = np.where(ok_[:, None], r_, 0.0)
+        S_ = np.where(ok_[:, None, None], S_, np.eye(3))
+        d2 = np.einsum("ki,ki->k", r_, np.linalg.solve(S_, r_[..., None])[..., 0])
+        inside = ok_ & (d2 <= RESET_GATE_NIS)
+        a = -np.expm1(-np.maximum(t - self.agree_t_s[ks], 0.0) / AGREE_TAU_S)
+        self.agree[ks] += a * (inside - self.agree[ks])
+        self.agree_t_s[ks] = t
+        lost_faith = (self.agree[ks] < AGREE_FLOOR) & (t - self.started_at[ks] >= AGREE_MATURE_S)
+        if np.any(lost_faith):
+            self._restart_modes_at(fr, out, so[lost_faith])
+            self.restart_reasons["disagree"] += int(np.count_nonzero(lost_faith))
+
+    def _modes_lockout(self, fr: _ModesFrame, out: _ModesOut, jo: IntArray) -> None:
+        """Robust snapshots that disagree with the bank for MODES_LOCKOUT_S restart it."""
+        if jo.size == 0:
+            return
+        locked, _ = self._disagree(fr.idx[jo], fr.t_s[jo], fr.pos[jo], fr.cov[jo], out.pos[jo],
+                                   out.cov[jo], MODES_LOCKOUT_S)  # fmt: skip
+        if np.any(locked):
+            self._restart_modes_at(fr, out, jo[locked])
+            self.restarts += int(np.count_nonzero(locked))
 
     def _start_modes(
         self, idx: IntArray, t_s: FloatArray, pos: FloatArray, cov: FloatArray,
