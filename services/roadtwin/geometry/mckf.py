@@ -37,6 +37,7 @@ generalisation used by the tracker's adaptive kernel; Chen et al. use one scalar
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import NamedTuple
 
 import numpy as np
@@ -52,6 +53,8 @@ from roadtwin.geometry.kalman import (
     joseph_update,
     measurement_arrays,
 )
+
+IntArray = NDArray[np.int_]
 
 #: Relative-change threshold of the fixed-point iteration (eq. 20); Chen et al. use 1e-6.
 DEFAULT_EPS = 1e-6
@@ -161,82 +164,120 @@ def mckf_update(
     y, S, nis = innovation(x_prior, P_prior, z, H, R)  # y = z - H x_prior (fixed in eq. 18)
 
     huber_k = np.where(np.isfinite(sig), HUBER_K, np.inf)  # sigma = inf: plain KF in both stages
-
-    def fixed_point(x0: FloatArray, stage: str) -> tuple[FloatArray, ...]:
-        """Iterate eq. 18-20 from x0 with Gaussian (Chen) or Huber weights."""
-        x = x0.copy()
-        K = np.zeros((T, n, m))
-        weights = np.ones((T, n + m))
-        n_iter = np.zeros(T, dtype=np.int_)
-        active = np.ones(T, dtype=bool)
-        for _ in range(max_iter):
-            idx = np.flatnonzero(active)
-            if idx.size == 0:
-                break
-            xt = x[idx]
-            # e = d - W x_t, split into prior and measurement parts           (eq. 13-14)
-            e_x = np.einsum("tij,tj->ti", Bp_inv[idx], x_prior[idx] - xt)  # B_p^-1 (x_prior - x_t)
-            e_y = np.einsum(
-                "tij,tj->ti", Br_inv[idx], z[idx] - np.einsum("tij,tj->ti", H[idx], xt)
-            )  # B_r^-1 (z - H x_t)
-            e = np.concatenate([e_x, e_y], axis=1)
-            if stage == "gaussian":
-                w = np.exp(-(e**2) * inv_2sig2[idx])  # G_sigma(e)           (eq. 14, 17)
-            else:
-                w = np.minimum(1.0, huber_k[idx] / np.maximum(np.abs(e), 1e-300))  # Huber
-            w = np.maximum(w, weight_floor)  # floored so C^-1 stays finite
-            w[:, :n] = np.maximum(w[:, :n], prior_weight_floor)  # the prior stays a prior
-            bp = Bp[idx]
-            br = Br[idx]
-            P_t = (bp / w[:, None, :n]) @ np.swapaxes(bp, -1, -2)  # P~ = B_p C_x^-1 B_p^T
-            R_t = (br / w[:, None, n:]) @ np.swapaxes(br, -1, -2)  # R~ = B_r C_y^-1 B_r^T
-            h = H[idx]
-            S_t = h @ P_t @ Ht[idx] + R_t  # H P~ H^T + R~
-            K_t = np.swapaxes(np.linalg.solve(S_t, h @ P_t), -1, -2)  # K~ = P~ H^T S~^-1 (eq. 18)
-            x_new = x_prior[idx] + np.einsum("tij,tj->ti", K_t, y[idx])  # eq. 18-19
-            change = np.linalg.norm(x_new - xt, axis=1)  # |x_t+1 - x_t|
-            done = (change <= eps * np.linalg.norm(xt, axis=1)) | (change <= atol)  # eq. 20
-            x[idx] = x_new
-            K[idx] = K_t
-            weights[idx] = w
-            n_iter[idx] += 1
-            active[idx[done]] = False
-        return x, K, weights, n_iter
-
-    def correntropy(x: FloatArray) -> FloatArray:
-        """The objective the fixed point maximises: sum_j G_sigma(e_j(x)) (eq. 15-17)."""
-        e_x = np.einsum("tij,tj->ti", Bp_inv, x_prior - x)
-        e_y = np.einsum("tij,tj->ti", Br_inv, z - np.einsum("tij,tj->ti", H, x))
-        e = np.concatenate([e_x, e_y], axis=1)
-        return np.sum(np.exp(-(e**2) * inv_2sig2), axis=1)
-
+    pb = _Problem(x_prior, z, H, Ht, Bp, Br, Bp_inv, Br_inv, y, inv_2sig2, huber_k, eps, atol,
+                  weight_floor, prior_weight_floor, max_iter)  # fmt: skip
     if start == "huber":
-        x_h, _, _, it_h = fixed_point(x_prior, "huber")
-        x, K, weights, n_iter = fixed_point(x_h, "gaussian")
+        x_h, _, _, it_h = _fixed_point(pb, x_prior, "huber")
+        x, K, weights, n_iter = _fixed_point(pb, x_h, "gaussian")
         n_iter = n_iter + it_h
     else:
-        x, K, weights, n_iter = fixed_point(x_prior, "gaussian")
+        x, K, weights, n_iter = _fixed_point(pb, x_prior, "gaussian")
     if x_start is not None:
-        # other starting points (e.g. a robust snapshot fix): keep the fixed point of highest
-        # correntropy per tag; a NaN start is skipped
-        starts = np.asarray(x_start, dtype=float).reshape(T, -1, n)
-        best = correntropy(x)
-        for k in range(starts.shape[1]):
-            x0 = starts[:, k]
-            have = np.all(np.isfinite(x0), axis=1)
-            if not np.any(have):
-                continue
-            xk, Kk, wk, ik = fixed_point(np.where(have[:, None], x0, x_prior), "gaussian")
-            ck = np.where(have, correntropy(xk), -np.inf)
-            better = ck > best
-            x[better], K[better], weights[better] = xk[better], Kk[better], wk[better]
-            n_iter = n_iter + np.where(have, ik, 0)
-            best = np.maximum(best, ck)
+        x, K, weights, n_iter = _best_of_starts(pb, x_start, x, K, weights, n_iter)
 
     P = joseph_update(P_prior, K, H, R)  # eq. 21 with the original R (Chen et al.)
     _, logdet = np.linalg.slogdet(S)
     loglik = -0.5 * (nis + logdet + m * _LOG_2PI)  # log N(y; 0, S) of the KF innovation
     return MCKFUpdate(x, P, y, S, K, nis, np.sqrt(nis), loglik, n_iter, weights)
+
+
+@dataclass(frozen=True, eq=False)
+class _Problem:
+    """One batched MCKF update, whitened (eq. 12-13): the prior and the measurement, their
+    Cholesky factors and inverses, the innovation y, the kernel's 1 / (2 sigma^2) per residual,
+    the Huber threshold and the iteration's controls."""
+
+    x_prior: FloatArray
+    z: FloatArray
+    H: FloatArray
+    Ht: FloatArray
+    Bp: FloatArray
+    Br: FloatArray
+    Bp_inv: FloatArray
+    Br_inv: FloatArray
+    y: FloatArray
+    inv_2sig2: FloatArray
+    huber_k: FloatArray
+    eps: float
+    atol: float
+    weight_floor: float
+    prior_weight_floor: float
+    max_iter: int
+
+
+def _residuals(pb: _Problem, idx: IntArray, xt: FloatArray) -> FloatArray:
+    """e = d - W x_t, split into prior and measurement parts (eq. 13-14):
+    [B_p^-1 (x_prior - x_t), B_r^-1 (z - H x_t)] for the tags idx."""
+    e_x = np.einsum("tij,tj->ti", pb.Bp_inv[idx], pb.x_prior[idx] - xt)
+    e_y = np.einsum("tij,tj->ti", pb.Br_inv[idx],
+                    pb.z[idx] - np.einsum("tij,tj->ti", pb.H[idx], xt))  # fmt: skip
+    return np.concatenate([e_x, e_y], axis=1)
+
+
+def _fixed_point(pb: _Problem, x0: FloatArray, stage: str) -> tuple[FloatArray, ...]:
+    """Iterate eq. 18-20 from x0 with Gaussian (Chen) or Huber weights, on the tags not yet
+    converged: (x, K, weights, n_iter)."""
+    T, n = pb.x_prior.shape
+    m = pb.z.shape[1]
+    x = x0.copy()
+    K = np.zeros((T, n, m))
+    weights = np.ones((T, n + m))
+    n_iter = np.zeros(T, dtype=np.int_)
+    active = np.ones(T, dtype=bool)
+    for _ in range(pb.max_iter):
+        idx = np.flatnonzero(active)
+        if idx.size == 0:
+            break
+        xt = x[idx]
+        e = _residuals(pb, idx, xt)
+        if stage == "gaussian":
+            w = np.exp(-(e**2) * pb.inv_2sig2[idx])  # G_sigma(e)           (eq. 14, 17)
+        else:
+            w = np.minimum(1.0, pb.huber_k[idx] / np.maximum(np.abs(e), 1e-300))  # Huber
+        w = np.maximum(w, pb.weight_floor)  # floored so C^-1 stays finite
+        w[:, :n] = np.maximum(w[:, :n], pb.prior_weight_floor)  # the prior stays a prior
+        bp, br = pb.Bp[idx], pb.Br[idx]
+        P_t = (bp / w[:, None, :n]) @ np.swapaxes(bp, -1, -2)  # P~ = B_p C_x^-1 B_p^T
+        R_t = (br / w[:, None, n:]) @ np.swapaxes(br, -1, -2)  # R~ = B_r C_y^-1 B_r^T
+        h = pb.H[idx]
+        S_t = h @ P_t @ pb.Ht[idx] + R_t  # H P~ H^T + R~
+        K_t = np.swapaxes(np.linalg.solve(S_t, h @ P_t), -1, -2)  # K~ = P~ H^T S~^-1 (eq. 18)
+        x_new = pb.x_prior[idx] + np.einsum("tij,tj->ti", K_t, pb.y[idx])  # eq. 18-19
+        change = np.linalg.norm(x_new - xt, axis=1)  # |x_t+1 - x_t|
+        done = (change <= pb.eps * np.linalg.norm(xt, axis=1)) | (change <= pb.atol)  # eq. 20
+        x[idx], K[idx], weights[idx] = x_new, K_t, w
+        n_iter[idx] += 1
+        active[idx[done]] = False
+    return x, K, weights, n_iter
+
+
+def _correntropy(pb: _Problem, x: FloatArray) -> FloatArray:
+    """The objective the fixed point maximises: sum_j G_sigma(e_j(x)) (eq. 15-17)."""
+    e = _residuals(pb, np.arange(x.shape[0]), x)
+    return np.sum(np.exp(-(e**2) * pb.inv_2sig2), axis=1)
+
+
+def _best_of_starts(
+    pb: _Problem, x_start: ArrayLike, x: FloatArray, K: FloatArray, weights: FloatArray,
+    n_iter: IntArray,
+) -> tuple[FloatArray, FloatArray, FloatArray, IntArray]:  # fmt: skip
+    """Other starting points (e.g. a robust snapshot fix): keep the fixed point of highest
+    correntropy per tag; a NaN start is skipped."""
+    T, n = pb.x_prior.shape
+    starts = np.asarray(x_start, dtype=float).reshape(T, -1, n)
+    best = _correntropy(pb, x)
+    for k in range(starts.shape[1]):
+        x0 = starts[:, k]
+        have = np.all(np.isfinite(x0), axis=1)
+        if not np.any(have):
+            continue
+        xk, Kk, wk, ik = _fixed_point(pb, np.where(have[:, None], x0, pb.x_prior), "gaussian")
+        ck = np.where(have, _correntropy(pb, xk), -np.inf)
+        better = ck > best
+        x[better], K[better], weights[better] = xk[better], Kk[better], wk[better]
+        n_iter = n_iter + np.where(have, ik, 0)
+        best = np.maximum(best, ck)
+    return x, K, weights, n_iter
 
 
 class MaximumCorrentropyKalmanFilter(KalmanFilter):

@@ -29,6 +29,7 @@ from roadtwin.locator.chain import (
     COUPLINGS,
     Chain,
     FrameBatch,
+    TagFilter,
     decide_chain,
     filter_frames,
     make_filter,
@@ -410,67 +411,125 @@ def solve_windows(
     return t_mid, t_end, pos, cov, ok, n_anc
 
 
+@dataclass(frozen=True, eq=False)
+class _Pairs:
+    """One asynchronous input sorted by tag, then time: t, a, b, d per row, the rows of each
+    tag, the anchor positions."""
+
+    t: FloatArray
+    a: IntArray
+    b: IntArray
+    d: FloatArray
+    tag_rows: list[IntArray]
+    positions: FloatArray
+
+
+def _solve_pair_windows(
+    pr: _Pairs, opts: LocateOptions
+) -> tuple[list[tuple[FloatArray, ...] | None], float, bool]:
+    """Every tag's windows solved robustly (solve_windows). Without --sigma-toa, the TOA noise
+    comes from the window fixes' jitter (roadtwin.geometry.noise); the robust fits depend on
+    it, so they are re-solved until it settles. Returns (solutions per tag, sigma, estimated)."""
+    kernel = opts.kernel_sigma()
+
+    def solve_all(sigma: float) -> list[tuple[FloatArray, ...] | None]:
+        return [solve_windows(pr.t[r], pr.a[r], pr.b[r], pr.d[r], pr.positions, sigma,
+                              ROBUST_WINDOW_MIN_PAIRS, robust=True, kernel_sigma=kernel)
+                if r.size else None for r in pr.tag_rows]  # fmt: skip
+
+    sigma = opts.sigma_toa()
+    sols = solve_all(sigma)
+    estimated = False
+    if opts.sigma_toa_m is not None:
+        return sols, sigma, estimated
+    for _ in range(SIGMA_REFITS):
+        fits = [(np.full(int(sol[4].sum()), k), sol[0][sol[4]], sol[2][sol[4]], sol[3][sol[4]])
+                for k, sol in enumerate(sols) if sol is not None]  # fmt: skip
+        if not fits:
+            break
+        cols = [np.concatenate(c) for c in zip(*fits, strict=True)]
+        est, _ = sigma_from_fix_jitter(*cols, sigma)
+        if not np.isfinite(est):
+            break
+        estimated = True
+        settled = abs(est / sigma - 1.0) < SIGMA_SETTLED
+        sigma = est
+        if settled:
+            break
+        sols = solve_all(sigma)
+    return sols, sigma, estimated
+
+
+def _track_pairs(
+    tf: TagFilter, k: int, pr: _Pairs, sol: tuple[FloatArray, ...]
+) -> tuple[list[float], list[FloatArray], list[FloatArray], list[int]]:
+    """One tag's pairs through the filter, started at its first window fix: every later
+    window is one joint, motion-compensated update (TagFilter.update_window); a slow stream's
+    window (longer than JOINT_MAX_SPAN_S) goes one instant at a time, then its fit checks the
+    track. Returns the emitted (t, pos, cov, n_anchors)."""
+    rows, pos_a = pr.tag_rows[k], pr.positions
+    t, a, b, d = pr.t, pr.a, pr.b, pr.d
+    _, tend, pw, cw, okw, naw = sol
+    bank = tf.bank  # type: ignore[attr-defined]
+    first = int(np.argmax(okw))
+    idx1 = np.array([k])
+    tf.start(idx1, tend[first : first + 1], pw[first : first + 1], cw[first : first + 1])
+    wid = _windows(t[rows], a[rows], b[rows], ROBUST_WINDOW_MIN_PAIRS)
+    wstarts = np.flatnonzero(np.r_[True, wid[1:] != wid[:-1]])
+    wends = np.append(wstarts[1:], rows.size)
+    res: tuple[list[float], list[FloatArray], list[FloatArray], list[int]] = ([], [], [], [])
+    for w in range(first + 1, wstarts.size):
+        rr = rows[wstarts[w] : wends[w]]
+        t_end = t[rr].max()
+        if t_end - t[rr].min() <= JOINT_MAX_SPAN_S:
+            p, c, e = tf.update_window(
+                idx1, np.array([t_end]), t[rr][None], pos_a[a[rr]][None], pos_a[b[rr]][None],
+                d[rr][None], np.ones((1, rr.size), bool), np.where(okw[w], pw[w], np.nan)[None],
+                naw[w : w + 1],
+            )  # fmt: skip
+            if e[0]:
+                for lst, v in zip(res, (t_end, p[0], c[0], naw[w]), strict=True):
+                    lst.append(v)  # type: ignore[attr-defined]
+            continue
+        ts = t[rr]
+        g0 = np.flatnonzero(np.r_[True, ts[1:] != ts[:-1]])
+        for s0, s1 in zip(g0, np.append(g0[1:], rr.size), strict=True):
+            rg = rr[s0:s1]
+            p, c, e = bank.pairs(np.full(rg.size, k), t[rg], pos_a[a[rg]], pos_a[b[rg]], d[rg])
+            if e[0]:
+                for lst, v in zip(res, (t[rg[0]], p[0], c[0], 2), strict=True):
+                    lst.append(v)  # type: ignore[attr-defined]
+        if okw[w]:
+            bank.snapshot_check(idx1, tend[w : w + 1], pw[w : w + 1], cw[w : w + 1])
+    return res
+
+
 def locate_async(
     tag_idx: IntArray, table: TdoaTable, anchors: AnchorSet, tag_names: NDArray[np.str_],
     opts: LocateOptions, progress: Progress | None,
 ) -> Fixes:  # fmt: skip
     """Pairs per tag: windows of ROBUST_WINDOW_MIN_PAIRS pairs solved robustly (the output with
     --filter none; a tracker's start and lock-out checks otherwise), then one joint update per
-    window (TrackBank.windows). Without --sigma-toa, the TOA noise comes from the window fixes'
+    window (`_track_pairs`). Without --sigma-toa, the TOA noise comes from the window fixes'
     jitter (roadtwin.geometry.noise), re-solving the windows until it settles."""
     order = np.lexsort((table.t_s, tag_idx))
-    tg, t = tag_idx[order], table.t_s[order]
-    a, b, d = table.anchor_a[order], table.anchor_b[order], table.tdoa_m[order]
-    positions = anchors.positions_m
-    out: list[tuple[FloatArray, ...]] = []
-    counters: dict[str, int] = {"pairs": int(t.size)}
-    tag_rows = [np.flatnonzero(tg == k) for k in range(len(tag_names))]
-    kernel = opts.kernel_sigma()
-    minp = ROBUST_WINDOW_MIN_PAIRS
-
-    def solve_all(sigma: float) -> list[tuple[FloatArray, ...] | None]:
-        out: list[tuple[FloatArray, ...] | None] = []
-        for r in tag_rows:
-            sol = None
-            if r.size:
-                sol = solve_windows(t[r], a[r], b[r], d[r], positions, sigma, minp, robust=True,
-                                    kernel_sigma=kernel)  # fmt: skip
-            out.append(sol)
-        return out
-
-    sigma = opts.sigma_toa()
-    sols = solve_all(sigma)
-    estimated = False
-    if opts.sigma_toa_m is None:
-        # the TOA noise from the window fixes' jitter (roadtwin.geometry.noise); the robust
-        # fits depend on it, so they are re-solved until it settles
-        for _ in range(SIGMA_REFITS):
-            fits = [(np.full(int(sol[4].sum()), k), sol[0][sol[4]], sol[2][sol[4]], sol[3][sol[4]])
-                    for k, sol in enumerate(sols) if sol is not None]  # fmt: skip
-            if not fits:
-                break
-            cols = [np.concatenate(c) for c in zip(*fits, strict=True)]
-            est, _ = sigma_from_fix_jitter(*cols, sigma)
-            if not np.isfinite(est):
-                break
-            estimated = True
-            settled = abs(est / sigma - 1.0) < SIGMA_SETTLED
-            sigma = est
-            if settled:
-                break
-            sols = solve_all(sigma)
+    tg = tag_idx[order]
+    pr = _Pairs(table.t_s[order], table.anchor_a[order], table.anchor_b[order],
+                table.tdoa_m[order], [np.flatnonzero(tg == k) for k in range(len(tag_names))],
+                anchors.positions_m)  # fmt: skip
+    counters: dict[str, int] = {"pairs": int(pr.t.size)}
+    sols, sigma, estimated = _solve_pair_windows(pr, opts)
     opts = replace(opts, sigma_toa_m=sigma)
     chain = opts.chain("async")
-    tf = make_filter(chain, len(tag_names), opts.track_options("async"), len(positions)) \
-        if chain.filtered else None  # fmt: skip
-    bank = None if tf is None else tf.bank  # type: ignore[attr-defined]
+    tf = make_filter(chain, len(tag_names), opts.track_options("async"),
+                     len(pr.positions)) if chain.filtered else None  # fmt: skip
+    out: list[tuple[FloatArray, ...]] = []
     done = 0
-    for k in range(len(tag_names)):
-        rows = tag_rows[k]
-        if rows.size == 0:
+    for k, sol in enumerate(sols):
+        if sol is None:
             continue
-        tw, tend, pw, cw, okw, naw = sols[k]  # type: ignore[misc]
-        if bank is None:
+        tw, _, pw, cw, okw, naw = sol
+        if tf is None:
             out.append((tw[okw], np.full(int(okw.sum()), k), pw[okw], cw[okw], naw[okw]))
             counters["windows"] = counters.get("windows", 0) + int(tw.size)
             counters["window_fixes"] = counters.get("window_fixes", 0) + int(okw.sum())
@@ -478,51 +537,13 @@ def locate_async(
         if not np.any(okw):
             counters["tags_never_started"] = counters.get("tags_never_started", 0) + 1
             continue
-        first = int(np.argmax(okw))
-        idx1 = np.array([k])
-        bank.start(idx1, tend[first : first + 1], pw[first : first + 1], cw[first : first + 1])
-        # every later window is one joint, motion-compensated update (TrackBank.windows)
-        wid = _windows(t[rows], a[rows], b[rows], ROBUST_WINDOW_MIN_PAIRS)
-        wstarts = np.flatnonzero(np.r_[True, wid[1:] != wid[:-1]])
-        wends = np.append(wstarts[1:], rows.size)
-        res_t, res_p, res_c, res_n = [], [], [], []
-        for w in range(first + 1, wstarts.size):
-            rr = rows[wstarts[w] : wends[w]]
-            P = rr.size
-            t_end = t[rr].max()
-            if t_end - t[rr].min() <= JOINT_MAX_SPAN_S:
-                p, c, e = tf.update_window(  # type: ignore[union-attr]
-                    idx1, np.array([t_end]), t[rr][None], positions[a[rr]][None],
-                    positions[b[rr]][None], d[rr][None], np.ones((1, P), bool),
-                    np.where(okw[w], pw[w], np.nan)[None], naw[w : w + 1],
-                )  # fmt: skip
-                if e[0]:
-                    res_t.append(t_end)
-                    res_p.append(p[0])
-                    res_c.append(c[0])
-                    res_n.append(naw[w])
-            else:
-                # a slow stream: the constant-velocity model is not trusted across the window,
-                # so its pairs are applied one instant at a time, then its fit checks the track
-                ts = t[rr]
-                g0 = np.flatnonzero(np.r_[True, ts[1:] != ts[:-1]])
-                for s0, s1 in zip(g0, np.append(g0[1:], P), strict=True):
-                    rg = rr[s0:s1]
-                    ii = np.full(rg.size, k)
-                    p, c, e = bank.pairs(ii, t[rg], positions[a[rg]], positions[b[rg]], d[rg])
-                    if e[0]:
-                        res_t.append(t[rg[0]])
-                        res_p.append(p[0])
-                        res_c.append(c[0])
-                        res_n.append(2)
-                if okw[w]:
-                    bank.snapshot_check(idx1, tend[w : w + 1], pw[w : w + 1], cw[w : w + 1])
-            done += P
-            if progress is not None:
-                progress.update(done)
-        if res_t:
-            out.append((np.array(res_t), np.full(len(res_t), k), np.array(res_p),
-                        np.array(res_c), np.array(res_n)))  # fmt: skip
+        rt, rp, rc, rn = _track_pairs(tf, k, pr, sol)
+        if rt:
+            out.append((np.array(rt), np.full(len(rt), k), np.array(rp), np.array(rc),
+                        np.array(rn)))  # fmt: skip
+        done += pr.tag_rows[k].size
+        if progress is not None:
+            progress.update(done)
     if tf is not None:
         counters.update(tf.counters())
     if not out:
