@@ -55,6 +55,7 @@ from scipy.special import chdtrc, log_ndtr
 from roadtwin.errors import GeometryError, InputError
 from roadtwin.geometry.kalman import cv_process_noise, cv_transition
 from roadtwin.geometry.mckf import DEFAULT_PRIOR_WEIGHT_FLOOR, mckf_update
+from roadtwin.geometry.motion import adapt_accel_psd
 from roadtwin.geometry.nlos_prior import NlosModeModel
 from roadtwin.geometry.tdoa import frame_covariance, frame_model
 
@@ -105,6 +106,7 @@ class ModeBank:
     def __init__(
         self, n_tags: int, n_anchors: int, accel_psd: float, model: NlosModeModel | None = None,
         kernel_sigma: float | None = None, kernel_start: str = "prior", gated: bool = True,
+        adaptive_q: bool = True,
     ) -> None:  # fmt: skip
         if n_anchors < 2:
             raise GeometryError("a mode bank needs at least 2 anchors")
@@ -130,6 +132,10 @@ class ModeBank:
         self.quiet = np.zeros(n_tags, dtype=bool)
         #: Single-hypothesis gating on (SINGLE_WEIGHT, SINGLE_GATE_P); off: the bank every epoch.
         self.gated = gated
+        #: Per-tag white-acceleration PSD, learnt from the single hypothesis' uncontested
+        #: updates when adaptive_q (roadtwin.geometry.motion), else accel_psd throughout.
+        self.q = np.full(n_tags, float(accel_psd))
+        self.adaptive_q = adaptive_q
         self._key_w = _KEY_RNG.integers(1, 2**63, size=n_anchors, dtype=np.uint64) | np.uint64(1)
 
     @property
@@ -152,6 +158,7 @@ class ModeBank:
         self.unexplained = np.concatenate([self.unexplained, np.zeros(extra, dtype=bool)])
         self.lost = np.concatenate([self.lost, np.zeros(extra, dtype=bool)])
         self.quiet = np.concatenate([self.quiet, np.zeros(extra, dtype=bool)])
+        self.q = np.concatenate([self.q, np.full(extra, float(self.accel_psd))])
 
     def start(
         self, idx: ArrayLike, t_s: ArrayLike, pos: ArrayLike, cov: ArrayLike, vel_sigma_mps: float,
@@ -253,7 +260,7 @@ class ModeBank:
         if np.any(~np.isfinite(dt)) or np.any(dt < 0):
             raise InputError("t_s", "time must be finite and not earlier than the tag's state")
         F = cv_transition(dt)[:, None]  # (K, 1, 6, 6)
-        Q = cv_process_noise(dt, self.accel_psd)[:, None]
+        Q = cv_process_noise(dt, self.q[k])[:, None]
         x, P = self.x[k], self.P[k]
         x[..., :KIN_DIM] = np.einsum("knij,knj->kni", F, x[..., :KIN_DIM])
         Pkk = F @ P[..., :KIN_DIM, :KIN_DIM] @ np.swapaxes(F, -1, -2) + Q
@@ -332,8 +339,15 @@ class ModeBank:
         dof = np.maximum(fr.valid.sum(axis=1), 1.0)
         with np.errstate(divide="ignore", invalid="ignore"):
             ok = chdtrc(dof, nis) >= SINGLE_GATE_P
-        ok &= self._suspicion(x, P, mode, slot, nu, H, R, fr, dt) <= SINGLE_CHILD_SHARE
         ok &= np.all(np.isfinite(x_new), axis=1) & np.all(np.isfinite(P_new), axis=(1, 2))
+        if self.adaptive_q:
+            # every frame inside the chi^2 gate, suspected or not: adapting on the accepted
+            # ones only would select small corrections and drive q down
+            m = np.flatnonzero(ok & np.all(np.isfinite(x_new), axis=1))
+            v = slice(3, 6)
+            self.q[k[m]] = adapt_accel_psd(self.q[k[m]], x[m, v], x_new[m, v], P[m, v, v],
+                                           P_new[m, v, v])  # fmt: skip
+        ok &= self._suspicion(x, P, mode, slot, nu, H, R, fr, dt) <= SINGLE_CHILD_SHARE
         a = np.flatnonzero(ok)
         self.x[k[a], h[a]], self.P[k[a], h[a]] = x_new[a], P_new[a]
         self.unexplained[k[a]] = False

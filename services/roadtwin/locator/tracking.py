@@ -139,6 +139,10 @@ class TrackOptions:
     nlos_model: NlosModeModel = field(default_factory=NlosModeModel)
     #: Re-initialise a track silent for longer than this (s): DEFAULT_MAX_SILENCE_S.
     max_silence_s: float = DEFAULT_MAX_SILENCE_S
+    #: The mode bank learns each track's process noise from the data, starting at
+    #: accel_psd_m2ps3 (roadtwin.geometry.motion). (On pair windows it measured worse: the
+    #: indoor hall's obstacles read as motion, 27.9 -> 42.4 cm; they keep accel_psd_m2ps3.)
+    adaptive_q: bool = True
 
 
 class TrackBank:
@@ -175,7 +179,8 @@ class TrackBank:
         if options.nlos_modes and n_anchors >= 2:
             # Kalman updates inside the hypotheses: MCKF updates there (kernel_sigma) measured
             # no better (paper lab 6.6 cm either way, roadway 9.9 against 8.7) at 4x the cost
-            self.modes = ModeBank(n_tags, n_anchors, options.accel_psd_m2ps3, options.nlos_model)
+            self.modes = ModeBank(n_tags, n_anchors, options.accel_psd_m2ps3, options.nlos_model,
+                                  adaptive_q=options.adaptive_q)  # fmt: skip
 
     @property
     def n_tags(self) -> int:
