@@ -156,10 +156,18 @@ def up_site(tmp_path: Path, health_interval_s: float, **overrides: dict[str, obj
     )
 
 
+#: How long a test lets a stop take before it counts as a hang (s). `up`'s own 4.5 s budget
+#: is a documented behaviour measured by tests/bench/bench_up_stop.py; a test asserts that
+#: every child exits by itself, which a busy host may make slower than the budget.
+STOP_GUARD_S = 60.0
+
+
 def start_up(site: Path, *extra: str) -> subprocess.Popen[str]:
-    """`roadtwin up --config site` as a user runs it, stdout and stderr on one text pipe."""
+    """`roadtwin up --config site` as a user runs it, stdout and stderr on one text pipe; its
+    stop waits up to STOP_GUARD_S for the children (unless ``extra`` sets --stop-budget)."""
+    budget = [] if "--stop-budget" in extra else ["--stop-budget", str(STOP_GUARD_S)]
     return subprocess.Popen(
-        [sys.executable, "-m", "roadtwin.cli", "up", "--config", str(site), *extra],
+        [sys.executable, "-m", "roadtwin.cli", "up", "--config", str(site), *budget, *extra],
         cwd=site.parent,
         stdout=subprocess.PIPE,
         stderr=subprocess.STDOUT,

@@ -25,6 +25,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from helpers import STOP_GUARD_S
 from roadtwin.archive.reader import ArchiveReader
 from roadtwin.archive.service import replay_main
 from roadtwin.messages import MachinePose
@@ -206,7 +207,7 @@ def run(tmp_path_factory: pytest.TempPathFactory, db: ScratchDb) -> Iterator[Run
                 ):
                     break
                 time.sleep(0.2)
-            r.clean_stop = stack.stop()
+            r.clean_stop = stack.stop(STOP_GUARD_S)
             health = stack.watch.snapshot()[2]
             r.ingest_counters = dict(health["uwb-ingest"].counters)
         r.store_counters = _db_counters(db, "twin-store")
@@ -309,7 +310,7 @@ def test_replaying_the_archive_reproduces_the_rows_once(run: Run, tmp_path: Path
                 time.sleep(0.2)
             assert _pose_rows(fresh) == expected
             replay_main(stack.site, run.var_dir / "archive", speed=None)
-            assert stack.stop()
+            assert stack.stop(STOP_GUARD_S)
         assert _pose_rows(fresh) == expected
         counters = _db_counters(fresh, "twin-store")
         assert counters["duplicates"] >= len(expected)

@@ -14,6 +14,7 @@ import pytest
 from mcap.reader import make_reader
 
 from foxglove_client import collect, errors, official_schemas, official_version
+from helpers import STOP_GUARD_S
 from roadtwin import messages as m
 from roadtwin.archive import foxglove
 from roadtwin.archive.reader import read_archive, read_site_info
@@ -129,7 +130,7 @@ def test_real_run_archive_and_live_view_validate_against_the_official_schemas(tm
 
         client = collect(url_of(fox.host, fox.port), lambda _c: FOXGLOVE_TOPICS | {pose_key},
                          done, WAIT_S)  # fmt: skip
-        assert stack.stop(), "a service did not stop cleanly"
+        assert stack.stop(STOP_GUARD_S), "a service did not stop cleanly"
 
     official = official_schemas()
     # Live: the official schemas verbatim, every message valid, poses as published on the bus.

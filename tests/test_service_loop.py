@@ -22,6 +22,7 @@ from pathlib import Path
 
 import pytest
 
+from helpers import STOP_GUARD_S
 from netutil import free_port, wait_until
 from roadtwin import keys
 from roadtwin.bus import Bus
@@ -212,7 +213,7 @@ def test_status_lists_every_service_of_a_running_up(tmp_path: Path) -> None:
     site_file = write_local_site(tmp_path / "site.toml", tmp_path / "var",
                                  overrides={"ingest": {"health_interval_s": 1.0},
                                             "store": {"health_interval_s": 1.0}})  # fmt: skip
-    up = _cli("up", "--config", str(site_file), cwd=tmp_path)
+    up = _cli("up", "--config", str(site_file), "--stop-budget", str(STOP_GUARD_S), cwd=tmp_path)
     wanted = {s for s in SERVICES if s != "router"}
     last: dict[str, object] = {}
 
@@ -236,7 +237,7 @@ def test_status_lists_every_service_of_a_running_up(tmp_path: Path) -> None:
     finally:
         up.send_signal(signal.SIGINT)
         try:
-            up.wait(WAIT_S)
+            up.wait(STOP_GUARD_S + 10.0)
         finally:
             if up.poll() is None:
                 up.kill()

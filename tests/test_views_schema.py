@@ -103,7 +103,9 @@ def test_gaps_speed_commands_shifts(dbs) -> None:  # type: ignore[no-untyped-def
     my, lite = both(
         dbs, "SELECT speed_mps FROM v_pose_speed WHERE speed_mps IS NOT NULL ORDER BY t_ns"
     )
-    assert my == pytest.approx(lite) and all(math.isfinite(v) for (v,) in my)  # type: ignore[arg-type]
+    # pytest.approx compares flat sequences only (pytest >= 9.1 refuses nested ones).
+    speeds_my, speeds_lite = [v for (v,) in my], [v for (v,) in lite]
+    assert speeds_my == pytest.approx(speeds_lite) and all(math.isfinite(v) for v in speeds_my)  # type: ignore[arg-type]
     my, lite = both(
         dbs, "SELECT command_id, outcome, shift_date, shift_name FROM v_command ORDER BY command_id"
     )

@@ -113,6 +113,17 @@ def _cmd_replay(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def _seconds(text: str) -> float:
+    """An argparse type: a positive, finite number of seconds."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected seconds, got {text!r}") from None
+    if not 0 < value < float("inf"):
+        raise argparse.ArgumentTypeError(f"must be > 0 and finite, got {text!r}")
+    return value
+
+
 def _positive_float(text: str, name: str) -> float:
     from roadtwin.errors import InputError
 
@@ -277,6 +288,7 @@ def _cmd_up(args: argparse.Namespace) -> int:
         mysql_url=args.mysql,
         duration_s=args.duration,
         secure_bus=not args.insecure_bus,
+        **({} if args.stop_budget is None else {"stop_budget_s": args.stop_budget}),
     )
 
 
@@ -616,6 +628,10 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--insecure-bus", action="store_true",
                    help="keep a site's plain-TCP bus as it is (default: mutual TLS, one "
                    "certificate per identity, the generated access control)")
+    s.add_argument("--stop-budget", type=_seconds,
+                   default=None, metavar="S",
+                   help="seconds a stop waits for the services to exit by themselves before "
+                   "it kills the rest and exits 1 (default 4.5)")
     s.set_defaults(func=_cmd_up)
 
     s = sub.add_parser("status", help="the site's services: liveliness, Health, data rates")

@@ -966,10 +966,12 @@ def run_up(
     stop: threading.Event | None = None,
     policy: RestartPolicy | None = None,
     secure_bus: bool = True,
+    stop_budget_s: float = STOP_BUDGET_S,
 ) -> int:
     """Run the simulated site until SIGINT/SIGTERM, ``duration_s`` or a child that keeps
     failing; 0 on a clean run (see the module docstring for the exit code). secure_bus: see
-    :func:`resolve_site`."""
+    :func:`resolve_site`. stop_budget_s: how long the stop waits for the children to exit by
+    themselves before it kills what is left (and the run counts as failed)."""
     out = out if out is not None else sys.stdout
     stop = stop if stop is not None else threading.Event()
     site, site_path = resolve_site(config, mysql_url, secure_bus=secure_bus)
@@ -1029,7 +1031,7 @@ def run_up(
         if not failed:
             sup.check_health()  # a last look: what the services said before the stop
         sup.publish_health("stopping")
-        clean = stack.stop()
+        clean = stack.stop(stop_budget_s)
         if not clean:
             for p in stack.procs:
                 if not p.handled and (p.killed or p.popen.returncode not in CLEAN_EXIT):
