@@ -228,7 +228,7 @@ def test_status_lists_every_service_of_a_running_up(tmp_path: Path) -> None:
         return wanted <= alive
 
     try:
-        assert wait_until(listed, 60.0), last
+        assert wait_until(listed, 150.0), last  # hang guard: a busy host starts `up` slowly
         services = {s["service"]: s for s in last["services"]}  # type: ignore[attr-defined]
         for name in wanted:
             assert services[name]["status"] in ("starting", "ok", "degraded"), services[name]

@@ -31,7 +31,7 @@ from roadtwin.up import RestartPolicy, run_up
 pytestmark = pytest.mark.integration
 
 #: Bound of any wait for the stack (a hang guard, not a speed assertion).
-WAIT_S = 40.0
+WAIT_S = 150.0  # a hang guard: `up` on a busy 2-core host can take a minute to start
 
 
 class _Lines:

@@ -23,10 +23,11 @@ from roadtwin.up import dump_toml, redact_url, resolve_site
 
 pytestmark = pytest.mark.integration
 
-#: `up` must be gone this long after SIGINT (its stop budget is 4.5 s).
+#: `up` must be gone this long after SIGINT (a hang guard; its own budget, 4.5 s by default, is
+#: raised to STOP_GUARD_S by start_up and measured by tests/bench/bench_up_stop.py).
 STOP_LIMIT_S = STOP_GUARD_S + 10.0
 #: Upper bound for the whole `up --duration` run: start-up + duration + stop.
-RUN_LIMIT_S = 40.0
+RUN_LIMIT_S = 240.0
 
 
 def _alive(pid: int) -> bool:

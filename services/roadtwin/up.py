@@ -98,13 +98,14 @@ HEALTH_NAME = {
     "locator": "locator",
     "uwb-ingest": "uwb-ingest",
 }
-#: Longest wait for the router to accept connections (s): a zenoh router opens in < 1 s.
-ROUTER_READY_S = 10.0
+#: Longest wait for the router to accept connections (s): a zenoh router opens in < 1 s; the
+#: bound is a hang guard, generous so that a busy host starts slowly rather than not at all.
+ROUTER_READY_S = 60.0
 #: Longest wait for a service's first Health (s); after it, a live process is taken as ready.
 SERVICE_READY_S = 8.0
 #: Longest wait for plc-sim to listen (s): asyncua imports and builds the address space in
-#: ~2 s on a loaded host.
-SIM_PLC_READY_S = 15.0
+#: ~2 s; a hang guard, generous for a busy host (15 s was exceeded at a load average of 20).
+SIM_PLC_READY_S = 60.0
 #: Everything must be gone this long after the stop starts (s).
 STOP_BUDGET_S = 4.5
 #: Longest wait for one process after its SIGINT before going on to the next (s).
