@@ -32,6 +32,15 @@ from roadtwin.bus_config import AuthConfig, BusConfig, TlsConfig
 from roadtwin.errors import ConfigError
 from roadtwin.geometry.chan import ANCHOR_RANK_RTOL
 from roadtwin.geometry.nlos_prior import NlosModeModel
+from roadtwin.geometry.roadway import Roadway
+from roadtwin.site_roadway import (
+    RoadwayError,
+    check_anchors,
+    check_machine,
+    legacy_roadway,
+    parse_roadway,
+    roadway_toml,
+)
 
 _log = logging.getLogger(__name__)
 
@@ -71,9 +80,8 @@ class SiteSection:
     #: service refuses and counts (``rejected_future``) input dated further ahead, so one
     #: poisoned time cannot move a watermark or a "latest" (issue 10).
     max_ahead_s: float = 5.0
-    #: The planned roadway axis (site frame, metres): a line from axis_start_m towards
-    #: axis_end_m. Deviation from it is what the views and stats report. Both empty = the x
-    #: axis of the site frame (the roadway frame's x runs along the roadway).
+    #: Deprecated (issue 20): the roadway is [site.roadway] (SiteConfig.roadway). An old file's
+    #: axis line, from axis_start_m towards axis_end_m, is converted to it at load.
     axis_start_m: tuple[float, ...] = ()
     axis_end_m: tuple[float, ...] = ()
 
@@ -513,6 +521,9 @@ class SiteConfig:
     dashboard: DashboardConfig = field(default_factory=DashboardConfig)
     #: The router's generated access control ([bus.router] access_control, viewers).
     acl: AclSettings = field(default_factory=lambda: AclSettings())
+    #: The roadway ([site.roadway], or converted from the old [site] axis_* / [dashboard]
+    #: roadway_* keys); None = none described (the locator gates on the anchors' band).
+    roadway: Roadway | None = None
 
     @property
     def name(self) -> str:
@@ -846,7 +857,7 @@ def _locator(r: _Reader, value: Any) -> LocatorConfig:
     return dataclasses.replace(locator, nlos=NlosModeModel(**merged))
 
 
-def _anchors(r: _Reader, value: Any) -> tuple[Anchor, ...]:
+def _anchors(r: _Reader, value: Any, coplanar_ok: bool = False) -> tuple[Anchor, ...]:
     if value is None:
         raise r.error("anchors", f"missing: at least {MIN_ANCHORS} [[anchors]] are needed")
     if not isinstance(value, list):
@@ -875,6 +886,11 @@ def _anchors(r: _Reader, value: Any) -> tuple[Anchor, ...]:
     # refused as degenerate_geometry); say so at load rather than locating nothing
     rel = pos[1:] - pos[:1]
     sv = np.linalg.svd(rel, compute_uv=False)
+    if coplanar_ok and sv[1] > ANCHOR_RANK_RTOL * sv[0]:
+        return tuple(anchors)  # one plane: the roadway says on which side the tags are
+    if coplanar_ok:
+        raise r.error("anchors", "all anchors are collinear: a position is not observable "
+                      "(mount them on at least two lines, e.g. the roof and a rib)")
     if not sv[-1] > ANCHOR_RANK_RTOL * sv[0]:
         raise r.error("anchors", "all anchors are coplanar or collinear: the 3-D position is not "
                       "observable (put at least one anchor off the plane of the others)")  # fmt: skip
@@ -1254,13 +1270,18 @@ def parse_site(data: Mapping[str, Any], source: str = "<site>") -> SiteConfig:
             raise r.error(k, f"unknown key (known: {', '.join(TOP_LEVEL_KEYS)})")
     if "site" not in data:
         raise r.error("site", "missing [site] table")
-    site = r.section(SiteSection, data["site"], "site")
+    site_table = dict(r.table(data["site"], "site"))
+    roadway_table = site_table.pop("roadway", None)
+    site = r.section(SiteSection, site_table, "site")
     r.ident(site.name, "site.name")
     r.positive(site, "site", "max_ahead_s")
     _axis(r, site)
-    anchors = _anchors(r, data.get("anchors"))
+    roadway = _roadway(r, roadway_table)
+    anchors = _anchors(r, data.get("anchors"), coplanar_ok=roadway is not None)
     anchor_ids = {a.id for a in anchors}
     machines = _machines(r, data.get("machines"), anchor_ids)
+    dashboard = _dashboard(r, data.get("dashboard"))
+    roadway = _site_roadway(r, roadway, site, dashboard, anchors, machines)
     bus, router, acl = _bus(r, data.get("bus"))
 
     ingest = r.section(IngestConfig, data.get("ingest"), "ingest")
@@ -1333,8 +1354,45 @@ def parse_site(data: Mapping[str, Any], source: str = "<site>") -> SiteConfig:
         shifts=_shifts(r, data.get("shifts")),
         metrics=_metrics(r, data.get("metrics")),
         foxglove=_foxglove(r, data.get("foxglove")),
-        dashboard=_dashboard(r, data.get("dashboard")),
+        dashboard=dashboard,
+        roadway=roadway,
     )
+
+
+def _roadway(r: _Reader, value: Any) -> Roadway | None:
+    if value is None:
+        return None
+    try:
+        return parse_roadway(value, "site.roadway")
+    except RoadwayError as exc:
+        raise r.error(exc.key, exc.problem) from None
+
+
+def _site_roadway(r: _Reader, roadway: Roadway | None, site: SiteSection,
+                  d: DashboardConfig, anchors: tuple[Anchor, ...],
+                  machines: tuple[Machine, ...]) -> Roadway | None:
+    """[site.roadway], or the one the old keys describe (converted, with a deprecation
+    warning that says what to write); checked against the anchors and the machines."""
+    old = [f"site.{k}" for k in ("axis_start_m", "axis_end_m") if getattr(site, k)]
+    old += [f"dashboard.{k}" for k in ("roadway_width_m", "roadway_height_m", "roadway_length_m")
+            if getattr(d, k) > 0]
+    pos = np.array([a.position_m for a in anchors], dtype=float)
+    if roadway is not None and old:
+        raise r.error(old[0], "replaced by [site.roadway] (axis_m, width_m, height_m): remove it")
+    if roadway is None and old:
+        roadway = legacy_roadway(pos, site.axis_start_m, site.axis_end_m, d.roadway_width_m,
+                                 d.roadway_height_m, d.roadway_length_m)
+        _log.warning("%s: %s are deprecated: the roadway is now [site.roadway]; converted to "
+                     "%s", r.source, ", ".join(old), roadway_toml(roadway))
+    if roadway is None:
+        return None
+    try:
+        check_anchors(roadway, pos, [f"anchors[{i}].position_m" for i in range(len(anchors))])
+        for i, mach in enumerate(machines):
+            check_machine(roadway, mach.body_positions_m(), f"machines[{i}].tags")
+    except RoadwayError as exc:
+        raise r.error(exc.key, exc.problem) from None
+    return roadway
 
 
 def _dashboard(r: _Reader, value: Any) -> DashboardConfig:

@@ -17,6 +17,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from roadtwin.errors import InputError
+from roadtwin.geometry.roadway import Roadway
+from roadtwin.site_roadway import RoadwayError, check_anchors, parse_roadway
 
 TDOA_COLUMNS = ("t", "tag", "anchor_a", "anchor_b", "tdoa_m")
 FIX_COLUMNS = ("t", "tag", "x", "y", "z")
@@ -30,6 +32,8 @@ class AnchorSet:
     frame: str
     ids: tuple[str, ...]
     positions_m: NDArray[np.float64]  # (N, 3)
+    #: The optional "roadway" object: every tag is inside it (anchors may then be coplanar).
+    roadway: Roadway | None = None
 
     def index(self) -> dict[str, int]:
         return {a: i for i, a in enumerate(self.ids)}
@@ -87,7 +91,9 @@ def _vector3(value: object, where: str) -> list[float]:
 
 
 def read_anchors(path: str | Path) -> AnchorSet:
-    """ANCHORS.json: {"frame": "roadway", "anchors": [{"id": "A1", "position": [x, y, z]}, ...]}."""
+    """ANCHORS.json: {"frame": "roadway", "anchors": [{"id": "A1", "position": [x, y, z]}, ...]},
+    optionally "roadway": {"axis_m": [[x, y, z], ...], "width_m": W, "height_m": H} (every
+    anchor within roadtwin.site_roadway.ANCHOR_MARGIN_M of it)."""
     path = Path(path)
     doc = _load_json(path)
     if not isinstance(doc, dict) or not isinstance(doc.get("anchors"), list):
@@ -110,7 +116,15 @@ def read_anchors(path: str | Path) -> AnchorSet:
         pos.append(_vector3(item["position"], where))
     if len(ids) < 2:
         raise InputError(str(path), f"need at least 2 anchors, found {len(ids)}")
-    return AnchorSet(frame=frame, ids=tuple(ids), positions_m=np.array(pos, dtype=float))
+    positions = np.array(pos, dtype=float)
+    roadway = None
+    if doc.get("roadway") is not None:
+        try:
+            roadway = parse_roadway(doc["roadway"], "roadway")
+            check_anchors(roadway, positions, [f"anchors[{k}].position" for k in range(len(ids))])
+        except RoadwayError as exc:
+            raise InputError(f"{path}: {exc.key}", exc.problem) from None
+    return AnchorSet(frame=frame, ids=tuple(ids), positions_m=positions, roadway=roadway)
 
 
 def read_body(path: str | Path) -> dict[str, NDArray[np.float64]]:

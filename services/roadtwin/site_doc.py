@@ -27,6 +27,9 @@ from roadtwin.geometry.nlos_modes import NlosModeModel
 #: Keys of a section that are not plain values (tables of their own, or read separately).
 _NOT_KEYS = {"plc": ("machines", "sim", "nodes", "commands"), "locator": ("nlos",),
              "plc.commands": ("targets", "roles", "operators", "machines")}
+#: Deprecated keys (still read, converted at load; the example documents their replacement).
+_DEPRECATED = {"site": ("axis_start_m", "axis_end_m"),
+               "dashboard": ("roadway_width_m", "roadway_height_m", "roadway_length_m")}
 #: Keys without a default (the site must give them).
 _REQUIRED = {"site": ("name",)}
 
@@ -55,7 +58,8 @@ def sections() -> dict[str, tuple[Any, tuple[str, ...]]]:
         required = _REQUIRED.get(table, ())
         defaults = cls(**{k: "" for k in required})
         names = tuple(f.name for f in dataclasses.fields(cls)
-                      if f.name not in _NOT_KEYS.get(table, ()) and f.name not in required)  # fmt: skip
+                      if f.name not in _NOT_KEYS.get(table, ()) and f.name not in required
+                      and f.name not in _DEPRECATED.get(table, ()))  # fmt: skip
         out[table] = (defaults, names)
     out["locator.nlos"] = (NlosModeModel(), config.NLOS_KEYS)
     return out

@@ -559,7 +559,7 @@ def locate_table(
     frames, rows_not_frames, rows_in_frames = group_frames(tag_idx, table, anchors)
     mode = opts.mode if opts.mode != "auto" else detect_mode(len(table), rows_in_frames, frames)
     if mode == "sync":
-        band = site_band(anchors.positions_m, margin_m=opts.site_margin_m)
+        band = site_band(anchors.positions_m, margin_m=opts.site_margin_m, roadway=anchors.roadway)
         fixes = locate_sync(frames, tag_names, opts, progress, len(anchors.positions_m), band)
         fixes.counters["rows_not_in_frames"] = rows_not_frames
     else:

@@ -15,7 +15,7 @@ from numpy.typing import NDArray
 from roadtwin.config import FILTERS, SOLVERS, LocatorConfig, SiteConfig, SiteSection
 from roadtwin.errors import ConfigError
 from roadtwin.geometry.nlos_modes import NlosModeModel
-from roadtwin.locator.snapshot import SiteBand, site_band
+from roadtwin.locator.snapshot import RoadwayGate, SiteBand, site_band
 from roadtwin.locator.tracking import TrackOptions
 
 FloatArray = NDArray[np.float64]
@@ -48,7 +48,7 @@ class LocatorSettings:
     max_silence_s: float = _LOC.max_silence_s
     max_gdop: float = _LOC.max_gdop
     #: Snapshot fixes outside this band are refused ([locator] site_margin_m; None: no gate).
-    band: SiteBand | None = None
+    band: SiteBand | RoadwayGate | None = None
     #: Frames dated further ahead of this host's clock are refused ([site] max_ahead_s).
     max_ahead_s: float = SiteSection.max_ahead_s
 
@@ -113,6 +113,7 @@ def settings_from_site(site_config: SiteConfig) -> LocatorSettings:
             site_config.site.axis_start_m,
             site_config.site.axis_end_m,
             loc.site_margin_m,
+            roadway=site_config.roadway,
         ),
         max_ahead_s=site_config.site.max_ahead_s,
     )

@@ -14,13 +14,14 @@ from numpy.typing import NDArray
 from roadtwin.config import SOLVERS, LocatorConfig
 from roadtwin.geometry.chan import chan, observable
 from roadtwin.geometry.crlb import crlb_covariance
+from roadtwin.geometry.roadway import Roadway, inside
 from roadtwin.geometry.taylor import chan_taylor, taylor
 from roadtwin.geometry.tdoa import frame_covariance
 
 FloatArray = NDArray[np.float64]
 
-__all__ = ["DEFAULT_MAX_GDOP", "SNAPSHOT_REASONS", "SOLVERS", "SiteBand", "site_band",
-           "solve_snapshots"]
+__all__ = ["DEFAULT_MAX_GDOP", "SNAPSHOT_REASONS", "SOLVERS", "RoadwayGate", "SiteBand",
+           "site_band", "solve_snapshots"]
 
 #: Why a frame of >= 4 anchors gave no snapshot fix (`solve_snapshots`), by code.
 SNAPSHOT_REASONS = ("ok", "degenerate_geometry", "ill_conditioned", "no_solution", "outside_site")
@@ -46,14 +47,36 @@ class SiteBand:
         return (c >= self.across_lo) & (c <= self.across_hi) & (z >= self.z_lo) & (z <= self.z_hi)
 
 
+@dataclass(frozen=True)
+class RoadwayGate:
+    """Where a tag can be on a site with a roadway: inside it, grown by ``margin`` on every
+    side (geometry.roadway.inside). Its roadway also tells the snapshot solver on which side
+    of a plane of anchors the tags are (geometry.coplanar)."""
+
+    roadway: Roadway
+    margin: float
+
+    def inside(self, pos: FloatArray) -> NDArray[np.bool_]:
+        """(E,) True where pos (E, 3) lies inside the grown roadway (NaN rows: False)."""
+        ok = np.all(np.isfinite(pos), axis=-1)
+        out = np.zeros(len(pos), dtype=bool)
+        if ok.any():
+            out[ok] = inside(self.roadway, pos[ok], self.margin)
+        return out
+
+
 def site_band(
     anchors_m: FloatArray, axis_start_m: tuple[float, ...] = (), axis_end_m: tuple[float, ...] = (),
-    margin_m: float = LocatorConfig.site_margin_m,
-) -> SiteBand | None:  # fmt: skip
-    """The band of a site's anchors, widened by margin_m; None for margin 0 (no gate). The axis
+    margin_m: float = LocatorConfig.site_margin_m, roadway: Roadway | None = None,
+) -> SiteBand | RoadwayGate | None:  # fmt: skip
+    """The gate of a site: inside its roadway grown by margin_m when it has one
+    (:class:`RoadwayGate`), else the band of its anchors widened by margin_m, its floor at the
+    lowest of the anchors and the ground (z = 0); None for margin 0 (no gate). The band's axis
     is [site] axis_start_m -> axis_end_m, or the site frame's x axis when not given."""
     if margin_m <= 0:
         return None
+    if roadway is not None:
+        return RoadwayGate(roadway, float(margin_m))
     a = np.asarray(anchors_m, dtype=float)
     if axis_start_m and axis_end_m:
         origin = np.asarray(axis_start_m, dtype=float)[:3]
@@ -65,14 +88,15 @@ def site_band(
     across = across / norm if norm > 0 else np.array([0.0, 1.0, 0.0])  # a vertical axis
     c = (a - origin) @ across
     return SiteBand(origin, across, float(c.min() - margin_m), float(c.max() + margin_m),
-                    float(a[:, 2].min() - margin_m), float(a[:, 2].max() + margin_m))  # fmt: skip
+                    float(min(a[:, 2].min(), 0.0) - margin_m),
+                    float(a[:, 2].max() + margin_m))  # fmt: skip
 #: The GDOP limit of `roadtwin locate` and of the service: [locator] max_gdop (config.py says why).
 DEFAULT_MAX_GDOP = LocatorConfig.max_gdop
 
 
 def solve_snapshots(
     anchors: FloatArray, d: FloatArray, solver: str, sigma_toa_m: float,
-    max_gdop: float = DEFAULT_MAX_GDOP, band: SiteBand | None = None,
+    max_gdop: float = DEFAULT_MAX_GDOP, band: SiteBand | RoadwayGate | None = None,
 ) -> tuple[FloatArray, FloatArray, NDArray[np.bool_], NDArray[np.int8]]:  # fmt: skip
     """Snapshot fixes of frames of one size M >= 4: (pos (E,3), cov (E,3,3), ok (E,), why (E,)).
 
