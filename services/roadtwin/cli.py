@@ -67,8 +67,32 @@ def _cmd_locate(args: argparse.Namespace) -> int:
 
 
 def _cmd_pose(args: argparse.Namespace) -> int:
+    from roadtwin.errors import InputError
     from roadtwin.pose_fusion.batch import pose_files
 
+    if (args.tdoa is None) == (args.input is None):
+        raise InputError("pose", "give either --input FIXES.csv or --anchors + --tdoa TDOA.csv")
+    method = args.method or ("filter" if args.tdoa is not None else "rigid")
+    if args.tdoa is not None:
+        if method != "filter" or args.anchors is None:
+            raise InputError("--tdoa", "the TDOA rows need --anchors and --method filter")
+        from roadtwin.pose_fusion.filter_batch import filter_pose_files
+
+        out, n = filter_pose_files(Path(args.body), Path(args.anchors), Path(args.tdoa),
+                                   Path(args.output),
+                                   Path(args.plc) if args.plc is not None else None,
+                                   args.sigma_toa)  # fmt: skip
+        c = out.counters
+        _log.info("pose: %d UWB epochs, %d contradicted the filter, %d restarts; PLC samples "
+                  "accepted %d", c.get("uwb_epochs", 0), c.get("uwb_contradicts", 0),
+                  c.get("reinit", 0), c.get("plc_accepted", 0))  # fmt: skip
+        print(f"{n} poses -> {args.output}", file=sys.stderr)
+        return EXIT_OK
+    if method == "filter":
+        raise InputError("--method", "filter needs the TDOA rows: --anchors and --tdoa")
+    if args.plc is not None:
+        raise InputError("--plc", "the PLC fuses in the filter only: --anchors and --tdoa")
+    args.method = method
     table, n = pose_files(
         Path(args.body),
         Path(args.input),
@@ -490,14 +514,22 @@ def build_parser() -> argparse.ArgumentParser:
 
     s = sub.add_parser(
         "pose",
-        help="FIXES.csv of the body tags -> POSE.csv",
-        description="Machine pose from the fixes of its tags: a rigid-body fit of the body-frame "
-        "tag layout (default) or the paper's small-angle eq. 22-23.",
+        help="TDOA.csv (+ PLC.csv) or FIXES.csv of the body tags -> POSE.csv",
+        description="Machine pose. With --anchors and --tdoa: the machine pose filter straight "
+        "from the body tags' TDOA rows, with the roadway of ANCHORS.json and the PLC (--plc) "
+        "where given. With --input FIXES.csv: a rigid-body fit of the body-frame tag layout "
+        "(default) or the paper's small-angle eq. 22-23.",
     )
     s.add_argument("--body", required=True, help='BODY.json {"tags": {"E": [bx,by,bz], ...}}')
-    s.add_argument("--input", required=True, help="FIXES.csv")
+    s.add_argument("--input", default=None, help="FIXES.csv (rigid / small-angle)")
+    s.add_argument("--anchors", default=None, help="ANCHORS.json (with --tdoa)")
+    s.add_argument("--tdoa", default=None, help="TDOA.csv t,tag,anchor_a,anchor_b,tdoa_m")
+    s.add_argument("--plc", default=None, help="PLC.csv t,name,value (with --tdoa)")
+    s.add_argument("--sigma-toa", type=float, default=None,
+                   help="TOA noise std in metres the filter weights with (default 0.05)")
     s.add_argument("--output", required=True, help="POSE.csv")
-    s.add_argument("--method", choices=("rigid", "small-angle"), default="rigid")
+    s.add_argument("--method", choices=("filter", "rigid", "small-angle"), default=None,
+                   help="filter (default with --tdoa), rigid (default with --input), small-angle")
     s.add_argument(
         "--max-gap",
         type=float,

@@ -139,6 +139,28 @@ def read_body(path: str | Path) -> dict[str, NDArray[np.float64]]:
     return tags
 
 
+#: Optional numbers of BODY.json (DESIGN.md): crawler gauge and the origin's height over the floor.
+BODY_OPTIONS = ("track_gauge_m", "origin_height_m")
+
+
+def read_body_options(path: str | Path) -> dict[str, float]:
+    """The optional "track_gauge_m" and "origin_height_m" of BODY.json (metres, > 0); absent
+    keys are left out. A value that is not a positive number is an InputError naming the key."""
+    path = Path(path)
+    doc = _load_json(path)
+    out: dict[str, float] = {}
+    if not isinstance(doc, dict):
+        return out
+    for key in BODY_OPTIONS:
+        if key not in doc:
+            continue
+        v = doc[key]
+        if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v) or v <= 0:
+            raise InputError(f"{path}: {key}", f"must be a positive number in metres, got {v!r}")
+        out[key] = float(v)
+    return out
+
+
 def _open_csv(path: Path, required: Sequence[str]) -> tuple[list[str], Iterable[list[str]], object]:
     try:
         fh = open(path, newline="", encoding="utf-8")  # closed by the caller

@@ -215,3 +215,38 @@ def filter_poses(
     return FilterPoseTable(np.array(rows_t, dtype=float), arr(rows_p, 3), arr(rows_a, 3),
                            arr(rows_sm, 3), arr(rows_sd, 3), arr(rows_b, 2), quality, inputs,
                            flags_all, counters)  # fmt: skip
+
+
+#: POSE.csv columns of the filter: the contract's seven, then quality, sigmas, inputs, flags.
+FILTER_POSE_COLUMNS = (
+    "t", "x", "y", "z", "heading_deg", "pitch_deg", "roll_deg", "quality",
+    "sigma_x_m", "sigma_y_m", "sigma_z_m", "sigma_heading_deg", "sigma_pitch_deg",
+    "sigma_roll_deg", "inputs", "flags",
+)  # fmt: skip
+
+
+def filter_pose_files(
+    body_path: Path, anchors_path: Path, tdoa_path: Path, output_path: Path,
+    plc_path: Path | None = None, sigma_toa_m: float | None = None,
+) -> tuple[FilterPoseTable, int]:  # fmt: skip
+    """POSE.csv from BODY.json, ANCHORS.json (its roadway where given), TDOA.csv (and PLC.csv):
+    the machine filter. Returns (the poses, rows written)."""
+    from roadtwin.formats import read_anchors, read_body, read_body_options, read_tdoa_csv, write_csv
+
+    body = read_body(body_path)
+    opts = read_body_options(body_path)
+    anchors = read_anchors(anchors_path)
+    table = read_tdoa_csv(tdoa_path, anchors)
+    plc = read_plc_csv(plc_path) if plc_path is not None else None
+    params = FilterParams() if sigma_toa_m is None else FilterParams(sigma_toa_m=sigma_toa_m)
+    out = filter_poses(table, anchors, body, plc, anchors.roadway, opts.get("origin_height_m"),
+                       opts.get("track_gauge_m"), params)  # fmt: skip
+    cols: list[list[object]] = [out.t_s.tolist()]
+    cols += [out.pos_m[:, i].tolist() for i in range(3)]
+    cols += [out.angles_deg[:, i].tolist() for i in range(3)]
+    cols.append(list(out.quality))
+    cols += [out.sigma_m[:, i].tolist() for i in range(3)]
+    cols += [out.sigma_deg[:, i].tolist() for i in range(3)]
+    cols.append([";".join(i) for i in out.inputs])
+    cols.append([";".join(f) for f in out.flags])
+    return out, write_csv(output_path, FILTER_POSE_COLUMNS, cols)

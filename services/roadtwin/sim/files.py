@@ -1,10 +1,17 @@
 """Write a simulation as the file set of the offline CLI (DESIGN.md formats, exact headers).
 
 anchors.json      {"frame": "roadway", "anchors": [{"id": "A1", "position": [x, y, z]}, ...]}
-body.json         {"tags": {"E": [bx, by, bz], ...}}           (the selected machine)
+body.json         {"tags": {"E": [bx, by, bz], ...}, "track_gauge_m": B, "origin_height_m": h}
+                                                               (the selected machine)
 tdoa.csv          t,tag,anchor_a,anchor_b,tdoa_m
 truth_fixes.csv   t,tag,x,y,z                                  (every blink of every tag)
 truth_pose.csv    t,x,y,z,heading_deg,pitch_deg,roll_deg       (the selected machine)
+plc.csv           t,name,value                                 (its PLC: inclinometer, tracks)
+
+plc.csv is what the machine's PLC reports (`roadtwin.plc.dynamics.working_data`, the model of
+plc-sim): the inclinometer reads the true pitch and roll plus its bias and white noise, the
+crawler speeds are the truth's advance and yaw rate (v -/+ omega B / 2), sampled at
+PLC_RATE_HZ from PLC_OFFSET_S on (between the blinks, on the same clock as tdoa.csv).
 """
 
 from __future__ import annotations
@@ -18,7 +25,7 @@ from numpy.typing import NDArray
 from roadtwin.errors import ConfigError
 from roadtwin.sim.channel import ChannelConfig
 from roadtwin.sim.generate import Simulation, TdoaRows, async_pairs, simulate, sync_frames
-from roadtwin.sim.site import Scenario, indoor, many_tags, paper_lab, roadway
+from roadtwin.sim.site import Machine, Scenario, indoor, many_tags, paper_lab, roadway
 
 TDOA_HEADER = "t,tag,anchor_a,anchor_b,tdoa_m"
 FIXES_HEADER = "t,tag,x,y,z"
@@ -27,6 +34,13 @@ POSE_HEADER = "t,x,y,z,heading_deg,pitch_deg,roll_deg"
 #: Decimal places in the CSV files: 1 ns for times, 1 nm for lengths, 1e-9 deg for angles, far
 #: below every physical error, so the files carry the simulation at full useful precision.
 DECIMALS = 9
+
+#: Sample rate and first sample time of plc.csv (s): 10 Hz, half a blink after the blinks.
+PLC_RATE_HZ = 10.0
+PLC_OFFSET_S = 0.05
+#: The PLC variables plc.csv carries (DESIGN.md, PLC.csv).
+PLC_NAMES = ("inclinometer_pitch_deg", "inclinometer_roll_deg", "track_left_speed_mps",
+             "track_right_speed_mps")
 
 SCENARIOS = ("paper_lab", "roadway", "many_tags", "indoor")
 MODES = ("sync", "async")
@@ -99,6 +113,7 @@ def write_simulation(
             ("tdoa", "csv"),
             ("truth_fixes", "csv"),
             ("truth_pose", "csv"),
+            ("plc", "csv"),
         )
     }
     anchors = {
@@ -106,7 +121,8 @@ def write_simulation(
         "anchors": [{"id": a.id, "position": [float(v) for v in a.position]} for a in sc.anchors],
     }
     paths["anchors"].write_text(json.dumps(anchors, indent=2) + "\n", encoding="utf-8")
-    body = {"tags": {k: [float(v) for v in b] for k, b in mach.tags.items()}}
+    body: dict[str, object] = {"tags": {k: [float(v) for v in b] for k, b in mach.tags.items()}}
+    body.update(body_options(sc, mach))
     paths["body"].write_text(json.dumps(body, indent=2) + "\n", encoding="utf-8")
     write_tdoa_csv(paths["tdoa"], rows)
     rec, truth = sim.records, sim.truth
@@ -117,6 +133,7 @@ def write_simulation(
         FIXES_HEADER,
         [_fmt(rec.t_s), tags[rec.tag], _fmt(p[:, 0]), _fmt(p[:, 1]), _fmt(p[:, 2])],
     )
+    write_plc_csv(paths["plc"], mach, sim.duration_s, sim.seed)
     t = truth.pose_t_s[mach.id]
     c = truth.pose_pos_m[mach.id]
     a = truth.pose_angles_deg[mach.id]
@@ -134,6 +151,36 @@ def write_simulation(
         ],
     )
     return paths
+
+
+def body_options(sc: Scenario, mach: Machine) -> dict[str, float]:
+    """BODY.json's track_gauge_m (the simulated PLC's) and origin_height_m: the machine
+    centre's height over the floor at the start (the scenario's roadway floor where it has
+    one, else z = 0, the floor of the built-in scenarios)."""
+    from roadtwin.plc.dynamics import DEFAULT_PARAMS
+
+    centre, _ = mach.trajectory.evaluate(np.array([0.0]))
+    floor = 0.0
+    rw = getattr(sc, "roadway", None)
+    if rw is not None:
+        from roadtwin.geometry.roadway import floor_height
+
+        floor = float(floor_height(rw, centre)[0])
+    return {"track_gauge_m": DEFAULT_PARAMS.track_gauge_m,
+            "origin_height_m": round(float(centre[0, 2]) - floor, DECIMALS)}
+
+
+def write_plc_csv(path: Path, mach: Machine, duration_s: float, seed: int) -> None:
+    """plc.csv of the machine (module docstring), long form t,name,value."""
+    from roadtwin.plc.dynamics import working_data
+
+    t = np.arange(PLC_OFFSET_S, duration_s, 1.0 / PLC_RATE_HZ)
+    t_ns = np.round(t * 1e9).astype(np.int64)
+    wd = working_data(t_ns, 0, duration_s + 1.0, mach.trajectory, seed=seed)
+    ts = np.repeat(_fmt(t), len(PLC_NAMES))
+    names = np.tile(np.asarray(PLC_NAMES, dtype=object), t.size)
+    vals = np.stack([np.asarray(wd[n], dtype=float) for n in PLC_NAMES], axis=1).ravel()
+    _write_csv(path, "t,name,value", [ts, names.astype(str), _fmt(vals)])
 
 
 def build_scenario(name: str, n_tags: int = 1000, motion: str = "stop_and_go") -> Scenario:
