@@ -221,7 +221,7 @@ def test_minimal_site_gets_the_documented_defaults(tmp_path):
     assert site.machines == () and site.tags == ()
     assert site.anchors[1].position_m == (9.0, 0.0, 1.0)  # integers read as floats
     assert site.locator.solver == "chan-taylor" and site.locator.filter == "mckf"
-    assert site.pose.method == "rigid" and site.ingest.udp_port == 47600
+    assert site.pose.method == "filter" and site.ingest.udp_port == 47600
     assert site.router is not None and site.router.listen == ("tcp/10.0.0.2:7447",)
 
 

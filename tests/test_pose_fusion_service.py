@@ -30,7 +30,7 @@ def site_with(port: int = 7447, **pose: object) -> SiteConfig:
     data = tomllib.loads(text)
     data["bus"]["connect"] = [f"tcp/127.0.0.1:{port}"]
     data["bus"]["router"]["listen"] = [f"tcp/127.0.0.1:{port}"]
-    data["pose"].update(pose)
+    data["pose"].update({"method": "rigid", **pose})  # these tests are of the rigid fit
     return parse_site(data, "test-site")
 
 

@@ -135,7 +135,8 @@ def grants(site: SiteConfig) -> tuple[Grant, ...]:
         _service(name, "pose-fusion", site.pose.instance,
                  [keys.pose_key(name, m) for m in machines], [keys.KIND_POSE],
                  [keys.kind_wildcard(name, keys.KIND_FIX),
-                  keys.kind_wildcard(name, keys.KIND_PLC)]),
+                  keys.kind_wildcard(name, keys.KIND_PLC),
+                  keys.kind_wildcard(name, keys.KIND_TDOA)]),  # the machine pose filter
         _service(name, "plc-collector", site.plc.instance,
                  [k for m in plc for k in (keys.plc_key(name, m), keys.cmd_result_key(name, m))],
                  [keys.KIND_PLC, keys.KIND_CMD_RESULT],

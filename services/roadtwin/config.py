@@ -103,6 +103,12 @@ class Machine:
 
     id: str
     tags: Mapping[str, Position]
+    #: Crawler gauge, centre to centre (m): the pose filter's yaw rate from the track speeds;
+    #: 0 = not known (the simulated PLC's 2.0 m in ``roadtwin up``).
+    track_gauge_m: float = 0.0
+    #: Height of the body origin over the floor when the machine stands level (m): the pose
+    #: filter's floor constraint with a [site.roadway]; 0 = not known (no floor constraint).
+    origin_height_m: float = 0.0
 
     @property
     def tag_ids(self) -> tuple[str, ...]:
@@ -277,9 +283,13 @@ class LocatorConfig:
 
 @dataclass(frozen=True)
 class PoseConfig:
-    """[pose]: pose-fusion. Method, grouping window of tag fixes, quality thresholds."""
+    """[pose]: pose-fusion. Method, grouping window of tag fixes, quality thresholds.
 
-    method: Literal["rigid", "paper"] = "rigid"
+    method: "filter" (default): the machine pose filter from the body tags' TDOA frames, the
+    roadway and the PLC (roadtwin.geometry.machine_filter); "rigid": the rigid-body fit of the
+    tags' fixes; "paper": the paper's eq. 22-23 on the fixes of E, F, G."""
+
+    method: Literal["filter", "rigid", "paper"] = "filter"
     #: Fixes of one machine's tags closer in time than this form one pose epoch (ms).
     max_tag_skew_ms: float = 100.0
     #: A tag fix older than this is not used (ms).
@@ -908,8 +918,9 @@ def _machines(r: _Reader, value: Any, anchor_ids: set[str]) -> tuple[Machine, ..
         key = f"machines[{i}]"
         table = r.table(item, key)
         for k in table:
-            if k not in ("id", "tags"):
-                raise r.error(f"{key}.{k}", "unknown key (known: id, tags)")
+            if k not in ("id", "tags", "track_gauge_m", "origin_height_m"):
+                raise r.error(f"{key}.{k}",
+                              "unknown key (known: id, tags, track_gauge_m, origin_height_m)")
         if "id" not in table:
             raise r.error(f"{key}.id", "missing")
         mid = r.ident(table["id"], f"{key}.id")
@@ -936,7 +947,14 @@ def _machines(r: _Reader, value: Any, anchor_ids: set[str]) -> tuple[Machine, ..
         # Non-collinear tags: the centred positions must span at least a plane (rank >= 2).
         if np.linalg.matrix_rank(body - body.mean(axis=0), tol=MIN_ANCHOR_SEPARATION_M) < 2:
             raise r.error(f"{key}.tags", "tags are collinear: the roll about their line is lost")
-        machines.append(Machine(mid, tags))
+        extra: dict[str, float] = {}
+        for opt in ("track_gauge_m", "origin_height_m"):
+            if opt in table:
+                v = table[opt]
+                if isinstance(v, bool) or not isinstance(v, int | float) or not v >= 0:
+                    raise r.error(f"{key}.{opt}", f"must be a number >= 0 (metres), got {v!r}")
+                extra[opt] = float(v)
+        machines.append(Machine(mid, tags, **extra))
     return tuple(machines)
 
 

@@ -16,6 +16,7 @@ from numpy.typing import NDArray
 from roadtwin.config import ROADHEADER
 from roadtwin.formats import AnchorSet, FixTable, TdoaTable
 from roadtwin.geometry.crlb import crlb_covariance
+from roadtwin.geometry.roadway import Roadway
 from roadtwin.locator.batch import FILTERS, SOLVERS, Fixes, LocateOptions, locate_table
 from roadtwin.pose_fusion.batch import poses_from_fixes
 from roadtwin.sim.channel import ChannelConfig
@@ -26,6 +27,10 @@ FloatArray = NDArray[np.float64]
 
 #: Filters need a moment to converge from their first fix; errors are scored after this (s).
 SETTLE_S = 2.0
+#: The paper lab as a roadway for the machine pose filter: the room's floor (z = 0) along x,
+#: 3 m wide and high; the machine centre stands 0.7 m over it (sim.site.PAPER_CENTRE_YZ_M).
+LAB_ROADWAY = Roadway.straight([-1.0, 1.5, 0.0], [6.5, 1.5, 0.0], 3.0, 3.0)
+LAB_ORIGIN_HEIGHT_M = 0.7
 #: The filters run with the roadheader preset (roadtwin.config.ROADHEADER): process noise
 #: (white-acceleration PSD, m^2/s^3) and velocity std of a new or restarted track (m/s).
 ROADHEADER_ACCEL_PSD = ROADHEADER.accel_psd_m2ps3
@@ -214,6 +219,17 @@ def format_table(scores: list[Score]) -> str:
 def run_report(scenario: str = "paper-lab", duration_s: float | None = None, seed: int = 7,
                sigma_toa_m: float = ChannelConfig.sigma_toa_m) -> str:  # fmt: skip
     scores = run_matrix(scenario, duration_s, seed, sigma_toa_m)
+    fscores = []
+    if scenario.replace("-", "_") == "paper_lab":
+        sc = build_scenario("paper_lab")
+        for channel, cfg in (("LOS", ChannelConfig.los(sigma_toa_m)),
+                             ("NLOS", ChannelConfig(sigma_toa_m=sigma_toa_m))):  # fmt: skip
+            sim = simulate(sc, duration_s, seed, cfg)
+            table = tdoa_table(sync_frames(sim.records))
+            for plc in (True, False):
+                fscores.append(score_filter(
+                    sim, f"{channel} {'with' if plc else 'without'} the PLC", plc, sigma_toa_m,
+                    LAB_ROADWAY, LAB_ORIGIN_HEIGHT_M, table))  # fmt: skip
     ratio = {}
     for ch in ("NLOS",):
         kf = next(s for s in scores if s.channel == ch and s.solver == "chan-taylor"
@@ -228,4 +244,80 @@ def run_report(scenario: str = "paper-lab", duration_s: float | None = None, see
         f"the end of each stop of >= {STATION_MIN_S:.0f} s (the paper's Table 2 points)\n"
         + format_table(scores)
         + f"\nNLOS, C-T: MCKF / KF tag RMSE = {ratio['NLOS']:.2f}"
+        + ("\n\nthe machine pose filter (geometry.machine_filter) straight from the TDOAs, on "
+           "the lab's floor, with and without the simulated PLC (inclinometer, track speeds):\n"
+           + format_filter_table(fscores) if fscores else "")
     )
+
+
+# --------------------------------------------------------------------------------------------
+# The machine pose filter (issue 20): the same simulation, the pose straight from the TDOAs.
+
+
+@dataclass(frozen=True)
+class FilterScore:
+    """Errors of the machine pose filter on one simulation (metres, degrees)."""
+
+    label: str
+    n: int
+    pos_max_m: float
+    pos_rmse_m: float
+    z_rmse_m: float
+    angle_rmse_deg: FloatArray  # (3,) heading, pitch, roll
+    angle_max_abs_deg: FloatArray  # (3,)
+    covered_2sigma: float  # share of |error| <= 2 sigma over the six components
+    ok_share: float  # share of poses of quality "ok"
+
+
+def simulated_plc_rows(sim: Simulation):  # -> PlcRows
+    """The simulated machine's PLC (inclinometer with bias and noise, track speeds)."""
+    from roadtwin.pose_fusion.filter_batch import PlcRows
+    from roadtwin.sim.files import simulated_plc
+
+    t, wd = simulated_plc(sim.scenario.machines[0], sim.duration_s, sim.seed)
+    names = list(wd)
+    return PlcRows(t, [{n: float(wd[n][i]) for n in names} for i in range(t.size)])
+
+
+def score_filter(
+    sim: Simulation, label: str, plc: bool, sigma_toa_m: float, roadway=None,
+    origin_height_m: float | None = None, table: TdoaTable | None = None,
+) -> FilterScore:  # fmt: skip
+    """The machine pose filter on ``sim``'s frames (with the simulated PLC when ``plc``),
+    scored against the truth after SETTLE_S."""
+    from roadtwin.geometry.machine_filter import FilterParams
+    from roadtwin.plc.dynamics import DEFAULT_PARAMS
+    from roadtwin.pose_fusion.filter_batch import filter_poses
+
+    machine = sim.scenario.machines[0]
+    body = {k: np.asarray(v, dtype=float) for k, v in machine.tags.items()}
+    if table is None:
+        table = tdoa_table(sync_frames(sim.records))
+    out = filter_poses(table, anchor_set(sim), body, simulated_plc_rows(sim) if plc else None,
+                       roadway, origin_height_m, DEFAULT_PARAMS.track_gauge_m,
+                       FilterParams(sigma_toa_m=sigma_toa_m))  # fmt: skip
+    tt = sim.truth.pose_t_s[machine.id]
+    idx = np.clip(np.searchsorted(tt, out.t_s - 1e-9), 0, tt.size - 1)
+    ok = (np.abs(tt[idx] - out.t_s) < 1e-6) & (out.t_s >= SETTLE_S)
+    dp = out.pos_m[ok] - sim.truth.pose_pos_m[machine.id][idx[ok]]
+    da = (out.angles_deg[ok] - sim.truth.pose_angles_deg[machine.id][idx[ok]] + 180.0) % 360.0 - 180.0
+    en = np.linalg.norm(dp, axis=1)
+    cov = np.mean(np.concatenate([np.abs(dp) <= 2 * out.sigma_m[ok],
+                                  np.abs(da) <= 2 * out.sigma_deg[ok]], axis=1))  # fmt: skip
+    q = np.array(out.quality)[ok]
+    return FilterScore(label, int(ok.sum()), float(en.max()), float(np.sqrt(np.mean(en**2))),
+                       float(np.sqrt(np.mean(dp[:, 2] ** 2))), np.sqrt(np.mean(da**2, axis=0)),
+                       np.max(np.abs(da), axis=0), float(cov), float(np.mean(q == "ok")))  # fmt: skip
+
+
+def format_filter_table(scores: list[FilterScore]) -> str:
+    head = (f"{'machine pose filter':28} | {'n':>5} {'pos max':>8} {'RMSE':>6} {'z RMSE':>7} (cm) | "
+            f"{'angle RMSE h/p/r':>17} {'max |err| h/p/r':>18} (deg) | {'<=2 sigma':>9} {'ok':>5}")
+    lines = [head, "-" * len(head)]
+    for s in scores:
+        lines.append(
+            f"{s.label:28} | {s.n:5d} {100 * s.pos_max_m:8.2f} {100 * s.pos_rmse_m:6.2f} "
+            f"{100 * s.z_rmse_m:7.2f}      | {'/'.join(f'{v:5.2f}' for v in s.angle_rmse_deg):>17} "
+            f"{'/'.join(f'{v:5.2f}' for v in s.angle_max_abs_deg):>18}       | "
+            f"{s.covered_2sigma:9.2f} {s.ok_share:5.2f}")
+    return "\n".join(lines)

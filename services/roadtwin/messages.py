@@ -515,10 +515,14 @@ class MachinePose(Message):
     propagated from the tags' fix covariances through the rigid fit
     (:func:`roadtwin.geometry.pose.pose_covariance`); empty when not known (v1, or a fit
     whose information is singular).
+
+    v3 adds inputs: what the pose was computed from (``uwb``, ``floor``, ``roadway``,
+    ``inclinometer``, ``odometry``, ``standstill_plc``, ``standstill_detected``; the machine
+    pose filter, :mod:`roadtwin.geometry.machine_filter`); empty for a rigid fit or v1-v2.
     """
 
     SCHEMA_NAME: ClassVar[str] = "roadtwin.MachinePose"
-    SCHEMA_VERSION: ClassVar[int] = 2
+    SCHEMA_VERSION: ClassVar[int] = 3
     KEY_KIND: ClassVar[str] = keys.KIND_POSE
 
     site: str = _id("Site name.")
@@ -544,6 +548,12 @@ class MachinePose(Message):
     sigma_deg: list[float] = _f(
         "1-sigma of heading, pitch, roll (deg), likewise; empty: not known.",
         max_items=3,
+        default_factory=list,
+    )
+    inputs: list[str] = _f(
+        "Inputs the pose used: uwb, floor, roadway, inclinometer, odometry, standstill_plc, "
+        "standstill_detected; empty: the tags' fixes only (rigid fit).",
+        id=True,
         default_factory=list,
     )
 

@@ -69,8 +69,8 @@ Measurements (each gives a residual y = z - h(x), a Jacobian H = dh/ddx and a co
          no side slip       0     = v . l + n,    l = R e_y:  likewise
          yaw rate (v_r - v_l) / B = w_z + n                    dh/ddw = e_z^T
 (M6) Standstill (from the PLC: both tracks below `still_mps`; or detected from the data when
-     there is no PLC: the filter's own speed stayed below `detect_still_mps` with a 1-sigma
-     below it for `detect_still_s`): v = 0, w = 0 (zero-velocity update).
+     there is no PLC: the position moved less than `detect_still_m` over the last
+     `detect_still_s`): v = 0, w = 0 (zero-velocity update).
 
 The pose reported (`PoseEstimate`) is (p, heading/pitch/roll of R) with 1-sigma from P: x, y, z
 from the dp block, the angles through their Jacobian G = d(h, p, r)/d dtheta (numerical, as in
@@ -118,16 +118,21 @@ class FilterParams:
 
     #: TOA noise of one reception (m): the locator's sigma (DW1000 class, line of sight).
     sigma_toa_m: float = 0.05
-    #: White-acceleration PSD (m^2/s^3): a roadheader changes speed by ~0.1 m/s in ~1 s at
-    #: most (stop-and-go at 0.1 m/s): sqrt(q * 1 s) = 0.1 m/s.
-    accel_psd: float = 0.01
-    #: Angular-acceleration PSD (rad^2/s^3): a turn of a few degrees over a few seconds
-    #: (sqrt(q * 1 s) = 0.03 rad/s = 1.8 deg/s of rate change per second).
-    angular_accel_psd: float = 1e-3
+    #: White-acceleration PSD (m^2/s^3): a roadheader reaches 0.1 m/s within ~2 s (the paper
+    #: lab's stop-and-go): sqrt(q * 1 s) = 0.1 m/s per second.
+    accel_psd: float = 1e-2
+    #: Angular-acceleration PSD (rad^2/s^3): a turn of a few degrees over several seconds
+    #: (sqrt(q * 1 s) = 10 mrad/s = 0.6 deg/s of rate change per second: the paper lab's
+    #: station changes, 6 deg in 5 s). 1e-5 gives smoother angles but a sigma that no longer
+    #: covers the lag in such a turn (Monte Carlo: heading error / sigma RMS 2.4 against 1.1).
+    angular_accel_psd: float = 1e-4
     #: Inclinometer bias random walk (rad^2/s): ~0.01 deg drift per minute.
     bias_psd: float = 1e-12
-    #: Initial 1-sigma of the inclinometer bias (rad): 0.5 deg, a mounting error.
-    bias_sigma0_rad: float = np.radians(0.5)
+    #: Initial 1-sigma of the inclinometer bias (rad): 0.1 deg, an instrument zeroed at its
+    #: installation (the simulated one: 0.05 / -0.03 deg). Under NLOS the UWB tilt can be
+    #: biased by more for minutes (the paper lab: roll +0.8 deg over 75 s with a 0.5 deg
+    #: prior): a wider prior lets the bias absorb the UWB's error.
+    bias_sigma0_rad: float = np.radians(0.1)
     #: Inclinometer white noise (rad): 0.02 deg is the simulated instrument; 0.05 deg allows
     #: for vibration while cutting.
     inclinometer_sigma_rad: float = np.radians(0.05)
@@ -143,10 +148,14 @@ class FilterParams:
     #: Zero-velocity update noise (m/s, rad/s).
     zupt_sigma_mps: float = 0.002
     zupt_sigma_rad_s: float = np.radians(0.02)
-    #: Standstill detected from the data: the filter's speed and its 1-sigma stayed below
-    #: detect_still_mps for detect_still_s.
-    detect_still_mps: float = 0.01
+    #: Zero-velocity update of a standstill detected from the data (m/s, rad/s): weak.
+    detected_zupt_sigma_mps: float = 0.01
+    detected_zupt_sigma_rad_s: float = np.radians(0.2)
+    #: Standstill detected from the data: the position moved less than detect_still_m over
+    #: the last detect_still_s (1.5 cm/s; a standing machine's position jitters by ~1 cm).
+    detect_still_m: float = 0.03
     detect_still_s: float = 2.0
+    detect_still_share: float = 0.9
     #: Bounds of the rates (a roadheader trams at <= 0.15 m/s and turns at a few deg/s).
     max_speed_mps: float = 0.5
     max_rate_rad_s: float = np.radians(10.0)
@@ -323,7 +332,8 @@ class MachinePoseFilter:
         self.b = np.zeros(2)
         self.P = np.eye(N_ERR)
         self.last_consistent_s = float("nan")
-        self.still_since_s = float("nan")
+        self.track: list[tuple[float, FloatArray]] = []
+        self.last_share = 1.0
         self.used: set[str] = set()
         self.counters: dict[str, int] = {k: 0 for k in (
             "uwb_epochs", "uwb_applied", "uwb_contradicts", "reinit", "rate_clipped",
@@ -792,7 +802,11 @@ class MachinePoseFilter:
         H[0:3, IV] = np.eye(3)
         H[3:6, IW] = np.eye(3)
         y = -np.concatenate([self.v, self.w])
-        Rm = np.diag([pr.zupt_sigma_mps**2] * 3 + [pr.zupt_sigma_rad_s**2] * 3)
+        # a detected standstill is a guess from the data: weak, so the position can still
+        # follow the tags when the machine moves off (and the detection then ends)
+        sv, sw = ((pr.detected_zupt_sigma_mps, pr.detected_zupt_sigma_rad_s) if detected
+                  else (pr.zupt_sigma_mps, pr.zupt_sigma_rad_s))  # fmt: skip
+        Rm = np.diag([sv**2] * 3 + [sw**2] * 3)
         self._inject(self._kf(y, H, Rm))
         name = INPUT_STANDSTILL_DETECTED if detected else INPUT_STANDSTILL_PLC
         self.counters["standstill_detected" if detected else "standstill_plc"] += 1
@@ -800,19 +814,24 @@ class MachinePoseFilter:
         return True
 
     def _watch_still(self, t_s: float) -> None:
-        """Track how long the filter's speed (and its 1-sigma) stayed below detect_still_mps."""
-        pr = self.params
-        sig = float(np.sqrt(np.max(np.diag(self.P)[IV])))
-        if np.linalg.norm(self.v) < pr.detect_still_mps and sig < pr.detect_still_mps:
-            if not np.isfinite(self.still_since_s):
-                self.still_since_s = float(t_s)
-        else:
-            self.still_since_s = float("nan")
+        """Keep the positions of the last detect_still_s of consistent UWB epochs."""
+        self.track.append((float(t_s), self.p.copy()))
+        while len(self.track) > 2 and t_s - self.track[1][0] >= self.params.detect_still_s:
+            self.track.pop(0)
 
     def standstill_detected(self, t_s: float) -> bool:
-        """True when the data say the machine stands (see `_watch_still`)."""
-        return bool(np.isfinite(self.still_since_s)
-                    and t_s - self.still_since_s >= self.params.detect_still_s)  # fmt: skip
+        """True when the data say the machine stands: over the last detect_still_s the
+        position moved less than detect_still_m from where it is now (the position, not the
+        velocity: a zero-velocity update holds the velocity at zero, the position still
+        follows the tags), and the last UWB epoch kept at least detect_still_share of its
+        rows (a machine moving off shows first as rows that no longer fit the held pose)."""
+        tr = self.track
+        if not tr or t_s - tr[0][0] < self.params.detect_still_s:
+            return False
+        if self.last_share < self.params.detect_still_share:
+            return False  # the last epoch's rows did not all fit: maybe it moves off
+        move = max(float(np.linalg.norm(p - self.p)) for _, p in tr)
+        return move < self.params.detect_still_m
 
     # ------------------------------------------------------------------------------------
     # output

@@ -40,7 +40,7 @@ import threading
 import time
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -54,7 +54,7 @@ from roadtwin.geometry.pose import (
     pose_small_angle,
     rigid_fit,
 )
-from roadtwin.messages import MachinePose, PlcSample, TagFix
+from roadtwin.messages import MachinePose, PlcSample, TagFix, TdoaFrame
 from roadtwin.services import (
     NS_PER_S,
     SYSTEM_CLOCK,
@@ -73,7 +73,7 @@ _log = logging.getLogger(__name__)
 FloatArray = NDArray[np.float64]
 
 SERVICE = "pose-fusion"
-METHODS = ("rigid", "paper")
+METHODS = ("filter", "rigid", "paper")
 #: Nanoseconds per millisecond.
 NS_PER_MS = 1_000_000
 #: Fixes waiting for the loop; beyond this they are dropped and counted (a few seconds of a
@@ -125,7 +125,7 @@ class MachineBody:
 class PoseSettings:
     site: str
     machines: tuple[MachineBody, ...]
-    method: str = "rigid"
+    method: str = "filter"
     max_tag_skew_ms: float = 100.0
     stale_ms: float = 500.0
     fit_rms_degraded_m: float = 0.05
@@ -386,6 +386,8 @@ def main(
     """
     settings = settings_from_site(site)
     clock = clock if clock is not None else SYSTEM_CLOCK
+    if settings.method == "filter":
+        return _main_filter(site, settings, stop, ready, clock)
     core = PoseCore(settings, clock.time_ns)
     loop = ServiceLoop(SERVICE, settings.site, settings.instance, counters=core.counters,
                        health_interval_s=settings.health_interval_s, stop=stop, clock=clock,
@@ -406,6 +408,39 @@ def main(
         loop, site.bus, source=keys.kind_wildcard(settings.site, keys.KIND_FIX), msg_type=TagFix,
         output=keys.kind_wildcard(settings.site, keys.KIND_POSE), handle=handle,
         queue_size=QUEUE_SIZE, on_drop=lambda: core.count("dropped"),
+        also=[(keys.kind_wildcard(settings.site, keys.KIND_PLC), PlcSample)],
+        ready=None if ready is None else lambda: ready(core),
+    )  # fmt: skip
+
+
+def _main_filter(
+    site: SiteConfig, settings: PoseSettings, stop: threading.Event | None,
+    ready: Callable[[Any], None] | None, clock: Clock,
+) -> int:  # fmt: skip
+    """``[pose] method = "filter"``: the machine pose filter on the body tags' TdoaFrames and
+    the machines' PlcSamples (`roadtwin.pose_fusion.filter_core`)."""
+    from roadtwin.pose_fusion.filter_core import filter_core_from_site
+
+    core = filter_core_from_site(site, clock.time_ns)
+    loop = ServiceLoop(SERVICE, settings.site, settings.instance, counters=core.counters,
+                       health_interval_s=settings.health_interval_s, stop=stop, clock=clock,
+                       metrics=site.metrics)  # fmt: skip
+    _log.info("%s: machine pose filter for %s", SERVICE, [m.id for m in settings.machines])
+
+    def handle(batch: list[TdoaFrame | PlcSample]) -> None:
+        core.take_plc(m for m in batch if isinstance(m, PlcSample))
+        try:
+            poses = core.process([m for m in batch if isinstance(m, TdoaFrame)])
+        except RoadtwinError as exc:  # input the checks missed: count, log, serve on
+            core.count("batch_errors")
+            _log.warning("%s: batch of %d messages failed: %s", SERVICE, len(batch), exc)
+            return
+        loop.publish_all(poses, core.count, "poses_published")
+
+    return serve_batches(
+        loop, site.bus, source=keys.kind_wildcard(settings.site, keys.KIND_TDOA),
+        msg_type=TdoaFrame, output=keys.kind_wildcard(settings.site, keys.KIND_POSE),
+        handle=handle, queue_size=QUEUE_SIZE, on_drop=lambda: core.count("dropped"),
         also=[(keys.kind_wildcard(settings.site, keys.KIND_PLC), PlcSample)],
         ready=None if ready is None else lambda: ready(core),
     )  # fmt: skip

@@ -170,16 +170,22 @@ def body_options(sc: Scenario, mach: Machine) -> dict[str, float]:
             "origin_height_m": round(float(centre[0, 2]) - floor, DECIMALS)}
 
 
-def write_plc_csv(path: Path, mach: Machine, duration_s: float, seed: int) -> None:
-    """plc.csv of the machine (module docstring), long form t,name,value."""
+def simulated_plc(mach: Machine, duration_s: float, seed: int) -> tuple[NDArray, dict[str, NDArray]]:
+    """(t_s (S,), {name: values (S,)}) of the machine's simulated PLC (module docstring)."""
     from roadtwin.plc.dynamics import working_data
 
     t = np.arange(PLC_OFFSET_S, duration_s, 1.0 / PLC_RATE_HZ)
     t_ns = np.round(t * 1e9).astype(np.int64)
     wd = working_data(t_ns, 0, duration_s + 1.0, mach.trajectory, seed=seed)
+    return t, {n: np.asarray(wd[n], dtype=float) for n in PLC_NAMES}
+
+
+def write_plc_csv(path: Path, mach: Machine, duration_s: float, seed: int) -> None:
+    """plc.csv of the machine (module docstring), long form t,name,value."""
+    t, wd = simulated_plc(mach, duration_s, seed)
     ts = np.repeat(_fmt(t), len(PLC_NAMES))
     names = np.tile(np.asarray(PLC_NAMES, dtype=object), t.size)
-    vals = np.stack([np.asarray(wd[n], dtype=float) for n in PLC_NAMES], axis=1).ravel()
+    vals = np.stack([wd[n] for n in PLC_NAMES], axis=1).ravel()
     _write_csv(path, "t,name,value", [ts, names.astype(str), _fmt(vals)])
 
 

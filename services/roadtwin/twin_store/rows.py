@@ -72,7 +72,7 @@ TABLES: dict[str, TableSpec] = {
             (
                 "site", "machine", "t_ns", "t_utc", "x_m", "y_m", "z_m",
                 "heading_deg", "pitch_deg", "roll_deg", "fit_rms_m", "tags_json", "quality",
-                "flags_json", *POSE_SIGMA_COLUMNS,
+                "flags_json", *POSE_SIGMA_COLUMNS, "inputs_json",
             ),
             ("site", "machine", "t_ns"),
         ),
@@ -241,6 +241,9 @@ def _machine_pose(msg: object) -> Row:
               *(getattr(msg, "sigma_deg", None) or [None] * 3)]  # fmt: skip
     for col, v in zip(POSE_SIGMA_COLUMNS, sigmas, strict=True):
         row[col] = None if v is None else _quality_float(v, f"{what}.{col}")
+    # v3: the inputs of the pose filter (migration 0010); NULL for older poses
+    inputs = getattr(msg, "inputs", None)
+    row["inputs_json"] = _str_list(msg, "inputs", what) if inputs is not None else None
     return row
 
 

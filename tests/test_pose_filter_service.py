@@ -1,0 +1,115 @@
+"""pose-fusion with the machine pose filter ([pose] method = "filter", the default): TdoaFrames of
+the body tags and the machine's PlcSamples -> MachinePose with its inputs; on a real router."""
+
+from __future__ import annotations
+
+import time
+import tomllib
+from importlib import resources
+
+import numpy as np
+
+from helpers import Inbox
+from netutil import free_port
+from roadtwin import keys
+from roadtwin.bus import Bus
+from roadtwin.config import SiteConfig, parse_site
+from roadtwin.geometry.pose import rotation_from_euler
+from roadtwin.messages import Health, MachinePose, PlcSample, TdoaFrame
+from roadtwin.pose_fusion import service as pf
+from roadtwin.pose_fusion.filter_core import filter_core_from_site
+
+LIVENESS_S = 30.0  # bound for things to happen at all, not a speed assertion
+CENTRE = np.array([2.5, 1.2, 0.7])
+ANGLES = (4.0, 1.5, -1.0)  # heading, pitch, roll (deg)
+MS = 1_000_000
+
+
+def site_with(port: int = 7447) -> SiteConfig:
+    text = resources.files("roadtwin").joinpath("data/site_default.toml").read_text("utf-8")
+    data = tomllib.loads(text)
+    data["bus"]["connect"] = [f"tcp/127.0.0.1:{port}"]
+    data["bus"]["router"]["listen"] = [f"tcp/127.0.0.1:{port}"]
+    data["pose"]["health_interval_s"] = 0.2
+    return parse_site(data, "test-site")
+
+
+def frames(site: SiteConfig, t_ns: int, seq: int) -> list[TdoaFrame]:
+    """Exact frames of the machine at CENTRE / ANGLES, anchor A the reference."""
+    m = site.machines[0]
+    R = rotation_from_euler(*ANGLES)
+    pos = site.anchor_positions_m()
+    ids = list(site.anchor_ids)
+    out = []
+    for tag, b in zip(m.tag_ids, m.body_positions_m(), strict=True):
+        w = R @ b + CENTRE
+        r = np.linalg.norm(pos - w, axis=1)
+        out.append(TdoaFrame(site=site.name, tag=tag, seq=seq, t_ns=t_ns, anchor_a=ids[0],
+                             anchor_b=ids[1:], tdoa_m=[float(v - r[0]) for v in r[1:]],
+                             rx_count=len(ids), source="test"))  # fmt: skip
+    return out
+
+
+def plc(site: SiteConfig, t_ns: int, pitch: float, roll: float) -> PlcSample:
+    return PlcSample(site=site.name, machine="RH1", t_ns=t_ns, quality="good",
+                     values={"inclinometer_pitch_deg": pitch, "inclinometer_roll_deg": roll,
+                             "track_left_speed_mps": 0.0, "track_right_speed_mps": 0.0})  # fmt: skip
+
+
+def test_the_core_fuses_the_plc_and_drops_a_bad_feed():
+    site = site_with()
+    t0 = 1_000_000 * MS
+    core = filter_core_from_site(site, clock_ns=lambda: t0 + 60_000 * MS)
+    poses = []
+    for n in range(40):
+        t = t0 + n * 100 * MS
+        pitch = 95.0 if 20 <= n < 25 else ANGLES[1]  # a broken inclinometer for 0.5 s
+        core.take_plc([plc(site, t + 50 * MS, pitch, ANGLES[2])])
+        poses += core.process(frames(site, t, n))
+    assert len(poses) == 40
+    last = poses[-1]
+    assert np.allclose([last.x_m, last.y_m, last.z_m], CENTRE, atol=2e-3)
+    assert np.allclose([last.heading_deg, last.pitch_deg, last.roll_deg], ANGLES, atol=0.05)
+    assert "inclinometer" in last.inputs and "odometry" in last.inputs and "uwb" in last.inputs
+    assert "standstill_plc" in last.inputs and len(last.sigma_m) == 3
+    broken = [p for p in poses if 21 <= (p.t_ns - t0) // (100 * MS) <= 25]
+    assert all("plc_out_of_range" in p.flags or "plc_jump" in p.flags for p in broken)
+    assert all("inclinometer" not in p.inputs for p in broken)
+    c = core.counters()
+    assert c["plc_refused"] >= 5 and c["epochs"] == 40
+
+
+def test_service_with_a_real_router_uses_the_plc_sample(router_thread, main_thread):
+    site = site_with(free_port())
+    assert site.pose.method == "filter"
+    router = router_thread(site)
+    svc = main_thread(pf.main, site).start()
+    got = Inbox()
+    t0 = time.time_ns() - 10_000 * MS
+    try:
+        assert svc.ready.wait(LIVENESS_S)
+        with Bus(site.bus) as bus:
+            bus.subscribe(keys.site_wildcard(site.name), got, [MachinePose, Health])
+            time.sleep(0.3)  # subscriptions propagate through the router
+            for n in range(30):
+                t = t0 + n * 100 * MS
+                bus.put(plc(site, t - 30 * MS, ANGLES[1], ANGLES[2]))
+                time.sleep(0.005)  # the PLC sample before the blink, as on site
+                for f in frames(site, t, n):
+                    bus.put(f)
+            limit = time.monotonic() + LIVENESS_S
+            while not any("inclinometer" in p.inputs for p in got.of(MachinePose)):
+                assert time.monotonic() < limit, "no pose using the PLC sample"
+                time.sleep(0.01)
+            while not any(h.service == "pose-fusion" and h.counters.get("plc_samples_kept", 0)
+                          for h in got.of(Health)):  # fmt: skip
+                assert time.monotonic() < limit, "no heartbeat with the PLC counters"
+                time.sleep(0.01)
+    finally:
+        svc.close(LIVENESS_S)
+        router.close(LIVENESS_S)
+    assert (svc.rc, router.rc) == (0, 0)
+    fused = [p for p in got.of(MachinePose) if "inclinometer" in p.inputs]
+    p = fused[-1]
+    assert np.allclose([p.pitch_deg, p.roll_deg], ANGLES[1:], atol=0.1)
+    assert np.allclose([p.x_m, p.y_m, p.z_m], CENTRE, atol=0.01)
