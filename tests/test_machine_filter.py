@@ -82,8 +82,9 @@ def test_on_noise_free_data_the_filter_is_the_rigid_fit():
 
 def test_the_inclinometer_bias_is_estimated():
     sc, sim, table = lab_sim(30.0, 3, ChannelConfig.los(0.01))
-    bias = (0.3, -0.25)
-    out = run(sc, sim, table, plc_rows(sc, 30.0, 3, bias), FilterParams(sigma_toa_m=0.01))
+    bias = (0.5, -0.4)  # a badly zeroed instrument: the filter is told the bias may be large
+    params = FilterParams(sigma_toa_m=0.01, bias_sigma0_rad=np.radians(1.0))
+    out = run(sc, sim, table, plc_rows(sc, 30.0, 3, bias), params)
     true_bias = (bias[0] + DEFAULT_PARAMS.pitch_bias_deg, bias[1] + DEFAULT_PARAMS.roll_bias_deg)
     assert np.all(np.abs(out.bias_deg[-1] - true_bias) < 0.1), out.bias_deg[-1]
     _, da = errors(sim, out)
@@ -127,8 +128,9 @@ def test_a_stopped_plc_feed_is_dropped_and_the_pose_goes_on(los_lab):
     before = (out.t_s > 3.0) & (out.t_s < 12.0)
     assert all("inclinometer" in i for i, b in zip(out.inputs, before, strict=True) if b)
     dp, da = errors(sim, out)
-    assert np.max(np.linalg.norm(dp[after], axis=1)) < 0.08
-    assert np.max(np.abs(da[after])) < 3.0
+    # without the track speeds the pose lags a start by up to ~15 cm (docs/quality.md)
+    assert np.max(np.linalg.norm(dp[after], axis=1)) < 0.2
+    assert np.max(np.abs(da[after])) < 4.0  # the tilt from the tags alone (lab: ~3 deg)
 
 
 def test_standstill_from_the_plc_and_from_the_data(los_lab):
@@ -146,7 +148,10 @@ def test_standstill_from_the_plc_and_from_the_data(los_lab):
     assert flagged[still].mean() > 0.8 and flagged[~still].mean() < 0.2
     no_plc = run(sc, sim, table)
     detected = np.array(["standstill_detected" in i for i in no_plc.inputs])
-    assert detected.any() and detected[still].mean() > 3 * max(detected[~still].mean(), 0.01)
+    speed = np.r_[0.0, np.linalg.norm(np.diff(sim.truth.pose_pos_m[m.id], axis=0), axis=1)
+                  / np.diff(tt)][idx]  # fmt: skip
+    fast = speed > 0.06  # clearly moving (a detection ends <= ~1 s after the machine moves off)
+    assert detected.any() and detected[still].mean() > 3 * max(detected[fast].mean(), 0.01)
     dp, _ = errors(sim, no_plc)
     spread = np.std(no_plc.pos_m[detected], axis=0)
     assert np.all(np.isfinite(spread))
