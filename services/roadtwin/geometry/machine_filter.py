@@ -687,7 +687,7 @@ class MachinePoseFilter:
         P0 = np.diag(np.concatenate([
             np.full(3, 4.0), np.full(3, pr.init_vel_sigma_mps**2), np.full(3, np.radians(60) ** 2),
             np.full(3, pr.init_rate_sigma_rad_s**2), np.full(2, pr.bias_sigma0_rad**2)]))  # fmt: skip
-        Fn, M = fr.anchors.shape[0], fr.anchors.shape[1]
+        Fn = fr.anchors.shape[0]
         use = np.concatenate([np.ones((Fn, 1), bool), fr.valid], axis=1)
         use &= use[:, 1:].any(axis=1, keepdims=True)
         best: tuple[float, float, FloatArray, FloatArray] | None = None

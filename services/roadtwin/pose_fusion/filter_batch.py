@@ -231,7 +231,13 @@ def filter_pose_files(
 ) -> tuple[FilterPoseTable, int]:  # fmt: skip
     """POSE.csv from BODY.json, ANCHORS.json (its roadway where given), TDOA.csv (and PLC.csv):
     the machine filter. Returns (the poses, rows written)."""
-    from roadtwin.formats import read_anchors, read_body, read_body_options, read_tdoa_csv, write_csv
+    from roadtwin.formats import (
+        read_anchors,
+        read_body,
+        read_body_options,
+        read_tdoa_csv,
+        write_csv,
+    )
 
     body = read_body(body_path)
     opts = read_body_options(body_path)

@@ -283,7 +283,7 @@ def filter_core_from_site(site: object, clock_ns: Callable[[], int] = time.time_
     anchors = {a: pos[i] for i, a in enumerate(site.anchor_ids)}
     machines = [
         FilterMachine(m.id, m.tag_ids, m.body_positions_m(), m.origin_height_m or None,
-                      m.track_gauge_m or None)  # fmt: skip
+                      m.track_gauge_m or None)
         for m in site.machines
     ]
     sigma = getattr(site.locator, "sigma_toa_m", None)
