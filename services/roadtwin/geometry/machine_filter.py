@@ -57,7 +57,9 @@ Measurements (each gives a residual y = z - h(x), a Jacobian H = dh/ddx and a co
 (M3) Roadway, every tag inside: a tag w_k outside the walls (|e| > W/2) or above the roof or
      below the floor gets a pseudo-measurement of its excess, target 0 (the active set of
      the inequality constraint), e.g. for the left wall e - W/2 = 0 + n, de/dw = n_left^T,
-     chained through dw/ddp = I, dw/ddtheta = -[R b_k]x; sigma `inside_sigma_m`.
+     chained through dw/ddp = I, dw/ddtheta = -[R b_k]x; sigma `inside_sigma_m`. Likewise
+     the tilt: |pitch - grade| and |roll| beyond `max_tilt_deg` are pulled back to it (the
+     angle's excess, Jacobian of M4, sigma inside_sigma_m over the body's largest lever arm).
 (M4) Inclinometer: pitch_m = pitch(R) + b_p + n_p, roll_m = roll(R) + b_r + n_r. With
      u = R^T e_z (the up direction in the body), pitch = atan2(u_x, hypot(u_y, u_z)),
      roll = atan2(u_y, u_z) (exactly the angles of `euler_from_rotation`), and
@@ -143,6 +145,9 @@ class FilterParams:
     floor_sigma_m: float = 0.03
     #: Inside-the-roadway pseudo-measurement (m).
     inside_sigma_m: float = 0.02
+    #: With a roadway: the machine's pitch relative to the floor's grade and its roll stay
+    #: within this (deg; M3's active set). A crawler on a floor tilts by a few degrees.
+    max_tilt_deg: float = 10.0
     #: Standstill: both tracks below this (m/s) (the PLC simulator's still threshold x 5).
     still_mps: float = 0.01
     #: Zero-velocity update noise (m/s, rad/s).
@@ -451,6 +456,20 @@ class MachinePoseFilter:
                     h[0:9] = grad @ dw
                     ys.append(-excess)  # target: excess 0
                     Hs.append(h)
+        # the machine stands on the floor: its tilt relative to the floor's grade (pitch) and
+        # to level (roll) stays within max_tilt_deg (M3, the same active-set rule)
+        ang, J = tilt_jacobian(self.R)
+        st0 = station(rw, self.p)
+        ref = np.array([st0.design_grade_rad[0], 0.0])
+        lim = np.radians(self.params.max_tilt_deg)
+        sig_t = self.params.inside_sigma_m / max(float(np.max(np.abs(self.body))), 1e-3)
+        for i in range(2):
+            excess = abs(ang[i] - ref[i]) - lim
+            if excess > 0:
+                h = np.zeros(N_ERR)
+                h[IT] = np.sign(ang[i] - ref[i]) * J[i]
+                ys.append(-excess * (self.params.inside_sigma_m / sig_t))
+                Hs.append(h * (self.params.inside_sigma_m / sig_t))
         if not ys:
             return None
         m = len(ys)
