@@ -36,6 +36,7 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
         motion=args.motion.replace("-", "_"),
         n_tags=args.tags,
         sigma_toa_m=args.sigma_toa,
+        nlos_share=args.nlos_share,
     )
     for p in written.values():
         print(p)
@@ -395,11 +396,16 @@ def build_parser() -> argparse.ArgumentParser:
     )
     s.add_argument(
         "--scenario",
-        choices=("paper-lab", "roadway", "many-tags", "indoor"),
+        choices=("paper-lab", "roadway", "many-tags", "indoor", "roof-only", "walls-roof",
+                 "roadway-100", "roadway-tags"),
         default="paper-lab",
         help="paper-lab: the paper's 5x3x3 m lab, 4 anchors; roadway: 80 m roadway, 21 anchors; "
         "many-tags: --tags machines for load tests; indoor: cluttered 7x8 m hall, 8 anchors, "
-        "4 obstacles, one tag flying at ~1 m/s, 100 Hz",
+        "4 obstacles, one tag flying at ~1 m/s, 100 Hz; roof-only: 40 m roadway, 10 anchors "
+        "all on the roof at one height; walls-roof: 40 m roadway, 8 anchors on walls and roof "
+        "every 5.7 m; roadway-100: 100 m roadway, 21 anchors staggered on walls and roof every "
+        "5 m, 3 roadheaders; roadway-tags: that roadway with --tags single tags at 0.3-2.5 m "
+        "(the roadways write their roadway model into anchors.json)",
     )
     s.add_argument(
         "--motion",
@@ -424,6 +430,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.set_defaults(los=False)
     s.add_argument("--tags", type=int, default=100, help="machines of many-tags (default 100)")
     s.add_argument("--sigma-toa", type=float, default=None, help="TOA noise std, metres")
+    s.add_argument("--nlos-share", type=float, default=None,
+                   help="share of the time a link is obstructed (default 0.2)")
     s.set_defaults(func=_cmd_simulate)
 
     s = sub.add_parser(

@@ -333,6 +333,7 @@ def locate_sync(
                      sigma_estimated=estimated)  # fmt: skip
 
     bank = TrackBank(len(tag_names), opts.track_options(), n_anchors)
+    bank.roadway = getattr(band, "roadway", None)  # a RoadwayGate: tracks stay inside
     tight = opts.coupling_for_filter() == "tight"
     out_pos = np.full((E, 3), np.nan)
     out_cov = np.full((E, 3, 3), np.nan)

@@ -153,6 +153,7 @@ class LocatorCore:
                 pass
             elif self._bank is None:
                 self._bank = TrackBank(1, self.settings.track_options(), len(self._pos))
+                self._bank.roadway = getattr(self.settings.band, "roadway", None)
             else:
                 self._bank.grow(len(self._tags))
         return idx

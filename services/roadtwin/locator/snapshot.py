@@ -13,6 +13,7 @@ from numpy.typing import NDArray
 
 from roadtwin.config import SOLVERS, LocatorConfig
 from roadtwin.geometry.chan import chan, observable
+from roadtwin.geometry.coplanar import NEAR_COPLANAR_RTOL, collinear, coplanar_solve, thickness
 from roadtwin.geometry.crlb import crlb_covariance
 from roadtwin.geometry.roadway import Roadway, inside
 from roadtwin.geometry.taylor import chan_taylor, taylor
@@ -105,6 +106,12 @@ def solve_snapshots(
     (coplanar or collinear: ``chan.observable``), whose fix is not finite, or whose GDOP
     exceeds max_gdop, or that lies outside ``band`` (the site's, :func:`site_band`), gets ok
     False and its reason in why (SNAPSHOT_REASONS).
+
+    Where ``band`` is a :class:`RoadwayGate`, frames whose anchors are coplanar or nearly
+    (``geometry.coplanar``: thickness below NEAR_COPLANAR_RTOL, e.g. all on the roof) are
+    solved in their plane and put on the side of it the roadway allows (whatever ``solver``
+    says: the plane solve is always refined by Taylor); collinear ones stay
+    degenerate_geometry.
     """
     E, m = anchors.shape[0], anchors.shape[-2]
     pos = np.full((E, 3), np.nan)
@@ -112,10 +119,18 @@ def solve_snapshots(
     finite_d = np.all(np.isfinite(d), axis=-1)
     why = np.where(~observable(anchors), SNAP_DEGENERATE,
                    np.where(finite_d, SNAP_OK, SNAP_NO_SOLUTION)).astype(np.int8)  # fmt: skip
-    sel = np.flatnonzero(why == SNAP_OK)
+    Q = frame_covariance(sigma_toa_m, m)
+    flat = np.zeros(E, dtype=bool)
+    if isinstance(band, RoadwayGate):
+        flat = finite_d & ~collinear(anchors) & (thickness(anchors) < NEAR_COPLANAR_RTOL)
+        why[flat] = SNAP_OK
+        cop = np.flatnonzero(flat)
+        if cop.size:
+            res, _ = coplanar_solve(anchors[cop], d[cop], Q, band.roadway)
+            pos[cop], cov[cop] = res.pos, res.cov
+    sel = np.flatnonzero((why == SNAP_OK) & ~flat)
     if sel.size:
         a, dd = anchors[sel], d[sel]
-        Q = frame_covariance(sigma_toa_m, m)
         if solver == "chan":
             p = chan(a, dd, Q=Q)
             c = crlb_covariance(p, a, sigma_toa_m)

@@ -27,6 +27,7 @@ from roadtwin.errors import RoadtwinError
 from roadtwin.geometry.kalman import kf_update
 from roadtwin.geometry.mckf import DEFAULT_SIGMA, mckf_update
 from roadtwin.geometry.nlos_modes import ModeBank, NlosModeModel
+from roadtwin.geometry.roadway import Roadway, inside
 from roadtwin.geometry.robust import robust_fix, robust_pairs_fix
 from roadtwin.geometry.tight import STATE_DIM, TdoaTracker
 
@@ -112,6 +113,15 @@ class TrackOptions:
     max_silence_s: float = DEFAULT_MAX_SILENCE_S
 
 
+#: A filtered estimate further than this outside the roadway (m) restarts its track at the
+#: frame's snapshot fix (issue 20): with anchors in one plane the TDOA updates fit the mirror
+#: image through it as well as the truth, so a track pushed across the roof plane by an NLOS
+#: burst would stay above the roof for good. 0: on the roof-only roadway (10 anchors, 10 %
+#: NLOS, seeds 1-3) 0.3 m let NLOS bursts hold tracks against a wall (RMSE 15.9 cm on seed 1),
+#: 0 gave 13.6 (tests/bench/bench_roadway.py).
+TRACK_ROADWAY_MARGIN_M = 0.0
+
+
 class TrackBank:
     """Per-tag CV trackers for `n_tags` tags, all updated in vectorised batches."""
 
@@ -139,7 +149,10 @@ class TrackBank:
         self.agree_t_s = np.zeros(n_tags)
         self.restarts = 0
         #: Restarts by reason, beyond the lock-out ones counted in ``restarts``.
-        self.restart_reasons = {"silence": 0, "jump": 0, "lost": 0, "disagree": 0}
+        self.restart_reasons = {"silence": 0, "jump": 0, "lost": 0, "disagree": 0, "outside": 0}
+        #: The site's roadway (set by the caller): `epoch` restarts a track whose estimate
+        #: leaves it by more than TRACK_ROADWAY_MARGIN_M ("outside" restarts).
+        self.roadway: Roadway | None = None
         self.modes: ModeBank | None = None
         if options.nlos_modes and n_anchors >= 2:
             # Kalman updates inside the hypotheses: MCKF updates there (kernel_sigma) measured
@@ -429,8 +442,10 @@ class TrackBank:
         modal = self.modes is not None and anchor_idx is not None
         self._forget_silent(idx, t_s, self.modes.t_s if modal else self.tracker.t_s)  # type: ignore[union-attr]
         if modal:
-            return self.modes_epoch(idx, t_s, anchor_idx, anchors, tdoa_m, valid, pos, cov,
-                                    have_fix)  # fmt: skip
+            return self._roadway_guard(
+                idx, t_s, anchor_idx, anchors, valid, pos, cov, have_fix,
+                self.modes_epoch(idx, t_s, anchor_idx, anchors, tdoa_m, valid, pos, cov,
+                                 have_fix))  # fmt: skip
         K = idx.size
         out_pos = np.full((K, 3), np.nan)
         out_cov = np.full((K, 3, 3), np.nan)
@@ -464,7 +479,41 @@ class TrackBank:
             out_pos[part_sel], out_cov[part_sel], emitted[part_sel], from_tdoa[part_sel] = (
                 p, c, e, e,
             )  # fmt: skip
-        return out_pos, out_cov, emitted, from_tdoa
+        return self._roadway_guard(idx, t_s, anchor_idx, anchors, valid, pos, cov, have_fix,
+                                   (out_pos, out_cov, emitted, from_tdoa))  # fmt: skip
+
+    def _roadway_guard(
+        self, idx: IntArray, t_s: FloatArray, anchor_idx: IntArray | None, anchors: FloatArray,
+        valid: BoolArray, pos: FloatArray, cov: FloatArray, have_fix: BoolArray,
+        out: tuple[FloatArray, FloatArray, BoolArray, BoolArray],
+    ) -> tuple[FloatArray, FloatArray, BoolArray, BoolArray]:  # fmt: skip
+        """Estimates of `epoch` more than TRACK_ROADWAY_MARGIN_M outside ``self.roadway``:
+        the track restarts at the frame's snapshot fix (emitted instead) where it has one
+        inside, else it is not emitted and restarts at its next fix."""
+        if self.roadway is None:
+            return out
+        p, c, emitted, from_tdoa = out
+        check = np.flatnonzero(emitted & np.all(np.isfinite(p), axis=1))
+        if not check.size:
+            return out
+        bad = check[~inside(self.roadway, p[check], TRACK_ROADWAY_MARGIN_M)]
+        if not bad.size:
+            return out
+        self.restart_reasons["outside"] += int(bad.size)
+        fix_ok = have_fix[bad] & np.all(np.isfinite(pos[bad]), axis=1)
+        fix_ok[fix_ok] = inside(self.roadway, pos[bad[fix_ok]], TRACK_ROADWAY_MARGIN_M)
+        redo, drop = bad[fix_ok], bad[~fix_ok]
+        if redo.size:
+            if self.modes is not None and anchor_idx is not None:
+                self._start_modes(idx[redo], t_s[redo], pos[redo], cov[redo],
+                                  (anchor_idx[redo], anchors[redo], valid[redo]))  # fmt: skip
+            else:
+                self._start(idx[redo], t_s[redo], pos[redo], cov[redo])
+            p[redo], c[redo], from_tdoa[redo] = pos[redo], cov[redo], False
+        if drop.size:
+            self.started[idx[drop]] = False
+            emitted[drop] = from_tdoa[drop] = False
+        return p, c, emitted, from_tdoa
 
     def epoch_isolated(
         self, idx: IntArray, t_s: FloatArray, anchors: FloatArray, tdoa_m: FloatArray,

@@ -1,7 +1,9 @@
 """Write a simulation as the file set of the offline CLI (DESIGN.md formats, exact headers).
 
 anchors.json      {"frame": "roadway", "anchors": [{"id": "A1", "position": [x, y, z]}, ...]}
-body.json         {"tags": {"E": [bx, by, bz], ...}}           (the selected machine)
+                  (+ "roadway": {"axis_m", "width_m", "height_m"} where the scenario has one)
+body.json         {"tags": {"E": [bx, by, bz], ...}}           (the selected machine;
+                  + "origin_height_m" for a machine standing on the floor)
 tdoa.csv          t,tag,anchor_a,anchor_b,tdoa_m
 truth_fixes.csv   t,tag,x,y,z                                  (every blink of every tag)
 truth_pose.csv    t,x,y,z,heading_deg,pitch_deg,roll_deg       (the selected machine)
@@ -18,7 +20,18 @@ from numpy.typing import NDArray
 from roadtwin.errors import ConfigError
 from roadtwin.sim.channel import ChannelConfig
 from roadtwin.sim.generate import Simulation, TdoaRows, async_pairs, simulate, sync_frames
-from roadtwin.sim.site import Scenario, indoor, many_tags, paper_lab, roadway
+from roadtwin.sim.site import (
+    Scenario,
+    indoor,
+    many_tags,
+    paper_lab,
+    roadway,
+    roadway_100,
+    roadway_tags,
+    roof_only,
+    walls_roof,
+)
+from roadtwin.site_roadway import roadway_json
 
 TDOA_HEADER = "t,tag,anchor_a,anchor_b,tdoa_m"
 FIXES_HEADER = "t,tag,x,y,z"
@@ -28,7 +41,8 @@ POSE_HEADER = "t,x,y,z,heading_deg,pitch_deg,roll_deg"
 #: below every physical error, so the files carry the simulation at full useful precision.
 DECIMALS = 9
 
-SCENARIOS = ("paper_lab", "roadway", "many_tags", "indoor")
+SCENARIOS = ("paper_lab", "roadway", "many_tags", "indoor", "roof_only", "walls_roof",
+             "roadway_100", "roadway_tags")
 MODES = ("sync", "async")
 
 
@@ -101,12 +115,16 @@ def write_simulation(
             ("truth_pose", "csv"),
         )
     }
-    anchors = {
+    anchors: dict[str, object] = {
         "frame": sc.frame,
         "anchors": [{"id": a.id, "position": [float(v) for v in a.position]} for a in sc.anchors],
     }
+    if sc.roadway is not None:
+        anchors["roadway"] = roadway_json(sc.roadway)
     paths["anchors"].write_text(json.dumps(anchors, indent=2) + "\n", encoding="utf-8")
-    body = {"tags": {k: [float(v) for v in b] for k, b in mach.tags.items()}}
+    body: dict[str, object] = {"tags": {k: [float(v) for v in b] for k, b in mach.tags.items()}}
+    if mach.origin_height_m is not None:
+        body["origin_height_m"] = float(mach.origin_height_m)
     paths["body"].write_text(json.dumps(body, indent=2) + "\n", encoding="utf-8")
     write_tdoa_csv(paths["tdoa"], rows)
     rec, truth = sim.records, sim.truth
@@ -138,7 +156,11 @@ def write_simulation(
 
 def build_scenario(name: str, n_tags: int = 1000, motion: str = "stop_and_go") -> Scenario:
     """Scenario by name: "paper_lab" (motion "stop_and_go" | "continuous"), "roadway",
-    "many_tags" (n_tags tags in the roadway), "indoor" (cluttered 8-anchor hall, a flying tag)."""
+    "many_tags" (n_tags tags in the roadway), "indoor" (cluttered 8-anchor hall, a flying tag),
+    and the roadways of issue 20 (each with its roadway model): "roof_only" (40 m, 10 anchors
+    on the roof at one height), "walls_roof" (40 m, 8 anchors on walls and roof every 5.7 m),
+    "roadway_100" (100 m, 21 staggered anchors every 5 m, three roadheaders), "roadway_tags"
+    (that roadway with n_tags single tags at 0.3 - 2.5 m)."""
     if name == "paper_lab":
         return paper_lab(motion)
     if name == "roadway":
@@ -147,6 +169,14 @@ def build_scenario(name: str, n_tags: int = 1000, motion: str = "stop_and_go") -
         return many_tags(n_tags)
     if name == "indoor":
         return indoor()
+    if name == "roof_only":
+        return roof_only()
+    if name == "walls_roof":
+        return walls_roof()
+    if name == "roadway_100":
+        return roadway_100()
+    if name == "roadway_tags":
+        return roadway_tags(n_tags)
     raise ConfigError(f"scenario must be one of {SCENARIOS}, got {name!r}")
 
 
@@ -165,11 +195,13 @@ def simulate_to_dir(
     nlos: bool | None = None,
     reference: str = "first",
     machine: str | None = None,
+    nlos_share: float | None = None,
 ) -> dict[str, Path]:
     """CLI entry (`roadtwin simulate`): build a named scenario, pick the channel, write the files.
 
     los=True starts from ChannelConfig.los(); sigma_toa_m / p_miss / nlos override single
-    parameters of the chosen channel when given.
+    parameters of the chosen channel when given; nlos_share (0 < f < 1) sets the share of time
+    a link is obstructed (mean_clear_s = mean_obstructed_s (1 - f) / f).
     """
     sc = build_scenario(scenario, n_tags=n_tags, motion=motion)
     cfg = ChannelConfig.los() if los else ChannelConfig()
@@ -180,5 +212,9 @@ def simulate_to_dir(
         changes["p_miss"] = float(p_miss)
     if nlos is not None:
         changes["nlos"] = bool(nlos)
+    if nlos_share is not None:
+        if not 0.0 < nlos_share < 1.0:
+            raise ConfigError(f"nlos_share must be in (0, 1), got {nlos_share!r}")
+        changes["mean_clear_s"] = cfg.mean_obstructed_s * (1.0 - nlos_share) / nlos_share
     cfg = cfg.with_(**changes) if changes else cfg
     return write_scenario_files(out_dir, sc, duration_s, seed, mode, los, cfg, reference, machine)

@@ -8,6 +8,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from roadtwin.errors import ConfigError
+from roadtwin.geometry.roadway import Roadway, point_at, station
 from roadtwin.sim.trajectory import (
     DEFAULT_WOBBLE,
     NO_WOBBLE,
@@ -77,6 +78,9 @@ class Machine:
     tags: dict[str, tuple[float, float, float]]
     trajectory: Trajectory
     blink_rate_hz: float = PAPER_BLINK_RATE_HZ
+    #: Height of the body origin over the floor when the machine stands level (BODY.json
+    #: origin_height_m); None = not a floor-standing machine (a flying tag, a person's tag).
+    origin_height_m: float | None = None
 
     def __post_init__(self) -> None:
         if not self.tags:
@@ -109,6 +113,8 @@ class Scenario:
     default_duration_s: float = 60.0
     extra: dict[str, float] = field(default_factory=dict)
     obstacles: tuple[Obstacle, ...] = ()
+    #: The roadway (anchors.json "roadway"); None = none described (the lab, the hall).
+    roadway: Roadway | None = None
 
     def __post_init__(self) -> None:
         ids = [a.id for a in self.anchors]
@@ -225,8 +231,149 @@ def _advance(start_x: float, y: float, length_m: float, speed_mps: float) -> Tra
 def roadway(length_advance_m: float = 50.0, speed_mps: float = ROADHEADER_SPEED_MPS) -> Scenario:
     """An 80 m x 5 m x 3.5 m roadway with 21 staggered anchors; roadheader RH1 advances along x."""
     traj = _advance(ROADHEADER_START_X_M, ROADWAY_WIDTH_M / 2, length_advance_m, speed_mps)
-    rh1 = Machine("RH1", dict(ROADHEADER_BODY), traj, PAPER_BLINK_RATE_HZ)
-    return Scenario("roadway", roadway_anchors(), (rh1,), default_duration_s=traj.end_s)
+    rh1 = Machine("RH1", dict(ROADHEADER_BODY), traj, PAPER_BLINK_RATE_HZ,
+                  origin_height_m=ROADHEADER_CENTRE_Z_M)
+    road = Roadway.straight([0.0, ROADWAY_WIDTH_M / 2, 0.0],
+                            [ROADWAY_LENGTH_M, ROADWAY_WIDTH_M / 2, 0.0], ROADWAY_WIDTH_M,
+                            ROADWAY_HEIGHT_M)  # fmt: skip
+    return Scenario("roadway", roadway_anchors(), (rh1,), default_duration_s=traj.end_s,
+                    roadway=road)
+
+
+# ---------------------------------------------------------------------------------------------
+# Roadway layouts of issue 20: the roadway model in the scenario (and in anchors.json), the
+# machines on its floor. Site frame: x along the roadway, y = 0 its centreline, z = 0 the floor.
+
+#: Cross-section of the issue-20 roadways (m).
+RW_WIDTH_M = 5.0
+RW_HEIGHT_M = 3.5
+#: Roof anchors hang this far under the roof (3.45 m), staggered this far either side of the
+#: centreline (roof bolts across the section).
+RW_ROOF_Z_M = 3.45
+RW_ROOF_STAGGER_M = 1.5
+#: Wall anchors: left rib high, right rib low, 10 cm off the rib; roof ones at 3.4 m. So the
+#: anchors hang at 1.8 - 3.4 m, as mines install them.
+RW_LEFT_Z_M = 2.6
+RW_RIGHT_Z_M = 1.8
+RW_ROOF_MIXED_Z_M = 3.4
+RW_RIB_INSET_M = 0.1
+#: The roadheaders' advance in these scenarios (m/s while cutting) and the default run (s).
+RW_SPEED_MPS = 0.05
+RW_DURATION_S = 60.0
+
+
+def _rw(length_m: float) -> Roadway:
+    return Roadway.straight([0.0, 0.0, 0.0], [length_m, 0.0, 0.0], RW_WIDTH_M, RW_HEIGHT_M)
+
+
+def on_floor(road: Roadway, chainage_m: FloatArray, origin_height_m: float,
+             transverse_m: float = 0.0) -> tuple[FloatArray, FloatArray]:
+    """Stations of a machine standing level on the roadway's floor: centre points (N, 3) at
+    ``origin_height_m`` over the floor at the given chainages, and (N, 3) attitudes (heading,
+    pitch, roll in degrees) along the axis's design heading and grade."""
+    c = np.asarray(chainage_m, dtype=float)
+    pos = point_at(road, c, transverse_m, origin_height_m)
+    st = station(road, pos)
+    angles = np.column_stack([np.degrees(st.design_heading_rad),
+                              np.degrees(st.design_grade_rad), np.zeros_like(c)])  # fmt: skip
+    return pos, angles
+
+
+def _roadheader(mid: str, road: Roadway, start_m: float, duration_s: float,
+                tags: dict[str, tuple[float, float, float]] | None = None) -> Machine:
+    """A roadheader (ROADHEADER_BODY) advancing along the axis from chainage start_m at
+    RW_SPEED_MPS, standing on the floor (origin ROADHEADER_CENTRE_Z_M over it), with a few
+    tenths of a degree of heading / pitch / roll drift over the design heading and grade."""
+    travel = RW_SPEED_MPS * duration_s
+    c = start_m + np.linspace(0.0, travel, 3)
+    pos, angles = on_floor(road, c, ROADHEADER_CENTRE_Z_M)
+    angles = angles + np.array([[0.0, 0.3, 0.0], [0.4, -0.2, 0.3], [-0.3, 0.1, -0.2]])
+    traj = continuous(pos, angles, RW_SPEED_MPS, DEFAULT_WOBBLE)
+    return Machine(mid, dict(tags or ROADHEADER_BODY), traj, PAPER_BLINK_RATE_HZ,
+                   origin_height_m=ROADHEADER_CENTRE_Z_M)
+
+
+def roof_only_anchors(length_m: float = 40.0, n: int = 10) -> tuple[Anchor, ...]:
+    """n anchors over length_m, all on the roof at one height (RW_ROOF_Z_M), alternately
+    RW_ROOF_STAGGER_M left and right of the centreline: one plane."""
+    xs = np.linspace(0.0, length_m, n)
+    return tuple(Anchor(f"T{i + 1:02d}", (float(x), RW_ROOF_STAGGER_M * (1 if i % 2 == 0 else -1),
+                                          RW_ROOF_Z_M)) for i, x in enumerate(xs))  # fmt: skip
+
+
+def walls_roof_anchors(length_m: float, n: int) -> tuple[Anchor, ...]:
+    """n anchors over length_m (every length_m / (n - 1)), cycling left rib high, roof, right
+    rib low: anchors at 1.8 - 3.4 m on the walls and the roof."""
+    half = RW_WIDTH_M / 2 - RW_RIB_INSET_M
+    place = ((half, RW_LEFT_Z_M), (0.0, RW_ROOF_MIXED_Z_M), (-half, RW_RIGHT_Z_M))
+    out = []
+    for i, x in enumerate(np.linspace(0.0, length_m, n)):
+        y, z = place[i % 3]
+        out.append(Anchor(f"W{i + 1:02d}", (float(x), y, z)))
+    return tuple(out)
+
+
+def roof_only(duration_s: float = RW_DURATION_S) -> Scenario:
+    """A 40 m x 5 m x 3.5 m roadway, 10 anchors all on the roof at 3.45 m (coplanar: the
+    mirror solution above the roof is refused by the roadway); roadheader RH1 advances from
+    chainage 18 m."""
+    road = _rw(40.0)
+    rh1 = _roadheader("RH1", road, 18.0, duration_s)
+    return Scenario("roof_only", roof_only_anchors(), (rh1,), default_duration_s=duration_s,
+                    roadway=road)
+
+
+def walls_roof(duration_s: float = RW_DURATION_S) -> Scenario:
+    """A 40 m x 5 m x 3.5 m roadway, 8 anchors on the walls and the roof every 5.7 m (1.8 -
+    3.4 m high); roadheader RH1 advances from chainage 18 m."""
+    road = _rw(40.0)
+    rh1 = _roadheader("RH1", road, 18.0, duration_s)
+    return Scenario("walls_roof", walls_roof_anchors(40.0, 8), (rh1,),
+                    default_duration_s=duration_s, roadway=road)  # fmt: skip
+
+
+def roadway_100(duration_s: float = RW_DURATION_S) -> Scenario:
+    """A 100 m x 5 m x 3.5 m roadway, 21 anchors staggered on the walls and the roof every 5 m
+    (1.8 - 3.4 m high), three roadheaders RH1-RH3 at chainage 15, 45 and 75 m."""
+    road = _rw(100.0)
+    machines = tuple(
+        _roadheader(f"RH{j + 1}", road, start, duration_s,
+                    {f"{k}{j + 1}": v for k, v in ROADHEADER_BODY.items()})
+        for j, start in enumerate((15.0, 45.0, 75.0)))  # fmt: skip
+    return Scenario("roadway_100", walls_roof_anchors(100.0, 21), machines,
+                    default_duration_s=duration_s, roadway=road)  # fmt: skip
+
+
+#: roadway_tags: tag heights over the floor (a person's boots to a machine's top) and speed.
+RW_TAG_Z_RANGE_M = (0.3, 2.5)
+RW_TAG_SPEED_MPS = 0.5
+RW_TAG_BLINK_RATE_HZ = 2.0
+
+
+def roadway_tags(n_tags: int = 300, duration_s: float = 20.0) -> Scenario:
+    """The 100 m roadway of roadway_100 with n_tags single tags (people, vehicles, low
+    machines) at heights 0.3 - 2.5 m over the floor, spread along and across it (within 1.5 m
+    of the walls' inside), each walking along the axis at 0.5 m/s, blinking at 2 Hz."""
+    if n_tags < 1:
+        raise ConfigError("n_tags must be >= 1")
+    road = _rw(100.0)
+    k = np.arange(n_tags)
+    # deterministic spread: golden-ratio sequences over chainage, offset and height
+    g = (np.sqrt(5.0) - 1) / 2
+    chain = 5.0 + 85.0 * ((k * g) % 1.0)
+    across = (RW_WIDTH_M / 2 - 0.3) * (2 * ((k * g * g + 0.5) % 1.0) - 1)
+    lo, hi = RW_TAG_Z_RANGE_M
+    height = lo + (hi - lo) * ((k * 0.7548776662 + 0.1) % 1.0)
+    machines = []
+    travel = RW_TAG_SPEED_MPS * duration_s
+    for j in range(n_tags):
+        c = np.array([chain[j], chain[j] + travel])
+        pos = point_at(road, c, across[j], height[j])
+        traj = continuous(pos, np.zeros((2, 3)), RW_TAG_SPEED_MPS, NO_WOBBLE)
+        machines.append(Machine(f"P{j + 1:04d}", {f"P{j + 1:04d}": (0.0, 0.0, 0.0)}, traj,
+                                RW_TAG_BLINK_RATE_HZ))
+    return Scenario(f"roadway_tags_{n_tags}", walls_roof_anchors(100.0, 21), tuple(machines),
+                    tdma_slot_s=0.0, default_duration_s=duration_s, roadway=road)
 
 
 #: many_tags: machines of 3 tags each, 1.5 m apart along x starting at x = 2 m, in the roadway.
