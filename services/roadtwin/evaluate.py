@@ -56,7 +56,8 @@ class Score:
 
 def anchor_set(sim: Simulation) -> AnchorSet:
     sc = sim.scenario
-    return AnchorSet(frame=sc.frame, ids=sc.anchor_ids, positions_m=sc.anchor_positions)
+    return AnchorSet(frame=sc.frame, ids=sc.anchor_ids, positions_m=sc.anchor_positions,
+                     roadway=sc.roadway)
 
 
 def tdoa_table(rows: TdoaRows) -> TdoaTable:
