@@ -165,3 +165,34 @@ def test_simulate_lists_the_roadway_scenarios() -> None:
     assert len(r100.anchors) == 21 and len(r100.machines) == 3
     z = r100.anchor_positions[:, 2]
     assert z.min() == 1.8 and z.max() == 3.4
+
+
+def test_a_sites_simulated_machines_stand_on_its_roadway_floor() -> None:
+    """`roadtwin up --config` with a roadway: the machines drive its (bent) centreline on its
+    floor, at their origin height, not at a height derived from the anchors."""
+    from roadtwin.sim.live import DERIVED_ORIGIN_HEIGHT_M, scenario_for_site
+
+    sc = build_scenario("roadway_100")
+    site = site_of(sc)
+    bent = {"axis_m": [[0.0, 0.0, 0.0], [50.0, 0.0, 1.0], [100.0, 8.0, 0.5]], "width_m": 5.0,
+            "height_m": 3.5}  # fmt: skip
+    data = {"site": {"name": "bent", "roadway": bent},
+            "anchors": [{"id": a.id, "position_m": [a.position_m[0], a.position_m[1]
+                                                   + (0.16 * max(a.position_m[0] - 50, 0)),
+                                                   a.position_m[2] + 0.5]}
+                        for a in site.anchors],
+            "machines": [{"id": m.id, "tags": {k: list(v) for k, v in m.tags.items()}}
+                         for m in site.machines],
+            "bus": {"mode": "peer"}}  # fmt: skip
+    bent_site = parse_site(data, "bent.toml")
+    road = bent_site.roadway
+    assert road is not None
+    live = scenario_for_site(bent_site)
+    sim = simulate(live, 60.0, 1, ChannelConfig.los())
+    for m in live.machines:
+        st = station(road, sim.truth.pose_pos_m[m.id])
+        np.testing.assert_allclose(st.vertical_m, DERIVED_ORIGIN_HEIGHT_M, atol=0.05)
+        np.testing.assert_allclose(st.transverse_m, 0.0, atol=0.05)
+        # level along the grade: the pitch follows the design grade (+- the lap's tilt)
+        pitch = sim.truth.pose_angles_deg[m.id][:, 1]
+        assert np.all(np.abs(pitch - np.degrees(st.design_grade_rad)) < 1.0)

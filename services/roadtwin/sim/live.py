@@ -60,7 +60,15 @@ from roadtwin.errors import ConfigError, RoadtwinError
 from roadtwin.messages import MachinePose
 from roadtwin.sim.channel import ChannelConfig
 from roadtwin.sim.generate import ReceiveRecords, Simulation, simulate
-from roadtwin.sim.site import PAPER_BLINK_RATE_HZ, Anchor, Machine, Scenario, paper_lab
+from roadtwin.sim.site import (
+    PAPER_BLINK_RATE_HZ,
+    ROADHEADER_CENTRE_Z_M,
+    Anchor,
+    Machine,
+    Scenario,
+    on_floor,
+    paper_lab,
+)
 from roadtwin.sim.trajectory import continuous
 from roadtwin.uwb_wire import MAX_RX_PS, AnchorReport, MacSigner, encode
 
@@ -79,8 +87,14 @@ DERIVED_MARGIN_FRACTION = 0.2
 #: Attitude (heading, pitch, roll, degrees) at the start and at the end of a derived lap: a
 #: small turn and tilt, so all three angles are exercised.
 DERIVED_ANGLES_DEG = ((0.0, 0.5, 0.0), (2.0, -0.5, 0.5))
-#: Machine centre height above the lowest anchor as a fraction of the anchors' z extent.
+#: Machine centre height above the lowest anchor as a fraction of the anchors' z extent
+#: (a site without a roadway).
 DERIVED_CENTRE_Z_FRACTION = 0.3
+#: A site's machines with its roadway: they stand on its floor, their body origin this high
+#: over it (BODY.json origin_height_m; the site machine's own origin_height_m where it has one),
+#: lowered where their tags would not fit under the roof, and keep this clear of the roof.
+DERIVED_ORIGIN_HEIGHT_M = ROADHEADER_CENTRE_Z_M
+DERIVED_ROOF_CLEARANCE_M = 0.1
 #: Longest single sleep, so a stop request is seen promptly.
 STOP_POLL_S = 0.1
 #: Flag of every truth MachinePose.
@@ -100,6 +114,8 @@ def scenario_for_site(site: SiteConfig, lap_s: float = DERIVED_LAP_S) -> Scenari
         return paper_lab()
     if not site.machines:
         raise ConfigError(f"{site.source}: no [[machines]]: nothing to simulate")
+    if site.roadway is not None:
+        return _on_roadway(site, lap_s)
     pos = site.anchor_positions_m()
     lo, hi = pos.min(axis=0), pos.max(axis=0)
     ext = hi - lo
@@ -124,6 +140,36 @@ def scenario_for_site(site: SiteConfig, lap_s: float = DERIVED_LAP_S) -> Scenari
         machines.append(Machine(m.id, dict(m.tags), traj, PAPER_BLINK_RATE_HZ))
     anchors = tuple(Anchor(a.id, a.position_m) for a in site.anchors)
     return Scenario(site.name, anchors, tuple(machines), default_duration_s=lap_s)
+
+
+def _on_roadway(site: SiteConfig, lap_s: float) -> Scenario:
+    """The machines of a site with a roadway: on its centreline, standing level on its floor
+    (origin height DERIVED_ORIGIN_HEIGHT_M, or the machine's own origin_height_m), along its
+    design heading and grade, each tramming DERIVED_SPEED_MPS from its own start chainage
+    (spread over the middle 60 % of the roadway), with DERIVED_ANGLES_DEG of turn and tilt."""
+    road = site.roadway
+    assert road is not None
+    length = road.length_m
+    lo, span = DERIVED_MARGIN_FRACTION * length, (1 - 2 * DERIVED_MARGIN_FRACTION) * length
+    travel = min(DERIVED_SPEED_MPS * lap_s, span)
+    n = len(site.machines)
+    machines = []
+    for j, m in enumerate(site.machines):
+        body = m.body_positions_m()
+        own = getattr(m, "origin_height_m", None)  # a site machine may carry it (BODY.json)
+        height = float(own) if own else DERIVED_ORIGIN_HEIGHT_M
+        top = road.height_m - DERIVED_ROOF_CLEARANCE_M - float(body[:, 2].max())
+        height = max(min(height, top), -float(body[:, 2].min()))
+        start = lo + (j * span / n) % max(span - travel, 1e-3)
+        k = max(2, math.ceil(travel) + 1)  # a station every metre or less: on a bent axis
+        pos, angles = on_floor(road, np.linspace(start, start + travel, k), height)
+        a0, a1 = np.array(DERIVED_ANGLES_DEG)
+        angles = angles + a0 + np.linspace(0.0, 1.0, k)[:, None] * (a1 - a0)
+        traj = continuous(pos, angles, DERIVED_SPEED_MPS)
+        machines.append(Machine(m.id, dict(m.tags), traj, PAPER_BLINK_RATE_HZ,
+                                origin_height_m=height))  # fmt: skip
+    anchors = tuple(Anchor(a.id, a.position_m) for a in site.anchors)
+    return Scenario(site.name, anchors, tuple(machines), default_duration_s=lap_s, roadway=road)
 
 
 @dataclass
