@@ -38,6 +38,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from roadtwin.geometry import roadway as rw
 from roadtwin.messages import MachinePose, Message, PlcSample, TagFix
 
 FloatArray = NDArray[np.float64]
@@ -401,6 +402,40 @@ def roadway_scene(road: Roadway, t_ns: int, frame: str = DEFAULT_FRAME) -> dict[
     return _update(entity)
 
 
+def roadway_model_scene(road: rw.Roadway, t_ns: int,
+                        frame: str = DEFAULT_FRAME) -> dict[str, Any]:
+    """SceneUpdate of the site's roadway model ([site.roadway]): per axis segment a floor, two
+    walls and a roof along the segment's heading and grade, and the centreline as a line on
+    the floor; one entity ``roadway`` in the site frame (issue 20)."""
+    a = road.axis_m
+    cubes = []
+    width, height = road.width_m, road.height_m
+    for k in range(len(a) - 1):
+        p0, p1 = a[k], a[k + 1]
+        d = p1 - p0
+        run = math.hypot(d[0], d[1])
+        length = math.hypot(run, d[2])
+        q = quaternion_from_euler(math.degrees(math.atan2(d[1], d[0])),
+                                  math.degrees(math.atan2(d[2], run)), 0.0)  # fmt: skip
+        mid = (p0 + p1) / 2
+
+        def at(across: float, up: float, q: FloatArray = q, mid: FloatArray = mid) -> tuple[
+                float, float, float]:  # fmt: skip
+            off = _rotate(q, (0.0, across, up))
+            return float(mid[0] + off[0]), float(mid[1] + off[1]), float(mid[2] + off[2])
+
+        cubes += [
+            _solid(at(0.0, -SLAB_M / 2), (length, width, SLAB_M), FLOOR_COLOR, q),
+            _solid(at(width / 2, height / 2), (length, SLAB_M, height), WALL_COLOR, q),
+            _solid(at(-width / 2, height / 2), (length, SLAB_M, height), WALL_COLOR, q),
+            _solid(at(0.0, height + SLAB_M / 2), (length, width, SLAB_M), WALL_COLOR, q),
+        ]
+    axis = _line([(float(p[0]), float(p[1]), float(p[2]) + 0.01) for p in a], AXIS_COLOR)
+    entity = _entity(t_ns, frame, "roadway", 0, False, {"length_m": f"{road.length_m:.2f}"},
+                     cubes=cubes, lines=[axis])  # fmt: skip
+    return _update(entity)
+
+
 def body_scene(
     pose: MachinePose, body_size_m: Sequence[float] = DEFAULT_BODY_SIZE_M
 ) -> dict[str, Any]:
@@ -482,12 +517,15 @@ class SceneBuilder:
         axis_start_m: Sequence[float] = (),
         axis_end_m: Sequence[float] = (),
         model: MachineModel | None = None,
+        roadway_model: rw.Roadway | None = None,
     ) -> None:
         self.anchors = {str(k): tuple(float(c) for c in v) for k, v in (anchors or {}).items()}
         self.frame = frame
         self.body_size_m = tuple(float(c) for c in body_size_m)
         self.model = model or MachineModel(body_size_m=self.body_size_m)  # type: ignore[arg-type]
         self.roadway = roadway_of(self.anchors, axis_start_m, axis_end_m)
+        #: The site's roadway model: drawn instead of the box spanned by the anchors.
+        self.roadway_model = roadway_model
         self.boom: dict[str, tuple[float, float]] = {}
 
     def static(self, t_ns: int) -> list[tuple[str, dict[str, Any]]]:
@@ -495,7 +533,9 @@ class SceneBuilder:
         out: list[tuple[str, dict[str, Any]]] = []
         if self.anchors:
             out.append((SCENE_TOPIC, anchors_scene(self.anchors, t_ns, self.frame)))
-        if self.roadway is not None:
+        if self.roadway_model is not None:
+            out.append((SCENE_TOPIC, roadway_model_scene(self.roadway_model, t_ns, self.frame)))
+        elif self.roadway is not None:
             out.append((SCENE_TOPIC, roadway_scene(self.roadway, t_ns, self.frame)))
         return out
 

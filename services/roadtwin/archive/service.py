@@ -49,6 +49,7 @@ from roadtwin.archive import foxglove
 from roadtwin.archive.replay import ReplayStats, replay
 from roadtwin.archive.writer import DEFAULT_CHUNK_BYTES, DEFAULT_FLUSH_S, ArchiveWriter
 from roadtwin.errors import RoadtwinError
+from roadtwin.geometry.roadway import Roadway
 from roadtwin.messages import Message
 from roadtwin.services import SYSTEM_CLOCK, AheadGuard, Clock, Inbox, ServiceLoop
 
@@ -95,6 +96,8 @@ class ArchiverSettings:
     #: [site] planned axis (the roadway drawn on /scene follows it).
     axis_start_m: tuple[float, ...] = ()
     axis_end_m: tuple[float, ...] = ()
+    #: The site's roadway ([site.roadway]): drawn on /scene.
+    roadway: Roadway | None = None
     #: Where the site file came from, and its content as JSON without secrets (site_document),
     #: written into every archive file (metadata and the site.json attachment).
     site_source: str = ""
@@ -116,6 +119,7 @@ def settings_from_site(site_config: SiteConfig) -> ArchiverSettings:
         max_ahead_s=float(site_config.site.max_ahead_s),
         axis_start_m=tuple(site_config.site.axis_start_m),
         axis_end_m=tuple(site_config.site.axis_end_m),
+        roadway=site_config.roadway,
         site_source=site_config.source,
         site_json=site_document(site_config),
     )
@@ -207,6 +211,7 @@ class Archiver:
             frame=settings.frame,
             axis_start_m=settings.axis_start_m,
             axis_end_m=settings.axis_end_m,
+            roadway=settings.roadway,
             site_name=settings.site,
             site_json=settings.site_json,
             site_source=settings.site_source,

@@ -50,6 +50,7 @@ from mcap.writer import CompressionType, Writer
 from roadtwin import __version__, keys
 from roadtwin.archive import foxglove
 from roadtwin.errors import ConfigError, InputError
+from roadtwin.geometry.roadway import Roadway
 from roadtwin.messages import Message
 from roadtwin.schemas_gen import render, schema_for
 
@@ -131,6 +132,7 @@ class ArchiveWriter:
         body_size_m: machine body box drawn in machine/<id>.
         foxglove_channels: write /tf and /scene (default True).
         axis_start_m, axis_end_m: the planned axis ([site]), along which the roadway is drawn.
+        roadway: the site's roadway model ([site.roadway]), drawn instead when given.
         site_name: written in the ``roadtwin.site`` metadata of each file.
         site_json: the site file as JSON (no secrets), attached to each file as ``site.json``
             (None: no attachment).
@@ -168,6 +170,7 @@ class ArchiveWriter:
         site_name: str = "",
         site_json: str | None = None,
         site_source: str = "",
+        roadway: Roadway | None = None,
     ) -> None:
         if rotate_bytes <= 0 or rotate_s <= 0 or chunk_size <= 0 or flush_s <= 0:
             raise ConfigError(
@@ -198,6 +201,7 @@ class ArchiveWriter:
             body_size_m=self.body_size_m,
             axis_start_m=axis_start_m,
             axis_end_m=axis_end_m,
+            roadway_model=roadway,
         )
         self.site_name = site_name
         self.site_json = site_json

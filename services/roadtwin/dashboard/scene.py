@@ -13,6 +13,7 @@ from typing import Any
 import numpy as np
 
 from roadtwin.config import SiteConfig
+from roadtwin.geometry.roadway import Roadway
 from roadtwin.plc.variables import BY_NAME, MODE_NAMES
 
 #: Body margin around the tag layout when the site gives no size (m).
@@ -35,15 +36,22 @@ def unit_of(name: str) -> str:
 
 
 def axis(site: SiteConfig) -> tuple[list[float], list[float]]:
-    """The planned axis: start and end points (the x axis of the site frame when unset)."""
+    """The planned axis: start and end points (the roadway's centreline ends; the x axis of the
+    site frame when the site has no roadway)."""
+    if site.roadway is not None:
+        return site.roadway.axis_m[0].tolist(), site.roadway.axis_m[-1].tolist()
     if site.site.axis_start_m and site.site.axis_end_m:
         return list(site.site.axis_start_m), list(site.site.axis_end_m)
     xs = site.anchor_positions_m()[:, 0]
     return [float(xs.min()), 0.0, 0.0], [float(xs.max()), 0.0, 0.0]
 
 
-def roadway(site: SiteConfig) -> dict[str, float]:
-    """Floor/walls/roof box: x from..to, y right..left wall, z floor..roof."""
+def roadway(site: SiteConfig) -> dict[str, Any]:
+    """Floor/walls/roof box: x from..to, y right..left wall, z floor..roof. With the site's
+    roadway ([site.roadway]) the box bounds it, and ``segments`` describe it: one per axis
+    segment, its floor start and end points, width and height (the page draws those)."""
+    if site.roadway is not None:
+        return roadway_of_model(site.roadway)
     d = site.dashboard
     p = site.anchor_positions_m()
     lo, hi = p.min(axis=0), p.max(axis=0)
@@ -57,6 +65,23 @@ def roadway(site: SiteConfig) -> dict[str, float]:
     z0 = min(0.0, float(lo[2]))
     z1 = z0 + d.roadway_height_m if d.roadway_height_m > 0 else max(float(hi[2]), z0 + 1.0)
     return {"x0": x0, "x1": x1, "y0": y0, "y1": y1, "z0": z0, "z1": z1}
+
+
+def roadway_of_model(road: Roadway) -> dict[str, Any]:
+    """The page's roadway of a Roadway: its bounding box and its segments (see `roadway`)."""
+    a = road.axis_m
+    d = np.diff(a[:, :2], axis=0)
+    left = np.stack([-d[:, 1], d[:, 0]], axis=1) / np.hypot(d[:, 0], d[:, 1])[:, None]
+    half = road.width_m / 2
+    corners = np.concatenate([a[:-1, :2] + half * left, a[:-1, :2] - half * left,
+                              a[1:, :2] + half * left, a[1:, :2] - half * left])  # fmt: skip
+    lo, hi = corners.min(axis=0), corners.max(axis=0)
+    segments = [{"start_m": a[k].tolist(), "end_m": a[k + 1].tolist(), "width_m": road.width_m,
+                 "height_m": road.height_m} for k in range(len(a) - 1)]  # fmt: skip
+    return {"x0": float(lo[0]), "x1": float(hi[0]), "y0": float(lo[1]), "y1": float(hi[1]),
+            "z0": float(a[:, 2].min()), "z1": float(a[:, 2].max() + road.height_m),
+            "segments": segments, "axis_m": a.tolist(), "width_m": road.width_m,
+            "height_m": road.height_m, "length_m": road.length_m}  # fmt: skip
 
 
 def body_size(site: SiteConfig, tags: np.ndarray) -> dict[str, float]:

@@ -40,6 +40,7 @@ from roadtwin import keys
 from roadtwin.archive import foxglove as views
 from roadtwin.archive.writer import message_schema_bytes
 from roadtwin.errors import RoadtwinError
+from roadtwin.geometry.roadway import Roadway
 from roadtwin.messages import Message
 from roadtwin.services import SYSTEM_CLOCK, AheadGuard, Clock, Inbox, ServiceError, ServiceLoop
 
@@ -72,6 +73,8 @@ class LiveSettings:
     anchors: Mapping[str, tuple[float, float, float]] = field(default_factory=dict)
     axis_start_m: tuple[float, ...] = ()
     axis_end_m: tuple[float, ...] = ()
+    #: The site's roadway ([site.roadway]): drawn on /scene.
+    roadway: Roadway | None = None
     tls_certificate: str = ""
     tls_private_key: str = ""
     backlog: int = 1024
@@ -102,6 +105,7 @@ def settings_from_site(site_config: SiteConfig) -> LiveSettings:
         anchors={a.id: tuple(a.position_m) for a in site_config.anchors},
         axis_start_m=tuple(site_config.site.axis_start_m),
         axis_end_m=tuple(site_config.site.axis_end_m),
+        roadway=site_config.roadway,
         tls_certificate=fox.tls_certificate,
         tls_private_key=fox.tls_private_key,
         backlog=fox.backlog,
@@ -140,7 +144,8 @@ class FoxgloveLive:
         self.ahead = AheadGuard(settings.max_ahead_s, clock_ns)
         self.scene = views.SceneBuilder(settings.anchors, frame=settings.frame,
                                         axis_start_m=settings.axis_start_m,
-                                        axis_end_m=settings.axis_end_m)  # fmt: skip
+                                        axis_end_m=settings.axis_end_m,
+                                        roadway_model=settings.roadway)  # fmt: skip
         self.context = fg.Context()
         self._channels: dict[str, fg.Channel] = {}
         self._static_due = threading.Event()

@@ -39,8 +39,10 @@ def _axis_of(config: Path | None) -> Axis:
     from roadtwin.config import load_site
     from roadtwin.twin_store.backend import axis_of_site
 
-    a = axis_of_site(load_site(config).site)
-    return Axis(a["axis_x0_m"], a["axis_y0_m"], a["axis_ux"], a["axis_uy"])  # type: ignore[arg-type]
+    site = load_site(config)
+    a = axis_of_site(site.site, site.roadway)
+    return Axis(a["axis_x0_m"], a["axis_y0_m"], a["axis_ux"], a["axis_uy"],  # type: ignore[arg-type]
+                roadway=site.roadway)
 
 
 def table2_job(

@@ -6,7 +6,8 @@ Shift report, for one machine over one shift [t0, t1):
   intervals between two poses longer than pose_gap_s (before the first and after the last
   pose of the shift there is no data: counted in time_unknown_s, not as a gap);
 - distance advanced = s(last pose) - s(first pose) along the planned axis,
-  s = (x - a_x) u_x + (y - a_y) u_y; path length = sum of plan-view steps of the windows below;
+  s = (x - a_x) u_x + (y - a_y) u_y, or the chainage along the site's roadway centreline
+  where it has one (geometry.roadway.station: exact on a bent axis); path length = sum of plan-view steps of the windows below;
 - moving / stopped: the pose is averaged over windows of ``window_s`` (jitter of a 10 Hz pose
   averages down by sqrt(n)); a window whose mean moved more than ``moving_mps * window_s``
   from the previous window's is moving, else stopped; windows without poses are unknown;
@@ -28,7 +29,10 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import numpy as np
 import polars as pl
+
+from roadtwin.geometry.roadway import Roadway, station
 
 #: Averaging window of the moving / stopped classification (s).
 WINDOW_S = 5.0
@@ -46,15 +50,25 @@ NS = 1_000_000_000
 
 @dataclass(frozen=True)
 class Axis:
-    """Planned axis: origin (x0, y0), plan-view unit vector (ux, uy)."""
+    """Planned axis: origin (x0, y0), plan-view unit vector (ux, uy); or the site's roadway
+    (its centreline's chainage is then the distance along the axis)."""
 
     x0: float = 0.0
     y0: float = 0.0
     ux: float = 1.0
     uy: float = 0.0
+    roadway: Roadway | None = None
 
 
 def _along(axis: Axis) -> pl.Expr:
+    road = axis.roadway
+    if road is not None:
+        def chainage(xy: pl.Series) -> pl.Series:
+            pts = np.column_stack([xy.struct.field("x_m").to_numpy(),
+                                   xy.struct.field("y_m").to_numpy(), np.zeros(len(xy))])
+            return pl.Series(station(road, pts).chainage_m if len(xy) else np.zeros(0))
+
+        return pl.struct("x_m", "y_m").map_batches(chainage, return_dtype=pl.Float64)
     return (pl.col("x_m") - axis.x0) * axis.ux + (pl.col("y_m") - axis.y0) * axis.uy
 
 

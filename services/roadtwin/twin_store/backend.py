@@ -151,10 +151,18 @@ SITE_INFO = TableSpec(
     (
         "site", "frame", "description", "axis_x0_m", "axis_y0_m", "axis_z0_m", "axis_ux",
         "axis_uy", "axis_grade", "axis_heading_deg", "axis_source", "pose_gap_s", "timezone",
-        "written_t_ns",
+        "written_t_ns", "roadway_width_m", "roadway_height_m", "roadway_length_m",
     ),
     ("site",),
 )  # fmt: skip
+#: The roadway's floor centreline ([site.roadway] axis_m), point k at chainage_m (migration
+#: 0011); points no longer in the site file kept with in_site_file = 0 (the writer has no
+#: DELETE), as anchors and tags.
+SITE_AXIS_POINT = TableSpec(
+    "site_axis_point",
+    ("site", "k", "x_m", "y_m", "z_m", "chainage_m", "in_site_file", "written_t_ns"),
+    ("site", "k"),
+)
 SITE_ANCHOR = TableSpec(
     "site_anchor",
     ("site", "anchor", "x_m", "y_m", "z_m", "in_site_file", "written_t_ns"),
@@ -176,10 +184,11 @@ SHIFT_CALENDAR = TableSpec(
 #: Tables of migration 0002 the store writes (besides rows.TABLES).
 PEOPLE_TABLES: dict[str, TableSpec] = {
     t.name: t
-    for t in (HEALTH_HISTORY, PLC_TAG, SITE_INFO, SITE_ANCHOR, MACHINE_TAG, SHIFT_CALENDAR)
+    for t in (HEALTH_HISTORY, PLC_TAG, SITE_INFO, SITE_ANCHOR, MACHINE_TAG, SHIFT_CALENDAR,
+              SITE_AXIS_POINT)
 }
 #: Site reference tables: rewritten from the site file at every start (upsert).
-SITE_TABLES = ("site_info", "site_anchor", "machine_tag", "shift_calendar")
+SITE_TABLES = ("site_info", "site_anchor", "machine_tag", "shift_calendar", "site_axis_point")
 
 #: Unit of a PLC variable from the suffix of its name (PlcSample: "units are in the variable
 #: names", e.g. cutter_current_a). Longest suffix first; no known suffix = "".
@@ -221,17 +230,29 @@ def derived_rows(table: str, rows: Sequence[Row]) -> list[tuple[TableSpec, list[
     return []
 
 
-def axis_of_site(site_section: object) -> dict[str, object]:
-    """Planned-axis columns of site_info from [site] axis_start_m / axis_end_m.
+def axis_of_site(site_section: object, roadway: object = None) -> dict[str, object]:
+    """Planned-axis columns of site_info: the site's roadway ([site.roadway]) from its first
+    to its last centreline point (exact for a straight roadway; the chord of a bent one, whose
+    points are in site_axis_point), else [site] axis_start_m / axis_end_m.
 
     u = plan-view unit vector (b - a)_xy / |(b - a)_xy|, grade = (b_z - a_z) / |(b - a)_xy|,
     heading = atan2(u_y, u_x). No axis configured: the site frame's x axis through the origin.
+    The roadway's width, height and length (NULL without one).
     """
     import math
 
     a = tuple(getattr(site_section, "axis_start_m", ()) or ())
     b = tuple(getattr(site_section, "axis_end_m", ()) or ())
-    if not a:
+    axis_m = getattr(roadway, "axis_m", None)
+    extra: dict[str, object] = {"roadway_width_m": None, "roadway_height_m": None,
+                                "roadway_length_m": None}  # fmt: skip
+    if axis_m is not None:
+        a, b = tuple(map(float, axis_m[0])), tuple(map(float, axis_m[-1]))
+        extra = {"roadway_width_m": float(roadway.width_m),  # type: ignore[attr-defined]
+                 "roadway_height_m": float(roadway.height_m),  # type: ignore[attr-defined]
+                 "roadway_length_m": float(roadway.length_m)}  # type: ignore[attr-defined]
+        source = "site file" if len(axis_m) == 2 else f"site file chord ({len(axis_m)} pts)"
+    elif not a:
         a, b, source = (0.0, 0.0, 0.0), (1.0, 0.0, 0.0), "site x axis"
     else:
         source = "site file"
@@ -240,7 +261,7 @@ def axis_of_site(site_section: object) -> dict[str, object]:
     return {
         "axis_x0_m": float(a[0]), "axis_y0_m": float(a[1]), "axis_z0_m": float(a[2]),
         "axis_ux": dx / h, "axis_uy": dy / h, "axis_grade": dz / h,
-        "axis_heading_deg": math.degrees(math.atan2(dy, dx)), "axis_source": source,
+        "axis_heading_deg": math.degrees(math.atan2(dy, dx)), "axis_source": source, **extra,
     }  # fmt: skip
 
 
@@ -253,9 +274,10 @@ def site_rows(site: object, now_ns: int) -> dict[str, list[Row]]:
     sec = site.site  # type: ignore[attr-defined]
     shifts = site.shifts  # type: ignore[attr-defined]
     name = sec.name
+    road = getattr(site, "roadway", None)
     info: Row = {
         "site": name, "frame": sec.frame, "description": sec.description,
-        **axis_of_site(sec), "pose_gap_s": float(shifts.pose_gap_s),
+        **axis_of_site(sec, road), "pose_gap_s": float(shifts.pose_gap_s),
         "timezone": shifts.timezone, "written_t_ns": now_ns,
     }  # fmt: skip
     anchors = [
@@ -279,8 +301,13 @@ def site_rows(site: object, now_ns: int) -> dict[str, list[Row]]:
          "shift_name": s.name, "utc_offset_min": s.utc_offset_min}
         for s in shifts.calendar(t0, t1)
     ]  # fmt: skip
+    points = [] if road is None else [
+        {"site": name, "k": k, "x_m": float(p[0]), "y_m": float(p[1]), "z_m": float(p[2]),
+         "chainage_m": float(c), "in_site_file": 1, "written_t_ns": now_ns}
+        for k, (p, c) in enumerate(zip(road.axis_m, road.cumulative_m, strict=True))
+    ]  # fmt: skip
     return {"site_info": [info], "site_anchor": anchors, "machine_tag": tags,
-            "shift_calendar": cal}  # fmt: skip
+            "shift_calendar": cal, "site_axis_point": points}  # fmt: skip
 
 
 def _spec(table: str) -> TableSpec:
@@ -517,7 +544,7 @@ class MySQLBackend(Backend):
         conn = self._conn
         try:
             with conn.cursor() as cur:
-                for t in ("site_anchor", "machine_tag"):
+                for t in ("site_anchor", "machine_tag", "site_axis_point"):
                     cur.execute(f"UPDATE {t} SET in_site_file = 0 WHERE site = %s", (site_name,))
                 for t, rows in tables.items():
                     if rows:
@@ -888,7 +915,7 @@ class SQLiteBackend(Backend):
         conn = self._c()
         try:
             conn.execute("BEGIN IMMEDIATE")
-            for t in ("site_anchor", "machine_tag"):
+            for t in ("site_anchor", "machine_tag", "site_axis_point"):
                 conn.execute(f"UPDATE {t} SET in_site_file = 0 WHERE site = ?", (site_name,))
             for t, rows in tables.items():
                 spec = PEOPLE_TABLES[t]
@@ -1013,7 +1040,7 @@ class MemoryBackend(Backend):
 
     def _write_site_tables(self, site_name: str, tables: dict[str, list[Row]]) -> None:
         self.open()
-        for t in ("site_anchor", "machine_tag"):
+        for t in ("site_anchor", "machine_tag", "site_axis_point"):
             for r in self.tables[t].values():
                 if r["site"] == site_name:
                     r["in_site_file"] = 0

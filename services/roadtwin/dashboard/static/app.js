@@ -65,6 +65,7 @@ function box(w, d, h, color, opts = {}) {
 
 function buildRoadway(s) {
   const r = s.roadway;
+  if (r.segments) return buildRoadwaySegments(s); // the site's roadway model ([site.roadway])
   const L = r.x1 - r.x0, W = r.y1 - r.y0, H = r.z1 - r.z0;
   const cx = (r.x0 + r.x1) / 2, cy = (r.y0 + r.y1) / 2;
   const floor = new THREE.Mesh(new THREE.PlaneGeometry(L, W),
@@ -102,6 +103,50 @@ function buildRoadway(s) {
   const axes = new THREE.AxesHelper(0.6);
   roadwayGroup.add(axes);
   const centre = roadwayToThree([cx, cy, r.z0]);
+  camera.position.copy(centre.clone().add(new THREE.Vector3(-0.6 * L - 1, 0.9 * H + 1.5, 0.9 * W + 2)));
+  controls.target.copy(centre);
+  controls.update();
+}
+
+// The roadway model: per axis segment a floor, two walls and a roof, along the segment's
+// heading and grade; the centreline as a dashed polyline (issue 20).
+function buildRoadwaySegments(s) {
+  const r = s.roadway;
+  const floorMat = new THREE.MeshLambertMaterial({ color: 0x4a4438, side: THREE.DoubleSide });
+  const wallMat = new THREE.MeshLambertMaterial({ color: 0x59616b, transparent: true, opacity: 0.35, side: THREE.DoubleSide, depthWrite: false });
+  const roofMat = new THREE.MeshLambertMaterial({ color: 0x6b7077, transparent: true, opacity: 0.12, side: THREE.DoubleSide, depthWrite: false });
+  for (const seg of r.segments) {
+    const a = new THREE.Vector3(...seg.start_m), b = new THREE.Vector3(...seg.end_m);
+    const dx = b.x - a.x, dy = b.y - a.y, dz = b.z - a.z;
+    const run = Math.hypot(dx, dy), L = Math.hypot(run, dz), W = seg.width_m, H = seg.height_m;
+    const g = new THREE.Group(); // segment frame: x along it, y to its left, z up from the floor
+    g.position.set((a.x + b.x) / 2, (a.y + b.y) / 2, (a.z + b.z) / 2);
+    g.rotation.set(0, -Math.atan2(dz, run), Math.atan2(dy, dx), 'ZYX');
+    const floor = new THREE.Mesh(new THREE.PlaneGeometry(L, W), floorMat);
+    g.add(floor);
+    for (const y of [-W / 2, W / 2]) {
+      const wall = new THREE.Mesh(new THREE.PlaneGeometry(L, H), wallMat);
+      wall.rotation.x = Math.PI / 2;
+      wall.position.set(0, y, H / 2);
+      g.add(wall);
+    }
+    const roof = new THREE.Mesh(new THREE.PlaneGeometry(L, W), roofMat);
+    roof.position.z = H;
+    g.add(roof);
+    roadwayGroup.add(g);
+  }
+  const axisGeom = new THREE.BufferGeometry().setFromPoints(r.axis_m.map((p) => new THREE.Vector3(p[0], p[1], p[2] + 0.01)));
+  const axisLine = new THREE.Line(axisGeom, new THREE.LineDashedMaterial({ color: 0xffd040, dashSize: 0.2, gapSize: 0.1 }));
+  axisLine.computeLineDistances();
+  roadwayGroup.add(axisLine);
+  for (const an of s.anchors) {
+    const m = new THREE.Mesh(new THREE.SphereGeometry(0.07, 16, 12), new THREE.MeshLambertMaterial({ color: 0x3fa7ff, emissive: 0x0b3a66 }));
+    m.position.set(...an.position_m);
+    roadwayGroup.add(m);
+  }
+  roadwayGroup.add(new THREE.AxesHelper(0.6));
+  const L = r.x1 - r.x0, W = r.y1 - r.y0, H = r.z1 - r.z0;
+  const centre = roadwayToThree([(r.x0 + r.x1) / 2, (r.y0 + r.y1) / 2, r.z0]);
   camera.position.copy(centre.clone().add(new THREE.Vector3(-0.6 * L - 1, 0.9 * H + 1.5, 0.9 * W + 2)));
   controls.target.copy(centre);
   controls.update();
