@@ -92,6 +92,13 @@ MACHINE_PANELS: tuple[tuple[str, tuple[P, ...]], ...] = (
             "AVG(heading_dev_deg) AS heading_dev_deg", "v_pose"), unit="degree"),
         P("timeseries", "Advance along the axis", _grouped(
             "AVG(along_axis_m) AS along_axis_m", "v_pose"), unit="lengthm"),
+        P("table", "Roadway (site file)",
+          "SELECT p.k, p.chainage_m, p.x_m, p.y_m, p.z_m, s.roadway_width_m, s.roadway_height_m,"
+          " s.axis_source FROM site_axis_point p JOIN site_info s ON s.site = p.site"
+          " WHERE p.site = '$site' AND p.in_site_file = 1 ORDER BY p.k", fmt="table", w=24, h=6,
+          description="[site.roadway]: the floor centreline point by point (chainage along "
+                      "it), width and height; the deviations above are from its first to its "
+                      "last point"),
     )),
     ("PLC", (
         P("timeseries", "PLC parameters",
