@@ -182,3 +182,19 @@ def test_every_solver_name_takes_the_plane_solve(solver: str) -> None:
     pos, _, _ok, why = solve_snapshots(a, d, solver, 0.05, band=site_band(ROOF, roadway=ROAD))
     assert np.all(why == SNAP_OK)
     np.testing.assert_allclose(pos, tags, atol=1e-6)
+
+
+def test_roof_only_snapshots_sit_at_the_crlb() -> None:
+    """The CRLB tool on coplanar anchors (roadtwin.evaluate's crlb_of_truth, geometry.crlb):
+    finite, and the plane solve's snapshot RMSE sits at it in line of sight."""
+    from roadtwin.evaluate import crlb_of_truth, score_simulation
+    from roadtwin.sim.channel import ChannelConfig
+    from roadtwin.sim.files import build_scenario
+    from roadtwin.sim.generate import simulate
+
+    sim = simulate(build_scenario("roof_only"), 20.0, 5, ChannelConfig.los(0.05))
+    bound = crlb_of_truth(sim, 0.05)
+    score = score_simulation(sim, "chan-taylor", "none", "LOS", 0.05, bound)
+    assert np.isfinite(bound) and 0.1 < bound < 0.3
+    assert score.n_fixes == 540  # every blink after the 2 s settling, 3 tags at 10 Hz
+    assert 0.95 < score.tag_rmse_m / bound < 1.10

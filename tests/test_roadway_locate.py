@@ -66,7 +66,7 @@ def test_roof_only_without_the_roadway_is_refused_as_degenerate(tmp_path: Path) 
          "--input", str(tmp_path / "tdoa.csv"), "--output", str(tmp_path / "fixes.csv"),
          "--filter", "none"], capture_output=True, text=True, check=False)  # fmt: skip
     assert proc.returncode == 2
-    assert "no fix" in proc.stderr
+    assert "no fix" in proc.stderr and "give ANCHORS.json its \"roadway\"" in proc.stderr
 
 
 def test_300_tags_at_0_3_to_2_5_m_lose_none_to_the_gate(tmp_path: Path) -> None:

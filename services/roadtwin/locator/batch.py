@@ -621,8 +621,15 @@ def locate_files(
         progress.close()
     if len(fixes) == 0:
         rejected = ", ".join(f"{k}={v}" for k, v in rejected_input(fixes).items())
+        hint = ""
+        if fixes.counters.get("snapshot_degenerate_geometry") and anchors.roadway is None:
+            hint = ('; every frame\'s anchors lie in one plane or on one line: for anchors in one '
+                    'plane (all on the roof) give ANCHORS.json its "roadway" '
+                    '{"axis_m": [[x, y, z], ...], "width_m": W, "height_m": H}, which says on '
+                    'which side of them the tags are')
         raise InputError(str(input_path), "no fix could be computed from this input"
-                         + (f" (rejected input: {rejected})" if rejected else ""))  # fmt: skip
+                         + (f" (rejected input: {rejected})" if rejected else "")
+                         + hint)  # fmt: skip
     return write_fixes(output_path, fixes), fixes
 
 
