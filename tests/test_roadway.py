@@ -36,6 +36,14 @@ def test_stationing_matches_a_hand_computation_on_a_curved_axis() -> None:
     assert s.design_grade_rad[0] == pytest.approx(0.0)
 
 
+def test_outside_a_bend_the_offset_is_the_distance_from_the_vertex() -> None:
+    # (11, 0) and (10.6, -0.8) lie beyond both segments, right of the bend at (10, 0).
+    s = station(CURVED, [[11.0, 0.0, 1.0], [10.6, -0.8, 1.0]])
+    assert s.chainage_m.tolist() == pytest.approx([10.0, 10.0])
+    assert s.transverse_m.tolist() == pytest.approx([-1.0, -1.0])
+    assert s.vertical_m.tolist() == pytest.approx([0.5, 0.5])
+
+
 def test_the_end_segments_extend_past_the_ends() -> None:
     s = station(CURVED, [[-2.0, 0.3, 0.0], [10.0, 12.0, 0.5]])
     assert s.chainage_m.tolist() == pytest.approx([-2.0, 22.0])

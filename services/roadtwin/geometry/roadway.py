@@ -20,6 +20,9 @@ Stationing (the quantities a tunnel guidance system reports) of a point p agains
 - design heading of the segment  psi_k = atan2(t_k,y, t_k,x), and design grade
   theta_k = atan2(z_{k+1} - z_k, |d_k|).
 
+Outside a bend, where a point projects onto the vertex itself, the transverse offset is the
+distance from the vertex, signed by the side of the bisector of the two segments.
+
 Outside the ends, the end segments extend (u is not clipped at the first and last ends), so a
 machine driving past the last surveyed point keeps a continuous chainage.
 
@@ -117,6 +120,17 @@ def station(roadway: Roadway, points_m: ArrayLike) -> Station:
     t = dh[k] / seg_len[:, None]
     relk = rel[rows, k]
     transverse = t[:, 0] * relk[:, 1] - t[:, 1] * relk[:, 0]  # (t x (p - a))_z, left +
+    # Outside a bend the foot is the vertex itself: the offset is the distance from it, on the
+    # side given by the bisector of the two segments' directions.
+    t_all = dh / np.sqrt(len2)[:, None]
+    at_end = (uk >= 1.0) & (k < m - 1)
+    at_start = (uk <= 0.0) & (k > 0)
+    if np.any(at_end | at_start):
+        nxt = np.where(at_end, np.minimum(k + 1, m - 1), np.maximum(k - 1, 0))
+        bis = t + t_all[nxt]
+        r = p[:, :2] - foot[rows, k]
+        side = np.sign(bis[:, 0] * r[:, 1] - bis[:, 1] * r[:, 0])
+        transverse = np.where(at_end | at_start, side * np.hypot(r[:, 0], r[:, 1]), transverse)
     floor = a[k, 2] + uk * d[k, 2]
     return Station(
         chainage_m=roadway.cumulative_m[k] + uk * seg_len,
