@@ -23,7 +23,14 @@ from roadtwin.twin_store.rows import TABLES, to_row
 from roadtwin.twin_store.spool import Spool
 from roadtwin.twin_store.store import TwinStore
 from tcp_proxy import TcpProxy
-from twin_store_db import HOST, PORT, ScratchDb, scratch_database
+from twin_store_db import (
+    HOST,
+    PORT,
+    ScratchDb,
+    migration_files,
+    migration_versions,
+    scratch_database,
+)
 
 pytestmark = pytest.mark.integration
 
@@ -57,9 +64,9 @@ def backend(db: ScratchDb, port: int = PORT) -> MySQLBackend:
 def test_migrations_apply_once_and_are_recorded(fresh_db: ScratchDb) -> None:
     be = backend(fresh_db)
     be.open()
-    assert be.apply_migrations() == [1, 2, 3, 4, 5, 6]
+    assert be.apply_migrations() == migration_versions("mysql")
     assert be.apply_migrations() == []
-    assert be.applied_versions() == [1, 2, 3, 4, 5, 6]
+    assert be.applied_versions() == migration_versions("mysql")
     be.close()
     be2 = backend(fresh_db)
     be2.open()
@@ -68,7 +75,9 @@ def test_migrations_apply_once_and_are_recorded(fresh_db: ScratchDb) -> None:
     tables = {t for (t, _) in fresh_db.query("SHOW FULL TABLES WHERE Table_type = 'BASE TABLE'")}
     assert tables == {*TABLES, *PEOPLE_TABLES, "schema_migrations"}
     rows = fresh_db.query("SELECT * FROM schema_migrations ORDER BY version")
-    assert [(v, n) for v, n, _ in rows] == [
+    recorded = [(v, n) for v, n, _ in rows]
+    assert recorded == migration_files("mysql")  # every file of schemas/sql/mysql, in order
+    assert recorded[:6] == [
         (1, "init"),
         (2, "people"),
         (3, "plc_sample_flags"),

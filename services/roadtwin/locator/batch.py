@@ -335,7 +335,9 @@ def locate_sync(
                      sigma_estimated=estimated)  # fmt: skip
 
     chain = opts.chain("sync")
-    tf = make_filter(chain, len(tag_names), opts.track_options("sync"), n_anchors)
+    # a RoadwayGate's roadway: tracks stay inside it
+    tf = make_filter(chain, len(tag_names), opts.track_options("sync"), n_anchors,
+                     getattr(band, "roadway", None))  # fmt: skip
     fb = FrameBatch(frames.tag, frames.t_s, frames.anchors, frames.d, frames.valid,
                     frames.anchor_idx, pos, cov, have_fix)  # fmt: skip
     res = filter_frames(tf, fb, rank_within(frames.tag),
@@ -572,7 +574,7 @@ def locate_table(
     mode = opts.mode if opts.mode != "auto" else detect_mode(len(table), rows_in_frames, frames)
     opts.chain(mode)  # a combination no chain runs is an error, before any work
     if mode == "sync":
-        band = site_band(anchors.positions_m, margin_m=opts.site_margin_m)
+        band = site_band(anchors.positions_m, margin_m=opts.site_margin_m, roadway=anchors.roadway)
         fixes = locate_sync(frames, tag_names, opts, progress, len(anchors.positions_m), band)
         fixes.counters["rows_not_in_frames"] = rows_not_frames
     else:
@@ -633,8 +635,15 @@ def locate_files(
         progress.close()
     if len(fixes) == 0:
         rejected = ", ".join(f"{k}={v}" for k, v in rejected_input(fixes).items())
+        hint = ""
+        if fixes.counters.get("snapshot_degenerate_geometry") and anchors.roadway is None:
+            hint = ('; every frame\'s anchors lie in one plane or on one line: for anchors in one '
+                    'plane (all on the roof) give ANCHORS.json its "roadway" '
+                    '{"axis_m": [[x, y, z], ...], "width_m": W, "height_m": H}, which says on '
+                    'which side of them the tags are')
         raise InputError(str(input_path), "no fix could be computed from this input"
-                         + (f" (rejected input: {rejected})" if rejected else ""))  # fmt: skip
+                         + (f" (rejected input: {rejected})" if rejected else "")
+                         + hint)  # fmt: skip
     return write_fixes(output_path, fixes), fixes
 
 

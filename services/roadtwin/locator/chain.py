@@ -38,7 +38,8 @@ from numpy.typing import NDArray
 
 from roadtwin.config import FILTERS
 from roadtwin.errors import ConfigError
-from roadtwin.locator.snapshot import SiteBand, solve_snapshots
+from roadtwin.geometry.roadway import Roadway
+from roadtwin.locator.snapshot import RoadwayGate, SiteBand, solve_snapshots
 from roadtwin.locator.tracking import TrackBank, TrackOptions
 
 FloatArray = NDArray[np.float64]
@@ -189,9 +190,11 @@ class TagFilter(Protocol):
 class _BankFilter:
     """The chains that share the per-tag TrackBank (its state, lock-out and restart logic)."""
 
-    def __init__(self, chain: Chain, n_tags: int, options: TrackOptions, n_anchors: int) -> None:
+    def __init__(self, chain: Chain, n_tags: int, options: TrackOptions, n_anchors: int,
+                 roadway: Roadway | None = None) -> None:  # fmt: skip
         self.chain = chain
         self.bank = TrackBank(n_tags, chain.track_options(options), n_anchors)
+        self.bank.roadway = roadway  # tracks stay inside the site's roadway (issue 20)
 
     def start(self, idx: IntArray, t_s: FloatArray, pos: FloatArray, cov: FloatArray) -> None:
         self.bank.start(idx, t_s, pos, cov)
@@ -254,17 +257,19 @@ _FILTERS: dict[str, type[_BankFilter]] = {
 }  # fmt: skip
 
 
-def make_filter(chain: Chain, n_tags: int, options: TrackOptions, n_anchors: int) -> TagFilter:
-    """The implementation of a chain (not for the unfiltered ones: "snapshot", "windows")."""
+def make_filter(chain: Chain, n_tags: int, options: TrackOptions, n_anchors: int,
+                roadway: Roadway | None = None) -> TagFilter:  # fmt: skip
+    """The implementation of a chain (not for the unfiltered ones: "snapshot", "windows");
+    roadway: the site's roadway model, if any (TrackBank.roadway)."""
     cls = _FILTERS.get(chain.coupling)
     if cls is None:
         raise ConfigError(f"chain {chain.name} has no filter to make")
-    return cls(chain, n_tags, options, n_anchors)
+    return cls(chain, n_tags, options, n_anchors, roadway)
 
 
 def solve_frame_snapshots(
     anchors: FloatArray, d: FloatArray, m_of: IntArray, solver: str, sigma_toa_m: float,
-    max_gdop: float, band: SiteBand | None,
+    max_gdop: float, band: SiteBand | RoadwayGate | None,
 ) -> tuple[FloatArray, FloatArray, BoolArray, NDArray[np.int8]]:  # fmt: skip
     """Snapshot fixes of padded frames (anchors (E, M, 3), d (E, M-1), m_of (E,) anchors per
     frame), one solve_snapshots call per frame size of >= MIN_SNAPSHOT_ANCHORS:

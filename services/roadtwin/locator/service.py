@@ -153,7 +153,8 @@ class LocatorCore:
                 pass
             elif self._bank is None:
                 self._bank = make_filter(self.chain, 1, self.settings.track_options(),
-                                         len(self._pos))  # fmt: skip
+                                         len(self._pos), getattr(self.settings.band, "roadway",
+                                                                 None))  # fmt: skip
             else:
                 self._bank.grow(len(self._tags))
         return idx

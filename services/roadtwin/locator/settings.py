@@ -16,7 +16,7 @@ from roadtwin.config import FILTERS, SOLVERS, LocatorConfig, SiteConfig, SiteSec
 from roadtwin.errors import ConfigError
 from roadtwin.geometry.nlos_modes import NlosModeModel
 from roadtwin.locator.chain import Chain, decide_chain
-from roadtwin.locator.snapshot import SiteBand, site_band
+from roadtwin.locator.snapshot import RoadwayGate, SiteBand, site_band
 from roadtwin.locator.tracking import TrackOptions
 
 FloatArray = NDArray[np.float64]
@@ -51,7 +51,7 @@ class LocatorSettings:
     max_silence_s: float = _LOC.max_silence_s
     max_gdop: float = _LOC.max_gdop
     #: Snapshot fixes outside this band are refused ([locator] site_margin_m; None: no gate).
-    band: SiteBand | None = None
+    band: SiteBand | RoadwayGate | None = None
     #: Frames dated further ahead of this host's clock are refused ([site] max_ahead_s).
     max_ahead_s: float = SiteSection.max_ahead_s
 
@@ -123,6 +123,7 @@ def settings_from_site(site_config: SiteConfig) -> LocatorSettings:
             site_config.site.axis_start_m,
             site_config.site.axis_end_m,
             loc.site_margin_m,
+            roadway=site_config.roadway,
         ),
         max_ahead_s=site_config.site.max_ahead_s,
     )

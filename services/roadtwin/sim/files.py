@@ -1,10 +1,18 @@
 """Write a simulation as the file set of the offline CLI (DESIGN.md formats, exact headers).
 
 anchors.json      {"frame": "roadway", "anchors": [{"id": "A1", "position": [x, y, z]}, ...]}
-body.json         {"tags": {"E": [bx, by, bz], ...}}           (the selected machine)
+                  (+ "roadway": {"axis_m", "width_m", "height_m"} where the scenario has one)
+body.json         {"tags": {"E": [bx, by, bz], ...}, "track_gauge_m": B, "origin_height_m": h}
+                                                               (the selected machine)
 tdoa.csv          t,tag,anchor_a,anchor_b,tdoa_m
 truth_fixes.csv   t,tag,x,y,z                                  (every blink of every tag)
 truth_pose.csv    t,x,y,z,heading_deg,pitch_deg,roll_deg       (the selected machine)
+plc.csv           t,name,value                                 (its PLC: inclinometer, tracks)
+
+plc.csv is what the machine's PLC reports (`roadtwin.plc.dynamics.working_data`, the model of
+plc-sim): the inclinometer reads the true pitch and roll plus its bias and white noise, the
+crawler speeds are the truth's advance and yaw rate (v -/+ omega B / 2), sampled at
+PLC_RATE_HZ from PLC_OFFSET_S on (between the blinks, on the same clock as tdoa.csv).
 """
 
 from __future__ import annotations
@@ -19,6 +27,7 @@ from roadtwin.errors import ConfigError
 from roadtwin.sim.channel import ChannelConfig
 from roadtwin.sim.generate import Simulation, TdoaRows, async_pairs, simulate, sync_frames
 from roadtwin.sim.site import (
+    Machine,
     Scenario,
     indoor,
     indoor_walk,
@@ -26,8 +35,13 @@ from roadtwin.sim.site import (
     paper_lab,
     roadway,
     roadway8,
+    roadway_100,
+    roadway_tags,
     roadway_vehicle,
+    roof_only,
+    walls_roof,
 )
+from roadtwin.site_roadway import roadway_json
 
 TDOA_HEADER = "t,tag,anchor_a,anchor_b,tdoa_m"
 FIXES_HEADER = "t,tag,x,y,z"
@@ -37,8 +51,15 @@ POSE_HEADER = "t,x,y,z,heading_deg,pitch_deg,roll_deg"
 #: below every physical error, so the files carry the simulation at full useful precision.
 DECIMALS = 9
 
-SCENARIOS = ("paper_lab", "roadway", "many_tags", "indoor", "indoor_walk", "roadway_vehicle",
-             "roadway8")  # fmt: skip
+#: Sample rate and first sample time of plc.csv (s): 10 Hz, half a blink after the blinks.
+PLC_RATE_HZ = 10.0
+PLC_OFFSET_S = 0.05
+#: The PLC variables plc.csv carries (DESIGN.md, PLC.csv).
+PLC_NAMES = ("inclinometer_pitch_deg", "inclinometer_roll_deg", "track_left_speed_mps",
+             "track_right_speed_mps")
+
+SCENARIOS = ("paper_lab", "roadway", "many_tags", "indoor", "roof_only", "walls_roof",
+             "roadway_100", "roadway_tags", "indoor_walk", "roadway_vehicle", "roadway8")
 MODES = ("sync", "async")
 #: Named channels of `roadtwin simulate --channel` and the site file's [site] sim_channel.
 CHANNELS = ("nlos", "los", "realistic")
@@ -124,14 +145,18 @@ def write_simulation(
             ("tdoa", "csv"),
             ("truth_fixes", "csv"),
             ("truth_pose", "csv"),
+            ("plc", "csv"),
         )
     }
-    anchors = {
+    anchors: dict[str, object] = {
         "frame": sc.frame,
         "anchors": [{"id": a.id, "position": [float(v) for v in a.position]} for a in sc.anchors],
     }
+    if sc.roadway is not None:
+        anchors["roadway"] = roadway_json(sc.roadway)
     paths["anchors"].write_text(json.dumps(anchors, indent=2) + "\n", encoding="utf-8")
-    body = {"tags": {k: [float(v) for v in b] for k, b in mach.tags.items()}}
+    body: dict[str, object] = {"tags": {k: [float(v) for v in b] for k, b in mach.tags.items()}}
+    body.update(body_options(sc, mach))
     paths["body"].write_text(json.dumps(body, indent=2) + "\n", encoding="utf-8")
     write_tdoa_csv(paths["tdoa"], rows)
     rec, truth = sim.records, sim.truth
@@ -142,6 +167,7 @@ def write_simulation(
         FIXES_HEADER,
         [_fmt(rec.t_s), tags[rec.tag], _fmt(p[:, 0]), _fmt(p[:, 1]), _fmt(p[:, 2])],
     )
+    write_plc_csv(paths["plc"], mach, sim.duration_s, sim.seed)
     t = truth.pose_t_s[mach.id]
     c = truth.pose_pos_m[mach.id]
     a = truth.pose_angles_deg[mach.id]
@@ -161,11 +187,54 @@ def write_simulation(
     return paths
 
 
+def body_options(sc: Scenario, mach: Machine) -> dict[str, float]:
+    """BODY.json's track_gauge_m (the simulated PLC's) and origin_height_m: the machine
+    centre's height over the floor at the start (the scenario's roadway floor where it has
+    one, else z = 0, the floor of the built-in scenarios)."""
+    from roadtwin.plc.dynamics import DEFAULT_PARAMS
+
+    if mach.origin_height_m is not None:  # a machine the scenario stands on its floor
+        return {"track_gauge_m": DEFAULT_PARAMS.track_gauge_m,
+                "origin_height_m": float(mach.origin_height_m)}
+    centre, _ = mach.trajectory.evaluate(np.array([0.0]))
+    floor = 0.0
+    rw = getattr(sc, "roadway", None)
+    if rw is not None:
+        from roadtwin.geometry.roadway import floor_height
+
+        floor = float(floor_height(rw, centre)[0])
+    return {"track_gauge_m": DEFAULT_PARAMS.track_gauge_m,
+            "origin_height_m": round(float(centre[0, 2]) - floor, DECIMALS)}
+
+
+def simulated_plc(mach: Machine, duration_s: float, seed: int) -> tuple[NDArray, dict[str, NDArray]]:
+    """(t_s (S,), {name: values (S,)}) of the machine's simulated PLC (module docstring)."""
+    from roadtwin.plc.dynamics import working_data
+
+    t = np.arange(PLC_OFFSET_S, duration_s, 1.0 / PLC_RATE_HZ)
+    t_ns = np.round(t * 1e9).astype(np.int64)
+    wd = working_data(t_ns, 0, duration_s + 1.0, mach.trajectory, seed=seed)
+    return t, {n: np.asarray(wd[n], dtype=float) for n in PLC_NAMES}
+
+
+def write_plc_csv(path: Path, mach: Machine, duration_s: float, seed: int) -> None:
+    """plc.csv of the machine (module docstring), long form t,name,value."""
+    t, wd = simulated_plc(mach, duration_s, seed)
+    ts = np.repeat(_fmt(t), len(PLC_NAMES))
+    names = np.tile(np.asarray(PLC_NAMES, dtype=object), t.size)
+    vals = np.stack([wd[n] for n in PLC_NAMES], axis=1).ravel()
+    _write_csv(path, "t,name,value", [ts, names.astype(str), _fmt(vals)])
+
+
 def build_scenario(name: str, n_tags: int = 1000, motion: str = "stop_and_go") -> Scenario:
     """Scenario by name: "paper_lab" (motion "stop_and_go" | "continuous"), "roadway",
     "many_tags" (n_tags tags in the roadway), "indoor" (cluttered 8-anchor hall, a flying tag),
-    "indoor_walk" (the hall, a person walking and stopping), "roadway_vehicle" (a shuttle car,
-    stop and go), "roadway8" (40 m, 8 anchors, a roadheader cutting, standing, tramming)."""
+    and the roadways of issue 20 (each with its roadway model): "roof_only" (40 m, 10 anchors
+    on the roof at one height), "walls_roof" (40 m, 8 anchors on walls and roof every 5.7 m),
+    "roadway_100" (100 m, 21 staggered anchors every 5 m, three roadheaders), "roadway_tags"
+    (that roadway with n_tags single tags at 0.3 - 2.5 m); and for issue 23 "indoor_walk" (the
+    hall, a person walking and stopping), "roadway_vehicle" (a shuttle car, stop and go),
+    "roadway8" (40 m, 8 anchors, a roadheader cutting, standing, tramming)."""
     if name == "paper_lab":
         return paper_lab(motion)
     if name == "roadway":
@@ -174,6 +243,14 @@ def build_scenario(name: str, n_tags: int = 1000, motion: str = "stop_and_go") -
         return many_tags(n_tags)
     if name == "indoor":
         return indoor()
+    if name == "roof_only":
+        return roof_only()
+    if name == "walls_roof":
+        return walls_roof()
+    if name == "roadway_100":
+        return roadway_100()
+    if name == "roadway_tags":
+        return roadway_tags(n_tags)
     if name == "indoor_walk":
         return indoor_walk()
     if name == "roadway_vehicle":
@@ -199,11 +276,14 @@ def simulate_to_dir(
     reference: str = "first",
     machine: str | None = None,
     channel: str | None = None,
+    nlos_share: float | None = None,
 ) -> dict[str, Path]:
     """CLI entry (`roadtwin simulate`): build a named scenario, pick the channel, write the files.
 
     los=True starts from ChannelConfig.los(); sigma_toa_m / p_miss / nlos override single
-    parameters of the chosen channel when given. channel: a name of CHANNELS (wins over los).
+    parameters of the chosen channel when given; nlos_share (0 < f < 1) sets the share of time
+    a link is obstructed (mean_clear_s = mean_obstructed_s (1 - f) / f). channel: a name of
+    CHANNELS (wins over los).
     """
     sc = build_scenario(scenario, n_tags=n_tags, motion=motion)
     cfg = channel_by_name(channel if channel is not None else ("los" if los else "nlos"))
@@ -214,5 +294,9 @@ def simulate_to_dir(
         changes["p_miss"] = float(p_miss)
     if nlos is not None:
         changes["nlos"] = bool(nlos)
+    if nlos_share is not None:
+        if not 0.0 < nlos_share < 1.0:
+            raise ConfigError(f"nlos_share must be in (0, 1), got {nlos_share!r}")
+        changes["mean_clear_s"] = cfg.mean_obstructed_s * (1.0 - nlos_share) / nlos_share
     cfg = cfg.with_(**changes) if changes else cfg
     return write_scenario_files(out_dir, sc, duration_s, seed, mode, los, cfg, reference, machine)
