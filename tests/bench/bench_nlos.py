@@ -77,7 +77,11 @@ def gated_cv_kf(t: np.ndarray, z: np.ndarray, R: np.ndarray, q: float, gate: flo
         x, P = F @ x, F @ P @ F.T + Q
         nu = z[i] - x[:3]
         S = P[:3, :3] + R[i]
-        if np.all(np.isfinite(S)) and nu @ np.linalg.solve(S, nu) <= gate:
+        try:
+            take = bool(np.all(np.isfinite(S)) and nu @ np.linalg.solve(S, nu) <= gate)
+        except np.linalg.LinAlgError:  # a degenerate fix covariance: skipped
+            take = False
+        if take:
             K = np.linalg.solve(S, P[:3, :]).T
             x, P = x + K @ nu, P - K @ P[:3, :]
         out[i] = x[:3]
@@ -142,6 +146,7 @@ def main() -> None:
         help="do not give the simulated TOA noise: the locator estimates it",
     )
     ap.add_argument("--realistic-only", action="store_true", help="only the realistic table")
+    ap.add_argument("--no-realistic", action="store_true", help="without the realistic table")
     args = ap.parse_args()
     seeds = [int(s) for s in args.seeds.split(",")]
     if args.realistic_only:
@@ -169,7 +174,8 @@ def main() -> None:
         print(
             f"{site:9} {chan:9} {mode:5} | {'  '.join(cells)} | {np.median(ratios):.2f}", flush=True
         )
-    realistic_table(seeds)
+    if not args.no_realistic:
+        realistic_table(seeds)
     auto = " --auto-sigma" if args.auto_sigma else ""
     print(f"rerun: python tests/bench/bench_nlos.py --seeds {','.join(map(str, seeds))}{auto}")
 

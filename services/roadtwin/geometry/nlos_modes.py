@@ -106,7 +106,7 @@ class ModeBank:
     def __init__(
         self, n_tags: int, n_anchors: int, accel_psd: float, model: NlosModeModel | None = None,
         kernel_sigma: float | None = None, kernel_start: str = "prior", gated: bool = True,
-        adaptive_q: bool = True,
+        adaptive_q: bool = False,
     ) -> None:  # fmt: skip
         if n_anchors < 2:
             raise GeometryError("a mode bank needs at least 2 anchors")

@@ -141,9 +141,10 @@ class TrackOptions:
     #: Re-initialise a track silent for longer than this (s): DEFAULT_MAX_SILENCE_S.
     max_silence_s: float = DEFAULT_MAX_SILENCE_S
     #: The mode bank learns each track's process noise from the data, starting at
-    #: accel_psd_m2ps3 (roadtwin.geometry.motion). (On pair windows it measured worse: the
-    #: indoor hall's obstacles read as motion, 27.9 -> 42.4 cm; they keep accel_psd_m2ps3.)
-    adaptive_q: bool = True
+    #: accel_psd_m2ps3 (roadtwin.geometry.motion). Off by default: indoor walk (realistic)
+    #: 31.3 -> 29.5 cm, but the paper lab NLOS seed 3 8.9 -> 25.5 cm; on pair windows the
+    #: indoor hall's obstacles read as motion (27.9 -> 42.4 cm).
+    adaptive_q: bool = False
 
 
 #: A filtered estimate further than this outside the roadway (m) restarts its track at the
