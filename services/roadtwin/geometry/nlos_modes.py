@@ -81,6 +81,10 @@ P_UNEXPLAINED = 1e-6
 SINGLE_WEIGHT = 0.98
 SINGLE_GATE_P = 1e-3
 SINGLE_CHILD_SHARE = 0.02
+#: ... on frames of at least this many anchors: with 4-5 a frame cannot out-vote one biased
+#: link, the closed-form suspicion misses slow onsets, and the single update cost the 10-minute
+#: paper-lab run (tests/test_longrun.py) its share of good NLOS poses (0.56 < 0.65 in minute 7).
+SINGLE_MIN_ANCHORS = 6
 #: Floor on a transition probability before its log: P(flip) = 1 - exp(-dt/T) is 0 at dt = 0
 #: and its log must stay finite (log P(stay) = -dt/T is computed exactly, never log1p(-1)).
 _P_FLOOR = 1e-300
@@ -340,6 +344,7 @@ class ModeBank:
         with np.errstate(divide="ignore", invalid="ignore"):
             ok = chdtrc(dof, nis) >= SINGLE_GATE_P
         ok &= np.all(np.isfinite(x_new), axis=1) & np.all(np.isfinite(P_new), axis=(1, 2))
+        ok &= fr.valid.sum(axis=1) + 1 >= SINGLE_MIN_ANCHORS
         if self.adaptive_q:
             # every frame inside the chi^2 gate, suspected or not: adapting on the accepted
             # ones only would select small corrections and drive q down
@@ -415,7 +420,7 @@ class ModeBank:
         trunc = _positive_bias_factor(xf, Pf, x_new, P_new, sf)
         sf, x_new, P_new = _canonical(sf, x_new, P_new)
         self._merge_prune(k, lw0 + ll + trunc, kb, mf, sf, x_new, P_new, unexplained & hold)
-        self._collapse(k)
+        self._collapse(k[fr.valid.sum(axis=1) + 1 >= SINGLE_MIN_ANCHORS])  # see _single_step
 
     def _collapse(self, k: IntArray) -> None:
         """Tags whose heaviest hypothesis holds SINGLE_WEIGHT keep it alone (`single`)."""
