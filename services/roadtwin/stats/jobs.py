@@ -56,7 +56,7 @@ def table2_job(
             raise InputError("--source", "no poses in the source (or in the window asked for)")
         if len(machines) > 1:
             raise InputError("--machine", f"the source holds several machines {sorted(machines)}")
-        ref = read_reference(reference, reference_epoch_ns)
+        ref = read_reference(reference, reference_epoch_ns, spill_dir=src.scratch)
         tab, aligned = table2(
             pose, ref, group=group, skip_s=skip_s, good_only=good_only,
             max_ref_gap_s=max_ref_gap_s, spill_dir=src.scratch,
@@ -76,7 +76,11 @@ def table2_job(
             "max_abs, mean_abs, bias (mean), rmse, p95_abs per axis (docs/stats.md).",
         )  # fmt: skip
         step = matched // MAX_PLOT_SAMPLES + 1
-        al = aligned.sort("t_ns").gather_every(step).collect(engine="streaming")
+        # the aligned frame is in time order (align sorts the poses; the pieces follow in time)
+        al = (
+            aligned.with_row_index("_row").filter(pl.col("_row") % step == 0).drop("_row")
+            .collect(engine="streaming")
+        )  # fmt: skip
         written["png:errors"] = report.plot_errors(al, Path(out_dir) / "table2_errors.png",
                                                    f"{machines[0]}: error per sample")  # fmt: skip
         ax = _axis_of(config)

@@ -22,6 +22,7 @@ Frames (column names and types are the same whatever the source):
 
 from __future__ import annotations
 
+import io
 import json
 import logging
 import math
@@ -30,6 +31,7 @@ import tempfile
 from collections.abc import Iterable, Iterator, Sequence
 from pathlib import Path
 from types import TracebackType
+from typing import Any
 
 import polars as pl
 
@@ -63,17 +65,138 @@ COMMAND_SCHEMA: dict[str, pl.DataType] = {
 }  # fmt: skip
 SCHEMAS = {"pose": POSE_SCHEMA, "fix": FIX_SCHEMA, "plc": PLC_SCHEMA, "command": COMMAND_SCHEMA}
 
+#: No ORDER BY for the time series: every job sorts what it needs, and a sort of a week of
+#: rows in the database (a filesort across day partitions) costs more than the copy.
 _SQL = {
     "pose": "SELECT site, machine, t_ns, x_m, y_m, z_m, heading_deg, pitch_deg, roll_deg,"
-    " fit_rms_m, quality, flags_json FROM machine_pose WHERE {where} ORDER BY machine, t_ns",
-    "fix": "SELECT site, tag, t_ns, x_m, y_m, z_m, cov_xx_m2 + cov_yy_m2 + cov_zz_m2,"
-    " n_anchors, residual_m, flags_json FROM tag_fix WHERE {where} ORDER BY tag, t_ns",
-    "plc": "SELECT site, machine, t_ns, values_json, quality FROM plc_sample WHERE {where}"
-    " ORDER BY machine, t_ns",
+    " fit_rms_m, quality, NULLIF(flags_json, '[]') AS flags FROM machine_pose WHERE {where}",
+    "fix": "SELECT site, tag, t_ns, x_m, y_m, z_m, cov_xx_m2 + cov_yy_m2 + cov_zz_m2 AS cov_tr,"
+    " n_anchors, residual_m, NULLIF(flags_json, '[]') AS flags FROM tag_fix WHERE {where}",
+    "plc": "SELECT site, machine, t_ns, values_json, quality FROM plc_sample WHERE {where}",
     "command": "SELECT c.site, c.machine, c.command_id, c.t_ns, c.operator, c.target,"
-    " r.status, r.t_ns FROM machine_command c LEFT JOIN command_result r"
-    " ON r.command_id = c.command_id WHERE {where} ORDER BY c.t_ns, r.t_ns",
+    " r.status AS outcome, r.t_ns AS outcome_t_ns FROM machine_command c"
+    " LEFT JOIN command_result r ON r.command_id = c.command_id WHERE {where}"
+    " ORDER BY c.t_ns, r.t_ns",
 }
+
+
+#: Archive schema of each frame kind (commands: see _mcap_commands).
+_MCAP_SCHEMA = {
+    "pose": "roadtwin.MachinePose", "fix": "roadtwin.TagFix", "plc": "roadtwin.PlcSample",
+}  # fmt: skip
+#: The message fields each frame kind decodes from an archived payload (the rest is skipped).
+_JSON_SCHEMA: dict[str, dict[str, Any]] = {
+    "pose": {
+        "site": pl.Utf8(), "machine": pl.Utf8(), "t_ns": pl.Int64(), "x_m": pl.Float64(),
+        "y_m": pl.Float64(), "z_m": pl.Float64(), "heading_deg": pl.Float64(),
+        "pitch_deg": pl.Float64(), "roll_deg": pl.Float64(), "fit_rms_m": pl.Float64(),
+        "quality": pl.Utf8(), "flags": pl.List(pl.Utf8()),
+    },
+    "fix": {
+        "site": pl.Utf8(), "tag": pl.Utf8(), "t_ns": pl.Int64(), "x_m": pl.Float64(),
+        "y_m": pl.Float64(), "z_m": pl.Float64(), "cov_m2": pl.List(pl.Float64()),
+        "n_anchors": pl.Int64(), "residual_m": pl.Float64(), "flags": pl.List(pl.Utf8()),
+    },
+}  # fmt: skip
+#: Types of each query's result columns, by position (the SQL text names them).
+_RAW_TYPES: dict[str, list[pl.DataType]] = {
+    "pose": list(POSE_SCHEMA.values()),
+    "fix": [*list(FIX_SCHEMA.values())[:6], pl.Float64(), *list(FIX_SCHEMA.values())[7:]],
+    "plc": [pl.Utf8(), pl.Utf8(), pl.Int64(), pl.Utf8(), pl.Utf8()],
+    "command": list(COMMAND_SCHEMA.values()),
+}
+
+
+def _flags_text(col: str = "flags") -> pl.Expr:
+    """A list of flag strings as compact JSON text, as json.dumps(separators=(",", ":"))."""
+    f = pl.col(col).fill_null([])
+    return (
+        pl.when(f.list.len() == 0).then(pl.lit("[]"))
+        .otherwise(pl.concat_str(pl.lit('["'), f.list.join('","'), pl.lit('"]')))
+    ).alias(col)  # fmt: skip
+
+
+def _columnar(kind: str, raw: pl.DataFrame) -> pl.DataFrame:
+    """Frame of ``kind`` from a raw SQL batch (columns by position) without a row loop."""
+    schema = SCHEMAS[kind]
+    cols = raw.columns
+    if kind == "fix":
+        tr = pl.col(cols[6]).cast(pl.Float64)
+        exprs = [
+            *(pl.col(c) for c in cols[:6]),
+            pl.when(tr >= 0).then(tr.sqrt()).otherwise(None).alias("sigma_m"),
+            *(pl.col(c) for c in cols[7:]),
+        ]
+        raw = raw.select(exprs)
+    elif kind == "command":
+        raw = raw.with_columns(pl.col(cols[6]).cast(pl.Utf8).fill_null("pending"))
+    if kind in ("pose", "fix"):  # flags NULL stands for "[]" (the query's NULLIF)
+        raw = raw.with_columns(pl.col(raw.columns[-1]).cast(pl.Utf8).fill_null("[]"))
+    raw.columns = list(schema)
+    return raw.select(pl.col(c).cast(t) for c, t in schema.items())
+
+
+def _from_messages(kind: str, d: pl.DataFrame) -> pl.DataFrame:
+    """Frame of ``kind`` ("pose", "fix") from decoded archive payloads (see _msg_rows)."""
+    if kind == "pose":
+        return d.with_columns(_flags_text()).select(list(POSE_SCHEMA))
+    c = pl.col("cov_m2")
+    tr = (
+        c.list.get(0, null_on_oob=True)
+        + c.list.get(3, null_on_oob=True)
+        + c.list.get(5, null_on_oob=True)
+    )
+    return d.with_columns(
+        pl.when(tr >= 0).then(tr.sqrt()).otherwise(None).alias("sigma_m"), _flags_text()
+    ).select(list(FIX_SCHEMA))
+
+
+def _cursor_batches(
+    cur: sqlite3.Cursor, names: list[str], types: list[pl.DataType], n: int
+) -> Iterator[pl.DataFrame]:
+    """Result batches of a DB-API cursor as frames (columns by position)."""
+    schema = dict(zip([f"c{i}" for i in range(len(names))], types, strict=True))
+    while rows := cur.fetchmany(n):
+        yield pl.DataFrame(rows, schema=schema, orient="row")
+
+
+def _inline(sql: str, args: list[object]) -> str:
+    """``sql`` with its %s marks replaced by literals (connectorx takes no parameters)."""
+    from pymysql.converters import escape_string
+
+    parts = sql.split("%s")
+    if len(parts) != len(args) + 1:
+        raise ValueError("placeholder count")
+    out = [parts[0]]
+    for a, rest in zip(args, parts[1:], strict=True):
+        if isinstance(a, int) and not isinstance(a, bool):
+            out.append(str(int(a)))
+        else:
+            out.append("'" + escape_string(str(a)) + "'")
+        out.append(rest)
+    return "".join(out)
+
+
+def _mysql_batches(
+    params: dict[str, object], sql: str, n: int, kind: str
+) -> Iterator[pl.DataFrame]:
+    """Result batches of a MySQL query through connectorx (Arrow, no Python per row)."""
+    from urllib.parse import quote
+
+    import connectorx as cx
+
+    url = (
+        f"mysql://{quote(str(params['user']), safe='')}:{quote(str(params['password']), safe='')}"
+        f"@{params['host']}:{params['port']}/{params['database']}"
+    )
+    reader = cx.read_sql(url, sql, return_type="arrow_stream", batch_size=n,
+                         pre_execution_query="SET time_zone = '+00:00'")  # fmt: skip
+    types = _RAW_TYPES[kind]
+    for rb in reader:
+        df = pl.from_arrow(rb)
+        assert isinstance(df, pl.DataFrame)
+        df.columns = [f"c{i}" for i in range(df.width)]
+        yield df.select(pl.col(c).cast(t) for c, t in zip(df.columns, types, strict=True))
 
 
 def _plc_long(site: str, machine: str, t_ns: int, values: dict[str, object], quality: str):
@@ -91,7 +214,7 @@ def _db_row(kind: str, r: Sequence[object]) -> Iterator[tuple[object, ...]]:
     if kind == "fix":
         tr = r[6]
         sigma = math.sqrt(float(tr)) if tr is not None and float(tr) >= 0 else None  # type: ignore[arg-type]
-        yield (*r[:6], sigma, *r[7:])
+        yield (*r[:6], sigma, *r[7:-1], r[-1] if r[-1] is not None else "[]")
     elif kind == "plc":
         yield from _plc_long(
             str(r[0]),
@@ -102,8 +225,8 @@ def _db_row(kind: str, r: Sequence[object]) -> Iterator[tuple[object, ...]]:
         )
     elif kind == "command":
         yield (*r[:6], r[6] if r[6] is not None else "pending", r[7])
-    else:
-        yield tuple(r)
+    else:  # pose: flags NULL stands for "[]" (the query's NULLIF)
+        yield (*r[:-1], r[-1] if r[-1] is not None else "[]")
 
 
 def _msg_rows(kind: str, schema_name: str, d: dict[str, object]) -> Iterator[tuple[object, ...]]:
@@ -186,27 +309,39 @@ class Source:
     # -- copying -------------------------------------------------------------------------------
 
     def _write_parts(self, kind: str, rows: Iterable[tuple[object, ...]]) -> None:
+        """Copy row tuples of ``kind`` in batches (the slow path: PLC values, TLS MySQL)."""
+        schema = SCHEMAS[kind]
+        batch: list[tuple[object, ...]] = []
+
+        def frames() -> Iterator[pl.DataFrame]:
+            for r in rows:
+                batch.append(r)
+                if len(batch) >= self.batch_rows:
+                    yield pl.DataFrame(batch, schema=schema, orient="row")
+                    batch.clear()
+            if batch:
+                yield pl.DataFrame(batch, schema=schema, orient="row")
+
+        self._write_frames(kind, frames())
+
+    def _write_frames(self, kind: str, frames: Iterable[pl.DataFrame]) -> None:
+        """Write frames of ``kind`` (columns and types of its schema) as Parquet parts."""
         schema = SCHEMAS[kind]
         folder = Path(self._tmp.name) / kind
         folder.mkdir(exist_ok=True)
         parts: list[Path] = []
-        batch: list[tuple[object, ...]] = []
         n = 0
-
-        def flush() -> None:
-            df = pl.DataFrame(batch, schema=schema, orient="row")
+        for df in frames:
+            if df.height == 0 and parts:
+                continue
             path = folder / f"part-{len(parts):06d}.parquet"
             df.write_parquet(path)
             parts.append(path)
-            batch.clear()
-
-        for r in rows:
-            batch.append(r)
-            n += 1
-            if len(batch) >= self.batch_rows:
-                flush()
-        if batch or not parts:
-            flush()
+            n += df.height
+        if not parts:
+            path = folder / "part-000000.parquet"
+            pl.DataFrame(schema=schema).write_parquet(path)
+            parts.append(path)
         self._parts[kind] = parts
         self.rows[kind] = n
 
@@ -235,6 +370,17 @@ class Source:
                 args.append(t_utc_text(self.t1_ns))
         return " AND ".join(conds), args
 
+    def _sql_frames(self, kind: str, batches: Iterable[pl.DataFrame]) -> Iterator[pl.DataFrame]:
+        """Frames of ``kind`` from raw result batches of its query (columns by position)."""
+        for raw in batches:
+            if kind == "plc":
+                yield pl.DataFrame(
+                    [x for r in raw.iter_rows() for x in _db_row(kind, r)],
+                    schema=SCHEMAS[kind], orient="row",
+                )  # fmt: skip
+            else:
+                yield _columnar(kind, raw)
+
     def _copy_sql(self, kind: str) -> None:
         dialect = "mysql" if self.kind == "mysql" else "sqlite"
         where, args = self._where(kind, dialect)
@@ -244,17 +390,30 @@ class Source:
             conn = sqlite3.connect(f"file:{path}?mode=ro", uri=True)
             try:
                 cur = conn.execute(sql, args)
-                self._write_parts(kind, (x for r in cur for x in _db_row(kind, r)))
+                names = [d[0] for d in cur.description]
+                self._write_frames(kind, self._sql_frames(kind, _cursor_batches(
+                    cur, names, _RAW_TYPES[kind], self.batch_rows)))  # fmt: skip
             finally:
                 conn.close()
             return
+        from roadtwin.twin_store.backend import parse_mysql_url
+
+        params = parse_mysql_url(self.spec)
+        if any(k.startswith("ssl") for k in params):
+            self._copy_mysql_rows(kind, sql, args, params)  # connectorx: no TLS options
+            return
+        self._write_frames(kind, self._sql_frames(
+            kind, _mysql_batches(params, _inline(sql, args), self.batch_rows, kind)))  # fmt: skip
+
+    def _copy_mysql_rows(
+        self, kind: str, sql: str, args: list[object], params: dict[str, object]
+    ) -> None:
+        """The row-by-row copy through pymysql, for a TLS URL."""
         import pymysql
         import pymysql.cursors
 
-        from roadtwin.twin_store.backend import parse_mysql_url
-
         conn = pymysql.connect(
-            **parse_mysql_url(self.spec),  # type: ignore[arg-type]
+            **params,  # type: ignore[arg-type]
             charset="utf8mb4",
             cursorclass=pymysql.cursors.SSCursor,
             init_command="SET time_zone = '+00:00'",
@@ -267,28 +426,49 @@ class Source:
             conn.close()
 
     def _copy_mcap(self, kind: str) -> None:
-        from roadtwin.archive.reader import ArchiveReader
-
-        names = {
-            "pose": "roadtwin.MachinePose", "fix": "roadtwin.TagFix", "plc": "roadtwin.PlcSample",
-        }  # fmt: skip
         if kind == "command":
-            self._write_parts(kind, _mcap_commands(self.spec, self._keep_msg))
+            from roadtwin.archive.reader import ArchiveReader
+
+            reader = ArchiveReader(Path(p) for p in self.spec.split(","))
+            self._write_parts(kind, _mcap_commands(reader, self._keep_msg))
             return
-        want = names[kind]
-        reader = ArchiveReader(Path(p) for p in self.spec.split(","))
+        from roadtwin.archive.reader import archive_files
+        from roadtwin.mcap_scan import ScanReport, scan_payloads
 
-        def rows() -> Iterator[tuple[object, ...]]:
-            for m in reader:
-                if m.schema_name != want:
+        want = _MCAP_SCHEMA[kind]
+        report = ScanReport()
+        files = archive_files(Path(p) for p in self.spec.split(","))
+
+        def frames() -> Iterator[pl.DataFrame]:
+            for _name, payloads in scan_payloads(files, [want], batch=self.batch_rows,
+                                                 report=report):  # fmt: skip
+                if kind == "plc":  # a dict of mixed values per sample: decoded one by one
+                    rows = []
+                    for p in payloads:
+                        d = json.loads(bytes(p))
+                        if self._keep_msg(d, kind):
+                            rows.extend(_msg_rows(kind, want, d))
+                    yield pl.DataFrame(rows, schema=SCHEMAS[kind], orient="row")
                     continue
-                d = json.loads(m.payload)
-                if self._keep_msg(d, kind):
-                    yield from _msg_rows(kind, want, d)
+                d = pl.read_ndjson(io.BytesIO(b"\n".join(payloads)), schema=_JSON_SCHEMA[kind])
+                yield _from_messages(kind, self._keep_frame(d, kind))
 
-        self._write_parts(kind, rows())
-        if reader.report.damaged:
-            _log.warning("archive: %s", reader.report.summary())
+        self._write_frames(kind, frames())
+        if report.damaged:
+            _log.warning("archive: %s", report.summary())
+
+    def _keep_frame(self, d: pl.DataFrame, kind: str) -> pl.DataFrame:
+        """``_keep_msg`` on a decoded frame."""
+        cond = pl.lit(True)
+        if self.t0_ns is not None:
+            cond &= pl.col("t_ns") >= self.t0_ns
+        if self.t1_ns is not None:
+            cond &= pl.col("t_ns") < self.t1_ns
+        if self.site is not None:
+            cond &= pl.col("site") == self.site
+        if self.machine is not None and kind != "fix":
+            cond &= pl.col("machine") == self.machine
+        return d.filter(cond)
 
     def _keep_msg(self, d: dict[str, object], kind: str) -> bool:
         t = int(d["t_ns"])  # type: ignore[call-overload]
@@ -312,12 +492,10 @@ class Source:
         return pl.scan_parquet(self._parts[kind])
 
 
-def _mcap_commands(spec: str, keep) -> Iterator[tuple[object, ...]]:  # type: ignore[no-untyped-def]
-    from roadtwin.archive.reader import ArchiveReader
-
+def _mcap_commands(reader, keep) -> Iterator[tuple[object, ...]]:  # type: ignore[no-untyped-def]
     cmds: dict[str, list[object]] = {}
     results: dict[str, tuple[str, int]] = {}
-    for m in ArchiveReader(Path(p) for p in spec.split(",")):
+    for m in reader:
         if m.schema_name == "roadtwin.MachineCommand":
             d = json.loads(m.payload)
             if keep(d, "command"):

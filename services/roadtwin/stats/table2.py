@@ -37,13 +37,18 @@ POSE_COL = {
 EXACT_NS = 1_000
 #: Largest interval between the two reference samples a pose is interpolated between (s).
 MAX_REF_GAP_S = 1.0
+#: Poses aligned per piece by :func:`align_chunked` (bounds the memory of a long run).
+CHUNK_ROWS = 500_000
 #: A station is a run of reference samples without motion at least this long (s); as
 #: ``roadtwin evaluate`` (roadtwin.evaluate.STATION_MIN_S).
 STATION_MIN_S = 3.0
 
 
-def read_reference(path: str | Path, epoch_ns: int = 0) -> pl.LazyFrame:
-    """Reference CSV -> lazy frame t_ns, ref_<axis>... and group (null when absent)."""
+def read_reference(
+    path: str | Path, epoch_ns: int = 0, spill_dir: str | Path | None = None
+) -> pl.LazyFrame:
+    """Reference CSV -> lazy frame t_ns, ref_<axis>... and group (null when absent), in time
+    order. ``spill_dir``: the CSV is parsed once into Parquet there (and read from it)."""
     lf = pl.scan_csv(path, infer_schema_length=1000)
     cols = lf.collect_schema().names()
     if "t" not in cols:
@@ -64,12 +69,17 @@ def read_reference(path: str | Path, epoch_ns: int = 0) -> pl.LazyFrame:
     exprs.append(
         pl.col(gcol).cast(pl.Utf8).alias("group") if gcol else pl.lit(None, pl.Utf8).alias("group")
     )
-    return (
-        lf.select(exprs)
-        .with_columns((pl.col("t_rel_ns") + epoch_ns).alias("t_ns"))
-        .drop("t_rel_ns")
-        .sort("t_ns")
-    )
+    out = lf.select(exprs).with_columns((pl.col("t_rel_ns") + epoch_ns).alias("t_ns")).drop("t_rel_ns")
+    if spill_dir is None:
+        return out.sort("t_ns")
+    # Parsed once; a reference written in time order (the usual case) is not sorted again:
+    # sorting a week of 10 Hz samples would hold all of it in memory.
+    ref_path = Path(spill_dir) / "reference-csv.parquet"
+    out.sink_parquet(ref_path, compression="lz4")
+    scan = pl.scan_parquet(ref_path)
+    if scan.select((pl.col("t_ns").diff() < 0).any()).collect().item():
+        pl.read_parquet(ref_path).sort("t_ns").write_parquet(ref_path, compression="lz4")
+    return pl.scan_parquet(ref_path)
 
 
 def _wrap(e: pl.Expr) -> pl.Expr:
@@ -136,6 +146,51 @@ def align(
     return out.select(keep)
 
 
+def align_chunked(
+    pose: pl.LazyFrame, ref: pl.LazyFrame, max_ref_gap_s: float, spill_dir: Path,
+    chunk_rows: int | None = None,
+) -> pl.LazyFrame:  # fmt: skip
+    """:func:`align` piece by piece in time, written to Parquet in ``spill_dir``: the same rows.
+
+    The poses are cut into runs of ``chunk_rows`` by time; each run is aligned against the
+    slice of the reference from the last sample at or before its first pose to the first
+    sample at or after its last one (every asof neighbour a pose of the run can have), so no
+    more than one run and its slice are ever in memory. The parts are in time order.
+    """
+    chunk_rows = chunk_rows or CHUNK_ROWS
+    ref_path = spill_dir / "reference.parquet"
+    ref.sink_parquet(ref_path, compression="lz4")
+    rt = pl.scan_parquet(ref_path).select("t_ns").collect()["t_ns"].to_numpy()
+    if rt.size > 1 and bool(np.any(np.diff(rt) < 0)):
+        pl.read_parquet(ref_path).sort("t_ns").write_parquet(ref_path)
+        rt = np.sort(rt)
+    pt = np.sort(pose.select("t_ns").collect(engine="streaming")["t_ns"].to_numpy())
+    folder = spill_dir / "aligned"
+    folder.mkdir(exist_ok=True)
+    parts: list[Path] = []
+    starts = np.unique(pt[::chunk_rows]) if pt.size else np.zeros(0, np.int64)
+    ref_lf = pl.scan_parquet(ref_path)
+    for k, a in enumerate(starts):
+        b = starts[k + 1] if k + 1 < len(starts) else None
+        last = pt[np.searchsorted(pt, b, "left") - 1] if b is not None else pt[-1]
+        lo = min(np.searchsorted(rt, a, "right") - 1, np.searchsorted(rt, a, "left"))
+        hi = max(np.searchsorted(rt, last, "left"), np.searchsorted(rt, last, "right") - 1)
+        lo, hi = max(int(lo), 0), min(int(hi), rt.size - 1)
+        cond = pl.col("t_ns") >= int(a)
+        if b is not None:
+            cond &= pl.col("t_ns") < int(b)
+        chunk = pose.filter(cond).collect(engine="streaming").lazy()
+        piece = align(chunk, ref_lf.slice(lo, max(hi - lo + 1, 0)), max_ref_gap_s)
+        path = folder / f"part-{k:06d}.parquet"
+        piece.collect().write_parquet(path, compression="lz4")
+        parts.append(path)
+    if not parts:
+        path = folder / "part-000000.parquet"
+        align(pose, ref_lf, max_ref_gap_s).collect().write_parquet(path)
+        parts.append(path)
+    return pl.scan_parquet(parts)
+
+
 def error_stats(aligned: pl.LazyFrame, by: str | None = None) -> pl.DataFrame:
     """Tidy table: [group,] axis, n, max_abs, mean_abs, bias, rmse, p95_abs."""
     names = aligned.collect_schema().names()
@@ -196,19 +251,22 @@ def table2(
     """(error table, aligned frame). ``group``: "all", "station" (stops of the reference, plus
     "stations@end": every stop at its last sample) or "reference" (the reference's group
     column). ``skip_s``: seconds after the first pose left out (filter convergence).
-    ``spill_dir``: the aligned frame is written there once (Parquet) and the statistics read
-    it back, instead of re-running the alignment per axis in memory."""
+    ``spill_dir``: the alignment runs piece by piece (:func:`align_chunked`) into Parquet
+    there, and the statistics read it back: memory stays bounded for a week of poses."""
     if good_only:
         pose = pose.filter(pl.col("quality") == "ok")
-    if skip_s > 0:
+    if skip_s > 0 and spill_dir is not None:  # the first pose of all, not of a piece
+        first = pose.select(pl.col("t_ns").min()).collect(engine="streaming").item()
+        if first is not None:
+            pose = pose.filter(pl.col("t_ns") >= first + int(skip_s * 1e9))
+    elif skip_s > 0:
         pose = pose.filter(pl.col("t_ns") >= pl.col("t_ns").min() + int(skip_s * 1e9))
     if group == "station":
         ref = station_groups(ref)
-    aligned = align(pose, ref, max_ref_gap_s)
     if spill_dir is not None:
-        path = Path(spill_dir) / "aligned.parquet"
-        aligned.sink_parquet(path)
-        aligned = pl.scan_parquet(path)
+        aligned = align_chunked(pose, ref, max_ref_gap_s, Path(spill_dir))
+    else:
+        aligned = align(pose, ref, max_ref_gap_s)
     overall = error_stats(aligned)
     if group == "all":
         return overall, aligned
