@@ -82,9 +82,20 @@ def repo_node_modules() -> Path:
     return Path(__file__).resolve().parents[3] / "node_modules"
 
 
+def packaged_vendor() -> Path:
+    """roadtwin/dashboard/vendor: the npm files a wheel carries (copied there by setup.py)."""
+    return Path(__file__).resolve().parent / "vendor"
+
+
 def three_dir(site: SiteConfig) -> Path:
-    base = Path(site.dashboard.node_modules) if site.dashboard.node_modules else repo_node_modules()
-    return base / "three"
+    """three.js: [dashboard] node_modules if set; else the source checkout's node_modules
+    (npm ci); else the copy built into the wheel."""
+    if site.dashboard.node_modules:
+        return Path(site.dashboard.node_modules) / "three"
+    repo = repo_node_modules() / "three"
+    if (repo / "build" / "three.module.js").exists() or not packaged_vendor().is_dir():
+        return repo
+    return packaged_vendor() / "three"
 
 
 class Dashboard:
