@@ -97,3 +97,80 @@ def test_bus_config_is_still_importable_from_bus() -> None:
     from roadtwin.bus import BusConfig, TlsConfig
 
     assert (BusConfig, TlsConfig) == (bus_config.BusConfig, bus_config.TlsConfig)
+
+
+# -- issue 25: pose-fusion, plc-collector and twin-store derive from their config dataclass too
+
+
+def _plc_site_data() -> dict[str, object]:
+    data = tomllib.loads(DEFAULT_TOML.read_text())
+    data["plc"] = {"endpoint": "opc.tcp://127.0.0.1:4840", "machine": "RH1",
+                   "security_policy": "None", "security_mode": "Sign"}  # fmt: skip
+    return data
+
+
+#: (config class, field, changed default, the settings the service runs with)
+_CHANGES = [
+    ("PoseConfig", "max_tag_skew_ms", 120.0,
+     lambda site: __import__("roadtwin.pose_fusion.service", fromlist=["x"])
+     .settings_from_site(site)),
+    ("PlcConfig", "sample_interval_ms", 750.0,
+     lambda site: __import__("roadtwin.plc.collector", fromlist=["x"]).client_settings(site)[0]),
+    ("StoreConfig", "batch_size", 640,
+     lambda site: __import__("roadtwin.twin_store.service", fromlist=["x"])
+     .settings_from_site(site)),
+]  # fmt: skip
+
+
+@pytest.mark.parametrize(("cls_name", "name", "value", "settings_of"), _CHANGES,
+                         ids=[c[0] for c in _CHANGES])  # fmt: skip
+def test_a_changed_service_default_reaches_the_cli_the_service_and_the_example(
+    monkeypatch, cls_name: str, name: str, value: object, settings_of
+) -> None:
+    pytest.importorskip("asyncua")  # plc.collector
+    import roadtwin.plc.collector
+    import roadtwin.pose_fusion.service
+    import roadtwin.twin_store.service  # noqa: F401  (imported before the patch below)
+
+    assert site_doc.check_example(EXAMPLE.read_text()) == []
+    base = getattr(config, cls_name)
+    changed = dataclasses.make_dataclass(
+        cls_name, [(name, type(value), dataclasses.field(default=value))], bases=(base,),
+        frozen=True,
+    )  # fmt: skip
+    monkeypatch.setattr(config, cls_name, changed)
+    # the CLI: `roadtwin service NAME` without --config runs the embedded default site
+    site = parse_site(_plc_site_data(), "site.toml")
+    assert getattr(settings_of(site), name) == value
+    problems = site_doc.check_example(EXAMPLE.read_text())
+    table = {"PoseConfig": "pose", "PlcConfig": "plc", "StoreConfig": "store"}[cls_name]
+    assert len(problems) == 1 and problems[0].startswith(f"{table}.{name}: the example shows")
+
+
+def test_every_settings_default_is_its_config_default() -> None:
+    """The settings classes declare no default of their own: each is the config dataclass's."""
+    pytest.importorskip("asyncua")
+    from roadtwin.plc.client import ClientSettings
+    from roadtwin.pose_fusion.service import PoseSettings
+    from roadtwin.twin_store.service import StoreSettings
+
+    for settings, cfg in ((PoseSettings, config.PoseConfig()), (ClientSettings, config.PlcConfig()),
+                          (StoreSettings, config.StoreConfig())):  # fmt: skip
+        shared = [f for f in dataclasses.fields(settings) if hasattr(cfg, f.name)
+                  and f.default is not dataclasses.MISSING]  # fmt: skip
+        assert shared, settings
+        for f in shared:
+            want = getattr(cfg, f.name)
+            assert f.default == (int(want) if f.type in ("int", int) else want), (settings, f.name)
+        ahead = {f.name: f.default for f in dataclasses.fields(settings)}.get("max_ahead_s")
+        assert ahead == config.SiteSection.max_ahead_s
+
+
+def test_shared_constants_have_one_home() -> None:
+    import re
+
+    from roadtwin import constants
+
+    pattern = re.compile(r"^(NS_PER_S|DEFAULT_MAX_AHEAD_S|DEFAULT_HEALTH_INTERVAL_S)\s*=", re.M)
+    homes = [p for p in (REPO / "services" / "roadtwin").rglob("*.py") if pattern.search(p.read_text())]
+    assert homes == [Path(constants.__file__)]

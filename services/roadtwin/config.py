@@ -29,6 +29,7 @@ from numpy.typing import NDArray
 
 from roadtwin import keys
 from roadtwin.bus_config import AuthConfig, BusConfig, TlsConfig
+from roadtwin.constants import DEFAULT_HEALTH_INTERVAL_S, DEFAULT_MAX_AHEAD_S
 from roadtwin.errors import ConfigError
 from roadtwin.geometry.chan import ANCHOR_RANK_RTOL
 from roadtwin.geometry.nlos_prior import NlosModeModel
@@ -70,7 +71,7 @@ class SiteSection:
     #: How far ahead of the receiving host's own clock a message's time may be (s). Every
     #: service refuses and counts (``rejected_future``) input dated further ahead, so one
     #: poisoned time cannot move a watermark or a "latest" (issue 10).
-    max_ahead_s: float = 5.0
+    max_ahead_s: float = DEFAULT_MAX_AHEAD_S
     #: The planned roadway axis (site frame, metres): a line from axis_start_m towards
     #: axis_end_m. Deviation from it is what the views and stats report. Both empty = the x
     #: axis of the site frame (the roadway frame's x runs along the roadway).
@@ -147,7 +148,7 @@ class IngestConfig:
     #: A MAC counter (the sender's Unix time, us) further than this from this host's clock is
     #: refused as stale (s): replay protection that survives an ingest restart.
     mac_window_s: float = 5.0
-    health_interval_s: float = 5.0
+    health_interval_s: float = DEFAULT_HEALTH_INTERVAL_S
     instance: str = "main"
 
 
@@ -246,7 +247,7 @@ class LocatorConfig:
     #: new episode's bias N(mean, sigma^2) (m), the extra spread of an obstructed reception
     #: (m), the share of gross errors, hypotheses kept (NlosModeModel holds the defaults).
     nlos: NlosModeModel = field(default_factory=NlosModeModel)
-    health_interval_s: float = 5.0
+    health_interval_s: float = DEFAULT_HEALTH_INTERVAL_S
     #: Service: a micro-batch of pending frames is solved at most this often (ms).
     batch_ms: float = 5.0
     #: Service: frames waiting for the worker; beyond this they are dropped and counted.
@@ -281,7 +282,7 @@ class PoseConfig:
     fit_rms_bad_m: float = 0.15
     #: A used tag whose fix is this far from the fitted pose is flagged "tag_residual:<tag>" (m).
     tag_residual_m: float = 0.10
-    health_interval_s: float = 5.0
+    health_interval_s: float = DEFAULT_HEALTH_INTERVAL_S
     instance: str = "main"
 
 
@@ -296,7 +297,7 @@ class StoreConfig:
     spool_dir: str = ""
     batch_size: int = 500
     flush_interval_ms: float = 1000.0
-    health_interval_s: float = 5.0
+    health_interval_s: float = DEFAULT_HEALTH_INTERVAL_S
     #: MySQL url with DDL rights (migrations, partitions); "" = use url.
     admin_url: str = ""
     admin_password_file: str = ""
@@ -341,7 +342,7 @@ class FoxgloveConfig:
     tls_private_key: str = ""
     #: Messages queued per client before its oldest is dropped (a slow client loses data).
     backlog: int = 1024
-    health_interval_s: float = 5.0
+    health_interval_s: float = DEFAULT_HEALTH_INTERVAL_S
     instance: str = "main"
 
 
@@ -400,7 +401,7 @@ class DashboardConfig:
     boom_length_m: float = 1.2
     cutting_head_radius_m: float = 0.3
     cutting_head_length_m: float = 0.5
-    health_interval_s: float = 5.0
+    health_interval_s: float = DEFAULT_HEALTH_INTERVAL_S
     instance: str = "main"
 
 
@@ -481,7 +482,7 @@ class PlcConfig:
     reconnect_max_s: float = 10.0
     #: Longest wait for one OPC UA request (s).
     request_timeout_s: float = 4.0
-    health_interval_s: float = 5.0
+    health_interval_s: float = DEFAULT_HEALTH_INTERVAL_S
     instance: str = "main"
     sim: PlcSimConfig = field(default_factory=PlcSimConfig)
     commands: PlcCommandsConfig = field(default_factory=lambda: PlcCommandsConfig())

@@ -18,6 +18,7 @@ from collections.abc import Callable
 from typing import Any
 
 from roadtwin.bus import Bus
+from roadtwin.constants import DEFAULT_HEALTH_INTERVAL_S
 from roadtwin.errors import ConfigError
 from roadtwin.services import Heartbeat, bus_counters, stop_on_signals
 
@@ -25,8 +26,6 @@ _log = logging.getLogger(__name__)
 
 SERVICE = "router"
 INSTANCE = "main"
-#: Heartbeat period of the router (s): a dashboard sees a dead router within two periods.
-DEFAULT_HEALTH_INTERVAL_S = 5.0
 
 
 def main(

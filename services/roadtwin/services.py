@@ -29,6 +29,7 @@ from types import FrameType
 from typing import TYPE_CHECKING, Any, Generic, Self, TypeVar
 
 from roadtwin import keys
+from roadtwin.constants import NS_PER_S
 from roadtwin.errors import RoadtwinError
 from roadtwin.messages import Health, Message
 
@@ -52,8 +53,6 @@ SERVICES: dict[str, str] = {
     "dashboard": "roadtwin.dashboard.service:main",
 }
 
-#: Nanoseconds per second.
-NS_PER_S = 1_000_000_000
 
 #: Port offset of each service's Prometheus endpoint from ``[metrics] port``.
 METRICS_PORT_OFFSET: dict[str, int] = {

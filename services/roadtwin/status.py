@@ -17,13 +17,13 @@ from dataclasses import asdict, dataclass, field
 from typing import TYPE_CHECKING, Any
 
 from roadtwin import keys
+from roadtwin.constants import NS_PER_S
 from roadtwin.errors import InputError
 from roadtwin.messages import Health, Message
 
 if TYPE_CHECKING:  # pragma: no cover - typing only
     from roadtwin.config import SiteConfig
 
-NS_PER_S = 1_000_000_000
 #: Default time the live rates are measured over (s).
 DEFAULT_WINDOW_S = 1.0
 #: Default bound of the router connection and of each query (s).

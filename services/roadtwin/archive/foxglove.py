@@ -38,6 +38,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from roadtwin.constants import NS_PER_S
 from roadtwin.messages import MachinePose, Message, PlcSample, TagFix
 
 FloatArray = NDArray[np.float64]
@@ -76,7 +77,6 @@ AXIS_LINE_M = 0.03
 BOOM_SWING_VAR = "boom_swing_deg"
 BOOM_LIFT_VAR = "boom_lift_deg"
 
-NS_PER_S = 1_000_000_000
 
 ANCHOR_COLOR = {"r": 0.95, "g": 0.75, "b": 0.1, "a": 1.0}
 BODY_COLOR = {"r": 0.9, "g": 0.45, "b": 0.1, "a": 0.6}

@@ -32,10 +32,9 @@ from mcap.stream_reader import StreamReader
 from numpy.typing import NDArray
 
 from roadtwin import keys, messages
+from roadtwin.constants import NS_PER_S
 from roadtwin.errors import InputError
 from roadtwin.formats import AnchorSet, FixTable, TdoaTable
-
-NS_PER_S = 1_000_000_000
 
 #: What a damaged tail of a file raises inside mcap's reader: a short read (EndOfFile, a
 #: McapError), a cut fixed-size field (struct.error), a broken zstd frame, a cut UTF-8 string.

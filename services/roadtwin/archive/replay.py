@@ -18,10 +18,9 @@ from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 
 from roadtwin.archive.reader import ArchiveReader, ReadReport
+from roadtwin.constants import NS_PER_S
 from roadtwin.errors import InputError, RoadtwinError
 from roadtwin.messages import Message
-
-NS_PER_S = 1_000_000_000
 
 Publish = Callable[[str, Message], None]
 

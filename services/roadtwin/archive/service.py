@@ -48,6 +48,7 @@ from roadtwin import keys
 from roadtwin.archive import foxglove
 from roadtwin.archive.replay import ReplayStats, replay
 from roadtwin.archive.writer import DEFAULT_CHUNK_BYTES, DEFAULT_FLUSH_S, ArchiveWriter
+from roadtwin.constants import DEFAULT_HEALTH_INTERVAL_S, DEFAULT_MAX_AHEAD_S
 from roadtwin.errors import RoadtwinError
 from roadtwin.messages import Message
 from roadtwin.services import SYSTEM_CLOCK, AheadGuard, Clock, Inbox, ServiceLoop
@@ -60,15 +61,11 @@ _log = logging.getLogger(__name__)
 SERVICE = "archiver"
 #: Loop period: how often the writer is ticked (chunk age, file age) when no message comes.
 TICK_S = 0.25
-#: Default Health period.
-DEFAULT_HEALTH_INTERVAL_S = 5.0
 #: Bytes per MiB ([archive] rotate_mb is in MiB).
 BYTES_PER_MB = 1024 * 1024
 #: First wait before writing again after a disk error (s); it doubles up to DISK_RETRY_MAX_S.
 DISK_RETRY_INITIAL_S = 1.0
 DISK_RETRY_MAX_S = 30.0
-#: Default of [site] max_ahead_s (s).
-DEFAULT_MAX_AHEAD_S = 5.0
 #: Log one warning per this many messages refused as dated in the future (the first always).
 FUTURE_LOG_EVERY = 1000
 

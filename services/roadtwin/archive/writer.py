@@ -49,6 +49,7 @@ from mcap.writer import CompressionType, Writer
 
 from roadtwin import __version__, keys
 from roadtwin.archive import foxglove
+from roadtwin.constants import NS_PER_S
 from roadtwin.errors import ConfigError, InputError
 from roadtwin.messages import Message
 from roadtwin.schemas_gen import render, schema_for
@@ -70,7 +71,6 @@ DEFAULT_FLUSH_S = 1.0
 #: The mcap Writer must never cut chunks on its own (we cut them, to know what is on disk).
 _NEVER_CHUNK = 1 << 62
 
-NS_PER_S = 1_000_000_000
 
 _COMPRESSION = {
     "zstd": CompressionType.ZSTD,

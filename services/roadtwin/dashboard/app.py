@@ -47,6 +47,7 @@ from starlette.websockets import WebSocket, WebSocketDisconnect
 
 from roadtwin import keys
 from roadtwin.config import SiteConfig
+from roadtwin.constants import NS_PER_S
 from roadtwin.dashboard.auth import (
     COOKIE,
     ROLE_OPERATOR,
@@ -64,7 +65,6 @@ from roadtwin.services import Counters
 
 _log = logging.getLogger(__name__)
 
-NS_PER_S = 1_000_000_000
 #: The header every POST must carry.
 CSRF_HEADER = "x-roadtwin"
 #: Longest accepted history range (s): a day.

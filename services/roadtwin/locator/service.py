@@ -36,6 +36,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from roadtwin import keys
+from roadtwin.constants import NS_PER_S
 from roadtwin.errors import RoadtwinError
 from roadtwin.geometry.gating import physically_plausible
 from roadtwin.geometry.tdoa import frame_residual
@@ -56,8 +57,6 @@ IntArray = NDArray[np.int_]
 SERVICE = "locator"
 #: A snapshot fix needs 3 independent TDOAs: a reference anchor and 3 others.
 MIN_SNAPSHOT_ANCHORS = 4
-#: Nanoseconds per second.
-NS_PER_S = 1_000_000_000
 #: Upper-triangle indices of a 3x3 covariance, row by row: xx, xy, xz, yy, yz, zz (TagFix).
 TRIU_ROWS, TRIU_COLS = np.triu_indices(3)
 #: Flag of a fix from a tightly coupled update (the frame's TDOAs, not its snapshot fix).

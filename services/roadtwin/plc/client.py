@@ -43,6 +43,7 @@ from typing import Any
 
 from asyncua import Client, Node, ua
 
+from roadtwin.config import PlcConfig, SiteSection
 from roadtwin.errors import RoadtwinError
 from roadtwin.messages import PlcSample
 from roadtwin.plc import security as sec
@@ -69,27 +70,32 @@ class PlcError(RoadtwinError):
     """A PLC link problem (connection refused, security, bad node map)."""
 
 
+#: The [plc] defaults, for settings built without a site file (tests, tools).
+_PLC = PlcConfig()
+
+
 @dataclass(frozen=True)
 class ClientSettings:
-    """One machine's PLC link (built from the site's [plc] by the collector)."""
+    """One machine's PLC link (built from the site's [plc] by the collector); every default is
+    [plc]'s (roadtwin.config.PlcConfig)."""
 
     site: str
     machine: str
     endpoint: str
     nodes: Mapping[str, str]
-    security_policy: str = "Basic256Sha256"
-    security_mode: str = "SignAndEncrypt"
-    username: str = ""
+    security_policy: str = _PLC.security_policy
+    security_mode: str = _PLC.security_mode
+    username: str = _PLC.username
     password: str = field(default="", repr=False)
-    certificate: str = ""
-    private_key: str = ""
-    server_certificate: str = ""
-    trusted_dir: str = ""
-    sample_interval_ms: float = 500.0
-    reconnect_min_s: float = 0.5
-    reconnect_max_s: float = 10.0
-    request_timeout_s: float = 4.0
-    max_ahead_s: float = 5.0
+    certificate: str = _PLC.certificate
+    private_key: str = _PLC.private_key
+    server_certificate: str = _PLC.server_certificate
+    trusted_dir: str = _PLC.trusted_dir
+    sample_interval_ms: float = _PLC.sample_interval_ms
+    reconnect_min_s: float = _PLC.reconnect_min_s
+    reconnect_max_s: float = _PLC.reconnect_max_s
+    request_timeout_s: float = _PLC.request_timeout_s
+    max_ahead_s: float = SiteSection.max_ahead_s
 
 
 @dataclass(frozen=True)

@@ -62,6 +62,7 @@ from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey,
 
 from roadtwin import keys
 from roadtwin.config import CommandTarget, PlcCommandsConfig
+from roadtwin.constants import NS_PER_S
 from roadtwin.errors import ConfigError
 from roadtwin.messages import MachineCommand
 
@@ -71,7 +72,6 @@ DOMAIN = b"roadtwin.MachineCommand.v2\n"
 #: Every field but the signature, in the signed order.
 SIGNED_FIELDS = ("site", "machine", "command_id", "t_ns", "operator", "target", "value",
                  "reason", "key_id", "sig_alg")  # fmt: skip
-NS_PER_S = 1_000_000_000
 #: Integers up to this are exact as floats: 40.0 and 40 encode alike below it.
 _EXACT_INT = 2**53
 

@@ -46,6 +46,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from roadtwin import keys
+from roadtwin.config import PoseConfig, SiteSection
 from roadtwin.errors import ConfigError, RoadtwinError
 from roadtwin.geometry.pose import (
     MIN_TAGS,
@@ -112,6 +113,10 @@ COUNTERS = (
 FIX_FLAG_RESTART = "restart"
 
 
+#: The [pose] defaults, for settings built without a site file (tests, tools).
+_POSE = PoseConfig()
+
+
 @dataclass(frozen=True, eq=False)
 class MachineBody:
     """A machine's tags (ids in order) and their body-frame positions (K, 3)."""
@@ -123,18 +128,20 @@ class MachineBody:
 
 @dataclass(frozen=True, eq=False)
 class PoseSettings:
+    """Everything the service needs; every default is [pose]'s (roadtwin.config.PoseConfig)."""
+
     site: str
     machines: tuple[MachineBody, ...]
-    method: str = "rigid"
-    max_tag_skew_ms: float = 100.0
-    stale_ms: float = 500.0
-    fit_rms_degraded_m: float = 0.05
-    fit_rms_bad_m: float = 0.15
-    tag_residual_m: float = 0.10
-    health_interval_s: float = 5.0
-    instance: str = "main"
+    method: str = _POSE.method
+    max_tag_skew_ms: float = _POSE.max_tag_skew_ms
+    stale_ms: float = _POSE.stale_ms
+    fit_rms_degraded_m: float = _POSE.fit_rms_degraded_m
+    fit_rms_bad_m: float = _POSE.fit_rms_bad_m
+    tag_residual_m: float = _POSE.tag_residual_m
+    health_interval_s: float = _POSE.health_interval_s
+    instance: str = _POSE.instance
     #: Fixes dated further ahead of this host's clock are refused ([site] max_ahead_s).
-    max_ahead_s: float = 5.0
+    max_ahead_s: float = SiteSection.max_ahead_s
 
     def __post_init__(self) -> None:
         if self.method not in METHODS:

@@ -56,6 +56,7 @@ import numpy as np
 from roadtwin import keys
 from roadtwin.anchor_keys import load_anchor_keys
 from roadtwin.config import DEFAULT_SITE_SOURCE, SiteConfig, load_site
+from roadtwin.constants import NS_PER_S
 from roadtwin.errors import ConfigError, RoadtwinError
 from roadtwin.messages import MachinePose
 from roadtwin.sim.channel import ChannelConfig
@@ -69,7 +70,6 @@ _log = logging.getLogger(__name__)
 #: Picoseconds per second / per nanosecond.
 PS_PER_S = 10**12
 PS_PER_NS = 1_000
-NS_PER_S = 10**9
 #: Lap length of a derived (non paper-lab) scenario, simulated seconds.
 DERIVED_LAP_S = 60.0
 #: Speed of a derived machine along the site's long axis: a roadheader tramming slowly.

@@ -40,7 +40,7 @@ from typing import TYPE_CHECKING, Any
 from urllib.parse import quote, urlsplit, urlunsplit
 
 from roadtwin import keys
-from roadtwin.config import SiteConfig, StoreConfig
+from roadtwin.config import SiteConfig, SiteSection, StoreConfig
 from roadtwin.errors import ConfigError
 from roadtwin.messages import Health
 from roadtwin.services import SYSTEM_CLOCK, AheadGuard, Clock, Inbox, ServiceLoop
@@ -53,7 +53,7 @@ from roadtwin.twin_store.backend import (
     SQLiteBackend,
 )
 from roadtwin.twin_store.spool import Spool
-from roadtwin.twin_store.store import BATCH_SIZE, FLUSH_INTERVAL_MS, TwinStore
+from roadtwin.twin_store.store import TwinStore
 
 if TYPE_CHECKING:  # pragma: no cover - typing only
     from roadtwin.bus import Bus
@@ -61,16 +61,16 @@ if TYPE_CHECKING:  # pragma: no cover - typing only
 _log = logging.getLogger(__name__)
 
 SERVICE = "twin-store"
-#: Health period when the site file gives none.
-DEFAULT_HEALTH_INTERVAL_S = 5.0
 #: Longest the loop waits for a message before running the store's periodic work.
 TICK_S = 0.05
 #: While the database stays unusable, its cause is logged again this often (s).
 BACKEND_DOWN_LOG_S = 60.0
-#: Default of [site] max_ahead_s when the site config gives none (s).
-DEFAULT_MAX_AHEAD_S = 5.0
 #: Log one warning per this many messages refused as dated in the future (the first always).
 FUTURE_LOG_EVERY = 1000
+
+
+#: The [store] defaults, for settings built without a site file (tests, tools).
+_STORE = StoreConfig()
 
 
 @dataclass(frozen=True)
@@ -82,17 +82,17 @@ class StoreSettings:
     admin_url: str
     sqlite_path: Path
     spool_dir: Path
-    batch_size: int = BATCH_SIZE
-    flush_interval_ms: int = FLUSH_INTERVAL_MS
-    health_interval_s: float = DEFAULT_HEALTH_INTERVAL_S
-    instance: str = "main"
+    batch_size: int = _STORE.batch_size
+    flush_interval_ms: int = int(_STORE.flush_interval_ms)
+    health_interval_s: float = _STORE.health_interval_s
+    instance: str = _STORE.instance
     #: Days of time series kept: the hourly maintenance drops older MySQL day partitions and
     #: deletes older SQLite rows (0: keep everything).
-    retention_days: int = 0
+    retention_days: int = _STORE.retention_days
     #: Days of health_history kept (the hourly maintenance deletes older rows; 0: keep all).
-    health_history_days: int = StoreConfig.health_history_days
+    health_history_days: int = _STORE.health_history_days
     #: [site] max_ahead_s: messages dated further ahead of this host's clock are refused (s).
-    max_ahead_s: float = DEFAULT_MAX_AHEAD_S
+    max_ahead_s: float = SiteSection.max_ahead_s
 
 
 def _get(obj: Any, name: str, default: Any = None) -> Any:
@@ -140,15 +140,15 @@ def settings_from_site(site_config: Any) -> StoreSettings:
         admin_url=admin_url,
         sqlite_path=Path(_get(store, "sqlite_path", "") or var_dir / "roadtwin.sqlite3"),
         spool_dir=Path(_get(store, "spool_dir", "") or var_dir / "spool"),
-        batch_size=int(_get(store, "batch_size", BATCH_SIZE)),
-        flush_interval_ms=int(_get(store, "flush_interval_ms", FLUSH_INTERVAL_MS)),
-        health_interval_s=float(_get(store, "health_interval_s", DEFAULT_HEALTH_INTERVAL_S)),
-        instance=str(_get(store, "instance", "main") or "main"),
-        retention_days=int(_get(store, "retention_days", 0) or 0),
+        batch_size=int(_get(store, "batch_size", _STORE.batch_size)),
+        flush_interval_ms=int(_get(store, "flush_interval_ms", _STORE.flush_interval_ms)),
+        health_interval_s=float(_get(store, "health_interval_s", _STORE.health_interval_s)),
+        instance=str(_get(store, "instance", _STORE.instance) or _STORE.instance),
+        retention_days=int(_get(store, "retention_days", _STORE.retention_days) or 0),
         health_history_days=int(
-            _get(store, "health_history_days", StoreConfig.health_history_days) or 0
+            _get(store, "health_history_days", _STORE.health_history_days) or 0
         ),
-        max_ahead_s=float(_get(site, "max_ahead_s", DEFAULT_MAX_AHEAD_S)),
+        max_ahead_s=float(_get(site, "max_ahead_s", SiteSection.max_ahead_s)),
     )
 
 

@@ -37,6 +37,7 @@ from typing import TYPE_CHECKING, Any
 
 from roadtwin import keys
 from roadtwin.anchor_keys import load_anchor_keys
+from roadtwin.constants import DEFAULT_HEALTH_INTERVAL_S, DEFAULT_MAX_AHEAD_S, NS_PER_S
 from roadtwin.errors import ConfigError, RoadtwinError
 from roadtwin.messages import Message
 from roadtwin.services import SYSTEM_CLOCK, Clock, ServiceLoop
@@ -58,8 +59,6 @@ _log = logging.getLogger(__name__)
 SERVICE_NAME = "uwb-ingest"
 #: Default UDP port of the anchors' reports (unassigned by IANA, above the registered range).
 DEFAULT_UDP_PORT = 47_600
-#: Heartbeat period: often enough for a dashboard, rare enough to cost nothing.
-DEFAULT_HEALTH_INTERVAL_S = 5.0
 #: Kernel receive buffer asked for: ~2 s of a 1000-anchor-report/s site at 1400 B, so a burst
 #: or a flood queues rather than dropping valid reports (the kernel may cap it at rmem_max).
 DEFAULT_RCVBUF_BYTES = 4 * 1024 * 1024
@@ -67,10 +66,6 @@ DEFAULT_RCVBUF_BYTES = 4 * 1024 * 1024
 STOP_POLL_S = 0.1
 #: Log a rejected datagram at most once per this many (the first always).
 REJECT_LOG_EVERY = 1000
-#: Nanoseconds per second.
-NS_PER_S = 1_000_000_000
-#: Default of ``[site] max_ahead_s`` (s).
-DEFAULT_MAX_AHEAD_S = 5.0
 
 #: Service-level counters, beside the assembler's.
 SERVICE_COUNTERS = (

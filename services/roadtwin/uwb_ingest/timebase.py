@@ -23,6 +23,7 @@ import logging
 import time
 from collections.abc import Callable
 
+from roadtwin.constants import NS_PER_S
 from roadtwin.errors import ConfigError
 from roadtwin.services import AheadGuard
 
@@ -30,8 +31,6 @@ _log = logging.getLogger(__name__)
 
 #: Picoseconds per nanosecond (wire time -> Unix ns).
 PS_PER_NS = 1000
-#: Nanoseconds per second.
-NS_PER_S = 1_000_000_000
 #: Default of ``[ingest] max_behind_s``: a day. Live blinks are forwarded within milliseconds;
 #: the slack covers the anchors' crystal drift against UTC (20 ppm is ~1.7 s a day) over the
 #: months one epoch is used, and is still far below the distance of 1970 or a stale epoch.
