@@ -68,8 +68,8 @@ class BusPki:
 
 
 def write_secret(path: Path, data: bytes) -> None:
-    """A file readable by its owner only (0600), replaced atomically (see plc.security)."""
-    from roadtwin.plc.security import write_secret as _write
+    """A file readable by its owner only (0600), replaced atomically (see roadtwin.passwords)."""
+    from roadtwin.passwords import write_secret as _write
 
     _write(path, data)
 

@@ -1000,6 +1000,19 @@ def _bus(r: _Reader, value: Any) -> tuple[BusConfig, BusConfig | None, AclSettin
 
 
 PLC_POLICIES = ("None", "Basic256Sha256", "Aes256_Sha256_RsaPss")
+#: OPC UA message security modes (roadtwin.plc.security.MODES maps them to asyncua's).
+PLC_MODES = ("Sign", "SignAndEncrypt")
+
+
+def check_server_policy(entry: str) -> None:
+    """ConfigError unless ``entry`` is ``None`` or ``POLICY:MODE`` ([plc.sim] policies); the
+    names only, so that reading a site file needs no asyncua (roadtwin.plc.security maps them)."""
+    policy, _, mode = entry.partition(":")
+    if entry != "None" and (policy not in PLC_POLICIES[1:] or mode not in PLC_MODES):
+        raise ConfigError(
+            f"security policy {entry!r}: expected None or POLICY:MODE with POLICY in "
+            f"{', '.join(PLC_POLICIES[1:])} and MODE in {', '.join(PLC_MODES)}"
+        )
 
 
 def _opc_endpoint(r: _Reader, value: str, key: str) -> None:
@@ -1196,11 +1209,9 @@ def _plc(r: _Reader, value: Any, machine_ids: list[str]) -> PlcConfig:
     r.positive(sim, "plc.sim", "update_interval_ms", "dropout_s")
     r.positive(sim, "plc.sim", "start_unix_ns", allow_zero=True)
     _opc_endpoint(r, sim.endpoint, "plc.sim.endpoint")
-    from roadtwin.plc.security import server_policy_type  # asyncua only when [plc] is read
-
     for i, entry in enumerate(sim.policies):
         try:
-            server_policy_type(entry)
+            check_server_policy(entry)
         except ConfigError as exc:
             raise r.error(f"plc.sim.policies[{i}]", str(exc)) from None
     if plc.machine and plc.machine not in machine_ids:

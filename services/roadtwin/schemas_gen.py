@@ -17,6 +17,7 @@ Regenerate after changing a message::
 from __future__ import annotations
 
 import argparse
+import functools
 import inspect
 import json
 import sys
@@ -145,6 +146,13 @@ def schema_for(msg_type: type[Message]) -> dict[str, Any]:
 def render(schema: Mapping[str, Any]) -> str:
     """Canonical text of a schema file (2-space indent, trailing newline)."""
     return json.dumps(schema, indent=2, ensure_ascii=False) + "\n"
+
+
+@functools.cache
+def message_schema_bytes(msg_type: type[Message]) -> bytes:
+    """The JSON Schema of a message class as stored in the MCAP Schema record (canonical text);
+    the archive and the live Foxglove server both write it."""
+    return render(schema_for(msg_type)).encode("utf-8")
 
 
 def generate(msg_types: Sequence[type[Message]] = ALL_TYPES) -> dict[str, str]:

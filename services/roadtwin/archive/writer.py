@@ -36,7 +36,6 @@ from __future__ import annotations
 
 import contextlib
 import datetime as dt
-import functools
 import json
 import os
 from collections.abc import Mapping, Sequence
@@ -52,7 +51,7 @@ from roadtwin.archive import foxglove
 from roadtwin.constants import NS_PER_S
 from roadtwin.errors import ConfigError, InputError
 from roadtwin.messages import Message
-from roadtwin.schemas_gen import render, schema_for
+from roadtwin.schemas_gen import message_schema_bytes  # re-exported (its former home)
 
 #: Bytes of an MCAP Message record besides its payload: opcode 1 + length 8 + channel 2 +
 #: sequence 4 + log_time 8 + publish_time 8. Used to estimate the size of the open chunk.
@@ -91,12 +90,6 @@ def file_stamp(t_ns: int) -> str:
     """UTC stamp used in file names: ``20240501T120000.123456Z`` (sorts chronologically)."""
     t = dt.datetime.fromtimestamp(t_ns // 1000 / 1e6, tz=dt.UTC)
     return t.strftime("%Y%m%dT%H%M%S.%fZ")
-
-
-@functools.cache
-def message_schema_bytes(msg_type: type[Message]) -> bytes:
-    """The JSON Schema of a message class as stored in the MCAP Schema record (canonical text)."""
-    return render(schema_for(msg_type)).encode("utf-8")
 
 
 class _OpenFile:

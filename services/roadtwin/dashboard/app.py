@@ -60,7 +60,7 @@ from roadtwin.dashboard.gateway import Gateway
 from roadtwin.dashboard.history import HistoryError, HistoryReader
 from roadtwin.dashboard.hub import Hub
 from roadtwin.dashboard.scene import scene
-from roadtwin.plc.security import SecurityError
+from roadtwin.passwords import SecurityError
 from roadtwin.services import Counters
 
 _log = logging.getLogger(__name__)

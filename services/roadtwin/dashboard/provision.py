@@ -92,7 +92,7 @@ def operator_line(operator: str, key: Ed25519PrivateKey) -> str:
 
 def add_operator_line(operators_file: Path, line: str) -> None:
     """Append ``line`` to an operators file unless it is there (0600 when created)."""
-    from roadtwin.plc.security import write_secret
+    from roadtwin.passwords import write_secret
 
     text = operators_file.read_text("utf-8") if operators_file.exists() else ""
     if line in text.splitlines():
@@ -127,7 +127,7 @@ def provision_dashboard(data: dict[str, Any], var_dir: Path,
 
     Returns the password file's path (None when the site has a users file of its own).
     """
-    from roadtwin.plc.security import ROLE_OPERATOR, add_user, write_secret
+    from roadtwin.passwords import ROLE_OPERATOR, add_user, write_secret
 
     root = var_dir / UP_DIR
     d = data.setdefault("dashboard", {})

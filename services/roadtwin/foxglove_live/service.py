@@ -38,9 +38,9 @@ from typing import TYPE_CHECKING, Any
 
 from roadtwin import keys
 from roadtwin.archive import foxglove as views
-from roadtwin.archive.writer import message_schema_bytes
 from roadtwin.errors import RoadtwinError
 from roadtwin.messages import Message
+from roadtwin.schemas_gen import message_schema_bytes
 from roadtwin.services import SYSTEM_CLOCK, AheadGuard, Clock, Inbox, ServiceError, ServiceLoop
 
 if TYPE_CHECKING:  # pragma: no cover - typing only

@@ -37,7 +37,7 @@ def _axis_of(config: Path | None) -> Axis:
     if config is None:
         return Axis()
     from roadtwin.config import load_site
-    from roadtwin.twin_store.backend import axis_of_site
+    from roadtwin.store_common import axis_of_site
 
     a = axis_of_site(load_site(config).site)
     return Axis(a["axis_x0_m"], a["axis_y0_m"], a["axis_ux"], a["axis_uy"])  # type: ignore[arg-type]

@@ -36,7 +36,7 @@ from typing import Any
 import polars as pl
 
 from roadtwin.errors import InputError
-from roadtwin.twin_store.rows import t_utc_text
+from roadtwin.store_common import t_utc_text
 
 _log = logging.getLogger(__name__)
 
@@ -396,7 +396,7 @@ class Source:
             finally:
                 conn.close()
             return
-        from roadtwin.twin_store.backend import parse_mysql_url
+        from roadtwin.store_common import parse_mysql_url
 
         params = parse_mysql_url(self.spec)
         if any(k.startswith("ssl") for k in params):

@@ -13,13 +13,13 @@ dashboards query.
 
 from __future__ import annotations
 
-import datetime as _dt
 import json
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass
 
 from roadtwin.errors import InputError
+from roadtwin.store_common import t_utc_text
 
 #: Widest id the schema stores (VARCHAR(64) in schemas/sql/mysql/0001_init.sql).
 ID_MAX_CHARS = 64
@@ -33,9 +33,6 @@ TEXT_MAX_CHARS = 1024
 BLOB_MAX_CHARS = 16_000
 #: Largest t_ns accepted: year 2262 (int64 ns overflow), as a sanity bound.
 T_NS_MAX = 2**63 - 1
-
-_EPOCH = _dt.datetime(1970, 1, 1)
-
 
 @dataclass(frozen=True)
 class TableSpec:
@@ -121,14 +118,6 @@ def type_name(msg: object) -> str:
     if isinstance(schema, str) and schema:
         return schema.rsplit(".", 1)[-1]
     return type(msg).__name__
-
-
-def t_utc_text(t_ns: int) -> str:
-    """UTC 'YYYY-MM-DD HH:MM:SS.ffffff' of ns since the epoch (floored to the microsecond).
-
-    Integer arithmetic (no float): the microsecond is exact for any int64 t_ns.
-    """
-    return (_EPOCH + _dt.timedelta(microseconds=t_ns // 1000)).strftime("%Y-%m-%d %H:%M:%S.%f")
 
 
 def _get(msg: object, field: str, what: str) -> object:

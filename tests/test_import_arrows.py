@@ -1,0 +1,134 @@
+"""Services never import one another (docs/architecture.md), and the site file loads without
+a transport or OPC UA library: the import arrows of the package, walked from the source."""
+
+from __future__ import annotations
+
+import ast
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+PKG = ROOT / "services" / "roadtwin"
+EXAMPLE = ROOT / "deploy" / "site.example.toml"
+
+#: The folders of services (and of the offline stats): none may import another.
+SERVICE_FOLDERS = frozenset({
+    "archive", "dashboard", "foxglove_live", "locator", "plc", "pose_fusion", "stats",
+    "twin_store", "uwb_ingest",
+})  # fmt: skip
+#: Libraries every service may use (pure numerics; the simulator).
+LIBRARY_FOLDERS = frozenset({"geometry", "sim"})
+
+#: The arrows left today (issue 25), each to be removed by moving the shared code to a neutral
+#: module (docs/architecture.md, "still to move"). A new arrow fails the test; so does one of
+#: these once it is gone (then delete it here).
+KNOWN_ARROWS = frozenset({
+    # the MCAP reader is the archive format, read by the offline commands too
+    ("locator", "archive"),  # locator/batch.py: roadtwin locate --input x.mcap
+    ("pose_fusion", "archive"),  # pose_fusion/batch.py: roadtwin fuse from .mcap
+    ("stats", "archive"),  # stats/sources.py: commands from .mcap (ArchiveReader, archive_files)
+    # the Foxglove scene of the archive, served live by foxglove_live
+    ("foxglove_live", "archive"),  # archive/foxglove.py SceneBuilder
+    # the twin view's command gateway signs commands as the PLC link verifies them
+    ("dashboard", "plc"),  # plc.command_client, plc.commands (keys), plc.variables (names)
+})  # fmt: skip
+#: Arrows issue 25 removed: they must not come back.
+REMOVED = {
+    ("dashboard", "plc.security"): "roadtwin.passwords",
+    ("dashboard", "twin_store"): "roadtwin.store_common",
+    ("foxglove_live", "archive.writer"): "roadtwin.schemas_gen.message_schema_bytes",
+    ("stats", "twin_store"): "roadtwin.store_common",
+}
+
+
+def _imports(path: Path) -> list[str]:
+    out = []
+    for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
+        if isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
+            out.append(node.module)
+            out.extend(f"{node.module}.{a.name}" for a in node.names)
+        elif isinstance(node, ast.Import):
+            out.extend(a.name for a in node.names)
+    return out
+
+
+def arrows() -> dict[tuple[str, str], list[str]]:
+    """(from folder, to folder) -> "file imports module" lines, for every cross-folder import
+    between two service folders."""
+    found: dict[tuple[str, str], list[str]] = {}
+    for path in sorted(PKG.rglob("*.py")):
+        rel = path.relative_to(PKG)
+        if len(rel.parts) < 2 or rel.parts[0] not in SERVICE_FOLDERS:
+            continue
+        for name in _imports(path):
+            parts = name.split(".")
+            if parts[0] == "roadtwin" and len(parts) > 1 and parts[1] in SERVICE_FOLDERS \
+                    and parts[1] != rel.parts[0]:  # fmt: skip
+                found.setdefault((rel.parts[0], parts[1]), []).append(f"{rel} imports {name}")
+    return found
+
+
+def test_every_folder_is_classified() -> None:
+    folders = {p.name for p in PKG.iterdir() if (p / "__init__.py").exists()}
+    assert folders == SERVICE_FOLDERS | LIBRARY_FOLDERS
+
+
+def test_no_service_imports_another() -> None:
+    got = arrows()
+    new = {k: v for k, v in got.items() if k not in KNOWN_ARROWS}
+    assert not new, "services import one another (move the shared code to a neutral module): " \
+        + "; ".join(line for lines in new.values() for line in lines)  # fmt: skip
+    gone = KNOWN_ARROWS - set(got)
+    assert not gone, f"arrows gone: delete them from KNOWN_ARROWS: {sorted(gone)}"
+
+
+def test_the_removed_arrows_stay_removed() -> None:
+    lines = [line for v in arrows().values() for line in v]
+    for (src, dst), home in REMOVED.items():
+        back = [ln for ln in lines if ln.startswith(f"{src}/") and f"roadtwin.{dst}" in ln]
+        assert not back, f"{back}: use {home}"
+
+
+def test_geometry_imports_no_service_and_no_io() -> None:
+    for path in (PKG / "geometry").rglob("*.py"):
+        for name in _imports(path):
+            parts = name.split(".")
+            assert parts[0] != "roadtwin" or parts[1] in ("geometry", "constants", "errors"), \
+                f"{path.name} imports {name}"  # fmt: skip
+
+
+def test_config_loads_without_zenoh_and_asyncua() -> None:
+    code = (
+        "import sys\n"
+        "for m in ('zenoh', 'asyncua'): sys.modules[m] = None\n"
+        "import roadtwin.config as c\n"
+        f"c.load_site(None); c.load_site({str(EXAMPLE)!r})\n"
+        "import roadtwin.passwords, roadtwin.store_common, roadtwin.constants\n"
+        "assert sys.modules['zenoh'] is None and sys.modules['asyncua'] is None\n"
+    )
+    env = {**os.environ, "PYTHONPATH": str(ROOT / "services")}
+    proc = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
+                          timeout=120)  # fmt: skip
+    assert proc.returncode == 0, proc.stderr
+
+
+def test_the_policy_names_of_config_are_the_plc_links() -> None:
+    import pytest
+
+    pytest.importorskip("asyncua")
+    from roadtwin import config
+    from roadtwin.plc import security
+
+    assert set(config.PLC_POLICIES) == {security.POLICY_NONE, *security.POLICIES}
+    assert set(config.PLC_MODES) == set(security.MODES)
+    for entry in ("None", *security.ALL_SECURE):
+        config.check_server_policy(entry)
+        security.server_policy_type(entry)
+    for bad in ("Basic128Rsa15:Sign", "Basic256Sha256", "Basic256Sha256:Encrypt"):
+        with pytest.raises(config.ConfigError) as a:
+            config.check_server_policy(bad)
+        with pytest.raises(config.ConfigError) as b:
+            security.server_policy_type(bad)
+        assert str(a.value) == str(b.value)
