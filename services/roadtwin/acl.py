@@ -38,7 +38,7 @@ from collections.abc import Iterable
 from dataclasses import dataclass
 from typing import Any
 
-from roadtwin import keys
+from roadtwin import keys, registry
 from roadtwin.config import SiteConfig
 from roadtwin.errors import ConfigError
 
@@ -59,6 +59,13 @@ REPLAY = "replay"
 #: What a replay may re-publish: every recorded kind but commands (a recorded command is never
 #: sent to a machine again; the collector would refuse it as replayed anyway).
 REPLAY_KINDS = tuple(k for k in keys.KINDS if k != keys.KIND_CMD)
+
+#: The key of each output kind, per tag or machine.
+_KEY = {
+    keys.KIND_TDOA: keys.tdoa_key, keys.KIND_FIX: keys.fix_key, keys.KIND_POSE: keys.pose_key,
+    keys.KIND_PLC: keys.plc_key, keys.KIND_CMD_RESULT: keys.cmd_result_key,
+    keys.KIND_CMD: keys.cmd_key,
+}  # fmt: skip
 
 #: zenoh access-control message names (zenoh 1.x ``access_control.rules[].messages``).
 PUT = "put"
@@ -126,25 +133,19 @@ def grants(site: SiteConfig) -> tuple[Grant, ...]:
     machines = tuple(m.id for m in site.machines)
     plc = plc_machines(site)
     everything = (keys.site_wildcard(name),)
-    out = [
-        _service(name, "uwb-ingest", site.ingest.instance,
-                 [keys.tdoa_key(name, t) for t in tags], [keys.KIND_TDOA]),
-        _service(name, "locator", site.locator.instance,
-                 [keys.fix_key(name, t) for t in tags], [keys.KIND_FIX],
-                 [keys.kind_wildcard(name, keys.KIND_TDOA)]),
-        _service(name, "pose-fusion", site.pose.instance,
-                 [keys.pose_key(name, m) for m in machines], [keys.KIND_POSE],
-                 [keys.kind_wildcard(name, keys.KIND_FIX),
-                  keys.kind_wildcard(name, keys.KIND_PLC)]),
-        _service(name, "plc-collector", site.plc.instance,
-                 [k for m in plc for k in (keys.plc_key(name, m), keys.cmd_result_key(name, m))],
-                 [keys.KIND_PLC, keys.KIND_CMD_RESULT],
-                 [keys.cmd_key(name, m) for m in plc]),
-        _service(name, "twin-store", site.store.instance, [], [], everything, True),
-        _service(name, "archiver", "main", [], [], everything, True),
-        _service(name, FOXGLOVE, _instance(site, "foxglove"), [], [], everything, True),
-        _service(name, DASHBOARD, _instance(site, DASHBOARD),
-                 [keys.cmd_key(name, m) for m in machines], [keys.KIND_CMD], everything, True),
+    ids = {registry.TAGS: tags, registry.MACHINES: machines, registry.PLC_MACHINES: plc}
+    out = []
+    for spec in registry.bus_services():  # roadtwin.registry: one home of the service list
+        own = ids[spec.per]
+        out.append(_service(
+            name, spec.name, _instance(site, spec.section) if spec.section else "main",
+            [_KEY[k](name, e) for e in own for k in spec.publishes], spec.publishes,
+            [*(keys.kind_wildcard(name, k) for k in spec.reads),
+             *(_KEY[k](name, e) for k in spec.reads_own for e in own),
+             *(everything if spec.reads_site else ())],
+            spec.reads_site,
+        ))  # fmt: skip
+    out += [
         _service(name, UP, "main", [], [], everything, True),
         # no Health, no token: the simulated anchors only publish the truth
         Grant(identity(SIM_ANCHORS, "main"), SIM_ANCHORS, "main",

@@ -28,7 +28,7 @@ from pathlib import Path
 from types import FrameType
 from typing import TYPE_CHECKING, Any, Generic, Self, TypeVar
 
-from roadtwin import keys
+from roadtwin import keys, registry
 from roadtwin.constants import NS_PER_S
 from roadtwin.errors import RoadtwinError
 from roadtwin.messages import Health, Message
@@ -39,32 +39,11 @@ if TYPE_CHECKING:  # pragma: no cover - typing only
 
 _log = logging.getLogger(__name__)
 
-#: Service name -> "module:function" of its main(site, *, stop=None) -> int.
-SERVICES: dict[str, str] = {
-    "router": "roadtwin.router:main",
-    "uwb-ingest": "roadtwin.uwb_ingest.service:main",
-    "locator": "roadtwin.locator.service:main",
-    "pose-fusion": "roadtwin.pose_fusion.service:main",
-    "twin-store": "roadtwin.twin_store.service:main",
-    "archiver": "roadtwin.archive.service:main",
-    "plc-sim": "roadtwin.plc.sim_server:main",
-    "plc-collector": "roadtwin.plc.collector:main",
-    "foxglove": "roadtwin.foxglove_live.service:main",
-    "dashboard": "roadtwin.dashboard.service:main",
-}
+#: Service name -> "module:function" of its main(site, *, stop=None) -> int (roadtwin.registry).
+SERVICES: dict[str, str] = registry.entry_points()
 
-
-#: Port offset of each service's Prometheus endpoint from ``[metrics] port``.
-METRICS_PORT_OFFSET: dict[str, int] = {
-    "uwb-ingest": 0,
-    "locator": 1,
-    "pose-fusion": 2,
-    "twin-store": 3,
-    "archiver": 4,
-    "plc-collector": 5,
-    "foxglove": 6,
-    "dashboard": 7,
-}
+#: Port offset of each service's Prometheus endpoint from ``[metrics] port`` (roadtwin.registry).
+METRICS_PORT_OFFSET: dict[str, int] = registry.metrics_offsets()
 
 
 class ServiceError(RoadtwinError):

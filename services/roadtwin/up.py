@@ -66,7 +66,7 @@ from types import FrameType
 from typing import IO, Any, TextIO
 from urllib.parse import urlsplit, urlunsplit
 
-from roadtwin import keys
+from roadtwin import keys, registry
 from roadtwin.anchor_keys import write_anchor_keys
 from roadtwin.config import DEFAULT_SITE_RESOURCE, SiteConfig, load_site
 from roadtwin.errors import ConfigError, RoadtwinError
@@ -75,8 +75,7 @@ from roadtwin.plc.local import has_plc, provision_sim_plc, uses_sim
 
 #: Services in start order (consumers first); they stop in the reverse order. plc-collector
 #: runs when the site has a PLC ([plc] machines; `up` gives a site without one the simulator).
-SERVICES = ("router", "twin-store", "archiver", "foxglove", "dashboard", "pose-fusion",
-            "plc-collector", "locator", "uwb-ingest")  # fmt: skip
+SERVICES = registry.start_order()  # roadtwin.registry
 PLC_COLLECTOR = "plc-collector"
 #: The live Foxglove WebSocket server: runs when [foxglove] enabled; nothing waits for it.
 FOXGLOVE = "foxglove"
