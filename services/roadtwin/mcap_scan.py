@@ -22,6 +22,7 @@ Pure standard library plus zstandard / lz4 (mcap's own dependencies); no roadtwi
 
 from __future__ import annotations
 
+import mmap
 import os
 import struct
 from collections.abc import Iterable, Iterator
@@ -36,7 +37,8 @@ _HEAD = struct.Struct("<BQ")
 _U16 = struct.Struct("<H")
 _U16X2 = struct.Struct("<HH")
 _U32 = struct.Struct("<I")
-_CHUNK_FIXED = struct.Struct("<QQQI")
+#: Chunk: message start/end time, uncompressed size, crc, length of the compression name.
+_CHUNK_HEAD = struct.Struct("<QQQII")
 _U64 = struct.Struct("<Q")
 #: opcode u8 + length u64 + channel_id u16: the start of a Message record.
 _MSG_HEAD = struct.Struct("<BQH")
@@ -63,7 +65,7 @@ class _TruncatedError(Exception):
     pass
 
 
-def _str(buf: bytes | memoryview, off: int) -> tuple[str, int]:
+def _str(buf: bytes, off: int) -> tuple[str, int]:
     (n,) = _U32.unpack_from(buf, off)
     end = off + 4 + n
     if end > len(buf):
@@ -80,7 +82,7 @@ class _FileScan:
         self.channel_schema: dict[int, str] = {}  # channel id -> wanted schema name
         self.pending: dict[int, int] = {}  # channel id -> schema id not yet seen
 
-    def schema(self, buf: bytes | memoryview, off: int) -> None:
+    def schema(self, buf: bytes, off: int) -> None:
         (sid,) = _U16.unpack_from(buf, off)
         name, _ = _str(buf, off + 2)
         self.schema_names[sid] = name
@@ -90,7 +92,7 @@ class _FileScan:
                 if name in self.want:
                     self.channel_schema[cid] = name
 
-    def channel(self, buf: bytes | memoryview, off: int) -> None:
+    def channel(self, buf: bytes, off: int) -> None:
         cid, sid = _U16X2.unpack_from(buf, off)
         name = self.schema_names.get(sid)
         if name is None:
@@ -98,7 +100,7 @@ class _FileScan:
         elif name in self.want:
             self.channel_schema[cid] = name
 
-    def records(self, buf: bytes | memoryview, out: dict[str, list[bytes | memoryview]]) -> int:
+    def records(self, buf: bytes, out: dict[str, list[bytes]]) -> int:
         """Scan the records of a chunk; payloads of wanted channels into ``out``. -> count."""
         n, off, end = 0, 0, len(buf)
         chans = self.channel_schema
@@ -124,16 +126,19 @@ class _FileScan:
         return n
 
 
-def _decompress(compression: str, data: bytes, size: int) -> bytes:
-    if compression == "":
-        return data
-    if compression == "zstd":
-        return zstandard.ZstdDecompressor().decompress(data, max_output_size=size)
-    if compression == "lz4":
+_ZSTD = zstandard.ZstdDecompressor()
+
+
+def _decompress(compression: bytes, data: memoryview, size: int) -> bytes:
+    if compression == b"":
+        return bytes(data)  # payloads must not point into the file's map
+    if compression == b"zstd":
+        return _ZSTD.decompress(data, max_output_size=size)
+    if compression == b"lz4":
         import lz4.frame
 
         return bytes(lz4.frame.decompress(data))
-    raise ValueError(f"unknown chunk compression {compression!r}")
+    raise ValueError(f"unknown chunk compression {bytes(compression)!r}")
 
 
 def scan_payloads(
@@ -142,7 +147,7 @@ def scan_payloads(
     *,
     batch: int = 200_000,
     report: ScanReport | None = None,
-) -> Iterator[tuple[str, list[bytes | memoryview]]]:
+) -> Iterator[tuple[str, list[bytes]]]:
     """Yield ``(schema name, payloads)`` batches of at most about ``batch`` payloads.
 
     ``payloads`` are bytes-like (``b"\\n".join`` them for ``polars.read_ndjson``); a batch is
@@ -150,9 +155,9 @@ def scan_payloads(
     """
     want = frozenset(schema_names)
     report = report if report is not None else ScanReport()
-    out: dict[str, list[bytes | memoryview]] = {name: [] for name in want}
+    out: dict[str, list[bytes]] = {name: [] for name in want}
 
-    def flush() -> Iterator[tuple[str, list[bytes | memoryview]]]:
+    def flush() -> Iterator[tuple[str, list[bytes]]]:
         for name, items in out.items():
             if items:
                 yield name, items
@@ -163,53 +168,53 @@ def scan_payloads(
         state = _FileScan(want)
         done = False
         with open(path, "rb") as fh:
-            if fh.read(len(MAGIC)) != MAGIC:
+            size = os.fstat(fh.fileno()).st_size
+            if size < len(MAGIC):
                 report.damaged.append(f"{path.name}: not an MCAP file")
                 continue
+            buf = memoryview(mmap.mmap(fh.fileno(), 0, access=mmap.ACCESS_READ))
+        try:
+            if buf[: len(MAGIC)] != MAGIC:
+                report.damaged.append(f"{path.name}: not an MCAP file")
+                continue
+            off = len(MAGIC)
             try:
-                while True:
-                    head = fh.read(9)
-                    if not head:
-                        break
-                    if len(head) < 9:
+                while off < size:
+                    if off + 9 > size:
                         raise _TruncatedError
-                    op, ln = _HEAD.unpack(head)
+                    op, ln = _HEAD.unpack_from(buf, off)
+                    body, off = off + 9, off + 9 + ln
+                    if off > size:
+                        raise _TruncatedError
                     if op == _OP_FOOTER:
                         done = True
                         break
-                    if op in (_OP_SCHEMA, _OP_CHANNEL, _OP_CHUNK, _OP_MESSAGE):
-                        body = fh.read(ln)
-                        if len(body) < ln:
+                    if op == _OP_CHUNK:
+                        _s, _e, usize, _crc, clen = _CHUNK_HEAD.unpack_from(buf, body)
+                        cstart = body + _CHUNK_HEAD.size
+                        comp = bytes(buf[cstart : cstart + clen])
+                        (n,) = _U64.unpack_from(buf, cstart + clen)
+                        dstart = cstart + clen + 8
+                        if dstart + n > off:
                             raise _TruncatedError
-                    else:
-                        fh.seek(ln, os.SEEK_CUR)
-                        continue
-                    if op == _OP_SCHEMA:
-                        state.schema(body, 0)
-                    elif op == _OP_CHANNEL:
-                        state.channel(body, 0)
-                    elif op == _OP_MESSAGE:
-                        report.messages += state.records(head + body, out)
-                    else:
-                        _s, _e, size, _crc = _CHUNK_FIXED.unpack_from(body, 0)
-                        comp, off = _str(body, _CHUNK_FIXED.size)
-                        (n,) = _U64.unpack_from(body, off)
-                        data = body[off + 8 : off + 8 + n]
-                        if len(data) < n:
-                            raise _TruncatedError
-                        inner = _decompress(comp, data, size)
+                        inner = _decompress(comp, buf[dstart : dstart + n], usize)
                         report.messages += state.records(inner, out)
+                    elif op == _OP_SCHEMA:
+                        state.schema(bytes(buf[body:off]), 0)
+                    elif op == _OP_CHANNEL:
+                        state.channel(bytes(buf[body:off]), 0)
+                    elif op == _OP_MESSAGE:
+                        report.messages += state.records(bytes(buf[body - 9 : off]), out)
                     if sum(len(v) for v in out.values()) >= batch:
                         yield from flush()
-            except (
-                _TruncatedError,
-                struct.error,
-                ValueError,
-                RuntimeError,
-                zstandard.ZstdError,
-            ) as exc:
+            except (_TruncatedError, struct.error, ValueError, RuntimeError,
+                    zstandard.ZstdError) as exc:  # fmt: skip
                 report.damaged.append(f"{path.name}: {type(exc).__name__} {exc}".strip())
                 done = True
+        finally:
+            obj = buf.obj
+            buf.release()
+            obj.close()  # type: ignore[attr-defined]
         if not done:
             report.damaged.append(f"{path.name}: no footer")
     yield from flush()

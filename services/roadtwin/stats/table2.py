@@ -38,7 +38,7 @@ EXACT_NS = 1_000
 #: Largest interval between the two reference samples a pose is interpolated between (s).
 MAX_REF_GAP_S = 1.0
 #: Poses aligned per piece by :func:`align_chunked` (bounds the memory of a long run).
-CHUNK_ROWS = 500_000
+CHUNK_ROWS = 250_000
 #: A station is a run of reference samples without motion at least this long (s); as
 #: ``roadtwin evaluate`` (roadtwin.evaluate.STATION_MIN_S).
 STATION_MIN_S = 3.0
