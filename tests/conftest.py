@@ -10,7 +10,9 @@ import pytest
 
 from helpers import MainThread
 from netutil import free_port
-from roadtwin.bus import Bus, BusConfig
+
+# zenoh (roadtwin.bus) is imported by the fixtures that need it, never here: the pure tests
+# (geometry, messages, config) run without it installed.
 
 #: Bound for a main() on a thread to come up or to stop (a hang guard, not a speed assertion).
 THREAD_WAIT_S = 20.0
@@ -19,6 +21,8 @@ THREAD_WAIT_S = 20.0
 @pytest.fixture(scope="module")
 def router_endpoint() -> Iterator[str]:
     """A zenoh session in router mode (roadtwin's router) listening on a free local port."""
+    from roadtwin.bus import Bus, BusConfig
+
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     with Bus(BusConfig(mode="router", listen=(endpoint,))) as router:
         assert router.is_open

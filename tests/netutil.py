@@ -4,11 +4,14 @@ from __future__ import annotations
 
 import socket
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
+from typing import Any
 
 #: Upper bound of any wait for the network (a hang guard, not a speed assertion).
 WAIT_S = 15.0
 POLL_S = 0.02
+#: Bound of the service tests' waits for things to happen at all (not a speed assertion).
+LIVENESS_S = 20.0
 
 
 def free_port() -> int:
@@ -28,3 +31,18 @@ def wait_until(
             return True
         time.sleep(poll_s)
     return predicate()
+
+
+def until(predicate: Callable[[], bool], what: str, timeout_s: float = LIVENESS_S,
+          poll_s: float = 0.01) -> None:  # fmt: skip
+    """Wait until ``predicate()`` holds; fail the test with ``what`` after ``timeout_s``."""
+    assert wait_until(predicate, timeout_s, poll_s), what
+
+
+def until_matched(publishers: Iterable[Any], timeout_s: float = LIVENESS_S) -> None:
+    """Wait until every publisher (roadtwin.bus.TypedPublisher) knows of a subscriber: the
+    subscriptions have propagated through the router (instead of a fixed sleep)."""
+    pubs = list(publishers)
+    until(lambda: all(p.has_subscribers() for p in pubs),
+          f"no subscriber reached {[p.key for p in pubs if not p.has_subscribers()]}",
+          timeout_s)  # fmt: skip

@@ -18,7 +18,7 @@ from typing import Any
 
 import pytest
 
-from netutil import free_port
+from netutil import free_port, until
 from roadtwin import acl, keys
 from roadtwin.bus import Bus, BusConfig, BusError, TlsConfig
 from roadtwin.bus_pki import common_name, create_bus_pki
@@ -104,10 +104,7 @@ class Watcher:
             return msg in self.got
 
     def wait_for(self, msg: Message, what: str) -> None:
-        limit = time.monotonic() + LIVENESS_S
-        while not self.has(msg):
-            assert time.monotonic() < limit, what
-            time.sleep(0.01)
+        until(lambda: self.has(msg), what, LIVENESS_S)
 
 
 def client(site: SiteConfig, identity: str) -> Bus:

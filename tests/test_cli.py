@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from helpers import LAB_4_JSON
+from netutil import until_matched, wait_until
 from roadtwin.cli import main
 from roadtwin.formats import read_fixes_csv, read_pose_csv
 
@@ -163,8 +164,6 @@ def test_pose_of_true_fixes_is_exact(capsys, tmp_path: Path) -> None:
 
 def test_replay_command_publishes_an_archive(tmp_path: Path) -> None:
     """`roadtwin replay` re-publishes an archive on a real router; a subscriber receives it."""
-    import threading
-    import time
 
     import roadtwin.config as roadtwin_config
     from roadtwin.archive.writer import ArchiveWriter
@@ -186,17 +185,16 @@ def test_replay_command_publishes_an_archive(tmp_path: Path) -> None:
     got: list[object] = []
     router = BusConfig(mode="router", listen=(endpoint,))
     client = BusConfig(mode="client", connect=(endpoint,))
-    with Bus(router), Bus(client) as sub:
+    with Bus(router), Bus(client) as sub, Bus(client) as probe:
         sub.subscribe(f"roadtwin/{fix.site}/**", lambda key, msg: got.append(msg))
-        time.sleep(0.5)
+        # the subscription has reached the router: another client's publisher is told of it
+        until_matched([probe.publisher(fix.key(), TagFix)])
         proc = subprocess.run(
             [sys.executable, "-m", "roadtwin.cli", "replay", str(tmp_path / "arch"),
              "--config", str(site), "--speed", "max"],
             capture_output=True, text=True, timeout=60,
         )  # fmt: skip
-        deadline = time.monotonic() + 5
-        while len(got) < 5 and time.monotonic() < deadline:
-            threading.Event().wait(0.05)
+        wait_until(lambda: len(got) >= 5, 5.0)
     assert proc.returncode == 0, proc.stderr
     assert len(got) == 5 and all(m == fix for m in got)
 

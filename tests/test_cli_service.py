@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pytest
 
-from netutil import free_port
+from netutil import free_port, until
 from roadtwin.bus import Bus, BusConfig
 from roadtwin.messages import Health, Message
 
@@ -60,10 +60,8 @@ def test_service_process_exits_0_on_sigint(tmp_path, name):
         # logfmt lines from the service
         assert any(line.startswith("ts=") and f"msg=\"starting {name}" in line
                    for line in err.splitlines()), err  # fmt: skip
-        limit = time.monotonic() + LIVENESS_S
-        while not any(m.service == name and m.status == "stopping" for m in got):
-            assert time.monotonic() < limit, "no final heartbeat"
-            time.sleep(0.02)
+        until(lambda: any(m.service == name and m.status == "stopping" for m in got),
+              "no final heartbeat", LIVENESS_S)  # fmt: skip
 
 
 def test_unknown_service_exits_2_with_one_line():

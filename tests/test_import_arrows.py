@@ -132,3 +132,14 @@ def test_the_policy_names_of_config_are_the_plc_links() -> None:
         with pytest.raises(config.ConfigError) as b:
             security.server_policy_type(bad)
         assert str(a.value) == str(b.value)
+
+
+def test_the_shared_test_modules_import_no_transport_at_module_level() -> None:
+    """conftest.py (loaded by every test) and its helpers: zenoh only inside the fixtures that
+    need it, so the geometry tests run without zenoh installed."""
+    for name in ("conftest.py", "helpers.py", "netutil.py"):
+        tree = ast.parse((ROOT / "tests" / name).read_text(encoding="utf-8"))
+        top = [n for n in tree.body if isinstance(n, ast.Import | ast.ImportFrom)]
+        mods = [a.name for n in top if isinstance(n, ast.Import) for a in n.names]
+        mods += [n.module or "" for n in top if isinstance(n, ast.ImportFrom)]
+        assert not [m for m in mods if m.split(".")[0] == "zenoh" or m == "roadtwin.bus"], name

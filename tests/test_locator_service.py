@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import time
 import tomllib
 from importlib import resources
 
@@ -11,7 +10,7 @@ import pytest
 import zenoh
 
 from helpers import Inbox
-from netutil import free_port
+from netutil import free_port, until, until_matched
 from roadtwin import keys
 from roadtwin.bus import Bus
 from roadtwin.config import SiteConfig, parse_site
@@ -237,11 +236,14 @@ def test_service_on_a_real_router(router_thread, main_thread):
         frames, sim = sim_frames(site, 3.0)
         with Bus(site.bus) as bus:
             bus.subscribe(keys.site_wildcard(site.name), got, [TagFix, Health])
-            time.sleep(0.3)  # subscriptions propagate through the router
             pub = {}
             for f in frames:
                 if f.key() not in pub:
                     pub[f.key()] = bus.publisher(f.key(), TdoaFrame)
+            # the subscriptions have propagated through the router, both ways
+            until_matched(pub.values())
+            until(lambda: any(h.service == "locator" for h in of(Health)), "no locator Health")
+            for f in frames:
                 pub[f.key()].put(f)
             bad = TdoaFrame(**{**frames[-1].to_dict(), "anchor_a": "Q", "seq": 999})
             bus.put(bad)
@@ -270,9 +272,3 @@ def test_service_on_a_real_router(router_thread, main_thread):
     final = [h for h in of(Health) if h.service == "locator"]
     assert final and final[0].status in ("starting", "ok")
 
-
-def until(pred, what: str) -> None:
-    limit = time.monotonic() + LIVENESS_S
-    while not pred():
-        assert time.monotonic() < limit, what
-        time.sleep(0.01)

@@ -59,8 +59,7 @@ def test_collector_publishes_and_survives_a_killed_plc(
     try:
         with Bus(site.bus) as bus:
             bus.subscribe(keys.site_wildcard(site.name), got, [PlcSample, Health])
-            time.sleep(0.3)
-            col.start()
+            col.start()  # the asserts below wait for what they count (no fixed sleep)
             assert col.ready.wait(WAIT_S)
             assert wait_until(lambda: len(samples()) >= 10, WAIT_S), "no samples"
             assert wait_until(lambda: any(h.status == "ok" for h in health()), WAIT_S)

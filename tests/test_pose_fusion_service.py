@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from helpers import Inbox
-from netutil import free_port
+from netutil import free_port, until, until_matched
 from roadtwin import keys
 from roadtwin.bus import Bus
 from roadtwin.config import SiteConfig, parse_site
@@ -143,7 +143,10 @@ def test_service_on_a_real_router(router_thread, main_thread):
         w = world_tags(site)
         with Bus(site.bus) as bus:
             bus.subscribe(keys.site_wildcard(site.name), got, [MachinePose, Health])
-            time.sleep(0.3)  # subscriptions propagate through the router
+            # the subscriptions have propagated through the router, both ways
+            until_matched(bus.publisher(keys.fix_key(site.name, k), TagFix)
+                          for k in ("E", "F", "G", "nobody"))  # fmt: skip
+            until(lambda: any(h.service == "pose-fusion" for h in of(Health)), "no Health")
             for k in "EFG":
                 bus.put(fix(site, k, w[k], 5_000 * MS))
             bus.put(fix(site, "G", w["G"], 5_000 * MS))  # repeat: no second pose
@@ -161,12 +164,6 @@ def test_service_on_a_real_router(router_thread, main_thread):
     check_pose(pose)
     assert pose.t_ns == 5_000 * MS and pose.quality == "ok"
 
-
-def until(pred, what: str) -> None:
-    limit = time.monotonic() + LIVENESS_S
-    while not pred():
-        assert time.monotonic() < limit, what
-        time.sleep(0.01)
 
 
 def plc(site: SiteConfig, t_ns: int, machine: str = "RH1", pitch: float = 0.5) -> PlcSample:
@@ -203,7 +200,8 @@ def test_service_keeps_the_latest_plc_sample_from_the_bus(router_thread, main_th
         assert svc.ready.wait(LIVENESS_S)
         with Bus(site.bus) as bus:
             bus.subscribe(keys.site_wildcard(site.name), got, [Health])
-            time.sleep(0.3)  # subscriptions propagate through the router
+            until_matched([bus.publisher(keys.plc_key(site.name, "RH1"), PlcSample)])
+            until(lambda: any(h.service == "pose-fusion" for h in got.of(Health)), "no Health")
             for n in range(3):
                 bus.put(plc(site, now_ns + n * 100 * MS, pitch=float(n)))
             until(lambda: svc.handle.counters()["plc_samples_received"] == 3, "no PLC sample")

@@ -3,13 +3,12 @@
 from __future__ import annotations
 
 import threading
-import time
 import tomllib
 from importlib import resources
 
 import pytest
 
-from netutil import free_port
+from netutil import free_port, until, until_matched
 from roadtwin.bus import Bus, BusConfig
 from roadtwin.config import SiteConfig, parse_site
 from roadtwin.errors import ConfigError
@@ -29,12 +28,6 @@ def site_on(port: int) -> SiteConfig:
     return parse_site(data, "test-site")
 
 
-def until(pred, what: str) -> None:
-    limit = time.monotonic() + LIVENESS_S
-    while not pred():
-        assert time.monotonic() < limit, what
-        time.sleep(0.01)
-
 
 def test_router_links_clients_and_publishes_health(main_thread):
     site = site_on(free_port())
@@ -44,11 +37,12 @@ def test_router_links_clients_and_publishes_health(main_thread):
         got: list[Message] = []
         with Bus(site.bus) as a, Bus(site.bus) as b:
             b.subscribe(f"roadtwin/{site.name}/**", lambda k, m: got.append(m))
-            time.sleep(0.2)  # let the subscription reach the router
             fix = TagFix(site=site.name, tag="E", seq=1, t_ns=5, x_m=1.0, y_m=2.0, z_m=0.5,
                          cov_m2=[1e-4, 0, 0, 1e-4, 0, 1e-4], solver="chan", filter="none",
                          n_anchors=4, residual_m=0.0)  # fmt: skip
-            a.put(fix)
+            pub = a.publisher(fix.key(), TagFix)
+            until_matched([pub])  # the subscription has reached the router
+            pub.put(fix)
             until(lambda: fix in got, "fix did not cross the router")
             until(lambda: any(isinstance(m, Health) and m.service == "router" for m in got),
                   "no router heartbeat")  # fmt: skip

@@ -13,6 +13,7 @@ import time
 import numpy as np
 import pytest
 
+from netutil import until
 from roadtwin.bus import Bus, BusConfig
 from roadtwin.messages import Health, Message, TdoaFrame
 from roadtwin.uwb_ingest.assembly import SPEED_OF_LIGHT_MPS
@@ -40,12 +41,6 @@ def _free_port(kind: int) -> int:
         s.bind(("127.0.0.1", 0))
         return int(s.getsockname()[1])
 
-
-def _until(pred, what: str) -> None:
-    limit = time.monotonic() + LIVENESS_S
-    while not pred():
-        assert time.monotonic() < limit, what
-        time.sleep(0.01)
 
 
 def test_service_process_publishes_frames_and_stops_on_sigint() -> None:
@@ -81,7 +76,7 @@ def test_service_process_publishes_frames_and_stops_on_sigint() -> None:
             text=True,
         )
         try:
-            _until(lambda: health(), "no heartbeat from uwb-ingest")
+            until(lambda: health(), "no heartbeat from uwb-ingest")
             pos = np.array([1.5, 1.0, 1.2])
             dist = np.linalg.norm(np.asarray(POS) - pos, axis=1)
             with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as tx:
@@ -95,8 +90,8 @@ def test_service_process_publishes_frames_and_stops_on_sigint() -> None:
                 with lock:
                     return [(k, m) for k, m in got if isinstance(m, TdoaFrame)]
 
-            _until(lambda: len(frames()) == 5, "frames did not arrive on the bus")
-            _until(lambda: health()[-1].counters.get("datagram_truncated") == 1, "no reject count")
+            until(lambda: len(frames()) == 5, "frames did not arrive on the bus")
+            until(lambda: health()[-1].counters.get("datagram_truncated") == 1, "no reject count")
             proc.send_signal(signal.SIGINT)
             rc = proc.wait(LIVENESS_S)
         finally:
@@ -104,7 +99,7 @@ def test_service_process_publishes_frames_and_stops_on_sigint() -> None:
                 proc.kill()
                 proc.wait()
         assert rc == 0, proc.stderr.read() if proc.stderr else ""
-        _until(lambda: health()[-1].status == "stopping", "no final heartbeat")
+        until(lambda: health()[-1].status == "stopping", "no final heartbeat")
     fs = frames()
     assert [k for k, _ in fs] == ["roadtwin/lab/uwb/E/tdoa"] * 5
     assert [m.seq for _, m in fs] == [0, 1, 2, 3, 4]
