@@ -211,8 +211,9 @@ def error_stats(aligned: pl.LazyFrame, by: str | None = None) -> pl.DataFrame:
             df = lf.select(aggs).with_columns(pl.lit("all").alias("group"))
         else:
             df = lf.filter(pl.col(by).is_not_null()).group_by(by).agg(aggs).rename({by: "group"})
-        frames.append(df.with_columns(pl.lit(axis).alias("axis")))
-    out = pl.concat(frames, how="diagonal").collect(engine="streaming")
+        # one axis at a time: the quantile holds its column in memory (48 MB a week)
+        frames.append(df.with_columns(pl.lit(axis).alias("axis")).collect(engine="streaming"))
+    out = pl.concat(frames, how="diagonal")
     return out.select("group", "axis", "n", "max_abs", "mean_abs", "bias", "rmse", "p95_abs").sort(
         ["group", "axis"], maintain_order=True
     )
