@@ -4,7 +4,8 @@ Everything else is in pyproject.toml. A wheel (``python -m build --wheel``, ``pi
 gets the files of three.js that the page loads (``roadtwin/dashboard/static/app.js`` imports
 ``three`` and ``three/addons/controls/OrbitControls.js``) copied from ``node_modules/`` (``npm
 ci`` puts them there; ``ROADTWIN_NODE_MODULES`` names another folder) into
-``roadtwin/dashboard/vendor/three/``; nothing of node_modules is committed. A build without
+``roadtwin/dashboard/vendor/three/``; nothing of node_modules is committed. The SQL migrations
+of ``schemas/sql`` go into ``roadtwin/data/sql``. A build without
 them fails with a message that says so. An editable install (``pip install -e .``) copies
 nothing: a source checkout serves node_modules itself (roadtwin.dashboard.app.three_dir).
 """
@@ -31,6 +32,9 @@ VENDOR_FILES = {
 }
 #: Where they go inside the package.
 VENDOR_DIR = Path("roadtwin", "dashboard", "vendor")
+#: The SQL migrations (schemas/sql/<dialect>/NNNN_*.sql), which the twin store applies at its
+#: start: into roadtwin/data/sql (roadtwin.twin_store.migrations falls back to that copy).
+SQL_SRC, SQL_DIR = HERE / "schemas" / "sql", Path("roadtwin", "data", "sql")
 
 
 def node_modules() -> Path:
@@ -62,6 +66,13 @@ class BuildPyWithVendor(build_py):
                 dst = Path(self.build_lib) / VENDOR_DIR / pkg / rel
                 dst.parent.mkdir(parents=True, exist_ok=True)
                 shutil.copyfile(src / pkg / rel, dst)
+        sql = sorted(SQL_SRC.glob("*/*.sql"))
+        if not sql:
+            raise SystemExit(f"roadtwin wheel: no SQL migrations under {SQL_SRC}")
+        for path in sql:
+            dst = Path(self.build_lib) / SQL_DIR / path.relative_to(SQL_SRC)
+            dst.parent.mkdir(parents=True, exist_ok=True)
+            shutil.copyfile(path, dst)
 
 
 setup(cmdclass={"build_py": BuildPyWithVendor})

@@ -36,6 +36,10 @@ def test_wheel_carries_the_page(tmp_path: Path) -> None:
         assert VENDOR + rel in names, rel
     for page in ("index.html", "app.js", "chart.js", "style.css"):
         assert f"roadtwin/dashboard/static/{page}" in names
+    # the twin store's migrations (roadtwin.twin_store.migrations falls back to this copy)
+    for sql in (ROOT / "schemas" / "sql").glob("*/*.sql"):
+        rel = sql.relative_to(ROOT / "schemas" / "sql").as_posix()
+        assert f"roadtwin/data/sql/{rel}" in names, rel
     # byte-identical to what npm installed
     z = zipfile.ZipFile(wheel)
     src = (ROOT / "node_modules" / "three" / "build" / "three.module.js").read_bytes()

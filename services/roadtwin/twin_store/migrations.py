@@ -14,8 +14,11 @@ from pathlib import Path
 
 from roadtwin.errors import ConfigError
 
-#: schemas/sql of the source tree: services/roadtwin/twin_store/ -> repository root.
-DEFAULT_MIGRATIONS_ROOT = Path(__file__).resolve().parents[3] / "schemas" / "sql"
+#: schemas/sql of the source tree (services/roadtwin/twin_store/ -> repository root); in an
+#: installed wheel, the copy setup.py puts into roadtwin/data/sql.
+_SOURCE_ROOT = Path(__file__).resolve().parents[3] / "schemas" / "sql"
+_PACKAGED_ROOT = Path(__file__).resolve().parents[1] / "data" / "sql"
+DEFAULT_MIGRATIONS_ROOT = _SOURCE_ROOT if _SOURCE_ROOT.is_dir() else _PACKAGED_ROOT
 
 _FILE_RE = re.compile(r"^(\d{4})_([a-z0-9_]+)\.sql$")
 
