@@ -259,7 +259,9 @@ def test_files_written_with_exact_formats(tmp_path: Path, mode: str) -> None:
     assert anchors == LAB_4_JSON
     body = json.loads(paths["body"].read_text())
     assert body == {
-        "tags": {"E": [-0.75, 0.75, 0.35], "F": [0.75, 0.75, 0.35], "G": [-0.75, -0.75, 0.35]}
+        "tags": {"E": [-0.75, 0.75, 0.35], "F": [0.75, 0.75, 0.35], "G": [-0.75, -0.75, 0.35]},
+        "track_gauge_m": 2.0,  # the simulated PLC's crawler gauge
+        "origin_height_m": 0.7,  # the lab machine's centre over the floor (z = 0)
     }
     header, rows = _read_csv(paths["tdoa"])
     assert header == "t,tag,anchor_a,anchor_b,tdoa_m"
