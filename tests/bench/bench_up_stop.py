@@ -19,7 +19,6 @@ import subprocess
 import sys
 import tempfile
 import time
-from pathlib import Path
 
 
 def one_run(settle_s: float) -> tuple[float, int, bool]:
