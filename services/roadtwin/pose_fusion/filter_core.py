@@ -28,6 +28,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from roadtwin.constants import NS_PER_S
 from roadtwin.geometry.machine_filter import FilterParams, MachinePoseFilter, UwbFrames
 from roadtwin.geometry.plc_screen import PlcScreen
 from roadtwin.geometry.roadway import Roadway
@@ -35,7 +36,6 @@ from roadtwin.messages import MachinePose, PlcSample, TdoaFrame
 from roadtwin.pose_fusion.filter_batch import EPOCH_WINDOW_S, quality_of
 from roadtwin.services import AheadGuard, Counters
 
-NS_PER_S = 1_000_000_000
 #: A PLC sample this much older than the filter's time is dropped (s).
 PLC_LATE_S = 1.0
 
