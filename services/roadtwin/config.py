@@ -1083,6 +1083,20 @@ class PlcCommandsConfig:
     operators: Mapping[str, OperatorGrant] = field(default_factory=dict)
     #: Machine -> its command list (target names); a machine not named has every target.
     machines: Mapping[str, tuple[str, ...]] = field(default_factory=dict)
+    #: Targets whose commands take the collector's safety lane (a lane of their own that a
+    #: flood of other commands cannot fill); a numeric target set to a value that does not
+    #: move the machine (a speed to 0) takes it too. Names not among the targets are ignored.
+    safety_targets: tuple[str, ...] = ("stop_cutting", "stop_travel", "emergency_stop_request")
+    #: Authenticated commands per key and lane: a token bucket (refill per s, burst);
+    #: beyond it refused (check rate_limited).
+    identity_rate_per_s: float = 10.0
+    identity_burst: int = 20
+    #: Refusals per claimed identity that get their own audit row, log line and answer (a
+    #: token bucket); beyond it they are counted per window in command_reject_summary.
+    reject_detail_per_s: float = 5.0
+    reject_detail_burst: int = 20
+    #: Commands waiting for their signature check, per key and lane (oldest dropped beyond).
+    lane_size: int = 64
 
     def machine_targets(self, machine: str) -> tuple[str, ...]:
         return self.machines.get(machine, tuple(self.targets))
@@ -1137,6 +1151,8 @@ def _plc_commands(r: _Reader, value: Any, machine_ids: list[str]) -> PlcCommands
     operators_v, machines_v = table.pop("operators", None), table.pop("machines", None)
     cfg = r.section(PlcCommandsConfig, table, key)
     r.positive(cfg, key, "max_age_s", "methane_limit_pct", "rate_window_s")
+    r.positive(cfg, key, "identity_rate_per_s", "identity_burst", "reject_detail_per_s",
+               "reject_detail_burst", "lane_size")
     targets = cfg.targets
     if targets_v is not None:
         targets = {r.ident(n, f"{key}.targets.{n}"): _command_target(r, n, v, f"{key}.targets.{n}")

@@ -15,6 +15,9 @@ Tables:
   key_id, authenticated), what (machine, target, value, reason), when (t_ns the operator's,
   received_ns and decided_ns the collector's), the outcome (pending / executed / rejected /
   failed), the check that refused it, the detail, the value read back.
+- ``command_reject_summary``: a flood, counted: per window (about a second), identity and
+  check, how many refusals were not given a row of their own (the identity was past its
+  ``reject_detail_per_s``), the first and last time, the last command id.
 - ``seen_command``: the ids of authenticated, fresh commands (replay protection across
   restarts); ids dated before now - max_age are pruned (a command that old is refused as
   stale anyway), so the table stays bounded by the command rate x the window.
@@ -58,6 +61,20 @@ CREATE TABLE IF NOT EXISTS seen_command (
   t_ns       INTEGER NOT NULL
 ) STRICT;
 CREATE INDEX IF NOT EXISTS ix_seen_command_time ON seen_command (t_ns);
+CREATE TABLE IF NOT EXISTS command_reject_summary (
+  seq               INTEGER PRIMARY KEY AUTOINCREMENT,
+  window_start_ns   INTEGER NOT NULL,
+  window_end_ns     INTEGER NOT NULL,
+  identity          TEXT    NOT NULL,
+  authenticated     INTEGER NOT NULL,
+  check_name        TEXT    NOT NULL,
+  count             INTEGER NOT NULL,
+  first_received_ns INTEGER NOT NULL,
+  last_received_ns  INTEGER NOT NULL,
+  last_command_id   TEXT    NOT NULL
+) STRICT;
+CREATE INDEX IF NOT EXISTS ix_command_reject_summary_time
+  ON command_reject_summary (window_start_ns);
 """
 
 #: Prune the seen ids once per this many recorded ones.
@@ -112,6 +129,53 @@ class CommandAudit:
                                     received_ns)  # fmt: skip
         except sqlite3.Error as exc:
             raise AuditError(f"audit {self.path}: {exc}") from None
+
+    def refused_many(self, rows: list[tuple[MachineCommand, int, bool, str, str]]) -> None:
+        """Refusals ``(cmd, received_ns, authenticated, check, detail)`` in one transaction
+        (one commit for a batch: a flood costs no fsync per refusal)."""
+        if not rows:
+            return
+        try:
+            with self._lock:
+                self._db.execute("BEGIN IMMEDIATE")
+                try:
+                    for cmd, received_ns, authenticated, check, detail in rows:
+                        self._insert(cmd, received_ns, authenticated, "rejected", check, detail,
+                                     received_ns)  # fmt: skip
+                    self._db.execute("COMMIT")
+                except BaseException:
+                    self._db.execute("ROLLBACK")
+                    raise
+        except sqlite3.Error as exc:
+            raise AuditError(f"audit {self.path}: {exc}") from None
+
+    def summarise(self, rows: list[tuple[int, int, str, bool, str, int, int, int, str]]) -> None:
+        """Counted refusals ``(window_start_ns, window_end_ns, identity, authenticated, check,
+        count, first_received_ns, last_received_ns, last_command_id)``, one transaction."""
+        if not rows:
+            return
+        try:
+            with self._lock:
+                self._db.execute("BEGIN IMMEDIATE")
+                try:
+                    self._db.executemany(
+                        "INSERT INTO command_reject_summary (window_start_ns, window_end_ns,"
+                        " identity, authenticated, check_name, count, first_received_ns,"
+                        " last_received_ns, last_command_id) VALUES (?,?,?,?,?,?,?,?,?)",
+                        [(a, b, c, int(d), e, f, g, h, i) for a, b, c, d, e, f, g, h, i in rows])
+                    self._db.execute("COMMIT")
+                except BaseException:
+                    self._db.execute("ROLLBACK")
+                    raise
+        except sqlite3.Error as exc:
+            raise AuditError(f"audit {self.path}: {exc}") from None
+
+    def summaries(self) -> list[dict[str, Any]]:
+        """Every counted-refusal row, oldest first."""
+        with self._lock:
+            cur = self._db.execute("SELECT * FROM command_reject_summary ORDER BY seq")
+            names = [d[0] for d in cur.description]
+            return [dict(zip(names, row, strict=True)) for row in cur.fetchall()]
 
     def first_sight(self, cmd: MachineCommand, received_ns: int,
                     prune_before_ns: int) -> int | None:  # fmt: skip
@@ -170,11 +234,14 @@ class CommandAudit:
             return [dict(zip(names, row, strict=True)) for row in cur.fetchall()]
 
 
-def read_rows(path: str | Path) -> list[dict[str, Any]]:
-    """The audit rows of a file, read-only (another process may be writing it)."""
+def read_rows(path: str | Path, table: str = "command_audit") -> list[dict[str, Any]]:
+    """The rows of a table of an audit file (``command_audit``, ``command_reject_summary``),
+    read-only (another process may be writing it)."""
+    if table not in ("command_audit", "command_reject_summary"):
+        raise ValueError(f"not an audit table: {table!r}")
     db = sqlite3.connect(f"file:{Path(path)}?mode=ro", uri=True)
     try:
-        cur = db.execute("SELECT * FROM command_audit ORDER BY seq")
+        cur = db.execute(f"SELECT * FROM {table} ORDER BY seq")  # noqa: S608 (checked name)
         names = [d[0] for d in cur.description]
         return [dict(zip(names, row, strict=True)) for row in cur.fetchall()]
     finally:

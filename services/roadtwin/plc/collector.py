@@ -141,7 +141,7 @@ def main(site: SiteConfig, *, stop: threading.Event | None = None,
         loop.serve_latest(keys.kind_wildcard(site.name, keys.KIND_PLC))
         loop.serve_latest(keys.kind_wildcard(site.name, keys.KIND_CMD_RESULT))
         for s in settings:  # only the machines served here: another collector owns the rest
-            loop.subscribe(keys.cmd_key(site.name, s.machine), commands.inbox, [MachineCommand])
+            loop.subscribe(keys.cmd_key(site.name, s.machine), commands.submit, [MachineCommand])
         _log.info("%s: %s", SERVICE, ", ".join(f"{s.machine} <- {s.endpoint} "
                   f"({s.security_policy} {s.security_mode}, {len(s.nodes)} nodes)"
                   for s in settings))  # fmt: skip

@@ -1,29 +1,56 @@
 """plc-collector's command path: MachineCommand from the bus -> checks -> PLC -> CommandResult.
 
-:class:`CommandProcessor` takes the commands the collector's subscription queued (one at a
-time, in arrival order, on its own thread: a slow PLC write never holds up the bus nor the
-samples) and for each one:
+Built so that a flood cannot crowd out a stop (issue 22):
 
-1. authenticates it (:meth:`CommandPolicy.authenticate`); a refusal is audited and answered;
-2. records its id and a ``pending`` audit row in one transaction (``replayed`` if seen);
-3. checks target, authorisation and range (:meth:`CommandPolicy.admit`);
-4. reads the target and interlock variables from the PLC now and checks rate of change and
-   interlocks (:meth:`CommandPolicy.plc_checks`);
-5. writes the node, reads it back: ``executed`` with the value read back, or ``failed`` with
-   the OPC UA status (check ``plc_write``);
-6. updates the audit row, logs one structured line, publishes the CommandResult.
+- On the bus callback, :meth:`CommandProcessor.submit` runs the checks that need no
+  cryptography (:meth:`CommandPolicy.screen`: site, machine, signature present, operator and
+  key known; microseconds). What fails them (an unsigned or unknown-key flood) is never
+  queued: :class:`RejectRecorder` counts it.
+- What passes waits for its signature check in one of two lanes: the **safety lane**
+  (:meth:`CommandPolicy.is_safety`: stop cutting, stop travel, emergency stop requests, a
+  speed to 0) and the other lane, each a :class:`FairLane` served by its own thread: one
+  queue per key (``lane_size``, the oldest dropped beyond it, ``commands.dropped``), taken
+  round robin. A flood under one key delays another key's command by at most one signature
+  check per round, and nothing of the other lane (a slow PLC write included) waits in front
+  of a stop.
+- In its lane a command is authenticated (:meth:`CommandPolicy.authenticate`: signature,
+  freshness), refused if its id was seen in this run (``replayed``, from memory) or its key
+  is past its token bucket (``rate_limited``: ``identity_rate_per_s``, ``identity_burst``,
+  per key and lane), then, as before:
+
+  1. records its id and a ``pending`` audit row in one transaction (``replayed`` if seen
+     before a restart);
+  2. checks target, authorisation and range (:meth:`CommandPolicy.admit`);
+  3. reads the target and interlock variables from the PLC now and checks rate of change
+     and interlocks (:meth:`CommandPolicy.plc_checks`);
+  4. writes the node, reads it back: ``executed`` with the value read back, or ``failed``
+     with the OPC UA status (check ``plc_write``);
+  5. updates the audit row, logs one structured line, publishes the CommandResult.
+
+  Every command that passes authentication is audited (committed before the PLC is
+  written) and answered.
+- Refusals before step 1 are cheap: :class:`RejectRecorder` gives each claimed identity
+  (the key id once authenticated; the operator named if it has a key; else ``?``)
+  ``reject_detail_burst`` refusals (refill ``reject_detail_per_s``) with their own audit
+  row (written in batches, one commit per batch, not per refusal), log line and answer;
+  beyond that a flood is counted per window, identity and check in
+  ``command_reject_summary`` (one row and one log line per window), unanswered.
 
 Nothing reaches the PLC unless its audit row is committed first (see :mod:`roadtwin.plc.audit`).
 Health counters: ``commands.received``, ``commands.executed``, ``commands.failed``,
-``commands.dropped`` (queue full), ``commands.rejected`` and ``commands.rejected.<check>``
-for every check.
+``commands.dropped`` (a key's lane full), ``commands.rejected``,
+``commands.rejected.<check>`` for every check, ``commands.rejects_counted`` (refusals
+counted in the summary only), ``commands.safety`` (commands that took the safety lane).
 """
 
 from __future__ import annotations
 
+import itertools
 import logging
 import threading
+from collections import OrderedDict, deque
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Protocol
 
@@ -42,14 +69,24 @@ from roadtwin.plc.commands import (
     Refusal,
     load_operator_keys,
 )
-from roadtwin.services import STOP_POLL_S, Counters, Inbox
+from roadtwin.services import STOP_POLL_S, Counters
 
 _log = logging.getLogger(__name__)
 
 #: Longest wait for one PLC read or write of the command path (s).
 PLC_TIMEOUT_S = 10.0
-#: Commands queued at most; more are dropped (``commands.dropped``), unanswered.
+#: Kept for compatibility: the lanes are bounded per key (``[plc.commands] lane_size``).
 INBOX_SIZE = 1000
+#: Length of one window of counted refusals (ns): one summary row per identity and check.
+SUMMARY_WINDOW_NS = NS_PER_S
+#: Refusals with their own row waiting for the recorder at most; more are only counted.
+DETAIL_QUEUE_MAX = 10_000
+#: The check of a command dropped unverified from a full lane (summary rows only).
+CHECK_QUEUE_FULL = "queue_full"
+#: Identity of a refusal naming no operator that has a key.
+UNKNOWN_IDENTITY = "?"
+#: Lanes.
+LANE_SAFETY, LANE_OTHER = "safety", "other"
 
 
 class Plc(Protocol):
@@ -72,12 +109,199 @@ def audit_path(site: SiteConfig) -> Path:
 
 def counter_names() -> tuple[str, ...]:
     return ("commands.received", "commands.executed", "commands.failed", "commands.dropped",
-            "commands.rejected",
+            "commands.rejected", "commands.rejects_counted", "commands.safety",
             *(f"commands.rejected.{c}" for c in CHECKS))  # fmt: skip
 
 
+class TokenBucket:
+    """``burst`` tokens, refilled at ``rate_per_s``; :meth:`take` spends one if there is one."""
+
+    def __init__(self, rate_per_s: float, burst: float, now_ns: int) -> None:
+        self.rate_per_s = rate_per_s
+        self.burst = float(burst)
+        self.tokens = float(burst)
+        self.t_ns = now_ns
+
+    def take(self, now_ns: int) -> bool:
+        # tokens = min(burst, tokens + rate * dt)
+        dt_s = max(0, now_ns - self.t_ns) / NS_PER_S
+        self.tokens = min(self.burst, self.tokens + self.rate_per_s * dt_s)
+        self.t_ns = max(self.t_ns, now_ns)
+        if self.tokens >= 1.0:
+            self.tokens -= 1.0
+            return True
+        return False
+
+
+@dataclass(frozen=True)
+class Queued:
+    """A command waiting in a lane: when it arrived and its place in the arrival order."""
+
+    cmd: MachineCommand
+    received_ns: int
+    order: int
+
+
+class FairLane:
+    """One bounded FIFO per key, taken round robin across keys (thread-safe).
+
+    A full key queue drops its oldest command (``on_drop(queued)``): a flood under one key
+    stays in that key's queue, and each other key gets its turn once per round.
+    """
+
+    def __init__(self, per_key: int, clock_ns: Callable[[], int],
+                 on_drop: Callable[[Queued], None]) -> None:  # fmt: skip
+        self.per_key = per_key
+        self._clock_ns = clock_ns
+        self._on_drop = on_drop
+        self._cond = threading.Condition()
+        self._queues: OrderedDict[str, deque[Queued]] = OrderedDict()
+        self._order = itertools.count()
+
+    def put(self, cmd: MachineCommand, received_ns: int | None = None) -> None:
+        item = Queued(cmd, self._clock_ns() if received_ns is None else received_ns,
+                      next(self._order))  # fmt: skip
+        dropped = None
+        with self._cond:
+            q = self._queues.get(cmd.key_id)
+            if q is None:
+                q = self._queues[cmd.key_id] = deque()
+            if len(q) >= self.per_key:
+                dropped = q.popleft()
+            q.append(item)
+            self._cond.notify()
+        if dropped is not None:
+            self._on_drop(dropped)
+
+    def _pop(self) -> Queued | None:
+        for key in list(self._queues):
+            q = self._queues.pop(key)
+            item = q.popleft()
+            if q:  # the key goes to the back of the round
+                self._queues[key] = q
+            return item
+        return None
+
+    def take(self, timeout_s: float) -> Queued | None:
+        """The next command round robin, waiting up to ``timeout_s``."""
+        with self._cond:
+            if not self._queues:
+                self._cond.wait(timeout_s)
+            return self._pop()
+
+    def drain(self) -> list[Queued]:
+        """Everything queued, in arrival order."""
+        with self._cond:
+            items = [i for q in self._queues.values() for i in q]
+            self._queues.clear()
+        return sorted(items, key=lambda i: i.order)
+
+    def __len__(self) -> int:
+        with self._cond:
+            return sum(len(q) for q in self._queues.values())
+
+
+@dataclass
+class _Tally:
+    count: int
+    first_ns: int
+    last_ns: int
+    last_id: str
+
+
+class RejectRecorder:
+    """Refusals before a command's id is recorded: cheap, whatever their number.
+
+    :meth:`add` (any thread, microseconds) gives each identity a token bucket: a refusal
+    within it is queued for its own audit row and answer; past it, it is counted into the
+    window's tally of (identity, authenticated, check). :meth:`run` (a thread) writes the
+    queued rows in one transaction per batch, then answers them; once a window it writes
+    the tallies to ``command_reject_summary`` and logs one line per tally.
+    """
+
+    def __init__(self, audit: CommandAudit, answer: Callable[[MachineCommand, str, str], None],
+                 counters: Counters, clock_ns: Callable[[], int], rate_per_s: float,
+                 burst: int) -> None:  # fmt: skip
+        self.audit = audit
+        self._answer = answer
+        self.counters = counters
+        self._clock_ns = clock_ns
+        self.rate_per_s = rate_per_s
+        self.burst = burst
+        self._lock = threading.Lock()
+        self._wake = threading.Condition(self._lock)
+        self._buckets: dict[str, TokenBucket] = {}
+        self._detail: list[tuple[MachineCommand, int, bool, Refusal]] = []
+        self._tally: dict[tuple[str, bool, str], _Tally] = {}
+        self._window_ns = clock_ns()
+
+    def add(self, cmd: MachineCommand, received_ns: int, identity: str, authenticated: bool,
+            refusal: Refusal, detail_allowed: bool = True, is_check: bool = True) -> None:  # fmt: skip
+        """One refusal (``is_check`` False: a drop, not counted among the refusals)."""
+        if is_check:
+            self.counters.count("commands.rejected")
+            self.counters.count(f"commands.rejected.{refusal.check}")
+        with self._lock:
+            bucket = self._buckets.get(identity)
+            if bucket is None:
+                bucket = self._buckets[identity] = TokenBucket(self.rate_per_s, self.burst,
+                                                               received_ns)  # fmt: skip
+            if detail_allowed and len(self._detail) < DETAIL_QUEUE_MAX \
+                    and bucket.take(received_ns):  # fmt: skip
+                self._detail.append((cmd, received_ns, authenticated, refusal))
+                self._wake.notify()
+                return
+            key = (identity, authenticated, refusal.check)
+            t = self._tally.get(key)
+            if t is None:
+                self._tally[key] = _Tally(1, received_ns, received_ns, cmd.command_id)
+            else:
+                t.count += 1
+                t.last_ns, t.last_id = max(t.last_ns, received_ns), cmd.command_id
+        self.counters.count("commands.rejects_counted")
+
+    def run(self, stop: threading.Event) -> None:
+        """Write and answer until ``stop``, then everything left."""
+        while not stop.is_set():
+            with self._lock:
+                if not self._detail:
+                    self._wake.wait(STOP_POLL_S)
+            self.flush(final=False)
+        self.flush(final=True)
+
+    def flush(self, final: bool = True) -> None:
+        """Write the queued refusals (one commit), answer them; the tallies when their
+        window is over (or ``final``)."""
+        now = self._clock_ns()
+        with self._lock:
+            batch, self._detail = self._detail, []
+            tallies: dict[tuple[str, bool, str], _Tally] = {}
+            if final or now - self._window_ns >= SUMMARY_WINDOW_NS:
+                tallies, self._tally = self._tally, {}
+                start, self._window_ns = self._window_ns, now
+        if batch:
+            try:
+                self.audit.refused_many([(c, r, a, f.check, f.detail) for c, r, a, f in batch])
+            except AuditError as exc:
+                _log.error("commands: %d refusal(s) not audited: %s", len(batch), exc)
+            for cmd, _r, _a, refusal in batch:
+                self._answer(cmd, refusal.check, refusal.message)
+        if tallies:
+            rows = [(start, now, ident, auth, check, t.count, t.first_ns, t.last_ns, t.last_id)
+                    for (ident, auth, check), t in tallies.items()]  # fmt: skip
+            try:
+                self.audit.summarise(rows)
+            except AuditError as exc:
+                _log.error("commands: refusal summary not audited: %s", exc)
+            for (ident, auth, check), t in tallies.items():
+                _log.warning("command flood: %d refused identity=%s authenticated=%s check=%s "
+                             "in %.2f s (counted in command_reject_summary, not answered)",
+                             t.count, ident, auth, check, (now - start) / NS_PER_S)  # fmt: skip
+
+
 class CommandProcessor:
-    """The command path of one collector; :meth:`handle` decides one command."""
+    """The command path of one collector: :meth:`submit` from the bus, :meth:`run` the
+    lanes; :meth:`handle` decides one command synchronously (tests, tools)."""
 
     def __init__(self, policy: CommandPolicy, audit: CommandAudit, plc: Plc,
                  publish: Callable[[CommandResult], None], clock_ns: Callable[[], int],
@@ -90,42 +314,130 @@ class CommandProcessor:
         self.counters = counters if counters is not None else Counters()
         for name in counter_names():
             self.counters.count(name, 0)
-        # bounded: a flood of (unauthenticated) commands is dropped and counted, not queued
-        # until the disk fills with their audit rows
-        self.inbox: Inbox[MachineCommand] = Inbox(INBOX_SIZE,
-                                                  lambda: self.counters.count("commands.dropped"))
+        cfg = policy.cfg
+        self.rejects = RejectRecorder(audit, self._answer_reject, self.counters, clock_ns,
+                                      cfg.reject_detail_per_s, cfg.reject_detail_burst)
+        self.safety_lane = FairLane(cfg.lane_size, clock_ns, self._dropped)
+        #: The other lane (``inbox`` for compatibility: ``inbox.put(cmd)`` queues a command).
+        self.inbox = FairLane(cfg.lane_size, clock_ns, self._dropped)
         #: (machine, variable) -> collector time of the last executed command on it.
         self._last_ns: dict[tuple[str, str], int] = {}
+        self._state = threading.Lock()
+        #: command ids recorded in this run -> t_ns (a replay is refused without a write)
+        self._recent: dict[str, int] = {}
+        self._buckets: dict[tuple[str, str], TokenBucket] = {}
+        self._recorder_stop = threading.Event()
 
-    def run(self, stop: threading.Event) -> None:
-        """Handle queued commands until ``stop`` (a thread of the collector's worker)."""
-        while not stop.is_set():
-            for cmd in self.inbox.take(STOP_POLL_S):
-                self.handle(cmd)
-        # what is still queued is answered and audited, not executed and not left unanswered:
-        # an operator waiting on a result learns that it was not carried out
-        for cmd in self.inbox.drain():
-            self.handle(cmd, stopping=True)
+    # ---------------------------------------------------------------- the bus side
 
-    def handle(self, cmd: MachineCommand, stopping: bool = False) -> CommandResult:
-        """Authenticate, audit, check and execute ``cmd``; with ``stopping`` it is refused
-        (check "stopping") once authenticated and audited."""
+    def submit(self, _key: str, cmd: MachineCommand) -> None:
+        """A MachineCommand from the bus (zenoh's thread): screened, then queued in its lane
+        or counted as refused; never blocks, never writes."""
         received_ns = self._clock_ns()
         self.counters.count("commands.received")
+        refusal = self.policy.screen(cmd)
+        if refusal is not None:
+            self.rejects.add(cmd, received_ns, self._identity(cmd, False), False, refusal)
+            return
+        if self.policy.is_safety(cmd):
+            self.counters.count("commands.safety")
+            self.safety_lane.put(cmd, received_ns)
+        else:
+            self.inbox.put(cmd, received_ns)
+
+    def _dropped(self, item: Queued) -> None:
+        self.counters.count("commands.dropped")
+        self.rejects.add(item.cmd, item.received_ns, self._identity(item.cmd, False), False,
+                         Refusal(CHECK_QUEUE_FULL, "dropped unverified: the key's lane is full"),
+                         detail_allowed=False, is_check=False)  # fmt: skip
+
+    def _identity(self, cmd: MachineCommand, authenticated: bool) -> str:
+        if authenticated:
+            return cmd.key_id
+        key = self.policy.keys.get(cmd.key_id)
+        if key is not None and key.operator == cmd.operator:
+            return cmd.key_id
+        if cmd.operator in self.policy.operators_with_keys():
+            return cmd.operator
+        return UNKNOWN_IDENTITY
+
+    # ---------------------------------------------------------------- the lanes
+
+    def run(self, stop: threading.Event) -> None:
+        """Serve both lanes and the recorder until ``stop`` (a thread of the collector's
+        worker); then what is queued is answered and audited (check "stopping")."""
+        recorder = threading.Thread(target=self.rejects.run, args=(self._recorder_stop,),
+                                    name="commands-rejects", daemon=True)  # fmt: skip
+        safety = threading.Thread(target=self._serve, args=(self.safety_lane, stop),
+                                  name="commands-safety", daemon=True)  # fmt: skip
+        recorder.start()
+        safety.start()
+        try:
+            self._serve(self.inbox, stop)
+            safety.join()
+        finally:
+            self._recorder_stop.set()
+            recorder.join()
+
+    def _serve(self, lane: FairLane, stop: threading.Event) -> None:
+        while not stop.is_set():
+            item = lane.take(STOP_POLL_S)
+            if item is not None:
+                self._process(item.cmd, item.received_ns, stopping=False, sync=False)
+        # what is still queued is answered and audited, not executed and not left unanswered:
+        # an operator waiting on a result learns that it was not carried out
+        for item in lane.drain():
+            self._process(item.cmd, item.received_ns, stopping=True, sync=False)
+
+    def handle(self, cmd: MachineCommand, stopping: bool = False) -> CommandResult | None:
+        """Authenticate, audit, check and execute ``cmd`` now, refusals written at once; with
+        ``stopping`` it is refused (check "stopping") once authenticated and audited."""
+        self.counters.count("commands.received")
+        return self._process(cmd, self._clock_ns(), stopping, sync=True)
+
+    def _reject(self, cmd: MachineCommand, received_ns: int, authenticated: bool,
+                refusal: Refusal, sync: bool) -> CommandResult | None:  # fmt: skip
+        if not sync:
+            self.rejects.add(cmd, received_ns, self._identity(cmd, authenticated),
+                             authenticated, refusal)  # fmt: skip
+            return None
+        try:
+            self.audit.refused(cmd, received_ns, authenticated, refusal.check, refusal.detail)
+        except AuditError as exc:
+            _log.error("command %s: %s", cmd.command_id, exc)
+        return self._answer(cmd, "rejected", refusal.check, refusal.message)
+
+    def _process(self, cmd: MachineCommand, received_ns: int, stopping: bool,
+                 sync: bool) -> CommandResult | None:  # fmt: skip
         refusal = self.policy.authenticate(cmd, received_ns)
         if refusal is not None:
-            try:
-                self.audit.refused(cmd, received_ns, refusal.check not in _UNAUTHENTICATED,
-                                   refusal.check, refusal.detail)  # fmt: skip
-            except AuditError as exc:
-                _log.error("command %s: %s", cmd.command_id, exc)
-            return self._answer(cmd, "rejected", refusal.check, refusal.message)
+            return self._reject(cmd, received_ns, refusal.check not in _UNAUTHENTICATED,
+                                refusal, sync)  # fmt: skip
+        lane = LANE_SAFETY if self.policy.is_safety(cmd) else LANE_OTHER
+        with self._state:
+            if cmd.command_id in self._recent:
+                refusal = Refusal("replayed", f"command_id {cmd.command_id} already seen")
+            else:
+                bucket = self._buckets.get((cmd.key_id, lane))
+                if bucket is None:
+                    cfg = self.policy.cfg
+                    bucket = self._buckets[(cmd.key_id, lane)] = TokenBucket(
+                        cfg.identity_rate_per_s, cfg.identity_burst, received_ns)
+                if not bucket.take(received_ns):
+                    refusal = Refusal("rate_limited", f"key {cmd.key_id} sent more than "
+                                      f"{self.policy.cfg.identity_rate_per_s:g}/s ({lane})")
+                else:
+                    self._remember(cmd, received_ns)
+        if refusal is not None:
+            return self._reject(cmd, received_ns, True, refusal, sync)
         try:
             seq = self.audit.first_sight(cmd, received_ns,
                                          received_ns - self.policy.max_age_ns)  # fmt: skip
         except AuditError as exc:
             # no audit row, no command: refuse rather than act unrecorded
             _log.error("command %s: %s", cmd.command_id, exc)
+            with self._state:
+                self._recent.pop(cmd.command_id, None)
             return self._answer(cmd, "rejected", "audit_unavailable",
                                 f"audit_unavailable: {exc}")  # fmt: skip
         if seq is None:
@@ -139,6 +451,14 @@ class CommandProcessor:
         if isinstance(decided, Refusal):
             return self._decide(seq, cmd, "rejected", decided.check, decided.message)
         return self._execute(seq, cmd, decided)
+
+    def _remember(self, cmd: MachineCommand, now_ns: int) -> None:
+        """Record ``cmd``'s id in memory (under ``_state``); ids dated before the freshness
+        window are forgotten (refused as stale anyway)."""
+        self._recent[cmd.command_id] = cmd.t_ns
+        if len(self._recent) % 256 == 0:
+            cut = now_ns - self.policy.max_age_ns
+            self._recent = {k: t for k, t in self._recent.items() if t >= cut}
 
     def _execute(self, seq: int, cmd: MachineCommand, admitted: Admitted) -> CommandResult:
         target = admitted.target
@@ -166,12 +486,17 @@ class CommandProcessor:
             _log.error("command %s: %s", cmd.command_id, exc)
         return self._answer(cmd, status, check, message)
 
-    def _answer(self, cmd: MachineCommand, status: str, check: str, message: str) -> CommandResult:
-        if status == "rejected":
+    def _answer_reject(self, cmd: MachineCommand, check: str, message: str) -> None:
+        """The answer to a refusal the recorder wrote (counted there already)."""
+        self._answer(cmd, "rejected", check, message, counted=True)
+
+    def _answer(self, cmd: MachineCommand, status: str, check: str, message: str,
+                counted: bool = False) -> CommandResult:  # fmt: skip
+        if status != "rejected":
+            self.counters.count(f"commands.{status}")
+        elif not counted:
             self.counters.count("commands.rejected")
             self.counters.count(f"commands.rejected.{check}")
-        else:
-            self.counters.count(f"commands.{status}")
         level = logging.INFO if status == "executed" else logging.WARNING
         _log.log(level, "command id=%s machine=%s operator=%s key_id=%s target=%s value=%r "
                  "reason=%r outcome=%s check=%s detail=%r", cmd.command_id, cmd.machine,

@@ -15,6 +15,8 @@ unknown_key            key_id is not one of that operator's keys (the ``operator
                        alone proves nothing: the key must belong to that operator)
 bad_signature          unsupported sig_alg, undecodable or wrong signature (forged/altered)
 stale / future         ``|now - t_ns| > max_age_s`` (past / future)
+rate_limited           the key sent more than ``identity_rate_per_s`` (burst
+                       ``identity_burst``) commands of this lane (safety / other)
 replayed               command_id already seen (kept across restarts in the audit file)
 unknown_target         the target is not on the machine's command list
 not_authorised         no role of the operator grants the target, or not on that machine
@@ -85,7 +87,7 @@ INTERLOCK_VARIABLES = (ESTOP_VARIABLE, METHANE_VARIABLE, FAULT_VARIABLE)
 #: (A payload that is not a valid MachineCommand never gets here: the bus refuses and counts
 #: it, ``bus.rejected.*``.)
 CHECKS = ("wrong_site", "unknown_machine", "unsigned", "unknown_operator",
-          "unknown_key", "bad_signature", "stale", "future", "replayed", "unknown_target",
+          "unknown_key", "bad_signature", "stale", "future", "rate_limited", "replayed", "unknown_target",
           "not_authorised", "out_of_range", "rate_of_change", "interlock_estop",
           "interlock_methane", "interlock_fault", "interlock_unknown",
           "audit_unavailable", "stopping")  # fmt: skip
@@ -279,8 +281,14 @@ class CommandPolicy:
         self._operators_with_keys = frozenset(k.operator for k in self.keys.values())
         self.max_age_ns = int(cfg.max_age_s * NS_PER_S)
 
+    def operators_with_keys(self) -> frozenset[str]:
+        return self._operators_with_keys
+
     # authentication: no state is touched before it passes
-    def authenticate(self, cmd: MachineCommand, now_ns: int) -> Refusal | None:
+    def screen(self, cmd: MachineCommand) -> Refusal | None:
+        """The authentication checks that need no cryptography (dictionary look-ups, a few
+        microseconds): what a flood of unsigned or unknown-key commands fails, on the bus
+        callback, before anything is queued."""
         if cmd.site != self.site:
             return Refusal("wrong_site", f"command for site {cmd.site!r}, this is {self.site!r}")
         if cmd.machine not in self.machines:
@@ -295,6 +303,14 @@ class CommandPolicy:
                            f"key {cmd.key_id!r} is not a key of operator {cmd.operator!r}")
         if cmd.sig_alg != SIG_ALG:
             return Refusal("bad_signature", f"unsupported sig_alg {cmd.sig_alg!r}")
+        return None
+
+    def authenticate(self, cmd: MachineCommand, now_ns: int) -> Refusal | None:
+        """:meth:`screen`, the signature (Ed25519, a few hundred microseconds), freshness."""
+        refusal = self.screen(cmd)
+        if refusal is not None:
+            return refusal
+        key = self.keys[cmd.key_id]
         if not verify(cmd, key.public_key):
             return Refusal("bad_signature", f"signature does not verify with key {cmd.key_id}")
         age_ns = now_ns - cmd.t_ns
@@ -305,6 +321,19 @@ class CommandPolicy:
             return Refusal("future", f"dated {-age_ns / NS_PER_S:.3f} s ahead "
                            f"(max_age_s {self.cfg.max_age_s:g})")  # fmt: skip
         return None
+
+    def is_safety(self, cmd: MachineCommand) -> bool:
+        """Does ``cmd`` ask for a stop: its target is one of ``safety_targets``, or it sets a
+        numeric target to a value that does not move the machine (a speed to 0)? Such
+        commands take the safety lane of the collector."""
+        if cmd.target in self.cfg.safety_targets:
+            return True
+        target = self.cfg.targets.get(cmd.target)
+        if target is None or target.type == "bool" or target.moves_above is None:
+            return False
+        v = cmd.value
+        return (isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
+                and v <= target.moves_above)  # fmt: skip
 
     def admit(self, cmd: MachineCommand) -> Admitted | Refusal:
         """Target on the machine's list, operator authorised, value in range (after the id
