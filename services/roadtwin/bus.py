@@ -528,10 +528,19 @@ class Bus:
         self._publishers.append(pub)
         return pub
 
-    def put(self, msg: Message) -> None:
-        """One-off publish of ``msg`` on ``msg.key()`` (use a publisher for streams)."""
+    def put(self, msg: Message, *, urgent: bool = False, block: bool = False) -> None:
+        """One-off publish of ``msg`` on ``msg.key()`` (use a publisher for streams).
+
+        urgent: zenoh priority INTERACTIVE_HIGH, express (a stop and its answer overtake
+        the data-priority traffic queued in the router and the links); block: congestion
+        control BLOCK (wait for room rather than be dropped under congestion)."""
+        opts: dict[str, Any] = {}
+        if urgent:
+            opts.update(priority=zenoh.Priority.INTERACTIVE_HIGH, express=True)
+        if block:
+            opts["congestion_control"] = zenoh.CongestionControl.BLOCK
         try:
-            self.session.put(msg.key(), msg.to_json(), encoding=encoding_for(type(msg)))
+            self.session.put(msg.key(), msg.to_json(), encoding=encoding_for(type(msg)), **opts)
         except zenoh.ZError as exc:
             raise BusError(f"publish on {msg.key()} failed: {exc}") from None
         self._count(C_PUBLISHED)

@@ -126,7 +126,7 @@ def main(site: SiteConfig, *, stop: threading.Event | None = None,
             if loop.bus is None:
                 loop.publish(result)
             else:
-                loop.bus.put(result)
+                loop.bus.put(result, urgent=True)  # ahead of the samples, never blocking
                 if loop.latest is not None:
                     loop.latest.remember(result.key(), result)
         except RoadtwinError as exc:

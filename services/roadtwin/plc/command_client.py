@@ -56,7 +56,8 @@ def send(bus_config: BusConfig, cmd: MachineCommand, timeout_s: float) -> Comman
         # subscribed before the put: the router knows the subscriber before the command
         # reaches the collector, so the answer cannot pass by unseen
         bus.subscribe(keys.cmd_result_key(cmd.site, cmd.machine), on_result, [CommandResult])
-        bus.put(cmd)
+        # a command is rare and matters: ahead of the data traffic, waiting rather than dropped
+        bus.put(cmd, urgent=True, block=True)
         try:
             return got.get(timeout=timeout_s)
         except queue.Empty:

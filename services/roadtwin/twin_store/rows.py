@@ -16,7 +16,7 @@ from __future__ import annotations
 import datetime as _dt
 import json
 import math
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 
 from roadtwin.errors import InputError
@@ -85,13 +85,13 @@ TABLES: dict[str, TableSpec] = {
             "machine_command",
             (
                 "command_id", "site", "machine", "t_ns", "t_utc", "operator", "target",
-                "value_json", "reason",
+                "value_json", "reason", "authenticated", "outcome",
             ),
             ("command_id",),
         ),
         TableSpec(
             "command_result",
-            ("command_id", "t_ns", "site", "machine", "t_utc", "status", "message"),
+            ("command_id", "t_ns", "site", "machine", "t_utc", "status", "message", "check_name"),
             ("command_id", "t_ns"),
         ),
         TableSpec(
@@ -271,7 +271,32 @@ def _machine_command(msg: object) -> Row:
         "target": _text(msg, "target", what, TARGET_MAX_CHARS),
         "value_json": _json(_get(msg, "value", what), f"{what}.value", TEXT_MAX_CHARS),
         "reason": _text(msg, "reason", what, TEXT_MAX_CHARS, empty_ok=True),
+        **command_authentication(msg),
     }
+
+
+#: Verifies a MachineCommand's signature against the operators' keys (True / False), or
+#: None when it cannot tell; set by twin-store (:func:`set_command_verifier`).
+_command_verifier: Callable[[object], bool | None] | None = None
+
+
+def set_command_verifier(verifier: Callable[[object], bool | None] | None) -> None:
+    """The signature check :func:`command_authentication` uses (None: none)."""
+    global _command_verifier
+    _command_verifier = verifier
+
+
+def command_authentication(msg: object) -> Row:
+    """``authenticated`` (1, 0, None = not known) and ``outcome`` of a MachineCommand as the
+    store can tell: unsigned is 0; a signature is checked by the verifier when there is one.
+    A command that does not authenticate is always refused by plc-collector: 'rejected'."""
+    signed = bool(getattr(msg, "signature", "") or getattr(msg, "key_id", ""))
+    ok: bool | None = False
+    if signed:
+        ok = _command_verifier(msg) if _command_verifier is not None else None
+    if ok is None:
+        return {"authenticated": None, "outcome": None}
+    return {"authenticated": int(ok), "outcome": None if ok else "rejected"}
 
 
 def _command_result(msg: object) -> Row:
@@ -282,6 +307,7 @@ def _command_result(msg: object) -> Row:
         **head,
         "status": _text(msg, "status", what, NAME_MAX_CHARS),
         "message": _text(msg, "message", what, TEXT_MAX_CHARS, empty_ok=True),
+        "check_name": str(getattr(msg, "check", "") or "")[:ID_MAX_CHARS],
     }
 
 

@@ -41,7 +41,7 @@ from urllib.parse import quote, urlsplit, urlunsplit
 
 from roadtwin import keys
 from roadtwin.config import SiteConfig, StoreConfig
-from roadtwin.errors import ConfigError
+from roadtwin.errors import ConfigError, RoadtwinError
 from roadtwin.messages import Health
 from roadtwin.services import SYSTEM_CLOCK, AheadGuard, Clock, Inbox, ServiceLoop
 from roadtwin.twin_store.backend import (
@@ -52,6 +52,7 @@ from roadtwin.twin_store.backend import (
     MySQLBackend,
     SQLiteBackend,
 )
+from roadtwin.twin_store.rows import set_command_verifier
 from roadtwin.twin_store.spool import Spool
 from roadtwin.twin_store.store import BATCH_SIZE, FLUSH_INTERVAL_MS, TwinStore
 
@@ -228,6 +229,7 @@ def main(
     started TwinStore once subscribed.
     """
     settings = settings_from_site(site)
+    set_command_verifier(command_verifier(site))
     be = backend if backend is not None else make_backend(settings)
     svc = _Service(settings, be, site if isinstance(site, SiteConfig) else None, clock)
     loop = ServiceLoop(SERVICE, settings.site, settings.instance, counters=svc.counters,
@@ -248,6 +250,35 @@ def main(
             finish=lambda: [svc.submit(m) for m in inbox.drain()],
             keep_final=svc.keep_final,
         )
+
+
+def command_verifier(site: Any) -> Callable[[object], bool | None] | None:
+    """A MachineCommand signature check with the operators' public keys of ``[plc.commands]
+    operators_file`` (the documented canonical encoding, :mod:`roadtwin.plc.commands`: pure
+    code, no service), so machine_command says which rows authenticated; None when the file
+    is not there (the column stays NULL until the collector's result says)."""
+    path = _get(_get(_get(site, "plc"), "commands"), "operators_file", "")
+    if not path:
+        return None
+    from roadtwin.plc.commands import load_operator_keys, verify
+
+    try:
+        keys_ = load_operator_keys(path)
+    except RoadtwinError as exc:
+        _log.warning("%s: operators file unreadable, commands not verified here: %s", SERVICE, exc)
+        return None
+
+    def check(msg: object) -> bool | None:
+        key = keys_.get(str(getattr(msg, "key_id", "")))
+        if key is None or key.operator != getattr(msg, "operator", None):
+            return False
+        try:
+            return verify(msg, key.public_key)  # type: ignore[arg-type]
+        except (TypeError, ValueError):
+            return False
+
+    _log.info("%s: command signatures checked with %d operator key(s)", SERVICE, len(keys_))
+    return check
 
 
 class _Service:
