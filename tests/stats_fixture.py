@@ -169,6 +169,8 @@ def build_run(tmp: Path, *, pose_gap: bool = True) -> PipelineRun:
         out.append(MachineCommand(
             site=SITE, machine=MACHINE, command_id=cid, t_ns=run.t_ns(t), operator="op1",
             target="cutting_head_speed_rpm", value=40.0, reason="test",
+            # signed, as the collector executes no other (the store has no keys here: NULL)
+            key_id="op1-0000000000000000", sig_alg="ed25519", signature="c2lnbmVk",
         ))  # fmt: skip
         if status is not None:
             out.append(CommandResult(
