@@ -130,9 +130,12 @@ class DashRig:
         return ssl.create_default_context(cafile=self.site.dashboard.tls_certificate)
 
     def http(self, method: str, path: str, body: Any = None, *, headers: dict[str, str] | None = None,
-             cookie: str | None = None, csrf: bool = True) -> tuple[int, dict[str, str], Any]:  # fmt: skip
+             cookie: str | None = None, csrf: bool = True,
+             source: str | None = None) -> tuple[int, dict[str, str], Any]:  # fmt: skip
+        """One request; ``source``: the client's address (another loopback, 127.0.0.2)."""
         conn = http.client.HTTPSConnection("127.0.0.1", self.port, context=self.ssl_context(),
-                                           timeout=WAIT_S)  # fmt: skip
+                                           timeout=WAIT_S,
+                                           source_address=(source, 0) if source else None)  # fmt: skip
         h = {"Content-Type": "application/json"}
         if csrf and method == "POST":
             h["X-Roadtwin"] = "1"

@@ -69,6 +69,8 @@ NS_PER_S = 1_000_000_000
 CSRF_HEADER = "x-roadtwin"
 #: Longest accepted history range (s): a day.
 MAX_RANGE_S = 86_400.0
+#: Largest time the store holds (int64 ns): a larger from_ns / to_ns is a 400, not an overflow.
+T_NS_MAX = 2**63 - 1
 #: Longest command reason (characters).
 MAX_REASON = 200
 #: Longest login body (bytes).
@@ -184,8 +186,16 @@ class Dashboard:
         limit_keys = (f"addr:{addr}", f"user:{user}")
         if self.limiter.limited(*limit_keys):
             self.counters.count("login.limited")
+            _log.warning("dashboard: login refused (source past its failures) user=%r addr=%s",
+                         user, addr)  # fmt: skip
             return JSONResponse({"error": "too many failed logins; wait and retry"},
                                 status_code=429)  # fmt: skip
+        delay_s = self.limiter.delay_s(limit_keys[1])
+        if delay_s > 0:  # the account is being guessed at: slow down, never lock out
+            self.counters.count("login.delayed")
+            _log.warning("dashboard: login for user=%r delayed %.2f s (failures on the account)"
+                         " addr=%s", user, delay_s, addr)  # fmt: skip
+            await asyncio.sleep(delay_s)
         try:
             role = await run_in_threadpool(check_password, self.cfg.users_file, user, password)
         except SecurityError as exc:
@@ -238,7 +248,7 @@ class Dashboard:
         except (KeyError, ValueError, OverflowError):
             return self.refuse("bad_input", 400,
                                "expected since_s (0 < s <= 86400) or from_ns [to_ns] (integer ns)")  # fmt: skip
-        if not (0 <= from_ns <= to_ns) or (to_ns - from_ns) > MAX_RANGE_S * NS_PER_S \
+        if not (0 <= from_ns <= to_ns <= T_NS_MAX) or (to_ns - from_ns) > MAX_RANGE_S * NS_PER_S \
                 or not 2 <= max_points <= self.cfg.history_max_points:  # fmt: skip
             return self.refuse("bad_input", 400, "range must be 0 <= from_ns <= to_ns, at most a "
                                f"day; 2 <= max_points <= {self.cfg.history_max_points}")  # fmt: skip

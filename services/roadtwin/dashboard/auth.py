@@ -6,9 +6,10 @@ when ``viewing = "login"``). It is read at each login, so a user added with ``ro
 dashboard user`` can log in without a restart.
 
 A session is a random 256-bit token in an HttpOnly, SameSite=Strict cookie (Secure under
-TLS), kept in memory only (a restart logs everyone out). Failed logins are limited per client
-address and per user name (:class:`LoginLimiter`); a limited attempt is refused before the
-password is even hashed, so a flood costs no scrypt time.
+TLS), kept in memory only (a restart logs everyone out). Failed logins are counted per client
+address and per user name (:class:`LoginLimiter`): a source past its failures is refused
+before the password is even hashed (a flood costs no scrypt time); an account past its
+failures is slowed down (a backoff), never locked, so a stranger cannot lock the operator out.
 """
 
 from __future__ import annotations
@@ -69,12 +70,27 @@ class Sessions:
 
 
 class LoginLimiter:
-    """At most ``attempts`` failed logins per key within ``window_s``."""
+    """Failed logins counted per source address and per account, within ``window_s``.
+
+    - A **source** with ``attempts`` failures in the window is refused (429) before the
+      password is hashed: a guesser is stopped, and a flood costs no scrypt time.
+    - An **account** with failures is never blocked: a stranger could otherwise lock the
+      operator out by failing on purpose. Past ``attempts`` failures (from any source) each
+      login for it waits a backoff, ``base_delay_s * 2**(n - attempts)`` up to
+      ``max_delay_s``, before its password is checked: guessing slows down, and a correct
+      password from a source that has not failed still gets in (later by at most
+      ``max_delay_s``).
+
+    A success clears the source's and the account's failures.
+    """
 
     def __init__(self, attempts: int, window_s: float,
-                 clock: Callable[[], float] = time.monotonic) -> None:  # fmt: skip
+                 clock: Callable[[], float] = time.monotonic, *,
+                 base_delay_s: float = 0.25, max_delay_s: float = 2.0) -> None:  # fmt: skip
         self.attempts = attempts
         self.window_s = window_s
+        self.base_delay_s = base_delay_s
+        self.max_delay_s = max_delay_s
         self._clock = clock
         self._lock = threading.Lock()
         self._fails: dict[str, deque[float]] = {}
@@ -86,9 +102,20 @@ class LoginLimiter:
         return q
 
     def limited(self, *keys_: str) -> bool:
+        """Is a source among ``keys_`` (``addr:...``; an ``user:...`` key never blocks) past
+        its failures?"""
         with self._lock:
             now = self._clock()
-            return any(len(self._recent(k, now)) >= self.attempts for k in keys_)
+            return any(len(self._recent(k, now)) >= self.attempts for k in keys_
+                       if not k.startswith("user:"))  # fmt: skip
+
+    def delay_s(self, account_key: str) -> float:
+        """The backoff before checking a password for ``account_key`` (0: none)."""
+        with self._lock:
+            n = len(self._recent(account_key, self._clock()))
+        if n < self.attempts:
+            return 0.0
+        return min(self.max_delay_s, self.base_delay_s * 2.0 ** (n - self.attempts))
 
     def failed(self, *keys_: str) -> None:
         with self._lock:

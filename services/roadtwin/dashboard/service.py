@@ -40,7 +40,8 @@ START_WAIT_S = 15.0
 #: Bound of the start-up query for the latest values (s).
 PRIME_TIMEOUT_S = 1.0
 COUNTERS = ("messages.received", "ws.connects", "ws.sent", "ws.dropped", "login.ok",
-            "login.failed", "login.limited", "http.rejected.csrf", "http.rejected.bad_input",
+            "login.failed", "login.limited", "login.delayed", "http.rejected.csrf",
+            "http.rejected.bad_input",
             "http.rejected.auth", "history.queries", "history.errors", "commands.sent",
             "commands.executed", "commands.rejected", "commands.failed",
             "commands.no_answer")  # fmt: skip
