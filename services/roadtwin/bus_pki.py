@@ -2,8 +2,11 @@
 
 ``roadtwin certs bus --dir DIR [--config SITE]`` writes (PEM; private keys and secrets 0600)::
 
-    DIR/ca.pem  DIR/ca.key.pem              the site's bus CA ([bus.tls] root_ca_certificate;
-                                            keep ca.key.pem offline once the site is issued)
+    DIR/ca.pem                              the site's bus CA ([bus.tls] root_ca_certificate)
+    DIR-ca/ca.key.pem                       its private key, in a folder of its own (0700, the
+                                            key 0600; ``--ca-key-dir`` to put it elsewhere):
+                                            never in DIR, the folder services and clients are
+                                            given; keep it offline once the site is issued
     DIR/router.pem  DIR/router.key.pem      the router's listening certificate (its host names)
     DIR/<identity>.pem  .key.pem            one per service instance and client, common name =
                                             the identity (``locator.main``, ``viewer.main``):
@@ -43,6 +46,15 @@ ROUTER_IDENTITY = "router"
 #: Length of a generated password (URL-safe characters; ~190 bits).
 PASSWORD_BYTES = 24
 USERS_FILE = "users.txt"
+#: The CA key's file name, and the suffix of its default folder (``DIR`` -> ``DIR-ca``).
+CA_KEY_FILE = "ca.key.pem"
+CA_KEY_DIR_SUFFIX = "-ca"
+
+
+def default_ca_key_dir(out_dir: str | Path) -> Path:
+    """Where the CA key of the identities in ``out_dir`` goes: its sibling ``<out_dir>-ca``."""
+    d = Path(out_dir)
+    return d.parent / f"{d.name}{CA_KEY_DIR_SUFFIX}"
 
 
 @dataclass(frozen=True)
@@ -165,22 +177,30 @@ def create_bus_pki(
     passwords: bool = False,
     force: bool = False,
     now: dt.datetime | None = None,
+    ca_key_dir: str | Path | None = None,
 ) -> BusPki:
     """Write the site's bus CA, the router's certificate and one per identity (module doc).
 
-    Existing files are kept (ConfigError) unless ``force``: re-issuing the CA silently would
-    lock every deployed service out.
+    ca_key_dir: the CA key's own folder (default :func:`default_ca_key_dir`); it must not be
+    ``out_dir``. Existing files are kept (ConfigError) unless ``force``: re-issuing the CA
+    silently would lock every deployed service out.
     """
     d = Path(out_dir)
+    key_dir = Path(ca_key_dir) if ca_key_dir is not None else default_ca_key_dir(d)
+    if key_dir.resolve() == d.resolve():
+        raise ConfigError(f"the bus CA key must not go into {d}, the folder clients are given")
     ids = tuple(dict.fromkeys(identities))
     for ident in ids:
         if not ident or "/" in ident or ident.startswith(".") or ident == ROUTER_IDENTITY:
             raise ConfigError(f"bus identity {ident!r}: not usable as a certificate name")
-    pki = BusPki(d, d / "ca.pem", d / "ca.key.pem", d / "router.pem", d / "router.key.pem", ids,
+    pki = BusPki(d, d / "ca.pem", key_dir / CA_KEY_FILE, d / "router.pem", d / "router.key.pem", ids,
                  d / USERS_FILE if passwords else None)  # fmt: skip
     if pki.ca.exists() and not force:
         raise ConfigError(f"{pki.ca} exists; pass --force to replace the site's bus certificates")
     d.mkdir(parents=True, exist_ok=True)
+    key_dir.mkdir(mode=0o700, parents=True, exist_ok=True)
+    key_dir.chmod(0o700)
+    (d / CA_KEY_FILE).unlink(missing_ok=True)  # where an older roadtwin put it
     now = now or dt.datetime.now(dt.UTC)
     ca, ca_key = make_ca(site, now)
     pem = serialization.Encoding.PEM

@@ -196,6 +196,16 @@ def _add_user(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def _cmd_check(args: argparse.Namespace) -> int:
+    """`roadtwin check`: the site file parses and validates, and its store path is usable."""
+    from roadtwin.config import check_site_paths, load_site
+
+    site = load_site(Path(args.config) if args.config else None)
+    check_site_paths(site)
+    print(f"{site.source}: site {site.name!r} OK")
+    return EXIT_OK
+
+
 def _cmd_certs(args: argparse.Namespace) -> int:
     """`roadtwin certs create|user|bus`: a site's OPC UA certificates and users
     (deploy/opcua/), and its bus identities (roadtwin.bus_pki)."""
@@ -210,7 +220,7 @@ def _cmd_certs(args: argparse.Namespace) -> int:
         hosts = args.router_host or ["localhost", "127.0.0.1"]
         pki = bus_pki.create_bus_pki(Path(args.dir), site.name, acl.identities(site),
                                      router_hosts=hosts, passwords=args.passwords,
-                                     force=args.force)  # fmt: skip
+                                     force=args.force, ca_key_dir=args.ca_key_dir)  # fmt: skip
         print(pki.ca)
         print(pki.router)
         for ident in pki.identities:
@@ -530,6 +540,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help=f"TOA noise std, m (default {sim_sigma})")  # fmt: skip
     s.set_defaults(func=_cmd_evaluate)
 
+    s = sub.add_parser("check", help="validate a site file and the paths it names (the "
+                       "store's SQLite file): exit 0 OK, 2 with the key at fault")  # fmt: skip
+    s.add_argument("--config", default=None, help="site file (TOML); default: embedded site")
+    s.set_defaults(func=_cmd_check)
+
     s = sub.add_parser("service", help="run one service: router, uwb-ingest, locator, ...")
     s.add_argument("name")
     s.add_argument("--config", default=None, help="site file (TOML); default: embedded site")
@@ -571,6 +586,8 @@ def build_parser() -> argparse.ArgumentParser:
                    "and 127.0.0.1)")
     c.add_argument("--passwords", action="store_true",
                    help="also a random password per identity and the router's users.txt")
+    c.add_argument("--ca-key-dir", default=None,
+                   help="the CA private key's own folder (0700; default DIR-ca, never DIR)")
     c.add_argument("--force", action="store_true", help="replace existing certificates")
     c = certs_sub.add_parser("user", help="add or replace a user in a users file (scrypt hash)")
     c.add_argument("--users", required=True, help="users file ([plc.sim] users_file)")

@@ -16,6 +16,7 @@ import dataclasses
 import itertools
 import logging
 import math
+import os
 import tomllib
 import typing
 from collections.abc import Mapping
@@ -1404,3 +1405,49 @@ def load_site(path: str | Path | None = None) -> SiteConfig:
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{source}: invalid TOML: {exc}") from None
     return parse_site(data, source)
+
+
+# --------------------------------------------------------------------------------------------
+# The site check's look at the disk (issue 22): what the site file names must be usable.
+
+
+def _writable_file_path(path: Path) -> str | None:
+    """Why a file at ``path`` cannot be created or written (None: it can). Tried, not
+    guessed from mode bits (root passes those): the nearest existing folder gets a probe
+    file, an existing file is opened for appending (nothing written)."""
+    if path.is_dir():
+        return f"{path} is a directory"
+    if path.exists():
+        try:
+            with open(path, "ab"):
+                pass
+        except OSError as exc:
+            return f"{path} cannot be written: {exc.strerror or exc}"
+        return None
+    parent = path.parent
+    while not parent.exists():
+        if parent == parent.parent:
+            break
+        parent = parent.parent
+    if not parent.is_dir():
+        return f"{parent} is not a directory"
+    probe = parent / f".roadtwin-check-{os.getpid()}"
+    try:
+        fd = os.open(probe, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as exc:
+        return f"cannot create files in {parent}: {exc.strerror or exc}"
+    return None
+
+
+def check_site_paths(site: SiteConfig) -> None:
+    """ConfigError naming the key when a path the site's services write is unusable: the
+    store's SQLite file (``[store] sqlite_path``, when ``[store] url`` is empty). Run by
+    ``roadtwin check`` and before ``roadtwin up`` starts anything, so a bad path fails at
+    once, with its key, not 10 s into the run."""
+    if not site.store.url:
+        why = _writable_file_path(Path(site.store.sqlite_path))
+        if why is not None:
+            raise ConfigError(f"{site.source}: [store] sqlite_path = {site.store.sqlite_path!r}:"
+                              f" {why}")

@@ -68,7 +68,7 @@ from urllib.parse import urlsplit, urlunsplit
 
 from roadtwin import keys
 from roadtwin.anchor_keys import write_anchor_keys
-from roadtwin.config import DEFAULT_SITE_RESOURCE, SiteConfig, load_site
+from roadtwin.config import DEFAULT_SITE_RESOURCE, SiteConfig, check_site_paths, load_site
 from roadtwin.errors import ConfigError, RoadtwinError
 from roadtwin.messages import Health, MachinePose, Message, PlcSample, TagFix
 from roadtwin.plc.local import has_plc, provision_sim_plc, uses_sim
@@ -214,7 +214,8 @@ BUS_PKI = Path("up") / "bus-pki"
 def secure_local_bus(data: dict[str, Any], base: SiteConfig) -> bool:
     """Secure the bus of a decoded site file whose bus has no TLS and no user/password
     (issue 13): a fresh bus CA and one certificate per identity under ``<var_dir>/up/bus-pki``
-    (roadtwin.bus_pki, keys 0600), every tcp/ endpoint turned into tls/, mutual TLS, and the
+    (roadtwin.bus_pki, keys 0600; the CA's key apart, in ``<var_dir>/up/bus-pki-ca``, issue
+    22), every tcp/ endpoint turned into tls/, mutual TLS, and the
     router's generated access control. False (nothing changed) when the site already secures
     its bus, or has an endpoint that is not tcp/."""
     from roadtwin import acl, bus_pki
@@ -304,7 +305,9 @@ def resolve_site(
         + dump_toml(data),
         encoding="utf-8",
     )
-    return load_site(path), path
+    site = load_site(path)
+    check_site_paths(site)  # a store path that cannot be written fails now, naming its key
+    return site, path
 
 
 def free_port(kind: int = socket.SOCK_STREAM) -> int:
