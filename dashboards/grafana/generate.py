@@ -124,15 +124,21 @@ MACHINE_PANELS: tuple[tuple[str, tuple[P, ...]], ...] = (
     )),
     ("Commands", (
         P("table", "Commands and outcomes per shift",
-          "SELECT CONCAT(shift_date, ' ', shift_name) AS shift, COUNT(*) AS commands,"
-          " SUM(outcome = 'executed') AS executed, SUM(outcome = 'rejected') AS rejected,"
-          " SUM(outcome = 'failed') AS failed, SUM(outcome = 'pending') AS pending"
+          # the unauthenticated (forged, unsigned: issue 22) counted apart, not as commands
+          "SELECT CONCAT(shift_date, ' ', shift_name) AS shift,"
+          " SUM(COALESCE(authenticated, 1) <> 0) AS commands,"
+          " SUM(outcome = 'executed' AND COALESCE(authenticated, 1) <> 0) AS executed,"
+          " SUM(outcome = 'rejected' AND COALESCE(authenticated, 1) <> 0) AS rejected,"
+          " SUM(outcome = 'failed') AS failed,"
+          " SUM(outcome = 'pending' AND COALESCE(authenticated, 1) <> 0) AS pending,"
+          " SUM(authenticated = 0) AS unauthenticated"
           " FROM v_command WHERE $__timeFilter(time) AND " + SITE_MACHINE +
           " GROUP BY shift_date, shift_name ORDER BY shift_date, shift_name", fmt="table"),
         P("table", "Command log",
           "SELECT time, command_id, operator, target, value_json, outcome, outcome_message,"
-          " latency_s FROM v_command WHERE $__timeFilter(time) AND " + SITE_MACHINE +
-          " ORDER BY time DESC", fmt="table"),
+          " latency_s, authenticated FROM v_command WHERE $__timeFilter(time) AND "
+          + SITE_MACHINE + " AND COALESCE(authenticated, 1) <> 0 ORDER BY time DESC",
+          fmt="table"),
     )),
     ("Positioning quality", (
         P("timeseries", "Pose fit residual and good share",
