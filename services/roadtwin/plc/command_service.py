@@ -366,6 +366,7 @@ class CommandProcessor:
     def run(self, stop: threading.Event) -> None:
         """Serve both lanes and the recorder until ``stop`` (a thread of the collector's
         worker); then what is queued is answered and audited (check "stopping")."""
+        self._recorder_stop = threading.Event()  # a restarted worker gets a new recorder
         recorder = threading.Thread(target=self.rejects.run, args=(self._recorder_stop,),
                                     name="commands-rejects", daemon=True)  # fmt: skip
         safety = threading.Thread(target=self._serve, args=(self.safety_lane, stop),
@@ -462,8 +463,8 @@ class CommandProcessor:
 
     def _execute(self, seq: int, cmd: MachineCommand, admitted: Admitted) -> CommandResult:
         target = admitted.target
-        names = list(self.policy.variables_to_read(target))
-        raw = self.plc.read(cmd.machine, names, PLC_TIMEOUT_S)
+        names = list(self.policy.variables_to_read(target, cmd))
+        raw = self.plc.read(cmd.machine, names, PLC_TIMEOUT_S) if names else {}
         state = {n: PlcReading(v, severity(code) == "good") for n, (v, code) in raw.items()}
         now_ns = self._clock_ns()
         last = self._last_ns.get((cmd.machine, target.variable))

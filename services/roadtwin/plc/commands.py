@@ -412,5 +412,12 @@ class CommandPolicy:
             return Refusal("interlock_fault", f"PLC fault code {int(fault)}")
         return None
 
-    def variables_to_read(self, target: CommandTarget) -> tuple[str, ...]:
+    def variables_to_read(self, target: CommandTarget,
+                          cmd: MachineCommand | None = None) -> tuple[str, ...]:  # fmt: skip
+        """What :meth:`plc_checks` needs read from the PLC for ``cmd``: nothing for a command
+        that does not move the machine and has no rate limit (a stop, an acknowledgement:
+        one round trip to the PLC fewer on the safety lane)."""
+        if cmd is not None and not self.moves(cmd, target) \
+                and (target.type == "bool" or target.max_rate_per_s <= 0):  # fmt: skip
+            return ()
         return (target.variable, *INTERLOCK_VARIABLES)
