@@ -52,7 +52,7 @@ class ProcessRig(Rig):
         logs = self.tmp / "logs"
         logs.mkdir(exist_ok=True)
         for name in self.SERVICES:
-            log = open(logs / f"{name}.log", "wb")  # noqa: SIM115 (closed with the process)
+            log = open(logs / f"{name}.log", "wb")
             self.procs.append(subprocess.Popen(
                 [sys.executable, "-m", "roadtwin.cli", "service", name, "--config",
                  str(self.site_path)], stdout=log, stderr=subprocess.STDOUT))  # fmt: skip

@@ -241,7 +241,7 @@ def read_rows(path: str | Path, table: str = "command_audit") -> list[dict[str, 
         raise ValueError(f"not an audit table: {table!r}")
     db = sqlite3.connect(f"file:{Path(path)}?mode=ro", uri=True)
     try:
-        cur = db.execute(f"SELECT * FROM {table} ORDER BY seq")  # noqa: S608 (checked name)
+        cur = db.execute(f"SELECT * FROM {table} ORDER BY seq")
         names = [d[0] for d in cur.description]
         return [dict(zip(names, row, strict=True)) for row in cur.fetchall()]
     finally:
