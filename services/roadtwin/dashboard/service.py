@@ -89,11 +89,12 @@ def main(site: SiteConfig, *, stop: threading.Event | None = None,
                        health_interval_s=cfg.health_interval_s, metrics=site.metrics)  # fmt: skip
 
     def publish_command(msg: Message) -> None:
-        # a one-off put, as `roadtwin command send` does
+        # a one-off put, as `roadtwin command send` does: urgent (ahead of the data traffic),
+        # waiting rather than dropped under congestion (it runs in an executor thread)
         if loop.bus is None:
             loop.publish(msg)
         else:
-            loop.bus.put(msg)
+            loop.bus.put(msg, urgent=True, block=True)
 
     gateway = Gateway(site.name, key, publish_command, counters, clk.time_ns)
     hub.observers.append(gateway.observe)
