@@ -23,8 +23,6 @@ from plc_fixtures import WAIT_S
 from roadtwin.plc import audit as pa
 from test_plc_commands import Rig
 
-pytestmark = pytest.mark.integration
-
 
 @pytest.fixture(scope="module")
 def rig(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Rig]:
@@ -36,6 +34,7 @@ def rig(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Rig]:
         r.close()
 
 
+@pytest.mark.integration
 def test_a_signed_stop_gets_through_a_flood_of_forged_commands(rig: Rig) -> None:
     run = flood_with_stop(rig)
     stop, res, before, published = run.stop, run.result, run.received_before, run.published
@@ -119,6 +118,7 @@ def test_a_signed_stop_gets_through_a_flood_of_forged_commands(rig: Rig) -> None
     assert all(v == (0, "rejected") for k, v in got_store.items() if k != stop.command_id)
 
 
+@pytest.mark.integration
 def test_a_replayed_stop_flood_is_counted_not_written_row_by_row(rig: Rig) -> None:
     """A captured signed stop replayed 500 times: one execution, the replays refused from
     memory (no write each), a few with a row of their own and the rest counted; another
@@ -140,3 +140,67 @@ def test_a_replayed_stop_flood_is_counted_not_written_row_by_row(rig: Rig) -> No
     rows = [r for r in pa.read_rows(rig.audit_path) if r["command_id"] == stop.command_id]
     assert [r["outcome"] for r in rows].count("executed") == 1
     assert len(rows) <= 60
+
+
+# ------------------------------------------------------------------ the parts, without a rig
+
+
+def _key(operator: str) -> tuple[Any, Any]:
+    from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
+
+    from roadtwin.plc import commands as pcmd
+
+    k = Ed25519PrivateKey.generate()
+    return k, pcmd.OperatorKey(operator, pcmd.key_id_for(operator, k.public_key()),
+                               k.public_key())  # fmt: skip
+
+
+def test_a_flooded_key_does_not_hold_up_another_keys_stop() -> None:
+    from roadtwin.messages import MachineCommand
+    from roadtwin.plc.command_service import FairLane
+
+    dropped: list[Any] = []
+    lane = FairLane(4, lambda: 0, dropped.append)
+
+    def cmd(kid: str, n: int) -> MachineCommand:
+        return MachineCommand(site="lab", machine="RH1", command_id=f"{kid}-{n}", t_ns=0,
+                              operator="x", target="stop_cutting", value=True, reason="",
+                              key_id=kid)  # fmt: skip
+
+    for n in range(100):
+        lane.put(cmd("flood", n))
+    lane.put(cmd("bob", 0))
+    assert len(lane) == 5 and len(dropped) == 96  # the flood's oldest dropped, bob's kept
+    taken = [lane.take(0.0) for _ in range(2)]
+    assert "bob-0" in {t.cmd.command_id for t in taken if t is not None}  # within one round
+    assert [i.cmd.command_id for i in lane.drain()] == [f"flood-{n}" for n in (97, 98, 99)]
+
+
+def test_refusals_past_an_identitys_bucket_are_counted_in_one_summary(tmp_path: Any) -> None:
+    from roadtwin.config import PlcCommandsConfig
+    from roadtwin.messages import MachineCommand
+    from roadtwin.plc import commands as pcmd
+    from roadtwin.plc.audit import CommandAudit
+    from roadtwin.plc.command_service import CommandProcessor
+
+    t = [10**18]
+    _k, alice = _key("alice")
+    policy = pcmd.CommandPolicy(PlcCommandsConfig(reject_detail_burst=3), {alice.key_id: alice},
+                                "lab", ["RH1"])  # fmt: skip
+    answers: list[Any] = []
+    proc = CommandProcessor(policy, CommandAudit(tmp_path / "a.sqlite3"), plc=None,  # type: ignore[arg-type]
+                            publish=answers.append, clock_ns=lambda: t[0])  # fmt: skip
+    for n in range(1000):  # unsigned, in alice's name: refused on the bus callback
+        proc.submit("k", MachineCommand(site="lab", machine="RH1", command_id=f"u-{n}",
+                                        t_ns=t[0], operator="alice", target="stop_cutting",
+                                        value=True, reason=""))  # fmt: skip
+    assert len(proc.safety_lane) == len(proc.inbox) == 0  # nothing queued
+    proc.rejects.flush(final=True)
+    rows, summary = proc.audit.rows(), proc.audit.summaries()
+    assert [r["command_id"] for r in rows] == ["u-0", "u-1", "u-2"]  # the bucket's burst
+    assert [(s["identity"], s["check_name"], s["count"], s["last_command_id"])
+            for s in summary] == [("alice", "unsigned", 997, "u-999")]  # fmt: skip
+    assert [a.command_id for a in answers] == ["u-0", "u-1", "u-2"]  # only those answered
+    c = proc.counters.snapshot()
+    assert c["commands.received"] == 1000 and c["commands.rejected.unsigned"] == 1000
+    assert c["commands.rejects_counted"] == 997
