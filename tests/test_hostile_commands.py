@@ -204,3 +204,22 @@ def test_refusals_past_an_identitys_bucket_are_counted_in_one_summary(tmp_path: 
     c = proc.counters.snapshot()
     assert c["commands.received"] == 1000 and c["commands.rejected.unsigned"] == 1000
     assert c["commands.rejects_counted"] == 997
+
+
+def test_the_shift_report_counts_unauthenticated_commands_apart() -> None:
+    import polars as pl
+
+    from roadtwin.stats.shift import shift_commands
+
+    rows = [  # command_id, t_ns, outcome, outcome_t_ns, authenticated
+        ("ok", 10, "executed", 11, 1), ("ok", 10, "rejected", 20, 1),  # a replay later
+        ("unknown", 12, "pending", None, None),
+        *((f"flood-{n}", 13, "rejected", None, 0) for n in range(50)),
+    ]
+    frame = pl.LazyFrame(
+        [("lab", "RH1", cid, t, "op", "stop_cutting", o, ot, a) for cid, t, o, ot, a in rows],
+        schema=["site", "machine", "command_id", "t_ns", "operator", "target", "outcome",
+                "outcome_t_ns", "authenticated"], orient="row")  # fmt: skip
+    assert shift_commands(frame, 0, 100) == {
+        "commands": 2, "commands_unauthenticated": 50, "commands_executed": 1,
+        "commands_rejected": 0, "commands_failed": 0, "commands_pending": 1}  # fmt: skip

@@ -14,7 +14,7 @@ Shift report, for one machine over one shift [t0, t1):
   above ``cutting_above`` (booleans are 1/0), each interval capped at ``plc_gap_s``;
 - alarms: PLC variables whose name contains alarm / estop / emergency / fault: rising edges
   (0 -> non-zero) and time active;
-- commands: count per outcome.
+- commands: count per outcome; the unauthenticated (forged, unsigned) counted apart.
 
 Positioning health, per tag: fixes, fixes per second (n / span, and the 5th percentile of the
 per-second counts), anchors heard (mean, min), share of fixes flagged NLOS, the filter's own
@@ -160,15 +160,16 @@ def shift_commands(command: pl.LazyFrame, t0_ns: int, t1_ns: int) -> dict[str, i
         command.filter((pl.col("t_ns") >= t0_ns) & (pl.col("t_ns") < t1_ns))
         .group_by("command_id")
         # the first result decides a command id; a later one answers a replay ("rejected")
-        .agg(pl.col("outcome").sort_by(pl.col("outcome_t_ns").fill_null(2**63 - 1)).first())
-        .group_by("outcome")
-        .len()
+        .agg(pl.col("outcome").sort_by(pl.col("outcome_t_ns").fill_null(2**63 - 1)).first(),
+             pl.col("authenticated").first())
         .collect()
     )
-    out = {"commands": int(c["len"].sum()) if c.height else 0}
+    # forged and unsigned commands (authenticated = 0) are counted apart (issue 22)
+    unauth = c.filter(pl.col("authenticated") == 0) if c.height else c
+    c = c.filter(pl.col("authenticated").is_null() | (pl.col("authenticated") != 0))
+    out = {"commands": c.height, "commands_unauthenticated": unauth.height}
     for k in ("executed", "rejected", "failed", "pending"):
-        hit = c.filter(pl.col("outcome") == k)
-        out[f"commands_{k}"] = int(hit["len"].item()) if hit.height else 0
+        out[f"commands_{k}"] = c.filter(pl.col("outcome") == k).height
     return out
 
 

@@ -60,6 +60,8 @@ COMMAND_SCHEMA: dict[str, pl.DataType] = {
     "site": pl.Utf8(), "machine": pl.Utf8(), "command_id": pl.Utf8(), "t_ns": pl.Int64(),
     "operator": pl.Utf8(), "target": pl.Utf8(), "outcome": pl.Utf8(),
     "outcome_t_ns": pl.Int64(),
+    # 1, 0 (forged or unsigned: counted apart, issue 22), null (not known)
+    "authenticated": pl.Int64(),
 }  # fmt: skip
 SCHEMAS = {"pose": POSE_SCHEMA, "fix": FIX_SCHEMA, "plc": PLC_SCHEMA, "command": COMMAND_SCHEMA}
 
@@ -71,7 +73,7 @@ _SQL = {
     "plc": "SELECT site, machine, t_ns, values_json, quality FROM plc_sample WHERE {where}"
     " ORDER BY machine, t_ns",
     "command": "SELECT c.site, c.machine, c.command_id, c.t_ns, c.operator, c.target,"
-    " r.status, r.t_ns FROM machine_command c LEFT JOIN command_result r"
+    " r.status, r.t_ns, c.authenticated FROM machine_command c LEFT JOIN command_result r"
     " ON r.command_id = c.command_id WHERE {where} ORDER BY c.t_ns, r.t_ns",
 }
 
@@ -101,7 +103,9 @@ def _db_row(kind: str, r: Sequence[object]) -> Iterator[tuple[object, ...]]:
             str(r[4]),  # type: ignore[call-overload]
         )
     elif kind == "command":
-        yield (*r[:6], r[6] if r[6] is not None else "pending", r[7])
+        unauth = r[8] is not None and int(r[8]) == 0  # type: ignore[call-overload]
+        outcome = r[6] if r[6] is not None else ("rejected" if unauth else "pending")
+        yield (*r[:6], outcome, r[7], None if r[8] is None else int(r[8]))  # type: ignore[call-overload]
     else:
         yield tuple(r)
 
@@ -324,13 +328,16 @@ def _mcap_commands(spec: str, keep) -> Iterator[tuple[object, ...]]:  # type: ig
                 cmds[str(d["command_id"])] = [
                     d["site"], d["machine"], d["command_id"], d["t_ns"], d["operator"],
                     d["target"],
+                    # unsigned: not authenticated (no keys here to check a signature)
+                    None if (d.get("signature") or d.get("key_id")) else 0,
                 ]  # fmt: skip
         elif m.schema_name == "roadtwin.CommandResult":
             d = json.loads(m.payload)
             results[str(d["command_id"])] = (str(d["status"]), int(d["t_ns"]))
     for cid, row in cmds.items():
-        status, t = results.get(cid, ("pending", None))  # type: ignore[assignment]
-        yield (*row, status, t)
+        *head, auth = row
+        status, t = results.get(cid, ("rejected" if auth == 0 else "pending", None))  # type: ignore[assignment]
+        yield (*head, status, t, auth)
 
 
 def _kind_of(spec: str) -> str:
