@@ -7,7 +7,8 @@ Routes::
     GET  /vendor/three/... three.js from node_modules (npm ci; never a CDN)
     GET  /api/session      {user, role, viewing} of this browser (no secret in it)
     POST /api/login        {user, password} -> session cookie (HttpOnly, SameSite=Strict,
-                           Secure under TLS); 401 wrong, 429 rate limited
+                           Secure under TLS); 401 wrong, 429 this address is past its
+                           failures (an account past its failures is delayed, never locked)
     POST /api/logout
     GET  /api/site         the scene: roadway, axis, anchors, machines, units, command targets
     GET  /api/history      ?machine=RH1&since_s=300 or &from_ns=..&to_ns=..: poses, PLC samples
