@@ -48,7 +48,9 @@ from roadtwin import keys
 from roadtwin.archive import foxglove
 from roadtwin.archive.replay import ReplayStats, replay
 from roadtwin.archive.writer import DEFAULT_CHUNK_BYTES, DEFAULT_FLUSH_S, ArchiveWriter
+from roadtwin.constants import DEFAULT_HEALTH_INTERVAL_S, DEFAULT_MAX_AHEAD_S
 from roadtwin.errors import RoadtwinError
+from roadtwin.geometry.roadway import Roadway
 from roadtwin.messages import Message
 from roadtwin.services import SYSTEM_CLOCK, AheadGuard, Clock, Inbox, ServiceLoop
 
@@ -60,15 +62,11 @@ _log = logging.getLogger(__name__)
 SERVICE = "archiver"
 #: Loop period: how often the writer is ticked (chunk age, file age) when no message comes.
 TICK_S = 0.25
-#: Default Health period.
-DEFAULT_HEALTH_INTERVAL_S = 5.0
 #: Bytes per MiB ([archive] rotate_mb is in MiB).
 BYTES_PER_MB = 1024 * 1024
 #: First wait before writing again after a disk error (s); it doubles up to DISK_RETRY_MAX_S.
 DISK_RETRY_INITIAL_S = 1.0
 DISK_RETRY_MAX_S = 30.0
-#: Default of [site] max_ahead_s (s).
-DEFAULT_MAX_AHEAD_S = 5.0
 #: Log one warning per this many messages refused as dated in the future (the first always).
 FUTURE_LOG_EVERY = 1000
 
@@ -95,6 +93,8 @@ class ArchiverSettings:
     #: [site] planned axis (the roadway drawn on /scene follows it).
     axis_start_m: tuple[float, ...] = ()
     axis_end_m: tuple[float, ...] = ()
+    #: The site's roadway ([site.roadway]): drawn on /scene.
+    roadway: Roadway | None = None
     #: Where the site file came from, and its content as JSON without secrets (site_document),
     #: written into every archive file (metadata and the site.json attachment).
     site_source: str = ""
@@ -116,6 +116,7 @@ def settings_from_site(site_config: SiteConfig) -> ArchiverSettings:
         max_ahead_s=float(site_config.site.max_ahead_s),
         axis_start_m=tuple(site_config.site.axis_start_m),
         axis_end_m=tuple(site_config.site.axis_end_m),
+        roadway=site_config.roadway,
         site_source=site_config.source,
         site_json=site_document(site_config),
     )
@@ -207,6 +208,7 @@ class Archiver:
             frame=settings.frame,
             axis_start_m=settings.axis_start_m,
             axis_end_m=settings.axis_end_m,
+            roadway=settings.roadway,
             site_name=settings.site,
             site_json=settings.site_json,
             site_source=settings.site_source,

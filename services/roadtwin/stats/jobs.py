@@ -37,10 +37,12 @@ def _axis_of(config: Path | None) -> Axis:
     if config is None:
         return Axis()
     from roadtwin.config import load_site
-    from roadtwin.twin_store.backend import axis_of_site
+    from roadtwin.store_common import axis_of_site
 
-    a = axis_of_site(load_site(config).site)
-    return Axis(a["axis_x0_m"], a["axis_y0_m"], a["axis_ux"], a["axis_uy"])  # type: ignore[arg-type]
+    site = load_site(config)
+    a = axis_of_site(site.site, site.roadway)
+    return Axis(a["axis_x0_m"], a["axis_y0_m"], a["axis_ux"], a["axis_uy"],  # type: ignore[arg-type]
+                roadway=site.roadway)
 
 
 def table2_job(
@@ -56,7 +58,7 @@ def table2_job(
             raise InputError("--source", "no poses in the source (or in the window asked for)")
         if len(machines) > 1:
             raise InputError("--machine", f"the source holds several machines {sorted(machines)}")
-        ref = read_reference(reference, reference_epoch_ns)
+        ref = read_reference(reference, reference_epoch_ns, spill_dir=src.scratch)
         tab, aligned = table2(
             pose, ref, group=group, skip_s=skip_s, good_only=good_only,
             max_ref_gap_s=max_ref_gap_s, spill_dir=src.scratch,
@@ -76,7 +78,11 @@ def table2_job(
             "max_abs, mean_abs, bias (mean), rmse, p95_abs per axis (docs/stats.md).",
         )  # fmt: skip
         step = matched // MAX_PLOT_SAMPLES + 1
-        al = aligned.sort("t_ns").gather_every(step).collect(engine="streaming")
+        # the aligned frame is in time order (align sorts the poses; the pieces follow in time)
+        al = (
+            aligned.with_row_index("_row").filter(pl.col("_row") % step == 0).drop("_row")
+            .collect(engine="streaming")
+        )  # fmt: skip
         written["png:errors"] = report.plot_errors(al, Path(out_dir) / "table2_errors.png",
                                                    f"{machines[0]}: error per sample")  # fmt: skip
         ax = _axis_of(config)

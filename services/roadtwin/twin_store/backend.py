@@ -23,9 +23,14 @@ import sqlite3
 from collections.abc import Sequence
 from pathlib import Path
 from types import TracebackType
-from urllib.parse import parse_qs, unquote, urlsplit
 
-from roadtwin.errors import ConfigError, RoadtwinError
+from roadtwin.errors import RoadtwinError
+from roadtwin.store_common import (  # noqa: F401  (re-exported: their former home)
+    MYSQL_TLS_FLAGS,
+    MYSQL_TLS_PATHS,
+    axis_of_site,
+    parse_mysql_url,
+)
 from roadtwin.twin_store.migrations import load_migrations
 from roadtwin.twin_store.rows import TABLES, TIME_SERIES_TABLES, Row, TableSpec, t_utc_text
 
@@ -151,10 +156,18 @@ SITE_INFO = TableSpec(
     (
         "site", "frame", "description", "axis_x0_m", "axis_y0_m", "axis_z0_m", "axis_ux",
         "axis_uy", "axis_grade", "axis_heading_deg", "axis_source", "pose_gap_s", "timezone",
-        "written_t_ns",
+        "written_t_ns", "roadway_width_m", "roadway_height_m", "roadway_length_m",
     ),
     ("site",),
 )  # fmt: skip
+#: The roadway's floor centreline ([site.roadway] axis_m), point k at chainage_m (migration
+#: 0011); points no longer in the site file kept with in_site_file = 0 (the writer has no
+#: DELETE), as anchors and tags.
+SITE_AXIS_POINT = TableSpec(
+    "site_axis_point",
+    ("site", "k", "x_m", "y_m", "z_m", "chainage_m", "in_site_file", "written_t_ns"),
+    ("site", "k"),
+)
 SITE_ANCHOR = TableSpec(
     "site_anchor",
     ("site", "anchor", "x_m", "y_m", "z_m", "in_site_file", "written_t_ns"),
@@ -176,10 +189,11 @@ SHIFT_CALENDAR = TableSpec(
 #: Tables of migration 0002 the store writes (besides rows.TABLES).
 PEOPLE_TABLES: dict[str, TableSpec] = {
     t.name: t
-    for t in (HEALTH_HISTORY, PLC_TAG, SITE_INFO, SITE_ANCHOR, MACHINE_TAG, SHIFT_CALENDAR)
+    for t in (HEALTH_HISTORY, PLC_TAG, SITE_INFO, SITE_ANCHOR, MACHINE_TAG, SHIFT_CALENDAR,
+              SITE_AXIS_POINT)
 }
 #: Site reference tables: rewritten from the site file at every start (upsert).
-SITE_TABLES = ("site_info", "site_anchor", "machine_tag", "shift_calendar")
+SITE_TABLES = ("site_info", "site_anchor", "machine_tag", "shift_calendar", "site_axis_point")
 
 #: Unit of a PLC variable from the suffix of its name (PlcSample: "units are in the variable
 #: names", e.g. cutter_current_a). Longest suffix first; no known suffix = "".
@@ -221,29 +235,6 @@ def derived_rows(table: str, rows: Sequence[Row]) -> list[tuple[TableSpec, list[
     return []
 
 
-def axis_of_site(site_section: object) -> dict[str, object]:
-    """Planned-axis columns of site_info from [site] axis_start_m / axis_end_m.
-
-    u = plan-view unit vector (b - a)_xy / |(b - a)_xy|, grade = (b_z - a_z) / |(b - a)_xy|,
-    heading = atan2(u_y, u_x). No axis configured: the site frame's x axis through the origin.
-    """
-    import math
-
-    a = tuple(getattr(site_section, "axis_start_m", ()) or ())
-    b = tuple(getattr(site_section, "axis_end_m", ()) or ())
-    if not a:
-        a, b, source = (0.0, 0.0, 0.0), (1.0, 0.0, 0.0), "site x axis"
-    else:
-        source = "site file"
-    dx, dy, dz = b[0] - a[0], b[1] - a[1], b[2] - a[2]
-    h = math.hypot(dx, dy)
-    return {
-        "axis_x0_m": float(a[0]), "axis_y0_m": float(a[1]), "axis_z0_m": float(a[2]),
-        "axis_ux": dx / h, "axis_uy": dy / h, "axis_grade": dz / h,
-        "axis_heading_deg": math.degrees(math.atan2(dy, dx)), "axis_source": source,
-    }  # fmt: skip
-
-
 def site_rows(site: object, now_ns: int) -> dict[str, list[Row]]:
     """Rows of site_info, site_anchor, machine_tag and shift_calendar from a SiteConfig.
 
@@ -253,9 +244,10 @@ def site_rows(site: object, now_ns: int) -> dict[str, list[Row]]:
     sec = site.site  # type: ignore[attr-defined]
     shifts = site.shifts  # type: ignore[attr-defined]
     name = sec.name
+    road = getattr(site, "roadway", None)
     info: Row = {
         "site": name, "frame": sec.frame, "description": sec.description,
-        **axis_of_site(sec), "pose_gap_s": float(shifts.pose_gap_s),
+        **axis_of_site(sec, road), "pose_gap_s": float(shifts.pose_gap_s),
         "timezone": shifts.timezone, "written_t_ns": now_ns,
     }  # fmt: skip
     anchors = [
@@ -279,8 +271,13 @@ def site_rows(site: object, now_ns: int) -> dict[str, list[Row]]:
          "shift_name": s.name, "utc_offset_min": s.utc_offset_min}
         for s in shifts.calendar(t0, t1)
     ]  # fmt: skip
+    points = [] if road is None else [
+        {"site": name, "k": k, "x_m": float(p[0]), "y_m": float(p[1]), "z_m": float(p[2]),
+         "chainage_m": float(c), "in_site_file": 1, "written_t_ns": now_ns}
+        for k, (p, c) in enumerate(zip(road.axis_m, road.cumulative_m, strict=True))
+    ]  # fmt: skip
     return {"site_info": [info], "site_anchor": anchors, "machine_tag": tags,
-            "shift_calendar": cal}  # fmt: skip
+            "shift_calendar": cal, "site_axis_point": points}  # fmt: skip
 
 
 def _spec(table: str) -> TableSpec:
@@ -310,50 +307,6 @@ def day_partition_name(upper_ns: int) -> str:
 # ---------------------------------------------------------------------------------------------
 # MySQL / MariaDB
 # ---------------------------------------------------------------------------------------------
-
-
-#: TLS options of a store URL's query (pymysql.connect keywords of the same name): file paths,
-#: and ssl_verify_identity (true/false: the server certificate must name the URL's host).
-MYSQL_TLS_PATHS = ("ssl_ca", "ssl_cert", "ssl_key")
-MYSQL_TLS_FLAGS = ("ssl_verify_identity",)
-
-
-def parse_mysql_url(url: str) -> dict[str, object]:
-    """``mysql://user:pass@host:port/db[?ssl_ca=...]`` -> pymysql.connect keyword arguments.
-
-    User and password are percent-decoded (a password with ``@`` is written ``%40``). TLS
-    (for an account created ``REQUIRE SSL``, deploy/mysql/README.md): ``ssl_ca`` (the CA
-    that signed the server's certificate; the connection is then TLS with the certificate
-    verified), ``ssl_cert`` / ``ssl_key`` (a client certificate, for ``REQUIRE X509``),
-    ``ssl_verify_identity=true`` (also check the host name). Any other query key: ConfigError.
-    """
-    parts = urlsplit(url)
-    if parts.scheme not in ("mysql", "mysql+pymysql", "mariadb"):
-        raise ConfigError(f"store URL {url!r}: scheme must be mysql://")
-    db = parts.path.lstrip("/")
-    if not parts.hostname or not db or "/" in db:
-        raise ConfigError("store URL: expected mysql://user:pass@host:port/database")
-    out: dict[str, object] = {
-        "host": parts.hostname,
-        "port": parts.port or 3306,
-        "user": unquote(parts.username or ""),
-        "password": unquote(parts.password or ""),
-        "database": db,
-    }
-    for key, values in parse_qs(parts.query, keep_blank_values=True).items():
-        value = values[-1]
-        if key in MYSQL_TLS_PATHS and value:
-            out[key] = value
-        elif key in MYSQL_TLS_FLAGS and value in ("true", "false"):
-            out[key] = value == "true"
-        else:
-            known = ", ".join(MYSQL_TLS_PATHS + MYSQL_TLS_FLAGS)
-            raise ConfigError(f"store URL: query {key}={value!r} not understood (known: {known})")
-    if ("ssl_cert" in out) != ("ssl_key" in out):
-        raise ConfigError("store URL: ssl_cert and ssl_key go together")
-    if "ssl_verify_identity" in out and "ssl_ca" not in out:
-        raise ConfigError("store URL: ssl_verify_identity needs ssl_ca")
-    return out
 
 
 def _mysql_ignore_sql(spec: TableSpec) -> str:
@@ -517,7 +470,7 @@ class MySQLBackend(Backend):
         conn = self._conn
         try:
             with conn.cursor() as cur:
-                for t in ("site_anchor", "machine_tag"):
+                for t in ("site_anchor", "machine_tag", "site_axis_point"):
                     cur.execute(f"UPDATE {t} SET in_site_file = 0 WHERE site = %s", (site_name,))
                 for t, rows in tables.items():
                     if rows:
@@ -888,7 +841,7 @@ class SQLiteBackend(Backend):
         conn = self._c()
         try:
             conn.execute("BEGIN IMMEDIATE")
-            for t in ("site_anchor", "machine_tag"):
+            for t in ("site_anchor", "machine_tag", "site_axis_point"):
                 conn.execute(f"UPDATE {t} SET in_site_file = 0 WHERE site = ?", (site_name,))
             for t, rows in tables.items():
                 spec = PEOPLE_TABLES[t]
@@ -1013,7 +966,7 @@ class MemoryBackend(Backend):
 
     def _write_site_tables(self, site_name: str, tables: dict[str, list[Row]]) -> None:
         self.open()
-        for t in ("site_anchor", "machine_tag"):
+        for t in ("site_anchor", "machine_tag", "site_axis_point"):
             for r in self.tables[t].values():
                 if r["site"] == site_name:
                     r["in_site_file"] = 0
