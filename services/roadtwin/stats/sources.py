@@ -17,7 +17,8 @@ Frames (column names and types are the same whatever the source):
 - ``fix``: site, tag, t_ns, x_m, y_m, z_m, sigma_m (sqrt of the covariance trace), n_anchors,
   residual_m, flags.
 - ``plc``: site, machine, t_ns, name, num_value (Float64; booleans 1/0), text_value, quality.
-- ``command``: site, machine, command_id, t_ns, operator, target, outcome, outcome_t_ns.
+- ``command``: site, machine, command_id, t_ns, operator, target, outcome, outcome_t_ns,
+  authenticated (1, 0, null; issue 22).
 """
 
 from __future__ import annotations
@@ -62,6 +63,8 @@ COMMAND_SCHEMA: dict[str, pl.DataType] = {
     "site": pl.Utf8(), "machine": pl.Utf8(), "command_id": pl.Utf8(), "t_ns": pl.Int64(),
     "operator": pl.Utf8(), "target": pl.Utf8(), "outcome": pl.Utf8(),
     "outcome_t_ns": pl.Int64(),
+    # 1, 0 (forged or unsigned: counted apart, issue 22), null (not known)
+    "authenticated": pl.Int64(),
 }  # fmt: skip
 SCHEMAS = {"pose": POSE_SCHEMA, "fix": FIX_SCHEMA, "plc": PLC_SCHEMA, "command": COMMAND_SCHEMA}
 
@@ -74,7 +77,7 @@ _SQL = {
     " n_anchors, residual_m, NULLIF(flags_json, '[]') AS flags FROM tag_fix WHERE {where}",
     "plc": "SELECT site, machine, t_ns, values_json, quality FROM plc_sample WHERE {where}",
     "command": "SELECT c.site, c.machine, c.command_id, c.t_ns, c.operator, c.target,"
-    " r.status AS outcome, r.t_ns AS outcome_t_ns FROM machine_command c"
+    " r.status AS outcome, r.t_ns AS outcome_t_ns, c.authenticated FROM machine_command c"
     " LEFT JOIN command_result r ON r.command_id = c.command_id WHERE {where}"
     " ORDER BY c.t_ns, r.t_ns",
 }
@@ -128,8 +131,10 @@ def _columnar(kind: str, raw: pl.DataFrame) -> pl.DataFrame:
             *(pl.col(c) for c in cols[7:]),
         ]
         raw = raw.select(exprs)
-    elif kind == "command":
-        raw = raw.with_columns(pl.col(cols[6]).cast(pl.Utf8).fill_null("pending"))
+    elif kind == "command":  # no result yet: pending, or rejected when it did not authenticate
+        unauth = pl.col(cols[8]).cast(pl.Int64) == 0
+        raw = raw.with_columns(pl.col(cols[6]).cast(pl.Utf8).fill_null(
+            pl.when(unauth).then(pl.lit("rejected")).otherwise(pl.lit("pending"))))
     if kind in ("pose", "fix"):  # flags NULL stands for "[]" (the query's NULLIF)
         raw = raw.with_columns(pl.col(raw.columns[-1]).cast(pl.Utf8).fill_null("[]"))
     raw.columns = list(schema)
@@ -224,7 +229,9 @@ def _db_row(kind: str, r: Sequence[object]) -> Iterator[tuple[object, ...]]:
             str(r[4]),  # type: ignore[call-overload]
         )
     elif kind == "command":
-        yield (*r[:6], r[6] if r[6] is not None else "pending", r[7])
+        unauth = r[8] is not None and int(r[8]) == 0  # type: ignore[call-overload]
+        outcome = r[6] if r[6] is not None else ("rejected" if unauth else "pending")
+        yield (*r[:6], outcome, r[7], None if r[8] is None else int(r[8]))  # type: ignore[call-overload]
     else:  # pose: flags NULL stands for "[]" (the query's NULLIF)
         yield (*r[:-1], r[-1] if r[-1] is not None else "[]")
 
@@ -502,13 +509,16 @@ def _mcap_commands(reader, keep) -> Iterator[tuple[object, ...]]:  # type: ignor
                 cmds[str(d["command_id"])] = [
                     d["site"], d["machine"], d["command_id"], d["t_ns"], d["operator"],
                     d["target"],
+                    # unsigned: not authenticated (no keys here to check a signature)
+                    None if (d.get("signature") or d.get("key_id")) else 0,
                 ]  # fmt: skip
         elif m.schema_name == "roadtwin.CommandResult":
             d = json.loads(m.payload)
             results[str(d["command_id"])] = (str(d["status"]), int(d["t_ns"]))
     for cid, row in cmds.items():
-        status, t = results.get(cid, ("pending", None))  # type: ignore[assignment]
-        yield (*row, status, t)
+        *head, auth = row
+        status, t = results.get(cid, ("rejected" if auth == 0 else "pending", None))  # type: ignore[assignment]
+        yield (*head, status, t, auth)
 
 
 def _kind_of(spec: str) -> str:
