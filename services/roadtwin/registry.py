@@ -64,7 +64,8 @@ REGISTRY: tuple[ServiceSpec, ...] = (
                 publishes=(keys.KIND_FIX,), per=TAGS, reads=(keys.KIND_TDOA,),
                 section="locator", unit=_unit("locator")),
     ServiceSpec("pose-fusion", "roadtwin.pose_fusion.service:main", 2, 5,
-                publishes=(keys.KIND_POSE,), per=MACHINES, reads=(keys.KIND_FIX, keys.KIND_PLC),
+                publishes=(keys.KIND_POSE,), per=MACHINES,
+                reads=(keys.KIND_FIX, keys.KIND_PLC, keys.KIND_TDOA),  # the machine pose filter
                 section="pose", unit=_unit("pose-fusion")),
     ServiceSpec("plc-collector", "roadtwin.plc.collector:main", 5, 6,
                 publishes=(keys.KIND_PLC, keys.KIND_CMD_RESULT), per=PLC_MACHINES,

@@ -23,17 +23,29 @@ def t_utc_text(t_ns: int) -> str:
     return (_EPOCH + _dt.timedelta(microseconds=t_ns // 1000)).strftime("%Y-%m-%d %H:%M:%S.%f")
 
 
-def axis_of_site(site_section: object) -> dict[str, object]:
-    """Planned-axis columns of site_info from [site] axis_start_m / axis_end_m.
+def axis_of_site(site_section: object, roadway: object = None) -> dict[str, object]:
+    """Planned-axis columns of site_info: the site's roadway ([site.roadway]) from its first
+    to its last centreline point (exact for a straight roadway; the chord of a bent one, whose
+    points are in site_axis_point), else [site] axis_start_m / axis_end_m.
 
     u = plan-view unit vector (b - a)_xy / |(b - a)_xy|, grade = (b_z - a_z) / |(b - a)_xy|,
     heading = atan2(u_y, u_x). No axis configured: the site frame's x axis through the origin.
+    The roadway's width, height and length (NULL without one).
     """
     import math
 
     a = tuple(getattr(site_section, "axis_start_m", ()) or ())
     b = tuple(getattr(site_section, "axis_end_m", ()) or ())
-    if not a:
+    axis_m = getattr(roadway, "axis_m", None)
+    extra: dict[str, object] = {"roadway_width_m": None, "roadway_height_m": None,
+                                "roadway_length_m": None}  # fmt: skip
+    if axis_m is not None:
+        a, b = tuple(map(float, axis_m[0])), tuple(map(float, axis_m[-1]))
+        extra = {"roadway_width_m": float(roadway.width_m),  # type: ignore[attr-defined]
+                 "roadway_height_m": float(roadway.height_m),  # type: ignore[attr-defined]
+                 "roadway_length_m": float(roadway.length_m)}  # type: ignore[attr-defined]
+        source = "site file" if len(axis_m) == 2 else f"site file chord ({len(axis_m)} pts)"
+    elif not a:
         a, b, source = (0.0, 0.0, 0.0), (1.0, 0.0, 0.0), "site x axis"
     else:
         source = "site file"
@@ -42,7 +54,7 @@ def axis_of_site(site_section: object) -> dict[str, object]:
     return {
         "axis_x0_m": float(a[0]), "axis_y0_m": float(a[1]), "axis_z0_m": float(a[2]),
         "axis_ux": dx / h, "axis_uy": dy / h, "axis_grade": dz / h,
-        "axis_heading_deg": math.degrees(math.atan2(dy, dx)), "axis_source": source,
+        "axis_heading_deg": math.degrees(math.atan2(dy, dx)), "axis_source": source, **extra,
     }  # fmt: skip
 
 

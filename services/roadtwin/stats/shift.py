@@ -6,7 +6,8 @@ Shift report, for one machine over one shift [t0, t1):
   intervals between two poses longer than pose_gap_s (before the first and after the last
   pose of the shift there is no data: counted in time_unknown_s, not as a gap);
 - distance advanced = s(last pose) - s(first pose) along the planned axis,
-  s = (x - a_x) u_x + (y - a_y) u_y; path length = sum of plan-view steps of the windows below;
+  s = (x - a_x) u_x + (y - a_y) u_y, or the chainage along the site's roadway centreline
+  where it has one (geometry.roadway.station: exact on a bent axis); path length = sum of plan-view steps of the windows below;
 - moving / stopped: the pose is averaged over windows of ``window_s`` (jitter of a 10 Hz pose
   averages down by sqrt(n)); a window whose mean moved more than ``moving_mps * window_s``
   from the previous window's is moving, else stopped; windows without poses are unknown;
@@ -14,7 +15,7 @@ Shift report, for one machine over one shift [t0, t1):
   above ``cutting_above`` (booleans are 1/0), each interval capped at ``plc_gap_s``;
 - alarms: PLC variables whose name contains alarm / estop / emergency / fault: rising edges
   (0 -> non-zero) and time active;
-- commands: count per outcome.
+- commands: count per outcome; the unauthenticated (forged, unsigned) counted apart.
 
 Positioning health, per tag: fixes, fixes per second (n / span, and the 5th percentile of the
 per-second counts), anchors heard (mean, min), share of fixes flagged NLOS, the filter's own
@@ -28,7 +29,10 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import numpy as np
 import polars as pl
+
+from roadtwin.geometry.roadway import Roadway, station
 
 #: Averaging window of the moving / stopped classification (s).
 WINDOW_S = 5.0
@@ -46,15 +50,25 @@ NS = 1_000_000_000
 
 @dataclass(frozen=True)
 class Axis:
-    """Planned axis: origin (x0, y0), plan-view unit vector (ux, uy)."""
+    """Planned axis: origin (x0, y0), plan-view unit vector (ux, uy); or the site's roadway
+    (its centreline's chainage is then the distance along the axis)."""
 
     x0: float = 0.0
     y0: float = 0.0
     ux: float = 1.0
     uy: float = 0.0
+    roadway: Roadway | None = None
 
 
 def _along(axis: Axis) -> pl.Expr:
+    road = axis.roadway
+    if road is not None:
+        def chainage(xy: pl.Series) -> pl.Series:
+            pts = np.column_stack([xy.struct.field("x_m").to_numpy(),
+                                   xy.struct.field("y_m").to_numpy(), np.zeros(len(xy))])
+            return pl.Series(station(road, pts).chainage_m if len(xy) else np.zeros(0))
+
+        return pl.struct("x_m", "y_m").map_batches(chainage, return_dtype=pl.Float64)
     return (pl.col("x_m") - axis.x0) * axis.ux + (pl.col("y_m") - axis.y0) * axis.uy
 
 
@@ -160,15 +174,16 @@ def shift_commands(command: pl.LazyFrame, t0_ns: int, t1_ns: int) -> dict[str, i
         command.filter((pl.col("t_ns") >= t0_ns) & (pl.col("t_ns") < t1_ns))
         .group_by("command_id")
         # the first result decides a command id; a later one answers a replay ("rejected")
-        .agg(pl.col("outcome").sort_by(pl.col("outcome_t_ns").fill_null(2**63 - 1)).first())
-        .group_by("outcome")
-        .len()
+        .agg(pl.col("outcome").sort_by(pl.col("outcome_t_ns").fill_null(2**63 - 1)).first(),
+             pl.col("authenticated").first())
         .collect()
     )
-    out = {"commands": int(c["len"].sum()) if c.height else 0}
+    # forged and unsigned commands (authenticated = 0) are counted apart (issue 22)
+    unauth = c.filter(pl.col("authenticated") == 0) if c.height else c
+    c = c.filter(pl.col("authenticated").is_null() | (pl.col("authenticated") != 0))
+    out = {"commands": c.height, "commands_unauthenticated": unauth.height}
     for k in ("executed", "rejected", "failed", "pending"):
-        hit = c.filter(pl.col("outcome") == k)
-        out[f"commands_{k}"] = int(hit["len"].item()) if hit.height else 0
+        out[f"commands_{k}"] = c.filter(pl.col("outcome") == k).height
     return out
 
 

@@ -156,10 +156,18 @@ SITE_INFO = TableSpec(
     (
         "site", "frame", "description", "axis_x0_m", "axis_y0_m", "axis_z0_m", "axis_ux",
         "axis_uy", "axis_grade", "axis_heading_deg", "axis_source", "pose_gap_s", "timezone",
-        "written_t_ns",
+        "written_t_ns", "roadway_width_m", "roadway_height_m", "roadway_length_m",
     ),
     ("site",),
 )  # fmt: skip
+#: The roadway's floor centreline ([site.roadway] axis_m), point k at chainage_m (migration
+#: 0011); points no longer in the site file kept with in_site_file = 0 (the writer has no
+#: DELETE), as anchors and tags.
+SITE_AXIS_POINT = TableSpec(
+    "site_axis_point",
+    ("site", "k", "x_m", "y_m", "z_m", "chainage_m", "in_site_file", "written_t_ns"),
+    ("site", "k"),
+)
 SITE_ANCHOR = TableSpec(
     "site_anchor",
     ("site", "anchor", "x_m", "y_m", "z_m", "in_site_file", "written_t_ns"),
@@ -181,10 +189,11 @@ SHIFT_CALENDAR = TableSpec(
 #: Tables of migration 0002 the store writes (besides rows.TABLES).
 PEOPLE_TABLES: dict[str, TableSpec] = {
     t.name: t
-    for t in (HEALTH_HISTORY, PLC_TAG, SITE_INFO, SITE_ANCHOR, MACHINE_TAG, SHIFT_CALENDAR)
+    for t in (HEALTH_HISTORY, PLC_TAG, SITE_INFO, SITE_ANCHOR, MACHINE_TAG, SHIFT_CALENDAR,
+              SITE_AXIS_POINT)
 }
 #: Site reference tables: rewritten from the site file at every start (upsert).
-SITE_TABLES = ("site_info", "site_anchor", "machine_tag", "shift_calendar")
+SITE_TABLES = ("site_info", "site_anchor", "machine_tag", "shift_calendar", "site_axis_point")
 
 #: Unit of a PLC variable from the suffix of its name (PlcSample: "units are in the variable
 #: names", e.g. cutter_current_a). Longest suffix first; no known suffix = "".
@@ -235,9 +244,10 @@ def site_rows(site: object, now_ns: int) -> dict[str, list[Row]]:
     sec = site.site  # type: ignore[attr-defined]
     shifts = site.shifts  # type: ignore[attr-defined]
     name = sec.name
+    road = getattr(site, "roadway", None)
     info: Row = {
         "site": name, "frame": sec.frame, "description": sec.description,
-        **axis_of_site(sec), "pose_gap_s": float(shifts.pose_gap_s),
+        **axis_of_site(sec, road), "pose_gap_s": float(shifts.pose_gap_s),
         "timezone": shifts.timezone, "written_t_ns": now_ns,
     }  # fmt: skip
     anchors = [
@@ -261,8 +271,13 @@ def site_rows(site: object, now_ns: int) -> dict[str, list[Row]]:
          "shift_name": s.name, "utc_offset_min": s.utc_offset_min}
         for s in shifts.calendar(t0, t1)
     ]  # fmt: skip
+    points = [] if road is None else [
+        {"site": name, "k": k, "x_m": float(p[0]), "y_m": float(p[1]), "z_m": float(p[2]),
+         "chainage_m": float(c), "in_site_file": 1, "written_t_ns": now_ns}
+        for k, (p, c) in enumerate(zip(road.axis_m, road.cumulative_m, strict=True))
+    ]  # fmt: skip
     return {"site_info": [info], "site_anchor": anchors, "machine_tag": tags,
-            "shift_calendar": cal}  # fmt: skip
+            "shift_calendar": cal, "site_axis_point": points}  # fmt: skip
 
 
 def _spec(table: str) -> TableSpec:
@@ -455,7 +470,7 @@ class MySQLBackend(Backend):
         conn = self._conn
         try:
             with conn.cursor() as cur:
-                for t in ("site_anchor", "machine_tag"):
+                for t in ("site_anchor", "machine_tag", "site_axis_point"):
                     cur.execute(f"UPDATE {t} SET in_site_file = 0 WHERE site = %s", (site_name,))
                 for t, rows in tables.items():
                     if rows:
@@ -826,7 +841,7 @@ class SQLiteBackend(Backend):
         conn = self._c()
         try:
             conn.execute("BEGIN IMMEDIATE")
-            for t in ("site_anchor", "machine_tag"):
+            for t in ("site_anchor", "machine_tag", "site_axis_point"):
                 conn.execute(f"UPDATE {t} SET in_site_file = 0 WHERE site = ?", (site_name,))
             for t, rows in tables.items():
                 spec = PEOPLE_TABLES[t]
@@ -951,7 +966,7 @@ class MemoryBackend(Backend):
 
     def _write_site_tables(self, site_name: str, tables: dict[str, list[Row]]) -> None:
         self.open()
-        for t in ("site_anchor", "machine_tag"):
+        for t in ("site_anchor", "machine_tag", "site_axis_point"):
             for r in self.tables[t].values():
                 if r["site"] == site_name:
                     r["in_site_file"] = 0
