@@ -27,11 +27,12 @@ import numpy as np
 
 from roadtwin.evaluate import anchor_set, tdoa_table
 from roadtwin.formats import read_fixes_csv
-from roadtwin.locator.batch import LocateOptions, group_frames, locate_files
+from roadtwin.locator.batch import LocateOptions, locate_files
 from roadtwin.locator.snapshot import SNAP_OUTSIDE_SITE, SiteBand, site_band, solve_snapshots
 from roadtwin.sim.channel import ChannelConfig
 from roadtwin.sim.files import build_scenario, simulate_to_dir
 from roadtwin.sim.generate import simulate, sync_frames
+from roadtwin.tdoa_frames import group_frames
 
 NLOS_SHARE = 0.1
 

@@ -2,7 +2,7 @@
 
 `roadtwin pose --body BODY.json --anchors ANCHORS.json --tdoa TDOA.csv [--plc PLC.csv]`.
 The rows of the body's tags are grouped into frames (one blink of one tag against its
-reference anchor; an asynchronous pair is a frame of two anchors, `locator.batch.group_frames`),
+reference anchor; an asynchronous pair is a frame of two anchors, `roadtwin.tdoa_frames.group_frames`),
 the frames into epochs (the body tags' frames within EPOCH_WINDOW_S of the first, each tag
 once), and epochs and PLC samples are fed to `geometry.machine_filter.MachinePoseFilter` in
 time order; every epoch gives one pose row. PLC samples are screened first
@@ -23,7 +23,7 @@ from roadtwin.formats import AnchorSet, TdoaTable
 from roadtwin.geometry.machine_filter import FilterParams, MachinePoseFilter, UwbFrames
 from roadtwin.geometry.plc_screen import PlcScreen
 from roadtwin.geometry.roadway import Roadway
-from roadtwin.locator.batch import group_frames
+from roadtwin.tdoa_frames import group_frames
 
 FloatArray = NDArray[np.float64]
 
