@@ -6,7 +6,9 @@ Checked: the page loads with no console error and every request stays on the tes
 3D canvas draws non-blank pixels; the pose shown follows MachinePoses published on the bus;
 the page turns stale when they stop and disconnected when the dashboard goes away, and comes
 back live when it returns; a logged-in operator's commands round-trip to CommandResults shown
-on the page (executed, and refused by the collector's range check). Screenshots go to the
+on the page (executed, and refused by the collector's range check); stop is one click,
+start and set-points confirm first, set-points start at the PLC's value and an out-of-range
+entry is refused in the form. Screenshots go to the
 test's tmp dir. The delays the issue bounds (pose < 1 s, stale < 3 s) are printed here and
 measured by tests/bench/bench_dashboard.py, not asserted (no timed assertions)."""
 
@@ -234,20 +236,50 @@ def test_logged_in_commands_round_trip_to_their_results(rig: DashRig, browser: A
     assert "operator" in text_of(driver, "user-name")
     assert rig.password not in driver.page_source
     assert not driver.get_cookies() or all(c["httpOnly"] for c in driver.get_cookies())
+    # stop: one click, no confirmation
     driver.find_element(By.CSS_SELECTOR, '#commands button[data-target="stop_cutting"]').click()
     li = wait_js(
         driver, "return document.querySelector('#cmd-results li[data-status=\"executed\"]')"
     )
     assert "stop_cutting" in li.text and "executed" in li.text and "read back" in li.text
-    # a value the collector refuses: its answer is shown too
-    inp = driver.find_element(By.CSS_SELECTOR, 'input[data-target="cutting_head_speed_setpoint"]')
-    driver.execute_script("arguments[0].value = '99'", inp)
-    driver.find_element(By.CSS_SELECTOR,
-                        '#commands button[data-target="cutting_head_speed_setpoint"]').click()  # fmt: skip
-    li = wait_js(
-        driver, "return document.querySelector('#cmd-results li[data-status=\"rejected\"]')"
-    )
-    assert "out_of_range" in li.text
+    # its feedback beside the button that sent it
+    fb = driver.find_element(By.CSS_SELECTOR, '#commands .cmd[data-target="stop_cutting"] .feedback')
+    assert "executed" in fb.text
+    # the set-point starts at the PLC's current value (the simulator's power-up 46 r/min)
+    sel = 'input[data-target="cutting_head_speed_setpoint"]'
+    wait_js(driver, f"return document.querySelector('{sel}').value === '46.0'")
+    inp = driver.find_element(By.CSS_SELECTOR, sel)
+    button = '#commands button[data-target="cutting_head_speed_setpoint"]'
+    sent = rig.counters().get("commands.sent", 0)
+    # a value out of its range is refused in the form: nothing sent
+    driver.execute_script("arguments[0].value = '99'; arguments[0].dataset.edited = '1'", inp)
+    driver.find_element(By.CSS_SELECTOR, button).click()
+    row = '#commands .cmd[data-target="cutting_head_speed_setpoint"]'
+    fb = wait_js(driver, f"return document.querySelector('{row} .feedback[data-status=\"refused\"]')")
+    assert "outside 20" in fb.text and "not sent" in fb.text
+    # an accepted value asks "current -> new" first, and is sent only on confirm
+    driver.execute_script("arguments[0].value = '50'", inp)
+    driver.find_element(By.CSS_SELECTOR, button).click()
+    box = driver.find_element(By.CSS_SELECTOR, f"{row} .confirm")
+    assert "46.0 → 50.0 r/min" in box.text
+    assert rig.counters().get("commands.sent", 0) == sent  # nothing sent yet
+    assert not driver.execute_script(f"return document.querySelector('{row} .feedback').dataset.status === 'pending'")
+    box.find_element(By.CSS_SELECTOR, ".confirm-ok").click()
+    fb = wait_js(driver, f"return document.querySelector('{row} .feedback[data-status=\"executed\"]')")
+    assert "= 50" in fb.text and rig.counters()["commands.sent"] == sent + 1
+    # start asks for a confirmation too
+    driver.find_element(By.CSS_SELECTOR, '#commands button[data-target="start_cutting"]').click()
+    start_row = '#commands .cmd[data-target="start_cutting"]'
+    confirm = driver.find_element(By.CSS_SELECTOR, f"{start_row} .confirm")
+    assert "move" in confirm.text
+    confirm.find_element(By.CSS_SELECTOR, ".confirm-cancel").click()
+    assert not driver.find_elements(By.CSS_SELECTOR, f"{start_row} .confirm")
+    # the machine side still checks a value the form would refuse (the same operator's session)
+    cookie = rig.login()
+    status, _, body = rig.http("POST", "/api/command", {"machine": "RH1", "target":
+                               "cutting_head_speed_setpoint", "value": 99}, cookie=cookie)  # fmt: skip
+    assert status == 200 and body["result"]["status"] == "rejected"
+    assert body["result"]["check"] == "out_of_range"
     driver.save_screenshot(str(tmp_path / "commands.png"))
     # audited by the collector as the logged-in operator
     rows = pa.read_rows(rig.site.plc.commands.audit_file)

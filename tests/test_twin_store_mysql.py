@@ -57,9 +57,9 @@ def backend(db: ScratchDb, port: int = PORT) -> MySQLBackend:
 def test_migrations_apply_once_and_are_recorded(fresh_db: ScratchDb) -> None:
     be = backend(fresh_db)
     be.open()
-    assert be.apply_migrations() == [1, 2, 3, 4, 5, 6]
+    assert be.apply_migrations() == [1, 2, 3, 4, 5, 6, 9]
     assert be.apply_migrations() == []
-    assert be.applied_versions() == [1, 2, 3, 4, 5, 6]
+    assert be.applied_versions() == [1, 2, 3, 4, 5, 6, 9]
     be.close()
     be2 = backend(fresh_db)
     be2.open()

@@ -89,7 +89,8 @@ def test_both_dialects_have_the_same_migration_versions() -> None:
 def test_mysql_and_sqlite_schemas_match(db: ScratchDb, tmp_path: Path) -> None:
     my = mysql_schema(db)
     lite = sqlite_schema(tmp_path / "s.sqlite")
-    assert set(my) == set(lite) == {*TABLES, *PEOPLE_TABLES, "schema_migrations"}
+    # alarm_event (0009): written by the dashboard's alarm store, not by twin-store
+    assert set(my) == set(lite) == {*TABLES, *PEOPLE_TABLES, "schema_migrations", "alarm_event"}
     for table in my:
         assert my[table]["columns"] == lite[table]["columns"], table
         # MySQL partitions the time series on t_utc (0002), so t_utc ends their primary key.

@@ -402,6 +402,21 @@ class DashboardConfig:
     cutting_head_length_m: float = 0.5
     health_interval_s: float = 5.0
     instance: str = "main"
+    #: PLC values older than this (their OPC UA source time) are shown stale (s).
+    plc_stale_after_s: float = 5.0
+    #: Guidance tolerances (docs/dashboard.md): transverse and vertical offset from the design
+    #: (m), heading and pitch against the design heading and grade (deg).
+    tolerance_transverse_m: float = 0.15
+    tolerance_vertical_m: float = 0.15
+    tolerance_heading_deg: float = 2.0
+    tolerance_pitch_deg: float = 2.0
+    #: Design height of the machine's origin over the floor (m; 0 = half the body height).
+    design_height_m: float = 0.0
+    #: Chainage of the face (m; negative = the site defines none: no distance to the face).
+    face_chainage_m: float = -1.0
+    #: Longest shelve of an alarm (s); events kept for the page's event log.
+    alarm_shelve_max_s: float = 3600.0
+    alarm_log_events: int = 200
 
 
 @dataclass(frozen=True)
@@ -449,6 +464,10 @@ class PlcSimConfig:
     start_unix_ns: int = 0
     #: SIGUSR1: the server drops out for this long, then comes back (fault tests) (s).
     dropout_s: float = 5.0
+    #: Alarms the simulator raises from its start (demos, tests): ``ALARM`` (every machine) or
+    #: ``MACHINE:ALARM``, ALARM one of roadtwin.plc.sim_server.SIM_ALARMS (methane, estop,
+    #: fault, hydraulic, oil).
+    alarms: tuple[str, ...] = ()
 
 
 @dataclass(frozen=True)

@@ -5,6 +5,7 @@ Routes::
     GET  /                 the page (static/index.html with the import map of three.js)
     GET  /static/...       the page's own JS and CSS (this package)
     GET  /vendor/three/... three.js from node_modules (npm ci; never a CDN)
+    GET  /vendor/uplot/... uPlot (the charts) from node_modules, the same way
     GET  /api/session      {user, role, viewing} of this browser (no secret in it)
     POST /api/login        {user, password} -> session cookie (HttpOnly, SameSite=Strict,
                            Secure under TLS); 401 wrong, 429 rate limited
@@ -12,6 +13,9 @@ Routes::
     GET  /api/site         the scene: roadway, axis, anchors, machines, units, command targets
     GET  /api/history      ?machine=RH1&since_s=300 or &from_ns=..&to_ns=..: poses, PLC samples
     POST /api/command      {machine, target, value, reason} -> the CommandResult (operator only)
+    GET  /api/alarms       the alarm summary, the shelved alarms and the event log
+    POST /api/alarm        {machine, alarm, action: ack|shelve|unshelve, reason, shelve_s}
+                           (operator only; audited as an alarm event with the operator's name)
     WS   /ws               live frames (roadtwin.dashboard.hub)
 
 Viewing (site, history, WebSocket) needs a session when ``[dashboard] viewing = "login"``.
@@ -74,7 +78,8 @@ MAX_REASON = 200
 #: Longest login body (bytes).
 MAX_BODY = 4096
 _IMPORTMAP = {"imports": {"three": "/vendor/three/build/three.module.js",
-                          "three/addons/": "/vendor/three/examples/jsm/"}}  # fmt: skip
+                          "three/addons/": "/vendor/three/examples/jsm/",
+                          "uplot": "/vendor/uplot/uPlot.esm.js"}}  # fmt: skip
 
 
 def repo_node_modules() -> Path:
@@ -105,6 +110,8 @@ class Dashboard:
         self.limiter = LoginLimiter(self.cfg.login_attempts, self.cfg.login_window_s)
         self.machine_ids = {m.id for m in site.machines}
         self.scene = scene(site, gateway.enabled)
+        #: The alarm engine (roadtwin.dashboard.alarms.AlarmEngine; set by the service).
+        self.alarms: Any = None
         importmap = json.dumps(_IMPORTMAP, separators=(",", ":"))
         digest = base64.b64encode(hashlib.sha256(importmap.encode()).digest()).decode()
         self.csp = ("default-src 'self'; script-src 'self' 'sha256-" + digest + "'; "
@@ -284,6 +291,40 @@ class Dashboard:
                                 status_code=504)  # fmt: skip
         return JSONResponse({"command_id": cmd.command_id, "result": result.to_dict()})
 
+    async def alarms_api(self, request: Request) -> Response:
+        if not self.may_view(request):
+            return self.refuse("auth", 401, "login required")
+        if self.alarms is None:
+            return JSONResponse({"summary": [], "shelved": [], "events": []})
+        return JSONResponse(self.alarms.snapshot())
+
+    async def alarm_action(self, request: Request) -> Response:
+        from roadtwin.dashboard.alarms import AlarmError
+
+        if (refused := self.post_guard(request)) is not None:
+            return refused
+        s = self.session(request)
+        if s is None or s.role != ROLE_OPERATOR:
+            return self.refuse("auth", 401 if s is None else 403, "operator login required")
+        data = await self.json_body(request)
+        if data is None or self.alarms is None:
+            return self.refuse("bad_input", 400, "expected a JSON object")
+        machine, alarm, action = data.get("machine"), data.get("alarm"), data.get("action")
+        reason, shelve_s = data.get("reason", ""), data.get("shelve_s", 0)
+        if not (isinstance(machine, str) and isinstance(alarm, str) and isinstance(action, str)
+                and isinstance(reason, str) and len(reason) <= MAX_REASON
+                and re.fullmatch(r"[^\x00-\x1f]*", reason) is not None
+                and isinstance(shelve_s, int | float) and not isinstance(shelve_s, bool)
+                and math.isfinite(shelve_s)):  # fmt: skip
+            return self.refuse("bad_input", 400, "expected {machine, alarm, action, reason, "
+                               "shelve_s}")  # fmt: skip
+        try:
+            out = self.alarms.act(machine, alarm, action, s.user, reason, float(shelve_s))
+        except AlarmError as exc:
+            return self.refuse("bad_input", 409, str(exc))
+        self.counters.count("alarms.actions")
+        return JSONResponse(out)
+
     async def ws(self, websocket: WebSocket) -> None:
         if not self.same_origin(websocket):
             self.counters.count("http.rejected.csrf")
@@ -365,8 +406,12 @@ def build_app(dash: Dashboard) -> Any:
         Route("/api/site", dash.site_info),
         Route("/api/history", dash.history_api),
         Route("/api/command", dash.command, methods=["POST"]),
+        Route("/api/alarms", dash.alarms_api),
+        Route("/api/alarm", dash.alarm_action, methods=["POST"]),
         WebSocketRoute("/ws", dash.ws),
         Mount("/static", StaticFiles(directory=static)),
         Mount("/vendor/three", StaticFiles(directory=three)),
+        Mount("/vendor/uplot", StaticFiles(directory=three.parent / "uplot" / "dist",
+                                           check_dir=False)),
     ]
     return _SecurityHeaders(Starlette(routes=routes), dash)

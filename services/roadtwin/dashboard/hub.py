@@ -7,7 +7,10 @@ a slow browser loses old data, never the bus nor the other browsers. Waking a cl
 is ``loop.call_soon_threadsafe``, which does not wait. Each client's sender coroutine sends
 what is queued as one JSON array per wake-up.
 
-A frame: ``{"kind": "pose", "key": "...", "rx_ns": <server receive time>, "msg": {...}}``.
+A frame: ``{"kind": "pose", "key": "...", "rx_ns": <server receive time>, "msg": {...}}``,
+with ``"extra": {...}`` from the kind's annotator (the guidance of a pose); the server's own
+frames (:meth:`Hub.broadcast`, the alarm summary) are ``{"kind": "alarms", "rx_ns": ...,
+"msg": {...}}``.
 """
 
 from __future__ import annotations
@@ -17,6 +20,7 @@ import json
 import threading
 from collections import deque
 from collections.abc import Callable
+from typing import Any
 
 from roadtwin import keys
 from roadtwin.messages import Message
@@ -79,6 +83,8 @@ class Hub:
         self._latest: dict[str, str] = {}
         #: Observers of every message (the command gateway waits for CommandResults).
         self.observers: list[Callable[[str, Message], None]] = []
+        #: Per kind: extra data for the frame of a message (the guidance of a pose).
+        self.annotators: dict[str, Callable[[Message], dict[str, Any] | None]] = {}
 
     def offer(self, key: str, msg: Message) -> None:
         """A message from the bus (any thread; never blocks)."""
@@ -88,11 +94,27 @@ class Hub:
         kind = keys.parse_key(key).kind
         if kind not in PUSHED_KINDS:
             return
-        frame = json.dumps({"kind": kind, "key": key, "rx_ns": self._clock_ns(),
-                            "msg": msg.to_dict()}, separators=(",", ":"))  # fmt: skip
+        body: dict[str, Any] = {"kind": kind, "key": key, "rx_ns": self._clock_ns(),
+                                "msg": msg.to_dict()}  # fmt: skip
+        annotate = self.annotators.get(kind)
+        if annotate is not None:
+            extra = annotate(msg)
+            if extra is not None:
+                body["extra"] = extra
+        frame = json.dumps(body, separators=(",", ":"))
         with self._lock:
             if kind != keys.KIND_CMD_RESULT:
                 self._latest[key] = frame
+            clients = list(self._clients)
+        for c in clients:
+            c.push(frame)
+
+    def broadcast(self, kind: str, payload: dict[str, Any]) -> None:
+        """A frame of the server's own (any thread): kept as the latest of its kind."""
+        frame = json.dumps({"kind": kind, "key": kind, "rx_ns": self._clock_ns(), "msg": payload},
+                           separators=(",", ":"))  # fmt: skip
+        with self._lock:
+            self._latest[kind] = frame
             clients = list(self._clients)
         for c in clients:
             c.push(frame)

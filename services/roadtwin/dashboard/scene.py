@@ -13,7 +13,7 @@ from typing import Any
 import numpy as np
 
 from roadtwin.config import SiteConfig
-from roadtwin.plc.variables import BY_NAME, MODE_NAMES
+from roadtwin.plc.variables import BY_NAME, GROUPS, MODE_NAMES, VARIABLES
 
 #: Body margin around the tag layout when the site gives no size (m).
 BODY_MARGIN_M = 0.25
@@ -80,6 +80,26 @@ def tag_baseline_m(tags: np.ndarray) -> float:
     return best if math.isfinite(best) else 1.0
 
 
+def variables(site: SiteConfig) -> list[dict[str, Any]]:
+    """The PLC variable model for the page's panel: group, human label, unit, range, limit."""
+    limits = {"methane_pct": site.plc.commands.methane_limit_pct}
+    return [{"name": v.name, "group": v.group, "label": v.label, "unit": unit_of(v.name),
+             "low": v.low, "high": v.high, "writable": v.writable, "kind": v.kind,
+             "limit_high": limits.get(v.name, v.alarm_high), "description": v.description}
+            for v in VARIABLES]  # fmt: skip
+
+
+def guidance_settings(site: SiteConfig, roadway_axis: list[list[float]],
+                      length_m: float) -> dict[str, Any]:  # fmt: skip
+    d = site.dashboard
+    return {"tolerance_transverse_m": d.tolerance_transverse_m,
+            "tolerance_vertical_m": d.tolerance_vertical_m,
+            "tolerance_heading_deg": d.tolerance_heading_deg,
+            "tolerance_pitch_deg": d.tolerance_pitch_deg,
+            "face_chainage_m": d.face_chainage_m if d.face_chainage_m >= 0 else None,
+            "axis_m": roadway_axis, "length_m": length_m}  # fmt: skip
+
+
 def scene(site: SiteConfig, commands_enabled: bool) -> dict[str, Any]:
     cmds = site.plc.commands
     start, end = axis(site)
@@ -91,12 +111,23 @@ def scene(site: SiteConfig, commands_enabled: bool) -> dict[str, Any]:
             t = cmds.targets[name]
             targets.append({"name": t.name, "type": t.type, "min": t.min, "max": t.max,
                             "values": list(t.values), "variable": t.variable,
+                            "invert": t.invert,
+                            "moves": t.moves_if is not None or t.moves_above is not None,
                             "unit": unit_of(t.variable)})  # fmt: skip
         machines.append({"id": m.id, "tags": {k: list(v) for k, v in m.tags.items()},
                          "body": body_size(site, tags), "tag_baseline_m": tag_baseline_m(tags),
                          "targets": targets})  # fmt: skip
     units = {name: unit_of(name) for name in BY_NAME}
+    from roadtwin.dashboard.guidance import roadway_of
+
+    box = roadway(site)
+    model = roadway_of(site, box, (start, end))
     return {
+        "variables": variables(site), "groups": list(GROUPS),
+        "plc_stale_after_s": site.dashboard.plc_stale_after_s,
+        "guidance": guidance_settings(site, model.axis_m.tolist(), model.length_m),
+        "roadway_model": {"axis_m": model.axis_m.tolist(), "width_m": model.width_m,
+                          "height_m": model.height_m},
         "site": site.name, "frame": site.site.frame, "description": site.site.description,
         "roadway": roadway(site), "axis": {"start_m": start, "end_m": end},
         "anchors": [{"id": a.id, "position_m": list(a.position_m)} for a in site.anchors],

@@ -9,7 +9,13 @@ configured certificate) on a worker thread under the loop's WorkerGuard.
 Health counters: ``messages.received``, ``ws.clients`` (now), ``ws.connects``, ``ws.sent``,
 ``ws.dropped`` (frames a slow browser lost), ``login.ok|failed|limited``,
 ``http.rejected.csrf|bad_input|auth``, ``history.queries|errors``,
-``commands.sent|executed|rejected|failed|no_answer``, plus the loop's and the bus's.
+``commands.sent|executed|rejected|failed|no_answer``, ``alarms.events|stored|store_errors``,
+``alarms.actions``, plus the loop's and the bus's.
+
+Alarms (:mod:`roadtwin.dashboard.alarms`) are evaluated here from every PlcSample, pose and
+plc-collector Health, and every ``ALARM_TICK_S``; their summary is pushed to the browsers as
+an ``alarms`` frame and their events stored in the store's ``alarm_event`` table. Each pose's
+frame carries its guidance (:mod:`roadtwin.dashboard.guidance`) as ``extra``.
 """
 
 from __future__ import annotations
@@ -24,11 +30,12 @@ from dataclasses import dataclass
 
 from roadtwin import keys
 from roadtwin.config import SiteConfig
+from roadtwin.dashboard.alarms import AlarmEngine, AlarmStore
 from roadtwin.dashboard.app import Dashboard, build_app
 from roadtwin.dashboard.gateway import Gateway
 from roadtwin.dashboard.history import reader_for
 from roadtwin.dashboard.hub import PUSHED_KINDS, Hub
-from roadtwin.messages import Message
+from roadtwin.messages import Health, MachinePose, Message, PlcSample
 from roadtwin.plc.commands import load_private_key
 from roadtwin.services import STOP_POLL_S, Clock, Counters, ServiceError, ServiceLoop
 
@@ -43,7 +50,10 @@ COUNTERS = ("messages.received", "ws.connects", "ws.sent", "ws.dropped", "login.
             "login.failed", "login.limited", "http.rejected.csrf", "http.rejected.bad_input",
             "http.rejected.auth", "history.queries", "history.errors", "commands.sent",
             "commands.executed", "commands.rejected", "commands.failed",
-            "commands.no_answer")  # fmt: skip
+            "commands.no_answer", "alarms.events", "alarms.stored", "alarms.store_errors",
+            "alarms.actions")  # fmt: skip
+#: How often the time-driven alarms (data stale, shelves ending) are evaluated (s).
+ALARM_TICK_S = 0.5
 
 
 @dataclass
@@ -98,6 +108,7 @@ def main(site: SiteConfig, *, stop: threading.Event | None = None,
     hub.observers.append(gateway.observe)
     dash = Dashboard(site, counters, hub, gateway, reader_for(site), tls=tls,
                      clock_ns=clk.time_ns)  # fmt: skip
+    alarm_store = wire_alarms(site, dash, hub, counters, clk.time_ns)
     app = build_app(dash)
     sock = _bind(cfg.host, cfg.port if port is None else port)
     bound = sock.getsockname()[1]
@@ -120,11 +131,18 @@ def main(site: SiteConfig, *, stop: threading.Event | None = None,
                 await asyncio.sleep(STOP_POLL_S)
                 server.should_exit = True
 
+            async def alarm_tick() -> None:
+                while True:
+                    await asyncio.sleep(ALARM_TICK_S)
+                    dash.alarms.tick()
+
             watcher = asyncio.ensure_future(watch())
+            ticker = asyncio.ensure_future(alarm_tick())
             try:
                 await server.serve(sockets=[sock])
             finally:
                 watcher.cancel()
+                ticker.cancel()
 
         server.should_exit = False
         try:
@@ -151,6 +169,51 @@ def main(site: SiteConfig, *, stop: threading.Event | None = None,
             return loop.run(work, ready=on_ready, status=lambda now, last: "ok")
     finally:
         sock.close()
+        alarm_store.close()
+
+
+def wire_alarms(site: SiteConfig, dash: Dashboard, hub: Hub, counters: Counters,
+                clock_ns: Callable[[], int]) -> AlarmStore:  # fmt: skip
+    """The alarm engine fed by the hub, its events stored, its summary pushed; each pose's
+    frame annotated with its guidance."""
+    from roadtwin.dashboard import guidance as gd
+    from roadtwin.dashboard.scene import axis, roadway
+
+    hist = dash.history
+    store = AlarmStore(counters.count, sqlite_path=hist.sqlite_path, mysql_url=hist.mysql_url)
+    d = site.dashboard
+
+    def on_event(ev: dict[str, object]) -> None:
+        counters.count("alarms.events")
+        store.put(ev)
+
+    engine = AlarmEngine(
+        site.name, tuple(m.id for m in site.machines), site.plc.commands.methane_limit_pct,
+        d.stale_after_s, d.plc_stale_after_s, d.alarm_shelve_max_s, d.alarm_log_events,
+        plc_machines=tuple(m.machine for m in site.plc.machines), on_event=on_event,
+        on_change=lambda snap: hub.broadcast("alarms", snap), clock_ns=clock_ns,
+    )  # fmt: skip
+    dash.alarms = engine
+    bodies = {m["id"]: m["body"]["height_m"] for m in dash.scene["machines"]}
+    guide = gd.for_site(site, roadway(site), axis(site), bodies)
+
+    def annotate_pose(msg: Message) -> dict[str, object] | None:
+        assert isinstance(msg, MachinePose)
+        g = guide.of(msg.machine, msg.x_m, msg.y_m, msg.z_m, msg.heading_deg, msg.pitch_deg)
+        engine.on_pose(msg.machine, msg.t_ns, g)
+        return {"guidance": g}
+
+    def observe(key: str, msg: Message) -> None:
+        if isinstance(msg, PlcSample):
+            engine.on_plc(msg.machine, msg.t_ns, dict(msg.values), list(msg.flags))
+        elif isinstance(msg, Health) and msg.service == "plc-collector":
+            for name, value in msg.counters.items():
+                if name.endswith(".link_up"):
+                    engine.on_link(name[: -len(".link_up")], bool(value))
+
+    hub.annotators[keys.KIND_POSE] = annotate_pose
+    hub.observers.append(observe)
+    return store
 
 
 def _prime(loop: ServiceLoop, site: SiteConfig, hub: Hub) -> None:

@@ -7,7 +7,8 @@ The bus side is only the ``publish`` callable, so the OPC UA part is reusable as
 
 Health (``health/plc-collector/<instance>``): counters per machine, prefixed ``<machine>.``
 (connects, disconnects, gaps, gap_ms_total, samples, duplicates, rejected_future, ...), and
-``connected`` (machines linked now); status "ok" when every machine is connected, "degraded"
+``connected`` (machines linked now), ``<machine>.link_up`` (1 linked now, 0 not); status
+"ok" when every machine is connected, "degraded"
 otherwise (or after a worker crash), "failed" when the worker gave up.
 
 The command path (:mod:`roadtwin.plc.command_service`): MachineCommand on
@@ -97,6 +98,7 @@ class PlcCollector:
         out: dict[str, int] = {"connected": sum(c.connected for c in self.clients.values())}
         for m, c in self.clients.items():
             out.update({f"{m}.{k}": v for k, v in c.counters.items()})
+            out[f"{m}.link_up"] = int(c.connected)  # now, not a count (the twin view reads it)
         return out
 
     def all_connected(self) -> bool:

@@ -19,7 +19,9 @@ and the request reset to false). Only users of role ``operator`` may write.
 Fault tests: :meth:`PlcSim.drop_out` / :meth:`PlcSim.come_back` (SIGUSR1 to the service: out
 for ``[plc.sim] dropout_s``), :meth:`PlcSim.override` (force a value, e.g. methane),
 :meth:`PlcSim.set_status` (a node goes bad), :meth:`PlcSim.inject_fault`,
-:meth:`PlcSim.set_emergency_stop`.
+:meth:`PlcSim.set_emergency_stop`; :meth:`PlcSim.raise_alarm` / :meth:`PlcSim.clear_alarm`
+raise each alarm of :data:`SIM_ALARMS` on demand (``[plc.sim] alarms`` raises some from the
+start, ``roadtwin up --plc-alarm``).
 
 The simulator stands in for hardware: it is not on the bus (a PLC is not); it logs its
 counters every ``[plc] health_interval_s``.
@@ -71,6 +73,15 @@ DEFAULT_SETPOINTS: dict[str, float | bool] = {
     "travel_speed_setpoint_mps": 0.05,
     "stop_cutting": False,
     "fault_ack": False,
+}
+#: Alarms the simulator raises on demand: name -> (variable forced, value). ``estop`` and
+#: ``fault`` set the emergency stop and a fault code as the PLC's own logic does.
+SIM_ALARMS: dict[str, tuple[str, float | bool | int]] = {
+    "methane": ("methane_pct", 1.6),
+    "estop": ("emergency_stop", True),
+    "fault": ("fault_code", 417),
+    "hydraulic": ("hydraulic_pressure_mpa", pv.HYDRAULIC_PRESSURE_HIGH_MPA + 3.0),
+    "oil": ("oil_temperature_c", pv.OIL_TEMPERATURE_HIGH_C + 12.0),
 }
 _VTYPE = {"double": ua.VariantType.Double, "int32": ua.VariantType.Int32,
           "boolean": ua.VariantType.Boolean}  # fmt: skip
@@ -173,6 +184,9 @@ class PlcSim:
         self.counters: dict[str, int] = {"scans": 0, "starts": 0, "dropouts": 0, "writes_applied": 0}
         self.last_scan_ns = 0
         self._task: asyncio.Task[None] | None = None
+        #: The event loop the server runs on (tests schedule drop_out / come_back on it).
+        self.loop: asyncio.AbstractEventLoop | None = None
+        self.raise_configured_alarms(site.plc.sim.alarms)
 
     # ---------------------------------------------------------------- lifecycle
 
@@ -208,6 +222,7 @@ class PlcSim:
         elif any(p != ua.SecurityPolicyType.NoSecurity for p in policies):
             _log.warning("%s: no [plc.sim] trusted_dir: every client certificate is accepted",
                          SERVICE)  # fmt: skip
+        self.loop = asyncio.get_running_loop()
         await self._build(server)
         self._scan_now(server)
         await server.start()
@@ -268,6 +283,36 @@ class PlcSim:
 
     def set_emergency_stop(self, machine: str, engaged: bool) -> None:
         self.machines[machine].emergency_stop = bool(engaged)
+
+    def raise_alarm(self, machine: str, alarm: str) -> None:
+        """Raise ``alarm`` (a :data:`SIM_ALARMS` name) on ``machine`` from the next scan on."""
+        if alarm not in SIM_ALARMS:
+            raise ConfigError(f"plc-sim: no alarm {alarm!r} (one of {', '.join(SIM_ALARMS)})")
+        name, value = SIM_ALARMS[alarm]
+        if name == "emergency_stop":
+            self.set_emergency_stop(machine, True)
+        elif name == "fault_code":
+            self.inject_fault(machine, int(value))
+        else:
+            self.override(machine, name, value)
+        _log.warning("%s: %s alarm %s raised on demand", SERVICE, machine, alarm)
+
+    def clear_alarm(self, machine: str, alarm: str) -> None:
+        """Release what :meth:`raise_alarm` forced (a fault stays until acknowledged)."""
+        name, _ = SIM_ALARMS[alarm]
+        if name == "emergency_stop":
+            self.set_emergency_stop(machine, False)
+        elif name != "fault_code":
+            self.override(machine, name, None)
+
+    def raise_configured_alarms(self, specs: tuple[str, ...]) -> None:
+        """``[plc.sim] alarms``: ``ALARM`` (every machine) or ``MACHINE:ALARM``."""
+        for spec in specs:
+            machine, _, alarm = spec.rpartition(":")
+            for m in ([machine] if machine else list(self.machines)):
+                if m not in self.machines:
+                    raise ConfigError(f"plc.sim.alarms: no machine {m!r} in {spec!r}")
+                self.raise_alarm(m, alarm)
 
     def value(self, machine: str, name: str) -> Any:
         """The value the server holds now for ``name`` of ``machine`` (what a client reads)."""

@@ -85,6 +85,19 @@ class Variable:
     high: float
     writable: bool
     description: str
+    #: Alarm limit (high) of the value, in its unit (None: no limit alarm on it).
+    alarm_high: float | None = None
+
+    @property
+    def group(self) -> str:
+        """Subsystem the operator's screen groups it under (:data:`GROUPS`)."""
+        return FOLDER_GROUPS[self.folder]
+
+    @property
+    def label(self) -> str:
+        """Human label: the description up to its first comma, capitalised."""
+        text = self.description.split(",")[0]
+        return text[:1].upper() + text[1:]
 
     @property
     def path(self) -> str:
@@ -93,9 +106,24 @@ class Variable:
 
 
 def _v(name: str, path: str, tag: str, kind: Kind, unit: Unit | None, low: float, high: float,
-       description: str, writable: bool = False) -> Variable:  # fmt: skip
+       description: str, writable: bool = False, alarm_high: float | None = None) -> Variable:  # fmt: skip
     folder, leaf = path.split(".")
-    return Variable(name, folder, leaf, tag, kind, unit, low, high, writable, description)
+    return Variable(name, folder, leaf, tag, kind, unit, low, high, writable, description,
+                    alarm_high)  # fmt: skip
+
+
+#: Subsystems of the operator's screen (ISA-101 level 3), in display order.
+GROUPS: tuple[str, ...] = ("cutting", "travel", "hydraulics", "environment", "state", "commands")
+#: The group of each address-space folder.
+FOLDER_GROUPS: dict[str, str] = {
+    "Cutter": "cutting", "Boom": "cutting", "Tracks": "travel", "Inclinometer": "travel",
+    "Hydraulics": "hydraulics", "Sensors": "environment", "State": "state",
+    "Commands": "commands",
+}  # fmt: skip
+#: Alarm limits of the simulated machine (normal running stays below: pressure <= 20.3 MPa,
+#: oil <= 52.5 degC in roadtwin.plc.dynamics).
+HYDRAULIC_PRESSURE_HIGH_MPA = 28.0
+OIL_TEMPERATURE_HIGH_C = 65.0
 
 
 #: Operating modes (``mode``).
@@ -123,9 +151,9 @@ VARIABLES: tuple[Variable, ...] = (
     _v("travel_speed_setpoint_mps", "Tracks.SpeedSetpoint", "TRK_V_SP", "double",
        METRE_PER_SECOND, 0, 0.15, "travel speed set-point", writable=True),
     _v("hydraulic_pressure_mpa", "Hydraulics.Pressure", "HYD_P", "double", MEGAPASCAL, 0, 35,
-       "main hydraulic pressure"),
+       "main hydraulic pressure", alarm_high=HYDRAULIC_PRESSURE_HIGH_MPA),
     _v("oil_temperature_c", "Hydraulics.OilTemperature", "HYD_OIL_T", "double", CELSIUS,
-       -10, 100, "hydraulic oil temperature"),
+       -10, 100, "hydraulic oil temperature", alarm_high=OIL_TEMPERATURE_HIGH_C),
     _v("methane_pct", "Sensors.Methane", "CH4", "double", PERCENT, 0, 5,
        "methane concentration at the machine"),
     _v("water_spray_pressure_mpa", "Sensors.WaterSprayPressure", "SPRAY_P", "double",

@@ -1,54 +1,87 @@
-// A small canvas line chart of the last minutes: a few series against wall-clock time.
-export class Chart {
-  constructor(canvas, series, windowMs) {
-    this.canvas = canvas;
-    this.series = series.map((s) => ({ ...s, points: [] }));
-    this.windowMs = windowMs;
-  }
-  clear() { for (const s of this.series) s.points = []; }
-  add(name, tMs, value) {
-    const s = this.series.find((x) => x.name === name);
-    if (!s || value === null || value === undefined || !Number.isFinite(value)) return;
-    const pts = s.points;
-    if (pts.length && tMs < pts[pts.length - 1][0]) return; // out of order: history is older
-    pts.push([tMs, value]);
-    const cut = tMs - this.windowMs;
-    let i = 0;
-    while (i < pts.length && pts[i][0] < cut) i++;
-    if (i > 0) pts.splice(0, i);
-  }
-  draw(nowMs) {
-    const c = this.canvas;
-    const w = (c.width = c.clientWidth || c.width);
-    const h = (c.height = c.clientHeight || c.height);
-    const g = c.getContext('2d');
-    g.clearRect(0, 0, w, h);
-    const t0 = nowMs - this.windowMs;
-    const pad = 4;
-    let legendX = pad;
-    g.font = '11px system-ui, sans-serif';
-    for (const s of this.series) {
-      const pts = s.points.filter((p) => p[0] >= t0);
-      let lo = Infinity, hi = -Infinity;
-      for (const p of pts) { lo = Math.min(lo, p[1]); hi = Math.max(hi, p[1]); }
-      const last = pts.length ? pts[pts.length - 1][1] : null;
-      g.fillStyle = s.color;
-      const label = `${s.label} ${last === null ? '–' : last.toFixed(s.digits ?? 2)}${s.unit ?? ''}`;
-      g.fillText(label, legendX, 12);
-      legendX += g.measureText(label).width + 12;
-      if (pts.length < 2) continue;
-      if (hi - lo < 1e-9) { hi += 0.5; lo -= 0.5; }
-      g.strokeStyle = s.color;
-      g.lineWidth = 1.5;
-      g.beginPath();
-      pts.forEach((p, i) => {
-        const x = pad + ((p[0] - t0) / this.windowMs) * (w - 2 * pad);
-        const y = h - pad - ((p[1] - lo) / (hi - lo)) * (h - 24);
-        if (i === 0) g.moveTo(x, y); else g.lineTo(x, y);
-      });
-      g.stroke();
+// The page's charts: uPlot (npm, pinned in package.json, served from node_modules at
+// /vendor/uplot like three.js). Each chart has a time axis and one value axis per unit, with
+// the unit in the axis label; tolerance bands are drawn as dashed lines at ±tolerance, a limit
+// as a dashed line; a jump in time longer than the chart's gapS is drawn as a gap (a null
+// point between, spanGaps off), never bridged by a line.
+import uPlot from 'uplot';
+
+const AXIS = { stroke: '#aab4c0', grid: { stroke: '#3a4048', width: 1 }, ticks: { stroke: '#3a4048', width: 1 } };
+
+class One {
+  constructor(spec, windowS) {
+    this.spec = spec;
+    this.windowS = windowS;
+    this.t = [];
+    this.cols = spec.series.map(() => []);
+    const units = [...new Set(spec.series.map((s) => s.unit || spec.unit))];
+    this.units = units;
+    const series = [{ label: 'time' }];
+    for (const s of spec.series) {
+      const unit = s.unit || spec.unit;
+      series.push({ label: `${s.label} (${unit})`, stroke: s.color, width: 1.5, scale: unit, spanGaps: false,
+        value: (u, v) => (v === null || v === undefined ? '–' : v.toFixed(unit === 'A' ? 0 : 3)) });
     }
-    g.fillStyle = '#667';
-    g.fillText(`last ${Math.round(this.windowMs / 60000)} min (each series scaled to its range)`, pad, h - 4);
+    // tolerance bands and limits: dashed constant lines
+    this.extra = [];
+    for (const tol of spec.bands || []) {
+      for (const sign of [1, -1]) {
+        this.extra.push(sign * tol);
+        series.push({ label: `${sign > 0 ? '+' : '−'}tol ${tol} ${spec.unit}`, stroke: '#7d8590', dash: [6, 4], width: 1, scale: spec.unit, points: { show: false } });
+      }
+    }
+    for (const s of spec.series) {
+      if (s.limit === undefined) continue;
+      this.extra.push(s.limit);
+      series.push({ label: `limit ${s.limit} ${s.unit}`, stroke: '#7d8590', dash: [6, 4], width: 1, scale: s.unit, points: { show: false } });
+    }
+    const axes = [{ ...AXIS, label: 'time (UTC, h:m:s)', labelSize: 14, size: 34,
+      values: (u, vals) => vals.map((v) => new Date(v * 1000).toISOString().substring(11, 19)) }];
+    units.forEach((unit, i) => {
+      const name = spec.series.filter((s) => (s.unit || spec.unit) === unit).map((s) => s.label).join(', ');
+      axes.push({ ...AXIS, scale: unit, side: i === 0 ? 3 : 1, label: `${name} (${unit})`, labelSize: 14, size: 46,
+        grid: i === 0 ? AXIS.grid : { show: false } });
+    });
+    const scales = { x: { time: true } };
+    for (const unit of units) scales[unit] = { auto: true };
+    const el = spec.el;
+    this.opts = { title: spec.title, width: Math.max(200, el.clientWidth || 400), height: Math.max(120, (el.clientHeight || 170) - 4),
+      series, axes, scales, legend: { show: true, live: false }, cursor: { show: true, drag: { x: false, y: false } } };
+    this.plot = new uPlot(this.opts, [[], ...series.slice(1).map(() => [])], el);
   }
+
+  add(t, values) {
+    const n = this.t.length;
+    if (n && t <= this.t[n - 1]) return; // out of order: history is older
+    if (n && t - this.t[n - 1] > this.spec.gapS && this.cols[0][n - 1] !== null) {
+      this.t.push(this.t[n - 1] + this.spec.gapS / 2); // a gap: a null point, spanGaps off
+      for (const c of this.cols) c.push(null);
+    }
+    this.t.push(t);
+    values.forEach((v, i) => this.cols[i].push(v === undefined ? null : v));
+    const cut = t - this.windowS;
+    let i = 0;
+    while (i < this.t.length && this.t[i] < cut) i++;
+    if (i > 0) { this.t.splice(0, i); for (const c of this.cols) c.splice(0, i); }
+  }
+
+  clear() { this.t = []; this.cols = this.cols.map(() => []); }
+
+  draw() {
+    const el = this.spec.el;
+    const w = Math.max(200, el.clientWidth), h = Math.max(120, el.clientHeight - 4);
+    if (w !== this.plot.width || h !== this.plot.height) this.plot.setSize({ width: w, height: h - 40 });
+    const data = [this.t, ...this.cols, ...this.extra.map((x) => this.t.map(() => x))];
+    this.plot.setData(data);
+  }
+}
+
+export class Charts {
+  constructor(windowS, specs) {
+    this.charts = Object.fromEntries(specs.map((s) => [s.id, new One(s, windowS)]));
+  }
+  add(id, t, values) { this.charts[id].add(t, values); }
+  clear() { for (const c of Object.values(this.charts)) c.clear(); }
+  draw() { for (const c of Object.values(this.charts)) c.draw(); }
+  // every chart's axis labels (the tests read the units from them)
+  axes() { return Object.fromEntries(Object.entries(this.charts).map(([id, c]) => [id, c.plot.axes.map((a) => a.label)])); }
 }
