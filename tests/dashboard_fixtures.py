@@ -33,9 +33,11 @@ READER_USER, READER_PW = "watcher", "just watching"
 
 
 def write_site(
-    tmp: Path, *, with_plc: bool, dashboard: dict[str, Any] | None = None, machines: int = 1
+    tmp: Path, *, with_plc: bool, dashboard: dict[str, Any] | None = None, machines: int = 1,
+    site: dict[str, Any] | None = None, plc_sim: dict[str, Any] | None = None,
 ) -> tuple[Path, Path]:
-    """(site file, operator password file) of a secured local site on free ports."""
+    """(site file, operator password file) of a secured local site on free ports; ``site`` and
+    ``plc_sim`` update its [site] and [plc.sim] tables."""
     pki = make_pki(tmp / "pki")
     commands = f"""
 [plc.commands]
@@ -45,6 +47,8 @@ max_age_s = 30.0
     text = plc_site_text(tmp, pki, free_port(), free_port(), commands)
     data = tomllib.loads(text)
     data["var_dir"] = str(tmp / "var")
+    data["site"].update(site or {})
+    data["plc"]["sim"].update(plc_sim or {})
     for i in range(2, machines + 1):  # more machines like RH1 (their PLC: none)
         tags = {f"{t}{i}": p for t, p in data["machines"][0]["tags"].items()}
         data["machines"].append({"id": f"RH{i}", "tags": tags})
@@ -67,10 +71,11 @@ class DashRig:
     """Router, twin-store, [plc-sim, plc-collector,] dashboard on threads; a bus client."""
 
     def __init__(self, tmp: Path, *, with_plc: bool, dashboard: dict[str, Any] | None = None,
-                 machines: int = 1) -> None:  # fmt: skip
+                 machines: int = 1, site: dict[str, Any] | None = None,
+                 plc_sim: dict[str, Any] | None = None) -> None:  # fmt: skip
         self.tmp = tmp
         self.site_path, pw_file = write_site(tmp, with_plc=with_plc, dashboard=dashboard,
-                                             machines=machines)  # fmt: skip
+                                             machines=machines, site=site, plc_sim=plc_sim)  # fmt: skip
         self.password = pw_file.read_text().strip()
         self.site: SiteConfig = load_site(self.site_path)
         self.with_plc = with_plc
@@ -89,7 +94,7 @@ class DashRig:
             self.bus.subscribe(keys.kind_wildcard(self.site.name, kind), self.got)
         self._thread(store_main)
         if self.with_plc:
-            self._thread(sim_server.main)
+            self.sim = self._thread(sim_server.main).handle
             c = self._thread(collector.main)
             assert wait_until(c.handle.all_connected, WAIT_S)
         self.start_dashboard()

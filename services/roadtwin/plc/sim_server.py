@@ -298,11 +298,14 @@ class PlcSim:
         _log.warning("%s: %s alarm %s raised on demand", SERVICE, machine, alarm)
 
     def clear_alarm(self, machine: str, alarm: str) -> None:
-        """Release what :meth:`raise_alarm` forced (a fault stays until acknowledged)."""
+        """Release what :meth:`raise_alarm` forced (``fault``: the fault goes, as a fault_ack
+        would clear it)."""
         name, _ = SIM_ALARMS[alarm]
         if name == "emergency_stop":
             self.set_emergency_stop(machine, False)
-        elif name != "fault_code":
+        elif name == "fault_code":
+            self.inject_fault(machine, 0)
+        else:
             self.override(machine, name, None)
 
     def raise_configured_alarms(self, specs: tuple[str, ...]) -> None:

@@ -95,7 +95,9 @@ class Variable:
 
     @property
     def label(self) -> str:
-        """Human label: the description up to its first comma, capitalised."""
+        """Human label: :data:`LABELS`, else the description up to its first comma, capitalised."""
+        if self.name in LABELS:
+            return LABELS[self.name]
         text = self.description.split(",")[0]
         return text[:1].upper() + text[1:]
 
@@ -119,6 +121,11 @@ FOLDER_GROUPS: dict[str, str] = {
     "Cutter": "cutting", "Boom": "cutting", "Tracks": "travel", "Inclinometer": "travel",
     "Hydraulics": "hydraulics", "Sensors": "environment", "State": "state",
     "Commands": "commands",
+}  # fmt: skip
+#: Human labels where the description does not make one.
+LABELS: dict[str, str] = {
+    "mode": "Operating mode", "emergency_stop": "Emergency stop", "fault_code": "Active fault code",
+    "stop_cutting": "Stop-cutting request", "fault_ack": "Fault acknowledge request",
 }  # fmt: skip
 #: Alarm limits of the simulated machine (normal running stays below: pressure <= 20.3 MPa,
 #: oil <= 52.5 degC in roadtwin.plc.dynamics).

@@ -95,6 +95,7 @@ const sun = new THREE.DirectionalLight(0xffffff, 1.4);
 sun.position.set(5, 12, 6);
 scene.add(sun);
 let floorY = 0; // three.js y of the lowest floor point (the camera stays above it)
+const siteView = { c: [0, 0, 0], span: 10 }; // the roadway's centre and extent (the site preset)
 
 function box(w, d, h, color, opts = {}) {
   return new THREE.Mesh(new THREE.BoxGeometry(w, d, h), new THREE.MeshLambertMaterial({ color, ...opts }));
@@ -157,6 +158,9 @@ function buildRoadway(s) {
     roadwayGroup.add(m);
   }
   floorY = Math.min(...axis.map((p) => p[2]));
+  const lo = [0, 1, 2].map((i) => Math.min(...axis.map((p) => p[i]))), hi = [0, 1, 2].map((i) => Math.max(...axis.map((p) => p[i])));
+  siteView.c = [0, 1, 2].map((i) => (lo[i] + hi[i]) / 2);
+  siteView.span = Math.max(hi[0] - lo[0], hi[1] - lo[1], W * 3);
   const mid = axis[Math.floor(axis.length / 2)];
   const centre = roadwayToThree(mid);
   camera.position.copy(centre.clone().add(new THREE.Vector3(-0.4 * total - 2, 0.5 * H + 3, W + 3)));
@@ -265,21 +269,28 @@ function shownPose(st) { return st.scrubPose || st.pose; }
 function followCamera() {
   const st = machines[selected];
   const p = st && shownPose(st);
-  if (!p) return;
   const view = twin.view;
+  if (!p && view !== 'site') return;
   const b = st.body;
-  const d = Math.max(5, 2.6 * Math.max(b.length_m, b.width_m * 2));
+  // far enough to see the body and its boom's reach, near enough to read its attitude
+  const d = Math.max(3, 1.6 * (b.length_m + b.boom_length_m + b.head_length_m), 2.5 * b.width_m);
   const h = p.heading_deg * DEG;
   const fwd = [Math.cos(h), Math.sin(h)], left = [-Math.sin(h), Math.cos(h)];
   const at = [p.x_m, p.y_m, p.z_m];
   const target = roadwayToThree(at);
+  if (view === 'site') { // the whole roadway and every machine (level 1), from above its side
+    const eye = [siteView.c[0] - 0.18 * siteView.span, siteView.c[1] - 0.55 * siteView.span, siteView.c[2] + 0.32 * siteView.span];
+    const pos = roadwayToThree(eye), tgt = roadwayToThree(siteView.c);
+    if (!camera.position.equals(pos)) { camera.position.copy(pos); camera.up.set(0, 1, 0); controls.target.copy(tgt); camera.lookAt(tgt); dirty = true; }
+    return;
+  }
   if (view === 'free') {
     if (!controls.target.equals(target)) { camera.position.add(target.clone().sub(controls.target)); controls.target.copy(target); dirty = true; }
     return;
   }
   let eye;
   if (view === 'chase') eye = [at[0] - d * fwd[0], at[1] - d * fwd[1], at[2] + 0.55 * d];
-  else if (view === 'plan') eye = [at[0] - 0.01 * fwd[0], at[1] - 0.01 * fwd[1], at[2] + 1.5 * d];
+  else if (view === 'plan') eye = [at[0] - 0.01 * fwd[0], at[1] - 0.01 * fwd[1], at[2] + 1.15 * d];
   else if (view === 'side') eye = [at[0] + d * left[0], at[1] + d * left[1], at[2] + 0.4];
   else eye = [at[0] - d * fwd[0], at[1] - d * fwd[1], at[2] + 0.6];
   const pos = roadwayToThree(eye);
@@ -317,6 +328,8 @@ function screenSize(id) {
   return { w: x1 - x0, h: y1 - y0, cx: (x0 + x1) / 2, cy: (y0 + y1) / 2, vw: c.clientWidth, vh: c.clientHeight };
 }
 twin.screenSize = screenSize;
+twin.camera = () => ({ y: camera.position.y, floorY, view: twin.view });
+twin.ghosted = () => Object.fromEntries(Object.entries(machines).map(([id, m]) => [id, !!m.ghost]));
 
 function frame() {
   requestAnimationFrame(frame);
@@ -480,7 +493,7 @@ function showPlc() {
   const box = $('plc-table');
   const state = plcState(selected);
   $('plc-panel').dataset.state = state;
-  $('plc-quality').textContent = plc ? plc.quality : '';
+  $('plc-quality').textContent = !plc ? '' : state === 'good' || state === 'bad' ? `quality ${plc.quality}` : state.toUpperCase();
   const age = plcAge(st);
   $('plc-age').textContent = plc ? `age ${fmtAge(age)}${st.plcLag > site.plc_stale_after_s * 1000 ? ` (lag ${fmtAge(st.plcLag / 1000)})` : ''}` : '';
   $('plc-status').textContent = PLC_STATUS[state] ? `${PLC_STATUS[state]}, ${fmtAge(age)} old` : '';
@@ -618,6 +631,7 @@ async function alarmAct(a, action, reason, shelve_s) {
 
 // ------------------------------------------------------------------ charts
 let charts = null;
+const CHART_WINDOW_S = 120; // the charts show the last two minutes (history_s at most)
 const GAP = { pose: 2.0, plc: 2.0 }; // a jump in time longer than this many seconds is a gap
 function chartPose(p, g) {
   if (!charts || !g) return;
@@ -978,21 +992,26 @@ async function start() {
     dirty = true;
   };
   const g = site.guidance;
-  charts = twin.charts = new Charts(site.history_s, [
-    { id: 'offsets', el: $('chart-offsets'), title: 'offsets from the design', unit: 'm', gapS: GAP.pose,
+  charts = twin.charts = new Charts(Math.min(site.history_s, CHART_WINDOW_S), [
+    { id: 'offsets', el: $('chart-offsets'), title: 'offsets vs design (dashed: ±tolerance)', unit: 'm', axisLabel: 'offset', gapS: GAP.pose,
       series: [{ label: 'transverse', color: '#d8d8d8' }, { label: 'vertical', color: '#8fb3d9' }],
       bands: [g.tolerance_transverse_m, g.tolerance_vertical_m] },
-    { id: 'angles', el: $('chart-angles'), title: 'attitude against the design', unit: '°', gapS: GAP.pose,
+    { id: 'angles', el: $('chart-angles'), title: 'attitude vs design (dashed: ±tolerance)', unit: '°', axisLabel: 'angle', gapS: GAP.pose,
       series: [{ label: 'heading err', color: '#d8d8d8' }, { label: 'pitch err', color: '#8fb3d9' }, { label: 'roll', color: '#9a9a9a' }],
       bands: [g.tolerance_heading_deg, g.tolerance_pitch_deg] },
-    { id: 'plc', el: $('chart-plc'), title: 'cutter and methane', gapS: Math.max(GAP.plc, site.plc_stale_after_s),
-      series: [{ label: 'cutter current', color: '#d8d8d8', unit: 'A' }, { label: 'methane', color: '#8fb3d9', unit: '%', limit: site.methane_limit_pct }] },
+    { id: 'plc', el: $('chart-plc'), title: 'cutter and methane (dashed: methane limit)', gapS: Math.max(GAP.plc, site.plc_stale_after_s),
+      series: [{ label: 'cutter current', axisLabel: 'current', color: '#d8d8d8', unit: 'A' }, { label: 'methane', axisLabel: 'methane', color: '#8fb3d9', unit: '%', limit: site.methane_limit_pct }] },
   ]);
   renderCommands();
   connect();
   requestAnimationFrame(frame);
   setInterval(tick, 250);
-  setInterval(() => charts.draw(), 1000);
+  // the charts end at the data's time now: the newest data time plus its age here
+  setInterval(() => {
+    const st = machines[selected];
+    const a = poseAge(st);
+    charts.draw(a === null ? nowMs() / 1000 : st.pose.t_ns / 1e9 + a);
+  }, 1000);
   for (const m of site.machines) loadHistory(m.id);
   const a = await api('/api/alarms');
   if (a.ok && a.data) { alarmSnap = a.data; showAlarms(); }

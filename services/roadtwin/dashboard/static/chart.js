@@ -7,6 +7,10 @@ import uPlot from 'uplot';
 
 const AXIS = { stroke: '#aab4c0', grid: { stroke: '#3a4048', width: 1 }, ticks: { stroke: '#3a4048', width: 1 } };
 
+// the plot area: the chart's box less its title and legend (uPlot's height is the canvas')
+const TITLE_LEGEND_PX = 46;
+const plotHeight = (el) => Math.max(80, (el.clientHeight || 200) - TITLE_LEGEND_PX);
+
 class One {
   constructor(spec, windowS) {
     this.spec = spec;
@@ -34,19 +38,25 @@ class One {
       this.extra.push(s.limit);
       series.push({ label: `limit ${s.limit} ${s.unit}`, stroke: '#7d8590', dash: [6, 4], width: 1, scale: s.unit, points: { show: false } });
     }
-    const axes = [{ ...AXIS, label: 'time (UTC, h:m:s)', labelSize: 14, size: 34,
+    // time: the chart's whole window, hh:mm:ss UTC (one line; empty where no data yet)
+    const axes = [{ ...AXIS, label: 'time (UTC)', labelSize: 14, size: 34, space: 70,
       values: (u, vals) => vals.map((v) => new Date(v * 1000).toISOString().substring(11, 19)) }];
     units.forEach((unit, i) => {
-      const name = spec.series.filter((s) => (s.unit || spec.unit) === unit).map((s) => s.label).join(', ');
+      const first = spec.series.find((s) => (s.unit || spec.unit) === unit);
+      const name = first.axisLabel || spec.axisLabel || first.label;
       axes.push({ ...AXIS, scale: unit, side: i === 0 ? 3 : 1, label: `${name} (${unit})`, labelSize: 14, size: 46,
         grid: i === 0 ? AXIS.grid : { show: false } });
     });
-    const scales = { x: { time: true } };
+    this.xr = [Date.now() / 1000 - windowS, Date.now() / 1000];
+    const scales = { x: { time: true, range: () => this.xr } };
     for (const unit of units) scales[unit] = { auto: true };
     const el = spec.el;
-    this.opts = { title: spec.title, width: Math.max(200, el.clientWidth || 400), height: Math.max(120, (el.clientHeight || 170) - 4),
+    this.opts = { title: spec.title, width: Math.max(200, el.clientWidth || 400), height: plotHeight(el),
       series, axes, scales, legend: { show: true, live: false }, cursor: { show: true, drag: { x: false, y: false } } };
     this.plot = new uPlot(this.opts, [[], ...series.slice(1).map(() => [])], el);
+    // the legend names the measured series only (the dashed lines are labelled by the axis
+    // ticks and the title)
+    [...this.plot.root.querySelectorAll('.u-legend .u-series')].forEach((row, i) => { if (i > spec.series.length) row.style.display = 'none'; });
   }
 
   add(t, values) {
@@ -66,10 +76,12 @@ class One {
 
   clear() { this.t = []; this.cols = this.cols.map(() => []); }
 
-  draw() {
+  draw(nowS) {
     const el = this.spec.el;
-    const w = Math.max(200, el.clientWidth), h = Math.max(120, el.clientHeight - 4);
-    if (w !== this.plot.width || h !== this.plot.height) this.plot.setSize({ width: w, height: h - 40 });
+    const end = Math.max(nowS, this.t.length ? this.t[this.t.length - 1] : 0);
+    this.xr = [end - this.windowS, end];
+    const w = Math.max(200, el.clientWidth), h = plotHeight(el);
+    if (w !== this.plot.width || h !== this.plot.height) this.plot.setSize({ width: w, height: h });
     const data = [this.t, ...this.cols, ...this.extra.map((x) => this.t.map(() => x))];
     this.plot.setData(data);
   }
@@ -81,7 +93,8 @@ export class Charts {
   }
   add(id, t, values) { this.charts[id].add(t, values); }
   clear() { for (const c of Object.values(this.charts)) c.clear(); }
-  draw() { for (const c of Object.values(this.charts)) c.draw(); }
+  // nowS: the data's time now (the newest the page knows), the right end of every chart
+  draw(nowS) { for (const c of Object.values(this.charts)) c.draw(nowS); }
   // every chart's axis labels (the tests read the units from them)
   axes() { return Object.fromEntries(Object.entries(this.charts).map(([id, c]) => [id, c.plot.axes.map((a) => a.label)])); }
 }
