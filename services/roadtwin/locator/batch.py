@@ -333,6 +333,7 @@ def locate_sync(
                      sigma_estimated=estimated)  # fmt: skip
 
     bank = TrackBank(len(tag_names), opts.track_options(), n_anchors)
+    bank.roadway = getattr(band, "roadway", None)  # a RoadwayGate: tracks stay inside
     tight = opts.coupling_for_filter() == "tight"
     out_pos = np.full((E, 3), np.nan)
     out_cov = np.full((E, 3, 3), np.nan)
@@ -559,7 +560,7 @@ def locate_table(
     frames, rows_not_frames, rows_in_frames = group_frames(tag_idx, table, anchors)
     mode = opts.mode if opts.mode != "auto" else detect_mode(len(table), rows_in_frames, frames)
     if mode == "sync":
-        band = site_band(anchors.positions_m, margin_m=opts.site_margin_m)
+        band = site_band(anchors.positions_m, margin_m=opts.site_margin_m, roadway=anchors.roadway)
         fixes = locate_sync(frames, tag_names, opts, progress, len(anchors.positions_m), band)
         fixes.counters["rows_not_in_frames"] = rows_not_frames
     else:
