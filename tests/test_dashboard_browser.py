@@ -136,7 +136,9 @@ def test_the_twin_view_live(rig: DashRig, browser: Any, tmp_path: Path) -> None:
         follow_s = time.monotonic() - t0
         assert wait_js(driver, "return window.__twin.state") == "live"
         assert text_of(driver, "pose-heading").startswith("12.00")
-        assert text_of(driver, "pose-lateral").startswith("1.500")  # y 1.5 m left of the x axis
+        # the lab has no [site.roadway]: its axis runs down the middle of the anchors' band
+        # (y 0 .. 3 m), where the machine drives, not along the wall at y = 0 (issue 21)
+        assert text_of(driver, "pose-lateral").startswith("0.000")
         assert text_of(driver, "pose-heading-err").startswith("12.00")
         # the PLC panel: the simulator's running parameters with units
         wait_js(driver, "return document.querySelector('#plc-table tr[data-name=\"methane_pct\"]')")

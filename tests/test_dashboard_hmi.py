@@ -294,10 +294,9 @@ def test_chart_axes_carry_units(lab: DashRig, browser: Any, tmp_path: Path) -> N
 @pytest.fixture(scope="module")
 def roadway(tmp_path_factory: pytest.TempPathFactory) -> Iterator[DashRig]:
     rig = DashRig(tmp_path_factory.mktemp("hmi-roadway"), with_plc=True, machines=3,
-                  site={"axis_start_m": [0.0, 0.0, 0.0], "axis_end_m": [100.0, 0.0, 0.0]},
-                  dashboard={"roadway_length_m": 100.0, "roadway_width_m": 5.0,
-                             "roadway_height_m": 3.5, "face_chainage_m": 100.0,
-                             "design_height_m": 0.6})  # fmt: skip
+                  site={"roadway": {"axis_m": [[0.0, 1.5, 0.0], [100.0, 1.5, 0.0]],
+                                    "width_m": 5.0, "height_m": 3.5}},
+                  dashboard={"face_chainage_m": 100.0, "design_height_m": 0.6})  # fmt: skip
     try:
         rig.start()
         yield rig
@@ -310,7 +309,7 @@ def test_the_camera_frames_the_selected_machine_on_a_100_m_roadway(roadway: Dash
     driver = browser
     open_page(driver, roadway)
     assert driver.execute_script("return window.__twin.site.roadway_model.axis_m[1][0]") == 100.0
-    with Poses(roadway, RH1=(82.0, 0.35, 0.0), RH2=(50.0, -0.1, 0.0), RH3=(20.0, 0.05, 0.0)):
+    with Poses(roadway, RH1=(82.0, 1.85, 0.0), RH2=(50.0, 1.4, 0.0), RH3=(20.0, 1.55, 0.0)):
         wait_js(driver, "return window.__twin.state === 'live' && window.__twin.drawn.RH3")
         for machine in ("RH1", "RH3"):
             driver.execute_script("const s = document.getElementById('machine-select'); "

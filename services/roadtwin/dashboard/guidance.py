@@ -77,25 +77,26 @@ class Guidance:
         return out
 
 
-def roadway_of(site: Any, box: dict[str, float], axis: tuple[list[float], list[float]]) -> Roadway:
-    """The site's roadway model (``site.roadway`` once the site file defines one), else a
-    straight one along the site's axis, as wide and high as the scene's roadway box."""
+def roadway_of(site: Any, box: dict[str, float]) -> Roadway:
+    """The site's roadway model (``site.roadway``: [site.roadway] or the old keys converted),
+    else a straight one down the middle of the scene's roadway box (the anchors' band) along
+    x, as wide and high as the box: a machine driving down the middle of the lab is on the
+    axis, not 1.5 m off a wall."""
     model = getattr(site, "roadway", None)
     if isinstance(model, Roadway):
         return model
-    start, end = np.array(axis[0], dtype=float), np.array(axis[1], dtype=float)
-    start[2] = end[2] = box["z0"]
-    return Roadway.straight(start, end, box["y1"] - box["y0"], box["z1"] - box["z0"])
+    mid = (box["y0"] + box["y1"]) / 2
+    return Roadway.straight([box["x0"], mid, box["z0"]], [box["x1"], mid, box["z0"]],
+                            box["y1"] - box["y0"], box["z1"] - box["z0"])  # fmt: skip
 
 
-def for_site(site: Any, box: dict[str, float], axis: tuple[list[float], list[float]],
-             body_heights_m: dict[str, float]) -> Guidance:  # fmt: skip
+def for_site(site: Any, box: dict[str, float], body_heights_m: dict[str, float]) -> Guidance:
     d = site.dashboard
     tol = Tolerances(d.tolerance_transverse_m, d.tolerance_vertical_m, d.tolerance_heading_deg,
                      d.tolerance_pitch_deg)  # fmt: skip
     heights = {m: (d.design_height_m or h / 2.0) for m, h in body_heights_m.items()}
     face = d.face_chainage_m if d.face_chainage_m >= 0 else None
-    return Guidance(roadway_of(site, box, axis), tol, heights, face)
+    return Guidance(roadway_of(site, box), tol, heights, face)
 
 
 __all__ = ["Guidance", "Tolerances", "for_site", "roadway_of", "wrap180"]

@@ -102,7 +102,6 @@ def guidance_settings(site: SiteConfig, roadway_axis: list[list[float]],
 
 def scene(site: SiteConfig, commands_enabled: bool) -> dict[str, Any]:
     cmds = site.plc.commands
-    start, end = axis(site)
     machines = []
     for m in site.machines:
         tags = m.body_positions_m()
@@ -121,7 +120,7 @@ def scene(site: SiteConfig, commands_enabled: bool) -> dict[str, Any]:
     from roadtwin.dashboard.guidance import roadway_of
 
     box = roadway(site)
-    model = roadway_of(site, box, (start, end))
+    model = roadway_of(site, box)
     return {
         "variables": variables(site), "groups": list(GROUPS),
         "plc_stale_after_s": site.dashboard.plc_stale_after_s,
@@ -129,7 +128,8 @@ def scene(site: SiteConfig, commands_enabled: bool) -> dict[str, Any]:
         "roadway_model": {"axis_m": model.axis_m.tolist(), "width_m": model.width_m,
                           "height_m": model.height_m},
         "site": site.name, "frame": site.site.frame, "description": site.site.description,
-        "roadway": roadway(site), "axis": {"start_m": start, "end_m": end},
+        "roadway": box,
+        "axis": {"start_m": model.axis_m[0].tolist(), "end_m": model.axis_m[-1].tolist()},
         "anchors": [{"id": a.id, "position_m": list(a.position_m)} for a in site.anchors],
         "machines": machines, "units": units, "modes": {str(k): v for k, v in MODE_NAMES.items()},
         "methane_limit_pct": cmds.methane_limit_pct,

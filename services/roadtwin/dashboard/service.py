@@ -177,7 +177,7 @@ def wire_alarms(site: SiteConfig, dash: Dashboard, hub: Hub, counters: Counters,
     """The alarm engine fed by the hub, its events stored, its summary pushed; each pose's
     frame annotated with its guidance."""
     from roadtwin.dashboard import guidance as gd
-    from roadtwin.dashboard.scene import axis, roadway
+    from roadtwin.dashboard.scene import roadway
 
     hist = dash.history
     store = AlarmStore(counters.count, sqlite_path=hist.sqlite_path, mysql_url=hist.mysql_url)
@@ -195,7 +195,7 @@ def wire_alarms(site: SiteConfig, dash: Dashboard, hub: Hub, counters: Counters,
     )  # fmt: skip
     dash.alarms = engine
     bodies = {m["id"]: m["body"]["height_m"] for m in dash.scene["machines"]}
-    guide = gd.for_site(site, roadway(site), axis(site), bodies)
+    guide = gd.for_site(site, roadway(site), bodies)
 
     def annotate_pose(msg: Message) -> dict[str, object] | None:
         assert isinstance(msg, MachinePose)
