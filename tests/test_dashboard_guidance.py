@@ -8,6 +8,7 @@ ends, and a lost PLC link suppresses the PLC-value alarms (one alarm for one cau
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -149,3 +150,23 @@ def test_pose_stale_and_off_course() -> None:
     clock.t += 3 * NS
     e.tick()
     assert "RH2:pose_stale:active_unacked" in active(e)
+
+
+def test_roadtwin_up_plc_alarm_raises_them_in_the_simulator(tmp_path: Path) -> None:
+    from importlib import resources
+
+    from roadtwin.errors import ConfigError
+    from roadtwin.plc.sim_server import PlcSim
+    from roadtwin.up import resolve_site
+
+    text = resources.files("roadtwin").joinpath("data/site_default.toml").read_text("utf-8")
+    config = tmp_path / "site.toml"
+    config.write_text(text.replace('var_dir = "./var"', f'var_dir = "{tmp_path / "var"}"'))
+    site, _ = resolve_site(config, secure_bus=False, plc_alarms=("RH1:methane", "estop"))
+    assert site.plc.sim.alarms == ("RH1:methane", "estop")
+    sim = PlcSim(site)  # not started: the alarms are raised from its first scan
+    assert sim.machines["RH1"].overrides == {"methane_pct": 1.6}
+    assert sim.machines["RH1"].emergency_stop
+    for bad in ("methane_high", "RH9:oil"):
+        with pytest.raises(ConfigError, match="--plc-alarm"):
+            resolve_site(config, secure_bus=False, plc_alarms=(bad,))

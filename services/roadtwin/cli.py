@@ -278,6 +278,7 @@ def _cmd_up(args: argparse.Namespace) -> int:
         mysql_url=args.mysql,
         duration_s=args.duration,
         secure_bus=not args.insecure_bus,
+        plc_alarms=tuple(args.plc_alarm or ()),
     )
 
 
@@ -624,6 +625,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--insecure-bus", action="store_true",
                    help="keep a site's plain-TCP bus as it is (default: mutual TLS, one "
                    "certificate per identity, the generated access control)")
+    s.add_argument("--plc-alarm", action="append", default=None, metavar="[MACHINE:]ALARM",
+                   help="the simulated PLC raises this alarm from its start (methane, estop, "
+                   "fault, hydraulic, oil; every machine without MACHINE:); repeatable")
     s.set_defaults(func=_cmd_up)
 
     s = sub.add_parser("status", help="the site's services: liveliness, Health, data rates")

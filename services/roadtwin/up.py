@@ -245,12 +245,27 @@ def secure_local_bus(data: dict[str, Any], base: SiteConfig) -> bool:
     return True
 
 
+def check_plc_alarms(specs: tuple[str, ...], site: SiteConfig) -> list[str]:
+    """``ALARM`` or ``MACHINE:ALARM`` (roadtwin.plc.sim_server.SIM_ALARMS), checked."""
+    from roadtwin.plc.sim_server import SIM_ALARMS
+
+    machines = {m.id for m in site.machines}
+    for spec in specs:
+        machine, _, alarm = spec.rpartition(":")
+        if alarm not in SIM_ALARMS or (machine and machine not in machines):
+            raise ConfigError(f"--plc-alarm {spec!r}: expected ALARM or MACHINE:ALARM, ALARM one "
+                              f"of {', '.join(SIM_ALARMS)}, MACHINE one of "
+                              f"{', '.join(sorted(machines))}")  # fmt: skip
+    return list(specs)
+
+
 def resolve_site(
     config: Path | None,
     mysql_url: str | None = None,
     *,
     epoch_unix_ns: int | None = None,
     secure_bus: bool = True,
+    plc_alarms: tuple[str, ...] = (),
 ) -> tuple[SiteConfig, Path]:
     """Write ``<var_dir>/up/site.toml`` and return (its SiteConfig, its path).
 
@@ -266,6 +281,9 @@ def resolve_site(
         data.setdefault("store", {})["url"] = mysql_url
     if base.machines and not has_plc(data):
         provision_sim_plc(data, base.name, base.var_dir, [m.id for m in base.machines])
+    if plc_alarms:  # roadtwin up --plc-alarm: the simulator raises them from its start
+        sim = data.setdefault("plc", {}).setdefault("sim", {})
+        sim["alarms"] = [*sim.get("alarms", []), *check_plc_alarms(plc_alarms, base)]
     # the dashboard's secure default (issue 14): TLS, the gateway key trusted by plc-collector,
     # one operator login whose password is only in a 0600 file
     from roadtwin.dashboard.provision import provision_dashboard
@@ -966,13 +984,14 @@ def run_up(
     stop: threading.Event | None = None,
     policy: RestartPolicy | None = None,
     secure_bus: bool = True,
+    plc_alarms: tuple[str, ...] = (),
 ) -> int:
     """Run the simulated site until SIGINT/SIGTERM, ``duration_s`` or a child that keeps
     failing; 0 on a clean run (see the module docstring for the exit code). secure_bus: see
     :func:`resolve_site`."""
     out = out if out is not None else sys.stdout
     stop = stop if stop is not None else threading.Event()
-    site, site_path = resolve_site(config, mysql_url, secure_bus=secure_bus)
+    site, site_path = resolve_site(config, mysql_url, secure_bus=secure_bus, plc_alarms=plc_alarms)
     old: dict[int, Any] = {}
     if threading.current_thread() is threading.main_thread():
 
