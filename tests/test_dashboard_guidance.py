@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from roadtwin.dashboard.alarms import AlarmEngine, AlarmError
+from roadtwin.dashboard.alarms import AlarmEngine, AlarmError, read_events
 from roadtwin.dashboard.guidance import Guidance, Tolerances, wrap180
 from roadtwin.geometry.roadway import Roadway
 
@@ -170,3 +170,38 @@ def test_roadtwin_up_plc_alarm_raises_them_in_the_simulator(tmp_path: Path) -> N
     for bad in ("methane_high", "RH9:oil"):
         with pytest.raises(ConfigError, match="--plc-alarm"):
             resolve_site(config, secure_bus=False, plc_alarms=(bad,))
+
+
+def test_stored_alarm_events_are_counted_by_roadtwin_stats(tmp_path: Path) -> None:
+    """Engine -> AlarmStore -> alarm_event (migration 0009, SQLite) -> stats' shift figures."""
+    from roadtwin.dashboard.alarms import AlarmStore
+    from roadtwin.services import Counters
+    from roadtwin.stats.shift import shift_alarms
+    from roadtwin.stats.sources import Source
+    from roadtwin.twin_store.backend import SQLiteBackend
+
+    path = tmp_path / "store.sqlite3"
+    be = SQLiteBackend(path)
+    be.open()
+    assert 9 in be.apply_migrations()
+    be.close()
+    counters = Counters(("alarms.stored", "alarms.store_errors"))
+    store = AlarmStore(counters.count, sqlite_path=str(path))
+    clock = Clock()
+    e = AlarmEngine("lab", ("RH1",), 1.0, 2.0, 5.0, plc_machines=("RH1",), on_event=store.put,
+                    clock_ns=clock)  # fmt: skip
+    t0 = clock.t
+    e.on_plc("RH1", clock.t, plc(1.5, emergency_stop=True), [])  # 2 high
+    clock.t += NS
+    e.on_plc("RH1", clock.t, plc(0.3, oil_temperature_c=80.0), [])  # 1 medium; 2 clear
+    e.act("RH1", "methane", "ack", "operator")
+    e.act("RH1", "oil", "shelve", "operator", "cooler repair", 600.0)
+    store.close()
+    assert counters.snapshot()["alarms.stored"] == 7 and not counters.snapshot()["alarms.store_errors"]
+    rows = read_events(str(path))
+    assert [(r["alarm"], r["event"]) for r in rows][-2:] == [("methane", "ack"), ("oil", "shelve")]
+    assert rows[-1]["operator"] == "operator" and rows[-1]["t_utc"].startswith("2027-01-15 08:00:01")
+    with Source(str(path)) as src:
+        figures = shift_alarms(src.scan("alarm"), t0, clock.t + NS)
+    assert figures == {"alarms_raised": 3, "alarms_raised_high": 2, "alarms_raised_medium": 1,
+                       "alarms_raised_low": 0, "alarms_acked": 1, "alarms_shelved": 1}  # fmt: skip

@@ -27,7 +27,6 @@ called (outside the lock) with the new summary after any transition.
 
 from __future__ import annotations
 
-import datetime as dt
 import logging
 import queue
 import sqlite3
@@ -351,9 +350,10 @@ class AlarmStore:
 
     @staticmethod
     def row(ev: dict[str, Any]) -> tuple[Any, ...]:
-        t_utc = dt.datetime(1970, 1, 1) + dt.timedelta(microseconds=ev["t_ns"] // 1000)
+        from roadtwin.twin_store.rows import t_utc_text
+
         return (ev["site"], ev["machine"], ev["alarm"], ev["t_ns"], ev["event"],
-                t_utc.isoformat(sep=" "), ev["priority"], ev["message"][:1024],
+                t_utc_text(ev["t_ns"]), ev["priority"], ev["message"][:1024],
                 ev["operator"][:64], ev["reason"][:1024])  # fmt: skip
 
     def _run(self) -> None:

@@ -20,6 +20,7 @@ from roadtwin.stats.shift import (
     CUTTING_VAR,
     Axis,
     positioning_health,
+    shift_alarms,
     shift_commands,
     shift_plc_summary,
     shift_pose_summary,
@@ -135,6 +136,7 @@ def shift_job(
         plc_tot, alarms = shift_plc_summary(src.scan("plc"), t0, t1, cutting_var, cutting_above)
         figures.update(plc_tot)
         figures.update(shift_commands(src.scan("command"), t0, t1))
+        figures.update(shift_alarms(src.scan("alarm"), t0, t1))
         step = int(figures["poses"]) // MAX_PLOT_SAMPLES + 1  # type: ignore[call-overload]
         pose = src.scan("pose").sort("t_ns").gather_every(step).collect(engine="streaming")
         written = report.write_report(

@@ -14,7 +14,8 @@ Shift report, for one machine over one shift [t0, t1):
   above ``cutting_above`` (booleans are 1/0), each interval capped at ``plc_gap_s``;
 - alarms: PLC variables whose name contains alarm / estop / emergency / fault: rising edges
   (0 -> non-zero) and time active;
-- commands: count per outcome.
+- commands: count per outcome;
+- the twin view's alarms (alarm_event): raised per priority, acknowledged, shelved.
 
 Positioning health, per tag: fixes, fixes per second (n / span, and the 5th percentile of the
 per-second counts), anchors heard (mean, min), share of fixes flagged NLOS, the filter's own
@@ -169,6 +170,29 @@ def shift_commands(command: pl.LazyFrame, t0_ns: int, t1_ns: int) -> dict[str, i
     for k in ("executed", "rejected", "failed", "pending"):
         hit = c.filter(pl.col("outcome") == k)
         out[f"commands_{k}"] = int(hit["len"].item()) if hit.height else 0
+    return out
+
+
+def shift_alarms(alarm: pl.LazyFrame, t0_ns: int, t1_ns: int) -> dict[str, int]:
+    """The twin view's alarm events in [t0, t1): raised (per priority), acked, shelved."""
+    a = (
+        alarm.filter((pl.col("t_ns") >= t0_ns) & (pl.col("t_ns") < t1_ns))
+        .group_by("event", "priority")
+        .len()
+        .collect()
+    )
+
+    def n(event: str, priority: str | None = None) -> int:
+        hit = a.filter(pl.col("event") == event)
+        if priority is not None:
+            hit = hit.filter(pl.col("priority") == priority)
+        return int(hit["len"].sum()) if hit.height else 0
+
+    out = {"alarms_raised": n("raise")}
+    for p in ("high", "medium", "low"):
+        out[f"alarms_raised_{p}"] = n("raise", p)
+    out["alarms_acked"] = n("ack")
+    out["alarms_shelved"] = n("shelve")
     return out
 
 

@@ -61,7 +61,13 @@ COMMAND_SCHEMA: dict[str, pl.DataType] = {
     "operator": pl.Utf8(), "target": pl.Utf8(), "outcome": pl.Utf8(),
     "outcome_t_ns": pl.Int64(),
 }  # fmt: skip
-SCHEMAS = {"pose": POSE_SCHEMA, "fix": FIX_SCHEMA, "plc": PLC_SCHEMA, "command": COMMAND_SCHEMA}
+#: The twin view's alarm events (alarm_event, migration 0009; not in an MCAP archive).
+ALARM_SCHEMA: dict[str, pl.DataType] = {
+    "site": pl.Utf8(), "machine": pl.Utf8(), "alarm": pl.Utf8(), "t_ns": pl.Int64(),
+    "event": pl.Utf8(), "priority": pl.Utf8(), "operator": pl.Utf8(),
+}  # fmt: skip
+SCHEMAS = {"pose": POSE_SCHEMA, "fix": FIX_SCHEMA, "plc": PLC_SCHEMA, "command": COMMAND_SCHEMA,
+           "alarm": ALARM_SCHEMA}  # fmt: skip
 
 _SQL = {
     "pose": "SELECT site, machine, t_ns, x_m, y_m, z_m, heading_deg, pitch_deg, roll_deg,"
@@ -73,6 +79,8 @@ _SQL = {
     "command": "SELECT c.site, c.machine, c.command_id, c.t_ns, c.operator, c.target,"
     " r.status, r.t_ns FROM machine_command c LEFT JOIN command_result r"
     " ON r.command_id = c.command_id WHERE {where} ORDER BY c.t_ns, r.t_ns",
+    "alarm": "SELECT site, machine, alarm, t_ns, event, priority, operator FROM alarm_event"
+    " WHERE {where} ORDER BY t_ns",
 }
 
 
@@ -243,7 +251,12 @@ class Source:
             path = _sqlite_path(self.spec)
             conn = sqlite3.connect(f"file:{path}?mode=ro", uri=True)
             try:
-                cur = conn.execute(sql, args)
+                try:
+                    cur = conn.execute(sql, args)
+                except sqlite3.OperationalError as exc:
+                    if kind != "alarm" or "no such table" not in str(exc):
+                        raise
+                    cur = iter(())  # a store from before migration 0009: no alarm events
                 self._write_parts(kind, (x for r in cur for x in _db_row(kind, r)))
             finally:
                 conn.close()
@@ -261,7 +274,13 @@ class Source:
         )
         try:
             with conn.cursor() as cur:
-                cur.execute(sql, args)
+                try:
+                    cur.execute(sql, args)
+                except pymysql.err.ProgrammingError as exc:
+                    if kind != "alarm" or exc.args[0] != 1146:  # ER_NO_SUCH_TABLE
+                        raise
+                    self._write_parts(kind, iter(()))  # before migration 0009: none
+                    return
                 self._write_parts(kind, (x for r in cur for x in _db_row(kind, r)))
         finally:
             conn.close()
@@ -274,6 +293,9 @@ class Source:
         }  # fmt: skip
         if kind == "command":
             self._write_parts(kind, _mcap_commands(self.spec, self._keep_msg))
+            return
+        if kind == "alarm":  # the twin view's alarm events are in the store, not the archive
+            self._write_parts(kind, iter(()))
             return
         want = names[kind]
         reader = ArchiveReader(Path(p) for p in self.spec.split(","))
@@ -301,7 +323,8 @@ class Source:
         return not (self.machine is not None and kind != "fix" and d.get("machine") != self.machine)
 
     def scan(self, kind: str) -> pl.LazyFrame:
-        """Lazy frame of ``kind`` ("pose", "fix", "plc", "command"), copied on first use."""
+        """Lazy frame of ``kind`` ("pose", "fix", "plc", "command", "alarm"), copied on first
+        use."""
         if kind not in SCHEMAS:
             raise InputError("stats source", f"unknown frame {kind!r}")
         if kind not in self._parts:
