@@ -127,6 +127,11 @@ def test_history_api_serves_a_time_range_from_the_store(rig: DashRig) -> None:
         t0 + i * NS // 10 for i in range(10, 20)
     ]
     assert body["pose"][0][1] == pytest.approx(1.0)
+    # each row's guidance, as the live frames carry it (the lab's axis: y 1.5 m, along x)
+    g = {c: i for i, c in enumerate(body["guidance_columns"])}
+    first = body["guidance"][0]
+    assert first[g["t_ns"]] == lo and first[g["transverse_m"]] == pytest.approx(0.0)
+    assert first[g["chainage_m"]] == pytest.approx(1.0) and first[g["heading_err_deg"]] == 5.0
     # thinned to max_points, the newest kept
     status, _, body = rig.http(
         "GET", f"/api/history?machine=RH1&from_ns={t0}&to_ns={hi}&max_points=5"

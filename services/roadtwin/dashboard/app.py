@@ -112,6 +112,8 @@ class Dashboard:
         self.scene = scene(site, gateway.enabled)
         #: The alarm engine (roadtwin.dashboard.alarms.AlarmEngine; set by the service).
         self.alarms: Any = None
+        #: The guidance (roadtwin.dashboard.guidance.Guidance; set by the service).
+        self.guidance: Any = None
         importmap = json.dumps(_IMPORTMAP, separators=(",", ":"))
         digest = base64.b64encode(hashlib.sha256(importmap.encode()).digest()).decode()
         self.csp = ("default-src 'self'; script-src 'self' 'sha256-" + digest + "'; "
@@ -256,8 +258,20 @@ class Dashboard:
             self.counters.count("history.errors")
             _log.warning("dashboard: history: %s", exc)
             return JSONResponse({"error": "store unavailable"}, status_code=503)
-        return JSONResponse({"machine": machine, "from_ns": from_ns, "to_ns": to_ns,
-                             **hist.to_dict()})  # fmt: skip
+        out = {"machine": machine, "from_ns": from_ns, "to_ns": to_ns, **hist.to_dict()}
+        if self.guidance is not None:  # the guidance of each pose row, as the live frames carry
+            out.update(self.guidance_of_history(machine, hist.pose))
+        return JSONResponse(out)
+
+    def guidance_of_history(self, machine: str, rows: list[list[Any]]) -> dict[str, Any]:
+        import numpy as np
+
+        ok = [r for r in rows if all(v is not None for v in r[1:7])]
+        g = self.guidance.table(machine, np.array([r[1:4] for r in ok], dtype=float).reshape(-1, 3),
+                                np.array([r[4] for r in ok], dtype=float),
+                                np.array([r[5] for r in ok], dtype=float))  # fmt: skip
+        return {"guidance_columns": ["t_ns", *self.guidance.TABLE_COLUMNS],
+                "guidance": [[r[0], *map(float, row)] for r, row in zip(ok, g, strict=True)]}
 
     async def command(self, request: Request) -> Response:
         if (refused := self.post_guard(request)) is not None:

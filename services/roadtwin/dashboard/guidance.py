@@ -77,6 +77,22 @@ class Guidance:
         return out
 
 
+    #: Columns of :meth:`table`.
+    TABLE_COLUMNS = ("chainage_m", "transverse_m", "vertical_m", "heading_err_deg", "pitch_err_deg")
+
+    def table(self, machine: str, points_m: np.ndarray, heading_deg: np.ndarray,
+              pitch_deg: np.ndarray) -> np.ndarray:  # fmt: skip
+        """:data:`TABLE_COLUMNS` of N poses (the history's), vectorised: shape (N, 5)."""
+        p = np.asarray(points_m, dtype=float).reshape(-1, 3)
+        if len(p) == 0:
+            return np.zeros((0, len(self.TABLE_COLUMNS)))
+        st = station(self.roadway, p)
+        dh = (np.asarray(heading_deg) - np.degrees(st.design_heading_rad) + 180.0) % 360.0 - 180.0
+        dp = np.asarray(pitch_deg) - np.degrees(st.design_grade_rad)
+        v = st.vertical_m - self.design_height_m.get(machine, 0.0)
+        return np.column_stack([st.chainage_m, st.transverse_m, v, dh, dp])
+
+
 def roadway_of(site: Any, box: dict[str, float]) -> Roadway:
     """The site's roadway model (``site.roadway``: [site.roadway] or the old keys converted),
     else a straight one down the middle of the scene's roadway box (the anchors' band) along

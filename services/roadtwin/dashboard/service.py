@@ -196,6 +196,7 @@ def wire_alarms(site: SiteConfig, dash: Dashboard, hub: Hub, counters: Counters,
     dash.alarms = engine
     bodies = {m["id"]: m["body"]["height_m"] for m in dash.scene["machines"]}
     guide = gd.for_site(site, roadway(site), bodies)
+    dash.guidance = guide
 
     def annotate_pose(msg: Message) -> dict[str, object] | None:
         assert isinstance(msg, MachinePose)

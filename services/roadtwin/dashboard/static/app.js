@@ -660,8 +660,17 @@ async function loadHistory(id) {
   }
   st.history = hist.concat(st.history.filter((p) => !hist.length || p.t_ns > hist[hist.length - 1].t_ns));
   if (id === selected) {
-    // the guidance of the history, from the server-side numbers of the live poses only: the
-    // charts show live data; history fills the 3D scrubber and the trail
+    // the charts from the history: the server's guidance of each stored pose (as live frames
+    // carry it) and the stored PLC samples
+    const gc = r.data.guidance_columns, grows = r.data.guidance || [];
+    if (gc) {
+      const gi = Object.fromEntries(gc.map((c, i) => [c, i]));
+      const roll = Object.fromEntries(hist.map((p) => [p.t_ns, p.roll_deg]));
+      for (const row of grows) {
+        const g = { transverse_m: row[gi.transverse_m], vertical_m: row[gi.vertical_m], heading_err_deg: row[gi.heading_err_deg], pitch_err_deg: row[gi.pitch_err_deg] };
+        chartPose({ t_ns: row[gi.t_ns], roll_deg: roll[row[gi.t_ns]] }, g);
+      }
+    }
     for (const [t, values] of r.data.plc) chartPlc(t, values);
   }
 }
