@@ -51,12 +51,17 @@ MIN_SCREEN_SHARE = 0.15
 DOC_WIDTH_PX = 1000
 
 
+#: The screenshots docs/dashboard.md shows (the others stay in the test's tmp dir).
+DOC_SHOTS = ("lab", "roadway-3-machines", "roadway", "plc-outage")
+
+
 def screenshot(driver: Any, tmp: Path, name: str) -> None:
-    """The page as PNG in tmp; downscaled and palette-quantised into $ROADTWIN_DOC_SCREENSHOTS."""
+    """The page as PNG in tmp; DOC_SHOTS downscaled and palette-quantised into
+    $ROADTWIN_DOC_SCREENSHOTS (docs/img)."""
     path = tmp / f"{name}.png"
     driver.save_screenshot(str(path))
     out = os.environ.get("ROADTWIN_DOC_SCREENSHOTS")
-    if out:
+    if out and name in DOC_SHOTS:
         from PIL import Image
 
         img = Image.open(path).convert("RGB")
@@ -208,6 +213,8 @@ def test_a_plc_outage_greys_the_plc_values(lab: DashRig, browser: Any, tmp_path:
         on_sim(lab, lab.sim.come_back)
     wait_js(driver, "return window.__twin.plcState.RH1 === 'good'")
     wait_js(driver, f"return document.querySelector('{row}').className === ''")
+    # the outage is a gap in the PLC chart, not a line across it
+    wait_js(driver, "return window.__twin.charts.gaps().plc >= 1")
 
 
 #: Simulator alarm -> (alarm code on the screen, priority).

@@ -59,19 +59,38 @@ class One {
     [...this.plot.root.querySelectorAll('.u-legend .u-series')].forEach((row, i) => { if (i > spec.series.length) row.style.display = 'none'; });
   }
 
+  // points are kept in time order (history arriving after live data is merged in); gaps
+  // are found when drawing
   add(t, values) {
-    const n = this.t.length;
-    if (n && t <= this.t[n - 1]) return; // out of order: history is older
-    if (n && t - this.t[n - 1] > this.spec.gapS && this.cols[0][n - 1] !== null) {
-      this.t.push(this.t[n - 1] + this.spec.gapS / 2); // a gap: a null point, spanGaps off
-      for (const c of this.cols) c.push(null);
+    const ts = this.t;
+    let i = ts.length;
+    if (i && t <= ts[i - 1]) {
+      let lo = 0, hi = i;
+      while (lo < hi) { const mid = (lo + hi) >> 1; if (ts[mid] < t) lo = mid + 1; else hi = mid; }
+      if (ts[lo] === t) return; // already there
+      i = lo;
     }
-    this.t.push(t);
-    values.forEach((v, i) => this.cols[i].push(v === undefined ? null : v));
-    const cut = t - this.windowS;
-    let i = 0;
-    while (i < this.t.length && this.t[i] < cut) i++;
-    if (i > 0) { this.t.splice(0, i); for (const c of this.cols) c.splice(0, i); }
+    ts.splice(i, 0, t);
+    values.forEach((v, k) => this.cols[k].splice(i, 0, v === undefined ? null : v));
+    const cut = ts[ts.length - 1] - this.windowS;
+    let n = 0;
+    while (n < ts.length && ts[n] < cut) n++;
+    if (n > 0) { ts.splice(0, n); for (const c of this.cols) c.splice(0, n); }
+  }
+
+  // the data with a null point in every jump longer than gapS (spanGaps off: a gap)
+  withGaps() {
+    const t = [], cols = this.cols.map(() => []);
+    for (let i = 0; i < this.t.length; i++) {
+      if (i && this.t[i] - this.t[i - 1] > this.spec.gapS) {
+        t.push((this.t[i] + this.t[i - 1]) / 2);
+        for (const c of cols) c.push(null);
+      }
+      t.push(this.t[i]);
+      this.cols.forEach((c, k) => cols[k].push(c[i]));
+    }
+    this.gaps = t.length - this.t.length;
+    return [t, cols];
   }
 
   clear() { this.t = []; this.cols = this.cols.map(() => []); }
@@ -82,7 +101,8 @@ class One {
     this.xr = [end - this.windowS, end];
     const w = Math.max(200, el.clientWidth), h = plotHeight(el);
     if (w !== this.plot.width || h !== this.plot.height) this.plot.setSize({ width: w, height: h });
-    const data = [this.t, ...this.cols, ...this.extra.map((x) => this.t.map(() => x))];
+    const [t, cols] = this.withGaps();
+    const data = [t, ...cols, ...this.extra.map((x) => t.map(() => x))];
     this.plot.setData(data);
   }
 }
@@ -96,5 +116,7 @@ export class Charts {
   // nowS: the data's time now (the newest the page knows), the right end of every chart
   draw(nowS) { for (const c of Object.values(this.charts)) c.draw(nowS); }
   // every chart's axis labels (the tests read the units from them)
+  // the gaps drawn in each chart (at its last draw)
+  gaps() { return Object.fromEntries(Object.entries(this.charts).map(([id, c]) => [id, c.gaps || 0])); }
   axes() { return Object.fromEntries(Object.entries(this.charts).map(([id, c]) => [id, c.plot.axes.map((a) => a.label)])); }
 }
