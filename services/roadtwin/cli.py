@@ -114,6 +114,17 @@ def _cmd_replay(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def _seconds(text: str) -> float:
+    """An argparse type: a positive, finite number of seconds."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected seconds, got {text!r}") from None
+    if not 0 < value < float("inf"):
+        raise argparse.ArgumentTypeError(f"must be > 0 and finite, got {text!r}")
+    return value
+
+
 def _positive_float(text: str, name: str) -> float:
     from roadtwin.errors import InputError
 
@@ -279,6 +290,7 @@ def _cmd_up(args: argparse.Namespace) -> int:
         duration_s=args.duration,
         secure_bus=not args.insecure_bus,
         plc_alarms=tuple(args.plc_alarm or ()),
+        **({} if args.stop_budget is None else {"stop_budget_s": args.stop_budget}),
     )
 
 
@@ -628,6 +640,10 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--plc-alarm", action="append", default=None, metavar="[MACHINE:]ALARM",
                    help="the simulated PLC raises this alarm from its start (methane, estop, "
                    "fault, hydraulic, oil; every machine without MACHINE:); repeatable")
+    s.add_argument("--stop-budget", type=_seconds,
+                   default=None, metavar="S",
+                   help="seconds a stop waits for the services to exit by themselves before "
+                   "it kills the rest and exits 1 (default 4.5)")
     s.set_defaults(func=_cmd_up)
 
     s = sub.add_parser("status", help="the site's services: liveliness, Health, data rates")
