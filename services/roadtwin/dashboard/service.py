@@ -50,8 +50,9 @@ COUNTERS = ("messages.received", "ws.connects", "ws.sent", "ws.dropped", "login.
             "login.failed", "login.limited", "http.rejected.csrf", "http.rejected.bad_input",
             "http.rejected.auth", "history.queries", "history.errors", "commands.sent",
             "commands.executed", "commands.rejected", "commands.failed",
-            "commands.no_answer", "alarms.events", "alarms.stored", "alarms.store_errors",
-            "alarms.actions")  # fmt: skip
+            "commands.no_answer")  # fmt: skip
+#: The alarms' counters (roadtwin.dashboard.alarms).
+COUNTERS += ("alarms.events", "alarms.stored", "alarms.store_errors", "alarms.actions")
 #: How often the time-driven alarms (data stale, shelves ending) are evaluated (s).
 ALARM_TICK_S = 0.5
 

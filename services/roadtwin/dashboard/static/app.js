@@ -383,6 +383,9 @@ function showPose() {
   $('pose-quality').textContent = p.quality;
   $('pose-quality').className = p.quality === 'ok' ? '' : 'warn';
   $('pose-flags').textContent = p.flags.length ? p.flags.join(', ') : 'none';
+  // MachinePose v3: what the pose filter used (uwb, floor, inclinometer, odometry, ...); a
+  // rigid fit of the tags' fixes names none
+  $('pose-inputs').textContent = Array.isArray(p.inputs) && p.inputs.length ? p.inputs.join(', ') : 'tag fixes';
   const g = st.guidance;
   $('pose-lateral').textContent = g ? `${fmt(g.transverse_m)} m` : '–';
   $('pose-heading-err').textContent = g ? `${fmt(g.heading_err_deg, 2)}°` : '–';
