@@ -344,6 +344,13 @@ def test_the_camera_frames_the_selected_machine_on_a_100_m_roadway(roadway: Dash
         assert driver.execute_script(  # 0.35 m > 0.15 m: out of tolerance, coloured
             "return document.querySelector('#guidance-table tr[data-g=\"transverse\"]').classList.contains('out')")
         wait_js(driver, "return document.querySelector('#alarm-table tr[data-alarm=\"RH1:off_course\"]')")
+        # history: the slider scrubs the selected machine back through the store's poses
+        wait_js(driver, "const r = document.getElementById('scrub-range'); r.value = 0; "
+                "r.dispatchEvent(new Event('input')); return window.__twin.scrub !== null "
+                "&& document.getElementById('scrub-time').textContent.startsWith('HISTORY')")  # fmt: skip
+        wait_js(driver, "return window.__twin.ghosted().RH1")  # drawn as history, ghosted
+        driver.execute_script("document.getElementById('scrub-live').click()")
+        wait_js(driver, "return window.__twin.scrub === null && !window.__twin.ghosted().RH1")
         driver.execute_script("document.querySelector('#view-tools button[data-view=\"site\"]').click()")
         time.sleep(1.5)  # the charts fill a little for the screenshot (not an assertion)
         screenshot(driver, tmp_path, "roadway-3-machines")
