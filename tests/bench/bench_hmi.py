@@ -47,7 +47,7 @@ def main() -> None:
     for n_pts in (int(x) for x in a.axis_points.split(",")):
         g = Guidance(curved_axis(n_pts), tol, {"RH1": 0.6}, 500.0)
         xs = np.linspace(0.0, 500.0, N)
-        us = per_call_us(lambda i: g.of("RH1", xs[i], 1.0, 0.7, 3.0, 0.5), N, a.repeats)
+        us = per_call_us(lambda i, g=g, xs=xs: g.of("RH1", xs[i], 1.0, 0.7, 3.0, 0.5), N, a.repeats)
         pts = np.column_stack([xs, np.ones(N), np.full(N, 0.7)])
         t0 = time.perf_counter()
         g.table("RH1", pts, np.full(N, 3.0), np.full(N, 0.5))
