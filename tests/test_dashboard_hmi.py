@@ -332,6 +332,14 @@ def test_the_camera_frames_the_selected_machine_on_a_100_m_roadway(roadway: Dash
                 assert cam["y"] > cam["floorY"], (view, cam)
                 if machine == "RH1" and view == "chase":
                     screenshot(driver, tmp_path, "roadway")
+        # level 1: every machine, its data state, chainage, offset and alarms, in one table
+        wait_js(driver, "return document.querySelector('#overview tr[data-machine=\"RH1\"] td.alarms')"
+                ".dataset.priority === 'low'")  # fmt: skip
+        rows = driver.execute_script("return [...document.querySelectorAll('#overview tbody tr')]"
+                                     ".map(r => [...r.cells].map(c => c.textContent))")  # fmt: skip
+        assert [r[:4] for r in rows] == [["RH1", "live", "82.0 m", "+0.35 m"],
+                                         ["RH2", "live", "50.0 m", "-0.10 m"],
+                                         ["RH3", "live", "20.0 m", "+0.05 m"]], rows  # fmt: skip
         # the guidance against the straight 100 m axis: chainage, offset (left +), the face
         wait_js(driver, "return document.getElementById('g-chainage').textContent === '20.00 m'")
         assert text_of(driver, "g-transverse") == "+0.050 m L"

@@ -821,12 +821,43 @@ function tick() {
     if (m.edges.visible !== sel) { m.edges.visible = sel; m.ring.visible = sel; dirty = true; }
     twin.plcState[id] = plcState(id);
   }
+  showOverview();
   const ps = plcState(selected);
   const pill = $('plc-pill');
   pill.dataset.state = ps;
   pill.textContent = ps === 'none' ? '' : ps === 'good' ? `PLC ${fmtAge(plcAge(st))}` : ps === 'lost' ? 'PLC LINK LOST' : ps === 'stale' ? `PLC STALE ${fmtAge(plcAge(st))}` : 'PLC BAD';
   if (st && st.plc) showPlc();
   refreshSetpoints();
+}
+
+// level 1: every machine, its data state, where it is along the roadway, whether it is on
+// course, its alarms; a click selects it
+function showOverview() {
+  const tbody = $('overview').querySelector('tbody');
+  if (tbody.children.length !== site.machines.length) {
+    tbody.replaceChildren(...site.machines.map((m) => {
+      const tr = document.createElement('tr');
+      tr.dataset.machine = m.id;
+      tr.innerHTML = '<td class="id"></td><td class="state"></td><td class="chainage"></td><td class="transverse"></td><td class="alarms"></td>';
+      tr.children[0].textContent = m.id;
+      tr.onclick = () => { const s = $('machine-select'); s.value = m.id; s.dispatchEvent(new Event('change')); };
+      return tr;
+    }));
+  }
+  for (const tr of tbody.children) {
+    const id = tr.dataset.machine, st = machines[id], g = st.guidance;
+    const state = machineState(id), a = poseAge(st);
+    tr.classList.toggle('selected', id === selected);
+    tr.dataset.state = state;
+    tr.children[1].textContent = state === 'stale' && a !== null ? `stale ${fmtAge(a)}` : state;
+    tr.children[2].textContent = g ? `${fmt(g.chainage_m, 1)} m` : '–';
+    tr.children[3].textContent = g ? `${signed(g.transverse_m, 2)} m` : '–';
+    tr.children[3].className = `transverse${g && g.transverse_out ? ' out' : ''}`;
+    const mine = alarmSnap.summary.filter((x) => x.machine === id);
+    const top = mine.reduce((p, x) => Math.min(p, PRIO_RANK[x.priority]), 9);
+    tr.children[4].textContent = mine.length ? `${mine.length}` : '';
+    tr.children[4].dataset.priority = top === 9 ? '' : Object.keys(PRIO_RANK)[top];
+  }
 }
 
 // ------------------------------------------------------------------ login and commands
