@@ -123,7 +123,12 @@ def test_shelve_needs_a_reason_and_ends() -> None:
 def test_a_lost_plc_link_is_one_alarm_and_suppresses_the_plc_values() -> None:
     clock, events = Clock(), []
     e = engine(clock, events)
+    e.on_link("RH1", False)  # the collector's first Health, before it connected: no alarm yet
+    e.tick()
+    assert active(e) == set()
     e.on_plc("RH1", clock.t, plc(), [])
+    e.on_link("RH1", True)
+    assert active(e) == set()
     e.on_link("RH1", False)
     assert active(e) == {"RH1:plc_comm:active_unacked"}
     e.on_plc("RH1", clock.t, plc(3.0), [])  # a sample while the link is down: not judged
@@ -137,6 +142,14 @@ def test_a_lost_plc_link_is_one_alarm_and_suppresses_the_plc_values() -> None:
     e.tick()
     assert "RH1:plc_comm:active_unacked" in active(e)
     assert not [a for a in e.snapshot()["summary"] if a["machine"] == "RH2"]
+    # a PLC that never sends: down once the start-up grace (plc_stale_s) is over
+    late = engine(clock, [])
+    late.tick()
+    assert active(late) == set()
+    clock.t += 6 * NS
+    late.tick()
+    assert active(late) == {"RH1:plc_comm:active_unacked"}
+    assert "since the start" in late.snapshot()["summary"][0]["message"]
 
 
 def test_pose_stale_and_off_course() -> None:

@@ -15,7 +15,8 @@ Sources, per machine:
   ``[plc.commands] methane_limit_pct`` and the variables' ``alarm_high``
   (:mod:`roadtwin.plc.variables`);
 - ``plc_comm``: the PLC link is down (plc-collector's Health: ``<machine>.link_up`` 0) or the
-  machine's PLC data are older than ``[dashboard] plc_stale_after_s``. It *suppresses* the
+  machine's PLC data are older than ``[dashboard] plc_stale_after_s`` (a machine with a PLC
+  and no data yet: after that long from the start, not at the collector's first Health). It *suppresses* the
   PLC-value alarms: while the link is down their values are unknown, so they are neither
   raised nor cleared (one alarm for one cause, not twenty);
 - ``pose_stale``: the machine's pose is older than ``[dashboard] stale_after_s`` (data time);
@@ -144,6 +145,9 @@ class AlarmEngine:
         self._state = {m: _Machine() for m in self.machines}
         self._events: deque[dict[str, Any]] = deque(maxlen=self.log_events)
         self._pending: list[dict[str, Any]] = []
+        #: Start of the engine: a PLC link not up yet is given plc_stale_s to come up (the
+        #: collector's first Health, before it connected, is not an alarm at every start).
+        self._t0_ns = self.clock_ns()
 
     # ------------------------------------------------------------ transitions (lock held)
 
@@ -247,9 +251,10 @@ class AlarmEngine:
 
     def _plc_down(self, machine: str, now: int) -> bool:
         st = self._state[machine]
-        if st.link_up is False:
-            return True
-        return st.plc_t_ns > 0 and now - st.plc_t_ns > self.plc_stale_s * NS_PER_S
+        limit = self.plc_stale_s * NS_PER_S
+        if st.plc_t_ns == 0:  # no PLC data yet: down once the start-up grace is over
+            return machine in self.plc_machines and now - self._t0_ns > limit
+        return st.link_up is False or now - st.plc_t_ns > limit
 
     def _check_comm(self, machine: str, now: int) -> None:
         if machine not in self.plc_machines and self._state[machine].plc_t_ns == 0:
@@ -257,6 +262,7 @@ class AlarmEngine:
         st = self._state[machine]
         down = self._plc_down(machine, now)
         why = ("link down (plc-collector)" if st.link_up is False
+               else "no PLC data since the start" if st.plc_t_ns == 0
                else f"no PLC data for {(now - st.plc_t_ns) / NS_PER_S:.0f} s")  # fmt: skip
         self._set(machine, "plc_comm", down, why, now)
 
