@@ -193,6 +193,21 @@ def test_a_plc_outage_greys_the_plc_values(lab: DashRig, browser: Any, tmp_path:
     assert methane[3] == "≤ 1", methane
     assert driver.execute_script("return document.querySelector('#plc-table table[data-group=\"commands\"] "
                                  "tr[data-name=\"stop_cutting\"]') !== null")  # fmt: skip
+    # a sensor gone bad (OPC UA quality): that value struck through, not judged for alarms
+    from asyncua import ua
+
+    on_sim(lab, lab.sim.set_status, "RH1", "methane_pct", ua.StatusCodes.BadSensorFailure)
+    on_sim(lab, lab.sim.override, "RH1", "methane_pct", 3.0)
+    try:
+        wait_js(driver, f"return document.querySelector('{row}').className === 'bad'")
+        wait_js(driver, "return window.__twin.plcState.RH1 === 'bad'")
+        assert "PLC BAD" in text_of(driver, "plc-pill")
+        assert not driver.execute_script(
+            "return document.querySelector('#alarm-table tr[data-alarm=\"RH1:methane\"]')")
+    finally:
+        on_sim(lab, lab.sim.set_status, "RH1", "methane_pct", None)
+        on_sim(lab, lab.sim.override, "RH1", "methane_pct", None)
+    wait_js(driver, f"return document.querySelector('{row}').className === ''")
     on_sim(lab, lab.sim.drop_out)
     try:
         state = wait_js(driver, "const s = window.__twin.plcState.RH1; "

@@ -506,8 +506,9 @@ function showPlc() {
   const groups = [];
   const titles = { cutting: 'cutting', travel: 'travel', hydraulics: 'hydraulics', environment: 'environment', state: 'machine state', commands: 'requests' };
   for (const group of site.groups) {
-    const vars = site.variables.filter((v) => v.group === group && !v.writable && v.name in plc.values);
-    if (group === 'commands') vars.push(...site.variables.filter((v) => v.writable && v.name in plc.values));
+    const shown = (v) => v.name in plc.values || bad.has(v.name); // a bad value may come without one
+    const vars = site.variables.filter((v) => v.group === group && !v.writable && shown(v));
+    if (group === 'commands') vars.push(...site.variables.filter((v) => v.writable && shown(v)));
     if (!vars.length) continue;
     const t = document.createElement('table');
     t.className = 'plc-group';
@@ -526,10 +527,11 @@ function showPlc() {
       else if (invalid) tr.className = 'invalid';
       else if (alarm) tr.className = 'alarm';
       const limit = v.limit_high !== null ? `≤ ${v.limit_high}` : '';
-      for (const [cls, text] of [['label', v.label], ['val', valueText(v.name, x)], ['unit', v.unit || ''], ['limit', limit]]) {
+      const text = bad.has(v.name) && (x === null || x === undefined) ? 'bad' : valueText(v.name, x);
+      for (const [cls, text_] of [['label', v.label], ['val', text], ['unit', v.unit || ''], ['limit', limit]]) {
         const td = document.createElement('td');
         td.className = cls;
-        td.textContent = text;
+        td.textContent = text_;
         tr.append(td);
       }
       t.append(tr);
