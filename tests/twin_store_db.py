@@ -74,3 +74,19 @@ def scratch_database() -> Iterator[ScratchDb]:
         with conn.cursor() as cur:
             cur.execute(f"DROP DATABASE IF EXISTS `{db.name}`")
         conn.close()
+
+
+def migration_files(dialect: str) -> list[tuple[int, str]]:
+    """(version, name) of every migration file of schemas/sql/<dialect>/ (``0006_pose_sigma.sql``
+    -> (6, "pose_sigma")), in version order: what a fresh store must apply and record."""
+    root = Path(__file__).resolve().parents[1] / "schemas" / "sql" / dialect
+    out = []
+    for f in sorted(root.glob("*.sql")):
+        version, _, name = f.stem.partition("_")
+        out.append((int(version), name))
+    return sorted(out)
+
+
+def migration_versions(dialect: str) -> list[int]:
+    """The versions of migration_files(dialect)."""
+    return [v for v, _ in migration_files(dialect)]
