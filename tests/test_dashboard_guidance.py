@@ -218,3 +218,21 @@ def test_stored_alarm_events_are_counted_by_roadtwin_stats(tmp_path: Path) -> No
         figures = shift_alarms(src.scan("alarm"), t0, clock.t + NS)
     assert figures == {"alarms_raised": 3, "alarms_raised_high": 2, "alarms_raised_medium": 1,
                        "alarms_raised_low": 0, "alarms_acked": 1, "alarms_shelved": 1}  # fmt: skip
+
+
+def test_limit_alarms_have_a_deadband() -> None:
+    """ISA-18.2: a value hovering at its limit raises once, not at every sample."""
+    clock, events = Clock(), []
+    e = engine(clock, events)
+    for ch4 in (1.01, 0.99, 1.02, 0.97, 1.01):  # within 5 % below the 1 % limit: stays on
+        clock.t += NS
+        e.on_plc("RH1", clock.t, plc(ch4), [])
+    assert [ev["event"] for ev in events] == ["raise"]
+    e.on_plc("RH1", clock.t + NS, plc(0.94), [])
+    assert [ev["event"] for ev in events] == ["raise", "clear"]
+    g = {"transverse_m": 0.16, "transverse_tol_m": 0.15, "transverse_out": True}
+    e.on_pose("RH2", clock.t, g)
+    e.on_pose("RH2", clock.t + 1, {**g, "transverse_m": -0.13, "transverse_out": False})
+    assert "RH2:off_course:active_unacked" in active(e)  # 0.13 > 0.8 x 0.15: still on
+    e.on_pose("RH2", clock.t + 2, {**g, "transverse_m": 0.11, "transverse_out": False})
+    assert "RH2:off_course:returned_unacked" in active(e)

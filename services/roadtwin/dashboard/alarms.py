@@ -44,6 +44,10 @@ _log = logging.getLogger(__name__)
 
 NS_PER_S = 1_000_000_000
 PRIORITIES = ("high", "medium", "low")
+#: Deadbands (ISA-18.2: no chattering alarm): a limit alarm clears only below (1 - this) x its
+#: limit; off course only back within (1 - this) x the tolerance.
+LIMIT_DEADBAND = 0.05
+TOLERANCE_DEADBAND = 0.2
 ACTIONS = ("ack", "shelve", "unshelve")
 
 
@@ -158,6 +162,12 @@ class AlarmEngine:
         self._events.append(ev)
         self._pending.append(ev)
 
+    def _over(self, machine: str, code: str, value: float, limit: float, deadband: float) -> bool:
+        """value above limit, or still above (1 - deadband) x limit while the alarm is on."""
+        if self._alarms[(machine, code)].active:
+            return value > limit * (1.0 - deadband)
+        return value > limit
+
     def _set(self, machine: str, code: str, active: bool, message: str, t_ns: int) -> None:
         a = self._alarms[(machine, code)]
         if active and not a.active:
@@ -213,13 +223,15 @@ class AlarmEngine:
             self._set(machine, "fault", code != 0, f"fault code {int(code)}", now)
         ch4 = num("methane_pct")
         if ch4 is not None:
-            self._set(machine, "methane", ch4 > self.methane_limit_pct,
+            self._set(machine, "methane", self._over(machine, "methane", ch4,
+                                                     self.methane_limit_pct, LIMIT_DEADBAND),
                       f"methane {ch4:.2f} % (limit {self.methane_limit_pct:g} %)", now)  # fmt: skip
         for code_, name in (("hydraulic", "hydraulic_pressure_mpa"), ("oil", "oil_temperature_c")):
             x, var = num(name), pv.BY_NAME[name]
             if x is not None and var.alarm_high is not None:
                 unit = var.unit.display if var.unit else ""
-                self._set(machine, code_, x > var.alarm_high,
+                self._set(machine, code_, self._over(machine, code_, x, var.alarm_high,
+                                                     LIMIT_DEADBAND),
                           f"{var.label} {x:.1f} {unit} (limit {var.alarm_high:g} {unit})", now)  # fmt: skip
 
     def on_link(self, machine: str, up: bool) -> None:
@@ -245,7 +257,8 @@ class AlarmEngine:
                       f"pose {(now - t_ns) / NS_PER_S:.1f} s old", now)  # fmt: skip
             if guidance is not None and fresh:
                 e, tol = guidance["transverse_m"], guidance["transverse_tol_m"]
-                self._set(machine, "off_course", bool(guidance["transverse_out"]),
+                self._set(machine, "off_course",
+                          self._over(machine, "off_course", abs(e), tol, TOLERANCE_DEADBAND),
                           f"transverse {e:+.2f} m (tolerance ±{tol:g} m)", now)  # fmt: skip
         self._flush()
 
