@@ -1444,6 +1444,10 @@ def _dashboard(r: _Reader, value: Any) -> DashboardConfig:
                "cutting_head_length_m", "health_interval_s")  # fmt: skip
     r.positive(d, "dashboard", "roadway_width_m", "roadway_height_m", "roadway_length_m",
                "body_length_m", "body_width_m", "body_height_m", allow_zero=True)  # fmt: skip
+    r.positive(d, "dashboard", "plc_stale_after_s", "tolerance_transverse_m",
+               "tolerance_vertical_m", "tolerance_heading_deg", "tolerance_pitch_deg",
+               "alarm_shelve_max_s", "alarm_log_events")  # fmt: skip
+    r.positive(d, "dashboard", "design_height_m", allow_zero=True)
     r.ident(d.instance, "dashboard.instance")
     return d
 
