@@ -229,6 +229,37 @@ def test_commands_need_an_operator_and_are_signed_for_them_by_the_gateway(rig: D
 
 
 @pytest.mark.integration
+def test_alarm_actions_need_an_operator_and_a_real_alarm(rig: DashRig) -> None:
+    """(Before the rate-limit test: it uses up the logins of this address.) POST /api/alarm: the CSRF header, an operator (not a reader), an alarm that can take
+    the action; the summary is readable by any viewer. The acknowledgement is audited."""
+    name = rig.site.name
+    status, _, body = rig.http("GET", "/api/alarms")
+    assert status == 200 and {"summary", "shelved", "events"} <= set(body)
+    ack = {"machine": "RH1", "alarm": "pose_stale", "action": "ack", "reason": "seen"}
+    op = rig.login()
+    assert rig.http("POST", "/api/alarm", ack, cookie=op, csrf=False)[0] == 403
+    assert rig.http("POST", "/api/alarm", ack, cookie=rig.login(READER_USER, READER_PW))[0] == 403
+    assert rig.http("POST", "/api/alarm", ack)[0] == 401
+    assert rig.http("POST", "/api/alarm", {**ack, "alarm": "nope"}, cookie=op)[0] == 409
+    assert rig.http("POST", "/api/alarm", {**ack, "shelve_s": "x"}, cookie=op)[0] == 400
+    # a pose 30 s old raises pose_stale: now it can be acknowledged, once
+    rig.bus.put(pose(name, "RH1", 1.0, t_ns=time.time_ns() - 30 * NS))
+
+    def raised() -> bool:
+        _, _, b = rig.http("GET", "/api/alarms")
+        return any(a["alarm"] == "pose_stale" and not a["acked"] for a in b["summary"])
+
+    assert wait_until(raised, WAIT_S)
+    status, _, body = rig.http("POST", "/api/alarm", ack, cookie=op)
+    assert status == 200 and body["acked_by"] == "operator" and body["acked"] is True
+    assert rig.http("POST", "/api/alarm", ack, cookie=op)[0] == 409
+    _, _, snap = rig.http("GET", "/api/alarms")
+    assert any(e["event"] == "ack" and e["operator"] == "operator" and e["reason"] == "seen"
+               for e in snap["events"])  # fmt: skip
+    assert rig.counters()["alarms.actions"] == 1
+
+
+@pytest.mark.integration
 def test_viewing_login_needs_a_session_for_site_history_and_websocket(tmp_path: Path) -> None:
     gen = rig_fixture(tmp_path, with_plc=False, dashboard={"viewing": "login"})
     rig = next(gen)
@@ -340,33 +371,3 @@ def _listening(port: int) -> bool:
     with socket.socket() as s:
         return s.connect_ex(("127.0.0.1", port)) == 0
 
-
-@pytest.mark.integration
-def test_alarm_actions_need_an_operator_and_a_real_alarm(rig: DashRig) -> None:
-    """POST /api/alarm: the CSRF header, an operator (not a reader), an alarm that can take
-    the action; the summary is readable by any viewer. The acknowledgement is audited."""
-    name = rig.site.name
-    status, _, body = rig.http("GET", "/api/alarms")
-    assert status == 200 and {"summary", "shelved", "events"} <= set(body)
-    ack = {"machine": "RH1", "alarm": "pose_stale", "action": "ack", "reason": "seen"}
-    op = rig.login()
-    assert rig.http("POST", "/api/alarm", ack, cookie=op, csrf=False)[0] == 403
-    assert rig.http("POST", "/api/alarm", ack, cookie=rig.login(READER_USER, READER_PW))[0] == 403
-    assert rig.http("POST", "/api/alarm", ack)[0] == 401
-    assert rig.http("POST", "/api/alarm", {**ack, "alarm": "nope"}, cookie=op)[0] == 409
-    assert rig.http("POST", "/api/alarm", {**ack, "shelve_s": "x"}, cookie=op)[0] == 400
-    # a pose 30 s old raises pose_stale: now it can be acknowledged, once
-    rig.bus.put(pose(name, "RH1", 1.0, t_ns=time.time_ns() - 30 * NS))
-
-    def raised() -> bool:
-        _, _, b = rig.http("GET", "/api/alarms")
-        return any(a["alarm"] == "pose_stale" and not a["acked"] for a in b["summary"])
-
-    assert wait_until(raised, WAIT_S)
-    status, _, body = rig.http("POST", "/api/alarm", ack, cookie=op)
-    assert status == 200 and body["acked_by"] == "operator" and body["acked"] is True
-    assert rig.http("POST", "/api/alarm", ack, cookie=op)[0] == 409
-    _, _, snap = rig.http("GET", "/api/alarms")
-    assert any(e["event"] == "ack" and e["operator"] == "operator" and e["reason"] == "seen"
-               for e in snap["events"])  # fmt: skip
-    assert rig.counters()["alarms.actions"] == 1
