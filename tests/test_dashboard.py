@@ -230,8 +230,9 @@ def test_commands_need_an_operator_and_are_signed_for_them_by_the_gateway(rig: D
 
 @pytest.mark.integration
 def test_alarm_actions_need_an_operator_and_a_real_alarm(rig: DashRig) -> None:
-    """(Before the rate-limit test: it uses up the logins of this address.) POST /api/alarm: the CSRF header, an operator (not a reader), an alarm that can take
-    the action; the summary is readable by any viewer. The acknowledgement is audited."""
+    """POST /api/alarm: the CSRF header, an operator (not a reader), an alarm that can take
+    the action; the summary is readable by any viewer. The acknowledgement is audited.
+    (Before the rate-limit test: that one uses up this address's logins.)"""
     name = rig.site.name
     status, _, body = rig.http("GET", "/api/alarms")
     assert status == 200 and {"summary", "shelved", "events"} <= set(body)
