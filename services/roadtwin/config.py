@@ -16,6 +16,7 @@ import dataclasses
 import itertools
 import logging
 import math
+import os
 import tomllib
 import typing
 from collections.abc import Mapping
@@ -29,6 +30,7 @@ from numpy.typing import NDArray
 
 from roadtwin import keys
 from roadtwin.bus_config import AuthConfig, BusConfig, TlsConfig
+from roadtwin.constants import DEFAULT_HEALTH_INTERVAL_S, DEFAULT_MAX_AHEAD_S
 from roadtwin.errors import ConfigError
 from roadtwin.geometry.chan import ANCHOR_RANK_RTOL
 from roadtwin.geometry.nlos_prior import NlosModeModel
@@ -79,11 +81,15 @@ class SiteSection:
     #: How far ahead of the receiving host's own clock a message's time may be (s). Every
     #: service refuses and counts (``rejected_future``) input dated further ahead, so one
     #: poisoned time cannot move a watermark or a "latest" (issue 10).
-    max_ahead_s: float = 5.0
+    max_ahead_s: float = DEFAULT_MAX_AHEAD_S
     #: Deprecated (issue 20): the roadway is [site.roadway] (SiteConfig.roadway). An old file's
     #: axis line, from axis_start_m towards axis_end_m, is converted to it at load.
     axis_start_m: tuple[float, ...] = ()
     axis_end_m: tuple[float, ...] = ()
+    #: The radio channel of the simulated anchors (sim-anchors, `roadtwin up`): "nlos" (Markov
+    #: NLOS episodes), "los" or "realistic" (heavy tails, antenna pattern, anchor clock
+    #: residuals, burst losses; roadtwin.sim.files.CHANNELS).
+    sim_channel: Literal["nlos", "los", "realistic"] = "nlos"
 
 
 @dataclass(frozen=True)
@@ -161,7 +167,7 @@ class IngestConfig:
     #: A MAC counter (the sender's Unix time, us) further than this from this host's clock is
     #: refused as stale (s): replay protection that survives an ingest restart.
     mac_window_s: float = 5.0
-    health_interval_s: float = 5.0
+    health_interval_s: float = DEFAULT_HEALTH_INTERVAL_S
     instance: str = "main"
 
 
@@ -256,11 +262,16 @@ class LocatorConfig:
     #: MCKF: frames go through the NLOS mode bank (per-link clear/obstructed hypotheses with
     #: link bias states, roadtwin.geometry.nlos_modes); false: the single-hypothesis chain.
     nlos_modes: bool = True
+    #: How frames couple to the filter (roadtwin.locator.chain.decide_chain, as `roadtwin
+    #: locate --coupling`): auto (the mode bank for the MCKF when nlos_modes, else the tight
+    #: MC-EKF; loose for the KF), loose (the paper's chain), tight, modes. A combination no
+    #: chain runs is refused when the locator starts (roadtwin.locator.settings).
+    coupling: Literal["auto", "loose", "tight", "modes"] = "auto"
     #: [locator.nlos]: the bank's prior of the links: mean sojourns clear / obstructed (s), a
     #: new episode's bias N(mean, sigma^2) (m), the extra spread of an obstructed reception
     #: (m), the share of gross errors, hypotheses kept (NlosModeModel holds the defaults).
     nlos: NlosModeModel = field(default_factory=NlosModeModel)
-    health_interval_s: float = 5.0
+    health_interval_s: float = DEFAULT_HEALTH_INTERVAL_S
     #: Service: a micro-batch of pending frames is solved at most this often (ms).
     batch_ms: float = 5.0
     #: Service: frames waiting for the worker; beyond this they are dropped and counted.
@@ -299,7 +310,7 @@ class PoseConfig:
     fit_rms_bad_m: float = 0.15
     #: A used tag whose fix is this far from the fitted pose is flagged "tag_residual:<tag>" (m).
     tag_residual_m: float = 0.10
-    health_interval_s: float = 5.0
+    health_interval_s: float = DEFAULT_HEALTH_INTERVAL_S
     instance: str = "main"
 
 
@@ -314,7 +325,7 @@ class StoreConfig:
     spool_dir: str = ""
     batch_size: int = 500
     flush_interval_ms: float = 1000.0
-    health_interval_s: float = 5.0
+    health_interval_s: float = DEFAULT_HEALTH_INTERVAL_S
     #: MySQL url with DDL rights (migrations, partitions); "" = use url.
     admin_url: str = ""
     admin_password_file: str = ""
@@ -359,7 +370,7 @@ class FoxgloveConfig:
     tls_private_key: str = ""
     #: Messages queued per client before its oldest is dropped (a slow client loses data).
     backlog: int = 1024
-    health_interval_s: float = 5.0
+    health_interval_s: float = DEFAULT_HEALTH_INTERVAL_S
     instance: str = "main"
 
 
@@ -418,7 +429,7 @@ class DashboardConfig:
     boom_length_m: float = 1.2
     cutting_head_radius_m: float = 0.3
     cutting_head_length_m: float = 0.5
-    health_interval_s: float = 5.0
+    health_interval_s: float = DEFAULT_HEALTH_INTERVAL_S
     instance: str = "main"
     #: PLC values older than this (their OPC UA source time) are shown stale (s).
     plc_stale_after_s: float = 5.0
@@ -518,7 +529,7 @@ class PlcConfig:
     reconnect_max_s: float = 10.0
     #: Longest wait for one OPC UA request (s).
     request_timeout_s: float = 4.0
-    health_interval_s: float = 5.0
+    health_interval_s: float = DEFAULT_HEALTH_INTERVAL_S
     instance: str = "main"
     sim: PlcSimConfig = field(default_factory=PlcSimConfig)
     commands: PlcCommandsConfig = field(default_factory=lambda: PlcCommandsConfig())
@@ -1052,6 +1063,19 @@ def _bus(r: _Reader, value: Any) -> tuple[BusConfig, BusConfig | None, AclSettin
 
 
 PLC_POLICIES = ("None", "Basic256Sha256", "Aes256_Sha256_RsaPss")
+#: OPC UA message security modes (roadtwin.plc.security.MODES maps them to asyncua's).
+PLC_MODES = ("Sign", "SignAndEncrypt")
+
+
+def check_server_policy(entry: str) -> None:
+    """ConfigError unless ``entry`` is ``None`` or ``POLICY:MODE`` ([plc.sim] policies); the
+    names only, so that reading a site file needs no asyncua (roadtwin.plc.security maps them)."""
+    policy, _, mode = entry.partition(":")
+    if entry != "None" and (policy not in PLC_POLICIES[1:] or mode not in PLC_MODES):
+        raise ConfigError(
+            f"security policy {entry!r}: expected None or POLICY:MODE with POLICY in "
+            f"{', '.join(PLC_POLICIES[1:])} and MODE in {', '.join(PLC_MODES)}"
+        )
 
 
 def _opc_endpoint(r: _Reader, value: str, key: str) -> None:
@@ -1136,6 +1160,20 @@ class PlcCommandsConfig:
     operators: Mapping[str, OperatorGrant] = field(default_factory=dict)
     #: Machine -> its command list (target names); a machine not named has every target.
     machines: Mapping[str, tuple[str, ...]] = field(default_factory=dict)
+    #: Targets whose commands take the collector's safety lane (a lane of their own that a
+    #: flood of other commands cannot fill); a numeric target set to a value that does not
+    #: move the machine (a speed to 0) takes it too. Names not among the targets are ignored.
+    safety_targets: tuple[str, ...] = ("stop_cutting", "stop_travel", "emergency_stop_request")
+    #: Authenticated commands per key and lane: a token bucket (refill per s, burst);
+    #: beyond it refused (check rate_limited).
+    identity_rate_per_s: float = 10.0
+    identity_burst: int = 20
+    #: Refusals per claimed identity that get their own audit row, log line and answer (a
+    #: token bucket); beyond it they are counted per window in command_reject_summary.
+    reject_detail_per_s: float = 5.0
+    reject_detail_burst: int = 20
+    #: Commands waiting for their signature check, per key and lane (oldest dropped beyond).
+    lane_size: int = 64
 
     def machine_targets(self, machine: str) -> tuple[str, ...]:
         return self.machines.get(machine, tuple(self.targets))
@@ -1190,6 +1228,8 @@ def _plc_commands(r: _Reader, value: Any, machine_ids: list[str]) -> PlcCommands
     operators_v, machines_v = table.pop("operators", None), table.pop("machines", None)
     cfg = r.section(PlcCommandsConfig, table, key)
     r.positive(cfg, key, "max_age_s", "methane_limit_pct", "rate_window_s")
+    r.positive(cfg, key, "identity_rate_per_s", "identity_burst", "reject_detail_per_s",
+               "reject_detail_burst", "lane_size")
     targets = cfg.targets
     if targets_v is not None:
         targets = {r.ident(n, f"{key}.targets.{n}"): _command_target(r, n, v, f"{key}.targets.{n}")
@@ -1248,11 +1288,9 @@ def _plc(r: _Reader, value: Any, machine_ids: list[str]) -> PlcConfig:
     r.positive(sim, "plc.sim", "update_interval_ms", "dropout_s")
     r.positive(sim, "plc.sim", "start_unix_ns", allow_zero=True)
     _opc_endpoint(r, sim.endpoint, "plc.sim.endpoint")
-    from roadtwin.plc.security import server_policy_type  # asyncua only when [plc] is read
-
     for i, entry in enumerate(sim.policies):
         try:
-            server_policy_type(entry)
+            check_server_policy(entry)
         except ConfigError as exc:
             raise r.error(f"plc.sim.policies[{i}]", str(exc)) from None
     if plc.machine and plc.machine not in machine_ids:
@@ -1487,3 +1525,49 @@ def load_site(path: str | Path | None = None) -> SiteConfig:
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{source}: invalid TOML: {exc}") from None
     return parse_site(data, source)
+
+
+# --------------------------------------------------------------------------------------------
+# The site check's look at the disk (issue 22): what the site file names must be usable.
+
+
+def _writable_file_path(path: Path) -> str | None:
+    """Why a file at ``path`` cannot be created or written (None: it can). Tried, not
+    guessed from mode bits (root passes those): the nearest existing folder gets a probe
+    file, an existing file is opened for appending (nothing written)."""
+    if path.is_dir():
+        return f"{path} is a directory"
+    if path.exists():
+        try:
+            with open(path, "ab"):
+                pass
+        except OSError as exc:
+            return f"{path} cannot be written: {exc.strerror or exc}"
+        return None
+    parent = path.parent
+    while not parent.exists():
+        if parent == parent.parent:
+            break
+        parent = parent.parent
+    if not parent.is_dir():
+        return f"{parent} is not a directory"
+    probe = parent / f".roadtwin-check-{os.getpid()}"
+    try:
+        fd = os.open(probe, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as exc:
+        return f"cannot create files in {parent}: {exc.strerror or exc}"
+    return None
+
+
+def check_site_paths(site: SiteConfig) -> None:
+    """ConfigError naming the key when a path the site's services write is unusable: the
+    store's SQLite file (``[store] sqlite_path``, when ``[store] url`` is empty). Run by
+    ``roadtwin check`` and before ``roadtwin up`` starts anything, so a bad path fails at
+    once, with its key, not 10 s into the run."""
+    if not site.store.url:
+        why = _writable_file_path(Path(site.store.sqlite_path))
+        if why is not None:
+            raise ConfigError(f"{site.source}: [store] sqlite_path = {site.store.sqlite_path!r}:"
+                              f" {why}")

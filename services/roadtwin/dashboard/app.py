@@ -8,7 +8,8 @@ Routes::
     GET  /vendor/uplot/... uPlot (the charts) from node_modules, the same way
     GET  /api/session      {user, role, viewing} of this browser (no secret in it)
     POST /api/login        {user, password} -> session cookie (HttpOnly, SameSite=Strict,
-                           Secure under TLS); 401 wrong, 429 rate limited
+                           Secure under TLS); 401 wrong, 429 this address is past its
+                           failures (an account past its failures is delayed, never locked)
     POST /api/logout
     GET  /api/site         the scene: roadway, axis, anchors, machines, units, command targets
     GET  /api/history      ?machine=RH1&since_s=300 or &from_ns=..&to_ns=..: poses, PLC samples
@@ -51,6 +52,7 @@ from starlette.websockets import WebSocket, WebSocketDisconnect
 
 from roadtwin import keys
 from roadtwin.config import SiteConfig
+from roadtwin.constants import NS_PER_S
 from roadtwin.dashboard.auth import (
     COOKIE,
     ROLE_OPERATOR,
@@ -63,16 +65,17 @@ from roadtwin.dashboard.gateway import Gateway
 from roadtwin.dashboard.history import HistoryError, HistoryReader
 from roadtwin.dashboard.hub import Hub
 from roadtwin.dashboard.scene import scene
-from roadtwin.plc.security import SecurityError
+from roadtwin.passwords import SecurityError
 from roadtwin.services import Counters
 
 _log = logging.getLogger(__name__)
 
-NS_PER_S = 1_000_000_000
 #: The header every POST must carry.
 CSRF_HEADER = "x-roadtwin"
 #: Longest accepted history range (s): a day.
 MAX_RANGE_S = 86_400.0
+#: Largest time the store holds (int64 ns): a larger from_ns / to_ns is a 400, not an overflow.
+T_NS_MAX = 2**63 - 1
 #: Longest command reason (characters).
 MAX_REASON = 200
 #: Longest login body (bytes).
@@ -87,9 +90,20 @@ def repo_node_modules() -> Path:
     return Path(__file__).resolve().parents[3] / "node_modules"
 
 
+def packaged_vendor() -> Path:
+    """roadtwin/dashboard/vendor: the npm files a wheel carries (copied there by setup.py)."""
+    return Path(__file__).resolve().parent / "vendor"
+
+
 def three_dir(site: SiteConfig) -> Path:
-    base = Path(site.dashboard.node_modules) if site.dashboard.node_modules else repo_node_modules()
-    return base / "three"
+    """three.js: [dashboard] node_modules if set; else the source checkout's node_modules
+    (npm ci); else the copy built into the wheel."""
+    if site.dashboard.node_modules:
+        return Path(site.dashboard.node_modules) / "three"
+    repo = repo_node_modules() / "three"
+    if (repo / "build" / "three.module.js").exists() or not packaged_vendor().is_dir():
+        return repo
+    return packaged_vendor() / "three"
 
 
 class Dashboard:
@@ -193,8 +207,16 @@ class Dashboard:
         limit_keys = (f"addr:{addr}", f"user:{user}")
         if self.limiter.limited(*limit_keys):
             self.counters.count("login.limited")
+            _log.warning("dashboard: login refused (source past its failures) user=%r addr=%s",
+                         user, addr)  # fmt: skip
             return JSONResponse({"error": "too many failed logins; wait and retry"},
                                 status_code=429)  # fmt: skip
+        delay_s = self.limiter.delay_s(limit_keys[1])
+        if delay_s > 0:  # the account is being guessed at: slow down, never lock out
+            self.counters.count("login.delayed")
+            _log.warning("dashboard: login for user=%r delayed %.2f s (failures on the account)"
+                         " addr=%s", user, delay_s, addr)  # fmt: skip
+            await asyncio.sleep(delay_s)
         try:
             role = await run_in_threadpool(check_password, self.cfg.users_file, user, password)
         except SecurityError as exc:
@@ -247,7 +269,7 @@ class Dashboard:
         except (KeyError, ValueError, OverflowError):
             return self.refuse("bad_input", 400,
                                "expected since_s (0 < s <= 86400) or from_ns [to_ns] (integer ns)")  # fmt: skip
-        if not (0 <= from_ns <= to_ns) or (to_ns - from_ns) > MAX_RANGE_S * NS_PER_S \
+        if not (0 <= from_ns <= to_ns <= T_NS_MAX) or (to_ns - from_ns) > MAX_RANGE_S * NS_PER_S \
                 or not 2 <= max_points <= self.cfg.history_max_points:  # fmt: skip
             return self.refuse("bad_input", 400, "range must be 0 <= from_ns <= to_ns, at most a "
                                f"day; 2 <= max_points <= {self.cfg.history_max_points}")  # fmt: skip

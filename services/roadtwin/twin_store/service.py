@@ -40,8 +40,8 @@ from typing import TYPE_CHECKING, Any
 from urllib.parse import quote, urlsplit, urlunsplit
 
 from roadtwin import keys
-from roadtwin.config import SiteConfig, StoreConfig
-from roadtwin.errors import ConfigError
+from roadtwin.config import SiteConfig, SiteSection, StoreConfig
+from roadtwin.errors import ConfigError, RoadtwinError
 from roadtwin.messages import Health
 from roadtwin.services import SYSTEM_CLOCK, AheadGuard, Clock, Inbox, ServiceLoop
 from roadtwin.twin_store.backend import (
@@ -52,8 +52,9 @@ from roadtwin.twin_store.backend import (
     MySQLBackend,
     SQLiteBackend,
 )
+from roadtwin.twin_store.rows import set_command_verifier
 from roadtwin.twin_store.spool import Spool
-from roadtwin.twin_store.store import BATCH_SIZE, FLUSH_INTERVAL_MS, TwinStore
+from roadtwin.twin_store.store import TwinStore
 
 if TYPE_CHECKING:  # pragma: no cover - typing only
     from roadtwin.bus import Bus
@@ -61,16 +62,16 @@ if TYPE_CHECKING:  # pragma: no cover - typing only
 _log = logging.getLogger(__name__)
 
 SERVICE = "twin-store"
-#: Health period when the site file gives none.
-DEFAULT_HEALTH_INTERVAL_S = 5.0
 #: Longest the loop waits for a message before running the store's periodic work.
 TICK_S = 0.05
 #: While the database stays unusable, its cause is logged again this often (s).
 BACKEND_DOWN_LOG_S = 60.0
-#: Default of [site] max_ahead_s when the site config gives none (s).
-DEFAULT_MAX_AHEAD_S = 5.0
 #: Log one warning per this many messages refused as dated in the future (the first always).
 FUTURE_LOG_EVERY = 1000
+
+
+#: The [store] defaults, for settings built without a site file (tests, tools).
+_STORE = StoreConfig()
 
 
 @dataclass(frozen=True)
@@ -82,17 +83,17 @@ class StoreSettings:
     admin_url: str
     sqlite_path: Path
     spool_dir: Path
-    batch_size: int = BATCH_SIZE
-    flush_interval_ms: int = FLUSH_INTERVAL_MS
-    health_interval_s: float = DEFAULT_HEALTH_INTERVAL_S
-    instance: str = "main"
+    batch_size: int = _STORE.batch_size
+    flush_interval_ms: int = int(_STORE.flush_interval_ms)
+    health_interval_s: float = _STORE.health_interval_s
+    instance: str = _STORE.instance
     #: Days of time series kept: the hourly maintenance drops older MySQL day partitions and
     #: deletes older SQLite rows (0: keep everything).
-    retention_days: int = 0
+    retention_days: int = _STORE.retention_days
     #: Days of health_history kept (the hourly maintenance deletes older rows; 0: keep all).
-    health_history_days: int = StoreConfig.health_history_days
+    health_history_days: int = _STORE.health_history_days
     #: [site] max_ahead_s: messages dated further ahead of this host's clock are refused (s).
-    max_ahead_s: float = DEFAULT_MAX_AHEAD_S
+    max_ahead_s: float = SiteSection.max_ahead_s
 
 
 def _get(obj: Any, name: str, default: Any = None) -> Any:
@@ -140,15 +141,15 @@ def settings_from_site(site_config: Any) -> StoreSettings:
         admin_url=admin_url,
         sqlite_path=Path(_get(store, "sqlite_path", "") or var_dir / "roadtwin.sqlite3"),
         spool_dir=Path(_get(store, "spool_dir", "") or var_dir / "spool"),
-        batch_size=int(_get(store, "batch_size", BATCH_SIZE)),
-        flush_interval_ms=int(_get(store, "flush_interval_ms", FLUSH_INTERVAL_MS)),
-        health_interval_s=float(_get(store, "health_interval_s", DEFAULT_HEALTH_INTERVAL_S)),
-        instance=str(_get(store, "instance", "main") or "main"),
-        retention_days=int(_get(store, "retention_days", 0) or 0),
+        batch_size=int(_get(store, "batch_size", _STORE.batch_size)),
+        flush_interval_ms=int(_get(store, "flush_interval_ms", _STORE.flush_interval_ms)),
+        health_interval_s=float(_get(store, "health_interval_s", _STORE.health_interval_s)),
+        instance=str(_get(store, "instance", _STORE.instance) or _STORE.instance),
+        retention_days=int(_get(store, "retention_days", _STORE.retention_days) or 0),
         health_history_days=int(
-            _get(store, "health_history_days", StoreConfig.health_history_days) or 0
+            _get(store, "health_history_days", _STORE.health_history_days) or 0
         ),
-        max_ahead_s=float(_get(site, "max_ahead_s", DEFAULT_MAX_AHEAD_S)),
+        max_ahead_s=float(_get(site, "max_ahead_s", SiteSection.max_ahead_s)),
     )
 
 
@@ -228,6 +229,7 @@ def main(
     started TwinStore once subscribed.
     """
     settings = settings_from_site(site)
+    set_command_verifier(command_verifier(site))
     be = backend if backend is not None else make_backend(settings)
     svc = _Service(settings, be, site if isinstance(site, SiteConfig) else None, clock)
     loop = ServiceLoop(SERVICE, settings.site, settings.instance, counters=svc.counters,
@@ -248,6 +250,35 @@ def main(
             finish=lambda: [svc.submit(m) for m in inbox.drain()],
             keep_final=svc.keep_final,
         )
+
+
+def command_verifier(site: Any) -> Callable[[object], bool | None] | None:
+    """A MachineCommand signature check with the operators' public keys of ``[plc.commands]
+    operators_file`` (the documented canonical encoding, :mod:`roadtwin.command_signing`: a
+    neutral module), so machine_command says which rows authenticated; None when the file
+    is not there (the column stays NULL until the collector's result says)."""
+    path = _get(_get(_get(site, "plc"), "commands"), "operators_file", "")
+    if not path:
+        return None
+    from roadtwin.command_signing import load_operator_keys, verify
+
+    try:
+        keys_ = load_operator_keys(path)
+    except RoadtwinError as exc:
+        _log.warning("%s: operators file unreadable, commands not verified here: %s", SERVICE, exc)
+        return None
+
+    def check(msg: object) -> bool | None:
+        key = keys_.get(str(getattr(msg, "key_id", "")))
+        if key is None or key.operator != getattr(msg, "operator", None):
+            return False
+        try:
+            return verify(msg, key.public_key)  # type: ignore[arg-type]
+        except (TypeError, ValueError):
+            return False
+
+    _log.info("%s: command signatures checked with %d operator key(s)", SERVICE, len(keys_))
+    return check
 
 
 class _Service:
