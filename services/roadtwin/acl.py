@@ -27,6 +27,14 @@ The policy is default deny. Per identity:
   may also query liveliness (ingress ``liveliness_query``, ``declare_liveliness_subscriber``;
   egress ``liveliness_token``) on ``@live/**`` (a verbatim chunk: ``**`` does not reach it).
 
+- **recovery** (issue 22, zenoh advanced pub/sub, keys ``<key>/@adv/pub/...``, see
+  roadtwin.bus): a publisher of outputs (not Health) may put heartbeats, declare its cache's
+  queryable and its liveliness token under ``<output>/@adv/pub/**`` of each of its own
+  outputs, and is told of queries and subscribers there; a recovering reader (twin-store,
+  archiver) may subscribe, query and watch liveliness under ``<read>/@adv/pub/**`` of what
+  it reads, and is told of heartbeats, queryables and tokens there. Nothing else under
+  ``@adv`` (subscriber tokens, other identities' keys) is allowed.
+
 The router's own session (its Health) is not a transport face: the access control does not
 apply to it.
 """
@@ -39,6 +47,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from roadtwin import keys
+from roadtwin.bus import ADV_CHUNK
 from roadtwin.config import SiteConfig
 from roadtwin.errors import ConfigError
 
@@ -87,6 +96,9 @@ class Grant:
     live: str = ""
     #: May query and watch the liveliness tokens of the site.
     reads_liveliness: bool = False
+    #: Subscribes with recovery (zenoh advanced subscriber): may read the ``@adv`` keys of
+    #: what it reads (issue 22).
+    recovers: bool = False
 
 
 def identity(service: str, instance: str) -> str:
@@ -96,14 +108,14 @@ def identity(service: str, instance: str) -> str:
 
 def _service(site: str, service: str, instance: str, outputs: Iterable[str],
              output_kinds: Iterable[str], reads: Iterable[str] = (),
-             reads_liveliness: bool = False) -> Grant:  # fmt: skip
+             reads_liveliness: bool = False, recovers: bool = False) -> Grant:  # fmt: skip
     health = keys.health_key(site, service, instance)
     return Grant(
         identity=identity(service, instance), service=service, instance=instance,
         publishes=(*outputs, health),
         queryables=(*(keys.kind_wildcard(site, k) for k in output_kinds), health),
         reads=tuple(reads), live=keys.live_key(site, service, instance),
-        reads_liveliness=reads_liveliness,
+        reads_liveliness=reads_liveliness, recovers=recovers,
     )  # fmt: skip
 
 
@@ -140,8 +152,8 @@ def grants(site: SiteConfig) -> tuple[Grant, ...]:
                  [k for m in plc for k in (keys.plc_key(name, m), keys.cmd_result_key(name, m))],
                  [keys.KIND_PLC, keys.KIND_CMD_RESULT],
                  [keys.cmd_key(name, m) for m in plc]),
-        _service(name, "twin-store", site.store.instance, [], [], everything, True),
-        _service(name, "archiver", "main", [], [], everything, True),
+        _service(name, "twin-store", site.store.instance, [], [], everything, True, True),
+        _service(name, "archiver", "main", [], [], everything, True, True),
         _service(name, FOXGLOVE, _instance(site, "foxglove"), [], [], everything, True),
         _service(name, DASHBOARD, _instance(site, DASHBOARD),
                  [keys.cmd_key(name, m) for m in machines], [keys.KIND_CMD], everything, True),
@@ -174,6 +186,24 @@ def _roots(site: str, g: Grant) -> tuple[str, ...]:
     if any(k.startswith(keys.SIM_ROOT + "/") for k in g.publishes):
         roots.append(f"{keys.SIM_ROOT}/{site}/**")
     return tuple(roots)
+
+
+def adv_keys(key_exprs: Iterable[str]) -> tuple[str, ...]:
+    """The advanced pub/sub keys (``<k>/@adv/pub/**``) under each key expression."""
+    return tuple(f"{k}/{ADV_CHUNK}/pub/**" for k in key_exprs)
+
+
+def _recovering_outputs(g: Grant) -> tuple[str, ...]:
+    """The outputs an identity publishes on recovering publishers: all but its Health and the
+    simulator's truth (roadtwin.services publishes those plainly)."""
+    out = []
+    for k in g.publishes:
+        if k.startswith(keys.SIM_ROOT + "/") or "*" in k:
+            continue
+        if keys.parse_key(k).kind == keys.KIND_HEALTH:
+            continue
+        out.append(k)
+    return tuple(out)
 
 
 def _rule(rule_id: str, messages: list[str], flows: list[str], key_exprs: Iterable[str]) -> dict:
@@ -224,6 +254,14 @@ def policy(site: SiteConfig) -> dict[str, Any]:
             [live] if g.reads_liveliness else [])  # fmt: skip
         add("read-liveliness-tokens", [LIVELINESS_TOKEN], [EGRESS],
             [live] if g.reads_liveliness else [])  # fmt: skip
+        adv_out = adv_keys(_recovering_outputs(g))
+        add("recovery-publish", [PUT, DECLARE_QUERYABLE, LIVELINESS_TOKEN], [INGRESS], adv_out)
+        add("recovery-publish-in", [QUERY, DECLARE_SUBSCRIBER], [EGRESS], adv_out)
+        adv_in = adv_keys(g.reads) if g.recovers else ()
+        add("recovery-read", [DECLARE_SUBSCRIBER, QUERY, LIVELINESS_QUERY,
+                              DECLARE_LIVELINESS_SUBSCRIBER], [INGRESS], adv_in)  # fmt: skip
+        add("recovery-read-data", [PUT, REPLY, DECLARE_QUERYABLE, LIVELINESS_TOKEN], [EGRESS],
+            adv_in)  # fmt: skip
         subjects.append(_subject(site, g.identity))
         policies.append({"id": g.identity, "rules": ids, "subjects": [g.identity]})
     return {"enabled": True, "default_permission": "deny", "rules": rules,

@@ -22,6 +22,19 @@ BusError naming the endpoints. zenoh's own ``connect/timeout_ms`` is bounded by 
 that time (``-1``, "wait forever", included), and each attempt runs in a helper thread while the
 calling thread waits, so SIGINT/SIGTERM (or the ``stop`` event) end the wait at once: ``open``
 then raises BusError saying it was stopped while connecting.
+
+At-least-once (issue 22): zenoh's advanced publishers and subscribers (``zenoh.ext``), not a
+protocol of our own. ``publisher(..., recover=True)`` (what every service's outputs use) keeps
+the last RECOVERY_CACHE_SAMPLES samples of its key in a cache answering queries, numbers its
+samples and sends a heartbeat of the last number every RECOVERY_HEARTBEAT_S; it declares a
+liveliness token so late subscribers find it. ``subscribe(..., recover=True)`` (twin-store,
+archiver) asks every such publisher for its cache when it (re)starts (samples at most
+RECOVERY_HISTORY_S old), notices missed numbers (by the heartbeat or the next sample) and
+fetches them from the cache; what the cache no longer holds is a miss: counted
+(``missed``, ``miss_events``), logged, and handed to ``on_miss``. Its keys are
+``<key>/@adv/pub/<zid>/<eid>/<meta>`` (:data:`ADV_CHUNK`; the router's policy allows them per
+identity, roadtwin.acl). A recovered sample may already have been received: the subscriber's
+owner de-duplicates by its keys (the store's primary keys, the archiver's (key, t_ns)).
 """
 
 from __future__ import annotations
@@ -39,11 +52,12 @@ from types import FrameType
 from typing import Any, Generic, Self, TypeVar
 
 import zenoh
+import zenoh.ext as zext
 
 from roadtwin import keys
 from roadtwin.bus_config import MODES, PROTOCOLS, TLS_PROTOCOLS, BusConfig, TlsConfig  # noqa: F401 (re-exported)
 from roadtwin.errors import ConfigError, InputError, RoadtwinError
-from roadtwin.messages import REGISTRY, Message
+from roadtwin.messages import REGISTRY, Health, Message
 
 _log = logging.getLogger(__name__)
 
@@ -66,11 +80,24 @@ CONNECT_POLL_S = 0.05
 #: zenoh config key of the time one open may wait for its connect endpoints (ms, -1 = forever).
 ZENOH_CONNECT_TIMEOUT = "connect/timeout_ms"
 
+#: At-least-once (issue 22, see the module docstring): samples a recovering publisher keeps per
+#: key (10 Hz poses: 100 s, more than a restart of the store or the archiver takes).
+RECOVERY_CACHE_SAMPLES = 1000
+#: Period of a recovering publisher's heartbeat (its last sample number), s.
+RECOVERY_HEARTBEAT_S = 0.5
+#: Oldest sample a recovering subscriber asks for when it (re)starts, s.
+RECOVERY_HISTORY_S = 60.0
+#: The key chunk of zenoh's advanced pub/sub (publisher caches, heartbeats, tokens).
+ADV_CHUNK = "@adv"
+
 #: Counter names (see :attr:`Bus.counters`).
 C_PUBLISHED = "published"
 C_RECEIVED = "received"
 C_REJECTED = "rejected"
 C_CALLBACK_ERRORS = "callback_errors"
+#: Samples a recovering subscriber missed and could not recover, and how many misses.
+C_MISSED = "missed"
+C_MISS_EVENTS = "miss_events"
 #: Reasons of a rejection, each also counted as ``rejected.<reason>``.
 R_ENCODING = "encoding"  # not application/json
 R_SCHEMA = "schema"  # no or unknown schema name
@@ -152,7 +179,8 @@ def decode_payload(
 class TypedPublisher(Generic[M]):
     """Publisher of one message type on one key; made by :meth:`Bus.publisher`."""
 
-    def __init__(self, bus: Bus, key: str, msg_type: type[M], publisher: zenoh.Publisher):
+    def __init__(self, bus: Bus, key: str, msg_type: type[M],
+                 publisher: zenoh.Publisher | zext.AdvancedPublisher):  # fmt: skip
         self._bus = bus
         self.key = key
         self.msg_type = msg_type
@@ -176,8 +204,10 @@ class TypedPublisher(Generic[M]):
         self._bus._count(C_PUBLISHED)
 
     def has_subscribers(self) -> bool:
-        """True when zenoh knows of a subscriber matching this key."""
-        return bool(self._pub.matching_status.matching)
+        """True when zenoh knows of a subscriber matching this key (a recovering publisher
+        cannot tell: True, its cache serves late subscribers)."""
+        status = getattr(self._pub, "matching_status", None)
+        return True if status is None else bool(status.matching)
 
     def close(self) -> None:
         """Undeclare (idempotent; the bus does it on close)."""
@@ -238,9 +268,13 @@ class BusPublisher:
     :meth:`put` publishes on an explicit key (replay re-publishes on the recorded keys).
     """
 
-    def __init__(self, bus: Bus, latest: LatestValues | None = None) -> None:
+    def __init__(self, bus: Bus, latest: LatestValues | None = None, *,
+                 recover: bool = False) -> None:  # fmt: skip
+        """recover: recovering publishers (:meth:`Bus.publisher`), except for Health (a
+        heartbeat: the next one replaces it)."""
         self._bus = bus
         self._latest = latest
+        self._recover = recover
         self._pubs: dict[str, TypedPublisher[Any]] = {}
 
     def __call__(self, msg: Message) -> None:
@@ -249,7 +283,8 @@ class BusPublisher:
     def put(self, key: str, msg: Message) -> None:
         pub = self._pubs.get(key)
         if pub is None:
-            pub = self._pubs[key] = self._bus.publisher(key, type(msg))
+            recover = self._recover and not isinstance(msg, Health)
+            pub = self._pubs[key] = self._bus.publisher(key, type(msg), recover=recover)
         pub.put(msg)
         if self._latest is not None:
             self._latest.remember(key, msg)
@@ -262,6 +297,19 @@ class Reply:
     key: str
     msg: Message | None
     error: str = ""
+
+
+class _Recovering:
+    """An advanced subscriber and its miss listener, undeclared together."""
+
+    def __init__(self, sub: Any, listener: Any) -> None:
+        self._sub, self._listener = sub, listener
+
+    def undeclare(self) -> None:
+        try:
+            self._listener.undeclare()
+        finally:
+            self._sub.undeclare()
 
 
 def _undeclare(entity: Any, what: str) -> None:
@@ -376,6 +424,8 @@ class Bus:
             C_RECEIVED: 0,
             C_REJECTED: 0,
             C_CALLBACK_ERRORS: 0,
+            C_MISSED: 0,
+            C_MISS_EVENTS: 0,
             **{f"{C_REJECTED}.{r}": 0 for r in (R_ENCODING, R_SCHEMA, R_TYPE, R_PAYLOAD, R_KEY)},
         }
         self._publishers: list[TypedPublisher[Any]] = []
@@ -510,10 +560,12 @@ class Bus:
 
     # ---------------------------------------------------------------- publish
 
-    def publisher(self, key: str, msg_type: type[M]) -> TypedPublisher[M]:
+    def publisher(self, key: str, msg_type: type[M], *, recover: bool = False) -> TypedPublisher[M]:
         """A publisher of ``msg_type`` on the concrete roadtwin key ``key``.
 
         The key must be of the kind that carries ``msg_type`` (InputError otherwise).
+        recover: a zenoh advanced publisher with a cache, sample numbers, a heartbeat and
+        publisher detection (see the module docstring).
         """
         kind = keys.parse_key(key).kind
         if kind != keys.kind_for_type(msg_type):
@@ -521,7 +573,16 @@ class Bus:
                 f"publisher {key}", f"a {kind} key does not carry {msg_type.SCHEMA_NAME}"
             )
         try:
-            zpub = self.session.declare_publisher(key, encoding=encoding_for(msg_type))
+            if recover:
+                zpub: zenoh.Publisher | zext.AdvancedPublisher = zext.declare_advanced_publisher(
+                    self.session, key, encoding=encoding_for(msg_type),
+                    cache=zext.CacheConfig(RECOVERY_CACHE_SAMPLES),
+                    sample_miss_detection=zext.MissDetectionConfig(
+                        heartbeat=RECOVERY_HEARTBEAT_S, sporadic_heartbeat=None),
+                    publisher_detection=True,
+                )  # fmt: skip
+            else:
+                zpub = self.session.declare_publisher(key, encoding=encoding_for(msg_type))
         except zenoh.ZError as exc:
             raise BusError(f"declare publisher {key}: {exc}") from None
         pub = TypedPublisher(self, key, msg_type, zpub)
@@ -543,10 +604,17 @@ class Bus:
         key_expr: str,
         callback: Callable[[str, Message], None],
         msg_types: Iterable[type[Message]] | None = None,
+        *,
+        recover: bool = False,
+        on_miss: Callable[[str, int], None] | None = None,
     ) -> Subscription:
         """Call ``callback(key, msg)`` for every decodable message on ``key_expr``.
 
         msg_types: the accepted classes (None = any roadtwin message); others are rejected.
+        recover: a zenoh advanced subscriber (see the module docstring): the caches of the
+        recovering publishers are asked for what was missed; what they no longer hold is
+        counted (``missed``, ``miss_events``), logged, and given to ``on_miss(key, n)`` (the
+        key last received from that publisher, "" if none, and how many samples were lost).
         The callback runs on a zenoh worker thread; keep it short (hand work to a queue).
         Undecodable payloads and exceptions raised by the callback are counted and logged.
         """
@@ -570,11 +638,51 @@ class Bus:
                 if n % self.reject_log_every == 1 or self.reject_log_every == 1:
                     _log.exception("subscriber callback failed on %s (%d failures)", key, n)
 
+        if recover:
+            return self._subscribe_recovering(key_expr, on_sample, on_miss)
         try:
             zsub = self.session.declare_subscriber(key_expr, on_sample)
         except zenoh.ZError as exc:
             raise InputError(f"subscribe {key_expr!r}", str(exc)) from None
         sub = Subscription(key_expr, zsub)
+        self._subscriptions.append(sub)
+        return sub
+
+    def _subscribe_recovering(self, key_expr: str, on_sample: Callable[[zenoh.Sample], None],
+                              on_miss: Callable[[str, int], None] | None) -> Subscription:  # fmt: skip
+        """An advanced subscriber with history and recovery; misses counted and reported."""
+        last_key: dict[str, str] = {}  # publisher id -> the key it last sent (for on_miss)
+
+        def on_recovering_sample(sample: zenoh.Sample) -> None:
+            info = sample.source_info
+            if info is not None and info.source_id is not None:
+                last_key[str(info.source_id)] = str(sample.key_expr)
+            on_sample(sample)
+
+        def on_missed(miss: zext.Miss) -> None:
+            key = last_key.get(str(miss.source), "")
+            self._count(C_MISS_EVENTS)
+            total = self._count(C_MISSED, int(miss.nb))
+            _log.warning("bus: %d sample(s) of %s missed and not recoverable (publisher %s; "
+                         "%d missed so far)", miss.nb, key or key_expr, miss.source, total)  # fmt: skip
+            if on_miss is not None:
+                try:
+                    on_miss(key, int(miss.nb))
+                except Exception:  # zenoh's thread would only print it
+                    self._count(C_CALLBACK_ERRORS)
+                    _log.exception("on_miss callback failed on %s", key)
+
+        try:
+            zsub = zext.declare_advanced_subscriber(
+                self.session, key_expr, on_recovering_sample,
+                history=zext.HistoryConfig(detect_late_publishers=True,
+                                           max_age=RECOVERY_HISTORY_S),
+                recovery=zext.RecoveryConfig(periodic_queries=None, heartbeat=True),
+            )  # fmt: skip
+            listener = zsub.sample_miss_listener(on_missed)
+        except zenoh.ZError as exc:
+            raise InputError(f"subscribe {key_expr!r}", str(exc)) from None
+        sub = Subscription(key_expr, _Recovering(zsub, listener))
         self._subscriptions.append(sub)
         return sub
 

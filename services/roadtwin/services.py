@@ -466,7 +466,9 @@ class ServiceLoop:
 
         self.bus = bus
         self.latest = LatestValues()
-        self._publisher = BusPublisher(bus, self.latest)
+        # every output on a recovering publisher: a restarted store or archiver gets what it
+        # missed from its cache (issue 22)
+        self._publisher = BusPublisher(bus, self.latest, recover=True)
         token = bus.declare_token(keys.live_key(self.site, self.service, self.instance))
         self._stack.callback(token.close)
         self.serve_latest(keys.health_key(self.site, self.service, self.instance))
@@ -479,13 +481,18 @@ class ServiceLoop:
             self._stack.callback(q.close)
 
     def subscribe(self, key_expr: str, into: Inbox[Any] | Callable[[str, Message], None],
-                  msg_types: Sequence[type[Message]] | None = None) -> Any:  # fmt: skip
+                  msg_types: Sequence[type[Message]] | None = None, *, recover: bool = False,
+                  on_miss: Callable[[str, int], None] | None = None) -> Any:  # fmt: skip
         """Subscribe ``key_expr``: each message to the inbox (or to ``into(key, msg)``).
-        Closed when the loop stops, before the final drain."""
+        Closed when the loop stops, before the final drain. recover / on_miss: a recovering
+        subscription (:meth:`roadtwin.bus.Bus.subscribe`; the store and the archiver)."""
         if self.bus is None:
             raise ServiceError(f"{self.service}: subscribe needs a bus")
         callback = (lambda _k, m: into.put(m)) if isinstance(into, Inbox) else into
-        sub = self.bus.subscribe(key_expr, callback, msg_types)
+        if recover:
+            sub = self.bus.subscribe(key_expr, callback, msg_types, recover=True, on_miss=on_miss)
+        else:
+            sub = self.bus.subscribe(key_expr, callback, msg_types)
         self._subs.append(sub)
         return sub
 

@@ -1,0 +1,105 @@
+"""At-least-once on the bus (issue 22): zenoh advanced publishers and subscribers through
+`roadtwin service router` with TLS, identities and the generated access-control policy.
+
+- a recovering subscriber (twin-store's identity) that restarts gets what was published while
+  it was away, from the publisher's cache, then the live stream;
+- a publisher of poses (pose-fusion's identity) can serve its cache through the policy; a
+  dashboard (plain reader) still gets the live stream; a recovering subscriber of an identity
+  that may not recover (foxglove's) gets no history: default deny holds under ``@adv``;
+- the policy allows ``@adv`` keys only under each identity's own outputs and reads.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import threading
+import time
+
+import pytest
+
+from netutil import free_port, wait_until
+from roadtwin import acl, keys
+from roadtwin.bus import Bus
+from roadtwin.messages import MachinePose, Message
+from test_bus_acl import LIVENESS_S, client, pki, pose, site_for  # noqa: F401 (fixture)
+
+pytestmark = pytest.mark.integration
+
+#: After the last live pose arrived, how long a refused history could still be on its way.
+SETTLE_S = 1.0
+
+
+class Got:
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self.poses: list[MachinePose] = []
+
+    def __call__(self, _key: str, msg: Message) -> None:
+        if isinstance(msg, MachinePose):
+            with self._lock:
+                self.poses.append(msg)
+
+    def seqs(self) -> list[int]:
+        with self._lock:
+            return [p.t_ns for p in self.poses]
+
+
+def _poses(site: str, first: int, n: int) -> list[MachinePose]:
+    return [dataclasses.replace(pose(site), t_ns=1_000 + i) for i in range(first, first + n)]
+
+
+def test_a_restarted_recovering_subscriber_gets_what_it_missed(pki, router_thread):  # noqa: F811
+    site = site_for(free_port(), pki.dir)
+    router_thread(site, health_interval_s=0.2)
+    name = site.name
+    with client(site, "pose-fusion.main") as fusion, client(site, "dashboard.main") as plain:
+        pub = fusion.publisher(keys.pose_key(name, "RH1"), MachinePose, recover=True)
+        live = Got()
+        plain.subscribe(keys.site_wildcard(name), live)
+        first = Got()
+        store = client(site, "twin-store.main").open()
+        store.subscribe(keys.site_wildcard(name), first, recover=True)
+        # before the store goes away: put until the live stream reaches it
+        for p in _poses(name, 0, 5):
+            pub.put(p)
+        assert wait_until(lambda: len(first.seqs()) >= 5, LIVENESS_S), first.seqs()
+        store.close()
+        # published while the store is away
+        for p in _poses(name, 5, 20):
+            pub.put(p)
+        assert wait_until(lambda: len(live.seqs()) >= 25, LIVENESS_S)
+        again = Got()
+        with client(site, "twin-store.main") as store2:
+            store2.subscribe(keys.site_wildcard(name), again, recover=True)
+            assert wait_until(lambda: set(range(1_005, 1_025)) <= set(again.seqs()), LIVENESS_S), \
+                again.seqs()
+            for p in _poses(name, 25, 5):
+                pub.put(p)
+            assert wait_until(lambda: set(range(1_000, 1_030)) <= set(again.seqs()), LIVENESS_S)
+            assert store2.counters["missed"] == 0
+        # the live stream of a plain reader is unchanged
+        assert sorted(live.seqs()) == list(range(1_000, 1_030))
+        # an identity that may not recover (foxglove reads the site, plainly) gets no history
+        denied = Got()
+        with client(site, "foxglove.main") as fox:
+            fox.subscribe(keys.site_wildcard(name), denied, recover=True)
+            time.sleep(SETTLE_S)
+            pub.put(_poses(name, 30, 1)[0])
+            assert wait_until(lambda: 1_030 in denied.seqs(), LIVENESS_S)
+            time.sleep(SETTLE_S)
+            assert 1_000 not in denied.seqs(), "history served to an identity without recovery"
+
+
+def test_the_policy_allows_adv_keys_only_under_own_outputs_and_recovering_reads(pki):  # noqa: F811
+    site = site_for(free_port(), pki.dir)
+    pol = acl.policy(site)
+    rules = {r["id"]: r for r in pol["rules"]}
+    adv = {rid: r["key_exprs"] for rid, r in rules.items() if any("@adv" in k for k in r["key_exprs"])}
+    fusion = adv["pose-fusion.main/recovery-publish"]
+    assert fusion == [f"{keys.pose_key(site.name, m.id)}/@adv/pub/**" for m in site.machines]
+    assert adv["twin-store.main/recovery-read"] == [f"{keys.site_wildcard(site.name)}/@adv/pub/**"]
+    assert adv["archiver.main/recovery-read"] == [f"{keys.site_wildcard(site.name)}/@adv/pub/**"]
+    readers = {rid.split("/")[0] for rid in adv if "/recovery-read" in rid}
+    assert readers == {"twin-store.main", "archiver.main"}
+    assert not any("health" in k for ks in adv.values() for k in ks)
+    assert pol["default_permission"] == "deny"
