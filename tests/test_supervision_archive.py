@@ -177,3 +177,28 @@ def test_future_dated_messages_are_refused_and_counted(tmp_path: Path) -> None:
     assert len(got) == 7
     assert future.t_ns not in {g.t_ns for g in got}
     assert run.archiver.counters["received"] == 8 and run.archiver.counters["written"] == 7
+
+
+def test_a_full_disk_gets_no_empty_files_from_the_retries(full_disk: tuple[Path, str]) -> None:
+    """Issue 22: every retry on a full disk opened a file that stayed behind with 0 bytes."""
+    directory, kind = full_disk
+    if kind != "tmpfs":
+        pytest.skip("needs a real full file system (root: tmpfs)")
+    run = _Running(directory)
+    try:
+
+        def retried() -> bool:
+            run.feed(50)
+            time.sleep(0.05)
+            h = run.last()
+            return h is not None and h.counters["disk_errors"] >= 3
+
+        assert wait_until(retried, WAIT_S), run.last()
+        files = sorted(directory.glob("*.mcap"))
+        # the file the disk filled (its chunks on disk), and no file of a failed retry
+        assert len(files) == 1, [(f.name, f.stat().st_size) for f in files]
+        got, _ = read_archive(files[0], roadtwin_only=True)
+        assert got
+    finally:
+        run.stop.set()
+        run.thread.join(WAIT_S)

@@ -22,6 +22,14 @@ opens a new file, writes the message and flushes it at once, so a disk that stil
 seen then. Health says "degraded" from the failure until a retry succeeds; the failure is
 logged as an ERROR naming the directory, each failed retry as a WARNING.
 
+At-least-once (issue 22): the archiver subscribes with recovery (roadtwin.bus): a restarted
+archiver gets from the publishers' caches what was published while it was away, and the
+samples a publisher re-sends. A message whose (key, t_ns) was archived within the last
+DEDUP_WINDOW_S of receive time is counted as ``duplicates`` and not archived again; at the
+start, the files a killed archiver left without a footer are repaired
+(roadtwin.archive.repair, ``repaired_files``, ``removed_files``) and the (key, t_ns) of their
+recent messages seed that memory, so what the caches send again is not archived twice.
+
 Counters: ``received`` (from the bus), ``written`` (accepted by the writer; some of them may
 later be lost with an abandoned file, counted in ``dropped_disk``), ``on_disk`` (in chunks
 handed to the OS), ``rejected`` (wrong key), ``rejected_future`` (dated more than ``[site]
@@ -46,6 +54,8 @@ from urllib.parse import urlsplit, urlunsplit
 
 from roadtwin import keys
 from roadtwin.archive import foxglove
+from roadtwin.archive.reader import iter_file
+from roadtwin.archive.repair import REMOVED, REPAIRED, repair_dir
 from roadtwin.archive.replay import ReplayStats, replay
 from roadtwin.archive.writer import DEFAULT_CHUNK_BYTES, DEFAULT_FLUSH_S, ArchiveWriter
 from roadtwin.errors import RoadtwinError
@@ -72,7 +82,39 @@ DEFAULT_MAX_AHEAD_S = 5.0
 #: Log one warning per this many messages refused as dated in the future (the first always).
 FUTURE_LOG_EVERY = 1000
 
+#: How long (receive time) the (key, t_ns) of an archived message is remembered to drop a
+#: recovered copy of it (s): the subscriber's history span (roadtwin.bus.RECOVERY_HISTORY_S,
+#: 60 s) plus a restart.
+DEDUP_WINDOW_S = 90.0
+NS_PER_S = 1_000_000_000
+
 HealthPublish = Callable[[Message], None]
+
+
+class RecentKeys:
+    """The (key, t_ns) of what was archived within ``window_ns`` of the newest receive time."""
+
+    def __init__(self, window_s: float = DEDUP_WINDOW_S) -> None:
+        self.window_ns = int(window_s * NS_PER_S)
+        self._seen: dict[tuple[str, int], int] = {}  # insertion order ~ receive time
+        self._newest_ns = 0
+
+    def __contains__(self, item: tuple[str, int]) -> bool:
+        return item in self._seen
+
+    def __len__(self) -> int:
+        return len(self._seen)
+
+    def add(self, item: tuple[str, int], log_ns: int) -> None:
+        self._seen[item] = log_ns
+        if log_ns > self._newest_ns:
+            self._newest_ns = log_ns
+        horizon = self._newest_ns - self.window_ns
+        while self._seen:
+            oldest = next(iter(self._seen))
+            if self._seen[oldest] >= horizon:
+                break
+            del self._seen[oldest]
 
 
 @dataclass(frozen=True)
@@ -194,7 +236,11 @@ class Archiver:
             "files": 0,
             "dropped_disk": 0,
             "disk_errors": 0,
+            "duplicates": 0,
+            "repaired_files": 0,
+            "removed_files": 0,
         }
+        self.recent = RecentKeys()
         self.ahead = AheadGuard(settings.max_ahead_s, clock_ns)
         self.writer = ArchiveWriter(
             settings.dir,
@@ -236,6 +282,10 @@ class Archiver:
                              (t_ns - self._clock_ns()) / 1e9, self.settings.max_ahead_s,
                              c["rejected_future"])  # fmt: skip
             return
+        ident = (key, t_ns) if isinstance(t_ns, int) else None
+        if ident is not None and ident in self.recent:
+            c["duplicates"] += 1  # a recovered copy of what is archived already
+            return
         probe = False
         if self.retry_at is not None:
             if self._monotonic() < self.retry_at:
@@ -258,8 +308,33 @@ class Archiver:
         finally:
             c["files"] = len(self.writer.files)
         c["written"] += 1
+        if ident is not None:
+            self.recent.add(ident, log_ns)
         if probe:
             self._disk_back()
+
+    def recover_files(self) -> None:
+        """At the start (before the worker): repair the files a killed archiver left without a
+        footer and remember the (key, t_ns) of the last DEDUP_WINDOW_S of them."""
+        reports = repair_dir(self.settings.dir)
+        self.counters["repaired_files"] += sum(r.action == REPAIRED for r in reports)
+        self.counters["removed_files"] += sum(r.action == REMOVED for r in reports)
+        try:
+            files = sorted(self.settings.dir.glob("*.mcap"))
+        except OSError:
+            return
+        horizon = self._clock_ns() - self.recent.window_ns
+        recent = [f for f in files if _mtime_ns(f) >= horizon]
+        root = keys.ROOT + "/"
+        for f in recent:
+            for m in iter_file(f):
+                if m.topic.startswith(root) and m.log_time_ns >= horizon:
+                    self.recent.add((m.topic, m.t_ns), m.log_time_ns)
+        if reports or recent:
+            _log.info("archiver: %d file(s) repaired, %d removed; remembering %d recent "
+                      "message(s) of %d file(s) to drop what is recovered twice",
+                      self.counters["repaired_files"], self.counters["removed_files"],
+                      len(self.recent), len(recent))  # fmt: skip
 
     def _tick(self) -> None:
         if self.retry_at is not None:
@@ -332,6 +407,13 @@ class Archiver:
             return self.run(stop, own)
 
 
+def _mtime_ns(path: Path) -> int:
+    try:
+        return path.stat().st_mtime_ns
+    except OSError:
+        return 0
+
+
 def main(site: SiteConfig, *, stop: threading.Event | None = None,
          clock: Clock | None = None) -> int:  # fmt: skip
     """Run the archiver until SIGINT/SIGTERM (or ``stop``); returns the exit code (0, or
@@ -343,8 +425,10 @@ def main(site: SiteConfig, *, stop: threading.Event | None = None,
                        counters=archiver.health_counters, clock=clock, stop=stop,
                        health_interval_s=settings.health_interval_s, metrics=site.metrics)  # fmt: skip
     with loop.connect(site.bus):
-        loop.subscribe(keys.site_wildcard(settings.site), archiver.on_message)
+        # recovering (issue 22); what arrives meanwhile waits in the inbox
+        loop.subscribe(keys.site_wildcard(settings.site), archiver.on_message, recover=True)
         _log.info("archiver: %s -> %s", keys.site_wildcard(settings.site), settings.dir)
+        archiver.recover_files()
         return archiver.run(loop.stop, loop)
 
 

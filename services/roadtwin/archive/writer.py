@@ -113,6 +113,7 @@ class _OpenFile:
         self.pending_messages = 0
         self.pending_since_ns: int | None = None  # log time of the oldest message not on disk
         self.sequence: dict[int, int] = {}  # channel id -> last sequence number written
+        self.messages_cut = 0  # bus messages of this file in chunks handed to the OS
 
 
 class ArchiveWriter:
@@ -274,14 +275,24 @@ class ArchiveWriter:
     def abandon(self) -> int:
         """Give up the open file after a disk error, without writing more to it (its end has
         no summary nor footer: readers take it as cut short). Returns the messages lost with
-        it (written but not yet on disk); the next write opens a new file."""
+        it (written but not yet on disk); the next write opens a new file. A file that holds no
+        message on disk (a full disk refused its first chunk) is removed: no empty files."""
         f, self._file = self._file, None
         if f is None:
             return 0
         lost = f.pending_messages
         with contextlib.suppress(OSError):  # flushing buffered bytes may fail again
             f.stream.close()
+        if f.messages_cut == 0:
+            self._remove(f.path)
         return lost
+
+    def _remove(self, path: Path) -> None:
+        """Remove a file that holds no message (issue 22: a full disk left one per retry)."""
+        with contextlib.suppress(OSError):
+            path.unlink()
+        if path in self.files:
+            self.files.remove(path)
 
     def __enter__(self) -> ArchiveWriter:
         return self
@@ -332,6 +343,7 @@ class ArchiveWriter:
         except OSError:
             with contextlib.suppress(OSError):
                 stream.close()
+            self._remove(path)
             raise
         f = _OpenFile(path, stream, writer, log_ns)
         self._file = f
@@ -410,6 +422,7 @@ class ArchiveWriter:
         if self.fsync:
             os.fsync(f.stream.fileno())
         self.messages_on_disk += f.pending_messages
+        f.messages_cut += f.pending_messages
         f.pending_bytes = 0
         f.pending_messages = 0
         f.pending_since_ns = None

@@ -237,7 +237,9 @@ def main(
         svc.store.start()
         svc.watch_backend()
         inbox = loop.inbox()
-        sub = loop.subscribe(keys.site_wildcard(settings.site), inbox)
+        # recovering: a restart gets what it missed from the publishers' caches; the
+        # idempotent writes drop what was already stored (issue 22)
+        sub = loop.subscribe(keys.site_wildcard(settings.site), inbox, recover=True)
         _log.info("%s: subscribed %s; backend %s (%s)", SERVICE, sub.key_expr, be.dialect,
                   describe_target(settings))  # fmt: skip
         return loop.run(
