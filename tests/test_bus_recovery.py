@@ -100,6 +100,8 @@ def test_the_policy_allows_adv_keys_only_under_own_outputs_and_recovering_reads(
     assert adv["twin-store.main/recovery-read"] == [f"{keys.site_wildcard(site.name)}/@adv/pub/**"]
     assert adv["archiver.main/recovery-read"] == [f"{keys.site_wildcard(site.name)}/@adv/pub/**"]
     readers = {rid.split("/")[0] for rid in adv if "/recovery-read" in rid}
-    assert readers == {"twin-store.main", "archiver.main"}
+    assert readers == {"twin-store.main", "archiver.main", "locator.main", "pose-fusion.main"}
+    assert adv["locator.main/recovery-read"] == [
+        f"{keys.kind_wildcard(site.name, keys.KIND_TDOA)}/@adv/pub/**"]
     assert not any("health" in k for ks in adv.values() for k in ks)
     assert pol["default_permission"] == "deny"

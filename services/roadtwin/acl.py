@@ -31,7 +31,7 @@ The policy is default deny. Per identity:
   roadtwin.bus): a publisher of outputs (not Health) may put heartbeats, declare its cache's
   queryable and its liveliness token under ``<output>/@adv/pub/**`` of each of its own
   outputs, and is told of queries and subscribers there; a recovering reader (twin-store,
-  archiver) may subscribe, query and watch liveliness under ``<read>/@adv/pub/**`` of what
+  archiver; locator and pose-fusion, whose restart is warm) may subscribe, query and watch liveliness under ``<read>/@adv/pub/**`` of what
   it reads, and is told of heartbeats, queryables and tokens there. Nothing else under
   ``@adv`` (subscriber tokens, other identities' keys) is allowed.
 
@@ -143,11 +143,11 @@ def grants(site: SiteConfig) -> tuple[Grant, ...]:
                  [keys.tdoa_key(name, t) for t in tags], [keys.KIND_TDOA]),
         _service(name, "locator", site.locator.instance,
                  [keys.fix_key(name, t) for t in tags], [keys.KIND_FIX],
-                 [keys.kind_wildcard(name, keys.KIND_TDOA)]),
+                 [keys.kind_wildcard(name, keys.KIND_TDOA)], recovers=True),
         _service(name, "pose-fusion", site.pose.instance,
                  [keys.pose_key(name, m) for m in machines], [keys.KIND_POSE],
                  [keys.kind_wildcard(name, keys.KIND_FIX),
-                  keys.kind_wildcard(name, keys.KIND_PLC)]),
+                  keys.kind_wildcard(name, keys.KIND_PLC)], recovers=True),
         _service(name, "plc-collector", site.plc.instance,
                  [k for m in plc for k in (keys.plc_key(name, m), keys.cmd_result_key(name, m))],
                  [keys.KIND_PLC, keys.KIND_CMD_RESULT],

@@ -186,6 +186,9 @@ class TypedPublisher(Generic[M]):
         self.msg_type = msg_type
         self._pub = publisher
         self._closed = False
+        # a recovering publisher stamps its samples: the subscribers' history asks by age
+        self._stamp = bus.session.new_timestamp if isinstance(
+            publisher, zext.AdvancedPublisher) else None  # fmt: skip
 
     def put(self, msg: M) -> None:
         """Publish ``msg`` (its type and key must match this publisher: InputError if not)."""
@@ -198,7 +201,10 @@ class TypedPublisher(Generic[M]):
         if self._closed or not self._bus.is_open:
             raise BusError(f"publisher {self.key} is closed")
         try:
-            self._pub.put(msg.to_json())
+            if self._stamp is not None:
+                self._pub.put(msg.to_json(), timestamp=self._stamp())
+            else:
+                self._pub.put(msg.to_json())
         except zenoh.ZError as exc:
             raise BusError(f"publish on {self.key} failed: {exc}") from None
         self._bus._count(C_PUBLISHED)
@@ -607,6 +613,7 @@ class Bus:
         *,
         recover: bool = False,
         on_miss: Callable[[str, int], None] | None = None,
+        history_s: float = RECOVERY_HISTORY_S,
     ) -> Subscription:
         """Call ``callback(key, msg)`` for every decodable message on ``key_expr``.
 
@@ -614,7 +621,8 @@ class Bus:
         recover: a zenoh advanced subscriber (see the module docstring): the caches of the
         recovering publishers are asked for what was missed; what they no longer hold is
         counted (``missed``, ``miss_events``), logged, and given to ``on_miss(key, n)`` (the
-        key last received from that publisher, "" if none, and how many samples were lost).
+        key last received from that publisher, "" if none, and how many samples were lost);
+        history_s: the oldest sample asked for at the start (s).
         The callback runs on a zenoh worker thread; keep it short (hand work to a queue).
         Undecodable payloads and exceptions raised by the callback are counted and logged.
         """
@@ -639,7 +647,7 @@ class Bus:
                     _log.exception("subscriber callback failed on %s (%d failures)", key, n)
 
         if recover:
-            return self._subscribe_recovering(key_expr, on_sample, on_miss)
+            return self._subscribe_recovering(key_expr, on_sample, on_miss, history_s)
         try:
             zsub = self.session.declare_subscriber(key_expr, on_sample)
         except zenoh.ZError as exc:
@@ -649,7 +657,8 @@ class Bus:
         return sub
 
     def _subscribe_recovering(self, key_expr: str, on_sample: Callable[[zenoh.Sample], None],
-                              on_miss: Callable[[str, int], None] | None) -> Subscription:  # fmt: skip
+                              on_miss: Callable[[str, int], None] | None,
+                              history_s: float) -> Subscription:  # fmt: skip
         """An advanced subscriber with history and recovery; misses counted and reported."""
         last_key: dict[str, str] = {}  # publisher id -> the key it last sent (for on_miss)
 
@@ -676,7 +685,7 @@ class Bus:
             zsub = zext.declare_advanced_subscriber(
                 self.session, key_expr, on_recovering_sample,
                 history=zext.HistoryConfig(detect_late_publishers=True,
-                                           max_age=RECOVERY_HISTORY_S),
+                                           max_age=float(history_s)),
                 recovery=zext.RecoveryConfig(periodic_queries=None, heartbeat=True),
             )  # fmt: skip
             listener = zsub.sample_miss_listener(on_missed)

@@ -482,15 +482,19 @@ class ServiceLoop:
 
     def subscribe(self, key_expr: str, into: Inbox[Any] | Callable[[str, Message], None],
                   msg_types: Sequence[type[Message]] | None = None, *, recover: bool = False,
-                  on_miss: Callable[[str, int], None] | None = None) -> Any:  # fmt: skip
+                  on_miss: Callable[[str, int], None] | None = None,
+                  history_s: float | None = None) -> Any:  # fmt: skip
         """Subscribe ``key_expr``: each message to the inbox (or to ``into(key, msg)``).
         Closed when the loop stops, before the final drain. recover / on_miss: a recovering
-        subscription (:meth:`roadtwin.bus.Bus.subscribe`; the store and the archiver)."""
+        subscription (:meth:`roadtwin.bus.Bus.subscribe`; the store and the archiver), asking
+        at the start for ``history_s`` of the past (None: the bus default)."""
         if self.bus is None:
             raise ServiceError(f"{self.service}: subscribe needs a bus")
         callback = (lambda _k, m: into.put(m)) if isinstance(into, Inbox) else into
         if recover:
-            sub = self.bus.subscribe(key_expr, callback, msg_types, recover=True, on_miss=on_miss)
+            extra: dict[str, Any] = {} if history_s is None else {"history_s": history_s}
+            sub = self.bus.subscribe(key_expr, callback, msg_types, recover=True,
+                                     on_miss=on_miss, **extra)  # fmt: skip
         else:
             sub = self.bus.subscribe(key_expr, callback, msg_types)
         self._subs.append(sub)
@@ -621,6 +625,33 @@ class ServiceLoop:
         return guard.exit_code()
 
 
+#: A warm start (serve_batches ``warm_s``) holds its first batch this long after subscribing,
+#: so the history of every publisher (each answers its own query) is handled as one batch (s).
+WARM_HOLD_S = 0.5
+#: The history a restarted locator or pose-fusion asks for (s): more than up's restart takes.
+WARM_HISTORY_S = 10.0
+
+
+def _warm_start(loop: ServiceLoop, inbox: Inbox[Any],
+                handle: Callable[[list[Any]], None]) -> Callable[[list[Any]], None]:  # fmt: skip
+    """``handle`` whose first batch waits until WARM_HOLD_S after now, takes everything queued
+    by then and is sorted by time: the recovered history of all publishers in one batch."""
+    start = loop.clock.monotonic()
+    warming = True
+
+    def first_then_handle(batch: list[Any]) -> None:
+        nonlocal warming
+        if warming:
+            warming = False
+            loop.stop.wait(max(0.0, WARM_HOLD_S - (loop.clock.monotonic() - start)))
+            batch = sorted([*batch, *inbox.drain()], key=lambda m: getattr(m, "t_ns", 0))
+            _log.info("%s: warm start with %d message(s) of the last history", loop.service,
+                      len(batch))  # fmt: skip
+        handle(batch)
+
+    return first_then_handle
+
+
 def serve_batches(
     loop: ServiceLoop,
     bus_config: BusConfig,
@@ -633,14 +664,24 @@ def serve_batches(
     on_drop: Callable[[], object],
     period_s: float = 0.0,
     also: Sequence[tuple[str, type[Message]]] = (),
+    warm_s: float = 0.0,
     **run_kw: Any,
 ) -> int:
     """The whole life of a stream service (locator, pose-fusion): messages of ``msg_type`` on
     ``source`` (and of each (key, type) of ``also``) into one bounded inbox, ``handle(batch)``,
-    the latest of ``output`` answered."""
+    the latest of ``output`` answered.
+
+    warm_s > 0 (issue 22): ``source`` is subscribed with recovery, and the last ``warm_s`` of
+    it come from the publishers' caches at the start: a restarted service re-initialises its
+    tracks at once and computes what it missed while it was away (what it published before is
+    then published again, with the same keys and times: the store and the archiver drop it)."""
     with loop.connect(bus_config):
         inbox = loop.inbox(queue_size, on_drop)
-        loop.subscribe(source, inbox, [msg_type])
+        if warm_s > 0:
+            loop.subscribe(source, inbox, [msg_type], recover=True, history_s=warm_s)
+            handle = _warm_start(loop, inbox, handle)
+        else:
+            loop.subscribe(source, inbox, [msg_type])
         for key_expr, extra_type in also:
             loop.subscribe(key_expr, inbox, [extra_type])
         loop.serve_latest(output)

@@ -44,6 +44,7 @@ from roadtwin.locator.snapshot import SNAPSHOT_REASONS, solve_snapshots
 from roadtwin.locator.tracking import TrackBank
 from roadtwin.messages import TagFix, TdoaFrame
 from roadtwin.services import SYSTEM_CLOCK, AheadGuard, Clock, Counters, ServiceLoop, serve_batches
+from roadtwin.services import WARM_HISTORY_S  # noqa: I001 (issue 22)
 
 if TYPE_CHECKING:  # pragma: no cover - typing only
     from roadtwin.config import SiteConfig
@@ -401,6 +402,7 @@ def main(
         handle=lambda batch: handle_batch(core, loop, batch), queue_size=settings.queue_size,
         on_drop=lambda: core.count("dropped"), period_s=settings.batch_ms / 1000.0,
         status=trouble_status, ready=None if ready is None else lambda: ready(core),
+        warm_s=WARM_HISTORY_S,  # a restart recovers its input (issue 22)
     )  # fmt: skip
 
 

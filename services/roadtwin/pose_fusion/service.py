@@ -62,6 +62,7 @@ from roadtwin.services import (
     Clock,
     Counters,
     ServiceLoop,
+    WARM_HISTORY_S,
     serve_batches,
 )
 
@@ -407,7 +408,7 @@ def main(
         output=keys.kind_wildcard(settings.site, keys.KIND_POSE), handle=handle,
         queue_size=QUEUE_SIZE, on_drop=lambda: core.count("dropped"),
         also=[(keys.kind_wildcard(settings.site, keys.KIND_PLC), PlcSample)],
-        ready=None if ready is None else lambda: ready(core),
+        warm_s=WARM_HISTORY_S, ready=None if ready is None else lambda: ready(core),
     )  # fmt: skip
 
 
