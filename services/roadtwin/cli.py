@@ -681,4 +681,9 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    _code = main()
+    if sys.argv[1:2] == ["service"]:  # one service's process: skip the teardown (issue 22)
+        from roadtwin.services import exit_now
+
+        exit_now(_code)
+    sys.exit(_code)

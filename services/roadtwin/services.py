@@ -759,6 +759,24 @@ def resolve(name: str) -> Callable[..., int]:
     return getattr(importlib.import_module(module), func)  # type: ignore[no-any-return]
 
 
+def exit_now(code: int) -> None:
+    """End this service process at once with ``code`` once its ``main`` returned (issue 22):
+    logs and standard streams flushed, interpreter teardown skipped. A service's main has
+    closed what it owns by then (bus session, store, archive footer); the teardown (zenoh's
+    runtime and threads, module cleanup) took 1.3 s more per process on a loaded host, so
+    `roadtwin up`'s stop ran past its budget and needed SIGKILL. Only for a process that
+    runs one service (``python -m roadtwin.cli service NAME``)."""
+    import os
+
+    logging.shutdown()
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):  # closed or gone: nothing left to flush
+            pass
+    os._exit(code)
+
+
 def run_service(name: str, config_path: str | Path | None) -> int:
     """Run service ``name`` with the site file ``config_path`` (None = embedded default).
 

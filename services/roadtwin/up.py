@@ -103,8 +103,11 @@ ROUTER_READY_S = 10.0
 #: Longest wait for a service's first Health (s); after it, a live process is taken as ready.
 SERVICE_READY_S = 8.0
 #: Longest wait for plc-sim to listen (s): asyncua imports and builds the address space in
-#: ~2 s on a loaded host.
-SIM_PLC_READY_S = 15.0
+#: ~2 s on a loaded host (much longer while the whole stack starts at once).
+SIM_PLC_READY_S = 30.0
+#: Start the services without waiting for each one's first Health (issue 22: the bus recovers
+#: what a late subscriber missed; see Stack.wait_ready).
+RECOVERING_START = True
 #: Everything must be gone this long after the stop starts (s).
 STOP_BUDGET_S = 4.5
 #: Longest wait for one process after its SIGINT before going on to the next (s).
@@ -613,6 +616,12 @@ class Stack:
         if proc.name in (PLC_COLLECTOR, FOXGLOVE, DASHBOARD):
             # a producer / viewers nothing else waits for: their start-up overlaps the others'
             return True
+        if RECOVERING_START:
+            # issue 22: every output is on a recovering publisher and the store, the archiver,
+            # locator and pose-fusion ask the caches for what they missed when they start: no
+            # service needs another to be up first, so all start at once (a start took 12 s
+            # with each one waited for in turn)
+            return True
         return self.wait_health(proc)
 
     def open_watch(self) -> None:
@@ -986,15 +995,21 @@ def run_up(
     sup = Supervisor(stack, out, policy)
     try:
         try:
-            for name in site_services(stack.site):
+            names = site_services(stack.site)
+            if RECOVERING_START:  # the collector waits for plc-sim: it must not hold up the rest
+                names = (*(n for n in names if n != PLC_COLLECTOR),
+                         *(n for n in names if n == PLC_COLLECTOR))  # fmt: skip
+            for name in names:
                 if stop.is_set():
                     break
+                if RECOVERING_START and name == PLC_COLLECTOR:
+                    stack.start(SIM_ANCHORS)
                 if not stack.start_ready(name):
                     print(
                         f"roadtwin up: {name}: no Health within {SERVICE_READY_S} s, going on",
                         file=out,
                     )
-            if not stop.is_set():
+            if not stop.is_set() and SIM_ANCHORS not in (p.name for p in stack.procs):
                 stack.start(SIM_ANCHORS)
         except RoadtwinError as exc:
             print(f"roadtwin up: {exc}", file=out)
