@@ -62,6 +62,8 @@ PLC_PERIOD_S = 0.5
 CUT_A, IDLE_A = 120.0, 2.0
 #: Seconds [from, to) after the start while the emergency stop is set (one alarm event).
 ESTOP_S = (20.0, 23.0)
+#: A PLC outage on the record (issue 22): one bad sample without values, between two good ones.
+PLC_OUTAGE_S = 30.25
 #: Commands: (seconds after start, command id, status of the result, or None = no result).
 COMMANDS = (
     (5.0, "cmd-1", "executed"),
@@ -165,6 +167,10 @@ def build_run(tmp: Path, *, pose_gap: bool = True) -> PipelineRun:
             },
             quality="good",
         ))  # fmt: skip
+    out.append(PlcSample(
+        site=SITE, machine=MACHINE, t_ns=run.t_ns(PLC_OUTAGE_S), values={}, quality="bad",
+        flags=["bad:cutter_current_a:BadNoCommunication", "no_communication"],
+    ))  # fmt: skip
     for t, cid, status in COMMANDS:
         out.append(MachineCommand(
             site=SITE, machine=MACHINE, command_id=cid, t_ns=run.t_ns(t), operator="op1",

@@ -66,7 +66,7 @@ def _indexed(path: Path) -> tuple[int, int]:
 
 def test_a_killed_writers_file_is_rewritten_into_an_indexed_file(tmp_path: Path) -> None:
     path = _killed_file(tmp_path)
-    with open(path, "rb") as fh, pytest.raises(Exception):  # noqa: B017, PT011
+    with open(path, "rb") as fh, pytest.raises(Exception):  # noqa: B017
         list(make_reader(fh).iter_messages())  # an indexed reader refuses it as it is
     before, _ = read_archive(path, roadtwin_only=True)
     assert len(before) == FLUSHED

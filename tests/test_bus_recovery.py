@@ -19,7 +19,6 @@ import pytest
 
 from netutil import free_port, wait_until
 from roadtwin import acl, keys
-from roadtwin.bus import Bus
 from roadtwin.messages import MachinePose, Message
 from test_bus_acl import LIVENESS_S, client, pki, pose, site_for  # noqa: F401 (fixture)
 

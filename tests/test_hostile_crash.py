@@ -12,6 +12,7 @@ Then:
 
 from __future__ import annotations
 
+import itertools
 import os
 import signal
 import sqlite3
@@ -77,7 +78,7 @@ def _health_after(db: Path, service: str, t_ns: int) -> bool:
 def _holes(times_ns: list[int], start_ns: int, end_ns: int) -> float:
     """The longest step between two consecutive poses of [start_ns, end_ns] (s)."""
     inside = sorted(t for t in times_ns if start_ns <= t <= end_ns)
-    return max((b - a for a, b in zip(inside, inside[1:], strict=False)), default=0) / NS
+    return max((b - a for a, b in itertools.pairwise(inside)), default=0) / NS
 
 
 def test_kill_9_in_turn_loses_no_pose_and_stores_none_twice(tmp_path: Path) -> None:
@@ -102,7 +103,7 @@ def test_kill_9_in_turn_loses_no_pose_and_stores_none_twice(tmp_path: Path) -> N
                 os.kill(pid, signal.SIGKILL)
                 assert wait_until(lambda n=name, p=pid: f"{n} (pid {p}) was killed" in out.text(),
                                   WAIT_S), out.text()  # fmt: skip
-                assert wait_until(lambda n=name: _health_after(db, n, killed_ns), WAIT_S), \
+                assert wait_until(lambda n=name, k=killed_ns: _health_after(db, n, k), WAIT_S), \
                     out.text()  # fmt: skip
                 # poses flow again: 2 s of them after the restart
                 back_ns = time.time_ns()

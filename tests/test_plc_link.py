@@ -219,15 +219,23 @@ def test_server_gone_and_back_is_survived_with_the_gap_reported(pki: Pki) -> Non
         async with Running(client_settings(sim.options.endpoint, pki)) as run:
             assert await run.wait_for(lambda: len(run.samples) >= 5)
             await sim.drop_out()
-            before = len(run.samples)
             assert await run.wait_for(lambda: not run.client.connected)
             await asyncio.sleep(1.5)
-            assert len(run.samples) == before
+            # issue 22: the outage is on the record: one bad sample without values, the last
+            bad = [i for i, x in enumerate(run.samples) if x.quality == "bad"]
+            assert len(bad) == 1 and bad[0] == len(run.samples) - 1
+            before = bad[0]
             await sim.come_back()
-            assert await run.wait_for(lambda: len(run.samples) >= before + 5)
+            assert await run.wait_for(lambda: len(run.samples) >= before + 6)
         c = run.client.counters
         assert c["disconnects"] == 1 and c["gaps"] == 1 and c["connects"] == 2
-        first_after = run.samples[before]
+        assert c["outages"] == 1
+        outage = run.samples[before]
+        assert outage.quality == "bad" and outage.values == {}
+        assert "no_communication" in outage.flags
+        assert f"bad:{next(iter(outage_names(run)))}:BadNoCommunication" in outage.flags
+        first_after = run.samples[before + 1]
+        assert first_after.quality == "good"
         gap = [f for f in first_after.flags if f.startswith("gap_ms:")]
         assert len(gap) == 1
         gap_ms = int(gap[0].split(":")[1])
@@ -235,9 +243,13 @@ def test_server_gone_and_back_is_survived_with_the_gap_reported(pki: Pki) -> Non
         assert gap_ms == (first_after.t_ns - run.samples[before - 1].t_ns) // 1_000_000
         t = [x.t_ns for x in run.samples]
         assert t == sorted(set(t))  # none duplicated across the reconnect
-        assert sum(bool(x.flags) for x in run.samples) == 1
+        assert sum(bool(x.flags) for x in run.samples) == 2  # the outage and its end
 
     asyncio.run(with_sim(SITE, sim_options(SITE, pki), body))
+
+
+def outage_names(run: Running) -> list[str]:
+    return list(run.client.settings.nodes)
 
 
 def test_users_file_keeps_hashes_only(pki: Pki) -> None:

@@ -58,10 +58,11 @@ def test_latest_shift_report(kind: str, run: PipelineRun, sqlite: str, tmp_path:
         0.1 * (np.count_nonzero(rms[:-1] < 0.05) - 1), abs=1e-6
     )
     # cutting: PLC samples at 2 Hz in [20, 40) s with the cutter at CUT_A hold 0.5 s each
-    # (the last until the shift end, capped at 5 s).
+    # (the last until the shift end, capped at 5 s); the outage sample (no values) holds none.
     tp = np.arange(0.0, RUN_S, PLC_PERIOD_S)
     cut = [m.values["cutter_current_a"] == CUT_A for m in run.messages
-           if type(m).__name__ == "PlcSample" and m.t_ns >= run.t_ns(20.0)]  # type: ignore[attr-defined]  # fmt: skip
+           if type(m).__name__ == "PlcSample" and m.t_ns >= run.t_ns(20.0)  # type: ignore[attr-defined]
+           and m.values]  # type: ignore[attr-defined]  # fmt: skip
     assert len(cut) == np.count_nonzero(tp >= 20.0)
     assert f["time_cutting_s"] == pytest.approx(0.5 * sum(cut[:-1]) + 5.0 * cut[-1])
     assert f["alarm_events"] == 1

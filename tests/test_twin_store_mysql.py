@@ -57,9 +57,9 @@ def backend(db: ScratchDb, port: int = PORT) -> MySQLBackend:
 def test_migrations_apply_once_and_are_recorded(fresh_db: ScratchDb) -> None:
     be = backend(fresh_db)
     be.open()
-    assert be.apply_migrations() == [1, 2, 3, 4, 5, 6]
+    assert be.apply_migrations() == [1, 2, 3, 4, 5, 6, 8]
     assert be.apply_migrations() == []
-    assert be.applied_versions() == [1, 2, 3, 4, 5, 6]
+    assert be.applied_versions() == [1, 2, 3, 4, 5, 6, 8]
     be.close()
     be2 = backend(fresh_db)
     be2.open()
@@ -75,6 +75,7 @@ def test_migrations_apply_once_and_are_recorded(fresh_db: ScratchDb) -> None:
         (4, "command_first_result"),
         (5, "health_history_time"),
         (6, "pose_sigma"),
+        (8, "plc_outage"),
     ]
     assert all(at is not None for _, _, at in rows)
 

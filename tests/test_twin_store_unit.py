@@ -349,9 +349,9 @@ def test_sqlite_migrations_idempotent_and_writes_deduplicated(tmp_path: Path) ->
     db = tmp_path / "twin.sqlite"
     be = SQLiteBackend(db)
     be.open()
-    assert be.apply_migrations() == [1, 2, 3, 4, 5, 6]
+    assert be.apply_migrations() == [1, 2, 3, 4, 5, 6, 8]
     assert be.apply_migrations() == []
-    assert be.applied_versions() == [1, 2, 3, 4, 5, 6]
+    assert be.applied_versions() == [1, 2, 3, 4, 5, 6, 8]
     rows = [to_row(fix(i))[1] for i in range(5)]  # type: ignore[index]
     assert be.write_batch("tag_fix", rows) == 5
     assert be.write_batch("tag_fix", rows) == 0

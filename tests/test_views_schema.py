@@ -27,7 +27,7 @@ pytestmark = pytest.mark.integration
 VIEWS = (
     "v_pose", "v_pose_speed", "v_pose_gap", "v_tag_fix", "v_plc_value", "v_health_history",
     "v_freshness_service", "v_freshness_tag", "v_freshness_machine", "v_shift", "v_command",
-    "v_command_shift",
+    "v_command_shift", "v_plc_outage",
 )  # fmt: skip
 
 
@@ -93,6 +93,15 @@ def test_typed_plc_values(dbs) -> None:  # type: ignore[no-untyped-def]
     )
     assert my == lite == [("auto",)]
     assert plc_unit("track_left_speed_mps") == "m/s" and plc_unit("fault_code") == ""
+
+
+def test_plc_outage(dbs) -> None:  # type: ignore[no-untyped-def]
+    """Issue 22: the fixture's outage (a bad sample without values, PLC_OUTAGE_S) is one row,
+    ended by the next good sample, the same in both dialects."""
+    my, lite = both(dbs, "SELECT start_ns, outage_s, flags_json FROM v_plc_outage")
+    assert len(my) == len(lite) == 1
+    assert my[0][0] == lite[0][0] and my[0][1] == pytest.approx(lite[0][1])
+    assert 0 < my[0][1] <= PLC_PERIOD_S and "no_communication" in str(my[0][2])
 
 
 def test_gaps_speed_commands_shifts(dbs) -> None:  # type: ignore[no-untyped-def]

@@ -118,6 +118,12 @@ MACHINE_PANELS: tuple[tuple[str, tuple[P, ...]], ...] = (
           " (SELECT pose_gap_s FROM site_info WHERE site = '$site') ORDER BY time",
           fmt="table", w=8,
           description="intervals without a pose longer than [shifts] pose_gap_s"),
+        P("table", "PLC outages",
+          "SELECT outage_start AS time, outage_end, outage_s, flags_json FROM v_plc_outage"
+          " WHERE $__timeFilter(outage_start) AND " + SITE_MACHINE + " ORDER BY outage_start",
+          fmt="table", w=24,
+          description="the PLC unreachable (BadNoCommunication) or bad: from the collector's"
+                      " bad sample to the next good one"),
         P("timeseries", "Services up (1) / down (0)",
           _grouped("service AS metric, MIN(up) AS value", "v_health_history",
                    "site = '$site'").replace("GROUP BY 1", "GROUP BY 1, 2"), w=24),

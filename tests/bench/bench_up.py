@@ -19,7 +19,6 @@ import argparse
 import signal
 import sqlite3
 import statistics
-import subprocess
 import sys
 import tempfile
 import threading
@@ -28,7 +27,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from helpers import start_up, up_site  # noqa: E402
+from helpers import start_up, up_site
 
 #: Poll period of the SQLite file (s).
 POLL_S = 0.05

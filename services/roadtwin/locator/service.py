@@ -43,8 +43,15 @@ from roadtwin.locator.settings import LocatorSettings, settings_from_site
 from roadtwin.locator.snapshot import SNAPSHOT_REASONS, solve_snapshots
 from roadtwin.locator.tracking import TrackBank
 from roadtwin.messages import TagFix, TdoaFrame
-from roadtwin.services import SYSTEM_CLOCK, AheadGuard, Clock, Counters, ServiceLoop, serve_batches
-from roadtwin.services import WARM_HISTORY_S  # noqa: I001 (issue 22)
+from roadtwin.services import (
+    SYSTEM_CLOCK,
+    WARM_HISTORY_S,
+    AheadGuard,
+    Clock,
+    Counters,
+    ServiceLoop,
+    serve_batches,
+)
 
 if TYPE_CHECKING:  # pragma: no cover - typing only
     from roadtwin.config import SiteConfig

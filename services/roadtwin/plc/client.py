@@ -23,6 +23,13 @@ as ``<severity>:<name>:<StatusCodeName>`` (a node that cannot be resolved or mon
 ``bad:methane_pct:BadNodeIdUnknown``, on every sample), so a bad node is reported, not dropped.
 A bad node whose value is null is absent from ``values``.
 
+Outages on the record (issue 22): when the link is lost, or the PLC cannot be reached (at the
+start too), one sample of quality "bad" without values is emitted at once, flagged
+``bad:<name>:BadNoCommunication`` for each mapped node and ``no_communication`` (counted in
+``outages``), so the store says the values were unknown from then on; the first sample after
+the reconnection (the new subscription's initial values, dated no earlier than the moment of
+the reconnection) ends it with its own quality and ``gap_ms:<ms>``.
+
 Node map: a NodeId string (``ns=2;s=...``, ``ns=3;i=...``, ``nsu=URI;s=...``) or a browse path
 from the Objects folder, ``/2:RH1/2:Cutter/2:Current`` (each element ``NS:Name``).
 
@@ -61,8 +68,12 @@ POLL_S = 0.1
 COUNTERS = (
     "connects", "connect_failures", "disconnects", "gaps", "gap_ms_total", "notifications",
     "samples", "duplicates", "rejected_future", "nodes_unresolved", "values_invalid",
-    "writes", "write_failures", "callback_errors",
+    "writes", "write_failures", "callback_errors", "outages",
 )  # fmt: skip
+#: The OPC UA status of every node while the PLC cannot be reached (issue 22).
+NO_COMMUNICATION = "BadNoCommunication"
+#: Flag of the sample that starts an outage.
+FLAG_NO_COMMUNICATION = "no_communication"
 
 
 class PlcError(RoadtwinError):
@@ -188,6 +199,8 @@ class PlcClient:
         self._initial = True
         self.last_t_ns = -1
         self._gap_from_ns: int | None = None
+        #: An outage sample was emitted and no sample has ended it yet.
+        self._in_outage = False
         for text in settings.nodes.values():
             parse_node(text)  # a bad entry is a configuration error, at once
 
@@ -294,6 +307,7 @@ class PlcClient:
                 await self.connect()
             except PlcError as exc:
                 self.counters["connect_failures"] += 1
+                self._outage()
                 if str(exc) != self.last_error:
                     _log.warning("plc %s: cannot connect to %s: %s (retrying every <= %.1f s)",
                                  m, self.settings.endpoint, exc, self.settings.reconnect_max_s)  # fmt: skip
@@ -315,11 +329,39 @@ class PlcClient:
                 self.counters["disconnects"] += 1
                 self._gap_from_ns = self.last_t_ns if self.last_t_ns >= 0 else None
                 _log.warning("plc %s: connection to %s lost; reconnecting", m, self.settings.endpoint)
+                self._outage()
             await self.disconnect()
             if not stop.is_set():
                 await _wait(stop, delay)
 
     # ---------------------------------------------------------------- samples
+
+    def _outage(self) -> None:
+        """The start of an outage on the record: one "bad" sample without values, now (once
+        per outage; the next real sample ends it)."""
+        if self._in_outage:
+            return
+        t_ns = max(self._clock_ns(), self.last_t_ns + 1)
+        names = list(self.settings.nodes)
+        flags = [f"bad:{n}:{NO_COMMUNICATION}" for n in names[:MAX_NODE_FLAGS]]
+        if len(names) > MAX_NODE_FLAGS:
+            flags.append(f"more_not_good:{len(names) - MAX_NODE_FLAGS}")
+        flags.append(FLAG_NO_COMMUNICATION)
+        if self._gap_from_ns is None and self.last_t_ns >= 0:
+            self._gap_from_ns = self.last_t_ns
+        self._in_outage = True
+        self.counters["outages"] += 1
+        sample = PlcSample(site=self.settings.site, machine=self.settings.machine, t_ns=t_ns,
+                           values={}, quality="bad", flags=flags)  # fmt: skip
+        self.last_t_ns = t_ns
+        self.counters["samples"] += 1
+        _log.warning("plc %s: values unknown from now on (%s)", self.settings.machine,
+                     NO_COMMUNICATION)  # fmt: skip
+        try:
+            self._on_sample(sample)
+        except Exception:
+            self.counters["callback_errors"] += 1
+            _log.exception("plc %s: sample callback failed", self.settings.machine)
 
     def _on_item(self, node: Node, dv: ua.DataValue) -> None:
         name = self._name_of.get(node.nodeid)
@@ -351,6 +393,8 @@ class PlcClient:
             # node keeps the time it last changed, e.g. a set-point written long ago)
             self._initial = False
             newest = max(groups)
+            if self._in_outage:  # the values as they are now: they end the outage
+                newest = max(newest, self.last_t_ns + 1, self._clock_ns())
             groups = {newest: [item for g in groups.values() for item in g]}
         for t_ns in sorted(groups):
             for name, dv in groups[t_ns]:
@@ -400,6 +444,7 @@ class PlcClient:
         sample = PlcSample(site=self.settings.site, machine=self.settings.machine, t_ns=t_ns,
                            values=values, quality=worst, flags=flags)  # fmt: skip
         self.last_t_ns = t_ns
+        self._in_outage = False
         self.counters["samples"] += 1
         try:
             self._on_sample(sample)

@@ -58,11 +58,11 @@ from roadtwin.messages import MachinePose, PlcSample, TagFix
 from roadtwin.services import (
     NS_PER_S,
     SYSTEM_CLOCK,
+    WARM_HISTORY_S,
     AheadGuard,
     Clock,
     Counters,
     ServiceLoop,
-    WARM_HISTORY_S,
     serve_batches,
 )
 
