@@ -66,6 +66,8 @@ def test_latest_shift_report(kind: str, run: PipelineRun, sqlite: str, tmp_path:
     assert len(cut) == np.count_nonzero(tp >= 20.0)
     assert f["time_cutting_s"] == pytest.approx(0.5 * sum(cut[:-1]) + 5.0 * cut[-1])
     assert f["alarm_events"] == 1
+    # issue 22: the fixture's PLC outage (one bad sample, the next good one 0.25 s later)
+    assert f["plc_outages"] == 1 and f["plc_outage_s"] == pytest.approx(0.25)
     (alarm,) = [r for r in doc["tables"]["alarms"] if r["name"] == "estop"]
     assert alarm["rising_edges"] == 1 and alarm["active_s"] == pytest.approx(
         ESTOP_S[1] - ESTOP_S[0]

@@ -14,6 +14,8 @@ Shift report, for one machine over one shift [t0, t1):
   above ``cutting_above`` (booleans are 1/0), each interval capped at ``plc_gap_s``;
 - alarms: PLC variables whose name contains alarm / estop / emergency / fault: rising edges
   (0 -> non-zero) and time active;
+- PLC outages (issue 22): a sample of quality "bad" after one that was not starts an outage,
+  the next "good" sample ends it (or the shift's end): ``plc_outages`` and ``plc_outage_s``;
 - commands: count per outcome.
 
 Positioning health, per tag: fixes, fixes per second (n / span, and the 5th percentile of the
@@ -151,8 +153,25 @@ def shift_plc_summary(
     totals = {
         "time_cutting_s": (cut or 0) / NS,
         "alarm_events": int(alarms["rising_edges"].sum()) if alarms.height else 0,
+        **plc_outages(p, t1_ns),
     }
     return totals, alarms
+
+
+def plc_outages(plc: pl.LazyFrame, t1_ns: int) -> dict[str, float | int]:
+    """``plc_outages`` (count) and ``plc_outage_s`` (total) of the samples in ``plc``: from a
+    "bad" sample after one that was not, to the next "good" one (or ``t1_ns``)."""
+    q = (
+        plc.group_by("t_ns").agg(pl.col("quality").first()).sort("t_ns")
+        .with_columns(bad=pl.col("quality") == "bad",
+                      next_good=pl.when(pl.col("quality") == "good").then(pl.col("t_ns"))
+                      .backward_fill())
+        .filter(pl.col("bad") & ~pl.col("bad").shift(1).fill_null(False))
+        .select(pl.len().alias("n"),
+                ((pl.col("next_good").fill_null(t1_ns) - pl.col("t_ns")).sum() / NS).alias("s"))
+        .collect(engine="streaming")
+    )  # fmt: skip
+    return {"plc_outages": int(q["n"].item()), "plc_outage_s": float(q["s"].item() or 0.0)}
 
 
 def shift_commands(command: pl.LazyFrame, t0_ns: int, t1_ns: int) -> dict[str, int]:

@@ -16,7 +16,8 @@ Frames (column names and types are the same whatever the source):
   fit_rms_m (Float64, null = n/a), quality (Utf8), flags (Utf8, JSON list).
 - ``fix``: site, tag, t_ns, x_m, y_m, z_m, sigma_m (sqrt of the covariance trace), n_anchors,
   residual_m, flags.
-- ``plc``: site, machine, t_ns, name, num_value (Float64; booleans 1/0), text_value, quality.
+- ``plc``: site, machine, t_ns, name, num_value (Float64; booleans 1/0), text_value, quality;
+  a sample without values (a PLC outage) is one row named NO_VALUES.
 - ``command``: site, machine, command_id, t_ns, operator, target, outcome, outcome_t_ns.
 """
 
@@ -76,7 +77,14 @@ _SQL = {
 }
 
 
+#: The name of the row a PLC sample without values gives (an outage: the collector could not
+#: reach the PLC, issue 22), so the outage stays in the long form.
+NO_VALUES = "(no values)"
+
+
 def _plc_long(site: str, machine: str, t_ns: int, values: dict[str, object], quality: str):
+    if not values:
+        yield (site, machine, t_ns, NO_VALUES, None, None, quality)
     for name, v in values.items():
         if isinstance(v, bool):
             yield (site, machine, t_ns, name, 1.0 if v else 0.0, None, quality)
