@@ -653,8 +653,14 @@ class Stack:
         wait until it is ready (:meth:`wait_ready`)."""
         if name == PLC_COLLECTOR:
             for sim in (p for p in self.procs if p.name == SIM_PLC):
-                self.wait_listening(sim, _opc_tcp_target(self.site.plc.sim.endpoint),
-                                    SIM_PLC_READY_S)  # fmt: skip
+                try:
+                    self.wait_listening(sim, _opc_tcp_target(self.site.plc.sim.endpoint),
+                                        SIM_PLC_READY_S)  # fmt: skip
+                except RoadtwinError:
+                    if not sim.alive() or not RECOVERING_START:
+                        raise
+                    # a slow start on a loaded host: the collector reconnects until it listens
+                    # (what it missed meanwhile is an outage on the record, issue 22)
         return self.wait_ready(self.start(name))
 
     def start_services(self, names: Sequence[str] | None = None) -> None:
