@@ -81,6 +81,14 @@ def _holes(times_ns: list[int], start_ns: int, end_ns: int) -> float:
     return max((b - a for a, b in itertools.pairwise(inside)), default=0) / NS
 
 
+def _where(missing: set[tuple[str, int]], kills: dict[str, tuple[int, int]], what: str) -> str:
+    """Which kill a missing span follows (for the failure message)."""
+    t = sorted(t for _m, t in missing)
+    at = {n: round((t[0] - k) / NS, 2) for n, (k, _b) in kills.items()}
+    return (f"{len(missing)} poses missing from the {what}, from {t[0]} to {t[-1]} "
+            f"({(t[-1] - t[0]) / NS:.1f} s); first one s after each kill: {at}")
+
+
 def test_kill_9_in_turn_loses_no_pose_and_stores_none_twice(tmp_path: Path) -> None:
     site_path = up_site(tmp_path, 0.5)
     db = tmp_path / "var" / "roadtwin.sqlite3"
@@ -125,7 +133,7 @@ def test_kill_9_in_turn_loses_no_pose_and_stores_none_twice(tmp_path: Path) -> N
     stored = _rows(db, "SELECT machine, t_ns FROM machine_pose")
     assert len(stored) == len(set(stored)), "a pose stored twice"
     missing_store = reference - set(stored)
-    assert not missing_store, f"{len(missing_store)} poses missing from the store"
+    assert not missing_store, _where(missing_store, kills, "store")
     files = sorted(archive.glob("*.mcap"))
     for f in files:  # every file indexed (the killed archiver's one repaired at its restart)
         with open(f, "rb") as fh:
@@ -135,11 +143,13 @@ def test_kill_9_in_turn_loses_no_pose_and_stores_none_twice(tmp_path: Path) -> N
                 if keys.parse_key_full(a.topic).kind == keys.KIND_POSE]  # fmt: skip
     assert len(archived) == len(set(archived)), "a pose archived twice"
     missing_archive = reference - set(archived)
-    assert not missing_archive, f"{len(missing_archive)} poses missing from the archive"
+    assert not missing_archive, _where(missing_archive, kills, "archive")
     # a locator or pose-fusion restart: no hole in the stored poses over MAX_RESTART_HOLE_S
     times = sorted(t for _m, t in stored)
     for name in ("locator", "pose-fusion"):
         killed_ns, back_ns = kills[name]
         hole = _holes(times, killed_ns - 2 * NS, back_ns + 2 * NS)
         print(f"{name}: longest hole in the stored poses around its restart {hole:.2f} s")
-        assert hole <= MAX_RESTART_HOLE_S + POSE_PERIOD_S, (name, hole)
+        log = tmp_path / "var" / "up" / "logs" / f"{name}.log"
+        warm = [ln for ln in log.read_text().splitlines() if "warm start" in ln]
+        assert hole <= MAX_RESTART_HOLE_S + POSE_PERIOD_S, (name, hole, warm)

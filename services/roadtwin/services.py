@@ -626,8 +626,9 @@ class ServiceLoop:
 
 
 #: A warm start (serve_batches ``warm_s``) holds its first batch this long after subscribing,
-#: so the history of every publisher (each answers its own query) is handled as one batch (s).
-WARM_HOLD_S = 0.5
+#: so the history of every publisher (each answers its own query; late on a loaded host) is
+#: handled as one batch, before the live messages that would make it out of order (s).
+WARM_HOLD_S = 2.0
 #: The history a restarted locator or pose-fusion asks for (s): more than up's restart takes.
 WARM_HISTORY_S = 10.0
 
