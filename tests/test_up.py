@@ -17,16 +17,17 @@ from pathlib import Path
 
 import pytest
 
-from helpers import start_up, up_pids, up_site
+from helpers import STOP_GUARD_S, start_up, up_pids, up_site
 from roadtwin.config import load_site
 from roadtwin.up import dump_toml, redact_url, resolve_site
 
 pytestmark = pytest.mark.integration
 
-#: `up` must be gone this long after SIGINT (its stop budget is 4.5 s).
-STOP_LIMIT_S = 5.0
+#: `up` must be gone this long after SIGINT (a hang guard; its own budget, 4.5 s by default, is
+#: raised to STOP_GUARD_S by start_up and measured by tests/bench/bench_up_stop.py).
+STOP_LIMIT_S = STOP_GUARD_S + 10.0
 #: Upper bound for the whole `up --duration` run: start-up + duration + stop.
-RUN_LIMIT_S = 40.0
+RUN_LIMIT_S = 240.0
 
 
 def _alive(pid: int) -> bool:
@@ -88,7 +89,7 @@ def test_up_runs_stores_poses_and_leaves_nothing(tmp_path: Path) -> None:
     assert list((tmp_path / "var" / "archive").glob("*.mcap"))
 
 
-def test_sigint_stops_everything_within_budget(tmp_path: Path) -> None:
+def test_sigint_stops_every_child_cleanly(tmp_path: Path) -> None:
     site = up_site(tmp_path, 1.0)
     proc = start_up(site)
     assert proc.stdout is not None

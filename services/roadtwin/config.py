@@ -29,9 +29,19 @@ from numpy.typing import NDArray
 
 from roadtwin import keys
 from roadtwin.bus_config import AuthConfig, BusConfig, TlsConfig
+from roadtwin.constants import DEFAULT_HEALTH_INTERVAL_S, DEFAULT_MAX_AHEAD_S
 from roadtwin.errors import ConfigError
 from roadtwin.geometry.chan import ANCHOR_RANK_RTOL
 from roadtwin.geometry.nlos_prior import NlosModeModel
+from roadtwin.geometry.roadway import Roadway
+from roadtwin.site_roadway import (
+    RoadwayError,
+    check_anchors,
+    check_machine,
+    legacy_roadway,
+    parse_roadway,
+    roadway_toml,
+)
 
 _log = logging.getLogger(__name__)
 
@@ -70,12 +80,15 @@ class SiteSection:
     #: How far ahead of the receiving host's own clock a message's time may be (s). Every
     #: service refuses and counts (``rejected_future``) input dated further ahead, so one
     #: poisoned time cannot move a watermark or a "latest" (issue 10).
-    max_ahead_s: float = 5.0
-    #: The planned roadway axis (site frame, metres): a line from axis_start_m towards
-    #: axis_end_m. Deviation from it is what the views and stats report. Both empty = the x
-    #: axis of the site frame (the roadway frame's x runs along the roadway).
+    max_ahead_s: float = DEFAULT_MAX_AHEAD_S
+    #: Deprecated (issue 20): the roadway is [site.roadway] (SiteConfig.roadway). An old file's
+    #: axis line, from axis_start_m towards axis_end_m, is converted to it at load.
     axis_start_m: tuple[float, ...] = ()
     axis_end_m: tuple[float, ...] = ()
+    #: The radio channel of the simulated anchors (sim-anchors, `roadtwin up`): "nlos" (Markov
+    #: NLOS episodes), "los" or "realistic" (heavy tails, antenna pattern, anchor clock
+    #: residuals, burst losses; roadtwin.sim.files.CHANNELS).
+    sim_channel: Literal["nlos", "los", "realistic"] = "nlos"
 
 
 @dataclass(frozen=True)
@@ -95,6 +108,12 @@ class Machine:
 
     id: str
     tags: Mapping[str, Position]
+    #: Crawler gauge, centre to centre (m): the pose filter's yaw rate from the track speeds;
+    #: 0 = not known (the simulated PLC's 2.0 m in ``roadtwin up``).
+    track_gauge_m: float = 0.0
+    #: Height of the body origin over the floor when the machine stands level (m): the pose
+    #: filter's floor constraint with a [site.roadway]; 0 = not known (no floor constraint).
+    origin_height_m: float = 0.0
 
     @property
     def tag_ids(self) -> tuple[str, ...]:
@@ -147,7 +166,7 @@ class IngestConfig:
     #: A MAC counter (the sender's Unix time, us) further than this from this host's clock is
     #: refused as stale (s): replay protection that survives an ingest restart.
     mac_window_s: float = 5.0
-    health_interval_s: float = 5.0
+    health_interval_s: float = DEFAULT_HEALTH_INTERVAL_S
     instance: str = "main"
 
 
@@ -242,11 +261,16 @@ class LocatorConfig:
     #: MCKF: frames go through the NLOS mode bank (per-link clear/obstructed hypotheses with
     #: link bias states, roadtwin.geometry.nlos_modes); false: the single-hypothesis chain.
     nlos_modes: bool = True
+    #: How frames couple to the filter (roadtwin.locator.chain.decide_chain, as `roadtwin
+    #: locate --coupling`): auto (the mode bank for the MCKF when nlos_modes, else the tight
+    #: MC-EKF; loose for the KF), loose (the paper's chain), tight, modes. A combination no
+    #: chain runs is refused when the locator starts (roadtwin.locator.settings).
+    coupling: Literal["auto", "loose", "tight", "modes"] = "auto"
     #: [locator.nlos]: the bank's prior of the links: mean sojourns clear / obstructed (s), a
     #: new episode's bias N(mean, sigma^2) (m), the extra spread of an obstructed reception
     #: (m), the share of gross errors, hypotheses kept (NlosModeModel holds the defaults).
     nlos: NlosModeModel = field(default_factory=NlosModeModel)
-    health_interval_s: float = 5.0
+    health_interval_s: float = DEFAULT_HEALTH_INTERVAL_S
     #: Service: a micro-batch of pending frames is solved at most this often (ms).
     batch_ms: float = 5.0
     #: Service: frames waiting for the worker; beyond this they are dropped and counted.
@@ -269,9 +293,13 @@ class LocatorConfig:
 
 @dataclass(frozen=True)
 class PoseConfig:
-    """[pose]: pose-fusion. Method, grouping window of tag fixes, quality thresholds."""
+    """[pose]: pose-fusion. Method, grouping window of tag fixes, quality thresholds.
 
-    method: Literal["rigid", "paper"] = "rigid"
+    method: "filter" (default): the machine pose filter from the body tags' TDOA frames, the
+    roadway and the PLC (roadtwin.geometry.machine_filter); "rigid": the rigid-body fit of the
+    tags' fixes; "paper": the paper's eq. 22-23 on the fixes of E, F, G."""
+
+    method: Literal["filter", "rigid", "paper"] = "filter"
     #: Fixes of one machine's tags closer in time than this form one pose epoch (ms).
     max_tag_skew_ms: float = 100.0
     #: A tag fix older than this is not used (ms).
@@ -281,7 +309,7 @@ class PoseConfig:
     fit_rms_bad_m: float = 0.15
     #: A used tag whose fix is this far from the fitted pose is flagged "tag_residual:<tag>" (m).
     tag_residual_m: float = 0.10
-    health_interval_s: float = 5.0
+    health_interval_s: float = DEFAULT_HEALTH_INTERVAL_S
     instance: str = "main"
 
 
@@ -296,7 +324,7 @@ class StoreConfig:
     spool_dir: str = ""
     batch_size: int = 500
     flush_interval_ms: float = 1000.0
-    health_interval_s: float = 5.0
+    health_interval_s: float = DEFAULT_HEALTH_INTERVAL_S
     #: MySQL url with DDL rights (migrations, partitions); "" = use url.
     admin_url: str = ""
     admin_password_file: str = ""
@@ -341,7 +369,7 @@ class FoxgloveConfig:
     tls_private_key: str = ""
     #: Messages queued per client before its oldest is dropped (a slow client loses data).
     backlog: int = 1024
-    health_interval_s: float = 5.0
+    health_interval_s: float = DEFAULT_HEALTH_INTERVAL_S
     instance: str = "main"
 
 
@@ -400,7 +428,7 @@ class DashboardConfig:
     boom_length_m: float = 1.2
     cutting_head_radius_m: float = 0.3
     cutting_head_length_m: float = 0.5
-    health_interval_s: float = 5.0
+    health_interval_s: float = DEFAULT_HEALTH_INTERVAL_S
     instance: str = "main"
 
 
@@ -481,7 +509,7 @@ class PlcConfig:
     reconnect_max_s: float = 10.0
     #: Longest wait for one OPC UA request (s).
     request_timeout_s: float = 4.0
-    health_interval_s: float = 5.0
+    health_interval_s: float = DEFAULT_HEALTH_INTERVAL_S
     instance: str = "main"
     sim: PlcSimConfig = field(default_factory=PlcSimConfig)
     commands: PlcCommandsConfig = field(default_factory=lambda: PlcCommandsConfig())
@@ -513,6 +541,9 @@ class SiteConfig:
     dashboard: DashboardConfig = field(default_factory=DashboardConfig)
     #: The router's generated access control ([bus.router] access_control, viewers).
     acl: AclSettings = field(default_factory=lambda: AclSettings())
+    #: The roadway ([site.roadway], or converted from the old [site] axis_* / [dashboard]
+    #: roadway_* keys); None = none described (the locator gates on the anchors' band).
+    roadway: Roadway | None = None
 
     @property
     def name(self) -> str:
@@ -846,7 +877,7 @@ def _locator(r: _Reader, value: Any) -> LocatorConfig:
     return dataclasses.replace(locator, nlos=NlosModeModel(**merged))
 
 
-def _anchors(r: _Reader, value: Any) -> tuple[Anchor, ...]:
+def _anchors(r: _Reader, value: Any, coplanar_ok: bool = False) -> tuple[Anchor, ...]:
     if value is None:
         raise r.error("anchors", f"missing: at least {MIN_ANCHORS} [[anchors]] are needed")
     if not isinstance(value, list):
@@ -875,6 +906,11 @@ def _anchors(r: _Reader, value: Any) -> tuple[Anchor, ...]:
     # refused as degenerate_geometry); say so at load rather than locating nothing
     rel = pos[1:] - pos[:1]
     sv = np.linalg.svd(rel, compute_uv=False)
+    if coplanar_ok and sv[1] > ANCHOR_RANK_RTOL * sv[0]:
+        return tuple(anchors)  # one plane: the roadway says on which side the tags are
+    if coplanar_ok:
+        raise r.error("anchors", "all anchors are collinear: a position is not observable "
+                      "(mount them on at least two lines, e.g. the roof and a rib)")
     if not sv[-1] > ANCHOR_RANK_RTOL * sv[0]:
         raise r.error("anchors", "all anchors are coplanar or collinear: the 3-D position is not "
                       "observable (put at least one anchor off the plane of the others)")  # fmt: skip
@@ -892,8 +928,9 @@ def _machines(r: _Reader, value: Any, anchor_ids: set[str]) -> tuple[Machine, ..
         key = f"machines[{i}]"
         table = r.table(item, key)
         for k in table:
-            if k not in ("id", "tags"):
-                raise r.error(f"{key}.{k}", "unknown key (known: id, tags)")
+            if k not in ("id", "tags", "track_gauge_m", "origin_height_m"):
+                raise r.error(f"{key}.{k}",
+                              "unknown key (known: id, tags, track_gauge_m, origin_height_m)")
         if "id" not in table:
             raise r.error(f"{key}.id", "missing")
         mid = r.ident(table["id"], f"{key}.id")
@@ -920,7 +957,14 @@ def _machines(r: _Reader, value: Any, anchor_ids: set[str]) -> tuple[Machine, ..
         # Non-collinear tags: the centred positions must span at least a plane (rank >= 2).
         if np.linalg.matrix_rank(body - body.mean(axis=0), tol=MIN_ANCHOR_SEPARATION_M) < 2:
             raise r.error(f"{key}.tags", "tags are collinear: the roll about their line is lost")
-        machines.append(Machine(mid, tags))
+        extra: dict[str, float] = {}
+        for opt in ("track_gauge_m", "origin_height_m"):
+            if opt in table:
+                v = table[opt]
+                if isinstance(v, bool) or not isinstance(v, int | float) or not v >= 0:
+                    raise r.error(f"{key}.{opt}", f"must be a number >= 0 (metres), got {v!r}")
+                extra[opt] = float(v)
+        machines.append(Machine(mid, tags, **extra))
     return tuple(machines)
 
 
@@ -999,6 +1043,19 @@ def _bus(r: _Reader, value: Any) -> tuple[BusConfig, BusConfig | None, AclSettin
 
 
 PLC_POLICIES = ("None", "Basic256Sha256", "Aes256_Sha256_RsaPss")
+#: OPC UA message security modes (roadtwin.plc.security.MODES maps them to asyncua's).
+PLC_MODES = ("Sign", "SignAndEncrypt")
+
+
+def check_server_policy(entry: str) -> None:
+    """ConfigError unless ``entry`` is ``None`` or ``POLICY:MODE`` ([plc.sim] policies); the
+    names only, so that reading a site file needs no asyncua (roadtwin.plc.security maps them)."""
+    policy, _, mode = entry.partition(":")
+    if entry != "None" and (policy not in PLC_POLICIES[1:] or mode not in PLC_MODES):
+        raise ConfigError(
+            f"security policy {entry!r}: expected None or POLICY:MODE with POLICY in "
+            f"{', '.join(PLC_POLICIES[1:])} and MODE in {', '.join(PLC_MODES)}"
+        )
 
 
 def _opc_endpoint(r: _Reader, value: str, key: str) -> None:
@@ -1195,11 +1252,9 @@ def _plc(r: _Reader, value: Any, machine_ids: list[str]) -> PlcConfig:
     r.positive(sim, "plc.sim", "update_interval_ms", "dropout_s")
     r.positive(sim, "plc.sim", "start_unix_ns", allow_zero=True)
     _opc_endpoint(r, sim.endpoint, "plc.sim.endpoint")
-    from roadtwin.plc.security import server_policy_type  # asyncua only when [plc] is read
-
     for i, entry in enumerate(sim.policies):
         try:
-            server_policy_type(entry)
+            check_server_policy(entry)
         except ConfigError as exc:
             raise r.error(f"plc.sim.policies[{i}]", str(exc)) from None
     if plc.machine and plc.machine not in machine_ids:
@@ -1254,13 +1309,18 @@ def parse_site(data: Mapping[str, Any], source: str = "<site>") -> SiteConfig:
             raise r.error(k, f"unknown key (known: {', '.join(TOP_LEVEL_KEYS)})")
     if "site" not in data:
         raise r.error("site", "missing [site] table")
-    site = r.section(SiteSection, data["site"], "site")
+    site_table = dict(r.table(data["site"], "site"))
+    roadway_table = site_table.pop("roadway", None)
+    site = r.section(SiteSection, site_table, "site")
     r.ident(site.name, "site.name")
     r.positive(site, "site", "max_ahead_s")
     _axis(r, site)
-    anchors = _anchors(r, data.get("anchors"))
+    roadway = _roadway(r, roadway_table)
+    anchors = _anchors(r, data.get("anchors"), coplanar_ok=roadway is not None)
     anchor_ids = {a.id for a in anchors}
     machines = _machines(r, data.get("machines"), anchor_ids)
+    dashboard = _dashboard(r, data.get("dashboard"))
+    roadway = _site_roadway(r, roadway, site, dashboard, anchors, machines)
     bus, router, acl = _bus(r, data.get("bus"))
 
     ingest = r.section(IngestConfig, data.get("ingest"), "ingest")
@@ -1333,8 +1393,45 @@ def parse_site(data: Mapping[str, Any], source: str = "<site>") -> SiteConfig:
         shifts=_shifts(r, data.get("shifts")),
         metrics=_metrics(r, data.get("metrics")),
         foxglove=_foxglove(r, data.get("foxglove")),
-        dashboard=_dashboard(r, data.get("dashboard")),
+        dashboard=dashboard,
+        roadway=roadway,
     )
+
+
+def _roadway(r: _Reader, value: Any) -> Roadway | None:
+    if value is None:
+        return None
+    try:
+        return parse_roadway(value, "site.roadway")
+    except RoadwayError as exc:
+        raise r.error(exc.key, exc.problem) from None
+
+
+def _site_roadway(r: _Reader, roadway: Roadway | None, site: SiteSection,
+                  d: DashboardConfig, anchors: tuple[Anchor, ...],
+                  machines: tuple[Machine, ...]) -> Roadway | None:
+    """[site.roadway], or the one the old keys describe (converted, with a deprecation
+    warning that says what to write); checked against the anchors and the machines."""
+    old = [f"site.{k}" for k in ("axis_start_m", "axis_end_m") if getattr(site, k)]
+    old += [f"dashboard.{k}" for k in ("roadway_width_m", "roadway_height_m", "roadway_length_m")
+            if getattr(d, k) > 0]
+    pos = np.array([a.position_m for a in anchors], dtype=float)
+    if roadway is not None and old:
+        raise r.error(old[0], "replaced by [site.roadway] (axis_m, width_m, height_m): remove it")
+    if roadway is None and old:
+        roadway = legacy_roadway(pos, site.axis_start_m, site.axis_end_m, d.roadway_width_m,
+                                 d.roadway_height_m, d.roadway_length_m)
+        _log.warning("%s: %s are deprecated: the roadway is now [site.roadway]; converted to "
+                     "%s", r.source, ", ".join(old), roadway_toml(roadway))
+    if roadway is None:
+        return None
+    try:
+        check_anchors(roadway, pos, [f"anchors[{i}].position_m" for i in range(len(anchors))])
+        for i, mach in enumerate(machines):
+            check_machine(roadway, mach.body_positions_m(), f"machines[{i}].tags")
+    except RoadwayError as exc:
+        raise r.error(exc.key, exc.problem) from None
+    return roadway
 
 
 def _dashboard(r: _Reader, value: Any) -> DashboardConfig:

@@ -25,6 +25,17 @@ from roadtwin.geometry.gating import physically_plausible
 from roadtwin.geometry.noise import sigma_from_fix_jitter, sigma_from_residuals
 from roadtwin.geometry.robust import robust_fix, robust_pairs_fix
 from roadtwin.geometry.taylor import taylor_pairs
+from roadtwin.locator.chain import (
+    COUPLINGS,
+    Chain,
+    FrameBatch,
+    TagFilter,
+    decide_chain,
+    filter_frames,
+    make_filter,
+    rank_within,
+    solve_frame_snapshots,
+)
 from roadtwin.locator.snapshot import (  # noqa: F401 (re-exported: evaluate, tests)
     DEFAULT_MAX_GDOP,
     SNAP_DEGENERATE,
@@ -36,14 +47,13 @@ from roadtwin.locator.snapshot import (  # noqa: F401 (re-exported: evaluate, te
     site_band,
     solve_snapshots,
 )
-from roadtwin.locator.tracking import TrackBank, TrackOptions
+from roadtwin.locator.tracking import TrackOptions
 from roadtwin.progress import Progress
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int_]
 
 MODES = ("auto", "sync", "async")
-COUPLINGS = ("auto", "loose", "tight", "modes")
 
 #: Auto mode calls the input synchronous when at least this share of rows sits in blinks of
 #: >= 2 TDOAs sharing one reference anchor (asynchronous input has one pair per instant; real
@@ -99,20 +109,25 @@ class LocateOptions:
     #: Snapshot fixes this far outside the anchors' band (across the site x axis, in height)
     #: are refused, as by the live locator ([locator] site_margin_m; 0 = no gate).
     site_margin_m: float = _LOC.site_margin_m
+    #: Snapshot fixes of a GDOP above this are refused, as by the live locator ([locator]).
+    max_gdop: float = _LOC.max_gdop
+    #: auto coupling runs the NLOS mode bank for the MCKF, as [locator] nlos_modes.
+    nlos_modes: bool = _LOC.nlos_modes
+
+    def chain(self, input_kind: str = "sync") -> Chain:
+        """The chain that runs (roadtwin.locator.chain.decide_chain, as the service's): on
+        frames "loose" is the paper's chain, "tight" the TDOA update on frames of >= 6
+        anchors, "modes" the NLOS mode bank; auto: modes for the MCKF, loose for the KF.
+        Measured MCKF/KF on the paper lab NLOS: tight 1.01-1.07, modes 0.12-0.16."""
+        return decide_chain(self.filter, self.coupling, input_kind, self.nlos_modes)
 
     def coupling_for_filter(self) -> str:
-        """Synchronous frames: "loose" (snapshot fix -> filter, the paper), "tight" (the filter
-        updates from the frame's TDOAs; frames of >= ROBUST_START_MIN_INLIERS anchors, smaller
-        ones loosely) or "modes" (the NLOS mode bank: a bank of Kalman filters over per-link
-        clear/obstructed hypotheses with link bias states, roadtwin.geometry.nlos_modes).
-        auto: modes for the MCKF, loose for the KF (the paper's chain, the baseline). Measured
-        MCKF/KF on the paper lab NLOS: tight 1.01-1.07, modes 0.12-0.16."""
-        if self.coupling != "auto":
-            return self.coupling
-        return "modes" if self.filter == "mckf" else "loose"
+        """The coupling of synchronous frames that `chain` resolves auto to."""
+        c = self.chain("sync").coupling
+        return "loose" if c == "none" else c
 
-    def track_options(self) -> TrackOptions:
-        return TrackOptions(
+    def track_options(self, input_kind: str = "sync") -> TrackOptions:
+        opts = TrackOptions(
             filter=self.filter,
             sigma_toa_m=self.sigma_toa(),
             mckf_sigma=self.kernel_sigma(),
@@ -126,8 +141,9 @@ class LocateOptions:
                 if self.speed_sigma_mps is not None
                 else OFFLINE_TAG.speed_sigma_mps
             ),
-            nlos_modes=self.coupling_for_filter() == "modes",
         )
+        chain = self.chain(input_kind)
+        return chain.track_options(opts) if chain.filtered else opts
 
     def sigma_toa(self) -> float:
         return self.sigma_toa_m if self.sigma_toa_m is not None else OFFLINE_SIGMA_TOA_M
@@ -147,6 +163,7 @@ class LocateOptions:
         for name, value in (
             ("--sigma-toa", self.sigma_toa_m),
             ("--mckf-sigma", self.mckf_sigma),
+            ("max_gdop", self.max_gdop),
             ("--accel-psd-m2ps3", self.accel_psd_m2ps3),
             ("--speed-sigma", self.speed_sigma_mps),
         ):
@@ -283,30 +300,15 @@ def _sigma_per_link(
     return est if np.isfinite(est) else sigma_jitter
 
 
-def _rounds(tag: IntArray) -> IntArray:
-    """The k-th epoch of each tag goes in round k (input sorted by tag, then time)."""
-    starts = np.flatnonzero(np.r_[True, tag[1:] != tag[:-1]])
-    size = np.diff(np.append(starts, tag.size))
-    return np.arange(tag.size) - np.repeat(starts, size)
-
-
 def locate_sync(
     frames: Frames, tag_names: NDArray[np.str_], opts: LocateOptions, progress: Progress | None,
     n_anchors: int = 0, band: SiteBand | None = None,
 ) -> Fixes:  # fmt: skip
     E = frames.tag.size
-    pos = np.full((E, 3), np.nan)
-    cov = np.full((E, 3, 3), np.nan)
-    have_fix = np.zeros(E, dtype=bool)
-    reason = np.zeros(E, dtype=np.int8)
     m_of = frames.n_tdoa + 1
-    for m in np.unique(m_of[m_of >= 4]):
-        sel = np.flatnonzero(m_of == m)
-        p, c, ok, why = solve_snapshots(
-            frames.anchors[sel, :m], frames.d[sel, : m - 1], opts.solver, opts.sigma_toa(),
-            band=band,
-        )
-        pos[sel], cov[sel], have_fix[sel], reason[sel] = p, c, ok, why
+    pos, cov, have_fix, reason = solve_frame_snapshots(
+        frames.anchors, frames.d, m_of, opts.solver, opts.sigma_toa(), opts.max_gdop, band
+    )
     counters = {
         "frames": E,
         "snapshot_fixes": int(have_fix.sum()),
@@ -326,34 +328,23 @@ def locate_sync(
             cov *= (est / opts.sigma_toa()) ** 2
             opts = replace(opts, sigma_toa_m=est)
             estimated = True
-    if opts.filter == "none":
+    if not opts.chain("sync").filtered:
         keep = have_fix
         return Fixes(frames.t_s[keep], tag_names[frames.tag[keep]], pos[keep], cov[keep],
                      m_of[keep], counters, sigma_toa_m=opts.sigma_toa(),
                      sigma_estimated=estimated)  # fmt: skip
 
-    bank = TrackBank(len(tag_names), opts.track_options(), n_anchors)
-    tight = opts.coupling_for_filter() == "tight"
-    out_pos = np.full((E, 3), np.nan)
-    out_cov = np.full((E, 3, 3), np.nan)
-    emitted = np.zeros(E, dtype=bool)
-    failed = 0
-    rnd = _rounds(frames.tag)
-    n_rounds = int(rnd.max()) + 1 if E else 0
-    by_round = np.argsort(rnd, kind="stable")
-    bounds = np.searchsorted(rnd[by_round], np.arange(n_rounds + 1))
-    for r in range(n_rounds):
-        sel = by_round[bounds[r] : bounds[r + 1]]
-        p, c, e, _, bad = bank.epoch_isolated(
-            frames.tag[sel], frames.t_s[sel], frames.anchors[sel], frames.d[sel],
-            frames.valid[sel], pos[sel], cov[sel], have_fix[sel], tight, frames.anchor_idx[sel],
-        )  # fmt: skip
-        out_pos[sel], out_cov[sel], emitted[sel] = p, c, e
-        failed += int(bad.sum())
-        if progress is not None:
-            progress.update(int(bounds[r + 1]))
-    counters.update(bank.counters())
-    counters["update_failed"] = failed
+    chain = opts.chain("sync")
+    # a RoadwayGate's roadway: tracks stay inside it
+    tf = make_filter(chain, len(tag_names), opts.track_options("sync"), n_anchors,
+                     getattr(band, "roadway", None))  # fmt: skip
+    fb = FrameBatch(frames.tag, frames.t_s, frames.anchors, frames.d, frames.valid,
+                    frames.anchor_idx, pos, cov, have_fix)  # fmt: skip
+    res = filter_frames(tf, fb, rank_within(frames.tag),
+                        None if progress is None else progress.update)  # fmt: skip
+    out_pos, out_cov, emitted = res.pos, res.cov, res.emitted
+    counters.update(tf.counters())
+    counters["update_failed"] = int(res.failed.sum())
     keep = emitted
     return Fixes(frames.t_s[keep], tag_names[frames.tag[keep]], out_pos[keep], out_cov[keep],
                  m_of[keep], counters, sigma_toa_m=opts.sigma_toa(),
@@ -422,64 +413,125 @@ def solve_windows(
     return t_mid, t_end, pos, cov, ok, n_anc
 
 
+@dataclass(frozen=True, eq=False)
+class _Pairs:
+    """One asynchronous input sorted by tag, then time: t, a, b, d per row, the rows of each
+    tag, the anchor positions."""
+
+    t: FloatArray
+    a: IntArray
+    b: IntArray
+    d: FloatArray
+    tag_rows: list[IntArray]
+    positions: FloatArray
+
+
+def _solve_pair_windows(
+    pr: _Pairs, opts: LocateOptions
+) -> tuple[list[tuple[FloatArray, ...] | None], float, bool]:
+    """Every tag's windows solved robustly (solve_windows). Without --sigma-toa, the TOA noise
+    comes from the window fixes' jitter (roadtwin.geometry.noise); the robust fits depend on
+    it, so they are re-solved until it settles. Returns (solutions per tag, sigma, estimated)."""
+    kernel = opts.kernel_sigma()
+
+    def solve_all(sigma: float) -> list[tuple[FloatArray, ...] | None]:
+        return [solve_windows(pr.t[r], pr.a[r], pr.b[r], pr.d[r], pr.positions, sigma,
+                              ROBUST_WINDOW_MIN_PAIRS, robust=True, kernel_sigma=kernel)
+                if r.size else None for r in pr.tag_rows]  # fmt: skip
+
+    sigma = opts.sigma_toa()
+    sols = solve_all(sigma)
+    estimated = False
+    if opts.sigma_toa_m is not None:
+        return sols, sigma, estimated
+    for _ in range(SIGMA_REFITS):
+        fits = [(np.full(int(sol[4].sum()), k), sol[0][sol[4]], sol[2][sol[4]], sol[3][sol[4]])
+                for k, sol in enumerate(sols) if sol is not None]  # fmt: skip
+        if not fits:
+            break
+        cols = [np.concatenate(c) for c in zip(*fits, strict=True)]
+        est, _ = sigma_from_fix_jitter(*cols, sigma)
+        if not np.isfinite(est):
+            break
+        estimated = True
+        settled = abs(est / sigma - 1.0) < SIGMA_SETTLED
+        sigma = est
+        if settled:
+            break
+        sols = solve_all(sigma)
+    return sols, sigma, estimated
+
+
+def _track_pairs(
+    tf: TagFilter, k: int, pr: _Pairs, sol: tuple[FloatArray, ...]
+) -> tuple[list[float], list[FloatArray], list[FloatArray], list[int]]:
+    """One tag's pairs through the filter, started at its first window fix: every later
+    window is one joint, motion-compensated update (TagFilter.update_window); a slow stream's
+    window (longer than JOINT_MAX_SPAN_S) goes one instant at a time, then its fit checks the
+    track. Returns the emitted (t, pos, cov, n_anchors)."""
+    rows, pos_a = pr.tag_rows[k], pr.positions
+    t, a, b, d = pr.t, pr.a, pr.b, pr.d
+    _, tend, pw, cw, okw, naw = sol
+    bank = tf.bank  # type: ignore[attr-defined]
+    first = int(np.argmax(okw))
+    idx1 = np.array([k])
+    tf.start(idx1, tend[first : first + 1], pw[first : first + 1], cw[first : first + 1])
+    wid = _windows(t[rows], a[rows], b[rows], ROBUST_WINDOW_MIN_PAIRS)
+    wstarts = np.flatnonzero(np.r_[True, wid[1:] != wid[:-1]])
+    wends = np.append(wstarts[1:], rows.size)
+    res: tuple[list[float], list[FloatArray], list[FloatArray], list[int]] = ([], [], [], [])
+    for w in range(first + 1, wstarts.size):
+        rr = rows[wstarts[w] : wends[w]]
+        t_end = t[rr].max()
+        if t_end - t[rr].min() <= JOINT_MAX_SPAN_S:
+            p, c, e = tf.update_window(
+                idx1, np.array([t_end]), t[rr][None], pos_a[a[rr]][None], pos_a[b[rr]][None],
+                d[rr][None], np.ones((1, rr.size), bool), np.where(okw[w], pw[w], np.nan)[None],
+                naw[w : w + 1],
+            )  # fmt: skip
+            if e[0]:
+                for lst, v in zip(res, (t_end, p[0], c[0], naw[w]), strict=True):
+                    lst.append(v)  # type: ignore[attr-defined]
+            continue
+        ts = t[rr]
+        g0 = np.flatnonzero(np.r_[True, ts[1:] != ts[:-1]])
+        for s0, s1 in zip(g0, np.append(g0[1:], rr.size), strict=True):
+            rg = rr[s0:s1]
+            p, c, e = bank.pairs(np.full(rg.size, k), t[rg], pos_a[a[rg]], pos_a[b[rg]], d[rg])
+            if e[0]:
+                for lst, v in zip(res, (t[rg[0]], p[0], c[0], 2), strict=True):
+                    lst.append(v)  # type: ignore[attr-defined]
+        if okw[w]:
+            bank.snapshot_check(idx1, tend[w : w + 1], pw[w : w + 1], cw[w : w + 1])
+    return res
+
+
 def locate_async(
     tag_idx: IntArray, table: TdoaTable, anchors: AnchorSet, tag_names: NDArray[np.str_],
     opts: LocateOptions, progress: Progress | None,
 ) -> Fixes:  # fmt: skip
     """Pairs per tag: windows of ROBUST_WINDOW_MIN_PAIRS pairs solved robustly (the output with
     --filter none; a tracker's start and lock-out checks otherwise), then one joint update per
-    window (TrackBank.windows). Without --sigma-toa, the TOA noise comes from the window fixes'
+    window (`_track_pairs`). Without --sigma-toa, the TOA noise comes from the window fixes'
     jitter (roadtwin.geometry.noise), re-solving the windows until it settles."""
     order = np.lexsort((table.t_s, tag_idx))
-    tg, t = tag_idx[order], table.t_s[order]
-    a, b, d = table.anchor_a[order], table.anchor_b[order], table.tdoa_m[order]
-    positions = anchors.positions_m
-    out: list[tuple[FloatArray, ...]] = []
-    counters: dict[str, int] = {"pairs": int(t.size)}
-    tag_rows = [np.flatnonzero(tg == k) for k in range(len(tag_names))]
-    kernel = opts.kernel_sigma()
-    minp = ROBUST_WINDOW_MIN_PAIRS
-
-    def solve_all(sigma: float) -> list[tuple[FloatArray, ...] | None]:
-        out: list[tuple[FloatArray, ...] | None] = []
-        for r in tag_rows:
-            sol = None
-            if r.size:
-                sol = solve_windows(t[r], a[r], b[r], d[r], positions, sigma, minp, robust=True,
-                                    kernel_sigma=kernel)  # fmt: skip
-            out.append(sol)
-        return out
-
-    sigma = opts.sigma_toa()
-    sols = solve_all(sigma)
-    estimated = False
-    if opts.sigma_toa_m is None:
-        # the TOA noise from the window fixes' jitter (roadtwin.geometry.noise); the robust
-        # fits depend on it, so they are re-solved until it settles
-        for _ in range(SIGMA_REFITS):
-            fits = [(np.full(int(sol[4].sum()), k), sol[0][sol[4]], sol[2][sol[4]], sol[3][sol[4]])
-                    for k, sol in enumerate(sols) if sol is not None]  # fmt: skip
-            if not fits:
-                break
-            cols = [np.concatenate(c) for c in zip(*fits, strict=True)]
-            est, _ = sigma_from_fix_jitter(*cols, sigma)
-            if not np.isfinite(est):
-                break
-            estimated = True
-            settled = abs(est / sigma - 1.0) < SIGMA_SETTLED
-            sigma = est
-            if settled:
-                break
-            sols = solve_all(sigma)
+    tg = tag_idx[order]
+    pr = _Pairs(table.t_s[order], table.anchor_a[order], table.anchor_b[order],
+                table.tdoa_m[order], [np.flatnonzero(tg == k) for k in range(len(tag_names))],
+                anchors.positions_m)  # fmt: skip
+    counters: dict[str, int] = {"pairs": int(pr.t.size)}
+    sols, sigma, estimated = _solve_pair_windows(pr, opts)
     opts = replace(opts, sigma_toa_m=sigma)
-    bank = TrackBank(len(tag_names), opts.track_options()) if opts.filter != "none" else None
+    chain = opts.chain("async")
+    tf = make_filter(chain, len(tag_names), opts.track_options("async"),
+                     len(pr.positions)) if chain.filtered else None  # fmt: skip
+    out: list[tuple[FloatArray, ...]] = []
     done = 0
-    for k in range(len(tag_names)):
-        rows = tag_rows[k]
-        if rows.size == 0:
+    for k, sol in enumerate(sols):
+        if sol is None:
             continue
-        tw, tend, pw, cw, okw, naw = sols[k]  # type: ignore[misc]
-        if bank is None:
+        tw, _, pw, cw, okw, naw = sol
+        if tf is None:
             out.append((tw[okw], np.full(int(okw.sum()), k), pw[okw], cw[okw], naw[okw]))
             counters["windows"] = counters.get("windows", 0) + int(tw.size)
             counters["window_fixes"] = counters.get("window_fixes", 0) + int(okw.sum())
@@ -487,53 +539,15 @@ def locate_async(
         if not np.any(okw):
             counters["tags_never_started"] = counters.get("tags_never_started", 0) + 1
             continue
-        first = int(np.argmax(okw))
-        idx1 = np.array([k])
-        bank.start(idx1, tend[first : first + 1], pw[first : first + 1], cw[first : first + 1])
-        # every later window is one joint, motion-compensated update (TrackBank.windows)
-        wid = _windows(t[rows], a[rows], b[rows], ROBUST_WINDOW_MIN_PAIRS)
-        wstarts = np.flatnonzero(np.r_[True, wid[1:] != wid[:-1]])
-        wends = np.append(wstarts[1:], rows.size)
-        res_t, res_p, res_c, res_n = [], [], [], []
-        for w in range(first + 1, wstarts.size):
-            rr = rows[wstarts[w] : wends[w]]
-            P = rr.size
-            t_end = t[rr].max()
-            if t_end - t[rr].min() <= JOINT_MAX_SPAN_S:
-                p, c, e = bank.windows(
-                    idx1, np.array([t_end]), t[rr][None], positions[a[rr]][None],
-                    positions[b[rr]][None], d[rr][None], np.ones((1, P), bool),
-                    np.where(okw[w], pw[w], np.nan)[None], naw[w : w + 1],
-                )  # fmt: skip
-                if e[0]:
-                    res_t.append(t_end)
-                    res_p.append(p[0])
-                    res_c.append(c[0])
-                    res_n.append(naw[w])
-            else:
-                # a slow stream: the constant-velocity model is not trusted across the window,
-                # so its pairs are applied one instant at a time, then its fit checks the track
-                ts = t[rr]
-                g0 = np.flatnonzero(np.r_[True, ts[1:] != ts[:-1]])
-                for s0, s1 in zip(g0, np.append(g0[1:], P), strict=True):
-                    rg = rr[s0:s1]
-                    ii = np.full(rg.size, k)
-                    p, c, e = bank.pairs(ii, t[rg], positions[a[rg]], positions[b[rg]], d[rg])
-                    if e[0]:
-                        res_t.append(t[rg[0]])
-                        res_p.append(p[0])
-                        res_c.append(c[0])
-                        res_n.append(2)
-                if okw[w]:
-                    bank.snapshot_check(idx1, tend[w : w + 1], pw[w : w + 1], cw[w : w + 1])
-            done += P
-            if progress is not None:
-                progress.update(done)
-        if res_t:
-            out.append((np.array(res_t), np.full(len(res_t), k), np.array(res_p),
-                        np.array(res_c), np.array(res_n)))  # fmt: skip
-    if bank is not None:
-        counters.update(bank.counters())
+        rt, rp, rc, rn = _track_pairs(tf, k, pr, sol)
+        if rt:
+            out.append((np.array(rt), np.full(len(rt), k), np.array(rp), np.array(rc),
+                        np.array(rn)))  # fmt: skip
+        done += pr.tag_rows[k].size
+        if progress is not None:
+            progress.update(done)
+    if tf is not None:
+        counters.update(tf.counters())
     if not out:
         return Fixes(np.zeros(0), np.zeros(0, dtype=str), np.zeros((0, 3)), np.zeros((0, 3, 3)),
                      np.zeros(0, dtype=np.int_), counters, "async", sigma, estimated)  # fmt: skip
@@ -558,8 +572,9 @@ def locate_table(
     tag_names, tag_idx = np.unique(table.tag, return_inverse=True)
     frames, rows_not_frames, rows_in_frames = group_frames(tag_idx, table, anchors)
     mode = opts.mode if opts.mode != "auto" else detect_mode(len(table), rows_in_frames, frames)
+    opts.chain(mode)  # a combination no chain runs is an error, before any work
     if mode == "sync":
-        band = site_band(anchors.positions_m, margin_m=opts.site_margin_m)
+        band = site_band(anchors.positions_m, margin_m=opts.site_margin_m, roadway=anchors.roadway)
         fixes = locate_sync(frames, tag_names, opts, progress, len(anchors.positions_m), band)
         fixes.counters["rows_not_in_frames"] = rows_not_frames
     else:
@@ -620,8 +635,15 @@ def locate_files(
         progress.close()
     if len(fixes) == 0:
         rejected = ", ".join(f"{k}={v}" for k, v in rejected_input(fixes).items())
+        hint = ""
+        if fixes.counters.get("snapshot_degenerate_geometry") and anchors.roadway is None:
+            hint = ('; every frame\'s anchors lie in one plane or on one line: for anchors in one '
+                    'plane (all on the roof) give ANCHORS.json its "roadway" '
+                    '{"axis_m": [[x, y, z], ...], "width_m": W, "height_m": H}, which says on '
+                    'which side of them the tags are')
         raise InputError(str(input_path), "no fix could be computed from this input"
-                         + (f" (rejected input: {rejected})" if rejected else ""))  # fmt: skip
+                         + (f" (rejected input: {rejected})" if rejected else "")
+                         + hint)  # fmt: skip
     return write_fixes(output_path, fixes), fixes
 
 
