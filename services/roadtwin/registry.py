@@ -32,6 +32,8 @@ class ServiceSpec:
     ``per`` (tags, machines or the PLC machines); ``reads`` the kinds it subscribes to (their
     wildcards); ``reads_own`` kinds it reads only for its own ids (``per``); ``reads_site``
     everything of the site (and liveliness); None for ``bus``: not on the bus.
+    ``recovers``: subscribes with recovery (zenoh advanced subscriber, issue 22): may read the
+    ``@adv`` keys of what it reads (roadtwin.acl).
     ``section``: the site section whose ``instance`` names its identity (None: "main").
     ``unit``: its systemd unit in deploy/systemd (None: none).
     """
@@ -46,6 +48,7 @@ class ServiceSpec:
     reads: tuple[str, ...] = ()
     reads_own: tuple[str, ...] = ()
     reads_site: bool = False
+    recovers: bool = False
     section: str | None = None
     unit: str | None = None
 
@@ -61,19 +64,19 @@ REGISTRY: tuple[ServiceSpec, ...] = (
                 publishes=(keys.KIND_TDOA,), per=TAGS, section="ingest",
                 unit=_unit("uwb-ingest")),
     ServiceSpec("locator", "roadtwin.locator.service:main", 1, 7,
-                publishes=(keys.KIND_FIX,), per=TAGS, reads=(keys.KIND_TDOA,),
+                publishes=(keys.KIND_FIX,), per=TAGS, reads=(keys.KIND_TDOA,), recovers=True,
                 section="locator", unit=_unit("locator")),
     ServiceSpec("pose-fusion", "roadtwin.pose_fusion.service:main", 2, 5,
                 publishes=(keys.KIND_POSE,), per=MACHINES,
                 reads=(keys.KIND_FIX, keys.KIND_PLC, keys.KIND_TDOA),  # the machine pose filter
-                section="pose", unit=_unit("pose-fusion")),
+                recovers=True, section="pose", unit=_unit("pose-fusion")),
     ServiceSpec("plc-collector", "roadtwin.plc.collector:main", 5, 6,
                 publishes=(keys.KIND_PLC, keys.KIND_CMD_RESULT), per=PLC_MACHINES,
                 reads_own=(keys.KIND_CMD,), section="plc", unit=_unit("plc-collector")),
     ServiceSpec("twin-store", "roadtwin.twin_store.service:main", 3, 1, reads_site=True,
-                section="store", unit=_unit("twin-store")),
+                recovers=True, section="store", unit=_unit("twin-store")),
     ServiceSpec("archiver", "roadtwin.archive.service:main", 4, 2, reads_site=True,
-                unit=_unit("archiver")),
+                recovers=True, unit=_unit("archiver")),
     ServiceSpec("foxglove", "roadtwin.foxglove_live.service:main", 6, 3, reads_site=True,
                 section="foxglove", unit=_unit("foxglove")),
     ServiceSpec("dashboard", "roadtwin.dashboard.service:main", 7, 4,

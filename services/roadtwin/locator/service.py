@@ -52,7 +52,15 @@ from roadtwin.locator.chain import (
 from roadtwin.locator.settings import LocatorSettings, settings_from_site
 from roadtwin.locator.snapshot import SNAPSHOT_REASONS
 from roadtwin.messages import TagFix, TdoaFrame
-from roadtwin.services import SYSTEM_CLOCK, AheadGuard, Clock, Counters, ServiceLoop, serve_batches
+from roadtwin.services import (
+    SYSTEM_CLOCK,
+    WARM_HISTORY_S,
+    AheadGuard,
+    Clock,
+    Counters,
+    ServiceLoop,
+    serve_batches,
+)
 
 if TYPE_CHECKING:  # pragma: no cover - typing only
     from roadtwin.config import SiteConfig
@@ -386,6 +394,7 @@ def main(
         handle=lambda batch: handle_batch(core, loop, batch), queue_size=settings.queue_size,
         on_drop=lambda: core.count("dropped"), period_s=settings.batch_ms / 1000.0,
         status=trouble_status, ready=None if ready is None else lambda: ready(core),
+        warm_s=WARM_HISTORY_S,  # a restart recovers its input (issue 22)
     )  # fmt: skip
 
 
