@@ -325,6 +325,7 @@ def _cmd_up(args: argparse.Namespace) -> int:
         mysql_url=args.mysql,
         duration_s=args.duration,
         secure_bus=not args.insecure_bus,
+        plc_alarms=tuple(args.plc_alarm or ()),
         **({} if args.stop_budget is None else {"stop_budget_s": args.stop_budget}),
     )
 
@@ -697,6 +698,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--insecure-bus", action="store_true",
                    help="keep a site's plain-TCP bus as it is (default: mutual TLS, one "
                    "certificate per identity, the generated access control)")
+    s.add_argument("--plc-alarm", action="append", default=None, metavar="[MACHINE:]ALARM",
+                   help="the simulated PLC raises this alarm from its start (methane, estop, "
+                   "fault, hydraulic, oil; every machine without MACHINE:); repeatable")
     s.add_argument("--stop-budget", type=_seconds,
                    default=None, metavar="S",
                    help="seconds a stop waits for the services to exit by themselves before "
@@ -766,4 +770,9 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    _code = main()
+    if sys.argv[1:2] == ["service"]:  # one service's process: skip the teardown (issue 22)
+        from roadtwin.services import exit_now
+
+        exit_now(_code)
+    sys.exit(_code)

@@ -105,6 +105,9 @@ SERVICE_READY_S = 8.0
 #: Longest wait for plc-sim to listen (s): asyncua imports and builds the address space in
 #: ~2 s; a hang guard, generous for a busy host (15 s was exceeded at a load average of 20).
 SIM_PLC_READY_S = 60.0
+#: Start the services without waiting for each one's first Health (issue 22: the bus recovers
+#: what a late subscriber missed; see Stack.wait_ready).
+RECOVERING_START = True
 #: Everything must be gone this long after the stop starts (s).
 STOP_BUDGET_S = 4.5
 #: Longest wait for one process after its SIGINT before going on to the next (s).
@@ -246,12 +249,27 @@ def secure_local_bus(data: dict[str, Any], base: SiteConfig) -> bool:
     return True
 
 
+def check_plc_alarms(specs: tuple[str, ...], site: SiteConfig) -> list[str]:
+    """``ALARM`` or ``MACHINE:ALARM`` (roadtwin.plc.sim_server.SIM_ALARMS), checked."""
+    from roadtwin.plc.sim_server import SIM_ALARMS
+
+    machines = {m.id for m in site.machines}
+    for spec in specs:
+        machine, _, alarm = spec.rpartition(":")
+        if alarm not in SIM_ALARMS or (machine and machine not in machines):
+            raise ConfigError(f"--plc-alarm {spec!r}: expected ALARM or MACHINE:ALARM, ALARM one "
+                              f"of {', '.join(SIM_ALARMS)}, MACHINE one of "
+                              f"{', '.join(sorted(machines))}")  # fmt: skip
+    return list(specs)
+
+
 def resolve_site(
     config: Path | None,
     mysql_url: str | None = None,
     *,
     epoch_unix_ns: int | None = None,
     secure_bus: bool = True,
+    plc_alarms: tuple[str, ...] = (),
 ) -> tuple[SiteConfig, Path]:
     """Write ``<var_dir>/up/site.toml`` and return (its SiteConfig, its path).
 
@@ -267,6 +285,9 @@ def resolve_site(
         data.setdefault("store", {})["url"] = mysql_url
     if base.machines and not has_plc(data):
         provision_sim_plc(data, base.name, base.var_dir, [m.id for m in base.machines])
+    if plc_alarms:  # roadtwin up --plc-alarm: the simulator raises them from its start
+        sim = data.setdefault("plc", {}).setdefault("sim", {})
+        sim["alarms"] = [*sim.get("alarms", []), *check_plc_alarms(plc_alarms, base)]
     # the dashboard's secure default (issue 14): TLS, the gateway key trusted by plc-collector,
     # one operator login whose password is only in a 0600 file
     from roadtwin.dashboard.provision import provision_dashboard
@@ -616,6 +637,12 @@ class Stack:
         if proc.name in (PLC_COLLECTOR, FOXGLOVE, DASHBOARD):
             # a producer / viewers nothing else waits for: their start-up overlaps the others'
             return True
+        if RECOVERING_START:
+            # issue 22: every output is on a recovering publisher and the store, the archiver,
+            # locator and pose-fusion ask the caches for what they missed when they start: no
+            # service needs another to be up first, so all start at once (a start took 12 s
+            # with each one waited for in turn)
+            return True
         return self.wait_health(proc)
 
     def open_watch(self) -> None:
@@ -647,8 +674,14 @@ class Stack:
         wait until it is ready (:meth:`wait_ready`)."""
         if name == PLC_COLLECTOR:
             for sim in (p for p in self.procs if p.name == SIM_PLC):
-                self.wait_listening(sim, _opc_tcp_target(self.site.plc.sim.endpoint),
-                                    SIM_PLC_READY_S)  # fmt: skip
+                try:
+                    self.wait_listening(sim, _opc_tcp_target(self.site.plc.sim.endpoint),
+                                        SIM_PLC_READY_S)  # fmt: skip
+                except RoadtwinError:
+                    if not sim.alive() or not RECOVERING_START:
+                        raise
+                    # a slow start on a loaded host: the collector reconnects until it listens
+                    # (what it missed meanwhile is an outage on the record, issue 22)
         return self.wait_ready(self.start(name))
 
     def start_services(self, names: Sequence[str] | None = None) -> None:
@@ -969,6 +1002,7 @@ def run_up(
     stop: threading.Event | None = None,
     policy: RestartPolicy | None = None,
     secure_bus: bool = True,
+    plc_alarms: tuple[str, ...] = (),
     stop_budget_s: float = STOP_BUDGET_S,
 ) -> int:
     """Run the simulated site until SIGINT/SIGTERM, ``duration_s`` or a child that keeps
@@ -977,7 +1011,7 @@ def run_up(
     themselves before it kills what is left (and the run counts as failed)."""
     out = out if out is not None else sys.stdout
     stop = stop if stop is not None else threading.Event()
-    site, site_path = resolve_site(config, mysql_url, secure_bus=secure_bus)
+    site, site_path = resolve_site(config, mysql_url, secure_bus=secure_bus, plc_alarms=plc_alarms)
     old: dict[int, Any] = {}
     if threading.current_thread() is threading.main_thread():
 
@@ -991,15 +1025,21 @@ def run_up(
     sup = Supervisor(stack, out, policy)
     try:
         try:
-            for name in site_services(stack.site):
+            names = site_services(stack.site)
+            if RECOVERING_START:  # the collector waits for plc-sim: it must not hold up the rest
+                names = (*(n for n in names if n != PLC_COLLECTOR),
+                         *(n for n in names if n == PLC_COLLECTOR))  # fmt: skip
+            for name in names:
                 if stop.is_set():
                     break
+                if RECOVERING_START and name == PLC_COLLECTOR:
+                    stack.start(SIM_ANCHORS)
                 if not stack.start_ready(name):
                     print(
                         f"roadtwin up: {name}: no Health within {SERVICE_READY_S} s, going on",
                         file=out,
                     )
-            if not stop.is_set():
+            if not stop.is_set() and SIM_ANCHORS not in (p.name for p in stack.procs):
                 stack.start(SIM_ANCHORS)
         except RoadtwinError as exc:
             print(f"roadtwin up: {exc}", file=out)

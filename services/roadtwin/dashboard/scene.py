@@ -14,7 +14,7 @@ import numpy as np
 
 from roadtwin.config import SiteConfig
 from roadtwin.geometry.roadway import Roadway
-from roadtwin.plc.variables import BY_NAME, MODE_NAMES
+from roadtwin.plc.variables import BY_NAME, GROUPS, MODE_NAMES, VARIABLES
 
 #: Body margin around the tag layout when the site gives no size (m).
 BODY_MARGIN_M = 0.25
@@ -105,9 +105,28 @@ def tag_baseline_m(tags: np.ndarray) -> float:
     return best if math.isfinite(best) else 1.0
 
 
+def variables(site: SiteConfig) -> list[dict[str, Any]]:
+    """The PLC variable model for the page's panel: group, human label, unit, range, limit."""
+    limits = {"methane_pct": site.plc.commands.methane_limit_pct}
+    return [{"name": v.name, "group": v.group, "label": v.label, "unit": unit_of(v.name),
+             "low": v.low, "high": v.high, "writable": v.writable, "kind": v.kind,
+             "limit_high": limits.get(v.name, v.alarm_high), "description": v.description}
+            for v in VARIABLES]  # fmt: skip
+
+
+def guidance_settings(site: SiteConfig, roadway_axis: list[list[float]],
+                      length_m: float) -> dict[str, Any]:  # fmt: skip
+    d = site.dashboard
+    return {"tolerance_transverse_m": d.tolerance_transverse_m,
+            "tolerance_vertical_m": d.tolerance_vertical_m,
+            "tolerance_heading_deg": d.tolerance_heading_deg,
+            "tolerance_pitch_deg": d.tolerance_pitch_deg,
+            "face_chainage_m": d.face_chainage_m if d.face_chainage_m >= 0 else None,
+            "axis_m": roadway_axis, "length_m": length_m}  # fmt: skip
+
+
 def scene(site: SiteConfig, commands_enabled: bool) -> dict[str, Any]:
     cmds = site.plc.commands
-    start, end = axis(site)
     machines = []
     for m in site.machines:
         tags = m.body_positions_m()
@@ -116,14 +135,26 @@ def scene(site: SiteConfig, commands_enabled: bool) -> dict[str, Any]:
             t = cmds.targets[name]
             targets.append({"name": t.name, "type": t.type, "min": t.min, "max": t.max,
                             "values": list(t.values), "variable": t.variable,
+                            "invert": t.invert,
+                            "moves": t.moves_if is not None or t.moves_above is not None,
                             "unit": unit_of(t.variable)})  # fmt: skip
         machines.append({"id": m.id, "tags": {k: list(v) for k, v in m.tags.items()},
                          "body": body_size(site, tags), "tag_baseline_m": tag_baseline_m(tags),
                          "targets": targets})  # fmt: skip
     units = {name: unit_of(name) for name in BY_NAME}
+    from roadtwin.dashboard.guidance import roadway_of
+
+    box = roadway(site)
+    model = roadway_of(site, box)
     return {
+        "variables": variables(site), "groups": list(GROUPS),
+        "plc_stale_after_s": site.dashboard.plc_stale_after_s,
+        "guidance": guidance_settings(site, model.axis_m.tolist(), model.length_m),
+        "roadway_model": {"axis_m": model.axis_m.tolist(), "width_m": model.width_m,
+                          "height_m": model.height_m},
         "site": site.name, "frame": site.site.frame, "description": site.site.description,
-        "roadway": roadway(site), "axis": {"start_m": start, "end_m": end},
+        "roadway": box,
+        "axis": {"start_m": model.axis_m[0].tolist(), "end_m": model.axis_m[-1].tolist()},
         "anchors": [{"id": a.id, "position_m": list(a.position_m)} for a in site.anchors],
         "machines": machines, "units": units, "modes": {str(k): v for k, v in MODE_NAMES.items()},
         "methane_limit_pct": cmds.methane_limit_pct,

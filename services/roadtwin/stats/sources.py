@@ -16,7 +16,8 @@ Frames (column names and types are the same whatever the source):
   fit_rms_m (Float64, null = n/a), quality (Utf8), flags (Utf8, JSON list).
 - ``fix``: site, tag, t_ns, x_m, y_m, z_m, sigma_m (sqrt of the covariance trace), n_anchors,
   residual_m, flags.
-- ``plc``: site, machine, t_ns, name, num_value (Float64; booleans 1/0), text_value, quality.
+- ``plc``: site, machine, t_ns, name, num_value (Float64; booleans 1/0), text_value, quality;
+  a sample without values (a PLC outage) is one row named NO_VALUES.
 - ``command``: site, machine, command_id, t_ns, operator, target, outcome, outcome_t_ns,
   authenticated (1, 0, null; issue 22).
 """
@@ -66,7 +67,16 @@ COMMAND_SCHEMA: dict[str, pl.DataType] = {
     # 1, 0 (forged or unsigned: counted apart, issue 22), null (not known)
     "authenticated": pl.Int64(),
 }  # fmt: skip
-SCHEMAS = {"pose": POSE_SCHEMA, "fix": FIX_SCHEMA, "plc": PLC_SCHEMA, "command": COMMAND_SCHEMA}
+#: The twin view's alarm events (alarm_event, migration 0009; not in an MCAP archive).
+ALARM_SCHEMA: dict[str, pl.DataType] = {
+    "site": pl.Utf8(), "machine": pl.Utf8(), "alarm": pl.Utf8(), "t_ns": pl.Int64(),
+    "event": pl.Utf8(), "priority": pl.Utf8(), "operator": pl.Utf8(),
+}  # fmt: skip
+SCHEMAS = {"pose": POSE_SCHEMA, "fix": FIX_SCHEMA, "plc": PLC_SCHEMA, "command": COMMAND_SCHEMA,
+           "alarm": ALARM_SCHEMA}  # fmt: skip
+#: The alarm events' query (few rows: the row-by-row copy of :meth:`Source._copy_alarms`).
+ALARM_SQL = ("SELECT site, machine, alarm, t_ns, event, priority, operator FROM alarm_event"
+             " WHERE {where} ORDER BY t_ns")  # fmt: skip
 
 #: No ORDER BY for the time series: every job sorts what it needs, and a sort of a week of
 #: rows in the database (a filesort across day partitions) costs more than the copy.
@@ -202,9 +212,14 @@ def _mysql_batches(
         assert isinstance(df, pl.DataFrame)
         df.columns = [f"c{i}" for i in range(df.width)]
         yield df.select(pl.col(c).cast(t) for c, t in zip(df.columns, types, strict=True))
+#: The name of the row a PLC sample without values gives (an outage: the collector could not
+#: reach the PLC, issue 22), so the outage stays in the long form.
+NO_VALUES = "(no values)"
 
 
 def _plc_long(site: str, machine: str, t_ns: int, values: dict[str, object], quality: str):
+    if not values:
+        yield (site, machine, t_ns, NO_VALUES, None, None, quality)
     for name, v in values.items():
         if isinstance(v, bool):
             yield (site, machine, t_ns, name, 1.0 if v else 0.0, None, quality)
@@ -488,15 +503,56 @@ class Source:
         return not (self.machine is not None and kind != "fix" and d.get("machine") != self.machine)
 
     def scan(self, kind: str) -> pl.LazyFrame:
-        """Lazy frame of ``kind`` ("pose", "fix", "plc", "command"), copied on first use."""
+        """Lazy frame of ``kind`` ("pose", "fix", "plc", "command", "alarm"), copied on first
+        use."""
         if kind not in SCHEMAS:
             raise InputError("stats source", f"unknown frame {kind!r}")
+        if kind not in self._parts and kind == "alarm":
+            self._copy_alarms()
         if kind not in self._parts:
             if self.kind == "mcap":
                 self._copy_mcap(kind)
             else:
                 self._copy_sql(kind)
         return pl.scan_parquet(self._parts[kind])
+
+
+    def _copy_alarms(self) -> None:
+        """The twin view's alarm events (a store's alarm_event; none in an archive, none in a
+        store from before migration 0009)."""
+        if self.kind == "mcap":
+            self._write_parts("alarm", iter(()))
+            return
+        dialect = "mysql" if self.kind == "mysql" else "sqlite"
+        where, args = self._where("alarm", dialect)
+        sql = ALARM_SQL.format(where=where)
+        rows: list[tuple[object, ...]] = []
+        if dialect == "sqlite":
+            conn = sqlite3.connect(f"file:{_sqlite_path(self.spec)}?mode=ro", uri=True)
+            try:
+                rows = conn.execute(sql, args).fetchall()
+            except sqlite3.OperationalError as exc:
+                if "no such table" not in str(exc):
+                    raise
+            finally:
+                conn.close()
+        else:
+            import pymysql
+
+            from roadtwin.store_common import parse_mysql_url
+
+            conn_my = pymysql.connect(**parse_mysql_url(self.spec), charset="utf8mb4")  # type: ignore[arg-type]
+            try:
+                with conn_my.cursor() as cur:
+                    try:
+                        cur.execute(sql, args)
+                        rows = list(cur.fetchall())
+                    except pymysql.err.ProgrammingError as exc:
+                        if exc.args[0] != 1146:  # ER_NO_SUCH_TABLE
+                            raise
+            finally:
+                conn_my.close()
+        self._write_parts("alarm", iter(rows))
 
 
 def _mcap_commands(reader, keep) -> Iterator[tuple[object, ...]]:  # type: ignore[no-untyped-def]
