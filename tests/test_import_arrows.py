@@ -31,8 +31,6 @@ KNOWN_ARROWS = frozenset({
     ("stats", "archive"),  # stats/sources.py: commands from .mcap (ArchiveReader, archive_files)
     # the Foxglove scene of the archive, served live by foxglove_live
     ("foxglove_live", "archive"),  # archive/foxglove.py SceneBuilder
-    # the offline machine-pose filter runs the locator's batch solver (s9-filters)
-    ("pose_fusion", "locator"),  # pose_fusion/filter_batch.py imports locator.batch
     # the twin view's command gateway signs commands as the PLC link verifies them
     ("dashboard", "plc"),  # plc.command_client, plc.commands (keys), plc.variables (names)
 })  # fmt: skip

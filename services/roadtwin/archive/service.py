@@ -58,7 +58,7 @@ from roadtwin.archive.reader import iter_file
 from roadtwin.archive.repair import REMOVED, REPAIRED, repair_dir
 from roadtwin.archive.replay import ReplayStats, replay
 from roadtwin.archive.writer import DEFAULT_CHUNK_BYTES, DEFAULT_FLUSH_S, ArchiveWriter
-from roadtwin.constants import DEFAULT_HEALTH_INTERVAL_S, DEFAULT_MAX_AHEAD_S
+from roadtwin.constants import DEFAULT_HEALTH_INTERVAL_S, DEFAULT_MAX_AHEAD_S, NS_PER_S
 from roadtwin.errors import RoadtwinError
 from roadtwin.geometry.roadway import Roadway
 from roadtwin.messages import Message
@@ -84,7 +84,6 @@ FUTURE_LOG_EVERY = 1000
 #: recovered copy of it (s): the subscriber's history span (roadtwin.bus.RECOVERY_HISTORY_S,
 #: 60 s) plus a restart.
 DEDUP_WINDOW_S = 90.0
-NS_PER_S = 1_000_000_000
 
 HealthPublish = Callable[[Message], None]
 

@@ -38,11 +38,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from roadtwin.constants import NS_PER_S
 from roadtwin.plc import variables as pv
 
 _log = logging.getLogger(__name__)
 
-NS_PER_S = 1_000_000_000
 PRIORITIES = ("high", "medium", "low")
 #: Deadbands (ISA-18.2: no chattering alarm): a limit alarm clears only below (1 - this) x its
 #: limit; off course only back within (1 - this) x the tolerance.
