@@ -267,25 +267,19 @@ def _machine_command(msg: object) -> Row:
     }
 
 
-#: Verifies a MachineCommand's signature against the operators' keys (True / False), or
-#: None when it cannot tell; set by twin-store (:func:`set_command_verifier`).
-_command_verifier: Callable[[object], bool | None] | None = None
+#: Checks a MachineCommand's signature with the operators' keys: True / False, or None when
+#: it cannot tell (twin-store's, from [plc.commands] operators_file).
+CommandVerifier = Callable[[object], "bool | None"]
 
 
-def set_command_verifier(verifier: Callable[[object], bool | None] | None) -> None:
-    """The signature check :func:`command_authentication` uses (None: none)."""
-    global _command_verifier
-    _command_verifier = verifier
-
-
-def command_authentication(msg: object) -> Row:
+def command_authentication(msg: object, verifier: CommandVerifier | None = None) -> Row:
     """``authenticated`` (1, 0, None = not known) and ``outcome`` of a MachineCommand as the
-    store can tell: unsigned is 0; a signature is checked by the verifier when there is one.
+    store can tell: unsigned is 0; a signature is checked by ``verifier`` when there is one.
     A command that does not authenticate is always refused by plc-collector: 'rejected'."""
     signed = bool(getattr(msg, "signature", "") or getattr(msg, "key_id", ""))
     ok: bool | None = False
     if signed:
-        ok = _command_verifier(msg) if _command_verifier is not None else None
+        ok = verifier(msg) if verifier is not None else None
     if ok is None:
         return {"authenticated": None, "outcome": None}
     return {"authenticated": int(ok), "outcome": None if ok else "rejected"}
@@ -331,11 +325,12 @@ _MAPPERS = {
 }
 
 
-def to_row(msg: object) -> tuple[str, Row] | None:
+def to_row(msg: object, command_verifier: CommandVerifier | None = None) -> tuple[str, Row] | None:
     """``(table, row)`` of a message; ``None`` for a type in :data:`NOT_STORED`.
 
     Raises InputError for an unknown type or a bad field value. ``row`` has exactly the columns
-    of ``TABLES[table].columns``.
+    of ``TABLES[table].columns``. command_verifier: checks a MachineCommand's signature
+    (:func:`command_authentication`).
     """
     name = type_name(msg)
     if name in NOT_STORED:
@@ -343,4 +338,7 @@ def to_row(msg: object) -> tuple[str, Row] | None:
     if name not in _MAPPERS:
         raise InputError("message", f"type {name!r} is not stored by the twin store")
     table, mapper = _MAPPERS[name]
-    return table, mapper(msg)
+    row = mapper(msg)
+    if command_verifier is not None and table == "machine_command":
+        row.update(command_authentication(msg, command_verifier))
+    return table, row

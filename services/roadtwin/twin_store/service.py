@@ -52,7 +52,6 @@ from roadtwin.twin_store.backend import (
     MySQLBackend,
     SQLiteBackend,
 )
-from roadtwin.twin_store.rows import set_command_verifier
 from roadtwin.twin_store.spool import Spool
 from roadtwin.twin_store.store import TwinStore
 
@@ -229,7 +228,6 @@ def main(
     started TwinStore once subscribed.
     """
     settings = settings_from_site(site)
-    set_command_verifier(command_verifier(site))
     be = backend if backend is not None else make_backend(settings)
     svc = _Service(settings, be, site if isinstance(site, SiteConfig) else None, clock)
     loop = ServiceLoop(SERVICE, settings.site, settings.instance, counters=svc.counters,
@@ -295,6 +293,7 @@ class _Service:
             Spool(settings.spool_dir),
             batch_size=settings.batch_size,
             flush_interval_ms=settings.flush_interval_ms,
+            command_verifier=command_verifier(site),
         )
         self.ahead = AheadGuard(settings.max_ahead_s, self.clock.time_ns)
         self.rejected_future = 0

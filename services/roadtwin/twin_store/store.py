@@ -35,7 +35,7 @@ from types import TracebackType
 
 from roadtwin.errors import InputError, RoadtwinError
 from roadtwin.twin_store.backend import Backend, BackendDataError, BackendUnavailableError
-from roadtwin.twin_store.rows import TABLES, Row, to_row
+from roadtwin.twin_store.rows import TABLES, CommandVerifier, Row, to_row
 from roadtwin.twin_store.spool import Spool
 
 _logger = logging.getLogger(__name__)
@@ -77,6 +77,7 @@ class TwinStore:
         retry_initial_ms: int = RETRY_INITIAL_MS,
         retry_max_ms: int = RETRY_MAX_MS,
         clock: Callable[[], int] = time.monotonic_ns,
+        command_verifier: CommandVerifier | None = None,
     ) -> None:
         if batch_size < 1 or flush_interval_ms < 0 or retry_initial_ms < 0:
             raise InputError("TwinStore", "batch_size >= 1, intervals >= 0 required")
@@ -87,6 +88,8 @@ class TwinStore:
         self.retry_initial_ns = retry_initial_ms * _NS_PER_MS
         self.retry_max_ns = max(retry_max_ms, retry_initial_ms) * _NS_PER_MS
         self._clock = clock
+        #: marks which stored MachineCommands authenticated (rows.command_authentication)
+        self.command_verifier = command_verifier
         self._buf: dict[str, list[Row]] = {t: [] for t in TABLES}
         self._buffered = 0
         self._oldest_ns: int | None = None
@@ -140,7 +143,7 @@ class TwinStore:
         """Accept one message (True) or count it as rejected/skipped (False). Never raises
         for bad input."""
         try:
-            mapped = to_row(msg)
+            mapped = to_row(msg, self.command_verifier)
         except InputError as exc:
             self._counters["rejected"] += 1
             _logger.warning("rejected message: %s", exc)
