@@ -73,7 +73,8 @@ def test_migrations_apply_once_and_are_recorded(fresh_db: ScratchDb) -> None:
     assert be2.apply_migrations() == []  # a second start applies nothing
     be2.close()
     tables = {t for (t, _) in fresh_db.query("SHOW FULL TABLES WHERE Table_type = 'BASE TABLE'")}
-    assert tables == {*TABLES, *PEOPLE_TABLES, "schema_migrations"}
+    # alarm_event: created by migration 0009, written by the twin view (dashboard/alarms.py)
+    assert tables == {*TABLES, *PEOPLE_TABLES, "alarm_event", "schema_migrations"}
     rows = fresh_db.query("SELECT * FROM schema_migrations ORDER BY version")
     recorded = [(v, n) for v, n, _ in rows]
     assert recorded == migration_files("mysql")  # every file of schemas/sql/mysql, in order
