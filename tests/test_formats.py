@@ -152,3 +152,52 @@ def test_pose_csv_round_trip(tmp_path):
     bad = write(tmp_path, "bad.csv", ",".join(POSE_COLUMNS) + "\n0,1,2,3,inf,0,0\n")
     with pytest.raises(InputError, match="column heading_deg: non-finite"):
         read_pose_csv(bad)
+
+
+def test_polars_reader_equals_the_row_reader_and_is_the_path_taken(tmp_path, anchors, monkeypatch):
+    """The column-wise polars reader returns exactly what the row-by-row reader does (same
+    floats to the bit, same tags and anchor indices), and a clean file never falls back."""
+    from roadtwin import formats
+
+    rng = np.random.default_rng(3)
+    n = 500
+    ids = np.array(anchors.ids)
+    a = rng.integers(0, 4, n)
+    b = (a + rng.integers(1, 4, n)) % 4
+    lines = ["t,tag,anchor_a,anchor_b,tdoa_m,extra"]
+    for k in range(n):
+        lines.append(f"{k * 0.01:.6f},T{k % 7},{ids[a[k]]},{ids[b[k]]},{rng.normal():.9f},x")
+    path = write(tmp_path, "tdoa.csv", "\n".join(lines) + "\n")
+    slow = formats._read_tdoa_rows(path, anchors)
+
+    def no_fallback(*_a):
+        raise AssertionError("fell back to the row reader")
+
+    monkeypatch.setattr(formats, "_read_tdoa_rows", no_fallback)
+    monkeypatch.setattr(formats, "_read_fixes_rows", no_fallback)
+    monkeypatch.setattr(formats, "_read_pose_rows", no_fallback)
+    fast = read_tdoa_csv(path, anchors)
+    for name in ("t_s", "tag", "anchor_a", "anchor_b", "tdoa_m"):
+        np.testing.assert_array_equal(getattr(fast, name), getattr(slow, name))
+        assert getattr(fast, name).dtype.kind == getattr(slow, name).dtype.kind
+    pos = rng.uniform(-50, 50, (n, 3))
+    fpath = tmp_path / "fixes.csv"
+    write_csv(fpath, [*FIX_COLUMNS, "n_anchors"], [fast.t_s, fast.tag, *pos.T, np.full(n, 4)])
+    fixes = read_fixes_csv(fpath)
+    np.testing.assert_allclose(fixes.pos_m, pos, atol=5e-7)
+    assert fixes.tag.tolist() == fast.tag.tolist()
+    np.testing.assert_array_equal(fixes.extra["n_anchors"], 4.0)
+    ppath = tmp_path / "pose.csv"
+    write_csv(ppath, POSE_COLUMNS, [fast.t_s] + [pos[:, 0]] * 6)
+    np.testing.assert_allclose(read_pose_csv(ppath)["roll_deg"], pos[:, 0], atol=5e-7)
+
+
+def test_the_cli_parser_and_the_noise_module_do_not_import_polars_or_scipy():
+    import subprocess
+    import sys
+
+    code = ("import sys; from roadtwin.cli import build_parser; build_parser(); "
+            "import roadtwin.geometry.noise, roadtwin.locator.batch; "
+            "print(sorted(m for m in ('polars', 'scipy', 'scipy.stats') if m in sys.modules))")  # fmt: skip
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "[]"

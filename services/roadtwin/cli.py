@@ -327,8 +327,7 @@ def _cmd_stats(args: argparse.Namespace) -> int:
 
 
 def _add_stats_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
-    from roadtwin.stats.shift import CUTTING_ABOVE, CUTTING_VAR
-    from roadtwin.stats.table2 import MAX_REF_GAP_S
+    from roadtwin.stats.defaults import CUTTING_ABOVE, CUTTING_VAR, MAX_REF_GAP_S  # no polars
 
     s = sub.add_parser(
         "stats",

@@ -2,6 +2,11 @@
 
 Readers validate everything and raise InputError naming the file, line and column, so the CLI
 can print one clear line and exit 2. Writers emit exactly the contract headers.
+
+The CSV files are read and written with polars (imported here, when a file is read, never by the
+CLI's parser): the columns are parsed as text and converted and checked column-wise. A file that
+fails any check is read again row by row with the csv module, which names the first bad line
+and column (and accepts what ``float()`` accepts, e.g. spaces around a number).
 """
 
 from __future__ import annotations
@@ -12,6 +17,7 @@ import math
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -155,9 +161,68 @@ def _float(text: str, where: str, column: str) -> float:
     return v
 
 
+def _polars_frame(path: Path, required: Sequence[str]) -> tuple[list[str], Any] | None:
+    """The whole CSV as text columns (header stripped), or None when polars cannot parse it
+    (the row-by-row reader then names the problem). The header is checked first, by the csv
+    module, so its errors read as before."""
+    header, _, fh = _open_csv(path, required)
+    fh.close()  # type: ignore[attr-defined]
+    if len(set(header)) != len(header):
+        return None
+    import polars as pl
+
+    try:
+        df = pl.read_csv(path, has_header=True, infer_schema=False, new_columns=header,
+                         encoding="utf8")  # fmt: skip
+    except Exception:
+        return None
+    return header, df
+
+
+def _float_column(df: Any, name: str) -> NDArray[np.float64] | None:
+    """A text column as finite floats, or None if any value is empty, not a number or not finite."""
+    import polars as pl
+
+    col = df.get_column(name).cast(pl.Float64, strict=False)
+    if col.null_count():
+        return None
+    v = col.to_numpy()
+    return v if np.all(np.isfinite(v)) else None
+
+
+def _text_column(df: Any, name: str) -> NDArray[np.str_] | None:
+    """A text column stripped, as a numpy string array, or None if any value is empty."""
+    col = df.get_column(name).str.strip_chars()
+    if col.null_count() or (col.str.len_bytes() == 0).any():
+        return None
+    return np.asarray(col.to_numpy(), dtype=str)
+
+
 def read_tdoa_csv(path: str | Path, anchors: AnchorSet) -> TdoaTable:
     """TDOA.csv: t,tag,anchor_a,anchor_b,tdoa_m; tdoa_m = dist(tag, b) - dist(tag, a)."""
     path = Path(path)
+    got = _polars_frame(path, TDOA_COLUMNS)
+    if got is not None and got[1].height:
+        import polars as pl
+
+        df = got[1]
+        index = anchors.index()
+        t, d, tag = _float_column(df, "t"), _float_column(df, "tdoa_m"), _text_column(df, "tag")
+        ids = []
+        for name in ("anchor_a", "anchor_b"):
+            col = df.get_column(name).str.strip_chars()
+            ids.append(col.replace_strict(index, default=None, return_dtype=pl.Int64))
+        if (t is not None and d is not None and tag is not None
+                and not ids[0].null_count() and not ids[1].null_count()):  # fmt: skip
+            ia, ib = ids[0].to_numpy(), ids[1].to_numpy()
+            if not np.any(ia == ib):
+                return TdoaTable(t_s=t, tag=tag, anchor_a=ia.astype(np.int64),
+                                 anchor_b=ib.astype(np.int64), tdoa_m=d)  # fmt: skip
+    return _read_tdoa_rows(path, anchors)
+
+
+def _read_tdoa_rows(path: Path, anchors: AnchorSet) -> TdoaTable:
+    """read_tdoa_csv row by row: names the first bad line and column."""
     header, rows, fh = _open_csv(path, TDOA_COLUMNS)
     col = {c: header.index(c) for c in TDOA_COLUMNS}
     index = anchors.index()
@@ -197,8 +262,27 @@ def read_tdoa_csv(path: str | Path, anchors: AnchorSet) -> TdoaTable:
 
 
 def read_fixes_csv(path: str | Path) -> FixTable:
-    """FIXES.csv: header starts t,tag,x,y,z; extra numeric columns are kept."""
+    """FIXES.csv: header starts t,tag,x,y,z; extra numeric columns are kept (text as NaN)."""
     path = Path(path)
+    got = _polars_frame(path, FIX_COLUMNS)
+    if got is not None and got[1].height:
+        import polars as pl
+
+        header, df = got
+        t, tag = _float_column(df, "t"), _text_column(df, "tag")
+        xyz = [_float_column(df, c) for c in ("x", "y", "z")]
+        if t is not None and tag is not None and all(c is not None for c in xyz):
+            extra = {
+                c: df.get_column(c).cast(pl.Float64, strict=False).fill_null(math.nan).to_numpy()
+                for c in header
+                if c not in FIX_COLUMNS
+            }
+            return FixTable(t_s=t, tag=tag, pos_m=np.column_stack(xyz), extra=extra)  # type: ignore[arg-type]
+    return _read_fixes_rows(path)
+
+
+def _read_fixes_rows(path: Path) -> FixTable:
+    """read_fixes_csv row by row: names the first bad line and column."""
     header, rows, fh = _open_csv(path, FIX_COLUMNS)
     col = {c: header.index(c) for c in header}
     extra_names = [c for c in header if c not in FIX_COLUMNS]
@@ -238,9 +322,38 @@ def _fmt(v: float) -> str:
     return f"{v:.6f}"
 
 
+def _series(name: str, values: Sequence[object]) -> Any:
+    """One column for polars: floats (written with 6 decimals), ints, or text."""
+    import polars as pl
+
+    if isinstance(values, np.ndarray):
+        if values.dtype.kind == "f":
+            return pl.Series(name, values, dtype=pl.Float64)
+        if values.dtype.kind in "iu":
+            return pl.Series(name, values, dtype=pl.Int64)
+        return pl.Series(name, [str(v) for v in values.tolist()], dtype=pl.String)
+    kinds = {type(v) for v in values}
+    if kinds <= {float, np.float64, np.float32}:
+        return pl.Series(name, values, dtype=pl.Float64)
+    if kinds <= {int, np.int64, np.int32}:
+        return pl.Series(name, values, dtype=pl.Int64)
+    if kinds <= {str}:
+        return pl.Series(name, values, dtype=pl.String)
+    return None
+
+
 def write_csv(path: str | Path, header: Sequence[str], columns: Sequence[Sequence[object]]) -> int:
-    """Write equal-length columns under a header; floats with 6 decimals (micrometres/µs)."""
+    """Write equal-length columns under a header; floats with 6 decimals (micrometres/µs).
+
+    Columns are lists or numpy arrays; one kind per column (floats, ints or text) goes through
+    polars, a column mixing kinds is written by the csv module, value by value."""
     n = len(columns[0]) if columns else 0
+    series = [_series(h, c) for h, c in zip(header, columns, strict=False)] if n else []
+    if n and all(s is not None for s in series) and len(set(header)) == len(header):
+        import polars as pl
+
+        pl.DataFrame(series).write_csv(path, float_precision=6, line_terminator="\n")
+        return n
     with open(path, "w", newline="", encoding="utf-8") as fh:
         w = csv.writer(fh, lineterminator="\n")
         w.writerow(header)
@@ -254,6 +367,16 @@ def write_csv(path: str | Path, header: Sequence[str], columns: Sequence[Sequenc
 def read_pose_csv(path: str | Path) -> dict[str, NDArray[np.float64]]:
     """POSE.csv (t,x,y,z,heading_deg,pitch_deg,roll_deg) as float columns."""
     path = Path(path)
+    got = _polars_frame(path, POSE_COLUMNS)
+    if got is not None:
+        cols = {c: _float_column(got[1], c) for c in POSE_COLUMNS}
+        if all(v is not None for v in cols.values()):
+            return cols  # type: ignore[return-value]
+    return _read_pose_rows(path)
+
+
+def _read_pose_rows(path: Path) -> dict[str, NDArray[np.float64]]:
+    """read_pose_csv row by row: names the first bad line and column."""
     header, rows, fh = _open_csv(path, POSE_COLUMNS)
     col = {c: header.index(c) for c in POSE_COLUMNS}
     out: dict[str, list[float]] = {c: [] for c in POSE_COLUMNS}

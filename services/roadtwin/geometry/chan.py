@@ -23,6 +23,8 @@ finite position, falling back to a simpler estimate where the refined one has no
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
 from numpy.typing import NDArray
 
@@ -75,6 +77,28 @@ def _translate(anchors: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]
     return a0, rel, np.einsum("...ik,...ik->...i", rel, rel)  # K_i = |a_i'|^2
 
 
+def _per_distinct(rel: FloatArray, fn: Callable[[FloatArray], FloatArray]) -> FloatArray:
+    """fn of a batch of matrices (..., M-1, 3), computed once per distinct matrix.
+
+    Frames of one site share a few anchor sets (a batch of 30,000 frames of 8 anchors has
+    one): the distinct matrices are found by their bytes, fn runs on those, and its result
+    (one array of shape (K, ...)) is expanded back. fn must work matrix by matrix.
+    """
+    if rel.ndim < 3 or rel.shape[0] < 8:
+        return fn(rel)
+    batch = rel.shape[:-2]
+    flat = np.ascontiguousarray(rel.reshape(-1, rel.shape[-2] * rel.shape[-1]))
+    if np.array_equal(flat, np.broadcast_to(flat[:1], flat.shape)):
+        out = fn(flat[:1].reshape(1, *rel.shape[-2:]))
+        return np.broadcast_to(out[0], (*batch, *out.shape[1:]))
+    keys = flat.view(np.dtype((np.void, flat.dtype.itemsize * flat.shape[1]))).ravel()
+    _, first, inverse = np.unique(keys, return_index=True, return_inverse=True)
+    if first.size * 4 > flat.shape[0]:
+        return fn(rel)
+    out = fn(flat[first].reshape(-1, *rel.shape[-2:]))
+    return out[inverse.ravel()].reshape(*batch, *out.shape[1:])
+
+
 def observable(anchors: FloatArray) -> BoolArray:
     """Per frame (..., M, 3) -> (...): the anchors span 3D (not coplanar, not collinear).
 
@@ -85,7 +109,8 @@ def observable(anchors: FloatArray) -> BoolArray:
     rel = rel[..., 1:, :] - rel[..., :1, :]
     if rel.shape[-2] < 3:
         return np.zeros(rel.shape[:-2], dtype=bool)
-    s = np.linalg.svd(np.where(np.isfinite(rel), rel, 0.0), compute_uv=False)
+    s = _per_distinct(np.where(np.isfinite(rel), rel, 0.0),
+                      lambda r: np.linalg.svd(r, compute_uv=False))  # fmt: skip
     finite = np.all(np.isfinite(rel), axis=(-2, -1))
     return finite & (s[..., -1] > ANCHOR_RANK_RTOL * s[..., 0])
 
@@ -96,14 +121,25 @@ def _pinv_checked(rel: FloatArray) -> FloatArray:
     Raises GeometryError when A is rank-deficient (coplanar/collinear anchors). For M == 4 this
     is A^-1 of the paper's eq. 3; for M > 4 it is the least-squares (A^T A)^-1 A^T of eq. 4.
     """
-    U, s, Vt = np.linalg.svd(rel, full_matrices=False)
-    if np.any(~np.isfinite(s)) or np.any(s[..., -1] <= ANCHOR_RANK_RTOL * s[..., 0]):
+    rel = np.asarray(rel, dtype=float)
+    n = rel.shape[-2]
+
+    def pinv_and_rank(r: FloatArray) -> FloatArray:
+        U, s, Vt = np.linalg.svd(r, full_matrices=False)
+        bad = ~np.all(np.isfinite(s), axis=-1) | (s[..., -1] <= ANCHOR_RANK_RTOL * s[..., 0])
+        # A^+ = V diag(1/s) U^T, with a last column flagging a rank-deficient matrix
+        pinv = np.einsum("...ji,...j,...kj->...ik", Vt, 1.0 / s, U)
+        flag = np.broadcast_to(bad[..., None, None], (*bad.shape, 3, 1)).astype(float)
+        return np.concatenate([pinv, flag], axis=-1)
+
+    with np.errstate(divide="ignore", invalid="ignore"):
+        out = _per_distinct(rel, pinv_and_rank)
+    if np.any(out[..., 0, n] != 0.0):
         raise GeometryError(
             "anchors are coplanar or collinear: the 3D position is not observable "
             "(put at least one anchor off the plane of the others)"
         )
-    # A^+ = V diag(1/s) U^T
-    return np.einsum("...ji,...j,...kj->...ik", Vt, 1.0 / s, U)
+    return out[..., :n]
 
 
 def _default_weight(m: int) -> FloatArray:

@@ -50,7 +50,6 @@ from __future__ import annotations
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from scipy.special import chdtrc, log_ndtr
 
 from roadtwin.errors import GeometryError, InputError
 from roadtwin.geometry.kalman import cv_process_noise, cv_transition
@@ -423,6 +422,8 @@ class ModeBank:
         # log of the chi^2 tail Q(dof, nis) (scipy.special.chdtrc: scipy.stats costs 1.7 s of
         # import in every process that reads the site file); 0 underflows to -inf: unexplained
         with np.errstate(divide="ignore"):
+            from scipy.special import chdtrc, log_ndtr  # imported where it runs (0.2 s)
+
             tail = np.log(chdtrc(np.maximum(kept.sum(axis=1), 1.0), nis))
         np.maximum.at(best, kb, tail)
         unexplained = ~(best >= np.log(P_UNEXPLAINED))  # NaN: unexplained too

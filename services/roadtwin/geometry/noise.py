@@ -26,9 +26,11 @@ Pure numpy, no I/O.
 
 from __future__ import annotations
 
+import math
+from statistics import NormalDist
+
 import numpy as np
 from numpy.typing import NDArray
-from scipy.stats import chi2, norm
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int_]
@@ -37,7 +39,26 @@ IntArray = NDArray[np.int_]
 #: NLOS link switched or widened (on the NLOS roadway about half, with the Markov links' extra
 #: spread) do not inflate it (median: 0.088 m for a true 0.05 m there; quartile: see tests).
 QUANTILE = 0.25
-CHI2_3_QUANTILE = float(chi2.ppf(QUANTILE, 3))
+
+
+def _chi2_3_cdf(x: float) -> float:
+    """CDF of chi^2 with 3 degrees of freedom, closed form: erf(sqrt(x/2)) - sqrt(2x/pi) e^(-x/2)."""
+    return math.erf(math.sqrt(x / 2.0)) - math.sqrt(2.0 * x / math.pi) * math.exp(-x / 2.0)
+
+
+def _chi2_3_ppf(q: float) -> float:
+    """Quantile of chi^2(3) by bisection of the closed-form CDF (scipy.stats costs 1.7 s to import)."""
+    lo, hi = 0.0, 100.0
+    for _ in range(200):
+        mid = 0.5 * (lo + hi)
+        if _chi2_3_cdf(mid) < q:
+            lo = mid
+        else:
+            hi = mid
+    return 0.5 * (lo + hi)
+
+
+CHI2_3_QUANTILE = _chi2_3_ppf(QUANTILE)
 #: An estimate is only made from this many triplets.
 MIN_TRIPLETS = 20
 #: Triplets with a gap longer than this (s) are skipped: the constant-velocity assumption fails.
@@ -89,11 +110,12 @@ def sigma_from_fix_jitter(
 #: iterate the second moment of the residuals within TRUNCATE_AT estimated sigmas, corrected for
 #: the truncation: the NLOS residuals (decimetres and more) then drop out instead of pulling.
 RESIDUAL_QUANTILE = 0.25
-_HALF_NORMAL_QUANTILE = float(norm.ppf(0.5 + RESIDUAL_QUANTILE / 2.0))
+_NORM = NormalDist()
+_HALF_NORMAL_QUANTILE = _NORM.inv_cdf(0.5 + RESIDUAL_QUANTILE / 2.0)
 TRUNCATE_AT = 2.5
 #: E[x^2 | |x| < c] / sigma^2 for a Gaussian x: 1 - 2 c phi(c) / (2 Phi(c) - 1).
-_TRUNCATED_VARIANCE = 1.0 - 2.0 * TRUNCATE_AT * float(norm.pdf(TRUNCATE_AT)) / (
-    2.0 * float(norm.cdf(TRUNCATE_AT)) - 1.0
+_TRUNCATED_VARIANCE = 1.0 - 2.0 * TRUNCATE_AT * _NORM.pdf(TRUNCATE_AT) / (
+    2.0 * _NORM.cdf(TRUNCATE_AT) - 1.0
 )
 TRUNCATION_ITERATIONS = 30
 

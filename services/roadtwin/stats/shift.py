@@ -37,8 +37,8 @@ MOVING_MPS = 0.01
 #: Largest interval between PLC samples counted as continuous (s).
 PLC_GAP_S = 5.0
 #: Default PLC variable and threshold of "cutting" (issue 12: cutting motor current).
-CUTTING_VAR = "cutter_current_a"
-CUTTING_ABOVE = 10.0
+from roadtwin.stats.defaults import CUTTING_ABOVE, CUTTING_VAR  # noqa: E402 (the parser's too)
+
 #: PLC variable names containing one of these are alarms.
 ALARM_WORDS = ("alarm", "estop", "emergency", "fault")
 NS = 1_000_000_000

@@ -36,7 +36,8 @@ POSE_COL = {
 #: A reference sample this close to a pose (ns) is an exact match (no interpolation).
 EXACT_NS = 1_000
 #: Largest interval between the two reference samples a pose is interpolated between (s).
-MAX_REF_GAP_S = 1.0
+from roadtwin.stats.defaults import MAX_REF_GAP_S  # noqa: E402 (the CLI parser's default too)
+
 #: A station is a run of reference samples without motion at least this long (s); as
 #: ``roadtwin evaluate`` (roadtwin.evaluate.STATION_MIN_S).
 STATION_MIN_S = 3.0
