@@ -49,7 +49,11 @@ def _blink(seq: int, t_s: float) -> list[bytes]:
     ]
 
 
-def _settings(epoch_ns: int, health_interval_s: float = 0.2) -> IngestSettings:
+def _settings(
+    epoch_ns: int, health_interval_s: float = 0.2, hearing_memory: int = 0
+) -> IngestSettings:
+    # hearing_memory 0: a partial blink waits for its timeout (what these tests are about);
+    # the learnt completion has its own tests (test_uwb_ingest_assembly.py)
     asm = AssemblerConfig(
         site="lab",
         anchors=ANCHORS,
@@ -57,6 +61,7 @@ def _settings(epoch_ns: int, health_interval_s: float = 0.2) -> IngestSettings:
         tags=frozenset({"E"}),
         blink_timeout_ms=30.0,
         clock_epoch_unix_ns=epoch_ns,
+        hearing_memory=hearing_memory,
     )
     return IngestSettings(asm, udp_port=0, health_interval_s=health_interval_s)
 

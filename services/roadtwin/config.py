@@ -149,6 +149,19 @@ class IngestConfig:
     mac_window_s: float = 5.0
     health_interval_s: float = 5.0
     instance: str = "main"
+    #: A blink closes when the anchors of the tag's last this many blinks have all reported
+    #: (who can hear it, learnt), else at blink_timeout_ms; 0: wait for every anchor.
+    hearing_memory: int = 8
+    #: Datagrams read from the socket in one go before assembling them (batched reads).
+    batch_datagrams: int = 256
+    #: uwb-ingest processes `roadtwin up` starts on the one UDP port (SO_REUSEPORT), blink
+    #: assembly sharded by tag; 0: one per core beyond the first, at most 4 (uwb_ingest.shard).
+    processes: int = 1
+    #: This process's index (0 .. processes - 1; `roadtwin up` sets it per process).
+    process_index: int = 0
+    #: Frames older than this when taken for publishing are shed, counted ``shed_stale``
+    #: (overload: the freshest go out), and Health says "degraded" (overloaded); 0: never (ms).
+    max_lag_ms: float = 1000.0
 
 
 #: Choices of [locator] solver / filter (and of `roadtwin locate --solver / --filter`).
@@ -249,9 +262,23 @@ class LocatorConfig:
     health_interval_s: float = 5.0
     #: Service: a micro-batch of pending frames is solved at most this often (ms).
     batch_ms: float = 5.0
-    #: Service: frames waiting for the worker; beyond this they are dropped and counted.
+    #: Service: frames waiting for the worker; beyond this the OLDEST is shed and counted
+    #: (``dropped``), so the freshest frames are located under overload.
     queue_size: int = 10_000
     instance: str = "main"
+    #: Locator instances `roadtwin up` starts, each owning shard i of this many of the tags
+    #: (stable hash, locator.shard); 0: one per core, at most 4.
+    shards: int = 1
+    #: This instance's shard (0-based) of ``shards``; -1: every tag (one locator for all).
+    shard_index: int = -1
+    #: Or the tags this instance owns, by id (overrides shard_index).
+    shard_tags: tuple[str, ...] = ()
+    #: Take over the tags of shard (shard_index + 1) % shards while its instance is gone
+    #: (its liveliness tokens vanished), and hand them back when it returns.
+    takeover: bool = False
+    #: Frames that waited longer than this are shed unlocated (``shed_stale``): under overload
+    #: the freshest frames are located (ms); 0: never.
+    max_lag_ms: float = 1000.0
     #: A track silent for longer than this is re-initialised at its next snapshot fix (s).
     max_silence_s: float = 2.0
     #: A snapshot fix whose geometric dilution of precision, GDOP = sqrt(tr cov) / sigma_toa,
@@ -827,6 +854,10 @@ def _locator(r: _Reader, value: Any) -> LocatorConfig:
     r.positive(locator, "locator", "speed_sigma_mps")
     r.positive(locator, "locator", "batch_ms", "queue_size", "max_silence_s", "max_gdop")
     r.positive(locator, "locator", "site_margin_m", allow_zero=True)
+    r.positive(locator, "locator", "shards", "max_lag_ms", allow_zero=True)
+    if not -1 <= locator.shard_index < max(locator.shards, 1):
+        raise r.error("locator.shard_index", f"expected -1 (every tag) or 0 .. shards - 1 = "
+                      f"{max(locator.shards, 1) - 1}, got {locator.shard_index}")  # fmt: skip
     # checked here, before NlosModeModel checks them, so the error names the key
     merged = {**dataclasses.asdict(locator.nlos), **nlos_values}
 
@@ -1275,6 +1306,8 @@ def parse_site(data: Mapping[str, Any], source: str = "<site>") -> SiteConfig:
     r.positive(ingest, "ingest", "tdoa_margin_m", "clock_epoch_unix_ns", allow_zero=True)
     r.positive(ingest, "ingest", "max_behind_s", "seq_resync_reports", "seq_resync_window_ms")
     r.positive(ingest, "ingest", "seq_reorder_ms", allow_zero=True)
+    r.positive(ingest, "ingest", "hearing_memory", "processes", "max_lag_ms", allow_zero=True)
+    r.positive(ingest, "ingest", "batch_datagrams")
     if not ingest.seq_window < ingest.seq_restart_gap < 2**31:
         raise r.error("ingest.seq_restart_gap", "need seq_window < seq_restart_gap < 2**31")
     if not 1 <= ingest.seq_resync_anchors <= min(ingest.seq_resync_reports, len(anchor_ids)):

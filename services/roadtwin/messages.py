@@ -666,6 +666,11 @@ class Health(Message):
     status: HealthStatus = _f("Lifecycle status of the instance.")
     uptime_s: float = _f("Time since the instance started.", minimum=0)
     counters: dict[str, int] = _f("Monotonic counters of the instance (name -> count).")
+    reason: str = _f(
+        "Why the status is not ok, when the service knows (e.g. overloaded: work was shed, "
+        "the counter lag_ms says how far behind); empty otherwise.",
+        default_factory=str,
+    )
 
     def _key_ids(self) -> tuple[str, str]:
         return self.service, self.instance

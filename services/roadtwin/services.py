@@ -152,18 +152,30 @@ T = TypeVar("T")
 
 class Inbox(Generic[T]):
     """The queue between the bus callbacks and the worker: :meth:`put` never blocks; past
-    ``size`` items (0: unbounded) an item is dropped and ``on_drop()`` called, never silent."""
+    ``size`` items (0: unbounded) an item is dropped and ``on_drop()`` called, never silent:
+    the new one, or with ``shed_oldest`` the oldest queued (under overload the freshest
+    work is kept)."""
 
-    def __init__(self, size: int = 0, on_drop: Callable[[], object] | None = None) -> None:
+    def __init__(self, size: int = 0, on_drop: Callable[[], object] | None = None,
+                 shed_oldest: bool = False) -> None:  # fmt: skip
         self._queue: queue.Queue[T] = queue.Queue(size)
         self._on_drop = on_drop
+        self._shed_oldest = shed_oldest
 
     def put(self, item: T) -> None:
-        try:
-            self._queue.put_nowait(item)
-        except queue.Full:
-            if self._on_drop is not None:
-                self._on_drop()
+        while True:
+            try:
+                self._queue.put_nowait(item)
+                return
+            except queue.Full:
+                if self._on_drop is not None:
+                    self._on_drop()
+                if not self._shed_oldest:
+                    return
+                try:
+                    self._queue.get_nowait()  # the oldest goes, the new one is kept
+                except queue.Empty:
+                    pass
 
     def drain(self) -> list[T]:
         """Everything queued now (without waiting)."""
@@ -229,6 +241,9 @@ class Heartbeat:
         self.errors = 0
         #: Heartbeats published.
         self.sent = 0
+        #: Why the next heartbeat's status is not ok ("" = not said); a service's status
+        #: function sets it (e.g. "overloaded").
+        self.reason = ""
 
     def uptime_s(self) -> float:
         return max(0.0, self.clock.monotonic() - self._started)
@@ -243,6 +258,7 @@ class Heartbeat:
             status=status,  # type: ignore[arg-type]
             uptime_s=self.uptime_s(),
             counters={k: int(v) for k, v in self._counters().items()},
+            reason=self.reason if status != "ok" else "",
         )
 
     def send(self, health: Health) -> None:
@@ -489,8 +505,9 @@ class ServiceLoop:
         self._subs.append(sub)
         return sub
 
-    def inbox(self, size: int = 0, on_drop: Callable[[], object] | None = None) -> Inbox[Any]:
-        return Inbox(size, on_drop)
+    def inbox(self, size: int = 0, on_drop: Callable[[], object] | None = None,
+              shed_oldest: bool = False) -> Inbox[Any]:  # fmt: skip
+        return Inbox(size, on_drop, shed_oldest)
 
     # ---------------------------------------------------------------- publish
 
@@ -626,14 +643,23 @@ def serve_batches(
     on_drop: Callable[[], object],
     period_s: float = 0.0,
     also: Sequence[tuple[str, type[Message]]] = (),
+    shed_oldest: bool = False,
+    sources: Sequence[str] | None = None,
+    on_connected: Callable[[Inbox[Any]], object] | None = None,
     **run_kw: Any,
 ) -> int:
     """The whole life of a stream service (locator, pose-fusion): messages of ``msg_type`` on
     ``source`` (and of each (key, type) of ``also``) into one bounded inbox, ``handle(batch)``,
-    the latest of ``output`` answered."""
+    the latest of ``output`` answered. ``sources``: key expressions subscribed instead of
+    ``source`` (a locator shard: its tags' keys); ``on_connected(inbox)`` runs once
+    subscribed (a locator shard declares its claims there); ``shed_oldest``: a full inbox
+    sheds its oldest message for the new one."""
     with loop.connect(bus_config):
-        inbox = loop.inbox(queue_size, on_drop)
-        loop.subscribe(source, inbox, [msg_type])
+        inbox = loop.inbox(queue_size, on_drop, shed_oldest)
+        for key_expr in (source,) if sources is None else sources:
+            loop.subscribe(key_expr, inbox, [msg_type])
+        if on_connected is not None:
+            on_connected(inbox)
         for key_expr, extra_type in also:
             loop.subscribe(key_expr, inbox, [extra_type])
         loop.serve_latest(output)

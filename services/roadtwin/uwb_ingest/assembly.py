@@ -2,8 +2,13 @@
 
 A *blink* is one transmission of a tag, identified by (tag, seq). Each anchor that heard it
 reports its receive time on the synchronised anchor clock; the assembler groups the reports and
-closes the blink when every configured anchor has reported or ``blink_timeout_ms`` has passed
-since its first report. A closed blink becomes one TdoaFrame (DESIGN.md contract):
+closes the blink when every anchor that can hear the tag has reported, or ``blink_timeout_ms``
+has passed since its first report. Which anchors can hear a tag is learnt: the union of the
+anchors that reported its last ``hearing_memory`` blinks (stragglers included); until a tag has
+that history, every configured anchor (on a long roadway the far anchors never hear a blink,
+so without it every blink would wait for the timeout). An anchor that starts hearing the tag
+is a straggler once (``late_report``), then expected; one that stops hearing it costs a
+timeout until the memory forgets it. A closed blink becomes one TdoaFrame (DESIGN.md contract):
 
     tdoa_m[i] = c * (t_rx[b_i] - t_rx[ref])                        (paper eq. 1, D_i = R_i - R_ref)
 
@@ -154,6 +159,9 @@ class AssemblerConfig:
     seq_reorder_ms: float = DEFAULT_SEQ_REORDER_MS
     max_skew_ns: int = DEFAULT_MAX_SKEW_NS
     reference_anchor: str = ""  # "" = first configured anchor that heard it (see module doc)
+    #: Blinks of a tag whose anchors make up the set its next blink waits for (0: wait for
+    #: every configured anchor, the old rule).
+    hearing_memory: int = 8
     source: str = "uwb-ingest"
 
     def __post_init__(self) -> None:
@@ -201,6 +209,9 @@ class _TagState:
     seq: SeqTracker
     open: OrderedDict[int, _Blink] = field(default_factory=OrderedDict)  # oldest first
     closed: OrderedDict[int, None] = field(default_factory=OrderedDict)  # bounded memory
+    #: anchors of the last blinks (hearing_memory), and their union: the blink's complete set
+    heard: list[frozenset[str]] = field(default_factory=list)
+    expected: frozenset[str] | None = None
 
 
 def physical_inliers(
@@ -240,8 +251,10 @@ class BlinkAssembler:
     def __init__(self, config: AssemblerConfig, time_base: TimeBase | None = None) -> None:
         self.config = config
         self.time_base = time_base
-        #: Authentication of datagrams (uwb_ingest.auth.DatagramAuth.check): None takes all.
-        self.auth: Callable[[Datagram], Reason | None] | None = None
+        #: Authentication of datagrams (uwb_ingest.auth.DatagramAuth.check(dg, arrival_ns)):
+        #: None takes all.
+        self.auth: Callable[[Datagram, int | None], Reason | None] | None = None
+        self._all_anchors = frozenset(config.anchors)
         policy = config.seq_policy()
         self._index = {a: i for i, a in enumerate(config.anchors)}
         pos = np.asarray(config.anchor_positions_m, dtype=float)
@@ -264,15 +277,18 @@ class BlinkAssembler:
 
     # -- input ------------------------------------------------------------------------------
 
-    def push_datagram(self, data: bytes, now_ns: int) -> list[TdoaFrame]:
+    def push_datagram(
+        self, data: bytes, now_ns: int, arrival_unix_ns: int | None = None
+    ) -> list[TdoaFrame]:
         """Decode one datagram and assemble its reports; a malformed one, or one that
-        ``self.auth`` refuses (uwb_ingest.auth), is counted, not raised."""
+        ``self.auth`` refuses (uwb_ingest.auth, judged at ``arrival_unix_ns``), is counted,
+        not raised."""
         try:
             dg = decode_datagram(data)
         except WireError as exc:
             self._count(DATAGRAM_COUNTER_PREFIX + exc.reason.value)
             return self.poll(now_ns)
-        refused = None if self.auth is None else self.auth(dg)
+        refused = None if self.auth is None else self.auth(dg, arrival_unix_ns)
         if refused is not None:
             self._count(DATAGRAM_COUNTER_PREFIX + refused.value)
             return self.poll(now_ns)
@@ -328,6 +344,7 @@ class BlinkAssembler:
         if blink is None:
             if r.seq in st.closed:
                 self._count("late_report")
+                self._learn_straggler(st, r.anchor)
                 return None
             if len(st.open) >= self.config.max_open_blinks_per_tag:
                 old_seq, _ = st.open.popitem(last=False)
@@ -341,13 +358,34 @@ class BlinkAssembler:
             return None
         blink.reports[r.anchor] = r
         self._count("reports_ok")
-        if len(blink.reports) == len(self._index):
+        expected = st.expected if st.expected is not None else self._all_anchors
+        if len(blink.reports) >= len(expected) and expected.issubset(blink.reports):
             del st.open[r.seq]
             del self._arrivals[(r.tag, r.seq)]
             self._remember_closed(st, r.seq)
             self._count("blinks_complete")
+            self._learn(st, blink)
             return self._frame(r.tag, blink)
         return None
+
+    def _learn(self, st: _TagState, blink: _Blink) -> None:
+        """Remember the anchors of a closed blink; the tag's expected set is the union over
+        the last hearing_memory blinks (None until it has that many: every anchor)."""
+        n = self.config.hearing_memory
+        if n <= 0:
+            return
+        st.heard.append(frozenset(blink.reports))
+        if len(st.heard) > n:
+            del st.heard[0]
+        if len(st.heard) == n:
+            st.expected = frozenset().union(*st.heard)
+
+    def _learn_straggler(self, st: _TagState, anchor: str) -> None:
+        """A report after its blink closed: its anchor hears the tag, expect it from now on."""
+        if st.heard and anchor not in st.heard[-1]:
+            st.heard[-1] = st.heard[-1] | {anchor}
+            if st.expected is not None:
+                st.expected = st.expected | {anchor}
 
     def _remember_closed(self, st: _TagState, seq: int) -> None:
         st.closed[seq] = None
@@ -370,6 +408,7 @@ class BlinkAssembler:
             blink = st.open.pop(seq)
             self._remember_closed(st, seq)
             self._count("blinks_timed_out")
+            self._learn(st, blink)
             frame = self._frame(tag, blink)
             if frame is not None:
                 out.append(frame)

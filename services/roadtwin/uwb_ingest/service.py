@@ -14,10 +14,26 @@ refused for a bad time base, "failed" once the worker has failed.
 Time base: every report's receive time is mapped to Unix time and checked against this host's
 clock (:mod:`roadtwin.uwb_ingest.timebase`) before it touches any state.
 
-Flood resistance: one socket read per datagram into a preallocated buffer one byte larger than
-the largest legal datagram (so anything bigger is seen as oversize without copying it), cheap
-checks before the CRC (wire.decode), no per-sender state, bounded assembler memory, and a large
-kernel receive buffer so bursts queue instead of being dropped. Only a sender that forges valid
+Reads are batched: the loop waits for the socket, then takes up to ``[ingest] batch_datagrams``
+datagrams without blocking and assembles them under one lock; each carries its ARRIVAL time,
+the kernel's receive timestamp (SO_TIMESTAMPNS), which the MAC window is judged against, so an
+ingest that falls behind does not refuse authentic datagrams as stale.
+
+Several processes (``[ingest] processes`` > 1, :mod:`roadtwin.uwb_ingest.shard`): each binds
+the one UDP port with SO_REUSEPORT (the kernel spreads the anchors over them by source
+address) and owns the blink assembly of one shard of the tags (roadtwin.locator.shard): a
+datagram of another shard's tag is handed to its owner over a local datagram socket, with its
+arrival time, untouched (the owner checks its MAC).
+
+Overload: datagrams that waited in the kernel's queue longer than ``[ingest] max_lag_ms``
+(arrival to read) are shed (``shed_stale``), so the fresh ones are assembled; Health says
+"degraded" with reason "overloaded", counts ``overloaded`` and gives the lag (``lag_ms``, the
+largest of the heartbeat's window).
+
+Flood resistance: a read buffer one byte larger than the largest legal datagram (so anything
+bigger is seen as oversize), cheap checks before the CRC (wire.decode), no per-sender state,
+bounded assembler memory, and a large kernel receive buffer so bursts queue instead of being
+dropped. Only a sender that forges valid
 CRCs *and* known tag ids can disturb assembly; authenticating anchors needs a MAC (the header
 flags are reserved for it).
 
@@ -28,7 +44,10 @@ It runs in a :class:`~roadtwin.services.ServiceLoop`. The publisher is injectabl
 from __future__ import annotations
 
 import logging
+import os
+import select
 import socket
+import struct
 import threading
 import time
 from collections.abc import Callable
@@ -79,7 +98,20 @@ SERVICE_COUNTERS = (
     "socket_errors",
     "health_published",
     "worker_crashes",
+    "datagrams_forwarded",
+    "datagrams_from_peers",
+    "forward_errors",
+    "forward_refused",
+    "shed_stale",
+    "overloaded",
+    "lag_ms",
 )
+#: Linux SO_TIMESTAMPNS / SCM_TIMESTAMPNS (not in Python's socket module): the kernel's
+#: receive time of each datagram as a struct timespec in the ancillary data.
+SO_TIMESTAMPNS = 35
+_TIMESPEC = struct.Struct("@qq")
+_ARRIVAL = struct.Struct("<q")
+_UCRED = struct.Struct("@iII")  # pid, uid, gid (SCM_CREDENTIALS)
 
 
 @dataclass(frozen=True)
@@ -100,6 +132,14 @@ class IngestSettings:
     anchor_keys_file: str = ""
     require_mac: bool = False
     mac_window_s: float = 5.0
+    #: [ingest] batch_datagrams / max_lag_ms (module docstring).
+    batch_datagrams: int = 256
+    max_lag_ms: float = 1000.0
+    #: Sharding over processes: this process's index of ``processes`` and the shard of each
+    #: tag (roadtwin.uwb_ingest.shard); processes 1: one process for every tag.
+    processes: int = 1
+    process_index: int = 0
+    tag_shard: dict[str, int] | None = None
 
     def __post_init__(self) -> None:
         if not 0 <= self.udp_port <= 65_535:
@@ -150,6 +190,10 @@ class IngestServer:
         self._clock = clock
         self._wall_clock = wall_clock
         self._sock: socket.socket | None = None
+        self._peer_sock: socket.socket | None = None
+        self._uid = os.getuid()
+        self._max_lag_ns = int(settings.max_lag_ms * 1e6)
+        self._lag_ns = 0  # largest lag since the last heartbeat (the Health's lag_ms)
         self._service_counters = dict.fromkeys(SERVICE_COUNTERS, 0)
         for reason in Reason:
             self.assembler.counters.setdefault(DATAGRAM_COUNTER_PREFIX + reason.value, 0)
@@ -164,6 +208,12 @@ class IngestServer:
             sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
             try:
                 sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, self.settings.rcvbuf_bytes)
+                if self.settings.processes > 1:
+                    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEPORT, 1)
+                try:
+                    sock.setsockopt(socket.SOL_SOCKET, SO_TIMESTAMPNS, 1)
+                except OSError:  # not Linux: the read time stands in for the arrival
+                    pass
                 sock.bind((self.settings.udp_host, self.settings.udp_port))
             except OSError as exc:
                 sock.close()
@@ -173,6 +223,10 @@ class IngestServer:
                 ) from None
             sock.settimeout(STOP_POLL_S)
             self._sock = sock
+            if self.settings.processes > 1 and self._peer_sock is None:
+                from roadtwin.uwb_ingest.shard import peer_socket
+
+                self._peer_sock = peer_socket(self.settings)
         host, port = self._sock.getsockname()[:2]
         return str(host), int(port)
 
@@ -180,6 +234,9 @@ class IngestServer:
         if self._sock is not None:
             self._sock.close()
             self._sock = None
+        if self._peer_sock is not None:
+            self._peer_sock.close()
+            self._peer_sock = None
 
     def __enter__(self) -> IngestServer:
         self.bind()
@@ -195,6 +252,7 @@ class IngestServer:
         """A snapshot of every counter (assembler rejects by reason + service counters)."""
         with self._lock:
             out = {**self.assembler.counters, **self._service_counters}
+            out["lag_ms"] = self._lag_ns // 1_000_000
         if self._loop is not None:
             out["health_published"] = self._loop.beat.sent
             if self._loop.guard is not None:
@@ -232,24 +290,138 @@ class IngestServer:
         self._publish_frames(frames)
 
     def _receive(self, stop: threading.Event) -> None:
-        """The receive loop (the WorkerGuard's target): datagrams in, frames out, until stop."""
-        buf = bytearray(MAX_DATAGRAM_BYTES + 1)  # one more byte: a bigger datagram shows oversize
-        view = memoryview(buf)
+        """The receive loop (the WorkerGuard's target): batches of datagrams in, frames out,
+        until stop."""
+        assert self._sock is not None
+        self._sock.setblocking(False)
+        if self._peer_sock is not None:
+            self._peer_sock.setblocking(False)
         while not stop.is_set():
             now = self._clock()
             with self._lock:
                 frames = self.assembler.poll(now)  # close what is due, so the wait below is > 0
                 deadline = self.assembler.next_deadline_ns()
-            self._publish_frames(frames)
+            self._publish_frames(frames, now)
             wait_ns = STOP_POLL_S * NS_PER_S if deadline is None else deadline - now
-            n = self.receive_once(min(STOP_POLL_S, max(wait_ns, 0) / NS_PER_S), buf)
-            if n < 0:
+            got = self.receive_batch(min(STOP_POLL_S, max(wait_ns, 0) / NS_PER_S))
+            if not got:
                 continue
             now = self._clock()
+            frames = []
             with self._lock:
-                self._count("datagrams_received")
-                frames = self.assembler.push_datagram(bytes(view[:n]), now)
-            self._publish_frames(frames)
+                for data, arrival_ns in got:
+                    frames += self.assembler.push_datagram(data, now, arrival_ns)
+            self._publish_frames(frames, now)
+
+    def receive_batch(self, timeout_s: float) -> list[tuple[bytes, int]]:
+        """Wait up to ``timeout_s`` for the socket(s), then take what is queued, at most
+        ``batch_datagrams`` per socket: [(datagram, arrival Unix ns)], this shard's only (the
+        others' are handed to their owners)."""
+        socks = [self._sock] if self._peer_sock is None else [self._sock, self._peer_sock]
+        try:
+            ready, _, _ = select.select(socks, [], [], timeout_s)
+        except (OSError, ValueError):  # closed under us at the stop
+            return []
+        out: list[tuple[bytes, int]] = []
+        for sock in ready:
+            if sock is self._sock:
+                self._read_udp(out)
+            else:
+                self._read_peers(out)
+        if not out:
+            return out
+        # overload: what waited in the kernel queue longer than max_lag_ms is shed, so the
+        # fresh datagrams are assembled (their blinks would be too old to matter anyway)
+        wall = self._wall_clock()
+        worst = wall - min(a for _d, a in out)
+        with self._lock:
+            self._lag_ns = max(self._lag_ns, worst)
+        if self._max_lag_ns and worst > self._max_lag_ns:
+            fresh = [(d, a) for d, a in out if wall - a <= self._max_lag_ns]
+            with self._lock:
+                self._service_counters["shed_stale"] += len(out) - len(fresh)
+            out = fresh
+        return out
+
+    def _read_udp(self, out: list[tuple[bytes, int]]) -> None:
+        assert self._sock is not None
+        sock = self._sock
+        route = self._route if self.settings.processes > 1 else None
+        anc = socket.CMSG_SPACE(_TIMESPEC.size)
+        received = 0
+        for _ in range(self.settings.batch_datagrams):
+            try:
+                data, ancdata, _flags, _addr = sock.recvmsg(MAX_DATAGRAM_BYTES + 1, anc)
+            except (BlockingIOError, InterruptedError):
+                break
+            except OSError as exc:
+                self._socket_error(exc)
+                break
+            arrival = 0
+            for level, kind, value in ancdata:
+                if level == socket.SOL_SOCKET and kind == SO_TIMESTAMPNS:
+                    sec, nsec = _TIMESPEC.unpack_from(value)
+                    arrival = sec * NS_PER_S + nsec
+            if not arrival:
+                arrival = self._wall_clock()
+            received += 1
+            if route is not None and route(data, arrival):
+                continue
+            out.append((data, arrival))
+        if received:
+            with self._lock:
+                self._service_counters["datagrams_received"] += received
+
+    def _route(self, data: bytes, arrival_ns: int) -> bool:
+        """Hand a datagram of another shard's tag to its owner; True when it went there."""
+        from roadtwin.uwb_ingest.shard import first_tag, peer_address
+
+        tag = first_tag(data)
+        owner = None if tag is None or self.settings.tag_shard is None else self.settings.tag_shard.get(tag)
+        if owner is None or owner == self.settings.process_index:
+            return False
+        assert self._peer_sock is not None
+        try:
+            self._peer_sock.sendto(_ARRIVAL.pack(arrival_ns) + data,
+                                   peer_address(self.settings, owner))  # fmt: skip
+        except OSError:  # the owner is down (or its queue full): counted, the datagram is lost
+            with self._lock:
+                self._count("forward_errors")
+        else:
+            with self._lock:
+                self._count("datagrams_forwarded")
+        return True
+
+    def _read_peers(self, out: list[tuple[bytes, int]]) -> None:
+        assert self._peer_sock is not None
+        anc = socket.CMSG_SPACE(_UCRED.size)
+        for _ in range(self.settings.batch_datagrams):
+            try:
+                data, ancdata, _flags, _addr = self._peer_sock.recvmsg(
+                    _ARRIVAL.size + MAX_DATAGRAM_BYTES + 1, anc)
+            except (BlockingIOError, InterruptedError):
+                break
+            except OSError as exc:
+                self._socket_error(exc)
+                break
+            uid = None
+            for level, kind, value in ancdata:
+                if level == socket.SOL_SOCKET and kind == socket.SCM_CREDENTIALS:
+                    uid = _UCRED.unpack_from(value)[1]
+            if uid != self._uid or len(data) <= _ARRIVAL.size:
+                with self._lock:  # only another ingest process of this user may hand datagrams
+                    self._count("forward_refused")
+                continue
+            with self._lock:
+                self._count("datagrams_from_peers")
+            out.append((data[_ARRIVAL.size :], _ARRIVAL.unpack_from(data)[0]))
+
+    def _socket_error(self, exc: OSError) -> None:
+        with self._lock:
+            self._count("socket_errors")
+            errors = self._service_counters["socket_errors"]
+        if errors % REJECT_LOG_EVERY == 1:
+            _log.warning("uwb-ingest: socket error (%d so far): %s", errors, exc)
 
     def receive_once(self, timeout_s: float, buf: bytearray) -> int:
         """One datagram into ``buf`` within ``timeout_s`` (0: do not wait): its size, or -1.
@@ -271,7 +443,7 @@ class IngestServer:
                 _log.warning("uwb-ingest: socket error (%d so far): %s", errors, exc)
             return -1
 
-    def _publish_frames(self, frames: list[Any]) -> None:
+    def _publish_frames(self, frames: list[Any], now_ns: int | None = None) -> None:
         for frame in frames:
             self._safe_publish(frame)
 
@@ -295,6 +467,16 @@ class IngestServer:
             return counters.get(name, 0) - prev.get(name, 0)
 
         rejected = sum(delta(DATAGRAM_COUNTER_PREFIX + r.value) for r in Reason)
+        with self._lock:
+            self._lag_ns = 0  # lag_ms is the largest lag of each heartbeat's window
+        if self._loop is not None:
+            self._loop.beat.reason = ""
+        if delta("shed_stale") > 0:
+            with self._lock:
+                self._count("overloaded")
+            if self._loop is not None:
+                self._loop.beat.reason = "overloaded"
+            return "degraded"  # Health counts it (overloaded, shed_stale) and the lag (lag_ms)
         if (
             delta("publish_errors") > 0
             or (rejected > 0 and delta("datagrams_ok") == 0)
@@ -329,6 +511,7 @@ def settings_from_site(site: SiteConfig) -> IngestSettings:
         seq_reorder_ms=float(ing.seq_reorder_ms),
         max_skew_ns=int(ing.max_skew_ns),
         reference_anchor=ing.reference_anchor,
+        hearing_memory=int(ing.hearing_memory),
     )
     return IngestSettings(
         assembler=asm,
@@ -341,7 +524,21 @@ def settings_from_site(site: SiteConfig) -> IngestSettings:
         anchor_keys_file=ing.anchor_keys_file,
         require_mac=bool(ing.require_mac),
         mac_window_s=float(ing.mac_window_s),
+        batch_datagrams=int(ing.batch_datagrams),
+        max_lag_ms=float(ing.max_lag_ms),
+        **_shard_settings(site),
     )
+
+
+def _shard_settings(site: SiteConfig) -> dict[str, Any]:
+    """processes / process_index / tag_shard of this ingest process (uwb_ingest.shard)."""
+    from roadtwin.uwb_ingest.shard import ingest_processes, tag_shards
+
+    n = ingest_processes(site)
+    if n <= 1:
+        return {}
+    return {"processes": n, "process_index": max(int(site.ingest.process_index), 0),
+            "tag_shard": tag_shards(site, n)}  # fmt: skip
 
 
 def main(
