@@ -17,7 +17,12 @@ The policy is default deny. Per identity:
   (a queryable may be declared on the kind's wildcard; its replies are still checked key by
   key), and the queries reaching it (egress ``query``, any key of the site: a ``get`` on
   ``health/*/*`` must reach every service);
-- **liveliness** (ingress ``liveliness_token``): its own ``@live/<service>/<instance>``;
+- **liveliness** (ingress ``liveliness_token``): its own ``@live/<service>/<instance>``; a
+  locator shard (``[locator] shards`` > 1: identities ``locator.shard<i>``, each publishing
+  only its shard's fixes, and those of the shard it takes over) also its claim tokens
+  ``claim/locator/<tag>/<instance>`` and may query the claims of the site
+  (roadtwin.locator.shard); sharded ingest (``[ingest] processes`` > 1: ``uwb-ingest.shard<i>``)
+  publishes only its shard's frames;
 - **matching** (egress ``declare_subscriber``, any key of the site): a zenoh publisher sends
   only once it knows of a matching subscriber, so whoever publishes must be told of them;
 - **read** (ingress ``declare_subscriber`` and ``query``; egress ``put`` and ``reply``): what
@@ -87,6 +92,10 @@ class Grant:
     live: str = ""
     #: May query and watch the liveliness tokens of the site.
     reads_liveliness: bool = False
+    #: Extra liveliness tokens it may declare (a locator shard's claims) ...
+    claims: tuple[str, ...] = ()
+    #: ... and the claims it may query ("" = none).
+    reads_claims: str = ""
 
 
 def identity(service: str, instance: str) -> str:
@@ -122,16 +131,12 @@ def plc_machines(site: SiteConfig) -> tuple[str, ...]:
 def grants(site: SiteConfig) -> tuple[Grant, ...]:
     """Every identity of the site and what it may do, services in pipeline order."""
     name = site.name
-    tags = site.tags
     machines = tuple(m.id for m in site.machines)
     plc = plc_machines(site)
     everything = (keys.site_wildcard(name),)
     out = [
-        _service(name, "uwb-ingest", site.ingest.instance,
-                 [keys.tdoa_key(name, t) for t in tags], [keys.KIND_TDOA]),
-        _service(name, "locator", site.locator.instance,
-                 [keys.fix_key(name, t) for t in tags], [keys.KIND_FIX],
-                 [keys.kind_wildcard(name, keys.KIND_TDOA)]),
+        *_ingest_grants(site),
+        *_locator_grants(site),
         _service(name, "pose-fusion", site.pose.instance,
                  [keys.pose_key(name, m) for m in machines], [keys.KIND_POSE],
                  [keys.kind_wildcard(name, keys.KIND_FIX),
@@ -158,6 +163,55 @@ def grants(site: SiteConfig) -> tuple[Grant, ...]:
         out.append(Grant(identity(REPLAY, replayer), REPLAY, replayer,
                          publishes=tuple(keys.kind_wildcard(name, k) for k in REPLAY_KINDS)))  # fmt: skip
     return tuple(out)
+
+
+def _ingest_grants(site: SiteConfig) -> list[Grant]:
+    """uwb-ingest: one identity, or one per process, each its shard's frames only."""
+    from roadtwin.locator.shard import shard_instance
+    from roadtwin.uwb_ingest.shard import ingest_processes, tag_shards
+
+    name = site.name
+    n = ingest_processes(site)
+    if n <= 1:
+        return [_service(name, "uwb-ingest", site.ingest.instance,
+                         [keys.tdoa_key(name, t) for t in site.tags], [keys.KIND_TDOA])]  # fmt: skip
+    shard = tag_shards(site, n)
+    return [_service(name, "uwb-ingest", shard_instance(i),
+                     [keys.tdoa_key(name, t) for t in site.tags if shard[t] == i],
+                     [keys.KIND_TDOA]) for i in range(n)]  # fmt: skip
+
+
+def _locator_grants(site: SiteConfig) -> list[Grant]:
+    """The locator: one identity for every tag, or one per shard (its tags' fixes, and the
+    next shard's when it takes over; its claim tokens; the claims of the site)."""
+    from dataclasses import replace
+
+    from roadtwin.locator.shard import (
+        claim_key,
+        claim_wildcard,
+        locator_shards,
+        machine_of,
+        shard_instance,
+        shard_tags,
+    )  # fmt: skip
+
+    name = site.name
+    n = locator_shards(site)
+    tdoa = [keys.kind_wildcard(name, keys.KIND_TDOA)]
+    if n <= 1 or site.locator.shard_index >= 0 or site.locator.shard_tags:
+        return [_service(name, "locator", site.locator.instance,
+                         [keys.fix_key(name, t) for t in site.tags], [keys.KIND_FIX], tdoa)]  # fmt: skip
+    mo = machine_of(site)
+    out = []
+    for i in range(n):
+        inst = shard_instance(i)
+        own = shard_tags(site.tags, mo, i, n)
+        take = shard_tags(site.tags, mo, (i + 1) % n, n) if site.locator.takeover else frozenset()
+        g = _service(name, "locator", inst, [keys.fix_key(name, t) for t in sorted(own | take)],
+                     [keys.KIND_FIX], tdoa)  # fmt: skip
+        out.append(replace(g, claims=tuple(claim_key(name, t, inst) for t in sorted(own)),
+                           reads_claims=claim_wildcard(name)))  # fmt: skip
+    return out
 
 
 def identities(site: SiteConfig) -> tuple[str, ...]:
@@ -216,7 +270,12 @@ def policy(site: SiteConfig) -> dict[str, Any]:
         add("queryable", [DECLARE_QUERYABLE], [INGRESS], g.queryables)
         add("queries-in", [QUERY], [EGRESS], _roots(site.name, g) if g.queryables else ())
         add("matching", [DECLARE_SUBSCRIBER], [EGRESS], _roots(site.name, g))
-        add("liveliness", [LIVELINESS_TOKEN], [INGRESS], [g.live] if g.live else [])
+        add("liveliness", [LIVELINESS_TOKEN], [INGRESS],
+            ([g.live] if g.live else []) + list(g.claims))  # fmt: skip
+        add("read-claims", [LIVELINESS_QUERY, DECLARE_LIVELINESS_SUBSCRIBER], [INGRESS],
+            [g.reads_claims] if g.reads_claims else [])  # fmt: skip
+        add("read-claim-tokens", [LIVELINESS_TOKEN], [EGRESS],
+            [g.reads_claims] if g.reads_claims else [])  # fmt: skip
         add("read", [DECLARE_SUBSCRIBER, QUERY], [INGRESS], g.reads)
         add("read-data", [PUT, REPLY, DECLARE_QUERYABLE], [EGRESS], g.reads)
         live = f"{keys.ROOT}/{site.name}/{keys.LIVE_CHUNK}/**"

@@ -154,18 +154,26 @@ class Inbox(Generic[T]):
     """The queue between the bus callbacks and the worker: :meth:`put` never blocks; past
     ``size`` items (0: unbounded) an item is dropped and ``on_drop()`` called, never silent:
     the new one, or with ``shed_oldest`` the oldest queued (under overload the freshest
-    work is kept)."""
+    work is kept). With ``max_wait_s`` > 0, an item that waited longer than that when taken
+    is shed too, ``on_stale(n)`` told how many (an overloaded worker then works on fresh
+    items instead of catching up on old ones)."""
 
     def __init__(self, size: int = 0, on_drop: Callable[[], object] | None = None,
-                 shed_oldest: bool = False) -> None:  # fmt: skip
-        self._queue: queue.Queue[T] = queue.Queue(size)
+                 shed_oldest: bool = False, max_wait_s: float = 0.0,
+                 on_stale: Callable[[int], object] | None = None) -> None:  # fmt: skip
+        self._queue: queue.Queue[Any] = queue.Queue(size)
         self._on_drop = on_drop
         self._shed_oldest = shed_oldest
+        self._max_wait_s = max_wait_s
+        self._on_stale = on_stale
+        #: Longest wait of an item taken since the last read of :meth:`pop_lag_s`.
+        self._lag_s = 0.0
 
     def put(self, item: T) -> None:
+        entry = (time.monotonic(), item) if self._max_wait_s > 0 else item
         while True:
             try:
-                self._queue.put_nowait(item)
+                self._queue.put_nowait(entry)
                 return
             except queue.Full:
                 if self._on_drop is not None:
@@ -177,14 +185,33 @@ class Inbox(Generic[T]):
                 except queue.Empty:
                     pass
 
-    def drain(self) -> list[T]:
-        """Everything queued now (without waiting)."""
-        out: list[T] = []
+    def _fresh(self, entries: list[Any]) -> list[T]:
+        if self._max_wait_s <= 0:
+            return entries
+        now = time.monotonic()
+        if entries:
+            self._lag_s = max(self._lag_s, now - entries[0][0])
+        out = [item for t, item in entries if now - t <= self._max_wait_s]
+        if len(out) < len(entries) and self._on_stale is not None:
+            self._on_stale(len(entries) - len(out))
+        return out
+
+    def pop_lag_s(self) -> float:
+        """The longest wait (s) of an item taken since the last call (max_wait_s > 0)."""
+        lag, self._lag_s = self._lag_s, 0.0
+        return lag
+
+    def _drain(self) -> list[Any]:
+        out: list[Any] = []
         while True:
             try:
                 out.append(self._queue.get_nowait())
             except queue.Empty:
                 return out
+
+    def drain(self) -> list[T]:
+        """Everything queued now (without waiting)."""
+        return self._fresh(self._drain())
 
     def take(self, timeout_s: float) -> list[T]:
         """Wait up to ``timeout_s`` for a first item, then take what is queued with it."""
@@ -192,8 +219,7 @@ class Inbox(Generic[T]):
             first = self._queue.get(timeout=timeout_s)
         except queue.Empty:
             return []
-        return [first, *self.drain()]
-
+        return self._fresh([first, *self._drain()])
 
 
 @contextmanager
@@ -506,8 +532,9 @@ class ServiceLoop:
         return sub
 
     def inbox(self, size: int = 0, on_drop: Callable[[], object] | None = None,
-              shed_oldest: bool = False) -> Inbox[Any]:  # fmt: skip
-        return Inbox(size, on_drop, shed_oldest)
+              shed_oldest: bool = False, max_wait_s: float = 0.0,
+              on_stale: Callable[[int], object] | None = None) -> Inbox[Any]:  # fmt: skip
+        return Inbox(size, on_drop, shed_oldest, max_wait_s, on_stale)
 
     # ---------------------------------------------------------------- publish
 
@@ -644,6 +671,8 @@ def serve_batches(
     period_s: float = 0.0,
     also: Sequence[tuple[str, type[Message]]] = (),
     shed_oldest: bool = False,
+    max_wait_s: float = 0.0,
+    on_stale: Callable[[int], object] | None = None,
     sources: Sequence[str] | None = None,
     on_connected: Callable[[Inbox[Any]], object] | None = None,
     **run_kw: Any,
@@ -655,7 +684,7 @@ def serve_batches(
     subscribed (a locator shard declares its claims there); ``shed_oldest``: a full inbox
     sheds its oldest message for the new one."""
     with loop.connect(bus_config):
-        inbox = loop.inbox(queue_size, on_drop, shed_oldest)
+        inbox = loop.inbox(queue_size, on_drop, shed_oldest, max_wait_s, on_stale)
         for key_expr in (source,) if sources is None else sources:
             loop.subscribe(key_expr, inbox, [msg_type])
         if on_connected is not None:

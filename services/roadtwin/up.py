@@ -371,6 +371,7 @@ def redact_url(url: str) -> str:
 
 def endpoint_of(name: str, site: SiteConfig) -> str:
     """What a service listens on / writes to, for the table."""
+    name = name.partition(INSTANCE_SEP)[0]  # a shard: its service's endpoint
     bus = ",".join(site.bus.connect) or "-"
     if name == "router":
         return ",".join(site.router.listen) if site.router else "-"
@@ -403,6 +404,43 @@ def endpoint_of(name: str, site: SiteConfig) -> str:
     return bus
 
 
+#: ``<service>@<instance>``: one of several instances `up` runs of a service (shards).
+INSTANCE_SEP = "@"
+
+
+def service_instances(name: str, site: SiteConfig) -> list[str]:
+    """The processes of ``name``: itself, or one per shard (``locator@shard0`` ...) when the
+    site asks for several locators (``[locator] shards``) or ingest processes
+    (``[ingest] processes``; 0: from the cores)."""
+    from roadtwin.locator.shard import locator_shards, shard_instance
+    from roadtwin.uwb_ingest.shard import ingest_processes
+
+    n = 1
+    if name == "locator" and site.locator.shard_index < 0 and not site.locator.shard_tags:
+        n = locator_shards(site)
+    elif name == "uwb-ingest":
+        n = ingest_processes(site)
+    if n <= 1:
+        return [name]
+    return [f"{name}{INSTANCE_SEP}{shard_instance(i)}" for i in range(n)]
+
+
+def instance_site_file(site_path: Path, name: str) -> Path:
+    """The site file of one shard ``<service>@shard<i>``: the site's, with its instance and
+    index set ([locator] instance / shard_index, or [ingest] instance / process_index), written
+    beside it (relative paths in it stay valid)."""
+    service, _, instance = name.partition(INSTANCE_SEP)
+    index = int(instance.removeprefix("shard"))
+    data = tomllib.loads(Path(site_path).read_text(encoding="utf-8"))
+    if service == "locator":
+        data.setdefault("locator", {}).update(instance=instance, shard_index=index)
+    else:
+        data.setdefault("ingest", {}).update(instance=instance, process_index=index)
+    out = Path(site_path).with_name(f"{Path(site_path).stem}.{service}-{instance}.toml")
+    out.write_text(dump_toml(data), encoding="utf-8")
+    return out
+
+
 def site_services(site: SiteConfig) -> tuple[str, ...]:
     """What `up` runs for ``site``, in start order: SERVICES (plc-collector only with a PLC),
     plc-sim right after the router when a machine's PLC is the simulator (it is off the bus:
@@ -417,7 +455,7 @@ def site_services(site: SiteConfig) -> tuple[str, ...]:
             print("roadtwin up: dashboard not started: three.js is not installed "
                   "(run `npm ci` at the repository root)", file=sys.stderr)  # fmt: skip
             continue
-        out.append(name)
+        out.extend(service_instances(name, site))
         if name == "router" and site.plc.machines and uses_sim(site.plc):
             out.append(SIM_PLC)
     return tuple(out)
@@ -444,6 +482,10 @@ def service_argv(name: str, site_path: Path, python: str = sys.executable) -> li
     """Command line of one service (or of the simulated anchors)."""
     if name == SIM_ANCHORS:
         return [python, "-m", "roadtwin.sim.live", "--config", str(site_path)]
+    if INSTANCE_SEP in name:  # one shard of a service: its own site file
+        service = name.partition(INSTANCE_SEP)[0]
+        shard_file = instance_site_file(site_path, name)
+        return [python, "-m", "roadtwin.cli", "service", service, "--config", str(shard_file)]
     return [python, "-m", "roadtwin.cli", "service", name, "--config", str(site_path)]
 
 
@@ -474,6 +516,8 @@ class BusWatch:
 
     site: str
     health: dict[str, Health] = field(default_factory=dict)
+    #: The latest Health of each (service, instance): the shards of a service apart.
+    instances: dict[tuple[str, str], Health] = field(default_factory=dict)
     fixes: int = 0
     poses: int = 0
     plc_samples: int = 0
@@ -483,6 +527,7 @@ class BusWatch:
         with self._lock:
             if isinstance(msg, Health):
                 self.health[msg.service] = msg
+                self.instances[(msg.service, msg.instance)] = msg
             elif isinstance(msg, TagFix):
                 self.fixes += 1
             elif isinstance(msg, MachinePose):
@@ -626,14 +671,16 @@ class Stack:
     def wait_health(self, proc: Managed, timeout_s: float = SERVICE_READY_S) -> bool:
         """Until the service's first Health arrives (True), or the timeout passes with it still
         running (False). RoadtwinError if it exits."""
-        hname = HEALTH_NAME.get(proc.name)
+        service, _, instance = proc.name.partition(INSTANCE_SEP)
+        hname = HEALTH_NAME.get(service)
         deadline = time.monotonic() + timeout_s
         while True:
             if not proc.alive():
                 raise RoadtwinError(
                     f"{proc.name} exited with code {proc.popen.returncode}; see {proc.log_path}"
                 )
-            if hname is None or hname in self.watch.snapshot()[2]:
+            if hname is None or (hname in self.watch.snapshot()[2] and (
+                    not instance or (hname, instance) in self.watch.instances)):  # fmt: skip
                 return True
             if time.monotonic() > deadline:
                 return False
@@ -888,7 +935,8 @@ class Supervisor:
                 if h.status == "failed":
                     self.failed_services.add(svc)
                 telling = [f"{k}={h.counters[k]}" for k in TELLING_COUNTERS if h.counters.get(k)]
-                proc = next((p for p in self.stack.procs if HEALTH_NAME.get(p.name) == svc), None)
+                proc = next((p for p in self.stack.procs
+                             if HEALTH_NAME.get(p.name.partition(INSTANCE_SEP)[0]) == svc), None)  # fmt: skip
                 why = last_error_line(proc.log_path if proc else None)
                 self.say(
                     f"{svc} reports {h.status.upper()}"

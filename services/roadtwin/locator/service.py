@@ -17,7 +17,13 @@ pending frame at most once per ``[locator] batch_ms`` and hands the batch to
    tightly on frames of 2-3 anchors;
 4. returns one TagFix per emitted estimate (seq and t_ns of the frame).
 
-One process hosts every tag of the site; the bank grows as tags appear. It runs in a
+One process hosts every tag of the site, or, sharded (``[locator] shard_index`` / ``shards`` /
+``shard_tags``, :mod:`roadtwin.locator.shard`), the tags of its shard: it subscribes to those
+tags' keys only, claims them with liveliness tokens, reports conflicting and unserved tags,
+and takes over the next shard's where configured. The bank grows as tags appear. Overload:
+the inbox sheds its oldest frame when full (``dropped``) and frames that waited longer than
+``[locator] max_lag_ms`` (``shed_stale``); Health is then "degraded", reason "overloaded",
+with the longest wait as ``lag_ms``. It runs in a
 :class:`~roadtwin.services.ServiceLoop`: Health (all counters, the bank's gate counters as
 ``track.*`` and the bus's as ``bus.*``) on ``roadtwin/<site>/health/locator/<instance>`` every
 ``health_interval_s``; a ``get`` on ``roadtwin/<site>/tag/*/fix`` answers the latest fix of
@@ -387,12 +393,59 @@ def main(
 
     ready: called with the LocatorCore once subscribed (tests read its counters).
     """
+    from roadtwin.locator.shard import ShardWatch, locator_plan
+
     settings = settings_from_site(site)
     clock = clock if clock is not None else SYSTEM_CLOCK
     core = LocatorCore(settings, clock.time_ns)
-    loop = ServiceLoop(SERVICE, settings.site, settings.instance, counters=core.counters,
+    plan = locator_plan(site)
+    watch: list[ShardWatch] = []
+    inboxes: list[Any] = []
+    overload = {"shed_stale": 0, "overloaded": 0, "lag_ms": 0}
+
+    def counters() -> dict[str, int]:
+        out = {**core.counters(), **overload}
+        if watch:
+            out.update(watch[0].counters())
+        return out
+
+    loop = ServiceLoop(SERVICE, settings.site, settings.instance, counters=counters,
                        health_interval_s=settings.health_interval_s, stop=stop, clock=clock,
                        metrics=site.metrics)  # fmt: skip
+
+    def status(now: dict[str, int], last: dict[str, int]) -> str:
+        if inboxes:
+            overload["lag_ms"] = int(inboxes[0].pop_lag_s() * 1000)
+        loop.beat.reason = ""
+        if now.get("shed_stale", 0) > last.get("shed_stale", 0) or now["dropped"] > last["dropped"]:
+            overload["overloaded"] += 1
+            loop.beat.reason = "overloaded"
+            return "degraded"
+        why = watch[0].trouble() if watch else ""
+        if why:
+            loop.beat.reason = why
+            return "degraded"
+        return trouble_status(now, last)
+
+    def connected(inbox: Any) -> None:
+        inboxes.append(inbox)
+        if plan is None or loop.bus is None:
+            return
+        w = ShardWatch(plan, settings.site, settings.instance, loop.bus,
+                       lambda tag: loop.subscribe(keys.tdoa_key(settings.site, tag), inbox,
+                                                  [TdoaFrame]),
+                       loop.stop, _log)  # fmt: skip
+        watch.append(w)
+        w.start()
+
+    def stale(n: int) -> None:
+        overload["shed_stale"] += n
+
+    sources = None
+    if plan is not None:
+        sources = [keys.tdoa_key(settings.site, t) for t in sorted(plan.own)]
+        _log.info("%s: shard %d of %d: %d tags%s", SERVICE, plan.index, plan.n, len(plan.own),
+                  f", takes over {len(plan.takeover)}" if plan.takeover else "")  # fmt: skip
     _log.info("%s: solver=%s filter=%s batch_ms=%s", SERVICE, settings.solver, settings.filter,
               settings.batch_ms)  # fmt: skip
     return serve_batches(
@@ -400,7 +453,9 @@ def main(
         msg_type=TdoaFrame, output=keys.kind_wildcard(settings.site, keys.KIND_FIX),
         handle=lambda batch: handle_batch(core, loop, batch), queue_size=settings.queue_size,
         on_drop=lambda: core.count("dropped"), period_s=settings.batch_ms / 1000.0,
-        status=trouble_status, ready=None if ready is None else lambda: ready(core),
+        status=status, ready=None if ready is None else lambda: ready(core),
+        shed_oldest=True, max_wait_s=site.locator.max_lag_ms / 1000.0, on_stale=stale,
+        sources=sources, on_connected=connected,
     )  # fmt: skip
 
 

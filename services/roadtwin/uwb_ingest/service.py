@@ -181,7 +181,9 @@ class IngestServer:
             secrets = load_anchor_keys(settings.anchor_keys_file)
             unknown = set(secrets) - set(settings.assembler.anchors)
             if unknown:
-                raise ConfigError(f"ingest.anchor_keys_file: keys of unknown anchors {sorted(unknown)}")
+                raise ConfigError(
+                    f"ingest.anchor_keys_file: keys of unknown anchors {sorted(unknown)}"
+                )
             self.assembler.auth = DatagramAuth(
                 secrets, require=settings.require_mac, window_s=settings.mac_window_s,
                 clock_ns=wall_clock,
@@ -377,7 +379,11 @@ class IngestServer:
         from roadtwin.uwb_ingest.shard import first_tag, peer_address
 
         tag = first_tag(data)
-        owner = None if tag is None or self.settings.tag_shard is None else self.settings.tag_shard.get(tag)
+        owner = (
+            None
+            if tag is None or self.settings.tag_shard is None
+            else self.settings.tag_shard.get(tag)
+        )
         if owner is None or owner == self.settings.process_index:
             return False
         assert self._peer_sock is not None
@@ -398,7 +404,8 @@ class IngestServer:
         for _ in range(self.settings.batch_datagrams):
             try:
                 data, ancdata, _flags, _addr = self._peer_sock.recvmsg(
-                    _ARRIVAL.size + MAX_DATAGRAM_BYTES + 1, anc)
+                    _ARRIVAL.size + MAX_DATAGRAM_BYTES + 1, anc
+                )
             except (BlockingIOError, InterruptedError):
                 break
             except OSError as exc:

@@ -1,0 +1,259 @@
+"""Capacity (issue 24) on real parts: a zenoh router and the services as processes, real UDP
+from the load generator (roadtwin.sim.loadgen, its own sockets, one per anchor).
+
+- two locators with disjoint tag shards: every tag's fixes arrive, each (tag, seq) once;
+- a locator killed: the other reports its tags as served by nobody and, with takeover,
+  locates them itself;
+- uwb-ingest on two processes (SO_REUSEPORT, assembly sharded by tag): every blink sent
+  arrives as exactly one frame;
+- overload: a slow ingest sheds stale datagrams, says "degraded" (overloaded, with the lag),
+  and publishes fresh frames again once the burst is over.
+"""
+
+from __future__ import annotations
+
+import signal
+import socket
+import threading
+import time
+from pathlib import Path
+
+import pytest
+
+from netutil import wait_until
+from roadtwin.bus import Bus
+from roadtwin.config import load_site
+from roadtwin.locator.shard import locator_plan, shard_of, shard_tags
+from roadtwin.messages import Health, Message, TagFix, TdoaFrame
+from roadtwin.sim import loadgen
+from roadtwin.sim.channel import ChannelConfig
+from roadtwin.sim.site import Scenario, many_tags
+from roadtwin.up import Stack, dump_toml, instance_site_file, write_local_site
+
+pytestmark = pytest.mark.integration
+
+WAIT_S = 60.0
+
+
+def _site(tmp: Path, scenario: Scenario, overrides: dict) -> Path:
+    data = {
+        "site": {"name": "cap"},
+        "anchors": [{"id": a.id, "position_m": list(a.position)} for a in scenario.anchors],
+        "machines": [
+            {"id": m.id, "tags": {t: list(p) for t, p in m.tags.items()}} for m in scenario.machines
+        ],
+        "bus": {"mode": "client", "connect": ["tcp/127.0.0.1:1"]},
+    }
+    tmp.mkdir(parents=True, exist_ok=True)
+    base = tmp / "base.toml"
+    base.write_text(dump_toml(data), encoding="utf-8")
+    ov = {"ingest": {"health_interval_s": 0.5, "clock_epoch_unix_ns": time.time_ns() - 10**9},
+          "locator": {"health_interval_s": 0.5, "filter": "kf"}}  # fmt: skip
+    for k, v in overrides.items():
+        ov.setdefault(k, {}).update(v)
+    return write_local_site(tmp / "site.toml", tmp / "var", base=base, overrides=ov)
+
+
+class Sink:
+    """Everything on roadtwin/cap/** seen by a client session."""
+
+    def __init__(self) -> None:
+        self.lock = threading.Lock()
+        self.fixes: list[TagFix] = []
+        self.frames: list[TdoaFrame] = []
+        self.health: dict[tuple[str, str], Health] = {}
+
+    def __call__(self, _key: str, msg: Message) -> None:
+        with self.lock:
+            if isinstance(msg, TagFix):
+                self.fixes.append(msg)
+            elif isinstance(msg, TdoaFrame):
+                self.frames.append(msg)
+            elif isinstance(msg, Health):
+                self.health[(msg.service, msg.instance)] = msg
+
+    def counter(self, service: str, instance: str, name: str) -> int:
+        with self.lock:
+            h = self.health.get((service, instance))
+            return -1 if h is None else int(h.counters.get(name, -1))
+
+
+def _send(site_path: Path, scenario: Scenario, seconds: float, stop: threading.Event | None = None):
+    site = load_site(site_path)
+    load = loadgen.prepare_for_site(site, seconds, scenario=scenario, channel=ChannelConfig.los())
+    return load, loadgen.send(load, loadgen.target_of(site), stop)
+
+
+def test_shard_split_is_stable_disjoint_and_keeps_machines_together() -> None:
+    tags = [f"M{m:04d}{t}" for m in range(40) for t in "EFG"]
+    mo = {t: t[:5] for t in tags}
+    parts = [shard_tags(tags, mo, i, 3) for i in range(3)]
+    assert sum(len(p) for p in parts) == len(tags) and frozenset().union(*parts) == set(tags)
+    assert all(p for p in parts)  # each shard has work
+    for p in parts:  # the tags of a machine stay together
+        assert {t[:5] for t in p}.isdisjoint({t[:5] for q in parts if q is not p for t in q})
+    assert shard_of("M0001", 3) == shard_of("M0001", 3) == 2 - (2 - shard_of("M0001", 3))
+
+
+def test_two_locators_own_disjoint_tags_and_every_fix_arrives_once(tmp_path: Path) -> None:
+    sc = many_tags(12, site="paper_lab")
+    site_path = _site(tmp_path, sc, {"locator": {"shards": 2}})
+    site = load_site(site_path)
+    plans = [locator_plan(load_site(instance_site_file(site_path, f"locator@shard{i}")))
+             for i in range(2)]  # fmt: skip
+    assert plans[0] and plans[1] and not plans[0].own & plans[1].own
+    assert plans[0].own | plans[1].own == set(site.tags)
+    sink = Sink()
+    with Stack(site_path) as stack:
+        stack.start_services(["router", "locator@shard0", "locator@shard1", "uwb-ingest"])
+        with Bus(site.bus).open() as bus:
+            bus.subscribe("roadtwin/cap/**", sink)
+            load, _sent = _send(site_path, sc, 3.0)
+            blinks = sum(load.blinks.values())
+            assert wait_until(lambda: len(sink.fixes) >= 0.95 * blinks, WAIT_S), len(sink.fixes)
+            time.sleep(1.0)  # anything duplicated would have arrived by now
+            published = [sink.counter("locator", f"shard{i}", "fixes_published") for i in range(2)]
+            conflicts = [sink.counter("locator", f"shard{i}", "shard_conflicts") for i in range(2)]
+        assert stack.stop(), [(p.name, p.popen.returncode, p.killed) for p in stack.procs]
+    with sink.lock:
+        keys = [(f.tag, f.seq) for f in sink.fixes]
+    assert len(keys) == len(set(keys)), "a fix arrived twice"
+    assert {t for t, _ in keys} == set(site.tags)
+    assert all(p > 0 for p in published) and conflicts == [0, 0]
+    by_tag: dict[str, int] = {}
+    for t, _ in keys:
+        by_tag[t] = by_tag.get(t, 0) + 1
+    assert all(by_tag[t] >= 0.9 * load.blinks[t] for t in site.tags), by_tag
+
+
+def test_a_killed_locator_is_reported_and_its_tags_taken_over(tmp_path: Path) -> None:
+    sc = many_tags(12, site="paper_lab")
+    site_path = _site(tmp_path, sc, {"locator": {"shards": 2, "takeover": True}})
+    site = load_site(site_path)
+    gone = locator_plan(load_site(instance_site_file(site_path, "locator@shard1")))
+    assert gone is not None and gone.own
+    sink = Sink()
+    stop = threading.Event()
+    with Stack(site_path) as stack:
+        stack.start_services(["router", "locator@shard0", "locator@shard1", "uwb-ingest"])
+        with Bus(site.bus).open() as bus:
+            bus.subscribe("roadtwin/cap/**", sink)
+            sender = threading.Thread(target=_send, args=(site_path, sc, 40.0, stop))
+            sender.start()
+            try:
+                assert wait_until(lambda: {f.tag for f in list(sink.fixes)} == set(site.tags),
+                                  WAIT_S)  # fmt: skip
+                victim = next(p for p in stack.procs if p.name == "locator@shard1")
+                victim.popen.send_signal(signal.SIGKILL)
+                victim.popen.wait(10)
+                victim.handled = True
+                killed_ns = time.time_ns()
+                # reported: shard0 sees its neighbour's tags served by nobody ...
+                assert wait_until(lambda: sink.counter("locator", "shard0", "tags_taken_over")
+                                  == len(gone.own), WAIT_S)  # fmt: skip
+                # ... and, taking over, locates them itself
+                assert wait_until(lambda: {f.tag for f in list(sink.fixes) if f.t_ns > killed_ns
+                                           and f.tag in gone.own} == gone.own, WAIT_S)  # fmt: skip
+                with sink.lock:
+                    h = sink.health[("locator", "shard0")]
+                assert h.counters["shard_conflicts"] == 0
+            finally:
+                stop.set()
+                sender.join(WAIT_S)
+        stack.stop()
+
+
+def test_ingest_on_two_processes_loses_nothing(tmp_path: Path) -> None:
+    sc = many_tags(12)  # the roadway: 21 anchors, so the kernel spreads them over both
+    site_path = _site(tmp_path, sc, {"ingest": {"processes": 2}})
+    site = load_site(site_path)
+    sink = Sink()
+    with Stack(site_path) as stack:
+        stack.start_services(["router", "uwb-ingest@shard0", "uwb-ingest@shard1"])
+        with Bus(site.bus).open() as bus:
+            bus.subscribe("roadtwin/cap/**", sink)
+            load, sent = _send(site_path, sc, 3.0)
+            blinks = sum(load.blinks.values())
+            assert sent.send_errors == 0
+            assert wait_until(lambda: len(sink.frames) >= blinks, WAIT_S), (
+                len(sink.frames),
+                blinks,
+            )
+            time.sleep(1.0)
+
+            def settled() -> bool:
+                return sum(max(sink.counter("uwb-ingest", f"shard{i}", "datagrams_received"), 0)
+                           for i in range(2)) == sent.datagrams  # fmt: skip
+
+            assert wait_until(settled, WAIT_S)
+            forwarded = [sink.counter("uwb-ingest", f"shard{i}", "datagrams_forwarded")
+                         for i in range(2)]  # fmt: skip
+            received = [sink.counter("uwb-ingest", f"shard{i}", "datagrams_received")
+                        for i in range(2)]  # fmt: skip
+        assert stack.stop(), [(p.name, p.popen.returncode, p.killed) for p in stack.procs]
+    with sink.lock:
+        keys = [(f.tag, f.seq) for f in sink.frames]
+    assert len(keys) == len(set(keys)) == blinks
+    assert all(r > 0 for r in received), received  # both processes took datagrams
+    assert sum(forwarded) > 0  # and handed the other shard's on
+
+
+def test_overloaded_ingest_sheds_stale_datagrams_and_recovers() -> None:
+    from roadtwin.uwb_ingest.assembly import AssemblerConfig
+    from roadtwin.uwb_ingest.service import IngestServer, IngestSettings
+    from roadtwin.uwb_wire import AnchorReport, encode
+
+    anchors = ("A", "B", "C", "D")
+    pos = ((0.0, 0.0, 2.8), (5.0, 0.0, 0.3), (5.0, 3.0, 2.8), (0.0, 3.0, 0.3))
+    epoch = time.time_ns()
+    asm = AssemblerConfig(site="lab", anchors=anchors, anchor_positions_m=pos,
+                          tags=frozenset({"E"}), blink_timeout_ms=20.0,
+                          clock_epoch_unix_ns=epoch)  # fmt: skip
+    settings = IngestSettings(asm, udp_port=0, health_interval_s=0.2, max_lag_ms=100.0,
+                              batch_datagrams=8)  # fmt: skip
+    slow = threading.Event()
+    slow.set()
+    got: list[Message] = []
+
+    def publish(msg: Message) -> None:
+        if isinstance(msg, TdoaFrame) and slow.is_set():
+            time.sleep(0.05)  # a publisher that cannot keep up
+        got.append(msg)
+
+    server = IngestServer(settings, publish)
+    addr = server.bind()
+    stop = threading.Event()
+    loop = threading.Thread(target=server.run, args=(stop,), daemon=True)
+    loop.start()
+    tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+
+    def blink(seq: int) -> None:
+        t_ps = (time.time_ns() - epoch) * 1000
+        for k, a in enumerate(anchors):
+            tx.sendto(encode([AnchorReport("E", seq, a, t_ps + k * 1000)]), addr)
+
+    try:
+        for seq in range(300):  # a burst: 300 blinks at once, the publisher needs 15 s
+            blink(seq)
+        assert wait_until(lambda: server.counters["shed_stale"] > 0, WAIT_S)
+        assert wait_until(lambda: any(isinstance(m, Health) and m.status == "degraded"
+                                      and m.reason == "overloaded" for m in list(got)), WAIT_S)  # fmt: skip
+        slow.clear()  # the burst is over: the publisher keeps up again
+        assert wait_until(lambda: server.counters["datagrams_received"] == 1200, WAIT_S)
+        n_before = sum(isinstance(m, TdoaFrame) for m in list(got))
+        for seq in range(300, 310):
+            blink(seq)
+            time.sleep(0.03)
+        assert wait_until(lambda: {m.seq for m in list(got) if isinstance(m, TdoaFrame)}
+                          >= set(range(300, 310)), WAIT_S)  # fmt: skip
+        assert wait_until(lambda: isinstance(got[-1], Health) and got[-1].status == "ok"
+                          if got else False, WAIT_S)  # fmt: skip
+    finally:
+        stop.set()
+        loop.join(10)
+        server.close()
+        tx.close()
+    c = server.counters
+    assert c["overloaded"] >= 1 and c["shed_stale"] > 0
+    assert n_before + c["shed_stale"] // 4 <= 300 + 10  # shed ones never became frames
+    assert c["datagrams_received"] == 1240
