@@ -751,12 +751,18 @@ class Stack:
             interrupt(p)
         for p in reversed(self.procs):
             release_sim()
-            if p.alive():
-                interrupt(p)
+            if p.alive() and p.pid not in signalled:
+                # the shards of a service (locator@shard0, ...) stop together, in parallel
+                base = p.name.partition(INSTANCE_SEP)[0]
+                group = [q for q in self.procs if q.alive()
+                         and (q is p or (INSTANCE_SEP in p.name
+                                         and q.name.partition(INSTANCE_SEP)[0] == base))]  # fmt: skip
+                for q in group:
+                    interrupt(q)
                 # plc-sim is not waited for here: nothing on the bus depends on it
                 step_end = min(deadline, time.monotonic() + (0 if p.name == SIM_PLC
                                                              else STOP_STEP_S))  # fmt: skip
-                while p.alive() and time.monotonic() < step_end:
+                while any(q.alive() for q in group) and time.monotonic() < step_end:
                     time.sleep(0.02)
                     release_sim()
             if p.name == SIM_ANCHORS:

@@ -191,8 +191,9 @@ class TruthPublisher:
 def lap_datagrams(
     records: ReceiveRecords, seq_offset: int, clock_offset_ps: int,
     signer: MacSigner | None = None,
-) -> Iterator[tuple[float, int, bytes]]:  # fmt: skip
-    """(t_s, heard anchors, datagram) per heard (blink, anchor), blinks in emission order;
+) -> Iterator[tuple[float, int, bytes, int]]:  # fmt: skip
+    """(t_s, heard anchors, datagram, anchor index) per heard (blink, anchor), blinks in
+    emission order;
     with ``signer`` each datagram carries its anchor's MAC (uwb_wire, [ingest] anchor_keys_file).
 
     rx_ps = clock_offset_ps + round(rx_time_s * 1e12): integer arithmetic for the large offset,
@@ -210,7 +211,8 @@ def lap_datagrams(
             anchor = records.anchor_ids[int(a)]
             report = AnchorReport(tag=tag, seq=seq, anchor=anchor, rx_ps=rx_ps)
             mac = None if signer is None else signer.key(anchor)
-            yield float(records.t_s[b]), (len(heard) if i == 0 else 0), encode([report], mac)
+            yield (float(records.t_s[b]), (len(heard) if i == 0 else 0), encode([report], mac),
+                   int(a))  # fmt: skip
 
 
 def run_live(
@@ -260,7 +262,10 @@ def run_live(
     seq_offset = 0
     lap_start_sim = 0.0  # anchor-clock seconds at the start of the lap (epoch 0 case)
     last_k = -1  # grid index of the last aligned lap
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
+    # one socket per anchor, as real anchors have their own address and port (a sharded
+    # ingest's SO_REUSEPORT spreads the anchors over its processes by source)
+    socks: dict[int, socket.socket] = {}
+    with contextlib.ExitStack() as own:
         while not stop.is_set() and (max_laps is None or stats.laps < max_laps):
             sim = simulate(sc, lap_s, seed + stats.laps, ch)
             skip_s = 0.0  # lap time already past (aligned laps)
@@ -305,11 +310,15 @@ def run_live(
                     on_truth(truth[next_truth])
                     stats.truths += 1
                     next_truth += 1
-                for _t, n_heard, dgram in group:
+                for _t, n_heard, dgram, anchor in group:
                     if n_heard:
                         stats.blinks += 1
                         if on_blink is not None:
                             on_blink(wall_clock_ns(), n_heard)
+                    sock = socks.get(anchor)
+                    if sock is None:
+                        sock = socks[anchor] = own.enter_context(
+                            socket.socket(socket.AF_INET, socket.SOCK_DGRAM))  # fmt: skip
                     sock.sendto(dgram, target)
                     stats.datagrams += 1
             n_per_tag = int(sim.records.seq.max()) + 1 if sim.records.seq.size else 0
