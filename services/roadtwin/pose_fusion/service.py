@@ -79,6 +79,9 @@ NS_PER_MS = 1_000_000
 #: Fixes waiting for the loop; beyond this they are dropped and counted (a few seconds of a
 #: large site: 100 tags at 10 Hz).
 QUEUE_SIZE = 10_000
+#: Under overload the oldest queued fix makes room for the new one, and a fix that waited
+#: longer than this (s) is shed (``shed_stale``): the freshest poses go out (issue 24).
+MAX_WAIT_S = 1.0
 #: The paper's model (eq. 22-23) names its tags E, F, G.
 PAPER_TAGS = ("E", "F", "G")
 
@@ -92,6 +95,7 @@ COUNTERS = (
     "fixes_received",
     "poses_published",
     "dropped",
+    "shed_stale",
     "rejected_site",
     "rejected_unknown_tag",
     "rejected_out_of_order",
@@ -408,6 +412,8 @@ def main(
         queue_size=QUEUE_SIZE, on_drop=lambda: core.count("dropped"),
         also=[(keys.kind_wildcard(settings.site, keys.KIND_PLC), PlcSample)],
         ready=None if ready is None else lambda: ready(core),
+        shed_oldest=True, max_wait_s=MAX_WAIT_S,
+        on_stale=lambda n: core.count("shed_stale", n),
     )  # fmt: skip
 
 
