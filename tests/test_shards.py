@@ -257,3 +257,42 @@ def test_overloaded_ingest_sheds_stale_datagrams_and_recovers() -> None:
     assert c["overloaded"] >= 1 and c["shed_stale"] > 0
     assert n_before + c["shed_stale"] // 4 <= 300 + 10  # shed ones never became frames
     assert c["datagrams_received"] == 1240
+
+
+def test_each_shard_identity_may_publish_only_its_tags_fixes(tmp_path: Path) -> None:
+    from roadtwin import acl, keys
+
+    sc = many_tags(30, site="paper_lab")
+    site = load_site(_site(tmp_path, sc, {"locator": {"shards": 2, "takeover": True},
+                                          "ingest": {"processes": 2}}))  # fmt: skip
+    grants = {g.identity: g for g in acl.grants(site)}
+    assert "locator.main" not in grants and "uwb-ingest.main" not in grants
+    mo = {t: m.id for m in site.machines for t in m.tags}
+    for i in range(2):
+        own = shard_tags(site.tags, mo, i, 2)
+        nxt = shard_tags(site.tags, mo, 1 - i, 2)
+        g = grants[f"locator.shard{i}"]
+        fixes = {k for k in g.publishes if k.endswith("/fix")}
+        assert fixes == {keys.fix_key(site.name, t) for t in own | nxt}  # takeover: the next's
+        assert set(g.claims) == {f"roadtwin/{site.name}/claim/locator/{t}/shard{i}" for t in own}
+        ing = grants[f"uwb-ingest.shard{i}"]
+        assert {k for k in ing.publishes if k.endswith("/tdoa")} == {
+            keys.tdoa_key(site.name, t) for t in own}
+    policy = acl.policy(site)
+    assert any(r["id"] == "locator.shard0/read-claims" for r in policy["rules"])
+
+
+def test_inbox_sheds_the_oldest_and_what_waited_too_long() -> None:
+    from roadtwin.services import Inbox
+
+    dropped: list[int] = []
+    stale: list[int] = []
+    box: Inbox[int] = Inbox(3, lambda: dropped.append(1), shed_oldest=True)
+    for k in range(5):
+        box.put(k)
+    assert box.drain() == [2, 3, 4] and len(dropped) == 2  # the freshest kept
+    box = Inbox(0, None, max_wait_s=0.05, on_stale=stale.append)
+    box.put(1)
+    time.sleep(0.1)
+    box.put(2)
+    assert box.take(1.0) == [2] and stale == [1] and box.pop_lag_s() >= 0.05

@@ -273,3 +273,27 @@ def test_configured_reference_anchor_and_skew_cap() -> None:
     loose = BlinkAssembler(_cfg())
     loose.push_reports([r0, r1], 0)
     assert len(loose.poll(10**9)) == 1
+
+
+def test_a_blink_closes_when_the_anchors_that_hear_its_tag_reported() -> None:
+    """Far anchors never hear a tag: after hearing_memory blinks (each closed by its timeout)
+    the tag's blinks close as soon as the anchors that heard the last ones reported; an anchor
+    that starts hearing it is a straggler once, then waited for too."""
+    asm = BlinkAssembler(_cfg(hearing_memory=3))
+    near = ANCHORS[:3]
+    now, ms = 0, 1_000_000
+    for seq in range(3):  # learning: every anchor is waited for, each blink times out
+        assert asm.push_reports(_reports("E", seq, (1.0, 1.0, 1.0), seq * 10**11, near), now) == []
+        now += 60 * ms
+        assert len(asm.poll(now)) == 1
+    assert asm.counters["blinks_timed_out"] == 3 and asm.counters["blinks_complete"] == 0
+    (frame,) = asm.push_reports(_reports("E", 3, (1.0, 1.0, 1.0), 3 * 10**11, near), now)
+    assert frame.rx_count == 3 and asm.counters["blinks_complete"] == 1  # no timeout waited
+    # A4 starts hearing E: its report comes after the blink closed (late), then it is expected
+    late = _reports("E", 4, (1.0, 1.0, 1.0), 4 * 10**11)
+    assert len(asm.push_reports(late[:3], now)) == 1
+    assert asm.push_reports(late[3:], now) == [] and asm.counters["late_report"] == 1
+    nxt = _reports("E", 5, (1.0, 1.0, 1.0), 5 * 10**11)
+    assert asm.push_reports(nxt[:3], now) == []  # waits for A4 now
+    (frame,) = asm.push_reports(nxt[3:], now)
+    assert frame.rx_count == 4 and asm.counters["blinks_complete"] == 3
