@@ -159,9 +159,10 @@ class IngestConfig:
     processes: int = 1
     #: This process's index (0 .. processes - 1; `roadtwin up` sets it per process).
     process_index: int = 0
-    #: Frames older than this when taken for publishing are shed, counted ``shed_stale``
-    #: (overload: the freshest go out), and Health says "degraded" (overloaded); 0: never (ms).
-    max_lag_ms: float = 1000.0
+    #: Datagrams that waited in the socket's queue longer than this are shed, counted
+    #: ``shed_stale`` (overload: the fresh ones are assembled), and Health says "degraded"
+    #: (overloaded); 0: never (ms). A blink's datagrams normally wait < 10 ms.
+    max_lag_ms: float = 300.0
 
 
 #: Choices of [locator] solver / filter (and of `roadtwin locate --solver / --filter`).
@@ -277,8 +278,9 @@ class LocatorConfig:
     #: (its liveliness tokens vanished), and hand them back when it returns.
     takeover: bool = False
     #: Frames that waited longer than this are shed unlocated (``shed_stale``): under overload
-    #: the freshest frames are located (ms); 0: never.
-    max_lag_ms: float = 1000.0
+    #: the freshest frames are located (ms); 0: never. A frame normally waits < batch_ms + a
+    #: batch's solve.
+    max_lag_ms: float = 300.0
     #: A track silent for longer than this is re-initialised at its next snapshot fix (s).
     max_silence_s: float = 2.0
     #: A snapshot fix whose geometric dilution of precision, GDOP = sqrt(tr cov) / sigma_toa,

@@ -278,6 +278,11 @@ def _frame(encoded_reports: list[bytes], length: int) -> bytes:
     return head + _CRC.pack(zlib.crc32(head))
 
 
+#: Ids (tag, anchor, MAC key id) already found valid, by their bytes (bounded).
+_VALID_IDS: dict[bytes, str] = {}
+_VALID_IDS_MAX = 65_536
+
+
 def _read_id(data: bytes, pos: int, end: int, what: str) -> tuple[str, int]:
     if pos >= end:
         raise WireError(Reason.BAD_LENGTH, f"{what} length byte missing at offset {pos}")
@@ -287,13 +292,19 @@ def _read_id(data: bytes, pos: int, end: int, what: str) -> tuple[str, int]:
         raise WireError(Reason.BAD_ID, f"{what} length {n} not in 1..{MAX_ID_BYTES}")
     if pos + n > end:
         raise WireError(Reason.BAD_LENGTH, f"{what} runs past the reports at offset {pos}")
+    raw = bytes(data[pos : pos + n])
+    value = _VALID_IDS.get(raw)
+    if value is not None:  # a site has few ids: each is checked once, not per datagram
+        return value, pos + n
     try:
-        value = data[pos : pos + n].decode("utf-8")
+        value = raw.decode("utf-8")
     except UnicodeDecodeError as exc:
         raise WireError(Reason.BAD_ID, f"{what} is not UTF-8") from exc
     problem = _id_error(what, value)
     if problem:
         raise WireError(Reason.BAD_ID, problem)
+    if len(_VALID_IDS) < _VALID_IDS_MAX:  # bounded: a flood of fresh ids cannot grow it
+        _VALID_IDS[raw] = value
     return value, pos + n
 
 

@@ -118,6 +118,7 @@ def _run(scenario: Scenario, seconds: float, tmp: Path, *, with_db_poll: bool, l
                 "--seconds", str(seconds), "--los", "--summary", str(summary)]  # fmt: skip
         if max_range_m is not None:
             argv += ["--max-range-m", str(max_range_m)]
+        cpu0 = {proc.pid: _cpu_s(proc.pid) for proc in stack.procs}
         sender = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
         seen_t = 0
         db_path = Path(stack.site.store.sqlite_path)
@@ -140,6 +141,10 @@ def _run(scenario: Scenario, seconds: float, tmp: Path, *, with_db_poll: bool, l
         err = sender.stderr.read().decode() if sender.stderr else ""
         time.sleep(DRAIN_S)
         health = stack.watch.snapshot()[2]
+        cpu: dict[str, float] = {}
+        for proc in stack.procs:  # CPU seconds of each service during the run (not the load)
+            base = proc.name.partition("@")[0]
+            cpu[base] = cpu.get(base, 0.0) + _cpu_s(proc.pid) - cpu0.get(proc.pid, 0.0)
         bus.close()
         stack.stop()
     if sender.returncode != 0 or not summary.exists():
@@ -160,9 +165,19 @@ def _run(scenario: Scenario, seconds: float, tmp: Path, *, with_db_poll: bool, l
         "row_lat": row_lat,
         "shed": shed,
         "sender_late_p99_ms": sent["late_ms_p99"],
+        "cpu": cpu,
         "datagrams": sent["datagrams"],
         "archive": Path(stack.site.archive.dir),
     }
+
+
+def _cpu_s(pid: int) -> float:
+    """User + system CPU seconds of a live process (Linux /proc), 0 if gone."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except OSError:
+        return 0.0
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
 def _pct(xs: list[float], q: float) -> float:
@@ -220,6 +235,14 @@ def main(argv: list[str] | None = None) -> int:
                       f"datagrams/s): tags with >= 99 % fixes {keep:.0f}/{n}, fix loss "
                       f"{loss * 100:6.2f} %, pose age at a client p50 {age50:7.1f} ms p99 "
                       f"{age99:7.1f} ms, shed {shed:.0f}, sender late p99 {late:.1f} ms")  # fmt: skip
+                cpu = {k: med([float(r["cpu"].get(k, 0.0)) for r in rows])  # type: ignore[union-attr]
+                       for k in ("uwb-ingest", "locator", "pose-fusion", "router")}
+                blinks_run = med([int(r["blinks"]) for r in rows])  # type: ignore[call-overload]
+                per = {k: 1e6 * v / max(blinks_run, 1) for k, v in cpu.items()}
+                print("      CPU per blink during the run (all processes of a service): "
+                      + ", ".join(f"{k} {v:.0f} us" for k, v in per.items())
+                      + f" -> one idle core per service would take ~"
+                      f"{1e6 / max(per['locator'], per['uwb-ingest'], 1e-9):,.0f} blinks/s")  # fmt: skip
                 if keep >= n:
                     best = n
             print(f"  {n_loc} locator(s): largest step with every tag >= 99 %: {best} tags")

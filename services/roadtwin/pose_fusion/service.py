@@ -81,7 +81,7 @@ NS_PER_MS = 1_000_000
 QUEUE_SIZE = 10_000
 #: Under overload the oldest queued fix makes room for the new one, and a fix that waited
 #: longer than this (s) is shed (``shed_stale``): the freshest poses go out (issue 24).
-MAX_WAIT_S = 1.0
+MAX_WAIT_S = 0.5
 #: The paper's model (eq. 22-23) names its tags E, F, G.
 PAPER_TAGS = ("E", "F", "G")
 

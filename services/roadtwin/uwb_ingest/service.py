@@ -134,7 +134,7 @@ class IngestSettings:
     mac_window_s: float = 5.0
     #: [ingest] batch_datagrams / max_lag_ms (module docstring).
     batch_datagrams: int = 256
-    max_lag_ms: float = 1000.0
+    max_lag_ms: float = 0.0  # the site file's default is IngestConfig.max_lag_ms
     #: Sharding over processes: this process's index of ``processes`` and the shard of each
     #: tag (roadtwin.uwb_ingest.shard); processes 1: one process for every tag.
     processes: int = 1
