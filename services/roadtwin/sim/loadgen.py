@@ -37,6 +37,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import FrameType
+from typing import Any
 
 import numpy as np
 
@@ -78,11 +79,12 @@ class Load:
 def prepare(
     scenario: Scenario, seconds: float, *, epoch_ns: int, secrets: dict[str, bytes] | None,
     start_unix_ns: int, seed: int = 0, channel: ChannelConfig | None = None,
-    limit: int | None = None,
+    limit: int | None = None, sim: Any = None,
 ) -> Load:  # fmt: skip
-    """Simulate ``seconds`` of ``scenario`` and encode every heard (blink, anchor) as one
-    datagram for a run starting at ``start_unix_ns`` (limit: encode only the first ones)."""
-    sim = simulate(scenario, seconds, seed, channel)
+    """Simulate ``seconds`` of ``scenario`` (or take ``sim``, its simulation) and encode every
+    heard (blink, anchor) as one datagram for a run starting at ``start_unix_ns`` (limit:
+    encode only the first ones)."""
+    sim = sim if sim is not None else simulate(scenario, seconds, seed, channel)
     rec = sim.records
     offset_ps = (start_unix_ns - epoch_ns) * PS_PER_NS
     if offset_ps < 0:
@@ -130,17 +132,14 @@ def prepare_for_site(
     if site.ingest.anchor_keys_file:
         secrets = load_anchor_keys(site.ingest.anchor_keys_file)
     epoch = site.ingest.clock_epoch_unix_ns
+    sim = simulate(sc, seconds, seed, channel)  # once: the probe and the run share it
+    total = int(sim.records.heard.sum())  # datagrams of the run
     t0 = time.perf_counter()
     probe = prepare(sc, seconds, epoch_ns=epoch, secrets=secrets, start_unix_ns=clock_ns(),
-                    seed=seed, channel=channel, limit=PROBE_DATAGRAMS)  # fmt: skip
+                    limit=PROBE_DATAGRAMS, sim=sim)  # fmt: skip
     per_dgram = (time.perf_counter() - t0) / max(len(probe.data), 1)
-    total = probe.heard_per_blink * sum(probe.blinks.values())  # rough: blinks of the probe
-    # the probe's blinks are a prefix; scale by the run length instead
-    sim_blinks = len(sc.tag_ids) * seconds * max(m.blink_rate_hz for m in sc.machines)
-    total = max(total, probe.heard_per_blink * sim_blinks)
     start = clock_ns() + int((1.5 * per_dgram * total + START_MARGIN_S) * NS_PER_S)
-    load = prepare(sc, seconds, epoch_ns=epoch, secrets=secrets, start_unix_ns=start,
-                   seed=seed, channel=channel)  # fmt: skip
+    load = prepare(sc, seconds, epoch_ns=epoch, secrets=secrets, start_unix_ns=start, sim=sim)
     late = (clock_ns() - start) / 1e9
     if late > 0:
         _log.warning("loadgen: encoding took %.2f s longer than planned; the first blinks go "
