@@ -406,6 +406,12 @@ def main(
             return
         loop.publish_all(poses, core.count, "poses_published")
 
+    def status(now: dict[str, int], last: dict[str, int]) -> str:
+        """"degraded", reason overloaded, when fixes were shed since the last heartbeat."""
+        shed = any(now.get(c, 0) > last.get(c, 0) for c in ("shed_stale", "dropped"))
+        loop.beat.reason = "overloaded" if shed else ""
+        return "degraded" if shed else "ok"
+
     return serve_batches(
         loop, site.bus, source=keys.kind_wildcard(settings.site, keys.KIND_FIX), msg_type=TagFix,
         output=keys.kind_wildcard(settings.site, keys.KIND_POSE), handle=handle,
@@ -413,7 +419,7 @@ def main(
         also=[(keys.kind_wildcard(settings.site, keys.KIND_PLC), PlcSample)],
         ready=None if ready is None else lambda: ready(core),
         shed_oldest=True, max_wait_s=MAX_WAIT_S,
-        on_stale=lambda n: core.count("shed_stale", n),
+        on_stale=lambda n: core.count("shed_stale", n), status=status,
     )  # fmt: skip
 
 
