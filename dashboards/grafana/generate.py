@@ -92,6 +92,13 @@ MACHINE_PANELS: tuple[tuple[str, tuple[P, ...]], ...] = (
             "AVG(heading_dev_deg) AS heading_dev_deg", "v_pose"), unit="degree"),
         P("timeseries", "Advance along the axis", _grouped(
             "AVG(along_axis_m) AS along_axis_m", "v_pose"), unit="lengthm"),
+        P("table", "Roadway (site file)",
+          "SELECT p.k, p.chainage_m, p.x_m, p.y_m, p.z_m, s.roadway_width_m, s.roadway_height_m,"
+          " s.axis_source FROM site_axis_point p JOIN site_info s ON s.site = p.site"
+          " WHERE p.site = '$site' AND p.in_site_file = 1 ORDER BY p.k", fmt="table", w=24, h=6,
+          description="[site.roadway]: the floor centreline point by point (chainage along "
+                      "it), width and height; the deviations above are from its first to its "
+                      "last point"),
     )),
     ("PLC", (
         P("timeseries", "PLC parameters",
@@ -124,15 +131,21 @@ MACHINE_PANELS: tuple[tuple[str, tuple[P, ...]], ...] = (
     )),
     ("Commands", (
         P("table", "Commands and outcomes per shift",
-          "SELECT CONCAT(shift_date, ' ', shift_name) AS shift, COUNT(*) AS commands,"
-          " SUM(outcome = 'executed') AS executed, SUM(outcome = 'rejected') AS rejected,"
-          " SUM(outcome = 'failed') AS failed, SUM(outcome = 'pending') AS pending"
+          # the unauthenticated (forged, unsigned: issue 22) counted apart, not as commands
+          "SELECT CONCAT(shift_date, ' ', shift_name) AS shift,"
+          " SUM(COALESCE(authenticated, 1) <> 0) AS commands,"
+          " SUM(outcome = 'executed' AND COALESCE(authenticated, 1) <> 0) AS executed,"
+          " SUM(outcome = 'rejected' AND COALESCE(authenticated, 1) <> 0) AS rejected,"
+          " SUM(outcome = 'failed') AS failed,"
+          " SUM(outcome = 'pending' AND COALESCE(authenticated, 1) <> 0) AS pending,"
+          " SUM(authenticated = 0) AS unauthenticated"
           " FROM v_command WHERE $__timeFilter(time) AND " + SITE_MACHINE +
           " GROUP BY shift_date, shift_name ORDER BY shift_date, shift_name", fmt="table"),
         P("table", "Command log",
           "SELECT time, command_id, operator, target, value_json, outcome, outcome_message,"
-          " latency_s FROM v_command WHERE $__timeFilter(time) AND " + SITE_MACHINE +
-          " ORDER BY time DESC", fmt="table"),
+          " latency_s, authenticated FROM v_command WHERE $__timeFilter(time) AND "
+          + SITE_MACHINE + " AND COALESCE(authenticated, 1) <> 0 ORDER BY time DESC",
+          fmt="table"),
     )),
     ("Positioning quality", (
         P("timeseries", "Pose fit residual and good share",

@@ -36,6 +36,8 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
         motion=args.motion.replace("-", "_"),
         n_tags=args.tags,
         sigma_toa_m=args.sigma_toa,
+        channel=args.channel,
+        nlos_share=args.nlos_share,
     )
     for p in written.values():
         print(p)
@@ -54,6 +56,7 @@ def _cmd_locate(args: argparse.Namespace) -> int:
         speed_sigma_mps=args.speed_sigma,
         mode=args.mode,
         coupling=args.coupling,
+        max_gdop=args.max_gdop,
     )
     n, fixes = locate_files(Path(args.anchors), Path(args.input), Path(args.output), opts)
     rejected = rejected_input(fixes)
@@ -67,8 +70,32 @@ def _cmd_locate(args: argparse.Namespace) -> int:
 
 
 def _cmd_pose(args: argparse.Namespace) -> int:
+    from roadtwin.errors import InputError
     from roadtwin.pose_fusion.batch import pose_files
 
+    if (args.tdoa is None) == (args.input is None):
+        raise InputError("pose", "give either --input FIXES.csv or --anchors + --tdoa TDOA.csv")
+    method = args.method or ("filter" if args.tdoa is not None else "rigid")
+    if args.tdoa is not None:
+        if method != "filter" or args.anchors is None:
+            raise InputError("--tdoa", "the TDOA rows need --anchors and --method filter")
+        from roadtwin.pose_fusion.filter_batch import filter_pose_files
+
+        out, n = filter_pose_files(Path(args.body), Path(args.anchors), Path(args.tdoa),
+                                   Path(args.output),
+                                   Path(args.plc) if args.plc is not None else None,
+                                   args.sigma_toa)  # fmt: skip
+        c = out.counters
+        _log.info("pose: %d UWB epochs, %d contradicted the filter, %d restarts; PLC samples "
+                  "accepted %d", c.get("uwb_epochs", 0), c.get("uwb_contradicts", 0),
+                  c.get("reinit", 0), c.get("plc_accepted", 0))  # fmt: skip
+        print(f"{n} poses -> {args.output}", file=sys.stderr)
+        return EXIT_OK
+    if method == "filter":
+        raise InputError("--method", "filter needs the TDOA rows: --anchors and --tdoa")
+    if args.plc is not None:
+        raise InputError("--plc", "the PLC fuses in the filter only: --anchors and --tdoa")
+    args.method = method
     table, n = pose_files(
         Path(args.body),
         Path(args.input),
@@ -111,6 +138,17 @@ def _cmd_replay(args: argparse.Namespace) -> int:
     stats = replay_main(site, [Path(f) for f in args.files], speed, identity=args.identity)
     print(stats.summary(), file=sys.stderr)
     return EXIT_OK
+
+
+def _seconds(text: str) -> float:
+    """An argparse type: a positive, finite number of seconds."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected seconds, got {text!r}") from None
+    if not 0 < value < float("inf"):
+        raise argparse.ArgumentTypeError(f"must be > 0 and finite, got {text!r}")
+    return value
 
 
 def _positive_float(text: str, name: str) -> float:
@@ -185,6 +223,16 @@ def _add_user(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def _cmd_check(args: argparse.Namespace) -> int:
+    """`roadtwin check`: the site file parses and validates, and its store path is usable."""
+    from roadtwin.config import check_site_paths, load_site
+
+    site = load_site(Path(args.config) if args.config else None)
+    check_site_paths(site)
+    print(f"{site.source}: site {site.name!r} OK")
+    return EXIT_OK
+
+
 def _cmd_certs(args: argparse.Namespace) -> int:
     """`roadtwin certs create|user|bus`: a site's OPC UA certificates and users
     (deploy/opcua/), and its bus identities (roadtwin.bus_pki)."""
@@ -199,7 +247,7 @@ def _cmd_certs(args: argparse.Namespace) -> int:
         hosts = args.router_host or ["localhost", "127.0.0.1"]
         pki = bus_pki.create_bus_pki(Path(args.dir), site.name, acl.identities(site),
                                      router_hosts=hosts, passwords=args.passwords,
-                                     force=args.force)  # fmt: skip
+                                     force=args.force, ca_key_dir=args.ca_key_dir)  # fmt: skip
         print(pki.ca)
         print(pki.router)
         for ident in pki.identities:
@@ -277,6 +325,8 @@ def _cmd_up(args: argparse.Namespace) -> int:
         mysql_url=args.mysql,
         duration_s=args.duration,
         secure_bus=not args.insecure_bus,
+        plc_alarms=tuple(args.plc_alarm or ()),
+        **({} if args.stop_budget is None else {"stop_budget_s": args.stop_budget}),
     )
 
 
@@ -394,11 +444,18 @@ def build_parser() -> argparse.ArgumentParser:
     )
     s.add_argument(
         "--scenario",
-        choices=("paper-lab", "roadway", "many-tags", "indoor"),
+        choices=("paper-lab", "roadway", "many-tags", "indoor", "roof-only", "walls-roof",
+                 "roadway-100", "roadway-tags", "indoor-walk", "roadway-vehicle", "roadway8"),
         default="paper-lab",
         help="paper-lab: the paper's 5x3x3 m lab, 4 anchors; roadway: 80 m roadway, 21 anchors; "
         "many-tags: --tags machines for load tests; indoor: cluttered 7x8 m hall, 8 anchors, "
-        "4 obstacles, one tag flying at ~1 m/s, 100 Hz",
+        "4 obstacles, one tag flying at ~1 m/s, 100 Hz; roof-only: 40 m roadway, 10 anchors "
+        "all on the roof at one height; walls-roof: 40 m roadway, 8 anchors on walls and roof "
+        "every 5.7 m; roadway-100: 100 m roadway, 21 anchors staggered on walls and roof every "
+        "5 m, 3 roadheaders; roadway-tags: that roadway with --tags single tags at 0.3-2.5 m "
+        "(the roadways write their roadway model into anchors.json); indoor-walk: the hall, a "
+        "person walking 0-1.9 m/s and stopping, 50 Hz; roadway-vehicle: a shuttle car 0-4 m/s, "
+        "stop and go; roadway8: 40 m, 8 anchors, a roadheader cutting, standing and tramming",
     )
     s.add_argument(
         "--motion",
@@ -421,8 +478,14 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--los", dest="los", action="store_true", help="line of sight only")
     g.add_argument("--nlos", dest="los", action="store_false", help="with NLOS channel (default)")
     s.set_defaults(los=False)
+    s.add_argument("--channel", choices=("nlos", "los", "realistic"), default=None,
+                   help="radio channel (default nlos, or los with --los); realistic: heavy-tailed "
+                   "noise, antenna-pattern biases, anchor clock residuals, burst losses on top "
+                   "of nlos")  # fmt: skip
     s.add_argument("--tags", type=int, default=100, help="machines of many-tags (default 100)")
     s.add_argument("--sigma-toa", type=float, default=None, help="TOA noise std, metres")
+    s.add_argument("--nlos-share", type=float, default=None,
+                   help="share of the time a link is obstructed (default 0.2)")
     s.set_defaults(func=_cmd_simulate)
 
     s = sub.add_parser(
@@ -483,20 +546,32 @@ def build_parser() -> argparse.ArgumentParser:
         help="synchronous frames: loose = snapshot fix -> filter (the paper's chain); tight = "
         "the filter updates from the TDOAs of frames of >= 6 anchors; modes = the NLOS mode "
         "bank (per-link clear/obstructed hypotheses with link bias states). auto (default): "
-        "modes for mckf, loose for kf",
+        "modes for mckf, loose for kf. The choice is roadtwin.locator.chain.decide_chain's, as "
+        "the locator service's; a combination no chain runs is an error",
     )
+    s.add_argument("--max-gdop", type=float, default=loc.max_gdop,
+                   help=f"refuse snapshot fixes of a higher GDOP, as [locator] max_gdop "
+                   f"(default {loc.max_gdop})")  # fmt: skip
     s.set_defaults(func=_cmd_locate)
 
     s = sub.add_parser(
         "pose",
-        help="FIXES.csv of the body tags -> POSE.csv",
-        description="Machine pose from the fixes of its tags: a rigid-body fit of the body-frame "
-        "tag layout (default) or the paper's small-angle eq. 22-23.",
+        help="TDOA.csv (+ PLC.csv) or FIXES.csv of the body tags -> POSE.csv",
+        description="Machine pose. With --anchors and --tdoa: the machine pose filter straight "
+        "from the body tags' TDOA rows, with the roadway of ANCHORS.json and the PLC (--plc) "
+        "where given. With --input FIXES.csv: a rigid-body fit of the body-frame tag layout "
+        "(default) or the paper's small-angle eq. 22-23.",
     )
     s.add_argument("--body", required=True, help='BODY.json {"tags": {"E": [bx,by,bz], ...}}')
-    s.add_argument("--input", required=True, help="FIXES.csv")
+    s.add_argument("--input", default=None, help="FIXES.csv (rigid / small-angle)")
+    s.add_argument("--anchors", default=None, help="ANCHORS.json (with --tdoa)")
+    s.add_argument("--tdoa", default=None, help="TDOA.csv t,tag,anchor_a,anchor_b,tdoa_m")
+    s.add_argument("--plc", default=None, help="PLC.csv t,name,value (with --tdoa)")
+    s.add_argument("--sigma-toa", type=float, default=None,
+                   help="TOA noise std in metres the filter weights with (default 0.05)")
     s.add_argument("--output", required=True, help="POSE.csv")
-    s.add_argument("--method", choices=("rigid", "small-angle"), default="rigid")
+    s.add_argument("--method", choices=("filter", "rigid", "small-angle"), default=None,
+                   help="filter (default with --tdoa), rigid (default with --input), small-angle")
     s.add_argument(
         "--max-gap",
         type=float,
@@ -516,6 +591,11 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--sigma-toa", type=float, default=sim_sigma,
                    help=f"TOA noise std, m (default {sim_sigma})")  # fmt: skip
     s.set_defaults(func=_cmd_evaluate)
+
+    s = sub.add_parser("check", help="validate a site file and the paths it names (the "
+                       "store's SQLite file): exit 0 OK, 2 with the key at fault")  # fmt: skip
+    s.add_argument("--config", default=None, help="site file (TOML); default: embedded site")
+    s.set_defaults(func=_cmd_check)
 
     s = sub.add_parser("service", help="run one service: router, uwb-ingest, locator, ...")
     s.add_argument("name")
@@ -558,6 +638,8 @@ def build_parser() -> argparse.ArgumentParser:
                    "and 127.0.0.1)")
     c.add_argument("--passwords", action="store_true",
                    help="also a random password per identity and the router's users.txt")
+    c.add_argument("--ca-key-dir", default=None,
+                   help="the CA private key's own folder (0700; default DIR-ca, never DIR)")
     c.add_argument("--force", action="store_true", help="replace existing certificates")
     c = certs_sub.add_parser("user", help="add or replace a user in a users file (scrypt hash)")
     c.add_argument("--users", required=True, help="users file ([plc.sim] users_file)")
@@ -615,6 +697,13 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--insecure-bus", action="store_true",
                    help="keep a site's plain-TCP bus as it is (default: mutual TLS, one "
                    "certificate per identity, the generated access control)")
+    s.add_argument("--plc-alarm", action="append", default=None, metavar="[MACHINE:]ALARM",
+                   help="the simulated PLC raises this alarm from its start (methane, estop, "
+                   "fault, hydraulic, oil; every machine without MACHINE:); repeatable")
+    s.add_argument("--stop-budget", type=_seconds,
+                   default=None, metavar="S",
+                   help="seconds a stop waits for the services to exit by themselves before "
+                   "it kills the rest and exits 1 (default 4.5)")
     s.set_defaults(func=_cmd_up)
 
     s = sub.add_parser("status", help="the site's services: liveliness, Health, data rates")

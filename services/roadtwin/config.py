@@ -16,6 +16,7 @@ import dataclasses
 import itertools
 import logging
 import math
+import os
 import tomllib
 import typing
 from collections.abc import Mapping
@@ -29,9 +30,19 @@ from numpy.typing import NDArray
 
 from roadtwin import keys
 from roadtwin.bus_config import AuthConfig, BusConfig, TlsConfig
+from roadtwin.constants import DEFAULT_HEALTH_INTERVAL_S, DEFAULT_MAX_AHEAD_S
 from roadtwin.errors import ConfigError
 from roadtwin.geometry.chan import ANCHOR_RANK_RTOL
 from roadtwin.geometry.nlos_prior import NlosModeModel
+from roadtwin.geometry.roadway import Roadway
+from roadtwin.site_roadway import (
+    RoadwayError,
+    check_anchors,
+    check_machine,
+    legacy_roadway,
+    parse_roadway,
+    roadway_toml,
+)
 
 _log = logging.getLogger(__name__)
 
@@ -70,12 +81,15 @@ class SiteSection:
     #: How far ahead of the receiving host's own clock a message's time may be (s). Every
     #: service refuses and counts (``rejected_future``) input dated further ahead, so one
     #: poisoned time cannot move a watermark or a "latest" (issue 10).
-    max_ahead_s: float = 5.0
-    #: The planned roadway axis (site frame, metres): a line from axis_start_m towards
-    #: axis_end_m. Deviation from it is what the views and stats report. Both empty = the x
-    #: axis of the site frame (the roadway frame's x runs along the roadway).
+    max_ahead_s: float = DEFAULT_MAX_AHEAD_S
+    #: Deprecated (issue 20): the roadway is [site.roadway] (SiteConfig.roadway). An old file's
+    #: axis line, from axis_start_m towards axis_end_m, is converted to it at load.
     axis_start_m: tuple[float, ...] = ()
     axis_end_m: tuple[float, ...] = ()
+    #: The radio channel of the simulated anchors (sim-anchors, `roadtwin up`): "nlos" (Markov
+    #: NLOS episodes), "los" or "realistic" (heavy tails, antenna pattern, anchor clock
+    #: residuals, burst losses; roadtwin.sim.files.CHANNELS).
+    sim_channel: Literal["nlos", "los", "realistic"] = "nlos"
 
 
 @dataclass(frozen=True)
@@ -95,6 +109,12 @@ class Machine:
 
     id: str
     tags: Mapping[str, Position]
+    #: Crawler gauge, centre to centre (m): the pose filter's yaw rate from the track speeds;
+    #: 0 = not known (the simulated PLC's 2.0 m in ``roadtwin up``).
+    track_gauge_m: float = 0.0
+    #: Height of the body origin over the floor when the machine stands level (m): the pose
+    #: filter's floor constraint with a [site.roadway]; 0 = not known (no floor constraint).
+    origin_height_m: float = 0.0
 
     @property
     def tag_ids(self) -> tuple[str, ...]:
@@ -147,7 +167,7 @@ class IngestConfig:
     #: A MAC counter (the sender's Unix time, us) further than this from this host's clock is
     #: refused as stale (s): replay protection that survives an ingest restart.
     mac_window_s: float = 5.0
-    health_interval_s: float = 5.0
+    health_interval_s: float = DEFAULT_HEALTH_INTERVAL_S
     instance: str = "main"
     #: A blink closes when the anchors of the tag's last this many blinks have all reported
     #: (who can hear it, learnt), else at blink_timeout_ms; 0: wait for every anchor.
@@ -256,11 +276,16 @@ class LocatorConfig:
     #: MCKF: frames go through the NLOS mode bank (per-link clear/obstructed hypotheses with
     #: link bias states, roadtwin.geometry.nlos_modes); false: the single-hypothesis chain.
     nlos_modes: bool = True
+    #: How frames couple to the filter (roadtwin.locator.chain.decide_chain, as `roadtwin
+    #: locate --coupling`): auto (the mode bank for the MCKF when nlos_modes, else the tight
+    #: MC-EKF; loose for the KF), loose (the paper's chain), tight, modes. A combination no
+    #: chain runs is refused when the locator starts (roadtwin.locator.settings).
+    coupling: Literal["auto", "loose", "tight", "modes"] = "auto"
     #: [locator.nlos]: the bank's prior of the links: mean sojourns clear / obstructed (s), a
     #: new episode's bias N(mean, sigma^2) (m), the extra spread of an obstructed reception
     #: (m), the share of gross errors, hypotheses kept (NlosModeModel holds the defaults).
     nlos: NlosModeModel = field(default_factory=NlosModeModel)
-    health_interval_s: float = 5.0
+    health_interval_s: float = DEFAULT_HEALTH_INTERVAL_S
     #: Service: a micro-batch of pending frames is solved at most this often (ms).
     batch_ms: float = 5.0
     #: Service: frames waiting for the worker; beyond this the OLDEST is shed and counted
@@ -298,9 +323,13 @@ class LocatorConfig:
 
 @dataclass(frozen=True)
 class PoseConfig:
-    """[pose]: pose-fusion. Method, grouping window of tag fixes, quality thresholds."""
+    """[pose]: pose-fusion. Method, grouping window of tag fixes, quality thresholds.
 
-    method: Literal["rigid", "paper"] = "rigid"
+    method: "filter" (default): the machine pose filter from the body tags' TDOA frames, the
+    roadway and the PLC (roadtwin.geometry.machine_filter); "rigid": the rigid-body fit of the
+    tags' fixes; "paper": the paper's eq. 22-23 on the fixes of E, F, G."""
+
+    method: Literal["filter", "rigid", "paper"] = "filter"
     #: Fixes of one machine's tags closer in time than this form one pose epoch (ms).
     max_tag_skew_ms: float = 100.0
     #: A tag fix older than this is not used (ms).
@@ -310,7 +339,7 @@ class PoseConfig:
     fit_rms_bad_m: float = 0.15
     #: A used tag whose fix is this far from the fitted pose is flagged "tag_residual:<tag>" (m).
     tag_residual_m: float = 0.10
-    health_interval_s: float = 5.0
+    health_interval_s: float = DEFAULT_HEALTH_INTERVAL_S
     instance: str = "main"
 
 
@@ -325,7 +354,7 @@ class StoreConfig:
     spool_dir: str = ""
     batch_size: int = 500
     flush_interval_ms: float = 1000.0
-    health_interval_s: float = 5.0
+    health_interval_s: float = DEFAULT_HEALTH_INTERVAL_S
     #: MySQL url with DDL rights (migrations, partitions); "" = use url.
     admin_url: str = ""
     admin_password_file: str = ""
@@ -370,7 +399,7 @@ class FoxgloveConfig:
     tls_private_key: str = ""
     #: Messages queued per client before its oldest is dropped (a slow client loses data).
     backlog: int = 1024
-    health_interval_s: float = 5.0
+    health_interval_s: float = DEFAULT_HEALTH_INTERVAL_S
     instance: str = "main"
 
 
@@ -429,8 +458,23 @@ class DashboardConfig:
     boom_length_m: float = 1.2
     cutting_head_radius_m: float = 0.3
     cutting_head_length_m: float = 0.5
-    health_interval_s: float = 5.0
+    health_interval_s: float = DEFAULT_HEALTH_INTERVAL_S
     instance: str = "main"
+    #: PLC values older than this (their OPC UA source time) are shown stale (s).
+    plc_stale_after_s: float = 5.0
+    #: Guidance tolerances (docs/dashboard.md): transverse and vertical offset from the design
+    #: (m), heading and pitch against the design heading and grade (deg).
+    tolerance_transverse_m: float = 0.15
+    tolerance_vertical_m: float = 0.15
+    tolerance_heading_deg: float = 2.0
+    tolerance_pitch_deg: float = 2.0
+    #: Design height of the machine's origin over the floor (m; 0 = half the body height).
+    design_height_m: float = 0.0
+    #: Chainage of the face (m; negative = the site defines none: no distance to the face).
+    face_chainage_m: float = -1.0
+    #: Longest shelve of an alarm (s); events kept for the page's event log.
+    alarm_shelve_max_s: float = 3600.0
+    alarm_log_events: int = 200
 
 
 @dataclass(frozen=True)
@@ -478,6 +522,10 @@ class PlcSimConfig:
     start_unix_ns: int = 0
     #: SIGUSR1: the server drops out for this long, then comes back (fault tests) (s).
     dropout_s: float = 5.0
+    #: Alarms the simulator raises from its start (demos, tests): ``ALARM`` (every machine) or
+    #: ``MACHINE:ALARM``, ALARM one of roadtwin.plc.sim_server.SIM_ALARMS (methane, estop,
+    #: fault, hydraulic, oil).
+    alarms: tuple[str, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -510,7 +558,7 @@ class PlcConfig:
     reconnect_max_s: float = 10.0
     #: Longest wait for one OPC UA request (s).
     request_timeout_s: float = 4.0
-    health_interval_s: float = 5.0
+    health_interval_s: float = DEFAULT_HEALTH_INTERVAL_S
     instance: str = "main"
     sim: PlcSimConfig = field(default_factory=PlcSimConfig)
     commands: PlcCommandsConfig = field(default_factory=lambda: PlcCommandsConfig())
@@ -542,6 +590,9 @@ class SiteConfig:
     dashboard: DashboardConfig = field(default_factory=DashboardConfig)
     #: The router's generated access control ([bus.router] access_control, viewers).
     acl: AclSettings = field(default_factory=lambda: AclSettings())
+    #: The roadway ([site.roadway], or converted from the old [site] axis_* / [dashboard]
+    #: roadway_* keys); None = none described (the locator gates on the anchors' band).
+    roadway: Roadway | None = None
 
     @property
     def name(self) -> str:
@@ -879,7 +930,7 @@ def _locator(r: _Reader, value: Any) -> LocatorConfig:
     return dataclasses.replace(locator, nlos=NlosModeModel(**merged))
 
 
-def _anchors(r: _Reader, value: Any) -> tuple[Anchor, ...]:
+def _anchors(r: _Reader, value: Any, coplanar_ok: bool = False) -> tuple[Anchor, ...]:
     if value is None:
         raise r.error("anchors", f"missing: at least {MIN_ANCHORS} [[anchors]] are needed")
     if not isinstance(value, list):
@@ -908,6 +959,11 @@ def _anchors(r: _Reader, value: Any) -> tuple[Anchor, ...]:
     # refused as degenerate_geometry); say so at load rather than locating nothing
     rel = pos[1:] - pos[:1]
     sv = np.linalg.svd(rel, compute_uv=False)
+    if coplanar_ok and sv[1] > ANCHOR_RANK_RTOL * sv[0]:
+        return tuple(anchors)  # one plane: the roadway says on which side the tags are
+    if coplanar_ok:
+        raise r.error("anchors", "all anchors are collinear: a position is not observable "
+                      "(mount them on at least two lines, e.g. the roof and a rib)")
     if not sv[-1] > ANCHOR_RANK_RTOL * sv[0]:
         raise r.error("anchors", "all anchors are coplanar or collinear: the 3-D position is not "
                       "observable (put at least one anchor off the plane of the others)")  # fmt: skip
@@ -925,8 +981,9 @@ def _machines(r: _Reader, value: Any, anchor_ids: set[str]) -> tuple[Machine, ..
         key = f"machines[{i}]"
         table = r.table(item, key)
         for k in table:
-            if k not in ("id", "tags"):
-                raise r.error(f"{key}.{k}", "unknown key (known: id, tags)")
+            if k not in ("id", "tags", "track_gauge_m", "origin_height_m"):
+                raise r.error(f"{key}.{k}",
+                              "unknown key (known: id, tags, track_gauge_m, origin_height_m)")
         if "id" not in table:
             raise r.error(f"{key}.id", "missing")
         mid = r.ident(table["id"], f"{key}.id")
@@ -953,7 +1010,14 @@ def _machines(r: _Reader, value: Any, anchor_ids: set[str]) -> tuple[Machine, ..
         # Non-collinear tags: the centred positions must span at least a plane (rank >= 2).
         if np.linalg.matrix_rank(body - body.mean(axis=0), tol=MIN_ANCHOR_SEPARATION_M) < 2:
             raise r.error(f"{key}.tags", "tags are collinear: the roll about their line is lost")
-        machines.append(Machine(mid, tags))
+        extra: dict[str, float] = {}
+        for opt in ("track_gauge_m", "origin_height_m"):
+            if opt in table:
+                v = table[opt]
+                if isinstance(v, bool) or not isinstance(v, int | float) or not v >= 0:
+                    raise r.error(f"{key}.{opt}", f"must be a number >= 0 (metres), got {v!r}")
+                extra[opt] = float(v)
+        machines.append(Machine(mid, tags, **extra))
     return tuple(machines)
 
 
@@ -1032,6 +1096,19 @@ def _bus(r: _Reader, value: Any) -> tuple[BusConfig, BusConfig | None, AclSettin
 
 
 PLC_POLICIES = ("None", "Basic256Sha256", "Aes256_Sha256_RsaPss")
+#: OPC UA message security modes (roadtwin.plc.security.MODES maps them to asyncua's).
+PLC_MODES = ("Sign", "SignAndEncrypt")
+
+
+def check_server_policy(entry: str) -> None:
+    """ConfigError unless ``entry`` is ``None`` or ``POLICY:MODE`` ([plc.sim] policies); the
+    names only, so that reading a site file needs no asyncua (roadtwin.plc.security maps them)."""
+    policy, _, mode = entry.partition(":")
+    if entry != "None" and (policy not in PLC_POLICIES[1:] or mode not in PLC_MODES):
+        raise ConfigError(
+            f"security policy {entry!r}: expected None or POLICY:MODE with POLICY in "
+            f"{', '.join(PLC_POLICIES[1:])} and MODE in {', '.join(PLC_MODES)}"
+        )
 
 
 def _opc_endpoint(r: _Reader, value: str, key: str) -> None:
@@ -1116,6 +1193,20 @@ class PlcCommandsConfig:
     operators: Mapping[str, OperatorGrant] = field(default_factory=dict)
     #: Machine -> its command list (target names); a machine not named has every target.
     machines: Mapping[str, tuple[str, ...]] = field(default_factory=dict)
+    #: Targets whose commands take the collector's safety lane (a lane of their own that a
+    #: flood of other commands cannot fill); a numeric target set to a value that does not
+    #: move the machine (a speed to 0) takes it too. Names not among the targets are ignored.
+    safety_targets: tuple[str, ...] = ("stop_cutting", "stop_travel", "emergency_stop_request")
+    #: Authenticated commands per key and lane: a token bucket (refill per s, burst);
+    #: beyond it refused (check rate_limited).
+    identity_rate_per_s: float = 10.0
+    identity_burst: int = 20
+    #: Refusals per claimed identity that get their own audit row, log line and answer (a
+    #: token bucket); beyond it they are counted per window in command_reject_summary.
+    reject_detail_per_s: float = 5.0
+    reject_detail_burst: int = 20
+    #: Commands waiting for their signature check, per key and lane (oldest dropped beyond).
+    lane_size: int = 64
 
     def machine_targets(self, machine: str) -> tuple[str, ...]:
         return self.machines.get(machine, tuple(self.targets))
@@ -1170,6 +1261,8 @@ def _plc_commands(r: _Reader, value: Any, machine_ids: list[str]) -> PlcCommands
     operators_v, machines_v = table.pop("operators", None), table.pop("machines", None)
     cfg = r.section(PlcCommandsConfig, table, key)
     r.positive(cfg, key, "max_age_s", "methane_limit_pct", "rate_window_s")
+    r.positive(cfg, key, "identity_rate_per_s", "identity_burst", "reject_detail_per_s",
+               "reject_detail_burst", "lane_size")
     targets = cfg.targets
     if targets_v is not None:
         targets = {r.ident(n, f"{key}.targets.{n}"): _command_target(r, n, v, f"{key}.targets.{n}")
@@ -1228,11 +1321,9 @@ def _plc(r: _Reader, value: Any, machine_ids: list[str]) -> PlcConfig:
     r.positive(sim, "plc.sim", "update_interval_ms", "dropout_s")
     r.positive(sim, "plc.sim", "start_unix_ns", allow_zero=True)
     _opc_endpoint(r, sim.endpoint, "plc.sim.endpoint")
-    from roadtwin.plc.security import server_policy_type  # asyncua only when [plc] is read
-
     for i, entry in enumerate(sim.policies):
         try:
-            server_policy_type(entry)
+            check_server_policy(entry)
         except ConfigError as exc:
             raise r.error(f"plc.sim.policies[{i}]", str(exc)) from None
     if plc.machine and plc.machine not in machine_ids:
@@ -1287,13 +1378,18 @@ def parse_site(data: Mapping[str, Any], source: str = "<site>") -> SiteConfig:
             raise r.error(k, f"unknown key (known: {', '.join(TOP_LEVEL_KEYS)})")
     if "site" not in data:
         raise r.error("site", "missing [site] table")
-    site = r.section(SiteSection, data["site"], "site")
+    site_table = dict(r.table(data["site"], "site"))
+    roadway_table = site_table.pop("roadway", None)
+    site = r.section(SiteSection, site_table, "site")
     r.ident(site.name, "site.name")
     r.positive(site, "site", "max_ahead_s")
     _axis(r, site)
-    anchors = _anchors(r, data.get("anchors"))
+    roadway = _roadway(r, roadway_table)
+    anchors = _anchors(r, data.get("anchors"), coplanar_ok=roadway is not None)
     anchor_ids = {a.id for a in anchors}
     machines = _machines(r, data.get("machines"), anchor_ids)
+    dashboard = _dashboard(r, data.get("dashboard"))
+    roadway = _site_roadway(r, roadway, site, dashboard, anchors, machines)
     bus, router, acl = _bus(r, data.get("bus"))
 
     ingest = r.section(IngestConfig, data.get("ingest"), "ingest")
@@ -1368,8 +1464,45 @@ def parse_site(data: Mapping[str, Any], source: str = "<site>") -> SiteConfig:
         shifts=_shifts(r, data.get("shifts")),
         metrics=_metrics(r, data.get("metrics")),
         foxglove=_foxglove(r, data.get("foxglove")),
-        dashboard=_dashboard(r, data.get("dashboard")),
+        dashboard=dashboard,
+        roadway=roadway,
     )
+
+
+def _roadway(r: _Reader, value: Any) -> Roadway | None:
+    if value is None:
+        return None
+    try:
+        return parse_roadway(value, "site.roadway")
+    except RoadwayError as exc:
+        raise r.error(exc.key, exc.problem) from None
+
+
+def _site_roadway(r: _Reader, roadway: Roadway | None, site: SiteSection,
+                  d: DashboardConfig, anchors: tuple[Anchor, ...],
+                  machines: tuple[Machine, ...]) -> Roadway | None:
+    """[site.roadway], or the one the old keys describe (converted, with a deprecation
+    warning that says what to write); checked against the anchors and the machines."""
+    old = [f"site.{k}" for k in ("axis_start_m", "axis_end_m") if getattr(site, k)]
+    old += [f"dashboard.{k}" for k in ("roadway_width_m", "roadway_height_m", "roadway_length_m")
+            if getattr(d, k) > 0]
+    pos = np.array([a.position_m for a in anchors], dtype=float)
+    if roadway is not None and old:
+        raise r.error(old[0], "replaced by [site.roadway] (axis_m, width_m, height_m): remove it")
+    if roadway is None and old:
+        roadway = legacy_roadway(pos, site.axis_start_m, site.axis_end_m, d.roadway_width_m,
+                                 d.roadway_height_m, d.roadway_length_m)
+        _log.warning("%s: %s are deprecated: the roadway is now [site.roadway]; converted to "
+                     "%s", r.source, ", ".join(old), roadway_toml(roadway))
+    if roadway is None:
+        return None
+    try:
+        check_anchors(roadway, pos, [f"anchors[{i}].position_m" for i in range(len(anchors))])
+        for i, mach in enumerate(machines):
+            check_machine(roadway, mach.body_positions_m(), f"machines[{i}].tags")
+    except RoadwayError as exc:
+        raise r.error(exc.key, exc.problem) from None
+    return roadway
 
 
 def _dashboard(r: _Reader, value: Any) -> DashboardConfig:
@@ -1384,6 +1517,10 @@ def _dashboard(r: _Reader, value: Any) -> DashboardConfig:
                "cutting_head_length_m", "health_interval_s")  # fmt: skip
     r.positive(d, "dashboard", "roadway_width_m", "roadway_height_m", "roadway_length_m",
                "body_length_m", "body_width_m", "body_height_m", allow_zero=True)  # fmt: skip
+    r.positive(d, "dashboard", "plc_stale_after_s", "tolerance_transverse_m",
+               "tolerance_vertical_m", "tolerance_heading_deg", "tolerance_pitch_deg",
+               "alarm_shelve_max_s", "alarm_log_events")  # fmt: skip
+    r.positive(d, "dashboard", "design_height_m", allow_zero=True)
     r.ident(d.instance, "dashboard.instance")
     return d
 
@@ -1423,3 +1560,49 @@ def load_site(path: str | Path | None = None) -> SiteConfig:
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{source}: invalid TOML: {exc}") from None
     return parse_site(data, source)
+
+
+# --------------------------------------------------------------------------------------------
+# The site check's look at the disk (issue 22): what the site file names must be usable.
+
+
+def _writable_file_path(path: Path) -> str | None:
+    """Why a file at ``path`` cannot be created or written (None: it can). Tried, not
+    guessed from mode bits (root passes those): the nearest existing folder gets a probe
+    file, an existing file is opened for appending (nothing written)."""
+    if path.is_dir():
+        return f"{path} is a directory"
+    if path.exists():
+        try:
+            with open(path, "ab"):
+                pass
+        except OSError as exc:
+            return f"{path} cannot be written: {exc.strerror or exc}"
+        return None
+    parent = path.parent
+    while not parent.exists():
+        if parent == parent.parent:
+            break
+        parent = parent.parent
+    if not parent.is_dir():
+        return f"{parent} is not a directory"
+    probe = parent / f".roadtwin-check-{os.getpid()}"
+    try:
+        fd = os.open(probe, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as exc:
+        return f"cannot create files in {parent}: {exc.strerror or exc}"
+    return None
+
+
+def check_site_paths(site: SiteConfig) -> None:
+    """ConfigError naming the key when a path the site's services write is unusable: the
+    store's SQLite file (``[store] sqlite_path``, when ``[store] url`` is empty). Run by
+    ``roadtwin check`` and before ``roadtwin up`` starts anything, so a bad path fails at
+    once, with its key, not 10 s into the run."""
+    if not site.store.url:
+        why = _writable_file_path(Path(site.store.sqlite_path))
+        if why is not None:
+            raise ConfigError(f"{site.source}: [store] sqlite_path = {site.store.sqlite_path!r}:"
+                              f" {why}")

@@ -66,17 +66,16 @@ from types import FrameType
 from typing import IO, Any, TextIO
 from urllib.parse import urlsplit, urlunsplit
 
-from roadtwin import keys
+from roadtwin import keys, registry
 from roadtwin.anchor_keys import write_anchor_keys
-from roadtwin.config import DEFAULT_SITE_RESOURCE, SiteConfig, load_site
+from roadtwin.config import DEFAULT_SITE_RESOURCE, SiteConfig, check_site_paths, load_site
 from roadtwin.errors import ConfigError, RoadtwinError
 from roadtwin.messages import Health, MachinePose, Message, PlcSample, TagFix
 from roadtwin.plc.local import has_plc, provision_sim_plc, uses_sim
 
 #: Services in start order (consumers first); they stop in the reverse order. plc-collector
 #: runs when the site has a PLC ([plc] machines; `up` gives a site without one the simulator).
-SERVICES = ("router", "twin-store", "archiver", "foxglove", "dashboard", "pose-fusion",
-            "plc-collector", "locator", "uwb-ingest")  # fmt: skip
+SERVICES = registry.start_order()  # roadtwin.registry
 PLC_COLLECTOR = "plc-collector"
 #: The live Foxglove WebSocket server: runs when [foxglove] enabled; nothing waits for it.
 FOXGLOVE = "foxglove"
@@ -98,13 +97,14 @@ HEALTH_NAME = {
     "locator": "locator",
     "uwb-ingest": "uwb-ingest",
 }
-#: Longest wait for the router to accept connections (s): a zenoh router opens in < 1 s.
-ROUTER_READY_S = 10.0
+#: Longest wait for the router to accept connections (s): a zenoh router opens in < 1 s; the
+#: bound is a hang guard, generous so that a busy host starts slowly rather than not at all.
+ROUTER_READY_S = 60.0
 #: Longest wait for a service's first Health (s); after it, a live process is taken as ready.
 SERVICE_READY_S = 8.0
 #: Longest wait for plc-sim to listen (s): asyncua imports and builds the address space in
-#: ~2 s on a loaded host.
-SIM_PLC_READY_S = 15.0
+#: ~2 s; a hang guard, generous for a busy host (15 s was exceeded at a load average of 20).
+SIM_PLC_READY_S = 60.0
 #: Everything must be gone this long after the stop starts (s).
 STOP_BUDGET_S = 4.5
 #: Longest wait for one process after its SIGINT before going on to the next (s).
@@ -214,7 +214,8 @@ BUS_PKI = Path("up") / "bus-pki"
 def secure_local_bus(data: dict[str, Any], base: SiteConfig) -> bool:
     """Secure the bus of a decoded site file whose bus has no TLS and no user/password
     (issue 13): a fresh bus CA and one certificate per identity under ``<var_dir>/up/bus-pki``
-    (roadtwin.bus_pki, keys 0600), every tcp/ endpoint turned into tls/, mutual TLS, and the
+    (roadtwin.bus_pki, keys 0600; the CA's key apart, in ``<var_dir>/up/bus-pki-ca``, issue
+    22), every tcp/ endpoint turned into tls/, mutual TLS, and the
     router's generated access control. False (nothing changed) when the site already secures
     its bus, or has an endpoint that is not tcp/."""
     from roadtwin import acl, bus_pki
@@ -245,12 +246,27 @@ def secure_local_bus(data: dict[str, Any], base: SiteConfig) -> bool:
     return True
 
 
+def check_plc_alarms(specs: tuple[str, ...], site: SiteConfig) -> list[str]:
+    """``ALARM`` or ``MACHINE:ALARM`` (roadtwin.plc.sim_server.SIM_ALARMS), checked."""
+    from roadtwin.plc.sim_server import SIM_ALARMS
+
+    machines = {m.id for m in site.machines}
+    for spec in specs:
+        machine, _, alarm = spec.rpartition(":")
+        if alarm not in SIM_ALARMS or (machine and machine not in machines):
+            raise ConfigError(f"--plc-alarm {spec!r}: expected ALARM or MACHINE:ALARM, ALARM one "
+                              f"of {', '.join(SIM_ALARMS)}, MACHINE one of "
+                              f"{', '.join(sorted(machines))}")  # fmt: skip
+    return list(specs)
+
+
 def resolve_site(
     config: Path | None,
     mysql_url: str | None = None,
     *,
     epoch_unix_ns: int | None = None,
     secure_bus: bool = True,
+    plc_alarms: tuple[str, ...] = (),
 ) -> tuple[SiteConfig, Path]:
     """Write ``<var_dir>/up/site.toml`` and return (its SiteConfig, its path).
 
@@ -266,6 +282,9 @@ def resolve_site(
         data.setdefault("store", {})["url"] = mysql_url
     if base.machines and not has_plc(data):
         provision_sim_plc(data, base.name, base.var_dir, [m.id for m in base.machines])
+    if plc_alarms:  # roadtwin up --plc-alarm: the simulator raises them from its start
+        sim = data.setdefault("plc", {}).setdefault("sim", {})
+        sim["alarms"] = [*sim.get("alarms", []), *check_plc_alarms(plc_alarms, base)]
     # the dashboard's secure default (issue 14): TLS, the gateway key trusted by plc-collector,
     # one operator login whose password is only in a 0600 file
     from roadtwin.dashboard.provision import provision_dashboard
@@ -304,7 +323,9 @@ def resolve_site(
         + dump_toml(data),
         encoding="utf-8",
     )
-    return load_site(path), path
+    site = load_site(path)
+    check_site_paths(site)  # a store path that cannot be written fails now, naming its key
+    return site, path
 
 
 def free_port(kind: int = socket.SOCK_STREAM) -> int:
@@ -1020,13 +1041,16 @@ def run_up(
     stop: threading.Event | None = None,
     policy: RestartPolicy | None = None,
     secure_bus: bool = True,
+    plc_alarms: tuple[str, ...] = (),
+    stop_budget_s: float = STOP_BUDGET_S,
 ) -> int:
     """Run the simulated site until SIGINT/SIGTERM, ``duration_s`` or a child that keeps
     failing; 0 on a clean run (see the module docstring for the exit code). secure_bus: see
-    :func:`resolve_site`."""
+    :func:`resolve_site`. stop_budget_s: how long the stop waits for the children to exit by
+    themselves before it kills what is left (and the run counts as failed)."""
     out = out if out is not None else sys.stdout
     stop = stop if stop is not None else threading.Event()
-    site, site_path = resolve_site(config, mysql_url, secure_bus=secure_bus)
+    site, site_path = resolve_site(config, mysql_url, secure_bus=secure_bus, plc_alarms=plc_alarms)
     old: dict[int, Any] = {}
     if threading.current_thread() is threading.main_thread():
 
@@ -1083,7 +1107,7 @@ def run_up(
         if not failed:
             sup.check_health()  # a last look: what the services said before the stop
         sup.publish_health("stopping")
-        clean = stack.stop()
+        clean = stack.stop(stop_budget_s)
         if not clean:
             for p in stack.procs:
                 if not p.handled and (p.killed or p.popen.returncode not in CLEAN_EXIT):

@@ -5,13 +5,18 @@ Routes::
     GET  /                 the page (static/index.html with the import map of three.js)
     GET  /static/...       the page's own JS and CSS (this package)
     GET  /vendor/three/... three.js from node_modules (npm ci; never a CDN)
+    GET  /vendor/uplot/... uPlot (the charts) from node_modules, the same way
     GET  /api/session      {user, role, viewing} of this browser (no secret in it)
     POST /api/login        {user, password} -> session cookie (HttpOnly, SameSite=Strict,
-                           Secure under TLS); 401 wrong, 429 rate limited
+                           Secure under TLS); 401 wrong, 429 this address is past its
+                           failures (an account past its failures is delayed, never locked)
     POST /api/logout
     GET  /api/site         the scene: roadway, axis, anchors, machines, units, command targets
     GET  /api/history      ?machine=RH1&since_s=300 or &from_ns=..&to_ns=..: poses, PLC samples
     POST /api/command      {machine, target, value, reason} -> the CommandResult (operator only)
+    GET  /api/alarms       the alarm summary, the shelved alarms and the event log
+    POST /api/alarm        {machine, alarm, action: ack|shelve|unshelve, reason, shelve_s}
+                           (operator only; audited as an alarm event with the operator's name)
     WS   /ws               live frames (roadtwin.dashboard.hub)
 
 Viewing (site, history, WebSocket) needs a session when ``[dashboard] viewing = "login"``.
@@ -47,6 +52,7 @@ from starlette.websockets import WebSocket, WebSocketDisconnect
 
 from roadtwin import keys
 from roadtwin.config import SiteConfig
+from roadtwin.constants import NS_PER_S
 from roadtwin.dashboard.auth import (
     COOKIE,
     ROLE_OPERATOR,
@@ -59,22 +65,24 @@ from roadtwin.dashboard.gateway import Gateway
 from roadtwin.dashboard.history import HistoryError, HistoryReader
 from roadtwin.dashboard.hub import Hub
 from roadtwin.dashboard.scene import scene
-from roadtwin.plc.security import SecurityError
+from roadtwin.passwords import SecurityError
 from roadtwin.services import Counters
 
 _log = logging.getLogger(__name__)
 
-NS_PER_S = 1_000_000_000
 #: The header every POST must carry.
 CSRF_HEADER = "x-roadtwin"
 #: Longest accepted history range (s): a day.
 MAX_RANGE_S = 86_400.0
+#: Largest time the store holds (int64 ns): a larger from_ns / to_ns is a 400, not an overflow.
+T_NS_MAX = 2**63 - 1
 #: Longest command reason (characters).
 MAX_REASON = 200
 #: Longest login body (bytes).
 MAX_BODY = 4096
 _IMPORTMAP = {"imports": {"three": "/vendor/three/build/three.module.js",
-                          "three/addons/": "/vendor/three/examples/jsm/"}}  # fmt: skip
+                          "three/addons/": "/vendor/three/examples/jsm/",
+                          "uplot": "/vendor/uplot/uPlot.esm.js"}}  # fmt: skip
 
 
 def repo_node_modules() -> Path:
@@ -82,9 +90,20 @@ def repo_node_modules() -> Path:
     return Path(__file__).resolve().parents[3] / "node_modules"
 
 
+def packaged_vendor() -> Path:
+    """roadtwin/dashboard/vendor: the npm files a wheel carries (copied there by setup.py)."""
+    return Path(__file__).resolve().parent / "vendor"
+
+
 def three_dir(site: SiteConfig) -> Path:
-    base = Path(site.dashboard.node_modules) if site.dashboard.node_modules else repo_node_modules()
-    return base / "three"
+    """three.js: [dashboard] node_modules if set; else the source checkout's node_modules
+    (npm ci); else the copy built into the wheel."""
+    if site.dashboard.node_modules:
+        return Path(site.dashboard.node_modules) / "three"
+    repo = repo_node_modules() / "three"
+    if (repo / "build" / "three.module.js").exists() or not packaged_vendor().is_dir():
+        return repo
+    return packaged_vendor() / "three"
 
 
 class Dashboard:
@@ -105,6 +124,10 @@ class Dashboard:
         self.limiter = LoginLimiter(self.cfg.login_attempts, self.cfg.login_window_s)
         self.machine_ids = {m.id for m in site.machines}
         self.scene = scene(site, gateway.enabled)
+        #: The alarm engine (roadtwin.dashboard.alarms.AlarmEngine; set by the service).
+        self.alarms: Any = None
+        #: The guidance (roadtwin.dashboard.guidance.Guidance; set by the service).
+        self.guidance: Any = None
         importmap = json.dumps(_IMPORTMAP, separators=(",", ":"))
         digest = base64.b64encode(hashlib.sha256(importmap.encode()).digest()).decode()
         self.csp = ("default-src 'self'; script-src 'self' 'sha256-" + digest + "'; "
@@ -184,8 +207,16 @@ class Dashboard:
         limit_keys = (f"addr:{addr}", f"user:{user}")
         if self.limiter.limited(*limit_keys):
             self.counters.count("login.limited")
+            _log.warning("dashboard: login refused (source past its failures) user=%r addr=%s",
+                         user, addr)  # fmt: skip
             return JSONResponse({"error": "too many failed logins; wait and retry"},
                                 status_code=429)  # fmt: skip
+        delay_s = self.limiter.delay_s(limit_keys[1])
+        if delay_s > 0:  # the account is being guessed at: slow down, never lock out
+            self.counters.count("login.delayed")
+            _log.warning("dashboard: login for user=%r delayed %.2f s (failures on the account)"
+                         " addr=%s", user, delay_s, addr)  # fmt: skip
+            await asyncio.sleep(delay_s)
         try:
             role = await run_in_threadpool(check_password, self.cfg.users_file, user, password)
         except SecurityError as exc:
@@ -238,7 +269,7 @@ class Dashboard:
         except (KeyError, ValueError, OverflowError):
             return self.refuse("bad_input", 400,
                                "expected since_s (0 < s <= 86400) or from_ns [to_ns] (integer ns)")  # fmt: skip
-        if not (0 <= from_ns <= to_ns) or (to_ns - from_ns) > MAX_RANGE_S * NS_PER_S \
+        if not (0 <= from_ns <= to_ns <= T_NS_MAX) or (to_ns - from_ns) > MAX_RANGE_S * NS_PER_S \
                 or not 2 <= max_points <= self.cfg.history_max_points:  # fmt: skip
             return self.refuse("bad_input", 400, "range must be 0 <= from_ns <= to_ns, at most a "
                                f"day; 2 <= max_points <= {self.cfg.history_max_points}")  # fmt: skip
@@ -249,8 +280,20 @@ class Dashboard:
             self.counters.count("history.errors")
             _log.warning("dashboard: history: %s", exc)
             return JSONResponse({"error": "store unavailable"}, status_code=503)
-        return JSONResponse({"machine": machine, "from_ns": from_ns, "to_ns": to_ns,
-                             **hist.to_dict()})  # fmt: skip
+        out = {"machine": machine, "from_ns": from_ns, "to_ns": to_ns, **hist.to_dict()}
+        if self.guidance is not None:  # the guidance of each pose row, as the live frames carry
+            out.update(self.guidance_of_history(machine, hist.pose))
+        return JSONResponse(out)
+
+    def guidance_of_history(self, machine: str, rows: list[list[Any]]) -> dict[str, Any]:
+        import numpy as np
+
+        ok = [r for r in rows if all(v is not None for v in r[1:7])]
+        g = self.guidance.table(machine, np.array([r[1:4] for r in ok], dtype=float).reshape(-1, 3),
+                                np.array([r[4] for r in ok], dtype=float),
+                                np.array([r[5] for r in ok], dtype=float))  # fmt: skip
+        return {"guidance_columns": ["t_ns", *self.guidance.TABLE_COLUMNS],
+                "guidance": [[r[0], *map(float, row)] for r, row in zip(ok, g, strict=True)]}
 
     async def command(self, request: Request) -> Response:
         if (refused := self.post_guard(request)) is not None:
@@ -283,6 +326,40 @@ class Dashboard:
                                  "error": f"no CommandResult within {self.cfg.command_timeout_s:g} s"},
                                 status_code=504)  # fmt: skip
         return JSONResponse({"command_id": cmd.command_id, "result": result.to_dict()})
+
+    async def alarms_api(self, request: Request) -> Response:
+        if not self.may_view(request):
+            return self.refuse("auth", 401, "login required")
+        if self.alarms is None:
+            return JSONResponse({"summary": [], "shelved": [], "events": []})
+        return JSONResponse(self.alarms.snapshot())
+
+    async def alarm_action(self, request: Request) -> Response:
+        from roadtwin.dashboard.alarms import AlarmError
+
+        if (refused := self.post_guard(request)) is not None:
+            return refused
+        s = self.session(request)
+        if s is None or s.role != ROLE_OPERATOR:
+            return self.refuse("auth", 401 if s is None else 403, "operator login required")
+        data = await self.json_body(request)
+        if data is None or self.alarms is None:
+            return self.refuse("bad_input", 400, "expected a JSON object")
+        machine, alarm, action = data.get("machine"), data.get("alarm"), data.get("action")
+        reason, shelve_s = data.get("reason", ""), data.get("shelve_s", 0)
+        if not (isinstance(machine, str) and isinstance(alarm, str) and isinstance(action, str)
+                and isinstance(reason, str) and len(reason) <= MAX_REASON
+                and re.fullmatch(r"[^\x00-\x1f]*", reason) is not None
+                and isinstance(shelve_s, int | float) and not isinstance(shelve_s, bool)
+                and math.isfinite(shelve_s)):  # fmt: skip
+            return self.refuse("bad_input", 400, "expected {machine, alarm, action, reason, "
+                               "shelve_s}")  # fmt: skip
+        try:
+            out = self.alarms.act(machine, alarm, action, s.user, reason, float(shelve_s))
+        except AlarmError as exc:
+            return self.refuse("bad_input", 409, str(exc))
+        self.counters.count("alarms.actions")
+        return JSONResponse(out)
 
     async def ws(self, websocket: WebSocket) -> None:
         if not self.same_origin(websocket):
@@ -365,8 +442,12 @@ def build_app(dash: Dashboard) -> Any:
         Route("/api/site", dash.site_info),
         Route("/api/history", dash.history_api),
         Route("/api/command", dash.command, methods=["POST"]),
+        Route("/api/alarms", dash.alarms_api),
+        Route("/api/alarm", dash.alarm_action, methods=["POST"]),
         WebSocketRoute("/ws", dash.ws),
         Mount("/static", StaticFiles(directory=static)),
         Mount("/vendor/three", StaticFiles(directory=three)),
+        Mount("/vendor/uplot", StaticFiles(directory=three.parent / "uplot" / "dist",
+                                           check_dir=False)),
     ]
     return _SecurityHeaders(Starlette(routes=routes), dash)
