@@ -296,3 +296,55 @@ def test_inbox_sheds_the_oldest_and_what_waited_too_long() -> None:
     time.sleep(0.1)
     box.put(2)
     assert box.take(1.0) == [2] and stale == [1] and box.pop_lag_s() >= 0.05
+
+
+def test_the_router_lets_a_shard_publish_its_tags_fixes_only(tmp_path: Path, router_thread) -> None:
+    """Mutual TLS and the generated access control (as `roadtwin up` runs the bus): the
+    identity of each locator shard may publish the fixes of its own tags, never another's."""
+    import tomllib
+    from importlib import resources
+
+    import test_bus_acl as b
+    from roadtwin import acl
+    from roadtwin.bus_pki import create_bus_pki
+    from roadtwin.config import parse_site
+    from roadtwin.up import free_port
+
+    def site_with_shards(port: int, pki_dir: Path):
+        data = tomllib.loads(resources.files("roadtwin").joinpath("data/site_default.toml")
+                             .read_text("utf-8"))  # fmt: skip
+        body = {"E": [0.75, 0.0, 0.0], "F": [-0.75, 0.5, 0.0], "G": [-0.75, -0.5, 0.0]}
+        # crc32 puts M0001 in shard 1 and M0004 in shard 0 of 2
+        data["machines"] = [{"id": "M0001", "tags": {f"M0001{t}": p for t, p in body.items()}},
+                            {"id": "M0004", "tags": {f"M0004{t}": p for t, p in body.items()}}]  # fmt: skip
+        data.pop("plc", None)
+        data.setdefault("locator", {})["shards"] = 2
+        bus = data["bus"]
+        bus["connect"] = [f"tls/127.0.0.1:{port}"]
+        bus["router"] = {"listen": [f"tls/127.0.0.1:{port}"], "access_control": True}
+        bus["tls"] = {"root_ca_certificate": str(pki_dir / "ca.pem"),
+                      "listen_certificate": str(pki_dir / "router.pem"),
+                      "listen_private_key": str(pki_dir / "router.key.pem"),
+                      "enable_mtls": True,
+                      "connect_certificate": str(pki_dir / "{identity}.pem"),
+                      "connect_private_key": str(pki_dir / "{identity}.key.pem")}  # fmt: skip
+        return parse_site(data, "test-site")
+
+    plain = site_with_shards(free_port(), tmp_path)
+    assert {"locator.shard0", "locator.shard1"} <= set(acl.identities(plain))
+    pki = create_bus_pki(tmp_path / "pki", plain.name, acl.identities(plain))
+    site = site_with_shards(free_port(), pki.dir)
+    assert shard_of("M0001", 2) == 1 and shard_of("M0004", 2) == 0
+    router_thread(site, health_interval_s=0.2)
+    with (
+        b.client(site, "twin-store.main") as store,
+        b.client(site, "locator.shard0") as s0,
+        b.client(site, "locator.shard1") as s1,
+    ):
+        watcher = b.Watcher(store, site.name)
+        b.publish_until_seen(s0, watcher, b.fix(site.name, tag="M0004E"), "shard0's own fix")
+        b.publish_until_seen(s1, watcher, b.fix(site.name, tag="M0001E"), "shard1's own fix")
+        b.refused_then_control(s0, [b.fix(site.name, tag="M0001F")], s1,
+                               b.fix(site.name, tag="M0001F", seq=2), watcher)  # fmt: skip
+        b.refused_then_control(s1, [b.fix(site.name, tag="M0004G")], s0,
+                               b.fix(site.name, tag="M0004G", seq=2), watcher)  # fmt: skip
