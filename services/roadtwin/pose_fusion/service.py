@@ -81,6 +81,9 @@ NS_PER_MS = 1_000_000
 #: Fixes waiting for the loop; beyond this they are dropped and counted (a few seconds of a
 #: large site: 100 tags at 10 Hz).
 QUEUE_SIZE = 10_000
+#: Under overload the oldest queued fix makes room for the new one, and a fix that waited
+#: longer than this (s) is shed (``shed_stale``): the freshest poses go out (issue 24).
+MAX_WAIT_S = 0.5
 #: The paper's model (eq. 22-23) names its tags E, F, G.
 PAPER_TAGS = ("E", "F", "G")
 
@@ -94,6 +97,7 @@ COUNTERS = (
     "fixes_received",
     "poses_published",
     "dropped",
+    "shed_stale",
     "rejected_site",
     "rejected_unknown_tag",
     "rejected_out_of_order",
@@ -412,12 +416,20 @@ def main(
             return
         loop.publish_all(poses, core.count, "poses_published")
 
+    def status(now: dict[str, int], last: dict[str, int]) -> str:
+        """"degraded", reason overloaded, when fixes were shed since the last heartbeat."""
+        shed = any(now.get(c, 0) > last.get(c, 0) for c in ("shed_stale", "dropped"))
+        loop.beat.reason = "overloaded" if shed else ""
+        return "degraded" if shed else "ok"
+
     return serve_batches(
         loop, site.bus, source=keys.kind_wildcard(settings.site, keys.KIND_FIX), msg_type=TagFix,
         output=keys.kind_wildcard(settings.site, keys.KIND_POSE), handle=handle,
         queue_size=QUEUE_SIZE, on_drop=lambda: core.count("dropped"),
         also=[(keys.kind_wildcard(settings.site, keys.KIND_PLC), PlcSample)],
         warm_s=WARM_HISTORY_S, ready=None if ready is None else lambda: ready(core),
+        shed_oldest=True, max_wait_s=MAX_WAIT_S,
+        on_stale=lambda n: core.count("shed_stale", n), status=status,
     )  # fmt: skip
 
 
