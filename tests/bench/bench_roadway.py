@@ -3,7 +3,8 @@
 Run:  python tests/bench/bench_roadway.py [--seeds 1,2,3] [--tags 300]
 
 1. roof_only (40 m x 5 m x 3.5 m, 10 anchors all on the roof at 3.45 m, roadheader RH1 with
-   three tags at 2.3 m), 10 % NLOS (`roadtwin simulate --scenario roof-only --nlos-share 0.1`),
+   three tags at 2.3 m), and walls_roof (the same roadway, 8 anchors on the walls and the roof
+   every 5.7 m at 1.8 - 3.4 m), 10 % NLOS (`roadtwin simulate --scenario roof-only --nlos-share 0.1`),
    located exactly as `roadtwin locate --filter mckf` does (default options, TOA noise
    estimated from the data): per seed the share of blinks with a fix, the tag position RMSE,
    p95 and max over every fix (no settling time taken off), the fixes above the roof plane
@@ -41,11 +42,11 @@ def truth_of(out: Path) -> dict[tuple[str, float], np.ndarray]:
     return {(g, round(float(s), 6)): p for g, s, p in zip(t.tag, t.t_s, t.pos_m, strict=True)}
 
 
-def roof_only(seed: int) -> dict[str, float]:
-    """The roof-only figures of one seed (module docstring, 1)."""
+def located(scenario: str, seed: int) -> dict[str, float]:
+    """The figures of one scenario and seed (module docstring, 1)."""
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp)
-        simulate_to_dir(out, "roof_only", seed=seed, nlos_share=NLOS_SHARE)
+        simulate_to_dir(out, scenario, seed=seed, nlos_share=NLOS_SHARE)
         _, fixes = locate_files(out / "anchors.json", out / "tdoa.csv", out / "fixes.csv",
                                 LocateOptions(filter="mckf"))  # fmt: skip
         truth = truth_of(out)
@@ -118,10 +119,17 @@ def main() -> None:
     args = p.parse_args()
     seeds = [int(s) for s in args.seeds.split(",")]
     print(f"# python tests/bench/bench_roadway.py --seeds {args.seeds} --tags {args.tags}")
-    print("roof_only, 10 anchors on the roof, 10 % NLOS, roadtwin locate --filter mckf:")
+    for scenario, what in (("roof_only", "10 anchors on the roof"),
+                           ("walls_roof", "8 anchors on walls and roof every 5.7 m")):
+        located_table(scenario, what, seeds)
+    gate_table(args.tags, seeds)
+
+
+def located_table(scenario: str, what: str, seeds: list[int]) -> None:
+    print(f"{scenario}, {what}, 10 % NLOS, roadtwin locate --filter mckf:")
     rows = []
     for seed in seeds:
-        r = roof_only(seed)
+        r = located(scenario, seed)
         rows.append(r)
         print(f"  seed {seed}: coverage {100 * r['coverage']:.2f} %  RMSE {100 * r['rmse_m']:.1f} cm"
               f"  p95 {100 * r['p95_m']:.1f} cm  max {r['max_m']:.2f} m  z RMSE "
@@ -130,10 +138,13 @@ def main() -> None:
     med = {k: float(np.median([r[k] for r in rows])) for k in ("coverage", "rmse_m", "p95_m")}
     print(f"  median: coverage {100 * med['coverage']:.2f} %  RMSE {100 * med['rmse_m']:.1f} cm"
           f"  p95 {100 * med['p95_m']:.1f} cm")
-    print(f"roadway_tags, {args.tags} tags at 0.3-2.5 m, 21 anchors at 1.8-3.4 m, snapshots:")
+
+
+def gate_table(n_tags: int, seeds: list[int]) -> None:
+    print(f"roadway_tags, {n_tags} tags at 0.3-2.5 m, 21 anchors at 1.8-3.4 m, snapshots:")
     for seed in seeds:
         for nlos in (False, True):
-            g = gate(args.tags, seed, nlos)
+            g = gate(n_tags, seed, nlos)
             print(f"  seed {seed} {'NLOS 10 %' if nlos else 'LOS      '}: frames {g['frames']}"
                   f"  refused by the roadway gate {g['refused']}"
                   f" (their error: median {g['refused_err_med_m']:.2f} m, min "

@@ -51,8 +51,10 @@ BoolArray = NDArray[np.bool_]
 #: Frames whose anchors' thickness (smallest over largest singular value of the centred
 #: anchors) is below this are solved as coplanar where a roadway is known: Chan's 3-D stage 1
 #: amplifies the noise normal to the plane by about the inverse of this ratio, and may land
-#: on the mirror side.
-NEAR_COPLANAR_RTOL = 0.1
+#: on the mirror side. Thicker frames are better left to C-T: at 0.1 the walls-and-roof
+#: roadway (8 anchors at 1.8 - 3.4 m, 10 % NLOS, seed 1) lost 15.1 cm RMSE against 12.5 cm at
+#: 0.03 (and at 1e-9); the roof-only roadway (thickness 0) is the same at every value.
+NEAR_COPLANAR_RTOL = 0.03
 #: Smallest distance from the plane a seed starts at (m): Taylor's normal derivative h / r is 0
 #: on the plane, and the h of (C1) is noisy (h^2 = r_0^2 - |q - a_0'|^2 can come out < 0 for a
 #: tag a metre off the plane), so both seeds start at least this far off it; Gauss-Newton then
