@@ -29,6 +29,7 @@ from numpy.typing import NDArray
 
 from roadtwin import keys
 from roadtwin.bus_config import AuthConfig, BusConfig, TlsConfig
+from roadtwin.constants import DEFAULT_HEALTH_INTERVAL_S, DEFAULT_MAX_AHEAD_S
 from roadtwin.errors import ConfigError
 from roadtwin.geometry.chan import ANCHOR_RANK_RTOL
 from roadtwin.geometry.nlos_prior import NlosModeModel
@@ -79,7 +80,7 @@ class SiteSection:
     #: How far ahead of the receiving host's own clock a message's time may be (s). Every
     #: service refuses and counts (``rejected_future``) input dated further ahead, so one
     #: poisoned time cannot move a watermark or a "latest" (issue 10).
-    max_ahead_s: float = 5.0
+    max_ahead_s: float = DEFAULT_MAX_AHEAD_S
     #: Deprecated (issue 20): the roadway is [site.roadway] (SiteConfig.roadway). An old file's
     #: axis line, from axis_start_m towards axis_end_m, is converted to it at load.
     axis_start_m: tuple[float, ...] = ()
@@ -103,6 +104,12 @@ class Machine:
 
     id: str
     tags: Mapping[str, Position]
+    #: Crawler gauge, centre to centre (m): the pose filter's yaw rate from the track speeds;
+    #: 0 = not known (the simulated PLC's 2.0 m in ``roadtwin up``).
+    track_gauge_m: float = 0.0
+    #: Height of the body origin over the floor when the machine stands level (m): the pose
+    #: filter's floor constraint with a [site.roadway]; 0 = not known (no floor constraint).
+    origin_height_m: float = 0.0
 
     @property
     def tag_ids(self) -> tuple[str, ...]:
@@ -155,7 +162,7 @@ class IngestConfig:
     #: A MAC counter (the sender's Unix time, us) further than this from this host's clock is
     #: refused as stale (s): replay protection that survives an ingest restart.
     mac_window_s: float = 5.0
-    health_interval_s: float = 5.0
+    health_interval_s: float = DEFAULT_HEALTH_INTERVAL_S
     instance: str = "main"
 
 
@@ -254,7 +261,7 @@ class LocatorConfig:
     #: new episode's bias N(mean, sigma^2) (m), the extra spread of an obstructed reception
     #: (m), the share of gross errors, hypotheses kept (NlosModeModel holds the defaults).
     nlos: NlosModeModel = field(default_factory=NlosModeModel)
-    health_interval_s: float = 5.0
+    health_interval_s: float = DEFAULT_HEALTH_INTERVAL_S
     #: Service: a micro-batch of pending frames is solved at most this often (ms).
     batch_ms: float = 5.0
     #: Service: frames waiting for the worker; beyond this they are dropped and counted.
@@ -277,9 +284,13 @@ class LocatorConfig:
 
 @dataclass(frozen=True)
 class PoseConfig:
-    """[pose]: pose-fusion. Method, grouping window of tag fixes, quality thresholds."""
+    """[pose]: pose-fusion. Method, grouping window of tag fixes, quality thresholds.
 
-    method: Literal["rigid", "paper"] = "rigid"
+    method: "filter" (default): the machine pose filter from the body tags' TDOA frames, the
+    roadway and the PLC (roadtwin.geometry.machine_filter); "rigid": the rigid-body fit of the
+    tags' fixes; "paper": the paper's eq. 22-23 on the fixes of E, F, G."""
+
+    method: Literal["filter", "rigid", "paper"] = "filter"
     #: Fixes of one machine's tags closer in time than this form one pose epoch (ms).
     max_tag_skew_ms: float = 100.0
     #: A tag fix older than this is not used (ms).
@@ -289,7 +300,7 @@ class PoseConfig:
     fit_rms_bad_m: float = 0.15
     #: A used tag whose fix is this far from the fitted pose is flagged "tag_residual:<tag>" (m).
     tag_residual_m: float = 0.10
-    health_interval_s: float = 5.0
+    health_interval_s: float = DEFAULT_HEALTH_INTERVAL_S
     instance: str = "main"
 
 
@@ -304,7 +315,7 @@ class StoreConfig:
     spool_dir: str = ""
     batch_size: int = 500
     flush_interval_ms: float = 1000.0
-    health_interval_s: float = 5.0
+    health_interval_s: float = DEFAULT_HEALTH_INTERVAL_S
     #: MySQL url with DDL rights (migrations, partitions); "" = use url.
     admin_url: str = ""
     admin_password_file: str = ""
@@ -349,7 +360,7 @@ class FoxgloveConfig:
     tls_private_key: str = ""
     #: Messages queued per client before its oldest is dropped (a slow client loses data).
     backlog: int = 1024
-    health_interval_s: float = 5.0
+    health_interval_s: float = DEFAULT_HEALTH_INTERVAL_S
     instance: str = "main"
 
 
@@ -408,7 +419,7 @@ class DashboardConfig:
     boom_length_m: float = 1.2
     cutting_head_radius_m: float = 0.3
     cutting_head_length_m: float = 0.5
-    health_interval_s: float = 5.0
+    health_interval_s: float = DEFAULT_HEALTH_INTERVAL_S
     instance: str = "main"
 
 
@@ -489,7 +500,7 @@ class PlcConfig:
     reconnect_max_s: float = 10.0
     #: Longest wait for one OPC UA request (s).
     request_timeout_s: float = 4.0
-    health_interval_s: float = 5.0
+    health_interval_s: float = DEFAULT_HEALTH_INTERVAL_S
     instance: str = "main"
     sim: PlcSimConfig = field(default_factory=PlcSimConfig)
     commands: PlcCommandsConfig = field(default_factory=lambda: PlcCommandsConfig())
@@ -908,8 +919,9 @@ def _machines(r: _Reader, value: Any, anchor_ids: set[str]) -> tuple[Machine, ..
         key = f"machines[{i}]"
         table = r.table(item, key)
         for k in table:
-            if k not in ("id", "tags"):
-                raise r.error(f"{key}.{k}", "unknown key (known: id, tags)")
+            if k not in ("id", "tags", "track_gauge_m", "origin_height_m"):
+                raise r.error(f"{key}.{k}",
+                              "unknown key (known: id, tags, track_gauge_m, origin_height_m)")
         if "id" not in table:
             raise r.error(f"{key}.id", "missing")
         mid = r.ident(table["id"], f"{key}.id")
@@ -936,7 +948,14 @@ def _machines(r: _Reader, value: Any, anchor_ids: set[str]) -> tuple[Machine, ..
         # Non-collinear tags: the centred positions must span at least a plane (rank >= 2).
         if np.linalg.matrix_rank(body - body.mean(axis=0), tol=MIN_ANCHOR_SEPARATION_M) < 2:
             raise r.error(f"{key}.tags", "tags are collinear: the roll about their line is lost")
-        machines.append(Machine(mid, tags))
+        extra: dict[str, float] = {}
+        for opt in ("track_gauge_m", "origin_height_m"):
+            if opt in table:
+                v = table[opt]
+                if isinstance(v, bool) or not isinstance(v, int | float) or not v >= 0:
+                    raise r.error(f"{key}.{opt}", f"must be a number >= 0 (metres), got {v!r}")
+                extra[opt] = float(v)
+        machines.append(Machine(mid, tags, **extra))
     return tuple(machines)
 
 
@@ -1015,6 +1034,19 @@ def _bus(r: _Reader, value: Any) -> tuple[BusConfig, BusConfig | None, AclSettin
 
 
 PLC_POLICIES = ("None", "Basic256Sha256", "Aes256_Sha256_RsaPss")
+#: OPC UA message security modes (roadtwin.plc.security.MODES maps them to asyncua's).
+PLC_MODES = ("Sign", "SignAndEncrypt")
+
+
+def check_server_policy(entry: str) -> None:
+    """ConfigError unless ``entry`` is ``None`` or ``POLICY:MODE`` ([plc.sim] policies); the
+    names only, so that reading a site file needs no asyncua (roadtwin.plc.security maps them)."""
+    policy, _, mode = entry.partition(":")
+    if entry != "None" and (policy not in PLC_POLICIES[1:] or mode not in PLC_MODES):
+        raise ConfigError(
+            f"security policy {entry!r}: expected None or POLICY:MODE with POLICY in "
+            f"{', '.join(PLC_POLICIES[1:])} and MODE in {', '.join(PLC_MODES)}"
+        )
 
 
 def _opc_endpoint(r: _Reader, value: str, key: str) -> None:
@@ -1211,11 +1243,9 @@ def _plc(r: _Reader, value: Any, machine_ids: list[str]) -> PlcConfig:
     r.positive(sim, "plc.sim", "update_interval_ms", "dropout_s")
     r.positive(sim, "plc.sim", "start_unix_ns", allow_zero=True)
     _opc_endpoint(r, sim.endpoint, "plc.sim.endpoint")
-    from roadtwin.plc.security import server_policy_type  # asyncua only when [plc] is read
-
     for i, entry in enumerate(sim.policies):
         try:
-            server_policy_type(entry)
+            check_server_policy(entry)
         except ConfigError as exc:
             raise r.error(f"plc.sim.policies[{i}]", str(exc)) from None
     if plc.machine and plc.machine not in machine_ids:

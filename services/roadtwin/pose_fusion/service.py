@@ -40,12 +40,13 @@ import threading
 import time
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from numpy.typing import NDArray
 
 from roadtwin import keys
+from roadtwin.config import PoseConfig, SiteSection
 from roadtwin.errors import ConfigError, RoadtwinError
 from roadtwin.geometry.pose import (
     MIN_TAGS,
@@ -54,7 +55,7 @@ from roadtwin.geometry.pose import (
     pose_small_angle,
     rigid_fit,
 )
-from roadtwin.messages import MachinePose, PlcSample, TagFix
+from roadtwin.messages import MachinePose, PlcSample, TagFix, TdoaFrame
 from roadtwin.services import (
     NS_PER_S,
     SYSTEM_CLOCK,
@@ -73,7 +74,7 @@ _log = logging.getLogger(__name__)
 FloatArray = NDArray[np.float64]
 
 SERVICE = "pose-fusion"
-METHODS = ("rigid", "paper")
+METHODS = ("filter", "rigid", "paper")
 #: Nanoseconds per millisecond.
 NS_PER_MS = 1_000_000
 #: Fixes waiting for the loop; beyond this they are dropped and counted (a few seconds of a
@@ -112,6 +113,10 @@ COUNTERS = (
 FIX_FLAG_RESTART = "restart"
 
 
+#: The [pose] defaults, for settings built without a site file (tests, tools).
+_POSE = PoseConfig()
+
+
 @dataclass(frozen=True, eq=False)
 class MachineBody:
     """A machine's tags (ids in order) and their body-frame positions (K, 3)."""
@@ -123,18 +128,20 @@ class MachineBody:
 
 @dataclass(frozen=True, eq=False)
 class PoseSettings:
+    """Everything the service needs; every default is [pose]'s (roadtwin.config.PoseConfig)."""
+
     site: str
     machines: tuple[MachineBody, ...]
-    method: str = "rigid"
-    max_tag_skew_ms: float = 100.0
-    stale_ms: float = 500.0
-    fit_rms_degraded_m: float = 0.05
-    fit_rms_bad_m: float = 0.15
-    tag_residual_m: float = 0.10
-    health_interval_s: float = 5.0
-    instance: str = "main"
+    method: str = _POSE.method
+    max_tag_skew_ms: float = _POSE.max_tag_skew_ms
+    stale_ms: float = _POSE.stale_ms
+    fit_rms_degraded_m: float = _POSE.fit_rms_degraded_m
+    fit_rms_bad_m: float = _POSE.fit_rms_bad_m
+    tag_residual_m: float = _POSE.tag_residual_m
+    health_interval_s: float = _POSE.health_interval_s
+    instance: str = _POSE.instance
     #: Fixes dated further ahead of this host's clock are refused ([site] max_ahead_s).
-    max_ahead_s: float = 5.0
+    max_ahead_s: float = SiteSection.max_ahead_s
 
     def __post_init__(self) -> None:
         if self.method not in METHODS:
@@ -386,6 +393,8 @@ def main(
     """
     settings = settings_from_site(site)
     clock = clock if clock is not None else SYSTEM_CLOCK
+    if settings.method == "filter":
+        return _main_filter(site, settings, stop, ready, clock)
     core = PoseCore(settings, clock.time_ns)
     loop = ServiceLoop(SERVICE, settings.site, settings.instance, counters=core.counters,
                        health_interval_s=settings.health_interval_s, stop=stop, clock=clock,
@@ -406,6 +415,39 @@ def main(
         loop, site.bus, source=keys.kind_wildcard(settings.site, keys.KIND_FIX), msg_type=TagFix,
         output=keys.kind_wildcard(settings.site, keys.KIND_POSE), handle=handle,
         queue_size=QUEUE_SIZE, on_drop=lambda: core.count("dropped"),
+        also=[(keys.kind_wildcard(settings.site, keys.KIND_PLC), PlcSample)],
+        ready=None if ready is None else lambda: ready(core),
+    )  # fmt: skip
+
+
+def _main_filter(
+    site: SiteConfig, settings: PoseSettings, stop: threading.Event | None,
+    ready: Callable[[Any], None] | None, clock: Clock,
+) -> int:  # fmt: skip
+    """``[pose] method = "filter"``: the machine pose filter on the body tags' TdoaFrames and
+    the machines' PlcSamples (`roadtwin.pose_fusion.filter_core`)."""
+    from roadtwin.pose_fusion.filter_core import filter_core_from_site
+
+    core = filter_core_from_site(site, clock.time_ns)
+    loop = ServiceLoop(SERVICE, settings.site, settings.instance, counters=core.counters,
+                       health_interval_s=settings.health_interval_s, stop=stop, clock=clock,
+                       metrics=site.metrics)  # fmt: skip
+    _log.info("%s: machine pose filter for %s", SERVICE, [m.id for m in settings.machines])
+
+    def handle(batch: list[TdoaFrame | PlcSample]) -> None:
+        core.take_plc(m for m in batch if isinstance(m, PlcSample))
+        try:
+            poses = core.process([m for m in batch if isinstance(m, TdoaFrame)])
+        except RoadtwinError as exc:  # input the checks missed: count, log, serve on
+            core.count("batch_errors")
+            _log.warning("%s: batch of %d messages failed: %s", SERVICE, len(batch), exc)
+            return
+        loop.publish_all(poses, core.count, "poses_published")
+
+    return serve_batches(
+        loop, site.bus, source=keys.kind_wildcard(settings.site, keys.KIND_TDOA),
+        msg_type=TdoaFrame, output=keys.kind_wildcard(settings.site, keys.KIND_POSE),
+        handle=handle, queue_size=QUEUE_SIZE, on_drop=lambda: core.count("dropped"),
         also=[(keys.kind_wildcard(settings.site, keys.KIND_PLC), PlcSample)],
         ready=None if ready is None else lambda: ready(core),
     )  # fmt: skip
