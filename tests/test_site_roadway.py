@@ -181,3 +181,22 @@ def test_locate_exits_2_on_a_bad_roadway(tmp_path: Path) -> None:
         capture_output=True, text=True, check=False)
     assert proc.returncode == 2, proc.stderr
     assert "roadway.width_m" in proc.stderr and "must be > 0" in proc.stderr
+
+
+@pytest.mark.parametrize(("roadway", "key"), [
+    ("axis_m = [[0.0, 0.0, 0.0]]\nwidth_m = 5.0\nheight_m = 3.5", "site.roadway.axis_m"),
+    ("axis_m = [[0.0, 0.0, 0.0], [40.0, 0.0, 0.0]]\nwidth_m = 0.0\nheight_m = 3.5",
+     "site.roadway.width_m"),
+])
+def test_a_service_exits_2_on_a_bad_roadway(tmp_path: Path, roadway: str, key: str) -> None:
+    text = f'[site]\nname = "rw"\n[site.roadway]\n{roadway}\n'
+    for i, p in enumerate(ROOF):
+        text += f'[[anchors]]\nid = "A{i}"\nposition_m = {list(map(float, p))}\n'
+    text += '[bus]\nmode = "peer"\n'
+    path = tmp_path / "site.toml"
+    path.write_text(text)
+    proc = subprocess.run([sys.executable, "-m", "roadtwin.cli", "service", "locator",
+                           "--config", str(path)], capture_output=True, text=True,
+                          timeout=120, check=False)  # fmt: skip
+    assert proc.returncode == 2, proc.stderr
+    assert f"{path}: {key}: " in proc.stderr
