@@ -16,6 +16,7 @@ import dataclasses
 import itertools
 import logging
 import math
+import os
 import tomllib
 import typing
 from collections.abc import Mapping
@@ -85,6 +86,10 @@ class SiteSection:
     #: axis line, from axis_start_m towards axis_end_m, is converted to it at load.
     axis_start_m: tuple[float, ...] = ()
     axis_end_m: tuple[float, ...] = ()
+    #: The radio channel of the simulated anchors (sim-anchors, `roadtwin up`): "nlos" (Markov
+    #: NLOS episodes), "los" or "realistic" (heavy tails, antenna pattern, anchor clock
+    #: residuals, burst losses; roadtwin.sim.files.CHANNELS).
+    sim_channel: Literal["nlos", "los", "realistic"] = "nlos"
 
 
 @dataclass(frozen=True)
@@ -257,6 +262,11 @@ class LocatorConfig:
     #: MCKF: frames go through the NLOS mode bank (per-link clear/obstructed hypotheses with
     #: link bias states, roadtwin.geometry.nlos_modes); false: the single-hypothesis chain.
     nlos_modes: bool = True
+    #: How frames couple to the filter (roadtwin.locator.chain.decide_chain, as `roadtwin
+    #: locate --coupling`): auto (the mode bank for the MCKF when nlos_modes, else the tight
+    #: MC-EKF; loose for the KF), loose (the paper's chain), tight, modes. A combination no
+    #: chain runs is refused when the locator starts (roadtwin.locator.settings).
+    coupling: Literal["auto", "loose", "tight", "modes"] = "auto"
     #: [locator.nlos]: the bank's prior of the links: mean sojourns clear / obstructed (s), a
     #: new episode's bias N(mean, sigma^2) (m), the extra spread of an obstructed reception
     #: (m), the share of gross errors, hypotheses kept (NlosModeModel holds the defaults).
@@ -1131,6 +1141,20 @@ class PlcCommandsConfig:
     operators: Mapping[str, OperatorGrant] = field(default_factory=dict)
     #: Machine -> its command list (target names); a machine not named has every target.
     machines: Mapping[str, tuple[str, ...]] = field(default_factory=dict)
+    #: Targets whose commands take the collector's safety lane (a lane of their own that a
+    #: flood of other commands cannot fill); a numeric target set to a value that does not
+    #: move the machine (a speed to 0) takes it too. Names not among the targets are ignored.
+    safety_targets: tuple[str, ...] = ("stop_cutting", "stop_travel", "emergency_stop_request")
+    #: Authenticated commands per key and lane: a token bucket (refill per s, burst);
+    #: beyond it refused (check rate_limited).
+    identity_rate_per_s: float = 10.0
+    identity_burst: int = 20
+    #: Refusals per claimed identity that get their own audit row, log line and answer (a
+    #: token bucket); beyond it they are counted per window in command_reject_summary.
+    reject_detail_per_s: float = 5.0
+    reject_detail_burst: int = 20
+    #: Commands waiting for their signature check, per key and lane (oldest dropped beyond).
+    lane_size: int = 64
 
     def machine_targets(self, machine: str) -> tuple[str, ...]:
         return self.machines.get(machine, tuple(self.targets))
@@ -1185,6 +1209,8 @@ def _plc_commands(r: _Reader, value: Any, machine_ids: list[str]) -> PlcCommands
     operators_v, machines_v = table.pop("operators", None), table.pop("machines", None)
     cfg = r.section(PlcCommandsConfig, table, key)
     r.positive(cfg, key, "max_age_s", "methane_limit_pct", "rate_window_s")
+    r.positive(cfg, key, "identity_rate_per_s", "identity_burst", "reject_detail_per_s",
+               "reject_detail_burst", "lane_size")
     targets = cfg.targets
     if targets_v is not None:
         targets = {r.ident(n, f"{key}.targets.{n}"): _command_target(r, n, v, f"{key}.targets.{n}")
@@ -1476,3 +1502,49 @@ def load_site(path: str | Path | None = None) -> SiteConfig:
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{source}: invalid TOML: {exc}") from None
     return parse_site(data, source)
+
+
+# --------------------------------------------------------------------------------------------
+# The site check's look at the disk (issue 22): what the site file names must be usable.
+
+
+def _writable_file_path(path: Path) -> str | None:
+    """Why a file at ``path`` cannot be created or written (None: it can). Tried, not
+    guessed from mode bits (root passes those): the nearest existing folder gets a probe
+    file, an existing file is opened for appending (nothing written)."""
+    if path.is_dir():
+        return f"{path} is a directory"
+    if path.exists():
+        try:
+            with open(path, "ab"):
+                pass
+        except OSError as exc:
+            return f"{path} cannot be written: {exc.strerror or exc}"
+        return None
+    parent = path.parent
+    while not parent.exists():
+        if parent == parent.parent:
+            break
+        parent = parent.parent
+    if not parent.is_dir():
+        return f"{parent} is not a directory"
+    probe = parent / f".roadtwin-check-{os.getpid()}"
+    try:
+        fd = os.open(probe, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as exc:
+        return f"cannot create files in {parent}: {exc.strerror or exc}"
+    return None
+
+
+def check_site_paths(site: SiteConfig) -> None:
+    """ConfigError naming the key when a path the site's services write is unusable: the
+    store's SQLite file (``[store] sqlite_path``, when ``[store] url`` is empty). Run by
+    ``roadtwin check`` and before ``roadtwin up`` starts anything, so a bad path fails at
+    once, with its key, not 10 s into the run."""
+    if not site.store.url:
+        why = _writable_file_path(Path(site.store.sqlite_path))
+        if why is not None:
+            raise ConfigError(f"{site.source}: [store] sqlite_path = {site.store.sqlite_path!r}:"
+                              f" {why}")

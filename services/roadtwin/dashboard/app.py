@@ -7,7 +7,8 @@ Routes::
     GET  /vendor/three/... three.js from node_modules (npm ci; never a CDN)
     GET  /api/session      {user, role, viewing} of this browser (no secret in it)
     POST /api/login        {user, password} -> session cookie (HttpOnly, SameSite=Strict,
-                           Secure under TLS); 401 wrong, 429 rate limited
+                           Secure under TLS); 401 wrong, 429 this address is past its
+                           failures (an account past its failures is delayed, never locked)
     POST /api/logout
     GET  /api/site         the scene: roadway, axis, anchors, machines, units, command targets
     GET  /api/history      ?machine=RH1&since_s=300 or &from_ns=..&to_ns=..: poses, PLC samples
@@ -69,6 +70,8 @@ _log = logging.getLogger(__name__)
 CSRF_HEADER = "x-roadtwin"
 #: Longest accepted history range (s): a day.
 MAX_RANGE_S = 86_400.0
+#: Largest time the store holds (int64 ns): a larger from_ns / to_ns is a 400, not an overflow.
+T_NS_MAX = 2**63 - 1
 #: Longest command reason (characters).
 MAX_REASON = 200
 #: Longest login body (bytes).
@@ -195,8 +198,16 @@ class Dashboard:
         limit_keys = (f"addr:{addr}", f"user:{user}")
         if self.limiter.limited(*limit_keys):
             self.counters.count("login.limited")
+            _log.warning("dashboard: login refused (source past its failures) user=%r addr=%s",
+                         user, addr)  # fmt: skip
             return JSONResponse({"error": "too many failed logins; wait and retry"},
                                 status_code=429)  # fmt: skip
+        delay_s = self.limiter.delay_s(limit_keys[1])
+        if delay_s > 0:  # the account is being guessed at: slow down, never lock out
+            self.counters.count("login.delayed")
+            _log.warning("dashboard: login for user=%r delayed %.2f s (failures on the account)"
+                         " addr=%s", user, delay_s, addr)  # fmt: skip
+            await asyncio.sleep(delay_s)
         try:
             role = await run_in_threadpool(check_password, self.cfg.users_file, user, password)
         except SecurityError as exc:
@@ -249,7 +260,7 @@ class Dashboard:
         except (KeyError, ValueError, OverflowError):
             return self.refuse("bad_input", 400,
                                "expected since_s (0 < s <= 86400) or from_ns [to_ns] (integer ns)")  # fmt: skip
-        if not (0 <= from_ns <= to_ns) or (to_ns - from_ns) > MAX_RANGE_S * NS_PER_S \
+        if not (0 <= from_ns <= to_ns <= T_NS_MAX) or (to_ns - from_ns) > MAX_RANGE_S * NS_PER_S \
                 or not 2 <= max_points <= self.cfg.history_max_points:  # fmt: skip
             return self.refuse("bad_input", 400, "range must be 0 <= from_ns <= to_ns, at most a "
                                f"day; 2 <= max_points <= {self.cfg.history_max_points}")  # fmt: skip

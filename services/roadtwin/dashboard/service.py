@@ -40,7 +40,8 @@ START_WAIT_S = 15.0
 #: Bound of the start-up query for the latest values (s).
 PRIME_TIMEOUT_S = 1.0
 COUNTERS = ("messages.received", "ws.connects", "ws.sent", "ws.dropped", "login.ok",
-            "login.failed", "login.limited", "http.rejected.csrf", "http.rejected.bad_input",
+            "login.failed", "login.limited", "login.delayed", "http.rejected.csrf",
+            "http.rejected.bad_input",
             "http.rejected.auth", "history.queries", "history.errors", "commands.sent",
             "commands.executed", "commands.rejected", "commands.failed",
             "commands.no_answer")  # fmt: skip
@@ -88,11 +89,12 @@ def main(site: SiteConfig, *, stop: threading.Event | None = None,
                        health_interval_s=cfg.health_interval_s, metrics=site.metrics)  # fmt: skip
 
     def publish_command(msg: Message) -> None:
-        # a one-off put, as `roadtwin command send` does
+        # a one-off put, as `roadtwin command send` does: urgent (ahead of the data traffic),
+        # waiting rather than dropped under congestion (it runs in an executor thread)
         if loop.bus is None:
             loop.publish(msg)
         else:
-            loop.bus.put(msg)
+            loop.bus.put(msg, urgent=True, block=True)
 
     gateway = Gateway(site.name, key, publish_command, counters, clk.time_ns)
     hub.observers.append(gateway.observe)
