@@ -17,7 +17,12 @@ The policy is default deny. Per identity:
   (a queryable may be declared on the kind's wildcard; its replies are still checked key by
   key), and the queries reaching it (egress ``query``, any key of the site: a ``get`` on
   ``health/*/*`` must reach every service);
-- **liveliness** (ingress ``liveliness_token``): its own ``@live/<service>/<instance>``;
+- **liveliness** (ingress ``liveliness_token``): its own ``@live/<service>/<instance>``; a
+  locator shard (``[locator] shards`` > 1: identities ``locator.shard<i>``, each publishing
+  only its shard's fixes, and those of the shard it takes over) also its claim tokens
+  ``claim/locator/<tag>/<instance>`` and may query the claims of the site
+  (roadtwin.locator.shard); sharded ingest (``[ingest] processes`` > 1: ``uwb-ingest.shard<i>``)
+  publishes only its shard's frames;
 - **matching** (egress ``declare_subscriber``, any key of the site): a zenoh publisher sends
   only once it knows of a matching subscriber, so whoever publishes must be told of them;
 - **read** (ingress ``declare_subscriber`` and ``query``; egress ``put`` and ``reply``): what
@@ -26,6 +31,14 @@ The policy is default deny. Per identity:
   viewers)
   may also query liveliness (ingress ``liveliness_query``, ``declare_liveliness_subscriber``;
   egress ``liveliness_token``) on ``@live/**`` (a verbatim chunk: ``**`` does not reach it).
+
+- **recovery** (issue 22, zenoh advanced pub/sub, keys ``<key>/@adv/pub/...``, see
+  roadtwin.bus): a publisher of outputs (not Health) may put heartbeats, declare its cache's
+  queryable and its liveliness token under ``<output>/@adv/pub/**`` of each of its own
+  outputs, and is told of queries and subscribers there; a recovering reader (twin-store,
+  archiver; locator and pose-fusion, whose restart is warm) may subscribe, query and watch liveliness under ``<read>/@adv/pub/**`` of what
+  it reads, and is told of heartbeats, queryables and tokens there. Nothing else under
+  ``@adv`` (subscriber tokens, other identities' keys) is allowed.
 
 The router's own session (its Health) is not a transport face: the access control does not
 apply to it.
@@ -39,6 +52,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from roadtwin import keys, registry
+from roadtwin.bus import ADV_CHUNK
 from roadtwin.config import SiteConfig
 from roadtwin.errors import ConfigError
 
@@ -94,6 +108,13 @@ class Grant:
     live: str = ""
     #: May query and watch the liveliness tokens of the site.
     reads_liveliness: bool = False
+    #: Subscribes with recovery (zenoh advanced subscriber): may read the ``@adv`` keys of
+    #: what it reads (issue 22).
+    recovers: bool = False
+    #: Extra liveliness tokens it may declare (a locator shard's claims) ...
+    claims: tuple[str, ...] = ()
+    #: ... and the claims it may query ("" = none).
+    reads_claims: str = ""
 
 
 def identity(service: str, instance: str) -> str:
@@ -103,14 +124,14 @@ def identity(service: str, instance: str) -> str:
 
 def _service(site: str, service: str, instance: str, outputs: Iterable[str],
              output_kinds: Iterable[str], reads: Iterable[str] = (),
-             reads_liveliness: bool = False) -> Grant:  # fmt: skip
+             reads_liveliness: bool = False, recovers: bool = False) -> Grant:  # fmt: skip
     health = keys.health_key(site, service, instance)
     return Grant(
         identity=identity(service, instance), service=service, instance=instance,
         publishes=(*outputs, health),
         queryables=(*(keys.kind_wildcard(site, k) for k in output_kinds), health),
         reads=tuple(reads), live=keys.live_key(site, service, instance),
-        reads_liveliness=reads_liveliness,
+        reads_liveliness=reads_liveliness, recovers=recovers,
     )  # fmt: skip
 
 
@@ -136,6 +157,10 @@ def grants(site: SiteConfig) -> tuple[Grant, ...]:
     ids = {registry.TAGS: tags, registry.MACHINES: machines, registry.PLC_MACHINES: plc}
     out = []
     for spec in registry.bus_services():  # roadtwin.registry: one home of the service list
+        sharded = _sharded_grants(site, spec.name)  # issue 24: an identity per shard
+        if sharded is not None:
+            out += sharded
+            continue
         own = ids[spec.per]
         out.append(_service(
             name, spec.name, _instance(site, spec.section) if spec.section else "main",
@@ -143,7 +168,7 @@ def grants(site: SiteConfig) -> tuple[Grant, ...]:
             [*(keys.kind_wildcard(name, k) for k in spec.reads),
              *(_KEY[k](name, e) for k in spec.reads_own for e in own),
              *(everything if spec.reads_site else ())],
-            spec.reads_site,
+            spec.reads_site, spec.recovers,
         ))  # fmt: skip
     out += [
         _service(name, UP, "main", [], [], everything, True),
@@ -161,6 +186,68 @@ def grants(site: SiteConfig) -> tuple[Grant, ...]:
     return tuple(out)
 
 
+def _sharded_grants(site: SiteConfig, service: str) -> list[Grant] | None:
+    """The grants of a sharded uwb-ingest or locator (None: not sharded, the registry's)."""
+    from roadtwin.locator.shard import locator_shards
+    from roadtwin.uwb_ingest.shard import ingest_processes
+
+    if service == "uwb-ingest" and ingest_processes(site) > 1:
+        return _ingest_grants(site)
+    if (service == "locator" and locator_shards(site) > 1 and site.locator.shard_index < 0
+            and not site.locator.shard_tags):  # fmt: skip
+        return _locator_grants(site)
+    return None
+
+
+def _ingest_grants(site: SiteConfig) -> list[Grant]:
+    """uwb-ingest: one identity, or one per process, each its shard's frames only."""
+    from roadtwin.locator.shard import shard_instance
+    from roadtwin.uwb_ingest.shard import ingest_processes, tag_shards
+
+    name = site.name
+    n = ingest_processes(site)
+    if n <= 1:
+        return [_service(name, "uwb-ingest", site.ingest.instance,
+                         [keys.tdoa_key(name, t) for t in site.tags], [keys.KIND_TDOA])]  # fmt: skip
+    shard = tag_shards(site, n)
+    return [_service(name, "uwb-ingest", shard_instance(i),
+                     [keys.tdoa_key(name, t) for t in site.tags if shard[t] == i],
+                     [keys.KIND_TDOA]) for i in range(n)]  # fmt: skip
+
+
+def _locator_grants(site: SiteConfig) -> list[Grant]:
+    """The locator: one identity for every tag, or one per shard (its tags' fixes, and the
+    next shard's when it takes over; its claim tokens; the claims of the site)."""
+    from dataclasses import replace
+
+    from roadtwin.locator.shard import (
+        claim_key,
+        claim_wildcard,
+        locator_shards,
+        machine_of,
+        shard_instance,
+        shard_tags,
+    )  # fmt: skip
+
+    name = site.name
+    n = locator_shards(site)
+    tdoa = [keys.kind_wildcard(name, keys.KIND_TDOA)]
+    if n <= 1 or site.locator.shard_index >= 0 or site.locator.shard_tags:
+        return [_service(name, "locator", site.locator.instance,
+                         [keys.fix_key(name, t) for t in site.tags], [keys.KIND_FIX], tdoa)]  # fmt: skip
+    mo = machine_of(site)
+    out = []
+    for i in range(n):
+        inst = shard_instance(i)
+        own = shard_tags(site.tags, mo, i, n)
+        take = shard_tags(site.tags, mo, (i + 1) % n, n) if site.locator.takeover else frozenset()
+        g = _service(name, "locator", inst, [keys.fix_key(name, t) for t in sorted(own | take)],
+                     [keys.KIND_FIX], tdoa)  # fmt: skip
+        out.append(replace(g, claims=tuple(claim_key(name, t, inst) for t in sorted(own)),
+                           reads_claims=claim_wildcard(name)))  # fmt: skip
+    return out
+
+
 def identities(site: SiteConfig) -> tuple[str, ...]:
     """Every identity of the site (the certificates ``roadtwin certs bus`` issues)."""
     return tuple(g.identity for g in grants(site))
@@ -175,6 +262,24 @@ def _roots(site: str, g: Grant) -> tuple[str, ...]:
     if any(k.startswith(keys.SIM_ROOT + "/") for k in g.publishes):
         roots.append(f"{keys.SIM_ROOT}/{site}/**")
     return tuple(roots)
+
+
+def adv_keys(key_exprs: Iterable[str]) -> tuple[str, ...]:
+    """The advanced pub/sub keys (``<k>/@adv/pub/**``) under each key expression."""
+    return tuple(f"{k}/{ADV_CHUNK}/pub/**" for k in key_exprs)
+
+
+def _recovering_outputs(g: Grant) -> tuple[str, ...]:
+    """The outputs an identity publishes on recovering publishers: all but its Health and the
+    simulator's truth (roadtwin.services publishes those plainly)."""
+    out = []
+    for k in g.publishes:
+        if k.startswith(keys.SIM_ROOT + "/") or "*" in k:
+            continue
+        if keys.parse_key(k).kind == keys.KIND_HEALTH:
+            continue
+        out.append(k)
+    return tuple(out)
 
 
 def _rule(rule_id: str, messages: list[str], flows: list[str], key_exprs: Iterable[str]) -> dict:
@@ -217,7 +322,12 @@ def policy(site: SiteConfig) -> dict[str, Any]:
         add("queryable", [DECLARE_QUERYABLE], [INGRESS], g.queryables)
         add("queries-in", [QUERY], [EGRESS], _roots(site.name, g) if g.queryables else ())
         add("matching", [DECLARE_SUBSCRIBER], [EGRESS], _roots(site.name, g))
-        add("liveliness", [LIVELINESS_TOKEN], [INGRESS], [g.live] if g.live else [])
+        add("liveliness", [LIVELINESS_TOKEN], [INGRESS],
+            ([g.live] if g.live else []) + list(g.claims))  # fmt: skip
+        add("read-claims", [LIVELINESS_QUERY, DECLARE_LIVELINESS_SUBSCRIBER], [INGRESS],
+            [g.reads_claims] if g.reads_claims else [])  # fmt: skip
+        add("read-claim-tokens", [LIVELINESS_TOKEN], [EGRESS],
+            [g.reads_claims] if g.reads_claims else [])  # fmt: skip
         add("read", [DECLARE_SUBSCRIBER, QUERY], [INGRESS], g.reads)
         add("read-data", [PUT, REPLY, DECLARE_QUERYABLE], [EGRESS], g.reads)
         live = f"{keys.ROOT}/{site.name}/{keys.LIVE_CHUNK}/**"
@@ -225,6 +335,14 @@ def policy(site: SiteConfig) -> dict[str, Any]:
             [live] if g.reads_liveliness else [])  # fmt: skip
         add("read-liveliness-tokens", [LIVELINESS_TOKEN], [EGRESS],
             [live] if g.reads_liveliness else [])  # fmt: skip
+        adv_out = adv_keys(_recovering_outputs(g))
+        add("recovery-publish", [PUT, DECLARE_QUERYABLE, LIVELINESS_TOKEN], [INGRESS], adv_out)
+        add("recovery-publish-in", [QUERY, DECLARE_SUBSCRIBER], [EGRESS], adv_out)
+        adv_in = adv_keys(g.reads) if g.recovers else ()
+        add("recovery-read", [DECLARE_SUBSCRIBER, QUERY, LIVELINESS_QUERY,
+                              DECLARE_LIVELINESS_SUBSCRIBER], [INGRESS], adv_in)  # fmt: skip
+        add("recovery-read-data", [PUT, REPLY, DECLARE_QUERYABLE, LIVELINESS_TOKEN], [EGRESS],
+            adv_in)  # fmt: skip
         subjects.append(_subject(site, g.identity))
         policies.append({"id": g.identity, "rules": ids, "subjects": [g.identity]})
     return {"enabled": True, "default_permission": "deny", "rules": rules,

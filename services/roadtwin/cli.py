@@ -36,6 +36,7 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
         motion=args.motion.replace("-", "_"),
         n_tags=args.tags,
         sigma_toa_m=args.sigma_toa,
+        channel=args.channel,
         nlos_share=args.nlos_share,
     )
     for p in written.values():
@@ -55,6 +56,7 @@ def _cmd_locate(args: argparse.Namespace) -> int:
         speed_sigma_mps=args.speed_sigma,
         mode=args.mode,
         coupling=args.coupling,
+        max_gdop=args.max_gdop,
     )
     n, fixes = locate_files(Path(args.anchors), Path(args.input), Path(args.output), opts)
     rejected = rejected_input(fixes)
@@ -323,6 +325,7 @@ def _cmd_up(args: argparse.Namespace) -> int:
         mysql_url=args.mysql,
         duration_s=args.duration,
         secure_bus=not args.insecure_bus,
+        plc_alarms=tuple(args.plc_alarm or ()),
         **({} if args.stop_budget is None else {"stop_budget_s": args.stop_budget}),
     )
 
@@ -374,8 +377,7 @@ def _cmd_stats(args: argparse.Namespace) -> int:
 
 
 def _add_stats_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
-    from roadtwin.stats.shift import CUTTING_ABOVE, CUTTING_VAR
-    from roadtwin.stats.table2 import MAX_REF_GAP_S
+    from roadtwin.stats.defaults import CUTTING_ABOVE, CUTTING_VAR, MAX_REF_GAP_S  # no polars
 
     s = sub.add_parser(
         "stats",
@@ -443,7 +445,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument(
         "--scenario",
         choices=("paper-lab", "roadway", "many-tags", "indoor", "roof-only", "walls-roof",
-                 "roadway-100", "roadway-tags"),
+                 "roadway-100", "roadway-tags", "indoor-walk", "roadway-vehicle", "roadway8"),
         default="paper-lab",
         help="paper-lab: the paper's 5x3x3 m lab, 4 anchors; roadway: 80 m roadway, 21 anchors; "
         "many-tags: --tags machines for load tests; indoor: cluttered 7x8 m hall, 8 anchors, "
@@ -451,7 +453,9 @@ def build_parser() -> argparse.ArgumentParser:
         "all on the roof at one height; walls-roof: 40 m roadway, 8 anchors on walls and roof "
         "every 5.7 m; roadway-100: 100 m roadway, 21 anchors staggered on walls and roof every "
         "5 m, 3 roadheaders; roadway-tags: that roadway with --tags single tags at 0.3-2.5 m "
-        "(the roadways write their roadway model into anchors.json)",
+        "(the roadways write their roadway model into anchors.json); indoor-walk: the hall, a "
+        "person walking 0-1.9 m/s and stopping, 50 Hz; roadway-vehicle: a shuttle car 0-4 m/s, "
+        "stop and go; roadway8: 40 m, 8 anchors, a roadheader cutting, standing and tramming",
     )
     s.add_argument(
         "--motion",
@@ -474,6 +478,10 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--los", dest="los", action="store_true", help="line of sight only")
     g.add_argument("--nlos", dest="los", action="store_false", help="with NLOS channel (default)")
     s.set_defaults(los=False)
+    s.add_argument("--channel", choices=("nlos", "los", "realistic"), default=None,
+                   help="radio channel (default nlos, or los with --los); realistic: heavy-tailed "
+                   "noise, antenna-pattern biases, anchor clock residuals, burst losses on top "
+                   "of nlos")  # fmt: skip
     s.add_argument("--tags", type=int, default=100, help="machines of many-tags (default 100)")
     s.add_argument("--sigma-toa", type=float, default=None, help="TOA noise std, metres")
     s.add_argument("--nlos-share", type=float, default=None,
@@ -538,8 +546,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="synchronous frames: loose = snapshot fix -> filter (the paper's chain); tight = "
         "the filter updates from the TDOAs of frames of >= 6 anchors; modes = the NLOS mode "
         "bank (per-link clear/obstructed hypotheses with link bias states). auto (default): "
-        "modes for mckf, loose for kf",
+        "modes for mckf, loose for kf. The choice is roadtwin.locator.chain.decide_chain's, as "
+        "the locator service's; a combination no chain runs is an error",
     )
+    s.add_argument("--max-gdop", type=float, default=loc.max_gdop,
+                   help=f"refuse snapshot fixes of a higher GDOP, as [locator] max_gdop "
+                   f"(default {loc.max_gdop})")  # fmt: skip
     s.set_defaults(func=_cmd_locate)
 
     s = sub.add_parser(
@@ -685,6 +697,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--insecure-bus", action="store_true",
                    help="keep a site's plain-TCP bus as it is (default: mutual TLS, one "
                    "certificate per identity, the generated access control)")
+    s.add_argument("--plc-alarm", action="append", default=None, metavar="[MACHINE:]ALARM",
+                   help="the simulated PLC raises this alarm from its start (methane, estop, "
+                   "fault, hydraulic, oil; every machine without MACHINE:); repeatable")
     s.add_argument("--stop-budget", type=_seconds,
                    default=None, metavar="S",
                    help="seconds a stop waits for the services to exit by themselves before "
@@ -754,4 +769,9 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    _code = main()
+    if sys.argv[1:2] == ["service"]:  # one service's process: skip the teardown (issue 22)
+        from roadtwin.services import exit_now
+
+        exit_now(_code)
+    sys.exit(_code)

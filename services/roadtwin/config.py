@@ -86,6 +86,10 @@ class SiteSection:
     #: axis line, from axis_start_m towards axis_end_m, is converted to it at load.
     axis_start_m: tuple[float, ...] = ()
     axis_end_m: tuple[float, ...] = ()
+    #: The radio channel of the simulated anchors (sim-anchors, `roadtwin up`): "nlos" (Markov
+    #: NLOS episodes), "los" or "realistic" (heavy tails, antenna pattern, anchor clock
+    #: residuals, burst losses; roadtwin.sim.files.CHANNELS).
+    sim_channel: Literal["nlos", "los", "realistic"] = "nlos"
 
 
 @dataclass(frozen=True)
@@ -165,6 +169,20 @@ class IngestConfig:
     mac_window_s: float = 5.0
     health_interval_s: float = DEFAULT_HEALTH_INTERVAL_S
     instance: str = "main"
+    #: A blink closes when the anchors of the tag's last this many blinks have all reported
+    #: (who can hear it, learnt), else at blink_timeout_ms; 0: wait for every anchor.
+    hearing_memory: int = 8
+    #: Datagrams read from the socket in one go before assembling them (batched reads).
+    batch_datagrams: int = 256
+    #: uwb-ingest processes `roadtwin up` starts on the one UDP port (SO_REUSEPORT), blink
+    #: assembly sharded by tag; 0: one per core beyond the first, at most 4 (uwb_ingest.shard).
+    processes: int = 1
+    #: This process's index (0 .. processes - 1; `roadtwin up` sets it per process).
+    process_index: int = 0
+    #: Datagrams that waited in the socket's queue longer than this are shed, counted
+    #: ``shed_stale`` (overload: the fresh ones are assembled), and Health says "degraded"
+    #: (overloaded); 0: never (ms). A blink's datagrams normally wait < 10 ms.
+    max_lag_ms: float = 300.0
 
 
 #: Choices of [locator] solver / filter (and of `roadtwin locate --solver / --filter`).
@@ -258,6 +276,11 @@ class LocatorConfig:
     #: MCKF: frames go through the NLOS mode bank (per-link clear/obstructed hypotheses with
     #: link bias states, roadtwin.geometry.nlos_modes); false: the single-hypothesis chain.
     nlos_modes: bool = True
+    #: How frames couple to the filter (roadtwin.locator.chain.decide_chain, as `roadtwin
+    #: locate --coupling`): auto (the mode bank for the MCKF when nlos_modes, else the tight
+    #: MC-EKF; loose for the KF), loose (the paper's chain), tight, modes. A combination no
+    #: chain runs is refused when the locator starts (roadtwin.locator.settings).
+    coupling: Literal["auto", "loose", "tight", "modes"] = "auto"
     #: [locator.nlos]: the bank's prior of the links: mean sojourns clear / obstructed (s), a
     #: new episode's bias N(mean, sigma^2) (m), the extra spread of an obstructed reception
     #: (m), the share of gross errors, hypotheses kept (NlosModeModel holds the defaults).
@@ -265,9 +288,24 @@ class LocatorConfig:
     health_interval_s: float = DEFAULT_HEALTH_INTERVAL_S
     #: Service: a micro-batch of pending frames is solved at most this often (ms).
     batch_ms: float = 5.0
-    #: Service: frames waiting for the worker; beyond this they are dropped and counted.
+    #: Service: frames waiting for the worker; beyond this the OLDEST is shed and counted
+    #: (``dropped``), so the freshest frames are located under overload.
     queue_size: int = 10_000
     instance: str = "main"
+    #: Locator instances `roadtwin up` starts, each owning shard i of this many of the tags
+    #: (stable hash, locator.shard); 0: one per core, at most 4.
+    shards: int = 1
+    #: This instance's shard (0-based) of ``shards``; -1: every tag (one locator for all).
+    shard_index: int = -1
+    #: Or the tags this instance owns, by id (overrides shard_index).
+    shard_tags: tuple[str, ...] = ()
+    #: Take over the tags of shard (shard_index + 1) % shards while its instance is gone
+    #: (its liveliness tokens vanished), and hand them back when it returns.
+    takeover: bool = False
+    #: Frames that waited longer than this are shed unlocated (``shed_stale``): under overload
+    #: the freshest frames are located (ms); 0: never. A frame normally waits < batch_ms + a
+    #: batch's solve.
+    max_lag_ms: float = 300.0
     #: A track silent for longer than this is re-initialised at its next snapshot fix (s).
     max_silence_s: float = 2.0
     #: A snapshot fix whose geometric dilution of precision, GDOP = sqrt(tr cov) / sigma_toa,
@@ -422,6 +460,21 @@ class DashboardConfig:
     cutting_head_length_m: float = 0.5
     health_interval_s: float = DEFAULT_HEALTH_INTERVAL_S
     instance: str = "main"
+    #: PLC values older than this (their OPC UA source time) are shown stale (s).
+    plc_stale_after_s: float = 5.0
+    #: Guidance tolerances (docs/dashboard.md): transverse and vertical offset from the design
+    #: (m), heading and pitch against the design heading and grade (deg).
+    tolerance_transverse_m: float = 0.15
+    tolerance_vertical_m: float = 0.15
+    tolerance_heading_deg: float = 2.0
+    tolerance_pitch_deg: float = 2.0
+    #: Design height of the machine's origin over the floor (m; 0 = half the body height).
+    design_height_m: float = 0.0
+    #: Chainage of the face (m; negative = the site defines none: no distance to the face).
+    face_chainage_m: float = -1.0
+    #: Longest shelve of an alarm (s); events kept for the page's event log.
+    alarm_shelve_max_s: float = 3600.0
+    alarm_log_events: int = 200
 
 
 @dataclass(frozen=True)
@@ -469,6 +522,10 @@ class PlcSimConfig:
     start_unix_ns: int = 0
     #: SIGUSR1: the server drops out for this long, then comes back (fault tests) (s).
     dropout_s: float = 5.0
+    #: Alarms the simulator raises from its start (demos, tests): ``ALARM`` (every machine) or
+    #: ``MACHINE:ALARM``, ALARM one of roadtwin.plc.sim_server.SIM_ALARMS (methane, estop,
+    #: fault, hydraulic, oil).
+    alarms: tuple[str, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -850,6 +907,10 @@ def _locator(r: _Reader, value: Any) -> LocatorConfig:
     r.positive(locator, "locator", "speed_sigma_mps")
     r.positive(locator, "locator", "batch_ms", "queue_size", "max_silence_s", "max_gdop")
     r.positive(locator, "locator", "site_margin_m", allow_zero=True)
+    r.positive(locator, "locator", "shards", "max_lag_ms", allow_zero=True)
+    if not -1 <= locator.shard_index < max(locator.shards, 1):
+        raise r.error("locator.shard_index", f"expected -1 (every tag) or 0 .. shards - 1 = "
+                      f"{max(locator.shards, 1) - 1}, got {locator.shard_index}")  # fmt: skip
     # checked here, before NlosModeModel checks them, so the error names the key
     merged = {**dataclasses.asdict(locator.nlos), **nlos_values}
 
@@ -1343,6 +1404,8 @@ def parse_site(data: Mapping[str, Any], source: str = "<site>") -> SiteConfig:
     r.positive(ingest, "ingest", "tdoa_margin_m", "clock_epoch_unix_ns", allow_zero=True)
     r.positive(ingest, "ingest", "max_behind_s", "seq_resync_reports", "seq_resync_window_ms")
     r.positive(ingest, "ingest", "seq_reorder_ms", allow_zero=True)
+    r.positive(ingest, "ingest", "hearing_memory", "processes", "max_lag_ms", allow_zero=True)
+    r.positive(ingest, "ingest", "batch_datagrams")
     if not ingest.seq_window < ingest.seq_restart_gap < 2**31:
         raise r.error("ingest.seq_restart_gap", "need seq_window < seq_restart_gap < 2**31")
     if not 1 <= ingest.seq_resync_anchors <= min(ingest.seq_resync_reports, len(anchor_ids)):
@@ -1454,6 +1517,10 @@ def _dashboard(r: _Reader, value: Any) -> DashboardConfig:
                "cutting_head_length_m", "health_interval_s")  # fmt: skip
     r.positive(d, "dashboard", "roadway_width_m", "roadway_height_m", "roadway_length_m",
                "body_length_m", "body_width_m", "body_height_m", allow_zero=True)  # fmt: skip
+    r.positive(d, "dashboard", "plc_stale_after_s", "tolerance_transverse_m",
+               "tolerance_vertical_m", "tolerance_heading_deg", "tolerance_pitch_deg",
+               "alarm_shelve_max_s", "alarm_log_events")  # fmt: skip
+    r.positive(d, "dashboard", "design_height_m", allow_zero=True)
     r.ident(d.instance, "dashboard.instance")
     return d
 

@@ -17,7 +17,13 @@ pending frame at most once per ``[locator] batch_ms`` and hands the batch to
    tightly on frames of 2-3 anchors;
 4. returns one TagFix per emitted estimate (seq and t_ns of the frame).
 
-One process hosts every tag of the site; the bank grows as tags appear. It runs in a
+One process hosts every tag of the site, or, sharded (``[locator] shard_index`` / ``shards`` /
+``shard_tags``, :mod:`roadtwin.locator.shard`), the tags of its shard: it subscribes to those
+tags' keys only, claims them with liveliness tokens, reports conflicting and unserved tags,
+and takes over the next shard's where configured. The bank grows as tags appear. Overload:
+the inbox sheds its oldest frame when full (``dropped``) and frames that waited longer than
+``[locator] max_lag_ms`` (``shed_stale``); Health is then "degraded", reason "overloaded",
+with the longest wait as ``lag_ms``. It runs in a
 :class:`~roadtwin.services.ServiceLoop`: Health (all counters, the bank's gate counters as
 ``track.*`` and the bus's as ``bus.*``) on ``roadtwin/<site>/health/locator/<instance>`` every
 ``health_interval_s``; a ``get`` on ``roadtwin/<site>/tag/*/fix`` answers the latest fix of
@@ -40,11 +46,27 @@ from roadtwin.constants import NS_PER_S
 from roadtwin.errors import RoadtwinError
 from roadtwin.geometry.gating import physically_plausible
 from roadtwin.geometry.tdoa import frame_residual
+from roadtwin.locator.chain import (
+    MIN_SNAPSHOT_ANCHORS,
+    FrameBatch,
+    TagFilter,
+    filter_frames,
+    make_filter,
+    rank_within,
+    solve_frame_snapshots,
+)
 from roadtwin.locator.settings import LocatorSettings, settings_from_site
-from roadtwin.locator.snapshot import SNAPSHOT_REASONS, solve_snapshots
-from roadtwin.locator.tracking import TrackBank
+from roadtwin.locator.snapshot import SNAPSHOT_REASONS
 from roadtwin.messages import TagFix, TdoaFrame
-from roadtwin.services import SYSTEM_CLOCK, AheadGuard, Clock, Counters, ServiceLoop, serve_batches
+from roadtwin.services import (
+    SYSTEM_CLOCK,
+    WARM_HISTORY_S,
+    AheadGuard,
+    Clock,
+    Counters,
+    ServiceLoop,
+    serve_batches,
+)
 
 if TYPE_CHECKING:  # pragma: no cover - typing only
     from roadtwin.config import SiteConfig
@@ -55,8 +77,6 @@ FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int_]
 
 SERVICE = "locator"
-#: A snapshot fix needs 3 independent TDOAs: a reference anchor and 3 others.
-MIN_SNAPSHOT_ANCHORS = 4
 #: Upper-triangle indices of a 3x3 covariance, row by row: xx, xy, xz, yy, yz, zz (TagFix).
 TRIU_ROWS, TRIU_COLS = np.triu_indices(3)
 #: Flag of a fix from a tightly coupled update (the frame's TDOAs, not its snapshot fix).
@@ -103,15 +123,6 @@ FRAME_OUTCOMES = (
 TROUBLE_COUNTERS = ("dropped", "publish_errors", "batch_errors", "worker_errors")
 
 
-def _rank_within(group: IntArray) -> IntArray:
-    """k for the k-th element of each group (input sorted by group): the bank round."""
-    if group.size == 0:
-        return group.copy()
-    starts = np.flatnonzero(np.r_[True, group[1:] != group[:-1]])
-    size = np.diff(np.append(starts, group.size))
-    return np.arange(group.size) - np.repeat(starts, size)
-
-
 class LocatorCore:
     """Frames -> fixes for every tag of a site; no bus (tests drive it directly).
 
@@ -129,7 +140,10 @@ class LocatorCore:
         self._tags: list[str] = []
         self._last_t_ns = np.zeros(0, dtype=np.int64)
         self._t0_ns: int | None = None  # time origin of the bank (float seconds keep ns detail)
-        self._bank: TrackBank | None = None  # made at the first tag (a bank holds >= 1 tag)
+        #: the chain of roadtwin.locator.chain.decide_chain (an unsupported one raised in the
+        #: settings); its filter is made at the first tag (a bank holds >= 1 tag)
+        self.chain = settings.chain()
+        self._bank: TagFilter | None = None
         self._counters = Counters(COUNTERS)
         self.count = self._counters.count
 
@@ -148,11 +162,12 @@ class LocatorCore:
             idx = self._tag_index[tag] = len(self._tags)
             self._tags.append(tag)
             self._last_t_ns = np.append(self._last_t_ns, np.iinfo(np.int64).min)
-            if self.settings.filter == "none":
+            if not self.chain.filtered:
                 pass
             elif self._bank is None:
-                self._bank = TrackBank(1, self.settings.track_options(), len(self._pos))
-                self._bank.roadway = getattr(self.settings.band, "roadway", None)
+                self._bank = make_filter(self.chain, 1, self.settings.track_options(),
+                                         len(self._pos), getattr(self.settings.band, "roadway",
+                                                                 None))  # fmt: skip
             else:
                 self._bank.grow(len(self._tags))
         return idx
@@ -172,7 +187,7 @@ class LocatorCore:
         if self._bank is None:
             return
         idx = [self._tag_index[t] for t in set(tags) if t in self._tag_index]
-        self._bank.started[idx] = False
+        self._bank.forget(np.array(idx, dtype=np.int_))
 
     # ---------------------------------------------------------------- one micro-batch
 
@@ -255,6 +270,15 @@ class LocatorCore:
             d = np.where(valid, d, 0.0)
         return pos[idx], d, valid, m_of, idx
 
+    def _count_outcomes(self, res: Any, have: NDArray[np.bool_]) -> None:
+        """Every frame the filter did not emit is counted once (FRAME_OUTCOMES)."""
+        self.count("rejected_update_failed", int(res.failed.sum()))
+        self.count("rejected_unexplained", int(res.refused.sum()))
+        rest = ~res.emitted & ~res.failed & ~res.refused
+        self.count("rejected_no_track", int(np.count_nonzero(rest & ~have)))
+        # a frame older than its track's state (its tag restarted in between): superseded
+        self.count("rejected_superseded", int(np.count_nonzero(rest & have)))
+
     def _locate(
         self, batch: list[TdoaFrame], tag: IntArray, t_ns: NDArray[np.int64]
     ) -> list[TagFix]:
@@ -263,51 +287,26 @@ class LocatorCore:
         n = len(batch)
         assert self._t0_ns is not None
         t_s = (t_ns - self._t0_ns) / NS_PER_S
-        snap_pos = np.full((n, 3), np.nan)
-        snap_cov = np.full((n, 3, 3), np.nan)
-        have = np.zeros(n, dtype=bool)
-        for m in np.unique(m_of[m_of >= MIN_SNAPSHOT_ANCHORS]):
-            sel = np.flatnonzero(m_of == m)
-            p, c, good, why = solve_snapshots(anchors[sel, :m], d[sel, : m - 1], s.solver,
-                                              s.sigma_toa_m, s.max_gdop, s.band)  # fmt: skip
-            snap_pos[sel], snap_cov[sel], have[sel] = p, c, good
-            for code in np.unique(why[~good]):
-                self.count(f"snapshot_{SNAPSHOT_REASONS[code]}", int(np.sum(why == code)))
+        snap_pos, snap_cov, have, why = solve_frame_snapshots(
+            anchors, d, m_of, s.solver, s.sigma_toa_m, s.max_gdop, s.band
+        )
+        for code in np.unique(why[why > 0]):
+            self.count(f"snapshot_{SNAPSHOT_REASONS[code]}", int(np.sum(why == code)))
         big = m_of >= MIN_SNAPSHOT_ANCHORS
         self.count("snapshot_fixes", int(have.sum()))
         self.count("snapshot_failed", int(np.count_nonzero(big & ~have)))
-
-        out_pos = np.full((n, 3), np.nan)
-        out_cov = np.full((n, 3, 3), np.nan)
-        emitted = np.zeros(n, dtype=bool)
-        tight = np.zeros(n, dtype=bool)
-        restarted = np.zeros(n, dtype=bool)
-        failed_mask = np.zeros(n, dtype=bool)
-        refused_mask = np.zeros(n, dtype=bool)
         if self._bank is None:  # filter "none": the snapshot fixes themselves
             out_pos, out_cov, emitted = snap_pos, snap_cov, have
+            tight = restarted = np.zeros(n, dtype=bool)
             self.count("rejected_too_few_anchors", int(np.count_nonzero(~big)))
             self.count("rejected_no_fix", int(np.count_nonzero(big & ~have)))
         else:
             # Round r holds the r-th frame of each tag (batch sorted by tag, time): unique tags.
-            rnd = _rank_within(tag)
-            for r in range(int(rnd.max()) + 1):
-                sel = np.flatnonzero(rnd == r)
-                p, c, e, from_tdoa, failed = self._bank.epoch_isolated(
-                    tag[sel], t_s[sel], anchors[sel], d[sel], valid[sel], snap_pos[sel],
-                    snap_cov[sel], have[sel], tight=s.filter == "mckf",
-                    anchor_idx=anchor_idx[sel],
-                )  # fmt: skip
-                out_pos[sel], out_cov[sel], emitted[sel], tight[sel] = p, c, e, from_tdoa
-                restarted[sel] = e & self._bank.restarted_at(tag[sel], t_s[sel])
-                failed_mask[sel] = failed
-                refused_mask[sel] = ~e & ~failed & self._bank.refused_at(tag[sel], t_s[sel])
-                self.count("rejected_update_failed", int(failed.sum()))
-            self.count("rejected_unexplained", int(refused_mask.sum()))
-            rest = ~emitted & ~failed_mask & ~refused_mask
-            self.count("rejected_no_track", int(np.count_nonzero(rest & ~have)))
-            # a frame older than its track's state (its tag restarted in between): superseded
-            self.count("rejected_superseded", int(np.count_nonzero(rest & have)))
+            frames = FrameBatch(tag, t_s, anchors, d, valid, anchor_idx, snap_pos, snap_cov, have)
+            res = filter_frames(self._bank, frames, rank_within(tag))
+            out_pos, out_cov, emitted = res.pos, res.cov, res.emitted
+            tight, restarted = res.from_tdoa, res.restarted
+            self._count_outcomes(res, have)
 
         # RMS TDOA residual at the published position: sqrt(mean_i (d_i - h_i(p))^2) (eq. 6).
         safe = np.where(np.isfinite(out_pos), out_pos, 0.0)
@@ -387,12 +386,59 @@ def main(
 
     ready: called with the LocatorCore once subscribed (tests read its counters).
     """
+    from roadtwin.locator.shard import ShardWatch, locator_plan
+
     settings = settings_from_site(site)
     clock = clock if clock is not None else SYSTEM_CLOCK
     core = LocatorCore(settings, clock.time_ns)
-    loop = ServiceLoop(SERVICE, settings.site, settings.instance, counters=core.counters,
+    plan = locator_plan(site)
+    watch: list[ShardWatch] = []
+    inboxes: list[Any] = []
+    overload = {"shed_stale": 0, "overloaded": 0, "lag_ms": 0}
+
+    def counters() -> dict[str, int]:
+        out = {**core.counters(), **overload}
+        if watch:
+            out.update(watch[0].counters())
+        return out
+
+    loop = ServiceLoop(SERVICE, settings.site, settings.instance, counters=counters,
                        health_interval_s=settings.health_interval_s, stop=stop, clock=clock,
                        metrics=site.metrics)  # fmt: skip
+
+    def status(now: dict[str, int], last: dict[str, int]) -> str:
+        if inboxes:
+            overload["lag_ms"] = int(inboxes[0].pop_lag_s() * 1000)
+        loop.beat.reason = ""
+        if now.get("shed_stale", 0) > last.get("shed_stale", 0) or now["dropped"] > last["dropped"]:
+            overload["overloaded"] += 1
+            loop.beat.reason = "overloaded"
+            return "degraded"
+        why = watch[0].trouble() if watch else ""
+        if why:
+            loop.beat.reason = why
+            return "degraded"
+        return trouble_status(now, last)
+
+    def connected(inbox: Any) -> None:
+        inboxes.append(inbox)
+        if plan is None or loop.bus is None:
+            return
+        w = ShardWatch(plan, settings.site, settings.instance, loop.bus,
+                       lambda tag: loop.subscribe(keys.tdoa_key(settings.site, tag), inbox,
+                                                  [TdoaFrame]),
+                       loop.stop, _log)  # fmt: skip
+        watch.append(w)
+        w.start()
+
+    def stale(n: int) -> None:
+        overload["shed_stale"] += n
+
+    sources = None
+    if plan is not None:
+        sources = [keys.tdoa_key(settings.site, t) for t in sorted(plan.own)]
+        _log.info("%s: shard %d of %d: %d tags%s", SERVICE, plan.index, plan.n, len(plan.own),
+                  f", takes over {len(plan.takeover)}" if plan.takeover else "")  # fmt: skip
     _log.info("%s: solver=%s filter=%s batch_ms=%s", SERVICE, settings.solver, settings.filter,
               settings.batch_ms)  # fmt: skip
     return serve_batches(
@@ -400,7 +446,10 @@ def main(
         msg_type=TdoaFrame, output=keys.kind_wildcard(settings.site, keys.KIND_FIX),
         handle=lambda batch: handle_batch(core, loop, batch), queue_size=settings.queue_size,
         on_drop=lambda: core.count("dropped"), period_s=settings.batch_ms / 1000.0,
-        status=trouble_status, ready=None if ready is None else lambda: ready(core),
+        status=status, ready=None if ready is None else lambda: ready(core),
+        shed_oldest=True, max_wait_s=site.locator.max_lag_ms / 1000.0, on_stale=stale,
+        sources=sources, on_connected=connected,
+        warm_s=WARM_HISTORY_S,  # a restart recovers its input (issue 22)
     )  # fmt: skip
 
 

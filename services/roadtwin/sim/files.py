@@ -30,11 +30,14 @@ from roadtwin.sim.site import (
     Machine,
     Scenario,
     indoor,
+    indoor_walk,
     many_tags,
     paper_lab,
     roadway,
+    roadway8,
     roadway_100,
     roadway_tags,
+    roadway_vehicle,
     roof_only,
     walls_roof,
 )
@@ -56,8 +59,23 @@ PLC_NAMES = ("inclinometer_pitch_deg", "inclinometer_roll_deg", "track_left_spee
              "track_right_speed_mps")
 
 SCENARIOS = ("paper_lab", "roadway", "many_tags", "indoor", "roof_only", "walls_roof",
-             "roadway_100", "roadway_tags")
+             "roadway_100", "roadway_tags", "indoor_walk", "roadway_vehicle", "roadway8")
 MODES = ("sync", "async")
+#: Named channels of `roadtwin simulate --channel` and the site file's [site] sim_channel.
+CHANNELS = ("nlos", "los", "realistic")
+
+
+def channel_by_name(name: str) -> ChannelConfig:
+    """"nlos" (ChannelConfig(): Markov NLOS episodes, outliers, misses), "los" (line of sight
+    only) or "realistic" (ChannelConfig.realistic(): heavy tails, antenna pattern, anchor clock
+    residuals, burst losses on top of "nlos")."""
+    if name == "nlos":
+        return ChannelConfig()
+    if name == "los":
+        return ChannelConfig.los()
+    if name == "realistic":
+        return ChannelConfig.realistic()
+    raise ConfigError(f"channel must be one of {CHANNELS}, got {name!r}")
 
 
 def _fmt(a: NDArray) -> NDArray:
@@ -214,7 +232,9 @@ def build_scenario(name: str, n_tags: int = 1000, motion: str = "stop_and_go") -
     and the roadways of issue 20 (each with its roadway model): "roof_only" (40 m, 10 anchors
     on the roof at one height), "walls_roof" (40 m, 8 anchors on walls and roof every 5.7 m),
     "roadway_100" (100 m, 21 staggered anchors every 5 m, three roadheaders), "roadway_tags"
-    (that roadway with n_tags single tags at 0.3 - 2.5 m)."""
+    (that roadway with n_tags single tags at 0.3 - 2.5 m); and for issue 23 "indoor_walk" (the
+    hall, a person walking and stopping), "roadway_vehicle" (a shuttle car, stop and go),
+    "roadway8" (40 m, 8 anchors, a roadheader cutting, standing, tramming)."""
     if name == "paper_lab":
         return paper_lab(motion)
     if name == "roadway":
@@ -231,6 +251,12 @@ def build_scenario(name: str, n_tags: int = 1000, motion: str = "stop_and_go") -
         return roadway_100()
     if name == "roadway_tags":
         return roadway_tags(n_tags)
+    if name == "indoor_walk":
+        return indoor_walk()
+    if name == "roadway_vehicle":
+        return roadway_vehicle()
+    if name == "roadway8":
+        return roadway8()
     raise ConfigError(f"scenario must be one of {SCENARIOS}, got {name!r}")
 
 
@@ -249,16 +275,18 @@ def simulate_to_dir(
     nlos: bool | None = None,
     reference: str = "first",
     machine: str | None = None,
+    channel: str | None = None,
     nlos_share: float | None = None,
 ) -> dict[str, Path]:
     """CLI entry (`roadtwin simulate`): build a named scenario, pick the channel, write the files.
 
     los=True starts from ChannelConfig.los(); sigma_toa_m / p_miss / nlos override single
     parameters of the chosen channel when given; nlos_share (0 < f < 1) sets the share of time
-    a link is obstructed (mean_clear_s = mean_obstructed_s (1 - f) / f).
+    a link is obstructed (mean_clear_s = mean_obstructed_s (1 - f) / f). channel: a name of
+    CHANNELS (wins over los).
     """
     sc = build_scenario(scenario, n_tags=n_tags, motion=motion)
-    cfg = ChannelConfig.los() if los else ChannelConfig()
+    cfg = channel_by_name(channel if channel is not None else ("los" if los else "nlos"))
     changes: dict[str, float | bool] = {}
     if sigma_toa_m is not None:
         changes["sigma_toa_m"] = float(sigma_toa_m)
