@@ -50,7 +50,6 @@ from __future__ import annotations
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from scipy.special import chdtrc, log_ndtr
 
 from roadtwin.errors import GeometryError, InputError
 from roadtwin.geometry.kalman import cv_process_noise, cv_transition
@@ -337,6 +336,8 @@ class ModeBank:
         R[:, rows, rows] += 1.0 - fr.valid  # padding: unit, decoupled, z = 0
         x_new, P_new, _, nis = _kalman(x, P, nu, H, R)
         dof = np.maximum(fr.valid.sum(axis=1), 1.0)
+        from scipy.special import chdtrc  # imported where it runs (0.2 s of import)
+
         with np.errstate(divide="ignore", invalid="ignore"):
             ok = chdtrc(dof, nis) >= SINGLE_GATE_P
         ok &= np.all(np.isfinite(x_new), axis=1) & np.all(np.isfinite(P_new), axis=(1, 2))
@@ -712,6 +713,8 @@ def _drop_map(
 def _unexplained(kb: IntArray, K: int, kept: FloatArray, nis: FloatArray) -> BoolArray:
     """(K,): even the best child's innovation is improbable, chi^2 tail of its NIS (dof = rows
     kept) below P_UNEXPLAINED (NaN: unexplained too)."""
+    from scipy.special import chdtrc  # imported where it runs (0.2 s of import)
+
     best = np.full(K, -np.inf)
     # log of the chi^2 tail Q(dof, nis) (scipy.special.chdtrc: scipy.stats costs 1.7 s of
     # import in every process that reads the site file); 0 underflows to -inf: unexplained
@@ -727,6 +730,8 @@ def _positive_bias_factor(
     """Biases are positive: log P(b > 0) after minus before the update, summed over the held
     slots (a truncated prior carried by Gaussian states; the factors telescope to
     P(b > 0 | data) / P(b > 0))."""
+    from scipy.special import log_ndtr  # imported where it runs (0.2 s of import)
+
     S = sf.shape[1]
     bidx = KIN_DIM + np.arange(S)
     s_pri = np.sqrt(np.maximum(Pf[:, bidx, bidx], 1e-30))
