@@ -22,26 +22,14 @@ from __future__ import annotations
 import logging
 import os
 import threading
-import zlib
 from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
+from roadtwin.sharding import shard_of, tag_keys  # re-exported (their former home)
+
 #: Key kind of the claim tokens (under roadtwin/<site>/).
 CLAIM_KIND = "claim/locator"
-
-
-def shard_of(key: str, n: int) -> int:
-    """The shard (0 .. n-1) of a key: crc32 of its UTF-8 bytes mod n (stable across hosts,
-    processes and Python versions, unlike hash())."""
-    if n <= 1:
-        return 0
-    return zlib.crc32(key.encode("utf-8")) % n
-
-
-def tag_keys(tags: Iterable[str], machine_of: Mapping[str, str]) -> dict[str, str]:
-    """Tag -> the key its shard is computed from: its machine's id, else its own id."""
-    return {t: machine_of.get(t, t) for t in tags}
 
 
 def shard_tags(

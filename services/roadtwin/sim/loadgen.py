@@ -43,6 +43,7 @@ import numpy as np
 
 from roadtwin.anchor_keys import load_anchor_keys
 from roadtwin.config import SiteConfig, load_site
+from roadtwin.constants import NS_PER_S
 from roadtwin.errors import ConfigError, RoadtwinError
 from roadtwin.sim.channel import ChannelConfig
 from roadtwin.sim.generate import simulate
@@ -53,7 +54,6 @@ _log = logging.getLogger(__name__)
 
 PS_PER_S = 10**12
 PS_PER_NS = 1_000
-NS_PER_S = 10**9
 #: Datagrams encoded to estimate the encoding rate (and so when sending can start).
 PROBE_DATAGRAMS = 2_000
 #: Margin added to the estimated encoding time before the planned start (s).
