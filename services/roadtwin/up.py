@@ -105,6 +105,9 @@ SERVICE_READY_S = 8.0
 #: Longest wait for plc-sim to listen (s): asyncua imports and builds the address space in
 #: ~2 s; a hang guard, generous for a busy host (15 s was exceeded at a load average of 20).
 SIM_PLC_READY_S = 60.0
+#: Start the services without waiting for each one's first Health (issue 22: the bus recovers
+#: what a late subscriber missed; see Stack.wait_ready).
+RECOVERING_START = True
 #: Everything must be gone this long after the stop starts (s).
 STOP_BUDGET_S = 4.5
 #: Longest wait for one process after its SIGINT before going on to the next (s).
@@ -392,6 +395,7 @@ def redact_url(url: str) -> str:
 
 def endpoint_of(name: str, site: SiteConfig) -> str:
     """What a service listens on / writes to, for the table."""
+    name = name.partition(INSTANCE_SEP)[0]  # a shard: its service's endpoint
     bus = ",".join(site.bus.connect) or "-"
     if name == "router":
         return ",".join(site.router.listen) if site.router else "-"
@@ -424,6 +428,43 @@ def endpoint_of(name: str, site: SiteConfig) -> str:
     return bus
 
 
+#: ``<service>@<instance>``: one of several instances `up` runs of a service (shards).
+INSTANCE_SEP = "@"
+
+
+def service_instances(name: str, site: SiteConfig) -> list[str]:
+    """The processes of ``name``: itself, or one per shard (``locator@shard0`` ...) when the
+    site asks for several locators (``[locator] shards``) or ingest processes
+    (``[ingest] processes``; 0: from the cores)."""
+    from roadtwin.locator.shard import locator_shards, shard_instance
+    from roadtwin.uwb_ingest.shard import ingest_processes
+
+    n = 1
+    if name == "locator" and site.locator.shard_index < 0 and not site.locator.shard_tags:
+        n = locator_shards(site)
+    elif name == "uwb-ingest":
+        n = ingest_processes(site)
+    if n <= 1:
+        return [name]
+    return [f"{name}{INSTANCE_SEP}{shard_instance(i)}" for i in range(n)]
+
+
+def instance_site_file(site_path: Path, name: str) -> Path:
+    """The site file of one shard ``<service>@shard<i>``: the site's, with its instance and
+    index set ([locator] instance / shard_index, or [ingest] instance / process_index), written
+    beside it (relative paths in it stay valid)."""
+    service, _, instance = name.partition(INSTANCE_SEP)
+    index = int(instance.removeprefix("shard"))
+    data = tomllib.loads(Path(site_path).read_text(encoding="utf-8"))
+    if service == "locator":
+        data.setdefault("locator", {}).update(instance=instance, shard_index=index)
+    else:
+        data.setdefault("ingest", {}).update(instance=instance, process_index=index)
+    out = Path(site_path).with_name(f"{Path(site_path).stem}.{service}-{instance}.toml")
+    out.write_text(dump_toml(data), encoding="utf-8")
+    return out
+
+
 def site_services(site: SiteConfig) -> tuple[str, ...]:
     """What `up` runs for ``site``, in start order: SERVICES (plc-collector only with a PLC),
     plc-sim right after the router when a machine's PLC is the simulator (it is off the bus:
@@ -438,7 +479,7 @@ def site_services(site: SiteConfig) -> tuple[str, ...]:
             print("roadtwin up: dashboard not started: three.js is not installed "
                   "(run `npm ci` at the repository root)", file=sys.stderr)  # fmt: skip
             continue
-        out.append(name)
+        out.extend(service_instances(name, site))
         if name == "router" and site.plc.machines and uses_sim(site.plc):
             out.append(SIM_PLC)
     return tuple(out)
@@ -465,6 +506,10 @@ def service_argv(name: str, site_path: Path, python: str = sys.executable) -> li
     """Command line of one service (or of the simulated anchors)."""
     if name == SIM_ANCHORS:
         return [python, "-m", "roadtwin.sim.live", "--config", str(site_path)]
+    if INSTANCE_SEP in name:  # one shard of a service: its own site file
+        service = name.partition(INSTANCE_SEP)[0]
+        shard_file = instance_site_file(site_path, name)
+        return [python, "-m", "roadtwin.cli", "service", service, "--config", str(shard_file)]
     return [python, "-m", "roadtwin.cli", "service", name, "--config", str(site_path)]
 
 
@@ -495,6 +540,8 @@ class BusWatch:
 
     site: str
     health: dict[str, Health] = field(default_factory=dict)
+    #: The latest Health of each (service, instance): the shards of a service apart.
+    instances: dict[tuple[str, str], Health] = field(default_factory=dict)
     fixes: int = 0
     poses: int = 0
     plc_samples: int = 0
@@ -504,6 +551,7 @@ class BusWatch:
         with self._lock:
             if isinstance(msg, Health):
                 self.health[msg.service] = msg
+                self.instances[(msg.service, msg.instance)] = msg
             elif isinstance(msg, TagFix):
                 self.fixes += 1
             elif isinstance(msg, MachinePose):
@@ -634,6 +682,12 @@ class Stack:
         if proc.name in (PLC_COLLECTOR, FOXGLOVE, DASHBOARD):
             # a producer / viewers nothing else waits for: their start-up overlaps the others'
             return True
+        if RECOVERING_START:
+            # issue 22: every output is on a recovering publisher and the store, the archiver,
+            # locator and pose-fusion ask the caches for what they missed when they start: no
+            # service needs another to be up first, so all start at once (a start took 12 s
+            # with each one waited for in turn)
+            return True
         return self.wait_health(proc)
 
     def open_watch(self) -> None:
@@ -647,14 +701,16 @@ class Stack:
     def wait_health(self, proc: Managed, timeout_s: float = SERVICE_READY_S) -> bool:
         """Until the service's first Health arrives (True), or the timeout passes with it still
         running (False). RoadtwinError if it exits."""
-        hname = HEALTH_NAME.get(proc.name)
+        service, _, instance = proc.name.partition(INSTANCE_SEP)
+        hname = HEALTH_NAME.get(service)
         deadline = time.monotonic() + timeout_s
         while True:
             if not proc.alive():
                 raise RoadtwinError(
                     f"{proc.name} exited with code {proc.popen.returncode}; see {proc.log_path}"
                 )
-            if hname is None or hname in self.watch.snapshot()[2]:
+            if hname is None or (hname in self.watch.snapshot()[2] and (
+                    not instance or (hname, instance) in self.watch.instances)):  # fmt: skip
                 return True
             if time.monotonic() > deadline:
                 return False
@@ -665,8 +721,14 @@ class Stack:
         wait until it is ready (:meth:`wait_ready`)."""
         if name == PLC_COLLECTOR:
             for sim in (p for p in self.procs if p.name == SIM_PLC):
-                self.wait_listening(sim, _opc_tcp_target(self.site.plc.sim.endpoint),
-                                    SIM_PLC_READY_S)  # fmt: skip
+                try:
+                    self.wait_listening(sim, _opc_tcp_target(self.site.plc.sim.endpoint),
+                                        SIM_PLC_READY_S)  # fmt: skip
+                except RoadtwinError:
+                    if not sim.alive() or not RECOVERING_START:
+                        raise
+                    # a slow start on a loaded host: the collector reconnects until it listens
+                    # (what it missed meanwhile is an outage on the record, issue 22)
         return self.wait_ready(self.start(name))
 
     def start_services(self, names: Sequence[str] | None = None) -> None:
@@ -725,12 +787,18 @@ class Stack:
             interrupt(p)
         for p in reversed(self.procs):
             release_sim()
-            if p.alive():
-                interrupt(p)
+            if p.alive() and p.pid not in signalled:
+                # the shards of a service (locator@shard0, ...) stop together, in parallel
+                base = p.name.partition(INSTANCE_SEP)[0]
+                group = [q for q in self.procs if q.alive()
+                         and (q is p or (INSTANCE_SEP in p.name
+                                         and q.name.partition(INSTANCE_SEP)[0] == base))]  # fmt: skip
+                for q in group:
+                    interrupt(q)
                 # plc-sim is not waited for here: nothing on the bus depends on it
                 step_end = min(deadline, time.monotonic() + (0 if p.name == SIM_PLC
                                                              else STOP_STEP_S))  # fmt: skip
-                while p.alive() and time.monotonic() < step_end:
+                while any(q.alive() for q in group) and time.monotonic() < step_end:
                     time.sleep(0.02)
                     release_sim()
             if p.name == SIM_ANCHORS:
@@ -909,7 +977,8 @@ class Supervisor:
                 if h.status == "failed":
                     self.failed_services.add(svc)
                 telling = [f"{k}={h.counters[k]}" for k in TELLING_COUNTERS if h.counters.get(k)]
-                proc = next((p for p in self.stack.procs if HEALTH_NAME.get(p.name) == svc), None)
+                proc = next((p for p in self.stack.procs
+                             if HEALTH_NAME.get(p.name.partition(INSTANCE_SEP)[0]) == svc), None)  # fmt: skip
                 why = last_error_line(proc.log_path if proc else None)
                 self.say(
                     f"{svc} reports {h.status.upper()}"
@@ -1010,15 +1079,21 @@ def run_up(
     sup = Supervisor(stack, out, policy)
     try:
         try:
-            for name in site_services(stack.site):
+            names = site_services(stack.site)
+            if RECOVERING_START:  # the collector waits for plc-sim: it must not hold up the rest
+                names = (*(n for n in names if n != PLC_COLLECTOR),
+                         *(n for n in names if n == PLC_COLLECTOR))  # fmt: skip
+            for name in names:
                 if stop.is_set():
                     break
+                if RECOVERING_START and name == PLC_COLLECTOR:
+                    stack.start(SIM_ANCHORS)
                 if not stack.start_ready(name):
                     print(
                         f"roadtwin up: {name}: no Health within {SERVICE_READY_S} s, going on",
                         file=out,
                     )
-            if not stop.is_set():
+            if not stop.is_set() and SIM_ANCHORS not in (p.name for p in stack.procs):
                 stack.start(SIM_ANCHORS)
         except RoadtwinError as exc:
             print(f"roadtwin up: {exc}", file=out)
