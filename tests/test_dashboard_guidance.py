@@ -131,11 +131,11 @@ def test_a_lost_plc_link_is_one_alarm_and_suppresses_the_plc_values() -> None:
     assert active(e) == set()
     e.on_link("RH1", False)
     assert active(e) == {"RH1:plc_comm:active_unacked"}
-    e.on_plc("RH1", clock.t, plc(3.0), [])  # a sample while the link is down: not judged
+    e.tick()  # while it is down the PLC values' alarms keep their state (none raised)
     assert active(e) == {"RH1:plc_comm:active_unacked"}
     e.on_link("RH1", True)
     clock.t += NS
-    e.on_plc("RH1", clock.t, plc(3.0), [])
+    e.on_plc("RH1", clock.t, plc(3.0), [])  # the link is back: the values are judged again
     assert active(e) == {"RH1:plc_comm:returned_unacked", "RH1:methane:active_unacked"}
     # PLC data older than plc_stale_s is a lost link too; RH2 has no PLC: never raised
     clock.t += 6 * NS
@@ -236,3 +236,15 @@ def test_limit_alarms_have_a_deadband() -> None:
     assert "RH2:off_course:active_unacked" in active(e)  # 0.13 > 0.8 x 0.15: still on
     e.on_pose("RH2", clock.t + 2, {**g, "transverse_m": 0.11, "transverse_out": False})
     assert "RH2:off_course:returned_unacked" in active(e)
+
+
+def test_the_collectors_outage_sample_is_a_lost_link_at_once() -> None:
+    clock, events = Clock(), []
+    e = engine(clock, events)
+    e.on_plc("RH1", clock.t, plc(), [])
+    outage = [f"bad:{n}:BadNoCommunication" for n in plc()] + ["no_communication"]
+    e.on_plc("RH1", clock.t + 1, {}, outage)
+    assert active(e) == {"RH1:plc_comm:active_unacked"}
+    assert "no communication" in e.snapshot()["summary"][0]["message"]
+    e.on_plc("RH1", clock.t + 2, plc(), [])  # the first sample after the reconnection
+    assert active(e) == {"RH1:plc_comm:returned_unacked"}

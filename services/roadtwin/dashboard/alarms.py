@@ -47,6 +47,8 @@ PRIORITIES = ("high", "medium", "low")
 #: Deadbands (ISA-18.2: no chattering alarm): a limit alarm clears only below (1 - this) x its
 #: limit; off course only back within (1 - this) x the tolerance.
 LIMIT_DEADBAND = 0.05
+#: The flag of plc-collector's outage sample (roadtwin.plc.client.FLAG_NO_COMMUNICATION).
+NO_COMMUNICATION_FLAG = "no_communication"
 TOLERANCE_DEADBAND = 0.2
 ACTIONS = ("ack", "shelve", "unshelve")
 
@@ -202,7 +204,12 @@ class AlarmEngine:
         now = self.clock_ns()
         with self._lock:
             st = self._state[machine]
-            st.plc_t_ns = max(st.plc_t_ns, t_ns)
+            if NO_COMMUNICATION_FLAG in flags:  # plc-collector's outage sample: no values
+                st.link_up = False
+                self._set(machine, "plc_comm", True, "no communication (plc-collector)", now)
+            else:
+                st.link_up = True  # a sample is a link
+                st.plc_t_ns = max(st.plc_t_ns, t_ns)
             if not self._plc_down(machine, now):
                 self._set(machine, "plc_comm", False, "", now)
                 self._plc_values(machine, values, flags, now)

@@ -744,6 +744,15 @@ function onPlc(f, rxMs) {
   const msg = f.msg;
   const st = machines[msg.machine];
   if (!st) return;
+  // plc-collector's outage sample (no values, flag no_communication): the link is lost; the
+  // last known values stay on screen, greyed as unknown
+  if (msg.flags.includes('no_communication')) {
+    st.linkUp = false;
+    if (!st.plc) { st.plc = msg; st.plcRx = rxMs; st.plcLag = (f.rx_ns - msg.t_ns) / 1e6; }
+    if (msg.machine === selected) showPlc();
+    return;
+  }
+  st.linkUp = true; // a sample is a link
   st.plc = msg;
   st.plcRx = rxMs;
   st.plcLag = (f.rx_ns - msg.t_ns) / 1e6;
