@@ -450,6 +450,7 @@ def _main_filter(
         msg_type=TdoaFrame, output=keys.kind_wildcard(settings.site, keys.KIND_POSE),
         handle=handle, queue_size=QUEUE_SIZE, on_drop=lambda: core.count("dropped"),
         also=[(keys.kind_wildcard(settings.site, keys.KIND_PLC), PlcSample)],
+        warm_s=WARM_HISTORY_S,  # a restart recovers its input (issue 22)
         ready=None if ready is None else lambda: ready(core),
     )  # fmt: skip
 
