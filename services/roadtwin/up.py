@@ -133,8 +133,10 @@ UP_HEALTH_NAME = "up"
 #: Health statuses that `up` reports when a service turns to them.
 BAD_STATUS = ("failed", "degraded")
 #: Exit codes of a clean stop: 0, or death by the SIGINT we sent (a child still starting up,
-#: before its handler is installed, dies of SIGINT's default action: it stopped as asked).
-CLEAN_EXIT = (0, -signal.SIGINT)
+#: before its handler is installed, dies of SIGINT's default action: it stopped as asked; or,
+#: still importing, ends with `roadtwin`'s EXIT_INTERRUPTED, 130: the same, issue 22, where
+#: every service starts at once and the last may still be starting when a short run ends).
+CLEAN_EXIT = (0, -signal.SIGINT, 130)
 #: Resolved site file, below var_dir.
 RESOLVED_SITE = Path("up") / "site.toml"
 LOG_DIR = Path("up") / "logs"
