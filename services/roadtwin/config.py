@@ -16,6 +16,7 @@ import dataclasses
 import itertools
 import logging
 import math
+import os
 import tomllib
 import typing
 from collections.abc import Mapping
@@ -168,6 +169,20 @@ class IngestConfig:
     mac_window_s: float = 5.0
     health_interval_s: float = DEFAULT_HEALTH_INTERVAL_S
     instance: str = "main"
+    #: A blink closes when the anchors of the tag's last this many blinks have all reported
+    #: (who can hear it, learnt), else at blink_timeout_ms; 0: wait for every anchor.
+    hearing_memory: int = 8
+    #: Datagrams read from the socket in one go before assembling them (batched reads).
+    batch_datagrams: int = 256
+    #: uwb-ingest processes `roadtwin up` starts on the one UDP port (SO_REUSEPORT), blink
+    #: assembly sharded by tag; 0: one per core beyond the first, at most 4 (uwb_ingest.shard).
+    processes: int = 1
+    #: This process's index (0 .. processes - 1; `roadtwin up` sets it per process).
+    process_index: int = 0
+    #: Datagrams that waited in the socket's queue longer than this are shed, counted
+    #: ``shed_stale`` (overload: the fresh ones are assembled), and Health says "degraded"
+    #: (overloaded); 0: never (ms). A blink's datagrams normally wait < 10 ms.
+    max_lag_ms: float = 300.0
 
 
 #: Choices of [locator] solver / filter (and of `roadtwin locate --solver / --filter`).
@@ -273,9 +288,24 @@ class LocatorConfig:
     health_interval_s: float = DEFAULT_HEALTH_INTERVAL_S
     #: Service: a micro-batch of pending frames is solved at most this often (ms).
     batch_ms: float = 5.0
-    #: Service: frames waiting for the worker; beyond this they are dropped and counted.
+    #: Service: frames waiting for the worker; beyond this the OLDEST is shed and counted
+    #: (``dropped``), so the freshest frames are located under overload.
     queue_size: int = 10_000
     instance: str = "main"
+    #: Locator instances `roadtwin up` starts, each owning shard i of this many of the tags
+    #: (stable hash, locator.shard); 0: one per core, at most 4.
+    shards: int = 1
+    #: This instance's shard (0-based) of ``shards``; -1: every tag (one locator for all).
+    shard_index: int = -1
+    #: Or the tags this instance owns, by id (overrides shard_index).
+    shard_tags: tuple[str, ...] = ()
+    #: Take over the tags of shard (shard_index + 1) % shards while its instance is gone
+    #: (its liveliness tokens vanished), and hand them back when it returns.
+    takeover: bool = False
+    #: Frames that waited longer than this are shed unlocated (``shed_stale``): under overload
+    #: the freshest frames are located (ms); 0: never. A frame normally waits < batch_ms + a
+    #: batch's solve.
+    max_lag_ms: float = 300.0
     #: A track silent for longer than this is re-initialised at its next snapshot fix (s).
     max_silence_s: float = 2.0
     #: A snapshot fix whose geometric dilution of precision, GDOP = sqrt(tr cov) / sigma_toa,
@@ -430,6 +460,21 @@ class DashboardConfig:
     cutting_head_length_m: float = 0.5
     health_interval_s: float = DEFAULT_HEALTH_INTERVAL_S
     instance: str = "main"
+    #: PLC values older than this (their OPC UA source time) are shown stale (s).
+    plc_stale_after_s: float = 5.0
+    #: Guidance tolerances (docs/dashboard.md): transverse and vertical offset from the design
+    #: (m), heading and pitch against the design heading and grade (deg).
+    tolerance_transverse_m: float = 0.15
+    tolerance_vertical_m: float = 0.15
+    tolerance_heading_deg: float = 2.0
+    tolerance_pitch_deg: float = 2.0
+    #: Design height of the machine's origin over the floor (m; 0 = half the body height).
+    design_height_m: float = 0.0
+    #: Chainage of the face (m; negative = the site defines none: no distance to the face).
+    face_chainage_m: float = -1.0
+    #: Longest shelve of an alarm (s); events kept for the page's event log.
+    alarm_shelve_max_s: float = 3600.0
+    alarm_log_events: int = 200
 
 
 @dataclass(frozen=True)
@@ -477,6 +522,10 @@ class PlcSimConfig:
     start_unix_ns: int = 0
     #: SIGUSR1: the server drops out for this long, then comes back (fault tests) (s).
     dropout_s: float = 5.0
+    #: Alarms the simulator raises from its start (demos, tests): ``ALARM`` (every machine) or
+    #: ``MACHINE:ALARM``, ALARM one of roadtwin.plc.sim_server.SIM_ALARMS (methane, estop,
+    #: fault, hydraulic, oil).
+    alarms: tuple[str, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -858,6 +907,10 @@ def _locator(r: _Reader, value: Any) -> LocatorConfig:
     r.positive(locator, "locator", "speed_sigma_mps")
     r.positive(locator, "locator", "batch_ms", "queue_size", "max_silence_s", "max_gdop")
     r.positive(locator, "locator", "site_margin_m", allow_zero=True)
+    r.positive(locator, "locator", "shards", "max_lag_ms", allow_zero=True)
+    if not -1 <= locator.shard_index < max(locator.shards, 1):
+        raise r.error("locator.shard_index", f"expected -1 (every tag) or 0 .. shards - 1 = "
+                      f"{max(locator.shards, 1) - 1}, got {locator.shard_index}")  # fmt: skip
     # checked here, before NlosModeModel checks them, so the error names the key
     merged = {**dataclasses.asdict(locator.nlos), **nlos_values}
 
@@ -1140,6 +1193,20 @@ class PlcCommandsConfig:
     operators: Mapping[str, OperatorGrant] = field(default_factory=dict)
     #: Machine -> its command list (target names); a machine not named has every target.
     machines: Mapping[str, tuple[str, ...]] = field(default_factory=dict)
+    #: Targets whose commands take the collector's safety lane (a lane of their own that a
+    #: flood of other commands cannot fill); a numeric target set to a value that does not
+    #: move the machine (a speed to 0) takes it too. Names not among the targets are ignored.
+    safety_targets: tuple[str, ...] = ("stop_cutting", "stop_travel", "emergency_stop_request")
+    #: Authenticated commands per key and lane: a token bucket (refill per s, burst);
+    #: beyond it refused (check rate_limited).
+    identity_rate_per_s: float = 10.0
+    identity_burst: int = 20
+    #: Refusals per claimed identity that get their own audit row, log line and answer (a
+    #: token bucket); beyond it they are counted per window in command_reject_summary.
+    reject_detail_per_s: float = 5.0
+    reject_detail_burst: int = 20
+    #: Commands waiting for their signature check, per key and lane (oldest dropped beyond).
+    lane_size: int = 64
 
     def machine_targets(self, machine: str) -> tuple[str, ...]:
         return self.machines.get(machine, tuple(self.targets))
@@ -1194,6 +1261,8 @@ def _plc_commands(r: _Reader, value: Any, machine_ids: list[str]) -> PlcCommands
     operators_v, machines_v = table.pop("operators", None), table.pop("machines", None)
     cfg = r.section(PlcCommandsConfig, table, key)
     r.positive(cfg, key, "max_age_s", "methane_limit_pct", "rate_window_s")
+    r.positive(cfg, key, "identity_rate_per_s", "identity_burst", "reject_detail_per_s",
+               "reject_detail_burst", "lane_size")
     targets = cfg.targets
     if targets_v is not None:
         targets = {r.ident(n, f"{key}.targets.{n}"): _command_target(r, n, v, f"{key}.targets.{n}")
@@ -1335,6 +1404,8 @@ def parse_site(data: Mapping[str, Any], source: str = "<site>") -> SiteConfig:
     r.positive(ingest, "ingest", "tdoa_margin_m", "clock_epoch_unix_ns", allow_zero=True)
     r.positive(ingest, "ingest", "max_behind_s", "seq_resync_reports", "seq_resync_window_ms")
     r.positive(ingest, "ingest", "seq_reorder_ms", allow_zero=True)
+    r.positive(ingest, "ingest", "hearing_memory", "processes", "max_lag_ms", allow_zero=True)
+    r.positive(ingest, "ingest", "batch_datagrams")
     if not ingest.seq_window < ingest.seq_restart_gap < 2**31:
         raise r.error("ingest.seq_restart_gap", "need seq_window < seq_restart_gap < 2**31")
     if not 1 <= ingest.seq_resync_anchors <= min(ingest.seq_resync_reports, len(anchor_ids)):
@@ -1446,6 +1517,10 @@ def _dashboard(r: _Reader, value: Any) -> DashboardConfig:
                "cutting_head_length_m", "health_interval_s")  # fmt: skip
     r.positive(d, "dashboard", "roadway_width_m", "roadway_height_m", "roadway_length_m",
                "body_length_m", "body_width_m", "body_height_m", allow_zero=True)  # fmt: skip
+    r.positive(d, "dashboard", "plc_stale_after_s", "tolerance_transverse_m",
+               "tolerance_vertical_m", "tolerance_heading_deg", "tolerance_pitch_deg",
+               "alarm_shelve_max_s", "alarm_log_events")  # fmt: skip
+    r.positive(d, "dashboard", "design_height_m", allow_zero=True)
     r.ident(d.instance, "dashboard.instance")
     return d
 
@@ -1485,3 +1560,49 @@ def load_site(path: str | Path | None = None) -> SiteConfig:
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{source}: invalid TOML: {exc}") from None
     return parse_site(data, source)
+
+
+# --------------------------------------------------------------------------------------------
+# The site check's look at the disk (issue 22): what the site file names must be usable.
+
+
+def _writable_file_path(path: Path) -> str | None:
+    """Why a file at ``path`` cannot be created or written (None: it can). Tried, not
+    guessed from mode bits (root passes those): the nearest existing folder gets a probe
+    file, an existing file is opened for appending (nothing written)."""
+    if path.is_dir():
+        return f"{path} is a directory"
+    if path.exists():
+        try:
+            with open(path, "ab"):
+                pass
+        except OSError as exc:
+            return f"{path} cannot be written: {exc.strerror or exc}"
+        return None
+    parent = path.parent
+    while not parent.exists():
+        if parent == parent.parent:
+            break
+        parent = parent.parent
+    if not parent.is_dir():
+        return f"{parent} is not a directory"
+    probe = parent / f".roadtwin-check-{os.getpid()}"
+    try:
+        fd = os.open(probe, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as exc:
+        return f"cannot create files in {parent}: {exc.strerror or exc}"
+    return None
+
+
+def check_site_paths(site: SiteConfig) -> None:
+    """ConfigError naming the key when a path the site's services write is unusable: the
+    store's SQLite file (``[store] sqlite_path``, when ``[store] url`` is empty). Run by
+    ``roadtwin check`` and before ``roadtwin up`` starts anything, so a bad path fails at
+    once, with its key, not 10 s into the run."""
+    if not site.store.url:
+        why = _writable_file_path(Path(site.store.sqlite_path))
+        if why is not None:
+            raise ConfigError(f"{site.source}: [store] sqlite_path = {site.store.sqlite_path!r}:"
+                              f" {why}")

@@ -18,7 +18,8 @@ Frames (column names and types are the same whatever the source):
   residual_m, flags.
 - ``plc``: site, machine, t_ns, name, num_value (Float64; booleans 1/0), text_value, quality;
   a sample without values (a PLC outage) is one row named NO_VALUES.
-- ``command``: site, machine, command_id, t_ns, operator, target, outcome, outcome_t_ns.
+- ``command``: site, machine, command_id, t_ns, operator, target, outcome, outcome_t_ns,
+  authenticated (1, 0, null; issue 22).
 """
 
 from __future__ import annotations
@@ -63,8 +64,19 @@ COMMAND_SCHEMA: dict[str, pl.DataType] = {
     "site": pl.Utf8(), "machine": pl.Utf8(), "command_id": pl.Utf8(), "t_ns": pl.Int64(),
     "operator": pl.Utf8(), "target": pl.Utf8(), "outcome": pl.Utf8(),
     "outcome_t_ns": pl.Int64(),
+    # 1, 0 (forged or unsigned: counted apart, issue 22), null (not known)
+    "authenticated": pl.Int64(),
 }  # fmt: skip
-SCHEMAS = {"pose": POSE_SCHEMA, "fix": FIX_SCHEMA, "plc": PLC_SCHEMA, "command": COMMAND_SCHEMA}
+#: The twin view's alarm events (alarm_event, migration 0009; not in an MCAP archive).
+ALARM_SCHEMA: dict[str, pl.DataType] = {
+    "site": pl.Utf8(), "machine": pl.Utf8(), "alarm": pl.Utf8(), "t_ns": pl.Int64(),
+    "event": pl.Utf8(), "priority": pl.Utf8(), "operator": pl.Utf8(),
+}  # fmt: skip
+SCHEMAS = {"pose": POSE_SCHEMA, "fix": FIX_SCHEMA, "plc": PLC_SCHEMA, "command": COMMAND_SCHEMA,
+           "alarm": ALARM_SCHEMA}  # fmt: skip
+#: The alarm events' query (few rows: the row-by-row copy of :meth:`Source._copy_alarms`).
+ALARM_SQL = ("SELECT site, machine, alarm, t_ns, event, priority, operator FROM alarm_event"
+             " WHERE {where} ORDER BY t_ns")  # fmt: skip
 
 #: No ORDER BY for the time series: every job sorts what it needs, and a sort of a week of
 #: rows in the database (a filesort across day partitions) costs more than the copy.
@@ -75,7 +87,7 @@ _SQL = {
     " n_anchors, residual_m, NULLIF(flags_json, '[]') AS flags FROM tag_fix WHERE {where}",
     "plc": "SELECT site, machine, t_ns, values_json, quality FROM plc_sample WHERE {where}",
     "command": "SELECT c.site, c.machine, c.command_id, c.t_ns, c.operator, c.target,"
-    " r.status AS outcome, r.t_ns AS outcome_t_ns FROM machine_command c"
+    " r.status AS outcome, r.t_ns AS outcome_t_ns, c.authenticated FROM machine_command c"
     " LEFT JOIN command_result r ON r.command_id = c.command_id WHERE {where}"
     " ORDER BY c.t_ns, r.t_ns",
 }
@@ -129,8 +141,10 @@ def _columnar(kind: str, raw: pl.DataFrame) -> pl.DataFrame:
             *(pl.col(c) for c in cols[7:]),
         ]
         raw = raw.select(exprs)
-    elif kind == "command":
-        raw = raw.with_columns(pl.col(cols[6]).cast(pl.Utf8).fill_null("pending"))
+    elif kind == "command":  # no result yet: pending, or rejected when it did not authenticate
+        unauth = pl.col(cols[8]).cast(pl.Int64) == 0
+        raw = raw.with_columns(pl.col(cols[6]).cast(pl.Utf8).fill_null(
+            pl.when(unauth).then(pl.lit("rejected")).otherwise(pl.lit("pending"))))
     if kind in ("pose", "fix"):  # flags NULL stands for "[]" (the query's NULLIF)
         raw = raw.with_columns(pl.col(raw.columns[-1]).cast(pl.Utf8).fill_null("[]"))
     raw.columns = list(schema)
@@ -230,7 +244,9 @@ def _db_row(kind: str, r: Sequence[object]) -> Iterator[tuple[object, ...]]:
             str(r[4]),  # type: ignore[call-overload]
         )
     elif kind == "command":
-        yield (*r[:6], r[6] if r[6] is not None else "pending", r[7])
+        unauth = r[8] is not None and int(r[8]) == 0  # type: ignore[call-overload]
+        outcome = r[6] if r[6] is not None else ("rejected" if unauth else "pending")
+        yield (*r[:6], outcome, r[7], None if r[8] is None else int(r[8]))  # type: ignore[call-overload]
     else:  # pose: flags NULL stands for "[]" (the query's NULLIF)
         yield (*r[:-1], r[-1] if r[-1] is not None else "[]")
 
@@ -487,15 +503,56 @@ class Source:
         return not (self.machine is not None and kind != "fix" and d.get("machine") != self.machine)
 
     def scan(self, kind: str) -> pl.LazyFrame:
-        """Lazy frame of ``kind`` ("pose", "fix", "plc", "command"), copied on first use."""
+        """Lazy frame of ``kind`` ("pose", "fix", "plc", "command", "alarm"), copied on first
+        use."""
         if kind not in SCHEMAS:
             raise InputError("stats source", f"unknown frame {kind!r}")
+        if kind not in self._parts and kind == "alarm":
+            self._copy_alarms()
         if kind not in self._parts:
             if self.kind == "mcap":
                 self._copy_mcap(kind)
             else:
                 self._copy_sql(kind)
         return pl.scan_parquet(self._parts[kind])
+
+
+    def _copy_alarms(self) -> None:
+        """The twin view's alarm events (a store's alarm_event; none in an archive, none in a
+        store from before migration 0009)."""
+        if self.kind == "mcap":
+            self._write_parts("alarm", iter(()))
+            return
+        dialect = "mysql" if self.kind == "mysql" else "sqlite"
+        where, args = self._where("alarm", dialect)
+        sql = ALARM_SQL.format(where=where)
+        rows: list[tuple[object, ...]] = []
+        if dialect == "sqlite":
+            conn = sqlite3.connect(f"file:{_sqlite_path(self.spec)}?mode=ro", uri=True)
+            try:
+                rows = conn.execute(sql, args).fetchall()
+            except sqlite3.OperationalError as exc:
+                if "no such table" not in str(exc):
+                    raise
+            finally:
+                conn.close()
+        else:
+            import pymysql
+
+            from roadtwin.store_common import parse_mysql_url
+
+            conn_my = pymysql.connect(**parse_mysql_url(self.spec), charset="utf8mb4")  # type: ignore[arg-type]
+            try:
+                with conn_my.cursor() as cur:
+                    try:
+                        cur.execute(sql, args)
+                        rows = list(cur.fetchall())
+                    except pymysql.err.ProgrammingError as exc:
+                        if exc.args[0] != 1146:  # ER_NO_SUCH_TABLE
+                            raise
+            finally:
+                conn_my.close()
+        self._write_parts("alarm", iter(rows))
 
 
 def _mcap_commands(reader, keep) -> Iterator[tuple[object, ...]]:  # type: ignore[no-untyped-def]
@@ -508,13 +565,16 @@ def _mcap_commands(reader, keep) -> Iterator[tuple[object, ...]]:  # type: ignor
                 cmds[str(d["command_id"])] = [
                     d["site"], d["machine"], d["command_id"], d["t_ns"], d["operator"],
                     d["target"],
+                    # unsigned: not authenticated (no keys here to check a signature)
+                    None if (d.get("signature") or d.get("key_id")) else 0,
                 ]  # fmt: skip
         elif m.schema_name == "roadtwin.CommandResult":
             d = json.loads(m.payload)
             results[str(d["command_id"])] = (str(d["status"]), int(d["t_ns"]))
     for cid, row in cmds.items():
-        status, t = results.get(cid, ("pending", None))  # type: ignore[assignment]
-        yield (*row, status, t)
+        *head, auth = row
+        status, t = results.get(cid, ("rejected" if auth == 0 else "pending", None))  # type: ignore[assignment]
+        yield (*head, status, t, auth)
 
 
 def _kind_of(spec: str) -> str:
