@@ -27,6 +27,7 @@ from roadtwin.twin_store.backend import MemoryBackend, SQLiteBackend
 from roadtwin.twin_store.rows import TABLES, t_utc_text, to_row
 from roadtwin.twin_store.spool import Spool
 from roadtwin.twin_store.store import TwinStore
+from twin_store_db import migration_versions
 
 EX = examples()
 
@@ -349,9 +350,9 @@ def test_sqlite_migrations_idempotent_and_writes_deduplicated(tmp_path: Path) ->
     db = tmp_path / "twin.sqlite"
     be = SQLiteBackend(db)
     be.open()
-    assert be.apply_migrations() == [1, 2, 3, 4, 5, 6, 10]
+    assert be.apply_migrations() == migration_versions("sqlite")
     assert be.apply_migrations() == []
-    assert be.applied_versions() == [1, 2, 3, 4, 5, 6, 10]
+    assert be.applied_versions() == migration_versions("sqlite")
     rows = [to_row(fix(i))[1] for i in range(5)]  # type: ignore[index]
     assert be.write_batch("tag_fix", rows) == 5
     assert be.write_batch("tag_fix", rows) == 0

@@ -36,6 +36,7 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
         motion=args.motion.replace("-", "_"),
         n_tags=args.tags,
         sigma_toa_m=args.sigma_toa,
+        nlos_share=args.nlos_share,
     )
     for p in written.values():
         print(p)
@@ -135,6 +136,17 @@ def _cmd_replay(args: argparse.Namespace) -> int:
     stats = replay_main(site, [Path(f) for f in args.files], speed, identity=args.identity)
     print(stats.summary(), file=sys.stderr)
     return EXIT_OK
+
+
+def _seconds(text: str) -> float:
+    """An argparse type: a positive, finite number of seconds."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected seconds, got {text!r}") from None
+    if not 0 < value < float("inf"):
+        raise argparse.ArgumentTypeError(f"must be > 0 and finite, got {text!r}")
+    return value
 
 
 def _positive_float(text: str, name: str) -> float:
@@ -301,6 +313,7 @@ def _cmd_up(args: argparse.Namespace) -> int:
         mysql_url=args.mysql,
         duration_s=args.duration,
         secure_bus=not args.insecure_bus,
+        **({} if args.stop_budget is None else {"stop_budget_s": args.stop_budget}),
     )
 
 
@@ -419,11 +432,16 @@ def build_parser() -> argparse.ArgumentParser:
     )
     s.add_argument(
         "--scenario",
-        choices=("paper-lab", "roadway", "many-tags", "indoor"),
+        choices=("paper-lab", "roadway", "many-tags", "indoor", "roof-only", "walls-roof",
+                 "roadway-100", "roadway-tags"),
         default="paper-lab",
         help="paper-lab: the paper's 5x3x3 m lab, 4 anchors; roadway: 80 m roadway, 21 anchors; "
         "many-tags: --tags machines for load tests; indoor: cluttered 7x8 m hall, 8 anchors, "
-        "4 obstacles, one tag flying at ~1 m/s, 100 Hz",
+        "4 obstacles, one tag flying at ~1 m/s, 100 Hz; roof-only: 40 m roadway, 10 anchors "
+        "all on the roof at one height; walls-roof: 40 m roadway, 8 anchors on walls and roof "
+        "every 5.7 m; roadway-100: 100 m roadway, 21 anchors staggered on walls and roof every "
+        "5 m, 3 roadheaders; roadway-tags: that roadway with --tags single tags at 0.3-2.5 m "
+        "(the roadways write their roadway model into anchors.json)",
     )
     s.add_argument(
         "--motion",
@@ -448,6 +466,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.set_defaults(los=False)
     s.add_argument("--tags", type=int, default=100, help="machines of many-tags (default 100)")
     s.add_argument("--sigma-toa", type=float, default=None, help="TOA noise std, metres")
+    s.add_argument("--nlos-share", type=float, default=None,
+                   help="share of the time a link is obstructed (default 0.2)")
     s.set_defaults(func=_cmd_simulate)
 
     s = sub.add_parser(
@@ -648,6 +668,10 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--insecure-bus", action="store_true",
                    help="keep a site's plain-TCP bus as it is (default: mutual TLS, one "
                    "certificate per identity, the generated access control)")
+    s.add_argument("--stop-budget", type=_seconds,
+                   default=None, metavar="S",
+                   help="seconds a stop waits for the services to exit by themselves before "
+                   "it kills the rest and exits 1 (default 4.5)")
     s.set_defaults(func=_cmd_up)
 
     s = sub.add_parser("status", help="the site's services: liveliness, Health, data rates")

@@ -98,13 +98,14 @@ HEALTH_NAME = {
     "locator": "locator",
     "uwb-ingest": "uwb-ingest",
 }
-#: Longest wait for the router to accept connections (s): a zenoh router opens in < 1 s.
-ROUTER_READY_S = 10.0
+#: Longest wait for the router to accept connections (s): a zenoh router opens in < 1 s; the
+#: bound is a hang guard, generous so that a busy host starts slowly rather than not at all.
+ROUTER_READY_S = 60.0
 #: Longest wait for a service's first Health (s); after it, a live process is taken as ready.
 SERVICE_READY_S = 8.0
 #: Longest wait for plc-sim to listen (s): asyncua imports and builds the address space in
-#: ~2 s on a loaded host.
-SIM_PLC_READY_S = 15.0
+#: ~2 s; a hang guard, generous for a busy host (15 s was exceeded at a load average of 20).
+SIM_PLC_READY_S = 60.0
 #: Everything must be gone this long after the stop starts (s).
 STOP_BUDGET_S = 4.5
 #: Longest wait for one process after its SIGINT before going on to the next (s).
@@ -966,10 +967,12 @@ def run_up(
     stop: threading.Event | None = None,
     policy: RestartPolicy | None = None,
     secure_bus: bool = True,
+    stop_budget_s: float = STOP_BUDGET_S,
 ) -> int:
     """Run the simulated site until SIGINT/SIGTERM, ``duration_s`` or a child that keeps
     failing; 0 on a clean run (see the module docstring for the exit code). secure_bus: see
-    :func:`resolve_site`."""
+    :func:`resolve_site`. stop_budget_s: how long the stop waits for the children to exit by
+    themselves before it kills what is left (and the run counts as failed)."""
     out = out if out is not None else sys.stdout
     stop = stop if stop is not None else threading.Event()
     site, site_path = resolve_site(config, mysql_url, secure_bus=secure_bus)
@@ -1029,7 +1032,7 @@ def run_up(
         if not failed:
             sup.check_health()  # a last look: what the services said before the stop
         sup.publish_health("stopping")
-        clean = stack.stop()
+        clean = stack.stop(stop_budget_s)
         if not clean:
             for p in stack.procs:
                 if not p.handled and (p.killed or p.popen.returncode not in CLEAN_EXIT):
