@@ -259,8 +259,15 @@ def test_files_written_with_exact_formats(tmp_path: Path, mode: str) -> None:
     assert anchors == LAB_4_JSON
     body = json.loads(paths["body"].read_text())
     assert body == {
-        "tags": {"E": [-0.75, 0.75, 0.35], "F": [0.75, 0.75, 0.35], "G": [-0.75, -0.75, 0.35]}
+        "tags": {"E": [-0.75, 0.75, 0.35], "F": [0.75, 0.75, 0.35], "G": [-0.75, -0.75, 0.35]},
+        "track_gauge_m": 2.0,  # the simulated PLC's (plc.dynamics)
+        "origin_height_m": 0.7,  # the lab's centre over its floor z = 0
     }
+    header, plc = _read_csv(paths["plc"])
+    assert header == "t,name,value"
+    assert {r[1] for r in plc} == {"inclinometer_pitch_deg", "inclinometer_roll_deg",
+                                   "track_left_speed_mps", "track_right_speed_mps"}  # fmt: skip
+    assert len(plc) == 4 * 100 and float(plc[0][0]) == 0.05  # 10 Hz over 10 s
     header, rows = _read_csv(paths["tdoa"])
     assert header == "t,tag,anchor_a,anchor_b,tdoa_m"
     sim = simulate(sc, 10.0, SEED)

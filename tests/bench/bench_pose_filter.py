@@ -10,7 +10,11 @@ Cases:
   without the PLC; targets with the PLC: position within 3.44 cm at every epoch, heading RMSE
   <= 0.34 deg, pitch / roll <= 0.15 deg; without: heading <= 0.5 deg.
 
-Run:  python tests/bench/bench_pose_filter.py [--seeds 1 2 3] [--duration 120] [--quick]
+The same walls-and-roof case on the simulator's own scenario (`sim.site.walls_roof`, 8 anchors
+on the ribs at 1.8 / 3.4 m and the roof): `--only walls_roof`.
+
+Run:  python tests/bench/bench_pose_filter.py [--seeds 1 2 3] [--duration 60]
+      [--only lab|roadway|walls_roof]
 """
 
 from __future__ import annotations
@@ -109,7 +113,8 @@ def line(label: str, pos_max: float, z_rmse: float, rmse: np.ndarray, h_max: flo
             f"heading max {h_max:6.2f} deg{extra}")
 
 
-def run(seeds: list[int], duration_s: float, lab: bool, roadway: bool) -> None:
+def run(seeds: list[int], duration_s: float, lab: bool, roadway: bool,
+        sim_walls_roof: bool = False) -> None:  # fmt: skip
     if roadway:
         print(f"walls-and-roof roadway, 8 anchors over 40 m, 10 % NLOS, {duration_s:.0f} s:")
         for seed in seeds:
@@ -119,6 +124,23 @@ def run(seeds: list[int], duration_s: float, lab: bool, roadway: bool) -> None:
             print(line("rigid fit of MCKF fixes", *b))
             for plc in (True, False):
                 s = score_filter(sim, "", plc, 0.05, WR_ROADWAY, WR_CENTRE_Z_M)
+                print(line(f"filter, {'with' if plc else 'without'} the PLC", s.pos_max_m,
+                           s.z_rmse_m, s.angle_rmse_deg, float(s.angle_max_abs_deg[0]),
+                           f"  <=2sigma {s.covered_2sigma:.2f} ok {s.ok_share:.2f}"))  # fmt: skip
+    if sim_walls_roof:
+        from roadtwin.sim.site import walls_roof as sim_wr
+
+        sc = sim_wr(duration_s)
+        m = sc.machines[0]
+        cfg = ChannelConfig().with_(mean_clear_s=ChannelConfig.mean_obstructed_s * 0.9 / 0.1)
+        print(f"sim.site.walls_roof (s9-roadway's scenario), 10 % NLOS, {duration_s:.0f} s:")
+        for seed in seeds:
+            sim = simulate(sc, duration_s, seed, cfg)
+            b = rigid_of_mckf(sim, 0.05)
+            print(f" seed {seed}")
+            print(line("rigid fit of MCKF fixes", *b))
+            for plc in (True, False):
+                s = score_filter(sim, "", plc, 0.05, sc.roadway, m.origin_height_m)
                 print(line(f"filter, {'with' if plc else 'without'} the PLC", s.pos_max_m,
                            s.z_rmse_m, s.angle_rmse_deg, float(s.angle_max_abs_deg[0]),
                            f"  <=2sigma {s.covered_2sigma:.2f} ok {s.ok_share:.2f}"))  # fmt: skip
@@ -144,9 +166,10 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", type=int, nargs="+", default=[1, 2, 3])
     ap.add_argument("--duration", type=float, default=120.0, help="roadway seconds")
-    ap.add_argument("--only", choices=("lab", "roadway"), default=None)
+    ap.add_argument("--only", choices=("lab", "roadway", "walls_roof"), default=None)
     a = ap.parse_args()
-    run(a.seeds, a.duration, a.only in (None, "lab"), a.only in (None, "roadway"))
+    run(a.seeds, a.duration, a.only in (None, "lab"), a.only in (None, "roadway"),
+        a.only in (None, "walls_roof"))
 
 
 if __name__ == "__main__":
