@@ -1,4 +1,9 @@
-"""The pose-fusion service: TagFix of a machine's body tags -> MachinePose.
+"""The pose-fusion service: the machine pose of every machine of the site -> MachinePose.
+
+With ``[pose] method = "filter"`` (the default) it runs the machine pose filter on the body
+tags' TdoaFrames and the machines' PlcSamples (`roadtwin.pose_fusion.filter_core`,
+`roadtwin.geometry.machine_filter`). With ``"rigid"`` or ``"paper"`` it fits the tags' TagFix,
+as described below.
 
 ``main(site_config)`` subscribes ``roadtwin/<site>/tag/*/fix`` and ``machine/*/plc``. :class:`PoseCore` keeps, per
 machine of the site, the latest fix of each body tag. A machine's epoch is complete when every
