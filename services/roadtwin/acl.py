@@ -27,6 +27,14 @@ The policy is default deny. Per identity:
   may also query liveliness (ingress ``liveliness_query``, ``declare_liveliness_subscriber``;
   egress ``liveliness_token``) on ``@live/**`` (a verbatim chunk: ``**`` does not reach it).
 
+- **recovery** (issue 22, zenoh advanced pub/sub, keys ``<key>/@adv/pub/...``, see
+  roadtwin.bus): a publisher of outputs (not Health) may put heartbeats, declare its cache's
+  queryable and its liveliness token under ``<output>/@adv/pub/**`` of each of its own
+  outputs, and is told of queries and subscribers there; a recovering reader (twin-store,
+  archiver; locator and pose-fusion, whose restart is warm) may subscribe, query and watch liveliness under ``<read>/@adv/pub/**`` of what
+  it reads, and is told of heartbeats, queryables and tokens there. Nothing else under
+  ``@adv`` (subscriber tokens, other identities' keys) is allowed.
+
 The router's own session (its Health) is not a transport face: the access control does not
 apply to it.
 """
@@ -38,7 +46,8 @@ from collections.abc import Iterable
 from dataclasses import dataclass
 from typing import Any
 
-from roadtwin import keys
+from roadtwin import keys, registry
+from roadtwin.bus import ADV_CHUNK
 from roadtwin.config import SiteConfig
 from roadtwin.errors import ConfigError
 
@@ -59,6 +68,13 @@ REPLAY = "replay"
 #: What a replay may re-publish: every recorded kind but commands (a recorded command is never
 #: sent to a machine again; the collector would refuse it as replayed anyway).
 REPLAY_KINDS = tuple(k for k in keys.KINDS if k != keys.KIND_CMD)
+
+#: The key of each output kind, per tag or machine.
+_KEY = {
+    keys.KIND_TDOA: keys.tdoa_key, keys.KIND_FIX: keys.fix_key, keys.KIND_POSE: keys.pose_key,
+    keys.KIND_PLC: keys.plc_key, keys.KIND_CMD_RESULT: keys.cmd_result_key,
+    keys.KIND_CMD: keys.cmd_key,
+}  # fmt: skip
 
 #: zenoh access-control message names (zenoh 1.x ``access_control.rules[].messages``).
 PUT = "put"
@@ -87,6 +103,9 @@ class Grant:
     live: str = ""
     #: May query and watch the liveliness tokens of the site.
     reads_liveliness: bool = False
+    #: Subscribes with recovery (zenoh advanced subscriber): may read the ``@adv`` keys of
+    #: what it reads (issue 22).
+    recovers: bool = False
 
 
 def identity(service: str, instance: str) -> str:
@@ -96,14 +115,14 @@ def identity(service: str, instance: str) -> str:
 
 def _service(site: str, service: str, instance: str, outputs: Iterable[str],
              output_kinds: Iterable[str], reads: Iterable[str] = (),
-             reads_liveliness: bool = False) -> Grant:  # fmt: skip
+             reads_liveliness: bool = False, recovers: bool = False) -> Grant:  # fmt: skip
     health = keys.health_key(site, service, instance)
     return Grant(
         identity=identity(service, instance), service=service, instance=instance,
         publishes=(*outputs, health),
         queryables=(*(keys.kind_wildcard(site, k) for k in output_kinds), health),
         reads=tuple(reads), live=keys.live_key(site, service, instance),
-        reads_liveliness=reads_liveliness,
+        reads_liveliness=reads_liveliness, recovers=recovers,
     )  # fmt: skip
 
 
@@ -126,26 +145,19 @@ def grants(site: SiteConfig) -> tuple[Grant, ...]:
     machines = tuple(m.id for m in site.machines)
     plc = plc_machines(site)
     everything = (keys.site_wildcard(name),)
-    out = [
-        _service(name, "uwb-ingest", site.ingest.instance,
-                 [keys.tdoa_key(name, t) for t in tags], [keys.KIND_TDOA]),
-        _service(name, "locator", site.locator.instance,
-                 [keys.fix_key(name, t) for t in tags], [keys.KIND_FIX],
-                 [keys.kind_wildcard(name, keys.KIND_TDOA)]),
-        _service(name, "pose-fusion", site.pose.instance,
-                 [keys.pose_key(name, m) for m in machines], [keys.KIND_POSE],
-                 [keys.kind_wildcard(name, keys.KIND_FIX),
-                  keys.kind_wildcard(name, keys.KIND_PLC),
-                  keys.kind_wildcard(name, keys.KIND_TDOA)]),  # the machine pose filter
-        _service(name, "plc-collector", site.plc.instance,
-                 [k for m in plc for k in (keys.plc_key(name, m), keys.cmd_result_key(name, m))],
-                 [keys.KIND_PLC, keys.KIND_CMD_RESULT],
-                 [keys.cmd_key(name, m) for m in plc]),
-        _service(name, "twin-store", site.store.instance, [], [], everything, True),
-        _service(name, "archiver", "main", [], [], everything, True),
-        _service(name, FOXGLOVE, _instance(site, "foxglove"), [], [], everything, True),
-        _service(name, DASHBOARD, _instance(site, DASHBOARD),
-                 [keys.cmd_key(name, m) for m in machines], [keys.KIND_CMD], everything, True),
+    ids = {registry.TAGS: tags, registry.MACHINES: machines, registry.PLC_MACHINES: plc}
+    out = []
+    for spec in registry.bus_services():  # roadtwin.registry: one home of the service list
+        own = ids[spec.per]
+        out.append(_service(
+            name, spec.name, _instance(site, spec.section) if spec.section else "main",
+            [_KEY[k](name, e) for e in own for k in spec.publishes], spec.publishes,
+            [*(keys.kind_wildcard(name, k) for k in spec.reads),
+             *(_KEY[k](name, e) for k in spec.reads_own for e in own),
+             *(everything if spec.reads_site else ())],
+            spec.reads_site, spec.recovers,
+        ))  # fmt: skip
+    out += [
         _service(name, UP, "main", [], [], everything, True),
         # no Health, no token: the simulated anchors only publish the truth
         Grant(identity(SIM_ANCHORS, "main"), SIM_ANCHORS, "main",
@@ -175,6 +187,24 @@ def _roots(site: str, g: Grant) -> tuple[str, ...]:
     if any(k.startswith(keys.SIM_ROOT + "/") for k in g.publishes):
         roots.append(f"{keys.SIM_ROOT}/{site}/**")
     return tuple(roots)
+
+
+def adv_keys(key_exprs: Iterable[str]) -> tuple[str, ...]:
+    """The advanced pub/sub keys (``<k>/@adv/pub/**``) under each key expression."""
+    return tuple(f"{k}/{ADV_CHUNK}/pub/**" for k in key_exprs)
+
+
+def _recovering_outputs(g: Grant) -> tuple[str, ...]:
+    """The outputs an identity publishes on recovering publishers: all but its Health and the
+    simulator's truth (roadtwin.services publishes those plainly)."""
+    out = []
+    for k in g.publishes:
+        if k.startswith(keys.SIM_ROOT + "/") or "*" in k:
+            continue
+        if keys.parse_key(k).kind == keys.KIND_HEALTH:
+            continue
+        out.append(k)
+    return tuple(out)
 
 
 def _rule(rule_id: str, messages: list[str], flows: list[str], key_exprs: Iterable[str]) -> dict:
@@ -225,6 +255,14 @@ def policy(site: SiteConfig) -> dict[str, Any]:
             [live] if g.reads_liveliness else [])  # fmt: skip
         add("read-liveliness-tokens", [LIVELINESS_TOKEN], [EGRESS],
             [live] if g.reads_liveliness else [])  # fmt: skip
+        adv_out = adv_keys(_recovering_outputs(g))
+        add("recovery-publish", [PUT, DECLARE_QUERYABLE, LIVELINESS_TOKEN], [INGRESS], adv_out)
+        add("recovery-publish-in", [QUERY, DECLARE_SUBSCRIBER], [EGRESS], adv_out)
+        adv_in = adv_keys(g.reads) if g.recovers else ()
+        add("recovery-read", [DECLARE_SUBSCRIBER, QUERY, LIVELINESS_QUERY,
+                              DECLARE_LIVELINESS_SUBSCRIBER], [INGRESS], adv_in)  # fmt: skip
+        add("recovery-read-data", [PUT, REPLY, DECLARE_QUERYABLE, LIVELINESS_TOKEN], [EGRESS],
+            adv_in)  # fmt: skip
         subjects.append(_subject(site, g.identity))
         policies.append({"id": g.identity, "rules": ids, "subjects": [g.identity]})
     return {"enabled": True, "default_permission": "deny", "rules": rules,

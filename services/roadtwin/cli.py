@@ -36,6 +36,7 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
         motion=args.motion.replace("-", "_"),
         n_tags=args.tags,
         sigma_toa_m=args.sigma_toa,
+        channel=args.channel,
         nlos_share=args.nlos_share,
     )
     for p in written.values():
@@ -55,6 +56,7 @@ def _cmd_locate(args: argparse.Namespace) -> int:
         speed_sigma_mps=args.speed_sigma,
         mode=args.mode,
         coupling=args.coupling,
+        max_gdop=args.max_gdop,
     )
     n, fixes = locate_files(Path(args.anchors), Path(args.input), Path(args.output), opts)
     rejected = rejected_input(fixes)
@@ -221,6 +223,16 @@ def _add_user(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def _cmd_check(args: argparse.Namespace) -> int:
+    """`roadtwin check`: the site file parses and validates, and its store path is usable."""
+    from roadtwin.config import check_site_paths, load_site
+
+    site = load_site(Path(args.config) if args.config else None)
+    check_site_paths(site)
+    print(f"{site.source}: site {site.name!r} OK")
+    return EXIT_OK
+
+
 def _cmd_certs(args: argparse.Namespace) -> int:
     """`roadtwin certs create|user|bus`: a site's OPC UA certificates and users
     (deploy/opcua/), and its bus identities (roadtwin.bus_pki)."""
@@ -235,7 +247,7 @@ def _cmd_certs(args: argparse.Namespace) -> int:
         hosts = args.router_host or ["localhost", "127.0.0.1"]
         pki = bus_pki.create_bus_pki(Path(args.dir), site.name, acl.identities(site),
                                      router_hosts=hosts, passwords=args.passwords,
-                                     force=args.force)  # fmt: skip
+                                     force=args.force, ca_key_dir=args.ca_key_dir)  # fmt: skip
         print(pki.ca)
         print(pki.router)
         for ident in pki.identities:
@@ -313,6 +325,7 @@ def _cmd_up(args: argparse.Namespace) -> int:
         mysql_url=args.mysql,
         duration_s=args.duration,
         secure_bus=not args.insecure_bus,
+        plc_alarms=tuple(args.plc_alarm or ()),
         **({} if args.stop_budget is None else {"stop_budget_s": args.stop_budget}),
     )
 
@@ -433,7 +446,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument(
         "--scenario",
         choices=("paper-lab", "roadway", "many-tags", "indoor", "roof-only", "walls-roof",
-                 "roadway-100", "roadway-tags"),
+                 "roadway-100", "roadway-tags", "indoor-walk", "roadway-vehicle", "roadway8"),
         default="paper-lab",
         help="paper-lab: the paper's 5x3x3 m lab, 4 anchors; roadway: 80 m roadway, 21 anchors; "
         "many-tags: --tags machines for load tests; indoor: cluttered 7x8 m hall, 8 anchors, "
@@ -441,7 +454,9 @@ def build_parser() -> argparse.ArgumentParser:
         "all on the roof at one height; walls-roof: 40 m roadway, 8 anchors on walls and roof "
         "every 5.7 m; roadway-100: 100 m roadway, 21 anchors staggered on walls and roof every "
         "5 m, 3 roadheaders; roadway-tags: that roadway with --tags single tags at 0.3-2.5 m "
-        "(the roadways write their roadway model into anchors.json)",
+        "(the roadways write their roadway model into anchors.json); indoor-walk: the hall, a "
+        "person walking 0-1.9 m/s and stopping, 50 Hz; roadway-vehicle: a shuttle car 0-4 m/s, "
+        "stop and go; roadway8: 40 m, 8 anchors, a roadheader cutting, standing and tramming",
     )
     s.add_argument(
         "--motion",
@@ -464,6 +479,10 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--los", dest="los", action="store_true", help="line of sight only")
     g.add_argument("--nlos", dest="los", action="store_false", help="with NLOS channel (default)")
     s.set_defaults(los=False)
+    s.add_argument("--channel", choices=("nlos", "los", "realistic"), default=None,
+                   help="radio channel (default nlos, or los with --los); realistic: heavy-tailed "
+                   "noise, antenna-pattern biases, anchor clock residuals, burst losses on top "
+                   "of nlos")  # fmt: skip
     s.add_argument("--tags", type=int, default=100, help="machines of many-tags (default 100)")
     s.add_argument("--sigma-toa", type=float, default=None, help="TOA noise std, metres")
     s.add_argument("--nlos-share", type=float, default=None,
@@ -528,8 +547,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="synchronous frames: loose = snapshot fix -> filter (the paper's chain); tight = "
         "the filter updates from the TDOAs of frames of >= 6 anchors; modes = the NLOS mode "
         "bank (per-link clear/obstructed hypotheses with link bias states). auto (default): "
-        "modes for mckf, loose for kf",
+        "modes for mckf, loose for kf. The choice is roadtwin.locator.chain.decide_chain's, as "
+        "the locator service's; a combination no chain runs is an error",
     )
+    s.add_argument("--max-gdop", type=float, default=loc.max_gdop,
+                   help=f"refuse snapshot fixes of a higher GDOP, as [locator] max_gdop "
+                   f"(default {loc.max_gdop})")  # fmt: skip
     s.set_defaults(func=_cmd_locate)
 
     s = sub.add_parser(
@@ -569,6 +592,11 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--sigma-toa", type=float, default=sim_sigma,
                    help=f"TOA noise std, m (default {sim_sigma})")  # fmt: skip
     s.set_defaults(func=_cmd_evaluate)
+
+    s = sub.add_parser("check", help="validate a site file and the paths it names (the "
+                       "store's SQLite file): exit 0 OK, 2 with the key at fault")  # fmt: skip
+    s.add_argument("--config", default=None, help="site file (TOML); default: embedded site")
+    s.set_defaults(func=_cmd_check)
 
     s = sub.add_parser("service", help="run one service: router, uwb-ingest, locator, ...")
     s.add_argument("name")
@@ -611,6 +639,8 @@ def build_parser() -> argparse.ArgumentParser:
                    "and 127.0.0.1)")
     c.add_argument("--passwords", action="store_true",
                    help="also a random password per identity and the router's users.txt")
+    c.add_argument("--ca-key-dir", default=None,
+                   help="the CA private key's own folder (0700; default DIR-ca, never DIR)")
     c.add_argument("--force", action="store_true", help="replace existing certificates")
     c = certs_sub.add_parser("user", help="add or replace a user in a users file (scrypt hash)")
     c.add_argument("--users", required=True, help="users file ([plc.sim] users_file)")
@@ -668,6 +698,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--insecure-bus", action="store_true",
                    help="keep a site's plain-TCP bus as it is (default: mutual TLS, one "
                    "certificate per identity, the generated access control)")
+    s.add_argument("--plc-alarm", action="append", default=None, metavar="[MACHINE:]ALARM",
+                   help="the simulated PLC raises this alarm from its start (methane, estop, "
+                   "fault, hydraulic, oil; every machine without MACHINE:); repeatable")
     s.add_argument("--stop-budget", type=_seconds,
                    default=None, metavar="S",
                    help="seconds a stop waits for the services to exit by themselves before "
@@ -737,4 +770,9 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    _code = main()
+    if sys.argv[1:2] == ["service"]:  # one service's process: skip the teardown (issue 22)
+        from roadtwin.services import exit_now
+
+        exit_now(_code)
+    sys.exit(_code)

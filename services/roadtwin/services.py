@@ -28,7 +28,8 @@ from pathlib import Path
 from types import FrameType
 from typing import TYPE_CHECKING, Any, Generic, Self, TypeVar
 
-from roadtwin import keys
+from roadtwin import keys, registry
+from roadtwin.constants import NS_PER_S
 from roadtwin.errors import RoadtwinError
 from roadtwin.messages import Health, Message
 
@@ -38,34 +39,11 @@ if TYPE_CHECKING:  # pragma: no cover - typing only
 
 _log = logging.getLogger(__name__)
 
-#: Service name -> "module:function" of its main(site, *, stop=None) -> int.
-SERVICES: dict[str, str] = {
-    "router": "roadtwin.router:main",
-    "uwb-ingest": "roadtwin.uwb_ingest.service:main",
-    "locator": "roadtwin.locator.service:main",
-    "pose-fusion": "roadtwin.pose_fusion.service:main",
-    "twin-store": "roadtwin.twin_store.service:main",
-    "archiver": "roadtwin.archive.service:main",
-    "plc-sim": "roadtwin.plc.sim_server:main",
-    "plc-collector": "roadtwin.plc.collector:main",
-    "foxglove": "roadtwin.foxglove_live.service:main",
-    "dashboard": "roadtwin.dashboard.service:main",
-}
+#: Service name -> "module:function" of its main(site, *, stop=None) -> int (roadtwin.registry).
+SERVICES: dict[str, str] = registry.entry_points()
 
-#: Nanoseconds per second.
-NS_PER_S = 1_000_000_000
-
-#: Port offset of each service's Prometheus endpoint from ``[metrics] port``.
-METRICS_PORT_OFFSET: dict[str, int] = {
-    "uwb-ingest": 0,
-    "locator": 1,
-    "pose-fusion": 2,
-    "twin-store": 3,
-    "archiver": 4,
-    "plc-collector": 5,
-    "foxglove": 6,
-    "dashboard": 7,
-}
+#: Port offset of each service's Prometheus endpoint from ``[metrics] port`` (roadtwin.registry).
+METRICS_PORT_OFFSET: dict[str, int] = registry.metrics_offsets()
 
 
 class ServiceError(RoadtwinError):
@@ -466,7 +444,9 @@ class ServiceLoop:
 
         self.bus = bus
         self.latest = LatestValues()
-        self._publisher = BusPublisher(bus, self.latest)
+        # every output on a recovering publisher: a restarted store or archiver gets what it
+        # missed from its cache (issue 22)
+        self._publisher = BusPublisher(bus, self.latest, recover=True)
         token = bus.declare_token(keys.live_key(self.site, self.service, self.instance))
         self._stack.callback(token.close)
         self.serve_latest(keys.health_key(self.site, self.service, self.instance))
@@ -479,13 +459,22 @@ class ServiceLoop:
             self._stack.callback(q.close)
 
     def subscribe(self, key_expr: str, into: Inbox[Any] | Callable[[str, Message], None],
-                  msg_types: Sequence[type[Message]] | None = None) -> Any:  # fmt: skip
+                  msg_types: Sequence[type[Message]] | None = None, *, recover: bool = False,
+                  on_miss: Callable[[str, int], None] | None = None,
+                  history_s: float | None = None) -> Any:  # fmt: skip
         """Subscribe ``key_expr``: each message to the inbox (or to ``into(key, msg)``).
-        Closed when the loop stops, before the final drain."""
+        Closed when the loop stops, before the final drain. recover / on_miss: a recovering
+        subscription (:meth:`roadtwin.bus.Bus.subscribe`; the store and the archiver), asking
+        at the start for ``history_s`` of the past (None: the bus default)."""
         if self.bus is None:
             raise ServiceError(f"{self.service}: subscribe needs a bus")
         callback = (lambda _k, m: into.put(m)) if isinstance(into, Inbox) else into
-        sub = self.bus.subscribe(key_expr, callback, msg_types)
+        if recover:
+            extra: dict[str, Any] = {} if history_s is None else {"history_s": history_s}
+            sub = self.bus.subscribe(key_expr, callback, msg_types, recover=True,
+                                     on_miss=on_miss, **extra)  # fmt: skip
+        else:
+            sub = self.bus.subscribe(key_expr, callback, msg_types)
         self._subs.append(sub)
         return sub
 
@@ -614,6 +603,34 @@ class ServiceLoop:
         return guard.exit_code()
 
 
+#: A warm start (serve_batches ``warm_s``) holds its first batch this long after subscribing,
+#: so the history of every publisher (each answers its own query; late on a loaded host) is
+#: handled as one batch, before the live messages that would make it out of order (s).
+WARM_HOLD_S = 2.0
+#: The history a restarted locator or pose-fusion asks for (s): more than up's restart takes.
+WARM_HISTORY_S = 10.0
+
+
+def _warm_start(loop: ServiceLoop, inbox: Inbox[Any],
+                handle: Callable[[list[Any]], None]) -> Callable[[list[Any]], None]:  # fmt: skip
+    """``handle`` whose first batch waits until WARM_HOLD_S after now, takes everything queued
+    by then and is sorted by time: the recovered history of all publishers in one batch."""
+    start = loop.clock.monotonic()
+    warming = True
+
+    def first_then_handle(batch: list[Any]) -> None:
+        nonlocal warming
+        if warming:
+            warming = False
+            loop.stop.wait(max(0.0, WARM_HOLD_S - (loop.clock.monotonic() - start)))
+            batch = sorted([*batch, *inbox.drain()], key=lambda m: getattr(m, "t_ns", 0))
+            _log.info("%s: warm start with %d message(s) of the last history", loop.service,
+                      len(batch))  # fmt: skip
+        handle(batch)
+
+    return first_then_handle
+
+
 def serve_batches(
     loop: ServiceLoop,
     bus_config: BusConfig,
@@ -626,14 +643,24 @@ def serve_batches(
     on_drop: Callable[[], object],
     period_s: float = 0.0,
     also: Sequence[tuple[str, type[Message]]] = (),
+    warm_s: float = 0.0,
     **run_kw: Any,
 ) -> int:
     """The whole life of a stream service (locator, pose-fusion): messages of ``msg_type`` on
     ``source`` (and of each (key, type) of ``also``) into one bounded inbox, ``handle(batch)``,
-    the latest of ``output`` answered."""
+    the latest of ``output`` answered.
+
+    warm_s > 0 (issue 22): ``source`` is subscribed with recovery, and the last ``warm_s`` of
+    it come from the publishers' caches at the start: a restarted service re-initialises its
+    tracks at once and computes what it missed while it was away (what it published before is
+    then published again, with the same keys and times: the store and the archiver drop it)."""
     with loop.connect(bus_config):
         inbox = loop.inbox(queue_size, on_drop)
-        loop.subscribe(source, inbox, [msg_type])
+        if warm_s > 0:
+            loop.subscribe(source, inbox, [msg_type], recover=True, history_s=warm_s)
+            handle = _warm_start(loop, inbox, handle)
+        else:
+            loop.subscribe(source, inbox, [msg_type])
         for key_expr, extra_type in also:
             loop.subscribe(key_expr, inbox, [extra_type])
         loop.serve_latest(output)
@@ -709,6 +736,24 @@ def resolve(name: str) -> Callable[..., int]:
         )
     module, _, func = target.partition(":")
     return getattr(importlib.import_module(module), func)  # type: ignore[no-any-return]
+
+
+def exit_now(code: int) -> None:
+    """End this service process at once with ``code`` once its ``main`` returned (issue 22):
+    logs and standard streams flushed, interpreter teardown skipped. A service's main has
+    closed what it owns by then (bus session, store, archive footer); the teardown (zenoh's
+    runtime and threads, module cleanup) took 1.3 s more per process on a loaded host, so
+    `roadtwin up`'s stop ran past its budget and needed SIGKILL. Only for a process that
+    runs one service (``python -m roadtwin.cli service NAME``)."""
+    import os
+
+    logging.shutdown()
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):  # closed or gone: nothing left to flush
+            pass
+    os._exit(code)
 
 
 def run_service(name: str, config_path: str | Path | None) -> int:

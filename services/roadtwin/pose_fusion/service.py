@@ -51,6 +51,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from roadtwin import keys
+from roadtwin.config import PoseConfig, SiteSection
 from roadtwin.errors import ConfigError, RoadtwinError
 from roadtwin.geometry.pose import (
     MIN_TAGS,
@@ -63,6 +64,7 @@ from roadtwin.messages import MachinePose, PlcSample, TagFix, TdoaFrame
 from roadtwin.services import (
     NS_PER_S,
     SYSTEM_CLOCK,
+    WARM_HISTORY_S,
     AheadGuard,
     Clock,
     Counters,
@@ -117,6 +119,10 @@ COUNTERS = (
 FIX_FLAG_RESTART = "restart"
 
 
+#: The [pose] defaults, for settings built without a site file (tests, tools).
+_POSE = PoseConfig()
+
+
 @dataclass(frozen=True, eq=False)
 class MachineBody:
     """A machine's tags (ids in order) and their body-frame positions (K, 3)."""
@@ -128,18 +134,20 @@ class MachineBody:
 
 @dataclass(frozen=True, eq=False)
 class PoseSettings:
+    """Everything the service needs; every default is [pose]'s (roadtwin.config.PoseConfig)."""
+
     site: str
     machines: tuple[MachineBody, ...]
-    method: str = "filter"
-    max_tag_skew_ms: float = 100.0
-    stale_ms: float = 500.0
-    fit_rms_degraded_m: float = 0.05
-    fit_rms_bad_m: float = 0.15
-    tag_residual_m: float = 0.10
-    health_interval_s: float = 5.0
-    instance: str = "main"
+    method: str = _POSE.method
+    max_tag_skew_ms: float = _POSE.max_tag_skew_ms
+    stale_ms: float = _POSE.stale_ms
+    fit_rms_degraded_m: float = _POSE.fit_rms_degraded_m
+    fit_rms_bad_m: float = _POSE.fit_rms_bad_m
+    tag_residual_m: float = _POSE.tag_residual_m
+    health_interval_s: float = _POSE.health_interval_s
+    instance: str = _POSE.instance
     #: Fixes dated further ahead of this host's clock are refused ([site] max_ahead_s).
-    max_ahead_s: float = 5.0
+    max_ahead_s: float = SiteSection.max_ahead_s
 
     def __post_init__(self) -> None:
         if self.method not in METHODS:
@@ -414,7 +422,7 @@ def main(
         output=keys.kind_wildcard(settings.site, keys.KIND_POSE), handle=handle,
         queue_size=QUEUE_SIZE, on_drop=lambda: core.count("dropped"),
         also=[(keys.kind_wildcard(settings.site, keys.KIND_PLC), PlcSample)],
-        ready=None if ready is None else lambda: ready(core),
+        warm_s=WARM_HISTORY_S, ready=None if ready is None else lambda: ready(core),
     )  # fmt: skip
 
 

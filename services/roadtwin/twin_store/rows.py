@@ -13,13 +13,13 @@ dashboards query.
 
 from __future__ import annotations
 
-import datetime as _dt
 import json
 import math
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 
 from roadtwin.errors import InputError
+from roadtwin.store_common import t_utc_text
 
 #: Widest id the schema stores (VARCHAR(64) in schemas/sql/mysql/0001_init.sql).
 ID_MAX_CHARS = 64
@@ -33,9 +33,6 @@ TEXT_MAX_CHARS = 1024
 BLOB_MAX_CHARS = 16_000
 #: Largest t_ns accepted: year 2262 (int64 ns overflow), as a sanity bound.
 T_NS_MAX = 2**63 - 1
-
-_EPOCH = _dt.datetime(1970, 1, 1)
-
 
 @dataclass(frozen=True)
 class TableSpec:
@@ -85,13 +82,13 @@ TABLES: dict[str, TableSpec] = {
             "machine_command",
             (
                 "command_id", "site", "machine", "t_ns", "t_utc", "operator", "target",
-                "value_json", "reason",
+                "value_json", "reason", "authenticated", "outcome",
             ),
             ("command_id",),
         ),
         TableSpec(
             "command_result",
-            ("command_id", "t_ns", "site", "machine", "t_utc", "status", "message"),
+            ("command_id", "t_ns", "site", "machine", "t_utc", "status", "message", "check_name"),
             ("command_id", "t_ns"),
         ),
         TableSpec(
@@ -121,14 +118,6 @@ def type_name(msg: object) -> str:
     if isinstance(schema, str) and schema:
         return schema.rsplit(".", 1)[-1]
     return type(msg).__name__
-
-
-def t_utc_text(t_ns: int) -> str:
-    """UTC 'YYYY-MM-DD HH:MM:SS.ffffff' of ns since the epoch (floored to the microsecond).
-
-    Integer arithmetic (no float): the microsecond is exact for any int64 t_ns.
-    """
-    return (_EPOCH + _dt.timedelta(microseconds=t_ns // 1000)).strftime("%Y-%m-%d %H:%M:%S.%f")
 
 
 def _get(msg: object, field: str, what: str) -> object:
@@ -274,7 +263,32 @@ def _machine_command(msg: object) -> Row:
         "target": _text(msg, "target", what, TARGET_MAX_CHARS),
         "value_json": _json(_get(msg, "value", what), f"{what}.value", TEXT_MAX_CHARS),
         "reason": _text(msg, "reason", what, TEXT_MAX_CHARS, empty_ok=True),
+        **command_authentication(msg),
     }
+
+
+#: Verifies a MachineCommand's signature against the operators' keys (True / False), or
+#: None when it cannot tell; set by twin-store (:func:`set_command_verifier`).
+_command_verifier: Callable[[object], bool | None] | None = None
+
+
+def set_command_verifier(verifier: Callable[[object], bool | None] | None) -> None:
+    """The signature check :func:`command_authentication` uses (None: none)."""
+    global _command_verifier
+    _command_verifier = verifier
+
+
+def command_authentication(msg: object) -> Row:
+    """``authenticated`` (1, 0, None = not known) and ``outcome`` of a MachineCommand as the
+    store can tell: unsigned is 0; a signature is checked by the verifier when there is one.
+    A command that does not authenticate is always refused by plc-collector: 'rejected'."""
+    signed = bool(getattr(msg, "signature", "") or getattr(msg, "key_id", ""))
+    ok: bool | None = False
+    if signed:
+        ok = _command_verifier(msg) if _command_verifier is not None else None
+    if ok is None:
+        return {"authenticated": None, "outcome": None}
+    return {"authenticated": int(ok), "outcome": None if ok else "rejected"}
 
 
 def _command_result(msg: object) -> Row:
@@ -285,6 +299,7 @@ def _command_result(msg: object) -> Row:
         **head,
         "status": _text(msg, "status", what, NAME_MAX_CHARS),
         "message": _text(msg, "message", what, TEXT_MAX_CHARS, empty_ok=True),
+        "check_name": str(getattr(msg, "check", "") or "")[:ID_MAX_CHARS],
     }
 
 
