@@ -181,11 +181,17 @@ class FilterParams:
     #: A (re)start assumes the machine stands nearly level: pitch, roll ~ N(0, this^2) (rad).
     start_tilt_sigma_rad: float = np.radians(5.0)
     #: Heading seeds of a start on a roadway, relative to the axis (deg).
-    seed_headings_deg: tuple[float, ...] = (0.0, 180.0, 30.0, -30.0, 150.0, -150.0)
+    seed_headings_deg: tuple[float, ...] = (0.0, 180.0)
     #: Gauss-Newton iterations of a (re)start.
     init_iterations: int = 8
-    #: Spacing of the roadway seeds of a start without snapshot fixes (m of chainage).
+    #: Spacing of the roadway seeds of a start (m of chainage), within seed_window_m of the
+    #: median chainage of the anchors that heard the epoch.
     seed_spacing_m: float = 2.0
+    seed_window_m: float = 6.0
+    #: A start stops trying seeds once one keeps this share of the rows; a failed start is
+    #: retried after start_retry_s (a start costs up to a few hundred updates).
+    start_accept_share: float = 0.9
+    start_retry_s: float = 0.5
 
 
 DEFAULT_PARAMS = FilterParams()
@@ -339,6 +345,7 @@ class MachinePoseFilter:
         self.last_consistent_s = float("nan")
         self.track: list[tuple[float, FloatArray]] = []
         self.last_share = 1.0
+        self.next_start_s = float("nan")
         self.used: set[str] = set()
         self.counters: dict[str, int] = {k: 0 for k in (
             "uwb_epochs", "uwb_applied", "uwb_contradicts", "reinit", "rate_clipped",
@@ -616,6 +623,8 @@ class MachinePoseFilter:
         stale = (not np.isfinite(self.last_consistent_s)) or (
             t_s - self.last_consistent_s > self.params.reinit_after_s)
         if not self.initialised or stale:
+            if np.isfinite(self.next_start_s) and t_s < self.next_start_s:
+                return UwbResult(rows, 0, 0, False, False, False, float("nan"))
             return self._start(t_s, fr, rows)
         self.predict(t_s)
         self.apply_floor()
@@ -677,8 +686,9 @@ class MachinePoseFilter:
         if rw is not None:
             h0 = self.origin_height_m if self.origin_height_m is not None else rw.height_m / 3
             anc = fr.anchors.reshape(-1, 3)
-            ch = station(rw, anc).chainage_m
-            lo, hi = float(np.min(ch)), float(np.max(ch))
+            mid = float(np.median(station(rw, anc).chainage_m))  # the tags are near the anchors
+            half = self.params.seed_window_m
+            lo, hi = max(mid - half, 0.0), min(mid + half, rw.length_m)
             sp = self.params.seed_spacing_m
             for s in np.arange(lo, hi + sp / 2, sp):
                 pt = point_on_floor(rw, s, h0)
@@ -711,10 +721,19 @@ class MachinePoseFilter:
         use &= use[:, 1:].any(axis=1, keepdims=True)
         best: tuple[float, float, FloatArray, FloatArray] | None = None
         keep_b = self.b.copy()
+        heard = fr.valid.sum(axis=1) + 1
+        offered = int(np.sum(np.where(heard >= TOA_DOMAIN_MIN_ANCHORS, heard, heard - 1)))
         for p0, R0 in seeds:
+            if best is not None and best[0] >= pr.start_accept_share * offered:
+                break  # a start that keeps (nearly) every row: no need to try the others
             self.p, self.v, self.R, self.w, self.b = p0.copy(), np.zeros(3), R0.copy(), \
                 np.zeros(3), keep_b.copy()
-            for _ in range(pr.init_iterations):
+            fu, wts = np.zeros(0, bool), np.zeros(0)
+            for it in range(pr.init_iterations):
+                if it == 2 and best is not None:
+                    k = fu & (wts >= KEPT_WEIGHT)
+                    if k.sum() < 0.5 * best[0]:
+                        break  # far behind the best seed so far: not worth refining
                 self.P = P0.copy()
                 fl = self._floor_rows()
                 if fl is not None:
@@ -730,8 +749,9 @@ class MachinePoseFilter:
             if best is None or (score, -rms) > (best[0], -best[1]):
                 best = (score, rms, self.p.copy(), self.R.copy())
         assert best is not None
-        if best[0] < pr.contradict_share * (rows + Fn):
+        if best[0] < pr.contradict_share * offered:
             self.initialised = False
+            self.next_start_s = float(t_s) + pr.start_retry_s
             return UwbResult(rows, 0, int(best[0]), False, True, False, float("nan"))
         self.p, self.R = best[2], best[3]
         self.v, self.w = np.zeros(3), np.zeros(3)
