@@ -130,27 +130,70 @@ T = TypeVar("T")
 
 class Inbox(Generic[T]):
     """The queue between the bus callbacks and the worker: :meth:`put` never blocks; past
-    ``size`` items (0: unbounded) an item is dropped and ``on_drop()`` called, never silent."""
+    ``size`` items (0: unbounded) an item is dropped and ``on_drop()`` called, never silent:
+    the new one, or with ``shed_oldest`` the oldest queued (under overload the freshest
+    work is kept). With ``max_wait_s`` > 0, an item that waited longer than that when taken
+    is shed too, ``on_stale(n)`` told how many (an overloaded worker then works on fresh
+    items instead of catching up on old ones)."""
 
-    def __init__(self, size: int = 0, on_drop: Callable[[], object] | None = None) -> None:
-        self._queue: queue.Queue[T] = queue.Queue(size)
+    def __init__(self, size: int = 0, on_drop: Callable[[], object] | None = None,
+                 shed_oldest: bool = False, max_wait_s: float = 0.0,
+                 on_stale: Callable[[int], object] | None = None) -> None:  # fmt: skip
+        self._queue: queue.Queue[Any] = queue.Queue(size)
         self._on_drop = on_drop
+        self._shed_oldest = shed_oldest
+        self._max_wait_s = max_wait_s
+        self._on_stale = on_stale
+        #: Longest wait of an item taken since the last read of :meth:`pop_lag_s`.
+        self._lag_s = 0.0
 
     def put(self, item: T) -> None:
-        try:
-            self._queue.put_nowait(item)
-        except queue.Full:
-            if self._on_drop is not None:
-                self._on_drop()
+        entry = (time.monotonic(), item) if self._max_wait_s > 0 else item
+        while True:
+            try:
+                self._queue.put_nowait(entry)
+                return
+            except queue.Full:
+                if self._on_drop is not None:
+                    self._on_drop()
+                if not self._shed_oldest:
+                    return
+                try:
+                    self._queue.get_nowait()  # the oldest goes, the new one is kept
+                except queue.Empty:
+                    pass
 
-    def drain(self) -> list[T]:
-        """Everything queued now (without waiting)."""
-        out: list[T] = []
+    def _fresh(self, entries: list[Any]) -> list[T]:
+        if self._max_wait_s <= 0:
+            return entries
+        now = time.monotonic()
+        if entries:
+            self._lag_s = max(self._lag_s, now - entries[0][0])
+        out = [item for t, item in entries if now - t <= self._max_wait_s]
+        if len(out) < len(entries) and self._on_stale is not None:
+            self._on_stale(len(entries) - len(out))
+        return out
+
+    def pop_lag_s(self) -> float:
+        """The longest wait (s) of an item taken since the last call (max_wait_s > 0)."""
+        lag, self._lag_s = self._lag_s, 0.0
+        return lag
+
+    def _drain(self) -> list[Any]:
+        out: list[Any] = []
         while True:
             try:
                 out.append(self._queue.get_nowait())
             except queue.Empty:
                 return out
+
+    def drain(self, shed_stale: bool = True) -> list[T]:
+        """Everything queued now (without waiting); ``shed_stale=False`` keeps what waited
+        longer than max_wait_s too (a warm start's recovered history is old by design)."""
+        entries = self._drain()
+        if shed_stale or self._max_wait_s <= 0:
+            return self._fresh(entries)
+        return [item for _, item in entries]
 
     def take(self, timeout_s: float) -> list[T]:
         """Wait up to ``timeout_s`` for a first item, then take what is queued with it."""
@@ -158,8 +201,7 @@ class Inbox(Generic[T]):
             first = self._queue.get(timeout=timeout_s)
         except queue.Empty:
             return []
-        return [first, *self.drain()]
-
+        return self._fresh([first, *self._drain()])
 
 
 @contextmanager
@@ -207,6 +249,9 @@ class Heartbeat:
         self.errors = 0
         #: Heartbeats published.
         self.sent = 0
+        #: Why the next heartbeat's status is not ok ("" = not said); a service's status
+        #: function sets it (e.g. "overloaded").
+        self.reason = ""
 
     def uptime_s(self) -> float:
         return max(0.0, self.clock.monotonic() - self._started)
@@ -221,6 +266,7 @@ class Heartbeat:
             status=status,  # type: ignore[arg-type]
             uptime_s=self.uptime_s(),
             counters={k: int(v) for k, v in self._counters().items()},
+            reason=self.reason if status != "ok" else "",
         )
 
     def send(self, health: Health) -> None:
@@ -478,8 +524,10 @@ class ServiceLoop:
         self._subs.append(sub)
         return sub
 
-    def inbox(self, size: int = 0, on_drop: Callable[[], object] | None = None) -> Inbox[Any]:
-        return Inbox(size, on_drop)
+    def inbox(self, size: int = 0, on_drop: Callable[[], object] | None = None,
+              shed_oldest: bool = False, max_wait_s: float = 0.0,
+              on_stale: Callable[[int], object] | None = None) -> Inbox[Any]:  # fmt: skip
+        return Inbox(size, on_drop, shed_oldest, max_wait_s, on_stale)
 
     # ---------------------------------------------------------------- publish
 
@@ -623,7 +671,8 @@ def _warm_start(loop: ServiceLoop, inbox: Inbox[Any],
         if warming:
             warming = False
             loop.stop.wait(max(0.0, WARM_HOLD_S - (loop.clock.monotonic() - start)))
-            batch = sorted([*batch, *inbox.drain()], key=lambda m: getattr(m, "t_ns", 0))
+            batch = sorted([*batch, *inbox.drain(shed_stale=False)],
+                           key=lambda m: getattr(m, "t_ns", 0))
             _log.info("%s: warm start with %d message(s) of the last history", loop.service,
                       len(batch))  # fmt: skip
         handle(batch)
@@ -644,23 +693,35 @@ def serve_batches(
     period_s: float = 0.0,
     also: Sequence[tuple[str, type[Message]]] = (),
     warm_s: float = 0.0,
+    shed_oldest: bool = False,
+    max_wait_s: float = 0.0,
+    on_stale: Callable[[int], object] | None = None,
+    sources: Sequence[str] | None = None,
+    on_connected: Callable[[Inbox[Any]], object] | None = None,
     **run_kw: Any,
 ) -> int:
     """The whole life of a stream service (locator, pose-fusion): messages of ``msg_type`` on
     ``source`` (and of each (key, type) of ``also``) into one bounded inbox, ``handle(batch)``,
-    the latest of ``output`` answered.
+    the latest of ``output`` answered. ``sources``: key expressions subscribed instead of
+    ``source`` (a locator shard: its tags' keys); ``on_connected(inbox)`` runs once
+    subscribed (a locator shard declares its claims there); ``shed_oldest``: a full inbox
+    sheds its oldest message for the new one.
 
-    warm_s > 0 (issue 22): ``source`` is subscribed with recovery, and the last ``warm_s`` of
-    it come from the publishers' caches at the start: a restarted service re-initialises its
+    warm_s > 0 (issue 22): the sources are subscribed with recovery, and the last ``warm_s`` of
+    them come from the publishers' caches at the start: a restarted service re-initialises its
     tracks at once and computes what it missed while it was away (what it published before is
     then published again, with the same keys and times: the store and the archiver drop it)."""
     with loop.connect(bus_config):
-        inbox = loop.inbox(queue_size, on_drop)
+        inbox = loop.inbox(queue_size, on_drop, shed_oldest, max_wait_s, on_stale)
+        for key_expr in (source,) if sources is None else sources:
+            if warm_s > 0:
+                loop.subscribe(key_expr, inbox, [msg_type], recover=True, history_s=warm_s)
+            else:
+                loop.subscribe(key_expr, inbox, [msg_type])
         if warm_s > 0:
-            loop.subscribe(source, inbox, [msg_type], recover=True, history_s=warm_s)
             handle = _warm_start(loop, inbox, handle)
-        else:
-            loop.subscribe(source, inbox, [msg_type])
+        if on_connected is not None:
+            on_connected(inbox)
         for key_expr, extra_type in also:
             loop.subscribe(key_expr, inbox, [extra_type])
         loop.serve_latest(output)
