@@ -1,4 +1,9 @@
-"""The pose-fusion service: TagFix of a machine's body tags -> MachinePose.
+"""The pose-fusion service: the machine pose of every machine of the site -> MachinePose.
+
+With ``[pose] method = "filter"`` (the default) it runs the machine pose filter on the body
+tags' TdoaFrames and the machines' PlcSamples (`roadtwin.pose_fusion.filter_core`,
+`roadtwin.geometry.machine_filter`). With ``"rigid"`` or ``"paper"`` it fits the tags' TagFix,
+as described below.
 
 ``main(site_config)`` subscribes ``roadtwin/<site>/tag/*/fix`` and ``machine/*/plc``. :class:`PoseCore` keeps, per
 machine of the site, the latest fix of each body tag. A machine's epoch is complete when every
@@ -462,6 +467,7 @@ def _main_filter(
         msg_type=TdoaFrame, output=keys.kind_wildcard(settings.site, keys.KIND_POSE),
         handle=handle, queue_size=QUEUE_SIZE, on_drop=lambda: core.count("dropped"),
         also=[(keys.kind_wildcard(settings.site, keys.KIND_PLC), PlcSample)],
+        warm_s=WARM_HISTORY_S,  # a restart recovers its input (issue 22)
         ready=None if ready is None else lambda: ready(core),
     )  # fmt: skip
 
