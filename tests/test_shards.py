@@ -348,3 +348,37 @@ def test_the_router_lets_a_shard_publish_its_tags_fixes_only(tmp_path: Path, rou
                                b.fix(site.name, tag="M0001F", seq=2), watcher)  # fmt: skip
         b.refused_then_control(s1, [b.fix(site.name, tag="M0004G")], s0,
                                b.fix(site.name, tag="M0004G", seq=2), watcher)  # fmt: skip
+
+
+def test_two_locators_claiming_one_tag_are_reported(tmp_path: Path) -> None:
+    import sys
+    import tomllib
+
+    sc = many_tags(6, site="paper_lab")
+    site_path = _site(tmp_path, sc, {})
+    site = load_site(site_path)
+    shared = sorted(site.tags)[0]
+    files = []
+    for inst in ("a", "b"):
+        data = tomllib.loads(site_path.read_text(encoding="utf-8"))
+        data["locator"].update(instance=inst, shard_index=0, shard_tags=[shared])
+        f = tmp_path / f"site.{inst}.toml"
+        f.write_text(dump_toml(data), encoding="utf-8")
+        files.append(f)
+    sink = Sink()
+    with Stack(site_path) as stack:
+        stack.start_services(["router"])
+        with Bus(site.bus).open() as bus:
+            bus.subscribe("roadtwin/cap/**", sink)
+            for inst, f in zip(("a", "b"), files, strict=True):
+                stack.start(f"locator@{inst}", [sys.executable, "-m", "roadtwin.cli", "service",
+                                                "locator", "--config", str(f)])  # fmt: skip
+
+            def reported(inst: str) -> bool:
+                with sink.lock:
+                    h = sink.health.get(("locator", inst))
+                return (h is not None and h.counters.get("shard_conflicts", 0) >= 1
+                        and h.status == "degraded" and h.reason == "shard_conflict")  # fmt: skip
+
+            assert wait_until(lambda: reported("a") and reported("b"), WAIT_S)
+        stack.stop()
