@@ -58,7 +58,15 @@ from roadtwin.locator.chain import (
 from roadtwin.locator.settings import LocatorSettings, settings_from_site
 from roadtwin.locator.snapshot import SNAPSHOT_REASONS
 from roadtwin.messages import TagFix, TdoaFrame
-from roadtwin.services import SYSTEM_CLOCK, AheadGuard, Clock, Counters, ServiceLoop, serve_batches
+from roadtwin.services import (
+    SYSTEM_CLOCK,
+    WARM_HISTORY_S,
+    AheadGuard,
+    Clock,
+    Counters,
+    ServiceLoop,
+    serve_batches,
+)
 
 if TYPE_CHECKING:  # pragma: no cover - typing only
     from roadtwin.config import SiteConfig
@@ -441,6 +449,7 @@ def main(
         status=status, ready=None if ready is None else lambda: ready(core),
         shed_oldest=True, max_wait_s=site.locator.max_lag_ms / 1000.0, on_stale=stale,
         sources=sources, on_connected=connected,
+        warm_s=WARM_HISTORY_S,  # a restart recovers its input (issue 22)
     )  # fmt: skip
 
 

@@ -59,6 +59,7 @@ from roadtwin.messages import MachinePose, PlcSample, TagFix, TdoaFrame
 from roadtwin.services import (
     NS_PER_S,
     SYSTEM_CLOCK,
+    WARM_HISTORY_S,
     AheadGuard,
     Clock,
     Counters,
@@ -426,7 +427,7 @@ def main(
         output=keys.kind_wildcard(settings.site, keys.KIND_POSE), handle=handle,
         queue_size=QUEUE_SIZE, on_drop=lambda: core.count("dropped"),
         also=[(keys.kind_wildcard(settings.site, keys.KIND_PLC), PlcSample)],
-        ready=None if ready is None else lambda: ready(core),
+        warm_s=WARM_HISTORY_S, ready=None if ready is None else lambda: ready(core),
         shed_oldest=True, max_wait_s=MAX_WAIT_S,
         on_stale=lambda n: core.count("shed_stale", n), status=status,
     )  # fmt: skip
