@@ -16,6 +16,7 @@ import signal
 import socket
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import pytest
@@ -54,6 +55,15 @@ def _site(tmp: Path, scenario: Scenario, overrides: dict) -> Path:
     return write_local_site(tmp / "site.toml", tmp / "var", base=base, overrides=ov)
 
 
+def _start(stack: Stack, names: list[str]) -> None:
+    """Start the services and wait for each one's first Health: `up` starts them all at once
+    (issue 22), but these tests send UDP, which nobody recovers if ingest is not bound yet."""
+    stack.start_services(names)
+    for proc in stack.procs:
+        if proc.name != "router":
+            assert stack.wait_health(proc, WAIT_S), f"{proc.name}: no Health"
+
+
 class Sink:
     """Everything on roadtwin/cap/** seen by a client session."""
 
@@ -78,10 +88,26 @@ class Sink:
             return -1 if h is None else int(h.counters.get(name, -1))
 
 
-def _send(site_path: Path, scenario: Scenario, seconds: float, stop: threading.Event | None = None):
+def _send(site_path: Path, scenario: Scenario, seconds: float, stop: threading.Event | None = None,
+          seq_offset: int = 0):
     site = load_site(site_path)
-    load = loadgen.prepare_for_site(site, seconds, scenario=scenario, channel=ChannelConfig.los())
+    load = loadgen.prepare_for_site(site, seconds, scenario=scenario, channel=ChannelConfig.los(),
+                                    seq_offset=seq_offset)  # fmt: skip
     return load, loadgen.send(load, loadgen.target_of(site), stop)
+
+
+#: The measured run's sequence numbers start here; a warm-up run (seq 0 ..) goes first.
+MEASURED_SEQ = 100
+
+
+def _warm_up(site_path: Path, scenario: Scenario, seen: Callable[[], set[str]]) -> None:
+    """One second of blinks until every tag has been seen once: the services declare a
+    publisher per key at its first message, and a put before the router has told the new
+    publisher of the subscribers is not delivered (zenoh matching), so the measured run
+    starts with every publisher matched."""
+    tags = set(load_site(site_path).tags)
+    _send(site_path, scenario, 1.0)
+    assert wait_until(lambda: seen() >= tags, WAIT_S), tags - seen()
 
 
 def test_shard_split_is_stable_disjoint_and_keeps_machines_together() -> None:
@@ -105,12 +131,18 @@ def test_two_locators_own_disjoint_tags_and_every_fix_arrives_once(tmp_path: Pat
     assert plans[0].own | plans[1].own == set(site.tags)
     sink = Sink()
     with Stack(site_path) as stack:
-        stack.start_services(["router", "locator@shard0", "locator@shard1", "uwb-ingest"])
+        _start(stack, ["router", "locator@shard0", "locator@shard1", "uwb-ingest"])
         with Bus(site.bus).open() as bus:
             bus.subscribe("roadtwin/cap/**", sink)
-            load, _sent = _send(site_path, sc, 3.0)
+            _warm_up(site_path, sc, lambda: {f.tag for f in list(sink.fixes)})
+            load, _sent = _send(site_path, sc, 3.0, seq_offset=MEASURED_SEQ)
             blinks = sum(load.blinks.values())
-            assert wait_until(lambda: len(sink.fixes) >= 0.95 * blinks, WAIT_S), len(sink.fixes)
+
+            def measured() -> list[TagFix]:
+                with sink.lock:
+                    return [f for f in sink.fixes if f.seq >= MEASURED_SEQ]
+
+            assert wait_until(lambda: len(measured()) >= 0.95 * blinks, WAIT_S), len(measured())
             time.sleep(1.0)  # anything duplicated would have arrived by now
             published = [sink.counter("locator", f"shard{i}", "fixes_published") for i in range(2)]
             conflicts = [sink.counter("locator", f"shard{i}", "shard_conflicts") for i in range(2)]
@@ -118,6 +150,7 @@ def test_two_locators_own_disjoint_tags_and_every_fix_arrives_once(tmp_path: Pat
     with sink.lock:
         keys = [(f.tag, f.seq) for f in sink.fixes]
     assert len(keys) == len(set(keys)), "a fix arrived twice"
+    keys = [k for k in keys if k[1] >= MEASURED_SEQ]
     assert {t for t, _ in keys} == set(site.tags)
     assert all(p > 0 for p in published) and conflicts == [0, 0]
     by_tag: dict[str, int] = {}
@@ -135,7 +168,7 @@ def test_a_killed_locator_is_reported_and_its_tags_taken_over(tmp_path: Path) ->
     sink = Sink()
     stop = threading.Event()
     with Stack(site_path) as stack:
-        stack.start_services(["router", "locator@shard0", "locator@shard1", "uwb-ingest"])
+        _start(stack, ["router", "locator@shard0", "locator@shard1", "uwb-ingest"])
         with Bus(site.bus).open() as bus:
             bus.subscribe("roadtwin/cap/**", sink)
             sender = threading.Thread(target=_send, args=(site_path, sc, 40.0, stop))
@@ -169,21 +202,27 @@ def test_ingest_on_two_processes_loses_nothing(tmp_path: Path) -> None:
     site = load_site(site_path)
     sink = Sink()
     with Stack(site_path) as stack:
-        stack.start_services(["router", "uwb-ingest@shard0", "uwb-ingest@shard1"])
+        _start(stack, ["router", "uwb-ingest@shard0", "uwb-ingest@shard1"])
         with Bus(site.bus).open() as bus:
             bus.subscribe("roadtwin/cap/**", sink)
-            load, sent = _send(site_path, sc, 3.0)
+            _warm_up(site_path, sc, lambda: {f.tag for f in list(sink.frames)})
+            time.sleep(1.0)
+            before = sum(max(sink.counter("uwb-ingest", f"shard{i}", "datagrams_received"), 0)
+                         for i in range(2))  # fmt: skip
+            load, sent = _send(site_path, sc, 3.0, seq_offset=MEASURED_SEQ)
             blinks = sum(load.blinks.values())
             assert sent.send_errors == 0
-            assert wait_until(lambda: len(sink.frames) >= blinks, WAIT_S), (
-                len(sink.frames),
-                blinks,
-            )
+
+            def measured() -> list[TdoaFrame]:
+                with sink.lock:
+                    return [f for f in sink.frames if f.seq >= MEASURED_SEQ]
+
+            assert wait_until(lambda: len(measured()) >= blinks, WAIT_S), (len(measured()), blinks)
             time.sleep(1.0)
 
             def settled() -> bool:
                 return sum(max(sink.counter("uwb-ingest", f"shard{i}", "datagrams_received"), 0)
-                           for i in range(2)) == sent.datagrams  # fmt: skip
+                           for i in range(2)) >= before + sent.datagrams  # fmt: skip
 
             assert wait_until(settled, WAIT_S)
             forwarded = [sink.counter("uwb-ingest", f"shard{i}", "datagrams_forwarded")
@@ -193,7 +232,8 @@ def test_ingest_on_two_processes_loses_nothing(tmp_path: Path) -> None:
         assert stack.stop(), [(p.name, p.popen.returncode, p.killed) for p in stack.procs]
     with sink.lock:
         keys = [(f.tag, f.seq) for f in sink.frames]
-    assert len(keys) == len(set(keys)) == blinks
+    assert len(keys) == len(set(keys))  # no frame twice
+    assert len([k for k in keys if k[1] >= MEASURED_SEQ]) == blinks  # and none lost
     assert all(r > 0 for r in received), received  # both processes took datagrams
     assert sum(forwarded) > 0  # and handed the other shard's on
 
@@ -367,7 +407,7 @@ def test_two_locators_claiming_one_tag_are_reported(tmp_path: Path) -> None:
         files.append(f)
     sink = Sink()
     with Stack(site_path) as stack:
-        stack.start_services(["router"])
+        _start(stack, ["router"])
         with Bus(site.bus).open() as bus:
             bus.subscribe("roadtwin/cap/**", sink)
             for inst, f in zip(("a", "b"), files, strict=True):

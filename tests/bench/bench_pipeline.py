@@ -98,6 +98,9 @@ def _run(scenario: Scenario, seconds: float, tmp: Path, *, with_db_poll: bool, l
     lock = threading.Lock()
     with Stack(site_path) as stack:
         stack.start_services(_services(locators, ingest, store=with_db_poll or lab))
+        for proc in stack.procs:  # `up` starts all at once (issue 22); UDP is not recovered
+            if proc.name != "router":
+                stack.wait_health(proc, 60.0)
         from roadtwin.bus import Bus
 
         def on_msg(_key: str, msg: Message) -> None:

@@ -79,11 +79,12 @@ class Load:
 def prepare(
     scenario: Scenario, seconds: float, *, epoch_ns: int, secrets: dict[str, bytes] | None,
     start_unix_ns: int, seed: int = 0, channel: ChannelConfig | None = None,
-    limit: int | None = None, sim: Any = None,
+    limit: int | None = None, sim: Any = None, seq_offset: int = 0,
 ) -> Load:  # fmt: skip
     """Simulate ``seconds`` of ``scenario`` (or take ``sim``, its simulation) and encode every
     heard (blink, anchor) as one datagram for a run starting at ``start_unix_ns`` (limit:
-    encode only the first ones)."""
+    encode only the first ones; seq_offset: added to every blink's sequence number, so a run
+    can follow another)."""
     sim = sim if sim is not None else simulate(scenario, seconds, seed, channel)
     rec = sim.records
     offset_ps = (start_unix_ns - epoch_ns) * PS_PER_NS
@@ -103,7 +104,7 @@ def prepare(
     for k in range(n):
         b, a = int(b_idx[k]), int(a_idx[k])
         anchor = anchors[a]
-        report = AnchorReport(tag=tags[int(tag_of[b])], seq=int(seq_of[b]) % 2**32,
+        report = AnchorReport(tag=tags[int(tag_of[b])], seq=(int(seq_of[b]) + seq_offset) % 2**32,
                               anchor=anchor, rx_ps=offset_ps + rel_ps[k])  # fmt: skip
         mac = None
         if secrets is not None:
@@ -122,6 +123,7 @@ def prepare(
 def prepare_for_site(
     site: SiteConfig, seconds: float, *, scenario: Scenario | None = None, seed: int = 0,
     channel: ChannelConfig | None = None, clock_ns: Callable[[], int] = time.time_ns,
+    seq_offset: int = 0,
 ) -> Load:  # fmt: skip
     """:func:`prepare` for the site file (its scenario, anchors' keys and epoch), the start
     chosen so that encoding is done by then: the encoding rate is probed, then extrapolated."""
@@ -139,7 +141,8 @@ def prepare_for_site(
                     limit=PROBE_DATAGRAMS, sim=sim)  # fmt: skip
     per_dgram = (time.perf_counter() - t0) / max(len(probe.data), 1)
     start = clock_ns() + int((1.5 * per_dgram * total + START_MARGIN_S) * NS_PER_S)
-    load = prepare(sc, seconds, epoch_ns=epoch, secrets=secrets, start_unix_ns=start, sim=sim)
+    load = prepare(sc, seconds, epoch_ns=epoch, secrets=secrets, start_unix_ns=start, sim=sim,
+                   seq_offset=seq_offset)  # fmt: skip
     late = (clock_ns() - start) / 1e9
     if late > 0:
         _log.warning("loadgen: encoding took %.2f s longer than planned; the first blinks go "
