@@ -8,7 +8,7 @@ processes (`roadtwin up` starts them, each with its ``process_index``):
   (source address and port) to one of them, always the same one, so an anchor's datagrams stay
   in order and its MAC counters rise within one process;
 - the blinks of a tag are assembled by ONE process, the owner of its shard (the locator's
-  stable hash, :func:`roadtwin.locator.shard.shard_of` of the tag's machine): a process that
+  stable hash, :func:`roadtwin.sharding.shard_of` of the tag's machine): a process that
   receives a datagram of another shard's tag hands it, untouched and with its arrival time,
   to the owner over a local datagram socket (Linux abstract namespace, one name per site, port
   and process; the owner takes only what a process of its own user sent, SCM_CREDENTIALS, and
@@ -26,7 +26,7 @@ import os
 import socket
 from typing import TYPE_CHECKING, Any
 
-from roadtwin.locator.shard import shard_of, tag_keys
+from roadtwin.sharding import shard_of, tag_keys
 from roadtwin.uwb_wire import HEADER_BYTES, MAGIC
 
 if TYPE_CHECKING:  # pragma: no cover - typing only
