@@ -1,7 +1,7 @@
 """Build step of the wheel: the twin view's npm packages go into the package, at build time.
 
 Everything else is in pyproject.toml. A wheel (``python -m build --wheel``, ``pip wheel .``)
-gets the files of three.js that the page loads (``roadtwin/dashboard/static/app.js`` imports
+gets the files of three.js and uPlot that the page loads (``roadtwin/dashboard/static/app.js`` imports
 ``three`` and ``three/addons/controls/OrbitControls.js``) copied from ``node_modules/`` (``npm
 ci`` puts them there; ``ROADTWIN_NODE_MODULES`` names another folder) into
 ``roadtwin/dashboard/vendor/three/``; nothing of node_modules is committed. The SQL migrations
@@ -28,6 +28,13 @@ VENDOR_FILES = {
         "build/three.module.js",
         "build/three.core.js",
         "examples/jsm/controls/OrbitControls.js",
+    ),
+    # the charts (roadtwin/dashboard/static/chart.js imports it; index.html links its CSS)
+    "uplot": (
+        "LICENSE",
+        "package.json",
+        "dist/uPlot.esm.js",
+        "dist/uPlot.min.css",
     ),
 }
 #: Where they go inside the package.

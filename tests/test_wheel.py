@@ -34,6 +34,8 @@ def test_wheel_carries_the_page(tmp_path: Path) -> None:
     for rel in ("build/three.module.js", "build/three.core.js",
                 "examples/jsm/controls/OrbitControls.js", "LICENSE"):  # fmt: skip
         assert VENDOR + rel in names, rel
+    for rel in ("dist/uPlot.esm.js", "dist/uPlot.min.css", "LICENSE"):  # the charts
+        assert "roadtwin/dashboard/vendor/uplot/" + rel in names, rel
     for page in ("index.html", "app.js", "chart.js", "style.css"):
         assert f"roadtwin/dashboard/static/{page}" in names
     # the twin store's migrations (roadtwin.twin_store.migrations falls back to this copy)
