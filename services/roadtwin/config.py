@@ -16,6 +16,7 @@ import dataclasses
 import itertools
 import logging
 import math
+import os
 import tomllib
 import typing
 from collections.abc import Mapping
@@ -29,6 +30,7 @@ from numpy.typing import NDArray
 
 from roadtwin import keys
 from roadtwin.bus_config import AuthConfig, BusConfig, TlsConfig
+from roadtwin.constants import DEFAULT_HEALTH_INTERVAL_S, DEFAULT_MAX_AHEAD_S
 from roadtwin.errors import ConfigError
 from roadtwin.geometry.chan import ANCHOR_RANK_RTOL
 from roadtwin.geometry.nlos_prior import NlosModeModel
@@ -79,7 +81,7 @@ class SiteSection:
     #: How far ahead of the receiving host's own clock a message's time may be (s). Every
     #: service refuses and counts (``rejected_future``) input dated further ahead, so one
     #: poisoned time cannot move a watermark or a "latest" (issue 10).
-    max_ahead_s: float = 5.0
+    max_ahead_s: float = DEFAULT_MAX_AHEAD_S
     #: Deprecated (issue 20): the roadway is [site.roadway] (SiteConfig.roadway). An old file's
     #: axis line, from axis_start_m towards axis_end_m, is converted to it at load.
     axis_start_m: tuple[float, ...] = ()
@@ -165,8 +167,22 @@ class IngestConfig:
     #: A MAC counter (the sender's Unix time, us) further than this from this host's clock is
     #: refused as stale (s): replay protection that survives an ingest restart.
     mac_window_s: float = 5.0
-    health_interval_s: float = 5.0
+    health_interval_s: float = DEFAULT_HEALTH_INTERVAL_S
     instance: str = "main"
+    #: A blink closes when the anchors of the tag's last this many blinks have all reported
+    #: (who can hear it, learnt), else at blink_timeout_ms; 0: wait for every anchor.
+    hearing_memory: int = 8
+    #: Datagrams read from the socket in one go before assembling them (batched reads).
+    batch_datagrams: int = 256
+    #: uwb-ingest processes `roadtwin up` starts on the one UDP port (SO_REUSEPORT), blink
+    #: assembly sharded by tag; 0: one per core beyond the first, at most 4 (uwb_ingest.shard).
+    processes: int = 1
+    #: This process's index (0 .. processes - 1; `roadtwin up` sets it per process).
+    process_index: int = 0
+    #: Datagrams that waited in the socket's queue longer than this are shed, counted
+    #: ``shed_stale`` (overload: the fresh ones are assembled), and Health says "degraded"
+    #: (overloaded); 0: never (ms). A blink's datagrams normally wait < 10 ms.
+    max_lag_ms: float = 300.0
 
 
 #: Choices of [locator] solver / filter (and of `roadtwin locate --solver / --filter`).
@@ -269,12 +285,27 @@ class LocatorConfig:
     #: new episode's bias N(mean, sigma^2) (m), the extra spread of an obstructed reception
     #: (m), the share of gross errors, hypotheses kept (NlosModeModel holds the defaults).
     nlos: NlosModeModel = field(default_factory=NlosModeModel)
-    health_interval_s: float = 5.0
+    health_interval_s: float = DEFAULT_HEALTH_INTERVAL_S
     #: Service: a micro-batch of pending frames is solved at most this often (ms).
     batch_ms: float = 5.0
-    #: Service: frames waiting for the worker; beyond this they are dropped and counted.
+    #: Service: frames waiting for the worker; beyond this the OLDEST is shed and counted
+    #: (``dropped``), so the freshest frames are located under overload.
     queue_size: int = 10_000
     instance: str = "main"
+    #: Locator instances `roadtwin up` starts, each owning shard i of this many of the tags
+    #: (stable hash, locator.shard); 0: one per core, at most 4.
+    shards: int = 1
+    #: This instance's shard (0-based) of ``shards``; -1: every tag (one locator for all).
+    shard_index: int = -1
+    #: Or the tags this instance owns, by id (overrides shard_index).
+    shard_tags: tuple[str, ...] = ()
+    #: Take over the tags of shard (shard_index + 1) % shards while its instance is gone
+    #: (its liveliness tokens vanished), and hand them back when it returns.
+    takeover: bool = False
+    #: Frames that waited longer than this are shed unlocated (``shed_stale``): under overload
+    #: the freshest frames are located (ms); 0: never. A frame normally waits < batch_ms + a
+    #: batch's solve.
+    max_lag_ms: float = 300.0
     #: A track silent for longer than this is re-initialised at its next snapshot fix (s).
     max_silence_s: float = 2.0
     #: A snapshot fix whose geometric dilution of precision, GDOP = sqrt(tr cov) / sigma_toa,
@@ -308,7 +339,7 @@ class PoseConfig:
     fit_rms_bad_m: float = 0.15
     #: A used tag whose fix is this far from the fitted pose is flagged "tag_residual:<tag>" (m).
     tag_residual_m: float = 0.10
-    health_interval_s: float = 5.0
+    health_interval_s: float = DEFAULT_HEALTH_INTERVAL_S
     instance: str = "main"
 
 
@@ -323,7 +354,7 @@ class StoreConfig:
     spool_dir: str = ""
     batch_size: int = 500
     flush_interval_ms: float = 1000.0
-    health_interval_s: float = 5.0
+    health_interval_s: float = DEFAULT_HEALTH_INTERVAL_S
     #: MySQL url with DDL rights (migrations, partitions); "" = use url.
     admin_url: str = ""
     admin_password_file: str = ""
@@ -368,7 +399,7 @@ class FoxgloveConfig:
     tls_private_key: str = ""
     #: Messages queued per client before its oldest is dropped (a slow client loses data).
     backlog: int = 1024
-    health_interval_s: float = 5.0
+    health_interval_s: float = DEFAULT_HEALTH_INTERVAL_S
     instance: str = "main"
 
 
@@ -427,8 +458,23 @@ class DashboardConfig:
     boom_length_m: float = 1.2
     cutting_head_radius_m: float = 0.3
     cutting_head_length_m: float = 0.5
-    health_interval_s: float = 5.0
+    health_interval_s: float = DEFAULT_HEALTH_INTERVAL_S
     instance: str = "main"
+    #: PLC values older than this (their OPC UA source time) are shown stale (s).
+    plc_stale_after_s: float = 5.0
+    #: Guidance tolerances (docs/dashboard.md): transverse and vertical offset from the design
+    #: (m), heading and pitch against the design heading and grade (deg).
+    tolerance_transverse_m: float = 0.15
+    tolerance_vertical_m: float = 0.15
+    tolerance_heading_deg: float = 2.0
+    tolerance_pitch_deg: float = 2.0
+    #: Design height of the machine's origin over the floor (m; 0 = half the body height).
+    design_height_m: float = 0.0
+    #: Chainage of the face (m; negative = the site defines none: no distance to the face).
+    face_chainage_m: float = -1.0
+    #: Longest shelve of an alarm (s); events kept for the page's event log.
+    alarm_shelve_max_s: float = 3600.0
+    alarm_log_events: int = 200
 
 
 @dataclass(frozen=True)
@@ -476,6 +522,10 @@ class PlcSimConfig:
     start_unix_ns: int = 0
     #: SIGUSR1: the server drops out for this long, then comes back (fault tests) (s).
     dropout_s: float = 5.0
+    #: Alarms the simulator raises from its start (demos, tests): ``ALARM`` (every machine) or
+    #: ``MACHINE:ALARM``, ALARM one of roadtwin.plc.sim_server.SIM_ALARMS (methane, estop,
+    #: fault, hydraulic, oil).
+    alarms: tuple[str, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -508,7 +558,7 @@ class PlcConfig:
     reconnect_max_s: float = 10.0
     #: Longest wait for one OPC UA request (s).
     request_timeout_s: float = 4.0
-    health_interval_s: float = 5.0
+    health_interval_s: float = DEFAULT_HEALTH_INTERVAL_S
     instance: str = "main"
     sim: PlcSimConfig = field(default_factory=PlcSimConfig)
     commands: PlcCommandsConfig = field(default_factory=lambda: PlcCommandsConfig())
@@ -857,6 +907,10 @@ def _locator(r: _Reader, value: Any) -> LocatorConfig:
     r.positive(locator, "locator", "speed_sigma_mps")
     r.positive(locator, "locator", "batch_ms", "queue_size", "max_silence_s", "max_gdop")
     r.positive(locator, "locator", "site_margin_m", allow_zero=True)
+    r.positive(locator, "locator", "shards", "max_lag_ms", allow_zero=True)
+    if not -1 <= locator.shard_index < max(locator.shards, 1):
+        raise r.error("locator.shard_index", f"expected -1 (every tag) or 0 .. shards - 1 = "
+                      f"{max(locator.shards, 1) - 1}, got {locator.shard_index}")  # fmt: skip
     # checked here, before NlosModeModel checks them, so the error names the key
     merged = {**dataclasses.asdict(locator.nlos), **nlos_values}
 
@@ -1042,6 +1096,19 @@ def _bus(r: _Reader, value: Any) -> tuple[BusConfig, BusConfig | None, AclSettin
 
 
 PLC_POLICIES = ("None", "Basic256Sha256", "Aes256_Sha256_RsaPss")
+#: OPC UA message security modes (roadtwin.plc.security.MODES maps them to asyncua's).
+PLC_MODES = ("Sign", "SignAndEncrypt")
+
+
+def check_server_policy(entry: str) -> None:
+    """ConfigError unless ``entry`` is ``None`` or ``POLICY:MODE`` ([plc.sim] policies); the
+    names only, so that reading a site file needs no asyncua (roadtwin.plc.security maps them)."""
+    policy, _, mode = entry.partition(":")
+    if entry != "None" and (policy not in PLC_POLICIES[1:] or mode not in PLC_MODES):
+        raise ConfigError(
+            f"security policy {entry!r}: expected None or POLICY:MODE with POLICY in "
+            f"{', '.join(PLC_POLICIES[1:])} and MODE in {', '.join(PLC_MODES)}"
+        )
 
 
 def _opc_endpoint(r: _Reader, value: str, key: str) -> None:
@@ -1126,6 +1193,20 @@ class PlcCommandsConfig:
     operators: Mapping[str, OperatorGrant] = field(default_factory=dict)
     #: Machine -> its command list (target names); a machine not named has every target.
     machines: Mapping[str, tuple[str, ...]] = field(default_factory=dict)
+    #: Targets whose commands take the collector's safety lane (a lane of their own that a
+    #: flood of other commands cannot fill); a numeric target set to a value that does not
+    #: move the machine (a speed to 0) takes it too. Names not among the targets are ignored.
+    safety_targets: tuple[str, ...] = ("stop_cutting", "stop_travel", "emergency_stop_request")
+    #: Authenticated commands per key and lane: a token bucket (refill per s, burst);
+    #: beyond it refused (check rate_limited).
+    identity_rate_per_s: float = 10.0
+    identity_burst: int = 20
+    #: Refusals per claimed identity that get their own audit row, log line and answer (a
+    #: token bucket); beyond it they are counted per window in command_reject_summary.
+    reject_detail_per_s: float = 5.0
+    reject_detail_burst: int = 20
+    #: Commands waiting for their signature check, per key and lane (oldest dropped beyond).
+    lane_size: int = 64
 
     def machine_targets(self, machine: str) -> tuple[str, ...]:
         return self.machines.get(machine, tuple(self.targets))
@@ -1180,6 +1261,8 @@ def _plc_commands(r: _Reader, value: Any, machine_ids: list[str]) -> PlcCommands
     operators_v, machines_v = table.pop("operators", None), table.pop("machines", None)
     cfg = r.section(PlcCommandsConfig, table, key)
     r.positive(cfg, key, "max_age_s", "methane_limit_pct", "rate_window_s")
+    r.positive(cfg, key, "identity_rate_per_s", "identity_burst", "reject_detail_per_s",
+               "reject_detail_burst", "lane_size")
     targets = cfg.targets
     if targets_v is not None:
         targets = {r.ident(n, f"{key}.targets.{n}"): _command_target(r, n, v, f"{key}.targets.{n}")
@@ -1238,11 +1321,9 @@ def _plc(r: _Reader, value: Any, machine_ids: list[str]) -> PlcConfig:
     r.positive(sim, "plc.sim", "update_interval_ms", "dropout_s")
     r.positive(sim, "plc.sim", "start_unix_ns", allow_zero=True)
     _opc_endpoint(r, sim.endpoint, "plc.sim.endpoint")
-    from roadtwin.plc.security import server_policy_type  # asyncua only when [plc] is read
-
     for i, entry in enumerate(sim.policies):
         try:
-            server_policy_type(entry)
+            check_server_policy(entry)
         except ConfigError as exc:
             raise r.error(f"plc.sim.policies[{i}]", str(exc)) from None
     if plc.machine and plc.machine not in machine_ids:
@@ -1323,6 +1404,8 @@ def parse_site(data: Mapping[str, Any], source: str = "<site>") -> SiteConfig:
     r.positive(ingest, "ingest", "tdoa_margin_m", "clock_epoch_unix_ns", allow_zero=True)
     r.positive(ingest, "ingest", "max_behind_s", "seq_resync_reports", "seq_resync_window_ms")
     r.positive(ingest, "ingest", "seq_reorder_ms", allow_zero=True)
+    r.positive(ingest, "ingest", "hearing_memory", "processes", "max_lag_ms", allow_zero=True)
+    r.positive(ingest, "ingest", "batch_datagrams")
     if not ingest.seq_window < ingest.seq_restart_gap < 2**31:
         raise r.error("ingest.seq_restart_gap", "need seq_window < seq_restart_gap < 2**31")
     if not 1 <= ingest.seq_resync_anchors <= min(ingest.seq_resync_reports, len(anchor_ids)):
@@ -1434,6 +1517,10 @@ def _dashboard(r: _Reader, value: Any) -> DashboardConfig:
                "cutting_head_length_m", "health_interval_s")  # fmt: skip
     r.positive(d, "dashboard", "roadway_width_m", "roadway_height_m", "roadway_length_m",
                "body_length_m", "body_width_m", "body_height_m", allow_zero=True)  # fmt: skip
+    r.positive(d, "dashboard", "plc_stale_after_s", "tolerance_transverse_m",
+               "tolerance_vertical_m", "tolerance_heading_deg", "tolerance_pitch_deg",
+               "alarm_shelve_max_s", "alarm_log_events")  # fmt: skip
+    r.positive(d, "dashboard", "design_height_m", allow_zero=True)
     r.ident(d.instance, "dashboard.instance")
     return d
 
@@ -1473,3 +1560,49 @@ def load_site(path: str | Path | None = None) -> SiteConfig:
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{source}: invalid TOML: {exc}") from None
     return parse_site(data, source)
+
+
+# --------------------------------------------------------------------------------------------
+# The site check's look at the disk (issue 22): what the site file names must be usable.
+
+
+def _writable_file_path(path: Path) -> str | None:
+    """Why a file at ``path`` cannot be created or written (None: it can). Tried, not
+    guessed from mode bits (root passes those): the nearest existing folder gets a probe
+    file, an existing file is opened for appending (nothing written)."""
+    if path.is_dir():
+        return f"{path} is a directory"
+    if path.exists():
+        try:
+            with open(path, "ab"):
+                pass
+        except OSError as exc:
+            return f"{path} cannot be written: {exc.strerror or exc}"
+        return None
+    parent = path.parent
+    while not parent.exists():
+        if parent == parent.parent:
+            break
+        parent = parent.parent
+    if not parent.is_dir():
+        return f"{parent} is not a directory"
+    probe = parent / f".roadtwin-check-{os.getpid()}"
+    try:
+        fd = os.open(probe, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as exc:
+        return f"cannot create files in {parent}: {exc.strerror or exc}"
+    return None
+
+
+def check_site_paths(site: SiteConfig) -> None:
+    """ConfigError naming the key when a path the site's services write is unusable: the
+    store's SQLite file (``[store] sqlite_path``, when ``[store] url`` is empty). Run by
+    ``roadtwin check`` and before ``roadtwin up`` starts anything, so a bad path fails at
+    once, with its key, not 10 s into the run."""
+    if not site.store.url:
+        why = _writable_file_path(Path(site.store.sqlite_path))
+        if why is not None:
+            raise ConfigError(f"{site.source}: [store] sqlite_path = {site.store.sqlite_path!r}:"
+                              f" {why}")

@@ -28,7 +28,8 @@ from pathlib import Path
 from types import FrameType
 from typing import TYPE_CHECKING, Any, Generic, Self, TypeVar
 
-from roadtwin import keys
+from roadtwin import keys, registry
+from roadtwin.constants import NS_PER_S
 from roadtwin.errors import RoadtwinError
 from roadtwin.messages import Health, Message
 
@@ -38,34 +39,11 @@ if TYPE_CHECKING:  # pragma: no cover - typing only
 
 _log = logging.getLogger(__name__)
 
-#: Service name -> "module:function" of its main(site, *, stop=None) -> int.
-SERVICES: dict[str, str] = {
-    "router": "roadtwin.router:main",
-    "uwb-ingest": "roadtwin.uwb_ingest.service:main",
-    "locator": "roadtwin.locator.service:main",
-    "pose-fusion": "roadtwin.pose_fusion.service:main",
-    "twin-store": "roadtwin.twin_store.service:main",
-    "archiver": "roadtwin.archive.service:main",
-    "plc-sim": "roadtwin.plc.sim_server:main",
-    "plc-collector": "roadtwin.plc.collector:main",
-    "foxglove": "roadtwin.foxglove_live.service:main",
-    "dashboard": "roadtwin.dashboard.service:main",
-}
+#: Service name -> "module:function" of its main(site, *, stop=None) -> int (roadtwin.registry).
+SERVICES: dict[str, str] = registry.entry_points()
 
-#: Nanoseconds per second.
-NS_PER_S = 1_000_000_000
-
-#: Port offset of each service's Prometheus endpoint from ``[metrics] port``.
-METRICS_PORT_OFFSET: dict[str, int] = {
-    "uwb-ingest": 0,
-    "locator": 1,
-    "pose-fusion": 2,
-    "twin-store": 3,
-    "archiver": 4,
-    "plc-collector": 5,
-    "foxglove": 6,
-    "dashboard": 7,
-}
+#: Port offset of each service's Prometheus endpoint from ``[metrics] port`` (roadtwin.registry).
+METRICS_PORT_OFFSET: dict[str, int] = registry.metrics_offsets()
 
 
 class ServiceError(RoadtwinError):
@@ -152,27 +130,70 @@ T = TypeVar("T")
 
 class Inbox(Generic[T]):
     """The queue between the bus callbacks and the worker: :meth:`put` never blocks; past
-    ``size`` items (0: unbounded) an item is dropped and ``on_drop()`` called, never silent."""
+    ``size`` items (0: unbounded) an item is dropped and ``on_drop()`` called, never silent:
+    the new one, or with ``shed_oldest`` the oldest queued (under overload the freshest
+    work is kept). With ``max_wait_s`` > 0, an item that waited longer than that when taken
+    is shed too, ``on_stale(n)`` told how many (an overloaded worker then works on fresh
+    items instead of catching up on old ones)."""
 
-    def __init__(self, size: int = 0, on_drop: Callable[[], object] | None = None) -> None:
-        self._queue: queue.Queue[T] = queue.Queue(size)
+    def __init__(self, size: int = 0, on_drop: Callable[[], object] | None = None,
+                 shed_oldest: bool = False, max_wait_s: float = 0.0,
+                 on_stale: Callable[[int], object] | None = None) -> None:  # fmt: skip
+        self._queue: queue.Queue[Any] = queue.Queue(size)
         self._on_drop = on_drop
+        self._shed_oldest = shed_oldest
+        self._max_wait_s = max_wait_s
+        self._on_stale = on_stale
+        #: Longest wait of an item taken since the last read of :meth:`pop_lag_s`.
+        self._lag_s = 0.0
 
     def put(self, item: T) -> None:
-        try:
-            self._queue.put_nowait(item)
-        except queue.Full:
-            if self._on_drop is not None:
-                self._on_drop()
+        entry = (time.monotonic(), item) if self._max_wait_s > 0 else item
+        while True:
+            try:
+                self._queue.put_nowait(entry)
+                return
+            except queue.Full:
+                if self._on_drop is not None:
+                    self._on_drop()
+                if not self._shed_oldest:
+                    return
+                try:
+                    self._queue.get_nowait()  # the oldest goes, the new one is kept
+                except queue.Empty:
+                    pass
 
-    def drain(self) -> list[T]:
-        """Everything queued now (without waiting)."""
-        out: list[T] = []
+    def _fresh(self, entries: list[Any]) -> list[T]:
+        if self._max_wait_s <= 0:
+            return entries
+        now = time.monotonic()
+        if entries:
+            self._lag_s = max(self._lag_s, now - entries[0][0])
+        out = [item for t, item in entries if now - t <= self._max_wait_s]
+        if len(out) < len(entries) and self._on_stale is not None:
+            self._on_stale(len(entries) - len(out))
+        return out
+
+    def pop_lag_s(self) -> float:
+        """The longest wait (s) of an item taken since the last call (max_wait_s > 0)."""
+        lag, self._lag_s = self._lag_s, 0.0
+        return lag
+
+    def _drain(self) -> list[Any]:
+        out: list[Any] = []
         while True:
             try:
                 out.append(self._queue.get_nowait())
             except queue.Empty:
                 return out
+
+    def drain(self, shed_stale: bool = True) -> list[T]:
+        """Everything queued now (without waiting); ``shed_stale=False`` keeps what waited
+        longer than max_wait_s too (a warm start's recovered history is old by design)."""
+        entries = self._drain()
+        if shed_stale or self._max_wait_s <= 0:
+            return self._fresh(entries)
+        return [item for _, item in entries]
 
     def take(self, timeout_s: float) -> list[T]:
         """Wait up to ``timeout_s`` for a first item, then take what is queued with it."""
@@ -180,8 +201,7 @@ class Inbox(Generic[T]):
             first = self._queue.get(timeout=timeout_s)
         except queue.Empty:
             return []
-        return [first, *self.drain()]
-
+        return self._fresh([first, *self._drain()])
 
 
 @contextmanager
@@ -229,6 +249,9 @@ class Heartbeat:
         self.errors = 0
         #: Heartbeats published.
         self.sent = 0
+        #: Why the next heartbeat's status is not ok ("" = not said); a service's status
+        #: function sets it (e.g. "overloaded").
+        self.reason = ""
 
     def uptime_s(self) -> float:
         return max(0.0, self.clock.monotonic() - self._started)
@@ -243,6 +266,7 @@ class Heartbeat:
             status=status,  # type: ignore[arg-type]
             uptime_s=self.uptime_s(),
             counters={k: int(v) for k, v in self._counters().items()},
+            reason=self.reason if status != "ok" else "",
         )
 
     def send(self, health: Health) -> None:
@@ -466,7 +490,9 @@ class ServiceLoop:
 
         self.bus = bus
         self.latest = LatestValues()
-        self._publisher = BusPublisher(bus, self.latest)
+        # every output on a recovering publisher: a restarted store or archiver gets what it
+        # missed from its cache (issue 22)
+        self._publisher = BusPublisher(bus, self.latest, recover=True)
         token = bus.declare_token(keys.live_key(self.site, self.service, self.instance))
         self._stack.callback(token.close)
         self.serve_latest(keys.health_key(self.site, self.service, self.instance))
@@ -479,18 +505,29 @@ class ServiceLoop:
             self._stack.callback(q.close)
 
     def subscribe(self, key_expr: str, into: Inbox[Any] | Callable[[str, Message], None],
-                  msg_types: Sequence[type[Message]] | None = None) -> Any:  # fmt: skip
+                  msg_types: Sequence[type[Message]] | None = None, *, recover: bool = False,
+                  on_miss: Callable[[str, int], None] | None = None,
+                  history_s: float | None = None) -> Any:  # fmt: skip
         """Subscribe ``key_expr``: each message to the inbox (or to ``into(key, msg)``).
-        Closed when the loop stops, before the final drain."""
+        Closed when the loop stops, before the final drain. recover / on_miss: a recovering
+        subscription (:meth:`roadtwin.bus.Bus.subscribe`; the store and the archiver), asking
+        at the start for ``history_s`` of the past (None: the bus default)."""
         if self.bus is None:
             raise ServiceError(f"{self.service}: subscribe needs a bus")
         callback = (lambda _k, m: into.put(m)) if isinstance(into, Inbox) else into
-        sub = self.bus.subscribe(key_expr, callback, msg_types)
+        if recover:
+            extra: dict[str, Any] = {} if history_s is None else {"history_s": history_s}
+            sub = self.bus.subscribe(key_expr, callback, msg_types, recover=True,
+                                     on_miss=on_miss, **extra)  # fmt: skip
+        else:
+            sub = self.bus.subscribe(key_expr, callback, msg_types)
         self._subs.append(sub)
         return sub
 
-    def inbox(self, size: int = 0, on_drop: Callable[[], object] | None = None) -> Inbox[Any]:
-        return Inbox(size, on_drop)
+    def inbox(self, size: int = 0, on_drop: Callable[[], object] | None = None,
+              shed_oldest: bool = False, max_wait_s: float = 0.0,
+              on_stale: Callable[[int], object] | None = None) -> Inbox[Any]:  # fmt: skip
+        return Inbox(size, on_drop, shed_oldest, max_wait_s, on_stale)
 
     # ---------------------------------------------------------------- publish
 
@@ -614,6 +651,35 @@ class ServiceLoop:
         return guard.exit_code()
 
 
+#: A warm start (serve_batches ``warm_s``) holds its first batch this long after subscribing,
+#: so the history of every publisher (each answers its own query; late on a loaded host) is
+#: handled as one batch, before the live messages that would make it out of order (s).
+WARM_HOLD_S = 2.0
+#: The history a restarted locator or pose-fusion asks for (s): more than up's restart takes.
+WARM_HISTORY_S = 10.0
+
+
+def _warm_start(loop: ServiceLoop, inbox: Inbox[Any],
+                handle: Callable[[list[Any]], None]) -> Callable[[list[Any]], None]:  # fmt: skip
+    """``handle`` whose first batch waits until WARM_HOLD_S after now, takes everything queued
+    by then and is sorted by time: the recovered history of all publishers in one batch."""
+    start = loop.clock.monotonic()
+    warming = True
+
+    def first_then_handle(batch: list[Any]) -> None:
+        nonlocal warming
+        if warming:
+            warming = False
+            loop.stop.wait(max(0.0, WARM_HOLD_S - (loop.clock.monotonic() - start)))
+            batch = sorted([*batch, *inbox.drain(shed_stale=False)],
+                           key=lambda m: getattr(m, "t_ns", 0))
+            _log.info("%s: warm start with %d message(s) of the last history", loop.service,
+                      len(batch))  # fmt: skip
+        handle(batch)
+
+    return first_then_handle
+
+
 def serve_batches(
     loop: ServiceLoop,
     bus_config: BusConfig,
@@ -626,14 +692,36 @@ def serve_batches(
     on_drop: Callable[[], object],
     period_s: float = 0.0,
     also: Sequence[tuple[str, type[Message]]] = (),
+    warm_s: float = 0.0,
+    shed_oldest: bool = False,
+    max_wait_s: float = 0.0,
+    on_stale: Callable[[int], object] | None = None,
+    sources: Sequence[str] | None = None,
+    on_connected: Callable[[Inbox[Any]], object] | None = None,
     **run_kw: Any,
 ) -> int:
     """The whole life of a stream service (locator, pose-fusion): messages of ``msg_type`` on
     ``source`` (and of each (key, type) of ``also``) into one bounded inbox, ``handle(batch)``,
-    the latest of ``output`` answered."""
+    the latest of ``output`` answered. ``sources``: key expressions subscribed instead of
+    ``source`` (a locator shard: its tags' keys); ``on_connected(inbox)`` runs once
+    subscribed (a locator shard declares its claims there); ``shed_oldest``: a full inbox
+    sheds its oldest message for the new one.
+
+    warm_s > 0 (issue 22): the sources are subscribed with recovery, and the last ``warm_s`` of
+    them come from the publishers' caches at the start: a restarted service re-initialises its
+    tracks at once and computes what it missed while it was away (what it published before is
+    then published again, with the same keys and times: the store and the archiver drop it)."""
     with loop.connect(bus_config):
-        inbox = loop.inbox(queue_size, on_drop)
-        loop.subscribe(source, inbox, [msg_type])
+        inbox = loop.inbox(queue_size, on_drop, shed_oldest, max_wait_s, on_stale)
+        for key_expr in (source,) if sources is None else sources:
+            if warm_s > 0:
+                loop.subscribe(key_expr, inbox, [msg_type], recover=True, history_s=warm_s)
+            else:
+                loop.subscribe(key_expr, inbox, [msg_type])
+        if warm_s > 0:
+            handle = _warm_start(loop, inbox, handle)
+        if on_connected is not None:
+            on_connected(inbox)
         for key_expr, extra_type in also:
             loop.subscribe(key_expr, inbox, [extra_type])
         loop.serve_latest(output)
@@ -709,6 +797,24 @@ def resolve(name: str) -> Callable[..., int]:
         )
     module, _, func = target.partition(":")
     return getattr(importlib.import_module(module), func)  # type: ignore[no-any-return]
+
+
+def exit_now(code: int) -> None:
+    """End this service process at once with ``code`` once its ``main`` returned (issue 22):
+    logs and standard streams flushed, interpreter teardown skipped. A service's main has
+    closed what it owns by then (bus session, store, archive footer); the teardown (zenoh's
+    runtime and threads, module cleanup) took 1.3 s more per process on a loaded host, so
+    `roadtwin up`'s stop ran past its budget and needed SIGKILL. Only for a process that
+    runs one service (``python -m roadtwin.cli service NAME``)."""
+    import os
+
+    logging.shutdown()
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):  # closed or gone: nothing left to flush
+            pass
+    os._exit(code)
 
 
 def run_service(name: str, config_path: str | Path | None) -> int:

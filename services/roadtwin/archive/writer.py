@@ -36,7 +36,6 @@ from __future__ import annotations
 
 import contextlib
 import datetime as dt
-import functools
 import json
 import os
 from collections.abc import Mapping, Sequence
@@ -49,10 +48,11 @@ from mcap.writer import CompressionType, Writer
 
 from roadtwin import __version__, keys
 from roadtwin.archive import foxglove
+from roadtwin.constants import NS_PER_S
 from roadtwin.errors import ConfigError, InputError
 from roadtwin.geometry.roadway import Roadway
 from roadtwin.messages import Message
-from roadtwin.schemas_gen import render, schema_for
+from roadtwin.schemas_gen import message_schema_bytes  # re-exported (its former home)
 
 #: Bytes of an MCAP Message record besides its payload: opcode 1 + length 8 + channel 2 +
 #: sequence 4 + log_time 8 + publish_time 8. Used to estimate the size of the open chunk.
@@ -71,7 +71,6 @@ DEFAULT_FLUSH_S = 1.0
 #: The mcap Writer must never cut chunks on its own (we cut them, to know what is on disk).
 _NEVER_CHUNK = 1 << 62
 
-NS_PER_S = 1_000_000_000
 
 _COMPRESSION = {
     "zstd": CompressionType.ZSTD,
@@ -94,12 +93,6 @@ def file_stamp(t_ns: int) -> str:
     return t.strftime("%Y%m%dT%H%M%S.%fZ")
 
 
-@functools.cache
-def message_schema_bytes(msg_type: type[Message]) -> bytes:
-    """The JSON Schema of a message class as stored in the MCAP Schema record (canonical text)."""
-    return render(schema_for(msg_type)).encode("utf-8")
-
-
 class _OpenFile:
     """One .mcap file being written, with its channels."""
 
@@ -114,6 +107,7 @@ class _OpenFile:
         self.pending_messages = 0
         self.pending_since_ns: int | None = None  # log time of the oldest message not on disk
         self.sequence: dict[int, int] = {}  # channel id -> last sequence number written
+        self.messages_cut = 0  # bus messages of this file in chunks handed to the OS
 
 
 class ArchiveWriter:
@@ -278,14 +272,24 @@ class ArchiveWriter:
     def abandon(self) -> int:
         """Give up the open file after a disk error, without writing more to it (its end has
         no summary nor footer: readers take it as cut short). Returns the messages lost with
-        it (written but not yet on disk); the next write opens a new file."""
+        it (written but not yet on disk); the next write opens a new file. A file that holds no
+        message on disk (a full disk refused its first chunk) is removed: no empty files."""
         f, self._file = self._file, None
         if f is None:
             return 0
         lost = f.pending_messages
         with contextlib.suppress(OSError):  # flushing buffered bytes may fail again
             f.stream.close()
+        if f.messages_cut == 0:
+            self._remove(f.path)
         return lost
+
+    def _remove(self, path: Path) -> None:
+        """Remove a file that holds no message (issue 22: a full disk left one per retry)."""
+        with contextlib.suppress(OSError):
+            path.unlink()
+        if path in self.files:
+            self.files.remove(path)
 
     def __enter__(self) -> ArchiveWriter:
         return self
@@ -336,6 +340,7 @@ class ArchiveWriter:
         except OSError:
             with contextlib.suppress(OSError):
                 stream.close()
+            self._remove(path)
             raise
         f = _OpenFile(path, stream, writer, log_ns)
         self._file = f
@@ -414,6 +419,7 @@ class ArchiveWriter:
         if self.fsync:
             os.fsync(f.stream.fileno())
         self.messages_on_disk += f.pending_messages
+        f.messages_cut += f.pending_messages
         f.pending_bytes = 0
         f.pending_messages = 0
         f.pending_since_ns = None

@@ -23,6 +23,13 @@ as ``<severity>:<name>:<StatusCodeName>`` (a node that cannot be resolved or mon
 ``bad:methane_pct:BadNodeIdUnknown``, on every sample), so a bad node is reported, not dropped.
 A bad node whose value is null is absent from ``values``.
 
+Outages on the record (issue 22): when the link is lost, or the PLC cannot be reached (at the
+start too), one sample of quality "bad" without values is emitted at once, flagged
+``bad:<name>:BadNoCommunication`` for each mapped node and ``no_communication`` (counted in
+``outages``), so the store says the values were unknown from then on; the first sample after
+the reconnection (the new subscription's initial values, dated no earlier than the moment of
+the reconnection) ends it with its own quality and ``gap_ms:<ms>``.
+
 Node map: a NodeId string (``ns=2;s=...``, ``ns=3;i=...``, ``nsu=URI;s=...``) or a browse path
 from the Objects folder, ``/2:RH1/2:Cutter/2:Current`` (each element ``NS:Name``).
 
@@ -43,6 +50,7 @@ from typing import Any
 
 from asyncua import Client, Node, ua
 
+from roadtwin.config import PlcConfig, SiteSection
 from roadtwin.errors import RoadtwinError
 from roadtwin.messages import PlcSample
 from roadtwin.plc import security as sec
@@ -61,35 +69,44 @@ POLL_S = 0.1
 COUNTERS = (
     "connects", "connect_failures", "disconnects", "gaps", "gap_ms_total", "notifications",
     "samples", "duplicates", "rejected_future", "nodes_unresolved", "values_invalid",
-    "writes", "write_failures", "callback_errors",
+    "writes", "write_failures", "callback_errors", "outages",
 )  # fmt: skip
+#: The OPC UA status of every node while the PLC cannot be reached (issue 22).
+NO_COMMUNICATION = "BadNoCommunication"
+#: Flag of the sample that starts an outage.
+FLAG_NO_COMMUNICATION = "no_communication"
 
 
 class PlcError(RoadtwinError):
     """A PLC link problem (connection refused, security, bad node map)."""
 
 
+#: The [plc] defaults, for settings built without a site file (tests, tools).
+_PLC = PlcConfig()
+
+
 @dataclass(frozen=True)
 class ClientSettings:
-    """One machine's PLC link (built from the site's [plc] by the collector)."""
+    """One machine's PLC link (built from the site's [plc] by the collector); every default is
+    [plc]'s (roadtwin.config.PlcConfig)."""
 
     site: str
     machine: str
     endpoint: str
     nodes: Mapping[str, str]
-    security_policy: str = "Basic256Sha256"
-    security_mode: str = "SignAndEncrypt"
-    username: str = ""
+    security_policy: str = _PLC.security_policy
+    security_mode: str = _PLC.security_mode
+    username: str = _PLC.username
     password: str = field(default="", repr=False)
-    certificate: str = ""
-    private_key: str = ""
-    server_certificate: str = ""
-    trusted_dir: str = ""
-    sample_interval_ms: float = 500.0
-    reconnect_min_s: float = 0.5
-    reconnect_max_s: float = 10.0
-    request_timeout_s: float = 4.0
-    max_ahead_s: float = 5.0
+    certificate: str = _PLC.certificate
+    private_key: str = _PLC.private_key
+    server_certificate: str = _PLC.server_certificate
+    trusted_dir: str = _PLC.trusted_dir
+    sample_interval_ms: float = _PLC.sample_interval_ms
+    reconnect_min_s: float = _PLC.reconnect_min_s
+    reconnect_max_s: float = _PLC.reconnect_max_s
+    request_timeout_s: float = _PLC.request_timeout_s
+    max_ahead_s: float = SiteSection.max_ahead_s
 
 
 @dataclass(frozen=True)
@@ -188,6 +205,8 @@ class PlcClient:
         self._initial = True
         self.last_t_ns = -1
         self._gap_from_ns: int | None = None
+        #: An outage sample was emitted and no sample has ended it yet.
+        self._in_outage = False
         for text in settings.nodes.values():
             parse_node(text)  # a bad entry is a configuration error, at once
 
@@ -294,6 +313,7 @@ class PlcClient:
                 await self.connect()
             except PlcError as exc:
                 self.counters["connect_failures"] += 1
+                self._outage()
                 if str(exc) != self.last_error:
                     _log.warning("plc %s: cannot connect to %s: %s (retrying every <= %.1f s)",
                                  m, self.settings.endpoint, exc, self.settings.reconnect_max_s)  # fmt: skip
@@ -315,11 +335,39 @@ class PlcClient:
                 self.counters["disconnects"] += 1
                 self._gap_from_ns = self.last_t_ns if self.last_t_ns >= 0 else None
                 _log.warning("plc %s: connection to %s lost; reconnecting", m, self.settings.endpoint)
+                self._outage()
             await self.disconnect()
             if not stop.is_set():
                 await _wait(stop, delay)
 
     # ---------------------------------------------------------------- samples
+
+    def _outage(self) -> None:
+        """The start of an outage on the record: one "bad" sample without values, now (once
+        per outage; the next real sample ends it)."""
+        if self._in_outage:
+            return
+        t_ns = max(self._clock_ns(), self.last_t_ns + 1)
+        names = list(self.settings.nodes)
+        flags = [f"bad:{n}:{NO_COMMUNICATION}" for n in names[:MAX_NODE_FLAGS]]
+        if len(names) > MAX_NODE_FLAGS:
+            flags.append(f"more_not_good:{len(names) - MAX_NODE_FLAGS}")
+        flags.append(FLAG_NO_COMMUNICATION)
+        if self._gap_from_ns is None and self.last_t_ns >= 0:
+            self._gap_from_ns = self.last_t_ns
+        self._in_outage = True
+        self.counters["outages"] += 1
+        sample = PlcSample(site=self.settings.site, machine=self.settings.machine, t_ns=t_ns,
+                           values={}, quality="bad", flags=flags)  # fmt: skip
+        self.last_t_ns = t_ns
+        self.counters["samples"] += 1
+        _log.warning("plc %s: values unknown from now on (%s)", self.settings.machine,
+                     NO_COMMUNICATION)  # fmt: skip
+        try:
+            self._on_sample(sample)
+        except Exception:
+            self.counters["callback_errors"] += 1
+            _log.exception("plc %s: sample callback failed", self.settings.machine)
 
     def _on_item(self, node: Node, dv: ua.DataValue) -> None:
         name = self._name_of.get(node.nodeid)
@@ -351,6 +399,8 @@ class PlcClient:
             # node keeps the time it last changed, e.g. a set-point written long ago)
             self._initial = False
             newest = max(groups)
+            if self._in_outage:  # the values as they are now: they end the outage
+                newest = max(newest, self.last_t_ns + 1, self._clock_ns())
             groups = {newest: [item for g in groups.values() for item in g]}
         for t_ns in sorted(groups):
             for name, dv in groups[t_ns]:
@@ -400,6 +450,7 @@ class PlcClient:
         sample = PlcSample(site=self.settings.site, machine=self.settings.machine, t_ns=t_ns,
                            values=values, quality=worst, flags=flags)  # fmt: skip
         self.last_t_ns = t_ns
+        self._in_outage = False
         self.counters["samples"] += 1
         try:
             self._on_sample(sample)

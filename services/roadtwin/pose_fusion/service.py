@@ -1,4 +1,9 @@
-"""The pose-fusion service: TagFix of a machine's body tags -> MachinePose.
+"""The pose-fusion service: the machine pose of every machine of the site -> MachinePose.
+
+With ``[pose] method = "filter"`` (the default) it runs the machine pose filter on the body
+tags' TdoaFrames and the machines' PlcSamples (`roadtwin.pose_fusion.filter_core`,
+`roadtwin.geometry.machine_filter`). With ``"rigid"`` or ``"paper"`` it fits the tags' TagFix,
+as described below.
 
 ``main(site_config)`` subscribes ``roadtwin/<site>/tag/*/fix`` and ``machine/*/plc``. :class:`PoseCore` keeps, per
 machine of the site, the latest fix of each body tag. A machine's epoch is complete when every
@@ -46,6 +51,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from roadtwin import keys
+from roadtwin.config import PoseConfig, SiteSection
 from roadtwin.errors import ConfigError, RoadtwinError
 from roadtwin.geometry.pose import (
     MIN_TAGS,
@@ -58,6 +64,7 @@ from roadtwin.messages import MachinePose, PlcSample, TagFix, TdoaFrame
 from roadtwin.services import (
     NS_PER_S,
     SYSTEM_CLOCK,
+    WARM_HISTORY_S,
     AheadGuard,
     Clock,
     Counters,
@@ -79,6 +86,9 @@ NS_PER_MS = 1_000_000
 #: Fixes waiting for the loop; beyond this they are dropped and counted (a few seconds of a
 #: large site: 100 tags at 10 Hz).
 QUEUE_SIZE = 10_000
+#: Under overload the oldest queued fix makes room for the new one, and a fix that waited
+#: longer than this (s) is shed (``shed_stale``): the freshest poses go out (issue 24).
+MAX_WAIT_S = 0.5
 #: The paper's model (eq. 22-23) names its tags E, F, G.
 PAPER_TAGS = ("E", "F", "G")
 
@@ -92,6 +102,7 @@ COUNTERS = (
     "fixes_received",
     "poses_published",
     "dropped",
+    "shed_stale",
     "rejected_site",
     "rejected_unknown_tag",
     "rejected_out_of_order",
@@ -112,6 +123,10 @@ COUNTERS = (
 FIX_FLAG_RESTART = "restart"
 
 
+#: The [pose] defaults, for settings built without a site file (tests, tools).
+_POSE = PoseConfig()
+
+
 @dataclass(frozen=True, eq=False)
 class MachineBody:
     """A machine's tags (ids in order) and their body-frame positions (K, 3)."""
@@ -123,18 +138,20 @@ class MachineBody:
 
 @dataclass(frozen=True, eq=False)
 class PoseSettings:
+    """Everything the service needs; every default is [pose]'s (roadtwin.config.PoseConfig)."""
+
     site: str
     machines: tuple[MachineBody, ...]
-    method: str = "filter"
-    max_tag_skew_ms: float = 100.0
-    stale_ms: float = 500.0
-    fit_rms_degraded_m: float = 0.05
-    fit_rms_bad_m: float = 0.15
-    tag_residual_m: float = 0.10
-    health_interval_s: float = 5.0
-    instance: str = "main"
+    method: str = _POSE.method
+    max_tag_skew_ms: float = _POSE.max_tag_skew_ms
+    stale_ms: float = _POSE.stale_ms
+    fit_rms_degraded_m: float = _POSE.fit_rms_degraded_m
+    fit_rms_bad_m: float = _POSE.fit_rms_bad_m
+    tag_residual_m: float = _POSE.tag_residual_m
+    health_interval_s: float = _POSE.health_interval_s
+    instance: str = _POSE.instance
     #: Fixes dated further ahead of this host's clock are refused ([site] max_ahead_s).
-    max_ahead_s: float = 5.0
+    max_ahead_s: float = SiteSection.max_ahead_s
 
     def __post_init__(self) -> None:
         if self.method not in METHODS:
@@ -404,12 +421,20 @@ def main(
             return
         loop.publish_all(poses, core.count, "poses_published")
 
+    def status(now: dict[str, int], last: dict[str, int]) -> str:
+        """"degraded", reason overloaded, when fixes were shed since the last heartbeat."""
+        shed = any(now.get(c, 0) > last.get(c, 0) for c in ("shed_stale", "dropped"))
+        loop.beat.reason = "overloaded" if shed else ""
+        return "degraded" if shed else "ok"
+
     return serve_batches(
         loop, site.bus, source=keys.kind_wildcard(settings.site, keys.KIND_FIX), msg_type=TagFix,
         output=keys.kind_wildcard(settings.site, keys.KIND_POSE), handle=handle,
         queue_size=QUEUE_SIZE, on_drop=lambda: core.count("dropped"),
         also=[(keys.kind_wildcard(settings.site, keys.KIND_PLC), PlcSample)],
-        ready=None if ready is None else lambda: ready(core),
+        warm_s=WARM_HISTORY_S, ready=None if ready is None else lambda: ready(core),
+        shed_oldest=True, max_wait_s=MAX_WAIT_S,
+        on_stale=lambda n: core.count("shed_stale", n), status=status,
     )  # fmt: skip
 
 
@@ -442,6 +467,7 @@ def _main_filter(
         msg_type=TdoaFrame, output=keys.kind_wildcard(settings.site, keys.KIND_POSE),
         handle=handle, queue_size=QUEUE_SIZE, on_drop=lambda: core.count("dropped"),
         also=[(keys.kind_wildcard(settings.site, keys.KIND_PLC), PlcSample)],
+        warm_s=WARM_HISTORY_S,  # a restart recovers its input (issue 22)
         ready=None if ready is None else lambda: ready(core),
     )  # fmt: skip
 

@@ -15,7 +15,10 @@ Shift report, for one machine over one shift [t0, t1):
   above ``cutting_above`` (booleans are 1/0), each interval capped at ``plc_gap_s``;
 - alarms: PLC variables whose name contains alarm / estop / emergency / fault: rising edges
   (0 -> non-zero) and time active;
-- commands: count per outcome.
+- PLC outages (issue 22): a sample of quality "bad" after one that was not starts an outage,
+  the next "good" sample ends it (or the shift's end): ``plc_outages`` and ``plc_outage_s``;
+- commands: count per outcome; the unauthenticated (forged, unsigned) counted apart;
+- the twin view's alarms (alarm_event): raised per priority, acknowledged, shelved.
 
 Positioning health, per tag: fixes, fixes per second (n / span, and the 5th percentile of the
 per-second counts), anchors heard (mean, min), share of fixes flagged NLOS, the filter's own
@@ -41,8 +44,8 @@ MOVING_MPS = 0.01
 #: Largest interval between PLC samples counted as continuous (s).
 PLC_GAP_S = 5.0
 #: Default PLC variable and threshold of "cutting" (issue 12: cutting motor current).
-CUTTING_VAR = "cutter_current_a"
-CUTTING_ABOVE = 10.0
+from roadtwin.stats.defaults import CUTTING_ABOVE, CUTTING_VAR  # noqa: E402 (the parser's too)
+
 #: PLC variable names containing one of these are alarms.
 ALARM_WORDS = ("alarm", "estop", "emergency", "fault")
 NS = 1_000_000_000
@@ -165,8 +168,25 @@ def shift_plc_summary(
     totals = {
         "time_cutting_s": (cut or 0) / NS,
         "alarm_events": int(alarms["rising_edges"].sum()) if alarms.height else 0,
+        **plc_outages(p, t1_ns),
     }
     return totals, alarms
+
+
+def plc_outages(plc: pl.LazyFrame, t1_ns: int) -> dict[str, float | int]:
+    """``plc_outages`` (count) and ``plc_outage_s`` (total) of the samples in ``plc``: from a
+    "bad" sample after one that was not, to the next "good" one (or ``t1_ns``)."""
+    q = (
+        plc.group_by("t_ns").agg(pl.col("quality").first()).sort("t_ns")
+        .with_columns(bad=pl.col("quality") == "bad",
+                      next_good=pl.when(pl.col("quality") == "good").then(pl.col("t_ns"))
+                      .backward_fill())
+        .filter(pl.col("bad") & ~pl.col("bad").shift(1).fill_null(False))
+        .select(pl.len().alias("n"),
+                ((pl.col("next_good").fill_null(t1_ns) - pl.col("t_ns")).sum() / NS).alias("s"))
+        .collect(engine="streaming")
+    )  # fmt: skip
+    return {"plc_outages": int(q["n"].item()), "plc_outage_s": float(q["s"].item() or 0.0)}
 
 
 def shift_commands(command: pl.LazyFrame, t0_ns: int, t1_ns: int) -> dict[str, int]:
@@ -174,15 +194,39 @@ def shift_commands(command: pl.LazyFrame, t0_ns: int, t1_ns: int) -> dict[str, i
         command.filter((pl.col("t_ns") >= t0_ns) & (pl.col("t_ns") < t1_ns))
         .group_by("command_id")
         # the first result decides a command id; a later one answers a replay ("rejected")
-        .agg(pl.col("outcome").sort_by(pl.col("outcome_t_ns").fill_null(2**63 - 1)).first())
-        .group_by("outcome")
+        .agg(pl.col("outcome").sort_by(pl.col("outcome_t_ns").fill_null(2**63 - 1)).first(),
+             pl.col("authenticated").first())
+        .collect()
+    )
+    # forged and unsigned commands (authenticated = 0) are counted apart (issue 22)
+    unauth = c.filter(pl.col("authenticated") == 0) if c.height else c
+    c = c.filter(pl.col("authenticated").is_null() | (pl.col("authenticated") != 0))
+    out = {"commands": c.height, "commands_unauthenticated": unauth.height}
+    for k in ("executed", "rejected", "failed", "pending"):
+        out[f"commands_{k}"] = c.filter(pl.col("outcome") == k).height
+    return out
+
+
+def shift_alarms(alarm: pl.LazyFrame, t0_ns: int, t1_ns: int) -> dict[str, int]:
+    """The twin view's alarm events in [t0, t1): raised (per priority), acked, shelved."""
+    a = (
+        alarm.filter((pl.col("t_ns") >= t0_ns) & (pl.col("t_ns") < t1_ns))
+        .group_by("event", "priority")
         .len()
         .collect()
     )
-    out = {"commands": int(c["len"].sum()) if c.height else 0}
-    for k in ("executed", "rejected", "failed", "pending"):
-        hit = c.filter(pl.col("outcome") == k)
-        out[f"commands_{k}"] = int(hit["len"].item()) if hit.height else 0
+
+    def n(event: str, priority: str | None = None) -> int:
+        hit = a.filter(pl.col("event") == event)
+        if priority is not None:
+            hit = hit.filter(pl.col("priority") == priority)
+        return int(hit["len"].sum()) if hit.height else 0
+
+    out = {"alarms_raised": n("raise")}
+    for p in ("high", "medium", "low"):
+        out[f"alarms_raised_{p}"] = n("raise", p)
+    out["alarms_acked"] = n("ack")
+    out["alarms_shelved"] = n("shelve")
     return out
 
 
