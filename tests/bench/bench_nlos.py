@@ -113,7 +113,7 @@ def realistic_table(seeds: list[int]) -> None:
             rows = sync_frames(sim.records) if mode == "sync" else async_pairs(sim.records)
             table, anchors = tdoa_table(rows), anchor_set(sim)
             snap = locate_table(table, anchors, LocateOptions(filter="none", mode=mode))
-            base, q, g = tuned_baseline(sim, snap)
+            base, _q, _g = tuned_baseline(sim, snap)
             fx = locate_table(table, anchors, LocateOptions(filter="mckf", mode=mode))
             chain = rmse(sim, fx.t_s, fx.tag, fx.pos_m)
             ratios.append(chain / base)
