@@ -237,7 +237,7 @@ def test_every_blink_is_accounted_for_and_ingest_survives_the_flood(run: Run) ->
     assert run.blinks_sent > 0.9 * RUN_S * 30  # 3 tags at 10 Hz
     # LOS channel: every anchor hears every blink; no valid blink lost to the flood.
     rejected_blinks = c["too_few_anchors"] + c["stale_seq"] + c["unknown_tag"]
-    assert c["frames_emitted"] == run.blinks_sent - rejected_blinks
+    assert c["frames_emitted"] == run.blinks_sent - rejected_blinks, c
     assert rejected_blinks == 0
     assert c["datagrams_ok"] == run.valid_datagrams
     assert c["reports_ok"] == run.valid_datagrams

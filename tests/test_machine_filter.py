@@ -12,7 +12,7 @@ from roadtwin.geometry.plc_screen import JUMP_HOLD_S, PlcScreen
 from roadtwin.geometry.pose import rigid_fit
 from roadtwin.geometry.roadway import Roadway
 from roadtwin.plc.dynamics import DEFAULT_PARAMS, working_data
-from roadtwin.pose_fusion.filter_batch import PlcRows, filter_poses
+from roadtwin.pose_fusion.filter_batch import PlcRows, _epochs, filter_poses
 from roadtwin.sim.channel import ChannelConfig
 from roadtwin.sim.generate import simulate, sync_frames
 from roadtwin.sim.site import paper_lab
@@ -221,3 +221,24 @@ def test_the_filter_refuses_time_going_backwards_and_starts_only_from_data():
     empty = UwbFrames(np.zeros(0, int), np.zeros(0), np.zeros((0, 2, 3)), np.zeros((0, 1)),
                       np.zeros((0, 1), bool))  # fmt: skip
     assert not f.update_uwb(1.0, empty).applied and not f.initialised
+
+
+def test_a_tilt_the_inclinometer_keeps_refusing_is_relevelled(los_lab):
+    """A state whose tilt drifted (here: set 40 deg off, with a confident P) refuses the
+    inclinometer at first; after relevel_after readings in a row it re-levels to it."""
+    sc, sim, table = los_lab
+    body = np.stack([np.asarray(v, float) for v in sc.machines[0].tags.values()])
+    f = MachinePoseFilter(body, FilterParams(), None, LAB_ORIGIN_HEIGHT_M, GAUGE_M)
+    epochs = _epochs(table, anchor_set(sim), list(sc.machines[0].tags))[:20]
+    for ep in epochs:
+        f.update_uwb(float(np.max(ep.t_s)), ep)
+    assert f.initialised
+    t = float(np.max(epochs[-1].t_s))
+    c, s_ = np.cos(np.radians(40.0)), np.sin(np.radians(40.0))
+    f.R = f.R @ np.array([[c, 0.0, -s_], [0.0, 1.0, 0.0], [s_, 0.0, c]])  # 40 deg of pitch
+    f.P[6:9, 6:9] = np.radians(0.5) ** 2 * np.eye(3)
+    used = [f.update_inclinometer(t + 0.01 * (i + 1), 0.0, 0.0) for i in range(3)]
+    assert used == [False, False, True]
+    assert f.counters["relevel"] == 1 and f.counters["inclinometer_rejected"] == 2
+    est = f.pose()
+    assert abs(est.pitch_deg) < 0.5 and abs(est.roll_deg) < 0.5

@@ -88,5 +88,12 @@ def test_collector_publishes_and_survives_a_killed_plc(
     assert t == sorted(set(t))  # in order, none twice across the kill
     gapped = [x for x in xs if any(f.startswith("gap_ms:") for f in x.flags)]
     assert len(gapped) == 1 and xs.index(gapped[0]) >= n
-    assert all(x.quality == "good" and x.site == site.name for x in xs)
+    # the outage is on the record (issue 22): one bad sample without values at its start;
+    # another only at index 0, when the collector started before the simulator listened
+    outage = [i for i, x in enumerate(xs) if x.quality != "good"]
+    assert all(not xs[i].values and "no_communication" in xs[i].flags for i in outage)
+    after_kill = [i for i in outage if i >= n]
+    assert len(after_kill) == 1 and after_kill[0] < xs.index(gapped[0]), outage
+    assert set(outage) - set(after_kill) <= {0}, outage
+    assert all(x.site == site.name for x in xs)
     assert PASSWORD not in err.decode()  # the sim's log never shows a password

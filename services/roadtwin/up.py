@@ -734,10 +734,17 @@ class Stack:
         return self.wait_ready(self.start(name))
 
     def start_services(self, names: Sequence[str] | None = None) -> None:
-        """Router first (waited for), then the others (default: site_services), each waited
-        for by its first Health (not plc-sim and plc-collector: nothing waits for them)."""
+        """Router first (waited for), then the others (default: site_services), started at once
+        and then each waited for by its first Health (not plc-sim, plc-collector and the
+        viewers: nothing waits for them)."""
+        started = []
         for name in site_services(self.site) if names is None else names:
             self.start_ready(name)
+            started.append(self.procs[-1])
+        if RECOVERING_START:  # started at once: return once each has said it is up
+            for proc in started:
+                if proc.name not in (SIM_PLC, PLC_COLLECTOR, FOXGLOVE, DASHBOARD, "router"):
+                    self.wait_health(proc)
 
     def start_all(self, with_sim: bool = True) -> None:
         self.start_services()

@@ -65,7 +65,12 @@ Measurements (each gives a residual y = z - h(x), a Jacobian H = dh/ddx and a co
      roll = atan2(u_y, u_z) (exactly the angles of `euler_from_rotation`), and
          du/ddtheta = R^T [e_z]x,  dpitch/du = (rho^2, -u_x u_y, -u_x u_z) / (|u|^2 rho),
          droll/du = (0, u_z, -u_y) / rho^2,  rho = hypot(u_y, u_z);  dh/ddb = I2.
-     Gated by chi^2(1) per angle (`NIS_THRESHOLD_1DOF`).
+     Gated by chi^2(1) per angle (`NIS_THRESHOLD_1DOF`). A screened inclinometer (in range,
+     fresh, no jump: `geometry.plc_screen`) that the gate refuses `relevel_after` times in a
+     row means the STATE's tilt is wrong (a 0.05 deg instrument against a tilt drifted on weak
+     UWB geometry): the filter re-levels, as a start would (counter ``relevel``): the tilt and
+     rate blocks of P are reset to their start sigmas, their cross-covariances dropped, the
+     rate zeroed, and the same reading applied without the gate.
 (M5) Odometry of the crawlers (left, right forward speeds, gauge B):
          advance  (v_l + v_r) / 2 = v . f + n,    f = R e_x:  dh/ddv = f^T, dh/ddtheta = (f x v)^T
          no side slip       0     = v . l + n,    l = R e_y:  likewise
@@ -172,6 +177,8 @@ class FilterParams:
     contradict_share: float = 0.5
     #: Restart from the data after this long without a consistent UWB epoch (s).
     reinit_after_s: float = 2.0
+    #: Re-level (M4) after this many inclinometer readings in a row refused by the gate.
+    relevel_after: int = 3
     #: Initial 1-sigma of a (re)started state: position (m), velocity (m/s), attitude (rad),
     #: rate (rad/s). The start's own fit decides the first epoch; these only keep P finite.
     init_pos_sigma_m: float = 0.5
@@ -195,6 +202,9 @@ class FilterParams:
 
 
 DEFAULT_PARAMS = FilterParams()
+
+#: Linearisations of the inclinometer update when the filter re-levels (M4).
+RELEVEL_ITERATIONS = 3
 
 #: Prior variance of each frame's nuisance offset beta (m^2), diffuse (tight.py's value).
 BETA_PRIOR_VAR_M2 = 1.0e4
@@ -350,7 +360,10 @@ class MachinePoseFilter:
         self.counters: dict[str, int] = {k: 0 for k in (
             "uwb_epochs", "uwb_applied", "uwb_contradicts", "reinit", "rate_clipped",
             "inclinometer_used", "inclinometer_rejected", "odometry_used", "odometry_rejected",
-            "standstill_plc", "standstill_detected", "floor_used", "inside_used")}  # fmt: skip
+            "standstill_plc", "standstill_detected", "floor_used", "inside_used",
+            "relevel")}  # fmt: skip
+        #: inclinometer readings refused by the gate in a row (M4's re-levelling)
+        self.incl_refused_in_row = 0
 
     # ------------------------------------------------------------------------------------
     # prediction (P1-P3)
@@ -787,12 +800,44 @@ class MachinePoseFilter:
         Rm = self.params.inclinometer_sigma_rad**2 * np.eye(2)
         S = H @ self.P @ H.T + Rm
         if np.any(y**2 / np.diag(S) > NIS_THRESHOLD_1DOF):
-            self.counters["inclinometer_rejected"] += 1
-            return False
-        self._inject(self._kf(y, H, Rm))
+            self.incl_refused_in_row += 1
+            if self.incl_refused_in_row < self.params.relevel_after:
+                self.counters["inclinometer_rejected"] += 1
+                return False
+            self._relevel()
+            for _ in range(RELEVEL_ITERATIONS - 1):  # iterated: the tilt moves a long way
+                self._inject(self._kf_tilt(z, H, Rm, commit=False))
+        self.incl_refused_in_row = 0
+        self._inject(self._kf_tilt(z, H, Rm))
         self.counters["inclinometer_used"] += 1
         self.used.add(INPUT_INCLINOMETER)
         return True
+
+    def _kf_tilt(self, z: FloatArray, H: FloatArray, Rm: FloatArray,
+                 commit: bool = True) -> FloatArray:
+        """M4's correction at the current tilt: dx of the KF update (P updated when commit;
+        an iteration of the re-levelling only moves the linearisation point)."""
+        ang, J = tilt_jacobian(self.R)
+        H[:, IT] = J
+        y = z - (ang + self.b)
+        y = (y + np.pi) % (2 * np.pi) - np.pi
+        if commit:
+            return self._kf(y, H, Rm)
+        S = H @ self.P @ H.T + Rm
+        return self.P @ H.T @ np.linalg.solve(S, y)
+
+    def _relevel(self) -> None:
+        """M4's re-levelling: the tilt and rate as uncertain as at a start, the rate zeroed
+        (heading's variance and the position/velocity blocks are kept)."""
+        pr = self.params
+        self.counters["relevel"] += 1
+        self.w = np.zeros(3)
+        for blk, sigma in ((IT, pr.init_att_sigma_rad), (IW, pr.init_rate_sigma_rad_s)):
+            keep = self.P[blk, blk].copy()
+            self.P[blk, :] = 0.0
+            self.P[:, blk] = 0.0
+            self.P[blk, blk] = np.diag(np.maximum(np.diag(keep), sigma**2))
+        self.P[IT, IT] += np.radians(30.0) ** 2 * np.diag([1.0, 1.0, 0.0])  # tilt: wide open
 
     def update_odometry(self, t_s: float, left_mps: float, right_mps: float) -> bool:
         """M5 (and M6 when both tracks stand); False when not started or gated out."""
