@@ -18,7 +18,7 @@ import yaml
 
 from grafana_macros import expand, expand_macros, interpolate_variables
 from roadtwin.twin_store.backend import MySQLBackend
-from stats_fixture import RUN_EPOCH_NS, RUN_S, PipelineRun, build_run, store_run
+from stats_fixture import ESTOP_S, RUN_EPOCH_NS, RUN_S, PipelineRun, build_run, store_run
 from twin_store_db import CI_USERS, HOST, PORT, ScratchDb, root, scratch_database
 
 pytestmark = pytest.mark.integration
@@ -41,7 +41,37 @@ def db(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[ScratchDb, Pi
         be.ensure_day_partitions(RUN_EPOCH_NS, days_ahead=1)
         store_run(run, be)
         be.close()
+        _alarm_events(d, run)
         yield d, run
+
+
+def _alarm_events(d: ScratchDb, run: PipelineRun) -> None:
+    """The twin view's alarm engine on the run's emergency stop (ESTOP_S): raised, acked and
+    cleared, written to alarm_event by its real AlarmStore (the store's account here)."""
+    from roadtwin.config import load_site
+    from roadtwin.dashboard.alarms import AlarmEngine, AlarmStore
+    from roadtwin.services import Counters
+
+    site = load_site(run.site_path)
+    machine = site.machines[0].id
+    counters = Counters(("alarms.stored", "alarms.store_errors"))
+    store = AlarmStore(counters.count, mysql_url=d.url("roadtwin_store"))
+    now = [run.t_ns(ESTOP_S[0])]
+    engine = AlarmEngine(site.name, (machine,), 1.0, 2.0, 5.0, plc_machines=(machine,),
+                         on_event=store.put, clock_ns=lambda: now[0])  # fmt: skip
+    normal = {"methane_pct": 0.3, "emergency_stop": False, "fault_code": 0,
+              "hydraulic_pressure_mpa": 15.0, "oil_temperature_c": 40.0}  # fmt: skip
+    engine.on_plc(machine, now[0], {**normal, "emergency_stop": True}, [])
+    raised = [a["alarm"] for a in engine.snapshot()["summary"]]
+    assert raised, "the emergency stop raised no alarm"
+    now[0] += 10**9
+    for code in raised:
+        engine.act(machine, code, "ack", "operator")
+    now[0] = run.t_ns(ESTOP_S[1])
+    engine.on_plc(machine, now[0], normal, [])
+    store.close()
+    got = counters.snapshot()
+    assert got["alarms.stored"] >= 3 and not got["alarms.store_errors"], got
 
 
 def grafana_conn(d: ScratchDb) -> pymysql.Connection:

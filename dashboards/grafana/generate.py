@@ -135,6 +135,18 @@ MACHINE_PANELS: tuple[tuple[str, tuple[P, ...]], ...] = (
           _grouped("service AS metric, MIN(up) AS value", "v_health_history",
                    "site = '$site'").replace("GROUP BY 1", "GROUP BY 1, 2"), w=24),
     )),
+    ("Operator alarms (twin view)", (
+        P("table", "Alarms raised by priority",
+          "SELECT priority, COUNT(*) AS raised FROM v_alarm WHERE $__timeFilter(time) AND "
+          + SITE_MACHINE + " AND event = 'raise' GROUP BY priority ORDER BY priority",
+          fmt="table", w=8,
+          description="alarm_event rows of the twin view's alarm engine (ISA-18.2 states)"),
+        P("table", "Alarm event log",
+          "SELECT time, alarm, priority, event, message, operator, reason FROM v_alarm"
+          " WHERE $__timeFilter(time) AND " + SITE_MACHINE + " ORDER BY time",
+          fmt="table", w=16,
+          description="raise, clear, acknowledge and shelve, with the operator and reason"),
+    )),
     ("Commands", (
         P("table", "Commands and outcomes per shift",
           # the unauthenticated (forged, unsigned: issue 22) counted apart, not as commands
