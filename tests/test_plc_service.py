@@ -92,8 +92,10 @@ def test_collector_publishes_and_survives_a_killed_plc(
     # another only at index 0, when the collector started before the simulator listened
     outage = [i for i, x in enumerate(xs) if x.quality != "good"]
     assert all(not xs[i].values and "no_communication" in xs[i].flags for i in outage)
-    after_kill = [i for i in outage if i >= n]
-    assert len(after_kill) == 1 and after_kill[0] < xs.index(gapped[0]), outage
-    assert set(outage) - set(after_kill) <= {0}, outage
+    # (the kill's may reach the bus before n is read, so it is told apart from the start's by
+    # coming after a good sample, not by n)
+    after_kill = [i for i in outage if i > 0]
+    assert len(after_kill) == 1 and after_kill[0] < xs.index(gapped[0]), (outage, n)
+    assert xs[after_kill[0] - 1].quality == "good", outage
     assert all(x.site == site.name for x in xs)
     assert PASSWORD not in err.decode()  # the sim's log never shows a password
