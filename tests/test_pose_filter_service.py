@@ -3,26 +3,36 @@ the body tags and the machine's PlcSamples -> MachinePose with its inputs; on a 
 
 from __future__ import annotations
 
+import ast
+import re
+import signal
+import subprocess
+import sys
 import time
 import tomllib
 from importlib import resources
+from pathlib import Path
 
 import numpy as np
+import pytest
 
-from helpers import Inbox
-from netutil import free_port
+from helpers import STOP_GUARD_S, Inbox
+from netutil import free_port, wait_until
 from roadtwin import keys
 from roadtwin.bus import Bus
-from roadtwin.config import SiteConfig, parse_site
+from roadtwin.config import SiteConfig, load_site, parse_site
 from roadtwin.geometry.pose import rotation_from_euler
 from roadtwin.messages import Health, MachinePose, PlcSample, TdoaFrame
 from roadtwin.pose_fusion import service as pf
 from roadtwin.pose_fusion.filter_core import filter_core_from_site
+from roadtwin.up import write_local_site
 
 LIVENESS_S = 30.0  # bound for things to happen at all, not a speed assertion
 CENTRE = np.array([2.5, 1.2, 0.7])
 ANGLES = (4.0, 1.5, -1.0)  # heading, pitch, roll (deg)
 MS = 1_000_000
+#: TdoaFrames of the flood: ~15 s of the filter's work on an idle core, put in ~1 s.
+FLOOD_FRAMES = 9000
 
 
 def site_with(port: int = 7447) -> SiteConfig:
@@ -113,3 +123,48 @@ def test_service_with_a_real_router_uses_the_plc_sample(router_thread, main_thre
     p = fused[-1]
     assert np.allclose([p.pitch_deg, p.roll_deg], ANGLES[1:], atol=0.1)
     assert np.allclose([p.x_m, p.y_m, p.z_m], CENTRE, atol=0.01)
+
+
+@pytest.mark.integration
+def test_a_flooded_service_stops_by_itself_and_leaves_its_backlog(
+    tmp_path: Path, router_endpoint: str
+) -> None:
+    """SIGTERM while the filter works through a flood (issue 22): the process exits by itself
+    with code 0, having handled the queue for at most STOP_DRAIN_S and counted the rest
+    (``unprocessed_at_stop``), instead of working through the whole backlog (6 s at a load
+    average of 20). The bound on the wait is a hang guard, not a speed assertion."""
+    site_file = write_local_site(tmp_path / "site.toml", tmp_path / "var",
+                                 overrides={"bus": {"connect": [router_endpoint]},
+                                            "pose": {"health_interval_s": 0.2}})  # fmt: skip
+    site = load_site(site_file)
+    assert site.pose.method == "filter"
+    proc = subprocess.Popen([sys.executable, "-m", "roadtwin.cli", "service", "pose-fusion",
+                             "--config", str(site_file)], cwd=tmp_path,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)  # fmt: skip
+    got = Inbox()
+    epochs = FLOOD_FRAMES // len(site.machines[0].tag_ids)
+    t0 = time.time_ns() - (epochs + 10) * 100 * MS  # all in the past, 10 Hz apart
+    try:
+        with Bus(site.bus) as bus:
+            bus.subscribe(keys.site_wildcard(site.name), got, [MachinePose, Health])
+            assert wait_until(lambda: any(h.service == pf.SERVICE for h in got.of(Health)),
+                              LIVENESS_S), "pose-fusion did not come up"  # fmt: skip
+            for n in range(epochs):
+                for f in frames(site, t0 + n * 100 * MS, n):
+                    bus.put(f)
+            # it is working on the flood: poses come out, far fewer than the epochs queued
+            assert wait_until(lambda: got.of(MachinePose), LIVENESS_S), "no pose from the flood"
+            proc.send_signal(signal.SIGTERM)
+            rc = proc.wait(STOP_GUARD_S)  # a hang guard
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    log = proc.stderr.read() if proc.stderr is not None else ""
+    assert rc == 0, log[-3000:]
+    final = re.search(r"pose-fusion: stopped; counters (\{[^}]*\})", log)
+    assert final is not None, log[-3000:]
+    counters = ast.literal_eval(final.group(1))
+    assert counters["unprocessed_at_stop"] > 0, counters
+    assert counters["poses_published"] < epochs, counters
+    assert "left unprocessed" in log

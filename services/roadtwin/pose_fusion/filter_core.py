@@ -62,6 +62,7 @@ FILTER_COUNTERS = (
     "plc_stale",
     "inclinometer_rejected",
     "odometry_rejected",
+    "unprocessed_at_stop",
 )
 
 

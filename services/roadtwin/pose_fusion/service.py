@@ -89,6 +89,14 @@ QUEUE_SIZE = 10_000
 #: Under overload the oldest queued fix makes room for the new one, and a fix that waited
 #: longer than this (s) is shed (``shed_stale``): the freshest poses go out (issue 24).
 MAX_WAIT_S = 0.5
+#: Once the stop is requested, what is still queued is handled for at most this long (s); the
+#: rest is counted (``unprocessed_at_stop``) and logged, not worked through: on a loaded host
+#: the machine pose filter's backlog (up to QUEUE_SIZE frames, ~5 ms of CPU per epoch idle,
+#: many times that under load) made a stop take 6 s at a load average of 20, past `roadtwin
+#: up`'s budget (issue 22). Its inputs are on the bus, in the store and the archive.
+STOP_DRAIN_S = 0.5
+#: Messages handled between two looks at the stop (a slice of a batch).
+STOP_SLICE = 30
 #: The paper's model (eq. 22-23) names its tags E, F, G.
 PAPER_TAGS = ("E", "F", "G")
 
@@ -118,6 +126,7 @@ COUNTERS = (
     "plc_rejected_unknown",
     "plc_rejected_out_of_order",
     "plc_rejected_future",
+    "unprocessed_at_stop",
 )
 #: TagFix flag of a fix at which the tag's track (re)started (roadtwin.locator.service).
 FIX_FLAG_RESTART = "restart"
@@ -390,6 +399,37 @@ class PoseCore:
         return out
 
 
+class StopBudget:
+    """Handles a batch in slices of STOP_SLICE messages in time order; once ``stop`` is set, for
+    at most ``drain_s`` more (from when a slice first saw it), then counts what is left as
+    ``unprocessed_at_stop`` and returns. Worker and final drain share one budget."""
+
+    def __init__(self, stop: threading.Event, monotonic: Callable[[], float],
+                 count: Callable[..., object], drain_s: float = STOP_DRAIN_S) -> None:  # fmt: skip
+        self._stop = stop
+        self._monotonic = monotonic
+        self._count = count
+        self.drain_s = drain_s
+        self._deadline: float | None = None
+
+    def slices(self, batch: Sequence[Any]) -> Iterable[list[Any]]:
+        """``batch`` sorted by time, in slices, until the budget is spent."""
+        ordered = sorted(batch, key=lambda m: m.t_ns)
+        for i in range(0, len(ordered), STOP_SLICE):
+            if self._stop.is_set():
+                now = self._monotonic()
+                if self._deadline is None:
+                    self._deadline = now + self.drain_s
+                if now >= self._deadline:
+                    left = len(ordered) - i
+                    self._count("unprocessed_at_stop", left)
+                    _log.warning("%s: stopping: %d queued message(s) left unprocessed after "
+                                 "%.1f s (a backlog is not worked through at a stop)", SERVICE,
+                                 left, self.drain_s)  # fmt: skip
+                    return
+            yield ordered[i : i + STOP_SLICE]
+
+
 def main(
     site: SiteConfig,
     *,
@@ -410,16 +450,18 @@ def main(
                        health_interval_s=settings.health_interval_s, stop=stop, clock=clock,
                        metrics=site.metrics)  # fmt: skip
     _log.info("%s: machines %s", SERVICE, [m.id for m in settings.machines])
+    budget = StopBudget(loop.stop, clock.monotonic, core.count)
 
     def handle(batch: list[TagFix | PlcSample]) -> None:
-        core.take_plc(m for m in batch if isinstance(m, PlcSample))
-        try:
-            poses = core.process([m for m in batch if isinstance(m, TagFix)])
-        except RoadtwinError as exc:  # input the checks missed: count, log, serve on
-            core.count("batch_errors")
-            _log.warning("%s: batch of %d fixes failed: %s", SERVICE, len(batch), exc)
-            return
-        loop.publish_all(poses, core.count, "poses_published")
+        for part in budget.slices(batch):
+            core.take_plc(m for m in part if isinstance(m, PlcSample))
+            try:
+                poses = core.process([m for m in part if isinstance(m, TagFix)])
+            except RoadtwinError as exc:  # input the checks missed: count, log, serve on
+                core.count("batch_errors")
+                _log.warning("%s: batch of %d fixes failed: %s", SERVICE, len(part), exc)
+                continue
+            loop.publish_all(poses, core.count, "poses_published")
 
     def status(now: dict[str, int], last: dict[str, int]) -> str:
         """"degraded", reason overloaded, when fixes were shed since the last heartbeat."""
@@ -451,16 +493,18 @@ def _main_filter(
                        health_interval_s=settings.health_interval_s, stop=stop, clock=clock,
                        metrics=site.metrics)  # fmt: skip
     _log.info("%s: machine pose filter for %s", SERVICE, [m.id for m in settings.machines])
+    budget = StopBudget(loop.stop, clock.monotonic, core.count)
 
     def handle(batch: list[TdoaFrame | PlcSample]) -> None:
-        core.take_plc(m for m in batch if isinstance(m, PlcSample))
-        try:
-            poses = core.process([m for m in batch if isinstance(m, TdoaFrame)])
-        except RoadtwinError as exc:  # input the checks missed: count, log, serve on
-            core.count("batch_errors")
-            _log.warning("%s: batch of %d messages failed: %s", SERVICE, len(batch), exc)
-            return
-        loop.publish_all(poses, core.count, "poses_published")
+        for part in budget.slices(batch):
+            core.take_plc(m for m in part if isinstance(m, PlcSample))
+            try:
+                poses = core.process([m for m in part if isinstance(m, TdoaFrame)])
+            except RoadtwinError as exc:  # input the checks missed: count, log, serve on
+                core.count("batch_errors")
+                _log.warning("%s: batch of %d messages failed: %s", SERVICE, len(part), exc)
+                continue
+            loop.publish_all(poses, core.count, "poses_published")
 
     return serve_batches(
         loop, site.bus, source=keys.kind_wildcard(settings.site, keys.KIND_TDOA),
