@@ -111,15 +111,11 @@ def _cmd_pose(args: argparse.Namespace) -> int:
 
 def _cmd_evaluate(args: argparse.Namespace) -> int:
     from roadtwin.evaluate import run_report
+    from roadtwin.sim.channel import ChannelConfig
 
-    print(
-        run_report(
-            scenario=args.scenario,
-            duration_s=args.duration,
-            seed=args.seed,
-            sigma_toa_m=args.sigma_toa,
-        )
-    )
+    sigma = args.sigma_toa if args.sigma_toa is not None else ChannelConfig.sigma_toa_m
+    print(run_report(scenario=args.scenario, duration_s=args.duration, seed=args.seed,
+                     sigma_toa_m=sigma))  # fmt: skip
     return EXIT_OK
 
 
@@ -425,8 +421,9 @@ def _add_stats_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from roadtwin import config  # the defaults below are the site file's (roadtwin.config)
-    from roadtwin.sim.channel import ChannelConfig
+    # the defaults below are the site file's (roadtwin.config); no roadtwin.sim here: every
+    # service process builds this parser, and the simulator's imports cost it ~0.1 s of CPU
+    from roadtwin import config
 
     loc = config.LocatorConfig()
     p = argparse.ArgumentParser(
@@ -587,9 +584,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--scenario", choices=("paper-lab", "roadway"), default="paper-lab")
     s.add_argument("--duration", type=float, default=None, help="seconds (default: scenario's)")
     s.add_argument("--seed", type=int, default=7)
-    sim_sigma = ChannelConfig.sigma_toa_m  # the simulated receivers' TOA noise
-    s.add_argument("--sigma-toa", type=float, default=sim_sigma,
-                   help=f"TOA noise std, m (default {sim_sigma})")  # fmt: skip
+    s.add_argument("--sigma-toa", type=float, default=None,
+                   help="TOA noise std, m (default: the simulated receivers', "
+                        "roadtwin.sim.channel.ChannelConfig.sigma_toa_m)")  # fmt: skip
     s.set_defaults(func=_cmd_evaluate)
 
     s = sub.add_parser("check", help="validate a site file and the paths it names (the "

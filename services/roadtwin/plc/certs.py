@@ -27,8 +27,8 @@ from cryptography.hazmat.primitives import hashes, serialization
 from cryptography.hazmat.primitives.asymmetric import rsa
 from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 
+from roadtwin.passwords import SecurityError, write_secret
 from roadtwin.pki import host_names
-from roadtwin.plc.security import SecurityError, write_secret
 
 RSA_BITS = 2048
 CA_DAYS = 3650

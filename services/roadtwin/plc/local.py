@@ -52,7 +52,7 @@ def provision_sim_plc(data: dict[str, Any], site: str, var_dir: Path,
                       machine_ids: list[str]) -> None:  # fmt: skip
     """Give ``data`` (a decoded site file whose [plc] has no machine) a secured simulated PLC
     for each of ``machine_ids`` (see the module docstring). Other [plc] keys are kept."""
-    from roadtwin.plc.security import ROLE_OPERATOR, add_user, write_secret
+    from roadtwin.passwords import ROLE_OPERATOR, add_user, write_secret  # no asyncua in `up`
 
     opc = var_dir / OPCUA_DIR
     pki = site_pki(opc, site)
