@@ -6,19 +6,23 @@
    ``[store] url`` set from ``--mysql`` and, when the site leaves it 0, ``[ingest]
    clock_epoch_unix_ns`` set to the start of the run, so the simulated anchors' clock gives
    frames Unix timestamps);
-2. starts the router, waits until it accepts connections, then twin-store, archiver,
-   foxglove, pose-fusion, plc-collector, locator, uwb-ingest (consumers before producers, so nothing
-   published is missed), each as ``python -m roadtwin.cli service NAME --config <resolved
-   site>``, and waits for each one's first Health on the bus (or a short readiness timeout).
-   When the site has no PLC, the resolved site gets a simulated one per machine, secured as
-   a real one (roadtwin.plc.local: site PKI and users under ``<var_dir>/opcua``,
-   Basic256Sha256 SignAndEncrypt, a username with a fresh random password in a 0600 file,
-   anonymous refused): plc-sim starts right after the router, plc-collector once it listens
-   (neither is waited for: nothing needs them to start). foxglove (the live Foxglove
-   WebSocket server, when ``[foxglove] enabled``) is not waited for either: a viewer.
-   A site with a PLC of its own gets plc-collector only, pointed at that PLC;
-3. starts the simulated anchors (``python -m roadtwin.sim.live``), prints what runs where, and
-   while running prints a status line every few seconds when stdout is a terminal;
+2. starts the router and waits until it accepts connections, then the pose path at once:
+   twin-store, archiver, pose-fusion, locator, uwb-ingest and the simulated anchors
+   (``python -m roadtwin.sim.live``), each service as ``python -m roadtwin.cli service NAME
+   --config <resolved site>``; none waits for another (issue 22: every output is on a
+   recovering publisher, what a late subscriber missed it gets from the caches). Once the
+   first pose is on the bus (or PRIORITY_START_S passed) the DEFERRED ones: plc-sim,
+   foxglove (when ``[foxglove] enabled``), the dashboard (when three.js is installed), and
+   plc-collector once plc-sim listens. Their start-up (asyncua's import alone is 1.5 s of CPU
+   per process) no longer competes with the pose path's for the cores. When the site has no
+   PLC, the resolved site gets a simulated one per machine, secured as a real one
+   (roadtwin.plc.local: site PKI and users under ``<var_dir>/opcua``, Basic256Sha256
+   SignAndEncrypt, a username with a fresh random password in a 0600 file, anonymous
+   refused); a site with a PLC of its own gets plc-collector only, pointed at that PLC. The
+   start runs inside the supervision loop (:class:`Starter`): a child that exits meanwhile is
+   restarted, and a SIGINT stops the stack at once, however far the start got;
+3. once everything is started, prints what runs where, and while running prints a status line
+   every few seconds when stdout is a terminal;
 4. supervises (issue 10): a child that exits on its own is reported and started again after
    a backoff (RestartPolicy: RESTART_BACKOFF_S doubling up to RESTART_BACKOFF_MAX_S); a child
    that exits more than RESTART_LIMIT times within RESTART_WINDOW_S "keeps failing": the stack
@@ -108,6 +112,14 @@ SIM_PLC_READY_S = 60.0
 #: Start the services without waiting for each one's first Health (issue 22: the bus recovers
 #: what a late subscriber missed; see Stack.wait_ready).
 RECOVERING_START = True
+#: What `up` starts only once the pose path has delivered its first pose (or PRIORITY_START_S
+#: after it started): the simulated PLC and its collector (asyncua's import alone is 1.5 s of
+#: CPU in each) and the viewers. Started with the rest, their start-up shared the 2 cores of
+#: this host with the pose path's and put the first pose seconds later (issue 22).
+DEFERRED = (SIM_PLC, FOXGLOVE, DASHBOARD, PLC_COLLECTOR)
+#: Longest the DEFERRED services wait for the first pose (s): a site whose pose path is slow
+#: or broken still gets its PLC and viewers.
+PRIORITY_START_S = 10.0
 #: Everything must be gone this long after the stop starts (s).
 STOP_BUDGET_S = 4.5
 #: Longest wait for one process after its SIGINT before going on to the next (s).
@@ -592,6 +604,15 @@ def _tcp_endpoints(endpoints: Iterable[str]) -> list[tuple[str, int]]:
     return out
 
 
+def listening(target: tuple[str, int], timeout_s: float = 0.2) -> bool:
+    """True when something accepts TCP connections on ``target`` (host, port) now."""
+    try:
+        with socket.create_connection(target, timeout=timeout_s):
+            return True
+    except OSError:
+        return False
+
+
 class Stack:
     """Router + services (+ simulated anchors) as child processes of this one.
 
@@ -605,8 +626,11 @@ class Stack:
         python: str = sys.executable,
         log_dir: Path | None = None,
         env: Mapping[str, str] | None = None,
+        stop: threading.Event | None = None,
     ) -> None:
         self.site_path = Path(site_path)
+        #: Set: every wait of the start gives up at once (a SIGINT while a child starts).
+        self.stop_requested = stop if stop is not None else threading.Event()
         self.site = load_site(self.site_path)
         self.python = python
         self.log_dir = log_dir if log_dir is not None else self.site.var_dir / LOG_DIR
@@ -653,22 +677,20 @@ class Stack:
     def wait_listening(self, proc: Managed, targets: Sequence[tuple[str, int]],
                        timeout_s: float) -> None:  # fmt: skip
         """Until ``proc`` accepts TCP connections on ``targets[0]`` (RoadtwinError if it exits
-        or does not within timeout_s)."""
+        or does not within timeout_s); returns at once when the stop is requested."""
         deadline = time.monotonic() + timeout_s
-        while targets:
+        while targets and not self.stop_requested.is_set():
             if not proc.alive():
                 raise RoadtwinError(
                     f"{proc.name} exited with code {proc.popen.returncode}; see {proc.log_path}"
                 )
-            try:
-                with socket.create_connection(targets[0], timeout=0.2):
-                    return
-            except OSError:
-                if time.monotonic() > deadline:
-                    raise RoadtwinError(
-                        f"{proc.name} not listening on {targets[0]} after {timeout_s} s"
-                    ) from None
-                time.sleep(POLL_S)
+            if listening(targets[0]):
+                return
+            if time.monotonic() > deadline:
+                raise RoadtwinError(
+                    f"{proc.name} not listening on {targets[0]} after {timeout_s} s"
+                )
+            self.stop_requested.wait(POLL_S)
 
     def wait_ready(self, proc: Managed) -> bool:
         """Until a just started child is ready: the router listening (raises if not), a
@@ -676,7 +698,8 @@ class Stack:
         at once (start_ready starts the collector once the simulator listens)."""
         if proc.name == "router":
             self.wait_router(proc)
-            self.open_watch()
+            if not self.stop_requested.is_set():
+                self.open_watch()
             return True
         if proc.name == SIM_PLC:
             return True  # waited for by plc-collector
@@ -702,11 +725,11 @@ class Stack:
 
     def wait_health(self, proc: Managed, timeout_s: float = SERVICE_READY_S) -> bool:
         """Until the service's first Health arrives (True), or the timeout passes with it still
-        running (False). RoadtwinError if it exits."""
+        running, or the stop is requested (False). RoadtwinError if it exits."""
         service, _, instance = proc.name.partition(INSTANCE_SEP)
         hname = HEALTH_NAME.get(service)
         deadline = time.monotonic() + timeout_s
-        while True:
+        while not self.stop_requested.is_set():
             if not proc.alive():
                 raise RoadtwinError(
                     f"{proc.name} exited with code {proc.popen.returncode}; see {proc.log_path}"
@@ -716,7 +739,8 @@ class Stack:
                 return True
             if time.monotonic() > deadline:
                 return False
-            time.sleep(POLL_S)
+            self.stop_requested.wait(POLL_S)
+        return False
 
     def start_ready(self, name: str) -> bool:
         """Start ``name`` once what it needs is there (plc-collector: plc-sim listening) and
@@ -843,6 +867,73 @@ class Stack:
     def __exit__(self, *exc_info: object) -> None:
         if any(p.alive() for p in self.procs) or self._bus is not None:
             self.stop()
+
+
+class Starter:
+    """The start of `run_up`, one step per supervision poll, so that nothing blocks the
+    supervision or a stop:
+
+    1. :meth:`begin`: the router (waited for until it listens), then the pose path at once
+       (every service but DEFERRED, then the simulated anchors);
+    2. :meth:`step`: once the first pose is on the bus (or PRIORITY_START_S passed, or the site
+       has no machine) the DEFERRED ones, plc-collector last, once plc-sim listens (or
+       SIM_PLC_READY_S passed: the collector reconnects until it does, and the outage is on
+       the record). True once everything is started and the collector has said so by its
+       first Health (or SERVICE_READY_S passed): it is the slowest to start (asyncua), and a
+       run's ``--duration`` counts from here.
+    """
+
+    def __init__(self, stack: Stack, names: Sequence[str],
+                 clock: Callable[[], float] = time.monotonic) -> None:  # fmt: skip
+        self.stack = stack
+        self._clock = clock
+        self.first = [n for n in names if n not in DEFERRED]
+        self.later = [n for n in names if n in DEFERRED]
+        self.collector = PLC_COLLECTOR in self.later
+        if self.collector:
+            self.later.remove(PLC_COLLECTOR)
+        self._began = 0.0
+        self._later_at: float | None = None
+        self._collector_at: float | None = None
+
+    def begin(self) -> None:
+        """Start the router and the pose path (RoadtwinError: the router did not come up)."""
+        self._began = self._clock()
+        for name in self.first:
+            if self.stack.stop_requested.is_set():
+                return
+            if name == "router":
+                self.stack.start_ready(name)  # waited for: every other child connects to it
+            else:
+                self.stack.start(name)
+        if not self.stack.stop_requested.is_set():
+            self.stack.start(SIM_ANCHORS)
+
+    def step(self) -> bool:
+        """Start what is due; True when everything is started."""
+        now = self._clock()
+        if self._later_at is None:
+            if not (self.stack.watch.poses or not self.stack.site.machines
+                    or now - self._began >= PRIORITY_START_S):  # fmt: skip
+                return False
+            for name in self.later:
+                self.stack.start(name)
+            self._later_at = now
+        if self.collector:
+            sims = [p for p in self.stack.procs if p.name == SIM_PLC]
+            target = _opc_tcp_target(self.stack.site.plc.sim.endpoint)
+            if sims and target and not listening(target[0], POLL_S) \
+                    and now - self._later_at < SIM_PLC_READY_S:  # fmt: skip
+                return False
+            self.stack.start(PLC_COLLECTOR)
+            self.collector = False
+            self._collector_at = now
+        if self._collector_at is not None:
+            if HEALTH_NAME[PLC_COLLECTOR] not in self.stack.watch.snapshot()[2] \
+                    and now - self._collector_at < SERVICE_READY_S:  # fmt: skip
+                return False
+            self._collector_at = None
+        return True
 
 
 # --------------------------------------------------------------------------------------------
@@ -1084,43 +1175,32 @@ def run_up(
         old = {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
     tty = out.isatty()
     failed = False
-    stack = Stack(site_path)
+    stack = Stack(site_path, stop=stop)
     sup = Supervisor(stack, out, policy)
+    starter = Starter(stack, site_services(stack.site))
     try:
         try:
-            names = site_services(stack.site)
-            if RECOVERING_START:  # the collector waits for plc-sim: it must not hold up the rest
-                names = (*(n for n in names if n != PLC_COLLECTOR),
-                         *(n for n in names if n == PLC_COLLECTOR))  # fmt: skip
-            for name in names:
-                if stop.is_set():
-                    break
-                if RECOVERING_START and name == PLC_COLLECTOR:
-                    stack.start(SIM_ANCHORS)
-                if not stack.start_ready(name):
-                    print(
-                        f"roadtwin up: {name}: no Health within {SERVICE_READY_S} s, going on",
-                        file=out,
-                    )
-            if not stop.is_set() and SIM_ANCHORS not in (p.name for p in stack.procs):
-                stack.start(SIM_ANCHORS)
+            starter.begin()
         except RoadtwinError as exc:
             print(f"roadtwin up: {exc}", file=out)
             failed = True
             stop.set()
-        if not failed:
-            print(f"roadtwin up: site {site.name!r} from {site_path}", file=out)
-            print(stack.table(), file=out)
-            if any(p.name == DASHBOARD for p in stack.procs):
-                print(f"twin view: {endpoint_of(DASHBOARD, stack.site).split(' ')[0]}", file=out)
-            print(f"logs: {stack.log_dir}", file=out)
-            out.flush()
-        started = time.monotonic()
-        next_status = started
-        last = (started, 0, 0)
+        started: float | None = None  # everything started (the table printed) at
+        next_status = time.monotonic()
+        last = (next_status, 0, 0)
         while not stop.is_set():
             now = time.monotonic()
-            if duration_s is not None and now - started >= duration_s:
+            if started is None and starter.step():
+                started = now
+                print(f"roadtwin up: site {site.name!r} from {site_path}", file=out)
+                print(stack.table(), file=out)
+                if any(p.name == DASHBOARD for p in stack.procs):
+                    print(f"twin view: {endpoint_of(DASHBOARD, stack.site).split(' ')[0]}",
+                          file=out)  # fmt: skip
+                print(f"logs: {stack.log_dir}", file=out)
+                out.flush()
+                last = (now, *stack.watch.snapshot()[:2])
+            if started is not None and duration_s is not None and now - started >= duration_s:
                 break
             reason = sup.poll()
             if reason is not None:
@@ -1129,7 +1209,7 @@ def run_up(
                 break
             if now >= next_status:
                 sup.publish_health()
-                if tty and now > started:
+                if tty and started is not None and now > started:
                     line, last = _status_line(stack, last, sup)
                     print(line, file=out, flush=True)
                 next_status = now + STATUS_INTERVAL_S
