@@ -878,9 +878,11 @@ class Starter:
     2. :meth:`step`: once the first pose is on the bus (or PRIORITY_START_S passed, or the site
        has no machine) the DEFERRED ones, plc-collector last, once plc-sim listens (or
        SIM_PLC_READY_S passed: the collector reconnects until it does, and the outage is on
-       the record). True once everything is started and the collector has said so by its
-       first Health (or SERVICE_READY_S passed): it is the slowest to start (asyncua), and a
-       run's ``--duration`` counts from here.
+       the record). True once everything is started and the collector says in its Health
+       that it is connected to every PLC (or SERVICE_READY_S passed; with the simulator
+       SIM_PLC_READY_S, a hang guard: it is local and must come up): the collector is the
+       slowest to start (asyncua; 15 s at a load average of 20), and a run's ``--duration``
+       counts from here.
     """
 
     def __init__(self, stack: Stack, names: Sequence[str],
@@ -929,8 +931,11 @@ class Starter:
             self.collector = False
             self._collector_at = now
         if self._collector_at is not None:
-            if HEALTH_NAME[PLC_COLLECTOR] not in self.stack.watch.snapshot()[2] \
-                    and now - self._collector_at < SERVICE_READY_S:  # fmt: skip
+            plc = self.stack.site.plc
+            wait_s = SIM_PLC_READY_S if uses_sim(plc) else SERVICE_READY_S
+            h = self.stack.watch.snapshot()[2].get(HEALTH_NAME[PLC_COLLECTOR])
+            linked = h is not None and h.counters.get("connected", 0) >= len(plc.machines)
+            if not linked and now - self._collector_at < wait_s:
                 return False
             self._collector_at = None
         return True
