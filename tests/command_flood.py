@@ -105,6 +105,7 @@ class FloodRun:
     stop: MachineCommand
     result: CommandResult
     latency_s: float  # put of the stop -> its CommandResult received
+    put_ns: int  # the wall clock at the put of the stop (the collector's received_ns is too)
     published: int
     sent_before_stop: int
     flood_s: float
@@ -149,11 +150,11 @@ def flood_with_stop(rig: Rig, n: int = FLOOD, stop_after: int = STOP_AFTER,
         flooder = threading.Thread(target=attacker, daemon=True)
         flooder.start()
         assert started.wait(WAIT_S)
-        t0 = time.monotonic()
+        t0, put_ns = time.monotonic(), time.time_ns()
         sent_during = published
         operator.put(stop, urgent=True, block=True)  # as `roadtwin command send` does
         assert wait_until(lambda: bool(got), WAIT_S), "no answer to the stop"
         latency_s = got[0][0] - t0
     flooder.join(WAIT_S)
-    return FloodRun(stop, got[0][1], latency_s, published, sent_during,
+    return FloodRun(stop, got[0][1], latency_s, put_ns, published, sent_during,
                     time.monotonic() - t_flood0, before)  # fmt: skip

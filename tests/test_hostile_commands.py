@@ -17,7 +17,7 @@ from typing import Any
 
 import pytest
 
-from command_flood import FLOOD, ProcessRig, collector_health, flood_with_stop
+from command_flood import FLOOD, ProcessRig, collector_health, flood_commands, flood_with_stop
 from netutil import wait_until
 from plc_fixtures import WAIT_S
 from roadtwin.plc import audit as pa
@@ -174,6 +174,59 @@ def test_a_flooded_key_does_not_hold_up_another_keys_stop() -> None:
     taken = [lane.take(0.0) for _ in range(2)]
     assert "bob-0" in {t.cmd.command_id for t in taken if t is not None}  # within one round
     assert [i.cmd.command_id for i in lane.drain()] == [f"flood-{n}" for n in (97, 98, 99)]
+
+
+@pytest.mark.integration
+def test_the_intake_decodes_a_stop_before_the_flood_queued_ahead_of_it(
+    tmp_path: Any, router_endpoint: str
+) -> None:
+    """The collector's bus side (issue 22): raw samples from a real zenoh subscription are
+    filed by the key they claim and decoded round robin, so bob's stop, received after 2,000
+    flood commands, is decoded within one round (one per claim), not after the flood; every
+    command is still decoded and submitted, in order within its claim."""
+    import threading
+
+    from roadtwin.bus import Bus, BusConfig
+    from roadtwin.plc.command_service import CommandIntake
+    from roadtwin.services import Counters
+
+    rig = Rig(tmp_path)
+    flood = flood_commands(rig, 2000, tag="intake")
+    stop = rig.command("bob", "stop_cutting", True)
+    submitted: list[str] = []
+    counters = Counters()
+    intake = CommandIntake(frozenset(kid for _k, kid in rig.keys.values()),
+                           lambda _key, cmd: submitted.append(cmd.command_id), counters,
+                           time.monotonic)  # fmt: skip
+    cfg = BusConfig(mode="client", connect=(router_endpoint,))
+    with Bus(cfg) as sub, Bus(cfg) as pub:
+        raw = sub.session.declare_subscriber(stop.key(), intake.on_sample)
+        try:
+            time.sleep(0.3)  # the router learns of the subscriber (not a timing assertion)
+            for cmd in [*flood, stop]:
+                pub.put(cmd, block=True)
+            assert wait_until(lambda: sum(intake.pending().values()) == len(flood) + 1,
+                              WAIT_S), intake.pending()  # fmt: skip
+            done = threading.Event()
+            worker = threading.Thread(target=intake.run, args=(done,))
+            worker.start()
+            assert wait_until(lambda: len(submitted) == len(flood) + 1, WAIT_S)
+            done.set()
+            worker.join(WAIT_S)
+        finally:
+            raw.undeclare()
+    def claim(c: Any) -> str:
+        return c.key_id if c.key_id in intake.known else ""
+
+    claims = {claim(c) for c in [*flood, stop]}
+    assert len(claims) == 3  # unsigned and unknown keys share one queue; alice's; bob's
+    assert submitted.index(stop.command_id) < len(claims), submitted[:10]  # within one round
+    assert sorted(submitted) == sorted(c.command_id for c in [*flood, stop])  # all decoded
+    for k in claims:  # in arrival order within each claim
+        mine = {c.command_id for c in flood if claim(c) == k}
+        assert [c for c in submitted if c in mine] == [c.command_id for c in flood
+                                                       if c.command_id in mine]  # fmt: skip
+    assert counters.get("commands.undecodable") == counters.get("commands.dropped_undecoded") == 0
 
 
 def test_refusals_past_an_identitys_bucket_are_counted_in_one_summary(tmp_path: Any) -> None:

@@ -12,7 +12,8 @@ Health (``health/plc-collector/<instance>``): counters per machine, prefixed ``<
 otherwise (or after a worker crash), "failed" when the worker gave up.
 
 The command path (:mod:`roadtwin.plc.command_service`): MachineCommand on
-``machine/<id>/cmd`` of each served machine -> the checks -> :meth:`PlcCollector.write`
+``machine/<id>/cmd`` of each served machine (raw samples, decoded by the command path's intake
+thread round robin by claimed key, issue 22) -> the checks -> :meth:`PlcCollector.write`
 (thread-safe: write a mapped node, read it back) -> CommandResult on ``machine/<id>/cmd/result``;
 every command audited in ``[plc.commands] audit_file``; counters ``commands.*`` in Health.
 """
@@ -142,17 +143,31 @@ def main(site: SiteConfig, *, stop: threading.Event | None = None,
     with commands.audit, loop.connect(site.bus):
         loop.serve_latest(keys.kind_wildcard(site.name, keys.KIND_PLC))
         loop.serve_latest(keys.kind_wildcard(site.name, keys.KIND_CMD_RESULT))
+        from roadtwin.bus import Declared  # zenoh: only where the bus runs
+
+        raw = []
         for s in settings:  # only the machines served here: another collector owns the rest
-            loop.subscribe(keys.cmd_key(site.name, s.machine), commands.submit, [MachineCommand])
+            # raw samples: the command path decodes them on a thread of its own, round robin
+            # by the key they claim, so a flood queued ahead of a stop is not decoded first
+            key = keys.cmd_key(site.name, s.machine)
+            if loop.bus is None:
+                loop.subscribe(key, commands.submit, [MachineCommand])
+            else:
+                raw.append(Declared(key, loop.bus.session.declare_subscriber(
+                    key, commands.intake.on_sample)))  # fmt: skip
         _log.info("%s: %s", SERVICE, ", ".join(f"{s.machine} <- {s.endpoint} "
                   f"({s.security_policy} {s.security_mode}, {len(s.nodes)} nodes)"
                   for s in settings))  # fmt: skip
-        return loop.run(
-            lambda st: collector.run(st, beside=commands.run),
-            status=lambda _now, _last: "ok" if collector.all_connected() else "degraded",
-            ready=None if ready is None else lambda: ready(collector),
-            join_s=FINAL_JOIN_S,
-        )
+        try:
+            return loop.run(
+                lambda st: collector.run(st, beside=commands.run),
+                status=lambda _now, _last: "ok" if collector.all_connected() else "degraded",
+                ready=None if ready is None else lambda: ready(collector),
+                join_s=FINAL_JOIN_S,
+            )
+        finally:
+            for sub in raw:
+                sub.close()
 
 
 if __name__ == "__main__":  # python -m roadtwin.plc.collector [SITE.toml]

@@ -2,6 +2,19 @@
 
 Built so that a flood cannot crowd out a stop (issue 22):
 
+- The bus callback (zenoh's thread) does almost nothing: :class:`CommandIntake` files the raw
+  sample under the operator key it claims (a byte search for ``"key_id"``, microseconds; a
+  known key of the operators file, else one shared queue), and its own thread decodes and
+  validates them round robin across those queues (the bus's strict decoding,
+  ``roadtwin.bus.decode_payload``, and the key the command arrived on), then
+  :meth:`CommandProcessor.submit`. The claim only orders the decoding, it decides nothing:
+  every command is decoded and checked in full. The decoding (~45 us of Python per command)
+  had been done on the callback, in arrival order, so a stop waited behind every flood
+  command the link held ahead of it (1,500 x 45 us, many times that on a loaded host); now
+  behind one decode per flooding key.
+- While an authenticated safety command is being decided and executed, the intake and the
+  other lane hold back (at most SAFETY_YIELD_S per item): they would otherwise share the GIL
+  with the stop's audit and PLC write while they work through a flood.
 - On the bus callback, :meth:`CommandProcessor.submit` runs the checks that need no
   cryptography (:meth:`CommandPolicy.screen`: site, machine, signature present, operator and
   key known; microseconds). What fails them (an unsigned or unknown-key flood) is never
@@ -48,6 +61,7 @@ from __future__ import annotations
 import itertools
 import logging
 import threading
+import time
 from collections import OrderedDict, deque
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -55,6 +69,7 @@ from pathlib import Path
 from typing import Any, Protocol
 
 from roadtwin.config import SiteConfig
+from roadtwin.errors import InputError
 from roadtwin.messages import CommandResult, MachineCommand
 from roadtwin.plc.audit import AuditError, CommandAudit
 from roadtwin.plc.client import WriteOutcome, severity
@@ -87,6 +102,19 @@ CHECK_QUEUE_FULL = "queue_full"
 UNKNOWN_IDENTITY = "?"
 #: Lanes.
 LANE_SAFETY, LANE_OTHER = "safety", "other"
+#: Raw commands waiting for their decoding, per claimed key (beyond: the oldest is dropped,
+#: counted ``commands.dropped_undecoded``).
+INTAKE_PER_KEY = 10_000
+#: At the stop, what the intake still holds is decoded for at most this long (s); the rest is
+#: counted ``commands.dropped_undecoded`` and logged.
+INTAKE_STOP_DRAIN_S = 0.5
+#: Longest the intake and the other lane wait, per item, for an authenticated safety command
+#: in progress to finish (s): bounded, so a PLC write that hangs holds nothing up for long.
+SAFETY_YIELD_S = 1.0
+#: The queue of raw commands claiming no known key (unsigned, unknown, unreadable).
+UNKNOWN_CLAIM = ""
+#: What precedes a command's key id in its JSON payload (MachineCommand.to_json).
+_KEY_ID_FIELD = b'"key_id"'
 
 
 class Plc(Protocol):
@@ -110,7 +138,124 @@ def audit_path(site: SiteConfig) -> Path:
 def counter_names() -> tuple[str, ...]:
     return ("commands.received", "commands.executed", "commands.failed", "commands.dropped",
             "commands.rejected", "commands.rejects_counted", "commands.safety",
+            "commands.undecodable", "commands.dropped_undecoded",
             *(f"commands.rejected.{c}" for c in CHECKS))  # fmt: skip
+
+
+def claimed_key(payload: bytes, known: frozenset[str]) -> str:
+    """The key id a raw command payload claims, when it is one of ``known``; else
+    UNKNOWN_CLAIM. A byte search, no JSON parsing: it only orders the decoding (an escaped or
+    odd payload lands in the shared queue and is decoded there like any other)."""
+    at = payload.find(_KEY_ID_FIELD)
+    if at < 0:
+        return UNKNOWN_CLAIM
+    start = payload.find(b'"', payload.find(b":", at + len(_KEY_ID_FIELD)) + 1) + 1
+    end = payload.find(b'"', start)
+    if start <= 0 or end < 0:
+        return UNKNOWN_CLAIM
+    try:
+        kid = payload[start:end].decode("ascii")
+    except UnicodeDecodeError:
+        return UNKNOWN_CLAIM
+    return kid if kid in known else UNKNOWN_CLAIM
+
+
+class CommandIntake:
+    """Raw commands from the bus callback, decoded on a thread of their own, round robin
+    across the keys they claim (see the module docstring).
+
+    :meth:`on_sample` is the zenoh callback (never blocks); :meth:`run` decodes into
+    ``submit(key, cmd)`` until ``stop``, then what is left for at most INTAKE_STOP_DRAIN_S.
+    """
+
+    def __init__(self, known_keys: frozenset[str], submit: Callable[[str, MachineCommand], None],
+                 counters: Counters, monotonic: Callable[[], float],
+                 safety_idle: threading.Event | None = None) -> None:  # fmt: skip
+        self.known = known_keys
+        self._submit = submit
+        self._safety_idle = safety_idle
+        self.counters = counters
+        self._monotonic = monotonic
+        self._cond = threading.Condition()
+        self._queues: OrderedDict[str, deque[tuple[str, str, bytes]]] = OrderedDict()
+        #: Set once :meth:`run` has handed over everything it will (the lanes drain after).
+        self.done = threading.Event()
+
+    def on_sample(self, sample: Any) -> None:
+        """The zenoh callback of the command subscription: file the raw sample."""
+        payload = sample.payload.to_bytes()
+        item = (str(sample.key_expr), str(sample.encoding), payload)
+        claim = claimed_key(payload, self.known)
+        dropped = False
+        with self._cond:
+            q = self._queues.get(claim)
+            if q is None:
+                q = self._queues[claim] = deque()
+            if len(q) >= INTAKE_PER_KEY:
+                q.popleft()
+                dropped = True
+            q.append(item)
+            self._cond.notify()
+        if dropped:
+            self.counters.count("commands.dropped_undecoded")
+
+    def pending(self) -> dict[str, int]:
+        """Raw commands waiting for their decoding, per claim (UNKNOWN_CLAIM: the shared)."""
+        with self._cond:
+            return {claim: len(q) for claim, q in self._queues.items()}
+
+    def _pop(self, timeout_s: float) -> tuple[str, str, bytes] | None:
+        with self._cond:
+            if not self._queues:
+                self._cond.wait(timeout_s)
+            for claim in list(self._queues):
+                q = self._queues.pop(claim)
+                item = q.popleft()
+                if q:  # the claim goes to the back of the round
+                    self._queues[claim] = q
+                return item
+        return None
+
+    def _decode(self, item: tuple[str, str, bytes]) -> None:
+        from roadtwin.bus import decode_payload  # zenoh: only where the bus runs
+
+        if self._safety_idle is not None:  # a stop being executed goes first
+            self._safety_idle.wait(SAFETY_YIELD_S)
+        key, encoding, payload = item
+        try:
+            cmd = decode_payload(encoding, payload, (MachineCommand,))
+            if cmd.key() != key:
+                raise InputError("command", f"a command of {cmd.key()} arrived on {key}")
+        except InputError as exc:
+            n = self.counters.count("commands.undecodable")
+            if n == 1 or n % 1000 == 0:
+                _log.warning("commands: %d undecodable command(s) on the bus, the last: %s",
+                             n, exc)  # fmt: skip
+            return
+        assert isinstance(cmd, MachineCommand)
+        self._submit(key, cmd)
+
+    def run(self, stop: threading.Event) -> None:
+        self.done.clear()
+        try:
+            while not stop.is_set():
+                item = self._pop(STOP_POLL_S)
+                if item is not None:
+                    self._decode(item)
+            deadline = self._monotonic() + INTAKE_STOP_DRAIN_S
+            while self._monotonic() < deadline:
+                item = self._pop(0.0)
+                if item is None:
+                    return
+                self._decode(item)
+            with self._cond:
+                left = sum(len(q) for q in self._queues.values())
+                self._queues.clear()
+            if left:
+                self.counters.count("commands.dropped_undecoded", left)
+                _log.warning("commands: stopping: %d command(s) not decoded", left)
+        finally:
+            self.done.set()
 
 
 class TokenBucket:
@@ -327,6 +472,13 @@ class CommandProcessor:
         self._recent: dict[str, int] = {}
         self._buckets: dict[tuple[str, str], TokenBucket] = {}
         self._recorder_stop = threading.Event()
+        #: Clear while an authenticated safety command is decided and executed.
+        self._safety_idle = threading.Event()
+        self._safety_idle.set()
+        #: The bus side: subscribe ``intake.on_sample`` (raw zenoh samples) to the command keys.
+        self.intake = CommandIntake(frozenset(policy.keys), self.submit, self.counters,
+                                    time.monotonic, self._safety_idle)  # fmt: skip
+        self._intake_running = False
 
     # ---------------------------------------------------------------- the bus side
 
@@ -371,12 +523,18 @@ class CommandProcessor:
                                     name="commands-rejects", daemon=True)  # fmt: skip
         safety = threading.Thread(target=self._serve, args=(self.safety_lane, stop),
                                   name="commands-safety", daemon=True)  # fmt: skip
+        intake = threading.Thread(target=self.intake.run, args=(stop,), name="commands-intake",
+                                  daemon=True)  # fmt: skip
         recorder.start()
+        self._intake_running = True
+        intake.start()
         safety.start()
         try:
             self._serve(self.inbox, stop)
             safety.join()
         finally:
+            intake.join()
+            self._intake_running = False
             self._recorder_stop.set()
             recorder.join()
 
@@ -384,7 +542,11 @@ class CommandProcessor:
         while not stop.is_set():
             item = lane.take(STOP_POLL_S)
             if item is not None:
+                if lane is not self.safety_lane:  # a stop being executed goes first
+                    self._safety_idle.wait(SAFETY_YIELD_S)
                 self._process(item.cmd, item.received_ns, stopping=False, sync=False)
+        if self._intake_running:  # what the intake still decodes joins the lanes first
+            self.intake.done.wait(INTAKE_STOP_DRAIN_S + 1.0)
         # what is still queued is answered and audited, not executed and not left unanswered:
         # an operator waiting on a result learns that it was not carried out
         for item in lane.drain():
@@ -415,6 +577,17 @@ class CommandProcessor:
             return self._reject(cmd, received_ns, refusal.check not in _UNAUTHENTICATED,
                                 refusal, sync)  # fmt: skip
         lane = LANE_SAFETY if self.policy.is_safety(cmd) else LANE_OTHER
+        if lane == LANE_SAFETY and not sync:
+            self._safety_idle.clear()  # the intake and the other lane hold back meanwhile
+            try:
+                return self._process_authenticated(cmd, received_ns, stopping, sync, lane)
+            finally:
+                self._safety_idle.set()
+        return self._process_authenticated(cmd, received_ns, stopping, sync, lane)
+
+    def _process_authenticated(self, cmd: MachineCommand, received_ns: int, stopping: bool,
+                               sync: bool, lane: str) -> CommandResult | None:  # fmt: skip
+        refusal: Refusal | None = None
         with self._state:
             if cmd.command_id in self._recent:
                 refusal = Refusal("replayed", f"command_id {cmd.command_id} already seen")
