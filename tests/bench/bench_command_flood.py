@@ -15,6 +15,7 @@ for <= 1 s. No assertions (tests/test_hostile_commands.py asserts the behaviour)
 from __future__ import annotations
 
 import argparse
+import os
 import statistics
 import sys
 import tempfile
@@ -58,6 +59,8 @@ def main() -> int:
           f"{statistics.median(reached) * 1e3:.0f} ms, worst {max(reached) * 1e3:.0f} ms; "
           f"received -> audited: median {statistics.median(audited) * 1e3:.0f} ms, worst "
           f"{max(audited) * 1e3:.0f} ms")
+    one, five, fifteen = os.getloadavg()
+    print(f"load average at the end: {one:.1f} {five:.1f} {fifteen:.1f} (1, 5, 15 min)")
     print(f"rerun: python tests/bench/bench_command_flood.py --rounds {args.rounds} "
           f"--flood {args.flood} --stop-after {args.stop_after}")
     return 0

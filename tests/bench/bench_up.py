@@ -16,6 +16,7 @@ Medians (and the worst) over --runs runs. Prints figures only (no assertions).
 from __future__ import annotations
 
 import argparse
+import os
 import signal
 import sqlite3
 import statistics
@@ -98,6 +99,8 @@ def main() -> None:
           f"worst {max(starts):.2f} s")
     print(f"up stop (SIGINT -> exit): median {statistics.median(stops):.2f} s, "
           f"worst {max(stops):.2f} s; SIGKILLed children: {sum(kills)} in {args.runs} runs")
+    one, five, fifteen = os.getloadavg()
+    print(f"load average at the end: {one:.1f} {five:.1f} {fifteen:.1f} (1, 5, 15 min)")
     print(f"rerun: python tests/bench/bench_up.py --runs {args.runs} --seconds {args.seconds:g}")
 
 

@@ -13,6 +13,7 @@ whether a child had to be killed; then the median. Tests assert that every child
 from __future__ import annotations
 
 import argparse
+import os
 import signal
 import statistics
 import subprocess
@@ -51,6 +52,8 @@ def main() -> int:
               f"{'a child was killed' if killed else 'every child exited by itself'}")
     print(f"median stop over {args.runs} runs: {statistics.median(times):.2f} s "
           f"(max {max(times):.2f} s; budget 4.5 s)")
+    one, five, fifteen = os.getloadavg()
+    print(f"load average at the end: {one:.1f} {five:.1f} {fifteen:.1f} (1, 5, 15 min)")
     print(f"rerun: python tests/bench/bench_up_stop.py --runs {args.runs} --settle {args.settle}")
     return 0
 
