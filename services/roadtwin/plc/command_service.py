@@ -66,7 +66,7 @@ from collections import OrderedDict, deque
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Any, Protocol, TypeVar
 
 from roadtwin.config import SiteConfig
 from roadtwin.errors import InputError
@@ -208,13 +208,7 @@ class CommandIntake:
         with self._cond:
             if not self._queues:
                 self._cond.wait(timeout_s)
-            for claim in list(self._queues):
-                q = self._queues.pop(claim)
-                item = q.popleft()
-                if q:  # the claim goes to the back of the round
-                    self._queues[claim] = q
-                return item
-        return None
+            return _round_robin(self._queues)
 
     def _decode(self, item: tuple[str, str, bytes]) -> None:
         from roadtwin.bus import decode_payload  # zenoh: only where the bus runs
@@ -287,6 +281,21 @@ class Queued:
     order: int
 
 
+QT = TypeVar("QT")
+
+
+def _round_robin(queues: OrderedDict[str, deque[QT]]) -> QT | None:
+    """The first item of the first queue, which then goes to the back of the round (a queue
+    left empty is removed); None when there is none. The caller holds the lock."""
+    for key in list(queues):
+        q = queues.pop(key)
+        item = q.popleft()
+        if q:
+            queues[key] = q
+        return item
+    return None
+
+
 class FairLane:
     """One bounded FIFO per key, taken round robin across keys (thread-safe).
 
@@ -319,13 +328,7 @@ class FairLane:
             self._on_drop(dropped)
 
     def _pop(self) -> Queued | None:
-        for key in list(self._queues):
-            q = self._queues.pop(key)
-            item = q.popleft()
-            if q:  # the key goes to the back of the round
-                self._queues[key] = q
-            return item
-        return None
+        return _round_robin(self._queues)
 
     def take(self, timeout_s: float) -> Queued | None:
         """The next command round robin, waiting up to ``timeout_s``."""
@@ -488,6 +491,13 @@ class CommandProcessor:
         received_ns = self._clock_ns()
         self.counters.count("commands.received")
         refusal = self.policy.screen(cmd)
+        if refusal is None:
+            with self._state:
+                seen = cmd.command_id in self._recent
+            if seen:  # a replay of a command recorded in this run: refused from memory before
+                # its signature is checked, so a captured stop replayed in bulk does not fill
+                # its key's lane (only an authenticated command's id is ever recorded)
+                refusal = Refusal("replayed", f"command_id {cmd.command_id} already seen")
         if refusal is not None:
             self.rejects.add(cmd, received_ns, self._identity(cmd, False), False, refusal)
             return

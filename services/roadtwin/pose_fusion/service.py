@@ -430,6 +430,27 @@ class StopBudget:
             yield ordered[i : i + STOP_SLICE]
 
 
+def _batch_handler(core: Any, loop: ServiceLoop,
+                   kind: type[TagFix] | type[TdoaFrame]) -> Callable[[list[Any]], None]:  # fmt: skip
+    """The worker's ``handle(batch)`` for a core (PoseCore: TagFix; FilterCore: TdoaFrame): the
+    PLC samples taken, the ``kind`` messages processed, the poses published, slice by slice
+    under a :class:`StopBudget`."""
+    budget = StopBudget(loop.stop, loop.clock.monotonic, core.count)
+
+    def handle(batch: list[Any]) -> None:
+        for part in budget.slices(batch):
+            core.take_plc(m for m in part if isinstance(m, PlcSample))
+            try:
+                poses = core.process([m for m in part if isinstance(m, kind)])
+            except RoadtwinError as exc:  # input the checks missed: count, log, serve on
+                core.count("batch_errors")
+                _log.warning("%s: batch of %d messages failed: %s", SERVICE, len(part), exc)
+                continue
+            loop.publish_all(poses, core.count, "poses_published")
+
+    return handle
+
+
 def main(
     site: SiteConfig,
     *,
@@ -450,18 +471,7 @@ def main(
                        health_interval_s=settings.health_interval_s, stop=stop, clock=clock,
                        metrics=site.metrics)  # fmt: skip
     _log.info("%s: machines %s", SERVICE, [m.id for m in settings.machines])
-    budget = StopBudget(loop.stop, clock.monotonic, core.count)
-
-    def handle(batch: list[TagFix | PlcSample]) -> None:
-        for part in budget.slices(batch):
-            core.take_plc(m for m in part if isinstance(m, PlcSample))
-            try:
-                poses = core.process([m for m in part if isinstance(m, TagFix)])
-            except RoadtwinError as exc:  # input the checks missed: count, log, serve on
-                core.count("batch_errors")
-                _log.warning("%s: batch of %d fixes failed: %s", SERVICE, len(part), exc)
-                continue
-            loop.publish_all(poses, core.count, "poses_published")
+    handle = _batch_handler(core, loop, TagFix)
 
     def status(now: dict[str, int], last: dict[str, int]) -> str:
         """"degraded", reason overloaded, when fixes were shed since the last heartbeat."""
@@ -493,18 +503,7 @@ def _main_filter(
                        health_interval_s=settings.health_interval_s, stop=stop, clock=clock,
                        metrics=site.metrics)  # fmt: skip
     _log.info("%s: machine pose filter for %s", SERVICE, [m.id for m in settings.machines])
-    budget = StopBudget(loop.stop, clock.monotonic, core.count)
-
-    def handle(batch: list[TdoaFrame | PlcSample]) -> None:
-        for part in budget.slices(batch):
-            core.take_plc(m for m in part if isinstance(m, PlcSample))
-            try:
-                poses = core.process([m for m in part if isinstance(m, TdoaFrame)])
-            except RoadtwinError as exc:  # input the checks missed: count, log, serve on
-                core.count("batch_errors")
-                _log.warning("%s: batch of %d messages failed: %s", SERVICE, len(part), exc)
-                continue
-            loop.publish_all(poses, core.count, "poses_published")
+    handle = _batch_handler(core, loop, TdoaFrame)
 
     return serve_batches(
         loop, site.bus, source=keys.kind_wildcard(settings.site, keys.KIND_TDOA),
