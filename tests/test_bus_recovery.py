@@ -16,6 +16,7 @@ import threading
 import time
 
 import pytest
+import zenoh
 
 from netutil import free_port, wait_until
 from roadtwin import acl, keys
@@ -87,6 +88,32 @@ def test_a_restarted_recovering_subscriber_gets_what_it_missed(pki, router_threa
             assert wait_until(lambda: 1_030 in denied.seqs(), LIVENESS_S)
             time.sleep(SETTLE_S)
             assert 1_000 not in denied.seqs(), "history served to an identity without recovery"
+
+
+def _history(bus, key_expr: str) -> list[str]:
+    """The keys of the replies to the history query a recovering subscriber sends first (the
+    caches answer with their samples' own keys, outside the query's: accepted as zenoh.ext
+    does)."""
+    replies = bus.session.get(key_expr, timeout=LIVENESS_S, accept_replies=zenoh.ReplyKeyExpr.ANY)
+    return [str(r.ok.key_expr) for r in replies if r.ok is not None]
+
+
+def test_the_first_history_query_of_a_recovering_reader_reaches_every_cache(pki, router_thread):  # noqa: F811
+    """A restarted subscriber's first query (``<read>/@adv/**``) must get the caches: when the
+    policy refused it, history came only from the per-publisher queries, and a live sample
+    that came first made zenoh.ext drop the older history (kill -9 of the store lost poses)."""
+    site = site_for(free_port(), pki.dir)
+    router_thread(site, health_interval_s=0.2)
+    name = site.name
+    first_query = acl.history_queries([keys.site_wildcard(name)])[0]
+    with client(site, "pose-fusion.main") as fusion:
+        pub = fusion.publisher(keys.pose_key(name, "RH1"), MachinePose, recover=True)
+        pub.put(pose(name))
+        with client(site, "twin-store.main") as store:
+            assert wait_until(lambda: _history(store, first_query), LIVENESS_S)
+            assert _history(store, first_query) == [keys.pose_key(name, "RH1")]
+        with client(site, "foxglove.main") as fox:  # reads the site, may not recover
+            assert _history(fox, first_query) == []
 
 
 def test_the_policy_allows_adv_keys_only_under_own_outputs_and_recovering_reads(pki):  # noqa: F811

@@ -89,10 +89,6 @@ def _where(missing: set[tuple[str, int]], kills: dict[str, tuple[int, int]], wha
             f"({(t[-1] - t[0]) / NS:.1f} s); first one s after each kill: {at}")
 
 
-@pytest.mark.xfail(strict=False, reason=(
-    "known open defect of issue 22 (session 9 note): in about 1 run of 4 the poses the store "
-    "held in memory in the last ~0.6 s before its kill -9 are not recovered from the "
-    "publishers' caches after its restart; the assertions stay as they are"))
 def test_kill_9_in_turn_loses_no_pose_and_stores_none_twice(tmp_path: Path) -> None:
     site_path = up_site(tmp_path, 0.5)
     db = tmp_path / "var" / "roadtwin.sqlite3"

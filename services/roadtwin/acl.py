@@ -36,9 +36,11 @@ The policy is default deny. Per identity:
   roadtwin.bus): a publisher of outputs (not Health) may put heartbeats, declare its cache's
   queryable and its liveliness token under ``<output>/@adv/pub/**`` of each of its own
   outputs, and is told of queries and subscribers there; a recovering reader (twin-store,
-  archiver; locator and pose-fusion, whose restart is warm) may subscribe, query and watch liveliness under ``<read>/@adv/pub/**`` of what
-  it reads, and is told of heartbeats, queryables and tokens there. Nothing else under
-  ``@adv`` (subscriber tokens, other identities' keys) is allowed.
+  archiver; locator and pose-fusion, whose restart is warm) may subscribe, query and watch
+  liveliness under ``<read>/@adv/pub/**`` of what it reads, and is told of heartbeats,
+  queryables and tokens there. The history query a recovering reader sends when it starts
+  (``<read>/@adv/**``) is allowed to it and to the publishers whose outputs it reads. Nothing
+  else under ``@adv`` (subscriber tokens, other identities' keys) is allowed.
 
 The router's own session (its Health) is not a transport face: the access control does not
 apply to it.
@@ -50,6 +52,8 @@ import json
 from collections.abc import Iterable
 from dataclasses import dataclass
 from typing import Any
+
+import zenoh
 
 from roadtwin import keys, registry
 from roadtwin.bus import ADV_CHUNK
@@ -269,6 +273,30 @@ def adv_keys(key_exprs: Iterable[str]) -> tuple[str, ...]:
     return tuple(f"{k}/{ADV_CHUNK}/pub/**" for k in key_exprs)
 
 
+def history_queries(key_exprs: Iterable[str]) -> tuple[str, ...]:
+    """The key of the history query a recovering subscriber of each key expression sends when
+    it (re)starts (zenoh.ext: ``<k>/@adv/**``, one query to every publisher's cache)."""
+    return tuple(f"{k}/{ADV_CHUNK}/**" for k in key_exprs)
+
+
+def _history_queries_in(g: Grant, everyone: Iterable[Grant]) -> tuple[str, ...]:
+    """The recovering readers' history queries (:func:`history_queries`) that may reach the
+    caches of g's recovering outputs: those whose read intersects one of the outputs. The
+    router checks a query's own key expression against a rule that includes it, so a
+    publisher's rule on its own ``@adv`` keys does not let the readers' wider query reach it
+    (without this, a restarted store's first query got no history; the history then came
+    only per publisher, racing its live samples, and was lost when a live one came first)."""
+    outs = [zenoh.KeyExpr(k) for k in _recovering_outputs(g)]
+    found: list[str] = []
+    for reader in everyone:
+        if not reader.recovers:
+            continue
+        for read, query in zip(reader.reads, history_queries(reader.reads), strict=True):
+            if query not in found and any(zenoh.KeyExpr(read).intersects(o) for o in outs):
+                found.append(query)
+    return tuple(found)
+
+
 def _recovering_outputs(g: Grant) -> tuple[str, ...]:
     """The outputs an identity publishes on recovering publishers: all but its Health and the
     simulator's truth (roadtwin.services publishes those plainly)."""
@@ -308,7 +336,8 @@ def policy(site: SiteConfig) -> dict[str, Any]:
     rules: list[dict[str, Any]] = []
     subjects: list[dict[str, Any]] = []
     policies: list[dict[str, Any]] = []
-    for g in grants(site):
+    every = grants(site)
+    for g in every:
         ids: list[str] = []
 
         def add(suffix: str, messages: list[str], flows: list[str], key_exprs: Iterable[str],
@@ -338,9 +367,12 @@ def policy(site: SiteConfig) -> dict[str, Any]:
         adv_out = adv_keys(_recovering_outputs(g))
         add("recovery-publish", [PUT, DECLARE_QUERYABLE, LIVELINESS_TOKEN], [INGRESS], adv_out)
         add("recovery-publish-in", [QUERY, DECLARE_SUBSCRIBER], [EGRESS], adv_out)
+        add("recovery-history-in", [QUERY], [EGRESS], _history_queries_in(g, every))
         adv_in = adv_keys(g.reads) if g.recovers else ()
         add("recovery-read", [DECLARE_SUBSCRIBER, QUERY, LIVELINESS_QUERY,
                               DECLARE_LIVELINESS_SUBSCRIBER], [INGRESS], adv_in)  # fmt: skip
+        add("recovery-history", [QUERY], [INGRESS],
+            history_queries(g.reads) if g.recovers else ())  # fmt: skip
         add("recovery-read-data", [PUT, REPLY, DECLARE_QUERYABLE, LIVELINESS_TOKEN], [EGRESS],
             adv_in)  # fmt: skip
         subjects.append(_subject(site, g.identity))
