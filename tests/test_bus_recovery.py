@@ -131,3 +131,69 @@ def test_the_policy_allows_adv_keys_only_under_own_outputs_and_recovering_reads(
         f"{keys.kind_wildcard(site.name, keys.KIND_TDOA)}/@adv/pub/**"]
     assert not any("health" in k for ks in adv.values() for k in ks)
     assert pol["default_permission"] == "deny"
+
+
+def test_a_span_the_cache_no_longer_holds_is_recorded_as_a_gap(pki, router_thread, main_thread,
+                                                               tmp_path):  # noqa: F811
+    """Samples 4..9 of a publisher never reach the store nor the archiver and no cache holds
+    them (a plain publisher that numbers its samples, as an advanced one does): both notice
+    the jump in the numbers, ask for the span, get nothing, and record it: a bus_gap row in
+    the store and a ``roadtwin.bus_gap`` record in the archive, each with the key and the 6."""
+    import sqlite3
+
+    from roadtwin.archive.reader import read_bus_gaps
+    from roadtwin.archive.service import main as archiver_main
+    from roadtwin.bus import encoding_for
+    from roadtwin.twin_store.service import main as store_main
+
+    base = site_for(free_port(), pki.dir)
+    db = tmp_path / "store.sqlite3"
+    site = dataclasses.replace(
+        base, store=dataclasses.replace(base.store, sqlite_path=str(db),
+                                        spool_dir=str(tmp_path / "spool")),
+        archive=dataclasses.replace(base.archive, dir=str(tmp_path / "archive")))  # fmt: skip
+    router_thread(site, health_interval_s=0.2)
+    name = site.name
+    key = keys.pose_key(name, "RH1")
+    for main in (store_main, archiver_main):
+        assert main_thread(main, site).start().ready.wait(LIVENESS_S)
+
+    def gap_rows() -> list[tuple]:
+        con = sqlite3.connect(db, timeout=10)
+        try:
+            return con.execute("SELECT service, key_expr, samples FROM v_bus_gap").fetchall()
+        except sqlite3.OperationalError:  # not created yet
+            return []
+        finally:
+            con.close()
+
+    def stored() -> set[int]:
+        con = sqlite3.connect(db, timeout=10)
+        try:
+            return {t for (t,) in con.execute("SELECT t_ns FROM machine_pose")}
+        except sqlite3.OperationalError:
+            return set()
+        finally:
+            con.close()
+
+    with client(site, "pose-fusion.main") as fusion:
+        zpub = fusion.session.declare_publisher(key, encoding=encoding_for(MachinePose))
+        poses = _poses(name, 0, 12)
+
+        def put(sn: int) -> None:
+            zpub.put(poses[sn].to_json(), source_info=zenoh.SourceInfo(zpub.id, sn))
+
+        for sn in range(4):  # until the store has them: the subscriptions are live
+            put(sn)
+        assert wait_until(lambda: {p.t_ns for p in poses[:4]} <= stored(), LIVENESS_S), stored()
+        for sn in range(10, 12):  # 4..9 never sent
+            put(sn)
+        assert wait_until(lambda: gap_rows(), LIVENESS_S)
+        assert gap_rows() == [("twin-store", key, 6)]
+        assert {p.t_ns for p in poses[10:]} <= stored()
+    main_thread_files = sorted((tmp_path / "archive").glob("*.mcap"))
+    assert wait_until(lambda: any(read_bus_gaps(f) for f in
+                                  sorted((tmp_path / "archive").glob("*.mcap"))), LIVENESS_S), \
+        main_thread_files  # fmt: skip
+    gaps = [g for f in sorted((tmp_path / "archive").glob("*.mcap")) for g in read_bus_gaps(f)]
+    assert [(g["service"], g["key_expr"], g["samples"]) for g in gaps] == [("archiver", key, "6")]

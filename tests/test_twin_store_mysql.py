@@ -23,6 +23,7 @@ from roadtwin.twin_store.rows import TABLES, to_row
 from roadtwin.twin_store.spool import Spool
 from roadtwin.twin_store.store import TwinStore
 from tcp_proxy import TcpProxy
+from test_twin_store_unit import EXAMPLE_GAP
 from twin_store_db import (
     HOST,
     PORT,
@@ -109,7 +110,7 @@ def test_every_type_through_the_store_and_health_keeps_newest(
 ) -> None:
     st = TwinStore(backend(db), Spool(tmp_path / "spool"), clock=FakeClock.ns())
     assert st.start()
-    for msg in EX.values():
+    for msg in [*EX.values(), EXAMPLE_GAP]:  # every message type, and a span lost on the bus
         st.submit(msg)
     h = EX[Health]
     st.submit(dataclasses.replace(h, t_ns=h.t_ns + 5, status="stopping"))

@@ -23,6 +23,7 @@ from roadtwin.messages import (
     TdoaFrame,
     examples,
 )
+from roadtwin.store_common import BusGap
 from roadtwin.twin_store.backend import MemoryBackend, SQLiteBackend
 from roadtwin.twin_store.rows import TABLES, t_utc_text, to_row
 from roadtwin.twin_store.spool import Spool
@@ -30,6 +31,8 @@ from roadtwin.twin_store.store import TwinStore
 from twin_store_db import migration_versions
 
 EX = examples()
+#: What the store records besides messages: a span its recovering subscriber lost (bus_gap).
+EXAMPLE_GAP = BusGap("lab", "twin-store", "main", "roadtwin/lab/machine/RH1/pose", EXAMPLE_T_NS, 6)
 
 
 def fix(i: int, tag: str = "E") -> TagFix:
@@ -376,10 +379,10 @@ def test_sqlite_store_end_to_end_with_every_type(tmp_path: Path) -> None:
     be = SQLiteBackend(tmp_path / "twin.sqlite")
     st = TwinStore(be, Spool(tmp_path / "spool"), clock=FakeClock.ns())
     st.start()
-    for msg in EX.values():
+    for msg in [*EX.values(), EXAMPLE_GAP]:  # every message type, and a span lost on the bus
         st.submit(msg)
     st.close()
     con = sqlite3.connect(tmp_path / "twin.sqlite")
     for table in TABLES:
         assert con.execute(f"SELECT COUNT(*) FROM {table}").fetchone() == (1,), table
-    assert st.counters()["written"] == 6
+    assert st.counters()["written"] == 7

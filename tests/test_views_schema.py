@@ -27,7 +27,7 @@ pytestmark = pytest.mark.integration
 VIEWS = (
     "v_pose", "v_pose_speed", "v_pose_gap", "v_tag_fix", "v_plc_value", "v_health_history",
     "v_freshness_service", "v_freshness_tag", "v_freshness_machine", "v_shift", "v_command",
-    "v_command_shift", "v_alarm", "v_plc_outage",
+    "v_command_shift", "v_alarm", "v_plc_outage", "v_bus_gap",
 )  # fmt: skip
 
 

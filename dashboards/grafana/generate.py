@@ -131,6 +131,12 @@ MACHINE_PANELS: tuple[tuple[str, tuple[P, ...]], ...] = (
           fmt="table", w=24,
           description="the PLC unreachable (BadNoCommunication) or bad: from the collector's"
                       " bad sample to the next good one"),
+        P("table", "Bus samples lost",
+          "SELECT time, service, instance, key_expr, samples FROM v_bus_gap"
+          " WHERE $__timeFilter(time) AND site = '$site' ORDER BY time",
+          fmt="table", w=24,
+          description="samples twin-store missed on the bus and no publisher's cache still"
+                      " held: lost to the store (the archiver records its own in its files)"),
         P("timeseries", "Services up (1) / down (0)",
           _grouped("service AS metric, MIN(up) AS value", "v_health_history",
                    "site = '$site'").replace("GROUP BY 1", "GROUP BY 1, 2"), w=24),

@@ -1,18 +1,40 @@
-"""What the twin store, the statistics and the twin view share about the database.
+"""What the twin store, the archiver, the statistics and the twin view share about the database.
 
 Pure functions, standard library only (no driver): the UTC text of a ``t_ns`` (the ``t_utc``
-column), the planned-axis columns of ``site_info``, and the ``mysql://`` store URL parsed into
-driver arguments. ``roadtwin.twin_store.rows`` / ``.backend`` re-export them (their former home).
+column), the planned-axis columns of ``site_info``, the ``mysql://`` store URL parsed into
+driver arguments, and :class:`BusGap` (a span lost on the bus, table bus_gap). ``roadtwin.twin_store.rows`` / ``.backend`` re-export them (their former home).
 """
 
 from __future__ import annotations
 
 import datetime as _dt
+from dataclasses import dataclass
 from urllib.parse import parse_qs, unquote, urlsplit
 
 from roadtwin.errors import ConfigError
 
 _EPOCH = _dt.datetime(1970, 1, 1)
+
+
+@dataclass(frozen=True)
+class BusGap:
+    """Samples a recovering subscriber missed and the publisher's cache no longer held (issue
+    22; roadtwin.bus ``on_miss``): a row of bus_gap (migration 0012), and the archiver's MCAP
+    metadata record ``roadtwin.bus_gap``. Not a bus message: who lost them records it."""
+
+    site: str
+    service: str
+    instance: str
+    #: The key last received from that publisher (the subscription's wildcard if none yet).
+    key_expr: str
+    #: When the loss was noticed (ns since the epoch, this host's clock).
+    t_ns: int
+    samples: int
+
+    def metadata(self) -> dict[str, str]:
+        """The record as MCAP metadata (string values)."""
+        return {"site": self.site, "service": self.service, "instance": self.instance,
+                "key_expr": self.key_expr, "t_ns": str(self.t_ns), "samples": str(self.samples)}
 
 
 def t_utc_text(t_ns: int) -> str:

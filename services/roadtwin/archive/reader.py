@@ -223,6 +223,22 @@ class SiteInfo:
         return None if data is None else dict(json.loads(data))
 
 
+def read_bus_gaps(path: str | os.PathLike[str]) -> list[dict[str, str]]:
+    """The spans lost on the bus that the archiver recorded in one file (metadata records
+    ``roadtwin.bus_gap``: site, service, instance, key_expr, t_ns, samples), in file order;
+    read from its start, so a file without footer works too."""
+    gaps: list[dict[str, str]] = []
+    with open(path, "rb") as fh:
+        records = StreamReader(fh).records
+        while True:
+            try:
+                record = next(records)
+            except (StopIteration, *_TAIL_ERRORS):
+                return gaps
+            if isinstance(record, Metadata) and record.name == "roadtwin.bus_gap":
+                gaps.append(dict(record.metadata))
+
+
 def read_site_info(path: str | os.PathLike[str]) -> SiteInfo:
     """The metadata and attachments of one archive file (read from its start, so a file
     without footer works too; they are written before the first message)."""

@@ -63,6 +63,7 @@ from roadtwin.errors import RoadtwinError
 from roadtwin.geometry.roadway import Roadway
 from roadtwin.messages import Message
 from roadtwin.services import SYSTEM_CLOCK, AheadGuard, Clock, Inbox, ServiceLoop
+from roadtwin.store_common import BusGap
 
 if TYPE_CHECKING:  # pragma: no cover - typing only
     from roadtwin.config import SiteConfig
@@ -227,7 +228,7 @@ class Archiver:
         self.clock = Clock(clock_ns, monotonic)
         self._clock_ns = clock_ns
         self._monotonic = monotonic
-        self._inbox: Inbox[tuple[str, Message, int]] = Inbox()
+        self._inbox: Inbox[tuple[str, Message | BusGap, int]] = Inbox()
         self.counters: dict[str, int] = {
             "received": 0,
             "written": 0,
@@ -239,6 +240,7 @@ class Archiver:
             "duplicates": 0,
             "repaired_files": 0,
             "removed_files": 0,
+            "bus_gaps": 0,
         }
         self.recent = RecentKeys()
         self.ahead = AheadGuard(settings.max_ahead_s, clock_ns)
@@ -271,7 +273,25 @@ class Archiver:
         """Bus callback: stamp the receive time and queue (never blocks)."""
         self._inbox.put((key, msg, self._clock_ns()))
 
-    def _write(self, key: str, msg: Message, log_ns: int) -> None:
+    def on_miss(self, key: str, n: int) -> None:
+        """Bus callback of the recovering subscription: ``n`` samples after ``key`` are lost
+        (the publisher's cache no longer held them): recorded in the archive (queued)."""
+        s = self.settings
+        gap = BusGap(s.site, SERVICE, s.instance, key or keys.site_wildcard(s.site),
+                     self._clock_ns(), n)  # fmt: skip
+        self._inbox.put((key, gap, gap.t_ns))
+
+    def _note_gap(self, gap: BusGap, log_ns: int) -> None:
+        self.counters["bus_gaps"] += 1
+        try:
+            self.writer.note_gap(gap.metadata(), log_ns)
+        except OSError as exc:
+            self._disk_failed(exc, self.writer.abandon())
+
+    def _write(self, key: str, msg: Message | BusGap, log_ns: int) -> None:
+        if isinstance(msg, BusGap):
+            self._note_gap(msg, log_ns)
+            return
         c = self.counters
         c["received"] += 1
         t_ns = getattr(msg, "t_ns", None)
@@ -393,13 +413,14 @@ class Archiver:
             self._disk_failed(exc, lost)
         _log.info("archiver: closed %s; counters %s", self.writer.files[-1:], self.counters)
 
-    def run(self, stop: threading.Event, loop: ServiceLoop | None = None) -> int:
+    def run(self, stop: threading.Event, loop: ServiceLoop | None = None,
+            ready: Callable[[], None] | None = None) -> int:  # fmt: skip
         """Archive until ``stop`` is set (the loop's worker), then :meth:`close`. Returns the
         exit code (0, or EXIT_WORKER_FAILED). Without ``loop`` (tests), Health goes to the
-        ``health`` callable of the constructor."""
+        ``health`` callable of the constructor. ready: called once the loop runs."""
         if loop is not None:
             return loop.run(self.loop, status=lambda _now, _last: self.status(),
-                            finish=self.close)  # fmt: skip
+                            finish=self.close, ready=ready)  # fmt: skip
         s = self.settings
         own = ServiceLoop(SERVICE, s.site, s.instance, counters=self.health_counters,
                           health_interval_s=s.health_interval_s, stop=stop, clock=self.clock,
@@ -416,9 +437,11 @@ def _mtime_ns(path: Path) -> int:
 
 
 def main(site: SiteConfig, *, stop: threading.Event | None = None,
-         clock: Clock | None = None) -> int:  # fmt: skip
+         clock: Clock | None = None,
+         ready: Callable[[Archiver], None] | None = None) -> int:  # fmt: skip
     """Run the archiver until SIGINT/SIGTERM (or ``stop``); returns the exit code (0, or
-    EXIT_WORKER_FAILED when its loop kept crashing)."""
+    EXIT_WORKER_FAILED when its loop kept crashing). ready: called with the running Archiver
+    once it is subscribed and its loop runs (tests)."""
     settings = settings_from_site(site)
     clock = clock if clock is not None else SYSTEM_CLOCK
     archiver = Archiver(settings, clock_ns=clock.time_ns, monotonic=clock.monotonic)
@@ -427,10 +450,12 @@ def main(site: SiteConfig, *, stop: threading.Event | None = None,
                        health_interval_s=settings.health_interval_s, metrics=site.metrics)  # fmt: skip
     with loop.connect(site.bus):
         # recovering (issue 22); what arrives meanwhile waits in the inbox
-        loop.subscribe(keys.site_wildcard(settings.site), archiver.on_message, recover=True)
+        loop.subscribe(keys.site_wildcard(settings.site), archiver.on_message, recover=True,
+                       on_miss=archiver.on_miss)  # fmt: skip
         _log.info("archiver: %s -> %s", keys.site_wildcard(settings.site), settings.dir)
         archiver.recover_files()
-        return archiver.run(loop.stop, loop)
+        return archiver.run(loop.stop, loop,
+                            None if ready is None else lambda: ready(archiver))  # fmt: skip
 
 
 def replay_main(

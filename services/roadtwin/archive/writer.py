@@ -83,6 +83,8 @@ LIBRARY = f"roadtwin.archive {__version__}"
 #: Metadata record names and the attachment of the site file.
 SITE_METADATA = "roadtwin.site"
 ANCHORS_METADATA = "roadtwin.anchors"
+#: A span lost on the bus (roadtwin.store_common.BusGap.metadata), one record per loss.
+GAP_METADATA = "roadtwin.bus_gap"
 SITE_ATTACHMENT = "site.json"
 SITE_MEDIA_TYPE = "application/json"
 
@@ -240,6 +242,14 @@ class ArchiveWriter:
             for topic, obj in self.scene.views(msg):
                 self._add_json(f, topic, obj, log_ns, msg.t_ns)
         self._maybe_cut(f, log_ns)
+
+    def note_gap(self, metadata: Mapping[str, str], log_time_ns: int) -> None:
+        """Record a span lost on the bus (:data:`GAP_METADATA`) in the file of ``log_time_ns``
+        (read back with :func:`roadtwin.archive.reader.read_bus_gaps`)."""
+        if self._closed:
+            raise InputError("archive", "write after close")
+        f = self._file_for(self._monotonic(int(log_time_ns)))
+        f.writer.add_metadata(GAP_METADATA, dict(metadata))
 
     def tick(self, now_ns: int) -> None:
         """Periodic call (e.g. every 0.5 s) with the receive clock: cuts a chunk older than

@@ -27,6 +27,8 @@ ID_MAX_CHARS = 64
 NAME_MAX_CHARS = 16
 LABEL_MAX_CHARS = 32
 TARGET_MAX_CHARS = 128
+#: A bus key expression (bus_gap.key_expr: VARCHAR(255)).
+KEY_MAX_CHARS = 255
 #: Free text and JSON lists kept in VARCHAR(1024).
 TEXT_MAX_CHARS = 1024
 #: JSON dicts kept in TEXT (65 535 bytes; 4 bytes per utf8mb4 char worst case).
@@ -90,6 +92,11 @@ TABLES: dict[str, TableSpec] = {
             "command_result",
             ("command_id", "t_ns", "site", "machine", "t_utc", "status", "message", "check_name"),
             ("command_id", "t_ns"),
+        ),
+        TableSpec(
+            "bus_gap",
+            ("site", "service", "instance", "key_expr", "t_ns", "t_utc", "samples"),
+            ("site", "service", "instance", "key_expr", "t_ns"),
         ),
         TableSpec(
             "health",
@@ -315,6 +322,20 @@ def _health(msg: object) -> Row:
     }
 
 
+def _bus_gap(msg: object) -> Row:
+    what = "BusGap"
+    t_ns = _int(msg, "t_ns", what)
+    return {
+        "site": _text(msg, "site", what, ID_MAX_CHARS),
+        "service": _text(msg, "service", what, ID_MAX_CHARS),
+        "instance": _text(msg, "instance", what, ID_MAX_CHARS),
+        "key_expr": _text(msg, "key_expr", what, KEY_MAX_CHARS),
+        "t_ns": t_ns,
+        "t_utc": t_utc_text(t_ns),
+        "samples": _int(msg, "samples", what, 1),
+    }
+
+
 _MAPPERS = {
     "TagFix": ("tag_fix", _tag_fix),
     "MachinePose": ("machine_pose", _machine_pose),
@@ -322,6 +343,7 @@ _MAPPERS = {
     "MachineCommand": ("machine_command", _machine_command),
     "CommandResult": ("command_result", _command_result),
     "Health": ("health", _health),
+    "BusGap": ("bus_gap", _bus_gap),
 }
 
 

@@ -44,6 +44,7 @@ from roadtwin.config import SiteConfig, SiteSection, StoreConfig
 from roadtwin.errors import ConfigError, RoadtwinError
 from roadtwin.messages import Health
 from roadtwin.services import SYSTEM_CLOCK, AheadGuard, Clock, Inbox, ServiceLoop
+from roadtwin.store_common import BusGap
 from roadtwin.twin_store.backend import (
     MAINTENANCE_INTERVAL_S,
     Backend,
@@ -239,7 +240,13 @@ def main(
         inbox = loop.inbox()
         # recovering: a restart gets what it missed from the publishers' caches; the
         # idempotent writes drop what was already stored (issue 22)
-        sub = loop.subscribe(keys.site_wildcard(settings.site), inbox, recover=True)
+        wildcard = keys.site_wildcard(settings.site)
+
+        def lost(key: str, n: int) -> None:  # on a zenoh thread: the worker stores it
+            inbox.put(BusGap(settings.site, SERVICE, settings.instance, key or wildcard,
+                             svc.clock.time_ns(), n))  # fmt: skip
+
+        sub = loop.subscribe(wildcard, inbox, recover=True, on_miss=lost)
         _log.info("%s: subscribed %s; backend %s (%s)", SERVICE, sub.key_expr, be.dialect,
                   describe_target(settings))  # fmt: skip
         return loop.run(
