@@ -34,8 +34,9 @@ from test_supervision_up import _Lines, _stop
 
 pytestmark = pytest.mark.integration
 
-#: Bound of any wait (a hang guard, not a speed assertion).
-WAIT_S = 60.0
+#: Bound of any wait (a hang guard, not a speed assertion): `up` on a busy 2-core host (load
+#: average ~20) took over a minute to print its logs line.
+WAIT_S = 150.0
 #: The longest hole in the stored poses a locator or pose-fusion restart may leave (s).
 MAX_RESTART_HOLE_S = 1.0
 #: The pose period of the simulated site is 0.1 s: a hole is the step between two poses.
