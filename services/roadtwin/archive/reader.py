@@ -34,6 +34,7 @@ from numpy.typing import NDArray
 from roadtwin import keys, messages
 from roadtwin.constants import NS_PER_S
 from roadtwin.errors import InputError
+from roadtwin.archive.writer import GAP_METADATA
 from roadtwin.formats import AnchorSet, FixTable, TdoaTable
 
 #: What a damaged tail of a file raises inside mcap's reader: a short read (EndOfFile, a
@@ -223,39 +224,37 @@ class SiteInfo:
         return None if data is None else dict(json.loads(data))
 
 
-def read_bus_gaps(path: str | os.PathLike[str]) -> list[dict[str, str]]:
-    """The spans lost on the bus that the archiver recorded in one file (metadata records
-    ``roadtwin.bus_gap``: site, service, instance, key_expr, t_ns, samples), in file order;
-    read from its start, so a file without footer works too."""
-    gaps: list[dict[str, str]] = []
+def _stream_records(path: str | os.PathLike[str]) -> Iterator[object]:
+    """The records of one archive file from its start, up to its end or a damaged tail (a
+    file without footer, from a killed writer, reads to its last whole record)."""
     with open(path, "rb") as fh:
         records = StreamReader(fh).records
         while True:
             try:
                 record = next(records)
             except (StopIteration, *_TAIL_ERRORS):
-                return gaps
-            if isinstance(record, Metadata) and record.name == "roadtwin.bus_gap":
-                gaps.append(dict(record.metadata))
+                return
+            yield record
+
+
+def read_bus_gaps(path: str | os.PathLike[str]) -> list[dict[str, str]]:
+    """The spans lost on the bus that the archiver recorded in one file (metadata records
+    ``roadtwin.bus_gap``: site, service, instance, key_expr, t_ns, samples), in file order."""
+    return [dict(r.metadata) for r in _stream_records(path)
+            if isinstance(r, Metadata) and r.name == GAP_METADATA]  # fmt: skip
 
 
 def read_site_info(path: str | os.PathLike[str]) -> SiteInfo:
     """The metadata and attachments of one archive file (read from its start, so a file
     without footer works too; they are written before the first message)."""
     info = SiteInfo()
-    with open(path, "rb") as fh:
-        records = StreamReader(fh).records
-        while True:
-            try:
-                record = next(records)
-            except (StopIteration, *_TAIL_ERRORS):
-                break
-            if isinstance(record, Metadata):
-                info.metadata[record.name] = dict(record.metadata)
-            elif isinstance(record, Attachment):
-                info.attachments[record.name] = bytes(record.data)
-            elif isinstance(record, (Message, Footer)):
-                break  # written before the first message: nothing more to find
+    for record in _stream_records(path):
+        if isinstance(record, Metadata):
+            info.metadata[record.name] = dict(record.metadata)
+        elif isinstance(record, Attachment):
+            info.attachments[record.name] = bytes(record.data)
+        elif isinstance(record, (Message, Footer)):
+            break  # written before the first message: nothing more to find
     return info
 
 
