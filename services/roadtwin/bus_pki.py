@@ -30,17 +30,16 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from cryptography import x509
-from cryptography.hazmat.primitives import hashes, serialization
+from cryptography.hazmat.primitives import serialization
 from cryptography.hazmat.primitives.asymmetric import ec
-from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
+from cryptography.x509.oid import NameOID
 
+from roadtwin.pki import host_names, issue, key_pem, key_usage, subject
 from roadtwin.errors import ConfigError
-from roadtwin.pki import host_names
+from roadtwin.passwords import write_secret
 
 CA_DAYS = 3650
 LEAF_DAYS = 825
-#: Valid from a little before now (clocks of mine hosts drift).
-BACKDATE = dt.timedelta(minutes=10)
 #: Identity of the router's listening certificate.
 ROUTER_IDENTITY = "router"
 #: Length of a generated password (URL-safe characters; ~190 bits).
@@ -79,47 +78,16 @@ class BusPki:
         return self.dir / f"{identity}.password"
 
 
-def write_secret(path: Path, data: bytes) -> None:
-    """A file readable by its owner only (0600), replaced atomically (see roadtwin.passwords)."""
-    from roadtwin.passwords import write_secret as _write
-
-    _write(path, data)
-
-
 def _key() -> ec.EllipticCurvePrivateKey:
     return ec.generate_private_key(ec.SECP256R1())
-
-
-def _key_pem(key: ec.EllipticCurvePrivateKey) -> bytes:
-    return key.private_bytes(serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8,
-                             serialization.NoEncryption())  # fmt: skip
-
-
-def _name(common_name: str, site: str) -> x509.Name:
-    return x509.Name([
-        x509.NameAttribute(NameOID.COMMON_NAME, common_name),
-        x509.NameAttribute(NameOID.ORGANIZATION_NAME, f"roadtwin {site}"),
-    ])  # fmt: skip
 
 
 def make_ca(site: str, now: dt.datetime) -> tuple[x509.Certificate, ec.EllipticCurvePrivateKey]:
     """A self-signed CA (basicConstraints CA, path length 0, keyCertSign and cRLSign)."""
     key = _key()
-    name = _name(f"roadtwin {site} bus CA", site)
-    cert = (
-        x509.CertificateBuilder()
-        .subject_name(name).issuer_name(name).public_key(key.public_key())
-        .serial_number(x509.random_serial_number())
-        .not_valid_before(now - BACKDATE).not_valid_after(now + dt.timedelta(days=CA_DAYS))
-        .add_extension(x509.BasicConstraints(ca=True, path_length=0), critical=True)
-        .add_extension(x509.KeyUsage(digital_signature=True, content_commitment=False,
-                                     key_encipherment=False, data_encipherment=False,
-                                     key_agreement=False, key_cert_sign=True, crl_sign=True,
-                                     encipher_only=False, decipher_only=False), critical=True)
-        .add_extension(x509.SubjectKeyIdentifier.from_public_key(key.public_key()),
-                       critical=False)
-        .sign(key, hashes.SHA256())
-    )  # fmt: skip
+    cert = issue(name=subject(f"roadtwin {site} bus CA", f"roadtwin {site}"),
+                 public_key=key.public_key(), signer_key=key, now=now, days=CA_DAYS,
+                 usage=key_usage(digital_signature=True, cert_sign=True))
     return cert, key
 
 
@@ -135,30 +103,14 @@ def make_leaf(
 
     hosts: DNS names / IP addresses for subjectAltName (the router's; a client needs none, but
     a SAN is required by TLS libraries, so the common name goes in as a DNS name when it is one).
+    keyUsage digitalSignature and keyAgreement (ECDSA signatures, ECDHE).
     """
     key = _key()
-    alt = host_names(hosts)
-    if not alt:
-        alt.append(x509.DNSName(common_name))
-    ca_ski = ca.extensions.get_extension_for_class(x509.SubjectKeyIdentifier).value
-    cert = (
-        x509.CertificateBuilder()
-        .subject_name(_name(common_name, site)).issuer_name(ca.subject)
-        .public_key(key.public_key()).serial_number(x509.random_serial_number())
-        .not_valid_before(now - BACKDATE).not_valid_after(now + dt.timedelta(days=LEAF_DAYS))
-        .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
-        .add_extension(x509.KeyUsage(digital_signature=True, content_commitment=False,
-                                     key_encipherment=False, data_encipherment=False,
-                                     key_agreement=True, key_cert_sign=False, crl_sign=False,
-                                     encipher_only=False, decipher_only=False), critical=True)
-        .add_extension(x509.ExtendedKeyUsage([ExtendedKeyUsageOID.SERVER_AUTH,
-                                              ExtendedKeyUsageOID.CLIENT_AUTH]), critical=False)
-        .add_extension(x509.SubjectAlternativeName(alt), critical=False)
-        .add_extension(x509.SubjectKeyIdentifier.from_public_key(key.public_key()), critical=False)
-        .add_extension(x509.AuthorityKeyIdentifier.from_issuer_subject_key_identifier(ca_ski),
-                       critical=False)
-        .sign(ca_key, hashes.SHA256())
-    )  # fmt: skip
+    alt = host_names(hosts) or [x509.DNSName(common_name)]
+    cert = issue(name=subject(common_name, f"roadtwin {site}"), public_key=key.public_key(),
+                 signer_key=ca_key, issuer=ca, now=now, days=LEAF_DAYS,
+                 usage=key_usage(digital_signature=True, key_agreement=True),
+                 alt_names=alt, tls_auth=True)
     return cert, key
 
 
@@ -204,15 +156,15 @@ def create_bus_pki(
     now = now or dt.datetime.now(dt.UTC)
     ca, ca_key = make_ca(site, now)
     pem = serialization.Encoding.PEM
-    write_secret(pki.ca_key, _key_pem(ca_key))
+    write_secret(pki.ca_key, key_pem(ca_key))
     pki.ca.write_bytes(ca.public_bytes(pem))
     cert, key = make_leaf(ca, ca_key, ROUTER_IDENTITY, router_hosts, site, now)
-    write_secret(pki.router_key, _key_pem(key))
+    write_secret(pki.router_key, key_pem(key))
     pki.router.write_bytes(cert.public_bytes(pem))
     users: list[str] = []
     for ident in ids:
         cert, key = make_leaf(ca, ca_key, ident, (), site, now)
-        write_secret(pki.private_key(ident), _key_pem(key))
+        write_secret(pki.private_key(ident), key_pem(key))
         pki.certificate(ident).write_bytes(cert.public_bytes(pem))
         if passwords:
             password = secrets.token_urlsafe(PASSWORD_BYTES)

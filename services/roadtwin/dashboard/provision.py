@@ -20,14 +20,13 @@ import secrets
 from pathlib import Path
 from typing import Any
 
-from cryptography import x509
-from cryptography.hazmat.primitives import hashes, serialization
+from cryptography.hazmat.primitives import serialization
 from cryptography.hazmat.primitives.asymmetric import ec
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
-from cryptography.x509.oid import NameOID
 
 from roadtwin import keys
-from roadtwin.pki import host_names
+from roadtwin.passwords import write_secret
+from roadtwin.pki import host_names, issue, key_pem, subject
 from roadtwin.plc.commands import OperatorKey, key_id_for, load_private_key
 
 #: Random bytes of a generated operator password (URL-safe base64).
@@ -36,38 +35,17 @@ PASSWORD_BYTES = 18
 SELF_SIGNED_DAYS = 825
 
 
-def _write_new(path: Path, data: bytes) -> None:
-    """Write ``data`` to a new file, 0600 from the first byte (never replaces a file)."""
-    import os
-
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
-    with os.fdopen(fd, "wb") as f:
-        f.write(data)
-
-
 def self_signed_certificate(cert_path: Path, key_path: Path, hosts: list[str]) -> None:
     """A self-signed ECDSA P-256 server certificate for ``hosts`` (names or IP addresses);
     the key 0600. Kept when both files exist."""
     if cert_path.exists() and key_path.exists():
         return
     key = ec.generate_private_key(ec.SECP256R1())
-    name = x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, hosts[0] if hosts else "roadtwin"),
-                      x509.NameAttribute(NameOID.ORGANIZATION_NAME, "roadtwin dashboard")])  # fmt: skip
-    alt = host_names(hosts)
-    now = dt.datetime.now(dt.UTC)
-    cert = (x509.CertificateBuilder().subject_name(name).issuer_name(name)
-            .public_key(key.public_key()).serial_number(x509.random_serial_number())
-            .not_valid_before(now - dt.timedelta(minutes=5))
-            .not_valid_after(now + dt.timedelta(days=SELF_SIGNED_DAYS))
-            .add_extension(x509.SubjectAlternativeName(alt), critical=False)
-            .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
-            .sign(key, hashes.SHA256()))  # fmt: skip
-    for p in (cert_path, key_path):
-        p.unlink(missing_ok=True)
-    _write_new(key_path, key.private_bytes(serialization.Encoding.PEM,
-                                           serialization.PrivateFormat.PKCS8,
-                                           serialization.NoEncryption()))  # fmt: skip
+    cert = issue(name=subject(hosts[0] if hosts else "roadtwin", "roadtwin dashboard"),
+                 public_key=key.public_key(), signer_key=key, now=dt.datetime.now(dt.UTC),
+                 days=SELF_SIGNED_DAYS, alt_names=host_names(hosts))  # fmt: skip
+    cert_path.unlink(missing_ok=True)
+    write_secret(key_path, key_pem(key))
     cert_path.write_bytes(cert.public_bytes(serialization.Encoding.PEM))
 
 
@@ -76,9 +54,7 @@ def gateway_key(path: Path) -> Ed25519PrivateKey:
     if path.exists():
         return load_private_key(path)
     key = Ed25519PrivateKey.generate()
-    _write_new(path, key.private_bytes(serialization.Encoding.PEM,
-                                       serialization.PrivateFormat.PKCS8,
-                                       serialization.NoEncryption()))  # fmt: skip
+    write_secret(path, key_pem(key))
     return key
 
 
@@ -92,8 +68,6 @@ def operator_line(operator: str, key: Ed25519PrivateKey) -> str:
 
 def add_operator_line(operators_file: Path, line: str) -> None:
     """Append ``line`` to an operators file unless it is there (0600 when created)."""
-    from roadtwin.passwords import write_secret
-
     text = operators_file.read_text("utf-8") if operators_file.exists() else ""
     if line in text.splitlines():
         return
@@ -127,7 +101,7 @@ def provision_dashboard(data: dict[str, Any], var_dir: Path,
 
     Returns the password file's path (None when the site has a users file of its own).
     """
-    from roadtwin.passwords import ROLE_OPERATOR, add_user, write_secret
+    from roadtwin.passwords import ROLE_OPERATOR, add_user
 
     root = var_dir / UP_DIR
     d = data.setdefault("dashboard", {})

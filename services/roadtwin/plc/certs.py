@@ -23,18 +23,16 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from cryptography import x509
-from cryptography.hazmat.primitives import hashes, serialization
+from cryptography.hazmat.primitives import serialization
 from cryptography.hazmat.primitives.asymmetric import rsa
-from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 
-from roadtwin.pki import host_names
-from roadtwin.plc.security import SecurityError, write_secret
+from roadtwin.pki import host_names, issue, key_pem, key_usage, subject
+from roadtwin.passwords import write_secret
+from roadtwin.plc.security import SecurityError
 
 RSA_BITS = 2048
 CA_DAYS = 3650
 LEAF_DAYS = 825
-#: Certificates are valid from a little before now (clocks of mine hosts drift).
-BACKDATE = dt.timedelta(minutes=10)
 
 
 def server_uri(site: str) -> str:
@@ -62,37 +60,13 @@ def _key() -> rsa.RSAPrivateKey:
     return rsa.generate_private_key(public_exponent=65537, key_size=RSA_BITS)
 
 
-def _key_pem(key: rsa.RSAPrivateKey) -> bytes:
-    return key.private_bytes(serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8,
-                             serialization.NoEncryption())  # fmt: skip
-
-
-def _name(common_name: str, site: str) -> x509.Name:
-    return x509.Name([
-        x509.NameAttribute(NameOID.COMMON_NAME, common_name),
-        x509.NameAttribute(NameOID.ORGANIZATION_NAME, f"roadtwin {site}"),
-    ])  # fmt: skip
-
-
 def make_ca(site: str, now: dt.datetime | None = None) -> tuple[x509.Certificate, rsa.RSAPrivateKey]:
     """A self-signed CA (basicConstraints CA, path length 0, keyCertSign and cRLSign)."""
     now = now or dt.datetime.now(dt.UTC)
     key = _key()
-    name = _name(f"roadtwin {site} OPC UA CA", site)
-    ski = x509.SubjectKeyIdentifier.from_public_key(key.public_key())
-    cert = (
-        x509.CertificateBuilder()
-        .subject_name(name).issuer_name(name).public_key(key.public_key())
-        .serial_number(x509.random_serial_number())
-        .not_valid_before(now - BACKDATE).not_valid_after(now + dt.timedelta(days=CA_DAYS))
-        .add_extension(x509.BasicConstraints(ca=True, path_length=0), critical=True)
-        .add_extension(x509.KeyUsage(digital_signature=False, content_commitment=False,
-                                     key_encipherment=False, data_encipherment=False,
-                                     key_agreement=False, key_cert_sign=True, crl_sign=True,
-                                     encipher_only=False, decipher_only=False), critical=True)
-        .add_extension(ski, critical=False)
-        .sign(key, hashes.SHA256())
-    )  # fmt: skip
+    cert = issue(name=subject(f"roadtwin {site} OPC UA CA", f"roadtwin {site}"),
+                 public_key=key.public_key(), signer_key=key, now=now, days=CA_DAYS,
+                 usage=key_usage(cert_sign=True))
     return cert, key
 
 
@@ -105,29 +79,16 @@ def make_leaf(
     site: str,
     now: dt.datetime | None = None,
 ) -> tuple[x509.Certificate, rsa.RSAPrivateKey]:
-    """An application instance certificate signed by ``ca`` for ``uri`` and ``hosts``."""
+    """An application instance certificate signed by ``ca`` for ``uri`` and ``hosts`` (the
+    profile of OPC UA Part 6, see the module docstring)."""
     now = now or dt.datetime.now(dt.UTC)
     key = _key()
     alt: list[x509.GeneralName] = [x509.UniformResourceIdentifier(uri), *host_names(hosts)]
-    ca_ski = ca.extensions.get_extension_for_class(x509.SubjectKeyIdentifier).value
-    cert = (
-        x509.CertificateBuilder()
-        .subject_name(_name(common_name, site)).issuer_name(ca.subject)
-        .public_key(key.public_key()).serial_number(x509.random_serial_number())
-        .not_valid_before(now - BACKDATE).not_valid_after(now + dt.timedelta(days=LEAF_DAYS))
-        .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
-        .add_extension(x509.KeyUsage(digital_signature=True, content_commitment=True,
-                                     key_encipherment=True, data_encipherment=True,
-                                     key_agreement=False, key_cert_sign=False, crl_sign=False,
-                                     encipher_only=False, decipher_only=False), critical=True)
-        .add_extension(x509.ExtendedKeyUsage([ExtendedKeyUsageOID.SERVER_AUTH,
-                                              ExtendedKeyUsageOID.CLIENT_AUTH]), critical=False)
-        .add_extension(x509.SubjectAlternativeName(alt), critical=False)
-        .add_extension(x509.SubjectKeyIdentifier.from_public_key(key.public_key()), critical=False)
-        .add_extension(x509.AuthorityKeyIdentifier.from_issuer_subject_key_identifier(ca_ski),
-                       critical=False)
-        .sign(ca_key, hashes.SHA256())
-    )  # fmt: skip
+    usage = key_usage(digital_signature=True, content_commitment=True, key_encipherment=True,
+                      data_encipherment=True)  # fmt: skip
+    cert = issue(name=subject(common_name, f"roadtwin {site}"), public_key=key.public_key(),
+                 signer_key=ca_key, issuer=ca, now=now, days=LEAF_DAYS, usage=usage,
+                 alt_names=alt, tls_auth=True)  # fmt: skip
     return cert, key
 
 
@@ -163,9 +124,9 @@ def create_site_pki(
     srv, srv_key = make_leaf(ca, ca_key, f"{site} plc-sim", server_uri(site), hosts_s, site)
     cli, cli_key = make_leaf(ca, ca_key, f"{site} plc-collector", client_uri(site), hosts_c, site)
     pem = serialization.Encoding.PEM
-    write_secret(pki.ca_key, _key_pem(ca_key))
-    write_secret(pki.server_key, _key_pem(srv_key))
-    write_secret(pki.client_key, _key_pem(cli_key))
+    write_secret(pki.ca_key, key_pem(ca_key))
+    write_secret(pki.server_key, key_pem(srv_key))
+    write_secret(pki.client_key, key_pem(cli_key))
     pki.ca.write_bytes(ca.public_bytes(pem))
     (pki.trusted_dir / "ca.pem").write_bytes(ca.public_bytes(pem))
     pki.server.write_bytes(srv.public_bytes(pem))
