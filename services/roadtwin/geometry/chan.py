@@ -29,8 +29,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from roadtwin.errors import GeometryError
-from roadtwin.geometry.crlb import inv3
-from roadtwin.geometry.tdoa import frame_covariance, frame_model
+from roadtwin.geometry.crlb import gram, inv3
+from roadtwin.geometry.tdoa import frame_covariance, frame_predicted
 
 FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
@@ -252,7 +252,7 @@ def _stage1(rel: FloatArray, d: FloatArray, W: FloatArray) -> tuple[FloatArray, 
     F = np.zeros((*d.shape[:-1], 4, 4))
     for _ in range(2):  # pass 1: B = I; pass 2: B = diag(R_i^0) from pass 1 (not per epoch)
         WG = Psi_inv @ G  # Psi^-1 G
-        F = np.einsum("...pi,...pj->...ij", G, WG)  # G^T Psi^-1 G
+        F = gram(G, WG)  # G^T Psi^-1 G
         z = _solve4(F, np.einsum("...pi,...p->...i", WG, h))  # z_a = F^-1 G^T Psi^-1 h
         diff = z[..., None, :3] - rel_b
         Ri = np.sqrt(np.einsum("...ik,...ik->...i", diff, diff))  # R_i^0 = |x_a' - a_i'|
@@ -286,7 +286,7 @@ def _stage2(z_a: FloatArray, W2: FloatArray) -> tuple[FloatArray, BoolArray]:
     """
     h2 = z_a * z_a  # h' = [x'^2, y'^2, z'^2, R_0^2] from stage 1
     WG = W2 @ _G2  # W' G'
-    N = np.einsum("pi,...pj->...ij", _G2, WG)  # G'^T W' G'
+    N = gram(_G2, WG)  # G'^T W' G'
     rhs = np.einsum("...pi,...p->...i", WG, h2)  # G'^T W' h'
     Ninv, ok = inv3(N)
     sq = np.einsum("...ij,...j->...i", Ninv, rhs)  # z' = [x'^2, y'^2, z'^2]
@@ -331,7 +331,7 @@ def chan_ho(
     cands = np.stack(
         [a0 + x2, a0 + np.nan_to_num(z_a[..., :3]), chan4(anchors, d)], axis=-2
     )  # (..., 3 candidates, 3)
-    h, _ = frame_model(cands, anchors[..., None, :, :])
+    h = frame_predicted(cands, anchors[..., None, :, :])
     r = d[..., None, :] - h  # residual per candidate (..., 3, M-1)
     J = np.einsum("...cp,...cp->...c", r, np.einsum("...pq,...cq->...cp", W, r))  # r^T W r
     valid = np.stack([ok2, np.all(np.isfinite(z_a), axis=-1), np.ones_like(ok2)], axis=-1)

@@ -32,6 +32,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from roadtwin.errors import GeometryError
+from roadtwin.geometry.crlb import gram
 from roadtwin.geometry.mckf import DEFAULT_SIGMA, HUBER_K
 
 FloatArray = NDArray[np.float64]
@@ -78,7 +79,7 @@ def _irls(
         w = np.where(heard, np.maximum(w, WEIGHT_FLOOR), 0.0)
         A = np.concatenate([diff / rng_i[..., None], np.ones((*rho.shape, 1))], axis=-1)
         Aw = A * w[..., None]
-        N = np.einsum("nmi,nmj->nij", Aw, A)  # A^T W A (s^2 cancels)
+        N = gram(Aw, A)  # A^T W A (s^2 cancels)
         g = np.einsum("nmi,nm->ni", Aw, e * s)  # A^T W r
         step = np.linalg.solve(N + 1e-12 * np.eye(4), g[..., None])[..., 0]
         step = np.where(active[:, None], step, 0.0)
@@ -133,7 +134,7 @@ def robust_fix(
     diff = p[:, None, :] - anchors
     rng_i = np.maximum(np.linalg.norm(diff, axis=-1), 1e-9)
     A = np.concatenate([diff / rng_i[..., None], np.ones((E, M, 1))], axis=-1)
-    N = np.einsum("nmi,nm,nmj->nij", A, w, A) / sigma_toa_m**2  # information of (p, beta)
+    N = gram(A * w[..., None], A) / sigma_toa_m**2  # information of (p, beta)
     with np.errstate(invalid="ignore"):
         try:
             C = np.linalg.inv(N)
@@ -199,7 +200,7 @@ def robust_pairs_fix(
                 w = np.exp(-(e**2) / (2.0 * sigma**2))
             w = np.where(v_n, np.maximum(w, WEIGHT_FLOOR), 0.0)
             Jw = J * w[..., None]
-            N = np.einsum("nki,nkj->nij", Jw, J)
+            N = gram(Jw, J)
             g = np.einsum("nki,nk->ni", Jw, e * s)
             step = np.linalg.solve(N + 1e-12 * np.eye(3), g[..., None])[..., 0]
             step = np.where(active[:, None], step, 0.0)
@@ -213,7 +214,7 @@ def robust_pairs_fix(
     best = np.argmin(loss.reshape(W, S), axis=1)
     pick = np.arange(W) * S + best
     p, w, loss, J = p[pick], w[pick], loss[pick], J[pick]
-    N = np.einsum("nki,nk,nkj->nij", J, w, J) / s**2
+    N = gram(J * w[..., None], J) / s**2
     try:
         cov = np.linalg.inv(N)
     except np.linalg.LinAlgError:

@@ -23,7 +23,7 @@ from numpy.typing import NDArray
 
 from roadtwin.errors import GeometryError
 from roadtwin.geometry.chan import chan
-from roadtwin.geometry.crlb import inv3, weight_matrix
+from roadtwin.geometry.crlb import gram, inv3, weight_matrix
 from roadtwin.geometry.tdoa import frame_covariance, pair_model
 
 FloatArray = NDArray[np.float64]
@@ -136,7 +136,7 @@ def taylor_pairs(
             break
         Hi, ri, Wi = H[idx], r[idx], sub(Wf, idx, 2)
         WH = Wi @ Hi  # W H
-        N = np.einsum("npi,npj->nij", Hi, WH)  # H^T W H
+        N = gram(Hi, WH)  # H^T W H
         g = np.einsum("npi,np->ni", WH, ri)  # H^T W (d - h)
         Ninv, ok = inv3(N)
         step = np.einsum("nij,nj->ni", Ninv, g)  # Delta = (H^T W H)^-1 H^T W (d - h)  (eq. 7)
@@ -182,7 +182,7 @@ def taylor_pairs(
         r, H = model(x, all_idx)
 
     WH = Wf @ H
-    cov, ok = inv3(np.einsum("npi,npj->nij", H, WH))  # (H^T Q^-1 H)^-1 at the solution
+    cov, ok = inv3(gram(H, WH))  # (H^T Q^-1 H)^-1 at the solution
     cov = np.where(ok[:, None, None], cov, np.inf)
     rms = np.sqrt(np.mean(r * r, axis=-1))
     return TaylorResult(

@@ -44,14 +44,31 @@ def pair_model(
 
     pos: (..., 3); anchor_a, anchor_b: (..., P, 3). Returns h (..., P) and H (..., P, 3).
     """
+    da, db, ra, rb = _pair_ranges(pos, anchor_a, anchor_b)
+    h = rb - ra
+    H = np.divide(db, rb[..., None])
+    H -= da / ra[..., None]
+    return h, H
+
+
+def _pair_ranges(
+    pos: FloatArray, anchor_a: FloatArray, anchor_b: FloatArray
+) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+    """p - a, p - b and the ranges |p - a|, |p - b| (clamped to MIN_RANGE_M) of pair_model."""
     pos = np.asarray(pos, dtype=float)
     da = pos[..., None, :] - anchor_a
     db = pos[..., None, :] - anchor_b
     ra = np.maximum(np.sqrt(np.einsum("...k,...k->...", da, da)), MIN_RANGE_M)
     rb = np.maximum(np.sqrt(np.einsum("...k,...k->...", db, db)), MIN_RANGE_M)
-    h = rb - ra
-    H = db / rb[..., None] - da / ra[..., None]
-    return h, H
+    return da, db, ra, rb
+
+
+def frame_predicted(pos: FloatArray, anchors: FloatArray) -> FloatArray:
+    """The h of ``frame_model`` without its Jacobian: D_i = R_i - R_0 (..., M-1)."""
+    anchors = np.asarray(anchors, dtype=float)
+    ref = np.broadcast_to(anchors[..., :1, :], anchors[..., 1:, :].shape)
+    _, _, ra, rb = _pair_ranges(pos, ref, anchors[..., 1:, :])
+    return rb - ra
 
 
 def frame_model(pos: FloatArray, anchors: FloatArray) -> tuple[FloatArray, FloatArray]:
