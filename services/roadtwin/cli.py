@@ -111,13 +111,15 @@ def _cmd_pose(args: argparse.Namespace) -> int:
 
 def _cmd_evaluate(args: argparse.Namespace) -> int:
     from roadtwin.evaluate import run_report
+    from roadtwin.sim.channel import ChannelConfig  # imported here: locate does not need sim
 
+    sigma = args.sigma_toa if args.sigma_toa is not None else ChannelConfig.sigma_toa_m
     print(
         run_report(
             scenario=args.scenario,
             duration_s=args.duration,
             seed=args.seed,
-            sigma_toa_m=args.sigma_toa,
+            sigma_toa_m=sigma,
         )
     )
     return EXIT_OK
@@ -426,7 +428,6 @@ def _add_stats_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[
 
 def build_parser() -> argparse.ArgumentParser:
     from roadtwin import config  # the defaults below are the site file's (roadtwin.config)
-    from roadtwin.sim.channel import ChannelConfig
 
     loc = config.LocatorConfig()
     p = argparse.ArgumentParser(
@@ -587,9 +588,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--scenario", choices=("paper-lab", "roadway"), default="paper-lab")
     s.add_argument("--duration", type=float, default=None, help="seconds (default: scenario's)")
     s.add_argument("--seed", type=int, default=7)
-    sim_sigma = ChannelConfig.sigma_toa_m  # the simulated receivers' TOA noise
-    s.add_argument("--sigma-toa", type=float, default=sim_sigma,
-                   help=f"TOA noise std, m (default {sim_sigma})")  # fmt: skip
+    s.add_argument("--sigma-toa", type=float, default=None,
+                   help="TOA noise std, m (default: the simulated receivers', "
+                   "roadtwin.sim.channel.ChannelConfig.sigma_toa_m)")  # fmt: skip
     s.set_defaults(func=_cmd_evaluate)
 
     s = sub.add_parser("check", help="validate a site file and the paths it names (the "
@@ -741,8 +742,8 @@ class _StderrHandler(logging.StreamHandler):  # type: ignore[type-arg]
 
 
 def _configure_logging() -> None:
-    """The package's one log format (logfmt, roadtwin.services.LogfmtFormatter) on stderr."""
-    from roadtwin.services import LogfmtFormatter
+    """The package's one log format (logfmt, roadtwin.logfmt.LogfmtFormatter) on stderr."""
+    from roadtwin.logfmt import LogfmtFormatter
 
     root = logging.getLogger()
     if not any(isinstance(h, _StderrHandler) for h in root.handlers):

@@ -31,6 +31,7 @@ from typing import TYPE_CHECKING, Any, Generic, Self, TypeVar
 from roadtwin import keys, registry
 from roadtwin.constants import NS_PER_S
 from roadtwin.errors import RoadtwinError
+from roadtwin.logfmt import LogfmtFormatter
 from roadtwin.messages import Health, Message
 
 if TYPE_CHECKING:  # pragma: no cover - typing only
@@ -51,30 +52,6 @@ class ServiceError(RoadtwinError):
 
 
 # -------------------------------------------------------------------- logging
-
-
-class LogfmtFormatter(logging.Formatter):
-    """``ts=... level=... logger=... msg="..."`` (values with spaces or quotes are quoted)."""
-
-    def format(self, record: logging.LogRecord) -> str:
-        ts = time.strftime("%Y-%m-%dT%H:%M:%S", time.gmtime(record.created))
-        ms = int(record.msecs)
-        parts = [
-            f"ts={ts}.{ms:03d}Z",
-            f"level={record.levelname}",
-            f"logger={record.name}",
-            f"msg={_quote(record.getMessage())}",
-        ]
-        if record.exc_info:
-            parts.append(f"exc={_quote(self.formatException(record.exc_info))}")
-        return " ".join(parts)
-
-
-def _quote(value: str) -> str:
-    if value and not any(c in value for c in ' "=\n\t'):
-        return value
-    escaped = value.replace("\\", "\\\\").replace('"', '\\"').replace("\n", "\\n")
-    return f'"{escaped}"'
 
 
 def configure_logging(level: int = logging.INFO) -> None:

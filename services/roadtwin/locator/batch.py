@@ -14,6 +14,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 from numpy.typing import NDArray
@@ -47,9 +48,11 @@ from roadtwin.locator.snapshot import (  # noqa: F401 (re-exported: evaluate, te
     site_band,
     solve_snapshots,
 )
-from roadtwin.locator.tracking import TrackOptions
 from roadtwin.progress import Progress
 from roadtwin.tdoa_frames import Frames, group_frames
+
+if TYPE_CHECKING:  # the filters' modules load where a filter runs (--filter none needs none)
+    from roadtwin.locator.tracking import TrackOptions
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int_]
@@ -128,6 +131,8 @@ class LocateOptions:
         return "loose" if c == "none" else c
 
     def track_options(self, input_kind: str = "sync") -> TrackOptions:
+        from roadtwin.locator.tracking import TrackOptions
+
         opts = TrackOptions(
             filter=self.filter,
             sigma_toa_m=self.sigma_toa(),
@@ -529,17 +534,7 @@ def write_fixes(path: Path, fixes: Fixes) -> int:
     return write_csv(
         path,
         FIX_COLUMNS_OUT,
-        [
-            fixes.t_s.tolist(),
-            fixes.tag.tolist(),
-            fixes.pos_m[:, 0].tolist(),
-            fixes.pos_m[:, 1].tolist(),
-            fixes.pos_m[:, 2].tolist(),
-            std[:, 0].tolist(),
-            std[:, 1].tolist(),
-            std[:, 2].tolist(),
-            fixes.n_anchors.tolist(),
-        ],
+        [fixes.t_s, fixes.tag, *fixes.pos_m.T, *std.T, fixes.n_anchors],  # columns, no lists
     )
 
 

@@ -31,7 +31,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass, replace
-from typing import Protocol
+from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
 from numpy.typing import NDArray
@@ -40,7 +40,9 @@ from roadtwin.config import FILTERS
 from roadtwin.errors import ConfigError
 from roadtwin.geometry.roadway import Roadway
 from roadtwin.locator.snapshot import RoadwayGate, SiteBand, solve_snapshots
-from roadtwin.locator.tracking import TrackBank, TrackOptions
+
+if TYPE_CHECKING:  # imported where a filter is made: the unfiltered chains run without it
+    from roadtwin.locator.tracking import TrackOptions
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int_]
@@ -192,6 +194,8 @@ class _BankFilter:
 
     def __init__(self, chain: Chain, n_tags: int, options: TrackOptions, n_anchors: int,
                  roadway: Roadway | None = None) -> None:  # fmt: skip
+        from roadtwin.locator.tracking import TrackBank
+
         self.chain = chain
         self.bank = TrackBank(n_tags, chain.track_options(options), n_anchors)
         self.bank.roadway = roadway  # tracks stay inside the site's roadway (issue 20)

@@ -95,6 +95,49 @@ def site_band(
 DEFAULT_MAX_GDOP = LocatorConfig.max_gdop
 
 
+#: Frames that share one anchor set are solved with it as one (M, 3) array (broadcast against
+#: their TDOAs) when at least this many do; fewer go with the others as per-frame copies.
+MIN_SHARED_FRAMES = 16
+
+
+def shared_anchor_groups(
+    anchors: FloatArray, sel: NDArray[np.int_]
+) -> list[tuple[NDArray[np.int_], FloatArray]]:
+    """The frames sel of anchors (E, M, 3) as (frames, anchors) groups: (M, 3) for each anchor
+    set at least MIN_SHARED_FRAMES of them share, (n, M, 3) for the rest. A synchronous site
+    mostly hears one set per tag position: the solvers then skip E copies of it (the bounding
+    boxes, the Jacobian rows per frame), frame by frame the same arithmetic."""
+    if sel.size == 0:
+        return []
+    a = anchors[sel]
+    flat = np.ascontiguousarray(a.reshape(sel.size, -1))
+    if np.array_equal(flat, np.broadcast_to(flat[:1], flat.shape)):
+        return [(sel, a[0])]
+    keys = flat.view(np.dtype((np.void, flat.dtype.itemsize * flat.shape[1]))).ravel()
+    _, first, inverse, counts = np.unique(keys, return_index=True, return_inverse=True,
+                                          return_counts=True)  # fmt: skip
+    inverse = inverse.ravel()
+    big = np.flatnonzero(counts >= MIN_SHARED_FRAMES)
+    groups = [(sel[inverse == k], a[first[k]]) for k in big]
+    rest = ~np.isin(inverse, big)
+    if rest.any():
+        groups.append((sel[rest], a[rest]))
+    return groups
+
+
+def _solve(
+    a: FloatArray, dd: FloatArray, solver: str, Q: FloatArray, sigma_toa_m: float
+) -> tuple[FloatArray, FloatArray]:
+    """(pos, cov) of frames dd (n, M-1) heard by anchors a ((M, 3) shared or (n, M, 3))."""
+    if solver == "chan":
+        p = chan(a, dd, Q=Q)
+        return p, crlb_covariance(p, a, sigma_toa_m)
+    # Taylor alone needs a seed; the frame's anchor centroid is the honest choice
+    seed = np.broadcast_to(a.mean(axis=-2), (dd.shape[0], 3))
+    res = taylor(a, dd, seed, Q) if solver == "taylor" else chan_taylor(a, dd, Q)
+    return res.pos, res.cov
+
+
 def solve_snapshots(
     anchors: FloatArray, d: FloatArray, solver: str, sigma_toa_m: float,
     max_gdop: float = DEFAULT_MAX_GDOP, band: SiteBand | RoadwayGate | None = None,
@@ -128,17 +171,8 @@ def solve_snapshots(
         if cop.size:
             res, _ = coplanar_solve(anchors[cop], d[cop], Q, band.roadway)
             pos[cop], cov[cop] = res.pos, res.cov
-    sel = np.flatnonzero((why == SNAP_OK) & ~flat)
-    if sel.size:
-        a, dd = anchors[sel], d[sel]
-        if solver == "chan":
-            p = chan(a, dd, Q=Q)
-            c = crlb_covariance(p, a, sigma_toa_m)
-        else:
-            # Taylor alone needs a seed; the frame's anchor centroid is the honest choice
-            res = taylor(a, dd, a.mean(axis=-2), Q) if solver == "taylor" else chan_taylor(a, dd, Q)
-            p, c = res.pos, res.cov
-        pos[sel], cov[sel] = p, c
+    for sel, a in shared_anchor_groups(anchors, np.flatnonzero((why == SNAP_OK) & ~flat)):
+        pos[sel], cov[sel] = _solve(a, d[sel], solver, Q, sigma_toa_m)
     finite = np.all(np.isfinite(pos), axis=-1) & np.all(np.isfinite(cov.reshape(E, -1)), axis=-1)
     why[(why == SNAP_OK) & ~finite] = SNAP_NO_SOLUTION
     gdop = np.sqrt(np.abs(np.trace(np.where(finite[:, None, None], cov, 0.0), axis1=1, axis2=2)))
