@@ -1,11 +1,16 @@
 """Whole-process `roadtwin locate`: 300 tags x 100 epochs, 8 anchors, `--filter none`.
 
 Run:  python tests/bench/bench_locate.py [--tags 300] [--epochs 100] [--runs 3] [--profile]
+      python tests/bench/bench_locate.py --scenario roadway8 --filter mckf   (issue 23's figure)
 Writes anchors.json and tdoa.csv (one frame per tag and epoch, 7 differences against anchor 0,
-TOA noise 5 cm) into a temporary folder, then times `roadtwin locate` as a new process, start
-to exit: interpreter start, imports, reading the CSV, solving and writing the fixes. Prints the
-median fixes/s and the import share (`-X importtime`). --profile prints the top of a cProfile.
-Aim (issue 24): >= 50,000 fixes/s.
+TOA noise 5 cm) into a temporary folder, or with --scenario the simulator's site (`roadtwin
+simulate --scenario S --duration 300`: roadway8 is 3 tags x 3000 epochs on an 8-anchor 40 m
+roadway), then times `roadtwin locate` as a new process, start to exit: interpreter start,
+imports, reading the CSV, solving and writing the fixes. The package's bytecode is compiled
+first (an untimed run, into a temporary PYTHONPYCACHEPREFIX), as an installed package has it:
+without it every run compiles ~40 modules (~0.7 s CPU). Prints the median fixes/s over wall and
+CPU time, the load average, and the import share (`-X importtime`). --profile prints the top of a
+cProfile. Aims: >= 50,000 fixes/s (issue 24, --filter none), >= 3,000 (issue 23, roadway8 mckf).
 """
 
 from __future__ import annotations
@@ -59,17 +64,33 @@ def roadtwin_cmd() -> list[str]:
     return [str(exe)] if exe.exists() else [sys.executable, "-m", "roadtwin.cli"]
 
 
+def simulate_input(folder: Path, scenario: str, env: dict[str, str]) -> int:
+    """`roadtwin simulate --scenario S --duration 300` into folder: its blinks (frames)."""
+    cmd = [*roadtwin_cmd(), "simulate", "--scenario", scenario, "--duration", "300", "--out"]
+    subprocess.run([*cmd, str(folder)], check=True, env=env, capture_output=True)
+    with open(folder / "tdoa.csv") as fh:
+        next(fh)
+        return len({tuple(line.split(",")[:2]) for line in fh})
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--tags", type=int, default=300)
     ap.add_argument("--epochs", type=int, default=100)
     ap.add_argument("--runs", type=int, default=3)
+    ap.add_argument("--filter", default="none", choices=("none", "kf", "mckf"))
+    ap.add_argument("--scenario", default=None, help="a `roadtwin simulate` scenario instead")
     ap.add_argument("--profile", action="store_true")
     a = ap.parse_args()
-    env = dict(os.environ, OPENBLAS_NUM_THREADS="1", OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
     with tempfile.TemporaryDirectory() as tmp:
         folder = Path(tmp)
-        frames = write_input(folder, a.tags, a.epochs)
+        env = dict(os.environ, OPENBLAS_NUM_THREADS="1", OMP_NUM_THREADS="1",
+                   MKL_NUM_THREADS="1", PYTHONPYCACHEPREFIX=str(folder / "pycache"))  # fmt: skip
+        env.pop("PYTHONDONTWRITEBYTECODE", None)
+        if a.scenario:
+            frames = simulate_input(folder, a.scenario, env)
+        else:
+            frames = write_input(folder, a.tags, a.epochs)
         args = [
             "locate",
             "--anchors",
@@ -79,9 +100,10 @@ def main() -> None:
             "--output",
             str(folder / "fixes.csv"),
             "--filter",
-            "none",
+            a.filter,
         ]
-        rates, walls, cpus = [], [], []
+        subprocess.run(roadtwin_cmd() + args, check=True, env=env, capture_output=True)  # warm-up
+        walls, cpus = [], []
         for _ in range(a.runs):
             r0 = resource.getrusage(resource.RUSAGE_CHILDREN)
             t0 = time.perf_counter()
@@ -90,8 +112,8 @@ def main() -> None:
             r1 = resource.getrusage(resource.RUSAGE_CHILDREN)
             cpus.append(r1.ru_utime + r1.ru_stime - r0.ru_utime - r0.ru_stime)
             walls.append(wall)
-            rates.append(frames / wall)
         n_out = sum(1 for _ in open(folder / "fixes.csv")) - 1
+        rates = [n_out / w for w in walls]
         imp = subprocess.run(
             [sys.executable, "-X", "importtime", "-m", "roadtwin.cli", *args],
             env=env,
@@ -118,14 +140,16 @@ def main() -> None:
             )
             if m in cum
         ]
-        sum(v for k, v in cum.items() if "." not in k or k.startswith("roadtwin."))
+        what = (f"--scenario {a.scenario}" if a.scenario
+                else f"{a.tags} tags x {a.epochs} epochs x {len(ROOM_8)} anchors")  # fmt: skip
         print(
-            f"roadtwin locate, {a.tags} tags x {a.epochs} epochs x {len(ROOM_8)} anchors "
-            f"(--filter none): {frames} frames -> {n_out} fixes; median wall "
+            f"roadtwin locate, {what} (--filter {a.filter}): {frames} frames -> {n_out} fixes; "
+            f"median wall "
             f"{statistics.median(walls):.2f} s, {statistics.median(rates):,.0f} fixes/s "
             f"(runs: {', '.join(f'{w:.2f}' for w in walls)} s); CPU (user+sys) median "
-            f"{statistics.median(cpus):.2f} s = {frames / statistics.median(cpus):,.0f} fixes "
-            f"per CPU-second; load average {os.getloadavg()[0]:.1f}"
+            f"{statistics.median(cpus):.2f} s = {n_out / statistics.median(cpus):,.0f} fixes "
+            f"per CPU-second; load average {os.getloadavg()[0]:.1f} "
+            f"({os.cpu_count()} cores)"
         )
         print(
             "  imports (cumulative, -X importtime, one run): "
@@ -142,7 +166,9 @@ def main() -> None:
             import pstats
 
             pstats.Stats(str(prof)).sort_stats("cumulative").print_stats(25)
-    print("rerun: python tests/bench/bench_locate.py --tags 300 --epochs 100")
+    rerun = (f"--scenario {a.scenario} --filter {a.filter}" if a.scenario
+             else f"--tags {a.tags} --epochs {a.epochs} --filter {a.filter}")  # fmt: skip
+    print(f"rerun: python tests/bench/bench_locate.py {rerun}")
 
 
 if __name__ == "__main__":
