@@ -228,10 +228,16 @@ def _float_column(df: Any, name: str) -> NDArray[np.float64] | None:
 
 def _text_column(df: Any, name: str) -> NDArray[np.str_] | None:
     """A text column stripped, as a numpy string array, or None if any value is empty."""
+    import polars as pl
+
     col = df.get_column(name).str.strip_chars()
     if col.null_count() or (col.str.len_bytes() == 0).any():
         return None
-    return np.asarray(col.to_numpy(), dtype=str)
+    # a few distinct ids (tags, anchors): numpy strings of those, indexed by each row's code
+    # (converting every row's Python string costs ~5x more)
+    names = col.unique()
+    codes = col.cast(pl.Enum(names.to_list())).to_physical().to_numpy()
+    return np.asarray(names.to_list(), dtype=str)[codes]
 
 
 def read_tdoa_csv(path: str | Path, anchors: AnchorSet) -> TdoaTable:
