@@ -64,28 +64,39 @@ def _irls(
     anchors: FloatArray, rho: FloatArray, heard: BoolArray, p: FloatArray, beta: FloatArray,
     s: float, sigma: float, stage: str,
 ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:  # fmt: skip
-    """One IRLS stage for N problems: returns p (N, 3), beta (N,), weights (N, M), e (N, M)."""
+    """One IRLS stage for N problems: returns p (N, 3), beta (N,), weights (N, M), e (N, M).
+
+    Each round works on the problems whose p moved in the round before (the others' weights and
+    residuals are what they were), so a problem costs the rounds it takes, not the slowest's.
+    """
+    n = rho.shape[0]
     w = np.zeros(rho.shape)
     e = np.zeros(rho.shape)
-    active = np.ones(rho.shape[0], dtype=bool)  # per problem, so a batch equals one by one
+    p, beta = p.copy(), beta.copy()
+    active = np.ones(n, dtype=bool)  # per problem, so a batch equals one by one
+    moved = active.copy()
     for _ in range(ROBUST_ITERATIONS):
-        diff = p[:, None, :] - anchors  # p - a_i
+        k = np.flatnonzero(moved)
+        a, hd, rk = (anchors, heard, rho) if k.size == n else (anchors[k], heard[k], rho[k])
+        diff = p[k][:, None, :] - a  # p - a_i
         rng_i = np.maximum(np.linalg.norm(diff, axis=-1), 1e-9)  # R_i
-        e = np.where(heard, (rho - rng_i - beta[:, None]) / s, 0.0)  # whitened residuals
+        ek = np.where(hd, (rk - rng_i - beta[k][:, None]) / s, 0.0)  # whitened residuals
         if stage == "huber":
-            w = np.minimum(1.0, HUBER_K / np.maximum(np.abs(e), 1e-300))
+            wk = np.minimum(1.0, HUBER_K / np.maximum(np.abs(ek), 1e-300))
         else:
-            w = np.exp(-(e**2) / (2.0 * sigma**2))  # G_sigma(e)
-        w = np.where(heard, np.maximum(w, WEIGHT_FLOOR), 0.0)
-        A = np.concatenate([diff / rng_i[..., None], np.ones((*rho.shape, 1))], axis=-1)
-        Aw = A * w[..., None]
+            wk = np.exp(-(ek**2) / (2.0 * sigma**2))  # G_sigma(e)
+        wk = np.where(hd, np.maximum(wk, WEIGHT_FLOOR), 0.0)
+        A = np.concatenate([diff / rng_i[..., None], np.ones((*rk.shape, 1))], axis=-1)
+        Aw = A * wk[..., None]
         N = gram(Aw, A)  # A^T W A (s^2 cancels)
-        g = np.einsum("nmi,nm->ni", Aw, e * s)  # A^T W r
+        g = np.einsum("nmi,nm->ni", Aw, ek * s)  # A^T W r
         step = np.linalg.solve(N + 1e-12 * np.eye(4), g[..., None])[..., 0]
-        step = np.where(active[:, None], step, 0.0)
-        p = p + step[:, :3]
-        beta = beta + step[:, 3]
-        active &= np.linalg.norm(step[:, :3], axis=1) >= ROBUST_TOL_M
+        step = np.where(active[k][:, None], step, 0.0)
+        p[k] += step[:, :3]
+        beta[k] += step[:, 3]
+        e[k], w[k] = ek, wk
+        moved = active.copy()
+        active[k] &= np.linalg.norm(step[:, :3], axis=1) >= ROBUST_TOL_M
         if not np.any(active):
             break
     return p, beta, w, e
