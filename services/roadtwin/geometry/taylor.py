@@ -71,6 +71,76 @@ def _cost(r: FloatArray, W: FloatArray) -> FloatArray:
     return np.einsum("np,np->n", r, np.einsum("...pq,...q->...p", W, r))
 
 
+def _rows(arr: FloatArray, idx: IntArray, tail_ndim: int) -> FloatArray:
+    """arr's rows idx; an array without the batch axis is shared by all (no copy)."""
+    return arr if arr.ndim == tail_ndim else arr[idx]
+
+
+class _PairProblems(NamedTuple):
+    """n pair problems: anchors A, B (n, P, 3) or shared (P, 3); weights W (n, P, P) or (P, P);
+    TDOAs d (n, P)."""
+
+    A: FloatArray
+    B: FloatArray
+    W: FloatArray
+    d: FloatArray
+
+    def model(self, x: FloatArray, idx: IntArray) -> tuple[FloatArray, FloatArray]:
+        """Residual K_t = d - h(x) (paper eq. 6 right side) and H of the problems idx at x."""
+        h, H = pair_model(x, _rows(self.A, idx, 2), _rows(self.B, idx, 2))
+        return self.d[idx] - h, H
+
+
+def _gn_step(
+    pb: _PairProblems, x: FloatArray, r: FloatArray, H: FloatArray, J: FloatArray,
+    idx: IntArray, eta0_m: float,
+) -> tuple[BoolArray, FloatArray]:  # fmt: skip
+    """One weighted Gauss-Newton step (eq. 7) of the problems idx, halved while it raises the
+    cost (divergence guard); x, r, H, J (n, ...) take the accepted iterates in place.
+    Returns (accepted, eta) per problem of idx."""
+    Hi, ri, Wi = H[idx], r[idx], _rows(pb.W, idx, 2)
+    WH = Wi @ Hi  # W H
+    N = gram(Hi, WH)  # H^T W H
+    g = np.einsum("npi,np->ni", WH, ri)  # H^T W (d - h)
+    Ninv, ok = inv3(N)
+    step = np.einsum("nij,nj->ni", Ninv, g)  # Delta = (H^T W H)^-1 H^T W (d - h)  (eq. 7)
+    eta = np.abs(step).sum(axis=-1)  # eta = |dx| + |dy| + |dz|  (paper's stop rule)
+    # trial step with halving on cost increase (divergence guard)
+    x_new = x[idx].copy()
+    r_new, H_new, J_new = ri.copy(), Hi.copy(), J[idx].copy()
+    accepted = np.zeros(idx.size, dtype=bool)
+    scale = 1.0
+    pending = np.flatnonzero(ok)
+    for _h in range(MAX_STEP_HALVINGS + 1):
+        if pending.size == 0:
+            break
+        pid = idx[pending]
+        xt = x[pid] + scale * step[pending]
+        rt, Ht = pb.model(xt, pid)
+        Jt = _cost(rt, _rows(pb.W, pid, 2))
+        # accept a non-increasing cost, or a step already below eta0 (at the exact solution
+        # rounding alone can raise a ~1e-30 cost; such a step cannot be a divergence)
+        small = scale * eta[pending] < eta0_m
+        good = np.isfinite(Jt) & ((Jt <= J[pid] * (1.0 + COST_RTOL)) | small)
+        gi = pending[good]
+        x_new[gi], r_new[gi], H_new[gi], J_new[gi] = xt[good], rt[good], Ht[good], Jt[good]
+        accepted[gi] = True
+        pending = pending[~good]
+        scale *= 0.5
+    x[idx], r[idx], H[idx], J[idx] = x_new, r_new, H_new, J_new
+    return accepted, eta
+
+
+def _ran_away(pb: _PairProblems, x: FloatArray) -> BoolArray:
+    """(n,) x farther than RUNAWAY_BOX_DIAGONALS box diagonals outside the anchors' bounding
+    box, or not finite."""
+    lo = np.minimum(pb.A.min(axis=-2), pb.B.min(axis=-2))  # anchors' bounding box
+    hi = np.maximum(pb.A.max(axis=-2), pb.B.max(axis=-2))
+    diag = np.linalg.norm(hi - lo, axis=-1)
+    out = np.linalg.norm(np.maximum(lo - x, 0.0) + np.maximum(x - hi, 0.0), axis=-1)
+    return ~(out <= RUNAWAY_BOX_DIAGONALS * diag) | ~np.all(np.isfinite(x), axis=-1)
+
+
 def taylor_pairs(
     anchor_a: FloatArray,
     anchor_b: FloatArray,
@@ -109,23 +179,14 @@ def taylor_pairs(
             return arr
         return np.broadcast_to(arr, batch + tail).reshape((n, *tail))
 
-    A = flat(anchor_a, (n_pairs, 3))
-    B = flat(anchor_b, (n_pairs, 3))
-    Wf = flat(W, (n_pairs, n_pairs))
-    df = np.broadcast_to(d, (*batch, n_pairs)).reshape(n, n_pairs)
+    pb = _PairProblems(flat(anchor_a, (n_pairs, 3)), flat(anchor_b, (n_pairs, 3)),
+                       flat(W, (n_pairs, n_pairs)),
+                       np.broadcast_to(d, (*batch, n_pairs)).reshape(n, n_pairs))  # fmt: skip
     seed = np.broadcast_to(x0, (*batch, 3)).reshape(n, 3)
-
-    def sub(arr: FloatArray, idx: IntArray, tail_ndim: int) -> FloatArray:
-        return arr if arr.ndim == tail_ndim else arr[idx]
-
-    def model(x: FloatArray, idx: IntArray) -> tuple[FloatArray, FloatArray]:
-        h, H = pair_model(x, sub(A, idx, 2), sub(B, idx, 2))
-        return df[idx] - h, H  # residual K_t = d - h(x) (paper eq. 6 right side)
-
     x = seed.copy()
     all_idx = np.arange(n)
-    r, H = model(x, all_idx)
-    J = _cost(r, Wf)
+    r, H = pb.model(x, all_idx)
+    J = _cost(r, pb.W)
     active = np.isfinite(J) & np.all(np.isfinite(x), axis=-1)
     converged = np.zeros(n, dtype=bool)
     n_iter = np.zeros(n, dtype=np.int_)
@@ -134,54 +195,20 @@ def taylor_pairs(
         idx = np.flatnonzero(active)
         if idx.size == 0:
             break
-        Hi, ri, Wi = H[idx], r[idx], sub(Wf, idx, 2)
-        WH = Wi @ Hi  # W H
-        N = gram(Hi, WH)  # H^T W H
-        g = np.einsum("npi,np->ni", WH, ri)  # H^T W (d - h)
-        Ninv, ok = inv3(N)
-        step = np.einsum("nij,nj->ni", Ninv, g)  # Delta = (H^T W H)^-1 H^T W (d - h)  (eq. 7)
-        eta = np.abs(step).sum(axis=-1)  # eta = |dx| + |dy| + |dz|  (paper's stop rule)
-        # trial step with halving on cost increase (divergence guard)
-        x_new = x[idx].copy()
-        r_new, H_new, J_new = ri.copy(), Hi.copy(), J[idx].copy()
-        accepted = np.zeros(idx.size, dtype=bool)
-        scale = 1.0
-        pending = np.flatnonzero(ok)
-        for _h in range(MAX_STEP_HALVINGS + 1):
-            if pending.size == 0:
-                break
-            pid = idx[pending]
-            xt = x[pid] + scale * step[pending]
-            rt, Ht = model(xt, pid)
-            Jt = _cost(rt, sub(Wf, pid, 2))
-            # accept a non-increasing cost, or a step already below eta0 (at the exact solution
-            # rounding alone can raise a ~1e-30 cost; such a step cannot be a divergence)
-            small = scale * eta[pending] < eta0_m
-            good = np.isfinite(Jt) & ((Jt <= J[pid] * (1.0 + COST_RTOL)) | small)
-            gi = pending[good]
-            x_new[gi], r_new[gi], H_new[gi], J_new[gi] = xt[good], rt[good], Ht[good], Jt[good]
-            accepted[gi] = True
-            pending = pending[~good]
-            scale *= 0.5
-        x[idx], r[idx], H[idx], J[idx] = x_new, r_new, H_new, J_new
+        accepted, eta = _gn_step(pb, x, r, H, J, idx, eta0_m)
         n_iter[idx] += accepted
         done = accepted & (eta < eta0_m)  # paper: stop when eta < eta0
         converged[idx[done]] = True
         # stop: converged, singular normal matrix, or no step decreased the cost (kept iterate)
         active[idx[done | ~accepted]] = False
 
-    # run-away guard: far outside the anchors' box -> back to the seed
-    lo = np.minimum(A.min(axis=-2), B.min(axis=-2))  # anchors' bounding box
-    hi = np.maximum(A.max(axis=-2), B.max(axis=-2))
-    diag = np.linalg.norm(hi - lo, axis=-1)
-    out = np.linalg.norm(np.maximum(lo - x, 0.0) + np.maximum(x - hi, 0.0), axis=-1)
-    ran_away = ~(out <= RUNAWAY_BOX_DIAGONALS * diag) | ~np.all(np.isfinite(x), axis=-1)
+    ran_away = _ran_away(pb, x)  # run-away guard: far outside the anchors' box -> the seed
     if np.any(ran_away):
         x = np.where(ran_away[:, None], np.nan_to_num(seed), x)
         converged &= ~ran_away
-        r, H = model(x, all_idx)
+        r, H = pb.model(x, all_idx)
 
-    WH = Wf @ H
+    WH = pb.W @ H
     cov, ok = inv3(gram(H, WH))  # (H^T Q^-1 H)^-1 at the solution
     cov = np.where(ok[:, None, None], cov, np.inf)
     rms = np.sqrt(np.mean(r * r, axis=-1))
