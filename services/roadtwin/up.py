@@ -112,6 +112,11 @@ RECOVERING_START = True
 STOP_BUDGET_S = 4.5
 #: Longest wait for one process after its SIGINT before going on to the next (s).
 STOP_STEP_S = 1.5
+#: The recording services, which read the whole site: signalled once every publisher has
+#: exited (a lagging pose-fusion still publishes its last poses after its SIGINT; a store
+#: stopped before it lost them) or at the latest STORE_RESERVE_S before the budget's end.
+RECORDERS = ("twin-store", "archiver")
+STORE_RESERVE_S = 1.5
 #: Pause after the anchors stop, so blinks in flight reach the store before ingest stops (s):
 #: blink timeout (50 ms) + locator and pose latency, with margin.
 DRAIN_S = 0.4
@@ -769,8 +774,8 @@ class Stack:
 
     def stop(self, budget_s: float = STOP_BUDGET_S) -> bool:
         """SIGINT each child in reverse start order (plc-collector at once, plc-sim without a
-        wait), then SIGKILL what is left at the end of the budget. True when every child
-        exited by itself with code 0."""
+        wait; the recorders once the publishers are gone), then SIGKILL what is left at the end
+        of the budget. True when every child exited by itself with code 0."""
         deadline = time.monotonic() + budget_s
         # The collector does not wait for the UWB chain: it stops while the anchors, ingest
         # and locator drain (what it published last still reaches the store, stopped last).
@@ -796,6 +801,13 @@ class Stack:
             interrupt(p)
         for p in reversed(self.procs):
             release_sim()
+            if p.name.partition(INSTANCE_SEP)[0] in RECORDERS:
+                publishers = [q for q in self.procs if q.pid in signalled and q.name != SIM_PLC
+                              and q.name.partition(INSTANCE_SEP)[0] not in RECORDERS]
+                reserve_end = deadline - STORE_RESERVE_S
+                while any(q.alive() for q in publishers) and time.monotonic() < reserve_end:
+                    time.sleep(0.02)
+                    release_sim()
             if p.alive() and p.pid not in signalled:
                 # the shards of a service (locator@shard0, ...) stop together, in parallel
                 base = p.name.partition(INSTANCE_SEP)[0]
