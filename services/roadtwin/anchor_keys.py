@@ -11,6 +11,7 @@ import stat
 from pathlib import Path
 
 from roadtwin.errors import ConfigError
+from roadtwin.passwords import write_secret
 
 #: Shortest secret accepted (bytes): 128 bits, the tag's strength.
 MIN_SECRET_BYTES = 16
@@ -48,11 +49,7 @@ def load_anchor_keys(path: str | Path) -> dict[str, bytes]:
 def write_anchor_keys(path: str | Path, anchors: list[str]) -> dict[str, bytes]:
     """A new random 32-byte secret per anchor, written to ``path`` with mode 0600."""
     keys = {a: os.urandom(32) for a in anchors}
-    p = Path(path)
-    p.parent.mkdir(parents=True, exist_ok=True)
-    fd = os.open(p, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
-    with os.fdopen(fd, "w", encoding="utf-8") as f:
-        f.write("# anchor secrets for the UDP MAC (roadtwin.uwb_ingest.auth); keep private\n")
-        for a, k in keys.items():
-            f.write(f"{a} {k.hex()}\n")
+    lines = ["# anchor secrets for the UDP MAC (roadtwin.uwb_ingest.auth); keep private\n",
+             *(f"{a} {k.hex()}\n" for a, k in keys.items())]  # fmt: skip
+    write_secret(Path(path), "".join(lines).encode("utf-8"))
     return keys

@@ -17,7 +17,6 @@ import binascii
 import dataclasses
 import hashlib
 import math
-import os
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -29,6 +28,8 @@ from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey,
 from roadtwin import keys
 from roadtwin.errors import ConfigError
 from roadtwin.messages import MachineCommand
+from roadtwin.passwords import write_secret
+from roadtwin.pki import key_pem
 
 SIG_ALG = "ed25519"
 #: First line of the signed bytes: a signature over a command cannot pass for anything else.
@@ -123,13 +124,8 @@ def generate_key(operator: str, private_path: Path) -> OperatorKey:
     collector's operators file)."""
     keys.validate_id(operator, "operator")
     key = Ed25519PrivateKey.generate()
-    pem = key.private_bytes(serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8,
-                            serialization.NoEncryption())  # fmt: skip
-    private_path.parent.mkdir(parents=True, exist_ok=True)
-    # O_EXCL: an existing key is never replaced by accident; 0600 from the first byte
-    fd = os.open(private_path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
-    with os.fdopen(fd, "wb") as f:
-        f.write(pem)
+    # exclusive: an existing key is never replaced by accident
+    write_secret(private_path, key_pem(key), exclusive=True)
     pub = key.public_key()
     return OperatorKey(operator, key_id_for(operator, pub), pub)
 

@@ -112,9 +112,17 @@ def add_user(path: str | Path, name: str, password: str, role: str = ROLE_OPERAT
     write_secret(p, ("\n".join(kept) + "\n").encode("utf-8"))
 
 
-def write_secret(path: Path, data: bytes) -> None:
-    """Write a file readable by its owner only (0600), replacing it atomically."""
+def write_secret(path: Path, data: bytes, *, exclusive: bool = False) -> None:
+    """Write a file readable by its owner only (0600 from its first byte), replacing it
+    atomically; ``exclusive``: create it, never replace one that exists (FileExistsError)."""
     path.parent.mkdir(parents=True, exist_ok=True)
+    if exclusive:
+        fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+        try:
+            os.write(fd, data)
+        finally:
+            os.close(fd)
+        return
     tmp = path.with_name(path.name + ".tmp")
     fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
     try:
