@@ -3,11 +3,14 @@ from an MCAP archive: wall time and peak memory (RSS) of the stats process.
 
 Run:  python tests/bench/bench_stats.py --hours 168          # one week: ~6.05 million poses
       python tests/bench/bench_stats.py --hours 2 --sources mysql,mcap   # quick
+      python tests/bench/bench_stats.py --hours 168 --keep /tmp/week     # fill once, rerun
 Generates a machine advancing along the roadway axis (0.5 mm/s, noise 2 cm / 0.3 deg), writes
 it into a scratch MariaDB database (127.0.0.1:3306, root, dropped afterwards) with the real
 migrations and day partitions, and into a zstd MCAP archive with the real ArchiveWriter, writes
 the truth as the reference CSV, then runs `roadtwin stats table2` in a child process per source
-and prints its wall time and peak RSS (getrusage of the child). Figures only, no assertion.
+and prints its wall time and peak RSS (getrusage of the child) and the load average. Figures
+only, no assertion. ``--keep DIR`` keeps the data (and the database) for the next run: a
+week's fill takes far longer than its statistics.
 """
 
 from __future__ import annotations
@@ -117,44 +120,83 @@ def run_stats(source: str, ref: Path, out: Path) -> tuple[float, float]:
     return wall, usage.ru_maxrss / 1024  # ru_maxrss is KiB on Linux
 
 
+def mysql_source(g: dict[str, np.ndarray] | None, keep: Path | None) -> tuple[str, str]:
+    """(database, fill figure) of the poses: a scratch database, or the one ``keep`` names
+    (filled once, kept for the next run)."""
+    import pymysql
+
+    named = keep / "database.txt" if keep else None
+    if named is not None and named.exists():
+        return named.read_text().strip(), "kept"
+    db = f"roadtwin_test_bench_{secrets.token_hex(4)}"
+    root = pymysql.connect(host="127.0.0.1", user="root", password="", autocommit=True)
+    root.cursor().execute(f"CREATE DATABASE `{db}`")
+    root.close()
+    assert g is not None
+    fill = fill_mysql(g, db)
+    if named is not None:
+        named.write_text(db)
+    return db, f"{fill:.1f} s"
+
+
+def drop_database(db: str) -> None:
+    import pymysql
+
+    root = pymysql.connect(host="127.0.0.1", user="root", password="", autocommit=True)
+    root.cursor().execute(f"DROP DATABASE IF EXISTS `{db}`")
+    root.close()
+
+
+def mcap_source(g: dict[str, np.ndarray] | None, folder: Path) -> str:
+    """Fill figure of the archive in ``folder`` ("kept" when it is already there)."""
+    if (folder / "done").exists():
+        return "kept"
+    assert g is not None
+    fill = fill_mcap(g, folder)
+    (folder / "done").write_text("")
+    return f"{fill:.1f} s"
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--hours", type=float, default=168.0, help="hours at 10 Hz (168 = a week)")
     ap.add_argument("--sources", default="mysql,mcap", help="mysql,mcap")
+    ap.add_argument("--keep", type=Path, help="keep the generated data (reference, archive, "
+                    "database) in this folder and reuse it on a rerun with the same --hours")  # fmt: skip
     args = ap.parse_args()
     sources = args.sources.split(",")
-    g = generate(args.hours)
-    n = g["t_ns"].size
+    n = int(args.hours * 3600 * RATE_HZ)
     print(f"bench_stats: {n} poses ({args.hours} h at {RATE_HZ} Hz), one machine")
-    import pymysql
-
     with tempfile.TemporaryDirectory() as tmp:
-        tmpd = Path(tmp)
-        ref = tmpd / "ref.csv"
-        write_reference(g, ref)
+        data = args.keep or Path(tmp)
+        data.mkdir(parents=True, exist_ok=True)
+        ref = data / "ref.csv"
+        g = None if ref.exists() else generate(args.hours)
+        if g is not None:
+            write_reference(g, ref)
         if "mysql" in sources:
-            db = f"roadtwin_test_bench_{secrets.token_hex(4)}"
-            root = pymysql.connect(host="127.0.0.1", user="root", password="", autocommit=True)
-            root.cursor().execute(f"CREATE DATABASE `{db}`")
+            db, fill = mysql_source(g, args.keep)
             try:
-                fill = fill_mysql(g, db)
                 wall, rss = run_stats(
-                    f"mysql://roadtwin_reader:ci-reader@127.0.0.1:3306/{db}", ref, tmpd / "o1"
+                    f"mysql://roadtwin_reader:ci-reader@127.0.0.1:3306/{db}", ref, Path(tmp) / "o1"
                 )
-                print(f"  MySQL: fill {fill:.1f} s; stats table2 wall {wall:.1f} s "
+                print(f"  MySQL: fill {fill}; stats table2 wall {wall:.1f} s "
                       f"({n / wall:,.0f} poses/s), peak RSS {rss:.0f} MiB")  # fmt: skip
             finally:
-                root.cursor().execute(f"DROP DATABASE IF EXISTS `{db}`")
-                root.close()
+                if args.keep is None:
+                    drop_database(db)
         if "mcap" in sources:
-            fill = fill_mcap(g, tmpd / "archive")
-            size = sum(p.stat().st_size for p in (tmpd / "archive").glob("*.mcap")) / 2**20
-            wall, rss = run_stats(str(tmpd / "archive"), ref, tmpd / "o2")
-            print(f"  MCAP ({size:.0f} MiB): fill {fill:.1f} s; stats table2 wall {wall:.1f} s "
+            if g is None and not (data / "archive" / "done").exists():
+                g = generate(args.hours)
+            fill = mcap_source(g, data / "archive")
+            size = sum(p.stat().st_size for p in (data / "archive").glob("*.mcap")) / 2**20
+            wall, rss = run_stats(str(data / "archive"), ref, Path(tmp) / "o2")
+            print(f"  MCAP ({size:.0f} MiB): fill {fill}; stats table2 wall {wall:.1f} s "
                   f"({n / wall:,.0f} poses/s), peak RSS {rss:.0f} MiB")  # fmt: skip
-    print(
-        f"rerun: python tests/bench/bench_stats.py --hours {args.hours:g} --sources {args.sources}"
-    )
+    keep = f" --keep {args.keep}" if args.keep else ""
+    print(f"rerun: python tests/bench/bench_stats.py --hours {args.hours:g} "
+          f"--sources {args.sources}{keep}")  # fmt: skip
+    print(f"load average: {' '.join(f'{x:.1f}' for x in os.getloadavg())}")
     return 0
 
 

@@ -357,7 +357,7 @@ class Source:
             if df.height == 0 and parts:
                 continue
             path = folder / f"part-{len(parts):06d}.parquet"
-            df.write_parquet(path)
+            df.write_parquet(path, compression="lz4")  # fast to write, read back once
             parts.append(path)
             n += df.height
         if not parts:
