@@ -18,6 +18,8 @@ Per axis (x, y, z, heading, pitch, roll) and for the 3-D position ("xyz", e = |p
 
 from __future__ import annotations
 
+import io
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import numpy as np
@@ -40,6 +42,8 @@ from roadtwin.stats.defaults import MAX_REF_GAP_S  # noqa: E402 (the CLI parser'
 
 #: Poses aligned per piece by :func:`align_chunked` (bounds the memory of a long run).
 CHUNK_ROWS = 250_000
+#: Bytes of a reference CSV parsed at a time (bounds the memory of a week's reference).
+CSV_BLOCK_BYTES = 16 * 2**20
 #: A station is a run of reference samples without motion at least this long (s); as
 #: ``roadtwin evaluate`` (roadtwin.evaluate.STATION_MIN_S).
 STATION_MIN_S = 3.0
@@ -70,17 +74,60 @@ def read_reference(
     exprs.append(
         pl.col(gcol).cast(pl.Utf8).alias("group") if gcol else pl.lit(None, pl.Utf8).alias("group")
     )
-    out = lf.select(exprs).with_columns((pl.col("t_rel_ns") + epoch_ns).alias("t_ns")).drop("t_rel_ns")
+
+    def shaped(raw: pl.LazyFrame) -> pl.LazyFrame:
+        t_ns = (pl.col("t_rel_ns") + epoch_ns).alias("t_ns")
+        return raw.select(exprs).with_columns(t_ns).drop("t_rel_ns")
+
+    out = shaped(lf)
     if spill_dir is None:
         return out.sort("t_ns")
-    # Parsed once; a reference written in time order (the usual case) is not sorted again:
-    # sorting a week of 10 Hz samples would hold all of it in memory.
-    ref_path = Path(spill_dir) / "reference-csv.parquet"
-    out.sink_parquet(ref_path, compression="lz4")
-    scan = pl.scan_parquet(ref_path)
-    if scan.select((pl.col("t_ns").diff() < 0).any()).collect().item():
-        pl.read_parquet(ref_path).sort("t_ns").write_parquet(ref_path, compression="lz4")
-    return pl.scan_parquet(ref_path)
+    # Parsed once, block by block; a reference written in time order (the usual case) is not
+    # sorted again: sorting a week of 10 Hz samples would hold all of it in memory.
+    spilled = _spill_reference(Path(path), lf.collect_schema(), shaped, Path(spill_dir))
+    return out.sort("t_ns") if spilled is None else spilled
+
+
+def _spill_reference(
+    path: Path, schema: pl.Schema, shaped: Callable[[pl.LazyFrame], pl.LazyFrame], folder: Path
+) -> pl.LazyFrame | None:
+    """The reference CSV parsed block by block, ``shaped`` and written as Parquet parts in
+    ``folder``; sorted into one part when it is not in time order. None: no rows."""
+    parts: list[Path] = []
+    in_order, last = True, None
+    for block in _csv_blocks(path, schema):
+        df = shaped(block.lazy()).collect()
+        if df.height == 0:
+            continue
+        t = df["t_ns"]
+        in_order &= not (t.diff() < 0).any() and (last is None or not t[0] < last)
+        last = t[-1]
+        parts.append(folder / f"reference-{len(parts):06d}.parquet")
+        df.write_parquet(parts[-1], compression="lz4")
+    if not parts:
+        return None
+    if not in_order:
+        ref_path = folder / "reference-sorted.parquet"
+        pl.read_parquet(parts).sort("t_ns").write_parquet(ref_path, compression="lz4")
+        return pl.scan_parquet(ref_path)
+    return pl.scan_parquet(parts)
+
+
+def _csv_blocks(path: Path, schema: pl.Schema) -> Iterator[pl.DataFrame]:
+    """A CSV file in blocks of whole lines (about :data:`CSV_BLOCK_BYTES` each), each parsed by
+    polars with ``schema`` (the one inferred for the whole file): the same rows as one read,
+    without mapping the whole file into memory."""
+    with open(path, "rb") as fh:
+        header = fh.readline()
+        rest = b""
+        while block := fh.read(CSV_BLOCK_BYTES):
+            block = rest + block
+            cut = block.rfind(b"\n") + 1
+            rest = block[cut:]  # the last line, maybe not complete yet
+            if cut:
+                yield pl.read_csv(io.BytesIO(header + block[:cut]), schema=schema)
+        if rest.strip():
+            yield pl.read_csv(io.BytesIO(header + rest), schema=schema)
 
 
 def _wrap(e: pl.Expr) -> pl.Expr:
