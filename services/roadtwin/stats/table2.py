@@ -212,21 +212,17 @@ def align_chunked(
     if rt.size > 1 and bool(np.any(np.diff(rt) < 0)):
         pl.read_parquet(ref_path).sort("t_ns").write_parquet(ref_path)
         rt = np.sort(rt)
-    pt = np.sort(pose.select("t_ns").collect(engine="streaming")["t_ns"].to_numpy())
+    pt = pose.select(pl.col("t_ns").sort()).collect(engine="streaming")["t_ns"].to_numpy()
+    pieces = _pieces(pt, rt, chunk_rows)
+    del pt, rt  # a week's times: 96 MB not needed while the pieces are aligned
     folder = spill_dir / "aligned"
     folder.mkdir(exist_ok=True)
     parts: list[Path] = []
-    starts = np.unique(pt[::chunk_rows]) if pt.size else np.zeros(0, np.int64)
     ref_lf = pl.scan_parquet(ref_path)
-    for k, a in enumerate(starts):
-        b = starts[k + 1] if k + 1 < len(starts) else None
-        last = pt[np.searchsorted(pt, b, "left") - 1] if b is not None else pt[-1]
-        lo = min(np.searchsorted(rt, a, "right") - 1, np.searchsorted(rt, a, "left"))
-        hi = max(np.searchsorted(rt, last, "left"), np.searchsorted(rt, last, "right") - 1)
-        lo, hi = max(int(lo), 0), min(int(hi), rt.size - 1)
-        cond = pl.col("t_ns") >= int(a)
+    for k, (a, b, lo, hi) in enumerate(pieces):
+        cond = pl.col("t_ns") >= a
         if b is not None:
-            cond &= pl.col("t_ns") < int(b)
+            cond &= pl.col("t_ns") < b
         chunk = pose.filter(cond).collect(engine="streaming").lazy()
         piece = align(chunk, ref_lf.slice(lo, max(hi - lo + 1, 0)), max_ref_gap_s)
         path = folder / f"part-{k:06d}.parquet"
@@ -237,6 +233,23 @@ def align_chunked(
         align(pose, ref_lf, max_ref_gap_s).collect().write_parquet(path)
         parts.append(path)
     return pl.scan_parquet(parts)
+
+
+def _pieces(
+    pt: np.ndarray, rt: np.ndarray, chunk_rows: int
+) -> list[tuple[int, int | None, int, int]]:
+    """The pieces of :func:`align_chunked` from the sorted pose and reference times: (first
+    pose time, the next piece's first time or None, first and last reference row)."""
+    starts = np.unique(pt[::chunk_rows]) if pt.size else np.zeros(0, np.int64)
+    out = []
+    for k, a in enumerate(starts):
+        b = starts[k + 1] if k + 1 < len(starts) else None
+        last = pt[np.searchsorted(pt, b, "left") - 1] if b is not None else pt[-1]
+        lo = min(np.searchsorted(rt, a, "right") - 1, np.searchsorted(rt, a, "left"))
+        hi = max(np.searchsorted(rt, last, "left"), np.searchsorted(rt, last, "right") - 1)
+        out.append((int(a), None if b is None else int(b), max(int(lo), 0),
+                    min(int(hi), rt.size - 1)))  # fmt: skip
+    return out
 
 
 def error_stats(aligned: pl.LazyFrame, by: str | None = None) -> pl.DataFrame:
