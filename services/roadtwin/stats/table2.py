@@ -41,7 +41,7 @@ EXACT_NS = 1_000
 from roadtwin.stats.defaults import MAX_REF_GAP_S  # noqa: E402 (the CLI parser's default too)
 
 #: Poses aligned per piece by :func:`align_chunked` (bounds the memory of a long run).
-CHUNK_ROWS = 250_000
+CHUNK_ROWS = 125_000
 #: Bytes of a reference CSV parsed at a time (bounds the memory of a week's reference).
 CSV_BLOCK_BYTES = 16 * 2**20
 #: A station is a run of reference samples without motion at least this long (s); as
