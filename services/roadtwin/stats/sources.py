@@ -455,23 +455,24 @@ class Source:
             self._write_parts(kind, _mcap_commands(reader, self._keep_msg))
             return
         from roadtwin.archive.reader import archive_files
-        from roadtwin.mcap_scan import ScanReport, scan_ndjson
+        from roadtwin.mcap_scan import ScanReport, scan_payloads
 
         want = _MCAP_SCHEMA[kind]
         report = ScanReport()
         files = archive_files(Path(p) for p in self.spec.split(","))
 
         def frames() -> Iterator[pl.DataFrame]:
-            for _name, lines, _n in scan_ndjson(files, [want], report=report):
+            for _name, payloads in scan_payloads(files, [want], batch=self.batch_rows,
+                                                 report=report):  # fmt: skip
                 if kind == "plc":  # a dict of mixed values per sample: decoded one by one
                     rows = []
-                    for line in lines.split(b"\n"):
-                        d = json.loads(line)
+                    for p in payloads:
+                        d = json.loads(bytes(p))
                         if self._keep_msg(d, kind):
                             rows.extend(_msg_rows(kind, want, d))
                     yield pl.DataFrame(rows, schema=SCHEMAS[kind], orient="row")
                     continue
-                d = pl.read_ndjson(io.BytesIO(lines), schema=_JSON_SCHEMA[kind])
+                d = pl.read_ndjson(io.BytesIO(b"\n".join(payloads)), schema=_JSON_SCHEMA[kind])
                 yield _from_messages(kind, self._keep_frame(d, kind))
 
         self._write_frames(kind, frames())
