@@ -31,6 +31,7 @@ import math
 import sqlite3
 import tempfile
 from collections.abc import Iterable, Iterator, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from types import TracebackType
 from typing import Any
@@ -462,22 +463,39 @@ class Source:
         files = archive_files(Path(p) for p in self.spec.split(","))
 
         def frames() -> Iterator[pl.DataFrame]:
-            for _name, payloads in scan_payloads(files, [want], batch=self.batch_rows,
-                                                 report=report):  # fmt: skip
-                if kind == "plc":  # a dict of mixed values per sample: decoded one by one
-                    rows = []
-                    for p in payloads:
-                        d = json.loads(bytes(p))
-                        if self._keep_msg(d, kind):
-                            rows.extend(_msg_rows(kind, want, d))
-                    yield pl.DataFrame(rows, schema=SCHEMAS[kind], orient="row")
-                    continue
-                d = pl.read_ndjson(io.BytesIO(b"\n".join(payloads)), schema=_JSON_SCHEMA[kind])
-                yield _from_messages(kind, self._keep_frame(d, kind))
+            # a batch is decoded (polars: without the GIL) while the next one is scanned
+            with ThreadPoolExecutor(max_workers=1) as pool:
+                pending = None
+                for _name, payloads in scan_payloads(files, [want], batch=self.batch_rows,
+                                                     report=report):  # fmt: skip
+                    if kind == "plc":  # a dict of mixed values per sample: one by one
+                        yield self._plc_frame(payloads)
+                        continue
+                    job = pool.submit(self._json_frame, kind, b"\n".join(payloads))
+                    if pending is not None:
+                        yield pending.result()
+                    pending = job
+                if pending is not None:
+                    yield pending.result()
 
         self._write_frames(kind, frames())
         if report.damaged:
             _log.warning("archive: %s", report.summary())
+
+    def _plc_frame(self, payloads: list[bytes]) -> pl.DataFrame:
+        """The PLC frame (long form) of archived PlcSample payloads, in the window."""
+        rows = []
+        for p in payloads:
+            d = json.loads(bytes(p))
+            if self._keep_msg(d, "plc"):
+                rows.extend(_msg_rows("plc", _MCAP_SCHEMA["plc"], d))
+        return pl.DataFrame(rows, schema=SCHEMAS["plc"], orient="row")
+
+    def _json_frame(self, kind: str, lines: bytes) -> pl.DataFrame:
+        """Frame of ``kind`` ("pose", "fix") from archived payloads joined by newlines, in
+        the window."""
+        d = pl.read_ndjson(io.BytesIO(lines), schema=_JSON_SCHEMA[kind])
+        return _from_messages(kind, self._keep_frame(d, kind))
 
     def _keep_frame(self, d: pl.DataFrame, kind: str) -> pl.DataFrame:
         """``_keep_msg`` on a decoded frame."""
