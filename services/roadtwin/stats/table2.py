@@ -18,6 +18,8 @@ Per axis (x, y, z, heading, pitch, roll) and for the 3-D position ("xyz", e = |p
 
 from __future__ import annotations
 
+import io
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import numpy as np
@@ -39,7 +41,9 @@ EXACT_NS = 1_000
 from roadtwin.stats.defaults import MAX_REF_GAP_S  # noqa: E402 (the CLI parser's default too)
 
 #: Poses aligned per piece by :func:`align_chunked` (bounds the memory of a long run).
-CHUNK_ROWS = 250_000
+CHUNK_ROWS = 125_000
+#: Bytes of a reference CSV parsed at a time (bounds the memory of a week's reference).
+CSV_BLOCK_BYTES = 16 * 2**20
 #: A station is a run of reference samples without motion at least this long (s); as
 #: ``roadtwin evaluate`` (roadtwin.evaluate.STATION_MIN_S).
 STATION_MIN_S = 3.0
@@ -70,17 +74,60 @@ def read_reference(
     exprs.append(
         pl.col(gcol).cast(pl.Utf8).alias("group") if gcol else pl.lit(None, pl.Utf8).alias("group")
     )
-    out = lf.select(exprs).with_columns((pl.col("t_rel_ns") + epoch_ns).alias("t_ns")).drop("t_rel_ns")
+
+    def shaped(raw: pl.LazyFrame) -> pl.LazyFrame:
+        t_ns = (pl.col("t_rel_ns") + epoch_ns).alias("t_ns")
+        return raw.select(exprs).with_columns(t_ns).drop("t_rel_ns")
+
+    out = shaped(lf)
     if spill_dir is None:
         return out.sort("t_ns")
-    # Parsed once; a reference written in time order (the usual case) is not sorted again:
-    # sorting a week of 10 Hz samples would hold all of it in memory.
-    ref_path = Path(spill_dir) / "reference-csv.parquet"
-    out.sink_parquet(ref_path, compression="lz4")
-    scan = pl.scan_parquet(ref_path)
-    if scan.select((pl.col("t_ns").diff() < 0).any()).collect().item():
-        pl.read_parquet(ref_path).sort("t_ns").write_parquet(ref_path, compression="lz4")
-    return pl.scan_parquet(ref_path)
+    # Parsed once, block by block; a reference written in time order (the usual case) is not
+    # sorted again: sorting a week of 10 Hz samples would hold all of it in memory.
+    spilled = _spill_reference(Path(path), lf.collect_schema(), shaped, Path(spill_dir))
+    return out.sort("t_ns") if spilled is None else spilled
+
+
+def _spill_reference(
+    path: Path, schema: pl.Schema, shaped: Callable[[pl.LazyFrame], pl.LazyFrame], folder: Path
+) -> pl.LazyFrame | None:
+    """The reference CSV parsed block by block, ``shaped`` and written as Parquet parts in
+    ``folder``; sorted into one part when it is not in time order. None: no rows."""
+    parts: list[Path] = []
+    in_order, last = True, None
+    for block in _csv_blocks(path, schema):
+        df = shaped(block.lazy()).collect()
+        if df.height == 0:
+            continue
+        t = df["t_ns"]
+        in_order &= not (t.diff() < 0).any() and (last is None or not t[0] < last)
+        last = t[-1]
+        parts.append(folder / f"reference-{len(parts):06d}.parquet")
+        df.write_parquet(parts[-1], compression="lz4")
+    if not parts:
+        return None
+    if not in_order:
+        ref_path = folder / "reference-sorted.parquet"
+        pl.read_parquet(parts).sort("t_ns").write_parquet(ref_path, compression="lz4")
+        return pl.scan_parquet(ref_path)
+    return pl.scan_parquet(parts)
+
+
+def _csv_blocks(path: Path, schema: pl.Schema) -> Iterator[pl.DataFrame]:
+    """A CSV file in blocks of whole lines (about :data:`CSV_BLOCK_BYTES` each), each parsed by
+    polars with ``schema`` (the one inferred for the whole file): the same rows as one read,
+    without mapping the whole file into memory."""
+    with open(path, "rb") as fh:
+        header = fh.readline()
+        rest = b""
+        while block := fh.read(CSV_BLOCK_BYTES):
+            block = rest + block
+            cut = block.rfind(b"\n") + 1
+            rest = block[cut:]  # the last line, maybe not complete yet
+            if cut:
+                yield pl.read_csv(io.BytesIO(header + block[:cut]), schema=schema)
+        if rest.strip():
+            yield pl.read_csv(io.BytesIO(header + rest), schema=schema)
 
 
 def _wrap(e: pl.Expr) -> pl.Expr:
@@ -165,21 +212,17 @@ def align_chunked(
     if rt.size > 1 and bool(np.any(np.diff(rt) < 0)):
         pl.read_parquet(ref_path).sort("t_ns").write_parquet(ref_path)
         rt = np.sort(rt)
-    pt = np.sort(pose.select("t_ns").collect(engine="streaming")["t_ns"].to_numpy())
+    pt = pose.select(pl.col("t_ns").sort()).collect(engine="streaming")["t_ns"].to_numpy()
+    pieces = _pieces(pt, rt, chunk_rows)
+    del pt, rt  # a week's times: 96 MB not needed while the pieces are aligned
     folder = spill_dir / "aligned"
     folder.mkdir(exist_ok=True)
     parts: list[Path] = []
-    starts = np.unique(pt[::chunk_rows]) if pt.size else np.zeros(0, np.int64)
     ref_lf = pl.scan_parquet(ref_path)
-    for k, a in enumerate(starts):
-        b = starts[k + 1] if k + 1 < len(starts) else None
-        last = pt[np.searchsorted(pt, b, "left") - 1] if b is not None else pt[-1]
-        lo = min(np.searchsorted(rt, a, "right") - 1, np.searchsorted(rt, a, "left"))
-        hi = max(np.searchsorted(rt, last, "left"), np.searchsorted(rt, last, "right") - 1)
-        lo, hi = max(int(lo), 0), min(int(hi), rt.size - 1)
-        cond = pl.col("t_ns") >= int(a)
+    for k, (a, b, lo, hi) in enumerate(pieces):
+        cond = pl.col("t_ns") >= a
         if b is not None:
-            cond &= pl.col("t_ns") < int(b)
+            cond &= pl.col("t_ns") < b
         chunk = pose.filter(cond).collect(engine="streaming").lazy()
         piece = align(chunk, ref_lf.slice(lo, max(hi - lo + 1, 0)), max_ref_gap_s)
         path = folder / f"part-{k:06d}.parquet"
@@ -190,6 +233,23 @@ def align_chunked(
         align(pose, ref_lf, max_ref_gap_s).collect().write_parquet(path)
         parts.append(path)
     return pl.scan_parquet(parts)
+
+
+def _pieces(
+    pt: np.ndarray, rt: np.ndarray, chunk_rows: int
+) -> list[tuple[int, int | None, int, int]]:
+    """The pieces of :func:`align_chunked` from the sorted pose and reference times: (first
+    pose time, the next piece's first time or None, first and last reference row)."""
+    starts = np.unique(pt[::chunk_rows]) if pt.size else np.zeros(0, np.int64)
+    out = []
+    for k, a in enumerate(starts):
+        b = starts[k + 1] if k + 1 < len(starts) else None
+        last = pt[np.searchsorted(pt, b, "left") - 1] if b is not None else pt[-1]
+        lo = min(np.searchsorted(rt, a, "right") - 1, np.searchsorted(rt, a, "left"))
+        hi = max(np.searchsorted(rt, last, "left"), np.searchsorted(rt, last, "right") - 1)
+        out.append((int(a), None if b is None else int(b), max(int(lo), 0),
+                    min(int(hi), rt.size - 1)))  # fmt: skip
+    return out
 
 
 def error_stats(aligned: pl.LazyFrame, by: str | None = None) -> pl.DataFrame:
