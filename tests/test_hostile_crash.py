@@ -34,8 +34,9 @@ from test_supervision_up import _Lines, _stop
 
 pytestmark = pytest.mark.integration
 
-#: Bound of any wait (a hang guard, not a speed assertion).
-WAIT_S = 60.0
+#: Bound of any wait (a hang guard, not a speed assertion): `up` on a busy 2-core host (load
+#: average ~20) took over a minute to print its logs line.
+WAIT_S = 150.0
 #: The longest hole in the stored poses a locator or pose-fusion restart may leave (s).
 MAX_RESTART_HOLE_S = 1.0
 #: The pose period of the simulated site is 0.1 s: a hole is the step between two poses.
@@ -89,10 +90,6 @@ def _where(missing: set[tuple[str, int]], kills: dict[str, tuple[int, int]], wha
             f"({(t[-1] - t[0]) / NS:.1f} s); first one s after each kill: {at}")
 
 
-@pytest.mark.xfail(strict=False, reason=(
-    "known open defect of issue 22 (session 9 note): in about 1 run of 4 the poses the store "
-    "held in memory in the last ~0.6 s before its kill -9 are not recovered from the "
-    "publishers' caches after its restart; the assertions stay as they are"))
 def test_kill_9_in_turn_loses_no_pose_and_stores_none_twice(tmp_path: Path) -> None:
     site_path = up_site(tmp_path, 0.5)
     db = tmp_path / "var" / "roadtwin.sqlite3"

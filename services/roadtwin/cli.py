@@ -111,11 +111,17 @@ def _cmd_pose(args: argparse.Namespace) -> int:
 
 def _cmd_evaluate(args: argparse.Namespace) -> int:
     from roadtwin.evaluate import run_report
-    from roadtwin.sim.channel import ChannelConfig
+    from roadtwin.sim.channel import ChannelConfig  # imported here: locate does not need sim
 
     sigma = args.sigma_toa if args.sigma_toa is not None else ChannelConfig.sigma_toa_m
-    print(run_report(scenario=args.scenario, duration_s=args.duration, seed=args.seed,
-                     sigma_toa_m=sigma))  # fmt: skip
+    print(
+        run_report(
+            scenario=args.scenario,
+            duration_s=args.duration,
+            seed=args.seed,
+            sigma_toa_m=sigma,
+        )
+    )
     return EXIT_OK
 
 
@@ -421,9 +427,7 @@ def _add_stats_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[
 
 
 def build_parser() -> argparse.ArgumentParser:
-    # the defaults below are the site file's (roadtwin.config); no roadtwin.sim here: every
-    # service process builds this parser, and the simulator's imports cost it ~0.1 s of CPU
-    from roadtwin import config
+    from roadtwin import config  # the defaults below are the site file's (roadtwin.config)
 
     loc = config.LocatorConfig()
     p = argparse.ArgumentParser(
@@ -586,7 +590,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--seed", type=int, default=7)
     s.add_argument("--sigma-toa", type=float, default=None,
                    help="TOA noise std, m (default: the simulated receivers', "
-                        "roadtwin.sim.channel.ChannelConfig.sigma_toa_m)")  # fmt: skip
+                   "roadtwin.sim.channel.ChannelConfig.sigma_toa_m)")  # fmt: skip
     s.set_defaults(func=_cmd_evaluate)
 
     s = sub.add_parser("check", help="validate a site file and the paths it names (the "
@@ -738,8 +742,8 @@ class _StderrHandler(logging.StreamHandler):  # type: ignore[type-arg]
 
 
 def _configure_logging() -> None:
-    """The package's one log format (logfmt, roadtwin.services.LogfmtFormatter) on stderr."""
-    from roadtwin.services import LogfmtFormatter
+    """The package's one log format (logfmt, roadtwin.logfmt.LogfmtFormatter) on stderr."""
+    from roadtwin.logfmt import LogfmtFormatter
 
     root = logging.getLogger()
     if not any(isinstance(h, _StderrHandler) for h in root.handlers):
