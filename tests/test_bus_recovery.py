@@ -133,8 +133,8 @@ def test_the_policy_allows_adv_keys_only_under_own_outputs_and_recovering_reads(
     assert pol["default_permission"] == "deny"
 
 
-def test_a_span_the_cache_no_longer_holds_is_recorded_as_a_gap(pki, router_thread, main_thread,
-                                                               tmp_path):  # noqa: F811
+def test_a_span_the_cache_no_longer_holds_is_recorded_as_a_gap(
+        pki, router_thread, main_thread, tmp_path):  # noqa: F811 (pki: the fixture)
     """Samples 4..9 of a publisher never reach the store nor the archiver and no cache holds
     them (a plain publisher that numbers its samples, as an advanced one does): both notice
     the jump in the numbers, ask for the span, get nothing, and record it: a bus_gap row in

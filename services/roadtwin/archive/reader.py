@@ -32,9 +32,9 @@ from mcap.stream_reader import StreamReader
 from numpy.typing import NDArray
 
 from roadtwin import keys, messages
+from roadtwin.archive.writer import GAP_METADATA
 from roadtwin.constants import NS_PER_S
 from roadtwin.errors import InputError
-from roadtwin.archive.writer import GAP_METADATA
 from roadtwin.formats import AnchorSet, FixTable, TdoaTable
 
 #: What a damaged tail of a file raises inside mcap's reader: a short read (EndOfFile, a
