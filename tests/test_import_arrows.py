@@ -20,6 +20,9 @@ SERVICE_FOLDERS = frozenset({
 })  # fmt: skip
 #: Libraries every service may use (pure numerics; the simulator).
 LIBRARY_FOLDERS = frozenset({"geometry", "sim"})
+#: The launcher of the whole site (`roadtwin up`, split out of up.py as cli.py beside it): it
+#: provisions and starts the services, so it may import them; no service imports it.
+LAUNCHER_FOLDERS = frozenset({"up"})
 
 #: The arrows left today (issue 25), each to be removed by moving the shared code to a neutral
 #: module (docs/architecture.md, "still to move"). A new arrow fails the test; so does one of
@@ -72,7 +75,7 @@ def arrows() -> dict[tuple[str, str], list[str]]:
 
 def test_every_folder_is_classified() -> None:
     folders = {p.name for p in PKG.iterdir() if (p / "__init__.py").exists()}
-    assert folders == SERVICE_FOLDERS | LIBRARY_FOLDERS
+    assert folders == SERVICE_FOLDERS | LIBRARY_FOLDERS | LAUNCHER_FOLDERS
 
 
 def test_no_service_imports_another() -> None:
@@ -82,6 +85,13 @@ def test_no_service_imports_another() -> None:
         + "; ".join(line for lines in new.values() for line in lines)  # fmt: skip
     gone = KNOWN_ARROWS - set(got)
     assert not gone, f"arrows gone: delete them from KNOWN_ARROWS: {sorted(gone)}"
+
+
+def test_no_service_imports_the_launcher() -> None:
+    back = [f"{path.relative_to(PKG)} imports {name}" for path in sorted(PKG.rglob("*.py"))
+            if path.relative_to(PKG).parts[0] in SERVICE_FOLDERS | LIBRARY_FOLDERS
+            for name in _imports(path) if name.split(".")[:2] == ["roadtwin", "up"]]  # fmt: skip
+    assert not back, back
 
 
 def test_the_removed_arrows_stay_removed() -> None:

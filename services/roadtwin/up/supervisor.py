@@ -1,59 +1,11 @@
-"""`roadtwin up`: the whole simulated site on one host, every service its own process.
-
-``run_up(config, mysql_url, duration_s)``:
-
-1. writes a resolved site file ``<var_dir>/up/site.toml`` (the given or embedded site, with
-   ``[store] url`` set from ``--mysql`` and, when the site leaves it 0, ``[ingest]
-   clock_epoch_unix_ns`` set to the start of the run, so the simulated anchors' clock gives
-   frames Unix timestamps);
-2. starts the router and waits until it accepts connections, then the pose path at once:
-   twin-store, archiver, pose-fusion, locator, uwb-ingest and the simulated anchors
-   (``python -m roadtwin.sim.live``), each service as ``python -m roadtwin.cli service NAME
-   --config <resolved site>``; none waits for another (issue 22: every output is on a
-   recovering publisher, what a late subscriber missed it gets from the caches). Once the
-   first pose is on the bus (or PRIORITY_START_S passed) the DEFERRED ones: plc-sim,
-   foxglove (when ``[foxglove] enabled``), the dashboard (when three.js is installed), and
-   plc-collector once plc-sim listens. Their start-up (asyncua's import alone is 1.5 s of CPU
-   per process) no longer competes with the pose path's for the cores. When the site has no
-   PLC, the resolved site gets a simulated one per machine, secured as a real one
-   (roadtwin.plc.local: site PKI and users under ``<var_dir>/opcua``, Basic256Sha256
-   SignAndEncrypt, a username with a fresh random password in a 0600 file, anonymous
-   refused); a site with a PLC of its own gets plc-collector only, pointed at that PLC. The
-   start runs inside the supervision loop (:class:`Starter`): a child that exits meanwhile is
-   restarted, and a SIGINT stops the stack at once, however far the start got;
-3. once everything is started, prints what runs where, and while running prints a status line
-   every few seconds when stdout is a terminal;
-4. supervises (issue 10): a child that exits on its own is reported and started again after
-   a backoff (RestartPolicy: RESTART_BACKOFF_S doubling up to RESTART_BACKOFF_MAX_S); a child
-   that exits more than RESTART_LIMIT times within RESTART_WINDOW_S "keeps failing": the stack
-   is stopped and the exit code is 1. A service whose Health turns "failed" or "degraded" is
-   reported with the last ERROR of its log (a store that cannot write its database is loud).
-   ``up`` publishes its own Health (service "up": ``restarts``, ``restarts.<service>``,
-   ``children_alive``) every STATUS_INTERVAL_S;
-5. on SIGINT/SIGTERM or after ``duration_s`` stops everything in reverse order with SIGINT,
-   and kills what is still alive after a grace period, so that all is gone within
-   STOP_BUDGET_S.
-
-Exit code: 0 when every process stopped by itself with code 0 and no service reported "failed"
-during the run; 1 otherwise (a child kept failing, a service reported "failed", e.g. the store
-cannot use its database, or a child did not stop cleanly). Restarts that worked are not a
-failure: they are in the output and in up's Health. A "failed" store does not stop the stack:
-its rows are spooled (nothing lost, and fixing the database is enough), but the run is not a
-success, so the exit code says so.
-
-Children run in their own process group (a Ctrl-C in the terminal reaches only this process,
-which then stops them in order) and get SIGTERM if this process dies (Linux PR_SET_PDEATHSIG).
-Their output goes to ``<var_dir>/up/logs/<service>.log``.
-
-:class:`Stack` is the reusable part (tests and benchmarks start a stack without the CLI).
-"""
+"""`roadtwin up`, the supervisor: the processes (:class:`Stack`: start, readiness, the ordered
+stop), the staged start (:class:`Starter`), restarts (:class:`RestartPolicy`), the watch on
+every Health (:class:`Supervisor`) and :func:`run_up`. See :mod:`roadtwin.up`."""
 
 from __future__ import annotations
 
 import contextlib
 import ctypes
-import json
-import math
 import os
 import signal
 import socket
@@ -61,35 +13,31 @@ import subprocess
 import sys
 import threading
 import time
-import tomllib
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
-from importlib import resources
 from pathlib import Path
 from types import FrameType
 from typing import IO, Any, TextIO
-from urllib.parse import urlsplit, urlunsplit
+from urllib.parse import urlsplit
 
-from roadtwin import keys, registry
-from roadtwin.anchor_keys import write_anchor_keys
-from roadtwin.config import DEFAULT_SITE_RESOURCE, SiteConfig, check_site_paths, load_site
+from roadtwin import keys
+from roadtwin.config import load_site
 from roadtwin.errors import ConfigError, RoadtwinError
 from roadtwin.messages import Health, MachinePose, Message, PlcSample, TagFix
-from roadtwin.plc.local import has_plc, provision_sim_plc, uses_sim
+from roadtwin.plc.local import uses_sim
+from roadtwin.up.site import (
+    DASHBOARD,
+    FOXGLOVE,
+    INSTANCE_SEP,
+    PLC_COLLECTOR,
+    SIM_ANCHORS,
+    SIM_PLC,
+    endpoint_of,
+    instance_site_file,
+    resolve_site,
+    site_services,
+)
 
-#: Services in start order (consumers first); they stop in the reverse order. plc-collector
-#: runs when the site has a PLC ([plc] machines; `up` gives a site without one the simulator).
-SERVICES = registry.start_order()  # roadtwin.registry
-PLC_COLLECTOR = "plc-collector"
-#: The live Foxglove WebSocket server: runs when [foxglove] enabled; nothing waits for it.
-FOXGLOVE = "foxglove"
-#: The web twin view; started only when three.js is installed (npm ci), else `up` says so.
-DASHBOARD = "dashboard"
-#: The simulated anchors, started last, stopped first.
-SIM_ANCHORS = "sim-anchors"
-#: The simulated PLC (hardware, not on the bus), started just before the collector when a
-#: machine's PLC endpoint is [plc.sim] endpoint.
-SIM_PLC = "plc-sim"
 #: Health.service name of each service that publishes Health (the router does not).
 HEALTH_NAME = {
     "twin-store": "twin-store",
@@ -154,360 +102,7 @@ BAD_STATUS = ("failed", "degraded")
 #: still importing, ends with `roadtwin`'s EXIT_INTERRUPTED, 130: the same, issue 22, where
 #: every service starts at once and the last may still be starting when a short run ends).
 CLEAN_EXIT = (0, -signal.SIGINT, 130)
-#: Resolved site file, below var_dir.
-RESOLVED_SITE = Path("up") / "site.toml"
 LOG_DIR = Path("up") / "logs"
-
-
-# --------------------------------------------------------------------------------------------
-# The resolved site file.
-
-
-def _toml_value(value: Any) -> str:
-    if isinstance(value, bool):
-        return "true" if value else "false"
-    if isinstance(value, int):
-        return str(value)
-    if isinstance(value, float):
-        if not math.isfinite(value):
-            raise ConfigError(f"site file: cannot write non-finite number {value!r}")
-        return repr(value)
-    if isinstance(value, str):
-        return json.dumps(value)  # a JSON string is a valid TOML basic string
-    if isinstance(value, list):
-        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
-    if isinstance(value, dict):
-        return (
-            "{ " + ", ".join(f"{json.dumps(k)} = {_toml_value(v)}" for k, v in value.items()) + " }"
-        )
-    raise ConfigError(f"site file: cannot write {type(value).__name__} value")
-
-
-def dump_toml(data: Mapping[str, Any]) -> str:
-    """TOML text of a decoded site file (what tomllib gives): scalars first, then tables and
-    arrays of tables, sub-tables as dotted headers. ``tomllib.loads(dump_toml(d)) == d``."""
-    lines: list[str] = []
-
-    def is_table_array(v: Any) -> bool:
-        return isinstance(v, list) and bool(v) and all(isinstance(x, dict) for x in v)
-
-    def emit(prefix: str, table: Mapping[str, Any]) -> None:
-        subs = []
-        for k, v in table.items():
-            if isinstance(v, dict) or is_table_array(v):
-                subs.append((k, v))
-            else:
-                lines.append(f"{json.dumps(k)} = {_toml_value(v)}")
-        for k, v in subs:
-            name = f"{prefix}.{json.dumps(k)}" if prefix else json.dumps(k)
-            if isinstance(v, dict):
-                lines.append("")
-                lines.append(f"[{name}]")
-                emit(name, v)
-            else:
-                for item in v:
-                    lines.append("")
-                    lines.append(f"[[{name}]]")
-                    emit(name, item)
-
-    emit("", data)
-    return "\n".join(lines) + "\n"
-
-
-def _raw_site(config: Path | None) -> tuple[dict[str, Any], str]:
-    if config is None:
-        text = resources.files("roadtwin").joinpath(DEFAULT_SITE_RESOURCE).read_text("utf-8")
-    else:
-        try:
-            text = Path(config).read_text("utf-8")
-        except OSError as exc:
-            raise ConfigError(f"{config}: cannot read site file: {exc}") from None
-    return tomllib.loads(text), str(config) if config else "<default site>"
-
-
-#: The simulated anchors' MAC secrets `up` writes for a site that names none (var_dir-relative).
-ANCHOR_KEYS = Path("up") / "anchor-keys"
-
-
-#: The bus identities `up` issues for a site whose bus is not secured (var_dir-relative).
-BUS_PKI = Path("up") / "bus-pki"
-
-
-def secure_local_bus(data: dict[str, Any], base: SiteConfig) -> bool:
-    """Secure the bus of a decoded site file whose bus has no TLS and no user/password
-    (issue 13): a fresh bus CA and one certificate per identity under ``<var_dir>/up/bus-pki``
-    (roadtwin.bus_pki, keys 0600; the CA's key apart, in ``<var_dir>/up/bus-pki-ca``, issue
-    22), every tcp/ endpoint turned into tls/, mutual TLS, and the
-    router's generated access control. False (nothing changed) when the site already secures
-    its bus, or has an endpoint that is not tcp/."""
-    from roadtwin import acl, bus_pki
-
-    bus = data.setdefault("bus", {})
-    router = bus.setdefault("router", {})
-    if bus.get("tls") or bus.get("auth") or router.get("users_file"):
-        return False
-    connect = list(bus.get("connect") or [])
-    listen = list(router.get("listen") or connect)
-    if not connect or not all(ep.startswith("tcp/") for ep in connect + listen):
-        return False
-    hosts = {"localhost", "127.0.0.1"}
-    hosts.update(ep[4:].rsplit(":", 1)[0].strip("[]") for ep in connect + listen)
-    pki = bus_pki.create_bus_pki(base.var_dir / BUS_PKI, base.name, acl.identities(base),
-                                 router_hosts=sorted(hosts), force=True)  # fmt: skip
-    bus["connect"] = ["tls/" + ep[4:] for ep in connect]
-    router["listen"] = ["tls/" + ep[4:] for ep in listen]
-    router["access_control"] = True
-    bus["tls"] = {
-        "root_ca_certificate": str(pki.ca),
-        "listen_certificate": str(pki.router),
-        "listen_private_key": str(pki.router_key),
-        "connect_certificate": str(pki.dir / "{identity}.pem"),
-        "connect_private_key": str(pki.dir / "{identity}.key.pem"),
-        "enable_mtls": True,
-    }
-    return True
-
-
-def check_plc_alarms(specs: tuple[str, ...], site: SiteConfig) -> list[str]:
-    """``ALARM`` or ``MACHINE:ALARM`` (roadtwin.plc.sim_server.SIM_ALARMS), checked."""
-    from roadtwin.plc.sim_server import SIM_ALARMS
-
-    machines = {m.id for m in site.machines}
-    for spec in specs:
-        machine, _, alarm = spec.rpartition(":")
-        if alarm not in SIM_ALARMS or (machine and machine not in machines):
-            raise ConfigError(f"--plc-alarm {spec!r}: expected ALARM or MACHINE:ALARM, ALARM one "
-                              f"of {', '.join(SIM_ALARMS)}, MACHINE one of "
-                              f"{', '.join(sorted(machines))}")  # fmt: skip
-    return list(specs)
-
-
-def resolve_site(
-    config: Path | None,
-    mysql_url: str | None = None,
-    *,
-    epoch_unix_ns: int | None = None,
-    secure_bus: bool = True,
-    plc_alarms: tuple[str, ...] = (),
-) -> tuple[SiteConfig, Path]:
-    """Write ``<var_dir>/up/site.toml`` and return (its SiteConfig, its path).
-
-    mysql_url: sets [store] url. epoch_unix_ns: sets [ingest] clock_epoch_unix_ns when the site
-    leaves it 0 (default: now). A site without a PLC gets the simulated one
-    (roadtwin.plc.local.provision_sim_plc). secure_bus: a site whose bus is not secured gets
-    mutual TLS with a certificate per identity and the generated access control
-    (:func:`secure_local_bus`). Relative paths stay relative to the working directory.
-    """
-    base = load_site(config)  # validates the original first: its errors name its own file
-    data, _source = _raw_site(config)
-    if mysql_url:
-        data.setdefault("store", {})["url"] = mysql_url
-    if base.machines and not has_plc(data):
-        provision_sim_plc(data, base.name, base.var_dir, [m.id for m in base.machines])
-    if plc_alarms:  # roadtwin up --plc-alarm: the simulator raises them from its start
-        sim = data.setdefault("plc", {}).setdefault("sim", {})
-        sim["alarms"] = [*sim.get("alarms", []), *check_plc_alarms(plc_alarms, base)]
-    # the dashboard's secure default (issue 14): TLS, the gateway key trusted by plc-collector,
-    # one operator login whose password is only in a 0600 file
-    from roadtwin.dashboard.provision import provision_dashboard
-
-    pw_file = provision_dashboard(data, base.var_dir)
-    if pw_file is not None:
-        print(f"roadtwin up: dashboard login: user operator, password in {pw_file}",
-              file=sys.stderr)  # fmt: skip
-    if secure_bus and secure_local_bus(data, base):
-        print(f"roadtwin up: bus secured: mutual TLS, one certificate per identity under "
-              f"{base.var_dir / BUS_PKI}, access control generated from the site "
-              "(`roadtwin acl`)", file=sys.stderr)  # fmt: skip
-    elif base.bus.tls is None and base.bus.auth is None:
-        print("roadtwin up: warning: the bus is NOT secured (plain endpoints, no TLS, no "
-              "access control): anyone who reaches the router may publish", file=sys.stderr)  # fmt: skip
-    ingest = data.setdefault("ingest", {})
-    if not ingest.get("anchor_keys_file"):
-        # authenticated anchors by default (issue 13): a fresh secret per simulated anchor,
-        # 0600, known to sim-anchors and uwb-ingest only; unsigned datagrams are refused
-        keys_path = base.var_dir / ANCHOR_KEYS
-        write_anchor_keys(keys_path, list(base.anchor_ids))
-        ingest["anchor_keys_file"] = str(keys_path)
-        ingest.setdefault("require_mac", True)
-    if not ingest.get("clock_epoch_unix_ns"):  # unset (0): the simulated anchors' clock starts now
-        epoch = int(epoch_unix_ns if epoch_unix_ns else time.time_ns())
-        ingest["clock_epoch_unix_ns"] = epoch
-        print(
-            f"roadtwin up: simulated anchors' clock zero [ingest] clock_epoch_unix_ns = {epoch}"
-            f" ({time.strftime('%Y-%m-%dT%H:%M:%SZ', time.gmtime(epoch // 10**9))}, UTC)",
-            file=sys.stderr,
-        )
-    path = base.var_dir / RESOLVED_SITE
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(
-        f"# Written by `roadtwin up` from {base.source}; edit the original, not this file.\n"
-        + dump_toml(data),
-        encoding="utf-8",
-    )
-    site = load_site(path)
-    check_site_paths(site)  # a store path that cannot be written fails now, naming its key
-    return site, path
-
-
-def free_port(kind: int = socket.SOCK_STREAM) -> int:
-    """A port the kernel has just handed out on 127.0.0.1 (TCP by default, SOCK_DGRAM: UDP)."""
-    with socket.socket(socket.AF_INET, kind) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-def write_local_site(
-    path: Path,
-    var_dir: Path,
-    *,
-    base: Path | None = None,
-    router_port: int | None = None,
-    udp_port: int | None = None,
-    overrides: Mapping[str, Mapping[str, Any]] | None = None,
-) -> Path:
-    """Copy of site ``base`` (None: the embedded one) on 127.0.0.1 with its own var_dir and
-    router / UDP ports (None: free ones), and free ports for the Foxglove server and the
-    simulated PLC of a site without a PLC, so several stacks can run on one host.
-
-    overrides: section -> {key: value} merged in (e.g. {"ingest": {"health_interval_s": 1.0}}).
-    """
-    load_site(base)  # validate the original
-    data, _ = _raw_site(base)
-    rport = router_port if router_port is not None else free_port()
-    uport = udp_port if udp_port is not None else free_port(socket.SOCK_DGRAM)
-    data["var_dir"] = str(var_dir)
-    bus = data.setdefault("bus", {})
-    bus["mode"] = "client"
-    bus["connect"] = [f"tcp/127.0.0.1:{rport}"]
-    bus.pop("tls", None)
-    bus["router"] = {"listen": [f"tcp/127.0.0.1:{rport}"]}
-    ingest = data.setdefault("ingest", {})
-    ingest["udp_host"] = "127.0.0.1"
-    ingest["udp_port"] = uport
-    data.setdefault("foxglove", {})["port"] = free_port()
-    dash = data.setdefault("dashboard", {})
-    dash["host"] = "127.0.0.1"
-    dash["port"] = free_port()
-    plc = data.setdefault("plc", {})
-    if not has_plc(data):  # the simulated PLC `up` adds listens on a port of its own
-        plc.setdefault("sim", {})["endpoint"] = f"opc.tcp://127.0.0.1:{free_port()}"
-    for section, values in (overrides or {}).items():
-        data.setdefault(section, {}).update(values)
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(dump_toml(data), encoding="utf-8")
-    load_site(path)  # what was written must load
-    return path
-
-
-def redact_url(url: str) -> str:
-    """The URL without its password (``mysql://user@host:port/db``)."""
-    parts = urlsplit(url)
-    if parts.password is None:
-        return url
-    netloc = (parts.username or "") + "@" + (parts.hostname or "")
-    if parts.port:
-        netloc += f":{parts.port}"
-    return urlunsplit((parts.scheme, netloc, parts.path, parts.query, parts.fragment))
-
-
-def endpoint_of(name: str, site: SiteConfig) -> str:
-    """What a service listens on / writes to, for the table."""
-    name = name.partition(INSTANCE_SEP)[0]  # a shard: its service's endpoint
-    bus = ",".join(site.bus.connect) or "-"
-    if name == "router":
-        return ",".join(site.router.listen) if site.router else "-"
-    if name == "uwb-ingest":
-        return f"udp/{site.ingest.udp_host}:{site.ingest.udp_port} -> {bus}"
-    if name == "twin-store":
-        target = (
-            redact_url(site.store.url) if site.store.url else f"sqlite {site.store.sqlite_path}"
-        )
-        return f"{bus} -> {target}"
-    if name == "archiver":
-        return f"{bus} -> {site.archive.dir}"
-    if name == FOXGLOVE:
-        from roadtwin.foxglove_live.service import url_of
-
-        fox = site.foxglove
-        return f"{bus} -> {url_of(fox.host, fox.port, bool(fox.tls_certificate))}"
-    if name == DASHBOARD:
-        d = site.dashboard
-        scheme = "https" if d.tls_certificate else "http"
-        host = "127.0.0.1" if d.host in ("0.0.0.0", "::") else d.host
-        return f"{scheme}://{host}:{d.port}/ (users {d.users_file or '-'}) <- {bus}"
-    if name == SIM_ANCHORS:
-        return f"-> udp/{site.ingest.udp_host}:{site.ingest.udp_port}"
-    if name == SIM_PLC:
-        p = site.plc
-        return f"{p.sim.endpoint} ({p.security_policy} {p.security_mode}, users {p.sim.users_file})"
-    if name == PLC_COLLECTOR:
-        return f"{','.join(sorted({m.endpoint for m in site.plc.machines}))} -> {bus}"
-    return bus
-
-
-#: ``<service>@<instance>``: one of several instances `up` runs of a service (shards).
-INSTANCE_SEP = "@"
-
-
-def service_instances(name: str, site: SiteConfig) -> list[str]:
-    """The processes of ``name``: itself, or one per shard (``locator@shard0`` ...) when the
-    site asks for several locators (``[locator] shards``) or ingest processes
-    (``[ingest] processes``; 0: from the cores)."""
-    from roadtwin.locator.shard import locator_shards, shard_instance
-    from roadtwin.uwb_ingest.shard import ingest_processes
-
-    n = 1
-    if name == "locator" and site.locator.shard_index < 0 and not site.locator.shard_tags:
-        n = locator_shards(site)
-    elif name == "uwb-ingest":
-        n = ingest_processes(site)
-    if n <= 1:
-        return [name]
-    return [f"{name}{INSTANCE_SEP}{shard_instance(i)}" for i in range(n)]
-
-
-def instance_site_file(site_path: Path, name: str) -> Path:
-    """The site file of one shard ``<service>@shard<i>``: the site's, with its instance and
-    index set ([locator] instance / shard_index, or [ingest] instance / process_index), written
-    beside it (relative paths in it stay valid)."""
-    service, _, instance = name.partition(INSTANCE_SEP)
-    index = int(instance.removeprefix("shard"))
-    data = tomllib.loads(Path(site_path).read_text(encoding="utf-8"))
-    if service == "locator":
-        data.setdefault("locator", {}).update(instance=instance, shard_index=index)
-    else:
-        data.setdefault("ingest", {}).update(instance=instance, process_index=index)
-    out = Path(site_path).with_name(f"{Path(site_path).stem}.{service}-{instance}.toml")
-    out.write_text(dump_toml(data), encoding="utf-8")
-    return out
-
-
-def site_services(site: SiteConfig) -> tuple[str, ...]:
-    """What `up` runs for ``site``, in start order: SERVICES (plc-collector only with a PLC),
-    plc-sim right after the router when a machine's PLC is the simulator (it is off the bus:
-    its start-up overlaps the others'; plc-collector waits until it listens)."""
-    out: list[str] = []
-    for name in SERVICES:
-        if name == PLC_COLLECTOR and not site.plc.machines:
-            continue
-        if name == FOXGLOVE and not site.foxglove.enabled:
-            continue
-        if name == DASHBOARD and not _three_installed(site):
-            print("roadtwin up: dashboard not started: three.js is not installed "
-                  "(run `npm ci` at the repository root)", file=sys.stderr)  # fmt: skip
-            continue
-        out.extend(service_instances(name, site))
-        if name == "router" and site.plc.machines and uses_sim(site.plc):
-            out.append(SIM_PLC)
-    return tuple(out)
-
-
-def _three_installed(site: SiteConfig) -> bool:
-    from roadtwin.dashboard.app import three_dir
-
-    return (three_dir(site) / "build" / "three.module.js").exists()
 
 
 # --------------------------------------------------------------------------------------------
