@@ -13,6 +13,7 @@ import textwrap
 import threading
 import time
 from collections.abc import Callable, Iterator
+from pathlib import Path
 
 import pytest
 import zenoh
@@ -24,6 +25,7 @@ from roadtwin.bus import (
     Bus,
     BusConfig,
     BusError,
+    LatestValues,
     TlsConfig,
     decode_payload,
     encoding_for,
@@ -334,6 +336,29 @@ def test_process_using_bus_exits_on_sigint(router_endpoint, tmp_path):
             proc.wait()
     assert proc.returncode == 0, err
     assert out.strip() == "closed"
+
+
+def _sigint_unblocked_threads() -> set[int]:
+    """Thread ids of this process that may take a SIGINT (not blocked in their mask)."""
+    out = set()
+    for status in Path("/proc/self/task").glob("*/status"):
+        fields = dict(ln.split(":\t", 1) for ln in status.read_text().splitlines() if ":\t" in ln)
+        if not int(fields["SigBlk"], 16) & (1 << (signal.SIGINT - 1)):
+            out.add(int(status.parent.name))
+    return out
+
+
+def test_zenoh_threads_never_take_the_stop_signals(router_endpoint):
+    """Every thread zenoh starts (its runtime, one per Python callback) has SIGINT blocked, so
+    a stop signal reaches a Python thread: one that a zenoh thread took woke nobody. (Threads
+    that were there before, e.g. numpy's BLAS pool, are not zenoh's.)"""
+    before = _sigint_unblocked_threads()
+    with Bus(BusConfig(mode="client", connect=(router_endpoint,))) as bus:
+        bus.subscribe("roadtwin/lab/**", lambda key, msg: None)
+        bus.subscribe("roadtwin/lab/**", lambda key, msg: None, recover=True)
+        bus.serve_latest("roadtwin/lab/machine/*/pose", LatestValues())
+        assert wait_until(lambda: len(threading.enumerate()) > 1, WAIT_S)  # callback threads
+        assert _sigint_unblocked_threads() <= before
 
 
 def test_zenoh_version_is_1x():

@@ -337,6 +337,25 @@ def _wait_aborted(abort: threading.Event, stop: threading.Event | None, wait_s: 
         abort.wait(min(left, CONNECT_POLL_S))
 
 
+#: What stops a process: a zenoh thread must never be the one to take them.
+_STOP_SIGNALS = frozenset({signal.SIGINT, signal.SIGTERM})
+
+
+@contextmanager
+def _stop_signals_stay_with_python() -> Iterator[None]:
+    """Inside, SIGINT and SIGTERM are blocked in this thread, so every thread zenoh starts
+    meanwhile (its runtime at zenoh.open, one per Python callback of a declaration) is born
+    with them blocked and the kernel gives them to a Python thread. A signal that a zenoh
+    thread took woke no Python code: a main thread in an untimed wait never got its
+    KeyboardInterrupt (tests/test_bus.py, on a loaded host). A signal that comes meanwhile is
+    delivered when this thread unblocks it."""
+    old = signal.pthread_sigmask(signal.SIG_BLOCK, _STOP_SIGNALS)
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, old)
+
+
 def _open_interruptibly(
     conf: zenoh.Config, abort: threading.Event, stop: threading.Event | None
 ) -> tuple[zenoh.Session | None, zenoh.ZError | None]:
@@ -348,7 +367,8 @@ def _open_interruptibly(
 
     def attempt() -> None:
         try:
-            session = zenoh.open(conf)
+            with _stop_signals_stay_with_python():
+                session = zenoh.open(conf)
         except zenoh.ZError as exc:
             box["error"] = exc
             done.set()
@@ -658,7 +678,8 @@ class Bus:
         if recover:
             return self._subscribe_recovering(key_expr, on_sample, on_miss, history_s)
         try:
-            zsub = self.session.declare_subscriber(key_expr, on_sample)
+            with _stop_signals_stay_with_python():
+                zsub = self.session.declare_subscriber(key_expr, on_sample)
         except zenoh.ZError as exc:
             raise InputError(f"subscribe {key_expr!r}", str(exc)) from None
         sub = Subscription(key_expr, zsub)
@@ -691,13 +712,14 @@ class Bus:
                     _log.exception("on_miss callback failed on %s", key)
 
         try:
-            zsub = zext.declare_advanced_subscriber(
-                self.session, key_expr, on_recovering_sample,
-                history=zext.HistoryConfig(detect_late_publishers=True,
-                                           max_age=float(history_s)),
-                recovery=zext.RecoveryConfig(periodic_queries=None, heartbeat=True),
-            )  # fmt: skip
-            listener = zsub.sample_miss_listener(on_missed)
+            with _stop_signals_stay_with_python():
+                zsub = zext.declare_advanced_subscriber(
+                    self.session, key_expr, on_recovering_sample,
+                    history=zext.HistoryConfig(detect_late_publishers=True,
+                                               max_age=float(history_s)),
+                    recovery=zext.RecoveryConfig(periodic_queries=None, heartbeat=True),
+                )  # fmt: skip
+                listener = zsub.sample_miss_listener(on_missed)
         except zenoh.ZError as exc:
             raise InputError(f"subscribe {key_expr!r}", str(exc)) from None
         sub = Subscription(key_expr, _Recovering(zsub, listener))
@@ -719,7 +741,8 @@ class Bus:
                 _log.debug("reply to %s: %s", query.key_expr, exc)
 
         try:
-            zq = self.session.declare_queryable(key_expr, on_query)
+            with _stop_signals_stay_with_python():
+                zq = self.session.declare_queryable(key_expr, on_query)
         except zenoh.ZError as exc:
             raise BusError(f"declare queryable {key_expr}: {exc}") from None
         q = Declared(key_expr, zq)
