@@ -42,7 +42,25 @@ def db(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[ScratchDb, Pi
         store_run(run, be)
         be.close()
         _alarm_events(d, run)
+        _bus_gap(d, run, tmp_path_factory.mktemp("gap-spool"))
         yield d, run
+
+
+def _bus_gap(d: ScratchDb, run: PipelineRun, spool: Path) -> None:
+    """A span twin-store lost on the bus, recorded as its on_miss does (a BusGap through the
+    real TwinStore; the miss detection itself: tests/test_bus_recovery.py)."""
+    from roadtwin.config import load_site
+    from roadtwin.store_common import BusGap
+    from roadtwin.twin_store.spool import Spool
+    from roadtwin.twin_store.store import TwinStore
+
+    site = load_site(run.site_path)
+    key = f"roadtwin/{site.name}/machine/{site.machines[0].id}/pose"
+    be = MySQLBackend(d.url("roadtwin_store"), admin_url=d.url("roadtwin_migrator"))
+    with TwinStore(be, Spool(spool), flush_interval_ms=0) as store:
+        assert store.submit(BusGap(site.name, "twin-store", "main", key, run.t_ns(30.0), 12))
+        store.flush()
+        assert store.counters()["written"] == 1, store.counters()
 
 
 def _alarm_events(d: ScratchDb, run: PipelineRun) -> None:
