@@ -423,7 +423,10 @@ class PlcSim:
                     _log.info("%s: %s %s = %r", SERVICE, st.machine, name, value)
 
     def _scan_now(self, server: Server) -> None:
-        """Synchronous first scan before listening, so no client reads a power-up zero."""
+        """Synchronous first scan before listening, so no client reads a power-up zero. The
+        set-points carry its time too (their power-up value, until a client writes one): a
+        set-point stamped when its node was made, after that scan, dated a client's first
+        sample off the scan grid."""
         t = self._clock_ns() // self.tick_ns * self.tick_ns
         for st in self.machines.values():
             for name, value, status in self._scan_values(st, t):
@@ -431,6 +434,9 @@ class PlcSim:
                 dv = server.read_attribute_value(nid)
                 dv.Value = ua.Variant(value, _VTYPE[pv.BY_NAME[name].kind])
                 dv.StatusCode = ua.StatusCode(status)
+                dv.SourceTimestamp = dv.ServerTimestamp = ns_to_datetime(t)
+            for name in DEFAULT_SETPOINTS:
+                dv = server.read_attribute_value(self.node_ids[(st.machine, name)])
                 dv.SourceTimestamp = dv.ServerTimestamp = ns_to_datetime(t)
 
     async def _write_scan(self, server: Server, t_ns: int) -> None:
