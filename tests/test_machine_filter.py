@@ -242,3 +242,37 @@ def test_a_tilt_the_inclinometer_keeps_refusing_is_relevelled(los_lab):
     assert f.counters["relevel"] == 1 and f.counters["inclinometer_rejected"] == 2
     est = f.pose()
     assert abs(est.pitch_deg) < 0.5 and abs(est.roll_deg) < 0.5
+
+
+def test_a_state_outside_the_roadway_is_bad_and_restarts_from_the_data(los_lab):
+    """A state whose tags are under the floor (here: dropped 2 m) is flagged outside_roadway
+    and bad, and the next epoch restarts from the data, back on the truth."""
+    from roadtwin.pose_fusion.filter_batch import quality_of, uwb_flags
+
+    sc, sim, table = los_lab
+    body = np.stack([np.asarray(v, float) for v in sc.machines[0].tags.values()])
+    f = MachinePoseFilter(body, FilterParams(), LAB_ROADWAY, LAB_ORIGIN_HEIGHT_M, GAUGE_M)
+    epochs = _epochs(table, anchor_set(sim), list(sc.machines[0].tags))[:40]
+    for ep in epochs[:30]:
+        r = f.update_uwb(float(np.max(ep.t_s)), ep)
+    assert f.initialised and f.outside_m() == 0.0 and "outside_roadway" not in uwb_flags(r, f)
+    f.p = f.p - np.array([0.0, 0.0, 2.0])  # the whole machine 2 m down: its tags under the floor
+    assert f.outside_m() > 0.5
+    est = f.pose()
+    flags = uwb_flags(r, f)
+    assert "outside_roadway" in flags and quality_of(est.sigma_m, est.sigma_deg, flags) == "bad"
+    f.update_uwb(float(np.max(epochs[30].t_s)), epochs[30])  # the state is wrong: flagged ...
+    assert f.counters["outside_restart"] == 1
+    r = f.update_uwb(float(np.max(epochs[31].t_s)), epochs[31])  # ... and restarted from data
+    assert r.reinit and f.outside_m() == 0.0
+    m = sim.scenario.machines[0]
+    tt = sim.truth.pose_t_s[m.id]
+
+    def error_m() -> float:
+        i = int(np.argmin(np.abs(tt - f.t_s)))
+        return float(np.linalg.norm(f.pose().p - sim.truth.pose_pos_m[m.id][i]))
+
+    assert error_m() < 0.3  # from one epoch (2 m off before)
+    for ep in epochs[32:40]:
+        f.update_uwb(float(np.max(ep.t_s)), ep)
+    assert error_m() < 0.1 and f.counters["outside_restart"] == 1

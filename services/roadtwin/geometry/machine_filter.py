@@ -97,7 +97,7 @@ from roadtwin.geometry.gating import NIS_THRESHOLD_1DOF, TdoaOutlierGate
 from roadtwin.geometry.kalman import cv_process_noise, cv_transition, kf_update
 from roadtwin.geometry.mckf import DEFAULT_SIGMA, mckf_update
 from roadtwin.geometry.pose import euler_from_rotation, rigid_fit, rotation_from_euler
-from roadtwin.geometry.roadway import Roadway, station
+from roadtwin.geometry.roadway import Roadway, Station, station
 
 FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
@@ -177,6 +177,10 @@ class FilterParams:
     contradict_share: float = 0.5
     #: Restart from the data after this long without a consistent UWB epoch (s).
     reinit_after_s: float = 2.0
+    #: Restart from the data at the next epoch when a body tag is this far outside the roadway
+    #: (m): the machine cannot leave it, so the state is wrong (a prediction that ran on
+    #: through contradicting epochs took the lab machine 2 m under the floor in 3 s).
+    outside_restart_m: float = 0.3
     #: Re-level (M4) after this many inclinometer readings in a row refused by the gate.
     relevel_after: int = 3
     #: Initial 1-sigma of a (re)started state: position (m), velocity (m/s), attitude (rad),
@@ -358,7 +362,8 @@ class MachinePoseFilter:
         self.next_start_s = float("nan")
         self.used: set[str] = set()
         self.counters: dict[str, int] = {k: 0 for k in (
-            "uwb_epochs", "uwb_applied", "uwb_contradicts", "reinit", "rate_clipped",
+            "uwb_epochs", "uwb_applied", "uwb_contradicts", "reinit", "outside_restart",
+            "rate_clipped",
             "inclinometer_used", "inclinometer_rejected", "odometry_used", "odometry_rejected",
             "standstill_plc", "standstill_detected", "floor_used", "inside_used",
             "relevel")}  # fmt: skip
@@ -454,23 +459,37 @@ class MachinePoseFilter:
         self.used.add(INPUT_FLOOR)
         return True
 
-    def _inside_rows(self) -> tuple[FloatArray, FloatArray, FloatArray] | None:
+    def _tag_excess(self) -> tuple[FloatArray, FloatArray, Station] | None:
+        """How far each body tag is outside the roadway's cross-section (m; (K, 4): beyond the
+        left wall, the right wall, the roof, under the floor; <= 0 inside), its lever arm
+        R b (K, 3) and its station; None without a roadway."""
         rw = self.roadway
         if rw is None:
             return None
         w, rb = self._tag_world(np.arange(self.body.shape[0]), np.zeros(self.body.shape[0]))
         st = station(rw, w)
+        e, vz = st.transverse_m, st.vertical_m
+        excess = np.stack([e - rw.width_m / 2, -rw.width_m / 2 - e, vz - rw.height_m, -vz], 1)
+        return excess, rb, st
+
+    def outside_m(self) -> float:
+        """The farthest a body tag is outside the roadway (m; 0 inside or without one)."""
+        got = self._tag_excess()
+        return 0.0 if got is None else max(float(np.max(got[0])), 0.0)
+
+    def _inside_rows(self) -> tuple[FloatArray, FloatArray, FloatArray] | None:
+        got = self._tag_excess()
+        if got is None:
+            return None
+        excess_k, rb, st = got
+        rw = self.roadway
         ys, Hs = [], []
-        for k in range(w.shape[0]):
+        for k in range(rb.shape[0]):
             psi, g = st.design_heading_rad[k], np.tan(st.design_grade_rad[k])
             left = np.array([-np.sin(psi), np.cos(psi), 0.0])  # de/dw
             up = np.array([-g * np.cos(psi), -g * np.sin(psi), 1.0])  # dv/dw
             dw = np.hstack([np.eye(3), np.zeros((3, 3)), -skew(rb[k])])  # dw/d(dp, dv, dtheta)
-            e, vz = st.transverse_m[k], st.vertical_m[k]
-            for excess, grad in (
-                (e - rw.width_m / 2, left), (-rw.width_m / 2 - e, -left),
-                (vz - rw.height_m, up), (-vz, -up),
-            ):  # fmt: skip
+            for excess, grad in zip(excess_k[k], (left, -left, up, -up), strict=True):
                 if excess > 0:
                     h = np.zeros(N_ERR)
                     h[0:9] = grad @ dw
@@ -627,7 +646,16 @@ class MachinePoseFilter:
         return dx[:N_ERR], res.P[0, :N_ERR, :N_ERR], weights, flat_use, y_after
 
     def update_uwb(self, t_s: float, frames: UwbFrames) -> UwbResult:
-        """M1: one epoch of the body tags' frames, dated t_s (>= every frame's t)."""
+        """M1: one epoch of the body tags' frames, dated t_s (>= every frame's t). A state that
+        leaves a body tag more than outside_restart_m outside the roadway is wrong: the next
+        epoch restarts from the data (counted ``outside_restart``)."""
+        r = self._update_uwb(t_s, frames)
+        if self.initialised and self.outside_m() > self.params.outside_restart_m:
+            self.last_consistent_s = -np.inf
+            self.counters["outside_restart"] += 1
+        return r
+
+    def _update_uwb(self, t_s: float, frames: UwbFrames) -> UwbResult:
         self.counters["uwb_epochs"] += 1
         fr = UwbFrames(*(np.asarray(a) for a in frames))
         if fr.tag.size == 0:

@@ -20,7 +20,7 @@ from numpy.typing import NDArray
 
 from roadtwin.errors import InputError
 from roadtwin.formats import AnchorSet, TdoaTable
-from roadtwin.geometry.machine_filter import FilterParams, MachinePoseFilter, UwbFrames
+from roadtwin.geometry.machine_filter import FilterParams, MachinePoseFilter, UwbFrames, UwbResult
 from roadtwin.geometry.plc_screen import PlcScreen
 from roadtwin.geometry.roadway import Roadway
 from roadtwin.tdoa_frames import group_frames
@@ -62,10 +62,22 @@ class FilterPoseTable:
     counters: dict[str, int] = field(default_factory=dict)
 
 
+def uwb_flags(r: UwbResult, filt: MachinePoseFilter) -> list[str]:
+    """The flags of a pose from its UWB epoch: ``uwb_contradicts``, ``reinit``, and
+    ``outside_roadway`` when a body tag is outside the roadway by more than
+    outside_restart_m (the state is wrong; the filter restarts at the next epoch)."""
+    out = [f for f, on in (("uwb_contradicts", r.contradicts), ("reinit", r.reinit)) if on]
+    if filt.outside_m() > filt.params.outside_restart_m:
+        out.append("outside_roadway")
+    return out
+
+
 def quality_of(sigma_m: FloatArray, sigma_deg: FloatArray, flags: list[str]) -> str:
     """ok / degraded / bad of a filter pose (docs/quality.md)."""
     sm, sd = float(np.max(sigma_m)), float(np.max(sigma_deg))
     if not (np.isfinite(sm) and np.isfinite(sd)) or sm > SIGMA_BAD_M or sd > SIGMA_BAD_DEG:
+        return "bad"
+    if "outside_roadway" in flags:
         return "bad"
     if "uwb_contradicts" in flags and "uwb_silent" in flags:
         return "bad"
@@ -188,10 +200,7 @@ def filter_poses(
         odo = screen.seen("tracks") and not screen.stale("tracks", t)
         if not odo and filt.standstill_detected(t):
             filt.update_standstill(t, detected=True)
-        if r.contradicts:
-            flags.append("uwb_contradicts")
-        if r.reinit:
-            flags.append("reinit")
+        flags += uwb_flags(r, filt)
         missing = sorted(set(range(len(tags))) - {int(k) for k in ep.tag})
         flags += [f"stale_tag:{tags[k]}" for k in missing]
         est = filt.pose()

@@ -33,7 +33,7 @@ from roadtwin.geometry.machine_filter import FilterParams, MachinePoseFilter, Uw
 from roadtwin.geometry.plc_screen import PlcScreen
 from roadtwin.geometry.roadway import Roadway
 from roadtwin.messages import MachinePose, PlcSample, TdoaFrame
-from roadtwin.pose_fusion.filter_batch import EPOCH_WINDOW_S, quality_of
+from roadtwin.pose_fusion.filter_batch import EPOCH_WINDOW_S, quality_of, uwb_flags
 from roadtwin.services import AheadGuard, Counters
 
 #: A PLC sample this much older than the filter's time is dropped (s).
@@ -53,6 +53,7 @@ FILTER_COUNTERS = (
     "epochs",
     "uwb_contradicts",
     "reinit",
+    "outside_roadway",
     "plc_samples_received",
     "plc_samples_kept",
     "plc_rejected_unknown",
@@ -248,10 +249,9 @@ class FilterCore:
         odo = st.screen.seen("tracks") and not st.screen.stale("tracks", t)
         if not odo and filt.standstill_detected(t):
             filt.update_standstill(t, detected=True)
-        if r.contradicts:
-            flags.append("uwb_contradicts")
-        if r.reinit:
-            flags.append("reinit")
+        flags += uwb_flags(r, filt)
+        if "outside_roadway" in flags:
+            self.count("outside_roadway")
         present = {f.tag for f in frames}
         flags += [f"stale_tag:{tg}" for tg in m.tags if tg not in present]
         est = filt.pose()
