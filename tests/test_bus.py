@@ -209,8 +209,11 @@ def test_a_message_on_another_messages_key_is_refused_and_counted(clients):
         lambda query: query.reply(keys.pose_key("lab", "RH3"), other_machine.to_json(),
                                   encoding=enc),
     )  # fmt: skip
-    try:
-        replies = b.get(keys.pose_key("lab", "RH3"), msg_types=[m.MachinePose])
+    replies: list = []
+    try:  # until the queryable's declaration has reached b's session (a race, not a refusal)
+        assert wait_until(lambda: replies.extend(b.get(keys.pose_key("lab", "RH3"),
+                                                       msg_types=[m.MachinePose])) or replies,
+                          WAIT_S)  # fmt: skip
     finally:
         q.undeclare()
     assert [r.msg for r in replies] == [None] and "key" in replies[0].error
