@@ -291,6 +291,9 @@ SCRIPT = textwrap.dedent(
     from roadtwin.bus import Bus, BusConfig
 
     faulthandler.register(signal.SIGUSR1, all_threads=True)  # the test's view of a hang
+    # a program started with SIGINT ignored (from a shell's background job, as a CI runner
+    # may start the suite) keeps ignoring it: this one wants its KeyboardInterrupt
+    signal.signal(signal.SIGINT, signal.default_int_handler)
 
     def main(endpoint):
         with Bus(BusConfig(mode="client", connect=(endpoint,))) as bus:
