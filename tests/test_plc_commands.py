@@ -414,7 +414,7 @@ class Rig:
             return [r for r in self.got.of(CommandResult) if r.command_id == cmd.command_id]
 
         n = len(mine())
-        self.bus.put(cmd)
+        self.bus.put(cmd, urgent=True, block=True)  # as the dashboard and `command send` do
         assert wait_until(lambda: len(mine()) > n, WAIT_S), f"no result for {cmd}"
         return mine()[n]
 

@@ -129,7 +129,10 @@ def main(site: SiteConfig, *, stop: threading.Event | None = None,
             if loop.bus is None:
                 loop.publish(result)
             else:
-                loop.bus.put(result, urgent=True)  # ahead of the samples, never blocking
+                # ahead of the samples; BLOCK: under a flood of refusals an answer dropped by
+                # congestion left the next operator's command unanswered (waits for room in
+                # the link's queue, not for the reader)
+                loop.bus.put(result, urgent=True, block=True)
                 if loop.latest is not None:
                     loop.latest.remember(result.key(), result)
         except RoadtwinError as exc:
