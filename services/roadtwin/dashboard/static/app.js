@@ -749,7 +749,8 @@ function onPlc(f, rxMs) {
   if (msg.flags.includes('no_communication')) {
     st.linkUp = false;
     if (!st.plc) { st.plc = msg; st.plcRx = rxMs; st.plcLag = (f.rx_ns - msg.t_ns) / 1e6; }
-    if (msg.machine === selected) showPlc();
+    // an empty point: the chart's line breaks here, even for an outage shorter than a gap
+    if (msg.machine === selected) { chartPlc(msg.t_ns, {}); showPlc(); }
     return;
   }
   st.linkUp = true; // a sample is a link

@@ -89,7 +89,14 @@ class One {
       t.push(this.t[i]);
       this.cols.forEach((c, k) => cols[k].push(c[i]));
     }
-    this.gaps = t.length - this.t.length;
+    // a gap is a run of empty points: one inserted for a jump, or a sample with no values
+    // (plc-collector's outage sample: the link was lost, however briefly)
+    let gaps = 0;
+    for (let i = 0; i < t.length; i++) {
+      const empty = cols.every((c) => c[i] === null);
+      if (empty && (i === 0 || !cols.every((c) => c[i - 1] === null))) gaps++;
+    }
+    this.gaps = gaps;
     return [t, cols];
   }
 
