@@ -35,14 +35,8 @@ class ProcessRig(Rig):
 
     def start(self) -> None:
         self.procs: list[subprocess.Popen[bytes]] = []
-        logs = self.tmp / "logs"
-        logs.mkdir(exist_ok=True)
         for name in self.SERVICES:
-            log = open(logs / f"{name}.log", "wb")
-            self.procs.append(subprocess.Popen(
-                [sys.executable, "-m", "roadtwin.cli", "service", name, "--config",
-                 str(self.site_path)], stdout=log, stderr=subprocess.STDOUT))  # fmt: skip
-            log.close()
+            self.procs.append(self._spawn(name))
             if name == "router":
                 self.bus = Bus(self.site.bus).__enter__()  # retries until the router is up
                 self.bus.subscribe(keys.kind_wildcard(self.site.name, keys.KIND_CMD_RESULT),
@@ -57,6 +51,23 @@ class ProcessRig(Rig):
         assert wait_until(lambda: up("twin-store"), 3 * WAIT_S), "twin-store not up"
         assert wait_until(lambda: up("plc-collector", lambda c: c.get("connected") == 1),
                           3 * WAIT_S), "plc-collector not connected"  # fmt: skip
+
+    def _spawn(self, name: str) -> subprocess.Popen[bytes]:
+        logs = self.tmp / "logs"
+        logs.mkdir(exist_ok=True)
+        with open(logs / f"{name}.log", "ab") as log:
+            return subprocess.Popen(
+                [sys.executable, "-m", "roadtwin.cli", "service", name, "--config",
+                 str(self.site_path)], stdout=log, stderr=subprocess.STDOUT)  # fmt: skip
+
+    def stop_service(self, name: str) -> None:
+        """Stop one service as its supervisor would (SIGINT), and wait for it to exit."""
+        proc = self.procs[self.SERVICES.index(name)]
+        proc.send_signal(signal.SIGINT)
+        assert proc.wait(WAIT_S) == 0, f"{name} exited with {proc.returncode}"
+
+    def start_service(self, name: str) -> None:
+        self.procs[self.SERVICES.index(name)] = self._spawn(name)
 
     def close(self) -> None:
         if hasattr(self, "bus"):

@@ -142,6 +142,31 @@ def test_a_replayed_stop_flood_is_counted_not_written_row_by_row(rig: Rig) -> No
     assert len(rows) <= 60
 
 
+@pytest.mark.integration
+def test_an_answer_given_while_the_store_was_away_is_stored_when_it_comes_back(rig: Rig) -> None:
+    """plc-collector's answers are on recovering publishers (numbered, cached): a twin-store
+    that was down (or that a congested link starved) fetches the ones it missed."""
+
+    def stored(command_id: str) -> list[str]:
+        db = sqlite3.connect(rig.site.store.sqlite_path)
+        try:
+            return [s for (s,) in db.execute(
+                "SELECT status FROM command_result WHERE command_id = ?", (command_id,))]  # fmt: skip
+        except sqlite3.OperationalError:
+            return []
+        finally:
+            db.close()
+
+    rig.stop_service("twin-store")
+    try:
+        ack = rig.command("alice", "ack_fault", True)
+        assert rig.send(ack).status == "executed"
+        assert stored(ack.command_id) == []  # nobody stored it yet
+    finally:
+        rig.start_service("twin-store")
+    assert wait_until(lambda: stored(ack.command_id) == ["executed"], WAIT_S), stored(ack.command_id)
+
+
 # ------------------------------------------------------------------ the parts, without a rig
 
 

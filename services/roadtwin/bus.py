@@ -176,6 +176,17 @@ def decode_payload(
     return msg
 
 
+def _put_options(urgent: bool, block: bool) -> dict[str, Any]:
+    """zenoh's options of a put or a publisher: urgent is priority INTERACTIVE_HIGH and
+    express (overtakes data-priority traffic), block is congestion control BLOCK."""
+    opts: dict[str, Any] = {}
+    if urgent:
+        opts.update(priority=zenoh.Priority.INTERACTIVE_HIGH, express=True)
+    if block:
+        opts["congestion_control"] = zenoh.CongestionControl.BLOCK
+    return opts
+
+
 class TypedPublisher(Generic[M]):
     """Publisher of one message type on one key; made by :meth:`Bus.publisher`."""
 
@@ -586,18 +597,20 @@ class Bus:
 
     # ---------------------------------------------------------------- publish
 
-    def publisher(self, key: str, msg_type: type[M], *, recover: bool = False) -> TypedPublisher[M]:
+    def publisher(self, key: str, msg_type: type[M], *, recover: bool = False,
+                  urgent: bool = False, block: bool = False) -> TypedPublisher[M]:  # fmt: skip
         """A publisher of ``msg_type`` on the concrete roadtwin key ``key``.
 
         The key must be of the kind that carries ``msg_type`` (InputError otherwise).
         recover: a zenoh advanced publisher with a cache, sample numbers, a heartbeat and
-        publisher detection (see the module docstring).
+        publisher detection (see the module docstring). urgent / block: as for :meth:`put`.
         """
         kind = keys.parse_key(key).kind
         if kind != keys.kind_for_type(msg_type):
             raise InputError(
                 f"publisher {key}", f"a {kind} key does not carry {msg_type.SCHEMA_NAME}"
             )
+        opts = _put_options(urgent, block)
         try:
             if recover:
                 zpub: zenoh.Publisher | zext.AdvancedPublisher = zext.declare_advanced_publisher(
@@ -605,10 +618,10 @@ class Bus:
                     cache=zext.CacheConfig(RECOVERY_CACHE_SAMPLES),
                     sample_miss_detection=zext.MissDetectionConfig(
                         heartbeat=RECOVERY_HEARTBEAT_S, sporadic_heartbeat=None),
-                    publisher_detection=True,
+                    publisher_detection=True, **opts,
                 )  # fmt: skip
             else:
-                zpub = self.session.declare_publisher(key, encoding=encoding_for(msg_type))
+                zpub = self.session.declare_publisher(key, encoding=encoding_for(msg_type), **opts)
         except zenoh.ZError as exc:
             raise BusError(f"declare publisher {key}: {exc}") from None
         pub = TypedPublisher(self, key, msg_type, zpub)
@@ -621,11 +634,7 @@ class Bus:
         urgent: zenoh priority INTERACTIVE_HIGH, express (a stop and its answer overtake
         the data-priority traffic queued in the router and the links); block: congestion
         control BLOCK (wait for room rather than be dropped under congestion)."""
-        opts: dict[str, Any] = {}
-        if urgent:
-            opts.update(priority=zenoh.Priority.INTERACTIVE_HIGH, express=True)
-        if block:
-            opts["congestion_control"] = zenoh.CongestionControl.BLOCK
+        opts = _put_options(urgent, block)
         try:
             self.session.put(msg.key(), msg.to_json(), encoding=encoding_for(type(msg)), **opts)
         except zenoh.ZError as exc:

@@ -24,6 +24,7 @@ import asyncio
 import logging
 import threading
 from collections.abc import Callable
+from typing import Any
 
 from roadtwin import keys
 from roadtwin.config import SiteConfig
@@ -122,17 +123,18 @@ def main(site: SiteConfig, *, stop: threading.Event | None = None,
                        health_interval_s=site.plc.health_interval_s, metrics=site.metrics)  # fmt: skip
     collector = PlcCollector(settings, lambda s: loop.publish_all([s], counts.count, "published"))
 
+    # each machine's answers on a publisher declared at the start (one declared at the first
+    # result could miss the operator's subscriber), recovering: the answers are numbered, so
+    # twin-store notices one it did not get (under a flood of refusals) and fetches it again
+    result_pubs: dict[str, Any] = {}
+
     def publish_result(result: CommandResult) -> None:
-        # a one-off put, as for Health: a publisher declared at the first result could miss
-        # the operator's subscriber, and a lost answer is an operator left guessing
         try:
-            if loop.bus is None:
+            pub = result_pubs.get(result.machine)
+            if pub is None:
                 loop.publish(result)
             else:
-                # ahead of the samples; BLOCK: under a flood of refusals an answer dropped by
-                # congestion left the next operator's command unanswered (waits for room in
-                # the link's queue, not for the reader)
-                loop.bus.put(result, urgent=True, block=True)
+                pub.put(result)
                 if loop.latest is not None:
                     loop.latest.remember(result.key(), result)
         except RoadtwinError as exc:
@@ -150,6 +152,13 @@ def main(site: SiteConfig, *, stop: threading.Event | None = None,
 
         raw = []
         for s in settings:  # only the machines served here: another collector owns the rest
+            if loop.bus is not None:
+                # ahead of the samples (urgent); BLOCK: under a flood of refusals an answer
+                # dropped by congestion left the next operator's command unanswered (waits
+                # for room in the link's queue, not for the reader)
+                result_pubs[s.machine] = loop.bus.publisher(
+                    keys.cmd_result_key(site.name, s.machine), CommandResult,
+                    recover=True, urgent=True, block=True)  # fmt: skip
             # raw samples: the command path decodes them on a thread of its own, round robin
             # by the key they claim, so a flood queued ahead of a stop is not decoded first
             key = keys.cmd_key(site.name, s.machine)
