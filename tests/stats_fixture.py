@@ -88,6 +88,9 @@ def site_toml(tmp: Path) -> Path:
         f"axis_start_m = [{', '.join(map(str, AXIS_START))}]\n"
         f"axis_end_m = [{', '.join(map(str, AXIS_END))}]\n"
     )
+    # the fixture's own planned axis (the old keys, converted) in place of the lab's room
+    start = text.index("[site.roadway]\n")
+    text = text[:start] + text[text.index("\n[", start) + 1:]
     text = text.replace("[site]\n", "[site]\n" + axis, 1)
     text += (
         '\n[shifts]\ntimezone = "Asia/Shanghai"\nstarts = ["00:00", "08:00", "16:00"]\n'

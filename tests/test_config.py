@@ -236,6 +236,7 @@ def test_minimal_site_gets_the_documented_defaults(tmp_path):
 def test_unobservable_anchor_layout_is_refused_at_load(positions):
     """A layout that can never give a 3-D fix is a config error, not a silent site (issue 10)."""
     data = base()
+    data["site"].pop("roadway")  # a roadway makes one plane of anchors enough (issue 20)
     data["anchors"] = [{"id": f"A{i}", "position_m": p} for i, p in enumerate(positions)]
     data.pop("machines", None)
     with pytest.raises(ConfigError, match="coplanar or collinear"):

@@ -134,6 +134,7 @@ def test_core_runs_the_chain_of_roadtwin_locate(filt):
         for a, p in zip(sim.scenario.anchor_ids, sim.scenario.anchor_positions, strict=True)
     ]
     data["locator"].update({"sigma_toa_m": SIGMA_TOA_M, "filter": filt})
+    data["site"].pop("roadway")  # another room's anchors; `roadtwin locate` here has none
     site = parse_site(data, "test-site")
     frames = []
     for blk in np.unique(rows.blink):

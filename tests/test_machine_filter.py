@@ -10,15 +10,14 @@ from roadtwin.formats import TdoaTable
 from roadtwin.geometry.machine_filter import FilterParams, MachinePoseFilter, UwbFrames
 from roadtwin.geometry.plc_screen import JUMP_HOLD_S, PlcScreen
 from roadtwin.geometry.pose import rigid_fit
-from roadtwin.geometry.roadway import Roadway
 from roadtwin.plc.dynamics import DEFAULT_PARAMS, working_data
 from roadtwin.pose_fusion.filter_batch import PlcRows, _epochs, filter_poses
 from roadtwin.sim.channel import ChannelConfig
 from roadtwin.sim.generate import simulate, sync_frames
-from roadtwin.sim.site import paper_lab
+from roadtwin.sim.site import PAPER_ROADWAY, paper_lab
 
 #: The paper lab as a roadway: floor z = 0 along x, 3 m wide and high (the room).
-LAB_ROADWAY = Roadway.straight([-1.0, 1.5, 0.0], [6.5, 1.5, 0.0], 3.0, 3.0)
+LAB_ROADWAY = PAPER_ROADWAY
 LAB_ORIGIN_HEIGHT_M = 0.7
 GAUGE_M = DEFAULT_PARAMS.track_gauge_m
 PLC_NAMES = ("inclinometer_pitch_deg", "inclinometer_roll_deg", "track_left_speed_mps",

@@ -16,7 +16,7 @@ import pytest
 from roadtwin.config import load_site, parse_site
 from roadtwin.errors import ConfigError, InputError
 from roadtwin.formats import read_anchors
-from roadtwin.geometry.roadway import Roadway
+from roadtwin.geometry.roadway import Roadway, station
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -58,8 +58,27 @@ def test_example_site_has_its_roadway() -> None:
     assert site.roadway is not None and site.roadway.length_m == pytest.approx(100.0)
 
 
-def test_default_site_has_no_roadway() -> None:
-    assert load_site(None).roadway is None
+def test_the_default_site_is_the_lab_room_as_a_roadway() -> None:
+    """The embedded lab's roadway is its room (3 m x 3 m, floor z = 0): every anchor within
+    it, and the simulated machine's tags inside it all along the travel (the pose filter
+    holds the body inside the roadway: a wrong room would pull a true pose)."""
+    from roadtwin.sim.generate import simulate
+    from roadtwin.sim.site import PAPER_ROADWAY, paper_lab
+    from roadtwin.site_roadway import outside_by
+
+    site = load_site(None)
+    rw = site.roadway
+    assert rw is not None and (rw.width_m, rw.height_m) == (3.0, 3.0)
+    assert rw == PAPER_ROADWAY  # the one `roadtwin evaluate` and the filter's tests use
+    assert np.all(outside_by(rw, np.array([a.position_m for a in site.anchors])) <= 1e-9)
+    sim = simulate(paper_lab(), seed=1)
+    tags = sim.truth.tag_pos_m
+    assert tags[:, 0].min() < 1.0 and tags[:, 0].max() > 4.5  # the whole travel
+    assert outside_by(rw, tags).max() == 0.0
+    st = station(rw, tags)  # and not on a wall: at least 0.15 m in from each side and end
+    assert np.abs(st.transverse_m).max() < rw.width_m / 2 - 0.15
+    assert 0.15 < st.vertical_m.min() and st.vertical_m.max() < rw.height_m - 0.15
+    assert 0.15 < st.chainage_m.min() and st.chainage_m.max() < rw.length_m - 0.15
 
 
 @pytest.mark.parametrize(("roadway", "key", "what"), [

@@ -16,20 +16,21 @@ from numpy.typing import NDArray
 from roadtwin.config import ROADHEADER
 from roadtwin.formats import AnchorSet, FixTable, TdoaTable
 from roadtwin.geometry.crlb import crlb_covariance
-from roadtwin.geometry.roadway import Roadway
 from roadtwin.locator.batch import FILTERS, SOLVERS, Fixes, LocateOptions, locate_table
 from roadtwin.pose_fusion.batch import poses_from_fixes
 from roadtwin.sim.channel import ChannelConfig
 from roadtwin.sim.files import build_scenario
 from roadtwin.sim.generate import Simulation, TdoaRows, simulate, sync_frames
+from roadtwin.sim.site import PAPER_ROADWAY
 
 FloatArray = NDArray[np.float64]
 
 #: Filters need a moment to converge from their first fix; errors are scored after this (s).
 SETTLE_S = 2.0
-#: The paper lab as a roadway for the machine pose filter: the room's floor (z = 0) along x,
-#: 3 m wide and high; the machine centre stands 0.7 m over it (sim.site.PAPER_CENTRE_YZ_M).
-LAB_ROADWAY = Roadway.straight([-1.0, 1.5, 0.0], [6.5, 1.5, 0.0], 3.0, 3.0)
+#: The paper lab as a roadway for the machine pose filter (the default site's): the room's
+#: floor (z = 0) along x, 3 m wide and high; the machine centre stands 0.7 m over it
+#: (sim.site.PAPER_CENTRE_YZ_M).
+LAB_ROADWAY = PAPER_ROADWAY
 LAB_ORIGIN_HEIGHT_M = 0.7
 #: The filters run with the roadheader preset (roadtwin.config.ROADHEADER): process noise
 #: (white-acceleration PSD, m^2/s^3) and velocity std of a new or restarted track (m/s).

@@ -43,7 +43,7 @@ BoolArray = NDArray[np.bool_]
 IntArray = NDArray[np.int_]
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class Roadway:
     """Floor centreline ``axis_m`` (n, 3), ``width_m`` and ``height_m`` (metres)."""
 
@@ -64,6 +64,14 @@ class Roadway:
             if not (np.isfinite(value) and value > 0):
                 raise GeometryError(f"roadway {name} must be a positive number, not {value!r}")
         object.__setattr__(self, "axis_m", axis)
+
+    def __eq__(self, other: object) -> bool:
+        # the same axis points and section (a dataclass's == would compare the arrays
+        # element-wise: ambiguous)
+        if not isinstance(other, Roadway):
+            return NotImplemented
+        return bool(np.array_equal(self.axis_m, other.axis_m) and self.width_m == other.width_m
+                    and self.height_m == other.height_m)  # fmt: skip
 
     @property
     def length_m(self) -> float:

@@ -159,6 +159,9 @@ PAPER_ANCHORS = (
 
 #: The machine centre of the paper's experiment is at y = 1 m, z = 0.7 m.
 PAPER_CENTRE_YZ_M = (1.0, 0.7)
+#: The lab room as a roadway (the embedded default site's [site.roadway]): floor z = 0, walls
+#: y = 0 and y = 3, 3 m high, chainage = x, to x = 6 m as the front tags pass x = 5 m.
+PAPER_ROADWAY = Roadway.straight([0.0, 1.5, 0.0], [6.0, 1.5, 0.0], 3.0, 3.0)
 
 
 def paper_lab(
