@@ -52,6 +52,27 @@ def test_guidance_matches_a_hand_computation_on_a_curved_axis() -> None:
     assert wrap180(181.0) == pytest.approx(-179.0)
 
 
+def test_a_machine_standing_level_on_the_floor_is_on_the_design_height() -> None:
+    """The design height of a machine's origin defaults to its origin_height_m (the height it
+    stands at when level): the lab's machine on the floor is at vertical 0, not +0.35 m off
+    (half its body) in a standing out-of-tolerance bar; [dashboard] design_height_m wins."""
+    import dataclasses
+
+    from roadtwin.config import load_site
+    from roadtwin.dashboard import guidance as gd
+    from roadtwin.dashboard.scene import roadway
+
+    site = load_site(None)
+    assert site.machines[0].origin_height_m == pytest.approx(0.7)
+    g = gd.for_site(site, roadway(site), {"RH1": 0.7})
+    out = g.of("RH1", 2.0, 1.5, 0.7, heading_deg=0.0, pitch_deg=0.0)
+    assert out["vertical_m"] == pytest.approx(0.0) and out["out_of_tolerance"] == []
+    site2 = dataclasses.replace(site, dashboard=dataclasses.replace(site.dashboard,
+                                                                     design_height_m=1.0))
+    out2 = gd.for_site(site2, roadway(site2), {"RH1": 0.7}).of("RH1", 2.0, 1.5, 0.7, 0.0, 0.0)
+    assert out2["vertical_m"] == pytest.approx(-0.3)
+
+
 class Clock:
     def __init__(self) -> None:
         self.t = 1_800_000_000 * NS

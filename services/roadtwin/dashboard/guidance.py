@@ -6,7 +6,8 @@ pitch) the station of its origin gives
 - chainage s along the axis (m),
 - transverse offset e from the axis (m, positive to the left),
 - vertical offset v - h_d: the height of the origin over the floor there minus the design
-  height h_d of the machine's origin ([dashboard] design_height_m, else half the body height),
+  height h_d of the machine's origin ([dashboard] design_height_m, else the machine's
+  origin_height_m, else half the body height),
 - heading error  wrap(heading - psi_k)  and pitch error  pitch - theta_k  (deg), against the
   nearest segment's design heading psi_k and grade theta_k,
 - distance to the face  s_face - s  where the site defines the face ([dashboard]
@@ -110,7 +111,10 @@ def for_site(site: Any, box: dict[str, float], body_heights_m: dict[str, float])
     d = site.dashboard
     tol = Tolerances(d.tolerance_transverse_m, d.tolerance_vertical_m, d.tolerance_heading_deg,
                      d.tolerance_pitch_deg)  # fmt: skip
-    heights = {m: (d.design_height_m or h / 2.0) for m, h in body_heights_m.items()}
+    # the design height of a machine's origin: the site's, else the height it stands at when
+    # level (its origin_height_m, the pose filter's floor), else half its body
+    own = {m.id: float(getattr(m, "origin_height_m", 0.0) or 0.0) for m in site.machines}
+    heights = {m: (d.design_height_m or own.get(m) or h / 2.0) for m, h in body_heights_m.items()}
     face = d.face_chainage_m if d.face_chainage_m >= 0 else None
     return Guidance(roadway_of(site, box), tol, heights, face)
 

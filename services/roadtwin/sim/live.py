@@ -1,15 +1,15 @@
 """sim-anchors: the site's scenario simulated in real time and sent to uwb-ingest over UDP.
 
 ``scenario_for_site(site)`` builds the scenario from the SITE FILE: its anchors and its machines'
-body-frame tag layouts; each machine drives slowly along the longest horizontal axis of the
-anchors' bounding box (inside it, where the TDOA geometry is good), with a small attitude
-change. The embedded default site (the paper's lab) uses the paper-lab scenario instead
-(stop-and-go along the Table 1 stations).
+body-frame tag layouts; each machine drives slowly along its roadway (or the longest horizontal
+axis of the anchors' bounding box, inside it, where the TDOA geometry is good) and back, with a
+small attitude change. The embedded default site (the paper's lab) uses the paper-lab scenario
+instead (stop-and-go along the Table 1 stations).
 
 ``run_live(site, stop=...)`` simulates a lap of the scenario and sends it paced at ``speed``
 simulated seconds per wall second, lap after lap, until ``stop`` is set. Sequence numbers and
-anchor-clock times continue across laps (the trajectory jumps back to its start, as if the
-machine were driven back), so ingest never sees a restart.
+anchor-clock times continue across laps (a site's derived lap ends where it began; the
+paper-lab scenario jumps back to its start), so ingest never sees a restart.
 
 Anchor clock: receive times are sent as integer picoseconds since
 ``[ingest] clock_epoch_unix_ns``. When the epoch is set (``roadtwin up`` sets it to the start of
@@ -84,8 +84,8 @@ DERIVED_LAP_S = 60.0
 DERIVED_SPEED_MPS = 0.05
 #: Machines stay this fraction of the bounding-box extent away from its sides.
 DERIVED_MARGIN_FRACTION = 0.2
-#: Attitude (heading, pitch, roll, degrees) at the start and at the end of a derived lap: a
-#: small turn and tilt, so all three angles are exercised.
+#: Attitude (heading, pitch, roll, degrees) at the start and at the turning point of a derived
+#: lap: a small turn and tilt, so all three angles are exercised.
 DERIVED_ANGLES_DEG = ((0.0, 0.5, 0.0), (2.0, -0.5, 0.5))
 #: Machine centre height above the lowest anchor as a fraction of the anchors' z extent
 #: (a site without a roadway).
@@ -123,7 +123,7 @@ def scenario_for_site(site: SiteConfig, lap_s: float = DERIVED_LAP_S) -> Scenari
     other = 1 - axis
     margin = DERIVED_MARGIN_FRACTION * ext[axis]
     span = max(ext[axis] - 2 * margin, 1e-3)
-    travel = min(DERIVED_SPEED_MPS * lap_s, span)
+    travel = min(DERIVED_SPEED_MPS * lap_s / 2, span)
     machines = []
     for j, m in enumerate(site.machines):
         # Start points spread over the usable span, so many machines do not stack up.
@@ -136,22 +136,32 @@ def scenario_for_site(site: SiteConfig, lap_s: float = DERIVED_LAP_S) -> Scenari
         start[2] = lo[2] + DERIVED_CENTRE_Z_FRACTION * ext[2]
         end = start.copy()
         end[axis] += travel
-        traj = continuous(np.stack([start, end]), np.array(DERIVED_ANGLES_DEG), DERIVED_SPEED_MPS)
+        traj = continuous(*out_and_back(np.stack([start, end]), np.array(DERIVED_ANGLES_DEG)),
+                          DERIVED_SPEED_MPS)  # fmt: skip
         machines.append(Machine(m.id, dict(m.tags), traj, PAPER_BLINK_RATE_HZ))
     anchors = tuple(Anchor(a.id, a.position_m) for a in site.anchors)
     return Scenario(site.name, anchors, tuple(machines), default_duration_s=lap_s)
+
+
+def out_and_back(stations_m: np.ndarray, angles_deg: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The stations there and back again (the machine trams back in reverse, its attitude
+    retraced): a lap ends where it began, so lap after lap the truth never jumps (a jump back
+    to the start is a pose no machine can take, and the twin tumbled at every lap)."""
+    return (np.concatenate([stations_m, stations_m[-2::-1]]),
+            np.concatenate([angles_deg, angles_deg[-2::-1]]))  # fmt: skip
 
 
 def _on_roadway(site: SiteConfig, lap_s: float) -> Scenario:
     """The machines of a site with a roadway: on its centreline, standing level on its floor
     (origin height DERIVED_ORIGIN_HEIGHT_M, or the machine's own origin_height_m), along its
     design heading and grade, each tramming DERIVED_SPEED_MPS from its own start chainage
-    (spread over the middle 60 % of the roadway), with DERIVED_ANGLES_DEG of turn and tilt."""
+    (spread over the middle 60 % of the roadway) and back, with DERIVED_ANGLES_DEG of turn and
+    tilt."""
     road = site.roadway
     assert road is not None
     length = road.length_m
     lo, span = DERIVED_MARGIN_FRACTION * length, (1 - 2 * DERIVED_MARGIN_FRACTION) * length
-    travel = min(DERIVED_SPEED_MPS * lap_s, span)
+    travel = min(DERIVED_SPEED_MPS * lap_s / 2, span)
     n = len(site.machines)
     machines = []
     for j, m in enumerate(site.machines):
@@ -165,7 +175,7 @@ def _on_roadway(site: SiteConfig, lap_s: float) -> Scenario:
         pos, angles = on_floor(road, np.linspace(start, start + travel, k), height)
         a0, a1 = np.array(DERIVED_ANGLES_DEG)
         angles = angles + a0 + np.linspace(0.0, 1.0, k)[:, None] * (a1 - a0)
-        traj = continuous(pos, angles, DERIVED_SPEED_MPS)
+        traj = continuous(*out_and_back(pos, angles), DERIVED_SPEED_MPS)
         machines.append(Machine(m.id, dict(m.tags), traj, PAPER_BLINK_RATE_HZ,
                                 origin_height_m=height))  # fmt: skip
     anchors = tuple(Anchor(a.id, a.position_m) for a in site.anchors)
