@@ -59,15 +59,19 @@ def test_a_restarted_recovering_subscriber_gets_what_it_missed(pki, router_threa
         first = Got()
         store = client(site, "twin-store.main").open()
         store.subscribe(keys.site_wildcard(name), first, recover=True)
-        # before the store goes away: put until the live stream reaches it
+        # before the store goes away: put until the live stream reaches it (a probe, t_ns 999:
+        # a new subscriber's declaration takes a moment to reach the publisher), then five
+        probe = _poses(name, -1, 1)[0]
+        assert wait_until(lambda: pub.put(probe) or 999 in first.seqs(), LIVENESS_S)
         for p in _poses(name, 0, 5):
             pub.put(p)
-        assert wait_until(lambda: len(first.seqs()) >= 5, LIVENESS_S), first.seqs()
+        assert wait_until(lambda: set(range(1_000, 1_005)) <= set(first.seqs()), LIVENESS_S), \
+            first.seqs()
         store.close()
         # published while the store is away
         for p in _poses(name, 5, 20):
             pub.put(p)
-        assert wait_until(lambda: len(live.seqs()) >= 25, LIVENESS_S)
+        assert wait_until(lambda: set(range(1_000, 1_025)) <= set(live.seqs()), LIVENESS_S)
         again = Got()
         with client(site, "twin-store.main") as store2:
             store2.subscribe(keys.site_wildcard(name), again, recover=True)
@@ -78,7 +82,7 @@ def test_a_restarted_recovering_subscriber_gets_what_it_missed(pki, router_threa
             assert wait_until(lambda: set(range(1_000, 1_030)) <= set(again.seqs()), LIVENESS_S)
             assert store2.counters["missed"] == 0
         # the live stream of a plain reader is unchanged
-        assert sorted(live.seqs()) == list(range(1_000, 1_030))
+        assert sorted(t for t in live.seqs() if t >= 1_000) == list(range(1_000, 1_030))
         # an identity that may not recover (foxglove reads the site, plainly) gets no history
         denied = Got()
         with client(site, "foxglove.main") as fox:

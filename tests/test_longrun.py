@@ -161,7 +161,8 @@ def run_long() -> Run:
     now = [T0_NS]
     core = LocatorCore(locator_settings(site), clock_ns=lambda: now[0])
     pcore = PoseCore(pose_settings(site), clock_ns=lambda: now[0])
-    scenario = paper_lab()
+    # the site's roadway in the scenario: `roadtwin evaluate` of each lap runs the live chain
+    scenario = dataclasses.replace(paper_lab(), roadway=site.roadway)
     laps: list[Lap] = []
     t_s, lap_i, err, quality, flags = [], [], [], [], []
     fixes_all: list[TagFix] = []
@@ -285,6 +286,8 @@ def test_every_lap_and_minute_within_evaluate_on_the_same_data(run: Run) -> None
         assert e.size > 500, where
         assert e.max() <= worst_m, f"{where}: max {e.max():.3f} m over evaluate's {worst_m:.3f}"
         rmse = float(np.sqrt(np.mean(e**2)))
+        print(f"\n{where}: max {e.max():.3f} m (evaluate {worst_m:.3f}), RMSE {rmse:.3f} m "
+              f"(evaluate {score.machine_rmse_m:.3f})", end="")
         assert rmse <= RMSE_AGREEMENT * score.machine_rmse_m, (where, rmse, score.machine_rmse_m)
         # ... and in every minute of the lap the median is within evaluate's RMSE
         minute = np.floor((run.pose_t_s[sel] - lap.start_s) / 60.0)
