@@ -243,6 +243,28 @@ def test_a_tilt_the_inclinometer_keeps_refusing_is_relevelled(los_lab):
     assert abs(est.pitch_deg) < 0.5 and abs(est.roll_deg) < 0.5
 
 
+def test_a_tilt_held_at_the_roadways_limit_is_not_ok(los_lab):
+    """A state rolled 11 deg on a level floor (max_tilt_deg 10: the constraint holds it at the
+    limit, not the data; seen live at a start, sigma 0.6 deg) is flagged tilt_limit and is not
+    "ok"; back on the level data it is not flagged."""
+    from roadtwin.geometry.pose import rotation_from_euler
+    from roadtwin.pose_fusion.filter_batch import quality_of, uwb_flags
+
+    sc, sim, table = los_lab
+    body = np.stack([np.asarray(v, float) for v in sc.machines[0].tags.values()])
+    f = MachinePoseFilter(body, FilterParams(), LAB_ROADWAY, LAB_ORIGIN_HEIGHT_M, GAUGE_M)
+    epochs = _epochs(table, anchor_set(sim), list(sc.machines[0].tags))[:30]
+    for ep in epochs:
+        r = f.update_uwb(float(np.max(ep.t_s)), ep)
+    assert f.tilt_margin_deg() > 5.0 and "tilt_limit" not in uwb_flags(r, f)
+    heading = f.pose().heading_deg
+    f.R = rotation_from_euler(heading, 0.0, 11.0)
+    assert f.tilt_margin_deg() == pytest.approx(-1.0, abs=1e-6)
+    flags = uwb_flags(r, f)
+    est = f.pose()
+    assert "tilt_limit" in flags and quality_of(est.sigma_m, est.sigma_deg, flags) != "ok"
+
+
 def test_a_state_outside_the_roadway_is_bad_and_restarts_from_the_data(los_lab):
     """A state whose tags are under the floor (here: dropped 2 m) is flagged outside_roadway
     and bad, and the next epoch restarts from the data, back on the truth."""

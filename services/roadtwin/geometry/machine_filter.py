@@ -472,6 +472,17 @@ class MachinePoseFilter:
         excess = np.stack([e - rw.width_m / 2, -rw.width_m / 2 - e, vz - rw.height_m, -vz], 1)
         return excess, rb, st
 
+    def tilt_margin_deg(self) -> float:
+        """How far the state's tilt is inside max_tilt_deg (deg): the least of
+        max_tilt - |pitch - grade| and max_tilt - |roll| (M3); inf without a roadway."""
+        rw = self.roadway
+        if rw is None:
+            return float("inf")
+        ang, _ = tilt_jacobian(self.R)
+        grade = float(station(rw, self.p).design_grade_rad[0])
+        tilt = np.degrees(np.abs(ang - np.array([grade, 0.0])))
+        return float(self.params.max_tilt_deg - np.max(tilt))
+
     def outside_m(self) -> float:
         """The farthest a body tag is outside the roadway (m; 0 inside or without one)."""
         got = self._tag_excess()

@@ -62,13 +62,22 @@ class FilterPoseTable:
     counters: dict[str, int] = field(default_factory=dict)
 
 
+#: A tilt within this of the roadway's max_tilt_deg (deg) is held there by the constraint (M3),
+#: not by the data: flag ``tilt_limit`` (live lab: 11 deg for 3 s at a start, sigma 0.6 deg,
+#: "ok", against a level machine).
+TILT_LIMIT_MARGIN_DEG = 0.5
+
+
 def uwb_flags(r: UwbResult, filt: MachinePoseFilter) -> list[str]:
-    """The flags of a pose from its UWB epoch: ``uwb_contradicts``, ``reinit``, and
+    """The flags of a pose from its UWB epoch: ``uwb_contradicts``, ``reinit``,
     ``outside_roadway`` when a body tag is outside the roadway by more than
-    outside_restart_m (the state is wrong; the filter restarts at the next epoch)."""
+    outside_restart_m (the state is wrong; the filter restarts at the next epoch), and
+    ``tilt_limit`` when the pitch or roll is at the roadway's tilt limit."""
     out = [f for f, on in (("uwb_contradicts", r.contradicts), ("reinit", r.reinit)) if on]
     if filt.outside_m() > filt.params.outside_restart_m:
         out.append("outside_roadway")
+    if filt.tilt_margin_deg() < TILT_LIMIT_MARGIN_DEG:
+        out.append("tilt_limit")
     return out
 
 
@@ -82,7 +91,7 @@ def quality_of(sigma_m: FloatArray, sigma_deg: FloatArray, flags: list[str]) -> 
     if "uwb_contradicts" in flags and "uwb_silent" in flags:
         return "bad"
     if sm > SIGMA_OK_M or sd > SIGMA_OK_DEG or any(
-            f in flags for f in ("uwb_contradicts", "reinit")) or any(
+            f in flags for f in ("uwb_contradicts", "reinit", "tilt_limit")) or any(
             f.startswith("stale_tag") for f in flags):  # fmt: skip
         return "degraded"
     return "ok"
