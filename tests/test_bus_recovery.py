@@ -201,3 +201,32 @@ def test_a_span_the_cache_no_longer_holds_is_recorded_as_a_gap(
         main_thread_files  # fmt: skip
     gaps = [g for f in sorted((tmp_path / "archive").glob("*.mcap")) for g in read_bus_gaps(f)]
     assert [(g["service"], g["key_expr"], g["samples"]) for g in gaps] == [("archiver", key, "6")]
+
+
+def test_a_recorders_catch_up_queries_the_caches_again_no_older_than_its_history(
+        pki, router_thread):  # noqa: F811
+    """catch_up (twin-store, the archiver): CATCH_UP_AFTER_S after the start the caches are
+    asked again and every sample handed over (the recorder de-duplicates), so a first history
+    that came back late loses nothing; never older than the history asked for."""
+    from roadtwin import bus as rb
+
+    site = site_for(free_port(), pki.dir)
+    router_thread(site, health_interval_s=0.2)
+    name = site.name
+    with client(site, "pose-fusion.main") as fusion:
+        pub = fusion.publisher(keys.pose_key(name, "RH1"), MachinePose, recover=True)
+        for p in _poses(name, 0, 10):
+            pub.put(p)
+        got = Got()
+        with client(site, "twin-store.main") as store:
+            store.subscribe(keys.site_wildcard(name), got, recover=True, catch_up=True)
+            assert wait_until(lambda: store.counters[rb.C_CAUGHT_UP] >= 10,
+                              rb.CATCH_UP_AFTER_S[0] + LIVENESS_S), store.counters  # fmt: skip
+            assert set(range(1_000, 1_010)) <= set(got.seqs()), got.seqs()
+        time.sleep(1.5)
+        old = Got()
+        with client(site, "twin-store.main") as store:  # asks for 1 s: the cache is older
+            store.subscribe(keys.site_wildcard(name), old, recover=True, catch_up=True,
+                            history_s=1.0)  # fmt: skip
+            time.sleep(rb.CATCH_UP_AFTER_S[0] + SETTLE_S)
+            assert old.seqs() == [] and store.counters[rb.C_CAUGHT_UP] == 0, old.seqs()

@@ -87,6 +87,10 @@ RECOVERY_CACHE_SAMPLES = 1000
 RECOVERY_HEARTBEAT_S = 0.5
 #: Oldest sample a recovering subscriber asks for when it (re)starts, s.
 RECOVERY_HISTORY_S = 60.0
+#: A recorder's catch-up queries of the publishers' caches, s after it subscribed (see
+#: :meth:`Bus.subscribe`), and how long each waits for the replies.
+CATCH_UP_AFTER_S = (3.0, 10.0)
+CATCH_UP_TIMEOUT_S = 5.0
 #: The key chunk of zenoh's advanced pub/sub (publisher caches, heartbeats, tokens).
 ADV_CHUNK = "@adv"
 
@@ -98,6 +102,8 @@ C_CALLBACK_ERRORS = "callback_errors"
 #: Samples a recovering subscriber missed and could not recover, and how many misses.
 C_MISSED = "missed"
 C_MISS_EVENTS = "miss_events"
+#: Samples a recorder's catch-up queries fetched from the publishers' caches.
+C_CAUGHT_UP = "caught_up"
 #: Reasons of a rejection, each also counted as ``rejected.<reason>``.
 R_ENCODING = "encoding"  # not application/json
 R_SCHEMA = "schema"  # no or unknown schema name
@@ -319,10 +325,13 @@ class Reply:
 class _Recovering:
     """An advanced subscriber and its miss listener, undeclared together."""
 
-    def __init__(self, sub: Any, listener: Any) -> None:
+    def __init__(self, sub: Any, listener: Any, done: threading.Event | None = None) -> None:
         self._sub, self._listener = sub, listener
+        self._done = done
 
     def undeclare(self) -> None:
+        if self._done is not None:
+            self._done.set()  # the catch-up thread, if any, ends
         try:
             self._listener.undeclare()
         finally:
@@ -463,6 +472,7 @@ class Bus:
             C_CALLBACK_ERRORS: 0,
             C_MISSED: 0,
             C_MISS_EVENTS: 0,
+            C_CAUGHT_UP: 0,
             **{f"{C_REJECTED}.{r}": 0 for r in (R_ENCODING, R_SCHEMA, R_TYPE, R_PAYLOAD, R_KEY)},
         }
         self._publishers: list[TypedPublisher[Any]] = []
@@ -652,6 +662,7 @@ class Bus:
         recover: bool = False,
         on_miss: Callable[[str, int], None] | None = None,
         history_s: float = RECOVERY_HISTORY_S,
+        catch_up: bool = False,
     ) -> Subscription:
         """Call ``callback(key, msg)`` for every decodable message on ``key_expr``.
 
@@ -660,7 +671,12 @@ class Bus:
         recovering publishers are asked for what was missed; what they no longer hold is
         counted (``missed``, ``miss_events``), logged, and given to ``on_miss(key, n)`` (the
         key last received from that publisher, "" if none, and how many samples were lost);
-        history_s: the oldest sample asked for at the start (s).
+        history_s: the oldest sample asked for at the start (s). catch_up (a recorder that
+        de-duplicates by its keys: twin-store, the archiver): the publishers' caches are also
+        queried CATCH_UP_AFTER_S after the start and every sample handed over again. A new
+        subscriber takes the first number it hears from a publisher as its start, so what the
+        first history query did not bring (it came back late, under load) would be lost
+        unnoticed: 2.2 s of poses after a kill -9 of twin-store.
         The callback runs on a zenoh worker thread; keep it short (hand work to a queue).
         Undecodable payloads and exceptions raised by the callback are counted and logged.
         """
@@ -685,7 +701,8 @@ class Bus:
                     _log.exception("subscriber callback failed on %s (%d failures)", key, n)
 
         if recover:
-            return self._subscribe_recovering(key_expr, on_sample, on_miss, history_s)
+            return self._subscribe_recovering(key_expr, on_sample, on_miss, history_s,
+                                              CATCH_UP_AFTER_S if catch_up else ())  # fmt: skip
         try:
             with _stop_signals_stay_with_python():
                 zsub = self.session.declare_subscriber(key_expr, on_sample)
@@ -697,7 +714,8 @@ class Bus:
 
     def _subscribe_recovering(self, key_expr: str, on_sample: Callable[[zenoh.Sample], None],
                               on_miss: Callable[[str, int], None] | None,
-                              history_s: float) -> Subscription:  # fmt: skip
+                              history_s: float, catch_up_s: tuple[float, ...] = ()
+                              ) -> Subscription:  # fmt: skip
         """An advanced subscriber with history and recovery; misses counted and reported."""
         last_key: dict[str, str] = {}  # publisher id -> the key it last sent (for on_miss)
 
@@ -731,9 +749,46 @@ class Bus:
                 listener = zsub.sample_miss_listener(on_missed)
         except zenoh.ZError as exc:
             raise InputError(f"subscribe {key_expr!r}", str(exc)) from None
-        sub = Subscription(key_expr, _Recovering(zsub, listener))
+        done = threading.Event()
+        sub = Subscription(key_expr, _Recovering(zsub, listener, done))
         self._subscriptions.append(sub)
+        if catch_up_s:
+            oldest_s = time.time() - history_s  # what the first history query asked for
+            threading.Thread(target=self._catch_up, args=(key_expr, on_sample, catch_up_s, done,
+                                                          oldest_s),
+                             name=f"catch-up {key_expr}", daemon=True).start()  # fmt: skip
         return sub
+
+    def _catch_up(self, key_expr: str, on_sample: Callable[[zenoh.Sample], None],
+                  after_s: tuple[float, ...], done: threading.Event, oldest_s: float) -> None:
+        """Query the recovering publishers' caches (``<key_expr>/@adv/**``, the query the
+        advanced subscriber starts with) ``after_s`` after the start; each sample stamped no
+        earlier than ``oldest_s`` (Unix s: no older than the first history asked for, which a
+        recorder's previous run may have stored) to ``on_sample`` (the owner de-duplicates).
+        Ends when the subscription is undeclared."""
+        start = time.monotonic()
+        for at in after_s:
+            if done.wait(max(at - (time.monotonic() - start), 0.0)) or not self.is_open:
+                return
+            try:
+                # every cached sample (no consolidation: they share their key), as zenoh.ext
+                replies = self.session.get(f"{key_expr}/{ADV_CHUNK}/**", timeout=CATCH_UP_TIMEOUT_S,
+                                           accept_replies=zenoh.ReplyKeyExpr.ANY,
+                                           consolidation=zenoh.ConsolidationMode.NONE)  # fmt: skip
+                n = 0
+                for r in replies:
+                    if done.is_set():
+                        return
+                    ts = None if r.ok is None else r.ok.timestamp
+                    if r.ok is not None and (ts is None or ts.get_time().timestamp() >= oldest_s):
+                        n += 1
+                        on_sample(r.ok)
+            except (zenoh.ZError, BusError) as exc:  # the session is closing
+                _log.debug("catch-up of %s: %s", key_expr, exc)
+                return
+            self._count(C_CAUGHT_UP, n)
+            _log.info("bus: catch-up of %s: %d cached samples (%.0f s after the start)",
+                      key_expr, n, at)  # fmt: skip
 
     # ---------------------------------------------------------------- late joiners, liveliness
 

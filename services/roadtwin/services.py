@@ -484,16 +484,19 @@ class ServiceLoop:
     def subscribe(self, key_expr: str, into: Inbox[Any] | Callable[[str, Message], None],
                   msg_types: Sequence[type[Message]] | None = None, *, recover: bool = False,
                   on_miss: Callable[[str, int], None] | None = None,
-                  history_s: float | None = None) -> Any:  # fmt: skip
+                  history_s: float | None = None, catch_up: bool = False) -> Any:  # fmt: skip
         """Subscribe ``key_expr``: each message to the inbox (or to ``into(key, msg)``).
         Closed when the loop stops, before the final drain. recover / on_miss: a recovering
         subscription (:meth:`roadtwin.bus.Bus.subscribe`; the store and the archiver), asking
-        at the start for ``history_s`` of the past (None: the bus default)."""
+        at the start for ``history_s`` of the past (None: the bus default); catch_up: the
+        recorders' later queries of the caches (:meth:`roadtwin.bus.Bus.subscribe`)."""
         if self.bus is None:
             raise ServiceError(f"{self.service}: subscribe needs a bus")
         callback = (lambda _k, m: into.put(m)) if isinstance(into, Inbox) else into
         if recover:
             extra: dict[str, Any] = {} if history_s is None else {"history_s": history_s}
+            if catch_up:
+                extra["catch_up"] = True
             sub = self.bus.subscribe(key_expr, callback, msg_types, recover=True,
                                      on_miss=on_miss, **extra)  # fmt: skip
         else:

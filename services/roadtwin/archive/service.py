@@ -451,7 +451,7 @@ def main(site: SiteConfig, *, stop: threading.Event | None = None,
     with loop.connect(site.bus):
         # recovering (issue 22); what arrives meanwhile waits in the inbox
         loop.subscribe(keys.site_wildcard(settings.site), archiver.on_message, recover=True,
-                       on_miss=archiver.on_miss)  # fmt: skip
+                       on_miss=archiver.on_miss, catch_up=True)  # fmt: skip
         _log.info("archiver: %s -> %s", keys.site_wildcard(settings.site), settings.dir)
         archiver.recover_files()
         return archiver.run(loop.stop, loop,

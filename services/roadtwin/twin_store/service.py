@@ -246,7 +246,7 @@ def main(
             inbox.put(BusGap(settings.site, SERVICE, settings.instance, key or wildcard,
                              svc.clock.time_ns(), n))  # fmt: skip
 
-        sub = loop.subscribe(wildcard, inbox, recover=True, on_miss=lost)
+        sub = loop.subscribe(wildcard, inbox, recover=True, on_miss=lost, catch_up=True)
         _log.info("%s: subscribed %s; backend %s (%s)", SERVICE, sub.key_expr, be.dialect,
                   describe_target(settings))  # fmt: skip
         return loop.run(
