@@ -256,7 +256,9 @@ def test_files_written_with_exact_formats(tmp_path: Path, mode: str) -> None:
     sc = paper_lab()
     paths = write_scenario_files(tmp_path, sc, 10.0, SEED, mode=mode, los=False)
     anchors = json.loads(paths["anchors"].read_text())
-    assert anchors == LAB_4_JSON
+    # the anchors, and the room as the lab's roadway (as the default site's [site.roadway])
+    assert anchors == {**LAB_4_JSON, "roadway": {"axis_m": [[0.0, 1.5, 0.0], [6.0, 1.5, 0.0]],
+                                                 "width_m": 3.0, "height_m": 3.0}}
     body = json.loads(paths["body"].read_text())
     assert body == {
         "tags": {"E": [-0.75, 0.75, 0.35], "F": [0.75, 0.75, 0.35], "G": [-0.75, -0.75, 0.35]},

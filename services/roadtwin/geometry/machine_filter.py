@@ -143,9 +143,13 @@ class FilterParams:
     #: Inclinometer white noise (rad): 0.02 deg is the simulated instrument; 0.05 deg allows
     #: for vibration while cutting.
     inclinometer_sigma_rad: float = np.radians(0.05)
-    #: Odometry noise: advance and side slip (m/s), yaw rate (rad/s): crawlers slip.
+    #: Odometry noise: advance and side slip (m/s), yaw rate (rad/s): crawlers slip. A skid-
+    #: steered crawler's yaw rate from its tracks' speed difference is the weakest of these
+    #: (the tracks slip sideways in a turn): 0.5 deg/s. At 0.2 deg/s the lab's heading sigma
+    #: covered the error at 2 sigma in 75 % of the epochs (heading RMSE 0.26 deg); at 0.5,
+    #: in 90 % (0.25 deg; tests/bench/bench_pose_filter.py --only lab).
     odometry_speed_sigma_mps: float = 0.01
-    odometry_yaw_sigma_rad_s: float = np.radians(0.2)
+    odometry_yaw_sigma_rad_s: float = np.radians(0.5)
     #: Floor unevenness and sinkage under the machine (m).
     floor_sigma_m: float = 0.03
     #: Inside-the-roadway pseudo-measurement (m).

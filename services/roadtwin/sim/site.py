@@ -182,7 +182,10 @@ def paper_lab(
     else:
         raise ConfigError(f"motion must be 'stop_and_go' or 'continuous', got {motion!r}")
     rh1 = Machine("RH1", dict(PAPER_BODY), traj, PAPER_BLINK_RATE_HZ)
-    return Scenario("paper_lab", PAPER_ANCHORS, (rh1,), default_duration_s=traj.end_s)
+    # the room is the lab's roadway, as in the embedded default site ([site.roadway]): the
+    # offline chain (roadtwin simulate / locate / evaluate) gates fixes by it as the live one does
+    return Scenario("paper_lab", PAPER_ANCHORS, (rh1,), default_duration_s=traj.end_s,
+                    roadway=PAPER_ROADWAY)
 
 
 #: Roadway cross-section and anchor layout (metres).
