@@ -18,7 +18,7 @@ from typing import Any
 import pytest
 
 from command_flood import FLOOD, ProcessRig, collector_health, flood_commands, flood_with_stop
-from netutil import wait_until
+from netutil import until_matched, wait_until
 from plc_fixtures import WAIT_S
 from roadtwin.plc import audit as pa
 from test_plc_commands import Rig
@@ -212,6 +212,7 @@ def test_the_intake_decodes_a_stop_before_the_flood_queued_ahead_of_it(
     import threading
 
     from roadtwin.bus import Bus, BusConfig
+    from roadtwin.messages import MachineCommand
     from roadtwin.plc.command_service import CommandIntake
     from roadtwin.services import Counters
 
@@ -226,10 +227,11 @@ def test_the_intake_decodes_a_stop_before_the_flood_queued_ahead_of_it(
     cfg = BusConfig(mode="client", connect=(router_endpoint,))
     with Bus(cfg) as sub, Bus(cfg) as pub:
         raw = sub.session.declare_subscriber(stop.key(), intake.on_sample)
+        lane = pub.publisher(stop.key(), MachineCommand, block=True)  # the flood's and bob's key
         try:
-            time.sleep(0.3)  # the router learns of the subscriber (not a timing assertion)
+            until_matched([lane])  # the router knows of the subscriber
             for cmd in [*flood, stop]:
-                pub.put(cmd, block=True)
+                lane.put(cmd)
             assert wait_until(lambda: sum(intake.pending().values()) == len(flood) + 1,
                               WAIT_S), intake.pending()  # fmt: skip
             done = threading.Event()

@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 
 from helpers import STOP_GUARD_S, Inbox
-from netutil import free_port, wait_until
+from netutil import free_port, until_matched, wait_until
 from roadtwin import keys
 from roadtwin.bus import Bus
 from roadtwin.config import SiteConfig, load_site, parse_site
@@ -100,7 +100,13 @@ def test_service_with_a_real_router_uses_the_plc_sample(router_thread, main_thre
         assert svc.ready.wait(LIVENESS_S)
         with Bus(site.bus) as bus:
             bus.subscribe(keys.site_wildcard(site.name), got, [MachinePose, Health])
-            time.sleep(0.3)  # subscriptions propagate through the router
+            # the service's subscriptions have reached this session (the test's own is
+            # waited for below: it waits for poses, whichever comes first)
+            probes = [bus.publisher(plc(site, t0, 0.0, 0.0).key(), PlcSample),
+                      *(bus.publisher(f.key(), TdoaFrame) for f in frames(site, t0, 0))]
+            until_matched(probes)
+            for p in probes:
+                p.close()
             for n in range(30):
                 t = t0 + n * 100 * MS
                 bus.put(plc(site, t - 30 * MS, ANGLES[1], ANGLES[2]))
