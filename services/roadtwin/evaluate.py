@@ -8,7 +8,8 @@ the Cramér-Rao lower bound of the geometry at the true positions.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
+from typing import TYPE_CHECKING
 
 import numpy as np
 from numpy.typing import NDArray
@@ -22,6 +23,9 @@ from roadtwin.sim.channel import ChannelConfig
 from roadtwin.sim.files import build_scenario
 from roadtwin.sim.generate import Simulation, TdoaRows, simulate, sync_frames
 from roadtwin.sim.site import PAPER_ROADWAY
+
+if TYPE_CHECKING:
+    from roadtwin.geometry.machine_filter import FilterParams
 
 FloatArray = NDArray[np.float64]
 
@@ -284,9 +288,11 @@ def simulated_plc_rows(sim: Simulation):  # -> PlcRows
 def score_filter(
     sim: Simulation, label: str, plc: bool, sigma_toa_m: float, roadway=None,
     origin_height_m: float | None = None, table: TdoaTable | None = None,
+    params: FilterParams | None = None,
 ) -> FilterScore:  # fmt: skip
     """The machine pose filter on ``sim``'s frames (with the simulated PLC when ``plc``),
-    scored against the truth after SETTLE_S."""
+    scored against the truth after SETTLE_S. params: the filter's tuning (its defaults when
+    None), with sigma_toa_m set to ``sigma_toa_m``."""
     from roadtwin.geometry.machine_filter import FilterParams
     from roadtwin.plc.dynamics import DEFAULT_PARAMS
     from roadtwin.pose_fusion.filter_batch import filter_poses
@@ -297,7 +303,7 @@ def score_filter(
         table = tdoa_table(sync_frames(sim.records))
     out = filter_poses(table, anchor_set(sim), body, simulated_plc_rows(sim) if plc else None,
                        roadway, origin_height_m, DEFAULT_PARAMS.track_gauge_m,
-                       FilterParams(sigma_toa_m=sigma_toa_m))  # fmt: skip
+                       replace(params or FilterParams(), sigma_toa_m=sigma_toa_m))
     tt = sim.truth.pose_t_s[machine.id]
     idx = np.clip(np.searchsorted(tt, out.t_s - 1e-9), 0, tt.size - 1)
     ok = (np.abs(tt[idx] - out.t_s) < 1e-6) & (out.t_s >= SETTLE_S)
