@@ -18,15 +18,15 @@ from mcap.reader import make_reader
 
 from roadtwin import keys
 from roadtwin import messages as m
-from roadtwin.archive import foxglove
-from roadtwin.archive.reader import (
+from roadtwin.archive.writer import ArchiveWriter
+from roadtwin.archive_format import foxglove
+from roadtwin.archive_format.reader import (
     ArchiveReader,
     fix_rows_from_mcap,
     iter_file,
     read_archive,
     tdoa_rows_from_mcap,
 )
-from roadtwin.archive.writer import ArchiveWriter
 from roadtwin.errors import ConfigError, InputError
 
 T0_NS = 1_714_564_800_000_000_000  # 2024-05-01T12:00:00Z

@@ -13,10 +13,10 @@ from pathlib import Path
 import pytest
 from mcap.reader import make_reader
 
-from roadtwin.archive.reader import read_archive
 from roadtwin.archive.repair import COMPLETE, REMOVED, REPAIRED, repair_dir, repair_file
 from roadtwin.archive.service import Archiver, ArchiverSettings
 from roadtwin.archive.writer import ArchiveWriter
+from roadtwin.archive_format.reader import read_archive
 from test_archive import T0_NS, stream
 
 #: Messages the killed writer flushed (in chunks on disk) before it was killed.

@@ -15,8 +15,8 @@ from mcap.reader import make_reader
 from netutil import wait_until
 from roadtwin import keys
 from roadtwin import messages as m
-from roadtwin.archive.reader import read_archive
 from roadtwin.archive.service import replay_main, settings_from_site
+from roadtwin.archive_format.reader import read_archive
 from roadtwin.bus import Bus, BusConfig
 from roadtwin.config import load_site
 from test_archive import stream

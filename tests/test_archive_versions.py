@@ -12,7 +12,7 @@ import pytest
 from mcap.writer import Writer
 
 from roadtwin import keys
-from roadtwin.archive.reader import iter_file
+from roadtwin.archive_format.reader import iter_file
 from roadtwin.errors import InputError
 from roadtwin.messages import EXAMPLE_T_NS, CommandResult, MachineCommand, PlcSample
 from roadtwin.schemas_gen import render, schema_for

@@ -145,8 +145,8 @@ def test_a_span_the_cache_no_longer_holds_is_recorded_as_a_gap(
     the store and a ``roadtwin.bus_gap`` record in the archive, each with the key and the 6."""
     import sqlite3
 
-    from roadtwin.archive.reader import read_bus_gaps
     from roadtwin.archive.service import main as archiver_main
+    from roadtwin.archive_format.reader import read_bus_gaps
     from roadtwin.bus import encoding_for
     from roadtwin.twin_store.service import main as store_main
 

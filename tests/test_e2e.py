@@ -26,8 +26,8 @@ import numpy as np
 import pytest
 
 from helpers import STOP_GUARD_S
-from roadtwin.archive.reader import ArchiveReader
 from roadtwin.archive.service import replay_main
+from roadtwin.archive_format.reader import ArchiveReader
 from roadtwin.messages import MachinePose
 from roadtwin.sim.channel import ChannelConfig
 from roadtwin.sim.generate import Simulation

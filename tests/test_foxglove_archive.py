@@ -16,10 +16,10 @@ from mcap.reader import make_reader
 from foxglove_client import collect, errors, official_schemas, official_version
 from helpers import STOP_GUARD_S
 from roadtwin import messages as m
-from roadtwin.archive import foxglove
-from roadtwin.archive.reader import read_archive, read_site_info
 from roadtwin.archive.service import REDACTED, site_document
 from roadtwin.archive.writer import ArchiveWriter
+from roadtwin.archive_format import foxglove
+from roadtwin.archive_format.reader import read_archive, read_site_info
 from roadtwin.config import load_site
 from roadtwin.foxglove_live.service import url_of
 from roadtwin.up import Stack, write_local_site

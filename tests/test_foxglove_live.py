@@ -16,7 +16,7 @@ import pytest
 from foxglove_client import collect, errors, official_schemas
 from netutil import free_port
 from roadtwin import messages as m
-from roadtwin.archive.foxglove import SCENE_TOPIC, TF_TOPIC
+from roadtwin.archive_format.foxglove import SCENE_TOPIC, TF_TOPIC
 from roadtwin.bus import Bus, BusConfig
 from roadtwin.config import ConfigError, load_site, parse_site
 from roadtwin.foxglove_live.service import main, url_of

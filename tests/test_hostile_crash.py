@@ -26,7 +26,7 @@ from mcap.reader import make_reader
 from helpers import start_up, up_pids, up_site
 from netutil import wait_until
 from roadtwin import keys
-from roadtwin.archive.reader import read_archive
+from roadtwin.archive_format.reader import read_archive
 from roadtwin.bus import Bus
 from roadtwin.config import load_site
 from roadtwin.messages import Message

@@ -20,6 +20,9 @@ SERVICE_FOLDERS = frozenset({
 })  # fmt: skip
 #: Libraries every service may use (pure numerics; the simulator).
 LIBRARY_FOLDERS = frozenset({"geometry", "sim"})
+#: The neutral homes of what services share (issue 25, docs/architecture.md "Layout"): any
+#: service may import them; they import no launcher.
+SHARED_FOLDERS = frozenset({"archive_format"})
 #: The launcher of the whole site (`roadtwin up`, split out of up.py as cli.py beside it): it
 #: provisions and starts the services, so it may import them; no service imports it.
 LAUNCHER_FOLDERS = frozenset({"up"})
@@ -28,12 +31,6 @@ LAUNCHER_FOLDERS = frozenset({"up"})
 #: module (docs/architecture.md, "still to move"). A new arrow fails the test; so does one of
 #: these once it is gone (then delete it here).
 KNOWN_ARROWS = frozenset({
-    # the MCAP reader is the archive format, read by the offline commands too
-    ("locator", "archive"),  # locator/batch.py: roadtwin locate --input x.mcap
-    ("pose_fusion", "archive"),  # pose_fusion/batch.py: roadtwin fuse from .mcap
-    ("stats", "archive"),  # stats/sources.py: commands from .mcap (ArchiveReader, archive_files)
-    # the Foxglove scene of the archive, served live by foxglove_live
-    ("foxglove_live", "archive"),  # archive/foxglove.py SceneBuilder
     # the twin view's command gateway signs commands as the PLC link verifies them
     ("dashboard", "plc"),  # plc.command_client, plc.commands (keys), plc.variables (names)
 })  # fmt: skip
@@ -43,6 +40,10 @@ REMOVED = {
     ("dashboard", "twin_store"): "roadtwin.store_common",
     ("foxglove_live", "archive.writer"): "roadtwin.schemas_gen.message_schema_bytes",
     ("stats", "twin_store"): "roadtwin.store_common",
+    ("locator", "archive.reader"): "roadtwin.archive_format.reader",
+    ("pose_fusion", "archive.reader"): "roadtwin.archive_format.reader",
+    ("stats", "archive.reader"): "roadtwin.archive_format.reader",
+    ("foxglove_live", "archive.foxglove"): "roadtwin.archive_format.foxglove",
 }
 
 
@@ -75,7 +76,7 @@ def arrows() -> dict[tuple[str, str], list[str]]:
 
 def test_every_folder_is_classified() -> None:
     folders = {p.name for p in PKG.iterdir() if (p / "__init__.py").exists()}
-    assert folders == SERVICE_FOLDERS | LIBRARY_FOLDERS | LAUNCHER_FOLDERS
+    assert folders == SERVICE_FOLDERS | LIBRARY_FOLDERS | SHARED_FOLDERS | LAUNCHER_FOLDERS
 
 
 def test_no_service_imports_another() -> None:
@@ -89,7 +90,7 @@ def test_no_service_imports_another() -> None:
 
 def test_no_service_imports_the_launcher() -> None:
     back = [f"{path.relative_to(PKG)} imports {name}" for path in sorted(PKG.rglob("*.py"))
-            if path.relative_to(PKG).parts[0] in SERVICE_FOLDERS | LIBRARY_FOLDERS
+            if path.relative_to(PKG).parts[0] in SERVICE_FOLDERS | LIBRARY_FOLDERS | SHARED_FOLDERS
             for name in _imports(path) if name.split(".")[:2] == ["roadtwin", "up"]]  # fmt: skip
     assert not back, back
 

@@ -1,4 +1,4 @@
-"""roadtwin.mcap_scan on REAL .mcap files written by ArchiveWriter: the payloads it hands back
+"""roadtwin.archive_format.mcap_scan on REAL .mcap files written by ArchiveWriter: the payloads it hands back
 are exactly mcap's own reader's, in file order, in any batch size and from damaged files."""
 
 from __future__ import annotations
@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 from mcap.reader import make_reader
 
-from roadtwin.mcap_scan import ScanReport, scan_payloads
+from roadtwin.archive_format.mcap_scan import ScanReport, scan_payloads
 from test_archive import mcap_messages, stream, write_all
 
 SCHEMAS = ["roadtwin.MachinePose", "roadtwin.TagFix", "roadtwin.PlcSample"]

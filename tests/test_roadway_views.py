@@ -12,7 +12,7 @@ import polars as pl
 import pytest
 
 from foxglove_client import errors
-from roadtwin.archive import foxglove
+from roadtwin.archive_format import foxglove
 from roadtwin.config import SiteConfig, parse_site
 from roadtwin.dashboard.scene import axis, scene
 from roadtwin.geometry.roadway import Roadway, point_at

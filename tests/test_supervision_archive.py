@@ -20,8 +20,8 @@ import pytest
 
 from netutil import wait_until
 from roadtwin import messages as m
-from roadtwin.archive.reader import read_archive
 from roadtwin.archive.service import Archiver, ArchiverSettings
+from roadtwin.archive_format.reader import read_archive
 from test_archive import stream
 
 #: Bound of any wait (a hang guard, not a speed assertion).

@@ -17,7 +17,7 @@ import time
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 
-from roadtwin.archive.reader import ArchiveReader, ReadReport
+from roadtwin.archive_format.reader import ArchiveReader, ReadReport
 from roadtwin.constants import NS_PER_S
 from roadtwin.errors import InputError, RoadtwinError
 from roadtwin.messages import Message

@@ -53,11 +53,11 @@ from typing import TYPE_CHECKING, Any
 from urllib.parse import urlsplit, urlunsplit
 
 from roadtwin import keys
-from roadtwin.archive import foxglove
-from roadtwin.archive.reader import iter_file
 from roadtwin.archive.repair import REMOVED, REPAIRED, repair_dir
 from roadtwin.archive.replay import ReplayStats, replay
 from roadtwin.archive.writer import DEFAULT_CHUNK_BYTES, DEFAULT_FLUSH_S, ArchiveWriter
+from roadtwin.archive_format import foxglove
+from roadtwin.archive_format.reader import iter_file
 from roadtwin.constants import DEFAULT_HEALTH_INTERVAL_S, DEFAULT_MAX_AHEAD_S, NS_PER_S
 from roadtwin.errors import RoadtwinError
 from roadtwin.geometry.roadway import Roadway

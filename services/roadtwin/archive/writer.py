@@ -5,14 +5,14 @@ One channel per bus key (topic = the key, e.g. ``roadtwin/lab/tag/E/fix``), mess
 (``roadtwin.schemas_gen``). ``log_time`` is the receive time, ``publish_time`` the message's
 ``t_ns``. Beside them, ``/tf`` (foxglove.FrameTransform, roadway -> machine/<id> from every
 MachinePose) and ``/scene`` (foxglove.SceneUpdate: roadway, anchors, machine body and boom, tag
-fixes), both with the official schemas of @foxglove/schemas (:mod:`roadtwin.archive.foxglove`).
+fixes), both with the official schemas of @foxglove/schemas (:mod:`roadtwin.archive_format.foxglove`).
 Every message has a sequence number, 1, 2, ... per channel and file.
 
 Self-describing: each file opens with a Metadata record ``roadtwin.site`` (site name, frame,
 where the site file came from, roadtwin version), one ``roadtwin.anchors`` (anchor id -> "[x,
 y, z]" in the site frame) and, when given, an Attachment ``site.json`` (application/json): the
 site file's content as JSON, secrets removed (roadtwin.archive.service.site_document);
-:func:`roadtwin.archive.reader.read_site_info` reads them back.
+:func:`roadtwin.archive_format.reader.read_site_info` reads them back.
 
 Why not foxglove-sdk's MCAP writer (``foxglove.open_mcap``): it writes publish_time = log_time
 (the source time ``t_ns`` kept in publish_time would be lost), its typed channels encode
@@ -24,7 +24,7 @@ service (roadtwin.foxglove_live) serves through the SDK.
 Crash safety: the writer cuts chunks itself (``mcap.Writer.flush``) once ``chunk_size`` bytes or
 ``flush_s`` seconds of messages are pending, and each cut is pushed to the OS at once. A file of a
 killed archiver (SIGKILL, no footer) therefore holds every chunk cut before the kill, and
-``roadtwin.archive.reader`` reads it without the summary. At most one chunk is lost.
+``roadtwin.archive_format.reader`` reads it without the summary. At most one chunk is lost.
 
 Time: the writer never reads a clock. Times come with each message (``log_time_ns``) and
 through :meth:`ArchiveWriter.tick`. Log times are kept non-decreasing (a backwards step of the
@@ -47,7 +47,14 @@ from mcap.well_known import MessageEncoding, SchemaEncoding
 from mcap.writer import CompressionType, Writer
 
 from roadtwin import __version__, keys
-from roadtwin.archive import foxglove
+from roadtwin.archive_format import foxglove
+from roadtwin.archive_format.names import (
+    ANCHORS_METADATA,
+    GAP_METADATA,
+    SITE_ATTACHMENT,
+    SITE_MEDIA_TYPE,
+    SITE_METADATA,
+)
 from roadtwin.constants import NS_PER_S
 from roadtwin.errors import ConfigError, InputError
 from roadtwin.geometry.roadway import Roadway
@@ -79,14 +86,6 @@ _COMPRESSION = {
 }
 
 LIBRARY = f"roadtwin.archive {__version__}"
-
-#: Metadata record names and the attachment of the site file.
-SITE_METADATA = "roadtwin.site"
-ANCHORS_METADATA = "roadtwin.anchors"
-#: A span lost on the bus (roadtwin.store_common.BusGap.metadata), one record per loss.
-GAP_METADATA = "roadtwin.bus_gap"
-SITE_ATTACHMENT = "site.json"
-SITE_MEDIA_TYPE = "application/json"
 
 
 def file_stamp(t_ns: int) -> str:
@@ -245,7 +244,7 @@ class ArchiveWriter:
 
     def note_gap(self, metadata: Mapping[str, str], log_time_ns: int) -> None:
         """Record a span lost on the bus (:data:`GAP_METADATA`) in the file of ``log_time_ns``
-        (read back with :func:`roadtwin.archive.reader.read_bus_gaps`)."""
+        (read back with :func:`roadtwin.archive_format.reader.read_bus_gaps`)."""
         if self._closed:
             raise InputError("archive", "write after close")
         f = self._file_for(self._monotonic(int(log_time_ns)))

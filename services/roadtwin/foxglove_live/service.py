@@ -3,7 +3,7 @@
 ``main(site_config)`` subscribes ``roadtwin/<site>/**`` and serves, through foxglove-sdk's
 WebSocket server (``foxglove.start_server``, protocol ``foxglove.websocket.v1``), the channels
 the archiver writes: ``/tf`` (foxglove.FrameTransform) and ``/scene`` (foxglove.SceneUpdate),
-built by the same :class:`roadtwin.archive.foxglove.SceneBuilder` with the same official
+built by the same :class:`roadtwin.archive_format.foxglove.SceneBuilder` with the same official
 schemas, and one channel per bus key (topic = the key, schema = the message's generated JSON
 Schema, as in the archive). Every channel is JSON-encoded, so Foxglove and Lichtblick show the
 same scene live that an archive shows after the fact.
@@ -37,7 +37,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from roadtwin import keys
-from roadtwin.archive import foxglove as views
+from roadtwin.archive_format import foxglove as views
 from roadtwin.errors import RoadtwinError
 from roadtwin.geometry.roadway import Roadway
 from roadtwin.messages import Message

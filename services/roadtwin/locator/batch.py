@@ -554,7 +554,7 @@ def locate_files(
     opts.validate()
     anchors = read_anchors(anchors_path)
     if input_path.suffix == ".mcap":
-        from roadtwin.archive.reader import tdoa_rows_from_mcap
+        from roadtwin.archive_format.reader import tdoa_rows_from_mcap
 
         table = _table_from_columns(tdoa_rows_from_mcap(input_path), anchors, input_path)
     else:

@@ -58,7 +58,7 @@ def pose_files(
     """POSE.csv from FIXES.csv (or .mcap): (the poses, with the epochs skipped, rows written)."""
     body = read_body(body_path)
     if input_path.suffix == ".mcap":
-        from roadtwin.archive.reader import fix_rows_from_mcap
+        from roadtwin.archive_format.reader import fix_rows_from_mcap
 
         fixes = _fixes_from_columns(fix_rows_from_mcap(input_path), input_path)
     else:

@@ -450,13 +450,13 @@ class Source:
 
     def _copy_mcap(self, kind: str) -> None:
         if kind == "command":
-            from roadtwin.archive.reader import ArchiveReader
+            from roadtwin.archive_format.reader import ArchiveReader
 
             reader = ArchiveReader(Path(p) for p in self.spec.split(","))
             self._write_parts(kind, _mcap_commands(reader, self._keep_msg))
             return
-        from roadtwin.archive.reader import archive_files
-        from roadtwin.mcap_scan import ScanReport, scan_payloads
+        from roadtwin.archive_format.mcap_scan import ScanReport, scan_payloads
+        from roadtwin.archive_format.reader import archive_files
 
         want = _MCAP_SCHEMA[kind]
         report = ScanReport()

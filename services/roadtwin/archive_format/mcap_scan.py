@@ -6,7 +6,7 @@ walks the records itself (``struct`` on the decompressed chunk, no object per me
 hands back the payload bytes in batches, which the caller decodes in one go
 (``polars.read_ndjson`` over the joined lines).
 
-Like :mod:`roadtwin.archive.reader` it reads every file from its start and never needs the
+Like :mod:`roadtwin.archive_format.reader` it reads every file from its start and never needs the
 summary, so a file whose writer was killed yields every complete chunk; where reading stopped
 is counted in :class:`ScanReport`. Files are taken in the order given (``archive_files`` sorts
 a folder by name, i.e. by rotation time); within a file, payloads come in file order.

@@ -32,7 +32,12 @@ from mcap.stream_reader import StreamReader
 from numpy.typing import NDArray
 
 from roadtwin import keys, messages
-from roadtwin.archive.writer import GAP_METADATA
+from roadtwin.archive_format.names import (
+    ANCHORS_METADATA,
+    GAP_METADATA,
+    SITE_ATTACHMENT,
+    SITE_METADATA,
+)
 from roadtwin.constants import NS_PER_S
 from roadtwin.errors import InputError
 from roadtwin.formats import AnchorSet, FixTable, TdoaTable
@@ -208,19 +213,19 @@ class SiteInfo:
     @property
     def site(self) -> str:
         """The site name ("" when the file does not say)."""
-        return self.metadata.get("roadtwin.site", {}).get("site", "")
+        return self.metadata.get(SITE_METADATA, {}).get("site", "")
 
     def anchors(self) -> dict[str, tuple[float, float, float]]:
         """Anchor id -> (x, y, z) in the site frame, from the ``roadtwin.anchors`` metadata."""
         out: dict[str, tuple[float, float, float]] = {}
-        for aid, text in self.metadata.get("roadtwin.anchors", {}).items():
+        for aid, text in self.metadata.get(ANCHORS_METADATA, {}).items():
             x, y, z = (float(v) for v in json.loads(text))
             out[aid] = (x, y, z)
         return out
 
     def site_document(self) -> dict[str, object] | None:
         """The site file (secrets redacted) of the ``site.json`` attachment, None without."""
-        data = self.attachments.get("site.json")
+        data = self.attachments.get(SITE_ATTACHMENT)
         return None if data is None else dict(json.loads(data))
 
 
