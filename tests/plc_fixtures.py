@@ -18,7 +18,7 @@ from roadtwin.plc import security as sec
 from roadtwin.plc.certs import SitePki, create_site_pki
 from roadtwin.plc.client import ClientSettings, PlcClient
 from roadtwin.plc.sim_server import PlcSim, SimOptions, options_from_site
-from roadtwin.plc.variables import default_nodes
+from roadtwin.plc_variables import default_nodes
 
 USER, PASSWORD = "collector", "correct horse battery staple"
 READER, READER_PASSWORD = "viewer", "only looking"

@@ -22,18 +22,15 @@ SERVICE_FOLDERS = frozenset({
 LIBRARY_FOLDERS = frozenset({"geometry", "sim"})
 #: The neutral homes of what services share (issue 25, docs/architecture.md "Layout"): any
 #: service may import them; they import no launcher.
-SHARED_FOLDERS = frozenset({"archive_format"})
+SHARED_FOLDERS = frozenset({"archive_format", "commands"})
 #: The launcher of the whole site (`roadtwin up`, split out of up.py as cli.py beside it): it
 #: provisions and starts the services, so it may import them; no service imports it.
 LAUNCHER_FOLDERS = frozenset({"up"})
 
-#: The arrows left today (issue 25), each to be removed by moving the shared code to a neutral
-#: module (docs/architecture.md, "still to move"). A new arrow fails the test; so does one of
-#: these once it is gone (then delete it here).
-KNOWN_ARROWS = frozenset({
-    # the twin view's command gateway signs commands as the PLC link verifies them
-    ("dashboard", "plc"),  # plc.command_client, plc.commands (keys), plc.variables (names)
-})  # fmt: skip
+#: The arrows left today: none since issue 25 moved the shared code to neutral homes
+#: (docs/architecture.md, "Layout"). A new arrow fails the test; should one ever have to be
+#: tolerated for a while, list it here (and it fails the test once it is gone).
+KNOWN_ARROWS: frozenset[tuple[str, str]] = frozenset()
 #: Arrows issue 25 removed: they must not come back.
 REMOVED = {
     ("dashboard", "plc.security"): "roadtwin.passwords",
@@ -44,6 +41,9 @@ REMOVED = {
     ("pose_fusion", "archive.reader"): "roadtwin.archive_format.reader",
     ("stats", "archive.reader"): "roadtwin.archive_format.reader",
     ("foxglove_live", "archive.foxglove"): "roadtwin.archive_format.foxglove",
+    ("dashboard", "plc.command_client"): "roadtwin.commands.client",
+    ("dashboard", "plc.commands"): "roadtwin.commands.signing",
+    ("dashboard", "plc.variables"): "roadtwin.plc_variables",
 }
 
 

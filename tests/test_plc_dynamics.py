@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from roadtwin import plc_variables as pv
 from roadtwin.plc import dynamics as d
 from roadtwin.plc import security as sec
-from roadtwin.plc import variables as pv
 from roadtwin.sim.site import paper_lab
 
 START = 1_765_620_000_000_000_000

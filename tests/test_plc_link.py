@@ -25,7 +25,7 @@ from plc_fixtures import (
 from roadtwin.plc.client import PlcClient, PlcError
 from roadtwin.plc.dynamics import working_data
 from roadtwin.plc.sim_server import PlcSim
-from roadtwin.plc.variables import VARIABLES, vendor_numeric_id
+from roadtwin.plc_variables import VARIABLES, vendor_numeric_id
 
 pytestmark = pytest.mark.integration
 

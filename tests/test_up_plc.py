@@ -18,7 +18,7 @@ from mcap.reader import make_reader
 
 from helpers import start_up, up_pids, up_site
 from roadtwin import keys
-from roadtwin.plc.variables import VARIABLES
+from roadtwin.plc_variables import VARIABLES
 from twin_store_db import ScratchDb, scratch_database
 
 pytestmark = pytest.mark.integration

@@ -286,7 +286,7 @@ def _cmd_command(args: argparse.Namespace) -> int:
         print(f"private key: {out} (0600: keep it with the operator)")
         print(f"public key line for [plc.commands] operators_file:\n{line}")
         return EXIT_OK
-    from roadtwin.plc import command_client
+    from roadtwin.commands import client as command_client
 
     site = _client_site(args.config)
     cmd = command_client.signed_command(

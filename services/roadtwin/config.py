@@ -484,7 +484,7 @@ class PlcMachine:
     nodes: PLC variable name (as in PlcSample.values / MachineCommand.target) -> where it lives
     on the server: a NodeId string (``ns=2;s=RH1.Cutter.Current``, ``ns=3;i=10001``,
     ``nsu=urn:...;s=...``) or a browse path from the Objects folder (``/2:RH1/2:Cutter/2:Current``).
-    Empty: the simulator's default layout (``roadtwin.plc.variables.default_nodes``).
+    Empty: the simulator's default layout (``roadtwin.plc_variables.default_nodes``).
     """
 
     machine: str
@@ -498,7 +498,7 @@ class PlcSimConfig:
 
     #: Where the simulator listens (one server, one object per machine of the site).
     endpoint: str = "opc.tcp://127.0.0.1:4840"
-    #: Address-space layout: default or vendor (roadtwin.plc.variables).
+    #: Address-space layout: default or vendor (roadtwin.plc_variables).
     layout: Literal["default", "vendor"] = "default"
     certificate: str = ""
     private_key: str = ""
@@ -1151,7 +1151,7 @@ class OperatorGrant:
     machines: tuple[str, ...]
 
 
-#: The targets of a site that names none: the simulator's set-points (roadtwin.plc.variables).
+#: The targets of a site that names none: the simulator's set-points (roadtwin.plc_variables).
 DEFAULT_COMMAND_TARGETS: tuple[CommandTarget, ...] = (
     CommandTarget("stop_cutting", "stop_cutting", "bool", values=(True,)),
     CommandTarget("start_cutting", "stop_cutting", "bool", values=(True,), invert=True,

@@ -606,7 +606,7 @@ class MachineCommand(Message):
 
     The credential (v2): ``signature`` is the operator's Ed25519 signature (``sig_alg``
     "ed25519", base64) over the canonical encoding of every other field
-    (:func:`roadtwin.plc.commands.canonical_bytes`), made with the private key ``key_id``
+    (:func:`roadtwin.commands.signing.canonical_bytes`), made with the private key ``key_id``
     names; plc-collector holds the operators' public keys. An unsigned command has empty
     key_id, sig_alg and signature, and is refused.
     """

@@ -27,7 +27,7 @@ from urllib.parse import urlsplit
 
 import numpy as np
 
-from roadtwin.plc.variables import VARIABLES
+from roadtwin.plc_variables import VARIABLES
 from roadtwin.up import Stack, resolve_site, write_local_site
 
 #: Poll period of the store (s).

@@ -74,7 +74,7 @@ ROADWAY_MARGIN_M = 0.3
 #: Thickness of the floor, wall and roof slabs (m) and of the axis line (m).
 SLAB_M = 0.02
 AXIS_LINE_M = 0.03
-#: PLC variables of the boom angles (roadtwin.plc.variables), degrees.
+#: PLC variables of the boom angles (roadtwin.plc_variables), degrees.
 BOOM_SWING_VAR = "boom_swing_deg"
 BOOM_LIFT_VAR = "boom_lift_deg"
 

@@ -13,7 +13,7 @@ Sources, per machine:
 
 - ``estop``, ``fault``, ``methane``, ``hydraulic``, ``oil``: a PlcSample's values against
   ``[plc.commands] methane_limit_pct`` and the variables' ``alarm_high``
-  (:mod:`roadtwin.plc.variables`);
+  (:mod:`roadtwin.plc_variables`);
 - ``plc_comm``: the PLC link is down (plc-collector's Health: ``<machine>.link_up`` 0) or the
   machine's PLC data are older than ``[dashboard] plc_stale_after_s`` (a machine with a PLC
   and no data yet: after that long from the start, not at the collector's first Health). It *suppresses* the
@@ -38,8 +38,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from roadtwin import plc_variables as pv
 from roadtwin.constants import NS_PER_S
-from roadtwin.plc import variables as pv
 
 _log = logging.getLogger(__name__)
 

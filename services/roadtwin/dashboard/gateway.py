@@ -17,8 +17,8 @@ from typing import Any
 
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
 
+from roadtwin.commands.client import signed_command
 from roadtwin.messages import CommandResult, CommandValue, MachineCommand, Message
-from roadtwin.plc.command_client import signed_command
 from roadtwin.services import Counters
 
 _log = logging.getLogger(__name__)

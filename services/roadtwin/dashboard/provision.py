@@ -25,9 +25,9 @@ from cryptography.hazmat.primitives.asymmetric import ec
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
 
 from roadtwin import keys
+from roadtwin.commands.signing import OperatorKey, key_id_for, load_private_key
 from roadtwin.passwords import write_secret
 from roadtwin.pki import host_names, issue, key_pem, subject
-from roadtwin.plc.commands import OperatorKey, key_id_for, load_private_key
 
 #: Random bytes of a generated operator password (URL-safe base64).
 PASSWORD_BYTES = 18

@@ -14,13 +14,13 @@ import numpy as np
 
 from roadtwin.config import SiteConfig
 from roadtwin.geometry.roadway import Roadway
-from roadtwin.plc.variables import BY_NAME, GROUPS, MODE_NAMES, VARIABLES
+from roadtwin.plc_variables import BY_NAME, GROUPS, MODE_NAMES, VARIABLES
 
 #: Body margin around the tag layout when the site gives no size (m).
 BODY_MARGIN_M = 0.25
 #: Body height when the tags give none (all at or below the centre) (m).
 MIN_BODY_HEIGHT_M = 0.6
-#: Unit of a variable by its name's suffix (roadtwin.plc.variables naming).
+#: Unit of a variable by its name's suffix (roadtwin.plc_variables naming).
 SUFFIX_UNITS = {"_a": "A", "_kw": "kW", "_rpm": "r/min", "_deg": "°", "_mps": "m/s",
                 "_mpa": "MPa", "_c": "°C", "_pct": "%"}  # fmt: skip
 

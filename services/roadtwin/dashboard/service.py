@@ -29,6 +29,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 from roadtwin import keys
+from roadtwin.commands.signing import load_private_key
 from roadtwin.config import SiteConfig
 from roadtwin.dashboard.alarms import AlarmEngine, AlarmStore
 from roadtwin.dashboard.app import Dashboard, build_app
@@ -36,7 +37,6 @@ from roadtwin.dashboard.gateway import Gateway
 from roadtwin.dashboard.history import reader_for
 from roadtwin.dashboard.hub import PUSHED_KINDS, Hub
 from roadtwin.messages import Health, MachinePose, Message, PlcSample
-from roadtwin.plc.commands import load_private_key
 from roadtwin.services import STOP_POLL_S, Clock, Counters, ServiceError, ServiceLoop
 
 _log = logging.getLogger(__name__)

@@ -1,6 +1,7 @@
 """The PLC side: a roadheader PLC simulator (OPC UA server), the OPC UA collector, security.
 
-- :mod:`variables`: the catalogue of a roadheader controller's variables (names, units, ranges).
+- :mod:`roadtwin.plc_variables` (not in this folder: the twin view shows them too): the
+  catalogue of a roadheader controller's variables (names, units, ranges).
 - :mod:`dynamics`: the simulated working data as pure functions of time (no I/O).
 - :mod:`security`: policies, users file (scrypt hashes), trust of certificates.
 - :mod:`certs`: a site's OPC UA CA, server and client certificates (``roadtwin certs``).

@@ -33,7 +33,7 @@ from roadtwin.messages import CommandResult, MachineCommand, PlcSample
 from roadtwin.plc import security as sec
 from roadtwin.plc.client import ClientSettings, PlcClient, WriteOutcome
 from roadtwin.plc.command_service import make_processor
-from roadtwin.plc.variables import default_nodes
+from roadtwin.plc_variables import default_nodes
 from roadtwin.services import FINAL_JOIN_S, Clock, Counters, ServiceLoop
 
 _log = logging.getLogger(__name__)

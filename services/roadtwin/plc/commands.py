@@ -36,7 +36,7 @@ one signed command gets exactly one decision (an interlocked command replayed af
 interlock clears is refused as replayed, not executed).
 
 The canonical encoding (:func:`canonical_bytes`), key ids, signing and the operators' keys
-file live in the neutral :mod:`roadtwin.command_signing` (twin-store checks signatures too)
+file live in the neutral :mod:`roadtwin.commands.signing` (twin-store checks signatures too)
 and are re-exported here.
 
 This module is pure (no I/O but reading the keys file): the clock and the PLC state are
@@ -51,7 +51,7 @@ from dataclasses import dataclass
 from typing import Any
 
 # the signing half: a neutral module (twin-store checks signatures too), re-exported here
-from roadtwin.command_signing import (  # noqa: F401
+from roadtwin.commands.signing import (  # noqa: F401
     DOMAIN,
     SIG_ALG,
     SIGNED_FIELDS,

@@ -32,7 +32,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from roadtwin.plc import variables as pv
+from roadtwin import plc_variables as pv
 from roadtwin.sim.trajectory import Trajectory
 
 FloatArray = NDArray[np.float64]
@@ -197,7 +197,7 @@ def working_data(
     boom_t_s: ArrayLike | None = None,
     p: DynamicsParams = DEFAULT_PARAMS,
 ) -> dict[str, NDArray[np.generic]]:
-    """Every simulated variable (:data:`roadtwin.plc.variables.VARIABLES` except the
+    """Every simulated variable (:data:`roadtwin.plc_variables.VARIABLES` except the
     set-points, the commands, emergency_stop and fault_code) at Unix times t_ns (N,).
 
     cutting_enabled: false while cutting is stopped (stop request, emergency stop, fault);

@@ -1,7 +1,7 @@
 """plc-sim: the site's roadheader PLCs simulated as one OPC UA server (asyncua).
 
 ``roadtwin service plc-sim`` serves, at ``[plc.sim] endpoint``, one object per machine of the
-site with the variables of :mod:`roadtwin.plc.variables` (engineering units as
+site with the variables of :mod:`roadtwin.plc_variables` (engineering units as
 ``EUInformation`` and ``EURange`` properties, OPC UA Part 8), in the ``default`` or the
 ``vendor`` layout. Every ``update_interval_ms`` (the PLC scan) it evaluates
 :func:`roadtwin.plc.dynamics.working_data` at the scan time t (Unix ns, a multiple of the
@@ -43,9 +43,9 @@ import numpy as np
 from asyncua import Node, Server, ua
 from asyncua.server.address_space import NodeData
 
+from roadtwin import plc_variables as pv
 from roadtwin.config import SiteConfig
 from roadtwin.errors import ConfigError
-from roadtwin.plc import variables as pv
 from roadtwin.plc.dynamics import DEFAULT_PARAMS, DynamicsParams, working_data
 from roadtwin.plc.security import (
     RoleRuleset,

@@ -261,13 +261,13 @@ def main(
 
 def command_verifier(site: Any) -> Callable[[object], bool | None] | None:
     """A MachineCommand signature check with the operators' public keys of ``[plc.commands]
-    operators_file`` (the documented canonical encoding, :mod:`roadtwin.command_signing`: a
+    operators_file`` (the documented canonical encoding, :mod:`roadtwin.commands.signing`: a
     neutral module), so machine_command says which rows authenticated; None when the file
     is not there (the column stays NULL until the collector's result says)."""
     path = _get(_get(_get(site, "plc"), "commands"), "operators_file", "")
     if not path:
         return None
-    from roadtwin.command_signing import load_operator_keys, verify
+    from roadtwin.commands.signing import load_operator_keys, verify
 
     try:
         keys_ = load_operator_keys(path)

@@ -1,7 +1,7 @@
 """The operator's side of the command path: build, sign, send a MachineCommand, await its result.
 
 Used by ``roadtwin command send`` and by tests; an operator console in another language does
-the same: the canonical encoding is documented in :mod:`roadtwin.plc.commands` and
+the same: the canonical encoding is documented in :mod:`roadtwin.commands.signing` and
 docs/commands.md.
 """
 
@@ -16,8 +16,8 @@ from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
 
 from roadtwin import keys
 from roadtwin.bus_config import BusConfig
+from roadtwin.commands.signing import key_id_for, sign
 from roadtwin.messages import CommandResult, CommandValue, MachineCommand
-from roadtwin.plc.commands import key_id_for, sign
 
 
 def parse_value(text: str) -> CommandValue:
