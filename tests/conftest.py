@@ -48,7 +48,7 @@ def main_thread() -> Iterator[Callable[..., MainThread]]:
 def router_thread(main_thread: Callable[..., MainThread]) -> Callable[..., MainThread]:
     """``router_thread(site, **kwargs)``: `roadtwin service router` for ``site`` on a thread,
     started and ready (its listen endpoint from the site file)."""
-    from roadtwin.router import main as router_main
+    from roadtwin.bus.router import main as router_main
 
     def start(site: Any, **kwargs: Any) -> MainThread:
         router = main_thread(router_main, site, **kwargs).start()

@@ -84,8 +84,8 @@ class DashRig:
         self.dash_thread: MainThread | None = None
 
     def start(self) -> DashRig:
+        from roadtwin.bus.router import main as router_main
         from roadtwin.plc import collector, sim_server
-        from roadtwin.router import main as router_main
         from roadtwin.twin_store.service import main as store_main
 
         self._thread(router_main)

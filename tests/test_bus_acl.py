@@ -19,8 +19,8 @@ from typing import Any
 import pytest
 
 from netutil import free_port, until
-from roadtwin import acl, keys
-from roadtwin.bus import Bus, BusConfig, BusError, TlsConfig
+from roadtwin import keys
+from roadtwin.bus import Bus, BusConfig, BusError, TlsConfig, acl
 from roadtwin.bus_pki import common_name, create_bus_pki
 from roadtwin.config import SiteConfig, parse_site
 from roadtwin.errors import ConfigError

@@ -19,7 +19,8 @@ import pytest
 import zenoh
 
 from netutil import free_port, wait_until
-from roadtwin import acl, keys
+from roadtwin import keys
+from roadtwin.bus import acl
 from roadtwin.messages import MachinePose, Message
 from test_bus_acl import LIVENESS_S, client, pki, pose, site_for  # noqa: F401 (fixture)
 

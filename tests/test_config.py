@@ -56,7 +56,7 @@ def test_embedded_default_is_the_packaged_file():
 def test_example_site_loads():
     import dataclasses
 
-    from roadtwin import acl
+    from roadtwin.bus import acl
 
     site = load_site(EXAMPLE)
     assert site.name == "panel-3102-heading"
@@ -78,7 +78,7 @@ def test_example_site_loads():
 
 
 def test_router_config_file_is_valid_zenoh_config_that_takes_the_generated_policy():
-    from roadtwin import acl
+    from roadtwin.bus import acl
 
     conf = zenoh.Config.from_file(str(ROUTER_JSON5))
     assert json.loads(conf.get_json("mode")) == "router"

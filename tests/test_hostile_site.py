@@ -12,7 +12,8 @@ from pathlib import Path
 import pytest
 
 from helpers import up_site
-from roadtwin import acl, bus_pki, cli
+from roadtwin import bus_pki, cli
+from roadtwin.bus import acl
 from roadtwin.config import check_site_paths, load_site
 from roadtwin.errors import ConfigError
 from roadtwin.up import BUS_PKI, resolve_site

@@ -22,7 +22,7 @@ SERVICE_FOLDERS = frozenset({
 LIBRARY_FOLDERS = frozenset({"geometry", "sim"})
 #: The neutral homes of what services share (issue 25, docs/architecture.md "Layout"): any
 #: service may import them; they import no launcher.
-SHARED_FOLDERS = frozenset({"archive_format", "commands"})
+SHARED_FOLDERS = frozenset({"archive_format", "bus", "commands"})
 #: The launcher of the whole site (`roadtwin up`, split out of up.py as cli.py beside it): it
 #: provisions and starts the services, so it may import them; no service imports it.
 LAUNCHER_FOLDERS = frozenset({"up"})
@@ -117,6 +117,8 @@ def test_config_loads_without_zenoh_and_asyncua() -> None:
         "import roadtwin.config as c\n"
         f"c.load_site(None); c.load_site({str(EXAMPLE)!r})\n"
         "import roadtwin.passwords, roadtwin.store_common, roadtwin.constants\n"
+        "import roadtwin.bus, roadtwin.bus.config, roadtwin.bus.anchor_keys\n"
+        "from roadtwin.bus import config, anchor_keys\n"
         "assert sys.modules['zenoh'] is None and sys.modules['asyncua'] is None\n"
     )
     env = {**os.environ, "PYTHONPATH": str(ROOT / "services")}
@@ -153,4 +155,5 @@ def test_the_shared_test_modules_import_no_transport_at_module_level() -> None:
         top = [n for n in tree.body if isinstance(n, ast.Import | ast.ImportFrom)]
         mods = [a.name for n in top if isinstance(n, ast.Import) for a in n.names]
         mods += [n.module or "" for n in top if isinstance(n, ast.ImportFrom)]
-        assert not [m for m in mods if m.split(".")[0] == "zenoh" or m == "roadtwin.bus"], name
+        assert not [m for m in mods if m.split(".")[0] == "zenoh"
+                    or m in ("roadtwin.bus", "roadtwin.bus.session")], name  # fmt: skip

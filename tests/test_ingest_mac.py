@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from roadtwin.anchor_keys import load_anchor_keys, write_anchor_keys
+from roadtwin.bus.anchor_keys import load_anchor_keys, write_anchor_keys
 from roadtwin.errors import ConfigError
 from roadtwin.messages import Message, TdoaFrame
 from roadtwin.uwb_ingest.service import IngestServer

@@ -28,6 +28,7 @@ from netutil import free_port, wait_until
 from plc_fixtures import READER, READER_PASSWORD, Pki, make_pki, plc_site_text
 from roadtwin import cli, keys
 from roadtwin.bus import Bus
+from roadtwin.bus.router import main as router_main
 from roadtwin.commands.client import parse_value, signed_command
 from roadtwin.config import PlcCommandsConfig, SiteConfig, load_site, parse_site
 from roadtwin.errors import ConfigError
@@ -38,7 +39,6 @@ from roadtwin.plc import commands as pcmd
 from roadtwin.plc import security as sec
 from roadtwin.plc import sim_server
 from roadtwin.plc_variables import BY_NAME, DEFAULT_NAMESPACE_URI
-from roadtwin.router import main as router_main
 from roadtwin.twin_store.service import main as store_main
 
 WAIT_S = 30.0

@@ -53,7 +53,7 @@ def test_up_starts_the_registry_in_its_order() -> None:
 
 
 def test_the_access_control_grants_the_registry() -> None:
-    from roadtwin import acl
+    from roadtwin.bus import acl
     from roadtwin.config import load_site
 
     site = load_site(ROOT / "deploy" / "site.example.toml")

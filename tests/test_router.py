@@ -10,10 +10,10 @@ import pytest
 
 from netutil import free_port, until, until_matched
 from roadtwin.bus import Bus, BusConfig
+from roadtwin.bus.router import main
 from roadtwin.config import SiteConfig, parse_site
 from roadtwin.errors import ConfigError
 from roadtwin.messages import Health, Message, TagFix
-from roadtwin.router import main
 
 pytestmark = pytest.mark.integration
 

@@ -93,8 +93,8 @@ def test_config_imports_without_zenoh() -> None:
 
 
 def test_bus_config_is_still_importable_from_bus() -> None:
-    from roadtwin import bus_config
     from roadtwin.bus import BusConfig, TlsConfig
+    from roadtwin.bus import config as bus_config
 
     assert (BusConfig, TlsConfig) == (bus_config.BusConfig, bus_config.TlsConfig)
 

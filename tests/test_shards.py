@@ -300,7 +300,8 @@ def test_overloaded_ingest_sheds_stale_datagrams_and_recovers() -> None:
 
 
 def test_each_shard_identity_may_publish_only_its_tags_fixes(tmp_path: Path) -> None:
-    from roadtwin import acl, keys
+    from roadtwin import keys
+    from roadtwin.bus import acl
 
     sc = many_tags(30, site="paper_lab")
     site = load_site(_site(tmp_path, sc, {"locator": {"shards": 2, "takeover": True},
@@ -345,7 +346,7 @@ def test_the_router_lets_a_shard_publish_its_tags_fixes_only(tmp_path: Path, rou
     from importlib import resources
 
     import test_bus_acl as b
-    from roadtwin import acl
+    from roadtwin.bus import acl
     from roadtwin.bus_pki import create_bus_pki
     from roadtwin.config import parse_site
     from roadtwin.up import free_port

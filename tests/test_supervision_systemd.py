@@ -73,7 +73,7 @@ def test_units_found() -> None:
 def test_unit_runs_one_identity_of_the_example_site(unit: Path) -> None:
     """Each unit runs one service whose bus identity the example site's policy names, and only
     that unit gets the group that reads the identity's key (issue 13)."""
-    from roadtwin import acl
+    from roadtwin.bus import acl
     from roadtwin.config import load_site
 
     site = load_site(unit.parents[1] / "site.example.toml")
@@ -151,8 +151,8 @@ def test_real_service_runs_under_its_units_filter(unit: Path, tmp_path: Path) ->
     from helpers import up_site
     from roadtwin import keys
     from roadtwin.bus import Bus
+    from roadtwin.bus.router import main as router_main
     from roadtwin.messages import Health
-    from roadtwin.router import main as router_main
     from roadtwin.up import resolve_site
 
     (errno_name,) = _settings(unit, "SystemCallErrorNumber")

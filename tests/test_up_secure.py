@@ -13,8 +13,8 @@ from pathlib import Path
 import pytest
 
 from helpers import up_site
-from roadtwin import acl, keys, status
-from roadtwin.bus import Bus
+from roadtwin import keys
+from roadtwin.bus import Bus, acl, status
 from roadtwin.messages import MachinePose
 from roadtwin.up import Stack, resolve_site, site_services
 

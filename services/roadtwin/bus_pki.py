@@ -15,7 +15,7 @@
                                             (``<identity>:<password>`` lines; with --passwords)
     DIR/<identity>.password                 each identity's password (with --passwords)
 
-The identities are :func:`roadtwin.acl.identities` of the site, so the certificates and the
+The identities are :func:`roadtwin.bus.acl.identities` of the site, so the certificates and the
 policy cannot disagree. Keys are ECDSA P-256 (a site's worth is made in well under a second,
 which is what lets ``roadtwin up`` issue a fresh set on every run); signatures SHA-256.
 Nothing secret is logged or printed: the command prints paths only.

@@ -187,7 +187,7 @@ def _client_site(config: str | None) -> Any:
 
 
 def _cmd_status(args: argparse.Namespace) -> int:
-    from roadtwin import status
+    from roadtwin.bus import status
 
     site = _client_site(args.config)
     got = status.collect(site, window_s=args.window, timeout_s=args.timeout,
@@ -198,7 +198,7 @@ def _cmd_status(args: argparse.Namespace) -> int:
 
 
 def _cmd_acl(args: argparse.Namespace) -> int:
-    from roadtwin import acl
+    from roadtwin.bus import acl
     from roadtwin.config import load_site
 
     site = load_site(Path(args.config) if args.config else None)
@@ -242,7 +242,8 @@ def _cmd_certs(args: argparse.Namespace) -> int:
     from roadtwin.plc import certs
 
     if args.certs_command == "bus":
-        from roadtwin import acl, bus_pki
+        from roadtwin import bus_pki
+        from roadtwin.bus import acl
         from roadtwin.config import load_site
 
         site = load_site(Path(args.config) if args.config else None)
@@ -719,7 +720,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     s = sub.add_parser("acl", help="the router's access-control policy of a site (zenoh JSON5)",
                        description="Prints the policy [bus.router] access_control = true loads "
-                       "(roadtwin.acl; schemas/README.md).")
+                       "(roadtwin.bus.acl; schemas/README.md).")
     s.add_argument("--config", default=None, help="site file (TOML); default: embedded site")
     s.add_argument("--identities", action="store_true",
                    help="print only the identities (one a line)")

@@ -29,7 +29,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from roadtwin import keys
-from roadtwin.bus_config import AuthConfig, BusConfig, TlsConfig
+from roadtwin.bus.config import AuthConfig, BusConfig, TlsConfig
 from roadtwin.constants import DEFAULT_HEALTH_INTERVAL_S, DEFAULT_MAX_AHEAD_S
 from roadtwin.errors import ConfigError
 from roadtwin.geometry.chan import ANCHOR_RANK_RTOL
@@ -858,7 +858,7 @@ CLIENT_AUTH_KEYS = ("user", "password_file")
 class AclSettings:
     """[bus.router] access_control, viewers: the router's generated access-control policy.
 
-    enabled: the router loads :func:`roadtwin.acl.policy` of the site (default deny; each
+    enabled: the router loads :func:`roadtwin.bus.acl.policy` of the site (default deny; each
       identity may say only what it owns). Needs mutual TLS or user/password, which is what
       tells the router who a client is.
     viewers: names of the read-only client identities (``viewer.<name>``: subscribe, query,

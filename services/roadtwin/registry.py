@@ -3,7 +3,7 @@ it, what the bus lets it say and hear, and its systemd unit.
 
 Everything that lists services is derived from :data:`REGISTRY`: ``roadtwin.services.SERVICES``
 (the entry points of ``roadtwin service NAME``) and ``METRICS_PORT_OFFSET``, ``roadtwin.up``'s
-start order, the router's generated access control (``roadtwin.acl.grants``), and the units in
+start order, the router's generated access control (``roadtwin.bus.acl.grants``), and the units in
 ``deploy/systemd`` (checked by tests/test_registry.py: one unit per entry with a unit, running
 ``roadtwin service NAME``).
 
@@ -28,12 +28,12 @@ class ServiceSpec:
     ``metrics_offset``: its Prometheus port is ``[metrics] port`` + this (None: no endpoint).
     ``start``: its place in `up`'s start order (consumers first; stopped in reverse); None:
     `up` does not start it by this order (plc-sim: right after the router, when simulated).
-    Bus grants (roadtwin.acl): ``publishes`` the key kinds of its outputs, one key per id of
+    Bus grants (roadtwin.bus.acl): ``publishes`` the key kinds of its outputs, one key per id of
     ``per`` (tags, machines or the PLC machines); ``reads`` the kinds it subscribes to (their
     wildcards); ``reads_own`` kinds it reads only for its own ids (``per``); ``reads_site``
     everything of the site (and liveliness); None for ``bus``: not on the bus.
     ``recovers``: subscribes with recovery (zenoh advanced subscriber, issue 22): may read the
-    ``@adv`` keys of what it reads (roadtwin.acl).
+    ``@adv`` keys of what it reads (roadtwin.bus.acl).
     ``section``: the site section whose ``instance`` names its identity (None: "main").
     ``unit``: its systemd unit in deploy/systemd (None: none).
     """
@@ -59,7 +59,7 @@ def _unit(name: str) -> str:
 
 #: Every service, in pipeline order (the order of the access-control policy).
 REGISTRY: tuple[ServiceSpec, ...] = (
-    ServiceSpec("router", "roadtwin.router:main", start=0, bus=False, unit=_unit("router")),
+    ServiceSpec("router", "roadtwin.bus.router:main", start=0, bus=False, unit=_unit("router")),
     ServiceSpec("uwb-ingest", "roadtwin.uwb_ingest.service:main", 0, 8,
                 publishes=(keys.KIND_TDOA,), per=TAGS, section="ingest",
                 unit=_unit("uwb-ingest")),

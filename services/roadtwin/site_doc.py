@@ -21,7 +21,7 @@ from pathlib import Path
 from typing import Any
 
 from roadtwin import config
-from roadtwin.bus_config import TlsConfig
+from roadtwin.bus.config import TlsConfig
 from roadtwin.geometry.nlos_modes import NlosModeModel
 
 #: Keys of a section that are not plain values (tables of their own, or read separately).

@@ -22,9 +22,9 @@ import numpy as np
 
 from roadtwin import keys
 from roadtwin.bus import Bus, BusPublisher
+from roadtwin.bus.router import main as router_main
 from roadtwin.config import load_site
 from roadtwin.messages import Message, TagFix
-from roadtwin.router import main as router_main
 from roadtwin.up import _raw_site, dump_toml, secure_local_bus, write_local_site
 
 #: Wait for the last messages after the publisher stops (s).

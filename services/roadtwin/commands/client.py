@@ -15,7 +15,7 @@ from collections.abc import Callable
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
 
 from roadtwin import keys
-from roadtwin.bus_config import BusConfig
+from roadtwin.bus.config import BusConfig
 from roadtwin.commands.signing import key_id_for, sign
 from roadtwin.messages import CommandResult, CommandValue, MachineCommand
 

@@ -54,7 +54,7 @@ from typing import Any
 import numpy as np
 
 from roadtwin import keys
-from roadtwin.anchor_keys import load_anchor_keys
+from roadtwin.bus.anchor_keys import load_anchor_keys
 from roadtwin.config import DEFAULT_SITE_SOURCE, SiteConfig, load_site
 from roadtwin.constants import NS_PER_S
 from roadtwin.errors import ConfigError, RoadtwinError

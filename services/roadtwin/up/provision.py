@@ -9,7 +9,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from roadtwin.anchor_keys import write_anchor_keys
+from roadtwin.bus.anchor_keys import write_anchor_keys
 from roadtwin.config import SiteConfig
 from roadtwin.plc.local import has_plc, provision_sim_plc
 
@@ -28,7 +28,8 @@ def secure_local_bus(data: dict[str, Any], base: SiteConfig) -> bool:
     22), every tcp/ endpoint turned into tls/, mutual TLS, and the
     router's generated access control. False (nothing changed) when the site already secures
     its bus, or has an endpoint that is not tcp/."""
-    from roadtwin import acl, bus_pki
+    from roadtwin import bus_pki
+    from roadtwin.bus import acl
 
     bus = data.setdefault("bus", {})
     router = bus.setdefault("router", {})

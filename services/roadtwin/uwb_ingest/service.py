@@ -55,7 +55,7 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
 from roadtwin import keys
-from roadtwin.anchor_keys import load_anchor_keys
+from roadtwin.bus.anchor_keys import load_anchor_keys
 from roadtwin.constants import DEFAULT_HEALTH_INTERVAL_S, DEFAULT_MAX_AHEAD_S, NS_PER_S
 from roadtwin.errors import ConfigError, RoadtwinError
 from roadtwin.messages import Message

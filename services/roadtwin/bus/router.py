@@ -5,7 +5,7 @@ service connects to it as a client. Its zenoh configuration is the site's (issue
 ``[bus.router] config_file`` (any zenoh JSON5 config) first, then the listen endpoints,
 ``[bus.tls]`` (TLS, mutual TLS), ``[bus.router] users_file`` (user/password) and, with
 ``[bus.router] access_control = true``, the access-control policy generated from the site
-(:func:`roadtwin.acl.router_config`; ``roadtwin acl`` prints it). It publishes its own Health on
+(:func:`roadtwin.bus.acl.router_config`; ``roadtwin acl`` prints it). It publishes its own Health on
 ``roadtwin/<site>/health/router/main`` every ``health_interval_s`` and stops cleanly on
 SIGINT/SIGTERM (final "stopping" heartbeat, session closed).
 """
@@ -17,7 +17,7 @@ import threading
 from collections.abc import Callable
 from typing import Any
 
-from roadtwin.bus import Bus
+from roadtwin.bus.session import Bus
 from roadtwin.constants import DEFAULT_HEALTH_INTERVAL_S
 from roadtwin.errors import ConfigError
 from roadtwin.services import Heartbeat, bus_counters, stop_on_signals
@@ -39,7 +39,7 @@ def main(
 
     ready: called with the open router Bus once it listens (tests).
     """
-    from roadtwin.acl import router_config
+    from roadtwin.bus.acl import router_config
 
     cfg = router_config(site_config)
     if not health_interval_s > 0:
@@ -60,7 +60,7 @@ def main(
     return 0
 
 
-if __name__ == "__main__":  # python -m roadtwin.router [SITE.toml]
+if __name__ == "__main__":  # python -m roadtwin.bus.router [SITE.toml]
     import sys
 
     from roadtwin.services import run_service

@@ -56,7 +56,7 @@ from typing import Any
 import zenoh
 
 from roadtwin import keys, registry
-from roadtwin.bus import ADV_CHUNK
+from roadtwin.bus.session import ADV_CHUNK
 from roadtwin.config import SiteConfig
 from roadtwin.errors import ConfigError
 

@@ -33,7 +33,7 @@ RECOVERY_HISTORY_S old), notices missed numbers (by the heartbeat or the next sa
 fetches them from the cache; what the cache no longer holds is a miss: counted
 (``missed``, ``miss_events``), logged, and handed to ``on_miss``. Its keys are
 ``<key>/@adv/pub/<zid>/<eid>/<meta>`` (:data:`ADV_CHUNK`; the router's policy allows them per
-identity, roadtwin.acl). A recovered sample may already have been received: the subscriber's
+identity, roadtwin.bus.acl). A recovered sample may already have been received: the subscriber's
 owner de-duplicates by its keys (the store's primary keys, the archiver's (key, t_ns)).
 """
 
@@ -55,7 +55,7 @@ import zenoh
 import zenoh.ext as zext
 
 from roadtwin import keys
-from roadtwin.bus_config import MODES, PROTOCOLS, TLS_PROTOCOLS, BusConfig, TlsConfig  # noqa: F401 (re-exported)
+from roadtwin.bus.config import MODES, PROTOCOLS, TLS_PROTOCOLS, BusConfig, TlsConfig  # noqa: F401 (re-exported)
 from roadtwin.errors import ConfigError, InputError, RoadtwinError
 from roadtwin.messages import REGISTRY, Health, Message
 
