@@ -15,10 +15,10 @@ from netutil import free_port
 from roadtwin.config import SiteConfig, load_site
 from roadtwin.messages import PlcSample
 from roadtwin.plc import security as sec
-from roadtwin.plc.certs import SitePki, create_site_pki
 from roadtwin.plc.client import ClientSettings, PlcClient
 from roadtwin.plc.sim_server import PlcSim, SimOptions, options_from_site
 from roadtwin.plc_variables import default_nodes
+from roadtwin.security.opcua_pki import SitePki, create_site_pki
 
 USER, PASSWORD = "collector", "correct horse battery staple"
 READER, READER_PASSWORD = "viewer", "only looking"

@@ -21,10 +21,10 @@ import pytest
 from netutil import free_port, until
 from roadtwin import keys
 from roadtwin.bus import Bus, BusConfig, BusError, TlsConfig, acl
-from roadtwin.bus_pki import common_name, create_bus_pki
 from roadtwin.config import SiteConfig, parse_site
 from roadtwin.errors import ConfigError
 from roadtwin.messages import MachineCommand, MachinePose, Message, TagFix
+from roadtwin.security.bus_pki import common_name, create_bus_pki
 
 pytestmark = pytest.mark.integration
 

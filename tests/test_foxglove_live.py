@@ -155,7 +155,7 @@ def test_tls_serves_wss_only(tmp_path, router_endpoint, main_thread):
     from cryptography.hazmat.primitives import serialization
 
     from foxglove_client import SUBPROTOCOLS
-    from roadtwin.plc import certs
+    from roadtwin.security import opcua_pki as certs
 
     ca, ca_key = certs.make_ca("lab")
     leaf, key = certs.make_leaf(ca, ca_key, "lab foxglove", "urn:roadtwin:lab:foxglove",

@@ -12,10 +12,11 @@ from pathlib import Path
 import pytest
 
 from helpers import up_site
-from roadtwin import bus_pki, cli
+from roadtwin import cli
 from roadtwin.bus import acl
 from roadtwin.config import check_site_paths, load_site
 from roadtwin.errors import ConfigError
+from roadtwin.security import bus_pki
 from roadtwin.up import BUS_PKI, resolve_site
 
 

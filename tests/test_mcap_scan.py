@@ -1,5 +1,6 @@
-"""roadtwin.archive_format.mcap_scan on REAL .mcap files written by ArchiveWriter: the payloads it hands back
-are exactly mcap's own reader's, in file order, in any batch size and from damaged files."""
+"""roadtwin.archive_format.mcap_scan on REAL .mcap files written by ArchiveWriter: the payloads
+it hands back are exactly mcap's own reader's, in file order, in any batch size and from damaged
+files."""
 
 from __future__ import annotations
 

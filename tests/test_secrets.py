@@ -1,5 +1,5 @@
-"""The one 0600 secret writer (roadtwin.passwords.write_secret) and the one X.509 builder
-(roadtwin.pki.issue) that every key, password and certificate of a site goes through."""
+"""The one 0600 secret writer (roadtwin.security.passwords.write_secret) and the one X.509 builder
+(roadtwin.security.pki.issue) that every key, password and certificate of a site goes through."""
 
 from __future__ import annotations
 
@@ -12,8 +12,8 @@ from cryptography import x509
 from cryptography.hazmat.primitives.asymmetric import ec
 from cryptography.x509.oid import ExtendedKeyUsageOID
 
-from roadtwin.passwords import write_secret
-from roadtwin.pki import host_names, issue, key_usage, subject
+from roadtwin.security.passwords import write_secret
+from roadtwin.security.pki import host_names, issue, key_usage, subject
 
 NOW = dt.datetime(2026, 12, 21, tzinfo=dt.UTC)
 

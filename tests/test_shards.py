@@ -347,8 +347,8 @@ def test_the_router_lets_a_shard_publish_its_tags_fixes_only(tmp_path: Path, rou
 
     import test_bus_acl as b
     from roadtwin.bus import acl
-    from roadtwin.bus_pki import create_bus_pki
     from roadtwin.config import parse_site
+    from roadtwin.security.bus_pki import create_bus_pki
     from roadtwin.up import free_port
 
     def site_with_shards(port: int, pki_dir: Path):

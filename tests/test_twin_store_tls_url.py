@@ -45,7 +45,7 @@ def test_with_ssl_ca_a_server_without_tls_is_refused(tmp_path):
 
     from cryptography.hazmat.primitives.serialization import Encoding
 
-    from roadtwin.bus_pki import make_ca
+    from roadtwin.security.bus_pki import make_ca
 
     ca = tmp_path / "ca.pem"
     ca.write_bytes(make_ca("test", dt.datetime.now(dt.UTC))[0].public_bytes(Encoding.PEM))

@@ -237,14 +237,14 @@ def _cmd_check(args: argparse.Namespace) -> int:
 
 def _cmd_certs(args: argparse.Namespace) -> int:
     """`roadtwin certs create|user|bus`: a site's OPC UA certificates and users
-    (deploy/opcua/), and its bus identities (roadtwin.bus_pki)."""
+    (deploy/opcua/), and its bus identities (roadtwin.security.bus_pki)."""
 
-    from roadtwin.plc import certs
+    from roadtwin.security import opcua_pki as certs
 
     if args.certs_command == "bus":
-        from roadtwin import bus_pki
         from roadtwin.bus import acl
         from roadtwin.config import load_site
+        from roadtwin.security import bus_pki
 
         site = load_site(Path(args.config) if args.config else None)
         hosts = args.router_host or ["localhost", "127.0.0.1"]

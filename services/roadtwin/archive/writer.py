@@ -5,7 +5,8 @@ One channel per bus key (topic = the key, e.g. ``roadtwin/lab/tag/E/fix``), mess
 (``roadtwin.schemas_gen``). ``log_time`` is the receive time, ``publish_time`` the message's
 ``t_ns``. Beside them, ``/tf`` (foxglove.FrameTransform, roadway -> machine/<id> from every
 MachinePose) and ``/scene`` (foxglove.SceneUpdate: roadway, anchors, machine body and boom, tag
-fixes), both with the official schemas of @foxglove/schemas (:mod:`roadtwin.archive_format.foxglove`).
+fixes), both with the official schemas of @foxglove/schemas
+(:mod:`roadtwin.archive_format.foxglove`).
 Every message has a sequence number, 1, 2, ... per channel and file.
 
 Self-describing: each file opens with a Metadata record ``roadtwin.site`` (site name, frame,

@@ -68,7 +68,7 @@ FOXGLOVE = "foxglove"
 UP = "up"
 #: The simulated anchors (publish the simulator's truth outside roadtwin/<site>/**).
 SIM_ANCHORS = "sim-anchors"
-#: The router's identity (its certificate ``router.pem``, see roadtwin.bus_pki).
+#: The router's identity (its certificate ``router.pem``, see roadtwin.security.bus_pki).
 ROUTER = "router"
 #: Read-only clients: ``viewer.<name>`` for each name of ``[bus.router] viewers``.
 VIEWER = "viewer"

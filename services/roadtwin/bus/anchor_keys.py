@@ -11,7 +11,7 @@ import stat
 from pathlib import Path
 
 from roadtwin.errors import ConfigError
-from roadtwin.passwords import write_secret
+from roadtwin.security.passwords import write_secret
 
 #: Shortest secret accepted (bytes): 128 bits, the tag's strength.
 MIN_SECRET_BYTES = 16

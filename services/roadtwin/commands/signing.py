@@ -28,8 +28,8 @@ from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey,
 from roadtwin import keys
 from roadtwin.errors import ConfigError
 from roadtwin.messages import MachineCommand
-from roadtwin.passwords import write_secret
-from roadtwin.pki import key_pem
+from roadtwin.security.passwords import write_secret
+from roadtwin.security.pki import key_pem
 
 SIG_ALG = "ed25519"
 #: First line of the signed bytes: a signature over a command cannot pass for anything else.

@@ -65,7 +65,7 @@ from roadtwin.dashboard.gateway import Gateway
 from roadtwin.dashboard.history import HistoryError, HistoryReader
 from roadtwin.dashboard.hub import Hub
 from roadtwin.dashboard.scene import scene
-from roadtwin.passwords import SecurityError
+from roadtwin.security.passwords import SecurityError
 from roadtwin.services import Counters
 
 _log = logging.getLogger(__name__)

@@ -1,6 +1,6 @@
 """Logins of the dashboard: the users file, sessions, login rate limiting.
 
-Users file: ``NAME ROLE scrypt$N$r$p$SALT$KEY`` lines (roadtwin.passwords: the same format
+Users file: ``NAME ROLE scrypt$N$r$p$SALT$KEY`` lines (roadtwin.security.passwords: the same format
 and KDF as the OPC UA users, 0600), role ``operator`` (may command) or ``reader`` (may view
 when ``viewing = "login"``). It is read at each login, so a user added with ``roadtwin
 dashboard user`` can log in without a restart.
@@ -22,7 +22,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
-from roadtwin import passwords as sec
+from roadtwin.security import passwords as sec
 
 COOKIE = "rt_session"
 ROLE_OPERATOR = sec.ROLE_OPERATOR

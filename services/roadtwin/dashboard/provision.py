@@ -26,8 +26,8 @@ from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
 
 from roadtwin import keys
 from roadtwin.commands.signing import OperatorKey, key_id_for, load_private_key
-from roadtwin.passwords import write_secret
-from roadtwin.pki import host_names, issue, key_pem, subject
+from roadtwin.security.passwords import write_secret
+from roadtwin.security.pki import host_names, issue, key_pem, subject
 
 #: Random bytes of a generated operator password (URL-safe base64).
 PASSWORD_BYTES = 18
@@ -101,7 +101,7 @@ def provision_dashboard(data: dict[str, Any], var_dir: Path,
 
     Returns the password file's path (None when the site has a users file of its own).
     """
-    from roadtwin.passwords import ROLE_OPERATOR, add_user
+    from roadtwin.security.passwords import ROLE_OPERATOR, add_user
 
     root = var_dir / UP_DIR
     d = data.setdefault("dashboard", {})

@@ -4,7 +4,8 @@
   catalogue of a roadheader controller's variables (names, units, ranges).
 - :mod:`dynamics`: the simulated working data as pure functions of time (no I/O).
 - :mod:`security`: policies, users file (scrypt hashes), trust of certificates.
-- :mod:`certs`: a site's OPC UA CA, server and client certificates (``roadtwin certs``).
+- :mod:`roadtwin.security.opcua_pki` (beside the bus's certificates, roadtwin.security): a
+  site's OPC UA CA, server and client certificates (``roadtwin certs``).
 - :mod:`sim_server`: ``roadtwin service plc-sim``, the asyncua server.
 - :mod:`client`: :class:`~roadtwin.plc.client.PlcClient`, the OPC UA client (no bus).
 - :mod:`collector`: ``roadtwin service plc-collector``, PlcClient -> PlcSample on the bus.

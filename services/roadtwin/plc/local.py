@@ -5,7 +5,7 @@ machine of the site read by ``plc-collector`` from ``plc-sim`` over Basic256Sha2
 SignAndEncrypt, with a username and anonymous sessions refused. Below ``<var_dir>/opcua``:
 
     ca.pem ca.key.pem server.pem server.key.pem client.pem client.key.pem trusted/
-        the site PKI (roadtwin.plc.certs.create_site_pki), created once and kept
+        the site PKI (roadtwin.security.opcua_pki.create_site_pki), created once and kept
     users                 the simulator's users file (scrypt hashes, 0600)
     collector.password    the collector's password (0600), a new random one every run
 
@@ -20,7 +20,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:  # pragma: no cover - typing only
-    from roadtwin.plc.certs import SitePki
+    from roadtwin.security.opcua_pki import SitePki
 
 #: Below var_dir.
 OPCUA_DIR = "opcua"
@@ -37,7 +37,10 @@ PASSWORD_BYTES = 24
 def site_pki(opc_dir: Path, site: str) -> SitePki:
     """The site PKI under ``opc_dir``: the one there, or a new one when there is none (a
     half-present one is refused by create_site_pki, loudly)."""
-    from roadtwin.plc.certs import SitePki, create_site_pki  # cryptography: only when needed
+    from roadtwin.security.opcua_pki import (  # cryptography: only when needed
+        SitePki,
+        create_site_pki,
+    )
 
     pki = SitePki(opc_dir / "ca.pem", opc_dir / "ca.key.pem", opc_dir / "server.pem",
                   opc_dir / "server.key.pem", opc_dir / "client.pem", opc_dir / "client.key.pem",
@@ -52,7 +55,11 @@ def provision_sim_plc(data: dict[str, Any], site: str, var_dir: Path,
                       machine_ids: list[str]) -> None:  # fmt: skip
     """Give ``data`` (a decoded site file whose [plc] has no machine) a secured simulated PLC
     for each of ``machine_ids`` (see the module docstring). Other [plc] keys are kept."""
-    from roadtwin.passwords import ROLE_OPERATOR, add_user, write_secret  # no asyncua in `up`
+    from roadtwin.security.passwords import (  # no asyncua in `up`
+        ROLE_OPERATOR,
+        add_user,
+        write_secret,
+    )
 
     opc = var_dir / OPCUA_DIR
     pki = site_pki(opc, site)

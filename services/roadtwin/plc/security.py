@@ -14,7 +14,8 @@ a 0600 secret, because a client must send it).
 Trust: the collector trusts the server's certificate when it is the pinned one
 (``[plc] server_certificate``), or when it chains to a certificate of ``[plc] trusted_dir``;
 the simulator trusts a client certificate that chains to one of ``[plc.sim] trusted_dir``.
-``roadtwin certs`` creates a site CA and certificates signed by it (:mod:`roadtwin.plc.certs`).
+``roadtwin certs`` creates a site CA and certificates signed by it
+(:mod:`roadtwin.security.opcua_pki`).
 """
 
 from __future__ import annotations
@@ -37,7 +38,7 @@ from asyncua.crypto.validator import CertificateValidator, CertificateValidatorO
 from cryptography import x509
 
 from roadtwin.errors import ConfigError
-from roadtwin.passwords import (  # noqa: F401  (re-exported: the names' former home)
+from roadtwin.security.passwords import (  # noqa: F401  (re-exported: the names' former home)
     ROLE_OPERATOR,
     ROLE_READER,
     ROLES,

@@ -1,7 +1,7 @@
 """`roadtwin up`, provisioning: the secure defaults `up` gives a site that does not bring its
 own (issue 13, 14, 22): a simulated PLC secured as a real one, the twin view's TLS, gateway
 key and operator login, the bus's identities and access control, the anchors' MAC secrets.
-Every key and secret goes through roadtwin.passwords.write_secret (0600)."""
+Every key and secret goes through roadtwin.security.passwords.write_secret (0600)."""
 
 from __future__ import annotations
 
@@ -24,12 +24,12 @@ BUS_PKI = Path("up") / "bus-pki"
 def secure_local_bus(data: dict[str, Any], base: SiteConfig) -> bool:
     """Secure the bus of a decoded site file whose bus has no TLS and no user/password
     (issue 13): a fresh bus CA and one certificate per identity under ``<var_dir>/up/bus-pki``
-    (roadtwin.bus_pki, keys 0600; the CA's key apart, in ``<var_dir>/up/bus-pki-ca``, issue
+    (roadtwin.security.bus_pki, keys 0600; the CA's key apart, in ``<var_dir>/up/bus-pki-ca``, issue
     22), every tcp/ endpoint turned into tls/, mutual TLS, and the
     router's generated access control. False (nothing changed) when the site already secures
     its bus, or has an endpoint that is not tcp/."""
-    from roadtwin import bus_pki
     from roadtwin.bus import acl
+    from roadtwin.security import bus_pki
 
     bus = data.setdefault("bus", {})
     router = bus.setdefault("router", {})

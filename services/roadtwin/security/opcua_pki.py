@@ -26,8 +26,8 @@ from cryptography import x509
 from cryptography.hazmat.primitives import serialization
 from cryptography.hazmat.primitives.asymmetric import rsa
 
-from roadtwin.passwords import SecurityError, write_secret  # no asyncua in `up`
-from roadtwin.pki import host_names, issue, key_pem, key_usage, subject
+from roadtwin.security.passwords import SecurityError, write_secret  # no asyncua in `up`
+from roadtwin.security.pki import host_names, issue, key_pem, key_usage, subject
 
 RSA_BITS = 2048
 CA_DAYS = 3650

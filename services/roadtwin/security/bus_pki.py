@@ -35,8 +35,8 @@ from cryptography.hazmat.primitives.asymmetric import ec
 from cryptography.x509.oid import NameOID
 
 from roadtwin.errors import ConfigError
-from roadtwin.passwords import write_secret
-from roadtwin.pki import host_names, issue, key_pem, key_usage, subject
+from roadtwin.security.passwords import write_secret
+from roadtwin.security.pki import host_names, issue, key_pem, key_usage, subject
 
 CA_DAYS = 3650
 LEAF_DAYS = 825

@@ -1,5 +1,5 @@
-"""The one X.509 certificate builder of a site's certificate makers (bus: roadtwin.bus_pki;
-OPC UA: roadtwin.plc.certs; the twin view's TLS: roadtwin.dashboard.provision).
+"""The one X.509 certificate builder of a site's certificate makers (bus: roadtwin.security.bus_pki;
+OPC UA: roadtwin.security.opcua_pki; the twin view's TLS: roadtwin.dashboard.provision).
 
 Each maker chooses its key type and its profile (key usage, extended key usage, the names in
 subjectAltName); :func:`issue` writes the X.509 v3 certificate that profile describes (RFC
