@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 
 from grafana_macros import expand
-from roadtwin.store_common import BusGap, t_utc_text
+from roadtwin.store.common import BusGap, t_utc_text
 from roadtwin.twin_store.backend import Backend, MySQLBackend, SQLiteBackend
 from roadtwin.twin_store.spool import Spool
 from roadtwin.twin_store.store import TwinStore

@@ -50,7 +50,7 @@ def _bus_gap(d: ScratchDb, run: PipelineRun, spool: Path) -> None:
     """A span twin-store lost on the bus, recorded as its on_miss does (a BusGap through the
     real TwinStore; the miss detection itself: tests/test_bus_recovery.py)."""
     from roadtwin.config import load_site
-    from roadtwin.store_common import BusGap
+    from roadtwin.store.common import BusGap
     from roadtwin.twin_store.spool import Spool
     from roadtwin.twin_store.store import TwinStore
 

@@ -22,7 +22,7 @@ SERVICE_FOLDERS = frozenset({
 LIBRARY_FOLDERS = frozenset({"geometry", "sim"})
 #: The neutral homes of what services share (issue 25, docs/architecture.md "Layout"): any
 #: service may import them; they import no launcher.
-SHARED_FOLDERS = frozenset({"archive_format", "bus", "commands", "security"})
+SHARED_FOLDERS = frozenset({"archive_format", "bus", "commands", "security", "store"})
 #: The launcher of the whole site (`roadtwin up`, split out of up.py as cli.py beside it): it
 #: provisions and starts the services, so it may import them; no service imports it.
 LAUNCHER_FOLDERS = frozenset({"up"})
@@ -34,9 +34,9 @@ KNOWN_ARROWS: frozenset[tuple[str, str]] = frozenset()
 #: Arrows issue 25 removed: they must not come back.
 REMOVED = {
     ("dashboard", "plc.security"): "roadtwin.security.passwords",
-    ("dashboard", "twin_store"): "roadtwin.store_common",
+    ("dashboard", "twin_store"): "roadtwin.store.common",
     ("foxglove_live", "archive.writer"): "roadtwin.schemas_gen.message_schema_bytes",
-    ("stats", "twin_store"): "roadtwin.store_common",
+    ("stats", "twin_store"): "roadtwin.store.common",
     ("locator", "archive.reader"): "roadtwin.archive_format.reader",
     ("pose_fusion", "archive.reader"): "roadtwin.archive_format.reader",
     ("stats", "archive.reader"): "roadtwin.archive_format.reader",
@@ -116,7 +116,7 @@ def test_config_loads_without_zenoh_and_asyncua() -> None:
         "for m in ('zenoh', 'asyncua'): sys.modules[m] = None\n"
         "import roadtwin.config as c\n"
         f"c.load_site(None); c.load_site({str(EXAMPLE)!r})\n"
-        "import roadtwin.security.passwords, roadtwin.store_common, roadtwin.constants\n"
+        "import roadtwin.security.passwords, roadtwin.store.common, roadtwin.constants\n"
         "import roadtwin.bus, roadtwin.bus.config, roadtwin.bus.anchor_keys\n"
         "from roadtwin.bus import config, anchor_keys\n"
         "assert sys.modules['zenoh'] is None and sys.modules['asyncua'] is None\n"

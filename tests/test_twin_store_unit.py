@@ -23,7 +23,7 @@ from roadtwin.messages import (
     TdoaFrame,
     examples,
 )
-from roadtwin.store_common import BusGap
+from roadtwin.store.common import BusGap
 from roadtwin.twin_store.backend import MemoryBackend, SQLiteBackend
 from roadtwin.twin_store.rows import TABLES, t_utc_text, to_row
 from roadtwin.twin_store.spool import Spool

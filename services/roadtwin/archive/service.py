@@ -63,7 +63,7 @@ from roadtwin.errors import RoadtwinError
 from roadtwin.geometry.roadway import Roadway
 from roadtwin.messages import Message
 from roadtwin.services import SYSTEM_CLOCK, AheadGuard, Clock, Inbox, ServiceLoop
-from roadtwin.store_common import BusGap
+from roadtwin.store.common import BusGap
 
 if TYPE_CHECKING:  # pragma: no cover - typing only
     from roadtwin.config import SiteConfig

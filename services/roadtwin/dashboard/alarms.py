@@ -376,7 +376,7 @@ class AlarmStore:
 
     @staticmethod
     def row(ev: dict[str, Any]) -> tuple[Any, ...]:
-        from roadtwin.store_common import t_utc_text
+        from roadtwin.store.common import t_utc_text
 
         return (ev["site"], ev["machine"], ev["alarm"], ev["t_ns"], ev["event"],
                 t_utc_text(ev["t_ns"]), ev["priority"], ev["message"][:1024],
@@ -427,7 +427,7 @@ class AlarmStore:
     def _mysql(self, rows: list[tuple[Any, ...]]) -> None:
         import pymysql
 
-        from roadtwin.store_common import parse_mysql_url
+        from roadtwin.store.common import parse_mysql_url
 
         conn = pymysql.connect(**parse_mysql_url(self.mysql_url), charset="utf8mb4",  # type: ignore[arg-type]
                                connect_timeout=5, write_timeout=10, autocommit=True)  # fmt: skip

@@ -104,7 +104,7 @@ class HistoryReader:
     def _mysql(self, machine: str, from_ns: int, to_ns: int, max_points: int) -> History:
         import pymysql
 
-        from roadtwin.store_common import parse_mysql_url
+        from roadtwin.store.common import parse_mysql_url
 
         args = (self.site, machine, from_ns, to_ns)
         try:

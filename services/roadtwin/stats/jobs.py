@@ -38,7 +38,7 @@ def _axis_of(config: Path | None) -> Axis:
     if config is None:
         return Axis()
     from roadtwin.config import load_site
-    from roadtwin.store_common import axis_of_site
+    from roadtwin.store.common import axis_of_site
 
     site = load_site(config)
     a = axis_of_site(site.site, site.roadway)

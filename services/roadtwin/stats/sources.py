@@ -39,7 +39,7 @@ from typing import Any
 import polars as pl
 
 from roadtwin.errors import InputError
-from roadtwin.store_common import t_utc_text
+from roadtwin.store.common import t_utc_text
 
 _log = logging.getLogger(__name__)
 
@@ -419,7 +419,7 @@ class Source:
             finally:
                 conn.close()
             return
-        from roadtwin.store_common import parse_mysql_url
+        from roadtwin.store.common import parse_mysql_url
 
         params = parse_mysql_url(self.spec)
         if any(k.startswith("ssl") for k in params):
@@ -557,7 +557,7 @@ class Source:
         else:
             import pymysql
 
-            from roadtwin.store_common import parse_mysql_url
+            from roadtwin.store.common import parse_mysql_url
 
             conn_my = pymysql.connect(**parse_mysql_url(self.spec), charset="utf8mb4")  # type: ignore[arg-type]
             try:

@@ -25,7 +25,7 @@ from pathlib import Path
 from types import TracebackType
 
 from roadtwin.errors import RoadtwinError
-from roadtwin.store_common import (  # noqa: F401  (re-exported: their former home)
+from roadtwin.store.common import (  # noqa: F401  (re-exported: their former home)
     MYSQL_TLS_FLAGS,
     MYSQL_TLS_PATHS,
     axis_of_site,

@@ -19,7 +19,7 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 
 from roadtwin.errors import InputError
-from roadtwin.store_common import t_utc_text
+from roadtwin.store.common import t_utc_text
 
 #: Widest id the schema stores (VARCHAR(64) in schemas/sql/mysql/0001_init.sql).
 ID_MAX_CHARS = 64

@@ -44,7 +44,7 @@ from roadtwin.config import SiteConfig, SiteSection, StoreConfig
 from roadtwin.errors import ConfigError, RoadtwinError
 from roadtwin.messages import Health
 from roadtwin.services import SYSTEM_CLOCK, AheadGuard, Clock, Inbox, ServiceLoop
-from roadtwin.store_common import BusGap
+from roadtwin.store.common import BusGap
 from roadtwin.twin_store.backend import (
     MAINTENANCE_INTERVAL_S,
     Backend,

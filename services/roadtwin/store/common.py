@@ -2,7 +2,8 @@
 
 Pure functions, standard library only (no driver): the UTC text of a ``t_ns`` (the ``t_utc``
 column), the planned-axis columns of ``site_info``, the ``mysql://`` store URL parsed into
-driver arguments, and :class:`BusGap` (a span lost on the bus, table bus_gap). ``roadtwin.twin_store.rows`` / ``.backend`` re-export them (their former home).
+driver arguments, and :class:`BusGap` (a span lost on the bus, table bus_gap).
+``roadtwin.twin_store.rows`` / ``.backend`` re-export them (their former home).
 """
 
 from __future__ import annotations
