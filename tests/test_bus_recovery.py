@@ -19,7 +19,8 @@ import pytest
 import zenoh
 
 from netutil import free_port, wait_until
-from roadtwin import acl, keys
+from roadtwin import keys
+from roadtwin.bus import acl
 from roadtwin.messages import MachinePose, Message
 from test_bus_acl import LIVENESS_S, client, pki, pose, site_for  # noqa: F401 (fixture)
 
@@ -145,8 +146,8 @@ def test_a_span_the_cache_no_longer_holds_is_recorded_as_a_gap(
     the store and a ``roadtwin.bus_gap`` record in the archive, each with the key and the 6."""
     import sqlite3
 
-    from roadtwin.archive.reader import read_bus_gaps
     from roadtwin.archive.service import main as archiver_main
+    from roadtwin.archive_format.reader import read_bus_gaps
     from roadtwin.bus import encoding_for
     from roadtwin.twin_store.service import main as store_main
 

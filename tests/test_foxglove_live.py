@@ -16,7 +16,7 @@ import pytest
 from foxglove_client import collect, errors, official_schemas
 from netutil import free_port
 from roadtwin import messages as m
-from roadtwin.archive.foxglove import SCENE_TOPIC, TF_TOPIC
+from roadtwin.archive_format.foxglove import SCENE_TOPIC, TF_TOPIC
 from roadtwin.bus import Bus, BusConfig
 from roadtwin.config import ConfigError, load_site, parse_site
 from roadtwin.foxglove_live.service import main, url_of
@@ -155,7 +155,7 @@ def test_tls_serves_wss_only(tmp_path, router_endpoint, main_thread):
     from cryptography.hazmat.primitives import serialization
 
     from foxglove_client import SUBPROTOCOLS
-    from roadtwin.plc import certs
+    from roadtwin.security import opcua_pki as certs
 
     ca, ca_key = certs.make_ca("lab")
     leaf, key = certs.make_leaf(ca, ca_key, "lab foxglove", "urn:roadtwin:lab:foxglove",

@@ -20,29 +20,30 @@ SERVICE_FOLDERS = frozenset({
 })  # fmt: skip
 #: Libraries every service may use (pure numerics; the simulator).
 LIBRARY_FOLDERS = frozenset({"geometry", "sim"})
+#: The neutral homes of what services share (issue 25, docs/architecture.md "Layout"): any
+#: service may import them; they import no launcher.
+SHARED_FOLDERS = frozenset({"archive_format", "bus", "commands", "security", "store"})
 #: The launcher of the whole site (`roadtwin up`, split out of up.py as cli.py beside it): it
 #: provisions and starts the services, so it may import them; no service imports it.
 LAUNCHER_FOLDERS = frozenset({"up"})
 
-#: The arrows left today (issue 25), each to be removed by moving the shared code to a neutral
-#: module (docs/architecture.md, "still to move"). A new arrow fails the test; so does one of
-#: these once it is gone (then delete it here).
-KNOWN_ARROWS = frozenset({
-    # the MCAP reader is the archive format, read by the offline commands too
-    ("locator", "archive"),  # locator/batch.py: roadtwin locate --input x.mcap
-    ("pose_fusion", "archive"),  # pose_fusion/batch.py: roadtwin fuse from .mcap
-    ("stats", "archive"),  # stats/sources.py: commands from .mcap (ArchiveReader, archive_files)
-    # the Foxglove scene of the archive, served live by foxglove_live
-    ("foxglove_live", "archive"),  # archive/foxglove.py SceneBuilder
-    # the twin view's command gateway signs commands as the PLC link verifies them
-    ("dashboard", "plc"),  # plc.command_client, plc.commands (keys), plc.variables (names)
-})  # fmt: skip
+#: The arrows left today: none since issue 25 moved the shared code to neutral homes
+#: (docs/architecture.md, "Layout"). A new arrow fails the test; should one ever have to be
+#: tolerated for a while, list it here (and it fails the test once it is gone).
+KNOWN_ARROWS: frozenset[tuple[str, str]] = frozenset()
 #: Arrows issue 25 removed: they must not come back.
 REMOVED = {
-    ("dashboard", "plc.security"): "roadtwin.passwords",
-    ("dashboard", "twin_store"): "roadtwin.store_common",
+    ("dashboard", "plc.security"): "roadtwin.security.passwords",
+    ("dashboard", "twin_store"): "roadtwin.store.common",
     ("foxglove_live", "archive.writer"): "roadtwin.schemas_gen.message_schema_bytes",
-    ("stats", "twin_store"): "roadtwin.store_common",
+    ("stats", "twin_store"): "roadtwin.store.common",
+    ("locator", "archive.reader"): "roadtwin.archive_format.reader",
+    ("pose_fusion", "archive.reader"): "roadtwin.archive_format.reader",
+    ("stats", "archive.reader"): "roadtwin.archive_format.reader",
+    ("foxglove_live", "archive.foxglove"): "roadtwin.archive_format.foxglove",
+    ("dashboard", "plc.command_client"): "roadtwin.commands.client",
+    ("dashboard", "plc.commands"): "roadtwin.commands.signing",
+    ("dashboard", "plc.variables"): "roadtwin.plc_variables",
 }
 
 
@@ -75,7 +76,7 @@ def arrows() -> dict[tuple[str, str], list[str]]:
 
 def test_every_folder_is_classified() -> None:
     folders = {p.name for p in PKG.iterdir() if (p / "__init__.py").exists()}
-    assert folders == SERVICE_FOLDERS | LIBRARY_FOLDERS | LAUNCHER_FOLDERS
+    assert folders == SERVICE_FOLDERS | LIBRARY_FOLDERS | SHARED_FOLDERS | LAUNCHER_FOLDERS
 
 
 def test_no_service_imports_another() -> None:
@@ -89,7 +90,7 @@ def test_no_service_imports_another() -> None:
 
 def test_no_service_imports_the_launcher() -> None:
     back = [f"{path.relative_to(PKG)} imports {name}" for path in sorted(PKG.rglob("*.py"))
-            if path.relative_to(PKG).parts[0] in SERVICE_FOLDERS | LIBRARY_FOLDERS
+            if path.relative_to(PKG).parts[0] in SERVICE_FOLDERS | LIBRARY_FOLDERS | SHARED_FOLDERS
             for name in _imports(path) if name.split(".")[:2] == ["roadtwin", "up"]]  # fmt: skip
     assert not back, back
 
@@ -115,7 +116,9 @@ def test_config_loads_without_zenoh_and_asyncua() -> None:
         "for m in ('zenoh', 'asyncua'): sys.modules[m] = None\n"
         "import roadtwin.config as c\n"
         f"c.load_site(None); c.load_site({str(EXAMPLE)!r})\n"
-        "import roadtwin.passwords, roadtwin.store_common, roadtwin.constants\n"
+        "import roadtwin.security.passwords, roadtwin.store.common, roadtwin.constants\n"
+        "import roadtwin.bus, roadtwin.bus.config, roadtwin.bus.anchor_keys\n"
+        "from roadtwin.bus import config, anchor_keys\n"
         "assert sys.modules['zenoh'] is None and sys.modules['asyncua'] is None\n"
     )
     env = {**os.environ, "PYTHONPATH": str(ROOT / "services")}
@@ -152,4 +155,5 @@ def test_the_shared_test_modules_import_no_transport_at_module_level() -> None:
         top = [n for n in tree.body if isinstance(n, ast.Import | ast.ImportFrom)]
         mods = [a.name for n in top if isinstance(n, ast.Import) for a in n.names]
         mods += [n.module or "" for n in top if isinstance(n, ast.ImportFrom)]
-        assert not [m for m in mods if m.split(".")[0] == "zenoh" or m == "roadtwin.bus"], name
+        assert not [m for m in mods if m.split(".")[0] == "zenoh"
+                    or m in ("roadtwin.bus", "roadtwin.bus.session")], name  # fmt: skip

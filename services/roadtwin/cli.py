@@ -187,7 +187,7 @@ def _client_site(config: str | None) -> Any:
 
 
 def _cmd_status(args: argparse.Namespace) -> int:
-    from roadtwin import status
+    from roadtwin.bus import status
 
     site = _client_site(args.config)
     got = status.collect(site, window_s=args.window, timeout_s=args.timeout,
@@ -198,7 +198,7 @@ def _cmd_status(args: argparse.Namespace) -> int:
 
 
 def _cmd_acl(args: argparse.Namespace) -> int:
-    from roadtwin import acl
+    from roadtwin.bus import acl
     from roadtwin.config import load_site
 
     site = load_site(Path(args.config) if args.config else None)
@@ -237,13 +237,14 @@ def _cmd_check(args: argparse.Namespace) -> int:
 
 def _cmd_certs(args: argparse.Namespace) -> int:
     """`roadtwin certs create|user|bus`: a site's OPC UA certificates and users
-    (deploy/opcua/), and its bus identities (roadtwin.bus_pki)."""
+    (deploy/opcua/), and its bus identities (roadtwin.security.bus_pki)."""
 
-    from roadtwin.plc import certs
+    from roadtwin.security import opcua_pki as certs
 
     if args.certs_command == "bus":
-        from roadtwin import acl, bus_pki
+        from roadtwin.bus import acl
         from roadtwin.config import load_site
+        from roadtwin.security import bus_pki
 
         site = load_site(Path(args.config) if args.config else None)
         hosts = args.router_host or ["localhost", "127.0.0.1"]
@@ -286,7 +287,7 @@ def _cmd_command(args: argparse.Namespace) -> int:
         print(f"private key: {out} (0600: keep it with the operator)")
         print(f"public key line for [plc.commands] operators_file:\n{line}")
         return EXIT_OK
-    from roadtwin.plc import command_client
+    from roadtwin.commands import client as command_client
 
     site = _client_site(args.config)
     cmd = command_client.signed_command(
@@ -719,7 +720,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     s = sub.add_parser("acl", help="the router's access-control policy of a site (zenoh JSON5)",
                        description="Prints the policy [bus.router] access_control = true loads "
-                       "(roadtwin.acl; schemas/README.md).")
+                       "(roadtwin.bus.acl; schemas/README.md).")
     s.add_argument("--config", default=None, help="site file (TOML); default: embedded site")
     s.add_argument("--identities", action="store_true",
                    help="print only the identities (one a line)")

@@ -13,7 +13,7 @@ Sources, per machine:
 
 - ``estop``, ``fault``, ``methane``, ``hydraulic``, ``oil``: a PlcSample's values against
   ``[plc.commands] methane_limit_pct`` and the variables' ``alarm_high``
-  (:mod:`roadtwin.plc.variables`);
+  (:mod:`roadtwin.plc_variables`);
 - ``plc_comm``: the PLC link is down (plc-collector's Health: ``<machine>.link_up`` 0) or the
   machine's PLC data are older than ``[dashboard] plc_stale_after_s`` (a machine with a PLC
   and no data yet: after that long from the start, not at the collector's first Health). It *suppresses* the
@@ -38,8 +38,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from roadtwin import plc_variables as pv
 from roadtwin.constants import NS_PER_S
-from roadtwin.plc import variables as pv
 
 _log = logging.getLogger(__name__)
 
@@ -376,7 +376,7 @@ class AlarmStore:
 
     @staticmethod
     def row(ev: dict[str, Any]) -> tuple[Any, ...]:
-        from roadtwin.store_common import t_utc_text
+        from roadtwin.store.common import t_utc_text
 
         return (ev["site"], ev["machine"], ev["alarm"], ev["t_ns"], ev["event"],
                 t_utc_text(ev["t_ns"]), ev["priority"], ev["message"][:1024],
@@ -427,7 +427,7 @@ class AlarmStore:
     def _mysql(self, rows: list[tuple[Any, ...]]) -> None:
         import pymysql
 
-        from roadtwin.store_common import parse_mysql_url
+        from roadtwin.store.common import parse_mysql_url
 
         conn = pymysql.connect(**parse_mysql_url(self.mysql_url), charset="utf8mb4",  # type: ignore[arg-type]
                                connect_timeout=5, write_timeout=10, autocommit=True)  # fmt: skip

@@ -56,7 +56,7 @@ from typing import Any
 import zenoh
 
 from roadtwin import keys, registry
-from roadtwin.bus import ADV_CHUNK
+from roadtwin.bus.session import ADV_CHUNK
 from roadtwin.config import SiteConfig
 from roadtwin.errors import ConfigError
 
@@ -68,7 +68,7 @@ FOXGLOVE = "foxglove"
 UP = "up"
 #: The simulated anchors (publish the simulator's truth outside roadtwin/<site>/**).
 SIM_ANCHORS = "sim-anchors"
-#: The router's identity (its certificate ``router.pem``, see roadtwin.bus_pki).
+#: The router's identity (its certificate ``router.pem``, see roadtwin.security.bus_pki).
 ROUTER = "router"
 #: Read-only clients: ``viewer.<name>`` for each name of ``[bus.router] viewers``.
 VIEWER = "viewer"

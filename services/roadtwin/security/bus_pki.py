@@ -15,7 +15,7 @@
                                             (``<identity>:<password>`` lines; with --passwords)
     DIR/<identity>.password                 each identity's password (with --passwords)
 
-The identities are :func:`roadtwin.acl.identities` of the site, so the certificates and the
+The identities are :func:`roadtwin.bus.acl.identities` of the site, so the certificates and the
 policy cannot disagree. Keys are ECDSA P-256 (a site's worth is made in well under a second,
 which is what lets ``roadtwin up`` issue a fresh set on every run); signatures SHA-256.
 Nothing secret is logged or printed: the command prints paths only.
@@ -35,8 +35,8 @@ from cryptography.hazmat.primitives.asymmetric import ec
 from cryptography.x509.oid import NameOID
 
 from roadtwin.errors import ConfigError
-from roadtwin.passwords import write_secret
-from roadtwin.pki import host_names, issue, key_pem, key_usage, subject
+from roadtwin.security.passwords import write_secret
+from roadtwin.security.pki import host_names, issue, key_pem, key_usage, subject
 
 CA_DAYS = 3650
 LEAF_DAYS = 825
