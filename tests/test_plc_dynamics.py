@@ -104,9 +104,11 @@ def test_boom_sweeps_an_s_pattern() -> None:
 def test_engineering_unit_ids_and_hashed_passwords() -> None:
     assert pv.unece_unit_id("AMP") == 4279632 and pv.unece_unit_id("P1") == 0x5031
     assert len({v.name for v in pv.VARIABLES}) == len(pv.VARIABLES) == 20
-    digest = sec.hash_password("pw", n=2**10)
-    assert sec.verify_password("pw", digest) and not sec.verify_password("pW", digest)
-    assert "pw" not in digest.split("$", 4)[-1]
+    # "!" is in no base64 alphabet: the plain password cannot turn up in the digest by chance
+    # (as "pw" did in about 1 % of random salts)
+    digest = sec.hash_password("pw!x", n=2**10)
+    assert sec.verify_password("pw!x", digest) and not sec.verify_password("pW!x", digest)
+    assert "pw!x" not in digest.split("$", 4)[-1]
     with pytest.raises(sec.SecurityError, match="users:2: role"):
         sec.parse_users(f"a operator {digest}\nb admin {digest}\n", "users")
     with pytest.raises(sec.SecurityError, match="scrypt"):

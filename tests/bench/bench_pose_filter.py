@@ -14,7 +14,7 @@ The same walls-and-roof case on the simulator's own scenario (`sim.site.walls_ro
 on the ribs at 1.8 / 3.4 m and the roof): `--only walls_roof`.
 
 Run:  python tests/bench/bench_pose_filter.py [--seeds 1 2 3] [--duration 60]
-      [--only lab|roadway|walls_roof]
+      [--only lab|roadway|walls_roof] [--kernel-sigma 2.0]
 """
 
 from __future__ import annotations
@@ -36,6 +36,7 @@ from roadtwin.evaluate import (
     tdoa_table,
 )
 from roadtwin.formats import FixTable
+from roadtwin.geometry.machine_filter import FilterParams
 from roadtwin.geometry.roadway import Roadway
 from roadtwin.locator.batch import LocateOptions, locate_table
 from roadtwin.pose_fusion.batch import poses_from_fixes
@@ -55,6 +56,8 @@ from roadtwin.sim.trajectory import DEFAULT_WOBBLE, continuous
 WR_LENGTH_M, WR_WIDTH_M, WR_HEIGHT_M = 40.0, 5.0, 3.5
 WR_ROADWAY = Roadway.straight([0.0, WR_WIDTH_M / 2, 0.0], [WR_LENGTH_M, WR_WIDTH_M / 2, 0.0],
                               WR_WIDTH_M, WR_HEIGHT_M)  # fmt: skip
+#: The filter's tuning (--kernel-sigma); None: its defaults.
+PARAMS: FilterParams | None = None
 WR_CENTRE_Z_M = 1.0  # the roadheader's centre over the floor
 #: 10 % of the time obstructed: mean clear 9 s, mean obstructed 1 s.
 WR_CHANNEL = ChannelConfig(mean_clear_s=9.0, mean_obstructed_s=1.0)
@@ -123,7 +126,7 @@ def run(seeds: list[int], duration_s: float, lab: bool, roadway: bool,
             print(f" seed {seed}")
             print(line("rigid fit of MCKF fixes", *b))
             for plc in (True, False):
-                s = score_filter(sim, "", plc, 0.05, WR_ROADWAY, WR_CENTRE_Z_M)
+                s = score_filter(sim, "", plc, 0.05, WR_ROADWAY, WR_CENTRE_Z_M, params=PARAMS)
                 print(line(f"filter, {'with' if plc else 'without'} the PLC", s.pos_max_m,
                            s.z_rmse_m, s.angle_rmse_deg, float(s.angle_max_abs_deg[0]),
                            f"  <=2sigma {s.covered_2sigma:.2f} ok {s.ok_share:.2f}"))  # fmt: skip
@@ -140,7 +143,7 @@ def run(seeds: list[int], duration_s: float, lab: bool, roadway: bool,
             print(f" seed {seed}")
             print(line("rigid fit of MCKF fixes", *b))
             for plc in (True, False):
-                s = score_filter(sim, "", plc, 0.05, sc.roadway, m.origin_height_m)
+                s = score_filter(sim, "", plc, 0.05, sc.roadway, m.origin_height_m, params=PARAMS)
                 print(line(f"filter, {'with' if plc else 'without'} the PLC", s.pos_max_m,
                            s.z_rmse_m, s.angle_rmse_deg, float(s.angle_max_abs_deg[0]),
                            f"  <=2sigma {s.covered_2sigma:.2f} ok {s.ok_share:.2f}"))  # fmt: skip
@@ -155,7 +158,8 @@ def run(seeds: list[int], duration_s: float, lab: bool, roadway: bool,
                     print(f" seed {seed}")
                     print(line("rigid fit of MCKF fixes", *b))
                     for plc in (True, False):
-                        s = score_filter(sim, "", plc, sigma, LAB_ROADWAY, LAB_ORIGIN_HEIGHT_M)
+                        s = score_filter(sim, "", plc, sigma, LAB_ROADWAY,
+                                         LAB_ORIGIN_HEIGHT_M, params=PARAMS)
                         print(line(f"filter, {'with' if plc else 'without'} the PLC",
                                    s.pos_max_m, s.z_rmse_m, s.angle_rmse_deg,
                                    float(s.angle_max_abs_deg[0]),
@@ -167,7 +171,12 @@ def main() -> None:
     ap.add_argument("--seeds", type=int, nargs="+", default=[1, 2, 3])
     ap.add_argument("--duration", type=float, default=120.0, help="roadway seconds")
     ap.add_argument("--only", choices=("lab", "roadway", "walls_roof"), default=None)
+    ap.add_argument("--kernel-sigma", type=float, default=None,
+                    help="the filter's correntropy kernel bandwidth (default: FilterParams')")
     a = ap.parse_args()
+    global PARAMS
+    if a.kernel_sigma is not None:
+        PARAMS = FilterParams(kernel_sigma=a.kernel_sigma)
     run(a.seeds, a.duration, a.only in (None, "lab"), a.only in (None, "roadway"),
         a.only in (None, "walls_roof"))
 
