@@ -265,6 +265,32 @@ def test_a_tilt_held_at_the_roadways_limit_is_not_ok(los_lab):
     assert "tilt_limit" in flags and quality_of(est.sigma_m, est.sigma_deg, flags) != "ok"
 
 
+def test_the_tilt_bound_moves_the_state_but_keeps_its_sigma(los_lab):
+    """M3's tilt bound is a projection: a state rolled 14 deg on a level floor is moved to the
+    10 deg bound, but its tilt sigma stays what it was (the bound is not a measurement: applied
+    as one every epoch it shrank the sigma to ~1 deg and locked the tilt at the bound against
+    the data, live); the level data then bring the roll back within a degree."""
+    from roadtwin.geometry.pose import rotation_from_euler
+
+    sc, sim, table = los_lab
+    body = np.stack([np.asarray(v, float) for v in sc.machines[0].tags.values()])
+    f = MachinePoseFilter(body, FilterParams(), LAB_ROADWAY, LAB_ORIGIN_HEIGHT_M, GAUGE_M)
+    epochs = _epochs(table, anchor_set(sim), list(sc.machines[0].tags))[:80]
+    for ep in epochs[:30]:
+        f.update_uwb(float(np.max(ep.t_s)), ep)
+    f.R = rotation_from_euler(f.pose().heading_deg, 0.0, 14.0)
+    f.P[6:9, 6:9] = np.eye(3) * np.radians(5.0) ** 2  # as wide as a start's
+    before = f.pose().sigma_deg.copy()
+    assert f.apply_inside()
+    after = f.pose()
+    assert after.roll_deg == pytest.approx(10.0, abs=0.3)  # on the bound
+    assert np.all(after.sigma_deg[1:] > 0.9 * before[1:]), (before, after.sigma_deg)
+    assert f.counters["tilt_projected"] == 1
+    for ep in epochs[30:]:
+        f.update_uwb(float(np.max(ep.t_s)), ep)
+    assert abs(f.pose().roll_deg) < 1.0
+
+
 def test_a_state_outside_the_roadway_is_bad_and_restarts_from_the_data(los_lab):
     """A state whose tags are under the floor (here: dropped 2 m) is flagged outside_roadway
     and bad, and the next epoch restarts from the data, back on the truth."""

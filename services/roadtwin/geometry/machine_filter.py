@@ -107,6 +107,9 @@ IntArray = NDArray[np.int_]
 IP, IV, IT, IW, IB = slice(0, 3), slice(3, 6), slice(6, 9), slice(9, 12), slice(12, 14)
 N_ERR = 14
 
+#: Variance of M3's tilt-bound rows (rad^2): ~0 (a projection, 0.006 deg), finite for the solve.
+TILT_PROJECTION_VAR_RAD2 = 1e-8
+
 #: Inputs a pose can name (`PoseEstimate.inputs`).
 INPUT_UWB = "uwb"
 INPUT_FLOOR = "floor"
@@ -369,7 +372,7 @@ class MachinePoseFilter:
             "uwb_epochs", "uwb_applied", "uwb_contradicts", "reinit", "outside_restart",
             "rate_clipped",
             "inclinometer_used", "inclinometer_rejected", "odometry_used", "odometry_rejected",
-            "standstill_plc", "standstill_detected", "floor_used", "inside_used",
+            "standstill_plc", "standstill_detected", "floor_used", "inside_used", "tilt_projected",
             "relevel")}  # fmt: skip
         #: inclinometer readings refused by the gate in a row (M4's re-levelling)
         self.incl_refused_in_row = 0
@@ -497,7 +500,6 @@ class MachinePoseFilter:
         if got is None:
             return None
         excess_k, rb, st = got
-        rw = self.roadway
         ys, Hs = [], []
         for k in range(rb.shape[0]):
             psi, g = st.design_heading_rad[k], np.tan(st.design_grade_rad[k])
@@ -510,31 +512,55 @@ class MachinePoseFilter:
                     h[0:9] = grad @ dw
                     ys.append(-excess)  # target: excess 0
                     Hs.append(h)
-        # the machine stands on the floor: its tilt relative to the floor's grade (pitch) and
-        # to level (roll) stays within max_tilt_deg (M3, the same active-set rule)
-        ang, J = tilt_jacobian(self.R)
-        st0 = station(rw, self.p)
-        ref = np.array([st0.design_grade_rad[0], 0.0])
-        lim = np.radians(self.params.max_tilt_deg)
-        sig_t = self.params.inside_sigma_m / max(float(np.max(np.abs(self.body))), 1e-3)
-        for i in range(2):
-            excess = abs(ang[i] - ref[i]) - lim
-            if excess > 0:
-                h = np.zeros(N_ERR)
-                h[IT] = np.sign(ang[i] - ref[i]) * J[i]
-                ys.append(-excess * (self.params.inside_sigma_m / sig_t))
-                Hs.append(h * (self.params.inside_sigma_m / sig_t))
         if not ys:
             return None
         m = len(ys)
         return np.array(ys), np.array(Hs), self.params.inside_sigma_m**2 * np.eye(m)
 
+    def _tilt_rows(self) -> tuple[FloatArray, FloatArray, FloatArray] | None:
+        """M3's tilt bound: the machine stands on the floor, so its tilt relative to the
+        floor's grade (pitch) and to level (roll) stays within max_tilt_deg (active set)."""
+        if self.roadway is None:
+            return None
+        ang, J = tilt_jacobian(self.R)
+        ref = np.array([station(self.roadway, self.p).design_grade_rad[0], 0.0])
+        lim = np.radians(self.params.max_tilt_deg)
+        ys, Hs = [], []
+        for i in range(2):
+            excess = abs(ang[i] - ref[i]) - lim
+            if excess > 0:
+                h = np.zeros(N_ERR)
+                h[IT] = np.sign(ang[i] - ref[i]) * J[i]
+                ys.append(-excess)
+                Hs.append(h)
+        if not ys:
+            return None
+        # a projection onto the bound (R -> 0; P is kept by apply_inside)
+        return np.array(ys), np.array(Hs), TILT_PROJECTION_VAR_RAD2 * np.eye(len(ys))
+
     def apply_inside(self) -> bool:
-        """M3: pull tags outside the roadway back to its boundary (active set)."""
-        rows = self._inside_rows()
-        if rows is None or not self.initialised:
+        """M3: pull tags outside the roadway back to its boundary, and a tilt beyond
+        max_tilt_deg back to it (active sets).
+
+        The tilt is projected (the state moved to the bound as the KF update with P's
+        weighting would) but P is kept: the bound says where the tilt cannot be, not where it
+        is. Applied as a measurement every epoch it shrank the tilt's sigma to ~1 deg at the
+        bound, and the UWB rows that would pull the tilt back were then refused as
+        contradicting: live, a lab start without the PLC stood at the 10 deg bound with a sigma
+        of 1.2 deg for 30 s (the truth level) (Simon 2010, Kalman filtering with state
+        constraints, sec. 2.3: estimate projection)."""
+        if not self.initialised:
             return False
-        self._inject(self._kf(*rows))
+        rows, tilt = self._inside_rows(), self._tilt_rows()
+        if rows is None and tilt is None:
+            return False
+        if rows is not None:
+            self._inject(self._kf(*rows))
+        if tilt is not None:
+            P = self.P.copy()
+            self._inject(self._kf(*tilt))
+            self.P = P
+            self.counters["tilt_projected"] += 1
         self.counters["inside_used"] += 1
         self.used.add(INPUT_ROADWAY)
         return True
