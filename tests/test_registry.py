@@ -68,6 +68,48 @@ def test_the_access_control_grants_the_registry() -> None:
     assert {s.name for s in registry.REGISTRY if not s.bus} == {"router", "plc-sim"}
 
 
+def test_the_committed_units_are_the_generated_ones(tmp_path: Path) -> None:
+    """deploy/systemd is `roadtwin units --out deploy/systemd`, byte for byte: a registry change
+    (a service, its name, its order) that is not regenerated fails here."""
+    from roadtwin import cli, systemd_units
+
+    generated = systemd_units.generate()
+    assert {p.name for p in UNITS.glob("*.service")} == set(generated)
+    for name, text in generated.items():
+        assert (UNITS / name).read_bytes() == text.encode("utf-8"), \
+            f"{name} drifts from the registry: roadtwin units --out deploy/systemd"  # fmt: skip
+    assert systemd_units.drift(UNITS) == []
+    assert set(systemd_units.TEXTS) == set(registry.units().values())
+    # the command line writes the same files, and --check finds a drifted, a missing and an
+    # unregistered one
+    assert cli.main(["units", "--out", str(tmp_path)]) == 0
+    assert {p.name: p.read_bytes() for p in tmp_path.iterdir()} == \
+        {n: t.encode("utf-8") for n, t in generated.items()}  # fmt: skip
+    assert cli.main(["units", "--out", str(tmp_path), "--check"]) == 0
+    (tmp_path / "roadtwin-locator.service").write_text("[Unit]\n")
+    (tmp_path / "roadtwin-archiver.service").unlink()
+    (tmp_path / "roadtwin-gone.service").write_text("[Unit]\n")
+    assert cli.main(["units", "--out", str(tmp_path), "--check"]) == 1
+    assert sorted(systemd_units.drift(tmp_path)) == [f"roadtwin-{n}.service" for n in
+                                                     ("archiver", "gone", "locator")]  # fmt: skip
+
+
+def test_unit_ordering_follows_the_start_order() -> None:
+    """Every unit but the router's starts after the router's (the first of `up`'s order)."""
+    from roadtwin import systemd_units
+
+    first = registry.start_order()[0]
+    for spec in registry.REGISTRY:
+        if spec.unit is None:
+            continue
+        text = systemd_units.render(spec)
+        (after,) = re.findall(r"^After=(.*)$", text, re.M)
+        assert after.split()[0] == "network-online.target"
+        assert (registry.BY_NAME[first].unit in after.split()) == (spec.name != first), spec.name
+    with pytest.raises(ValueError):
+        systemd_units.render(registry.BY_NAME["plc-sim"])
+
+
 def test_one_systemd_unit_per_registered_unit() -> None:
     files = {p.name for p in UNITS.glob("*.service")}
     assert files == set(registry.units())

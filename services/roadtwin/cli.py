@@ -209,6 +209,22 @@ def _cmd_acl(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def _cmd_units(args: argparse.Namespace) -> int:
+    """`roadtwin units --out DIR`: the systemd units of the registry (roadtwin.systemd_units);
+    with --check, exit 1 naming each file of DIR that drifts from them."""
+    from roadtwin import systemd_units
+
+    out = Path(args.out)
+    if args.check:
+        stale = systemd_units.drift(out)
+        for name in stale:
+            print(f"stale: {out / name}", file=sys.stderr)
+        return 1 if stale else EXIT_OK
+    for path in systemd_units.write_units(out):
+        print(path)
+    return EXIT_OK
+
+
 def _add_user(args: argparse.Namespace) -> int:
     """`certs user` and `dashboard user`: one scrypt users-file line (roadtwin.plc.security),
     the password from --password-file or asked for, never echoed."""
@@ -725,6 +741,14 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--identities", action="store_true",
                    help="print only the identities (one a line)")
     s.set_defaults(func=_cmd_acl)
+
+    s = sub.add_parser("units", help="the systemd units of every service (deploy/systemd)",
+                       description="Writes one unit per service of roadtwin.registry "
+                       "(roadtwin.systemd_units; deploy/MULTI-HOST.md).")  # fmt: skip
+    s.add_argument("--out", required=True, help="output folder (the repository's deploy/systemd)")
+    s.add_argument("--check", action="store_true",
+                   help="write nothing; exit 1 if a unit in --out differs, is missing or extra")
+    s.set_defaults(func=_cmd_units)
 
     _add_stats_parser(sub)
     return p
