@@ -1,5 +1,6 @@
-"""Services never import one another (docs/architecture.md), and the site file loads without
-a transport or OPC UA library: the import arrows of the package, walked from the source."""
+"""Services never import one another, nor does shared code import a service
+(docs/architecture.md), and the site file loads without a transport or OPC UA library: the
+import arrows of the package, walked from the source."""
 
 from __future__ import annotations
 
@@ -27,10 +28,23 @@ SHARED_FOLDERS = frozenset({"archive_format", "bus", "commands", "security", "st
 #: provisions and starts the services, so it may import them; no service imports it.
 LAUNCHER_FOLDERS = frozenset({"up"})
 
+#: The modules at the package root that front services and may import them (the command line;
+#: the launcher's folder is in LAUNCHER_FOLDERS). Every other module outside the service folders
+#: is shared code: it imports no service folder.
+FRONT_ENDS = frozenset({"cli"})
+
 #: The arrows left today: none since issue 25 moved the shared code to neutral homes
 #: (docs/architecture.md, "Layout"). A new arrow fails the test; should one ever have to be
 #: tolerated for a while, list it here (and it fails the test once it is gone).
 KNOWN_ARROWS: frozenset[tuple[str, str]] = frozenset()
+#: Arrows from shared code (a library, a shared home or a root module) into a service folder
+#: left today (docs/architecture.md, "What is left"): the offline evaluation runs the locator's
+#: and pose fusion's batch chains and the simulated PLC's defaults; the simulator's plc.csv is
+#: the simulated PLC's model (plc/dynamics.py). A new arrow fails the test; so does one of these
+#: once it is gone (delete it here).
+KNOWN_SHARED_ARROWS: frozenset[tuple[str, str]] = frozenset({
+    ("evaluate", "locator"), ("evaluate", "plc"), ("evaluate", "pose_fusion"), ("sim", "plc"),
+})  # fmt: skip
 #: Arrows issue 25 removed: they must not come back.
 REMOVED = {
     ("dashboard", "plc.security"): "roadtwin.security.passwords",
@@ -74,6 +88,23 @@ def arrows() -> dict[tuple[str, str], list[str]]:
     return found
 
 
+def shared_arrows() -> dict[tuple[str, str], list[str]]:
+    """(from folder or root module, to service folder) -> "file imports module" lines, for every
+    import of a service folder by code outside the service folders, the launcher and the front
+    ends."""
+    found: dict[tuple[str, str], list[str]] = {}
+    for path in sorted(PKG.rglob("*.py")):
+        rel = path.relative_to(PKG)
+        src = rel.parts[0] if len(rel.parts) > 1 else rel.stem
+        if src in SERVICE_FOLDERS | LAUNCHER_FOLDERS | FRONT_ENDS:
+            continue
+        for name in _imports(path):
+            parts = name.split(".")
+            if parts[0] == "roadtwin" and len(parts) > 1 and parts[1] in SERVICE_FOLDERS:
+                found.setdefault((src, parts[1]), []).append(f"{rel} imports {name}")
+    return found
+
+
 def test_every_folder_is_classified() -> None:
     folders = {p.name for p in PKG.iterdir() if (p / "__init__.py").exists()}
     assert folders == SERVICE_FOLDERS | LIBRARY_FOLDERS | SHARED_FOLDERS | LAUNCHER_FOLDERS
@@ -86,6 +117,18 @@ def test_no_service_imports_another() -> None:
         + "; ".join(line for lines in new.values() for line in lines)  # fmt: skip
     gone = KNOWN_ARROWS - set(got)
     assert not gone, f"arrows gone: delete them from KNOWN_ARROWS: {sorted(gone)}"
+
+
+def test_no_shared_code_imports_a_service() -> None:
+    """A library, a shared home (bus/ included: its access control reads the shard layout from
+    roadtwin.sharding, not from locator/ or uwb_ingest/) or a root module imports no service
+    folder; only the launcher (up/) and the front ends (cli.py) may."""
+    got = shared_arrows()
+    new = {k: v for k, v in got.items() if k not in KNOWN_SHARED_ARROWS}
+    assert not new, "shared code imports a service (move what it needs to a neutral module): " \
+        + "; ".join(line for lines in new.values() for line in lines)  # fmt: skip
+    gone = KNOWN_SHARED_ARROWS - set(got)
+    assert not gone, f"arrows gone: delete them from KNOWN_SHARED_ARROWS: {sorted(gone)}"
 
 
 def test_no_service_imports_the_launcher() -> None:

@@ -24,8 +24,9 @@ import pytest
 from netutil import wait_until
 from roadtwin.bus import Bus
 from roadtwin.config import load_site
-from roadtwin.locator.shard import locator_plan, shard_of, shard_tags
+from roadtwin.locator.shard import locator_plan
 from roadtwin.messages import Health, Message, TagFix, TdoaFrame
+from roadtwin.sharding import shard_of, shard_tags
 from roadtwin.sim import loadgen
 from roadtwin.sim.channel import ChannelConfig
 from roadtwin.sim.site import Scenario, many_tags

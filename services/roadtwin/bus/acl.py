@@ -21,7 +21,7 @@ The policy is default deny. Per identity:
   locator shard (``[locator] shards`` > 1: identities ``locator.shard<i>``, each publishing
   only its shard's fixes, and those of the shard it takes over) also its claim tokens
   ``claim/locator/<tag>/<instance>`` and may query the claims of the site
-  (roadtwin.locator.shard); sharded ingest (``[ingest] processes`` > 1: ``uwb-ingest.shard<i>``)
+  (roadtwin.sharding); sharded ingest (``[ingest] processes`` > 1: ``uwb-ingest.shard<i>``)
   publishes only its shard's frames;
 - **matching** (egress ``declare_subscriber``, any key of the site): a zenoh publisher sends
   only once it knows of a matching subscriber, so whoever publishes must be told of them;
@@ -50,7 +50,7 @@ from __future__ import annotations
 
 import json
 from collections.abc import Iterable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import zenoh
@@ -59,6 +59,16 @@ from roadtwin import keys, registry
 from roadtwin.bus.session import ADV_CHUNK
 from roadtwin.config import SiteConfig
 from roadtwin.errors import ConfigError
+from roadtwin.sharding import (
+    claim_key,
+    claim_wildcard,
+    ingest_processes,
+    locator_shards,
+    machine_of,
+    shard_instance,
+    shard_tags,
+    tag_shards,
+)
 
 #: The command gateway (the twin view's dashboard service): the only publisher of commands.
 DASHBOARD = "dashboard"
@@ -192,9 +202,6 @@ def grants(site: SiteConfig) -> tuple[Grant, ...]:
 
 def _sharded_grants(site: SiteConfig, service: str) -> list[Grant] | None:
     """The grants of a sharded uwb-ingest or locator (None: not sharded, the registry's)."""
-    from roadtwin.locator.shard import locator_shards
-    from roadtwin.uwb_ingest.shard import ingest_processes
-
     if service == "uwb-ingest" and ingest_processes(site) > 1:
         return _ingest_grants(site)
     if (service == "locator" and locator_shards(site) > 1 and site.locator.shard_index < 0
@@ -205,9 +212,6 @@ def _sharded_grants(site: SiteConfig, service: str) -> list[Grant] | None:
 
 def _ingest_grants(site: SiteConfig) -> list[Grant]:
     """uwb-ingest: one identity, or one per process, each its shard's frames only."""
-    from roadtwin.locator.shard import shard_instance
-    from roadtwin.uwb_ingest.shard import ingest_processes, tag_shards
-
     name = site.name
     n = ingest_processes(site)
     if n <= 1:
@@ -222,17 +226,6 @@ def _ingest_grants(site: SiteConfig) -> list[Grant]:
 def _locator_grants(site: SiteConfig) -> list[Grant]:
     """The locator: one identity for every tag, or one per shard (its tags' fixes, and the
     next shard's when it takes over; its claim tokens; the claims of the site)."""
-    from dataclasses import replace
-
-    from roadtwin.locator.shard import (
-        claim_key,
-        claim_wildcard,
-        locator_shards,
-        machine_of,
-        shard_instance,
-        shard_tags,
-    )  # fmt: skip
-
     name = site.name
     n = locator_shards(site)
     tdoa = [keys.kind_wildcard(name, keys.KIND_TDOA)]

@@ -14,39 +14,28 @@ Liveliness (the bus's tokens): each locator instance declares one token per tag 
 - with ``[locator] takeover``, an instance also serves the tags of the next shard
   ((i + 1) mod n) while no instance claims them, and gives them back when one does.
 
-Pure functions and a small state class; the bus side lives in ``locator.service``.
+The split, the shard count and the claim keys are the site's shard layout, in
+:mod:`roadtwin.sharding` (the router's access control needs them too); here the state of a
+locator shard (its plan, the claims it sees) and its watch; the bus side lives in
+``locator.service``.
 """
 
 from __future__ import annotations
 
 import logging
-import os
 import threading
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from typing import Any
 
-from roadtwin.sharding import shard_of, shard_tags, tag_keys  # noqa: F401 (re-exported)
-
-#: Key kind of the claim tokens (under roadtwin/<site>/).
-CLAIM_KIND = "claim/locator"
-
-
-def claim_key(site: str, tag: str, instance: str) -> str:
-    return f"roadtwin/{site}/{CLAIM_KIND}/{tag}/{instance}"
-
-
-def claim_wildcard(site: str) -> str:
-    return f"roadtwin/{site}/{CLAIM_KIND}/**"
-
-
-def parse_claim(key: str, site: str) -> tuple[str, str] | None:
-    """(tag, instance) of a claim token's key, None if it is not one of this site."""
-    prefix = f"roadtwin/{site}/{CLAIM_KIND}/"
-    if not key.startswith(prefix):
-        return None
-    rest = key[len(prefix) :].split("/")
-    return (rest[0], rest[1]) if len(rest) == 2 and all(rest) else None
+from roadtwin.sharding import (
+    claim_key,
+    claim_wildcard,
+    locator_shards,
+    machine_of,
+    parse_claim,
+    shard_tags,
+)
 
 
 @dataclass
@@ -76,23 +65,8 @@ class Claims:
         return frozenset(t for t in tags if not self.others.get(t))
 
 
-#: Locator shards when `[locator] shards = 0`: one per core, at most this many.
-MAX_AUTO_SHARDS = 4
 #: How often a shard looks at the claims of the others (s).
 WATCH_PERIOD_S = 0.5
-
-
-def locator_shards(site: Any) -> int:
-    """How many locator shards the site asks for (0: one per core, at most MAX_AUTO_SHARDS)."""
-    n = int(site.locator.shards)
-    if n == 0:
-        n = max(1, min(os.cpu_count() or 1, MAX_AUTO_SHARDS))
-    return n
-
-
-def shard_instance(index: int) -> str:
-    """The instance name (and bus identity ``locator.<it>``) of shard ``index``."""
-    return f"shard{index}"
 
 
 @dataclass(frozen=True)
@@ -105,10 +79,6 @@ class ShardPlan:
     own: frozenset[str]
     takeover: frozenset[str]
     all_tags: frozenset[str]
-
-
-def machine_of(site: Any) -> dict[str, str]:
-    return {t: m.id for m in site.machines for t in m.tags}
 
 
 def locator_plan(site: Any) -> ShardPlan | None:

@@ -270,8 +270,7 @@ def service_instances(name: str, site: SiteConfig) -> list[str]:
     """The processes of ``name``: itself, or one per shard (``locator@shard0`` ...) when the
     site asks for several locators (``[locator] shards``) or ingest processes
     (``[ingest] processes``; 0: from the cores)."""
-    from roadtwin.locator.shard import locator_shards, shard_instance
-    from roadtwin.uwb_ingest.shard import ingest_processes
+    from roadtwin.sharding import ingest_processes, locator_shards, shard_instance
 
     n = 1
     if name == "locator" and site.locator.shard_index < 0 and not site.locator.shard_tags:

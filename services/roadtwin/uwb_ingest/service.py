@@ -534,7 +534,7 @@ def settings_from_site(site: SiteConfig) -> IngestSettings:
 
 def _shard_settings(site: SiteConfig) -> dict[str, Any]:
     """processes / process_index / tag_shard of this ingest process (uwb_ingest.shard)."""
-    from roadtwin.uwb_ingest.shard import ingest_processes, tag_shards
+    from roadtwin.sharding import ingest_processes, tag_shards
 
     n = ingest_processes(site)
     if n <= 1:

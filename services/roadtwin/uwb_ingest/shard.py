@@ -13,41 +13,23 @@ processes (`roadtwin up` starts them, each with its ``process_index``):
   to the owner over a local datagram socket (Linux abstract namespace, one name per site, port
   and process; the owner takes only what a process of its own user sent, SCM_CREDENTIALS, and
   checks the MAC itself);
-- the owner learns all of its tags' reports either way: nothing is lost (tests/test_ingest_shards.py).
+- the owner learns all of its tags' reports either way: nothing is lost (tests/test_shards.py).
 
 The tag of a datagram is read from its first report without decoding it (a datagram whose
 reports belong to tags of several shards goes, whole, to the first one's owner: anchors that
 batch reports of several machines into one datagram should run one ingest process).
+
+How many processes a site runs and which tag each owns are the site's shard layout
+(:func:`roadtwin.sharding.ingest_processes`, :func:`roadtwin.sharding.tag_shards`): the
+router's access control needs them too.
 """
 
 from __future__ import annotations
 
-import os
 import socket
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
-from roadtwin.sharding import shard_of, tag_keys
 from roadtwin.uwb_wire import HEADER_BYTES, MAGIC
-
-if TYPE_CHECKING:  # pragma: no cover - typing only
-    from roadtwin.config import SiteConfig
-
-#: `[ingest] processes = 0`: one per core beyond the first, at most this many.
-MAX_AUTO_PROCESSES = 4
-
-
-def ingest_processes(site: SiteConfig) -> int:
-    """How many ingest processes the site asks for (0: from the cores)."""
-    n = int(site.ingest.processes)
-    if n == 0:
-        n = max(1, min((os.cpu_count() or 1) - 1, MAX_AUTO_PROCESSES))
-    return n
-
-
-def tag_shards(site: SiteConfig, n: int) -> dict[str, int]:
-    """Tag -> the ingest process (0 .. n-1) that assembles its blinks."""
-    machine_of = {t: m.id for m in site.machines for t in m.tags}
-    return {t: shard_of(k, n) for t, k in tag_keys(site.tags, machine_of).items()}
 
 
 def first_tag(data: bytes) -> str | None:
