@@ -14,7 +14,7 @@ import threading
 import time
 from typing import Any
 
-from netutil import wait_until
+from netutil import until_matched, wait_until
 from plc_fixtures import WAIT_S
 from roadtwin import keys
 from roadtwin.bus import Bus
@@ -24,6 +24,17 @@ from test_plc_commands import Rig
 FLOOD = 5000
 #: The stop goes out once this many flood commands were published (mid-flood).
 STOP_AFTER = 1500
+
+
+def routed(rig: Rig, console: Bus) -> None:
+    """Wait until the router knows of ``console``'s subscribers (the collector, in another
+    process, publishes the answer): ``console`` subscribes to a probe key after them, of a site
+    of its own so that no reader of the rig's site matches it, and a probe session's publisher
+    there is told of it once the router has the console's declarations, in their order."""
+    probe = keys.health_key(f"{rig.site.name}-probe", "console", "main")
+    console.subscribe(probe, lambda _k, _m: None, [Health])
+    with Bus(rig.site.bus) as prober:
+        until_matched([prober.publisher(probe, Health)])
 
 
 class ProcessRig(Rig):
@@ -156,7 +167,7 @@ def flood_with_stop(rig: Rig, n: int = FLOOD, stop_after: int = STOP_AFTER,
     with Bus(rig.site.bus) as operator:  # bob's console, connected before the flood
         operator.subscribe(keys.cmd_result_key(rig.site.name, "RH1"), on_result,
                            [CommandResult])  # fmt: skip
-        time.sleep(0.3)  # the router learns of the subscriber (not a timing assertion)
+        routed(rig, operator)
         t_flood0 = time.monotonic()
         flooder = threading.Thread(target=attacker, daemon=True)
         flooder.start()

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import asyncio
 import socket
 import time
 from collections.abc import Callable, Iterable
@@ -30,6 +31,20 @@ def wait_until(
         if predicate():
             return True
         time.sleep(poll_s)
+    return predicate()
+
+
+async def wait_until_async(
+    predicate: Callable[[], bool], timeout_s: float = WAIT_S, poll_s: float = POLL_S
+) -> bool:
+    """:func:`wait_until` inside an event loop: yields to the loop between polls (an OPC UA
+    server or client on the same loop keeps running); returns the predicate's last value."""
+    loop = asyncio.get_running_loop()
+    deadline = loop.time() + timeout_s
+    while loop.time() < deadline:
+        if predicate():
+            return True
+        await asyncio.sleep(poll_s)
     return predicate()
 
 

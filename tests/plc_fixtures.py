@@ -11,7 +11,7 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
-from netutil import free_port
+from netutil import free_port, wait_until_async
 from roadtwin.config import SiteConfig, load_site
 from roadtwin.messages import PlcSample
 from roadtwin.plc import security as sec
@@ -97,13 +97,7 @@ class Running:
         await asyncio.wait_for(self.task, 10.0)
 
     async def wait_for(self, predicate: Callable[[], bool], timeout_s: float = WAIT_S) -> bool:
-        loop = asyncio.get_running_loop()
-        deadline = loop.time() + timeout_s
-        while loop.time() < deadline:
-            if predicate():
-                return True
-            await asyncio.sleep(0.02)
-        return predicate()
+        return await wait_until_async(predicate, timeout_s)
 
 
 def plc_site_text(tmp: Path, pki: Pki, bus_port: int, plc_port: int, extra: str = "") -> str:

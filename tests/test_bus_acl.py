@@ -29,7 +29,8 @@ from roadtwin.security.bus_pki import common_name, create_bus_pki
 pytestmark = pytest.mark.integration
 
 LIVENESS_S = 20.0  # bound for things to happen at all, not a speed assertion
-#: After the owner's later message arrived, how long a refused one could still be on its way.
+#: After the owner's later message arrived, how long a refused one could still be on its way
+#: (only where nothing of the offender's own can show it: an identity that may publish nothing).
 SETTLE_S = 0.3
 #: A client that must not get in gives up after this (s).
 REFUSED_GIVE_UP_S = 1.0
@@ -103,9 +104,6 @@ class Watcher:
         with self._lock:
             return msg in self.got
 
-    def wait_for(self, msg: Message, what: str) -> None:
-        until(lambda: self.has(msg), what, LIVENESS_S)
-
 
 def client(site: SiteConfig, identity: str) -> Bus:
     return Bus(site.bus.for_identity(identity), connect_give_up_s=LIVENESS_S)
@@ -114,21 +112,29 @@ def client(site: SiteConfig, identity: str) -> Bus:
 def publish_until_seen(bus: Bus, watcher: Watcher, msg: Message, what: str) -> None:
     """Put ``msg`` (again) until the watcher has it: a publisher's first put may precede the
     router telling it of the watcher."""
-    limit = time.monotonic() + LIVENESS_S
-    while not watcher.has(msg):
-        assert time.monotonic() < limit, what
-        bus.put(msg)
-        time.sleep(0.05)
+    until(lambda: bus.put(msg) or watcher.has(msg), what, LIVENESS_S, poll_s=0.05)
 
 
 def refused_then_control(offender: Bus, bad: list[Message], owner: Bus, control: Message,
-                         watcher: Watcher) -> None:  # fmt: skip
-    """``offender`` puts ``bad``; ``owner`` then puts ``control`` until the watcher has it; a
-    settle later, none of ``bad`` may have arrived."""
+                         watcher: Watcher,
+                         own: tuple[Message, Message] | None = None) -> None:  # fmt: skip
+    """``offender`` puts ``bad``; ``owner`` then puts ``control`` until the watcher has it; then
+    none of ``bad`` may have arrived.
+
+    When is a refused message no longer on its way? Where the owner is the offender, its
+    control went after ``bad`` on the same session (one link, in order): at once. With ``own``
+    (two messages the offender may publish): the first reaches the watcher before ``bad`` (the
+    offender's routes are up), the second is put after them until it arrives, and with it any of
+    ``bad`` the router let through. Only for an offender that may publish nothing, a settle."""
+    if own is not None:
+        publish_until_seen(offender, watcher, own[0], f"{own[0].SCHEMA_NAME} of the offender")
     for m in bad:
         offender.put(m)
     publish_until_seen(owner, watcher, control, f"{control.SCHEMA_NAME} of its owner not seen")
-    time.sleep(SETTLE_S)
+    if own is not None:
+        publish_until_seen(offender, watcher, own[1], f"{own[1].SCHEMA_NAME} of the offender")
+    elif owner is not offender:
+        time.sleep(SETTLE_S)  # nothing of the offender's own can come after them
     for m in bad:
         assert not watcher.has(m), f"the router let through {m.SCHEMA_NAME} of the wrong identity"
 
@@ -205,7 +211,7 @@ def test_locator_publishes_fixes_not_poses(pki, router_thread):
         watcher = Watcher(store, site.name)
         publish_until_seen(loc, watcher, fix(site.name), "the locator's fix did not arrive")
         refused_then_control(loc, [pose(site.name, x_m=999.0)], fusion, pose(site.name),
-                             watcher)  # fmt: skip
+                             watcher, own=(fix(site.name, seq=3), fix(site.name, seq=4)))  # fmt: skip
         # a tag the site does not have is not the locator's either
         refused_then_control(loc, [fix(site.name, tag="X")], loc, fix(site.name, seq=2),
                              watcher)  # fmt: skip
@@ -221,7 +227,8 @@ def test_pose_fusion_cannot_publish_commands(pki, router_thread):
     ):
         watcher = Watcher(store, site.name)
         refused_then_control(fusion, [command(site.name, "from-fusion")], gateway,
-                             command(site.name, "from-gateway"), watcher)  # fmt: skip
+                             command(site.name, "from-gateway"), watcher,
+                             own=(pose(site.name, x_m=3.0), pose(site.name, x_m=4.0)))  # fmt: skip
 
 
 def test_replay_republishes_data_but_never_commands_and_only_when_the_site_says_so(
@@ -239,7 +246,8 @@ def test_replay_republishes_data_but_never_commands_and_only_when_the_site_says_
         publish_until_seen(replay, watcher, pose(site.name, x_m=2.0), "a replayed pose not seen")
         publish_until_seen(replay, watcher, fix(site.name, seq=7), "a replayed fix not seen")
         refused_then_control(replay, [command(site.name, "replayed")], gateway,
-                             command(site.name, "from-gateway"), watcher)  # fmt: skip
+                             command(site.name, "from-gateway"), watcher,
+                             own=(pose(site.name, x_m=3.0), pose(site.name, x_m=4.0)))  # fmt: skip
     # a site that names no replayer: replay.main's certificate is of the CA, but it has no grant
     site = site_for(free_port(), pki.dir)
     assert "replay.main" not in acl.identities(site)

@@ -5,7 +5,6 @@ from __future__ import annotations
 import signal
 import subprocess
 import sys
-import time
 from importlib import resources
 from pathlib import Path
 
@@ -43,11 +42,11 @@ def test_service_process_exits_0_on_sigint(tmp_path, name):
         proc = subprocess.Popen([*CLI, "service", name, "--config", str(cfg)],
                                 stderr=subprocess.PIPE, text=True)  # fmt: skip
         try:
-            limit = time.monotonic() + LIVENESS_S
-            while not any(m.service == name for m in got):
+            def heard() -> bool:
                 assert proc.poll() is None, proc.stderr.read() if proc.stderr else ""
-                assert time.monotonic() < limit, "no heartbeat"
-                time.sleep(0.02)
+                return any(m.service == name for m in got)
+
+            until(heard, "no heartbeat", LIVENESS_S, poll_s=0.02)
             proc.send_signal(signal.SIGINT)
             rc = proc.wait(SIGINT_EXIT_S)
         finally:

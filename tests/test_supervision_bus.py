@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 
-from netutil import free_port
+from netutil import free_port, wait_until
 from roadtwin.bus import Bus, BusConfig, BusError
 from roadtwin.up import write_local_site
 
@@ -50,11 +50,11 @@ def test_signal_while_connecting_exits_promptly_nonzero(tmp_path: Path, name: st
     reader = threading.Thread(target=lambda: lines.extend(proc.stderr), daemon=True)  # type: ignore[arg-type]
     reader.start()
     try:
-        deadline = time.monotonic() + WAIT_S
-        while not any("not reachable (attempt 1" in ln for ln in lines):  # a retry, logged
+        def retried() -> bool:  # a retry, logged
             assert proc.poll() is None, "".join(lines)
-            assert time.monotonic() < deadline, "".join(lines)
-            time.sleep(0.05)
+            return any("not reachable (attempt 1" in ln for ln in lines)
+
+        assert wait_until(retried, WAIT_S, poll_s=0.05), "".join(lines)
         proc.send_signal(sig)
         rc = proc.wait(SIGNAL_EXIT_S)
     finally:
@@ -97,7 +97,7 @@ def test_connects_when_the_router_comes_late():
     opened: list[Bus] = []
 
     def late_router() -> None:
-        time.sleep(0.6)
+        time.sleep(0.6)  # the router comes up late: the service must wait for it (simulated)
         opened.append(Bus(BusConfig(mode="router", listen=(endpoint,))).open())
 
     t = threading.Thread(target=late_router)

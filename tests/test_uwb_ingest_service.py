@@ -12,6 +12,7 @@ import zlib
 
 import numpy as np
 
+from netutil import until
 from roadtwin.config import Machine, parse_site
 from roadtwin.messages import Health, Message, TdoaFrame
 from roadtwin.uwb_ingest.assembly import SPEED_OF_LIGHT_MPS, AssemblerConfig
@@ -70,10 +71,7 @@ def _garbage(rng: random.Random) -> tuple[str, bytes]:
 
 
 def _wait_for(pred, what: str) -> None:
-    limit = time.monotonic() + CATCH_UP_LIMIT_S
-    while not pred():
-        assert time.monotonic() < limit, f"receiver never caught up: {what}"
-        time.sleep(0.002)
+    until(pred, f"receiver never caught up: {what}", CATCH_UP_LIMIT_S, poll_s=0.002)
 
 
 def test_valid_blinks_survive_garbage_flood_on_real_socket() -> None:
