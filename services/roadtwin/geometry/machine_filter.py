@@ -57,9 +57,10 @@ Measurements (each gives a residual y = z - h(x), a Jacobian H = dh/ddx and a co
 (M3) Roadway, every tag inside: a tag w_k outside the walls (|e| > W/2) or above the roof or
      below the floor gets a pseudo-measurement of its excess, target 0 (the active set of
      the inequality constraint), e.g. for the left wall e - W/2 = 0 + n, de/dw = n_left^T,
-     chained through dw/ddp = I, dw/ddtheta = -[R b_k]x; sigma `inside_sigma_m`. Likewise
-     the tilt: |pitch - grade| and |roll| beyond `max_tilt_deg` are pulled back to it (the
-     angle's excess, Jacobian of M4, sigma inside_sigma_m over the body's largest lever arm).
+     chained through dw/ddp = I, dw/ddtheta = -[R b_k]x; sigma `inside_sigma_m`. The tilt:
+     |pitch - grade| and |roll| beyond `max_tilt_deg` are projected onto the bound (the
+     angle's excess, Jacobian of M4, the KF step with R -> 0) and P is kept: the bound says
+     where the tilt cannot be, not where it is (estimate projection, Simon 2010, sec. 2.3).
 (M4) Inclinometer: pitch_m = pitch(R) + b_p + n_p, roll_m = roll(R) + b_r + n_r. With
      u = R^T e_z (the up direction in the body), pitch = atan2(u_x, hypot(u_y, u_z)),
      roll = atan2(u_y, u_z) (exactly the angles of `euler_from_rotation`), and
