@@ -75,9 +75,10 @@ SILENCE_LIMIT_S = 2.0
 
 # Bounds. Line of sight: the figures of `roadtwin evaluate --seed 7` (paper lab, chan-taylor
 # mckf, errors after 2 s): tag RMSE 4.1 cm, machine max |err| per axis 4.1 / 4.6 / 5.7 cm,
-# i.e. |err| <= 8.4 cm. NLOS: the median within evaluate's NLOS tag RMSE (8.8 cm); the p95 and
-# the max are this run's measured worst with ~10 % margin (deterministic: seeds fixed), above
-# evaluate's 16.7 / 21.9 / 13.3 cm (|err| <= 30.6 cm) in one minute: lap 5 starts (a jump
+# i.e. |err| <= 8.4 cm. NLOS: the median within evaluate's NLOS tag RMSE (8.8 cm; 8.6 since
+# the scenario has the room as its roadway); the p95 and the max are this run's measured worst
+# with ~10 % margin (deterministic: seeds fixed), above evaluate's 16.7 / 21.9 / 13.3 cm
+# (|err| <= 30.6 cm, with the anchors' band) in one minute: lap 5 starts (a jump
 # back) with three of the four links obstructed by 0.8-1.0 m, which no snapshot and no
 # single-link start hypothesis can tell from a clear start, and its tags are 0.5-0.8 m off for
 # 6 s until the links clear. Every other NLOS minute has p95 <= 0.15 m, max <= 0.42 m.
