@@ -153,3 +153,31 @@ def test_matches_evaluate_on_a_pipeline_run(
     assert e[("all", "xyz")]["rmse"] == pytest.approx(score.machine_rmse_m, abs=1e-9)
     stations = {g for g, _ in e if g.startswith("S")}
     assert len(stations) >= 2
+
+
+@pytest.mark.integration
+def test_a_frame_of_fewer_columns_from_mcap_is_the_same_values(
+    run: PipelineRun, tmp_path: Path
+) -> None:
+    """table2 decodes only its pose columns from an archive: the values are those of the
+    whole frame, and of the same frame read from SQLite; asking for more copies it again."""
+
+    from roadtwin.errors import InputError
+    from roadtwin.stats.jobs import TABLE2_POSE_COLUMNS
+    from roadtwin.stats.sources import Source
+
+    cols = list(TABLE2_POSE_COLUMNS)
+    with Source(_source("mcap", run, tmp_path, None)) as mc, \
+            Source(_source("sqlite", run, tmp_path, None)) as sq:  # fmt: skip
+        part = mc.scan("pose", cols).collect().sort("t_ns")
+        assert part.columns == cols and part.height > 0
+        whole = mc.scan("pose").collect().sort("t_ns")  # copied again, every column
+        assert whole.columns == list(sq.scan("pose").collect_schema().names())
+        assert part.equals(whole.select(cols))
+        assert part.equals(sq.scan("pose", cols).collect().sort("t_ns"))
+        fix_cols = ["tag", "t_ns", "sigma_m", "flags"]
+        fix = mc.scan("fix", fix_cols).collect().sort("tag", "t_ns")
+        assert fix.equals(mc.scan("fix").select(fix_cols).collect().sort("tag", "t_ns"))
+        assert fix.equals(sq.scan("fix", fix_cols).collect().sort("tag", "t_ns"))
+        with pytest.raises(InputError, match="no column"):
+            mc.scan("pose", ["x_m", "speed"])

@@ -46,6 +46,11 @@ def _axis_of(config: Path | None) -> Axis:
                 roadway=site.roadway)
 
 
+#: The pose columns table2 reads (an archive's other message fields are not decoded).
+TABLE2_POSE_COLUMNS = ("site", "machine", "t_ns", "x_m", "y_m", "z_m", "heading_deg",
+                       "pitch_deg", "roll_deg", "quality")  # fmt: skip
+
+
 def table2_job(
     source: str, reference: Path, out_dir: Path, *, machine: str | None = None,
     reference_epoch_ns: int = 0, group: str = "all", skip_s: float = 0.0,
@@ -53,7 +58,7 @@ def table2_job(
     t0_ns: int | None = None, t1_ns: int | None = None, config: Path | None = None,
 ) -> dict[str, Path]:  # fmt: skip
     with Source(source, machine=machine, t0_ns=t0_ns, t1_ns=t1_ns) as src:
-        pose = src.scan("pose")
+        pose = src.scan("pose", TABLE2_POSE_COLUMNS)
         machines = pose.select(pl.col("machine").unique()).collect()["machine"].to_list()
         if not machines:
             raise InputError("--source", "no poses in the source (or in the window asked for)")

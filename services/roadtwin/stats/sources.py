@@ -152,10 +152,32 @@ def _columnar(kind: str, raw: pl.DataFrame) -> pl.DataFrame:
     return raw.select(pl.col(c).cast(t) for c, t in schema.items())
 
 
-def _from_messages(kind: str, d: pl.DataFrame) -> pl.DataFrame:
-    """Frame of ``kind`` ("pose", "fix") from decoded archive payloads (see _msg_rows)."""
+#: The frame columns whose archived message field has another name (the rest: the same).
+_MESSAGE_FIELD = {("fix", "sigma_m"): "cov_m2"}
+#: Frame columns a window or entity filter of the decoded payloads reads (Source._keep_frame).
+_FILTER_COLUMNS = ("site", "machine", "tag", "t_ns")
+
+
+def _json_schema(kind: str, columns: frozenset[str] | None) -> dict[str, Any]:
+    """The message fields to decode for the frame ``columns`` of ``kind`` (None: all)."""
+    schema = _JSON_SCHEMA[kind]
+    if columns is None:
+        return schema
+    fields = {_MESSAGE_FIELD.get((kind, c), c) for c in columns | set(_FILTER_COLUMNS)}
+    return {k: t for k, t in schema.items() if k in fields}
+
+
+def _from_messages(
+    kind: str, d: pl.DataFrame, columns: frozenset[str] | None = None
+) -> pl.DataFrame:
+    """Frame of ``kind`` ("pose", "fix") from decoded archive payloads (see _msg_rows): all
+    its columns, or ``columns`` of them (in the frame's order)."""
+    names = [c for c in SCHEMAS[kind] if columns is None or c in columns]
+    flags = [_flags_text()] if "flags" in names else []
     if kind == "pose":
-        return d.with_columns(_flags_text()).select(list(POSE_SCHEMA))
+        return d.with_columns(*flags).select(names)
+    if "sigma_m" not in names:
+        return d.with_columns(*flags).select(names)
     c = pl.col("cov_m2")
     tr = (
         c.list.get(0, null_on_oob=True)
@@ -163,8 +185,8 @@ def _from_messages(kind: str, d: pl.DataFrame) -> pl.DataFrame:
         + c.list.get(5, null_on_oob=True)
     )
     return d.with_columns(
-        pl.when(tr >= 0).then(tr.sqrt()).otherwise(None).alias("sigma_m"), _flags_text()
-    ).select(list(FIX_SCHEMA))
+        pl.when(tr >= 0).then(tr.sqrt()).otherwise(None).alias("sigma_m"), *flags
+    ).select(names)
 
 
 def _cursor_batches(
@@ -306,6 +328,8 @@ class Source:
         self.batch_rows = batch_rows
         self._tmp = tempfile.TemporaryDirectory(prefix="roadtwin-stats-", dir=scratch_dir)
         self._parts: dict[str, list[Path]] = {}
+        #: The columns copied of each frame kind (None: all of them).
+        self._copied: dict[str, frozenset[str] | None] = {}
         self.kind = _kind_of(spec)
         #: Rows copied per frame kind.
         self.rows: dict[str, int] = {}
@@ -347,9 +371,12 @@ class Source:
 
         self._write_frames(kind, frames())
 
-    def _write_frames(self, kind: str, frames: Iterable[pl.DataFrame]) -> None:
-        """Write frames of ``kind`` (columns and types of its schema) as Parquet parts."""
-        schema = SCHEMAS[kind]
+    def _write_frames(
+        self, kind: str, frames: Iterable[pl.DataFrame], columns: frozenset[str] | None = None
+    ) -> None:
+        """Write frames of ``kind`` (columns and types of its schema, or ``columns`` of them)
+        as Parquet parts."""
+        schema = {c: t for c, t in SCHEMAS[kind].items() if columns is None or c in columns}
         folder = Path(self._tmp.name) / kind
         folder.mkdir(exist_ok=True)
         parts: list[Path] = []
@@ -366,6 +393,7 @@ class Source:
             pl.DataFrame(schema=schema).write_parquet(path)
             parts.append(path)
         self._parts[kind] = parts
+        self._copied[kind] = columns
         self.rows[kind] = n
 
     def _where(self, kind: str, dialect: str) -> tuple[str, list[object]]:
@@ -448,7 +476,7 @@ class Source:
         finally:
             conn.close()
 
-    def _copy_mcap(self, kind: str) -> None:
+    def _copy_mcap(self, kind: str, columns: frozenset[str] | None = None) -> None:
         if kind == "command":
             from roadtwin.archive.reader import ArchiveReader
 
@@ -473,14 +501,14 @@ class Source:
                 pending = None
                 for _name, lines, _n in scan_ndjson(files, [want], batch=self.batch_rows,
                                                     report=report):  # fmt: skip
-                    job = pool.submit(self._json_frame, kind, lines)
+                    job = pool.submit(self._json_frame, kind, lines, columns)
                     if pending is not None:
                         yield pending.result()
                     pending = job
                 if pending is not None:
                     yield pending.result()
 
-        self._write_frames(kind, frames())
+        self._write_frames(kind, frames(), columns if kind != "plc" else None)
         if report.damaged:
             _log.warning("archive: %s", report.summary())
 
@@ -493,11 +521,13 @@ class Source:
                 rows.extend(_msg_rows("plc", _MCAP_SCHEMA["plc"], d))
         return pl.DataFrame(rows, schema=SCHEMAS["plc"], orient="row")
 
-    def _json_frame(self, kind: str, lines: bytes) -> pl.DataFrame:
+    def _json_frame(
+        self, kind: str, lines: bytes, columns: frozenset[str] | None = None
+    ) -> pl.DataFrame:
         """Frame of ``kind`` ("pose", "fix") from archived payloads joined by newlines, in
-        the window."""
-        d = pl.read_ndjson(io.BytesIO(lines), schema=_JSON_SCHEMA[kind])
-        return _from_messages(kind, self._keep_frame(d, kind))
+        the window: all its columns, or ``columns`` (only their fields are decoded)."""
+        d = pl.read_ndjson(io.BytesIO(lines), schema=_json_schema(kind, columns))
+        return _from_messages(kind, self._keep_frame(d, kind), columns)
 
     def _keep_frame(self, d: pl.DataFrame, kind: str) -> pl.DataFrame:
         """``_keep_msg`` on a decoded frame."""
@@ -522,19 +552,29 @@ class Source:
             return False
         return not (self.machine is not None and kind != "fix" and d.get("machine") != self.machine)
 
-    def scan(self, kind: str) -> pl.LazyFrame:
+    def scan(self, kind: str, columns: Sequence[str] | None = None) -> pl.LazyFrame:
         """Lazy frame of ``kind`` ("pose", "fix", "plc", "command", "alarm"), copied on first
-        use."""
+        use: all its columns, or ``columns`` of them (a job that needs only these: from an
+        archive, only their message fields are decoded; the values are the same)."""
         if kind not in SCHEMAS:
             raise InputError("stats source", f"unknown frame {kind!r}")
+        want = None if columns is None else frozenset(columns)
+        if want is not None and not want <= set(SCHEMAS[kind]):
+            unknown = sorted(want - set(SCHEMAS[kind]))
+            raise InputError("stats source", f"frame {kind!r} has no column {unknown}")
+        copied = self._copied.get(kind, frozenset())
+        if kind in self._parts and copied is not None and (want is None or not want <= copied):
+            del self._parts[kind]  # copied for fewer columns: copied again, whole
+            want = None
         if kind not in self._parts and kind == "alarm":
             self._copy_alarms()
         if kind not in self._parts:
-            if self.kind == "mcap":
-                self._copy_mcap(kind)
+            if self.kind == "mcap":  # only poses and fixes decode fewer fields
+                self._copy_mcap(kind, want if kind in _JSON_SCHEMA else None)
             else:
                 self._copy_sql(kind)
-        return pl.scan_parquet(self._parts[kind])
+        lf = pl.scan_parquet(self._parts[kind])
+        return lf if columns is None else lf.select(list(columns))
 
 
     def _copy_alarms(self) -> None:
