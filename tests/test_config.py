@@ -148,6 +148,12 @@ BAD = [
     ("locator.nlos_mean_obstructed_s", 0, "locator.nlos_mean_obstructed_s: must be > 0"),
     ("locator.nlos_hypotheses", 2.5, "locator.nlos_hypotheses: expected an integer"),
     ("pose.fit_rms_bad_m", 0.01, "pose.fit_rms_bad_m: must be >= pose.fit_rms_degraded_m"),
+    ("pose.stale_ms", 50.0, r"pose.stale_ms: must be >= pose.max_tag_skew_ms \(100.0\), got 50.0"),
+    ("pose.max_tag_skew_ms", 0, "pose.max_tag_skew_ms: must be > 0"),
+    ("pose.method", "fused", "pose.method: expected one of filter, rigid, paper"),
+    ("locator.queue_size", 0, "locator.queue_size: must be > 0"),
+    ("locator.max_gdop", 0, "locator.max_gdop: must be > 0"),
+    ("site.max_ahead_s", 0, "site.max_ahead_s: must be > 0"),
     ("store.batch_size", 0, "store.batch_size: must be > 0"),
     ("archive.rotate_mb", -1, "archive.rotate_mb: must be > 0"),
     ("plc.endpoint", "http://plc:80", "plc.endpoint: expected opc.tcp://"),
@@ -169,6 +175,46 @@ def test_bad_site_is_a_config_error_naming_the_key(path, value, message):
     with pytest.raises(ConfigError, match=message) as info:
         parse_site(with_change(path, value), "bad.toml")
     assert str(info.value).startswith("bad.toml: ")
+
+
+# issue 25 item 1: what the settings classes of the locator and pose-fusion used to check
+# when the service started is refused when the site file loads, naming the key
+
+
+def test_a_locator_chain_no_service_runs_is_refused_at_load():
+    data = with_change("locator.filter", "none")
+    data["locator"]["coupling"] = "tight"
+    with pytest.raises(ConfigError, match=r"locator.coupling: no chain runs filter 'none' with "
+                       r"coupling 'tight' on sync input") as info:  # fmt: skip
+        parse_site(data, "bad.toml")
+    assert str(info.value).startswith("bad.toml: ")
+    data["locator"]["coupling"] = "auto"  # the snapshot chain
+    assert parse_site(data, "ok.toml").locator.filter == "none"
+
+
+def test_pose_method_paper_needs_tags_e_f_g_at_load():
+    data = with_change("pose.method", "paper")
+    assert parse_site(data, "ok.toml").pose.method == "paper"  # the default site: E, F, G
+    tags = data["machines"][0]["tags"]
+    data["machines"][0]["tags"] = {"H" if k == "G" else k: v for k, v in tags.items()}
+    with pytest.raises(ConfigError, match=r"^bad.toml: pose.method: paper: machines\[0\] \(RH1\) "
+                       r"needs tags E, F, G \(eq. 22-23\), has E, F, H$"):  # fmt: skip
+        parse_site(data, "bad.toml")
+
+
+def test_a_bad_value_in_the_site_file_exits_2_naming_the_key(tmp_path):
+    import subprocess
+    import sys
+
+    text = DEFAULT_TOML.read_text()
+    assert text.count("\n[pose]\n") == 1
+    path = tmp_path / "site.toml"
+    path.write_text(text.replace("\n[pose]\n", "\n[pose]\nstale_ms = 20.0\n"))
+    proc = subprocess.run([sys.executable, "-m", "roadtwin.cli", "service", "pose-fusion",
+                           "--config", str(path)], capture_output=True, text=True, timeout=120,
+                          check=False)  # fmt: skip
+    assert proc.returncode == 2, proc.stderr
+    assert "pose.stale_ms: must be >= pose.max_tag_skew_ms" in proc.stderr
 
 
 def test_the_nlos_prior_reaches_the_locator_bank():

@@ -279,7 +279,7 @@ class LocatorConfig:
     #: How frames couple to the filter (roadtwin.locator.chain.decide_chain, as `roadtwin
     #: locate --coupling`): auto (the mode bank for the MCKF when nlos_modes, else the tight
     #: MC-EKF; loose for the KF), loose (the paper's chain), tight, modes. A combination no
-    #: chain runs is refused when the locator starts (roadtwin.locator.settings).
+    #: chain runs is refused when the site file loads (_locator_chain).
     coupling: Literal["auto", "loose", "tight", "modes"] = "auto"
     #: [locator.nlos]: the bank's prior of the links: mean sojourns clear / obstructed (s), a
     #: new episode's bias N(mean, sigma^2) (m), the extra spread of an obstructed reception
@@ -319,6 +319,10 @@ class LocatorConfig:
     #: solution that must not start a track. No bound along the axis: the machine may stand
     #: beyond the last anchors. 0 = no gate.
     site_margin_m: float = 1.0
+
+
+#: The tags of pose method "paper": its model (eq. 22-23) names them E, F, G, in this order.
+PAPER_TAGS = ("E", "F", "G")
 
 
 @dataclass(frozen=True)
@@ -927,7 +931,38 @@ def _locator(r: _Reader, value: Any) -> LocatorConfig:
     if merged["p_outlier"] >= 1.0:
         raise r.error(nlos_keys["p_outlier"], f"must be < 1, got {merged['p_outlier']!r}")
     r.ident(locator.instance, "locator.instance")
+    _locator_chain(r, locator, "coupling" in table)
     return dataclasses.replace(locator, nlos=NlosModeModel(**merged))
+
+
+def _locator_chain(r: _Reader, locator: LocatorConfig, coupling_given: bool) -> None:
+    """A filter, coupling and NLOS bank no chain of the service runs (its frames are
+    synchronous) is refused at load, naming the key: coupling when the file sets it."""
+    from roadtwin.locator.chain import decide_chain  # not at import: chain imports config
+
+    try:
+        decide_chain(locator.filter, locator.coupling, "sync", locator.nlos_modes)
+    except ConfigError as exc:
+        raise r.error("locator.coupling" if coupling_given else "locator.filter",
+                      str(exc)) from None  # fmt: skip
+
+
+def _pose(r: _Reader, value: Any, machines: tuple[Machine, ...]) -> PoseConfig:
+    pose = r.section(PoseConfig, value, "pose")
+    r.positive(pose, "pose", "max_tag_skew_ms", "stale_ms", "health_interval_s")
+    r.positive(pose, "pose", "fit_rms_degraded_m", "fit_rms_bad_m", "tag_residual_m")
+    r.ident(pose.instance, "pose.instance")
+    if pose.fit_rms_bad_m < pose.fit_rms_degraded_m:
+        raise r.error("pose.fit_rms_bad_m", "must be >= pose.fit_rms_degraded_m")
+    if pose.stale_ms < pose.max_tag_skew_ms:
+        raise r.error("pose.stale_ms", f"must be >= pose.max_tag_skew_ms "
+                      f"({pose.max_tag_skew_ms!r}), got {pose.stale_ms!r}")  # fmt: skip
+    if pose.method == "paper":
+        for i, m in enumerate(machines):
+            if m.tag_ids != PAPER_TAGS:
+                raise r.error("pose.method", f"paper: machines[{i}] ({m.id}) needs tags "
+                              f"E, F, G (eq. 22-23), has {', '.join(m.tag_ids)}")  # fmt: skip
+    return pose
 
 
 def _anchors(r: _Reader, value: Any, coplanar_ok: bool = False) -> tuple[Anchor, ...]:
@@ -1418,12 +1453,7 @@ def parse_site(data: Mapping[str, Any], source: str = "<site>") -> SiteConfig:
 
     locator = _locator(r, data.get("locator"))
 
-    pose = r.section(PoseConfig, data.get("pose"), "pose")
-    r.positive(pose, "pose", "max_tag_skew_ms", "stale_ms", "health_interval_s")
-    r.positive(pose, "pose", "fit_rms_degraded_m", "fit_rms_bad_m", "tag_residual_m")
-    r.ident(pose.instance, "pose.instance")
-    if pose.fit_rms_bad_m < pose.fit_rms_degraded_m:
-        raise r.error("pose.fit_rms_bad_m", "must be >= pose.fit_rms_degraded_m")
+    pose = _pose(r, data.get("pose"), machines)
 
     if "var_dir" in data:
         var_dir = Path(r.convert(str, data["var_dir"], "var_dir"))

@@ -2,7 +2,8 @@
 
 Every tuning default is the site file's ([locator] in roadtwin.config.LocatorConfig); nothing
 here declares a value of its own, so the service, the site file and its documentation cannot
-drift apart.
+drift apart. Nothing is checked here either: the site file's values were when it loaded
+(roadtwin.config._locator, naming the key), and these settings derive from them.
 """
 
 from __future__ import annotations
@@ -12,8 +13,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
-from roadtwin.config import FILTERS, SOLVERS, LocatorConfig, SiteConfig, SiteSection
-from roadtwin.errors import ConfigError
+from roadtwin.config import LocatorConfig, SiteConfig, SiteSection
 from roadtwin.geometry.nlos_modes import NlosModeModel
 from roadtwin.locator.chain import Chain, decide_chain
 from roadtwin.locator.snapshot import RoadwayGate, SiteBand, site_band
@@ -56,27 +56,9 @@ class LocatorSettings:
     max_ahead_s: float = SiteSection.max_ahead_s
 
     def __post_init__(self) -> None:
-        if self.solver not in SOLVERS:
-            raise ConfigError(f"locator.solver: {self.solver!r} not one of {', '.join(SOLVERS)}")
-        if self.filter not in FILTERS:
-            raise ConfigError(f"locator.filter: {self.filter!r} not one of {', '.join(FILTERS)}")
-        if self.anchor_positions_m.shape != (len(self.anchor_ids), 3):
-            raise ConfigError("locator: anchor positions must be (M, 3) for the M anchor ids")
-        for name in (
-            "sigma_toa_m",
-            "mckf_sigma",
-            "speed_sigma_mps",
-            "batch_ms",
-            "health_interval_s",
-            "max_silence_s",
-            "max_gdop",
-            "max_ahead_s",
-        ):
-            if not getattr(self, name) > 0:
-                raise ConfigError(f"locator.{name} must be > 0")
-        if self.queue_size < 1:
-            raise ConfigError("locator.queue_size must be >= 1")
-        self.chain()  # a combination no chain runs is refused here
+        # the chain is derived once: decide_chain raises for a combination no chain runs
+        # (settings built without a site file: tests, tools; a site file's was refused at load)
+        self.chain()
 
     def chain(self) -> Chain:
         """The chain of the service's frames (roadtwin.locator.chain.decide_chain)."""

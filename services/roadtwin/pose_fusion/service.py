@@ -52,7 +52,7 @@ from numpy.typing import NDArray
 
 from roadtwin import keys
 from roadtwin.config import PoseConfig, SiteSection
-from roadtwin.errors import ConfigError, RoadtwinError
+from roadtwin.errors import RoadtwinError
 from roadtwin.geometry.pose import (
     MIN_TAGS,
     flag_bad_tags,
@@ -80,7 +80,6 @@ _log = logging.getLogger(__name__)
 FloatArray = NDArray[np.float64]
 
 SERVICE = "pose-fusion"
-METHODS = ("filter", "rigid", "paper")
 #: Nanoseconds per millisecond.
 NS_PER_MS = 1_000_000
 #: Fixes waiting for the loop; beyond this they are dropped and counted (a few seconds of a
@@ -97,8 +96,6 @@ MAX_WAIT_S = 0.5
 STOP_DRAIN_S = 0.5
 #: Messages handled between two looks at the stop (a slice of a batch).
 STOP_SLICE = 30
-#: The paper's model (eq. 22-23) names its tags E, F, G.
-PAPER_TAGS = ("E", "F", "G")
 
 #: A tag whose track restarted within this time (s) is on a new track: an epoch that fits such
 #: tags together with tags not restarted as recently, and disagrees (rms > fit_rms_bad_m), is a
@@ -147,7 +144,11 @@ class MachineBody:
 
 @dataclass(frozen=True, eq=False)
 class PoseSettings:
-    """Everything the service needs; every default is [pose]'s (roadtwin.config.PoseConfig)."""
+    """Everything the service needs; every default is [pose]'s (roadtwin.config.PoseConfig).
+
+    Nothing is checked here: the site file's values were when it loaded (config._pose: the
+    method's tags, stale_ms >= max_tag_skew_ms > 0, ...); :func:`settings_from_site` derives
+    these from them."""
 
     site: str
     machines: tuple[MachineBody, ...]
@@ -161,16 +162,6 @@ class PoseSettings:
     instance: str = _POSE.instance
     #: Fixes dated further ahead of this host's clock are refused ([site] max_ahead_s).
     max_ahead_s: float = SiteSection.max_ahead_s
-
-    def __post_init__(self) -> None:
-        if self.method not in METHODS:
-            raise ConfigError(f"pose.method: {self.method!r} not one of {', '.join(METHODS)}")
-        if self.method == "paper":
-            for m in self.machines:
-                if m.tags != PAPER_TAGS:
-                    raise ConfigError(f"pose.method paper: machine {m.id} needs tags E, F, G")
-        if not self.stale_ms >= self.max_tag_skew_ms > 0:
-            raise ConfigError("pose: need stale_ms >= max_tag_skew_ms > 0")
 
 
 def settings_from_site(site_config: SiteConfig) -> PoseSettings:
