@@ -10,29 +10,16 @@ from pathlib import Path
 import pytest
 from mcap.reader import make_reader
 
-from roadtwin.mcap_scan import ScanReport, scan_ndjson, scan_payloads
+from roadtwin.mcap_scan import ScanReport, scan_payloads
 from test_archive import mcap_messages, stream, write_all
 
 SCHEMAS = ["roadtwin.MachinePose", "roadtwin.TagFix", "roadtwin.PlcSample"]
 
 
-#: The two scans: payloads one by one, or joined as NDJSON lines (a JSON payload holds no
-#: newline, so the lines split back into the payloads).
-HOW = ["payloads", "ndjson"]
-
-
-def scanned(
-    path: Path, batch: int = 200_000, how: str = "payloads"
-) -> tuple[dict[str, list[bytes]], ScanReport]:
-    """Payloads per schema from scan_payloads, or from scan_ndjson's lines."""
+def scanned(path: Path, batch: int = 200_000) -> tuple[dict[str, list[bytes]], ScanReport]:
+    """Payloads per schema from scan_payloads."""
     report = ScanReport()
     out: dict[str, list[bytes]] = {s: [] for s in SCHEMAS}
-    if how == "ndjson":
-        for name, lines, n in scan_ndjson([path], SCHEMAS, batch=batch, report=report):
-            got = lines.split(b"\n")
-            assert len(got) == n
-            out[name] += got
-        return out, report
     for name, payloads in scan_payloads([path], SCHEMAS, batch=batch, report=report):
         out[name] += [bytes(p) for p in payloads]
     return out, report
@@ -46,20 +33,18 @@ def expected(path: Path, keep=lambda rec: True) -> dict[str, list[bytes]]:
     return out
 
 
-@pytest.mark.parametrize("how", HOW)
 @pytest.mark.parametrize("batch", [7, 200_000])
-def test_payloads_equal_mcaps_reader(tmp_path: Path, batch: int, how: str) -> None:
+def test_payloads_equal_mcaps_reader(tmp_path: Path, batch: int) -> None:
     """Many small chunks, the Foxglove channels beside."""
     (path,) = write_all(tmp_path, stream(900), chunk_size=3000).files
-    got, report = scanned(path, batch, how)
+    got, report = scanned(path, batch)
     want = expected(path)
     assert all(want[s] for s in SCHEMAS)
     assert got == want
     assert report.messages == sum(len(v) for v in want.values()) and not report.damaged
 
 
-@pytest.mark.parametrize("how", HOW)
-def test_file_cut_inside_a_chunk(tmp_path: Path, how: str) -> None:
+def test_file_cut_inside_a_chunk(tmp_path: Path) -> None:
     (full,) = write_all(tmp_path / "full", stream(600), chunk_size=4000).files
     with open(full, "rb") as fh:
         chunks = sorted(make_reader(fh).get_summary().chunk_indexes,
@@ -67,13 +52,12 @@ def test_file_cut_inside_a_chunk(tmp_path: Path, how: str) -> None:
     cut = tmp_path / "cut.mcap"
     shutil.copyfile(full, cut)
     os.truncate(cut, chunks[-2].chunk_start_offset + chunks[-2].chunk_length // 2)
-    got, report = scanned(cut, how=how)
+    got, report = scanned(cut)
     assert got == expected(full, lambda rec: rec.log_time <= chunks[-3].message_end_time)
     assert len(report.damaged) == 1 and report.damaged[0].startswith("cut.mcap")
 
 
-@pytest.mark.parametrize("how", HOW)
-def test_record_overrunning_its_chunk(tmp_path: Path, how: str) -> None:
+def test_record_overrunning_its_chunk(tmp_path: Path) -> None:
     """A message whose length runs past its chunk: the messages before it are kept, the
     file is reported damaged, nothing after it is read."""
     (path,) = write_all(tmp_path, stream(400), chunk_size=4000, compression="none").files
@@ -83,7 +67,7 @@ def test_record_overrunning_its_chunk(tmp_path: Path, how: str) -> None:
     at = data.index(victim)
     data[at - 30 : at - 22] = (2**40).to_bytes(8, "little")  # the record's length field
     path.write_bytes(bytes(data))
-    got, report = scanned(path, how=how)
+    got, report = scanned(path)
     cut = {s: [p for p in full[s] if data.index(p) < at] for s in SCHEMAS}
     assert got == cut and len(got["roadtwin.TagFix"]) == 20
     assert len(report.damaged) == 1 and report.damaged[0].startswith(path.name)

@@ -484,7 +484,7 @@ class Source:
             self._write_parts(kind, _mcap_commands(reader, self._keep_msg))
             return
         from roadtwin.archive.reader import archive_files
-        from roadtwin.mcap_scan import ScanReport, scan_ndjson, scan_payloads
+        from roadtwin.mcap_scan import ScanReport, scan_payloads
 
         want = _MCAP_SCHEMA[kind]
         report = ScanReport()
@@ -499,9 +499,9 @@ class Source:
             # a batch is decoded (polars: without the GIL) while the next one is scanned
             with ThreadPoolExecutor(max_workers=1) as pool:
                 pending = None
-                for _name, lines, _n in scan_ndjson(files, [want], batch=self.batch_rows,
-                                                    report=report):  # fmt: skip
-                    job = pool.submit(self._json_frame, kind, lines, columns)
+                for _name, payloads in scan_payloads(files, [want], batch=self.batch_rows,
+                                                     report=report):  # fmt: skip
+                    job = pool.submit(self._json_frame, kind, b"\n".join(payloads), columns)
                     if pending is not None:
                         yield pending.result()
                     pending = job
