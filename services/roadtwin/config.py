@@ -276,7 +276,7 @@ class LocatorConfig:
     #: MCKF: frames go through the NLOS mode bank (per-link clear/obstructed hypotheses with
     #: link bias states, roadtwin.geometry.nlos_modes); false: the single-hypothesis chain.
     nlos_modes: bool = True
-    #: How frames couple to the filter (roadtwin.locator.chain.decide_chain, as `roadtwin
+    #: How frames couple to the filter (roadtwin.chains.decide_chain, as `roadtwin
     #: locate --coupling`): auto (the mode bank for the MCKF when nlos_modes, else the tight
     #: MC-EKF; loose for the KF), loose (the paper's chain), tight, modes. A combination no
     #: chain runs is refused when the site file loads (_locator_chain).
@@ -938,7 +938,7 @@ def _locator(r: _Reader, value: Any) -> LocatorConfig:
 def _locator_chain(r: _Reader, locator: LocatorConfig, coupling_given: bool) -> None:
     """A filter, coupling and NLOS bank no chain of the service runs (its frames are
     synchronous) is refused at load, naming the key: coupling when the file sets it."""
-    from roadtwin.locator.chain import decide_chain  # not at import: chain imports config
+    from roadtwin.chains import decide_chain  # not at import: chains imports config
 
     try:
         decide_chain(locator.filter, locator.coupling, "sync", locator.nlos_modes)
