@@ -163,6 +163,7 @@ def scan_payloads(
                 yield name, items
                 out[name] = []
 
+    held = 0  # payloads in ``out``
     for path in map(Path, files):
         report.files += 1
         state = _FileScan(want)
@@ -198,15 +199,20 @@ def scan_payloads(
                         if dstart + n > off:
                             raise _TruncatedError
                         inner = _decompress(comp, buf[dstart : dstart + n], usize)
-                        report.messages += state.records(inner, out)
+                        kept = state.records(inner, out)
+                        report.messages += kept
+                        held += kept
                     elif op == _OP_SCHEMA:
                         state.schema(bytes(buf[body:off]), 0)
                     elif op == _OP_CHANNEL:
                         state.channel(bytes(buf[body:off]), 0)
                     elif op == _OP_MESSAGE:
-                        report.messages += state.records(bytes(buf[body - 9 : off]), out)
-                    if sum(len(v) for v in out.values()) >= batch:
+                        kept = state.records(bytes(buf[body - 9 : off]), out)
+                        report.messages += kept
+                        held += kept
+                    if held >= batch:  # a count, not a sum over the lists at every record
                         yield from flush()
+                        held = 0
             except (_TruncatedError, struct.error, ValueError, RuntimeError,
                     zstandard.ZstdError) as exc:  # fmt: skip
                 report.damaged.append(f"{path.name}: {type(exc).__name__} {exc}".strip())
