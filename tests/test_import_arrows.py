@@ -39,11 +39,10 @@ FRONT_ENDS = frozenset({"cli"})
 KNOWN_ARROWS: frozenset[tuple[str, str]] = frozenset()
 #: Arrows from shared code (a library, a shared home or a root module) into a service folder
 #: left today (docs/architecture.md, "What is left"): the offline evaluation runs the locator's
-#: and pose fusion's batch chains and the simulated PLC's defaults; the simulator's plc.csv is
-#: the simulated PLC's model (plc/dynamics.py). A new arrow fails the test; so does one of these
-#: once it is gone (delete it here).
+#: and pose fusion's batch chains. A new arrow fails the test; so does one of these once it is
+#: gone (delete it here).
 KNOWN_SHARED_ARROWS: frozenset[tuple[str, str]] = frozenset({
-    ("evaluate", "locator"), ("evaluate", "plc"), ("evaluate", "pose_fusion"), ("sim", "plc"),
+    ("evaluate", "locator"), ("evaluate", "pose_fusion"),
 })  # fmt: skip
 #: Arrows issue 25 removed: they must not come back.
 REMOVED = {

@@ -10,10 +10,10 @@ from roadtwin.formats import TdoaTable
 from roadtwin.geometry.machine_filter import FilterParams, MachinePoseFilter, UwbFrames
 from roadtwin.geometry.plc_screen import JUMP_HOLD_S, PlcScreen
 from roadtwin.geometry.pose import rigid_fit
-from roadtwin.plc.dynamics import DEFAULT_PARAMS, working_data
 from roadtwin.pose_fusion.filter_batch import PlcRows, _epochs, filter_poses
 from roadtwin.sim.channel import ChannelConfig
 from roadtwin.sim.generate import simulate, sync_frames
+from roadtwin.sim.machine_dynamics import DEFAULT_PARAMS, working_data
 from roadtwin.sim.site import PAPER_ROADWAY, paper_lab
 
 #: The paper lab as a roadway: floor z = 0 along x, 3 m wide and high (the room).
@@ -31,7 +31,7 @@ def lab_sim(duration_s: float, seed: int, cfg: ChannelConfig):
 
 
 def plc_rows(sc, duration_s: float, seed: int, bias_deg=(0.0, 0.0), until_s=None) -> PlcRows:
-    """The simulated PLC (plc.dynamics) at 10 Hz, 50 ms after the blinks; bias added."""
+    """The simulated PLC (sim.machine_dynamics) at 10 Hz, 50 ms after the blinks; bias added."""
     t = np.arange(0.05, duration_s if until_s is None else until_s, 0.1)
     wd = working_data(np.round(t * 1e9).astype(np.int64), 0, duration_s + 1,
                       sc.machines[0].trajectory, seed=seed)  # fmt: skip

@@ -23,9 +23,9 @@ from plc_fixtures import (
     with_sim,
 )
 from roadtwin.plc.client import PlcClient, PlcError
-from roadtwin.plc.dynamics import working_data
 from roadtwin.plc.sim_server import PlcSim
 from roadtwin.plc_variables import VARIABLES, vendor_numeric_id
+from roadtwin.sim.machine_dynamics import working_data
 
 pytestmark = pytest.mark.integration
 

@@ -294,8 +294,8 @@ def score_filter(
     scored against the truth after SETTLE_S. params: the filter's tuning (its defaults when
     None), with sigma_toa_m set to ``sigma_toa_m``."""
     from roadtwin.geometry.machine_filter import FilterParams
-    from roadtwin.plc.dynamics import DEFAULT_PARAMS
     from roadtwin.pose_fusion.filter_batch import filter_poses
+    from roadtwin.sim.machine_dynamics import DEFAULT_PARAMS
 
     machine = sim.scenario.machines[0]
     body = {k: np.asarray(v, dtype=float) for k, v in machine.tags.items()}

@@ -128,7 +128,7 @@ LABELS: dict[str, str] = {
     "stop_cutting": "Stop-cutting request", "fault_ack": "Fault acknowledge request",
 }  # fmt: skip
 #: Alarm limits of the simulated machine (normal running stays below: pressure <= 20.3 MPa,
-#: oil <= 52.5 degC in roadtwin.plc.dynamics).
+#: oil <= 52.5 degC in roadtwin.sim.machine_dynamics).
 HYDRAULIC_PRESSURE_HIGH_MPA = 28.0
 OIL_TEMPERATURE_HIGH_C = 65.0
 

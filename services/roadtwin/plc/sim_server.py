@@ -4,7 +4,7 @@
 site with the variables of :mod:`roadtwin.plc_variables` (engineering units as
 ``EUInformation`` and ``EURange`` properties, OPC UA Part 8), in the ``default`` or the
 ``vendor`` layout. Every ``update_interval_ms`` (the PLC scan) it evaluates
-:func:`roadtwin.plc.dynamics.working_data` at the scan time t (Unix ns, a multiple of the
+:func:`roadtwin.sim.machine_dynamics.working_data` at the scan time t (Unix ns, a multiple of the
 interval) for each machine, on the trajectory of the live UWB simulator
 (``roadtwin.sim.live.scenario_for_site``) with lap time ``(t - start) mod lap``, and writes the
 values with SourceTimestamp = t. ``start`` is ``[plc.sim] start_unix_ns``, else
@@ -46,7 +46,6 @@ from asyncua.server.address_space import NodeData
 from roadtwin import plc_variables as pv
 from roadtwin.config import SiteConfig
 from roadtwin.errors import ConfigError
-from roadtwin.plc.dynamics import DEFAULT_PARAMS, DynamicsParams, working_data
 from roadtwin.plc.security import (
     RoleRuleset,
     UsersManager,
@@ -57,6 +56,7 @@ from roadtwin.plc.security import (
     trust_validator,
 )
 from roadtwin.services import WorkerGuard, stop_on_signals
+from roadtwin.sim.machine_dynamics import DEFAULT_PARAMS, DynamicsParams, working_data
 from roadtwin.sim.trajectory import Trajectory
 
 _log = logging.getLogger(__name__)

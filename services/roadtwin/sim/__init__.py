@@ -1,4 +1,5 @@
-"""Seeded site simulator: site model, trajectories, UWB channel, receive records, TDOA streams."""
+"""Seeded site simulator: site model, trajectories, UWB channel, receive records, TDOA streams,
+the machine PLC's working data (machine_dynamics)."""
 
 from roadtwin.sim.channel import SPEED_OF_LIGHT_MPS, ChannelConfig
 from roadtwin.sim.files import simulate_to_dir, write_scenario_files

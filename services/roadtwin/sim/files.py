@@ -9,10 +9,11 @@ truth_fixes.csv   t,tag,x,y,z                                  (every blink of e
 truth_pose.csv    t,x,y,z,heading_deg,pitch_deg,roll_deg       (the selected machine)
 plc.csv           t,name,value                                 (its PLC: inclinometer, tracks)
 
-plc.csv is what the machine's PLC reports (`roadtwin.plc.dynamics.working_data`, the model of
-plc-sim): the inclinometer reads the true pitch and roll plus its bias and white noise, the
-crawler speeds are the truth's advance and yaw rate (v -/+ omega B / 2), sampled at
-PLC_RATE_HZ from PLC_OFFSET_S on (between the blinks, on the same clock as tdoa.csv).
+plc.csv is what the machine's PLC reports (`roadtwin.sim.machine_dynamics.working_data`, the
+model plc-sim serves too): the inclinometer reads the true pitch and roll plus its bias and
+white noise, the crawler speeds are the truth's advance and yaw rate (v -/+ omega B / 2),
+sampled at PLC_RATE_HZ from PLC_OFFSET_S on (between the blinks, on the same clock as
+tdoa.csv).
 """
 
 from __future__ import annotations
@@ -191,7 +192,7 @@ def body_options(sc: Scenario, mach: Machine) -> dict[str, float]:
     """BODY.json's track_gauge_m (the simulated PLC's) and origin_height_m: the machine
     centre's height over the floor at the start (the scenario's roadway floor where it has
     one, else z = 0, the floor of the built-in scenarios)."""
-    from roadtwin.plc.dynamics import DEFAULT_PARAMS
+    from roadtwin.sim.machine_dynamics import DEFAULT_PARAMS
 
     if mach.origin_height_m is not None:  # a machine the scenario stands on its floor
         return {"track_gauge_m": DEFAULT_PARAMS.track_gauge_m,
@@ -209,7 +210,7 @@ def body_options(sc: Scenario, mach: Machine) -> dict[str, float]:
 
 def simulated_plc(mach: Machine, duration_s: float, seed: int) -> tuple[NDArray, dict[str, NDArray]]:
     """(t_s (S,), {name: values (S,)}) of the machine's simulated PLC (module docstring)."""
-    from roadtwin.plc.dynamics import working_data
+    from roadtwin.sim.machine_dynamics import working_data
 
     t = np.arange(PLC_OFFSET_S, duration_s, 1.0 / PLC_RATE_HZ)
     t_ns = np.round(t * 1e9).astype(np.int64)

@@ -423,7 +423,7 @@ def main(
                 speed=speed,
                 channel=ch,
                 on_truth=publisher,
-                align_laps=True,  # the laps of plc-sim (roadtwin.plc.dynamics)
+                align_laps=True,  # the laps of plc-sim (roadtwin.sim.machine_dynamics)
             )
             _log.info(
                 "sim-anchors: stopped after %d laps, %d blinks, %d datagrams, %d truth poses "

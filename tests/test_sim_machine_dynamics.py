@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from roadtwin import plc_variables as pv
-from roadtwin.plc import dynamics as d
 from roadtwin.plc import security as sec
+from roadtwin.sim import machine_dynamics as d
 from roadtwin.sim.site import paper_lab
 
 START = 1_765_620_000_000_000_000
