@@ -31,7 +31,7 @@ from mcap.records import Attachment, Channel, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 
-from roadtwin.archive_format.reader import _TAIL_ERRORS
+from roadtwin.archive_format.reader import TAIL_ERRORS
 
 _log = logging.getLogger(__name__)
 
@@ -80,7 +80,7 @@ def _records(fh: IO[bytes]) -> Iterator[object]:
             yield next(records)
         except StopIteration:
             return
-        except _TAIL_ERRORS:
+        except TAIL_ERRORS:
             return
 
 

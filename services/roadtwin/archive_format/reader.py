@@ -44,7 +44,8 @@ from roadtwin.formats import AnchorSet, FixTable, TdoaTable
 
 #: What a damaged tail of a file raises inside mcap's reader: a short read (EndOfFile, a
 #: McapError), a cut fixed-size field (struct.error), a broken zstd frame, a cut UTF-8 string.
-_TAIL_ERRORS: tuple[type[BaseException], ...] = (
+#: Public: the archiver's repair (roadtwin.archive.repair) stops at the same damaged tail.
+TAIL_ERRORS: tuple[type[BaseException], ...] = (
     McapError,
     struct.error,
     zstandard.ZstdError,
@@ -54,7 +55,7 @@ _TAIL_ERRORS: tuple[type[BaseException], ...] = (
 try:  # lz4 is optional in mcap; its frame errors are RuntimeErrors
     import lz4.frame  # noqa: F401
 
-    _TAIL_ERRORS = (*_TAIL_ERRORS, RuntimeError)
+    TAIL_ERRORS = (*TAIL_ERRORS, RuntimeError)
 except ImportError:  # pragma: no cover - depends on the installation
     pass
 
@@ -155,7 +156,7 @@ def iter_file(
                 record = next(records)
             except StopIteration:
                 break
-            except _TAIL_ERRORS as exc:
+            except TAIL_ERRORS as exc:
                 report.unread_bytes = size - good_end
                 if report.unread_bytes == 0:  # cut cleanly between records (killed writer)
                     report.error = "no footer"
@@ -237,7 +238,7 @@ def _stream_records(path: str | os.PathLike[str]) -> Iterator[object]:
         while True:
             try:
                 record = next(records)
-            except (StopIteration, *_TAIL_ERRORS):
+            except (StopIteration, *TAIL_ERRORS):
                 return
             yield record
 
