@@ -28,22 +28,23 @@ SHARED_FOLDERS = frozenset({"archive_format", "bus", "commands", "security", "st
 #: provisions and starts the services, so it may import them; no service imports it.
 LAUNCHER_FOLDERS = frozenset({"up"})
 
-#: The modules at the package root that front services and may import them (the command line;
-#: the launcher's folder is in LAUNCHER_FOLDERS). Every other module outside the service folders
-#: is shared code: it imports no service folder.
-FRONT_ENDS = frozenset({"cli"})
+#: The modules at the package root that front services and may import them (the launcher's
+#: folder is in LAUNCHER_FOLDERS): the command line, and `roadtwin evaluate`, which composes the
+#: locator's and pose fusion's offline batch chains over a simulated site as `roadtwin locate`
+#: and `roadtwin pose` (cli.py) do over files. What it runs is those services' own logic, so it
+#: is not moved out of them; like cli.py, no service, library or shared code imports it. Every
+#: other module outside the service folders is shared code: it imports no service folder.
+FRONT_ENDS = frozenset({"cli", "evaluate"})
 
 #: The arrows left today: none since issue 25 moved the shared code to neutral homes
 #: (docs/architecture.md, "Layout"). A new arrow fails the test; should one ever have to be
 #: tolerated for a while, list it here (and it fails the test once it is gone).
 KNOWN_ARROWS: frozenset[tuple[str, str]] = frozenset()
 #: Arrows from shared code (a library, a shared home or a root module) into a service folder
-#: left today (docs/architecture.md, "What is left"): the offline evaluation runs the locator's
-#: and pose fusion's batch chains. A new arrow fails the test; so does one of these once it is
-#: gone (delete it here).
-KNOWN_SHARED_ARROWS: frozenset[tuple[str, str]] = frozenset({
-    ("evaluate", "locator"), ("evaluate", "pose_fusion"),
-})  # fmt: skip
+#: left today: none since session 12 moved the simulated PLC's model to sim/machine_dynamics.py
+#: (docs/architecture.md, "What is left"). A new arrow fails the test; should one ever have to
+#: be tolerated for a while, list it here (and it fails the test once it is gone).
+KNOWN_SHARED_ARROWS: frozenset[tuple[str, str]] = frozenset()
 #: Arrows issue 25 removed: they must not come back.
 REMOVED = {
     ("dashboard", "plc.security"): "roadtwin.security.passwords",
@@ -130,11 +131,40 @@ def test_no_shared_code_imports_a_service() -> None:
     assert not gone, f"arrows gone: delete them from KNOWN_SHARED_ARROWS: {sorted(gone)}"
 
 
-def test_no_service_imports_the_launcher() -> None:
+def _unit(path: Path) -> str:
+    """The folder of a package file, or the stem of a root module."""
+    rel = path.relative_to(PKG)
+    return rel.parts[0] if len(rel.parts) > 1 else rel.stem
+
+
+def test_no_service_imports_the_launcher_or_a_front_end() -> None:
+    """Nothing but the launcher and the front ends imports the launcher or a front end: a
+    service, a library, a shared home or a shared root module that did would import every
+    service through it."""
+    fronts = LAUNCHER_FOLDERS | FRONT_ENDS
     back = [f"{path.relative_to(PKG)} imports {name}" for path in sorted(PKG.rglob("*.py"))
-            if path.relative_to(PKG).parts[0] in SERVICE_FOLDERS | LIBRARY_FOLDERS | SHARED_FOLDERS
-            for name in _imports(path) if name.split(".")[:2] == ["roadtwin", "up"]]  # fmt: skip
+            if _unit(path) not in fronts
+            for name in _imports(path)
+            if name.split(".")[0] == "roadtwin" and len(name.split(".")) > 1
+            and name.split(".")[1] in fronts]  # fmt: skip
     assert not back, back
+
+
+def test_no_private_name_crosses_a_folder() -> None:
+    """A name with a leading underscore is its folder's (or root module's) own: code elsewhere
+    in the package imports a public one (archive/repair.py: the reader's TAIL_ERRORS)."""
+    crossing = []
+    for path in sorted(PKG.rglob("*.py")):
+        for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
+            if not (isinstance(node, ast.ImportFrom) and node.module and node.level == 0):
+                continue
+            parts = node.module.split(".")
+            if parts[0] != "roadtwin" or len(parts) < 2 or parts[1] == _unit(path):
+                continue
+            crossing += [f"{path.relative_to(PKG)} imports {node.module}.{a.name}"
+                         for a in node.names
+                         if a.name.startswith("_") and not a.name.startswith("__")]  # fmt: skip
+    assert not crossing, crossing
 
 
 def test_the_removed_arrows_stay_removed() -> None:
