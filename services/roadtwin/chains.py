@@ -3,7 +3,7 @@
 Neutral (no service imports it from another): `roadtwin locate` (locator/batch.py), the locator
 service (locator/settings.py) and the site file's reader (config.py, which refuses a
 combination no chain runs when the site loads) all decide here. A combination the table does
-not list is an error (ConfigError), never a silent fallback; tests/test_chain.py holds the
+not list is an error (ConfigError), never a silent fallback; tests/test_chains.py holds the
 table:
 
 | filter | coupling | input | chain            | what runs                                           |

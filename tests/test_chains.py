@@ -1,11 +1,13 @@
-"""The one decision of which filter chain runs (roadtwin.locator.chain), for `roadtwin locate`
-and the locator service alike: the table, the errors, and that both paths take it."""
+"""The one decision of which filter chain runs (roadtwin.chains; locator/chain.py builds it), for
+`roadtwin locate` and the locator service alike: the table, the errors, and that both paths
+take it."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
+from roadtwin.chains import decide_chain
 from roadtwin.errors import ConfigError
 from roadtwin.evaluate import anchor_set, tdoa_table
 from roadtwin.locator.batch import LocateOptions, locate_table
@@ -14,7 +16,6 @@ from roadtwin.locator.chain import (
     ModesFilter,
     PairsFilter,
     TightFilter,
-    decide_chain,
     make_filter,
 )
 from roadtwin.locator.service import LocatorCore
