@@ -21,7 +21,7 @@ from pathlib import Path
 
 import pytest
 
-from netutil import wait_until
+from netutil import until, wait_until
 from roadtwin.bus import Bus
 from roadtwin.config import load_site
 from roadtwin.locator.shard import locator_plan
@@ -73,6 +73,7 @@ class Sink:
         self.fixes: list[TagFix] = []
         self.frames: list[TdoaFrame] = []
         self.health: dict[tuple[str, str], Health] = {}
+        self.reports: dict[tuple[str, str], list[dict[str, int]]] = {}
 
     def __call__(self, _key: str, msg: Message) -> None:
         with self.lock:
@@ -82,11 +83,27 @@ class Sink:
                 self.frames.append(msg)
             elif isinstance(msg, Health):
                 self.health[(msg.service, msg.instance)] = msg
+                self.reports.setdefault((msg.service, msg.instance), []).append(msg.counters)
 
     def counter(self, service: str, instance: str, name: str) -> int:
         with self.lock:
             h = self.health.get((service, instance))
             return -1 if h is None else int(h.counters.get(name, -1))
+
+    def settled(self, service: str, instances: list[str], name: str) -> Callable[[], bool]:
+        """A predicate: from now on, every instance has sent two Health reports in a row with
+        the same counter ``name``: it stopped moving, the work it counts is done (and what it
+        published before that Health has arrived)."""
+        with self.lock:
+            start = {i: len(self.reports.get((service, i), [])) for i in instances}
+
+        def done() -> bool:
+            with self.lock:
+                seen = {i: self.reports.get((service, i), [])[start[i]:] for i in instances}
+            return all(len(r) >= 2 and name in r[-1] and r[-1][name] == r[-2].get(name)
+                       for r in seen.values())  # fmt: skip
+
+        return done
 
 
 def _send(site_path: Path, scenario: Scenario, seconds: float, stop: threading.Event | None = None,
@@ -144,7 +161,9 @@ def test_two_locators_own_disjoint_tags_and_every_fix_arrives_once(tmp_path: Pat
                     return [f for f in sink.fixes if f.seq >= MEASURED_SEQ]
 
             assert wait_until(lambda: len(measured()) >= 0.95 * blinks, WAIT_S), len(measured())
-            time.sleep(1.0)  # anything duplicated would have arrived by now
+            # the locators are done: anything duplicated was published, and has arrived
+            until(sink.settled("locator", ["shard0", "shard1"], "fixes_published"),
+                  "the locators' fixes_published never stopped moving", WAIT_S)  # fmt: skip
             published = [sink.counter("locator", f"shard{i}", "fixes_published") for i in range(2)]
             conflicts = [sink.counter("locator", f"shard{i}", "shard_conflicts") for i in range(2)]
         assert stack.stop(), [(p.name, p.popen.returncode, p.killed) for p in stack.procs]
@@ -207,7 +226,8 @@ def test_ingest_on_two_processes_loses_nothing(tmp_path: Path) -> None:
         with Bus(site.bus).open() as bus:
             bus.subscribe("roadtwin/cap/**", sink)
             _warm_up(site_path, sc, lambda: {f.tag for f in list(sink.frames)})
-            time.sleep(1.0)
+            until(sink.settled("uwb-ingest", ["shard0", "shard1"], "datagrams_received"),
+                  "the warm-up's datagrams were never all counted", WAIT_S)  # fmt: skip
             before = sum(max(sink.counter("uwb-ingest", f"shard{i}", "datagrams_received"), 0)
                          for i in range(2))  # fmt: skip
             load, sent = _send(site_path, sc, 3.0, seq_offset=MEASURED_SEQ)
@@ -219,7 +239,9 @@ def test_ingest_on_two_processes_loses_nothing(tmp_path: Path) -> None:
                     return [f for f in sink.frames if f.seq >= MEASURED_SEQ]
 
             assert wait_until(lambda: len(measured()) >= blinks, WAIT_S), (len(measured()), blinks)
-            time.sleep(1.0)
+            # the shards are done: a frame emitted twice was emitted, and has arrived
+            until(sink.settled("uwb-ingest", ["shard0", "shard1"], "frames_emitted"),
+                  "the ingest shards' frames_emitted never stopped moving", WAIT_S)  # fmt: skip
 
             def settled() -> bool:
                 return sum(max(sink.counter("uwb-ingest", f"shard{i}", "datagrams_received"), 0)
