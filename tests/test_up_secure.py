@@ -7,12 +7,14 @@ from the anchors to the poses; what the policy does not grant (a viewer's pose) 
 
 from __future__ import annotations
 
+import sqlite3
 import time
 from pathlib import Path
 
 import pytest
 
 from helpers import up_site
+from netutil import until
 from roadtwin import keys
 from roadtwin.bus import Bus, acl, status
 from roadtwin.messages import MachinePose
@@ -21,6 +23,19 @@ from roadtwin.up import Stack, resolve_site, site_services
 pytestmark = pytest.mark.integration
 
 LIVENESS_S = 30.0  # bound for the stack to come up and data to flow, not a speed assertion
+
+
+def _poses_after(db_path: str, t_ns: int) -> int:
+    """How many poses measured after t_ns the store has written (0 while it holds a lock)."""
+    try:
+        db = sqlite3.connect(db_path, timeout=1.0)
+        try:
+            (n,) = db.execute("SELECT COUNT(*) FROM machine_pose WHERE t_ns > ?", (t_ns,)).fetchone()
+        finally:
+            db.close()
+    except sqlite3.OperationalError:
+        return 0
+    return int(n)
 
 
 def test_secured_stack_passes_the_generated_policy(tmp_path: Path) -> None:
@@ -54,13 +69,15 @@ def test_secured_stack_passes_the_generated_policy(tmp_path: Path) -> None:
             for kind in (keys.KIND_FIX, keys.KIND_POSE, keys.KIND_TDOA, keys.KIND_PLC):
                 replies = viewer.get(keys.kind_wildcard(site.name, kind), timeout_s=3.0)
                 assert [r for r in replies if r.msg is not None], f"no latest {kind}"
-            viewer.put(MachinePose(site=site.name, machine="RH1", t_ns=time.time_ns(),
+            fake_ns = time.time_ns()
+            viewer.put(MachinePose(site=site.name, machine="RH1", t_ns=fake_ns,
                                    x_m=999.0, y_m=0.0, z_m=0.0, heading_deg=0.0, pitch_deg=0.0,
                                    roll_deg=0.0, fit_rms_m=0.0, tags=["E", "F", "G"],
                                    quality="ok"))  # fmt: skip
-            time.sleep(1.0)
-    import sqlite3
-
+            # the store has written poses measured after the viewer's: had the router let the
+            # viewer's through, the store would hold it by now
+            until(lambda: _poses_after(site.store.sqlite_path, fake_ns) > 0,
+                  "the store wrote no pose measured after the viewer's", LIVENESS_S)  # fmt: skip
     db = sqlite3.connect(site.store.sqlite_path)
     try:
         (n_pose,) = db.execute("SELECT COUNT(*) FROM machine_pose").fetchone()
