@@ -25,6 +25,7 @@ from typing import Any
 import pytest
 
 from dashboard_fixtures import WAIT_S, DashRig, pose
+from netutil import until
 from roadtwin.dashboard.alarms import read_events
 from roadtwin.plc.sim_server import SIM_ALARMS
 from test_dashboard_browser import (
@@ -280,12 +281,14 @@ def test_each_simulated_alarm_is_shown_acknowledged_and_audited(lab: DashRig, br
     def stored() -> list[dict[str, Any]]:
         return read_events(lab.site.store.sqlite_path)
 
-    deadline = time.monotonic() + WAIT_S
-    while time.monotonic() < deadline:
-        rows = stored()
-        if sum(r["event"] == "ack" for r in rows) >= 5 and any(r["event"] == "shelve" for r in rows):
-            break
-        time.sleep(0.2)
+    rows: list[dict[str, Any]] = []
+
+    def audited() -> bool:
+        rows[:] = stored()
+        acks = sum(r["event"] == "ack" for r in rows)
+        return acks >= 5 and any(r["event"] == "shelve" for r in rows)
+
+    until(audited, "the store has not audited 5 acks and the shelve", WAIT_S, 0.2)
     acks = {(r["alarm"], r["operator"]) for r in rows if r["event"] == "ack"}
     assert acks >= {(code, "operator") for code, _ in EXPECTED.values()}, acks
     raised = {r["alarm"]: r["priority"] for r in rows if r["event"] == "raise"}
