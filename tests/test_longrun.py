@@ -50,6 +50,10 @@ from roadtwin.sim.live import TRUTH_FLAG, TruthPublisher, lap_truth
 from roadtwin.sim.site import paper_lab
 from roadtwin.twin_store.service import main as twin_store_main
 
+#: The long run's whole-module fixture takes 1.5 min here; a slower host gets room (the suite's
+#: per-test guard of pyproject.toml is shorter).
+pytestmark = pytest.mark.timeout(1200)
+
 NS_PER_S = 10**9
 #: Simulated time zero (Unix ns): 2023-11-14T22:13:20Z; any fixed value does (clocks injected).
 T0_NS = 1_700_000_000 * NS_PER_S
