@@ -4,6 +4,7 @@ the body tags and the machine's PlcSamples -> MachinePose with its inputs; on a 
 from __future__ import annotations
 
 import ast
+import dataclasses
 import re
 import signal
 import subprocess
@@ -174,3 +175,85 @@ def test_a_flooded_service_stops_by_itself_and_leaves_its_backlog(
     assert counters["unprocessed_at_stop"] > 0, counters
     assert counters["poses_published"] < epochs, counters
     assert "left unprocessed" in log
+
+
+#: Machines of the overload test, each at 10 Hz: ~10x what the filter works on one core.
+OVERLOAD_MACHINES = 100
+#: How long the overload test puts frames (s).
+OVERLOAD_S = 5.0
+
+
+@pytest.mark.integration
+def test_an_overloaded_filter_sheds_old_frames_keeps_the_plc_and_every_machine_stays_fresh(
+    router_thread, main_thread
+):
+    """100 machines at 10 Hz, in real time, far beyond what the filter works (issue 24): each
+    machine's frames older than BACKLOG_KEEP_S before its newest in a batch are shed and
+    counted (``shed_stale``), the heartbeat says degraded/overloaded, every PLC sample is
+    still taken (never shed), nothing overflows the inbox, and every machine gets the pose of
+    its last epoch: the filter works on fresh frames, not on a backlog that only grows."""
+    text = resources.files("roadtwin").joinpath("data/site_default.toml").read_text("utf-8")
+    data = tomllib.loads(text)
+    port = free_port()
+    data["bus"]["connect"] = [f"tcp/127.0.0.1:{port}"]
+    data["bus"]["router"]["listen"] = [f"tcp/127.0.0.1:{port}"]
+    data["pose"]["health_interval_s"] = 0.2
+    rh1 = data["machines"][0]
+    data["machines"] = [{**rh1, "id": f"M{k:03d}",
+                         "tags": {f"M{k:03d}{t}": b for t, b in rh1["tags"].items()}}
+                        for k in range(OVERLOAD_MACHINES)]  # fmt: skip
+    data.pop("plc", None)
+    site = parse_site(data, "test-site")
+    router = router_thread(site)
+    svc = main_thread(pf.main, site).start()
+    got = Inbox()
+    template = frames(site, 0, 0)  # the first machine's; every machine stands at the same pose
+    last: dict[str, int] = {}
+    plc_sent = 0
+    try:
+        assert svc.ready.wait(LIVENESS_S)
+        with Bus(site.bus) as bus:
+            bus.subscribe(keys.site_wildcard(site.name), got, [MachinePose, Health])
+            probe = bus.publisher(template[0].key(), TdoaFrame)
+            until_matched([probe])
+            probe.close()
+            end = time.monotonic() + OVERLOAD_S
+            n = 0
+            while time.monotonic() < end:
+                t = time.time_ns()
+                for m in site.machines:
+                    if n % 10 == 0:  # 1 Hz PLC per machine
+                        bus.put(dataclasses.replace(plc(site, t - 30 * MS, *ANGLES[1:]),
+                                                    machine=m.id))  # fmt: skip
+                        plc_sent += 1
+                    for f, tag in zip(template, m.tag_ids, strict=True):
+                        bus.put(dataclasses.replace(f, tag=tag, t_ns=t, seq=n))
+                    last[m.id] = t
+                n += 1
+                time.sleep(max(0.0, 0.1 - (time.time_ns() - t) / 1e9))
+            newest: dict[str, int] = {}
+
+            def every_machine_has_its_last_epoch() -> bool:
+                for p in got.of(MachinePose):
+                    newest[p.machine] = max(newest.get(p.machine, 0), p.t_ns)
+                return all(newest.get(m) == t for m, t in last.items())
+
+            assert wait_until(every_machine_has_its_last_epoch, LIVENESS_S), (
+                sorted(m for m, t in last.items() if newest.get(m) != t)[:10])
+            core = svc.handle
+            assert wait_until(lambda: core.counters()["plc_samples_kept"] == plc_sent,
+                              LIVENESS_S), (plc_sent, core.counters())  # fmt: skip
+            assert wait_until(lambda: any(h.service == pf.SERVICE and h.status == "degraded"
+                                          and h.reason == "overloaded" for h in got.of(Health)),
+                              LIVENESS_S), "no overloaded heartbeat"  # fmt: skip
+    finally:
+        svc.close(LIVENESS_S)
+        router.close(LIVENESS_S)
+    assert (svc.rc, router.rc) == (0, 0)
+    c = core.counters()
+    assert c["shed_stale"] > 0 and c["dropped"] == 0, c
+    assert c["frames_received"] + c["shed_stale"] == 3 * n * OVERLOAD_MACHINES, (n, c)
+    assert c["plc_samples_received"] == c["plc_samples_kept"] == plc_sent, c
+    for m in site.machines:
+        p = max((p for p in got.of(MachinePose) if p.machine == m.id), key=lambda p: p.t_ns)
+        assert np.allclose([p.x_m, p.y_m, p.z_m], CENTRE, atol=0.02), p

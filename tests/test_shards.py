@@ -360,6 +360,14 @@ def test_inbox_sheds_the_oldest_and_what_waited_too_long() -> None:
     time.sleep(0.1)
     box.put(2)
     assert box.take(1.0) == [2] and stale == [1] and box.pop_lag_s() >= 0.05
+    # a never_stale type (pose-fusion's PLC samples) is kept however long it waited
+    stale.clear()
+    box = Inbox(0, None, max_wait_s=0.05, on_stale=stale.append, never_stale=(str,))
+    box.put(1)
+    box.put("plc")
+    time.sleep(0.1)
+    box.put(2)
+    assert box.take(1.0) == ["plc", 2] and stale == [1]
 
 
 def test_the_router_lets_a_shard_publish_its_tags_fixes_only(tmp_path: Path, router_thread) -> None:

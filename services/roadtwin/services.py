@@ -111,16 +111,20 @@ class Inbox(Generic[T]):
     the new one, or with ``shed_oldest`` the oldest queued (under overload the freshest
     work is kept). With ``max_wait_s`` > 0, an item that waited longer than that when taken
     is shed too, ``on_stale(n)`` told how many (an overloaded worker then works on fresh
-    items instead of catching up on old ones)."""
+    items instead of catching up on old ones). Items of a ``never_stale`` type are kept
+    however long they waited: a few, cheap and needed (pose-fusion's PLC samples, which the
+    attitude depends on, are not shed with the UWB frames that overload it)."""
 
     def __init__(self, size: int = 0, on_drop: Callable[[], object] | None = None,
                  shed_oldest: bool = False, max_wait_s: float = 0.0,
-                 on_stale: Callable[[int], object] | None = None) -> None:  # fmt: skip
+                 on_stale: Callable[[int], object] | None = None,
+                 never_stale: tuple[type, ...] = ()) -> None:  # fmt: skip
         self._queue: queue.Queue[Any] = queue.Queue(size)
         self._on_drop = on_drop
         self._shed_oldest = shed_oldest
         self._max_wait_s = max_wait_s
         self._on_stale = on_stale
+        self._never_stale = never_stale
         #: Longest wait of an item taken since the last read of :meth:`pop_lag_s`.
         self._lag_s = 0.0
 
@@ -146,7 +150,9 @@ class Inbox(Generic[T]):
         now = time.monotonic()
         if entries:
             self._lag_s = max(self._lag_s, now - entries[0][0])
-        out = [item for t, item in entries if now - t <= self._max_wait_s]
+        keep = self._never_stale
+        out = [item for t, item in entries
+               if now - t <= self._max_wait_s or (keep and isinstance(item, keep))]  # fmt: skip
         if len(out) < len(entries) and self._on_stale is not None:
             self._on_stale(len(entries) - len(out))
         return out
@@ -506,8 +512,9 @@ class ServiceLoop:
 
     def inbox(self, size: int = 0, on_drop: Callable[[], object] | None = None,
               shed_oldest: bool = False, max_wait_s: float = 0.0,
-              on_stale: Callable[[int], object] | None = None) -> Inbox[Any]:  # fmt: skip
-        return Inbox(size, on_drop, shed_oldest, max_wait_s, on_stale)
+              on_stale: Callable[[int], object] | None = None,
+              never_stale: tuple[type, ...] = ()) -> Inbox[Any]:  # fmt: skip
+        return Inbox(size, on_drop, shed_oldest, max_wait_s, on_stale, never_stale)
 
     # ---------------------------------------------------------------- publish
 
@@ -685,14 +692,16 @@ def serve_batches(
     the latest of ``output`` answered. ``sources``: key expressions subscribed instead of
     ``source`` (a locator shard: its tags' keys); ``on_connected(inbox)`` runs once
     subscribed (a locator shard declares its claims there); ``shed_oldest``: a full inbox
-    sheds its oldest message for the new one.
+    sheds its oldest message for the new one; ``max_wait_s``: a ``msg_type`` message that
+    waited longer is shed (``on_stale``), the ``also`` types never are.
 
     warm_s > 0 (issue 22): the sources are subscribed with recovery, and the last ``warm_s`` of
     them come from the publishers' caches at the start: a restarted service re-initialises its
     tracks at once and computes what it missed while it was away (what it published before is
     then published again, with the same keys and times: the store and the archiver drop it)."""
     with loop.connect(bus_config):
-        inbox = loop.inbox(queue_size, on_drop, shed_oldest, max_wait_s, on_stale)
+        inbox = loop.inbox(queue_size, on_drop, shed_oldest, max_wait_s, on_stale,
+                           never_stale=tuple(t for _, t in also))  # fmt: skip
         for key_expr in (source,) if sources is None else sources:
             if warm_s > 0:
                 loop.subscribe(key_expr, inbox, [msg_type], recover=True, history_s=warm_s)

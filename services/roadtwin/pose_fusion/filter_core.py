@@ -38,11 +38,18 @@ from roadtwin.services import AheadGuard, Counters
 
 #: A PLC sample this much older than the filter's time is dropped (s).
 PLC_LATE_S = 1.0
+#: Overloaded, a batch holds more of a machine's frames than the filter can work in time
+#: (each epoch costs milliseconds). Of each machine's frames in a batch only those within
+#: this much (s) of its newest are worked, the older ones shed and counted (``shed_stale``):
+#: the filter predicts across the gap and the twin gets the freshest pose (issue 24). A host
+#: hiccup shorter than this loses nothing.
+BACKLOG_KEEP_S = 0.5
 
 FILTER_COUNTERS = (
     "frames_received",
     "poses_published",
     "dropped",
+    "shed_stale",
     "rejected_site",
     "rejected_unknown_tag",
     "rejected_unknown_anchor",
@@ -141,6 +148,29 @@ class FilterCore:
                 held = self._latest_plc.get(s.machine)
                 if held is None or s.t_ns > held.t_ns:
                     self._latest_plc[s.machine] = s
+
+    def shed_backlog(self, batch: Sequence[object]) -> list[object]:
+        """``batch`` without the frames older than BACKLOG_KEEP_S before their machine's newest
+        frame in it (counted ``shed_stale``); PLC samples, and frames the checks of
+        :meth:`process` will refuse (they do not set a machine's newest), pass through."""
+        limit = self._ahead.limit_ns()
+        newest: dict[str, int] = {}
+        for m in batch:
+            if isinstance(m, TdoaFrame) and m.site == self.site and m.t_ns <= limit:
+                slot = self._tag.get(m.tag)
+                if slot is not None:
+                    newest[slot[0]] = max(newest.get(slot[0], m.t_ns), m.t_ns)
+        keep_ns = int(BACKLOG_KEEP_S * NS_PER_S)
+        out: list[object] = []
+        for m in batch:
+            if isinstance(m, TdoaFrame) and m.tag in self._tag:
+                machine = self._tag[m.tag][0]
+                if machine in newest and m.t_ns < newest[machine] - keep_ns:
+                    continue
+            out.append(m)
+        if len(out) < len(batch):
+            self.count("shed_stale", len(batch) - len(out))
+        return out
 
     def process(self, frames: Sequence[TdoaFrame]) -> list[MachinePose]:
         """Take a batch of frames (any order); returns the poses of the epochs they close."""

@@ -421,14 +421,21 @@ class StopBudget:
             yield ordered[i : i + STOP_SLICE]
 
 
-def _batch_handler(core: Any, loop: ServiceLoop,
-                   kind: type[TagFix] | type[TdoaFrame]) -> Callable[[list[Any]], None]:  # fmt: skip
+def _batch_handler(core: Any, loop: ServiceLoop, kind: type[TagFix] | type[TdoaFrame],
+                   shed: Callable[[list[Any]], list[Any]] | None = None,
+                   warm: bool = False) -> Callable[[list[Any]], None]:  # fmt: skip
     """The worker's ``handle(batch)`` for a core (PoseCore: TagFix; FilterCore: TdoaFrame): the
     PLC samples taken, the ``kind`` messages processed, the poses published, slice by slice
-    under a :class:`StopBudget`."""
+    under a :class:`StopBudget`. ``shed(batch)``: what of a batch is worked (the filter's
+    backlog cap); not applied to the first batch when it is a ``warm`` start's recovered
+    history, which is worked whole."""
     budget = StopBudget(loop.stop, loop.clock.monotonic, core.count)
+    first = [warm]
 
     def handle(batch: list[Any]) -> None:
+        if shed is not None and not first[0]:
+            batch = shed(batch)
+        first[0] = False
         for part in budget.slices(batch):
             core.take_plc(m for m in part if isinstance(m, PlcSample))
             try:
@@ -463,13 +470,6 @@ def main(
                        metrics=site.metrics)  # fmt: skip
     _log.info("%s: machines %s", SERVICE, [m.id for m in settings.machines])
     handle = _batch_handler(core, loop, TagFix)
-
-    def status(now: dict[str, int], last: dict[str, int]) -> str:
-        """"degraded", reason overloaded, when fixes were shed since the last heartbeat."""
-        shed = any(now.get(c, 0) > last.get(c, 0) for c in ("shed_stale", "dropped"))
-        loop.beat.reason = "overloaded" if shed else ""
-        return "degraded" if shed else "ok"
-
     return serve_batches(
         loop, site.bus, source=keys.kind_wildcard(settings.site, keys.KIND_FIX), msg_type=TagFix,
         output=keys.kind_wildcard(settings.site, keys.KIND_POSE), handle=handle,
@@ -477,8 +477,20 @@ def main(
         also=[(keys.kind_wildcard(settings.site, keys.KIND_PLC), PlcSample)],
         warm_s=WARM_HISTORY_S, ready=None if ready is None else lambda: ready(core),
         shed_oldest=True, max_wait_s=MAX_WAIT_S,
-        on_stale=lambda n: core.count("shed_stale", n), status=status,
+        on_stale=lambda n: core.count("shed_stale", n), status=_overload_status(loop),
     )  # fmt: skip
+
+
+def _overload_status(loop: ServiceLoop) -> Callable[[dict[str, int], dict[str, int]], str]:
+    """The heartbeat's status: "degraded", reason overloaded, when input was shed (stale or
+    dropped) since the last heartbeat; else "ok"."""
+
+    def status(now: dict[str, int], last: dict[str, int]) -> str:
+        shed = any(now.get(c, 0) > last.get(c, 0) for c in ("shed_stale", "dropped"))
+        loop.beat.reason = "overloaded" if shed else ""
+        return "degraded" if shed else "ok"
+
+    return status
 
 
 def _main_filter(
@@ -494,7 +506,7 @@ def _main_filter(
                        health_interval_s=settings.health_interval_s, stop=stop, clock=clock,
                        metrics=site.metrics)  # fmt: skip
     _log.info("%s: machine pose filter for %s", SERVICE, [m.id for m in settings.machines])
-    handle = _batch_handler(core, loop, TdoaFrame)
+    handle = _batch_handler(core, loop, TdoaFrame, shed=core.shed_backlog, warm=True)
 
     return serve_batches(
         loop, site.bus, source=keys.kind_wildcard(settings.site, keys.KIND_TDOA),
@@ -503,6 +515,11 @@ def _main_filter(
         also=[(keys.kind_wildcard(settings.site, keys.KIND_PLC), PlcSample)],
         warm_s=WARM_HISTORY_S,  # a restart recovers its input (issue 22)
         ready=None if ready is None else lambda: ready(core),
+        # Overloaded, the filter works on each machine's freshest frames (shed_backlog; the
+        # filter predicts across what was shed) instead of falling behind until its queue is
+        # full (issue 24). No shedding by the wait in the inbox: after a burst that would
+        # shed the newest frames too.
+        shed_oldest=True, status=_overload_status(loop),
     )  # fmt: skip
 
 
