@@ -9,6 +9,7 @@ from filterpy.kalman import KalmanFilter as FilterpyKF
 from roadtwin.errors import GeometryError
 from roadtwin.geometry.kalman import KalmanFilter, cv_process_noise, cv_transition, kf_update
 from roadtwin.geometry.mckf import (
+    DEFAULT_MAX_ITER,
     DEFAULT_WEIGHT_FLOOR,
     MaximumCorrentropyKalmanFilter,
     mckf_update,
@@ -189,3 +190,46 @@ def test_batched_50_tags_equal_separate_runs() -> None:
             np.testing.assert_allclose(batched.P[i], f.P[0], rtol=0, atol=1e-12)
             assert batched.n_iter[i] == f.n_iter[0]
     assert batched.weights.shape == (T, 9)
+
+
+@pytest.mark.parametrize("start", ["prior", "huber"])
+def test_a_prior_kept_whole_is_solved_in_information_form_with_the_same_answer(start) -> None:
+    """prior_weight_floor=1 (the machine pose filter's robust solve) iterates in information
+    form (n x n solves); it reaches the fixed point of the general m x m iteration, with the
+    same gain and weights, within the iteration's own threshold (eq. 20)."""
+    import dataclasses
+
+    from roadtwin.geometry import mckf as mk
+
+    rng = np.random.default_rng(3)
+    general = mk._fixed_point
+
+    def general_path(pb, x0, stage):  # a floor just below 1: the m x m iteration
+        return general(dataclasses.replace(pb, prior_weight_floor=1.0 - 1e-15), x0, stage)
+
+    compared = 0
+    for _ in range(40):
+        T, n, m = 2, int(rng.integers(2, 17)), int(rng.integers(3, 40))
+        x = rng.normal(size=(T, n))
+        A = rng.normal(size=(T, n, n))
+        P = A @ A.transpose(0, 2, 1) / n + 0.5 * np.eye(n)
+        H = rng.normal(size=(T, m, n))
+        R = np.eye(m) * rng.uniform(0.5, 2.0, size=(T, m, 1))
+        z = np.einsum("tij,tj->ti", H, x) + rng.normal(size=(T, m))
+        z[:, 0] += 25.0  # one gross outlier per tag
+        fast = mckf_update(x, P, z, H, R, 2.0, start=start, prior_weight_floor=1.0)
+        mk._fixed_point = general_path
+        try:
+            ref = mckf_update(x, P, z, H, R, 2.0, start=start, prior_weight_floor=1.0)
+        finally:
+            mk._fixed_point = general
+        assert np.all(fast.weights[:, :n] == 1.0)  # the prior kept whole
+        # compared where both reached a fixed point (a tag can oscillate to the cap in both)
+        ok = (fast.n_iter < DEFAULT_MAX_ITER) & (ref.n_iter < DEFAULT_MAX_ITER)
+        compared += int(ok.sum())
+        f, r = (np.asarray(v)[ok] for v in (fast.x, ref.x))
+        assert np.allclose(f, r, atol=1e-5 * (1.0 + np.abs(r).max(initial=0.0)))
+        for a, b in ((fast.P, ref.P), (fast.K, ref.K)):
+            assert np.allclose(a[ok], b[ok], atol=1e-5 * (1.0 + np.abs(b[ok]).max(initial=0.0)))
+        assert np.allclose(fast.weights[ok], ref.weights[ok], atol=1e-5)
+    assert compared >= 60  # of 80 tags

@@ -220,6 +220,16 @@ RELEVEL_ITERATIONS = 3
 
 #: Prior variance of each frame's nuisance offset beta (m^2), diffuse (tight.py's value).
 BETA_PRIOR_VAR_M2 = 1.0e4
+#: eq. 20's relative threshold of the robust solve (the error state's step: centimetres, so
+#: 1e-4 stops within microns) and of its Huber stage (`mckf_update(huber_eps=)`), only the
+#: Gaussian stage's start.
+SOLVE_EPS = 1e-4
+HUBER_START_EPS = 1e-3
+#: The robust solve relinearises (iterated EKF, up to FilterParams.iterations) only after a
+#: step that moved a body tag by this much or more (m).
+RELINEARISE_STEP_M = 0.01
+#: Point sets whose stationing a filter remembers (the origin and the tags of a state or two).
+STATION_MEMO = 8
 #: Frames heard by this many anchors are updated in the TOA domain (tight.py's rule).
 TOA_DOMAIN_MIN_ANCHORS = 2
 #: A kernel weight at or above this counts the row as kept (the tracker's lock-in watch).
@@ -267,6 +277,17 @@ class PoseEstimate:
     bias_deg: FloatArray
     speed_mps: float
     inputs: list[str] = field(default_factory=list)
+
+
+def _row_median(values: FloatArray, mask: BoolArray) -> FloatArray:
+    """The median of each row's ``values`` where ``mask`` (0 for a row with none): the
+    middle of the sorted kept values (mean of the two middle ones for an even count)."""
+    v = np.sort(np.where(mask, values, np.inf), axis=1)
+    n = mask.sum(axis=1)
+    rows = np.arange(v.shape[0])
+    lo, hi = np.maximum((n - 1) // 2, 0), np.maximum(n // 2, 0)
+    return np.where(n > 0, 0.5 * (v[rows, np.minimum(lo, v.shape[1] - 1)]
+                                  + v[rows, np.minimum(hi, v.shape[1] - 1)]), 0.0)  # fmt: skip
 
 
 def skew(v: FloatArray) -> FloatArray:
@@ -353,6 +374,7 @@ class MachinePoseFilter:
         self.body = b
         self.params = params
         self.roadway = roadway
+        self._stations: dict[bytes, Station] = {}
         self.origin_height_m = origin_height_m
         self.track_gauge_m = track_gauge_m
         self.gate = TdoaOutlierGate(b.shape[0])
@@ -430,6 +452,18 @@ class MachinePoseFilter:
             self.w *= pr.max_rate_rad_s / rt
             self.counters["rate_clipped"] += 1
 
+    def _station(self, points: FloatArray) -> Station:
+        """`roadway.station` of ``points``, memoised on their exact values: an epoch asks it
+        for the same state's origin and tags several times (floor, inside, tilt, flags)."""
+        assert self.roadway is not None
+        key = np.asarray(points, dtype=float).tobytes()
+        st = self._stations.get(key)
+        if st is None:
+            if len(self._stations) >= STATION_MEMO:
+                self._stations.clear()
+            st = self._stations[key] = station(self.roadway, points)
+        return st
+
     def _kf(self, y: FloatArray, H: FloatArray, Rm: FloatArray) -> FloatArray:
         """Plain Kalman update of the error state (prior 0): returns the per-row NIS-free
         correction and updates P (Joseph form)."""
@@ -449,7 +483,7 @@ class MachinePoseFilter:
     def _floor_rows(self) -> tuple[FloatArray, FloatArray, FloatArray] | None:
         if self.roadway is None or self.origin_height_m is None:
             return None
-        st = station(self.roadway, self.p)
+        st = self._station(self.p)
         g = np.tan(st.design_grade_rad[0])
         psi = st.design_heading_rad[0]
         H = np.zeros((1, N_ERR))
@@ -475,7 +509,7 @@ class MachinePoseFilter:
         if rw is None:
             return None
         w, rb = self._tag_world(np.arange(self.body.shape[0]), np.zeros(self.body.shape[0]))
-        st = station(rw, w)
+        st = self._station(w)
         e, vz = st.transverse_m, st.vertical_m
         excess = np.stack([e - rw.width_m / 2, -rw.width_m / 2 - e, vz - rw.height_m, -vz], 1)
         return excess, rb, st
@@ -487,7 +521,7 @@ class MachinePoseFilter:
         if rw is None:
             return float("inf")
         ang, _ = tilt_jacobian(self.R)
-        grade = float(station(rw, self.p).design_grade_rad[0])
+        grade = float(self._station(self.p).design_grade_rad[0])
         tilt = np.degrees(np.abs(ang - np.array([grade, 0.0])))
         return float(self.params.max_tilt_deg - np.max(tilt))
 
@@ -524,7 +558,7 @@ class MachinePoseFilter:
         if self.roadway is None:
             return None
         ang, J = tilt_jacobian(self.R)
-        ref = np.array([station(self.roadway, self.p).design_grade_rad[0], 0.0])
+        ref = np.array([self._station(self.p).design_grade_rad[0], 0.0])
         lim = np.radians(self.params.max_tilt_deg)
         ys, Hs = [], []
         for i in range(2):
@@ -654,8 +688,7 @@ class MachinePoseFilter:
         rng0 = np.linalg.norm(w0[:, None, :] - fr.anchors, axis=-1)
         rho = np.concatenate([np.zeros((Fn, 1)), fr.d], axis=1)
         off = np.where(use, rho - rng0, np.nan)
-        beta0 = np.nan_to_num(np.nanmedian(np.where(use.any(axis=1, keepdims=True), off, 0.0),
-                                           axis=1))  # fmt: skip
+        beta0 = _row_median(off, use)  # each frame's offset: the median over its anchors
         n = N_ERR + Fn
         Pa = np.zeros((n, n))
         Pa[:N_ERR, :N_ERR] = P0
@@ -672,11 +705,18 @@ class MachinePoseFilter:
             z = y + H @ dx  # linearised at x_i: z - h(x_i) + H (x_i - x_prior)
             # the kernel weighs the measurements only: the prior (the filter's own state) is
             # kept whole, so an epoch that contradicts it cannot drag it
+            # the Huber stage only places the Gaussian one's start: loosely converged, and
+            # from the previous answer once relinearised (cost: issue 24)
             res = mckf_update(np.zeros((1, n)), Pa[None], z[None], H[None], Rm_i[None],
-                              pr.kernel_sigma, start="huber", prior_weight_floor=1.0)
+                              pr.kernel_sigma, start="huber", prior_weight_floor=1.0,
+                              eps=SOLVE_EPS, huber_eps=HUBER_START_EPS,
+                              huber_from=dx[None])  # fmt: skip
             step = res.x[0] - dx
             dx = res.x[0]
-            if np.linalg.norm(step[:N_ERR]) < 1e-7:
+            # a step that moves every body tag by under RELINEARISE_STEP_M leaves a
+            # linearisation error of ~ step^2 / (2 range): microns, not worth another pass
+            lever = np.max(np.linalg.norm(self.body, axis=1))
+            if np.linalg.norm(step[IP]) + lever * np.linalg.norm(step[IT]) < RELINEARISE_STEP_M:
                 break
         assert res is not None
         self.p, self.v, self.R, self.w, self.b = (a.copy() for a in saved)

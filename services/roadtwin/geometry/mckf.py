@@ -37,7 +37,7 @@ generalisation used by the tracker's adaptive kernel; Chen et al. use one scalar
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import NamedTuple
 
 import numpy as np
@@ -128,12 +128,18 @@ def mckf_update(
     start: str = "prior",
     x_start: ArrayLike | None = None,
     prior_weight_floor: float = DEFAULT_WEIGHT_FLOOR,
+    huber_eps: float | None = None,
+    huber_from: ArrayLike | None = None,
 ) -> MCKFUpdate:
     """MCKF measurement update by fixed-point iteration (Chen et al. 2017; paper eq. 12-21).
 
     start: "prior" (Chen et al.) or "huber" (a convex Huber M-estimate first; module docstring).
     x_start (T, S, n): further starting points; per tag the fixed point with the highest
     correntropy sum_j G_sigma(e_j) (the objective of eq. 15-17) wins. NaN rows are skipped.
+    huber_eps: eq. 20's threshold of the Huber stage (default eps): its answer is only the
+    Gaussian stage's start, and the convex Huber cost has one minimiser, so a looser threshold
+    or a ``huber_from`` (T, n) start near it (an iterated filter's previous answer) changes
+    where the Gaussian stage starts by little and its cost by much.
     Vectorised over tags: each iteration works on the tags not yet converged (a mask), so
     batched results equal tag-by-tag results.
     """
@@ -167,7 +173,9 @@ def mckf_update(
     pb = _Problem(x_prior, z, H, Ht, Bp, Br, Bp_inv, Br_inv, y, inv_2sig2, huber_k, eps, atol,
                   weight_floor, prior_weight_floor, max_iter)  # fmt: skip
     if start == "huber":
-        x_h, _, _, it_h = _fixed_point(pb, x_prior, "huber")
+        pb_h = pb if huber_eps is None else replace(pb, eps=huber_eps)
+        x0 = x_prior if huber_from is None else np.asarray(huber_from, float).reshape(T, n)
+        x_h, _, _, it_h = _fixed_point(pb_h, x0, "huber")
         x, K, weights, n_iter = _fixed_point(pb, x_h, "gaussian")
         n_iter = n_iter + it_h
     else:
@@ -217,6 +225,8 @@ def _residuals(pb: _Problem, idx: IntArray, xt: FloatArray) -> FloatArray:
 def _fixed_point(pb: _Problem, x0: FloatArray, stage: str) -> tuple[FloatArray, ...]:
     """Iterate eq. 18-20 from x0 with Gaussian (Chen) or Huber weights, on the tags not yet
     converged: (x, K, weights, n_iter)."""
+    if pb.prior_weight_floor >= 1.0:
+        return _fixed_point_information(pb, x0, stage)
     T, n = pb.x_prior.shape
     m = pb.z.shape[1]
     x = x0.copy()
@@ -248,6 +258,53 @@ def _fixed_point(pb: _Problem, x0: FloatArray, stage: str) -> tuple[FloatArray, 
         x[idx], K[idx], weights[idx] = x_new, K_t, w
         n_iter[idx] += 1
         active[idx[done]] = False
+    return x, K, weights, n_iter
+
+
+def _fixed_point_information(pb: _Problem, x0: FloatArray, stage: str) -> tuple[FloatArray, ...]:
+    """`_fixed_point` when the prior is kept whole (prior_weight_floor >= 1, so C_x = I and
+    P~ = P_prior), in information form: the same x, K and weights, with n x n solves instead
+    of m x m ones (the machine pose filter: n = 14 + frames, m = frames x anchors). By the
+    matrix inversion lemma, with H_w = B_r^-1 H, y_w = B_r^-1 y (whitened, eq. 13):
+
+        K~ = P H^T (H P H^T + R~)^-1 = (P^-1 + H_w^T C_y H_w)^-1 H_w^T C_y B_r^-1
+        x_{t+1} = x_prior + K~ y = x_prior + (P^-1 + H_w^T C_y H_w)^-1 H_w^T C_y y_w
+
+    and the measurement residuals e_y = B_r^-1 (z - H x_t) = y_w - H_w (x_t - x_prior)."""
+    T, n = pb.x_prior.shape
+    Hw = pb.Br_inv @ pb.H  # (T, m, n)
+    yw = np.einsum("tij,tj->ti", pb.Br_inv, pb.y)
+    P_inv = np.swapaxes(pb.Bp_inv, -1, -2) @ pb.Bp_inv  # P^-1 = B_p^-T B_p^-1
+    x = x0.copy()
+    w_y = np.ones_like(yw)
+    n_iter = np.zeros(T, dtype=np.int_)
+    active = np.ones(T, dtype=bool)
+    for _ in range(pb.max_iter):
+        idx = np.flatnonzero(active)
+        if idx.size == 0:
+            break
+        every = idx.size == T  # no gathers while every tag iterates (one tag: always)
+        sel = slice(None) if every else idx
+        xt, hw, x_pr = x[sel], Hw[sel], pb.x_prior[sel]
+        e_y = yw[sel] - np.einsum("tij,tj->ti", hw, xt - x_pr)
+        if stage == "gaussian":
+            w = np.exp(-(e_y**2) * pb.inv_2sig2[sel, n:])  # G_sigma(e)         (eq. 14, 17)
+        else:
+            w = np.minimum(1.0, pb.huber_k[sel, n:] / np.maximum(np.abs(e_y), 1e-300))
+        w = np.maximum(w, pb.weight_floor)  # the same floor as `_fixed_point`
+        hwc = np.swapaxes(hw * w[:, :, None], -1, -2)  # H_w^T C_y (T, n, m)
+        info = P_inv[sel] + hwc @ hw  # P^-1 + H_w^T C_y H_w
+        rhs = np.einsum("tij,tj->ti", hwc, yw[sel])[..., None]
+        x_new = x_pr + np.linalg.solve(info, rhs)[..., 0]  # eq. 18-19
+        change = np.linalg.norm(x_new - xt, axis=1)  # |x_t+1 - x_t|
+        done = (change <= pb.eps * np.linalg.norm(xt, axis=1)) | (change <= pb.atol)  # eq. 20
+        x[idx], w_y[idx] = x_new, w
+        n_iter[idx] += 1
+        active[idx[done]] = False
+    # the gain of each tag's last weights, once (the iteration needs only x)
+    hwc = np.swapaxes(Hw * w_y[:, :, None], -1, -2)
+    K = np.linalg.solve(P_inv + hwc @ Hw, hwc @ pb.Br_inv)  # K~ (eq. 18)
+    weights = np.concatenate([np.ones((T, n)), w_y], axis=1)
     return x, K, weights, n_iter
 
 

@@ -32,6 +32,8 @@ Pure numpy, no I/O; every function takes (N, 3) points and is vectorised over th
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
+from typing import NamedTuple
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -81,14 +83,47 @@ class Roadway:
     @property
     def cumulative_m(self) -> FloatArray:
         """Chainage of every axis point (horizontal length along the polyline), shape (n,)."""
-        seg = np.diff(self.axis_m[:, :2], axis=0)
-        return np.concatenate(([0.0], np.cumsum(np.hypot(seg[:, 0], seg[:, 1]))))
+        return self.segments.cumulative_m
+
+    @cached_property
+    def segments(self) -> RoadwaySegments:
+        """The axis segments' constants (computed once: `station` runs several times per
+        epoch of the machine pose filter)."""
+        axis = self.axis_m
+        d = np.diff(axis, axis=0)
+        dh = d[:, :2]
+        len2 = np.einsum("ij,ij->i", dh, dh)
+        seg_len = np.sqrt(len2)
+        m = len(d)
+        return RoadwaySegments(
+            start=axis[:-1], d=d, dh=dh, len2=len2, seg_len=seg_len,
+            t=dh / seg_len[:, None],
+            lo=np.where(np.arange(m) == 0, -np.inf, 0.0),  # the end segments extend past
+            hi=np.where(np.arange(m) == m - 1, np.inf, 1.0),  # the ends
+            cumulative_m=np.concatenate(([0.0], np.cumsum(seg_len))),
+        )  # fmt: skip
 
     @classmethod
     def straight(cls, start_m: ArrayLike, end_m: ArrayLike, width_m: float,
                  height_m: float) -> Roadway:
         """A straight roadway from ``start_m`` to ``end_m`` (floor points)."""
         return cls(np.array([start_m, end_m], dtype=float), float(width_m), float(height_m))
+
+
+class RoadwaySegments(NamedTuple):
+    """A roadway axis's segments: start points (m, 3), steps d (m, 3), their horizontal parts
+    dh, squared and plain horizontal lengths, unit horizontal directions t, the clip bounds of
+    the projection parameter (lo, hi) and the chainage of every axis point (m + 1,)."""
+
+    start: FloatArray
+    d: FloatArray
+    dh: FloatArray
+    len2: FloatArray
+    seg_len: FloatArray
+    t: FloatArray
+    lo: FloatArray
+    hi: FloatArray
+    cumulative_m: FloatArray
 
 
 @dataclass(frozen=True)
@@ -108,29 +143,24 @@ def station(roadway: Roadway, points_m: ArrayLike) -> Station:
     """Chainage, transverse offset (left +), height over the floor, and the design heading and
     grade of the nearest axis segment, for (N, 3) or (3,) points (see the module docstring)."""
     p = np.atleast_2d(np.asarray(points_m, dtype=float))
-    axis = roadway.axis_m
-    a = axis[:-1]  # (m, 3) segment starts
-    d = np.diff(axis, axis=0)  # (m, 3)
-    dh = d[:, :2]
-    len2 = np.einsum("ij,ij->i", dh, dh)  # (m,)
+    sg = roadway.segments
+    a, d, dh = sg.start, sg.d, sg.dh  # (m, 3) segment starts and steps, (m, 2)
     rel = p[:, None, :2] - a[None, :, :2]  # (N, m, 2)
-    u_raw = np.einsum("nmj,mj->nm", rel, dh) / len2
+    u_raw = np.einsum("nmj,mj->nm", rel, dh) / sg.len2
     m = len(a)
-    lo = np.where(np.arange(m) == 0, -np.inf, 0.0)  # the end segments extend past the ends
-    hi = np.where(np.arange(m) == m - 1, np.inf, 1.0)
-    u = np.clip(u_raw, lo, hi)
+    u = np.clip(u_raw, sg.lo, sg.hi)
     foot = a[None, :, :2] + u[..., None] * dh[None]
     dist2 = np.sum((p[:, None, :2] - foot) ** 2, axis=2)
     k = np.argmin(dist2, axis=1)  # (N,)
     rows = np.arange(len(p))
     uk = u[rows, k]
-    seg_len = np.sqrt(len2[k])
-    t = dh[k] / seg_len[:, None]
+    seg_len = sg.seg_len[k]
+    t = sg.t[k]
     relk = rel[rows, k]
     transverse = t[:, 0] * relk[:, 1] - t[:, 1] * relk[:, 0]  # (t x (p - a))_z, left +
     # Outside a bend the foot is the vertex itself: the offset is the distance from it, on the
     # side given by the bisector of the two segments' directions.
-    t_all = dh / np.sqrt(len2)[:, None]
+    t_all = sg.t
     at_end = (uk >= 1.0) & (k < m - 1)
     at_start = (uk <= 0.0) & (k > 0)
     if np.any(at_end | at_start):
@@ -141,7 +171,7 @@ def station(roadway: Roadway, points_m: ArrayLike) -> Station:
         transverse = np.where(at_end | at_start, side * np.hypot(r[:, 0], r[:, 1]), transverse)
     floor = a[k, 2] + uk * d[k, 2]
     return Station(
-        chainage_m=roadway.cumulative_m[k] + uk * seg_len,
+        chainage_m=sg.cumulative_m[k] + uk * seg_len,
         transverse_m=transverse,
         vertical_m=p[:, 2] - floor,
         segment=k,
