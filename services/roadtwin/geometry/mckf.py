@@ -37,6 +37,7 @@ generalisation used by the tracker's adaptive kernel; Chen et al. use one scalar
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from dataclasses import dataclass, replace
 from typing import NamedTuple
 
@@ -53,8 +54,6 @@ from roadtwin.geometry.kalman import (
     joseph_update,
     measurement_arrays,
 )
-
-IntArray = NDArray[np.int_]
 
 #: Relative-change threshold of the fixed-point iteration (eq. 20); Chen et al. use 1e-6.
 DEFAULT_EPS = 1e-6
@@ -84,6 +83,7 @@ HUBER_K = 1.345
 STARTS = ("prior", "huber")
 
 IntArray = NDArray[np.int_]
+BoolArray = NDArray[np.bool_]
 
 
 class MCKFUpdate(NamedTuple):
@@ -222,6 +222,45 @@ def _residuals(pb: _Problem, idx: IntArray, xt: FloatArray) -> FloatArray:
     return np.concatenate([e_x, e_y], axis=1)
 
 
+def _kernel_weights(e: FloatArray, inv_2sig2: FloatArray, huber_k: FloatArray, stage: str,
+                    floor: float) -> FloatArray:  # fmt: skip
+    """Weights of whitened residuals e: G_sigma(e) = exp(-e^2 / (2 sigma^2)) (eq. 14, 17) or
+    Huber's min(1, k / |e|), floored so that C^-1 stays finite."""
+    if stage == "gaussian":
+        w = np.exp(-(e**2) * inv_2sig2)
+    else:
+        w = np.minimum(1.0, huber_k / np.maximum(np.abs(e), 1e-300))
+    return np.maximum(w, floor)
+
+
+class _Rounds:
+    """The fixed point's rounds over the tags still iterating: iterating gives each round's
+    tag indices (none left, or max_iter rounds: the end); ``retire(idx, done)`` counts the
+    round for idx and retires the converged ones (eq. 20)."""
+
+    def __init__(self, T: int, max_iter: int) -> None:
+        self.n_iter = np.zeros(T, dtype=np.int_)
+        self._active = np.ones(T, dtype=bool)
+        self._max_iter = max_iter
+
+    def __iter__(self) -> Iterator[IntArray]:
+        for _ in range(self._max_iter):
+            idx = np.flatnonzero(self._active)
+            if idx.size == 0:
+                return
+            yield idx
+
+    def retire(self, idx: IntArray, done: BoolArray) -> None:
+        self.n_iter[idx] += 1
+        self._active[idx[done]] = False
+
+
+def _converged(pb: _Problem, x_new: FloatArray, xt: FloatArray) -> BoolArray:
+    """eq. 20: |x_t+1 - x_t| <= eps |x_t|, or under atol."""
+    change = np.linalg.norm(x_new - xt, axis=1)
+    return (change <= pb.eps * np.linalg.norm(xt, axis=1)) | (change <= pb.atol)
+
+
 def _fixed_point(pb: _Problem, x0: FloatArray, stage: str) -> tuple[FloatArray, ...]:
     """Iterate eq. 18-20 from x0 with Gaussian (Chen) or Huber weights, on the tags not yet
     converged: (x, K, weights, n_iter)."""
@@ -232,19 +271,11 @@ def _fixed_point(pb: _Problem, x0: FloatArray, stage: str) -> tuple[FloatArray, 
     x = x0.copy()
     K = np.zeros((T, n, m))
     weights = np.ones((T, n + m))
-    n_iter = np.zeros(T, dtype=np.int_)
-    active = np.ones(T, dtype=bool)
-    for _ in range(pb.max_iter):
-        idx = np.flatnonzero(active)
-        if idx.size == 0:
-            break
+    rounds = _Rounds(T, pb.max_iter)
+    for idx in rounds:
         xt = x[idx]
         e = _residuals(pb, idx, xt)
-        if stage == "gaussian":
-            w = np.exp(-(e**2) * pb.inv_2sig2[idx])  # G_sigma(e)           (eq. 14, 17)
-        else:
-            w = np.minimum(1.0, pb.huber_k[idx] / np.maximum(np.abs(e), 1e-300))  # Huber
-        w = np.maximum(w, pb.weight_floor)  # floored so C^-1 stays finite
+        w = _kernel_weights(e, pb.inv_2sig2[idx], pb.huber_k[idx], stage, pb.weight_floor)
         w[:, :n] = np.maximum(w[:, :n], pb.prior_weight_floor)  # the prior stays a prior
         bp, br = pb.Bp[idx], pb.Br[idx]
         P_t = (bp / w[:, None, :n]) @ np.swapaxes(bp, -1, -2)  # P~ = B_p C_x^-1 B_p^T
@@ -253,12 +284,10 @@ def _fixed_point(pb: _Problem, x0: FloatArray, stage: str) -> tuple[FloatArray, 
         S_t = h @ P_t @ pb.Ht[idx] + R_t  # H P~ H^T + R~
         K_t = np.swapaxes(np.linalg.solve(S_t, h @ P_t), -1, -2)  # K~ = P~ H^T S~^-1 (eq. 18)
         x_new = pb.x_prior[idx] + np.einsum("tij,tj->ti", K_t, pb.y[idx])  # eq. 18-19
-        change = np.linalg.norm(x_new - xt, axis=1)  # |x_t+1 - x_t|
-        done = (change <= pb.eps * np.linalg.norm(xt, axis=1)) | (change <= pb.atol)  # eq. 20
+        done = _converged(pb, x_new, xt)
         x[idx], K[idx], weights[idx] = x_new, K_t, w
-        n_iter[idx] += 1
-        active[idx[done]] = False
-    return x, K, weights, n_iter
+        rounds.retire(idx, done)
+    return x, K, weights, rounds.n_iter
 
 
 def _fixed_point_information(pb: _Problem, x0: FloatArray, stage: str) -> tuple[FloatArray, ...]:
@@ -277,35 +306,26 @@ def _fixed_point_information(pb: _Problem, x0: FloatArray, stage: str) -> tuple[
     P_inv = np.swapaxes(pb.Bp_inv, -1, -2) @ pb.Bp_inv  # P^-1 = B_p^-T B_p^-1
     x = x0.copy()
     w_y = np.ones_like(yw)
-    n_iter = np.zeros(T, dtype=np.int_)
-    active = np.ones(T, dtype=bool)
-    for _ in range(pb.max_iter):
-        idx = np.flatnonzero(active)
-        if idx.size == 0:
-            break
+    rounds = _Rounds(T, pb.max_iter)
+    for idx in rounds:
         every = idx.size == T  # no gathers while every tag iterates (one tag: always)
         sel = slice(None) if every else idx
         xt, hw, x_pr = x[sel], Hw[sel], pb.x_prior[sel]
         e_y = yw[sel] - np.einsum("tij,tj->ti", hw, xt - x_pr)
-        if stage == "gaussian":
-            w = np.exp(-(e_y**2) * pb.inv_2sig2[sel, n:])  # G_sigma(e)         (eq. 14, 17)
-        else:
-            w = np.minimum(1.0, pb.huber_k[sel, n:] / np.maximum(np.abs(e_y), 1e-300))
-        w = np.maximum(w, pb.weight_floor)  # the same floor as `_fixed_point`
+        w = _kernel_weights(e_y, pb.inv_2sig2[sel, n:], pb.huber_k[sel, n:], stage,
+                            pb.weight_floor)  # fmt: skip
         hwc = np.swapaxes(hw * w[:, :, None], -1, -2)  # H_w^T C_y (T, n, m)
         info = P_inv[sel] + hwc @ hw  # P^-1 + H_w^T C_y H_w
         rhs = np.einsum("tij,tj->ti", hwc, yw[sel])[..., None]
         x_new = x_pr + np.linalg.solve(info, rhs)[..., 0]  # eq. 18-19
-        change = np.linalg.norm(x_new - xt, axis=1)  # |x_t+1 - x_t|
-        done = (change <= pb.eps * np.linalg.norm(xt, axis=1)) | (change <= pb.atol)  # eq. 20
+        done = _converged(pb, x_new, xt)
         x[idx], w_y[idx] = x_new, w
-        n_iter[idx] += 1
-        active[idx[done]] = False
+        rounds.retire(idx, done)
     # the gain of each tag's last weights, once (the iteration needs only x)
     hwc = np.swapaxes(Hw * w_y[:, :, None], -1, -2)
     K = np.linalg.solve(P_inv + hwc @ Hw, hwc @ pb.Br_inv)  # K~ (eq. 18)
     weights = np.concatenate([np.ones((T, n)), w_y], axis=1)
-    return x, K, weights, n_iter
+    return x, K, weights, rounds.n_iter
 
 
 def _correntropy(pb: _Problem, x: FloatArray) -> FloatArray:
