@@ -44,7 +44,7 @@ from roadtwin.store.common import t_utc_text
 _log = logging.getLogger(__name__)
 
 #: Rows per Parquet part while copying a source (bounds the copy's memory).
-BATCH_ROWS = 200_000
+BATCH_ROWS = 100_000
 
 POSE_SCHEMA: dict[str, pl.DataType] = {
     "site": pl.Utf8(), "machine": pl.Utf8(), "t_ns": pl.Int64(), "x_m": pl.Float64(),
