@@ -8,7 +8,7 @@ Generates a machine advancing along the roadway axis (0.5 mm/s, noise 2 cm / 0.3
 it into a scratch MariaDB database (127.0.0.1:3306, root, dropped afterwards) with the real
 migrations and day partitions, and into a zstd MCAP archive with the real ArchiveWriter, writes
 the truth as the reference CSV, then runs `roadtwin stats table2` in a child process per source
-and prints its wall time and peak RSS (getrusage of the child) and the load average. Figures
+and prints its wall time and peak RSS (VmHWM of the child, polled) and the load average. Figures
 only, no assertion. ``--keep DIR`` keeps the data (and the database) for the next run: a
 week's fill takes far longer than its statistics.
 """
@@ -112,12 +112,22 @@ def run_stats(source: str, ref: Path, out: Path) -> tuple[float, float]:
            "--reference", str(ref), "--reference-epoch-ns", str(EPOCH_NS), "--out", str(out)]  # fmt: skip
     t0 = time.perf_counter()
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, env={**os.environ})
-    _, status, usage = os.wait4(proc.pid, 0)  # this child's own rusage
+    # The peak of the stats program's own memory: VmHWM of its address space, polled until it
+    # exits (monotonic, so the last read is the peak up to then). Not the child's ru_maxrss:
+    # that carries the parent's peak across the exec (a first run, which generates the week in
+    # this process, read 631 MiB for both sources).
+    hwm_kib = 0
+    while proc.poll() is None:
+        try:
+            status = Path(f"/proc/{proc.pid}/status").read_text()
+            hwm_kib = max(hwm_kib, int(status.split("VmHWM:")[1].split()[0]))
+        except (OSError, IndexError, ValueError):
+            pass  # exiting
+        time.sleep(0.02)
     wall = time.perf_counter() - t0
-    proc.returncode = os.waitstatus_to_exitcode(status)
     if proc.returncode != 0:
         raise SystemExit(f"stats failed ({proc.returncode}): {' '.join(cmd)}")
-    return wall, usage.ru_maxrss / 1024  # ru_maxrss is KiB on Linux
+    return wall, hwm_kib / 1024
 
 
 def mysql_source(g: dict[str, np.ndarray] | None, keep: Path | None) -> tuple[str, str]:
