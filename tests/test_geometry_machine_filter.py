@@ -323,3 +323,16 @@ def test_a_state_outside_the_roadway_is_bad_and_restarts_from_the_data(los_lab):
     for ep in epochs[32:40]:
         f.update_uwb(float(np.max(ep.t_s)), ep)
     assert error_m() < 0.1 and f.counters["outside_restart"] == 1
+
+
+def test_the_frames_offset_median_is_numpys_over_the_kept_anchors() -> None:
+    """_row_median (the robust solve's starting offset per frame) equals numpy's median of
+    each row's kept values, 0 for a row with none."""
+    from roadtwin.geometry.machine_filter import _row_median
+
+    rng = np.random.default_rng(0)
+    for _ in range(500):
+        F, M = int(rng.integers(1, 5)), int(rng.integers(1, 9))
+        v, kept = rng.normal(size=(F, M)), rng.random((F, M)) < 0.6
+        ref = [float(np.median(v[f][kept[f]])) if kept[f].any() else 0.0 for f in range(F)]
+        assert np.allclose(_row_median(v, kept), ref)

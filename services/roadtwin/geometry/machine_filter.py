@@ -282,12 +282,11 @@ class PoseEstimate:
 def _row_median(values: FloatArray, mask: BoolArray) -> FloatArray:
     """The median of each row's ``values`` where ``mask`` (0 for a row with none): the
     middle of the sorted kept values (mean of the two middle ones for an even count)."""
-    v = np.sort(np.where(mask, values, np.inf), axis=1)
+    v = np.sort(np.where(mask, values, np.inf), axis=1)  # the kept values first
     n = mask.sum(axis=1)
     rows = np.arange(v.shape[0])
-    lo, hi = np.maximum((n - 1) // 2, 0), np.maximum(n // 2, 0)
-    return np.where(n > 0, 0.5 * (v[rows, np.minimum(lo, v.shape[1] - 1)]
-                                  + v[rows, np.minimum(hi, v.shape[1] - 1)]), 0.0)  # fmt: skip
+    mid = 0.5 * (v[rows, np.maximum((n - 1) // 2, 0)] + v[rows, n // 2])
+    return np.where(n > 0, mid, 0.0)
 
 
 def skew(v: FloatArray) -> FloatArray:
@@ -372,6 +371,8 @@ class MachinePoseFilter:
         if b.ndim != 2 or b.shape[1] != 3 or b.shape[0] < 3:
             raise GeometryError(f"body must be (K >= 3, 3), got {b.shape}")
         self.body = b
+        #: The body tags' largest lever arm (m): how far an attitude step moves a tag.
+        self._lever_m = float(np.max(np.linalg.norm(b, axis=1)))
         self.params = params
         self.roadway = roadway
         self._stations: dict[bytes, Station] = {}
@@ -704,9 +705,8 @@ class MachinePoseFilter:
             y, H, Rm_i, flat_use = self._toa_system(fr, use, t_epoch, beta0 + dx[N_ERR:])
             z = y + H @ dx  # linearised at x_i: z - h(x_i) + H (x_i - x_prior)
             # the kernel weighs the measurements only: the prior (the filter's own state) is
-            # kept whole, so an epoch that contradicts it cannot drag it
-            # the Huber stage only places the Gaussian one's start: loosely converged, and
-            # from the previous answer once relinearised (cost: issue 24)
+            # kept whole, so an epoch that contradicts it cannot drag it; the Huber stage only
+            # places the Gaussian one's start: loosely converged, from the last answer
             res = mckf_update(np.zeros((1, n)), Pa[None], z[None], H[None], Rm_i[None],
                               pr.kernel_sigma, start="huber", prior_weight_floor=1.0,
                               eps=SOLVE_EPS, huber_eps=HUBER_START_EPS,
@@ -715,8 +715,8 @@ class MachinePoseFilter:
             dx = res.x[0]
             # a step that moves every body tag by under RELINEARISE_STEP_M leaves a
             # linearisation error of ~ step^2 / (2 range): microns, not worth another pass
-            lever = np.max(np.linalg.norm(self.body, axis=1))
-            if np.linalg.norm(step[IP]) + lever * np.linalg.norm(step[IT]) < RELINEARISE_STEP_M:
+            moved = np.linalg.norm(step[IP]) + self._lever_m * np.linalg.norm(step[IT])
+            if moved < RELINEARISE_STEP_M:
                 break
         assert res is not None
         self.p, self.v, self.R, self.w, self.b = (a.copy() for a in saved)

@@ -156,18 +156,15 @@ class FilterCore:
         limit = self._ahead.limit_ns()
         newest: dict[str, int] = {}
         for m in batch:
-            if isinstance(m, TdoaFrame) and m.site == self.site and m.t_ns <= limit:
-                slot = self._tag.get(m.tag)
-                if slot is not None:
-                    newest[slot[0]] = max(newest.get(slot[0], m.t_ns), m.t_ns)
+            slot = self._tag.get(m.tag) if isinstance(m, TdoaFrame) else None
+            if slot is not None and m.site == self.site and m.t_ns <= limit:
+                newest[slot[0]] = max(newest.get(slot[0], m.t_ns), m.t_ns)
         keep_ns = int(BACKLOG_KEEP_S * NS_PER_S)
         out: list[object] = []
         for m in batch:
-            if isinstance(m, TdoaFrame) and m.tag in self._tag:
-                machine = self._tag[m.tag][0]
-                if machine in newest and m.t_ns < newest[machine] - keep_ns:
-                    continue
-            out.append(m)
+            slot = self._tag.get(m.tag) if isinstance(m, TdoaFrame) else None
+            if slot is None or m.t_ns >= newest.get(slot[0], m.t_ns) - keep_ns:
+                out.append(m)
         if len(out) < len(batch):
             self.count("shed_stale", len(batch) - len(out))
         return out

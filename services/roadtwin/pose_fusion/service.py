@@ -430,12 +430,13 @@ def _batch_handler(core: Any, loop: ServiceLoop, kind: type[TagFix] | type[TdoaF
     backlog cap); not applied to the first batch when it is a ``warm`` start's recovered
     history, which is worked whole."""
     budget = StopBudget(loop.stop, loop.clock.monotonic, core.count)
-    first = [warm]
+    warming = warm
 
     def handle(batch: list[Any]) -> None:
-        if shed is not None and not first[0]:
+        nonlocal warming
+        if shed is not None and not warming:
             batch = shed(batch)
-        first[0] = False
+        warming = False
         for part in budget.slices(batch):
             core.take_plc(m for m in part if isinstance(m, PlcSample))
             try:
