@@ -39,9 +39,11 @@ from roadtwin.services import AheadGuard, Counters
 #: A PLC sample this much older than the filter's time is dropped (s).
 PLC_LATE_S = 1.0
 #: Overloaded, a batch holds more of a machine's frames than the filter can work in time
-#: (each epoch costs milliseconds). Of each machine's frames in a batch only those within
-#: this much (s) of its newest are worked, the older ones shed and counted (``shed_stale``):
-#: the filter predicts across the gap and the twin gets the freshest pose (issue 24). A host
+#: (each epoch costs milliseconds). A machine whose frames in a batch span more than this
+#: (s) is behind: only its newest epoch (the frames within EPOCH_WINDOW_S of its newest) is
+#: worked, the older frames shed and counted (``shed_stale``). The filter predicts across the
+#: gap, the twin gets the freshest pose, and the next batch is small again, so the gaps stay
+#: under the filter's restart time however many machines there are (issue 24). A host
 #: hiccup shorter than this loses nothing.
 BACKLOG_KEEP_S = 0.5
 
@@ -150,20 +152,23 @@ class FilterCore:
                     self._latest_plc[s.machine] = s
 
     def shed_backlog(self, batch: Sequence[object]) -> list[object]:
-        """``batch`` without the frames older than BACKLOG_KEEP_S before their machine's newest
-        frame in it (counted ``shed_stale``); PLC samples, and frames the checks of
-        :meth:`process` will refuse (they do not set a machine's newest), pass through."""
+        """``batch`` with, of each machine whose frames in it span more than BACKLOG_KEEP_S,
+        only its newest epoch's frames (the others counted ``shed_stale``); PLC samples, and
+        frames the checks of :meth:`process` will refuse (they set no machine's span), pass
+        through."""
         limit = self._ahead.limit_ns()
-        newest: dict[str, int] = {}
+        span: dict[str, tuple[int, int]] = {}
         for m in batch:
             slot = self._tag.get(m.tag) if isinstance(m, TdoaFrame) else None
             if slot is not None and m.site == self.site and m.t_ns <= limit:
-                newest[slot[0]] = max(newest.get(slot[0], m.t_ns), m.t_ns)
-        keep_ns = int(BACKLOG_KEEP_S * NS_PER_S)
+                lo, hi = span.get(slot[0], (m.t_ns, m.t_ns))
+                span[slot[0]] = (min(lo, m.t_ns), max(hi, m.t_ns))
+        keep_ns, epoch_ns = int(BACKLOG_KEEP_S * NS_PER_S), int(EPOCH_WINDOW_S * NS_PER_S)
+        cut = {mid: hi - epoch_ns for mid, (lo, hi) in span.items() if hi - lo > keep_ns}
         out: list[object] = []
         for m in batch:
             slot = self._tag.get(m.tag) if isinstance(m, TdoaFrame) else None
-            if slot is None or m.t_ns >= newest.get(slot[0], m.t_ns) - keep_ns:
+            if slot is None or m.t_ns >= cut.get(slot[0], m.t_ns):
                 out.append(m)
         if len(out) < len(batch):
             self.count("shed_stale", len(batch) - len(out))
